@@ -1,0 +1,62 @@
+//! Tick compute: one ControlStep::step (EMA, estimator, H, PID, record) for n = 1, 3, 6, 12
+//! actuators, in force control, on a fixed changing sample. The plant is left out so that the
+//! figure is the controller's own cost; `sim_write` times the simulated SEE's physics step.
+
+use std::hint::black_box;
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
+use nalgebra::{DMatrix, DVector};
+use sfa_core::control::{ControlStep, Mode};
+use sfa_core::plant::{Plant, Sample};
+use sfa_core::sim::SimPlant;
+use sfa_core::ControllerConfig;
+
+fn config(n: usize) -> ControllerConfig {
+    let mut cfg = ControllerConfig::see_paper();
+    cfg.k_v = DMatrix::from_fn(n, n, |i, j| if i == j { 44.0 } else { 1.2 });
+    cfg.p0 = DVector::zeros(n);
+    cfg.d_v = DMatrix::from_diagonal_element(n, n, 4.46);
+    cfg.h = DMatrix::from_fn(n, n, |i, j| if i == j { 1.0 } else { 0.1 });
+    cfg.g_p = DVector::from_element(n, 1.97);
+    cfg.g_i = DVector::from_element(n, 0.02);
+    cfg.g_d = DVector::from_element(n, 0.2);
+    cfg.validate().expect("bench config is valid");
+    cfg
+}
+
+fn tick(c: &mut Criterion) {
+    let mut group = c.benchmark_group("tick_compute");
+    for n in [1usize, 3, 6, 12] {
+        let cfg = config(n);
+        let mut step = ControlStep::new(cfg.clone(), false);
+        step.set_mode(Mode::force(&vec![1.0; n], &cfg).unwrap());
+        let mut record = vec![0.0; step.layout().width()];
+        let mut sample = Sample {
+            fresh: true,
+            ..Sample::default()
+        };
+        let mut k = 0u64;
+        group.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, &n| {
+            b.iter(|| {
+                k += 1;
+                let wobble = (k % 17) as f64 * 0.01;
+                for i in 0..n {
+                    sample.pressure_kpa[i] = 130.0 + wobble + i as f64;
+                    sample.volume_ml[i] = 3.0 + wobble * 0.001;
+                }
+                step.step(black_box(&sample), &mut record);
+                black_box(step.flow_cmd()[0])
+            })
+        });
+    }
+    group.finish();
+
+    let mut plant = SimPlant::see(1);
+    let flow = [0.1, -0.1, 0.05];
+    c.bench_function("sim_write_see_4ms", |b| {
+        b.iter(|| plant.write(black_box(&flow), 0.004))
+    });
+}
+
+criterion_group!(benches, tick);
+criterion_main!(benches);

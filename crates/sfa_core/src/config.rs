@@ -1,0 +1,345 @@
+//! The controller configuration, with the paper's symbols as field names, and its validation.
+//!
+//! Validation happens once, before the loop starts; a config that passes gives a loop that cannot
+//! divide by zero, index out of range or multiply mismatched shapes.
+
+use nalgebra::{DMatrix, DVector};
+
+use crate::error::ConfigError;
+use crate::plant::{MAX_AXES, MAX_CHANNELS};
+
+/// Everything the loop needs. n = actuators (rows of `k_v`), m = Cartesian axes (rows of `h`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControllerConfig {
+    /// Loop rate (Hz). Paper: 250.
+    pub rate_hz: f64,
+    /// EMA pressure filter cutoff (Hz). Paper: 100.
+    pub ema_cutoff_hz: f64,
+    /// Stiffness K_V (n x n, kPa/ml).
+    pub k_v: DMatrix<f64>,
+    /// Sensor/rest pressure offset P_0 (n, kPa).
+    pub p0: DVector<f64>,
+    /// Linearised damping D_V (n x n, kPa/(ml/s)).
+    pub d_v: DMatrix<f64>,
+    /// Force transmission a (N/kPa). Paper SFA: 1/48.5.
+    pub a: f64,
+    /// Actuator-to-Cartesian force map H (m x n).
+    pub h: DMatrix<f64>,
+    /// Diagonal PID gains (n each): G_P ml/(s N), G_I ml/(s^2 N), G_D ml/N.
+    pub g_p: DVector<f64>,
+    pub g_i: DVector<f64>,
+    pub g_d: DVector<f64>,
+    /// Low-pass cutoff of the PID's derivative (Hz). *Assumed* 2 Hz: the paper does not say,
+    /// and an unfiltered derivative at 250 Hz oscillates on the line damping (see `pid`).
+    pub derivative_cutoff_hz: f64,
+    /// Largest flow the controller commands per pump (ml/s).
+    pub flow_limit_ml_s: f64,
+    /// The controller never drives a pump below / above these volumes (ml).
+    pub volume_min_ml: f64,
+    pub volume_max_ml: f64,
+    /// A filtered pressure above this latches the fault `over_pressure` (kPa).
+    pub pressure_max_kpa: f64,
+    /// Proportional gain of volume hold (1/s): flow = gain * (target - volume).
+    pub volume_gain_per_s: f64,
+    /// This many stale samples in a row latch a fault (`stale_samples`, or `link_lost` on serial).
+    pub stale_limit_ticks: u32,
+    /// This many overruns in a row latch the fault `overrun` (real-time clock only); 0 = never.
+    pub overrun_fault_streak: u32,
+    /// Telemetry ring capacity in records; when full (real-time clock) records drop and count.
+    pub telemetry_capacity: usize,
+    /// Busy-wait this long before each deadline instead of sleeping (us); 0 = sleep only.
+    pub spin_us: u32,
+}
+
+impl ControllerConfig {
+    pub fn n(&self) -> usize {
+        self.k_v.nrows()
+    }
+
+    pub fn m(&self) -> usize {
+        self.h.nrows()
+    }
+
+    pub fn period_s(&self) -> f64 {
+        1.0 / self.rate_hz
+    }
+
+    /// The paper's SFA: one actuator, PD control (G_P 1.97, G_D 0.2).
+    /// K_V = 44.0 kPa/ml is *assumed* (the paper reports K_V only for the SEE; its mean diagonal
+    /// is 45.4); D_V = 4.46 and a = 1/48.5 are the paper's.
+    pub fn sfa_paper() -> Self {
+        Self {
+            k_v: DMatrix::from_element(1, 1, 44.0),
+            p0: DVector::zeros(1),
+            d_v: DMatrix::from_element(1, 1, 4.46),
+            h: DMatrix::from_element(1, 1, 1.0),
+            g_p: DVector::from_element(1, 1.97),
+            g_i: DVector::zeros(1),
+            g_d: DVector::from_element(1, 0.2),
+            ..Self::common()
+        }
+    }
+
+    /// The paper's SEE: three SFAs, the paper's K_V estimate, PI control (G_P 1.97, G_I 0.02).
+    /// H is the *assumed* geometry: actuators 120 degrees apart, inclined 30 degrees to z.
+    pub fn see_paper() -> Self {
+        #[rustfmt::skip]
+        let k_v = DMatrix::from_row_slice(3, 3, &[
+            43.31, 1.94, 1.48,
+            0.94, 48.64, 1.39,
+            0.36, 1.18, 44.18,
+        ]);
+        Self {
+            k_v,
+            p0: DVector::zeros(3),
+            d_v: DMatrix::from_diagonal_element(3, 3, 4.46),
+            h: see_geometry_h(30.0),
+            g_p: DVector::from_element(3, 1.97),
+            g_i: DVector::from_element(3, 0.02),
+            g_d: DVector::zeros(3),
+            ..Self::common()
+        }
+    }
+
+    fn common() -> Self {
+        Self {
+            rate_hz: 250.0,
+            ema_cutoff_hz: 100.0,
+            k_v: DMatrix::zeros(0, 0),
+            p0: DVector::zeros(0),
+            d_v: DMatrix::zeros(0, 0),
+            a: 1.0 / 48.5,
+            h: DMatrix::zeros(0, 0),
+            g_p: DVector::zeros(0),
+            g_i: DVector::zeros(0),
+            g_d: DVector::zeros(0),
+            derivative_cutoff_hz: 2.0,
+            flow_limit_ml_s: 5.0,
+            volume_min_ml: 0.0,
+            volume_max_ml: 5.0,
+            pressure_max_kpa: 800.0,
+            volume_gain_per_s: 5.0,
+            stale_limit_ticks: 5,
+            overrun_fault_streak: 0,
+            telemetry_capacity: 1 << 16,
+            spin_us: 0,
+        }
+    }
+
+    /// Check every rule; the first broken one is returned, naming the field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let n = self.n();
+        let m = self.m();
+        positive("rate_hz", self.rate_hz)?;
+        if self.rate_hz > 20_000.0 {
+            return Err(ConfigError::new("rate_hz", "must be <= 20000 Hz"));
+        }
+        positive("ema_cutoff_hz", self.ema_cutoff_hz)?;
+        if n == 0 || n > MAX_CHANNELS {
+            return Err(ConfigError::new(
+                "k_v",
+                format!("must be n x n with 1 <= n <= {MAX_CHANNELS}; got {n} rows"),
+            ));
+        }
+        shape("k_v", &self.k_v, n, n)?;
+        finite_all("k_v", self.k_v.iter())?;
+        length("p0", &self.p0, n)?;
+        finite_all("p0", self.p0.iter())?;
+        shape("d_v", &self.d_v, n, n)?;
+        finite_all("d_v", self.d_v.iter())?;
+        positive("a", self.a)?;
+        if m == 0 || m > MAX_AXES {
+            return Err(ConfigError::new(
+                "h",
+                format!("must be m x n with 1 <= m <= {MAX_AXES}; got {m} rows"),
+            ));
+        }
+        shape("h", &self.h, m, n)?;
+        finite_all("h", self.h.iter())?;
+        full_column_rank("h", &self.h)?;
+        for (name, g) in [("g_p", &self.g_p), ("g_i", &self.g_i), ("g_d", &self.g_d)] {
+            length(name, g, n)?;
+            finite_all(name, g.iter())?;
+            if g.iter().any(|&x| x < 0.0) {
+                return Err(ConfigError::new(name, "gains must be >= 0"));
+            }
+        }
+        positive("derivative_cutoff_hz", self.derivative_cutoff_hz)?;
+        positive("flow_limit_ml_s", self.flow_limit_ml_s)?;
+        non_negative("volume_min_ml", self.volume_min_ml)?;
+        positive("volume_max_ml", self.volume_max_ml)?;
+        if self.volume_max_ml <= self.volume_min_ml {
+            return Err(ConfigError::new(
+                "volume_max_ml",
+                "must be greater than volume_min_ml",
+            ));
+        }
+        positive("pressure_max_kpa", self.pressure_max_kpa)?;
+        positive("volume_gain_per_s", self.volume_gain_per_s)?;
+        if self.stale_limit_ticks == 0 {
+            return Err(ConfigError::new("stale_limit_ticks", "must be >= 1"));
+        }
+        if self.telemetry_capacity < 16 {
+            return Err(ConfigError::new(
+                "telemetry_capacity",
+                "must be >= 16 records",
+            ));
+        }
+        let period_us = 1e6 / self.rate_hz;
+        if f64::from(self.spin_us) >= period_us {
+            return Err(ConfigError::new(
+                "spin_us",
+                format!("must be shorter than the period ({period_us:.0} us)"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// H for three actuators 120 degrees apart, each inclined `incline_deg` from the z axis:
+/// column i is actuator i's unit axis (force along it maps to that Cartesian direction).
+pub fn see_geometry_h(incline_deg: f64) -> DMatrix<f64> {
+    let (s, c) = incline_deg.to_radians().sin_cos();
+    DMatrix::from_fn(3, 3, |row, col| {
+        let azimuth = (120.0 * col as f64).to_radians();
+        match row {
+            0 => s * azimuth.cos(),
+            1 => s * azimuth.sin(),
+            _ => c,
+        }
+    })
+}
+
+fn positive(field: &str, x: f64) -> Result<(), ConfigError> {
+    if x.is_finite() && x > 0.0 {
+        Ok(())
+    } else {
+        Err(ConfigError::new(
+            field,
+            format!("must be finite and > 0; got {x}"),
+        ))
+    }
+}
+
+fn non_negative(field: &str, x: f64) -> Result<(), ConfigError> {
+    if x.is_finite() && x >= 0.0 {
+        Ok(())
+    } else {
+        Err(ConfigError::new(
+            field,
+            format!("must be finite and >= 0; got {x}"),
+        ))
+    }
+}
+
+fn finite_all<'a>(field: &str, xs: impl Iterator<Item = &'a f64>) -> Result<(), ConfigError> {
+    for x in xs {
+        if !x.is_finite() {
+            return Err(ConfigError::new(
+                field,
+                format!("every element must be finite; found {x}"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn shape(field: &str, x: &DMatrix<f64>, rows: usize, cols: usize) -> Result<(), ConfigError> {
+    if x.shape() == (rows, cols) {
+        Ok(())
+    } else {
+        Err(ConfigError::new(
+            field,
+            format!("must have shape ({rows}, {cols}); got {:?}", x.shape()),
+        ))
+    }
+}
+
+fn length(field: &str, x: &DVector<f64>, len: usize) -> Result<(), ConfigError> {
+    if x.len() == len {
+        Ok(())
+    } else {
+        Err(ConfigError::new(
+            field,
+            format!("must have length n = {len}; got {}", x.len()),
+        ))
+    }
+}
+
+/// H must map actuator forces to Cartesian ones one-to-one, or H^+ f_d is not the actuator
+/// force that produces f_d.
+fn full_column_rank(field: &str, h: &DMatrix<f64>) -> Result<(), ConfigError> {
+    let sv = h.clone().svd(false, false).singular_values;
+    let max = sv.max();
+    let min = sv.min();
+    if h.nrows() < h.ncols() || max <= 0.0 || min / max < 1e-9 {
+        return Err(ConfigError::new(
+            field,
+            format!(
+                "must have full column rank n = {} (not singular); singular values {:?}",
+                h.ncols(),
+                sv.as_slice()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Moore-Penrose pseudo-inverse H^+ (n x m) of a validated H.
+pub fn pseudo_inverse(h: &DMatrix<f64>) -> DMatrix<f64> {
+    h.clone()
+        .pseudo_inverse(1e-12)
+        .expect("validated H has a pseudo-inverse")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_configs_validate() {
+        ControllerConfig::sfa_paper().validate().unwrap();
+        ControllerConfig::see_paper().validate().unwrap();
+    }
+
+    #[test]
+    fn see_h_columns_are_unit_and_inclined() {
+        let h = see_geometry_h(30.0);
+        for col in h.column_iter() {
+            assert!((col.norm() - 1.0).abs() < 1e-12);
+            assert!((col[2] - 30f64.to_radians().cos()).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn bad_values_name_their_field() {
+        let mut c = ControllerConfig::see_paper();
+        c.rate_hz = 0.0;
+        assert_eq!(c.validate().unwrap_err().field, "rate_hz");
+
+        let mut c = ControllerConfig::see_paper();
+        c.k_v[(1, 2)] = f64::NAN;
+        assert_eq!(c.validate().unwrap_err().field, "k_v");
+
+        let mut c = ControllerConfig::see_paper();
+        c.h = DMatrix::from_row_slice(3, 3, &[1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        let e = c.validate().unwrap_err();
+        assert_eq!(e.field, "h");
+        assert!(e.rule.contains("rank"));
+
+        let mut c = ControllerConfig::see_paper();
+        c.g_i = DVector::from_element(2, 0.1);
+        assert_eq!(c.validate().unwrap_err().field, "g_i");
+
+        let mut c = ControllerConfig::sfa_paper();
+        c.flow_limit_ml_s = -1.0;
+        assert_eq!(c.validate().unwrap_err().field, "flow_limit_ml_s");
+    }
+
+    #[test]
+    fn pseudo_inverse_of_square_h_is_its_inverse() {
+        let h = see_geometry_h(30.0);
+        let hp = pseudo_inverse(&h);
+        assert!((&h * &hp - DMatrix::<f64>::identity(3, 3)).norm() < 1e-12);
+    }
+}

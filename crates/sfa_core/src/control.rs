@@ -1,0 +1,464 @@
+//! One control step: sample in, flow command and telemetry record out.
+//!
+//! `ControlStep` owns every buffer it needs, allocated in `new`; `step` allocates nothing,
+//! takes no lock and makes no syscall. It knows nothing of clocks or threads (see `runtime`).
+
+use nalgebra::{DMatrix, DVector};
+
+use crate::config::{pseudo_inverse, ControllerConfig};
+use crate::error::ConfigError;
+use crate::estimator::{actuator_force, cartesian_force, external_pressure};
+use crate::filter::{ema_alpha, ema_update};
+use crate::pid::{Gains, Pid};
+use crate::plant::{device_flags, Sample, MAX_AXES, MAX_CHANNELS};
+use crate::telemetry::{self, flags, Layout};
+
+/// What the loop is doing.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Mode {
+    /// Zero flow.
+    Idle,
+    /// Drive each pump to a target volume (ml), e.g. the initial inflation.
+    VolumeHold { volume_ml: [f64; MAX_CHANNELS] },
+    /// Force control to a Cartesian setpoint (N, m axes).
+    Force { force_n: [f64; MAX_AXES] },
+    /// Constant flow per pump (ml/s), e.g. the damping calibration's runs; stops at the
+    /// volume limits.
+    Flow { flow_ml_s: [f64; MAX_CHANNELS] },
+}
+
+impl Mode {
+    pub fn code(&self) -> u8 {
+        match self {
+            Mode::Idle => 0,
+            Mode::VolumeHold { .. } => 1,
+            Mode::Force { .. } => 2,
+            Mode::Flow { .. } => 3,
+        }
+    }
+
+    /// A volume hold, checked against the config's volume limits.
+    pub fn volume_hold(volume_ml: &[f64], cfg: &ControllerConfig) -> Result<Mode, ConfigError> {
+        let n = cfg.n();
+        if volume_ml.len() != n {
+            return Err(ConfigError::new(
+                "volume_ml",
+                format!(
+                    "needs one target per actuator (n = {n}); got {}",
+                    volume_ml.len()
+                ),
+            ));
+        }
+        let mut target = [0.0; MAX_CHANNELS];
+        for (i, &v) in volume_ml.iter().enumerate() {
+            if !(v.is_finite() && v >= cfg.volume_min_ml && v <= cfg.volume_max_ml) {
+                return Err(ConfigError::new(
+                    "volume_ml",
+                    format!(
+                        "targets must lie in [volume_min_ml, volume_max_ml] = [{}, {}]; \
+                         channel {i} is {v}",
+                        cfg.volume_min_ml, cfg.volume_max_ml
+                    ),
+                ));
+            }
+            target[i] = v;
+        }
+        Ok(Mode::VolumeHold { volume_ml: target })
+    }
+
+    /// A constant flow, checked against the flow limit.
+    pub fn flow(flow_ml_s: &[f64], cfg: &ControllerConfig) -> Result<Mode, ConfigError> {
+        let n = cfg.n();
+        if flow_ml_s.len() != n {
+            return Err(ConfigError::new(
+                "flow_ml_s",
+                format!(
+                    "needs one flow per actuator (n = {n}); got {}",
+                    flow_ml_s.len()
+                ),
+            ));
+        }
+        let mut flow = [0.0; MAX_CHANNELS];
+        for (i, &q) in flow_ml_s.iter().enumerate() {
+            if !(q.is_finite() && q.abs() <= cfg.flow_limit_ml_s) {
+                return Err(ConfigError::new(
+                    "flow_ml_s",
+                    format!(
+                        "must lie within +/- flow_limit_ml_s = {}; channel {i} is {q}",
+                        cfg.flow_limit_ml_s
+                    ),
+                ));
+            }
+            flow[i] = q;
+        }
+        Ok(Mode::Flow { flow_ml_s: flow })
+    }
+
+    /// A force setpoint, checked for shape and finiteness.
+    pub fn force(force_n: &[f64], cfg: &ControllerConfig) -> Result<Mode, ConfigError> {
+        let m = cfg.m();
+        if force_n.len() != m {
+            return Err(ConfigError::new(
+                "force_n",
+                format!(
+                    "needs one value per Cartesian axis (m = {m}); got {}",
+                    force_n.len()
+                ),
+            ));
+        }
+        let mut setpoint = [0.0; MAX_AXES];
+        for (i, &f) in force_n.iter().enumerate() {
+            if !f.is_finite() {
+                return Err(ConfigError::new(
+                    "force_n",
+                    format!("axis {i} is not finite: {f}"),
+                ));
+            }
+            setpoint[i] = f;
+        }
+        Ok(Mode::Force { force_n: setpoint })
+    }
+}
+
+/// A latched fault: the loop commands zero flow until `clear_fault`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fault {
+    /// A pressure or volume reading was NaN or infinite.
+    SensorInvalid = 1,
+    /// The filtered pressure exceeded `pressure_max_kpa`.
+    OverPressure = 2,
+    /// `stale_limit_ticks` ticks in a row without a new sample (simulated or in-process plant).
+    StaleSamples = 3,
+    /// The same on a serial link: the device stopped answering.
+    LinkLost = 4,
+    /// The device reported a fault bit (stall, limit switch, over-pressure, watchdog).
+    DeviceFault = 5,
+    /// `overrun_fault_streak` overruns in a row (real-time clock).
+    Overrun = 6,
+}
+
+impl Fault {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Fault::SensorInvalid => "sensor_invalid",
+            Fault::OverPressure => "over_pressure",
+            Fault::StaleSamples => "stale_samples",
+            Fault::LinkLost => "link_lost",
+            Fault::DeviceFault => "device_fault",
+            Fault::Overrun => "overrun",
+        }
+    }
+
+    pub fn from_code(code: u8) -> Option<Fault> {
+        [
+            Fault::SensorInvalid,
+            Fault::OverPressure,
+            Fault::StaleSamples,
+            Fault::LinkLost,
+            Fault::DeviceFault,
+            Fault::Overrun,
+        ]
+        .into_iter()
+        .find(|f| *f as u8 == code)
+    }
+}
+
+/// The controller's state between ticks, and the buffers of one tick.
+pub struct ControlStep {
+    cfg: ControllerConfig,
+    h_pinv: DMatrix<f64>,
+    alpha: f64,
+    period_s: f64,
+    layout: Layout,
+    /// True when stale samples mean a lost serial link rather than a stalled plant.
+    serial: bool,
+
+    mode: Mode,
+    fault: Option<Fault>,
+    stale_streak: u32,
+    primed: bool,
+
+    pressure_raw: DVector<f64>,
+    pressure: DVector<f64>,
+    volume: DVector<f64>,
+    prev_volume: DVector<f64>,
+    flow_raw: DVector<f64>,
+    flow: DVector<f64>,
+    p_ext: DVector<f64>,
+    force_act: DVector<f64>,
+    force: DVector<f64>,
+    target_act: DVector<f64>,
+    setpoint: DVector<f64>,
+    flow_cmd: DVector<f64>,
+    lower: [f64; MAX_CHANNELS],
+    upper: [f64; MAX_CHANNELS],
+    pid: Pid,
+}
+
+impl ControlStep {
+    /// `cfg` must have passed `validate()`.
+    pub fn new(cfg: ControllerConfig, serial: bool) -> Self {
+        let (n, m) = (cfg.n(), cfg.m());
+        Self {
+            h_pinv: pseudo_inverse(&cfg.h),
+            alpha: ema_alpha(cfg.ema_cutoff_hz, cfg.rate_hz),
+            period_s: cfg.period_s(),
+            layout: Layout::new(n, m),
+            serial,
+            mode: Mode::Idle,
+            fault: None,
+            stale_streak: 0,
+            primed: false,
+            pressure_raw: DVector::zeros(n),
+            pressure: DVector::zeros(n),
+            volume: DVector::zeros(n),
+            prev_volume: DVector::zeros(n),
+            flow_raw: DVector::zeros(n),
+            flow: DVector::zeros(n),
+            p_ext: DVector::zeros(n),
+            force_act: DVector::zeros(n),
+            force: DVector::zeros(m),
+            target_act: DVector::zeros(n),
+            setpoint: DVector::from_element(m, f64::NAN),
+            flow_cmd: DVector::zeros(n),
+            lower: [0.0; MAX_CHANNELS],
+            upper: [0.0; MAX_CHANNELS],
+            pid: Pid::new(n, ema_alpha(cfg.derivative_cutoff_hz, cfg.rate_hz)),
+            cfg,
+        }
+    }
+
+    pub fn config(&self) -> &ControllerConfig {
+        &self.cfg
+    }
+    pub fn layout(&self) -> Layout {
+        self.layout
+    }
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+    pub fn fault(&self) -> Option<Fault> {
+        self.fault
+    }
+    pub fn flow_cmd(&self) -> &[f64] {
+        self.flow_cmd.as_slice()
+    }
+
+    /// Switch mode at a tick boundary. Entering force control is bumpless (see `pid`).
+    /// Ignored while a fault is latched: only `clear_fault` leaves a fault.
+    pub fn set_mode(&mut self, mode: Mode) {
+        if self.fault.is_some() {
+            return;
+        }
+        if let Mode::Force { force_n } = mode {
+            if !matches!(self.mode, Mode::Force { .. }) {
+                let gains = gains_of(&self.cfg);
+                self.pid.enter(&self.force_act, &self.flow_cmd, gains);
+            }
+            let m = self.cfg.m();
+            self.setpoint.copy_from_slice(&force_n[..m]);
+            self.target_act.gemv(1.0, &self.h_pinv, &self.setpoint, 0.0);
+        } else {
+            self.setpoint.fill(f64::NAN);
+        }
+        self.mode = mode;
+    }
+
+    /// Volume hold at the volumes of the last sample.
+    pub fn hold_current(&mut self) {
+        let mut volume_ml = [0.0; MAX_CHANNELS];
+        volume_ml[..self.cfg.n()].copy_from_slice(self.volume.as_slice());
+        self.set_mode(Mode::VolumeHold { volume_ml });
+    }
+
+    /// Replace the PID gains (n each, validated by the caller).
+    pub fn set_gains(&mut self, g_p: &[f64], g_i: &[f64], g_d: &[f64]) {
+        self.cfg.g_p.copy_from_slice(g_p);
+        self.cfg.g_i.copy_from_slice(g_i);
+        self.cfg.g_d.copy_from_slice(g_d);
+    }
+
+    /// Latch a fault detected outside the step (e.g. an overrun streak): zero flow, idle.
+    pub fn latch(&mut self, fault: Fault) {
+        if self.fault.is_none() {
+            self.fault = Some(fault);
+        }
+        self.mode = Mode::Idle;
+        self.setpoint.fill(f64::NAN);
+        self.flow_cmd.fill(0.0);
+    }
+
+    /// Leave a latched fault, resuming in idle.
+    pub fn clear_fault(&mut self) {
+        self.fault = None;
+        self.stale_streak = 0;
+        self.mode = Mode::Idle;
+    }
+
+    /// One tick. Writes the flow command (read it with `flow_cmd`) and the telemetry record
+    /// (`record.len() == layout().width()`); `t_s`, `tick`, `lateness_ns` and `compute_ns` are
+    /// the caller's to fill.
+    pub fn step(&mut self, sample: &Sample, record: &mut [f64]) {
+        let n = self.cfg.n();
+        let mut tick_flags = 0u32;
+
+        self.pressure_raw.copy_from_slice(&sample.pressure_kpa[..n]);
+        self.volume.copy_from_slice(&sample.volume_ml[..n]);
+        let valid = self
+            .pressure_raw
+            .iter()
+            .chain(self.volume.iter())
+            .all(|x| x.is_finite());
+
+        if !valid {
+            self.latch(Fault::SensorInvalid);
+        } else if !sample.fresh {
+            tick_flags |= flags::STALE;
+            self.stale_streak += 1;
+            if self.stale_streak >= self.cfg.stale_limit_ticks {
+                self.latch(if self.serial {
+                    Fault::LinkLost
+                } else {
+                    Fault::StaleSamples
+                });
+            }
+        } else {
+            self.stale_streak = 0;
+            self.filter_and_differentiate();
+        }
+        if sample.device_flags != 0 {
+            tick_flags |= flags::DEVICE;
+            if sample.device_flags & device_flags::FAULT_MASK != 0 {
+                self.latch(Fault::DeviceFault);
+            }
+        }
+        if self.pressure.iter().any(|&p| p > self.cfg.pressure_max_kpa) {
+            self.latch(Fault::OverPressure);
+        }
+
+        external_pressure(
+            &self.pressure,
+            &self.volume,
+            &self.flow,
+            &self.cfg.k_v,
+            &self.cfg.d_v,
+            &self.cfg.p0,
+            &mut self.p_ext,
+        );
+        actuator_force(&self.p_ext, self.cfg.a, &mut self.force_act);
+        cartesian_force(&self.cfg.h, &self.force_act, &mut self.force);
+
+        tick_flags |= self.command();
+        if self.fault.is_some() {
+            tick_flags |= flags::FAULT;
+        }
+        self.write_record(sample, tick_flags, record);
+    }
+
+    /// EMA on pressure; flow from the volume difference, through the same EMA.
+    fn filter_and_differentiate(&mut self) {
+        if !self.primed {
+            // Start the filter at the first reading, not at zero: no start-up transient.
+            self.pressure.copy_from(&self.pressure_raw);
+            self.prev_volume.copy_from(&self.volume);
+            self.primed = true;
+        }
+        ema_update(&mut self.pressure, &self.pressure_raw, self.alpha);
+        for i in 0..self.volume.len() {
+            self.flow_raw[i] = (self.volume[i] - self.prev_volume[i]) / self.period_s;
+        }
+        ema_update(&mut self.flow, &self.flow_raw, self.alpha);
+        self.prev_volume.copy_from(&self.volume);
+    }
+
+    /// The flow command for the current mode; returns the flags it raised.
+    fn command(&mut self) -> u32 {
+        let mut raised = self.volume_bounds();
+        match (self.fault, self.mode) {
+            (Some(_), _) | (None, Mode::Idle) => self.flow_cmd.fill(0.0),
+            (None, Mode::VolumeHold { volume_ml }) => {
+                let mut saturated = false;
+                let gain = self.cfg.volume_gain_per_s;
+                for (i, q) in self.flow_cmd.iter_mut().enumerate() {
+                    let want = gain * (volume_ml[i] - self.volume[i]);
+                    *q = want.clamp(self.lower[i], self.upper[i]);
+                    saturated |= *q != want;
+                }
+                if saturated {
+                    raised |= flags::SATURATED;
+                }
+            }
+            (None, Mode::Flow { flow_ml_s }) => {
+                for (i, q) in self.flow_cmd.iter_mut().enumerate() {
+                    *q = flow_ml_s[i].clamp(self.lower[i], self.upper[i]);
+                }
+            }
+            (None, Mode::Force { .. }) => {
+                let n = self.cfg.n();
+                let gains = gains_of(&self.cfg);
+                let saturated = self.pid.update(
+                    &self.target_act,
+                    &self.force_act,
+                    gains,
+                    self.period_s,
+                    &self.lower[..n],
+                    &self.upper[..n],
+                    &mut self.flow_cmd,
+                );
+                if saturated {
+                    raised |= flags::SATURATED;
+                }
+            }
+        }
+        raised
+    }
+
+    /// Flow bounds per channel: the flow limit, with flow further out refused at a volume limit.
+    fn volume_bounds(&mut self) -> u32 {
+        let limit = self.cfg.flow_limit_ml_s;
+        let mut raised = 0;
+        for i in 0..self.cfg.n() {
+            self.lower[i] = -limit;
+            self.upper[i] = limit;
+            if self.volume[i] >= self.cfg.volume_max_ml {
+                self.upper[i] = 0.0;
+                raised |= flags::VOLUME_GUARD;
+            }
+            if self.volume[i] <= self.cfg.volume_min_ml {
+                self.lower[i] = 0.0;
+                raised |= flags::VOLUME_GUARD;
+            }
+        }
+        raised
+    }
+
+    fn write_record(&self, sample: &Sample, tick_flags: u32, record: &mut [f64]) {
+        let l = self.layout;
+        let (n, m) = (l.n, l.m);
+        record[telemetry::MODE] = f64::from(self.mode.code());
+        record[telemetry::FLAGS] = f64::from(tick_flags);
+        record[telemetry::FAULT] = self.fault.map_or(0.0, |f| f64::from(f as u8));
+        let put = |record: &mut [f64], at: usize, xs: &[f64]| {
+            record[at..at + xs.len()].copy_from_slice(xs);
+        };
+        put(record, l.pressure_raw_kpa(), self.pressure_raw.as_slice());
+        put(record, l.pressure_kpa(), self.pressure.as_slice());
+        put(record, l.volume_ml(), self.volume.as_slice());
+        put(record, l.flow_ml_s(), self.flow.as_slice());
+        put(record, l.force_act_n(), self.force_act.as_slice());
+        put(record, l.flow_cmd_ml_s(), self.flow_cmd.as_slice());
+        put(record, l.force_n(), self.force.as_slice());
+        put(record, l.force_setpoint_n(), self.setpoint.as_slice());
+        let truth = &mut record[l.force_true_n()..l.force_true_n() + m];
+        truth.copy_from_slice(&sample.force_true_n[..m]);
+        debug_assert_eq!(record.len(), l.width(), "record width for n={n} m={m}");
+    }
+}
+
+fn gains_of(cfg: &ControllerConfig) -> Gains<'_> {
+    Gains {
+        g_p: &cfg.g_p,
+        g_i: &cfg.g_i,
+        g_d: &cfg.g_d,
+    }
+}

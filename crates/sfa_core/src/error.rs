@@ -1,0 +1,45 @@
+//! Errors of the core. The binding maps each variant to a Python exception
+//! (`ConfigError` and `ParameterError` to `ValueError` subclasses).
+
+use thiserror::Error;
+
+/// A configuration or parameter value broke a rule. `field` names the field exactly
+/// as the user spells it (`k_v`, `rate_hz`, `pump_lag_s`); `rule` says what it must satisfy.
+#[derive(Debug, Clone, PartialEq, Error)]
+#[error("{field}: {rule}")]
+pub struct ConfigError {
+    pub field: String,
+    pub rule: String,
+}
+
+impl ConfigError {
+    pub fn new(field: impl Into<String>, rule: impl Into<String>) -> Self {
+        Self {
+            field: field.into(),
+            rule: rule.into(),
+        }
+    }
+}
+
+/// Everything else the core can refuse or fail at.
+#[derive(Debug, Error)]
+pub enum CoreError {
+    #[error("invalid configuration: {0}")]
+    Config(#[from] ConfigError),
+    #[error("the controller is not running (call start() first)")]
+    NotRunning,
+    #[error("the controller was already started; a Controller runs once")]
+    AlreadyStarted,
+    #[error("the command queue is full ({capacity} commands); the loop is not draining it")]
+    CommandQueueFull { capacity: usize },
+    #[error("the plant has no simulated environment (real hardware)")]
+    NotSimulated,
+    #[error("the loop thread could not be started: {0}")]
+    Thread(String),
+    #[error("real-time scheduling was required but not granted: {0}")]
+    RealtimeDenied(String),
+    #[error("serial port {port}: {reason}")]
+    Serial { port: String, reason: String },
+    #[error("timed out after {timeout_ms} ms waiting for {what}")]
+    Timeout { what: String, timeout_ms: u64 },
+}

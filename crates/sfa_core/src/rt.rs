@@ -1,0 +1,198 @@
+//! Real-time primitives of the loop thread (Linux): the monotonic clock, absolute-deadline
+//! sleep, timer slack, SCHED_FIFO, mlockall and CPU affinity. Each scheduling request is best
+//! effort and reported: nothing here fails because a privilege is missing.
+
+/// CLOCK_MONOTONIC in nanoseconds.
+pub fn now_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: ts is a valid out-pointer; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Sleep until `deadline_ns` on CLOCK_MONOTONIC with TIMER_ABSTIME (no drift: the grid is
+/// absolute), then busy-wait the last `spin_ns` for a tighter wake. Restarts on EINTR.
+pub fn sleep_until(deadline_ns: u64, spin_ns: u64) {
+    let sleep_to = deadline_ns.saturating_sub(spin_ns);
+    let ts = libc::timespec {
+        tv_sec: (sleep_to / 1_000_000_000) as libc::time_t,
+        tv_nsec: (sleep_to % 1_000_000_000) as libc::c_long,
+    };
+    loop {
+        // SAFETY: ts is valid; a null remain pointer is allowed with TIMER_ABSTIME.
+        let rc = unsafe {
+            libc::clock_nanosleep(
+                libc::CLOCK_MONOTONIC,
+                libc::TIMER_ABSTIME,
+                &ts,
+                std::ptr::null_mut(),
+            )
+        };
+        if rc != libc::EINTR {
+            break;
+        }
+    }
+    while spin_ns > 0 && now_ns() < deadline_ns {
+        std::hint::spin_loop();
+    }
+}
+
+/// What to ask for on the loop thread.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RealtimeOptions {
+    /// SCHED_FIFO priority to request (1..99); 0 = stay SCHED_OTHER.
+    pub fifo_priority: i32,
+    /// Lock all current and future pages in memory (no page faults in a tick).
+    pub lock_memory: bool,
+    /// Pin the loop thread to this CPU.
+    pub cpu: Option<usize>,
+    /// Fail `start()` when any of the above was refused.
+    pub require: bool,
+}
+
+impl Default for RealtimeOptions {
+    fn default() -> Self {
+        Self {
+            fifo_priority: 80,
+            lock_memory: true,
+            cpu: None,
+            require: false,
+        }
+    }
+}
+
+/// What was granted. `refused` says what was asked and refused, with the OS's reason.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RealtimeReport {
+    pub timer_slack_ns: Option<u64>,
+    pub fifo_priority: Option<i32>,
+    pub memory_locked: bool,
+    pub cpu: Option<usize>,
+    pub refused: Vec<String>,
+}
+
+fn last_os_error() -> String {
+    std::io::Error::last_os_error().to_string()
+}
+
+/// Apply the options to the calling thread and report what the OS granted.
+pub fn apply(options: &RealtimeOptions) -> RealtimeReport {
+    let mut report = RealtimeReport::default();
+    // SAFETY: prctl with PR_SET_TIMERSLACK takes an integer argument.
+    if unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) } == 0 {
+        report.timer_slack_ns = Some(1);
+    } else {
+        report
+            .refused
+            .push(format!("timer slack 1 ns: {}", last_os_error()));
+    }
+    if options.fifo_priority > 0 {
+        let param = libc::sched_param {
+            sched_priority: options.fifo_priority,
+        };
+        // SAFETY: param is valid; pid 0 = the calling thread.
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
+            report.fifo_priority = Some(options.fifo_priority);
+        } else {
+            report.refused.push(format!(
+                "SCHED_FIFO priority {}: {}",
+                options.fifo_priority,
+                last_os_error()
+            ));
+        }
+    }
+    if options.lock_memory {
+        lock_memory(&mut report);
+    }
+    if let Some(cpu) = options.cpu {
+        // CPU_SET indexes a fixed array of CPU_SETSIZE bits and panics beyond it (which aborts
+        // the process: the panic cannot unwind out of this thread), so refuse such a CPU here.
+        let setsize = libc::CPU_SETSIZE as usize;
+        let result = if cpu >= setsize {
+            Err(format!("beyond CPU_SETSIZE ({setsize})"))
+        } else {
+            // SAFETY: a zeroed cpu_set_t is a valid empty set; cpu < CPU_SETSIZE was checked.
+            let ok = unsafe {
+                let mut set: libc::cpu_set_t = std::mem::zeroed();
+                libc::CPU_SET(cpu, &mut set);
+                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
+            };
+            if ok {
+                Ok(())
+            } else {
+                Err(last_os_error())
+            }
+        };
+        match result {
+            Ok(()) => report.cpu = Some(cpu),
+            Err(why) => report.refused.push(format!("CPU affinity {cpu}: {why}")),
+        }
+    }
+    report
+}
+
+/// mlockall. MCL_FUTURE only when RLIMIT_MEMLOCK is unlimited: under a finite limit every
+/// later allocation of the whole (Python) process would fail once the limit is reached, so
+/// there only the pages present now are locked, and the report says so.
+fn lock_memory(report: &mut RealtimeReport) {
+    let mut limit = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: limit is a valid out-pointer.
+    let unlimited = unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut limit) } == 0
+        && limit.rlim_cur == libc::RLIM_INFINITY;
+    let flags = if unlimited {
+        libc::MCL_CURRENT | libc::MCL_FUTURE
+    } else {
+        libc::MCL_CURRENT
+    };
+    // SAFETY: plain flags.
+    if unsafe { libc::mlockall(flags) } == 0 {
+        report.memory_locked = true;
+        if !unlimited {
+            report.refused.push(format!(
+                "mlockall MCL_FUTURE: RLIMIT_MEMLOCK is {} bytes, so only current pages are locked",
+                limit.rlim_cur
+            ));
+        }
+    } else {
+        report
+            .refused
+            .push(format!("mlockall: {}", last_os_error()));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_cpu_beyond_the_cpu_set_is_refused_not_a_panic() {
+        let options = RealtimeOptions {
+            fifo_priority: 0,
+            lock_memory: false,
+            cpu: Some(libc::CPU_SETSIZE as usize + 7),
+            require: false,
+        };
+        // On a thread of its own: the affinity must not leak to the test harness's thread.
+        let report = std::thread::spawn(move || apply(&options)).join().unwrap();
+        assert_eq!(report.cpu, None);
+        assert!(
+            report.refused.iter().any(|r| r.contains("CPU_SETSIZE")),
+            "{report:?}"
+        );
+    }
+
+    #[test]
+    fn sleep_until_never_wakes_early() {
+        for spin_ns in [0, 200_000] {
+            let deadline = now_ns() + 2_000_000;
+            sleep_until(deadline, spin_ns);
+            assert!(now_ns() >= deadline);
+        }
+    }
+}

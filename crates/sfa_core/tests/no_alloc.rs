@@ -1,0 +1,83 @@
+//! The tick allocates nothing: a counting global allocator watches read -> step -> write of the
+//! real ControlStep on the simulated SEE, in every mode, after the buffers were built.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use sfa_core::control::{ControlStep, Mode};
+use sfa_core::plant::{Plant, Sample, SimCommand};
+use sfa_core::sim::SimPlant;
+use sfa_core::ControllerConfig;
+
+struct Counting;
+
+static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
+thread_local! {
+    static WATCHING: Cell<bool> = const { Cell::new(false) };
+}
+
+// SAFETY: defers to the system allocator; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if WATCHING.with(Cell::get) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        if WATCHING.with(Cell::get) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if WATCHING.with(Cell::get) {
+            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn the_tick_allocates_nothing() {
+    let cfg = ControllerConfig::see_paper();
+    let period_s = cfg.period_s();
+    let mut step = ControlStep::new(cfg.clone(), false);
+    let mut plant = SimPlant::see(1);
+    let mut record = vec![0.0; step.layout().width()];
+    let mut sample = Sample::default();
+    let volume = Mode::volume_hold(&[3.0, 3.0, 3.0], &cfg).unwrap();
+    let force = Mode::force(&[1.0, 0.0, 5.0], &cfg).unwrap();
+
+    let mut tick = |step: &mut ControlStep, plant: &mut SimPlant, ticks: usize| {
+        for _ in 0..ticks {
+            plant.read(&mut sample);
+            step.step(&sample, &mut record);
+            plant.write(step.flow_cmd(), period_s);
+        }
+    };
+
+    WATCHING.with(|w| w.set(true));
+    tick(&mut step, &mut plant, 250);
+    step.set_mode(volume);
+    tick(&mut step, &mut plant, 500);
+    plant.sim_command(&SimCommand::Clamp);
+    step.set_mode(force);
+    tick(&mut step, &mut plant, 1000);
+    plant.sim_command(&SimCommand::Load {
+        force_n: [0.0, 0.0, 2.0],
+    });
+    step.hold_current();
+    tick(&mut step, &mut plant, 250);
+    WATCHING.with(|w| w.set(false));
+
+    assert_eq!(
+        ALLOCATIONS.load(Ordering::Relaxed),
+        0,
+        "allocations inside ticks"
+    );
+}

@@ -1,0 +1,723 @@
+//! softforce._core: the thin pyo3 layer over sfa_core.
+//!
+//! It converts types, maps core errors to Python exceptions and releases the GIL around every
+//! wait (`Python::detach`), checking for signals so Ctrl-C stops a long run. No control logic
+//! lives here.
+
+use std::sync::Mutex;
+
+use nalgebra::{DMatrix, DVector};
+use numpy::{PyArray1, PyArrayMethods};
+use pyo3::create_exception;
+use pyo3::exceptions::{PyException, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+
+use sfa_core::config::ControllerConfig;
+use sfa_core::histogram::Summary;
+use sfa_core::plant::{Plant, SimCommand};
+use sfa_core::rng::Rng;
+use sfa_core::rt::RealtimeOptions;
+use sfa_core::runtime::{check_config, ClockKind, LoopHandle};
+use sfa_core::sim::{SimParams, SimPlant as CoreSimPlant};
+use sfa_core::telemetry::FieldKind;
+use sfa_core::{ConfigError as CoreConfigError, CoreError};
+
+create_exception!(
+    _core,
+    SoftforceError,
+    PyException,
+    "Base of every softforce error."
+);
+create_exception!(
+    _core,
+    ConfigError,
+    PyValueError,
+    "A configuration value or argument broke a rule. `.field` names it, `.rule` says the rule."
+);
+create_exception!(
+    _core,
+    ControllerError,
+    SoftforceError,
+    "The controller cannot do what was asked (not running, queue full, no simulator...)."
+);
+create_exception!(
+    _core,
+    RealtimeError,
+    ControllerError,
+    "Real-time scheduling was required (require_realtime=True) but not granted."
+);
+create_exception!(
+    _core,
+    SerialError,
+    SoftforceError,
+    "The serial link to the pump controller failed to open or handshake."
+);
+
+fn config_error(py: Python<'_>, e: &CoreConfigError) -> PyErr {
+    let err = ConfigError::new_err(e.to_string());
+    let value = err.value(py);
+    let _ = value.setattr("field", &e.field);
+    let _ = value.setattr("rule", &e.rule);
+    err
+}
+
+fn to_py(py: Python<'_>, e: CoreError) -> PyErr {
+    match e {
+        CoreError::Config(c) => config_error(py, &c),
+        CoreError::RealtimeDenied(_) => RealtimeError::new_err(e.to_string()),
+        CoreError::Serial { .. } => SerialError::new_err(e.to_string()),
+        other => ControllerError::new_err(other.to_string()),
+    }
+}
+
+fn field_error(py: Python<'_>, field: &str, rule: impl Into<String>) -> PyErr {
+    config_error(py, &CoreConfigError::new(field, rule))
+}
+
+// ---------------------------------------------------------------- config conversion
+
+fn get_item<'py>(d: &Bound<'py, PyDict>, key: &str) -> PyResult<Bound<'py, PyAny>> {
+    d.get_item(key)?
+        .ok_or_else(|| field_error(d.py(), key, "is missing from the configuration"))
+}
+
+fn get_f64(d: &Bound<'_, PyDict>, key: &str) -> PyResult<f64> {
+    get_item(d, key)?
+        .extract::<f64>()
+        .map_err(|_| field_error(d.py(), key, "must be a number"))
+}
+
+fn get_u32(d: &Bound<'_, PyDict>, key: &str) -> PyResult<u32> {
+    get_item(d, key)?
+        .extract::<u32>()
+        .map_err(|_| field_error(d.py(), key, "must be a whole number >= 0"))
+}
+
+fn get_vector(d: &Bound<'_, PyDict>, key: &str) -> PyResult<DVector<f64>> {
+    let v: Vec<f64> = get_item(d, key)?
+        .extract()
+        .map_err(|_| field_error(d.py(), key, "must be a 1-D sequence of numbers"))?;
+    Ok(DVector::from_vec(v))
+}
+
+fn get_matrix(d: &Bound<'_, PyDict>, key: &str) -> PyResult<DMatrix<f64>> {
+    let rows: Vec<Vec<f64>> = get_item(d, key)?
+        .extract()
+        .map_err(|_| field_error(d.py(), key, "must be a 2-D sequence of numbers"))?;
+    let ncols = rows.first().map_or(0, Vec::len);
+    if rows.iter().any(|r| r.len() != ncols) {
+        return Err(field_error(
+            d.py(),
+            key,
+            "rows must all have the same length",
+        ));
+    }
+    Ok(DMatrix::from_fn(rows.len(), ncols, |i, j| rows[i][j]))
+}
+
+fn config_from_dict(d: &Bound<'_, PyDict>) -> PyResult<ControllerConfig> {
+    let known = config_keys();
+    for key in d.keys() {
+        let key: String = key.extract()?;
+        if !known.contains(&key.as_str()) {
+            return Err(field_error(
+                d.py(),
+                &key,
+                format!("unknown configuration field; known: {}", known.join(", ")),
+            ));
+        }
+    }
+    Ok(ControllerConfig {
+        rate_hz: get_f64(d, "rate_hz")?,
+        ema_cutoff_hz: get_f64(d, "ema_cutoff_hz")?,
+        k_v: get_matrix(d, "k_v")?,
+        p0: get_vector(d, "p0")?,
+        d_v: get_matrix(d, "d_v")?,
+        a: get_f64(d, "a")?,
+        h: get_matrix(d, "h")?,
+        g_p: get_vector(d, "g_p")?,
+        g_i: get_vector(d, "g_i")?,
+        g_d: get_vector(d, "g_d")?,
+        derivative_cutoff_hz: get_f64(d, "derivative_cutoff_hz")?,
+        flow_limit_ml_s: get_f64(d, "flow_limit_ml_s")?,
+        volume_min_ml: get_f64(d, "volume_min_ml")?,
+        volume_max_ml: get_f64(d, "volume_max_ml")?,
+        pressure_max_kpa: get_f64(d, "pressure_max_kpa")?,
+        volume_gain_per_s: get_f64(d, "volume_gain_per_s")?,
+        stale_limit_ticks: get_u32(d, "stale_limit_ticks")?,
+        overrun_fault_streak: get_u32(d, "overrun_fault_streak")?,
+        telemetry_capacity: get_u32(d, "telemetry_capacity")? as usize,
+        spin_us: get_u32(d, "spin_us")?,
+    })
+}
+
+fn config_keys() -> [&'static str; 20] {
+    [
+        "rate_hz",
+        "ema_cutoff_hz",
+        "k_v",
+        "p0",
+        "d_v",
+        "a",
+        "h",
+        "g_p",
+        "g_i",
+        "g_d",
+        "derivative_cutoff_hz",
+        "flow_limit_ml_s",
+        "volume_min_ml",
+        "volume_max_ml",
+        "pressure_max_kpa",
+        "volume_gain_per_s",
+        "stale_limit_ticks",
+        "overrun_fault_streak",
+        "telemetry_capacity",
+        "spin_us",
+    ]
+}
+
+fn matrix_to_list<'py>(py: Python<'py>, m: &DMatrix<f64>) -> PyResult<Bound<'py, PyList>> {
+    let rows: Vec<Vec<f64>> = m.row_iter().map(|r| r.iter().copied().collect()).collect();
+    PyList::new(py, rows)
+}
+
+fn config_to_dict<'py>(py: Python<'py>, c: &ControllerConfig) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("rate_hz", c.rate_hz)?;
+    d.set_item("ema_cutoff_hz", c.ema_cutoff_hz)?;
+    d.set_item("k_v", matrix_to_list(py, &c.k_v)?)?;
+    d.set_item("p0", c.p0.as_slice())?;
+    d.set_item("d_v", matrix_to_list(py, &c.d_v)?)?;
+    d.set_item("a", c.a)?;
+    d.set_item("h", matrix_to_list(py, &c.h)?)?;
+    d.set_item("g_p", c.g_p.as_slice())?;
+    d.set_item("g_i", c.g_i.as_slice())?;
+    d.set_item("g_d", c.g_d.as_slice())?;
+    d.set_item("derivative_cutoff_hz", c.derivative_cutoff_hz)?;
+    d.set_item("flow_limit_ml_s", c.flow_limit_ml_s)?;
+    d.set_item("volume_min_ml", c.volume_min_ml)?;
+    d.set_item("volume_max_ml", c.volume_max_ml)?;
+    d.set_item("pressure_max_kpa", c.pressure_max_kpa)?;
+    d.set_item("volume_gain_per_s", c.volume_gain_per_s)?;
+    d.set_item("stale_limit_ticks", c.stale_limit_ticks)?;
+    d.set_item("overrun_fault_streak", c.overrun_fault_streak)?;
+    d.set_item("telemetry_capacity", c.telemetry_capacity)?;
+    d.set_item("spin_us", c.spin_us)?;
+    Ok(d)
+}
+
+/// The paper's configuration for "sfa" or "see", as a dict of fields.
+#[pyfunction]
+fn paper_config<'py>(py: Python<'py>, robot: &str) -> PyResult<Bound<'py, PyDict>> {
+    let cfg = match robot {
+        "sfa" => ControllerConfig::sfa_paper(),
+        "see" => ControllerConfig::see_paper(),
+        other => {
+            return Err(field_error(
+                py,
+                "robot",
+                format!("must be 'sfa' or 'see'; got {other:?}"),
+            ))
+        }
+    };
+    config_to_dict(py, &cfg)
+}
+
+/// Check a configuration dict; raises ConfigError naming the first field that breaks a rule.
+#[pyfunction]
+fn validate_config(py: Python<'_>, cfg: &Bound<'_, PyDict>) -> PyResult<()> {
+    config_from_dict(cfg)?
+        .validate()
+        .map_err(|e| config_error(py, &e))
+}
+
+// ---------------------------------------------------------------- simulated plant
+
+/// A simulated robot. Consumed by the Controller that drives it.
+#[pyclass(module = "softforce._core", name = "SimPlant")]
+struct PySimPlant {
+    kind: String,
+    seed: u64,
+    params: SimParams,
+    plant: Mutex<Option<CoreSimPlant>>,
+}
+
+fn params_for(py: Python<'_>, kind: &str) -> PyResult<SimParams> {
+    match kind {
+        "sfa" => Ok(SimParams::sfa()),
+        "see" => Ok(SimParams::see()),
+        other => Err(field_error(
+            py,
+            "kind",
+            format!("must be 'sfa' or 'see'; got {other:?}"),
+        )),
+    }
+}
+
+#[pymethods]
+impl PySimPlant {
+    /// kind: "sfa" | "see"; variation: draw every physical parameter uniformly within
+    /// +/- variation of its default (seeded); overrides: parameter name -> value(s).
+    #[new]
+    #[pyo3(signature = (kind, seed=0, variation=0.0, overrides=None))]
+    fn new(
+        py: Python<'_>,
+        kind: &str,
+        seed: u64,
+        variation: f64,
+        overrides: Option<&Bound<'_, PyDict>>,
+    ) -> PyResult<Self> {
+        let mut params = params_for(py, kind)?;
+        if !(variation.is_finite() && (0.0..1.0).contains(&variation)) {
+            return Err(field_error(
+                py,
+                "variation",
+                format!("must be in [0, 1); got {variation}"),
+            ));
+        }
+        if variation > 0.0 {
+            // A separate stream from the plant's noise, so variation does not shift the noise.
+            let mut rng = Rng::new(seed ^ 0x5EED_0F_5A11);
+            params.vary(&mut rng, variation);
+        }
+        if let Some(overrides) = overrides {
+            for (name, value) in overrides.iter() {
+                let name: String = name.extract()?;
+                let values: Vec<f64> = match value.extract::<f64>() {
+                    Ok(x) => vec![x],
+                    Err(_) => value.extract().map_err(|_| {
+                        field_error(py, &name, "must be a number or a sequence of numbers")
+                    })?,
+                };
+                params
+                    .set(&name, &values)
+                    .map_err(|e| config_error(py, &e))?;
+            }
+        }
+        let plant = CoreSimPlant::new(params.clone(), seed).map_err(|e| config_error(py, &e))?;
+        Ok(Self {
+            kind: kind.to_string(),
+            seed,
+            params,
+            plant: Mutex::new(Some(plant)),
+        })
+    }
+
+    #[getter]
+    fn kind(&self) -> &str {
+        &self.kind
+    }
+
+    #[getter]
+    fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// Number of actuators (pump channels).
+    #[getter]
+    fn channels(&self) -> usize {
+        CoreSimPlant::new(self.params.clone(), self.seed)
+            .map(|p| p.channels())
+            .unwrap_or(0)
+    }
+
+    /// True while no Controller has taken this plant.
+    #[getter]
+    fn available(&self) -> bool {
+        self.plant.lock().map(|p| p.is_some()).unwrap_or(false)
+    }
+
+    /// Every parameter with its value(s).
+    fn params<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for name in SimParams::names() {
+            if let Some(v) = self.params.get(name) {
+                if v.len() == 1 {
+                    d.set_item(*name, v[0])?;
+                } else {
+                    d.set_item(*name, v)?;
+                }
+            }
+        }
+        Ok(d)
+    }
+
+    /// The linear model this plant implies (k_v, p0, a, a_per_actuator, h, d_v), computed from
+    /// the plant's own physics at `volume_ml` (default 3.0 ml per actuator).
+    #[pyo3(signature = (volume_ml=None))]
+    fn linearised<'py>(
+        &self,
+        py: Python<'py>,
+        volume_ml: Option<Vec<f64>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let plant =
+            CoreSimPlant::new(self.params.clone(), self.seed).map_err(|e| config_error(py, &e))?;
+        let lin = match volume_ml {
+            Some(v) => {
+                if v.len() != plant.channels() {
+                    return Err(field_error(
+                        py,
+                        "volume_ml",
+                        format!("needs {} values; got {}", plant.channels(), v.len()),
+                    ));
+                }
+                plant.linearised_at(&v).map_err(|e| config_error(py, &e))?
+            }
+            None => plant.linearised(),
+        };
+        let d = PyDict::new(py);
+        d.set_item("k_v", matrix_to_list(py, &lin.k_v)?)?;
+        d.set_item("p0", lin.p0.as_slice())?;
+        d.set_item("a", lin.a)?;
+        d.set_item("a_per_actuator", lin.a_per_actuator.as_slice())?;
+        d.set_item("h", matrix_to_list(py, &lin.h)?)?;
+        d.set_item("d_v", matrix_to_list(py, &lin.d_v)?)?;
+        Ok(d)
+    }
+
+    /// Names of every parameter that can be overridden.
+    #[staticmethod]
+    fn param_names() -> Vec<&'static str> {
+        SimParams::names().to_vec()
+    }
+}
+
+impl PySimPlant {
+    fn take(&self) -> PyResult<Box<dyn Plant>> {
+        self.plant
+            .lock()
+            .ok()
+            .and_then(|mut p| p.take())
+            .map(|p| Box::new(p) as Box<dyn Plant>)
+            .ok_or_else(|| {
+                ControllerError::new_err(
+                    "this SimPlant already drives a Controller; make a new SimPlant",
+                )
+            })
+    }
+}
+
+// ---------------------------------------------------------------- controller
+
+/// The running loop. Python's `softforce.Controller` wraps this.
+#[pyclass(module = "softforce._core", name = "Loop")]
+struct PyLoop {
+    handle: Mutex<LoopHandle>,
+}
+
+fn lock(m: &Mutex<LoopHandle>) -> std::sync::MutexGuard<'_, LoopHandle> {
+    // A panic in another Python thread while holding the lock leaves the handle usable.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Poll for Python signals from a thread that released the GIL; remember the first error.
+fn signal_checker(slot: &mut Option<PyErr>) -> impl FnMut() -> bool + '_ {
+    move || match Python::attach(|py| py.check_signals()) {
+        Ok(()) => true,
+        Err(e) => {
+            *slot = Some(e);
+            false
+        }
+    }
+}
+
+fn summary_dict<'py>(py: Python<'py>, s: &Summary) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("count", s.count)?;
+    d.set_item("mean_ns", s.mean_ns)?;
+    d.set_item("p50_ns", s.p50_ns)?;
+    d.set_item("p99_ns", s.p99_ns)?;
+    d.set_item("p999_ns", s.p999_ns)?;
+    d.set_item("max_ns", s.max_ns)?;
+    Ok(d)
+}
+
+#[pymethods]
+impl PyLoop {
+    /// Validate `config`, take `plant` and start the loop thread.
+    /// clock: "virtual" | "realtime"; realtime: dict of fifo_priority, lock_memory, cpu, require.
+    #[new]
+    #[pyo3(signature = (config, plant, clock="virtual", realtime=None))]
+    fn new(
+        py: Python<'_>,
+        config: &Bound<'_, PyDict>,
+        plant: &Bound<'_, PyAny>,
+        clock: &str,
+        realtime: Option<&Bound<'_, PyDict>>,
+    ) -> PyResult<Self> {
+        let cfg = config_from_dict(config)?;
+        let clock = match clock {
+            "virtual" => ClockKind::Virtual,
+            "realtime" => ClockKind::Realtime,
+            other => {
+                return Err(field_error(
+                    py,
+                    "clock",
+                    format!("must be 'virtual' or 'realtime'; got {other:?}"),
+                ))
+            }
+        };
+        let mut options = RealtimeOptions::default();
+        if let Some(rt) = realtime {
+            if let Some(v) = rt.get_item("fifo_priority")? {
+                options.fifo_priority = v.extract()?;
+            }
+            if let Some(v) = rt.get_item("lock_memory")? {
+                options.lock_memory = v.extract()?;
+            }
+            if let Some(v) = rt.get_item("cpu")? {
+                options.cpu = v.extract()?;
+            }
+            if let Some(v) = rt.get_item("require")? {
+                options.require = v.extract()?;
+            }
+        }
+        // Check the config before taking the plant: a refused config consumes nothing.
+        let plant: Box<dyn Plant> = if let Ok(sim) = plant.cast::<PySimPlant>() {
+            let sim = sim.borrow();
+            check_config(&cfg, sim.channels()).map_err(|e| config_error(py, &e))?;
+            sim.take()?
+        } else {
+            return Err(field_error(
+                py,
+                "plant",
+                "must be a softforce SimPlant or SerialPlant",
+            ));
+        };
+        let handle = py
+            .detach(|| LoopHandle::start(cfg, plant, clock, options))
+            .map_err(|e| to_py(py, e))?;
+        Ok(Self {
+            handle: Mutex::new(handle),
+        })
+    }
+
+    /// Telemetry record fields: (name, offset, length, "float" | "int").
+    fn fields(&self) -> Vec<(&'static str, usize, usize, &'static str)> {
+        lock(&self.handle)
+            .layout()
+            .fields()
+            .into_iter()
+            .map(|f| {
+                let kind = match f.kind {
+                    FieldKind::Float => "float",
+                    FieldKind::Int => "int",
+                };
+                (f.name, f.offset, f.len, kind)
+            })
+            .collect()
+    }
+
+    #[getter]
+    fn width(&self) -> usize {
+        lock(&self.handle).layout().width()
+    }
+
+    #[getter]
+    fn n(&self) -> usize {
+        lock(&self.handle).config().n()
+    }
+
+    #[getter]
+    fn m(&self) -> usize {
+        lock(&self.handle).config().m()
+    }
+
+    #[getter]
+    fn simulated(&self) -> bool {
+        lock(&self.handle).is_simulated()
+    }
+
+    #[getter]
+    fn running(&self) -> bool {
+        lock(&self.handle).is_running()
+    }
+
+    #[getter]
+    fn clock(&self) -> &'static str {
+        match lock(&self.handle).clock() {
+            ClockKind::Virtual => "virtual",
+            ClockKind::Realtime => "realtime",
+        }
+    }
+
+    /// The configuration the loop runs with (gains as last set).
+    fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        config_to_dict(py, lock(&self.handle).config())
+    }
+
+    fn set_volume(&self, py: Python<'_>, volume_ml: Vec<f64>) -> PyResult<()> {
+        lock(&self.handle)
+            .set_volume(&volume_ml)
+            .map_err(|e| to_py(py, e))
+    }
+
+    fn set_force(&self, py: Python<'_>, force_n: Vec<f64>) -> PyResult<()> {
+        lock(&self.handle)
+            .set_force(&force_n)
+            .map_err(|e| to_py(py, e))
+    }
+
+    fn set_flow(&self, py: Python<'_>, flow_ml_s: Vec<f64>) -> PyResult<()> {
+        lock(&self.handle)
+            .set_flow(&flow_ml_s)
+            .map_err(|e| to_py(py, e))
+    }
+
+    fn hold(&self, py: Python<'_>) -> PyResult<()> {
+        lock(&self.handle).hold().map_err(|e| to_py(py, e))
+    }
+
+    fn idle(&self, py: Python<'_>) -> PyResult<()> {
+        lock(&self.handle).idle().map_err(|e| to_py(py, e))
+    }
+
+    fn clear_fault(&self, py: Python<'_>) -> PyResult<()> {
+        lock(&self.handle).clear_fault().map_err(|e| to_py(py, e))
+    }
+
+    fn set_gains(
+        &self,
+        py: Python<'_>,
+        g_p: Vec<f64>,
+        g_i: Vec<f64>,
+        g_d: Vec<f64>,
+    ) -> PyResult<()> {
+        lock(&self.handle)
+            .set_gains(&g_p, &g_i, &g_d)
+            .map_err(|e| to_py(py, e))
+    }
+
+    /// A simulated-environment change: kind "free" | "load" | "clamp" | "displace" | "air",
+    /// with `values` (load: force_n[3]; displace: offset_mm[3]; air: [ml]).
+    #[pyo3(signature = (kind, values=Vec::new()))]
+    fn sim(&self, py: Python<'_>, kind: &str, values: Vec<f64>) -> PyResult<()> {
+        let three = |field: &str| -> PyResult<[f64; 3]> {
+            if values.len() != 3 || values.iter().any(|x| !x.is_finite()) {
+                return Err(field_error(py, field, "needs 3 finite values (x, y, z)"));
+            }
+            Ok([values[0], values[1], values[2]])
+        };
+        let command = match kind {
+            "free" => SimCommand::Free,
+            "clamp" => SimCommand::Clamp,
+            "load" => SimCommand::Load {
+                force_n: three("force_n")?,
+            },
+            "displace" => SimCommand::Displace {
+                offset_mm: three("offset_mm")?,
+            },
+            "air" => match values.as_slice() {
+                [ml] if ml.is_finite() && *ml >= 0.0 => SimCommand::AirVolume { ml: *ml },
+                _ => {
+                    return Err(field_error(
+                        py,
+                        "air_volume_ml",
+                        "needs one finite value >= 0",
+                    ))
+                }
+            },
+            other => {
+                return Err(field_error(
+                    py,
+                    "kind",
+                    format!("unknown sim command {other:?}"),
+                ))
+            }
+        };
+        lock(&self.handle).sim(command).map_err(|e| to_py(py, e))
+    }
+
+    /// Virtual clock: run that many seconds of ticks now. Real-time: wait that long.
+    /// Releases the GIL; Ctrl-C cancels the rest and raises KeyboardInterrupt.
+    fn run_for(&self, py: Python<'_>, seconds: f64) -> PyResult<()> {
+        let mut signal = None;
+        let result = py.detach(|| {
+            let mut handle = lock(&self.handle);
+            handle.run_for(seconds, signal_checker(&mut signal))
+        });
+        if let Some(e) = signal {
+            return Err(e);
+        }
+        result.map_err(|e| to_py(py, e))
+    }
+
+    /// Every record since the last call, as a float64 array of shape (records, width).
+    fn telemetry<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let (flat, width) = {
+            let mut handle = lock(&self.handle);
+            let width = handle.layout().width();
+            (handle.take_telemetry(), width)
+        };
+        let rows = flat.len() / width;
+        let array = PyArray1::from_vec(py, flat);
+        Ok(array.reshape([rows, width])?.into_any())
+    }
+
+    /// The fault's name, or None.
+    #[getter]
+    fn fault(&self) -> Option<&'static str> {
+        lock(&self.handle).fault().map(|f| f.name())
+    }
+
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let s = lock(&self.handle).stats();
+        let d = PyDict::new(py);
+        d.set_item("ticks", s.ticks)?;
+        d.set_item("overruns", s.overruns)?;
+        d.set_item("skipped", s.skipped)?;
+        d.set_item("stale", s.stale)?;
+        d.set_item("telemetry_dropped", s.telemetry_dropped)?;
+        d.set_item("commands", s.commands)?;
+        d.set_item("elapsed_s", s.elapsed_s)?;
+        d.set_item("lateness", summary_dict(py, &s.lateness)?)?;
+        d.set_item("compute", summary_dict(py, &s.compute)?)?;
+        d.set_item("fault", s.fault.map(|f| f.name()))?;
+        d.set_item(
+            "mode",
+            ["idle", "volume", "force", "flow"][usize::from(s.mode.min(3))],
+        )?;
+        match s.realtime {
+            Some(r) => {
+                let rt = PyDict::new(py);
+                rt.set_item("timer_slack_ns", r.timer_slack_ns)?;
+                rt.set_item("fifo_priority", r.fifo_priority)?;
+                rt.set_item("memory_locked", r.memory_locked)?;
+                rt.set_item("cpu", r.cpu)?;
+                rt.set_item("refused", r.refused)?;
+                d.set_item("realtime", rt)?;
+            }
+            None => d.set_item("realtime", py.None())?,
+        }
+        if let Some(link) = s.link {
+            d.set_item("frames_ok", link.frames_ok)?;
+            d.set_item("frames_bad", link.frames_bad)?;
+            d.set_item("link_timeouts", link.link_timeouts)?;
+            d.set_item("rtt_median_us", link.rtt_median_us)?;
+            d.set_item("rtt_p99_us", link.rtt_p99_us)?;
+        }
+        Ok(d)
+    }
+
+    /// Stop the loop (pumps to zero flow) and join its thread; telemetry stays readable.
+    fn stop(&self, py: Python<'_>) {
+        py.detach(|| lock(&self.handle).stop());
+    }
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    let py = m.py();
+    m.add("SoftforceError", py.get_type::<SoftforceError>())?;
+    m.add("ConfigError", py.get_type::<ConfigError>())?;
+    m.add("ControllerError", py.get_type::<ControllerError>())?;
+    m.add("RealtimeError", py.get_type::<RealtimeError>())?;
+    m.add("SerialError", py.get_type::<SerialError>())?;
+    m.add_class::<PySimPlant>()?;
+    m.add_class::<PyLoop>()?;
+    m.add_function(wrap_pyfunction!(paper_config, m)?)?;
+    m.add_function(wrap_pyfunction!(validate_config, m)?)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

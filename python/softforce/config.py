@@ -1,0 +1,157 @@
+"""ControllerConfig: the loop's configuration, with the paper's symbols as field names."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import _core
+from .errors import ConfigError
+
+# Field name -> (kind, unit/description). Kinds: "scalar", "int", "vector" (n), "matrix".
+FIELDS: dict[str, tuple[str, str]] = {
+    "rate_hz": ("scalar", "loop rate (Hz)"),
+    "ema_cutoff_hz": ("scalar", "EMA pressure filter cutoff (Hz)"),
+    "k_v": ("matrix", "stiffness K_V, n x n (kPa/ml)"),
+    "p0": ("vector", "pressure offset P_0, n (kPa)"),
+    "d_v": ("matrix", "linearised damping D_V, n x n (kPa/(ml/s))"),
+    "a": ("scalar", "force transmission a (N/kPa)"),
+    "h": ("matrix", "actuator-to-Cartesian force map H, m x n"),
+    "g_p": ("vector", "proportional gains G_P, n (ml/(s N))"),
+    "g_i": ("vector", "integral gains G_I, n (ml/(s^2 N))"),
+    "g_d": ("vector", "derivative gains G_D, n (ml/N)"),
+    "derivative_cutoff_hz": ("scalar", "low-pass cutoff of the PID derivative (Hz)"),
+    "flow_limit_ml_s": ("scalar", "largest commanded flow per pump (ml/s)"),
+    "volume_min_ml": ("scalar", "lowest volume the controller drives a pump to (ml)"),
+    "volume_max_ml": ("scalar", "highest volume the controller drives a pump to (ml)"),
+    "pressure_max_kpa": ("scalar", "filtered pressure above this latches over_pressure (kPa)"),
+    "volume_gain_per_s": ("scalar", "volume-hold gain (1/s)"),
+    "stale_limit_ticks": ("int", "stale samples in a row that latch a fault"),
+    "overrun_fault_streak": ("int", "overruns in a row that latch the fault overrun (0: never)"),
+    "telemetry_capacity": ("int", "telemetry ring capacity (records)"),
+    "spin_us": ("int", "busy-wait before each deadline (us; 0 = sleep only)"),
+}
+
+
+class ControllerConfig:
+    """Configuration of the force loop. Every field is an attribute (see ``FIELDS``).
+
+    Build one from the paper (``sfa_paper()``, ``see_paper()``), from a TOML file
+    (``from_toml``), or from keywords on top of the SFA paper defaults. Values are checked when a
+    controller starts (or by ``validate()``): a broken rule raises ``ConfigError`` naming the field.
+    """
+
+    __slots__ = tuple(FIELDS)
+
+    def __init__(self, **fields: Any) -> None:
+        base = _core.paper_config("sfa")
+        unknown = set(fields) - set(FIELDS)
+        if unknown:
+            name = sorted(unknown)[0]
+            raise _config_error(name, f"unknown field; known: {', '.join(FIELDS)}")
+        for name in FIELDS:
+            setattr(self, name, fields.get(name, base[name]))
+
+    @classmethod
+    def sfa_paper(cls) -> ControllerConfig:
+        """The paper's single SFA: PD control, G_P 1.97, G_D 0.2, a = 1/48.5 N/kPa."""
+        return cls(**_core.paper_config("sfa"))
+
+    @classmethod
+    def see_paper(cls) -> ControllerConfig:
+        """The paper's SEE: three SFAs, its K_V estimate, PI control (G_P 1.97, G_I 0.02)."""
+        return cls(**_core.paper_config("see"))
+
+    @property
+    def n(self) -> int:
+        """Number of actuators (rows of k_v)."""
+        return int(np.atleast_2d(np.asarray(self.k_v, dtype=float)).shape[0])
+
+    @property
+    def m(self) -> int:
+        """Number of Cartesian force axes (rows of h)."""
+        return int(np.atleast_2d(np.asarray(self.h, dtype=float)).shape[0])
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain Python values (lists for arrays), as the Rust core takes them."""
+        out: dict[str, Any] = {}
+        for name, (kind, _) in FIELDS.items():
+            value = getattr(self, name)
+            try:
+                if kind == "matrix":
+                    array = np.asarray(value, dtype=float)
+                    if array.ndim != 2:
+                        raise _config_error(name, f"must be a 2-D array; got {array.ndim}-D")
+                    out[name] = array.tolist()
+                elif kind == "vector":
+                    array = np.asarray(value, dtype=float)
+                    if array.ndim != 1:
+                        raise _config_error(name, f"must be a 1-D array; got {array.ndim}-D")
+                    out[name] = array.tolist()
+                elif kind == "int":
+                    if isinstance(value, bool) or int(value) != value or value < 0:
+                        raise _config_error(name, f"must be a whole number >= 0; got {value!r}")
+                    out[name] = int(value)
+                else:
+                    out[name] = float(value)
+            except (TypeError, ValueError) as e:
+                if isinstance(e, ConfigError):
+                    raise
+                raise _config_error(name, f"must be numeric; got {value!r}") from None
+        return out
+
+    def validate(self) -> ControllerConfig:
+        """Check every rule now; raises ConfigError naming the first broken field."""
+        _core.validate_config(self.to_dict())
+        return self
+
+    def copy(self) -> ControllerConfig:
+        return ControllerConfig(**self.to_dict())
+
+    def to_toml(self, path: str | Path) -> Path:
+        """Write every field to a TOML file (floats written exactly: the round trip is exact)."""
+        path = Path(path)
+        lines = ["# softforce ControllerConfig", ""]
+        for name, value in self.to_dict().items():
+            lines.append(f"# {FIELDS[name][1]}")
+            lines.append(f"{name} = {_toml_value(value)}")
+        path.write_text("\n".join(lines) + "\n")
+        return path
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> ControllerConfig:
+        """Read a TOML file written by ``to_toml`` (missing fields take the SFA paper defaults)."""
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+        return cls(**data)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, ControllerConfig) and self.to_dict() == other.to_dict()
+
+    def __repr__(self) -> str:
+        d = self.to_dict()
+        return f"ControllerConfig(n={self.n}, m={self.m}, rate_hz={d['rate_hz']}, k_v={d['k_v']})"
+
+
+def _config_error(field: str, rule: str) -> ConfigError:
+    err = ConfigError(f"{field}: {rule}")
+    err.field = field
+    err.rule = rule
+    return err
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if value != value or value in (float("inf"), float("-inf")):
+            return {True: "nan"}.get(value != value, "inf" if value > 0 else "-inf")
+        return repr(value)  # shortest repr that round-trips exactly
+    raise TypeError(f"cannot write {value!r} to TOML")

@@ -1,0 +1,216 @@
+"""Controller: starts the Rust 250 Hz loop on a plant and talks to it from Python."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from . import _core
+from .config import ControllerConfig, _config_error
+from .errors import ControllerError
+from .plant import SimPlant
+from .telemetry import to_structured
+
+
+class Controller:
+    """The force loop on a plant.
+
+    ``clock="virtual"`` runs ticks as fast as the machine allows, exactly one period each, only
+    while ``run_for`` asks (deterministic for a seed); ``clock="realtime"`` ticks on the wall
+    clock from ``start()`` on, and ``run_for`` waits. Use it as a context manager, or call
+    ``start()`` and ``stop()``. A fault latches, drives the pumps to zero flow and keeps the
+    telemetry recorded so far; ``clear_fault()`` resumes in idle.
+    """
+
+    def __init__(
+        self,
+        config: ControllerConfig,
+        plant: SimPlant,
+        clock: str = "virtual",
+        *,
+        require_realtime: bool = False,
+        fifo_priority: int = 80,
+        lock_memory: bool = True,
+        cpu: int | None = None,
+    ) -> None:
+        if clock not in ("virtual", "realtime"):
+            raise _config_error("clock", f"must be 'virtual' or 'realtime'; got {clock!r}")
+        if not isinstance(config, ControllerConfig):
+            raise _config_error("config", "must be a softforce.ControllerConfig")
+        self._config = config.copy()
+        self._plant = plant
+        self._clock = clock
+        self._realtime = {
+            "fifo_priority": int(fifo_priority),
+            "lock_memory": bool(lock_memory),
+            "cpu": cpu,
+            "require": bool(require_realtime),
+        }
+        self._loop: Any = None
+        self._fields: list[tuple[str, int, int, str]] = []
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> Controller:
+        """Validate the config, take the plant and start the loop thread (idle: zero flow)."""
+        if self._loop is not None:
+            raise ControllerError("this Controller was already started; make a new one")
+        self._loop = _core.Loop(
+            self._config.to_dict(), _core_plant(self._plant), self._clock, self._realtime
+        )
+        self._fields = list(self._loop.fields())
+        return self
+
+    def stop(self) -> None:
+        """Stop the loop (pumps to zero flow) and join its thread. Telemetry stays readable."""
+        if self._loop is not None:
+            self._loop.stop()
+
+    def __enter__(self) -> Controller:
+        if self._loop is None:
+            self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _running(self) -> Any:
+        if self._loop is None:
+            raise ControllerError("the controller is not running: call start() or use `with`")
+        return self._loop
+
+    # ------------------------------------------------------------------ commands
+
+    def set_volume(self, volume_ml: Any) -> None:
+        """Volume hold: drive each pump to its target volume (ml), one value per actuator."""
+        self._running().set_volume(_floats(volume_ml, "volume_ml"))
+
+    def set_force(self, force_n: Any) -> None:
+        """Force control to a Cartesian setpoint (N), one value per axis of H."""
+        self._running().set_force(_floats(force_n, "force_n"))
+
+    def set_flow(self, flow_ml_s: Any) -> None:
+        """Constant flow per pump (ml/s, within the flow limit); stops at the volume limits."""
+        self._running().set_flow(_floats(flow_ml_s, "flow_ml_s"))
+
+    def hold(self) -> None:
+        """Volume hold at the current volumes."""
+        self._running().hold()
+
+    def idle(self) -> None:
+        """Zero flow."""
+        self._running().idle()
+
+    def clear_fault(self) -> None:
+        """Leave a latched fault; the loop resumes in idle."""
+        self._running().clear_fault()
+
+    def set_gains(self, g_p: Any = None, g_i: Any = None, g_d: Any = None) -> None:
+        """Change PID gains while running (n each; omitted ones keep their value)."""
+        cfg = self._running().config()
+        self._loop.set_gains(
+            _floats(cfg["g_p"] if g_p is None else g_p, "g_p"),
+            _floats(cfg["g_i"] if g_i is None else g_i, "g_i"),
+            _floats(cfg["g_d"] if g_d is None else g_d, "g_d"),
+        )
+
+    def run_for(self, seconds: float) -> None:
+        """Virtual clock: run ``seconds`` of ticks now. Real-time: wait ``seconds``.
+        The GIL is released meanwhile; Ctrl-C stops the run and raises KeyboardInterrupt."""
+        self._running().run_for(float(seconds))
+
+    # ------------------------------------------------------------------ readouts
+
+    def telemetry(self) -> np.ndarray:
+        """Every record since the last call, as a numpy structured array (fields in units:
+        t_s, tick, pressure_raw_kpa, pressure_kpa, volume_ml, flow_ml_s, force_act_n, force_n,
+        force_setpoint_n, flow_cmd_ml_s, force_true_n, lateness_ns, compute_ns, flags, ...)."""
+        rows = self._running().telemetry()
+        return to_structured(rows, self._fields)
+
+    def stats(self) -> dict[str, Any]:
+        """Counters: ticks, overruns, skipped, stale, telemetry_dropped, elapsed_s, lateness and
+        compute summaries (ns), the fault, the mode, and what real-time scheduling was granted."""
+        return dict(self._running().stats())
+
+    @property
+    def fault(self) -> str | None:
+        """The latched fault's name, or None."""
+        return self._running().fault
+
+    @property
+    def config(self) -> ControllerConfig:
+        """The configuration the loop runs with (a copy)."""
+        if self._loop is None:
+            return self._config.copy()
+        return ControllerConfig(**self._loop.config())
+
+    @property
+    def clock(self) -> str:
+        return self._clock
+
+    @property
+    def running(self) -> bool:
+        return self._loop is not None and bool(self._loop.running)
+
+    @property
+    def sim(self) -> SimEnvironment | None:
+        """The simulated environment (clamp, release, loads), or None on real hardware."""
+        loop = self._running()
+        return SimEnvironment(loop) if loop.simulated else None
+
+
+class SimEnvironment:
+    """What touches the simulated robot's tip. Changes take effect at the next tick."""
+
+    def __init__(self, loop: Any) -> None:
+        self._loop = loop
+
+    def clamp(self) -> None:
+        """Fix the tip where it is, through a stiff fixture and the force sensor."""
+        self._loop.sim("clamp")
+
+    def release(self) -> None:
+        """Nothing touches the tip."""
+        self._loop.sim("free")
+
+    free = release
+
+    def set_load(self, force_n: Any) -> None:
+        """A constant external load (N): a number along the SFA's axis (z), or (x, y, z)."""
+        self._loop.sim("load", _xyz(force_n, "force_n"))
+
+    def displace(self, offset_mm: Any) -> None:
+        """Push the tip through the fixture to (clamp point or current position) + offset (mm)."""
+        self._loop.sim("displace", _xyz(offset_mm, "offset_mm"))
+
+    def set_air_volume(self, ml: float) -> None:
+        """Change the air entrapped in every line (ml at atmospheric pressure)."""
+        self._loop.sim("air", [float(ml)])
+
+
+def _core_plant(plant: Any) -> Any:
+    core = getattr(plant, "_core", None)
+    if core is None:
+        raise _config_error("plant", "must be a softforce.SimPlant or softforce.SerialPlant")
+    return core
+
+
+def _floats(values: Any, field: str) -> list[float]:
+    try:
+        array = np.atleast_1d(np.asarray(values, dtype=float))
+    except (TypeError, ValueError):
+        raise _config_error(field, f"must be numeric; got {values!r}") from None
+    if array.ndim != 1:
+        raise _config_error(field, f"must be 1-D; got shape {array.shape}")
+    return array.tolist()
+
+
+def _xyz(values: Any, field: str) -> list[float]:
+    v = _floats(values, field)
+    if len(v) == 1:
+        return [0.0, 0.0, v[0]]
+    if len(v) != 3:
+        raise _config_error(field, f"needs one value (z) or three (x, y, z); got {len(v)}")
+    return v
