@@ -30,9 +30,20 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--realtime", action="store_true", help="run in wall time (slow)")
     demo.add_argument("--seed", type=int, default=1)
     demo.add_argument("--hold-s", type=float, default=6.0, help="seconds per force step")
+    demo.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="a calibration TOML (softforce calibrate) applied to the paper config first",
+    )
+    add_calibrate_parser(sub)
+    add_experiment_parser(sub)
     args = parser.parse_args(argv)
     if args.command == "demo":
         return run_demo(args)
+    if args.command == "calibrate":
+        return run_calibrate(args)
+    if args.command == "experiment":
+        return run_experiment_command(args)
     return 2
 
 
@@ -43,6 +54,10 @@ def run_demo(args: argparse.Namespace) -> int:
     else:
         cfg, plant = ControllerConfig.sfa_paper(), SimPlant.sfa(seed=args.seed)
     print(f"softforce demo: simulated {args.plant.upper()}, {clock} clock, seed {args.seed}")
+    if args.calibration:
+        cfg = apply_calibration_file(args.calibration, cfg)
+        if cfg is None:
+            return 2
     print("steady-state error = mean |true force - demand| over the last 2 s of each step")
     wall_start = time.perf_counter()
     step_kw = {"hold_s": args.hold_s}
@@ -54,10 +69,11 @@ def run_demo(args: argparse.Namespace) -> int:
         stats = ctl.stats()
     wall_s = time.perf_counter() - wall_start
     print()
+    label = "calibrated config" if args.calibration else "paper config"
     if args.plant == "see":
-        print_see(results)
+        print_see(results, label)
     else:
-        print_sfa(results)
+        print_sfa(results, label)
     speed = stats["elapsed_s"] / wall_s
     print(
         f"\n{stats['ticks']} ticks, {stats['elapsed_s']:.1f} s simulated in {wall_s:.2f} s wall "
@@ -67,8 +83,8 @@ def run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def print_see(results: list) -> None:
-    print("SEE at 60 % inflation (3.0 ml per actuator), PI control, paper config")
+def print_see(results: list, label: str = "paper config") -> None:
+    print(f"SEE at 60 % inflation (3.0 ml per actuator), PI control, {label}")
     print(f"{'axis':>4} {'demand N':>9} {'ours N':>14} {'paper N':>8}   other axes N")
     for axis, f, r in results:
         i = AXES[axis]
@@ -82,9 +98,9 @@ def print_see(results: list) -> None:
     print(f"mean {'':>9} {ours:7.2f}{'':>7} {paper:8.2f}")
 
 
-def print_sfa(results: list) -> None:
+def print_sfa(results: list, label: str = "paper config") -> None:
     demands = sorted({float(r.setpoint_n[0]) for r in results})
-    print("SFA steady-state error (N), PD control, paper config: ours (paper)")
+    print(f"SFA steady-state error (N), PD control, {label}: ours (paper)")
     print("V_init " + "".join(f"{d:>14.0f} N" for d in demands) + f"{'mean':>14}")
     for pct in sorted({r.inflation_pct for r in results}):
         row = [r for r in results if r.inflation_pct == pct]
@@ -97,6 +113,156 @@ def print_sfa(results: list) -> None:
         print(f"{pct:4.0f} % {cells} {ours:>7.2f} ({paper:.2f})")
     ours = np.mean([r.error_mean_n[0] for r in results])
     print(f"mean over all steps: {ours:.2f} N (paper: 0.47 +/- 0.24 N)")
+
+
+# ------------------------------------------------------------------ calibrate and experiment
+
+
+def add_calibrate_parser(sub: argparse._SubParsersAction) -> None:
+    cal = sub.add_parser(
+        "calibrate",
+        help="calibrate K_V, D_V, a and H on a robot and write them to a TOML file",
+        description="Volume sweep, constant-flow runs and load steps on the robot (the "
+        "simulated SFA or SEE, or a serial pump controller), then the least-squares fits of "
+        "K_V and P_0, D_V (linear and piecewise), a and H. `softforce demo --calibration FILE` "
+        "uses the file.",
+    )
+    cal.add_argument("--plant", required=True, metavar="sim-see|sim-sfa|PORT")
+    cal.add_argument("--out", required=True, metavar="FILE", help="calibration TOML to write")
+    cal.add_argument("--seed", type=int, default=1, help="simulator seed (default 1, as demo)")
+    cal.add_argument(
+        "--variation",
+        type=float,
+        default=0.0,
+        help="draw the simulated robot within +/- this fraction of every default parameter",
+    )
+    cal.add_argument("--points", type=int, default=30, help="poses of the volume sweep")
+    cal.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def add_experiment_parser(sub: argparse._SubParsersAction) -> None:
+    from .experiments import EXPERIMENTS
+
+    exp = sub.add_parser(
+        "experiment",
+        help="one of the paper's experiments on the simulated robot, beside the paper's figures",
+        description="Run one of the paper's experiments and print its table with the paper's "
+        "figures beside ours: "
+        + "; ".join(f"{name}: {text}" for name, (_, text) in EXPERIMENTS.items()),
+    )
+    exp.add_argument("name", choices=list(EXPERIMENTS))
+    exp.add_argument(
+        "--plant",
+        choices=["sim-sfa", "sim-see"],
+        help="robot (default: the one the paper used for this experiment)",
+    )
+    exp.add_argument("--seed", type=int, default=1)
+    exp.add_argument("--variation", type=float, default=0.0)
+    exp.add_argument("--calibration", metavar="FILE", help="calibration TOML applied first")
+    exp.add_argument("--plot", metavar="FILE.png", help="save a plot (needs matplotlib)")
+    exp.add_argument(
+        "--points", type=int, help="visits (repeatability) or poses (quasi-static) to run"
+    )
+    exp.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def apply_calibration_file(path: str, cfg: ControllerConfig) -> ControllerConfig | None:
+    """The config with the calibration in ``path`` applied, or None (message printed)."""
+    from .calibration import Calibration
+    from .errors import ConfigError
+
+    try:
+        calibration = Calibration.from_toml(path)
+        out = calibration.apply(cfg)
+    except (OSError, ValueError) as e:
+        kind = "invalid" if isinstance(e, ConfigError) else "unreadable"
+        print(f"softforce: calibration {path} is {kind}: {e}", file=sys.stderr)
+        return None
+    plant = calibration.metadata.get("plant", "?")
+    print(f"calibration {path} applied (from {plant}, {calibration.metadata.get('date', '?')})")
+    return out
+
+
+def _sim_plant(name: str, seed: int, variation: float) -> tuple[ControllerConfig, SimPlant]:
+    if name == "sim-see":
+        return ControllerConfig.see_paper(), SimPlant.see(seed=seed, variation=variation)
+    return ControllerConfig.sfa_paper(), SimPlant.sfa(seed=seed, variation=variation)
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    from . import calibration
+
+    if args.plant in ("sim-see", "sim-sfa"):
+        cfg, plant = _sim_plant(args.plant, args.seed, args.variation)
+        name = f"SimPlant.{args.plant[4:]}(seed={args.seed}, variation={args.variation})"
+    else:
+        import softforce
+
+        serial = getattr(softforce, "SerialPlant", None)
+        if serial is None:
+            print(
+                f"softforce calibrate: serial plants are not wired into the CLI yet (no "
+                f"softforce.SerialPlant); calibrate {args.plant} from Python with "
+                "softforce.calibration.calibrate(ctl) on a Controller of your plant, or use "
+                "--plant sim-see / sim-sfa",
+                file=sys.stderr,
+            )
+            return 2
+        plant = serial(args.plant)
+        cfg = ControllerConfig.see_paper() if plant.channels == 3 else ControllerConfig.sfa_paper()
+        name = f"SerialPlant({args.plant!r})"
+    progress = None if args.quiet else print
+    print(f"softforce calibrate: {name}")
+    wall_start = time.perf_counter()
+    with Controller(cfg, plant) as ctl:
+        result = calibration.calibrate(
+            ctl, plant=name, sweep_points=args.points, seed=args.seed, progress=progress
+        )
+        stats = ctl.stats()
+    path = result.to_toml(args.out)
+    print()
+    print(result.summary())
+    print(
+        f"\nwrote {path} ({stats['elapsed_s']:.0f} s of robot time in "
+        f"{time.perf_counter() - wall_start:.1f} s wall)"
+    )
+    return 0
+
+
+def run_experiment_command(args: argparse.Namespace) -> int:
+    from .experiments import EXPERIMENTS, run_experiment
+
+    robot = args.plant or f"sim-{EXPERIMENTS[args.name][0]}"
+    cfg, plant = _sim_plant(robot, args.seed, args.variation)
+    print(
+        f"softforce experiment {args.name}: simulated {robot[4:].upper()}, seed {args.seed}, "
+        f"variation {args.variation}"
+    )
+    if args.calibration:
+        cfg = apply_calibration_file(args.calibration, cfg)
+        if cfg is None:
+            return 2
+    kw: dict = {}
+    if args.name in ("repeatability", "quasi-static"):
+        kw["seed"] = args.seed
+        if args.points is not None:
+            kw["visits" if args.name == "repeatability" else "poses"] = args.points
+    wall_start = time.perf_counter()
+    with Controller(cfg, plant) as ctl:
+        result = run_experiment(args.name, ctl, progress=None if args.quiet else print, **kw)
+        stats = ctl.stats()
+    print()
+    print(result.table)
+    print(
+        f"\n{stats['elapsed_s']:.0f} s simulated in {time.perf_counter() - wall_start:.2f} s wall"
+    )
+    if args.plot:
+        try:
+            print(f"plot saved to {result.save_plot(args.plot)}")
+        except RuntimeError as e:
+            print(f"softforce: no plot: {e}", file=sys.stderr)
+            return 1
+    return 0
 
 
 if __name__ == "__main__":

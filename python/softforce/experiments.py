@@ -1,4 +1,7 @@
-"""The paper's force-control experiments (Section III-C/D) on any plant.
+"""The paper's experiments (Section III) on any plant: sensing (repeatability, static and
+quasi-static) and force control (Tables II-V), each with a table in the paper's layout and the
+paper's figures beside ours, and an optional plot (matplotlib). ``run_experiment(name, ctl)``
+runs one of ``EXPERIMENTS`` (the CLI's `softforce experiment NAME`).
 
 A step: with the tip free, inflate to the initial volume and settle; clamp the tip (on the
 simulator; on hardware the fixture is the user's); demand the force and hold; the steady-state
@@ -10,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -142,3 +146,446 @@ def see_table(
                 f"{r.error_mean_n[AXES[axis]]:.2f} N (worst axis {worst:.2f} N)"
             )
     return results
+
+
+# =============================================================================================
+# The paper's sensing experiments (Section III-A/B), table formatting, plots and the registry
+# behind `softforce experiment NAME`.
+# =============================================================================================
+
+# Paper Table I: (volume %, sigma(x) mm, sigma(P) kPa) over 500 repetitions in random order.
+PAPER_TABLE_I = [
+    (0.0, 0.15, 3.12),
+    (14.29, 0.22, 3.81),
+    (28.57, 0.25, 4.02),
+    (42.90, 0.29, 4.01),
+    (57.14, 0.24, 3.30),
+    (71.43, 0.19, 2.49),
+    (85.71, 0.14, 2.01),
+    (100.0, 0.12, 0.88),
+]
+PAPER_TABLE_I_MEAN = (0.20, 2.95)  # sigma(x) mm, sigma(P) kPa
+# Paper Sec. III-A/B, (mean, std) of |f_est - f_true| in N; the rest is in its figures only.
+PAPER_STATIC_N = {"all": (0.15, 0.18), 2.0: (0.18, 0.11), 6.0: (0.26, 0.36)}
+PAPER_QUASI_STATIC_N = {"all": (0.56, 0.66), 0.0: (0.39, 0.53), 6.0: (0.77, 0.94)}
+PAPER_TABLE_II_MEAN = (0.47, 0.24)
+TABLE_I_LEVELS_PCT = tuple(100.0 * k / 7 for k in range(8))
+
+
+@dataclass
+class Repeatability:
+    """Settled pressure after repeated volume changes in random order (paper Table I)."""
+
+    levels_pct: np.ndarray  # volume levels (% of VOLUME_MAX_ML)
+    order: np.ndarray  # level index of each visit, in the order run
+    pressure_kpa: np.ndarray  # visits x n: settled filtered pressure of each visit
+    sigma_p_kpa: np.ndarray  # levels x n: standard deviation over the visits of each level
+    visits: np.ndarray  # visits per level
+
+
+def repeatability(
+    ctl: Controller,
+    *,
+    visits: int = 500,
+    levels_pct: Iterable[float] = TABLE_I_LEVELS_PCT,
+    settle_s: float = 3.0,
+    average_s: float = 0.5,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> Repeatability:
+    """Drive every pump to volume levels in random order, ``visits`` times in all, with the
+    tip free; after ``settle_s`` at each, average the filtered pressure over ``average_s``.
+    sigma(P) per level is what hysteresis and stress relaxation leave from the history.
+    The tip position (sigma(x)) is not in the telemetry: no host-side sensor measures it."""
+    levels = np.asarray(list(levels_pct), dtype=float)
+    n = ctl.config.n
+    rng = np.random.default_rng(seed)
+    order = rng.integers(0, len(levels), size=visits)
+    pressure = np.zeros((visits, n))
+    sim = ctl.sim
+    if sim is not None:
+        sim.release()
+    for k, level in enumerate(order):
+        ctl.set_volume([levels[level] / 100.0 * VOLUME_MAX_ML] * n)
+        ctl.run_for(settle_s)
+        tel = ctl.telemetry()
+        pressure[k] = tel["pressure_kpa"][tel["t_s"] >= tel["t_s"][-1] - average_s + 1e-9].mean(0)
+        if progress and (k + 1) % max(1, visits // 10) == 0:
+            progress(f"  repeatability: {k + 1}/{visits} visits")
+    counts = np.bincount(order, minlength=len(levels))
+    sigma = np.full((len(levels), n), np.nan)
+    for i in range(len(levels)):
+        if counts[i] >= 2:
+            sigma[i] = pressure[order == i].std(axis=0, ddof=1)
+    return Repeatability(levels, order, pressure, sigma, counts)
+
+
+@dataclass
+class Sensing:
+    """Force estimates against the simulated force sensor, one row per load (N, along z)."""
+
+    kind: str  # "static" or "quasi-static"
+    inflation_pct: np.ndarray
+    load_n: np.ndarray
+    estimate_n: np.ndarray
+    true_n: np.ndarray
+
+    @property
+    def error_n(self) -> np.ndarray:
+        return np.abs(self.estimate_n - self.true_n)
+
+    def by(self, key: str) -> dict[float, tuple[float, float, int]]:
+        """(mean, std, count) of the error for each value of "inflation_pct" or "load_n"."""
+        values = getattr(self, key)
+        return {
+            float(v): (
+                float(self.error_n[values == v].mean()),
+                float(self.error_n[values == v].std()),
+                int((values == v).sum()),
+            )
+            for v in np.unique(values)
+        }
+
+
+def static_sensing(
+    ctl: Controller,
+    *,
+    inflations_pct: Iterable[float] = (50, 60, 70, 80, 90, 100),
+    loads_n: Iterable[float] = (2.0, 4.0, 6.0),
+    settle_s: float = 3.0,
+    average_s: float = 1.0,
+    progress: Callable[[str], None] | None = None,
+) -> Sensing:
+    """Static sensing (paper Sec. III-A): at each inflation, held, weights are added in turn;
+    the estimate is the change of the loop's force estimate from the unloaded pose (a times the
+    pressure change: the configuration is ignored), against the true load."""
+    sim = _need_sim(ctl, "static_sensing")
+    n, axis = ctl.config.n, ctl.config.m - 1
+    rows = []
+    for pct in inflations_pct:
+        sim.release()
+        ctl.set_volume([pct / 100.0 * VOLUME_MAX_ML] * n)
+        ctl.run_for(settle_s)
+        before = _tail_mean(ctl.telemetry(), "force_n", average_s)[axis]
+        for load in loads_n:
+            sim.set_load(float(load))
+            ctl.run_for(settle_s)
+            tel = ctl.telemetry()
+            estimate = _tail_mean(tel, "force_n", average_s)[axis] - before
+            true = _tail_mean(tel, "force_true_n", average_s)[axis]
+            rows.append((pct, load, estimate, true))
+            if progress:
+                progress(
+                    f"  static {pct:5.1f} %  {load:4.1f} N: error {abs(estimate - true):.2f} N"
+                )
+    sim.release()
+    return Sensing("static", *(np.array(c, dtype=float) for c in zip(*rows, strict=True)))
+
+
+def quasi_static_sensing(
+    ctl: Controller,
+    *,
+    poses: int = 100,
+    inflations_pct: Iterable[float] = (50, 60, 70, 80, 90, 100),
+    loads_n: Iterable[float] = (0.0, 2.0, 4.0, 6.0),
+    settle_s: float = 3.0,
+    average_s: float = 1.0,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> Sensing:
+    """Quasi-static sensing (paper Sec. III-B): a random sequence of ``poses`` inflations, a
+    random load attached once each pose has settled; the estimate is the loop's own force
+    estimate (K_V, P_0 and a of its config), against the true load."""
+    sim = _need_sim(ctl, "quasi_static_sensing")
+    n, axis = ctl.config.n, ctl.config.m - 1
+    rng = np.random.default_rng(seed)
+    inflations = rng.choice(np.asarray(list(inflations_pct), dtype=float), size=poses)
+    loads = rng.choice(np.asarray(list(loads_n), dtype=float), size=poses)
+    rows = []
+    for k, (pct, load) in enumerate(zip(inflations, loads, strict=True)):
+        sim.release()
+        ctl.set_volume([pct / 100.0 * VOLUME_MAX_ML] * n)
+        ctl.run_for(settle_s)
+        sim.set_load(float(load))
+        ctl.run_for(settle_s)
+        tel = ctl.telemetry()
+        estimate = _tail_mean(tel, "force_n", average_s)[axis]
+        true = _tail_mean(tel, "force_true_n", average_s)[axis]
+        rows.append((pct, load, estimate, true))
+        if progress and (k + 1) % max(1, poses // 10) == 0:
+            progress(f"  quasi-static: {k + 1}/{poses} poses")
+    sim.release()
+    return Sensing("quasi-static", *(np.array(c, dtype=float) for c in zip(*rows, strict=True)))
+
+
+def see_tables(
+    ctl: Controller,
+    inflations_pct: Iterable[float] = (50, 60, 70, 80),
+    progress: Callable[[str], None] | None = None,
+    **step_kw: float,
+) -> dict[float, list[tuple[str, float, StepResult]]]:
+    """Tables III-V: ``see_table`` at each initial inflation."""
+    return {pct: see_table(ctl, pct, progress=progress, **step_kw) for pct in inflations_pct}
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def format_table_i(result: Repeatability) -> str:
+    """Table I's layout: sigma(x) and sigma(P) per volume, ours with the paper's beside."""
+    lines = [
+        f"Table I: state estimation accuracy, {len(result.order)} visits in random order",
+        f"{'Volume %':>9} {'sigma(x) mm':>14} {'sigma(P) kPa':>16} {'visits':>7}",
+        f"{'':>9} {'ours (paper)':>14} {'ours (paper)':>16}",
+    ]
+    paper = {round(v, 1): (sx, sp) for v, sx, sp in PAPER_TABLE_I}
+    for level, sigma, count in zip(
+        result.levels_pct, result.sigma_p_kpa, result.visits, strict=True
+    ):
+        sx, sp = paper.get(round(level, 1), (float("nan"), float("nan")))
+        ours = f"{np.mean(sigma):9.2f}" if np.all(np.isfinite(sigma)) else f"{'-':>9}"
+        lines.append(f"{level:9.2f} {'n/a':>7} ({sx:4.2f}) {ours} ({sp:4.2f}) {count:7d}")
+    mean_sigma = float(np.nanmean(result.sigma_p_kpa))
+    sx, sp = PAPER_TABLE_I_MEAN
+    lines.append(f"{'mu':>9} {'n/a':>7} ({sx:4.2f}) {mean_sigma:9.2f} ({sp:4.2f})")
+    lines.append(
+        "sigma(x): not observable from the host (the telemetry has no tip position); "
+        "sigma(P) is the mean over actuators"
+    )
+    return "\n".join(lines)
+
+
+def format_sensing(result: Sensing) -> str:
+    """Error by inflation and by load (the paper's figure panels a and b) and overall."""
+    paper = PAPER_STATIC_N if result.kind == "static" else PAPER_QUASI_STATIC_N
+    title = "Static" if result.kind == "static" else "Quasi-static"
+    lines = [f"{title} force sensing: |f_est - f_true| (N), mean +/- std, ours (paper)"]
+    lines.append("  by inflation (paper: figure only; overall beside)")
+    for pct, (mean, std, count) in result.by("inflation_pct").items():
+        lines.append(f"    {pct:5.1f} %  {mean:5.2f} +/- {std:4.2f}  ({count} loads)")
+    lines.append("  by load")
+    for load, (mean, std, count) in result.by("load_n").items():
+        ref = paper.get(load)
+        cell = f"({ref[0]:.2f} +/- {ref[1]:.2f})" if ref else "(figure only)"
+        lines.append(f"    {load:5.1f} N  {mean:5.2f} +/- {std:4.2f}  {cell}  ({count} poses)")
+    err = result.error_n
+    ref = paper["all"]
+    lines.append(
+        f"  overall   {err.mean():5.2f} +/- {err.std():4.2f}  ({ref[0]:.2f} +/- {ref[1]:.2f})"
+    )
+    return "\n".join(lines)
+
+
+def format_table_ii(results: list[StepResult]) -> str:
+    """Table II's layout: SFA steady-state error by initial inflation and demand."""
+    demands = sorted({float(r.setpoint_n[0]) for r in results})
+    lines = [
+        "Table II: SFA steady-state error (N), ours (paper)",
+        "V_init " + "".join(f"{d:>13.0f} N" for d in demands) + f"{'mu':>15}",
+    ]
+    for pct in sorted({r.inflation_pct for r in results}):
+        row = {float(r.setpoint_n[0]): r.error_mean_n[0] for r in results if r.inflation_pct == pct}
+        paper = PAPER_TABLE_II.get(int(pct), {})
+        cells = "".join(f"{row[d]:>7.2f} ({paper.get(d, float('nan')):.2f})" for d in demands)
+        ref = np.mean([paper[d] for d in demands if d in paper]) if paper else float("nan")
+        lines.append(f"{pct:4.0f} % {cells} {np.mean(list(row.values())):>7.2f} ({ref:.2f})")
+    cols = "".join(
+        f"{np.mean([r.error_mean_n[0] for r in results if r.setpoint_n[0] == d]):>7.2f} "
+        f"({np.mean([PAPER_TABLE_II[p][d] for p in PAPER_TABLE_II]):.2f})"
+        for d in demands
+    )
+    ours = np.mean([r.error_mean_n[0] for r in results])
+    lines.append(f"{'mu':>6} {cols} {ours:>7.2f} ({PAPER_TABLE_II_MEAN[0]:.2f})")
+    return "\n".join(lines)
+
+
+def format_tables_iii_v(tables: dict[float, list[tuple[str, float, StepResult]]]) -> str:
+    """Tables III (x), IV (y), V (z): steady-state error on the demanded axis by initial
+    inflation and demand, mean +/- std, the paper's mean beside."""
+    out = []
+    for number, axis in (("III", "x"), ("IV", "y"), ("V", "z")):
+        demands = list(PAPER_SEE[axis][60])
+        extra = f", z held at {SEE_LATERAL_Z_N:g} N" if axis != "z" else ""
+        out.append(f"Table {number}: SEE steady-state error in {axis} (N){extra}, ours (paper)")
+        out.append("V_init " + "".join(f"{d:>18.2f} N" for d in demands) + f"{'mu':>15}")
+        for pct, results in tables.items():
+            row = {f: r for a, f, r in results if a == axis}
+            paper = PAPER_SEE[axis].get(int(pct), {})
+            cells = "".join(
+                f"{row[d].error_mean_n[AXES[axis]]:>6.2f}+/-{row[d].error_std_n[AXES[axis]]:.2f}"
+                f" ({paper.get(d, float('nan')):.2f})"
+                for d in demands
+                if d in row
+            )
+            ours = np.mean([row[d].error_mean_n[AXES[axis]] for d in demands if d in row])
+            ref = np.mean(list(paper.values())) if paper else float("nan")
+            out.append(f"{pct:4.0f} % {cells} {ours:>7.2f} ({ref:.2f})")
+        out.append("")
+    return "\n".join(out).rstrip()
+
+
+# --------------------------------------------------------------------------- plots
+
+
+def _pyplot():
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise RuntimeError(
+            "saving a plot needs matplotlib, an optional extra: pip install 'softforce[plot]'"
+        ) from None
+    return plt
+
+
+def plot_steps(results: list[tuple[str, StepResult]], path: str | Path, title: str) -> Path:
+    """True force on the demanded axis against time since the clamp, one panel per initial
+    inflation (columns) and axis (rows), demands dashed: the paper's step-response figures."""
+    plt = _pyplot()
+    axes_used = list(dict.fromkeys(a for a, _ in results))
+    pcts = sorted({r.inflation_pct for _, r in results})
+    fig, grid = plt.subplots(
+        len(axes_used), len(pcts), figsize=(3.2 * len(pcts), 2.6 * len(axes_used)), squeeze=False
+    )
+    for axis, r in results:
+        ax = grid[axes_used.index(axis)][pcts.index(r.inflation_pct)]
+        tel = r.telemetry
+        clamped = tel[tel["mode"] == 2]
+        if len(clamped) == 0:
+            continue
+        t = clamped["t_s"] - clamped["t_s"][0]
+        i = AXES.get(axis, 0) if tel["force_true_n"].shape[1] > 1 else 0
+        (line,) = ax.plot(t, clamped["force_true_n"][:, i], lw=1)
+        ax.axhline(float(r.setpoint_n[i]), color=line.get_color(), ls="--", lw=0.8)
+        ax.set_title(f"{r.inflation_pct:.0f} %, f_{axis}", fontsize=9)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("force (N)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path, plt)
+
+
+def plot_repeatability(result: Repeatability, path: str | Path) -> Path:
+    """Settled pressure of every visit against its volume level, sigma(P) beside."""
+    plt = _pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+    levels = result.levels_pct[result.order]
+    left.plot(levels, result.pressure_kpa.mean(axis=1), ".", ms=3)
+    left.set_xlabel("volume (%)")
+    left.set_ylabel("settled pressure (kPa)")
+    right.plot(result.levels_pct, np.nanmean(result.sigma_p_kpa, axis=1), "o-", label="ours")
+    right.plot(
+        [v for v, _, _ in PAPER_TABLE_I], [s for _, _, s in PAPER_TABLE_I], "s--", label="paper"
+    )
+    right.set_xlabel("volume (%)")
+    right.set_ylabel("sigma(P) (kPa)")
+    right.legend()
+    fig.tight_layout()
+    return _save(fig, path, plt)
+
+
+def plot_sensing(result: Sensing, path: str | Path) -> Path:
+    """Error by inflation (a) and by load (b), mean and std: the paper's sensing figures."""
+    plt = _pyplot()
+    fig, panels = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, key, label in zip(
+        panels, ("inflation_pct", "load_n"), ("inflation (%)", "load (N)"), strict=True
+    ):
+        stats = result.by(key)
+        ax.errorbar(
+            list(stats),
+            [m for m, _, _ in stats.values()],
+            [s for _, s, _ in stats.values()],
+            fmt="o",
+            capsize=3,
+        )
+        ax.set_xlabel(label)
+        ax.set_ylabel("|f_est - f_true| (N)")
+    fig.suptitle(f"{result.kind} force sensing")
+    fig.tight_layout()
+    return _save(fig, path, plt)
+
+
+def _save(fig, path: str | Path, plt) -> Path:
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------- registry
+
+
+@dataclass
+class ExperimentResult:
+    """What `softforce experiment NAME` prints and plots."""
+
+    name: str
+    table: str
+    data: object = field(repr=False)
+    _plot: Callable[[str | Path], Path] = field(repr=False)
+
+    def save_plot(self, path: str | Path) -> Path:
+        """Save the time series / error plot as an image (needs matplotlib)."""
+        return self._plot(path)
+
+
+EXPERIMENTS: dict[str, tuple[str, str]] = {
+    "repeatability": ("sfa", "Table I: sigma(P) after random volume changes (500 visits)"),
+    "static": ("sfa", "static sensing: loads of 2/4/6 N at 50..100 % inflation"),
+    "quasi-static": ("sfa", "quasi-static sensing: 100 random poses with 0/2/4/6 N"),
+    "sfa-steps": ("sfa", "Table II: SFA force steps at 50..80 % inflation"),
+    "see-steps": ("see", "Tables III-V: SEE force steps in x, y, z at 50..80 % inflation"),
+}
+
+
+def run_experiment(
+    name: str,
+    ctl: Controller,
+    *,
+    progress: Callable[[str], None] | None = None,
+    **kw: object,
+) -> ExperimentResult:
+    """Run one of ``EXPERIMENTS`` on a running controller; ``kw`` goes to the experiment's
+    function (e.g. ``visits=50`` for repeatability, ``poses=20`` for quasi-static,
+    ``inflations_pct=(60,)`` or ``hold_s=4.0`` for the step tables)."""
+    if name == "repeatability":
+        rep = repeatability(ctl, progress=progress, **kw)
+        return ExperimentResult(
+            name, format_table_i(rep), rep, lambda p: plot_repeatability(rep, p)
+        )
+    if name in ("static", "quasi-static"):
+        fn = static_sensing if name == "static" else quasi_static_sensing
+        sens = fn(ctl, progress=progress, **kw)
+        return ExperimentResult(name, format_sensing(sens), sens, lambda p: plot_sensing(sens, p))
+    if name == "sfa-steps":
+        steps = sfa_table(ctl, progress=progress, **kw)
+        return ExperimentResult(
+            name,
+            format_table_ii(steps),
+            steps,
+            lambda p: plot_steps([("z", r) for r in steps], p, "SFA step responses"),
+        )
+    if name == "see-steps":
+        tables = see_tables(ctl, progress=progress, **kw)
+        flat = [(a, r) for results in tables.values() for a, _, r in results]
+        return ExperimentResult(
+            name,
+            format_tables_iii_v(tables),
+            tables,
+            lambda p: plot_steps(flat, p, "SEE step responses"),
+        )
+    raise ValueError(f"unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}")
+
+
+def _need_sim(ctl: Controller, what: str):
+    sim = ctl.sim
+    if sim is None:
+        raise NotImplementedError(f"{what} applies its loads through the simulator; use a SimPlant")
+    return sim
+
+
+def _tail_mean(tel: np.ndarray, name: str, seconds: float) -> np.ndarray:
+    return tel[name][tel["t_s"] >= tel["t_s"][-1] - seconds + 1e-9].mean(axis=0)
