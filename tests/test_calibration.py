@@ -314,7 +314,8 @@ def test_cli_calibrate_writes_a_file_demo_uses(tmp_path, capsys):
     assert "n = 1 actuators" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(hasattr(sf, "SerialPlant"), reason="serial plants are wired in")
-def test_cli_calibrate_on_a_port_says_serial_is_not_wired_yet(tmp_path, capsys):
+def test_cli_calibrate_on_a_missing_port_says_so(tmp_path, capsys):
     assert main(["calibrate", "--plant", "/dev/ttyUSB7", "--out", str(tmp_path / "x")]) == 2
-    assert "not wired into the CLI yet" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "/dev/ttyUSB7" in err and "softforce calibrate" in err
+    assert not (tmp_path / "x").exists()

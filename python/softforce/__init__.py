@@ -17,16 +17,20 @@ from .config import ControllerConfig
 from .controller import Controller, SimEnvironment
 from .errors import ConfigError, ControllerError, RealtimeError, SerialError, SoftforceError
 from .plant import SimPlant
+from .serial import Emulator, SerialPlant, list_ports
 
 __all__ = [
     "ConfigError",
     "Controller",
     "ControllerConfig",
     "ControllerError",
+    "Emulator",
     "RealtimeError",
     "SerialError",
+    "SerialPlant",
     "SimEnvironment",
     "SimPlant",
     "SoftforceError",
     "__version__",
+    "list_ports",
 ]

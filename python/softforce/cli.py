@@ -37,7 +37,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     add_calibrate_parser(sub)
     add_experiment_parser(sub)
+    emulate = sub.add_parser(
+        "emulate",
+        help="serve the simulated robot behind the serial protocol on a port (Ctrl-C stops)",
+        description="A pump controller without pumps: the simulated robot behind the protocol "
+        "of docs/protocol.md, with its device watchdog, on PORT (e.g. one end of a socat pty "
+        "pair; open the other end with softforce.SerialPlant).",
+    )
+    emulate.add_argument("--port", required=True, metavar="PATH")
+    emulate.add_argument("--plant", choices=["see", "sfa"], default="see")
+    emulate.add_argument("--seed", type=int, default=1)
+    emulate.add_argument("--baudrate", type=int, default=115200)
+    sub.add_parser("ports", help="list the serial ports on this machine (pyserial)")
     args = parser.parse_args(argv)
+    if args.command == "emulate":
+        return run_emulate(args)
+    if args.command == "ports":
+        return run_ports()
     if args.command == "demo":
         return run_demo(args)
     if args.command == "calibrate":
@@ -115,6 +131,36 @@ def print_sfa(results: list, label: str = "paper config") -> None:
     print(f"mean over all steps: {ours:.2f} N (paper: 0.47 +/- 0.24 N)")
 
 
+def run_emulate(args: argparse.Namespace) -> int:
+    from .serial import Emulator
+
+    plant = SimPlant.see(seed=args.seed) if args.plant == "see" else SimPlant.sfa(seed=args.seed)
+    emulator = Emulator(plant)
+    print(
+        f"softforce emulate: simulated {args.plant.upper()} (seed {args.seed}) on {args.port} "
+        f"at {args.baudrate} baud; Ctrl-C stops"
+    )
+    try:
+        emulator.serve(args.port, args.baudrate)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        emulator.stop()
+    print(f"stopped: {emulator.stats()}")
+    return 0
+
+
+def run_ports() -> int:
+    from .serial import list_ports
+
+    ports = list_ports()
+    if not ports:
+        print("no serial ports found")
+    for device, description, hwid in ports:
+        print(f"{device}\t{description}\t{hwid}")
+    return 0
+
+
 # ------------------------------------------------------------------ calibrate and experiment
 
 
@@ -137,6 +183,8 @@ def add_calibrate_parser(sub: argparse._SubParsersAction) -> None:
         help="draw the simulated robot within +/- this fraction of every default parameter",
     )
     cal.add_argument("--points", type=int, default=30, help="poses of the volume sweep")
+    cal.add_argument("--baudrate", type=int, default=115200, help="serial plants only")
+    cal.add_argument("--channels", type=int, default=3, help="serial plants only: pump count")
     cal.add_argument("--quiet", action="store_true", help="no progress output")
 
 
@@ -195,26 +243,23 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if args.plant in ("sim-see", "sim-sfa"):
         cfg, plant = _sim_plant(args.plant, args.seed, args.variation)
         name = f"SimPlant.{args.plant[4:]}(seed={args.seed}, variation={args.variation})"
+        clock = "virtual"
     else:
-        import softforce
+        from .errors import SerialError
+        from .serial import SerialPlant
 
-        serial = getattr(softforce, "SerialPlant", None)
-        if serial is None:
-            print(
-                f"softforce calibrate: serial plants are not wired into the CLI yet (no "
-                f"softforce.SerialPlant); calibrate {args.plant} from Python with "
-                "softforce.calibration.calibrate(ctl) on a Controller of your plant, or use "
-                "--plant sim-see / sim-sfa",
-                file=sys.stderr,
-            )
+        try:
+            plant = SerialPlant(args.plant, args.baudrate, args.channels)
+        except SerialError as e:
+            print(f"softforce calibrate: {e}", file=sys.stderr)
             return 2
-        plant = serial(args.plant)
         cfg = ControllerConfig.see_paper() if plant.channels == 3 else ControllerConfig.sfa_paper()
         name = f"SerialPlant({args.plant!r})"
+        clock = "realtime"
     progress = None if args.quiet else print
     print(f"softforce calibrate: {name}")
     wall_start = time.perf_counter()
-    with Controller(cfg, plant) as ctl:
+    with Controller(cfg, plant, clock=clock) as ctl:
         result = calibration.calibrate(
             ctl, plant=name, sweep_points=args.points, seed=args.seed, progress=progress
         )

@@ -8,8 +8,10 @@ import numpy as np
 
 from . import _core
 from .config import ControllerConfig, _config_error
+from .environment import SimEnvironment
 from .errors import ControllerError
 from .plant import SimPlant
+from .serial import SerialPlant
 from .telemetry import to_structured
 
 
@@ -26,7 +28,7 @@ class Controller:
     def __init__(
         self,
         config: ControllerConfig,
-        plant: SimPlant,
+        plant: SimPlant | SerialPlant,
         clock: str = "virtual",
         *,
         require_realtime: bool = False,
@@ -38,6 +40,8 @@ class Controller:
             raise _config_error("clock", f"must be 'virtual' or 'realtime'; got {clock!r}")
         if not isinstance(config, ControllerConfig):
             raise _config_error("config", "must be a softforce.ControllerConfig")
+        if isinstance(plant, SerialPlant) and clock != "realtime":
+            raise _config_error("clock", "a SerialPlant runs in wall time: use clock='realtime'")
         self._config = config.copy()
         self._plant = plant
         self._clock = clock
@@ -161,35 +165,6 @@ class Controller:
         return SimEnvironment(loop) if loop.simulated else None
 
 
-class SimEnvironment:
-    """What touches the simulated robot's tip. Changes take effect at the next tick."""
-
-    def __init__(self, loop: Any) -> None:
-        self._loop = loop
-
-    def clamp(self) -> None:
-        """Fix the tip where it is, through a stiff fixture and the force sensor."""
-        self._loop.sim("clamp")
-
-    def release(self) -> None:
-        """Nothing touches the tip."""
-        self._loop.sim("free")
-
-    free = release
-
-    def set_load(self, force_n: Any) -> None:
-        """A constant external load (N): a number along the SFA's axis (z), or (x, y, z)."""
-        self._loop.sim("load", _xyz(force_n, "force_n"))
-
-    def displace(self, offset_mm: Any) -> None:
-        """Push the tip through the fixture to (clamp point or current position) + offset (mm)."""
-        self._loop.sim("displace", _xyz(offset_mm, "offset_mm"))
-
-    def set_air_volume(self, ml: float) -> None:
-        """Change the air entrapped in every line (ml at atmospheric pressure)."""
-        self._loop.sim("air", [float(ml)])
-
-
 def _core_plant(plant: Any) -> Any:
     core = getattr(plant, "_core", None)
     if core is None:
@@ -205,12 +180,3 @@ def _floats(values: Any, field: str) -> list[float]:
     if array.ndim != 1:
         raise _config_error(field, f"must be 1-D; got shape {array.shape}")
     return array.tolist()
-
-
-def _xyz(values: Any, field: str) -> list[float]:
-    v = _floats(values, field)
-    if len(v) == 1:
-        return [0.0, 0.0, v[0]]
-    if len(v) != 3:
-        raise _config_error(field, f"needs one value (z) or three (x, y, z); got {len(v)}")
-    return v

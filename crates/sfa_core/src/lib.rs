@@ -7,15 +7,18 @@
 
 pub mod config;
 pub mod control;
+pub mod emulator;
 pub mod error;
 pub mod estimator;
 pub mod filter;
 pub mod histogram;
 pub mod pid;
 pub mod plant;
+pub mod protocol;
 pub mod rng;
 pub mod rt;
 pub mod runtime;
+pub mod serial;
 pub mod sim;
 pub mod telemetry;
 

@@ -4,7 +4,12 @@
 //! wait (`Python::detach`), checking for signals so Ctrl-C stops a long run. No control logic
 //! lives here.
 
-use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use serialport::SerialPort;
 
 use nalgebra::{DMatrix, DVector};
 use numpy::{PyArray1, PyArrayMethods};
@@ -14,11 +19,13 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
 use sfa_core::config::ControllerConfig;
+use sfa_core::emulator::{Bench, Emulator as CoreEmulator, EmulatorOptions, EmulatorStats};
 use sfa_core::histogram::Summary;
 use sfa_core::plant::{Plant, SimCommand};
 use sfa_core::rng::Rng;
 use sfa_core::rt::RealtimeOptions;
 use sfa_core::runtime::{check_config, ClockKind, LoopHandle};
+use sfa_core::serial::{SerialOptions, SerialPlant as CoreSerialPlant};
 use sfa_core::sim::{SimParams, SimPlant as CoreSimPlant};
 use sfa_core::telemetry::FieldKind;
 use sfa_core::{ConfigError as CoreConfigError, CoreError};
@@ -278,7 +285,7 @@ impl PySimPlant {
         }
         if variation > 0.0 {
             // A separate stream from the plant's noise, so variation does not shift the noise.
-            let mut rng = Rng::new(seed ^ 0x5EED_0F_5A11);
+            let mut rng = Rng::new(seed ^ 0x005E_ED0F_5A11);
             params.vary(&mut rng, variation);
         }
         if let Some(overrides) = overrides {
@@ -398,6 +405,317 @@ impl PySimPlant {
     }
 }
 
+// ---------------------------------------------------------------- serial pumps
+
+/// Pump controller on a serial port, speaking the protocol of docs/protocol.md. Opening it
+/// performs the HELLO handshake and sets the device watchdog. Consumed by one Controller.
+#[pyclass(module = "softforce._core", name = "SerialPlant")]
+struct PySerialPlant {
+    port: String,
+    channels: usize,
+    plant: Mutex<Option<CoreSerialPlant>>,
+}
+
+#[pymethods]
+impl PySerialPlant {
+    #[new]
+    #[pyo3(signature = (port, baudrate=115200, channels=3, watchdog_ms=100, link_timeout_periods=10))]
+    fn new(
+        py: Python<'_>,
+        port: &str,
+        baudrate: u32,
+        channels: usize,
+        watchdog_ms: u16,
+        link_timeout_periods: u32,
+    ) -> PyResult<Self> {
+        let options = SerialOptions {
+            watchdog_ms,
+            link_timeout_periods,
+            ..SerialOptions::default()
+        };
+        let port_name = port.to_string();
+        let plant = py
+            .detach(|| CoreSerialPlant::open(&port_name, baudrate, channels, options))
+            .map_err(|e| to_py(py, e))?;
+        Ok(Self {
+            port: port.to_string(),
+            channels,
+            plant: Mutex::new(Some(plant)),
+        })
+    }
+
+    #[getter]
+    fn port(&self) -> &str {
+        &self.port
+    }
+
+    #[getter]
+    fn channels(&self) -> usize {
+        self.channels
+    }
+
+    #[getter]
+    fn available(&self) -> bool {
+        self.plant.lock().map(|p| p.is_some()).unwrap_or(false)
+    }
+
+    /// What the device said in its HELLO reply (None once a Controller has taken the plant).
+    fn hello<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        let guard = self.plant.lock().unwrap_or_else(|e| e.into_inner());
+        let Some(plant) = guard.as_ref() else {
+            return Ok(None);
+        };
+        let h = plant.hello();
+        let d = PyDict::new(py);
+        d.set_item("protocol_version", h.protocol_version)?;
+        d.set_item("channels", h.channels)?;
+        d.set_item("sample_rate_hz", h.sample_rate_hz)?;
+        d.set_item("watchdog_ms", h.watchdog_ms)?;
+        d.set_item("pressure_max_kpa", f64::from(h.pressure_max_hpa) / 10.0)?;
+        d.set_item("volume_min_ml", f64::from(h.volume_min_nl) * 1e-6)?;
+        d.set_item("volume_max_ml", f64::from(h.volume_max_nl) * 1e-6)?;
+        d.set_item("flow_max_ml_s", f64::from(h.flow_max_ul_s) * 1e-3)?;
+        Ok(Some(d))
+    }
+}
+
+impl PySerialPlant {
+    fn take(&self) -> PyResult<Box<dyn Plant>> {
+        self.plant
+            .lock()
+            .ok()
+            .and_then(|mut p| p.take())
+            .map(|p| Box::new(p) as Box<dyn Plant>)
+            .ok_or_else(|| {
+                ControllerError::new_err(
+                    "this SerialPlant already drives a Controller; open the port again",
+                )
+            })
+    }
+}
+
+/// The simulated robot behind the serial protocol: a pump controller without pumps.
+/// Serves on a port path, or on a fresh pseudo-terminal pair (`start_pty`).
+#[pyclass(module = "softforce._core", name = "Emulator")]
+struct PyEmulator {
+    plant: Mutex<Option<Box<dyn Plant>>>,
+    options: EmulatorOptions,
+    stop: Arc<AtomicBool>,
+    stats: Mutex<Option<Arc<EmulatorStats>>>,
+    bench: Mutex<Option<Arc<Bench>>>,
+    thread: Mutex<Option<JoinHandle<()>>>,
+    path: Mutex<Option<String>>,
+}
+
+fn emulator_error(e: impl std::fmt::Display, port: &str) -> PyErr {
+    SerialError::new_err(format!("serial port {port}: {e}"))
+}
+
+#[pymethods]
+impl PyEmulator {
+    /// `plant`: the SimPlant it serves (consumed). Device limits follow the config defaults:
+    /// 0..volume_max_ml, flow 5 ml/s, pressure 800 kPa.
+    #[new]
+    #[pyo3(signature = (plant, sample_rate_hz=250, watchdog_ms=100, volume_max_ml=5.0,
+                        pressure_max_kpa=800.0, corrupt_every_n_frames=0))]
+    fn new(
+        py: Python<'_>,
+        plant: &Bound<'_, PySimPlant>,
+        sample_rate_hz: u16,
+        watchdog_ms: u16,
+        volume_max_ml: f64,
+        pressure_max_kpa: f64,
+        corrupt_every_n_frames: u32,
+    ) -> PyResult<Self> {
+        let options = EmulatorOptions {
+            sample_rate_hz,
+            watchdog_ms,
+            volume_max_ml,
+            pressure_max_kpa,
+            corrupt_every_n_frames,
+            ..EmulatorOptions::default()
+        };
+        options.validate().map_err(|e| config_error(py, &e))?;
+        Ok(Self {
+            plant: Mutex::new(Some(plant.borrow().take()?)),
+            options,
+            stop: Arc::new(AtomicBool::new(false)),
+            stats: Mutex::new(None),
+            bench: Mutex::new(None),
+            thread: Mutex::new(None),
+            path: Mutex::new(None),
+        })
+    }
+
+    /// Serve on a new pseudo-terminal pair in a background thread; returns the path of the
+    /// end a host opens (e.g. /dev/pts/5).
+    fn start_pty(&self, py: Python<'_>) -> PyResult<String> {
+        let (master, slave) =
+            serialport::TTYPort::pair().map_err(|e| emulator_error(e, "pty pair"))?;
+        let path = slave
+            .name()
+            .ok_or_else(|| emulator_error("the pty has no name", "pty pair"))?;
+        // Keep the slave end open for the emulator's lifetime: with no open slave, reads on the
+        // master fail and a host opening the path late would miss nothing but the first frames.
+        self.spawn(py, Box::new(master), Some(Box::new(slave)), path.clone())?;
+        Ok(path)
+    }
+
+    /// Serve on `path` in a background thread.
+    #[pyo3(signature = (path, baudrate=115200))]
+    fn start(&self, py: Python<'_>, path: &str, baudrate: u32) -> PyResult<()> {
+        let port = serialport::new(path, baudrate)
+            .timeout(Duration::from_millis(1))
+            .open()
+            .map_err(|e| emulator_error(e, path))?;
+        self.spawn(py, port, None, path.to_string())
+    }
+
+    /// Serve on `path` until Ctrl-C (the GIL is released meanwhile).
+    #[pyo3(signature = (path, baudrate=115200))]
+    fn serve(&self, py: Python<'_>, path: &str, baudrate: u32) -> PyResult<()> {
+        self.start(py, path, baudrate)?;
+        let mut signal = None;
+        py.detach(|| {
+            let mut keep_going = signal_checker(&mut signal);
+            while keep_going() && self.running() {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        });
+        self.stop(py);
+        match signal {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// Stop serving and join the thread (the port closes: a host sees the link drop).
+    fn stop(&self, py: Python<'_>) {
+        self.stop.store(true, Ordering::Release);
+        let thread = self.thread.lock().unwrap_or_else(|e| e.into_inner()).take();
+        if let Some(t) = thread {
+            py.detach(|| {
+                let _ = t.join();
+            });
+        }
+    }
+
+    #[getter]
+    fn path(&self) -> Option<String> {
+        self.path.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    #[getter]
+    fn running(&self) -> bool {
+        self.thread
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .as_ref()
+            .is_some_and(|t| !t.is_finished())
+    }
+
+    /// Change the simulated environment (the lab, outside the protocol): kind "free" | "load" |
+    /// "clamp" | "displace" | "air", values as for Loop.sim.
+    #[pyo3(signature = (kind, values=Vec::new()))]
+    fn sim(&self, py: Python<'_>, kind: &str, values: Vec<f64>) -> PyResult<()> {
+        let command = sim_command(py, kind, &values)?;
+        match self
+            .bench
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .as_ref()
+        {
+            Some(bench) => {
+                bench.send(command);
+                Ok(())
+            }
+            None => Err(ControllerError::new_err("the emulator is not serving yet")),
+        }
+    }
+
+    /// The lab's readings: the simulated force sensor (N) and the flow the pumps are driven at
+    /// (ml/s). Empty lists before the emulator serves.
+    fn bench_readings(&self) -> (Vec<f64>, Vec<f64>) {
+        match self
+            .bench
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .as_ref()
+        {
+            Some(bench) => {
+                let r = bench.readings();
+                (r.force_true_n.to_vec(), r.pump_flow_ml_s.to_vec())
+            }
+            None => (Vec::new(), Vec::new()),
+        }
+    }
+
+    /// Device-side counters: frames_ok, frames_bad, commands_applied, watchdog_trips, ...
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        if let Some(stats) = self
+            .stats
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .as_ref()
+        {
+            let s = stats.snapshot();
+            d.set_item("frames_ok", s.frames_ok)?;
+            d.set_item("frames_bad", s.frames_bad)?;
+            d.set_item("commands_applied", s.commands_applied)?;
+            d.set_item("commands_refused", s.commands_refused)?;
+            d.set_item("watchdog_trips", s.watchdog_trips)?;
+            d.set_item("samples_sent", s.samples_sent)?;
+            d.set_item("frames_corrupted", s.frames_corrupted)?;
+            d.set_item("write_errors", s.write_errors)?;
+            d.set_item("read_errors", s.read_errors)?;
+            d.set_item("skipped_periods", s.skipped_periods)?;
+        }
+        Ok(d)
+    }
+}
+
+impl PyEmulator {
+    fn spawn(
+        &self,
+        py: Python<'_>,
+        port: Box<dyn serialport::SerialPort>,
+        keep_open: Option<Box<dyn serialport::SerialPort>>,
+        path: String,
+    ) -> PyResult<()> {
+        let plant = self
+            .plant
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take()
+            .ok_or_else(|| ControllerError::new_err("this Emulator was already started"))?;
+        let mut emulator =
+            CoreEmulator::new(plant, self.options.clone()).map_err(|e| to_py(py, e))?;
+        *self.stats.lock().unwrap_or_else(|e| e.into_inner()) = Some(emulator.stats());
+        *self.bench.lock().unwrap_or_else(|e| e.into_inner()) = Some(emulator.bench());
+        let stop = self.stop.clone();
+        let thread = std::thread::Builder::new()
+            .name("sfa-emulator".into())
+            .spawn(move || {
+                let _keep_open = keep_open;
+                let _ = emulator.serve(port, stop);
+            })
+            .map_err(|e| ControllerError::new_err(e.to_string()))?;
+        *self.thread.lock().unwrap_or_else(|e| e.into_inner()) = Some(thread);
+        *self.path.lock().unwrap_or_else(|e| e.into_inner()) = Some(path);
+        Ok(())
+    }
+}
+
+impl Drop for PyEmulator {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Release);
+        if let Some(t) = self.thread.get_mut().ok().and_then(|t| t.take()) {
+            let _ = t.join();
+        }
+    }
+}
+
 // ---------------------------------------------------------------- controller
 
 /// The running loop. Python's `softforce.Controller` wraps this.
@@ -409,6 +727,43 @@ struct PyLoop {
 fn lock(m: &Mutex<LoopHandle>) -> std::sync::MutexGuard<'_, LoopHandle> {
     // A panic in another Python thread while holding the lock leaves the handle usable.
     m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A simulated-environment change from its name and values (N or mm, xyz; ml for "air").
+fn sim_command(py: Python<'_>, kind: &str, values: &[f64]) -> PyResult<SimCommand> {
+    let three = |field: &str| -> PyResult<[f64; 3]> {
+        match values {
+            [x, y, z] if values.iter().all(|v| v.is_finite()) => Ok([*x, *y, *z]),
+            _ => Err(field_error(py, field, "needs 3 finite values (x, y, z)")),
+        }
+    };
+    Ok(match kind {
+        "free" => SimCommand::Free,
+        "clamp" => SimCommand::Clamp,
+        "load" => SimCommand::Load {
+            force_n: three("force_n")?,
+        },
+        "displace" => SimCommand::Displace {
+            offset_mm: three("offset_mm")?,
+        },
+        "air" => match values {
+            [ml] if ml.is_finite() && *ml >= 0.0 => SimCommand::AirVolume { ml: *ml },
+            _ => {
+                return Err(field_error(
+                    py,
+                    "air_volume_ml",
+                    "needs one finite value >= 0",
+                ))
+            }
+        },
+        other => {
+            return Err(field_error(
+                py,
+                "kind",
+                format!("unknown sim command {other:?}"),
+            ))
+        }
+    })
 }
 
 /// Poll for Python signals from a thread that released the GIL; remember the first error.
@@ -478,6 +833,10 @@ impl PyLoop {
             let sim = sim.borrow();
             check_config(&cfg, sim.channels()).map_err(|e| config_error(py, &e))?;
             sim.take()?
+        } else if let Ok(serial) = plant.cast::<PySerialPlant>() {
+            let serial = serial.borrow();
+            check_config(&cfg, serial.channels).map_err(|e| config_error(py, &e))?;
+            serial.take()?
         } else {
             return Err(field_error(
                 py,
@@ -593,39 +952,7 @@ impl PyLoop {
     /// with `values` (load: force_n[3]; displace: offset_mm[3]; air: [ml]).
     #[pyo3(signature = (kind, values=Vec::new()))]
     fn sim(&self, py: Python<'_>, kind: &str, values: Vec<f64>) -> PyResult<()> {
-        let three = |field: &str| -> PyResult<[f64; 3]> {
-            if values.len() != 3 || values.iter().any(|x| !x.is_finite()) {
-                return Err(field_error(py, field, "needs 3 finite values (x, y, z)"));
-            }
-            Ok([values[0], values[1], values[2]])
-        };
-        let command = match kind {
-            "free" => SimCommand::Free,
-            "clamp" => SimCommand::Clamp,
-            "load" => SimCommand::Load {
-                force_n: three("force_n")?,
-            },
-            "displace" => SimCommand::Displace {
-                offset_mm: three("offset_mm")?,
-            },
-            "air" => match values.as_slice() {
-                [ml] if ml.is_finite() && *ml >= 0.0 => SimCommand::AirVolume { ml: *ml },
-                _ => {
-                    return Err(field_error(
-                        py,
-                        "air_volume_ml",
-                        "needs one finite value >= 0",
-                    ))
-                }
-            },
-            other => {
-                return Err(field_error(
-                    py,
-                    "kind",
-                    format!("unknown sim command {other:?}"),
-                ))
-            }
-        };
+        let command = sim_command(py, kind, &values)?;
         lock(&self.handle).sim(command).map_err(|e| to_py(py, e))
     }
 
@@ -716,6 +1043,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("SerialError", py.get_type::<SerialError>())?;
     m.add_class::<PySimPlant>()?;
     m.add_class::<PyLoop>()?;
+    m.add_class::<PySerialPlant>()?;
+    m.add_class::<PyEmulator>()?;
     m.add_function(wrap_pyfunction!(paper_config, m)?)?;
     m.add_function(wrap_pyfunction!(validate_config, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

@@ -1,0 +1,1363 @@
+//! The device side of the serial pump protocol: a pump controller emulator.
+//!
+//! [`Emulator`] runs any [`Plant`] (in production the simulated robot, `SimPlant`) on its own
+//! clock at the device sample rate and serves it over a serial port exactly as pump firmware
+//! would (see `docs/protocol.md`): it answers HELLO, applies SET_FLOW / SET_VOLUME / STOP / ZERO
+//! / SET_WATCHDOG as they arrive, streams one SAMPLE per period once a host said HELLO, replies
+//! ERROR to bad frames, and zeroes its pumps when the host goes quiet (device watchdog).
+//!
+//! The protocol logic is in [`Device`] (no I/O, testable without a port); `serve` adds the port
+//! and the clock. This is a simulator, so its timing is plain `std::thread::sleep` / read
+//! timeouts on an absolute-deadline grid, not real-time.
+//!
+//! Invariants:
+//! - the flow applied to the plant is zero on every channel while the watchdog is tripped, and
+//!   stays zero after it until a new SET_FLOW / SET_VOLUME arrives;
+//! - a flow never pushes a volume counter past `[volume_min_ml, volume_max_ml]` from inside,
+//!   nor inflates while any pressure is above `pressure_max_kpa`;
+//! - every chunk received is counted once: `frames_ok + frames_bad`, and every decoded host frame
+//!   once: `commands_applied + commands_refused`.
+
+use crate::error::{ConfigError, CoreError};
+use crate::plant::{device_flags, Plant, Sample, SimCommand, MAX_AXES, MAX_CHANNELS};
+use crate::protocol::{
+    self, DecodeError, ErrorCode, ErrorReply, Frame, FrameDecoder, HelloReply, Message,
+    SampleFrame, MAX_WIRE_LEN, PROTOCOL_VERSION, WATCHDOG_MIN_MS,
+};
+use crate::serial::write_all_within;
+use serialport::SerialPort;
+use std::io;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Parameters of the emulated pump controller.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EmulatorOptions {
+    /// SAMPLE rate and physics step of the device (Hz).
+    pub sample_rate_hz: u16,
+    /// Device watchdog timeout at power-up (ms, >= 10); a host usually sets its own.
+    pub watchdog_ms: u16,
+    /// Largest |flow| a SET_FLOW may ask for (ml/s); also the SET_VOLUME slew limit.
+    pub flow_max_ml_s: f64,
+    /// Above this pressure (kPa) the device refuses to inflate and sets OVER_PRESSURE.
+    pub pressure_max_kpa: f64,
+    /// Volume counter range (ml) the pumps stay inside (VOLUME_LIMIT when a flow is blocked).
+    pub volume_min_ml: f64,
+    pub volume_max_ml: f64,
+    /// Time constant of the SET_VOLUME position loop (s): flow = (target - volume) / tau.
+    pub volume_target_tau_s: f64,
+    /// Test aid: flip one bit in every n-th frame the device sends (0 = never).
+    pub corrupt_every_n_frames: u32,
+}
+
+impl Default for EmulatorOptions {
+    fn default() -> Self {
+        Self {
+            sample_rate_hz: 250,
+            watchdog_ms: 100,
+            flow_max_ml_s: 5.0,
+            pressure_max_kpa: 300.0,
+            volume_min_ml: 0.0,
+            volume_max_ml: 25.0,
+            volume_target_tau_s: 0.1,
+            corrupt_every_n_frames: 0,
+        }
+    }
+}
+
+impl EmulatorOptions {
+    /// Check every field against the rule the wire format or the physics imposes.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let fits_i16 = |x: f64, scale: f64| (x * scale).abs() <= i16::MAX as f64;
+        let fits_i32 = |x: f64| (x * 1e6).abs() <= i32::MAX as f64;
+        if !(1..=2000).contains(&self.sample_rate_hz) {
+            return Err(ConfigError::new("sample_rate_hz", "must be in 1..=2000"));
+        }
+        if self.watchdog_ms < WATCHDOG_MIN_MS {
+            return Err(ConfigError::new("watchdog_ms", "must be >= 10"));
+        }
+        if !(self.flow_max_ml_s > 0.0 && fits_i16(self.flow_max_ml_s, 1e3)) {
+            return Err(ConfigError::new("flow_max_ml_s", "must be in (0, 32.767]"));
+        }
+        if !(self.pressure_max_kpa > 0.0 && fits_i16(self.pressure_max_kpa, 10.0)) {
+            return Err(ConfigError::new(
+                "pressure_max_kpa",
+                "must be in (0, 3276.7]",
+            ));
+        }
+        if !(fits_i32(self.volume_min_ml)
+            && fits_i32(self.volume_max_ml)
+            && self.volume_min_ml < self.volume_max_ml)
+        {
+            return Err(ConfigError::new(
+                "volume_min_ml",
+                "must be below volume_max_ml, both within +-2147 ml",
+            ));
+        }
+        if !(self.volume_target_tau_s > 0.0 && self.volume_target_tau_s.is_finite()) {
+            return Err(ConfigError::new(
+                "volume_target_tau_s",
+                "must be > 0 and finite",
+            ));
+        }
+        Ok(())
+    }
+
+    fn period(&self) -> Duration {
+        Duration::from_secs_f64(1.0 / f64::from(self.sample_rate_hz))
+    }
+}
+
+/// Counters of a running emulator, readable from any thread while it serves.
+#[derive(Debug, Default)]
+pub struct EmulatorStats {
+    /// Chunks that decoded into a frame (CRC and format fine).
+    pub frames_ok: AtomicU64,
+    /// Chunks that did not (bad CRC, framing, length, value); each got an ERROR reply.
+    pub frames_bad: AtomicU64,
+    /// Host frames accepted and applied (HELLO included).
+    pub commands_applied: AtomicU64,
+    /// Decoded host frames refused (wrong direction, channel count, range); ERROR replied.
+    pub commands_refused: AtomicU64,
+    /// Times the device watchdog fired.
+    pub watchdog_trips: AtomicU64,
+    /// SAMPLE frames sent.
+    pub samples_sent: AtomicU64,
+    /// Frames deliberately corrupted (`corrupt_every_n_frames`).
+    pub frames_corrupted: AtomicU64,
+    /// Frames that could not be written in time (peer not reading, port gone).
+    pub write_errors: AtomicU64,
+    /// Reads that failed (not timeouts), e.g. no peer on a pseudo-terminal.
+    pub read_errors: AtomicU64,
+    /// Device periods without a SAMPLE because the emulator fell behind its clock (the
+    /// physics still ran them, up to 25 at a time).
+    pub skipped_periods: AtomicU64,
+    /// Periods the physics did not run either (fell behind by more than 25 periods).
+    pub lost_periods: AtomicU64,
+}
+
+/// A plain copy of [`EmulatorStats`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct EmulatorStatsSnapshot {
+    pub frames_ok: u64,
+    pub frames_bad: u64,
+    pub commands_applied: u64,
+    pub commands_refused: u64,
+    pub watchdog_trips: u64,
+    pub samples_sent: u64,
+    pub frames_corrupted: u64,
+    pub write_errors: u64,
+    pub read_errors: u64,
+    pub skipped_periods: u64,
+    pub lost_periods: u64,
+}
+
+impl EmulatorStats {
+    pub fn snapshot(&self) -> EmulatorStatsSnapshot {
+        let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        EmulatorStatsSnapshot {
+            frames_ok: get(&self.frames_ok),
+            frames_bad: get(&self.frames_bad),
+            commands_applied: get(&self.commands_applied),
+            commands_refused: get(&self.commands_refused),
+            watchdog_trips: get(&self.watchdog_trips),
+            samples_sent: get(&self.samples_sent),
+            frames_corrupted: get(&self.frames_corrupted),
+            write_errors: get(&self.write_errors),
+            read_errors: get(&self.read_errors),
+            skipped_periods: get(&self.skipped_periods),
+            lost_periods: get(&self.lost_periods),
+        }
+    }
+}
+
+fn bump(counter: &AtomicU64) {
+    counter.fetch_add(1, Ordering::Relaxed);
+}
+
+/// What a channel's pump is doing.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum PumpMode {
+    /// Constant flow (ml/s).
+    Flow(f64),
+    /// Move the volume counter to a target (ml).
+    VolumeTarget(f64),
+}
+
+/// The lab around the emulated device, outside the protocol as a real bench is: what a test or
+/// a user does to the simulated robot (clamp it, hang a load) and what the lab's reference
+/// force sensor and the pumps show. The emulator is not real-time, so plain mutexes do.
+#[derive(Debug, Default)]
+pub struct Bench {
+    pending: Mutex<Vec<SimCommand>>,
+    readings: Mutex<BenchReadings>,
+}
+
+/// What the bench shows after the latest device tick.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct BenchReadings {
+    /// The simulated force/torque sensor (N; NaN where the plant has none).
+    pub force_true_n: [f64; MAX_AXES],
+    /// The flow each pump is actually driven at (ml/s): zero after the watchdog fired.
+    pub pump_flow_ml_s: [f64; MAX_CHANNELS],
+}
+
+impl Bench {
+    /// Queue an environment change; applied at the next device tick.
+    pub fn send(&self, command: SimCommand) {
+        lock(&self.pending).push(command);
+    }
+
+    pub fn readings(&self) -> BenchReadings {
+        *lock(&self.readings)
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The pump controller's protocol state machine and physics step, without I/O.
+pub struct Device {
+    plant: Box<dyn Plant>,
+    options: EmulatorOptions,
+    stats: Arc<EmulatorStats>,
+    bench: Arc<Bench>,
+    channels: usize,
+    modes: [PumpMode; MAX_CHANNELS],
+    /// Plant volume at the last ZERO (ml): counter = plant volume - offset.
+    volume_offset_ml: [f64; MAX_CHANNELS],
+    /// Plant volume at the previous tick (ml), for the measured flow.
+    last_volume_ml: [f64; MAX_CHANNELS],
+    sample: Sample,
+    watchdog_ms: u16,
+    /// When the last valid host frame arrived; None until the first (watchdog unarmed).
+    last_host_frame: Option<Instant>,
+    watchdog_tripped: bool,
+    /// SAMPLE streaming starts with the first HELLO.
+    streaming: bool,
+    /// Sequence number of the last host frame accepted.
+    ack_seq: u8,
+}
+
+impl Device {
+    pub fn new(mut plant: Box<dyn Plant>, options: EmulatorOptions) -> Result<Self, CoreError> {
+        options.validate()?;
+        let channels = plant.channels();
+        if !(1..=MAX_CHANNELS).contains(&channels) {
+            return Err(ConfigError::new("channels", "the plant must have 1..=12 channels").into());
+        }
+        let mut sample = Sample::default();
+        plant.read(&mut sample);
+        Ok(Self {
+            plant,
+            watchdog_ms: options.watchdog_ms,
+            options,
+            stats: Arc::new(EmulatorStats::default()),
+            bench: Arc::new(Bench::default()),
+            channels,
+            modes: [PumpMode::Flow(0.0); MAX_CHANNELS],
+            volume_offset_ml: [0.0; MAX_CHANNELS],
+            last_volume_ml: sample.volume_ml,
+            sample,
+            last_host_frame: None,
+            watchdog_tripped: false,
+            streaming: false,
+            ack_seq: 0,
+        })
+    }
+
+    pub fn stats(&self) -> Arc<EmulatorStats> {
+        Arc::clone(&self.stats)
+    }
+
+    pub fn bench(&self) -> Arc<Bench> {
+        Arc::clone(&self.bench)
+    }
+
+    /// The HELLO reply this device gives.
+    pub fn hello_reply(&self) -> HelloReply {
+        let o = &self.options;
+        HelloReply {
+            protocol_version: PROTOCOL_VERSION,
+            channels: self.channels as u8,
+            sample_rate_hz: o.sample_rate_hz,
+            watchdog_ms: self.watchdog_ms,
+            time_exp: protocol::unit_exp::TIME,
+            pressure_exp: protocol::unit_exp::PRESSURE,
+            volume_exp: protocol::unit_exp::VOLUME,
+            flow_exp: protocol::unit_exp::FLOW,
+            pressure_max_hpa: protocol::kpa_to_hpa(o.pressure_max_kpa),
+            volume_min_nl: protocol::ml_to_nl(o.volume_min_ml),
+            volume_max_nl: protocol::ml_to_nl(o.volume_max_ml),
+            flow_max_ul_s: protocol::ml_s_to_ul_s(o.flow_max_ml_s),
+        }
+    }
+
+    pub fn watchdog_tripped(&self) -> bool {
+        self.watchdog_tripped
+    }
+
+    fn counter_ml(&self, i: usize) -> f64 {
+        self.sample.volume_ml[i] - self.volume_offset_ml[i]
+    }
+
+    fn stop_all(&mut self) {
+        self.modes = [PumpMode::Flow(0.0); MAX_CHANNELS];
+    }
+
+    /// Handle one decoder result at time `now`; returns the reply to send, if any.
+    pub fn on_frame(
+        &mut self,
+        result: Result<Frame, DecodeError>,
+        now: Instant,
+    ) -> Option<Message> {
+        let frame = match result {
+            Ok(frame) => frame,
+            Err(e) => {
+                bump(&self.stats.frames_bad);
+                return Some(Message::Error(e.to_reply()));
+            }
+        };
+        bump(&self.stats.frames_ok);
+        match self.apply(&frame) {
+            Ok(reply) => {
+                bump(&self.stats.commands_applied);
+                self.ack_seq = frame.seq;
+                self.last_host_frame = Some(now);
+                self.watchdog_tripped = false;
+                reply
+            }
+            Err(code) => {
+                bump(&self.stats.commands_refused);
+                Some(Message::Error(ErrorReply {
+                    code,
+                    offending_seq: frame.seq,
+                    offending_type: frame.message.frame_type(),
+                }))
+            }
+        }
+    }
+
+    /// Apply an accepted host frame, or say why it is refused.
+    fn apply(&mut self, frame: &Frame) -> Result<Option<Message>, ErrorCode> {
+        let n = self.channels;
+        match frame.message {
+            Message::Hello => {
+                self.streaming = true;
+                return Ok(Some(Message::HelloReply(self.hello_reply())));
+            }
+            Message::SetFlow { flow_ul_s } => {
+                let limit = protocol::ml_s_to_ul_s(self.options.flow_max_ml_s);
+                let values = flow_ul_s.as_slice();
+                if values.len() != n || values.iter().any(|q| q.unsigned_abs() > limit as u16) {
+                    return Err(ErrorCode::BadValue);
+                }
+                for (mode, &q) in self.modes.iter_mut().zip(values) {
+                    *mode = PumpMode::Flow(protocol::ul_s_to_ml_s(q));
+                }
+            }
+            Message::SetVolume { volume_nl } => {
+                let lo = protocol::ml_to_nl(self.options.volume_min_ml);
+                let hi = protocol::ml_to_nl(self.options.volume_max_ml);
+                let values = volume_nl.as_slice();
+                if values.len() != n || values.iter().any(|v| !(lo..=hi).contains(v)) {
+                    return Err(ErrorCode::BadValue);
+                }
+                for (mode, &v) in self.modes.iter_mut().zip(values) {
+                    *mode = PumpMode::VolumeTarget(protocol::nl_to_ml(v));
+                }
+            }
+            Message::Stop => self.stop_all(),
+            Message::Zero => {
+                for i in 0..n {
+                    self.volume_offset_ml[i] = self.sample.volume_ml[i];
+                    if let PumpMode::VolumeTarget(_) = self.modes[i] {
+                        self.modes[i] = PumpMode::Flow(0.0);
+                    }
+                }
+            }
+            Message::SetWatchdog { timeout_ms } => self.watchdog_ms = timeout_ms,
+            Message::HelloReply(_) | Message::Sample(_) | Message::Error(_) => {
+                return Err(ErrorCode::UnknownType)
+            }
+        }
+        Ok(None)
+    }
+
+    /// Fire the watchdog if the host has been quiet for the timeout. Returns true if it fired.
+    pub fn check_watchdog(&mut self, now: Instant) -> bool {
+        let Some(last) = self.last_host_frame else {
+            return false;
+        };
+        let timeout = Duration::from_millis(u64::from(self.watchdog_ms));
+        if self.watchdog_tripped || now.duration_since(last) < timeout {
+            return false;
+        }
+        self.watchdog_tripped = true;
+        self.stop_all();
+        bump(&self.stats.watchdog_trips);
+        true
+    }
+
+    /// When the watchdog would fire if nothing arrives (None while unarmed or tripped).
+    pub fn watchdog_deadline(&self) -> Option<Instant> {
+        match (self.last_host_frame, self.watchdog_tripped) {
+            (Some(last), false) => Some(last + Duration::from_millis(u64::from(self.watchdog_ms))),
+            _ => None,
+        }
+    }
+
+    /// The flow each pump gets this period after modes, limits and the watchdog; and the
+    /// status flags those produced.
+    fn flows_this_period(&self) -> ([f64; MAX_CHANNELS], u16) {
+        let o = &self.options;
+        let mut flows = [0.0; MAX_CHANNELS];
+        let mut flags = 0u32;
+        let over_pressure = self.sample.pressure_kpa[..self.channels]
+            .iter()
+            .any(|&p| p > o.pressure_max_kpa);
+        for (i, flow) in flows.iter_mut().enumerate().take(self.channels) {
+            let v = self.counter_ml(i);
+            let mut q = match self.modes[i] {
+                PumpMode::Flow(q) => q,
+                PumpMode::VolumeTarget(t) => {
+                    ((t - v) / o.volume_target_tau_s).clamp(-o.flow_max_ml_s, o.flow_max_ml_s)
+                }
+            };
+            if self.watchdog_tripped {
+                q = 0.0;
+            }
+            if (q > 0.0 && v >= o.volume_max_ml) || (q < 0.0 && v <= o.volume_min_ml) {
+                q = 0.0;
+                flags |= device_flags::VOLUME_LIMIT;
+            }
+            if q > 0.0 && over_pressure {
+                q = 0.0;
+            }
+            *flow = q;
+        }
+        if over_pressure {
+            flags |= device_flags::OVER_PRESSURE;
+        }
+        if self.watchdog_tripped {
+            flags |= device_flags::WATCHDOG;
+        }
+        (flows, flags as u16)
+    }
+
+    /// One device tick: run the pumps for `steps` periods of `period_s` (more than one when
+    /// the emulator fell behind its clock: the physics keeps wall time, only SAMPLEs are
+    /// skipped), measure, and return the SAMPLE to stream (None before the first HELLO).
+    pub fn tick(&mut self, period_s: f64, steps: u32, device_time_us: u32) -> Option<SampleFrame> {
+        for command in lock(&self.bench.pending).drain(..) {
+            self.plant.sim_command(&command);
+        }
+        let mut flags = 0u16;
+        let mut flows = [0.0; MAX_CHANNELS];
+        for _ in 0..steps.max(1) {
+            let step_flags;
+            (flows, step_flags) = self.flows_this_period();
+            self.plant.write(&flows[..self.channels], period_s);
+            self.plant.read(&mut self.sample);
+            flags |= step_flags;
+        }
+        *lock(&self.bench.readings) = BenchReadings {
+            force_true_n: self.sample.force_true_n,
+            pump_flow_ml_s: flows,
+        };
+        let elapsed_s = period_s * f64::from(steps.max(1));
+        let mut s = SampleFrame {
+            device_time_us,
+            flags: flags | (self.sample.device_flags & 0xFFFF) as u16,
+            ack_seq: self.ack_seq,
+            channels: self.channels as u8,
+            pressure_hpa: [0; MAX_CHANNELS],
+            volume_nl: [0; MAX_CHANNELS],
+            flow_ul_s: [0; MAX_CHANNELS],
+        };
+        for i in 0..self.channels {
+            let measured_flow_ml_s =
+                (self.sample.volume_ml[i] - self.last_volume_ml[i]) / elapsed_s;
+            s.pressure_hpa[i] = protocol::kpa_to_hpa(self.sample.pressure_kpa[i]);
+            s.volume_nl[i] = protocol::ml_to_nl(self.counter_ml(i));
+            s.flow_ul_s[i] = protocol::ml_s_to_ul_s(measured_flow_ml_s);
+        }
+        self.last_volume_ml = self.sample.volume_ml;
+        self.streaming.then_some(s)
+    }
+
+    pub fn into_plant(self) -> Box<dyn Plant> {
+        self.plant
+    }
+}
+
+/// The pump controller emulator: a [`Device`] served over a serial port on its own clock.
+pub struct Emulator {
+    device: Device,
+    tx_seq: u8,
+    frames_sent: u64,
+}
+
+impl Emulator {
+    /// Check the options and the plant's channel count (1..=12).
+    pub fn new(plant: Box<dyn Plant>, options: EmulatorOptions) -> Result<Self, CoreError> {
+        Ok(Self {
+            device: Device::new(plant, options)?,
+            tx_seq: 0,
+            frames_sent: 0,
+        })
+    }
+
+    /// Live counters (share them with another thread before calling `serve`).
+    pub fn stats(&self) -> Arc<EmulatorStats> {
+        self.device.stats()
+    }
+
+    /// The lab bench of the emulated robot (share it before calling `serve`).
+    pub fn bench(&self) -> Arc<Bench> {
+        self.device.bench()
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    pub fn into_plant(self) -> Box<dyn Plant> {
+        self.device.into_plant()
+    }
+
+    /// Serve `port` until `stop` is set (checked at least once per device period). I/O errors
+    /// are counted, never fatal: a host may come and go.
+    pub fn serve(
+        &mut self,
+        mut port: Box<dyn SerialPort>,
+        stop: Arc<AtomicBool>,
+    ) -> Result<(), CoreError> {
+        let period = self.device.options.period();
+        let start = Instant::now();
+        let mut next_tick = start + period;
+        let mut decoder = FrameDecoder::new();
+        let mut rx = [0u8; 512];
+        while !stop.load(Ordering::Acquire) {
+            let now = Instant::now();
+            self.device.check_watchdog(now);
+            if now >= next_tick {
+                next_tick = self.tick_due(port.as_mut(), next_tick, period, start, now);
+                continue;
+            }
+            let wake = self
+                .device
+                .watchdog_deadline()
+                .map_or(next_tick, |w| w.min(next_tick));
+            let wait = wake.saturating_duration_since(now);
+            match read_some(port.as_mut(), &mut rx, wait) {
+                Ok(n) => {
+                    for &b in &rx[..n] {
+                        if let Some(result) = decoder.push(b) {
+                            if let Some(reply) = self.device.on_frame(result, Instant::now()) {
+                                self.send(port.as_mut(), reply);
+                            }
+                        }
+                    }
+                }
+                Err(_) => {
+                    // No peer (pty slave closed) or a vanished port: do not spin.
+                    bump(&self.device.stats.read_errors);
+                    std::thread::sleep(wait);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Run the tick that is due at `now` (with the physics of any periods missed since
+    /// `next_tick`: the emulator is not real-time), send its SAMPLE; returns the next deadline
+    /// on the grid. Missed periods are counted; their SAMPLEs are not sent late in a burst.
+    fn tick_due(
+        &mut self,
+        port: &mut dyn SerialPort,
+        next_tick: Instant,
+        period: Duration,
+        start: Instant,
+        now: Instant,
+    ) -> Instant {
+        let behind = now.duration_since(next_tick).as_nanos() / period.as_nanos();
+        let due = 1 + behind.min(u128::from(u32::MAX - 1)) as u32;
+        let steps = due.min(MAX_CATCH_UP_STEPS);
+        let stats = &self.device.stats;
+        stats
+            .skipped_periods
+            .fetch_add(u64::from(due - 1), Ordering::Relaxed);
+        stats
+            .lost_periods
+            .fetch_add(u64::from(due - steps), Ordering::Relaxed);
+        let device_time_us = now.duration_since(start).as_micros() as u32; // wraps
+        if let Some(sample) = self
+            .device
+            .tick(period.as_secs_f64(), steps, device_time_us)
+        {
+            bump(&self.device.stats.samples_sent);
+            self.send(port, Message::Sample(sample));
+        }
+        next_tick + period * due
+    }
+
+    /// Encode and write one frame (corrupting it if the option says so). Errors are counted.
+    fn send(&mut self, port: &mut dyn SerialPort, message: Message) {
+        let mut buf = [0u8; MAX_WIRE_LEN];
+        let frame = Frame::new(self.tx_seq, message);
+        self.tx_seq = self.tx_seq.wrapping_add(1);
+        let Ok(len) = protocol::encode(&frame, &mut buf) else {
+            bump(&self.device.stats.write_errors);
+            return;
+        };
+        self.frames_sent += 1;
+        let n = u64::from(self.device.options.corrupt_every_n_frames);
+        if n > 0 && self.frames_sent % n == 0 {
+            corrupt_one_bit(&mut buf[..len - 1], self.frames_sent);
+            bump(&self.device.stats.frames_corrupted);
+        }
+        let _ = port.set_timeout(WRITE_TIMEOUT);
+        if write_all_within(port, &buf[..len], WRITE_TIMEOUT).is_err() {
+            bump(&self.device.stats.write_errors);
+        }
+    }
+}
+
+/// Most periods the physics catches up in one tick after the emulator fell behind.
+const MAX_CATCH_UP_STEPS: u32 = 25;
+
+/// How long one frame write may wait for the port before it is dropped and counted.
+const WRITE_TIMEOUT: Duration = Duration::from_millis(2);
+
+/// Flip one bit of one byte of an encoded frame (never producing a 0x00 delimiter).
+fn corrupt_one_bit(encoded: &mut [u8], salt: u64) {
+    if encoded.is_empty() {
+        return;
+    }
+    let i = (salt.wrapping_mul(7) as usize) % encoded.len();
+    let mask = if encoded[i] == 0x01 { 0x02 } else { 0x01 };
+    encoded[i] ^= mask;
+}
+
+/// Read what is available, waiting at most `wait`; a timeout is `Ok(0)`.
+fn read_some(port: &mut dyn SerialPort, buf: &mut [u8], wait: Duration) -> io::Result<usize> {
+    port.set_timeout(wait.max(Duration::from_micros(100)))
+        .map_err(io::Error::other)?;
+    match port.read(buf) {
+        Ok(0) => Err(io::Error::new(io::ErrorKind::UnexpectedEof, "end of file")),
+        Ok(n) => Ok(n),
+        Err(e)
+            if matches!(
+                e.kind(),
+                io::ErrorKind::TimedOut | io::ErrorKind::Interrupted
+            ) =>
+        {
+            Ok(0)
+        }
+        Err(e) => Err(e),
+    }
+}
+
+/// Open `path` at `baudrate` and serve `plant` on it until `stop` is set; returns the final
+/// counters. For live counters use [`Emulator::new`], [`Emulator::stats`], [`Emulator::serve`].
+pub fn serve_path(
+    path: &str,
+    baudrate: u32,
+    plant: Box<dyn Plant>,
+    options: EmulatorOptions,
+    stop: Arc<AtomicBool>,
+) -> Result<EmulatorStatsSnapshot, CoreError> {
+    let mut emulator = Emulator::new(plant, options)?;
+    let port = serialport::new(path, baudrate)
+        .timeout(Duration::from_millis(1))
+        .open()
+        .map_err(|e| CoreError::Serial {
+            port: path.to_string(),
+            reason: e.to_string(),
+        })?;
+    emulator.serve(port, stop)?;
+    Ok(emulator.stats().snapshot())
+}
+
+/// Shared by the tests of this module and of `serial`: a tiny plant, a pty link, a raw host.
+#[cfg(test)]
+pub(crate) mod test_support {
+    use super::*;
+    use crate::plant::Sample;
+    use serialport::TTYPort;
+    use std::sync::Mutex;
+    use std::thread::JoinHandle;
+
+    /// Pty tests take this lock so their real-time bounds are not skewed by each other.
+    pub static PTY_LOCK: Mutex<()> = Mutex::new(());
+
+    pub fn pty_lock() -> std::sync::MutexGuard<'static, ()> {
+        PTY_LOCK.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Stiffness of the test plant (kPa/ml), close to the paper's K_V diagonal.
+    pub const K_KPA_PER_ML: f64 = 44.0;
+    /// Volume the test plant starts at (ml).
+    pub const V0_ML: f64 = 1.0;
+
+    /// What the test plant was last told and where it is, readable from the test thread.
+    #[derive(Debug, Default)]
+    pub struct Probe {
+        flow_bits: [AtomicU64; MAX_CHANNELS],
+        volume_bits: [AtomicU64; MAX_CHANNELS],
+        pub writes: AtomicU64,
+    }
+
+    impl Probe {
+        pub fn flow_ml_s(&self, i: usize) -> f64 {
+            f64::from_bits(self.flow_bits[i].load(Ordering::Acquire))
+        }
+        pub fn volume_ml(&self, i: usize) -> f64 {
+            f64::from_bits(self.volume_bits[i].load(Ordering::Acquire))
+        }
+    }
+
+    /// pressure = 44 kPa/ml * volume; pumps integrate flow exactly.
+    pub struct TestPlant {
+        channels: usize,
+        volume_ml: [f64; MAX_CHANNELS],
+        probe: Arc<Probe>,
+    }
+
+    pub fn test_plant(channels: usize) -> (Box<dyn Plant>, Arc<Probe>) {
+        let probe = Arc::new(Probe::default());
+        for i in 0..MAX_CHANNELS {
+            probe.volume_bits[i].store(V0_ML.to_bits(), Ordering::Release);
+        }
+        let plant = TestPlant {
+            channels,
+            volume_ml: [V0_ML; MAX_CHANNELS],
+            probe: Arc::clone(&probe),
+        };
+        (Box::new(plant), probe)
+    }
+
+    impl Plant for TestPlant {
+        fn channels(&self) -> usize {
+            self.channels
+        }
+        fn axes(&self) -> usize {
+            0
+        }
+        fn read(&mut self, out: &mut Sample) {
+            for i in 0..self.channels {
+                out.volume_ml[i] = self.volume_ml[i];
+                out.pressure_kpa[i] = K_KPA_PER_ML * self.volume_ml[i];
+            }
+            out.fresh = true;
+        }
+        fn write(&mut self, flow_cmd_ml_s: &[f64], period_s: f64) {
+            for (i, &q) in flow_cmd_ml_s.iter().enumerate().take(self.channels) {
+                self.volume_ml[i] += q * period_s;
+                self.probe.flow_bits[i].store(q.to_bits(), Ordering::Release);
+                self.probe.volume_bits[i].store(self.volume_ml[i].to_bits(), Ordering::Release);
+            }
+            self.probe.writes.fetch_add(1, Ordering::Release);
+        }
+    }
+
+    /// Poll `cond` every millisecond until it holds (returns the time it took) or `limit`
+    /// passes (None).
+    pub fn wait_until(limit: Duration, mut cond: impl FnMut() -> bool) -> Option<Duration> {
+        let t0 = Instant::now();
+        loop {
+            if cond() {
+                return Some(t0.elapsed());
+            }
+            if t0.elapsed() > limit {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    /// A pseudo-terminal pair. The emulator serves `master`; hosts open `path` (the slave
+    /// device). `slave` keeps the slave side open (and is a third handle to inject bytes
+    /// into the host -> device direction).
+    pub struct Pty {
+        pub master: TTYPort,
+        pub slave: TTYPort,
+        pub path: String,
+    }
+
+    pub fn pty() -> Pty {
+        let (master, slave) = TTYPort::pair().expect("pseudo-terminal pair");
+        let path = slave.name().expect("slave has a path");
+        Pty {
+            master,
+            slave,
+            path,
+        }
+    }
+
+    /// An emulator running on its own thread.
+    pub struct RunningEmulator {
+        pub stop: Arc<AtomicBool>,
+        pub stats: Arc<EmulatorStats>,
+        thread: Option<JoinHandle<Emulator>>,
+    }
+
+    impl RunningEmulator {
+        pub fn start(plant: Box<dyn Plant>, options: EmulatorOptions, port: TTYPort) -> Self {
+            let mut emulator = Emulator::new(plant, options).expect("valid emulator");
+            let stats = emulator.stats();
+            let stop = Arc::new(AtomicBool::new(false));
+            let stop2 = Arc::clone(&stop);
+            let thread = std::thread::Builder::new()
+                .name("test-emulator".into())
+                .spawn(move || {
+                    emulator.serve(Box::new(port), stop2).expect("serve");
+                    emulator
+                })
+                .expect("spawn emulator");
+            Self {
+                stop,
+                stats,
+                thread: Some(thread),
+            }
+        }
+
+        /// Stop serving and wait for the thread; the port is closed when this returns.
+        pub fn stop(&mut self) -> Option<Emulator> {
+            self.stop.store(true, Ordering::Release);
+            self.thread
+                .take()
+                .map(|t| t.join().expect("emulator thread"))
+        }
+    }
+
+    impl Drop for RunningEmulator {
+        fn drop(&mut self) {
+            self.stop();
+        }
+    }
+
+    /// A host written directly against the protocol module, as a third-party client would be.
+    pub struct RawHost {
+        pub port: Box<dyn SerialPort>,
+        decoder: FrameDecoder,
+        seq: u8,
+    }
+
+    impl RawHost {
+        pub fn open(path: &str) -> Self {
+            let port = serialport::new(path, 115_200)
+                .timeout(Duration::from_millis(2))
+                .open()
+                .expect("open pty slave");
+            Self {
+                port,
+                decoder: FrameDecoder::new(),
+                seq: 0,
+            }
+        }
+
+        /// Send a message; returns its sequence number.
+        pub fn send(&mut self, message: Message) -> u8 {
+            let seq = self.seq;
+            self.seq = self.seq.wrapping_add(1);
+            let mut buf = [0u8; MAX_WIRE_LEN];
+            let n = protocol::encode(&Frame::new(seq, message), &mut buf).expect("encode");
+            self.port.write_all(&buf[..n]).expect("write");
+            seq
+        }
+
+        pub fn send_raw(&mut self, bytes: &[u8]) {
+            self.port.write_all(bytes).expect("write");
+        }
+
+        /// Read frames until `pred` accepts one or `limit` passes.
+        pub fn recv_until(
+            &mut self,
+            limit: Duration,
+            mut pred: impl FnMut(&Frame) -> bool,
+        ) -> Option<Frame> {
+            let t0 = Instant::now();
+            let mut buf = [0u8; 256];
+            while t0.elapsed() < limit {
+                let n = match self.port.read(&mut buf) {
+                    Ok(n) => n,
+                    Err(e) if e.kind() == io::ErrorKind::TimedOut => 0,
+                    Err(e) => panic!("read: {e}"),
+                };
+                for &b in &buf[..n] {
+                    if let Some(Ok(frame)) = self.decoder.push(b) {
+                        if pred(&frame) {
+                            return Some(frame);
+                        }
+                    }
+                }
+            }
+            None
+        }
+
+        pub fn recv_sample(&mut self, limit: Duration) -> Option<SampleFrame> {
+            match self
+                .recv_until(limit, |f| matches!(f.message, Message::Sample(_)))?
+                .message
+            {
+                Message::Sample(s) => Some(s),
+                _ => None,
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_support::*;
+    use super::*;
+    use crate::protocol::{frame_type, PerChannel};
+
+    fn flows(values: &[i16]) -> Message {
+        Message::SetFlow {
+            flow_ul_s: PerChannel::from_slice(values).unwrap(),
+        }
+    }
+
+    fn device(channels: usize) -> (Device, Arc<Probe>) {
+        let (plant, probe) = test_plant(channels);
+        (
+            Device::new(plant, EmulatorOptions::default()).unwrap(),
+            probe,
+        )
+    }
+
+    // ---- Device: protocol logic without a port ----
+
+    #[test]
+    fn options_are_validated() {
+        let bad = |f: fn(&mut EmulatorOptions)| {
+            let mut o = EmulatorOptions::default();
+            f(&mut o);
+            o.validate().unwrap_err().field
+        };
+        assert_eq!(bad(|o| o.sample_rate_hz = 0), "sample_rate_hz");
+        assert_eq!(bad(|o| o.watchdog_ms = 5), "watchdog_ms");
+        assert_eq!(bad(|o| o.flow_max_ml_s = 40.0), "flow_max_ml_s");
+        assert_eq!(bad(|o| o.pressure_max_kpa = f64::NAN), "pressure_max_kpa");
+        assert_eq!(bad(|o| o.volume_max_ml = -1.0), "volume_min_ml");
+        assert_eq!(bad(|o| o.volume_target_tau_s = 0.0), "volume_target_tau_s");
+        let (plant, _) = test_plant(0);
+        assert!(Emulator::new(plant, EmulatorOptions::default()).is_err());
+    }
+
+    #[test]
+    fn no_samples_before_hello_then_one_per_tick() {
+        let (mut d, _) = device(3);
+        assert!(d.tick(0.004, 1, 0).is_none());
+        let now = Instant::now();
+        let reply = d.on_frame(Ok(Frame::new(5, Message::Hello)), now);
+        assert!(
+            matches!(reply, Some(Message::HelloReply(h)) if h.channels == 3 && h.has_standard_units())
+        );
+        let s = d.tick(0.004, 1, 4000).expect("streaming");
+        assert_eq!(s.ack_seq, 5);
+        assert_eq!(s.channels, 3);
+        assert_eq!(
+            s.pressure_hpa[0],
+            protocol::kpa_to_hpa(K_KPA_PER_ML * V0_ML)
+        );
+        assert_eq!(s.volume_nl[0], protocol::ml_to_nl(V0_ML));
+    }
+
+    #[test]
+    fn set_flow_integrates_and_is_reported_as_measured_flow() {
+        let (mut d, probe) = device(2);
+        let now = Instant::now();
+        d.on_frame(Ok(Frame::new(0, Message::Hello)), now);
+        d.on_frame(Ok(Frame::new(1, flows(&[1000, -500]))), now);
+        let mut last = None;
+        for k in 0..250 {
+            last = d.tick(0.004, 1, k * 4000);
+        }
+        let s = last.unwrap();
+        assert!((probe.volume_ml(0) - (V0_ML + 1.0)).abs() < 1e-9);
+        assert!((probe.volume_ml(1) - (V0_ML - 0.5)).abs() < 1e-9);
+        assert_eq!(s.flow_ul_s[0], 1000);
+        assert_eq!(s.flow_ul_s[1], -500);
+        assert_eq!(s.ack_seq, 1);
+        // a late tick catches the physics up and still reports the true flow
+        let s = d.tick(0.004, 5, 0).unwrap();
+        assert!((probe.volume_ml(0) - (V0_ML + 1.0 + 0.02)).abs() < 1e-9);
+        assert_eq!(s.flow_ul_s[0], 1000);
+    }
+
+    #[test]
+    fn refuses_wrong_channel_count_and_out_of_range_values() {
+        let (mut d, _) = device(3);
+        let now = Instant::now();
+        let refused = |r: Option<Message>| match r {
+            Some(Message::Error(e)) => e.code,
+            other => panic!("expected an ERROR reply, got {other:?}"),
+        };
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(1, flows(&[1, 2]))), now)),
+            ErrorCode::BadValue
+        );
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(2, flows(&[1, 2, 5001]))), now)),
+            ErrorCode::BadValue
+        );
+        let vol = Message::SetVolume {
+            volume_nl: PerChannel::from_slice(&[1, 2, 30_000_000]).unwrap(),
+        };
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(3, vol)), now)),
+            ErrorCode::BadValue
+        );
+        let wrong_way = Message::Error(ErrorReply {
+            code: ErrorCode::BadCrc,
+            offending_seq: 0,
+            offending_type: 0,
+        });
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(4, wrong_way)), now)),
+            ErrorCode::UnknownType
+        );
+        assert_eq!(
+            refused(d.on_frame(Err(DecodeError::Cobs), now)),
+            ErrorCode::BadFraming
+        );
+        let st = d.stats().snapshot();
+        assert_eq!(
+            (
+                st.frames_ok,
+                st.frames_bad,
+                st.commands_refused,
+                st.commands_applied
+            ),
+            (4, 1, 4, 0)
+        );
+        // a refused frame does not arm or feed the watchdog
+        assert!(d.watchdog_deadline().is_none());
+    }
+
+    #[test]
+    fn watchdog_zeroes_flows_until_a_new_command() {
+        let (mut d, probe) = device(1);
+        let t0 = Instant::now();
+        d.on_frame(Ok(Frame::new(0, Message::Hello)), t0);
+        d.on_frame(
+            Ok(Frame::new(1, Message::SetWatchdog { timeout_ms: 20 })),
+            t0,
+        );
+        d.on_frame(Ok(Frame::new(2, flows(&[1000]))), t0);
+        assert!(!d.check_watchdog(t0 + Duration::from_millis(19)));
+        d.tick(0.004, 1, 0);
+        assert_eq!(probe.flow_ml_s(0), 1.0);
+        assert!(d.check_watchdog(t0 + Duration::from_millis(20)));
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        assert_ne!(u32::from(s.flags) & device_flags::WATCHDOG, 0);
+        assert!(
+            !d.check_watchdog(t0 + Duration::from_millis(100)),
+            "fires once"
+        );
+        assert_eq!(d.stats().snapshot().watchdog_trips, 1);
+        // STOP clears the flag but the pumps stay at zero
+        d.on_frame(
+            Ok(Frame::new(3, Message::Stop)),
+            t0 + Duration::from_millis(101),
+        );
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert_eq!(u32::from(s.flags) & device_flags::WATCHDOG, 0);
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+    }
+
+    #[test]
+    fn volume_limits_and_over_pressure_block_flows() {
+        let (plant, probe) = test_plant(1);
+        let options = EmulatorOptions {
+            volume_max_ml: 1.1,
+            pressure_max_kpa: 1000.0,
+            ..EmulatorOptions::default()
+        };
+        let mut d = Device::new(plant, options).unwrap();
+        let t0 = Instant::now();
+        d.on_frame(Ok(Frame::new(0, Message::Hello)), t0);
+        d.on_frame(Ok(Frame::new(1, flows(&[5000]))), t0);
+        let mut flags = 0;
+        for _ in 0..20 {
+            flags = d.tick(0.004, 1, 0).unwrap().flags;
+        }
+        assert!(probe.volume_ml(0) <= 1.1 + 5.0 * 0.004 + 1e-9);
+        assert_ne!(u32::from(flags) & device_flags::VOLUME_LIMIT, 0);
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        // deflating is allowed
+        d.on_frame(Ok(Frame::new(2, flows(&[-1000]))), t0);
+        d.tick(0.004, 1, 0);
+        assert_eq!(probe.flow_ml_s(0), -1.0);
+
+        let (plant, probe) = test_plant(1);
+        let options = EmulatorOptions {
+            pressure_max_kpa: 40.0, // below 44 kPa/ml * 1 ml
+            ..EmulatorOptions::default()
+        };
+        let mut d = Device::new(plant, options).unwrap();
+        d.on_frame(Ok(Frame::new(0, Message::Hello)), t0);
+        d.on_frame(Ok(Frame::new(1, flows(&[1000]))), t0);
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        assert_ne!(u32::from(s.flags) & device_flags::OVER_PRESSURE, 0);
+    }
+
+    #[test]
+    fn set_volume_zero_and_stop() {
+        let (mut d, probe) = device(1);
+        let t0 = Instant::now();
+        d.on_frame(Ok(Frame::new(0, Message::Hello)), t0);
+        let target = Message::SetVolume {
+            volume_nl: PerChannel::from_slice(&[2_000_000]).unwrap(),
+        };
+        d.on_frame(Ok(Frame::new(1, target)), t0);
+        for _ in 0..500 {
+            d.tick(0.004, 1, 0);
+        }
+        assert!(
+            (probe.volume_ml(0) - 2.0).abs() < 1e-3,
+            "{}",
+            probe.volume_ml(0)
+        );
+        d.on_frame(Ok(Frame::new(2, Message::Zero)), t0);
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert!(
+            s.volume_nl[0].abs() < 1_000,
+            "counter near zero: {}",
+            s.volume_nl[0]
+        );
+        assert_eq!(probe.flow_ml_s(0), 0.0, "ZERO cancels the target");
+        d.on_frame(Ok(Frame::new(3, flows(&[100]))), t0);
+        d.tick(0.004, 1, 0);
+        d.on_frame(Ok(Frame::new(4, Message::Stop)), t0);
+        d.tick(0.004, 1, 0);
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+    }
+
+    #[test]
+    fn corruption_never_makes_a_delimiter() {
+        for b in 1..=255u8 {
+            let mut x = [b];
+            corrupt_one_bit(&mut x, 0);
+            assert_ne!(x[0], 0);
+            assert_ne!(x[0], b);
+        }
+    }
+
+    // ---- over a real pseudo-terminal ----
+
+    #[test]
+    fn raw_host_handshake_and_flow_over_pty() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, probe) = test_plant(3);
+        let mut emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        let mut host = RawHost::open(&link.path);
+        host.send_raw(&[0]);
+        let seq = host.send(Message::Hello);
+        let reply = host
+            .recv_until(Duration::from_secs(1), |f| {
+                matches!(f.message, Message::HelloReply(_))
+            })
+            .expect("HELLO reply");
+        let Message::HelloReply(h) = reply.message else {
+            unreachable!()
+        };
+        assert_eq!(
+            (h.protocol_version, h.channels, h.sample_rate_hz),
+            (1, 3, 250)
+        );
+        let s = host
+            .recv_sample(Duration::from_secs(1))
+            .expect("samples stream after HELLO");
+        assert_eq!(s.ack_seq, seq);
+        let seq = host.send(flows(&[500, 0, -250]));
+        let s = host
+            .recv_until(
+                Duration::from_secs(1),
+                |f| matches!(f.message, Message::Sample(s) if s.ack_seq == seq),
+            )
+            .expect("command acknowledged");
+        assert!(matches!(s.message, Message::Sample(_)));
+        assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.5).is_some());
+        assert_eq!(probe.flow_ml_s(2), -0.25);
+        let st = emu.stop().unwrap().stats().snapshot();
+        assert_eq!(st.frames_bad, 0);
+        assert!(st.commands_applied >= 2);
+    }
+
+    #[test]
+    fn watchdog_stops_pumps_when_the_host_goes_quiet() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, probe) = test_plant(1);
+        let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        let mut host = RawHost::open(&link.path);
+        let timeout_ms = 50u16;
+        host.send(Message::Hello);
+        host.send(Message::SetWatchdog { timeout_ms });
+        let sent_at = Instant::now(); // before the last host frame reaches the device
+        host.send(flows(&[1000]));
+        // the host now says nothing
+        let tripped = wait_until(Duration::from_secs(1), || {
+            emu.stats.watchdog_trips.load(Ordering::Acquire) == 1
+        });
+        assert!(tripped.is_some(), "watchdog never fired");
+        let trip_after = sent_at.elapsed();
+        assert!(wait_until(Duration::from_millis(100), || probe.flow_ml_s(0) == 0.0).is_some());
+        let zero_after = sent_at.elapsed();
+        println!(
+            "watchdog {timeout_ms} ms: tripped {trip_after:?}, pumps zero {zero_after:?} \
+             after the last command was sent"
+        );
+        assert_eq!(
+            emu.stats.snapshot().commands_applied,
+            3,
+            "the flow was applied"
+        );
+        assert!(probe.volume_ml(0) > V0_ML, "and pumped until the trip");
+        // not before the timeout; within the timeout plus the link and scheduling delays
+        // (slack 50 ms) and, for the pump, one device period
+        let timeout = Duration::from_millis(u64::from(timeout_ms));
+        assert!(trip_after >= timeout, "{trip_after:?}");
+        assert!(
+            trip_after <= timeout + Duration::from_millis(50),
+            "{trip_after:?}"
+        );
+        assert!(
+            zero_after <= timeout + Duration::from_millis(4 + 50),
+            "{zero_after:?}"
+        );
+        // (samples queued before the trip come first)
+        let flagged = host.recv_until(Duration::from_secs(1), |f| {
+            matches!(f.message, Message::Sample(s) if u32::from(s.flags) & device_flags::WATCHDOG != 0)
+        });
+        assert!(flagged.is_some(), "samples carry the WATCHDOG flag");
+        // a new command clears the flag
+        let seq = host.send(Message::Stop);
+        let f = host
+            .recv_until(
+                Duration::from_secs(1),
+                |f| matches!(f.message, Message::Sample(s) if s.ack_seq == seq),
+            )
+            .unwrap();
+        let Message::Sample(s) = f.message else {
+            unreachable!()
+        };
+        assert_eq!(u32::from(s.flags) & device_flags::WATCHDOG, 0);
+    }
+
+    #[test]
+    fn bad_frames_get_error_replies_over_pty() {
+        let _lock = pty_lock();
+        let mut link = pty();
+        let (plant, _) = test_plant(3);
+        let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        let mut host = RawHost::open(&link.path);
+        host.send(Message::Hello);
+        // a corrupted SET_FLOW, injected through the third handle on the slave side
+        let mut buf = [0u8; MAX_WIRE_LEN];
+        let n = protocol::encode_set_flow(77, &[1, 2, 3], &mut buf).unwrap();
+        buf[4] ^= 0x10;
+        use std::io::Write;
+        link.slave.write_all(&buf[..n]).unwrap();
+        let e = host
+            .recv_until(Duration::from_secs(1), |f| {
+                matches!(f.message, Message::Error(_))
+            })
+            .expect("ERROR reply");
+        let Message::Error(e) = e.message else {
+            unreachable!()
+        };
+        assert!(
+            matches!(e.code, ErrorCode::BadCrc | ErrorCode::BadFraming),
+            "{e:?}"
+        );
+        // a valid frame the device refuses: wrong channel count
+        let seq = host.send(flows(&[1, 2]));
+        let e = host
+            .recv_until(
+                Duration::from_secs(1),
+                |f| matches!(f.message, Message::Error(e) if e.offending_seq == seq),
+            )
+            .expect("ERROR reply");
+        let Message::Error(e) = e.message else {
+            unreachable!()
+        };
+        assert_eq!(
+            (e.code, e.offending_type),
+            (ErrorCode::BadValue, frame_type::SET_FLOW)
+        );
+        // garbage (two bad chunks, one empty), then the device still serves
+        host.send_raw(&[0x13, 0x37, 0xFF, 0x00, 0x00, 0x42, 0x00]);
+        assert!(host.recv_sample(Duration::from_secs(1)).is_some());
+        let counted = wait_until(Duration::from_secs(1), || {
+            emu.stats.snapshot().frames_bad >= 3
+        });
+        let st = emu.stats.snapshot();
+        assert!(counted.is_some(), "{st:?}");
+        assert_eq!(st.commands_refused, 1);
+    }
+
+    #[test]
+    fn serve_path_serves_a_device_path_until_stopped() {
+        let _lock = pty_lock();
+        // here the emulator opens the slave by path and the test talks through the master
+        let Pty {
+            mut master,
+            path,
+            slave,
+        } = pty();
+        let stop = Arc::new(AtomicBool::new(false));
+        let stop2 = Arc::clone(&stop);
+        let (plant, _) = test_plant(2);
+        let server = std::thread::spawn(move || {
+            serve_path(&path, 115_200, plant, EmulatorOptions::default(), stop2)
+        });
+        let mut buf = [0u8; MAX_WIRE_LEN];
+        let n = protocol::encode_hello(9, &mut buf).unwrap();
+        let mut decoder = FrameDecoder::new();
+        let mut hello = None;
+        // the emulator may open the path after our first HELLO: retry until it answers
+        let answered = wait_until(Duration::from_secs(2), || {
+            use std::io::{Read, Write};
+            master.write_all(&buf[..n]).unwrap();
+            let mut rx = [0u8; 256];
+            master.set_timeout(Duration::from_millis(20)).unwrap();
+            if let Ok(k) = master.read(&mut rx) {
+                decoder.push_bytes(&rx[..k], |r| {
+                    if let Ok(Frame {
+                        message: Message::HelloReply(h),
+                        ..
+                    }) = r
+                    {
+                        hello = Some(h);
+                    }
+                });
+            }
+            hello.is_some()
+        });
+        assert!(answered.is_some(), "no HELLO reply");
+        assert_eq!(hello.unwrap().channels, 2);
+        stop.store(true, Ordering::Release);
+        let stats = server.join().unwrap().expect("serve_path");
+        assert!(stats.commands_applied >= 1);
+        drop(slave);
+        let err = serve_path(
+            "/nonexistent/tty",
+            115_200,
+            test_plant(1).0,
+            EmulatorOptions::default(),
+            stop,
+        );
+        assert!(matches!(err, Err(CoreError::Serial { .. })));
+    }
+}

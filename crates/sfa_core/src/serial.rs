@@ -1,0 +1,1406 @@
+//! `SerialPlant`: real syringe pumps behind the serial protocol (`protocol`, `docs/protocol.md`).
+//!
+//! `open` does the handshake on the caller's thread (HELLO, version / channel / unit checks,
+//! SET_WATCHDOG confirmed by a SAMPLE that acknowledges it), then hands the port to a named I/O
+//! thread, `sfa-serial-io`, which owns it from then on:
+//!
+//! ```text
+//!  loop thread                       sfa-serial-io                         device
+//!  read()  ◄── samples slot ◄──────  decode SAMPLE, RTT, link timeout  ◄── SAMPLE (250 Hz)
+//!  write() ──► commands slot ──────► SET_FLOW on every new command,   ──► SET_FLOW / STOP
+//!  safe_stop() ─► (Stop) ──────────► keepalive re-sends the last one
+//! ```
+//!
+//! Both slots are wait-free triple buffers (latest value wins, nothing queues up, nothing
+//! allocates): `read` and `write` never block, never allocate and make no syscall.
+//!
+//! Invariants:
+//! - the device watchdog is fed: a frame goes out at least every `watchdog_ms / 4`;
+//! - a flow command is re-sent only while it is younger than `link_timeout_periods` loop
+//!   periods; an older one (a loop that stopped writing) is replaced by STOP, so a hung loop
+//!   cannot leave the pumps running; before the first `write` the keepalive is STOP;
+//! - `link_lost` latches: once no valid SAMPLE arrived for `link_timeout_periods` periods, or
+//!   the port failed, no later sample is marked fresh (the runtime turns that into a fault);
+//! - dropping the plant sends STOP (best effort) and joins the thread within 1 s.
+
+use crate::error::{ConfigError, CoreError};
+use crate::plant::{LinkStats, Plant, Sample, MAX_CHANNELS};
+use crate::protocol::{
+    self, unit_exp, DecodeError, Frame, FrameDecoder, HelloReply, Message, PerChannel, SampleFrame,
+    MAX_WIRE_LEN, PROTOCOL_VERSION, WATCHDOG_MIN_MS,
+};
+use serialport::{ClearBuffer, SerialPort};
+use std::io;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{self, RecvTimeoutError};
+use std::sync::{Arc, OnceLock};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+use triple_buffer::{triple_buffer, Input, Output};
+
+/// Name of the I/O thread (visible in `top -H`, debuggers, panics).
+pub const IO_THREAD_NAME: &str = "sfa-serial-io";
+/// How long `Drop` waits for the I/O thread.
+const SHUTDOWN_JOIN_LIMIT: Duration = Duration::from_secs(1);
+/// How long the final STOP may wait for the port on shutdown.
+const FINAL_STOP_WRITE_LIMIT: Duration = Duration::from_millis(50);
+/// Interval between HELLO retries during the handshake.
+const HELLO_RETRY: Duration = Duration::from_millis(100);
+/// Recent round-trip times kept for median / p99.
+pub const RTT_RING_LEN: usize = 256;
+
+/// Options of a serial link.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SerialOptions {
+    /// Device watchdog timeout set at open (ms, >= 10): the device zeroes its pumps when the
+    /// host is silent this long.
+    pub watchdog_ms: u16,
+    /// Loop periods without a valid SAMPLE before the link is declared lost (>= 1). Also how
+    /// long the I/O thread keeps re-sending a flow command the loop has not renewed.
+    pub link_timeout_periods: u32,
+    /// How long one read of the I/O thread waits (ms, 1..=50). Bounds the latency from a
+    /// `write` to the SET_FLOW on the wire, and how fast the thread notices shutdown.
+    pub read_timeout_ms: u64,
+    /// How long `open` waits for the HELLO reply, and then for the watchdog to be confirmed.
+    pub hello_timeout_ms: u64,
+}
+
+impl Default for SerialOptions {
+    fn default() -> Self {
+        Self {
+            watchdog_ms: 100,
+            link_timeout_periods: 10,
+            read_timeout_ms: 1,
+            hello_timeout_ms: 1000,
+        }
+    }
+}
+
+impl SerialOptions {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.watchdog_ms < WATCHDOG_MIN_MS {
+            return Err(ConfigError::new(
+                "watchdog_ms",
+                "must be >= 10 (the device watchdog cannot be switched off)",
+            ));
+        }
+        if self.link_timeout_periods == 0 {
+            return Err(ConfigError::new("link_timeout_periods", "must be >= 1"));
+        }
+        if !(1..=50).contains(&self.read_timeout_ms) {
+            return Err(ConfigError::new("read_timeout_ms", "must be in 1..=50"));
+        }
+        if !(10..=60_000).contains(&self.hello_timeout_ms) {
+            return Err(ConfigError::new(
+                "hello_timeout_ms",
+                "must be in 10..=60000",
+            ));
+        }
+        Ok(())
+    }
+
+    fn read_timeout(&self) -> Duration {
+        Duration::from_millis(self.read_timeout_ms)
+    }
+
+    /// Keepalive interval: a quarter of the watchdog, so three lost frames in a row are fine.
+    fn keepalive(&self) -> Duration {
+        Duration::from_micros(u64::from(self.watchdog_ms) * 250)
+    }
+}
+
+/// Detailed counters of a serial link (a superset of `plant::LinkStats`).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SerialStats {
+    /// Valid device frames received (SAMPLE, ERROR, HELLO reply).
+    pub frames_ok: u64,
+    /// Chunks that failed to decode, and valid frames that make no sense here (a host frame,
+    /// a SAMPLE with the wrong channel count).
+    pub frames_bad: u64,
+    /// SAMPLE frames received.
+    pub samples: u64,
+    /// Device frames missing according to the device's sequence numbers.
+    pub device_seq_gaps: u64,
+    /// ERROR replies from the device (it refused or could not read one of our frames).
+    pub device_errors: u64,
+    /// Host frames written.
+    pub frames_sent: u64,
+    /// Host frames that could not be written in time.
+    pub write_errors: u64,
+    /// Times no valid SAMPLE arrived for the link timeout.
+    pub link_timeouts: u64,
+    /// Round trips measured (SET_FLOW / STOP sent -> SAMPLE acknowledging it).
+    pub rtt_count: u64,
+    /// Median / 99th percentile of the last `RTT_RING_LEN` round trips (us); NaN before any.
+    pub rtt_median_us: f64,
+    pub rtt_p99_us: f64,
+    /// Latched: link timed out or port failed.
+    pub link_lost: bool,
+}
+
+/// What the loop thread and the I/O thread share, all atomics (no locks).
+#[derive(Debug)]
+struct Shared {
+    shutdown: AtomicBool,
+    link_lost: AtomicBool,
+    /// Loop period (ns): the unit of `link_timeout_periods`; the device period until the
+    /// first `write`.
+    period_ns: AtomicU64,
+    frames_ok: AtomicU64,
+    frames_bad: AtomicU64,
+    samples: AtomicU64,
+    device_seq_gaps: AtomicU64,
+    device_errors: AtomicU64,
+    frames_sent: AtomicU64,
+    write_errors: AtomicU64,
+    link_timeouts: AtomicU64,
+    rtt_count: AtomicU64,
+    rtt_median_us: AtomicU64, // f64 bits
+    rtt_p99_us: AtomicU64,    // f64 bits
+    /// Why the port failed, set once by the I/O thread.
+    port_error: OnceLock<String>,
+}
+
+impl Shared {
+    fn new(period_ns: u64) -> Self {
+        let nan = f64::NAN.to_bits();
+        Self {
+            shutdown: AtomicBool::new(false),
+            link_lost: AtomicBool::new(false),
+            period_ns: AtomicU64::new(period_ns),
+            frames_ok: AtomicU64::new(0),
+            frames_bad: AtomicU64::new(0),
+            samples: AtomicU64::new(0),
+            device_seq_gaps: AtomicU64::new(0),
+            device_errors: AtomicU64::new(0),
+            frames_sent: AtomicU64::new(0),
+            write_errors: AtomicU64::new(0),
+            link_timeouts: AtomicU64::new(0),
+            rtt_count: AtomicU64::new(0),
+            rtt_median_us: AtomicU64::new(nan),
+            rtt_p99_us: AtomicU64::new(nan),
+            port_error: OnceLock::new(),
+        }
+    }
+
+    fn snapshot(&self) -> SerialStats {
+        let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        SerialStats {
+            frames_ok: get(&self.frames_ok),
+            frames_bad: get(&self.frames_bad),
+            samples: get(&self.samples),
+            device_seq_gaps: get(&self.device_seq_gaps),
+            device_errors: get(&self.device_errors),
+            frames_sent: get(&self.frames_sent),
+            write_errors: get(&self.write_errors),
+            link_timeouts: get(&self.link_timeouts),
+            rtt_count: get(&self.rtt_count),
+            rtt_median_us: f64::from_bits(get(&self.rtt_median_us)),
+            rtt_p99_us: f64::from_bits(get(&self.rtt_p99_us)),
+            link_lost: self.link_lost.load(Ordering::Acquire),
+        }
+    }
+
+    fn lose_link(&self, port_error: Option<String>) {
+        if let Some(e) = port_error {
+            let _ = self.port_error.set(e);
+        }
+        self.link_lost.store(true, Ordering::Release);
+    }
+}
+
+fn bump(counter: &AtomicU64) {
+    counter.fetch_add(1, Ordering::Relaxed);
+}
+
+/// The newest device measurement, as the I/O thread publishes it.
+#[derive(Debug, Clone, Copy)]
+struct DeviceSample {
+    sample: Sample,
+    flow_ml_s: [f64; MAX_CHANNELS],
+    device_time_us: u32,
+}
+
+impl Default for DeviceSample {
+    fn default() -> Self {
+        Self {
+            sample: Sample::default(),
+            flow_ml_s: [f64::NAN; MAX_CHANNELS],
+            device_time_us: 0,
+        }
+    }
+}
+
+impl DeviceSample {
+    fn from_frame(s: &SampleFrame) -> Self {
+        let mut out = Self {
+            device_time_us: s.device_time_us,
+            ..Self::default()
+        };
+        out.sample.device_flags = u32::from(s.flags);
+        out.sample.fresh = true;
+        for i in 0..usize::from(s.channels).min(MAX_CHANNELS) {
+            out.sample.pressure_kpa[i] = protocol::hpa_to_kpa(s.pressure_hpa[i]);
+            out.sample.volume_ml[i] = protocol::nl_to_ml(s.volume_nl[i]);
+            out.flow_ml_s[i] = protocol::ul_s_to_ml_s(s.flow_ul_s[i]);
+        }
+        out
+    }
+}
+
+/// What the loop last asked the pumps to do, in wire units.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum HostCommand {
+    Stop,
+    Flow([i16; MAX_CHANNELS]),
+}
+
+/// Real pumps over a serial port. See the module docs.
+pub struct SerialPlant {
+    port_name: String,
+    channels: usize,
+    hello: HelloReply,
+    flow_max_ml_s: f64,
+    shared: Arc<Shared>,
+    samples: Output<DeviceSample>,
+    commands: Input<HostCommand>,
+    /// Measured flow and device time of the sample last returned by `read`.
+    last_flow_ml_s: [f64; MAX_CHANNELS],
+    last_device_time_us: u32,
+    io_thread: Option<JoinHandle<()>>,
+    io_exited: mpsc::Receiver<()>,
+}
+
+fn serial_error(port: &str, reason: impl Into<String>) -> CoreError {
+    CoreError::Serial {
+        port: port.to_string(),
+        reason: reason.into(),
+    }
+}
+
+impl SerialPlant {
+    /// Open `port` at `baudrate`, handshake with a device that must have `channels` channels,
+    /// set its watchdog, and start the I/O thread.
+    pub fn open(
+        port: &str,
+        baudrate: u32,
+        channels: usize,
+        options: SerialOptions,
+    ) -> Result<Self, CoreError> {
+        options.validate()?;
+        check_channels(channels)?;
+        let serial = serialport::new(port, baudrate)
+            .timeout(options.read_timeout())
+            .open()
+            .map_err(|e| serial_error(port, e.to_string()))?;
+        Self::from_port(serial, port, channels, options)
+    }
+
+    /// As `open`, on a port opened by the caller (its settings are kept; its timeout is set to
+    /// `read_timeout_ms`). `port_name` is only used in messages.
+    pub fn from_port(
+        mut port: Box<dyn SerialPort>,
+        port_name: &str,
+        channels: usize,
+        options: SerialOptions,
+    ) -> Result<Self, CoreError> {
+        options.validate()?;
+        check_channels(channels)?;
+        port.set_timeout(options.read_timeout())
+            .map_err(|e| serial_error(port_name, e.to_string()))?;
+        let mut link = Link::new(port, port_name);
+        let hello = link.handshake(channels, &options)?;
+        let first = link.confirm_watchdog(&options)?;
+
+        let device_period_ns = 1_000_000_000 / u64::from(hello.sample_rate_hz.max(1));
+        let shared = Arc::new(Shared::new(device_period_ns));
+        let (mut sample_in, sample_out) = triple_buffer(&DeviceSample::default());
+        sample_in.write(DeviceSample::from_frame(&first));
+        let (command_in, command_out) = triple_buffer(&HostCommand::Stop);
+
+        let io = IoThread::new(
+            link,
+            channels,
+            &options,
+            Arc::clone(&shared),
+            sample_in,
+            command_out,
+        );
+        let (exited_tx, io_exited) = mpsc::sync_channel(1);
+        let io_thread = std::thread::Builder::new()
+            .name(IO_THREAD_NAME.into())
+            .spawn(move || {
+                let _signal = ExitSignal(exited_tx);
+                io.run();
+            })
+            .map_err(|e| CoreError::Thread(format!("{IO_THREAD_NAME}: {e}")))?;
+
+        Ok(Self {
+            port_name: port_name.to_string(),
+            channels,
+            flow_max_ml_s: protocol::ul_s_to_ml_s(hello.flow_max_ul_s),
+            hello,
+            shared,
+            samples: sample_out,
+            commands: command_in,
+            last_flow_ml_s: [f64::NAN; MAX_CHANNELS],
+            last_device_time_us: 0,
+            io_thread: Some(io_thread),
+            io_exited,
+        })
+    }
+
+    /// What the device said in its HELLO reply.
+    pub fn hello(&self) -> &HelloReply {
+        &self.hello
+    }
+
+    pub fn port_name(&self) -> &str {
+        &self.port_name
+    }
+
+    /// Measured flow (ml/s) of the sample last returned by `read` (NaN past `channels`).
+    pub fn measured_flow_ml_s(&self) -> &[f64; MAX_CHANNELS] {
+        &self.last_flow_ml_s
+    }
+
+    /// Device timestamp (us, wrapping) of the sample last returned by `read`.
+    pub fn device_time_us(&self) -> u32 {
+        self.last_device_time_us
+    }
+
+    pub fn serial_stats(&self) -> SerialStats {
+        self.shared.snapshot()
+    }
+
+    /// Why the port failed, if it did.
+    pub fn port_error(&self) -> Option<&str> {
+        self.shared.port_error.get().map(String::as_str)
+    }
+}
+
+fn check_channels(channels: usize) -> Result<(), CoreError> {
+    if (1..=MAX_CHANNELS).contains(&channels) {
+        Ok(())
+    } else {
+        Err(ConfigError::new("channels", "must be in 1..=12").into())
+    }
+}
+
+impl Plant for SerialPlant {
+    fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// No reference force sensor on real hardware: `force_true_n` stays NaN.
+    fn axes(&self) -> usize {
+        0
+    }
+
+    fn read(&mut self, out: &mut Sample) {
+        let updated = self.samples.update();
+        let latest = self.samples.output_buffer();
+        *out = latest.sample;
+        out.fresh = updated && !self.shared.link_lost.load(Ordering::Acquire);
+        self.last_flow_ml_s = latest.flow_ml_s;
+        self.last_device_time_us = latest.device_time_us;
+    }
+
+    fn write(&mut self, flow_cmd_ml_s: &[f64], period_s: f64) {
+        if period_s.is_finite() && period_s > 0.0 {
+            self.shared
+                .period_ns
+                .store((period_s * 1e9) as u64, Ordering::Relaxed);
+        }
+        let limit = self.flow_max_ml_s;
+        let mut raw = [0i16; MAX_CHANNELS];
+        for (r, &q) in raw.iter_mut().zip(flow_cmd_ml_s).take(self.channels) {
+            *r = protocol::ml_s_to_ul_s(q.clamp(-limit, limit)); // NaN -> 0
+        }
+        self.commands.write(HostCommand::Flow(raw));
+    }
+
+    fn safe_stop(&mut self) {
+        self.commands.write(HostCommand::Stop);
+    }
+
+    fn link_stats(&self) -> Option<LinkStats> {
+        let s = self.shared.snapshot();
+        Some(LinkStats {
+            frames_ok: s.frames_ok,
+            frames_bad: s.frames_bad,
+            link_timeouts: s.link_timeouts,
+            rtt_median_us: s.rtt_median_us,
+            rtt_p99_us: s.rtt_p99_us,
+            link_lost: s.link_lost,
+        })
+    }
+}
+
+impl Drop for SerialPlant {
+    fn drop(&mut self) {
+        self.shared.shutdown.store(true, Ordering::Release);
+        if let Some(thread) = self.io_thread.take() {
+            match self.io_exited.recv_timeout(SHUTDOWN_JOIN_LIMIT) {
+                Ok(()) | Err(RecvTimeoutError::Disconnected) => {
+                    let _ = thread.join();
+                }
+                // Cannot happen short of a kernel that never returns from a timed read;
+                // the thread is detached rather than hanging the caller.
+                Err(RecvTimeoutError::Timeout) => {}
+            }
+        }
+    }
+}
+
+/// Tells `Drop` that the I/O thread is done, on return and on panic alike.
+struct ExitSignal(mpsc::SyncSender<()>);
+
+impl Drop for ExitSignal {
+    fn drop(&mut self) {
+        let _ = self.0.try_send(());
+    }
+}
+
+/// Write all of `bytes`, retrying timeouts until `limit` has passed. Each attempt waits at most
+/// the port's own timeout.
+pub(crate) fn write_all_within(
+    port: &mut dyn SerialPort,
+    bytes: &[u8],
+    limit: Duration,
+) -> io::Result<()> {
+    let deadline = Instant::now() + limit;
+    let mut done = 0;
+    while done < bytes.len() {
+        match port.write(&bytes[done..]) {
+            Ok(0) => return Err(io::ErrorKind::WriteZero.into()),
+            Ok(n) => done += n,
+            Err(e) if is_transient(&e) => {
+                if Instant::now() >= deadline {
+                    return Err(io::ErrorKind::TimedOut.into());
+                }
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
+}
+
+fn is_transient(e: &io::Error) -> bool {
+    matches!(
+        e.kind(),
+        io::ErrorKind::TimedOut | io::ErrorKind::Interrupted | io::ErrorKind::WouldBlock
+    )
+}
+
+/// The port with its decoder and sequence counter: used by the handshake, then by the thread.
+struct Link {
+    port: Box<dyn SerialPort>,
+    port_name: String,
+    decoder: FrameDecoder,
+    tx_seq: u8,
+    rx: [u8; 256],
+}
+
+impl Link {
+    fn new(port: Box<dyn SerialPort>, port_name: &str) -> Self {
+        Self {
+            port,
+            port_name: port_name.to_string(),
+            decoder: FrameDecoder::new(),
+            tx_seq: 0,
+            rx: [0; 256],
+        }
+    }
+
+    /// Encode and write `message` with the next sequence number; returns that number.
+    fn send(&mut self, message: Message, limit: Duration) -> io::Result<u8> {
+        let seq = self.tx_seq;
+        self.tx_seq = self.tx_seq.wrapping_add(1);
+        let mut buf = [0u8; MAX_WIRE_LEN];
+        let n = protocol::encode(&Frame::new(seq, message), &mut buf)
+            .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e))?;
+        write_all_within(self.port.as_mut(), &buf[..n], limit)?;
+        Ok(seq)
+    }
+
+    /// One read (waiting at most the port timeout); every completed chunk goes to `on_result`.
+    fn receive(&mut self, mut on_result: impl FnMut(Result<Frame, DecodeError>)) -> io::Result<()> {
+        let n = match self.port.read(&mut self.rx) {
+            Ok(0) => {
+                return Err(io::Error::new(
+                    io::ErrorKind::UnexpectedEof,
+                    "port closed (EOF)",
+                ))
+            }
+            Ok(n) => n,
+            Err(e) if is_transient(&e) => 0,
+            Err(e) => return Err(e),
+        };
+        for &b in &self.rx[..n] {
+            if let Some(r) = self.decoder.push(b) {
+                on_result(r);
+            }
+        }
+        Ok(())
+    }
+
+    fn io_error(&self, what: &str, e: io::Error) -> CoreError {
+        serial_error(&self.port_name, format!("{what}: {e}"))
+    }
+
+    /// Send HELLO (retrying) until the reply comes; check version, channels and units.
+    fn handshake(
+        &mut self,
+        channels: usize,
+        options: &SerialOptions,
+    ) -> Result<HelloReply, CoreError> {
+        let _ = self.port.clear(ClearBuffer::All); // stale bytes of an earlier session
+        let limit = Duration::from_millis(options.hello_timeout_ms);
+        let t0 = Instant::now();
+        let mut last_hello: Option<Instant> = None;
+        let mut reply: Option<Result<HelloReply, CoreError>> = None;
+        while reply.is_none() {
+            if t0.elapsed() > limit {
+                return Err(CoreError::Timeout {
+                    what: format!("the HELLO reply on {}", self.port_name),
+                    timeout_ms: options.hello_timeout_ms,
+                });
+            }
+            if last_hello.is_none_or(|t| t.elapsed() >= HELLO_RETRY) {
+                // a leading delimiter ends whatever partial frame the device was holding
+                write_all_within(self.port.as_mut(), &[protocol::DELIMITER], limit)
+                    .map_err(|e| self.io_error("writing HELLO", e))?;
+                self.send(Message::Hello, limit)
+                    .map_err(|e| self.io_error("writing HELLO", e))?;
+                last_hello = Some(Instant::now());
+            }
+            let name = self.port_name.clone();
+            self.receive(|r| match r {
+                Ok(Frame {
+                    message: Message::HelloReply(h),
+                    ..
+                }) => reply = Some(Ok(h)),
+                Err(DecodeError::UnsupportedVersion { version, .. }) => {
+                    reply = Some(Err(serial_error(
+                        &name,
+                        format!(
+                            "device speaks protocol version {version}; this host speaks version {PROTOCOL_VERSION}"
+                        ),
+                    )))
+                }
+                _ => {} // samples of an earlier session, noise
+            })
+            .map_err(|e| self.io_error("waiting for the HELLO reply", e))?;
+        }
+        let hello = reply.expect("loop exits with a reply")?;
+        self.check_hello(&hello, channels)?;
+        Ok(hello)
+    }
+
+    fn check_hello(&self, h: &HelloReply, channels: usize) -> Result<(), CoreError> {
+        if usize::from(h.channels) != channels {
+            return Err(serial_error(
+                &self.port_name,
+                format!(
+                    "device reports {} channels but {channels} were configured",
+                    h.channels
+                ),
+            ));
+        }
+        if !h.has_standard_units() {
+            return Err(serial_error(
+                &self.port_name,
+                format!(
+                    "device reports unit exponents time/pressure/volume/flow = {}/{}/{}/{}; \
+                     protocol v1 requires {}/{}/{}/{}",
+                    h.time_exp,
+                    h.pressure_exp,
+                    h.volume_exp,
+                    h.flow_exp,
+                    unit_exp::TIME,
+                    unit_exp::PRESSURE,
+                    unit_exp::VOLUME,
+                    unit_exp::FLOW
+                ),
+            ));
+        }
+        if h.sample_rate_hz == 0 || h.flow_max_ul_s <= 0 {
+            return Err(serial_error(
+                &self.port_name,
+                format!(
+                    "device reports sample_rate_hz {} and flow_max_ul_s {}; both must be > 0",
+                    h.sample_rate_hz, h.flow_max_ul_s
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Set the device watchdog and wait for a SAMPLE acknowledging it (the first sample).
+    fn confirm_watchdog(&mut self, options: &SerialOptions) -> Result<SampleFrame, CoreError> {
+        let limit = Duration::from_millis(options.hello_timeout_ms);
+        let timeout_ms = options.watchdog_ms;
+        let seq = self
+            .send(Message::SetWatchdog { timeout_ms }, limit)
+            .map_err(|e| self.io_error("writing SET_WATCHDOG", e))?;
+        let t0 = Instant::now();
+        let mut outcome: Option<Result<SampleFrame, CoreError>> = None;
+        while outcome.is_none() {
+            if t0.elapsed() > limit {
+                return Err(CoreError::Timeout {
+                    what: format!("a SAMPLE acknowledging SET_WATCHDOG on {}", self.port_name),
+                    timeout_ms: options.hello_timeout_ms,
+                });
+            }
+            let name = self.port_name.clone();
+            self.receive(|r| match r {
+                Ok(Frame {
+                    message: Message::Sample(s),
+                    ..
+                }) if s.ack_seq == seq => outcome = Some(Ok(s)),
+                Ok(Frame {
+                    message: Message::Error(e),
+                    ..
+                }) if e.offending_seq == seq => {
+                    outcome = Some(Err(serial_error(
+                        &name,
+                        format!("device refused SET_WATCHDOG {timeout_ms} ms: {:?}", e.code),
+                    )))
+                }
+                _ => {}
+            })
+            .map_err(|e| self.io_error("waiting for the watchdog to be confirmed", e))?;
+        }
+        outcome.expect("loop exits with an outcome")
+    }
+}
+
+/// Fixed ring of recent round-trip times (us).
+#[derive(Debug, Clone)]
+struct RttRing {
+    rtt_us: [u32; RTT_RING_LEN],
+    len: usize,
+    next: usize,
+}
+
+impl RttRing {
+    fn new() -> Self {
+        Self {
+            rtt_us: [0; RTT_RING_LEN],
+            len: 0,
+            next: 0,
+        }
+    }
+
+    fn push(&mut self, rtt_us: u32) {
+        self.rtt_us[self.next] = rtt_us;
+        self.next = (self.next + 1) % RTT_RING_LEN;
+        self.len = (self.len + 1).min(RTT_RING_LEN);
+    }
+
+    /// (median, p99) in us; NaN when empty. Sorts a stack copy: no allocation.
+    fn median_p99_us(&self) -> (f64, f64) {
+        let mut sorted = self.rtt_us;
+        let sorted = &mut sorted[..self.len];
+        sorted.sort_unstable();
+        (median(sorted), percentile_nearest_rank(sorted, 99.0))
+    }
+}
+
+/// Median of sorted values (mean of the middle two for an even count); NaN when empty.
+fn median(sorted: &[u32]) -> f64 {
+    let n = sorted.len();
+    match n {
+        0 => f64::NAN,
+        _ if n % 2 == 1 => f64::from(sorted[n / 2]),
+        _ => (f64::from(sorted[n / 2 - 1]) + f64::from(sorted[n / 2])) / 2.0,
+    }
+}
+
+/// Nearest-rank percentile of sorted values: the smallest value with at least `p` % of the
+/// values at or below it; NaN when empty.
+fn percentile_nearest_rank(sorted: &[u32], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
+    f64::from(sorted[rank.clamp(1, sorted.len()) - 1])
+}
+
+/// The I/O thread: owns the port after the handshake.
+struct IoThread {
+    link: Link,
+    rx: RxState,
+    channels: usize,
+    commands: Output<HostCommand>,
+    keepalive: Duration,
+    write_limit: Duration,
+    link_timeout_periods: u32,
+    /// The command re-sent as keepalive, and when the loop gave it.
+    held: HostCommand,
+    held_since: Instant,
+    last_send: Instant,
+}
+
+/// The receiving half of the I/O thread's state (separate so the decoder callback can borrow
+/// it while the link is borrowed).
+struct RxState {
+    channels: usize,
+    shared: Arc<Shared>,
+    samples: Input<DeviceSample>,
+    last_sample: Instant,
+    /// Inside a stretch without samples that was already counted as a link timeout.
+    in_timeout: bool,
+    /// When each sequence number was last sent, until a SAMPLE acknowledges it.
+    sent_at: [Option<Instant>; 256],
+    last_rx_seq: Option<u8>,
+    rtt: RttRing,
+}
+
+impl IoThread {
+    fn new(
+        link: Link,
+        channels: usize,
+        options: &SerialOptions,
+        shared: Arc<Shared>,
+        samples: Input<DeviceSample>,
+        commands: Output<HostCommand>,
+    ) -> Self {
+        let now = Instant::now();
+        Self {
+            link,
+            rx: RxState {
+                channels,
+                shared,
+                samples,
+                last_sample: now,
+                in_timeout: false,
+                sent_at: [None; 256],
+                last_rx_seq: None,
+                rtt: RttRing::new(),
+            },
+            channels,
+            commands,
+            keepalive: options.keepalive(),
+            write_limit: options.read_timeout(),
+            link_timeout_periods: options.link_timeout_periods,
+            held: HostCommand::Stop,
+            held_since: now,
+            last_send: now,
+        }
+    }
+
+    fn shared(&self) -> &Shared {
+        &self.rx.shared
+    }
+
+    fn run(mut self) {
+        while !self.shared().shutdown.load(Ordering::Acquire) {
+            let rx = &mut self.rx;
+            if let Err(e) = self.link.receive(|r| rx.on_result(r, Instant::now())) {
+                return self.port_failed("read", e);
+            }
+            let now = Instant::now();
+            if let Err(e) = self.send_due(now) {
+                return self.port_failed("write", e);
+            }
+            self.check_link(now);
+        }
+        // Shutdown: best-effort STOP, whatever the link does.
+        self.write_limit = FINAL_STOP_WRITE_LIMIT;
+        let _ = self.send(HostCommand::Stop, Instant::now());
+    }
+
+    fn port_failed(&self, what: &str, e: io::Error) {
+        self.shared()
+            .lose_link(Some(format!("{} {what} failed: {e}", self.link.port_name)));
+    }
+
+    /// The loop's link-timeout / command-hold span: `link_timeout_periods` loop periods.
+    fn timeout_span(&self) -> Duration {
+        let period_ns = self.shared().period_ns.load(Ordering::Relaxed);
+        Duration::from_nanos(period_ns.saturating_mul(u64::from(self.link_timeout_periods)))
+    }
+
+    /// Send the loop's new command at once; otherwise keep the watchdog fed.
+    fn send_due(&mut self, now: Instant) -> io::Result<()> {
+        if self.commands.update() {
+            self.held = *self.commands.output_buffer();
+            self.held_since = now;
+            return self.send(self.held, now);
+        }
+        if now.duration_since(self.last_send) < self.keepalive {
+            return Ok(());
+        }
+        if matches!(self.held, HostCommand::Flow(_))
+            && now.duration_since(self.held_since) > self.timeout_span()
+        {
+            self.held = HostCommand::Stop; // the loop stopped renewing its command
+        }
+        self.send(self.held, now)
+    }
+
+    /// Write one command; a timeout is counted, any other error means the port is gone.
+    fn send(&mut self, command: HostCommand, now: Instant) -> io::Result<()> {
+        let message = match command {
+            HostCommand::Stop => Message::Stop,
+            HostCommand::Flow(values) => Message::SetFlow {
+                flow_ul_s: PerChannel {
+                    channels: self.channels as u8,
+                    values,
+                },
+            },
+        };
+        self.last_send = now;
+        match self.link.send(message, self.write_limit) {
+            Ok(seq) => {
+                self.rx.sent_at[usize::from(seq)] = Some(Instant::now());
+                bump(&self.rx.shared.frames_sent);
+                Ok(())
+            }
+            Err(e) if is_transient(&e) => {
+                bump(&self.rx.shared.write_errors);
+                Ok(())
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    fn check_link(&mut self, now: Instant) {
+        let span = self.timeout_span();
+        let rx = &mut self.rx;
+        if !rx.in_timeout && now.duration_since(rx.last_sample) > span {
+            rx.in_timeout = true;
+            bump(&rx.shared.link_timeouts);
+            rx.shared.lose_link(None);
+        }
+    }
+}
+
+impl RxState {
+    fn on_result(&mut self, result: Result<Frame, DecodeError>, now: Instant) {
+        let frame = match result {
+            Ok(frame) => frame,
+            Err(_) => return bump(&self.shared.frames_bad),
+        };
+        if let Some(prev) = self.last_rx_seq {
+            let gap = frame.seq.wrapping_sub(prev).wrapping_sub(1);
+            self.shared
+                .device_seq_gaps
+                .fetch_add(u64::from(gap), Ordering::Relaxed);
+        }
+        self.last_rx_seq = Some(frame.seq);
+        match frame.message {
+            Message::Sample(s) if usize::from(s.channels) == self.channels => {
+                bump(&self.shared.frames_ok);
+                bump(&self.shared.samples);
+                self.on_sample(&s, now);
+            }
+            Message::Error(_) => {
+                bump(&self.shared.frames_ok);
+                bump(&self.shared.device_errors);
+            }
+            Message::HelloReply(_) => bump(&self.shared.frames_ok),
+            _ => bump(&self.shared.frames_bad), // a host frame, or a sample of the wrong size
+        }
+    }
+
+    fn on_sample(&mut self, s: &SampleFrame, now: Instant) {
+        self.samples.write(DeviceSample::from_frame(s));
+        self.last_sample = now;
+        self.in_timeout = false;
+        if let Some(sent) = self.sent_at[usize::from(s.ack_seq)].take() {
+            let rtt_us = now
+                .duration_since(sent)
+                .as_micros()
+                .min(u128::from(u32::MAX)) as u32;
+            self.rtt.push(rtt_us);
+            let (median_us, p99_us) = self.rtt.median_p99_us();
+            self.shared
+                .rtt_median_us
+                .store(median_us.to_bits(), Ordering::Relaxed);
+            self.shared
+                .rtt_p99_us
+                .store(p99_us.to_bits(), Ordering::Relaxed);
+            bump(&self.shared.rtt_count);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! Real serial path: an emulator on the master of a pseudo-terminal pair, the SerialPlant
+    //! on its slave device, opened by path. Timing bounds are upper bounds with slack for a
+    //! loaded 2-core test machine; tests that are not about timeouts use a longer link timeout
+    //! so a scheduling hiccup is not (correctly) reported as a lost link.
+
+    use super::*;
+    use crate::emulator::test_support::*;
+    use crate::emulator::EmulatorOptions;
+    use crate::plant::device_flags;
+
+    const BAUD: u32 = 115_200;
+    const PERIOD: Duration = Duration::from_millis(4);
+
+    fn open(path: &str, channels: usize, options: SerialOptions) -> SerialPlant {
+        SerialPlant::open(path, BAUD, channels, options).expect("open serial plant")
+    }
+
+    /// Options for tests that are not about link timeouts: 250 periods = 1 s. (On a loaded
+    /// 2-core VM, a thread of the test process was seen descheduled for over 200 ms.)
+    fn tolerant() -> SerialOptions {
+        SerialOptions {
+            link_timeout_periods: 250,
+            ..SerialOptions::default()
+        }
+    }
+
+    #[derive(Debug, Default)]
+    struct LoopRun {
+        ticks: u64,
+        fresh: u64,
+        last: Sample,
+    }
+
+    /// A 250 Hz loop on an absolute-deadline grid, as the runtime runs it: missed slots are
+    /// skipped, not replayed in a burst. `each_tick` runs before `read` (test hook).
+    fn run_loop(
+        plant: &mut SerialPlant,
+        duration: Duration,
+        flow_ml_s: &[f64],
+        mut each_tick: impl FnMut(u64),
+    ) -> LoopRun {
+        let t0 = Instant::now();
+        let mut run = LoopRun::default();
+        let mut slot = 0u32;
+        while t0.elapsed() < duration {
+            each_tick(run.ticks);
+            plant.read(&mut run.last);
+            run.fresh += u64::from(run.last.fresh);
+            plant.write(flow_ml_s, PERIOD.as_secs_f64());
+            run.ticks += 1;
+            slot += 1;
+            let now = Instant::now();
+            while t0 + PERIOD * slot <= now {
+                slot += 1; // skip missed slots
+            }
+            std::thread::sleep((t0 + PERIOD * slot).saturating_duration_since(now));
+        }
+        run
+    }
+
+    #[test]
+    fn rtt_ring_median_and_p99() {
+        let mut r = RttRing::new();
+        assert!(r.median_p99_us().0.is_nan());
+        for us in 1..=100 {
+            r.push(us);
+        }
+        assert_eq!(r.median_p99_us(), (50.5, 99.0));
+        for _ in 0..RTT_RING_LEN {
+            r.push(7); // the old values are overwritten
+        }
+        assert_eq!(r.median_p99_us(), (7.0, 7.0));
+        assert_eq!(percentile_nearest_rank(&[1, 2, 3], 99.0), 3.0);
+        assert_eq!(percentile_nearest_rank(&[5], 0.0), 5.0);
+        assert_eq!(median(&[1, 2, 9]), 2.0);
+    }
+
+    #[test]
+    fn options_and_channels_are_validated() {
+        let bad = |f: fn(&mut SerialOptions)| {
+            let mut o = SerialOptions::default();
+            f(&mut o);
+            o.validate().unwrap_err().field
+        };
+        assert_eq!(bad(|o| o.watchdog_ms = 0), "watchdog_ms");
+        assert_eq!(bad(|o| o.watchdog_ms = 9), "watchdog_ms");
+        assert_eq!(bad(|o| o.link_timeout_periods = 0), "link_timeout_periods");
+        assert_eq!(bad(|o| o.read_timeout_ms = 0), "read_timeout_ms");
+        assert_eq!(bad(|o| o.hello_timeout_ms = 0), "hello_timeout_ms");
+        let err = SerialPlant::open("/dev/null", BAUD, 13, SerialOptions::default())
+            .err()
+            .unwrap();
+        assert!(
+            matches!(err, CoreError::Config(ref c) if c.field == "channels"),
+            "{err}"
+        );
+        let err = SerialPlant::open("/nonexistent/tty", BAUD, 3, SerialOptions::default())
+            .err()
+            .unwrap();
+        assert!(
+            matches!(err, CoreError::Serial { ref port, .. } if port == "/nonexistent/tty"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn sample_frames_convert_to_plant_units() {
+        let mut f = SampleFrame {
+            device_time_us: 123,
+            flags: device_flags::STALL as u16,
+            ack_seq: 0,
+            channels: 2,
+            pressure_hpa: [0; MAX_CHANNELS],
+            volume_nl: [0; MAX_CHANNELS],
+            flow_ul_s: [0; MAX_CHANNELS],
+        };
+        f.pressure_hpa[1] = 1321;
+        f.volume_nl[1] = 2_500_000;
+        f.flow_ul_s[1] = -250;
+        let d = DeviceSample::from_frame(&f);
+        assert!((d.sample.pressure_kpa[1] - 132.1).abs() < 1e-9);
+        assert!((d.sample.volume_ml[1] - 2.5).abs() < 1e-12);
+        assert!((d.flow_ml_s[1] + 0.25).abs() < 1e-12);
+        assert!(d.flow_ml_s[2].is_nan());
+        assert!(d.sample.force_true_n.iter().all(|f| f.is_nan()));
+        assert_eq!(d.sample.device_flags, device_flags::STALL);
+        assert_eq!(d.device_time_us, 123);
+    }
+
+    #[test]
+    fn handshake_flow_rate_and_rtt_over_pty() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, probe) = test_plant(3);
+        let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        let mut sp = open(&link.path, 3, tolerant());
+        assert_eq!((sp.channels(), sp.axes()), (3, 0));
+        let h = *sp.hello();
+        assert_eq!(
+            (
+                h.protocol_version,
+                h.channels,
+                h.sample_rate_hz,
+                h.watchdog_ms
+            ),
+            (1, 3, 250, 100)
+        );
+        // (the new thread names itself when it starts, so wait for it)
+        let named = wait_until(Duration::from_secs(1), || {
+            std::fs::read_dir("/proc/self/task")
+                .unwrap()
+                .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
+                .any(|name| name.trim() == IO_THREAD_NAME)
+        });
+        assert!(named.is_some(), "the I/O thread is named {IO_THREAD_NAME}");
+
+        let v0 = probe.volume_ml(0);
+        let (host0, dev0) = (sp.serial_stats(), emu.stats.snapshot());
+        let t0 = Instant::now();
+        let run = run_loop(&mut sp, Duration::from_secs(2), &[0.5, 0.0, -0.25], |_| {});
+        let elapsed_s = t0.elapsed().as_secs_f64();
+        let measured_flow = *sp.measured_flow_ml_s();
+        let dev = emu.stats.snapshot();
+        // every sample sent arrives (wait for the ones in flight)
+        let sent = dev.samples_sent - dev0.samples_sent;
+        let arrived = wait_until(Duration::from_secs(1), || {
+            sp.serial_stats().samples - host0.samples >= sent
+        });
+        let st = sp.serial_stats();
+        let skipped = dev.skipped_periods - dev0.skipped_periods;
+        let grid_hz = (sent + skipped) as f64 / elapsed_s;
+        let rate_hz = sent as f64 / elapsed_s;
+        println!(
+            "pty link: loop {} ticks, {} fresh; device sent {sent} samples ({rate_hz:.1} Hz) \
+             + skipped {skipped} periods = {grid_hz:.1} Hz; RTT median {:.0} us, p99 {:.0} us \
+             over {} round trips; {st:?}",
+            run.ticks, run.fresh, st.rtt_median_us, st.rtt_p99_us, st.rtt_count
+        );
+        assert!(
+            arrived.is_some(),
+            "sent {sent}, host received {}",
+            st.samples - host0.samples
+        );
+        // one period grid at 250 Hz; one SAMPLE per period except the periods the
+        // (not real-time) emulator counted as skipped
+        assert!(
+            (240.0..260.0).contains(&grid_hz),
+            "device grid {grid_hz} Hz"
+        );
+        assert!(rate_hz > 125.0, "samples arrive at {rate_hz} Hz");
+        assert!(
+            run.fresh <= run.ticks && run.fresh * 4 > run.ticks,
+            "{run:?}"
+        );
+        // commanded flow moved the emulated volume (0.5 ml/s for ~2 s) and is measured
+        let moved_ml = probe.volume_ml(0) - v0;
+        assert!(
+            (moved_ml - 0.5 * elapsed_s).abs() < 0.1,
+            "moved {moved_ml} ml"
+        );
+        assert!((measured_flow[0] - 0.5).abs() < 0.01, "{measured_flow:?}");
+        assert!((measured_flow[2] + 0.25).abs() < 0.01, "{measured_flow:?}");
+        // stop, let it settle: the reported volume and pressure are the plant's
+        sp.write(&[0.0; 3], 0.004);
+        assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.0).is_some());
+        let mut s = Sample::default();
+        let settled = wait_until(Duration::from_secs(1), || {
+            sp.read(&mut s);
+            s.fresh && (s.volume_ml[0] - probe.volume_ml(0)).abs() < 2e-6
+        });
+        assert!(
+            settled.is_some(),
+            "{} ml vs {} ml",
+            s.volume_ml[0],
+            probe.volume_ml(0)
+        );
+        assert!((s.pressure_kpa[0] - K_KPA_PER_ML * s.volume_ml[0]).abs() < 0.06);
+        assert!(s.force_true_n.iter().all(|f| f.is_nan()));
+        // round trip measured
+        let ls = sp.link_stats().unwrap();
+        assert!(
+            ls.rtt_median_us.is_finite() && ls.rtt_median_us < 50_000.0,
+            "{ls:?}"
+        );
+        assert!(
+            ls.rtt_p99_us.is_finite() && ls.rtt_p99_us < 50_000.0,
+            "{ls:?}"
+        );
+        assert!(!ls.link_lost, "{ls:?}");
+        assert_eq!(
+            (ls.frames_bad, st.device_errors, st.link_timeouts),
+            (0, 0, 0)
+        );
+        assert_eq!(emu.stats.snapshot().watchdog_trips, 0);
+    }
+
+    #[test]
+    fn corrupted_bytes_are_counted_and_survived() {
+        let _lock = pty_lock();
+        let mut link = pty();
+        let mut injector = link.master.try_clone_native().unwrap();
+        let (plant, _) = test_plant(3);
+        let options = EmulatorOptions {
+            corrupt_every_n_frames: 10,
+            ..EmulatorOptions::default()
+        };
+        let emu = RunningEmulator::start(plant, options, link.master);
+        let mut sp = open(&link.path, 3, tolerant());
+        let mut injections = 0u64;
+        let run = run_loop(&mut sp, Duration::from_secs(1), &[0.1; 3], |tick| {
+            use std::io::Write;
+            if tick % 25 == 0 {
+                // garbage into device -> host, a bit-flipped STOP into host -> device, both
+                // from third handles on the pty
+                injector.write_all(&[0x42, 0x00, 0x17, 0xFF, 0x00]).unwrap();
+                let mut buf = [0u8; MAX_WIRE_LEN];
+                let n = protocol::encode_stop(3, &mut buf).unwrap();
+                buf[2] ^= 0x40;
+                link.slave.write_all(&buf[..n]).unwrap();
+                injections += 1;
+            }
+        });
+        let counted = wait_until(Duration::from_secs(1), || {
+            emu.stats.snapshot().frames_bad >= injections
+        });
+        let ls = sp.link_stats().unwrap();
+        let es = emu.stats.snapshot();
+        println!("{injections} injections, {run:?}\nhost {ls:?}\ndevice {es:?}");
+        assert!(
+            counted.is_some(),
+            "device counted {} bad of {injections}",
+            es.frames_bad
+        );
+        // each deliberately corrupted device frame and each injected garbage chunk is a bad
+        // frame at the host (up to CRC-16's 2^-16 miss rate)
+        assert!(es.frames_corrupted >= 5, "{es:?}");
+        assert!(ls.frames_bad >= es.frames_corrupted + injections, "{ls:?}");
+        assert!(
+            sp.serial_stats().device_errors >= 1,
+            "the device replied ERROR"
+        );
+        // and the link survived
+        assert!(!ls.link_lost, "{ls:?}");
+        assert!(ls.frames_ok > 100, "{ls:?}");
+        assert!(run.fresh * 4 > run.ticks, "{run:?}");
+        assert_eq!(es.watchdog_trips, 0);
+    }
+
+    #[test]
+    fn silent_device_is_link_lost_within_the_timeout() {
+        let _lock = pty_lock();
+        let link = pty();
+        // a second handle keeps the line open after the emulator stops: silence, not hang-up
+        let _keep_open = link.master.try_clone_native().unwrap();
+        let (plant, _) = test_plant(1);
+        let mut emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        let mut sp = open(&link.path, 1, SerialOptions::default());
+        let run = run_loop(&mut sp, Duration::from_millis(100), &[0.0], |_| {});
+        assert!(run.fresh > 0);
+        emu.stop();
+        let mut s = Sample::default();
+        let lost_after = wait_until(Duration::from_secs(1), || {
+            sp.read(&mut s);
+            sp.write(&[0.0], PERIOD.as_secs_f64());
+            sp.link_stats().unwrap().link_lost
+        });
+        // link timeout = 10 periods x 4 ms = 40 ms after the last sample, which came before
+        // the emulator stopped
+        let lost_after = lost_after.expect("link_lost never set");
+        println!("silent device: link_lost {lost_after:?} after the emulator stopped");
+        assert!(lost_after <= Duration::from_millis(100), "{lost_after:?}");
+        sp.read(&mut s);
+        assert!(!s.fresh);
+        // (a scheduling stall during the run may have added an earlier one)
+        assert!(sp.serial_stats().link_timeouts >= 1);
+        assert!(sp.port_error().is_none(), "the port itself is fine");
+        let t = Instant::now();
+        drop(sp);
+        assert!(
+            t.elapsed() < Duration::from_secs(1),
+            "drop took {:?}",
+            t.elapsed()
+        );
+    }
+
+    #[test]
+    fn vanished_port_is_link_lost_and_drop_is_prompt() {
+        let _lock = pty_lock();
+        let Pty {
+            master,
+            slave,
+            path,
+        } = pty();
+        drop(slave);
+        let (plant, _) = test_plant(2);
+        let mut emu = RunningEmulator::start(plant, EmulatorOptions::default(), master);
+        let mut sp = open(&path, 2, SerialOptions::default());
+        run_loop(&mut sp, Duration::from_millis(50), &[0.2, 0.2], |_| {});
+        emu.stop(); // closes the master: the slave side hangs up
+        let lost_after = wait_until(Duration::from_secs(1), || {
+            sp.link_stats().unwrap().link_lost
+        });
+        let lost_after = lost_after.expect("link_lost never set");
+        println!(
+            "vanished port: link_lost after {lost_after:?}: {:?}",
+            sp.port_error()
+        );
+        assert!(lost_after <= Duration::from_millis(100));
+        assert!(sp.port_error().is_some());
+        // the loop's calls keep working, and return at once, on a dead link
+        let t = Instant::now();
+        let mut s = Sample::default();
+        for _ in 0..100 {
+            sp.read(&mut s);
+            sp.write(&[1.0, 1.0], 0.004);
+        }
+        sp.safe_stop();
+        assert!(
+            t.elapsed() < Duration::from_millis(250),
+            "{:?}",
+            t.elapsed()
+        );
+        assert!(!s.fresh);
+        let t = Instant::now();
+        drop(sp);
+        assert!(
+            t.elapsed() < Duration::from_secs(1),
+            "drop took {:?}",
+            t.elapsed()
+        );
+    }
+
+    #[test]
+    fn safe_stop_and_drop_send_stop() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, probe) = test_plant(1);
+        let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        // a long watchdog and command hold, so that only an explicit STOP zeroes the pump fast
+        let options = SerialOptions {
+            watchdog_ms: 5000,
+            link_timeout_periods: 1000,
+            ..SerialOptions::default()
+        };
+        let mut sp = open(&link.path, 1, options);
+        sp.write(&[1.0], 0.004);
+        assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 1.0).is_some());
+        sp.safe_stop();
+        let stopped = wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.0);
+        println!("safe_stop: pump zero after {stopped:?}");
+        assert!(stopped.expect("pump never stopped") < Duration::from_millis(250));
+        // a new command after safe_stop runs the pump again; dropping the plant stops it
+        sp.write(&[0.5], 0.004);
+        assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.5).is_some());
+        let t = Instant::now();
+        drop(sp);
+        assert!(t.elapsed() < Duration::from_secs(1));
+        let stopped = wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.0);
+        println!("drop: pump zero after {stopped:?}");
+        assert!(stopped.expect("pump never stopped") < Duration::from_millis(250));
+        assert_eq!(emu.stats.snapshot().watchdog_trips, 0);
+    }
+
+    #[test]
+    fn a_loop_that_stops_writing_gets_its_pumps_stopped() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, probe) = test_plant(1);
+        let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        let mut sp = open(&link.path, 1, SerialOptions::default());
+        let written = Instant::now();
+        sp.write(&[1.0], 0.004); // then the loop "hangs": no more writes
+        assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 1.0).is_some());
+        let stopped = wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.0);
+        assert!(stopped.is_some(), "the stale flow was never stopped");
+        let held_for = written.elapsed();
+        println!("stale command held for {held_for:?}");
+        // hold = 10 periods x 4 ms = 40 ms, then STOP at the next keepalive (<= 25 ms later),
+        // applied at the next device tick (<= 4 ms), plus slack
+        assert!(held_for >= Duration::from_millis(40), "{held_for:?}");
+        assert!(
+            held_for <= Duration::from_millis(40 + 25 + 4 + 50),
+            "{held_for:?}"
+        );
+        assert_eq!(
+            emu.stats.snapshot().watchdog_trips,
+            0,
+            "keepalive fed the watchdog"
+        );
+    }
+
+    #[test]
+    fn open_reports_what_mismatched() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, _) = test_plant(2);
+        let _emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        let err = SerialPlant::open(&link.path, BAUD, 3, SerialOptions::default())
+            .err()
+            .unwrap();
+        let msg = err.to_string();
+        println!("{msg}");
+        assert!(
+            msg.contains("2 channels") && msg.contains("3 were configured"),
+            "{msg}"
+        );
+        assert!(msg.contains(&link.path), "{msg}");
+    }
+
+    #[test]
+    fn open_times_out_without_a_device() {
+        let _lock = pty_lock();
+        let link = pty(); // nobody serves the master
+        let options = SerialOptions {
+            hello_timeout_ms: 200,
+            ..SerialOptions::default()
+        };
+        let t = Instant::now();
+        let err = SerialPlant::open(&link.path, BAUD, 1, options)
+            .err()
+            .unwrap();
+        assert!(
+            matches!(
+                err,
+                CoreError::Timeout {
+                    timeout_ms: 200,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        assert!(t.elapsed() < Duration::from_millis(600));
+    }
+}

@@ -1,0 +1,128 @@
+"""Serial pumps: ``SerialPlant`` (the host side), the device ``Emulator`` and port listing.
+
+The wire protocol is docs/protocol.md. The Rust side runs the link on its own I/O thread; the
+250 Hz loop only ever reads the newest sample and writes the newest command, so it never waits
+on the port.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from . import _core
+from .environment import SimEnvironment
+from .plant import SimPlant
+
+
+class SerialPlant:
+    """A pump controller on a serial port. Opening it does the HELLO handshake (protocol
+    version, channel count, units, limits) and sets the device watchdog; a device that does not
+    answer raises ``SerialError``. ``link_timeout_periods`` loop periods without a valid sample
+    latch the fault ``link_lost`` (zero flow). Consumed by the one Controller that drives it.
+    """
+
+    def __init__(
+        self,
+        port: str,
+        baudrate: int = 115200,
+        channels: int = 3,
+        *,
+        watchdog_ms: int = 100,
+        link_timeout_periods: int = 10,
+    ) -> None:
+        self._core = _core.SerialPlant(port, baudrate, channels, watchdog_ms, link_timeout_periods)
+
+    @property
+    def port(self) -> str:
+        return self._core.port
+
+    @property
+    def channels(self) -> int:
+        return self._core.channels
+
+    def hello(self) -> dict[str, Any] | None:
+        """The device's HELLO reply (None once a Controller has taken the plant)."""
+        return self._core.hello()
+
+    def __repr__(self) -> str:
+        return f"SerialPlant({self.port!r}, channels={self.channels})"
+
+
+class Emulator:
+    """The simulated robot behind the serial protocol, with the device-side watchdog: try the
+    whole host side without pumps. ``start_pty()`` serves on a fresh pseudo-terminal pair and
+    returns the path a host opens; ``start(path)`` serves on an existing port; ``serve(path)``
+    blocks until Ctrl-C. ``stop()`` closes the port, which a host sees as a lost link.
+    """
+
+    def __init__(
+        self,
+        plant: SimPlant,
+        *,
+        sample_rate_hz: int = 250,
+        watchdog_ms: int = 100,
+        corrupt_every_n_frames: int = 0,
+    ) -> None:
+        volume_max_ml = float(plant.params()["volume_max_ml"])
+        self._core = _core.Emulator(
+            plant._core,
+            sample_rate_hz,
+            watchdog_ms,
+            volume_max_ml,
+            800.0,
+            corrupt_every_n_frames,
+        )
+
+    def start_pty(self) -> str:
+        return self._core.start_pty()
+
+    def start(self, path: str, baudrate: int = 115200) -> None:
+        self._core.start(path, baudrate)
+
+    def serve(self, path: str, baudrate: int = 115200) -> None:
+        self._core.serve(path, baudrate)
+
+    def stop(self) -> None:
+        self._core.stop()
+
+    @property
+    def path(self) -> str | None:
+        return self._core.path
+
+    @property
+    def running(self) -> bool:
+        return self._core.running
+
+    @property
+    def sim(self) -> SimEnvironment:
+        """The lab around the emulated robot (outside the protocol): clamp, release, loads."""
+        return SimEnvironment(self._core)
+
+    def force_true_n(self) -> np.ndarray:
+        """The lab's reference force sensor on the emulated robot (N, its axes)."""
+        force, _ = self._core.bench_readings()
+        return np.asarray(force)
+
+    def pump_flow_ml_s(self) -> np.ndarray:
+        """The flow each emulated pump is driven at now (ml/s; zero after the watchdog)."""
+        _, flow = self._core.bench_readings()
+        return np.asarray(flow)
+
+    def stats(self) -> dict[str, int]:
+        """Device-side counters: frames_ok, frames_bad, commands_applied, watchdog_trips, ..."""
+        return dict(self._core.stats())
+
+    def __enter__(self) -> Emulator:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def list_ports() -> list[tuple[str, str, str]]:
+    """Serial ports on this machine: (device, description, hardware id), via pyserial."""
+    from serial.tools import list_ports as lp
+
+    return [(p.device, p.description, p.hwid) for p in lp.comports()]

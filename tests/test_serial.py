@@ -1,0 +1,129 @@
+"""The serial path for real: the Rust SerialPlant on one end of a pseudo-terminal pair, the device
+emulator (the simulated robot behind docs/protocol.md) on the other, the loop on the real-time
+clock. Judged by the emulated lab's force sensor and pumps, never by the estimator.
+
+Timing bounds are wall-clock and generous where the 2-core CI machine may be loaded; each is
+stated as the property it checks.
+"""
+
+import time
+
+import numpy as np
+import pytest
+
+import softforce as sf
+
+
+def wait_for(condition, timeout_s):
+    """Poll `condition` until it holds or `timeout_s` passes; returns the time it took or None."""
+    start = time.monotonic()
+    while time.monotonic() - start < timeout_s:
+        if condition():
+            return time.monotonic() - start
+        time.sleep(0.001)
+    return None
+
+
+@pytest.fixture
+def sfa_link():
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
+    path = emu.start_pty()
+    yield emu, path
+    emu.stop()
+
+
+def test_handshake_reports_the_device(sfa_link):
+    emu, path = sfa_link
+    plant = sf.SerialPlant(path, channels=1)
+    hello = plant.hello()
+    assert hello["protocol_version"] == 1 and hello["channels"] == 1
+    assert hello["volume_max_ml"] == pytest.approx(5.0)
+
+
+def test_channel_mismatch_and_missing_device_are_clear_errors(sfa_link):
+    _, path = sfa_link
+    with pytest.raises(sf.SerialError, match="channel"):
+        sf.SerialPlant(path, channels=3)
+    with pytest.raises(sf.SerialError, match="/dev/does-not-exist"):
+        sf.SerialPlant("/dev/does-not-exist", channels=1)
+
+
+def test_virtual_clock_is_refused_for_serial(sfa_link):
+    _, path = sfa_link
+    with pytest.raises(sf.ConfigError) as info:
+        sf.Controller(sf.ControllerConfig.sfa_paper(), sf.SerialPlant(path, channels=1))
+    assert info.value.field == "clock"
+
+
+def test_volume_hold_and_force_control_over_the_link(sfa_link):
+    emu, path = sfa_link
+    cfg = sf.ControllerConfig.sfa_paper()
+    with sf.Controller(cfg, sf.SerialPlant(path, channels=1), clock="realtime") as ctl:
+        assert ctl.sim is None  # real hardware as far as the controller knows
+        ctl.set_volume([3.0])
+        ctl.run_for(2.0)
+        tel = ctl.telemetry()
+        assert tel["volume_ml"][-1, 0] == pytest.approx(3.0, abs=0.01)
+        assert np.all(np.isnan(tel["force_true_n"]))  # no reference sensor on a serial plant
+        emu.sim.clamp()
+        ctl.set_force([4.0])
+        ctl.run_for(5.0)
+        force_true = emu.force_true_n()[0]
+        stats = ctl.stats()
+        assert ctl.fault is None
+    assert abs(force_true - 4.0) <= 0.3, f"true force {force_true:.2f} N for 4 N"
+    assert stats["frames_ok"] > 0.9 * 7.0 * 250 and stats["frames_bad"] == 0
+    assert 0 < stats["rtt_median_us"] < 20_000
+
+
+def test_corrupted_frames_are_counted_and_survived():
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1), corrupt_every_n_frames=7)
+    path = emu.start_pty()
+    try:
+        with sf.Controller(
+            sf.ControllerConfig.sfa_paper(), sf.SerialPlant(path, channels=1), clock="realtime"
+        ) as ctl:
+            ctl.set_volume([2.0])
+            ctl.run_for(1.5)
+            tel = ctl.telemetry()
+            stats = ctl.stats()
+            assert ctl.fault is None
+    finally:
+        emu.stop()
+    assert emu.stats()["frames_corrupted"] > 0
+    assert stats["frames_bad"] > 0.5 * emu.stats()["frames_corrupted"]
+    assert tel["volume_ml"][-1, 0] == pytest.approx(2.0, abs=0.01)
+
+
+def test_cutting_the_link_latches_link_lost_and_stops_the_pumps(sfa_link):
+    emu, path = sfa_link
+    with sf.Controller(
+        sf.ControllerConfig.sfa_paper(), sf.SerialPlant(path, channels=1), clock="realtime"
+    ) as ctl:
+        ctl.set_volume([4.0])  # still inflating when the link goes
+        ctl.run_for(0.2)
+        emu.stop()
+        took_s = wait_for(lambda: ctl.fault is not None, 1.0)
+        assert ctl.fault == "link_lost"
+        assert took_s is not None and took_s < 0.1, f"link_lost after {took_s} s"
+        ctl.run_for(0.1)
+        tel = ctl.telemetry()
+    faulted = np.flatnonzero(tel["fault"] == 4)
+    assert len(faulted) > 0
+    assert np.all(tel["flow_cmd_ml_s"][faulted[0] :] == 0.0)
+    # Telemetry up to the fault is all there.
+    np.testing.assert_array_equal(np.diff(tel["tick"][: faulted[0] + 1]), 1)
+
+
+def test_stopping_the_controller_stops_the_device_pumps(sfa_link):
+    """stop() sends STOP: the emulated pumps stop within a device period or two, without
+    waiting for the device watchdog (that one is tested with a raw client that goes silent, in
+    test_protocol_doc.py)."""
+    emu, path = sfa_link
+    plant = sf.SerialPlant(path, channels=1, watchdog_ms=1000)
+    with sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime") as ctl:
+        ctl.set_volume([4.0])
+        assert wait_for(lambda: emu.pump_flow_ml_s()[0] > 1.0, 1.0) is not None
+    took_s = wait_for(lambda: emu.pump_flow_ml_s()[0] == 0.0, 0.5)
+    assert took_s is not None and took_s < 0.1, f"pumps still running {took_s} s after stop()"
+    assert emu.stats()["watchdog_trips"] == 0
