@@ -44,6 +44,7 @@ def start(cfg):
         ("g_p", [1.97, -1.0, 1.97], ">= 0"),
         ("flow_limit_ml_s", -5.0, "> 0"),
         ("pressure_max_kpa", -1.0, "> 0"),
+        ("pressure_min_kpa", -150.0, "vacuum"),
         ("volume_min_ml", -0.5, ">= 0"),
         ("a", 0.0, "> 0"),
     ],

@@ -62,3 +62,20 @@ def test_commands_before_start_are_refused(sfa_cfg):
     ctl = sf.Controller(sfa_cfg, sf.SimPlant.sfa(seed=1))
     with pytest.raises(sf.ControllerError, match="start"):
         ctl.set_force([1.0])
+
+
+def test_suction_below_pressure_min_latches_under_pressure(see_cfg):
+    """Pulling hard on a clamped actuator drives its line towards vacuum: the loop stops there
+    instead of trusting an estimate of a line that cavitates."""
+    plant = sf.SimPlant.see(seed=1)
+    with sf.Controller(see_cfg, plant) as ctl:
+        ctl.set_volume([2.5] * 3)
+        ctl.run_for(2.0)
+        ctl.sim.clamp()
+        ctl.set_force([-5.0, 0.0, 5.0])  # actuator 1 must pull ~6 N
+        ctl.run_for(6.0)
+        tel = ctl.telemetry()
+        assert ctl.fault == "under_pressure"
+    first = np.flatnonzero(tel["fault"] == 7)[0]
+    assert tel["pressure_kpa"][first].min() < see_cfg.pressure_min_kpa
+    assert np.all(tel["flow_cmd_ml_s"][first:] == 0.0)

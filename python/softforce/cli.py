@@ -6,11 +6,9 @@ import argparse
 import sys
 import time
 
-import numpy as np
-
 from .config import ControllerConfig
 from .controller import Controller
-from .experiments import AXES, PAPER_SEE, PAPER_TABLE_II, see_table, sfa_table
+from .experiments import format_table_ii, format_tables_iii_v, see_table, sfa_table
 from .plant import SimPlant
 
 
@@ -85,11 +83,12 @@ def run_demo(args: argparse.Namespace) -> int:
         stats = ctl.stats()
     wall_s = time.perf_counter() - wall_start
     print()
-    label = "calibrated config" if args.calibration else "paper config"
+    label = "a calibrated config" if args.calibration else "the paper's config"
+    print(f"Steps on the simulated {args.plant.upper()} with {label}:")
     if args.plant == "see":
-        print_see(results, label)
+        print(format_tables_iii_v({60: results}))
     else:
-        print_sfa(results, label)
+        print(format_table_ii(results))
     speed = stats["elapsed_s"] / wall_s
     print(
         f"\n{stats['ticks']} ticks, {stats['elapsed_s']:.1f} s simulated in {wall_s:.2f} s wall "
@@ -97,38 +96,6 @@ def run_demo(args: argparse.Namespace) -> int:
         f"telemetry dropped {stats['telemetry_dropped']}, fault {stats['fault']}"
     )
     return 0
-
-
-def print_see(results: list, label: str = "paper config") -> None:
-    print(f"SEE at 60 % inflation (3.0 ml per actuator), PI control, {label}")
-    print(f"{'axis':>4} {'demand N':>9} {'ours N':>14} {'paper N':>8}   other axes N")
-    for axis, f, r in results:
-        i = AXES[axis]
-        others = ", ".join(f"{a}={r.error_mean_n[j]:.2f}" for a, j in AXES.items() if j != i)
-        print(
-            f"{axis:>4} {f:9.2f} {r.error_mean_n[i]:7.2f}+/-{r.error_std_n[i]:.2f} "
-            f"{PAPER_SEE[axis][60][f]:8.2f}   {others}"
-        )
-    ours = np.mean([r.error_mean_n[AXES[a]] for a, _, r in results])
-    paper = np.mean([PAPER_SEE[a][60][f] for a, f, _ in results])
-    print(f"mean {'':>9} {ours:7.2f}{'':>7} {paper:8.2f}")
-
-
-def print_sfa(results: list, label: str = "paper config") -> None:
-    demands = sorted({float(r.setpoint_n[0]) for r in results})
-    print(f"SFA steady-state error (N), PD control, {label}: ours (paper)")
-    print("V_init " + "".join(f"{d:>14.0f} N" for d in demands) + f"{'mean':>14}")
-    for pct in sorted({r.inflation_pct for r in results}):
-        row = [r for r in results if r.inflation_pct == pct]
-        cells = "".join(
-            f"{r.error_mean_n[0]:>8.2f} ({PAPER_TABLE_II[int(pct)][float(r.setpoint_n[0])]:.2f})"
-            for r in row
-        )
-        ours = np.mean([r.error_mean_n[0] for r in row])
-        paper = np.mean([PAPER_TABLE_II[int(pct)][float(r.setpoint_n[0])] for r in row])
-        print(f"{pct:4.0f} % {cells} {ours:>7.2f} ({paper:.2f})")
-    ours = np.mean([r.error_mean_n[0] for r in results])
-    print(f"mean over all steps: {ours:.2f} N (paper: 0.47 +/- 0.24 N)")
 
 
 def run_emulate(args: argparse.Namespace) -> int:

@@ -28,6 +28,7 @@ FIELDS: dict[str, tuple[str, str]] = {
     "volume_min_ml": ("scalar", "lowest volume the controller drives a pump to (ml)"),
     "volume_max_ml": ("scalar", "highest volume the controller drives a pump to (ml)"),
     "pressure_max_kpa": ("scalar", "filtered pressure above this latches over_pressure (kPa)"),
+    "pressure_min_kpa": ("scalar", "filtered pressure below this latches under_pressure (kPa)"),
     "volume_gain_per_s": ("scalar", "volume-hold gain (1/s)"),
     "stale_limit_ticks": ("int", "stale samples in a row that latch a fault"),
     "overrun_fault_streak": ("int", "overruns in a row that latch the fault overrun (0: never)"),

@@ -384,9 +384,12 @@ def format_table_ii(results: list[StepResult]) -> str:
         "V_init " + "".join(f"{d:>13.0f} N" for d in demands) + f"{'mu':>15}",
     ]
     for pct in sorted({r.inflation_pct for r in results}):
-        row = {float(r.setpoint_n[0]): r.error_mean_n[0] for r in results if r.inflation_pct == pct}
+        steps = {float(r.setpoint_n[0]): r for r in results if r.inflation_pct == pct}
+        row = {d: r.error_mean_n[0] for d, r in steps.items()}
         paper = PAPER_TABLE_II.get(int(pct), {})
-        cells = "".join(f"{row[d]:>7.2f} ({paper.get(d, float('nan')):.2f})" for d in demands)
+        cells = "".join(
+            f"{row[d]:>6.2f}{_mark(steps[d])}({paper.get(d, float('nan')):.2f})" for d in demands
+        )
         ref = np.mean([paper[d] for d in demands if d in paper]) if paper else float("nan")
         lines.append(f"{pct:4.0f} % {cells} {np.mean(list(row.values())):>7.2f} ({ref:.2f})")
     cols = "".join(
@@ -412,8 +415,8 @@ def format_tables_iii_v(tables: dict[float, list[tuple[str, float, StepResult]]]
             row = {f: r for a, f, r in results if a == axis}
             paper = PAPER_SEE[axis].get(int(pct), {})
             cells = "".join(
-                f"{row[d].error_mean_n[AXES[axis]]:>6.2f}+/-{row[d].error_std_n[AXES[axis]]:.2f}"
-                f" ({paper.get(d, float('nan')):.2f})"
+                f"{row[d].error_mean_n[AXES[axis]]:>5.2f}{_mark(row[d])}"
+                f"+/-{row[d].error_std_n[AXES[axis]]:.2f} ({paper.get(d, float('nan')):.2f})"
                 for d in demands
                 if d in row
             )
@@ -421,7 +424,21 @@ def format_tables_iii_v(tables: dict[float, list[tuple[str, float, StepResult]]]
             ref = np.mean(list(paper.values())) if paper else float("nan")
             out.append(f"{pct:4.0f} % {cells} {ours:>7.2f} ({ref:.2f})")
         out.append("")
+    faulted = [
+        f"{r.inflation_pct:.0f} % {a} {f:g} N: {r.fault}"
+        for results in tables.values()
+        for a, f, r in results
+        if r.fault
+    ]
+    if faulted:
+        out.append("! a fault latched in the step (pumps stopped; its error is not a steady")
+        out.append("  state): " + "; ".join(faulted))
     return "\n".join(out).rstrip()
+
+
+def _mark(result: StepResult) -> str:
+    """'!' after a cell whose step latched a fault, else a space."""
+    return "!" if result.fault else " "
 
 
 # --------------------------------------------------------------------------- plots

@@ -21,6 +21,7 @@ FAULTS = {
     4: "link_lost",
     5: "device_fault",
     6: "overrun",
+    7: "under_pressure",
 }
 
 

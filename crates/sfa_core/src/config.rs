@@ -39,6 +39,9 @@ pub struct ControllerConfig {
     pub volume_max_ml: f64,
     /// A filtered pressure above this latches the fault `over_pressure` (kPa).
     pub pressure_max_kpa: f64,
+    /// A filtered pressure below this latches the fault `under_pressure` (kPa gauge): a liquid
+    /// line near vacuum cavitates or draws air in, and the estimator no longer holds.
+    pub pressure_min_kpa: f64,
     /// Proportional gain of volume hold (1/s): flow = gain * (target - volume).
     pub volume_gain_per_s: f64,
     /// This many stale samples in a row latch a fault (`stale_samples`, or `link_lost` on serial).
@@ -118,6 +121,7 @@ impl ControllerConfig {
             volume_min_ml: 0.0,
             volume_max_ml: 5.0,
             pressure_max_kpa: 800.0,
+            pressure_min_kpa: -80.0,
             volume_gain_per_s: 5.0,
             stale_limit_ticks: 5,
             overrun_fault_streak: 0,
@@ -175,6 +179,19 @@ impl ControllerConfig {
             ));
         }
         positive("pressure_max_kpa", self.pressure_max_kpa)?;
+        if !(self.pressure_min_kpa.is_finite()
+            && self.pressure_min_kpa < self.pressure_max_kpa
+            && self.pressure_min_kpa > -101.325)
+        {
+            return Err(ConfigError::new(
+                "pressure_min_kpa",
+                format!(
+                    "must be finite, above vacuum (-101.325 kPa gauge) and below \
+                     pressure_max_kpa; got {}",
+                    self.pressure_min_kpa
+                ),
+            ));
+        }
         positive("volume_gain_per_s", self.volume_gain_per_s)?;
         if self.stale_limit_ticks == 0 {
             return Err(ConfigError::new("stale_limit_ticks", "must be >= 1"));

@@ -135,6 +135,8 @@ pub enum Fault {
     DeviceFault = 5,
     /// `overrun_fault_streak` overruns in a row (real-time clock).
     Overrun = 6,
+    /// The filtered pressure fell below `pressure_min_kpa` (suction near vacuum).
+    UnderPressure = 7,
 }
 
 impl Fault {
@@ -146,6 +148,7 @@ impl Fault {
             Fault::LinkLost => "link_lost",
             Fault::DeviceFault => "device_fault",
             Fault::Overrun => "overrun",
+            Fault::UnderPressure => "under_pressure",
         }
     }
 
@@ -157,6 +160,7 @@ impl Fault {
             Fault::LinkLost,
             Fault::DeviceFault,
             Fault::Overrun,
+            Fault::UnderPressure,
         ]
         .into_iter()
         .find(|f| *f as u8 == code)
@@ -334,6 +338,9 @@ impl ControlStep {
         }
         if self.pressure.iter().any(|&p| p > self.cfg.pressure_max_kpa) {
             self.latch(Fault::OverPressure);
+        }
+        if self.pressure.iter().any(|&p| p < self.cfg.pressure_min_kpa) {
+            self.latch(Fault::UnderPressure);
         }
 
         external_pressure(

@@ -151,6 +151,7 @@ fn config_from_dict(d: &Bound<'_, PyDict>) -> PyResult<ControllerConfig> {
         volume_min_ml: get_f64(d, "volume_min_ml")?,
         volume_max_ml: get_f64(d, "volume_max_ml")?,
         pressure_max_kpa: get_f64(d, "pressure_max_kpa")?,
+        pressure_min_kpa: get_f64(d, "pressure_min_kpa")?,
         volume_gain_per_s: get_f64(d, "volume_gain_per_s")?,
         stale_limit_ticks: get_u32(d, "stale_limit_ticks")?,
         overrun_fault_streak: get_u32(d, "overrun_fault_streak")?,
@@ -159,7 +160,7 @@ fn config_from_dict(d: &Bound<'_, PyDict>) -> PyResult<ControllerConfig> {
     })
 }
 
-fn config_keys() -> [&'static str; 20] {
+fn config_keys() -> [&'static str; 21] {
     [
         "rate_hz",
         "ema_cutoff_hz",
@@ -176,6 +177,7 @@ fn config_keys() -> [&'static str; 20] {
         "volume_min_ml",
         "volume_max_ml",
         "pressure_max_kpa",
+        "pressure_min_kpa",
         "volume_gain_per_s",
         "stale_limit_ticks",
         "overrun_fault_streak",
@@ -206,6 +208,7 @@ fn config_to_dict<'py>(py: Python<'py>, c: &ControllerConfig) -> PyResult<Bound<
     d.set_item("volume_min_ml", c.volume_min_ml)?;
     d.set_item("volume_max_ml", c.volume_max_ml)?;
     d.set_item("pressure_max_kpa", c.pressure_max_kpa)?;
+    d.set_item("pressure_min_kpa", c.pressure_min_kpa)?;
     d.set_item("volume_gain_per_s", c.volume_gain_per_s)?;
     d.set_item("stale_limit_ticks", c.stale_limit_ticks)?;
     d.set_item("overrun_fault_streak", c.overrun_fault_streak)?;
