@@ -308,7 +308,7 @@ def test_cli_calibrate_writes_a_file_demo_uses(tmp_path, capsys):
     assert c.n == 1 and c.metadata["plant"].startswith("SimPlant.sfa(seed=1")
     assert main(["demo", "--plant", "sfa", "--calibration", str(out), "--hold-s", "3"]) == 0
     text = capsys.readouterr().out
-    assert f"calibration {out} applied" in text and "mean over all steps" in text
+    assert f"calibration {out} applied" in text and "Table II" in text
     # A calibration for another robot is refused with a clear message.
     assert main(["demo", "--plant", "see", "--calibration", str(out)]) == 2
     assert "n = 1 actuators" in capsys.readouterr().err
