@@ -395,17 +395,23 @@ impl PySimPlant {
 
 impl PySimPlant {
     fn take(&self) -> PyResult<Box<dyn Plant>> {
-        self.plant
-            .lock()
-            .ok()
-            .and_then(|mut p| p.take())
-            .map(|p| Box::new(p) as Box<dyn Plant>)
-            .ok_or_else(|| {
-                ControllerError::new_err(
-                    "this SimPlant already drives a Controller; make a new SimPlant",
-                )
-            })
+        take_plant(
+            &self.plant,
+            "this SimPlant already drives a Controller; make a new SimPlant",
+        )
     }
+}
+
+/// Move the plant out of its Python wrapper (a plant drives one Controller or Emulator).
+fn take_plant<P: Plant + 'static>(
+    slot: &Mutex<Option<P>>,
+    already_taken: &str,
+) -> PyResult<Box<dyn Plant>> {
+    slot.lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .take()
+        .map(|p| Box::new(p) as Box<dyn Plant>)
+        .ok_or_else(|| ControllerError::new_err(already_taken.to_string()))
 }
 
 // ---------------------------------------------------------------- serial pumps
@@ -484,16 +490,10 @@ impl PySerialPlant {
 
 impl PySerialPlant {
     fn take(&self) -> PyResult<Box<dyn Plant>> {
-        self.plant
-            .lock()
-            .ok()
-            .and_then(|mut p| p.take())
-            .map(|p| Box::new(p) as Box<dyn Plant>)
-            .ok_or_else(|| {
-                ControllerError::new_err(
-                    "this SerialPlant already drives a Controller; open the port again",
-                )
-            })
+        take_plant(
+            &self.plant,
+            "this SerialPlant already drives a Controller; open the port again",
+        )
     }
 }
 
