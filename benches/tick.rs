@@ -1,22 +1,26 @@
 //! Tick compute: one ControlStep::step (EMA, estimator, H, PID, record) for n = 1, 3, 6, 12
 //! actuators, in force control, on a fixed changing sample. The plant is left out so that the
 //! figure is the controller's own cost; `sim_write` times the simulated SEE's physics step.
+//!
+//! H is n x n (m = n axes) up to n = MAX_AXES = 6; for n = 12 it is 6 x 12 (six wrench axes,
+//! twelve pumps: redundant actuation).
 
 use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::{DMatrix, DVector};
 use sfa_core::control::{ControlStep, Mode};
-use sfa_core::plant::{Plant, Sample};
+use sfa_core::plant::{Plant, Sample, MAX_AXES};
 use sfa_core::sim::SimPlant;
 use sfa_core::ControllerConfig;
 
 fn config(n: usize) -> ControllerConfig {
+    let m = n.min(MAX_AXES);
     let mut cfg = ControllerConfig::see_paper();
     cfg.k_v = DMatrix::from_fn(n, n, |i, j| if i == j { 44.0 } else { 1.2 });
     cfg.p0 = DVector::zeros(n);
     cfg.d_v = DMatrix::from_diagonal_element(n, n, 4.46);
-    cfg.h = DMatrix::from_fn(n, n, |i, j| if i == j { 1.0 } else { 0.1 });
+    cfg.h = DMatrix::from_fn(m, n, |i, j| if i == j % m { 1.0 } else { 0.1 });
     cfg.g_p = DVector::from_element(n, 1.97);
     cfg.g_i = DVector::from_element(n, 0.02);
     cfg.g_d = DVector::from_element(n, 0.2);
@@ -29,7 +33,7 @@ fn tick(c: &mut Criterion) {
     for n in [1usize, 3, 6, 12] {
         let cfg = config(n);
         let mut step = ControlStep::new(cfg.clone(), false);
-        step.set_mode(Mode::force(&vec![1.0; n], &cfg).unwrap());
+        step.set_mode(Mode::force(&vec![1.0; cfg.m()], &cfg).unwrap());
         let mut record = vec![0.0; step.layout().width()];
         let mut sample = Sample {
             fresh: true,

@@ -160,7 +160,7 @@ impl ControllerConfig {
         }
         shape("h", &self.h, m, n)?;
         finite_all("h", self.h.iter())?;
-        full_column_rank("h", &self.h)?;
+        full_rank("h", &self.h)?;
         for (name, g) in [("g_p", &self.g_p), ("g_i", &self.g_i), ("g_d", &self.g_d)] {
             length(name, g, n)?;
             finite_all(name, g.iter())?;
@@ -283,18 +283,21 @@ fn length(field: &str, x: &DVector<f64>, len: usize) -> Result<(), ConfigError> 
     }
 }
 
-/// H must map actuator forces to Cartesian ones one-to-one, or H^+ f_d is not the actuator
-/// force that produces f_d.
-fn full_column_rank(field: &str, h: &DMatrix<f64>) -> Result<(), ConfigError> {
+/// H must have full rank, min(m, n). With n <= m (the SFA, the SEE) that is full column rank:
+/// actuator forces map to Cartesian ones one-to-one, so H^+ f_d is the actuator force that
+/// produces f_d. With n > m (redundant actuation, e.g. 12 pumps on a 6-axis wrench) it is full
+/// row rank: every Cartesian demand is reachable, and H^+ f_d is the least-norm actuator force
+/// that produces it (the loop drives the null-space part of f_act to zero).
+fn full_rank(field: &str, h: &DMatrix<f64>) -> Result<(), ConfigError> {
     let sv = h.clone().svd(false, false).singular_values;
     let max = sv.max();
     let min = sv.min();
-    if h.nrows() < h.ncols() || max <= 0.0 || min / max < 1e-9 {
+    if max <= 0.0 || min / max < 1e-9 {
         return Err(ConfigError::new(
             field,
             format!(
-                "must have full column rank n = {} (not singular); singular values {:?}",
-                h.ncols(),
+                "must have full rank min(m, n) = {} (not singular); singular values {:?}",
+                h.nrows().min(h.ncols()),
                 sv.as_slice()
             ),
         ));
@@ -351,6 +354,25 @@ mod tests {
         let mut c = ControllerConfig::sfa_paper();
         c.flow_limit_ml_s = -1.0;
         assert_eq!(c.validate().unwrap_err().field, "flow_limit_ml_s");
+    }
+
+    #[test]
+    fn redundant_actuation_is_allowed_but_a_rank_deficient_wide_h_is_not() {
+        let mut c = ControllerConfig::see_paper();
+        let n = 12;
+        c.k_v = DMatrix::from_diagonal_element(n, n, 44.0);
+        c.p0 = DVector::zeros(n);
+        c.d_v = DMatrix::from_diagonal_element(n, n, 4.46);
+        c.g_p = DVector::from_element(n, 1.97);
+        c.g_i = DVector::from_element(n, 0.02);
+        c.g_d = DVector::zeros(n);
+        c.h = DMatrix::from_fn(6, n, |i, j| if i == j % 6 { 1.0 } else { 0.1 });
+        c.validate().unwrap();
+        let hp = pseudo_inverse(&c.h);
+        assert!((&c.h * &hp - DMatrix::<f64>::identity(6, 6)).norm() < 1e-9);
+        let row4 = c.h.row(4).clone_owned();
+        c.h.row_mut(5).copy_from(&row4);
+        assert!(c.validate().unwrap_err().rule.contains("rank"));
     }
 
     #[test]

@@ -134,17 +134,19 @@ pub fn apply(options: &RealtimeOptions) -> RealtimeReport {
     report
 }
 
-/// mlockall. MCL_FUTURE only when RLIMIT_MEMLOCK is unlimited: under a finite limit every
-/// later allocation of the whole (Python) process would fail once the limit is reached, so
-/// there only the pages present now are locked, and the report says so.
+/// mlockall. MCL_FUTURE only when RLIMIT_MEMLOCK does not bind (unlimited, or the thread has
+/// CAP_IPC_LOCK, under which the kernel ignores the limit): under a binding limit every later
+/// allocation of the whole (Python) process would fail once the limit is reached, so there
+/// only the pages present now are locked, and the report says so.
 fn lock_memory(report: &mut RealtimeReport) {
     let mut limit = libc::rlimit {
         rlim_cur: 0,
         rlim_max: 0,
     };
     // SAFETY: limit is a valid out-pointer.
-    let unlimited = unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut limit) } == 0
-        && limit.rlim_cur == libc::RLIM_INFINITY;
+    let unlimited = (unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut limit) } == 0
+        && limit.rlim_cur == libc::RLIM_INFINITY)
+        || has_cap_ipc_lock();
     let flags = if unlimited {
         libc::MCL_CURRENT | libc::MCL_FUTURE
     } else {
@@ -166,6 +168,38 @@ fn lock_memory(report: &mut RealtimeReport) {
     }
 }
 
+/// True when the calling thread holds CAP_IPC_LOCK (capget, version 3 header).
+fn has_cap_ipc_lock() -> bool {
+    #[repr(C)]
+    struct Header {
+        version: u32,
+        pid: libc::c_int,
+    }
+    #[repr(C)]
+    #[derive(Clone, Copy, Default)]
+    struct Data {
+        effective: u32,
+        permitted: u32,
+        inheritable: u32,
+    }
+    const LINUX_CAPABILITY_VERSION_3: u32 = 0x2008_0522;
+    const CAP_IPC_LOCK: u32 = 14;
+    let mut header = Header {
+        version: LINUX_CAPABILITY_VERSION_3,
+        pid: 0,
+    };
+    let mut data = [Data::default(); 2];
+    // SAFETY: capget with a version 3 header writes two Data structs; both pointers are valid.
+    let rc = unsafe {
+        libc::syscall(
+            libc::SYS_capget,
+            &mut header as *mut Header,
+            data.as_mut_ptr(),
+        )
+    };
+    rc == 0 && data[0].effective & (1 << CAP_IPC_LOCK) != 0
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -185,6 +219,17 @@ mod tests {
             report.refused.iter().any(|r| r.contains("CPU_SETSIZE")),
             "{report:?}"
         );
+    }
+
+    #[test]
+    fn cap_ipc_lock_agrees_with_proc_status() {
+        let status = std::fs::read_to_string("/proc/thread-self/status").unwrap();
+        let cap_eff = status
+            .lines()
+            .find_map(|l| l.strip_prefix("CapEff:"))
+            .map(|hex| u64::from_str_radix(hex.trim(), 16).unwrap())
+            .unwrap();
+        assert_eq!(has_cap_ipc_lock(), cap_eff & (1 << 14) != 0);
     }
 
     #[test]
