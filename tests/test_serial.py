@@ -108,6 +108,9 @@ def test_cutting_the_link_latches_link_lost_and_stops_the_pumps(sfa_link):
         assert took_s is not None and took_s < 0.1, f"link_lost after {took_s} s"
         ctl.run_for(0.1)
         tel = ctl.telemetry()
+        start = time.monotonic()
+        ctl.stop()
+        assert time.monotonic() - start < 1.0, "stop() with a dead link took over 1 s"
     faulted = np.flatnonzero(tel["fault"] == 4)
     assert len(faulted) > 0
     assert np.all(tel["flow_cmd_ml_s"][faulted[0] :] == 0.0)
@@ -127,3 +130,25 @@ def test_stopping_the_controller_stops_the_device_pumps(sfa_link):
     took_s = wait_for(lambda: emu.pump_flow_ml_s()[0] == 0.0, 0.5)
     assert took_s is not None and took_s < 0.1, f"pumps still running {took_s} s after stop()"
     assert emu.stats()["watchdog_trips"] == 0
+
+
+def test_a_device_fault_flag_latches_device_fault():
+    """The device's own over-pressure guard (here 100 kPa, below the host's 800) sets its fault
+    flag; the host latches device_fault and commands zero flow."""
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1), pressure_max_kpa=100.0)
+    path = emu.start_pty()
+    try:
+        with sf.Controller(
+            sf.ControllerConfig.sfa_paper(), sf.SerialPlant(path, channels=1), clock="realtime"
+        ) as ctl:
+            ctl.set_volume([3.0])  # ~130 kPa at 3 ml
+            took_s = wait_for(lambda: ctl.fault is not None, 3.0)
+            ctl.run_for(0.05)
+            tel = ctl.telemetry()
+            fault = ctl.fault
+    finally:
+        emu.stop()
+    assert took_s is not None and fault == "device_fault"
+    first = np.flatnonzero(tel["fault"] == 5)[0]
+    assert tel["pressure_raw_kpa"][first, 0] > 95.0
+    assert np.all(tel["flow_cmd_ml_s"][first:] == 0.0)

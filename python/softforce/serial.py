@@ -63,6 +63,7 @@ class Emulator:
         *,
         sample_rate_hz: int = 250,
         watchdog_ms: int = 100,
+        pressure_max_kpa: float = 800.0,
         corrupt_every_n_frames: int = 0,
     ) -> None:
         volume_max_ml = float(plant.params()["volume_max_ml"])
@@ -71,7 +72,7 @@ class Emulator:
             sample_rate_hz,
             watchdog_ms,
             volume_max_ml,
-            800.0,
+            pressure_max_kpa,
             corrupt_every_n_frames,
         )
 
