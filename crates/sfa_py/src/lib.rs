@@ -327,9 +327,7 @@ impl PySimPlant {
     /// Number of actuators (pump channels).
     #[getter]
     fn channels(&self) -> usize {
-        CoreSimPlant::new(self.params.clone(), self.seed)
-            .map(|p| p.channels())
-            .unwrap_or(0)
+        self.params.n()
     }
 
     /// True while no Controller has taken this plant.
