@@ -3,7 +3,9 @@ emulator (the simulated robot behind docs/protocol.md) on the other, the loop on
 clock. Judged by the emulated lab's force sensor and pumps, never by the estimator.
 
 Timing bounds are wall-clock and generous where the 2-core CI machine may be loaded; each is
-stated as the property it checks.
+stated as the property it checks. Tests that are not about losing the link give it a patient
+timeout (LINK_PATIENT periods): the emulator is an ordinary thread, and a VM stall of a few tens
+of ms is not what they test.
 """
 
 import time
@@ -12,6 +14,8 @@ import numpy as np
 import pytest
 
 import softforce as sf
+
+LINK_PATIENT = 100  # periods (0.4 s at 250 Hz) before link_lost, for tests not about the link
 
 
 def wait_for(condition, timeout_s):
@@ -58,7 +62,9 @@ def test_virtual_clock_is_refused_for_serial(sfa_link):
 def test_volume_hold_and_force_control_over_the_link(sfa_link):
     emu, path = sfa_link
     cfg = sf.ControllerConfig.sfa_paper()
-    with sf.Controller(cfg, sf.SerialPlant(path, channels=1), clock="realtime") as ctl:
+    with sf.Controller(
+        cfg, sf.SerialPlant(path, channels=1, link_timeout_periods=LINK_PATIENT), clock="realtime"
+    ) as ctl:
         assert ctl.sim is None  # real hardware as far as the controller knows
         ctl.set_volume([3.0])
         ctl.run_for(2.0)
@@ -81,7 +87,9 @@ def test_corrupted_frames_are_counted_and_survived():
     path = emu.start_pty()
     try:
         with sf.Controller(
-            sf.ControllerConfig.sfa_paper(), sf.SerialPlant(path, channels=1), clock="realtime"
+            sf.ControllerConfig.sfa_paper(),
+            sf.SerialPlant(path, channels=1, link_timeout_periods=LINK_PATIENT),
+            clock="realtime",
         ) as ctl:
             ctl.set_volume([2.0])
             ctl.run_for(1.5)
@@ -123,7 +131,7 @@ def test_stopping_the_controller_stops_the_device_pumps(sfa_link):
     waiting for the device watchdog (that one is tested with a raw client that goes silent, in
     test_protocol_doc.py)."""
     emu, path = sfa_link
-    plant = sf.SerialPlant(path, channels=1, watchdog_ms=1000)
+    plant = sf.SerialPlant(path, channels=1, watchdog_ms=1000, link_timeout_periods=LINK_PATIENT)
     with sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime") as ctl:
         ctl.set_volume([4.0])
         assert wait_for(lambda: emu.pump_flow_ml_s()[0] > 1.0, 1.0) is not None
@@ -139,7 +147,9 @@ def test_a_device_fault_flag_latches_device_fault():
     path = emu.start_pty()
     try:
         with sf.Controller(
-            sf.ControllerConfig.sfa_paper(), sf.SerialPlant(path, channels=1), clock="realtime"
+            sf.ControllerConfig.sfa_paper(),
+            sf.SerialPlant(path, channels=1, link_timeout_periods=LINK_PATIENT),
+            clock="realtime",
         ) as ctl:
             ctl.set_volume([3.0])  # ~130 kPa at 3 ml
             took_s = wait_for(lambda: ctl.fault is not None, 3.0)

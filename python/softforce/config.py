@@ -30,7 +30,7 @@ FIELDS: dict[str, tuple[str, str]] = {
     "pressure_max_kpa": ("scalar", "filtered pressure above this latches over_pressure (kPa)"),
     "pressure_min_kpa": ("scalar", "filtered pressure below this latches under_pressure (kPa)"),
     "volume_gain_per_s": ("scalar", "volume-hold gain (1/s)"),
-    "stale_limit_ticks": ("int", "stale samples in a row that latch a fault"),
+    "stale_limit_ticks": ("int", "stale samples in a row that latch stale_samples (not serial)"),
     "overrun_fault_streak": ("int", "overruns in a row that latch the fault overrun (0: never)"),
     "telemetry_capacity": ("int", "telemetry ring capacity (records)"),
     "spin_us": ("int", "busy-wait before each deadline (us; 0 = sleep only)"),

@@ -44,7 +44,8 @@ pub struct ControllerConfig {
     pub pressure_min_kpa: f64,
     /// Proportional gain of volume hold (1/s): flow = gain * (target - volume).
     pub volume_gain_per_s: f64,
-    /// This many stale samples in a row latch a fault (`stale_samples`, or `link_lost` on serial).
+    /// This many stale samples in a row latch `stale_samples` (simulated and in-process plants;
+    /// on a serial plant its own `link_timeout_periods` decides `link_lost`).
     pub stale_limit_ticks: u32,
     /// This many overruns in a row latch the fault `overrun` (real-time clock only); 0 = never.
     pub overrun_fault_streak: u32,

@@ -174,7 +174,9 @@ pub struct ControlStep {
     alpha: f64,
     period_s: f64,
     layout: Layout,
-    /// True when stale samples mean a lost serial link rather than a stalled plant.
+    /// A serial plant decides link loss itself (its `link_timeout_periods`; the runtime latches
+    /// `LinkLost` from it): two free-running 250 Hz clocks make single stale ticks normal there,
+    /// so the stale streak latches only for in-process plants.
     serial: bool,
 
     mode: Mode,
@@ -319,12 +321,8 @@ impl ControlStep {
         } else if !sample.fresh {
             tick_flags |= flags::STALE;
             self.stale_streak += 1;
-            if self.stale_streak >= self.cfg.stale_limit_ticks {
-                self.latch(if self.serial {
-                    Fault::LinkLost
-                } else {
-                    Fault::StaleSamples
-                });
+            if !self.serial && self.stale_streak >= self.cfg.stale_limit_ticks {
+                self.latch(Fault::StaleSamples);
             }
         } else {
             self.stale_streak = 0;
@@ -467,5 +465,68 @@ fn gains_of(cfg: &ControllerConfig) -> Gains<'_> {
         g_p: &cfg.g_p,
         g_i: &cfg.g_i,
         g_d: &cfg.g_d,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(pressure_kpa: f64, volume_ml: f64, fresh: bool) -> Sample {
+        let mut s = Sample::default();
+        s.pressure_kpa[0] = pressure_kpa;
+        s.volume_ml[0] = volume_ml;
+        s.fresh = fresh;
+        s
+    }
+
+    fn holding(serial: bool) -> (ControlStep, Vec<f64>) {
+        let cfg = ControllerConfig::sfa_paper();
+        let mut step = ControlStep::new(cfg.clone(), serial);
+        let record = vec![0.0; step.layout().width()];
+        step.set_mode(Mode::volume_hold(&[3.0], &cfg).unwrap());
+        (step, record)
+    }
+
+    #[test]
+    fn a_stale_streak_latches_stale_samples_with_zero_flow() {
+        let (mut step, mut record) = holding(false);
+        step.step(&sample(100.0, 2.0, true), &mut record);
+        assert!(step.flow_cmd()[0] > 0.0);
+        let limit = step.config().stale_limit_ticks;
+        for _ in 1..limit {
+            step.step(&sample(100.0, 2.0, false), &mut record);
+            assert_eq!(step.fault(), None);
+        }
+        step.step(&sample(100.0, 2.0, false), &mut record);
+        assert_eq!(step.fault(), Some(Fault::StaleSamples));
+        assert_eq!(step.flow_cmd()[0], 0.0);
+        assert_eq!(
+            record[telemetry::FAULT],
+            f64::from(Fault::StaleSamples as u8)
+        );
+    }
+
+    #[test]
+    fn a_serial_plant_leaves_link_loss_to_the_plant() {
+        let (mut step, mut record) = holding(true);
+        for _ in 0..100 {
+            step.step(&sample(100.0, 2.0, false), &mut record);
+        }
+        assert_eq!(step.fault(), None);
+        assert_eq!(record[telemetry::FLAGS] as u32 & flags::STALE, flags::STALE);
+    }
+
+    #[test]
+    fn a_nan_reading_latches_sensor_invalid_and_clear_fault_resumes_idle() {
+        let (mut step, mut record) = holding(false);
+        step.step(&sample(f64::NAN, 2.0, true), &mut record);
+        assert_eq!(step.fault(), Some(Fault::SensorInvalid));
+        assert_eq!(step.flow_cmd()[0], 0.0);
+        step.clear_fault();
+        step.step(&sample(100.0, 2.0, true), &mut record);
+        assert_eq!(step.fault(), None);
+        assert_eq!(step.mode(), Mode::Idle);
+        assert_eq!(step.flow_cmd()[0], 0.0);
     }
 }

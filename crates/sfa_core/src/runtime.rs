@@ -514,6 +514,10 @@ impl Worker {
             }
             // 3. The tick.
             self.plant.read(&mut sample);
+            if self.plant.link_stats().is_some_and(|link| link.link_lost) {
+                // Latched before the step, so this very tick commands zero flow.
+                self.step.latch(Fault::LinkLost);
+            }
             self.step.step(&sample, &mut record);
             self.plant.write(self.step.flow_cmd(), period_s);
             let compute_ns = match self.clock {
