@@ -355,7 +355,10 @@ class Link:
             return rx is not None and rx.ftype == HELLO_REPLY
 
         rx = self.wait(cond, 1.0, "a HELLO_REPLY")
-        assert all(r.ftype == SAMPLE for r in self.rx[start:-1]), self.rx[start:]
+        # Before the reply only SAMPLEs (from an earlier session) may come; frames after it may
+        # already be in self.rx when several arrived in one read.
+        before = self.rx[start : start + next(i for i, r in enumerate(self.rx[start:]) if r is rx)]
+        assert all(r.ftype == SAMPLE for r in before), self.rx[start:]
         return rx, seq
 
 
@@ -424,7 +427,10 @@ def test_hello_reply_version_channels_units_limits(device):
     first = link.wait(lambda rx: rx is not None and rx.ftype == SAMPLE, 0.1, "the first SAMPLE")
     assert first.msg.ack_seq == hello_seq
     assert len(first.msg.channels) == h.channels
-    assert first.seq == (reply.seq + 1) & 0xFF, "§3: the device adds 1 per frame it sends"
+    # The frame just before it may be a second HELLO_REPLY when the host re-sent its HELLO
+    # (§10 step 2, every 100 ms) before the first reply came: compare with that frame.
+    i = next(k for k, r in enumerate(link.rx) if r is first)
+    assert first.seq == (link.rx[i - 1].seq + 1) & 0xFF, "§3: the device adds 1 per frame it sends"
 
 
 # ------------------------------------------------------------------ 2. streaming (§8, §3, §4)
@@ -452,7 +458,9 @@ def test_samples_stream_at_the_device_rate(session):
     measured = len(steps) / span_s
     wall = len(steps) / (frames[-1].t - frames[0].t)
     print(f"\n{len(frames)} SAMPLEs: {measured:.1f} Hz device time, {wall:.1f} Hz wall clock")
-    assert measured == pytest.approx(rate, rel=0.02), f"{measured:.1f} Hz by device time"
+    # §8 Timing: a device that falls behind sends no SAMPLE for the periods it missed, so the
+    # rate by device time may fall short of the nominal one (on a stalled VM), never exceed it.
+    assert 0.9 * rate <= measured <= 1.02 * rate, f"{measured:.1f} Hz by device time"
     assert wall == pytest.approx(rate, rel=0.1), f"{wall:.1f} Hz by the host's clock"
     assert statistics.median(steps) == pytest.approx(period_us, rel=0.05)
     # one period per SAMPLE. On a loaded host the emulator now and then measures late and then
