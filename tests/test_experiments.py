@@ -47,7 +47,13 @@ def test_repeatability_sigma_p_is_what_the_history_leaves():
     assert rep.visits.sum() == 40 and len(rep.order) == 40
     sigma = np.nanmean(rep.sigma_p_kpa)
     assert 0.3 < sigma < 6.0, f"sigma(P) {sigma:.2f} kPa (paper 0.88..4.02)"
-    assert "not observable from the host" in ex.format_table_i(rep)
+    # sigma(x) from the simulated rail potentiometer: the same history, seen in position.
+    sigma_x = np.nanmean(rep.sigma_x_mm)
+    assert 0.01 < sigma_x < 1.0, f"sigma(x) {sigma_x:.3f} mm (paper 0.12..0.29)"
+    # Settled extensions grow with volume (about 50 mm per ml at 20 mm^2): a real position.
+    by_level = [rep.extension_mm[rep.order == i, 0].mean() for i in range(len(rep.levels_pct))]
+    assert np.all(np.diff([x for x in by_level if np.isfinite(x)]) > 0)
+    assert "position sensor" in ex.format_table_i(rep)
 
 
 def test_sensing_errors_are_against_the_true_load():

@@ -70,7 +70,9 @@ def test_volume_hold_and_force_control_over_the_link(sfa_link):
         ctl.run_for(2.0)
         tel = ctl.telemetry()
         assert tel["volume_ml"][-1, 0] == pytest.approx(3.0, abs=0.01)
-        assert np.all(np.isnan(tel["force_true_n"]))  # no reference sensor on a serial plant
+        # No reference sensors on a serial plant: the host cannot see the true force or position.
+        assert np.all(np.isnan(tel["force_true_n"]))
+        assert np.all(np.isnan(tel["extension_true_mm"]))
         emu.sim.clamp()
         ctl.set_force([4.0])
         ctl.run_for(5.0)

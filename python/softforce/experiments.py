@@ -181,6 +181,9 @@ class Repeatability:
     pressure_kpa: np.ndarray  # visits x n: settled filtered pressure of each visit
     sigma_p_kpa: np.ndarray  # levels x n: standard deviation over the visits of each level
     visits: np.ndarray  # visits per level
+    extension_mm: np.ndarray  # visits x n: settled extension (the lab's position sensor; NaN
+    #                           where the plant has none, as on serial pumps)
+    sigma_x_mm: np.ndarray  # levels x n
 
 
 def repeatability(
@@ -195,13 +198,15 @@ def repeatability(
 ) -> Repeatability:
     """Drive every pump to volume levels in random order, ``visits`` times in all, with the
     tip free; after ``settle_s`` at each, average the filtered pressure over ``average_s``.
-    sigma(P) per level is what hysteresis and stress relaxation leave from the history.
-    The tip position (sigma(x)) is not in the telemetry: no host-side sensor measures it."""
+    sigma(P) per level is what hysteresis and stress relaxation leave from the history;
+    sigma(x) the same for the extension, from the reference position sensor
+    (``extension_true_mm``, the paper's rail potentiometer; NaN where the plant has none)."""
     levels = np.asarray(list(levels_pct), dtype=float)
     n = ctl.config.n
     rng = np.random.default_rng(seed)
     order = rng.integers(0, len(levels), size=visits)
     pressure = np.zeros((visits, n))
+    extension = np.zeros((visits, n))
     sim = ctl.sim
     if sim is not None:
         sim.release()
@@ -209,15 +214,19 @@ def repeatability(
         ctl.set_volume([levels[level] / 100.0 * VOLUME_MAX_ML] * n)
         ctl.run_for(settle_s)
         tel = ctl.telemetry()
-        pressure[k] = tel["pressure_kpa"][tel["t_s"] >= tel["t_s"][-1] - average_s + 1e-9].mean(0)
+        settled = tel[tel["t_s"] >= tel["t_s"][-1] - average_s + 1e-9]
+        pressure[k] = settled["pressure_kpa"].mean(0)
+        extension[k] = settled["extension_true_mm"].mean(0)
         if progress and (k + 1) % max(1, visits // 10) == 0:
             progress(f"  repeatability: {k + 1}/{visits} visits")
     counts = np.bincount(order, minlength=len(levels))
     sigma = np.full((len(levels), n), np.nan)
+    sigma_x = np.full((len(levels), n), np.nan)
     for i in range(len(levels)):
         if counts[i] >= 2:
             sigma[i] = pressure[order == i].std(axis=0, ddof=1)
-    return Repeatability(levels, order, pressure, sigma, counts)
+            sigma_x[i] = extension[order == i].std(axis=0, ddof=1)
+    return Repeatability(levels, order, pressure, sigma, counts, extension, sigma_x)
 
 
 @dataclass
@@ -339,18 +348,25 @@ def format_table_i(result: Repeatability) -> str:
         f"{'':>9} {'ours (paper)':>14} {'ours (paper)':>16}",
     ]
     paper = {round(v, 1): (sx, sp) for v, sx, sp in PAPER_TABLE_I}
-    for level, sigma, count in zip(
-        result.levels_pct, result.sigma_p_kpa, result.visits, strict=True
+
+    def cell(sigma: np.ndarray, width: int) -> str:
+        return f"{np.mean(sigma):{width}.2f}" if np.all(np.isfinite(sigma)) else f"{'n/a':>{width}}"
+
+    for level, sigma, sigma_x, count in zip(
+        result.levels_pct, result.sigma_p_kpa, result.sigma_x_mm, result.visits, strict=True
     ):
         sx, sp = paper.get(round(level, 1), (float("nan"), float("nan")))
-        ours = f"{np.mean(sigma):9.2f}" if np.all(np.isfinite(sigma)) else f"{'-':>9}"
-        lines.append(f"{level:9.2f} {'n/a':>7} ({sx:4.2f}) {ours} ({sp:4.2f}) {count:7d}")
-    mean_sigma = float(np.nanmean(result.sigma_p_kpa))
+        lines.append(
+            f"{level:9.2f} {cell(sigma_x, 7)} ({sx:4.2f}) {cell(sigma, 9)} ({sp:4.2f}) {count:7d}"
+        )
     sx, sp = PAPER_TABLE_I_MEAN
-    lines.append(f"{'mu':>9} {'n/a':>7} ({sx:4.2f}) {mean_sigma:9.2f} ({sp:4.2f})")
+    finite_x = result.sigma_x_mm[np.isfinite(result.sigma_x_mm)]
+    mean_x_text = f"{finite_x.mean():7.2f}" if finite_x.size else f"{'n/a':>7}"
+    mean_sigma = float(np.nanmean(result.sigma_p_kpa))
+    lines.append(f"{'mu':>9} {mean_x_text} ({sx:4.2f}) {mean_sigma:9.2f} ({sp:4.2f})")
     lines.append(
-        "sigma(x): not observable from the host (the telemetry has no tip position); "
-        "sigma(P) is the mean over actuators"
+        "sigma(x) from the lab's position sensor (extension_true_mm; n/a without one), "
+        "sigma(P) from the filtered line pressure; both the mean over actuators"
     )
     return "\n".join(lines)
 

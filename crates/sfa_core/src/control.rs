@@ -456,6 +456,11 @@ impl ControlStep {
         put(record, l.force_setpoint_n(), self.setpoint.as_slice());
         let truth = &mut record[l.force_true_n()..l.force_true_n() + m];
         truth.copy_from_slice(&sample.force_true_n[..m]);
+        put(
+            record,
+            l.extension_true_mm(),
+            &sample.extension_true_mm[..n],
+        );
         debug_assert_eq!(record.len(), l.width(), "record width for n={n} m={m}");
     }
 }

@@ -18,6 +18,9 @@ pub struct Sample {
     pub volume_ml: [f64; MAX_CHANNELS],
     /// True contact force from a reference force/torque sensor (N); NaN where there is none.
     pub force_true_n: [f64; MAX_AXES],
+    /// True extension of each actuator from a reference position sensor (mm; the paper's
+    /// linear potentiometer on the rail); NaN where there is none.
+    pub extension_true_mm: [f64; MAX_CHANNELS],
     /// Device status and fault bits (see `device_flags`); 0 when all is well.
     pub device_flags: u32,
     /// False when no new sample has arrived since the last `read` (the value is the old one).
@@ -30,6 +33,7 @@ impl Default for Sample {
             pressure_kpa: [0.0; MAX_CHANNELS],
             volume_ml: [0.0; MAX_CHANNELS],
             force_true_n: [f64::NAN; MAX_AXES],
+            extension_true_mm: [f64::NAN; MAX_CHANNELS],
             device_flags: 0,
             fresh: false,
         }

@@ -1292,6 +1292,7 @@ impl SimPlant {
                 self.st.pressure[i] + a.damping(self.st.flow[i]) + a.noise * self.rng.normal();
             s.pressure_kpa[i] = quantise(raw, m.resolution);
             s.volume_ml[i] = self.st.v_pump[i];
+            s.extension_true_mm[i] = self.st.x[i];
         }
         let f = EnvLin::of(self.env, m.k_fix).contact_force(&self.st.tip);
         if m.axes == 1 {

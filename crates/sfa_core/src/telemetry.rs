@@ -82,10 +82,13 @@ impl Layout {
     pub fn force_true_n(&self) -> usize {
         SCALARS + 6 * self.n + 2 * self.m
     }
+    pub fn extension_true_mm(&self) -> usize {
+        SCALARS + 6 * self.n + 3 * self.m
+    }
 
     /// Record width in f64 slots.
     pub fn width(&self) -> usize {
-        SCALARS + 6 * self.n + 3 * self.m
+        SCALARS + 7 * self.n + 3 * self.m
     }
 
     pub fn fields(&self) -> Vec<Field> {
@@ -120,6 +123,7 @@ impl Layout {
             vector("force_n", self.force_n(), m),
             vector("force_setpoint_n", self.force_setpoint_n(), m),
             vector("force_true_n", self.force_true_n(), m),
+            vector("extension_true_mm", self.extension_true_mm(), n),
         ]
     }
 }
