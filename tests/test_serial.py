@@ -28,6 +28,12 @@ def wait_for(condition, timeout_s):
     return None
 
 
+def sfa_controller(path, link_timeout_periods=LINK_PATIENT):
+    """The paper's SFA config on the real-time clock, over the serial plant at `path`."""
+    plant = sf.SerialPlant(path, channels=1, link_timeout_periods=link_timeout_periods)
+    return sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime")
+
+
 @pytest.fixture
 def sfa_link():
     emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
@@ -61,10 +67,7 @@ def test_virtual_clock_is_refused_for_serial(sfa_link):
 
 def test_volume_hold_and_force_control_over_the_link(sfa_link):
     emu, path = sfa_link
-    cfg = sf.ControllerConfig.sfa_paper()
-    with sf.Controller(
-        cfg, sf.SerialPlant(path, channels=1, link_timeout_periods=LINK_PATIENT), clock="realtime"
-    ) as ctl:
+    with sfa_controller(path) as ctl:
         assert ctl.sim is None  # real hardware as far as the controller knows
         ctl.set_volume([3.0])
         ctl.run_for(2.0)
@@ -88,11 +91,7 @@ def test_corrupted_frames_are_counted_and_survived():
     emu = sf.Emulator(sf.SimPlant.sfa(seed=1), corrupt_every_n_frames=7)
     path = emu.start_pty()
     try:
-        with sf.Controller(
-            sf.ControllerConfig.sfa_paper(),
-            sf.SerialPlant(path, channels=1, link_timeout_periods=LINK_PATIENT),
-            clock="realtime",
-        ) as ctl:
+        with sfa_controller(path) as ctl:
             ctl.set_volume([2.0])
             ctl.run_for(1.5)
             tel = ctl.telemetry()
@@ -107,9 +106,7 @@ def test_corrupted_frames_are_counted_and_survived():
 
 def test_cutting_the_link_latches_link_lost_and_stops_the_pumps(sfa_link):
     emu, path = sfa_link
-    with sf.Controller(
-        sf.ControllerConfig.sfa_paper(), sf.SerialPlant(path, channels=1), clock="realtime"
-    ) as ctl:
+    with sfa_controller(path, link_timeout_periods=10) as ctl:  # the default timeout
         ctl.set_volume([4.0])  # still inflating when the link goes
         ctl.run_for(0.2)
         emu.stop()
@@ -148,11 +145,7 @@ def test_a_device_fault_flag_latches_device_fault():
     emu = sf.Emulator(sf.SimPlant.sfa(seed=1), pressure_max_kpa=100.0)
     path = emu.start_pty()
     try:
-        with sf.Controller(
-            sf.ControllerConfig.sfa_paper(),
-            sf.SerialPlant(path, channels=1, link_timeout_periods=LINK_PATIENT),
-            clock="realtime",
-        ) as ctl:
+        with sfa_controller(path) as ctl:
             ctl.set_volume([3.0])  # ~130 kPa at 3 ml
             took_s = wait_for(lambda: ctl.fault is not None, 3.0)
             ctl.run_for(0.05)
