@@ -34,6 +34,8 @@
 //!   ~3 %; 0.2 ml lowers them by ~2 % and ~25 %. `SimCommand::AirVolume` changes it during a
 //!   run. Linearised about the previous substep's pressure, so the solve is implicit to first
 //!   order and stays stable with much air against a clamp (where an explicit law oscillates).
+//!   At 10 % of atmospheric (absolute) the line cavitates: a vapour cavity takes up whatever the
+//!   pumps withdraw, so a hard pull holds the chamber there instead of below vacuum.
 //! * **Chamber.** Effective area `A_i(V) = area_mm2 (1 - area_beta exp(-V_act / area_volume_scale_ml))`
 //!   (20 mm2, 0.6, 0.6 ml): the transmission is strongly nonlinear below 2.5 ml (1/a = 54.0 kPa/N
 //!   at 1 ml against 48.5 at 3 ml) and within 0.5 % of its plateau above. `A * 1e-3` is both
@@ -161,6 +163,11 @@ const FD_VOLUME_ML: f64 = 1e-3;
 const FD_FORCE_N: f64 = 1e-2;
 /// The air law is evaluated no lower than this fraction of vacuum (keeps Patm + P > 0).
 const MIN_ABSOLUTE_FRACTION: f64 = 0.1;
+/// At that floor the line cavitates: a vapour cavity opens and takes up whatever liquid the
+/// pumps withdraw (ml per kPa below the floor: so large that the pressure stays at the floor),
+/// and closes again as liquid returns. Without it the linearised air law let a hard pull drive
+/// the chamber below vacuum, which no liquid line reaches.
+const CAVITY_COMPLIANCE_ML_PER_KPA: f64 = 10.0;
 
 // =============================================================================================
 // Parameters
@@ -717,9 +724,14 @@ impl Model {
     /// Air volume in a line at gauge pressure `pressure`, its slope dV_air/dP (<= 0), and the
     /// pressure they were evaluated at (held above near-vacuum so the law stays finite).
     fn air(&self, air0: f64, pressure: f64) -> (f64, f64, f64) {
-        let p = pressure.max(-(1.0 - MIN_ABSOLUTE_FRACTION) * self.atm);
+        let floor = -(1.0 - MIN_ABSOLUTE_FRACTION) * self.atm;
+        let p = pressure.max(floor);
         let abs = self.atm + p;
-        (air0 * self.atm / abs, -air0 * self.atm / (abs * abs), p)
+        let mut slope = -air0 * self.atm / (abs * abs);
+        if pressure <= floor {
+            slope -= CAVITY_COMPLIANCE_ML_PER_KPA;
+        }
+        (air0 * self.atm / abs, slope, p)
     }
 }
 
@@ -2066,6 +2078,35 @@ mod tests {
 
     /// A lot of air against a clamp is where an explicit air law would oscillate (its loop gain
     /// is |dV_air/dP| / c > 1); the linearised-implicit one settles.
+    #[test]
+    fn a_hard_pull_on_a_clamped_actuator_cavitates_instead_of_going_below_vacuum() {
+        let mut p = plant(starting_at(SimParams::sfa(), 2.0));
+        p.sim_command(&SimCommand::Clamp);
+        let before = hold(&mut p, &[2.0], 1.0);
+        let floor = -(1.0 - MIN_ABSOLUTE_FRACTION) * 101.325;
+        let mut lowest = f64::INFINITY;
+        for _ in 0..250 {
+            p.write(&[-5.0], TICK); // 1 s: the pump empties towards 0 ml
+            lowest = lowest.min(p.truth().pressure_kpa[0]);
+        }
+        assert!(
+            lowest > floor - 1.0,
+            "chamber at {lowest} kPa, below the cavitation floor"
+        );
+        assert!(
+            lowest < floor + 5.0,
+            "the pull never reached the floor: {lowest} kPa"
+        );
+        // The cavity closes as liquid returns: back at 2.0 ml, the pressure is what it was.
+        let after = hold(&mut p, &[2.0], 3.0);
+        assert!(
+            (after.pressure_kpa[0] - before.pressure_kpa[0]).abs() < 10.0,
+            "{} kPa before, {} after",
+            before.pressure_kpa[0],
+            after.pressure_kpa[0]
+        );
+    }
+
     #[test]
     fn much_air_against_a_clamp_settles() {
         let mut params = starting_at(ideal_body(quiet(SimParams::sfa())), 3.0);
