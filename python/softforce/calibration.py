@@ -818,7 +818,7 @@ class Calibration:
         lines += ["", "# piecewise line damping per actuator (paper, eq. for D_V)", "[damping]"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in d["damping"].items()]
         lines += ["", "[metadata]"]
-        lines += [f"{_toml_key(k)} = {_toml_any(v)}" for k, v in d["metadata"].items()]
+        lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d["metadata"].items()]
         path.write_text("\n".join(lines) + "\n")
         return path
 
@@ -1111,11 +1111,3 @@ def _plain(value: Any) -> Any:
 
 def _toml_key(key: str) -> str:
     return key if key.replace("_", "").replace("-", "").isalnum() else json.dumps(key)
-
-
-def _toml_any(value: Any) -> str:
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_any(v) for v in value) + "]"
-    return _toml_value(value)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -145,14 +147,19 @@ def _config_error(field: str, rule: str) -> ConfigError:
 
 
 def _toml_value(value: Any) -> str:
-    if isinstance(value, list):
+    """One TOML value: arrays, booleans, integers, strings, and floats written exactly."""
+    if isinstance(value, list | tuple):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, int):
         return str(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a valid TOML basic string
     if isinstance(value, float):
-        if value != value or value in (float("inf"), float("-inf")):
-            return {True: "nan"}.get(value != value, "inf" if value > 0 else "-inf")
-        return repr(value)  # shortest repr that round-trips exactly
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)  # the shortest repr that round-trips exactly
     raise TypeError(f"cannot write {value!r} to TOML")

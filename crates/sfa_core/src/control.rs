@@ -39,85 +39,73 @@ impl Mode {
 
     /// A volume hold, checked against the config's volume limits.
     pub fn volume_hold(volume_ml: &[f64], cfg: &ControllerConfig) -> Result<Mode, ConfigError> {
-        let n = cfg.n();
-        if volume_ml.len() != n {
-            return Err(ConfigError::new(
-                "volume_ml",
-                format!(
-                    "needs one target per actuator (n = {n}); got {}",
-                    volume_ml.len()
-                ),
-            ));
-        }
-        let mut target = [0.0; MAX_CHANNELS];
-        for (i, &v) in volume_ml.iter().enumerate() {
-            if !(v.is_finite() && v >= cfg.volume_min_ml && v <= cfg.volume_max_ml) {
-                return Err(ConfigError::new(
-                    "volume_ml",
-                    format!(
-                        "targets must lie in [volume_min_ml, volume_max_ml] = [{}, {}]; \
-                         channel {i} is {v}",
-                        cfg.volume_min_ml, cfg.volume_max_ml
-                    ),
-                ));
-            }
-            target[i] = v;
-        }
-        Ok(Mode::VolumeHold { volume_ml: target })
+        let (lo, hi) = (cfg.volume_min_ml, cfg.volume_max_ml);
+        let volume_ml = checked(
+            "volume_ml",
+            volume_ml,
+            cfg.n(),
+            "target per actuator",
+            |v| {
+                (v >= lo && v <= hi).then_some(()).ok_or_else(|| {
+                    format!("must lie in [volume_min_ml, volume_max_ml] = [{lo}, {hi}]")
+                })
+            },
+        )?;
+        Ok(Mode::VolumeHold { volume_ml })
     }
 
     /// A constant flow, checked against the flow limit.
     pub fn flow(flow_ml_s: &[f64], cfg: &ControllerConfig) -> Result<Mode, ConfigError> {
-        let n = cfg.n();
-        if flow_ml_s.len() != n {
-            return Err(ConfigError::new(
-                "flow_ml_s",
-                format!(
-                    "needs one flow per actuator (n = {n}); got {}",
-                    flow_ml_s.len()
-                ),
-            ));
-        }
-        let mut flow = [0.0; MAX_CHANNELS];
-        for (i, &q) in flow_ml_s.iter().enumerate() {
-            if !(q.is_finite() && q.abs() <= cfg.flow_limit_ml_s) {
-                return Err(ConfigError::new(
-                    "flow_ml_s",
-                    format!(
-                        "must lie within +/- flow_limit_ml_s = {}; channel {i} is {q}",
-                        cfg.flow_limit_ml_s
-                    ),
-                ));
-            }
-            flow[i] = q;
-        }
-        Ok(Mode::Flow { flow_ml_s: flow })
+        let limit = cfg.flow_limit_ml_s;
+        let flow_ml_s = checked("flow_ml_s", flow_ml_s, cfg.n(), "flow per actuator", |q| {
+            (q.abs() <= limit)
+                .then_some(())
+                .ok_or_else(|| format!("must lie within +/- flow_limit_ml_s = {limit}"))
+        })?;
+        Ok(Mode::Flow { flow_ml_s })
     }
 
     /// A force setpoint, checked for shape and finiteness.
     pub fn force(force_n: &[f64], cfg: &ControllerConfig) -> Result<Mode, ConfigError> {
-        let m = cfg.m();
-        if force_n.len() != m {
-            return Err(ConfigError::new(
-                "force_n",
-                format!(
-                    "needs one value per Cartesian axis (m = {m}); got {}",
-                    force_n.len()
-                ),
-            ));
-        }
-        let mut setpoint = [0.0; MAX_AXES];
-        for (i, &f) in force_n.iter().enumerate() {
-            if !f.is_finite() {
-                return Err(ConfigError::new(
-                    "force_n",
-                    format!("axis {i} is not finite: {f}"),
-                ));
-            }
-            setpoint[i] = f;
-        }
-        Ok(Mode::Force { force_n: setpoint })
+        let full: [f64; MAX_CHANNELS] = checked(
+            "force_n",
+            force_n,
+            cfg.m(),
+            "value per Cartesian axis",
+            |_| Ok(()),
+        )?;
+        let mut force_n = [0.0; MAX_AXES];
+        force_n.copy_from_slice(&full[..MAX_AXES]);
+        Ok(Mode::Force { force_n })
     }
+}
+
+/// `values` copied into a fixed array after checking its length (`len`, one `what` each) and
+/// that every value is finite and passes `rule`; errors name `field` and the offending index.
+fn checked(
+    field: &str,
+    values: &[f64],
+    len: usize,
+    what: &str,
+    rule: impl Fn(f64) -> Result<(), String>,
+) -> Result<[f64; MAX_CHANNELS], ConfigError> {
+    if values.len() != len {
+        return Err(ConfigError::new(
+            field,
+            format!("needs one {what} ({len}); got {}", values.len()),
+        ));
+    }
+    let mut out = [0.0; MAX_CHANNELS];
+    for (i, &x) in values.iter().enumerate() {
+        let verdict = if x.is_finite() {
+            rule(x)
+        } else {
+            Err("must be finite".to_string())
+        };
+        verdict.map_err(|rule| ConfigError::new(field, format!("{rule}; entry {i} is {x}")))?;
+        out[i] = x;
+    }
+    Ok(out)
 }
 
 /// A latched fault: the loop commands zero flow until `clear_fault`.

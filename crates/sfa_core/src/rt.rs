@@ -53,6 +53,18 @@ pub struct RealtimeOptions {
     pub require: bool,
 }
 
+impl RealtimeOptions {
+    /// Ask for nothing: SCHED_OTHER, no memory lock, no pinning (timer slack is still set).
+    pub fn none() -> Self {
+        Self {
+            fifo_priority: 0,
+            lock_memory: false,
+            cpu: None,
+            require: false,
+        }
+    }
+}
+
 impl Default for RealtimeOptions {
     fn default() -> Self {
         Self {
@@ -207,10 +219,8 @@ mod tests {
     #[test]
     fn a_cpu_beyond_the_cpu_set_is_refused_not_a_panic() {
         let options = RealtimeOptions {
-            fifo_priority: 0,
-            lock_memory: false,
             cpu: Some(libc::CPU_SETSIZE as usize + 7),
-            require: false,
+            ..RealtimeOptions::none()
         };
         // On a thread of its own: the affinity must not leak to the test harness's thread.
         let report = std::thread::spawn(move || apply(&options)).join().unwrap();

@@ -74,7 +74,6 @@ struct Shared {
     mode: AtomicU8,
     lateness: Histogram,
     compute: Histogram,
-    link: OnceLock<()>,
     link_frames_ok: AtomicU64,
     link_frames_bad: AtomicU64,
     link_timeouts: AtomicU64,
@@ -129,6 +128,8 @@ pub struct LoopHandle {
     layout: Layout,
     clock: ClockKind,
     simulated: bool,
+    /// The plant is a serial link: `stats()` then reports the link counters.
+    serial: bool,
     /// Records drained from the ring, not yet taken (flat, `layout.width()` per record).
     pending: Vec<f64>,
 }
@@ -172,6 +173,7 @@ impl LoopHandle {
             layout,
             clock,
             simulated,
+            serial,
             pending: Vec::new(),
         };
         if clock == ClockKind::Realtime {
@@ -406,7 +408,7 @@ impl LoopHandle {
         let s = &self.shared;
         let ticks = s.ticks.load(Ordering::Acquire);
         let skipped = s.skipped.load(Ordering::Acquire);
-        let link = s.link.get().map(|_| LinkStats {
+        let link = self.serial.then(|| LinkStats {
             frames_ok: s.link_frames_ok.load(Ordering::Relaxed),
             frames_bad: s.link_frames_bad.load(Ordering::Relaxed),
             link_timeouts: s.link_timeouts.load(Ordering::Relaxed),
@@ -465,9 +467,6 @@ impl Worker {
         if self.clock == ClockKind::Realtime {
             let report = rt::apply(&self.realtime);
             let _ = self.shared.realtime.set(report);
-        }
-        if self.plant.link_stats().is_some() {
-            let _ = self.shared.link.set(());
         }
         let width = self.step.layout().width();
         let rate_hz = self.step.config().rate_hz;

@@ -86,6 +86,12 @@ impl Layout {
         SCALARS + 6 * self.n + 3 * self.m
     }
 
+    /// One scalar field (e.g. `TICK`) of every record in `flat` (records back to back, as
+    /// `LoopHandle::take_telemetry` returns them).
+    pub fn column(&self, flat: &[f64], slot: usize) -> Vec<f64> {
+        flat.chunks_exact(self.width()).map(|r| r[slot]).collect()
+    }
+
     /// Record width in f64 slots.
     pub fn width(&self) -> usize {
         SCALARS + 7 * self.n + 3 * self.m

@@ -12,7 +12,7 @@ use sfa_core::control::Fault;
 use sfa_core::plant::{Plant, Sample};
 use sfa_core::rt::{self, RealtimeOptions};
 use sfa_core::runtime::{ClockKind, LoopHandle};
-use sfa_core::telemetry::{self, flags, Layout};
+use sfa_core::telemetry::{self, flags};
 use sfa_core::ControllerConfig;
 
 const RATE_HZ: f64 = 500.0; // period 2 ms
@@ -60,25 +60,12 @@ fn slow_plant() -> (Box<dyn Plant>, Arc<Mutex<Vec<f64>>>) {
 }
 
 /// SCHED_OTHER on purpose: a SCHED_FIFO thread busy 150 % of every period would hog a CPU.
-fn no_realtime() -> RealtimeOptions {
-    RealtimeOptions {
-        fifo_priority: 0,
-        lock_memory: false,
-        cpu: None,
-        require: false,
-    }
-}
-
 fn config(streak: u32) -> ControllerConfig {
     let mut cfg = ControllerConfig::sfa_paper();
     cfg.rate_hz = RATE_HZ;
     cfg.overrun_fault_streak = streak;
     cfg.telemetry_capacity = 1 << 14;
     cfg
-}
-
-fn column(flat: &[f64], layout: Layout, slot: usize) -> Vec<f64> {
-    flat.chunks_exact(layout.width()).map(|r| r[slot]).collect()
 }
 
 fn has(flag_field: f64, bit: u32) -> bool {
@@ -89,8 +76,13 @@ fn has(flag_field: f64, bit: u32) -> bool {
 fn a_streak_of_overruns_latches_the_fault_with_zero_flow_and_keeps_telemetry() {
     const STREAK: u32 = 5;
     let (plant, writes) = slow_plant();
-    let mut h =
-        LoopHandle::start(config(STREAK), plant, ClockKind::Realtime, no_realtime()).unwrap();
+    let mut h = LoopHandle::start(
+        config(STREAK),
+        plant,
+        ClockKind::Realtime,
+        RealtimeOptions::none(),
+    )
+    .unwrap();
     h.set_flow(&[1.0]).unwrap();
     let deadline = Instant::now() + Duration::from_secs(5);
     while h.fault().is_none() && Instant::now() < deadline {
@@ -110,12 +102,13 @@ fn a_streak_of_overruns_latches_the_fault_with_zero_flow_and_keeps_telemetry() {
     let stats = h.stats();
     let layout = h.layout();
     let flat = h.take_telemetry();
-    let ticks = column(&flat, layout, telemetry::TICK);
-    let fault = column(&flat, layout, telemetry::FAULT);
-    let flag = column(&flat, layout, telemetry::FLAGS);
-    let mode = column(&flat, layout, telemetry::MODE);
-    let flow = column(&flat, layout, layout.flow_cmd_ml_s());
-    let slots: Vec<u64> = column(&flat, layout, telemetry::T_S)
+    let ticks = layout.column(&flat, telemetry::TICK);
+    let fault = layout.column(&flat, telemetry::FAULT);
+    let flag = layout.column(&flat, telemetry::FLAGS);
+    let mode = layout.column(&flat, telemetry::MODE);
+    let flow = layout.column(&flat, layout.flow_cmd_ml_s());
+    let slots: Vec<u64> = layout
+        .column(&flat, telemetry::T_S)
         .iter()
         .map(|t| (t * RATE_HZ).round() as u64)
         .collect();
@@ -195,14 +188,20 @@ fn a_streak_of_overruns_latches_the_fault_with_zero_flow_and_keeps_telemetry() {
 fn without_a_streak_limit_overruns_are_counted_but_never_latch() {
     // The counter-test: the same slow ticks with overrun_fault_streak = 0 keep commanding flow.
     let (plant, _writes) = slow_plant();
-    let mut h = LoopHandle::start(config(0), plant, ClockKind::Realtime, no_realtime()).unwrap();
+    let mut h = LoopHandle::start(
+        config(0),
+        plant,
+        ClockKind::Realtime,
+        RealtimeOptions::none(),
+    )
+    .unwrap();
     h.set_flow(&[1.0]).unwrap();
     h.wait(Duration::from_millis(200), || true);
     h.stop();
     let stats = h.stats();
     let layout = h.layout();
     let flat = h.take_telemetry();
-    let flow = column(&flat, layout, layout.flow_cmd_ml_s());
+    let flow = layout.column(&flat, layout.flow_cmd_ml_s());
     assert_eq!(stats.fault, None);
     assert!(stats.overruns >= 20, "{stats:?}");
     assert_eq!(flow.last().copied(), Some(1.0));

@@ -5,21 +5,8 @@ use std::time::{Duration, Instant};
 use sfa_core::rt::RealtimeOptions;
 use sfa_core::runtime::{ClockKind, LoopHandle};
 use sfa_core::sim::SimPlant;
-use sfa_core::telemetry::{self, Layout};
+use sfa_core::telemetry;
 use sfa_core::ControllerConfig;
-
-fn column(flat: &[f64], layout: Layout, slot: usize) -> Vec<f64> {
-    flat.chunks_exact(layout.width()).map(|r| r[slot]).collect()
-}
-
-fn no_realtime() -> RealtimeOptions {
-    RealtimeOptions {
-        fifo_priority: 0,
-        lock_memory: false,
-        cpu: None,
-        require: false,
-    }
-}
 
 #[test]
 fn virtual_clock_runs_exactly_the_granted_ticks() {
@@ -28,7 +15,7 @@ fn virtual_clock_runs_exactly_the_granted_ticks() {
         cfg,
         Box::new(SimPlant::sfa(1)),
         ClockKind::Virtual,
-        no_realtime(),
+        RealtimeOptions::none(),
     )
     .unwrap();
     h.run_ticks(1000, || true).unwrap();
@@ -38,8 +25,8 @@ fn virtual_clock_runs_exactly_the_granted_ticks() {
     let stats = h.stats();
     assert_eq!(stats.ticks, 1001);
     assert_eq!(flat.len(), 1001 * layout.width());
-    let ticks = column(&flat, layout, telemetry::TICK);
-    let t_s = column(&flat, layout, telemetry::T_S);
+    let ticks = layout.column(&flat, telemetry::TICK);
+    let t_s = layout.column(&flat, telemetry::T_S);
     for (i, (tick, t)) in ticks.iter().zip(&t_s).enumerate() {
         assert_eq!(*tick, i as f64);
         assert_eq!(*t, i as f64 / 250.0);
@@ -58,7 +45,7 @@ fn realtime_clock_skips_and_counts_every_missed_slot() {
         cfg,
         Box::new(SimPlant::see(1)),
         ClockKind::Realtime,
-        no_realtime(),
+        RealtimeOptions::none(),
     )
     .unwrap();
     h.wait(Duration::from_millis(400), || true);
@@ -66,9 +53,10 @@ fn realtime_clock_skips_and_counts_every_missed_slot() {
     let layout = h.layout();
     let flat = h.take_telemetry();
     let stats = h.stats();
-    let ticks = column(&flat, layout, telemetry::TICK);
-    let flags = column(&flat, layout, telemetry::FLAGS);
-    let slots: Vec<u64> = column(&flat, layout, telemetry::T_S)
+    let ticks = layout.column(&flat, telemetry::TICK);
+    let flags = layout.column(&flat, telemetry::FLAGS);
+    let slots: Vec<u64> = layout
+        .column(&flat, telemetry::T_S)
         .iter()
         .map(|t| (t * 1000.0).round() as u64)
         .collect();
@@ -108,7 +96,7 @@ fn stop_returns_promptly_and_is_idempotent() {
         ControllerConfig::sfa_paper(),
         Box::new(SimPlant::sfa(1)),
         ClockKind::Realtime,
-        no_realtime(),
+        RealtimeOptions::none(),
     )
     .unwrap();
     let start = Instant::now();
