@@ -125,6 +125,16 @@ pub enum Fault {
     Overrun = 6,
     /// The filtered pressure fell below `pressure_min_kpa` (suction near vacuum).
     UnderPressure = 7,
+    /// `estop()` was called (any thread, a signal handler, the CLI on SIGINT/SIGTERM).
+    Estop = 8,
+    /// The loop thread panicked; the message is in `LoopHandle::panic_message`.
+    InternalError = 9,
+    /// The device watchdog tripped (the host went quiet); the device refuses motion until the
+    /// host re-arms it (`clear_fault` reconnects).
+    DeviceWatchdog = 10,
+    /// The device rebooted: its clock, sequence or volumes jumped back, or it said it is not
+    /// armed. Volume counters restarted at zero.
+    DeviceReset = 11,
 }
 
 impl Fault {
@@ -137,21 +147,38 @@ impl Fault {
             Fault::DeviceFault => "device_fault",
             Fault::Overrun => "overrun",
             Fault::UnderPressure => "under_pressure",
+            Fault::Estop => "estop",
+            Fault::InternalError => "internal_error",
+            Fault::DeviceWatchdog => "device_watchdog",
+            Fault::DeviceReset => "device_reset",
         }
     }
 
+    /// Every fault, in code order (codes 1..).
+    pub const ALL: [Fault; 11] = [
+        Fault::SensorInvalid,
+        Fault::OverPressure,
+        Fault::StaleSamples,
+        Fault::LinkLost,
+        Fault::DeviceFault,
+        Fault::Overrun,
+        Fault::UnderPressure,
+        Fault::Estop,
+        Fault::InternalError,
+        Fault::DeviceWatchdog,
+        Fault::DeviceReset,
+    ];
+
+    /// Faults of the link that `clear_fault` leaves by reconnecting (re-handshake, re-arm).
+    pub fn needs_reconnect(&self) -> bool {
+        matches!(
+            self,
+            Fault::LinkLost | Fault::DeviceWatchdog | Fault::DeviceReset
+        )
+    }
+
     pub fn from_code(code: u8) -> Option<Fault> {
-        [
-            Fault::SensorInvalid,
-            Fault::OverPressure,
-            Fault::StaleSamples,
-            Fault::LinkLost,
-            Fault::DeviceFault,
-            Fault::Overrun,
-            Fault::UnderPressure,
-        ]
-        .into_iter()
-        .find(|f| *f as u8 == code)
+        Fault::ALL.into_iter().find(|f| *f as u8 == code)
     }
 }
 

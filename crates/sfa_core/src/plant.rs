@@ -1,7 +1,15 @@
 //! The robot as the loop sees it: one trait for the simulated plant and the serial pumps.
 //!
-//! Invariant: `read` and `write` never block and never allocate. They are called on the loop
-//! thread inside a tick, once each per tick, `read` before the control step and `write` after it.
+//! Invariant: `read`, `write`, `elapse`, `link_fault` and `safe_stop` never block and never
+//! allocate. They are called on the loop thread: `read` before the control step and `write` after
+//! it, once each per tick. Everything that may block (reconnecting a serial link) goes through
+//! `LinkControl`, from a thread other than the loop's.
+
+use std::sync::Arc;
+
+use crate::config::ControllerConfig;
+use crate::control::Fault;
+use crate::error::{ConfigError, CoreError};
 
 /// Most pump channels (actuators) a plant may have. Fixed so samples and commands are `Copy`
 /// and cross threads without allocation.
@@ -25,6 +33,18 @@ pub struct Sample {
     pub device_flags: u32,
     /// False when no new sample has arrived since the last `read` (the value is the old one).
     pub fresh: bool,
+    /// When it was measured, on the plant's own clock (s): the device clock on a serial link
+    /// (unwrapped), the physics time in the simulator. Differences of it are the honest time
+    /// step for flow and the PID derivative, whatever the loop's ticks did.
+    pub time_s: f64,
+    /// The same instant on the host's CLOCK_MONOTONIC (ns), for a plant that is a separate
+    /// device (serial: the device time mapped through the smallest transit delay seen, so a
+    /// backlog delivered late is seen as old). The loop judges link loss from it. None for
+    /// in-process plants (the simulator), where a stale streak decides instead.
+    pub host_time_ns: Option<u64>,
+    /// Pump flow as the device measured it (ml/s); NaN where the plant does not report it.
+    /// Used instead of differentiating the volume where present.
+    pub flow_ml_s: [f64; MAX_CHANNELS],
 }
 
 impl Default for Sample {
@@ -36,6 +56,9 @@ impl Default for Sample {
             extension_true_mm: [f64::NAN; MAX_CHANNELS],
             device_flags: 0,
             fresh: false,
+            time_s: 0.0,
+            host_time_ns: None,
+            flow_ml_s: [f64::NAN; MAX_CHANNELS],
         }
     }
 }
@@ -99,6 +122,48 @@ pub trait Plant: Send {
     fn link_stats(&self) -> Option<LinkStats> {
         None
     }
+    /// A fault the link itself detected (port failed, device watchdog tripped, device reset);
+    /// the loop latches it before the step. Cleared only by `LinkControl::reconnect`.
+    fn link_fault(&self) -> Option<Fault> {
+        None
+    }
+    /// Loop periods the newest sample may age (by `Sample::host_time_ns`) before the loop
+    /// latches `link_lost`; None for in-process plants.
+    fn link_timeout_periods(&self) -> Option<u32> {
+        None
+    }
+    /// The link's handle for other threads (e-stop, reconnect, I/O thread priority); None for
+    /// in-process plants.
+    fn link(&self) -> Option<Arc<dyn LinkControl>> {
+        None
+    }
+    /// Check the controller configuration against what the plant can do (a serial device's
+    /// HELLO limits); the error names the field and both values.
+    fn check_config(&self, _cfg: &ControllerConfig) -> Result<(), ConfigError> {
+        Ok(())
+    }
+    /// `extra_s` more seconds passed before the next tick than the last `write` said (real-time
+    /// slots skipped). The simulator runs that physics with the last command, as a real robot
+    /// keeps moving; real hardware needs nothing.
+    fn elapse(&mut self, _extra_s: f64) {}
+}
+
+/// What threads other than the loop's may do to a link. Every method is safe to call while the
+/// loop runs; none takes a lock the loop thread uses.
+pub trait LinkControl: Send + Sync {
+    /// The port, for messages.
+    fn port_name(&self) -> &str;
+    /// E-stop: the I/O thread sends STOP at once and then refuses to forward flow commands
+    /// until `release_estop`. Never blocks (an atomic store and an unpark).
+    fn estop(&self);
+    /// Forward flow commands again (after the loop's fault was cleared).
+    fn release_estop(&self);
+    /// Re-establish the link after `link_fault` or `link_lost`: reopen the port if it failed,
+    /// HELLO, check the device again, set and arm its watchdog, and reset the link's timing.
+    /// Blocks up to the handshake timeout; errors name the port.
+    fn reconnect(&self) -> Result<(), CoreError>;
+    /// Give the I/O thread SCHED_FIFO `priority`; Err carries the OS's reason.
+    fn set_io_priority(&self, priority: i32) -> Result<(), String>;
 }
 
 /// Counters of a serial link, as reported in `stats()`.
@@ -109,5 +174,4 @@ pub struct LinkStats {
     pub link_timeouts: u64,
     pub rtt_median_us: f64,
     pub rtt_p99_us: f64,
-    pub link_lost: bool,
 }

@@ -300,6 +300,11 @@ pub enum ErrorCode {
     BadValue = 4,
     /// Malformed COBS, payload shorter than header + CRC, or a frame over the length limit.
     BadFraming = 5,
+    /// SET_FLOW / SET_VOLUME before any SET_WATCHDOG since power-up: the device was never
+    /// armed by this host (it rebooted, or the host skipped the handshake).
+    NotArmed = 6,
+    /// SET_FLOW / SET_VOLUME after the watchdog tripped: refused until SET_WATCHDOG re-arms.
+    WatchdogTripped = 7,
 }
 
 impl ErrorCode {
@@ -310,6 +315,8 @@ impl ErrorCode {
             3 => Self::BadLength,
             4 => Self::BadValue,
             5 => Self::BadFraming,
+            6 => Self::NotArmed,
+            7 => Self::WatchdogTripped,
             _ => return None,
         })
     }

@@ -414,7 +414,6 @@ impl LoopHandle {
             link_timeouts: s.link_timeouts.load(Ordering::Relaxed),
             rtt_median_us: f64::from_bits(s.link_rtt_median_us.load(Ordering::Relaxed)),
             rtt_p99_us: f64::from_bits(s.link_rtt_p99_us.load(Ordering::Relaxed)),
-            link_lost: self.fault() == Some(Fault::LinkLost),
         });
         Stats {
             ticks,
@@ -513,9 +512,9 @@ impl Worker {
             }
             // 3. The tick.
             self.plant.read(&mut sample);
-            if self.plant.link_stats().is_some_and(|link| link.link_lost) {
+            if let Some(fault) = self.plant.link_fault() {
                 // Latched before the step, so this very tick commands zero flow.
-                self.step.latch(Fault::LinkLost);
+                self.step.latch(fault);
             }
             self.step.step(&sample, &mut record);
             self.plant.write(self.step.flow_cmd(), period_s);

@@ -23,6 +23,7 @@
 //!   the port failed, no later sample is marked fresh (the runtime turns that into a fault);
 //! - dropping the plant sends STOP (best effort) and joins the thread within 1 s.
 
+use crate::control::Fault;
 use crate::error::{ConfigError, CoreError};
 use crate::plant::{LinkStats, Plant, Sample, MAX_CHANNELS};
 use crate::protocol::{
@@ -432,8 +433,14 @@ impl Plant for SerialPlant {
             link_timeouts: s.link_timeouts,
             rtt_median_us: s.rtt_median_us,
             rtt_p99_us: s.rtt_p99_us,
-            link_lost: s.link_lost,
         })
+    }
+
+    fn link_fault(&self) -> Option<Fault> {
+        self.shared
+            .link_lost
+            .load(Ordering::Acquire)
+            .then_some(Fault::LinkLost)
     }
 }
 
@@ -1158,7 +1165,7 @@ mod tests {
             ls.rtt_p99_us.is_finite() && ls.rtt_p99_us < 50_000.0,
             "{ls:?}"
         );
-        assert!(!ls.link_lost, "{ls:?}");
+        assert!(!sp.serial_stats().link_lost, "{ls:?}");
         assert_eq!(
             (ls.frames_bad, st.device_errors, st.link_timeouts),
             (0, 0, 0)
@@ -1212,7 +1219,7 @@ mod tests {
             "the device replied ERROR"
         );
         // and the link survived
-        assert!(!ls.link_lost, "{ls:?}");
+        assert!(!sp.serial_stats().link_lost, "{ls:?}");
         assert!(ls.frames_ok > 100, "{ls:?}");
         assert!(run.fresh * 4 > run.ticks, "{run:?}");
         assert_eq!(es.watchdog_trips, 0);
@@ -1234,7 +1241,7 @@ mod tests {
         let lost_after = wait_until(Duration::from_secs(1), || {
             sp.read(&mut s);
             sp.write(&[0.0], PERIOD.as_secs_f64());
-            sp.link_stats().unwrap().link_lost
+            sp.serial_stats().link_lost
         });
         // link timeout = 10 periods x 4 ms = 40 ms after the last sample, which came before
         // the emulator stopped
@@ -1269,9 +1276,7 @@ mod tests {
         let mut sp = open(&path, 2, SerialOptions::default());
         run_loop(&mut sp, Duration::from_millis(50), &[0.2, 0.2], |_| {});
         emu.stop(); // closes the master: the slave side hangs up
-        let lost_after = wait_until(Duration::from_secs(1), || {
-            sp.link_stats().unwrap().link_lost
-        });
+        let lost_after = wait_until(Duration::from_secs(1), || sp.serial_stats().link_lost);
         let lost_after = lost_after.expect("link_lost never set");
         println!(
             "vanished port: link_lost after {lost_after:?}: {:?}",

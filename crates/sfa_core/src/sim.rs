@@ -1315,6 +1315,7 @@ impl SimPlant {
         debug_assert!(m.axes <= MAX_AXES);
         s.device_flags = flags;
         s.fresh = true;
+        s.time_s = self.t;
         self.sample = s;
         self.sample_read = false;
     }
@@ -1375,6 +1376,13 @@ impl Plant for SimPlant {
             self.t += period_s;
         }
         self.measure(flags);
+    }
+
+    /// The physics of skipped real-time slots, with the command in force (the pumps kept
+    /// running); the next `read` sees where it got to.
+    fn elapse(&mut self, extra_s: f64) {
+        let cmd = self.cmd;
+        self.write(&cmd[..self.model.n], extra_s);
     }
 
     /// Returns false, changing nothing, for a command with non-finite values or a negative air
