@@ -32,7 +32,7 @@ fn tick(c: &mut Criterion) {
     let mut group = c.benchmark_group("tick_compute");
     for n in [1usize, 3, 6, 12] {
         let cfg = config(n);
-        let mut step = ControlStep::new(cfg.clone(), false);
+        let mut step = ControlStep::new(cfg.clone());
         step.set_mode(Mode::force(&vec![1.0; cfg.m()], &cfg).unwrap());
         let mut record = vec![0.0; step.layout().width()];
         let mut sample = Sample {
@@ -43,6 +43,7 @@ fn tick(c: &mut Criterion) {
         group.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, &n| {
             b.iter(|| {
                 k += 1;
+                sample.time_s = k as f64 * 0.004; // a new sample every tick: the full path
                 let wobble = (k % 17) as f64 * 0.01;
                 for i in 0..n {
                     sample.pressure_kpa[i] = 130.0 + wobble + i as f64;

@@ -12,12 +12,21 @@ and control in parallel soft robots".
         tel = ctl.telemetry()
 """
 
+from . import calibration
 from ._core import __version__
 from .config import ControllerConfig
 from .controller import Controller, SimEnvironment
-from .errors import ConfigError, ControllerError, RealtimeError, SerialError, SoftforceError
+from .errors import (
+    ConfigError,
+    ControllerError,
+    RealtimeError,
+    SerialError,
+    SoftforceError,
+    StoppedError,
+)
 from .plant import SimPlant
 from .serial import Emulator, SerialPlant, list_ports
+from .signals import estop_on_signals
 
 __all__ = [
     "ConfigError",
@@ -31,6 +40,9 @@ __all__ = [
     "SimEnvironment",
     "SimPlant",
     "SoftforceError",
+    "StoppedError",
     "__version__",
+    "calibration",
+    "estop_on_signals",
     "list_ports",
 ]

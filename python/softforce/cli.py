@@ -10,6 +10,7 @@ from .config import ControllerConfig
 from .controller import Controller
 from .experiments import format_table_ii, format_tables_iii_v, see_table, sfa_table
 from .plant import SimPlant
+from .signals import estop_on_signals
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,6 +49,15 @@ def main(argv: list[str] | None = None) -> int:
     emulate.add_argument("--baudrate", type=int, default=115200)
     sub.add_parser("ports", help="list the serial ports on this machine (pyserial)")
     args = parser.parse_args(argv)
+    try:
+        return dispatch(args)
+    except KeyboardInterrupt:
+        # demo, calibrate and experiment e-stopped the robot in their signal handler.
+        print("softforce: interrupted (Ctrl-C); the pumps were stopped", file=sys.stderr)
+        return 130
+
+
+def dispatch(args: argparse.Namespace) -> int:
     if args.command == "emulate":
         return run_emulate(args)
     if args.command == "ports":
@@ -75,7 +85,7 @@ def run_demo(args: argparse.Namespace) -> int:
     print("steady-state error = mean |true force - demand| over the last 2 s of each step")
     wall_start = time.perf_counter()
     step_kw = {"hold_s": args.hold_s}
-    with Controller(cfg, plant, clock=clock) as ctl:
+    with Controller(cfg, plant, clock=clock) as ctl, estop_on_signals(ctl):
         if args.plant == "see":
             results = see_table(ctl, 60, progress=print, **step_kw)
         else:
@@ -226,7 +236,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     progress = None if args.quiet else print
     print(f"softforce calibrate: {name}")
     wall_start = time.perf_counter()
-    with Controller(cfg, plant, clock=clock) as ctl:
+    with Controller(cfg, plant, clock=clock) as ctl, estop_on_signals(ctl):
         result = calibration.calibrate(
             ctl, plant=name, sweep_points=args.points, seed=args.seed, progress=progress
         )
@@ -260,7 +270,7 @@ def run_experiment_command(args: argparse.Namespace) -> int:
         if args.points is not None:
             kw["visits" if args.name == "repeatability" else "poses"] = args.points
     wall_start = time.perf_counter()
-    with Controller(cfg, plant) as ctl:
+    with Controller(cfg, plant) as ctl, estop_on_signals(ctl):
         result = run_experiment(args.name, ctl, progress=None if args.quiet else print, **kw)
         stats = ctl.stats()
     print()

@@ -23,6 +23,16 @@ class Controller:
     clock from ``start()`` on, and ``run_for`` waits. Use it as a context manager, or call
     ``start()`` and ``stop()``. A fault latches, drives the pumps to zero flow and keeps the
     telemetry recorded so far; ``clear_fault()`` resumes in idle.
+
+    Threads: any Python thread may call any method at any time, also while another thread is
+    inside ``run_for`` (a GUI or a monitor reading ``fault``, ``stats()``, ``telemetry()``);
+    each answers within milliseconds. ``stop()`` from another thread ends a running ``run_for``
+    within one period, which then raises ``StoppedError`` (a ``ControllerError``).
+    ``estop()`` never blocks and is safe in a signal handler.
+
+    Telemetry on the real-time clock is bounded: at most ``telemetry_capacity`` records are
+    held for ``telemetry()``; past that the oldest are dropped and counted in
+    ``stats()["telemetry_dropped"]`` (the newest are kept). The virtual clock drops nothing.
     """
 
     def __init__(
@@ -106,8 +116,18 @@ class Controller:
         """Zero flow."""
         self._running().idle()
 
+    def estop(self) -> None:
+        """Emergency stop, from any thread or a signal handler; never blocks. Latches the fault
+        ``estop``: the very next tick commands zero flow, and a serial plant sends STOP at once.
+        ``clear_fault()`` leaves it, as any fault. Before ``start()`` it does nothing."""
+        if self._loop is not None:
+            self._loop.estop()
+
     def clear_fault(self) -> None:
-        """Leave a latched fault; the loop resumes in idle."""
+        """Leave a latched fault; the loop resumes in idle. On a serial plant, after
+        ``link_lost``, ``device_watchdog`` or ``device_reset`` it first reconnects (HELLO,
+        limits, watchdog re-armed; blocks up to about 2 s) and raises ``SerialError`` naming the
+        port if the device does not answer, leaving the fault latched."""
         self._running().clear_fault()
 
     def set_gains(self, g_p: Any = None, g_i: Any = None, g_d: Any = None) -> None:
@@ -121,7 +141,9 @@ class Controller:
 
     def run_for(self, seconds: float) -> None:
         """Virtual clock: run ``seconds`` of ticks now. Real-time: wait ``seconds``.
-        The GIL is released meanwhile; Ctrl-C stops the run and raises KeyboardInterrupt."""
+        The GIL is released meanwhile; Ctrl-C stops the run and raises KeyboardInterrupt. A
+        ``stop()`` from another thread ends it within one period with ``StoppedError``; a loop
+        thread that died raises ``ControllerError`` (fault ``internal_error``)."""
         self._running().run_for(float(seconds))
 
     # ------------------------------------------------------------------ readouts
@@ -142,6 +164,11 @@ class Controller:
     def fault(self) -> str | None:
         """The latched fault's name, or None."""
         return self._running().fault
+
+    @property
+    def panic_message(self) -> str | None:
+        """Why the loop thread died (fault ``internal_error``), or None."""
+        return self._running().panic_message
 
     @property
     def config(self) -> ControllerConfig:

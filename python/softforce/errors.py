@@ -4,10 +4,26 @@
 wrong length, a volume outside the limits). It carries ``.field`` (the name as you spell it) and
 ``.rule`` (what it must satisfy). ``ControllerError`` covers what the controller cannot do now
 (not started, already stopped, no simulator on real hardware); ``RealtimeError`` is raised when
-``require_realtime=True`` and the OS refused real-time scheduling; ``SerialError`` when a serial
-link cannot be opened or does not answer the handshake.
+``require_realtime=True`` and the OS refused real-time scheduling; ``StoppedError`` (a
+``ControllerError``) when ``run_for`` ended early because ``stop()`` was called from another
+thread; ``SerialError`` when a serial link cannot be opened, does not answer the handshake, or
+does not answer a reconnect.
 """
 
-from ._core import ConfigError, ControllerError, RealtimeError, SerialError, SoftforceError
+from ._core import (
+    ConfigError,
+    ControllerError,
+    RealtimeError,
+    SerialError,
+    SoftforceError,
+    StoppedError,
+)
 
-__all__ = ["ConfigError", "ControllerError", "RealtimeError", "SerialError", "SoftforceError"]
+__all__ = [
+    "ConfigError",
+    "ControllerError",
+    "RealtimeError",
+    "SerialError",
+    "SoftforceError",
+    "StoppedError",
+]

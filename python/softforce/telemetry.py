@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import _core
+
 # Bits of the `flags` field (see sfa_core::telemetry::flags).
 STALE = 1 << 0
 SATURATED = 1 << 1
@@ -13,16 +15,8 @@ DEVICE = 1 << 4
 OVERRUN = 1 << 5
 
 MODES = {0: "idle", 1: "volume", 2: "force", 3: "flow"}
-FAULTS = {
-    0: None,
-    1: "sensor_invalid",
-    2: "over_pressure",
-    3: "stale_samples",
-    4: "link_lost",
-    5: "device_fault",
-    6: "overrun",
-    7: "under_pressure",
-}
+# Fault codes of the `fault` field, from the one list in sfa_core (0: none).
+FAULTS: dict[int, str | None] = {0: None, **dict(_core.FAULTS)}
 
 
 def dtype_for(fields: list[tuple[str, int, int, str]]) -> np.dtype:

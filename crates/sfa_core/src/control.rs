@@ -187,17 +187,16 @@ pub struct ControlStep {
     cfg: ControllerConfig,
     h_pinv: DMatrix<f64>,
     alpha: f64,
-    period_s: f64,
     layout: Layout,
-    /// A serial plant decides link loss itself (its `link_timeout_periods`; the runtime latches
-    /// `LinkLost` from it): two free-running 250 Hz clocks make single stale ticks normal there,
-    /// so the stale streak latches only for in-process plants.
-    serial: bool,
 
     mode: Mode,
     fault: Option<Fault>,
     stale_streak: u32,
     primed: bool,
+    /// `Sample::time_s` of the last sample differenced, and the time step to it (s; 0 on a
+    /// tick without a new sample, so nothing is integrated or differentiated twice).
+    last_sample_s: f64,
+    sample_dt_s: f64,
 
     pressure_raw: DVector<f64>,
     pressure: DVector<f64>,
@@ -218,18 +217,18 @@ pub struct ControlStep {
 
 impl ControlStep {
     /// `cfg` must have passed `validate()`.
-    pub fn new(cfg: ControllerConfig, serial: bool) -> Self {
+    pub fn new(cfg: ControllerConfig) -> Self {
         let (n, m) = (cfg.n(), cfg.m());
         Self {
             h_pinv: pseudo_inverse(&cfg.h),
             alpha: ema_alpha(cfg.ema_cutoff_hz, cfg.rate_hz),
-            period_s: cfg.period_s(),
             layout: Layout::new(n, m),
-            serial,
             mode: Mode::Idle,
             fault: None,
             stale_streak: 0,
             primed: false,
+            last_sample_s: 0.0,
+            sample_dt_s: 0.0,
             pressure_raw: DVector::zeros(n),
             pressure: DVector::zeros(n),
             volume: DVector::zeros(n),
@@ -331,17 +330,24 @@ impl ControlStep {
             .chain(self.volume.iter())
             .all(|x| x.is_finite());
 
+        // A new sample is one that is fresh and newer on the plant's clock (a repeat of the
+        // same measurement carries no new information).
+        let new_sample = sample.fresh && (!self.primed || sample.time_s > self.last_sample_s);
+        self.sample_dt_s = 0.0;
         if !valid {
             self.latch(Fault::SensorInvalid);
-        } else if !sample.fresh {
+        } else if !new_sample {
             tick_flags |= flags::STALE;
             self.stale_streak += 1;
-            if !self.serial && self.stale_streak >= self.cfg.stale_limit_ticks {
+            // A separate device's link is judged by sample age on the loop thread (see
+            // runtime): there, two free-running clocks make single stale ticks normal.
+            let in_process = sample.host_time_ns.is_none();
+            if in_process && self.stale_streak >= self.cfg.stale_limit_ticks {
                 self.latch(Fault::StaleSamples);
             }
         } else {
             self.stale_streak = 0;
-            self.filter_and_differentiate();
+            self.filter_and_differentiate(sample);
         }
         if sample.device_flags != 0 {
             tick_flags |= flags::DEVICE;
@@ -375,20 +381,31 @@ impl ControlStep {
         self.write_record(sample, tick_flags, record);
     }
 
-    /// EMA on pressure; flow from the volume difference, through the same EMA.
-    fn filter_and_differentiate(&mut self) {
+    /// EMA on pressure; flow through the same EMA, from the pump's measured flow where the
+    /// plant reports it, else from the volume difference over the actual time between the two
+    /// samples (a skipped slot or a lost sample is not a spike).
+    fn filter_and_differentiate(&mut self, sample: &Sample) {
         if !self.primed {
             // Start the filter at the first reading, not at zero: no start-up transient.
             self.pressure.copy_from(&self.pressure_raw);
             self.prev_volume.copy_from(&self.volume);
+            self.last_sample_s = sample.time_s;
             self.primed = true;
         }
+        let dt_s = sample.time_s - self.last_sample_s;
         ema_update(&mut self.pressure, &self.pressure_raw, self.alpha);
         for i in 0..self.volume.len() {
-            self.flow_raw[i] = (self.volume[i] - self.prev_volume[i]) / self.period_s;
+            let measured = sample.flow_ml_s[i];
+            self.flow_raw[i] = if measured.is_finite() {
+                measured
+            } else {
+                volume_rate(self.prev_volume[i], self.volume[i], dt_s, self.flow_raw[i])
+            };
         }
         ema_update(&mut self.flow, &self.flow_raw, self.alpha);
         self.prev_volume.copy_from(&self.volume);
+        self.last_sample_s = sample.time_s;
+        self.sample_dt_s = dt_s;
     }
 
     /// The flow command for the current mode; returns the flags it raised.
@@ -420,7 +437,7 @@ impl ControlStep {
                     &self.target_act,
                     &self.force_act,
                     gains,
-                    self.period_s,
+                    self.sample_dt_s,
                     &self.lower[..n],
                     &self.upper[..n],
                     &mut self.flow_cmd,
@@ -480,6 +497,15 @@ impl ControlStep {
     }
 }
 
+/// Flow (ml/s) from two volumes `dt_s` apart; `previous` where no time passed (the first sample).
+fn volume_rate(from_ml: f64, to_ml: f64, dt_s: f64, previous: f64) -> f64 {
+    if dt_s > 0.0 {
+        (to_ml - from_ml) / dt_s
+    } else {
+        previous
+    }
+}
+
 fn gains_of(cfg: &ControllerConfig) -> Gains<'_> {
     Gains {
         g_p: &cfg.g_p,
@@ -500,9 +526,17 @@ mod tests {
         s
     }
 
-    fn holding(serial: bool) -> (ControlStep, Vec<f64>) {
+    /// A sample of a separate device (judged by age, not by a stale streak).
+    fn device_sample(pressure_kpa: f64, volume_ml: f64, fresh: bool) -> Sample {
+        Sample {
+            host_time_ns: Some(0),
+            ..sample(pressure_kpa, volume_ml, fresh)
+        }
+    }
+
+    fn holding() -> (ControlStep, Vec<f64>) {
         let cfg = ControllerConfig::sfa_paper();
-        let mut step = ControlStep::new(cfg.clone(), serial);
+        let mut step = ControlStep::new(cfg.clone());
         let record = vec![0.0; step.layout().width()];
         step.set_mode(Mode::volume_hold(&[3.0], &cfg).unwrap());
         (step, record)
@@ -510,7 +544,7 @@ mod tests {
 
     #[test]
     fn a_stale_streak_latches_stale_samples_with_zero_flow() {
-        let (mut step, mut record) = holding(false);
+        let (mut step, mut record) = holding();
         step.step(&sample(100.0, 2.0, true), &mut record);
         assert!(step.flow_cmd()[0] > 0.0);
         let limit = step.config().stale_limit_ticks;
@@ -528,18 +562,68 @@ mod tests {
     }
 
     #[test]
-    fn a_serial_plant_leaves_link_loss_to_the_plant() {
-        let (mut step, mut record) = holding(true);
+    fn a_separate_device_leaves_link_loss_to_the_age_check() {
+        let (mut step, mut record) = holding();
         for _ in 0..100 {
-            step.step(&sample(100.0, 2.0, false), &mut record);
+            step.step(&device_sample(100.0, 2.0, false), &mut record);
         }
         assert_eq!(step.fault(), None);
         assert_eq!(record[telemetry::FLAGS] as u32 & flags::STALE, flags::STALE);
     }
 
+    /// Samples of a volume ramp at 1 ml/s taken at `times_s`, with pressure following K_V V.
+    fn ramp_flows(times_s: &[f64], measured_flow_ml_s: f64) -> Vec<f64> {
+        let cfg = ControllerConfig::sfa_paper();
+        let mut step = ControlStep::new(cfg);
+        let mut record = vec![0.0; step.layout().width()];
+        let mut flows = Vec::new();
+        for &t in times_s {
+            let mut s = sample(44.0 * (2.0 + t), 2.0 + t, true);
+            s.time_s = t;
+            s.flow_ml_s[0] = measured_flow_ml_s;
+            step.step(&s, &mut record);
+            flows.push(step.flow_raw[0]);
+        }
+        flows
+    }
+
+    #[test]
+    fn flow_uses_the_time_between_samples_not_the_nominal_period() {
+        // 4 ms apart, then 12 ms (two slots skipped), then a repeat of the same sample (a doubled
+        // read), then 8 ms (one sample lost): the rate is 1 ml/s throughout, never a spike.
+        let flows = ramp_flows(&[0.0, 0.004, 0.008, 0.020, 0.020, 0.028], f64::NAN);
+        for (i, q) in flows.iter().enumerate().skip(1) {
+            assert!((q - 1.0).abs() < 1e-9, "sample {i}: {q} ml/s in {flows:?}");
+        }
+    }
+
+    #[test]
+    fn a_measured_flow_is_used_instead_of_the_volume_difference() {
+        let flows = ramp_flows(&[0.0, 0.004, 0.008], 0.25);
+        assert!(flows.iter().all(|q| *q == 0.25), "{flows:?}");
+    }
+
+    #[test]
+    fn a_repeated_sample_is_stale_and_holds_the_pid() {
+        let cfg = ControllerConfig::sfa_paper();
+        let mut step = ControlStep::new(cfg.clone());
+        let mut record = vec![0.0; step.layout().width()];
+        step.set_mode(Mode::force(&[2.0], &cfg).unwrap());
+        let mut s = sample(100.0, 2.0, true);
+        s.time_s = 0.004;
+        step.step(&s, &mut record);
+        step.step(&s, &mut record);
+        let integral = step.pid.integral()[0];
+        let command = step.flow_cmd()[0];
+        step.step(&s, &mut record); // the same measurement again: nothing new to act on
+        assert_eq!(record[telemetry::FLAGS] as u32 & flags::STALE, flags::STALE);
+        assert_eq!(step.pid.integral()[0], integral);
+        assert_eq!(step.flow_cmd()[0], command);
+    }
+
     #[test]
     fn a_nan_reading_latches_sensor_invalid_and_clear_fault_resumes_idle() {
-        let (mut step, mut record) = holding(false);
+        let (mut step, mut record) = holding();
         step.step(&sample(f64::NAN, 2.0, true), &mut record);
         assert_eq!(step.fault(), Some(Fault::SensorInvalid));
         assert_eq!(step.flow_cmd()[0], 0.0);

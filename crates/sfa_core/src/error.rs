@@ -26,8 +26,12 @@ impl ConfigError {
 pub enum CoreError {
     #[error("invalid configuration: {0}")]
     Config(#[from] ConfigError),
-    #[error("the controller is not running (call start() first)")]
+    #[error("the controller is not running (call start() first, or it was stopped)")]
     NotRunning,
+    #[error("the controller was stopped (stop() from another thread) before the run ended")]
+    Stopped,
+    #[error("the loop thread died (fault internal_error): {message}")]
+    LoopDied { message: String },
     #[error("the controller was already started; a Controller runs once")]
     AlreadyStarted,
     #[error("the command queue is full ({capacity} commands); the loop is not draining it")]

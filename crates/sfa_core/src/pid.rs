@@ -57,9 +57,11 @@ impl Pid {
         }
     }
 
-    /// One step. `lower`/`upper` bound the output per channel (ml/s; the flow limit, narrowed
-    /// by the volume limits). Writes the flow command into `out` and returns true when any
-    /// channel saturated.
+    /// One step. `dt_s` is the time since the measurement the last step used (0 when no new
+    /// measurement arrived: the integral and the derivative then hold, nothing counts twice).
+    /// `lower`/`upper` bound the output per channel (ml/s; the flow limit, narrowed by the
+    /// volume limits). Writes the flow command into `out` and returns true when any channel
+    /// saturated.
     #[allow(clippy::too_many_arguments)]
     pub fn update(
         &mut self,
@@ -73,8 +75,10 @@ impl Pid {
     ) -> bool {
         let mut any_saturated = false;
         for i in 0..out.len() {
-            let raw_rate = (measurement[i] - self.prev_measurement[i]) / dt_s;
-            self.rate[i] += self.derivative_alpha * (raw_rate - self.rate[i]);
+            if dt_s > 0.0 {
+                let raw_rate = (measurement[i] - self.prev_measurement[i]) / dt_s;
+                self.rate[i] += self.derivative_alpha * (raw_rate - self.rate[i]);
+            }
             let (q, saturated) = pid_channel(
                 target[i] - measurement[i],
                 self.rate[i],

@@ -171,7 +171,6 @@ pub trait LinkControl: Send + Sync {
 pub struct LinkStats {
     pub frames_ok: u64,
     pub frames_bad: u64,
-    pub link_timeouts: u64,
     pub rtt_median_us: f64,
     pub rtt_p99_us: f64,
 }

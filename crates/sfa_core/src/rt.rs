@@ -81,6 +81,8 @@ impl Default for RealtimeOptions {
 pub struct RealtimeReport {
     pub timer_slack_ns: Option<u64>,
     pub fifo_priority: Option<i32>,
+    /// SCHED_FIFO priority of a serial plant's I/O thread (one below the loop's) where granted.
+    pub io_fifo_priority: Option<i32>,
     pub memory_locked: bool,
     pub cpu: Option<usize>,
     pub refused: Vec<String>,

@@ -240,6 +240,7 @@ impl DeviceSample {
         };
         out.sample.device_flags = u32::from(s.flags);
         out.sample.fresh = true;
+        out.sample.time_s = f64::from(s.device_time_us) * 1e-6;
         for i in 0..usize::from(s.channels).min(MAX_CHANNELS) {
             out.sample.pressure_kpa[i] = protocol::hpa_to_kpa(s.pressure_hpa[i]);
             out.sample.volume_ml[i] = protocol::nl_to_ml(s.volume_nl[i]);
@@ -430,7 +431,6 @@ impl Plant for SerialPlant {
         Some(LinkStats {
             frames_ok: s.frames_ok,
             frames_bad: s.frames_bad,
-            link_timeouts: s.link_timeouts,
             rtt_median_us: s.rtt_median_us,
             rtt_p99_us: s.rtt_p99_us,
         })

@@ -46,7 +46,7 @@ static GLOBAL: Counting = Counting;
 fn the_tick_allocates_nothing() {
     let cfg = ControllerConfig::see_paper();
     let period_s = cfg.period_s();
-    let mut step = ControlStep::new(cfg.clone(), false);
+    let mut step = ControlStep::new(cfg.clone());
     let mut plant = SimPlant::see(1);
     let mut record = vec![0.0; step.layout().width()];
     let mut sample = Sample::default();

@@ -22,6 +22,8 @@ const BUSY_NS: u64 = 3_000_000; // 1.5 periods
 /// is nonzero and logs the largest |flow| of every write.
 struct SlowPlant {
     writes: Arc<Mutex<Vec<f64>>>,
+    /// The plant's clock (s): each write and each skipped slot moves it on, so every sample is new.
+    time_s: f64,
 }
 
 impl Plant for SlowPlant {
@@ -35,8 +37,13 @@ impl Plant for SlowPlant {
         out.pressure_kpa[0] = 100.0;
         out.volume_ml[0] = 2.5;
         out.fresh = true;
+        out.time_s = self.time_s;
     }
-    fn write(&mut self, flow_cmd_ml_s: &[f64], _period_s: f64) {
+    fn elapse(&mut self, extra_s: f64) {
+        self.time_s += extra_s;
+    }
+    fn write(&mut self, flow_cmd_ml_s: &[f64], period_s: f64) {
+        self.time_s += period_s;
         let moving = flow_cmd_ml_s.iter().fold(0.0f64, |m, q| m.max(q.abs()));
         if moving > 0.0 {
             let until = rt::now_ns() + BUSY_NS;
@@ -54,6 +61,7 @@ fn slow_plant() -> (Box<dyn Plant>, Arc<Mutex<Vec<f64>>>) {
     (
         Box::new(SlowPlant {
             writes: writes.clone(),
+            time_s: 0.0,
         }),
         writes,
     )
@@ -76,7 +84,7 @@ fn has(flag_field: f64, bit: u32) -> bool {
 fn a_streak_of_overruns_latches_the_fault_with_zero_flow_and_keeps_telemetry() {
     const STREAK: u32 = 5;
     let (plant, writes) = slow_plant();
-    let mut h = LoopHandle::start(
+    let h = LoopHandle::start(
         config(STREAK),
         plant,
         ClockKind::Realtime,
@@ -86,7 +94,7 @@ fn a_streak_of_overruns_latches_the_fault_with_zero_flow_and_keeps_telemetry() {
     h.set_flow(&[1.0]).unwrap();
     let deadline = Instant::now() + Duration::from_secs(5);
     while h.fault().is_none() && Instant::now() < deadline {
-        h.wait(Duration::from_millis(5), || true);
+        h.wait(Duration::from_millis(5), || true).unwrap();
     }
     assert_eq!(
         h.fault(),
@@ -96,7 +104,7 @@ fn a_streak_of_overruns_latches_the_fault_with_zero_flow_and_keeps_telemetry() {
     );
     // Latched: a new flow command is refused, the pumps stay stopped.
     h.set_flow(&[1.0]).unwrap();
-    h.wait(Duration::from_millis(100), || true);
+    h.wait(Duration::from_millis(100), || true).unwrap();
     h.stop();
 
     let stats = h.stats();
@@ -188,7 +196,7 @@ fn a_streak_of_overruns_latches_the_fault_with_zero_flow_and_keeps_telemetry() {
 fn without_a_streak_limit_overruns_are_counted_but_never_latch() {
     // The counter-test: the same slow ticks with overrun_fault_streak = 0 keep commanding flow.
     let (plant, _writes) = slow_plant();
-    let mut h = LoopHandle::start(
+    let h = LoopHandle::start(
         config(0),
         plant,
         ClockKind::Realtime,
@@ -196,7 +204,7 @@ fn without_a_streak_limit_overruns_are_counted_but_never_latch() {
     )
     .unwrap();
     h.set_flow(&[1.0]).unwrap();
-    h.wait(Duration::from_millis(200), || true);
+    h.wait(Duration::from_millis(200), || true).unwrap();
     h.stop();
     let stats = h.stats();
     let layout = h.layout();

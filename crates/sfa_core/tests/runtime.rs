@@ -11,7 +11,7 @@ use sfa_core::ControllerConfig;
 #[test]
 fn virtual_clock_runs_exactly_the_granted_ticks() {
     let cfg = ControllerConfig::sfa_paper();
-    let mut h = LoopHandle::start(
+    let h = LoopHandle::start(
         cfg,
         Box::new(SimPlant::sfa(1)),
         ClockKind::Virtual,
@@ -41,14 +41,14 @@ fn realtime_clock_skips_and_counts_every_missed_slot() {
     // and flagged records match counted overruns the same way. No slot is ever replayed.
     let mut cfg = ControllerConfig::see_paper();
     cfg.rate_hz = 1000.0;
-    let mut h = LoopHandle::start(
+    let h = LoopHandle::start(
         cfg,
         Box::new(SimPlant::see(1)),
         ClockKind::Realtime,
         RealtimeOptions::none(),
     )
     .unwrap();
-    h.wait(Duration::from_millis(400), || true);
+    h.wait(Duration::from_millis(400), || true).unwrap();
     h.stop();
     let layout = h.layout();
     let flat = h.take_telemetry();
@@ -92,7 +92,7 @@ fn realtime_clock_skips_and_counts_every_missed_slot() {
 
 #[test]
 fn stop_returns_promptly_and_is_idempotent() {
-    let mut h = LoopHandle::start(
+    let h = LoopHandle::start(
         ControllerConfig::sfa_paper(),
         Box::new(SimPlant::sfa(1)),
         ClockKind::Realtime,

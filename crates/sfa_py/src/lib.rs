@@ -16,6 +16,7 @@ use numpy::{PyArray1, PyArrayMethods};
 use pyo3::create_exception;
 use pyo3::exceptions::{PyException, PyValueError};
 use pyo3::prelude::*;
+use pyo3::sync::MutexExt;
 use pyo3::types::{PyDict, PyList};
 
 use sfa_core::config::ControllerConfig;
@@ -24,11 +25,11 @@ use sfa_core::histogram::Summary;
 use sfa_core::plant::{Plant, SimCommand};
 use sfa_core::rng::Rng;
 use sfa_core::rt::RealtimeOptions;
-use sfa_core::runtime::{check_config, ClockKind, LoopHandle};
+use sfa_core::runtime::{check_config, ClockKind, Command, LoopHandle};
 use sfa_core::serial::{SerialOptions, SerialPlant as CoreSerialPlant};
 use sfa_core::sim::{SimParams, SimPlant as CoreSimPlant};
 use sfa_core::telemetry::FieldKind;
-use sfa_core::{ConfigError as CoreConfigError, CoreError};
+use sfa_core::{ConfigError as CoreConfigError, CoreError, Fault};
 
 create_exception!(
     _core,
@@ -47,6 +48,12 @@ create_exception!(
     ControllerError,
     SoftforceError,
     "The controller cannot do what was asked (not running, queue full, no simulator...)."
+);
+create_exception!(
+    _core,
+    StoppedError,
+    ControllerError,
+    "run_for ended early because stop() was called (from another thread or a signal handler)."
 );
 create_exception!(
     _core,
@@ -74,6 +81,7 @@ fn to_py(py: Python<'_>, e: CoreError) -> PyErr {
         CoreError::Config(c) => config_error(py, &c),
         CoreError::RealtimeDenied(_) => RealtimeError::new_err(e.to_string()),
         CoreError::Serial { .. } => SerialError::new_err(e.to_string()),
+        CoreError::Stopped => StoppedError::new_err(e.to_string()),
         other => ControllerError::new_err(other.to_string()),
     }
 }
@@ -720,14 +728,14 @@ impl Drop for PyEmulator {
 // ---------------------------------------------------------------- controller
 
 /// The running loop. Python's `softforce.Controller` wraps this.
-#[pyclass(module = "softforce._core", name = "Loop")]
+///
+/// Frozen and lock-free on this side: `LoopHandle` is `Sync` and never holds a lock across a
+/// wait, so any Python thread may call any method while another waits in `run_for`. Every call
+/// that can wait (run_for, stop, clear_fault's reconnect, telemetry's copy) detaches from the
+/// interpreter first; the rest read atomics.
+#[pyclass(module = "softforce._core", name = "Loop", frozen)]
 struct PyLoop {
-    handle: Mutex<LoopHandle>,
-}
-
-fn lock(m: &Mutex<LoopHandle>) -> std::sync::MutexGuard<'_, LoopHandle> {
-    // A panic in another Python thread while holding the lock leaves the handle usable.
-    m.lock().unwrap_or_else(|e| e.into_inner())
+    handle: LoopHandle,
 }
 
 /// A simulated-environment change from its name and values (N or mm, xyz; ml for "air").
@@ -789,6 +797,21 @@ fn summary_dict<'py>(py: Python<'py>, s: &Summary) -> PyResult<Bound<'py, PyDict
     Ok(d)
 }
 
+impl PySerialPlant {
+    /// The device's HELLO limits against `cfg`, before the plant is taken (a refused config
+    /// consumes nothing).
+    fn check_device_limits(&self, py: Python<'_>, cfg: &ControllerConfig) -> PyResult<()> {
+        let guard = self
+            .plant
+            .lock_py_attached(py)
+            .unwrap_or_else(|e| e.into_inner());
+        match guard.as_ref() {
+            Some(plant) => plant.check_config(cfg).map_err(|e| config_error(py, &e)),
+            None => Ok(()), // already taken: take() says so
+        }
+    }
+}
+
 #[pymethods]
 impl PyLoop {
     /// Validate `config`, take `plant` and start the loop thread.
@@ -837,6 +860,7 @@ impl PyLoop {
         } else if let Ok(serial) = plant.cast::<PySerialPlant>() {
             let serial = serial.borrow();
             check_config(&cfg, serial.channels).map_err(|e| config_error(py, &e))?;
+            serial.check_device_limits(py, &cfg)?;
             serial.take()?
         } else {
             return Err(field_error(
@@ -848,14 +872,12 @@ impl PyLoop {
         let handle = py
             .detach(|| LoopHandle::start(cfg, plant, clock, options))
             .map_err(|e| to_py(py, e))?;
-        Ok(Self {
-            handle: Mutex::new(handle),
-        })
+        Ok(Self { handle })
     }
 
     /// Telemetry record fields: (name, offset, length, "float" | "int").
     fn fields(&self) -> Vec<(&'static str, usize, usize, &'static str)> {
-        lock(&self.handle)
+        self.handle
             .layout()
             .fields()
             .into_iter()
@@ -871,32 +893,32 @@ impl PyLoop {
 
     #[getter]
     fn width(&self) -> usize {
-        lock(&self.handle).layout().width()
+        self.handle.layout().width()
     }
 
     #[getter]
     fn n(&self) -> usize {
-        lock(&self.handle).config().n()
+        self.handle.layout().n
     }
 
     #[getter]
     fn m(&self) -> usize {
-        lock(&self.handle).config().m()
+        self.handle.layout().m
     }
 
     #[getter]
     fn simulated(&self) -> bool {
-        lock(&self.handle).is_simulated()
+        self.handle.is_simulated()
     }
 
     #[getter]
     fn running(&self) -> bool {
-        lock(&self.handle).is_running()
+        self.handle.is_running()
     }
 
     #[getter]
     fn clock(&self) -> &'static str {
-        match lock(&self.handle).clock() {
+        match self.handle.clock() {
             ClockKind::Virtual => "virtual",
             ClockKind::Realtime => "realtime",
         }
@@ -904,37 +926,44 @@ impl PyLoop {
 
     /// The configuration the loop runs with (gains as last set).
     fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        config_to_dict(py, lock(&self.handle).config())
+        let cfg = py.detach(|| self.handle.config());
+        config_to_dict(py, &cfg)
     }
 
     fn set_volume(&self, py: Python<'_>, volume_ml: Vec<f64>) -> PyResult<()> {
-        lock(&self.handle)
-            .set_volume(&volume_ml)
+        py.detach(|| self.handle.set_volume(&volume_ml))
             .map_err(|e| to_py(py, e))
     }
 
     fn set_force(&self, py: Python<'_>, force_n: Vec<f64>) -> PyResult<()> {
-        lock(&self.handle)
-            .set_force(&force_n)
+        py.detach(|| self.handle.set_force(&force_n))
             .map_err(|e| to_py(py, e))
     }
 
     fn set_flow(&self, py: Python<'_>, flow_ml_s: Vec<f64>) -> PyResult<()> {
-        lock(&self.handle)
-            .set_flow(&flow_ml_s)
+        py.detach(|| self.handle.set_flow(&flow_ml_s))
             .map_err(|e| to_py(py, e))
     }
 
     fn hold(&self, py: Python<'_>) -> PyResult<()> {
-        lock(&self.handle).hold().map_err(|e| to_py(py, e))
+        py.detach(|| self.handle.hold()).map_err(|e| to_py(py, e))
     }
 
     fn idle(&self, py: Python<'_>) -> PyResult<()> {
-        lock(&self.handle).idle().map_err(|e| to_py(py, e))
+        py.detach(|| self.handle.idle()).map_err(|e| to_py(py, e))
     }
 
+    /// E-stop: never blocks (atomics only), so it is safe from any thread and from a Python
+    /// signal handler. The loop latches `estop` at its next tick; a serial link sends STOP now.
+    fn estop(&self) {
+        self.handle.estop();
+    }
+
+    /// Leave the fault; after a link fault on a serial plant, reconnect first (blocks up to the
+    /// handshake timeout, GIL released; raises SerialError naming the port).
     fn clear_fault(&self, py: Python<'_>) -> PyResult<()> {
-        lock(&self.handle).clear_fault().map_err(|e| to_py(py, e))
+        py.detach(|| self.handle.clear_fault())
+            .map_err(|e| to_py(py, e))
     }
 
     fn set_gains(
@@ -944,8 +973,7 @@ impl PyLoop {
         g_i: Vec<f64>,
         g_d: Vec<f64>,
     ) -> PyResult<()> {
-        lock(&self.handle)
-            .set_gains(&g_p, &g_i, &g_d)
+        py.detach(|| self.handle.set_gains(&g_p, &g_i, &g_d))
             .map_err(|e| to_py(py, e))
     }
 
@@ -954,17 +982,16 @@ impl PyLoop {
     #[pyo3(signature = (kind, values=Vec::new()))]
     fn sim(&self, py: Python<'_>, kind: &str, values: Vec<f64>) -> PyResult<()> {
         let command = sim_command(py, kind, &values)?;
-        lock(&self.handle).sim(command).map_err(|e| to_py(py, e))
+        py.detach(|| self.handle.sim(command))
+            .map_err(|e| to_py(py, e))
     }
 
     /// Virtual clock: run that many seconds of ticks now. Real-time: wait that long.
-    /// Releases the GIL; Ctrl-C cancels the rest and raises KeyboardInterrupt.
+    /// Releases the GIL; Ctrl-C cancels the rest and raises KeyboardInterrupt; a stop() from
+    /// another thread ends it within one period and raises ControllerError.
     fn run_for(&self, py: Python<'_>, seconds: f64) -> PyResult<()> {
         let mut signal = None;
-        let result = py.detach(|| {
-            let mut handle = lock(&self.handle);
-            handle.run_for(seconds, signal_checker(&mut signal))
-        });
+        let result = py.detach(|| self.handle.run_for(seconds, signal_checker(&mut signal)));
         if let Some(e) = signal {
             return Err(e);
         }
@@ -973,11 +1000,8 @@ impl PyLoop {
 
     /// Every record since the last call, as a float64 array of shape (records, width).
     fn telemetry<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let (flat, width) = {
-            let mut handle = lock(&self.handle);
-            let width = handle.layout().width();
-            (handle.take_telemetry(), width)
-        };
+        let width = self.handle.layout().width();
+        let flat = py.detach(|| self.handle.take_telemetry());
         let rows = flat.len() / width;
         let array = PyArray1::from_vec(py, flat);
         Ok(array.reshape([rows, width])?.into_any())
@@ -986,11 +1010,17 @@ impl PyLoop {
     /// The fault's name, or None.
     #[getter]
     fn fault(&self) -> Option<&'static str> {
-        lock(&self.handle).fault().map(|f| f.name())
+        self.handle.fault().map(|f| f.name())
+    }
+
+    /// Why the loop thread died (fault internal_error), or None.
+    #[getter]
+    fn panic_message(&self) -> Option<String> {
+        self.handle.panic_message().map(str::to_string)
     }
 
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let s = lock(&self.handle).stats();
+        let s = self.handle.stats();
         let d = PyDict::new(py);
         d.set_item("ticks", s.ticks)?;
         d.set_item("overruns", s.overruns)?;
@@ -1011,6 +1041,7 @@ impl PyLoop {
                 let rt = PyDict::new(py);
                 rt.set_item("timer_slack_ns", r.timer_slack_ns)?;
                 rt.set_item("fifo_priority", r.fifo_priority)?;
+                rt.set_item("io_fifo_priority", r.io_fifo_priority)?;
                 rt.set_item("memory_locked", r.memory_locked)?;
                 rt.set_item("cpu", r.cpu)?;
                 rt.set_item("refused", r.refused)?;
@@ -1021,17 +1052,38 @@ impl PyLoop {
         if let Some(link) = s.link {
             d.set_item("frames_ok", link.frames_ok)?;
             d.set_item("frames_bad", link.frames_bad)?;
-            d.set_item("link_timeouts", link.link_timeouts)?;
+            d.set_item("link_timeouts", s.link_timeouts)?;
             d.set_item("rtt_median_us", link.rtt_median_us)?;
             d.set_item("rtt_p99_us", link.rtt_p99_us)?;
         }
         Ok(d)
     }
 
-    /// Stop the loop (pumps to zero flow) and join its thread; telemetry stays readable.
+    /// Stop the loop (pumps to zero flow) and join its thread, from any thread; telemetry
+    /// stays readable.
     fn stop(&self, py: Python<'_>) {
-        py.detach(|| lock(&self.handle).stop());
+        py.detach(|| self.handle.stop());
     }
+
+    /// Test hook: the loop thread panics at its next tick boundary.
+    fn _inject_panic(&self, py: Python<'_>) -> PyResult<()> {
+        self.handle
+            .send(Command::InjectPanic)
+            .map_err(|e| to_py(py, e))
+    }
+
+    /// Test hook: the next tick overruns by `periods` periods (virtual clock: that many slots
+    /// are skipped, deterministically; real-time: the tick busy-waits that long).
+    fn _inject_stall(&self, py: Python<'_>, periods: u32) -> PyResult<()> {
+        self.handle
+            .send(Command::InjectStall { periods })
+            .map_err(|e| to_py(py, e))
+    }
+}
+
+/// Every fault's (code, name), from the one list in sfa_core.
+fn fault_names() -> Vec<(u8, &'static str)> {
+    Fault::ALL.iter().map(|f| (*f as u8, f.name())).collect()
 }
 
 #[pymodule]
@@ -1041,6 +1093,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("ConfigError", py.get_type::<ConfigError>())?;
     m.add("ControllerError", py.get_type::<ControllerError>())?;
     m.add("RealtimeError", py.get_type::<RealtimeError>())?;
+    m.add("StoppedError", py.get_type::<StoppedError>())?;
+    m.add("FAULTS", fault_names())?;
     m.add("SerialError", py.get_type::<SerialError>())?;
     m.add_class::<PySimPlant>()?;
     m.add_class::<PyLoop>()?;

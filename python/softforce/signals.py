@@ -1,0 +1,34 @@
+"""E-stop on SIGINT and SIGTERM: what a lab script or the CLI wants before it exits.
+
+``Controller.estop()`` never blocks and takes no lock, so it is safe inside a Python signal
+handler. Python runs handlers in the main thread between bytecodes; while the main thread waits in
+``run_for`` the Rust side checks for signals every 20 ms with the GIL released, so the handler runs
+within that time and the loop latches ``estop`` at its next tick.
+"""
+
+from __future__ import annotations
+
+import signal
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
+
+
+@contextmanager
+def estop_on_signals(controller: Any) -> Iterator[None]:
+    """Within the block, SIGINT and SIGTERM e-stop ``controller`` first, then end the program
+    as they normally would: SIGINT raises ``KeyboardInterrupt``, SIGTERM ``SystemExit(143)``.
+    The previous handlers come back afterwards. Main thread only (a Python rule)."""
+
+    def handler(signum: int, _frame: Any) -> None:
+        controller.estop()
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise SystemExit(128 + signum)
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
