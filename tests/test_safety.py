@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import softforce as sf
-from softforce.telemetry import FAULTS
+from softforce.telemetry import FAULTS, VOLUME_GUARD
 
 PERIOD_S = 1 / 250
 CODE = {name: code for code, name in FAULTS.items() if name}
@@ -355,3 +355,23 @@ def test_skipped_slots_keep_the_accounting_and_cause_no_derivative_spike():
     final = np.mean(tel["force_true_n"][-250:, 0])
     final_base = np.mean(base["force_true_n"][-250:, 0])
     assert abs(final - final_base) < 0.05 and abs(final - 4.0) < 0.3
+
+
+def test_the_volume_limit_refuses_flow_past_it_without_a_fault():
+    """Flow at the limit towards volume_max_ml: the pump stops there (within the pump's lag),
+    the VOLUME_GUARD flag says why, and it is a status, not a fault: flow back is allowed."""
+    cfg = sf.ControllerConfig.sfa_paper()
+    with sf.Controller(cfg, sf.SimPlant.sfa(seed=1)) as ctl:
+        ctl.set_flow([cfg.flow_limit_ml_s])
+        ctl.run_for(3.0)
+        tel = ctl.telemetry()
+        ctl.set_flow([-1.0])
+        ctl.run_for(0.5)
+        back = ctl.telemetry()
+        assert ctl.fault is None
+    at_max = tel["volume_ml"][:, 0] >= cfg.volume_max_ml
+    guarded = at_max & ((tel["flags"] & VOLUME_GUARD) != 0)
+    assert at_max.any() and np.array_equal(guarded, at_max)
+    assert tel["volume_ml"][:, 0].max() <= cfg.volume_max_ml + 0.1  # 15 ms lag at 5 ml/s
+    assert np.all(tel["flow_cmd_ml_s"][guarded, 0] <= 0.0)
+    assert back["volume_ml"][-1, 0] < tel["volume_ml"][-1, 0] - 0.3
