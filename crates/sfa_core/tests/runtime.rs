@@ -2,11 +2,13 @@
 
 use std::time::{Duration, Instant};
 
+use sfa_core::control::Fault;
 use sfa_core::rt::RealtimeOptions;
-use sfa_core::runtime::{ClockKind, LoopHandle};
+use sfa_core::runtime::{ClockKind, Command, LoopHandle};
 use sfa_core::sim::SimPlant;
 use sfa_core::telemetry;
 use sfa_core::ControllerConfig;
+use sfa_core::CoreError;
 
 #[test]
 fn virtual_clock_runs_exactly_the_granted_ticks() {
@@ -105,4 +107,116 @@ fn stop_returns_promptly_and_is_idempotent() {
     assert!(start.elapsed() < Duration::from_secs(1));
     assert!(!h.is_running());
     assert!(h.set_force(&[1.0]).is_err());
+}
+
+#[test]
+fn stop_from_another_thread_ends_a_wait_within_a_period() {
+    let h = LoopHandle::start(
+        ControllerConfig::sfa_paper(),
+        Box::new(SimPlant::sfa(1)),
+        ClockKind::Realtime,
+        RealtimeOptions::none(),
+    )
+    .unwrap();
+    std::thread::scope(|s| {
+        let waiter = s.spawn(|| {
+            let result = h.wait(Duration::from_secs(10), || true);
+            (result, Instant::now())
+        });
+        while h.stats().ticks < 10 {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let stopped_at = Instant::now();
+        h.stop();
+        let (result, returned_at) = waiter.join().unwrap();
+        assert!(matches!(result, Err(CoreError::Stopped)), "{result:?}");
+        // one period is 4 ms; the rest is slack for a loaded machine
+        let took = returned_at.saturating_duration_since(stopped_at);
+        assert!(took < Duration::from_millis(100), "{took:?}");
+    });
+}
+
+#[test]
+fn estop_latches_at_the_next_tick_and_clear_fault_leaves_it() {
+    let cfg = ControllerConfig::sfa_paper();
+    let h = LoopHandle::start(
+        cfg,
+        Box::new(SimPlant::sfa(1)),
+        ClockKind::Virtual,
+        RealtimeOptions::none(),
+    )
+    .unwrap();
+    h.set_volume(&[4.0]).unwrap();
+    h.run_ticks(100, || true).unwrap();
+    h.estop();
+    assert_eq!(h.fault(), Some(Fault::Estop), "shown at once");
+    h.run_ticks(10, || true).unwrap();
+    let layout = h.layout();
+    let flat = h.take_telemetry();
+    let fault = layout.column(&flat, telemetry::FAULT);
+    let flow = layout.column(&flat, layout.flow_cmd_ml_s());
+    assert!(flow[99] > 0.0, "inflating before");
+    assert_eq!(
+        fault[100],
+        f64::from(Fault::Estop as u8),
+        "the very next tick"
+    );
+    assert!(flow[100..].iter().all(|q| *q == 0.0));
+    h.clear_fault().unwrap();
+    h.run_ticks(1, || true).unwrap();
+    assert_eq!(h.fault(), None);
+    assert_eq!(h.stats().mode, 0, "resumes in idle");
+}
+
+#[test]
+fn a_panic_in_the_loop_is_reported_and_nothing_spins() {
+    let h = LoopHandle::start(
+        ControllerConfig::sfa_paper(),
+        Box::new(SimPlant::sfa(1)),
+        ClockKind::Virtual,
+        RealtimeOptions::none(),
+    )
+    .unwrap();
+    h.run_ticks(50, || true).unwrap();
+    h.send(Command::InjectPanic).unwrap();
+    let result = h.run_ticks(50, || true);
+    assert!(
+        matches!(result, Err(CoreError::LoopDied { .. })),
+        "{result:?}"
+    );
+    assert_eq!(h.fault(), Some(Fault::InternalError));
+    assert!(h.panic_message().unwrap().contains("injected"));
+    assert!(!h.is_running());
+    assert!(matches!(h.idle(), Err(CoreError::LoopDied { .. })));
+    assert_eq!(h.take_telemetry().len(), 50 * h.layout().width());
+}
+
+#[test]
+fn an_injected_stall_skips_slots_on_the_virtual_clock_and_the_books_balance() {
+    let h = LoopHandle::start(
+        ControllerConfig::sfa_paper(),
+        Box::new(SimPlant::sfa(1)),
+        ClockKind::Virtual,
+        RealtimeOptions::none(),
+    )
+    .unwrap();
+    h.run_ticks(10, || true).unwrap();
+    h.send(Command::InjectStall { periods: 3 }).unwrap();
+    h.run_ticks(10, || true).unwrap();
+    let stats = h.stats();
+    assert_eq!((stats.ticks, stats.skipped, stats.overruns), (20, 3, 1));
+    assert_eq!(stats.elapsed_s, 23.0 / 250.0);
+    let layout = h.layout();
+    let flat = h.take_telemetry();
+    let slots: Vec<f64> = layout
+        .column(&flat, telemetry::T_S)
+        .iter()
+        .map(|t| (t * 250.0).round())
+        .collect();
+    assert_eq!(
+        slots[10] - slots[9],
+        1.0,
+        "the stall overruns the tick it is applied in"
+    );
+    assert_eq!(slots[11] - slots[10], 4.0, "then three slots are skipped");
 }
