@@ -26,7 +26,7 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 
 # ------------------------------------------------------------------ constants (doc §4, §5, §7, §9)
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 EXPONENTS = {"time_exp": -6, "pressure_exp": -1, "volume_exp": -6, "flow_exp": -3}  # §4
 DEFAULT_WATCHDOG_MS = 100  # §8, power-up default of the reference device
 WATCHDOG_MIN_MS = 10  # §6 SET_WATCHDOG, §8
@@ -664,10 +664,20 @@ def test_error_replies_and_the_stream_goes_on(session):
         frame_case("ERROR (device type), well formed", ERROR, b"\x01\x00\x01", UNKNOWN_TYPE),
         frame_case("ERROR (device type), 1-byte body", ERROR, b"\x01", BAD_LENGTH),
         frame_case("ERROR (device type), unknown code 9", ERROR, b"\x09\x00\x01", BAD_VALUE),
+        # §9: codes 1..7 are known, so 7 is well formed (UNKNOWN_TYPE) and 8 is a bad value
+        frame_case("ERROR (device type), code 7", ERROR, b"\x07\x00\x02", UNKNOWN_TYPE),
+        frame_case("ERROR (device type), unknown code 8", ERROR, b"\x08\x00\x02", BAD_VALUE),
+        # §7: a version other than this one's (an older or a newer device) is a bad value
         frame_case(
-            "HELLO_REPLY (device type), version 2",
+            "HELLO_REPLY (device type), version 1",
             HELLO_REPLY,
-            b"\x02" + h.body()[1:],
+            b"\x01" + h.body()[1:],
+            BAD_VALUE,
+        ),
+        frame_case(
+            "HELLO_REPLY (device type), version 3",
+            HELLO_REPLY,
+            b"\x03" + h.body()[1:],
             BAD_VALUE,
         ),
         frame_case("HELLO with a body byte", HELLO, b"\x00", BAD_LENGTH),
@@ -939,7 +949,7 @@ SAMPLE_EXAMPLE = Sample(
     0x29,
     (Channel(1321, 3_000_000, 500), Channel(1459, 3_000_000, -250), Channel(1325, 3_000_000, 0)),
 )
-HELLO_REPLY_EXAMPLE = HelloReply(1, 3, 250, 100, -6, -1, -6, -3, 3000, 0, 25_000_000, 5000)
+HELLO_REPLY_EXAMPLE = HelloReply(2, 3, 250, 100, -6, -1, -6, -3, 3000, 0, 25_000_000, 5000)
 
 # what the prose above each §12 example says the frame holds: (type, seq, body)
 EXPECTED_EXAMPLES = {

@@ -46,7 +46,7 @@ def test_handshake_reports_the_device(sfa_link):
     emu, path = sfa_link
     plant = sf.SerialPlant(path, channels=1)
     hello = plant.hello()
-    assert hello["protocol_version"] == 1 and hello["channels"] == 1
+    assert hello["protocol_version"] == 2 and hello["channels"] == 1
     assert hello["volume_max_ml"] == pytest.approx(5.0)
 
 

@@ -1173,7 +1173,7 @@ mod tests {
         };
         assert_eq!(
             (h.protocol_version, h.channels, h.sample_rate_hz),
-            (1, 3, 250)
+            (PROTOCOL_VERSION, 3, 250)
         );
         let s = host
             .recv_sample(Duration::from_secs(1))

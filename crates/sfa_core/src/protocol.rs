@@ -1,4 +1,9 @@
-//! The serial pump wire protocol, version 1: pure data, no I/O, no allocation.
+//! The serial pump wire protocol, version 2: pure data, no I/O, no allocation.
+//!
+//! Version 2 keeps every frame layout of version 1; what changed is the device's watchdog
+//! (armed only by SET_WATCHDOG, tripped until re-armed) and the two error codes that come with
+//! it, NOT_ARMED and WATCHDOG_TRIPPED. The version byte of the HELLO reply is what tells them
+//! apart.
 //!
 //! A frame on the wire is `COBS(payload) 0x00`, and a payload is
 //! `type:u8 | seq:u8 | body | crc:u16`, all little-endian. The CRC is CRC-16/CCITT-FALSE over
@@ -17,7 +22,7 @@ use crate::plant::MAX_CHANNELS;
 use thiserror::Error;
 
 /// The protocol version this module speaks (first byte of the HELLO reply).
-pub const PROTOCOL_VERSION: u8 = 1;
+pub const PROTOCOL_VERSION: u8 = 2;
 /// Frame delimiter on the wire.
 pub const DELIMITER: u8 = 0x00;
 /// Bytes of `type | seq`.
@@ -46,7 +51,7 @@ pub mod frame_type {
     pub const ERROR: u8 = 0x83;
 }
 
-/// Decimal exponents of the v1 units, relative to the project's base units (s, kPa, ml, ml/s):
+/// Decimal exponents of the protocol's units (unchanged since v1), relative to the project's base units (s, kPa, ml, ml/s):
 /// one LSB is `10^exp` base units. The HELLO reply repeats them so a client can verify them.
 pub mod unit_exp {
     /// Device timestamps: microseconds.
@@ -261,7 +266,7 @@ pub struct HelloReply {
 }
 
 impl HelloReply {
-    /// True when the reply's unit exponents are the v1 units ([`unit_exp`]).
+    /// True when the reply's unit exponents are the protocol's units ([`unit_exp`]).
     pub fn has_standard_units(&self) -> bool {
         self.time_exp == unit_exp::TIME
             && self.pressure_exp == unit_exp::PRESSURE
@@ -332,7 +337,7 @@ pub struct ErrorReply {
     pub offending_type: u8,
 }
 
-/// Every message of protocol v1.
+/// Every message of the protocol (the same set in v1 and v2).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Message {
     // host -> device
@@ -387,7 +392,7 @@ impl Frame {
 // Sizes
 // ---------------------------------------------------------------------------------------------
 
-/// Body length of HELLO reply (v1).
+/// Body length of HELLO reply (v1 and v2).
 pub const HELLO_REPLY_BODY_LEN: usize = 22;
 /// Bytes per channel in a SAMPLE body.
 pub const SAMPLE_BYTES_PER_CHANNEL: usize = 8;
@@ -439,7 +444,7 @@ pub fn wire_len(frame: &Frame) -> usize {
 pub enum EncodeError {
     #[error("output buffer of {available} bytes is too small for a {needed}-byte frame")]
     BufferTooSmall { needed: usize, available: usize },
-    #[error("{field} is out of range for protocol v1")]
+    #[error("{field} is out of range for protocol v{PROTOCOL_VERSION}")]
     BadValue { field: &'static str },
 }
 
@@ -857,7 +862,8 @@ fn decode_hello_reply(
     bad_length: DecodeError,
     bad_value: impl Fn(&'static str) -> DecodeError,
 ) -> Result<HelloReply, DecodeError> {
-    // The version byte comes first in every version, so a v1 host can name a newer device.
+    // The version byte comes first in every version, so a host can name a device of any other
+    // version (older or newer) without reading the rest.
     let version = *body.first().ok_or(bad_length)?;
     if version != PROTOCOL_VERSION {
         return Err(DecodeError::UnsupportedVersion { seq, version });
@@ -1061,7 +1067,7 @@ mod tests {
 
     fn example_hello_reply() -> HelloReply {
         HelloReply {
-            protocol_version: 1,
+            protocol_version: PROTOCOL_VERSION,
             channels: 3,
             sample_rate_hz: 250,
             watchdog_ms: 100,
@@ -1144,7 +1150,7 @@ mod tests {
         ("SET_WATCHDOG", "04 06 01 64 03 87 53 00"),
         (
             "HELLO_REPLY",
-            "02 81 04 01 03 FA 02 64 07 FA FF FA FD B8 0B 01 01 01 09 40 78 7D 01 88 13 E9 E7 00",
+            "02 81 04 02 03 FA 02 64 07 FA FF FA FD B8 0B 01 01 01 09 40 78 7D 01 88 13 81 51 00",
         ),
         (
             "SAMPLE",
@@ -1275,9 +1281,11 @@ mod tests {
         );
         assert!(encode_set_flow(0, &[], &mut out).is_err());
         assert!(encode_set_flow(0, &[0; MAX_CHANNELS + 1], &mut out).is_err());
-        let mut h = example_hello_reply();
-        h.protocol_version = 2;
-        assert!(encode_hello_reply(0, &h, &mut out).is_err());
+        for other_version in [1, PROTOCOL_VERSION + 1] {
+            let mut h = example_hello_reply();
+            h.protocol_version = other_version;
+            assert!(encode_hello_reply(0, &h, &mut out).is_err());
+        }
         let mut small = [0u8; 5];
         assert_eq!(
             encode_set_flow(0, &[1, 2, 3], &mut small),
@@ -1361,10 +1369,13 @@ mod tests {
                 field: "code"
             })
         );
-        assert_eq!(
-            one(raw_frame(HELLO_REPLY, 6, &[2, 3, 4])),
-            Err(DecodeError::UnsupportedVersion { seq: 6, version: 2 })
-        );
+        // a v1 device and a newer one are both named by their version, whatever follows
+        for version in [1, PROTOCOL_VERSION + 1] {
+            assert_eq!(
+                one(raw_frame(HELLO_REPLY, 6, &[version, 3, 4])),
+                Err(DecodeError::UnsupportedVersion { seq: 6, version })
+            );
+        }
         let mut bad_crc = raw_frame(HELLO, 7, &[]);
         bad_crc[3] ^= 0x01; // a CRC byte (not a COBS code byte for this frame)
         assert_eq!(
@@ -1379,6 +1390,33 @@ mod tests {
             Err(DecodeError::TooShort { len: 1 })
         );
         assert_eq!(one(vec![0x05, 0x01, 0x00]), Err(DecodeError::Cobs));
+    }
+
+    #[test]
+    fn error_codes_one_to_seven_round_trip_and_others_are_bad_values() {
+        use frame_type::ERROR;
+        for code in 1..=7u8 {
+            let e = ErrorReply {
+                code: ErrorCode::from_u8(code).expect("a v2 code"),
+                offending_seq: 3,
+                offending_type: frame_type::SET_FLOW,
+            };
+            assert_eq!(e.code as u8, code);
+            let frame = Frame::new(9, Message::Error(e));
+            assert_eq!(decode_all(&enc(&frame)).0, vec![Ok(frame)]);
+        }
+        assert_eq!(ErrorCode::from_u8(6), Some(ErrorCode::NotArmed));
+        assert_eq!(ErrorCode::from_u8(7), Some(ErrorCode::WatchdogTripped));
+        for unknown in [0u8, 8, 255] {
+            assert_eq!(
+                decode_all(&raw_frame(ERROR, 5, &[unknown, 0, 0])).0,
+                vec![Err(DecodeError::BadValue {
+                    frame_type: ERROR,
+                    seq: 5,
+                    field: "code"
+                })]
+            );
+        }
     }
 
     #[test]
@@ -1429,7 +1467,7 @@ mod tests {
         assert!(sample_wire_len(3) <= 40);
         assert!((set_flow_wire_len(3) as f64) < budget);
         assert!((sample_wire_len(3) as f64) < budget);
-        // largest frame of v1 fits the decoder
+        // largest frame of the protocol fits the decoder
         assert!(sample_wire_len(MAX_CHANNELS) - 1 <= MAX_ENCODED_LEN);
         for (name, frame) in examples() {
             let expected = match name {
@@ -1533,7 +1571,7 @@ mod tests {
             (WATCHDOG_MIN_MS..).prop_map(|timeout_ms| Message::SetWatchdog { timeout_ms }),
             arb_hello_reply().prop_map(Message::HelloReply),
             arb_sample().prop_map(Message::Sample),
-            (1u8..=5, any::<u8>(), any::<u8>()).prop_map(|(c, s, t)| Message::Error(ErrorReply {
+            (1u8..=7, any::<u8>(), any::<u8>()).prop_map(|(c, s, t)| Message::Error(ErrorReply {
                 code: ErrorCode::from_u8(c).unwrap(),
                 offending_seq: s,
                 offending_type: t,

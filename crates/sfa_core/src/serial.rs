@@ -1082,7 +1082,7 @@ mod tests {
                 h.sample_rate_hz,
                 h.watchdog_ms
             ),
-            (1, 3, 250, 100)
+            (PROTOCOL_VERSION, 3, 250, 100)
         );
         // (the new thread names itself when it starts, so wait for it)
         let named = wait_until(Duration::from_secs(1), || {
