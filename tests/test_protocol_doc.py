@@ -51,6 +51,7 @@ VOLUME_LIMIT, STALL, LIMIT_SWITCH, OVER_PRESSURE, WATCHDOG = 0x01, 0x02, 0x04, 0
 RESERVED_FLAGS = 0xFFE0  # bits 5..15, "sent as 0"
 
 BAD_CRC, UNKNOWN_TYPE, BAD_LENGTH, BAD_VALUE, BAD_FRAMING = 1, 2, 3, 4, 5
+NOT_ARMED, WATCHDOG_TRIPPED = 6, 7  # §9, new in version 2
 
 # ------------------------------------------------------------------ CRC (§2.3)
 
@@ -339,6 +340,18 @@ class Link:
 
         return self.wait(cond, timeout, f"a SAMPLE with ack_seq {seq}", **kw)
 
+    def wait_error(self, seq: int, timeout: float = 0.5) -> Error:
+        """The ERROR refusing frame seq; a SAMPLE acknowledging it fails the test (§8)."""
+
+        def cond(rx: Rx | None) -> bool:
+            if rx is None:
+                return False
+            if rx.ftype == SAMPLE and rx.msg.ack_seq == seq:
+                pytest.fail(f"frame seq {seq} was acknowledged, not refused")
+            return rx.ftype == ERROR and rx.msg.offending_seq == seq
+
+        return self.wait(cond, timeout, f"an ERROR for seq {seq}").msg
+
     def hello(self) -> tuple[Rx, int]:
         """§10 steps 1-2: flush, 0x00 then HELLO, resend every 100 ms, give up after 1 s."""
         self.port.reset_input_buffer()
@@ -390,6 +403,14 @@ def session(device):
     """A device that has answered HELLO: (device, its HELLO_REPLY frame, the HELLO seq)."""
     reply, seq = device.link.hello()
     return device, reply, seq
+
+
+@pytest.fixture
+def armed(session):
+    """§10 step 3: a session whose watchdog SET_WATCHDOG armed (power-up default timeout)."""
+    device, reply, _ = session
+    device.link.wait_ack(device.link.send(SET_WATCHDOG, set_watchdog_body(DEFAULT_WATCHDOG_MS)))
+    return device, reply
 
 
 def pump_flow(dev: Device) -> float:
@@ -820,11 +841,54 @@ def test_error_replies_and_the_stream_goes_on(session):
     assert not wrong, "ERROR replies not as docs/protocol.md says:\n  " + "\n  ".join(wrong)
 
 
-# ------------------------------------------------------------------ 5. watchdog (§8)
+# ------------------------------------------------------------------ 5. watchdog (§8, §6, §9)
 
 
-def test_watchdog_stops_the_pumps_and_a_valid_frame_clears_the_flag(session):
-    dev, reply, _ = session
+def test_pump_commands_before_set_watchdog_are_refused_with_not_armed(session):
+    """§8: at power-up the watchdog is unarmed; SET_FLOW and SET_VOLUME get NOT_ARMED (§9), are
+    not acknowledged, and the device never trips; HELLO, STOP, ZERO are accepted."""
+    dev, reply, hello_seq = session
+    link, h = dev.link, reply.msg
+    n = h.channels
+    start = len(link.rx)
+    flow = link.send(SET_FLOW, set_flow_body([1000] + [0] * (n - 1)))
+    assert link.wait_error(flow) == Error(NOT_ARMED, flow, SET_FLOW)
+    volume = link.send(SET_VOLUME, set_volume_body([h.volume_max_nl // 2] * n))
+    assert link.wait_error(volume) == Error(NOT_ARMED, volume, SET_VOLUME)
+    # the stream goes on, still acknowledging the HELLO (refused frames are not acknowledged)
+    link.wait(lambda _rx: len(link.samples_since(start)) >= 5, 0.2, "5 SAMPLEs after the refusals")
+    assert {s.ack_seq for s in link.samples_since(start)} == {hello_seq}
+    assert pump_flow(dev) == 0.0, "a refused SET_FLOW moved the pump"
+    # HELLO, STOP and ZERO are accepted without arming
+    for ftype in (STOP, ZERO, HELLO):
+        link.wait_ack(link.send(ftype))
+    # unarmed it never trips: a bounded look of 3 timeouts with the host silent
+    quiet_from = len(link.rx)
+    look_s = 3 * h.watchdog_ms / 1e3
+    deadline = time.monotonic() + look_s
+    link.wait(lambda _rx: time.monotonic() > deadline, look_s + 1.0, "the end of the look")
+    quiet = link.samples_since(quiet_from)
+    assert quiet and not any(s.flags & WATCHDOG for s in quiet), "an unarmed watchdog tripped"
+    assert dev.emu.stats()["watchdog_trips"] == 0
+    # SET_WATCHDOG arms it; then the same SET_FLOW is accepted and moves the pump
+    link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(h.watchdog_ms)))
+    feed = flow_feeder(link, [1000] + [0] * (n - 1))
+    link.wait(
+        lambda _rx: pump_flow(dev) == pytest.approx(1.0),
+        0.5,
+        "the pump at +1 ml/s once armed",
+        keepalive=feed,
+    )
+    link.wait_ack(link.send(STOP))
+
+
+def flow_feeder(link: Link, flows_ul_s: list[int]) -> Callable[[], int]:
+    body = set_flow_body(flows_ul_s)
+    return lambda: link.send(SET_FLOW, body)
+
+
+def test_watchdog_trips_and_stays_tripped_until_set_watchdog(armed):
+    dev, reply = armed
     link, h = dev.link, reply.msg
     n = h.channels
     watchdog_s = h.watchdog_ms / 1e3
@@ -878,38 +942,53 @@ def test_watchdog_stops_the_pumps_and_a_valid_frame_clears_the_flag(session):
     assert pump_ms <= 1e3 * (watchdog_s + 2 * period_s), "pumps not stopped within the timeout"
     assert flag_ms <= 1e3 * (watchdog_s + 2 * period_s) + 2, "WATCHDOG flag late"
     assert link.errors_since(start), "the refused frames got no ERROR"
-    assert dev.emu.stats()["watchdog_trips"] >= 1
+    assert dev.emu.stats()["watchdog_trips"] == 1
 
-    # the flag is in every SAMPLE until the next accepted host frame
+    # the flag is in every SAMPLE; the pump is driven at zero (emu.pump_flow_ml_s()); the
+    # SAMPLE's flow is "the pump's actual rate", which settles with the pump's lag (§8): accept
+    # a decay, never a rise
     flagged_from = len(link.rx)
     link.wait(lambda _rx: len(link.samples_since(flagged_from)) >= 5, 0.1, "5 more SAMPLEs")
     flagged = link.samples_since(flagged_from)
     assert all(s.flags & WATCHDOG for s in flagged)
-    # the pump is driven at zero (emu.pump_flow_ml_s()); the SAMPLE's flow is "the pump's actual
-    # rate", which the doc does not say lags: accept a decay, never a rise
     flows = [abs(s.channels[0].flow_ul_s) for s in flagged]
     assert all(b <= a + 30 for a, b in zip(flows, flows[1:], strict=False)), flows
     assert pump_flow(dev) == 0.0
 
-    # a valid frame with no effect of its own (HELLO) clears the flag; pumps stay at zero
-    hello_seq = link.send(HELLO)
-    cleared = link.wait_ack(hello_seq)
-    assert cleared.msg.flags & WATCHDOG == 0, "§8: the next accepted frame clears the flag"
-    held_from = len(link.rx)
+    # §8: it stays tripped. HELLO, STOP and ZERO are accepted (acknowledged), the flag stays
+    for ftype in (HELLO, STOP, ZERO):
+        acked = link.wait_ack(link.send(ftype))
+        assert acked.msg.flags & WATCHDOG, f"{TYPE_NAMES[ftype]} cleared a tripped watchdog"
+    last_accepted = acked.msg.ack_seq
+    # SET_FLOW and SET_VOLUME are refused with WATCHDOG_TRIPPED and not acknowledged
+    refused_from = len(link.rx)
+    flow = link.send(SET_FLOW, flow_body)
+    assert link.wait_error(flow) == Error(WATCHDOG_TRIPPED, flow, SET_FLOW)
+    volume = link.send(SET_VOLUME, set_volume_body([h.volume_max_nl // 2] * n))
+    assert link.wait_error(volume) == Error(WATCHDOG_TRIPPED, volume, SET_VOLUME)
     link.wait(
-        lambda _rx: len(link.samples_since(held_from)) >= 10,
+        lambda _rx: len(link.samples_since(refused_from)) >= 10,
+        0.3,
+        "10 SAMPLEs after the refused pump commands",
+    )
+    held = link.samples_since(refused_from)
+    assert all(s.flags & WATCHDOG for s in held), "the flag cleared without SET_WATCHDOG"
+    assert {s.ack_seq for s in held} == {last_accepted}, "a refused frame was acknowledged"
+    assert pump_flow(dev) == 0.0, "a pump moved while tripped"
+
+    # SET_WATCHDOG re-arms: the flag clears; the pumps stay at zero until a SET_FLOW
+    rearm = link.send(SET_WATCHDOG, set_watchdog_body(h.watchdog_ms))
+    cleared = link.wait_ack(rearm)
+    assert cleared.msg.flags & WATCHDOG == 0, "§8: SET_WATCHDOG clears the flag"
+    after = len(link.rx)
+    link.wait(
+        lambda _rx: len(link.samples_since(after)) >= 10,
         0.2,
-        "10 SAMPLEs after the flag cleared",
+        "10 SAMPLEs after re-arming",
         keepalive=lambda: link.send(HELLO),
     )
-    held = link.samples_since(held_from)
-    assert all(s.flags & WATCHDOG == 0 for s in held)
-    flows = [abs(s.channels[0].flow_ul_s) for s in [cleared.msg, *held]]
-    assert all(b <= a + 30 for a, b in zip(flows, flows[1:], strict=False)), (
-        f"pumps must stay at zero until a SET_FLOW: sampled flow {flows}"
-    )
+    assert all(s.flags & WATCHDOG == 0 for s in link.samples_since(after))
     assert pump_flow(dev) == 0.0, "pumps must stay at zero until a SET_FLOW"
-
     # and a SET_FLOW drives them again
     link.wait(
         lambda _rx: pump_flow(dev) == pytest.approx(1.0),
@@ -919,6 +998,7 @@ def test_watchdog_stops_the_pumps_and_a_valid_frame_clears_the_flag(session):
         every=0.01,
     )
     link.wait_ack(link.send(STOP))
+    assert dev.emu.stats()["watchdog_trips"] == 1
 
 
 # ------------------------------------------------------------------ 6. the doc's bytes (§12 etc.)

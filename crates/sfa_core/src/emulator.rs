@@ -6,13 +6,23 @@
 //! / SET_WATCHDOG as they arrive, streams one SAMPLE per period once a host said HELLO, replies
 //! ERROR to bad frames, and zeroes its pumps when the host goes quiet (device watchdog).
 //!
+//! The device watchdog (protocol v2, `docs/protocol.md` section 8) has three states:
+//! *unarmed* at power-up and after a reset, *armed* by SET_WATCHDOG and fed by every accepted
+//! host frame, *tripped* when an armed watchdog went `watchdog_ms` without one. Only
+//! SET_WATCHDOG leaves the tripped state, so pumps never restart on their own after the host
+//! went silent: whoever commands them again must first re-arm.
+//!
 //! The protocol logic is in [`Device`] (no I/O, testable without a port); `serve` adds the port
 //! and the clock. This is a simulator, so its timing is plain `std::thread::sleep` / read
 //! timeouts on an absolute-deadline grid, not real-time.
 //!
 //! Invariants:
-//! - the flow applied to the plant is zero on every channel while the watchdog is tripped, and
-//!   stays zero after it until a new SET_FLOW / SET_VOLUME arrives;
+//! - the flow applied to the plant is zero on every channel unless the watchdog is armed: while
+//!   unarmed or tripped SET_FLOW / SET_VOLUME are refused (NOT_ARMED, WATCHDOG_TRIPPED), and a
+//!   trip zeroes every pump mode, so after re-arming the pumps stay at zero until a new
+//!   SET_FLOW / SET_VOLUME arrives;
+//! - a tripped watchdog stays tripped (WATCHDOG flag in every SAMPLE) until SET_WATCHDOG;
+//! - a refused frame changes nothing: it is not acknowledged and does not feed the watchdog;
 //! - a flow never pushes a volume counter past `[volume_min_ml, volume_max_ml]` from inside,
 //!   nor inflates while any pressure is above `pressure_max_kpa`;
 //! - every chunk received is counted once: `frames_ok + frames_bad`, and every decoded host frame
@@ -218,6 +228,20 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
+/// The device watchdog (`docs/protocol.md` section 8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WatchdogState {
+    /// Power-up and after a reset: no host armed it. It cannot trip, and SET_FLOW /
+    /// SET_VOLUME are refused with NOT_ARMED.
+    Unarmed,
+    /// Armed by SET_WATCHDOG; `fed_at` is when the last accepted host frame arrived. Trips at
+    /// `fed_at + watchdog_ms`.
+    Armed { fed_at: Instant },
+    /// Fired: pumps at zero, WATCHDOG flag in every SAMPLE, SET_FLOW / SET_VOLUME refused with
+    /// WATCHDOG_TRIPPED. Only SET_WATCHDOG leaves this state.
+    Tripped,
+}
+
 /// The pump controller's protocol state machine and physics step, without I/O.
 pub struct Device {
     plant: Box<dyn Plant>,
@@ -231,10 +255,9 @@ pub struct Device {
     /// Plant volume at the previous tick (ml), for the measured flow.
     last_volume_ml: [f64; MAX_CHANNELS],
     sample: Sample,
+    /// Watchdog timeout in force: the power-up default until a SET_WATCHDOG.
     watchdog_ms: u16,
-    /// When the last valid host frame arrived; None until the first (watchdog unarmed).
-    last_host_frame: Option<Instant>,
-    watchdog_tripped: bool,
+    watchdog: WatchdogState,
     /// SAMPLE streaming starts with the first HELLO.
     streaming: bool,
     /// Sequence number of the last host frame accepted.
@@ -261,8 +284,7 @@ impl Device {
             volume_offset_ml: [0.0; MAX_CHANNELS],
             last_volume_ml: sample.volume_ml,
             sample,
-            last_host_frame: None,
-            watchdog_tripped: false,
+            watchdog: WatchdogState::Unarmed,
             streaming: false,
             ack_seq: 0,
         })
@@ -295,8 +317,22 @@ impl Device {
         }
     }
 
+    pub fn watchdog_state(&self) -> WatchdogState {
+        self.watchdog
+    }
+
     pub fn watchdog_tripped(&self) -> bool {
-        self.watchdog_tripped
+        self.watchdog == WatchdogState::Tripped
+    }
+
+    /// The watchdog timeout now in force (ms).
+    pub fn watchdog_ms(&self) -> u16 {
+        self.watchdog_ms
+    }
+
+    /// True while SAMPLEs stream (from a HELLO until a reset).
+    pub fn streaming(&self) -> bool {
+        self.streaming
     }
 
     fn counter_ml(&self, i: usize) -> f64 {
@@ -321,12 +357,11 @@ impl Device {
             }
         };
         bump(&self.stats.frames_ok);
-        match self.apply(&frame) {
+        match self.apply(&frame, now) {
             Ok(reply) => {
                 bump(&self.stats.commands_applied);
                 self.ack_seq = frame.seq;
-                self.last_host_frame = Some(now);
-                self.watchdog_tripped = false;
+                self.feed_watchdog(now);
                 reply
             }
             Err(code) => {
@@ -340,8 +375,32 @@ impl Device {
         }
     }
 
-    /// Apply an accepted host frame, or say why it is refused.
-    fn apply(&mut self, frame: &Frame) -> Result<Option<Message>, ErrorCode> {
+    /// An accepted host frame restarts an armed watchdog; it never arms nor clears a trip.
+    fn feed_watchdog(&mut self, now: Instant) {
+        if let WatchdogState::Armed { .. } = self.watchdog {
+            self.watchdog = WatchdogState::Armed { fed_at: now };
+        }
+    }
+
+    /// Whether the pumps may be commanded (SET_FLOW / SET_VOLUME): only while armed. Asked
+    /// after the frame's own fields passed their checks, so a bad value is BAD_VALUE whatever
+    /// the watchdog does.
+    fn may_command_pumps(&self) -> Result<(), ErrorCode> {
+        match self.watchdog {
+            WatchdogState::Armed { .. } => Ok(()),
+            WatchdogState::Unarmed => Err(ErrorCode::NotArmed),
+            WatchdogState::Tripped => Err(ErrorCode::WatchdogTripped),
+        }
+    }
+
+    /// Set the timeout and arm (or re-arm after a trip) from `now`.
+    fn arm_watchdog(&mut self, timeout_ms: u16, now: Instant) {
+        self.watchdog_ms = timeout_ms;
+        self.watchdog = WatchdogState::Armed { fed_at: now };
+    }
+
+    /// Apply an accepted host frame received at `now`, or say why it is refused.
+    fn apply(&mut self, frame: &Frame, now: Instant) -> Result<Option<Message>, ErrorCode> {
         let n = self.channels;
         match frame.message {
             Message::Hello => {
@@ -354,6 +413,7 @@ impl Device {
                 if values.len() != n || values.iter().any(|q| q.unsigned_abs() > limit as u16) {
                     return Err(ErrorCode::BadValue);
                 }
+                self.may_command_pumps()?;
                 for (mode, &q) in self.modes.iter_mut().zip(values) {
                     *mode = PumpMode::Flow(protocol::ul_s_to_ml_s(q));
                 }
@@ -365,6 +425,7 @@ impl Device {
                 if values.len() != n || values.iter().any(|v| !(lo..=hi).contains(v)) {
                     return Err(ErrorCode::BadValue);
                 }
+                self.may_command_pumps()?;
                 for (mode, &v) in self.modes.iter_mut().zip(values) {
                     *mode = PumpMode::VolumeTarget(protocol::nl_to_ml(v));
                 }
@@ -378,7 +439,7 @@ impl Device {
                     }
                 }
             }
-            Message::SetWatchdog { timeout_ms } => self.watchdog_ms = timeout_ms,
+            Message::SetWatchdog { timeout_ms } => self.arm_watchdog(timeout_ms, now),
             Message::HelloReply(_) | Message::Sample(_) | Message::Error(_) => {
                 return Err(ErrorCode::UnknownType)
             }
@@ -386,26 +447,27 @@ impl Device {
         Ok(None)
     }
 
-    /// Fire the watchdog if the host has been quiet for the timeout. Returns true if it fired.
+    /// Fire the watchdog if it is armed and the host has been quiet for the timeout: all pumps
+    /// to zero flow, volume targets cancelled. Returns true if it fired (once per trip).
     pub fn check_watchdog(&mut self, now: Instant) -> bool {
-        let Some(last) = self.last_host_frame else {
-            return false;
-        };
-        let timeout = Duration::from_millis(u64::from(self.watchdog_ms));
-        if self.watchdog_tripped || now.duration_since(last) < timeout {
-            return false;
+        match self.watchdog_deadline() {
+            Some(deadline) if now >= deadline => {
+                self.watchdog = WatchdogState::Tripped;
+                self.stop_all();
+                bump(&self.stats.watchdog_trips);
+                true
+            }
+            _ => false,
         }
-        self.watchdog_tripped = true;
-        self.stop_all();
-        bump(&self.stats.watchdog_trips);
-        true
     }
 
     /// When the watchdog would fire if nothing arrives (None while unarmed or tripped).
     pub fn watchdog_deadline(&self) -> Option<Instant> {
-        match (self.last_host_frame, self.watchdog_tripped) {
-            (Some(last), false) => Some(last + Duration::from_millis(u64::from(self.watchdog_ms))),
-            _ => None,
+        match self.watchdog {
+            WatchdogState::Armed { fed_at } => {
+                Some(fed_at + Duration::from_millis(u64::from(self.watchdog_ms)))
+            }
+            WatchdogState::Unarmed | WatchdogState::Tripped => None,
         }
     }
 
@@ -426,8 +488,8 @@ impl Device {
                     ((t - v) / o.volume_target_tau_s).clamp(-o.flow_max_ml_s, o.flow_max_ml_s)
                 }
             };
-            if self.watchdog_tripped {
-                q = 0.0;
+            if !matches!(self.watchdog, WatchdogState::Armed { .. }) {
+                q = 0.0; // already zero by the modes (module invariant); kept explicit
             }
             if (q > 0.0 && v >= o.volume_max_ml) || (q < 0.0 && v <= o.volume_min_ml) {
                 q = 0.0;
@@ -441,7 +503,7 @@ impl Device {
         if over_pressure {
             flags |= device_flags::OVER_PRESSURE;
         }
-        if self.watchdog_tripped {
+        if self.watchdog_tripped() {
             flags |= device_flags::WATCHDOG;
         }
         (flows, flags as u16)
@@ -931,6 +993,29 @@ mod tests {
         )
     }
 
+    /// Say HELLO (seq 0) and arm the watchdog (seq 1) at `now`, as a host's handshake does.
+    fn arm(d: &mut Device, timeout_ms: u16, now: Instant) {
+        assert!(matches!(
+            d.on_frame(Ok(Frame::new(0, Message::Hello)), now),
+            Some(Message::HelloReply(_))
+        ));
+        assert!(d
+            .on_frame(Ok(Frame::new(1, Message::SetWatchdog { timeout_ms })), now)
+            .is_none());
+    }
+
+    /// The code of an ERROR reply (panics on anything else).
+    fn refused(reply: Option<Message>) -> ErrorCode {
+        match reply {
+            Some(Message::Error(e)) => e.code,
+            other => panic!("expected an ERROR reply, got {other:?}"),
+        }
+    }
+
+    fn watchdog_flag(s: &SampleFrame) -> bool {
+        u32::from(s.flags) & device_flags::WATCHDOG != 0
+    }
+
     // ---- Device: protocol logic without a port ----
 
     #[test]
@@ -973,8 +1058,8 @@ mod tests {
     fn set_flow_integrates_and_is_reported_as_measured_flow() {
         let (mut d, probe) = device(2);
         let now = Instant::now();
-        d.on_frame(Ok(Frame::new(0, Message::Hello)), now);
-        d.on_frame(Ok(Frame::new(1, flows(&[1000, -500]))), now);
+        arm(&mut d, 100, now);
+        d.on_frame(Ok(Frame::new(2, flows(&[1000, -500]))), now);
         let mut last = None;
         for k in 0..250 {
             last = d.tick(0.004, 1, k * 4000);
@@ -984,7 +1069,7 @@ mod tests {
         assert!((probe.volume_ml(1) - (V0_ML - 0.5)).abs() < 1e-9);
         assert_eq!(s.flow_ul_s[0], 1000);
         assert_eq!(s.flow_ul_s[1], -500);
-        assert_eq!(s.ack_seq, 1);
+        assert_eq!(s.ack_seq, 2);
         // a late tick catches the physics up and still reports the true flow
         let s = d.tick(0.004, 5, 0).unwrap();
         assert!((probe.volume_ml(0) - (V0_ML + 1.0 + 0.02)).abs() < 1e-9);
@@ -993,12 +1078,9 @@ mod tests {
 
     #[test]
     fn refuses_wrong_channel_count_and_out_of_range_values() {
+        // (unarmed: the field checks come before the watchdog state)
         let (mut d, _) = device(3);
         let now = Instant::now();
-        let refused = |r: Option<Message>| match r {
-            Some(Message::Error(e)) => e.code,
-            other => panic!("expected an ERROR reply, got {other:?}"),
-        };
         assert_eq!(
             refused(d.on_frame(Ok(Frame::new(1, flows(&[1, 2]))), now)),
             ErrorCode::BadValue
@@ -1042,35 +1124,137 @@ mod tests {
     }
 
     #[test]
-    fn watchdog_zeroes_flows_until_a_new_command() {
+    fn power_up_is_unarmed_and_pump_commands_are_refused_with_not_armed() {
         let (mut d, probe) = device(1);
         let t0 = Instant::now();
-        d.on_frame(Ok(Frame::new(0, Message::Hello)), t0);
-        d.on_frame(
-            Ok(Frame::new(1, Message::SetWatchdog { timeout_ms: 20 })),
-            t0,
+        assert_eq!(d.watchdog_state(), WatchdogState::Unarmed);
+        assert_eq!(d.watchdog_ms(), EmulatorOptions::default().watchdog_ms);
+        d.on_frame(Ok(Frame::new(7, Message::Hello)), t0);
+        // HELLO, STOP and ZERO are accepted (acknowledged) without arming
+        for (seq, m) in [(8, Message::Stop), (9, Message::Zero), (10, Message::Hello)] {
+            assert!(!matches!(
+                d.on_frame(Ok(Frame::new(seq, m)), t0),
+                Some(Message::Error(_))
+            ));
+        }
+        let reply = d.on_frame(Ok(Frame::new(11, flows(&[1000]))), t0);
+        assert_eq!(
+            reply,
+            Some(Message::Error(ErrorReply {
+                code: ErrorCode::NotArmed,
+                offending_seq: 11,
+                offending_type: frame_type::SET_FLOW
+            }))
         );
-        d.on_frame(Ok(Frame::new(2, flows(&[1000]))), t0);
-        assert!(!d.check_watchdog(t0 + Duration::from_millis(19)));
+        let target = Message::SetVolume {
+            volume_nl: PerChannel::from_slice(&[2_000_000]).unwrap(),
+        };
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(12, target)), t0)),
+            ErrorCode::NotArmed
+        );
+        // a bad value is still a bad value: the field checks come first
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(13, flows(&[9999]))), t0)),
+            ErrorCode::BadValue
+        );
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert_eq!(s.ack_seq, 10, "refused frames are not acknowledged");
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        assert!(!watchdog_flag(&s));
+        // unarmed, it never trips, however long the host is silent
+        assert!(!d.check_watchdog(t0 + Duration::from_secs(3600)));
+        assert!(d.watchdog_deadline().is_none());
+        assert_eq!(d.stats().snapshot().watchdog_trips, 0);
+    }
+
+    #[test]
+    fn set_watchdog_arms_from_its_frame_and_accepted_frames_feed_it() {
+        let ms = Duration::from_millis;
+        let (mut d, _) = device(1);
+        let t0 = Instant::now();
+        arm(&mut d, 20, t0);
+        assert_eq!(d.watchdog_state(), WatchdogState::Armed { fed_at: t0 });
+        assert_eq!(d.watchdog_deadline(), Some(t0 + ms(20)));
+        assert_eq!(d.hello_reply().watchdog_ms, 20, "the timeout now in force");
+        // an accepted frame (any type) feeds it ...
+        d.on_frame(Ok(Frame::new(2, Message::Stop)), t0 + ms(15));
+        assert!(!d.check_watchdog(t0 + ms(34)));
+        // ... a refused one does not
+        let refused_at = t0 + ms(30);
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(3, flows(&[9999]))), refused_at)),
+            ErrorCode::BadValue
+        );
+        assert_eq!(d.watchdog_deadline(), Some(t0 + ms(35)));
+        assert!(d.check_watchdog(t0 + ms(35)), "trips 20 ms after the STOP");
+        assert!(d.watchdog_tripped());
+        assert!(!d.check_watchdog(t0 + ms(100)), "fires once per trip");
+        assert_eq!(d.stats().snapshot().watchdog_trips, 1);
+    }
+
+    #[test]
+    fn a_tripped_watchdog_stays_tripped_until_set_watchdog_re_arms() {
+        let ms = Duration::from_millis;
+        let (mut d, probe) = device(1);
+        let t0 = Instant::now();
+        arm(&mut d, 20, t0);
+        let target = Message::SetVolume {
+            volume_nl: PerChannel::from_slice(&[3_000_000]).unwrap(),
+        };
+        d.on_frame(Ok(Frame::new(2, target)), t0);
+        d.tick(0.004, 1, 0);
+        assert!(probe.flow_ml_s(0) > 0.0, "moving to the volume target");
+        assert!(d.check_watchdog(t0 + ms(20)));
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        assert!(watchdog_flag(&s));
+        // HELLO, STOP and ZERO are accepted but do not clear it
+        let mut t = t0 + ms(30);
+        for (seq, m) in [(3, Message::Hello), (4, Message::Stop), (5, Message::Zero)] {
+            assert!(!matches!(
+                d.on_frame(Ok(Frame::new(seq, m)), t),
+                Some(Message::Error(_))
+            ));
+            let s = d.tick(0.004, 1, 0).unwrap();
+            assert_eq!(s.ack_seq, seq);
+            assert!(watchdog_flag(&s), "still tripped after {m:?}");
+            t += ms(5);
+        }
+        // pump commands are refused and not acknowledged
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(6, flows(&[1000]))), t)),
+            ErrorCode::WatchdogTripped
+        );
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(7, target)), t)),
+            ErrorCode::WatchdogTripped
+        );
+        for _ in 0..25 {
+            let s = d.tick(0.004, 1, 0).unwrap();
+            assert!(watchdog_flag(&s));
+            assert_eq!(s.ack_seq, 5);
+            assert_eq!(probe.flow_ml_s(0), 0.0);
+        }
+        assert_eq!(d.watchdog_state(), WatchdogState::Tripped);
+        // SET_WATCHDOG re-arms and clears the flag; the pumps stay at zero (the volume target
+        // was cancelled by the trip) until a new command
+        d.on_frame(
+            Ok(Frame::new(8, Message::SetWatchdog { timeout_ms: 50 })),
+            t,
+        );
+        assert_eq!(d.watchdog_state(), WatchdogState::Armed { fed_at: t });
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert!(!watchdog_flag(&s));
+        assert_eq!(s.ack_seq, 8);
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        d.on_frame(Ok(Frame::new(9, flows(&[1000]))), t);
         d.tick(0.004, 1, 0);
         assert_eq!(probe.flow_ml_s(0), 1.0);
-        assert!(d.check_watchdog(t0 + Duration::from_millis(20)));
-        let s = d.tick(0.004, 1, 0).unwrap();
-        assert_eq!(probe.flow_ml_s(0), 0.0);
-        assert_ne!(u32::from(s.flags) & device_flags::WATCHDOG, 0);
-        assert!(
-            !d.check_watchdog(t0 + Duration::from_millis(100)),
-            "fires once"
-        );
-        assert_eq!(d.stats().snapshot().watchdog_trips, 1);
-        // STOP clears the flag but the pumps stay at zero
-        d.on_frame(
-            Ok(Frame::new(3, Message::Stop)),
-            t0 + Duration::from_millis(101),
-        );
-        let s = d.tick(0.004, 1, 0).unwrap();
-        assert_eq!(u32::from(s.flags) & device_flags::WATCHDOG, 0);
-        assert_eq!(probe.flow_ml_s(0), 0.0);
+        // and it trips again on the new timeout
+        assert!(!d.check_watchdog(t + ms(49)));
+        assert!(d.check_watchdog(t + ms(50)));
+        assert_eq!(d.stats().snapshot().watchdog_trips, 2);
     }
 
     #[test]
@@ -1083,8 +1267,8 @@ mod tests {
         };
         let mut d = Device::new(plant, options).unwrap();
         let t0 = Instant::now();
-        d.on_frame(Ok(Frame::new(0, Message::Hello)), t0);
-        d.on_frame(Ok(Frame::new(1, flows(&[5000]))), t0);
+        arm(&mut d, 100, t0);
+        d.on_frame(Ok(Frame::new(2, flows(&[5000]))), t0);
         let mut flags = 0;
         for _ in 0..20 {
             flags = d.tick(0.004, 1, 0).unwrap().flags;
@@ -1093,7 +1277,7 @@ mod tests {
         assert_ne!(u32::from(flags) & device_flags::VOLUME_LIMIT, 0);
         assert_eq!(probe.flow_ml_s(0), 0.0);
         // deflating is allowed
-        d.on_frame(Ok(Frame::new(2, flows(&[-1000]))), t0);
+        d.on_frame(Ok(Frame::new(3, flows(&[-1000]))), t0);
         d.tick(0.004, 1, 0);
         assert_eq!(probe.flow_ml_s(0), -1.0);
 
@@ -1103,8 +1287,8 @@ mod tests {
             ..EmulatorOptions::default()
         };
         let mut d = Device::new(plant, options).unwrap();
-        d.on_frame(Ok(Frame::new(0, Message::Hello)), t0);
-        d.on_frame(Ok(Frame::new(1, flows(&[1000]))), t0);
+        arm(&mut d, 100, t0);
+        d.on_frame(Ok(Frame::new(2, flows(&[1000]))), t0);
         let s = d.tick(0.004, 1, 0).unwrap();
         assert_eq!(probe.flow_ml_s(0), 0.0);
         assert_ne!(u32::from(s.flags) & device_flags::OVER_PRESSURE, 0);
@@ -1114,11 +1298,11 @@ mod tests {
     fn set_volume_zero_and_stop() {
         let (mut d, probe) = device(1);
         let t0 = Instant::now();
-        d.on_frame(Ok(Frame::new(0, Message::Hello)), t0);
+        arm(&mut d, 100, t0);
         let target = Message::SetVolume {
             volume_nl: PerChannel::from_slice(&[2_000_000]).unwrap(),
         };
-        d.on_frame(Ok(Frame::new(1, target)), t0);
+        d.on_frame(Ok(Frame::new(2, target)), t0);
         for _ in 0..500 {
             d.tick(0.004, 1, 0);
         }
@@ -1127,7 +1311,7 @@ mod tests {
             "{}",
             probe.volume_ml(0)
         );
-        d.on_frame(Ok(Frame::new(2, Message::Zero)), t0);
+        d.on_frame(Ok(Frame::new(3, Message::Zero)), t0);
         let s = d.tick(0.004, 1, 0).unwrap();
         assert!(
             s.volume_nl[0].abs() < 1_000,
@@ -1135,9 +1319,9 @@ mod tests {
             s.volume_nl[0]
         );
         assert_eq!(probe.flow_ml_s(0), 0.0, "ZERO cancels the target");
-        d.on_frame(Ok(Frame::new(3, flows(&[100]))), t0);
+        d.on_frame(Ok(Frame::new(4, flows(&[100]))), t0);
         d.tick(0.004, 1, 0);
-        d.on_frame(Ok(Frame::new(4, Message::Stop)), t0);
+        d.on_frame(Ok(Frame::new(5, Message::Stop)), t0);
         d.tick(0.004, 1, 0);
         assert_eq!(probe.flow_ml_s(0), 0.0);
     }
@@ -1179,6 +1363,17 @@ mod tests {
             .recv_sample(Duration::from_secs(1))
             .expect("samples stream after HELLO");
         assert_eq!(s.ack_seq, seq);
+        // a pump command before SET_WATCHDOG is refused: the device is not armed
+        let early = host.send(flows(&[500, 0, -250]));
+        let e = host
+            .recv_until(
+                Duration::from_secs(1),
+                |f| matches!(f.message, Message::Error(e) if e.offending_seq == early),
+            )
+            .expect("ERROR for SET_FLOW before SET_WATCHDOG");
+        assert!(matches!(e.message, Message::Error(e) if e.code == ErrorCode::NotArmed));
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        host.send(Message::SetWatchdog { timeout_ms: 500 });
         let seq = host.send(flows(&[500, 0, -250]));
         let s = host
             .recv_until(
@@ -1191,7 +1386,8 @@ mod tests {
         assert_eq!(probe.flow_ml_s(2), -0.25);
         let st = emu.stop().unwrap().stats().snapshot();
         assert_eq!(st.frames_bad, 0);
-        assert!(st.commands_applied >= 2);
+        assert!(st.commands_applied >= 3);
+        assert_eq!(st.commands_refused, 1);
     }
 
     #[test]
@@ -1241,18 +1437,40 @@ mod tests {
             matches!(f.message, Message::Sample(s) if u32::from(s.flags) & device_flags::WATCHDOG != 0)
         });
         assert!(flagged.is_some(), "samples carry the WATCHDOG flag");
-        // a new command clears the flag
+        let acked = |host: &mut RawHost, seq: u8| -> SampleFrame {
+            let f = host
+                .recv_until(
+                    Duration::from_secs(1),
+                    |f| matches!(f.message, Message::Sample(s) if s.ack_seq == seq),
+                )
+                .expect("acknowledged");
+            let Message::Sample(s) = f.message else {
+                unreachable!()
+            };
+            s
+        };
+        // STOP is accepted but the watchdog stays tripped; SET_FLOW is refused
         let seq = host.send(Message::Stop);
-        let f = host
+        assert_ne!(
+            u32::from(acked(&mut host, seq).flags) & device_flags::WATCHDOG,
+            0
+        );
+        let refused = host.send(flows(&[1000]));
+        let e = host
             .recv_until(
                 Duration::from_secs(1),
-                |f| matches!(f.message, Message::Sample(s) if s.ack_seq == seq),
+                |f| matches!(f.message, Message::Error(e) if e.offending_seq == refused),
             )
-            .unwrap();
-        let Message::Sample(s) = f.message else {
-            unreachable!()
-        };
-        assert_eq!(u32::from(s.flags) & device_flags::WATCHDOG, 0);
+            .expect("ERROR for SET_FLOW while tripped");
+        assert!(matches!(e.message, Message::Error(e) if e.code == ErrorCode::WatchdogTripped));
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        // SET_WATCHDOG re-arms and clears the flag
+        let seq = host.send(Message::SetWatchdog { timeout_ms: 500 });
+        assert_eq!(
+            u32::from(acked(&mut host, seq).flags) & device_flags::WATCHDOG,
+            0
+        );
+        assert_eq!(emu.stats.snapshot().watchdog_trips, 1);
     }
 
     #[test]
