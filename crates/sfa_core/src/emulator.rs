@@ -13,7 +13,9 @@
 //! went silent: whoever commands them again must first re-arm.
 //!
 //! The protocol logic is in [`Device`] (no I/O, testable without a port); `serve` adds the port
-//! and the clock. This is a simulator, so its timing is plain `std::thread::sleep` / read
+//! and the clock. Another thread drives a serving emulator through its [`EmulatorControl`]
+//! (stop, reboot the device, cut the cable for a while) and the lab around it through its
+//! [`Bench`] (the simulated environment). This is a simulator, so its timing is plain `std::thread::sleep` / read
 //! timeouts on an absolute-deadline grid, not real-time.
 //!
 //! Invariants:
@@ -132,7 +134,7 @@ pub struct EmulatorStats {
     pub commands_refused: AtomicU64,
     /// Times the device watchdog fired.
     pub watchdog_trips: AtomicU64,
-    /// SAMPLE frames sent.
+    /// SAMPLE frames sent (not counting those lost in a cable cut).
     pub samples_sent: AtomicU64,
     /// Frames deliberately corrupted (`corrupt_every_n_frames`).
     pub frames_corrupted: AtomicU64,
@@ -145,6 +147,12 @@ pub struct EmulatorStats {
     pub skipped_periods: AtomicU64,
     /// Periods the physics did not run either (fell behind by more than 25 periods).
     pub lost_periods: AtomicU64,
+    /// Device reboots done ([`EmulatorControl::reset`]).
+    pub resets: AtomicU64,
+    /// Bytes from the host lost in a cable cut ([`EmulatorControl::cut`]).
+    pub cut_bytes_dropped: AtomicU64,
+    /// Frames the device sent into a cut cable (lost; its sequence counter ran on).
+    pub cut_frames_dropped: AtomicU64,
 }
 
 /// A plain copy of [`EmulatorStats`].
@@ -161,6 +169,9 @@ pub struct EmulatorStatsSnapshot {
     pub read_errors: u64,
     pub skipped_periods: u64,
     pub lost_periods: u64,
+    pub resets: u64,
+    pub cut_bytes_dropped: u64,
+    pub cut_frames_dropped: u64,
 }
 
 impl EmulatorStats {
@@ -178,12 +189,85 @@ impl EmulatorStats {
             read_errors: get(&self.read_errors),
             skipped_periods: get(&self.skipped_periods),
             lost_periods: get(&self.lost_periods),
+            resets: get(&self.resets),
+            cut_bytes_dropped: get(&self.cut_bytes_dropped),
+            cut_frames_dropped: get(&self.cut_frames_dropped),
         }
     }
 }
 
 fn bump(counter: &AtomicU64) {
     counter.fetch_add(1, Ordering::Relaxed);
+}
+
+/// Requests to a serving [`Emulator`] from any thread: stop serving, reboot the device, cut the
+/// cable for a while. `serve` looks at them at every turn of its loop (at least once per device
+/// period); the cut also at every read and every write, so it takes effect at once.
+#[derive(Debug)]
+pub struct EmulatorControl {
+    stop: AtomicBool,
+    reset: AtomicBool,
+    /// End of the cable cut, ns since `epoch`; the cable is cut while now < this (0: never).
+    cut_until_ns: AtomicU64,
+    epoch: Instant,
+}
+
+impl Default for EmulatorControl {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl EmulatorControl {
+    pub fn new() -> Self {
+        Self {
+            stop: AtomicBool::new(false),
+            reset: AtomicBool::new(false),
+            cut_until_ns: AtomicU64::new(0),
+            epoch: Instant::now(),
+        }
+    }
+
+    /// Ask `serve` to return (within one device period).
+    pub fn stop(&self) {
+        self.stop.store(true, Ordering::Release);
+    }
+
+    pub fn stop_requested(&self) -> bool {
+        self.stop.load(Ordering::Acquire)
+    }
+
+    /// Ask for a device reboot, done by `serve` within one device period (see
+    /// [`Emulator::serve`]); [`EmulatorStats::resets`] counts the reboots done. Requests made
+    /// before `serve` gets to them merge into one reboot.
+    pub fn reset(&self) {
+        self.reset.store(true, Ordering::Release);
+    }
+
+    /// Take a pending reset request (true once per request).
+    fn take_reset(&self) -> bool {
+        self.reset.swap(false, Ordering::AcqRel)
+    }
+
+    /// Behave as if the cable were cut for `duration` from now: every byte the device receives
+    /// is discarded and nothing it sends reaches the wire. The device does not know: its
+    /// physics, its watchdog (an armed one trips) and its sequence counter run on. A request
+    /// that overlaps a cut extends it, never shortens it.
+    pub fn cut(&self, duration: Duration) {
+        let until_ns = self
+            .now_ns()
+            .saturating_add(u64::try_from(duration.as_nanos()).unwrap_or(u64::MAX));
+        self.cut_until_ns.fetch_max(until_ns, Ordering::AcqRel);
+    }
+
+    /// True while the cable is cut.
+    pub fn cable_cut(&self) -> bool {
+        self.now_ns() < self.cut_until_ns.load(Ordering::Acquire)
+    }
+
+    fn now_ns(&self) -> u64 {
+        u64::try_from(self.epoch.elapsed().as_nanos()).unwrap_or(u64::MAX)
+    }
 }
 
 /// What a channel's pump is doing.
@@ -341,6 +425,22 @@ impl Device {
 
     fn stop_all(&mut self) {
         self.modes = [PumpMode::Flow(0.0); MAX_CHANNELS];
+    }
+
+    /// Simulate a reboot of the pump controller: what it held in memory is gone, the robot is
+    /// not (it stays inflated, the pumps stay where they are). Afterwards, as at power-up:
+    /// every pump at zero flow (volume targets cancelled), volume counters 0 at the current
+    /// pump positions, watchdog unarmed with the power-up timeout, no SAMPLE until the next
+    /// HELLO, `ack_seq` 0. (The emulator also restarts the device clock and the sequence
+    /// counter of what the device sends: [`EmulatorControl::reset`].)
+    pub fn reset(&mut self) {
+        self.stop_all();
+        self.volume_offset_ml = self.sample.volume_ml;
+        self.watchdog = WatchdogState::Unarmed;
+        self.watchdog_ms = self.options.watchdog_ms;
+        self.streaming = false;
+        self.ack_seq = 0;
+        bump(&self.stats.resets);
     }
 
     /// Handle one decoder result at time `now`; returns the reply to send, if any.
@@ -558,15 +658,50 @@ impl Device {
 /// The pump controller emulator: a [`Device`] served over a serial port on its own clock.
 pub struct Emulator {
     device: Device,
+    control: Arc<EmulatorControl>,
     tx_seq: u8,
     frames_sent: u64,
+}
+
+/// The device's clock: when it started serving or last rebooted (device time 0) and the
+/// next period on its grid.
+struct DeviceClock {
+    start: Instant,
+    next_tick: Instant,
+    period: Duration,
+}
+
+impl DeviceClock {
+    fn start_at(now: Instant, period: Duration) -> Self {
+        Self {
+            start: now,
+            next_tick: now + period,
+            period,
+        }
+    }
+
+    /// Device time at `now`, microseconds, wrapping at 2^32 as on the wire.
+    fn device_time_us(&self, now: Instant) -> u32 {
+        now.duration_since(self.start).as_micros() as u32
+    }
 }
 
 impl Emulator {
     /// Check the options and the plant's channel count (1..=12).
     pub fn new(plant: Box<dyn Plant>, options: EmulatorOptions) -> Result<Self, CoreError> {
+        Self::with_control(plant, options, Arc::new(EmulatorControl::new()))
+    }
+
+    /// As [`Emulator::new`], driven by an existing `control` (e.g. one made before the
+    /// emulator, to stop it from another thread).
+    pub fn with_control(
+        plant: Box<dyn Plant>,
+        options: EmulatorOptions,
+        control: Arc<EmulatorControl>,
+    ) -> Result<Self, CoreError> {
         Ok(Self {
             device: Device::new(plant, options)?,
+            control,
             tx_seq: 0,
             frames_sent: 0,
         })
@@ -575,6 +710,11 @@ impl Emulator {
     /// Live counters (share them with another thread before calling `serve`).
     pub fn stats(&self) -> Arc<EmulatorStats> {
         self.device.stats()
+    }
+
+    /// Stop, reset and cut requests (share them with another thread before calling `serve`).
+    pub fn control(&self) -> Arc<EmulatorControl> {
+        Arc::clone(&self.control)
     }
 
     /// The lab bench of the emulated robot (share it before calling `serve`).
@@ -590,40 +730,32 @@ impl Emulator {
         self.device.into_plant()
     }
 
-    /// Serve `port` until `stop` is set (checked at least once per device period). I/O errors
-    /// are counted, never fatal: a host may come and go.
-    pub fn serve(
-        &mut self,
-        mut port: Box<dyn SerialPort>,
-        stop: Arc<AtomicBool>,
-    ) -> Result<(), CoreError> {
-        let period = self.device.options.period();
-        let start = Instant::now();
-        let mut next_tick = start + period;
+    /// Serve `port` until [`EmulatorControl::stop`] (checked at least once per device period).
+    /// A reset request reboots the device ([`Device::reset`]), restarts the device clock
+    /// (`device_time_us` from 0) and the sequence counter of what it sends (from 0), and drops
+    /// any partial frame it was receiving. I/O errors are counted, never fatal: a host may
+    /// come and go.
+    pub fn serve(&mut self, mut port: Box<dyn SerialPort>) -> Result<(), CoreError> {
+        let mut clock = DeviceClock::start_at(Instant::now(), self.device.options.period());
         let mut decoder = FrameDecoder::new();
         let mut rx = [0u8; 512];
-        while !stop.load(Ordering::Acquire) {
+        while !self.control.stop_requested() {
             let now = Instant::now();
+            if self.control.take_reset() {
+                self.reboot(&mut clock, &mut decoder, now);
+            }
             self.device.check_watchdog(now);
-            if now >= next_tick {
-                next_tick = self.tick_due(port.as_mut(), next_tick, period, start, now);
+            if now >= clock.next_tick {
+                self.tick_due(port.as_mut(), &mut clock, now);
                 continue;
             }
             let wake = self
                 .device
                 .watchdog_deadline()
-                .map_or(next_tick, |w| w.min(next_tick));
+                .map_or(clock.next_tick, |w| w.min(clock.next_tick));
             let wait = wake.saturating_duration_since(now);
             match read_some(port.as_mut(), &mut rx, wait) {
-                Ok(n) => {
-                    for &b in &rx[..n] {
-                        if let Some(result) = decoder.push(b) {
-                            if let Some(reply) = self.device.on_frame(result, Instant::now()) {
-                                self.send(port.as_mut(), reply);
-                            }
-                        }
-                    }
-                }
+                Ok(n) => self.receive(port.as_mut(), &mut decoder, &rx[..n]),
                 Err(_) => {
                     // No peer (pty slave closed) or a vanished port: do not spin.
                     bump(&self.device.stats.read_errors);
@@ -634,17 +766,41 @@ impl Emulator {
         Ok(())
     }
 
+    /// The device reboots: its state as at power-up, its clock and its send counter from 0,
+    /// its receive buffer empty. The robot (the plant) is untouched.
+    fn reboot(&mut self, clock: &mut DeviceClock, decoder: &mut FrameDecoder, now: Instant) {
+        self.device.reset();
+        self.tx_seq = 0;
+        *clock = DeviceClock::start_at(now, clock.period);
+        decoder.reset();
+    }
+
+    /// Bytes read from the port: decoded and answered, unless the cable is cut.
+    fn receive(&mut self, port: &mut dyn SerialPort, decoder: &mut FrameDecoder, bytes: &[u8]) {
+        if self.control.cable_cut() {
+            // They never reached the device; neither does the rest of a frame it was receiving.
+            decoder.reset();
+            let stats = &self.device.stats;
+            stats
+                .cut_bytes_dropped
+                .fetch_add(bytes.len() as u64, Ordering::Relaxed);
+            return;
+        }
+        for &b in bytes {
+            if let Some(result) = decoder.push(b) {
+                if let Some(reply) = self.device.on_frame(result, Instant::now()) {
+                    self.send(port, reply);
+                }
+            }
+        }
+    }
+
     /// Run the tick that is due at `now` (with the physics of any periods missed since
-    /// `next_tick`: the emulator is not real-time), send its SAMPLE; returns the next deadline
-    /// on the grid. Missed periods are counted; their SAMPLEs are not sent late in a burst.
-    fn tick_due(
-        &mut self,
-        port: &mut dyn SerialPort,
-        next_tick: Instant,
-        period: Duration,
-        start: Instant,
-        now: Instant,
-    ) -> Instant {
+    /// `clock.next_tick`: the emulator is not real-time), send its SAMPLE, and move the clock
+    /// to the next deadline on its grid. Missed periods are counted; their SAMPLEs are not
+    /// sent late in a burst.
+    fn tick_due(&mut self, port: &mut dyn SerialPort, clock: &mut DeviceClock, now: Instant) {
+        let (next_tick, period) = (clock.next_tick, clock.period);
         let behind = now.duration_since(next_tick).as_nanos() / period.as_nanos();
         let due = 1 + behind.min(u128::from(u32::MAX - 1)) as u32;
         let steps = due.min(MAX_CATCH_UP_STEPS);
@@ -655,25 +811,32 @@ impl Emulator {
         stats
             .lost_periods
             .fetch_add(u64::from(due - steps), Ordering::Relaxed);
-        let device_time_us = now.duration_since(start).as_micros() as u32; // wraps
+        let device_time_us = clock.device_time_us(now);
         if let Some(sample) = self
             .device
             .tick(period.as_secs_f64(), steps, device_time_us)
         {
-            bump(&self.device.stats.samples_sent);
-            self.send(port, Message::Sample(sample));
+            if self.send(port, Message::Sample(sample)) {
+                bump(&self.device.stats.samples_sent);
+            }
         }
-        next_tick + period * due
+        clock.next_tick = next_tick + period * due;
     }
 
     /// Encode and write one frame (corrupting it if the option says so). Errors are counted.
-    fn send(&mut self, port: &mut dyn SerialPort, message: Message) {
+    /// Returns false when the frame went into a cut cable (it still took a sequence number:
+    /// the device does not know the cable is cut).
+    fn send(&mut self, port: &mut dyn SerialPort, message: Message) -> bool {
         let mut buf = [0u8; MAX_WIRE_LEN];
         let frame = Frame::new(self.tx_seq, message);
         self.tx_seq = self.tx_seq.wrapping_add(1);
+        if self.control.cable_cut() {
+            bump(&self.device.stats.cut_frames_dropped);
+            return false;
+        }
         let Ok(len) = protocol::encode(&frame, &mut buf) else {
             bump(&self.device.stats.write_errors);
-            return;
+            return true;
         };
         self.frames_sent += 1;
         let n = u64::from(self.device.options.corrupt_every_n_frames);
@@ -685,6 +848,7 @@ impl Emulator {
         if write_all_within(port, &buf[..len], WRITE_TIMEOUT).is_err() {
             bump(&self.device.stats.write_errors);
         }
+        true
     }
 }
 
@@ -723,16 +887,17 @@ fn read_some(port: &mut dyn SerialPort, buf: &mut [u8], wait: Duration) -> io::R
     }
 }
 
-/// Open `path` at `baudrate` and serve `plant` on it until `stop` is set; returns the final
-/// counters. For live counters use [`Emulator::new`], [`Emulator::stats`], [`Emulator::serve`].
+/// Open `path` at `baudrate` and serve `plant` on it until `control` says stop; returns the
+/// final counters. For live counters use [`Emulator::new`], [`Emulator::stats`],
+/// [`Emulator::serve`].
 pub fn serve_path(
     path: &str,
     baudrate: u32,
     plant: Box<dyn Plant>,
     options: EmulatorOptions,
-    stop: Arc<AtomicBool>,
+    control: Arc<EmulatorControl>,
 ) -> Result<EmulatorStatsSnapshot, CoreError> {
-    let mut emulator = Emulator::new(plant, options)?;
+    let mut emulator = Emulator::with_control(plant, options, control)?;
     let port = serialport::new(path, baudrate)
         .timeout(Duration::from_millis(1))
         .open()
@@ -740,7 +905,7 @@ pub fn serve_path(
             port: path.to_string(),
             reason: e.to_string(),
         })?;
-    emulator.serve(port, stop)?;
+    emulator.serve(port)?;
     Ok(emulator.stats().snapshot())
 }
 
@@ -862,34 +1027,35 @@ pub(crate) mod test_support {
 
     /// An emulator running on its own thread.
     pub struct RunningEmulator {
-        pub stop: Arc<AtomicBool>,
+        /// Stop, reset, cut.
+        pub control: Arc<EmulatorControl>,
         pub stats: Arc<EmulatorStats>,
+        pub bench: Arc<Bench>,
         thread: Option<JoinHandle<Emulator>>,
     }
 
     impl RunningEmulator {
         pub fn start(plant: Box<dyn Plant>, options: EmulatorOptions, port: TTYPort) -> Self {
             let mut emulator = Emulator::new(plant, options).expect("valid emulator");
-            let stats = emulator.stats();
-            let stop = Arc::new(AtomicBool::new(false));
-            let stop2 = Arc::clone(&stop);
+            let (control, stats, bench) = (emulator.control(), emulator.stats(), emulator.bench());
             let thread = std::thread::Builder::new()
                 .name("test-emulator".into())
                 .spawn(move || {
-                    emulator.serve(Box::new(port), stop2).expect("serve");
+                    emulator.serve(Box::new(port)).expect("serve");
                     emulator
                 })
                 .expect("spawn emulator");
             Self {
-                stop,
+                control,
                 stats,
+                bench,
                 thread: Some(thread),
             }
         }
 
         /// Stop serving and wait for the thread; the port is closed when this returns.
         pub fn stop(&mut self) -> Option<Emulator> {
-            self.stop.store(true, Ordering::Release);
+            self.control.stop();
             self.thread
                 .take()
                 .map(|t| t.join().expect("emulator thread"))
@@ -959,6 +1125,16 @@ pub(crate) mod test_support {
                 }
             }
             None
+        }
+
+        /// Every frame that arrives within `limit`, with its arrival time.
+        pub fn recv_all(&mut self, limit: Duration) -> Vec<(Instant, Frame)> {
+            let mut frames = Vec::new();
+            self.recv_until(limit, |f| {
+                frames.push((Instant::now(), *f));
+                false
+            });
+            frames
         }
 
         pub fn recv_sample(&mut self, limit: Duration) -> Option<SampleFrame> {
@@ -1327,6 +1503,74 @@ mod tests {
     }
 
     #[test]
+    fn reset_reboots_the_device_but_not_the_robot() {
+        let ms = Duration::from_millis;
+        let (mut d, probe) = device(1);
+        let t0 = Instant::now();
+        arm(&mut d, 20, t0);
+        d.on_frame(Ok(Frame::new(2, flows(&[1000]))), t0);
+        for _ in 0..100 {
+            d.tick(0.004, 1, 0);
+        }
+        let inflated_ml = probe.volume_ml(0);
+        assert!((inflated_ml - (V0_ML + 0.4)).abs() < 1e-9);
+        assert!(d.check_watchdog(t0 + ms(20)), "tripped before the reboot");
+
+        d.reset();
+        assert_eq!(
+            d.watchdog_state(),
+            WatchdogState::Unarmed,
+            "not tripped either"
+        );
+        assert_eq!(d.watchdog_ms(), EmulatorOptions::default().watchdog_ms);
+        assert!(!d.streaming());
+        assert!(d.tick(0.004, 1, 0).is_none(), "silent until HELLO");
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        assert_eq!(
+            probe.volume_ml(0),
+            inflated_ml,
+            "the robot keeps its volume"
+        );
+        assert_eq!(d.stats().snapshot().resets, 1);
+
+        let reply = d.on_frame(Ok(Frame::new(40, Message::Hello)), t0 + ms(30));
+        assert!(matches!(reply, Some(Message::HelloReply(h))
+            if h.watchdog_ms == EmulatorOptions::default().watchdog_ms));
+        let s = d.tick(0.004, 1, 0).expect("streaming after HELLO");
+        assert_eq!(s.ack_seq, 40);
+        assert_eq!(
+            s.volume_nl[0], 0,
+            "counters restart at 0 where the pumps are"
+        );
+        assert!(!watchdog_flag(&s));
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(41, flows(&[1000]))), t0 + ms(30))),
+            ErrorCode::NotArmed
+        );
+        assert!(!d.check_watchdog(t0 + ms(1000)), "unarmed: no trip");
+    }
+
+    #[test]
+    fn control_requests_stop_reset_and_cut() {
+        let c = EmulatorControl::new();
+        assert!(!c.stop_requested() && !c.cable_cut() && !c.take_reset());
+        c.reset();
+        c.reset();
+        assert!(c.take_reset(), "requests merge into one reboot");
+        assert!(!c.take_reset());
+        let t0 = Instant::now();
+        c.cut(Duration::from_millis(50));
+        c.cut(Duration::from_millis(1)); // overlapping: does not shorten the cut
+        assert!(c.cable_cut());
+        let healed = wait_until(Duration::from_secs(2), || !c.cable_cut()).expect("heals");
+        assert!(t0.elapsed() >= Duration::from_millis(50), "{healed:?}");
+        c.cut(Duration::MAX); // saturates instead of overflowing
+        assert!(c.cable_cut());
+        c.stop();
+        assert!(c.stop_requested());
+    }
+
+    #[test]
     fn corruption_never_makes_a_delimiter() {
         for b in 1..=255u8 {
             let mut x = [b];
@@ -1525,6 +1769,163 @@ mod tests {
         assert_eq!(st.commands_refused, 1);
     }
 
+    /// HELLO, SET_WATCHDOG `timeout_ms`, SET_FLOW `flow_ul_s`: a host that arms and pumps.
+    fn arm_and_flow(host: &mut RawHost, timeout_ms: u16, flow_ul_s: &[i16]) -> u8 {
+        host.send_raw(&[0]);
+        host.send(Message::Hello);
+        host.send(Message::SetWatchdog { timeout_ms });
+        let seq = host.send(flows(flow_ul_s));
+        host.recv_until(
+            Duration::from_secs(1),
+            |f| matches!(f.message, Message::Sample(s) if s.ack_seq == seq),
+        )
+        .expect("SET_FLOW acknowledged");
+        seq
+    }
+
+    #[test]
+    fn reset_over_pty_silences_the_device_and_restarts_its_clock_and_counters() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, probe) = test_plant(1);
+        let options = EmulatorOptions::default();
+        let mut emu = RunningEmulator::start(plant, options.clone(), link.master);
+        let mut host = RawHost::open(&link.path);
+        arm_and_flow(&mut host, 1000, &[1000]);
+        // pump until the device clock and the counter are well away from 0
+        let away = host.recv_until(Duration::from_secs(2), |f| {
+            matches!(f.message, Message::Sample(s)
+                if s.device_time_us > 300_000 && s.volume_nl[0] > 200_000)
+        });
+        assert!(away.is_some(), "pumped for 0.2 ml");
+        let inflated_ml = probe.volume_ml(0);
+
+        let reset_at = Instant::now();
+        emu.control.reset();
+        let done = wait_until(Duration::from_secs(1), || {
+            emu.stats.resets.load(Ordering::Acquire) == 1
+        });
+        assert!(done.is_some(), "the reboot was not done within 1 s");
+        // frames sent before the reboot are in the pty already; after them, silence: a
+        // streaming device would send a SAMPLE every 4 ms
+        host.recv_all(Duration::from_millis(50));
+        let after = host.recv_all(Duration::from_millis(100));
+        assert!(after.is_empty(), "the rebooted device sent {after:?}");
+        assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.0).is_some());
+        assert!(emu.bench.readings().pump_flow_ml_s[0] == 0.0);
+        let kept_ml = probe.volume_ml(0);
+        assert!(kept_ml >= inflated_ml, "the robot stays inflated");
+
+        // a pump command before the new session: NOT_ARMED, the host knows it rebooted
+        let early = host.send(flows(&[1000]));
+        let e = host.recv_until(
+            Duration::from_secs(1),
+            |f| matches!(f.message, Message::Error(e) if e.offending_seq == early),
+        );
+        let e = e.expect("ERROR for SET_FLOW after the reboot");
+        assert!(matches!(e.message, Message::Error(e) if e.code == ErrorCode::NotArmed));
+        assert_eq!(
+            e.seq, 0,
+            "the device's first frame after the reboot has seq 0"
+        );
+
+        let hello = host.send(Message::Hello);
+        let reply = host
+            .recv_until(Duration::from_secs(1), |f| {
+                matches!(f.message, Message::HelloReply(_))
+            })
+            .expect("HELLO reply");
+        let Message::HelloReply(h) = reply.message else {
+            unreachable!()
+        };
+        assert_eq!((reply.seq, h.watchdog_ms), (1, options.watchdog_ms));
+        let s = host.recv_sample(Duration::from_secs(1)).expect("streaming");
+        let since_reset_us = reset_at.elapsed().as_micros() as u32;
+        println!(
+            "after the reboot: device time {} us, {since_reset_us} us since the request",
+            s.device_time_us
+        );
+        assert!(
+            s.device_time_us <= since_reset_us,
+            "the device clock restarted at 0"
+        );
+        assert_eq!(s.ack_seq, hello);
+        assert_eq!(
+            s.volume_nl[0], 0,
+            "the counter restarted at 0 where the pump stood"
+        );
+        assert_eq!(u32::from(s.flags) & device_flags::WATCHDOG, 0);
+        let st = emu.stop().unwrap().stats().snapshot();
+        assert_eq!((st.resets, st.watchdog_trips), (1, 0));
+    }
+
+    #[test]
+    fn cut_over_pty_drops_all_bytes_and_the_armed_watchdog_trips() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, probe) = test_plant(1);
+        let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        let mut host = RawHost::open(&link.path);
+        let timeout_ms = 50u16;
+        arm_and_flow(&mut host, timeout_ms, &[1000]);
+        let cut = Duration::from_millis(300);
+        // the host keeps feeding the watchdog every 10 ms, before, during and after the cut
+        let mut received = host.recv_all(Duration::from_millis(50));
+        let cut_at = Instant::now();
+        emu.control.cut(cut);
+        while cut_at.elapsed() < cut + Duration::from_millis(200) {
+            host.send(flows(&[1000]));
+            received.extend(host.recv_all(Duration::from_millis(10)));
+        }
+        let samples: Vec<(Instant, SampleFrame, u8)> = received
+            .iter()
+            .filter_map(|(t, f)| match f.message {
+                Message::Sample(s) => Some((*t, s, f.seq)),
+                _ => None,
+            })
+            .collect();
+        // by the device's clock, no SAMPLE went out for the length of the cut
+        let (gap_at, gap_us) = samples
+            .windows(2)
+            .map(|w| w[1].1.device_time_us.wrapping_sub(w[0].1.device_time_us))
+            .enumerate()
+            .max_by_key(|&(_, gap)| gap)
+            .expect("samples on both sides of the cut");
+        let (before, after) = (&samples[gap_at], &samples[gap_at + 1]);
+        println!(
+            "cut {cut:?}: no SAMPLE for {gap_us} us of device time; first one after arrived \
+             {:?} after the request; seq {} -> {}",
+            after.0 - cut_at,
+            before.2,
+            after.2
+        );
+        let period_us = 4_000;
+        assert!(gap_us + period_us >= cut.as_micros() as u32, "{gap_us} us");
+        assert!(gap_us <= (cut + Duration::from_millis(100)).as_micros() as u32);
+        assert!(after.0 >= cut_at + cut, "a frame arrived during the cut");
+        // the device did not know: its sequence counter ran on through the cut
+        assert!(after.2.wrapping_sub(before.2) > 1, "no seq gap");
+        // the watchdog tripped during the cut (the feeds never arrived) and stays tripped
+        assert_ne!(u32::from(after.1.flags) & device_flags::WATCHDOG, 0);
+        assert!(samples[gap_at + 1..]
+            .iter()
+            .all(|(_, s, _)| u32::from(s.flags) & device_flags::WATCHDOG != 0));
+        let refused = received.iter().any(
+            |(_, f)| matches!(f.message, Message::Error(e) if e.code == ErrorCode::WatchdogTripped),
+        );
+        assert!(
+            refused,
+            "SET_FLOW after the cut is refused with WATCHDOG_TRIPPED"
+        );
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        let st = emu.stats.snapshot();
+        assert_eq!(st.watchdog_trips, 1);
+        assert!(
+            st.cut_bytes_dropped > 0 && st.cut_frames_dropped > 0,
+            "{st:?}"
+        );
+    }
+
     #[test]
     fn serve_path_serves_a_device_path_until_stopped() {
         let _lock = pty_lock();
@@ -1534,11 +1935,11 @@ mod tests {
             path,
             slave,
         } = pty();
-        let stop = Arc::new(AtomicBool::new(false));
-        let stop2 = Arc::clone(&stop);
+        let control = Arc::new(EmulatorControl::new());
+        let control2 = Arc::clone(&control);
         let (plant, _) = test_plant(2);
         let server = std::thread::spawn(move || {
-            serve_path(&path, 115_200, plant, EmulatorOptions::default(), stop2)
+            serve_path(&path, 115_200, plant, EmulatorOptions::default(), control2)
         });
         let mut buf = [0u8; MAX_WIRE_LEN];
         let n = protocol::encode_hello(9, &mut buf).unwrap();
@@ -1565,7 +1966,7 @@ mod tests {
         });
         assert!(answered.is_some(), "no HELLO reply");
         assert_eq!(hello.unwrap().channels, 2);
-        stop.store(true, Ordering::Release);
+        control.stop();
         let stats = server.join().unwrap().expect("serve_path");
         assert!(stats.commands_applied >= 1);
         drop(slave);
@@ -1574,7 +1975,7 @@ mod tests {
             115_200,
             test_plant(1).0,
             EmulatorOptions::default(),
-            stop,
+            control,
         );
         assert!(matches!(err, Err(CoreError::Serial { .. })));
     }

@@ -4,7 +4,6 @@
 //! wait (`Python::detach`), checking for signals so Ctrl-C stops a long run. No control logic
 //! lives here.
 
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -19,7 +18,9 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
 use sfa_core::config::ControllerConfig;
-use sfa_core::emulator::{Bench, Emulator as CoreEmulator, EmulatorOptions, EmulatorStats};
+use sfa_core::emulator::{
+    Bench, Emulator as CoreEmulator, EmulatorControl, EmulatorOptions, EmulatorStats,
+};
 use sfa_core::histogram::Summary;
 use sfa_core::plant::{Plant, SimCommand};
 use sfa_core::rng::Rng;
@@ -501,7 +502,8 @@ impl PySerialPlant {
 struct PyEmulator {
     plant: Mutex<Option<Box<dyn Plant>>>,
     options: EmulatorOptions,
-    stop: Arc<AtomicBool>,
+    /// Stop, reset and cut requests to the serving thread.
+    control: Arc<EmulatorControl>,
     stats: Mutex<Option<Arc<EmulatorStats>>>,
     bench: Mutex<Option<Arc<Bench>>>,
     thread: Mutex<Option<JoinHandle<()>>>,
@@ -540,7 +542,7 @@ impl PyEmulator {
         Ok(Self {
             plant: Mutex::new(Some(plant.borrow().take()?)),
             options,
-            stop: Arc::new(AtomicBool::new(false)),
+            control: Arc::new(EmulatorControl::new()),
             stats: Mutex::new(None),
             bench: Mutex::new(None),
             thread: Mutex::new(None),
@@ -592,7 +594,7 @@ impl PyEmulator {
 
     /// Stop serving and join the thread (the port closes: a host sees the link drop).
     fn stop(&self, py: Python<'_>) {
-        self.stop.store(true, Ordering::Release);
+        self.control.stop();
         let thread = self.thread.lock().unwrap_or_else(|e| e.into_inner()).take();
         if let Some(t) = thread {
             py.detach(|| {
@@ -691,15 +693,15 @@ impl PyEmulator {
             .take()
             .ok_or_else(|| ControllerError::new_err("this Emulator was already started"))?;
         let mut emulator =
-            CoreEmulator::new(plant, self.options.clone()).map_err(|e| to_py(py, e))?;
+            CoreEmulator::with_control(plant, self.options.clone(), Arc::clone(&self.control))
+                .map_err(|e| to_py(py, e))?;
         *self.stats.lock().unwrap_or_else(|e| e.into_inner()) = Some(emulator.stats());
         *self.bench.lock().unwrap_or_else(|e| e.into_inner()) = Some(emulator.bench());
-        let stop = self.stop.clone();
         let thread = std::thread::Builder::new()
             .name("sfa-emulator".into())
             .spawn(move || {
                 let _keep_open = keep_open;
-                let _ = emulator.serve(port, stop);
+                let _ = emulator.serve(port);
             })
             .map_err(|e| ControllerError::new_err(e.to_string()))?;
         *self.thread.lock().unwrap_or_else(|e| e.into_inner()) = Some(thread);
@@ -710,7 +712,7 @@ impl PyEmulator {
 
 impl Drop for PyEmulator {
     fn drop(&mut self) {
-        self.stop.store(true, Ordering::Release);
+        self.control.stop();
         if let Some(t) = self.thread.get_mut().ok().and_then(|t| t.take()) {
             let _ = t.join();
         }
