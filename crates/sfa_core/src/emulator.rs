@@ -24,6 +24,7 @@
 //!   trip zeroes every pump mode, so after re-arming the pumps stay at zero until a new
 //!   SET_FLOW / SET_VOLUME arrives;
 //! - a tripped watchdog stays tripped (WATCHDOG flag in every SAMPLE) until SET_WATCHDOG;
+//! - a pump stalled on the [`Bench`] gets zero flow, and every SAMPLE carries STALL meanwhile;
 //! - a refused frame changes nothing: it is not acknowledged and does not feed the watchdog;
 //! - a flow never pushes a volume counter past `[volume_min_ml, volume_max_ml]` from inside,
 //!   nor inflates while any pressure is above `pressure_max_kpa`;
@@ -280,27 +281,73 @@ enum PumpMode {
 }
 
 /// The lab around the emulated device, outside the protocol as a real bench is: what a test or
-/// a user does to the simulated robot (clamp it, hang a load) and what the lab's reference
-/// force sensor and the pumps show. The emulator is not real-time, so plain mutexes do.
-#[derive(Debug, Default)]
+/// a user does to the simulated robot (clamp it, hang a load), faults injected into the pumps
+/// (a stalled motor), and what the lab's reference force sensor and the pumps show. The
+/// emulator is not real-time, so plain mutexes do.
+#[derive(Debug)]
 pub struct Bench {
+    channels: usize,
     pending: Mutex<Vec<SimCommand>>,
+    /// Pumps whose motor is stalled (entries past `channels` stay false).
+    stalled: Mutex<[bool; MAX_CHANNELS]>,
     readings: Mutex<BenchReadings>,
 }
 
 /// What the bench shows after the latest device tick.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct BenchReadings {
+    /// Pumps of the robot (the meaningful entries of `pump_flow_ml_s`).
+    pub channels: usize,
     /// The simulated force/torque sensor (N; NaN where the plant has none).
     pub force_true_n: [f64; MAX_AXES],
-    /// The flow each pump is actually driven at (ml/s): zero after the watchdog fired.
+    /// The flow each pump is actually driven at (ml/s): zero unless the watchdog is armed,
+    /// and zero for a stalled pump. Zero past `channels`.
     pub pump_flow_ml_s: [f64; MAX_CHANNELS],
 }
 
+impl BenchReadings {
+    /// The flow of the robot's pumps (ml/s), one per channel.
+    pub fn pump_flows_ml_s(&self) -> &[f64] {
+        &self.pump_flow_ml_s[..self.channels.min(MAX_CHANNELS)]
+    }
+}
+
 impl Bench {
+    /// The bench of a robot with `channels` pumps.
+    pub fn new(channels: usize) -> Self {
+        Self {
+            channels,
+            pending: Mutex::new(Vec::new()),
+            stalled: Mutex::new([false; MAX_CHANNELS]),
+            readings: Mutex::new(BenchReadings {
+                channels,
+                ..BenchReadings::default()
+            }),
+        }
+    }
+
     /// Queue an environment change; applied at the next device tick.
     pub fn send(&self, command: SimCommand) {
         lock(&self.pending).push(command);
+    }
+
+    /// Stall (`on`) or free the motor of pump `channel` (0-based), from the next device tick:
+    /// while stalled that pump does not move (flow zero) and the device sets the STALL flag in
+    /// its SAMPLEs. A device fault a host must react to, without touching any limit.
+    pub fn stall(&self, channel: usize, on: bool) -> Result<(), ConfigError> {
+        if channel >= self.channels {
+            return Err(ConfigError::new(
+                "channel",
+                format!("must be in 0..{} (the robot's pumps)", self.channels),
+            ));
+        }
+        lock(&self.stalled)[channel] = on;
+        Ok(())
+    }
+
+    /// Which pumps are stalled now.
+    pub fn stalled(&self) -> [bool; MAX_CHANNELS] {
+        *lock(&self.stalled)
     }
 
     pub fn readings(&self) -> BenchReadings {
@@ -362,7 +409,7 @@ impl Device {
             watchdog_ms: options.watchdog_ms,
             options,
             stats: Arc::new(EmulatorStats::default()),
-            bench: Arc::new(Bench::default()),
+            bench: Arc::new(Bench::new(channels)),
             channels,
             modes: [PumpMode::Flow(0.0); MAX_CHANNELS],
             volume_offset_ml: [0.0; MAX_CHANNELS],
@@ -571,9 +618,9 @@ impl Device {
         }
     }
 
-    /// The flow each pump gets this period after modes, limits and the watchdog; and the
-    /// status flags those produced.
-    fn flows_this_period(&self) -> ([f64; MAX_CHANNELS], u16) {
+    /// The flow each pump gets this period after modes, the watchdog, stalls and limits; and
+    /// the status flags those produced.
+    fn flows_this_period(&self, stalled: &[bool; MAX_CHANNELS]) -> ([f64; MAX_CHANNELS], u16) {
         let o = &self.options;
         let mut flows = [0.0; MAX_CHANNELS];
         let mut flags = 0u32;
@@ -590,6 +637,10 @@ impl Device {
             };
             if !matches!(self.watchdog, WatchdogState::Armed { .. }) {
                 q = 0.0; // already zero by the modes (module invariant); kept explicit
+            }
+            if stalled[i] {
+                q = 0.0; // the motor does not turn, whatever it is told
+                flags |= device_flags::STALL;
             }
             if (q > 0.0 && v >= o.volume_max_ml) || (q < 0.0 && v <= o.volume_min_ml) {
                 q = 0.0;
@@ -616,16 +667,18 @@ impl Device {
         for command in lock(&self.bench.pending).drain(..) {
             self.plant.sim_command(&command);
         }
+        let stalled = self.bench.stalled();
         let mut flags = 0u16;
         let mut flows = [0.0; MAX_CHANNELS];
         for _ in 0..steps.max(1) {
             let step_flags;
-            (flows, step_flags) = self.flows_this_period();
+            (flows, step_flags) = self.flows_this_period(&stalled);
             self.plant.write(&flows[..self.channels], period_s);
             self.plant.read(&mut self.sample);
             flags |= step_flags;
         }
         *lock(&self.bench.readings) = BenchReadings {
+            channels: self.channels,
             force_true_n: self.sample.force_true_n,
             pump_flow_ml_s: flows,
         };
@@ -1571,6 +1624,41 @@ mod tests {
     }
 
     #[test]
+    fn a_stalled_pump_stops_and_sets_the_stall_flag_until_freed() {
+        let (mut d, probe) = device(2);
+        let t0 = Instant::now();
+        arm(&mut d, 100, t0);
+        d.on_frame(Ok(Frame::new(2, flows(&[1000, 500]))), t0);
+        let stall = |s: &SampleFrame| u32::from(s.flags) & device_flags::STALL != 0;
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert!(!stall(&s));
+        let bench = d.bench();
+        assert_eq!(bench.readings().pump_flows_ml_s(), &[1.0, 0.5]);
+        bench.stall(1, true).unwrap();
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert!(stall(&s), "STALL in the SAMPLE");
+        assert_eq!((probe.flow_ml_s(0), probe.flow_ml_s(1)), (1.0, 0.0));
+        assert_eq!(bench.readings().pump_flows_ml_s(), &[1.0, 0.0]);
+        // the flag is a status of the pump, not of a command: it stays while stalled
+        d.on_frame(Ok(Frame::new(3, Message::Stop)), t0);
+        assert!(stall(&d.tick(0.004, 1, 0).unwrap()));
+        bench.stall(1, false).unwrap();
+        d.on_frame(Ok(Frame::new(4, flows(&[0, 500]))), t0);
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert!(!stall(&s));
+        assert_eq!(
+            probe.flow_ml_s(1),
+            0.5,
+            "a freed pump follows its command again"
+        );
+        // only the robot's pumps can stall
+        let err = bench.stall(2, true).unwrap_err();
+        assert_eq!(err.field, "channel");
+        assert!(err.rule.contains("0..2"), "{}", err.rule);
+        assert_eq!(bench.readings().pump_flows_ml_s().len(), 2);
+    }
+
+    #[test]
     fn corruption_never_makes_a_delimiter() {
         for b in 1..=255u8 {
             let mut x = [b];
@@ -1924,6 +2012,24 @@ mod tests {
             st.cut_bytes_dropped > 0 && st.cut_frames_dropped > 0,
             "{st:?}"
         );
+    }
+
+    #[test]
+    fn stall_over_pty_raises_the_stall_flag_in_samples() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, probe) = test_plant(1);
+        let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        let mut host = RawHost::open(&link.path);
+        arm_and_flow(&mut host, 1000, &[1000]);
+        assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 1.0).is_some());
+        emu.bench.stall(0, true).unwrap();
+        let stalled = host.recv_until(Duration::from_secs(1), |f| {
+            matches!(f.message, Message::Sample(s) if u32::from(s.flags) & device_flags::STALL != 0)
+        });
+        assert!(stalled.is_some(), "no SAMPLE with STALL within 1 s");
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        assert_eq!(emu.bench.readings().pump_flows_ml_s(), &[0.0]);
     }
 
     #[test]
