@@ -55,6 +55,9 @@ class Emulator:
     whole host side without pumps. ``start_pty()`` serves on a fresh pseudo-terminal pair and
     returns the path a host opens; ``start(path)`` serves on an existing port; ``serve(path)``
     blocks until Ctrl-C. ``stop()`` closes the port, which a host sees as a lost link.
+
+    Faults to test a host against, while it serves: ``reset()`` reboots the device, ``cut()``
+    cuts the cable for a while, ``stall()`` stalls a pump motor.
     """
 
     def __init__(
@@ -107,9 +110,30 @@ class Emulator:
         return np.asarray(force)
 
     def pump_flow_ml_s(self) -> np.ndarray:
-        """The flow each emulated pump is driven at now (ml/s; zero after the watchdog)."""
+        """The flow each emulated pump is driven at now (ml/s, one per channel): zero unless the
+        device watchdog is armed, and zero for a stalled pump."""
         _, flow = self._core.bench_readings()
         return np.asarray(flow)
+
+    def reset(self) -> None:
+        """Reboot the emulated pump controller, as a power cut or a firmware reset would; the
+        robot keeps its state (it stays inflated). The device comes back as at power-up: pumps
+        at zero, watchdog unarmed (pump commands get NOT_ARMED until a SET_WATCHDOG), no samples
+        until the next HELLO, its clock and its volume counters from 0. Returns once the device
+        has rebooted."""
+        self._core.reset()
+
+    def cut(self, seconds: float) -> None:
+        """Behave as if the cable were cut for ``seconds`` (> 0) from now: the device discards
+        every byte it receives and nothing it sends arrives, while its physics and its watchdog
+        run on (an armed watchdog trips, and stays tripped after the cut). Returns at once; the
+        link comes back by itself."""
+        self._core.cut(seconds)
+
+    def stall(self, channel: int, on: bool = True) -> None:
+        """Stall (or with ``on=False`` free) the motor of pump ``channel`` (0-based): that pump
+        stops and the device sets the STALL fault flag in its samples until it is freed."""
+        self._core.stall(channel, on)
 
     def stats(self) -> dict[str, int]:
         """Device-side counters: frames_ok, frames_bad, commands_applied, watchdog_trips, ..."""

@@ -622,22 +622,62 @@ impl PyEmulator {
     #[pyo3(signature = (kind, values=Vec::new()))]
     fn sim(&self, py: Python<'_>, kind: &str, values: Vec<f64>) -> PyResult<()> {
         let command = sim_command(py, kind, &values)?;
-        match self
-            .bench
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .as_ref()
-        {
-            Some(bench) => {
-                bench.send(command);
-                Ok(())
+        self.serving_bench()?.send(command);
+        Ok(())
+    }
+
+    /// Reboot the emulated pump controller; the robot keeps its state. Returns once the device
+    /// has rebooted (within a device period): unarmed, silent until the next HELLO, its clock
+    /// and volume counters from 0.
+    fn reset(&self, py: Python<'_>) -> PyResult<()> {
+        let stats = self.serving_stats()?;
+        let before = stats.snapshot().resets;
+        self.control.reset();
+        let rebooted = py.detach(|| {
+            let deadline = std::time::Instant::now() + RESET_TIMEOUT;
+            while stats.snapshot().resets == before {
+                if std::time::Instant::now() > deadline {
+                    return false;
+                }
+                std::thread::sleep(Duration::from_millis(1));
             }
-            None => Err(ControllerError::new_err("the emulator is not serving yet")),
+            true
+        });
+        if rebooted {
+            Ok(())
+        } else {
+            Err(ControllerError::new_err(format!(
+                "the emulator did not reboot within {} s",
+                RESET_TIMEOUT.as_secs_f64()
+            )))
         }
     }
 
-    /// The lab's readings: the simulated force sensor (N) and the flow the pumps are driven at
-    /// (ml/s). Empty lists before the emulator serves.
+    /// Behave as if the cable were cut for `seconds` from now (returns at once): the device
+    /// discards what it receives and sends nothing; its physics and watchdog run on.
+    fn cut(&self, py: Python<'_>, seconds: f64) -> PyResult<()> {
+        if !(seconds.is_finite() && seconds > 0.0) {
+            return Err(field_error(py, "seconds", "must be a finite number > 0"));
+        }
+        let duration = Duration::try_from_secs_f64(seconds)
+            .map_err(|_| field_error(py, "seconds", "is too long for a duration"))?;
+        self.serving_stats()?;
+        self.control.cut(duration);
+        Ok(())
+    }
+
+    /// Stall (`on`) or free the motor of pump `channel` (0-based): it stops and the device sets
+    /// the STALL flag in its SAMPLEs until freed.
+    #[pyo3(signature = (channel, on=true))]
+    fn stall(&self, py: Python<'_>, channel: i64, on: bool) -> PyResult<()> {
+        let bench = self.serving_bench()?;
+        // a negative channel is out of range like any other; the bench names the range
+        let channel = usize::try_from(channel).unwrap_or(usize::MAX);
+        bench.stall(channel, on).map_err(|e| config_error(py, &e))
+    }
+
+    /// The lab's readings: the simulated force sensor (N) and the flow each of the robot's
+    /// pumps is driven at (ml/s, one per channel). Empty lists before the emulator serves.
     fn bench_readings(&self) -> (Vec<f64>, Vec<f64>) {
         match self
             .bench
@@ -647,7 +687,7 @@ impl PyEmulator {
         {
             Some(bench) => {
                 let r = bench.readings();
-                (r.force_true_n.to_vec(), r.pump_flow_ml_s.to_vec())
+                (r.force_true_n.to_vec(), r.pump_flows_ml_s().to_vec())
             }
             None => (Vec::new(), Vec::new()),
         }
@@ -673,12 +713,40 @@ impl PyEmulator {
             d.set_item("write_errors", s.write_errors)?;
             d.set_item("read_errors", s.read_errors)?;
             d.set_item("skipped_periods", s.skipped_periods)?;
+            d.set_item("resets", s.resets)?;
+            d.set_item("cut_bytes_dropped", s.cut_bytes_dropped)?;
+            d.set_item("cut_frames_dropped", s.cut_frames_dropped)?;
         }
         Ok(d)
     }
 }
 
+/// Longest wait of `Emulator.reset()` for the serving thread to reboot the device.
+const RESET_TIMEOUT: Duration = Duration::from_secs(1);
+
 impl PyEmulator {
+    fn not_serving() -> PyErr {
+        ControllerError::new_err("the emulator is not serving (start it first)")
+    }
+
+    /// The bench of the serving emulator.
+    fn serving_bench(&self) -> PyResult<Arc<Bench>> {
+        if !self.running() {
+            return Err(Self::not_serving());
+        }
+        let bench = self.bench.lock().unwrap_or_else(|e| e.into_inner());
+        bench.as_ref().map(Arc::clone).ok_or_else(Self::not_serving)
+    }
+
+    /// The counters of the serving emulator.
+    fn serving_stats(&self) -> PyResult<Arc<EmulatorStats>> {
+        if !self.running() {
+            return Err(Self::not_serving());
+        }
+        let stats = self.stats.lock().unwrap_or_else(|e| e.into_inner());
+        stats.as_ref().map(Arc::clone).ok_or_else(Self::not_serving)
+    }
+
     fn spawn(
         &self,
         py: Python<'_>,
