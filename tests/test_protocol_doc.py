@@ -1001,6 +1001,135 @@ def test_watchdog_trips_and_stays_tripped_until_set_watchdog(armed):
     assert dev.emu.stats()["watchdog_trips"] == 1
 
 
+# ------------------------------------------------------------------ 5b. reboot and a cut cable (§8)
+
+
+def test_a_rebooted_device_is_silent_until_hello_and_starts_over(armed):
+    """§8 Reboot: silent until HELLO, unarmed (NOT_ARMED), watchdog at its power-up timeout,
+    clock and volume counters from 0, sequence counter restarted (the reference device at 0)."""
+    dev, reply = armed
+    link, h = dev.link, reply.msg
+    n = h.channels
+    link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(250)))  # not the power-up default
+    feed = flow_feeder(link, [1000] * n)
+
+    def pumped(_rx: Rx | None) -> bool:
+        s = link.last_sample
+        return (
+            s is not None
+            and s.msg.device_time_us > 500_000
+            and s.msg.channels[0].volume_nl > 100_000
+        )
+
+    feed()
+    link.wait(pumped, 3.0, "0.5 s of device time and 0.1 ml pumped", keepalive=feed)
+    t_reset = time.monotonic()
+    dev.emu.reset()  # returns once the device has rebooted
+
+    # silent until HELLO: in a bounded look of 0.25 s (60 periods), the only frames that arrive
+    # are the old session's, sent before the reboot: seq + 1 and device time going on
+    look_from = len(link.rx)
+    last_old = link.last_sample
+    deadline = time.monotonic() + 0.25
+    link.wait(lambda _rx: time.monotonic() > deadline, 1.25, "the end of the look")
+    prev = last_old
+    for r in link.rx[look_from:]:
+        assert r.ftype == SAMPLE, f"the rebooted device sent {r}"
+        assert r.seq == (prev.seq + 1) & 0xFF, f"a SAMPLE after the reboot: {r}"
+        assert r.msg.device_time_us >= prev.msg.device_time_us, f"a SAMPLE after the reboot: {r}"
+        prev = r
+    assert pump_flow(dev) == 0.0, "the pumps run after the reboot"
+
+    # unarmed: a pump command gets NOT_ARMED (how a host notices, §10 step 7), and the
+    # device's first frame since the reboot has seq 0
+    errors_from = len(link.rx)
+    flow = link.send(SET_FLOW, set_flow_body([1000] * n))
+    assert link.wait_error(flow) == Error(NOT_ARMED, flow, SET_FLOW)
+    assert link.rx[errors_from].seq == 0, f"first frame after the reboot: {link.rx[errors_from]}"
+
+    # a new session: the timeout is the power-up default, the clock restarted at the reboot
+    # (so it reads at most the time since reset() was called), the counters at 0
+    hello_reply, hello_seq = link.hello()
+    assert hello_reply.msg.watchdog_ms == DEFAULT_WATCHDOG_MS
+    first = link.wait(lambda rx: rx is not None and rx.ftype == SAMPLE, 0.2, "a SAMPLE")
+    since_reset_us = 1e6 * (first.t - t_reset)
+    print(f"\nafter the reboot: device time {first.msg.device_time_us} us,", end=" ")
+    print(f"{since_reset_us:.0f} us since reset(); volumes {first.msg.channels}")
+    assert first.msg.device_time_us <= since_reset_us + 1000, "the device clock did not restart"
+    assert first.msg.ack_seq == hello_seq
+    assert first.msg.flags & WATCHDOG == 0
+    # the counters restarted at 0 at the reboot; the pumps then coasted to a stop over their lag
+    # (§8: 15 ms first-order at 1 ml/s, about 15 ul)
+    assert all(abs(c.volume_nl) <= 30_000 for c in first.msg.channels), first.msg.channels
+
+    # HELLO does not arm; SET_WATCHDOG does, and the pumps can move again
+    flow = link.send(SET_FLOW, set_flow_body([1000] * n))
+    assert link.wait_error(flow) == Error(NOT_ARMED, flow, SET_FLOW)
+    link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(DEFAULT_WATCHDOG_MS)))
+    link.wait(
+        lambda _rx: pump_flow(dev) == pytest.approx(1.0),
+        0.5,
+        "the pump at +1 ml/s after re-arming",
+        keepalive=feed,
+    )
+    link.wait_ack(link.send(STOP))
+    assert dev.emu.stats()["watchdog_trips"] == 0
+
+
+def test_a_cut_cable_trips_the_armed_watchdog_and_it_stays_tripped(armed):
+    """A cable cut (emu.cut) as §8 sees it: no frame arrives from the host, so the armed
+    watchdog trips; after the cut the device serves again, still tripped until SET_WATCHDOG."""
+    dev, reply = armed
+    link, h = dev.link, reply.msg
+    n = h.channels
+    period_us = 1e6 / h.sample_rate_hz
+    feed = flow_feeder(link, [1000] + [0] * (n - 1))
+    link.wait(
+        lambda _rx: pump_flow(dev) == pytest.approx(1.0),
+        0.5,
+        "the pump at +1 ml/s",
+        keepalive=feed,
+    )
+    cut_s = 0.3
+    start = len(link.rx)
+    t_cut = time.monotonic()
+    dev.emu.cut(cut_s)
+    # the host goes on feeding the watchdog every 10 ms, not knowing about the cut
+    link.wait(
+        lambda _rx: time.monotonic() > t_cut + cut_s + 0.2,
+        cut_s + 1.5,
+        "0.2 s after the cut",
+        keepalive=feed,
+        every=0.01,
+    )
+    frames = link.rx[start:]
+    samples = [(i, r) for i, r in enumerate(frames) if r.ftype == SAMPLE]
+    gaps = [
+        (time_delta_us(a.msg.device_time_us, b.msg.device_time_us), i, j)
+        for (i, a), (j, b) in zip(samples, samples[1:], strict=False)
+    ]
+    gap_us, last_before, first_after = max(gaps)
+    print(f"\ncut {cut_s} s: no SAMPLE for {gap_us / 1e3:.1f} ms of device time;", end=" ")
+    print(f"the next frame arrived {frames[last_before + 1].t - t_cut:.3f} s after cut()")
+    # by the device's clock it sent nothing for the cut (less at most one period before it)
+    assert gap_us >= 1e6 * cut_s - period_us, f"a SAMPLE {gap_us} us into the cut"
+    # (0.2 s: slack for a descheduled emulator thread on a loaded 2-core machine)
+    assert gap_us <= 1e6 * cut_s + 2e5, "the device did not serve again within 0.2 s of the cut"
+    # and no byte arrived meanwhile: the next frame came after the cut ended
+    assert frames[last_before + 1].t >= t_cut + cut_s, "a frame arrived during the cut"
+    # the feeds were lost: the watchdog tripped during the cut, and it stays tripped (§8)
+    after = [r.msg for r in frames[first_after:] if r.ftype == SAMPLE]
+    assert after and all(s.flags & WATCHDOG for s in after), "WATCHDOG flag after the cut"
+    refusals = [r.msg for r in frames[first_after:] if r.ftype == ERROR]
+    assert refusals and all(e.code == WATCHDOG_TRIPPED for e in refusals), refusals
+    assert pump_flow(dev) == 0.0
+    assert dev.emu.stats()["watchdog_trips"] == 1
+    # re-arming clears it, as after any trip
+    cleared = link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(DEFAULT_WATCHDOG_MS)))
+    assert cleared.msg.flags & WATCHDOG == 0
+    link.wait_ack(link.send(STOP))
+
+
 # ------------------------------------------------------------------ 6. the doc's bytes (§12 etc.)
 
 
