@@ -26,7 +26,7 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 
 # ------------------------------------------------------------------ constants (doc §4, §5, §7, §9)
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 EXPONENTS = {"time_exp": -6, "pressure_exp": -1, "volume_exp": -6, "flow_exp": -3}  # §4
 DEFAULT_WATCHDOG_MS = 100  # §8, power-up default of the reference device
 WATCHDOG_MIN_MS = 10  # §6 SET_WATCHDOG, §8
@@ -51,6 +51,7 @@ VOLUME_LIMIT, STALL, LIMIT_SWITCH, OVER_PRESSURE, WATCHDOG = 0x01, 0x02, 0x04, 0
 RESERVED_FLAGS = 0xFFE0  # bits 5..15, "sent as 0"
 
 BAD_CRC, UNKNOWN_TYPE, BAD_LENGTH, BAD_VALUE, BAD_FRAMING = 1, 2, 3, 4, 5
+NOT_ARMED, WATCHDOG_TRIPPED = 6, 7  # §9, new in version 2
 
 # ------------------------------------------------------------------ CRC (§2.3)
 
@@ -339,6 +340,18 @@ class Link:
 
         return self.wait(cond, timeout, f"a SAMPLE with ack_seq {seq}", **kw)
 
+    def wait_error(self, seq: int, timeout: float = 0.5) -> Error:
+        """The ERROR refusing frame seq; a SAMPLE acknowledging it fails the test (§8)."""
+
+        def cond(rx: Rx | None) -> bool:
+            if rx is None:
+                return False
+            if rx.ftype == SAMPLE and rx.msg.ack_seq == seq:
+                pytest.fail(f"frame seq {seq} was acknowledged, not refused")
+            return rx.ftype == ERROR and rx.msg.offending_seq == seq
+
+        return self.wait(cond, timeout, f"an ERROR for seq {seq}").msg
+
     def hello(self) -> tuple[Rx, int]:
         """§10 steps 1-2: flush, 0x00 then HELLO, resend every 100 ms, give up after 1 s."""
         self.port.reset_input_buffer()
@@ -390,6 +403,14 @@ def session(device):
     """A device that has answered HELLO: (device, its HELLO_REPLY frame, the HELLO seq)."""
     reply, seq = device.link.hello()
     return device, reply, seq
+
+
+@pytest.fixture
+def armed(session):
+    """§10 step 3: a session whose watchdog SET_WATCHDOG armed (power-up default timeout)."""
+    device, reply, _ = session
+    device.link.wait_ack(device.link.send(SET_WATCHDOG, set_watchdog_body(DEFAULT_WATCHDOG_MS)))
+    return device, reply
 
 
 def pump_flow(dev: Device) -> float:
@@ -664,10 +685,20 @@ def test_error_replies_and_the_stream_goes_on(session):
         frame_case("ERROR (device type), well formed", ERROR, b"\x01\x00\x01", UNKNOWN_TYPE),
         frame_case("ERROR (device type), 1-byte body", ERROR, b"\x01", BAD_LENGTH),
         frame_case("ERROR (device type), unknown code 9", ERROR, b"\x09\x00\x01", BAD_VALUE),
+        # §9: codes 1..7 are known, so 7 is well formed (UNKNOWN_TYPE) and 8 is a bad value
+        frame_case("ERROR (device type), code 7", ERROR, b"\x07\x00\x02", UNKNOWN_TYPE),
+        frame_case("ERROR (device type), unknown code 8", ERROR, b"\x08\x00\x02", BAD_VALUE),
+        # §7: a version other than this one's (an older or a newer device) is a bad value
         frame_case(
-            "HELLO_REPLY (device type), version 2",
+            "HELLO_REPLY (device type), version 1",
             HELLO_REPLY,
-            b"\x02" + h.body()[1:],
+            b"\x01" + h.body()[1:],
+            BAD_VALUE,
+        ),
+        frame_case(
+            "HELLO_REPLY (device type), version 3",
+            HELLO_REPLY,
+            b"\x03" + h.body()[1:],
             BAD_VALUE,
         ),
         frame_case("HELLO with a body byte", HELLO, b"\x00", BAD_LENGTH),
@@ -810,11 +841,54 @@ def test_error_replies_and_the_stream_goes_on(session):
     assert not wrong, "ERROR replies not as docs/protocol.md says:\n  " + "\n  ".join(wrong)
 
 
-# ------------------------------------------------------------------ 5. watchdog (§8)
+# ------------------------------------------------------------------ 5. watchdog (§8, §6, §9)
 
 
-def test_watchdog_stops_the_pumps_and_a_valid_frame_clears_the_flag(session):
-    dev, reply, _ = session
+def test_pump_commands_before_set_watchdog_are_refused_with_not_armed(session):
+    """§8: at power-up the watchdog is unarmed; SET_FLOW and SET_VOLUME get NOT_ARMED (§9), are
+    not acknowledged, and the device never trips; HELLO, STOP, ZERO are accepted."""
+    dev, reply, hello_seq = session
+    link, h = dev.link, reply.msg
+    n = h.channels
+    start = len(link.rx)
+    flow = link.send(SET_FLOW, set_flow_body([1000] + [0] * (n - 1)))
+    assert link.wait_error(flow) == Error(NOT_ARMED, flow, SET_FLOW)
+    volume = link.send(SET_VOLUME, set_volume_body([h.volume_max_nl // 2] * n))
+    assert link.wait_error(volume) == Error(NOT_ARMED, volume, SET_VOLUME)
+    # the stream goes on, still acknowledging the HELLO (refused frames are not acknowledged)
+    link.wait(lambda _rx: len(link.samples_since(start)) >= 5, 0.2, "5 SAMPLEs after the refusals")
+    assert {s.ack_seq for s in link.samples_since(start)} == {hello_seq}
+    assert pump_flow(dev) == 0.0, "a refused SET_FLOW moved the pump"
+    # HELLO, STOP and ZERO are accepted without arming
+    for ftype in (STOP, ZERO, HELLO):
+        link.wait_ack(link.send(ftype))
+    # unarmed it never trips: a bounded look of 3 timeouts with the host silent
+    quiet_from = len(link.rx)
+    look_s = 3 * h.watchdog_ms / 1e3
+    deadline = time.monotonic() + look_s
+    link.wait(lambda _rx: time.monotonic() > deadline, look_s + 1.0, "the end of the look")
+    quiet = link.samples_since(quiet_from)
+    assert quiet and not any(s.flags & WATCHDOG for s in quiet), "an unarmed watchdog tripped"
+    assert dev.emu.stats()["watchdog_trips"] == 0
+    # SET_WATCHDOG arms it; then the same SET_FLOW is accepted and moves the pump
+    link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(h.watchdog_ms)))
+    feed = flow_feeder(link, [1000] + [0] * (n - 1))
+    link.wait(
+        lambda _rx: pump_flow(dev) == pytest.approx(1.0),
+        0.5,
+        "the pump at +1 ml/s once armed",
+        keepalive=feed,
+    )
+    link.wait_ack(link.send(STOP))
+
+
+def flow_feeder(link: Link, flows_ul_s: list[int]) -> Callable[[], int]:
+    body = set_flow_body(flows_ul_s)
+    return lambda: link.send(SET_FLOW, body)
+
+
+def test_watchdog_trips_and_stays_tripped_until_set_watchdog(armed):
+    dev, reply = armed
     link, h = dev.link, reply.msg
     n = h.channels
     watchdog_s = h.watchdog_ms / 1e3
@@ -868,38 +942,53 @@ def test_watchdog_stops_the_pumps_and_a_valid_frame_clears_the_flag(session):
     assert pump_ms <= 1e3 * (watchdog_s + 2 * period_s), "pumps not stopped within the timeout"
     assert flag_ms <= 1e3 * (watchdog_s + 2 * period_s) + 2, "WATCHDOG flag late"
     assert link.errors_since(start), "the refused frames got no ERROR"
-    assert dev.emu.stats()["watchdog_trips"] >= 1
+    assert dev.emu.stats()["watchdog_trips"] == 1
 
-    # the flag is in every SAMPLE until the next accepted host frame
+    # the flag is in every SAMPLE; the pump is driven at zero (emu.pump_flow_ml_s()); the
+    # SAMPLE's flow is "the pump's actual rate", which settles with the pump's lag (§8): accept
+    # a decay, never a rise
     flagged_from = len(link.rx)
     link.wait(lambda _rx: len(link.samples_since(flagged_from)) >= 5, 0.1, "5 more SAMPLEs")
     flagged = link.samples_since(flagged_from)
     assert all(s.flags & WATCHDOG for s in flagged)
-    # the pump is driven at zero (emu.pump_flow_ml_s()); the SAMPLE's flow is "the pump's actual
-    # rate", which the doc does not say lags: accept a decay, never a rise
     flows = [abs(s.channels[0].flow_ul_s) for s in flagged]
     assert all(b <= a + 30 for a, b in zip(flows, flows[1:], strict=False)), flows
     assert pump_flow(dev) == 0.0
 
-    # a valid frame with no effect of its own (HELLO) clears the flag; pumps stay at zero
-    hello_seq = link.send(HELLO)
-    cleared = link.wait_ack(hello_seq)
-    assert cleared.msg.flags & WATCHDOG == 0, "§8: the next accepted frame clears the flag"
-    held_from = len(link.rx)
+    # §8: it stays tripped. HELLO, STOP and ZERO are accepted (acknowledged), the flag stays
+    for ftype in (HELLO, STOP, ZERO):
+        acked = link.wait_ack(link.send(ftype))
+        assert acked.msg.flags & WATCHDOG, f"{TYPE_NAMES[ftype]} cleared a tripped watchdog"
+    last_accepted = acked.msg.ack_seq
+    # SET_FLOW and SET_VOLUME are refused with WATCHDOG_TRIPPED and not acknowledged
+    refused_from = len(link.rx)
+    flow = link.send(SET_FLOW, flow_body)
+    assert link.wait_error(flow) == Error(WATCHDOG_TRIPPED, flow, SET_FLOW)
+    volume = link.send(SET_VOLUME, set_volume_body([h.volume_max_nl // 2] * n))
+    assert link.wait_error(volume) == Error(WATCHDOG_TRIPPED, volume, SET_VOLUME)
     link.wait(
-        lambda _rx: len(link.samples_since(held_from)) >= 10,
+        lambda _rx: len(link.samples_since(refused_from)) >= 10,
+        0.3,
+        "10 SAMPLEs after the refused pump commands",
+    )
+    held = link.samples_since(refused_from)
+    assert all(s.flags & WATCHDOG for s in held), "the flag cleared without SET_WATCHDOG"
+    assert {s.ack_seq for s in held} == {last_accepted}, "a refused frame was acknowledged"
+    assert pump_flow(dev) == 0.0, "a pump moved while tripped"
+
+    # SET_WATCHDOG re-arms: the flag clears; the pumps stay at zero until a SET_FLOW
+    rearm = link.send(SET_WATCHDOG, set_watchdog_body(h.watchdog_ms))
+    cleared = link.wait_ack(rearm)
+    assert cleared.msg.flags & WATCHDOG == 0, "§8: SET_WATCHDOG clears the flag"
+    after = len(link.rx)
+    link.wait(
+        lambda _rx: len(link.samples_since(after)) >= 10,
         0.2,
-        "10 SAMPLEs after the flag cleared",
+        "10 SAMPLEs after re-arming",
         keepalive=lambda: link.send(HELLO),
     )
-    held = link.samples_since(held_from)
-    assert all(s.flags & WATCHDOG == 0 for s in held)
-    flows = [abs(s.channels[0].flow_ul_s) for s in [cleared.msg, *held]]
-    assert all(b <= a + 30 for a, b in zip(flows, flows[1:], strict=False)), (
-        f"pumps must stay at zero until a SET_FLOW: sampled flow {flows}"
-    )
+    assert all(s.flags & WATCHDOG == 0 for s in link.samples_since(after))
     assert pump_flow(dev) == 0.0, "pumps must stay at zero until a SET_FLOW"
-
     # and a SET_FLOW drives them again
     link.wait(
         lambda _rx: pump_flow(dev) == pytest.approx(1.0),
@@ -908,6 +997,136 @@ def test_watchdog_stops_the_pumps_and_a_valid_frame_clears_the_flag(session):
         keepalive=feed,
         every=0.01,
     )
+    link.wait_ack(link.send(STOP))
+    assert dev.emu.stats()["watchdog_trips"] == 1
+
+
+# ------------------------------------------------------------------ 5b. reboot and a cut cable (§8)
+
+
+def test_a_rebooted_device_is_silent_until_hello_and_starts_over(armed):
+    """§8 Reboot: silent until HELLO, unarmed (NOT_ARMED), watchdog at its power-up timeout,
+    clock and volume counters from 0, sequence counter restarted (the reference device at 0)."""
+    dev, reply = armed
+    link, h = dev.link, reply.msg
+    n = h.channels
+    link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(250)))  # not the power-up default
+    feed = flow_feeder(link, [1000] * n)
+
+    def pumped(_rx: Rx | None) -> bool:
+        s = link.last_sample
+        return (
+            s is not None
+            and s.msg.device_time_us > 500_000
+            and s.msg.channels[0].volume_nl > 100_000
+        )
+
+    feed()
+    link.wait(pumped, 3.0, "0.5 s of device time and 0.1 ml pumped", keepalive=feed)
+    t_reset = time.monotonic()
+    dev.emu.reset()  # returns once the device has rebooted
+
+    # silent until HELLO: in a bounded look of 0.25 s (60 periods), the only frames that arrive
+    # are the old session's, sent before the reboot: seq + 1 and device time going on
+    look_from = len(link.rx)
+    last_old = link.last_sample
+    deadline = time.monotonic() + 0.25
+    link.wait(lambda _rx: time.monotonic() > deadline, 1.25, "the end of the look")
+    prev = last_old
+    for r in link.rx[look_from:]:
+        assert r.ftype == SAMPLE, f"the rebooted device sent {r}"
+        assert r.seq == (prev.seq + 1) & 0xFF, f"a SAMPLE after the reboot: {r}"
+        assert r.msg.device_time_us >= prev.msg.device_time_us, f"a SAMPLE after the reboot: {r}"
+        prev = r
+    assert pump_flow(dev) == 0.0, "the pumps run after the reboot"
+
+    # unarmed: a pump command gets NOT_ARMED (how a host notices, §10 step 7), and the
+    # device's first frame since the reboot has seq 0
+    errors_from = len(link.rx)
+    flow = link.send(SET_FLOW, set_flow_body([1000] * n))
+    assert link.wait_error(flow) == Error(NOT_ARMED, flow, SET_FLOW)
+    assert link.rx[errors_from].seq == 0, f"first frame after the reboot: {link.rx[errors_from]}"
+
+    # a new session: the timeout is the power-up default, the clock restarted at the reboot
+    # (so it reads at most the time since reset() was called), the counters at 0
+    hello_reply, hello_seq = link.hello()
+    assert hello_reply.msg.watchdog_ms == DEFAULT_WATCHDOG_MS
+    first = link.wait(lambda rx: rx is not None and rx.ftype == SAMPLE, 0.2, "a SAMPLE")
+    since_reset_us = 1e6 * (first.t - t_reset)
+    print(f"\nafter the reboot: device time {first.msg.device_time_us} us,", end=" ")
+    print(f"{since_reset_us:.0f} us since reset(); volumes {first.msg.channels}")
+    assert first.msg.device_time_us <= since_reset_us + 1000, "the device clock did not restart"
+    assert first.msg.ack_seq == hello_seq
+    assert first.msg.flags & WATCHDOG == 0
+    # the counters restarted at 0 at the reboot; the pumps then coasted to a stop over their lag
+    # (§8: 15 ms first-order at 1 ml/s, about 15 ul)
+    assert all(abs(c.volume_nl) <= 30_000 for c in first.msg.channels), first.msg.channels
+
+    # HELLO does not arm; SET_WATCHDOG does, and the pumps can move again
+    flow = link.send(SET_FLOW, set_flow_body([1000] * n))
+    assert link.wait_error(flow) == Error(NOT_ARMED, flow, SET_FLOW)
+    link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(DEFAULT_WATCHDOG_MS)))
+    link.wait(
+        lambda _rx: pump_flow(dev) == pytest.approx(1.0),
+        0.5,
+        "the pump at +1 ml/s after re-arming",
+        keepalive=feed,
+    )
+    link.wait_ack(link.send(STOP))
+    assert dev.emu.stats()["watchdog_trips"] == 0
+
+
+def test_a_cut_cable_trips_the_armed_watchdog_and_it_stays_tripped(armed):
+    """A cable cut (emu.cut) as §8 sees it: no frame arrives from the host, so the armed
+    watchdog trips; after the cut the device serves again, still tripped until SET_WATCHDOG."""
+    dev, reply = armed
+    link, h = dev.link, reply.msg
+    n = h.channels
+    period_us = 1e6 / h.sample_rate_hz
+    feed = flow_feeder(link, [1000] + [0] * (n - 1))
+    link.wait(
+        lambda _rx: pump_flow(dev) == pytest.approx(1.0),
+        0.5,
+        "the pump at +1 ml/s",
+        keepalive=feed,
+    )
+    cut_s = 0.3
+    start = len(link.rx)
+    t_cut = time.monotonic()
+    dev.emu.cut(cut_s)
+    # the host goes on feeding the watchdog every 10 ms, not knowing about the cut
+    link.wait(
+        lambda _rx: time.monotonic() > t_cut + cut_s + 0.2,
+        cut_s + 1.5,
+        "0.2 s after the cut",
+        keepalive=feed,
+        every=0.01,
+    )
+    frames = link.rx[start:]
+    samples = [(i, r) for i, r in enumerate(frames) if r.ftype == SAMPLE]
+    gaps = [
+        (time_delta_us(a.msg.device_time_us, b.msg.device_time_us), i, j)
+        for (i, a), (j, b) in zip(samples, samples[1:], strict=False)
+    ]
+    gap_us, last_before, first_after = max(gaps)
+    print(f"\ncut {cut_s} s: no SAMPLE for {gap_us / 1e3:.1f} ms of device time;", end=" ")
+    print(f"the next frame arrived {frames[last_before + 1].t - t_cut:.3f} s after cut()")
+    # by the device's clock it sent nothing for the cut (less at most one period before it)
+    assert gap_us >= 1e6 * cut_s - period_us, f"a SAMPLE {gap_us} us into the cut"
+    # (0.2 s: slack for a descheduled emulator thread on a loaded 2-core machine)
+    assert gap_us <= 1e6 * cut_s + 2e5, "the device did not serve again within 0.2 s of the cut"
+    # and no byte arrived meanwhile: the next frame came after the cut ended
+    assert frames[last_before + 1].t >= t_cut + cut_s, "a frame arrived during the cut"
+    # the feeds were lost: the watchdog tripped during the cut, and it stays tripped (§8)
+    after = [r.msg for r in frames[first_after:] if r.ftype == SAMPLE]
+    assert after and all(s.flags & WATCHDOG for s in after), "WATCHDOG flag after the cut"
+    refusals = [r.msg for r in frames[first_after:] if r.ftype == ERROR]
+    assert refusals and all(e.code == WATCHDOG_TRIPPED for e in refusals), refusals
+    assert pump_flow(dev) == 0.0
+    assert dev.emu.stats()["watchdog_trips"] == 1
+    # re-arming clears it, as after any trip
+    cleared = link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(DEFAULT_WATCHDOG_MS)))
+    assert cleared.msg.flags & WATCHDOG == 0
     link.wait_ack(link.send(STOP))
 
 
@@ -939,7 +1158,7 @@ SAMPLE_EXAMPLE = Sample(
     0x29,
     (Channel(1321, 3_000_000, 500), Channel(1459, 3_000_000, -250), Channel(1325, 3_000_000, 0)),
 )
-HELLO_REPLY_EXAMPLE = HelloReply(1, 3, 250, 100, -6, -1, -6, -3, 3000, 0, 25_000_000, 5000)
+HELLO_REPLY_EXAMPLE = HelloReply(2, 3, 250, 100, -6, -1, -6, -3, 3000, 0, 25_000_000, 5000)
 
 # what the prose above each §12 example says the frame holds: (type, seq, body)
 EXPECTED_EXAMPLES = {

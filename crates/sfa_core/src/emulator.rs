@@ -6,13 +6,26 @@
 //! / SET_WATCHDOG as they arrive, streams one SAMPLE per period once a host said HELLO, replies
 //! ERROR to bad frames, and zeroes its pumps when the host goes quiet (device watchdog).
 //!
+//! The device watchdog (protocol v2, `docs/protocol.md` section 8) has three states:
+//! *unarmed* at power-up and after a reset, *armed* by SET_WATCHDOG and fed by every accepted
+//! host frame, *tripped* when an armed watchdog went `watchdog_ms` without one. Only
+//! SET_WATCHDOG leaves the tripped state, so pumps never restart on their own after the host
+//! went silent: whoever commands them again must first re-arm.
+//!
 //! The protocol logic is in [`Device`] (no I/O, testable without a port); `serve` adds the port
-//! and the clock. This is a simulator, so its timing is plain `std::thread::sleep` / read
+//! and the clock. Another thread drives a serving emulator through its [`EmulatorControl`]
+//! (stop, reboot the device, cut the cable for a while) and the lab around it through its
+//! [`Bench`] (the simulated environment). This is a simulator, so its timing is plain `std::thread::sleep` / read
 //! timeouts on an absolute-deadline grid, not real-time.
 //!
 //! Invariants:
-//! - the flow applied to the plant is zero on every channel while the watchdog is tripped, and
-//!   stays zero after it until a new SET_FLOW / SET_VOLUME arrives;
+//! - the flow applied to the plant is zero on every channel unless the watchdog is armed: while
+//!   unarmed or tripped SET_FLOW / SET_VOLUME are refused (NOT_ARMED, WATCHDOG_TRIPPED), and a
+//!   trip zeroes every pump mode, so after re-arming the pumps stay at zero until a new
+//!   SET_FLOW / SET_VOLUME arrives;
+//! - a tripped watchdog stays tripped (WATCHDOG flag in every SAMPLE) until SET_WATCHDOG;
+//! - a pump stalled on the [`Bench`] gets zero flow, and every SAMPLE carries STALL meanwhile;
+//! - a refused frame changes nothing: it is not acknowledged and does not feed the watchdog;
 //! - a flow never pushes a volume counter past `[volume_min_ml, volume_max_ml]` from inside,
 //!   nor inflates while any pressure is above `pressure_max_kpa`;
 //! - every chunk received is counted once: `frames_ok + frames_bad`, and every decoded host frame
@@ -122,7 +135,7 @@ pub struct EmulatorStats {
     pub commands_refused: AtomicU64,
     /// Times the device watchdog fired.
     pub watchdog_trips: AtomicU64,
-    /// SAMPLE frames sent.
+    /// SAMPLE frames sent (not counting those lost in a cable cut).
     pub samples_sent: AtomicU64,
     /// Frames deliberately corrupted (`corrupt_every_n_frames`).
     pub frames_corrupted: AtomicU64,
@@ -135,6 +148,12 @@ pub struct EmulatorStats {
     pub skipped_periods: AtomicU64,
     /// Periods the physics did not run either (fell behind by more than 25 periods).
     pub lost_periods: AtomicU64,
+    /// Device reboots done ([`EmulatorControl::reset`]).
+    pub resets: AtomicU64,
+    /// Bytes from the host lost in a cable cut ([`EmulatorControl::cut`]).
+    pub cut_bytes_dropped: AtomicU64,
+    /// Frames the device sent into a cut cable (lost; its sequence counter ran on).
+    pub cut_frames_dropped: AtomicU64,
 }
 
 /// A plain copy of [`EmulatorStats`].
@@ -151,6 +170,9 @@ pub struct EmulatorStatsSnapshot {
     pub read_errors: u64,
     pub skipped_periods: u64,
     pub lost_periods: u64,
+    pub resets: u64,
+    pub cut_bytes_dropped: u64,
+    pub cut_frames_dropped: u64,
 }
 
 impl EmulatorStats {
@@ -168,12 +190,85 @@ impl EmulatorStats {
             read_errors: get(&self.read_errors),
             skipped_periods: get(&self.skipped_periods),
             lost_periods: get(&self.lost_periods),
+            resets: get(&self.resets),
+            cut_bytes_dropped: get(&self.cut_bytes_dropped),
+            cut_frames_dropped: get(&self.cut_frames_dropped),
         }
     }
 }
 
 fn bump(counter: &AtomicU64) {
     counter.fetch_add(1, Ordering::Relaxed);
+}
+
+/// Requests to a serving [`Emulator`] from any thread: stop serving, reboot the device, cut the
+/// cable for a while. `serve` looks at them at every turn of its loop (at least once per device
+/// period); the cut also at every read and every write, so it takes effect at once.
+#[derive(Debug)]
+pub struct EmulatorControl {
+    stop: AtomicBool,
+    reset: AtomicBool,
+    /// End of the cable cut, ns since `epoch`; the cable is cut while now < this (0: never).
+    cut_until_ns: AtomicU64,
+    epoch: Instant,
+}
+
+impl Default for EmulatorControl {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl EmulatorControl {
+    pub fn new() -> Self {
+        Self {
+            stop: AtomicBool::new(false),
+            reset: AtomicBool::new(false),
+            cut_until_ns: AtomicU64::new(0),
+            epoch: Instant::now(),
+        }
+    }
+
+    /// Ask `serve` to return (within one device period).
+    pub fn stop(&self) {
+        self.stop.store(true, Ordering::Release);
+    }
+
+    pub fn stop_requested(&self) -> bool {
+        self.stop.load(Ordering::Acquire)
+    }
+
+    /// Ask for a device reboot, done by `serve` within one device period (see
+    /// [`Emulator::serve`]); [`EmulatorStats::resets`] counts the reboots done. Requests made
+    /// before `serve` gets to them merge into one reboot.
+    pub fn reset(&self) {
+        self.reset.store(true, Ordering::Release);
+    }
+
+    /// Take a pending reset request (true once per request).
+    fn take_reset(&self) -> bool {
+        self.reset.swap(false, Ordering::AcqRel)
+    }
+
+    /// Behave as if the cable were cut for `duration` from now: every byte the device receives
+    /// is discarded and nothing it sends reaches the wire. The device does not know: its
+    /// physics, its watchdog (an armed one trips) and its sequence counter run on. A request
+    /// that overlaps a cut extends it, never shortens it.
+    pub fn cut(&self, duration: Duration) {
+        let until_ns = self
+            .now_ns()
+            .saturating_add(u64::try_from(duration.as_nanos()).unwrap_or(u64::MAX));
+        self.cut_until_ns.fetch_max(until_ns, Ordering::AcqRel);
+    }
+
+    /// True while the cable is cut.
+    pub fn cable_cut(&self) -> bool {
+        self.now_ns() < self.cut_until_ns.load(Ordering::Acquire)
+    }
+
+    fn now_ns(&self) -> u64 {
+        u64::try_from(self.epoch.elapsed().as_nanos()).unwrap_or(u64::MAX)
+    }
 }
 
 /// What a channel's pump is doing.
@@ -186,27 +281,73 @@ enum PumpMode {
 }
 
 /// The lab around the emulated device, outside the protocol as a real bench is: what a test or
-/// a user does to the simulated robot (clamp it, hang a load) and what the lab's reference
-/// force sensor and the pumps show. The emulator is not real-time, so plain mutexes do.
-#[derive(Debug, Default)]
+/// a user does to the simulated robot (clamp it, hang a load), faults injected into the pumps
+/// (a stalled motor), and what the lab's reference force sensor and the pumps show. The
+/// emulator is not real-time, so plain mutexes do.
+#[derive(Debug)]
 pub struct Bench {
+    channels: usize,
     pending: Mutex<Vec<SimCommand>>,
+    /// Pumps whose motor is stalled (entries past `channels` stay false).
+    stalled: Mutex<[bool; MAX_CHANNELS]>,
     readings: Mutex<BenchReadings>,
 }
 
 /// What the bench shows after the latest device tick.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct BenchReadings {
+    /// Pumps of the robot (the meaningful entries of `pump_flow_ml_s`).
+    pub channels: usize,
     /// The simulated force/torque sensor (N; NaN where the plant has none).
     pub force_true_n: [f64; MAX_AXES],
-    /// The flow each pump is actually driven at (ml/s): zero after the watchdog fired.
+    /// The flow each pump is actually driven at (ml/s): zero unless the watchdog is armed,
+    /// and zero for a stalled pump. Zero past `channels`.
     pub pump_flow_ml_s: [f64; MAX_CHANNELS],
 }
 
+impl BenchReadings {
+    /// The flow of the robot's pumps (ml/s), one per channel.
+    pub fn pump_flows_ml_s(&self) -> &[f64] {
+        &self.pump_flow_ml_s[..self.channels.min(MAX_CHANNELS)]
+    }
+}
+
 impl Bench {
+    /// The bench of a robot with `channels` pumps.
+    pub fn new(channels: usize) -> Self {
+        Self {
+            channels,
+            pending: Mutex::new(Vec::new()),
+            stalled: Mutex::new([false; MAX_CHANNELS]),
+            readings: Mutex::new(BenchReadings {
+                channels,
+                ..BenchReadings::default()
+            }),
+        }
+    }
+
     /// Queue an environment change; applied at the next device tick.
     pub fn send(&self, command: SimCommand) {
         lock(&self.pending).push(command);
+    }
+
+    /// Stall (`on`) or free the motor of pump `channel` (0-based), from the next device tick:
+    /// while stalled that pump does not move (flow zero) and the device sets the STALL flag in
+    /// its SAMPLEs. A device fault a host must react to, without touching any limit.
+    pub fn stall(&self, channel: usize, on: bool) -> Result<(), ConfigError> {
+        if channel >= self.channels {
+            return Err(ConfigError::new(
+                "channel",
+                format!("must be in 0..{} (the robot's pumps)", self.channels),
+            ));
+        }
+        lock(&self.stalled)[channel] = on;
+        Ok(())
+    }
+
+    /// Which pumps are stalled now.
+    pub fn stalled(&self) -> [bool; MAX_CHANNELS] {
+        *lock(&self.stalled)
     }
 
     pub fn readings(&self) -> BenchReadings {
@@ -216,6 +357,20 @@ impl Bench {
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The device watchdog (`docs/protocol.md` section 8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WatchdogState {
+    /// Power-up and after a reset: no host armed it. It cannot trip, and SET_FLOW /
+    /// SET_VOLUME are refused with NOT_ARMED.
+    Unarmed,
+    /// Armed by SET_WATCHDOG; `fed_at` is when the last accepted host frame arrived. Trips at
+    /// `fed_at + watchdog_ms`.
+    Armed { fed_at: Instant },
+    /// Fired: pumps at zero, WATCHDOG flag in every SAMPLE, SET_FLOW / SET_VOLUME refused with
+    /// WATCHDOG_TRIPPED. Only SET_WATCHDOG leaves this state.
+    Tripped,
 }
 
 /// The pump controller's protocol state machine and physics step, without I/O.
@@ -231,10 +386,9 @@ pub struct Device {
     /// Plant volume at the previous tick (ml), for the measured flow.
     last_volume_ml: [f64; MAX_CHANNELS],
     sample: Sample,
+    /// Watchdog timeout in force: the power-up default until a SET_WATCHDOG.
     watchdog_ms: u16,
-    /// When the last valid host frame arrived; None until the first (watchdog unarmed).
-    last_host_frame: Option<Instant>,
-    watchdog_tripped: bool,
+    watchdog: WatchdogState,
     /// SAMPLE streaming starts with the first HELLO.
     streaming: bool,
     /// Sequence number of the last host frame accepted.
@@ -255,14 +409,13 @@ impl Device {
             watchdog_ms: options.watchdog_ms,
             options,
             stats: Arc::new(EmulatorStats::default()),
-            bench: Arc::new(Bench::default()),
+            bench: Arc::new(Bench::new(channels)),
             channels,
             modes: [PumpMode::Flow(0.0); MAX_CHANNELS],
             volume_offset_ml: [0.0; MAX_CHANNELS],
             last_volume_ml: sample.volume_ml,
             sample,
-            last_host_frame: None,
-            watchdog_tripped: false,
+            watchdog: WatchdogState::Unarmed,
             streaming: false,
             ack_seq: 0,
         })
@@ -295,8 +448,22 @@ impl Device {
         }
     }
 
+    pub fn watchdog_state(&self) -> WatchdogState {
+        self.watchdog
+    }
+
     pub fn watchdog_tripped(&self) -> bool {
-        self.watchdog_tripped
+        self.watchdog == WatchdogState::Tripped
+    }
+
+    /// The watchdog timeout now in force (ms).
+    pub fn watchdog_ms(&self) -> u16 {
+        self.watchdog_ms
+    }
+
+    /// True while SAMPLEs stream (from a HELLO until a reset).
+    pub fn streaming(&self) -> bool {
+        self.streaming
     }
 
     fn counter_ml(&self, i: usize) -> f64 {
@@ -305,6 +472,22 @@ impl Device {
 
     fn stop_all(&mut self) {
         self.modes = [PumpMode::Flow(0.0); MAX_CHANNELS];
+    }
+
+    /// Simulate a reboot of the pump controller: what it held in memory is gone, the robot is
+    /// not (it stays inflated, the pumps stay where they are). Afterwards, as at power-up:
+    /// every pump at zero flow (volume targets cancelled), volume counters 0 at the current
+    /// pump positions, watchdog unarmed with the power-up timeout, no SAMPLE until the next
+    /// HELLO, `ack_seq` 0. (The emulator also restarts the device clock and the sequence
+    /// counter of what the device sends: [`EmulatorControl::reset`].)
+    pub fn reset(&mut self) {
+        self.stop_all();
+        self.volume_offset_ml = self.sample.volume_ml;
+        self.watchdog = WatchdogState::Unarmed;
+        self.watchdog_ms = self.options.watchdog_ms;
+        self.streaming = false;
+        self.ack_seq = 0;
+        bump(&self.stats.resets);
     }
 
     /// Handle one decoder result at time `now`; returns the reply to send, if any.
@@ -321,12 +504,11 @@ impl Device {
             }
         };
         bump(&self.stats.frames_ok);
-        match self.apply(&frame) {
+        match self.apply(&frame, now) {
             Ok(reply) => {
                 bump(&self.stats.commands_applied);
                 self.ack_seq = frame.seq;
-                self.last_host_frame = Some(now);
-                self.watchdog_tripped = false;
+                self.feed_watchdog(now);
                 reply
             }
             Err(code) => {
@@ -340,8 +522,32 @@ impl Device {
         }
     }
 
-    /// Apply an accepted host frame, or say why it is refused.
-    fn apply(&mut self, frame: &Frame) -> Result<Option<Message>, ErrorCode> {
+    /// An accepted host frame restarts an armed watchdog; it never arms nor clears a trip.
+    fn feed_watchdog(&mut self, now: Instant) {
+        if let WatchdogState::Armed { .. } = self.watchdog {
+            self.watchdog = WatchdogState::Armed { fed_at: now };
+        }
+    }
+
+    /// Whether the pumps may be commanded (SET_FLOW / SET_VOLUME): only while armed. Asked
+    /// after the frame's own fields passed their checks, so a bad value is BAD_VALUE whatever
+    /// the watchdog does.
+    fn may_command_pumps(&self) -> Result<(), ErrorCode> {
+        match self.watchdog {
+            WatchdogState::Armed { .. } => Ok(()),
+            WatchdogState::Unarmed => Err(ErrorCode::NotArmed),
+            WatchdogState::Tripped => Err(ErrorCode::WatchdogTripped),
+        }
+    }
+
+    /// Set the timeout and arm (or re-arm after a trip) from `now`.
+    fn arm_watchdog(&mut self, timeout_ms: u16, now: Instant) {
+        self.watchdog_ms = timeout_ms;
+        self.watchdog = WatchdogState::Armed { fed_at: now };
+    }
+
+    /// Apply an accepted host frame received at `now`, or say why it is refused.
+    fn apply(&mut self, frame: &Frame, now: Instant) -> Result<Option<Message>, ErrorCode> {
         let n = self.channels;
         match frame.message {
             Message::Hello => {
@@ -354,6 +560,7 @@ impl Device {
                 if values.len() != n || values.iter().any(|q| q.unsigned_abs() > limit as u16) {
                     return Err(ErrorCode::BadValue);
                 }
+                self.may_command_pumps()?;
                 for (mode, &q) in self.modes.iter_mut().zip(values) {
                     *mode = PumpMode::Flow(protocol::ul_s_to_ml_s(q));
                 }
@@ -365,6 +572,7 @@ impl Device {
                 if values.len() != n || values.iter().any(|v| !(lo..=hi).contains(v)) {
                     return Err(ErrorCode::BadValue);
                 }
+                self.may_command_pumps()?;
                 for (mode, &v) in self.modes.iter_mut().zip(values) {
                     *mode = PumpMode::VolumeTarget(protocol::nl_to_ml(v));
                 }
@@ -378,7 +586,7 @@ impl Device {
                     }
                 }
             }
-            Message::SetWatchdog { timeout_ms } => self.watchdog_ms = timeout_ms,
+            Message::SetWatchdog { timeout_ms } => self.arm_watchdog(timeout_ms, now),
             Message::HelloReply(_) | Message::Sample(_) | Message::Error(_) => {
                 return Err(ErrorCode::UnknownType)
             }
@@ -386,32 +594,33 @@ impl Device {
         Ok(None)
     }
 
-    /// Fire the watchdog if the host has been quiet for the timeout. Returns true if it fired.
+    /// Fire the watchdog if it is armed and the host has been quiet for the timeout: all pumps
+    /// to zero flow, volume targets cancelled. Returns true if it fired (once per trip).
     pub fn check_watchdog(&mut self, now: Instant) -> bool {
-        let Some(last) = self.last_host_frame else {
-            return false;
-        };
-        let timeout = Duration::from_millis(u64::from(self.watchdog_ms));
-        if self.watchdog_tripped || now.duration_since(last) < timeout {
-            return false;
+        match self.watchdog_deadline() {
+            Some(deadline) if now >= deadline => {
+                self.watchdog = WatchdogState::Tripped;
+                self.stop_all();
+                bump(&self.stats.watchdog_trips);
+                true
+            }
+            _ => false,
         }
-        self.watchdog_tripped = true;
-        self.stop_all();
-        bump(&self.stats.watchdog_trips);
-        true
     }
 
     /// When the watchdog would fire if nothing arrives (None while unarmed or tripped).
     pub fn watchdog_deadline(&self) -> Option<Instant> {
-        match (self.last_host_frame, self.watchdog_tripped) {
-            (Some(last), false) => Some(last + Duration::from_millis(u64::from(self.watchdog_ms))),
-            _ => None,
+        match self.watchdog {
+            WatchdogState::Armed { fed_at } => {
+                Some(fed_at + Duration::from_millis(u64::from(self.watchdog_ms)))
+            }
+            WatchdogState::Unarmed | WatchdogState::Tripped => None,
         }
     }
 
-    /// The flow each pump gets this period after modes, limits and the watchdog; and the
-    /// status flags those produced.
-    fn flows_this_period(&self) -> ([f64; MAX_CHANNELS], u16) {
+    /// The flow each pump gets this period after modes, the watchdog, stalls and limits; and
+    /// the status flags those produced.
+    fn flows_this_period(&self, stalled: &[bool; MAX_CHANNELS]) -> ([f64; MAX_CHANNELS], u16) {
         let o = &self.options;
         let mut flows = [0.0; MAX_CHANNELS];
         let mut flags = 0u32;
@@ -426,8 +635,12 @@ impl Device {
                     ((t - v) / o.volume_target_tau_s).clamp(-o.flow_max_ml_s, o.flow_max_ml_s)
                 }
             };
-            if self.watchdog_tripped {
-                q = 0.0;
+            if !matches!(self.watchdog, WatchdogState::Armed { .. }) {
+                q = 0.0; // already zero by the modes (module invariant); kept explicit
+            }
+            if stalled[i] {
+                q = 0.0; // the motor does not turn, whatever it is told
+                flags |= device_flags::STALL;
             }
             if (q > 0.0 && v >= o.volume_max_ml) || (q < 0.0 && v <= o.volume_min_ml) {
                 q = 0.0;
@@ -441,7 +654,7 @@ impl Device {
         if over_pressure {
             flags |= device_flags::OVER_PRESSURE;
         }
-        if self.watchdog_tripped {
+        if self.watchdog_tripped() {
             flags |= device_flags::WATCHDOG;
         }
         (flows, flags as u16)
@@ -454,16 +667,18 @@ impl Device {
         for command in lock(&self.bench.pending).drain(..) {
             self.plant.sim_command(&command);
         }
+        let stalled = self.bench.stalled();
         let mut flags = 0u16;
         let mut flows = [0.0; MAX_CHANNELS];
         for _ in 0..steps.max(1) {
             let step_flags;
-            (flows, step_flags) = self.flows_this_period();
+            (flows, step_flags) = self.flows_this_period(&stalled);
             self.plant.write(&flows[..self.channels], period_s);
             self.plant.read(&mut self.sample);
             flags |= step_flags;
         }
         *lock(&self.bench.readings) = BenchReadings {
+            channels: self.channels,
             force_true_n: self.sample.force_true_n,
             pump_flow_ml_s: flows,
         };
@@ -496,15 +711,50 @@ impl Device {
 /// The pump controller emulator: a [`Device`] served over a serial port on its own clock.
 pub struct Emulator {
     device: Device,
+    control: Arc<EmulatorControl>,
     tx_seq: u8,
     frames_sent: u64,
+}
+
+/// The device's clock: when it started serving or last rebooted (device time 0) and the
+/// next period on its grid.
+struct DeviceClock {
+    start: Instant,
+    next_tick: Instant,
+    period: Duration,
+}
+
+impl DeviceClock {
+    fn start_at(now: Instant, period: Duration) -> Self {
+        Self {
+            start: now,
+            next_tick: now + period,
+            period,
+        }
+    }
+
+    /// Device time at `now`, microseconds, wrapping at 2^32 as on the wire.
+    fn device_time_us(&self, now: Instant) -> u32 {
+        now.duration_since(self.start).as_micros() as u32
+    }
 }
 
 impl Emulator {
     /// Check the options and the plant's channel count (1..=12).
     pub fn new(plant: Box<dyn Plant>, options: EmulatorOptions) -> Result<Self, CoreError> {
+        Self::with_control(plant, options, Arc::new(EmulatorControl::new()))
+    }
+
+    /// As [`Emulator::new`], driven by an existing `control` (e.g. one made before the
+    /// emulator, to stop it from another thread).
+    pub fn with_control(
+        plant: Box<dyn Plant>,
+        options: EmulatorOptions,
+        control: Arc<EmulatorControl>,
+    ) -> Result<Self, CoreError> {
         Ok(Self {
             device: Device::new(plant, options)?,
+            control,
             tx_seq: 0,
             frames_sent: 0,
         })
@@ -513,6 +763,11 @@ impl Emulator {
     /// Live counters (share them with another thread before calling `serve`).
     pub fn stats(&self) -> Arc<EmulatorStats> {
         self.device.stats()
+    }
+
+    /// Stop, reset and cut requests (share them with another thread before calling `serve`).
+    pub fn control(&self) -> Arc<EmulatorControl> {
+        Arc::clone(&self.control)
     }
 
     /// The lab bench of the emulated robot (share it before calling `serve`).
@@ -528,40 +783,32 @@ impl Emulator {
         self.device.into_plant()
     }
 
-    /// Serve `port` until `stop` is set (checked at least once per device period). I/O errors
-    /// are counted, never fatal: a host may come and go.
-    pub fn serve(
-        &mut self,
-        mut port: Box<dyn SerialPort>,
-        stop: Arc<AtomicBool>,
-    ) -> Result<(), CoreError> {
-        let period = self.device.options.period();
-        let start = Instant::now();
-        let mut next_tick = start + period;
+    /// Serve `port` until [`EmulatorControl::stop`] (checked at least once per device period).
+    /// A reset request reboots the device ([`Device::reset`]), restarts the device clock
+    /// (`device_time_us` from 0) and the sequence counter of what it sends (from 0), and drops
+    /// any partial frame it was receiving. I/O errors are counted, never fatal: a host may
+    /// come and go.
+    pub fn serve(&mut self, mut port: Box<dyn SerialPort>) -> Result<(), CoreError> {
+        let mut clock = DeviceClock::start_at(Instant::now(), self.device.options.period());
         let mut decoder = FrameDecoder::new();
         let mut rx = [0u8; 512];
-        while !stop.load(Ordering::Acquire) {
+        while !self.control.stop_requested() {
             let now = Instant::now();
+            if self.control.take_reset() {
+                self.reboot(&mut clock, &mut decoder, now);
+            }
             self.device.check_watchdog(now);
-            if now >= next_tick {
-                next_tick = self.tick_due(port.as_mut(), next_tick, period, start, now);
+            if now >= clock.next_tick {
+                self.tick_due(port.as_mut(), &mut clock, now);
                 continue;
             }
             let wake = self
                 .device
                 .watchdog_deadline()
-                .map_or(next_tick, |w| w.min(next_tick));
+                .map_or(clock.next_tick, |w| w.min(clock.next_tick));
             let wait = wake.saturating_duration_since(now);
             match read_some(port.as_mut(), &mut rx, wait) {
-                Ok(n) => {
-                    for &b in &rx[..n] {
-                        if let Some(result) = decoder.push(b) {
-                            if let Some(reply) = self.device.on_frame(result, Instant::now()) {
-                                self.send(port.as_mut(), reply);
-                            }
-                        }
-                    }
-                }
+                Ok(n) => self.receive(port.as_mut(), &mut decoder, &rx[..n]),
                 Err(_) => {
                     // No peer (pty slave closed) or a vanished port: do not spin.
                     bump(&self.device.stats.read_errors);
@@ -572,17 +819,41 @@ impl Emulator {
         Ok(())
     }
 
+    /// The device reboots: its state as at power-up, its clock and its send counter from 0,
+    /// its receive buffer empty. The robot (the plant) is untouched.
+    fn reboot(&mut self, clock: &mut DeviceClock, decoder: &mut FrameDecoder, now: Instant) {
+        self.device.reset();
+        self.tx_seq = 0;
+        *clock = DeviceClock::start_at(now, clock.period);
+        decoder.reset();
+    }
+
+    /// Bytes read from the port: decoded and answered, unless the cable is cut.
+    fn receive(&mut self, port: &mut dyn SerialPort, decoder: &mut FrameDecoder, bytes: &[u8]) {
+        if self.control.cable_cut() {
+            // They never reached the device; neither does the rest of a frame it was receiving.
+            decoder.reset();
+            let stats = &self.device.stats;
+            stats
+                .cut_bytes_dropped
+                .fetch_add(bytes.len() as u64, Ordering::Relaxed);
+            return;
+        }
+        for &b in bytes {
+            if let Some(result) = decoder.push(b) {
+                if let Some(reply) = self.device.on_frame(result, Instant::now()) {
+                    self.send(port, reply);
+                }
+            }
+        }
+    }
+
     /// Run the tick that is due at `now` (with the physics of any periods missed since
-    /// `next_tick`: the emulator is not real-time), send its SAMPLE; returns the next deadline
-    /// on the grid. Missed periods are counted; their SAMPLEs are not sent late in a burst.
-    fn tick_due(
-        &mut self,
-        port: &mut dyn SerialPort,
-        next_tick: Instant,
-        period: Duration,
-        start: Instant,
-        now: Instant,
-    ) -> Instant {
+    /// `clock.next_tick`: the emulator is not real-time), send its SAMPLE, and move the clock
+    /// to the next deadline on its grid. Missed periods are counted; their SAMPLEs are not
+    /// sent late in a burst.
+    fn tick_due(&mut self, port: &mut dyn SerialPort, clock: &mut DeviceClock, now: Instant) {
+        let (next_tick, period) = (clock.next_tick, clock.period);
         let behind = now.duration_since(next_tick).as_nanos() / period.as_nanos();
         let due = 1 + behind.min(u128::from(u32::MAX - 1)) as u32;
         let steps = due.min(MAX_CATCH_UP_STEPS);
@@ -593,25 +864,32 @@ impl Emulator {
         stats
             .lost_periods
             .fetch_add(u64::from(due - steps), Ordering::Relaxed);
-        let device_time_us = now.duration_since(start).as_micros() as u32; // wraps
+        let device_time_us = clock.device_time_us(now);
         if let Some(sample) = self
             .device
             .tick(period.as_secs_f64(), steps, device_time_us)
         {
-            bump(&self.device.stats.samples_sent);
-            self.send(port, Message::Sample(sample));
+            if self.send(port, Message::Sample(sample)) {
+                bump(&self.device.stats.samples_sent);
+            }
         }
-        next_tick + period * due
+        clock.next_tick = next_tick + period * due;
     }
 
     /// Encode and write one frame (corrupting it if the option says so). Errors are counted.
-    fn send(&mut self, port: &mut dyn SerialPort, message: Message) {
+    /// Returns false when the frame went into a cut cable (it still took a sequence number:
+    /// the device does not know the cable is cut).
+    fn send(&mut self, port: &mut dyn SerialPort, message: Message) -> bool {
         let mut buf = [0u8; MAX_WIRE_LEN];
         let frame = Frame::new(self.tx_seq, message);
         self.tx_seq = self.tx_seq.wrapping_add(1);
+        if self.control.cable_cut() {
+            bump(&self.device.stats.cut_frames_dropped);
+            return false;
+        }
         let Ok(len) = protocol::encode(&frame, &mut buf) else {
             bump(&self.device.stats.write_errors);
-            return;
+            return true;
         };
         self.frames_sent += 1;
         let n = u64::from(self.device.options.corrupt_every_n_frames);
@@ -623,6 +901,7 @@ impl Emulator {
         if write_all_within(port, &buf[..len], WRITE_TIMEOUT).is_err() {
             bump(&self.device.stats.write_errors);
         }
+        true
     }
 }
 
@@ -661,16 +940,17 @@ fn read_some(port: &mut dyn SerialPort, buf: &mut [u8], wait: Duration) -> io::R
     }
 }
 
-/// Open `path` at `baudrate` and serve `plant` on it until `stop` is set; returns the final
-/// counters. For live counters use [`Emulator::new`], [`Emulator::stats`], [`Emulator::serve`].
+/// Open `path` at `baudrate` and serve `plant` on it until `control` says stop; returns the
+/// final counters. For live counters use [`Emulator::new`], [`Emulator::stats`],
+/// [`Emulator::serve`].
 pub fn serve_path(
     path: &str,
     baudrate: u32,
     plant: Box<dyn Plant>,
     options: EmulatorOptions,
-    stop: Arc<AtomicBool>,
+    control: Arc<EmulatorControl>,
 ) -> Result<EmulatorStatsSnapshot, CoreError> {
-    let mut emulator = Emulator::new(plant, options)?;
+    let mut emulator = Emulator::with_control(plant, options, control)?;
     let port = serialport::new(path, baudrate)
         .timeout(Duration::from_millis(1))
         .open()
@@ -678,7 +958,7 @@ pub fn serve_path(
             port: path.to_string(),
             reason: e.to_string(),
         })?;
-    emulator.serve(port, stop)?;
+    emulator.serve(port)?;
     Ok(emulator.stats().snapshot())
 }
 
@@ -800,34 +1080,35 @@ pub(crate) mod test_support {
 
     /// An emulator running on its own thread.
     pub struct RunningEmulator {
-        pub stop: Arc<AtomicBool>,
+        /// Stop, reset, cut.
+        pub control: Arc<EmulatorControl>,
         pub stats: Arc<EmulatorStats>,
+        pub bench: Arc<Bench>,
         thread: Option<JoinHandle<Emulator>>,
     }
 
     impl RunningEmulator {
         pub fn start(plant: Box<dyn Plant>, options: EmulatorOptions, port: TTYPort) -> Self {
             let mut emulator = Emulator::new(plant, options).expect("valid emulator");
-            let stats = emulator.stats();
-            let stop = Arc::new(AtomicBool::new(false));
-            let stop2 = Arc::clone(&stop);
+            let (control, stats, bench) = (emulator.control(), emulator.stats(), emulator.bench());
             let thread = std::thread::Builder::new()
                 .name("test-emulator".into())
                 .spawn(move || {
-                    emulator.serve(Box::new(port), stop2).expect("serve");
+                    emulator.serve(Box::new(port)).expect("serve");
                     emulator
                 })
                 .expect("spawn emulator");
             Self {
-                stop,
+                control,
                 stats,
+                bench,
                 thread: Some(thread),
             }
         }
 
         /// Stop serving and wait for the thread; the port is closed when this returns.
         pub fn stop(&mut self) -> Option<Emulator> {
-            self.stop.store(true, Ordering::Release);
+            self.control.stop();
             self.thread
                 .take()
                 .map(|t| t.join().expect("emulator thread"))
@@ -899,6 +1180,16 @@ pub(crate) mod test_support {
             None
         }
 
+        /// Every frame that arrives within `limit`, with its arrival time.
+        pub fn recv_all(&mut self, limit: Duration) -> Vec<(Instant, Frame)> {
+            let mut frames = Vec::new();
+            self.recv_until(limit, |f| {
+                frames.push((Instant::now(), *f));
+                false
+            });
+            frames
+        }
+
         pub fn recv_sample(&mut self, limit: Duration) -> Option<SampleFrame> {
             match self
                 .recv_until(limit, |f| matches!(f.message, Message::Sample(_)))?
@@ -929,6 +1220,29 @@ mod tests {
             Device::new(plant, EmulatorOptions::default()).unwrap(),
             probe,
         )
+    }
+
+    /// Say HELLO (seq 0) and arm the watchdog (seq 1) at `now`, as a host's handshake does.
+    fn arm(d: &mut Device, timeout_ms: u16, now: Instant) {
+        assert!(matches!(
+            d.on_frame(Ok(Frame::new(0, Message::Hello)), now),
+            Some(Message::HelloReply(_))
+        ));
+        assert!(d
+            .on_frame(Ok(Frame::new(1, Message::SetWatchdog { timeout_ms })), now)
+            .is_none());
+    }
+
+    /// The code of an ERROR reply (panics on anything else).
+    fn refused(reply: Option<Message>) -> ErrorCode {
+        match reply {
+            Some(Message::Error(e)) => e.code,
+            other => panic!("expected an ERROR reply, got {other:?}"),
+        }
+    }
+
+    fn watchdog_flag(s: &SampleFrame) -> bool {
+        u32::from(s.flags) & device_flags::WATCHDOG != 0
     }
 
     // ---- Device: protocol logic without a port ----
@@ -973,8 +1287,8 @@ mod tests {
     fn set_flow_integrates_and_is_reported_as_measured_flow() {
         let (mut d, probe) = device(2);
         let now = Instant::now();
-        d.on_frame(Ok(Frame::new(0, Message::Hello)), now);
-        d.on_frame(Ok(Frame::new(1, flows(&[1000, -500]))), now);
+        arm(&mut d, 100, now);
+        d.on_frame(Ok(Frame::new(2, flows(&[1000, -500]))), now);
         let mut last = None;
         for k in 0..250 {
             last = d.tick(0.004, 1, k * 4000);
@@ -984,7 +1298,7 @@ mod tests {
         assert!((probe.volume_ml(1) - (V0_ML - 0.5)).abs() < 1e-9);
         assert_eq!(s.flow_ul_s[0], 1000);
         assert_eq!(s.flow_ul_s[1], -500);
-        assert_eq!(s.ack_seq, 1);
+        assert_eq!(s.ack_seq, 2);
         // a late tick catches the physics up and still reports the true flow
         let s = d.tick(0.004, 5, 0).unwrap();
         assert!((probe.volume_ml(0) - (V0_ML + 1.0 + 0.02)).abs() < 1e-9);
@@ -993,12 +1307,9 @@ mod tests {
 
     #[test]
     fn refuses_wrong_channel_count_and_out_of_range_values() {
+        // (unarmed: the field checks come before the watchdog state)
         let (mut d, _) = device(3);
         let now = Instant::now();
-        let refused = |r: Option<Message>| match r {
-            Some(Message::Error(e)) => e.code,
-            other => panic!("expected an ERROR reply, got {other:?}"),
-        };
         assert_eq!(
             refused(d.on_frame(Ok(Frame::new(1, flows(&[1, 2]))), now)),
             ErrorCode::BadValue
@@ -1042,35 +1353,137 @@ mod tests {
     }
 
     #[test]
-    fn watchdog_zeroes_flows_until_a_new_command() {
+    fn power_up_is_unarmed_and_pump_commands_are_refused_with_not_armed() {
         let (mut d, probe) = device(1);
         let t0 = Instant::now();
-        d.on_frame(Ok(Frame::new(0, Message::Hello)), t0);
-        d.on_frame(
-            Ok(Frame::new(1, Message::SetWatchdog { timeout_ms: 20 })),
-            t0,
+        assert_eq!(d.watchdog_state(), WatchdogState::Unarmed);
+        assert_eq!(d.watchdog_ms(), EmulatorOptions::default().watchdog_ms);
+        d.on_frame(Ok(Frame::new(7, Message::Hello)), t0);
+        // HELLO, STOP and ZERO are accepted (acknowledged) without arming
+        for (seq, m) in [(8, Message::Stop), (9, Message::Zero), (10, Message::Hello)] {
+            assert!(!matches!(
+                d.on_frame(Ok(Frame::new(seq, m)), t0),
+                Some(Message::Error(_))
+            ));
+        }
+        let reply = d.on_frame(Ok(Frame::new(11, flows(&[1000]))), t0);
+        assert_eq!(
+            reply,
+            Some(Message::Error(ErrorReply {
+                code: ErrorCode::NotArmed,
+                offending_seq: 11,
+                offending_type: frame_type::SET_FLOW
+            }))
         );
-        d.on_frame(Ok(Frame::new(2, flows(&[1000]))), t0);
-        assert!(!d.check_watchdog(t0 + Duration::from_millis(19)));
+        let target = Message::SetVolume {
+            volume_nl: PerChannel::from_slice(&[2_000_000]).unwrap(),
+        };
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(12, target)), t0)),
+            ErrorCode::NotArmed
+        );
+        // a bad value is still a bad value: the field checks come first
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(13, flows(&[9999]))), t0)),
+            ErrorCode::BadValue
+        );
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert_eq!(s.ack_seq, 10, "refused frames are not acknowledged");
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        assert!(!watchdog_flag(&s));
+        // unarmed, it never trips, however long the host is silent
+        assert!(!d.check_watchdog(t0 + Duration::from_secs(3600)));
+        assert!(d.watchdog_deadline().is_none());
+        assert_eq!(d.stats().snapshot().watchdog_trips, 0);
+    }
+
+    #[test]
+    fn set_watchdog_arms_from_its_frame_and_accepted_frames_feed_it() {
+        let ms = Duration::from_millis;
+        let (mut d, _) = device(1);
+        let t0 = Instant::now();
+        arm(&mut d, 20, t0);
+        assert_eq!(d.watchdog_state(), WatchdogState::Armed { fed_at: t0 });
+        assert_eq!(d.watchdog_deadline(), Some(t0 + ms(20)));
+        assert_eq!(d.hello_reply().watchdog_ms, 20, "the timeout now in force");
+        // an accepted frame (any type) feeds it ...
+        d.on_frame(Ok(Frame::new(2, Message::Stop)), t0 + ms(15));
+        assert!(!d.check_watchdog(t0 + ms(34)));
+        // ... a refused one does not
+        let refused_at = t0 + ms(30);
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(3, flows(&[9999]))), refused_at)),
+            ErrorCode::BadValue
+        );
+        assert_eq!(d.watchdog_deadline(), Some(t0 + ms(35)));
+        assert!(d.check_watchdog(t0 + ms(35)), "trips 20 ms after the STOP");
+        assert!(d.watchdog_tripped());
+        assert!(!d.check_watchdog(t0 + ms(100)), "fires once per trip");
+        assert_eq!(d.stats().snapshot().watchdog_trips, 1);
+    }
+
+    #[test]
+    fn a_tripped_watchdog_stays_tripped_until_set_watchdog_re_arms() {
+        let ms = Duration::from_millis;
+        let (mut d, probe) = device(1);
+        let t0 = Instant::now();
+        arm(&mut d, 20, t0);
+        let target = Message::SetVolume {
+            volume_nl: PerChannel::from_slice(&[3_000_000]).unwrap(),
+        };
+        d.on_frame(Ok(Frame::new(2, target)), t0);
+        d.tick(0.004, 1, 0);
+        assert!(probe.flow_ml_s(0) > 0.0, "moving to the volume target");
+        assert!(d.check_watchdog(t0 + ms(20)));
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        assert!(watchdog_flag(&s));
+        // HELLO, STOP and ZERO are accepted but do not clear it
+        let mut t = t0 + ms(30);
+        for (seq, m) in [(3, Message::Hello), (4, Message::Stop), (5, Message::Zero)] {
+            assert!(!matches!(
+                d.on_frame(Ok(Frame::new(seq, m)), t),
+                Some(Message::Error(_))
+            ));
+            let s = d.tick(0.004, 1, 0).unwrap();
+            assert_eq!(s.ack_seq, seq);
+            assert!(watchdog_flag(&s), "still tripped after {m:?}");
+            t += ms(5);
+        }
+        // pump commands are refused and not acknowledged
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(6, flows(&[1000]))), t)),
+            ErrorCode::WatchdogTripped
+        );
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(7, target)), t)),
+            ErrorCode::WatchdogTripped
+        );
+        for _ in 0..25 {
+            let s = d.tick(0.004, 1, 0).unwrap();
+            assert!(watchdog_flag(&s));
+            assert_eq!(s.ack_seq, 5);
+            assert_eq!(probe.flow_ml_s(0), 0.0);
+        }
+        assert_eq!(d.watchdog_state(), WatchdogState::Tripped);
+        // SET_WATCHDOG re-arms and clears the flag; the pumps stay at zero (the volume target
+        // was cancelled by the trip) until a new command
+        d.on_frame(
+            Ok(Frame::new(8, Message::SetWatchdog { timeout_ms: 50 })),
+            t,
+        );
+        assert_eq!(d.watchdog_state(), WatchdogState::Armed { fed_at: t });
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert!(!watchdog_flag(&s));
+        assert_eq!(s.ack_seq, 8);
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        d.on_frame(Ok(Frame::new(9, flows(&[1000]))), t);
         d.tick(0.004, 1, 0);
         assert_eq!(probe.flow_ml_s(0), 1.0);
-        assert!(d.check_watchdog(t0 + Duration::from_millis(20)));
-        let s = d.tick(0.004, 1, 0).unwrap();
-        assert_eq!(probe.flow_ml_s(0), 0.0);
-        assert_ne!(u32::from(s.flags) & device_flags::WATCHDOG, 0);
-        assert!(
-            !d.check_watchdog(t0 + Duration::from_millis(100)),
-            "fires once"
-        );
-        assert_eq!(d.stats().snapshot().watchdog_trips, 1);
-        // STOP clears the flag but the pumps stay at zero
-        d.on_frame(
-            Ok(Frame::new(3, Message::Stop)),
-            t0 + Duration::from_millis(101),
-        );
-        let s = d.tick(0.004, 1, 0).unwrap();
-        assert_eq!(u32::from(s.flags) & device_flags::WATCHDOG, 0);
-        assert_eq!(probe.flow_ml_s(0), 0.0);
+        // and it trips again on the new timeout
+        assert!(!d.check_watchdog(t + ms(49)));
+        assert!(d.check_watchdog(t + ms(50)));
+        assert_eq!(d.stats().snapshot().watchdog_trips, 2);
     }
 
     #[test]
@@ -1083,8 +1496,8 @@ mod tests {
         };
         let mut d = Device::new(plant, options).unwrap();
         let t0 = Instant::now();
-        d.on_frame(Ok(Frame::new(0, Message::Hello)), t0);
-        d.on_frame(Ok(Frame::new(1, flows(&[5000]))), t0);
+        arm(&mut d, 100, t0);
+        d.on_frame(Ok(Frame::new(2, flows(&[5000]))), t0);
         let mut flags = 0;
         for _ in 0..20 {
             flags = d.tick(0.004, 1, 0).unwrap().flags;
@@ -1093,7 +1506,7 @@ mod tests {
         assert_ne!(u32::from(flags) & device_flags::VOLUME_LIMIT, 0);
         assert_eq!(probe.flow_ml_s(0), 0.0);
         // deflating is allowed
-        d.on_frame(Ok(Frame::new(2, flows(&[-1000]))), t0);
+        d.on_frame(Ok(Frame::new(3, flows(&[-1000]))), t0);
         d.tick(0.004, 1, 0);
         assert_eq!(probe.flow_ml_s(0), -1.0);
 
@@ -1103,8 +1516,8 @@ mod tests {
             ..EmulatorOptions::default()
         };
         let mut d = Device::new(plant, options).unwrap();
-        d.on_frame(Ok(Frame::new(0, Message::Hello)), t0);
-        d.on_frame(Ok(Frame::new(1, flows(&[1000]))), t0);
+        arm(&mut d, 100, t0);
+        d.on_frame(Ok(Frame::new(2, flows(&[1000]))), t0);
         let s = d.tick(0.004, 1, 0).unwrap();
         assert_eq!(probe.flow_ml_s(0), 0.0);
         assert_ne!(u32::from(s.flags) & device_flags::OVER_PRESSURE, 0);
@@ -1114,11 +1527,11 @@ mod tests {
     fn set_volume_zero_and_stop() {
         let (mut d, probe) = device(1);
         let t0 = Instant::now();
-        d.on_frame(Ok(Frame::new(0, Message::Hello)), t0);
+        arm(&mut d, 100, t0);
         let target = Message::SetVolume {
             volume_nl: PerChannel::from_slice(&[2_000_000]).unwrap(),
         };
-        d.on_frame(Ok(Frame::new(1, target)), t0);
+        d.on_frame(Ok(Frame::new(2, target)), t0);
         for _ in 0..500 {
             d.tick(0.004, 1, 0);
         }
@@ -1127,7 +1540,7 @@ mod tests {
             "{}",
             probe.volume_ml(0)
         );
-        d.on_frame(Ok(Frame::new(2, Message::Zero)), t0);
+        d.on_frame(Ok(Frame::new(3, Message::Zero)), t0);
         let s = d.tick(0.004, 1, 0).unwrap();
         assert!(
             s.volume_nl[0].abs() < 1_000,
@@ -1135,11 +1548,114 @@ mod tests {
             s.volume_nl[0]
         );
         assert_eq!(probe.flow_ml_s(0), 0.0, "ZERO cancels the target");
-        d.on_frame(Ok(Frame::new(3, flows(&[100]))), t0);
+        d.on_frame(Ok(Frame::new(4, flows(&[100]))), t0);
         d.tick(0.004, 1, 0);
-        d.on_frame(Ok(Frame::new(4, Message::Stop)), t0);
+        d.on_frame(Ok(Frame::new(5, Message::Stop)), t0);
         d.tick(0.004, 1, 0);
         assert_eq!(probe.flow_ml_s(0), 0.0);
+    }
+
+    #[test]
+    fn reset_reboots_the_device_but_not_the_robot() {
+        let ms = Duration::from_millis;
+        let (mut d, probe) = device(1);
+        let t0 = Instant::now();
+        arm(&mut d, 20, t0);
+        d.on_frame(Ok(Frame::new(2, flows(&[1000]))), t0);
+        for _ in 0..100 {
+            d.tick(0.004, 1, 0);
+        }
+        let inflated_ml = probe.volume_ml(0);
+        assert!((inflated_ml - (V0_ML + 0.4)).abs() < 1e-9);
+        assert!(d.check_watchdog(t0 + ms(20)), "tripped before the reboot");
+
+        d.reset();
+        assert_eq!(
+            d.watchdog_state(),
+            WatchdogState::Unarmed,
+            "not tripped either"
+        );
+        assert_eq!(d.watchdog_ms(), EmulatorOptions::default().watchdog_ms);
+        assert!(!d.streaming());
+        assert!(d.tick(0.004, 1, 0).is_none(), "silent until HELLO");
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        assert_eq!(
+            probe.volume_ml(0),
+            inflated_ml,
+            "the robot keeps its volume"
+        );
+        assert_eq!(d.stats().snapshot().resets, 1);
+
+        let reply = d.on_frame(Ok(Frame::new(40, Message::Hello)), t0 + ms(30));
+        assert!(matches!(reply, Some(Message::HelloReply(h))
+            if h.watchdog_ms == EmulatorOptions::default().watchdog_ms));
+        let s = d.tick(0.004, 1, 0).expect("streaming after HELLO");
+        assert_eq!(s.ack_seq, 40);
+        assert_eq!(
+            s.volume_nl[0], 0,
+            "counters restart at 0 where the pumps are"
+        );
+        assert!(!watchdog_flag(&s));
+        assert_eq!(
+            refused(d.on_frame(Ok(Frame::new(41, flows(&[1000]))), t0 + ms(30))),
+            ErrorCode::NotArmed
+        );
+        assert!(!d.check_watchdog(t0 + ms(1000)), "unarmed: no trip");
+    }
+
+    #[test]
+    fn control_requests_stop_reset_and_cut() {
+        let c = EmulatorControl::new();
+        assert!(!c.stop_requested() && !c.cable_cut() && !c.take_reset());
+        c.reset();
+        c.reset();
+        assert!(c.take_reset(), "requests merge into one reboot");
+        assert!(!c.take_reset());
+        let t0 = Instant::now();
+        c.cut(Duration::from_millis(50));
+        c.cut(Duration::from_millis(1)); // overlapping: does not shorten the cut
+        assert!(c.cable_cut());
+        let healed = wait_until(Duration::from_secs(2), || !c.cable_cut()).expect("heals");
+        assert!(t0.elapsed() >= Duration::from_millis(50), "{healed:?}");
+        c.cut(Duration::MAX); // saturates instead of overflowing
+        assert!(c.cable_cut());
+        c.stop();
+        assert!(c.stop_requested());
+    }
+
+    #[test]
+    fn a_stalled_pump_stops_and_sets_the_stall_flag_until_freed() {
+        let (mut d, probe) = device(2);
+        let t0 = Instant::now();
+        arm(&mut d, 100, t0);
+        d.on_frame(Ok(Frame::new(2, flows(&[1000, 500]))), t0);
+        let stall = |s: &SampleFrame| u32::from(s.flags) & device_flags::STALL != 0;
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert!(!stall(&s));
+        let bench = d.bench();
+        assert_eq!(bench.readings().pump_flows_ml_s(), &[1.0, 0.5]);
+        bench.stall(1, true).unwrap();
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert!(stall(&s), "STALL in the SAMPLE");
+        assert_eq!((probe.flow_ml_s(0), probe.flow_ml_s(1)), (1.0, 0.0));
+        assert_eq!(bench.readings().pump_flows_ml_s(), &[1.0, 0.0]);
+        // the flag is a status of the pump, not of a command: it stays while stalled
+        d.on_frame(Ok(Frame::new(3, Message::Stop)), t0);
+        assert!(stall(&d.tick(0.004, 1, 0).unwrap()));
+        bench.stall(1, false).unwrap();
+        d.on_frame(Ok(Frame::new(4, flows(&[0, 500]))), t0);
+        let s = d.tick(0.004, 1, 0).unwrap();
+        assert!(!stall(&s));
+        assert_eq!(
+            probe.flow_ml_s(1),
+            0.5,
+            "a freed pump follows its command again"
+        );
+        // only the robot's pumps can stall
+        let err = bench.stall(2, true).unwrap_err();
+        assert_eq!(err.field, "channel");
+        assert!(err.rule.contains("0..2"), "{}", err.rule);
+        assert_eq!(bench.readings().pump_flows_ml_s().len(), 2);
     }
 
     #[test]
@@ -1173,12 +1689,23 @@ mod tests {
         };
         assert_eq!(
             (h.protocol_version, h.channels, h.sample_rate_hz),
-            (1, 3, 250)
+            (PROTOCOL_VERSION, 3, 250)
         );
         let s = host
             .recv_sample(Duration::from_secs(1))
             .expect("samples stream after HELLO");
         assert_eq!(s.ack_seq, seq);
+        // a pump command before SET_WATCHDOG is refused: the device is not armed
+        let early = host.send(flows(&[500, 0, -250]));
+        let e = host
+            .recv_until(
+                Duration::from_secs(1),
+                |f| matches!(f.message, Message::Error(e) if e.offending_seq == early),
+            )
+            .expect("ERROR for SET_FLOW before SET_WATCHDOG");
+        assert!(matches!(e.message, Message::Error(e) if e.code == ErrorCode::NotArmed));
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        host.send(Message::SetWatchdog { timeout_ms: 500 });
         let seq = host.send(flows(&[500, 0, -250]));
         let s = host
             .recv_until(
@@ -1191,7 +1718,8 @@ mod tests {
         assert_eq!(probe.flow_ml_s(2), -0.25);
         let st = emu.stop().unwrap().stats().snapshot();
         assert_eq!(st.frames_bad, 0);
-        assert!(st.commands_applied >= 2);
+        assert!(st.commands_applied >= 3);
+        assert_eq!(st.commands_refused, 1);
     }
 
     #[test]
@@ -1241,18 +1769,40 @@ mod tests {
             matches!(f.message, Message::Sample(s) if u32::from(s.flags) & device_flags::WATCHDOG != 0)
         });
         assert!(flagged.is_some(), "samples carry the WATCHDOG flag");
-        // a new command clears the flag
+        let acked = |host: &mut RawHost, seq: u8| -> SampleFrame {
+            let f = host
+                .recv_until(
+                    Duration::from_secs(1),
+                    |f| matches!(f.message, Message::Sample(s) if s.ack_seq == seq),
+                )
+                .expect("acknowledged");
+            let Message::Sample(s) = f.message else {
+                unreachable!()
+            };
+            s
+        };
+        // STOP is accepted but the watchdog stays tripped; SET_FLOW is refused
         let seq = host.send(Message::Stop);
-        let f = host
+        assert_ne!(
+            u32::from(acked(&mut host, seq).flags) & device_flags::WATCHDOG,
+            0
+        );
+        let refused = host.send(flows(&[1000]));
+        let e = host
             .recv_until(
                 Duration::from_secs(1),
-                |f| matches!(f.message, Message::Sample(s) if s.ack_seq == seq),
+                |f| matches!(f.message, Message::Error(e) if e.offending_seq == refused),
             )
-            .unwrap();
-        let Message::Sample(s) = f.message else {
-            unreachable!()
-        };
-        assert_eq!(u32::from(s.flags) & device_flags::WATCHDOG, 0);
+            .expect("ERROR for SET_FLOW while tripped");
+        assert!(matches!(e.message, Message::Error(e) if e.code == ErrorCode::WatchdogTripped));
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        // SET_WATCHDOG re-arms and clears the flag
+        let seq = host.send(Message::SetWatchdog { timeout_ms: 500 });
+        assert_eq!(
+            u32::from(acked(&mut host, seq).flags) & device_flags::WATCHDOG,
+            0
+        );
+        assert_eq!(emu.stats.snapshot().watchdog_trips, 1);
     }
 
     #[test]
@@ -1307,6 +1857,181 @@ mod tests {
         assert_eq!(st.commands_refused, 1);
     }
 
+    /// HELLO, SET_WATCHDOG `timeout_ms`, SET_FLOW `flow_ul_s`: a host that arms and pumps.
+    fn arm_and_flow(host: &mut RawHost, timeout_ms: u16, flow_ul_s: &[i16]) -> u8 {
+        host.send_raw(&[0]);
+        host.send(Message::Hello);
+        host.send(Message::SetWatchdog { timeout_ms });
+        let seq = host.send(flows(flow_ul_s));
+        host.recv_until(
+            Duration::from_secs(1),
+            |f| matches!(f.message, Message::Sample(s) if s.ack_seq == seq),
+        )
+        .expect("SET_FLOW acknowledged");
+        seq
+    }
+
+    #[test]
+    fn reset_over_pty_silences_the_device_and_restarts_its_clock_and_counters() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, probe) = test_plant(1);
+        let options = EmulatorOptions::default();
+        let mut emu = RunningEmulator::start(plant, options.clone(), link.master);
+        let mut host = RawHost::open(&link.path);
+        arm_and_flow(&mut host, 1000, &[1000]);
+        // pump until the device clock and the counter are well away from 0
+        let away = host.recv_until(Duration::from_secs(2), |f| {
+            matches!(f.message, Message::Sample(s)
+                if s.device_time_us > 300_000 && s.volume_nl[0] > 200_000)
+        });
+        assert!(away.is_some(), "pumped for 0.2 ml");
+        let inflated_ml = probe.volume_ml(0);
+
+        let reset_at = Instant::now();
+        emu.control.reset();
+        let done = wait_until(Duration::from_secs(1), || {
+            emu.stats.resets.load(Ordering::Acquire) == 1
+        });
+        assert!(done.is_some(), "the reboot was not done within 1 s");
+        // frames sent before the reboot are in the pty already; after them, silence: a
+        // streaming device would send a SAMPLE every 4 ms
+        host.recv_all(Duration::from_millis(50));
+        let after = host.recv_all(Duration::from_millis(100));
+        assert!(after.is_empty(), "the rebooted device sent {after:?}");
+        assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.0).is_some());
+        assert!(emu.bench.readings().pump_flow_ml_s[0] == 0.0);
+        let kept_ml = probe.volume_ml(0);
+        assert!(kept_ml >= inflated_ml, "the robot stays inflated");
+
+        // a pump command before the new session: NOT_ARMED, the host knows it rebooted
+        let early = host.send(flows(&[1000]));
+        let e = host.recv_until(
+            Duration::from_secs(1),
+            |f| matches!(f.message, Message::Error(e) if e.offending_seq == early),
+        );
+        let e = e.expect("ERROR for SET_FLOW after the reboot");
+        assert!(matches!(e.message, Message::Error(e) if e.code == ErrorCode::NotArmed));
+        assert_eq!(
+            e.seq, 0,
+            "the device's first frame after the reboot has seq 0"
+        );
+
+        let hello = host.send(Message::Hello);
+        let reply = host
+            .recv_until(Duration::from_secs(1), |f| {
+                matches!(f.message, Message::HelloReply(_))
+            })
+            .expect("HELLO reply");
+        let Message::HelloReply(h) = reply.message else {
+            unreachable!()
+        };
+        assert_eq!((reply.seq, h.watchdog_ms), (1, options.watchdog_ms));
+        let s = host.recv_sample(Duration::from_secs(1)).expect("streaming");
+        let since_reset_us = reset_at.elapsed().as_micros() as u32;
+        println!(
+            "after the reboot: device time {} us, {since_reset_us} us since the request",
+            s.device_time_us
+        );
+        assert!(
+            s.device_time_us <= since_reset_us,
+            "the device clock restarted at 0"
+        );
+        assert_eq!(s.ack_seq, hello);
+        assert_eq!(
+            s.volume_nl[0], 0,
+            "the counter restarted at 0 where the pump stood"
+        );
+        assert_eq!(u32::from(s.flags) & device_flags::WATCHDOG, 0);
+        let st = emu.stop().unwrap().stats().snapshot();
+        assert_eq!((st.resets, st.watchdog_trips), (1, 0));
+    }
+
+    #[test]
+    fn cut_over_pty_drops_all_bytes_and_the_armed_watchdog_trips() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, probe) = test_plant(1);
+        let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        let mut host = RawHost::open(&link.path);
+        let timeout_ms = 50u16;
+        arm_and_flow(&mut host, timeout_ms, &[1000]);
+        let cut = Duration::from_millis(300);
+        // the host keeps feeding the watchdog every 10 ms, before, during and after the cut
+        let mut received = host.recv_all(Duration::from_millis(50));
+        let cut_at = Instant::now();
+        emu.control.cut(cut);
+        while cut_at.elapsed() < cut + Duration::from_millis(200) {
+            host.send(flows(&[1000]));
+            received.extend(host.recv_all(Duration::from_millis(10)));
+        }
+        let samples: Vec<(Instant, SampleFrame, u8)> = received
+            .iter()
+            .filter_map(|(t, f)| match f.message {
+                Message::Sample(s) => Some((*t, s, f.seq)),
+                _ => None,
+            })
+            .collect();
+        // by the device's clock, no SAMPLE went out for the length of the cut
+        let (gap_at, gap_us) = samples
+            .windows(2)
+            .map(|w| w[1].1.device_time_us.wrapping_sub(w[0].1.device_time_us))
+            .enumerate()
+            .max_by_key(|&(_, gap)| gap)
+            .expect("samples on both sides of the cut");
+        let (before, after) = (&samples[gap_at], &samples[gap_at + 1]);
+        println!(
+            "cut {cut:?}: no SAMPLE for {gap_us} us of device time; first one after arrived \
+             {:?} after the request; seq {} -> {}",
+            after.0 - cut_at,
+            before.2,
+            after.2
+        );
+        let period_us = 4_000;
+        assert!(gap_us + period_us >= cut.as_micros() as u32, "{gap_us} us");
+        assert!(gap_us <= (cut + Duration::from_millis(100)).as_micros() as u32);
+        assert!(after.0 >= cut_at + cut, "a frame arrived during the cut");
+        // the device did not know: its sequence counter ran on through the cut
+        assert!(after.2.wrapping_sub(before.2) > 1, "no seq gap");
+        // the watchdog tripped during the cut (the feeds never arrived) and stays tripped
+        assert_ne!(u32::from(after.1.flags) & device_flags::WATCHDOG, 0);
+        assert!(samples[gap_at + 1..]
+            .iter()
+            .all(|(_, s, _)| u32::from(s.flags) & device_flags::WATCHDOG != 0));
+        let refused = received.iter().any(
+            |(_, f)| matches!(f.message, Message::Error(e) if e.code == ErrorCode::WatchdogTripped),
+        );
+        assert!(
+            refused,
+            "SET_FLOW after the cut is refused with WATCHDOG_TRIPPED"
+        );
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        let st = emu.stats.snapshot();
+        assert_eq!(st.watchdog_trips, 1);
+        assert!(
+            st.cut_bytes_dropped > 0 && st.cut_frames_dropped > 0,
+            "{st:?}"
+        );
+    }
+
+    #[test]
+    fn stall_over_pty_raises_the_stall_flag_in_samples() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, probe) = test_plant(1);
+        let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        let mut host = RawHost::open(&link.path);
+        arm_and_flow(&mut host, 1000, &[1000]);
+        assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 1.0).is_some());
+        emu.bench.stall(0, true).unwrap();
+        let stalled = host.recv_until(Duration::from_secs(1), |f| {
+            matches!(f.message, Message::Sample(s) if u32::from(s.flags) & device_flags::STALL != 0)
+        });
+        assert!(stalled.is_some(), "no SAMPLE with STALL within 1 s");
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        assert_eq!(emu.bench.readings().pump_flows_ml_s(), &[0.0]);
+    }
+
     #[test]
     fn serve_path_serves_a_device_path_until_stopped() {
         let _lock = pty_lock();
@@ -1316,11 +2041,11 @@ mod tests {
             path,
             slave,
         } = pty();
-        let stop = Arc::new(AtomicBool::new(false));
-        let stop2 = Arc::clone(&stop);
+        let control = Arc::new(EmulatorControl::new());
+        let control2 = Arc::clone(&control);
         let (plant, _) = test_plant(2);
         let server = std::thread::spawn(move || {
-            serve_path(&path, 115_200, plant, EmulatorOptions::default(), stop2)
+            serve_path(&path, 115_200, plant, EmulatorOptions::default(), control2)
         });
         let mut buf = [0u8; MAX_WIRE_LEN];
         let n = protocol::encode_hello(9, &mut buf).unwrap();
@@ -1347,7 +2072,7 @@ mod tests {
         });
         assert!(answered.is_some(), "no HELLO reply");
         assert_eq!(hello.unwrap().channels, 2);
-        stop.store(true, Ordering::Release);
+        control.stop();
         let stats = server.join().unwrap().expect("serve_path");
         assert!(stats.commands_applied >= 1);
         drop(slave);
@@ -1356,7 +2081,7 @@ mod tests {
             115_200,
             test_plant(1).0,
             EmulatorOptions::default(),
-            stop,
+            control,
         );
         assert!(matches!(err, Err(CoreError::Serial { .. })));
     }
