@@ -6,7 +6,8 @@
 //!
 //! ```text
 //!  loop thread                       sfa-serial-io                         device
-//!  read()  ◄── samples slot ◄──────  decode SAMPLE, RTT, link timeout  ◄── SAMPLE (250 Hz)
+//!  read()  ◄── samples slot ◄──────  decode SAMPLE, map device time    ◄── SAMPLE (250 Hz)
+//!                                    to the host clock, RTT
 //!  write() ──► commands slot ──────► SET_FLOW on every new command,   ──► SET_FLOW / STOP
 //!  safe_stop() ─► (Stop) ──────────► keepalive re-sends the last one
 //! ```
@@ -19,8 +20,9 @@
 //! - a flow command is re-sent only while it is younger than `link_timeout_periods` loop
 //!   periods; an older one (a loop that stopped writing) is replaced by STOP, so a hung loop
 //!   cannot leave the pumps running; before the first `write` the keepalive is STOP;
-//! - `link_lost` latches: once no valid SAMPLE arrived for `link_timeout_periods` periods, or
-//!   the port failed, no later sample is marked fresh (the runtime turns that into a fault);
+//! - link loss by silence is judged on the loop thread, from `Sample::host_time_ns` against
+//!   `link_timeout_periods()`: the I/O thread has no timeout of its own. A port failure latches
+//!   `LinkLost` (`link_fault`); the I/O thread then closes the port and stays until shutdown;
 //! - dropping the plant sends STOP (best effort) and joins the thread within 1 s.
 
 use crate::control::Fault;
@@ -30,11 +32,12 @@ use crate::protocol::{
     self, unit_exp, DecodeError, Frame, FrameDecoder, HelloReply, Message, PerChannel, SampleFrame,
     MAX_WIRE_LEN, PROTOCOL_VERSION, WATCHDOG_MIN_MS,
 };
+use crate::rt;
 use serialport::{ClearBuffer, SerialPort};
 use std::io;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError};
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use triple_buffer::{triple_buffer, Input, Output};
@@ -49,6 +52,13 @@ const FINAL_STOP_WRITE_LIMIT: Duration = Duration::from_millis(50);
 const HELLO_RETRY: Duration = Duration::from_millis(100);
 /// Recent round-trip times kept for median / p99.
 pub const RTT_RING_LEN: usize = 256;
+/// How long the I/O thread sleeps at a time while its port is closed (it is unparked at once
+/// for shutdown).
+const PORT_DOWN_POLL: Duration = Duration::from_millis(20);
+/// Upward creep of the device-to-host clock offset (ppm of elapsed host time). Above any
+/// crystal's drift (±100 ppm), so a device clock running slow is tracked; small, so a sample
+/// delayed by a stall hardly moves the estimate.
+pub const OFFSET_CREEP_PPM: u64 = 200;
 
 /// Options of a serial link.
 #[derive(Debug, Clone, PartialEq)]
@@ -56,8 +66,9 @@ pub struct SerialOptions {
     /// Device watchdog timeout set at open (ms, >= 10): the device zeroes its pumps when the
     /// host is silent this long.
     pub watchdog_ms: u16,
-    /// Loop periods without a valid SAMPLE before the link is declared lost (>= 1). Also how
-    /// long the I/O thread keeps re-sending a flow command the loop has not renewed.
+    /// Loop periods the newest sample may age (by its device timestamp) before the loop
+    /// declares the link lost (>= 1; `Plant::link_timeout_periods`). Also how long the I/O
+    /// thread keeps re-sending a flow command the loop has not renewed.
     pub link_timeout_periods: u32,
     /// How long one read of the I/O thread waits (ms, 1..=50). Bounds the latency from a
     /// `write` to the SET_FLOW on the wire, and how fast the thread notices shutdown.
@@ -104,11 +115,89 @@ impl SerialOptions {
         Duration::from_millis(self.read_timeout_ms)
     }
 
+    fn hello_timeout(&self) -> Duration {
+        Duration::from_millis(self.hello_timeout_ms)
+    }
+
     /// Keepalive interval: a quarter of the watchdog, so three lost frames in a row are fine.
-    fn keepalive(&self) -> Duration {
-        Duration::from_micros(u64::from(self.watchdog_ms) * 250)
+    fn keepalive_ns(&self) -> u64 {
+        u64::from(self.watchdog_ms) * 250_000
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Device time: unwrapping and mapping to the host clock (pure)
+// ---------------------------------------------------------------------------------------------
+
+/// Signed difference `now - before` of two readings of a u32 clock that wraps at 2^32: the
+/// shorter way round, so readings less than 2^31 µs (35.8 min) apart compare correctly across
+/// a wrap.
+fn wrapping_diff_us(now_us: u32, before_us: u32) -> i32 {
+    now_us.wrapping_sub(before_us) as i32
+}
+
+/// Unwraps the device's u32 microsecond clock into a u64 timeline that starts at the first
+/// reading.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct DeviceClock {
+    last_raw_us: Option<u32>,
+    unwrapped_us: u64,
+}
+
+impl DeviceClock {
+    /// The unwrapped time (µs) of `raw_us`, or None when it is earlier than the previous
+    /// reading (a device that restarted its clock); the clock then stays where it was.
+    fn unwrap(&mut self, raw_us: u32) -> Option<u64> {
+        match self.last_raw_us {
+            None => self.unwrapped_us = u64::from(raw_us),
+            Some(last_us) => {
+                let step_us = wrapping_diff_us(raw_us, last_us);
+                if step_us < 0 {
+                    return None;
+                }
+                self.unwrapped_us += step_us as u64;
+            }
+        }
+        self.last_raw_us = Some(raw_us);
+        Some(self.unwrapped_us)
+    }
+}
+
+/// Maps device time to the host's CLOCK_MONOTONIC.
+///
+/// The offset estimate is the smallest `host receive - device time` seen: the transit delay of
+/// the quickest sample. A sample that waited (in the port, behind a stalled host) has a larger
+/// difference and never raises the estimate, so it is stamped with when it was measured, not
+/// when it was read. The estimate creeps up by `OFFSET_CREEP_PPM` of the elapsed host time so
+/// a device clock slower than the host's is followed; a faster one lowers the minimum by itself.
+/// Invariant: the mapped time of a sample is never later than its receive time.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct HostClockMap {
+    /// (offset estimate in ns, host receive time of the last sample in ns)
+    state: Option<(i64, u64)>,
+}
+
+impl HostClockMap {
+    /// Take a sample measured at `device_ns` (unwrapped device time) and received at
+    /// `host_rx_ns`; returns the instant it was measured on the host clock (ns).
+    fn observe(&mut self, device_ns: u64, host_rx_ns: u64) -> u64 {
+        let transit_ns = host_rx_ns as i64 - device_ns as i64;
+        let offset_ns = match self.state {
+            None => transit_ns,
+            Some((offset_ns, last_rx_ns)) => {
+                let elapsed_ns = host_rx_ns.saturating_sub(last_rx_ns);
+                let creep_ns = (elapsed_ns.saturating_mul(OFFSET_CREEP_PPM) / 1_000_000) as i64;
+                offset_ns.saturating_add(creep_ns).min(transit_ns)
+            }
+        };
+        self.state = Some((offset_ns, host_rx_ns));
+        device_ns.saturating_add_signed(offset_ns)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Shared state, statistics, samples and commands
+// ---------------------------------------------------------------------------------------------
 
 /// Detailed counters of a serial link (a superset of `plant::LinkStats`).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -128,22 +217,22 @@ pub struct SerialStats {
     pub frames_sent: u64,
     /// Host frames that could not be written in time.
     pub write_errors: u64,
-    /// Times no valid SAMPLE arrived for the link timeout.
-    pub link_timeouts: u64,
     /// Round trips measured (SET_FLOW / STOP sent -> SAMPLE acknowledging it).
     pub rtt_count: u64,
     /// Median / 99th percentile of the last `RTT_RING_LEN` round trips (us); NaN before any.
     pub rtt_median_us: f64,
     pub rtt_p99_us: f64,
-    /// Latched: link timed out or port failed.
-    pub link_lost: bool,
+    /// The latched link fault (see `Plant::link_fault`).
+    pub link_fault: Option<Fault>,
 }
 
-/// What the loop thread and the I/O thread share, all atomics (no locks).
+/// What the plant and the I/O thread share. The loop thread only touches atomics; the mutex
+/// is taken on a port failure and by `port_error`.
 #[derive(Debug)]
 struct Shared {
     shutdown: AtomicBool,
-    link_lost: AtomicBool,
+    /// Fault code latched by the I/O thread (0 = none).
+    link_fault: AtomicU8,
     /// Loop period (ns): the unit of `link_timeout_periods`; the device period until the
     /// first `write`.
     period_ns: AtomicU64,
@@ -154,12 +243,11 @@ struct Shared {
     device_errors: AtomicU64,
     frames_sent: AtomicU64,
     write_errors: AtomicU64,
-    link_timeouts: AtomicU64,
     rtt_count: AtomicU64,
     rtt_median_us: AtomicU64, // f64 bits
     rtt_p99_us: AtomicU64,    // f64 bits
-    /// Why the port failed, set once by the I/O thread.
-    port_error: OnceLock<String>,
+    /// Why the port failed.
+    port_error: Mutex<Option<String>>,
 }
 
 impl Shared {
@@ -167,7 +255,7 @@ impl Shared {
         let nan = f64::NAN.to_bits();
         Self {
             shutdown: AtomicBool::new(false),
-            link_lost: AtomicBool::new(false),
+            link_fault: AtomicU8::new(0),
             period_ns: AtomicU64::new(period_ns),
             frames_ok: AtomicU64::new(0),
             frames_bad: AtomicU64::new(0),
@@ -176,11 +264,10 @@ impl Shared {
             device_errors: AtomicU64::new(0),
             frames_sent: AtomicU64::new(0),
             write_errors: AtomicU64::new(0),
-            link_timeouts: AtomicU64::new(0),
             rtt_count: AtomicU64::new(0),
             rtt_median_us: AtomicU64::new(nan),
             rtt_p99_us: AtomicU64::new(nan),
-            port_error: OnceLock::new(),
+            port_error: Mutex::new(None),
         }
     }
 
@@ -194,19 +281,22 @@ impl Shared {
             device_errors: get(&self.device_errors),
             frames_sent: get(&self.frames_sent),
             write_errors: get(&self.write_errors),
-            link_timeouts: get(&self.link_timeouts),
             rtt_count: get(&self.rtt_count),
             rtt_median_us: f64::from_bits(get(&self.rtt_median_us)),
             rtt_p99_us: f64::from_bits(get(&self.rtt_p99_us)),
-            link_lost: self.link_lost.load(Ordering::Acquire),
+            link_fault: self.link_fault(),
         }
     }
 
-    fn lose_link(&self, port_error: Option<String>) {
-        if let Some(e) = port_error {
-            let _ = self.port_error.set(e);
-        }
-        self.link_lost.store(true, Ordering::Release);
+    fn link_fault(&self) -> Option<Fault> {
+        Fault::from_code(self.link_fault.load(Ordering::Acquire))
+    }
+
+    /// Latch `fault` unless one is latched already: the first cause is the one reported.
+    fn latch(&self, fault: Fault) {
+        let _ =
+            self.link_fault
+                .compare_exchange(0, fault as u8, Ordering::AcqRel, Ordering::Acquire);
     }
 }
 
@@ -214,39 +304,26 @@ fn bump(counter: &AtomicU64) {
     counter.fetch_add(1, Ordering::Relaxed);
 }
 
-/// The newest device measurement, as the I/O thread publishes it.
-#[derive(Debug, Clone, Copy)]
-struct DeviceSample {
-    sample: Sample,
-    flow_ml_s: [f64; MAX_CHANNELS],
-    device_time_us: u32,
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-impl Default for DeviceSample {
-    fn default() -> Self {
-        Self {
-            sample: Sample::default(),
-            flow_ml_s: [f64::NAN; MAX_CHANNELS],
-            device_time_us: 0,
-        }
+/// A SAMPLE frame in plant units, measured at `time_s` on the device clock (unwrapped) and at
+/// `host_time_ns` on the host's.
+fn plant_sample(s: &SampleFrame, time_s: f64, host_time_ns: u64) -> Sample {
+    let mut out = Sample {
+        device_flags: u32::from(s.flags),
+        fresh: true,
+        time_s,
+        host_time_ns: Some(host_time_ns),
+        ..Sample::default()
+    };
+    for i in 0..usize::from(s.channels).min(MAX_CHANNELS) {
+        out.pressure_kpa[i] = protocol::hpa_to_kpa(s.pressure_hpa[i]);
+        out.volume_ml[i] = protocol::nl_to_ml(s.volume_nl[i]);
+        out.flow_ml_s[i] = protocol::ul_s_to_ml_s(s.flow_ul_s[i]);
     }
-}
-
-impl DeviceSample {
-    fn from_frame(s: &SampleFrame) -> Self {
-        let mut out = Self {
-            device_time_us: s.device_time_us,
-            ..Self::default()
-        };
-        out.sample.device_flags = u32::from(s.flags);
-        out.sample.fresh = true;
-        for i in 0..usize::from(s.channels).min(MAX_CHANNELS) {
-            out.sample.pressure_kpa[i] = protocol::hpa_to_kpa(s.pressure_hpa[i]);
-            out.sample.volume_ml[i] = protocol::nl_to_ml(s.volume_nl[i]);
-            out.flow_ml_s[i] = protocol::ul_s_to_ml_s(s.flow_ul_s[i]);
-        }
-        out
-    }
+    out
 }
 
 /// What the loop last asked the pumps to do, in wire units.
@@ -256,18 +333,20 @@ enum HostCommand {
     Flow([i16; MAX_CHANNELS]),
 }
 
+// ---------------------------------------------------------------------------------------------
+// The plant
+// ---------------------------------------------------------------------------------------------
+
 /// Real pumps over a serial port. See the module docs.
 pub struct SerialPlant {
-    port_name: String,
     channels: usize,
     hello: HelloReply,
     flow_max_ml_s: f64,
+    link_timeout_periods: u32,
     shared: Arc<Shared>,
-    samples: Output<DeviceSample>,
+    port_name: String,
+    samples: Output<Sample>,
     commands: Input<HostCommand>,
-    /// Measured flow and device time of the sample last returned by `read`.
-    last_flow_ml_s: [f64; MAX_CHANNELS],
-    last_device_time_us: u32,
     io_thread: Option<JoinHandle<()>>,
     io_exited: mpsc::Receiver<()>,
 }
@@ -290,11 +369,8 @@ impl SerialPlant {
     ) -> Result<Self, CoreError> {
         options.validate()?;
         check_channels(channels)?;
-        let serial = serialport::new(port, baudrate)
-            .timeout(options.read_timeout())
-            .open()
-            .map_err(|e| serial_error(port, e.to_string()))?;
-        Self::from_port(serial, port, channels, options)
+        let link = Link::open(port, baudrate, &options)?;
+        Self::start(link, channels, options)
     }
 
     /// As `open`, on a port opened by the caller (its settings are kept; its timeout is set to
@@ -309,24 +385,35 @@ impl SerialPlant {
         check_channels(channels)?;
         port.set_timeout(options.read_timeout())
             .map_err(|e| serial_error(port_name, e.to_string()))?;
-        let mut link = Link::new(port, port_name);
+        Self::start(Link::new(port, port_name), channels, options)
+    }
+
+    /// Handshake on `link`, then hand it to a new I/O thread.
+    fn start(mut link: Link, channels: usize, options: SerialOptions) -> Result<Self, CoreError> {
+        link.clear();
         let hello = link.handshake(channels, &options)?;
-        let first = link.confirm_watchdog(&options)?;
+        let (first, first_rx_ns) = link.confirm_watchdog(&options)?;
 
         let device_period_ns = 1_000_000_000 / u64::from(hello.sample_rate_hz.max(1));
         let shared = Arc::new(Shared::new(device_period_ns));
-        let (mut sample_in, sample_out) = triple_buffer(&DeviceSample::default());
-        sample_in.write(DeviceSample::from_frame(&first));
+        let (sample_in, sample_out) = triple_buffer(&Sample::default());
         let (command_in, command_out) = triple_buffer(&HostCommand::Stop);
+        let port_name = link.port_name.clone();
 
-        let io = IoThread::new(
-            link,
+        let mut rx = RxState::new(channels, Arc::clone(&shared), sample_in);
+        rx.on_sample(&first, first_rx_ns);
+        let io = IoThread {
+            port_name: link.port_name.clone(),
+            link: Some(link),
+            rx,
+            commands: command_out,
             channels,
-            &options,
-            Arc::clone(&shared),
-            sample_in,
-            command_out,
-        );
+            options: options.clone(),
+            write_limit: options.read_timeout(),
+            held: HostCommand::Stop,
+            held_since_ns: first_rx_ns,
+            last_send_ns: first_rx_ns,
+        };
         let (exited_tx, io_exited) = mpsc::sync_channel(1);
         let io_thread = std::thread::Builder::new()
             .name(IO_THREAD_NAME.into())
@@ -337,15 +424,14 @@ impl SerialPlant {
             .map_err(|e| CoreError::Thread(format!("{IO_THREAD_NAME}: {e}")))?;
 
         Ok(Self {
-            port_name: port_name.to_string(),
             channels,
             flow_max_ml_s: protocol::ul_s_to_ml_s(hello.flow_max_ul_s),
             hello,
+            link_timeout_periods: options.link_timeout_periods,
             shared,
+            port_name,
             samples: sample_out,
             commands: command_in,
-            last_flow_ml_s: [f64::NAN; MAX_CHANNELS],
-            last_device_time_us: 0,
             io_thread: Some(io_thread),
             io_exited,
         })
@@ -360,23 +446,13 @@ impl SerialPlant {
         &self.port_name
     }
 
-    /// Measured flow (ml/s) of the sample last returned by `read` (NaN past `channels`).
-    pub fn measured_flow_ml_s(&self) -> &[f64; MAX_CHANNELS] {
-        &self.last_flow_ml_s
-    }
-
-    /// Device timestamp (us, wrapping) of the sample last returned by `read`.
-    pub fn device_time_us(&self) -> u32 {
-        self.last_device_time_us
-    }
-
     pub fn serial_stats(&self) -> SerialStats {
         self.shared.snapshot()
     }
 
     /// Why the port failed, if it did.
-    pub fn port_error(&self) -> Option<&str> {
-        self.shared.port_error.get().map(String::as_str)
+    pub fn port_error(&self) -> Option<String> {
+        lock(&self.shared.port_error).clone()
     }
 }
 
@@ -398,13 +474,11 @@ impl Plant for SerialPlant {
         0
     }
 
+    /// The newest sample; `fresh` says whether a new one arrived since the last `read`.
     fn read(&mut self, out: &mut Sample) {
         let updated = self.samples.update();
-        let latest = self.samples.output_buffer();
-        *out = latest.sample;
-        out.fresh = updated && !self.shared.link_lost.load(Ordering::Acquire);
-        self.last_flow_ml_s = latest.flow_ml_s;
-        self.last_device_time_us = latest.device_time_us;
+        *out = *self.samples.output_buffer();
+        out.fresh = updated;
     }
 
     fn write(&mut self, flow_cmd_ml_s: &[f64], period_s: f64) {
@@ -430,17 +504,20 @@ impl Plant for SerialPlant {
         Some(LinkStats {
             frames_ok: s.frames_ok,
             frames_bad: s.frames_bad,
-            link_timeouts: s.link_timeouts,
+            // TODO(loop): the loop counts its own link_lost latches; the I/O thread no longer
+            // times the link out, so it has nothing to count here.
+            link_timeouts: 0,
             rtt_median_us: s.rtt_median_us,
             rtt_p99_us: s.rtt_p99_us,
         })
     }
 
     fn link_fault(&self) -> Option<Fault> {
-        self.shared
-            .link_lost
-            .load(Ordering::Acquire)
-            .then_some(Fault::LinkLost)
+        self.shared.link_fault()
+    }
+
+    fn link_timeout_periods(&self) -> Option<u32> {
+        Some(self.link_timeout_periods)
     }
 }
 
@@ -448,6 +525,7 @@ impl Drop for SerialPlant {
     fn drop(&mut self) {
         self.shared.shutdown.store(true, Ordering::Release);
         if let Some(thread) = self.io_thread.take() {
+            thread.thread().unpark(); // it may be waiting with its port closed
             match self.io_exited.recv_timeout(SHUTDOWN_JOIN_LIMIT) {
                 Ok(()) | Err(RecvTimeoutError::Disconnected) => {
                     let _ = thread.join();
@@ -468,6 +546,10 @@ impl Drop for ExitSignal {
         let _ = self.0.try_send(());
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Port I/O and the handshake
+// ---------------------------------------------------------------------------------------------
 
 /// Write all of `bytes`, retrying timeouts until `limit` has passed. Each attempt waits at most
 /// the port's own timeout.
@@ -520,6 +602,22 @@ impl Link {
         }
     }
 
+    /// Open the port by name, with the I/O thread's read timeout.
+    fn open(port_name: &str, baudrate: u32, options: &SerialOptions) -> Result<Self, CoreError> {
+        let port = serialport::new(port_name, baudrate)
+            .timeout(options.read_timeout())
+            .open()
+            .map_err(|e| serial_error(port_name, e.to_string()))?;
+        Ok(Self::new(port, port_name))
+    }
+
+    /// Discard what either direction holds (bytes of an earlier session) and any partial
+    /// frame in the decoder.
+    fn clear(&mut self) {
+        let _ = self.port.clear(ClearBuffer::All);
+        self.decoder.reset();
+    }
+
     /// Encode and write `message` with the next sequence number; returns that number.
     fn send(&mut self, message: Message, limit: Duration) -> io::Result<u8> {
         let seq = self.tx_seq;
@@ -531,8 +629,12 @@ impl Link {
         Ok(seq)
     }
 
-    /// One read (waiting at most the port timeout); every completed chunk goes to `on_result`.
-    fn receive(&mut self, mut on_result: impl FnMut(Result<Frame, DecodeError>)) -> io::Result<()> {
+    /// One read (waiting at most the port timeout); every completed chunk goes to `on_result`
+    /// with the host time (CLOCK_MONOTONIC, ns) the read returned.
+    fn receive(
+        &mut self,
+        mut on_result: impl FnMut(Result<Frame, DecodeError>, u64),
+    ) -> io::Result<()> {
         let n = match self.port.read(&mut self.rx) {
             Ok(0) => {
                 return Err(io::Error::new(
@@ -544,9 +646,10 @@ impl Link {
             Err(e) if is_transient(&e) => 0,
             Err(e) => return Err(e),
         };
+        let rx_ns = rt::now_ns();
         for &b in &self.rx[..n] {
             if let Some(r) = self.decoder.push(b) {
-                on_result(r);
+                on_result(r, rx_ns);
             }
         }
         Ok(())
@@ -556,14 +659,14 @@ impl Link {
         serial_error(&self.port_name, format!("{what}: {e}"))
     }
 
-    /// Send HELLO (retrying) until the reply comes; check version, channels and units.
+    /// Send HELLO (retrying) until the reply comes; check version, channels and units. The
+    /// caller clears the port first.
     fn handshake(
         &mut self,
         channels: usize,
         options: &SerialOptions,
     ) -> Result<HelloReply, CoreError> {
-        let _ = self.port.clear(ClearBuffer::All); // stale bytes of an earlier session
-        let limit = Duration::from_millis(options.hello_timeout_ms);
+        let limit = options.hello_timeout();
         let t0 = Instant::now();
         let mut last_hello: Option<Instant> = None;
         let mut reply: Option<Result<HelloReply, CoreError>> = None;
@@ -583,7 +686,7 @@ impl Link {
                 last_hello = Some(Instant::now());
             }
             let name = self.port_name.clone();
-            self.receive(|r| match r {
+            self.receive(|r, _| match r {
                 Ok(Frame {
                     message: Message::HelloReply(h),
                     ..
@@ -644,15 +747,19 @@ impl Link {
         Ok(())
     }
 
-    /// Set the device watchdog and wait for a SAMPLE acknowledging it (the first sample).
-    fn confirm_watchdog(&mut self, options: &SerialOptions) -> Result<SampleFrame, CoreError> {
-        let limit = Duration::from_millis(options.hello_timeout_ms);
+    /// Set the device watchdog and wait for a SAMPLE acknowledging it; returns that sample
+    /// and when it arrived (host ns).
+    fn confirm_watchdog(
+        &mut self,
+        options: &SerialOptions,
+    ) -> Result<(SampleFrame, u64), CoreError> {
+        let limit = options.hello_timeout();
         let timeout_ms = options.watchdog_ms;
         let seq = self
             .send(Message::SetWatchdog { timeout_ms }, limit)
             .map_err(|e| self.io_error("writing SET_WATCHDOG", e))?;
         let t0 = Instant::now();
-        let mut outcome: Option<Result<SampleFrame, CoreError>> = None;
+        let mut outcome: Option<Result<(SampleFrame, u64), CoreError>> = None;
         while outcome.is_none() {
             if t0.elapsed() > limit {
                 return Err(CoreError::Timeout {
@@ -661,15 +768,15 @@ impl Link {
                 });
             }
             let name = self.port_name.clone();
-            self.receive(|r| match r {
+            self.receive(|r, rx_ns| match r {
                 Ok(Frame {
                     message: Message::Sample(s),
                     ..
-                }) if s.ack_seq == seq => outcome = Some(Ok(s)),
+                }) if s.ack_seq == seq && outcome.is_none() => outcome = Some(Ok((s, rx_ns))),
                 Ok(Frame {
                     message: Message::Error(e),
                     ..
-                }) if e.offending_seq == seq => {
+                }) if e.offending_seq == seq && outcome.is_none() => {
                     outcome = Some(Err(serial_error(
                         &name,
                         format!("device refused SET_WATCHDOG {timeout_ms} ms: {:?}", e.code),
@@ -682,6 +789,10 @@ impl Link {
         outcome.expect("loop exits with an outcome")
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Round-trip statistics (pure)
+// ---------------------------------------------------------------------------------------------
 
 /// Fixed ring of recent round-trip times (us).
 #[derive(Debug, Clone)]
@@ -735,19 +846,24 @@ fn percentile_nearest_rank(sorted: &[u32], p: f64) -> f64 {
     f64::from(sorted[rank.clamp(1, sorted.len()) - 1])
 }
 
-/// The I/O thread: owns the port after the handshake.
+// ---------------------------------------------------------------------------------------------
+// The I/O thread
+// ---------------------------------------------------------------------------------------------
+
+/// The I/O thread: owns the port (None while it is closed after a failure).
 struct IoThread {
-    link: Link,
+    link: Option<Link>,
     rx: RxState,
-    channels: usize,
     commands: Output<HostCommand>,
-    keepalive: Duration,
+    /// For messages once the port is closed.
+    port_name: String,
+    channels: usize,
+    options: SerialOptions,
     write_limit: Duration,
-    link_timeout_periods: u32,
-    /// The command re-sent as keepalive, and when the loop gave it.
+    /// The command re-sent as keepalive, and when the loop gave it (host ns).
     held: HostCommand,
-    held_since: Instant,
-    last_send: Instant,
+    held_since_ns: u64,
+    last_send_ns: u64,
 }
 
 /// The receiving half of the I/O thread's state (separate so the decoder callback can borrow
@@ -755,101 +871,100 @@ struct IoThread {
 struct RxState {
     channels: usize,
     shared: Arc<Shared>,
-    samples: Input<DeviceSample>,
-    last_sample: Instant,
-    /// Inside a stretch without samples that was already counted as a link timeout.
-    in_timeout: bool,
-    /// When each sequence number was last sent, until a SAMPLE acknowledges it.
-    sent_at: [Option<Instant>; 256],
+    samples: Input<Sample>,
+    clock: DeviceClock,
+    host_clock: HostClockMap,
+    /// When each sequence number was last sent (host ns), until a SAMPLE acknowledges it.
+    sent_at_ns: [Option<u64>; 256],
     last_rx_seq: Option<u8>,
     rtt: RttRing,
 }
 
 impl IoThread {
-    fn new(
-        link: Link,
-        channels: usize,
-        options: &SerialOptions,
-        shared: Arc<Shared>,
-        samples: Input<DeviceSample>,
-        commands: Output<HostCommand>,
-    ) -> Self {
-        let now = Instant::now();
-        Self {
-            link,
-            rx: RxState {
-                channels,
-                shared,
-                samples,
-                last_sample: now,
-                in_timeout: false,
-                sent_at: [None; 256],
-                last_rx_seq: None,
-                rtt: RttRing::new(),
-            },
-            channels,
-            commands,
-            keepalive: options.keepalive(),
-            write_limit: options.read_timeout(),
-            link_timeout_periods: options.link_timeout_periods,
-            held: HostCommand::Stop,
-            held_since: now,
-            last_send: now,
-        }
-    }
-
     fn shared(&self) -> &Shared {
         &self.rx.shared
     }
 
     fn run(mut self) {
         while !self.shared().shutdown.load(Ordering::Acquire) {
-            let rx = &mut self.rx;
-            if let Err(e) = self.link.receive(|r| rx.on_result(r, Instant::now())) {
-                return self.port_failed("read", e);
+            if self.link.is_some() {
+                self.exchange();
+            } else {
+                self.discard_commands(); // nowhere to send them, and never late
+                std::thread::park_timeout(PORT_DOWN_POLL);
             }
-            let now = Instant::now();
-            if let Err(e) = self.send_due(now) {
-                return self.port_failed("write", e);
-            }
-            self.check_link(now);
         }
         // Shutdown: best-effort STOP, whatever the link does.
         self.write_limit = FINAL_STOP_WRITE_LIMIT;
-        let _ = self.send(HostCommand::Stop, Instant::now());
+        let _ = self.send(HostCommand::Stop, rt::now_ns());
     }
 
-    fn port_failed(&self, what: &str, e: io::Error) {
-        self.shared()
-            .lose_link(Some(format!("{} {what} failed: {e}", self.link.port_name)));
-    }
-
-    /// The loop's link-timeout / command-hold span: `link_timeout_periods` loop periods.
-    fn timeout_span(&self) -> Duration {
-        let period_ns = self.shared().period_ns.load(Ordering::Relaxed);
-        Duration::from_nanos(period_ns.saturating_mul(u64::from(self.link_timeout_periods)))
-    }
-
-    /// Send the loop's new command at once; otherwise keep the watchdog fed.
-    fn send_due(&mut self, now: Instant) -> io::Result<()> {
-        if self.commands.update() {
-            self.held = *self.commands.output_buffer();
-            self.held_since = now;
-            return self.send(self.held, now);
+    /// One read (at most `read_timeout_ms`), then whatever is due on the wire.
+    fn exchange(&mut self) {
+        let Some(link) = self.link.as_mut() else {
+            return;
+        };
+        let rx = &mut self.rx;
+        if let Err(e) = link.receive(|r, rx_ns| rx.on_result(r, rx_ns)) {
+            return self.port_failed("read", e);
         }
-        if now.duration_since(self.last_send) < self.keepalive {
-            return Ok(());
+        if let Some(command) = self.due_command(rt::now_ns()) {
+            if let Err(e) = self.send(command, rt::now_ns()) {
+                self.port_failed("write", e);
+            }
+        }
+    }
+
+    /// Close the port and latch `LinkLost`; the thread stays until shutdown.
+    fn port_failed(&mut self, what: &str, e: io::Error) {
+        self.link = None;
+        self.held = HostCommand::Stop;
+        let reason = format!("{} {what} failed: {e}", self.port_name);
+        *lock(&self.shared().port_error) = Some(reason);
+        self.shared().latch(Fault::LinkLost);
+    }
+
+    /// Consume the loop's pending command without forwarding it.
+    fn discard_commands(&mut self) {
+        self.commands.update();
+    }
+
+    /// The loop's command hold span: `link_timeout_periods` loop periods (ns).
+    fn hold_span_ns(&self) -> u64 {
+        let period_ns = self.shared().period_ns.load(Ordering::Relaxed);
+        period_ns.saturating_mul(u64::from(self.options.link_timeout_periods))
+    }
+
+    /// What must go on the wire now, if anything: the loop's new command at once; otherwise
+    /// the keepalive, which re-sends the held command (STOP once the loop stopped renewing a
+    /// flow).
+    fn due_command(&mut self, now_ns: u64) -> Option<HostCommand> {
+        let new_command = self
+            .commands
+            .update()
+            .then(|| *self.commands.output_buffer());
+        let keepalive_due = now_ns.saturating_sub(self.last_send_ns) >= self.options.keepalive_ns();
+        if let Some(command) = new_command {
+            self.held = command;
+            self.held_since_ns = now_ns;
+            return Some(command);
+        }
+        if !keepalive_due {
+            return None;
         }
         if matches!(self.held, HostCommand::Flow(_))
-            && now.duration_since(self.held_since) > self.timeout_span()
+            && now_ns.saturating_sub(self.held_since_ns) > self.hold_span_ns()
         {
             self.held = HostCommand::Stop; // the loop stopped renewing its command
         }
-        self.send(self.held, now)
+        Some(self.held)
     }
 
     /// Write one command; a timeout is counted, any other error means the port is gone.
-    fn send(&mut self, command: HostCommand, now: Instant) -> io::Result<()> {
+    fn send(&mut self, command: HostCommand, now_ns: u64) -> io::Result<()> {
+        let Some(link) = self.link.as_mut() else {
+            return Ok(());
+        };
         let message = match command {
             HostCommand::Stop => Message::Stop,
             HostCommand::Flow(values) => Message::SetFlow {
@@ -859,10 +974,10 @@ impl IoThread {
                 },
             },
         };
-        self.last_send = now;
-        match self.link.send(message, self.write_limit) {
+        self.last_send_ns = now_ns;
+        match link.send(message, self.write_limit) {
             Ok(seq) => {
-                self.rx.sent_at[usize::from(seq)] = Some(Instant::now());
+                self.rx.sent_at_ns[usize::from(seq)] = Some(rt::now_ns());
                 bump(&self.rx.shared.frames_sent);
                 Ok(())
             }
@@ -873,20 +988,23 @@ impl IoThread {
             Err(e) => Err(e),
         }
     }
-
-    fn check_link(&mut self, now: Instant) {
-        let span = self.timeout_span();
-        let rx = &mut self.rx;
-        if !rx.in_timeout && now.duration_since(rx.last_sample) > span {
-            rx.in_timeout = true;
-            bump(&rx.shared.link_timeouts);
-            rx.shared.lose_link(None);
-        }
-    }
 }
 
 impl RxState {
-    fn on_result(&mut self, result: Result<Frame, DecodeError>, now: Instant) {
+    fn new(channels: usize, shared: Arc<Shared>, samples: Input<Sample>) -> Self {
+        Self {
+            channels,
+            shared,
+            samples,
+            clock: DeviceClock::default(),
+            host_clock: HostClockMap::default(),
+            sent_at_ns: [None; 256],
+            last_rx_seq: None,
+            rtt: RttRing::new(),
+        }
+    }
+
+    fn on_result(&mut self, result: Result<Frame, DecodeError>, rx_ns: u64) {
         let frame = match result {
             Ok(frame) => frame,
             Err(_) => return bump(&self.shared.frames_bad),
@@ -902,7 +1020,7 @@ impl RxState {
             Message::Sample(s) if usize::from(s.channels) == self.channels => {
                 bump(&self.shared.frames_ok);
                 bump(&self.shared.samples);
-                self.on_sample(&s, now);
+                self.on_sample(&s, rx_ns);
             }
             Message::Error(_) => {
                 bump(&self.shared.frames_ok);
@@ -913,15 +1031,17 @@ impl RxState {
         }
     }
 
-    fn on_sample(&mut self, s: &SampleFrame, now: Instant) {
-        self.samples.write(DeviceSample::from_frame(s));
-        self.last_sample = now;
-        self.in_timeout = false;
-        if let Some(sent) = self.sent_at[usize::from(s.ack_seq)].take() {
-            let rtt_us = now
-                .duration_since(sent)
-                .as_micros()
-                .min(u128::from(u32::MAX)) as u32;
+    fn on_sample(&mut self, s: &SampleFrame, rx_ns: u64) {
+        let Some(device_us) = self.clock.unwrap(s.device_time_us) else {
+            // The device clock went back: its samples are on a timeline this session does
+            // not share, not published.
+            return;
+        };
+        let host_time_ns = self.host_clock.observe(device_us * 1000, rx_ns);
+        self.samples
+            .write(plant_sample(s, device_us as f64 * 1e-6, host_time_ns));
+        if let Some(sent_ns) = self.sent_at_ns[usize::from(s.ack_seq)].take() {
+            let rtt_us = (rx_ns.saturating_sub(sent_ns) / 1000).min(u64::from(u32::MAX)) as u32;
             self.rtt.push(rtt_us);
             let (median_us, p99_us) = self.rtt.median_p99_us();
             self.shared
@@ -937,25 +1057,27 @@ impl RxState {
 
 #[cfg(test)]
 mod tests {
-    //! Real serial path: an emulator on the master of a pseudo-terminal pair, the SerialPlant
-    //! on its slave device, opened by path. Timing bounds are upper bounds with slack for a
-    //! loaded 2-core test machine; tests that are not about timeouts use a longer link timeout
-    //! so a scheduling hiccup is not (correctly) reported as a lost link.
+    //! Pure parts first (device clock, host clock map, config check), then the real serial
+    //! path: an emulator (or a scripted fake device) on the master of a pseudo-terminal pair,
+    //! the SerialPlant on its slave device, opened by path. Timing bounds are upper bounds
+    //! with slack for a loaded 2-core test machine, each stated with the property it checks.
 
     use super::*;
     use crate::emulator::test_support::*;
     use crate::emulator::EmulatorOptions;
     use crate::plant::device_flags;
+    use crate::rng::Rng;
 
     const BAUD: u32 = 115_200;
     const PERIOD: Duration = Duration::from_millis(4);
+    const PERIOD_NS: u64 = 4_000_000;
 
     fn open(path: &str, channels: usize, options: SerialOptions) -> SerialPlant {
         SerialPlant::open(path, BAUD, channels, options).expect("open serial plant")
     }
 
-    /// Options for tests that are not about link timeouts: 250 periods = 1 s. (On a loaded
-    /// 2-core VM, a thread of the test process was seen descheduled for over 200 ms.)
+    /// Options for tests that are not about the command hold: 250 periods = 1 s. (On a
+    /// loaded 2-core VM, a thread of the test process was seen descheduled for over 200 ms.)
     fn tolerant() -> SerialOptions {
         SerialOptions {
             link_timeout_periods: 250,
@@ -995,6 +1117,176 @@ mod tests {
             std::thread::sleep((t0 + PERIOD * slot).saturating_duration_since(now));
         }
         run
+    }
+
+    /// One loop tick without the pacing (for `wait_until`, which polls every millisecond).
+    fn tick(plant: &mut SerialPlant, sample: &mut Sample, flow_ml_s: f64) {
+        plant.read(sample);
+        plant.write(&[flow_ml_s], PERIOD.as_secs_f64());
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Pure: device clock, host clock map, config check
+    // -----------------------------------------------------------------------------------------
+
+    #[test]
+    fn device_clock_unwraps_across_the_u32_wrap_and_refuses_going_back() {
+        assert_eq!(wrapping_diff_us(3, u32::MAX), 4);
+        assert_eq!(wrapping_diff_us(u32::MAX, 3), -4);
+        let mut clock = DeviceClock::default();
+        let start = u32::MAX - 5_000; // 5 ms before the wrap
+        assert_eq!(clock.unwrap(start), Some(u64::from(start)));
+        let (mut raw, mut expected) = (start, u64::from(start));
+        for _ in 0..10 {
+            raw = raw.wrapping_add(4_000);
+            expected += 4_000;
+            assert_eq!(clock.unwrap(raw), Some(expected));
+        }
+        assert!(expected > u64::from(u32::MAX) && raw < 50_000, "wrapped");
+        assert_eq!(
+            clock.unwrap(raw),
+            Some(expected),
+            "the same reading is not going back"
+        );
+        // 1 us earlier: the device restarted its clock; the timeline stays where it was
+        assert_eq!(clock.unwrap(raw - 1), None);
+        assert_eq!(clock.unwrap(0), None);
+        assert_eq!(clock.unwrap(raw + 4_000), Some(expected + 4_000));
+    }
+
+    /// The host clock when the device clock read 0, in these tests (ns): the host booted
+    /// about 17 min before the device.
+    const HOST_AT_DEVICE_ZERO_NS: u64 = 1_000_000_000_000;
+    /// The quickest transit of a sample (ns).
+    const TRANSIT_NS: u64 = 300_000;
+
+    /// A sample measured at host time `measured_ns` by a device whose clock runs `drift_ppm`
+    /// fast, received `TRANSIT_NS + delay_ns` later: (device ns, host receive ns).
+    fn synthetic(measured_ns: u64, drift_ppm: f64, delay_ns: u64) -> (u64, u64) {
+        let since_zero_ns = (measured_ns - HOST_AT_DEVICE_ZERO_NS) as f64;
+        let device_ns = (since_zero_ns * (1.0 + drift_ppm * 1e-6)).round() as u64;
+        (device_ns, measured_ns + TRANSIT_NS + delay_ns)
+    }
+
+    /// Run a stream of 250 Hz samples with a random extra delay of 0..2 ms through a map;
+    /// returns the largest |stamp - (measured + TRANSIT_NS)| after the first second, and
+    /// checks on every sample that the stamp is never later than the receive time.
+    fn stream_error_ns(drift_ppm: f64, duration_s: u64) -> i64 {
+        let mut rng = Rng::new(7);
+        let mut map = HostClockMap::default();
+        let mut worst_ns = 0i64;
+        for k in 1..=duration_s * 250 {
+            let measured_ns = HOST_AT_DEVICE_ZERO_NS + k * PERIOD_NS;
+            let delay_ns = (rng.uniform() * 2e6) as u64;
+            let (device_ns, rx_ns) = synthetic(measured_ns, drift_ppm, delay_ns);
+            let stamp_ns = map.observe(device_ns, rx_ns);
+            assert!(stamp_ns <= rx_ns, "stamped after it arrived");
+            if k > 250 {
+                let error_ns = stamp_ns as i64 - (measured_ns + TRANSIT_NS) as i64;
+                worst_ns = worst_ns.max(error_ns.abs());
+            }
+        }
+        worst_ns
+    }
+
+    #[test]
+    fn host_clock_map_stamps_a_steady_stream_with_its_measurement_time() {
+        // jitter of up to 2 ms on every sample; the stamp stays within 0.2 ms of the
+        // measurement time plus the quickest transit
+        let worst_ns = stream_error_ns(0.0, 10);
+        assert!(worst_ns < 200_000, "{worst_ns} ns");
+    }
+
+    #[test]
+    fn host_clock_map_tracks_a_device_clock_drifting_100_ppm_either_way() {
+        // over 100 s a 100 ppm drift is 10 ms; tracked, the stamp stays within 0.5 ms
+        for drift_ppm in [100.0, -100.0] {
+            let worst_ns = stream_error_ns(drift_ppm, 100);
+            assert!(worst_ns < 500_000, "{drift_ppm} ppm: {worst_ns} ns");
+        }
+    }
+
+    #[test]
+    fn host_clock_map_stamps_a_backlog_after_a_500_ms_stall_as_old() {
+        let mut map = HostClockMap::default();
+        let mut rng = Rng::new(3);
+        let at = |k: u64| HOST_AT_DEVICE_ZERO_NS + k * PERIOD_NS;
+        for k in 1..=500 {
+            let (device_ns, rx_ns) = synthetic(at(k), 0.0, (rng.uniform() * 2e6) as u64);
+            map.observe(device_ns, rx_ns);
+        }
+        // the host stalls for 500 ms; the 125 samples measured meanwhile wait in the port and
+        // are all read at once when it resumes
+        let read_ns = at(625) + TRANSIT_NS;
+        let mut ages_ns = vec![];
+        for k in 501..=625 {
+            let (device_ns, _) = synthetic(at(k), 0.0, 0);
+            let stamp_ns = map.observe(device_ns, read_ns);
+            let error_ns = stamp_ns as i64 - (at(k) + TRANSIT_NS) as i64;
+            assert!(
+                (0..300_000).contains(&error_ns),
+                "sample {k}: {error_ns} ns"
+            );
+            ages_ns.push(read_ns - stamp_ns);
+        }
+        assert!(
+            ages_ns[0] > 490_000_000,
+            "oldest looks {} ms old",
+            ages_ns[0] / 1_000_000
+        );
+        assert!(
+            ages_ns[124] < 1_000_000,
+            "newest looks {} ns old",
+            ages_ns[124]
+        );
+        // and the stream after the stall is stamped as well as before it
+        for k in 626..=700 {
+            let (device_ns, rx_ns) = synthetic(at(k), 0.0, (rng.uniform() * 2e6) as u64);
+            let error_ns = map.observe(device_ns, rx_ns) as i64 - (at(k) + TRANSIT_NS) as i64;
+            assert!(
+                (0..300_000).contains(&error_ns),
+                "sample {k}: {error_ns} ns"
+            );
+        }
+    }
+
+    #[test]
+    fn device_time_maps_smoothly_across_the_u32_wrap() {
+        let (mut clock, mut map) = (DeviceClock::default(), HostClockMap::default());
+        let raw_start = u32::MAX - 2_000_000; // 2 s before the wrap
+        let host_start_ns = 5_000_000_000;
+        for k in 0..1000u64 {
+            let raw = raw_start.wrapping_add((k * 4_000) as u32);
+            let device_us = clock.unwrap(raw).expect("never backwards");
+            assert_eq!(device_us, u64::from(raw_start) + k * 4_000);
+            let measured_ns = host_start_ns + k * PERIOD_NS;
+            let stamp_ns = map.observe(device_us * 1000, measured_ns + TRANSIT_NS);
+            assert_eq!(stamp_ns, measured_ns + TRANSIT_NS, "sample {k}");
+        }
+    }
+
+    #[test]
+    fn sample_frames_convert_to_plant_units() {
+        let mut f = SampleFrame {
+            device_time_us: 123,
+            flags: device_flags::STALL as u16,
+            ack_seq: 0,
+            channels: 2,
+            pressure_hpa: [0; MAX_CHANNELS],
+            volume_nl: [0; MAX_CHANNELS],
+            flow_ul_s: [0; MAX_CHANNELS],
+        };
+        f.pressure_hpa[1] = 1321;
+        f.volume_nl[1] = 2_500_000;
+        f.flow_ul_s[1] = -250;
+        let s = plant_sample(&f, 12.5, 77);
+        assert!((s.pressure_kpa[1] - 132.1).abs() < 1e-9);
+        assert!((s.volume_ml[1] - 2.5).abs() < 1e-12);
+        assert!((s.flow_ml_s[1] + 0.25).abs() < 1e-12);
+        assert!(s.flow_ml_s[2].is_nan());
+        assert!(s.force_true_n.iter().all(|f| f.is_nan()));
+        assert_eq!(s.device_flags, device_flags::STALL);
+        assert_eq!((s.time_s, s.host_time_ns, s.fresh), (12.5, Some(77), true));
     }
 
     #[test]
@@ -1042,29 +1334,9 @@ mod tests {
         );
     }
 
-    #[test]
-    fn sample_frames_convert_to_plant_units() {
-        let mut f = SampleFrame {
-            device_time_us: 123,
-            flags: device_flags::STALL as u16,
-            ack_seq: 0,
-            channels: 2,
-            pressure_hpa: [0; MAX_CHANNELS],
-            volume_nl: [0; MAX_CHANNELS],
-            flow_ul_s: [0; MAX_CHANNELS],
-        };
-        f.pressure_hpa[1] = 1321;
-        f.volume_nl[1] = 2_500_000;
-        f.flow_ul_s[1] = -250;
-        let d = DeviceSample::from_frame(&f);
-        assert!((d.sample.pressure_kpa[1] - 132.1).abs() < 1e-9);
-        assert!((d.sample.volume_ml[1] - 2.5).abs() < 1e-12);
-        assert!((d.flow_ml_s[1] + 0.25).abs() < 1e-12);
-        assert!(d.flow_ml_s[2].is_nan());
-        assert!(d.sample.force_true_n.iter().all(|f| f.is_nan()));
-        assert_eq!(d.sample.device_flags, device_flags::STALL);
-        assert_eq!(d.device_time_us, 123);
-    }
+    // -----------------------------------------------------------------------------------------
+    // Over a pty: the emulator
+    // -----------------------------------------------------------------------------------------
 
     #[test]
     fn handshake_flow_rate_and_rtt_over_pty() {
@@ -1074,6 +1346,7 @@ mod tests {
         let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
         let mut sp = open(&link.path, 3, tolerant());
         assert_eq!((sp.channels(), sp.axes()), (3, 0));
+        assert_eq!(sp.link_timeout_periods(), Some(250));
         let h = *sp.hello();
         assert_eq!(
             (
@@ -1082,23 +1355,20 @@ mod tests {
                 h.sample_rate_hz,
                 h.watchdog_ms
             ),
-            (1, 3, 250, 100)
+            (PROTOCOL_VERSION, 3, 250, 100)
         );
         // (the new thread names itself when it starts, so wait for it)
-        let named = wait_until(Duration::from_secs(1), || {
-            std::fs::read_dir("/proc/self/task")
-                .unwrap()
-                .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
-                .any(|name| name.trim() == IO_THREAD_NAME)
-        });
+        let named = wait_until(Duration::from_secs(1), || io_thread_stat().is_some());
         assert!(named.is_some(), "the I/O thread is named {IO_THREAD_NAME}");
 
+        let mut first = Sample::default();
+        sp.read(&mut first);
+        assert!(first.fresh, "the sample that confirmed the watchdog");
         let v0 = probe.volume_ml(0);
         let (host0, dev0) = (sp.serial_stats(), emu.stats.snapshot());
-        let t0 = Instant::now();
+        let (t0, t0_ns) = (Instant::now(), rt::now_ns());
         let run = run_loop(&mut sp, Duration::from_secs(2), &[0.5, 0.0, -0.25], |_| {});
         let elapsed_s = t0.elapsed().as_secs_f64();
-        let measured_flow = *sp.measured_flow_ml_s();
         let dev = emu.stats.snapshot();
         // every sample sent arrives (wait for the ones in flight)
         let sent = dev.samples_sent - dev0.samples_sent;
@@ -1131,14 +1401,46 @@ mod tests {
             run.fresh <= run.ticks && run.fresh * 4 > run.ticks,
             "{run:?}"
         );
-        // commanded flow moved the emulated volume (0.5 ml/s for ~2 s) and is measured
+        // commanded flow moved the emulated volume (0.5 ml/s for ~2 s) and is measured: the
+        // device's measured flow reaches Sample::flow_ml_s (NaN past n)
         let moved_ml = probe.volume_ml(0) - v0;
         assert!(
             (moved_ml - 0.5 * elapsed_s).abs() < 0.1,
             "moved {moved_ml} ml"
         );
-        assert!((measured_flow[0] - 0.5).abs() < 0.01, "{measured_flow:?}");
-        assert!((measured_flow[2] + 0.25).abs() < 0.01, "{measured_flow:?}");
+        let last = run.last;
+        assert!(
+            (last.flow_ml_s[0] - 0.5).abs() < 0.01,
+            "{:?}",
+            last.flow_ml_s
+        );
+        assert!(
+            (last.flow_ml_s[2] + 0.25).abs() < 0.01,
+            "{:?}",
+            last.flow_ml_s
+        );
+        assert!(last.flow_ml_s[3].is_nan());
+        // the device clock reaches Sample::time_s, and host_time_ns is that clock on the
+        // host's: both advance alike (to 20 ms: the first sample's extra transit, which later
+        // quicker ones take out of the offset estimate), and a sample on a working link is
+        // young (under 250 ms, a loaded VM's scheduling)
+        let (t_first, t_last) = (first.host_time_ns.unwrap(), last.host_time_ns.unwrap());
+        let device_span_s = last.time_s - first.time_s;
+        let host_span_s = (t_last - t_first) as f64 * 1e-9;
+        assert!(
+            (device_span_s - host_span_s).abs() < 0.02,
+            "device {device_span_s} s vs host {host_span_s} s"
+        );
+        assert!(
+            device_span_s > elapsed_s / 2.0,
+            "{device_span_s} s in {elapsed_s} s"
+        );
+        assert!(
+            t_first <= t0_ns,
+            "measured before it arrived, before the run"
+        );
+        let age_ns = rt::now_ns() - t_last;
+        assert!(age_ns < 250_000_000, "the newest sample is {age_ns} ns old");
         // stop, let it settle: the reported volume and pressure are the plant's
         sp.write(&[0.0; 3], 0.004);
         assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.0).is_some());
@@ -1165,11 +1467,8 @@ mod tests {
             ls.rtt_p99_us.is_finite() && ls.rtt_p99_us < 50_000.0,
             "{ls:?}"
         );
-        assert!(!sp.serial_stats().link_lost, "{ls:?}");
-        assert_eq!(
-            (ls.frames_bad, st.device_errors, st.link_timeouts),
-            (0, 0, 0)
-        );
+        assert_eq!(sp.link_fault(), None, "{ls:?}");
+        assert_eq!((ls.frames_bad, st.device_errors), (0, 0));
         assert_eq!(emu.stats.snapshot().watchdog_trips, 0);
     }
 
@@ -1218,15 +1517,15 @@ mod tests {
             sp.serial_stats().device_errors >= 1,
             "the device replied ERROR"
         );
-        // and the link survived
-        assert!(!sp.serial_stats().link_lost, "{ls:?}");
+        // and the link survived: no fault latched, samples kept coming
+        assert_eq!(sp.link_fault(), None, "{ls:?}");
         assert!(ls.frames_ok > 100, "{ls:?}");
         assert!(run.fresh * 4 > run.ticks, "{run:?}");
         assert_eq!(es.watchdog_trips, 0);
     }
 
     #[test]
-    fn silent_device_is_link_lost_within_the_timeout() {
+    fn a_silent_device_leaves_its_last_sample_aging_for_the_loop_to_judge() {
         let _lock = pty_lock();
         let link = pty();
         // a second handle keeps the line open after the emulator stops: silence, not hang-up
@@ -1237,21 +1536,24 @@ mod tests {
         let run = run_loop(&mut sp, Duration::from_millis(100), &[0.0], |_| {});
         assert!(run.fresh > 0);
         emu.stop();
+        // What the loop judges: the newest sample ages past link_timeout_periods (10 x 4 ms)
+        // after the last one, which came before the emulator stopped; 500 ms for a loaded VM.
+        let timeout_ns = u64::from(sp.link_timeout_periods().unwrap()) * PERIOD_NS;
         let mut s = Sample::default();
-        let lost_after = wait_until(Duration::from_secs(1), || {
-            sp.read(&mut s);
-            sp.write(&[0.0], PERIOD.as_secs_f64());
-            sp.serial_stats().link_lost
+        let aged = wait_until(Duration::from_secs(1), || {
+            tick(&mut sp, &mut s, 0.0);
+            rt::now_ns() - s.host_time_ns.unwrap() > timeout_ns
         });
-        // link timeout = 10 periods x 4 ms = 40 ms after the last sample, which came before
-        // the emulator stopped
-        let lost_after = lost_after.expect("link_lost never set");
-        println!("silent device: link_lost {lost_after:?} after the emulator stopped");
-        assert!(lost_after <= Duration::from_millis(100), "{lost_after:?}");
-        sp.read(&mut s);
-        assert!(!s.fresh);
-        // (a scheduling stall during the run may have added an earlier one)
-        assert!(sp.serial_stats().link_timeouts >= 1);
+        let aged = aged.expect("the newest sample never aged");
+        println!("silent device: newest sample older than the link timeout after {aged:?}");
+        assert!(aged <= Duration::from_millis(500), "{aged:?}");
+        // from then on nothing is fresh and the sample's time stands still
+        let stood_at = s.host_time_ns;
+        let run = run_loop(&mut sp, Duration::from_millis(100), &[0.0], |_| {});
+        assert_eq!(run.fresh, 0, "{run:?}");
+        assert_eq!(run.last.host_time_ns, stood_at);
+        // and nothing on the host side latched: the loop decides link loss now
+        assert_eq!(sp.link_fault(), None);
         assert!(sp.port_error().is_none(), "the port itself is fine");
         let t = Instant::now();
         drop(sp);
@@ -1276,14 +1578,18 @@ mod tests {
         let mut sp = open(&path, 2, SerialOptions::default());
         run_loop(&mut sp, Duration::from_millis(50), &[0.2, 0.2], |_| {});
         emu.stop(); // closes the master: the slave side hangs up
-        let lost_after = wait_until(Duration::from_secs(1), || sp.serial_stats().link_lost);
-        let lost_after = lost_after.expect("link_lost never set");
+        let lost_after = wait_until(Duration::from_secs(1), || {
+            sp.link_fault() == Some(Fault::LinkLost)
+        });
+        let lost_after = lost_after.expect("link_lost never latched");
         println!(
             "vanished port: link_lost after {lost_after:?}: {:?}",
             sp.port_error()
         );
-        assert!(lost_after <= Duration::from_millis(100));
-        assert!(sp.port_error().is_some());
+        // the next read (1 ms timeout) fails; 500 ms for a loaded VM
+        assert!(lost_after <= Duration::from_millis(500));
+        let reason = sp.port_error().expect("the reason is kept");
+        assert!(reason.contains(&path), "{reason}");
         // the loop's calls keep working, and return at once, on a dead link
         let t = Instant::now();
         let mut s = Sample::default();
@@ -1298,6 +1604,7 @@ mod tests {
             t.elapsed()
         );
         assert!(!s.fresh);
+        assert_eq!(sp.link_fault(), Some(Fault::LinkLost));
         let t = Instant::now();
         drop(sp);
         assert!(
@@ -1407,5 +1714,21 @@ mod tests {
             "{err}"
         );
         assert!(t.elapsed() < Duration::from_millis(600));
+    }
+
+    /// (rt_priority, policy) of the I/O thread, from /proc (fields 40 and 41 of `stat`).
+    fn io_thread_stat() -> Option<(i64, i64)> {
+        for task in std::fs::read_dir("/proc/self/task").ok()? {
+            let dir = task.ok()?.path();
+            let comm = std::fs::read_to_string(dir.join("comm")).unwrap_or_default();
+            if comm.trim() != IO_THREAD_NAME {
+                continue;
+            }
+            let stat = std::fs::read_to_string(dir.join("stat")).ok()?;
+            let after_comm = &stat[stat.rfind(')')? + 2..];
+            let fields: Vec<&str> = after_comm.split_whitespace().collect(); // field 3 first
+            return Some((fields[40 - 3].parse().ok()?, fields[41 - 3].parse().ok()?));
+        }
+        None
     }
 }
