@@ -27,10 +27,10 @@
 
 use crate::control::Fault;
 use crate::error::{ConfigError, CoreError};
-use crate::plant::{LinkStats, Plant, Sample, MAX_CHANNELS};
+use crate::plant::{device_flags, LinkStats, Plant, Sample, MAX_CHANNELS};
 use crate::protocol::{
-    self, unit_exp, DecodeError, Frame, FrameDecoder, HelloReply, Message, PerChannel, SampleFrame,
-    MAX_WIRE_LEN, PROTOCOL_VERSION, WATCHDOG_MIN_MS,
+    self, unit_exp, DecodeError, ErrorCode, Frame, FrameDecoder, HelloReply, Message, PerChannel,
+    SampleFrame, MAX_WIRE_LEN, PROTOCOL_VERSION, WATCHDOG_MIN_MS,
 };
 use crate::rt;
 use serialport::{ClearBuffer, SerialPort};
@@ -297,6 +297,11 @@ impl Shared {
         let _ =
             self.link_fault
                 .compare_exchange(0, fault as u8, Ordering::AcqRel, Ordering::Acquire);
+    }
+
+    /// True while only STOP may go out: a link fault latched.
+    fn flow_blocked(&self) -> bool {
+        self.link_fault().is_some()
     }
 }
 
@@ -747,8 +752,9 @@ impl Link {
         Ok(())
     }
 
-    /// Set the device watchdog and wait for a SAMPLE acknowledging it; returns that sample
-    /// and when it arrived (host ns).
+    /// Set (and so arm) the device watchdog and wait for a SAMPLE acknowledging it; returns
+    /// that sample and when it arrived (host ns). A device that still reports its watchdog
+    /// tripped in that sample is refused.
     fn confirm_watchdog(
         &mut self,
         options: &SerialOptions,
@@ -772,7 +778,16 @@ impl Link {
                 Ok(Frame {
                     message: Message::Sample(s),
                     ..
-                }) if s.ack_seq == seq && outcome.is_none() => outcome = Some(Ok((s, rx_ns))),
+                }) if s.ack_seq == seq && outcome.is_none() => {
+                    outcome = Some(if u32::from(s.flags) & device_flags::WATCHDOG != 0 {
+                        Err(serial_error(
+                            &name,
+                            "device still reports its watchdog tripped after SET_WATCHDOG",
+                        ))
+                    } else {
+                        Ok((s, rx_ns))
+                    })
+                }
                 Ok(Frame {
                     message: Message::Error(e),
                     ..
@@ -935,15 +950,23 @@ impl IoThread {
         period_ns.saturating_mul(u64::from(self.options.link_timeout_periods))
     }
 
-    /// What must go on the wire now, if anything: the loop's new command at once; otherwise
-    /// the keepalive, which re-sends the held command (STOP once the loop stopped renewing a
-    /// flow).
+    /// What must go on the wire now, if anything: the loop's new command at once; STOP at
+    /// once when flow became blocked; otherwise the keepalive, which re-sends the held
+    /// command (STOP once the loop stopped renewing a flow).
     fn due_command(&mut self, now_ns: u64) -> Option<HostCommand> {
         let new_command = self
             .commands
             .update()
             .then(|| *self.commands.output_buffer());
         let keepalive_due = now_ns.saturating_sub(self.last_send_ns) >= self.options.keepalive_ns();
+
+        if self.shared().flow_blocked() {
+            // link fault: the loop's commands are dropped, only STOP goes out
+            let was_flowing = self.held != HostCommand::Stop;
+            self.held = HostCommand::Stop;
+            self.held_since_ns = now_ns;
+            return (was_flowing || keepalive_due).then_some(HostCommand::Stop);
+        }
         if let Some(command) = new_command {
             self.held = command;
             self.held_since_ns = now_ns;
@@ -1022,21 +1045,39 @@ impl RxState {
                 bump(&self.shared.samples);
                 self.on_sample(&s, rx_ns);
             }
-            Message::Error(_) => {
+            Message::Error(e) => {
                 bump(&self.shared.frames_ok);
                 bump(&self.shared.device_errors);
+                self.on_error(e.code);
             }
-            Message::HelloReply(_) => bump(&self.shared.frames_ok),
+            Message::HelloReply(_) => {
+                bump(&self.shared.frames_ok);
+                // Every HELLO we sent was answered before the handshake ended (the device
+                // answers in order): a device that announces itself has restarted.
+                self.shared.latch(Fault::DeviceReset);
+            }
             _ => bump(&self.shared.frames_bad), // a host frame, or a sample of the wrong size
+        }
+    }
+
+    fn on_error(&self, code: ErrorCode) {
+        match code {
+            ErrorCode::WatchdogTripped => self.shared.latch(Fault::DeviceWatchdog),
+            // The handshake armed it, so a device that says it was never armed restarted.
+            ErrorCode::NotArmed => self.shared.latch(Fault::DeviceReset),
+            _ => {}
         }
     }
 
     fn on_sample(&mut self, s: &SampleFrame, rx_ns: u64) {
         let Some(device_us) = self.clock.unwrap(s.device_time_us) else {
-            // The device clock went back: its samples are on a timeline this session does
-            // not share, not published.
-            return;
+            // The device clock went back: it restarted. Its samples are on a timeline this
+            // session does not share (and its volume counters restarted): not published.
+            return self.shared.latch(Fault::DeviceReset);
         };
+        if u32::from(s.flags) & device_flags::WATCHDOG != 0 {
+            self.shared.latch(Fault::DeviceWatchdog);
+        }
         let host_time_ns = self.host_clock.observe(device_us * 1000, rx_ns);
         self.samples
             .write(plant_sample(s, device_us as f64 * 1e-6, host_time_ns));
@@ -1064,9 +1105,11 @@ mod tests {
 
     use super::*;
     use crate::emulator::test_support::*;
-    use crate::emulator::EmulatorOptions;
-    use crate::plant::device_flags;
+    use crate::emulator::{Device, EmulatorOptions};
+    use crate::protocol::{frame_type, ErrorReply};
     use crate::rng::Rng;
+    use serialport::TTYPort;
+    use std::sync::atomic::AtomicI64;
 
     const BAUD: u32 = 115_200;
     const PERIOD: Duration = Duration::from_millis(4);
@@ -1306,6 +1349,19 @@ mod tests {
         assert_eq!(median(&[1, 2, 9]), 2.0);
     }
 
+    /// What the device of `sf.Emulator` reports by default: the binding builds it with
+    /// pressure 800 kPa and volume 0..volume_max_ml of the SimPlant (5 ml), at 250 Hz and
+    /// 5 ml/s (the `EmulatorOptions` defaults).
+    fn python_emulator_hello(channels: usize) -> HelloReply {
+        let (plant, _) = test_plant(channels);
+        let options = EmulatorOptions {
+            pressure_max_kpa: 800.0,
+            volume_max_ml: 5.0,
+            ..EmulatorOptions::default()
+        };
+        Device::new(plant, options).unwrap().hello_reply()
+    }
+
     #[test]
     fn options_and_channels_are_validated() {
         let bad = |f: fn(&mut SerialOptions)| {
@@ -1332,6 +1388,261 @@ mod tests {
             matches!(err, CoreError::Serial { ref port, .. } if port == "/nonexistent/tty"),
             "{err}"
         );
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // A scripted device, for what the emulator does not do
+    // -----------------------------------------------------------------------------------------
+
+    /// What the fake device does, changed from the test thread while it serves.
+    #[derive(Debug, Default)]
+    struct FakeState {
+        stop: AtomicBool,
+        /// Sends SAMPLEs (from the first HELLO on, as the protocol says).
+        streaming: AtomicBool,
+        /// Armed by SET_WATCHDOG; an unarmed device refuses SET_FLOW with NOT_ARMED.
+        armed: AtomicBool,
+        /// Tripped: refuses SET_FLOW with WATCHDOG_TRIPPED until SET_WATCHDOG.
+        tripped: AtomicBool,
+        /// Whether a trip also shows as the WATCHDOG flag in SAMPLEs.
+        trip_flag: AtomicBool,
+        /// Host time (us since the fake started) at which the device clock read 0.
+        clock_zero_us: AtomicI64,
+        /// Send one HELLO_REPLY nobody asked for.
+        announce: AtomicBool,
+        /// Host frames received, by frame type.
+        received: [AtomicU64; 8],
+        /// The flow channel 0 runs at (ul/s).
+        flow_ul_s: AtomicI64,
+    }
+
+    /// A device written in the test against the protocol module, on the pty master. Behaves
+    /// as protocol v2 says: a watchdog trip lasts until SET_WATCHDOG re-arms it, and a device
+    /// that reboots is silent until HELLO, not armed, its clock restarting at 0.
+    struct FakeDevice {
+        state: Arc<FakeState>,
+        /// The host instant the fake's times count from.
+        started: Instant,
+        thread: Option<JoinHandle<()>>,
+    }
+
+    impl FakeDevice {
+        fn start(port: TTYPort, channels: u8) -> Self {
+            let state = Arc::new(FakeState::default());
+            let started = Instant::now();
+            let wire = FakeWire::new(port, channels, Arc::clone(&state), started);
+            let thread = std::thread::Builder::new()
+                .name("test-fake-device".into())
+                .spawn(move || wire.serve())
+                .expect("spawn fake device");
+            Self {
+                state,
+                started,
+                thread: Some(thread),
+            }
+        }
+
+        fn now_us(&self) -> i64 {
+            self.started.elapsed().as_micros() as i64
+        }
+
+        fn count(&self, frame_type: u8) -> u64 {
+            self.state.received[usize::from(frame_type)].load(Ordering::Acquire)
+        }
+
+        fn flow_ul_s(&self) -> i64 {
+            self.state.flow_ul_s.load(Ordering::Acquire)
+        }
+
+        /// Power cycle: pumps off, unarmed, silent until HELLO, clock from 0.
+        fn reboot(&self) {
+            let s = &self.state;
+            s.streaming.store(false, Ordering::Release);
+            s.armed.store(false, Ordering::Release);
+            s.tripped.store(false, Ordering::Release);
+            s.flow_ul_s.store(0, Ordering::Release);
+            s.clock_zero_us.store(self.now_us(), Ordering::Release);
+        }
+
+        /// The watchdog fires: pumps off, SET_FLOW refused; flagged in SAMPLEs if `flag`.
+        fn trip(&self, flag: bool) {
+            self.state.trip_flag.store(flag, Ordering::Release);
+            self.state.flow_ul_s.store(0, Ordering::Release);
+            self.state.tripped.store(true, Ordering::Release);
+        }
+    }
+
+    impl Drop for FakeDevice {
+        fn drop(&mut self) {
+            self.state.stop.store(true, Ordering::Release);
+            if let Some(t) = self.thread.take() {
+                let _ = t.join();
+            }
+        }
+    }
+
+    /// The fake device's side of the port.
+    struct FakeWire {
+        port: TTYPort,
+        channels: u8,
+        state: Arc<FakeState>,
+        started: Instant,
+        decoder: FrameDecoder,
+        tx_seq: u8,
+        ack_seq: u8,
+    }
+
+    impl FakeWire {
+        fn new(port: TTYPort, channels: u8, state: Arc<FakeState>, started: Instant) -> Self {
+            Self {
+                port,
+                channels,
+                state,
+                started,
+                decoder: FrameDecoder::new(),
+                tx_seq: 0,
+                ack_seq: 0,
+            }
+        }
+
+        fn hello(&self) -> HelloReply {
+            let mut h = python_emulator_hello(usize::from(self.channels));
+            h.watchdog_ms = 100;
+            h
+        }
+
+        fn serve(mut self) {
+            self.port.set_timeout(Duration::from_millis(1)).unwrap();
+            let mut next_tick = Instant::now() + PERIOD;
+            let mut buf = [0u8; 256];
+            while !self.state.stop.load(Ordering::Acquire) {
+                match io::Read::read(&mut self.port, &mut buf) {
+                    Ok(n) => {
+                        for &b in &buf[..n] {
+                            if let Some(Ok(frame)) = self.decoder.push(b) {
+                                if let Some(reply) = self.apply(&frame) {
+                                    self.send(reply);
+                                }
+                            }
+                        }
+                    }
+                    Err(e) if e.kind() == io::ErrorKind::TimedOut => {}
+                    // no host on the line: pace the retries as a device would
+                    Err(_) => std::thread::sleep(Duration::from_millis(1)),
+                }
+                if self.state.announce.swap(false, Ordering::AcqRel) {
+                    self.send(Message::HelloReply(self.hello()));
+                }
+                let now = Instant::now();
+                if now >= next_tick {
+                    while next_tick <= now {
+                        next_tick += PERIOD;
+                    }
+                    if self.state.streaming.load(Ordering::Acquire) {
+                        let sample = self.sample();
+                        self.send(Message::Sample(sample));
+                    }
+                }
+            }
+        }
+
+        fn apply(&mut self, frame: &Frame) -> Option<Message> {
+            let s = Arc::clone(&self.state);
+            let kind = frame.message.frame_type();
+            s.received[usize::from(kind) % 8].fetch_add(1, Ordering::AcqRel);
+            let refuse = |code| {
+                Some(Message::Error(ErrorReply {
+                    code,
+                    offending_seq: frame.seq,
+                    offending_type: kind,
+                }))
+            };
+            let reply = match frame.message {
+                Message::Hello => {
+                    s.streaming.store(true, Ordering::Release);
+                    Some(Message::HelloReply(self.hello()))
+                }
+                Message::SetWatchdog { .. } => {
+                    s.armed.store(true, Ordering::Release);
+                    s.tripped.store(false, Ordering::Release);
+                    None
+                }
+                Message::SetFlow { flow_ul_s } => {
+                    if !s.armed.load(Ordering::Acquire) {
+                        return refuse(ErrorCode::NotArmed);
+                    }
+                    if s.tripped.load(Ordering::Acquire) {
+                        return refuse(ErrorCode::WatchdogTripped);
+                    }
+                    let q = i64::from(flow_ul_s.values[0]);
+                    s.flow_ul_s.store(q, Ordering::Release);
+                    None
+                }
+                Message::Stop => {
+                    s.flow_ul_s.store(0, Ordering::Release);
+                    None
+                }
+                _ => None,
+            };
+            self.ack_seq = frame.seq;
+            reply
+        }
+
+        fn now_us(&self) -> i64 {
+            self.started.elapsed().as_micros() as i64
+        }
+
+        fn sample(&self) -> SampleFrame {
+            let s = &self.state;
+            let time_us = self.now_us() - s.clock_zero_us.load(Ordering::Acquire);
+            let tripped = s.tripped.load(Ordering::Acquire);
+            let flagged = tripped && s.trip_flag.load(Ordering::Acquire);
+            let mut frame = SampleFrame {
+                device_time_us: time_us as u32, // wraps, as a device clock does
+                flags: if flagged {
+                    device_flags::WATCHDOG as u16
+                } else {
+                    0
+                },
+                ack_seq: self.ack_seq,
+                channels: self.channels,
+                pressure_hpa: [0; MAX_CHANNELS],
+                volume_nl: [0; MAX_CHANNELS],
+                flow_ul_s: [0; MAX_CHANNELS],
+            };
+            frame.flow_ul_s[0] = s.flow_ul_s.load(Ordering::Acquire) as i16;
+            frame
+        }
+
+        fn send(&mut self, message: Message) {
+            let mut buf = [0u8; MAX_WIRE_LEN];
+            let n = protocol::encode(&Frame::new(self.tx_seq, message), &mut buf).unwrap();
+            self.tx_seq = self.tx_seq.wrapping_add(1);
+            let _ = write_all_within(&mut self.port, &buf[..n], Duration::from_millis(5));
+        }
+    }
+
+    /// A fake device with `channels` channels on a fresh pty; the plant opened on it.
+    fn fake_link(channels: u8, options: SerialOptions) -> (FakeDevice, SerialPlant, Pty) {
+        let link = pty();
+        let master = link.master.try_clone_native().unwrap();
+        let fake = FakeDevice::start(master, channels);
+        let sp = open(&link.path, usize::from(channels), options);
+        (fake, sp, link) // the pty's own handles keep the line open
+    }
+
+    /// Run the loop at `flow_ml_s` until `cond` holds (None after `limit`).
+    fn tick_until(
+        sp: &mut SerialPlant,
+        flow_ml_s: f64,
+        limit: Duration,
+        mut cond: impl FnMut(&SerialPlant, &Sample) -> bool,
+    ) -> Option<Duration> {
+        let mut s = Sample::default();
+        wait_until(limit, || {
+            tick(sp, &mut s, flow_ml_s);
+            cond(sp, &s)
+        })
     }
 
     // -----------------------------------------------------------------------------------------
@@ -1714,6 +2025,122 @@ mod tests {
             "{err}"
         );
         assert!(t.elapsed() < Duration::from_millis(600));
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Over a pty: the scripted device (watchdog, reset)
+    // -----------------------------------------------------------------------------------------
+
+    #[test]
+    fn a_tripped_watchdog_flag_latches_and_blocks_set_flow() {
+        let _lock = pty_lock();
+        let (fake, mut sp, _pty) = fake_link(1, tolerant());
+        let flowing = tick_until(&mut sp, 0.5, Duration::from_secs(1), |_, _| {
+            fake.flow_ul_s() == 500
+        });
+        assert!(flowing.is_some(), "SET_FLOW reaches the device");
+        fake.trip(true);
+        // the next SAMPLE (4 ms) carries the flag; 500 ms for a loaded VM
+        let latched = tick_until(&mut sp, 0.5, Duration::from_secs(1), |sp, _| {
+            sp.link_fault() == Some(Fault::DeviceWatchdog)
+        });
+        let latched = latched.expect("the WATCHDOG flag was not noticed");
+        assert!(latched < Duration::from_millis(500), "{latched:?}");
+        // from now on only STOP goes out, whatever the loop writes: while the loop writes a
+        // flow every tick, the keepalive (every 25 ms) is STOP, and at most the one or two
+        // SET_FLOWs in flight at the latch still arrive
+        let flows0 = fake.count(frame_type::SET_FLOW);
+        let stops0 = fake.count(frame_type::STOP);
+        let run = run_loop(&mut sp, Duration::from_millis(200), &[0.5], |_| {});
+        let keepalives = tick_until(&mut sp, 0.5, Duration::from_secs(2), |_, _| {
+            fake.count(frame_type::STOP) >= stops0 + 4
+        });
+        let flows = fake.count(frame_type::SET_FLOW) - flows0;
+        println!("tripped: {flows} SET_FLOW in {} ticks", run.ticks);
+        assert!(keepalives.is_some(), "STOP keepalives");
+        assert!(flows <= 2, "{flows} SET_FLOW reached a tripped device");
+        assert_eq!(sp.link_fault(), Some(Fault::DeviceWatchdog), "latched");
+    }
+
+    #[test]
+    fn a_watchdog_tripped_error_alone_latches_device_watchdog() {
+        let _lock = pty_lock();
+        let (fake, mut sp, _pty) = fake_link(1, tolerant());
+        fake.trip(false); // no flag: the device only refuses SET_FLOW with ERROR 7
+        let latched = tick_until(&mut sp, 0.5, Duration::from_secs(1), |sp, _| {
+            sp.link_fault() == Some(Fault::DeviceWatchdog)
+        });
+        // the loop's next SET_FLOW (4 ms) is refused; 500 ms for a loaded VM
+        assert!(latched.expect("ERROR WATCHDOG_TRIPPED unnoticed") < Duration::from_millis(500));
+        assert!(sp.serial_stats().device_errors >= 1);
+    }
+
+    #[test]
+    fn a_rebooted_device_is_a_device_reset() {
+        let _lock = pty_lock();
+        let (fake, mut sp, _pty) = fake_link(1, tolerant());
+        // run until the device clock is well past where a restarted one will be
+        let mut before_s = 0.0;
+        let running = tick_until(&mut sp, 0.5, Duration::from_secs(2), |_, s| {
+            before_s = s.time_s;
+            before_s > 0.25 && fake.flow_ul_s() == 500
+        });
+        assert!(running.is_some(), "{before_s} s");
+        // power cycle: silent until HELLO, not armed, its clock restarting at 0
+        fake.reboot();
+        // the loop's next SET_FLOW (4 ms) gets ERROR NOT_ARMED; 500 ms for a loaded VM
+        let latched = tick_until(&mut sp, 0.5, Duration::from_secs(1), |sp, _| {
+            sp.link_fault() == Some(Fault::DeviceReset)
+        });
+        assert!(latched.expect("the reboot went unnoticed") < Duration::from_millis(500));
+        let run = run_loop(&mut sp, Duration::from_millis(50), &[0.5], |_| {});
+        assert_eq!(
+            run.fresh, 0,
+            "a rebooted device streams nothing before HELLO"
+        );
+        assert_eq!(fake.flow_ul_s(), 0, "refused flow");
+        assert_eq!(sp.link_fault(), Some(Fault::DeviceReset), "latched");
+    }
+
+    #[test]
+    fn a_device_clock_that_goes_back_is_a_device_reset() {
+        let _lock = pty_lock();
+        let (fake, mut sp, _pty) = fake_link(1, tolerant());
+        let run = run_loop(&mut sp, Duration::from_millis(100), &[0.0], |_| {});
+        assert!(run.fresh > 0);
+        // the device restarted but kept streaming (v1 firmware): its clock jumps back 1 s
+        fake.state
+            .clock_zero_us
+            .fetch_add(1_000_000, Ordering::AcqRel);
+        // the next SAMPLE (4 ms); 500 ms for a loaded VM
+        let latched = tick_until(&mut sp, 0.0, Duration::from_secs(1), |sp, _| {
+            sp.link_fault() == Some(Fault::DeviceReset)
+        });
+        assert!(latched.expect("the clock jump went unnoticed") < Duration::from_millis(500));
+        // its samples are not published: after the one in hand, nothing is fresh
+        let mut s = Sample::default();
+        sp.read(&mut s);
+        let run = run_loop(&mut sp, Duration::from_millis(100), &[0.0], |_| {});
+        assert_eq!(run.fresh, 0, "{run:?}");
+        assert!(sp.serial_stats().samples > 0);
+    }
+
+    #[test]
+    fn an_unsolicited_hello_reply_is_a_device_reset() {
+        let _lock = pty_lock();
+        let (fake, mut sp, _pty) = fake_link(1, tolerant());
+        run_loop(&mut sp, Duration::from_millis(50), &[0.0], |_| {});
+        assert_eq!(
+            sp.link_fault(),
+            None,
+            "the handshake's own replies are not a reset"
+        );
+        fake.state.announce.store(true, Ordering::Release);
+        let latched = tick_until(&mut sp, 0.0, Duration::from_secs(1), |sp, _| {
+            sp.link_fault() == Some(Fault::DeviceReset)
+        });
+        // within one device period and one I/O iteration; 500 ms for a loaded VM
+        assert!(latched.expect("unnoticed") < Duration::from_millis(500));
     }
 
     /// (rt_priority, policy) of the I/O thread, from /proc (fields 40 and 41 of `stat`).
