@@ -27,7 +27,7 @@
 
 use crate::control::Fault;
 use crate::error::{ConfigError, CoreError};
-use crate::plant::{device_flags, LinkStats, Plant, Sample, MAX_CHANNELS};
+use crate::plant::{device_flags, LinkControl, LinkStats, Plant, Sample, MAX_CHANNELS};
 use crate::protocol::{
     self, unit_exp, DecodeError, ErrorCode, Frame, FrameDecoder, HelloReply, Message, PerChannel,
     SampleFrame, MAX_WIRE_LEN, PROTOCOL_VERSION, WATCHDOG_MIN_MS,
@@ -35,10 +35,11 @@ use crate::protocol::{
 use crate::rt;
 use serialport::{ClearBuffer, SerialPort};
 use std::io;
+use std::os::unix::thread::JoinHandleExt;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError};
-use std::sync::{Arc, Mutex, MutexGuard};
-use std::thread::JoinHandle;
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
+use std::thread::{JoinHandle, Thread};
 use std::time::{Duration, Instant};
 use triple_buffer::{triple_buffer, Input, Output};
 
@@ -53,8 +54,11 @@ const HELLO_RETRY: Duration = Duration::from_millis(100);
 /// Recent round-trip times kept for median / p99.
 pub const RTT_RING_LEN: usize = 256;
 /// How long the I/O thread sleeps at a time while its port is closed (it is unparked at once
-/// for shutdown).
+/// for a reconnect, an e-stop or shutdown).
 const PORT_DOWN_POLL: Duration = Duration::from_millis(20);
+/// What `reconnect` waits beyond its two handshake steps (reopening the port, the I/O
+/// thread finishing its current iteration, scheduling on a loaded machine).
+const RECONNECT_SLACK: Duration = Duration::from_secs(1);
 /// Upward creep of the device-to-host clock offset (ppm of elapsed host time). Above any
 /// crystal's drift (±100 ppm), so a device clock running slow is tracked; small, so a sample
 /// delayed by a stall hardly moves the estimate.
@@ -71,9 +75,10 @@ pub struct SerialOptions {
     /// thread keeps re-sending a flow command the loop has not renewed.
     pub link_timeout_periods: u32,
     /// How long one read of the I/O thread waits (ms, 1..=50). Bounds the latency from a
-    /// `write` to the SET_FLOW on the wire, and how fast the thread notices shutdown.
+    /// `write` or an `estop` to the frame on the wire, and how fast the thread notices shutdown.
     pub read_timeout_ms: u64,
-    /// How long `open` waits for the HELLO reply, and then for the watchdog to be confirmed.
+    /// How long `open` and `reconnect` wait for the HELLO reply, and then for the watchdog to
+    /// be confirmed.
     pub hello_timeout_ms: u64,
 }
 
@@ -122,6 +127,11 @@ impl SerialOptions {
     /// Keepalive interval: a quarter of the watchdog, so three lost frames in a row are fine.
     fn keepalive_ns(&self) -> u64 {
         u64::from(self.watchdog_ms) * 250_000
+    }
+
+    /// The longest a `reconnect` call waits: both handshake steps plus slack.
+    fn reconnect_limit(&self) -> Duration {
+        2 * self.hello_timeout() + RECONNECT_SLACK
     }
 }
 
@@ -222,17 +232,23 @@ pub struct SerialStats {
     /// Median / 99th percentile of the last `RTT_RING_LEN` round trips (us); NaN before any.
     pub rtt_median_us: f64,
     pub rtt_p99_us: f64,
+    /// Successful `reconnect`s.
+    pub reconnects: u64,
     /// The latched link fault (see `Plant::link_fault`).
     pub link_fault: Option<Fault>,
 }
 
-/// What the plant and the I/O thread share. The loop thread only touches atomics; the mutex
-/// is taken on a port failure and by `port_error`.
+/// What the plant, its `LinkControl` handle and the I/O thread share. The loop thread only
+/// touches atomics; the mutex is taken on a port failure, a reconnect and by `port_error`.
 #[derive(Debug)]
 struct Shared {
     shutdown: AtomicBool,
-    /// Fault code latched by the I/O thread (0 = none).
+    /// Fault code latched by the I/O thread (0 = none); cleared only by a reconnect.
     link_fault: AtomicU8,
+    /// E-stop on: only STOP goes out.
+    estopped: AtomicBool,
+    /// `estop()` calls so far: each one puts a STOP on the wire, even when released at once.
+    estop_calls: AtomicU64,
     /// Loop period (ns): the unit of `link_timeout_periods`; the device period until the
     /// first `write`.
     period_ns: AtomicU64,
@@ -246,7 +262,8 @@ struct Shared {
     rtt_count: AtomicU64,
     rtt_median_us: AtomicU64, // f64 bits
     rtt_p99_us: AtomicU64,    // f64 bits
-    /// Why the port failed.
+    reconnects: AtomicU64,
+    /// Why the port failed, since the last successful reconnect.
     port_error: Mutex<Option<String>>,
 }
 
@@ -256,6 +273,8 @@ impl Shared {
         Self {
             shutdown: AtomicBool::new(false),
             link_fault: AtomicU8::new(0),
+            estopped: AtomicBool::new(false),
+            estop_calls: AtomicU64::new(0),
             period_ns: AtomicU64::new(period_ns),
             frames_ok: AtomicU64::new(0),
             frames_bad: AtomicU64::new(0),
@@ -267,6 +286,7 @@ impl Shared {
             rtt_count: AtomicU64::new(0),
             rtt_median_us: AtomicU64::new(nan),
             rtt_p99_us: AtomicU64::new(nan),
+            reconnects: AtomicU64::new(0),
             port_error: Mutex::new(None),
         }
     }
@@ -284,6 +304,7 @@ impl Shared {
             rtt_count: get(&self.rtt_count),
             rtt_median_us: f64::from_bits(get(&self.rtt_median_us)),
             rtt_p99_us: f64::from_bits(get(&self.rtt_p99_us)),
+            reconnects: get(&self.reconnects),
             link_fault: self.link_fault(),
         }
     }
@@ -299,9 +320,9 @@ impl Shared {
                 .compare_exchange(0, fault as u8, Ordering::AcqRel, Ordering::Acquire);
     }
 
-    /// True while only STOP may go out: a link fault latched.
+    /// True while only STOP may go out: e-stop on or a link fault latched.
     fn flow_blocked(&self) -> bool {
-        self.link_fault().is_some()
+        self.estopped.load(Ordering::Acquire) || self.link_fault().is_some()
     }
 }
 
@@ -338,8 +359,16 @@ enum HostCommand {
     Flow([i16; MAX_CHANNELS]),
 }
 
+/// A `reconnect` call waiting for the I/O thread.
+struct ReconnectRequest {
+    /// When it was asked (host ns): a reconnect that finished earlier does not answer it.
+    asked_ns: u64,
+    /// Ok, or why not (the caller adds the port). Capacity 1, used once: never blocks.
+    reply: mpsc::SyncSender<Result<(), String>>,
+}
+
 // ---------------------------------------------------------------------------------------------
-// The plant
+// The plant and its handle
 // ---------------------------------------------------------------------------------------------
 
 /// Real pumps over a serial port. See the module docs.
@@ -349,7 +378,7 @@ pub struct SerialPlant {
     flow_max_ml_s: f64,
     link_timeout_periods: u32,
     shared: Arc<Shared>,
-    port_name: String,
+    handle: Arc<LinkHandle>,
     samples: Output<Sample>,
     commands: Input<HostCommand>,
     io_thread: Option<JoinHandle<()>>,
@@ -360,6 +389,14 @@ fn serial_error(port: &str, reason: impl Into<String>) -> CoreError {
     CoreError::Serial {
         port: port.to_string(),
         reason: reason.into(),
+    }
+}
+
+/// The reason of a handshake error, without the port (the caller names it once).
+fn reason_of(e: CoreError) -> String {
+    match e {
+        CoreError::Serial { reason, .. } => reason,
+        other => other.to_string(),
     }
 }
 
@@ -375,11 +412,12 @@ impl SerialPlant {
         options.validate()?;
         check_channels(channels)?;
         let link = Link::open(port, baudrate, &options)?;
-        Self::start(link, channels, options)
+        Self::start(link, baudrate, channels, options)
     }
 
     /// As `open`, on a port opened by the caller (its settings are kept; its timeout is set to
-    /// `read_timeout_ms`). `port_name` is only used in messages.
+    /// `read_timeout_ms`). `port_name` names it in messages, and `reconnect` reopens that
+    /// path (at the port's current baud rate) should the port fail.
     pub fn from_port(
         mut port: Box<dyn SerialPort>,
         port_name: &str,
@@ -390,11 +428,19 @@ impl SerialPlant {
         check_channels(channels)?;
         port.set_timeout(options.read_timeout())
             .map_err(|e| serial_error(port_name, e.to_string()))?;
-        Self::start(Link::new(port, port_name), channels, options)
+        let baudrate = port
+            .baud_rate()
+            .map_err(|e| serial_error(port_name, format!("reading the baud rate: {e}")))?;
+        Self::start(Link::new(port, port_name), baudrate, channels, options)
     }
 
     /// Handshake on `link`, then hand it to a new I/O thread.
-    fn start(mut link: Link, channels: usize, options: SerialOptions) -> Result<Self, CoreError> {
+    fn start(
+        mut link: Link,
+        baudrate: u32,
+        channels: usize,
+        options: SerialOptions,
+    ) -> Result<Self, CoreError> {
         link.clear();
         let hello = link.handshake(channels, &options)?;
         let (first, first_rx_ns) = link.confirm_watchdog(&options)?;
@@ -403,7 +449,15 @@ impl SerialPlant {
         let shared = Arc::new(Shared::new(device_period_ns));
         let (sample_in, sample_out) = triple_buffer(&Sample::default());
         let (command_in, command_out) = triple_buffer(&HostCommand::Stop);
-        let port_name = link.port_name.clone();
+        let (request_tx, request_rx) = mpsc::channel();
+        let handle = Arc::new(LinkHandle {
+            port_name: link.port_name.clone(),
+            shared: Arc::clone(&shared),
+            reconnect_requests: request_tx,
+            reconnect_limit: options.reconnect_limit(),
+            io_thread: OnceLock::new(),
+            io_pthread: Mutex::new(None),
+        });
 
         let mut rx = RxState::new(channels, Arc::clone(&shared), sample_in);
         rx.on_sample(&first, first_rx_ns);
@@ -412,12 +466,17 @@ impl SerialPlant {
             link: Some(link),
             rx,
             commands: command_out,
+            reconnect_requests: request_rx,
+            next_request: None,
+            hello,
+            baudrate,
             channels,
             options: options.clone(),
             write_limit: options.read_timeout(),
             held: HostCommand::Stop,
             held_since_ns: first_rx_ns,
             last_send_ns: first_rx_ns,
+            estop_calls_seen: 0,
         };
         let (exited_tx, io_exited) = mpsc::sync_channel(1);
         let io_thread = std::thread::Builder::new()
@@ -427,6 +486,8 @@ impl SerialPlant {
                 io.run();
             })
             .map_err(|e| CoreError::Thread(format!("{IO_THREAD_NAME}: {e}")))?;
+        let _ = handle.io_thread.set(io_thread.thread().clone());
+        *lock(&handle.io_pthread) = Some(io_thread.as_pthread_t());
 
         Ok(Self {
             channels,
@@ -434,7 +495,7 @@ impl SerialPlant {
             hello,
             link_timeout_periods: options.link_timeout_periods,
             shared,
-            port_name,
+            handle,
             samples: sample_out,
             commands: command_in,
             io_thread: Some(io_thread),
@@ -442,20 +503,20 @@ impl SerialPlant {
         })
     }
 
-    /// What the device said in its HELLO reply.
+    /// What the device said in its HELLO reply at `open` (a reconnect requires the same).
     pub fn hello(&self) -> &HelloReply {
         &self.hello
     }
 
     pub fn port_name(&self) -> &str {
-        &self.port_name
+        &self.handle.port_name
     }
 
     pub fn serial_stats(&self) -> SerialStats {
         self.shared.snapshot()
     }
 
-    /// Why the port failed, if it did.
+    /// Why the port failed, if it did since `open` or the last successful reconnect.
     pub fn port_error(&self) -> Option<String> {
         lock(&self.shared.port_error).clone()
     }
@@ -524,13 +585,19 @@ impl Plant for SerialPlant {
     fn link_timeout_periods(&self) -> Option<u32> {
         Some(self.link_timeout_periods)
     }
+
+    fn link(&self) -> Option<Arc<dyn LinkControl>> {
+        Some(self.handle.clone())
+    }
 }
 
 impl Drop for SerialPlant {
     fn drop(&mut self) {
         self.shared.shutdown.store(true, Ordering::Release);
+        self.handle.unpark_io();
+        // From here on the pthread may be joined or detached: no one may address it.
+        lock(&self.handle.io_pthread).take();
         if let Some(thread) = self.io_thread.take() {
-            thread.thread().unpark(); // it may be waiting with its port closed
             match self.io_exited.recv_timeout(SHUTDOWN_JOIN_LIMIT) {
                 Ok(()) | Err(RecvTimeoutError::Disconnected) => {
                     let _ = thread.join();
@@ -549,6 +616,130 @@ struct ExitSignal(mpsc::SyncSender<()>);
 impl Drop for ExitSignal {
     fn drop(&mut self) {
         let _ = self.0.try_send(());
+    }
+}
+
+/// The link as other threads see it (`Plant::link`): e-stop, reconnect, I/O thread priority.
+/// Shares only atomics and a request channel with the I/O thread; takes no lock of the loop's.
+pub struct LinkHandle {
+    port_name: String,
+    shared: Arc<Shared>,
+    reconnect_requests: mpsc::Sender<ReconnectRequest>,
+    reconnect_limit: Duration,
+    /// The I/O thread, to wake it (set right after it is spawned).
+    io_thread: OnceLock<Thread>,
+    /// Its pthread while it may be addressed: `SerialPlant::drop` takes it before joining.
+    io_pthread: Mutex<Option<libc::pthread_t>>,
+}
+
+impl LinkHandle {
+    fn unpark_io(&self) {
+        if let Some(thread) = self.io_thread.get() {
+            thread.unpark();
+        }
+    }
+}
+
+impl LinkControl for LinkHandle {
+    fn port_name(&self) -> &str {
+        &self.port_name
+    }
+
+    /// An atomic store, a counter bump and an unpark: never blocks. The I/O thread sends STOP
+    /// within its next iteration (at most `read_timeout_ms` away while it reads), even if
+    /// `release_estop` comes first, and then only STOP until `release_estop`.
+    fn estop(&self) {
+        self.shared.estopped.store(true, Ordering::Release);
+        self.shared.estop_calls.fetch_add(1, Ordering::AcqRel);
+        self.unpark_io();
+    }
+
+    /// Flow commands are forwarded again from the I/O thread's next iteration on: the loop's
+    /// next `write` (commands it wrote while the e-stop was seen were dropped, not queued).
+    fn release_estop(&self) {
+        self.shared.estopped.store(false, Ordering::Release);
+        self.unpark_io();
+    }
+
+    /// Done by the I/O thread; blocks until it finishes, at most `2 × hello_timeout_ms + 1 s`.
+    /// Calls made while a reconnect runs share its outcome; a call made after one finished
+    /// always gets a new attempt.
+    fn reconnect(&self) -> Result<(), CoreError> {
+        let (reply, reply_rx) = mpsc::sync_channel(1);
+        let request = ReconnectRequest {
+            asked_ns: rt::now_ns(),
+            reply,
+        };
+        if self.reconnect_requests.send(request).is_err() {
+            return Err(serial_error(
+                &self.port_name,
+                "cannot reconnect: the serial plant was closed",
+            ));
+        }
+        self.unpark_io();
+        match reply_rx.recv_timeout(self.reconnect_limit) {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(reason)) => Err(serial_error(&self.port_name, reason)),
+            Err(RecvTimeoutError::Timeout) => Err(serial_error(
+                &self.port_name,
+                format!(
+                    "reconnect did not finish within {} ms",
+                    self.reconnect_limit.as_millis()
+                ),
+            )),
+            Err(RecvTimeoutError::Disconnected) => Err(serial_error(
+                &self.port_name,
+                "cannot reconnect: the serial plant was closed",
+            )),
+        }
+    }
+
+    fn set_io_priority(&self, priority: i32) -> Result<(), String> {
+        let pthread = lock(&self.io_pthread);
+        let Some(thread) = *pthread else {
+            return Err(format!(
+                "{IO_THREAD_NAME} of {} has exited (the plant was closed)",
+                self.port_name
+            ));
+        };
+        let param = libc::sched_param {
+            sched_priority: priority,
+        };
+        // SAFETY: `thread` is the I/O thread, not yet joined nor detached: `Drop` takes it out
+        // of the mutex we hold before it joins. `param` is a valid sched_param.
+        let rc = unsafe { libc::pthread_setschedparam(thread, libc::SCHED_FIFO, &param) };
+        if rc == 0 {
+            Ok(())
+        } else {
+            Err(format!(
+                "SCHED_FIFO priority {priority} for {IO_THREAD_NAME}: {}",
+                io::Error::from_raw_os_error(rc)
+            ))
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The device a reconnect finds (pure)
+// ---------------------------------------------------------------------------------------------
+
+/// True when two HELLO replies describe the same device limits (the watchdog in force aside).
+fn same_device(a: &HelloReply, b: &HelloReply) -> bool {
+    HelloReply {
+        watchdog_ms: b.watchdog_ms,
+        ..*a
+    } == *b
+}
+
+/// A reconnect must find the device `open` checked the configuration against.
+fn check_same_device(at_open: &HelloReply, now: &HelloReply, port: &str) -> Result<(), CoreError> {
+    if same_device(at_open, now) {
+        Ok(())
+    } else {
+        Err(serial_error(
+            port,
+            format!("a different device answered: {now:?}; at open it was {at_open:?}"),
+        ))
     }
 }
 
@@ -870,8 +1061,14 @@ struct IoThread {
     link: Option<Link>,
     rx: RxState,
     commands: Output<HostCommand>,
-    /// For messages once the port is closed.
+    reconnect_requests: mpsc::Receiver<ReconnectRequest>,
+    /// A request asked after the last reconnect finished: the next one to serve.
+    next_request: Option<ReconnectRequest>,
+    /// The device as `open` found it; a reconnect must find the same.
+    hello: HelloReply,
+    /// Where `reconnect` reopens a failed port, and at what rate.
     port_name: String,
+    baudrate: u32,
     channels: usize,
     options: SerialOptions,
     write_limit: Duration,
@@ -879,6 +1076,8 @@ struct IoThread {
     held: HostCommand,
     held_since_ns: u64,
     last_send_ns: u64,
+    /// `Shared::estop_calls` already answered with a STOP.
+    estop_calls_seen: u64,
 }
 
 /// The receiving half of the I/O thread's state (separate so the decoder callback can borrow
@@ -902,6 +1101,7 @@ impl IoThread {
 
     fn run(mut self) {
         while !self.shared().shutdown.load(Ordering::Acquire) {
+            self.serve_reconnect_requests();
             if self.link.is_some() {
                 self.exchange();
             } else {
@@ -930,7 +1130,7 @@ impl IoThread {
         }
     }
 
-    /// Close the port and latch `LinkLost`; the thread stays until shutdown.
+    /// Close the port and latch `LinkLost`; the thread stays, for a reconnect.
     fn port_failed(&mut self, what: &str, e: io::Error) {
         self.link = None;
         self.held = HostCommand::Stop;
@@ -951,21 +1151,24 @@ impl IoThread {
     }
 
     /// What must go on the wire now, if anything: the loop's new command at once; STOP at
-    /// once when flow became blocked; otherwise the keepalive, which re-sends the held
-    /// command (STOP once the loop stopped renewing a flow).
+    /// once for a new e-stop or when flow became blocked; otherwise the keepalive, which
+    /// re-sends the held command (STOP once the loop stopped renewing a flow).
     fn due_command(&mut self, now_ns: u64) -> Option<HostCommand> {
+        let estop_calls = self.shared().estop_calls.load(Ordering::Acquire);
+        let new_estop = estop_calls != self.estop_calls_seen;
+        self.estop_calls_seen = estop_calls;
         let new_command = self
             .commands
             .update()
             .then(|| *self.commands.output_buffer());
         let keepalive_due = now_ns.saturating_sub(self.last_send_ns) >= self.options.keepalive_ns();
 
-        if self.shared().flow_blocked() {
-            // link fault: the loop's commands are dropped, only STOP goes out
+        if new_estop || self.shared().flow_blocked() {
+            // e-stop or link fault: the loop's commands are dropped, only STOP goes out
             let was_flowing = self.held != HostCommand::Stop;
             self.held = HostCommand::Stop;
             self.held_since_ns = now_ns;
-            return (was_flowing || keepalive_due).then_some(HostCommand::Stop);
+            return (new_estop || was_flowing || keepalive_due).then_some(HostCommand::Stop);
         }
         if let Some(command) = new_command {
             self.held = command;
@@ -1011,6 +1214,76 @@ impl IoThread {
             Err(e) => Err(e),
         }
     }
+
+    /// Serve a reconnect request, if one waits: one reconnect, whose outcome also answers
+    /// every request asked while it ran (they asked for the link it just made, or failed to
+    /// make). One asked after it finished gets a reconnect of its own, next iteration.
+    fn serve_reconnect_requests(&mut self) {
+        let Some(first) = self
+            .next_request
+            .take()
+            .or_else(|| self.reconnect_requests.try_recv().ok())
+        else {
+            return;
+        };
+        let outcome = self.reconnect().map_err(reason_of);
+        let finished_ns = rt::now_ns();
+        let _ = first.reply.try_send(outcome.clone());
+        while let Ok(request) = self.reconnect_requests.try_recv() {
+            if request.asked_ns > finished_ns {
+                self.next_request = Some(request);
+                break;
+            }
+            let _ = request.reply.try_send(outcome.clone());
+        }
+    }
+
+    /// Reopen the port if it failed, STOP, HELLO (same checks as `open`, same device),
+    /// SET_WATCHDOG confirmed (re-arms a tripped device), then reset the timing and the
+    /// latched fault. No flow command is forwarded during it, and one the loop wrote during
+    /// it is dropped. On failure a working port stays open and `LinkLost` is latched (unless
+    /// another fault is).
+    fn reconnect(&mut self) -> Result<(), CoreError> {
+        self.held = HostCommand::Stop;
+        let result = self.handshake_again();
+        let now_ns = rt::now_ns();
+        self.discard_commands();
+        self.held = HostCommand::Stop;
+        self.held_since_ns = now_ns;
+        self.last_send_ns = now_ns;
+        match result {
+            Ok((first, first_rx_ns)) => {
+                self.rx.reset_timing();
+                *lock(&self.shared().port_error) = None;
+                self.shared().link_fault.store(0, Ordering::Release);
+                self.rx.on_sample(&first, first_rx_ns);
+                bump(&self.shared().reconnects);
+                Ok(())
+            }
+            Err(e) => {
+                self.shared().latch(Fault::LinkLost);
+                Err(e)
+            }
+        }
+    }
+
+    fn handshake_again(&mut self) -> Result<(SampleFrame, u64), CoreError> {
+        let mut link = match self.link.take() {
+            Some(link) => link,
+            None => Link::open(&self.port_name, self.baudrate, &self.options)?,
+        };
+        link.clear();
+        // No flow while reconnecting: stop what the pumps may still be doing (after a
+        // delimiter, which ends any partial frame the device holds).
+        let _ = write_all_within(link.port.as_mut(), &[protocol::DELIMITER], self.write_limit);
+        let _ = link.send(Message::Stop, self.write_limit);
+        let outcome = link
+            .handshake(self.channels, &self.options)
+            .and_then(|hello| check_same_device(&self.hello, &hello, &self.port_name))
+            .and_then(|()| link.confirm_watchdog(&self.options));
+        self.link = Some(link); // a port error shows at the next read and closes it then
+        outcome
+    }
 }
 
 impl RxState {
@@ -1025,6 +1298,15 @@ impl RxState {
             last_rx_seq: None,
             rtt: RttRing::new(),
         }
+    }
+
+    /// Forget the device's clock, its sequence numbers and our pending sends: a reconnect
+    /// starts a new session (a rebooted device's clock restarts at 0).
+    fn reset_timing(&mut self) {
+        self.clock = DeviceClock::default();
+        self.host_clock = HostClockMap::default();
+        self.sent_at_ns = [None; 256];
+        self.last_rx_seq = None;
     }
 
     fn on_result(&mut self, result: Result<Frame, DecodeError>, rx_ns: u64) {
@@ -1360,6 +1642,26 @@ mod tests {
             ..EmulatorOptions::default()
         };
         Device::new(plant, options).unwrap().hello_reply()
+    }
+
+    #[test]
+    fn same_device_ignores_only_the_watchdog_in_force() {
+        let a = python_emulator_hello(3);
+        assert!(same_device(
+            &a,
+            &HelloReply {
+                watchdog_ms: 500,
+                ..a
+            }
+        ));
+        assert!(!same_device(
+            &a,
+            &HelloReply {
+                volume_max_nl: 1,
+                ..a
+            }
+        ));
+        assert!(!same_device(&a, &HelloReply { channels: 2, ..a }));
     }
 
     #[test]
@@ -1887,6 +2189,7 @@ mod tests {
         let (plant, _) = test_plant(2);
         let mut emu = RunningEmulator::start(plant, EmulatorOptions::default(), master);
         let mut sp = open(&path, 2, SerialOptions::default());
+        let control = sp.link().unwrap();
         run_loop(&mut sp, Duration::from_millis(50), &[0.2, 0.2], |_| {});
         emu.stop(); // closes the master: the slave side hangs up
         let lost_after = wait_until(Duration::from_secs(1), || {
@@ -1915,6 +2218,19 @@ mod tests {
             t.elapsed()
         );
         assert!(!s.fresh);
+        // the I/O thread is still there: a reconnect is tried, and fails naming the port
+        // (nothing is at that path any more) well within its bound
+        let t = Instant::now();
+        let err = control.reconnect().unwrap_err();
+        println!(
+            "reconnect to a vanished port: {err} after {:?}",
+            t.elapsed()
+        );
+        assert!(
+            matches!(&err, CoreError::Serial { port, .. } if *port == path),
+            "{err}"
+        );
+        assert!(t.elapsed() < Duration::from_millis(2 * 1000 + 1000));
         assert_eq!(sp.link_fault(), Some(Fault::LinkLost));
         let t = Instant::now();
         drop(sp);
@@ -1985,6 +2301,211 @@ mod tests {
     }
 
     #[test]
+    fn estop_stops_the_pumps_at_once_and_holds_them_until_released() {
+        let _lock = pty_lock();
+        let link = pty();
+        let (plant, probe) = test_plant(1);
+        let _emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        // a long watchdog (keepalive 1.25 s) and command hold (4 s), so that only the
+        // e-stop's STOP zeroes the pump fast
+        let options = SerialOptions {
+            watchdog_ms: 5000,
+            link_timeout_periods: 1000,
+            ..SerialOptions::default()
+        };
+        let mut sp = open(&link.path, 1, options);
+        let control = sp.link().unwrap();
+        assert_eq!(control.port_name(), link.path);
+        sp.write(&[1.0], 0.004);
+        assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 1.0).is_some());
+        control.estop();
+        let stopped = wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.0);
+        let stopped = stopped.expect("the e-stop never stopped the pump");
+        println!("estop: pump zero after {stopped:?}");
+        // STOP within one I/O iteration (1 ms read timeout), applied at the next device tick
+        // (4 ms); 500 ms for a loaded VM, still far below the keepalive (1.25 s, which would
+        // re-send the flow anyway) and the hold (4 s)
+        assert!(stopped < Duration::from_millis(500), "{stopped:?}");
+        // while e-stopped, a loop writing 1 ml/s every tick for 200 ms never moves the pump
+        let run = run_loop(&mut sp, Duration::from_millis(200), &[1.0], |_| {
+            assert_eq!(probe.flow_ml_s(0), 0.0, "a flow got through the e-stop");
+        });
+        assert!(run.fresh > 0, "samples keep coming: {run:?}");
+        assert_eq!(probe.flow_ml_s(0), 0.0);
+        assert_eq!(
+            sp.link_fault(),
+            None,
+            "an e-stop is the loop's fault, not the link's"
+        );
+        // released: the loop's next command is honoured
+        control.release_estop();
+        let resumed = tick_until(&mut sp, 0.5, Duration::from_secs(1), |_, _| {
+            probe.flow_ml_s(0) == 0.5
+        });
+        assert!(resumed.is_some(), "flow never resumed after release_estop");
+        // from another thread, the same
+        let other = Arc::clone(&control);
+        std::thread::spawn(move || other.estop()).join().unwrap();
+        let stopped = wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.0);
+        assert!(stopped.expect("pump never stopped") < Duration::from_millis(500));
+    }
+
+    #[test]
+    fn reconnect_fails_naming_the_port_when_nobody_answers_and_works_when_a_device_does() {
+        let _lock = pty_lock();
+        let link = pty();
+        // a clone of the master keeps the line open: the emulator can be replaced on it
+        let master_clone = link.master.try_clone_native().unwrap();
+        let (plant, _) = test_plant(1);
+        let mut emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        // (a patient device watchdog: this test is not about a starved host tripping it)
+        let options = SerialOptions {
+            hello_timeout_ms: 500,
+            watchdog_ms: 1000,
+            ..tolerant()
+        };
+        let mut sp = open(&link.path, 1, options);
+        let control = sp.link().unwrap();
+        // long enough that the next device's clock is behind this one's at reconnect
+        let run = run_loop(&mut sp, Duration::from_millis(600), &[0.0], |_| {});
+        let old_time_s = run.last.time_s;
+        emu.stop();
+
+        // nobody answers: a Serial error naming the port once HELLO timed out (500 ms),
+        // within the call's bound (2 x 500 ms + 1 s)
+        let t = Instant::now();
+        let err = control.reconnect().unwrap_err();
+        let took = t.elapsed();
+        println!("reconnect with nobody serving: {err} after {took:?}");
+        assert!(
+            matches!(&err, CoreError::Serial { port, .. } if *port == link.path),
+            "{err}"
+        );
+        assert!(err.to_string().contains("HELLO"), "{err}");
+        assert!(took >= Duration::from_millis(500), "{took:?}");
+        assert!(took < Duration::from_millis(2000), "{took:?}");
+        assert_eq!(sp.link_fault(), Some(Fault::LinkLost), "a failed reconnect");
+        assert!(sp.port_error().is_none(), "the port itself is fine");
+        // two threads at once: each gets an answer within the call's bound
+        let t = Instant::now();
+        let callers: Vec<_> = (0..2)
+            .map(|_| {
+                let c = Arc::clone(&control);
+                std::thread::spawn(move || c.reconnect())
+            })
+            .collect();
+        for caller in callers {
+            assert!(caller.join().unwrap().is_err());
+        }
+        assert!(
+            t.elapsed() < Duration::from_millis(2000),
+            "{:?}",
+            t.elapsed()
+        );
+
+        // a device on the line again (its clock restarted): the link is back and clean
+        let (plant, probe) = test_plant(1);
+        let _emu = RunningEmulator::start(plant, EmulatorOptions::default(), master_clone);
+        let t = Instant::now();
+        control.reconnect().expect("reconnect");
+        println!("reconnect to a new device took {:?}", t.elapsed());
+        assert_eq!(sp.link_fault(), None);
+        assert_eq!(sp.serial_stats().reconnects, 1);
+        let mut s = Sample::default();
+        sp.read(&mut s);
+        assert!(s.fresh, "the sample that confirmed the watchdog");
+        assert!(s.time_s < old_time_s, "{} s vs {old_time_s} s", s.time_s);
+        let flowing = tick_until(&mut sp, 0.5, Duration::from_secs(1), |_, _| {
+            probe.flow_ml_s(0) == 0.5
+        });
+        assert!(flowing.is_some(), "flow commands are forwarded again");
+        let run = run_loop(&mut sp, Duration::from_millis(100), &[0.5], |_| {});
+        assert!(run.fresh > 0, "{run:?}");
+        assert!(
+            (run.last.flow_ml_s[0] - 0.5).abs() < 0.01,
+            "{:?}",
+            run.last.flow_ml_s
+        );
+        assert_eq!(
+            sp.link_fault(),
+            None,
+            "the new clock is this session's timeline"
+        );
+    }
+
+    #[test]
+    fn reconnect_refuses_a_device_with_other_limits() {
+        let _lock = pty_lock();
+        let link = pty();
+        let master_clone = link.master.try_clone_native().unwrap();
+        let (plant, _) = test_plant(1);
+        let mut emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+        let mut sp = open(&link.path, 1, tolerant());
+        let control = sp.link().unwrap();
+        emu.stop();
+        // another device on the line: the config was checked against the first one's limits
+        let (plant, probe) = test_plant(1);
+        let options = EmulatorOptions {
+            volume_max_ml: 10.0,
+            ..EmulatorOptions::default()
+        };
+        let _emu = RunningEmulator::start(plant, options, master_clone);
+        let err = control.reconnect().unwrap_err();
+        println!("{err}");
+        assert!(err.to_string().contains("a different device"), "{err}");
+        assert_eq!(sp.link_fault(), Some(Fault::LinkLost));
+        // and it gets no flow: only STOP goes out while the fault is latched
+        let run = run_loop(&mut sp, Duration::from_millis(100), &[0.5], |_| {});
+        assert_eq!(probe.flow_ml_s(0), 0.0, "{run:?}");
+    }
+
+    #[test]
+    fn reconnect_reopens_a_failed_port_that_comes_back_under_the_same_path() {
+        let _lock = pty_lock();
+        // a stable name for a changing device, as udev's /dev/serial/by-id/... links are
+        let dir = std::env::temp_dir().join(format!("sfa-serial-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let alias = dir.join("pump");
+        let alias_name = alias.to_str().unwrap().to_string();
+        let _ = std::fs::remove_file(&alias);
+        let Pty {
+            master,
+            slave,
+            path,
+            ..
+        } = pty();
+        drop(slave);
+        std::os::unix::fs::symlink(&path, &alias).unwrap();
+        let (plant, _) = test_plant(1);
+        let mut emu = RunningEmulator::start(plant, EmulatorOptions::default(), master);
+        let mut sp = open(&alias_name, 1, tolerant());
+        let control = sp.link().unwrap();
+        run_loop(&mut sp, Duration::from_millis(50), &[0.0], |_| {});
+        emu.stop(); // the cable is pulled
+        let lost = wait_until(Duration::from_secs(1), || {
+            sp.link_fault() == Some(Fault::LinkLost)
+        });
+        assert!(lost.is_some(), "the failed port latched link_lost");
+        assert!(sp.port_error().is_some());
+
+        // plugged back in: a device under the same name
+        let link2 = pty();
+        std::fs::remove_file(&alias).unwrap();
+        std::os::unix::fs::symlink(&link2.path, &alias).unwrap();
+        let (plant, probe) = test_plant(1);
+        let _emu2 = RunningEmulator::start(plant, EmulatorOptions::default(), link2.master);
+        control.reconnect().expect("reconnect reopens the port");
+        assert_eq!(sp.link_fault(), None);
+        assert!(sp.port_error().is_none(), "cleared by the reconnect");
+        let flowing = tick_until(&mut sp, 0.25, Duration::from_secs(1), |_, s| {
+            s.fresh && probe.flow_ml_s(0) == 0.25
+        });
+        assert!(flowing.is_some(), "samples and flow on the reopened port");
+        drop(sp);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn open_reports_what_mismatched() {
         let _lock = pty_lock();
         let link = pty();
@@ -2028,11 +2549,11 @@ mod tests {
     }
 
     // -----------------------------------------------------------------------------------------
-    // Over a pty: the scripted device (watchdog, reset)
+    // Over a pty: the scripted device (watchdog, reset, e-stop on the wire, priority, config)
     // -----------------------------------------------------------------------------------------
 
     #[test]
-    fn a_tripped_watchdog_flag_latches_and_blocks_set_flow() {
+    fn a_tripped_watchdog_flag_latches_blocks_set_flow_and_reconnect_rearms() {
         let _lock = pty_lock();
         let (fake, mut sp, _pty) = fake_link(1, tolerant());
         let flowing = tick_until(&mut sp, 0.5, Duration::from_secs(1), |_, _| {
@@ -2060,6 +2581,13 @@ mod tests {
         assert!(keepalives.is_some(), "STOP keepalives");
         assert!(flows <= 2, "{flows} SET_FLOW reached a tripped device");
         assert_eq!(sp.link_fault(), Some(Fault::DeviceWatchdog), "latched");
+        // SET_WATCHDOG re-arms it: the fault clears and flow is forwarded again
+        sp.link().unwrap().reconnect().expect("reconnect");
+        assert_eq!(sp.link_fault(), None);
+        let flowing = tick_until(&mut sp, 0.5, Duration::from_secs(1), |_, _| {
+            fake.flow_ul_s() == 500
+        });
+        assert!(flowing.is_some(), "SET_FLOW reaches the re-armed device");
     }
 
     #[test]
@@ -2076,7 +2604,7 @@ mod tests {
     }
 
     #[test]
-    fn a_rebooted_device_is_a_device_reset() {
+    fn a_rebooted_device_is_a_device_reset_until_reconnect() {
         let _lock = pty_lock();
         let (fake, mut sp, _pty) = fake_link(1, tolerant());
         // run until the device clock is well past where a restarted one will be
@@ -2099,7 +2627,17 @@ mod tests {
             "a rebooted device streams nothing before HELLO"
         );
         assert_eq!(fake.flow_ul_s(), 0, "refused flow");
-        assert_eq!(sp.link_fault(), Some(Fault::DeviceReset), "latched");
+        // reconnect: HELLO restarts the stream, SET_WATCHDOG arms it; the new clock is the
+        // session's timeline (no reset seen in it), and flow is forwarded again
+        sp.link().unwrap().reconnect().expect("reconnect");
+        assert_eq!(sp.link_fault(), None);
+        let flowing = tick_until(&mut sp, 0.5, Duration::from_secs(1), |_, _| {
+            fake.flow_ul_s() == 500
+        });
+        assert!(flowing.is_some(), "flow after reconnect");
+        let run = run_loop(&mut sp, Duration::from_millis(50), &[0.5], |_| {});
+        assert!(run.fresh > 0 && run.last.time_s < before_s, "{run:?}");
+        assert_eq!(sp.link_fault(), None);
     }
 
     #[test]
@@ -2143,6 +2681,29 @@ mod tests {
         assert!(latched.expect("unnoticed") < Duration::from_millis(500));
     }
 
+    #[test]
+    fn every_estop_puts_a_stop_on_the_wire_even_if_released_at_once() {
+        let _lock = pty_lock();
+        // keepalive 1.25 s: any STOP within the bound below is the e-stop's
+        let options = SerialOptions {
+            watchdog_ms: 5000,
+            ..tolerant()
+        };
+        let (fake, sp, _pty) = fake_link(1, options);
+        let control = sp.link().unwrap();
+        for _ in 0..3 {
+            let stops0 = fake.count(frame_type::STOP);
+            control.estop();
+            control.release_estop();
+            // one I/O iteration (1 ms) plus the pty; 500 ms for a loaded VM, below the
+            // keepalive (1.25 s)
+            let sent = wait_until(Duration::from_secs(1), || {
+                fake.count(frame_type::STOP) > stops0
+            });
+            assert!(sent.expect("no STOP for an e-stop") < Duration::from_millis(500));
+        }
+    }
+
     /// (rt_priority, policy) of the I/O thread, from /proc (fields 40 and 41 of `stat`).
     fn io_thread_stat() -> Option<(i64, i64)> {
         for task in std::fs::read_dir("/proc/self/task").ok()? {
@@ -2157,5 +2718,36 @@ mod tests {
             return Some((fields[40 - 3].parse().ok()?, fields[41 - 3].parse().ok()?));
         }
         None
+    }
+
+    #[test]
+    fn io_priority_is_granted_or_refused_with_the_reason() {
+        let _lock = pty_lock();
+        let (_fake, sp, _pty) = fake_link(1, tolerant());
+        let control = sp.link().unwrap();
+        assert!(wait_until(Duration::from_secs(1), || io_thread_stat().is_some()).is_some());
+        match control.set_io_priority(1) {
+            Ok(()) => assert_eq!(
+                io_thread_stat(),
+                Some((1, i64::from(libc::SCHED_FIFO))),
+                "SCHED_FIFO 1 granted"
+            ),
+            Err(reason) => {
+                println!("SCHED_FIFO refused here: {reason}");
+                assert!(reason.contains("SCHED_FIFO priority 1"), "{reason}");
+            }
+        }
+        let reason = control.set_io_priority(1000).unwrap_err();
+        assert!(
+            reason.contains("1000") && reason.contains("Invalid"),
+            "{reason}"
+        );
+        drop(sp);
+        // the handle outlives the plant, and says so
+        let reason = control.set_io_priority(1).unwrap_err();
+        assert!(reason.contains("exited"), "{reason}");
+        let err = control.reconnect().unwrap_err();
+        assert!(err.to_string().contains("closed"), "{err}");
+        control.estop(); // and never blocks nor panics
     }
 }
