@@ -25,6 +25,7 @@
 //!   `LinkLost` (`link_fault`); the I/O thread then closes the port and stays until shutdown;
 //! - dropping the plant sends STOP (best effort) and joins the thread within 1 s.
 
+use crate::config::ControllerConfig;
 use crate::control::Fault;
 use crate::error::{ConfigError, CoreError};
 use crate::plant::{device_flags, LinkControl, LinkStats, Plant, Sample, MAX_CHANNELS};
@@ -589,6 +590,10 @@ impl Plant for SerialPlant {
     fn link(&self) -> Option<Arc<dyn LinkControl>> {
         Some(self.handle.clone())
     }
+
+    fn check_config(&self, cfg: &ControllerConfig) -> Result<(), ConfigError> {
+        check_config_against_device(cfg, &self.hello, self.port_name())
+    }
 }
 
 impl Drop for SerialPlant {
@@ -720,8 +725,83 @@ impl LinkControl for LinkHandle {
 }
 
 // ---------------------------------------------------------------------------------------------
-// The device a reconnect finds (pure)
+// Controller configuration against the device's limits (pure)
 // ---------------------------------------------------------------------------------------------
+
+/// Check `cfg` against the limits `hello` reported on `port`. A value may exceed a device limit
+/// by less than half the wire unit (the limit was rounded to it). The error names the config
+/// field, both values and their units.
+pub fn check_config_against_device(
+    cfg: &ControllerConfig,
+    hello: &HelloReply,
+    port: &str,
+) -> Result<(), ConfigError> {
+    let source = format!("HELLO_REPLY on {port}");
+    let device_channels = usize::from(hello.channels);
+    if cfg.n() != device_channels {
+        return Err(ConfigError::new(
+            "k_v",
+            format!(
+                "is {n} x {n} (n = {n} actuators) but the device has {device_channels} \
+                 channels ({source})",
+                n = cfg.n()
+            ),
+        ));
+    }
+    let rate_hz = f64::from(hello.sample_rate_hz);
+    if cfg.rate_hz > rate_hz {
+        return Err(ConfigError::new(
+            "rate_hz",
+            format!(
+                "{} Hz is faster than the device's sample_rate {rate_hz} Hz ({source})",
+                cfg.rate_hz
+            ),
+        ));
+    }
+    // Wire units -> base units by division by an exact power of ten (correctly rounded).
+    let volume_min_ml = f64::from(hello.volume_min_nl) / 1e6;
+    let volume_max_ml = f64::from(hello.volume_max_nl) / 1e6;
+    let pressure_max_kpa = f64::from(hello.pressure_max_hpa) / 10.0;
+    let flow_max_ml_s = f64::from(hello.flow_max_ul_s) / 1e3;
+    let beyond = |value: f64, limit: f64, lsb: f64| value > limit + lsb / 2.0;
+    if beyond(volume_min_ml, cfg.volume_min_ml, 1e-6) {
+        return Err(ConfigError::new(
+            "volume_min_ml",
+            format!(
+                "{} ml is below the device's volume_min {volume_min_ml} ml ({source})",
+                cfg.volume_min_ml
+            ),
+        ));
+    }
+    if beyond(cfg.volume_max_ml, volume_max_ml, 1e-6) {
+        return Err(ConfigError::new(
+            "volume_max_ml",
+            format!(
+                "{} ml is beyond the device's volume_max {volume_max_ml} ml ({source})",
+                cfg.volume_max_ml
+            ),
+        ));
+    }
+    if beyond(cfg.pressure_max_kpa, pressure_max_kpa, 0.1) {
+        return Err(ConfigError::new(
+            "pressure_max_kpa",
+            format!(
+                "{} kPa is beyond the device's pressure_max {pressure_max_kpa} kPa ({source})",
+                cfg.pressure_max_kpa
+            ),
+        ));
+    }
+    if beyond(cfg.flow_limit_ml_s, flow_max_ml_s, 1e-3) {
+        return Err(ConfigError::new(
+            "flow_limit_ml_s",
+            format!(
+                "{} ml/s is beyond the device's flow_max {flow_max_ml_s} ml/s ({source})",
+                cfg.flow_limit_ml_s
+            ),
+        ));
+    }
+    Ok(())
+}
 
 /// True when two HELLO replies describe the same device limits (the watchdog in force aside).
 fn same_device(a: &HelloReply, b: &HelloReply) -> bool {
@@ -1642,6 +1722,87 @@ mod tests {
             ..EmulatorOptions::default()
         };
         Device::new(plant, options).unwrap().hello_reply()
+    }
+
+    #[test]
+    fn the_paper_configs_fit_the_default_emulated_devices() {
+        let sfa = ControllerConfig::sfa_paper();
+        let see = ControllerConfig::see_paper();
+        assert_eq!(
+            check_config_against_device(&sfa, &python_emulator_hello(1), "/dev/pts/3"),
+            Ok(())
+        );
+        assert_eq!(
+            check_config_against_device(&see, &python_emulator_hello(3), "/dev/pts/3"),
+            Ok(())
+        );
+    }
+
+    /// A change to the paper's SFA config or to the device's HELLO reply.
+    type Edit = fn(&mut ControllerConfig, &mut HelloReply);
+
+    #[test]
+    fn config_beyond_the_device_names_the_field_and_both_values() {
+        let port = "/dev/pts/3";
+        let check = |edit: Edit| {
+            let mut cfg = ControllerConfig::sfa_paper();
+            let mut hello = python_emulator_hello(1);
+            edit(&mut cfg, &mut hello);
+            check_config_against_device(&cfg, &hello, port).unwrap_err()
+        };
+        let cases: [(Edit, &str, &[&str]); 6] = [
+            (
+                |_, h| h.volume_max_nl = 4_000_000,
+                "volume_max_ml",
+                &["5 ml", "volume_max 4 ml"],
+            ),
+            (
+                |_, h| h.volume_min_nl = 500_000,
+                "volume_min_ml",
+                &["0 ml", "volume_min 0.5 ml"],
+            ),
+            (
+                |_, h| h.pressure_max_hpa = 3000,
+                "pressure_max_kpa",
+                &["800 kPa", "pressure_max 300 kPa"],
+            ),
+            (
+                |_, h| h.flow_max_ul_s = 2000,
+                "flow_limit_ml_s",
+                &["5 ml/s", "flow_max 2 ml/s"],
+            ),
+            (
+                |c, _| c.rate_hz = 500.0,
+                "rate_hz",
+                &["500 Hz", "sample_rate 250 Hz"],
+            ),
+            (
+                |_, h| h.channels = 3,
+                "k_v",
+                &["n = 1 actuators", "3 channels"],
+            ),
+        ];
+        for (edit, field, words) in cases {
+            let err = check(edit);
+            println!("{err}");
+            assert_eq!(err.field, field, "{err}");
+            for w in words.iter().chain(&["HELLO_REPLY on /dev/pts/3"]) {
+                assert!(err.rule.contains(w), "{err} should say {w:?}");
+            }
+        }
+        // exactly the example of the design: field volume_max_ml, both values with units
+        let err = check(|_, h| h.volume_max_nl = 4_000_000);
+        assert_eq!(
+            err.rule,
+            "5 ml is beyond the device's volume_max 4 ml (HELLO_REPLY on /dev/pts/3)"
+        );
+        // within half a wire unit of a limit is within it (the device rounded it)
+        let mut cfg = ControllerConfig::sfa_paper();
+        cfg.volume_max_ml = 5.000_000_4;
+        assert_eq!(
+            check_config_against_device(&cfg, &python_emulator_hello(1), port),
+            Ok(())
+        );
     }
 
     #[test]
@@ -2749,5 +2910,23 @@ mod tests {
         let err = control.reconnect().unwrap_err();
         assert!(err.to_string().contains("closed"), "{err}");
         control.estop(); // and never blocks nor panics
+    }
+
+    #[test]
+    fn check_config_uses_the_devices_hello_reply() {
+        let _lock = pty_lock();
+        let (_fake, sp, pty) = fake_link(1, tolerant());
+        let mut cfg = ControllerConfig::sfa_paper();
+        assert_eq!(sp.check_config(&cfg), Ok(()));
+        cfg.volume_max_ml = 6.0;
+        let err = sp.check_config(&cfg).unwrap_err();
+        assert_eq!(err.field, "volume_max_ml");
+        assert_eq!(
+            err.rule,
+            format!(
+                "6 ml is beyond the device's volume_max 5 ml (HELLO_REPLY on {})",
+                pty.path
+            )
+        );
     }
 }
