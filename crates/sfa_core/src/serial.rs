@@ -2,28 +2,47 @@
 //!
 //! `open` does the handshake on the caller's thread (HELLO, version / channel / unit checks,
 //! SET_WATCHDOG confirmed by a SAMPLE that acknowledges it), then hands the port to a named I/O
-//! thread, `sfa-serial-io`, which owns it from then on:
+//! thread, `sfa-serial-io`, which owns it from then on, through port failures and reconnects:
 //!
 //! ```text
-//!  loop thread                       sfa-serial-io                         device
-//!  read()  ◄── samples slot ◄──────  decode SAMPLE, map device time    ◄── SAMPLE (250 Hz)
-//!                                    to the host clock, RTT
-//!  write() ──► commands slot ──────► SET_FLOW on every new command,   ──► SET_FLOW / STOP
-//!  safe_stop() ─► (Stop) ──────────► keepalive re-sends the last one
+//!  loop thread                   sfa-serial-io                                  device
+//!  read() ◄── samples slot ◄──── SAMPLE: unwrap the device clock, map it    ◄── SAMPLE (250 Hz)
+//!                                to the host clock (host_time_ns)
+//!  link_fault() ◄── latch ◄───── port failed; WATCHDOG flag, ERROR 7;       ◄── ERROR,
+//!                                device reset: ERROR 6, clock back, HELLO_REPLY  HELLO_REPLY
+//!  write() ──► commands slot ──► SET_FLOW on every new command; keepalive   ──► SET_FLOW / STOP
+//!  safe_stop() ─► (Stop)         re-sends the last one (STOP once it is old)
+//!
+//!  any thread, through LinkControl (`Plant::link`):
+//!  estop() / release_estop() ──► atomics + unpark: STOP at once, then only STOP
+//!  reconnect() ── request ─────► reopen the port if it failed, STOP, HELLO, ──► HELLO,
+//!              ◄─ result ──────  SET_WATCHDOG (re-arms), reset timing, fault     SET_WATCHDOG
+//!  set_io_priority() ──────────► pthread_setschedparam(SCHED_FIFO) on the I/O thread
 //! ```
 //!
-//! Both slots are wait-free triple buffers (latest value wins, nothing queues up, nothing
-//! allocates): `read` and `write` never block, never allocate and make no syscall.
+//! The slots are wait-free triple buffers and everything else the loop touches is an atomic:
+//! `read`, `write`, `link_fault`, `link_stats` never block, never allocate, make no syscall.
 //!
 //! Invariants:
-//! - the device watchdog is fed: a frame goes out at least every `watchdog_ms / 4`;
-//! - a flow command is re-sent only while it is younger than `link_timeout_periods` loop
-//!   periods; an older one (a loop that stopped writing) is replaced by STOP, so a hung loop
-//!   cannot leave the pumps running; before the first `write` the keepalive is STOP;
-//! - link loss by silence is judged on the loop thread, from `Sample::host_time_ns` against
-//!   `link_timeout_periods()`: the I/O thread has no timeout of its own. A port failure latches
-//!   `LinkLost` (`link_fault`); the I/O thread then closes the port and stays until shutdown;
-//! - dropping the plant sends STOP (best effort) and joins the thread within 1 s.
+//! - link loss by silence is judged on the loop thread, from `Sample::host_time_ns` (the
+//!   device's own timestamp mapped to CLOCK_MONOTONIC) against `link_timeout_periods()`; the I/O
+//!   thread has no timeout of its own, so neither a stall of this thread nor a backlog read late
+//!   can fake or hide it. `host_time_ns` is never later than the sample's host receive time;
+//! - the I/O thread latches a link fault only for what it sees on the wire: the port failing
+//!   (`LinkLost`, reason in `port_error`), the device watchdog tripped (`DeviceWatchdog`), the
+//!   device having restarted (`DeviceReset`). The first one latched stays until a successful
+//!   `reconnect`. A fault is latched before the sample that shows it is published (the loop
+//!   sees both in the same tick); samples of a device whose clock went back are not published;
+//! - only STOP goes out while an e-stop is on, a link fault is latched, or a reconnect runs
+//!   (which starts with one); while the port works, every `estop()` call puts at least one STOP
+//!   on the wire within one I/O iteration (`read_timeout_ms`). A flow command the loop stopped
+//!   renewing for `link_timeout_periods` periods is replaced by STOP; before the first `write`
+//!   the keepalive is STOP;
+//! - the device watchdog is fed while the port works: a frame at least every `watchdog_ms / 4`;
+//! - the I/O thread never exits on a port failure: it closes the port and waits for `reconnect`
+//!   (which reopens it by name) or shutdown;
+//! - dropping the plant sends STOP (best effort) and joins the thread within 1 s; the
+//!   `LinkControl` handle may outlive it and then reports that the plant is closed.
 
 use crate::config::ControllerConfig;
 use crate::control::Fault;
