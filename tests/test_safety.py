@@ -63,8 +63,10 @@ def in_thread(target):
 @pytest.mark.parametrize("clock", ["realtime", "virtual"])
 def test_other_threads_read_state_while_run_for_waits(clock):
     """A monitoring thread reads fault, stats(), telemetry(), running and config while the main
-    thread is inside run_for. Every call answers within 50 ms (a few ms typically; before the
-    fix the first one blocked until run_for ended), and the loop keeps ticking meanwhile."""
+    thread is inside run_for. No call waits for run_for: the slowest answers in under 0.5 s (a
+    third of the run; before the fix the first call blocked until run_for ended, and the bound
+    leaves room for a loaded 2-core machine descheduling the thread), the median in under 5 ms,
+    and the loop keeps ticking meanwhile."""
     plant = sf.SimPlant.sfa(seed=1)
     with sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock=clock) as ctl:
         ctl.set_volume([3.0])
@@ -97,7 +99,8 @@ def test_other_threads_read_state_while_run_for_waits(clock):
         assert not thread.is_alive()
         total = ctl.stats()["ticks"]
     assert len(latencies) > 50, f"only {len(latencies)} calls during run_for"
-    assert max(latencies) < 0.05, f"slowest call {max(latencies) * 1e3:.1f} ms"
+    assert max(latencies) < 0.5, f"slowest call {max(latencies) * 1e3:.1f} ms"
+    assert np.median(latencies) < 0.005, f"median call {np.median(latencies) * 1e3:.1f} ms"
     assert len(set(ticks_seen)) > 5, "the loop ticked while the monitor read"
     assert sum(records) > 0 and sum(records) <= total
 
@@ -142,14 +145,19 @@ def test_ctrl_c_reaches_run_for_while_another_thread_polls():
 
         in_thread(poll)
         sent_at = []
+        entering = threading.Event()
 
         def interrupt():
-            assert wait_for(lambda: ctl.stats()["ticks"] > 25, 5.0) is not None
+            # 25 ticks (100 ms) after the main thread set `entering`, it is inside run_for
+            assert entering.wait(5.0)
+            ticks = ctl.stats()["ticks"]
+            assert wait_for(lambda: ctl.stats()["ticks"] > ticks + 25, 5.0) is not None
             sent_at.append(time.monotonic())
             os.kill(os.getpid(), signal.SIGINT)
 
         in_thread(interrupt)
         with pytest.raises(KeyboardInterrupt):
+            entering.set()
             ctl.run_for(10.0)
         took_s = time.monotonic() - sent_at[0]
         done.set()

@@ -140,20 +140,22 @@ def test_stopping_the_controller_stops_the_device_pumps(sfa_link):
 
 
 def test_a_device_fault_flag_latches_device_fault():
-    """The device's own over-pressure guard (here 100 kPa, below the host's 800) sets its fault
-    flag; the host latches device_fault and commands zero flow."""
-    emu = sf.Emulator(sf.SimPlant.sfa(seed=1), pressure_max_kpa=100.0)
+    """A pump stalls on the bench (a jammed syringe): the device sets its STALL flag, the host
+    latches device_fault and commands zero flow from that record on."""
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
     path = emu.start_pty()
     try:
         with sfa_controller(path) as ctl:
-            ctl.set_volume([3.0])  # ~130 kPa at 3 ml
+            ctl.set_volume([3.0])
+            ctl.run_for(0.5)
+            emu.stall(0)
             took_s = wait_for(lambda: ctl.fault is not None, 3.0)
             ctl.run_for(0.05)
             tel = ctl.telemetry()
             fault = ctl.fault
     finally:
         emu.stop()
-    assert took_s is not None and fault == "device_fault"
+    assert took_s is not None and took_s < 0.1 and fault == "device_fault", (took_s, fault)
     first = np.flatnonzero(tel["fault"] == 5)[0]
-    assert tel["pressure_raw_kpa"][first, 0] > 95.0
+    assert tel["flow_cmd_ml_s"][first - 1, 0] > 0.0, "it was filling"
     assert np.all(tel["flow_cmd_ml_s"][first:] == 0.0)

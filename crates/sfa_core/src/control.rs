@@ -308,11 +308,14 @@ impl ControlStep {
         self.flow_cmd.fill(0.0);
     }
 
-    /// Leave a latched fault, resuming in idle.
+    /// Leave a latched fault, resuming in idle. The filters start again from the next sample:
+    /// after a reconnect the device clock restarts, and what was filtered before the fault is
+    /// stale anyway.
     pub fn clear_fault(&mut self) {
         self.fault = None;
         self.stale_streak = 0;
         self.mode = Mode::Idle;
+        self.primed = false;
     }
 
     /// One tick. Writes the flow command (read it with `flow_cmd`) and the telemetry record

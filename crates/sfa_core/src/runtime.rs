@@ -716,6 +716,7 @@ impl Worker {
 
         'ticks: loop {
             // 1. Wait for the tick's slot.
+            let deadline_ns = origin_ns + slot * period_ns;
             let (lateness_ns, wake_ns) = match self.clock {
                 ClockKind::Virtual => {
                     if !self.wait_for_grant(tick) {
@@ -724,10 +725,9 @@ impl Worker {
                     (0, 0)
                 }
                 ClockKind::Realtime => {
-                    let deadline = origin_ns + slot * period_ns;
-                    rt::sleep_until(deadline, spin_ns);
+                    rt::sleep_until(deadline_ns, spin_ns);
                     let now = rt::now_ns();
-                    (now.saturating_sub(deadline), now)
+                    (now.saturating_sub(deadline_ns), now)
                 }
             };
             if self.shared.shutdown.load(Ordering::Acquire) {
@@ -741,7 +741,7 @@ impl Worker {
                     Command::InjectStall { periods } => stall_periods = periods,
                     Command::ClearFault => {
                         self.step.clear_fault();
-                        link_clock_from_ns = wake_ns;
+                        link_clock_from_ns = deadline_ns;
                     }
                     other => self.apply(other),
                 }
@@ -757,7 +757,11 @@ impl Worker {
                 self.step.latch(fault);
             }
             if let (Some(sampled_ns), Some(limit_ns)) = (sample.host_time_ns, link_timeout_ns) {
-                let age_ns = wake_ns.saturating_sub(sampled_ns.max(link_clock_from_ns));
+                // Age at the tick's deadline, not at its wake: when the whole host stalled, the
+                // loop and the I/O thread woke late together, and the samples waiting in the
+                // port are not yet read. A frozen host still faults: the device's watchdog flag
+                // latches on resume, and the next tick, on time again, judges the link anew.
+                let age_ns = deadline_ns.saturating_sub(sampled_ns.max(link_clock_from_ns));
                 if age_ns > limit_ns {
                     sample.fresh = false; // a late backlog is not new information
                     if self.step.fault().is_none() {

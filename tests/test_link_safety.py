@@ -1,0 +1,319 @@
+"""The serial link's safety, tested from outside: the device in another process over a socat
+pty pair, a host process frozen (SIGSTOP) or killed (SIGKILL) while the emulated pumps move, a
+cable cut and re-plug, a device that reboots, device limits that do not fit the config.
+
+The emulated pumps are the judge (`Emulator.pump_flow_ml_s()`, the flow the device drives its
+pumps at), never the host's own view. Bounds are upper bounds with slack for a loaded 2-core
+machine, each stated as the property it checks; waits are on conditions with deadlines.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import softforce as sf
+
+WATCHDOG_S = 0.1  # the host's default SET_WATCHDOG
+PERIOD_S = 1 / 250
+
+
+def wait_for(condition, timeout_s):
+    """Poll `condition` until it holds or `timeout_s` passes; the time it took, or None."""
+    start = time.monotonic()
+    while time.monotonic() - start < timeout_s:
+        if condition():
+            return time.monotonic() - start
+        time.sleep(0.001)
+    return None
+
+
+def stays(condition, duration_s):
+    """True if `condition` holds at every poll for `duration_s` (a bounded observation)."""
+    end = time.monotonic() + duration_s
+    while time.monotonic() < end:
+        if not condition():
+            return False
+        time.sleep(0.001)
+    return True
+
+
+class Cable:
+    """A socat pty pair with stable link names: `device` for the emulator, `host` for the
+    SerialPlant. `cut()` kills socat (both ends hang up); `plug()` starts it again on the same
+    names, as re-plugging a USB cable brings the same port back."""
+
+    def __init__(self, tmp: Path) -> None:
+        assert shutil.which("socat"), "these tests need socat: apt-get install socat"
+        self.device = str(tmp / "device")
+        self.host = str(tmp / "host")
+        self.proc: subprocess.Popen | None = None
+        self.plug()
+
+    def plug(self) -> None:
+        self.proc = subprocess.Popen(
+            [
+                "socat",
+                f"pty,raw,echo=0,link={self.device}",
+                f"pty,raw,echo=0,link={self.host}",
+            ],
+            stderr=subprocess.DEVNULL,
+        )
+        ready = wait_for(lambda: os.path.exists(self.device) and os.path.exists(self.host), 5)
+        assert ready is not None, "socat made no pty pair in 5 s"
+
+    def cut(self) -> None:
+        self.proc.kill()
+        self.proc.wait(5)
+        for link in (self.device, self.host):  # SIGKILL leaves socat's links behind
+            if os.path.lexists(link):
+                os.unlink(link)
+
+    def close(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.cut()
+
+
+class EmulatorProcess:
+    """`softforce emulate --port DEVICE --plant sfa` in its own process: a pump controller."""
+
+    def __init__(self, port: str) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "softforce", "emulate", "--port", port, "--plant", "sfa"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        banner = self.proc.stdout.readline()
+        assert "softforce emulate" in banner, banner + self.proc.stderr.read()
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+
+
+@pytest.fixture
+def cable(tmp_path):
+    c = Cable(tmp_path)
+    yield c
+    c.close()
+
+
+def sfa_realtime(port: str) -> sf.Controller:
+    """The paper's SFA config over the serial plant at `port`, with the default link settings
+    and real-time options (SCHED_FIFO and mlockall where granted, as a user gets them)."""
+    plant = sf.SerialPlant(port, channels=1)
+    return sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime")
+
+
+# ------------------------------------------------------------------ a device in another process
+
+
+def test_a_device_in_another_process_comes_up_cleanly_20_times(cable):
+    """`softforce emulate` over socat, 20 sessions in a row: each opens, moves the pump 0.3 ml
+    within 2 s without a fault. (Half of such sessions used to latch link_lost at tick 0.)"""
+    for session in range(20):
+        emulator = EmulatorProcess(cable.device)
+        try:
+            with sfa_realtime(cable.host) as ctl:
+                start_ml = None
+
+                def moved():
+                    nonlocal start_ml
+                    tel = ctl.telemetry()
+                    if len(tel) == 0:
+                        return False
+                    start_ml = tel["volume_ml"][0, 0] if start_ml is None else start_ml
+                    return abs(tel["volume_ml"][-1, 0] - start_ml) > 0.3
+
+                ctl.set_volume([2.5 if session % 2 == 0 else 0.5])
+                took = wait_for(lambda: moved() or ctl.fault is not None, 2.0)
+                fault, stats = ctl.fault, ctl.stats()
+            assert fault is None, f"session {session}: fault {fault}, {stats}"
+            assert took is not None, f"session {session}: the pump did not move, {stats}"
+        finally:
+            emulator.close()
+
+
+# ------------------------------------------------------------------ a host frozen or killed
+
+HOST = textwrap.dedent(
+    """
+    import sys
+    import softforce as sf
+    plant = sf.SerialPlant(sys.argv[1], channels=1)
+    with sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime") as ctl:
+        ctl.set_volume([4.5])
+        print("moving", flush=True)
+        for line in sys.stdin:
+            if line.strip() == "fault":
+                print(ctl.fault, flush=True)
+            elif line.strip() == "clear":
+                try:
+                    ctl.clear_fault()
+                    ctl.set_volume([4.5])
+                    print("cleared", flush=True)
+                except sf.SoftforceError as e:
+                    print(f"error {e}", flush=True)
+    """
+)
+
+
+@pytest.fixture
+def host_and_device():
+    """The emulated SFA in this process (the judge); the host in a child process."""
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
+    path = emu.start_pty()
+    host = subprocess.Popen(
+        [sys.executable, "-c", HOST, path],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    assert host.stdout.readline().strip() == "moving"
+    assert wait_for(lambda: emu.pump_flow_ml_s()[0] > 1.0, 2.0) is not None, "pumps not moving"
+    yield emu, host
+    if host.poll() is None:
+        os.kill(host.pid, signal.SIGCONT)
+        host.kill()
+    host.wait(5)
+    emu.stop()
+
+
+def ask(host, line):
+    host.stdin.write(line + "\n")
+    host.stdin.flush()
+    return host.stdout.readline().strip()
+
+
+def test_a_frozen_host_has_its_pumps_stopped_and_they_stay_stopped_until_it_rearms(
+    host_and_device,
+):
+    """SIGSTOP the host while the pumps fill: the device watchdog stops them within its
+    timeout (100 ms, + 2 device periods + CI slack = 250 ms). SIGCONT: the host's backlog does
+    not restart them (they stay at zero for a 0.5 s look, the host reports a latched link fault)
+    until the host re-arms with clear_fault(); then they move again."""
+    emu, host = host_and_device
+    os.kill(host.pid, signal.SIGSTOP)
+    stopped_after = wait_for(lambda: emu.pump_flow_ml_s()[0] == 0.0, 2.0)
+    assert stopped_after is not None and stopped_after < 0.25, stopped_after
+    assert wait_for(lambda: emu.stats()["watchdog_trips"] >= 1, 1.0) is not None
+    assert stays(lambda: emu.pump_flow_ml_s()[0] == 0.0, 0.3), "moved while the host was frozen"
+    os.kill(host.pid, signal.SIGCONT)
+    assert stays(lambda: emu.pump_flow_ml_s()[0] == 0.0, 0.5), "restarted without re-arming"
+    assert ask(host, "fault") in ("link_lost", "device_watchdog")
+    assert ask(host, "clear") == "cleared"
+    assert wait_for(lambda: emu.pump_flow_ml_s()[0] > 0.5, 2.0) is not None, "not re-armed"
+
+
+def test_a_killed_host_has_its_pumps_stopped_within_the_watchdog(host_and_device):
+    emu, host = host_and_device
+    host.kill()
+    stopped_after = wait_for(lambda: emu.pump_flow_ml_s()[0] == 0.0, 2.0)
+    assert stopped_after is not None and stopped_after < 0.25, stopped_after
+    assert stays(lambda: emu.pump_flow_ml_s()[0] == 0.0, 0.5)
+    assert emu.stats()["watchdog_trips"] >= 1
+
+
+# ------------------------------------------------------------------ cut, re-plug, reboot
+
+
+def test_reconnect_after_a_cable_cut_without_a_new_controller(cable):
+    """Cut the cable while the pump moves: link_lost within 100 ms and zero flow. clear_fault()
+    with the cable still cut raises SerialError naming the port and keeps the fault; after the
+    re-plug (the device restarted too) clear_fault() reconnects and the same Controller moves the
+    pump again."""
+    emulator = EmulatorProcess(cable.device)
+    try:
+        with sfa_realtime(cable.host) as ctl:
+            ctl.set_volume([3.0])
+            assert wait_for(lambda: ctl.stats()["ticks"] > 100, 3.0) is not None
+            cable.cut()
+            lost_after = wait_for(lambda: ctl.fault is not None, 1.0)
+            assert ctl.fault == "link_lost" and lost_after < 0.1, (ctl.fault, lost_after)
+            with pytest.raises(sf.SerialError, match=cable.host):
+                ctl.clear_fault()
+            assert ctl.fault == "link_lost"
+            emulator.close()
+            cable.plug()
+            emulator = EmulatorProcess(cable.device)
+            ctl.clear_fault()
+            assert wait_for(lambda: ctl.fault is None, 1.0) is not None
+            ctl.telemetry()
+            ctl.set_volume([1.0])
+            ctl.run_for(1.0)
+            tel = ctl.telemetry()
+            fault = ctl.fault
+        assert fault is None
+        assert np.ptp(tel["volume_ml"][:, 0]) > 0.3, "the pump moved after the reconnect"
+    finally:
+        emulator.close()
+
+
+def test_a_device_that_reboots_latches_device_reset():
+    """Emulator.reset() mid-run (state lost, volumes zero, watchdog unarmed): the host latches
+    device_reset within 100 ms and commands zero flow; clear_fault() re-handshakes and the
+    controller reads the re-zeroed volume."""
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
+    path = emu.start_pty()
+    try:
+        with sfa_realtime(path) as ctl:
+            ctl.set_volume([3.0])
+            ctl.run_for(1.0)
+            emu.reset()
+            reset_after = wait_for(lambda: ctl.fault is not None, 1.0)
+            assert ctl.fault == "device_reset", ctl.fault
+            assert reset_after < 0.1
+            assert wait_for(lambda: emu.pump_flow_ml_s()[0] == 0.0, 0.5) is not None
+            ctl.run_for(0.05)
+            tel = ctl.telemetry()
+            faulted = np.flatnonzero(tel["fault"] != 0)
+            assert np.all(tel["flow_cmd_ml_s"][faulted[0] :] == 0.0)
+            ctl.clear_fault()
+            assert wait_for(lambda: ctl.fault is None, 1.0) is not None
+            ctl.run_for(0.1)
+            volume = ctl.telemetry()["volume_ml"][-1, 0]
+    finally:
+        emu.stop()
+    assert abs(volume) < 0.05, f"volume counter {volume} ml after the reboot"
+
+
+@pytest.mark.parametrize(
+    ("emulator_kw", "field"),
+    [
+        ({"sample_rate_hz": 100}, "rate_hz"),
+        ({"pressure_max_kpa": 300.0}, "pressure_max_kpa"),
+        ({"plant_overrides": {"volume_max_ml": 4.0}}, "volume_max_ml"),
+    ],
+)
+def test_device_limits_that_do_not_fit_the_config_are_refused(emulator_kw, field):
+    """At start, HELLO's limits are checked against the config: a clear ConfigError naming
+    the field and both values, and the plant is not consumed."""
+    overrides = emulator_kw.pop("plant_overrides", {})
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1, **overrides), **emulator_kw)
+    path = emu.start_pty()
+    try:
+        plant = sf.SerialPlant(path, channels=1)
+        cfg = sf.ControllerConfig.sfa_paper()
+        with pytest.raises(sf.ConfigError) as info:
+            sf.Controller(cfg, plant, clock="realtime").start()
+        assert info.value.field == field
+        print(f"\n{info.value}")
+        assert "device" in str(info.value)
+        assert plant.hello() is not None, "the plant was not consumed"
+    finally:
+        emu.stop()
