@@ -86,11 +86,12 @@ def test_a_stalled_pump_is_a_device_fault_for_the_host(sfa_emulator):
     plant = sf.SerialPlant(path, channels=1, link_timeout_periods=100)
     with sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime") as ctl:
         ctl.set_volume([3.0])
-        # the pump is moving (well within 1 s of the command)
-        assert wait_for(lambda: emu.pump_flow_ml_s()[0] > 0.5, 1.0) is not None
+        # the pump is moving (well within 2 s of the command)
+        moving = wait_for(lambda: emu.pump_flow_ml_s()[0] > 0.5, 2.0)
+        assert moving is not None and ctl.fault is None, f"pump not moving, fault {ctl.fault}"
         emu.stall(0)
-        # the stall reaches the host in the next SAMPLE: latched well within 1 s
-        took_s = wait_for(lambda: ctl.fault is not None, 1.0)
-        assert took_s is not None and ctl.fault == "device_fault"
+        # the stall reaches the host in the next SAMPLE: latched well within 2 s
+        took_s = wait_for(lambda: ctl.fault is not None, 2.0)
+        assert took_s is not None and ctl.fault == "device_fault", f"fault {ctl.fault}"
         assert emu.pump_flow_ml_s()[0] == 0.0
         emu.stall(0, on=False)

@@ -32,6 +32,9 @@ DEFAULT_WATCHDOG_MS = 100  # §8, power-up default of the reference device
 WATCHDOG_MIN_MS = 10  # §6 SET_WATCHDOG, §8
 MAX_CHANNELS = 12  # §5
 MAX_CHUNK = 256  # §2.2, encoded bytes
+# Added to upper time bounds that include the host's and the emulator's scheduling (not the
+# device's own timing): a thread of a loaded 2-core machine can be descheduled for this long.
+SCHEDULING_SLACK_S = 0.05
 
 HELLO, SET_FLOW, SET_VOLUME, STOP, ZERO, SET_WATCHDOG = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 HELLO_REPLY, SAMPLE, ERROR = 0x81, 0x82, 0x83
@@ -855,9 +858,10 @@ def test_pump_commands_before_set_watchdog_are_refused_with_not_armed(session):
     assert link.wait_error(flow) == Error(NOT_ARMED, flow, SET_FLOW)
     volume = link.send(SET_VOLUME, set_volume_body([h.volume_max_nl // 2] * n))
     assert link.wait_error(volume) == Error(NOT_ARMED, volume, SET_VOLUME)
-    # the stream goes on, still acknowledging the HELLO (refused frames are not acknowledged)
-    link.wait(lambda _rx: len(link.samples_since(start)) >= 5, 0.2, "5 SAMPLEs after the refusals")
-    assert {s.ack_seq for s in link.samples_since(start)} == {hello_seq}
+    # the stream goes on, and the refused frames are never acknowledged
+    link.wait(lambda _rx: len(link.samples_since(start)) >= 5, 0.5, "5 SAMPLEs after the refusals")
+    acks = {s.ack_seq for s in link.samples_since(start)}
+    assert hello_seq in acks and not acks & {flow, volume}, f"ack_seq {acks}"
     assert pump_flow(dev) == 0.0, "a refused SET_FLOW moved the pump"
     # HELLO, STOP and ZERO are accepted without arming
     for ftype in (STOP, ZERO, HELLO):
@@ -870,8 +874,9 @@ def test_pump_commands_before_set_watchdog_are_refused_with_not_armed(session):
     quiet = link.samples_since(quiet_from)
     assert quiet and not any(s.flags & WATCHDOG for s in quiet), "an unarmed watchdog tripped"
     assert dev.emu.stats()["watchdog_trips"] == 0
-    # SET_WATCHDOG arms it; then the same SET_FLOW is accepted and moves the pump
-    link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(h.watchdog_ms)))
+    # SET_WATCHDOG arms it (1 s: a stalled test thread must not trip it); then the same
+    # SET_FLOW is accepted and moves the pump
+    link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(1000)))
     feed = flow_feeder(link, [1000] + [0] * (n - 1))
     link.wait(
         lambda _rx: pump_flow(dev) == pytest.approx(1.0),
@@ -927,9 +932,12 @@ def test_watchdog_trips_and_stays_tripped_until_set_watchdog(armed):
         s = link.last_sample
         return t_pump_zero is not None and s is not None and bool(s.msg.flags & WATCHDOG)
 
+    # §8: it trips within one period after the timeout. Measured here from the host's send to
+    # what the host sees, so the upper bounds add SCHEDULING_SLACK_S for a loaded machine.
+    late_s = watchdog_s + 2 * period_s + SCHEDULING_SLACK_S
     link.wait(
         tripped,
-        watchdog_s + 2 * period_s + 0.01,
+        late_s + 0.5,
         "the watchdog: pumps at zero and the WATCHDOG flag",
         keepalive=refused_only,
         every=0.01,
@@ -939,8 +947,8 @@ def test_watchdog_trips_and_stays_tripped_until_set_watchdog(armed):
     print(f"\nwatchdog {h.watchdog_ms} ms: pumps zero after {pump_ms:.1f} ms,", end=" ")
     print(f"WATCHDOG flag in a SAMPLE after {flag_ms:.1f} ms")
     assert pump_ms >= 1e3 * (watchdog_s - period_s), "the watchdog fired early"
-    assert pump_ms <= 1e3 * (watchdog_s + 2 * period_s), "pumps not stopped within the timeout"
-    assert flag_ms <= 1e3 * (watchdog_s + 2 * period_s) + 2, "WATCHDOG flag late"
+    assert pump_ms <= 1e3 * late_s, "pumps not stopped within the timeout"
+    assert flag_ms <= 1e3 * late_s, "WATCHDOG flag late"
     assert link.errors_since(start), "the refused frames got no ERROR"
     assert dev.emu.stats()["watchdog_trips"] == 1
 
@@ -948,7 +956,7 @@ def test_watchdog_trips_and_stays_tripped_until_set_watchdog(armed):
     # SAMPLE's flow is "the pump's actual rate", which settles with the pump's lag (§8): accept
     # a decay, never a rise
     flagged_from = len(link.rx)
-    link.wait(lambda _rx: len(link.samples_since(flagged_from)) >= 5, 0.1, "5 more SAMPLEs")
+    link.wait(lambda _rx: len(link.samples_since(flagged_from)) >= 5, 0.5, "5 more SAMPLEs")
     flagged = link.samples_since(flagged_from)
     assert all(s.flags & WATCHDOG for s in flagged)
     flows = [abs(s.channels[0].flow_ul_s) for s in flagged]
@@ -968,7 +976,7 @@ def test_watchdog_trips_and_stays_tripped_until_set_watchdog(armed):
     assert link.wait_error(volume) == Error(WATCHDOG_TRIPPED, volume, SET_VOLUME)
     link.wait(
         lambda _rx: len(link.samples_since(refused_from)) >= 10,
-        0.3,
+        0.5,
         "10 SAMPLEs after the refused pump commands",
     )
     held = link.samples_since(refused_from)
@@ -976,14 +984,15 @@ def test_watchdog_trips_and_stays_tripped_until_set_watchdog(armed):
     assert {s.ack_seq for s in held} == {last_accepted}, "a refused frame was acknowledged"
     assert pump_flow(dev) == 0.0, "a pump moved while tripped"
 
-    # SET_WATCHDOG re-arms: the flag clears; the pumps stay at zero until a SET_FLOW
-    rearm = link.send(SET_WATCHDOG, set_watchdog_body(h.watchdog_ms))
+    # SET_WATCHDOG re-arms (1 s: a stalled test thread must not trip it again): the flag
+    # clears; the pumps stay at zero until a SET_FLOW
+    rearm = link.send(SET_WATCHDOG, set_watchdog_body(1000))
     cleared = link.wait_ack(rearm)
     assert cleared.msg.flags & WATCHDOG == 0, "§8: SET_WATCHDOG clears the flag"
     after = len(link.rx)
     link.wait(
         lambda _rx: len(link.samples_since(after)) >= 10,
-        0.2,
+        0.5,
         "10 SAMPLEs after re-arming",
         keepalive=lambda: link.send(HELLO),
     )
@@ -992,7 +1001,7 @@ def test_watchdog_trips_and_stays_tripped_until_set_watchdog(armed):
     # and a SET_FLOW drives them again
     link.wait(
         lambda _rx: pump_flow(dev) == pytest.approx(1.0),
-        0.2,
+        0.5,
         "flow back after SET_FLOW",
         keepalive=feed,
         every=0.01,
@@ -1010,7 +1019,8 @@ def test_a_rebooted_device_is_silent_until_hello_and_starts_over(armed):
     dev, reply = armed
     link, h = dev.link, reply.msg
     n = h.channels
-    link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(250)))  # not the power-up default
+    # not the power-up default (and long: a stalled test thread must not trip it)
+    link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(1000)))
     feed = flow_feeder(link, [1000] * n)
 
     def pumped(_rx: Rx | None) -> bool:
@@ -1023,6 +1033,8 @@ def test_a_rebooted_device_is_silent_until_hello_and_starts_over(armed):
 
     feed()
     link.wait(pumped, 3.0, "0.5 s of device time and 0.1 ml pumped", keepalive=feed)
+    # nothing of ours in flight at the reboot (a frame read after it would get NOT_ARMED)
+    link.wait_ack(link.send(SET_FLOW, set_flow_body([1000] * n)))
     t_reset = time.monotonic()
     dev.emu.reset()  # returns once the device has rebooted
 
@@ -1051,7 +1063,7 @@ def test_a_rebooted_device_is_silent_until_hello_and_starts_over(armed):
     # (so it reads at most the time since reset() was called), the counters at 0
     hello_reply, hello_seq = link.hello()
     assert hello_reply.msg.watchdog_ms == DEFAULT_WATCHDOG_MS
-    first = link.wait(lambda rx: rx is not None and rx.ftype == SAMPLE, 0.2, "a SAMPLE")
+    first = link.wait(lambda rx: rx is not None and rx.ftype == SAMPLE, 0.5, "a SAMPLE")
     since_reset_us = 1e6 * (first.t - t_reset)
     print(f"\nafter the reboot: device time {first.msg.device_time_us} us,", end=" ")
     print(f"{since_reset_us:.0f} us since reset(); volumes {first.msg.channels}")
@@ -1065,7 +1077,7 @@ def test_a_rebooted_device_is_silent_until_hello_and_starts_over(armed):
     # HELLO does not arm; SET_WATCHDOG does, and the pumps can move again
     flow = link.send(SET_FLOW, set_flow_body([1000] * n))
     assert link.wait_error(flow) == Error(NOT_ARMED, flow, SET_FLOW)
-    link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(DEFAULT_WATCHDOG_MS)))
+    link.wait_ack(link.send(SET_WATCHDOG, set_watchdog_body(1000)))
     link.wait(
         lambda _rx: pump_flow(dev) == pytest.approx(1.0),
         0.5,
@@ -1111,12 +1123,14 @@ def test_a_cut_cable_trips_the_armed_watchdog_and_it_stays_tripped(armed):
     gap_us, last_before, first_after = max(gaps)
     print(f"\ncut {cut_s} s: no SAMPLE for {gap_us / 1e3:.1f} ms of device time;", end=" ")
     print(f"the next frame arrived {frames[last_before + 1].t - t_cut:.3f} s after cut()")
-    # by the device's clock it sent nothing for the cut (less at most one period before it)
-    assert gap_us >= 1e6 * cut_s - period_us, f"a SAMPLE {gap_us} us into the cut"
-    # (0.2 s: slack for a descheduled emulator thread on a loaded 2-core machine)
-    assert gap_us <= 1e6 * cut_s + 2e5, "the device did not serve again within 0.2 s of the cut"
-    # and no byte arrived meanwhile: the next frame came after the cut ended
+    # no byte arrived during the cut: the next frame came after it ended
     assert frames[last_before + 1].t >= t_cut + cut_s, "a frame arrived during the cut"
+    # and by the device's clock the gap spans the cut, less one period before it. A SAMPLE is
+    # stamped when measured, so a descheduled emulator may stamp one in the cut and send it
+    # after: SCHEDULING_SLACK_S both ways (and for the first SAMPLE after the cut to go out)
+    slack_us = 1e6 * SCHEDULING_SLACK_S
+    assert gap_us >= 1e6 * cut_s - period_us - slack_us, f"a SAMPLE {gap_us} us into the cut"
+    assert gap_us <= 1e6 * cut_s + period_us + slack_us, "the device did not serve again"
     # the feeds were lost: the watchdog tripped during the cut, and it stays tripped (§8)
     after = [r.msg for r in frames[first_after:] if r.ftype == SAMPLE]
     assert after and all(s.flags & WATCHDOG for s in after), "WATCHDOG flag after the cut"

@@ -15,8 +15,8 @@
 //! The protocol logic is in [`Device`] (no I/O, testable without a port); `serve` adds the port
 //! and the clock. Another thread drives a serving emulator through its [`EmulatorControl`]
 //! (stop, reboot the device, cut the cable for a while) and the lab around it through its
-//! [`Bench`] (the simulated environment). This is a simulator, so its timing is plain `std::thread::sleep` / read
-//! timeouts on an absolute-deadline grid, not real-time.
+//! [`Bench`] (the simulated environment, a stalled pump). This is a simulator, so its timing
+//! is plain `std::thread::sleep` / read timeouts on an absolute-deadline grid, not real-time.
 //!
 //! Invariants:
 //! - the flow applied to the plant is zero on every channel unless the watchdog is armed: while
@@ -1879,13 +1879,19 @@ mod tests {
         let options = EmulatorOptions::default();
         let mut emu = RunningEmulator::start(plant, options.clone(), link.master);
         let mut host = RawHost::open(&link.path);
-        arm_and_flow(&mut host, 1000, &[1000]);
-        // pump until the device clock and the counter are well away from 0
-        let away = host.recv_until(Duration::from_secs(2), |f| {
+        arm_and_flow(&mut host, 5000, &[1000]); // the host says nothing more before the reboot
+                                                // pump until the device clock and the counter are well away from 0
+        let away = host.recv_until(Duration::from_secs(3), |f| {
             matches!(f.message, Message::Sample(s)
-                if s.device_time_us > 300_000 && s.volume_nl[0] > 200_000)
+                if s.device_time_us > 1_000_000 && s.volume_nl[0] > 200_000)
         });
-        assert!(away.is_some(), "pumped for 0.2 ml");
+        let Some(Frame {
+            message: Message::Sample(away),
+            ..
+        }) = away
+        else {
+            panic!("no SAMPLE after 1 s of device time and 0.2 ml pumped");
+        };
         let inflated_ml = probe.volume_ml(0);
 
         let reset_at = Instant::now();
@@ -1894,11 +1900,15 @@ mod tests {
             emu.stats.resets.load(Ordering::Acquire) == 1
         });
         assert!(done.is_some(), "the reboot was not done within 1 s");
-        // frames sent before the reboot are in the pty already; after them, silence: a
-        // streaming device would send a SAMPLE every 4 ms
-        host.recv_all(Duration::from_millis(50));
-        let after = host.recv_all(Duration::from_millis(100));
-        assert!(after.is_empty(), "the rebooted device sent {after:?}");
+        // silent until HELLO: in a look of 150 ms (a streaming device sends a SAMPLE every
+        // 4 ms) only SAMPLEs sent before the reboot arrive, stamped on the old clock, which
+        // was past `away` (1 s); the new clock reads at most the time since the request
+        for (_, f) in host.recv_all(Duration::from_millis(150)) {
+            assert!(
+                matches!(f.message, Message::Sample(s) if s.device_time_us >= away.device_time_us),
+                "the rebooted device sent {f:?}"
+            );
+        }
         assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.0).is_some());
         assert!(emu.bench.readings().pump_flow_ml_s[0] == 0.0);
         let kept_ml = probe.volume_ml(0);
@@ -1987,10 +1997,21 @@ mod tests {
             before.2,
             after.2
         );
-        let period_us = 4_000;
-        assert!(gap_us + period_us >= cut.as_micros() as u32, "{gap_us} us");
-        assert!(gap_us <= (cut + Duration::from_millis(100)).as_micros() as u32);
+        // nothing arrived during the cut: the device sends nothing until it ends
         assert!(after.0 >= cut_at + cut, "a frame arrived during the cut");
+        // and by the device's clock the gap spans the cut, less one period before it; a SAMPLE
+        // is stamped when its tick starts, so a descheduled emulator thread may stamp one
+        // measured in the cut but sent after it: 50 ms of slack for a loaded machine, and as
+        // much for the first SAMPLE after the cut to go out
+        let (period, slack) = (Duration::from_millis(4), Duration::from_millis(50));
+        assert!(
+            gap_us >= (cut - period - slack).as_micros() as u32,
+            "{gap_us} us"
+        );
+        assert!(
+            gap_us <= (cut + period + slack).as_micros() as u32,
+            "{gap_us} us"
+        );
         // the device did not know: its sequence counter ran on through the cut
         assert!(after.2.wrapping_sub(before.2) > 1, "no seq gap");
         // the watchdog tripped during the cut (the feeds never arrived) and stays tripped

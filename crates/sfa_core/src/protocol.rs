@@ -51,8 +51,9 @@ pub mod frame_type {
     pub const ERROR: u8 = 0x83;
 }
 
-/// Decimal exponents of the protocol's units (unchanged since v1), relative to the project's base units (s, kPa, ml, ml/s):
-/// one LSB is `10^exp` base units. The HELLO reply repeats them so a client can verify them.
+/// Decimal exponents of the protocol's units (unchanged since v1), relative to the project's
+/// base units (s, kPa, ml, ml/s): one LSB is `10^exp` base units. The HELLO reply repeats them
+/// so a client can verify them.
 pub mod unit_exp {
     /// Device timestamps: microseconds.
     pub const TIME: i8 = -6;
