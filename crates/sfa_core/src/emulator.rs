@@ -62,6 +62,10 @@ pub struct EmulatorOptions {
     pub volume_target_tau_s: f64,
     /// Test aid: flip one bit in every n-th frame the device sends (0 = never).
     pub corrupt_every_n_frames: u32,
+    /// SCHED_FIFO priority asked for the serving thread (0 = none), best effort. Pump firmware
+    /// is hard real-time; an emulator sharing a machine with its host must not be the one that
+    /// stalls. Default 70: below the host's loop (80) and its I/O thread (79).
+    pub fifo_priority: i32,
 }
 
 impl Default for EmulatorOptions {
@@ -75,6 +79,7 @@ impl Default for EmulatorOptions {
             volume_max_ml: 25.0,
             volume_target_tau_s: 0.1,
             corrupt_every_n_frames: 0,
+            fifo_priority: 70,
         }
     }
 }
@@ -82,6 +87,12 @@ impl Default for EmulatorOptions {
 impl EmulatorOptions {
     /// Check every field against the rule the wire format or the physics imposes.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        if !(0..=99).contains(&self.fifo_priority) {
+            return Err(ConfigError::new(
+                "fifo_priority",
+                "must be in 0..=99 (0: no real-time priority)",
+            ));
+        }
         let fits_i16 = |x: f64, scale: f64| (x * scale).abs() <= i16::MAX as f64;
         let fits_i32 = |x: f64| (x * 1e6).abs() <= i32::MAX as f64;
         if !(1..=2000).contains(&self.sample_rate_hz) {
@@ -154,6 +165,8 @@ pub struct EmulatorStats {
     pub cut_bytes_dropped: AtomicU64,
     /// Frames the device sent into a cut cable (lost; its sequence counter ran on).
     pub cut_frames_dropped: AtomicU64,
+    /// SCHED_FIFO priority the serving thread got (0: none granted or asked).
+    pub fifo_priority: AtomicU64,
 }
 
 /// A plain copy of [`EmulatorStats`].
@@ -173,6 +186,7 @@ pub struct EmulatorStatsSnapshot {
     pub resets: u64,
     pub cut_bytes_dropped: u64,
     pub cut_frames_dropped: u64,
+    pub fifo_priority: u64,
 }
 
 impl EmulatorStats {
@@ -193,6 +207,7 @@ impl EmulatorStats {
             resets: get(&self.resets),
             cut_bytes_dropped: get(&self.cut_bytes_dropped),
             cut_frames_dropped: get(&self.cut_frames_dropped),
+            fifo_priority: get(&self.fifo_priority),
         }
     }
 }
@@ -789,6 +804,7 @@ impl Emulator {
     /// any partial frame it was receiving. I/O errors are counted, never fatal: a host may
     /// come and go.
     pub fn serve(&mut self, mut port: Box<dyn SerialPort>) -> Result<(), CoreError> {
+        self.ask_for_realtime();
         let mut clock = DeviceClock::start_at(Instant::now(), self.device.options.period());
         let mut decoder = FrameDecoder::new();
         let mut rx = [0u8; 512];
@@ -797,7 +813,13 @@ impl Emulator {
             if self.control.take_reset() {
                 self.reboot(&mut clock, &mut decoder, now);
             }
-            self.device.check_watchdog(now);
+            if self.device.watchdog_deadline().is_some_and(|w| now >= w) {
+                // A device's UART takes bytes as they arrive; this emulator is an ordinary
+                // process that may have been descheduled past the deadline with the host's
+                // frames waiting in the port. Read them before judging the host silent.
+                self.receive_waiting(port.as_mut(), &mut decoder, &mut rx);
+            }
+            self.device.check_watchdog(Instant::now());
             if now >= clock.next_tick {
                 self.tick_due(port.as_mut(), &mut clock, now);
                 continue;
@@ -819,6 +841,23 @@ impl Emulator {
         Ok(())
     }
 
+    /// SCHED_FIFO for the serving thread where granted (see `EmulatorOptions::fifo_priority`).
+    fn ask_for_realtime(&self) {
+        let priority = self.device.options.fifo_priority;
+        if priority <= 0 {
+            return;
+        }
+        let report = crate::rt::apply(&crate::rt::RealtimeOptions {
+            fifo_priority: priority,
+            ..crate::rt::RealtimeOptions::none()
+        });
+        let granted = report.fifo_priority.map_or(0, |p| p as u64);
+        self.device
+            .stats
+            .fifo_priority
+            .store(granted, Ordering::Relaxed);
+    }
+
     /// The device reboots: its state as at power-up, its clock and its send counter from 0,
     /// its receive buffer empty. The robot (the plant) is untouched.
     fn reboot(&mut self, clock: &mut DeviceClock, decoder: &mut FrameDecoder, now: Instant) {
@@ -826,6 +865,21 @@ impl Emulator {
         self.tx_seq = 0;
         *clock = DeviceClock::start_at(now, clock.period);
         decoder.reset();
+    }
+
+    /// Every byte already waiting in the port (bounded: a host cannot keep it reading).
+    fn receive_waiting(
+        &mut self,
+        port: &mut dyn SerialPort,
+        decoder: &mut FrameDecoder,
+        rx: &mut [u8],
+    ) {
+        for _ in 0..MAX_WAITING_READS {
+            match read_some(port, rx, Duration::ZERO) {
+                Ok(n) if n > 0 => self.receive(port, decoder, &rx[..n]),
+                _ => return,
+            }
+        }
     }
 
     /// Bytes read from the port: decoded and answered, unless the cable is cut.
@@ -904,6 +958,10 @@ impl Emulator {
         true
     }
 }
+
+/// Most reads of already-waiting bytes before the watchdog is judged (512 bytes each: far
+/// more than a watchdog timeout of host frames).
+const MAX_WAITING_READS: usize = 64;
 
 /// Most periods the physics catches up in one tick after the emulator fell behind.
 const MAX_CATCH_UP_STEPS: u32 = 25;

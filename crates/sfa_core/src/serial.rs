@@ -1015,7 +1015,7 @@ impl Link {
                 &self.port_name,
                 format!(
                     "device reports unit exponents time/pressure/volume/flow = {}/{}/{}/{}; \
-                     protocol v1 requires {}/{}/{}/{}",
+                     protocol v{PROTOCOL_VERSION} requires {}/{}/{}/{}",
                     h.time_exp,
                     h.pressure_exp,
                     h.volume_exp,

@@ -721,6 +721,7 @@ impl PyEmulator {
             d.set_item("write_errors", s.write_errors)?;
             d.set_item("read_errors", s.read_errors)?;
             d.set_item("skipped_periods", s.skipped_periods)?;
+            d.set_item("fifo_priority", s.fifo_priority)?;
             d.set_item("resets", s.resets)?;
             d.set_item("cut_bytes_dropped", s.cut_bytes_dropped)?;
             d.set_item("cut_frames_dropped", s.cut_frames_dropped)?;
