@@ -15,8 +15,10 @@ clears it as a user would:
   starve  nobody reads telemetry for the whole cycle (the bound on held records must hold)
 
 It prints one table: ticks, skipped slots, overruns, faults latched and cleared by kind, frames
-bad, records read and dropped, and resident memory at start and end. Memory must stay flat:
-telemetry held for Python is bounded by telemetry_capacity whatever the script does.
+bad, records read and dropped (capacity 2000 records: a starved cycle drops the oldest), and
+resident memory at the start, after the first round of faults and at the end. Memory must stay
+flat after that round (within 5 MB): telemetry held for Python is bounded by telemetry_capacity
+whatever the script does. The exit code is 1 when it grew.
 """
 
 from __future__ import annotations
@@ -60,13 +62,13 @@ def main() -> int:
     emu = sf.Emulator(sf.SimPlant.sfa(seed=1), corrupt_every_n_frames=10)
     path = emu.start_pty()
     cfg = sf.ControllerConfig.sfa_paper()
-    cfg.telemetry_capacity = 20_000  # 80 s at 250 Hz: a cycle's records and then some
+    cfg.telemetry_capacity = 2_000  # 8 s at 250 Hz: a starved 12 s cycle must drop and count
     plant = sf.SerialPlant(path, channels=1, link_timeout_periods=10)
     latched: collections.Counter[str] = collections.Counter()
     cleared: collections.Counter[str] = collections.Counter()
     records = 0
     clear_errors: list[str] = []
-    rss_start = rss_end = float("nan")
+    rss_initial = rss_start = rss_end = float("nan")
     end_at = time.monotonic() + args.minutes * 60
     with sf.Controller(cfg, plant, clock="realtime") as ctl:
 
@@ -94,7 +96,7 @@ def main() -> int:
         ctl.set_force([3.0])
         ctl.run_for(2.0)
         records += len(ctl.telemetry())
-        rss_start = rss_mb()
+        rss_initial = rss_mb()
         cycle = 0
         while time.monotonic() < end_at:
             kind = SCHEDULE[cycle % len(SCHEDULE)]
@@ -116,6 +118,11 @@ def main() -> int:
                     recover()
                 if kind != "starve":
                     records += len(ctl.telemetry())
+            if cycle == len(SCHEDULE):
+                # The baseline: after one round of every fault. The first extra Python thread
+                # (the e-stop's) maps an 8 MB stack, locked by mlockall(MCL_FUTURE) and kept by
+                # glibc for the next threads: a one-time step, not growth.
+                rss_start = rss_mb()
             print(
                 f"  {time.monotonic() - end_at + args.minutes * 60:6.0f} s  cycle {cycle:3d} "
                 f"{kind:6s} ticks {ctl.stats()['ticks']:7d}  rss {rss_mb():6.1f} MB",
@@ -140,15 +147,18 @@ def main() -> int:
         ("device watchdog trips", device["watchdog_trips"]),
         ("records read / dropped", f"{records} / {stats['telemetry_dropped']}"),
         ("records read + dropped == ticks", records + stats["telemetry_dropped"] == stats["ticks"]),
-        ("resident memory start / end (MB)", f"{rss_start:.1f} / {rss_end:.1f}"),
+        (
+            "resident memory initial / after round 1 / end (MB)",
+            f"{rss_initial:.1f} / {rss_start:.1f} / {rss_end:.1f}",
+        ),
     ]
     print("\n| soak | value |\n|---|---|")
     for name, value in rows:
         print(f"| {name} | {value} |")
     if clear_errors:
         print("\nclear_fault errors:", *sorted(set(clear_errors)), sep="\n  ")
-    flat = rss_end - rss_start < 20.0
-    print(f"\nmemory {'flat' if flat else 'GREW'}: {rss_end - rss_start:+.1f} MB")
+    flat = rss_end - rss_start < 5.0
+    print(f"\nmemory {'flat' if flat else 'GREW'} after round 1: {rss_end - rss_start:+.1f} MB")
     return 0 if flat else 1
 
 

@@ -319,3 +319,11 @@ def test_cli_calibrate_on_a_missing_port_says_so(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "/dev/ttyUSB7" in err and "softforce calibrate" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_calibration_is_reachable_as_the_readme_says():
+    """The README calls softforce.calibration.calibrate(ctl) after `import softforce`."""
+    import softforce
+
+    assert callable(softforce.calibration.calibrate)
+    assert softforce.calibration.Calibration is not None

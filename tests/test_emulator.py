@@ -7,21 +7,11 @@ property it checks.
 """
 
 import math
-import time
 
 import pytest
+from waiting import wait_for
 
 import softforce as sf
-
-
-def wait_for(condition, timeout_s):
-    """Poll `condition` until it holds or `timeout_s` passes; returns the time it took or None."""
-    start = time.monotonic()
-    while time.monotonic() - start < timeout_s:
-        if condition():
-            return time.monotonic() - start
-        time.sleep(0.001)
-    return None
 
 
 @pytest.fixture

@@ -15,36 +15,16 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from waiting import stays, wait_for
 
 import softforce as sf
 
 WATCHDOG_S = 0.1  # the host's default SET_WATCHDOG
 PERIOD_S = 1 / 250
-
-
-def wait_for(condition, timeout_s):
-    """Poll `condition` until it holds or `timeout_s` passes; the time it took, or None."""
-    start = time.monotonic()
-    while time.monotonic() - start < timeout_s:
-        if condition():
-            return time.monotonic() - start
-        time.sleep(0.001)
-    return None
-
-
-def stays(condition, duration_s):
-    """True if `condition` holds at every poll for `duration_s` (a bounded observation)."""
-    end = time.monotonic() + duration_s
-    while time.monotonic() < end:
-        if not condition():
-            return False
-        time.sleep(0.001)
-    return True
 
 
 class Cable:

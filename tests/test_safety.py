@@ -17,22 +17,13 @@ import time
 
 import numpy as np
 import pytest
+from waiting import wait_for
 
 import softforce as sf
 from softforce.telemetry import FAULTS, VOLUME_GUARD
 
 PERIOD_S = 1 / 250
 CODE = {name: code for code, name in FAULTS.items() if name}
-
-
-def wait_for(condition, timeout_s):
-    """Poll `condition` until it holds or `timeout_s` passes; the time it took, or None."""
-    start = time.monotonic()
-    while time.monotonic() - start < timeout_s:
-        if condition():
-            return time.monotonic() - start
-        time.sleep(0.001)
-    return None
 
 
 def realtime(plant=None, cfg=None, **cfg_overrides):

@@ -12,20 +12,11 @@ import time
 
 import numpy as np
 import pytest
+from waiting import wait_for
 
 import softforce as sf
 
 LINK_PATIENT = 100  # periods (0.4 s at 250 Hz) before link_lost, for tests not about the link
-
-
-def wait_for(condition, timeout_s):
-    """Poll `condition` until it holds or `timeout_s` passes; returns the time it took or None."""
-    start = time.monotonic()
-    while time.monotonic() - start < timeout_s:
-        if condition():
-            return time.monotonic() - start
-        time.sleep(0.001)
-    return None
 
 
 def sfa_controller(path, link_timeout_periods=LINK_PATIENT):

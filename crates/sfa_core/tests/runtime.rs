@@ -10,16 +10,15 @@ use sfa_core::telemetry;
 use sfa_core::ControllerConfig;
 use sfa_core::CoreError;
 
+/// The loop on a simulated plant, asking for no real-time privileges.
+fn start(cfg: ControllerConfig, plant: SimPlant, clock: ClockKind) -> LoopHandle {
+    LoopHandle::start(cfg, Box::new(plant), clock, RealtimeOptions::none()).unwrap()
+}
+
 #[test]
 fn virtual_clock_runs_exactly_the_granted_ticks() {
     let cfg = ControllerConfig::sfa_paper();
-    let h = LoopHandle::start(
-        cfg,
-        Box::new(SimPlant::sfa(1)),
-        ClockKind::Virtual,
-        RealtimeOptions::none(),
-    )
-    .unwrap();
+    let h = start(cfg, SimPlant::sfa(1), ClockKind::Virtual);
     h.run_ticks(1000, || true).unwrap();
     h.run_ticks(1, || true).unwrap();
     let flat = h.take_telemetry();
@@ -43,13 +42,7 @@ fn realtime_clock_skips_and_counts_every_missed_slot() {
     // and flagged records match counted overruns the same way. No slot is ever replayed.
     let mut cfg = ControllerConfig::see_paper();
     cfg.rate_hz = 1000.0;
-    let h = LoopHandle::start(
-        cfg,
-        Box::new(SimPlant::see(1)),
-        ClockKind::Realtime,
-        RealtimeOptions::none(),
-    )
-    .unwrap();
+    let h = start(cfg, SimPlant::see(1), ClockKind::Realtime);
     h.wait(Duration::from_millis(400), || true).unwrap();
     h.stop();
     let layout = h.layout();
@@ -94,13 +87,11 @@ fn realtime_clock_skips_and_counts_every_missed_slot() {
 
 #[test]
 fn stop_returns_promptly_and_is_idempotent() {
-    let h = LoopHandle::start(
+    let h = start(
         ControllerConfig::sfa_paper(),
-        Box::new(SimPlant::sfa(1)),
+        SimPlant::sfa(1),
         ClockKind::Realtime,
-        RealtimeOptions::none(),
-    )
-    .unwrap();
+    );
     let start = Instant::now();
     h.stop();
     h.stop();
@@ -111,13 +102,11 @@ fn stop_returns_promptly_and_is_idempotent() {
 
 #[test]
 fn stop_from_another_thread_ends_a_wait_within_a_period() {
-    let h = LoopHandle::start(
+    let h = start(
         ControllerConfig::sfa_paper(),
-        Box::new(SimPlant::sfa(1)),
+        SimPlant::sfa(1),
         ClockKind::Realtime,
-        RealtimeOptions::none(),
-    )
-    .unwrap();
+    );
     std::thread::scope(|s| {
         let waiter = s.spawn(|| {
             let result = h.wait(Duration::from_secs(10), || true);
@@ -139,13 +128,7 @@ fn stop_from_another_thread_ends_a_wait_within_a_period() {
 #[test]
 fn estop_latches_at_the_next_tick_and_clear_fault_leaves_it() {
     let cfg = ControllerConfig::sfa_paper();
-    let h = LoopHandle::start(
-        cfg,
-        Box::new(SimPlant::sfa(1)),
-        ClockKind::Virtual,
-        RealtimeOptions::none(),
-    )
-    .unwrap();
+    let h = start(cfg, SimPlant::sfa(1), ClockKind::Virtual);
     h.set_volume(&[4.0]).unwrap();
     h.run_ticks(100, || true).unwrap();
     h.estop();
@@ -170,13 +153,11 @@ fn estop_latches_at_the_next_tick_and_clear_fault_leaves_it() {
 
 #[test]
 fn a_panic_in_the_loop_is_reported_and_nothing_spins() {
-    let h = LoopHandle::start(
+    let h = start(
         ControllerConfig::sfa_paper(),
-        Box::new(SimPlant::sfa(1)),
+        SimPlant::sfa(1),
         ClockKind::Virtual,
-        RealtimeOptions::none(),
-    )
-    .unwrap();
+    );
     h.run_ticks(50, || true).unwrap();
     h.send(Command::InjectPanic).unwrap();
     let result = h.run_ticks(50, || true);
@@ -193,13 +174,11 @@ fn a_panic_in_the_loop_is_reported_and_nothing_spins() {
 
 #[test]
 fn an_injected_stall_skips_slots_on_the_virtual_clock_and_the_books_balance() {
-    let h = LoopHandle::start(
+    let h = start(
         ControllerConfig::sfa_paper(),
-        Box::new(SimPlant::sfa(1)),
+        SimPlant::sfa(1),
         ClockKind::Virtual,
-        RealtimeOptions::none(),
-    )
-    .unwrap();
+    );
     h.run_ticks(10, || true).unwrap();
     h.send(Command::InjectStall { periods: 3 }).unwrap();
     h.run_ticks(10, || true).unwrap();

@@ -4,7 +4,7 @@
 //! wait (`Python::detach`), checking for signals so Ctrl-C stops a long run. No control logic
 //! lives here.
 
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
@@ -341,8 +341,8 @@ impl PySimPlant {
 
     /// True while no Controller has taken this plant.
     #[getter]
-    fn available(&self) -> bool {
-        self.plant.lock().map(|p| p.is_some()).unwrap_or(false)
+    fn available(&self, py: Python<'_>) -> bool {
+        guard(py, &self.plant).is_some()
     }
 
     /// Every parameter with its value(s).
@@ -401,21 +401,29 @@ impl PySimPlant {
 }
 
 impl PySimPlant {
-    fn take(&self) -> PyResult<Box<dyn Plant>> {
+    fn take(&self, py: Python<'_>) -> PyResult<Box<dyn Plant>> {
         take_plant(
+            py,
             &self.plant,
             "this SimPlant already drives a Controller; make a new SimPlant",
         )
     }
 }
 
+/// Lock a mutex of the binding without holding the GIL while waiting for it (pyo3's
+/// `lock_py_attached`), so no lock can deadlock against the interpreter. A poisoned lock still
+/// holds consistent data here (each critical section is a plain move or copy).
+fn guard<'a, T>(py: Python<'_>, m: &'a Mutex<T>) -> MutexGuard<'a, T> {
+    m.lock_py_attached(py).unwrap_or_else(|e| e.into_inner())
+}
+
 /// Move the plant out of its Python wrapper (a plant drives one Controller or Emulator).
 fn take_plant<P: Plant + 'static>(
+    py: Python<'_>,
     slot: &Mutex<Option<P>>,
     already_taken: &str,
 ) -> PyResult<Box<dyn Plant>> {
-    slot.lock()
-        .unwrap_or_else(|e| e.into_inner())
+    guard(py, slot)
         .take()
         .map(|p| Box::new(p) as Box<dyn Plant>)
         .ok_or_else(|| ControllerError::new_err(already_taken.to_string()))
@@ -471,14 +479,14 @@ impl PySerialPlant {
     }
 
     #[getter]
-    fn available(&self) -> bool {
-        self.plant.lock().map(|p| p.is_some()).unwrap_or(false)
+    fn available(&self, py: Python<'_>) -> bool {
+        guard(py, &self.plant).is_some()
     }
 
     /// What the device said in its HELLO reply (None once a Controller has taken the plant).
     fn hello<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
-        let guard = self.plant.lock().unwrap_or_else(|e| e.into_inner());
-        let Some(plant) = guard.as_ref() else {
+        let slot = guard(py, &self.plant);
+        let Some(plant) = slot.as_ref() else {
             return Ok(None);
         };
         let h = plant.hello();
@@ -496,8 +504,9 @@ impl PySerialPlant {
 }
 
 impl PySerialPlant {
-    fn take(&self) -> PyResult<Box<dyn Plant>> {
+    fn take(&self, py: Python<'_>) -> PyResult<Box<dyn Plant>> {
         take_plant(
+            py,
             &self.plant,
             "this SerialPlant already drives a Controller; open the port again",
         )
@@ -548,7 +557,7 @@ impl PyEmulator {
         };
         options.validate().map_err(|e| config_error(py, &e))?;
         Ok(Self {
-            plant: Mutex::new(Some(plant.borrow().take()?)),
+            plant: Mutex::new(Some(plant.borrow().take(py)?)),
             options,
             control: Arc::new(EmulatorControl::new()),
             stats: Mutex::new(None),
@@ -589,7 +598,7 @@ impl PyEmulator {
         let mut signal = None;
         py.detach(|| {
             let mut keep_going = signal_checker(&mut signal);
-            while keep_going() && self.running() {
+            while keep_going() && Python::attach(|py| self.running(py)) {
                 std::thread::sleep(Duration::from_millis(50));
             }
         });
@@ -603,7 +612,7 @@ impl PyEmulator {
     /// Stop serving and join the thread (the port closes: a host sees the link drop).
     fn stop(&self, py: Python<'_>) {
         self.control.stop();
-        let thread = self.thread.lock().unwrap_or_else(|e| e.into_inner()).take();
+        let thread = guard(py, &self.thread).take();
         if let Some(t) = thread {
             py.detach(|| {
                 let _ = t.join();
@@ -612,15 +621,13 @@ impl PyEmulator {
     }
 
     #[getter]
-    fn path(&self) -> Option<String> {
-        self.path.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    fn path(&self, py: Python<'_>) -> Option<String> {
+        guard(py, &self.path).clone()
     }
 
     #[getter]
-    fn running(&self) -> bool {
-        self.thread
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
+    fn running(&self, py: Python<'_>) -> bool {
+        guard(py, &self.thread)
             .as_ref()
             .is_some_and(|t| !t.is_finished())
     }
@@ -630,7 +637,7 @@ impl PyEmulator {
     #[pyo3(signature = (kind, values=Vec::new()))]
     fn sim(&self, py: Python<'_>, kind: &str, values: Vec<f64>) -> PyResult<()> {
         let command = sim_command(py, kind, &values)?;
-        self.serving_bench()?.send(command);
+        self.serving_bench(py)?.send(command);
         Ok(())
     }
 
@@ -638,7 +645,7 @@ impl PyEmulator {
     /// has rebooted (within a device period): unarmed, silent until the next HELLO, its clock
     /// and volume counters from 0.
     fn reset(&self, py: Python<'_>) -> PyResult<()> {
-        let stats = self.serving_stats()?;
+        let stats = self.serving_stats(py)?;
         let before = stats.snapshot().resets;
         self.control.reset();
         let rebooted = py.detach(|| {
@@ -669,7 +676,7 @@ impl PyEmulator {
         }
         let duration = Duration::try_from_secs_f64(seconds)
             .map_err(|_| field_error(py, "seconds", "is too long for a duration"))?;
-        self.serving_stats()?;
+        self.serving_stats(py)?;
         self.control.cut(duration);
         Ok(())
     }
@@ -678,7 +685,7 @@ impl PyEmulator {
     /// the STALL flag in its SAMPLEs until freed.
     #[pyo3(signature = (channel, on=true))]
     fn stall(&self, py: Python<'_>, channel: i64, on: bool) -> PyResult<()> {
-        let bench = self.serving_bench()?;
+        let bench = self.serving_bench(py)?;
         // a negative channel is out of range like any other; the bench names the range
         let channel = usize::try_from(channel).unwrap_or(usize::MAX);
         bench.stall(channel, on).map_err(|e| config_error(py, &e))
@@ -686,13 +693,8 @@ impl PyEmulator {
 
     /// The lab's readings: the simulated force sensor (N) and the flow each of the robot's
     /// pumps is driven at (ml/s, one per channel). Empty lists before the emulator serves.
-    fn bench_readings(&self) -> (Vec<f64>, Vec<f64>) {
-        match self
-            .bench
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .as_ref()
-        {
+    fn bench_readings(&self, py: Python<'_>) -> (Vec<f64>, Vec<f64>) {
+        match guard(py, &self.bench).as_ref() {
             Some(bench) => {
                 let r = bench.readings();
                 (r.force_true_n.to_vec(), r.pump_flows_ml_s().to_vec())
@@ -704,12 +706,7 @@ impl PyEmulator {
     /// Device-side counters: frames_ok, frames_bad, commands_applied, watchdog_trips, ...
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        if let Some(stats) = self
-            .stats
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .as_ref()
-        {
+        if let Some(stats) = guard(py, &self.stats).as_ref() {
             let s = stats.snapshot();
             d.set_item("frames_ok", s.frames_ok)?;
             d.set_item("frames_bad", s.frames_bad)?;
@@ -739,20 +736,20 @@ impl PyEmulator {
     }
 
     /// The bench of the serving emulator.
-    fn serving_bench(&self) -> PyResult<Arc<Bench>> {
-        if !self.running() {
+    fn serving_bench(&self, py: Python<'_>) -> PyResult<Arc<Bench>> {
+        if !self.running(py) {
             return Err(Self::not_serving());
         }
-        let bench = self.bench.lock().unwrap_or_else(|e| e.into_inner());
+        let bench = guard(py, &self.bench);
         bench.as_ref().map(Arc::clone).ok_or_else(Self::not_serving)
     }
 
     /// The counters of the serving emulator.
-    fn serving_stats(&self) -> PyResult<Arc<EmulatorStats>> {
-        if !self.running() {
+    fn serving_stats(&self, py: Python<'_>) -> PyResult<Arc<EmulatorStats>> {
+        if !self.running(py) {
             return Err(Self::not_serving());
         }
-        let stats = self.stats.lock().unwrap_or_else(|e| e.into_inner());
+        let stats = guard(py, &self.stats);
         stats.as_ref().map(Arc::clone).ok_or_else(Self::not_serving)
     }
 
@@ -763,17 +760,14 @@ impl PyEmulator {
         keep_open: Option<Box<dyn serialport::SerialPort>>,
         path: String,
     ) -> PyResult<()> {
-        let plant = self
-            .plant
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
+        let plant = guard(py, &self.plant)
             .take()
             .ok_or_else(|| ControllerError::new_err("this Emulator was already started"))?;
         let mut emulator =
             CoreEmulator::with_control(plant, self.options.clone(), Arc::clone(&self.control))
                 .map_err(|e| to_py(py, e))?;
-        *self.stats.lock().unwrap_or_else(|e| e.into_inner()) = Some(emulator.stats());
-        *self.bench.lock().unwrap_or_else(|e| e.into_inner()) = Some(emulator.bench());
+        *guard(py, &self.stats) = Some(emulator.stats());
+        *guard(py, &self.bench) = Some(emulator.bench());
         let thread = std::thread::Builder::new()
             .name("sfa-emulator".into())
             .spawn(move || {
@@ -781,8 +775,8 @@ impl PyEmulator {
                 let _ = emulator.serve(port);
             })
             .map_err(|e| ControllerError::new_err(e.to_string()))?;
-        *self.thread.lock().unwrap_or_else(|e| e.into_inner()) = Some(thread);
-        *self.path.lock().unwrap_or_else(|e| e.into_inner()) = Some(path);
+        *guard(py, &self.thread) = Some(thread);
+        *guard(py, &self.path) = Some(path);
         Ok(())
     }
 }
@@ -872,11 +866,7 @@ impl PySerialPlant {
     /// The device's HELLO limits against `cfg`, before the plant is taken (a refused config
     /// consumes nothing).
     fn check_device_limits(&self, py: Python<'_>, cfg: &ControllerConfig) -> PyResult<()> {
-        let guard = self
-            .plant
-            .lock_py_attached(py)
-            .unwrap_or_else(|e| e.into_inner());
-        match guard.as_ref() {
+        match guard(py, &self.plant).as_ref() {
             Some(plant) => plant.check_config(cfg).map_err(|e| config_error(py, &e)),
             None => Ok(()), // already taken: take() says so
         }
@@ -927,12 +917,12 @@ impl PyLoop {
         let plant: Box<dyn Plant> = if let Ok(sim) = plant.cast::<PySimPlant>() {
             let sim = sim.borrow();
             check_config(&cfg, sim.channels()).map_err(|e| config_error(py, &e))?;
-            sim.take()?
+            sim.take(py)?
         } else if let Ok(serial) = plant.cast::<PySerialPlant>() {
             let serial = serial.borrow();
             check_config(&cfg, serial.channels).map_err(|e| config_error(py, &e))?;
             serial.check_device_limits(py, &cfg)?;
-            serial.take()?
+            serial.take(py)?
         } else {
             return Err(field_error(
                 py,
