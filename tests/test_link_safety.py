@@ -232,7 +232,7 @@ def test_reconnect_after_a_cable_cut_without_a_new_controller(cable):
             cable.plug()
             emulator = EmulatorProcess(cable.device)
             ctl.clear_fault()
-            assert wait_for(lambda: ctl.fault is None, 1.0) is not None
+            assert ctl.fault is None, "clear_fault returns once the loop applied it"
             ctl.telemetry()
             ctl.set_volume([1.0])
             ctl.run_for(1.0)
@@ -264,7 +264,7 @@ def test_a_device_that_reboots_latches_device_reset():
             faulted = np.flatnonzero(tel["fault"] != 0)
             assert np.all(tel["flow_cmd_ml_s"][faulted[0] :] == 0.0)
             ctl.clear_fault()
-            assert wait_for(lambda: ctl.fault is None, 1.0) is not None
+            assert ctl.fault is None, "clear_fault returns once the loop applied it"
             ctl.run_for(0.1)
             volume = ctl.telemetry()["volume_ml"][-1, 0]
     finally:

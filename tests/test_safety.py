@@ -185,7 +185,7 @@ def test_estop_from_a_thread_stops_the_pumps_at_the_next_tick():
         ctl.run_for(0.3)
         tel = ctl.telemetry()
         ctl.clear_fault()
-        assert wait_for(lambda: ctl.fault is None, 1.0) is not None
+        assert ctl.fault is None, "clear_fault returns once the loop applied it"
         target_ml = tel["volume_ml"][-1, 0] + 0.5
         ctl.set_volume([target_ml])
         ctl.run_for(0.5)

@@ -80,6 +80,8 @@ pub enum Command {
 const COMMAND_QUEUE_CAPACITY: usize = 256;
 /// How often the real-time drain thread empties the ring.
 const DRAIN_INTERVAL: Duration = Duration::from_millis(10);
+/// Longest `clear_fault` waits for the loop to apply it (real-time; about 250 ticks).
+const CLEAR_FAULT_WAIT: Duration = Duration::from_secs(1);
 /// How often a waiting caller runs `keep_going` (e.g. Python's signal check, which takes the GIL).
 const KEEP_GOING_INTERVAL: Duration = Duration::from_millis(20);
 
@@ -384,7 +386,9 @@ impl LoopHandle {
     /// Leave a latched fault; the loop resumes in idle at its next tick. After a link fault
     /// (`link_lost`, `device_watchdog`, `device_reset`) a serial link first reconnects: HELLO,
     /// limits, watchdog re-armed. Blocks for that (up to the handshake timeout); errors name
-    /// the port, and the fault stays latched.
+    /// the port, and the fault stays latched. Real-time: returns once a whole tick has run after
+    /// the clear (so `fault()` then says what holds now: None, or a fault that latched again);
+    /// virtual: the clear takes effect at the next tick `run_ticks` runs.
     pub fn clear_fault(&self) -> Result<(), CoreError> {
         if !self.is_running() {
             return Err(self.not_running());
@@ -398,7 +402,23 @@ impl LoopHandle {
         if let Some(link) = &self.link {
             link.release_estop();
         }
-        self.send(Command::ClearFault)
+        let ticks_before = self.shared.ticks.load(Ordering::Acquire);
+        self.send(Command::ClearFault)?;
+        if self.clock == ClockKind::Realtime {
+            // Applied at the next tick's start, published at its end: two ticks on.
+            let deadline = Instant::now() + CLEAR_FAULT_WAIT;
+            while self.shared.ticks.load(Ordering::Acquire) < ticks_before + 2 {
+                self.check_still_running()?;
+                if Instant::now() > deadline {
+                    return Err(CoreError::Timeout {
+                        what: "the loop to apply clear_fault".into(),
+                        timeout_ms: CLEAR_FAULT_WAIT.as_millis() as u64,
+                    });
+                }
+                thread::sleep(Duration::from_micros(200));
+            }
+        }
+        Ok(())
     }
 
     pub fn sim(&self, command: SimCommand) -> Result<(), CoreError> {
