@@ -18,9 +18,13 @@ from .plant import SimPlant
 
 class SerialPlant:
     """A pump controller on a serial port. Opening it does the HELLO handshake (protocol
-    version, channel count, units, limits) and sets the device watchdog; a device that does not
-    answer raises ``SerialError``. ``link_timeout_periods`` loop periods without a valid sample
-    latch the fault ``link_lost`` (zero flow). Consumed by the one Controller that drives it.
+    version, channel count, units, limits) and sets and arms the device watchdog; a device that
+    does not answer raises ``SerialError``. The control loop judges the link from the device's
+    timestamps: a newest sample older than ``link_timeout_periods`` loop periods latches
+    ``link_lost`` (zero flow); a tripped device watchdog latches ``device_watchdog`` and a
+    rebooted device ``device_reset``. After any of them ``Controller.clear_fault()`` reconnects
+    (reopening the port if it vanished). At start the device's limits are checked against the
+    configuration. Consumed by the one Controller that drives it.
     """
 
     def __init__(

@@ -45,11 +45,14 @@ pub struct ControllerConfig {
     /// Proportional gain of volume hold (1/s): flow = gain * (target - volume).
     pub volume_gain_per_s: f64,
     /// This many stale samples in a row latch `stale_samples` (simulated and in-process plants;
-    /// on a serial plant its own `link_timeout_periods` decides `link_lost`).
+    /// a separate device is judged by sample age instead: the loop latches `link_lost` when the
+    /// newest sample is older than the serial plant's `link_timeout_periods`).
     pub stale_limit_ticks: u32,
     /// This many overruns in a row latch the fault `overrun` (real-time clock only); 0 = never.
     pub overrun_fault_streak: u32,
-    /// Telemetry ring capacity in records; when full (real-time clock) records drop and count.
+    /// Most telemetry records held for Python. Real-time clock: the ring and the drained buffer
+    /// together never hold more; past it the oldest are dropped and counted. Virtual clock: the
+    /// ring's size; the loop waits for room and nothing is dropped.
     pub telemetry_capacity: usize,
     /// Busy-wait this long before each deadline instead of sleeping (us); 0 = sleep only.
     pub spin_us: u32,
