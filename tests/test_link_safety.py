@@ -125,6 +125,9 @@ def test_a_device_in_another_process_comes_up_cleanly_20_times(cable):
                 fault, stats = ctl.fault, ctl.stats()
             assert fault is None, f"session {session}: fault {fault}, {stats}"
             assert took is not None, f"session {session}: the pump did not move, {stats}"
+            # the I/O thread runs one priority below the loop, where the loop got SCHED_FIFO
+            rt = stats["realtime"]
+            assert rt["io_fifo_priority"] == (rt["fifo_priority"] and rt["fifo_priority"] - 1), rt
         finally:
             emulator.close()
 
@@ -165,7 +168,8 @@ def host_and_device():
         text=True,
     )
     assert host.stdout.readline().strip() == "moving"
-    assert wait_for(lambda: emu.pump_flow_ml_s()[0] > 1.0, 2.0) is not None, "pumps not moving"
+    moving = wait_for(lambda: emu.pump_flow_ml_s()[0] > 1.0, 2.0)
+    assert moving is not None, f"pumps not moving; host fault {ask(host, 'fault')}, {emu.stats()}"
     yield emu, host
     if host.poll() is None:
         os.kill(host.pid, signal.SIGCONT)

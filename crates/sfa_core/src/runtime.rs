@@ -163,9 +163,9 @@ struct Pending {
 }
 
 impl Pending {
-    /// Move every complete record from the ring; past the limit drop the oldest. Returns how
-    /// many were dropped.
-    fn drain(&mut self, width: usize) -> u64 {
+    /// Move every complete record from the ring; past the limit drop the oldest, adding them
+    /// to `dropped`.
+    fn drain(&mut self, width: usize, dropped: &AtomicU64) {
         let available = self.ring.slots() / width * width;
         if available > 0 {
             let chunk = self
@@ -178,11 +178,11 @@ impl Pending {
             chunk.commit_all();
         }
         let Some(limit) = self.limit_records else {
-            return 0;
+            return;
         };
         let excess = (self.records.len() / width).saturating_sub(limit);
         self.records.drain(..excess * width);
-        excess as u64
+        dropped.fetch_add(excess as u64, Ordering::Relaxed);
     }
 }
 
@@ -524,14 +524,15 @@ impl LoopHandle {
         }
     }
 
+    /// For a caller already waiting: the loop died (`LoopDied`), or was stopped (`Stopped`).
     fn check_still_running(&self) -> Result<(), CoreError> {
-        if self.shared.finished.load(Ordering::Acquire) && self.panic_message().is_some() {
-            return Err(self.not_running());
+        if self.panic_message().is_some() {
+            Err(self.not_running())
+        } else if !self.is_running() {
+            Err(CoreError::Stopped)
+        } else {
+            Ok(())
         }
-        if !self.is_running() {
-            return Err(CoreError::Stopped);
-        }
-        Ok(())
     }
 
     /// Run for `seconds`: on the virtual clock that many ticks now, on the real-time clock a
@@ -560,19 +561,13 @@ impl LoopHandle {
 
     /// Move every complete record from the ring into the pending buffer (a short lock).
     fn drain(&self) {
-        let dropped = lock(&self.pending).drain(self.layout.width());
-        self.shared
-            .telemetry_dropped
-            .fetch_add(dropped, Ordering::Relaxed);
+        lock(&self.pending).drain(self.layout.width(), &self.shared.telemetry_dropped);
     }
 
     /// Every record since the last call, flat (`layout().width()` f64 per record).
     pub fn take_telemetry(&self) -> Vec<f64> {
         let mut pending = lock(&self.pending);
-        let dropped = pending.drain(self.layout.width());
-        self.shared
-            .telemetry_dropped
-            .fetch_add(dropped, Ordering::Relaxed);
+        pending.drain(self.layout.width(), &self.shared.telemetry_dropped);
         Vec::from(std::mem::take(&mut pending.records))
     }
 
@@ -650,10 +645,7 @@ fn spawn_drainer(
         .name("sfa-telemetry".into())
         .spawn(move || loop {
             let finished = shared.finished.load(Ordering::Acquire);
-            let dropped = lock(&pending).drain(width);
-            shared
-                .telemetry_dropped
-                .fetch_add(dropped, Ordering::Relaxed);
+            lock(&pending).drain(width, &shared.telemetry_dropped);
             if finished {
                 return;
             }
