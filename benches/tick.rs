@@ -11,8 +11,8 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::{DMatrix, DVector};
 use sfa_core::control::{ControlStep, Mode};
 use sfa_core::plant::{Plant, Sample, MAX_AXES};
-use sfa_core::sim::SimPlant;
 use sfa_core::ControllerConfig;
+use sfa_sim::robot::SimPlant;
 
 fn config(n: usize) -> ControllerConfig {
     let m = n.min(MAX_AXES);

@@ -1,29 +1,21 @@
 //! sfa_core: intrinsic force sensing and control for hydraulic soft robots
 //! (Lindenroth et al., "Towards intrinsic force sensing and control in parallel soft robots").
 //!
-//! Pure Rust, no pyo3. The math lives in small pure functions (`filter`, `estimator`, `pid`),
-//! the robot behind one trait (`plant`: the simulator in `sim`, serial pumps in `serial`),
-//! and the real-time machinery in `runtime`.
+//! Pure Rust, no pyo3, no simulator. Three folders, one job each:
+//! - [`control`]: the law as small pure functions (`filter`, `estimator`, `pid`), its
+//!   configuration, and one control step with its modes and faults;
+//! - [`runtime`]: the loop's handle and worker thread, stats and histograms, the telemetry
+//!   layout, and OS real-time scheduling (`sched`);
+//! - [`plant`]: the robot behind one trait, and the serial pump host built on `sfa_proto`.
+//!
+//! The simulated robot and the device emulator are in `sfa_sim`; see `ARCHITECTURE.md`.
 
-pub mod config;
 pub mod control;
-pub mod emulator;
 pub mod error;
-pub mod estimator;
-pub mod filter;
-pub mod histogram;
-pub mod pid;
 pub mod plant;
-pub mod protocol;
-pub mod rng;
-pub mod rt;
 pub mod runtime;
-pub mod serial;
-pub mod sim;
-pub mod telemetry;
 
-pub use config::ControllerConfig;
-pub use control::{Fault, Mode};
+pub use control::{ControllerConfig, Fault, Mode};
 pub use error::{ConfigError, CoreError};
 pub use plant::{Plant, Sample, SimCommand, MAX_AXES, MAX_CHANNELS};
 pub use runtime::{ClockKind, Command, LoopHandle, Stats};

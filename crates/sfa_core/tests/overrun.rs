@@ -10,9 +10,9 @@ use std::time::{Duration, Instant};
 
 use sfa_core::control::Fault;
 use sfa_core::plant::{Plant, Sample};
-use sfa_core::rt::{self, RealtimeOptions};
+use sfa_core::runtime::sched::{self, RealtimeOptions};
+use sfa_core::runtime::telemetry::{self, flags};
 use sfa_core::runtime::{ClockKind, LoopHandle};
-use sfa_core::telemetry::{self, flags};
 use sfa_core::ControllerConfig;
 
 const RATE_HZ: f64 = 500.0; // period 2 ms
@@ -46,8 +46,8 @@ impl Plant for SlowPlant {
         self.time_s += period_s;
         let moving = flow_cmd_ml_s.iter().fold(0.0f64, |m, q| m.max(q.abs()));
         if moving > 0.0 {
-            let until = rt::now_ns() + BUSY_NS;
-            while rt::now_ns() < until {
+            let until = sched::now_ns() + BUSY_NS;
+            while sched::now_ns() < until {
                 std::hint::spin_loop();
             }
         }

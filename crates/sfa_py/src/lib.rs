@@ -18,19 +18,19 @@ use pyo3::prelude::*;
 use pyo3::sync::MutexExt;
 use pyo3::types::{PyDict, PyList};
 
-use sfa_core::config::ControllerConfig;
-use sfa_core::emulator::{
+use sfa_core::control::ControllerConfig;
+use sfa_core::plant::serial::{SerialOptions, SerialPlant as CoreSerialPlant};
+use sfa_core::plant::{Plant, SimCommand};
+use sfa_core::runtime::histogram::Summary;
+use sfa_core::runtime::sched::RealtimeOptions;
+use sfa_core::runtime::telemetry::FieldKind;
+use sfa_core::runtime::{check_config, ClockKind, Command, LoopHandle};
+use sfa_core::{ConfigError as CoreConfigError, CoreError, Fault};
+use sfa_sim::emulator::{
     Bench, Emulator as CoreEmulator, EmulatorControl, EmulatorOptions, EmulatorStats,
 };
-use sfa_core::histogram::Summary;
-use sfa_core::plant::{Plant, SimCommand};
-use sfa_core::rng::Rng;
-use sfa_core::rt::RealtimeOptions;
-use sfa_core::runtime::{check_config, ClockKind, Command, LoopHandle};
-use sfa_core::serial::{SerialOptions, SerialPlant as CoreSerialPlant};
-use sfa_core::sim::{SimParams, SimPlant as CoreSimPlant};
-use sfa_core::telemetry::FieldKind;
-use sfa_core::{ConfigError as CoreConfigError, CoreError, Fault};
+use sfa_sim::rng::Rng;
+use sfa_sim::robot::{SimParams, SimPlant as CoreSimPlant};
 
 create_exception!(
     _core,

@@ -36,13 +36,17 @@ use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 use std::thread::{self, JoinHandle, Thread};
 use std::time::{Duration, Instant};
 
-use crate::config::ControllerConfig;
-use crate::control::{ControlStep, Fault, Mode};
+use crate::control::{ControlStep, ControllerConfig, Fault, Mode};
 use crate::error::CoreError;
-use crate::histogram::{Histogram, Summary};
 use crate::plant::{LinkControl, LinkStats, Plant, Sample, SimCommand, MAX_CHANNELS};
-use crate::rt::{self, RealtimeOptions, RealtimeReport};
-use crate::telemetry::{self, flags, Layout};
+
+pub mod histogram;
+pub mod sched;
+pub mod telemetry;
+
+use histogram::{Histogram, Summary};
+use sched::{RealtimeOptions, RealtimeReport};
+use telemetry::{flags, Layout};
 
 /// Which clock drives the loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -698,7 +702,7 @@ impl Worker {
 
     fn ticks(&mut self) {
         if self.clock == ClockKind::Realtime {
-            let mut report = rt::apply(&self.realtime);
+            let mut report = sched::apply(&self.realtime);
             self.raise_io_priority(&mut report);
             let _ = self.shared.realtime.set(report);
         }
@@ -716,7 +720,7 @@ impl Worker {
         let mut record = vec![0.0; width];
         let mut sample = Sample::default();
 
-        let origin_ns = rt::now_ns() + period_ns;
+        let origin_ns = sched::now_ns() + period_ns;
         let mut slot: u64 = 0; // index of the grid slot of the next tick
         let mut tick: u64 = 0;
         let mut overrun_streak: u32 = 0;
@@ -737,8 +741,8 @@ impl Worker {
                     (0, 0)
                 }
                 ClockKind::Realtime => {
-                    rt::sleep_until(deadline_ns, spin_ns);
-                    let now = rt::now_ns();
+                    sched::sleep_until(deadline_ns, spin_ns);
+                    let now = sched::now_ns();
                     (now.saturating_sub(deadline_ns), now)
                 }
             };
@@ -785,14 +789,14 @@ impl Worker {
             self.step.step(&sample, &mut record);
             self.plant.write(self.step.flow_cmd(), period_s);
             if stall_periods > 0 && self.clock == ClockKind::Realtime {
-                let until = rt::now_ns() + u64::from(stall_periods) * period_ns;
-                while rt::now_ns() < until {
+                let until = sched::now_ns() + u64::from(stall_periods) * period_ns;
+                while sched::now_ns() < until {
                     std::hint::spin_loop();
                 }
             }
             let compute_ns = match self.clock {
                 ClockKind::Virtual => 0,
-                ClockKind::Realtime => rt::now_ns().saturating_sub(wake_ns),
+                ClockKind::Realtime => sched::now_ns().saturating_sub(wake_ns),
             };
             record[telemetry::T_S] = slot as f64 / rate_hz;
             record[telemetry::TICK] = tick as f64;
@@ -813,7 +817,7 @@ impl Worker {
             let missed = match self.clock {
                 ClockKind::Virtual => u64::from(stall_periods),
                 ClockKind::Realtime => {
-                    let now = rt::now_ns();
+                    let now = sched::now_ns();
                     let next_deadline = origin_ns + slot * period_ns;
                     if now > next_deadline {
                         (now - next_deadline) / period_ns + 1

@@ -7,8 +7,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use sfa_core::control::{ControlStep, Mode};
 use sfa_core::plant::{Plant, Sample, SimCommand};
-use sfa_core::sim::SimPlant;
 use sfa_core::ControllerConfig;
+use sfa_sim::robot::SimPlant;
 
 struct Counting;
 

@@ -3,12 +3,12 @@
 use std::time::{Duration, Instant};
 
 use sfa_core::control::Fault;
-use sfa_core::rt::RealtimeOptions;
+use sfa_core::runtime::sched::RealtimeOptions;
+use sfa_core::runtime::telemetry;
 use sfa_core::runtime::{ClockKind, Command, LoopHandle};
-use sfa_core::sim::SimPlant;
-use sfa_core::telemetry;
 use sfa_core::ControllerConfig;
 use sfa_core::CoreError;
+use sfa_sim::robot::SimPlant;
 
 /// The loop on a simulated plant, asking for no real-time privileges.
 fn start(cfg: ControllerConfig, plant: SimPlant, clock: ClockKind) -> LoopHandle {

@@ -31,14 +31,14 @@
 //! - every chunk received is counted once: `frames_ok + frames_bad`, and every decoded host frame
 //!   once: `commands_applied + commands_refused`.
 
-use crate::error::{ConfigError, CoreError};
-use crate::plant::{device_flags, Plant, Sample, SimCommand, MAX_AXES, MAX_CHANNELS};
-use crate::protocol::{
-    self, DecodeError, ErrorCode, ErrorReply, Frame, FrameDecoder, HelloReply, Message,
-    SampleFrame, MAX_WIRE_LEN, PROTOCOL_VERSION, WATCHDOG_MIN_MS,
-};
-use crate::serial::write_all_within;
 use serialport::SerialPort;
+use sfa_core::error::{ConfigError, CoreError};
+use sfa_core::plant::serial::write_all_within;
+use sfa_core::plant::{device_flags, Plant, Sample, SimCommand, MAX_AXES, MAX_CHANNELS};
+use sfa_proto::{
+    DecodeError, ErrorCode, ErrorReply, Frame, FrameDecoder, HelloReply, Message, SampleFrame,
+    MAX_WIRE_LEN, PROTOCOL_VERSION, WATCHDOG_MIN_MS,
+};
 use std::io;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -452,14 +452,14 @@ impl Device {
             channels: self.channels as u8,
             sample_rate_hz: o.sample_rate_hz,
             watchdog_ms: self.watchdog_ms,
-            time_exp: protocol::unit_exp::TIME,
-            pressure_exp: protocol::unit_exp::PRESSURE,
-            volume_exp: protocol::unit_exp::VOLUME,
-            flow_exp: protocol::unit_exp::FLOW,
-            pressure_max_hpa: protocol::kpa_to_hpa(o.pressure_max_kpa),
-            volume_min_nl: protocol::ml_to_nl(o.volume_min_ml),
-            volume_max_nl: protocol::ml_to_nl(o.volume_max_ml),
-            flow_max_ul_s: protocol::ml_s_to_ul_s(o.flow_max_ml_s),
+            time_exp: sfa_proto::unit_exp::TIME,
+            pressure_exp: sfa_proto::unit_exp::PRESSURE,
+            volume_exp: sfa_proto::unit_exp::VOLUME,
+            flow_exp: sfa_proto::unit_exp::FLOW,
+            pressure_max_hpa: sfa_proto::kpa_to_hpa(o.pressure_max_kpa),
+            volume_min_nl: sfa_proto::ml_to_nl(o.volume_min_ml),
+            volume_max_nl: sfa_proto::ml_to_nl(o.volume_max_ml),
+            flow_max_ul_s: sfa_proto::ml_s_to_ul_s(o.flow_max_ml_s),
         }
     }
 
@@ -570,26 +570,26 @@ impl Device {
                 return Ok(Some(Message::HelloReply(self.hello_reply())));
             }
             Message::SetFlow { flow_ul_s } => {
-                let limit = protocol::ml_s_to_ul_s(self.options.flow_max_ml_s);
+                let limit = sfa_proto::ml_s_to_ul_s(self.options.flow_max_ml_s);
                 let values = flow_ul_s.as_slice();
                 if values.len() != n || values.iter().any(|q| q.unsigned_abs() > limit as u16) {
                     return Err(ErrorCode::BadValue);
                 }
                 self.may_command_pumps()?;
                 for (mode, &q) in self.modes.iter_mut().zip(values) {
-                    *mode = PumpMode::Flow(protocol::ul_s_to_ml_s(q));
+                    *mode = PumpMode::Flow(sfa_proto::ul_s_to_ml_s(q));
                 }
             }
             Message::SetVolume { volume_nl } => {
-                let lo = protocol::ml_to_nl(self.options.volume_min_ml);
-                let hi = protocol::ml_to_nl(self.options.volume_max_ml);
+                let lo = sfa_proto::ml_to_nl(self.options.volume_min_ml);
+                let hi = sfa_proto::ml_to_nl(self.options.volume_max_ml);
                 let values = volume_nl.as_slice();
                 if values.len() != n || values.iter().any(|v| !(lo..=hi).contains(v)) {
                     return Err(ErrorCode::BadValue);
                 }
                 self.may_command_pumps()?;
                 for (mode, &v) in self.modes.iter_mut().zip(values) {
-                    *mode = PumpMode::VolumeTarget(protocol::nl_to_ml(v));
+                    *mode = PumpMode::VolumeTarget(sfa_proto::nl_to_ml(v));
                 }
             }
             Message::Stop => self.stop_all(),
@@ -710,9 +710,9 @@ impl Device {
         for i in 0..self.channels {
             let measured_flow_ml_s =
                 (self.sample.volume_ml[i] - self.last_volume_ml[i]) / elapsed_s;
-            s.pressure_hpa[i] = protocol::kpa_to_hpa(self.sample.pressure_kpa[i]);
-            s.volume_nl[i] = protocol::ml_to_nl(self.counter_ml(i));
-            s.flow_ul_s[i] = protocol::ml_s_to_ul_s(measured_flow_ml_s);
+            s.pressure_hpa[i] = sfa_proto::kpa_to_hpa(self.sample.pressure_kpa[i]);
+            s.volume_nl[i] = sfa_proto::ml_to_nl(self.counter_ml(i));
+            s.flow_ul_s[i] = sfa_proto::ml_s_to_ul_s(measured_flow_ml_s);
         }
         self.last_volume_ml = self.sample.volume_ml;
         self.streaming.then_some(s)
@@ -847,9 +847,9 @@ impl Emulator {
         if priority <= 0 {
             return;
         }
-        let report = crate::rt::apply(&crate::rt::RealtimeOptions {
+        let report = sfa_core::runtime::sched::apply(&sfa_core::runtime::sched::RealtimeOptions {
             fifo_priority: priority,
-            ..crate::rt::RealtimeOptions::none()
+            ..sfa_core::runtime::sched::RealtimeOptions::none()
         });
         let granted = report.fifo_priority.map_or(0, |p| p as u64);
         self.device
@@ -941,7 +941,7 @@ impl Emulator {
             bump(&self.device.stats.cut_frames_dropped);
             return false;
         }
-        let Ok(len) = protocol::encode(&frame, &mut buf) else {
+        let Ok(len) = sfa_proto::encode(&frame, &mut buf) else {
             bump(&self.device.stats.write_errors);
             return true;
         };
@@ -1021,11 +1021,13 @@ pub fn serve_path(
 }
 
 /// Shared by the tests of this module and of `serial`: a tiny plant, a pty link, a raw host.
-#[cfg(test)]
-pub(crate) mod test_support {
+/// Test rigs shared by this crate's tests and the serial-link tests (`tests/serial_link.rs`):
+/// a linear test plant with a probe, pseudo-terminal pairs, a raw protocol host, polling waits.
+/// Not used by the product.
+pub mod testing {
     use super::*;
-    use crate::plant::Sample;
     use serialport::TTYPort;
+    use sfa_core::plant::Sample;
     use std::sync::Mutex;
     use std::thread::JoinHandle;
 
@@ -1204,7 +1206,7 @@ pub(crate) mod test_support {
             let seq = self.seq;
             self.seq = self.seq.wrapping_add(1);
             let mut buf = [0u8; MAX_WIRE_LEN];
-            let n = protocol::encode(&Frame::new(seq, message), &mut buf).expect("encode");
+            let n = sfa_proto::encode(&Frame::new(seq, message), &mut buf).expect("encode");
             self.port.write_all(&buf[..n]).expect("write");
             seq
         }
@@ -1262,9 +1264,9 @@ pub(crate) mod test_support {
 
 #[cfg(test)]
 mod tests {
-    use super::test_support::*;
+    use super::testing::*;
     use super::*;
-    use crate::protocol::{frame_type, PerChannel};
+    use sfa_proto::{frame_type, PerChannel};
 
     fn flows(values: &[i16]) -> Message {
         Message::SetFlow {
@@ -1336,9 +1338,9 @@ mod tests {
         assert_eq!(s.channels, 3);
         assert_eq!(
             s.pressure_hpa[0],
-            protocol::kpa_to_hpa(K_KPA_PER_ML * V0_ML)
+            sfa_proto::kpa_to_hpa(K_KPA_PER_ML * V0_ML)
         );
-        assert_eq!(s.volume_nl[0], protocol::ml_to_nl(V0_ML));
+        assert_eq!(s.volume_nl[0], sfa_proto::ml_to_nl(V0_ML));
     }
 
     #[test]
@@ -1873,7 +1875,7 @@ mod tests {
         host.send(Message::Hello);
         // a corrupted SET_FLOW, injected through the third handle on the slave side
         let mut buf = [0u8; MAX_WIRE_LEN];
-        let n = protocol::encode_set_flow(77, &[1, 2, 3], &mut buf).unwrap();
+        let n = sfa_proto::encode_set_flow(77, &[1, 2, 3], &mut buf).unwrap();
         buf[4] ^= 0x10;
         use std::io::Write;
         link.slave.write_all(&buf[..n]).unwrap();
@@ -2127,7 +2129,7 @@ mod tests {
             serve_path(&path, 115_200, plant, EmulatorOptions::default(), control2)
         });
         let mut buf = [0u8; MAX_WIRE_LEN];
-        let n = protocol::encode_hello(9, &mut buf).unwrap();
+        let n = sfa_proto::encode_hello(9, &mut buf).unwrap();
         let mut decoder = FrameDecoder::new();
         let mut hello = None;
         // the emulator may open the path after our first HELLO: retry until it answers

@@ -5,13 +5,13 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::config::{pseudo_inverse, ControllerConfig};
+use crate::control::config::{pseudo_inverse, ControllerConfig};
+use crate::control::estimator::{actuator_force, cartesian_force, external_pressure};
+use crate::control::filter::{ema_alpha, ema_update};
+use crate::control::pid::{Gains, Pid};
 use crate::error::ConfigError;
-use crate::estimator::{actuator_force, cartesian_force, external_pressure};
-use crate::filter::{ema_alpha, ema_update};
-use crate::pid::{Gains, Pid};
 use crate::plant::{device_flags, Sample, MAX_AXES, MAX_CHANNELS};
-use crate::telemetry::{self, flags, Layout};
+use crate::runtime::telemetry::{self, flags, Layout};
 
 /// What the loop is doing.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -145,9 +145,9 @@
 
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
-use crate::error::ConfigError;
-use crate::plant::{device_flags, Plant, Sample, SimCommand, MAX_AXES, MAX_CHANNELS};
 use crate::rng::Rng;
+use sfa_core::error::ConfigError;
+use sfa_core::plant::{device_flags, Plant, Sample, SimCommand, MAX_AXES, MAX_CHANNELS};
 
 const N: usize = MAX_CHANNELS;
 /// One value per channel; only the first n are meaningful.

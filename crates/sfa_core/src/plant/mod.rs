@@ -7,13 +7,13 @@
 
 use std::sync::Arc;
 
-use crate::config::ControllerConfig;
-use crate::control::Fault;
+use crate::control::{ControllerConfig, Fault};
+
+pub mod serial;
 use crate::error::{ConfigError, CoreError};
 
-/// Most pump channels (actuators) a plant may have. Fixed so samples and commands are `Copy`
-/// and cross threads without allocation.
-pub const MAX_CHANNELS: usize = 12;
+/// Most pump channels (actuators) a plant may have: as many as a protocol frame carries.
+pub use sfa_proto::MAX_CHANNELS;
 /// Most Cartesian force axes (the reference force sensor reports up to this many).
 pub const MAX_AXES: usize = 6;
 
@@ -63,21 +63,8 @@ impl Default for Sample {
     }
 }
 
-/// Device status bits carried in `Sample::device_flags` (the serial protocol uses the same bits).
-pub mod device_flags {
-    /// A pump reached its volume limit (empty or full syringe) and stopped there.
-    pub const VOLUME_LIMIT: u32 = 1 << 0;
-    /// A pump motor stalled.
-    pub const STALL: u32 = 1 << 1;
-    /// A limit switch tripped.
-    pub const LIMIT_SWITCH: u32 = 1 << 2;
-    /// The device measured a pressure over its own limit and stopped.
-    pub const OVER_PRESSURE: u32 = 1 << 3;
-    /// The device watchdog fired (no valid command in time) and stopped the pumps.
-    pub const WATCHDOG: u32 = 1 << 4;
-    /// Bits that are faults (latch a fault on the host); VOLUME_LIMIT is only status.
-    pub const FAULT_MASK: u32 = STALL | LIMIT_SWITCH | OVER_PRESSURE | WATCHDOG;
-}
+/// Device status bits carried in `Sample::device_flags`: the protocol's own.
+pub use sfa_proto::device_flags;
 
 /// A change to the simulated environment, sent through the loop's command queue so it takes
 /// effect at a tick boundary (deterministic on the virtual clock).

@@ -1,0 +1,224 @@
+//! The frames: message types, per-channel arrays, and their sizes on the wire.
+
+use crate::cobs::cobs_max_len;
+use crate::{unit_exp, CRC_LEN, HEADER_LEN, MAX_CHANNELS};
+
+/// Per-channel values with their count. Invariant: `1 <= channels <= MAX_CHANNELS` in every
+/// frame that encodes or decodes, and `values[channels..]` are zero.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PerChannel<T> {
+    pub channels: u8,
+    pub values: [T; MAX_CHANNELS],
+}
+
+impl<T: Copy + Default> PerChannel<T> {
+    /// The first `values.len()` channels; None when there are 0 or more than MAX_CHANNELS.
+    pub fn from_slice(values: &[T]) -> Option<Self> {
+        if values.is_empty() || values.len() > MAX_CHANNELS {
+            return None;
+        }
+        let mut out = [T::default(); MAX_CHANNELS];
+        out[..values.len()].copy_from_slice(values);
+        Some(Self {
+            channels: values.len() as u8,
+            values: out,
+        })
+    }
+
+    /// The meaningful entries.
+    pub fn as_slice(&self) -> &[T] {
+        &self.values[..usize::from(self.channels).min(MAX_CHANNELS)]
+    }
+}
+
+/// HELLO reply: what the device is and the units it speaks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct HelloReply {
+    pub protocol_version: u8,
+    pub channels: u8,
+    /// Rate at which the device streams SAMPLE frames (and at most applies commands).
+    pub sample_rate_hz: u16,
+    /// The device watchdog timeout currently in force.
+    pub watchdog_ms: u16,
+    pub time_exp: i8,
+    pub pressure_exp: i8,
+    pub volume_exp: i8,
+    pub flow_exp: i8,
+    /// Above this pressure the device stops inflating and sets OVER_PRESSURE.
+    pub pressure_max_hpa: i16,
+    /// Volume counter range the pumps stay inside (VOLUME_LIMIT at the edges).
+    pub volume_min_nl: i32,
+    pub volume_max_nl: i32,
+    /// Largest |flow| the device accepts in SET_FLOW.
+    pub flow_max_ul_s: i16,
+}
+
+impl HelloReply {
+    /// True when the reply's unit exponents are the protocol's units ([`unit_exp`]).
+    pub fn has_standard_units(&self) -> bool {
+        self.time_exp == unit_exp::TIME
+            && self.pressure_exp == unit_exp::PRESSURE
+            && self.volume_exp == unit_exp::VOLUME
+            && self.flow_exp == unit_exp::FLOW
+    }
+}
+
+/// One device measurement, in wire units.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SampleFrame {
+    /// Device clock, microseconds, wrapping at 2^32 (about 71.6 minutes).
+    pub device_time_us: u32,
+    /// Status and fault bits, `plant::device_flags`.
+    pub flags: u16,
+    /// Sequence number of the last host frame the device accepted.
+    pub ack_seq: u8,
+    /// Invariant: `1 <= channels <= MAX_CHANNELS`; arrays are zero past it.
+    pub channels: u8,
+    pub pressure_hpa: [i16; MAX_CHANNELS],
+    pub volume_nl: [i32; MAX_CHANNELS],
+    pub flow_ul_s: [i16; MAX_CHANNELS],
+}
+
+/// Error codes of the ERROR reply.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum ErrorCode {
+    /// CRC mismatch.
+    BadCrc = 1,
+    /// Frame type unknown (or not one the device accepts).
+    UnknownType = 2,
+    /// Body length wrong for the frame type (or channel count inconsistent with it).
+    BadLength = 3,
+    /// A field is out of range (channel count, flow, volume, watchdog, version).
+    BadValue = 4,
+    /// Malformed COBS, payload shorter than header + CRC, or a frame over the length limit.
+    BadFraming = 5,
+    /// SET_FLOW / SET_VOLUME before any SET_WATCHDOG since power-up: the device was never
+    /// armed by this host (it rebooted, or the host skipped the handshake).
+    NotArmed = 6,
+    /// SET_FLOW / SET_VOLUME after the watchdog tripped: refused until SET_WATCHDOG re-arms.
+    WatchdogTripped = 7,
+}
+
+impl ErrorCode {
+    pub fn from_u8(code: u8) -> Option<Self> {
+        Some(match code {
+            1 => Self::BadCrc,
+            2 => Self::UnknownType,
+            3 => Self::BadLength,
+            4 => Self::BadValue,
+            5 => Self::BadFraming,
+            6 => Self::NotArmed,
+            7 => Self::WatchdogTripped,
+            _ => return None,
+        })
+    }
+}
+
+/// ERROR reply: the device refused a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ErrorReply {
+    pub code: ErrorCode,
+    /// Sequence number of the refused frame (as received; 0 when unreadable).
+    pub offending_seq: u8,
+    /// Frame type of the refused frame (as received; 0 when unreadable).
+    pub offending_type: u8,
+}
+
+/// Every message of the protocol (the same set in v1 and v2).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Message {
+    // host -> device
+    Hello,
+    SetFlow { flow_ul_s: PerChannel<i16> },
+    SetVolume { volume_nl: PerChannel<i32> },
+    Stop,
+    Zero,
+    SetWatchdog { timeout_ms: u16 },
+    // device -> host
+    HelloReply(HelloReply),
+    Sample(SampleFrame),
+    Error(ErrorReply),
+}
+
+impl Message {
+    pub fn frame_type(&self) -> u8 {
+        use crate::frame_type::*;
+        match self {
+            Message::Hello => HELLO,
+            Message::SetFlow { .. } => SET_FLOW,
+            Message::SetVolume { .. } => SET_VOLUME,
+            Message::Stop => STOP,
+            Message::Zero => ZERO,
+            Message::SetWatchdog { .. } => SET_WATCHDOG,
+            Message::HelloReply(_) => HELLO_REPLY,
+            Message::Sample(_) => SAMPLE,
+            Message::Error(_) => ERROR,
+        }
+    }
+
+    /// True for the frames a host sends (type < 0x80).
+    pub fn is_host_to_device(&self) -> bool {
+        self.frame_type() < 0x80
+    }
+}
+
+/// A decoded (or to-be-encoded) frame: the sender's sequence number and the message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Frame {
+    pub seq: u8,
+    pub message: Message,
+}
+
+impl Frame {
+    pub fn new(seq: u8, message: Message) -> Self {
+        Self { seq, message }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Sizes
+// ---------------------------------------------------------------------------------------------
+
+/// Body length of HELLO reply (v1 and v2).
+pub const HELLO_REPLY_BODY_LEN: usize = 22;
+/// Bytes per channel in a SAMPLE body.
+pub const SAMPLE_BYTES_PER_CHANNEL: usize = 8;
+/// SAMPLE body bytes before the channel records.
+pub const SAMPLE_FIXED_BODY_LEN: usize = 8;
+
+/// On-wire length (COBS + delimiter) of a frame whose payload is `payload_len` bytes.
+pub const fn wire_len_for_payload(payload_len: usize) -> usize {
+    cobs_max_len(payload_len) + 1
+}
+
+/// On-wire bytes of a SET_FLOW frame for `channels` channels.
+pub const fn set_flow_wire_len(channels: usize) -> usize {
+    wire_len_for_payload(HEADER_LEN + 1 + 2 * channels + CRC_LEN)
+}
+
+/// On-wire bytes of a SAMPLE frame for `channels` channels.
+pub const fn sample_wire_len(channels: usize) -> usize {
+    wire_len_for_payload(
+        HEADER_LEN + SAMPLE_FIXED_BODY_LEN + SAMPLE_BYTES_PER_CHANNEL * channels + CRC_LEN,
+    )
+}
+
+pub(crate) fn body_len(message: &Message) -> usize {
+    match message {
+        Message::Hello | Message::Stop | Message::Zero => 0,
+        Message::SetFlow { flow_ul_s } => 1 + 2 * usize::from(flow_ul_s.channels),
+        Message::SetVolume { volume_nl } => 1 + 4 * usize::from(volume_nl.channels),
+        Message::SetWatchdog { .. } => 2,
+        Message::HelloReply(_) => HELLO_REPLY_BODY_LEN,
+        Message::Sample(s) => {
+            SAMPLE_FIXED_BODY_LEN + SAMPLE_BYTES_PER_CHANNEL * usize::from(s.channels)
+        }
+        Message::Error(_) => 3,
+    }
+}
+
+/// On-wire length of `frame` (COBS overhead and delimiter included).
+pub fn wire_len(frame: &Frame) -> usize {
+    wire_len_for_payload(HEADER_LEN + body_len(&frame.message) + CRC_LEN)
+}

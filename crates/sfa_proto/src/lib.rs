@@ -1,0 +1,112 @@
+//! sfa_proto: the serial pump wire protocol, version 2: pure data, no I/O, no allocation.
+//!
+//! `#![no_std]` and without `alloc`, so pump firmware can use it as it is; the host
+//! (`sfa_core::plant::serial`) and the device emulator (`sfa_sim::emulator`) both build on it.
+//!
+//! Version 2 keeps every frame layout of version 1; what changed is the device's watchdog
+//! (armed only by SET_WATCHDOG, tripped until re-armed) and the two error codes that come with
+//! it, NOT_ARMED and WATCHDOG_TRIPPED. The version byte of the HELLO reply is what tells them
+//! apart.
+//!
+//! A frame on the wire is `COBS(payload) 0x00`, and a payload is
+//! `type:u8 | seq:u8 | body | crc:u16`, all little-endian. The CRC is CRC-16/CCITT-FALSE over
+//! `type | seq | body`. `docs/protocol.md` is the normative description (field tables, sizes,
+//! hex examples); this module is its reference implementation and the tests keep the two equal.
+//!
+//! Invariants:
+//! - a payload is at most [`MAX_PAYLOAD_LEN`] = 254 bytes, so COBS adds at most two bytes
+//!   (exactly one for every frame this version defines, all of which are far shorter);
+//! - [`encode`] only writes frames that [`FrameDecoder`] accepts, and decoding an encoded frame
+//!   gives it back exactly (entries past `channels` are always zero);
+//! - [`FrameDecoder`] never allocates and never panics: every 0x00 it sees ends exactly one
+//!   chunk, which is counted as a frame, an error, or an empty chunk (ignored).
+
+#![cfg_attr(not(test), no_std)]
+
+mod cobs;
+mod crc;
+mod decode;
+mod encode;
+mod frame;
+mod units;
+
+#[cfg(test)]
+mod tests;
+
+pub use cobs::{cobs_decode_in_place, cobs_encode, cobs_max_len};
+pub use crc::crc16;
+pub use decode::{decode_payload, DecodeError, DecoderStats, FrameDecoder};
+pub use encode::{
+    encode, encode_error, encode_hello, encode_hello_reply, encode_sample, encode_set_flow,
+    encode_set_volume, encode_set_watchdog, encode_stop, encode_zero, EncodeError,
+};
+pub use frame::{
+    sample_wire_len, set_flow_wire_len, wire_len, wire_len_for_payload, ErrorCode, ErrorReply,
+    Frame, HelloReply, Message, PerChannel, SampleFrame, HELLO_REPLY_BODY_LEN,
+    SAMPLE_BYTES_PER_CHANNEL, SAMPLE_FIXED_BODY_LEN,
+};
+pub use units::{hpa_to_kpa, kpa_to_hpa, ml_s_to_ul_s, ml_to_nl, nl_to_ml, ul_s_to_ml_s};
+
+/// Most pump channels a frame carries (and a plant may have). Fixed so samples and commands
+/// are `Copy` and cross threads without allocation.
+pub const MAX_CHANNELS: usize = 12;
+
+/// The protocol version this module speaks (first byte of the HELLO reply).
+pub const PROTOCOL_VERSION: u8 = 2;
+/// Frame delimiter on the wire.
+pub const DELIMITER: u8 = 0x00;
+/// Bytes of `type | seq`.
+pub const HEADER_LEN: usize = 2;
+/// Bytes of the CRC trailer.
+pub const CRC_LEN: usize = 2;
+/// Longest payload (header + body + CRC) a frame may have.
+pub const MAX_PAYLOAD_LEN: usize = 254;
+/// Longest COBS-encoded payload (without the delimiter); also the decoder's buffer size.
+pub const MAX_ENCODED_LEN: usize = MAX_PAYLOAD_LEN + 2;
+/// Longest frame on the wire, delimiter included: size an encode buffer with this.
+pub const MAX_WIRE_LEN: usize = MAX_ENCODED_LEN + 1;
+/// Smallest device watchdog timeout a host may set (0 = off is not allowed).
+pub const WATCHDOG_MIN_MS: u16 = 10;
+
+/// Frame type codes (first payload byte). Host -> device below 0x80, device -> host from 0x80.
+pub mod frame_type {
+    pub const HELLO: u8 = 0x01;
+    pub const SET_FLOW: u8 = 0x02;
+    pub const SET_VOLUME: u8 = 0x03;
+    pub const STOP: u8 = 0x04;
+    pub const ZERO: u8 = 0x05;
+    pub const SET_WATCHDOG: u8 = 0x06;
+    pub const HELLO_REPLY: u8 = 0x81;
+    pub const SAMPLE: u8 = 0x82;
+    pub const ERROR: u8 = 0x83;
+}
+
+/// Decimal exponents of the protocol's units (unchanged since v1), relative to the project's
+/// base units (s, kPa, ml, ml/s): one LSB is `10^exp` base units. The HELLO reply repeats them
+/// so a client can verify them.
+pub mod unit_exp {
+    /// Device timestamps: microseconds.
+    pub const TIME: i8 = -6;
+    /// Pressure: 0.1 kPa = 1 hPa.
+    pub const PRESSURE: i8 = -1;
+    /// Volume: 1e-6 ml = 1 nl.
+    pub const VOLUME: i8 = -6;
+    /// Flow: 0.001 ml/s = 1 ul/s.
+    pub const FLOW: i8 = -3;
+}
+
+/// Device status bits, carried in SAMPLE's `flags` (and in `sfa_core::Sample::device_flags`).
+pub mod device_flags {
+    /// A pump reached its volume limit (empty or full syringe) and stopped there.
+    pub const VOLUME_LIMIT: u32 = 1 << 0;
+    /// A pump motor stalled.
+    pub const STALL: u32 = 1 << 1;
+    /// A limit switch tripped.
+    pub const LIMIT_SWITCH: u32 = 1 << 2;
+    /// The device measured a pressure over its own limit and stopped.
+    pub const OVER_PRESSURE: u32 = 1 << 3;
+    /// The device watchdog fired (no valid command in time) and stopped the pumps.
+    pub const WATCHDOG: u32 = 1 << 4;
+    /// Bits that are faults (latch a fault on the host); VOLUME_LIMIT is only status.
+    pub const FAULT_MASK: u32 = STALL | LIMIT_SWITCH | OVER_PRESSURE | WATCHDOG;
+}
