@@ -146,6 +146,7 @@
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 
 use crate::rng::Rng;
+use sfa_core::control::geometry::actuator_axis;
 use sfa_core::error::ConfigError;
 use sfa_core::plant::{device_flags, Plant, Sample, SimCommand, MAX_AXES, MAX_CHANNELS};
 
@@ -587,9 +588,8 @@ impl SimParams {
 
     /// Unit axis of actuator i.
     fn axis(&self, i: usize) -> Vector3<f64> {
-        let az = self.at(P::AzimuthDeg, i).to_radians();
-        let inc = self.at(P::InclinationDeg, i).to_radians();
-        Vector3::new(inc.sin() * az.cos(), inc.sin() * az.sin(), inc.cos())
+        let [x, y, z] = actuator_axis(self.at(P::AzimuthDeg, i), self.at(P::InclinationDeg, i));
+        Vector3::new(x, y, z)
     }
 
     /// C (ml/kPa): per-actuator compliance on the diagonal, the coupling off it.

@@ -5,6 +5,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
+use crate::control::geometry::see_h;
 use crate::error::ConfigError;
 use crate::plant::{MAX_AXES, MAX_CHANNELS};
 
@@ -100,7 +101,7 @@ impl ControllerConfig {
             k_v,
             p0: DVector::zeros(3),
             d_v: DMatrix::from_diagonal_element(3, 3, 4.46),
-            h: see_geometry_h(30.0),
+            h: see_h(30.0),
             g_p: DVector::from_element(3, 1.97),
             g_i: DVector::from_element(3, 0.02),
             g_d: DVector::zeros(3),
@@ -217,20 +218,6 @@ impl ControllerConfig {
     }
 }
 
-/// H for three actuators 120 degrees apart, each inclined `incline_deg` from the z axis:
-/// column i is actuator i's unit axis (force along it maps to that Cartesian direction).
-pub fn see_geometry_h(incline_deg: f64) -> DMatrix<f64> {
-    let (s, c) = incline_deg.to_radians().sin_cos();
-    DMatrix::from_fn(3, 3, |row, col| {
-        let azimuth = (120.0 * col as f64).to_radians();
-        match row {
-            0 => s * azimuth.cos(),
-            1 => s * azimuth.sin(),
-            _ => c,
-        }
-    })
-}
-
 fn positive(field: &str, x: f64) -> Result<(), ConfigError> {
     if x.is_finite() && x > 0.0 {
         Ok(())
@@ -328,7 +315,7 @@ mod tests {
 
     #[test]
     fn see_h_columns_are_unit_and_inclined() {
-        let h = see_geometry_h(30.0);
+        let h = see_h(30.0);
         for col in h.column_iter() {
             assert!((col.norm() - 1.0).abs() < 1e-12);
             assert!((col[2] - 30f64.to_radians().cos()).abs() < 1e-12);
@@ -381,7 +368,7 @@ mod tests {
 
     #[test]
     fn pseudo_inverse_of_square_h_is_its_inverse() {
-        let h = see_geometry_h(30.0);
+        let h = see_h(30.0);
         let hp = pseudo_inverse(&h);
         assert!((&h * &hp - DMatrix::<f64>::identity(3, 3)).norm() < 1e-12);
     }

@@ -5,6 +5,7 @@
 pub mod config;
 pub mod estimator;
 pub mod filter;
+pub mod geometry;
 pub mod pid;
 pub mod step;
 
