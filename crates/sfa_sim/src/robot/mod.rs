@@ -1,0 +1,178 @@
+//! The simulated plant: pumps, fluid lines, soft fluidic actuators (SFAs), the tip plate, the
+//! environment, and a force/torque sensor that reports the true contact force.
+//!
+//! # Why it is built this way
+//!
+//! A linear lumped plant would make the paper's estimator (P_ext = P - K_V V - D_V q - P_0,
+//! f = H a P_ext) exact after calibration. This one is mechanistic instead: its *linearisation*
+//! at 60 % inflation gives the paper's numbers (K_V ~ 44 kPa/ml, a ~ 1/48.5 N/kPa), and the
+//! estimator's errors come from named effects, each with a parameter and a paper-sized default:
+//! hysteresis, stress relaxation, entrapped air, the nonlinear transmission below 2.5 ml, the
+//! discontinuous line damping, pump lag and quantisation, and sensor noise.
+//!
+//! Units throughout: pressure kPa (gauge), volume ml, length mm, force N, time s.
+//!
+//! # The model (lumped, quasi-static, n actuators on a rigid, massless 3D tip plate)
+//!
+//! * **Geometry.** Actuator i has a unit axis `u_i` (azimuth `azimuth_deg`, inclined
+//!   `inclination_deg` from z). Its extension is `x_i = u_i . p`, with `p` the plate position
+//!   (mm, p = 0 deflated). `U` is the 3 x n matrix of the axes. The SFA (n = 1) stands on a
+//!   linear guide (`backbone_stiffness_n_mm` = 1000, 1000, 0: stiff laterally, free in z) and
+//!   reports one force axis (z). The SEE (n = 3) has its actuators 0/120/240 deg apart, inclined
+//!   30 deg, and reports x, y, z; its backbone (the elastic core and skin joining the three
+//!   actuators, 0.0035 N/mm in z only) is one of the two sources of coupling between actuators.
+//! * **Pumps** (per channel). The command is clipped to +/- `flow_limit_ml_s` (5); the actual
+//!   flow follows it through a first-order lag `pump_lag_s` (0.015 s, integrated exactly); the
+//!   pump position integrates the flow and is held in [0, `volume_max_ml` = 5]: at a limit the
+//!   pump stops in that direction and, while commanded into it, `VOLUME_LIMIT` is set. The
+//!   delivered volume is the position rounded to whole steps of `pump_step_ml` (1e-4 ml: 0.004
+//!   kPa free, 0.14 kPa against a clamp).
+//! * **Entrapped air** (per line, ideal gas, isothermal). `air_volume_ml` (0.02 ml at
+//!   `atmospheric_kpa` = 101.325) compresses to `V_air0 Patm / (Patm + P)`, so the liquid
+//!   reaching the chamber is `V_act = V_pump - (V_air0 - V_air(P))`. It softens the line, most
+//!   visibly against a clamp: the default lowers K_V by ~0.2 % and the clamped force per ml by
+//!   ~3 %; 0.2 ml lowers them by ~2 % and ~25 %. `SimCommand::AirVolume` changes it during a
+//!   run. Linearised about the previous substep's pressure, so the solve is implicit to first
+//!   order and stays stable with much air against a clamp (where an explicit law oscillates).
+//!   At 10 % of atmospheric (absolute) the line cavitates: a vapour cavity takes up whatever the
+//!   pumps withdraw, so a hard pull holds the chamber there instead of below vacuum.
+//! * **Chamber.** Effective area `A_i(V) = area_mm2 (1 - area_beta exp(-V_act / area_volume_scale_ml))`
+//!   (20 mm2, 0.6, 0.6 ml): the transmission is strongly nonlinear below 2.5 ml (1/a = 54.0 kPa/N
+//!   at 1 ml against 48.5 at 3 ml) and within 0.5 % of its plateau above. `A * 1e-3` is both
+//!   N/kPa (force per pressure) and ml/mm (volume per extension). Radial compliance `C`
+//!   (ml/kPa): `compliance_ml_kpa` (~7e-4) on the diagonal and `compliance_coupling_ml_kpa`
+//!   (-1.0e-4) off it: the actuators share silicone, so inflating one squeezes the others
+//!   (with the backbone this gives K_V's off-diagonals of ~1.4 kPa/ml). Fluid balance:
+//!   `V_act = A x + C P`. Clamped, a pumped ml gives ~A/c = 28 N; free, an actuator extends
+//!   ~48 mm per ml (145 mm at 3 ml: lumped, not a drawing of the real SFA).
+//! * **Body.** Elastic stiffness `stiffness_n_mm` (~0.019 N/mm) per actuator; stress relaxation
+//!   as a Maxwell element in parallel, `k_r = relaxation_fraction k` (0.04) whose rest length
+//!   `x_r` relaxes to `x` with `relaxation_tau_s` (20 s): after a fast inflation to 3 ml and a
+//!   clamp, the contact force creeps up by ~0.1 N (~5 kPa of estimate) while the pressure
+//!   stays put, the drift the paper saw under force control; hysteresis as a Prandtl
+//!   elastic-perfectly-plastic element `F_h`: `dF_h = hysteresis_stiffness_n_mm dx` (0.06 N/mm,
+//!   i.e. it yields after ~1 mm, ~0.02 ml), clipped to +/- `hysteresis_force_n` (0.06 N, about
+//!   +/- 3 kPa: the paper's sigma(P) of 0.88..4.02 kPa). The axial force an actuator puts on the
+//!   plate is `g_i = A_i P_i - (k_i + k_r_i) x_i + k_r_i x_r_i - F_h_i`.
+//! * **Plate equilibrium** (massless): `U g - K_s p + f_env(p) = 0`, with the environment's
+//!   force `f_env = -k_env p + b_env`: free 0; `Load{F}` -F (a constant load; for the SFA only
+//!   z); `Clamp` -k_fix (p - anchor), anchor = p at the moment of clamping,
+//!   k_fix = `fixture_stiffness_n_mm` (20 N/mm); `Displace{d}` the same fixture with anchor =
+//!   (clamp anchor if the fixture already holds the tip, else the current p) + d (for the SFA
+//!   only d_z). `Free` and `Load` release the fixture.
+//! * **Solve.** Each substep (at most `max_substep_s`, 1 ms) eliminates p from the plate
+//!   equation, `p = S^-1 (U A P + U b + b_env)` with `S = U K U^T + K_s + k_env I` (3 x 3), and
+//!   solves the n x n SPD system `(C + C_air + A U^T S^-1 U A) P = V_pump - V_air terms - A U^T S^-1 (U b + b_env)`
+//!   by Cholesky. Implicit in every linear term (including the hysteresis element's tangent while
+//!   it is elastic and the linearised air), explicit in the relaxation state, the yield of the
+//!   hysteresis element and `A(V)` (evaluated at the previous substep's chamber volume).
+//! * **True contact force** (the F/T sensor, `Sample::force_true_n`): the force the tip exerts
+//!   on the environment, `-f_env(p)`; positive z pushes against a clamp or bears a compressive
+//!   load. SFA reports `[f_z]`, SEE `[f_x, f_y, f_z]`. Exact: it is the reference.
+//! * **Line damping** between pump and transducer: the transducer reads
+//!   `P_sensor = P + P_d(q)` with q the actual pump flow and the paper's piecewise law smoothed
+//!   at zero flow (a true step is unphysical for a fluid and makes a loop chatter):
+//!   `q >= 0: 13.10 tanh(q/w) + 1.66 q`, `q < 0: -16.82 tanh(-q/w) + 3.00 q`, `w = 0.3 ml/s`
+//!   (`damping_offset_in_kpa`, `damping_slope_in`, `damping_offset_out_kpa`,
+//!   `damping_slope_out`, `damping_smoothing_ml_s`): 16.4 kPa at +2 ml/s, -22.8 kPa at
+//!   -2 ml/s. The chamber itself does not see P_d.
+//! * **Sensors.** Gaussian pressure noise `pressure_noise_kpa` (0.3 kPa) and quantisation
+//!   `pressure_resolution_kpa` (0.05 kPa) on the transducer; volume from the pump's step count;
+//!   `VOLUME_LIMIT` in the device flags. A new sample is taken at the end of every `write`.
+//!
+//! # Parameters (`SimParams`, by name; "per actuator" accepts n values or 1 to broadcast)
+//!
+//! | name | default SFA / SEE | stands for |
+//! |---|---|---|
+//! | `n`, `axes` | 1, 1 / 3, 3 | actuators and reported force axes (read-only: pick the preset) |
+//! | `azimuth_deg` | 0 / 0, 120, 240 | direction of each actuator's axis about z |
+//! | `inclination_deg` | 0 / 30 | tilt of each actuator's axis from z |
+//! | `area_mm2` | 20 | plateau effective area of each chamber |
+//! | `area_beta` | 0.6 | fraction of the area missing when deflated |
+//! | `area_volume_scale_ml` | 0.6 | volume over which the area approaches its plateau |
+//! | `compliance_ml_kpa` | 7.076e-4 / 7.267e-4, 6.477e-4, 7.125e-4 | radial compliance of each chamber (fitted) |
+//! | `compliance_coupling_ml_kpa` | -1.0e-4 | off-diagonal of C (shared silicone; SEE only) |
+//! | `stiffness_n_mm` | 0.01882 / 0.01803, 0.02031, 0.01840 | elastic stiffness of each actuator (fitted) |
+//! | `backbone_stiffness_n_mm` | 1000, 1000, 0 / 0, 0, 0.0035 | plate restraint (x, y, z) |
+//! | `relaxation_fraction` | 0.04 | Maxwell stiffness as a fraction of the elastic one |
+//! | `relaxation_tau_s` | 20 | stress relaxation time constant |
+//! | `hysteresis_force_n` | 0.06 | yield force of the hysteresis element |
+//! | `hysteresis_stiffness_n_mm` | 0.06 | stiffness of the hysteresis element before it yields |
+//! | `air_volume_ml` | 0.02 | air entrapped in each line (at atmospheric pressure) |
+//! | `atmospheric_kpa` | 101.325 | absolute pressure of the atmosphere (not varied) |
+//! | `flow_limit_ml_s` | 5 | pump flow limit (not varied) |
+//! | `pump_lag_s` | 0.015 | pump first-order lag |
+//! | `pump_step_ml` | 1e-4 | syringe step: delivered and reported volume quantum (not varied) |
+//! | `volume_max_ml` | 5 | syringe capacity (not varied) |
+//! | `initial_volume_ml` | 0 | volume at construction, at rest (relaxed, hysteresis virgin) (not varied) |
+//! | `damping_offset_in_kpa`, `damping_slope_in` | 13.10, 1.66 | damping law while inflating |
+//! | `damping_offset_out_kpa`, `damping_slope_out` | 16.82, 3.00 | damping law while deflating |
+//! | `damping_smoothing_ml_s` | 0.3 | flow over which the damping offset builds up |
+//! | `pressure_noise_kpa` | 0.3 | transducer noise (standard deviation) |
+//! | `pressure_resolution_kpa` | 0.05 | transducer quantum (not varied) |
+//! | `fixture_stiffness_n_mm` | 20 | stiffness of the clamp / displacement fixture (not varied) |
+//! | `max_substep_s` | 0.001 | longest physics substep inside one `write` (not varied) |
+//!
+//! `SimParams::vary` multiplies every parameter not marked "not varied" (and not `n`, `axes`,
+//! `azimuth_deg`) by its own uniform factor in [1 - fraction, 1 + fraction]; the inclination is
+//! varied too (30 deg +/- 3 deg at 10 %: a plausible build error), the azimuth is not (a factor on
+//! an angle of 0 or 240 deg makes no sense).
+//!
+//! # The linear model it implies (`SimPlant::linearised`)
+//!
+//! Computed numerically from the plant's own equilibrium solver by central differences at an
+//! operating volume (3.0 ml = 60 % by default), in the free environment, hysteresis and noise
+//! off, stress relaxation *fully relaxed* (the Maxwell element carries no force: the long-time
+//! stiffness a patient experimenter measures; a sweep faster than `relaxation_tau_s` sees up to
+//! `relaxation_fraction` more), with the line's current air. `k_v = dP/dV`, `p0 = P - k_v V`,
+//! `a_i = dF/dP_i` under a small load along actuator i's axis, `h` the axes restricted to the
+//! reported ones, `d_v` the least-squares slope through the origin of `P_d(q)` over q uniform on
+//! [-flow_limit, flow_limit]. Defaults give, at 3.0 ml: SFA k_v = 44.00, p0 = 5.2 kPa (the
+//! curvature of A(V)), a = 1/48.50; SEE k_v diagonal 43.31, 48.64, 44.17 with off-diagonals
+//! 1.41..1.43 kPa/ml, a = 1/48.50 per actuator; d_v = 6.80 kPa/(ml/s) (the paper's 4.46 is
+//! its own fit over 0..5 ml/s).
+//!
+//! # Real-time invariants
+//!
+//! `read`, `write` and `sim_command` never allocate: all state is in fixed arrays sized
+//! `MAX_CHANNELS` and nalgebra fixed-size 3-vectors/matrices; matrices that do not change are
+//! precomputed at construction. Every random number comes from the plant's own `Rng` (one normal
+//! draw per channel per `write`), so a seed gives the same samples bit for bit.
+
+// Numeric code indexes several parallel per-actuator arrays with the same index; iterator
+// chains over five zipped arrays would be harder to read than the loop.
+#![allow(clippy::needless_range_loop)]
+
+use sfa_core::plant::MAX_CHANNELS;
+
+mod linearise;
+mod model;
+mod params;
+mod plant;
+mod solver;
+#[cfg(test)]
+mod tests;
+
+pub use linearise::Linearised;
+pub use params::SimParams;
+pub use plant::{SimPlant, Truth};
+
+pub(super) const N: usize = MAX_CHANNELS;
+/// One value per channel; only the first n are meaningful.
+pub(super) type Arr = [f64; N];
+/// An n x n matrix in the leading block of a fixed array.
+pub(super) type Mat = [[f64; N]; N];
+
+/// Operating volume of `SimPlant::linearised` (ml per actuator, 60 % of 5 ml).
+pub const DEFAULT_OPERATING_VOLUME_ML: f64 = 3.0;
+/// Volume step of the finite differences for k_v (ml).
+pub(super) const FD_VOLUME_ML: f64 = 1e-3;
+/// Load step of the finite differences for a (N).
+pub(super) const FD_FORCE_N: f64 = 1e-2;
+/// The air law is evaluated no lower than this fraction of vacuum (keeps Patm + P > 0).
+pub(super) const MIN_ABSOLUTE_FRACTION: f64 = 0.1;
+/// At that floor the line cavitates: a vapour cavity opens and takes up whatever liquid the
+/// pumps withdraw (ml per kPa below the floor: so large that the pressure stays at the floor),
+/// and closes again as liquid returns. Without it the linearised air law let a hard pull drive
+/// the chamber below vacuum, which no liquid line reaches.
+pub(super) const CAVITY_COMPLIANCE_ML_PER_KPA: f64 = 10.0;

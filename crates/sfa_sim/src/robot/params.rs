@@ -1,0 +1,453 @@
+//! The robot's parameters: one table of named specs (shape, rule, varied or fixed), the
+//! presets for the paper's SFA and SEE, validation and per-robot variation.
+
+use super::model::cholesky_solve;
+use super::{Arr, Mat, N};
+use crate::rng::Rng;
+use nalgebra::{Matrix3, Vector3};
+use sfa_core::control::geometry::actuator_axis;
+use sfa_core::error::ConfigError;
+
+/// How many values a parameter holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Shape {
+    /// One per actuator (a 1-element slice broadcasts to all).
+    PerActuator,
+    /// One for the whole plant.
+    Scalar,
+    /// One per Cartesian axis x, y, z (a 1-element slice broadcasts).
+    Axis3,
+}
+
+/// The rule every value of a parameter must satisfy on its own (cross-field rules are in
+/// `SimParams::validate`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Rule {
+    Positive,
+    NonNegative,
+    Finite,
+    Fraction,
+    Inclination,
+    Substep,
+}
+
+impl Rule {
+    pub(super) fn holds(self, v: f64) -> bool {
+        v.is_finite()
+            && match self {
+                Rule::Positive => v > 0.0,
+                Rule::NonNegative => v >= 0.0,
+                Rule::Finite => true,
+                Rule::Fraction => (0.0..1.0).contains(&v),
+                Rule::Inclination => (0.0..90.0).contains(&v),
+                Rule::Substep => v > 0.0 && v <= 0.01,
+            }
+    }
+
+    pub(super) fn text(self) -> &'static str {
+        match self {
+            Rule::Positive => "must be > 0 and finite",
+            Rule::NonNegative => "must be >= 0 and finite",
+            Rule::Finite => "must be finite",
+            Rule::Fraction => "must be >= 0 and < 1",
+            Rule::Inclination => "must be >= 0 and < 90 (degrees)",
+            Rule::Substep => "must be > 0 and <= 0.01 (s)",
+        }
+    }
+}
+
+/// Parameter ids; `SPECS[id as usize].id == id` (checked by a test).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum P {
+    AzimuthDeg,
+    InclinationDeg,
+    AreaMm2,
+    AreaBeta,
+    AreaVolumeScaleMl,
+    ComplianceMlKpa,
+    ComplianceCouplingMlKpa,
+    StiffnessNMm,
+    BackboneStiffnessNMm,
+    RelaxationFraction,
+    RelaxationTauS,
+    HysteresisForceN,
+    HysteresisStiffnessNMm,
+    AirVolumeMl,
+    AtmosphericKpa,
+    FlowLimitMlS,
+    PumpLagS,
+    PumpStepMl,
+    VolumeMaxMl,
+    InitialVolumeMl,
+    DampingOffsetInKpa,
+    DampingSlopeIn,
+    DampingOffsetOutKpa,
+    DampingSlopeOut,
+    DampingSmoothingMlS,
+    PressureNoiseKpa,
+    PressureResolutionKpa,
+    FixtureStiffnessNMm,
+    MaxSubstepS,
+}
+
+pub(super) const COUNT: usize = 29;
+
+pub(super) struct Spec {
+    pub(super) id: P,
+    pub(super) name: &'static str,
+    pub(super) shape: Shape,
+    pub(super) rule: Rule,
+    /// Whether `SimParams::vary` perturbs it (physical properties of the robot, not specs of
+    /// the pump, the sensor or the lab).
+    pub(super) varied: bool,
+}
+
+pub(super) const fn spec(
+    id: P,
+    name: &'static str,
+    shape: Shape,
+    rule: Rule,
+    varied: bool,
+) -> Spec {
+    Spec {
+        id,
+        name,
+        shape,
+        rule,
+        varied,
+    }
+}
+
+use Rule::{Finite, Fraction, Inclination, NonNegative, Positive, Substep};
+use Shape::{Axis3, PerActuator, Scalar};
+
+/// What `vary` does to a parameter.
+pub(super) const VARIED: bool = true;
+pub(super) const FIXED: bool = false;
+
+#[rustfmt::skip]
+pub(super) const SPECS: [Spec; COUNT] = [
+    spec(P::AzimuthDeg,              "azimuth_deg",                PerActuator, Finite,      FIXED),
+    spec(P::InclinationDeg,          "inclination_deg",            PerActuator, Inclination, VARIED),
+    spec(P::AreaMm2,                 "area_mm2",                   PerActuator, Positive,    VARIED),
+    spec(P::AreaBeta,                "area_beta",                  PerActuator, Fraction,    VARIED),
+    spec(P::AreaVolumeScaleMl,       "area_volume_scale_ml",       PerActuator, Positive,    VARIED),
+    spec(P::ComplianceMlKpa,         "compliance_ml_kpa",          PerActuator, Positive,    VARIED),
+    spec(P::ComplianceCouplingMlKpa, "compliance_coupling_ml_kpa", Scalar,      Finite,      VARIED),
+    spec(P::StiffnessNMm,            "stiffness_n_mm",             PerActuator, Positive,    VARIED),
+    spec(P::BackboneStiffnessNMm,    "backbone_stiffness_n_mm",    Axis3,       NonNegative, VARIED),
+    spec(P::RelaxationFraction,      "relaxation_fraction",        PerActuator, NonNegative, VARIED),
+    spec(P::RelaxationTauS,          "relaxation_tau_s",           PerActuator, Positive,    VARIED),
+    spec(P::HysteresisForceN,        "hysteresis_force_n",         PerActuator, NonNegative, VARIED),
+    spec(P::HysteresisStiffnessNMm,  "hysteresis_stiffness_n_mm",  PerActuator, NonNegative, VARIED),
+    spec(P::AirVolumeMl,             "air_volume_ml",              PerActuator, NonNegative, VARIED),
+    spec(P::AtmosphericKpa,          "atmospheric_kpa",            Scalar,      Positive,    FIXED),
+    spec(P::FlowLimitMlS,            "flow_limit_ml_s",            Scalar,      Positive,    FIXED),
+    spec(P::PumpLagS,                "pump_lag_s",                 PerActuator, Positive,    VARIED),
+    spec(P::PumpStepMl,              "pump_step_ml",               Scalar,      NonNegative, FIXED),
+    spec(P::VolumeMaxMl,             "volume_max_ml",              Scalar,      Positive,    FIXED),
+    spec(P::InitialVolumeMl,         "initial_volume_ml",          PerActuator, NonNegative, FIXED),
+    spec(P::DampingOffsetInKpa,      "damping_offset_in_kpa",      PerActuator, NonNegative, VARIED),
+    spec(P::DampingSlopeIn,          "damping_slope_in",           PerActuator, NonNegative, VARIED),
+    spec(P::DampingOffsetOutKpa,     "damping_offset_out_kpa",     PerActuator, NonNegative, VARIED),
+    spec(P::DampingSlopeOut,         "damping_slope_out",          PerActuator, NonNegative, VARIED),
+    spec(P::DampingSmoothingMlS,     "damping_smoothing_ml_s",     PerActuator, Positive,    VARIED),
+    spec(P::PressureNoiseKpa,        "pressure_noise_kpa",         PerActuator, NonNegative, VARIED),
+    spec(P::PressureResolutionKpa,   "pressure_resolution_kpa",    Scalar,      NonNegative, FIXED),
+    spec(P::FixtureStiffnessNMm,     "fixture_stiffness_n_mm",     Scalar,      Positive,    FIXED),
+    spec(P::MaxSubstepS,             "max_substep_s",              Scalar,      Substep,     FIXED),
+];
+
+/// Read-only structural names, listed first by `SimParams::names`.
+pub(super) const READ_ONLY: [&str; 2] = ["n", "axes"];
+
+static NAMES: [&str; COUNT + 2] = {
+    let mut out = [""; COUNT + 2];
+    out[0] = READ_ONLY[0];
+    out[1] = READ_ONLY[1];
+    let mut i = 0;
+    while i < COUNT {
+        out[i + 2] = SPECS[i].name;
+        i += 1;
+    }
+    out
+};
+
+/// Every parameter of the simulated robot, by name (see the module doc for the table).
+///
+/// `set` checks each value's own rule and the slice length; `validate` (run by `SimPlant::new`)
+/// adds the rules that involve several fields, so fields may be set in any order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimParams {
+    pub(super) n: usize,
+    pub(super) axes: usize,
+    /// `values[id][..len]`: n values for per-actuator parameters, 1 for scalars, 3 for axes.
+    pub(super) values: [Arr; COUNT],
+}
+
+impl SimParams {
+    /// The paper's single SFA on a linear guide (n = 1, force axis z).
+    pub fn sfa() -> Self {
+        let mut p = Self::common(1, 1);
+        p.put(P::AzimuthDeg, &[0.0]);
+        p.put(P::InclinationDeg, &[0.0]);
+        // Fitted so that linearised() at 3.0 ml gives k_v = 44.0 kPa/ml, a = 1/48.5 N/kPa.
+        p.put(P::ComplianceMlKpa, &[7.076e-4]);
+        p.put(P::StiffnessNMm, &[0.01882]);
+        // The linear guide: stiff laterally, free along z.
+        p.put(P::BackboneStiffnessNMm, &[1000.0, 1000.0, 0.0]);
+        p
+    }
+
+    /// The paper's SEE: three SFAs 120 deg apart, inclined 30 deg, on one tip plate (n = 3,
+    /// force axes x, y, z).
+    pub fn see() -> Self {
+        let mut p = Self::common(3, 3);
+        p.put(P::AzimuthDeg, &[0.0, 120.0, 240.0]);
+        p.put(P::InclinationDeg, &[30.0]);
+        // Fitted so that linearised() at 3.0 ml gives the paper's K_V diagonal
+        // (43.31, 48.64, 44.18) and a = 1/48.5 N/kPa for every actuator.
+        p.put(P::ComplianceMlKpa, &[7.267e-4, 6.477e-4, 7.125e-4]);
+        p.put(P::StiffnessNMm, &[0.01803, 0.02031, 0.01840]);
+        // The elastic core joining the actuators resists axial motion of the plate only.
+        p.put(P::BackboneStiffnessNMm, &[0.0, 0.0, 0.0035]);
+        p
+    }
+
+    /// Defaults shared by both presets.
+    pub(super) fn common(n: usize, axes: usize) -> Self {
+        let mut p = Self {
+            n,
+            axes,
+            values: [[0.0; N]; COUNT],
+        };
+        p.put(P::AreaMm2, &[20.0]);
+        p.put(P::AreaBeta, &[0.6]);
+        p.put(P::AreaVolumeScaleMl, &[0.6]);
+        p.put(P::ComplianceCouplingMlKpa, &[-1.0e-4]);
+        p.put(P::RelaxationFraction, &[0.04]);
+        p.put(P::RelaxationTauS, &[20.0]);
+        p.put(P::HysteresisForceN, &[0.06]);
+        p.put(P::HysteresisStiffnessNMm, &[0.06]);
+        p.put(P::AirVolumeMl, &[0.02]);
+        p.put(P::AtmosphericKpa, &[101.325]);
+        p.put(P::FlowLimitMlS, &[5.0]);
+        p.put(P::PumpLagS, &[0.015]);
+        p.put(P::PumpStepMl, &[1e-4]);
+        p.put(P::VolumeMaxMl, &[5.0]);
+        p.put(P::InitialVolumeMl, &[0.0]);
+        p.put(P::DampingOffsetInKpa, &[13.10]);
+        p.put(P::DampingSlopeIn, &[1.66]);
+        p.put(P::DampingOffsetOutKpa, &[16.82]);
+        p.put(P::DampingSlopeOut, &[3.00]);
+        p.put(P::DampingSmoothingMlS, &[0.3]);
+        p.put(P::PressureNoiseKpa, &[0.3]);
+        p.put(P::PressureResolutionKpa, &[0.05]);
+        p.put(P::FixtureStiffnessNMm, &[20.0]);
+        p.put(P::MaxSubstepS, &[1e-3]);
+        p
+    }
+
+    /// Number of actuators (pump channels).
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Number of reported force axes (1: z; 3: x, y, z).
+    pub fn axes(&self) -> usize {
+        self.axes
+    }
+
+    /// All parameter names `get` knows, `n` and `axes` (read-only) first.
+    pub fn names() -> &'static [&'static str] {
+        &NAMES
+    }
+
+    /// The values of a parameter (n for per-actuator ones, 3 for `backbone_stiffness_n_mm`,
+    /// 1 otherwise), or None for an unknown name.
+    pub fn get(&self, name: &str) -> Option<Vec<f64>> {
+        match name {
+            "n" => Some(vec![self.n as f64]),
+            "axes" => Some(vec![self.axes as f64]),
+            _ => {
+                let s = find_spec(name)?;
+                Some(self.values[s.id as usize][..self.len_of(s.shape)].to_vec())
+            }
+        }
+    }
+
+    /// Set a parameter. A 1-element slice broadcasts to every actuator (or axis). On error
+    /// nothing changes and the error names the field and the rule it broke.
+    pub fn set(&mut self, name: &str, values: &[f64]) -> Result<(), ConfigError> {
+        if READ_ONLY.contains(&name) {
+            return Err(ConfigError::new(
+                name,
+                "read-only: fixed by the preset (SimParams::sfa() has n = 1, SimParams::see() n = 3)",
+            ));
+        }
+        let s = find_spec(name).ok_or_else(|| {
+            ConfigError::new(
+                name,
+                format!("unknown parameter; known: {}", NAMES.join(", ")),
+            )
+        })?;
+        let want = self.len_of(s.shape);
+        if values.len() != want && values.len() != 1 {
+            let what = match s.shape {
+                PerActuator => "one per actuator",
+                Scalar => "a single value",
+                Axis3 => "x, y, z",
+            };
+            return Err(ConfigError::new(
+                name,
+                format!(
+                    "expects {want} value(s) ({what}) or 1 to broadcast, got {}",
+                    values.len()
+                ),
+            ));
+        }
+        if let Some(bad) = values.iter().find(|v| !s.rule.holds(**v)) {
+            return Err(ConfigError::new(
+                name,
+                format!("{} (got {bad})", s.rule.text()),
+            ));
+        }
+        self.put(s.id, values);
+        Ok(())
+    }
+
+    /// Check every rule, including those across fields. `SimPlant::new` calls it.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.n == 0 || self.n > N {
+            return Err(ConfigError::new("n", format!("must be in 1..={N}")));
+        }
+        if self.axes != 1 && self.axes != 3 {
+            return Err(ConfigError::new("axes", "must be 1 (z) or 3 (x, y, z)"));
+        }
+        for s in &SPECS {
+            let vals = &self.values[s.id as usize][..self.len_of(s.shape)];
+            if let Some(bad) = vals.iter().find(|v| !s.rule.holds(**v)) {
+                return Err(ConfigError::new(
+                    s.name,
+                    format!("{} (got {bad})", s.rule.text()),
+                ));
+            }
+        }
+        let v_max = self.v(P::VolumeMaxMl);
+        if (0..self.n).any(|i| self.at(P::InitialVolumeMl, i) > v_max) {
+            return Err(ConfigError::new(
+                "initial_volume_ml",
+                "must be <= volume_max_ml",
+            ));
+        }
+        let mut c = self.compliance_matrix();
+        if !cholesky_solve(self.n, &mut c, &mut [0.0; N]) {
+            return Err(ConfigError::new(
+                "compliance_coupling_ml_kpa",
+                "the compliance matrix C (compliance_ml_kpa on the diagonal, the coupling off it) \
+                 must be positive definite: the coupling is too large",
+            ));
+        }
+        let mut s = Matrix3::from_diagonal(&self.axis3(P::BackboneStiffnessNMm));
+        for i in 0..self.n {
+            let u = self.axis(i);
+            s += u * u.transpose() * self.at(P::StiffnessNMm, i);
+        }
+        if s.cholesky().is_none() {
+            return Err(ConfigError::new(
+                "backbone_stiffness_n_mm",
+                "with the actuators' stiffness it must restrain the plate in x, y and z \
+                 (e.g. a linear guide for a single actuator)",
+            ));
+        }
+        Ok(())
+    }
+
+    /// Make this a robot nobody has measured yet: multiply every physical parameter (see the
+    /// module doc for which) by its own factor uniform in [1 - fraction, 1 + fraction].
+    /// `fraction` is clamped to [0, 0.5]. Draws that would break a cross-field rule (e.g. a
+    /// compliance matrix no longer positive definite) are redrawn, so valid parameters stay
+    /// valid for any fraction a real build error could have.
+    pub fn vary(&mut self, rng: &mut Rng, fraction: f64) {
+        let f = if fraction.is_finite() {
+            fraction.clamp(0.0, 0.5)
+        } else {
+            0.0
+        };
+        let was_valid = self.validate().is_ok();
+        let original = self.values;
+        for _attempt in 0..100 {
+            self.values = original;
+            for s in SPECS.iter().filter(|s| s.varied) {
+                let len = self.len_of(s.shape);
+                for v in &mut self.values[s.id as usize][..len] {
+                    *v *= rng.uniform_in(1.0 - f, 1.0 + f);
+                }
+            }
+            if !was_valid || self.validate().is_ok() {
+                return;
+            }
+        }
+    }
+
+    pub(super) fn len_of(&self, shape: Shape) -> usize {
+        match shape {
+            PerActuator => self.n,
+            Scalar => 1,
+            Axis3 => 3,
+        }
+    }
+
+    /// Store values (broadcasting a single one) without checks: presets and `set` only.
+    pub(super) fn put(&mut self, id: P, values: &[f64]) {
+        let len = self.len_of(SPECS[id as usize].shape);
+        let slot = &mut self.values[id as usize];
+        for (i, v) in slot[..len].iter_mut().enumerate() {
+            *v = if values.len() == 1 {
+                values[0]
+            } else {
+                values[i]
+            };
+        }
+    }
+
+    /// A scalar parameter.
+    pub(super) fn v(&self, id: P) -> f64 {
+        self.values[id as usize][0]
+    }
+
+    /// Actuator i's value of a per-actuator parameter.
+    pub(super) fn at(&self, id: P, i: usize) -> f64 {
+        self.values[id as usize][i]
+    }
+
+    pub(super) fn axis3(&self, id: P) -> Vector3<f64> {
+        let v = &self.values[id as usize];
+        Vector3::new(v[0], v[1], v[2])
+    }
+
+    /// Unit axis of actuator i.
+    pub(super) fn axis(&self, i: usize) -> Vector3<f64> {
+        let [x, y, z] = actuator_axis(self.at(P::AzimuthDeg, i), self.at(P::InclinationDeg, i));
+        Vector3::new(x, y, z)
+    }
+
+    /// C (ml/kPa): per-actuator compliance on the diagonal, the coupling off it.
+    pub(super) fn compliance_matrix(&self) -> Mat {
+        let mut c = [[0.0; N]; N];
+        for i in 0..self.n {
+            for j in 0..self.n {
+                c[i][j] = if i == j {
+                    self.at(P::ComplianceMlKpa, i)
+                } else {
+                    self.v(P::ComplianceCouplingMlKpa)
+                };
+            }
+        }
+        c
+    }
+}
+
+pub(super) fn find_spec(name: &str) -> Option<&'static Spec> {
+    SPECS.iter().find(|s| s.name == name)
+}

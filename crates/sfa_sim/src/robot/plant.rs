@@ -1,0 +1,350 @@
+//! `SimPlant`: the model stepped in time, with pumps and sensors, behind the `Plant` trait.
+
+use super::model::{quantise, Model};
+use super::params::{SimParams, P};
+use super::solver::{equilibrium, solve, store, Env, EnvLin, State};
+use super::{Arr, Mat, N};
+use crate::rng::Rng;
+use nalgebra::Vector3;
+use sfa_core::error::ConfigError;
+use sfa_core::plant::{device_flags, Plant, Sample, SimCommand, MAX_AXES, MAX_CHANNELS};
+
+/// The true internal state, for tests and analysis (the loop never sees it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Truth {
+    /// Liquid in each chamber (ml).
+    pub volume_ml: [f64; MAX_CHANNELS],
+    /// Volume delivered by each pump, in whole steps (ml): what the sample reports.
+    pub pump_volume_ml: [f64; MAX_CHANNELS],
+    /// Actual pump flow (ml/s), after clipping and the lag.
+    pub flow_ml_s: [f64; MAX_CHANNELS],
+    /// Chamber pressure (kPa), without line damping, noise or quantisation.
+    pub pressure_kpa: [f64; MAX_CHANNELS],
+    /// Line damping pressure at the current flow (kPa): transducer minus chamber, before noise.
+    pub damping_kpa: [f64; MAX_CHANNELS],
+    /// Extension of each actuator along its axis (mm).
+    pub extension_mm: [f64; MAX_CHANNELS],
+    /// Force of each hysteresis element (N).
+    pub hysteresis_force_n: [f64; MAX_CHANNELS],
+    /// Force of each stress relaxation element (N).
+    pub relaxation_force_n: [f64; MAX_CHANNELS],
+    /// Air entrapped in each line (ml at atmospheric pressure).
+    pub air_volume_ml: [f64; MAX_CHANNELS],
+    /// Tip plate position (mm).
+    pub tip_mm: [f64; 3],
+    /// True contact force the tip exerts on the environment, Cartesian (N).
+    pub force_n: [f64; 3],
+}
+
+/// The simulated robot (see the module doc).
+#[derive(Debug, Clone)]
+pub struct SimPlant {
+    pub(super) params: SimParams,
+    pub(super) model: Model,
+    pub(super) st: State,
+    pub(super) env: Env,
+    /// Where the fixture first grabbed the tip (the clamp anchor); None while not held.
+    pub(super) fixture_base: Option<Vector3<f64>>,
+    /// Last flow command per channel (ml/s), finite.
+    pub(super) cmd: Arr,
+    pub(super) t: f64,
+    pub(super) rng: Rng,
+    pub(super) sample: Sample,
+    pub(super) sample_read: bool,
+    /// Substep the decay factors below were computed for (they are exp(-h/tau)).
+    pub(super) cached_h: f64,
+    pub(super) lag_decay: Arr,
+    pub(super) relax_decay: Arr,
+    pub(super) scratch: Mat,
+}
+
+impl SimPlant {
+    /// The paper's single SFA with default parameters.
+    pub fn sfa(seed: u64) -> Self {
+        Self::new(SimParams::sfa(), seed).expect("SFA defaults are valid")
+    }
+
+    /// The paper's three-SFA SEE with default parameters.
+    pub fn see(seed: u64) -> Self {
+        Self::new(SimParams::see(), seed).expect("SEE defaults are valid")
+    }
+
+    /// A plant from validated parameters, at rest at `initial_volume_ml`.
+    pub fn new(params: SimParams, seed: u64) -> Result<Self, ConfigError> {
+        params.validate()?;
+        let model = Model::new(&params);
+        let mut air = [0.0; N];
+        let mut v0 = [0.0; N];
+        for i in 0..model.n {
+            air[i] = params.at(P::AirVolumeMl, i);
+            v0[i] = quantise(params.at(P::InitialVolumeMl, i), model.pump_step);
+        }
+        let mut st = equilibrium(&model, &v0, &air, EnvLin::FREE);
+        for i in 0..model.n {
+            // A virgin hysteresis element starts elastic.
+            st.kh_tan[i] = if model.act[i].f_h_max > 0.0 {
+                model.act[i].k_h
+            } else {
+                0.0
+            };
+        }
+        let mut plant = Self {
+            params,
+            model,
+            st,
+            env: Env::Free,
+            fixture_base: None,
+            cmd: [0.0; N],
+            t: 0.0,
+            rng: Rng::new(seed),
+            sample: Sample::default(),
+            sample_read: false,
+            cached_h: f64::NAN,
+            lag_decay: [0.0; N],
+            relax_decay: [0.0; N],
+            scratch: [[0.0; N]; N],
+        };
+        plant.measure(0);
+        Ok(plant)
+    }
+
+    /// The parameters it was built from (`SimCommand::AirVolume` changes the state, not these).
+    pub fn params(&self) -> &SimParams {
+        &self.params
+    }
+
+    /// Simulated time (s): the sum of the periods passed to `write`.
+    pub fn time_s(&self) -> f64 {
+        self.t
+    }
+
+    /// The true internal state.
+    pub fn truth(&self) -> Truth {
+        let n = self.model.n;
+        let mut t = Truth {
+            volume_ml: [0.0; N],
+            pump_volume_ml: [0.0; N],
+            flow_ml_s: [0.0; N],
+            pressure_kpa: [0.0; N],
+            damping_kpa: [0.0; N],
+            extension_mm: [0.0; N],
+            hysteresis_force_n: [0.0; N],
+            relaxation_force_n: [0.0; N],
+            air_volume_ml: [0.0; N],
+            tip_mm: [self.st.tip.x, self.st.tip.y, self.st.tip.z],
+            force_n: [0.0; 3],
+        };
+        let f = self.env_lin().contact_force(&self.st.tip);
+        t.force_n = [f.x, f.y, f.z];
+        for i in 0..n {
+            let a = &self.model.act[i];
+            t.volume_ml[i] = self.st.v_act[i];
+            t.pump_volume_ml[i] = self.st.v_pump[i];
+            t.flow_ml_s[i] = self.st.flow[i];
+            t.pressure_kpa[i] = self.st.pressure[i];
+            t.damping_kpa[i] = a.damping(self.st.flow[i]);
+            t.extension_mm[i] = self.st.x[i];
+            t.hysteresis_force_n[i] = self.st.f_h[i];
+            t.relaxation_force_n[i] = a.k_r * (self.st.x[i] - self.st.x_r[i]);
+            t.air_volume_ml[i] = self.st.air[i];
+        }
+        t
+    }
+
+    pub(super) fn env_lin(&self) -> EnvLin {
+        EnvLin::of(self.env, self.model.k_fix)
+    }
+
+    /// exp(-h/tau) of the pump lags and the relaxation elements, recomputed only when the
+    /// substep changes (it normally never does).
+    pub(super) fn prepare_decays(&mut self, h: f64) {
+        if h == self.cached_h {
+            return;
+        }
+        for i in 0..self.model.n {
+            let a = &self.model.act[i];
+            self.lag_decay[i] = (-h / a.lag_s).exp();
+            self.relax_decay[i] = (-h / a.tau_r).exp();
+        }
+        self.cached_h = h;
+    }
+
+    /// Advance the pumps by h. Returns true if a pump was commanded into a volume limit.
+    pub(super) fn step_pumps(&mut self, h: f64) -> bool {
+        let m = &self.model;
+        let mut blocked = false;
+        for i in 0..m.n {
+            let q_cmd = self.cmd[i].clamp(-m.flow_limit, m.flow_limit);
+            let e = self.lag_decay[i];
+            let q0 = self.st.flow[i];
+            // Exact first-order lag over the substep, and its exact integral.
+            let mut q1 = q_cmd + (q0 - q_cmd) * e;
+            let mut pos =
+                self.st.pump_pos[i] + q_cmd * h + (q0 - q_cmd) * m.act[i].lag_s * (1.0 - e);
+            if pos >= m.volume_max {
+                pos = m.volume_max;
+                q1 = q1.min(0.0);
+                blocked |= q_cmd > 0.0;
+            } else if pos <= 0.0 {
+                pos = 0.0;
+                q1 = q1.max(0.0);
+                blocked |= q_cmd < 0.0;
+            }
+            self.st.flow[i] = q1;
+            self.st.pump_pos[i] = pos;
+            self.st.v_pump[i] = quantise(pos, m.pump_step).clamp(0.0, m.volume_max);
+        }
+        blocked
+    }
+
+    /// One physics substep of length h.
+    pub(super) fn substep(&mut self, h: f64) -> bool {
+        let blocked = self.step_pumps(h);
+        let env = self.env_lin();
+        let sol = solve(&self.model, &self.st, false, env, &mut self.scratch);
+        let x_prev = self.st.x;
+        store(&self.model, &mut self.st, &sol);
+        for i in 0..self.model.n {
+            let a = &self.model.act[i];
+            let x = self.st.x[i];
+            // Prandtl element: elastic trial, returned to the yield force if it exceeds it.
+            let trial = self.st.f_h[i] + a.k_h * (x - x_prev[i]);
+            if trial.abs() < a.f_h_max {
+                self.st.f_h[i] = trial;
+                self.st.kh_tan[i] = a.k_h;
+            } else {
+                self.st.f_h[i] = a.f_h_max.copysign(trial);
+                self.st.kh_tan[i] = 0.0;
+            }
+            // Maxwell element: rest length relaxes towards the extension.
+            self.st.x_r[i] = x + (self.st.x_r[i] - x) * self.relax_decay[i];
+        }
+        blocked
+    }
+
+    /// Take a new sample from the current state (noise drawn here, once per channel).
+    pub(super) fn measure(&mut self, flags: u32) {
+        let m = &self.model;
+        let mut s = Sample::default();
+        for i in 0..m.n {
+            let a = &m.act[i];
+            let raw =
+                self.st.pressure[i] + a.damping(self.st.flow[i]) + a.noise * self.rng.normal();
+            s.pressure_kpa[i] = quantise(raw, m.resolution);
+            s.volume_ml[i] = self.st.v_pump[i];
+            s.extension_true_mm[i] = self.st.x[i];
+        }
+        let f = EnvLin::of(self.env, m.k_fix).contact_force(&self.st.tip);
+        if m.axes == 1 {
+            s.force_true_n[0] = f.z;
+        } else {
+            s.force_true_n[..3].copy_from_slice(&[f.x, f.y, f.z]);
+        }
+        debug_assert!(m.axes <= MAX_AXES);
+        s.device_flags = flags;
+        s.fresh = true;
+        s.time_s = self.t;
+        self.sample = s;
+        self.sample_read = false;
+    }
+}
+
+impl Plant for SimPlant {
+    fn is_simulated(&self) -> bool {
+        true
+    }
+
+    fn channels(&self) -> usize {
+        self.model.n
+    }
+
+    fn axes(&self) -> usize {
+        self.model.axes
+    }
+
+    fn read(&mut self, out: &mut Sample) {
+        *out = self.sample;
+        out.fresh = !self.sample_read;
+        self.sample_read = true;
+    }
+
+    /// Missing or non-finite commands count as zero flow; a period that is not finite and
+    /// positive advances nothing (a sample is still taken).
+    fn write(&mut self, flow_cmd_ml_s: &[f64], period_s: f64) {
+        for i in 0..self.model.n {
+            let q = flow_cmd_ml_s.get(i).copied().unwrap_or(0.0);
+            self.cmd[i] = if q.is_finite() { q } else { 0.0 };
+        }
+        let mut flags = 0;
+        if period_s.is_finite() && period_s > 0.0 {
+            // The tiny shrink keeps 0.004 / 0.001 at 4 substeps despite rounding.
+            let steps = (period_s / self.model.max_substep * (1.0 - 1e-12))
+                .ceil()
+                .max(1.0);
+            let h = period_s / steps;
+            self.prepare_decays(h);
+            for _ in 0..steps as u64 {
+                if self.substep(h) {
+                    flags |= device_flags::VOLUME_LIMIT;
+                }
+            }
+            self.t += period_s;
+        }
+        self.measure(flags);
+    }
+
+    /// The physics of skipped real-time slots, with the command in force (the pumps kept
+    /// running); the next `read` sees where it got to.
+    fn elapse(&mut self, extra_s: f64) {
+        let cmd = self.cmd;
+        self.write(&cmd[..self.model.n], extra_s);
+    }
+
+    /// Returns false, changing nothing, for a command with non-finite values or a negative air
+    /// volume.
+    fn sim_command(&mut self, cmd: &SimCommand) -> bool {
+        let finite = |v: &[f64; 3]| v.iter().all(|x| x.is_finite());
+        let mask = self.model.mask;
+        match *cmd {
+            SimCommand::Free => {
+                self.env = Env::Free;
+                self.fixture_base = None;
+            }
+            SimCommand::Load { force_n } => {
+                if !finite(&force_n) {
+                    return false;
+                }
+                self.env = Env::Load(Vector3::from(force_n).component_mul(&mask));
+                self.fixture_base = None;
+            }
+            SimCommand::Clamp => {
+                self.fixture_base = Some(self.st.tip);
+                self.env = Env::Fixture(self.st.tip);
+            }
+            SimCommand::Displace { offset_mm } => {
+                if !finite(&offset_mm) {
+                    return false;
+                }
+                let base = self.fixture_base.unwrap_or(self.st.tip);
+                self.fixture_base = Some(base);
+                self.env = Env::Fixture(base + Vector3::from(offset_mm).component_mul(&mask));
+            }
+            SimCommand::AirVolume { ml } => {
+                if !(ml.is_finite() && ml >= 0.0) {
+                    return false;
+                }
+                for i in 0..self.model.n {
+                    self.st.air[i] = ml;
+                }
+            }
+        }
+        true
+    }
+
+    /// Zeroes the flow commands and halts the pumps (the actual flow too: a stop is not a
+    /// ramp). The next sample shows the result; volumes stay where they are.
+    fn safe_stop(&mut self) {
+        self.cmd = [0.0; N];
+        self.st.flow = [0.0; N];
+    }
+}

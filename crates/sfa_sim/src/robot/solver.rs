@@ -1,0 +1,206 @@
+//! State, environment and the equilibrium solve of one substep.
+
+use super::model::{cholesky_solve, Model};
+use super::{Arr, Mat, N};
+use nalgebra::{Matrix3, Vector3};
+
+/// Where the environment holds the tip.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) enum Env {
+    Free,
+    /// A constant force (N) the plate bears, opposing extension for positive z.
+    Load(Vector3<f64>),
+    /// The stiff fixture pulls the plate towards this anchor (mm).
+    Fixture(Vector3<f64>),
+}
+
+/// The environment's force on the plate, linear in the plate position: `f_env = -k p + b`.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct EnvLin {
+    pub(super) k: f64,
+    pub(super) b: Vector3<f64>,
+}
+
+impl EnvLin {
+    pub(super) const FREE: EnvLin = EnvLin {
+        k: 0.0,
+        b: Vector3::new(0.0, 0.0, 0.0),
+    };
+
+    pub(super) fn of(env: Env, k_fix: f64) -> Self {
+        match env {
+            Env::Free => Self::FREE,
+            Env::Load(f) => Self { k: 0.0, b: -f },
+            Env::Fixture(anchor) => Self {
+                k: k_fix,
+                b: anchor * k_fix,
+            },
+        }
+    }
+
+    /// The force the tip exerts on the environment (the F/T sensor): `-f_env(p)`.
+    pub(super) fn contact_force(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        p * self.k - self.b
+    }
+}
+
+/// The physical state. Invariant after every substep: `pressure`, `tip`, `x` and `v_act`
+/// satisfy the fluid balance and the plate equilibrium for the states they were solved with.
+#[derive(Debug, Clone)]
+pub(super) struct State {
+    /// Continuous pump displacement (ml), in [0, volume_max].
+    pub(super) pump_pos: Arr,
+    /// Delivered volume: `pump_pos` in whole pump steps (ml).
+    pub(super) v_pump: Arr,
+    /// Actual pump flow (ml/s).
+    pub(super) flow: Arr,
+    /// Liquid in each chamber (ml).
+    pub(super) v_act: Arr,
+    /// Chamber pressure (kPa).
+    pub(super) pressure: Arr,
+    /// Extension of each actuator (mm).
+    pub(super) x: Arr,
+    /// Rest length of each Maxwell (stress relaxation) element (mm).
+    pub(super) x_r: Arr,
+    /// Force of each hysteresis element (N), |f_h| <= f_h_max.
+    pub(super) f_h: Arr,
+    /// Tangent stiffness of each hysteresis element for the next solve: k_h while elastic,
+    /// 0 after it yielded.
+    pub(super) kh_tan: Arr,
+    /// Air in each line at atmospheric pressure (ml).
+    pub(super) air: Arr,
+    /// Plate position (mm).
+    pub(super) tip: Vector3<f64>,
+}
+
+impl State {
+    pub(super) fn deflated(air: &Arr) -> Self {
+        Self {
+            pump_pos: [0.0; N],
+            v_pump: [0.0; N],
+            flow: [0.0; N],
+            v_act: [0.0; N],
+            pressure: [0.0; N],
+            x: [0.0; N],
+            x_r: [0.0; N],
+            f_h: [0.0; N],
+            kh_tan: [0.0; N],
+            air: *air,
+            tip: Vector3::zeros(),
+        }
+    }
+}
+
+/// Result of one linear solve.
+pub(super) struct Solution {
+    pub(super) pressure: Arr,
+    pub(super) tip: Vector3<f64>,
+    /// The effective areas the solve used (N/kPa = ml/mm).
+    pub(super) area: Arr,
+}
+
+/// One implicit solve of the fluid balance and the plate equilibrium for the pump volumes in
+/// `st`, linearising air about `st.pressure` and taking `A(V)` at `st.v_act`. `relaxed` drops
+/// the Maxwell elements (they carry no force when fully relaxed). `m` is scratch.
+///
+/// Plate: `S p = U A P + U b + b_env`, `S = U K U^T + K_s + k_env I`, so `p = p_b + W A P`
+/// with `W = S^-1 U`. Fluid: `A U^T p + (C + C_air) P = r0`. Together: the SPD system
+/// `(C + C_air + A U^T W A) P = r0 - A U^T p_b`.
+pub(super) fn solve(
+    model: &Model,
+    st: &State,
+    relaxed: bool,
+    env: EnvLin,
+    m: &mut Mat,
+) -> Solution {
+    let n = model.n;
+    let mut area = [0.0; N];
+    let mut s = model.k_s + Matrix3::identity() * env.k;
+    let mut load = env.b;
+    for i in 0..n {
+        let a = &model.act[i];
+        area[i] = a.transmission(st.v_act[i]);
+        let (k_r, f_r) = if relaxed {
+            (0.0, 0.0)
+        } else {
+            (a.k_r, a.k_r * st.x_r[i])
+        };
+        // Hysteresis element while elastic: f_h + kh_tan (x - x_prev), implicit in x.
+        let k_axial = a.k + k_r + st.kh_tan[i];
+        let f_known = f_r - st.f_h[i] + st.kh_tan[i] * st.x[i];
+        s += model.u[i] * model.u[i].transpose() * k_axial;
+        load += model.u[i] * f_known;
+    }
+    // S is positive definite: validate() checked it without the fluid and the fixture, which
+    // only add to it. The fallback keeps the plate still rather than panic on the loop thread.
+    let s_inv = s.try_inverse().unwrap_or_else(Matrix3::zeros);
+    let p_b = s_inv * load;
+    let mut w = [Vector3::zeros(); N];
+    for j in 0..n {
+        w[j] = s_inv * model.u[j];
+    }
+    let mut r = [0.0; N];
+    for i in 0..n {
+        let (v_air, dv_air, p_lin) = model.air(st.air[i], st.pressure[i]);
+        // V_act = V_pump - air0 + V_air(P_lin) + dV_air/dP (P - P_lin)
+        r[i] = st.v_pump[i] - st.air[i] + v_air - dv_air * p_lin - area[i] * model.u[i].dot(&p_b);
+        for j in 0..n {
+            m[i][j] = model.c[i][j] + area[i] * model.u[i].dot(&w[j]) * area[j];
+        }
+        m[i][i] -= dv_air;
+    }
+    if !cholesky_solve(n, m, &mut r) {
+        // Unreachable for validated parameters (the matrix is C plus PSD terms).
+        r = st.pressure;
+    }
+    let mut tip = p_b;
+    for j in 0..n {
+        tip += w[j] * (area[j] * r[j]);
+    }
+    Solution {
+        pressure: r,
+        tip,
+        area,
+    }
+}
+
+/// Store a solution: pressure, plate, extensions and chamber volumes (`V_act = A x + C P`).
+pub(super) fn store(model: &Model, st: &mut State, sol: &Solution) {
+    st.tip = sol.tip;
+    for i in 0..model.n {
+        st.x[i] = model.u[i].dot(&sol.tip);
+        let mut v = sol.area[i] * st.x[i];
+        for j in 0..model.n {
+            v += model.c[i][j] * sol.pressure[j];
+        }
+        st.v_act[i] = v;
+    }
+    st.pressure = sol.pressure;
+}
+
+/// Static equilibrium at pump volumes `v_pump` with the Maxwell elements fully relaxed and no
+/// hysteresis force: iterate the linear solve until air and `A(V)` are self-consistent.
+pub(super) fn equilibrium(model: &Model, v_pump: &Arr, air: &Arr, env: EnvLin) -> State {
+    let mut st = State::deflated(air);
+    st.v_pump = *v_pump;
+    st.pump_pos = *v_pump;
+    st.v_act = *v_pump;
+    let mut m = [[0.0; N]; N];
+    for _ in 0..200 {
+        let sol = solve(model, &st, true, env, &mut m);
+        let old_p = st.pressure;
+        let old_v = st.v_act;
+        store(model, &mut st, &sol);
+        let mut change: f64 = 0.0;
+        for i in 0..model.n {
+            change = change
+                .max((st.pressure[i] - old_p[i]).abs() * 1e-3)
+                .max((st.v_act[i] - old_v[i]).abs());
+        }
+        if change < 1e-14 {
+            break;
+        }
+    }
+    st.x_r = st.x;
+    st
+}

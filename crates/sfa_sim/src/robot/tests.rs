@@ -1,0 +1,758 @@
+//! Unit tests of the simulated robot: parameters, linearisation, physics, determinism.
+
+use nalgebra::{DMatrix, DVector};
+use sfa_core::plant::{device_flags, Plant, Sample, SimCommand};
+
+use super::model::Model;
+use super::params::{COUNT, SPECS};
+use super::solver::{equilibrium, EnvLin};
+use super::*;
+use crate::rng::Rng;
+
+const TICK: f64 = 0.004;
+
+/// Noise and quantisation of the transducer off.
+fn quiet(mut p: SimParams) -> SimParams {
+    p.set("pressure_noise_kpa", &[0.0]).unwrap();
+    p.set("pressure_resolution_kpa", &[0.0]).unwrap();
+    p
+}
+
+/// Only the named effects of the body left (hysteresis and relaxation off unless kept).
+fn ideal_body(mut p: SimParams) -> SimParams {
+    p.set("hysteresis_force_n", &[0.0]).unwrap();
+    p.set("relaxation_fraction", &[0.0]).unwrap();
+    p
+}
+
+fn starting_at(mut p: SimParams, volume_ml: f64) -> SimParams {
+    p.set("initial_volume_ml", &[volume_ml]).unwrap();
+    p
+}
+
+fn plant(p: SimParams) -> SimPlant {
+    SimPlant::new(p, 1).unwrap()
+}
+
+/// Run at a constant flow command for `secs`; returns the last sample.
+fn run(p: &mut SimPlant, cmd: &[f64], secs: f64) -> Sample {
+    let mut s = Sample::default();
+    for _ in 0..(secs / TICK).round() as usize {
+        p.write(cmd, TICK);
+    }
+    p.read(&mut s);
+    s
+}
+
+/// Hold the pump volumes at `target` with a proportional volume loop (no overshoot), for
+/// `secs`; returns the last sample.
+fn hold(p: &mut SimPlant, target: &[f64], secs: f64) -> Sample {
+    let n = p.channels();
+    let mut s = Sample::default();
+    for _ in 0..(secs / TICK).round() as usize {
+        p.read(&mut s);
+        let mut q = [0.0; N];
+        for i in 0..n {
+            let t = target[if target.len() == 1 { 0 } else { i }];
+            q[i] = (10.0 * (t - s.volume_ml[i])).clamp(-5.0, 5.0);
+        }
+        p.write(&q[..n], TICK);
+    }
+    p.read(&mut s);
+    s
+}
+
+fn close(x: f64, want: f64, rel: f64) -> bool {
+    (x - want).abs() <= rel * want.abs()
+}
+
+fn bits(s: &Sample) -> Vec<u64> {
+    let mut v: Vec<u64> = s.pressure_kpa.iter().map(|x| x.to_bits()).collect();
+    v.extend(s.volume_ml.iter().map(|x| x.to_bits()));
+    v.extend(s.force_true_n.iter().map(|x| x.to_bits()));
+    v.push(s.device_flags as u64);
+    v
+}
+
+// ---------------------------------------------------------------- parameters
+
+#[test]
+fn spec_table_is_indexed_by_id_and_names_are_unique() {
+    for (i, s) in SPECS.iter().enumerate() {
+        assert_eq!(s.id as usize, i, "{}", s.name);
+    }
+    let names = SimParams::names();
+    assert_eq!(names.len(), COUNT + 2);
+    for (i, a) in names.iter().enumerate() {
+        assert!(!names[i + 1..].contains(a), "{a} twice");
+    }
+    let p = SimParams::see();
+    for name in names {
+        assert!(p.get(name).is_some(), "{name}");
+    }
+}
+
+#[test]
+fn presets_are_valid_and_sized() {
+    let sfa = SimParams::sfa();
+    let see = SimParams::see();
+    sfa.validate().unwrap();
+    see.validate().unwrap();
+    assert_eq!((sfa.n(), sfa.axes()), (1, 1));
+    assert_eq!((see.n(), see.axes()), (3, 3));
+    assert_eq!(see.get("n"), Some(vec![3.0]));
+    assert_eq!(see.get("azimuth_deg"), Some(vec![0.0, 120.0, 240.0]));
+    assert_eq!(see.get("backbone_stiffness_n_mm").unwrap().len(), 3);
+    assert_eq!(see.get("pump_lag_s"), Some(vec![0.015; 3]));
+    assert_eq!(see.get("flow_limit_ml_s"), Some(vec![5.0]));
+}
+
+#[test]
+fn set_broadcasts_and_checks_length_and_rule() {
+    let mut p = SimParams::see();
+    p.set("pump_lag_s", &[0.02]).unwrap();
+    assert_eq!(p.get("pump_lag_s"), Some(vec![0.02; 3]));
+    p.set("stiffness_n_mm", &[0.01, 0.02, 0.03]).unwrap();
+    assert_eq!(p.get("stiffness_n_mm"), Some(vec![0.01, 0.02, 0.03]));
+    p.set("backbone_stiffness_n_mm", &[0.5]).unwrap();
+    assert_eq!(p.get("backbone_stiffness_n_mm"), Some(vec![0.5; 3]));
+
+    let before = p.clone();
+    let e = p.set("pump_lag_s", &[0.0]).unwrap_err();
+    assert_eq!(e.field, "pump_lag_s");
+    assert!(e.rule.starts_with("must be > 0 and finite"), "{}", e.rule);
+    let e = p.set("pump_lag_s", &[f64::NAN]).unwrap_err();
+    assert_eq!(e.field, "pump_lag_s");
+    let e = p.set("stiffness_n_mm", &[0.01, 0.02]).unwrap_err();
+    assert_eq!(e.field, "stiffness_n_mm");
+    assert!(e.rule.contains("expects 3"), "{}", e.rule);
+    let e = p.set("flow_limit_ml_s", &[1.0, 2.0]).unwrap_err();
+    assert_eq!(e.field, "flow_limit_ml_s");
+    let e = p.set("area_beta", &[1.0]).unwrap_err();
+    assert_eq!(e.rule, "must be >= 0 and < 1 (got 1)");
+    let e = p.set("inclination_deg", &[90.0]).unwrap_err();
+    assert_eq!(e.field, "inclination_deg");
+    assert_eq!(p, before, "a refused set changes nothing");
+
+    let e = p.set("pump_lag", &[0.1]).unwrap_err();
+    assert_eq!(e.field, "pump_lag");
+    assert!(e
+        .rule
+        .starts_with("unknown parameter; known: n, axes, azimuth_deg"));
+    assert!(e.rule.contains("pump_lag_s"));
+    let e = p.set("n", &[2.0]).unwrap_err();
+    assert_eq!(e.field, "n");
+    assert!(e.rule.starts_with("read-only"));
+    assert_eq!(p.get("nope"), None);
+}
+
+#[test]
+fn validate_catches_cross_field_rules() {
+    let mut p = SimParams::see();
+    p.set("compliance_coupling_ml_kpa", &[-4e-4]).unwrap();
+    let e = p.validate().unwrap_err();
+    assert_eq!(e.field, "compliance_coupling_ml_kpa");
+    assert!(SimPlant::new(p, 1).is_err());
+
+    let mut p = SimParams::sfa();
+    p.set("backbone_stiffness_n_mm", &[0.0]).unwrap();
+    assert_eq!(p.validate().unwrap_err().field, "backbone_stiffness_n_mm");
+    // The SEE's three inclined actuators restrain the plate on their own...
+    let mut p = SimParams::see();
+    p.set("backbone_stiffness_n_mm", &[0.0]).unwrap();
+    p.validate().unwrap();
+    // ...but not when they are all parallel.
+    p.set("inclination_deg", &[0.0]).unwrap();
+    assert_eq!(p.validate().unwrap_err().field, "backbone_stiffness_n_mm");
+
+    let mut p = SimParams::sfa();
+    p.set("initial_volume_ml", &[6.0]).unwrap();
+    assert_eq!(p.validate().unwrap_err().field, "initial_volume_ml");
+}
+
+#[test]
+fn vary_stays_within_the_fraction_and_leaves_specs_alone() {
+    let base = SimParams::see();
+    let mut p = base.clone();
+    p.vary(&mut Rng::new(3), 0.1);
+    p.validate().unwrap();
+    assert_ne!(p, base);
+    for s in &SPECS {
+        let (b, v) = (base.get(s.name).unwrap(), p.get(s.name).unwrap());
+        for (b, v) in b.iter().zip(&v) {
+            if s.varied {
+                assert!(
+                    (v - b).abs() <= 0.1 * b.abs() + 1e-15,
+                    "{}: {b} -> {v}",
+                    s.name
+                );
+            } else {
+                assert_eq!(b, v, "{} must not be varied", s.name);
+            }
+        }
+    }
+    let k = p.get("stiffness_n_mm").unwrap();
+    assert!(
+        k[0] / 0.01803 != k[1] / 0.02031,
+        "independent factors per actuator"
+    );
+    assert_ne!(
+        p.get("inclination_deg").unwrap()[0],
+        30.0,
+        "the inclination is varied"
+    );
+    let mut q = base.clone();
+    q.vary(&mut Rng::new(3), 0.1);
+    assert_eq!(p, q, "same seed, same robot");
+    // The linear model follows the varied robot.
+    let l = SimPlant::new(p, 1).unwrap().linearised();
+    assert!((l.k_v[(0, 0)] - 43.31).abs() > 1e-3);
+}
+
+// ---------------------------------------------------------------- linear model
+
+#[test]
+fn sfa_linearisation_hits_the_paper() {
+    let l = SimPlant::sfa(1).linearised();
+    assert!(close(l.k_v[(0, 0)], 44.0, 0.02), "k_v {}", l.k_v);
+    assert!(close(l.a, 1.0 / 48.5, 0.02), "1/a {}", 1.0 / l.a);
+    assert_eq!(l.a_per_actuator.len(), 1);
+    assert_eq!(l.h, DMatrix::from_element(1, 1, 1.0));
+    // Without smoothing the slope through the origin over [-5, 5] would be
+    // (12.5 (13.10 + 16.82) + 125/3 (1.66 + 3.00)) / (250/3) = 6.82; smoothing lowers it.
+    let d = l.d_v[(0, 0)];
+    assert!(d > 6.5 && d < 6.82, "d_v {d}");
+    assert!(l.p0[0].abs() < 20.0, "p0 {}", l.p0[0]);
+}
+
+#[test]
+fn see_linearisation_hits_the_paper() {
+    let l = SimPlant::see(1).linearised();
+    let want = [43.31, 48.64, 44.18];
+    for i in 0..3 {
+        assert!(close(l.k_v[(i, i)], want[i], 0.03), "k_v {}", l.k_v);
+        assert!(
+            close(l.a_per_actuator[i], 1.0 / 48.5, 0.02),
+            "a {}",
+            l.a_per_actuator
+        );
+        for j in 0..3 {
+            if i != j {
+                let k = l.k_v[(i, j)];
+                assert!(k > 0.5 && k < 2.5, "off-diagonal {i}{j}: {k}");
+            }
+        }
+    }
+    let s = 30f64.to_radians().sin();
+    let c = 30f64.to_radians().cos();
+    assert!((l.h[(0, 0)] - s).abs() < 1e-12 && (l.h[(1, 0)]).abs() < 1e-12);
+    assert!((l.h[(1, 1)] - s * 120f64.to_radians().sin()).abs() < 1e-12);
+    assert!((l.h[(2, 2)] - c).abs() < 1e-12);
+    assert_eq!(l.d_v.shape(), (3, 3));
+    assert_eq!(l.d_v[(0, 1)], 0.0);
+}
+
+#[test]
+fn transmission_is_nonlinear_below_2_5_ml() {
+    for plant in [SimPlant::sfa(1), SimPlant::see(1)] {
+        let a3 = plant.linearised().a_per_actuator;
+        let a1 = plant.linearised_at(&[1.0]).unwrap().a_per_actuator;
+        let a25 = plant.linearised_at(&[2.5]).unwrap().a_per_actuator;
+        for i in 0..a3.len() {
+            assert!(
+                (a1[i] - a3[i]).abs() >= 0.10 * a3[i],
+                "a(1) {} a(3) {}",
+                a1[i],
+                a3[i]
+            );
+            assert!((a25[i] - a3[i]).abs() <= 0.01 * a3[i], "a(2.5) {}", a25[i]);
+        }
+    }
+}
+
+#[test]
+fn linearised_at_checks_its_input() {
+    let p = SimPlant::see(1);
+    assert_eq!(p.linearised_at(&[3.0, 3.0]).unwrap_err().field, "volume_ml");
+    assert_eq!(p.linearised_at(&[f64::NAN]).unwrap_err().field, "volume_ml");
+    let l = p.linearised_at(&[3.0, 3.0, 3.0]).unwrap();
+    assert_eq!(l, p.linearised());
+}
+
+/// The linear model is what the running plant does: pump a little more into one actuator,
+/// let it settle, and compare the pressure change with k_v.
+#[test]
+fn linearisation_matches_the_running_plant() {
+    for p in [SimParams::sfa(), SimParams::see()] {
+        let mut plant = plant(starting_at(ideal_body(quiet(p)), 3.0));
+        let n = plant.channels();
+        let l = plant.linearised();
+        let before = plant.truth().pressure_kpa;
+        let mut target = [3.0; N];
+        target[0] = 3.05;
+        let s = hold(&mut plant, &target[..n], 2.0);
+        assert!((s.volume_ml[0] - 3.05).abs() < 1e-9);
+        let after = plant.truth().pressure_kpa;
+        for i in 0..n {
+            let dp = (after[i] - before[i]) / 0.05;
+            let tol = if i == 0 { 0.01 * l.k_v[(0, 0)] } else { 0.1 };
+            assert!(
+                (dp - l.k_v[(i, 0)]).abs() < tol,
+                "dP{i}/dV0 {dp} vs {}",
+                l.k_v[(i, 0)]
+            );
+        }
+        // p0 + k_v V is the pressure at the operating point.
+        let p_lin = l.p0[0] + (0..n).map(|j| l.k_v[(0, j)] * 3.0).sum::<f64>();
+        assert!((before[0] - p_lin).abs() < 1e-6);
+    }
+}
+
+/// A Cartesian load on the free SEE is what H a (P - P_free) estimates.
+#[test]
+fn see_load_is_recovered_by_the_linear_model() {
+    let mut plant = plant(starting_at(ideal_body(quiet(SimParams::see())), 3.0));
+    let l = plant.linearised();
+    let before = plant.truth().pressure_kpa;
+    let load = [1.5, -1.0, 4.0];
+    assert!(plant.sim_command(&SimCommand::Load { force_n: load }));
+    let s = run(&mut plant, &[0.0; 3], 0.5);
+    let after = plant.truth().pressure_kpa;
+    let f_act = DVector::from_fn(3, |i, _| l.a_per_actuator[i] * (after[i] - before[i]));
+    let f = &l.h * f_act;
+    for k in 0..3 {
+        assert!(
+            (f[k] - load[k]).abs() < 0.05 * 4.0,
+            "axis {k}: {} vs {}",
+            f[k],
+            load[k]
+        );
+        assert_eq!(s.force_true_n[k], load[k]);
+    }
+    assert!(s.force_true_n[3].is_nan());
+}
+
+// ---------------------------------------------------------------- determinism
+
+#[test]
+fn same_seed_same_samples_bit_for_bit() {
+    let trace = |seed: u64| {
+        let mut p = SimPlant::see(seed);
+        let mut s = Sample::default();
+        let mut out = Vec::new();
+        for k in 0..1000 {
+            p.read(&mut s);
+            out.push(bits(&s));
+            let q = (k as f64 * 0.05).sin() * 2.0;
+            p.write(&[q, -0.5 * q, 1.0], TICK);
+            if k == 500 {
+                p.sim_command(&SimCommand::Clamp);
+            }
+        }
+        out
+    };
+    let a = trace(7);
+    assert_eq!(a, trace(7));
+    let b = trace(8);
+    assert_ne!(a, b);
+    let differing = a.iter().zip(&b).filter(|(x, y)| x[0] != y[0]).count();
+    assert!(
+        differing > 900,
+        "noise differs in most samples ({differing})"
+    );
+}
+
+#[test]
+fn noise_has_the_set_size() {
+    let mut p = SimPlant::sfa(5);
+    let truth = p.truth().pressure_kpa[0];
+    let mut s = Sample::default();
+    let xs: Vec<f64> = (0..4000)
+        .map(|_| {
+            p.write(&[0.0], TICK);
+            p.read(&mut s);
+            s.pressure_kpa[0] - truth
+        })
+        .collect();
+    let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+    let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / xs.len() as f64).sqrt();
+    assert!(
+        mean.abs() < 0.03 && close(sd, 0.3, 0.1),
+        "mean {mean} sd {sd}"
+    );
+    for x in &xs {
+        let q = (x + truth) / 0.05;
+        assert!((q - q.round()).abs() < 1e-6, "quantised to 0.05 kPa");
+    }
+}
+
+#[test]
+fn read_marks_stale_samples() {
+    let mut p = SimPlant::sfa(1);
+    let mut s = Sample::default();
+    p.read(&mut s);
+    assert!(s.fresh);
+    p.read(&mut s);
+    assert!(!s.fresh);
+    p.write(&[0.0], TICK);
+    p.read(&mut s);
+    assert!(s.fresh);
+    assert!(s.force_true_n[0] == 0.0 && s.force_true_n[1].is_nan());
+    assert!((p.time_s() - TICK).abs() < 1e-15);
+    assert!(p.is_simulated());
+}
+
+// ---------------------------------------------------------------- pumps
+
+#[test]
+fn pump_flow_is_clipped_and_lags() {
+    let mut p = plant(SimParams::sfa());
+    p.write(&[1.0], 0.015);
+    let q = p.truth().flow_ml_s[0];
+    assert!(
+        close(q, 1.0 - (-1.0f64).exp(), 0.01),
+        "63 % after one lag: {q}"
+    );
+    // The volume is the integral of the lagged flow: t - tau (1 - e^-1) ml at 1 ml/s.
+    let v = p.truth().pump_volume_ml[0];
+    assert!(
+        (v - (0.015 - 0.015 * (1.0 - (-1.0f64).exp()))).abs() < 1.5e-4,
+        "{v}"
+    );
+    p.write(&[20.0], 0.3);
+    let q = p.truth().flow_ml_s[0];
+    assert!(q <= 5.0 && q > 4.99, "clipped at 5 ml/s: {q}");
+    p.write(&[-20.0], 0.2);
+    assert!(p.truth().flow_ml_s[0] >= -5.0);
+}
+
+#[test]
+fn pump_volume_stays_in_range_with_the_flag_set_at_the_limit() {
+    let mut p = plant(starting_at(SimParams::sfa(), 4.9));
+    let s = run(&mut p, &[5.0], 0.5);
+    assert_eq!(s.volume_ml[0], 5.0);
+    assert_ne!(s.device_flags & device_flags::VOLUME_LIMIT, 0);
+    assert_eq!(s.device_flags & device_flags::FAULT_MASK, 0);
+    assert_eq!(p.truth().flow_ml_s[0], 0.0, "the pump stopped");
+    let s = run(&mut p, &[-1.0], 0.1);
+    assert_eq!(s.device_flags, 0, "moving away clears it");
+    assert!(s.volume_ml[0] < 5.0);
+    let s = run(&mut p, &[-5.0], 2.0);
+    assert_eq!(s.volume_ml[0], 0.0);
+    assert_ne!(s.device_flags & device_flags::VOLUME_LIMIT, 0);
+    let s = run(&mut p, &[0.0], 0.1);
+    assert_eq!(
+        s.device_flags, 0,
+        "resting at a limit is not being stopped by it"
+    );
+}
+
+#[test]
+fn pump_volume_is_quantised_to_steps() {
+    let mut p = plant(SimParams::sfa());
+    let mut s = Sample::default();
+    for k in 0..200 {
+        p.write(&[0.1234 + 0.01 * (k % 7) as f64], 0.0037);
+        p.read(&mut s);
+        let steps = s.volume_ml[0] / 1e-4;
+        assert!((steps - steps.round()).abs() < 1e-6, "{}", s.volume_ml[0]);
+    }
+    let t = p.truth();
+    assert_eq!(t.pump_volume_ml[0], s.volume_ml[0]);
+    assert!((t.pump_volume_ml[0] - p.st.pump_pos[0]).abs() <= 0.5e-4 + 1e-12);
+}
+
+#[test]
+fn safe_stop_halts_the_pumps() {
+    let mut p = SimPlant::see(1);
+    run(&mut p, &[2.0, 2.0, 2.0], 0.2);
+    p.safe_stop();
+    assert_eq!(p.truth().flow_ml_s[..3], [0.0; 3]);
+    let v = p.truth().pump_volume_ml;
+    p.write(&[], TICK);
+    assert_eq!(p.truth().pump_volume_ml, v, "no command is zero flow");
+    p.write(&[f64::NAN, f64::INFINITY, 0.0], TICK);
+    assert_eq!(
+        p.truth().pump_volume_ml,
+        v,
+        "a non-finite command is zero flow"
+    );
+}
+
+// ---------------------------------------------------------------- environment
+
+#[test]
+fn clamp_turns_volume_into_force() {
+    let params = starting_at(ideal_body(quiet(SimParams::sfa())), 3.0);
+    let mut p = plant(params.clone());
+    assert!(p.sim_command(&SimCommand::Clamp));
+    run(&mut p, &[0.0], 0.2);
+    let (f0, z0) = (p.truth().force_n[2], p.truth().tip_mm[2]);
+    assert!(f0.abs() < 1e-9);
+    hold(&mut p, &[3.1], 2.0);
+    let t = p.truth();
+    let (df, dz) = (t.force_n[2] - f0, t.tip_mm[2] - z0);
+    // A/c per ml, softened by the air (dV_air/dP at the mean pressure) and the fixture in
+    // series with the actuator's own stiffness at fixed volume (A^2/c + k).
+    let a = 20e-3 * (1.0 - 0.6 * (-3.0f64 / 0.6).exp());
+    let p_mean = 0.5 * (t.pressure_kpa[0] + 137.0);
+    let c = 7.076e-4 + 0.02 * 101.325 / (101.325 + p_mean).powi(2);
+    let series = 20.0 / (20.0 + a * a / c + 0.01882);
+    let want = a / c * 0.1 * series;
+    assert!(
+        close(df, want, 0.05),
+        "dF {df} vs {want} (A/c * 0.1 = {})",
+        a / 7.076e-4 * 0.1
+    );
+    assert!(
+        dz > 0.0 && dz < 0.2,
+        "tip barely moves: {dz} mm (free: ~4.8 mm)"
+    );
+    assert!((t.force_n[2] - p.sample.force_true_n[0]).abs() < 1e-12);
+    // Free again: no contact force.
+    p.sim_command(&SimCommand::Free);
+    let s = run(&mut p, &[0.0], 0.1);
+    assert_eq!(s.force_true_n[0], 0.0);
+}
+
+#[test]
+fn load_raises_the_pressure_by_force_over_a() {
+    let mut p = plant(starting_at(quiet(SimParams::sfa()), 3.0));
+    let a = p.linearised().a;
+    let before = run(&mut p, &[0.0], 0.2).pressure_kpa[0];
+    assert!(p.sim_command(&SimCommand::Load {
+        force_n: [3.0, -2.0, 4.0]
+    }));
+    let s = run(&mut p, &[0.0], 0.5);
+    let dp = s.pressure_kpa[0] - before;
+    // Hysteresis (0.06 N against the 6.8 mm compression) takes ~1.5 % of it.
+    assert!(close(dp, 4.0 / a, 0.03), "dP {dp} vs 4/a = {}", 4.0 / a);
+    assert_eq!(s.force_true_n[0], 4.0, "only z counts for the SFA");
+    assert!(
+        p.truth().tip_mm[0].abs() < 1e-9,
+        "the guide carries no lateral load"
+    );
+}
+
+#[test]
+fn displace_pushes_through_the_fixture() {
+    let mut p = plant(starting_at(ideal_body(quiet(SimParams::sfa())), 3.0));
+    p.sim_command(&SimCommand::Clamp);
+    run(&mut p, &[0.0], 0.1);
+    let z0 = p.truth().tip_mm[2];
+    p.sim_command(&SimCommand::Displace {
+        offset_mm: [5.0, 0.0, -1.0],
+    });
+    let s = run(&mut p, &[0.0], 0.1);
+    let t = p.truth();
+    // The actuator at fixed volume is a spring A^2/c + k ~ 0.58 N/mm in series with the
+    // 20 N/mm fixture: ~0.56 N for 1 mm, the tip following by ~0.97 mm.
+    assert!(
+        s.force_true_n[0] > 0.5 && s.force_true_n[0] < 0.6,
+        "{}",
+        s.force_true_n[0]
+    );
+    assert!(
+        (t.tip_mm[2] - z0 + 0.97).abs() < 0.02,
+        "{}",
+        t.tip_mm[2] - z0
+    );
+    assert!(
+        t.tip_mm[0].abs() < 1e-9,
+        "no lateral displacement for the SFA"
+    );
+    // A second displacement is from the clamp anchor, not cumulative.
+    p.sim_command(&SimCommand::Displace {
+        offset_mm: [0.0, 0.0, -1.0],
+    });
+    let s2 = run(&mut p, &[0.0], 0.1);
+    assert!((s2.force_true_n[0] - s.force_true_n[0]).abs() < 1e-6);
+    assert!(!p.sim_command(&SimCommand::Displace {
+        offset_mm: [f64::NAN, 0.0, 0.0]
+    }));
+}
+
+// ---------------------------------------------------------------- named effects
+
+/// Clamped at constant volume the body relaxes: the contact force rises with the
+/// relaxation time constant while the pressure (and so the estimate) stays put.
+#[test]
+fn stress_relaxation_makes_the_contact_force_drift() {
+    let mut params = quiet(SimParams::sfa());
+    params.set("hysteresis_force_n", &[0.0]).unwrap();
+    let mut p = plant(params);
+    hold(&mut p, &[3.0], 1.0); // inflate fast: the Maxwell element is stretched
+    p.sim_command(&SimCommand::Clamp);
+    let force = |p: &SimPlant| p.truth().force_n[2];
+    let (f0, p0) = (force(&p), p.truth().pressure_kpa[0]);
+    run(&mut p, &[0.0], 20.0);
+    let f_tau = force(&p);
+    run(&mut p, &[0.0], 100.0);
+    let (f_inf, p_inf) = (force(&p), p.truth().pressure_kpa[0]);
+    let rise = f_inf - f0;
+    // k_r (x - x_r): 0.04 * 0.0188 N/mm * ~140 mm stretched during the 1 s inflation.
+    assert!(rise > 0.07 && rise < 0.12, "rise {rise} N");
+    let frac = (f_tau - f0) / rise;
+    assert!(close(frac, 1.0 - (-1.0f64).exp(), 0.05), "at tau: {frac}");
+    assert!((p_inf - p0).abs() < 0.05 * rise * 48.5, "dP {}", p_inf - p0);
+}
+
+#[test]
+fn hysteresis_makes_the_pressure_history_dependent() {
+    let gap = |f_h: f64| {
+        let mut params = quiet(SimParams::sfa());
+        params.set("relaxation_fraction", &[0.0]).unwrap();
+        params.set("hysteresis_force_n", &[f_h]).unwrap();
+        let mut p = plant(params);
+        hold(&mut p, &[2.5], 2.0);
+        let from_below = p.truth().pressure_kpa[0];
+        hold(&mut p, &[3.5], 1.0);
+        hold(&mut p, &[2.5], 2.0);
+        let from_above = p.truth().pressure_kpa[0];
+        (from_below - from_above, p.linearised_at(&[2.5]).unwrap().a)
+    };
+    let (d, a) = gap(0.06);
+    // 2 F_h / a (a = A + k c / A, ~3 % above A_m).
+    assert!(
+        close(d, 2.0 * 0.06 / a, 0.05),
+        "gap {d} kPa vs {}",
+        2.0 * 0.06 / a
+    );
+    let a_m = 20e-3 * (1.0 - 0.6 * (-2.5f64 / 0.6).exp());
+    assert!(close(d, 2.0 * 0.06 / a_m, 0.1));
+    let (d0, _) = gap(0.0);
+    assert!(d0.abs() < 0.05, "no hysteresis, no gap: {d0}");
+}
+
+#[test]
+fn entrapped_air_softens_the_line() {
+    let with_air = |ml: f64| {
+        let mut p = SimParams::sfa();
+        p.set("air_volume_ml", &[ml]).unwrap();
+        SimPlant::new(p, 1).unwrap().linearised().k_v[(0, 0)]
+    };
+    let (k0, k_default, k_more) = (with_air(0.0), with_air(0.02), with_air(0.2));
+    assert!(
+        k0 > k_default && k_default > k_more,
+        "{k0} {k_default} {k_more}"
+    );
+    assert!(k_more < 0.99 * k_default);
+
+    // Against a clamp the fluid is most of the stiffness, so air shows far more.
+    let clamped_force_per_01ml = |air: f64| {
+        let mut p = plant(starting_at(ideal_body(quiet(SimParams::sfa())), 3.0));
+        assert!(p.sim_command(&SimCommand::AirVolume { ml: air }));
+        run(&mut p, &[0.0], 0.2);
+        p.sim_command(&SimCommand::Clamp);
+        let f0 = p.truth().force_n[2];
+        hold(&mut p, &[3.1], 2.0);
+        assert_eq!(p.truth().air_volume_ml[0], air);
+        p.truth().force_n[2] - f0
+    };
+    let (f_default, f_more) = (clamped_force_per_01ml(0.02), clamped_force_per_01ml(0.2));
+    assert!(f_more < 0.8 * f_default, "{f_more} vs {f_default}");
+    let mut p = SimPlant::sfa(1);
+    assert!(!p.sim_command(&SimCommand::AirVolume { ml: -0.1 }));
+}
+
+/// A lot of air against a clamp is where an explicit air law would oscillate (its loop gain
+/// is |dV_air/dP| / c > 1); the linearised-implicit one settles.
+#[test]
+fn a_hard_pull_on_a_clamped_actuator_cavitates_instead_of_going_below_vacuum() {
+    let mut p = plant(starting_at(SimParams::sfa(), 2.0));
+    p.sim_command(&SimCommand::Clamp);
+    let before = hold(&mut p, &[2.0], 1.0);
+    let floor = -(1.0 - MIN_ABSOLUTE_FRACTION) * 101.325;
+    let mut lowest = f64::INFINITY;
+    for _ in 0..250 {
+        p.write(&[-5.0], TICK); // 1 s: the pump empties towards 0 ml
+        lowest = lowest.min(p.truth().pressure_kpa[0]);
+    }
+    assert!(
+        lowest > floor - 1.0,
+        "chamber at {lowest} kPa, below the cavitation floor"
+    );
+    assert!(
+        lowest < floor + 5.0,
+        "the pull never reached the floor: {lowest} kPa"
+    );
+    // The cavity closes as liquid returns: back at 2.0 ml, the pressure is what it was.
+    let after = hold(&mut p, &[2.0], 3.0);
+    assert!(
+        (after.pressure_kpa[0] - before.pressure_kpa[0]).abs() < 10.0,
+        "{} kPa before, {} after",
+        before.pressure_kpa[0],
+        after.pressure_kpa[0]
+    );
+}
+
+#[test]
+fn much_air_against_a_clamp_settles() {
+    let mut params = starting_at(ideal_body(quiet(SimParams::sfa())), 3.0);
+    params.set("air_volume_ml", &[1.0]).unwrap();
+    let mut p = plant(params);
+    p.sim_command(&SimCommand::Clamp);
+    hold(&mut p, &[3.1], 2.0);
+    let mut last = p.truth().pressure_kpa[0];
+    for _ in 0..50 {
+        p.write(&[0.0], TICK);
+        let now = p.truth().pressure_kpa[0];
+        assert!((now - last).abs() < 1e-3, "{last} -> {now}");
+        last = now;
+    }
+    // The missing liquid is the air's isothermal compression: V_air0 (1 - Patm / (Patm + P)).
+    let t = p.truth();
+    let compressed = 1.0 * (1.0 - 101.325 / (101.325 + t.pressure_kpa[0]));
+    let missing = t.pump_volume_ml[0] - t.volume_ml[0];
+    assert!(
+        (missing - compressed).abs() < 1e-6,
+        "{missing} vs {compressed}"
+    );
+    // Compare with the static equilibrium of the same fixture and volume.
+    let st = equilibrium(
+        &p.model,
+        &p.st.v_pump,
+        &p.st.air,
+        EnvLin::of(p.env, p.model.k_fix),
+    );
+    assert!(
+        (st.pressure[0] - last).abs() < 0.01,
+        "{} vs {last}",
+        st.pressure[0]
+    );
+}
+
+#[test]
+fn line_damping_adds_to_the_transducer_reading() {
+    for (q, want) in [
+        (2.0, 13.10 * (2.0f64 / 0.3).tanh() + 1.66 * 2.0),
+        (-2.0, -16.82 * (2.0f64 / 0.3).tanh() - 3.00 * 2.0),
+    ] {
+        let mut p = plant(starting_at(quiet(SimParams::sfa()), 2.5));
+        let s = run(&mut p, &[q], 0.3);
+        let t = p.truth();
+        assert!((t.flow_ml_s[0] - q).abs() < 1e-6);
+        let extra = s.pressure_kpa[0] - t.pressure_kpa[0];
+        assert!((extra - want).abs() < 1e-6, "q {q}: {extra} vs {want}");
+        assert!((t.damping_kpa[0] - extra).abs() < 1e-9);
+    }
+    // Smooth through zero flow: no step at q = 0.
+    let a = Model::new(&SimParams::sfa()).act[0];
+    assert!(a.damping(1e-6).abs() < 1e-4 && a.damping(-1e-6).abs() < 1e-4);
+    assert!(a.damping(0.1) > 4.0 && a.damping(-0.1) < -5.0);
+}
+
+#[test]
+fn substeps_do_not_change_the_physics_much() {
+    let final_state = |period: f64| {
+        let mut p = plant(quiet(SimParams::see()));
+        for _ in 0..(2.0 / period).round() as usize {
+            p.write(&[1.5, 1.0, 0.5], period);
+        }
+        p.truth()
+    };
+    let (a, b) = (final_state(0.004), final_state(0.001));
+    for i in 0..3 {
+        assert!((a.pressure_kpa[i] - b.pressure_kpa[i]).abs() < 0.05);
+    }
+}
