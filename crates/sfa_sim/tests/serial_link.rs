@@ -20,7 +20,7 @@ use sfa_proto::{
     MAX_WIRE_LEN, PROTOCOL_VERSION,
 };
 use sfa_sim::emulator::testing::*;
-use sfa_sim::emulator::{Device, EmulatorOptions};
+use sfa_sim::emulator::{Device, EmulatorOptions, Pty};
 
 const BAUD: u32 = 115_200;
 const PERIOD: Duration = Duration::from_millis(4);
@@ -370,7 +370,7 @@ fn handshake_flow_rate_and_rtt_over_pty() {
     let _lock = pty_lock();
     let link = pty();
     let (plant, probe) = test_plant(3);
-    let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+    let emu = start_emulator(plant, EmulatorOptions::default(), link.master);
     let mut sp = open(&link.path, 3, tolerant());
     assert_eq!((sp.channels(), sp.axes()), (3, 0));
     assert_eq!(sp.link_timeout_periods(), Some(250));
@@ -509,7 +509,7 @@ fn corrupted_bytes_are_counted_and_survived() {
         corrupt_every_n_frames: 10,
         ..EmulatorOptions::default()
     };
-    let emu = RunningEmulator::start(plant, options, link.master);
+    let emu = start_emulator(plant, options, link.master);
     let mut sp = open(&link.path, 3, tolerant());
     let mut injections = 0u64;
     let run = run_loop(&mut sp, Duration::from_secs(1), &[0.1; 3], |tick| {
@@ -558,7 +558,7 @@ fn a_silent_device_leaves_its_last_sample_aging_for_the_loop_to_judge() {
     // a second handle keeps the line open after the emulator stops: silence, not hang-up
     let _keep_open = link.master.try_clone_native().unwrap();
     let (plant, _) = test_plant(1);
-    let mut emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+    let mut emu = start_emulator(plant, EmulatorOptions::default(), link.master);
     let mut sp = open(&link.path, 1, SerialOptions::default());
     let run = run_loop(&mut sp, Duration::from_millis(100), &[0.0], |_| {});
     assert!(run.fresh > 0);
@@ -601,7 +601,7 @@ fn vanished_port_is_link_lost_and_drop_is_prompt() {
     } = pty();
     drop(slave);
     let (plant, _) = test_plant(2);
-    let mut emu = RunningEmulator::start(plant, EmulatorOptions::default(), master);
+    let mut emu = start_emulator(plant, EmulatorOptions::default(), master);
     let mut sp = open(&path, 2, SerialOptions::default());
     let control = sp.link().unwrap();
     run_loop(&mut sp, Duration::from_millis(50), &[0.2, 0.2], |_| {});
@@ -660,7 +660,7 @@ fn safe_stop_and_drop_send_stop() {
     let _lock = pty_lock();
     let link = pty();
     let (plant, probe) = test_plant(1);
-    let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+    let emu = start_emulator(plant, EmulatorOptions::default(), link.master);
     // a long watchdog and command hold, so that only an explicit STOP zeroes the pump fast
     let options = SerialOptions {
         watchdog_ms: 5000,
@@ -691,7 +691,7 @@ fn a_loop_that_stops_writing_gets_its_pumps_stopped() {
     let _lock = pty_lock();
     let link = pty();
     let (plant, probe) = test_plant(1);
-    let emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+    let emu = start_emulator(plant, EmulatorOptions::default(), link.master);
     let mut sp = open(&link.path, 1, SerialOptions::default());
     let written = Instant::now();
     sp.write(&[1.0], 0.004); // then the loop "hangs": no more writes
@@ -719,7 +719,7 @@ fn estop_stops_the_pumps_at_once_and_holds_them_until_released() {
     let _lock = pty_lock();
     let link = pty();
     let (plant, probe) = test_plant(1);
-    let _emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+    let _emu = start_emulator(plant, EmulatorOptions::default(), link.master);
     // a long watchdog (keepalive 1.25 s) and command hold (4 s), so that only the
     // e-stop's STOP zeroes the pump fast
     let options = SerialOptions {
@@ -771,7 +771,7 @@ fn reconnect_fails_naming_the_port_when_nobody_answers_and_works_when_a_device_d
     // a clone of the master keeps the line open: the emulator can be replaced on it
     let master_clone = link.master.try_clone_native().unwrap();
     let (plant, _) = test_plant(1);
-    let mut emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+    let mut emu = start_emulator(plant, EmulatorOptions::default(), link.master);
     // (a patient device watchdog: this test is not about a starved host tripping it)
     let options = SerialOptions {
         hello_timeout_ms: 500,
@@ -819,7 +819,7 @@ fn reconnect_fails_naming_the_port_when_nobody_answers_and_works_when_a_device_d
 
     // a device on the line again (its clock restarted): the link is back and clean
     let (plant, probe) = test_plant(1);
-    let _emu = RunningEmulator::start(plant, EmulatorOptions::default(), master_clone);
+    let _emu = start_emulator(plant, EmulatorOptions::default(), master_clone);
     let t = Instant::now();
     control.reconnect().expect("reconnect");
     println!("reconnect to a new device took {:?}", t.elapsed());
@@ -853,7 +853,7 @@ fn reconnect_refuses_a_device_with_other_limits() {
     let link = pty();
     let master_clone = link.master.try_clone_native().unwrap();
     let (plant, _) = test_plant(1);
-    let mut emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+    let mut emu = start_emulator(plant, EmulatorOptions::default(), link.master);
     let mut sp = open(&link.path, 1, tolerant());
     let control = sp.link().unwrap();
     emu.stop();
@@ -863,7 +863,7 @@ fn reconnect_refuses_a_device_with_other_limits() {
         volume_max_ml: 10.0,
         ..EmulatorOptions::default()
     };
-    let _emu = RunningEmulator::start(plant, options, master_clone);
+    let _emu = start_emulator(plant, options, master_clone);
     let err = control.reconnect().unwrap_err();
     println!("{err}");
     assert!(err.to_string().contains("a different device"), "{err}");
@@ -891,7 +891,7 @@ fn reconnect_reopens_a_failed_port_that_comes_back_under_the_same_path() {
     drop(slave);
     std::os::unix::fs::symlink(&path, &alias).unwrap();
     let (plant, _) = test_plant(1);
-    let mut emu = RunningEmulator::start(plant, EmulatorOptions::default(), master);
+    let mut emu = start_emulator(plant, EmulatorOptions::default(), master);
     let mut sp = open(&alias_name, 1, tolerant());
     let control = sp.link().unwrap();
     run_loop(&mut sp, Duration::from_millis(50), &[0.0], |_| {});
@@ -907,7 +907,7 @@ fn reconnect_reopens_a_failed_port_that_comes_back_under_the_same_path() {
     std::fs::remove_file(&alias).unwrap();
     std::os::unix::fs::symlink(&link2.path, &alias).unwrap();
     let (plant, probe) = test_plant(1);
-    let _emu2 = RunningEmulator::start(plant, EmulatorOptions::default(), link2.master);
+    let _emu2 = start_emulator(plant, EmulatorOptions::default(), link2.master);
     control.reconnect().expect("reconnect reopens the port");
     assert_eq!(sp.link_fault(), None);
     assert!(sp.port_error().is_none(), "cleared by the reconnect");
@@ -924,7 +924,7 @@ fn open_reports_what_mismatched() {
     let _lock = pty_lock();
     let link = pty();
     let (plant, _) = test_plant(2);
-    let _emu = RunningEmulator::start(plant, EmulatorOptions::default(), link.master);
+    let _emu = start_emulator(plant, EmulatorOptions::default(), link.master);
     let err = SerialPlant::open(&link.path, BAUD, 3, SerialOptions::default())
         .err()
         .unwrap();

@@ -1,0 +1,379 @@
+//! `Device`: the pump controller's protocol state machine and physics step, without I/O.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use sfa_core::error::{ConfigError, CoreError};
+use sfa_core::plant::{device_flags, Plant, Sample, MAX_CHANNELS};
+use sfa_proto::{
+    DecodeError, ErrorCode, ErrorReply, Frame, HelloReply, Message, SampleFrame, PROTOCOL_VERSION,
+};
+
+use super::bench::{lock, Bench, BenchReadings};
+use super::control::{bump, EmulatorStats};
+use super::options::EmulatorOptions;
+
+/// What a channel's pump is doing.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) enum PumpMode {
+    /// Constant flow (ml/s).
+    Flow(f64),
+    /// Move the volume counter to a target (ml).
+    VolumeTarget(f64),
+}
+
+/// The device watchdog (`docs/protocol.md` section 8).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WatchdogState {
+    /// Power-up and after a reset: no host armed it. It cannot trip, and SET_FLOW /
+    /// SET_VOLUME are refused with NOT_ARMED.
+    Unarmed,
+    /// Armed by SET_WATCHDOG; `fed_at` is when the last accepted host frame arrived. Trips at
+    /// `fed_at + watchdog_ms`.
+    Armed { fed_at: Instant },
+    /// Fired: pumps at zero, WATCHDOG flag in every SAMPLE, SET_FLOW / SET_VOLUME refused with
+    /// WATCHDOG_TRIPPED. Only SET_WATCHDOG leaves this state.
+    Tripped,
+}
+
+/// The pump controller's protocol state machine and physics step, without I/O.
+pub struct Device {
+    pub(super) plant: Box<dyn Plant>,
+    pub(super) options: EmulatorOptions,
+    pub(super) stats: Arc<EmulatorStats>,
+    pub(super) bench: Arc<Bench>,
+    pub(super) channels: usize,
+    pub(super) modes: [PumpMode; MAX_CHANNELS],
+    /// Plant volume at the last ZERO (ml): counter = plant volume - offset.
+    pub(super) volume_offset_ml: [f64; MAX_CHANNELS],
+    /// Plant volume at the previous tick (ml), for the measured flow.
+    pub(super) last_volume_ml: [f64; MAX_CHANNELS],
+    pub(super) sample: Sample,
+    /// Watchdog timeout in force: the power-up default until a SET_WATCHDOG.
+    pub(super) watchdog_ms: u16,
+    pub(super) watchdog: WatchdogState,
+    /// SAMPLE streaming starts with the first HELLO.
+    pub(super) streaming: bool,
+    /// Sequence number of the last host frame accepted.
+    pub(super) ack_seq: u8,
+}
+
+impl Device {
+    pub fn new(mut plant: Box<dyn Plant>, options: EmulatorOptions) -> Result<Self, CoreError> {
+        options.validate()?;
+        let channels = plant.channels();
+        if !(1..=MAX_CHANNELS).contains(&channels) {
+            return Err(ConfigError::new("channels", "the plant must have 1..=12 channels").into());
+        }
+        let mut sample = Sample::default();
+        plant.read(&mut sample);
+        Ok(Self {
+            plant,
+            watchdog_ms: options.watchdog_ms,
+            options,
+            stats: Arc::new(EmulatorStats::default()),
+            bench: Arc::new(Bench::new(channels)),
+            channels,
+            modes: [PumpMode::Flow(0.0); MAX_CHANNELS],
+            volume_offset_ml: [0.0; MAX_CHANNELS],
+            last_volume_ml: sample.volume_ml,
+            sample,
+            watchdog: WatchdogState::Unarmed,
+            streaming: false,
+            ack_seq: 0,
+        })
+    }
+
+    pub fn stats(&self) -> Arc<EmulatorStats> {
+        Arc::clone(&self.stats)
+    }
+
+    pub fn bench(&self) -> Arc<Bench> {
+        Arc::clone(&self.bench)
+    }
+
+    /// The HELLO reply this device gives.
+    pub fn hello_reply(&self) -> HelloReply {
+        let o = &self.options;
+        HelloReply {
+            protocol_version: PROTOCOL_VERSION,
+            channels: self.channels as u8,
+            sample_rate_hz: o.sample_rate_hz,
+            watchdog_ms: self.watchdog_ms,
+            time_exp: sfa_proto::unit_exp::TIME,
+            pressure_exp: sfa_proto::unit_exp::PRESSURE,
+            volume_exp: sfa_proto::unit_exp::VOLUME,
+            flow_exp: sfa_proto::unit_exp::FLOW,
+            pressure_max_hpa: sfa_proto::kpa_to_hpa(o.pressure_max_kpa),
+            volume_min_nl: sfa_proto::ml_to_nl(o.volume_min_ml),
+            volume_max_nl: sfa_proto::ml_to_nl(o.volume_max_ml),
+            flow_max_ul_s: sfa_proto::ml_s_to_ul_s(o.flow_max_ml_s),
+        }
+    }
+
+    pub fn watchdog_state(&self) -> WatchdogState {
+        self.watchdog
+    }
+
+    pub fn watchdog_tripped(&self) -> bool {
+        self.watchdog == WatchdogState::Tripped
+    }
+
+    /// The watchdog timeout now in force (ms).
+    pub fn watchdog_ms(&self) -> u16 {
+        self.watchdog_ms
+    }
+
+    /// True while SAMPLEs stream (from a HELLO until a reset).
+    pub fn streaming(&self) -> bool {
+        self.streaming
+    }
+
+    pub(super) fn counter_ml(&self, i: usize) -> f64 {
+        self.sample.volume_ml[i] - self.volume_offset_ml[i]
+    }
+
+    pub(super) fn stop_all(&mut self) {
+        self.modes = [PumpMode::Flow(0.0); MAX_CHANNELS];
+    }
+
+    /// Simulate a reboot of the pump controller: what it held in memory is gone, the robot is
+    /// not (it stays inflated, the pumps stay where they are). Afterwards, as at power-up:
+    /// every pump at zero flow (volume targets cancelled), volume counters 0 at the current
+    /// pump positions, watchdog unarmed with the power-up timeout, no SAMPLE until the next
+    /// HELLO, `ack_seq` 0. (The emulator also restarts the device clock and the sequence
+    /// counter of what the device sends: [`EmulatorControl::reset`].)
+    pub fn reset(&mut self) {
+        self.stop_all();
+        self.volume_offset_ml = self.sample.volume_ml;
+        self.watchdog = WatchdogState::Unarmed;
+        self.watchdog_ms = self.options.watchdog_ms;
+        self.streaming = false;
+        self.ack_seq = 0;
+        bump(&self.stats.resets);
+    }
+
+    /// Handle one decoder result at time `now`; returns the reply to send, if any.
+    pub fn on_frame(
+        &mut self,
+        result: Result<Frame, DecodeError>,
+        now: Instant,
+    ) -> Option<Message> {
+        let frame = match result {
+            Ok(frame) => frame,
+            Err(e) => {
+                bump(&self.stats.frames_bad);
+                return Some(Message::Error(e.to_reply()));
+            }
+        };
+        bump(&self.stats.frames_ok);
+        match self.apply(&frame, now) {
+            Ok(reply) => {
+                bump(&self.stats.commands_applied);
+                self.ack_seq = frame.seq;
+                self.feed_watchdog(now);
+                reply
+            }
+            Err(code) => {
+                bump(&self.stats.commands_refused);
+                Some(Message::Error(ErrorReply {
+                    code,
+                    offending_seq: frame.seq,
+                    offending_type: frame.message.frame_type(),
+                }))
+            }
+        }
+    }
+
+    /// An accepted host frame restarts an armed watchdog; it never arms nor clears a trip.
+    pub(super) fn feed_watchdog(&mut self, now: Instant) {
+        if let WatchdogState::Armed { .. } = self.watchdog {
+            self.watchdog = WatchdogState::Armed { fed_at: now };
+        }
+    }
+
+    /// Whether the pumps may be commanded (SET_FLOW / SET_VOLUME): only while armed. Asked
+    /// after the frame's own fields passed their checks, so a bad value is BAD_VALUE whatever
+    /// the watchdog does.
+    pub(super) fn may_command_pumps(&self) -> Result<(), ErrorCode> {
+        match self.watchdog {
+            WatchdogState::Armed { .. } => Ok(()),
+            WatchdogState::Unarmed => Err(ErrorCode::NotArmed),
+            WatchdogState::Tripped => Err(ErrorCode::WatchdogTripped),
+        }
+    }
+
+    /// Set the timeout and arm (or re-arm after a trip) from `now`.
+    pub(super) fn arm_watchdog(&mut self, timeout_ms: u16, now: Instant) {
+        self.watchdog_ms = timeout_ms;
+        self.watchdog = WatchdogState::Armed { fed_at: now };
+    }
+
+    /// Apply an accepted host frame received at `now`, or say why it is refused.
+    pub(super) fn apply(
+        &mut self,
+        frame: &Frame,
+        now: Instant,
+    ) -> Result<Option<Message>, ErrorCode> {
+        let n = self.channels;
+        match frame.message {
+            Message::Hello => {
+                self.streaming = true;
+                return Ok(Some(Message::HelloReply(self.hello_reply())));
+            }
+            Message::SetFlow { flow_ul_s } => {
+                let limit = sfa_proto::ml_s_to_ul_s(self.options.flow_max_ml_s);
+                let values = flow_ul_s.as_slice();
+                if values.len() != n || values.iter().any(|q| q.unsigned_abs() > limit as u16) {
+                    return Err(ErrorCode::BadValue);
+                }
+                self.may_command_pumps()?;
+                for (mode, &q) in self.modes.iter_mut().zip(values) {
+                    *mode = PumpMode::Flow(sfa_proto::ul_s_to_ml_s(q));
+                }
+            }
+            Message::SetVolume { volume_nl } => {
+                let lo = sfa_proto::ml_to_nl(self.options.volume_min_ml);
+                let hi = sfa_proto::ml_to_nl(self.options.volume_max_ml);
+                let values = volume_nl.as_slice();
+                if values.len() != n || values.iter().any(|v| !(lo..=hi).contains(v)) {
+                    return Err(ErrorCode::BadValue);
+                }
+                self.may_command_pumps()?;
+                for (mode, &v) in self.modes.iter_mut().zip(values) {
+                    *mode = PumpMode::VolumeTarget(sfa_proto::nl_to_ml(v));
+                }
+            }
+            Message::Stop => self.stop_all(),
+            Message::Zero => {
+                for i in 0..n {
+                    self.volume_offset_ml[i] = self.sample.volume_ml[i];
+                    if let PumpMode::VolumeTarget(_) = self.modes[i] {
+                        self.modes[i] = PumpMode::Flow(0.0);
+                    }
+                }
+            }
+            Message::SetWatchdog { timeout_ms } => self.arm_watchdog(timeout_ms, now),
+            Message::HelloReply(_) | Message::Sample(_) | Message::Error(_) => {
+                return Err(ErrorCode::UnknownType)
+            }
+        }
+        Ok(None)
+    }
+
+    /// Fire the watchdog if it is armed and the host has been quiet for the timeout: all pumps
+    /// to zero flow, volume targets cancelled. Returns true if it fired (once per trip).
+    pub fn check_watchdog(&mut self, now: Instant) -> bool {
+        match self.watchdog_deadline() {
+            Some(deadline) if now >= deadline => {
+                self.watchdog = WatchdogState::Tripped;
+                self.stop_all();
+                bump(&self.stats.watchdog_trips);
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// When the watchdog would fire if nothing arrives (None while unarmed or tripped).
+    pub fn watchdog_deadline(&self) -> Option<Instant> {
+        match self.watchdog {
+            WatchdogState::Armed { fed_at } => {
+                Some(fed_at + Duration::from_millis(u64::from(self.watchdog_ms)))
+            }
+            WatchdogState::Unarmed | WatchdogState::Tripped => None,
+        }
+    }
+
+    /// The flow each pump gets this period after modes, the watchdog, stalls and limits; and
+    /// the status flags those produced.
+    pub(super) fn flows_this_period(
+        &self,
+        stalled: &[bool; MAX_CHANNELS],
+    ) -> ([f64; MAX_CHANNELS], u16) {
+        let o = &self.options;
+        let mut flows = [0.0; MAX_CHANNELS];
+        let mut flags = 0u32;
+        let over_pressure = self.sample.pressure_kpa[..self.channels]
+            .iter()
+            .any(|&p| p > o.pressure_max_kpa);
+        for (i, flow) in flows.iter_mut().enumerate().take(self.channels) {
+            let v = self.counter_ml(i);
+            let mut q = match self.modes[i] {
+                PumpMode::Flow(q) => q,
+                PumpMode::VolumeTarget(t) => {
+                    ((t - v) / o.volume_target_tau_s).clamp(-o.flow_max_ml_s, o.flow_max_ml_s)
+                }
+            };
+            if !matches!(self.watchdog, WatchdogState::Armed { .. }) {
+                q = 0.0; // already zero by the modes (module invariant); kept explicit
+            }
+            if stalled[i] {
+                q = 0.0; // the motor does not turn, whatever it is told
+                flags |= device_flags::STALL;
+            }
+            if (q > 0.0 && v >= o.volume_max_ml) || (q < 0.0 && v <= o.volume_min_ml) {
+                q = 0.0;
+                flags |= device_flags::VOLUME_LIMIT;
+            }
+            if q > 0.0 && over_pressure {
+                q = 0.0;
+            }
+            *flow = q;
+        }
+        if over_pressure {
+            flags |= device_flags::OVER_PRESSURE;
+        }
+        if self.watchdog_tripped() {
+            flags |= device_flags::WATCHDOG;
+        }
+        (flows, flags as u16)
+    }
+
+    /// One device tick: run the pumps for `steps` periods of `period_s` (more than one when
+    /// the emulator fell behind its clock: the physics keeps wall time, only SAMPLEs are
+    /// skipped), measure, and return the SAMPLE to stream (None before the first HELLO).
+    pub fn tick(&mut self, period_s: f64, steps: u32, device_time_us: u32) -> Option<SampleFrame> {
+        for command in lock(&self.bench.pending).drain(..) {
+            self.plant.sim_command(&command);
+        }
+        let stalled = self.bench.stalled();
+        let mut flags = 0u16;
+        let mut flows = [0.0; MAX_CHANNELS];
+        for _ in 0..steps.max(1) {
+            let step_flags;
+            (flows, step_flags) = self.flows_this_period(&stalled);
+            self.plant.write(&flows[..self.channels], period_s);
+            self.plant.read(&mut self.sample);
+            flags |= step_flags;
+        }
+        *lock(&self.bench.readings) = BenchReadings {
+            channels: self.channels,
+            force_true_n: self.sample.force_true_n,
+            pump_flow_ml_s: flows,
+        };
+        let elapsed_s = period_s * f64::from(steps.max(1));
+        let mut s = SampleFrame {
+            device_time_us,
+            flags: flags | (self.sample.device_flags & 0xFFFF) as u16,
+            ack_seq: self.ack_seq,
+            channels: self.channels as u8,
+            pressure_hpa: [0; MAX_CHANNELS],
+            volume_nl: [0; MAX_CHANNELS],
+            flow_ul_s: [0; MAX_CHANNELS],
+        };
+        for i in 0..self.channels {
+            let measured_flow_ml_s =
+                (self.sample.volume_ml[i] - self.last_volume_ml[i]) / elapsed_s;
+            s.pressure_hpa[i] = sfa_proto::kpa_to_hpa(self.sample.pressure_kpa[i]);
+            s.volume_nl[i] = sfa_proto::ml_to_nl(self.counter_ml(i));
+            s.flow_ul_s[i] = sfa_proto::ml_s_to_ul_s(measured_flow_ml_s);
+        }
+        self.last_volume_ml = self.sample.volume_ml;
+        self.streaming.then_some(s)
+    }
+
+    pub fn into_plant(self) -> Box<dyn Plant> {
+        self.plant
+    }
+}

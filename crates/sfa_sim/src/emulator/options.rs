@@ -1,0 +1,95 @@
+//! The emulated device's parameters (`EmulatorOptions`) and their checks.
+
+use std::time::Duration;
+
+use sfa_core::error::ConfigError;
+use sfa_proto::WATCHDOG_MIN_MS;
+
+/// Parameters of the emulated pump controller.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EmulatorOptions {
+    /// SAMPLE rate and physics step of the device (Hz).
+    pub sample_rate_hz: u16,
+    /// Device watchdog timeout at power-up (ms, >= 10); a host usually sets its own.
+    pub watchdog_ms: u16,
+    /// Largest |flow| a SET_FLOW may ask for (ml/s); also the SET_VOLUME slew limit.
+    pub flow_max_ml_s: f64,
+    /// Above this pressure (kPa) the device refuses to inflate and sets OVER_PRESSURE.
+    pub pressure_max_kpa: f64,
+    /// Volume counter range (ml) the pumps stay inside (VOLUME_LIMIT when a flow is blocked).
+    pub volume_min_ml: f64,
+    pub volume_max_ml: f64,
+    /// Time constant of the SET_VOLUME position loop (s): flow = (target - volume) / tau.
+    pub volume_target_tau_s: f64,
+    /// Test aid: flip one bit in every n-th frame the device sends (0 = never).
+    pub corrupt_every_n_frames: u32,
+    /// SCHED_FIFO priority asked for the serving thread (0 = none), best effort. Pump firmware
+    /// is hard real-time; an emulator sharing a machine with its host must not be the one that
+    /// stalls. Default 70: below the host's loop (80) and its I/O thread (79).
+    pub fifo_priority: i32,
+}
+
+impl Default for EmulatorOptions {
+    fn default() -> Self {
+        Self {
+            sample_rate_hz: 250,
+            watchdog_ms: 100,
+            flow_max_ml_s: 5.0,
+            pressure_max_kpa: 300.0,
+            volume_min_ml: 0.0,
+            volume_max_ml: 25.0,
+            volume_target_tau_s: 0.1,
+            corrupt_every_n_frames: 0,
+            fifo_priority: 70,
+        }
+    }
+}
+
+impl EmulatorOptions {
+    /// Check every field against the rule the wire format or the physics imposes.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if !(0..=99).contains(&self.fifo_priority) {
+            return Err(ConfigError::new(
+                "fifo_priority",
+                "must be in 0..=99 (0: no real-time priority)",
+            ));
+        }
+        let fits_i16 = |x: f64, scale: f64| (x * scale).abs() <= i16::MAX as f64;
+        let fits_i32 = |x: f64| (x * 1e6).abs() <= i32::MAX as f64;
+        if !(1..=2000).contains(&self.sample_rate_hz) {
+            return Err(ConfigError::new("sample_rate_hz", "must be in 1..=2000"));
+        }
+        if self.watchdog_ms < WATCHDOG_MIN_MS {
+            return Err(ConfigError::new("watchdog_ms", "must be >= 10"));
+        }
+        if !(self.flow_max_ml_s > 0.0 && fits_i16(self.flow_max_ml_s, 1e3)) {
+            return Err(ConfigError::new("flow_max_ml_s", "must be in (0, 32.767]"));
+        }
+        if !(self.pressure_max_kpa > 0.0 && fits_i16(self.pressure_max_kpa, 10.0)) {
+            return Err(ConfigError::new(
+                "pressure_max_kpa",
+                "must be in (0, 3276.7]",
+            ));
+        }
+        if !(fits_i32(self.volume_min_ml)
+            && fits_i32(self.volume_max_ml)
+            && self.volume_min_ml < self.volume_max_ml)
+        {
+            return Err(ConfigError::new(
+                "volume_min_ml",
+                "must be below volume_max_ml, both within +-2147 ml",
+            ));
+        }
+        if !(self.volume_target_tau_s > 0.0 && self.volume_target_tau_s.is_finite()) {
+            return Err(ConfigError::new(
+                "volume_target_tau_s",
+                "must be > 0 and finite",
+            ));
+        }
+        Ok(())
+    }
+
+    pub(super) fn period(&self) -> Duration {
+        Duration::from_secs_f64(1.0 / f64::from(self.sample_rate_hz))
+    }
+}
