@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from .config import ControllerConfig, _config_error, _toml_value
-from .controller import Controller
-from .errors import ControllerError
+from ..config import ControllerConfig, _config_error, _toml_value
+from ..controller import Controller
+from ..errors import ControllerError
 
 Progress = Callable[[str], None] | None
 

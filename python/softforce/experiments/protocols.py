@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .controller import Controller
+from ..controller import Controller
 
 VOLUME_MAX_ML = 5.0  # 100 % inflation of the paper's SFA (*assumed*: 60 % = 3.0 ml)
 

@@ -1,0 +1,80 @@
+"""The paper's experiments (Section III) on any plant: sensing (repeatability, static and
+quasi-static) and force control (Tables II-V), each with a table in the paper's layout and the
+paper's figures beside ours, and an optional plot (matplotlib). ``run_experiment(name, ctl)``
+runs one of ``EXPERIMENTS`` (the CLI's `softforce experiment NAME`).
+
+A step: with the tip free, inflate to the initial volume and settle; clamp the tip (on the
+simulator; on hardware the fixture is the user's); demand the force and hold; the steady-state
+error is the mean absolute difference between the TRUE contact force (the force/torque sensor)
+and the demand over the last ``window_s`` of the hold, with its standard deviation.
+"""
+
+from .protocols import (
+    AXES,
+    EXPERIMENTS,
+    PAPER_QUASI_STATIC_N,
+    PAPER_SEE,
+    PAPER_STATIC_N,
+    PAPER_TABLE_I,
+    PAPER_TABLE_I_MEAN,
+    PAPER_TABLE_II,
+    PAPER_TABLE_II_MEAN,
+    SEE_LATERAL_Z_N,
+    TABLE_I_LEVELS_PCT,
+    VOLUME_MAX_ML,
+    ExperimentResult,
+    Repeatability,
+    Sensing,
+    StepResult,
+    format_sensing,
+    format_table_i,
+    format_table_ii,
+    format_tables_iii_v,
+    plot_repeatability,
+    plot_sensing,
+    plot_steps,
+    quasi_static_sensing,
+    repeatability,
+    run_experiment,
+    see_steps,
+    see_table,
+    see_tables,
+    sfa_table,
+    static_sensing,
+    step_response,
+)
+
+__all__ = [
+    "AXES",
+    "EXPERIMENTS",
+    "ExperimentResult",
+    "PAPER_QUASI_STATIC_N",
+    "PAPER_SEE",
+    "PAPER_STATIC_N",
+    "PAPER_TABLE_I",
+    "PAPER_TABLE_II",
+    "PAPER_TABLE_II_MEAN",
+    "PAPER_TABLE_I_MEAN",
+    "Repeatability",
+    "SEE_LATERAL_Z_N",
+    "Sensing",
+    "StepResult",
+    "TABLE_I_LEVELS_PCT",
+    "VOLUME_MAX_ML",
+    "format_sensing",
+    "format_table_i",
+    "format_table_ii",
+    "format_tables_iii_v",
+    "plot_repeatability",
+    "plot_sensing",
+    "plot_steps",
+    "quasi_static_sensing",
+    "repeatability",
+    "run_experiment",
+    "see_steps",
+    "see_table",
+    "see_tables",
+    "sfa_table",
+    "static_sensing",
+    "step_response",
+]
