@@ -15,26 +15,28 @@ Units: pressure kPa, volume ml, flow ml/s, force N, time s. n actuators, m Carte
 """
 
 from .fits import (
-    Calibration,
     DampingFit,
     FlowRun,
     ForceFit,
     LoadSteps,
     MappingFit,
-    Progress,
     StiffnessFit,
     TransmissionFit,
-    VolumeSweep,
-    calibrate,
-    default_load_poses,
-    default_loads,
     fit_damping,
     fit_force,
     fit_mapping,
     fit_stiffness,
     fit_transmission,
-    flow_runs,
     h_from_geometry,
+)
+from .model import Calibration
+from .procedures import (
+    Progress,
+    VolumeSweep,
+    calibrate,
+    default_load_poses,
+    default_loads,
+    flow_runs,
     load_steps,
     volume_sweep,
 )

@@ -1,0 +1,399 @@
+"""The procedures that drive a running Controller to collect the data, and ``calibrate``."""
+
+from __future__ import annotations
+
+import datetime
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..config import _config_error
+from ..controller import Controller
+from ..errors import ControllerError
+from ._helpers import _fmt, _samples
+from .fits import FlowRun, LoadSteps, fit_damping, fit_force, fit_stiffness
+from .model import Calibration
+
+Progress = Callable[[str], None] | None
+
+
+@dataclass(frozen=True)
+class VolumeSweep:
+    """Settled poses of a volume sweep: mean volume and filtered pressure of each (k x n)."""
+
+    volume_ml: np.ndarray
+    pressure_kpa: np.ndarray
+
+
+def volume_sweep(
+    ctl: Controller,
+    *,
+    points: int = 30,
+    volume_range_ml: tuple[float, float] = (2.5, 4.0),
+    settle_s: float = 30.0,
+    average_s: float = 2.0,
+    approach_ml: float = 0.1,
+    approach_s: float = 1.0,
+    seed: int = 0,
+    progress: Progress = None,
+) -> VolumeSweep:
+    """Visit ``points`` random poses across the actuator space with the tip free.
+
+    Each actuator's volumes are stratified over ``volume_range_ml`` and shuffled independently,
+    so the poses are random combinations (not only the diagonal) in random order. Each pose is
+    measured twice, approached once from below and once from above (``approach_ml`` beyond it
+    for ``approach_s``, each actuator's order at random), and the two averaged: hysteresis
+    shifts the pressure by the same amount either way, so it cancels instead of leaving a
+    +/- 3 kPa scatter, or a bias if the approach direction correlated with the volume. Each
+    approach is held ``settle_s`` (stress relaxation takes tens of seconds) and its last
+    ``average_s`` of volume and filtered pressure averaged.
+    """
+    n = ctl.config.n
+    lo, hi = _volume_range(ctl, volume_range_ml, "volume_range_ml")
+    if points < n + 2:
+        raise _config_error("points", f"must be >= n + 2 = {n + 2}; got {points}")
+    _positive(settle_s, "settle_s")
+    _positive(average_s, "average_s")
+    if average_s > settle_s:
+        raise _config_error("average_s", f"must be <= settle_s = {settle_s}; got {average_s}")
+    rng = np.random.default_rng(seed)
+    strata = np.array([rng.permutation(points) for _ in range(n)]).T + rng.random((points, n))
+    targets = lo + (hi - lo) * strata / points
+    _free(ctl)
+    vol, pres = np.zeros((points, n)), np.zeros((points, n))
+    cfg = ctl.config
+    for k, target in enumerate(targets):
+        first_side = rng.choice([-1.0, 1.0], size=n)
+        for side in (first_side, -first_side):
+            beyond = np.clip(target + side * approach_ml, cfg.volume_min_ml, cfg.volume_max_ml)
+            ctl.set_volume(beyond)
+            _run(ctl, approach_s)
+            ctl.set_volume(target)
+            _run(ctl, settle_s)
+            tail = _tail(ctl.telemetry(), average_s)
+            vol[k] += tail["volume_ml"].mean(axis=0) / 2
+            pres[k] += tail["pressure_kpa"].mean(axis=0) / 2
+        _say(progress, f"  sweep {k + 1:3d}/{points}: V {_fmt(vol[k])} ml  P {_fmt(pres[k])} kPa")
+    ctl.hold()
+    return VolumeSweep(vol, pres)
+
+
+def flow_runs(
+    ctl: Controller,
+    *,
+    flows_ml_s: Sequence[float] = tuple(np.arange(1, 11) * 0.5),
+    volume_range_ml: tuple[float, float] = (2.5, 4.5),
+    settle_s: float = 5.0,
+    rest_s: float = 0.5,
+    progress: Progress = None,
+) -> list[FlowRun]:
+    """Constant-flow runs, every pump at once: for each flow, inflate from the low to the high
+    end of ``volume_range_ml``, stop and rest ``rest_s`` (the pressure at rest is recorded from
+    its second half), then deflate back at the same flow and rest again. Returns the runs,
+    inflating and deflating, for ``fit_damping``."""
+    cfg = ctl.config
+    n = cfg.n
+    lo, hi = _volume_range(ctl, volume_range_ml, "volume_range_ml")
+    flows = np.asarray(flows_ml_s, dtype=float)
+    if flows.ndim != 1 or flows.size == 0 or not np.all((flows > 0) & np.isfinite(flows)):
+        raise _config_error("flows_ml_s", "must be positive flows (ml/s)")
+    if np.any(flows > cfg.flow_limit_ml_s):
+        raise _config_error("flows_ml_s", f"must be <= flow_limit_ml_s = {cfg.flow_limit_ml_s}")
+    _positive(rest_s, "rest_s")
+    _free(ctl)
+    runs = []
+    for q in flows:
+        ctl.set_volume([lo] * n)
+        _run(ctl, settle_s)
+        ctl.telemetry()
+        for sign in (1.0, -1.0):
+            ctl.set_flow([sign * q] * n)
+            _run(ctl, (hi - lo) / q)
+            tel = ctl.telemetry()
+            ctl.idle()
+            _run(ctl, rest_s)
+            rest = _tail(ctl.telemetry(), rest_s / 2)
+            runs.append(
+                FlowRun(
+                    flow_ml_s=tel["flow_ml_s"].copy(),
+                    volume_ml=tel["volume_ml"].copy(),
+                    pressure_kpa=tel["pressure_kpa"].copy(),
+                    rest_pressure_kpa=rest["pressure_kpa"].mean(axis=0),
+                    rest_volume_ml=rest["volume_ml"].mean(axis=0),
+                )
+            )
+            half = tel[len(tel) // 2 :]
+            _say(
+                progress,
+                f"  flow {sign * q:+5.2f} ml/s: P - P_rest over the second half "
+                f"{_fmt((half['pressure_kpa'] - runs[-1].rest_pressure_kpa).mean(axis=0))} kPa",
+            )
+    ctl.set_volume([lo] * n)
+    _run(ctl, settle_s)
+    return runs
+
+
+def load_steps(
+    ctl: Controller,
+    volumes_ml: Any,
+    loads_n: Any,
+    *,
+    settle_s: float = 3.0,
+    average_s: float = 1.0,
+    approach_ml: float = 0.1,
+    approach_s: float = 1.0,
+    pressure_margin: float = 0.85,
+    prompt: Callable[[str], Any] | None = None,
+    progress: Progress = None,
+) -> LoadSteps:
+    """Load steps at held volumes: for each pose (``volumes_ml``, poses x n) and each load
+    (``loads_n``, loads x m, Cartesian N; one column for the SFA), record the pressure
+    unloaded and then under the load.
+
+    Before each step the pose is approached from the side the load will push each actuator
+    to (from above where the load compresses it, from below where it extends it, by
+    ``approach_ml``), so the hysteresis is in the same state unloaded and loaded and the
+    pressure change is the load's alone. On the simulator the load is applied with
+    ``ctl.sim.set_load`` and the reference force is the simulated force sensor
+    (``force_true_n``). On hardware ``prompt`` (default ``input``) asks the user to hang and
+    remove each load, and the reference is the load as given. A load whose predicted pressure
+    (unloaded pressure + H^+ f / a) would pass ``pressure_margin`` of ``pressure_max_kpa`` or
+    go below zero is skipped and counted.
+    """
+    cfg = ctl.config
+    n, m = cfg.n, cfg.m
+    poses = _samples(volumes_ml, "volumes_ml", n)
+    loads = _samples(loads_n, "loads_n", m)
+    _positive(settle_s, "settle_s")
+    _positive(average_s, "average_s")
+    sim = ctl.sim
+    ask = prompt or input
+    to_act = np.linalg.pinv(np.asarray(cfg.h, dtype=float)) / float(cfg.a)  # kPa per N
+    limit = pressure_margin * float(cfg.pressure_max_kpa)
+    rows: dict[str, list[np.ndarray]] = {"v": [], "p0": [], "p1": [], "f": []}
+    skipped = 0
+    _free(ctl)
+    for k, pose in enumerate(poses):
+        for load in loads:
+            push_kpa = to_act @ load
+            beyond = np.clip(
+                pose + np.sign(push_kpa) * approach_ml, cfg.volume_min_ml, cfg.volume_max_ml
+            )
+            ctl.set_volume(beyond)
+            _run(ctl, approach_s)
+            ctl.set_volume(pose)
+            _run(ctl, settle_s)
+            p_unloaded = _tail(ctl.telemetry(), average_s)["pressure_kpa"].mean(axis=0)
+            peak = p_unloaded + push_kpa
+            if np.max(peak) > limit or np.min(peak) < 0.0:
+                skipped += 1
+                _say(progress, f"  pose {k + 1}: load {_fmt(load)} N skipped (pressure limit)")
+                continue
+            if sim is not None:
+                sim.set_load(load if m == 3 else float(load[0]))
+            else:
+                ask(f"hang {_fmt(load)} N on the tip, then press Enter")
+            _run(ctl, settle_s)
+            tail = _tail(ctl.telemetry(), average_s)
+            ref = tail["force_true_n"].mean(axis=0) if sim is not None else load
+            rows["v"].append(tail["volume_ml"].mean(axis=0))
+            rows["p0"].append(p_unloaded)
+            rows["p1"].append(tail["pressure_kpa"].mean(axis=0))
+            rows["f"].append(np.asarray(ref, dtype=float))
+            _unload(ctl, sim, ask)
+            _say(
+                progress,
+                f"  pose {k + 1}/{len(poses)} V {_fmt(pose)} ml, load {_fmt(ref)} N: "
+                f"dP {_fmt(rows['p1'][-1] - p_unloaded)} kPa",
+            )
+    if not rows["v"]:
+        raise _config_error("loads_n", "every load was skipped: they would pass the pressure limit")
+    return LoadSteps(
+        volume_ml=np.array(rows["v"]),
+        pressure_unloaded_kpa=np.array(rows["p0"]),
+        pressure_loaded_kpa=np.array(rows["p1"]),
+        force_ref_n=np.array(rows["f"]),
+        skipped=skipped,
+    )
+
+
+def default_load_poses(n: int, seed: int = 0) -> np.ndarray:
+    """Poses for the transmission steps: 1.0 to 4.0 ml in 0.5 ml steps (below 2.5 ml the
+    transmission is not linear, which is what the volume range is found from); for n > 1 each
+    actuator is moved by up to +/- 0.2 ml at random, so the loads see several configurations."""
+    levels = np.arange(2, 9) * 0.5
+    poses = np.repeat(levels[:, None], n, axis=1)
+    if n > 1:
+        rng = np.random.default_rng(seed)
+        poses = poses + rng.uniform(-0.2, 0.2, size=poses.shape)
+    return poses
+
+
+def default_loads(m: int) -> np.ndarray:
+    """Loads for the transmission steps (N): along z for the SFA; for the SEE along z and
+    tilted in +/- x and +/- y, so that every actuator is pushed independently."""
+    if m == 1:
+        return np.array([[1.0], [2.0], [3.0]])
+    return np.array(
+        [
+            [0.0, 0.0, 3.0],
+            [0.0, 0.0, 6.0],
+            [1.5, 0.0, 3.0],
+            [-1.5, 0.0, 3.0],
+            [0.0, 1.5, 3.0],
+            [0.0, -1.5, 3.0],
+        ]
+    )
+
+
+def calibrate(
+    ctl: Controller,
+    *,
+    plant: str = "",
+    sweep_points: int = 30,
+    sweep_volume_ml: tuple[float, float] = (2.5, 4.0),
+    settle_s: float = 30.0,
+    flows_ml_s: Sequence[float] = tuple(np.arange(1, 11) * 0.5),
+    flow_volume_ml: tuple[float, float] = (2.5, 4.5),
+    load_volumes_ml: Any = None,
+    loads_n: Any = None,
+    seed: int = 0,
+    prompt: Callable[[str], Any] | None = None,
+    progress: Progress = None,
+) -> Calibration:
+    """Run the whole calibration on a running controller and return it.
+
+    1. volume sweep (tip free) -> ``fit_stiffness``: K_V, P_0;
+    2. constant-flow runs at ``flows_ml_s``, inflating then deflating -> ``fit_damping``;
+    3. load steps at ``load_volumes_ml`` with ``loads_n`` -> ``fit_force``: a, H, and the
+       volume range where the transmission is linear.
+
+    ``plant`` describes the robot for the metadata (e.g. "SimPlant.see(seed=1)").
+    """
+    cfg = ctl.config
+    n, m = cfg.n, cfg.m
+    _say(progress, f"calibration: volume sweep, {sweep_points} poses, {settle_s:g} s each")
+    sweep = volume_sweep(
+        ctl,
+        points=sweep_points,
+        volume_range_ml=sweep_volume_ml,
+        settle_s=settle_s,
+        seed=seed,
+        progress=progress,
+    )
+    stiffness = fit_stiffness(sweep.volume_ml, sweep.pressure_kpa)
+    _say(progress, f"  K_V rms {stiffness.rms_kpa:.2f} kPa, r2 {stiffness.r2:.5f}")
+    _say(progress, f"calibration: constant-flow runs at {_fmt(flows_ml_s)} ml/s")
+    runs = flow_runs(ctl, flows_ml_s=flows_ml_s, volume_range_ml=flow_volume_ml, progress=progress)
+    damping = fit_damping(runs, stiffness.k_v, stiffness.p0)
+    _say(progress, f"  D_V {_fmt(np.diag(damping.d_v))} kPa/(ml/s), rms {damping.rms_kpa:.2f}")
+    poses = default_load_poses(n, seed) if load_volumes_ml is None else load_volumes_ml
+    loads = default_loads(m) if loads_n is None else loads_n
+    _say(progress, "calibration: load steps")
+    steps = load_steps(ctl, poses, loads, prompt=prompt, progress=progress)
+    force = fit_force(steps, float(cfg.a))
+    tr, mp = force.transmission, force.mapping
+    _say(progress, f"  a {force.a:.5f} N/kPa ({1 / force.a:.2f} kPa/N), H rms {mp.rms_n:.3f} N")
+    metadata = {
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "plant": plant or ("simulated" if ctl.sim is not None else "hardware"),
+        "n": n,
+        "m": m,
+        "seed": seed,
+        "sweep_volume_ml": list(sweep_volume_ml),
+        "sweep_points": sweep_points,
+        "settle_s": settle_s,
+        "flow_ml_s": [float(min(flows_ml_s)), float(max(flows_ml_s))],
+        "flow_volume_ml": list(flow_volume_ml),
+        "transmission_volume_ml": list(tr.volume_range_ml),
+        "kpa_per_n": tr.kpa_per_n,
+        "a_per_actuator": tr.a_per_actuator.tolist(),
+        "load_steps": len(steps.force_ref_n),
+        "load_steps_skipped": steps.skipped,
+        "stiffness_rms": stiffness.rms_kpa,
+        "stiffness_r2": stiffness.r2,
+        "damping_rms": damping.rms_kpa,
+        "damping_r2": damping.r2,
+        "damping_piecewise_rms": damping.piecewise_rms_kpa,
+        "transmission_rms": tr.rms_n,
+        "transmission_r2": tr.r2,
+        "mapping_rms": mp.rms_n,
+        "mapping_r2": mp.r2,
+    }
+    return Calibration(
+        k_v=stiffness.k_v,
+        p0=stiffness.p0,
+        d_v=damping.d_v,
+        a=force.a,
+        h=force.h,
+        offset_in_kpa=damping.offset_in_kpa,
+        slope_in=damping.slope_in,
+        offset_out_kpa=damping.offset_out_kpa,
+        slope_out=damping.slope_out,
+        deadband_ml_s=damping.deadband_ml_s,
+        metadata=metadata,
+        fits={
+            "sweep": sweep,
+            "stiffness": stiffness,
+            "runs": runs,
+            "damping": damping,
+            "steps": steps,
+            "force": force,
+        },
+    )
+
+
+def _positive(value: float, name: str) -> None:
+    if not (math.isfinite(value) and value > 0):
+        raise _config_error(name, f"must be > 0 and finite; got {value}")
+
+
+def _volume_range(ctl: Controller, rng: tuple[float, float], name: str) -> tuple[float, float]:
+    cfg = ctl.config
+    lo, hi = (float(v) for v in rng)
+    if not (cfg.volume_min_ml <= lo < hi <= cfg.volume_max_ml):
+        raise _config_error(
+            name,
+            f"must be (low, high) with {cfg.volume_min_ml} <= low < high <= "
+            f"{cfg.volume_max_ml} ml; got {rng}",
+        )
+    return lo, hi
+
+
+def _run(ctl: Controller, seconds: float) -> None:
+    """run_for, then raise if the loop latched a fault (nothing after it would mean anything)."""
+    ctl.run_for(seconds)
+    fault = ctl.fault
+    if fault is not None:
+        raise ControllerError(
+            f"the loop latched the fault {fault!r} during calibration; the data so far is in "
+            "ctl.telemetry(); clear_fault() and check the volume range and loads"
+        )
+
+
+def _tail(tel: np.ndarray, seconds: float) -> np.ndarray:
+    """The records of the last ``seconds`` of ``tel``."""
+    if len(tel) == 0:
+        raise ControllerError("no telemetry recorded")
+    return tel[tel["t_s"] >= tel["t_s"][-1] - seconds + 1e-9]
+
+
+def _free(ctl: Controller) -> None:
+    sim = ctl.sim
+    if sim is not None:
+        sim.release()
+
+
+def _unload(ctl: Controller, sim: Any, ask: Callable[[str], Any]) -> None:
+    if sim is not None:
+        sim.release()
+    else:
+        ask("remove every load from the tip, then press Enter")
+
+
+def _say(progress: Progress, text: str) -> None:
+    if progress is not None:
+        progress(text)
