@@ -9,9 +9,7 @@ error is the mean absolute difference between the TRUE contact force (the force/
 and the demand over the last ``window_s`` of the hold, with its standard deviation.
 """
 
-from .protocols import (
-    AXES,
-    EXPERIMENTS,
+from .paper import (
     PAPER_QUASI_STATIC_N,
     PAPER_SEE,
     PAPER_STATIC_N,
@@ -19,23 +17,18 @@ from .protocols import (
     PAPER_TABLE_I_MEAN,
     PAPER_TABLE_II,
     PAPER_TABLE_II_MEAN,
-    SEE_LATERAL_Z_N,
     TABLE_I_LEVELS_PCT,
     VOLUME_MAX_ML,
-    ExperimentResult,
+)
+from .plots import plot_repeatability, plot_sensing, plot_steps
+from .protocols import (
+    AXES,
+    SEE_LATERAL_Z_N,
     Repeatability,
     Sensing,
     StepResult,
-    format_sensing,
-    format_table_i,
-    format_table_ii,
-    format_tables_iii_v,
-    plot_repeatability,
-    plot_sensing,
-    plot_steps,
     quasi_static_sensing,
     repeatability,
-    run_experiment,
     see_steps,
     see_table,
     see_tables,
@@ -43,6 +36,8 @@ from .protocols import (
     static_sensing,
     step_response,
 )
+from .registry import EXPERIMENTS, ExperimentResult, run_experiment
+from .tables import format_sensing, format_table_i, format_table_ii, format_tables_iii_v
 
 __all__ = [
     "AXES",
