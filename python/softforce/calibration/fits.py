@@ -1,0 +1,499 @@
+"""The fits: pure numpy functions that estimate K_V, P_0, D_V, a and H; their inputs and results."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..config import _config_error
+from ._helpers import _matrix, _samples, _vector
+
+
+@dataclass(frozen=True)
+class StiffnessFit:
+    """P = K_V V + P_0 by least squares with an intercept."""
+
+    k_v: np.ndarray  # n x n (kPa/ml)
+    p0: np.ndarray  # n (kPa)
+    residuals_kpa: np.ndarray  # samples x n
+    rms_kpa: float
+    r2: float
+    samples: int
+
+
+@dataclass(frozen=True)
+class DampingFit:
+    """Line damping from constant-flow runs: linear D_V and the paper's piecewise model.
+
+    Piecewise, per actuator (the paper's eq. for D_V, q in ml/s):
+    ``q > deadband: offset_in + slope_in q``; ``0 < q <= deadband: offset_in``;
+    ``-deadband <= q < 0: -offset_out``; ``q < -deadband: slope_out q - offset_out``; 0 at q = 0.
+    """
+
+    d_v: np.ndarray  # n x n, diagonal (kPa/(ml/s))
+    offset_in_kpa: np.ndarray  # n
+    slope_in: np.ndarray  # n (kPa/(ml/s))
+    offset_out_kpa: np.ndarray  # n, a magnitude (the model gives -offset_out at small outflow)
+    slope_out: np.ndarray  # n (kPa/(ml/s))
+    deadband_ml_s: float
+    flow_ml_s: np.ndarray  # runs x n: mean flow of each run's kept part
+    damping_kpa: np.ndarray  # runs x n: mean damping pressure of each run's kept part
+    residuals_kpa: np.ndarray  # runs x n: damping_kpa - D_V flow (linear model)
+    rms_kpa: float  # of the linear model over the runs
+    r2: float
+    piecewise_rms_kpa: float
+    samples: int  # telemetry samples kept (after the discarded start of each run)
+    runs: int
+
+    def piecewise_kpa(self, flow_ml_s: Any) -> np.ndarray:
+        """The piecewise model's damping pressure (kPa) at flows (ml/s), samples x n."""
+        q = _samples(flow_ml_s, "flow_ml_s", self.d_v.shape[0])
+        out = np.zeros_like(q)
+        band = self.deadband_ml_s
+        inflow, outflow = q > 0, q < 0
+        out = np.where(inflow, self.offset_in_kpa + np.where(q > band, self.slope_in * q, 0), out)
+        out = np.where(
+            outflow, -self.offset_out_kpa + np.where(q < -band, self.slope_out * q, 0), out
+        )
+        return out
+
+
+@dataclass(frozen=True)
+class TransmissionFit:
+    """f_act = a P_ext through the origin, over the volume range where that line holds."""
+
+    a: float  # N/kPa, the mean of a_per_actuator
+    a_per_actuator: np.ndarray  # n (N/kPa)
+    volume_range_ml: tuple[float, float]  # data range of the bins where the line holds
+    bin_volume_ml: np.ndarray  # bin centres (bins)
+    bin_a: np.ndarray  # bins x n: each actuator's slope in each bin (NaN: no data)
+    bin_relative_error: np.ndarray  # bins x n: |bin_a - a_j| / a_j
+    used: np.ndarray  # bool, samples x n: inside volume_range_ml
+    residuals_n: np.ndarray  # samples x n: force_ref - a_j p_ext
+    rms_n: float  # over the used samples
+    r2: float
+    samples: int  # used samples
+    tolerance: float
+
+    @property
+    def kpa_per_n(self) -> float:
+        """1 / a, the paper's way of quoting it (48.5 kPa/N)."""
+        return 1.0 / self.a
+
+
+@dataclass(frozen=True)
+class MappingFit:
+    """force_ref = H force_act by least squares (no intercept)."""
+
+    h: np.ndarray  # m x n
+    residuals_n: np.ndarray  # samples x m
+    rms_n: float
+    r2: float
+    samples: int
+
+
+def fit_stiffness(volume_ml: Any, pressure_kpa: Any) -> StiffnessFit:
+    """K_V (kPa/ml) and P_0 (kPa) from static samples: minimise ||K_V V + P_0 - P||.
+
+    ``volume_ml`` and ``pressure_kpa`` are samples x n (or 1-D for one actuator), each row a
+    settled pose. The samples must span the actuator space: every actuator at several volumes,
+    and (n > 1) not all actuators moved together, or the coupling terms are not identifiable.
+    """
+    v = _samples(volume_ml, "volume_ml")
+    n = v.shape[1]
+    p = _samples(pressure_kpa, "pressure_kpa", n)
+    _same_rows(v, p, "pressure_kpa", "volume_ml")
+    if v.shape[0] < n + 2:
+        raise _config_error(
+            "volume_ml", f"too few samples: needs at least n + 2 = {n + 2}; got {v.shape[0]}"
+        )
+    for j in range(n):
+        if np.ptp(v[:, j]) == 0.0:
+            raise _config_error(
+                "volume_ml",
+                f"all volumes of actuator {j} are equal ({v[0, j]} ml): sweep each actuator "
+                "across its range",
+            )
+    x = np.column_stack([v, np.ones(len(v))])
+    if np.linalg.matrix_rank(x) < n + 1:
+        raise _config_error(
+            "volume_ml",
+            "rank-deficient: the samples do not span the actuator space (e.g. the actuators "
+            "always moved together); sample random combinations of volumes",
+        )
+    coef, *_ = np.linalg.lstsq(x, p, rcond=None)
+    residuals = p - x @ coef
+    return StiffnessFit(
+        k_v=coef[:n].T.copy(),
+        p0=coef[n].copy(),
+        residuals_kpa=residuals,
+        rms_kpa=_rms(residuals),
+        r2=_r2(p, residuals),
+        samples=int(v.shape[0]),
+    )
+
+
+@dataclass(frozen=True)
+class FlowRun:
+    """One constant-flow run (telemetry arrays, samples x n) and, optionally, the pressure and
+    volume at rest right after it (n each): what is left once the flow stops (hysteresis,
+    unrelaxed stress) is not line damping, and is subtracted when given."""
+
+    flow_ml_s: np.ndarray
+    volume_ml: np.ndarray
+    pressure_kpa: np.ndarray
+    rest_pressure_kpa: np.ndarray | None = None
+    rest_volume_ml: np.ndarray | None = None
+
+
+def fit_damping(
+    runs: Sequence[FlowRun | Mapping[str, Any]],
+    k_v: Any,
+    p0: Any,
+    *,
+    discard_fraction: float = 0.5,
+    deadband_ml_s: float = 0.1,
+) -> DampingFit:
+    """Line damping from constant-flow inflate and deflate runs (paper, eq. for D_V).
+
+    The first ``discard_fraction`` of each run is dropped (the pressure transient of the
+    start); each run then gives one point, its mean flow and its damping pressure, so every
+    flow counts once whatever its duration. The damping pressure of a run is:
+
+    * without rest data (the paper's way): the mean of ``P - K_V V - P_0`` over the kept part.
+      Hysteresis (about +/- 3 kPa, the sign of the flow) and stress that has not relaxed yet
+      add to it, so the offsets come out too large;
+    * with rest data (``flow_runs`` records it): the pressure drop when the flow stops, i.e.
+      ``P - K_V V - P_0`` fitted with a line in V over the kept part and read at the volume
+      where the pump stopped, minus the same at rest, ``P_rest - K_V V_rest - P_0``. What
+      stays once the flow stops is not damping; reading the run at the stop volume keeps the
+      difference between the stiffness under way (unrelaxed) and K_V out of it.
+
+    * linear ``D_V`` (diagonal): least-squares slope through the origin over all runs, inflate
+      and deflate pooled (the paper linearises over the flows investigated);
+    * piecewise: a line (offset, slope) per flow direction over the runs with
+      ``|q| > deadband_ml_s``; needs at least two distinct flows in each direction.
+    """
+    k = _matrix(k_v, "k_v")
+    n = k.shape[0]
+    offset = _vector(p0, "p0", n)
+    if not 0.0 <= discard_fraction < 1.0:
+        raise _config_error("discard_fraction", f"must be >= 0 and < 1; got {discard_fraction}")
+    if not (math.isfinite(deadband_ml_s) and deadband_ml_s >= 0.0):
+        raise _config_error("deadband_ml_s", f"must be >= 0 and finite; got {deadband_ml_s}")
+    if isinstance(runs, FlowRun | Mapping) or len(runs) < 4:
+        got = 1 if isinstance(runs, FlowRun | Mapping) else len(runs)
+        raise _config_error(
+            "runs",
+            f"too few runs: needs at least 4 (two flows inflating and two deflating); got {got}",
+        )
+    flows, damping, kept_total = [], [], 0
+    for r, run in enumerate(runs):
+        name = f"runs[{r}]"
+        if not isinstance(run, FlowRun):
+            try:
+                run = FlowRun(**run)
+            except TypeError:
+                raise _config_error(
+                    name,
+                    "needs flow_ml_s, volume_ml and pressure_kpa (and optionally "
+                    f"rest_pressure_kpa, rest_volume_ml); got {sorted(run)}",
+                ) from None
+        q = _samples(run.flow_ml_s, f"{name}.flow_ml_s", n)
+        v = _samples(run.volume_ml, f"{name}.volume_ml", n)
+        p = _samples(run.pressure_kpa, f"{name}.pressure_kpa", n)
+        _same_rows(q, v, f"{name}.volume_ml", f"{name}.flow_ml_s")
+        _same_rows(q, p, f"{name}.pressure_kpa", f"{name}.flow_ml_s")
+        start = int(math.ceil(discard_fraction * len(q)))
+        if len(q) - start < 2:
+            raise _config_error(
+                name, f"too few samples: {len(q)}, {len(q) - start} left after the discard"
+            )
+        resid = p[start:] - v[start:] @ k.T - offset
+        damping_kpa = resid.mean(axis=0)
+        if run.rest_pressure_kpa is not None:
+            if run.rest_volume_ml is None:
+                raise _config_error(f"{name}.rest_volume_ml", "needed with rest_pressure_kpa")
+            p_rest = _vector(run.rest_pressure_kpa, f"{name}.rest_pressure_kpa", n)
+            v_rest = _vector(run.rest_volume_ml, f"{name}.rest_volume_ml", n)
+            damping_kpa = _at_stop(resid, v[start:], v_rest) - (p_rest - k @ v_rest - offset)
+        flows.append(q[start:].mean(axis=0))
+        damping.append(damping_kpa)
+        kept_total += len(q) - start
+    flow, damp = np.array(flows), np.array(damping)
+
+    d_v = np.zeros((n, n))
+    pieces = {key: np.zeros(n) for key in ("offset_in", "slope_in", "offset_out", "slope_out")}
+    piece_resid = np.zeros_like(damp)
+    for i in range(n):
+        qi, di = flow[:, i], damp[:, i]
+        for sign, word in ((1, "inflating"), (-1, "deflating")):
+            beyond = sign * qi > deadband_ml_s
+            distinct = np.unique(np.round(qi[beyond], 3)).size
+            if distinct < 2:
+                raise _config_error(
+                    "runs",
+                    f"actuator {i} has runs at {distinct} distinct flow(s) {word} beyond the "
+                    f"deadband of {deadband_ml_s} ml/s; the piecewise model needs at least 2 "
+                    "in each direction",
+                )
+        d_v[i, i] = float(qi @ di / (qi @ qi))
+        for sign, key in ((1, "in"), (-1, "out")):
+            beyond = sign * qi > deadband_ml_s
+            x = np.column_stack([qi[beyond], np.ones(beyond.sum())])
+            (slope, intercept), *_ = np.linalg.lstsq(x, di[beyond], rcond=None)
+            pieces[f"slope_{key}"][i] = slope
+            pieces[f"offset_{key}"][i] = sign * intercept
+            piece_resid[beyond, i] = di[beyond] - x @ np.array([slope, intercept])
+    residuals = damp - flow * np.diag(d_v)
+    return DampingFit(
+        d_v=d_v,
+        offset_in_kpa=pieces["offset_in"],
+        slope_in=pieces["slope_in"],
+        offset_out_kpa=pieces["offset_out"],
+        slope_out=pieces["slope_out"],
+        deadband_ml_s=float(deadband_ml_s),
+        flow_ml_s=flow,
+        damping_kpa=damp,
+        residuals_kpa=residuals,
+        rms_kpa=_rms(residuals),
+        r2=_r2(damp, residuals),
+        piecewise_rms_kpa=_rms(piece_resid),
+        samples=kept_total,
+        runs=len(flow),
+    )
+
+
+def _at_stop(resid_kpa: np.ndarray, volume_ml: np.ndarray, stop_ml: np.ndarray) -> np.ndarray:
+    """Each column of the residual, fitted with a line in its volume over the kept part of a
+    run and read at the volume where the pump stopped (n)."""
+    out = np.empty(resid_kpa.shape[1])
+    for i in range(resid_kpa.shape[1]):
+        v, r = volume_ml[:, i], resid_kpa[:, i]
+        spread = v - v.mean()
+        slope = (spread @ (r - r.mean())) / (spread @ spread) if spread @ spread > 0 else 0.0
+        out[i] = r.mean() + slope * (stop_ml[i] - v.mean())
+    return out
+
+
+def fit_transmission(
+    p_ext_kpa: Any,
+    force_ref_n: Any,
+    volume_ml: Any,
+    *,
+    bin_ml: float = 0.5,
+    tolerance: float = 0.10,
+) -> TransmissionFit:
+    """The force transmission a (N/kPa): force_ref = a p_ext, and the volumes where it holds.
+
+    Arrays of one shape: samples (1-D, one actuator) or samples x n (actuator-space reference
+    force and pressure change of each actuator, at its volume). Each actuator gets its own
+    slope through the origin (``a_per_actuator``) and ``a`` is their mean. The samples are
+    binned by volume (``bin_ml``); a bin belongs to the linear range when every actuator's slope
+    in it is within ``tolerance`` (relative) of that actuator's slope over the range. Starting
+    from the median bin slopes, the slopes are refitted over the longest contiguous run of such
+    bins until the run stops changing; ``volume_range_ml`` is the data range of that run (the
+    paper finds the transmission constant above 2.5 ml).
+    """
+    p = _samples(p_ext_kpa, "p_ext_kpa")
+    n = p.shape[1]
+    f = _samples(force_ref_n, "force_ref_n", n)
+    v = _samples(volume_ml, "volume_ml", n)
+    _same_rows(p, f, "force_ref_n", "p_ext_kpa")
+    _same_rows(p, v, "volume_ml", "p_ext_kpa")
+    if not (math.isfinite(bin_ml) and bin_ml > 0):
+        raise _config_error("bin_ml", f"must be > 0 and finite; got {bin_ml}")
+    if not (math.isfinite(tolerance) and tolerance > 0):
+        raise _config_error("tolerance", f"must be > 0 and finite; got {tolerance}")
+    if p.shape[0] < 3:
+        raise _config_error("p_ext_kpa", f"too few samples: needs at least 3; got {p.shape[0]}")
+    for j in range(n):
+        if not np.any(p[:, j] != 0):
+            raise _config_error("p_ext_kpa", f"actuator {j}: all zero, no load changed it")
+        if not np.any(f[:, j] != 0):
+            raise _config_error("force_ref_n", f"actuator {j}: all zero, apply known loads")
+    index = np.floor(v / bin_ml).astype(int)
+    bins = np.arange(index.min(), index.max() + 1)
+    bin_a = np.full((len(bins), n), np.nan)
+    for b, ib in enumerate(bins):
+        for j in range(n):
+            sel = index[:, j] == ib
+            if sel.sum() >= 2 and p[sel, j] @ p[sel, j] > 0:
+                bin_a[b, j] = (f[sel, j] @ p[sel, j]) / (p[sel, j] @ p[sel, j])
+    if np.all(np.isnan(bin_a)):
+        raise _config_error("p_ext_kpa", "no volume bin holds 2 loaded samples of an actuator")
+    a_each = np.nanmedian(bin_a, axis=0)
+    chosen: np.ndarray | None = None
+    for _ in range(20):
+        rel = np.abs(bin_a - a_each) / np.abs(a_each)
+        ok = np.all(np.isnan(bin_a) | (rel <= tolerance), axis=1) & ~np.all(np.isnan(bin_a), 1)
+        run = _longest_run(ok)
+        if run is None:
+            raise _config_error(
+                "force_ref_n",
+                f"the transmission is not linear within {tolerance:.0%} in any volume bin",
+            )
+        used_bins = bins[run[0] : run[1] + 1]
+        used = np.isin(index, used_bins)
+        for j in range(n):
+            sel = used[:, j]
+            if not sel.any() or p[sel, j] @ p[sel, j] == 0:
+                raise _config_error(
+                    "volume_ml", f"actuator {j} has no loaded sample in the linear range"
+                )
+            a_each[j] = (f[sel, j] @ p[sel, j]) / (p[sel, j] @ p[sel, j])
+        if chosen is not None and np.array_equal(chosen, used_bins):
+            break
+        chosen = used_bins
+    used = np.isin(index, chosen)
+    residuals = f - a_each * p
+    return TransmissionFit(
+        a=float(a_each.mean()),
+        a_per_actuator=a_each,
+        volume_range_ml=(float(v[used].min()), float(v[used].max())),
+        bin_volume_ml=(bins + 0.5) * bin_ml,
+        bin_a=bin_a,
+        bin_relative_error=np.abs(bin_a - a_each) / np.abs(a_each),
+        used=used,
+        residuals_n=residuals,
+        rms_n=_rms(residuals[used]),
+        r2=_r2(f[used], residuals[used], about_zero=True),
+        samples=int(used.sum()),
+        tolerance=float(tolerance),
+    )
+
+
+def fit_mapping(force_act_n: Any, force_ref_n: Any) -> MappingFit:
+    """H (m x n) from actuator-space force estimates and reference Cartesian forces:
+    minimise ||force_act H^T - force_ref||. Loads must push the actuators in at least n
+    independent directions (samples x n and samples x m)."""
+    fa = _samples(force_act_n, "force_act_n")
+    n = fa.shape[1]
+    fr = _samples(force_ref_n, "force_ref_n")
+    _same_rows(fa, fr, "force_ref_n", "force_act_n")
+    if fa.shape[0] < n + 1:
+        raise _config_error(
+            "force_act_n", f"too few samples: needs at least n + 1 = {n + 1}; got {fa.shape[0]}"
+        )
+    if np.linalg.matrix_rank(fa) < n:
+        raise _config_error(
+            "force_act_n",
+            "rank-deficient: the loads did not push the actuators independently; apply loads "
+            f"in at least {n} independent directions",
+        )
+    coef, *_ = np.linalg.lstsq(fa, fr, rcond=None)
+    residuals = fr - fa @ coef
+    return MappingFit(
+        h=coef.T.copy(),
+        residuals_n=residuals,
+        rms_n=_rms(residuals),
+        r2=_r2(fr, residuals, about_zero=True),
+        samples=int(fa.shape[0]),
+    )
+
+
+def h_from_geometry(azimuth_deg: Any, incline_deg: Any, axes: str = "xyz") -> np.ndarray:
+    """H from the actuator axes: column i is the unit axis of actuator i, at ``azimuth_deg``
+    about z and inclined ``incline_deg`` from z (one value broadcasts), restricted to the
+    reported ``axes`` ("xyz" for the SEE, "z" for the single SFA)."""
+    az = np.atleast_1d(np.asarray(azimuth_deg, dtype=float))
+    inc = np.atleast_1d(np.asarray(incline_deg, dtype=float))
+    if az.ndim != 1 or az.size == 0 or not np.all(np.isfinite(az)):
+        raise _config_error("azimuth_deg", "must be one finite angle per actuator (degrees)")
+    if inc.size == 1:
+        inc = np.full(az.size, inc[0])
+    if inc.shape != az.shape:
+        raise _config_error(
+            "incline_deg", f"needs 1 value or one per actuator ({az.size}); got {inc.size}"
+        )
+    if not np.all(np.isfinite(inc) & (inc >= 0) & (inc < 90)):
+        raise _config_error("incline_deg", "must be >= 0 and < 90 (degrees)")
+    if not axes or any(c not in "xyz" for c in axes) or len(set(axes)) != len(axes):
+        raise _config_error("axes", f"must be distinct letters of 'xyz'; got {axes!r}")
+    a, i = np.radians(az), np.radians(inc)
+    u = np.vstack([np.sin(i) * np.cos(a), np.sin(i) * np.sin(a), np.cos(i)])
+    return u[["xyz".index(c) for c in axes]]
+
+
+@dataclass(frozen=True)
+class LoadSteps:
+    """Load steps at held volumes: per step, the pose, the pressure before and under the load,
+    and the reference force (Cartesian, m)."""
+
+    volume_ml: np.ndarray  # steps x n
+    pressure_unloaded_kpa: np.ndarray  # steps x n
+    pressure_loaded_kpa: np.ndarray  # steps x n
+    force_ref_n: np.ndarray  # steps x m
+    skipped: int  # loads left out because they would exceed the pressure limit
+
+    @property
+    def p_ext_kpa(self) -> np.ndarray:
+        """Pressure change the load caused at constant volume (static sensing), steps x n."""
+        return self.pressure_loaded_kpa - self.pressure_unloaded_kpa
+
+
+@dataclass(frozen=True)
+class ForceFit:
+    """The transmission and the map, fitted together from load steps (see ``fit_force``)."""
+
+    a: float
+    h: np.ndarray
+    transmission: TransmissionFit
+    mapping: MappingFit
+
+
+def fit_force(steps: LoadSteps, a_guess: float) -> ForceFit:
+    """a and H from load steps. Only their product H a is observable from Cartesian loads;
+    H's columns are the actuators' axes, so each column norm of the fitted H a is that
+    actuator's transmission. First pass over every step finds the axes and, through
+    ``fit_transmission``, the volume range where the transmission is linear; the second pass
+    refits over the steps in that range. H is returned as (H a) / a, so per-actuator
+    differences in transmission stay in it."""
+    p_ext, f_ref, vol = steps.p_ext_kpa, steps.force_ref_n, steps.volume_ml
+    keep = np.ones(len(p_ext), dtype=bool)
+    for _ in range(2):
+        mapping = fit_mapping(a_guess * p_ext[keep], f_ref[keep])
+        ha = mapping.h * a_guess  # N/kPa
+        axes = ha / np.linalg.norm(ha, axis=0)
+        f_act = f_ref @ np.linalg.pinv(axes).T
+        tr = fit_transmission(p_ext[keep], f_act[keep], vol[keep])
+        lo, hi = tr.volume_range_ml
+        keep = np.all((vol >= lo) & (vol <= hi), axis=1)
+    a = tr.a
+    return ForceFit(a=a, h=ha / a, transmission=tr, mapping=mapping)
+
+
+def _same_rows(a: np.ndarray, b: np.ndarray, name_b: str, name_a: str) -> None:
+    if a.shape[0] != b.shape[0]:
+        raise _config_error(
+            name_b, f"needs one row per sample of {name_a} ({a.shape[0]}); got {b.shape[0]}"
+        )
+
+
+def _rms(residuals: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(residuals)))) if residuals.size else float("nan")
+
+
+def _r2(y: np.ndarray, residuals: np.ndarray, about_zero: bool = False) -> float:
+    """Coefficient of determination, pooled over columns (about each column's mean, or about
+    zero for fits through the origin)."""
+    centre = 0.0 if about_zero else y.mean(axis=0)
+    total = float(np.sum(np.square(y - centre)))
+    return 1.0 - float(np.sum(np.square(residuals))) / total if total > 0 else float("nan")
+
+
+def _longest_run(ok: np.ndarray) -> tuple[int, int] | None:
+    """(first, last) index of the longest run of True (the later one on a tie)."""
+    best, start = None, None
+    for i, good in enumerate(list(ok) + [False]):
+        if good and start is None:
+            start = i
+        elif not good and start is not None:
+            if best is None or i - start >= best[1] - best[0] + 1:
+                best = (start, i - 1)
+            start = None
+    return best

@@ -1,0 +1,285 @@
+"""The experiments' protocols: drive a running controller and return the results."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..controller import Controller
+from .paper import PAPER_SEE, TABLE_I_LEVELS_PCT, VOLUME_MAX_ML
+
+SEE_LATERAL_Z_N = 5.0  # z demand held during x and y steps, so every actuator keeps pushing
+AXES = {"x": 0, "y": 1, "z": 2}
+
+
+@dataclass
+class StepResult:
+    inflation_pct: float
+    setpoint_n: np.ndarray
+    error_mean_n: np.ndarray  # per axis, mean |f_true - f_d| over the window
+    error_std_n: np.ndarray
+    telemetry: np.ndarray = field(repr=False)
+    fault: str | None = None  # a fault latched during the step (its error is then meaningless)
+
+
+def step_response(
+    ctl: Controller,
+    inflation_pct: float,
+    setpoint_n: Iterable[float],
+    *,
+    settle_s: float = 2.0,
+    hold_s: float = 6.0,
+    window_s: float = 2.0,
+) -> StepResult:
+    """One step of the paper's protocol on a running simulated controller."""
+    sim = ctl.sim
+    if sim is None:
+        raise NotImplementedError("step_response drives the simulated clamp; use a SimPlant")
+    n = ctl.config.n
+    volume = inflation_pct / 100.0 * VOLUME_MAX_ML
+    sim.release()
+    ctl.set_volume([volume] * n)
+    ctl.run_for(settle_s)
+    sim.clamp()
+    setpoint = np.asarray(list(setpoint_n), dtype=float)
+    ctl.set_force(setpoint)
+    ctl.run_for(hold_s)
+    tel = ctl.telemetry()
+    fault = ctl.fault
+    if fault is not None:
+        # Report the step as failed and go on: the fault stopped the pumps; clear it so the
+        # next step starts from idle.
+        ctl.clear_fault()
+    window = tel[tel["t_s"] >= tel["t_s"][-1] - window_s + 1e-9]
+    err = np.abs(window["force_true_n"] - setpoint)
+    ctl.idle()
+    return StepResult(inflation_pct, setpoint, err.mean(axis=0), err.std(axis=0), tel, fault)
+
+
+def sfa_table(
+    ctl: Controller,
+    inflations_pct: Iterable[float] = (50, 60, 70, 80),
+    demands_n: Iterable[float] = (0.0, 2.0, 4.0, 6.0),
+    progress: Callable[[str], None] | None = None,
+    **step_kw: float,
+) -> list[StepResult]:
+    """Table II: SFA step responses over initial inflation and demand."""
+    results = []
+    for pct in inflations_pct:
+        for f in demands_n:
+            r = step_response(ctl, pct, [f], **step_kw)
+            results.append(r)
+            if progress:
+                progress(f"  SFA {pct:.0f} %  f_d {f:4.1f} N: error {r.error_mean_n[0]:.2f} N")
+    return results
+
+
+def see_steps(inflation_pct: float = 60) -> list[tuple[str, float, list[float]]]:
+    """(axis, demand, Cartesian setpoint) for the SEE experiments at one inflation."""
+    steps = []
+    for f in PAPER_SEE["z"][60]:
+        steps.append(("z", f, [0.0, 0.0, f]))
+    for axis in ("x", "y"):
+        for f in PAPER_SEE[axis][60]:
+            setpoint = [0.0, 0.0, SEE_LATERAL_Z_N]
+            setpoint[AXES[axis]] = f
+            steps.append((axis, f, setpoint))
+    return steps
+
+
+def see_table(
+    ctl: Controller,
+    inflation_pct: float = 60,
+    progress: Callable[[str], None] | None = None,
+    **step_kw: float,
+) -> list[tuple[str, float, StepResult]]:
+    """Tables III-V at one inflation: steps in z, then x and y (with z held)."""
+    results = []
+    for axis, f, setpoint in see_steps(inflation_pct):
+        r = step_response(ctl, inflation_pct, setpoint, **step_kw)
+        results.append((axis, f, r))
+        if progress:
+            worst = float(np.max(r.error_mean_n))
+            progress(
+                f"  SEE {inflation_pct:.0f} %  {axis} {f:6.2f} N: error on {axis} "
+                f"{r.error_mean_n[AXES[axis]]:.2f} N (worst axis {worst:.2f} N)"
+            )
+    return results
+
+
+@dataclass
+class Repeatability:
+    """Settled pressure after repeated volume changes in random order (paper Table I)."""
+
+    levels_pct: np.ndarray  # volume levels (% of VOLUME_MAX_ML)
+    order: np.ndarray  # level index of each visit, in the order run
+    pressure_kpa: np.ndarray  # visits x n: settled filtered pressure of each visit
+    sigma_p_kpa: np.ndarray  # levels x n: standard deviation over the visits of each level
+    visits: np.ndarray  # visits per level
+    extension_mm: np.ndarray  # visits x n: settled extension (the lab's position sensor; NaN
+    #                           where the plant has none, as on serial pumps)
+    sigma_x_mm: np.ndarray  # levels x n
+
+
+def repeatability(
+    ctl: Controller,
+    *,
+    visits: int = 500,
+    levels_pct: Iterable[float] = TABLE_I_LEVELS_PCT,
+    settle_s: float = 3.0,
+    average_s: float = 0.5,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> Repeatability:
+    """Drive every pump to volume levels in random order, ``visits`` times in all, with the
+    tip free; after ``settle_s`` at each, average the filtered pressure over ``average_s``.
+    sigma(P) per level is what hysteresis and stress relaxation leave from the history;
+    sigma(x) the same for the extension, from the reference position sensor
+    (``extension_true_mm``, the paper's rail potentiometer; NaN where the plant has none)."""
+    levels = np.asarray(list(levels_pct), dtype=float)
+    n = ctl.config.n
+    rng = np.random.default_rng(seed)
+    order = rng.integers(0, len(levels), size=visits)
+    pressure = np.zeros((visits, n))
+    extension = np.zeros((visits, n))
+    sim = ctl.sim
+    if sim is not None:
+        sim.release()
+    for k, level in enumerate(order):
+        ctl.set_volume([levels[level] / 100.0 * VOLUME_MAX_ML] * n)
+        ctl.run_for(settle_s)
+        tel = ctl.telemetry()
+        settled = tel[tel["t_s"] >= tel["t_s"][-1] - average_s + 1e-9]
+        pressure[k] = settled["pressure_kpa"].mean(0)
+        extension[k] = settled["extension_true_mm"].mean(0)
+        if progress and (k + 1) % max(1, visits // 10) == 0:
+            progress(f"  repeatability: {k + 1}/{visits} visits")
+    counts = np.bincount(order, minlength=len(levels))
+    sigma = np.full((len(levels), n), np.nan)
+    sigma_x = np.full((len(levels), n), np.nan)
+    for i in range(len(levels)):
+        if counts[i] >= 2:
+            sigma[i] = pressure[order == i].std(axis=0, ddof=1)
+            sigma_x[i] = extension[order == i].std(axis=0, ddof=1)
+    return Repeatability(levels, order, pressure, sigma, counts, extension, sigma_x)
+
+
+@dataclass
+class Sensing:
+    """Force estimates against the simulated force sensor, one row per load (N, along z)."""
+
+    kind: str  # "static" or "quasi-static"
+    inflation_pct: np.ndarray
+    load_n: np.ndarray
+    estimate_n: np.ndarray
+    true_n: np.ndarray
+
+    @property
+    def error_n(self) -> np.ndarray:
+        return np.abs(self.estimate_n - self.true_n)
+
+    def by(self, key: str) -> dict[float, tuple[float, float, int]]:
+        """(mean, std, count) of the error for each value of "inflation_pct" or "load_n"."""
+        values = getattr(self, key)
+        return {
+            float(v): (
+                float(self.error_n[values == v].mean()),
+                float(self.error_n[values == v].std()),
+                int((values == v).sum()),
+            )
+            for v in np.unique(values)
+        }
+
+
+def static_sensing(
+    ctl: Controller,
+    *,
+    inflations_pct: Iterable[float] = (50, 60, 70, 80, 90, 100),
+    loads_n: Iterable[float] = (2.0, 4.0, 6.0),
+    settle_s: float = 3.0,
+    average_s: float = 1.0,
+    progress: Callable[[str], None] | None = None,
+) -> Sensing:
+    """Static sensing (paper Sec. III-A): at each inflation, held, weights are added in turn;
+    the estimate is the change of the loop's force estimate from the unloaded pose (a times the
+    pressure change: the configuration is ignored), against the true load."""
+    sim = _need_sim(ctl, "static_sensing")
+    n, axis = ctl.config.n, ctl.config.m - 1
+    rows = []
+    for pct in inflations_pct:
+        sim.release()
+        ctl.set_volume([pct / 100.0 * VOLUME_MAX_ML] * n)
+        ctl.run_for(settle_s)
+        before = _tail_mean(ctl.telemetry(), "force_n", average_s)[axis]
+        for load in loads_n:
+            sim.set_load(float(load))
+            ctl.run_for(settle_s)
+            tel = ctl.telemetry()
+            estimate = _tail_mean(tel, "force_n", average_s)[axis] - before
+            true = _tail_mean(tel, "force_true_n", average_s)[axis]
+            rows.append((pct, load, estimate, true))
+            if progress:
+                progress(
+                    f"  static {pct:5.1f} %  {load:4.1f} N: error {abs(estimate - true):.2f} N"
+                )
+    sim.release()
+    return Sensing("static", *(np.array(c, dtype=float) for c in zip(*rows, strict=True)))
+
+
+def quasi_static_sensing(
+    ctl: Controller,
+    *,
+    poses: int = 100,
+    inflations_pct: Iterable[float] = (50, 60, 70, 80, 90, 100),
+    loads_n: Iterable[float] = (0.0, 2.0, 4.0, 6.0),
+    settle_s: float = 3.0,
+    average_s: float = 1.0,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> Sensing:
+    """Quasi-static sensing (paper Sec. III-B): a random sequence of ``poses`` inflations, a
+    random load attached once each pose has settled; the estimate is the loop's own force
+    estimate (K_V, P_0 and a of its config), against the true load."""
+    sim = _need_sim(ctl, "quasi_static_sensing")
+    n, axis = ctl.config.n, ctl.config.m - 1
+    rng = np.random.default_rng(seed)
+    inflations = rng.choice(np.asarray(list(inflations_pct), dtype=float), size=poses)
+    loads = rng.choice(np.asarray(list(loads_n), dtype=float), size=poses)
+    rows = []
+    for k, (pct, load) in enumerate(zip(inflations, loads, strict=True)):
+        sim.release()
+        ctl.set_volume([pct / 100.0 * VOLUME_MAX_ML] * n)
+        ctl.run_for(settle_s)
+        sim.set_load(float(load))
+        ctl.run_for(settle_s)
+        tel = ctl.telemetry()
+        estimate = _tail_mean(tel, "force_n", average_s)[axis]
+        true = _tail_mean(tel, "force_true_n", average_s)[axis]
+        rows.append((pct, load, estimate, true))
+        if progress and (k + 1) % max(1, poses // 10) == 0:
+            progress(f"  quasi-static: {k + 1}/{poses} poses")
+    sim.release()
+    return Sensing("quasi-static", *(np.array(c, dtype=float) for c in zip(*rows, strict=True)))
+
+
+def see_tables(
+    ctl: Controller,
+    inflations_pct: Iterable[float] = (50, 60, 70, 80),
+    progress: Callable[[str], None] | None = None,
+    **step_kw: float,
+) -> dict[float, list[tuple[str, float, StepResult]]]:
+    """Tables III-V: ``see_table`` at each initial inflation."""
+    return {pct: see_table(ctl, pct, progress=progress, **step_kw) for pct in inflations_pct}
+
+
+def _need_sim(ctl: Controller, what: str):
+    sim = ctl.sim
+    if sim is None:
+        raise NotImplementedError(f"{what} applies its loads through the simulator; use a SimPlant")
+    return sim
+
+
+def _tail_mean(tel: np.ndarray, name: str, seconds: float) -> np.ndarray:
+    return tel[name][tel["t_s"] >= tel["t_s"][-1] - seconds + 1e-9].mean(axis=0)
