@@ -1,0 +1,373 @@
+//! `SerialPlant` (the `Plant` the loop drives) and `LinkHandle` (the `LinkControl` any other
+//! thread uses).
+
+use std::io;
+use std::os::unix::thread::JoinHandleExt;
+use std::sync::atomic::Ordering;
+use std::sync::mpsc::RecvTimeoutError;
+use std::sync::{mpsc, Arc, Mutex, OnceLock};
+use std::thread::{JoinHandle, Thread};
+use std::time::Duration;
+
+use serialport::SerialPort;
+use sfa_proto::HelloReply;
+use triple_buffer::{triple_buffer, Input, Output};
+
+use super::io_thread::{IoThread, RxState};
+use super::limits::check_config_against_device;
+use super::link::Link;
+use super::shared::{lock, HostCommand, ReconnectRequest, SerialStats, Shared};
+use super::{SerialOptions, IO_THREAD_NAME, SHUTDOWN_JOIN_LIMIT};
+use crate::control::{ControllerConfig, Fault};
+use crate::error::{ConfigError, CoreError};
+use crate::plant::{LinkControl, LinkStats, Plant, Sample, MAX_CHANNELS};
+use crate::runtime::sched;
+
+/// Real pumps over a serial port. See the module docs.
+pub struct SerialPlant {
+    pub(super) channels: usize,
+    pub(super) hello: HelloReply,
+    pub(super) flow_max_ml_s: f64,
+    pub(super) link_timeout_periods: u32,
+    pub(super) shared: Arc<Shared>,
+    pub(super) handle: Arc<LinkHandle>,
+    pub(super) samples: Output<Sample>,
+    pub(super) commands: Input<HostCommand>,
+    pub(super) io_thread: Option<JoinHandle<()>>,
+    pub(super) io_exited: mpsc::Receiver<()>,
+}
+
+pub(super) fn serial_error(port: &str, reason: impl Into<String>) -> CoreError {
+    CoreError::Serial {
+        port: port.to_string(),
+        reason: reason.into(),
+    }
+}
+
+/// The reason of a handshake error, without the port (the caller names it once).
+pub(super) fn reason_of(e: CoreError) -> String {
+    match e {
+        CoreError::Serial { reason, .. } => reason,
+        other => other.to_string(),
+    }
+}
+
+impl SerialPlant {
+    /// Open `port` at `baudrate`, handshake with a device that must have `channels` channels,
+    /// set its watchdog, and start the I/O thread.
+    pub fn open(
+        port: &str,
+        baudrate: u32,
+        channels: usize,
+        options: SerialOptions,
+    ) -> Result<Self, CoreError> {
+        options.validate()?;
+        check_channels(channels)?;
+        let link = Link::open(port, baudrate, &options)?;
+        Self::start(link, baudrate, channels, options)
+    }
+
+    /// As `open`, on a port opened by the caller (its settings are kept; its timeout is set to
+    /// `read_timeout_ms`). `port_name` names it in messages, and `reconnect` reopens that
+    /// path (at the port's current baud rate) should the port fail.
+    pub fn from_port(
+        mut port: Box<dyn SerialPort>,
+        port_name: &str,
+        channels: usize,
+        options: SerialOptions,
+    ) -> Result<Self, CoreError> {
+        options.validate()?;
+        check_channels(channels)?;
+        port.set_timeout(options.read_timeout())
+            .map_err(|e| serial_error(port_name, e.to_string()))?;
+        let baudrate = port
+            .baud_rate()
+            .map_err(|e| serial_error(port_name, format!("reading the baud rate: {e}")))?;
+        Self::start(Link::new(port, port_name), baudrate, channels, options)
+    }
+
+    /// Handshake on `link`, then hand it to a new I/O thread.
+    pub(super) fn start(
+        mut link: Link,
+        baudrate: u32,
+        channels: usize,
+        options: SerialOptions,
+    ) -> Result<Self, CoreError> {
+        link.clear();
+        let hello = link.handshake(channels, &options)?;
+        let (first, first_rx_ns) = link.confirm_watchdog(&options)?;
+
+        let device_period_ns = 1_000_000_000 / u64::from(hello.sample_rate_hz.max(1));
+        let shared = Arc::new(Shared::new(device_period_ns));
+        let (sample_in, sample_out) = triple_buffer(&Sample::default());
+        let (command_in, command_out) = triple_buffer(&HostCommand::Stop);
+        let (request_tx, request_rx) = mpsc::channel();
+        let handle = Arc::new(LinkHandle {
+            port_name: link.port_name.clone(),
+            shared: Arc::clone(&shared),
+            reconnect_requests: request_tx,
+            reconnect_limit: options.reconnect_limit(),
+            io_thread: OnceLock::new(),
+            io_pthread: Mutex::new(None),
+        });
+
+        let mut rx = RxState::new(channels, Arc::clone(&shared), sample_in);
+        rx.on_sample(&first, first_rx_ns);
+        let io = IoThread {
+            port_name: link.port_name.clone(),
+            link: Some(link),
+            rx,
+            commands: command_out,
+            reconnect_requests: request_rx,
+            next_request: None,
+            hello,
+            baudrate,
+            channels,
+            options: options.clone(),
+            write_limit: options.read_timeout(),
+            held: HostCommand::Stop,
+            held_since_ns: first_rx_ns,
+            last_send_ns: first_rx_ns,
+            estop_calls_seen: 0,
+        };
+        let (exited_tx, io_exited) = mpsc::sync_channel(1);
+        let io_thread = std::thread::Builder::new()
+            .name(IO_THREAD_NAME.into())
+            .spawn(move || {
+                let _signal = ExitSignal(exited_tx);
+                io.run();
+            })
+            .map_err(|e| CoreError::Thread(format!("{IO_THREAD_NAME}: {e}")))?;
+        let _ = handle.io_thread.set(io_thread.thread().clone());
+        *lock(&handle.io_pthread) = Some(io_thread.as_pthread_t());
+
+        Ok(Self {
+            channels,
+            flow_max_ml_s: sfa_proto::ul_s_to_ml_s(hello.flow_max_ul_s),
+            hello,
+            link_timeout_periods: options.link_timeout_periods,
+            shared,
+            handle,
+            samples: sample_out,
+            commands: command_in,
+            io_thread: Some(io_thread),
+            io_exited,
+        })
+    }
+
+    /// What the device said in its HELLO reply at `open` (a reconnect requires the same).
+    pub fn hello(&self) -> &HelloReply {
+        &self.hello
+    }
+
+    pub fn port_name(&self) -> &str {
+        &self.handle.port_name
+    }
+
+    pub fn serial_stats(&self) -> SerialStats {
+        self.shared.snapshot()
+    }
+
+    /// Why the port failed, if it did since `open` or the last successful reconnect.
+    pub fn port_error(&self) -> Option<String> {
+        lock(&self.shared.port_error).clone()
+    }
+}
+
+pub(super) fn check_channels(channels: usize) -> Result<(), CoreError> {
+    if (1..=MAX_CHANNELS).contains(&channels) {
+        Ok(())
+    } else {
+        Err(ConfigError::new("channels", "must be in 1..=12").into())
+    }
+}
+
+impl Plant for SerialPlant {
+    fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// No reference force sensor on real hardware: `force_true_n` stays NaN.
+    fn axes(&self) -> usize {
+        0
+    }
+
+    /// The newest sample; `fresh` says whether a new one arrived since the last `read`.
+    fn read(&mut self, out: &mut Sample) {
+        let updated = self.samples.update();
+        *out = *self.samples.output_buffer();
+        out.fresh = updated;
+    }
+
+    fn write(&mut self, flow_cmd_ml_s: &[f64], period_s: f64) {
+        if period_s.is_finite() && period_s > 0.0 {
+            self.shared
+                .period_ns
+                .store((period_s * 1e9) as u64, Ordering::Relaxed);
+        }
+        let limit = self.flow_max_ml_s;
+        let mut raw = [0i16; MAX_CHANNELS];
+        for (r, &q) in raw.iter_mut().zip(flow_cmd_ml_s).take(self.channels) {
+            *r = sfa_proto::ml_s_to_ul_s(q.clamp(-limit, limit)); // NaN -> 0
+        }
+        self.commands.write(HostCommand::Flow(raw));
+    }
+
+    fn safe_stop(&mut self) {
+        self.commands.write(HostCommand::Stop);
+    }
+
+    fn link_stats(&self) -> Option<LinkStats> {
+        let s = self.shared.snapshot();
+        Some(LinkStats {
+            frames_ok: s.frames_ok,
+            frames_bad: s.frames_bad,
+            rtt_median_us: s.rtt_median_us,
+            rtt_p99_us: s.rtt_p99_us,
+        })
+    }
+
+    fn link_fault(&self) -> Option<Fault> {
+        self.shared.link_fault()
+    }
+
+    fn link_timeout_periods(&self) -> Option<u32> {
+        Some(self.link_timeout_periods)
+    }
+
+    fn link(&self) -> Option<Arc<dyn LinkControl>> {
+        Some(self.handle.clone())
+    }
+
+    fn check_config(&self, cfg: &ControllerConfig) -> Result<(), ConfigError> {
+        check_config_against_device(cfg, &self.hello, self.port_name())
+    }
+}
+
+impl Drop for SerialPlant {
+    fn drop(&mut self) {
+        self.shared.shutdown.store(true, Ordering::Release);
+        self.handle.unpark_io();
+        // From here on the pthread may be joined or detached: no one may address it.
+        lock(&self.handle.io_pthread).take();
+        if let Some(thread) = self.io_thread.take() {
+            match self.io_exited.recv_timeout(SHUTDOWN_JOIN_LIMIT) {
+                Ok(()) | Err(RecvTimeoutError::Disconnected) => {
+                    let _ = thread.join();
+                }
+                // Cannot happen short of a kernel that never returns from a timed read;
+                // the thread is detached rather than hanging the caller.
+                Err(RecvTimeoutError::Timeout) => {}
+            }
+        }
+    }
+}
+
+/// Tells `Drop` that the I/O thread is done, on return and on panic alike.
+pub(super) struct ExitSignal(mpsc::SyncSender<()>);
+
+impl Drop for ExitSignal {
+    fn drop(&mut self) {
+        let _ = self.0.try_send(());
+    }
+}
+
+/// The link as other threads see it (`Plant::link`): e-stop, reconnect, I/O thread priority.
+/// Shares only atomics and a request channel with the I/O thread; takes no lock of the loop's.
+pub struct LinkHandle {
+    pub(super) port_name: String,
+    pub(super) shared: Arc<Shared>,
+    pub(super) reconnect_requests: mpsc::Sender<ReconnectRequest>,
+    pub(super) reconnect_limit: Duration,
+    /// The I/O thread, to wake it (set right after it is spawned).
+    pub(super) io_thread: OnceLock<Thread>,
+    /// Its pthread while it may be addressed: `SerialPlant::drop` takes it before joining.
+    pub(super) io_pthread: Mutex<Option<libc::pthread_t>>,
+}
+
+impl LinkHandle {
+    pub(super) fn unpark_io(&self) {
+        if let Some(thread) = self.io_thread.get() {
+            thread.unpark();
+        }
+    }
+}
+
+impl LinkControl for LinkHandle {
+    fn port_name(&self) -> &str {
+        &self.port_name
+    }
+
+    /// An atomic store, a counter bump and an unpark: never blocks. The I/O thread sends STOP
+    /// within its next iteration (at most `read_timeout_ms` away while it reads), even if
+    /// `release_estop` comes first, and then only STOP until `release_estop`.
+    fn estop(&self) {
+        self.shared.estopped.store(true, Ordering::Release);
+        self.shared.estop_calls.fetch_add(1, Ordering::AcqRel);
+        self.unpark_io();
+    }
+
+    /// Flow commands are forwarded again from the I/O thread's next iteration on: the loop's
+    /// next `write` (commands it wrote while the e-stop was seen were dropped, not queued).
+    fn release_estop(&self) {
+        self.shared.estopped.store(false, Ordering::Release);
+        self.unpark_io();
+    }
+
+    /// Done by the I/O thread; blocks until it finishes, at most `2 × hello_timeout_ms + 1 s`.
+    /// Calls made while a reconnect runs share its outcome; a call made after one finished
+    /// always gets a new attempt.
+    fn reconnect(&self) -> Result<(), CoreError> {
+        let (reply, reply_rx) = mpsc::sync_channel(1);
+        let request = ReconnectRequest {
+            asked_ns: sched::now_ns(),
+            reply,
+        };
+        if self.reconnect_requests.send(request).is_err() {
+            return Err(serial_error(
+                &self.port_name,
+                "cannot reconnect: the serial plant was closed",
+            ));
+        }
+        self.unpark_io();
+        match reply_rx.recv_timeout(self.reconnect_limit) {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(reason)) => Err(serial_error(&self.port_name, reason)),
+            Err(RecvTimeoutError::Timeout) => Err(serial_error(
+                &self.port_name,
+                format!(
+                    "reconnect did not finish within {} ms",
+                    self.reconnect_limit.as_millis()
+                ),
+            )),
+            Err(RecvTimeoutError::Disconnected) => Err(serial_error(
+                &self.port_name,
+                "cannot reconnect: the serial plant was closed",
+            )),
+        }
+    }
+
+    fn set_io_priority(&self, priority: i32) -> Result<(), String> {
+        let pthread = lock(&self.io_pthread);
+        let Some(thread) = *pthread else {
+            return Err(format!(
+                "{IO_THREAD_NAME} of {} has exited (the plant was closed)",
+                self.port_name
+            ));
+        };
+        let param = libc::sched_param {
+            sched_priority: priority,
+        };
+        // SAFETY: `thread` is the I/O thread, not yet joined nor detached: `Drop` takes it out
+        // of the mutex we hold before it joins. `param` is a valid sched_param.
+        let rc = unsafe { libc::pthread_setschedparam(thread, libc::SCHED_FIFO, &param) };
+        if rc == 0 {
+            Ok(())
+        } else {
+            Err(format!(
+                "SCHED_FIFO priority {priority} for {IO_THREAD_NAME}: {}",
+                io::Error::from_raw_os_error(rc)
+            ))
+        }
+    }
+}
