@@ -1,0 +1,481 @@
+//! `LoopHandle`: starts the loop thread, talks to it from any thread, and joins it on drop.
+
+use std::collections::VecDeque;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::{self, JoinHandle, Thread};
+use std::time::{Duration, Instant};
+
+use super::drain::{spawn_drainer, Pending};
+use super::sched::{RealtimeOptions, RealtimeReport};
+use super::stats::{Shared, Stats};
+use super::telemetry::Layout;
+use super::worker::Worker;
+use super::{ClockKind, Command, CLEAR_FAULT_WAIT, COMMAND_QUEUE_CAPACITY, KEEP_GOING_INTERVAL};
+use crate::control::{ControlStep, ControllerConfig, Fault, Mode};
+use crate::error::CoreError;
+use crate::plant::{LinkControl, LinkStats, Plant, SimCommand, MAX_CHANNELS};
+
+/// Validate `cfg` for a plant with `channels` pump channels. The plant fixes n, so K_V is
+/// checked against it first: the error then names the field that disagrees with the robot
+/// rather than the first field that disagrees with K_V.
+pub fn check_config(cfg: &ControllerConfig, channels: usize) -> Result<(), crate::ConfigError> {
+    if cfg.k_v.shape() != (channels, channels) {
+        return Err(crate::ConfigError::new(
+            "k_v",
+            format!(
+                "must have shape ({channels}, {channels}) for a plant with {channels} channels; \
+                 got {:?}",
+                cfg.k_v.shape()
+            ),
+        ));
+    }
+    cfg.validate()
+}
+
+/// The loop thread and, on the real-time clock, the drain thread.
+pub(super) type Threads = (JoinHandle<()>, Option<JoinHandle<()>>);
+
+/// Owns the loop thread. Dropping it sends Shutdown and joins.
+pub struct LoopHandle {
+    pub(super) shared: Arc<Shared>,
+    pub(super) commands: Mutex<rtrb::Producer<Command>>,
+    pub(super) pending: Arc<Mutex<Pending>>,
+    pub(super) loop_thread: Thread,
+    pub(super) threads: Mutex<Option<Threads>>,
+    pub(super) cfg: Mutex<ControllerConfig>,
+    pub(super) rate_hz: f64,
+    pub(super) layout: Layout,
+    pub(super) clock: ClockKind,
+    pub(super) simulated: bool,
+    pub(super) link: Option<Arc<dyn LinkControl>>,
+    pub(super) has_link_stats: bool,
+}
+
+/// Lock a mutex of the handle. No code path panics while holding one, but a poisoned lock
+/// still holds consistent data (each critical section is a copy), so take it.
+pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl LoopHandle {
+    /// Validate `cfg`, check it fits the plant, and start the loop thread (idle, zero flow).
+    /// On the real-time clock the loop starts ticking at once; on the virtual clock it waits
+    /// for `run_ticks`.
+    pub fn start(
+        cfg: ControllerConfig,
+        plant: Box<dyn Plant>,
+        clock: ClockKind,
+        realtime: RealtimeOptions,
+    ) -> Result<Self, CoreError> {
+        check_config(&cfg, plant.channels())?;
+        plant.check_config(&cfg)?;
+        let layout = Layout::new(cfg.n(), cfg.m());
+        let width = layout.width();
+        let simulated = plant.is_simulated();
+        let link = plant.link();
+        let has_link_stats = plant.link_stats().is_some();
+        // Real-time: the ring holds up to a second of records (at most half the capacity), the
+        // drained buffer the rest, so both together never exceed `telemetry_capacity`.
+        let (ring_records, limit_records) = match clock {
+            ClockKind::Virtual => (cfg.telemetry_capacity, None),
+            ClockKind::Realtime => {
+                let ring = (cfg.rate_hz.ceil() as usize).clamp(1, cfg.telemetry_capacity / 2);
+                (ring, Some(cfg.telemetry_capacity - ring))
+            }
+        };
+        let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(COMMAND_QUEUE_CAPACITY);
+        let (tel_tx, tel_rx) = rtrb::RingBuffer::new(ring_records * width);
+        let shared = Arc::new(Shared::default());
+        let worker = Worker {
+            shared: shared.clone(),
+            plant,
+            step: ControlStep::new(cfg.clone()),
+            commands: cmd_rx,
+            ring: tel_tx,
+            clock,
+            realtime: realtime.clone(),
+        };
+        let loop_thread = thread::Builder::new()
+            .name("sfa-loop".into())
+            .spawn(move || worker.run())
+            .map_err(|e| CoreError::Thread(e.to_string()))?;
+        let pending = Arc::new(Mutex::new(Pending {
+            ring: tel_rx,
+            records: VecDeque::new(),
+            limit_records,
+        }));
+        let drainer = match clock {
+            ClockKind::Virtual => None,
+            ClockKind::Realtime => Some(spawn_drainer(shared.clone(), pending.clone(), width)?),
+        };
+        let handle = Self {
+            shared,
+            commands: Mutex::new(cmd_tx),
+            pending,
+            loop_thread: loop_thread.thread().clone(),
+            threads: Mutex::new(Some((loop_thread, drainer))),
+            rate_hz: cfg.rate_hz,
+            cfg: Mutex::new(cfg),
+            layout,
+            clock,
+            simulated,
+            link,
+            has_link_stats,
+        };
+        if clock == ClockKind::Realtime {
+            let report = handle.wait_for_realtime_report()?;
+            if realtime.require && !report.refused.is_empty() {
+                handle.stop();
+                return Err(CoreError::RealtimeDenied(report.refused.join("; ")));
+            }
+        }
+        Ok(handle)
+    }
+
+    pub(super) fn wait_for_realtime_report(&self) -> Result<RealtimeReport, CoreError> {
+        let deadline = Instant::now() + Duration::from_secs(2);
+        loop {
+            if let Some(r) = self.shared.realtime.get() {
+                return Ok(r.clone());
+            }
+            if Instant::now() > deadline {
+                return Err(CoreError::Timeout {
+                    what: "the loop thread to start".into(),
+                    timeout_ms: 2000,
+                });
+            }
+            thread::sleep(Duration::from_micros(200));
+        }
+    }
+
+    /// The configuration the loop runs with (gains as last set).
+    pub fn config(&self) -> ControllerConfig {
+        lock(&self.cfg).clone()
+    }
+    pub fn layout(&self) -> Layout {
+        self.layout
+    }
+    pub fn clock(&self) -> ClockKind {
+        self.clock
+    }
+    pub fn is_simulated(&self) -> bool {
+        self.simulated
+    }
+    pub fn is_running(&self) -> bool {
+        !self.shared.shutdown.load(Ordering::Acquire)
+            && !self.shared.finished.load(Ordering::Acquire)
+    }
+
+    /// The panic message, when the loop thread died of one (fault `internal_error`).
+    pub fn panic_message(&self) -> Option<&str> {
+        self.shared.panic_message.get().map(String::as_str)
+    }
+
+    /// Why the loop is not running: stopped, or died.
+    pub(super) fn not_running(&self) -> CoreError {
+        match self.panic_message() {
+            Some(message) => CoreError::LoopDied {
+                message: message.to_string(),
+            },
+            None => CoreError::NotRunning,
+        }
+    }
+
+    /// Queue a command for the next tick boundary.
+    pub fn send(&self, command: Command) -> Result<(), CoreError> {
+        if !self.is_running() {
+            return Err(self.not_running());
+        }
+        lock(&self.commands)
+            .push(command)
+            .map_err(|_| CoreError::CommandQueueFull {
+                capacity: COMMAND_QUEUE_CAPACITY,
+            })?;
+        self.loop_thread.unpark();
+        Ok(())
+    }
+
+    pub fn set_volume(&self, volume_ml: &[f64]) -> Result<(), CoreError> {
+        let mode = Mode::volume_hold(volume_ml, &lock(&self.cfg))?;
+        self.send(Command::SetMode(mode))
+    }
+
+    pub fn set_force(&self, force_n: &[f64]) -> Result<(), CoreError> {
+        let mode = Mode::force(force_n, &lock(&self.cfg))?;
+        self.send(Command::SetMode(mode))
+    }
+
+    pub fn set_flow(&self, flow_ml_s: &[f64]) -> Result<(), CoreError> {
+        let mode = Mode::flow(flow_ml_s, &lock(&self.cfg))?;
+        self.send(Command::SetMode(mode))
+    }
+
+    pub fn idle(&self) -> Result<(), CoreError> {
+        self.send(Command::SetMode(Mode::Idle))
+    }
+
+    pub fn hold(&self) -> Result<(), CoreError> {
+        self.send(Command::HoldCurrent)
+    }
+
+    /// E-stop from any thread or a signal handler: never blocks, never allocates. The loop
+    /// latches `estop` at its next tick (zero flow); a serial link sends STOP at once, without
+    /// waiting for that tick. Works whether or not the loop is running.
+    pub fn estop(&self) {
+        self.shared.estop.store(true, Ordering::Release);
+        if let Some(link) = &self.link {
+            link.estop();
+        }
+        self.loop_thread.unpark();
+    }
+
+    /// Leave a latched fault; the loop resumes in idle at its next tick. After a link fault
+    /// (`link_lost`, `device_watchdog`, `device_reset`) a serial link first reconnects: HELLO,
+    /// limits, watchdog re-armed. Blocks for that (up to the handshake timeout); errors name
+    /// the port, and the fault stays latched. Real-time: returns once a whole tick has run after
+    /// the clear (so `fault()` then says what holds now: None, or a fault that latched again);
+    /// virtual: the clear takes effect at the next tick `run_ticks` runs.
+    pub fn clear_fault(&self) -> Result<(), CoreError> {
+        if !self.is_running() {
+            return Err(self.not_running());
+        }
+        if let (Some(link), Some(fault)) = (&self.link, self.fault()) {
+            if fault.needs_reconnect() {
+                link.reconnect()?;
+            }
+        }
+        self.shared.estop.store(false, Ordering::Release);
+        if let Some(link) = &self.link {
+            link.release_estop();
+        }
+        let ticks_before = self.shared.ticks.load(Ordering::Acquire);
+        self.send(Command::ClearFault)?;
+        if self.clock == ClockKind::Realtime {
+            // Applied at the next tick's start, published at its end: two ticks on.
+            let deadline = Instant::now() + CLEAR_FAULT_WAIT;
+            while self.shared.ticks.load(Ordering::Acquire) < ticks_before + 2 {
+                self.check_still_running()?;
+                if Instant::now() > deadline {
+                    return Err(CoreError::Timeout {
+                        what: "the loop to apply clear_fault".into(),
+                        timeout_ms: CLEAR_FAULT_WAIT.as_millis() as u64,
+                    });
+                }
+                thread::sleep(Duration::from_micros(200));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn sim(&self, command: SimCommand) -> Result<(), CoreError> {
+        if !self.simulated {
+            return Err(CoreError::NotSimulated);
+        }
+        self.send(Command::Sim(command))
+    }
+
+    /// Replace the PID gains (n each; finite, >= 0).
+    pub fn set_gains(&self, g_p: &[f64], g_i: &[f64], g_d: &[f64]) -> Result<(), CoreError> {
+        let mut cfg = lock(&self.cfg);
+        let n = cfg.n();
+        let mut arrays = [[0.0; MAX_CHANNELS]; 3];
+        for ((name, g), out) in [("g_p", g_p), ("g_i", g_i), ("g_d", g_d)]
+            .into_iter()
+            .zip(arrays.iter_mut())
+        {
+            if g.len() != n || g.iter().any(|x| !x.is_finite() || *x < 0.0) {
+                return Err(crate::ConfigError::new(
+                    name,
+                    format!("needs n = {n} finite gains >= 0; got {g:?}"),
+                )
+                .into());
+            }
+            out[..n].copy_from_slice(g);
+        }
+        let [a_p, a_i, a_d] = arrays;
+        self.send(Command::SetGains {
+            g_p: a_p,
+            g_i: a_i,
+            g_d: a_d,
+        })?;
+        cfg.g_p.copy_from_slice(g_p);
+        cfg.g_i.copy_from_slice(g_i);
+        cfg.g_d.copy_from_slice(g_d);
+        Ok(())
+    }
+
+    /// Virtual clock: run exactly `ticks` more ticks and return when they are done, draining
+    /// telemetry meanwhile. `keep_going` is polled about every 20 ms (e.g. to check for
+    /// Ctrl-C); when it returns false the rest of the run is cancelled. A `stop()` from another
+    /// thread ends the wait with `CoreError::Stopped`.
+    pub fn run_ticks(
+        &self,
+        ticks: u64,
+        mut keep_going: impl FnMut() -> bool,
+    ) -> Result<(), CoreError> {
+        assert_eq!(
+            self.clock,
+            ClockKind::Virtual,
+            "run_ticks needs the virtual clock"
+        );
+        if !self.is_running() {
+            return Err(self.not_running());
+        }
+        let target = self.shared.ticks_granted.fetch_add(ticks, Ordering::AcqRel) + ticks;
+        self.loop_thread.unpark();
+        let mut last_poll = Instant::now();
+        while self.shared.ticks.load(Ordering::Acquire) < target {
+            self.drain();
+            self.check_still_running()?;
+            if last_poll.elapsed() > KEEP_GOING_INTERVAL {
+                last_poll = Instant::now();
+                if !keep_going() {
+                    // Cancel what is left: the loop stops at ticks >= granted.
+                    let done = self.shared.ticks.load(Ordering::Acquire);
+                    self.shared.ticks_granted.store(done, Ordering::Release);
+                    break;
+                }
+            }
+            thread::park_timeout(Duration::from_micros(500));
+        }
+        self.drain();
+        Ok(())
+    }
+
+    /// Real-time clock: wait `duration` of wall time while the loop runs. `keep_going` as for
+    /// `run_ticks`. Wakes at least once per loop period, so a `stop()` from another thread ends
+    /// it within one period (`CoreError::Stopped`), and a dead loop thread at once
+    /// (`CoreError::LoopDied`).
+    pub fn wait(
+        &self,
+        duration: Duration,
+        mut keep_going: impl FnMut() -> bool,
+    ) -> Result<(), CoreError> {
+        let period = Duration::from_secs_f64(1.0 / self.rate_hz);
+        let end = Instant::now() + duration;
+        let mut last_poll = Instant::now();
+        loop {
+            self.check_still_running()?;
+            let now = Instant::now();
+            if now >= end {
+                return Ok(());
+            }
+            if now.duration_since(last_poll) >= KEEP_GOING_INTERVAL {
+                last_poll = now;
+                if !keep_going() {
+                    return Ok(());
+                }
+            }
+            thread::sleep((end - now).min(period));
+        }
+    }
+
+    /// For a caller already waiting: the loop died (`LoopDied`), or was stopped (`Stopped`).
+    pub(super) fn check_still_running(&self) -> Result<(), CoreError> {
+        if self.panic_message().is_some() {
+            Err(self.not_running())
+        } else if !self.is_running() {
+            Err(CoreError::Stopped)
+        } else {
+            Ok(())
+        }
+    }
+
+    /// Run for `seconds`: on the virtual clock that many ticks now, on the real-time clock a
+    /// wall-clock wait.
+    pub fn run_for(&self, seconds: f64, keep_going: impl FnMut() -> bool) -> Result<(), CoreError> {
+        if !(seconds.is_finite() && seconds >= 0.0) {
+            return Err(crate::ConfigError::new(
+                "seconds",
+                format!("must be finite and >= 0; got {seconds}"),
+            )
+            .into());
+        }
+        match self.clock {
+            ClockKind::Virtual => {
+                let ticks = (seconds * self.rate_hz).round() as u64;
+                self.run_ticks(ticks, keep_going)
+            }
+            ClockKind::Realtime => {
+                if !self.is_running() {
+                    return Err(self.not_running());
+                }
+                self.wait(Duration::from_secs_f64(seconds), keep_going)
+            }
+        }
+    }
+
+    /// Move every complete record from the ring into the pending buffer (a short lock).
+    pub(super) fn drain(&self) {
+        lock(&self.pending).drain(self.layout.width(), &self.shared.telemetry_dropped);
+    }
+
+    /// Every record since the last call, flat (`layout().width()` f64 per record).
+    pub fn take_telemetry(&self) -> Vec<f64> {
+        let mut pending = lock(&self.pending);
+        pending.drain(self.layout.width(), &self.shared.telemetry_dropped);
+        Vec::from(std::mem::take(&mut pending.records))
+    }
+
+    /// The latched fault. An `estop()` shows at once, before the loop's next tick latches it.
+    pub fn fault(&self) -> Option<Fault> {
+        Fault::from_code(self.shared.fault.load(Ordering::Acquire)).or_else(|| {
+            self.shared
+                .estop
+                .load(Ordering::Acquire)
+                .then_some(Fault::Estop)
+        })
+    }
+
+    pub fn stats(&self) -> Stats {
+        let s = &self.shared;
+        let ticks = s.ticks.load(Ordering::Acquire);
+        let skipped = s.skipped.load(Ordering::Acquire);
+        let link = self.has_link_stats.then(|| LinkStats {
+            frames_ok: s.link_frames_ok.load(Ordering::Relaxed),
+            frames_bad: s.link_frames_bad.load(Ordering::Relaxed),
+            rtt_median_us: f64::from_bits(s.link_rtt_median_us.load(Ordering::Relaxed)),
+            rtt_p99_us: f64::from_bits(s.link_rtt_p99_us.load(Ordering::Relaxed)),
+        });
+        Stats {
+            ticks,
+            overruns: s.overruns.load(Ordering::Acquire),
+            skipped,
+            stale: s.stale.load(Ordering::Acquire),
+            telemetry_dropped: s.telemetry_dropped.load(Ordering::Acquire),
+            commands: s.commands.load(Ordering::Acquire),
+            link_timeouts: s.link_timeouts.load(Ordering::Acquire),
+            elapsed_s: (ticks + skipped) as f64 / self.rate_hz,
+            lateness: s.lateness.summary(),
+            compute: s.compute.summary(),
+            fault: self.fault(),
+            mode: s.mode.load(Ordering::Acquire),
+            realtime: s.realtime.get().cloned(),
+            link,
+        }
+    }
+
+    /// Stop the loop (pumps to zero flow) and join its threads, from any thread; a `run_for`
+    /// waiting in another thread returns `CoreError::Stopped` within one period. Idempotent.
+    pub fn stop(&self) {
+        self.shared.shutdown.store(true, Ordering::Release);
+        let _ = lock(&self.commands).push(Command::Shutdown);
+        self.loop_thread.unpark();
+        // Taken out under the lock, joined outside it: a second caller returns at once.
+        let threads = lock(&self.threads).take();
+        if let Some((loop_thread, drainer)) = threads {
+            let _ = loop_thread.join();
+            if let Some(drainer) = drainer {
+                let _ = drainer.join();
+            }
+        }
+        self.drain();
+    }
+}
+
+impl Drop for LoopHandle {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}

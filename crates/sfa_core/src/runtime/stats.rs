@@ -1,0 +1,63 @@
+//! The loop's counters: `Shared` (atomics the loop thread writes and the handle reads) and
+//! `Stats` (a snapshot of them).
+
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8};
+use std::sync::OnceLock;
+
+use super::histogram::{Histogram, Summary};
+use super::sched::RealtimeReport;
+
+use crate::control::Fault;
+use crate::plant::LinkStats;
+
+/// Counters shared between the loop thread (sole writer, but for the flags the handle sets) and
+/// the handle (reader).
+#[derive(Default)]
+pub(super) struct Shared {
+    pub(super) ticks: AtomicU64,
+    pub(super) overruns: AtomicU64,
+    pub(super) skipped: AtomicU64,
+    pub(super) stale: AtomicU64,
+    pub(super) telemetry_dropped: AtomicU64,
+    pub(super) commands: AtomicU64,
+    pub(super) link_timeouts: AtomicU64,
+    /// Virtual clock: the loop may run while `ticks < ticks_granted`.
+    pub(super) ticks_granted: AtomicU64,
+    /// Set by the handle: the loop ends at its next wake.
+    pub(super) shutdown: AtomicBool,
+    /// Set by the handle (`estop`), cleared by `clear_fault`: the loop latches `estop`.
+    pub(super) estop: AtomicBool,
+    /// Set by the loop thread as its last act (normal end or panic).
+    pub(super) finished: AtomicBool,
+    pub(super) fault: AtomicU8,
+    pub(super) mode: AtomicU8,
+    pub(super) lateness: Histogram,
+    pub(super) compute: Histogram,
+    pub(super) link_frames_ok: AtomicU64,
+    pub(super) link_frames_bad: AtomicU64,
+    pub(super) link_rtt_median_us: AtomicU64,
+    pub(super) link_rtt_p99_us: AtomicU64,
+    pub(super) realtime: OnceLock<RealtimeReport>,
+    pub(super) panic_message: OnceLock<String>,
+}
+
+/// A snapshot of the loop's counters.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Stats {
+    pub ticks: u64,
+    pub overruns: u64,
+    pub skipped: u64,
+    pub stale: u64,
+    pub telemetry_dropped: u64,
+    pub commands: u64,
+    /// Times the loop latched `link_lost` because the newest sample was too old.
+    pub link_timeouts: u64,
+    /// Scheduled time covered so far: (ticks + skipped) periods.
+    pub elapsed_s: f64,
+    pub lateness: Summary,
+    pub compute: Summary,
+    pub fault: Option<Fault>,
+    pub mode: u8,
+    pub realtime: Option<RealtimeReport>,
+    pub link: Option<LinkStats>,
+}
