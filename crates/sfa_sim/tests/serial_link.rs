@@ -79,17 +79,13 @@ fn tick(plant: &mut SerialPlant, sample: &mut Sample, flow_ml_s: f64) {
     plant.write(&[flow_ml_s], PERIOD.as_secs_f64());
 }
 
-/// What the device of `sf.Emulator` reports by default: the binding builds it with
-/// pressure 800 kPa and volume 0..volume_max_ml of the SimPlant (5 ml), at 250 Hz and
-/// 5 ml/s (the `EmulatorOptions` defaults).
+/// What the default emulated device reports (`EmulatorOptions::default()`, whose limits are
+/// the paper config's own; `sf.Emulator` builds the same).
 fn python_emulator_hello(channels: usize) -> HelloReply {
     let (plant, _) = test_plant(channels);
-    let options = EmulatorOptions {
-        pressure_max_kpa: 800.0,
-        volume_max_ml: 5.0,
-        ..EmulatorOptions::default()
-    };
-    Device::new(plant, options).unwrap().hello_reply()
+    Device::new(plant, EmulatorOptions::default())
+        .unwrap()
+        .hello_reply()
 }
 
 #[test]

@@ -2,6 +2,7 @@
 
 use std::time::Duration;
 
+use sfa_core::control::ControllerConfig;
 use sfa_core::error::ConfigError;
 use sfa_proto::WATCHDOG_MIN_MS;
 
@@ -29,15 +30,19 @@ pub struct EmulatorOptions {
     pub fifo_priority: i32,
 }
 
+/// A device that fits the paper's configurations: its limits are the paper config's own
+/// (`ControllerConfig::sfa_paper`: 250 Hz, 5 ml/s, 0..5 ml, 800 kPa), read from there so
+/// the two cannot drift apart.
 impl Default for EmulatorOptions {
     fn default() -> Self {
+        let paper = ControllerConfig::sfa_paper();
         Self {
-            sample_rate_hz: 250,
+            sample_rate_hz: paper.rate_hz as u16,
             watchdog_ms: 100,
-            flow_max_ml_s: 5.0,
-            pressure_max_kpa: 300.0,
-            volume_min_ml: 0.0,
-            volume_max_ml: 25.0,
+            flow_max_ml_s: paper.flow_limit_ml_s,
+            pressure_max_kpa: paper.pressure_max_kpa,
+            volume_min_ml: paper.volume_min_ml,
+            volume_max_ml: paper.volume_max_ml,
             volume_target_tau_s: 0.1,
             corrupt_every_n_frames: 0,
             fifo_priority: 70,
