@@ -407,7 +407,7 @@ def run_cyclictest(rate_hz: float, seconds: float) -> dict:
 
 def cargo_bench(quick: bool) -> dict[str, float]:
     """criterion's point estimate (ns) for each tick_compute/n and sim_write."""
-    cmd = ["cargo", "bench", "-p", "sfa_core", "--bench", "tick", "--", "--noplot"]
+    cmd = ["cargo", "bench", "-p", "sfa_sim", "--bench", "tick", "--", "--noplot"]
     if quick:
         cmd += ["--warm-up-time", "1", "--measurement-time", "2"]
     print("running:", " ".join(cmd), file=sys.stderr, flush=True)
@@ -690,7 +690,7 @@ def print_table(info, results, compute_rows, criterion, law_checks, qos, seconds
             print(f"# {res.rate_hz:g} Hz {res.label}: {res.note}")
     if not criterion:
         print(
-            "# Rust tick compute: cargo bench -p sfa_core --bench tick "
+            "# Rust tick compute: cargo bench -p sfa_sim --bench tick "
             "(or pass --cargo-bench to put it in this table)"
         )
 

@@ -288,7 +288,7 @@ def test_python_cannot_stall_the_loop(see_cfg):
 
 
 def _bucket(ns: int) -> int:
-    """sfa_core::histogram's bucket: 100 ns wide below 100 us, 10 us wide below 10 ms, one
+    """sfa_core::runtime::histogram's bucket: 100 ns wide below 100 us, 10 us wide below 10 ms, one
     overflow bucket."""
     if ns < 100_000:
         return ns // 100

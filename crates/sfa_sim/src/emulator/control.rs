@@ -87,7 +87,7 @@ pub(super) fn bump(counter: &AtomicU64) {
     counter.fetch_add(1, Ordering::Relaxed);
 }
 
-/// Requests to a serving [`Emulator`] from any thread: stop serving, reboot the device, cut the
+/// Requests to a serving [`Emulator`](super::Emulator) from any thread: stop serving, reboot the device, cut the
 /// cable for a while. `serve` looks at them at every turn of its loop (at least once per device
 /// period); the cut also at every read and every write, so it takes effect at once.
 #[derive(Debug)]
@@ -125,7 +125,7 @@ impl EmulatorControl {
     }
 
     /// Ask for a device reboot, done by `serve` within one device period (see
-    /// [`Emulator::serve`]); [`EmulatorStats::resets`] counts the reboots done. Requests made
+    /// [`Emulator::serve`](super::Emulator::serve)); [`EmulatorStats::resets`] counts the reboots done. Requests made
     /// before `serve` gets to them merge into one reboot.
     pub fn reset(&self) {
         self.reset.store(true, Ordering::Release);

@@ -142,7 +142,7 @@ impl Device {
     /// every pump at zero flow (volume targets cancelled), volume counters 0 at the current
     /// pump positions, watchdog unarmed with the power-up timeout, no SAMPLE until the next
     /// HELLO, `ack_seq` 0. (The emulator also restarts the device clock and the sequence
-    /// counter of what the device sends: [`EmulatorControl::reset`].)
+    /// counter of what the device sends: [`EmulatorControl::reset`](super::EmulatorControl::reset).)
     pub fn reset(&mut self) {
         self.stop_all();
         self.volume_offset_ml = self.sample.volume_ml;

@@ -1,6 +1,6 @@
 //! The device side of the serial pump protocol: a pump controller emulator.
 //!
-//! [`Emulator`] runs any [`Plant`] (in production the simulated robot, `SimPlant`) on its own
+//! [`Emulator`] runs any [`Plant`](sfa_core::plant::Plant) (in production the simulated robot, `SimPlant`) on its own
 //! clock at the device sample rate and serves it over a serial port exactly as pump firmware
 //! would (see `docs/protocol.md`): it answers HELLO, applies SET_FLOW / SET_VOLUME / STOP / ZERO
 //! / SET_WATCHDOG as they arrive, streams one SAMPLE per period once a host said HELLO, replies
