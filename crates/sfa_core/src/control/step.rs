@@ -28,6 +28,10 @@ pub enum Mode {
 }
 
 impl Mode {
+    /// Every mode's name, indexed by its code: the one list (Python reads it as `_core.MODES`).
+    pub const NAMES: [&'static str; 4] = ["idle", "volume", "force", "flow"];
+
+    /// The code in the telemetry's `mode` field and in `Stats::mode`.
     pub fn code(&self) -> u8 {
         match self {
             Mode::Idle => 0,
@@ -35,6 +39,15 @@ impl Mode {
             Mode::Force { .. } => 2,
             Mode::Flow { .. } => 3,
         }
+    }
+
+    pub fn name(&self) -> &'static str {
+        Self::NAMES[usize::from(self.code())]
+    }
+
+    /// The name of a mode code (as in `Stats::mode`); None for a code no mode has.
+    pub fn name_of(code: u8) -> Option<&'static str> {
+        Self::NAMES.get(usize::from(code)).copied()
     }
 
     /// A volume hold, checked against the config's volume limits.
@@ -635,5 +648,22 @@ mod tests {
         assert_eq!(step.fault(), None);
         assert_eq!(step.mode(), Mode::Idle);
         assert_eq!(step.flow_cmd()[0], 0.0);
+    }
+
+    #[test]
+    fn every_mode_code_has_its_name() {
+        let cfg = ControllerConfig::sfa_paper();
+        let modes = [
+            Mode::Idle,
+            Mode::volume_hold(&[3.0], &cfg).unwrap(),
+            Mode::force(&[1.0], &cfg).unwrap(),
+            Mode::flow(&[0.5], &cfg).unwrap(),
+        ];
+        assert_eq!(modes.len(), Mode::NAMES.len());
+        for mode in modes {
+            assert_eq!(Mode::name_of(mode.code()), Some(mode.name()));
+        }
+        assert_eq!(Mode::Idle.name(), "idle");
+        assert_eq!(Mode::name_of(4), None);
     }
 }

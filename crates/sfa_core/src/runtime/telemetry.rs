@@ -1,20 +1,57 @@
 //! The telemetry record: one per tick, a flat row of f64 so it crosses the SPSC ring as a
 //! plain slice. Python turns rows into a numpy structured array using `fields()`.
 
-/// Bits of the `flags` field.
+/// Bits of the `flags` field; [`flags::ALL`] says what each means.
 pub mod flags {
-    /// No new sample arrived for this tick; the previous one was used.
     pub const STALE: u32 = 1 << 0;
-    /// The flow command hit the flow limit (or a volume guard) on some channel.
     pub const SATURATED: u32 = 1 << 1;
-    /// A pump is at the configured volume limit; flow further out was refused.
     pub const VOLUME_GUARD: u32 = 1 << 2;
-    /// A fault is latched; the command is zero flow.
     pub const FAULT: u32 = 1 << 3;
-    /// The device reported status or fault bits (see plant::device_flags).
     pub const DEVICE: u32 = 1 << 4;
-    /// This tick started after its deadline had passed by a whole period (real-time clock).
     pub const OVERRUN: u32 = 1 << 5;
+
+    /// One bit of the `flags` field: its name (as Python spells the constant), bit and meaning.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    pub struct Flag {
+        pub name: &'static str,
+        pub bit: u32,
+        pub meaning: &'static str,
+    }
+
+    /// Every flag in bit order: the one list (Python's `softforce.telemetry` reads it).
+    pub const ALL: [Flag; 6] = [
+        Flag {
+            name: "STALE",
+            bit: STALE,
+            meaning: "no new sample arrived for this tick; the previous one was used",
+        },
+        Flag {
+            name: "SATURATED",
+            bit: SATURATED,
+            meaning: "the flow command hit the flow limit (or a volume guard) on some channel",
+        },
+        Flag {
+            name: "VOLUME_GUARD",
+            bit: VOLUME_GUARD,
+            meaning: "a pump is at the configured volume limit; flow further out was refused",
+        },
+        Flag {
+            name: "FAULT",
+            bit: FAULT,
+            meaning: "a fault is latched; the command is zero flow",
+        },
+        Flag {
+            name: "DEVICE",
+            bit: DEVICE,
+            meaning: "the device reported status or fault bits (see plant::device_flags)",
+        },
+        Flag {
+            name: "OVERRUN",
+            bit: OVERRUN,
+            meaning: "this tick started after its deadline had passed by a whole period \
+                      (real-time clock)",
+        },
+    ];
 }
 
 /// How a field is stored and how Python should type it.
@@ -24,13 +61,96 @@ pub enum FieldKind {
     Int,
 }
 
-/// One field of the record: name (with unit), offset and length in f64 slots.
+impl FieldKind {
+    /// As Python names it: "float" | "int".
+    pub fn name(&self) -> &'static str {
+        match self {
+            FieldKind::Float => "float",
+            FieldKind::Int => "int",
+        }
+    }
+}
+
+/// How many values a field holds in one record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FieldSize {
+    /// One value (Python gives it no axis, even where n or m is 1).
+    Scalar,
+    /// One per actuator (n).
+    PerActuator,
+    /// One per Cartesian axis (m).
+    PerAxis,
+}
+
+impl FieldSize {
+    /// As Python names it: "1" | "n" | "m".
+    pub fn name(&self) -> &'static str {
+        match self {
+            FieldSize::Scalar => "1",
+            FieldSize::PerActuator => "n",
+            FieldSize::PerAxis => "m",
+        }
+    }
+}
+
+/// What a field is, whatever n and m: name, kind, size and unit ("" for counts and codes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FieldSpec {
+    pub name: &'static str,
+    pub kind: FieldKind,
+    pub size: FieldSize,
+    pub unit: &'static str,
+}
+
+/// Every field of the record, in record order: the one list (`Layout::fields` places them;
+/// Python's `softforce.telemetry` reads it for units and for which fields are scalars).
+pub const FIELDS: [FieldSpec; 17] = {
+    use FieldKind::{Float, Int};
+    use FieldSize::{PerActuator, PerAxis, Scalar};
+    const fn spec(
+        name: &'static str,
+        kind: FieldKind,
+        size: FieldSize,
+        unit: &'static str,
+    ) -> FieldSpec {
+        FieldSpec {
+            name,
+            kind,
+            size,
+            unit,
+        }
+    }
+    [
+        spec("t_s", Float, Scalar, "s"),
+        spec("tick", Int, Scalar, ""),
+        spec("mode", Int, Scalar, ""),
+        spec("flags", Int, Scalar, ""),
+        spec("fault", Int, Scalar, ""),
+        spec("lateness_ns", Int, Scalar, "ns"),
+        spec("compute_ns", Int, Scalar, "ns"),
+        spec("pressure_raw_kpa", Float, PerActuator, "kPa"),
+        spec("pressure_kpa", Float, PerActuator, "kPa"),
+        spec("volume_ml", Float, PerActuator, "ml"),
+        spec("flow_ml_s", Float, PerActuator, "ml/s"),
+        spec("force_act_n", Float, PerActuator, "N"),
+        spec("flow_cmd_ml_s", Float, PerActuator, "ml/s"),
+        spec("force_n", Float, PerAxis, "N"),
+        spec("force_setpoint_n", Float, PerAxis, "N"),
+        spec("force_true_n", Float, PerAxis, "N"),
+        spec("extension_true_mm", Float, PerActuator, "mm"),
+    ]
+};
+
+/// One field of the record for a given n and m: its spec placed at an offset (f64 slots).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Field {
     pub name: &'static str,
     pub offset: usize,
     pub len: usize,
     pub kind: FieldKind,
+    pub unit: &'static str,
+    /// One value per record (`FieldSize::Scalar`), as opposed to a vector that has length 1.
+    pub scalar: bool,
 }
 
 /// Offsets of every field for n actuators and m axes.
@@ -97,40 +217,29 @@ impl Layout {
         SCALARS + 7 * self.n + 3 * self.m
     }
 
+    /// Every field of `FIELDS`, placed back to back in record order.
     pub fn fields(&self) -> Vec<Field> {
-        use FieldKind::{Float, Int};
-        let scalar = |name, offset, kind| Field {
-            name,
-            offset,
-            len: 1,
-            kind,
-        };
-        let (n, m) = (self.n, self.m);
-        let vector = |name, offset, len| Field {
-            name,
-            offset,
-            len,
-            kind: Float,
-        };
-        vec![
-            scalar("t_s", T_S, Float),
-            scalar("tick", TICK, Int),
-            scalar("mode", MODE, Int),
-            scalar("flags", FLAGS, Int),
-            scalar("fault", FAULT, Int),
-            scalar("lateness_ns", LATENESS_NS, Int),
-            scalar("compute_ns", COMPUTE_NS, Int),
-            vector("pressure_raw_kpa", self.pressure_raw_kpa(), n),
-            vector("pressure_kpa", self.pressure_kpa(), n),
-            vector("volume_ml", self.volume_ml(), n),
-            vector("flow_ml_s", self.flow_ml_s(), n),
-            vector("force_act_n", self.force_act_n(), n),
-            vector("flow_cmd_ml_s", self.flow_cmd_ml_s(), n),
-            vector("force_n", self.force_n(), m),
-            vector("force_setpoint_n", self.force_setpoint_n(), m),
-            vector("force_true_n", self.force_true_n(), m),
-            vector("extension_true_mm", self.extension_true_mm(), n),
-        ]
+        let mut offset = 0;
+        FIELDS
+            .iter()
+            .map(|spec| {
+                let len = match spec.size {
+                    FieldSize::Scalar => 1,
+                    FieldSize::PerActuator => self.n,
+                    FieldSize::PerAxis => self.m,
+                };
+                let field = Field {
+                    name: spec.name,
+                    offset,
+                    len,
+                    kind: spec.kind,
+                    unit: spec.unit,
+                    scalar: spec.size == FieldSize::Scalar,
+                };
+                offset += len;
+                field
+            })
+            .collect()
     }
 }
 
@@ -149,6 +258,48 @@ mod tests {
                 }
             }
             assert!(covered.iter().all(|&c| c == 1), "n={n} m={m}: {covered:?}");
+        }
+    }
+
+    #[test]
+    fn fields_sit_where_the_step_writes_them() {
+        let layout = Layout::new(3, 2);
+        let at = |name: &str| {
+            let f = layout.fields().into_iter().find(|f| f.name == name);
+            f.unwrap_or_else(|| panic!("no field {name}")).offset
+        };
+        let slots = [
+            ("t_s", T_S),
+            ("tick", TICK),
+            ("mode", MODE),
+            ("flags", FLAGS),
+            ("fault", FAULT),
+            ("lateness_ns", LATENESS_NS),
+            ("compute_ns", COMPUTE_NS),
+            ("pressure_raw_kpa", layout.pressure_raw_kpa()),
+            ("pressure_kpa", layout.pressure_kpa()),
+            ("volume_ml", layout.volume_ml()),
+            ("flow_ml_s", layout.flow_ml_s()),
+            ("force_act_n", layout.force_act_n()),
+            ("flow_cmd_ml_s", layout.flow_cmd_ml_s()),
+            ("force_n", layout.force_n()),
+            ("force_setpoint_n", layout.force_setpoint_n()),
+            ("force_true_n", layout.force_true_n()),
+            ("extension_true_mm", layout.extension_true_mm()),
+        ];
+        assert_eq!(slots.len(), FIELDS.len());
+        for (name, slot) in slots {
+            assert_eq!(at(name), slot, "{name}");
+        }
+        let scalars = layout.fields().iter().filter(|f| f.scalar).count();
+        assert_eq!(scalars, SCALARS);
+    }
+
+    #[test]
+    fn flags_are_distinct_bits_in_order() {
+        for (i, flag) in flags::ALL.iter().enumerate() {
+            assert_eq!(flag.bit, 1 << i, "{}", flag.name);
+            assert!(!flag.meaning.is_empty());
         }
     }
 }
