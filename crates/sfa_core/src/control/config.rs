@@ -59,6 +59,310 @@ pub struct ControllerConfig {
     pub spin_us: u32,
 }
 
+/// An array dimension: n (actuators) or m (Cartesian axes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Dim {
+    N,
+    M,
+}
+
+impl Dim {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Dim::N => "n",
+            Dim::M => "m",
+        }
+    }
+}
+
+/// What a configuration field holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ValueKind {
+    /// A real number (f64).
+    Scalar,
+    /// A whole number >= 0.
+    Int,
+    /// A vector of that length.
+    Vector(Dim),
+    /// A matrix of (rows, columns).
+    Matrix(Dim, Dim),
+}
+
+impl ValueKind {
+    /// As Python names it: "scalar" | "int" | "vector" | "matrix".
+    pub fn name(&self) -> &'static str {
+        match self {
+            ValueKind::Scalar => "scalar",
+            ValueKind::Int => "int",
+            ValueKind::Vector(_) => "vector",
+            ValueKind::Matrix(..) => "matrix",
+        }
+    }
+
+    /// "n", "m x n", ...; "" for a number.
+    pub fn shape(&self) -> String {
+        match self {
+            ValueKind::Scalar | ValueKind::Int => String::new(),
+            ValueKind::Vector(len) => len.name().to_string(),
+            ValueKind::Matrix(rows, cols) => format!("{} x {}", rows.name(), cols.name()),
+        }
+    }
+}
+
+/// One field of `ControllerConfig`: its name, kind, unit ("" for counts and dimensionless
+/// values), what it is, and a note on its use ("" for none).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FieldSpec {
+    pub name: &'static str,
+    pub kind: ValueKind,
+    pub unit: &'static str,
+    pub description: &'static str,
+    pub note: &'static str,
+}
+
+impl FieldSpec {
+    /// One line for people: description, shape, then unit and note in parentheses, e.g.
+    /// "stiffness K_V, n x n (kPa/ml)" or "busy-wait before each deadline (us; 0 = sleep only)".
+    pub fn summary(&self) -> String {
+        let mut line = self.description.to_string();
+        let shape = self.kind.shape();
+        if !shape.is_empty() {
+            line += &format!(", {shape}");
+        }
+        let aside: Vec<&str> = [self.unit, self.note]
+            .into_iter()
+            .filter(|s| !s.is_empty())
+            .collect();
+        if !aside.is_empty() {
+            line += &format!(" ({})", aside.join("; "));
+        }
+        line
+    }
+}
+
+/// The value of one field, for code that reads or writes fields by name (`get`, `set`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum FieldValue {
+    Scalar(f64),
+    Int(u64),
+    Vector(DVector<f64>),
+    Matrix(DMatrix<f64>),
+}
+
+const fn field(
+    name: &'static str,
+    kind: ValueKind,
+    unit: &'static str,
+    description: &'static str,
+    note: &'static str,
+) -> FieldSpec {
+    FieldSpec {
+        name,
+        kind,
+        unit,
+        description,
+        note,
+    }
+}
+
+impl ControllerConfig {
+    /// Every field, in declaration order: the one list (`get`/`set`, the Python binding's dict
+    /// conversions and `softforce.ControllerConfig.FIELDS` all follow it).
+    pub const FIELDS: &'static [FieldSpec] = {
+        use Dim::{M, N};
+        use ValueKind::{Int, Matrix, Scalar, Vector};
+        &[
+            field("rate_hz", Scalar, "Hz", "loop rate", ""),
+            field(
+                "ema_cutoff_hz",
+                Scalar,
+                "Hz",
+                "EMA pressure filter cutoff",
+                "",
+            ),
+            field("k_v", Matrix(N, N), "kPa/ml", "stiffness K_V", ""),
+            field("p0", Vector(N), "kPa", "pressure offset P_0", ""),
+            field(
+                "d_v",
+                Matrix(N, N),
+                "kPa/(ml/s)",
+                "linearised damping D_V",
+                "",
+            ),
+            field("a", Scalar, "N/kPa", "force transmission a", ""),
+            field(
+                "h",
+                Matrix(M, N),
+                "",
+                "actuator-to-Cartesian force map H",
+                "",
+            ),
+            field("g_p", Vector(N), "ml/(s N)", "proportional gains G_P", ""),
+            field("g_i", Vector(N), "ml/(s^2 N)", "integral gains G_I", ""),
+            field("g_d", Vector(N), "ml/N", "derivative gains G_D", ""),
+            field(
+                "derivative_cutoff_hz",
+                Scalar,
+                "Hz",
+                "low-pass cutoff of the PID derivative",
+                "",
+            ),
+            field(
+                "flow_limit_ml_s",
+                Scalar,
+                "ml/s",
+                "largest commanded flow per pump",
+                "",
+            ),
+            field(
+                "volume_min_ml",
+                Scalar,
+                "ml",
+                "lowest volume the controller drives a pump to",
+                "",
+            ),
+            field(
+                "volume_max_ml",
+                Scalar,
+                "ml",
+                "highest volume the controller drives a pump to",
+                "",
+            ),
+            field(
+                "pressure_max_kpa",
+                Scalar,
+                "kPa",
+                "filtered pressure above this latches over_pressure",
+                "",
+            ),
+            field(
+                "pressure_min_kpa",
+                Scalar,
+                "kPa",
+                "filtered pressure below this latches under_pressure",
+                "",
+            ),
+            field("volume_gain_per_s", Scalar, "1/s", "volume-hold gain", ""),
+            field(
+                "stale_limit_ticks",
+                Int,
+                "",
+                "stale samples in a row that latch stale_samples",
+                "not serial",
+            ),
+            field(
+                "overrun_fault_streak",
+                Int,
+                "",
+                "overruns in a row that latch the fault overrun",
+                "0: never",
+            ),
+            field(
+                "telemetry_capacity",
+                Int,
+                "",
+                "telemetry ring capacity",
+                "records",
+            ),
+            field(
+                "spin_us",
+                Int,
+                "us",
+                "busy-wait before each deadline",
+                "0 = sleep only",
+            ),
+        ]
+    };
+
+    /// The spec of the field called `name`.
+    pub fn field(name: &str) -> Option<&'static FieldSpec> {
+        Self::FIELDS.iter().find(|f| f.name == name)
+    }
+
+    /// The value of the field called `name` (None for a name not in `FIELDS`).
+    pub fn get(&self, name: &str) -> Option<FieldValue> {
+        use FieldValue::{Int, Matrix, Scalar, Vector};
+        Some(match name {
+            "rate_hz" => Scalar(self.rate_hz),
+            "ema_cutoff_hz" => Scalar(self.ema_cutoff_hz),
+            "k_v" => Matrix(self.k_v.clone()),
+            "p0" => Vector(self.p0.clone()),
+            "d_v" => Matrix(self.d_v.clone()),
+            "a" => Scalar(self.a),
+            "h" => Matrix(self.h.clone()),
+            "g_p" => Vector(self.g_p.clone()),
+            "g_i" => Vector(self.g_i.clone()),
+            "g_d" => Vector(self.g_d.clone()),
+            "derivative_cutoff_hz" => Scalar(self.derivative_cutoff_hz),
+            "flow_limit_ml_s" => Scalar(self.flow_limit_ml_s),
+            "volume_min_ml" => Scalar(self.volume_min_ml),
+            "volume_max_ml" => Scalar(self.volume_max_ml),
+            "pressure_max_kpa" => Scalar(self.pressure_max_kpa),
+            "pressure_min_kpa" => Scalar(self.pressure_min_kpa),
+            "volume_gain_per_s" => Scalar(self.volume_gain_per_s),
+            "stale_limit_ticks" => Int(u64::from(self.stale_limit_ticks)),
+            "overrun_fault_streak" => Int(u64::from(self.overrun_fault_streak)),
+            "telemetry_capacity" => Int(self.telemetry_capacity as u64),
+            "spin_us" => Int(u64::from(self.spin_us)),
+            _ => return None,
+        })
+    }
+
+    /// Set the field called `name`. The value must be of the field's kind (any shape: `validate`
+    /// checks shapes); an unknown name, another kind or a whole number too large for the field
+    /// is an error naming the field.
+    pub fn set(&mut self, name: &str, value: FieldValue) -> Result<(), ConfigError> {
+        use FieldValue::{Int, Matrix, Scalar, Vector};
+        match (name, value) {
+            ("rate_hz", Scalar(x)) => self.rate_hz = x,
+            ("ema_cutoff_hz", Scalar(x)) => self.ema_cutoff_hz = x,
+            ("k_v", Matrix(x)) => self.k_v = x,
+            ("p0", Vector(x)) => self.p0 = x,
+            ("d_v", Matrix(x)) => self.d_v = x,
+            ("a", Scalar(x)) => self.a = x,
+            ("h", Matrix(x)) => self.h = x,
+            ("g_p", Vector(x)) => self.g_p = x,
+            ("g_i", Vector(x)) => self.g_i = x,
+            ("g_d", Vector(x)) => self.g_d = x,
+            ("derivative_cutoff_hz", Scalar(x)) => self.derivative_cutoff_hz = x,
+            ("flow_limit_ml_s", Scalar(x)) => self.flow_limit_ml_s = x,
+            ("volume_min_ml", Scalar(x)) => self.volume_min_ml = x,
+            ("volume_max_ml", Scalar(x)) => self.volume_max_ml = x,
+            ("pressure_max_kpa", Scalar(x)) => self.pressure_max_kpa = x,
+            ("pressure_min_kpa", Scalar(x)) => self.pressure_min_kpa = x,
+            ("volume_gain_per_s", Scalar(x)) => self.volume_gain_per_s = x,
+            ("stale_limit_ticks", Int(x)) => self.stale_limit_ticks = whole(name, x)?,
+            ("overrun_fault_streak", Int(x)) => self.overrun_fault_streak = whole(name, x)?,
+            ("telemetry_capacity", Int(x)) => self.telemetry_capacity = whole(name, x)?,
+            ("spin_us", Int(x)) => self.spin_us = whole(name, x)?,
+            (name, _) => {
+                return Err(match Self::field(name) {
+                    Some(spec) => ConfigError::new(name, format!("must be a {}", spec.kind.name())),
+                    None => ConfigError::new(name, "unknown configuration field"),
+                })
+            }
+        }
+        Ok(())
+    }
+
+    /// The paper's configuration by robot name: "sfa" or "see".
+    pub fn paper(robot: &str) -> Result<Self, ConfigError> {
+        match robot {
+            "sfa" => Ok(Self::sfa_paper()),
+            "see" => Ok(Self::see_paper()),
+            other => Err(ConfigError::new(
+                "robot",
+                format!("must be 'sfa' or 'see'; got {other:?}"),
+            )),
+        }
+    }
+}
+
+/// `x` as the integer type of field `name`.
+fn whole<T: TryFrom<u64>>(name: &str, x: u64) -> Result<T, ConfigError> {
+    T::try_from(x).map_err(|_| ConfigError::new(name, format!("is too large; got {x}")))
+}
+
 impl ControllerConfig {
     pub fn n(&self) -> usize {
         self.k_v.nrows()
@@ -371,5 +675,112 @@ mod tests {
         let h = see_h(30.0);
         let hp = pseudo_inverse(&h);
         assert!((&h * &hp - DMatrix::<f64>::identity(3, 3)).norm() < 1e-12);
+    }
+
+    /// A config whose every field differs from the SFA paper's. The struct literal has no `..`:
+    /// a new field does not compile here until it is given a value, and then the round trip
+    /// below fails until `FIELDS`, `get` and `set` know it.
+    fn unlike_the_sfa_paper() -> ControllerConfig {
+        ControllerConfig {
+            rate_hz: 125.0,
+            ema_cutoff_hz: 30.0,
+            k_v: DMatrix::from_element(2, 2, 7.0),
+            p0: DVector::from_element(2, 1.5),
+            d_v: DMatrix::from_element(2, 2, 2.0),
+            a: 0.5,
+            h: DMatrix::from_element(1, 2, 0.25),
+            g_p: DVector::from_element(2, 0.3),
+            g_i: DVector::from_element(2, 0.4),
+            g_d: DVector::from_element(2, 0.6),
+            derivative_cutoff_hz: 9.0,
+            flow_limit_ml_s: 1.25,
+            volume_min_ml: 0.5,
+            volume_max_ml: 4.5,
+            pressure_max_kpa: 300.0,
+            pressure_min_kpa: -20.0,
+            volume_gain_per_s: 2.5,
+            stale_limit_ticks: 9,
+            overrun_fault_streak: 4,
+            telemetry_capacity: 77,
+            spin_us: 33,
+        }
+    }
+
+    #[test]
+    fn the_field_table_names_every_field_once() {
+        let source = unlike_the_sfa_paper();
+        let mut copy = ControllerConfig::sfa_paper();
+        for (i, spec) in ControllerConfig::FIELDS.iter().enumerate() {
+            let names = ControllerConfig::FIELDS.iter().map(|f| f.name);
+            assert_eq!(
+                names.filter(|n| *n == spec.name).count(),
+                1,
+                "{}",
+                spec.name
+            );
+            let value = source.get(spec.name).expect(spec.name);
+            let kind_matches = matches!(
+                (&value, spec.kind),
+                (FieldValue::Scalar(_), ValueKind::Scalar)
+                    | (FieldValue::Int(_), ValueKind::Int)
+                    | (FieldValue::Vector(_), ValueKind::Vector(_))
+                    | (FieldValue::Matrix(_), ValueKind::Matrix(..))
+            );
+            assert!(kind_matches, "{} is not a {}", spec.name, spec.kind.name());
+            assert_ne!(copy.get(spec.name), Some(value.clone()), "{}", spec.name);
+            copy.set(spec.name, value).unwrap();
+            assert_eq!(ControllerConfig::field(spec.name), Some(spec), "{i}");
+        }
+        assert_eq!(copy, source);
+    }
+
+    #[test]
+    fn set_refuses_unknown_names_other_kinds_and_overflow() {
+        let mut c = ControllerConfig::sfa_paper();
+        let e = c.set("rate", FieldValue::Scalar(1.0)).unwrap_err();
+        assert_eq!(
+            (e.field.as_str(), e.rule.as_str()),
+            ("rate", "unknown configuration field")
+        );
+        let e = c.set("k_v", FieldValue::Scalar(1.0)).unwrap_err();
+        assert_eq!(
+            (e.field.as_str(), e.rule.as_str()),
+            ("k_v", "must be a matrix")
+        );
+        let e = c.set("spin_us", FieldValue::Int(u64::MAX)).unwrap_err();
+        assert_eq!(e.field, "spin_us");
+        assert_eq!(c, ControllerConfig::sfa_paper());
+        assert_eq!(c.get("rate"), None);
+    }
+
+    #[test]
+    fn summaries_show_shape_unit_and_note() {
+        let line = |name| ControllerConfig::field(name).unwrap().summary();
+        assert_eq!(line("rate_hz"), "loop rate (Hz)");
+        assert_eq!(line("k_v"), "stiffness K_V, n x n (kPa/ml)");
+        assert_eq!(line("h"), "actuator-to-Cartesian force map H, m x n");
+        assert_eq!(
+            line("spin_us"),
+            "busy-wait before each deadline (us; 0 = sleep only)"
+        );
+        assert_eq!(
+            line("overrun_fault_streak"),
+            "overruns in a row that latch the fault overrun (0: never)"
+        );
+    }
+
+    #[test]
+    fn paper_configs_by_name() {
+        assert_eq!(
+            ControllerConfig::paper("see").unwrap(),
+            ControllerConfig::see_paper()
+        );
+        assert_eq!(
+            ControllerConfig::paper("sfa").unwrap(),
+            ControllerConfig::sfa_paper()
+        );
+        let e = ControllerConfig::paper("sea").unwrap_err();
+        assert_eq!(e.field, "robot");
+        assert_eq!(e.rule, "must be 'sfa' or 'see'; got \"sea\"");
     }
 }
