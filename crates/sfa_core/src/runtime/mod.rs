@@ -57,6 +57,29 @@ pub enum ClockKind {
     Realtime,
 }
 
+impl ClockKind {
+    /// As Python names it: "virtual" | "realtime".
+    pub fn name(&self) -> &'static str {
+        match self {
+            ClockKind::Virtual => "virtual",
+            ClockKind::Realtime => "realtime",
+        }
+    }
+
+    /// The clock called `name`; the error names the field `clock`.
+    pub fn from_name(name: &str) -> Result<Self, crate::ConfigError> {
+        [ClockKind::Virtual, ClockKind::Realtime]
+            .into_iter()
+            .find(|c| c.name() == name)
+            .ok_or_else(|| {
+                crate::ConfigError::new(
+                    "clock",
+                    format!("must be 'virtual' or 'realtime'; got {name:?}"),
+                )
+            })
+    }
+}
+
 /// What the handle can ask of the loop. `Copy` with fixed arrays: nothing to free in a tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Command {
