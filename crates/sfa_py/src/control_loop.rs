@@ -1,0 +1,350 @@
+//! The running loop (`Loop`), sim commands, stats and the fault list.
+
+use numpy::{PyArray1, PyArrayMethods};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use sfa_core::plant::{Plant, SimCommand};
+use sfa_core::runtime::histogram::Summary;
+use sfa_core::runtime::sched::RealtimeOptions;
+use sfa_core::runtime::telemetry::FieldKind;
+use sfa_core::runtime::{check_config, ClockKind, Command, LoopHandle};
+use sfa_core::Fault;
+
+use crate::config::{config_from_dict, config_to_dict};
+use crate::errors::{config_error, field_error, to_py};
+use crate::plants::{PySerialPlant, PySimPlant};
+use crate::signal_checker;
+
+/// The running loop. Python's `softforce.Controller` wraps this.
+///
+/// Frozen and lock-free on this side: `LoopHandle` is `Sync` and never holds a lock across a
+/// wait, so any Python thread may call any method while another waits in `run_for`. Every call
+/// that can wait (run_for, stop, clear_fault's reconnect, telemetry's copy) detaches from the
+/// interpreter first; the rest read atomics.
+#[pyclass(module = "softforce._core", name = "Loop", frozen)]
+pub(crate) struct PyLoop {
+    handle: LoopHandle,
+}
+
+/// A simulated-environment change from its name and values (N or mm, xyz; ml for "air").
+pub(crate) fn sim_command(py: Python<'_>, kind: &str, values: &[f64]) -> PyResult<SimCommand> {
+    let three = |field: &str| -> PyResult<[f64; 3]> {
+        match values {
+            [x, y, z] if values.iter().all(|v| v.is_finite()) => Ok([*x, *y, *z]),
+            _ => Err(field_error(py, field, "needs 3 finite values (x, y, z)")),
+        }
+    };
+    Ok(match kind {
+        "free" => SimCommand::Free,
+        "clamp" => SimCommand::Clamp,
+        "load" => SimCommand::Load {
+            force_n: three("force_n")?,
+        },
+        "displace" => SimCommand::Displace {
+            offset_mm: three("offset_mm")?,
+        },
+        "air" => match values {
+            [ml] if ml.is_finite() && *ml >= 0.0 => SimCommand::AirVolume { ml: *ml },
+            _ => {
+                return Err(field_error(
+                    py,
+                    "air_volume_ml",
+                    "needs one finite value >= 0",
+                ))
+            }
+        },
+        other => {
+            return Err(field_error(
+                py,
+                "kind",
+                format!("unknown sim command {other:?}"),
+            ))
+        }
+    })
+}
+
+pub(crate) fn summary_dict<'py>(py: Python<'py>, s: &Summary) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("count", s.count)?;
+    d.set_item("mean_ns", s.mean_ns)?;
+    d.set_item("p50_ns", s.p50_ns)?;
+    d.set_item("p99_ns", s.p99_ns)?;
+    d.set_item("p999_ns", s.p999_ns)?;
+    d.set_item("max_ns", s.max_ns)?;
+    Ok(d)
+}
+
+#[pymethods]
+impl PyLoop {
+    /// Validate `config`, take `plant` and start the loop thread.
+    /// clock: "virtual" | "realtime"; realtime: dict of fifo_priority, lock_memory, cpu, require.
+    #[new]
+    #[pyo3(signature = (config, plant, clock="virtual", realtime=None))]
+    fn new(
+        py: Python<'_>,
+        config: &Bound<'_, PyDict>,
+        plant: &Bound<'_, PyAny>,
+        clock: &str,
+        realtime: Option<&Bound<'_, PyDict>>,
+    ) -> PyResult<Self> {
+        let cfg = config_from_dict(config)?;
+        let clock = match clock {
+            "virtual" => ClockKind::Virtual,
+            "realtime" => ClockKind::Realtime,
+            other => {
+                return Err(field_error(
+                    py,
+                    "clock",
+                    format!("must be 'virtual' or 'realtime'; got {other:?}"),
+                ))
+            }
+        };
+        let mut options = RealtimeOptions::default();
+        if let Some(rt) = realtime {
+            if let Some(v) = rt.get_item("fifo_priority")? {
+                options.fifo_priority = v.extract()?;
+            }
+            if let Some(v) = rt.get_item("lock_memory")? {
+                options.lock_memory = v.extract()?;
+            }
+            if let Some(v) = rt.get_item("cpu")? {
+                options.cpu = v.extract()?;
+            }
+            if let Some(v) = rt.get_item("require")? {
+                options.require = v.extract()?;
+            }
+        }
+        // Check the config before taking the plant: a refused config consumes nothing.
+        let plant: Box<dyn Plant> = if let Ok(sim) = plant.cast::<PySimPlant>() {
+            let sim = sim.borrow();
+            check_config(&cfg, sim.channels()).map_err(|e| config_error(py, &e))?;
+            sim.take(py)?
+        } else if let Ok(serial) = plant.cast::<PySerialPlant>() {
+            let serial = serial.borrow();
+            check_config(&cfg, serial.channels).map_err(|e| config_error(py, &e))?;
+            serial.check_device_limits(py, &cfg)?;
+            serial.take(py)?
+        } else {
+            return Err(field_error(
+                py,
+                "plant",
+                "must be a softforce SimPlant or SerialPlant",
+            ));
+        };
+        let handle = py
+            .detach(|| LoopHandle::start(cfg, plant, clock, options))
+            .map_err(|e| to_py(py, e))?;
+        Ok(Self { handle })
+    }
+
+    /// Telemetry record fields: (name, offset, length, "float" | "int").
+    fn fields(&self) -> Vec<(&'static str, usize, usize, &'static str)> {
+        self.handle
+            .layout()
+            .fields()
+            .into_iter()
+            .map(|f| {
+                let kind = match f.kind {
+                    FieldKind::Float => "float",
+                    FieldKind::Int => "int",
+                };
+                (f.name, f.offset, f.len, kind)
+            })
+            .collect()
+    }
+
+    #[getter]
+    fn width(&self) -> usize {
+        self.handle.layout().width()
+    }
+
+    #[getter]
+    fn n(&self) -> usize {
+        self.handle.layout().n
+    }
+
+    #[getter]
+    fn m(&self) -> usize {
+        self.handle.layout().m
+    }
+
+    #[getter]
+    fn simulated(&self) -> bool {
+        self.handle.is_simulated()
+    }
+
+    #[getter]
+    fn running(&self) -> bool {
+        self.handle.is_running()
+    }
+
+    #[getter]
+    fn clock(&self) -> &'static str {
+        match self.handle.clock() {
+            ClockKind::Virtual => "virtual",
+            ClockKind::Realtime => "realtime",
+        }
+    }
+
+    /// The configuration the loop runs with (gains as last set).
+    fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let cfg = py.detach(|| self.handle.config());
+        config_to_dict(py, &cfg)
+    }
+
+    fn set_volume(&self, py: Python<'_>, volume_ml: Vec<f64>) -> PyResult<()> {
+        py.detach(|| self.handle.set_volume(&volume_ml))
+            .map_err(|e| to_py(py, e))
+    }
+
+    fn set_force(&self, py: Python<'_>, force_n: Vec<f64>) -> PyResult<()> {
+        py.detach(|| self.handle.set_force(&force_n))
+            .map_err(|e| to_py(py, e))
+    }
+
+    fn set_flow(&self, py: Python<'_>, flow_ml_s: Vec<f64>) -> PyResult<()> {
+        py.detach(|| self.handle.set_flow(&flow_ml_s))
+            .map_err(|e| to_py(py, e))
+    }
+
+    fn hold(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| self.handle.hold()).map_err(|e| to_py(py, e))
+    }
+
+    fn idle(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| self.handle.idle()).map_err(|e| to_py(py, e))
+    }
+
+    /// E-stop: never blocks (atomics only), so it is safe from any thread and from a Python
+    /// signal handler. The loop latches `estop` at its next tick; a serial link sends STOP now.
+    fn estop(&self) {
+        self.handle.estop();
+    }
+
+    /// Leave the fault; after a link fault on a serial plant, reconnect first (blocks up to the
+    /// handshake timeout, GIL released; raises SerialError naming the port).
+    fn clear_fault(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| self.handle.clear_fault())
+            .map_err(|e| to_py(py, e))
+    }
+
+    fn set_gains(
+        &self,
+        py: Python<'_>,
+        g_p: Vec<f64>,
+        g_i: Vec<f64>,
+        g_d: Vec<f64>,
+    ) -> PyResult<()> {
+        py.detach(|| self.handle.set_gains(&g_p, &g_i, &g_d))
+            .map_err(|e| to_py(py, e))
+    }
+
+    /// A simulated-environment change: kind "free" | "load" | "clamp" | "displace" | "air",
+    /// with `values` (load: force_n[3]; displace: offset_mm[3]; air: [ml]).
+    #[pyo3(signature = (kind, values=Vec::new()))]
+    fn sim(&self, py: Python<'_>, kind: &str, values: Vec<f64>) -> PyResult<()> {
+        let command = sim_command(py, kind, &values)?;
+        py.detach(|| self.handle.sim(command))
+            .map_err(|e| to_py(py, e))
+    }
+
+    /// Virtual clock: run that many seconds of ticks now. Real-time: wait that long.
+    /// Releases the GIL; Ctrl-C cancels the rest and raises KeyboardInterrupt; a stop() from
+    /// another thread ends it within one period and raises ControllerError.
+    fn run_for(&self, py: Python<'_>, seconds: f64) -> PyResult<()> {
+        let mut signal = None;
+        let result = py.detach(|| self.handle.run_for(seconds, signal_checker(&mut signal)));
+        if let Some(e) = signal {
+            return Err(e);
+        }
+        result.map_err(|e| to_py(py, e))
+    }
+
+    /// Every record since the last call, as a float64 array of shape (records, width).
+    fn telemetry<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let width = self.handle.layout().width();
+        let flat = py.detach(|| self.handle.take_telemetry());
+        let rows = flat.len() / width;
+        let array = PyArray1::from_vec(py, flat);
+        Ok(array.reshape([rows, width])?.into_any())
+    }
+
+    /// The fault's name, or None.
+    #[getter]
+    fn fault(&self) -> Option<&'static str> {
+        self.handle.fault().map(|f| f.name())
+    }
+
+    /// Why the loop thread died (fault internal_error), or None.
+    #[getter]
+    fn panic_message(&self) -> Option<String> {
+        self.handle.panic_message().map(str::to_string)
+    }
+
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let s = self.handle.stats();
+        let d = PyDict::new(py);
+        d.set_item("ticks", s.ticks)?;
+        d.set_item("overruns", s.overruns)?;
+        d.set_item("skipped", s.skipped)?;
+        d.set_item("stale", s.stale)?;
+        d.set_item("telemetry_dropped", s.telemetry_dropped)?;
+        d.set_item("commands", s.commands)?;
+        d.set_item("elapsed_s", s.elapsed_s)?;
+        d.set_item("lateness", summary_dict(py, &s.lateness)?)?;
+        d.set_item("compute", summary_dict(py, &s.compute)?)?;
+        d.set_item("fault", s.fault.map(|f| f.name()))?;
+        d.set_item(
+            "mode",
+            ["idle", "volume", "force", "flow"][usize::from(s.mode.min(3))],
+        )?;
+        match s.realtime {
+            Some(r) => {
+                let rt = PyDict::new(py);
+                rt.set_item("timer_slack_ns", r.timer_slack_ns)?;
+                rt.set_item("fifo_priority", r.fifo_priority)?;
+                rt.set_item("io_fifo_priority", r.io_fifo_priority)?;
+                rt.set_item("memory_locked", r.memory_locked)?;
+                rt.set_item("cpu", r.cpu)?;
+                rt.set_item("refused", r.refused)?;
+                d.set_item("realtime", rt)?;
+            }
+            None => d.set_item("realtime", py.None())?,
+        }
+        if let Some(link) = s.link {
+            d.set_item("frames_ok", link.frames_ok)?;
+            d.set_item("frames_bad", link.frames_bad)?;
+            d.set_item("link_timeouts", s.link_timeouts)?;
+            d.set_item("rtt_median_us", link.rtt_median_us)?;
+            d.set_item("rtt_p99_us", link.rtt_p99_us)?;
+        }
+        Ok(d)
+    }
+
+    /// Stop the loop (pumps to zero flow) and join its thread, from any thread; telemetry
+    /// stays readable.
+    fn stop(&self, py: Python<'_>) {
+        py.detach(|| self.handle.stop());
+    }
+
+    /// Test hook: the loop thread panics at its next tick boundary.
+    fn _inject_panic(&self, py: Python<'_>) -> PyResult<()> {
+        self.handle
+            .send(Command::InjectPanic)
+            .map_err(|e| to_py(py, e))
+    }
+
+    /// Test hook: the next tick overruns by `periods` periods (virtual clock: that many slots
+    /// are skipped, deterministically; real-time: the tick busy-waits that long).
+    fn _inject_stall(&self, py: Python<'_>, periods: u32) -> PyResult<()> {
+        self.handle
+            .send(Command::InjectStall { periods })
+            .map_err(|e| to_py(py, e))
+    }
+}
+
+/// Every fault's (code, name), from the one list in sfa_core.
+pub(crate) fn fault_names() -> Vec<(u8, &'static str)> {
+    Fault::ALL.iter().map(|f| (*f as u8, f.name())).collect()
+}

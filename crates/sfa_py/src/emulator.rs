@@ -1,0 +1,296 @@
+//! The device emulator (`Emulator`): the simulated robot served over the serial protocol.
+
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use serialport::SerialPort;
+
+use sfa_core::plant::Plant;
+use sfa_sim::emulator::{
+    Bench, Emulator as CoreEmulator, EmulatorControl, EmulatorOptions, EmulatorStats,
+};
+
+use crate::control_loop::sim_command;
+use crate::errors::{config_error, field_error, to_py, ControllerError, SerialError};
+use crate::plants::PySimPlant;
+use crate::{guard, signal_checker};
+
+/// The simulated robot behind the serial protocol: a pump controller without pumps.
+/// Serves on a port path, or on a fresh pseudo-terminal pair (`start_pty`).
+#[pyclass(module = "softforce._core", name = "Emulator")]
+pub(crate) struct PyEmulator {
+    plant: Mutex<Option<Box<dyn Plant>>>,
+    options: EmulatorOptions,
+    /// Stop, reset and cut requests to the serving thread.
+    control: Arc<EmulatorControl>,
+    stats: Mutex<Option<Arc<EmulatorStats>>>,
+    bench: Mutex<Option<Arc<Bench>>>,
+    thread: Mutex<Option<JoinHandle<()>>>,
+    path: Mutex<Option<String>>,
+}
+
+pub(crate) fn emulator_error(e: impl std::fmt::Display, port: &str) -> PyErr {
+    SerialError::new_err(format!("serial port {port}: {e}"))
+}
+
+#[pymethods]
+impl PyEmulator {
+    /// `plant`: the SimPlant it serves (consumed). Device limits follow the config defaults:
+    /// 0..volume_max_ml, flow 5 ml/s, pressure 800 kPa.
+    #[new]
+    #[pyo3(signature = (plant, sample_rate_hz=250, watchdog_ms=100, volume_max_ml=5.0,
+                        pressure_max_kpa=800.0, corrupt_every_n_frames=0))]
+    fn new(
+        py: Python<'_>,
+        plant: &Bound<'_, PySimPlant>,
+        sample_rate_hz: u16,
+        watchdog_ms: u16,
+        volume_max_ml: f64,
+        pressure_max_kpa: f64,
+        corrupt_every_n_frames: u32,
+    ) -> PyResult<Self> {
+        let options = EmulatorOptions {
+            sample_rate_hz,
+            watchdog_ms,
+            volume_max_ml,
+            pressure_max_kpa,
+            corrupt_every_n_frames,
+            ..EmulatorOptions::default()
+        };
+        options.validate().map_err(|e| config_error(py, &e))?;
+        Ok(Self {
+            plant: Mutex::new(Some(plant.borrow().take(py)?)),
+            options,
+            control: Arc::new(EmulatorControl::new()),
+            stats: Mutex::new(None),
+            bench: Mutex::new(None),
+            thread: Mutex::new(None),
+            path: Mutex::new(None),
+        })
+    }
+
+    /// Serve on a new pseudo-terminal pair in a background thread; returns the path of the
+    /// end a host opens (e.g. /dev/pts/5).
+    fn start_pty(&self, py: Python<'_>) -> PyResult<String> {
+        let (master, slave) =
+            serialport::TTYPort::pair().map_err(|e| emulator_error(e, "pty pair"))?;
+        let path = slave
+            .name()
+            .ok_or_else(|| emulator_error("the pty has no name", "pty pair"))?;
+        // Keep the slave end open for the emulator's lifetime: with no open slave, reads on the
+        // master fail and a host opening the path late would miss nothing but the first frames.
+        self.spawn(py, Box::new(master), Some(Box::new(slave)), path.clone())?;
+        Ok(path)
+    }
+
+    /// Serve on `path` in a background thread.
+    #[pyo3(signature = (path, baudrate=115200))]
+    fn start(&self, py: Python<'_>, path: &str, baudrate: u32) -> PyResult<()> {
+        let port = serialport::new(path, baudrate)
+            .timeout(Duration::from_millis(1))
+            .open()
+            .map_err(|e| emulator_error(e, path))?;
+        self.spawn(py, port, None, path.to_string())
+    }
+
+    /// Serve on `path` until Ctrl-C (the GIL is released meanwhile).
+    #[pyo3(signature = (path, baudrate=115200))]
+    fn serve(&self, py: Python<'_>, path: &str, baudrate: u32) -> PyResult<()> {
+        self.start(py, path, baudrate)?;
+        let mut signal = None;
+        py.detach(|| {
+            let mut keep_going = signal_checker(&mut signal);
+            while keep_going() && Python::attach(|py| self.running(py)) {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        });
+        self.stop(py);
+        match signal {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// Stop serving and join the thread (the port closes: a host sees the link drop).
+    fn stop(&self, py: Python<'_>) {
+        self.control.stop();
+        let thread = guard(py, &self.thread).take();
+        if let Some(t) = thread {
+            py.detach(|| {
+                let _ = t.join();
+            });
+        }
+    }
+
+    #[getter]
+    fn path(&self, py: Python<'_>) -> Option<String> {
+        guard(py, &self.path).clone()
+    }
+
+    #[getter]
+    fn running(&self, py: Python<'_>) -> bool {
+        guard(py, &self.thread)
+            .as_ref()
+            .is_some_and(|t| !t.is_finished())
+    }
+
+    /// Change the simulated environment (the lab, outside the protocol): kind "free" | "load" |
+    /// "clamp" | "displace" | "air", values as for Loop.sim.
+    #[pyo3(signature = (kind, values=Vec::new()))]
+    fn sim(&self, py: Python<'_>, kind: &str, values: Vec<f64>) -> PyResult<()> {
+        let command = sim_command(py, kind, &values)?;
+        self.serving_bench(py)?.send(command);
+        Ok(())
+    }
+
+    /// Reboot the emulated pump controller; the robot keeps its state. Returns once the device
+    /// has rebooted (within a device period): unarmed, silent until the next HELLO, its clock
+    /// and volume counters from 0.
+    fn reset(&self, py: Python<'_>) -> PyResult<()> {
+        let stats = self.serving_stats(py)?;
+        let before = stats.snapshot().resets;
+        self.control.reset();
+        let rebooted = py.detach(|| {
+            let deadline = std::time::Instant::now() + RESET_TIMEOUT;
+            while stats.snapshot().resets == before {
+                if std::time::Instant::now() > deadline {
+                    return false;
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            true
+        });
+        if rebooted {
+            Ok(())
+        } else {
+            Err(ControllerError::new_err(format!(
+                "the emulator did not reboot within {} s",
+                RESET_TIMEOUT.as_secs_f64()
+            )))
+        }
+    }
+
+    /// Behave as if the cable were cut for `seconds` from now (returns at once): the device
+    /// discards what it receives and sends nothing; its physics and watchdog run on.
+    fn cut(&self, py: Python<'_>, seconds: f64) -> PyResult<()> {
+        if !(seconds.is_finite() && seconds > 0.0) {
+            return Err(field_error(py, "seconds", "must be a finite number > 0"));
+        }
+        let duration = Duration::try_from_secs_f64(seconds)
+            .map_err(|_| field_error(py, "seconds", "is too long for a duration"))?;
+        self.serving_stats(py)?;
+        self.control.cut(duration);
+        Ok(())
+    }
+
+    /// Stall (`on`) or free the motor of pump `channel` (0-based): it stops and the device sets
+    /// the STALL flag in its SAMPLEs until freed.
+    #[pyo3(signature = (channel, on=true))]
+    fn stall(&self, py: Python<'_>, channel: i64, on: bool) -> PyResult<()> {
+        let bench = self.serving_bench(py)?;
+        // a negative channel is out of range like any other; the bench names the range
+        let channel = usize::try_from(channel).unwrap_or(usize::MAX);
+        bench.stall(channel, on).map_err(|e| config_error(py, &e))
+    }
+
+    /// The lab's readings: the simulated force sensor (N) and the flow each of the robot's
+    /// pumps is driven at (ml/s, one per channel). Empty lists before the emulator serves.
+    fn bench_readings(&self, py: Python<'_>) -> (Vec<f64>, Vec<f64>) {
+        match guard(py, &self.bench).as_ref() {
+            Some(bench) => {
+                let r = bench.readings();
+                (r.force_true_n.to_vec(), r.pump_flows_ml_s().to_vec())
+            }
+            None => (Vec::new(), Vec::new()),
+        }
+    }
+
+    /// Device-side counters: frames_ok, frames_bad, commands_applied, watchdog_trips, ...
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        if let Some(stats) = guard(py, &self.stats).as_ref() {
+            let s = stats.snapshot();
+            d.set_item("frames_ok", s.frames_ok)?;
+            d.set_item("frames_bad", s.frames_bad)?;
+            d.set_item("commands_applied", s.commands_applied)?;
+            d.set_item("commands_refused", s.commands_refused)?;
+            d.set_item("watchdog_trips", s.watchdog_trips)?;
+            d.set_item("samples_sent", s.samples_sent)?;
+            d.set_item("frames_corrupted", s.frames_corrupted)?;
+            d.set_item("write_errors", s.write_errors)?;
+            d.set_item("read_errors", s.read_errors)?;
+            d.set_item("skipped_periods", s.skipped_periods)?;
+            d.set_item("fifo_priority", s.fifo_priority)?;
+            d.set_item("resets", s.resets)?;
+            d.set_item("cut_bytes_dropped", s.cut_bytes_dropped)?;
+            d.set_item("cut_frames_dropped", s.cut_frames_dropped)?;
+        }
+        Ok(d)
+    }
+}
+
+/// Longest wait of `Emulator.reset()` for the serving thread to reboot the device.
+pub(crate) const RESET_TIMEOUT: Duration = Duration::from_secs(1);
+
+impl PyEmulator {
+    fn not_serving() -> PyErr {
+        ControllerError::new_err("the emulator is not serving (start it first)")
+    }
+
+    /// The bench of the serving emulator.
+    fn serving_bench(&self, py: Python<'_>) -> PyResult<Arc<Bench>> {
+        if !self.running(py) {
+            return Err(Self::not_serving());
+        }
+        let bench = guard(py, &self.bench);
+        bench.as_ref().map(Arc::clone).ok_or_else(Self::not_serving)
+    }
+
+    /// The counters of the serving emulator.
+    fn serving_stats(&self, py: Python<'_>) -> PyResult<Arc<EmulatorStats>> {
+        if !self.running(py) {
+            return Err(Self::not_serving());
+        }
+        let stats = guard(py, &self.stats);
+        stats.as_ref().map(Arc::clone).ok_or_else(Self::not_serving)
+    }
+
+    fn spawn(
+        &self,
+        py: Python<'_>,
+        port: Box<dyn serialport::SerialPort>,
+        keep_open: Option<Box<dyn serialport::SerialPort>>,
+        path: String,
+    ) -> PyResult<()> {
+        let plant = guard(py, &self.plant)
+            .take()
+            .ok_or_else(|| ControllerError::new_err("this Emulator was already started"))?;
+        let mut emulator =
+            CoreEmulator::with_control(plant, self.options.clone(), Arc::clone(&self.control))
+                .map_err(|e| to_py(py, e))?;
+        *guard(py, &self.stats) = Some(emulator.stats());
+        *guard(py, &self.bench) = Some(emulator.bench());
+        let thread = std::thread::Builder::new()
+            .name("sfa-emulator".into())
+            .spawn(move || {
+                let _keep_open = keep_open;
+                let _ = emulator.serve(port);
+            })
+            .map_err(|e| ControllerError::new_err(e.to_string()))?;
+        *guard(py, &self.thread) = Some(thread);
+        *guard(py, &self.path) = Some(path);
+        Ok(())
+    }
+}
+
+impl Drop for PyEmulator {
+    fn drop(&mut self) {
+        self.control.stop();
+        if let Some(t) = self.thread.get_mut().ok().and_then(|t| t.take()) {
+            let _ = t.join();
+        }
+    }
+}

@@ -1,0 +1,282 @@
+//! The plants a Loop drives: the simulated robot (`SimPlant`) and serial pumps (`SerialPlant`).
+
+use std::sync::Mutex;
+
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use sfa_core::control::ControllerConfig;
+use sfa_core::plant::serial::{SerialOptions, SerialPlant as CoreSerialPlant};
+use sfa_core::plant::Plant;
+use sfa_sim::rng::Rng;
+use sfa_sim::robot::{SimParams, SimPlant as CoreSimPlant};
+
+use crate::config::matrix_to_list;
+use crate::errors::{config_error, field_error, to_py, ControllerError};
+use crate::guard;
+
+/// A simulated robot. Consumed by the Controller that drives it.
+#[pyclass(module = "softforce._core", name = "SimPlant")]
+pub(crate) struct PySimPlant {
+    kind: String,
+    seed: u64,
+    params: SimParams,
+    plant: Mutex<Option<CoreSimPlant>>,
+}
+
+pub(crate) fn params_for(py: Python<'_>, kind: &str) -> PyResult<SimParams> {
+    match kind {
+        "sfa" => Ok(SimParams::sfa()),
+        "see" => Ok(SimParams::see()),
+        other => Err(field_error(
+            py,
+            "kind",
+            format!("must be 'sfa' or 'see'; got {other:?}"),
+        )),
+    }
+}
+
+#[pymethods]
+impl PySimPlant {
+    /// kind: "sfa" | "see"; variation: draw every physical parameter uniformly within
+    /// +/- variation of its default (seeded); overrides: parameter name -> value(s).
+    #[new]
+    #[pyo3(signature = (kind, seed=0, variation=0.0, overrides=None))]
+    fn new(
+        py: Python<'_>,
+        kind: &str,
+        seed: u64,
+        variation: f64,
+        overrides: Option<&Bound<'_, PyDict>>,
+    ) -> PyResult<Self> {
+        let mut params = params_for(py, kind)?;
+        if !(variation.is_finite() && (0.0..1.0).contains(&variation)) {
+            return Err(field_error(
+                py,
+                "variation",
+                format!("must be in [0, 1); got {variation}"),
+            ));
+        }
+        if variation > 0.0 {
+            // A separate stream from the plant's noise, so variation does not shift the noise.
+            let mut rng = Rng::new(seed ^ 0x005E_ED0F_5A11);
+            params.vary(&mut rng, variation);
+        }
+        if let Some(overrides) = overrides {
+            for (name, value) in overrides.iter() {
+                let name: String = name.extract()?;
+                let values: Vec<f64> = match value.extract::<f64>() {
+                    Ok(x) => vec![x],
+                    Err(_) => value.extract().map_err(|_| {
+                        field_error(py, &name, "must be a number or a sequence of numbers")
+                    })?,
+                };
+                params
+                    .set(&name, &values)
+                    .map_err(|e| config_error(py, &e))?;
+            }
+        }
+        let plant = CoreSimPlant::new(params.clone(), seed).map_err(|e| config_error(py, &e))?;
+        Ok(Self {
+            kind: kind.to_string(),
+            seed,
+            params,
+            plant: Mutex::new(Some(plant)),
+        })
+    }
+
+    #[getter]
+    fn kind(&self) -> &str {
+        &self.kind
+    }
+
+    #[getter]
+    fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    /// Number of actuators (pump channels).
+    #[getter]
+    pub(crate) fn channels(&self) -> usize {
+        self.params.n()
+    }
+
+    /// True while no Controller has taken this plant.
+    #[getter]
+    fn available(&self, py: Python<'_>) -> bool {
+        guard(py, &self.plant).is_some()
+    }
+
+    /// Every parameter with its value(s).
+    fn params<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for name in SimParams::names() {
+            if let Some(v) = self.params.get(name) {
+                if v.len() == 1 {
+                    d.set_item(*name, v[0])?;
+                } else {
+                    d.set_item(*name, v)?;
+                }
+            }
+        }
+        Ok(d)
+    }
+
+    /// The linear model this plant implies (k_v, p0, a, a_per_actuator, h, d_v), computed from
+    /// the plant's own physics at `volume_ml` (default 3.0 ml per actuator).
+    #[pyo3(signature = (volume_ml=None))]
+    fn linearised<'py>(
+        &self,
+        py: Python<'py>,
+        volume_ml: Option<Vec<f64>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let plant =
+            CoreSimPlant::new(self.params.clone(), self.seed).map_err(|e| config_error(py, &e))?;
+        let lin = match volume_ml {
+            Some(v) => {
+                if v.len() != plant.channels() {
+                    return Err(field_error(
+                        py,
+                        "volume_ml",
+                        format!("needs {} values; got {}", plant.channels(), v.len()),
+                    ));
+                }
+                plant.linearised_at(&v).map_err(|e| config_error(py, &e))?
+            }
+            None => plant.linearised(),
+        };
+        let d = PyDict::new(py);
+        d.set_item("k_v", matrix_to_list(py, &lin.k_v)?)?;
+        d.set_item("p0", lin.p0.as_slice())?;
+        d.set_item("a", lin.a)?;
+        d.set_item("a_per_actuator", lin.a_per_actuator.as_slice())?;
+        d.set_item("h", matrix_to_list(py, &lin.h)?)?;
+        d.set_item("d_v", matrix_to_list(py, &lin.d_v)?)?;
+        Ok(d)
+    }
+
+    /// Names of every parameter that can be overridden.
+    #[staticmethod]
+    fn param_names() -> Vec<&'static str> {
+        SimParams::names().to_vec()
+    }
+}
+
+impl PySimPlant {
+    pub(crate) fn take(&self, py: Python<'_>) -> PyResult<Box<dyn Plant>> {
+        take_plant(
+            py,
+            &self.plant,
+            "this SimPlant already drives a Controller; make a new SimPlant",
+        )
+    }
+}
+
+/// Move the plant out of its Python wrapper (a plant drives one Controller or Emulator).
+pub(crate) fn take_plant<P: Plant + 'static>(
+    py: Python<'_>,
+    slot: &Mutex<Option<P>>,
+    already_taken: &str,
+) -> PyResult<Box<dyn Plant>> {
+    guard(py, slot)
+        .take()
+        .map(|p| Box::new(p) as Box<dyn Plant>)
+        .ok_or_else(|| ControllerError::new_err(already_taken.to_string()))
+}
+
+/// Pump controller on a serial port, speaking the protocol of docs/protocol.md. Opening it
+/// performs the HELLO handshake and sets the device watchdog. Consumed by one Controller.
+#[pyclass(module = "softforce._core", name = "SerialPlant")]
+pub(crate) struct PySerialPlant {
+    port: String,
+    pub(crate) channels: usize,
+    plant: Mutex<Option<CoreSerialPlant>>,
+}
+
+#[pymethods]
+impl PySerialPlant {
+    #[new]
+    #[pyo3(signature = (port, baudrate=115200, channels=3, watchdog_ms=100, link_timeout_periods=10))]
+    fn new(
+        py: Python<'_>,
+        port: &str,
+        baudrate: u32,
+        channels: usize,
+        watchdog_ms: u16,
+        link_timeout_periods: u32,
+    ) -> PyResult<Self> {
+        let options = SerialOptions {
+            watchdog_ms,
+            link_timeout_periods,
+            ..SerialOptions::default()
+        };
+        let port_name = port.to_string();
+        let plant = py
+            .detach(|| CoreSerialPlant::open(&port_name, baudrate, channels, options))
+            .map_err(|e| to_py(py, e))?;
+        Ok(Self {
+            port: port.to_string(),
+            channels,
+            plant: Mutex::new(Some(plant)),
+        })
+    }
+
+    #[getter]
+    fn port(&self) -> &str {
+        &self.port
+    }
+
+    #[getter]
+    fn channels(&self) -> usize {
+        self.channels
+    }
+
+    #[getter]
+    fn available(&self, py: Python<'_>) -> bool {
+        guard(py, &self.plant).is_some()
+    }
+
+    /// What the device said in its HELLO reply (None once a Controller has taken the plant).
+    fn hello<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
+        let slot = guard(py, &self.plant);
+        let Some(plant) = slot.as_ref() else {
+            return Ok(None);
+        };
+        let h = plant.hello();
+        let d = PyDict::new(py);
+        d.set_item("protocol_version", h.protocol_version)?;
+        d.set_item("channels", h.channels)?;
+        d.set_item("sample_rate_hz", h.sample_rate_hz)?;
+        d.set_item("watchdog_ms", h.watchdog_ms)?;
+        d.set_item("pressure_max_kpa", f64::from(h.pressure_max_hpa) / 10.0)?;
+        d.set_item("volume_min_ml", f64::from(h.volume_min_nl) * 1e-6)?;
+        d.set_item("volume_max_ml", f64::from(h.volume_max_nl) * 1e-6)?;
+        d.set_item("flow_max_ml_s", f64::from(h.flow_max_ul_s) * 1e-3)?;
+        Ok(Some(d))
+    }
+}
+
+impl PySerialPlant {
+    pub(crate) fn take(&self, py: Python<'_>) -> PyResult<Box<dyn Plant>> {
+        take_plant(
+            py,
+            &self.plant,
+            "this SerialPlant already drives a Controller; open the port again",
+        )
+    }
+}
+
+impl PySerialPlant {
+    /// The device's HELLO limits against `cfg`, before the plant is taken (a refused config
+    /// consumes nothing).
+    pub(crate) fn check_device_limits(
+        &self,
+        py: Python<'_>,
+        cfg: &ControllerConfig,
+    ) -> PyResult<()> {
+        match guard(py, &self.plant).as_ref() {
+            Some(plant) => plant.check_config(cfg).map_err(|e| config_error(py, &e)),
+            None => Ok(()), // already taken: take() says so
+        }
+    }
+}
