@@ -1,5 +1,5 @@
 # Type stubs for the Rust extension module softforce._core (hand-written; keep in step with
-# crates/sfa_py/src/lib.rs).
+# crates/sfa_py/src/*.rs).
 from typing import Any
 
 import numpy as np
@@ -17,12 +17,25 @@ class ControllerError(SoftforceError): ...
 class RealtimeError(ControllerError): ...
 class StoppedError(ControllerError): ...
 
+# The codes and field lists, each defined once in sfa_core:
+# (code, name) of every fault (codes 1..) and every mode (codes 0..).
 FAULTS: list[tuple[int, str]]
+MODES: list[tuple[int, str]]
+# (name, bit, meaning) of every bit of the telemetry `flags` field.
+FLAGS: list[tuple[str, int, str]]
+# (name, "float" | "int", size "1" | "n" | "m", unit) of every telemetry field, in record order.
+TELEMETRY_FIELDS: list[tuple[str, str, str, str]]
+# (name, "scalar" | "int" | "vector" | "matrix", shape e.g. "n" or "m x n", unit, description)
+# of every ControllerConfig field, in order.
+CONFIG_FIELDS: list[tuple[str, str, str, str, str]]
 
 class SerialError(SoftforceError): ...
 
 def paper_config(robot: str) -> dict[str, Any]: ...
 def validate_config(cfg: dict[str, Any]) -> None: ...
+def h_from_geometry(
+    azimuth_deg: list[float], incline_deg: list[float], axes: str
+) -> list[list[float]]: ...
 
 class SimPlant:
     def __init__(

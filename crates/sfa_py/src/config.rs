@@ -4,7 +4,8 @@ use nalgebra::{DMatrix, DVector};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-use sfa_core::control::ControllerConfig;
+use sfa_core::control::config::{FieldValue, ValueKind};
+use sfa_core::control::{geometry, ControllerConfig};
 
 use crate::errors::{config_error, field_error};
 
@@ -47,67 +48,36 @@ pub(crate) fn get_matrix(d: &Bound<'_, PyDict>, key: &str) -> PyResult<DMatrix<f
     Ok(DMatrix::from_fn(rows.len(), ncols, |i, j| rows[i][j]))
 }
 
+/// A configuration from a dict holding every field of `ControllerConfig::FIELDS` and no other.
 pub(crate) fn config_from_dict(d: &Bound<'_, PyDict>) -> PyResult<ControllerConfig> {
-    let known = config_keys();
+    let py = d.py();
+    let known = || ControllerConfig::FIELDS.iter().map(|f| f.name);
     for key in d.keys() {
         let key: String = key.extract()?;
-        if !known.contains(&key.as_str()) {
+        if !known().any(|name| name == key) {
             return Err(field_error(
-                d.py(),
+                py,
                 &key,
-                format!("unknown configuration field; known: {}", known.join(", ")),
+                format!(
+                    "unknown configuration field; known: {}",
+                    known().collect::<Vec<_>>().join(", ")
+                ),
             ));
         }
     }
-    Ok(ControllerConfig {
-        rate_hz: get_f64(d, "rate_hz")?,
-        ema_cutoff_hz: get_f64(d, "ema_cutoff_hz")?,
-        k_v: get_matrix(d, "k_v")?,
-        p0: get_vector(d, "p0")?,
-        d_v: get_matrix(d, "d_v")?,
-        a: get_f64(d, "a")?,
-        h: get_matrix(d, "h")?,
-        g_p: get_vector(d, "g_p")?,
-        g_i: get_vector(d, "g_i")?,
-        g_d: get_vector(d, "g_d")?,
-        derivative_cutoff_hz: get_f64(d, "derivative_cutoff_hz")?,
-        flow_limit_ml_s: get_f64(d, "flow_limit_ml_s")?,
-        volume_min_ml: get_f64(d, "volume_min_ml")?,
-        volume_max_ml: get_f64(d, "volume_max_ml")?,
-        pressure_max_kpa: get_f64(d, "pressure_max_kpa")?,
-        pressure_min_kpa: get_f64(d, "pressure_min_kpa")?,
-        volume_gain_per_s: get_f64(d, "volume_gain_per_s")?,
-        stale_limit_ticks: get_u32(d, "stale_limit_ticks")?,
-        overrun_fault_streak: get_u32(d, "overrun_fault_streak")?,
-        telemetry_capacity: get_u32(d, "telemetry_capacity")? as usize,
-        spin_us: get_u32(d, "spin_us")?,
-    })
-}
-
-pub(crate) fn config_keys() -> [&'static str; 21] {
-    [
-        "rate_hz",
-        "ema_cutoff_hz",
-        "k_v",
-        "p0",
-        "d_v",
-        "a",
-        "h",
-        "g_p",
-        "g_i",
-        "g_d",
-        "derivative_cutoff_hz",
-        "flow_limit_ml_s",
-        "volume_min_ml",
-        "volume_max_ml",
-        "pressure_max_kpa",
-        "pressure_min_kpa",
-        "volume_gain_per_s",
-        "stale_limit_ticks",
-        "overrun_fault_streak",
-        "telemetry_capacity",
-        "spin_us",
-    ]
+    // Every field is set below (a missing one is an error): the base only gives the struct.
+    let mut cfg = ControllerConfig::sfa_paper();
+    for field in ControllerConfig::FIELDS {
+        let name = field.name;
+        let value = match field.kind {
+            ValueKind::Scalar => FieldValue::Scalar(get_f64(d, name)?),
+            ValueKind::Int => FieldValue::Int(u64::from(get_u32(d, name)?)),
+            ValueKind::Vector(_) => FieldValue::Vector(get_vector(d, name)?),
+            ValueKind::Matrix(..) => FieldValue::Matrix(get_matrix(d, name)?),
+        };
+        cfg.set(name, value).map_err(|e| config_error(py, &e))?;
+    }
+    Ok(cfg)
 }
 
 pub(crate) fn matrix_to_list<'py>(
@@ -118,49 +88,36 @@ pub(crate) fn matrix_to_list<'py>(
     PyList::new(py, rows)
 }
 
+/// Every field of `ControllerConfig::FIELDS` as a plain Python value (lists for arrays).
 pub(crate) fn config_to_dict<'py>(
     py: Python<'py>,
     c: &ControllerConfig,
 ) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
-    d.set_item("rate_hz", c.rate_hz)?;
-    d.set_item("ema_cutoff_hz", c.ema_cutoff_hz)?;
-    d.set_item("k_v", matrix_to_list(py, &c.k_v)?)?;
-    d.set_item("p0", c.p0.as_slice())?;
-    d.set_item("d_v", matrix_to_list(py, &c.d_v)?)?;
-    d.set_item("a", c.a)?;
-    d.set_item("h", matrix_to_list(py, &c.h)?)?;
-    d.set_item("g_p", c.g_p.as_slice())?;
-    d.set_item("g_i", c.g_i.as_slice())?;
-    d.set_item("g_d", c.g_d.as_slice())?;
-    d.set_item("derivative_cutoff_hz", c.derivative_cutoff_hz)?;
-    d.set_item("flow_limit_ml_s", c.flow_limit_ml_s)?;
-    d.set_item("volume_min_ml", c.volume_min_ml)?;
-    d.set_item("volume_max_ml", c.volume_max_ml)?;
-    d.set_item("pressure_max_kpa", c.pressure_max_kpa)?;
-    d.set_item("pressure_min_kpa", c.pressure_min_kpa)?;
-    d.set_item("volume_gain_per_s", c.volume_gain_per_s)?;
-    d.set_item("stale_limit_ticks", c.stale_limit_ticks)?;
-    d.set_item("overrun_fault_streak", c.overrun_fault_streak)?;
-    d.set_item("telemetry_capacity", c.telemetry_capacity)?;
-    d.set_item("spin_us", c.spin_us)?;
+    for field in ControllerConfig::FIELDS {
+        match c.get(field.name).expect("every name in FIELDS has a value") {
+            FieldValue::Scalar(x) => d.set_item(field.name, x)?,
+            FieldValue::Int(i) => d.set_item(field.name, i)?,
+            FieldValue::Vector(v) => d.set_item(field.name, v.as_slice())?,
+            FieldValue::Matrix(m) => d.set_item(field.name, matrix_to_list(py, &m)?)?,
+        }
+    }
     Ok(d)
+}
+
+/// Every configuration field as (name, kind, shape, unit, description), from the one table in
+/// sfa_core; kind "scalar" | "int" | "vector" | "matrix", shape e.g. "n" or "m x n".
+pub(crate) fn config_fields() -> Vec<(&'static str, &'static str, String, &'static str, String)> {
+    ControllerConfig::FIELDS
+        .iter()
+        .map(|f| (f.name, f.kind.name(), f.kind.shape(), f.unit, f.summary()))
+        .collect()
 }
 
 /// The paper's configuration for "sfa" or "see", as a dict of fields.
 #[pyfunction]
 pub(crate) fn paper_config<'py>(py: Python<'py>, robot: &str) -> PyResult<Bound<'py, PyDict>> {
-    let cfg = match robot {
-        "sfa" => ControllerConfig::sfa_paper(),
-        "see" => ControllerConfig::see_paper(),
-        other => {
-            return Err(field_error(
-                py,
-                "robot",
-                format!("must be 'sfa' or 'see'; got {other:?}"),
-            ))
-        }
-    };
+    let cfg = ControllerConfig::paper(robot).map_err(|e| config_error(py, &e))?;
     config_to_dict(py, &cfg)
 }
 
@@ -170,4 +127,19 @@ pub(crate) fn validate_config(py: Python<'_>, cfg: &Bound<'_, PyDict>) -> PyResu
     config_from_dict(cfg)?
         .validate()
         .map_err(|e| config_error(py, &e))
+}
+
+/// H (m x n, as rows) from the actuator axes: column i is the unit axis of actuator i at
+/// `azimuth_deg[i]` about z, inclined `incline_deg[i]` from z (one value applies to all),
+/// restricted to the rows of `axes` ("xyz" for the SEE, "z" for the single SFA).
+#[pyfunction]
+pub(crate) fn h_from_geometry<'py>(
+    py: Python<'py>,
+    azimuth_deg: Vec<f64>,
+    incline_deg: Vec<f64>,
+    axes: &str,
+) -> PyResult<Bound<'py, PyList>> {
+    let h = geometry::h_from_geometry(&azimuth_deg, &incline_deg, axes)
+        .map_err(|e| config_error(py, &e))?;
+    matrix_to_list(py, &h)
 }

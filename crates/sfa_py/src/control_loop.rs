@@ -7,9 +7,9 @@ use pyo3::types::PyDict;
 use sfa_core::plant::{Plant, SimCommand};
 use sfa_core::runtime::histogram::Summary;
 use sfa_core::runtime::sched::RealtimeOptions;
-use sfa_core::runtime::telemetry::FieldKind;
+use sfa_core::runtime::telemetry::{self, flags};
 use sfa_core::runtime::{check_config, ClockKind, Command, LoopHandle};
-use sfa_core::Fault;
+use sfa_core::{Fault, Mode};
 
 use crate::config::{config_from_dict, config_to_dict};
 use crate::errors::{config_error, field_error, to_py};
@@ -29,39 +29,7 @@ pub(crate) struct PyLoop {
 
 /// A simulated-environment change from its name and values (N or mm, xyz; ml for "air").
 pub(crate) fn sim_command(py: Python<'_>, kind: &str, values: &[f64]) -> PyResult<SimCommand> {
-    let three = |field: &str| -> PyResult<[f64; 3]> {
-        match values {
-            [x, y, z] if values.iter().all(|v| v.is_finite()) => Ok([*x, *y, *z]),
-            _ => Err(field_error(py, field, "needs 3 finite values (x, y, z)")),
-        }
-    };
-    Ok(match kind {
-        "free" => SimCommand::Free,
-        "clamp" => SimCommand::Clamp,
-        "load" => SimCommand::Load {
-            force_n: three("force_n")?,
-        },
-        "displace" => SimCommand::Displace {
-            offset_mm: three("offset_mm")?,
-        },
-        "air" => match values {
-            [ml] if ml.is_finite() && *ml >= 0.0 => SimCommand::AirVolume { ml: *ml },
-            _ => {
-                return Err(field_error(
-                    py,
-                    "air_volume_ml",
-                    "needs one finite value >= 0",
-                ))
-            }
-        },
-        other => {
-            return Err(field_error(
-                py,
-                "kind",
-                format!("unknown sim command {other:?}"),
-            ))
-        }
-    })
+    SimCommand::from_name(kind, values).map_err(|e| config_error(py, &e))
 }
 
 pub(crate) fn summary_dict<'py>(py: Python<'py>, s: &Summary) -> PyResult<Bound<'py, PyDict>> {
@@ -89,17 +57,7 @@ impl PyLoop {
         realtime: Option<&Bound<'_, PyDict>>,
     ) -> PyResult<Self> {
         let cfg = config_from_dict(config)?;
-        let clock = match clock {
-            "virtual" => ClockKind::Virtual,
-            "realtime" => ClockKind::Realtime,
-            other => {
-                return Err(field_error(
-                    py,
-                    "clock",
-                    format!("must be 'virtual' or 'realtime'; got {other:?}"),
-                ))
-            }
-        };
+        let clock = ClockKind::from_name(clock).map_err(|e| config_error(py, &e))?;
         let mut options = RealtimeOptions::default();
         if let Some(rt) = realtime {
             if let Some(v) = rt.get_item("fifo_priority")? {
@@ -144,13 +102,7 @@ impl PyLoop {
             .layout()
             .fields()
             .into_iter()
-            .map(|f| {
-                let kind = match f.kind {
-                    FieldKind::Float => "float",
-                    FieldKind::Int => "int",
-                };
-                (f.name, f.offset, f.len, kind)
-            })
+            .map(|f| (f.name, f.offset, f.len, f.kind.name()))
             .collect()
     }
 
@@ -181,10 +133,7 @@ impl PyLoop {
 
     #[getter]
     fn clock(&self) -> &'static str {
-        match self.handle.clock() {
-            ClockKind::Virtual => "virtual",
-            ClockKind::Realtime => "realtime",
-        }
+        self.handle.clock().name()
     }
 
     /// The configuration the loop runs with (gains as last set).
@@ -295,10 +244,7 @@ impl PyLoop {
         d.set_item("lateness", summary_dict(py, &s.lateness)?)?;
         d.set_item("compute", summary_dict(py, &s.compute)?)?;
         d.set_item("fault", s.fault.map(|f| f.name()))?;
-        d.set_item(
-            "mode",
-            ["idle", "volume", "force", "flow"][usize::from(s.mode.min(3))],
-        )?;
+        d.set_item("mode", Mode::name_of(s.mode))?;
         match s.realtime {
             Some(r) => {
                 let rt = PyDict::new(py);
@@ -347,4 +293,26 @@ impl PyLoop {
 /// Every fault's (code, name), from the one list in sfa_core.
 pub(crate) fn fault_names() -> Vec<(u8, &'static str)> {
     Fault::ALL.iter().map(|f| (*f as u8, f.name())).collect()
+}
+
+/// Every telemetry flag's (name, bit, meaning), from the one list in sfa_core.
+pub(crate) fn flag_names() -> Vec<(&'static str, u32, &'static str)> {
+    flags::ALL
+        .iter()
+        .map(|f| (f.name, f.bit, f.meaning))
+        .collect()
+}
+
+/// Every mode's (code, name), from the one list in sfa_core.
+pub(crate) fn mode_names() -> Vec<(u8, &'static str)> {
+    (0u8..).zip(Mode::NAMES).collect()
+}
+
+/// Every telemetry field's (name, "float" | "int", size "1" | "n" | "m", unit), whatever n and
+/// m, from the one list in sfa_core.
+pub(crate) fn telemetry_fields() -> Vec<(&'static str, &'static str, &'static str, &'static str)> {
+    telemetry::FIELDS
+        .iter()
+        .map(|f| (f.name, f.kind.name(), f.size.name(), f.unit))
+        .collect()
 }

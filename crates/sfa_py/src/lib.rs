@@ -18,8 +18,8 @@ mod emulator;
 mod errors;
 mod plants;
 
-use config::{paper_config, validate_config};
-use control_loop::{fault_names, PyLoop};
+use config::{config_fields, h_from_geometry, paper_config, validate_config};
+use control_loop::{fault_names, flag_names, mode_names, telemetry_fields, PyLoop};
 use emulator::PyEmulator;
 use errors::{
     ConfigError, ControllerError, RealtimeError, SerialError, SoftforceError, StoppedError,
@@ -53,6 +53,10 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("RealtimeError", py.get_type::<RealtimeError>())?;
     m.add("StoppedError", py.get_type::<StoppedError>())?;
     m.add("FAULTS", fault_names())?;
+    m.add("FLAGS", flag_names())?;
+    m.add("MODES", mode_names())?;
+    m.add("TELEMETRY_FIELDS", telemetry_fields())?;
+    m.add("CONFIG_FIELDS", config_fields())?;
     m.add("SerialError", py.get_type::<SerialError>())?;
     m.add_class::<PySimPlant>()?;
     m.add_class::<PyLoop>()?;
@@ -60,6 +64,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyEmulator>()?;
     m.add_function(wrap_pyfunction!(paper_config, m)?)?;
     m.add_function(wrap_pyfunction!(validate_config, m)?)?;
+    m.add_function(wrap_pyfunction!(h_from_geometry, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

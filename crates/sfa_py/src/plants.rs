@@ -7,7 +7,7 @@ use pyo3::types::PyDict;
 
 use sfa_core::control::ControllerConfig;
 use sfa_core::plant::serial::{SerialOptions, SerialPlant as CoreSerialPlant};
-use sfa_core::plant::Plant;
+use sfa_core::plant::{DeviceLimits, Plant};
 use sfa_sim::rng::Rng;
 use sfa_sim::robot::{SimParams, SimPlant as CoreSimPlant};
 
@@ -248,10 +248,11 @@ impl PySerialPlant {
         d.set_item("channels", h.channels)?;
         d.set_item("sample_rate_hz", h.sample_rate_hz)?;
         d.set_item("watchdog_ms", h.watchdog_ms)?;
-        d.set_item("pressure_max_kpa", f64::from(h.pressure_max_hpa) / 10.0)?;
-        d.set_item("volume_min_ml", f64::from(h.volume_min_nl) * 1e-6)?;
-        d.set_item("volume_max_ml", f64::from(h.volume_max_nl) * 1e-6)?;
-        d.set_item("flow_max_ml_s", f64::from(h.flow_max_ul_s) * 1e-3)?;
+        let limits = DeviceLimits::from_hello(h);
+        d.set_item("pressure_max_kpa", limits.pressure_max_kpa)?;
+        d.set_item("volume_min_ml", limits.volume_min_ml)?;
+        d.set_item("volume_max_ml", limits.volume_max_ml)?;
+        d.set_item("flow_max_ml_s", limits.flow_max_ml_s)?;
         Ok(Some(d))
     }
 }
