@@ -13,29 +13,10 @@ import numpy as np
 from . import _core
 from .errors import ConfigError
 
-# Field name -> (kind, unit/description). Kinds: "scalar", "int", "vector" (n), "matrix".
+# Field name -> (kind, description with shape and unit), from the one table in sfa_core
+# (ControllerConfig::FIELDS). Kinds: "scalar", "int", "vector" (n), "matrix".
 FIELDS: dict[str, tuple[str, str]] = {
-    "rate_hz": ("scalar", "loop rate (Hz)"),
-    "ema_cutoff_hz": ("scalar", "EMA pressure filter cutoff (Hz)"),
-    "k_v": ("matrix", "stiffness K_V, n x n (kPa/ml)"),
-    "p0": ("vector", "pressure offset P_0, n (kPa)"),
-    "d_v": ("matrix", "linearised damping D_V, n x n (kPa/(ml/s))"),
-    "a": ("scalar", "force transmission a (N/kPa)"),
-    "h": ("matrix", "actuator-to-Cartesian force map H, m x n"),
-    "g_p": ("vector", "proportional gains G_P, n (ml/(s N))"),
-    "g_i": ("vector", "integral gains G_I, n (ml/(s^2 N))"),
-    "g_d": ("vector", "derivative gains G_D, n (ml/N)"),
-    "derivative_cutoff_hz": ("scalar", "low-pass cutoff of the PID derivative (Hz)"),
-    "flow_limit_ml_s": ("scalar", "largest commanded flow per pump (ml/s)"),
-    "volume_min_ml": ("scalar", "lowest volume the controller drives a pump to (ml)"),
-    "volume_max_ml": ("scalar", "highest volume the controller drives a pump to (ml)"),
-    "pressure_max_kpa": ("scalar", "filtered pressure above this latches over_pressure (kPa)"),
-    "pressure_min_kpa": ("scalar", "filtered pressure below this latches under_pressure (kPa)"),
-    "volume_gain_per_s": ("scalar", "volume-hold gain (1/s)"),
-    "stale_limit_ticks": ("int", "stale samples in a row that latch stale_samples (not serial)"),
-    "overrun_fault_streak": ("int", "overruns in a row that latch the fault overrun (0: never)"),
-    "telemetry_capacity": ("int", "telemetry ring capacity (records)"),
-    "spin_us": ("int", "busy-wait before each deadline (us; 0 = sleep only)"),
+    name: (kind, description) for name, kind, _shape, _unit, description in _core.CONFIG_FIELDS
 }
 
 

@@ -6,17 +6,24 @@ import numpy as np
 
 from . import _core
 
-# Bits of the `flags` field (see sfa_core::telemetry::flags).
-STALE = 1 << 0
-SATURATED = 1 << 1
-VOLUME_GUARD = 1 << 2
-FAULT = 1 << 3
-DEVICE = 1 << 4
-OVERRUN = 1 << 5
+# Every code and field below is defined once, in sfa_core, and read from _core at import.
 
-MODES = {0: "idle", 1: "volume", 2: "force", 3: "flow"}
-# Fault codes of the `fault` field, from the one list in sfa_core (0: none).
+# Bits of the `flags` field: name -> bit (meanings: FLAG_MEANINGS).
+FLAGS: dict[str, int] = {name: bit for name, bit, _meaning in _core.FLAGS}
+FLAG_MEANINGS: dict[str, str] = {name: meaning for name, _bit, meaning in _core.FLAGS}
+STALE = FLAGS["STALE"]
+SATURATED = FLAGS["SATURATED"]
+VOLUME_GUARD = FLAGS["VOLUME_GUARD"]
+FAULT = FLAGS["FAULT"]
+DEVICE = FLAGS["DEVICE"]
+OVERRUN = FLAGS["OVERRUN"]
+
+# Codes of the `mode` field.
+MODES: dict[int, str] = dict(_core.MODES)
+# Fault codes of the `fault` field (0: none).
 FAULTS: dict[int, str | None] = {0: None, **dict(_core.FAULTS)}
+# Unit of every telemetry field ("" for counts and codes).
+UNITS: dict[str, str] = {name: unit for name, _kind, _size, unit in _core.TELEMETRY_FIELDS}
 
 
 def dtype_for(fields: list[tuple[str, int, int, str]]) -> np.dtype:
@@ -28,7 +35,8 @@ def dtype_for(fields: list[tuple[str, int, int, str]]) -> np.dtype:
     return np.dtype(spec)
 
 
-_SCALARS = {"t_s", "tick", "mode", "flags", "fault", "lateness_ns", "compute_ns"}
+# Fields with one value per record (no axis, even where n or m is 1).
+_SCALARS = {name for name, _kind, size, _unit in _core.TELEMETRY_FIELDS if size == "1"}
 
 
 def to_structured(rows: np.ndarray, fields: list[tuple[str, int, int, str]]) -> np.ndarray:
