@@ -1,0 +1,41 @@
+"""The codes and field lists Python reads from sfa_core agree with what the loop produces."""
+
+import numpy as np
+import pytest
+
+import softforce as sf
+from softforce import _core
+from softforce import telemetry as T
+
+
+def test_config_fields_are_the_fields_the_core_converts():
+    assert list(sf.config.FIELDS) == list(_core.paper_config("see"))
+    for name, kind, shape, _unit, description in _core.CONFIG_FIELDS:
+        assert sf.config.FIELDS[name] == (kind, description)
+        assert (shape == "") == (kind in ("scalar", "int")), name
+
+
+def test_telemetry_fields_units_and_scalars_match_a_running_loop(see_cfg):
+    with sf.Controller(see_cfg, sf.SimPlant.see(seed=1)) as ctl:
+        ctl.run_for(0.02)
+        tel = ctl.telemetry()
+    assert list(tel.dtype.names) == [name for name, *_ in _core.TELEMETRY_FIELDS]
+    assert set(T.UNITS) == set(tel.dtype.names)
+    for name in tel.dtype.names:
+        assert (tel[name].ndim == 1) == (name in T._SCALARS), name
+    assert T.MODES[int(tel["mode"][-1])] == "idle"
+
+
+def test_flags_are_distinct_bits():
+    bits = list(T.FLAGS.values())
+    assert bits == [1 << i for i in range(len(bits))]
+    assert (T.STALE, T.OVERRUN) == (T.FLAGS["STALE"], T.FLAGS["OVERRUN"])
+    assert set(T.FLAG_MEANINGS) == set(T.FLAGS)
+
+
+def test_h_from_geometry_is_the_core_geometry():
+    h = np.asarray(_core.h_from_geometry([0.0, 120.0, 240.0], [30.0], "xyz"))
+    np.testing.assert_allclose(h, sf.ControllerConfig.see_paper().h, atol=1e-12)
+    with pytest.raises(sf.ConfigError) as info:
+        _core.h_from_geometry([0.0], [95.0], "xyz")
+    assert info.value.field == "incline_deg"
