@@ -79,10 +79,10 @@ class Emulator:
     def __init__(
         self,
         plant: SimPlant,
-        sample_rate_hz: int = 250,
-        watchdog_ms: int = 100,
-        volume_max_ml: float = 5.0,
-        pressure_max_kpa: float = 800.0,
+        sample_rate_hz: int | None = None,
+        watchdog_ms: int | None = None,
+        volume_max_ml: float | None = None,
+        pressure_max_kpa: float | None = None,
         corrupt_every_n_frames: int = 0,
     ) -> None: ...
     def start_pty(self) -> str: ...

@@ -68,11 +68,13 @@ class Emulator:
         self,
         plant: SimPlant,
         *,
-        sample_rate_hz: int = 250,
-        watchdog_ms: int = 100,
-        pressure_max_kpa: float = 800.0,
+        sample_rate_hz: int | None = None,
+        watchdog_ms: int | None = None,
+        pressure_max_kpa: float | None = None,
         corrupt_every_n_frames: int = 0,
     ) -> None:
+        # None: the default device's (the paper config's 250 Hz and 800 kPa, watchdog 100 ms);
+        # the syringe is the robot's own.
         volume_max_ml = float(plant.params()["volume_max_ml"])
         self._core = _core.Emulator(
             plant._core,

@@ -1,16 +1,15 @@
 //! The device emulator (`Emulator`): the simulated robot served over the serial protocol.
 
 use std::sync::{Arc, Mutex};
-use std::thread::JoinHandle;
 use std::time::Duration;
 
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
-use serialport::SerialPort;
 
 use sfa_core::plant::Plant;
 use sfa_sim::emulator::{
-    Bench, Emulator as CoreEmulator, EmulatorControl, EmulatorOptions, EmulatorStats,
+    Bench, Emulator as CoreEmulator, EmulatorControl, EmulatorOptions, EmulatorStats, Pty,
+    RunningEmulator,
 };
 
 use crate::control_loop::sim_command;
@@ -26,9 +25,11 @@ pub(crate) struct PyEmulator {
     options: EmulatorOptions,
     /// Stop, reset and cut requests to the serving thread.
     control: Arc<EmulatorControl>,
+    /// The counters and the bench stay readable after `stop`.
     stats: Mutex<Option<Arc<EmulatorStats>>>,
     bench: Mutex<Option<Arc<Bench>>>,
-    thread: Mutex<Option<JoinHandle<()>>>,
+    /// The serving thread's owner; `stop` takes it out and joins it without the GIL.
+    serving: Mutex<Option<RunningEmulator>>,
     path: Mutex<Option<String>>,
 }
 
@@ -38,27 +39,29 @@ pub(crate) fn emulator_error(e: impl std::fmt::Display, port: &str) -> PyErr {
 
 #[pymethods]
 impl PyEmulator {
-    /// `plant`: the SimPlant it serves (consumed). Device limits follow the config defaults:
-    /// 0..volume_max_ml, flow 5 ml/s, pressure 800 kPa.
+    /// `plant`: the SimPlant it serves (consumed). A limit left at None is the default
+    /// device's (`EmulatorOptions::default()`: the paper config's 250 Hz, 0..5 ml, 800 kPa,
+    /// 5 ml/s; watchdog 100 ms).
     #[new]
-    #[pyo3(signature = (plant, sample_rate_hz=250, watchdog_ms=100, volume_max_ml=5.0,
-                        pressure_max_kpa=800.0, corrupt_every_n_frames=0))]
+    #[pyo3(signature = (plant, sample_rate_hz=None, watchdog_ms=None, volume_max_ml=None,
+                        pressure_max_kpa=None, corrupt_every_n_frames=0))]
     fn new(
         py: Python<'_>,
         plant: &Bound<'_, PySimPlant>,
-        sample_rate_hz: u16,
-        watchdog_ms: u16,
-        volume_max_ml: f64,
-        pressure_max_kpa: f64,
+        sample_rate_hz: Option<u16>,
+        watchdog_ms: Option<u16>,
+        volume_max_ml: Option<f64>,
+        pressure_max_kpa: Option<f64>,
         corrupt_every_n_frames: u32,
     ) -> PyResult<Self> {
+        let device = EmulatorOptions::default();
         let options = EmulatorOptions {
-            sample_rate_hz,
-            watchdog_ms,
-            volume_max_ml,
-            pressure_max_kpa,
+            sample_rate_hz: sample_rate_hz.unwrap_or(device.sample_rate_hz),
+            watchdog_ms: watchdog_ms.unwrap_or(device.watchdog_ms),
+            volume_max_ml: volume_max_ml.unwrap_or(device.volume_max_ml),
+            pressure_max_kpa: pressure_max_kpa.unwrap_or(device.pressure_max_kpa),
             corrupt_every_n_frames,
-            ..EmulatorOptions::default()
+            ..device
         };
         options.validate().map_err(|e| config_error(py, &e))?;
         Ok(Self {
@@ -67,7 +70,7 @@ impl PyEmulator {
             control: Arc::new(EmulatorControl::new()),
             stats: Mutex::new(None),
             bench: Mutex::new(None),
-            thread: Mutex::new(None),
+            serving: Mutex::new(None),
             path: Mutex::new(None),
         })
     }
@@ -75,15 +78,16 @@ impl PyEmulator {
     /// Serve on a new pseudo-terminal pair in a background thread; returns the path of the
     /// end a host opens (e.g. /dev/pts/5).
     fn start_pty(&self, py: Python<'_>) -> PyResult<String> {
-        let (master, slave) =
-            serialport::TTYPort::pair().map_err(|e| emulator_error(e, "pty pair"))?;
-        let path = slave
-            .name()
-            .ok_or_else(|| emulator_error("the pty has no name", "pty pair"))?;
+        let pty = Pty::open().map_err(|e| to_py(py, e))?;
         // Keep the slave end open for the emulator's lifetime: with no open slave, reads on the
         // master fail and a host opening the path late would miss nothing but the first frames.
-        self.spawn(py, Box::new(master), Some(Box::new(slave)), path.clone())?;
-        Ok(path)
+        self.spawn(
+            py,
+            Box::new(pty.master),
+            Some(Box::new(pty.slave)),
+            pty.path.clone(),
+        )?;
+        Ok(pty.path)
     }
 
     /// Serve on `path` in a background thread.
@@ -117,10 +121,10 @@ impl PyEmulator {
     /// Stop serving and join the thread (the port closes: a host sees the link drop).
     fn stop(&self, py: Python<'_>) {
         self.control.stop();
-        let thread = guard(py, &self.thread).take();
-        if let Some(t) = thread {
+        let serving = guard(py, &self.serving).take();
+        if let Some(mut running) = serving {
             py.detach(|| {
-                let _ = t.join();
+                running.stop();
             });
         }
     }
@@ -132,9 +136,9 @@ impl PyEmulator {
 
     #[getter]
     fn running(&self, py: Python<'_>) -> bool {
-        guard(py, &self.thread)
+        guard(py, &self.serving)
             .as_ref()
-            .is_some_and(|t| !t.is_finished())
+            .is_some_and(RunningEmulator::is_running)
     }
 
     /// Change the simulated environment (the lab, outside the protocol): kind "free" | "load" |
@@ -151,18 +155,7 @@ impl PyEmulator {
     /// and volume counters from 0.
     fn reset(&self, py: Python<'_>) -> PyResult<()> {
         let stats = self.serving_stats(py)?;
-        let before = stats.snapshot().resets;
-        self.control.reset();
-        let rebooted = py.detach(|| {
-            let deadline = std::time::Instant::now() + RESET_TIMEOUT;
-            while stats.snapshot().resets == before {
-                if std::time::Instant::now() > deadline {
-                    return false;
-                }
-                std::thread::sleep(Duration::from_millis(1));
-            }
-            true
-        });
+        let rebooted = py.detach(|| self.control.reset_and_wait(&stats, RESET_TIMEOUT));
         if rebooted {
             Ok(())
         } else {
@@ -268,29 +261,15 @@ impl PyEmulator {
         let plant = guard(py, &self.plant)
             .take()
             .ok_or_else(|| ControllerError::new_err("this Emulator was already started"))?;
-        let mut emulator =
+        let emulator =
             CoreEmulator::with_control(plant, self.options.clone(), Arc::clone(&self.control))
                 .map_err(|e| to_py(py, e))?;
-        *guard(py, &self.stats) = Some(emulator.stats());
-        *guard(py, &self.bench) = Some(emulator.bench());
-        let thread = std::thread::Builder::new()
-            .name("sfa-emulator".into())
-            .spawn(move || {
-                let _keep_open = keep_open;
-                let _ = emulator.serve(port);
-            })
-            .map_err(|e| ControllerError::new_err(e.to_string()))?;
-        *guard(py, &self.thread) = Some(thread);
+        let running =
+            RunningEmulator::spawn(emulator, port, keep_open).map_err(|e| to_py(py, e))?;
+        *guard(py, &self.stats) = Some(Arc::clone(&running.stats));
+        *guard(py, &self.bench) = Some(Arc::clone(&running.bench));
+        *guard(py, &self.serving) = Some(running);
         *guard(py, &self.path) = Some(path);
         Ok(())
-    }
-}
-
-impl Drop for PyEmulator {
-    fn drop(&mut self) {
-        self.control.stop();
-        if let Some(t) = self.thread.get_mut().ok().and_then(|t| t.take()) {
-            let _ = t.join();
-        }
     }
 }

@@ -131,6 +131,21 @@ impl EmulatorControl {
         self.reset.store(true, Ordering::Release);
     }
 
+    /// Ask for a device reboot and wait until the serving thread has done it (`stats` of the
+    /// same emulator counts it, within one device period). False if not within `timeout`.
+    pub fn reset_and_wait(&self, stats: &EmulatorStats, timeout: Duration) -> bool {
+        let before = stats.snapshot().resets;
+        self.reset();
+        let deadline = Instant::now() + timeout;
+        while stats.snapshot().resets == before {
+            if Instant::now() > deadline {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        true
+    }
+
     /// Take a pending reset request (true once per request).
     pub(super) fn take_reset(&self) -> bool {
         self.reset.swap(false, Ordering::AcqRel)

@@ -4,7 +4,6 @@
 
 use std::sync::Arc;
 use std::thread::{self, JoinHandle};
-use std::time::{Duration, Instant};
 
 use serialport::{SerialPort, TTYPort};
 use sfa_core::error::CoreError;
@@ -83,21 +82,6 @@ impl RunningEmulator {
     /// True until serving ended (stopped, or the port failed).
     pub fn is_running(&self) -> bool {
         self.thread.as_ref().is_some_and(|t| !t.is_finished())
-    }
-
-    /// Reboot the device and wait until the serving thread has done it (within one device
-    /// period). False if it did not within `timeout`.
-    pub fn reset_and_wait(&self, timeout: Duration) -> bool {
-        let before = self.stats.snapshot().resets;
-        self.control.reset();
-        let deadline = Instant::now() + timeout;
-        while self.stats.snapshot().resets == before {
-            if Instant::now() > deadline || !self.is_running() {
-                return false;
-            }
-            thread::sleep(Duration::from_millis(1));
-        }
-        true
     }
 
     /// Stop serving and wait for the thread; the port is closed when this returns. Gives back
