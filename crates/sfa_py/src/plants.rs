@@ -6,9 +6,8 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use sfa_core::control::ControllerConfig;
-use sfa_core::plant::serial::{SerialOptions, SerialPlant as CoreSerialPlant};
-use sfa_core::plant::{DeviceLimits, Plant};
-use sfa_sim::rng::Rng;
+use sfa_core::plant::serial::{DeviceLimits, SerialOptions, SerialPlant as CoreSerialPlant};
+use sfa_core::plant::Plant;
 use sfa_sim::robot::{SimParams, SimPlant as CoreSimPlant};
 
 use crate::config::matrix_to_list;
@@ -24,18 +23,6 @@ pub(crate) struct PySimPlant {
     plant: Mutex<Option<CoreSimPlant>>,
 }
 
-pub(crate) fn params_for(py: Python<'_>, kind: &str) -> PyResult<SimParams> {
-    match kind {
-        "sfa" => Ok(SimParams::sfa()),
-        "see" => Ok(SimParams::see()),
-        other => Err(field_error(
-            py,
-            "kind",
-            format!("must be 'sfa' or 'see'; got {other:?}"),
-        )),
-    }
-}
-
 #[pymethods]
 impl PySimPlant {
     /// kind: "sfa" | "see"; variation: draw every physical parameter uniformly within
@@ -49,19 +36,9 @@ impl PySimPlant {
         variation: f64,
         overrides: Option<&Bound<'_, PyDict>>,
     ) -> PyResult<Self> {
-        let mut params = params_for(py, kind)?;
-        if !(variation.is_finite() && (0.0..1.0).contains(&variation)) {
-            return Err(field_error(
-                py,
-                "variation",
-                format!("must be in [0, 1); got {variation}"),
-            ));
-        }
-        if variation > 0.0 {
-            // A separate stream from the plant's noise, so variation does not shift the noise.
-            let mut rng = Rng::new(seed ^ 0x005E_ED0F_5A11);
-            params.vary(&mut rng, variation);
-        }
+        let mut params = SimParams::preset(kind)
+            .and_then(|p| p.drawn(seed, variation))
+            .map_err(|e| config_error(py, &e))?;
         if let Some(overrides) = overrides {
             for (name, value) in overrides.iter() {
                 let name: String = name.extract()?;

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import _core
 from ..config import _config_error
 from ._helpers import _matrix, _samples, _vector
 
@@ -402,21 +403,14 @@ def h_from_geometry(azimuth_deg: Any, incline_deg: Any, axes: str = "xyz") -> np
     reported ``axes`` ("xyz" for the SEE, "z" for the single SFA)."""
     az = np.atleast_1d(np.asarray(azimuth_deg, dtype=float))
     inc = np.atleast_1d(np.asarray(incline_deg, dtype=float))
-    if az.ndim != 1 or az.size == 0 or not np.all(np.isfinite(az)):
+    if az.ndim != 1:
         raise _config_error("azimuth_deg", "must be one finite angle per actuator (degrees)")
-    if inc.size == 1:
-        inc = np.full(az.size, inc[0])
-    if inc.shape != az.shape:
+    if inc.ndim != 1:
         raise _config_error(
             "incline_deg", f"needs 1 value or one per actuator ({az.size}); got {inc.size}"
         )
-    if not np.all(np.isfinite(inc) & (inc >= 0) & (inc < 90)):
-        raise _config_error("incline_deg", "must be >= 0 and < 90 (degrees)")
-    if not axes or any(c not in "xyz" for c in axes) or len(set(axes)) != len(axes):
-        raise _config_error("axes", f"must be distinct letters of 'xyz'; got {axes!r}")
-    a, i = np.radians(az), np.radians(inc)
-    u = np.vstack([np.sin(i) * np.cos(a), np.sin(i) * np.sin(a), np.cos(i)])
-    return u[["xyz".index(c) for c in axes]]
+    # the geometry and its rules are sfa_core's (control::geometry), shared with the loop's H
+    return np.asarray(_core.h_from_geometry(az.tolist(), inc.tolist(), axes))
 
 
 @dataclass(frozen=True)

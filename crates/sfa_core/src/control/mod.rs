@@ -1,13 +1,17 @@
-//! The control law: pure functions (`filter`, `estimator`, `pid`), the configuration they
-//! read (`config`), and one step of the loop with its modes and faults (`step`). Nothing here
-//! knows of clocks, threads or I/O.
+//! The control law: pure functions (`filter`, `estimator`, `pid`, `geometry`), the
+//! configuration they read (`config`), and one step of the loop (`step`) with its modes
+//! (`mode`) and faults (`fault`). Nothing here knows of clocks, threads or I/O.
 
 pub mod config;
 pub mod estimator;
+pub mod fault;
 pub mod filter;
 pub mod geometry;
+pub mod mode;
 pub mod pid;
 pub mod step;
 
 pub use config::ControllerConfig;
-pub use step::{ControlStep, Fault, Mode};
+pub use fault::Fault;
+pub use mode::Mode;
+pub use step::ControlStep;

@@ -201,27 +201,6 @@ pub struct LinkStats {
     pub rtt_p99_us: f64,
 }
 
-/// A device's limits from its HELLO reply, in the loop's units. Each wire integer is divided by
-/// an exact power of ten, so each value is the double nearest the wire's decimal value.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct DeviceLimits {
-    pub pressure_max_kpa: f64,
-    pub volume_min_ml: f64,
-    pub volume_max_ml: f64,
-    pub flow_max_ml_s: f64,
-}
-
-impl DeviceLimits {
-    pub fn from_hello(hello: &sfa_proto::HelloReply) -> Self {
-        Self {
-            pressure_max_kpa: f64::from(hello.pressure_max_hpa) / 10.0,
-            volume_min_ml: f64::from(hello.volume_min_nl) / 1e6,
-            volume_max_ml: f64::from(hello.volume_max_nl) / 1e6,
-            flow_max_ml_s: f64::from(hello.flow_max_ul_s) / 1e3,
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -247,28 +226,5 @@ mod tests {
         assert_eq!(field("load", &[1.0]), "force_n");
         assert_eq!(field("air", &[-0.1]), "air_volume_ml");
         assert_eq!(field("push", &[]), "kind");
-    }
-
-    #[test]
-    fn device_limits_are_the_nearest_doubles_to_the_wire_values() {
-        let hello = sfa_proto::HelloReply {
-            protocol_version: sfa_proto::PROTOCOL_VERSION,
-            channels: 3,
-            sample_rate_hz: 250,
-            watchdog_ms: 100,
-            time_exp: sfa_proto::unit_exp::TIME,
-            pressure_exp: sfa_proto::unit_exp::PRESSURE,
-            volume_exp: sfa_proto::unit_exp::VOLUME,
-            flow_exp: sfa_proto::unit_exp::FLOW,
-            pressure_max_hpa: 8003,
-            volume_min_nl: 5,
-            volume_max_nl: 4_999_996,
-            flow_max_ul_s: 4991,
-        };
-        let limits = DeviceLimits::from_hello(&hello);
-        assert_eq!(limits.pressure_max_kpa, 800.3); // 8003.0 * 0.1 is not
-        assert_eq!(limits.volume_min_ml, 0.000005); // 5.0 * 1e-6 is not
-        assert_eq!(limits.volume_max_ml, 4.999996);
-        assert_eq!(limits.flow_max_ml_s, 4.991);
     }
 }

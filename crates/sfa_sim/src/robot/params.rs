@@ -185,7 +185,39 @@ pub struct SimParams {
     pub(super) values: [Arr; COUNT],
 }
 
+/// Mixed into the seed of the variation stream (`SimParams::drawn`).
+const VARIATION_STREAM_SALT: u64 = 0x005E_ED0F_5A11;
+
 impl SimParams {
+    /// The preset robot called `kind`: "sfa" ([`SimParams::sfa`]) or "see" ([`SimParams::see`]).
+    pub fn preset(kind: &str) -> Result<Self, ConfigError> {
+        match kind {
+            "sfa" => Ok(Self::sfa()),
+            "see" => Ok(Self::see()),
+            other => Err(ConfigError::new(
+                "kind",
+                format!("must be 'sfa' or 'see'; got {other:?}"),
+            )),
+        }
+    }
+
+    /// A robot drawn around these parameters ([`SimParams::vary`] by `variation`, which must be
+    /// in [0, 1); 0 leaves them as they are). The draws come from their own stream seeded by
+    /// `seed`, apart from the plant's noise (seeded by the same seed), so that drawing a robot
+    /// does not shift its noise.
+    pub fn drawn(mut self, seed: u64, variation: f64) -> Result<Self, ConfigError> {
+        if !(variation.is_finite() && (0.0..1.0).contains(&variation)) {
+            return Err(ConfigError::new(
+                "variation",
+                format!("must be in [0, 1); got {variation}"),
+            ));
+        }
+        if variation > 0.0 {
+            self.vary(&mut Rng::new(seed ^ VARIATION_STREAM_SALT), variation);
+        }
+        Ok(self)
+    }
+
     /// The paper's single SFA on a linear guide (n = 1, force axis z).
     pub fn sfa() -> Self {
         let mut p = Self::common(1, 1);

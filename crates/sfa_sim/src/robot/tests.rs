@@ -756,3 +756,23 @@ fn substeps_do_not_change_the_physics_much() {
         assert!((a.pressure_kpa[i] - b.pressure_kpa[i]).abs() < 0.05);
     }
 }
+
+#[test]
+fn presets_by_name_and_drawn_robots() {
+    assert_eq!(SimParams::preset("see").unwrap(), SimParams::see());
+    assert_eq!(SimParams::preset("xyz").unwrap_err().field, "kind");
+    for bad in [1.0, -0.1, f64::NAN] {
+        assert_eq!(
+            SimParams::see().drawn(1, bad).unwrap_err().field,
+            "variation"
+        );
+    }
+    assert_eq!(SimParams::see().drawn(1, 0.0).unwrap(), SimParams::see());
+    let a = SimParams::see().drawn(7, 0.1).unwrap();
+    assert_eq!(
+        a,
+        SimParams::see().drawn(7, 0.1).unwrap(),
+        "the same seed draws the same robot"
+    );
+    assert_ne!(a, SimParams::see().drawn(8, 0.1).unwrap());
+}

@@ -6,6 +6,27 @@ use super::plant::serial_error;
 use crate::control::ControllerConfig;
 use crate::error::{ConfigError, CoreError};
 
+/// A device's limits from its HELLO reply, in the loop's units. Each wire integer is divided by
+/// an exact power of ten, so each value is the double nearest the wire's decimal value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DeviceLimits {
+    pub pressure_max_kpa: f64,
+    pub volume_min_ml: f64,
+    pub volume_max_ml: f64,
+    pub flow_max_ml_s: f64,
+}
+
+impl DeviceLimits {
+    pub fn from_hello(hello: &HelloReply) -> Self {
+        Self {
+            pressure_max_kpa: f64::from(hello.pressure_max_hpa) / 10.0,
+            volume_min_ml: f64::from(hello.volume_min_nl) / 1e6,
+            volume_max_ml: f64::from(hello.volume_max_nl) / 1e6,
+            flow_max_ml_s: f64::from(hello.flow_max_ul_s) / 1e3,
+        }
+    }
+}
+
 /// Check `cfg` against the limits `hello` reported on `port`. A value may exceed a device limit
 /// by less than half the wire unit (the limit was rounded to it). The error names the config
 /// field, both values and their units.
@@ -36,11 +57,12 @@ pub fn check_config_against_device(
             ),
         ));
     }
-    // Wire units -> base units by division by an exact power of ten (correctly rounded).
-    let volume_min_ml = f64::from(hello.volume_min_nl) / 1e6;
-    let volume_max_ml = f64::from(hello.volume_max_nl) / 1e6;
-    let pressure_max_kpa = f64::from(hello.pressure_max_hpa) / 10.0;
-    let flow_max_ml_s = f64::from(hello.flow_max_ul_s) / 1e3;
+    let DeviceLimits {
+        pressure_max_kpa,
+        volume_min_ml,
+        volume_max_ml,
+        flow_max_ml_s,
+    } = DeviceLimits::from_hello(hello);
     let beyond = |value: f64, limit: f64, lsb: f64| value > limit + lsb / 2.0;
     if beyond(volume_min_ml, cfg.volume_min_ml, 1e-6) {
         return Err(ConfigError::new(

@@ -150,7 +150,7 @@ mod shared;
 #[cfg(test)]
 mod tests;
 
-pub use limits::check_config_against_device;
+pub use limits::{check_config_against_device, DeviceLimits};
 pub use link::write_all_within;
 pub use plant::{LinkHandle, SerialPlant};
 pub use shared::SerialStats;

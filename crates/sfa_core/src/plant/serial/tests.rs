@@ -11,7 +11,7 @@ use proptest::test_runner::{RngAlgorithm, TestRng};
 use sfa_proto::{unit_exp, HelloReply, SampleFrame, PROTOCOL_VERSION};
 
 use super::clock::{wrapping_diff_us, DeviceClock, HostClockMap};
-use super::limits::{check_config_against_device, same_device};
+use super::limits::{check_config_against_device, same_device, DeviceLimits};
 use super::rtt::{median, percentile_nearest_rank, RttRing};
 use super::shared::plant_sample;
 use super::*;
@@ -349,4 +349,27 @@ fn options_and_channels_are_validated() {
         matches!(err, CoreError::Serial { ref port, .. } if port == "/nonexistent/tty"),
         "{err}"
     );
+}
+
+#[test]
+fn device_limits_are_the_nearest_doubles_to_the_wire_values() {
+    let hello = sfa_proto::HelloReply {
+        protocol_version: sfa_proto::PROTOCOL_VERSION,
+        channels: 3,
+        sample_rate_hz: 250,
+        watchdog_ms: 100,
+        time_exp: sfa_proto::unit_exp::TIME,
+        pressure_exp: sfa_proto::unit_exp::PRESSURE,
+        volume_exp: sfa_proto::unit_exp::VOLUME,
+        flow_exp: sfa_proto::unit_exp::FLOW,
+        pressure_max_hpa: 8003,
+        volume_min_nl: 5,
+        volume_max_nl: 4_999_996,
+        flow_max_ul_s: 4991,
+    };
+    let limits = DeviceLimits::from_hello(&hello);
+    assert_eq!(limits.pressure_max_kpa, 800.3); // 8003.0 * 0.1 is not
+    assert_eq!(limits.volume_min_ml, 0.000005); // 5.0 * 1e-6 is not
+    assert_eq!(limits.volume_max_ml, 4.999996);
+    assert_eq!(limits.flow_max_ml_s, 4.991);
 }

@@ -1,0 +1,76 @@
+//! `Fault`: what latches and stops the pumps until `clear_fault`, with its code and name (the
+//! one list; Python reads it as `_core.FAULTS`).
+
+/// A latched fault: the loop commands zero flow until `clear_fault`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fault {
+    /// A pressure or volume reading was NaN or infinite.
+    SensorInvalid = 1,
+    /// The filtered pressure exceeded `pressure_max_kpa`.
+    OverPressure = 2,
+    /// `stale_limit_ticks` ticks in a row without a new sample (simulated or in-process plant).
+    StaleSamples = 3,
+    /// The same on a serial link: the device stopped answering.
+    LinkLost = 4,
+    /// The device reported a fault bit (stall, limit switch, over-pressure, watchdog).
+    DeviceFault = 5,
+    /// `overrun_fault_streak` overruns in a row (real-time clock).
+    Overrun = 6,
+    /// The filtered pressure fell below `pressure_min_kpa` (suction near vacuum).
+    UnderPressure = 7,
+    /// `estop()` was called (any thread, a signal handler, the CLI on SIGINT/SIGTERM).
+    Estop = 8,
+    /// The loop thread panicked; the message is in `LoopHandle::panic_message`.
+    InternalError = 9,
+    /// The device watchdog tripped (the host went quiet); the device refuses motion until the
+    /// host re-arms it (`clear_fault` reconnects).
+    DeviceWatchdog = 10,
+    /// The device rebooted: its clock, sequence or volumes jumped back, or it said it is not
+    /// armed. Volume counters restarted at zero.
+    DeviceReset = 11,
+}
+
+impl Fault {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Fault::SensorInvalid => "sensor_invalid",
+            Fault::OverPressure => "over_pressure",
+            Fault::StaleSamples => "stale_samples",
+            Fault::LinkLost => "link_lost",
+            Fault::DeviceFault => "device_fault",
+            Fault::Overrun => "overrun",
+            Fault::UnderPressure => "under_pressure",
+            Fault::Estop => "estop",
+            Fault::InternalError => "internal_error",
+            Fault::DeviceWatchdog => "device_watchdog",
+            Fault::DeviceReset => "device_reset",
+        }
+    }
+
+    /// Every fault, in code order (codes 1..).
+    pub const ALL: [Fault; 11] = [
+        Fault::SensorInvalid,
+        Fault::OverPressure,
+        Fault::StaleSamples,
+        Fault::LinkLost,
+        Fault::DeviceFault,
+        Fault::Overrun,
+        Fault::UnderPressure,
+        Fault::Estop,
+        Fault::InternalError,
+        Fault::DeviceWatchdog,
+        Fault::DeviceReset,
+    ];
+
+    /// Faults of the link that `clear_fault` leaves by reconnecting (re-handshake, re-arm).
+    pub fn needs_reconnect(&self) -> bool {
+        matches!(
+            self,
+            Fault::LinkLost | Fault::DeviceWatchdog | Fault::DeviceReset
+        )
+    }
+
+    pub fn from_code(code: u8) -> Option<Fault> {
+        Fault::ALL.into_iter().find(|f| *f as u8 == code)
+    }
+}
