@@ -55,6 +55,12 @@ def concat(parts: list[np.ndarray]) -> np.ndarray:
     return np.concatenate(parts) if parts else np.empty(0)
 
 
+def last_seconds(tel: np.ndarray, seconds: float) -> np.ndarray:
+    """The records of the last ``seconds`` of ``tel``: those after ``t_s[-1] - seconds`` (the
+    record exactly there is left out, so a window holds ``seconds * rate`` records)."""
+    return tel[tel["t_s"] >= tel["t_s"][-1] - seconds + 1e-9]
+
+
 def steady_state_error(
     tel: np.ndarray, window_s: float, setpoint_n: np.ndarray | None = None
 ) -> np.ndarray:
@@ -62,7 +68,6 @@ def steady_state_error(
     ``window_s`` seconds of ``tel``, per axis (N)."""
     if len(tel) == 0:
         raise ValueError("telemetry is empty")
-    t = tel["t_s"]
-    window = tel[t >= t[-1] - window_s + 1e-12]
+    window = last_seconds(tel, window_s)
     target = window["force_setpoint_n"] if setpoint_n is None else np.asarray(setpoint_n)
     return np.mean(np.abs(window["force_true_n"] - target), axis=0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -47,3 +48,9 @@ def _vector(values: Any, name: str, n: int) -> np.ndarray:
 def _fmt(values: Any) -> str:
     arr = np.atleast_1d(np.asarray(values, dtype=float))
     return "[" + ", ".join(f"{v:.2f}" for v in arr) + "]"
+
+
+def _positive(value: float, name: str) -> None:
+    """Raise ConfigError naming ``name`` unless ``value`` is finite and > 0."""
+    if not (math.isfinite(value) and value > 0):
+        raise _config_error(name, f"must be > 0 and finite; got {value}")

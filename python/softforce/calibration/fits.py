@@ -11,7 +11,7 @@ import numpy as np
 
 from .. import _core
 from ..config import _config_error
-from ._helpers import _matrix, _samples, _vector
+from ._helpers import _matrix, _positive, _samples, _vector
 
 
 @dataclass(frozen=True)
@@ -306,10 +306,8 @@ def fit_transmission(
     v = _samples(volume_ml, "volume_ml", n)
     _same_rows(p, f, "force_ref_n", "p_ext_kpa")
     _same_rows(p, v, "volume_ml", "p_ext_kpa")
-    if not (math.isfinite(bin_ml) and bin_ml > 0):
-        raise _config_error("bin_ml", f"must be > 0 and finite; got {bin_ml}")
-    if not (math.isfinite(tolerance) and tolerance > 0):
-        raise _config_error("tolerance", f"must be > 0 and finite; got {tolerance}")
+    _positive(bin_ml, "bin_ml")
+    _positive(tolerance, "tolerance")
     if p.shape[0] < 3:
         raise _config_error("p_ext_kpa", f"too few samples: needs at least 3; got {p.shape[0]}")
     for j in range(n):

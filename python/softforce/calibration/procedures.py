@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -13,7 +12,8 @@ import numpy as np
 from ..config import _config_error
 from ..controller import Controller
 from ..errors import ControllerError
-from ._helpers import _fmt, _samples
+from ..telemetry import last_seconds
+from ._helpers import _fmt, _positive, _samples
 from .fits import FlowRun, LoadSteps, fit_damping, fit_force, fit_stiffness
 from .model import Calibration
 
@@ -346,11 +346,6 @@ def calibrate(
     )
 
 
-def _positive(value: float, name: str) -> None:
-    if not (math.isfinite(value) and value > 0):
-        raise _config_error(name, f"must be > 0 and finite; got {value}")
-
-
 def _volume_range(ctl: Controller, rng: tuple[float, float], name: str) -> tuple[float, float]:
     cfg = ctl.config
     lo, hi = (float(v) for v in rng)
@@ -378,7 +373,7 @@ def _tail(tel: np.ndarray, seconds: float) -> np.ndarray:
     """The records of the last ``seconds`` of ``tel``."""
     if len(tel) == 0:
         raise ControllerError("no telemetry recorded")
-    return tel[tel["t_s"] >= tel["t_s"][-1] - seconds + 1e-9]
+    return last_seconds(tel, seconds)
 
 
 def _free(ctl: Controller) -> None:

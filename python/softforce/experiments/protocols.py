@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..controller import Controller
+from ..telemetry import last_seconds
 from .paper import PAPER_SEE, TABLE_I_LEVELS_PCT, VOLUME_MAX_ML
 
 SEE_LATERAL_Z_N = 5.0  # z demand held during x and y steps, so every actuator keeps pushing
@@ -52,7 +53,7 @@ def step_response(
         # Report the step as failed and go on: the fault stopped the pumps; clear it so the
         # next step starts from idle.
         ctl.clear_fault()
-    window = tel[tel["t_s"] >= tel["t_s"][-1] - window_s + 1e-9]
+    window = last_seconds(tel, window_s)
     err = np.abs(window["force_true_n"] - setpoint)
     ctl.idle()
     return StepResult(inflation_pct, setpoint, err.mean(axis=0), err.std(axis=0), tel, fault)
@@ -151,7 +152,7 @@ def repeatability(
         ctl.set_volume([levels[level] / 100.0 * VOLUME_MAX_ML] * n)
         ctl.run_for(settle_s)
         tel = ctl.telemetry()
-        settled = tel[tel["t_s"] >= tel["t_s"][-1] - average_s + 1e-9]
+        settled = last_seconds(tel, average_s)
         pressure[k] = settled["pressure_kpa"].mean(0)
         extension[k] = settled["extension_true_mm"].mean(0)
         if progress and (k + 1) % max(1, visits // 10) == 0:
@@ -282,4 +283,4 @@ def _need_sim(ctl: Controller, what: str):
 
 
 def _tail_mean(tel: np.ndarray, name: str, seconds: float) -> np.ndarray:
-    return tel[name][tel["t_s"] >= tel["t_s"][-1] - seconds + 1e-9].mean(axis=0)
+    return last_seconds(tel, seconds)[name].mean(axis=0)
