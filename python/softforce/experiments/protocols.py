@@ -15,6 +15,16 @@ SEE_LATERAL_Z_N = 5.0  # z demand held during x and y steps, so every actuator k
 AXES = {"x": 0, "y": 1, "z": 2}
 
 
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM's e-stop) during an experiment: ``partial`` holds what was measured
+    before it, in the experiment's own result type (a shorter list of steps, fewer visits or
+    poses). A ``KeyboardInterrupt``, so code that does not care still stops as it would."""
+
+    def __init__(self, partial: object) -> None:
+        super().__init__("interrupted")
+        self.partial = partial
+
+
 @dataclass
 class StepResult:
     inflation_pct: float
@@ -23,6 +33,75 @@ class StepResult:
     error_std_n: np.ndarray
     telemetry: np.ndarray = field(repr=False)
     fault: str | None = None  # a fault latched during the step (its error is then meaningless)
+    seed: int | None = None  # the simulated robot's noise seed of the run this step was in
+
+    @property
+    def fault_time_s(self) -> float | None:
+        """Seconds from the step's clamp (its force demand) to the tick the fault latched."""
+        if self.fault is None:
+            return None
+        tel = self.telemetry
+        latched = np.flatnonzero(tel["fault"] != 0)
+        force = np.flatnonzero(tel["mode"] == 2)
+        if latched.size == 0:
+            return None
+        start = tel["t_s"][force[0]] if force.size else tel["t_s"][0]
+        return float(tel["t_s"][latched[0]] - start)
+
+
+@dataclass
+class StepCell:
+    """One cell of a step table: every trial (repeat) of one inflation, axis and demand.
+    Faulted trials are kept but left out of the error statistics."""
+
+    inflation_pct: float
+    axis: str
+    demand_n: float
+    trials: list[StepResult]
+
+    @property
+    def axis_index(self) -> int:
+        """The demanded axis's column in ``error_mean_n`` (0 for the single SFA)."""
+        return AXES[self.axis] if self.trials[0].error_mean_n.shape[0] > 1 else 0
+
+    @property
+    def ok(self) -> list[StepResult]:
+        """The trials in which no fault latched."""
+        return [t for t in self.trials if t.fault is None]
+
+    @property
+    def faults(self) -> list[str]:
+        return [t.fault for t in self.trials if t.fault is not None]
+
+    @property
+    def errors_n(self) -> np.ndarray:
+        """Steady-state error on the demanded axis of each unfaulted trial (N)."""
+        return np.array([t.error_mean_n[self.axis_index] for t in self.ok], dtype=float)
+
+    @property
+    def mean_n(self) -> float | None:
+        """Mean error over the unfaulted trials; None when every trial faulted."""
+        e = self.errors_n
+        return float(e.mean()) if e.size else None
+
+    @property
+    def std_n(self) -> float | None:
+        """Standard deviation over the unfaulted trials (ddof 1); None below two of them."""
+        e = self.errors_n
+        return float(e.std(ddof=1)) if e.size >= 2 else None
+
+
+def step_cells(runs: list[list[tuple[str, float, StepResult]]]) -> list[StepCell]:
+    """Group the steps of repeated runs (each a list of (axis, demand, result), in the same
+    order) into cells, one per inflation, axis and demand, in the order of the first run."""
+    cells: dict[tuple[float, str, float], StepCell] = {}
+    for run in runs:
+        for axis, demand, r in run:
+            key = (float(r.inflation_pct), axis, float(demand))
+            if key not in cells:
+                cells[key] = StepCell(key[0], axis, key[2], [])
+            cells[key].trials.append(r)
+    return list(cells.values())
 
 
 def step_response(
