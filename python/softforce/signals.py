@@ -14,16 +14,27 @@ from contextlib import contextmanager
 from typing import Any
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C's ``KeyboardInterrupt`` (see ``estop_on_signals``), so that
+    code which keeps its partial results on Ctrl-C keeps them on SIGTERM too."""
+
+    exit_status = 128 + signal.SIGTERM
+
+
 @contextmanager
-def estop_on_signals(controller: Any) -> Iterator[None]:
+def estop_on_signals(controller: Any, *, sigterm_as_interrupt: bool = False) -> Iterator[None]:
     """Within the block, SIGINT and SIGTERM e-stop ``controller`` first, then end the program
-    as they normally would: SIGINT raises ``KeyboardInterrupt``, SIGTERM ``SystemExit(143)``.
-    The previous handlers come back afterwards. Main thread only (a Python rule)."""
+    as they normally would: SIGINT raises ``KeyboardInterrupt``, SIGTERM ``SystemExit(143)``
+    (or, with ``sigterm_as_interrupt``, ``Terminated``, a ``KeyboardInterrupt``: the CLI uses
+    it to keep what was measured). The previous handlers come back afterwards. Main thread only
+    (a Python rule)."""
 
     def handler(signum: int, _frame: Any) -> None:
         controller.estop()
         if signum == signal.SIGINT:
             raise KeyboardInterrupt
+        if sigterm_as_interrupt:
+            raise Terminated
         raise SystemExit(128 + signum)
 
     previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}

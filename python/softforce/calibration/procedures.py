@@ -28,6 +28,13 @@ class VolumeSweep:
     pressure_kpa: np.ndarray
 
 
+def check_sweep_points(points: int, n: int) -> None:
+    """The volume sweep fits n + 1 values per actuator (a row of K_V and P_0): it needs at least
+    n + 2 poses so that a residual is left to judge the fit by."""
+    if isinstance(points, bool) or not isinstance(points, int) or points < n + 2:
+        raise _config_error("points", f"must be an integer >= n + 2 = {n + 2}; got {points!r}")
+
+
 def volume_sweep(
     ctl: Controller,
     *,
@@ -53,8 +60,7 @@ def volume_sweep(
     """
     n = ctl.config.n
     lo, hi = _volume_range(ctl, volume_range_ml, "volume_range_ml")
-    if points < n + 2:
-        raise _config_error("points", f"must be >= n + 2 = {n + 2}; got {points}")
+    check_sweep_points(points, n)
     _positive(settle_s, "settle_s")
     _positive(average_s, "average_s")
     if average_s > settle_s:

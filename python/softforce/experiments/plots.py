@@ -91,8 +91,24 @@ def plot_sensing(result: Sensing, path: str | Path) -> Path:
     return _save(fig, path, plt)
 
 
-def _save(fig, path: str | Path, plt) -> Path:
+def plot_path(path: str | Path) -> Path:
+    """The file a plot saved to ``path`` is written to: ``.png`` added where there is no
+    suffix; a suffix matplotlib cannot write is refused (RuntimeError naming the ones it can)."""
     path = Path(path)
+    if not path.suffix:
+        return path.with_suffix(".png")
+    from matplotlib.figure import Figure
+
+    formats = Figure().canvas.get_supported_filetypes()
+    if path.suffix[1:].lower() not in formats:
+        raise RuntimeError(
+            f"cannot write a {path.suffix} plot; formats: {', '.join(sorted(formats))}"
+        )
+    return path
+
+
+def _save(fig, path: str | Path, plt) -> Path:
+    path = plot_path(path)
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path

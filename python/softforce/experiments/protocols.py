@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..config import _config_error
 from ..controller import Controller
 from ..telemetry import last_seconds
 from .paper import PAPER_SEE, TABLE_I_LEVELS_PCT, VOLUME_MAX_ML
@@ -104,6 +106,35 @@ def step_cells(runs: list[list[tuple[str, float, StepResult]]]) -> list[StepCell
     return list(cells.values())
 
 
+def check_step_timing(*, settle_s: float = 2.0, hold_s: float = 6.0, window_s: float = 2.0) -> None:
+    """The timing of a force step, checked before any motion: the error window must lie
+    inside the hold, or the "steady state" would include the free approach."""
+    for name, value in (("settle_s", settle_s), ("window_s", window_s), ("hold_s", hold_s)):
+        if not (math.isfinite(value) and value > 0):
+            raise _config_error(name, f"must be a finite number of seconds > 0; got {value}")
+    if hold_s <= window_s:
+        raise _config_error(
+            "hold_s",
+            f"must be longer than the {window_s:g} s error window (the last {window_s:g} s of "
+            f"each step are its steady state); got {hold_s:g}",
+        )
+
+
+def check_count(name: str, value: int, at_least: int, why: str) -> None:
+    """A count argument (visits, poses, repeats): an integer >= ``at_least``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < at_least:
+        raise _config_error(name, f"must be an integer >= {at_least} ({why}); got {value!r}")
+
+
+def check_settle(settle_s: float, average_s: float) -> None:
+    """A hold of ``settle_s`` whose last ``average_s`` are averaged."""
+    for name, value in (("settle_s", settle_s), ("average_s", average_s)):
+        if not (math.isfinite(value) and value > 0):
+            raise _config_error(name, f"must be a finite number of seconds > 0; got {value}")
+    if average_s > settle_s:
+        raise _config_error("average_s", f"must be <= settle_s = {settle_s:g}; got {average_s:g}")
+
+
 def step_response(
     ctl: Controller,
     inflation_pct: float,
@@ -114,6 +145,7 @@ def step_response(
     window_s: float = 2.0,
 ) -> StepResult:
     """One step of the paper's protocol on a running simulated controller."""
+    check_step_timing(settle_s=settle_s, hold_s=hold_s, window_s=window_s)
     sim = ctl.sim
     if sim is None:
         raise NotImplementedError("step_response drives the simulated clamp; use a SimPlant")
@@ -146,13 +178,16 @@ def sfa_table(
     **step_kw: float,
 ) -> list[StepResult]:
     """Table II: SFA step responses over initial inflation and demand."""
-    results = []
-    for pct in inflations_pct:
-        for f in demands_n:
-            r = step_response(ctl, pct, [f], **step_kw)
-            results.append(r)
-            if progress:
-                progress(f"  SFA {pct:.0f} %  f_d {f:4.1f} N: error {r.error_mean_n[0]:.2f} N")
+    results: list[StepResult] = []
+    try:
+        for pct in inflations_pct:
+            for f in demands_n:
+                r = step_response(ctl, pct, [f], **step_kw)
+                results.append(r)
+                if progress:
+                    progress(f"  SFA {pct:.0f} %  f_d {f:4.1f} N: {_step_line(r, 0)}")
+    except KeyboardInterrupt:
+        raise Interrupted(results) from None
     return results
 
 
@@ -176,17 +211,27 @@ def see_table(
     **step_kw: float,
 ) -> list[tuple[str, float, StepResult]]:
     """Tables III-V at one inflation: steps in z, then x and y (with z held)."""
-    results = []
-    for axis, f, setpoint in see_steps(inflation_pct):
-        r = step_response(ctl, inflation_pct, setpoint, **step_kw)
-        results.append((axis, f, r))
-        if progress:
-            worst = float(np.max(r.error_mean_n))
-            progress(
-                f"  SEE {inflation_pct:.0f} %  {axis} {f:6.2f} N: error on {axis} "
-                f"{r.error_mean_n[AXES[axis]]:.2f} N (worst axis {worst:.2f} N)"
-            )
+    results: list[tuple[str, float, StepResult]] = []
+    try:
+        for axis, f, setpoint in see_steps(inflation_pct):
+            r = step_response(ctl, inflation_pct, setpoint, **step_kw)
+            results.append((axis, f, r))
+            if progress:
+                worst = float(np.max(r.error_mean_n))
+                progress(
+                    f"  SEE {inflation_pct:.0f} %  {axis} {f:6.2f} N: "
+                    f"{_step_line(r, AXES[axis])} (worst axis {worst:.2f} N)"
+                )
+    except KeyboardInterrupt:
+        raise Interrupted(results) from None
     return results
+
+
+def _step_line(r: StepResult, axis: int) -> str:
+    """The progress line's verdict on one step: its error, or the fault that voids it."""
+    if r.fault is not None:
+        return f"FAULT {r.fault} after {r.fault_time_s or 0.0:.2f} s (error not a steady state)"
+    return f"error {r.error_mean_n[axis]:.2f} N"
 
 
 @dataclass
@@ -219,6 +264,8 @@ def repeatability(
     sigma(x) the same for the extension, from the reference position sensor
     (``extension_true_mm``, the paper's rail potentiometer; NaN where the plant has none)."""
     levels = np.asarray(list(levels_pct), dtype=float)
+    check_count("visits", visits, 2 * len(levels), f"two per volume level, {len(levels)} levels")
+    check_settle(settle_s, average_s)
     n = ctl.config.n
     rng = np.random.default_rng(seed)
     order = rng.integers(0, len(levels), size=visits)
@@ -227,15 +274,30 @@ def repeatability(
     sim = ctl.sim
     if sim is not None:
         sim.release()
-    for k, level in enumerate(order):
-        ctl.set_volume([levels[level] / 100.0 * VOLUME_MAX_ML] * n)
-        ctl.run_for(settle_s)
-        tel = ctl.telemetry()
-        settled = last_seconds(tel, average_s)
-        pressure[k] = settled["pressure_kpa"].mean(0)
-        extension[k] = settled["extension_true_mm"].mean(0)
-        if progress and (k + 1) % max(1, visits // 10) == 0:
-            progress(f"  repeatability: {k + 1}/{visits} visits")
+    done = 0
+    try:
+        for k, level in enumerate(order):
+            ctl.set_volume([levels[level] / 100.0 * VOLUME_MAX_ML] * n)
+            ctl.run_for(settle_s)
+            tel = ctl.telemetry()
+            settled = last_seconds(tel, average_s)
+            pressure[k] = settled["pressure_kpa"].mean(0)
+            extension[k] = settled["extension_true_mm"].mean(0)
+            done = k + 1
+            if progress and (k + 1) % max(1, visits // 10) == 0:
+                progress(f"  repeatability: {k + 1}/{visits} visits")
+    except KeyboardInterrupt:
+        raise Interrupted(
+            _repeatability(levels, order[:done], pressure[:done], extension[:done])
+        ) from None
+    return _repeatability(levels, order, pressure, extension)
+
+
+def _repeatability(
+    levels: np.ndarray, order: np.ndarray, pressure: np.ndarray, extension: np.ndarray
+) -> Repeatability:
+    """Table I's statistics of the visits in ``order`` (sigma needs two visits of a level)."""
+    n = pressure.shape[1]
     counts = np.bincount(order, minlength=len(levels))
     sigma = np.full((len(levels), n), np.nan)
     sigma_x = np.full((len(levels), n), np.nan)
@@ -285,27 +347,37 @@ def static_sensing(
     """Static sensing (paper Sec. III-A): at each inflation, held, weights are added in turn;
     the estimate is the change of the loop's force estimate from the unloaded pose (a times the
     pressure change: the configuration is ignored), against the true load."""
+    check_settle(settle_s, average_s)
     sim = _need_sim(ctl, "static_sensing")
     n, axis = ctl.config.n, ctl.config.m - 1
-    rows = []
-    for pct in inflations_pct:
-        sim.release()
-        ctl.set_volume([pct / 100.0 * VOLUME_MAX_ML] * n)
-        ctl.run_for(settle_s)
-        before = _tail_mean(ctl.telemetry(), "force_n", average_s)[axis]
-        for load in loads_n:
-            sim.set_load(float(load))
+    rows: list[tuple[float, float, float, float]] = []
+    try:
+        for pct in inflations_pct:
+            sim.release()
+            ctl.set_volume([pct / 100.0 * VOLUME_MAX_ML] * n)
             ctl.run_for(settle_s)
-            tel = ctl.telemetry()
-            estimate = _tail_mean(tel, "force_n", average_s)[axis] - before
-            true = _tail_mean(tel, "force_true_n", average_s)[axis]
-            rows.append((pct, load, estimate, true))
-            if progress:
-                progress(
-                    f"  static {pct:5.1f} %  {load:4.1f} N: error {abs(estimate - true):.2f} N"
-                )
+            before = _tail_mean(ctl.telemetry(), "force_n", average_s)[axis]
+            for load in loads_n:
+                sim.set_load(float(load))
+                ctl.run_for(settle_s)
+                tel = ctl.telemetry()
+                estimate = _tail_mean(tel, "force_n", average_s)[axis] - before
+                true = _tail_mean(tel, "force_true_n", average_s)[axis]
+                rows.append((pct, load, estimate, true))
+                if progress:
+                    progress(
+                        f"  static {pct:5.1f} %  {load:4.1f} N: error {abs(estimate - true):.2f} N"
+                    )
+    except KeyboardInterrupt:
+        raise Interrupted(_sensing("static", rows)) from None
     sim.release()
-    return Sensing("static", *(np.array(c, dtype=float) for c in zip(*rows, strict=True)))
+    return _sensing("static", rows)
+
+
+def _sensing(kind: str, rows: list[tuple[float, float, float, float]]) -> Sensing:
+    """(inflation %, load, estimate, true) rows as a Sensing result."""
+    columns = [np.array(c, dtype=float) for c in zip(*rows, strict=True)] or [np.zeros(0)] * 4
+    return Sensing(kind, *columns)
 
 
 def quasi_static_sensing(
@@ -322,26 +394,31 @@ def quasi_static_sensing(
     """Quasi-static sensing (paper Sec. III-B): a random sequence of ``poses`` inflations, a
     random load attached once each pose has settled; the estimate is the loop's own force
     estimate (K_V, P_0 and a of its config), against the true load."""
+    check_count("poses", poses, 1, "poses to visit")
+    check_settle(settle_s, average_s)
     sim = _need_sim(ctl, "quasi_static_sensing")
     n, axis = ctl.config.n, ctl.config.m - 1
     rng = np.random.default_rng(seed)
     inflations = rng.choice(np.asarray(list(inflations_pct), dtype=float), size=poses)
     loads = rng.choice(np.asarray(list(loads_n), dtype=float), size=poses)
-    rows = []
-    for k, (pct, load) in enumerate(zip(inflations, loads, strict=True)):
-        sim.release()
-        ctl.set_volume([pct / 100.0 * VOLUME_MAX_ML] * n)
-        ctl.run_for(settle_s)
-        sim.set_load(float(load))
-        ctl.run_for(settle_s)
-        tel = ctl.telemetry()
-        estimate = _tail_mean(tel, "force_n", average_s)[axis]
-        true = _tail_mean(tel, "force_true_n", average_s)[axis]
-        rows.append((pct, load, estimate, true))
-        if progress and (k + 1) % max(1, poses // 10) == 0:
-            progress(f"  quasi-static: {k + 1}/{poses} poses")
+    rows: list[tuple[float, float, float, float]] = []
+    try:
+        for k, (pct, load) in enumerate(zip(inflations, loads, strict=True)):
+            sim.release()
+            ctl.set_volume([pct / 100.0 * VOLUME_MAX_ML] * n)
+            ctl.run_for(settle_s)
+            sim.set_load(float(load))
+            ctl.run_for(settle_s)
+            tel = ctl.telemetry()
+            estimate = _tail_mean(tel, "force_n", average_s)[axis]
+            true = _tail_mean(tel, "force_true_n", average_s)[axis]
+            rows.append((pct, load, estimate, true))
+            if progress and (k + 1) % max(1, poses // 10) == 0:
+                progress(f"  quasi-static: {k + 1}/{poses} poses")
+    except KeyboardInterrupt:
+        raise Interrupted(_sensing("quasi-static", rows)) from None
     sim.release()
-    return Sensing("quasi-static", *(np.array(c, dtype=float) for c in zip(*rows, strict=True)))
+    return _sensing("quasi-static", rows)
 
 
 def see_tables(
@@ -351,7 +428,15 @@ def see_tables(
     **step_kw: float,
 ) -> dict[float, list[tuple[str, float, StepResult]]]:
     """Tables III-V: ``see_table`` at each initial inflation."""
-    return {pct: see_table(ctl, pct, progress=progress, **step_kw) for pct in inflations_pct}
+    tables: dict[float, list[tuple[str, float, StepResult]]] = {}
+    for pct in inflations_pct:
+        try:
+            tables[pct] = see_table(ctl, pct, progress=progress, **step_kw)
+        except Interrupted as stop:
+            if stop.partial:
+                tables[pct] = stop.partial
+            raise Interrupted(tables) from None
+    return tables
 
 
 def _need_sim(ctl: Controller, what: str):

@@ -1,0 +1,281 @@
+"""The softforce command line: `softforce demo` (and `python -m softforce demo`).
+
+Exit status: 0 done; 1 a fault latched (unless ``--allow-faults``) or the work could not be
+finished; 2 a user error, reported as one line naming the option and the rule, before any work;
+130 / 143 interrupted by SIGINT / SIGTERM, after e-stopping the robot and keeping what was done.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .. import __version__
+from ..errors import ConfigError
+from . import checks
+from .checks import EXIT_USAGE, Parser, UsageError
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return dispatch(args)
+    except UsageError as e:
+        return _usage(args, str(e))
+    except ConfigError as e:
+        # raised by a check before any work (the commands validate first): a user error,
+        # named as the option where the field is one
+        option = "--" + e.field.replace("_", "-") if hasattr(args, e.field) else e.field
+        return _usage(args, f"{option}: {e.rule}")
+    except KeyboardInterrupt as e:
+        # e-stopped in the signal handler; the commands that keep partial results catch it
+        # themselves, so this is an interrupt before any step finished
+        status = getattr(e, "exit_status", 130)
+        print(f"softforce {args.command}: interrupted; the pumps were stopped", file=sys.stderr)
+        return status
+
+
+def _usage(args: argparse.Namespace, message: str) -> int:
+    print(f"softforce {args.command}: error: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def dispatch(args: argparse.Namespace) -> int:
+    from . import calibrate, emulate, run
+
+    commands = {
+        "demo": run.demo,
+        "experiment": run.experiment,
+        "calibrate": calibrate.calibrate,
+        "emulate": emulate.emulate,
+        "ports": emulate.ports,
+    }
+    return commands[args.command](args)
+
+
+def build_parser() -> Parser:
+    parser = Parser(
+        prog="softforce", description="Intrinsic force sensing and control for soft robots."
+    )
+    parser.add_argument("--version", action="version", version=f"softforce {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
+    _demo(sub)
+    _calibrate(sub)
+    _experiment(sub)
+    _emulate(sub)
+    sub.add_parser(
+        "ports",
+        help="list the serial ports on this machine (pyserial)",
+        description="List the serial ports pyserial finds: device path, description, hardware id.",
+    )
+    return parser
+
+
+# --------------------------------------------------------------------------------- options
+
+
+def _seed(p: argparse.ArgumentParser, default: int = 1) -> None:
+    p.add_argument(
+        "--seed",
+        type=checks.seed,
+        default=default,
+        metavar="N",
+        help=f"the simulated robot's noise seed, an integer >= 0 (default {default}); "
+        "--repeats runs N, N+1, ...",
+    )
+
+
+def _variation(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--variation",
+        type=checks.fraction,
+        default=0.0,
+        metavar="F",
+        help="draw the simulated robot within +/- F (in [0, 1)) of every physical parameter, "
+        "seeded by --seed (default 0: the paper's robot)",
+    )
+
+
+def _results(p: argparse.ArgumentParser, *, steps: bool, plot: bool = True) -> None:
+    p.add_argument(
+        "--json",
+        metavar="FILE",
+        help="write every number printed, the paper's figures, units, seeds, configuration "
+        "and version to FILE (also on Ctrl-C: what was measured so far)",
+    )
+    if plot:
+        p.add_argument(
+            "--plot",
+            metavar="FILE",
+            help="save a plot (.png when FILE has no suffix; needs matplotlib: pip install "
+            "'.[plot]')",
+        )
+    if steps:
+        p.add_argument(
+            "--csv",
+            metavar="DIR",
+            help="write the raw telemetry of every step to DIR, one CSV per step and trial",
+        )
+        p.add_argument(
+            "--repeats",
+            type=checks.count(1),
+            default=1,
+            metavar="N",
+            help="run every step N times, on robots seeded --seed, --seed+1, ..., and print "
+            "mean +/- std over them (default 1)",
+        )
+    p.add_argument(
+        "--allow-faults",
+        action="store_true",
+        help="exit 0 even when a fault latched (faulted steps are still marked and excluded)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _calibration(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="a calibration TOML (written by softforce calibrate) applied to the paper's "
+        "configuration first",
+    )
+
+
+def _demo(sub: argparse._SubParsersAction) -> None:
+    demo = sub.add_parser(
+        "demo",
+        help="force-control steps on the simulated robot, errors beside the paper's",
+        description="Inflate the simulated robot, clamp its tip, step the force as in the "
+        "paper's experiments and print each step's steady-state error against the simulated "
+        "force sensor, with the paper's figure beside it.",
+    )
+    demo.add_argument(
+        "--plant",
+        default="sim-see",
+        metavar="sim-see|sim-sfa",
+        help="the simulated robot: the three-actuator SEE (default) or the single SFA",
+    )
+    demo.add_argument(
+        "--realtime", action="store_true", help="run in wall time (slow; default: virtual clock)"
+    )
+    _seed(demo)
+    demo.add_argument(
+        "--hold-s",
+        type=checks.seconds,
+        default=6.0,
+        metavar="S",
+        help="seconds each force step is held, > the 2 s error window (default 6)",
+    )
+    _calibration(demo)
+    _results(demo, steps=True)
+
+
+def _calibrate(sub: argparse._SubParsersAction) -> None:
+    cal = sub.add_parser(
+        "calibrate",
+        help="calibrate K_V, D_V, a and H on a robot and write them to a TOML file",
+        description="Volume sweep, constant-flow runs and load steps on the robot (the "
+        "simulated SFA or SEE, or a serial pump controller), then the least-squares fits of "
+        "K_V and P_0, D_V (linear and piecewise), a and H. `softforce demo --calibration FILE` "
+        "uses the file. On real pumps it takes about 40 minutes of robot time.",
+    )
+    cal.add_argument(
+        "--plant",
+        required=True,
+        metavar="sim-see|sim-sfa|PORT",
+        help="the simulated SEE or SFA, or the path of a serial port with a pump controller",
+    )
+    cal.add_argument("--out", required=True, metavar="FILE", help="the calibration TOML to write")
+    _seed(cal)
+    _variation(cal)
+    cal.add_argument(
+        "--points",
+        type=checks.count(1),
+        default=30,
+        metavar="N",
+        help="poses of the volume sweep, >= actuators + 2 (default 30)",
+    )
+    cal.add_argument(
+        "--baudrate",
+        type=checks.count(1),
+        default=115200,
+        metavar="BAUD",
+        help="serial plants only: the port's baud rate (default 115200)",
+    )
+    cal.add_argument(
+        "--channels",
+        type=checks.count(1),
+        default=3,
+        metavar="N",
+        help="serial plants only: pump channels, 1..12 (default 3)",
+    )
+    _results(cal, steps=False, plot=False)
+
+
+def _experiment(sub: argparse._SubParsersAction) -> None:
+    from ..experiments import EXPERIMENTS
+
+    exp = sub.add_parser(
+        "experiment",
+        help="one of the paper's experiments on the simulated robot, beside the paper's figures",
+        description="Run one of the paper's experiments and print its table with the paper's "
+        "figures beside ours: "
+        + "; ".join(f"{name}: {text}" for name, (_, text) in EXPERIMENTS.items()),
+    )
+    exp.add_argument("name", choices=list(EXPERIMENTS), help="the experiment")
+    exp.add_argument(
+        "--plant",
+        metavar="sim-see|sim-sfa",
+        help="the simulated robot (default: the one the paper used for this experiment)",
+    )
+    _seed(exp)
+    _variation(exp)
+    _calibration(exp)
+    exp.add_argument(
+        "--points",
+        type=checks.count(1),
+        metavar="N",
+        help="visits (repeatability, >= 16; default 500) or poses (quasi-static; default 100)",
+    )
+    exp.add_argument(
+        "--hold-s",
+        type=checks.seconds,
+        default=6.0,
+        metavar="S",
+        help="step experiments: seconds each force step is held, > 2 (default 6)",
+    )
+    _results(exp, steps=True)
+
+
+def _emulate(sub: argparse._SubParsersAction) -> None:
+    emulate = sub.add_parser(
+        "emulate",
+        help="serve the simulated robot behind the serial protocol on a port (Ctrl-C stops)",
+        description="A pump controller without pumps: the simulated robot behind the protocol "
+        "of docs/protocol.md, with its device watchdog, on PORT (e.g. one end of a socat pty "
+        "pair; open the other end with softforce.SerialPlant).",
+    )
+    emulate.add_argument(
+        "--port",
+        required=True,
+        metavar="PATH",
+        help="the serial device to serve on, e.g. /dev/pts/3 (one end of a socat pair)",
+    )
+    emulate.add_argument(
+        "--plant",
+        default="sim-see",
+        metavar="sim-see|sim-sfa",
+        help="the simulated robot behind the device (default sim-see)",
+    )
+    _seed(emulate)
+    emulate.add_argument(
+        "--baudrate",
+        type=checks.count(1),
+        default=115200,
+        metavar="BAUD",
+        help="baud rate (default 115200; a pty ignores it)",
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""`softforce calibrate`: every option and path checked before a port is opened; a result that
+cannot be saved is printed and written to a fallback file; faults and interrupts reported."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from ..calibration import Calibration
+from ..calibration.procedures import calibrate as run_calibration
+from ..calibration.procedures import check_sweep_points
+from ..config import ControllerConfig
+from ..controller import Controller
+from ..errors import ControllerError, SerialError
+from ..plant import SimPlant
+from ..signals import estop_on_signals
+from . import checks, export
+from .checks import EXIT_FAULTS, EXIT_OK, UsageError
+
+MAX_CHANNELS = 12
+
+
+def calibrate(args: argparse.Namespace) -> int:
+    kind, port = checks.plant(args.plant, ports=True)
+    out = checks.output_file("--out", args.out)
+    json_path = checks.output_file("--json", args.json)
+    if port is not None:
+        if not 1 <= args.channels <= MAX_CHANNELS:
+            raise UsageError("--channels", f"must be 1..{MAX_CHANNELS}; got {args.channels}")
+        if args.variation:
+            raise UsageError("--variation", "applies to the simulated robot, not to a port")
+    n = {"see": 3, "sfa": 1}[kind] if kind else args.channels
+    try:
+        check_sweep_points(args.points, n)
+    except Exception as e:  # ConfigError naming "points": say it as the option
+        raise UsageError("--points", getattr(e, "rule", str(e))) from None
+
+    if port is None:
+        plant = SimPlant(kind, seed=args.seed, variation=args.variation)
+        cfg = ControllerConfig.see_paper() if kind == "see" else ControllerConfig.sfa_paper()
+        name = f"SimPlant.{kind}(seed={args.seed}, variation={args.variation:g})"
+        clock = "virtual"
+    else:
+        from ..serial import SerialPlant
+
+        try:
+            plant = SerialPlant(port, args.baudrate, args.channels)
+        except SerialError as e:
+            print(f"softforce calibrate: {e}", file=sys.stderr)
+            return EXIT_FAULTS
+        cfg = ControllerConfig.see_paper() if plant.channels == 3 else ControllerConfig.sfa_paper()
+        name = f"SerialPlant({port!r})"
+        clock = "realtime"
+    print(f"softforce calibrate: {name}")
+    wall_start = time.perf_counter()
+    with Controller(cfg, plant, clock=clock) as ctl:
+        try:
+            with estop_on_signals(ctl, sigterm_as_interrupt=True):
+                result = run_calibration(
+                    ctl,
+                    plant=name,
+                    sweep_points=args.points,
+                    seed=args.seed,
+                    progress=None if args.quiet else print,
+                )
+        except KeyboardInterrupt as stop:
+            print(
+                "softforce calibrate: interrupted; the pumps were stopped. Nothing was fitted: "
+                "the fits need all three stages (sweep, flow runs, load steps).",
+                file=sys.stderr,
+            )
+            return getattr(stop, "exit_status", 130)
+        except ControllerError as e:
+            print(f"softforce calibrate: {e}", file=sys.stderr)
+            return EXIT_FAULTS
+        stats = ctl.stats()
+    print()
+    print(result.summary())
+    saved = _save(result, out)
+    print(
+        f"\nwrote {saved} ({stats['elapsed_s']:.0f} s of robot time in "
+        f"{time.perf_counter() - wall_start:.1f} s wall)"
+    )
+    if json_path is not None:
+        record = export.record("calibrate", vars(args), cfg)
+        record.update(calibration=result.to_dict(), file=str(saved), stats=stats)
+        print(f"results written to {export.write_json(json_path, record)}")
+    return EXIT_OK if saved == out else EXIT_FAULTS
+
+
+def _save(result: Calibration, out: Path) -> Path:
+    """Write ``out``; if that fails (the disk filled, the folder went away), write a fallback
+    file in the working folder (or the temporary one) and say where."""
+    try:
+        return result.to_toml(out)
+    except OSError as e:
+        stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+        for folder in (Path.cwd(), Path(tempfile.gettempdir())):
+            fallback = folder / f"softforce-calibration-{stamp}.toml"
+            try:
+                result.to_toml(fallback)
+            except OSError:
+                continue
+            print(
+                f"softforce calibrate: could not write {out} ({e}); the calibration above is "
+                f"saved to {fallback} instead",
+                file=sys.stderr,
+            )
+            return fallback
+        raise

@@ -1,0 +1,162 @@
+"""User errors: the one rule (one line on stderr naming the option and the rule, exit status 2)
+and the checks that run before any work starts: numbers, plant names, paths, extras."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+from pathlib import Path
+
+EXIT_OK = 0
+EXIT_FAULTS = 1  # a fault latched (without --allow-faults), or the work could not be finished
+EXIT_USAGE = 2  # a user error, before any work (argparse's convention)
+
+SIM_PLANTS = {"sim-see": "see", "sim-sfa": "sfa"}
+
+
+class UsageError(Exception):
+    """A mistake in the command line: ``option`` and the rule it broke."""
+
+    def __init__(self, option: str, rule: str) -> None:
+        super().__init__(f"{option}: {rule}")
+        self.option = option
+        self.rule = rule
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, but a mistake is one line on stderr (no usage block), exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+# ----------------------------------------------------------------- argparse types (numbers)
+
+
+def seed(text: str) -> int:
+    """A simulator noise seed: an integer in [0, 2^64)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^64); got {text!r}") from None
+    if not 0 <= value < 2**64:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^64); got {value}")
+    return value
+
+
+def fraction(text: str) -> float:
+    """A variation fraction in [0, 1)."""
+    value = _float(text)
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1); got {value:g}")
+    return value
+
+
+def seconds(text: str) -> float:
+    """A finite duration > 0 (s)."""
+    value = _float(text)
+    if not value > 0.0:
+        raise argparse.ArgumentTypeError(f"must be a number of seconds > 0; got {value:g}")
+    return value
+
+
+def count(at_least: int):
+    """An integer >= ``at_least``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"must be an integer >= {at_least}; got {text!r}"
+            ) from None
+        if value < at_least:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {at_least}; got {value}")
+        return value
+
+    return parse
+
+
+def _float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number; got {text!r}") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number; got {text}")
+    return value
+
+
+# ------------------------------------------------------------------------------ plant names
+
+
+def plant(name: str, *, ports: bool) -> tuple[str | None, str | None]:
+    """``(kind, port)`` for a ``--plant`` value: ("see", None) for sim-see, (None, path) for a
+    serial port path that exists (where ``ports`` allows one)."""
+    if name in SIM_PLANTS:
+        return SIM_PLANTS[name], None
+    hint = f" (did you mean sim-{name}?)" if name in ("see", "sfa") else ""
+    if not ports:
+        raise UsageError("--plant", f"must be sim-see or sim-sfa; got {name!r}{hint}")
+    if not Path(name).exists():
+        raise UsageError(
+            "--plant",
+            f"{name!r} is not sim-see, sim-sfa or an existing serial port path{hint}",
+        )
+    return None, name
+
+
+# ----------------------------------------------------------------------------------- paths
+
+
+def output_file(option: str, path: str | None) -> Path | None:
+    """A file the command will write at the end: its folder must exist and be writable now,
+    so that no work is done for a result that cannot be saved."""
+    if path is None:
+        return None
+    p = Path(path)
+    if p.is_dir():
+        raise UsageError(option, f"{path} is a directory; give a file name")
+    folder = p.parent if str(p.parent) else Path(".")
+    if not folder.is_dir():
+        raise UsageError(option, f"folder {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise UsageError(option, f"folder {folder} is not writable")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise UsageError(option, f"{path} exists and is not writable")
+    return p
+
+
+def output_dir(option: str, path: str | None) -> Path | None:
+    """A folder the command will fill: it exists and is writable, or its parent is."""
+    if path is None:
+        return None
+    p = Path(path)
+    if p.exists():
+        if not p.is_dir():
+            raise UsageError(option, f"{path} exists and is not a folder")
+        if not os.access(p, os.W_OK):
+            raise UsageError(option, f"folder {path} is not writable")
+        return p
+    parent = p.parent if str(p.parent) else Path(".")
+    if not (parent.is_dir() and os.access(parent, os.W_OK)):
+        raise UsageError(option, f"cannot create {path}: {parent} is not a writable folder")
+    return p
+
+
+def plot_file(option: str, path: str | None) -> Path | None:
+    """A plot to save: matplotlib importable, a format it writes, a writable folder."""
+    if path is None:
+        return None
+    if importlib.util.find_spec("matplotlib") is None:
+        raise UsageError(
+            option, 'saving a plot needs matplotlib, an optional extra: pip install ".[plot]"'
+        )
+    from ..experiments.plots import plot_path
+
+    try:
+        final = plot_path(path)
+    except RuntimeError as e:
+        raise UsageError(option, str(e)) from None
+    return output_file(option, str(final))

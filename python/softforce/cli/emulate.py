@@ -1,0 +1,55 @@
+"""`softforce emulate` (the simulated robot behind the serial protocol) and `softforce ports`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from ..errors import SerialError
+from ..plant import SimPlant
+from . import checks
+from .checks import EXIT_FAULTS, EXIT_OK, UsageError
+
+
+def emulate(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from ..serial import Emulator
+
+    kind, _ = checks.plant(args.plant, ports=False)
+    if not Path(args.port).exists():
+        raise UsageError("--port", f"{args.port} does not exist (make a pty pair with socat)")
+    emulator = Emulator(SimPlant(kind, seed=args.seed))
+    try:
+        emulator.start(args.port, args.baudrate)
+    except SerialError as e:
+        print(f"softforce emulate: {e}", file=sys.stderr)
+        return EXIT_FAULTS
+    print(
+        f"softforce emulate: simulated {kind.upper()} (seed {args.seed}) on {args.port} "
+        f"at {args.baudrate} baud; Ctrl-C stops"
+    )
+    try:
+        while emulator.running:  # until Ctrl-C, or the port goes away
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        emulator.stop()
+    print(f"stopped: {emulator.stats()}")
+    return EXIT_OK
+
+
+def ports(_args: argparse.Namespace) -> int:
+    from ..serial import list_ports
+
+    found = list_ports()
+    if not found:
+        print("no serial ports found")
+        return EXIT_OK
+    rows = [("PORT", "DESCRIPTION", "HARDWARE ID"), *found]
+    widths = [max(len(str(r[i])) for r in rows) for i in range(3)]
+    for row in rows:
+        print("  ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
+    return EXIT_OK

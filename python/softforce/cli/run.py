@@ -1,0 +1,304 @@
+"""`softforce demo` and `softforce experiment NAME`: check everything, run, report every
+fault, keep what was done when interrupted, export."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import ControllerConfig
+from ..controller import Controller
+from ..errors import ConfigError
+from ..experiments import plots
+from ..experiments.paper import (
+    PAPER_QUASI_STATIC_N,
+    PAPER_STATIC_N,
+    PAPER_TABLE_I,
+    PAPER_TABLE_I_MEAN,
+)
+from ..experiments.protocols import (
+    Interrupted,
+    Repeatability,
+    Sensing,
+    check_count,
+    check_step_timing,
+    quasi_static_sensing,
+    repeatability,
+    static_sensing,
+)
+from ..experiments.tables import format_sensing, format_table_i
+from ..plant import SimPlant
+from ..signals import estop_on_signals
+from . import checks, export
+from .checks import EXIT_FAULTS, EXIT_OK, UsageError
+from .steps import PROTOCOLS, StepRuns, run_steps, step_protocol
+
+STEP_EXPERIMENTS = {"sfa-steps": "sfa", "see-steps": "see"}
+
+
+# ------------------------------------------------------------------------------------ demo
+
+
+def demo(args: argparse.Namespace) -> int:
+    kind, _ = checks.plant(args.plant, ports=False)
+    outputs = _outputs(args, steps=True)
+    check_step_timing(hold_s=args.hold_s)
+    cfg = _config(kind, args.calibration)
+    clock = "realtime" if args.realtime else "virtual"
+    seeds = [args.seed + k for k in range(args.repeats)]
+    say = None if args.quiet else print
+    print(f"softforce demo: simulated {kind.upper()}, {clock} clock, {_seeds_text(seeds)}")
+    print(f"protocol: {PROTOCOLS['demo-' + kind]}")
+    print(
+        f"steady-state error = mean |true force - demand| over the last 2 s of each "
+        f"{args.hold_s:g} s step"
+    )
+    runs = run_steps(
+        kind, cfg, seeds, step_protocol("demo", kind, args.hold_s), clock=clock, progress=say
+    )
+    label = "a calibrated config" if args.calibration else "the paper's config"
+    print(f"\nSteps on the simulated {kind.upper()} with {label}:")
+    return _finish_steps("demo", args, runs, cfg, outputs, f"softforce demo: {kind.upper()} steps")
+
+
+# ------------------------------------------------------------------------------ experiment
+
+
+def experiment(args: argparse.Namespace) -> int:
+    from ..experiments import EXPERIMENTS
+
+    robot = args.plant or f"sim-{EXPERIMENTS[args.name][0]}"
+    kind, _ = checks.plant(robot, ports=False)
+    steps = args.name in STEP_EXPERIMENTS
+    if not steps:
+        for option, value, default in (("--repeats", args.repeats, 1), ("--csv", args.csv, None)):
+            if value != default:
+                raise UsageError(option, "applies to the step experiments (sfa-steps, see-steps)")
+    elif args.points is not None:
+        raise UsageError("--points", "applies to repeatability (visits) and quasi-static (poses)")
+    outputs = _outputs(args, steps=steps)
+    if steps:
+        check_step_timing(hold_s=args.hold_s)
+    elif args.name == "repeatability" and args.points is not None:
+        check_count("--points", args.points, 16, "two visits per volume level, 8 levels")
+    cfg = _config(kind, args.calibration)
+    say = None if args.quiet else print
+    print(
+        f"softforce experiment {args.name}: simulated {kind.upper()}, seed {args.seed}, "
+        f"variation {args.variation:g}"
+    )
+    if steps:
+        seeds = [args.seed + k for k in range(args.repeats)]
+        print(f"protocol: {PROTOCOLS[args.name]} {_seeds_text(seeds)}.")
+        runs = run_steps(
+            kind,
+            cfg,
+            seeds,
+            step_protocol(args.name, kind, args.hold_s),
+            variation=args.variation,
+            progress=say,
+        )
+        print()
+        return _finish_steps(args.name, args, runs, cfg, outputs, f"{args.name}: step responses")
+    return _other_experiment(args, kind, cfg, outputs, say)
+
+
+def _other_experiment(
+    args: argparse.Namespace, kind: str, cfg: ControllerConfig, outputs: dict, say: Any
+) -> int:
+    """repeatability, static and quasi-static: one run; Ctrl-C keeps the visits or poses done."""
+    kw: dict[str, Any] = {"progress": say}
+    if args.name == "repeatability":
+        fn, fmt, plot = repeatability, format_table_i, plots.plot_repeatability
+        kw["seed"] = args.seed
+        if args.points is not None:
+            kw["visits"] = args.points
+    else:
+        fn = static_sensing if args.name == "static" else quasi_static_sensing
+        fmt, plot = format_sensing, plots.plot_sensing
+        if args.name == "quasi-static":
+            kw["seed"] = args.seed
+            if args.points is not None:
+                kw["poses"] = args.points
+    interrupted = None
+    start = time.perf_counter()
+    plant = SimPlant(kind, seed=args.seed, variation=args.variation)
+    with Controller(cfg, plant) as ctl:
+        with estop_on_signals(ctl, sigterm_as_interrupt=True):
+            try:
+                data = fn(ctl, **kw)
+            except Interrupted as stop:
+                data, interrupted = stop.partial, stop
+        stats, fault = ctl.stats(), ctl.fault
+    print()
+    print(fmt(data))
+    print(f"\n{stats['elapsed_s']:.0f} s simulated in {time.perf_counter() - start:.2f} s wall")
+    faults = [fault] if fault else []
+    _say_faults(faults, interrupted, what="the measurements after it are not valid")
+    record = export.record(f"experiment {args.name}", vars(args), cfg)
+    record.update(_other_json(data), stats=stats, faults=faults, interrupted=bool(interrupted))
+    _write_outputs(outputs, record, lambda path: plot(data, path))
+    return _status(args, faults, interrupted)
+
+
+def _other_json(data: Repeatability | Sensing) -> dict[str, Any]:
+    if isinstance(data, Repeatability):
+        paper = {round(v, 1): (sx, sp) for v, sx, sp in PAPER_TABLE_I}
+        levels = [
+            {
+                "volume_pct": float(level),
+                "visits": int(count),
+                "sigma_p_kpa": float(np.mean(sp)) if np.all(np.isfinite(sp)) else None,
+                "sigma_p_kpa_per_actuator": sp.tolist(),
+                "sigma_x_mm": float(np.mean(sx)) if np.all(np.isfinite(sx)) else None,
+                "paper_sigma_x_mm": paper.get(round(float(level), 1), (None, None))[0],
+                "paper_sigma_p_kpa": paper.get(round(float(level), 1), (None, None))[1],
+            }
+            for level, sp, sx, count in zip(
+                data.levels_pct, data.sigma_p_kpa, data.sigma_x_mm, data.visits, strict=True
+            )
+        ]
+        finite = data.sigma_p_kpa[np.isfinite(data.sigma_p_kpa)]
+        return {
+            "table": "I",
+            "levels": levels,
+            "visits_done": int(len(data.order)),
+            "mean_sigma_p_kpa": float(finite.mean()) if finite.size else None,
+            "paper_mean": dict(zip(("sigma_x_mm", "sigma_p_kpa"), PAPER_TABLE_I_MEAN, strict=True)),
+        }
+    paper = PAPER_STATIC_N if data.kind == "static" else PAPER_QUASI_STATIC_N
+    err = data.error_n
+    measured = err.size > 0
+    return {
+        "kind": data.kind,
+        "rows": [
+            {"inflation_pct": p, "load_n": ld, "estimate_n": e, "true_n": t, "error_n": abs(e - t)}
+            for p, ld, e, t in zip(
+                data.inflation_pct, data.load_n, data.estimate_n, data.true_n, strict=True
+            )
+        ],
+        "by_inflation": _by(data, "inflation_pct") if measured else {},
+        "by_load": _by(data, "load_n") if measured else {},
+        "overall_error_n": {"mean": err.mean(), "std": err.std()} if measured else None,
+        "paper_error_n": {str(k): {"mean": m, "std": s} for k, (m, s) in paper.items()},
+    }
+
+
+def _by(data: Sensing, key: str) -> dict[str, dict[str, float]]:
+    return {
+        f"{k:g}": {"mean_error_n": m, "std_error_n": s, "count": c}
+        for k, (m, s, c) in data.by(key).items()
+    }
+
+
+# ------------------------------------------------------------------------------- shared
+
+
+def _outputs(args: argparse.Namespace, *, steps: bool) -> dict[str, Path | None]:
+    """Every output path, checked before any work."""
+    return {
+        "json": checks.output_file("--json", args.json),
+        "plot": checks.plot_file("--plot", args.plot),
+        "csv": checks.output_dir("--csv", getattr(args, "csv", None)) if steps else None,
+    }
+
+
+def _config(kind: str, calibration: str | None) -> ControllerConfig:
+    cfg = ControllerConfig.see_paper() if kind == "see" else ControllerConfig.sfa_paper()
+    if not calibration:
+        return cfg
+    from ..calibration import Calibration
+
+    try:
+        cal = Calibration.from_toml(calibration)
+        out = cal.apply(cfg)
+    except ConfigError as e:
+        raise UsageError("--calibration", f"{calibration} is invalid: {e}") from None
+    except (OSError, ValueError) as e:
+        raise UsageError("--calibration", f"{calibration} is unreadable: {e}") from None
+    meta = cal.metadata
+    print(
+        f"calibration {calibration} applied (from {meta.get('plant', '?')}, "
+        f"{meta.get('date', '?')})"
+    )
+    return out
+
+
+def _seeds_text(seeds: list[int]) -> str:
+    if len(seeds) == 1:
+        return f"seed {seeds[0]}"
+    return f"{len(seeds)} trials, seeds {seeds[0]}..{seeds[-1]}"
+
+
+def _finish_steps(
+    command: str,
+    args: argparse.Namespace,
+    runs: StepRuns,
+    cfg: ControllerConfig,
+    outputs: dict,
+    title: str,
+) -> int:
+    print(runs.table())
+    ticks = sum(s["ticks"] for s in runs.stats)
+    elapsed = sum(s["elapsed_s"] for s in runs.stats)
+    print(
+        f"\n{ticks} ticks, {elapsed:.1f} s simulated in {runs.wall_s:.2f} s wall "
+        f"({elapsed / max(runs.wall_s, 1e-9):.0f}x real time); skipped "
+        f"{sum(s['skipped'] for s in runs.stats)}, telemetry dropped "
+        f"{sum(s['telemetry_dropped'] for s in runs.stats)}"
+    )
+    faults = runs.faults
+    _say_faults(faults, runs.interrupted, what="excluded from the means")
+    record = export.record(command, vars(args), cfg)
+    record.update(
+        robot=runs.kind,
+        seeds=runs.seeds,
+        table=runs.table(),
+        cells=export.cells(runs.cells, runs.paper()),
+        stats=runs.stats,
+        faults=faults,
+        interrupted=runs.interrupted is not None,
+    )
+    _write_outputs(outputs, record, lambda path: plots.plot_steps(runs.cells, path, title))
+    if outputs.get("csv") is not None:
+        written = export.write_csv(outputs["csv"], runs.cells)
+        print(f"telemetry of {len(written)} steps written to {outputs['csv']}/")
+    return _status(args, faults, runs.interrupted)
+
+
+def _say_faults(faults: list[str], interrupted: KeyboardInterrupt | None, what: str) -> None:
+    if faults:
+        print(f"faults latched: {len(faults)} ({what}): " + "; ".join(faults))
+    else:
+        print("faults latched: none")
+    if interrupted is not None:
+        print(
+            "interrupted: the robot was e-stopped; the results above are what was measured "
+            "before it",
+            file=sys.stderr,
+        )
+
+
+def _write_outputs(outputs: dict, record: dict[str, Any], plot: Any) -> None:
+    if outputs.get("json") is not None:
+        print(f"results written to {export.write_json(outputs['json'], record)}")
+    if outputs.get("plot") is not None:
+        print(f"plot saved to {plot(outputs['plot'])}")
+
+
+def _status(args: argparse.Namespace, faults: list[str], interrupted: Any) -> int:
+    if interrupted is not None:
+        return getattr(interrupted, "exit_status", 130)
+    if faults and not args.allow_faults:
+        print(
+            f"softforce: {len(faults)} fault(s) latched; exit status 1 (--allow-faults accepts "
+            "them)",
+            file=sys.stderr,
+        )
+        return EXIT_FAULTS
+    return EXIT_OK

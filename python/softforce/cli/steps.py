@@ -1,0 +1,137 @@
+"""demo and the step experiments (sfa-steps, see-steps): runs on fresh simulated robots (one
+per ``--repeats``), the paper's step tables with faulted trials excluded, plot, JSON, CSV."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..config import ControllerConfig
+from ..controller import Controller
+from ..experiments.paper import PAPER_SEE, PAPER_TABLE_II
+from ..experiments.protocols import (
+    Interrupted,
+    StepCell,
+    StepResult,
+    see_table,
+    see_tables,
+    sfa_table,
+    step_cells,
+)
+from ..experiments.tables import format_table_ii, format_tables_iii_v
+from ..plant import SimPlant
+from ..signals import estop_on_signals
+
+Steps = list[tuple[str, float, StepResult]]
+
+# What each step command runs, for its header: demo and see-steps differ, and say how.
+PROTOCOLS = {
+    "demo-see": "the SEE at 60 % inflation alone: steps in z, then in x and y with z held at "
+    "5 N (Tables III-V's 60 % rows). `softforce experiment see-steps` runs 50, 60, 70 and "
+    "80 % in one sequence on one robot, so its 60 % row follows the 50 % steps (hysteresis "
+    "and relaxation carry over) and differs from this one.",
+    "demo-sfa": "the SFA at 50, 60, 70 and 80 % inflation, demands 0, 2, 4, 6 N (Table II), in "
+    "one sequence on one robot, as `softforce experiment sfa-steps`.",
+    "sfa-steps": "the SFA at 50, 60, 70 and 80 % inflation, demands 0, 2, 4, 6 N (Table II), in "
+    "one sequence on one robot.",
+    "see-steps": "the SEE at 50, 60, 70 and 80 % inflation, steps in z, x and y (Tables "
+    "III-V), in one sequence on one robot: the history carries over between steps (`softforce "
+    "demo` runs the 60 % steps alone).",
+}
+
+
+@dataclass
+class StepRuns:
+    """Every run of a step command: the cells of its table, the seed of each run, the loop's
+    stats of each run, and the interrupt that ended it early (None when it finished)."""
+
+    kind: str
+    cells: list[StepCell]
+    seeds: list[int]
+    stats: list[dict[str, Any]] = field(default_factory=list)
+    interrupted: KeyboardInterrupt | None = None
+    wall_s: float = 0.0
+
+    @property
+    def faults(self) -> list[str]:
+        return [
+            f"{c.inflation_pct:g} % {c.axis} {c.demand_n:g} N (seed {t.seed}): {t.fault}"
+            for c in self.cells
+            for t in c.trials
+            if t.fault
+        ]
+
+    def table(self) -> str:
+        if self.kind == "see":
+            return format_tables_iii_v(self.cells)
+        return format_table_ii(self.cells)
+
+    def paper(self) -> dict[tuple[str, float, float], float]:
+        """The paper's figure of each cell, keyed (axis, inflation %, demand N)."""
+        if self.kind == "sfa":
+            return {
+                ("z", float(p), d): e for p, row in PAPER_TABLE_II.items() for d, e in row.items()
+            }
+        return {
+            (axis, float(p), d): e
+            for axis, table in PAPER_SEE.items()
+            for p, row in table.items()
+            for d, e in row.items()
+        }
+
+
+def step_protocol(name: str, kind: str, hold_s: float) -> Callable[..., Any]:
+    """The step protocol of a command, as a function of (controller, progress)."""
+    if name == "demo" and kind == "see":
+        return lambda ctl, progress: see_table(ctl, 60, progress=progress, hold_s=hold_s)
+    if kind == "see":
+        return lambda ctl, progress: see_tables(ctl, progress=progress, hold_s=hold_s)
+    return lambda ctl, progress: sfa_table(ctl, progress=progress, hold_s=hold_s)
+
+
+def flatten(result: Any) -> Steps:
+    """(axis, demand, result) steps from what a step protocol returns (or left behind)."""
+    if isinstance(result, dict):
+        return [step for steps in result.values() for step in steps]
+    return [("z", float(r.setpoint_n[0]), r) if isinstance(r, StepResult) else r for r in result]
+
+
+def run_steps(
+    kind: str,
+    cfg: ControllerConfig,
+    seeds: list[int],
+    protocol: Callable[..., Any],
+    *,
+    clock: str = "virtual",
+    variation: float = 0.0,
+    progress: Callable[[str], None] | None = print,
+) -> StepRuns:
+    """One run of ``protocol`` on a fresh simulated robot per seed; Ctrl-C or SIGTERM e-stops
+    the robot and ends the runs, keeping every step finished before it."""
+    out = StepRuns(kind, [], list(seeds))
+    runs: list[Steps] = []
+    start = time.perf_counter()
+    for k, seed in enumerate(seeds):
+        if progress and len(seeds) > 1:
+            progress(f"run {k + 1}/{len(seeds)}: seed {seed}")
+        plant = SimPlant(kind, seed=seed, variation=variation)
+        with Controller(cfg, plant, clock=clock) as ctl:
+            with estop_on_signals(ctl, sigterm_as_interrupt=True):
+                try:
+                    steps = flatten(protocol(ctl, progress))
+                except Interrupted as stop:
+                    steps, out.interrupted = flatten(stop.partial), stop
+                except KeyboardInterrupt as stop:
+                    steps, out.interrupted = [], stop
+            out.stats.append(ctl.stats())
+        for _axis, _demand, r in steps:
+            r.seed = seed
+        runs.append(steps)
+        if out.interrupted is not None:
+            out.seeds = out.seeds[: k + 1]
+            break
+    out.cells = step_cells(runs)
+    out.wall_s = time.perf_counter() - start
+    return out

@@ -1,0 +1,184 @@
+"""The front door, through the real console script in a subprocess: user errors are one line
+with exit status 2 before any work, faults are reported and fail the command, Ctrl-C keeps what
+was measured, --repeats and --json give what they promise."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+
+import pytest
+
+SOFTFORCE = shutil.which("softforce") or "softforce"
+
+
+def run(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [SOFTFORCE, *args], capture_output=True, text=True, timeout=timeout, check=False
+    )
+
+
+WRONG = [
+    (["demo", "--seed", "-1"], "--seed"),
+    (["demo", "--seed", "1.5"], "--seed"),
+    (["demo", "--plant", "see"], "--plant"),
+    (["demo", "--plant", "/dev/ttyUSB9"], "--plant"),
+    (["demo", "--hold-s", "0"], "--hold-s"),
+    (["demo", "--hold-s", "-5"], "--hold-s"),
+    (["demo", "--hold-s", "1.5"], "--hold-s"),
+    (["demo", "--repeats", "0"], "--repeats"),
+    (["demo", "--json", "/nonexistent/dir/out.json"], "--json"),
+    (["demo", "--csv", "/nonexistent/dir/csv"], "--csv"),
+    (["demo", "--plot", "/nonexistent/dir/p.png"], "--plot"),
+    (["demo", "--plot", "steps.bogus"], "--plot"),
+    (["demo", "--calibration", "/nonexistent.toml"], "--calibration"),
+    (["experiment", "repeatability", "--points", "0"], "--points"),
+    (["experiment", "repeatability", "--points", "5"], "--points"),
+    (["experiment", "quasi-static", "--points", "-5"], "--points"),
+    (["experiment", "static", "--repeats", "3"], "--repeats"),
+    (["experiment", "static", "--variation", "5"], "--variation"),
+    (["experiment", "sfa-steps", "--plant", "sim-xyz"], "--plant"),
+    (["calibrate", "--plant", "sim-xyz", "--out", "c.toml"], "--plant"),
+    (["calibrate", "--plant", "sim-see", "--out", "/nonexistent/dir/c.toml"], "--out"),
+    (["calibrate", "--plant", "sim-see", "--out", "c.toml", "--points", "3"], "--points"),
+    (["calibrate", "--plant", "sim-see", "--out", "c.toml", "--variation", "1"], "--variation"),
+    (["emulate", "--port", "/dev/nonexistent"], "--port"),
+    (["emulate", "--port", "/dev/null", "--plant", "sfa"], "--plant"),
+]
+
+
+@pytest.mark.parametrize(("argv", "option"), WRONG, ids=[" ".join(a) for a, _ in WRONG])
+def test_a_user_error_is_one_line_naming_the_option_with_status_2(argv, option, tmp_path):
+    proc = subprocess.run(
+        [SOFTFORCE, *argv], capture_output=True, text=True, timeout=60, cwd=tmp_path
+    )
+    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert option in lines[0] and "Traceback" not in proc.stderr, proc.stderr
+    # refused before any work: nothing ran, nothing was written
+    assert "SEE" not in proc.stdout and "SFA" not in proc.stdout, proc.stdout
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_unwritable_out_is_refused_before_the_calibration_starts(tmp_path):
+    """--out inside a folder that cannot be written (here a plain file, which stops root too,
+    whom permissions do not): refused before the robot moves."""
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    proc = run("calibrate", "--plant", "sim-see", "--out", str(blocker / "c.toml"))
+    assert proc.returncode == 2, proc.stderr
+    assert "--out" in proc.stderr and "volume sweep" not in proc.stdout
+
+
+def test_a_faulted_step_is_marked_excluded_and_fails_the_command(tmp_path):
+    """The default SEE demo pulls x = -5 N at 60 %, which needs the line below vacuum: the loop
+    latches under_pressure. The step is marked, left out of the means, named in the summary,
+    and the command exits 1 (0 with --allow-faults)."""
+    out = tmp_path / "demo.json"
+    proc = run("demo", "--hold-s", "2.5", "--json", str(out))
+    assert proc.returncode == 1, proc.stderr
+    assert "FAULT under_pressure" in proc.stdout  # the step line
+    assert "fault! (1.52)" in proc.stdout  # the table cell
+    assert "faults latched: 1" in proc.stdout and "excluded" in proc.stdout
+    data = json.loads(out.read_text())
+    cell = next(c for c in data["cells"] if c["axis"] == "x" and c["demand_n"] == -5.0)
+    assert cell["trials_faulted"] == 1 and cell["mean_error_n"] is None
+    assert cell["trials"][0]["fault"] == "under_pressure"
+    assert cell["trials"][0]["fault_time_s"] > 0
+    assert data["faults"] and "under_pressure" in data["faults"][0]
+    allowed = run("demo", "--hold-s", "2.5", "--allow-faults")
+    assert allowed.returncode == 0, allowed.stderr
+
+
+def test_repeats_run_different_seeds_and_give_a_std(tmp_path):
+    out = tmp_path / "r.json"
+    proc = run(
+        "demo", "--plant", "sim-sfa", "--hold-s", "2.5", "--repeats", "3", "--json", str(out)
+    )
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert data["seeds"] == [1, 2, 3]
+    for cell in data["cells"]:
+        assert [t["seed"] for t in cell["trials"]] == [1, 2, 3]
+        assert cell["std_error_n"] is not None and cell["std_error_n"] > 0, cell
+    assert "+/-" in proc.stdout and "3 trials per cell" in proc.stdout
+    single = run("demo", "--plant", "sim-sfa", "--hold-s", "2.5")
+    assert "+/-" not in single.stdout.split("Table II")[1]
+
+
+def test_json_holds_every_printed_number_the_paper_and_the_setup(tmp_path):
+    out = tmp_path / "demo.json"
+    proc = run("demo", "--plant", "sim-sfa", "--hold-s", "2.5", "--json", str(out))
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    for key in ("softforce_version", "config", "units", "seeds", "cells", "table", "stats"):
+        assert key in data, key
+    assert data["config"]["k_v"] == [[44.0]]
+    assert data["units"]["error_n"] == "N" and data["units"]["telemetry"]["force_true_n"] == "N"
+    assert len(data["cells"]) == 16  # 4 inflations x 4 demands
+    for cell in data["cells"]:
+        assert cell["paper_error_n"] is not None
+        # the printed table shows this cell's mean to two decimals
+        assert f"{cell['mean_error_n']:.2f} ({cell['paper_error_n']:.2f})" in proc.stdout
+    assert data["table"] in proc.stdout
+
+
+def test_ctrl_c_mid_run_keeps_the_finished_steps(tmp_path):
+    """Ctrl-C during the third step of a real-time demo: the robot is e-stopped, the two
+    finished steps are printed and written to --json, 'interrupted' is said, status 130."""
+    out = tmp_path / "partial.json"
+    proc = subprocess.Popen(
+        [
+            SOFTFORCE,
+            "demo",
+            "--realtime",
+            "--plant",
+            "sim-sfa",
+            "--hold-s",
+            "2.5",
+            "--json",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        finished = 0
+        for line in proc.stdout:
+            finished += "SFA 50 %" in line
+            if finished == 2:
+                break
+        proc.send_signal(signal.SIGINT)
+        rest, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert "Table II" in rest
+    data = json.loads(out.read_text())
+    assert data["interrupted"] is True
+    assert len(data["cells"]) >= 2
+    assert all(c["trials"][0]["fault"] in (None, "estop") for c in data["cells"])
+
+
+def test_version_and_help_name_units_and_defaults():
+    proc = run("--version")
+    assert proc.returncode == 0 and proc.stdout.startswith("softforce ")
+    help_text = run("demo", "--help").stdout
+    for words in ("--seed N", "default 1", "--hold-s S", "default 6", "--repeats N", "--json"):
+        assert words in help_text, words
+
+
+def test_python_runs_the_same_cli():
+    proc = subprocess.run(
+        [sys.executable, "-m", "softforce", "demo", "--plant", "sim-x"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2 and "--plant" in proc.stderr
