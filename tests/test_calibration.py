@@ -306,11 +306,11 @@ def test_cli_calibrate_writes_a_file_demo_uses(tmp_path, capsys):
     assert main(["calibrate", "--plant", "sim-sfa", "--out", str(out), "--quiet"]) == 0
     c = cal.Calibration.from_toml(out)
     assert c.n == 1 and c.metadata["plant"].startswith("SimPlant.sfa(seed=1")
-    assert main(["demo", "--plant", "sfa", "--calibration", str(out), "--hold-s", "3"]) == 0
+    assert main(["demo", "--plant", "sim-sfa", "--calibration", str(out), "--hold-s", "3"]) == 0
     text = capsys.readouterr().out
     assert f"calibration {out} applied" in text and "Table II" in text
     # A calibration for another robot is refused with a clear message.
-    assert main(["demo", "--plant", "see", "--calibration", str(out)]) == 2
+    assert main(["demo", "--plant", "sim-see", "--calibration", str(out)]) == 2
     assert "n = 1 actuators" in capsys.readouterr().err
 
 

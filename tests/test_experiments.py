@@ -66,11 +66,12 @@ def test_sensing_errors_are_against_the_true_load():
 
 def test_see_tables_cover_every_inflation_asked():
     with controller("see-steps") as ctl:
-        tables = ex.see_tables(ctl, (50, 80), hold_s=2.0)
+        tables = ex.see_tables(ctl, (50, 80), hold_s=2.5)
     text = ex.format_tables_iii_v(tables)
     for number in ("Table III", "Table IV", "Table V"):
         assert number in text
-    assert "  50 %" in text and "  80 %" in text
+    rows = [line.split()[0] for line in text.splitlines() if line.endswith(")") and "%" in line]
+    assert "50" in rows and "80" in rows
     assert len(tables[50]) == len(ex.see_steps(50)) == 15
 
 

@@ -64,11 +64,11 @@ class Cable:
 
 
 class EmulatorProcess:
-    """`softforce emulate --port DEVICE --plant sfa` in its own process: a pump controller."""
+    """`softforce emulate --port DEVICE --plant sim-sfa` in its own process: a pump controller."""
 
     def __init__(self, port: str) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "softforce", "emulate", "--port", port, "--plant", "sfa"],
+            [sys.executable, "-m", "softforce", "emulate", "--port", port, "--plant", "sim-sfa"],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,

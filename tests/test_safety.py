@@ -232,7 +232,7 @@ def test_the_cli_estops_and_exits_cleanly_on_a_signal(sig, code):
     """`softforce demo --realtime` interrupted mid-run: it e-stops and exits with 128 + signal,
     one line on stderr and no traceback."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "softforce", "demo", "--realtime", "--plant", "sfa"],
+        [sys.executable, "-m", "softforce", "demo", "--realtime", "--plant", "sim-sfa"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

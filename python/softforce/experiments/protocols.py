@@ -22,9 +22,11 @@ class Interrupted(KeyboardInterrupt):
     before it, in the experiment's own result type (a shorter list of steps, fewer visits or
     poses). A ``KeyboardInterrupt``, so code that does not care still stops as it would."""
 
-    def __init__(self, partial: object) -> None:
+    def __init__(self, partial: object, cause: BaseException | None = None) -> None:
         super().__init__("interrupted")
         self.partial = partial
+        # 130 for Ctrl-C; SIGTERM's Terminated says 143 (softforce.signals)
+        self.exit_status = getattr(cause, "exit_status", 130)
 
 
 @dataclass
@@ -186,8 +188,8 @@ def sfa_table(
                 results.append(r)
                 if progress:
                     progress(f"  SFA {pct:.0f} %  f_d {f:4.1f} N: {_step_line(r, 0)}")
-    except KeyboardInterrupt:
-        raise Interrupted(results) from None
+    except KeyboardInterrupt as stop:
+        raise Interrupted(results, stop) from None
     return results
 
 
@@ -222,8 +224,8 @@ def see_table(
                     f"  SEE {inflation_pct:.0f} %  {axis} {f:6.2f} N: "
                     f"{_step_line(r, AXES[axis])} (worst axis {worst:.2f} N)"
                 )
-    except KeyboardInterrupt:
-        raise Interrupted(results) from None
+    except KeyboardInterrupt as stop:
+        raise Interrupted(results, stop) from None
     return results
 
 
@@ -286,10 +288,9 @@ def repeatability(
             done = k + 1
             if progress and (k + 1) % max(1, visits // 10) == 0:
                 progress(f"  repeatability: {k + 1}/{visits} visits")
-    except KeyboardInterrupt:
-        raise Interrupted(
-            _repeatability(levels, order[:done], pressure[:done], extension[:done])
-        ) from None
+    except KeyboardInterrupt as stop:
+        partial = _repeatability(levels, order[:done], pressure[:done], extension[:done])
+        raise Interrupted(partial, stop) from None
     return _repeatability(levels, order, pressure, extension)
 
 
@@ -368,8 +369,8 @@ def static_sensing(
                     progress(
                         f"  static {pct:5.1f} %  {load:4.1f} N: error {abs(estimate - true):.2f} N"
                     )
-    except KeyboardInterrupt:
-        raise Interrupted(_sensing("static", rows)) from None
+    except KeyboardInterrupt as stop:
+        raise Interrupted(_sensing("static", rows), stop) from None
     sim.release()
     return _sensing("static", rows)
 
@@ -415,8 +416,8 @@ def quasi_static_sensing(
             rows.append((pct, load, estimate, true))
             if progress and (k + 1) % max(1, poses // 10) == 0:
                 progress(f"  quasi-static: {k + 1}/{poses} poses")
-    except KeyboardInterrupt:
-        raise Interrupted(_sensing("quasi-static", rows)) from None
+    except KeyboardInterrupt as stop:
+        raise Interrupted(_sensing("quasi-static", rows), stop) from None
     sim.release()
     return _sensing("quasi-static", rows)
 
@@ -435,7 +436,7 @@ def see_tables(
         except Interrupted as stop:
             if stop.partial:
                 tables[pct] = stop.partial
-            raise Interrupted(tables) from None
+            raise Interrupted(tables, stop) from None
     return tables
 
 
