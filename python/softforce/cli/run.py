@@ -138,7 +138,8 @@ def _other_experiment(
     print()
     print(fmt(data))
     print(f"\n{stats['elapsed_s']:.0f} s simulated in {time.perf_counter() - start:.2f} s wall")
-    faults = [fault] if fault else []
+    # the e-stop of an interrupt is said as "interrupted", not as a fault of the measurement
+    faults = [fault] if fault and not (interrupted and fault == "estop") else []
     _say_faults(faults, interrupted, what="the measurements after it are not valid")
     record = export.record(f"experiment {args.name}", vars(args), cfg)
     record.update(_other_json(data), stats=stats, faults=faults, interrupted=bool(interrupted))
