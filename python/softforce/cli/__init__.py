@@ -74,14 +74,14 @@ def build_parser() -> Parser:
 # --------------------------------------------------------------------------------- options
 
 
-def _seed(p: argparse.ArgumentParser, default: int = 1) -> None:
+def _seed(p: argparse.ArgumentParser, *, repeats: bool = False) -> None:
+    more = "; --repeats runs N, N+1, ..." if repeats else ""
     p.add_argument(
         "--seed",
         type=checks.seed,
-        default=default,
+        default=1,
         metavar="N",
-        help=f"the simulated robot's noise seed, an integer >= 0 (default {default}); "
-        "--repeats runs N, N+1, ...",
+        help=f"the simulated robot's noise seed, an integer >= 0 (default 1){more}",
     )
 
 
@@ -158,7 +158,7 @@ def _demo(sub: argparse._SubParsersAction) -> None:
     demo.add_argument(
         "--realtime", action="store_true", help="run in wall time (slow; default: virtual clock)"
     )
-    _seed(demo)
+    _seed(demo, repeats=True)
     demo.add_argument(
         "--hold-s",
         type=checks.seconds,
@@ -228,7 +228,7 @@ def _experiment(sub: argparse._SubParsersAction) -> None:
         metavar="sim-see|sim-sfa",
         help="the simulated robot (default: the one the paper used for this experiment)",
     )
-    _seed(exp)
+    _seed(exp, repeats=True)
     _variation(exp)
     _calibration(exp)
     exp.add_argument(
