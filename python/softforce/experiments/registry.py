@@ -8,7 +8,14 @@ from pathlib import Path
 
 from ..controller import Controller
 from .plots import plot_repeatability, plot_sensing, plot_steps
-from .protocols import quasi_static_sensing, repeatability, see_tables, sfa_table, static_sensing
+from .protocols import (
+    quasi_static_sensing,
+    repeatability,
+    see_tables,
+    sfa_table,
+    static_sensing,
+    step_cells,
+)
 from .tables import format_sensing, format_table_i, format_table_ii, format_tables_iii_v
 
 
@@ -56,19 +63,20 @@ def run_experiment(
         return ExperimentResult(name, format_sensing(sens), sens, lambda p: plot_sensing(sens, p))
     if name == "sfa-steps":
         steps = sfa_table(ctl, progress=progress, **kw)
+        cells = step_cells([[("z", float(r.setpoint_n[0]), r) for r in steps]])
         return ExperimentResult(
             name,
             format_table_ii(steps),
             steps,
-            lambda p: plot_steps([("z", r) for r in steps], p, "SFA step responses"),
+            lambda p: plot_steps(cells, p, "SFA step responses (paper: Table II)"),
         )
     if name == "see-steps":
         tables = see_tables(ctl, progress=progress, **kw)
-        flat = [(a, r) for results in tables.values() for a, _, r in results]
+        cells = step_cells([[step for results in tables.values() for step in results]])
         return ExperimentResult(
             name,
             format_tables_iii_v(tables),
             tables,
-            lambda p: plot_steps(flat, p, "SEE step responses"),
+            lambda p: plot_steps(cells, p, "SEE step responses (paper: Tables III-V)"),
         )
     raise ValueError(f"unknown experiment {name!r}; known: {', '.join(EXPERIMENTS)}")
