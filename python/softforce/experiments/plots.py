@@ -69,7 +69,7 @@ def figure_steps(cells: list[StepCell], title: str) -> Figure:
         layout="constrained",
     )
     rows = fig.subfigures(len(axes_used) + 1, 1, height_ratios=[1.0] * len(axes_used) + [1.2])
-    for row, axis in zip(rows, axes_used, strict=False):
+    for row, axis in zip(rows[:-1], axes_used, strict=True):
         _steps_row(row, [c for c in cells if c.axis == axis], axis, pcts)
     _errors_row(rows[-1], cells, axes_used, pcts)
     _suptitle(fig, title)
@@ -82,6 +82,7 @@ def plot_steps(cells: list[StepCell], path: str | Path, title: str) -> Path:
 
 
 def _steps_row(sub, cells: list[StepCell], axis: str, pcts: list[float]) -> None:
+    """The time panels of one axis, one per inflation, on one force scale, legend outside."""
     from matplotlib.lines import Line2D
 
     demands = sorted({c.demand_n for c in cells})
@@ -230,6 +231,8 @@ def _hold_s(cell: StepCell) -> float:
 
 
 def _errors_row(sub, cells: list[StepCell], axes_used: list[str], pcts: list[float]) -> None:
+    """One error panel per axis: inflations by colour, slightly apart at each demand, ours
+    filled with its bar, the paper's open beside it (Table II for the one-actuator SFA)."""
     from matplotlib.lines import Line2D
 
     sfa = cells[0].trials[0].error_mean_n.shape[0] == 1
