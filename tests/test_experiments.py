@@ -86,7 +86,7 @@ def test_plot_is_saved_or_the_message_is_clear(tmp_path, monkeypatch):
         path = result.save_plot(tmp_path / "steps.png")
         assert path.read_bytes()[:4] == b"\x89PNG"
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if it were not installed
-    with pytest.raises(RuntimeError, match=r"softforce\[plot\]"):
+    with pytest.raises(RuntimeError, match=r"pip install \"\.\[plot\]\""):
         result.save_plot(tmp_path / "none.png")
 
 

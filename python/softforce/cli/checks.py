@@ -153,10 +153,10 @@ def plot_file(option: str, path: str | None) -> Path | None:
         raise UsageError(
             option, 'saving a plot needs matplotlib, an optional extra: pip install ".[plot]"'
         )
-    from ..experiments.plots import plot_path
+    from ..experiments.plots import output_path
 
     try:
-        final = plot_path(path)
+        final = output_path(path)
     except RuntimeError as e:
         raise UsageError(option, str(e)) from None
     return output_file(option, str(final))
