@@ -19,7 +19,7 @@ from softforce.experiments import plots  # noqa: E402
 from softforce.experiments.protocols import step_cells  # noqa: E402
 
 UNIT = re.compile(r"\((s|N|kPa|mm|%)[) ,]")  # "(N)", "(s), log ...", "(% of full)"
-STEPS = {"inflations_pct": (60,), "demands_n": (2.0, 6.0), "hold_s": 2.0}
+STEPS = {"inflations_pct": (60,), "demands_n": (2.0, 6.0), "hold_s": 2.5}
 
 
 def sfa(seed=1, pressure_max_kpa=None):
@@ -50,7 +50,7 @@ def faulted_cells():
     with sfa(pressure_max_kpa=400.0) as ctl:
         run = sfa_run(ctl)
     with sfa(pressure_max_kpa=100.0) as ctl:
-        early = ex.step_response(ctl, 60, [2.0], hold_s=2.0)
+        early = ex.step_response(ctl, 60, [2.0], hold_s=2.5)
     cells = step_cells([run])
     next(c for c in cells if c.demand_n == 2.0).trials.append(early)
     return cells
@@ -59,7 +59,7 @@ def faulted_cells():
 @pytest.fixture(scope="module")
 def see_cells():
     with sf.Controller(sf.ControllerConfig.see_paper(), sf.SimPlant.see(seed=1)) as ctl:
-        tables = ex.see_tables(ctl, (60,), hold_s=2.0)
+        tables = ex.see_tables(ctl, (60,), hold_s=2.5)
     return step_cells([[step for results in tables.values() for step in results]])
 
 
@@ -226,6 +226,6 @@ def test_an_unsupported_suffix_is_refused_naming_the_supported(tmp_path, sfa_cel
 
 def test_registry_plots_the_see_steps_as_cells(tmp_path):
     with sf.Controller(sf.ControllerConfig.see_paper(), sf.SimPlant.see(seed=1)) as ctl:
-        result = ex.run_experiment("see-steps", ctl, inflations_pct=(60,), hold_s=2.0)
+        result = ex.run_experiment("see-steps", ctl, inflations_pct=(60,), hold_s=2.5)
     assert result.save_plot(tmp_path / "see") == tmp_path / "see.png"
     assert (tmp_path / "see.png").stat().st_size > 10_000
