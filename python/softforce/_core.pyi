@@ -41,7 +41,7 @@ class SimPlant:
     def __init__(
         self,
         kind: str,
-        seed: int = 0,
+        seed: int,
         variation: float = 0.0,
         overrides: dict[str, float | list[float]] | None = None,
     ) -> None: ...
@@ -62,10 +62,10 @@ class SerialPlant:
     def __init__(
         self,
         port: str,
-        baudrate: int = 115200,
-        channels: int = 3,
-        watchdog_ms: int = 100,
-        link_timeout_periods: int = 10,
+        baudrate: int,
+        channels: int,
+        watchdog_ms: int,
+        link_timeout_periods: int,
     ) -> None: ...
     @property
     def port(self) -> str: ...
@@ -83,11 +83,11 @@ class Emulator:
         watchdog_ms: int | None = None,
         volume_max_ml: float | None = None,
         pressure_max_kpa: float | None = None,
-        corrupt_every_n_frames: int = 0,
+        corrupt_every_n_frames: int | None = None,
     ) -> None: ...
     def start_pty(self) -> str: ...
-    def start(self, path: str, baudrate: int = 115200) -> None: ...
-    def serve(self, path: str, baudrate: int = 115200) -> None: ...
+    def start(self, path: str, baudrate: int) -> None: ...
+    def serve(self, path: str, baudrate: int) -> None: ...
     def stop(self) -> None: ...
     @property
     def path(self) -> str | None: ...

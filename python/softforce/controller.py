@@ -56,7 +56,7 @@ class Controller:
         self._plant = plant
         self._clock = clock
         self._realtime = {
-            "fifo_priority": int(fifo_priority),
+            "fifo_priority": fifo_priority,  # the binding checks it (an int in 0..99)
             "lock_memory": bool(lock_memory),
             "cpu": cpu,
             "require": bool(require_realtime),

@@ -1,4 +1,5 @@
-"""The robots a Controller can drive: the built-in simulator (and, later, serial pumps)."""
+"""The built-in simulated robot, one of the plants a Controller drives (``SerialPlant``, in
+``serial.py``, is the other: pumps on a serial port)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,9 @@ class SimPlant:
     Keyword overrides set any parameter of ``SimPlant.param_names()`` (a scalar applies to every
     actuator, a list gives one value each). ``variation=x`` draws every physical parameter within
     +/- x of its default: a robot nobody has measured yet.
+
+    ``seed`` is an ``int`` in [0, 2^64) (a numpy integer will do); anything else, a ``bool``
+    included, raises ``ConfigError`` with ``field == "seed"``.
     """
 
     def __init__(self, kind: str, seed: int = 0, variation: float = 0.0, **overrides: Any) -> None:

@@ -11,6 +11,7 @@ use sfa_core::runtime::telemetry::{self, flags};
 use sfa_core::runtime::{check_config, ClockKind, Command, LoopHandle};
 use sfa_core::{Fault, Mode};
 
+use crate::args::{int_arg, int_arg_in};
 use crate::config::{config_from_dict, config_to_dict};
 use crate::errors::{config_error, field_error, to_py};
 use crate::plants::{PySerialPlant, PySimPlant};
@@ -61,13 +62,18 @@ impl PyLoop {
         let mut options = RealtimeOptions::default();
         if let Some(rt) = realtime {
             if let Some(v) = rt.get_item("fifo_priority")? {
-                options.fifo_priority = v.extract()?;
+                // SCHED_FIFO's 1..=99, or 0 for SCHED_OTHER
+                options.fifo_priority = int_arg_in(&v, "fifo_priority", 0, 99)?;
             }
             if let Some(v) = rt.get_item("lock_memory")? {
                 options.lock_memory = v.extract()?;
             }
             if let Some(v) = rt.get_item("cpu")? {
-                options.cpu = v.extract()?;
+                options.cpu = if v.is_none() {
+                    None
+                } else {
+                    Some(int_arg(&v, "cpu")?)
+                };
             }
             if let Some(v) = rt.get_item("require")? {
                 options.require = v.extract()?;

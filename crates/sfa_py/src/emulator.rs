@@ -12,6 +12,7 @@ use sfa_sim::emulator::{
     RunningEmulator,
 };
 
+use crate::args::{int_arg, int_arg_or};
 use crate::control_loop::sim_command;
 use crate::errors::{config_error, field_error, to_py, ControllerError, SerialError};
 use crate::plants::PySimPlant;
@@ -41,26 +42,30 @@ pub(crate) fn emulator_error(e: impl std::fmt::Display, port: &str) -> PyErr {
 impl PyEmulator {
     /// `plant`: the SimPlant it serves (consumed). A limit left at None is the default
     /// device's (`EmulatorOptions::default()`: the paper config's 250 Hz, 0..5 ml, 800 kPa,
-    /// 5 ml/s; watchdog 100 ms).
+    /// 5 ml/s; watchdog 100 ms; no corrupted frames).
     #[new]
     #[pyo3(signature = (plant, sample_rate_hz=None, watchdog_ms=None, volume_max_ml=None,
-                        pressure_max_kpa=None, corrupt_every_n_frames=0))]
+                        pressure_max_kpa=None, corrupt_every_n_frames=None))]
     fn new(
         py: Python<'_>,
         plant: &Bound<'_, PySimPlant>,
-        sample_rate_hz: Option<u16>,
-        watchdog_ms: Option<u16>,
+        sample_rate_hz: Option<&Bound<'_, PyAny>>,
+        watchdog_ms: Option<&Bound<'_, PyAny>>,
         volume_max_ml: Option<f64>,
         pressure_max_kpa: Option<f64>,
-        corrupt_every_n_frames: u32,
+        corrupt_every_n_frames: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
         let device = EmulatorOptions::default();
         let options = EmulatorOptions {
-            sample_rate_hz: sample_rate_hz.unwrap_or(device.sample_rate_hz),
-            watchdog_ms: watchdog_ms.unwrap_or(device.watchdog_ms),
+            sample_rate_hz: int_arg_or(sample_rate_hz, "sample_rate_hz", device.sample_rate_hz)?,
+            watchdog_ms: int_arg_or(watchdog_ms, "watchdog_ms", device.watchdog_ms)?,
             volume_max_ml: volume_max_ml.unwrap_or(device.volume_max_ml),
             pressure_max_kpa: pressure_max_kpa.unwrap_or(device.pressure_max_kpa),
-            corrupt_every_n_frames,
+            corrupt_every_n_frames: int_arg_or(
+                corrupt_every_n_frames,
+                "corrupt_every_n_frames",
+                device.corrupt_every_n_frames,
+            )?,
             ..device
         };
         options.validate().map_err(|e| config_error(py, &e))?;
@@ -90,9 +95,9 @@ impl PyEmulator {
         Ok(pty.path)
     }
 
-    /// Serve on `path` in a background thread.
-    #[pyo3(signature = (path, baudrate=115200))]
-    fn start(&self, py: Python<'_>, path: &str, baudrate: u32) -> PyResult<()> {
+    /// Serve on `path` in a background thread (the default baudrate is the Python wrapper's).
+    fn start(&self, py: Python<'_>, path: &str, baudrate: &Bound<'_, PyAny>) -> PyResult<()> {
+        let baudrate: u32 = int_arg(baudrate, "baudrate")?;
         let port = serialport::new(path, baudrate)
             .timeout(Duration::from_millis(1))
             .open()
@@ -101,8 +106,7 @@ impl PyEmulator {
     }
 
     /// Serve on `path` until Ctrl-C (the GIL is released meanwhile).
-    #[pyo3(signature = (path, baudrate=115200))]
-    fn serve(&self, py: Python<'_>, path: &str, baudrate: u32) -> PyResult<()> {
+    fn serve(&self, py: Python<'_>, path: &str, baudrate: &Bound<'_, PyAny>) -> PyResult<()> {
         self.start(py, path, baudrate)?;
         let mut signal = None;
         py.detach(|| {
@@ -182,7 +186,8 @@ impl PyEmulator {
     /// Stall (`on`) or free the motor of pump `channel` (0-based): it stops and the device sets
     /// the STALL flag in its SAMPLEs until freed.
     #[pyo3(signature = (channel, on=true))]
-    fn stall(&self, py: Python<'_>, channel: i64, on: bool) -> PyResult<()> {
+    fn stall(&self, py: Python<'_>, channel: &Bound<'_, PyAny>, on: bool) -> PyResult<()> {
+        let channel: i64 = int_arg(channel, "channel")?;
         let bench = self.serving_bench(py)?;
         // a negative channel is out of range like any other; the bench names the range
         let channel = usize::try_from(channel).unwrap_or(usize::MAX);

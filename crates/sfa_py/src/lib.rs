@@ -4,14 +4,16 @@
 //! wait (`Python::detach`), checking for signals so Ctrl-C stops a long run. No control logic
 //! lives here.
 //!
-//! One module per thing it exposes: `errors` (the exception hierarchy), `config` (config
-//! dicts), `plants` (SimPlant, SerialPlant), `emulator` (Emulator), `control_loop` (Loop).
+//! One module per thing it exposes: `errors` (the exception hierarchy), `args` (integer
+//! arguments, checked in one place), `config` (config dicts), `plants` (SimPlant, SerialPlant),
+//! `emulator` (Emulator), `control_loop` (Loop).
 
 use std::sync::{Mutex, MutexGuard};
 
 use pyo3::prelude::*;
 use pyo3::sync::MutexExt;
 
+mod args;
 mod config;
 mod control_loop;
 mod emulator;

@@ -10,6 +10,7 @@ use sfa_core::plant::serial::{DeviceLimits, SerialOptions, SerialPlant as CoreSe
 use sfa_core::plant::Plant;
 use sfa_sim::robot::{SimParams, SimPlant as CoreSimPlant};
 
+use crate::args::int_arg;
 use crate::config::matrix_to_list;
 use crate::errors::{config_error, field_error, to_py, ControllerError};
 use crate::guard;
@@ -25,17 +26,19 @@ pub(crate) struct PySimPlant {
 
 #[pymethods]
 impl PySimPlant {
-    /// kind: "sfa" | "see"; variation: draw every physical parameter uniformly within
-    /// +/- variation of its default (seeded); overrides: parameter name -> value(s).
+    /// kind: "sfa" | "see"; seed: an integer in [0, 2^64) (not a bool; `args`); variation:
+    /// draw every physical parameter uniformly within +/- variation of its default (seeded);
+    /// overrides: parameter name -> value(s).
     #[new]
-    #[pyo3(signature = (kind, seed=0, variation=0.0, overrides=None))]
+    #[pyo3(signature = (kind, seed, variation=0.0, overrides=None))]
     fn new(
         py: Python<'_>,
         kind: &str,
-        seed: u64,
+        seed: &Bound<'_, PyAny>,
         variation: f64,
         overrides: Option<&Bound<'_, PyDict>>,
     ) -> PyResult<Self> {
+        let seed: u64 = int_arg(seed, "seed")?;
         let mut params = SimParams::preset(kind)
             .and_then(|p| p.drawn(seed, variation))
             .map_err(|e| config_error(py, &e))?;
@@ -172,19 +175,21 @@ pub(crate) struct PySerialPlant {
 
 #[pymethods]
 impl PySerialPlant {
+    /// The defaults are the Python wrapper's (`softforce.SerialPlant`).
     #[new]
-    #[pyo3(signature = (port, baudrate=115200, channels=3, watchdog_ms=100, link_timeout_periods=10))]
     fn new(
         py: Python<'_>,
         port: &str,
-        baudrate: u32,
-        channels: usize,
-        watchdog_ms: u16,
-        link_timeout_periods: u32,
+        baudrate: &Bound<'_, PyAny>,
+        channels: &Bound<'_, PyAny>,
+        watchdog_ms: &Bound<'_, PyAny>,
+        link_timeout_periods: &Bound<'_, PyAny>,
     ) -> PyResult<Self> {
+        let baudrate: u32 = int_arg(baudrate, "baudrate")?;
+        let channels: usize = int_arg(channels, "channels")?;
         let options = SerialOptions {
-            watchdog_ms,
-            link_timeout_periods,
+            watchdog_ms: int_arg(watchdog_ms, "watchdog_ms")?,
+            link_timeout_periods: int_arg(link_timeout_periods, "link_timeout_periods")?,
             ..SerialOptions::default()
         };
         let port_name = port.to_string();
