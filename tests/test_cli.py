@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 SOFTFORCE = shutil.which("softforce") or "softforce"
@@ -182,3 +183,92 @@ def test_python_runs_the_same_cli():
         timeout=60,
     )
     assert proc.returncode == 2 and "--plant" in proc.stderr
+
+
+def test_sigterm_mid_experiment_keeps_the_visits_done(tmp_path):
+    """SIGTERM during repeatability: e-stopped, Table I of the visits so far printed and
+    written to --json, status 143."""
+    out = tmp_path / "rep.json"
+    proc = subprocess.Popen(
+        [SOFTFORCE, "experiment", "repeatability", "--points", "2000", "--json", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        for line in proc.stdout:
+            if "repeatability:" in line and "visits" in line:
+                break
+        proc.send_signal(signal.SIGTERM)
+        rest, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, err
+    assert "interrupted" in err and "Traceback" not in err
+    data = json.loads(out.read_text())
+    assert data["interrupted"] is True
+    assert 0 < data["visits_done"] < 2000
+    assert f"Table I: state estimation accuracy, {data['visits_done']} visits" in rest
+    assert data["faults"] == []  # the interrupt's e-stop is said as "interrupted", not a fault
+
+
+@pytest.mark.parametrize("name", ["static", "quasi-static"])
+def test_every_experiment_writes_its_numbers_and_the_papers(name, tmp_path):
+    out = tmp_path / "e.json"
+    extra = ["--points", "6"] if name == "quasi-static" else []
+    proc = run("experiment", name, *extra, "--json", str(out))
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert data["kind"] == name and data["rows"]
+    for row in data["rows"]:
+        assert row["error_n"] == pytest.approx(abs(row["estimate_n"] - row["true_n"]))
+    assert data["paper_error_n"]["all"]["mean"] in (0.15, 0.56)
+    overall = data["overall_error_n"]["mean"]
+    assert f"overall   {overall:5.2f}" in proc.stdout
+
+
+def test_csv_holds_the_raw_telemetry_of_every_step(tmp_path):
+    folder = tmp_path / "csv"
+    proc = run("demo", "--plant", "sim-sfa", "--hold-s", "2.5", "--csv", str(folder))
+    assert proc.returncode == 0, proc.stderr
+    files = sorted(folder.iterdir())
+    assert len(files) == 16 and files[0].name.endswith("_seed1.csv")
+    table = np.genfromtxt(files[0], delimiter=",", names=True)
+    assert {"t_s", "tick", "force_true_n0", "pressure_kpa0"} <= set(table.dtype.names)
+    ticks = table["tick"]
+    assert np.all(np.diff(ticks) == 1), "every tick of the step, in order"
+
+
+def test_a_plot_without_suffix_is_written_and_named_as_png(tmp_path):
+    pytest.importorskip("matplotlib")
+    proc = run("demo", "--plant", "sim-sfa", "--hold-s", "2.5", "--plot", str(tmp_path / "steps"))
+    assert proc.returncode == 0, proc.stderr
+    assert f"plot saved to {tmp_path / 'steps.png'}" in proc.stdout
+    assert (tmp_path / "steps.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_calibration_that_cannot_be_saved_is_printed_and_kept_in_a_fallback(
+    tmp_path, monkeypatch
+):
+    """The folder of --out vanished while the calibration ran: the fitted values go to a
+    fallback file in the working folder, named in the message."""
+    import softforce as sf
+    from softforce.cli.calibrate import _save
+
+    cal = sf.calibration.Calibration.from_toml(_calibration_file(tmp_path))
+    gone = tmp_path / "gone"
+    gone.mkdir()
+    gone.rmdir()
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    saved = _save(cal, gone / "c.toml")
+    assert saved.parent == work and saved.name.startswith("softforce-calibration-")
+    assert sf.calibration.Calibration.from_toml(saved).k_v.tolist() == cal.k_v.tolist()
+
+
+def _calibration_file(tmp_path):
+    path = tmp_path / "sfa.toml"
+    proc = run("calibrate", "--plant", "sim-sfa", "--out", str(path), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    return path
