@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 
 from .paper import (
@@ -168,7 +170,7 @@ def _step_table(
         "(the paper's over the same cells)"
     )
     faulted = [
-        f"{c.inflation_pct:.0f} % {c.axis} {c.demand_n:g} N: {', '.join(c.faults)}"
+        f"{c.inflation_pct:.0f} % {c.axis} {c.demand_n:g} N: {_counted(c.faults)}"
         for c in cells
         if c.faults
     ]
@@ -179,6 +181,12 @@ def _step_table(
         )
         lines.append("    the error is not a steady state): " + "; ".join(faulted))
     return "\n".join(lines)
+
+
+def _counted(names: list[str]) -> str:
+    """'under_pressure' or 'under_pressure x2, overrun'."""
+    counts = Counter(names)
+    return ", ".join(f"{n} x{k}" if k > 1 else n for n, k in counts.items())
 
 
 def _cell(cell: StepCell, paper: float | None, trials: int) -> str:
