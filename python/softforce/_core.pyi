@@ -66,6 +66,7 @@ class SerialPlant:
         channels: int,
         watchdog_ms: int,
         link_timeout_periods: int,
+        lock_memory: bool,
     ) -> None: ...
     @property
     def port(self) -> str: ...

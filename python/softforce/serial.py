@@ -35,8 +35,13 @@ class SerialPlant:
         *,
         watchdog_ms: int = 100,
         link_timeout_periods: int = 10,
+        lock_memory: bool = True,
     ) -> None:
-        self._core = _core.SerialPlant(port, baudrate, channels, watchdog_ms, link_timeout_periods)
+        # lock_memory: mlockall before the device watchdog is armed (see SerialOptions in
+        # sfa_core): locked later, at the loop's start, it stalls the I/O thread for tens of ms
+        self._core = _core.SerialPlant(
+            port, baudrate, channels, watchdog_ms, link_timeout_periods, bool(lock_memory)
+        )
 
     @property
     def port(self) -> str:

@@ -184,12 +184,14 @@ impl PySerialPlant {
         channels: &Bound<'_, PyAny>,
         watchdog_ms: &Bound<'_, PyAny>,
         link_timeout_periods: &Bound<'_, PyAny>,
+        lock_memory: bool,
     ) -> PyResult<Self> {
         let baudrate: u32 = int_arg(baudrate, "baudrate")?;
         let channels: usize = int_arg(channels, "channels")?;
         let options = SerialOptions {
             watchdog_ms: int_arg(watchdog_ms, "watchdog_ms")?,
             link_timeout_periods: int_arg(link_timeout_periods, "link_timeout_periods")?,
+            lock_memory,
             ..SerialOptions::default()
         };
         let port_name = port.to_string();

@@ -2,6 +2,8 @@
 //! sleep, timer slack, SCHED_FIFO, mlockall and CPU affinity. Each scheduling request is best
 //! effort and reported: nothing here fails because a privilege is missing.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 /// CLOCK_MONOTONIC in nanoseconds.
 pub fn now_ns() -> u64 {
     let mut ts = libc::timespec {
@@ -148,11 +150,34 @@ pub fn apply(options: &RealtimeOptions) -> RealtimeReport {
     report
 }
 
-/// mlockall. MCL_FUTURE only when RLIMIT_MEMLOCK does not bind (unlimited, or the thread has
-/// CAP_IPC_LOCK, under which the kernel ignores the limit): under a binding limit every later
-/// allocation of the whole (Python) process would fail once the limit is reached, so there
-/// only the pages present now are locked, and the report says so.
+/// Set once the process's memory is locked with MCL_FUTURE. That lock covers every later
+/// mapping too and softforce never unlocks, so a second mlockall would only walk every page of
+/// the process again, holding the process's memory map the while: a thread that faults a page
+/// meanwhile (a serial I/O thread feeding a device watchdog) stalls for as long.
+static LOCKED_FOR_GOOD: AtomicBool = AtomicBool::new(false);
+
 fn lock_memory(report: &mut RealtimeReport) {
+    match lock_process_memory() {
+        Ok(note) => {
+            report.memory_locked = true;
+            report.refused.extend(note);
+        }
+        Err(why) => report.refused.push(why),
+    }
+}
+
+/// mlockall, at most once for good per process. MCL_FUTURE only when RLIMIT_MEMLOCK does not
+/// bind (unlimited, or the thread has CAP_IPC_LOCK, under which the kernel ignores the limit):
+/// under a binding limit every later allocation of the whole (Python) process would fail once
+/// the limit is reached, so there only the pages present now are locked, and the note (`Ok`)
+/// says so. `Err` says why mlockall was refused.
+///
+/// It takes tens of milliseconds on a Python process (about 50 ms measured for the first lock
+/// of a test process), so whoever arms a device watchdog locks memory first (`SerialPlant`).
+pub fn lock_process_memory() -> Result<Option<String>, String> {
+    if LOCKED_FOR_GOOD.load(Ordering::Acquire) {
+        return Ok(None);
+    }
     let mut limit = libc::rlimit {
         rlim_cur: 0,
         rlim_max: 0,
@@ -167,18 +192,17 @@ fn lock_memory(report: &mut RealtimeReport) {
         libc::MCL_CURRENT
     };
     // SAFETY: plain flags.
-    if unsafe { libc::mlockall(flags) } == 0 {
-        report.memory_locked = true;
-        if !unlimited {
-            report.refused.push(format!(
-                "mlockall MCL_FUTURE: RLIMIT_MEMLOCK is {} bytes, so only current pages are locked",
-                limit.rlim_cur
-            ));
-        }
+    if unsafe { libc::mlockall(flags) } != 0 {
+        return Err(format!("mlockall: {}", last_os_error()));
+    }
+    if unlimited {
+        LOCKED_FOR_GOOD.store(true, Ordering::Release);
+        Ok(None)
     } else {
-        report
-            .refused
-            .push(format!("mlockall: {}", last_os_error()));
+        Ok(Some(format!(
+            "mlockall MCL_FUTURE: RLIMIT_MEMLOCK is {} bytes, so only current pages are locked",
+            limit.rlim_cur
+        )))
     }
 }
 

@@ -85,6 +85,11 @@ pub struct SerialOptions {
     /// How long `open` and `reconnect` wait for the HELLO reply, and then for the watchdog to
     /// be confirmed.
     pub hello_timeout_ms: u64,
+    /// Lock the process's memory (`sched::lock_process_memory`) before arming the device
+    /// watchdog. The loop locks it at its start anyway (by default); done there, after arming,
+    /// the tens of milliseconds mlockall holds the memory map stall this plant's I/O thread, and
+    /// a device watchdog shorter than that trips (`device_watchdog` at the loop's first tick).
+    pub lock_memory: bool,
 }
 
 impl Default for SerialOptions {
@@ -94,6 +99,7 @@ impl Default for SerialOptions {
             link_timeout_periods: 10,
             read_timeout_ms: 1,
             hello_timeout_ms: 1000,
+            lock_memory: true,
         }
     }
 }

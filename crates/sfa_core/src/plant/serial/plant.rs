@@ -93,6 +93,10 @@ impl SerialPlant {
         channels: usize,
         options: SerialOptions,
     ) -> Result<Self, CoreError> {
+        if options.lock_memory {
+            // best effort, as the loop's own request: a refusal shows in the loop's report
+            let _ = sched::lock_process_memory();
+        }
         link.clear();
         let hello = link.handshake(channels, &options)?;
         let (first, first_rx_ns) = link.confirm_watchdog(&options)?;
