@@ -15,6 +15,7 @@ from ..experiments.protocols import (
     Interrupted,
     StepCell,
     StepResult,
+    flatten_steps,
     see_table,
     see_tables,
     sfa_table,
@@ -91,13 +92,6 @@ def step_protocol(name: str, kind: str, hold_s: float) -> Callable[..., Any]:
     return lambda ctl, progress: sfa_table(ctl, progress=progress, hold_s=hold_s)
 
 
-def flatten(result: Any) -> Steps:
-    """(axis, demand, result) steps from what a step protocol returns (or left behind)."""
-    if isinstance(result, dict):
-        return [step for steps in result.values() for step in steps]
-    return [("z", float(r.setpoint_n[0]), r) if isinstance(r, StepResult) else r for r in result]
-
-
 def run_steps(
     kind: str,
     cfg: ControllerConfig,
@@ -120,9 +114,9 @@ def run_steps(
         with Controller(cfg, plant, clock=clock) as ctl:
             with estop_on_signals(ctl, sigterm_as_interrupt=True):
                 try:
-                    steps = flatten(protocol(ctl, progress))
+                    steps = flatten_steps(protocol(ctl, progress))
                 except Interrupted as stop:
-                    steps, out.interrupted = flatten(stop.partial), stop
+                    steps, out.interrupted = flatten_steps(stop.partial), stop
                 except KeyboardInterrupt as stop:
                     steps, out.interrupted = [], stop
             out.stats.append(ctl.stats())

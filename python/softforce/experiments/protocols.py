@@ -108,6 +108,14 @@ def step_cells(runs: list[list[tuple[str, float, StepResult]]]) -> list[StepCell
     return list(cells.values())
 
 
+def flatten_steps(result: object) -> list[tuple[str, float, StepResult]]:
+    """(axis, demand, result) steps from what a step protocol returns or left behind: the
+    list of ``sfa_table`` (every step in z), of ``see_table`` or the dict of ``see_tables``."""
+    if isinstance(result, dict):
+        return [step for steps in result.values() for step in steps]
+    return [("z", float(r.setpoint_n[0]), r) if isinstance(r, StepResult) else r for r in result]
+
+
 def check_step_timing(*, settle_s: float = 2.0, hold_s: float = 6.0, window_s: float = 2.0) -> None:
     """The timing of a force step, checked before any motion: the error window must lie
     inside the hold, or the "steady state" would include the free approach."""

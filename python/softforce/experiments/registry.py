@@ -9,6 +9,7 @@ from pathlib import Path
 from ..controller import Controller
 from .plots import plot_repeatability, plot_sensing, plot_steps
 from .protocols import (
+    flatten_steps,
     quasi_static_sensing,
     repeatability,
     see_tables,
@@ -63,7 +64,7 @@ def run_experiment(
         return ExperimentResult(name, format_sensing(sens), sens, lambda p: plot_sensing(sens, p))
     if name == "sfa-steps":
         steps = sfa_table(ctl, progress=progress, **kw)
-        cells = step_cells([[("z", float(r.setpoint_n[0]), r) for r in steps]])
+        cells = step_cells([flatten_steps(steps)])
         return ExperimentResult(
             name,
             format_table_ii(steps),
@@ -72,7 +73,7 @@ def run_experiment(
         )
     if name == "see-steps":
         tables = see_tables(ctl, progress=progress, **kw)
-        cells = step_cells([[step for results in tables.values() for step in results]])
+        cells = step_cells([flatten_steps(tables)])
         return ExperimentResult(
             name,
             format_tables_iii_v(tables),
