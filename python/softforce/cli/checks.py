@@ -149,10 +149,7 @@ def plot_file(option: str, path: str | None) -> Path | None:
     """A plot to save: matplotlib importable, a format it writes, a writable folder."""
     if path is None:
         return None
-    if importlib.util.find_spec("matplotlib") is None:
-        raise UsageError(
-            option, 'saving a plot needs matplotlib, an optional extra: pip install ".[plot]"'
-        )
+    extra(option, "matplotlib", "saving a plot", "plot")
     from ..experiments.plots import output_path
 
     try:
@@ -160,3 +157,15 @@ def plot_file(option: str, path: str | None) -> Path | None:
     except RuntimeError as e:
         raise UsageError(option, str(e)) from None
     return output_file(option, str(final))
+
+
+# ---------------------------------------------------------------------------------- extras
+
+
+def extra(option: str, module: str, what: str, name: str) -> None:
+    """``option`` needs ``module``, from the optional extra ``name``: importable now, or a
+    user error saying how to install it (found without importing it)."""
+    if importlib.util.find_spec(module) is None:
+        raise UsageError(
+            option, f'{what} needs {module}, an optional extra: pip install ".[{name}]"'
+        )
