@@ -41,11 +41,12 @@ def _usage(args: argparse.Namespace, message: str) -> int:
 
 
 def dispatch(args: argparse.Namespace) -> int:
-    from . import calibrate, emulate, run
+    from . import calibrate, emulate, run, sweep
 
     commands = {
         "demo": run.demo,
         "experiment": run.experiment,
+        "sweep": sweep.sweep,
         "calibrate": calibrate.calibrate,
         "emulate": emulate.emulate,
         "ports": emulate.ports,
@@ -62,6 +63,7 @@ def build_parser() -> Parser:
     _demo(sub)
     _calibrate(sub)
     _experiment(sub)
+    _sweep(sub)
     _emulate(sub)
     sub.add_parser(
         "ports",
@@ -74,8 +76,10 @@ def build_parser() -> Parser:
 # --------------------------------------------------------------------------------- options
 
 
-def _seed(p: argparse.ArgumentParser, *, repeats: bool = False) -> None:
+def _seed(p: argparse.ArgumentParser, *, repeats: bool = False, plants: bool = False) -> None:
     more = "; --repeats runs N, N+1, ..." if repeats else ""
+    if plants:
+        more = "; the K robots of --plants K are seeded N, N+1, ..., N+K-1"
     p.add_argument(
         "--seed",
         type=checks.seed,
@@ -138,6 +142,23 @@ def _calibration(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="a calibration TOML (written by softforce calibrate) applied to the paper's "
         "configuration first",
+    )
+
+
+def _knobs(p: argparse.ArgumentParser, *, hold_s: float | None) -> None:
+    """An experiment's size: --points (visits or poses) and --hold-s (the step experiments)."""
+    p.add_argument(
+        "--points",
+        type=checks.count(1),
+        metavar="N",
+        help="visits (repeatability, >= 16; default 500) or poses (quasi-static; default 100)",
+    )
+    p.add_argument(
+        "--hold-s",
+        type=checks.seconds,
+        default=hold_s,
+        metavar="S",
+        help="step experiments: seconds each force step is held, > 2 (default 6)",
     )
 
 
@@ -231,20 +252,59 @@ def _experiment(sub: argparse._SubParsersAction) -> None:
     _seed(exp, repeats=True)
     _variation(exp)
     _calibration(exp)
-    exp.add_argument(
-        "--points",
+    _knobs(exp, hold_s=6.0)
+    _results(exp, steps=True)
+
+
+def _sweep(sub: argparse._SubParsersAction) -> None:
+    from ..experiments import EXPERIMENTS
+
+    sweep = sub.add_parser(
+        "sweep",
+        help="one experiment on many drawn simulated robots: the distribution of its headlines",
+        description="Run one of the paper's experiments on N simulated robots, each drawn "
+        "with its own seed within +/- V of every physical parameter (calibrated first with "
+        "--calibrate), on a local process pool or a Dask cluster, and print the distribution "
+        "of each headline over them: mean, median, p95 and the worst, with its seed. "
+        "Experiments: " + "; ".join(f"{name}: {text}" for name, (_, text) in EXPERIMENTS.items()),
+    )
+    sweep.add_argument("name", choices=list(EXPERIMENTS), help="the experiment")
+    sweep.add_argument(
+        "--plants",
+        type=checks.count(1),
+        required=True,
+        metavar="N",
+        help="how many robots, seeded --seed, --seed+1, ...",
+    )
+    sweep.add_argument(
+        "--variation",
+        type=checks.fraction,
+        required=True,
+        metavar="F",
+        help="draw each robot within +/- F (in [0, 1)) of every physical parameter of the "
+        "paper's (0: the paper's robot, only the noise differs)",
+    )
+    sweep.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="calibrate each robot first (softforce calibrate's procedure) and run the "
+        "experiment with its fitted K_V, P_0, D_V, a and H (default: the paper's)",
+    )
+    _seed(sweep, plants=True)
+    _knobs(sweep, hold_s=None)  # None: only the step experiments take it
+    sweep.add_argument(
+        "--workers",
         type=checks.count(1),
         metavar="N",
-        help="visits (repeatability, >= 16; default 500) or poses (quasi-static; default 100)",
+        help="processes of the local pool (default: the cores this process may use)",
     )
-    exp.add_argument(
-        "--hold-s",
-        type=checks.seconds,
-        default=6.0,
-        metavar="S",
-        help="step experiments: seconds each force step is held, > 2 (default 6)",
+    sweep.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="run on the Dask cluster whose scheduler is at ADDRESS (e.g. tcp://host:8786) "
+        "instead of the local pool; needs dask.distributed: pip install '.[sweep]'",
     )
-    _results(exp, steps=True)
+    _results(sweep, steps=False)
 
 
 def _emulate(sub: argparse._SubParsersAction) -> None:

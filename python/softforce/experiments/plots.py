@@ -28,6 +28,8 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
+    from ..sweep import Sweep
+
 LINTHRESH_S = 0.1  # step time axes: linear up to here, logarithmic beyond
 TIME_TICKS_S = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0)
 FAULT_COLOR = "tab:red"
@@ -572,6 +574,121 @@ def figure_sensing(result: Sensing) -> Figure:
 def plot_sensing(result: Sensing, path: str | Path) -> Path:
     """Save ``figure_sensing(result)``; returns the file written."""
     return _check_build_save(path, lambda: figure_sensing(result))
+
+
+# --- sweeps ------------------------------------------------------------------------------
+
+
+def figure_sweep(sweep: Sweep) -> Figure:
+    """A robustness sweep (``softforce.sweep``): one histogram per headline over the robots
+    that have a value, with its mean (solid), p95 (dashed), the worst robot (a triangle, its
+    seed named) and the paper's figure (dotted) where it has one."""
+    Figure = _figure_class()
+    heads = sweep.headlines
+    summary = sweep.summary()
+    cols = min(3, len(heads))
+    rows = -(-len(heads) // cols)
+    fig = Figure(figsize=(4.4 * cols, 3.5 * rows + 0.5), layout="constrained")
+    panels = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax, head in zip(panels, heads, strict=False):
+        values = [r["headlines"][head.key] for r in sweep.records]
+        _sweep_panel(
+            ax, head, np.array([v for v in values if v is not None], dtype=float), summary[head.key]
+        )
+    for ax in panels[len(heads) :]:
+        ax.set_visible(False)
+    seeds = [r["seed"] for r in sweep.records]
+    kind = sweep.records[0]["robot"].upper() if sweep.records else "?"
+    seed_text = f"seeds {min(seeds)}..{max(seeds)}" if seeds else "no robot finished"
+    config = "each calibrated first" if sweep.calibrated else "the paper's configuration"
+    _suptitle(
+        fig,
+        f"{sweep.experiment} on {len(sweep.records)} simulated {kind}s ({seed_text}), "
+        f"variation {sweep.variation:g}, {config}",
+    )
+    return fig
+
+
+def _sweep_panel(ax: Axes, head, values: np.ndarray, stats: dict) -> None:
+    """One headline's histogram; the marks stop above the bars, the legend sits over them."""
+    from matplotlib.ticker import MaxNLocator
+
+    unit = head.unit
+    _label(
+        ax, head.label, f"{head.quantity.replace(' - ', f' {MINUS} ')} ({unit})", "robots", grid="y"
+    )
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    if not values.size:
+        ax.text(
+            0.5,
+            0.5,
+            "no robot has a value",
+            ha="center",
+            va="center",
+            transform=ax.transAxes,
+            fontsize=9,
+        )
+        return
+    whole = head.key == "fault_count"  # counts: one bar per whole number
+    if whole:
+        bins = np.arange(-0.5, values.max() + 1.5)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    else:
+        bins = np.histogram_bin_edges(values, bins=min(30, max(5, int(np.sqrt(values.size)))))
+    counts, _, _ = ax.hist(
+        values,
+        bins=bins,
+        rwidth=0.7 if whole else 0.92,
+        color="tab:blue",
+        alpha=0.75,
+        label=f"{values.size} robots",
+    )
+    top = 1.1 * float(np.max(counts))
+    ax.vlines(
+        stats["mean"],
+        0,
+        top,
+        color="tab:orange",
+        lw=1.8,
+        label=f"mean {_num(stats['mean'])} {unit}",
+    )
+    ax.vlines(
+        stats["p95"],
+        0,
+        top,
+        color="tab:red",
+        ls="--",
+        lw=1.4,
+        label=f"p95 {_num(stats['p95'])} {unit}",
+    )
+    if head.paper is not None:
+        ax.vlines(
+            head.paper,
+            0,
+            top,
+            color=PAPER_COLOR,
+            ls=":",
+            lw=1.6,
+            label=f"paper {_num(head.paper)} {unit}",
+        )
+    ax.plot(
+        [stats["worst"]],
+        [0.0],
+        marker="^",
+        ms=10,
+        color="tab:red",
+        ls="none",
+        clip_on=False,
+        zorder=5,
+        label=f"worst {_num(stats['worst'])} {unit}: seed {stats['worst_seed']}",
+    )
+    ax.set_ylim(0.0, top / 0.55)  # the top 45 % for the legend
+    ax.legend(fontsize=7, loc="upper right", ncols=1)
+
+
+def plot_sweep(sweep: Sweep, path: str | Path) -> Path:
+    """Save ``figure_sweep(sweep)``; returns the file written."""
+    return _check_build_save(path, lambda: figure_sweep(sweep))
 
 
 # --- saving -------------------------------------------------------------------------------

@@ -1,0 +1,242 @@
+"""`softforce sweep EXPERIMENT --plants N --variation V`: the experiment on N drawn robots, on a
+local process pool or a Dask cluster (``--scheduler``); the distribution of each headline, the
+worst seed named; Ctrl-C or SIGTERM cancels what has not finished and keeps what has."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict
+from typing import Any
+
+from ..config import ControllerConfig
+from ..experiments import EXPERIMENTS
+from ..signals import Terminated
+from ..sweep import (
+    STEP_EXPERIMENTS,
+    Runs,
+    Sweep,
+    check_options,
+    default_workers,
+    format_summary,
+)
+from . import checks, export
+from .checks import EXIT_FAULTS, UsageError
+from .run import _status, _write_outputs
+
+SHOWN_FAULTS = 10  # faults named on the terminal; --json has them all
+CONNECT_TIMEOUT_S = 10
+
+
+def sweep(args: argparse.Namespace) -> int:
+    check_options(args.name, hold_s=args.hold_s, points=args.points)
+    outputs = {
+        "json": checks.output_file("--json", args.json),
+        "plot": checks.plot_file("--plot", args.plot),
+    }
+    if args.scheduler is not None:
+        if args.workers is not None:
+            raise UsageError("--workers", "applies to the local pool; a cluster has its own")
+        checks.extra("--scheduler", "distributed", "running on a Dask cluster", "sweep")
+    kind = EXPERIMENTS[args.name][0]
+    seeds = list(range(args.seed, args.seed + args.plants))
+    options = {
+        "variation": args.variation,
+        "calibrate": args.calibrate,
+        "hold_s": args.hold_s,
+        "points": args.points,
+    }
+    start = time.perf_counter()  # the wall time includes the engine's start-up
+    client = _connect(args.scheduler) if args.scheduler is not None else None
+    try:
+        if client is not None:
+            from ..sweep import run_dask
+
+            slots = sum(client.nthreads().values())
+            engine_text = f"Dask cluster at {args.scheduler}, {slots} worker threads"
+            engine = run_dask(client, args.name, seeds, **options)
+        else:
+            from ..sweep import run_local
+
+            workers = args.workers or default_workers()
+            engine_text = f"local process pool, {workers} workers"
+            engine = run_local(args.name, seeds, workers=workers, **options)
+        _header(args, kind, seeds, engine_text)
+        result = _collect(engine, args, seeds, engine_text, start)
+    finally:
+        if client is not None:
+            client.close()
+    return _report(args, kind, result, outputs)
+
+
+def _connect(address: str) -> Any:
+    """A ``dask.distributed.Client`` on ``address``, or a user error naming --scheduler."""
+    from distributed import Client
+
+    try:
+        return Client(address, timeout=CONNECT_TIMEOUT_S)
+    except (OSError, TimeoutError, ValueError) as e:
+        raise UsageError("--scheduler", f"cannot connect to {address}: {e}") from None
+
+
+def _header(args: argparse.Namespace, kind: str, seeds: list[int], engine: str) -> None:
+    config = (
+        "each calibrated first on its own robot (softforce.calibration.calibrate)"
+        if args.calibrate
+        else "the paper's configuration"
+    )
+    knobs = []
+    if args.name in STEP_EXPERIMENTS:
+        knobs.append(f"steps held {args.hold_s or 6.0:g} s")
+    if args.points is not None:
+        knobs.append(f"here {args.points} {'visits' if args.name == 'repeatability' else 'poses'}")
+    print(
+        f"softforce sweep {args.name}: {len(seeds)} simulated {kind.upper()}s, seeds "
+        f"{seeds[0]}..{seeds[-1]}, every physical parameter drawn within +/- "
+        f"{args.variation:g} of the paper's robot; {config}"
+    )
+    print(f"experiment: {EXPERIMENTS[args.name][1]}" + "".join(f"; {k}" for k in knobs))
+    print(f"engine: {engine}")
+
+
+def _collect(
+    engine: Runs, args: argparse.Namespace, seeds: list[int], text: str, start: float
+) -> Sweep:
+    records: list[dict] = []
+    progress = _Progress(len(seeds), quiet=args.quiet)
+    interrupted = None
+    with _sigterm_as_interrupt(), engine:
+        try:
+            for record in engine:
+                records.append(record)
+                progress.update(records)
+        except KeyboardInterrupt as stop:
+            interrupted = stop
+            records += engine.stop()  # cancels the rest; keeps what finished meanwhile
+        finally:
+            progress.end()
+    return Sweep(
+        args.name,
+        seeds,
+        records,
+        variation=args.variation,
+        calibrated=args.calibrate,
+        engine=text,
+        wall_s=time.perf_counter() - start,
+        interrupted=interrupted,
+    )
+
+
+def _report(args: argparse.Namespace, kind: str, result: Sweep, outputs: dict) -> int:
+    print()
+    print(format_summary(result))
+    faults, errors = result.faults, result.errors
+    faulted = sum(1 for r in result.records if r["faults"])
+    if faults:
+        more = len(faults) - SHOWN_FAULTS
+        print(
+            f"\nfaults latched: {len(faults)} in {faulted} of {len(result.records)} robots "
+            + (
+                "(their steps left out of the means): "
+                if result.experiment in STEP_EXPERIMENTS
+                else "(their measurements left out): "
+            )
+            + "; ".join(faults[:SHOWN_FAULTS])
+            + (f"; and {more} more (all in --json)" if more > 0 else "")
+        )
+    else:
+        print("\nfaults latched: none")
+    for error in errors:
+        print(f"failed: {error}", file=sys.stderr)
+    simulated = sum(r["simulated_s"] for r in result.records)
+    print(
+        f"{len(result.records)} robots in {result.wall_s:.2f} s wall on the {result.engine}: "
+        f"{simulated:.0f} s simulated ({simulated / max(result.wall_s, 1e-9):.0f}x real time)"
+    )
+    if result.interrupted is not None:
+        how = (
+            "cancelled on the cluster"
+            if args.scheduler
+            else "cancelled, or e-stopped where a worker was running one"
+        )
+        print(
+            f"interrupted: {len(result.missing)} of {len(result.seeds)} robots were not "
+            f"finished ({how}); the summary above is of the {len(result.records)} that were",
+            file=sys.stderr,
+        )
+    cfg = ControllerConfig.see_paper() if kind == "see" else ControllerConfig.sfa_paper()
+    record = export.record(f"sweep {args.name}", vars(args), cfg)
+    record.update(
+        experiment=args.name,
+        robot=kind,
+        variation=args.variation,
+        calibrated=args.calibrate,
+        seeds=result.seeds,
+        engine=result.engine,
+        wall_s=result.wall_s,
+        headlines=[asdict(h) for h in result.headlines],
+        summary=result.summary(),
+        records=result.records,
+        faults=faults,
+        errors=errors,
+        missing_seeds=result.missing,
+        interrupted=result.interrupted is not None,
+    )
+    from ..experiments.plots import plot_sweep
+
+    _write_outputs(outputs, record, lambda path: plot_sweep(result, path))
+    if errors and result.interrupted is None:
+        print(f"softforce sweep: {len(errors)} robot(s) failed; exit status 1", file=sys.stderr)
+        return EXIT_FAULTS
+    return _status(args, faults, result.interrupted)
+
+
+class _Progress:
+    """ "12/50 robots" lines, about twenty in all; on a terminal one line redrawn as a bar."""
+
+    WIDTH = 30
+
+    def __init__(self, total: int, *, quiet: bool) -> None:
+        self.total, self.quiet = total, quiet
+        self.tty = sys.stdout.isatty()
+        self.every = max(1, total // 20)
+        self.start = time.perf_counter()
+
+    def update(self, records: list[dict]) -> None:
+        done = len(records)
+        if self.quiet or not (self.tty or done % self.every == 0 or done == self.total):
+            return
+        faulted = sum(1 for r in records if r["faults"] or r["error"])
+        text = (
+            f"{done}/{self.total} robots, {faulted} with faults, "
+            f"{time.perf_counter() - self.start:.1f} s"
+        )
+        if self.tty:
+            filled = round(self.WIDTH * done / self.total)
+            bar = "#" * filled + "." * (self.WIDTH - filled)
+            print(f"\r[{bar}] {text}", end="", flush=True)
+        else:
+            print(text, flush=True)
+
+    def end(self) -> None:
+        if self.tty and not self.quiet:
+            print()
+
+
+@contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM raises ``Terminated`` (a KeyboardInterrupt, exit status 143) as Ctrl-C raises
+    KeyboardInterrupt; the workers' robots e-stop on their own signals (``run_one``)."""
+
+    def handler(_signum: int, _frame: Any) -> None:
+        raise Terminated
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
