@@ -1,0 +1,274 @@
+"""Robustness sweeps (`softforce sweep`, `softforce.sweep`): a record is a function of its seed,
+the local pool and a Dask cluster give the records of a plain loop, the summary names the worst
+seed, and the command keeps the CLI's rules (user errors, faults, Ctrl-C)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from softforce.sweep import (
+    Sweep,
+    comparable,
+    headlines,
+    run_dask,
+    run_local,
+    run_one,
+    summarise,
+)
+
+SOFTFORCE = shutil.which("softforce") or "softforce"
+FAST = {  # the cheapest run of each experiment that still measures what it names
+    "sfa-steps": {"hold_s": 2.5},
+    "see-steps": {"hold_s": 2.5},
+    "repeatability": {"points": 16},
+    "static": {},
+    "quasi-static": {"points": 4},
+}
+SWEEP = ["sweep", "sfa-steps", "--plants", "3", "--variation", "0.25", "--hold-s", "2.5"]
+
+
+def sweep_cli(*args: str, timeout: float = 120.0, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [SOFTFORCE, *args], capture_output=True, text=True, timeout=timeout, check=False, **kw
+    )
+
+
+def loop(seeds, experiment="sfa-steps", **options):
+    return [comparable(run_one(experiment, s, **options)) for s in seeds]
+
+
+# ------------------------------------------------------------------------------ records
+
+
+@pytest.mark.parametrize("experiment", list(FAST))
+def test_a_record_is_a_function_of_its_seed_and_differs_across_seeds(experiment):
+    first = run_one(experiment, 5, variation=0.25, **FAST[experiment])
+    again = run_one(experiment, 5, variation=0.25, **FAST[experiment])
+    other = run_one(experiment, 6, variation=0.25, **FAST[experiment])
+    assert comparable(first) == comparable(again)
+    assert first["headlines"] != other["headlines"]  # another robot, other errors
+    # plain values only: JSON gives the record back equal, with every headline and the seed
+    assert json.loads(json.dumps(first)) == first
+    assert set(first["headlines"]) == {h.key for h in headlines(experiment)}
+    assert first["seed"] == 5 and first["experiment"] == experiment and first["error"] is None
+    assert first["headlines"]["fault_count"] == len(first["faults"])
+    assert first["ticks"] > 0 and first["simulated_s"] == pytest.approx(first["ticks"] / 250)
+
+
+def test_a_calibrated_record_carries_its_fit_and_is_as_deterministic():
+    cal = run_one("sfa-steps", 2, variation=0.25, calibrate=True, hold_s=2.5)
+    assert comparable(cal) == comparable(
+        run_one("sfa-steps", 2, variation=0.25, calibrate=True, hold_s=2.5)
+    )
+    paper = run_one("sfa-steps", 2, variation=0.25, hold_s=2.5)
+    assert cal["calibrated"] and paper["calibration"] is None
+    assert set(cal["calibration"]) == {"k_v", "p0", "d_v", "a", "h"}
+    # the fit is of this robot, not the paper's: K_V differs from the paper's configuration
+    assert cal["calibration"]["k_v"] != paper["calibration"]
+    assert cal["headlines"] != paper["headlines"]
+    assert cal["ticks"] > paper["ticks"]  # calibration's ticks are counted too
+
+
+def test_summary_statistics_name_the_worst_seed():
+    records = [run_one("static", s, variation=0.25) for s in (3, 4, 5, 6)]
+    head = headlines("static")
+    stats = summarise(records, head)["mean_error_n"]
+    values = np.array([r["headlines"]["mean_error_n"] for r in records])
+    assert stats["robots"] == 4
+    assert stats["mean"] == pytest.approx(values.mean())
+    assert stats["median"] == pytest.approx(np.median(values))
+    assert stats["p95"] == pytest.approx(np.percentile(values, 95))
+    assert stats["worst"] == pytest.approx(values.max())
+    assert stats["worst_seed"] == records[int(np.argmax(values))]["seed"]
+    # a headline no robot has is reported empty, not as zero
+    for r in records:
+        r["headlines"]["std_error_n"] = None
+    assert summarise(records, head)["std_error_n"]["mean"] is None
+
+
+# ------------------------------------------------------------------------------ engines
+
+
+def test_the_local_pool_gives_the_records_of_a_loop():
+    seeds = [1, 2, 3, 4]
+    with run_local("sfa-steps", seeds, workers=2, variation=0.25, hold_s=2.5) as runs:
+        records = sorted((comparable(r) for r in runs), key=lambda r: r["seed"])
+    assert records == loop(seeds, variation=0.25, hold_s=2.5)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A real Dask cluster of two worker processes on this machine (started after the local
+    pool tests: a pool forks, and forking a process with the cluster's threads is unsafe)."""
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
+    ) as c:
+        yield c
+
+
+def test_a_dask_cluster_gives_the_records_of_the_local_pool(cluster, tmp_path):
+    """The console script, in a subprocess, on the cluster's scheduler address and on the
+    local pool: the same records; and the Python entry (a Client) the same again."""
+    from distributed import Client
+
+    on_dask, on_pool = tmp_path / "dask.json", tmp_path / "pool.json"
+    proc = sweep_cli(*SWEEP, "--scheduler", cluster.scheduler_address, "--json", str(on_dask))
+    assert proc.returncode == 0, proc.stderr
+    assert f"Dask cluster at {cluster.scheduler_address}, 2 worker threads" in proc.stdout
+    proc = sweep_cli(*SWEEP, "--workers", "2", "--json", str(on_pool))
+    assert proc.returncode == 0, proc.stderr
+    assert "local process pool, 2 workers" in proc.stdout
+    dask_records = [comparable(r) for r in json.loads(on_dask.read_text())["records"]]
+    pool_records = [comparable(r) for r in json.loads(on_pool.read_text())["records"]]
+    assert [r["seed"] for r in dask_records] == [1, 2, 3]
+    assert dask_records == pool_records
+    with Client(cluster.scheduler_address) as client:
+        with run_dask(client, "sfa-steps", [1, 2, 3], variation=0.25, hold_s=2.5) as runs:
+            records = sorted((comparable(r) for r in runs), key=lambda r: r["seed"])
+    assert records == pool_records
+
+
+# ---------------------------------------------------------------------------------- CLI
+
+
+def test_the_summary_names_the_worst_seed_and_the_json_holds_every_record(tmp_path):
+    out, plot = tmp_path / "sweep.json", tmp_path / "sweep.png"
+    proc = sweep_cli(*SWEEP, "--seed", "7", "--json", str(out), "--plot", str(plot))
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(out.read_text())
+    assert data["command"] == "sweep sfa-steps" and data["interrupted"] is False
+    assert [r["seed"] for r in data["records"]] == [7, 8, 9]
+    assert data["missing_seeds"] == [] and data["errors"] == []
+    assert [h["key"] for h in data["headlines"]] == list(data["summary"])
+    lines = proc.stdout.splitlines()
+    for h in data["headlines"]:
+        s = data["summary"][h["key"]]
+        values = [r["headlines"][h["key"]] for r in data["records"]]
+        assert s["worst"] == max(values)
+        assert s["worst_seed"] == data["records"][values.index(max(values))]["seed"]
+        # the printed row: label, robots, mean, median, p95, worst, the worst seed, the paper
+        row = next(line for line in lines if line.startswith(h["label"]))
+        cells = row[len(h["label"]) :].split()
+        assert cells[-6:-1] == [f"{s[k]:.2f}" for k in ("mean", "median", "p95", "worst")] + [
+            str(s["worst_seed"])
+        ]
+    assert "3/3 robots" in proc.stdout
+    assert plot.stat().st_size > 10_000 and f"plot saved to {plot}" in proc.stdout
+
+
+def test_faults_set_the_exit_status_unless_allowed(tmp_path):
+    """Whatever faults these robots latch (the SEE's default robots latch some at x -5 N
+    today), the status says so: 1 with any, 0 with none or with --allow-faults."""
+    out = tmp_path / "see.json"
+    args = ["sweep", "see-steps", "--plants", "2", "--variation", "0.25", "--hold-s", "2.5"]
+    proc = sweep_cli(*args, "--json", str(out))
+    data = json.loads(out.read_text())
+    faults = [f"seed {r['seed']}: {f}" for r in data["records"] for f in r["faults"]]
+    assert data["faults"] == faults
+    assert proc.returncode == (1 if faults else 0), proc.stderr
+    if faults:
+        assert f"faults latched: {len(faults)} in" in proc.stdout and faults[0] in proc.stdout
+        assert sweep_cli(*args, "--allow-faults", "--quiet").returncode == 0
+    else:
+        assert "faults latched: none" in proc.stdout
+
+
+WRONG = [
+    (["sfa-steps", "--plants", "0", "--variation", "0.2"], "--plants"),
+    (["sfa-steps", "--plants", "2"], "--variation"),
+    (["sfa-steps", "--plants", "2", "--variation", "1"], "--variation"),
+    (["sfa-steps", "--plants", "2", "--variation", "0.2", "--hold-s", "1.5"], "--hold-s"),
+    (["static", "--plants", "2", "--variation", "0.2", "--hold-s", "3"], "--hold-s"),
+    (["static", "--plants", "2", "--variation", "0.2", "--points", "3"], "--points"),
+    (["repeatability", "--plants", "2", "--variation", "0.2", "--points", "5"], "--points"),
+    (["static", "--plants", "2", "--variation", "0.2", "--workers", "0"], "--workers"),
+    (
+        ["static", "--plants", "2", "--variation", "0.2", "--workers", "2", "--scheduler", "x:1"],
+        "--workers",
+    ),
+    (["static", "--plants", "2", "--variation", "0.2", "--json", "/nonexistent/s.json"], "--json"),
+    (["static", "--plants", "2", "--variation", "0.2", "--plot", "s.bogus"], "--plot"),
+]
+
+
+@pytest.mark.parametrize(("argv", "option"), WRONG, ids=[" ".join(a) for a, _ in WRONG])
+def test_a_user_error_is_one_line_naming_the_option_with_status_2(argv, option, tmp_path):
+    proc = sweep_cli("sweep", *argv, cwd=tmp_path)
+    assert proc.returncode == 2, (proc.stdout, proc.stderr)
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and option in lines[0] and "Traceback" not in proc.stderr
+    assert proc.stdout == "" and list(tmp_path.iterdir()) == []
+
+
+def test_scheduler_without_dask_names_the_extra(tmp_path):
+    """With dask.distributed not importable (hidden here by a sitecustomize), --scheduler is a
+    user error that says how to install it, before any robot runs."""
+    (tmp_path / "sitecustomize.py").write_text("import sys\nsys.modules['distributed'] = None\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    argv = ["-m", "softforce", *SWEEP, "--scheduler", "tcp://127.0.0.1:8786"]
+    proc = subprocess.run(
+        [sys.executable, *argv], capture_output=True, text=True, timeout=60, env=env
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip() == (
+        "softforce sweep: error: --scheduler: running on a Dask cluster needs distributed, an "
+        'optional extra: pip install ".[sweep]"'
+    )
+    assert proc.stdout == ""
+
+
+def test_ctrl_c_cancels_the_rest_and_keeps_what_finished(tmp_path):
+    """Ctrl-C as a terminal sends it, to the whole process group (the pool's workers too): the
+    sweep stops within seconds, prints and writes what finished, exits 130, and no worker
+    prints a traceback (idle workers ignore SIGINT, busy ones e-stop their robot)."""
+    out = tmp_path / "partial.json"
+    argv = ["sweep", "see-steps", "--plants", "60", "--variation", "0.2", "--allow-faults"]
+    proc = subprocess.Popen(
+        [SOFTFORCE, *argv, "--workers", "2", "--json", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        for line in proc.stdout:
+            if line.startswith("3/60 robots") or line.startswith("6/60 robots"):
+                break
+        os.killpg(proc.pid, signal.SIGINT)
+        rest, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted:" in err and "Traceback" not in err, err
+    data = json.loads(out.read_text())
+    done = [r["seed"] for r in data["records"]]
+    assert data["interrupted"] is True and 3 <= len(done) < 60
+    assert sorted(done + data["missing_seeds"]) == list(range(1, 61))
+    assert all(r["error"] is None for r in data["records"])
+    assert f"{len(done)} robots in" in rest
+
+
+def test_the_figure_has_a_histogram_per_headline_with_its_marks():
+    pytest.importorskip("matplotlib")
+    from softforce.experiments.plots import figure_sweep
+
+    records = [run_one("static", s, variation=0.25) for s in (1, 2, 3)]
+    sweep = Sweep("static", [1, 2, 3], records, variation=0.25)
+    fig = figure_sweep(sweep)
+    panels = [ax for ax in fig.axes if ax.get_visible()]
+    assert [ax.get_title() for ax in panels] == [h.label for h in sweep.headlines]
+    worst = sweep.summary()["mean_error_n"]
+    labels = [t.get_text() for t in panels[0].get_legend().get_texts()]
+    assert labels[0] == "3 robots"
+    assert any(t.startswith("mean ") for t in labels) and any("p95" in t for t in labels)
+    assert f"seed {worst['worst_seed']}" in labels[-1] and any("paper" in t for t in labels)
+    assert panels[0].get_xlabel().endswith("(N)") and panels[0].get_ylabel() == "robots"
