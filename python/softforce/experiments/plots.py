@@ -28,7 +28,7 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-    from ..sweep import Sweep
+    from ..sweep import Headline, Sweep
 
 LINTHRESH_S = 0.1  # step time axes: linear up to here, logarithmic beyond
 TIME_TICKS_S = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0)
@@ -609,81 +609,46 @@ def figure_sweep(sweep: Sweep) -> Figure:
     return fig
 
 
-def _sweep_panel(ax: Axes, head, values: np.ndarray, stats: dict) -> None:
+def _sweep_panel(ax: Axes, head: Headline, values: np.ndarray, stats: dict) -> None:
     """One headline's histogram; the marks stop above the bars, the legend sits over them."""
     from matplotlib.ticker import MaxNLocator
 
-    unit = head.unit
-    _label(
-        ax, head.label, f"{head.quantity.replace(' - ', f' {MINUS} ')} ({unit})", "robots", grid="y"
-    )
+    from ..sweep import with_unit
+
+    def value(v: float) -> str:  # three digits and the unit, for the legend
+        return f"{v:.3g}".replace("-", MINUS) + (f" {head.unit}" if head.unit else "")
+
+    quantity = head.quantity.replace(" - ", f" {MINUS} ")
+    _label(ax, head.label, with_unit(quantity, head.unit), "robots", grid="y")
     ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     if not values.size:
-        ax.text(
-            0.5,
-            0.5,
-            "no robot has a value",
-            ha="center",
-            va="center",
-            transform=ax.transAxes,
-            fontsize=9,
-        )
+        ax.text(0.5, 0.5, "no robot has a value", ha="center", va="center",
+                transform=ax.transAxes, fontsize=9)  # fmt: skip
         return
-    whole = head.key == "fault_count"  # counts: one bar per whole number
+    whole = head.key == "fault_count"  # counts: one bar per whole number, whole-number ticks
     if whole:
-        bins = np.arange(-0.5, values.max() + 1.5)
+        most = int(values.max())
+        bins = np.arange(-0.5, most + 1.5)
+        ax.set_xlim(-0.6, max(most, 2) + 0.6)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     else:
         bins = np.histogram_bin_edges(values, bins=min(30, max(5, int(np.sqrt(values.size)))))
-    counts, _, _ = ax.hist(
-        values,
-        bins=bins,
-        rwidth=0.7 if whole else 0.92,
-        color="tab:blue",
-        alpha=0.75,
-        label=f"{values.size} robots",
-    )
+    counts, _, _ = ax.hist(values, bins=bins, rwidth=0.7 if whole else 0.92, color="tab:blue",
+                           alpha=0.75, label=f"{values.size} robots")  # fmt: skip
     top = 1.1 * float(np.max(counts))
-    ax.vlines(
-        stats["mean"],
-        0,
-        top,
-        color="tab:orange",
-        lw=1.8,
-        label=f"mean {_num(stats['mean'])} {unit}",
-    )
-    ax.vlines(
-        stats["p95"],
-        0,
-        top,
-        color="tab:red",
-        ls="--",
-        lw=1.4,
-        label=f"p95 {_num(stats['p95'])} {unit}",
-    )
+    marks = [
+        (stats["mean"], {"color": "tab:orange", "lw": 1.8}, "mean"),
+        (stats["p95"], {"color": "tab:red", "ls": "--", "lw": 1.4}, "p95"),
+    ]
     if head.paper is not None:
-        ax.vlines(
-            head.paper,
-            0,
-            top,
-            color=PAPER_COLOR,
-            ls=":",
-            lw=1.6,
-            label=f"paper {_num(head.paper)} {unit}",
-        )
-    ax.plot(
-        [stats["worst"]],
-        [0.0],
-        marker="^",
-        ms=10,
-        color="tab:red",
-        ls="none",
-        clip_on=False,
-        zorder=5,
-        label=f"worst {_num(stats['worst'])} {unit}: seed {stats['worst_seed']}",
-    )
+        marks.append((head.paper, {"color": PAPER_COLOR, "ls": ":", "lw": 1.6}, "paper"))
+    for x, style, name in marks:
+        ax.vlines(x, 0, top, label=f"{name} {value(x)}", **style)
+    ax.plot([stats["worst"]], [0.0], marker="^", ms=10, color="tab:red", ls="none",
+            clip_on=False, zorder=5,
+            label=f"worst {value(stats['worst'])}: seed {stats['worst_seed']}")  # fmt: skip
     ax.set_ylim(0.0, top / 0.55)  # the top 45 % for the legend
-    ax.legend(fontsize=7, loc="upper right", ncols=1)
+    ax.legend(fontsize=7, loc="upper right")
 
 
 def plot_sweep(sweep: Sweep, path: str | Path) -> Path:
