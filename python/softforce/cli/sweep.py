@@ -97,7 +97,7 @@ def _header(args: argparse.Namespace, kind: str, seeds: list[int], engine: str) 
     print(
         f"softforce sweep {args.name}: {len(seeds)} simulated {kind.upper()}s, seeds "
         f"{seeds[0]}..{seeds[-1]}, every physical parameter drawn within +/- "
-        f"{args.variation:g} of the paper's robot; {config}"
+        f"{100 * args.variation:g} % of the paper's value; {config}"
     )
     print(f"experiment: {EXPERIMENTS[args.name][1]}" + "".join(f"; {k}" for k in knobs))
     print(f"engine: {engine}")
