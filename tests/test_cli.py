@@ -272,3 +272,19 @@ def _calibration_file(tmp_path):
     proc = run("calibrate", "--plant", "sim-sfa", "--out", str(path), "--quiet")
     assert proc.returncode == 0, proc.stderr
     return path
+
+
+def test_a_reader_that_goes_away_gets_no_traceback():
+    """`softforce demo | head -1`: the pipe closes under the command; it stops the robot and
+    exits 141 (SIGPIPE's status) without a traceback."""
+    proc = subprocess.Popen(
+        [SOFTFORCE, "demo", "--plant", "sim-sfa", "--hold-s", "2.5"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    proc.stdout.readline()
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 141, err
+    assert "Traceback" not in err, err

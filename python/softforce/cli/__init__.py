@@ -8,6 +8,8 @@ finished; 2 a user error, reported as one line naming the option and the rule, b
 from __future__ import annotations
 
 import argparse
+import os
+import signal
 import sys
 
 from .. import __version__
@@ -20,6 +22,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return dispatch(args)
+    except BrokenPipeError:
+        # the reader went away (`softforce demo | head`): the robot was stopped on the way out;
+        # point stdout at /dev/null so Python's final flush does not fail again
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except UsageError as e:
         return _usage(args, str(e))
     except ConfigError as e:
@@ -95,7 +102,7 @@ def _variation(p: argparse.ArgumentParser) -> None:
         type=checks.fraction,
         default=0.0,
         metavar="F",
-        help="draw the simulated robot within +/- F (in [0, 1)) of every physical parameter, "
+        help="draw the simulated robot within +/- F (in [0, 0.5]) of every physical parameter, "
         "seeded by --seed (default 0: the paper's robot)",
     )
 
@@ -281,7 +288,7 @@ def _sweep(sub: argparse._SubParsersAction) -> None:
         type=checks.fraction,
         required=True,
         metavar="F",
-        help="draw each robot within +/- F (in [0, 1)) of every physical parameter of the "
+        help="draw each robot within +/- F (in [0, 0.5]) of every physical parameter of the "
         "paper's (0: the paper's robot, only the noise differs)",
     )
     sweep.add_argument(

@@ -46,10 +46,15 @@ def seed(text: str) -> int:
 
 
 def fraction(text: str) -> float:
-    """A variation fraction in [0, 1)."""
+    """A variation fraction, by the simulator's own rule (``SimParams::drawn``)."""
+    from ..errors import ConfigError
+    from ..plant import SimPlant
+
     value = _float(text)
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1); got {value:g}")
+    try:
+        SimPlant("sfa", seed=0, variation=value)  # the one place the rule is written
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(e.rule) from None
     return value
 
 

@@ -185,6 +185,9 @@ pub struct SimParams {
     pub(super) values: [Arr; COUNT],
 }
 
+/// The largest fraction `SimParams::drawn` varies the parameters by (`vary` clamps to it).
+pub const MAX_VARIATION: f64 = 0.5;
+
 /// Mixed into the seed of the variation stream (`SimParams::drawn`).
 const VARIATION_STREAM_SALT: u64 = 0x005E_ED0F_5A11;
 
@@ -202,14 +205,17 @@ impl SimParams {
     }
 
     /// A robot drawn around these parameters ([`SimParams::vary`] by `variation`, which must be
-    /// in [0, 1); 0 leaves them as they are). The draws come from their own stream seeded by
+    /// in [0, MAX_VARIATION]; 0 leaves them as they are). The draws come from their own stream seeded by
     /// `seed`, apart from the plant's noise (seeded by the same seed), so that drawing a robot
     /// does not shift its noise.
     pub fn drawn(mut self, seed: u64, variation: f64) -> Result<Self, ConfigError> {
-        if !(variation.is_finite() && (0.0..1.0).contains(&variation)) {
+        if !(variation.is_finite() && (0.0..=MAX_VARIATION).contains(&variation)) {
             return Err(ConfigError::new(
                 "variation",
-                format!("must be in [0, 1); got {variation}"),
+                format!(
+                    "must be in [0, {MAX_VARIATION}] (a build error beyond that is another \
+                     robot); got {variation}"
+                ),
             ));
         }
         if variation > 0.0 {
@@ -397,12 +403,12 @@ impl SimParams {
 
     /// Make this a robot nobody has measured yet: multiply every physical parameter (see the
     /// module doc for which) by its own factor uniform in [1 - fraction, 1 + fraction].
-    /// `fraction` is clamped to [0, 0.5]. Draws that would break a cross-field rule (e.g. a
+    /// `fraction` is clamped to [0, MAX_VARIATION]. Draws that would break a cross-field rule (e.g. a
     /// compliance matrix no longer positive definite) are redrawn, so valid parameters stay
     /// valid for any fraction a real build error could have.
     pub fn vary(&mut self, rng: &mut Rng, fraction: f64) {
         let f = if fraction.is_finite() {
-            fraction.clamp(0.0, 0.5)
+            fraction.clamp(0.0, MAX_VARIATION)
         } else {
             0.0
         };

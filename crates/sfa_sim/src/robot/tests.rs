@@ -761,7 +761,7 @@ fn substeps_do_not_change_the_physics_much() {
 fn presets_by_name_and_drawn_robots() {
     assert_eq!(SimParams::preset("see").unwrap(), SimParams::see());
     assert_eq!(SimParams::preset("xyz").unwrap_err().field, "kind");
-    for bad in [1.0, -0.1, f64::NAN] {
+    for bad in [0.51, 1.0, -0.1, f64::NAN] {
         assert_eq!(
             SimParams::see().drawn(1, bad).unwrap_err().field,
             "variation"
