@@ -39,3 +39,27 @@ def test_h_from_geometry_is_the_core_geometry():
     with pytest.raises(sf.ConfigError) as info:
         _core.h_from_geometry([0.0], [95.0], "xyz")
     assert info.value.field == "incline_deg"
+
+
+def test_telemetry_is_a_view_of_the_cores_rows_with_exact_integers(see_cfg):
+    """telemetry() lays the record dtype over the rows the core handed over (no per-field
+    copy): the array owns no data, its integer fields are exact int64 (the slots hold their
+    bits), and t_s == tick / rate_hz holds to the bit."""
+    with sf.Controller(see_cfg, sf.SimPlant.see(seed=1)) as ctl:
+        ctl.set_volume([3.0, 3.0, 3.0])
+        ctl.run_for(2.0)
+        tel = ctl.telemetry()
+    assert not tel.flags.owndata and tel.base is not None
+    assert tel.dtype.itemsize == 8 * (7 + 7 * 3 + 3 * 3)
+    assert tel["tick"].dtype == np.int64
+    np.testing.assert_array_equal(tel["tick"], np.arange(len(tel)))
+    np.testing.assert_array_equal(tel["t_s"], tel["tick"] / see_cfg.rate_hz)
+    assert set(np.unique(tel["mode"])) <= {0, 1}  # idle, then the volume hold
+
+
+def test_rows_of_another_width_are_refused():
+    from softforce.telemetry import to_structured
+
+    fields = [("t_s", 0, 1, "float"), ("tick", 1, 1, "int")]
+    with pytest.raises(ValueError, match="do not fit"):
+        to_structured(np.zeros((4, 3)), fields)

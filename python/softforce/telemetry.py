@@ -27,12 +27,18 @@ UNITS: dict[str, str] = {name: unit for name, _kind, _size, unit in _core.TELEME
 
 
 def dtype_for(fields: list[tuple[str, int, int, str]]) -> np.dtype:
-    """The structured dtype of a record: vector fields keep their length, even when it is 1."""
-    spec = []
-    for name, _offset, length, kind in fields:
-        base = np.int64 if kind == "int" else np.float64
-        spec.append((name, base, (length,)) if name not in _SCALARS else (name, base))
-    return np.dtype(spec)
+    """The structured dtype of a record, laid over the core's row: each field at its slot
+    (8 bytes a slot), int64 for the integer fields (their slots hold the integers' bits),
+    vector fields keeping their length even when it is 1."""
+    names, formats, offsets = [], [], []
+    width = 0
+    for name, offset, length, kind in fields:
+        base = np.dtype(np.int64 if kind == "int" else np.float64)
+        names.append(name)
+        formats.append(base if name in _SCALARS else np.dtype((base, (length,))))
+        offsets.append(8 * offset)
+        width = max(width, offset + length)
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": 8 * width})
 
 
 # Fields with one value per record (no axis, even where n or m is 1).
@@ -40,14 +46,13 @@ _SCALARS = {name for name, _kind, size, _unit in _core.TELEMETRY_FIELDS if size 
 
 
 def to_structured(rows: np.ndarray, fields: list[tuple[str, int, int, str]]) -> np.ndarray:
-    """Turn the core's (records, width) float64 rows into a structured array."""
-    out = np.empty(rows.shape[0], dtype=dtype_for(fields))
-    for name, offset, length, _kind in fields:
-        column = rows[:, offset : offset + length]
-        if name in _SCALARS:
-            column = column[:, 0]
-        out[name] = column
-    return out
+    """The core's (records, width) rows as a structured array, without copying: the array is a
+    view of the rows' memory with the record dtype laid over it (``dtype_for``)."""
+    dtype = dtype_for(fields)
+    rows = np.ascontiguousarray(rows, dtype=np.float64)
+    if rows.shape[1] * 8 != dtype.itemsize:
+        raise ValueError(f"rows of {rows.shape[1]} slots do not fit a {dtype.itemsize}-byte record")
+    return rows.view(dtype)[:, 0]
 
 
 def concat(parts: list[np.ndarray]) -> np.ndarray:

@@ -110,10 +110,10 @@ fn a_streak_of_overruns_latches_the_fault_with_zero_flow_and_keeps_telemetry() {
     let stats = h.stats();
     let layout = h.layout();
     let flat = h.take_telemetry();
-    let ticks = layout.column(&flat, telemetry::TICK);
-    let fault = layout.column(&flat, telemetry::FAULT);
-    let flag = layout.column(&flat, telemetry::FLAGS);
-    let mode = layout.column(&flat, telemetry::MODE);
+    let ticks = as_f64(layout.int_column(&flat, telemetry::TICK));
+    let fault = as_f64(layout.int_column(&flat, telemetry::FAULT));
+    let flag = as_f64(layout.int_column(&flat, telemetry::FLAGS));
+    let mode = as_f64(layout.int_column(&flat, telemetry::MODE));
     let flow = layout.column(&flat, layout.flow_cmd_ml_s());
     let slots: Vec<u64> = layout
         .column(&flat, telemetry::T_S)
@@ -213,4 +213,9 @@ fn without_a_streak_limit_overruns_are_counted_but_never_latch() {
     assert_eq!(stats.fault, None);
     assert!(stats.overruns >= 20, "{stats:?}");
     assert_eq!(flow.last().copied(), Some(1.0));
+}
+
+/// An integer telemetry column as numbers (the slots hold the integers' bits).
+fn as_f64(column: Vec<i64>) -> Vec<f64> {
+    column.into_iter().map(|v| v as f64).collect()
 }

@@ -26,7 +26,7 @@ fn virtual_clock_runs_exactly_the_granted_ticks() {
     let stats = h.stats();
     assert_eq!(stats.ticks, 1001);
     assert_eq!(flat.len(), 1001 * layout.width());
-    let ticks = layout.column(&flat, telemetry::TICK);
+    let ticks = as_f64(layout.int_column(&flat, telemetry::TICK));
     let t_s = layout.column(&flat, telemetry::T_S);
     for (i, (tick, t)) in ticks.iter().zip(&t_s).enumerate() {
         assert_eq!(*tick, i as f64);
@@ -48,8 +48,8 @@ fn realtime_clock_skips_and_counts_every_missed_slot() {
     let layout = h.layout();
     let flat = h.take_telemetry();
     let stats = h.stats();
-    let ticks = layout.column(&flat, telemetry::TICK);
-    let flags = layout.column(&flat, telemetry::FLAGS);
+    let ticks = as_f64(layout.int_column(&flat, telemetry::TICK));
+    let flags = as_f64(layout.int_column(&flat, telemetry::FLAGS));
     let slots: Vec<u64> = layout
         .column(&flat, telemetry::T_S)
         .iter()
@@ -136,7 +136,7 @@ fn estop_latches_at_the_next_tick_and_clear_fault_leaves_it() {
     h.run_ticks(10, || true).unwrap();
     let layout = h.layout();
     let flat = h.take_telemetry();
-    let fault = layout.column(&flat, telemetry::FAULT);
+    let fault = as_f64(layout.int_column(&flat, telemetry::FAULT));
     let flow = layout.column(&flat, layout.flow_cmd_ml_s());
     assert!(flow[99] > 0.0, "inflating before");
     assert_eq!(
@@ -198,4 +198,9 @@ fn an_injected_stall_skips_slots_on_the_virtual_clock_and_the_books_balance() {
         "the stall overruns the tick it is applied in"
     );
     assert_eq!(slots[11] - slots[10], 4.0, "then three slots are skipped");
+}
+
+/// An integer telemetry column as numbers (the slots hold the integers' bits).
+fn as_f64(column: Vec<i64>) -> Vec<f64> {
+    column.into_iter().map(|v| v as f64).collect()
 }

@@ -306,9 +306,10 @@ impl ControlStep {
     fn write_record(&self, sample: &Sample, tick_flags: u32, record: &mut [f64]) {
         let l = self.layout;
         let (n, m) = (l.n, l.m);
-        record[telemetry::MODE] = f64::from(self.mode.code());
-        record[telemetry::FLAGS] = f64::from(tick_flags);
-        record[telemetry::FAULT] = self.fault.map_or(0.0, |f| f64::from(f as u8));
+        record[telemetry::MODE] = telemetry::int_slot(i64::from(self.mode.code()));
+        record[telemetry::FLAGS] = telemetry::int_slot(i64::from(tick_flags));
+        let fault = self.fault.map_or(0, |f| f as u8);
+        record[telemetry::FAULT] = telemetry::int_slot(i64::from(fault));
         let put = |record: &mut [f64], at: usize, xs: &[f64]| {
             record[at..at + xs.len()].copy_from_slice(xs);
         };
@@ -390,8 +391,8 @@ mod tests {
         assert_eq!(step.fault(), Some(Fault::StaleSamples));
         assert_eq!(step.flow_cmd()[0], 0.0);
         assert_eq!(
-            record[telemetry::FAULT],
-            f64::from(Fault::StaleSamples as u8)
+            telemetry::slot_int(record[telemetry::FAULT]),
+            i64::from(Fault::StaleSamples as u8)
         );
     }
 
@@ -402,7 +403,10 @@ mod tests {
             step.step(&device_sample(100.0, 2.0, false), &mut record);
         }
         assert_eq!(step.fault(), None);
-        assert_eq!(record[telemetry::FLAGS] as u32 & flags::STALE, flags::STALE);
+        assert_eq!(
+            telemetry::slot_int(record[telemetry::FLAGS]) as u32 & flags::STALE,
+            flags::STALE
+        );
     }
 
     /// Samples of a volume ramp at 1 ml/s taken at `times_s`, with pressure following K_V V.
@@ -450,7 +454,10 @@ mod tests {
         let integral = step.pid.integral()[0];
         let command = step.flow_cmd()[0];
         step.step(&s, &mut record); // the same measurement again: nothing new to act on
-        assert_eq!(record[telemetry::FLAGS] as u32 & flags::STALE, flags::STALE);
+        assert_eq!(
+            telemetry::slot_int(record[telemetry::FLAGS]) as u32 & flags::STALE,
+            flags::STALE
+        );
         assert_eq!(step.pid.integral()[0], integral);
         assert_eq!(step.flow_cmd()[0], command);
     }

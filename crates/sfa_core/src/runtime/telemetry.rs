@@ -160,7 +160,21 @@ pub struct Layout {
     pub m: usize,
 }
 
-// Scalar slots, in order.
+/// An integer field's slot: the bits of the i64, not the number as a float. Every record is then
+/// byte for byte the memory of a numpy structured array whose integer fields are int64, so
+/// Python views the records without converting a value (`softforce.telemetry.to_structured`).
+/// The integers stored (ticks, codes, flags, nanoseconds) are far below 2^62, so a slot is never
+/// a NaN pattern, and moving it copies its bits.
+pub fn int_slot(value: i64) -> f64 {
+    f64::from_bits(value as u64)
+}
+
+/// The integer in an integer field's slot (see `int_slot`).
+pub fn slot_int(slot: f64) -> i64 {
+    slot.to_bits() as i64
+}
+
+// Scalar slots, in order. T_S is a float; the others hold integers (`int_slot`).
 pub const T_S: usize = 0;
 pub const TICK: usize = 1;
 pub const MODE: usize = 2;
@@ -206,10 +220,17 @@ impl Layout {
         SCALARS + 6 * self.n + 3 * self.m
     }
 
-    /// One scalar field (e.g. `TICK`) of every record in `flat` (records back to back, as
+    /// One float field's slot (e.g. `T_S`) of every record in `flat` (records back to back, as
     /// `LoopHandle::take_telemetry` returns them).
     pub fn column(&self, flat: &[f64], slot: usize) -> Vec<f64> {
         flat.chunks_exact(self.width()).map(|r| r[slot]).collect()
+    }
+
+    /// One integer field (e.g. `TICK`) of every record in `flat`.
+    pub fn int_column(&self, flat: &[f64], slot: usize) -> Vec<i64> {
+        flat.chunks_exact(self.width())
+            .map(|r| slot_int(r[slot]))
+            .collect()
     }
 
     /// Record width in f64 slots.

@@ -154,10 +154,11 @@ impl Worker {
                 ClockKind::Realtime => sched::now_ns().saturating_sub(wake_ns),
             };
             record[telemetry::T_S] = slot as f64 / rate_hz;
-            record[telemetry::TICK] = tick as f64;
-            record[telemetry::LATENESS_NS] = lateness_ns as f64;
-            record[telemetry::COMPUTE_NS] = compute_ns as f64;
-            record[telemetry::FLAGS] = f64::from(record[telemetry::FLAGS] as u32 | overrun_flag);
+            record[telemetry::TICK] = telemetry::int_slot(tick as i64);
+            record[telemetry::LATENESS_NS] = telemetry::int_slot(lateness_ns as i64);
+            record[telemetry::COMPUTE_NS] = telemetry::int_slot(compute_ns as i64);
+            let flags = telemetry::slot_int(record[telemetry::FLAGS]) | i64::from(overrun_flag);
+            record[telemetry::FLAGS] = telemetry::int_slot(flags);
             overrun_flag = 0;
             if !self.push(&record) {
                 break 'ticks;
