@@ -5,7 +5,8 @@ tens of milliseconds (about 50 ms for the first lock of a Python process here). 
 device watchdog was armed, it stalled the serial I/O thread past a short watchdog and the loop
 latched `device_watchdog` at its first tick (the rare start-up failures of earlier runs, with
 the default 100 ms watchdog, on a loaded machine). The plant now locks memory before it arms
-the watchdog, once for good; the counter-test shows the failure without that.
+the watchdog, once for good. How often the old order trips is a timing figure, so it is
+measured by `python benches/startup_watchdog.py` (with and without the early lock), not here.
 
 Each case runs in a fresh Python process: the first lock of a process is the slow one.
 """
@@ -16,11 +17,11 @@ import json
 import subprocess
 import sys
 
-import pytest
-
 SCRIPT = """
 import json, sys, softforce as sf
 watchdog_ms, lock_memory, starts = int(sys.argv[1]), sys.argv[2] == "1", int(sys.argv[3])
+import numpy as np
+ballast = np.ones(int(sys.argv[4]) * 2**20 // 8)  # resident MB a lab's Python process may hold
 out = []
 for _ in range(starts):
     emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
@@ -37,9 +38,10 @@ print(json.dumps(out))
 """
 
 
-def starts(watchdog_ms: int, lock_memory: bool, count: int) -> list[dict]:
+def starts(watchdog_ms: int, lock_memory: bool, count: int, ballast_mb: int) -> list[dict]:
+    lock = "1" if lock_memory else "0"
     proc = subprocess.run(
-        [sys.executable, "-c", SCRIPT, str(watchdog_ms), "1" if lock_memory else "0", str(count)],
+        [sys.executable, "-c", SCRIPT, str(watchdog_ms), lock, str(count), str(ballast_mb)],
         capture_output=True,
         text=True,
         timeout=60,
@@ -48,17 +50,9 @@ def starts(watchdog_ms: int, lock_memory: bool, count: int) -> list[dict]:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def test_a_loop_start_does_not_trip_a_20_ms_device_watchdog():
-    """Three starts in a fresh process, device watchdog 20 ms (a fifth of the default): no
-    trip, no fault, memory locked as the loop asked."""
-    results = starts(20, lock_memory=True, count=3)
+def test_a_loop_start_does_not_trip_a_30_ms_device_watchdog():
+    """Three starts in a fresh process holding 1 GB, device watchdog 30 ms (under a third of
+    the default): no trip, no fault, memory locked as the loop asked. (The old order, locking
+    at the loop's start, stalled the I/O thread for about 50 ms at the first start.)"""
+    results = starts(30, lock_memory=True, count=3, ballast_mb=1024)
     assert all(r["fault"] is None and r["trips"] == 0 for r in results), results
-
-
-def test_counter_locking_memory_only_at_the_loop_start_trips_it():
-    """The same with the plant not locking memory first: the loop's own mlockall stalls the
-    I/O thread past a 10 ms watchdog at the first start of the process (about 50 ms here)."""
-    first = starts(10, lock_memory=False, count=1)[0]
-    if not first["memory_locked"]:
-        pytest.skip("this machine refuses mlockall, so nothing stalls (nothing to counter)")
-    assert first["fault"] == "device_watchdog" and first["trips"] >= 1, first
