@@ -64,8 +64,8 @@ class SerialPlant:
         port: str,
         baudrate: int,
         channels: int,
-        watchdog_ms: int,
-        link_timeout_periods: int,
+        watchdog_ms: int | None,
+        link_timeout_periods: int | None,
         lock_memory: bool,
     ) -> None: ...
     @property

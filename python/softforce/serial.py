@@ -33,12 +33,13 @@ class SerialPlant:
         baudrate: int = 115200,
         channels: int = 3,
         *,
-        watchdog_ms: int = 100,
-        link_timeout_periods: int = 10,
+        watchdog_ms: int | None = None,
+        link_timeout_periods: int | None = None,
         lock_memory: bool = True,
     ) -> None:
-        # lock_memory: mlockall before the device watchdog is armed (see SerialOptions in
-        # sfa_core): locked later, at the loop's start, it stalls the I/O thread for tens of ms
+        # watchdog_ms, link_timeout_periods: None is the link's default (SerialOptions in
+        # sfa_core: 100 ms, 10 periods). lock_memory: mlockall before the device watchdog is
+        # armed: locked later, at the loop's start, it stalls the I/O thread for tens of ms
         self._core = _core.SerialPlant(
             port, baudrate, channels, watchdog_ms, link_timeout_periods, bool(lock_memory)
         )

@@ -182,17 +182,25 @@ impl PySerialPlant {
         port: &str,
         baudrate: &Bound<'_, PyAny>,
         channels: &Bound<'_, PyAny>,
-        watchdog_ms: &Bound<'_, PyAny>,
-        link_timeout_periods: &Bound<'_, PyAny>,
+        watchdog_ms: Option<&Bound<'_, PyAny>>,
+        link_timeout_periods: Option<&Bound<'_, PyAny>>,
         lock_memory: bool,
     ) -> PyResult<Self> {
         let baudrate: u32 = int_arg(baudrate, "baudrate")?;
         let channels: usize = int_arg(channels, "channels")?;
+        // None: the link's own default (SerialOptions::default(), the one place it is written)
+        let defaults = SerialOptions::default();
         let options = SerialOptions {
-            watchdog_ms: int_arg(watchdog_ms, "watchdog_ms")?,
-            link_timeout_periods: int_arg(link_timeout_periods, "link_timeout_periods")?,
+            watchdog_ms: match watchdog_ms {
+                Some(v) => int_arg(v, "watchdog_ms")?,
+                None => defaults.watchdog_ms,
+            },
+            link_timeout_periods: match link_timeout_periods {
+                Some(v) => int_arg(v, "link_timeout_periods")?,
+                None => defaults.link_timeout_periods,
+            },
             lock_memory,
-            ..SerialOptions::default()
+            ..defaults
         };
         let port_name = port.to_string();
         let plant = py
