@@ -146,10 +146,17 @@ def test_ctrl_c_reaches_run_for_while_another_thread_polls():
             sent_at.append(time.monotonic())
             os.kill(os.getpid(), signal.SIGINT)
 
-        in_thread(interrupt)
-        with pytest.raises(KeyboardInterrupt):
-            entering.set()
-            ctl.run_for(10.0)
+        _, _, interrupt_errors = in_thread(interrupt)
+        try:
+            with pytest.raises(KeyboardInterrupt):
+                entering.set()
+                ctl.run_for(10.0)
+        except pytest.fail.Exception:
+            # say why (a failure seen once under heavy load): did the signal go out at all?
+            pytest.fail(
+                f"run_for ended without KeyboardInterrupt; signal sent: {bool(sent_at)}, "
+                f"interrupting thread: {interrupt_errors or 'no error'}"
+            )
         took_s = time.monotonic() - sent_at[0]
         done.set()
     assert took_s < 0.5, f"KeyboardInterrupt {took_s * 1e3:.0f} ms after SIGINT"
