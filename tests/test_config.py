@@ -106,3 +106,10 @@ def test_sim_overrides_and_bad_parameters():
     assert info.value.field == "pump_lag_s"
     with pytest.raises(sf.ConfigError):
         sf.SimPlant.sfa(seed=1, no_such_parameter=1.0)
+
+
+def test_paper_by_name_is_the_named_preset():
+    assert sf.ControllerConfig.paper("see").to_dict() == sf.ControllerConfig.see_paper().to_dict()
+    assert sf.ControllerConfig.paper("sfa").n == 1
+    with pytest.raises(sf.ConfigError):
+        sf.ControllerConfig.paper("xyz")

@@ -49,6 +49,11 @@ class ControllerConfig:
         """The paper's SEE: three SFAs, its K_V estimate, PI control (G_P 1.97, G_I 0.02)."""
         return cls(**_core.paper_config("see"))
 
+    @classmethod
+    def paper(cls, robot: str) -> ControllerConfig:
+        """The paper's configuration of ``robot``, "sfa" or "see" (ConfigError otherwise)."""
+        return cls(**_core.paper_config(robot))
+
     @property
     def n(self) -> int:
         """Number of actuators (rows of k_v)."""

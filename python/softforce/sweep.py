@@ -187,7 +187,7 @@ def run_one(
     seed = int(seed)
     start = time.perf_counter()
     kind = EXPERIMENTS[experiment][0]
-    cfg = ControllerConfig.see_paper() if kind == "see" else ControllerConfig.sfa_paper()
+    cfg = ControllerConfig.paper(kind)
     options = {k: v for k, v in (("hold_s", hold_s), ("points", points)) if v is not None}
     record: dict[str, Any] = {
         "experiment": experiment,

@@ -33,7 +33,7 @@ def calibrate(args: argparse.Namespace) -> int:
             raise UsageError("--channels", f"must be 1..{MAX_CHANNELS}; got {args.channels}")
         if args.variation:
             raise UsageError("--variation", "applies to the simulated robot, not to a port")
-    n = {"see": 3, "sfa": 1}[kind] if kind else args.channels
+    n = ControllerConfig.paper(kind).n if kind else args.channels
     try:
         check_sweep_points(args.points, n)
     except Exception as e:  # ConfigError naming "points": say it as the option
@@ -41,7 +41,7 @@ def calibrate(args: argparse.Namespace) -> int:
 
     if port is None:
         plant = SimPlant(kind, seed=args.seed, variation=args.variation)
-        cfg = ControllerConfig.see_paper() if kind == "see" else ControllerConfig.sfa_paper()
+        cfg = ControllerConfig.paper(kind)
         name = f"SimPlant.{kind}(seed={args.seed}, variation={args.variation:g})"
         clock = "virtual"
     else:
@@ -52,7 +52,7 @@ def calibrate(args: argparse.Namespace) -> int:
         except SerialError as e:
             print(f"softforce calibrate: {e}", file=sys.stderr)
             return EXIT_FAULTS
-        cfg = ControllerConfig.see_paper() if plant.channels == 3 else ControllerConfig.sfa_paper()
+        cfg = ControllerConfig.paper("see" if plant.channels == 3 else "sfa")
         name = f"SerialPlant({port!r})"
         clock = "realtime"
     print(f"softforce calibrate: {name}")

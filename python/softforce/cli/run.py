@@ -210,7 +210,7 @@ def _outputs(args: argparse.Namespace, *, steps: bool) -> dict[str, Path | None]
 
 
 def _config(kind: str, calibration: str | None) -> ControllerConfig:
-    cfg = ControllerConfig.see_paper() if kind == "see" else ControllerConfig.sfa_paper()
+    cfg = ControllerConfig.paper(kind)
     if not calibration:
         return cfg
     from ..calibration import Calibration

@@ -168,7 +168,7 @@ def _report(args: argparse.Namespace, kind: str, result: Sweep, outputs: dict) -
             f"finished ({how}); the summary above is of the {len(result.records)} that were",
             file=sys.stderr,
         )
-    cfg = ControllerConfig.see_paper() if kind == "see" else ControllerConfig.sfa_paper()
+    cfg = ControllerConfig.paper(kind)
     record = export.record(f"sweep {args.name}", vars(args), cfg)
     record.update(
         experiment=args.name,
