@@ -54,7 +54,8 @@ impl SimPlant {
         let model = &self.model;
         let pressure_at = |v: &Arr, env: EnvLin| equilibrium(model, v, &self.st.air, env).pressure;
 
-        let base = pressure_at(&v0, EnvLin::FREE);
+        let base_state = equilibrium(model, &v0, &self.st.air, EnvLin::FREE);
+        let base = base_state.pressure;
         let mut k_v = DMatrix::zeros(n, n);
         for j in 0..n {
             let (mut up, mut down) = (v0, v0);
@@ -76,7 +77,7 @@ impl SimPlant {
         for i in 0..n {
             let load = |f: f64| EnvLin {
                 k: 0.0,
-                b: -model.u[i] * f,
+                b: -base_state.u[i] * f,
             };
             let (pu, pd) = (
                 pressure_at(&v0, load(FD_FORCE_N)),
@@ -86,7 +87,7 @@ impl SimPlant {
         }
 
         let axes: &[usize] = if model.axes == 1 { &[2] } else { &[0, 1, 2] };
-        let h = DMatrix::from_fn(axes.len(), n, |r, j| model.u[j][axes[r]]);
+        let h = DMatrix::from_fn(axes.len(), n, |r, j| base_state.u[j][axes[r]]);
         let d_v = DMatrix::from_fn(n, n, |i, j| {
             if i == j {
                 damping_slope(&model.act[i], model.flow_limit)

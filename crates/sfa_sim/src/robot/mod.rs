@@ -7,19 +7,25 @@
 //! f = H a P_ext) exact after calibration. This one is mechanistic instead: its *linearisation*
 //! at 60 % inflation gives the paper's numbers (K_V ~ 44 kPa/ml, a ~ 1/48.5 N/kPa), and the
 //! estimator's errors come from named effects, each with a parameter and a paper-sized default:
-//! hysteresis, stress relaxation, entrapped air, the nonlinear transmission below 2.5 ml, the
-//! discontinuous line damping, pump lag and quantisation, and sensor noise.
+//! hysteresis, stress relaxation, entrapped air, the nonlinear transmission below 2.5 ml and its
+//! swelling above, strain-stiffening, the mount's preload, axes that are not where the paper's H
+//! assumes and tilt with inflation, the discontinuous line damping, pump lag and quantisation,
+//! and sensor noise and drift. With the paper's configuration and procedures the defaults land
+//! within 0.67x..1.5x of the paper's headline errors (`softforce.experiments.fidelity`).
 //!
 //! Units throughout: pressure kPa (gauge), volume ml, length mm, force N, time s.
 //!
 //! # The model (lumped, quasi-static, n actuators on a rigid, massless 3D tip plate)
 //!
 //! * **Geometry.** Actuator i has a unit axis `u_i` (azimuth `azimuth_deg`, inclined
-//!   `inclination_deg` from z). Its extension is `x_i = u_i . p`, with `p` the plate position
+//!   `inclination_deg` from z when deflated, changing by `tilt_deg_per_ml` per ml in its
+//!   chamber: the SEE's actuators stand up as they fill, evaluated at the previous substep's
+//!   volume). Its extension is `x_i = u_i . p`, with `p` the plate position
 //!   (mm, p = 0 deflated). `U` is the 3 x n matrix of the axes. The SFA (n = 1) stands on a
 //!   linear guide (`backbone_stiffness_n_mm` = 1000, 1000, 0: stiff laterally, free in z) and
-//!   reports one force axis (z). The SEE (n = 3) has its actuators 0/120/240 deg apart, inclined
-//!   30 deg, and reports x, y, z; its backbone (the elastic core and skin joining the three
+//!   reports one force axis (z). The SEE (n = 3) is built a few degrees off the geometry the
+//!   paper's H assumes (0/120/240 deg, 30 deg): azimuths 3/122/236 deg, 41/44/42 deg deflated,
+//!   standing up 1.2 deg/ml (37..40 deg at 3 ml), and reports x, y, z; its backbone (the elastic core and skin joining the three
 //!   actuators, 0.0035 N/mm in z only) is one of the two sources of coupling between actuators.
 //! * **Pumps** (per channel). The command is clipped to +/- `flow_limit_ml_s` (5); the actual
 //!   flow follows it through a first-order lag `pump_lag_s` (0.015 s, integrated exactly); the
@@ -36,23 +42,29 @@
 //!   order and stays stable with much air against a clamp (where an explicit law oscillates).
 //!   At 10 % of atmospheric (absolute) the line cavitates: a vapour cavity takes up whatever the
 //!   pumps withdraw, so a hard pull holds the chamber there instead of below vacuum.
-//! * **Chamber.** Effective area `A_i(V) = area_mm2 (1 - area_beta exp(-V_act / area_volume_scale_ml))`
-//!   (20 mm2, 0.6, 0.6 ml): the transmission is strongly nonlinear below 2.5 ml (1/a = 54.0 kPa/N
-//!   at 1 ml against 48.5 at 3 ml) and within 0.5 % of its plateau above. `A * 1e-3` is both
+//! * **Chamber.** Effective area
+//!   `A_i(V) = area_mm2 (1 - area_beta exp(-V_act / area_volume_scale_ml)) (1 + area_growth_per_ml V_act)`
+//!   (16.7 mm2, 0.6, 0.75 ml, 0.05/ml): the folds make the transmission strongly nonlinear below
+//!   2.5 ml (1/a = 64 kPa/N at 1 ml, 41 % off its value at 5 ml) and the swelling walls keep it
+//!   changing above (52 kPa/N at 2.5 ml to 45.5 at 5 ml: the paper's 48.5 +/- 3.25). `A * 1e-3` is both
 //!   N/kPa (force per pressure) and ml/mm (volume per extension). Radial compliance `C`
 //!   (ml/kPa): `compliance_ml_kpa` (~7e-4) on the diagonal and `compliance_coupling_ml_kpa`
 //!   (-1.0e-4) off it: the actuators share silicone, so inflating one squeezes the others
 //!   (with the backbone this gives K_V's off-diagonals of ~1.4 kPa/ml). Fluid balance:
 //!   `V_act = A x + C P`. Clamped, a pumped ml gives ~A/c = 28 N; free, an actuator extends
 //!   ~48 mm per ml (145 mm at 3 ml: lumped, not a drawing of the real SFA).
-//! * **Body.** Elastic stiffness `stiffness_n_mm` (~0.019 N/mm) per actuator; stress relaxation
-//!   as a Maxwell element in parallel, `k_r = relaxation_fraction k` (0.04) whose rest length
+//! * **Body.** Elastic force `F_e = preload_n + k (x + stiffening_per_mm x^2 / 2)` for x > 0
+//!   (linear below), `k = stiffness_n_mm` (~0.009 N/mm): the silicone strain-stiffens
+//!   (0.01/mm), and the SFA is mounted pre-stretched (-0.40 N), which puts its pressure ~24 kPa
+//!   below the paper's K_V V, which has no intercept; linearised about the previous substep's
+//!   extension, like the air. Stress relaxation
+//!   as a Maxwell element in parallel, `k_r = relaxation_fraction k` (0.08) whose rest length
 //!   `x_r` relaxes to `x` with `relaxation_tau_s` (20 s): after a fast inflation to 3 ml and a
 //!   clamp, the contact force creeps up by ~0.1 N (~5 kPa of estimate) while the pressure
 //!   stays put, the drift the paper saw under force control; hysteresis as a Prandtl
 //!   elastic-perfectly-plastic element `F_h`: `dF_h = hysteresis_stiffness_n_mm dx` (0.06 N/mm,
-//!   i.e. it yields after ~1 mm, ~0.02 ml), clipped to +/- `hysteresis_force_n` (0.06 N, about
-//!   +/- 3 kPa: the paper's sigma(P) of 0.88..4.02 kPa). The axial force an actuator puts on the
+//!   i.e. it yields after ~1.3 mm, ~0.02 ml), clipped to +/- `hysteresis_force_n` (0.08 N, about
+//!   +/- 4 kPa: the paper's sigma(P) of 0.88..4.02 kPa). The axial force an actuator puts on the
 //!   plate is `g_i = A_i P_i - (k_i + k_r_i) x_i + k_r_i x_r_i - F_h_i`.
 //! * **Plate equilibrium** (massless): `U g - K_s p + f_env(p) = 0`, with the environment's
 //!   force `f_env = -k_env p + b_env`: free 0; `Load{F}` -F (a constant load; for the SFA only
@@ -76,7 +88,9 @@
 //!   (`damping_offset_in_kpa`, `damping_slope_in`, `damping_offset_out_kpa`,
 //!   `damping_slope_out`, `damping_smoothing_ml_s`): 16.4 kPa at +2 ml/s, -22.8 kPa at
 //!   -2 ml/s. The chamber itself does not see P_d.
-//! * **Sensors.** Gaussian pressure noise `pressure_noise_kpa` (0.3 kPa) and quantisation
+//! * **Sensors.** Gaussian pressure noise `pressure_noise_kpa` (0.3 kPa), a zero that drifts
+//!   (an Ornstein-Uhlenbeck process of std `pressure_drift_kpa` 1.5 kPa and correlation time
+//!   `pressure_drift_tau_s` 300 s: what makes repeated steps differ) and quantisation
 //!   `pressure_resolution_kpa` (0.05 kPa) on the transducer; volume from the pump's step count;
 //!   `VOLUME_LIMIT` in the device flags. A new sample is taken at the end of every `write`.
 //!
@@ -85,18 +99,22 @@
 //! | name | default SFA / SEE | stands for |
 //! |---|---|---|
 //! | `n`, `axes` | 1, 1 / 3, 3 | actuators and reported force axes (read-only: pick the preset) |
-//! | `azimuth_deg` | 0 / 0, 120, 240 | direction of each actuator's axis about z |
-//! | `inclination_deg` | 0 / 30 | tilt of each actuator's axis from z |
-//! | `area_mm2` | 20 | plateau effective area of each chamber |
-//! | `area_beta` | 0.6 | fraction of the area missing when deflated |
-//! | `area_volume_scale_ml` | 0.6 | volume over which the area approaches its plateau |
+//! | `azimuth_deg` | 0 / 3, 122, 236 | direction of each actuator's axis about z (not varied) |
+//! | `inclination_deg` | 0 / 41, 44, 42 | tilt of each actuator's axis from z, deflated |
+//! | `tilt_deg_per_ml` | 0 / -1.2 | change of the inclination per ml in the chamber |
+//! | `area_mm2` | 16.7263 / 16.7033, 16.7044, 16.7035 | effective area scale of each chamber (fitted) |
+//! | `area_beta` | 0.6 | fraction of the area missing when deflated (the folds) |
+//! | `area_volume_scale_ml` | 0.75 | volume over which the folds open |
+//! | `area_growth_per_ml` | 0.05 | growth of the area per ml as the walls swell |
 //! | `compliance_ml_kpa` | 7.076e-4 / 7.267e-4, 6.477e-4, 7.125e-4 | radial compliance of each chamber (fitted) |
 //! | `compliance_coupling_ml_kpa` | -1.0e-4 | off-diagonal of C (shared silicone; SEE only) |
-//! | `stiffness_n_mm` | 0.01882 / 0.01803, 0.02031, 0.01840 | elastic stiffness of each actuator (fitted) |
+//! | `stiffness_n_mm` | 0.00900 / 0.00891, 0.01011, 0.00913 | elastic stiffness of each actuator at rest (fitted) |
+//! | `stiffening_per_mm` | 0.01 | growth of the elastic tangent stiffness per mm of extension |
+//! | `preload_n` | -0.40 / 0 | the mount's axial force at zero extension (negative: pre-stretched) |
 //! | `backbone_stiffness_n_mm` | 1000, 1000, 0 / 0, 0, 0.0035 | plate restraint (x, y, z) |
-//! | `relaxation_fraction` | 0.04 | Maxwell stiffness as a fraction of the elastic one |
+//! | `relaxation_fraction` | 0.08 | Maxwell stiffness as a fraction of the elastic one |
 //! | `relaxation_tau_s` | 20 | stress relaxation time constant |
-//! | `hysteresis_force_n` | 0.06 | yield force of the hysteresis element |
+//! | `hysteresis_force_n` | 0.08 | yield force of the hysteresis element |
 //! | `hysteresis_stiffness_n_mm` | 0.06 | stiffness of the hysteresis element before it yields |
 //! | `air_volume_ml` | 0.02 | air entrapped in each line (at atmospheric pressure) |
 //! | `atmospheric_kpa` | 101.325 | absolute pressure of the atmosphere (not varied) |
@@ -109,6 +127,8 @@
 //! | `damping_offset_out_kpa`, `damping_slope_out` | 16.82, 3.00 | damping law while deflating |
 //! | `damping_smoothing_ml_s` | 0.3 | flow over which the damping offset builds up |
 //! | `pressure_noise_kpa` | 0.3 | transducer noise (standard deviation) |
+//! | `pressure_drift_kpa` | 1.5 | stationary standard deviation of the transducer's zero drift |
+//! | `pressure_drift_tau_s` | 300 | correlation time of the drift |
 //! | `pressure_resolution_kpa` | 0.05 | transducer quantum (not varied) |
 //! | `fixture_stiffness_n_mm` | 20 | stiffness of the clamp / displacement fixture (not varied) |
 //! | `max_substep_s` | 0.001 | longest physics substep inside one `write` (not varied) |
@@ -127,10 +147,19 @@
 //! `relaxation_fraction` more), with the line's current air. `k_v = dP/dV`, `p0 = P - k_v V`,
 //! `a_i = dF/dP_i` under a small load along actuator i's axis, `h` the axes restricted to the
 //! reported ones, `d_v` the least-squares slope through the origin of `P_d(q)` over q uniform on
-//! [-flow_limit, flow_limit]. Defaults give, at 3.0 ml: SFA k_v = 44.00, p0 = 5.2 kPa (the
-//! curvature of A(V)), a = 1/48.50; SEE k_v diagonal 43.31, 48.64, 44.17 with off-diagonals
-//! 1.41..1.43 kPa/ml, a = 1/48.50 per actuator; d_v = 6.80 kPa/(ml/s) (the paper's 4.46 is
-//! its own fit over 0..5 ml/s).
+//! [-flow_limit, flow_limit]. Defaults give, at 3.0 ml: SFA k_v = 44.00, p0 = -24 kPa (the
+//! preload), 1/a = 50.2 kPa/N (48.5 averaged over 2.5..5 ml); SEE k_v diagonal 43.31, 48.64,
+//! 44.18, 1/a 48.5 averaged over 2.5..5 ml per actuator, h the tilted axes at 3 ml;
+//! d_v = 6.80 kPa/(ml/s) (the paper's 4.46 is its own fit over 0..5 ml/s). The fitted values
+//! come from `scripts/fit_sim_presets.py`.
+//!
+//! # Closed loop
+//!
+//! With the paper's SFA gains (G_P 1.97 ml/(s N), G_D 0.2) a clamped 4 N step at 60 % settles
+//! to within 5 % in 0.55 s. The loop does not yet oscillate at any gain: up to 100x G_P the
+//! flow limit and the pump lag keep it stable (0.01 N peak-to-peak), because the plate is
+//! massless and the line damping algebraic. Line and plate dynamics, which would give a finite
+//! oscillation gain, are not modelled yet.
 //!
 //! # Real-time invariants
 //!

@@ -4,6 +4,7 @@
 use super::params::{SimParams, P};
 use super::{Arr, Mat, CAVITY_COMPLIANCE_ML_PER_KPA, MIN_ABSOLUTE_FRACTION, N};
 use nalgebra::{Matrix3, Vector3};
+use sfa_core::control::geometry::actuator_axis;
 
 /// Per-actuator constants, in the units the physics uses.
 #[derive(Debug, Clone, Copy, Default)]
@@ -12,7 +13,17 @@ pub(super) struct Actuator {
     pub(super) area: f64,
     pub(super) beta: f64,
     pub(super) area_scale_ml: f64,
+    /// Fractional growth of the area per ml of chamber volume (the chamber swells).
+    pub(super) area_growth: f64,
+    pub(super) azimuth_deg: f64,
+    /// Inclination deflated (degrees) and its change per ml of chamber volume.
+    pub(super) incline_deg: f64,
+    pub(super) tilt_deg_per_ml: f64,
     pub(super) k: f64,
+    /// Fractional growth of the elastic tangent stiffness per mm of extension.
+    pub(super) stiffening: f64,
+    /// Axial force the mount presses the body with at zero extension (N).
+    pub(super) preload: f64,
     pub(super) k_r: f64,
     pub(super) tau_r: f64,
     pub(super) f_h_max: f64,
@@ -24,12 +35,38 @@ pub(super) struct Actuator {
     pub(super) s_out: f64,
     pub(super) d_w: f64,
     pub(super) noise: f64,
+    /// Stationary standard deviation (kPa) and correlation time (s) of the transducer's zero.
+    pub(super) drift: f64,
+    pub(super) drift_tau_s: f64,
 }
 
 impl Actuator {
-    /// Effective area at chamber volume `v_act` (N/kPa = ml/mm): nonlinear below ~2.5 ml.
+    /// Effective area at chamber volume `v_act` (N/kPa = ml/mm): strongly nonlinear below
+    /// ~2.5 ml (the folds of the deflated chamber), then growing slowly as the walls swell.
     pub(super) fn transmission(&self, v_act: f64) -> f64 {
-        self.area * (1.0 - self.beta * (-v_act.max(0.0) / self.area_scale_ml).exp())
+        let v = v_act.max(0.0);
+        self.area
+            * (1.0 - self.beta * (-v / self.area_scale_ml).exp())
+            * (1.0 + self.area_growth * v)
+    }
+
+    /// Elastic axial force at extension x (N) and its tangent stiffness (N/mm): the mount's
+    /// preload, linear in compression, strain-stiffening in extension
+    /// (`F = F_0 + k (x + s x^2 / 2)` for x > 0).
+    pub(super) fn elastic(&self, x: f64) -> (f64, f64) {
+        let stretch = x.max(0.0);
+        (
+            self.preload + self.k * (x + 0.5 * self.stiffening * stretch * stretch),
+            self.k * (1.0 + self.stiffening * stretch),
+        )
+    }
+
+    /// Unit axis with `v_act` ml in the chamber: the inclination changes by `tilt_deg_per_ml`
+    /// per ml (validate() keeps it in [0, 90) up to the syringe's capacity).
+    pub(super) fn axis_at(&self, v_act: f64) -> Vector3<f64> {
+        let incline = (self.incline_deg + self.tilt_deg_per_ml * v_act.max(0.0)).clamp(0.0, 89.9);
+        let [x, y, z] = actuator_axis(self.azimuth_deg, incline);
+        Vector3::new(x, y, z)
     }
 
     /// Line damping pressure at actual pump flow q (kPa): the paper's law, smoothed at q = 0.
@@ -49,6 +86,7 @@ pub(super) struct Model {
     /// 1 on the reported axes: loads and displacements act only there (the SFA's guide
     /// carries the rest).
     pub(super) mask: Vector3<f64>,
+    /// Deflated axes (the state carries the current ones: they tilt with inflation).
     pub(super) u: [Vector3<f64>; N],
     pub(super) act: [Actuator; N],
     pub(super) c: Mat,
@@ -73,7 +111,13 @@ impl Model {
                 area: p.at(P::AreaMm2, i) * 1e-3,
                 beta: p.at(P::AreaBeta, i),
                 area_scale_ml: p.at(P::AreaVolumeScaleMl, i),
+                area_growth: p.at(P::AreaGrowthPerMl, i),
+                azimuth_deg: p.at(P::AzimuthDeg, i),
+                incline_deg: p.at(P::InclinationDeg, i),
+                tilt_deg_per_ml: p.at(P::TiltDegPerMl, i),
                 k,
+                stiffening: p.at(P::StiffeningPerMm, i),
+                preload: p.at(P::PreloadN, i),
                 k_r: p.at(P::RelaxationFraction, i) * k,
                 tau_r: p.at(P::RelaxationTauS, i),
                 f_h_max: p.at(P::HysteresisForceN, i),
@@ -85,6 +129,8 @@ impl Model {
                 s_out: p.at(P::DampingSlopeOut, i),
                 d_w: p.at(P::DampingSmoothingMlS, i),
                 noise: p.at(P::PressureNoiseKpa, i),
+                drift: p.at(P::PressureDriftKpa, i),
+                drift_tau_s: p.at(P::PressureDriftTauS, i),
             };
         }
         let mask = if p.axes == 1 {

@@ -64,9 +64,13 @@ pub(super) enum P {
     AreaMm2,
     AreaBeta,
     AreaVolumeScaleMl,
+    AreaGrowthPerMl,
+    TiltDegPerMl,
     ComplianceMlKpa,
     ComplianceCouplingMlKpa,
     StiffnessNMm,
+    StiffeningPerMm,
+    PreloadN,
     BackboneStiffnessNMm,
     RelaxationFraction,
     RelaxationTauS,
@@ -85,12 +89,14 @@ pub(super) enum P {
     DampingSlopeOut,
     DampingSmoothingMlS,
     PressureNoiseKpa,
+    PressureDriftKpa,
+    PressureDriftTauS,
     PressureResolutionKpa,
     FixtureStiffnessNMm,
     MaxSubstepS,
 }
 
-pub(super) const COUNT: usize = 29;
+pub(super) const COUNT: usize = 35;
 
 pub(super) struct Spec {
     pub(super) id: P,
@@ -132,9 +138,13 @@ pub(super) const SPECS: [Spec; COUNT] = [
     spec(P::AreaMm2,                 "area_mm2",                   PerActuator, Positive,    VARIED),
     spec(P::AreaBeta,                "area_beta",                  PerActuator, Fraction,    VARIED),
     spec(P::AreaVolumeScaleMl,       "area_volume_scale_ml",       PerActuator, Positive,    VARIED),
+    spec(P::AreaGrowthPerMl,         "area_growth_per_ml",         PerActuator, NonNegative, VARIED),
+    spec(P::TiltDegPerMl,            "tilt_deg_per_ml",            PerActuator, Finite,      VARIED),
     spec(P::ComplianceMlKpa,         "compliance_ml_kpa",          PerActuator, Positive,    VARIED),
     spec(P::ComplianceCouplingMlKpa, "compliance_coupling_ml_kpa", Scalar,      Finite,      VARIED),
     spec(P::StiffnessNMm,            "stiffness_n_mm",             PerActuator, Positive,    VARIED),
+    spec(P::StiffeningPerMm,         "stiffening_per_mm",          PerActuator, NonNegative, VARIED),
+    spec(P::PreloadN,                "preload_n",                  PerActuator, Finite,      VARIED),
     spec(P::BackboneStiffnessNMm,    "backbone_stiffness_n_mm",    Axis3,       NonNegative, VARIED),
     spec(P::RelaxationFraction,      "relaxation_fraction",        PerActuator, NonNegative, VARIED),
     spec(P::RelaxationTauS,          "relaxation_tau_s",           PerActuator, Positive,    VARIED),
@@ -153,6 +163,8 @@ pub(super) const SPECS: [Spec; COUNT] = [
     spec(P::DampingSlopeOut,         "damping_slope_out",          PerActuator, NonNegative, VARIED),
     spec(P::DampingSmoothingMlS,     "damping_smoothing_ml_s",     PerActuator, Positive,    VARIED),
     spec(P::PressureNoiseKpa,        "pressure_noise_kpa",         PerActuator, NonNegative, VARIED),
+    spec(P::PressureDriftKpa,        "pressure_drift_kpa",         PerActuator, NonNegative, VARIED),
+    spec(P::PressureDriftTauS,       "pressure_drift_tau_s",       PerActuator, Positive,    VARIED),
     spec(P::PressureResolutionKpa,   "pressure_resolution_kpa",    Scalar,      NonNegative, FIXED),
     spec(P::FixtureStiffnessNMm,     "fixture_stiffness_n_mm",     Scalar,      Positive,    FIXED),
     spec(P::MaxSubstepS,             "max_substep_s",              Scalar,      Substep,     FIXED),
@@ -229,24 +241,34 @@ impl SimParams {
         let mut p = Self::common(1, 1);
         p.put(P::AzimuthDeg, &[0.0]);
         p.put(P::InclinationDeg, &[0.0]);
-        // Fitted so that linearised() at 3.0 ml gives k_v = 44.0 kPa/ml, a = 1/48.5 N/kPa.
         p.put(P::ComplianceMlKpa, &[7.076e-4]);
-        p.put(P::StiffnessNMm, &[0.01882]);
+        // Mounted pre-stretched: the body pulls back with 0.40 N at zero extension, so the
+        // pressure at a volume lies ~20 kPa below the paper's K_V V (which has no intercept).
+        p.put(P::PreloadN, &[-0.40]);
+        // Fitted (scripts/fit_sim_presets.py) so that linearised() gives k_v = 44.0 kPa/ml at
+        // 3.0 ml and a force transmission averaging 48.5 kPa/N over 2.5..5 ml.
+        p.put(P::StiffnessNMm, &[0.00900]);
+        p.put(P::AreaMm2, &[16.7263]);
         // The linear guide: stiff laterally, free along z.
         p.put(P::BackboneStiffnessNMm, &[1000.0, 1000.0, 0.0]);
         p
     }
 
-    /// The paper's SEE: three SFAs 120 deg apart, inclined 30 deg, on one tip plate (n = 3,
-    /// force axes x, y, z).
+    /// The paper's SEE: three SFAs about 120 deg apart on one tip plate (n = 3, force axes
+    /// x, y, z). The paper's H assumes 120 deg and 30 deg; the robot as built is not that
+    /// exact: its azimuths are a few degrees off, and its actuators lean out 41..44 deg when
+    /// deflated and stand up by 1.2 deg per ml (37..40 deg at 60 %).
     pub fn see() -> Self {
         let mut p = Self::common(3, 3);
-        p.put(P::AzimuthDeg, &[0.0, 120.0, 240.0]);
-        p.put(P::InclinationDeg, &[30.0]);
-        // Fitted so that linearised() at 3.0 ml gives the paper's K_V diagonal
-        // (43.31, 48.64, 44.18) and a = 1/48.5 N/kPa for every actuator.
+        p.put(P::AzimuthDeg, &[3.0, 122.0, 236.0]);
+        p.put(P::InclinationDeg, &[41.0, 44.0, 42.0]);
+        p.put(P::TiltDegPerMl, &[-1.2]);
         p.put(P::ComplianceMlKpa, &[7.267e-4, 6.477e-4, 7.125e-4]);
-        p.put(P::StiffnessNMm, &[0.01803, 0.02031, 0.01840]);
+        // Fitted (scripts/fit_sim_presets.py) so that linearised() gives the paper's K_V
+        // diagonal (43.31, 48.64, 44.18) at 3.0 ml and a force transmission averaging
+        // 48.5 kPa/N over 2.5..5 ml for every actuator.
+        p.put(P::StiffnessNMm, &[0.00891, 0.01011, 0.00913]);
+        p.put(P::AreaMm2, &[16.7033, 16.7044, 16.7035]);
         // The elastic core joining the actuators resists axial motion of the plate only.
         p.put(P::BackboneStiffnessNMm, &[0.0, 0.0, 0.0035]);
         p
@@ -261,11 +283,15 @@ impl SimParams {
         };
         p.put(P::AreaMm2, &[20.0]);
         p.put(P::AreaBeta, &[0.6]);
-        p.put(P::AreaVolumeScaleMl, &[0.6]);
+        p.put(P::AreaVolumeScaleMl, &[0.75]);
+        p.put(P::AreaGrowthPerMl, &[0.05]);
+        p.put(P::TiltDegPerMl, &[0.0]);
+        p.put(P::StiffeningPerMm, &[0.01]);
+        p.put(P::PreloadN, &[0.0]);
         p.put(P::ComplianceCouplingMlKpa, &[-1.0e-4]);
-        p.put(P::RelaxationFraction, &[0.04]);
+        p.put(P::RelaxationFraction, &[0.08]);
         p.put(P::RelaxationTauS, &[20.0]);
-        p.put(P::HysteresisForceN, &[0.06]);
+        p.put(P::HysteresisForceN, &[0.08]);
         p.put(P::HysteresisStiffnessNMm, &[0.06]);
         p.put(P::AirVolumeMl, &[0.02]);
         p.put(P::AtmosphericKpa, &[101.325]);
@@ -280,6 +306,8 @@ impl SimParams {
         p.put(P::DampingSlopeOut, &[3.00]);
         p.put(P::DampingSmoothingMlS, &[0.3]);
         p.put(P::PressureNoiseKpa, &[0.3]);
+        p.put(P::PressureDriftKpa, &[1.5]);
+        p.put(P::PressureDriftTauS, &[300.0]);
         p.put(P::PressureResolutionKpa, &[0.05]);
         p.put(P::FixtureStiffnessNMm, &[20.0]);
         p.put(P::MaxSubstepS, &[1e-3]);
@@ -378,6 +406,18 @@ impl SimParams {
                 "must be <= volume_max_ml",
             ));
         }
+        for i in 0..self.n {
+            let tilted = self.inclination_deg_at(i, v_max);
+            if !Inclination.holds(tilted) {
+                return Err(ConfigError::new(
+                    "tilt_deg_per_ml",
+                    format!(
+                        "with inclination_deg it must keep every actuator's inclination in [0, 90) \
+                         degrees up to volume_max_ml; actuator {i} reaches {tilted:.1} at {v_max} ml"
+                    ),
+                ));
+            }
+        }
         let mut c = self.compliance_matrix();
         if !cholesky_solve(self.n, &mut c, &mut [0.0; N]) {
             return Err(ConfigError::new(
@@ -464,10 +504,15 @@ impl SimParams {
         Vector3::new(v[0], v[1], v[2])
     }
 
-    /// Unit axis of actuator i.
+    /// Unit axis of actuator i, deflated.
     pub(super) fn axis(&self, i: usize) -> Vector3<f64> {
         let [x, y, z] = actuator_axis(self.at(P::AzimuthDeg, i), self.at(P::InclinationDeg, i));
         Vector3::new(x, y, z)
+    }
+
+    /// Inclination of actuator i (degrees) with `volume_ml` in its chamber.
+    pub(super) fn inclination_deg_at(&self, i: usize, volume_ml: f64) -> f64 {
+        self.at(P::InclinationDeg, i) + self.at(P::TiltDegPerMl, i) * volume_ml
     }
 
     /// C (ml/kPa): per-actuator compliance on the diagonal, the coupling off it.

@@ -30,6 +30,8 @@ pub struct Truth {
     pub relaxation_force_n: [f64; MAX_CHANNELS],
     /// Air entrapped in each line (ml at atmospheric pressure).
     pub air_volume_ml: [f64; MAX_CHANNELS],
+    /// Zero offset the transducer of each line has drifted to (kPa).
+    pub transducer_drift_kpa: [f64; MAX_CHANNELS],
     /// Tip plate position (mm).
     pub tip_mm: [f64; 3],
     /// True contact force the tip exerts on the environment, Cartesian (N).
@@ -131,6 +133,7 @@ impl SimPlant {
             hysteresis_force_n: [0.0; N],
             relaxation_force_n: [0.0; N],
             air_volume_ml: [0.0; N],
+            transducer_drift_kpa: [0.0; N],
             tip_mm: [self.st.tip.x, self.st.tip.y, self.st.tip.z],
             force_n: [0.0; 3],
         };
@@ -147,6 +150,7 @@ impl SimPlant {
             t.hysteresis_force_n[i] = self.st.f_h[i];
             t.relaxation_force_n[i] = a.k_r * (self.st.x[i] - self.st.x_r[i]);
             t.air_volume_ml[i] = self.st.air[i];
+            t.transducer_drift_kpa[i] = self.st.drift[i];
         }
         t
     }
@@ -222,14 +226,31 @@ impl SimPlant {
         blocked
     }
 
+    /// Advance each transducer's zero drift by `dt` seconds: an Ornstein-Uhlenbeck process
+    /// (stationary std `pressure_drift_kpa`, correlation time `pressure_drift_tau_s`), stepped
+    /// exactly. No draw is taken for a line without drift, so disabling it leaves the noise
+    /// stream as it was.
+    pub(super) fn step_drift(&mut self, dt: f64) {
+        for i in 0..self.model.n {
+            let a = &self.model.act[i];
+            if a.drift > 0.0 {
+                let e = (-dt / a.drift_tau_s).exp();
+                self.st.drift[i] =
+                    self.st.drift[i] * e + a.drift * (1.0 - e * e).sqrt() * self.rng.normal();
+            }
+        }
+    }
+
     /// Take a new sample from the current state (noise drawn here, once per channel).
     pub(super) fn measure(&mut self, flags: u32) {
         let m = &self.model;
         let mut s = Sample::default();
         for i in 0..m.n {
             let a = &m.act[i];
-            let raw =
-                self.st.pressure[i] + a.damping(self.st.flow[i]) + a.noise * self.rng.normal();
+            let raw = self.st.pressure[i]
+                + a.damping(self.st.flow[i])
+                + self.st.drift[i]
+                + a.noise * self.rng.normal();
             s.pressure_kpa[i] = quantise(raw, m.resolution);
             s.volume_ml[i] = self.st.v_pump[i];
             s.extension_true_mm[i] = self.st.x[i];
@@ -289,6 +310,7 @@ impl Plant for SimPlant {
                 }
             }
             self.t += period_s;
+            self.step_drift(period_s);
         }
         self.measure(flags);
     }

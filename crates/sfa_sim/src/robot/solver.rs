@@ -71,10 +71,14 @@ pub(super) struct State {
     pub(super) air: Arr,
     /// Plate position (mm).
     pub(super) tip: Vector3<f64>,
+    /// Each actuator's axis as the last solve used it (they tilt with the chamber volume).
+    pub(super) u: [Vector3<f64>; N],
+    /// Transducer zero offset of each line (kPa): the slow drift the sensor adds.
+    pub(super) drift: Arr,
 }
 
 impl State {
-    pub(super) fn deflated(air: &Arr) -> Self {
+    pub(super) fn deflated(model: &Model, air: &Arr) -> Self {
         Self {
             pump_pos: [0.0; N],
             v_pump: [0.0; N],
@@ -87,6 +91,8 @@ impl State {
             kh_tan: [0.0; N],
             air: *air,
             tip: Vector3::zeros(),
+            u: model.u,
+            drift: [0.0; N],
         }
     }
 }
@@ -97,10 +103,13 @@ pub(super) struct Solution {
     pub(super) tip: Vector3<f64>,
     /// The effective areas the solve used (N/kPa = ml/mm).
     pub(super) area: Arr,
+    /// The actuator axes the solve used.
+    pub(super) u: [Vector3<f64>; N],
 }
 
 /// One implicit solve of the fluid balance and the plate equilibrium for the pump volumes in
-/// `st`, linearising air about `st.pressure` and taking `A(V)` at `st.v_act`. `relaxed` drops
+/// `st`, linearising air about `st.pressure` and the strain-stiffening body about `st.x`, and
+/// taking `A(V)` and the tilted axes at `st.v_act`. `relaxed` drops
 /// the Maxwell elements (they carry no force when fully relaxed). `m` is scratch.
 ///
 /// Plate: `S p = U A P + U b + b_env`, `S = U K U^T + K_s + k_env I`, so `p = p_b + W A P`
@@ -115,21 +124,25 @@ pub(super) fn solve(
 ) -> Solution {
     let n = model.n;
     let mut area = [0.0; N];
+    let mut u = [Vector3::zeros(); N];
     let mut s = model.k_s + Matrix3::identity() * env.k;
     let mut load = env.b;
     for i in 0..n {
         let a = &model.act[i];
         area[i] = a.transmission(st.v_act[i]);
+        u[i] = a.axis_at(st.v_act[i]);
         let (k_r, f_r) = if relaxed {
             (0.0, 0.0)
         } else {
             (a.k_r, a.k_r * st.x_r[i])
         };
+        // Elastic body about x_prev: F_e(x_prev) + k_tan (x - x_prev), implicit in x.
+        let (f_e, k_e) = a.elastic(st.x[i]);
         // Hysteresis element while elastic: f_h + kh_tan (x - x_prev), implicit in x.
-        let k_axial = a.k + k_r + st.kh_tan[i];
-        let f_known = f_r - st.f_h[i] + st.kh_tan[i] * st.x[i];
-        s += model.u[i] * model.u[i].transpose() * k_axial;
-        load += model.u[i] * f_known;
+        let k_axial = k_e + k_r + st.kh_tan[i];
+        let f_known = f_r - st.f_h[i] + st.kh_tan[i] * st.x[i] + (k_e * st.x[i] - f_e);
+        s += u[i] * u[i].transpose() * k_axial;
+        load += u[i] * f_known;
     }
     // S is positive definite: validate() checked it without the fluid and the fixture, which
     // only add to it. The fallback keeps the plate still rather than panic on the loop thread.
@@ -137,15 +150,15 @@ pub(super) fn solve(
     let p_b = s_inv * load;
     let mut w = [Vector3::zeros(); N];
     for j in 0..n {
-        w[j] = s_inv * model.u[j];
+        w[j] = s_inv * u[j];
     }
     let mut r = [0.0; N];
     for i in 0..n {
         let (v_air, dv_air, p_lin) = model.air(st.air[i], st.pressure[i]);
         // V_act = V_pump - air0 + V_air(P_lin) + dV_air/dP (P - P_lin)
-        r[i] = st.v_pump[i] - st.air[i] + v_air - dv_air * p_lin - area[i] * model.u[i].dot(&p_b);
+        r[i] = st.v_pump[i] - st.air[i] + v_air - dv_air * p_lin - area[i] * u[i].dot(&p_b);
         for j in 0..n {
-            m[i][j] = model.c[i][j] + area[i] * model.u[i].dot(&w[j]) * area[j];
+            m[i][j] = model.c[i][j] + area[i] * u[i].dot(&w[j]) * area[j];
         }
         m[i][i] -= dv_air;
     }
@@ -161,14 +174,16 @@ pub(super) fn solve(
         pressure: r,
         tip,
         area,
+        u,
     }
 }
 
 /// Store a solution: pressure, plate, extensions and chamber volumes (`V_act = A x + C P`).
 pub(super) fn store(model: &Model, st: &mut State, sol: &Solution) {
     st.tip = sol.tip;
+    st.u = sol.u;
     for i in 0..model.n {
-        st.x[i] = model.u[i].dot(&sol.tip);
+        st.x[i] = sol.u[i].dot(&sol.tip);
         let mut v = sol.area[i] * st.x[i];
         for j in 0..model.n {
             v += model.c[i][j] * sol.pressure[j];
@@ -181,7 +196,7 @@ pub(super) fn store(model: &Model, st: &mut State, sol: &Solution) {
 /// Static equilibrium at pump volumes `v_pump` with the Maxwell elements fully relaxed and no
 /// hysteresis force: iterate the linear solve until air and `A(V)` are self-consistent.
 pub(super) fn equilibrium(model: &Model, v_pump: &Arr, air: &Arr, env: EnvLin) -> State {
-    let mut st = State::deflated(air);
+    let mut st = State::deflated(model, air);
     st.v_pump = *v_pump;
     st.pump_pos = *v_pump;
     st.v_act = *v_pump;

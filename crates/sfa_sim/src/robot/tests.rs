@@ -11,9 +11,10 @@ use crate::rng::Rng;
 
 const TICK: f64 = 0.004;
 
-/// Noise and quantisation of the transducer off.
+/// Noise, drift and quantisation of the transducer off.
 fn quiet(mut p: SimParams) -> SimParams {
     p.set("pressure_noise_kpa", &[0.0]).unwrap();
+    p.set("pressure_drift_kpa", &[0.0]).unwrap();
     p.set("pressure_resolution_kpa", &[0.0]).unwrap();
     p
 }
@@ -101,7 +102,8 @@ fn presets_are_valid_and_sized() {
     assert_eq!((sfa.n(), sfa.axes()), (1, 1));
     assert_eq!((see.n(), see.axes()), (3, 3));
     assert_eq!(see.get("n"), Some(vec![3.0]));
-    assert_eq!(see.get("azimuth_deg"), Some(vec![0.0, 120.0, 240.0]));
+    // Built a few degrees off the 120-degree spacing the paper's H assumes.
+    assert_eq!(see.get("azimuth_deg"), Some(vec![3.0, 120.0 + 2.0, 236.0]));
     assert_eq!(see.get("backbone_stiffness_n_mm").unwrap().len(), 3);
     assert_eq!(see.get("pump_lag_s"), Some(vec![0.015; 3]));
     assert_eq!(see.get("flow_limit_ml_s"), Some(vec![5.0]));
@@ -163,7 +165,14 @@ fn validate_catches_cross_field_rules() {
     p.validate().unwrap();
     // ...but not when they are all parallel.
     p.set("inclination_deg", &[0.0]).unwrap();
+    p.set("tilt_deg_per_ml", &[0.0]).unwrap();
     assert_eq!(p.validate().unwrap_err().field, "backbone_stiffness_n_mm");
+    // A tilt that would stand an actuator past vertical by the syringe's capacity.
+    let mut p = SimParams::see();
+    p.set("tilt_deg_per_ml", &[-10.0]).unwrap();
+    let e = p.validate().unwrap_err();
+    assert_eq!(e.field, "tilt_deg_per_ml");
+    assert!(e.rule.contains("[0, 90)"), "{}", e.rule);
 
     let mut p = SimParams::sfa();
     p.set("initial_volume_ml", &[6.0]).unwrap();
@@ -213,29 +222,49 @@ fn vary_stays_within_the_fraction_and_leaves_specs_alone() {
 
 #[test]
 fn sfa_linearisation_hits_the_paper() {
-    let l = SimPlant::sfa(1).linearised();
+    let plant = SimPlant::sfa(1);
+    let l = plant.linearised();
     assert!(close(l.k_v[(0, 0)], 44.0, 0.02), "k_v {}", l.k_v);
-    assert!(close(l.a, 1.0 / 48.5, 0.02), "1/a {}", 1.0 / l.a);
+    // The transmission swells with inflation: 48.5 kPa/N is its mean over 2.5..5 ml.
+    assert!(
+        close(1.0 / mean_inv_a(&plant)[0], 48.5, 0.01),
+        "1/a {}",
+        1.0 / l.a
+    );
     assert_eq!(l.a_per_actuator.len(), 1);
     assert_eq!(l.h, DMatrix::from_element(1, 1, 1.0));
     // Without smoothing the slope through the origin over [-5, 5] would be
     // (12.5 (13.10 + 16.82) + 125/3 (1.66 + 3.00)) / (250/3) = 6.82; smoothing lowers it.
     let d = l.d_v[(0, 0)];
     assert!(d > 6.5 && d < 6.82, "d_v {d}");
-    assert!(l.p0[0].abs() < 20.0, "p0 {}", l.p0[0]);
+    // The pre-stretched mount puts the pressure ~20 kPa below K_V V (the paper's model has no
+    // intercept): this is the offset the paper's configuration cannot see.
+    assert!(l.p0[0] < -15.0 && l.p0[0] > -30.0, "p0 {}", l.p0[0]);
+}
+
+/// Mean over 2.5..5 ml of each actuator's 1/a, returned as a (kPa/N -> N/kPa) per actuator.
+fn mean_inv_a(plant: &SimPlant) -> Vec<f64> {
+    let n = plant.params().n();
+    let mut sum = vec![0.0; n];
+    let volumes = [2.5, 3.0, 3.5, 4.0, 4.5, 5.0];
+    for v in volumes {
+        let a = plant.linearised_at(&[v]).unwrap().a_per_actuator;
+        for i in 0..n {
+            sum[i] += 1.0 / a[i];
+        }
+    }
+    sum.iter().map(|s| volumes.len() as f64 / s).collect()
 }
 
 #[test]
 fn see_linearisation_hits_the_paper() {
-    let l = SimPlant::see(1).linearised();
+    let plant = SimPlant::see(1);
+    let l = plant.linearised();
     let want = [43.31, 48.64, 44.18];
+    let a = mean_inv_a(&plant);
     for i in 0..3 {
         assert!(close(l.k_v[(i, i)], want[i], 0.03), "k_v {}", l.k_v);
-        assert!(
-            close(l.a_per_actuator[i], 1.0 / 48.5, 0.02),
-            "a {}",
-            l.a_per_actuator
-        );
+        assert!(close(a[i], 1.0 / 48.5, 0.01), "a {a:?}");
         for j in 0..3 {
             if i != j {
                 let k = l.k_v[(i, j)];
@@ -243,11 +272,26 @@ fn see_linearisation_hits_the_paper() {
             }
         }
     }
-    let s = 30f64.to_radians().sin();
-    let c = 30f64.to_radians().cos();
-    assert!((l.h[(0, 0)] - s).abs() < 1e-12 && (l.h[(1, 0)]).abs() < 1e-12);
-    assert!((l.h[(1, 1)] - s * 120f64.to_radians().sin()).abs() < 1e-12);
-    assert!((l.h[(2, 2)] - c).abs() < 1e-12);
+    // The axes at 3.0 ml: each deflated inclination stood up by 1.2 deg/ml times its chamber
+    // volume (a little under 3.0 ml: part of the pumped liquid compresses the air).
+    let p = plant.params();
+    let (azimuth, incline) = (
+        p.get("azimuth_deg").unwrap(),
+        p.get("inclination_deg").unwrap(),
+    );
+    for j in 0..3 {
+        let tilted = l.h[(2, j)].acos().to_degrees();
+        assert!(
+            tilted > incline[j] - 1.2 * 3.0 - 0.05 && tilted < incline[j] - 1.2 * 2.9,
+            "actuator {j}: {tilted} deg at 3 ml from {} deg deflated",
+            incline[j]
+        );
+        let az = l.h[(1, j)]
+            .atan2(l.h[(0, j)])
+            .to_degrees()
+            .rem_euclid(360.0);
+        assert!((az - azimuth[j]).abs() < 1e-9, "azimuth {j}: {az}");
+    }
     assert_eq!(l.d_v.shape(), (3, 3));
     assert_eq!(l.d_v[(0, 1)], 0.0);
 }
@@ -260,12 +304,13 @@ fn transmission_is_nonlinear_below_2_5_ml() {
         let a25 = plant.linearised_at(&[2.5]).unwrap().a_per_actuator;
         for i in 0..a3.len() {
             assert!(
-                (a1[i] - a3[i]).abs() >= 0.10 * a3[i],
+                (a1[i] - a3[i]).abs() >= 0.20 * a3[i],
                 "a(1) {} a(3) {}",
                 a1[i],
                 a3[i]
             );
-            assert!((a25[i] - a3[i]).abs() <= 0.01 * a3[i], "a(2.5) {}", a25[i]);
+            // Above 2.5 ml it only swells slowly: within the paper's +/- 3.25 of 48.5 kPa/N.
+            assert!((a25[i] - a3[i]).abs() <= 0.07 * a3[i], "a(2.5) {}", a25[i]);
         }
     }
 }
@@ -364,7 +409,9 @@ fn same_seed_same_samples_bit_for_bit() {
 
 #[test]
 fn noise_has_the_set_size() {
-    let mut p = SimPlant::sfa(5);
+    let mut params = SimParams::sfa();
+    params.set("pressure_drift_kpa", &[0.0]).unwrap();
+    let mut p = plant(params);
     let truth = p.truth().pressure_kpa[0];
     let mut s = Sample::default();
     let xs: Vec<f64> = (0..4000)
@@ -493,11 +540,18 @@ fn clamp_turns_volume_into_force() {
     let t = p.truth();
     let (df, dz) = (t.force_n[2] - f0, t.tip_mm[2] - z0);
     // A/c per ml, softened by the air (dV_air/dP at the mean pressure) and the fixture in
-    // series with the actuator's own stiffness at fixed volume (A^2/c + k).
-    let a = 20e-3 * (1.0 - 0.6 * (-3.0f64 / 0.6).exp());
-    let p_mean = 0.5 * (t.pressure_kpa[0] + 137.0);
+    // series with the actuator's own stiffness at fixed volume (A^2/c + k_tangent).
+    let act = &p.model.act[0];
+    let a = act.transmission(t.volume_ml[0]);
+    let p_mean = 0.5 * (t.pressure_kpa[0] + p.st.pressure[0].min(t.pressure_kpa[0]));
     let c = 7.076e-4 + 0.02 * 101.325 / (101.325 + p_mean).powi(2);
-    let series = 20.0 / (20.0 + a * a / c + 0.01882);
+    // The swelling area takes liquid too: V = A(V) x + c P, so at fixed x the chamber's
+    // compliance is c / (1 - x dA/dV).
+    let v = t.volume_ml[0];
+    let da_dv = (act.transmission(v + 1e-4) - act.transmission(v - 1e-4)) / 2e-4;
+    let c = c / (1.0 - t.extension_mm[0] * da_dv);
+    let k_tangent = act.elastic(t.extension_mm[0]).1;
+    let series = 20.0 / (20.0 + a * a / c + k_tangent);
     let want = a / c * 0.1 * series;
     assert!(
         close(df, want, 0.05),
@@ -545,15 +599,21 @@ fn displace_pushes_through_the_fixture() {
     });
     let s = run(&mut p, &[0.0], 0.1);
     let t = p.truth();
-    // The actuator at fixed volume is a spring A^2/c + k ~ 0.58 N/mm in series with the
-    // 20 N/mm fixture: ~0.56 N for 1 mm, the tip following by ~0.97 mm.
+    // The actuator at fixed volume is a spring A^2/(c + c_air) + k_tangent in series with the
+    // 20 N/mm fixture; pushed 1 mm, the tip follows by 20 / (20 + spring) mm.
+    let act = &p.model.act[0];
+    let a = act.transmission(t.volume_ml[0]);
+    let c_air = 0.02 * 101.325 / (101.325 + t.pressure_kpa[0]).powi(2);
+    // (The chamber's liquid does not change, so neither does its area.)
+    let spring = a * a / (7.076e-4 + c_air) + act.elastic(t.extension_mm[0]).1;
+    let want = spring * 20.0 / (20.0 + spring);
     assert!(
-        s.force_true_n[0] > 0.5 && s.force_true_n[0] < 0.6,
-        "{}",
+        close(s.force_true_n[0], want, 0.03),
+        "{} vs {want}",
         s.force_true_n[0]
     );
     assert!(
-        (t.tip_mm[2] - z0 + 0.97).abs() < 0.02,
+        (t.tip_mm[2] - z0 + 20.0 / (20.0 + spring)).abs() < 0.01,
         "{}",
         t.tip_mm[2] - z0
     );
