@@ -69,8 +69,11 @@ def test_h_times_a_matches_the_actuator_axes(drawn):
 
 
 def test_transmission_range_holds_the_operating_volumes(drawn):
+    """The range the transmission is fitted over holds the operating volumes (2.5..3 ml) and
+    leaves out the folds' strongly nonlinear region below 1.5 ml (1/a 20 % and more above its
+    plateau at 1 ml): a fit that kept it would fail the lower bound."""
     lo, hi = drawn[2].metadata["transmission_volume_ml"]
-    assert lo <= 2.5 and hi >= 3.5
+    assert 1.5 <= lo <= 2.5 and hi >= 3.0, (lo, hi)
 
 
 def clamped_errors(cfg, setpoint_n):

@@ -76,23 +76,36 @@ def test_an_unwritable_out_is_refused_before_the_calibration_starts(tmp_path):
 
 
 def test_a_faulted_step_is_marked_excluded_and_fails_the_command(tmp_path):
-    """The default SEE demo pulls x = -5 N at 60 %, which needs the line below vacuum: the loop
-    latches under_pressure. The step is marked, left out of the means, named in the summary,
-    and the command exits 1 (0 with --allow-faults)."""
-    out = tmp_path / "demo.json"
-    proc = run("demo", "--hold-s", "2.5", "--json", str(out))
+    """A SEE drawn far from the paper's (variation 0.5, seed 3) is stiffer than the paper's K_V
+    says: at 80 % its 0 N step drives a line over the pressure limit and the loop latches
+    over_pressure. The step is marked, left out of the means, named in the summary, and the
+    command exits 1 (0 with --allow-faults). The default robots run every step fault-free."""
+    out = tmp_path / "steps.json"
+    args = ("experiment", "see-steps", "--variation", "0.5", "--seed", "3", "--hold-s", "2.5")
+    proc = run(*args, "--json", str(out))
     assert proc.returncode == 1, proc.stderr
-    assert "FAULT under_pressure" in proc.stdout  # the step line
-    assert "fault! (1.52)" in proc.stdout  # the table cell
+    assert "FAULT over_pressure" in proc.stdout  # the step line
+    assert "fault! (0.49)" in proc.stdout  # the table cell, beside the paper's figure
     assert "faults latched: 1" in proc.stdout and "excluded" in proc.stdout
     data = json.loads(out.read_text())
-    cell = next(c for c in data["cells"] if c["axis"] == "x" and c["demand_n"] == -5.0)
+    cell = next(
+        c
+        for c in data["cells"]
+        if c["axis"] == "z" and c["demand_n"] == 0.0 and c["inflation_pct"] == 80
+    )
     assert cell["trials_faulted"] == 1 and cell["mean_error_n"] is None
-    assert cell["trials"][0]["fault"] == "under_pressure"
+    assert cell["trials"][0]["fault"] == "over_pressure"
     assert cell["trials"][0]["fault_time_s"] > 0
-    assert data["faults"] and "under_pressure" in data["faults"][0]
-    allowed = run("demo", "--hold-s", "2.5", "--allow-faults")
+    assert data["faults"] and "over_pressure" in data["faults"][0]
+    allowed = run(*args, "--allow-faults")
     assert allowed.returncode == 0, allowed.stderr
+
+
+def test_the_default_demo_runs_every_step_without_a_fault():
+    """As the paper's robot did: the first thing a new user sees is not a fault."""
+    proc = run("demo", "--hold-s", "2.5")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "faults latched: none" in proc.stdout
 
 
 def test_repeats_run_different_seeds_and_give_a_std(tmp_path):

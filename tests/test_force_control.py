@@ -26,11 +26,12 @@ def test_sfa_reaches_4_n_within_0_3_n(sfa_cfg):
 
 
 def linear_model_of(plant, cfg):
-    """The paper's gains with the plant's own linear model (K_V, P_0, a at 3.0 ml), as a perfect
-    linear calibration would give: what is left of the error is the plant's unmodelled effects
-    (hysteresis, stress relaxation, air, the nonlinear transmission, line damping)."""
+    """The paper's gains with the plant's own linear model (K_V, P_0, a and H at 3.0 ml), as a
+    perfect linear calibration would give: what is left of the error is the plant's unmodelled
+    effects (hysteresis, stress relaxation, air, the transmission and the axes changing with
+    inflation, strain-stiffening, line damping, transducer drift)."""
     lin = plant.linearised()
-    cfg.k_v, cfg.p0, cfg.a = lin["k_v"], lin["p0"], lin["a"]
+    cfg.k_v, cfg.p0, cfg.a, cfg.h = lin["k_v"], lin["p0"], lin["a"], lin["h"]
     return cfg
 
 
@@ -47,14 +48,20 @@ def test_see_reaches_its_demand_within_0_6_n_per_axis(see_cfg, seed, setpoint_n)
     np.testing.assert_allclose(tel["force_true_n"][-1], setpoint_n, atol=0.6)
 
 
-def test_see_with_the_uncalibrated_paper_k_v_is_off_by_the_plant_offset(see_cfg):
-    """The paper's K_V with P_0 = 0 on this plant: z is biased by the plant's P_0 (about 5.5 kPa
-    per actuator, i.e. 0.3 N in z) on top of the unmodelled effects. Recorded, not hidden: the
-    calibration (issue 4) is what closes this gap."""
+def test_see_with_the_uncalibrated_paper_config_errs_like_the_papers_robot(see_cfg):
+    """The paper's configuration (its K_V with P_0 = 0 and the assumed 30-degree H) on the
+    paper-sized robot: at 7.5 N in z it errs by about what the paper's robot did (Table V:
+    0.82..1.10 N at 7.5 N), because the axes lean 37..40 degrees at 60 %, not 30 (a z gain of
+    about -9 %), and the transmission there is 50 kPa/N, not 48.5. With the plant's own linear
+    model (the test above) the error is a third of it: the gap is the configuration's."""
     plant = sf.SimPlant.see(seed=1)
     with sf.Controller(see_cfg, plant) as ctl:
         _, err = clamped_step(ctl, [3.0] * 3, [0.0, 0.0, 7.5])
-    assert 0.6 < err[2] < 1.2, f"z error {err[2]:.2f} N"
+    assert 0.6 < err[2] < 2.0, f"z error {err[2]:.2f} N"
+    calibrated = sf.SimPlant.see(seed=1)
+    with sf.Controller(linear_model_of(calibrated, see_cfg), calibrated) as ctl:
+        _, err_linear = clamped_step(ctl, [3.0] * 3, [0.0, 0.0, 7.5])
+    assert err_linear[2] < err[2] / 2, (err_linear, err)
 
 
 def test_without_control_the_clamp_sees_no_demanded_force(sfa_cfg):

@@ -12,6 +12,7 @@ from ..config import ControllerConfig
 from ..controller import Controller
 from ..experiments.paper import PAPER_SEE, PAPER_TABLE_II
 from ..experiments.protocols import (
+    SEE_LATERAL_Z_N,
     Interrupted,
     StepCell,
     StepResult,
@@ -30,9 +31,9 @@ Steps = list[tuple[str, float, StepResult]]
 # What each step command runs, for its header: demo and see-steps differ, and say how.
 PROTOCOLS = {
     "demo-see": "the SEE at 60 % inflation alone: steps in z, then in x and y with z held at "
-    "5 N (Tables III-V's 60 % rows). `softforce experiment see-steps` runs 50, 60, 70 and "
-    "80 % in one sequence on one robot, so its 60 % row follows the 50 % steps (hysteresis "
-    "and relaxation carry over) and differs from this one.",
+    f"{SEE_LATERAL_Z_N:g} N (Tables III-V's 60 % rows). `softforce experiment see-steps` runs "
+    "50, 60, 70 and 80 % in one sequence on one robot, so its 60 % row follows the 50 % steps "
+    "(hysteresis and relaxation carry over) and differs from this one.",
     "demo-sfa": "the SFA at 50, 60, 70 and 80 % inflation, demands 0, 2, 4, 6 N (Table II), in "
     "one sequence on one robot, as `softforce experiment sfa-steps`.",
     "sfa-steps": "the SFA at 50, 60, 70 and 80 % inflation, demands 0, 2, 4, 6 N (Table II), in "

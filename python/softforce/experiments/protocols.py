@@ -13,7 +13,10 @@ from ..controller import Controller
 from ..telemetry import last_seconds
 from .paper import PAPER_SEE, TABLE_I_LEVELS_PCT, VOLUME_MAX_ML
 
-SEE_LATERAL_Z_N = 5.0  # z demand held during x and y steps, so every actuator keeps pushing
+# z demand held during x and y steps (the paper does not say). At 10 N a -5 N lateral step asks
+# the pulling actuator for about -2.8 N, -140 kPa from the 60 % pressure; at 5 N it asked -4.7 N,
+# which took the line below vacuum (under_pressure), a fault the paper's robot never had.
+SEE_LATERAL_Z_N = 10.0
 AXES = {"x": 0, "y": 1, "z": 2}
 
 
