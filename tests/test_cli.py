@@ -76,18 +76,19 @@ def test_an_unwritable_out_is_refused_before_the_calibration_starts(tmp_path):
 
 
 def test_a_faulted_step_is_marked_excluded_and_fails_the_command(tmp_path):
-    """A SEE drawn far from the paper's (variation 0.5, seed 3) is stiffer than the paper's K_V
-    says: at 80 % its 0 N step drives a line over the pressure limit and the loop latches
-    over_pressure. The step is marked, left out of the means, named in the summary, and the
-    command exits 1 (0 with --allow-faults). The default robots run every step fault-free."""
+    """A SEE drawn far from the paper's (variation 0.5, seed 4) is stiffer than the paper's K_V
+    says: at 80 % its steps drive a line over the pressure limit and the loop latches
+    over_pressure. Each faulted step is marked, left out of the means, named in the summary,
+    and the command exits 1 (0 with --allow-faults). The default robots run every step
+    fault-free."""
     out = tmp_path / "steps.json"
-    args = ("experiment", "see-steps", "--variation", "0.5", "--seed", "3", "--hold-s", "2.5")
+    args = ("experiment", "see-steps", "--variation", "0.5", "--seed", "4", "--hold-s", "2.5")
     proc = run(*args, "--json", str(out))
     assert proc.returncode == 1, proc.stderr
     assert "FAULT over_pressure" in proc.stdout  # the step line
     assert "fault! (0.49)" in proc.stdout  # the table cell, beside the paper's figure
-    assert "faults latched: 1" in proc.stdout and "excluded" in proc.stdout
     data = json.loads(out.read_text())
+    assert f"faults latched: {len(data['faults'])} (excluded" in proc.stdout
     cell = next(
         c
         for c in data["cells"]

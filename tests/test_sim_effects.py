@@ -142,3 +142,19 @@ def test_the_transducers_drift_is_the_step_to_step_scatter():
     without = step_scatter(**NO_DRIFT)
     assert with_drift > 0.005, with_drift
     assert without < with_drift / 3, (without, with_drift)
+
+
+def static_signed_error_at_6_n(**overrides: object) -> float:
+    """Static sensing at 60 % with 6 N hung on the cable: estimate - true (N)."""
+    plant = sf.SimPlant.sfa(seed=1, **overrides)
+    with sf.Controller(sf.ControllerConfig.sfa_paper(), plant) as ctl:
+        result = ex.static_sensing(ctl, inflations_pct=(60,), loads_n=(6.0,))
+    return float(result.estimate_n[0] - result.true_n[0])
+
+
+def test_the_pulleys_friction_makes_the_loaded_estimate_read_low():
+    """The load's cable runs over a pulley whose friction (1.25 % of the load) the actuator
+    never feels: with it the estimate of a 6 N weight reads about 0.075 N lower than without."""
+    with_it = static_signed_error_at_6_n()
+    without = static_signed_error_at_6_n(pulley_friction_fraction=0.0)
+    assert -0.1 < with_it - without < -0.025, (with_it, without)

@@ -12,10 +12,6 @@ import pytest
 
 from softforce.experiments import fidelity
 
-# The one headline the default robots still miss (0.63x of the paper's 0.77 N): the paper's
-# error at 6 N grows more with the load than the swelling transmission alone gives here.
-KNOWN_MISSES = {"quasi-static sensing at 6 N"}
-
 
 @pytest.fixture(scope="module")
 def default_targets() -> dict[str, fidelity.Target]:
@@ -30,17 +26,9 @@ def target_names() -> list[str]:
 @pytest.mark.parametrize("name", target_names())
 def test_the_default_robots_meet_the_fidelity_target(name, default_targets):
     target = default_targets[name]
-    if name in KNOWN_MISSES:
-        pytest.xfail(f"known miss: {target.ours:.3g} {target.unit} vs the paper's {target.paper}")
     assert target.ok, (
         f"{name}: ours {target.ours:.3g} {target.unit}, paper {target.paper}: {target.rule}"
     )
-
-
-def test_the_known_misses_are_still_missed(default_targets):
-    """So that a fix shows up: a known miss that starts to hold must leave KNOWN_MISSES."""
-    for name in KNOWN_MISSES:
-        assert not default_targets[name].ok, f"{name} now holds: remove it from KNOWN_MISSES"
 
 
 @pytest.mark.parametrize("seed", [21, 22, 23])

@@ -55,7 +55,7 @@
 //!   ~48 mm per ml (145 mm at 3 ml: lumped, not a drawing of the real SFA).
 //! * **Body.** Elastic force `F_e = preload_n + k (x + stiffening_per_mm x^2 / 2)` for x > 0
 //!   (linear below), `k = stiffness_n_mm` (~0.009 N/mm): the silicone strain-stiffens
-//!   (0.01/mm), and the SFA is mounted pre-stretched (-0.40 N), which puts its pressure ~24 kPa
+//!   (0.01/mm), and the SFA is mounted pre-stretched (-0.405 N), which puts its pressure ~24 kPa
 //!   below the paper's K_V V, which has no intercept; linearised about the previous substep's
 //!   extension, like the air. Stress relaxation
 //!   as a Maxwell element in parallel, `k_r = relaxation_fraction k` (0.08) whose rest length
@@ -63,12 +63,15 @@
 //!   clamp, the contact force creeps up by ~0.1 N (~5 kPa of estimate) while the pressure
 //!   stays put, the drift the paper saw under force control; hysteresis as a Prandtl
 //!   elastic-perfectly-plastic element `F_h`: `dF_h = hysteresis_stiffness_n_mm dx` (0.06 N/mm,
-//!   i.e. it yields after ~1.3 mm, ~0.02 ml), clipped to +/- `hysteresis_force_n` (0.08 N, about
-//!   +/- 4 kPa: the paper's sigma(P) of 0.88..4.02 kPa). The axial force an actuator puts on the
+//!   i.e. it yields after ~1 mm, ~0.02 ml), clipped to +/- `hysteresis_force_n` (0.06 N, about
+//!   +/- 3 kPa: the paper's sigma(P) of 0.88..4.02 kPa). The axial force an actuator puts on the
 //!   plate is `g_i = A_i P_i - (k_i + k_r_i) x_i + k_r_i x_r_i - F_h_i`.
 //! * **Plate equilibrium** (massless): `U g - K_s p + f_env(p) = 0`, with the environment's
 //!   force `f_env = -k_env p + b_env`: free 0; `Load{F}` -F (a constant load; for the SFA only
-//!   z); `Clamp` -k_fix (p - anchor), anchor = p at the moment of clamping,
+//!   z) plus the friction of the pulley its cable runs over, an elastic-perfectly-plastic
+//!   element along F (sticking with the cable's stretch, 1 N/mm, sliding at
+//!   `pulley_friction_fraction` |F|, reset when the environment changes): the actuator feels up
+//!   to 1.25 % less than the weight, on the side the last motion left it; `Clamp` -k_fix (p - anchor), anchor = p at the moment of clamping,
 //!   k_fix = `fixture_stiffness_n_mm` (20 N/mm); `Displace{d}` the same fixture with anchor =
 //!   (clamp anchor if the fixture already holds the tip, else the current p) + d (for the SFA
 //!   only d_z). `Free` and `Load` release the fixture.
@@ -102,7 +105,7 @@
 //! | `azimuth_deg` | 0 / 3, 122, 236 | direction of each actuator's axis about z (not varied) |
 //! | `inclination_deg` | 0 / 41, 44, 42 | tilt of each actuator's axis from z, deflated |
 //! | `tilt_deg_per_ml` | 0 / -1.2 | change of the inclination per ml in the chamber |
-//! | `area_mm2` | 16.7263 / 16.7033, 16.7044, 16.7035 | effective area scale of each chamber (fitted) |
+//! | `area_mm2` | 16.7264 / 16.7033, 16.7044, 16.7035 | effective area scale of each chamber (fitted) |
 //! | `area_beta` | 0.6 | fraction of the area missing when deflated (the folds) |
 //! | `area_volume_scale_ml` | 0.75 | volume over which the folds open |
 //! | `area_growth_per_ml` | 0.05 | growth of the area per ml as the walls swell |
@@ -110,11 +113,11 @@
 //! | `compliance_coupling_ml_kpa` | -1.0e-4 | off-diagonal of C (shared silicone; SEE only) |
 //! | `stiffness_n_mm` | 0.00900 / 0.00891, 0.01011, 0.00913 | elastic stiffness of each actuator at rest (fitted) |
 //! | `stiffening_per_mm` | 0.01 | growth of the elastic tangent stiffness per mm of extension |
-//! | `preload_n` | -0.40 / 0 | the mount's axial force at zero extension (negative: pre-stretched) |
+//! | `preload_n` | -0.405 / 0 | the mount's axial force at zero extension (negative: pre-stretched) |
 //! | `backbone_stiffness_n_mm` | 1000, 1000, 0 / 0, 0, 0.0035 | plate restraint (x, y, z) |
 //! | `relaxation_fraction` | 0.08 | Maxwell stiffness as a fraction of the elastic one |
 //! | `relaxation_tau_s` | 20 | stress relaxation time constant |
-//! | `hysteresis_force_n` | 0.08 | yield force of the hysteresis element |
+//! | `hysteresis_force_n` | 0.06 | yield force of the hysteresis element |
 //! | `hysteresis_stiffness_n_mm` | 0.06 | stiffness of the hysteresis element before it yields |
 //! | `air_volume_ml` | 0.02 | air entrapped in each line (at atmospheric pressure) |
 //! | `atmospheric_kpa` | 101.325 | absolute pressure of the atmosphere (not varied) |
@@ -131,6 +134,7 @@
 //! | `pressure_drift_tau_s` | 300 | correlation time of the drift |
 //! | `pressure_resolution_kpa` | 0.05 | transducer quantum (not varied) |
 //! | `fixture_stiffness_n_mm` | 20 | stiffness of the clamp / displacement fixture (not varied) |
+//! | `pulley_friction_fraction` | 0.0125 | friction of the pulley the load's cable runs over, as a fraction of the load |
 //! | `max_substep_s` | 0.001 | longest physics substep inside one `write` (not varied) |
 //!
 //! `SimParams::vary` multiplies every parameter not marked "not varied" (and not `n`, `axes`,

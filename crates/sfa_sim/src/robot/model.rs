@@ -97,6 +97,8 @@ pub(super) struct Model {
     pub(super) volume_max: f64,
     pub(super) resolution: f64,
     pub(super) k_fix: f64,
+    /// Friction of the pulley the load's cable runs over, as a fraction of the cable's tension.
+    pub(super) pulley_friction: f64,
     pub(super) max_substep: f64,
 }
 
@@ -152,6 +154,7 @@ impl Model {
             volume_max: p.v(P::VolumeMaxMl),
             resolution: p.v(P::PressureResolutionKpa),
             k_fix: p.v(P::FixtureStiffnessNMm),
+            pulley_friction: p.v(P::PulleyFrictionFraction),
             max_substep: p.v(P::MaxSubstepS),
         }
     }

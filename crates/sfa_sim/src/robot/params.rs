@@ -93,10 +93,11 @@ pub(super) enum P {
     PressureDriftTauS,
     PressureResolutionKpa,
     FixtureStiffnessNMm,
+    PulleyFrictionFraction,
     MaxSubstepS,
 }
 
-pub(super) const COUNT: usize = 35;
+pub(super) const COUNT: usize = 36;
 
 pub(super) struct Spec {
     pub(super) id: P,
@@ -167,6 +168,7 @@ pub(super) const SPECS: [Spec; COUNT] = [
     spec(P::PressureDriftTauS,       "pressure_drift_tau_s",       PerActuator, Positive,    VARIED),
     spec(P::PressureResolutionKpa,   "pressure_resolution_kpa",    Scalar,      NonNegative, FIXED),
     spec(P::FixtureStiffnessNMm,     "fixture_stiffness_n_mm",     Scalar,      Positive,    FIXED),
+    spec(P::PulleyFrictionFraction,  "pulley_friction_fraction",   Scalar,      NonNegative, VARIED),
     spec(P::MaxSubstepS,             "max_substep_s",              Scalar,      Substep,     FIXED),
 ];
 
@@ -242,13 +244,13 @@ impl SimParams {
         p.put(P::AzimuthDeg, &[0.0]);
         p.put(P::InclinationDeg, &[0.0]);
         p.put(P::ComplianceMlKpa, &[7.076e-4]);
-        // Mounted pre-stretched: the body pulls back with 0.40 N at zero extension, so the
-        // pressure at a volume lies ~20 kPa below the paper's K_V V (which has no intercept).
-        p.put(P::PreloadN, &[-0.40]);
+        // Mounted pre-stretched: the body pulls back with 0.405 N at zero extension, so the
+        // pressure at a volume lies ~24 kPa below the paper's K_V V (which has no intercept).
+        p.put(P::PreloadN, &[-0.405]);
         // Fitted (scripts/fit_sim_presets.py) so that linearised() gives k_v = 44.0 kPa/ml at
         // 3.0 ml and a force transmission averaging 48.5 kPa/N over 2.5..5 ml.
         p.put(P::StiffnessNMm, &[0.00900]);
-        p.put(P::AreaMm2, &[16.7263]);
+        p.put(P::AreaMm2, &[16.7264]);
         // The linear guide: stiff laterally, free along z.
         p.put(P::BackboneStiffnessNMm, &[1000.0, 1000.0, 0.0]);
         p
@@ -291,7 +293,7 @@ impl SimParams {
         p.put(P::ComplianceCouplingMlKpa, &[-1.0e-4]);
         p.put(P::RelaxationFraction, &[0.08]);
         p.put(P::RelaxationTauS, &[20.0]);
-        p.put(P::HysteresisForceN, &[0.08]);
+        p.put(P::HysteresisForceN, &[0.06]);
         p.put(P::HysteresisStiffnessNMm, &[0.06]);
         p.put(P::AirVolumeMl, &[0.02]);
         p.put(P::AtmosphericKpa, &[101.325]);
@@ -310,6 +312,7 @@ impl SimParams {
         p.put(P::PressureDriftTauS, &[300.0]);
         p.put(P::PressureResolutionKpa, &[0.05]);
         p.put(P::FixtureStiffnessNMm, &[20.0]);
+        p.put(P::PulleyFrictionFraction, &[0.0125]);
         p.put(P::MaxSubstepS, &[1e-3]);
         p
     }

@@ -9,6 +9,11 @@ use nalgebra::Vector3;
 use sfa_core::error::ConfigError;
 use sfa_core::plant::{device_flags, Plant, Sample, SimCommand, MAX_AXES, MAX_CHANNELS};
 
+/// Stiffness of the load's cable while it sticks on its pulley (N/mm): the cable's own stretch.
+/// Soft enough that the solver's first-order corrections after a load step (the air law is
+/// linearised about the previous pressure) do not read as the plate reversing.
+const CABLE_STICK_N_MM: f64 = 1.0;
+
 /// The true internal state, for tests and analysis (the loop never sees it).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Truth {
@@ -207,7 +212,9 @@ impl SimPlant {
         let env = self.env_lin();
         let sol = solve(&self.model, &self.st, false, env, &mut self.scratch);
         let x_prev = self.st.x;
+        let tip_prev = self.st.tip;
         store(&self.model, &mut self.st, &sol);
+        self.step_cable_friction(&tip_prev);
         for i in 0..self.model.n {
             let a = &self.model.act[i];
             let x = self.st.x[i];
@@ -237,6 +244,40 @@ impl SimPlant {
                 let e = (-dt / a.drift_tau_s).exp();
                 self.st.drift[i] =
                     self.st.drift[i] * e + a.drift * (1.0 - e * e).sqrt() * self.rng.normal();
+            }
+        }
+    }
+
+    /// The pulley friction after a substep: elastic trial (the cable sticks), returned to
+    /// +/- pulley_friction |load| if it exceeds it (the cable slides over the pulley).
+    pub(super) fn step_cable_friction(&mut self, tip_prev: &Vector3<f64>) {
+        let Env::Load(load) = self.env else {
+            return;
+        };
+        let limit = self.model.pulley_friction * load.norm();
+        let d = self.st.cable_dir;
+        let trial = self.st.cable_friction_n - CABLE_STICK_N_MM * d.dot(&(self.st.tip - tip_prev));
+        if trial.abs() < limit {
+            self.st.cable_friction_n = trial;
+            self.st.cable_friction_tan = CABLE_STICK_N_MM;
+        } else {
+            self.st.cable_friction_n = limit.copysign(trial);
+            self.st.cable_friction_tan = 0.0;
+        }
+    }
+
+    /// A new environment: the load cable (if any) starts sticking, carrying no friction yet.
+    pub(super) fn set_env(&mut self, env: Env) {
+        self.env = env;
+        self.st.cable_friction_n = 0.0;
+        match env {
+            Env::Load(load) if load.norm() > 0.0 && self.model.pulley_friction > 0.0 => {
+                self.st.cable_dir = load / load.norm();
+                self.st.cable_friction_tan = CABLE_STICK_N_MM;
+            }
+            _ => {
+                self.st.cable_dir = Vector3::zeros();
+                self.st.cable_friction_tan = 0.0;
             }
         }
     }
@@ -329,19 +370,19 @@ impl Plant for SimPlant {
         let mask = self.model.mask;
         match *cmd {
             SimCommand::Free => {
-                self.env = Env::Free;
+                self.set_env(Env::Free);
                 self.fixture_base = None;
             }
             SimCommand::Load { force_n } => {
                 if !finite(&force_n) {
                     return false;
                 }
-                self.env = Env::Load(Vector3::from(force_n).component_mul(&mask));
+                self.set_env(Env::Load(Vector3::from(force_n).component_mul(&mask)));
                 self.fixture_base = None;
             }
             SimCommand::Clamp => {
                 self.fixture_base = Some(self.st.tip);
-                self.env = Env::Fixture(self.st.tip);
+                self.set_env(Env::Fixture(self.st.tip));
             }
             SimCommand::Displace { offset_mm } => {
                 if !finite(&offset_mm) {
@@ -349,7 +390,9 @@ impl Plant for SimPlant {
                 }
                 let base = self.fixture_base.unwrap_or(self.st.tip);
                 self.fixture_base = Some(base);
-                self.env = Env::Fixture(base + Vector3::from(offset_mm).component_mul(&mask));
+                self.set_env(Env::Fixture(
+                    base + Vector3::from(offset_mm).component_mul(&mask),
+                ));
             }
             SimCommand::AirVolume { ml } => {
                 if !(ml.is_finite() && ml >= 0.0) {

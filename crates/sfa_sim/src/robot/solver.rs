@@ -75,6 +75,13 @@ pub(super) struct State {
     pub(super) u: [Vector3<f64>; N],
     /// Transducer zero offset of each line (kPa): the slow drift the sensor adds.
     pub(super) drift: Arr,
+    /// The load cable's pulley friction on the plate: its force (N) along `cable_dir` (the
+    /// load's unit direction), |force| <= pulley_friction |load|, and its tangent stiffness for
+    /// the next solve (the stick stiffness while it sticks, 0 while it slides). Zero without a
+    /// load.
+    pub(super) cable_friction_n: f64,
+    pub(super) cable_friction_tan: f64,
+    pub(super) cable_dir: Vector3<f64>,
 }
 
 impl State {
@@ -93,6 +100,9 @@ impl State {
             tip: Vector3::zeros(),
             u: model.u,
             drift: [0.0; N],
+            cable_friction_n: 0.0,
+            cable_friction_tan: 0.0,
+            cable_dir: Vector3::zeros(),
         }
     }
 }
@@ -127,6 +137,10 @@ pub(super) fn solve(
     let mut u = [Vector3::zeros(); N];
     let mut s = model.k_s + Matrix3::identity() * env.k;
     let mut load = env.b;
+    // Pulley friction while it sticks: f + k_stick (d . p_prev - d . p) along d, implicit in p.
+    let d = st.cable_dir;
+    s += d * d.transpose() * st.cable_friction_tan;
+    load += d * (st.cable_friction_n + st.cable_friction_tan * d.dot(&st.tip));
     for i in 0..n {
         let a = &model.act[i];
         area[i] = a.transmission(st.v_act[i]);

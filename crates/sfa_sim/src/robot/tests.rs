@@ -571,7 +571,9 @@ fn clamp_turns_volume_into_force() {
 
 #[test]
 fn load_raises_the_pressure_by_force_over_a() {
-    let mut p = plant(starting_at(quiet(SimParams::sfa()), 3.0));
+    let mut params = starting_at(quiet(SimParams::sfa()), 3.0);
+    params.set("pulley_friction_fraction", &[0.0]).unwrap();
+    let mut p = plant(params);
     let a = p.linearised().a;
     let before = run(&mut p, &[0.0], 0.2).pressure_kpa[0];
     assert!(p.sim_command(&SimCommand::Load {
@@ -579,12 +581,38 @@ fn load_raises_the_pressure_by_force_over_a() {
     }));
     let s = run(&mut p, &[0.0], 0.5);
     let dp = s.pressure_kpa[0] - before;
-    // Hysteresis (0.06 N against the 6.8 mm compression) takes ~1.5 % of it.
+    // Hysteresis (0.06 N against the compression) takes ~1.5 % of it.
     assert!(close(dp, 4.0 / a, 0.03), "dP {dp} vs 4/a = {}", 4.0 / a);
     assert_eq!(s.force_true_n[0], 4.0, "only z counts for the SFA");
     assert!(
         p.truth().tip_mm[0].abs() < 1e-9,
         "the guide carries no lateral load"
+    );
+}
+
+/// The load's cable runs over a pulley as the actuator gives way: the actuator feels the weight
+/// less the pulley's friction (at most 1.25 % of it; a little less here, where the solver's
+/// correction after the instant load step moved the plate back and the cable sticks), while
+/// the sensor reports the weight.
+#[test]
+fn pulley_friction_takes_its_fraction_of_the_load() {
+    let dp = |friction: f64| {
+        let mut params = starting_at(ideal_body(quiet(SimParams::sfa())), 3.0);
+        params.set("pulley_friction_fraction", &[friction]).unwrap();
+        let mut p = plant(params);
+        let before = run(&mut p, &[0.0], 0.2).pressure_kpa[0];
+        p.sim_command(&SimCommand::Load {
+            force_n: [0.0, 0.0, 6.0],
+        });
+        let s = run(&mut p, &[0.0], 0.5);
+        assert_eq!(s.force_true_n[0], 6.0, "the sensor reports the weight");
+        s.pressure_kpa[0] - before
+    };
+    let (with, without) = (dp(0.0125), dp(0.0));
+    let shortfall = 1.0 - with / without;
+    assert!(
+        shortfall > 0.004 && shortfall <= 0.0125 + 1e-9,
+        "dP {with} with friction, {without} without"
     );
 }
 
