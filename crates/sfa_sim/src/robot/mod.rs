@@ -24,8 +24,9 @@
 //!   (mm, p = 0 deflated). `U` is the 3 x n matrix of the axes. The SFA (n = 1) stands on a
 //!   linear guide (`backbone_stiffness_n_mm` = 1000, 1000, 0: stiff laterally, free in z) and
 //!   reports one force axis (z). The SEE (n = 3) is built a few degrees off the geometry the
-//!   paper's H assumes (0/120/240 deg, 30 deg): azimuths 3/122/236 deg, 41/44/42 deg deflated,
-//!   standing up 1.2 deg/ml (37..40 deg at 3 ml), and reports x, y, z; its backbone (the elastic core and skin joining the three
+//!   paper's H assumes (0/120/240 deg, 30 deg): azimuths 4/122/235 deg, 43.5/47/44.5 deg
+//!   deflated, standing up 2 deg/ml (37.5..41 deg at 3 ml, 35.5..39 at 4 ml: its errors shrink
+//!   with inflation, as the paper's do), and reports x, y, z; its backbone (the elastic core and skin joining the three
 //!   actuators, 0.0035 N/mm in z only) is one of the two sources of coupling between actuators.
 //! * **Pumps** (per channel). The command is clipped to +/- `flow_limit_ml_s` (5); the actual
 //!   flow follows it through a first-order lag `pump_lag_s` (0.015 s, integrated exactly); the
@@ -55,7 +56,7 @@
 //!   ~48 mm per ml (145 mm at 3 ml: lumped, not a drawing of the real SFA).
 //! * **Body.** Elastic force `F_e = preload_n + k (x + stiffening_per_mm x^2 / 2)` for x > 0
 //!   (linear below), `k = stiffness_n_mm` (~0.009 N/mm): the silicone strain-stiffens
-//!   (0.01/mm), and the SFA is mounted pre-stretched (-0.405 N), which puts its pressure ~24 kPa
+//!   (0.01/mm), and the SFA is mounted pre-stretched (-0.41 N), which puts its pressure ~24 kPa
 //!   below the paper's K_V V, which has no intercept; linearised about the previous substep's
 //!   extension, like the air. Stress relaxation
 //!   as a Maxwell element in parallel, `k_r = relaxation_fraction k` (0.08) whose rest length
@@ -63,7 +64,7 @@
 //!   clamp, the contact force creeps up by ~0.1 N (~5 kPa of estimate) while the pressure
 //!   stays put, the drift the paper saw under force control; hysteresis as a Prandtl
 //!   elastic-perfectly-plastic element `F_h`: `dF_h = hysteresis_stiffness_n_mm dx` (0.06 N/mm,
-//!   i.e. it yields after ~1 mm, ~0.02 ml), clipped to +/- `hysteresis_force_n` (0.06 N, about
+//!   i.e. it yields after ~1 mm, ~0.02 ml), clipped to +/- `hysteresis_force_n` (0.065 N, about
 //!   +/- 3 kPa: the paper's sigma(P) of 0.88..4.02 kPa). The axial force an actuator puts on the
 //!   plate is `g_i = A_i P_i - (k_i + k_r_i) x_i + k_r_i x_r_i - F_h_i`.
 //! * **Plate equilibrium** (massless): `U g - K_s p + f_env(p) = 0`, with the environment's
@@ -84,9 +85,14 @@
 //! * **True contact force** (the F/T sensor, `Sample::force_true_n`): the force the tip exerts
 //!   on the environment, `-f_env(p)`; positive z pushes against a clamp or bears a compressive
 //!   load. SFA reports `[f_z]`, SEE `[f_x, f_y, f_z]`. Exact: it is the reference.
-//! * **Line damping** between pump and transducer: the transducer reads
-//!   `P_sensor = P + P_d(q)` with q the actual pump flow and the paper's piecewise law smoothed
-//!   at zero flow (a true step is unphysical for a fluid and makes a loop chatter):
+//! * **Line** between pump and chamber: it swells with its pressure (`line_compliance_ml_kpa`,
+//!   2e-4 ml/kPa, taken out of the fitted chamber compliance so the statics are unchanged), so
+//!   the liquid past it is `V_in = V_pump - c_L P_line` and the chamber's flow `q` lags the
+//!   pump's by `c_L dP_d/dq` (~12 ms near zero flow, under 1 ms at 2 ml/s): the damping has
+//!   dynamics, and the loop a finite oscillation gain (below). Solved implicitly per substep.
+//! * **Line damping**: the transducer, at the pump's end, reads
+//!   `P_sensor = P_line = P + P_d(q)` with q the flow out of the line (the pump's own flow
+//!   when `line_compliance_ml_kpa` is 0) and the paper's piecewise law smoothed at zero flow (a true step is unphysical for a fluid and makes a loop chatter):
 //!   `q >= 0: 13.10 tanh(q/w) + 1.66 q`, `q < 0: -16.82 tanh(-q/w) + 3.00 q`, `w = 0.3 ml/s`
 //!   (`damping_offset_in_kpa`, `damping_slope_in`, `damping_offset_out_kpa`,
 //!   `damping_slope_out`, `damping_smoothing_ml_s`): 16.4 kPa at +2 ml/s, -22.8 kPa at
@@ -102,22 +108,22 @@
 //! | name | default SFA / SEE | stands for |
 //! |---|---|---|
 //! | `n`, `axes` | 1, 1 / 3, 3 | actuators and reported force axes (read-only: pick the preset) |
-//! | `azimuth_deg` | 0 / 3, 122, 236 | direction of each actuator's axis about z (not varied) |
-//! | `inclination_deg` | 0 / 41, 44, 42 | tilt of each actuator's axis from z, deflated |
-//! | `tilt_deg_per_ml` | 0 / -1.2 | change of the inclination per ml in the chamber |
-//! | `area_mm2` | 16.7264 / 16.7033, 16.7044, 16.7035 | effective area scale of each chamber (fitted) |
+//! | `azimuth_deg` | 0 / 4, 122, 235 | direction of each actuator's axis about z (not varied) |
+//! | `inclination_deg` | 0 / 43.5, 47, 44.5 | tilt of each actuator's axis from z, deflated |
+//! | `tilt_deg_per_ml` | 0 / -2 | change of the inclination per ml in the chamber |
+//! | `area_mm2` | 16.8099 / 16.8005, 16.8121, 16.8024 | effective area scale of each chamber (fitted) |
 //! | `area_beta` | 0.6 | fraction of the area missing when deflated (the folds) |
 //! | `area_volume_scale_ml` | 0.75 | volume over which the folds open |
 //! | `area_growth_per_ml` | 0.05 | growth of the area per ml as the walls swell |
-//! | `compliance_ml_kpa` | 7.076e-4 / 7.267e-4, 6.477e-4, 7.125e-4 | radial compliance of each chamber (fitted) |
+//! | `compliance_ml_kpa` | 5.076e-4 / 5.267e-4, 4.477e-4, 5.125e-4 | radial compliance of each chamber (fitted, less the line's) |
 //! | `compliance_coupling_ml_kpa` | -1.0e-4 | off-diagonal of C (shared silicone; SEE only) |
-//! | `stiffness_n_mm` | 0.00900 / 0.00891, 0.01011, 0.00913 | elastic stiffness of each actuator at rest (fitted) |
+//! | `stiffness_n_mm` | 0.00909 / 0.00901, 0.01024, 0.00922 | elastic stiffness of each actuator at rest (fitted) |
 //! | `stiffening_per_mm` | 0.01 | growth of the elastic tangent stiffness per mm of extension |
-//! | `preload_n` | -0.405 / 0 | the mount's axial force at zero extension (negative: pre-stretched) |
+//! | `preload_n` | -0.41 / 0 | the mount's axial force at zero extension (negative: pre-stretched) |
 //! | `backbone_stiffness_n_mm` | 1000, 1000, 0 / 0, 0, 0.0035 | plate restraint (x, y, z) |
 //! | `relaxation_fraction` | 0.08 | Maxwell stiffness as a fraction of the elastic one |
 //! | `relaxation_tau_s` | 20 | stress relaxation time constant |
-//! | `hysteresis_force_n` | 0.06 | yield force of the hysteresis element |
+//! | `hysteresis_force_n` | 0.065 | yield force of the hysteresis element |
 //! | `hysteresis_stiffness_n_mm` | 0.06 | stiffness of the hysteresis element before it yields |
 //! | `air_volume_ml` | 0.02 | air entrapped in each line (at atmospheric pressure) |
 //! | `atmospheric_kpa` | 101.325 | absolute pressure of the atmosphere (not varied) |
@@ -129,6 +135,7 @@
 //! | `damping_offset_in_kpa`, `damping_slope_in` | 13.10, 1.66 | damping law while inflating |
 //! | `damping_offset_out_kpa`, `damping_slope_out` | 16.82, 3.00 | damping law while deflating |
 //! | `damping_smoothing_ml_s` | 0.3 | flow over which the damping offset builds up |
+//! | `line_compliance_ml_kpa` | 2e-4 | compliance of the line between pump and chamber |
 //! | `pressure_noise_kpa` | 0.3 | transducer noise (standard deviation) |
 //! | `pressure_drift_kpa` | 1.5 | stationary standard deviation of the transducer's zero drift |
 //! | `pressure_drift_tau_s` | 300 | correlation time of the drift |
@@ -160,17 +167,21 @@
 //! # Closed loop
 //!
 //! With the paper's SFA gains (G_P 1.97 ml/(s N), G_D 0.2) a clamped 4 N step at 60 % settles
-//! to within 5 % in 0.55 s. The loop does not yet oscillate at any gain: up to 100x G_P the
-//! flow limit and the pump lag keep it stable (0.01 N peak-to-peak), because the plate is
-//! massless and the line damping algebraic. Line and plate dynamics, which would give a finite
-//! oscillation gain, are not modelled yet.
+//! to within 0.2 N in 0.54 s (to 5 % of 4 N in 0.55 s) and rests with 0.014 N peak-to-peak.
+//! The loop starts to oscillate at about 4-5x the paper's G_P (8-10 ml/(s N)): the
+//! flow command swings to the pump's limit at ~40 Hz and the contact force rings (0.09 N
+//! peak-to-peak at 5x, 0.23 N at 10x, 0.30 N at 20x). The line's compliance is what sets it:
+//! with a rigid line the pump lag filters the command's tick-to-tick chatter and the force
+//! stays still at any gain (`tests/test_closed_loop.py`). The plate is massless: a probe mass
+//! would add a resonance against the fixture near 100 Hz, above the loop's bandwidth.
 //!
 //! # Real-time invariants
 //!
 //! `read`, `write` and `sim_command` never allocate: all state is in fixed arrays sized
 //! `MAX_CHANNELS` and nalgebra fixed-size 3-vectors/matrices; matrices that do not change are
-//! precomputed at construction. Every random number comes from the plant's own `Rng` (one normal
-//! draw per channel per `write`), so a seed gives the same samples bit for bit.
+//! precomputed at construction. Every random number comes from the plant's own `Rng` (per
+//! channel per `write`: one normal draw for the noise, one more for the drift where it is on),
+//! so a seed gives the same samples bit for bit.
 
 // Numeric code indexes several parallel per-actuator arrays with the same index; iterator
 // chains over five zipped arrays would be harder to read than the loop.

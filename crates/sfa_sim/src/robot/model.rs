@@ -34,6 +34,9 @@ pub(super) struct Actuator {
     pub(super) d_out: f64,
     pub(super) s_out: f64,
     pub(super) d_w: f64,
+    /// Compliance of the line between pump and chamber (ml/kPa): the tubing swells with the
+    /// pressure at the pump's end, so the chamber's flow lags the pump's through the damping.
+    pub(super) line_c: f64,
     pub(super) noise: f64,
     /// Stationary standard deviation (kPa) and correlation time (s) of the transducer's zero.
     pub(super) drift: f64,
@@ -48,6 +51,17 @@ impl Actuator {
         self.area
             * (1.0 - self.beta * (-v / self.area_scale_ml).exp())
             * (1.0 + self.area_growth * v)
+    }
+
+    /// Slope of the line damping at flow q (kPa per ml/s), > 0.
+    pub(super) fn damping_slope_at(&self, q: f64) -> f64 {
+        let (offset, slope) = if q >= 0.0 {
+            (self.d_in, self.s_in)
+        } else {
+            (self.d_out, self.s_out)
+        };
+        let sech = 1.0 / (q / self.d_w).cosh();
+        offset / self.d_w * sech * sech + slope
     }
 
     /// Elastic axial force at extension x (N) and its tangent stiffness (N/mm): the mount's
@@ -130,6 +144,7 @@ impl Model {
                 d_out: p.at(P::DampingOffsetOutKpa, i),
                 s_out: p.at(P::DampingSlopeOut, i),
                 d_w: p.at(P::DampingSmoothingMlS, i),
+                line_c: p.at(P::LineComplianceMlKpa, i),
                 noise: p.at(P::PressureNoiseKpa, i),
                 drift: p.at(P::PressureDriftKpa, i),
                 drift_tau_s: p.at(P::PressureDriftTauS, i),

@@ -88,6 +88,7 @@ pub(super) enum P {
     DampingOffsetOutKpa,
     DampingSlopeOut,
     DampingSmoothingMlS,
+    LineComplianceMlKpa,
     PressureNoiseKpa,
     PressureDriftKpa,
     PressureDriftTauS,
@@ -97,7 +98,7 @@ pub(super) enum P {
     MaxSubstepS,
 }
 
-pub(super) const COUNT: usize = 36;
+pub(super) const COUNT: usize = 37;
 
 pub(super) struct Spec {
     pub(super) id: P,
@@ -163,6 +164,7 @@ pub(super) const SPECS: [Spec; COUNT] = [
     spec(P::DampingOffsetOutKpa,     "damping_offset_out_kpa",     PerActuator, NonNegative, VARIED),
     spec(P::DampingSlopeOut,         "damping_slope_out",          PerActuator, NonNegative, VARIED),
     spec(P::DampingSmoothingMlS,     "damping_smoothing_ml_s",     PerActuator, Positive,    VARIED),
+    spec(P::LineComplianceMlKpa,     "line_compliance_ml_kpa",     PerActuator, NonNegative, VARIED),
     spec(P::PressureNoiseKpa,        "pressure_noise_kpa",         PerActuator, NonNegative, VARIED),
     spec(P::PressureDriftKpa,        "pressure_drift_kpa",         PerActuator, NonNegative, VARIED),
     spec(P::PressureDriftTauS,       "pressure_drift_tau_s",       PerActuator, Positive,    VARIED),
@@ -243,14 +245,16 @@ impl SimParams {
         let mut p = Self::common(1, 1);
         p.put(P::AzimuthDeg, &[0.0]);
         p.put(P::InclinationDeg, &[0.0]);
-        p.put(P::ComplianceMlKpa, &[7.076e-4]);
-        // Mounted pre-stretched: the body pulls back with 0.405 N at zero extension, so the
+        // The chamber's share of the 7.076e-4 ml/kPa fitted compliance; the line holds the rest
+        // (line_compliance_ml_kpa): at rest the two add, so statics are as fitted.
+        p.put(P::ComplianceMlKpa, &[5.076e-4]);
+        // Mounted pre-stretched: the body pulls back with 0.41 N at zero extension, so the
         // pressure at a volume lies ~24 kPa below the paper's K_V V (which has no intercept).
-        p.put(P::PreloadN, &[-0.405]);
+        p.put(P::PreloadN, &[-0.41]);
         // Fitted (scripts/fit_sim_presets.py) so that linearised() gives k_v = 44.0 kPa/ml at
         // 3.0 ml and a force transmission averaging 48.5 kPa/N over 2.5..5 ml.
-        p.put(P::StiffnessNMm, &[0.00900]);
-        p.put(P::AreaMm2, &[16.7264]);
+        p.put(P::StiffnessNMm, &[0.00909]);
+        p.put(P::AreaMm2, &[16.8099]);
         // The linear guide: stiff laterally, free along z.
         p.put(P::BackboneStiffnessNMm, &[1000.0, 1000.0, 0.0]);
         p
@@ -258,19 +262,20 @@ impl SimParams {
 
     /// The paper's SEE: three SFAs about 120 deg apart on one tip plate (n = 3, force axes
     /// x, y, z). The paper's H assumes 120 deg and 30 deg; the robot as built is not that
-    /// exact: its azimuths are a few degrees off, and its actuators lean out 41..44 deg when
-    /// deflated and stand up by 1.2 deg per ml (37..40 deg at 60 %).
+    /// exact: its azimuths are a few degrees off, and its actuators lean out 43.5..47 deg when
+    /// deflated and stand up by 2 deg per ml (37.5..41 deg at 60 %, 35.5..39 deg at 80 %).
     pub fn see() -> Self {
         let mut p = Self::common(3, 3);
-        p.put(P::AzimuthDeg, &[3.0, 122.0, 236.0]);
-        p.put(P::InclinationDeg, &[41.0, 44.0, 42.0]);
-        p.put(P::TiltDegPerMl, &[-1.2]);
-        p.put(P::ComplianceMlKpa, &[7.267e-4, 6.477e-4, 7.125e-4]);
+        p.put(P::AzimuthDeg, &[4.0, 122.0, 235.0]);
+        p.put(P::InclinationDeg, &[43.5, 47.0, 44.5]);
+        p.put(P::TiltDegPerMl, &[-2.0]);
+        // The chambers' share of the fitted 7.267e-4, 6.477e-4, 7.125e-4 ml/kPa (less the line's).
+        p.put(P::ComplianceMlKpa, &[5.267e-4, 4.477e-4, 5.125e-4]);
         // Fitted (scripts/fit_sim_presets.py) so that linearised() gives the paper's K_V
         // diagonal (43.31, 48.64, 44.18) at 3.0 ml and a force transmission averaging
         // 48.5 kPa/N over 2.5..5 ml for every actuator.
-        p.put(P::StiffnessNMm, &[0.00891, 0.01011, 0.00913]);
-        p.put(P::AreaMm2, &[16.7033, 16.7044, 16.7035]);
+        p.put(P::StiffnessNMm, &[0.00901, 0.01024, 0.00922]);
+        p.put(P::AreaMm2, &[16.8005, 16.8121, 16.8024]);
         // The elastic core joining the actuators resists axial motion of the plate only.
         p.put(P::BackboneStiffnessNMm, &[0.0, 0.0, 0.0035]);
         p
@@ -293,7 +298,7 @@ impl SimParams {
         p.put(P::ComplianceCouplingMlKpa, &[-1.0e-4]);
         p.put(P::RelaxationFraction, &[0.08]);
         p.put(P::RelaxationTauS, &[20.0]);
-        p.put(P::HysteresisForceN, &[0.06]);
+        p.put(P::HysteresisForceN, &[0.065]);
         p.put(P::HysteresisStiffnessNMm, &[0.06]);
         p.put(P::AirVolumeMl, &[0.02]);
         p.put(P::AtmosphericKpa, &[101.325]);
@@ -307,6 +312,7 @@ impl SimParams {
         p.put(P::DampingOffsetOutKpa, &[16.82]);
         p.put(P::DampingSlopeOut, &[3.00]);
         p.put(P::DampingSmoothingMlS, &[0.3]);
+        p.put(P::LineComplianceMlKpa, &[2e-4]);
         p.put(P::PressureNoiseKpa, &[0.3]);
         p.put(P::PressureDriftKpa, &[1.5]);
         p.put(P::PressureDriftTauS, &[300.0]);

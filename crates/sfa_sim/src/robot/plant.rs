@@ -150,7 +150,7 @@ impl SimPlant {
             t.pump_volume_ml[i] = self.st.v_pump[i];
             t.flow_ml_s[i] = self.st.flow[i];
             t.pressure_kpa[i] = self.st.pressure[i];
-            t.damping_kpa[i] = a.damping(self.st.flow[i]);
+            t.damping_kpa[i] = a.damping(self.line_flow(i));
             t.extension_mm[i] = self.st.x[i];
             t.hysteresis_force_n[i] = self.st.f_h[i];
             t.relaxation_force_n[i] = a.k_r * (self.st.x[i] - self.st.x_r[i]);
@@ -210,7 +210,7 @@ impl SimPlant {
     pub(super) fn substep(&mut self, h: f64) -> bool {
         let blocked = self.step_pumps(h);
         let env = self.env_lin();
-        let sol = solve(&self.model, &self.st, false, env, &mut self.scratch);
+        let sol = solve(&self.model, &self.st, false, env, &mut self.scratch, h);
         let x_prev = self.st.x;
         let tip_prev = self.st.tip;
         store(&self.model, &mut self.st, &sol);
@@ -282,6 +282,16 @@ impl SimPlant {
         }
     }
 
+    /// The flow the line damping is taken at: out of the line into the chamber where the line
+    /// has compliance, else the pump's own.
+    pub(super) fn line_flow(&self, i: usize) -> f64 {
+        if self.model.act[i].line_c > 0.0 {
+            self.st.q_line[i]
+        } else {
+            self.st.flow[i]
+        }
+    }
+
     /// Take a new sample from the current state (noise drawn here, once per channel).
     pub(super) fn measure(&mut self, flags: u32) {
         let m = &self.model;
@@ -289,7 +299,7 @@ impl SimPlant {
         for i in 0..m.n {
             let a = &m.act[i];
             let raw = self.st.pressure[i]
-                + a.damping(self.st.flow[i])
+                + a.damping(self.line_flow(i))
                 + self.st.drift[i]
                 + a.noise * self.rng.normal();
             s.pressure_kpa[i] = quantise(raw, m.resolution);

@@ -82,6 +82,11 @@ pub(super) struct State {
     pub(super) cable_friction_n: f64,
     pub(super) cable_friction_tan: f64,
     pub(super) cable_dir: Vector3<f64>,
+    /// Liquid that has passed the line into each chamber's side (ml): the pump's volume less
+    /// what the swollen line holds, `V_pump - line_c P_line`.
+    pub(super) v_in: Arr,
+    /// Flow out of each line into the chamber (ml/s); the damping drop is taken at it.
+    pub(super) q_line: Arr,
 }
 
 impl State {
@@ -103,6 +108,8 @@ impl State {
             cable_friction_n: 0.0,
             cable_friction_tan: 0.0,
             cable_dir: Vector3::zeros(),
+            v_in: [0.0; N],
+            q_line: [0.0; N],
         }
     }
 }
@@ -115,6 +122,9 @@ pub(super) struct Solution {
     pub(super) area: Arr,
     /// The actuator axes the solve used.
     pub(super) u: [Vector3<f64>; N],
+    /// Liquid past each line (ml) and the substep it was solved over (s; 0: at rest).
+    pub(super) v_in: Arr,
+    pub(super) h: f64,
 }
 
 /// One implicit solve of the fluid balance and the plate equilibrium for the pump volumes in
@@ -125,12 +135,18 @@ pub(super) struct Solution {
 /// Plate: `S p = U A P + U b + b_env`, `S = U K U^T + K_s + k_env I`, so `p = p_b + W A P`
 /// with `W = S^-1 U`. Fluid: `A U^T p + (C + C_air) P = r0`. Together: the SPD system
 /// `(C + C_air + A U^T W A) P = r0 - A U^T p_b`.
+///
+/// Line (over a substep `h` > 0): the liquid past it is `V_in = V_pump - c_L P_line` with
+/// `P_line = P + P_d(q)` and `q = (V_in - V_in_prev) / h`; P_d linearised about the previous
+/// substep's q gives `V_in = alpha (V_pump + gamma) - alpha c_L P`, `alpha = 1 / (1 + c_L P_d' / h)`,
+/// which adds `alpha c_L` to the diagonal: still SPD. At rest (`h` = 0) the line holds `c_L P`.
 pub(super) fn solve(
     model: &Model,
     st: &State,
     relaxed: bool,
     env: EnvLin,
     m: &mut Mat,
+    h: f64,
 ) -> Solution {
     let n = model.n;
     let mut area = [0.0; N];
@@ -167,28 +183,41 @@ pub(super) fn solve(
         w[j] = s_inv * u[j];
     }
     let mut r = [0.0; N];
+    let mut alpha = [1.0; N];
+    let mut v_in_known = st.v_pump;
     for i in 0..n {
+        let a = &model.act[i];
+        if a.line_c > 0.0 && h > 0.0 {
+            let (q0, slope) = (st.q_line[i], a.damping_slope_at(st.q_line[i]));
+            alpha[i] = 1.0 / (1.0 + a.line_c * slope / h);
+            let gamma = -a.line_c * a.damping(q0) + a.line_c * slope * (q0 + st.v_in[i] / h);
+            v_in_known[i] = alpha[i] * (st.v_pump[i] + gamma);
+        }
         let (v_air, dv_air, p_lin) = model.air(st.air[i], st.pressure[i]);
-        // V_act = V_pump - air0 + V_air(P_lin) + dV_air/dP (P - P_lin)
-        r[i] = st.v_pump[i] - st.air[i] + v_air - dv_air * p_lin - area[i] * u[i].dot(&p_b);
+        // V_act = V_in - air0 + V_air(P_lin) + dV_air/dP (P - P_lin), V_in = known - alpha c_L P
+        r[i] = v_in_known[i] - st.air[i] + v_air - dv_air * p_lin - area[i] * u[i].dot(&p_b);
         for j in 0..n {
             m[i][j] = model.c[i][j] + area[i] * u[i].dot(&w[j]) * area[j];
         }
-        m[i][i] -= dv_air;
+        m[i][i] += alpha[i] * a.line_c - dv_air;
     }
     if !cholesky_solve(n, m, &mut r) {
         // Unreachable for validated parameters (the matrix is C plus PSD terms).
         r = st.pressure;
     }
     let mut tip = p_b;
+    let mut v_in = [0.0; N];
     for j in 0..n {
         tip += w[j] * (area[j] * r[j]);
+        v_in[j] = v_in_known[j] - alpha[j] * model.act[j].line_c * r[j];
     }
     Solution {
         pressure: r,
         tip,
         area,
         u,
+        v_in,
+        h,
     }
 }
 
@@ -196,6 +225,14 @@ pub(super) fn solve(
 pub(super) fn store(model: &Model, st: &mut State, sol: &Solution) {
     st.tip = sol.tip;
     st.u = sol.u;
+    for i in 0..model.n {
+        st.q_line[i] = if sol.h > 0.0 {
+            (sol.v_in[i] - st.v_in[i]) / sol.h
+        } else {
+            0.0
+        };
+    }
+    st.v_in = sol.v_in;
     for i in 0..model.n {
         st.x[i] = sol.u[i].dot(&sol.tip);
         let mut v = sol.area[i] * st.x[i];
@@ -216,7 +253,7 @@ pub(super) fn equilibrium(model: &Model, v_pump: &Arr, air: &Arr, env: EnvLin) -
     st.v_act = *v_pump;
     let mut m = [[0.0; N]; N];
     for _ in 0..200 {
-        let sol = solve(model, &st, true, env, &mut m);
+        let sol = solve(model, &st, true, env, &mut m, 0.0);
         let old_p = st.pressure;
         let old_v = st.v_act;
         store(model, &mut st, &sol);
