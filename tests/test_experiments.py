@@ -42,14 +42,17 @@ def test_each_experiment_runs_and_prints_its_table(name):
 
 
 def test_repeatability_sigma_p_is_what_the_history_leaves():
+    """Table I's protocol, 120 visits (15 per level): sigma(P) within the paper's band
+    (0.67x..1.5x of its 2.95 kPa; the 500-visit run is in tests/test_sim_fidelity.py), sigma(x)
+    within 0.5x..1.5x of its 0.20 mm (a standard deviation from 15 visits scatters by ~20 %)."""
     with controller("repeatability") as ctl:
-        rep = ex.repeatability(ctl, visits=40, seed=2)
-    assert rep.visits.sum() == 40 and len(rep.order) == 40
+        rep = ex.repeatability(ctl, visits=120, seed=2)
+    assert rep.visits.sum() == 120 and len(rep.order) == 120
     sigma = np.nanmean(rep.sigma_p_kpa)
-    assert 0.3 < sigma < 6.0, f"sigma(P) {sigma:.2f} kPa (paper 0.88..4.02)"
+    assert 0.67 * 2.95 < sigma < 1.5 * 2.95, f"sigma(P) {sigma:.2f} kPa (paper 2.95)"
     # sigma(x) from the simulated rail potentiometer: the same history, seen in position.
     sigma_x = np.nanmean(rep.sigma_x_mm)
-    assert 0.01 < sigma_x < 1.0, f"sigma(x) {sigma_x:.3f} mm (paper 0.12..0.29)"
+    assert 0.5 * 0.20 < sigma_x < 1.5 * 0.20, f"sigma(x) {sigma_x:.3f} mm (paper 0.20)"
     # Settled extensions grow with volume (about 50 mm per ml at 20 mm^2): a real position.
     by_level = [rep.extension_mm[rep.order == i, 0].mean() for i in range(len(rep.levels_pct))]
     assert np.all(np.diff([x for x in by_level if np.isfinite(x)]) > 0)

@@ -65,15 +65,17 @@ def test_see_with_the_uncalibrated_paper_config_errs_like_the_papers_robot(see_c
 
 
 def test_without_control_the_clamp_sees_no_demanded_force(sfa_cfg):
-    """The counter-test: holding volume while clamped does not produce the 4 N, so the passing
-    force tests above are the controller's doing."""
+    """The counter-test: holding volume while clamped leaves the contact force where the
+    clamp found it (within 5 % of the 4 N the controller reaches), so the passing force tests
+    above are the controller's doing, not the plant drifting there."""
     with sf.Controller(sfa_cfg, sf.SimPlant.sfa(seed=1)) as ctl:
         ctl.set_volume([3.0])
         ctl.run_for(2.0)
         ctl.sim.clamp()
+        ctl.telemetry()
         ctl.run_for(4.0)
         tel = ctl.telemetry()
-    assert abs(tel["force_true_n"][-1, 0]) < 1.0
+    assert np.abs(tel["force_true_n"][:, 0]).max() < 0.2
 
 
 def test_volume_hold_reaches_its_target(see_cfg):
