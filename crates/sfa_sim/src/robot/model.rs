@@ -15,7 +15,8 @@ pub(super) struct Actuator {
     pub(super) area_scale_ml: f64,
     /// Fractional growth of the area per ml of chamber volume (the chamber swells).
     pub(super) area_growth: f64,
-    pub(super) azimuth_deg: f64,
+    /// (cos, sin) of the azimuth: it does not change, the inclination does.
+    pub(super) azimuth_cos_sin: (f64, f64),
     /// Inclination deflated (degrees) and its change per ml of chamber volume.
     pub(super) incline_deg: f64,
     pub(super) tilt_deg_per_ml: f64,
@@ -53,15 +54,18 @@ impl Actuator {
             * (1.0 + self.area_growth * v)
     }
 
-    /// Slope of the line damping at flow q (kPa per ml/s), > 0.
-    pub(super) fn damping_slope_at(&self, q: f64) -> f64 {
+    /// The line damping at flow q (kPa) and its slope there (kPa per ml/s, > 0), from one tanh.
+    pub(super) fn damping_and_slope(&self, q: f64) -> (f64, f64) {
         let (offset, slope) = if q >= 0.0 {
             (self.d_in, self.s_in)
         } else {
             (self.d_out, self.s_out)
         };
-        let sech = 1.0 / (q / self.d_w).cosh();
-        offset / self.d_w * sech * sech + slope
+        let t = (q / self.d_w).tanh();
+        (
+            offset * t + slope * q,
+            offset / self.d_w * (1.0 - t * t) + slope,
+        )
     }
 
     /// Elastic axial force at extension x (N) and its tangent stiffness (N/mm): the mount's
@@ -76,11 +80,13 @@ impl Actuator {
     }
 
     /// Unit axis with `v_act` ml in the chamber: the inclination changes by `tilt_deg_per_ml`
-    /// per ml (validate() keeps it in [0, 90) up to the syringe's capacity).
+    /// per ml (validate() keeps it in [0, 90) up to the syringe's capacity). The same as
+    /// `actuator_axis(azimuth, inclination)`, with the azimuth's cosine and sine cached.
     pub(super) fn axis_at(&self, v_act: f64) -> Vector3<f64> {
         let incline = (self.incline_deg + self.tilt_deg_per_ml * v_act.max(0.0)).clamp(0.0, 89.9);
-        let [x, y, z] = actuator_axis(self.azimuth_deg, incline);
-        Vector3::new(x, y, z)
+        let (sin_inc, cos_inc) = incline.to_radians().sin_cos();
+        let (cos_az, sin_az) = self.azimuth_cos_sin;
+        Vector3::new(sin_inc * cos_az, sin_inc * sin_az, cos_inc)
     }
 
     /// Line damping pressure at actual pump flow q (kPa): the paper's law, smoothed at q = 0.
@@ -128,7 +134,10 @@ impl Model {
                 beta: p.at(P::AreaBeta, i),
                 area_scale_ml: p.at(P::AreaVolumeScaleMl, i),
                 area_growth: p.at(P::AreaGrowthPerMl, i),
-                azimuth_deg: p.at(P::AzimuthDeg, i),
+                azimuth_cos_sin: {
+                    let [x, y, _] = actuator_axis(p.at(P::AzimuthDeg, i), 90.0);
+                    (x, y)
+                },
                 incline_deg: p.at(P::InclinationDeg, i),
                 tilt_deg_per_ml: p.at(P::TiltDegPerMl, i),
                 k,

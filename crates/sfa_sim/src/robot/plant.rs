@@ -2,7 +2,7 @@
 
 use super::model::{quantise, Model};
 use super::params::{SimParams, P};
-use super::solver::{equilibrium, solve, store, Env, EnvLin, State};
+use super::solver::{equilibrium, solve, store, update_axes, Env, EnvLin, State};
 use super::{Arr, Mat, N};
 use crate::rng::Rng;
 use nalgebra::Vector3;
@@ -60,8 +60,10 @@ pub struct SimPlant {
     pub(super) sample_read: bool,
     /// Substep the decay factors below were computed for (they are exp(-h/tau)).
     pub(super) cached_h: f64,
+    pub(super) cached_period: f64,
     pub(super) lag_decay: Arr,
     pub(super) relax_decay: Arr,
+    pub(super) drift_decay: Arr,
     pub(super) scratch: Mat,
 }
 
@@ -107,8 +109,10 @@ impl SimPlant {
             sample: Sample::default(),
             sample_read: false,
             cached_h: f64::NAN,
+            cached_period: f64::NAN,
             lag_decay: [0.0; N],
             relax_decay: [0.0; N],
+            drift_decay: [0.0; N],
             scratch: [[0.0; N]; N],
         };
         plant.measure(0);
@@ -164,18 +168,20 @@ impl SimPlant {
         EnvLin::of(self.env, self.model.k_fix)
     }
 
-    /// exp(-h/tau) of the pump lags and the relaxation elements, recomputed only when the
-    /// substep changes (it normally never does).
-    pub(super) fn prepare_decays(&mut self, h: f64) {
-        if h == self.cached_h {
+    /// exp(-h/tau) of the pump lags and the relaxation elements, and exp(-period/tau) of the
+    /// drift, recomputed only when the substep or the period changes (they normally never do).
+    pub(super) fn prepare_decays(&mut self, h: f64, period_s: f64) {
+        if h == self.cached_h && period_s == self.cached_period {
             return;
         }
         for i in 0..self.model.n {
             let a = &self.model.act[i];
             self.lag_decay[i] = (-h / a.lag_s).exp();
             self.relax_decay[i] = (-h / a.tau_r).exp();
+            self.drift_decay[i] = (-period_s / a.drift_tau_s).exp();
         }
         self.cached_h = h;
+        self.cached_period = period_s;
     }
 
     /// Advance the pumps by h. Returns true if a pump was commanded into a volume limit.
@@ -233,15 +239,15 @@ impl SimPlant {
         blocked
     }
 
-    /// Advance each transducer's zero drift by `dt` seconds: an Ornstein-Uhlenbeck process
+    /// Advance each transducer's zero drift by the period just run: an Ornstein-Uhlenbeck process
     /// (stationary std `pressure_drift_kpa`, correlation time `pressure_drift_tau_s`), stepped
     /// exactly. No draw is taken for a line without drift, so disabling it leaves the noise
     /// stream as it was.
-    pub(super) fn step_drift(&mut self, dt: f64) {
+    pub(super) fn step_drift(&mut self) {
         for i in 0..self.model.n {
             let a = &self.model.act[i];
             if a.drift > 0.0 {
-                let e = (-dt / a.drift_tau_s).exp();
+                let e = self.drift_decay[i];
                 self.st.drift[i] =
                     self.st.drift[i] * e + a.drift * (1.0 - e * e).sqrt() * self.rng.normal();
             }
@@ -354,14 +360,15 @@ impl Plant for SimPlant {
                 .ceil()
                 .max(1.0);
             let h = period_s / steps;
-            self.prepare_decays(h);
+            self.prepare_decays(h, period_s);
+            update_axes(&self.model, &mut self.st);
             for _ in 0..steps as u64 {
                 if self.substep(h) {
                     flags |= device_flags::VOLUME_LIMIT;
                 }
             }
             self.t += period_s;
-            self.step_drift(period_s);
+            self.step_drift();
         }
         self.measure(flags);
     }

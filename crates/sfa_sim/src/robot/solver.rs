@@ -120,8 +120,6 @@ pub(super) struct Solution {
     pub(super) tip: Vector3<f64>,
     /// The effective areas the solve used (N/kPa = ml/mm).
     pub(super) area: Arr,
-    /// The actuator axes the solve used.
-    pub(super) u: [Vector3<f64>; N],
     /// Liquid past each line (ml) and the substep it was solved over (s; 0: at rest).
     pub(super) v_in: Arr,
     pub(super) h: f64,
@@ -129,7 +127,7 @@ pub(super) struct Solution {
 
 /// One implicit solve of the fluid balance and the plate equilibrium for the pump volumes in
 /// `st`, linearising air about `st.pressure` and the strain-stiffening body about `st.x`, and
-/// taking `A(V)` and the tilted axes at `st.v_act`. `relaxed` drops
+/// taking `A(V)` at `st.v_act` and the axes `st.u`. `relaxed` drops
 /// the Maxwell elements (they carry no force when fully relaxed). `m` is scratch.
 ///
 /// Plate: `S p = U A P + U b + b_env`, `S = U K U^T + K_s + k_env I`, so `p = p_b + W A P`
@@ -150,7 +148,7 @@ pub(super) fn solve(
 ) -> Solution {
     let n = model.n;
     let mut area = [0.0; N];
-    let mut u = [Vector3::zeros(); N];
+    let u = st.u;
     let mut s = model.k_s + Matrix3::identity() * env.k;
     let mut load = env.b;
     // Pulley friction while it sticks: f + k_stick (d . p_prev - d . p) along d, implicit in p.
@@ -160,7 +158,6 @@ pub(super) fn solve(
     for i in 0..n {
         let a = &model.act[i];
         area[i] = a.transmission(st.v_act[i]);
-        u[i] = a.axis_at(st.v_act[i]);
         let (k_r, f_r) = if relaxed {
             (0.0, 0.0)
         } else {
@@ -188,9 +185,10 @@ pub(super) fn solve(
     for i in 0..n {
         let a = &model.act[i];
         if a.line_c > 0.0 && h > 0.0 {
-            let (q0, slope) = (st.q_line[i], a.damping_slope_at(st.q_line[i]));
+            let q0 = st.q_line[i];
+            let (p_d, slope) = a.damping_and_slope(q0);
             alpha[i] = 1.0 / (1.0 + a.line_c * slope / h);
-            let gamma = -a.line_c * a.damping(q0) + a.line_c * slope * (q0 + st.v_in[i] / h);
+            let gamma = -a.line_c * p_d + a.line_c * slope * (q0 + st.v_in[i] / h);
             v_in_known[i] = alpha[i] * (st.v_pump[i] + gamma);
         }
         let (v_air, dv_air, p_lin) = model.air(st.air[i], st.pressure[i]);
@@ -215,16 +213,26 @@ pub(super) fn solve(
         pressure: r,
         tip,
         area,
-        u,
         v_in,
         h,
+    }
+}
+
+/// Point each tilting actuator's axis as its chamber's volume says (`st.u`; fixed axes stay the
+/// model's). Called once per `write` (the axes move by hundredths of a degree in 4 ms, so the
+/// substeps share them) and once per iteration of `equilibrium`.
+pub(super) fn update_axes(model: &Model, st: &mut State) {
+    for i in 0..model.n {
+        let a = &model.act[i];
+        if a.tilt_deg_per_ml != 0.0 {
+            st.u[i] = a.axis_at(st.v_act[i]);
+        }
     }
 }
 
 /// Store a solution: pressure, plate, extensions and chamber volumes (`V_act = A x + C P`).
 pub(super) fn store(model: &Model, st: &mut State, sol: &Solution) {
     st.tip = sol.tip;
-    st.u = sol.u;
     for i in 0..model.n {
         st.q_line[i] = if sol.h > 0.0 {
             (sol.v_in[i] - st.v_in[i]) / sol.h
@@ -234,7 +242,7 @@ pub(super) fn store(model: &Model, st: &mut State, sol: &Solution) {
     }
     st.v_in = sol.v_in;
     for i in 0..model.n {
-        st.x[i] = sol.u[i].dot(&sol.tip);
+        st.x[i] = st.u[i].dot(&sol.tip);
         let mut v = sol.area[i] * st.x[i];
         for j in 0..model.n {
             v += model.c[i][j] * sol.pressure[j];
@@ -253,6 +261,7 @@ pub(super) fn equilibrium(model: &Model, v_pump: &Arr, air: &Arr, env: EnvLin) -
     st.v_act = *v_pump;
     let mut m = [[0.0; N]; N];
     for _ in 0..200 {
+        update_axes(model, &mut st);
         let sol = solve(model, &st, true, env, &mut m, 0.0);
         let old_p = st.pressure;
         let old_v = st.v_act;

@@ -914,3 +914,20 @@ fn the_line_delays_the_flow_into_the_chamber() {
     stiff.write(&[2.0], 0.001);
     assert_eq!(stiff.line_flow(0), stiff.st.flow[0]);
 }
+
+#[test]
+fn damping_and_its_slope_agree_with_the_law() {
+    let a = Model::new(&SimParams::sfa()).act[0];
+    for q in [-3.0, -0.2, -1e-3, 0.0, 1e-3, 0.2, 3.0] {
+        let (p_d, slope) = a.damping_and_slope(q);
+        assert!((p_d - a.damping(q)).abs() < 1e-12, "q {q}");
+        let fd = (a.damping(q + 1e-6) - a.damping(q - 1e-6)) / 2e-6;
+        // (at q = 0 the two branches have different slopes; the law's one-sided slope is taken)
+        if q != 0.0 {
+            assert!(
+                (slope - fd).abs() < 1e-4 * fd.abs().max(1.0),
+                "q {q}: {slope} vs {fd}"
+            );
+        }
+    }
+}
