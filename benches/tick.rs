@@ -3,12 +3,15 @@
 //! figure is the controller's own cost; `sim_write` times the simulated SEE's physics step.
 //!
 //! H is n x n (m = n axes) up to n = MAX_AXES = 6; for n = 12 it is 6 x 12 (six wrench axes,
-//! twelve pumps: redundant actuation).
+//! twelve pumps: redundant actuation). `tick_compute_compensated` is the same step with the
+//! compensated estimator (10-knot P(V) and a(V) tables per actuator, piecewise damping), beside
+//! the paper's in the same run.
 
 use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use nalgebra::{DMatrix, DVector};
+use sfa_core::control::config::Estimator;
 use sfa_core::control::{ControlStep, Mode};
 use sfa_core::plant::{Plant, Sample, MAX_AXES};
 use sfa_core::ControllerConfig;
@@ -28,10 +31,35 @@ fn config(n: usize) -> ControllerConfig {
     cfg
 }
 
+/// `config(n)` with the compensated estimator and full-size tables.
+fn compensated(n: usize) -> ControllerConfig {
+    let mut cfg = config(n);
+    cfg.estimator = Estimator::Compensated;
+    cfg.pv_residual_kpa = DMatrix::from_fn(n, 10, |i, k| (i + k) as f64 * 0.3 - 1.0);
+    cfg.a_scale = DMatrix::from_fn(n, 10, |_, k| 0.6 + 0.05 * k as f64);
+    cfg.validate().expect("bench config is valid");
+    cfg
+}
+
 fn tick(c: &mut Criterion) {
-    let mut group = c.benchmark_group("tick_compute");
+    for (name, make) in [
+        ("tick_compute", config as fn(usize) -> ControllerConfig),
+        ("tick_compute_compensated", compensated),
+    ] {
+        tick_group(c, name, make);
+    }
+
+    let mut plant = SimPlant::see(1);
+    let flow = [0.1, -0.1, 0.05];
+    c.bench_function("sim_write_see_4ms", |b| {
+        b.iter(|| plant.write(black_box(&flow), 0.004))
+    });
+}
+
+fn tick_group(c: &mut Criterion, name: &str, make: fn(usize) -> ControllerConfig) {
+    let mut group = c.benchmark_group(name);
     for n in [1usize, 3, 6, 12] {
-        let cfg = config(n);
+        let cfg = make(n);
         let mut step = ControlStep::new(cfg.clone());
         step.set_mode(Mode::force(&vec![1.0; cfg.m()], &cfg).unwrap());
         let mut record = vec![0.0; step.layout().width()];
@@ -55,12 +83,6 @@ fn tick(c: &mut Criterion) {
         });
     }
     group.finish();
-
-    let mut plant = SimPlant::see(1);
-    let flow = [0.1, -0.1, 0.05];
-    c.bench_function("sim_write_see_4ms", |b| {
-        b.iter(|| plant.write(black_box(&flow), 0.004))
-    });
 }
 
 criterion_group!(benches, tick);

@@ -59,7 +59,7 @@ def test_the_calibration_example_is_a_real_sfa_calibration(tmp_path):
         assert c.metadata[key] == value, key
     with pytest.raises(sf.ConfigError) as e:
         sf.ControllerConfig.from_toml(path)
-    assert e.value.field == "damping"
+    assert e.value.field == "compensation"  # the first of its sections a config lacks
 
 
 def test_the_configuration_example_is_the_sfa_paper_config(tmp_path):

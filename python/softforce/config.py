@@ -14,9 +14,15 @@ from . import _core
 from .errors import ConfigError
 
 # Field name -> (kind, description with shape and unit), from the one table in sfa_core
-# (ControllerConfig::FIELDS). Kinds: "scalar", "int", "vector" (n), "matrix".
+# (ControllerConfig::FIELDS). Kinds: "scalar", "int", "vector" (n, or "n or 1"), "matrix",
+# "choice" (one of the names CHOICES gives).
 FIELDS: dict[str, tuple[str, str]] = {
     name: (kind, description) for name, kind, _shape, _unit, description in _core.CONFIG_FIELDS
+}
+CHOICES: dict[str, tuple[str, ...]] = {
+    name: tuple(shape.split("|"))
+    for name, kind, shape, _unit, _description in _core.CONFIG_FIELDS
+    if kind == "choice"
 }
 
 
@@ -80,6 +86,12 @@ class ControllerConfig:
                     if array.ndim != 1:
                         raise _config_error(name, f"must be a 1-D array; got {array.ndim}-D")
                     out[name] = array.tolist()
+                elif kind == "choice":
+                    if value not in CHOICES[name]:
+                        raise _config_error(
+                            name, f"must be one of {', '.join(CHOICES[name])}; got {value!r}"
+                        )
+                    out[name] = value
                 elif kind == "int":
                     if isinstance(value, bool) or int(value) != value or value < 0:
                         raise _config_error(name, f"must be a whole number >= 0; got {value!r}")

@@ -160,6 +160,7 @@ def run_one(
     *,
     variation: float = 0.0,
     calibrate: bool = False,
+    estimator: str = "paper",
     hold_s: float | None = None,
     points: int | None = None,
 ) -> dict[str, Any]:
@@ -195,6 +196,7 @@ def run_one(
         "seed": seed,
         "variation": float(variation),
         "calibrated": bool(calibrate),
+        "estimator": estimator,
         "options": options,
         "headlines": {h.key: None for h in headlines(experiment)},
         "faults": [],
@@ -205,6 +207,7 @@ def run_one(
     }
     if calibrate:
         cfg = _calibrate(record, cfg, kind, seed, variation)
+    cfg.estimator = estimator  # checked with the rest when the controller starts
     if not record["faults"]:
         with _robot(record, cfg, kind, seed, variation) as ctl:
             _measure(record, experiment, ctl, seed, hold_s, points)
@@ -223,6 +226,7 @@ def failed(experiment: str, seed: int, error: BaseException, **options: Any) -> 
         "seed": int(seed),
         "variation": float(options.get("variation", 0.0)),
         "calibrated": bool(options.get("calibrate", False)),
+        "estimator": str(options.get("estimator", "paper")),
         "options": {k: options[k] for k in ("hold_s", "points") if options.get(k) is not None},
         "headlines": {h.key: None for h in headlines(experiment)},
         "faults": [],

@@ -74,6 +74,11 @@ pub(crate) fn config_from_dict(d: &Bound<'_, PyDict>) -> PyResult<ControllerConf
             ValueKind::Int => FieldValue::Int(u64::from(get_u32(d, name)?)),
             ValueKind::Vector(_) => FieldValue::Vector(get_vector(d, name)?),
             ValueKind::Matrix(..) => FieldValue::Matrix(get_matrix(d, name)?),
+            ValueKind::Choice(names) => {
+                FieldValue::Name(get_item(d, name)?.extract::<String>().map_err(|_| {
+                    field_error(py, name, format!("must be one of {}", names.join(", ")))
+                })?)
+            }
         };
         cfg.set(name, value).map_err(|e| config_error(py, &e))?;
     }
@@ -100,13 +105,15 @@ pub(crate) fn config_to_dict<'py>(
             FieldValue::Int(i) => d.set_item(field.name, i)?,
             FieldValue::Vector(v) => d.set_item(field.name, v.as_slice())?,
             FieldValue::Matrix(m) => d.set_item(field.name, matrix_to_list(py, &m)?)?,
+            FieldValue::Name(s) => d.set_item(field.name, s)?,
         }
     }
     Ok(d)
 }
 
 /// Every configuration field as (name, kind, shape, unit, description), from the one table in
-/// sfa_core; kind "scalar" | "int" | "vector" | "matrix", shape e.g. "n" or "m x n".
+/// sfa_core; kind "scalar" | "int" | "vector" | "matrix" | "choice", shape e.g. "n" or
+/// "m x n" (for a choice, its names: "paper|compensated").
 pub(crate) fn config_fields() -> Vec<(&'static str, &'static str, String, &'static str, String)> {
     ControllerConfig::FIELDS
         .iter()

@@ -489,3 +489,109 @@ def _longest_run(ok: np.ndarray) -> tuple[int, int] | None:
                 best = (start, i - 1)
             start = None
     return best
+
+
+# ------------------------------------------------------------------ the compensated estimator
+
+COMP_KNOT0_ML = 0.5  # the compensation tables' knots: 0.5, 1.0, ..., 5.0 ml
+COMP_KNOT_STEP_ML = 0.5
+COMP_KNOTS = 10
+
+
+@dataclass(frozen=True)
+class CompensationFit:
+    """The compensated estimator's tables (``control::estimator`` in sfa_core): per actuator,
+    over volume knots ``knot0_ml + k step_ml``, what the free P(V) has beyond K_V V + P_0, and
+    the transmission relative to each actuator's fitted one."""
+
+    knot0_ml: float
+    step_ml: float
+    pv_residual_kpa: np.ndarray  # n x knots
+    a_scale: np.ndarray  # n x knots
+    pv_rms_kpa: float  # of the sweep's residual after the table (before: pv_rms_linear_kpa)
+    pv_rms_linear_kpa: float
+    a_rms: float  # relative, of the load steps' transmission after the table
+
+
+def hat_basis(v_ml: np.ndarray, knot0_ml: float, step_ml: float, knots: int) -> np.ndarray:
+    """samples x knots: the weights with which the linear-between-knots table (held beyond the
+    ends, as the loop evaluates it) mixes each knot's value at each volume."""
+    x = np.clip((np.asarray(v_ml, dtype=float) - knot0_ml) / step_ml, 0.0, knots - 1.0)
+    k = np.minimum(np.floor(x).astype(int), knots - 2)
+    w = x - k
+    basis = np.zeros((x.size, knots))
+    basis[np.arange(x.size), k] = 1.0 - w
+    basis[np.arange(x.size), k + 1] = w
+    return basis
+
+
+def _smooth_lstsq(basis: np.ndarray, target: np.ndarray, smooth: float, prior: float) -> np.ndarray:
+    """Least squares for knot values with a second-difference penalty (knots without data
+    follow their neighbours instead of staying free) pulling towards ``prior``."""
+    knots = basis.shape[1]
+    d2 = np.diff(np.eye(knots), n=2, axis=0)
+    a = np.vstack([basis, smooth * d2, 1e-6 * np.eye(knots)])
+    b = np.concatenate([target, np.zeros(knots - 2), 1e-6 * np.full(knots, prior)])
+    return np.linalg.lstsq(a, b, rcond=None)[0]
+
+
+def fit_compensation(
+    sweep_volume_ml: Any,
+    sweep_pressure_kpa: Any,
+    k_v: Any,
+    p0: Any,
+    steps: LoadSteps,
+    h: Any,
+    a: float,
+    *,
+    knot0_ml: float = COMP_KNOT0_ML,
+    step_ml: float = COMP_KNOT_STEP_ML,
+    knots: int = COMP_KNOTS,
+    smooth: float = 0.3,
+) -> CompensationFit:
+    """Fit the compensated estimator's tables from what a lab measures.
+
+    P(V): the settled free pressures of a sweep over the whole range, less the linear law
+    (K_V V + P_0 of ``fit_stiffness``), per actuator against its own volume. a(V): for each
+    load step, the actuator forces the reference load implies through H (``f_act = H^+ f / a``
+    in units of a), against the pressure change the load caused, per actuator against its
+    own volume; each knot is the least-squares ratio, so steps that barely load an actuator
+    count little."""
+    vol = _samples(sweep_volume_ml, "sweep_volume_ml")
+    n = vol.shape[1]
+    pres = _samples(sweep_pressure_kpa, "sweep_pressure_kpa", n)
+    _same_rows(vol, pres, "sweep_pressure_kpa", "sweep_volume_ml")
+    k_v = np.asarray(k_v, dtype=float)
+    p0 = np.asarray(p0, dtype=float)
+    h = np.asarray(h, dtype=float)
+    residual = pres - vol @ k_v.T - p0
+    table_p = np.zeros((n, knots))
+    after = np.zeros_like(residual)
+    for i in range(n):
+        basis = hat_basis(vol[:, i], knot0_ml, step_ml, knots)
+        table_p[i] = _smooth_lstsq(basis, residual[:, i], smooth, 0.0)
+        after[:, i] = residual[:, i] - basis @ table_p[i]
+    f_act = steps.force_ref_n @ np.linalg.pinv(h).T  # in units of a: a S_i p_ext_i
+    p_ext = steps.p_ext_kpa
+    table_a = np.ones((n, knots))
+    err = []
+    for i in range(n):
+        basis = hat_basis(steps.volume_ml[:, i], knot0_ml, step_ml, knots)
+        weighted = basis * (a * p_ext[:, i])[:, None]
+        table_a[i] = _smooth_lstsq(weighted, f_act[:, i], smooth * np.abs(f_act[:, i]).max(), 1.0)
+        model = weighted @ table_a[i]
+        scale = np.abs(f_act[:, i]).max() or 1.0
+        err.append((f_act[:, i] - model) / scale)
+    if np.any(table_a <= 0):
+        raise _config_error(
+            "force_ref_n", "the loads do not excite every actuator: the transmission table fails"
+        )
+    return CompensationFit(
+        knot0_ml=float(knot0_ml),
+        step_ml=float(step_ml),
+        pv_residual_kpa=table_p,
+        a_scale=table_a,
+        pv_rms_kpa=float(np.sqrt(np.mean(after**2))),
+        pv_rms_linear_kpa=float(np.sqrt(np.mean(residual**2))),
+        a_rms=float(np.sqrt(np.mean(np.square(err)))),
+    )

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from ..config import ControllerConfig, _config_error, _toml_value
-from ._helpers import _fmt, _matrix, _vector
+from ._helpers import _fmt, _matrix, _samples, _vector
 
 _DAMPING_KEYS = ("offset_in_kpa", "slope_in", "offset_out_kpa", "slope_out")
 
@@ -34,6 +34,13 @@ class Calibration:
     offset_out_kpa: np.ndarray  # n
     slope_out: np.ndarray  # n
     deadband_ml_s: float
+    # The compensated estimator's tables (``fit_compensation``): identity without them, so a
+    # file without a [compensation] section still applies (and compensated is then the paper's
+    # estimator with the piecewise damping).
+    comp_knot0_ml: float = 0.5
+    comp_knot_step_ml: float = 0.5
+    pv_residual_kpa: Any = None  # n x knots (kPa)
+    a_scale: Any = None  # n x knots
     metadata: dict[str, Any] = field(default_factory=dict)
     fits: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -47,6 +54,18 @@ class Calibration:
             setattr(self, key, _vector(getattr(self, key), key, n))
         self.a = float(self.a)
         self.deadband_ml_s = float(self.deadband_ml_s)
+        self.comp_knot0_ml = float(self.comp_knot0_ml)
+        self.comp_knot_step_ml = float(self.comp_knot_step_ml)
+        if self.pv_residual_kpa is None:
+            self.pv_residual_kpa = np.zeros((n, 2))
+        if self.a_scale is None:
+            self.a_scale = np.ones((n, 2))
+        self.pv_residual_kpa = _samples(self.pv_residual_kpa, "pv_residual_kpa")
+        self.a_scale = _samples(self.a_scale, "a_scale")
+        for key in ("pv_residual_kpa", "a_scale"):
+            table = getattr(self, key)
+            if table.shape[0] != n or table.shape[1] < 2:
+                raise _config_error(key, f"must be n = {n} rows of 2 or more knots")
         self.metadata = {str(k): _plain(v) for k, v in self.metadata.items()}
 
     @property
@@ -58,7 +77,9 @@ class Calibration:
         return int(self.h.shape[0])
 
     def apply(self, cfg: ControllerConfig) -> ControllerConfig:
-        """A copy of ``cfg`` with this calibration's k_v, p0, d_v, a and h."""
+        """A copy of ``cfg`` with this calibration's k_v, p0, d_v, a and h, and what the
+        compensated estimator uses (the piecewise damping, the P(V) and a(V) tables); which
+        estimator runs stays ``cfg.estimator``'s choice."""
         if cfg.n != self.n or cfg.m != self.m:
             raise _config_error(
                 "calibration",
@@ -68,6 +89,13 @@ class Calibration:
         out = cfg.copy()
         out.k_v, out.p0, out.d_v = self.k_v.tolist(), self.p0.tolist(), self.d_v.tolist()
         out.a, out.h = self.a, self.h.tolist()
+        out.damping_offset_in_kpa = self.offset_in_kpa.tolist()
+        out.damping_slope_in = self.slope_in.tolist()
+        out.damping_offset_out_kpa = self.offset_out_kpa.tolist()
+        out.damping_slope_out = self.slope_out.tolist()
+        out.damping_deadband_ml_s = self.deadband_ml_s
+        out.comp_knot0_ml, out.comp_knot_step_ml = self.comp_knot0_ml, self.comp_knot_step_ml
+        out.pv_residual_kpa, out.a_scale = self.pv_residual_kpa.tolist(), self.a_scale.tolist()
         return out.validate()
 
     def to_dict(self) -> dict[str, Any]:
@@ -81,6 +109,12 @@ class Calibration:
             "damping": {
                 **{key: getattr(self, key).tolist() for key in _DAMPING_KEYS},
                 "deadband_ml_s": self.deadband_ml_s,
+            },
+            "compensation": {
+                "knot0_ml": self.comp_knot0_ml,
+                "knot_step_ml": self.comp_knot_step_ml,
+                "pv_residual_kpa": self.pv_residual_kpa.tolist(),
+                "a_scale": self.a_scale.tolist(),
             },
             "metadata": dict(self.metadata),
         }
@@ -99,6 +133,13 @@ class Calibration:
             lines.append(f"{key} = {_toml_value(d[key])}")
         lines += ["", "# piecewise line damping per actuator (paper, eq. for D_V)", "[damping]"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in d["damping"].items()]
+        lines += [
+            "",
+            "# the compensated estimator's tables: per actuator, at volume knots",
+            "# knot0_ml + k knot_step_ml, P(V) beyond K_V V + P_0 (kPa) and a(V) relative to a",
+            "[compensation]",
+        ]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in d["compensation"].items()]
         lines += ["", "[metadata]"]
         lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d["metadata"].items()]
         path.write_text("\n".join(lines) + "\n")
@@ -119,6 +160,7 @@ class Calibration:
                 h=data["h"],
                 **{key: damping[key] for key in _DAMPING_KEYS},
                 deadband_ml_s=damping["deadband_ml_s"],
+                **_compensation_from(data.get("compensation")),
                 metadata=data.get("metadata", {}),
             )
         except KeyError as e:
@@ -147,6 +189,18 @@ class Calibration:
             lo, hi = md["transmission_volume_ml"]
             rows.append(f"  transmission linear within 10 % from {lo:.2f} to {hi:.2f} ml")
         return "\n".join(rows)
+
+
+def _compensation_from(section: dict[str, Any] | None) -> dict[str, Any]:
+    """Calibration keywords from a file's [compensation] section (none: identity tables)."""
+    if section is None:
+        return {}
+    return {
+        "comp_knot0_ml": section["knot0_ml"],
+        "comp_knot_step_ml": section["knot_step_ml"],
+        "pv_residual_kpa": section["pv_residual_kpa"],
+        "a_scale": section["a_scale"],
+    }
 
 
 def _plain(value: Any) -> Any:

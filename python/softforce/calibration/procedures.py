@@ -14,7 +14,18 @@ from ..controller import Controller
 from ..errors import ControllerError
 from ..telemetry import last_seconds
 from ._helpers import _fmt, _positive, _samples
-from .fits import FlowRun, LoadSteps, fit_damping, fit_force, fit_stiffness
+from .fits import (
+    COMP_KNOT0_ML,
+    COMP_KNOT_STEP_ML,
+    COMP_KNOTS,
+    CompensationFit,
+    FlowRun,
+    LoadSteps,
+    fit_compensation,
+    fit_damping,
+    fit_force,
+    fit_stiffness,
+)
 from .model import Calibration
 
 Progress = Callable[[str], None] | None
@@ -267,6 +278,9 @@ def calibrate(
     load_volumes_ml: Any = None,
     loads_n: Any = None,
     seed: int = 0,
+    compensation: bool = True,
+    compensation_points: int = 16,
+    compensation_settle_s: float = 15.0,
     prompt: Callable[[str], Any] | None = None,
     progress: Progress = None,
 ) -> Calibration:
@@ -275,7 +289,12 @@ def calibrate(
     1. volume sweep (tip free) -> ``fit_stiffness``: K_V, P_0;
     2. constant-flow runs at ``flows_ml_s``, inflating then deflating -> ``fit_damping``;
     3. load steps at ``load_volumes_ml`` with ``loads_n`` -> ``fit_force``: a, H, and the
-       volume range where the transmission is linear.
+       volume range where the transmission is linear;
+    4. with ``compensation`` (the default), the compensated estimator's tables: a second sweep
+       of ``compensation_points`` poses over 0.5..5 ml (``compensation_settle_s`` each) and
+       load steps at 0.5, 4.5 and 5 ml
+       beside those of stage 3 -> ``fit_compensation``. Stages 1-3 are what the paper's
+       estimator uses, unchanged by it.
 
     ``plant`` describes the robot for the metadata (e.g. "SimPlant.see(seed=1)").
     """
@@ -303,6 +322,20 @@ def calibrate(
     force = fit_force(steps, float(cfg.a))
     tr, mp = force.transmission, force.mapping
     _say(progress, f"  a {force.a:.5f} N/kPa ({1 / force.a:.2f} kPa/N), H rms {mp.rms_n:.3f} N")
+    comp = None
+    if compensation:
+        comp = _compensation(
+            ctl,
+            stiffness,
+            steps,
+            force,
+            loads,
+            compensation_points,
+            compensation_settle_s,
+            seed,
+            prompt,
+            progress,
+        )
     metadata = {
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "plant": plant or ("simulated" if ctl.sim is not None else "hardware"),
@@ -329,6 +362,12 @@ def calibrate(
         "mapping_rms": mp.rms_n,
         "mapping_r2": mp.r2,
     }
+    if comp is not None:
+        metadata.update(
+            compensation_pv_rms_kpa=comp.pv_rms_kpa,
+            compensation_pv_rms_linear_kpa=comp.pv_rms_linear_kpa,
+            compensation_a_rms=comp.a_rms,
+        )
     return Calibration(
         k_v=stiffness.k_v,
         p0=stiffness.p0,
@@ -340,8 +379,19 @@ def calibrate(
         offset_out_kpa=damping.offset_out_kpa,
         slope_out=damping.slope_out,
         deadband_ml_s=damping.deadband_ml_s,
+        **(
+            {}
+            if comp is None
+            else {
+                "comp_knot0_ml": comp.knot0_ml,
+                "comp_knot_step_ml": comp.step_ml,
+                "pv_residual_kpa": comp.pv_residual_kpa,
+                "a_scale": comp.a_scale,
+            }
+        ),
         metadata=metadata,
         fits={
+            "compensation": comp,
             "sweep": sweep,
             "stiffness": stiffness,
             "runs": runs,
@@ -350,6 +400,54 @@ def calibrate(
             "force": force,
         },
     )
+
+
+def _compensation(
+    ctl: Controller,
+    stiffness: Any,
+    steps: LoadSteps,
+    force: Any,
+    loads: np.ndarray,
+    points: int,
+    settle_s: float,
+    seed: int,
+    prompt: Callable[[str], Any] | None,
+    progress: Progress,
+) -> CompensationFit:
+    """Stage 4 of ``calibrate``: the sweep and extra load steps over the whole range, and the
+    compensated estimator's tables fitted from them and stage 3's steps."""
+    n = ctl.config.n
+    lo = max(COMP_KNOT0_ML, ctl.config.volume_min_ml)
+    hi = min(COMP_KNOT0_ML + COMP_KNOT_STEP_ML * (COMP_KNOTS - 1), ctl.config.volume_max_ml)
+    _say(progress, f"calibration: compensation sweep, {points} poses over {lo:g}-{hi:g} ml")
+    sweep = volume_sweep(
+        ctl,
+        points=points,
+        volume_range_ml=(lo, hi),
+        settle_s=settle_s,
+        seed=seed + 1,
+        progress=progress,
+    )
+    extra_levels = [v for v in (0.5, 4.5, 5.0) if lo <= v <= hi]
+    poses = np.repeat(np.asarray(extra_levels)[:, None], n, axis=1)
+    _say(progress, f"calibration: load steps at {_fmt(extra_levels)} ml")
+    extra = load_steps(ctl, poses, loads, prompt=prompt, progress=progress)
+    both = LoadSteps(
+        volume_ml=np.vstack([steps.volume_ml, extra.volume_ml]),
+        pressure_unloaded_kpa=np.vstack([steps.pressure_unloaded_kpa, extra.pressure_unloaded_kpa]),
+        pressure_loaded_kpa=np.vstack([steps.pressure_loaded_kpa, extra.pressure_loaded_kpa]),
+        force_ref_n=np.vstack([steps.force_ref_n, extra.force_ref_n]),
+        skipped=steps.skipped + extra.skipped,
+    )
+    comp = fit_compensation(
+        sweep.volume_ml, sweep.pressure_kpa, stiffness.k_v, stiffness.p0, both, force.h, force.a
+    )
+    _say(
+        progress,
+        f"  P(V) rms {comp.pv_rms_linear_kpa:.2f} -> {comp.pv_rms_kpa:.2f} kPa over "
+        f"{lo:g}-{hi:g} ml, a(V) rms {comp.a_rms:.3f}",
+    )
+    return comp
 
 
 def _volume_range(ctl: Controller, rng: tuple[float, float], name: str) -> tuple[float, float]:

@@ -150,6 +150,14 @@ def _calibration(p: argparse.ArgumentParser) -> None:
         help="a calibration TOML (written by softforce calibrate) applied to the paper's "
         "configuration first",
     )
+    p.add_argument(
+        "--estimator",
+        choices=("paper", "compensated"),
+        default="paper",
+        help="the force estimator the loop runs: the paper's linear law (default) or the "
+        "compensated one, whose P(V) and a(V) tables come from --calibration (without one "
+        "it is the paper's with the piecewise damping)",
+    )
 
 
 def _knobs(p: argparse.ArgumentParser, *, hold_s: float | None) -> None:
@@ -296,6 +304,13 @@ def _sweep(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="calibrate each robot first (softforce calibrate's procedure) and run the "
         "experiment with its fitted K_V, P_0, D_V, a and H (default: the paper's)",
+    )
+    sweep.add_argument(
+        "--estimator",
+        choices=("paper", "compensated"),
+        default="paper",
+        help="the force estimator each robot's loop runs (compensated takes its tables from "
+        "--calibrate)",
     )
     _seed(sweep, plants=True)
     _knobs(sweep, hold_s=None)  # None: only the step experiments take it

@@ -48,7 +48,7 @@ def demo(args: argparse.Namespace) -> int:
     kind, _ = checks.plant(args.plant, ports=False)
     outputs = _outputs(args, steps=True)
     check_step_timing(hold_s=args.hold_s)
-    cfg = _config(kind, args.calibration)
+    cfg = _config(kind, args.calibration, args.estimator)
     clock = "realtime" if args.realtime else "virtual"
     seeds = [args.seed + k for k in range(args.repeats)]
     say = None if args.quiet else print
@@ -86,7 +86,7 @@ def experiment(args: argparse.Namespace) -> int:
         check_step_timing(hold_s=args.hold_s)
     elif args.name == "repeatability" and args.points is not None:
         check_count("--points", args.points, 16, "two visits per volume level, 8 levels")
-    cfg = _config(kind, args.calibration)
+    cfg = _config(kind, args.calibration, args.estimator)
     say = None if args.quiet else print
     print(
         f"softforce experiment {args.name}: simulated {kind.upper()}, seed {args.seed}, "
@@ -209,8 +209,9 @@ def _outputs(args: argparse.Namespace, *, steps: bool) -> dict[str, Path | None]
     }
 
 
-def _config(kind: str, calibration: str | None) -> ControllerConfig:
+def _config(kind: str, calibration: str | None, estimator: str = "paper") -> ControllerConfig:
     cfg = ControllerConfig.paper(kind)
+    cfg.estimator = estimator
     if not calibration:
         return cfg
     from ..calibration import Calibration

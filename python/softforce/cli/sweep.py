@@ -47,6 +47,7 @@ def sweep(args: argparse.Namespace) -> int:
     options = {
         "variation": args.variation,
         "calibrate": args.calibrate,
+        "estimator": args.estimator,
         "hold_s": args.hold_s,
         "points": args.points,
     }

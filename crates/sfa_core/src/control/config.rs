@@ -57,6 +57,50 @@ pub struct ControllerConfig {
     pub telemetry_capacity: usize,
     /// Busy-wait this long before each deadline instead of sleeping (us); 0 = sleep only.
     pub spin_us: u32,
+    /// Which estimator the loop runs: the paper's linear law, or the compensated one below.
+    pub estimator: Estimator,
+    /// The compensated estimator's tables (see `control::estimator`), over volume knots
+    /// `comp_knot0_ml + k comp_knot_step_ml`, one row per actuator (or one for all), linear
+    /// between knots and held beyond the ends: what P(V) has beyond K_V V + P_0, and the
+    /// transmission relative to `a`. Its damping vectors hold one value per actuator or one.
+    pub comp_knot0_ml: f64,
+    pub comp_knot_step_ml: f64,
+    pub pv_residual_kpa: DMatrix<f64>,
+    pub a_scale: DMatrix<f64>,
+    /// The piecewise line damping (paper, eq. for D_V): offset and slope per direction beyond
+    /// a deadband, in which it ramps linearly through zero.
+    pub damping_offset_in_kpa: DVector<f64>,
+    pub damping_slope_in: DVector<f64>,
+    pub damping_offset_out_kpa: DVector<f64>,
+    pub damping_slope_out: DVector<f64>,
+    pub damping_deadband_ml_s: f64,
+}
+
+/// The force estimator the loop runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Estimator {
+    /// The paper's: P_ext = P - K_V V - D_V q - P_0, f_act = a P_ext.
+    Paper,
+    /// The paper's plus what its linear model leaves out: a nonlinear P(V), a transmission
+    /// a(V) that changes with inflation, and the piecewise line damping.
+    Compensated,
+}
+
+impl Estimator {
+    /// The names, in the order of the variants.
+    pub const NAMES: [&'static str; 2] = ["paper", "compensated"];
+
+    pub fn name(self) -> &'static str {
+        Self::NAMES[self as usize]
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "paper" => Some(Self::Paper),
+            "compensated" => Some(Self::Compensated),
+            _ => None,
+        }
+    }
 }
 
 /// An array dimension: n (actuators) or m (Cartesian axes).
@@ -64,6 +108,10 @@ pub struct ControllerConfig {
 pub enum Dim {
     N,
     M,
+    /// n, or 1 for every actuator.
+    NOrOne,
+    /// Knots of a compensation table (2 or more).
+    Knots,
 }
 
 impl Dim {
@@ -71,6 +119,8 @@ impl Dim {
         match self {
             Dim::N => "n",
             Dim::M => "m",
+            Dim::NOrOne => "n or 1",
+            Dim::Knots => "knots",
         }
     }
 }
@@ -86,25 +136,29 @@ pub enum ValueKind {
     Vector(Dim),
     /// A matrix of (rows, columns).
     Matrix(Dim, Dim),
+    /// One of these names.
+    Choice(&'static [&'static str]),
 }
 
 impl ValueKind {
-    /// As Python names it: "scalar" | "int" | "vector" | "matrix".
+    /// As Python names it: "scalar" | "int" | "vector" | "matrix" | "choice".
     pub fn name(&self) -> &'static str {
         match self {
             ValueKind::Scalar => "scalar",
             ValueKind::Int => "int",
             ValueKind::Vector(_) => "vector",
             ValueKind::Matrix(..) => "matrix",
+            ValueKind::Choice(_) => "choice",
         }
     }
 
-    /// "n", "m x n", ...; "" for a number.
+    /// "n", "m x n", ..., the names of a choice ("paper|compensated"); "" for a number.
     pub fn shape(&self) -> String {
         match self {
             ValueKind::Scalar | ValueKind::Int => String::new(),
             ValueKind::Vector(len) => len.name().to_string(),
             ValueKind::Matrix(rows, cols) => format!("{} x {}", rows.name(), cols.name()),
+            ValueKind::Choice(names) => names.join("|"),
         }
     }
 }
@@ -147,6 +201,8 @@ pub enum FieldValue {
     Int(u64),
     Vector(DVector<f64>),
     Matrix(DMatrix<f64>),
+    /// A name of a `ValueKind::Choice`.
+    Name(String),
 }
 
 const fn field(
@@ -169,7 +225,7 @@ impl ControllerConfig {
     /// Every field, in declaration order: the one list (`get`/`set`, the Python binding's dict
     /// conversions and `softforce.ControllerConfig.FIELDS` all follow it).
     pub const FIELDS: &'static [FieldSpec] = {
-        use Dim::{M, N};
+        use Dim::{Knots, NOrOne, M, N};
         use ValueKind::{Int, Matrix, Scalar, Vector};
         &[
             field("rate_hz", Scalar, "Hz", "loop rate", ""),
@@ -271,6 +327,76 @@ impl ControllerConfig {
                 "busy-wait before each deadline",
                 "0 = sleep only",
             ),
+            field(
+                "estimator",
+                ValueKind::Choice(&Estimator::NAMES),
+                "",
+                "force estimator the loop runs",
+                "paper: the paper's linear law",
+            ),
+            field(
+                "comp_knot0_ml",
+                Scalar,
+                "ml",
+                "first volume knot of the compensation tables",
+                "compensated",
+            ),
+            field(
+                "comp_knot_step_ml",
+                Scalar,
+                "ml",
+                "spacing of the compensation tables' volume knots",
+                "compensated",
+            ),
+            field(
+                "pv_residual_kpa",
+                Matrix(NOrOne, Knots),
+                "kPa",
+                "P(V) beyond K_V V + P_0 at each knot, per actuator",
+                "compensated",
+            ),
+            field(
+                "a_scale",
+                Matrix(NOrOne, Knots),
+                "",
+                "transmission relative to a at each knot, per actuator",
+                "compensated",
+            ),
+            field(
+                "damping_offset_in_kpa",
+                Vector(NOrOne),
+                "kPa",
+                "piecewise damping offset while inflating",
+                "compensated",
+            ),
+            field(
+                "damping_slope_in",
+                Vector(NOrOne),
+                "kPa/(ml/s)",
+                "piecewise damping slope while inflating",
+                "compensated",
+            ),
+            field(
+                "damping_offset_out_kpa",
+                Vector(NOrOne),
+                "kPa",
+                "piecewise damping offset while deflating",
+                "compensated",
+            ),
+            field(
+                "damping_slope_out",
+                Vector(NOrOne),
+                "kPa/(ml/s)",
+                "piecewise damping slope while deflating",
+                "compensated",
+            ),
+            field(
+                "damping_deadband_ml_s",
+                Scalar,
+                "ml/s",
+                "flow below which the piecewise damping ramps through zero",
+                "compensated",
+            ),
         ]
     };
 
@@ -304,6 +430,16 @@ impl ControllerConfig {
             "overrun_fault_streak" => Int(u64::from(self.overrun_fault_streak)),
             "telemetry_capacity" => Int(self.telemetry_capacity as u64),
             "spin_us" => Int(u64::from(self.spin_us)),
+            "estimator" => FieldValue::Name(self.estimator.name().to_string()),
+            "comp_knot0_ml" => Scalar(self.comp_knot0_ml),
+            "comp_knot_step_ml" => Scalar(self.comp_knot_step_ml),
+            "pv_residual_kpa" => Matrix(self.pv_residual_kpa.clone()),
+            "a_scale" => Matrix(self.a_scale.clone()),
+            "damping_offset_in_kpa" => Vector(self.damping_offset_in_kpa.clone()),
+            "damping_slope_in" => Vector(self.damping_slope_in.clone()),
+            "damping_offset_out_kpa" => Vector(self.damping_offset_out_kpa.clone()),
+            "damping_slope_out" => Vector(self.damping_slope_out.clone()),
+            "damping_deadband_ml_s" => Scalar(self.damping_deadband_ml_s),
             _ => return None,
         })
     }
@@ -335,6 +471,23 @@ impl ControllerConfig {
             ("overrun_fault_streak", Int(x)) => self.overrun_fault_streak = whole(name, x)?,
             ("telemetry_capacity", Int(x)) => self.telemetry_capacity = whole(name, x)?,
             ("spin_us", Int(x)) => self.spin_us = whole(name, x)?,
+            ("estimator", FieldValue::Name(x)) => {
+                self.estimator = Estimator::from_name(&x).ok_or_else(|| {
+                    ConfigError::new(
+                        name,
+                        format!("must be one of {}; got {x:?}", Estimator::NAMES.join(", ")),
+                    )
+                })?
+            }
+            ("comp_knot0_ml", Scalar(x)) => self.comp_knot0_ml = x,
+            ("comp_knot_step_ml", Scalar(x)) => self.comp_knot_step_ml = x,
+            ("pv_residual_kpa", Matrix(x)) => self.pv_residual_kpa = x,
+            ("a_scale", Matrix(x)) => self.a_scale = x,
+            ("damping_offset_in_kpa", Vector(x)) => self.damping_offset_in_kpa = x,
+            ("damping_slope_in", Vector(x)) => self.damping_slope_in = x,
+            ("damping_offset_out_kpa", Vector(x)) => self.damping_offset_out_kpa = x,
+            ("damping_slope_out", Vector(x)) => self.damping_slope_out = x,
+            ("damping_deadband_ml_s", Scalar(x)) => self.damping_deadband_ml_s = x,
             (name, _) => {
                 return Err(match Self::field(name) {
                     Some(spec) => ConfigError::new(name, format!("must be a {}", spec.kind.name())),
@@ -436,6 +589,19 @@ impl ControllerConfig {
             overrun_fault_streak: 0,
             telemetry_capacity: 1 << 16,
             spin_us: 0,
+            estimator: Estimator::Paper,
+            // Identity tables: the compensated estimator without a calibration of its own is the
+            // paper's with the piecewise damping.
+            comp_knot0_ml: 0.5,
+            comp_knot_step_ml: 0.5,
+            pv_residual_kpa: DMatrix::zeros(1, 2),
+            a_scale: DMatrix::from_element(1, 2, 1.0),
+            // The paper's own piecewise law (its eq. for D_V), which it then linearised.
+            damping_offset_in_kpa: DVector::from_element(1, 13.10),
+            damping_slope_in: DVector::from_element(1, 1.66),
+            damping_offset_out_kpa: DVector::from_element(1, 16.82),
+            damping_slope_out: DVector::from_element(1, 3.00),
+            damping_deadband_ml_s: 0.1,
         }
     }
 
@@ -511,6 +677,7 @@ impl ControllerConfig {
                 "must be >= 16 records",
             ));
         }
+        self.validate_compensation(n)?;
         let period_us = 1e6 / self.rate_hz;
         if f64::from(self.spin_us) >= period_us {
             return Err(ConfigError::new(
@@ -519,6 +686,71 @@ impl ControllerConfig {
             ));
         }
         Ok(())
+    }
+}
+
+impl ControllerConfig {
+    /// The compensated estimator's rules (checked whichever estimator runs, so a configuration
+    /// can be switched to it later without surprises).
+    fn validate_compensation(&self, n: usize) -> Result<(), ConfigError> {
+        finite_all("comp_knot0_ml", [self.comp_knot0_ml].iter())?;
+        positive("comp_knot_step_ml", self.comp_knot_step_ml)?;
+        let knots = self.pv_residual_kpa.ncols();
+        for (name, t) in [
+            ("pv_residual_kpa", &self.pv_residual_kpa),
+            ("a_scale", &self.a_scale),
+        ] {
+            if t.nrows() != n && t.nrows() != 1 {
+                return Err(ConfigError::new(
+                    name,
+                    format!("must have n = {n} rows or 1 for all; got {}", t.nrows()),
+                ));
+            }
+            if t.ncols() < 2 || t.ncols() != knots {
+                return Err(ConfigError::new(
+                    name,
+                    format!(
+                        "must have 2 or more knot columns, as many as pv_residual_kpa ({knots}); \
+                         got {}",
+                        t.ncols()
+                    ),
+                ));
+            }
+            finite_all(name, t.iter())?;
+        }
+        if self.a_scale.iter().any(|&x| x <= 0.0) {
+            return Err(ConfigError::new(
+                "a_scale",
+                "every entry must be > 0 (a transmission that vanishes or flips is not a force)",
+            ));
+        }
+        for (name, v) in [
+            ("damping_offset_in_kpa", &self.damping_offset_in_kpa),
+            ("damping_slope_in", &self.damping_slope_in),
+            ("damping_offset_out_kpa", &self.damping_offset_out_kpa),
+            ("damping_slope_out", &self.damping_slope_out),
+        ] {
+            if v.len() != n && v.len() != 1 {
+                return Err(ConfigError::new(
+                    name,
+                    format!("must hold n = {n} values or 1 for all; got {}", v.len()),
+                ));
+            }
+            finite_all(name, v.iter())?;
+            if v.iter().any(|&x| x < 0.0) {
+                return Err(ConfigError::new(name, "must be >= 0"));
+            }
+        }
+        positive("damping_deadband_ml_s", self.damping_deadband_ml_s)
+    }
+}
+
+/// Element i of a per-actuator vector that may hold one value for all.
+pub fn each(v: &DVector<f64>, i: usize) -> f64 {
+    if v.len() == 1 {
+        v[0]
+    } else {
+        v[i]
     }
 }
 
@@ -703,6 +935,16 @@ mod tests {
             overrun_fault_streak: 4,
             telemetry_capacity: 77,
             spin_us: 33,
+            estimator: Estimator::Compensated,
+            comp_knot0_ml: 1.0,
+            comp_knot_step_ml: 0.25,
+            pv_residual_kpa: DMatrix::from_element(2, 3, -1.5),
+            a_scale: DMatrix::from_element(2, 3, 1.1),
+            damping_offset_in_kpa: DVector::from_element(2, 1.0),
+            damping_slope_in: DVector::from_element(2, 2.0),
+            damping_offset_out_kpa: DVector::from_element(2, 3.0),
+            damping_slope_out: DVector::from_element(2, 4.0),
+            damping_deadband_ml_s: 0.2,
         }
     }
 
@@ -725,6 +967,7 @@ mod tests {
                     | (FieldValue::Int(_), ValueKind::Int)
                     | (FieldValue::Vector(_), ValueKind::Vector(_))
                     | (FieldValue::Matrix(_), ValueKind::Matrix(..))
+                    | (FieldValue::Name(_), ValueKind::Choice(_))
             );
             assert!(kind_matches, "{} is not a {}", spec.name, spec.kind.name());
             assert_ne!(copy.get(spec.name), Some(value.clone()), "{}", spec.name);

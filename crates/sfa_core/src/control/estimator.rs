@@ -4,9 +4,33 @@
 //!   f_act  = a P_ext                           (actuator-space force, N)
 //!   f_cart = H f_act                           (Cartesian force, N)
 //!
+//! The compensated estimator (`Estimator::Compensated`) keeps that structure and adds what the
+//! paper's linear model leaves out, each as a term calibration fits from what a lab measures:
+//!
+//!   P_ext_i = P_i - (K_V V)_i - P_0,i - R_i(V_i) - P_d,i(q_i)
+//!   f_act_i = a S_i(V_i) P_ext_i
+//!
+//! with R (`pv_residual_kpa`) what the free P(V) has beyond the linear law and S (`a_scale`)
+//! the transmission relative to `a`, both tables over volume knots (linear between them, held
+//! beyond the ends), and P_d the paper's piecewise damping law (offset + slope per direction,
+//! ramping through zero inside a deadband) instead of its linearisation D_V q.
+//!
 //! Each step is a pure, allocation-free function writing into a caller's buffer.
 
 use nalgebra::{DMatrix, DVector};
+
+use crate::control::config::{each, ControllerConfig};
+
+/// Row `row` of a knot table (or its only row) at volume `v_ml`: linear between the knots
+/// `knot0_ml + k step_ml`, held at the end values beyond them.
+pub fn table_at(table: &DMatrix<f64>, row: usize, knot0_ml: f64, step_ml: f64, v_ml: f64) -> f64 {
+    let row = if table.nrows() == 1 { 0 } else { row };
+    let last = table.ncols() - 1;
+    let x = ((v_ml - knot0_ml) / step_ml).clamp(0.0, last as f64);
+    let k = (x.floor() as usize).min(last - 1);
+    let w = x - k as f64;
+    table[(row, k)] * (1.0 - w) + table[(row, k + 1)] * w
+}
 
 /// P_ext = P - K_V V - D_V q - P_0, written into `out`.
 pub fn external_pressure(
@@ -35,9 +59,149 @@ pub fn cartesian_force(h: &DMatrix<f64>, force_act_n: &DVector<f64>, out: &mut D
     out.gemv(1.0, h, force_act_n, 0.0);
 }
 
+/// The paper's piecewise line damping at flow q (kPa): `offset_in + slope_in q` while
+/// inflating beyond the deadband, `-offset_out + slope_out q` while deflating beyond it, and a
+/// straight ramp between the two ends inside it (the paper's law steps at zero flow, which
+/// would make a loop chatter on noise).
+pub fn piecewise_damping(
+    q_ml_s: f64,
+    offset_in_kpa: f64,
+    slope_in: f64,
+    offset_out_kpa: f64,
+    slope_out: f64,
+    deadband_ml_s: f64,
+) -> f64 {
+    if q_ml_s >= deadband_ml_s {
+        offset_in_kpa + slope_in * q_ml_s
+    } else if q_ml_s <= -deadband_ml_s {
+        -offset_out_kpa + slope_out * q_ml_s
+    } else if q_ml_s >= 0.0 {
+        q_ml_s / deadband_ml_s * (offset_in_kpa + slope_in * deadband_ml_s)
+    } else {
+        -q_ml_s / deadband_ml_s * (-offset_out_kpa - slope_out * deadband_ml_s)
+    }
+}
+
+/// The compensated P_ext (see the module doc), written into `out`.
+pub fn external_pressure_compensated(
+    cfg: &ControllerConfig,
+    pressure_kpa: &DVector<f64>,
+    volume_ml: &DVector<f64>,
+    flow_ml_s: &DVector<f64>,
+    out: &mut DVector<f64>,
+) {
+    out.copy_from(pressure_kpa);
+    out.gemv(-1.0, &cfg.k_v, volume_ml, 1.0);
+    out.axpy(-1.0, &cfg.p0, 1.0);
+    for i in 0..out.len() {
+        let nonlinear = table_at(
+            &cfg.pv_residual_kpa,
+            i,
+            cfg.comp_knot0_ml,
+            cfg.comp_knot_step_ml,
+            volume_ml[i],
+        );
+        let damping = piecewise_damping(
+            flow_ml_s[i],
+            each(&cfg.damping_offset_in_kpa, i),
+            each(&cfg.damping_slope_in, i),
+            each(&cfg.damping_offset_out_kpa, i),
+            each(&cfg.damping_slope_out, i),
+            cfg.damping_deadband_ml_s,
+        );
+        out[i] -= nonlinear + damping;
+    }
+}
+
+/// The compensated f_act = a(V) P_ext per actuator, written into `out`.
+pub fn actuator_force_compensated(
+    cfg: &ControllerConfig,
+    p_ext_kpa: &DVector<f64>,
+    volume_ml: &DVector<f64>,
+    out: &mut DVector<f64>,
+) {
+    for i in 0..out.len() {
+        let scale = table_at(
+            &cfg.a_scale,
+            i,
+            cfg.comp_knot0_ml,
+            cfg.comp_knot_step_ml,
+            volume_ml[i],
+        );
+        out[i] = cfg.a * scale * p_ext_kpa[i];
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn piecewise_damping_is_the_paper_law_beyond_the_deadband_and_continuous_inside() {
+        let law = |q| piecewise_damping(q, 13.1, 1.66, 16.82, 3.0, 0.1);
+        assert!((law(2.0) - (13.1 + 3.32)).abs() < 1e-12);
+        assert!((law(-2.0) - (-16.82 - 6.0)).abs() < 1e-12);
+        assert_eq!(law(0.0), 0.0);
+        // continuous at the deadband's ends
+        assert!((law(0.1 - 1e-12) - law(0.1)).abs() < 1e-9);
+        assert!((law(-0.1 + 1e-12) - law(-0.1)).abs() < 1e-9);
+        assert!(law(0.05) > 0.0 && law(-0.05) < 0.0);
+    }
+
+    #[test]
+    fn compensated_with_no_terms_and_linear_damping_zeroed_is_the_paper_law_less_p_d() {
+        let mut cfg = ControllerConfig::see_paper();
+        cfg.damping_offset_in_kpa = DVector::zeros(1);
+        cfg.damping_slope_in = DVector::from_element(1, 4.46);
+        cfg.damping_offset_out_kpa = DVector::zeros(1);
+        cfg.damping_slope_out = DVector::from_element(1, 4.46);
+        let p = DVector::from_vec(vec![200.0, 150.0, 180.0]);
+        let v = DVector::from_vec(vec![3.1, 2.9, 3.4]);
+        let q = DVector::from_vec(vec![1.0, -0.5, 0.3]);
+        let (mut paper, mut comp) = (DVector::zeros(3), DVector::zeros(3));
+        external_pressure(&p, &v, &q, &cfg.k_v, &cfg.d_v, &cfg.p0, &mut paper);
+        external_pressure_compensated(&cfg, &p, &v, &q, &mut comp);
+        assert!((paper - &comp).norm() < 1e-12, "{comp}");
+        let (mut fa, mut fc) = (DVector::zeros(3), DVector::zeros(3));
+        actuator_force(&comp, cfg.a, &mut fa);
+        actuator_force_compensated(&cfg, &comp, &v, &mut fc);
+        assert!((fa - fc).norm() < 1e-12);
+    }
+
+    #[test]
+    fn tables_interpolate_between_knots_and_hold_beyond() {
+        let t = DMatrix::from_row_slice(2, 3, &[0.0, 10.0, 4.0, 1.0, 2.0, 3.0]);
+        assert_eq!(table_at(&t, 0, 1.0, 2.0, 2.0), 5.0);
+        assert_eq!(table_at(&t, 0, 1.0, 2.0, 4.0), 7.0);
+        assert_eq!(table_at(&t, 0, 1.0, 2.0, -3.0), 0.0);
+        assert_eq!(table_at(&t, 0, 1.0, 2.0, 99.0), 4.0);
+        assert_eq!(table_at(&t, 1, 1.0, 2.0, 5.0), 3.0);
+        let one = DMatrix::from_row_slice(1, 2, &[1.0, 3.0]);
+        assert_eq!(
+            table_at(&one, 2, 0.0, 1.0, 0.5),
+            2.0,
+            "one row serves every actuator"
+        );
+    }
+
+    #[test]
+    fn compensated_terms_by_hand() {
+        let mut cfg = ControllerConfig::sfa_paper();
+        cfg.comp_knot0_ml = 3.0;
+        cfg.comp_knot_step_ml = 2.0;
+        cfg.pv_residual_kpa = DMatrix::from_row_slice(1, 2, &[-2.0, 2.0]);
+        cfg.a_scale = DMatrix::from_row_slice(1, 2, &[1.0, 0.9]);
+        let p = DVector::from_element(1, 200.0);
+        let v = DVector::from_element(1, 4.0);
+        let q = DVector::from_element(1, 0.0);
+        let mut out = DVector::zeros(1);
+        external_pressure_compensated(&cfg, &p, &v, &q, &mut out);
+        // 200 - 44 * 4 - 0 - 0 (halfway between the knots) - 0
+        assert!((out[0] - 24.0).abs() < 1e-12, "{out}");
+        let mut f = DVector::zeros(1);
+        actuator_force_compensated(&cfg, &out, &v, &mut f);
+        assert!((f[0] - 24.0 / 48.5 * 0.95).abs() < 1e-12);
+    }
 
     #[test]
     fn external_pressure_by_hand() {

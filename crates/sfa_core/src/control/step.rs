@@ -5,8 +5,12 @@
 
 use nalgebra::{DMatrix, DVector};
 
+use crate::control::config::Estimator;
 use crate::control::config::{pseudo_inverse, ControllerConfig};
-use crate::control::estimator::{actuator_force, cartesian_force, external_pressure};
+use crate::control::estimator::{
+    actuator_force, actuator_force_compensated, cartesian_force, external_pressure,
+    external_pressure_compensated,
+};
 use crate::control::filter::{ema_alpha, ema_update};
 use crate::control::pid::{Gains, Pid};
 use crate::control::{Fault, Mode};
@@ -196,16 +200,35 @@ impl ControlStep {
             self.latch(Fault::UnderPressure);
         }
 
-        external_pressure(
-            &self.pressure,
-            &self.volume,
-            &self.flow,
-            &self.cfg.k_v,
-            &self.cfg.d_v,
-            &self.cfg.p0,
-            &mut self.p_ext,
-        );
-        actuator_force(&self.p_ext, self.cfg.a, &mut self.force_act);
+        match self.cfg.estimator {
+            Estimator::Paper => {
+                external_pressure(
+                    &self.pressure,
+                    &self.volume,
+                    &self.flow,
+                    &self.cfg.k_v,
+                    &self.cfg.d_v,
+                    &self.cfg.p0,
+                    &mut self.p_ext,
+                );
+                actuator_force(&self.p_ext, self.cfg.a, &mut self.force_act);
+            }
+            Estimator::Compensated => {
+                external_pressure_compensated(
+                    &self.cfg,
+                    &self.pressure,
+                    &self.volume,
+                    &self.flow,
+                    &mut self.p_ext,
+                );
+                actuator_force_compensated(
+                    &self.cfg,
+                    &self.p_ext,
+                    &self.volume,
+                    &mut self.force_act,
+                );
+            }
+        }
         cartesian_force(&self.cfg.h, &self.force_act, &mut self.force);
 
         tick_flags |= self.command();

@@ -1,0 +1,137 @@
+"""The compensated estimator (issue 12, in part): the configuration's choice and tables, the
+calibration stage that fits them from what a lab measures, and what each compensation does on
+the simulated robot, judged by its true force."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+import softforce as sf
+from softforce import calibration as cal
+from softforce.experiments.protocols import (
+    flatten_steps,
+    quasi_static_sensing,
+    see_tables,
+    sfa_table,
+    step_cells,
+)
+
+
+@functools.cache
+def calibrated(kind: str) -> sf.ControllerConfig:
+    """The paper's configuration with the default robot's own calibration applied."""
+    with sf.Controller(sf.ControllerConfig.paper(kind), sf.SimPlant(kind, 1)) as ctl:
+        c = cal.calibrate(ctl, seed=1)
+    return c.apply(sf.ControllerConfig.paper(kind))
+
+
+def with_only(cfg: sf.ControllerConfig, part: str) -> sf.ControllerConfig:
+    """``cfg`` running the compensated estimator with only ``part`` of it ("a", "pv",
+    "damping" or "all"); the rest as the paper's (identity tables, linear D_V)."""
+    out = cfg.copy()
+    out.estimator = "compensated"
+    d_v = np.diag(np.asarray(cfg.d_v, dtype=float)).tolist()
+    if part not in ("damping", "all"):
+        out.damping_offset_in_kpa, out.damping_offset_out_kpa = [0.0], [0.0]
+        out.damping_slope_in, out.damping_slope_out = d_v, d_v
+    shape = np.asarray(cfg.a_scale, dtype=float).shape  # both tables share the knots
+    if part not in ("a", "all"):
+        out.a_scale = np.ones(shape).tolist()
+    if part not in ("pv", "all"):
+        out.pv_residual_kpa = np.zeros(shape).tolist()
+    return out.validate()
+
+
+def step_error(cfg: sf.ControllerConfig, kind: str, axis: str = "z") -> float:
+    with sf.Controller(cfg, sf.SimPlant(kind, 1)) as ctl:
+        table = sfa_table(ctl) if kind == "sfa" else see_tables(ctl)
+    cells = [c for c in step_cells([flatten_steps(table)]) if c.axis == axis]
+    return float(np.mean([e for c in cells for e in c.errors_n]))
+
+
+def test_the_estimator_is_a_named_choice():
+    cfg = sf.ControllerConfig.see_paper()
+    assert cfg.estimator == "paper"
+    cfg.estimator = "compensated"
+    cfg.validate()
+    cfg.estimator = "linear"
+    with pytest.raises(sf.ConfigError) as e:
+        cfg.validate()
+    assert e.value.field == "estimator" and "paper, compensated" in str(e.value)
+
+
+def test_bad_tables_are_refused_naming_the_field():
+    cfg = sf.ControllerConfig.sfa_paper()
+    cfg.a_scale = [[1.0, 0.0]]
+    with pytest.raises(sf.ConfigError) as e:
+        cfg.validate()
+    assert e.value.field == "a_scale"
+    cfg = sf.ControllerConfig.sfa_paper()
+    cfg.a_scale = [[1.0, 1.0, 1.0]]
+    with pytest.raises(sf.ConfigError) as e:
+        cfg.validate()
+    assert e.value.field == "a_scale" and "knot" in str(e.value)
+
+
+def test_the_compensation_round_trips_through_toml_and_old_files_still_load(tmp_path):
+    with sf.Controller(sf.ControllerConfig.sfa_paper(), sf.SimPlant.sfa(seed=1)) as ctl:
+        c = cal.calibrate(ctl, seed=1)
+    assert c.a_scale.shape == (1, 10) and c.pv_residual_kpa.shape == (1, 10)
+    path = c.to_toml(tmp_path / "c.toml")
+    assert cal.Calibration.from_toml(path) == c
+    # a calibration written before the compensation existed: identity tables
+    text = path.read_text()
+    start = text.index("[compensation]")
+    old = tmp_path / "old.toml"
+    old.write_text(text[:start] + text[text.index("[metadata]") :])
+    legacy = cal.Calibration.from_toml(old)
+    np.testing.assert_array_equal(legacy.a_scale, np.ones((1, 2)))
+    legacy.apply(sf.ControllerConfig.sfa_paper())
+
+
+def test_the_fitted_transmission_table_follows_the_folds_and_the_swelling():
+    """Measured from load steps, not read from the simulator: the table rises from the folds'
+    region (well under 1 at 0.5 ml) through ~1 in the fitted range to above 1 at 5 ml."""
+    table = np.asarray(calibrated("sfa").a_scale, dtype=float)[0]
+    assert table[0] < 0.8 and abs(table[4] - 1.0) < 0.05 and table[-1] > 1.05
+    assert np.all(np.diff(table) > 0)
+
+
+def test_the_transmission_table_alone_halves_the_sfa_step_error():
+    """Table II on the calibrated default SFA: the paper's estimator against the compensated
+    one with only a(V) on (the error it addresses: the transmission changing with inflation)."""
+    cfg = calibrated("sfa")
+    paper = step_error(cfg, "sfa")
+    compensated = step_error(with_only(cfg, "a"), "sfa")
+    assert compensated <= 0.55 * paper, (compensated, paper)
+
+
+def test_compensation_halves_quasi_static_sensing_with_load():
+    """Quasi-static sensing on the calibrated default SFA, overall and at 6 N."""
+    cfg = calibrated("sfa")
+    result = {}
+    for name, c in (("paper", cfg), ("compensated", with_only(cfg, "all"))):
+        with sf.Controller(c, sf.SimPlant.sfa(seed=1)) as ctl:
+            result[name] = quasi_static_sensing(ctl, poses=60, seed=1)
+    paper, comp = result["paper"], result["compensated"]
+    assert comp.error_n.mean() <= 0.5 * paper.error_n.mean()
+    assert comp.by("load_n")[6.0][0] <= 0.5 * paper.by("load_n")[6.0][0]
+
+
+def test_the_transmission_table_takes_the_growth_out_of_the_z_error():
+    """SEE z steps: with a(V) the error no longer grows with the demand (15 N against 0 N)."""
+    cfg = calibrated("see")
+
+    def growth(c: sf.ControllerConfig) -> float:
+        with sf.Controller(c, sf.SimPlant.see(seed=1)) as ctl:
+            cells = [c for c in step_cells([flatten_steps(see_tables(ctl))]) if c.axis == "z"]
+        err = {
+            d: np.mean([e for c in cells if c.demand_n == d for e in c.errors_n])
+            for d in (0.0, 15.0)
+        }
+        return float(err[15.0] - err[0.0])
+
+    assert abs(growth(with_only(cfg, "a"))) <= 0.5 * growth(cfg)
