@@ -29,18 +29,19 @@ def calibrated(kind: str) -> sf.ControllerConfig:
 
 
 def with_only(cfg: sf.ControllerConfig, part: str) -> sf.ControllerConfig:
-    """``cfg`` running the compensated estimator with only ``part`` of it ("a", "pv",
-    "damping" or "all"); the rest as the paper's (identity tables, linear D_V)."""
+    """``cfg`` running the compensated estimator with only ``part`` of it: "a" (the a(V)
+    table), "pv" (the P(V) table), "ha" (the volume-dependent H a), "damping" (the piecewise
+    law) or "tables" (P(V) and H a: the default compensated estimator, linear damping); the
+    rest as the paper's."""
     out = cfg.copy()
     out.estimator = "compensated"
-    d_v = np.diag(np.asarray(cfg.d_v, dtype=float)).tolist()
-    if part not in ("damping", "all"):
-        out.damping_offset_in_kpa, out.damping_offset_out_kpa = [0.0], [0.0]
-        out.damping_slope_in, out.damping_slope_out = d_v, d_v
+    out.damping_law = "piecewise" if part == "damping" else "linear"
+    if part not in ("ha", "tables"):
+        out.ha_table = []
     shape = np.asarray(cfg.a_scale, dtype=float).shape  # both tables share the knots
-    if part not in ("a", "all"):
+    if part != "a":
         out.a_scale = np.ones(shape).tolist()
-    if part not in ("pv", "all"):
+    if part not in ("pv", "tables"):
         out.pv_residual_kpa = np.zeros(shape).tolist()
     return out.validate()
 
@@ -113,7 +114,7 @@ def test_compensation_halves_quasi_static_sensing_with_load():
     """Quasi-static sensing on the calibrated default SFA, overall and at 6 N."""
     cfg = calibrated("sfa")
     result = {}
-    for name, c in (("paper", cfg), ("compensated", with_only(cfg, "all"))):
+    for name, c in (("paper", cfg), ("compensated", with_only(cfg, "tables"))):
         with sf.Controller(c, sf.SimPlant.sfa(seed=1)) as ctl:
             result[name] = quasi_static_sensing(ctl, poses=60, seed=1)
     paper, comp = result["paper"], result["compensated"]
@@ -135,3 +136,36 @@ def test_the_transmission_table_takes_the_growth_out_of_the_z_error():
         return float(err[15.0] - err[0.0])
 
     assert abs(growth(with_only(cfg, "a"))) <= 0.5 * growth(cfg)
+
+
+def test_the_volume_dependent_h_a_halves_the_see_z_error_and_its_growth():
+    """Tables V on the calibrated default SEE: each actuator's force per kPa as a function of
+    its own volume (axes and transmission both) against the fixed H a."""
+    cfg = calibrated("see")
+    assert np.asarray(cfg.ha_table).shape == (9, 10)
+    paper = step_error(cfg, "see", "z")
+    compensated = step_error(with_only(cfg, "tables"), "see", "z")
+    assert compensated <= 0.6 * paper, (compensated, paper)
+
+
+def free_motion_error(cfg: sf.ControllerConfig, flow_ml_s: float) -> float:
+    """|estimate| while the free SFA inflates at a constant flow (no load: the true force is 0),
+    the last half of a 2.5 -> 3.5 ml run."""
+    with sf.Controller(cfg, sf.SimPlant.sfa(seed=1)) as ctl:
+        ctl.set_volume([2.5])
+        ctl.run_for(5.0)
+        ctl.telemetry()
+        ctl.set_flow([flow_ml_s])
+        ctl.run_for(1.0 / flow_ml_s)
+        tel = ctl.telemetry()
+    half = tel[len(tel) // 2 :]
+    return float(np.abs(half["force_n"][:, 0] - half["force_true_n"][:, 0]).mean())
+
+
+def test_the_piecewise_damping_shrinks_the_error_while_the_actuator_moves():
+    """At 0.5 ml/s the line's damping (13-14 kPa) is far from the linear D_V q (3 kPa): the
+    paper's piecewise law, fitted by the calibration, takes most of that error out."""
+    cfg = calibrated("sfa")
+    linear = free_motion_error(with_only(cfg, "a"), 0.5)
+    piecewise = free_motion_error(with_only(cfg, "damping"), 0.5)
+    assert piecewise <= 0.5 * linear, (piecewise, linear)

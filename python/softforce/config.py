@@ -78,6 +78,9 @@ class ControllerConfig:
             try:
                 if kind == "matrix":
                     array = np.asarray(value, dtype=float)
+                    if array.size == 0:  # a table with no rows (ha_table unused)
+                        out[name] = []
+                        continue
                     if array.ndim != 2:
                         raise _config_error(name, f"must be a 2-D array; got {array.ndim}-D")
                     out[name] = array.tolist()

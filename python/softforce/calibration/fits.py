@@ -508,9 +508,12 @@ class CompensationFit:
     step_ml: float
     pv_residual_kpa: np.ndarray  # n x knots
     a_scale: np.ndarray  # n x knots
+    ha_table: np.ndarray  # m n x knots (N/kPa): row i m + r = axis r of actuator i
     pv_rms_kpa: float  # of the sweep's residual after the table (before: pv_rms_linear_kpa)
     pv_rms_linear_kpa: float
     a_rms: float  # relative, of the load steps' transmission after the table
+    ha_rms_n: float  # of the load steps' Cartesian force after ha_table
+    ha_rms_fixed_n: float  # the same with the fixed H a (what ha_table improves on)
 
 
 def hat_basis(v_ml: np.ndarray, knot0_ml: float, step_ml: float, knots: int) -> np.ndarray:
@@ -586,12 +589,50 @@ def fit_compensation(
         raise _config_error(
             "force_ref_n", "the loads do not excite every actuator: the transmission table fails"
         )
+    ha_table, ha_rms, ha_rms_fixed = _fit_force_table(
+        steps, h * a, knot0_ml, step_ml, knots, smooth
+    )
     return CompensationFit(
         knot0_ml=float(knot0_ml),
         step_ml=float(step_ml),
         pv_residual_kpa=table_p,
         a_scale=table_a,
+        ha_table=ha_table,
         pv_rms_kpa=float(np.sqrt(np.mean(after**2))),
         pv_rms_linear_kpa=float(np.sqrt(np.mean(residual**2))),
         a_rms=float(np.sqrt(np.mean(np.square(err)))),
+        ha_rms_n=ha_rms,
+        ha_rms_fixed_n=ha_rms_fixed,
     )
+
+
+def _fit_force_table(
+    steps: LoadSteps, ha: np.ndarray, knot0_ml: float, step_ml: float, knots: int, smooth: float
+) -> tuple[np.ndarray, float, float]:
+    """Each actuator's Cartesian force per kPa as a function of its own volume: for each axis,
+    least squares of the load steps' reference force on sum_i G_i(V_i) P_ext_i over the knot
+    values of every G_i, with a second-difference penalty along each actuator's knots and a
+    weak pull towards the fixed H a (knots without data follow it)."""
+    vol, p_ext, f_ref = steps.volume_ml, steps.p_ext_kpa, steps.force_ref_n
+    n, m = vol.shape[1], f_ref.shape[1]
+    scale = float(np.sqrt(np.mean(p_ext**2))) or 1.0
+    design = np.hstack(
+        [hat_basis(vol[:, i], knot0_ml, step_ml, knots) * p_ext[:, i][:, None] for i in range(n)]
+    )
+    d2 = np.diff(np.eye(knots), n=2, axis=0)
+    penalty = np.kron(np.eye(n), d2) * smooth * scale
+    prior = np.eye(n * knots) * 0.01 * scale
+    table = np.zeros((m * n, knots))
+    fitted = np.zeros_like(f_ref)
+    for r in range(m):
+        target_prior = np.repeat(ha[r], knots) * 0.01 * scale
+        a = np.vstack([design, penalty, prior])
+        b = np.concatenate([f_ref[:, r], np.zeros(penalty.shape[0]), target_prior])
+        g = np.linalg.lstsq(a, b, rcond=None)[0].reshape(n, knots)
+        for i in range(n):
+            table[i * m + r] = g[i]
+        fitted[:, r] = design @ g.ravel()
+    fixed = p_ext @ ha.T
+    rms = float(np.sqrt(np.mean((f_ref - fitted) ** 2)))
+    rms_fixed = float(np.sqrt(np.mean((f_ref - fixed) ** 2)))
+    return table, rms, rms_fixed

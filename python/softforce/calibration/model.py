@@ -41,6 +41,7 @@ class Calibration:
     comp_knot_step_ml: float = 0.5
     pv_residual_kpa: Any = None  # n x knots (kPa)
     a_scale: Any = None  # n x knots
+    ha_table: Any = None  # m n x knots (N/kPa), or 0 rows: not used
     metadata: dict[str, Any] = field(default_factory=dict)
     fits: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -60,6 +61,10 @@ class Calibration:
             self.pv_residual_kpa = np.zeros((n, 2))
         if self.a_scale is None:
             self.a_scale = np.ones((n, 2))
+        if self.ha_table is None or np.size(self.ha_table) == 0:
+            self.ha_table = np.zeros((0, np.asarray(self.a_scale).shape[1]))
+        else:
+            self.ha_table = _samples(self.ha_table, "ha_table")
         self.pv_residual_kpa = _samples(self.pv_residual_kpa, "pv_residual_kpa")
         self.a_scale = _samples(self.a_scale, "a_scale")
         for key in ("pv_residual_kpa", "a_scale"):
@@ -96,6 +101,7 @@ class Calibration:
         out.damping_deadband_ml_s = self.deadband_ml_s
         out.comp_knot0_ml, out.comp_knot_step_ml = self.comp_knot0_ml, self.comp_knot_step_ml
         out.pv_residual_kpa, out.a_scale = self.pv_residual_kpa.tolist(), self.a_scale.tolist()
+        out.ha_table = self.ha_table.tolist()
         return out.validate()
 
     def to_dict(self) -> dict[str, Any]:
@@ -115,6 +121,7 @@ class Calibration:
                 "knot_step_ml": self.comp_knot_step_ml,
                 "pv_residual_kpa": self.pv_residual_kpa.tolist(),
                 "a_scale": self.a_scale.tolist(),
+                "ha_table": self.ha_table.tolist(),
             },
             "metadata": dict(self.metadata),
         }
@@ -200,6 +207,7 @@ def _compensation_from(section: dict[str, Any] | None) -> dict[str, Any]:
         "comp_knot_step_ml": section["knot_step_ml"],
         "pv_residual_kpa": section["pv_residual_kpa"],
         "a_scale": section["a_scale"],
+        "ha_table": section.get("ha_table"),
     }
 
 

@@ -367,6 +367,8 @@ def calibrate(
             compensation_pv_rms_kpa=comp.pv_rms_kpa,
             compensation_pv_rms_linear_kpa=comp.pv_rms_linear_kpa,
             compensation_a_rms=comp.a_rms,
+            compensation_ha_rms_n=comp.ha_rms_n,
+            compensation_ha_rms_fixed_n=comp.ha_rms_fixed_n,
         )
     return Calibration(
         k_v=stiffness.k_v,
@@ -387,6 +389,7 @@ def calibrate(
                 "comp_knot_step_ml": comp.step_ml,
                 "pv_residual_kpa": comp.pv_residual_kpa,
                 "a_scale": comp.a_scale,
+                "ha_table": comp.ha_table,
             }
         ),
         metadata=metadata,
@@ -445,7 +448,8 @@ def _compensation(
     _say(
         progress,
         f"  P(V) rms {comp.pv_rms_linear_kpa:.2f} -> {comp.pv_rms_kpa:.2f} kPa over "
-        f"{lo:g}-{hi:g} ml, a(V) rms {comp.a_rms:.3f}",
+        f"{lo:g}-{hi:g} ml, a(V) rms {comp.a_rms:.3f}, load force rms {comp.ha_rms_fixed_n:.3f} "
+        f"-> {comp.ha_rms_n:.3f} N with the volume-dependent H a",
     )
     return comp
 

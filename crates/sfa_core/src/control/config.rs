@@ -67,6 +67,13 @@ pub struct ControllerConfig {
     pub comp_knot_step_ml: f64,
     pub pv_residual_kpa: DMatrix<f64>,
     pub a_scale: DMatrix<f64>,
+    /// Where it has rows (m n of them, row `i m + r` = Cartesian axis r of actuator i), each
+    /// actuator's force per kPa of P_ext as a vector over the same knots (N/kPa): H a with the
+    /// axes and the transmission both following the actuator's volume. It then replaces
+    /// `a a_scale` and H in the compensated estimate. 0 rows: not used.
+    pub ha_table: DMatrix<f64>,
+    /// The compensated estimator's damping: the piecewise law below, or the linear D_V q.
+    pub damping_law: DampingLaw,
     /// The piecewise line damping (paper, eq. for D_V): offset and slope per direction beyond
     /// a deadband, in which it ramps linearly through zero.
     pub damping_offset_in_kpa: DVector<f64>,
@@ -84,6 +91,32 @@ pub enum Estimator {
     /// The paper's plus what its linear model leaves out: a nonlinear P(V), a transmission
     /// a(V) that changes with inflation, and the piecewise line damping.
     Compensated,
+}
+
+/// The damping the compensated estimator subtracts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DampingLaw {
+    /// D_V q, as the paper's estimator: at the small flows a PI loop holds at steady state it
+    /// subtracts less than the piecewise law, which steps to its offset within the deadband.
+    Linear,
+    /// The paper's piecewise law with the fitted offsets and slopes.
+    Piecewise,
+}
+
+impl DampingLaw {
+    pub const NAMES: [&'static str; 2] = ["linear", "piecewise"];
+
+    pub fn name(self) -> &'static str {
+        Self::NAMES[self as usize]
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "linear" => Some(Self::Linear),
+            "piecewise" => Some(Self::Piecewise),
+            _ => None,
+        }
+    }
 }
 
 impl Estimator {
@@ -112,6 +145,8 @@ pub enum Dim {
     NOrOne,
     /// Knots of a compensation table (2 or more).
     Knots,
+    /// m n (one row per actuator and Cartesian axis), or none.
+    AxisActuator,
 }
 
 impl Dim {
@@ -121,6 +156,7 @@ impl Dim {
             Dim::M => "m",
             Dim::NOrOne => "n or 1",
             Dim::Knots => "knots",
+            Dim::AxisActuator => "m n or 0",
         }
     }
 }
@@ -225,7 +261,7 @@ impl ControllerConfig {
     /// Every field, in declaration order: the one list (`get`/`set`, the Python binding's dict
     /// conversions and `softforce.ControllerConfig.FIELDS` all follow it).
     pub const FIELDS: &'static [FieldSpec] = {
-        use Dim::{Knots, NOrOne, M, N};
+        use Dim::{AxisActuator, Knots, NOrOne, M, N};
         use ValueKind::{Int, Matrix, Scalar, Vector};
         &[
             field("rate_hz", Scalar, "Hz", "loop rate", ""),
@@ -363,6 +399,20 @@ impl ControllerConfig {
                 "compensated",
             ),
             field(
+                "ha_table",
+                Matrix(AxisActuator, Knots),
+                "N/kPa",
+                "each actuator's Cartesian force per kPa at each knot",
+                "compensated; 0 rows: a a_scale and H",
+            ),
+            field(
+                "damping_law",
+                ValueKind::Choice(&DampingLaw::NAMES),
+                "",
+                "damping the compensated estimator subtracts",
+                "compensated; linear: D_V q",
+            ),
+            field(
                 "damping_offset_in_kpa",
                 Vector(NOrOne),
                 "kPa",
@@ -435,6 +485,8 @@ impl ControllerConfig {
             "comp_knot_step_ml" => Scalar(self.comp_knot_step_ml),
             "pv_residual_kpa" => Matrix(self.pv_residual_kpa.clone()),
             "a_scale" => Matrix(self.a_scale.clone()),
+            "ha_table" => Matrix(self.ha_table.clone()),
+            "damping_law" => FieldValue::Name(self.damping_law.name().to_string()),
             "damping_offset_in_kpa" => Vector(self.damping_offset_in_kpa.clone()),
             "damping_slope_in" => Vector(self.damping_slope_in.clone()),
             "damping_offset_out_kpa" => Vector(self.damping_offset_out_kpa.clone()),
@@ -483,6 +535,15 @@ impl ControllerConfig {
             ("comp_knot_step_ml", Scalar(x)) => self.comp_knot_step_ml = x,
             ("pv_residual_kpa", Matrix(x)) => self.pv_residual_kpa = x,
             ("a_scale", Matrix(x)) => self.a_scale = x,
+            ("ha_table", Matrix(x)) => self.ha_table = x,
+            ("damping_law", FieldValue::Name(x)) => {
+                self.damping_law = DampingLaw::from_name(&x).ok_or_else(|| {
+                    ConfigError::new(
+                        name,
+                        format!("must be one of {}; got {x:?}", DampingLaw::NAMES.join(", ")),
+                    )
+                })?
+            }
             ("damping_offset_in_kpa", Vector(x)) => self.damping_offset_in_kpa = x,
             ("damping_slope_in", Vector(x)) => self.damping_slope_in = x,
             ("damping_offset_out_kpa", Vector(x)) => self.damping_offset_out_kpa = x,
@@ -596,6 +657,8 @@ impl ControllerConfig {
             comp_knot_step_ml: 0.5,
             pv_residual_kpa: DMatrix::zeros(1, 2),
             a_scale: DMatrix::from_element(1, 2, 1.0),
+            ha_table: DMatrix::zeros(0, 2),
+            damping_law: DampingLaw::Linear,
             // The paper's own piecewise law (its eq. for D_V), which it then linearised.
             damping_offset_in_kpa: DVector::from_element(1, 13.10),
             damping_slope_in: DVector::from_element(1, 1.66),
@@ -718,6 +781,20 @@ impl ControllerConfig {
             }
             finite_all(name, t.iter())?;
         }
+        let m = self.m();
+        let rows = self.ha_table.nrows();
+        if rows != 0 && (rows != m * n || self.ha_table.ncols() != knots) {
+            return Err(ConfigError::new(
+                "ha_table",
+                format!(
+                    "must have m n = {} rows (or none) and as many knot columns as \
+                     pv_residual_kpa ({knots}); got {rows} x {}",
+                    m * n,
+                    self.ha_table.ncols()
+                ),
+            ));
+        }
+        finite_all("ha_table", self.ha_table.iter())?;
         if self.a_scale.iter().any(|&x| x <= 0.0) {
             return Err(ConfigError::new(
                 "a_scale",
@@ -940,6 +1017,8 @@ mod tests {
             comp_knot_step_ml: 0.25,
             pv_residual_kpa: DMatrix::from_element(2, 3, -1.5),
             a_scale: DMatrix::from_element(2, 3, 1.1),
+            ha_table: DMatrix::from_element(2, 3, 0.02),
+            damping_law: DampingLaw::Piecewise,
             damping_offset_in_kpa: DVector::from_element(2, 1.0),
             damping_slope_in: DVector::from_element(2, 2.0),
             damping_offset_out_kpa: DVector::from_element(2, 3.0),

@@ -12,14 +12,16 @@
 //!
 //! with R (`pv_residual_kpa`) what the free P(V) has beyond the linear law and S (`a_scale`)
 //! the transmission relative to `a`, both tables over volume knots (linear between them, held
-//! beyond the ends), and P_d the paper's piecewise damping law (offset + slope per direction,
-//! ramping through zero inside a deadband) instead of its linearisation D_V q.
+//! beyond the ends), and P_d either D_V q (`damping_law = linear`) or the paper's piecewise
+//! law (offset + slope per direction, ramping through zero inside a deadband). Where
+//! `ha_table` has rows, `H a S_i(V_i)` is replaced by each actuator's force per kPa as a
+//! function of its own volume: `f = sum_i G_i(V_i) P_ext_i` (the axes follow the volume too).
 //!
 //! Each step is a pure, allocation-free function writing into a caller's buffer.
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::control::config::{each, ControllerConfig};
+use crate::control::config::{each, ControllerConfig, DampingLaw};
 
 /// Row `row` of a knot table (or its only row) at volume `v_ml`: linear between the knots
 /// `knot0_ml + k step_ml`, held at the end values beyond them.
@@ -93,6 +95,9 @@ pub fn external_pressure_compensated(
     out.copy_from(pressure_kpa);
     out.gemv(-1.0, &cfg.k_v, volume_ml, 1.0);
     out.axpy(-1.0, &cfg.p0, 1.0);
+    if cfg.damping_law == DampingLaw::Linear {
+        out.gemv(-1.0, &cfg.d_v, flow_ml_s, 1.0);
+    }
     for i in 0..out.len() {
         let nonlinear = table_at(
             &cfg.pv_residual_kpa,
@@ -101,14 +106,17 @@ pub fn external_pressure_compensated(
             cfg.comp_knot_step_ml,
             volume_ml[i],
         );
-        let damping = piecewise_damping(
-            flow_ml_s[i],
-            each(&cfg.damping_offset_in_kpa, i),
-            each(&cfg.damping_slope_in, i),
-            each(&cfg.damping_offset_out_kpa, i),
-            each(&cfg.damping_slope_out, i),
-            cfg.damping_deadband_ml_s,
-        );
+        let damping = match cfg.damping_law {
+            DampingLaw::Linear => 0.0, // D_V q, above
+            DampingLaw::Piecewise => piecewise_damping(
+                flow_ml_s[i],
+                each(&cfg.damping_offset_in_kpa, i),
+                each(&cfg.damping_slope_in, i),
+                each(&cfg.damping_offset_out_kpa, i),
+                each(&cfg.damping_slope_out, i),
+                cfg.damping_deadband_ml_s,
+            ),
+        };
         out[i] -= nonlinear + damping;
     }
 }
@@ -132,6 +140,30 @@ pub fn actuator_force_compensated(
     }
 }
 
+/// The compensated Cartesian force from `ha_table` (which must have rows): actuator i's
+/// force per kPa at its own volume, times its P_ext, summed over the actuators.
+pub fn cartesian_force_from_table(
+    cfg: &ControllerConfig,
+    p_ext_kpa: &DVector<f64>,
+    volume_ml: &DVector<f64>,
+    out: &mut DVector<f64>,
+) {
+    let m = out.len();
+    out.fill(0.0);
+    for i in 0..p_ext_kpa.len() {
+        for r in 0..m {
+            let g = table_at(
+                &cfg.ha_table,
+                i * m + r,
+                cfg.comp_knot0_ml,
+                cfg.comp_knot_step_ml,
+                volume_ml[i],
+            );
+            out[r] += g * p_ext_kpa[i];
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -151,6 +183,7 @@ mod tests {
     #[test]
     fn compensated_with_no_terms_and_linear_damping_zeroed_is_the_paper_law_less_p_d() {
         let mut cfg = ControllerConfig::see_paper();
+        cfg.damping_law = DampingLaw::Piecewise;
         cfg.damping_offset_in_kpa = DVector::zeros(1);
         cfg.damping_slope_in = DVector::from_element(1, 4.46);
         cfg.damping_offset_out_kpa = DVector::zeros(1);
@@ -182,6 +215,34 @@ mod tests {
             2.0,
             "one row serves every actuator"
         );
+    }
+
+    #[test]
+    fn the_force_table_is_h_a_at_each_actuators_volume() {
+        let mut cfg = ControllerConfig::see_paper();
+        let ha = &cfg.h * cfg.a;
+        // a table that is H a at every knot gives H a P_ext
+        cfg.ha_table = DMatrix::from_fn(9, 2, |row, _| ha[(row % 3, row / 3)]);
+        let p = DVector::from_vec(vec![50.0, -20.0, 10.0]);
+        let v = DVector::from_vec(vec![2.0, 3.0, 4.0]);
+        let mut f = DVector::zeros(3);
+        cartesian_force_from_table(&cfg, &p, &v, &mut f);
+        assert!((f - &ha * &p).norm() < 1e-12);
+    }
+
+    #[test]
+    fn linear_damping_law_is_the_papers_d_v() {
+        let cfg = ControllerConfig::sfa_paper();
+        assert_eq!(cfg.damping_law, DampingLaw::Linear);
+        let (p, v, q) = (
+            DVector::from_element(1, 150.0),
+            DVector::from_element(1, 3.0),
+            DVector::from_element(1, 0.7),
+        );
+        let (mut paper, mut comp) = (DVector::zeros(1), DVector::zeros(1));
+        external_pressure(&p, &v, &q, &cfg.k_v, &cfg.d_v, &cfg.p0, &mut paper);
+        external_pressure_compensated(&cfg, &p, &v, &q, &mut comp);
+        assert!((paper - comp).norm() < 1e-12);
     }
 
     #[test]

@@ -8,8 +8,8 @@ use nalgebra::{DMatrix, DVector};
 use crate::control::config::Estimator;
 use crate::control::config::{pseudo_inverse, ControllerConfig};
 use crate::control::estimator::{
-    actuator_force, actuator_force_compensated, cartesian_force, external_pressure,
-    external_pressure_compensated,
+    actuator_force, actuator_force_compensated, cartesian_force, cartesian_force_from_table,
+    external_pressure, external_pressure_compensated,
 };
 use crate::control::filter::{ema_alpha, ema_update};
 use crate::control::pid::{Gains, Pid};
@@ -212,6 +212,7 @@ impl ControlStep {
                     &mut self.p_ext,
                 );
                 actuator_force(&self.p_ext, self.cfg.a, &mut self.force_act);
+                cartesian_force(&self.cfg.h, &self.force_act, &mut self.force);
             }
             Estimator::Compensated => {
                 external_pressure_compensated(
@@ -221,15 +222,27 @@ impl ControlStep {
                     &self.flow,
                     &mut self.p_ext,
                 );
-                actuator_force_compensated(
-                    &self.cfg,
-                    &self.p_ext,
-                    &self.volume,
-                    &mut self.force_act,
-                );
+                if self.cfg.ha_table.nrows() == 0 {
+                    actuator_force_compensated(
+                        &self.cfg,
+                        &self.p_ext,
+                        &self.volume,
+                        &mut self.force_act,
+                    );
+                    cartesian_force(&self.cfg.h, &self.force_act, &mut self.force);
+                } else {
+                    // The table gives the Cartesian force; the PID works in actuator space,
+                    // so the actuator forces are what H+ makes of it (exact for a square H).
+                    cartesian_force_from_table(
+                        &self.cfg,
+                        &self.p_ext,
+                        &self.volume,
+                        &mut self.force,
+                    );
+                    self.force_act.gemv(1.0, &self.h_pinv, &self.force, 0.0);
+                }
             }
         }
-        cartesian_force(&self.cfg.h, &self.force_act, &mut self.force);
 
         tick_flags |= self.command();
         if self.fault.is_some() {
