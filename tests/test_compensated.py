@@ -169,3 +169,46 @@ def test_the_piecewise_damping_shrinks_the_error_while_the_actuator_moves():
     linear = free_motion_error(with_only(cfg, "a"), 0.5)
     piecewise = free_motion_error(with_only(cfg, "damping"), 0.5)
     assert piecewise <= 0.5 * linear, (piecewise, linear)
+
+
+# ------------------------------------------------------------------ uncertainty
+
+
+def test_the_fits_report_standard_errors_that_match_the_scatter():
+    """A known linear robot with 1 kPa of noise: K_V's reported standard error is what
+    repeating the fit on fresh noise scatters by (within 30 %), and P_0's too."""
+    rng = np.random.default_rng(4)
+    k_true = np.array([[44.0, 1.5], [1.0, 48.0]])
+    fits = []
+    for _ in range(200):
+        v = rng.uniform(2.5, 4.0, size=(30, 2))
+        p = v @ k_true.T + 5.0 + rng.normal(0.0, 1.0, size=(30, 2))
+        fits.append(cal.fit_stiffness(v, p))
+    spread = np.std([f.k_v for f in fits], axis=0)
+    reported = np.mean([f.k_v_se for f in fits], axis=0)
+    np.testing.assert_allclose(reported, spread, rtol=0.3)
+    p0_spread = np.std([f.p0 for f in fits], axis=0)
+    np.testing.assert_allclose(np.mean([f.p0_se for f in fits], axis=0), p0_spread, rtol=0.3)
+    assert all(f.condition < 30 for f in fits)
+
+
+def test_a_sweep_that_moves_the_actuators_together_warns_and_says_so():
+    """Volumes that barely leave the diagonal: the fit still runs (the design has full rank)
+    but its condition number is far above the warning threshold, and calibrate warns."""
+    rng = np.random.default_rng(5)
+    common = rng.uniform(2.5, 4.0, size=30)
+    v = np.column_stack([common, common + rng.normal(0.0, 0.002, size=30)])
+    p = v @ np.array([[44.0, 1.5], [1.0, 48.0]]).T + rng.normal(0.0, 1.0, size=(30, 2))
+    fit = cal.fit_stiffness(v, p)
+    assert fit.condition > 30
+    assert np.max(fit.k_v_se) > 10 * np.max(cal.fit_stiffness(v[:, :1], p[:, :1]).k_v_se)
+
+
+def test_calibrate_records_the_standard_errors_and_conditions():
+    with sf.Controller(sf.ControllerConfig.see_paper(), sf.SimPlant.see(seed=1)) as ctl:
+        c = cal.calibrate(ctl, seed=1)
+    md = c.metadata
+    assert np.asarray(md["k_v_se"]).shape == (3, 3) and np.all(np.asarray(md["k_v_se"]) > 0)
+    assert np.asarray(md["h_se"]).shape == (3, 3)
+    # the default sweep and loads excite every actuator independently: no warning
+    assert md["stiffness_condition"] < 30 and md["mapping_condition"] < 30

@@ -15,6 +15,7 @@ Units: pressure kPa, volume ml, flow ml/s, force N, time s. n actuators, m Carte
 """
 
 from .fits import (
+    CompensationFit,
     DampingFit,
     FlowRun,
     ForceFit,
@@ -22,6 +23,7 @@ from .fits import (
     MappingFit,
     StiffnessFit,
     TransmissionFit,
+    fit_compensation,
     fit_damping,
     fit_force,
     fit_mapping,
@@ -31,6 +33,7 @@ from .fits import (
 )
 from .model import Calibration
 from .procedures import (
+    CalibrationWarning,
     Progress,
     VolumeSweep,
     calibrate,
@@ -43,6 +46,8 @@ from .procedures import (
 
 __all__ = [
     "Calibration",
+    "CalibrationWarning",
+    "CompensationFit",
     "DampingFit",
     "FlowRun",
     "ForceFit",
@@ -55,6 +60,7 @@ __all__ = [
     "calibrate",
     "default_load_poses",
     "default_loads",
+    "fit_compensation",
     "fit_damping",
     "fit_force",
     "fit_mapping",

@@ -24,6 +24,12 @@ class StiffnessFit:
     rms_kpa: float
     r2: float
     samples: int
+    # Standard errors (from the residuals and the design, as ordinary least squares gives
+    # them) and the condition number of the centred volumes with their columns scaled to unit
+    # norm: above CONDITION_WARN the sweep did not move the actuators independently.
+    k_v_se: np.ndarray | None = None  # n x n (kPa/ml)
+    p0_se: np.ndarray | None = None  # n (kPa)
+    condition: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -95,6 +101,8 @@ class MappingFit:
     rms_n: float
     r2: float
     samples: int
+    h_se: np.ndarray | None = None  # m x n: standard errors (ordinary least squares)
+    condition: float = 1.0  # of the column-scaled design (see StiffnessFit)
 
 
 def fit_stiffness(volume_ml: Any, pressure_kpa: Any) -> StiffnessFit:
@@ -128,6 +136,7 @@ def fit_stiffness(volume_ml: Any, pressure_kpa: Any) -> StiffnessFit:
         )
     coef, *_ = np.linalg.lstsq(x, p, rcond=None)
     residuals = p - x @ coef
+    se = _standard_errors(x, residuals)
     return StiffnessFit(
         k_v=coef[:n].T.copy(),
         p0=coef[n].copy(),
@@ -135,6 +144,11 @@ def fit_stiffness(volume_ml: Any, pressure_kpa: Any) -> StiffnessFit:
         rms_kpa=_rms(residuals),
         r2=_r2(p, residuals),
         samples=int(v.shape[0]),
+        k_v_se=se[:n].T.copy(),
+        p0_se=se[n].copy(),
+        # the intercept's column is what P_0 soaks up; the question is whether the actuators'
+        # volumes moved independently of each other, so the condition is of the centred volumes
+        condition=scaled_condition(v - v.mean(axis=0)),
     )
 
 
@@ -392,7 +406,32 @@ def fit_mapping(force_act_n: Any, force_ref_n: Any) -> MappingFit:
         rms_n=_rms(residuals),
         r2=_r2(fr, residuals, about_zero=True),
         samples=int(fa.shape[0]),
+        h_se=_standard_errors(fa, residuals).T.copy(),
+        condition=scaled_condition(fa),
     )
+
+
+# A column-scaled design above this is ill-conditioned: its columns (the actuators' volumes,
+# or the directions the loads pushed them) moved nearly together, and the fit cannot tell
+# their effects apart (Belsley's rule of thumb is 30 for harmful collinearity).
+CONDITION_WARN = 30.0
+
+
+def scaled_condition(design: np.ndarray) -> float:
+    """Condition number of ``design`` with each column scaled to unit norm (units drop out)."""
+    norms = np.linalg.norm(design, axis=0)
+    norms[norms == 0] = 1.0
+    return float(np.linalg.cond(design / norms))
+
+
+def _standard_errors(design: np.ndarray, residuals: np.ndarray) -> np.ndarray:
+    """Ordinary least squares standard errors of the coefficients (columns of design) for each
+    target (columns of residuals): sqrt(diag((X^T X)^-1) s^2), s^2 = RSS / (samples - params)."""
+    rows, params = design.shape
+    dof = max(rows - params, 1)
+    s2 = np.sum(residuals**2, axis=0) / dof
+    inv = np.linalg.pinv(design.T @ design)
+    return np.sqrt(np.outer(np.diag(inv), s2))
 
 
 def h_from_geometry(azimuth_deg: Any, incline_deg: Any, axes: str = "xyz") -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -18,6 +19,7 @@ from .fits import (
     COMP_KNOT0_ML,
     COMP_KNOT_STEP_ML,
     COMP_KNOTS,
+    CONDITION_WARN,
     CompensationFit,
     FlowRun,
     LoadSteps,
@@ -310,7 +312,12 @@ def calibrate(
         progress=progress,
     )
     stiffness = fit_stiffness(sweep.volume_ml, sweep.pressure_kpa)
-    _say(progress, f"  K_V rms {stiffness.rms_kpa:.2f} kPa, r2 {stiffness.r2:.5f}")
+    _say(
+        progress,
+        f"  K_V rms {stiffness.rms_kpa:.2f} kPa, r2 {stiffness.r2:.5f}, standard error "
+        f"{np.max(stiffness.k_v_se):.2f} kPa/ml at most, condition {stiffness.condition:.1f}",
+    )
+    _warn_if_ill_conditioned("the volume sweep", "K_V", stiffness.condition, progress)
     _say(progress, f"calibration: constant-flow runs at {_fmt(flows_ml_s)} ml/s")
     runs = flow_runs(ctl, flows_ml_s=flows_ml_s, volume_range_ml=flow_volume_ml, progress=progress)
     damping = fit_damping(runs, stiffness.k_v, stiffness.p0)
@@ -322,6 +329,7 @@ def calibrate(
     force = fit_force(steps, float(cfg.a))
     tr, mp = force.transmission, force.mapping
     _say(progress, f"  a {force.a:.5f} N/kPa ({1 / force.a:.2f} kPa/N), H rms {mp.rms_n:.3f} N")
+    _warn_if_ill_conditioned("the load steps", "H", mp.condition, progress)
     comp = None
     if compensation:
         comp = _compensation(
@@ -361,6 +369,11 @@ def calibrate(
         "transmission_r2": tr.r2,
         "mapping_rms": mp.rms_n,
         "mapping_r2": mp.r2,
+        "k_v_se": stiffness.k_v_se.tolist(),
+        "p0_se": stiffness.p0_se.tolist(),
+        "stiffness_condition": stiffness.condition,
+        "h_se": mp.h_se.tolist(),
+        "mapping_condition": mp.condition,
     }
     if comp is not None:
         metadata.update(
@@ -403,6 +416,23 @@ def calibrate(
             "force": force,
         },
     )
+
+
+def _warn_if_ill_conditioned(stage: str, what: str, condition: float, progress: Progress) -> None:
+    """A warning (``CalibrationWarning``, and a progress line) when a fit's design is
+    ill-conditioned: the stage did not excite what it fits, so its standard errors are large."""
+    if condition <= CONDITION_WARN:
+        return
+    text = (
+        f"{stage} did not excite the actuators independently (condition {condition:.0f} > "
+        f"{CONDITION_WARN:g}): {what} is poorly determined; sweep random combinations of volumes"
+    )
+    _say(progress, f"  WARNING: {text}")
+    warnings.warn(text, CalibrationWarning, stacklevel=3)
+
+
+class CalibrationWarning(UserWarning):
+    """A calibration stage that ran but could not determine what it fits well."""
 
 
 def _compensation(
