@@ -18,6 +18,7 @@ from softforce.experiments.protocols import (
     sfa_table,
     step_cells,
 )
+from softforce.telemetry import last_seconds
 
 
 @functools.cache
@@ -212,3 +213,71 @@ def test_calibrate_records_the_standard_errors_and_conditions():
     assert np.asarray(md["h_se"]).shape == (3, 3)
     # the default sweep and loads excite every actuator independently: no warning
     assert md["stiffness_condition"] < 30 and md["mapping_condition"] < 30
+
+
+# ------------------------------------------------------------------ online re-calibration
+
+
+def estimate_error(ctl: sf.Controller, load_n: float) -> float:
+    """Mean |estimate - true| at three held volumes, free (0 N) or with ``load_n`` hung."""
+    errors = []
+    for volume in (2.8, 3.6, 4.4):
+        ctl.sim.release()
+        ctl.set_volume([volume])
+        ctl.run_for(4.0)
+        if load_n:
+            ctl.sim.set_load(load_n)
+            ctl.run_for(3.0)
+        tail = last_seconds(ctl.telemetry(), 1.0)
+        errors.append(abs(tail["force_n"][:, 0].mean() - tail["force_true_n"][:, 0].mean()))
+    ctl.sim.release()
+    return float(np.mean(errors))
+
+
+def air_injection(update: str) -> dict[str, tuple[float, float]]:
+    """The calibrated default SFA; 0.4 ml of air gets into the line mid-session; then 30 s of
+    free-space motion declared with ``free_space()``. Errors (0 N, 4 N) before the air, with
+    it, and after the motion."""
+    cfg = with_only(calibrated("sfa"), "tables")
+    cfg.estimator, cfg.online_update = "paper", update
+    rng = np.random.default_rng(3)
+    out = {}
+    with sf.Controller(cfg, sf.SimPlant.sfa(seed=1)) as ctl:
+        ctl.set_volume([3.0])
+        ctl.run_for(3.0)
+        out["before"] = (estimate_error(ctl, 0.0), estimate_error(ctl, 4.0))
+        ctl.sim.set_air_volume(0.4)
+        out["with air"] = (estimate_error(ctl, 0.0), estimate_error(ctl, 4.0))
+        ctl.free_space()
+        for volume in rng.uniform(2.5, 4.5, size=10):
+            ctl.set_volume([volume])
+            ctl.run_for(3.0)
+        ctl.in_contact()
+        stats = ctl.stats()
+        out["after"] = (estimate_error(ctl, 0.0), estimate_error(ctl, 4.0))
+        assert ctl.stats()["online_updates"] == stats["online_updates"], "in contact: frozen"
+    out["updates"] = stats["online_updates"]
+    out["k_v"], out["p0"] = stats["online_k_v_diag"], stats["online_p0"]
+    return out
+
+
+def test_online_update_brings_the_error_back_after_air_gets_in():
+    """Air in the line softens it (the paper: K_V "should be calibrated prior to sensing").
+    With the online update, 30 s of free-space motion bring the error back to its value before
+    the air, unloaded and under 4 N, without a new calibration, within its trust region."""
+    with_update = air_injection("rls")
+    before, raised, after = with_update["before"], with_update["with air"], with_update["after"]
+    assert raised[0] > 1.4 * before[0] and raised[1] > 1.4 * before[1], with_update
+    assert after[0] <= 1.1 * before[0] and after[1] <= 1.25 * before[1], with_update
+    assert after[1] < 0.75 * raised[1], with_update
+    assert with_update["updates"] > 1000
+    cal_k, cal_p0 = calibrated("sfa").k_v[0][0], calibrated("sfa").p0[0]
+    assert abs(with_update["k_v"][0] - cal_k) <= 0.2 * cal_k + 1e-9
+    assert abs(with_update["p0"][0] - cal_p0) <= 30.0 + 1e-9
+
+
+def test_without_the_online_update_the_error_stays_raised():
+    without = air_injection("off")
+    before, after = without["before"], without["after"]
+    assert after[1] > 1.4 * before[1], without
+    assert without["updates"] == 0

@@ -112,6 +112,18 @@ class Controller:
         """Volume hold at the current volumes."""
         self._running().hold()
 
+    def free_space(self) -> None:
+        """Declare the tip out of contact: with ``online_update = "rls"`` in the configuration,
+        every settled sample from now re-calibrates K_V's diagonal and P_0 (within the trust
+        region), as the paper says K_V must be as the tubing and the air change. ``stats()``
+        shows the updates and the current values."""
+        self._running().set_contact(False)
+
+    def in_contact(self) -> None:
+        """Declare that the tip may touch something (the default): the online update stops,
+        keeping what it learned."""
+        self._running().set_contact(True)
+
     def idle(self) -> None:
         """Zero flow."""
         self._running().idle()

@@ -184,6 +184,12 @@ impl PyLoop {
             .map_err(|e| to_py(py, e))
     }
 
+    /// Declare whether the tip may be in contact (online re-calibration runs out of contact).
+    fn set_contact(&self, py: Python<'_>, in_contact: bool) -> PyResult<()> {
+        py.detach(|| self.handle.set_contact(in_contact))
+            .map_err(|e| to_py(py, e))
+    }
+
     fn set_gains(
         &self,
         py: Python<'_>,
@@ -251,6 +257,9 @@ impl PyLoop {
         d.set_item("compute", summary_dict(py, &s.compute)?)?;
         d.set_item("fault", s.fault.map(|f| f.name()))?;
         d.set_item("mode", Mode::name_of(s.mode))?;
+        d.set_item("online_updates", s.online_updates)?;
+        d.set_item("online_k_v_diag", s.online_k_v_diag)?;
+        d.set_item("online_p0", s.online_p0)?;
         match s.realtime {
             Some(r) => {
                 let rt = PyDict::new(py);

@@ -81,6 +81,38 @@ pub struct ControllerConfig {
     pub damping_offset_out_kpa: DVector<f64>,
     pub damping_slope_out: DVector<f64>,
     pub damping_deadband_ml_s: f64,
+    /// Online re-calibration while the robot is declared out of contact: "off", or "rls" (a
+    /// recursive least-squares update of each actuator's K_V diagonal entry and P_0, with
+    /// `online_forgetting` per settled sample, only while |q| < `online_flow_max_ml_s`, and never
+    /// further than the trust region from the calibration the loop started with).
+    pub online_update: OnlineUpdate,
+    pub online_forgetting: f64,
+    pub online_trust_k_fraction: f64,
+    pub online_trust_p0_kpa: f64,
+    pub online_flow_max_ml_s: f64,
+}
+
+/// Whether the loop re-calibrates itself while out of contact.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OnlineUpdate {
+    Off,
+    Rls,
+}
+
+impl OnlineUpdate {
+    pub const NAMES: [&'static str; 2] = ["off", "rls"];
+
+    pub fn name(self) -> &'static str {
+        Self::NAMES[self as usize]
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "off" => Some(Self::Off),
+            "rls" => Some(Self::Rls),
+            _ => None,
+        }
+    }
 }
 
 /// The force estimator the loop runs.
@@ -447,6 +479,41 @@ impl ControllerConfig {
                 "flow below which the piecewise damping ramps through zero",
                 "compensated",
             ),
+            field(
+                "online_update",
+                ValueKind::Choice(&OnlineUpdate::NAMES),
+                "",
+                "re-calibration of K_V and P_0 while out of contact",
+                "off: never",
+            ),
+            field(
+                "online_forgetting",
+                Scalar,
+                "",
+                "forgetting factor per settled sample",
+                "in (0, 1]",
+            ),
+            field(
+                "online_trust_k_fraction",
+                Scalar,
+                "",
+                "largest change of a K_V diagonal entry, relative",
+                "",
+            ),
+            field(
+                "online_trust_p0_kpa",
+                Scalar,
+                "kPa",
+                "largest change of P_0",
+                "",
+            ),
+            field(
+                "online_flow_max_ml_s",
+                Scalar,
+                "ml/s",
+                "update only while every flow is below this",
+                "",
+            ),
         ]
     };
 
@@ -492,6 +559,11 @@ impl ControllerConfig {
             "damping_offset_out_kpa" => Vector(self.damping_offset_out_kpa.clone()),
             "damping_slope_out" => Vector(self.damping_slope_out.clone()),
             "damping_deadband_ml_s" => Scalar(self.damping_deadband_ml_s),
+            "online_update" => FieldValue::Name(self.online_update.name().to_string()),
+            "online_forgetting" => Scalar(self.online_forgetting),
+            "online_trust_k_fraction" => Scalar(self.online_trust_k_fraction),
+            "online_trust_p0_kpa" => Scalar(self.online_trust_p0_kpa),
+            "online_flow_max_ml_s" => Scalar(self.online_flow_max_ml_s),
             _ => return None,
         })
     }
@@ -549,6 +621,21 @@ impl ControllerConfig {
             ("damping_offset_out_kpa", Vector(x)) => self.damping_offset_out_kpa = x,
             ("damping_slope_out", Vector(x)) => self.damping_slope_out = x,
             ("damping_deadband_ml_s", Scalar(x)) => self.damping_deadband_ml_s = x,
+            ("online_update", FieldValue::Name(x)) => {
+                self.online_update = OnlineUpdate::from_name(&x).ok_or_else(|| {
+                    ConfigError::new(
+                        name,
+                        format!(
+                            "must be one of {}; got {x:?}",
+                            OnlineUpdate::NAMES.join(", ")
+                        ),
+                    )
+                })?
+            }
+            ("online_forgetting", Scalar(x)) => self.online_forgetting = x,
+            ("online_trust_k_fraction", Scalar(x)) => self.online_trust_k_fraction = x,
+            ("online_trust_p0_kpa", Scalar(x)) => self.online_trust_p0_kpa = x,
+            ("online_flow_max_ml_s", Scalar(x)) => self.online_flow_max_ml_s = x,
             (name, _) => {
                 return Err(match Self::field(name) {
                     Some(spec) => ConfigError::new(name, format!("must be a {}", spec.kind.name())),
@@ -665,6 +752,12 @@ impl ControllerConfig {
             damping_offset_out_kpa: DVector::from_element(1, 16.82),
             damping_slope_out: DVector::from_element(1, 3.00),
             damping_deadband_ml_s: 0.1,
+            online_update: OnlineUpdate::Off,
+            // 2500 settled samples of memory: 10 s at 250 Hz.
+            online_forgetting: 0.9996,
+            online_trust_k_fraction: 0.2,
+            online_trust_p0_kpa: 30.0,
+            online_flow_max_ml_s: 0.05,
         }
     }
 
@@ -818,7 +911,22 @@ impl ControllerConfig {
                 return Err(ConfigError::new(name, "must be >= 0"));
             }
         }
-        positive("damping_deadband_ml_s", self.damping_deadband_ml_s)
+        positive("damping_deadband_ml_s", self.damping_deadband_ml_s)?;
+        if !(self.online_forgetting > 0.0 && self.online_forgetting <= 1.0) {
+            return Err(ConfigError::new(
+                "online_forgetting",
+                format!("must be in (0, 1]; got {}", self.online_forgetting),
+            ));
+        }
+        non_negative("online_trust_k_fraction", self.online_trust_k_fraction)?;
+        if self.online_trust_k_fraction >= 1.0 {
+            return Err(ConfigError::new(
+                "online_trust_k_fraction",
+                "must be < 1 (K_V must stay positive)",
+            ));
+        }
+        non_negative("online_trust_p0_kpa", self.online_trust_p0_kpa)?;
+        positive("online_flow_max_ml_s", self.online_flow_max_ml_s)
     }
 }
 
@@ -1024,6 +1132,11 @@ mod tests {
             damping_offset_out_kpa: DVector::from_element(2, 3.0),
             damping_slope_out: DVector::from_element(2, 4.0),
             damping_deadband_ml_s: 0.2,
+            online_update: OnlineUpdate::Rls,
+            online_forgetting: 0.99,
+            online_trust_k_fraction: 0.1,
+            online_trust_p0_kpa: 5.0,
+            online_flow_max_ml_s: 0.2,
         }
     }
 

@@ -1,6 +1,7 @@
 //! The control law: pure functions (`filter`, `estimator`, `pid`, `geometry`), the
 //! configuration they read (`config`), and one step of the loop (`step`) with its modes
-//! (`mode`) and faults (`fault`). Nothing here knows of clocks, threads or I/O.
+//! (`mode`) and faults (`fault`), and its online re-calibration (`online`). Nothing here knows
+//! of clocks, threads or I/O.
 
 pub mod config;
 pub mod estimator;
@@ -8,6 +9,7 @@ pub mod fault;
 pub mod filter;
 pub mod geometry;
 pub mod mode;
+pub mod online;
 pub mod pid;
 pub mod step;
 

@@ -5,13 +5,14 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::control::config::Estimator;
 use crate::control::config::{pseudo_inverse, ControllerConfig};
+use crate::control::config::{Estimator, OnlineUpdate};
 use crate::control::estimator::{
     actuator_force, actuator_force_compensated, cartesian_force, cartesian_force_from_table,
     external_pressure, external_pressure_compensated,
 };
 use crate::control::filter::{ema_alpha, ema_update};
+use crate::control::online::OnlineCalibration;
 use crate::control::pid::{Gains, Pid};
 use crate::control::{Fault, Mode};
 use crate::plant::{device_flags, Sample, MAX_CHANNELS};
@@ -48,6 +49,9 @@ pub struct ControlStep {
     lower: [f64; MAX_CHANNELS],
     upper: [f64; MAX_CHANNELS],
     pid: Pid,
+    /// Whether the tip may be touching something (the default: no online update).
+    in_contact: bool,
+    online: OnlineCalibration,
 }
 
 impl ControlStep {
@@ -79,6 +83,8 @@ impl ControlStep {
             lower: [0.0; MAX_CHANNELS],
             upper: [0.0; MAX_CHANNELS],
             pid: Pid::new(n, ema_alpha(cfg.derivative_cutoff_hz, cfg.rate_hz)),
+            in_contact: true,
+            online: OnlineCalibration::new(&cfg),
             cfg,
         }
     }
@@ -120,6 +126,21 @@ impl ControlStep {
     }
 
     /// Volume hold at the volumes of the last sample.
+    /// Declare whether the tip may be in contact. Out of contact, with `online_update = rls`,
+    /// each settled sample re-calibrates K_V's diagonal and P_0 (see `control::online`).
+    pub fn set_in_contact(&mut self, in_contact: bool) {
+        self.in_contact = in_contact;
+    }
+
+    pub fn in_contact(&self) -> bool {
+        self.in_contact
+    }
+
+    /// The online re-calibration's count of settled samples used so far.
+    pub fn online_updates(&self) -> u64 {
+        self.online.updates()
+    }
+
     pub fn hold_current(&mut self) {
         let mut volume_ml = [0.0; MAX_CHANNELS];
         volume_ml[..self.cfg.n()].copy_from_slice(self.volume.as_slice());
@@ -186,6 +207,18 @@ impl ControlStep {
         } else {
             self.stale_streak = 0;
             self.filter_and_differentiate(sample);
+            let settled = self
+                .flow
+                .iter()
+                .all(|q| q.abs() < self.cfg.online_flow_max_ml_s);
+            if self.cfg.online_update == OnlineUpdate::Rls
+                && !self.in_contact
+                && self.fault.is_none()
+                && settled
+            {
+                self.online
+                    .update(&mut self.cfg, &self.pressure, &self.volume, &self.flow);
+            }
         }
         if sample.device_flags != 0 {
             tick_flags |= flags::DEVICE;

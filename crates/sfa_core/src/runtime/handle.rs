@@ -219,6 +219,12 @@ impl LoopHandle {
         self.send(Command::HoldCurrent)
     }
 
+    /// Declare whether the tip may be in contact; out of contact the online re-calibration
+    /// (`online_update = rls`) runs on settled samples.
+    pub fn set_contact(&self, in_contact: bool) -> Result<(), CoreError> {
+        self.send(Command::SetContact(in_contact))
+    }
+
     /// E-stop from any thread or a signal handler: never blocks, never allocates. The loop
     /// latches `estop` at its next tick (zero flow); a serial link sends STOP at once, without
     /// waiting for that tick. Works whether or not the loop is running.
@@ -453,6 +459,15 @@ impl LoopHandle {
             mode: s.mode.load(Ordering::Acquire),
             realtime: s.realtime.get().cloned(),
             link,
+            online_updates: s.online_updates.load(Ordering::Relaxed),
+            online_k_v_diag: s.online_k_v[..self.layout.n]
+                .iter()
+                .map(|a| f64::from_bits(a.load(Ordering::Relaxed)))
+                .collect(),
+            online_p0: s.online_p0[..self.layout.n]
+                .iter()
+                .map(|a| f64::from_bits(a.load(Ordering::Relaxed)))
+                .collect(),
         }
     }
 

@@ -82,6 +82,8 @@ pub enum Command {
         g_d: [f64; MAX_CHANNELS],
     },
     Sim(SimCommand),
+    /// Whether the tip may be in contact (out of contact the online update may run).
+    SetContact(bool),
     ClearFault,
     Shutdown,
     /// Test hook: the loop thread panics at this tick boundary.

@@ -8,7 +8,7 @@ use super::histogram::{Histogram, Summary};
 use super::sched::RealtimeReport;
 
 use crate::control::Fault;
-use crate::plant::LinkStats;
+use crate::plant::{LinkStats, MAX_CHANNELS};
 
 /// Counters shared between the loop thread (sole writer, but for the flags the handle sets) and
 /// the handle (reader).
@@ -37,6 +37,11 @@ pub(super) struct Shared {
     pub(super) link_frames_bad: AtomicU64,
     pub(super) link_rtt_median_us: AtomicU64,
     pub(super) link_rtt_p99_us: AtomicU64,
+    /// The online re-calibration: settled samples used, and the current K_V diagonal and P_0
+    /// (f64 bits), published each tick.
+    pub(super) online_updates: AtomicU64,
+    pub(super) online_k_v: [AtomicU64; MAX_CHANNELS],
+    pub(super) online_p0: [AtomicU64; MAX_CHANNELS],
     pub(super) realtime: OnceLock<RealtimeReport>,
     pub(super) panic_message: OnceLock<String>,
 }
@@ -60,4 +65,9 @@ pub struct Stats {
     pub mode: u8,
     pub realtime: Option<RealtimeReport>,
     pub link: Option<LinkStats>,
+    /// Settled samples the online re-calibration used, and the K_V diagonal and P_0 the loop
+    /// estimates with now (n each; the calibration's while it has not run).
+    pub online_updates: u64,
+    pub online_k_v_diag: Vec<f64>,
+    pub online_p0: Vec<f64>,
 }

@@ -237,6 +237,7 @@ impl Worker {
             Command::Sim(sim) => {
                 self.plant.sim_command(&sim);
             }
+            Command::SetContact(in_contact) => self.step.set_in_contact(in_contact),
             // Handled in the tick itself.
             Command::ClearFault
             | Command::Shutdown
@@ -286,6 +287,13 @@ impl Worker {
         s.fault
             .store(self.step.fault().map_or(0, |f| f as u8), Ordering::Release);
         s.mode.store(self.step.mode().code(), Ordering::Release);
+        s.online_updates
+            .store(self.step.online_updates(), Ordering::Relaxed);
+        let cfg = self.step.config();
+        for i in 0..cfg.n() {
+            s.online_k_v[i].store(cfg.k_v[(i, i)].to_bits(), Ordering::Relaxed);
+            s.online_p0[i].store(cfg.p0[i].to_bits(), Ordering::Relaxed);
+        }
         if let Some(link) = self.plant.link_stats() {
             s.link_frames_ok.store(link.frames_ok, Ordering::Relaxed);
             s.link_frames_bad.store(link.frames_bad, Ordering::Relaxed);
