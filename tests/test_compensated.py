@@ -31,14 +31,16 @@ def calibrated(kind: str) -> sf.ControllerConfig:
 
 def with_only(cfg: sf.ControllerConfig, part: str) -> sf.ControllerConfig:
     """``cfg`` running the compensated estimator with only ``part`` of it: "a" (the a(V)
-    table), "pv" (the P(V) table), "ha" (the volume-dependent H a), "damping" (the piecewise
-    law) or "tables" (P(V) and H a: the default compensated estimator, linear damping); the
-    rest as the paper's."""
+    table), "pv" (the P(V) table), "ha" (the volume-dependent H a), "hysteresis", "damping"
+    (the piecewise law) or "tables" (P(V), H a and the hysteresis: the compensated estimator
+    as calibrate leaves it, with the linear damping); the rest as the paper's."""
     out = cfg.copy()
     out.estimator = "compensated"
     out.damping_law = "piecewise" if part == "damping" else "linear"
     if part not in ("ha", "tables"):
         out.ha_table = []
+    if part not in ("hysteresis", "tables"):
+        out.hysteresis_kpa = [0.0]
     shape = np.asarray(cfg.a_scale, dtype=float).shape  # both tables share the knots
     if part != "a":
         out.a_scale = np.ones(shape).tolist()
@@ -147,6 +149,20 @@ def test_the_volume_dependent_h_a_halves_the_see_z_error_and_its_growth():
     paper = step_error(cfg, "see", "z")
     compensated = step_error(with_only(cfg, "tables"), "see", "z")
     assert compensated <= 0.6 * paper, (compensated, paper)
+
+
+def test_the_hysteresis_model_shrinks_the_errors_the_history_leaves():
+    """The play operator with the hysteresis the sweep measured (half the gap between its
+    approaches from below and above, ~3.3 kPa), on top of the tables: Table II's error falls to
+    below 0.6x of the tables' alone. (On its own, with the fixed transmission's error still in
+    the steps, it changes little.)"""
+    cfg = calibrated("sfa")
+    assert 2.0 < cfg.hysteresis_kpa[0] < 5.0, cfg.hysteresis_kpa
+    tables = with_only(cfg, "tables")
+    without = tables.copy()
+    without.hysteresis_kpa = [0.0]
+    with_it = step_error(tables, "sfa")
+    assert with_it <= 0.6 * step_error(without, "sfa"), with_it
 
 
 def free_motion_error(cfg: sf.ControllerConfig, flow_ml_s: float) -> float:
@@ -281,3 +297,12 @@ def test_without_the_online_update_the_error_stays_raised():
     before, after = without["before"], without["after"]
     assert after[1] > 1.4 * before[1], without
     assert without["updates"] == 0
+
+
+def test_the_compensated_estimator_halves_table_ii():
+    """Table II on the calibrated default SFA, the paper's estimator against the compensated
+    one as the calibration leaves it."""
+    cfg = calibrated("sfa")
+    paper = step_error(cfg, "sfa")
+    compensated = step_error(with_only(cfg, "tables"), "sfa")
+    assert compensated <= 0.5 * paper, (compensated, paper)

@@ -548,6 +548,7 @@ class CompensationFit:
     pv_residual_kpa: np.ndarray  # n x knots
     a_scale: np.ndarray  # n x knots
     ha_table: np.ndarray  # m n x knots (N/kPa): row i m + r = axis r of actuator i
+    hysteresis_kpa: np.ndarray  # n: half the gap between approaching from below and above
     pv_rms_kpa: float  # of the sweep's residual after the table (before: pv_rms_linear_kpa)
     pv_rms_linear_kpa: float
     a_rms: float  # relative, of the load steps' transmission after the table
@@ -586,6 +587,7 @@ def fit_compensation(
     h: Any,
     a: float,
     *,
+    hysteresis_kpa: Any = None,
     knot0_ml: float = COMP_KNOT0_ML,
     step_ml: float = COMP_KNOT_STEP_ML,
     knots: int = COMP_KNOTS,
@@ -598,7 +600,8 @@ def fit_compensation(
     load step, the actuator forces the reference load implies through H (``f_act = H^+ f / a``
     in units of a), against the pressure change the load caused, per actuator against its
     own volume; each knot is the least-squares ratio, so steps that barely load an actuator
-    count little."""
+    count little. Hysteresis: the mean over the sweep's poses of ``hysteresis_kpa`` (samples x
+    n, half the pressure gap between its approaches from below and above; none: 0)."""
     vol = _samples(sweep_volume_ml, "sweep_volume_ml")
     n = vol.shape[1]
     pres = _samples(sweep_pressure_kpa, "sweep_pressure_kpa", n)
@@ -631,12 +634,17 @@ def fit_compensation(
     ha_table, ha_rms, ha_rms_fixed = _fit_force_table(
         steps, h * a, knot0_ml, step_ml, knots, smooth
     )
+    if hysteresis_kpa is None:
+        hysteresis = np.zeros(n)
+    else:
+        hysteresis = _samples(hysteresis_kpa, "hysteresis_kpa", n).mean(axis=0)
     return CompensationFit(
         knot0_ml=float(knot0_ml),
         step_ml=float(step_ml),
         pv_residual_kpa=table_p,
         a_scale=table_a,
         ha_table=ha_table,
+        hysteresis_kpa=hysteresis,
         pv_rms_kpa=float(np.sqrt(np.mean(after**2))),
         pv_rms_linear_kpa=float(np.sqrt(np.mean(residual**2))),
         a_rms=float(np.sqrt(np.mean(np.square(err)))),

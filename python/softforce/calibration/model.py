@@ -42,6 +42,7 @@ class Calibration:
     pv_residual_kpa: Any = None  # n x knots (kPa)
     a_scale: Any = None  # n x knots
     ha_table: Any = None  # m n x knots (N/kPa), or 0 rows: not used
+    hysteresis_kpa: Any = None  # n (kPa): half the gap between inflating and deflating
     metadata: dict[str, Any] = field(default_factory=dict)
     fits: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -61,6 +62,11 @@ class Calibration:
             self.pv_residual_kpa = np.zeros((n, 2))
         if self.a_scale is None:
             self.a_scale = np.ones((n, 2))
+        self.hysteresis_kpa = _vector(
+            np.zeros(n) if self.hysteresis_kpa is None else self.hysteresis_kpa,
+            "hysteresis_kpa",
+            n,
+        )
         if self.ha_table is None or np.size(self.ha_table) == 0:
             self.ha_table = np.zeros((0, np.asarray(self.a_scale).shape[1]))
         else:
@@ -102,6 +108,7 @@ class Calibration:
         out.comp_knot0_ml, out.comp_knot_step_ml = self.comp_knot0_ml, self.comp_knot_step_ml
         out.pv_residual_kpa, out.a_scale = self.pv_residual_kpa.tolist(), self.a_scale.tolist()
         out.ha_table = self.ha_table.tolist()
+        out.hysteresis_kpa = self.hysteresis_kpa.tolist()
         return out.validate()
 
     def to_dict(self) -> dict[str, Any]:
@@ -122,6 +129,7 @@ class Calibration:
                 "pv_residual_kpa": self.pv_residual_kpa.tolist(),
                 "a_scale": self.a_scale.tolist(),
                 "ha_table": self.ha_table.tolist(),
+                "hysteresis_kpa": self.hysteresis_kpa.tolist(),
             },
             "metadata": dict(self.metadata),
         }
@@ -208,6 +216,7 @@ def _compensation_from(section: dict[str, Any] | None) -> dict[str, Any]:
         "pv_residual_kpa": section["pv_residual_kpa"],
         "a_scale": section["a_scale"],
         "ha_table": section.get("ha_table"),
+        "hysteresis_kpa": section.get("hysteresis_kpa"),
     }
 
 

@@ -35,10 +35,13 @@ Progress = Callable[[str], None] | None
 
 @dataclass(frozen=True)
 class VolumeSweep:
-    """Settled poses of a volume sweep: mean volume and filtered pressure of each (k x n)."""
+    """Settled poses of a volume sweep: mean volume and filtered pressure of each (k x n), and
+    half the difference between the pressure approached from below and from above (k x n):
+    the hysteresis, which the mean leaves out."""
 
     volume_ml: np.ndarray
     pressure_kpa: np.ndarray
+    hysteresis_kpa: np.ndarray | None = None
 
 
 def check_sweep_points(points: int, n: int) -> None:
@@ -83,6 +86,7 @@ def volume_sweep(
     targets = lo + (hi - lo) * strata / points
     _free(ctl)
     vol, pres = np.zeros((points, n)), np.zeros((points, n))
+    half_gap = np.zeros((points, n))
     cfg = ctl.config
     for k, target in enumerate(targets):
         first_side = rng.choice([-1.0, 1.0], size=n)
@@ -95,9 +99,11 @@ def volume_sweep(
             tail = _tail(ctl.telemetry(), average_s)
             vol[k] += tail["volume_ml"].mean(axis=0) / 2
             pres[k] += tail["pressure_kpa"].mean(axis=0) / 2
+            # approached from below (side -1) the hysteresis adds, from above it subtracts
+            half_gap[k] -= side * tail["pressure_kpa"].mean(axis=0) / 2
         _say(progress, f"  sweep {k + 1:3d}/{points}: V {_fmt(vol[k])} ml  P {_fmt(pres[k])} kPa")
     ctl.hold()
-    return VolumeSweep(vol, pres)
+    return VolumeSweep(vol, pres, half_gap)
 
 
 def flow_runs(
@@ -403,6 +409,7 @@ def calibrate(
                 "pv_residual_kpa": comp.pv_residual_kpa,
                 "a_scale": comp.a_scale,
                 "ha_table": comp.ha_table,
+                "hysteresis_kpa": comp.hysteresis_kpa,
             }
         ),
         metadata=metadata,
@@ -473,13 +480,21 @@ def _compensation(
         skipped=steps.skipped + extra.skipped,
     )
     comp = fit_compensation(
-        sweep.volume_ml, sweep.pressure_kpa, stiffness.k_v, stiffness.p0, both, force.h, force.a
+        sweep.volume_ml,
+        sweep.pressure_kpa,
+        stiffness.k_v,
+        stiffness.p0,
+        both,
+        force.h,
+        force.a,
+        hysteresis_kpa=sweep.hysteresis_kpa,
     )
     _say(
         progress,
         f"  P(V) rms {comp.pv_rms_linear_kpa:.2f} -> {comp.pv_rms_kpa:.2f} kPa over "
         f"{lo:g}-{hi:g} ml, a(V) rms {comp.a_rms:.3f}, load force rms {comp.ha_rms_fixed_n:.3f} "
-        f"-> {comp.ha_rms_n:.3f} N with the volume-dependent H a",
+        f"-> {comp.ha_rms_n:.3f} N with the volume-dependent H a, hysteresis "
+        f"{_fmt(comp.hysteresis_kpa)} kPa",
     )
     return comp
 

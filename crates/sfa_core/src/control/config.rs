@@ -72,6 +72,11 @@ pub struct ControllerConfig {
     /// axes and the transmission both following the actuator's volume. It then replaces
     /// `a a_scale` and H in the compensated estimate. 0 rows: not used.
     pub ha_table: DMatrix<f64>,
+    /// The compensated estimator's hysteresis: a play operator per actuator of half-width
+    /// `hysteresis_width_ml` whose output, +/- `hysteresis_kpa`, follows the direction the
+    /// volume last moved (measured from the sweep's approaches from below and above).
+    pub hysteresis_kpa: DVector<f64>,
+    pub hysteresis_width_ml: f64,
     /// The compensated estimator's damping: the piecewise law below, or the linear D_V q.
     pub damping_law: DampingLaw,
     /// The piecewise line damping (paper, eq. for D_V): offset and slope per direction beyond
@@ -438,6 +443,20 @@ impl ControllerConfig {
                 "compensated; 0 rows: a a_scale and H",
             ),
             field(
+                "hysteresis_kpa",
+                Vector(NOrOne),
+                "kPa",
+                "hysteresis of P(V): half the gap between inflating and deflating",
+                "compensated",
+            ),
+            field(
+                "hysteresis_width_ml",
+                Scalar,
+                "ml",
+                "volume over which the hysteresis turns round",
+                "compensated",
+            ),
+            field(
                 "damping_law",
                 ValueKind::Choice(&DampingLaw::NAMES),
                 "",
@@ -553,6 +572,8 @@ impl ControllerConfig {
             "pv_residual_kpa" => Matrix(self.pv_residual_kpa.clone()),
             "a_scale" => Matrix(self.a_scale.clone()),
             "ha_table" => Matrix(self.ha_table.clone()),
+            "hysteresis_kpa" => Vector(self.hysteresis_kpa.clone()),
+            "hysteresis_width_ml" => Scalar(self.hysteresis_width_ml),
             "damping_law" => FieldValue::Name(self.damping_law.name().to_string()),
             "damping_offset_in_kpa" => Vector(self.damping_offset_in_kpa.clone()),
             "damping_slope_in" => Vector(self.damping_slope_in.clone()),
@@ -608,6 +629,8 @@ impl ControllerConfig {
             ("pv_residual_kpa", Matrix(x)) => self.pv_residual_kpa = x,
             ("a_scale", Matrix(x)) => self.a_scale = x,
             ("ha_table", Matrix(x)) => self.ha_table = x,
+            ("hysteresis_kpa", Vector(x)) => self.hysteresis_kpa = x,
+            ("hysteresis_width_ml", Scalar(x)) => self.hysteresis_width_ml = x,
             ("damping_law", FieldValue::Name(x)) => {
                 self.damping_law = DampingLaw::from_name(&x).ok_or_else(|| {
                     ConfigError::new(
@@ -745,6 +768,8 @@ impl ControllerConfig {
             pv_residual_kpa: DMatrix::zeros(1, 2),
             a_scale: DMatrix::from_element(1, 2, 1.0),
             ha_table: DMatrix::zeros(0, 2),
+            hysteresis_kpa: DVector::zeros(1),
+            hysteresis_width_ml: 0.02,
             damping_law: DampingLaw::Linear,
             // The paper's own piecewise law (its eq. for D_V), which it then linearised.
             damping_offset_in_kpa: DVector::from_element(1, 13.10),
@@ -894,6 +919,17 @@ impl ControllerConfig {
                 "every entry must be > 0 (a transmission that vanishes or flips is not a force)",
             ));
         }
+        if self.hysteresis_kpa.len() != n && self.hysteresis_kpa.len() != 1 {
+            return Err(ConfigError::new(
+                "hysteresis_kpa",
+                format!(
+                    "must hold n = {n} values or 1 for all; got {}",
+                    self.hysteresis_kpa.len()
+                ),
+            ));
+        }
+        finite_all("hysteresis_kpa", self.hysteresis_kpa.iter())?;
+        positive("hysteresis_width_ml", self.hysteresis_width_ml)?;
         for (name, v) in [
             ("damping_offset_in_kpa", &self.damping_offset_in_kpa),
             ("damping_slope_in", &self.damping_slope_in),
@@ -1126,6 +1162,8 @@ mod tests {
             pv_residual_kpa: DMatrix::from_element(2, 3, -1.5),
             a_scale: DMatrix::from_element(2, 3, 1.1),
             ha_table: DMatrix::from_element(2, 3, 0.02),
+            hysteresis_kpa: DVector::from_element(2, 2.5),
+            hysteresis_width_ml: 0.05,
             damping_law: DampingLaw::Piecewise,
             damping_offset_in_kpa: DVector::from_element(2, 1.0),
             damping_slope_in: DVector::from_element(2, 2.0),

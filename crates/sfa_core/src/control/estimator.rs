@@ -84,12 +84,20 @@ pub fn piecewise_damping(
     }
 }
 
-/// The compensated P_ext (see the module doc), written into `out`.
+/// A play operator's memory after volume `v_ml`: it follows the volume only once it is
+/// `width_ml` away, so `(v - memory) / width` in [-1, 1] says which way the volume last moved.
+pub fn play(memory_ml: f64, v_ml: f64, width_ml: f64) -> f64 {
+    memory_ml.clamp(v_ml - width_ml, v_ml + width_ml)
+}
+
+/// The compensated P_ext (see the module doc), written into `out`. `play_ml` is each
+/// actuator's play-operator memory (`play`), for the hysteresis.
 pub fn external_pressure_compensated(
     cfg: &ControllerConfig,
     pressure_kpa: &DVector<f64>,
     volume_ml: &DVector<f64>,
     flow_ml_s: &DVector<f64>,
+    play_ml: &DVector<f64>,
     out: &mut DVector<f64>,
 ) {
     out.copy_from(pressure_kpa);
@@ -117,7 +125,9 @@ pub fn external_pressure_compensated(
                 cfg.damping_deadband_ml_s,
             ),
         };
-        out[i] -= nonlinear + damping;
+        let turn = (volume_ml[i] - play_ml[i]) / cfg.hysteresis_width_ml;
+        let hysteresis = each(&cfg.hysteresis_kpa, i) * turn;
+        out[i] -= nonlinear + damping + hysteresis;
     }
 }
 
@@ -193,7 +203,7 @@ mod tests {
         let q = DVector::from_vec(vec![1.0, -0.5, 0.3]);
         let (mut paper, mut comp) = (DVector::zeros(3), DVector::zeros(3));
         external_pressure(&p, &v, &q, &cfg.k_v, &cfg.d_v, &cfg.p0, &mut paper);
-        external_pressure_compensated(&cfg, &p, &v, &q, &mut comp);
+        external_pressure_compensated(&cfg, &p, &v, &q, &v, &mut comp);
         assert!((paper - &comp).norm() < 1e-12, "{comp}");
         let (mut fa, mut fc) = (DVector::zeros(3), DVector::zeros(3));
         actuator_force(&comp, cfg.a, &mut fa);
@@ -241,8 +251,34 @@ mod tests {
         );
         let (mut paper, mut comp) = (DVector::zeros(1), DVector::zeros(1));
         external_pressure(&p, &v, &q, &cfg.k_v, &cfg.d_v, &cfg.p0, &mut paper);
-        external_pressure_compensated(&cfg, &p, &v, &q, &mut comp);
+        external_pressure_compensated(&cfg, &p, &v, &q, &v, &mut comp);
         assert!((paper - comp).norm() < 1e-12);
+    }
+
+    #[test]
+    fn hysteresis_follows_the_direction_the_volume_last_moved() {
+        let mut cfg = ControllerConfig::sfa_paper();
+        cfg.hysteresis_kpa = DVector::from_element(1, 3.0);
+        cfg.hysteresis_width_ml = 0.02;
+        let (p, q) = (DVector::from_element(1, 130.0), DVector::zeros(1));
+        let mut memory = 2.0;
+        let ext = |v: f64, memory: &mut f64| {
+            *memory = play(*memory, v, cfg.hysteresis_width_ml);
+            let mut out = DVector::zeros(1);
+            let (vv, mm) = (
+                DVector::from_element(1, v),
+                DVector::from_element(1, *memory),
+            );
+            external_pressure_compensated(&cfg, &p, &vv, &q, &mm, &mut out);
+            out[0] - (130.0 - 44.0 * v)
+        };
+        // inflating: +3 kPa of the pressure is hysteresis; a small reversal turns it part way
+        assert!((ext(3.0, &mut memory) + 3.0).abs() < 1e-12);
+        assert!((ext(2.99, &mut memory) + 1.5).abs() < 1e-9);
+        assert!(
+            (ext(2.9, &mut memory) - 3.0).abs() < 1e-12,
+            "deflated: -3 kPa"
+        );
     }
 
     #[test]
@@ -256,7 +292,7 @@ mod tests {
         let v = DVector::from_element(1, 4.0);
         let q = DVector::from_element(1, 0.0);
         let mut out = DVector::zeros(1);
-        external_pressure_compensated(&cfg, &p, &v, &q, &mut out);
+        external_pressure_compensated(&cfg, &p, &v, &q, &v, &mut out);
         // 200 - 44 * 4 - 0 - 0 (halfway between the knots) - 0
         assert!((out[0] - 24.0).abs() < 1e-12, "{out}");
         let mut f = DVector::zeros(1);

@@ -9,7 +9,7 @@ use crate::control::config::{pseudo_inverse, ControllerConfig};
 use crate::control::config::{Estimator, OnlineUpdate};
 use crate::control::estimator::{
     actuator_force, actuator_force_compensated, cartesian_force, cartesian_force_from_table,
-    external_pressure, external_pressure_compensated,
+    external_pressure, external_pressure_compensated, play,
 };
 use crate::control::filter::{ema_alpha, ema_update};
 use crate::control::online::OnlineCalibration;
@@ -41,6 +41,8 @@ pub struct ControlStep {
     flow_raw: DVector<f64>,
     flow: DVector<f64>,
     p_ext: DVector<f64>,
+    /// Each actuator's play-operator memory (ml), for the compensated hysteresis.
+    play_ml: DVector<f64>,
     force_act: DVector<f64>,
     force: DVector<f64>,
     target_act: DVector<f64>,
@@ -75,6 +77,7 @@ impl ControlStep {
             flow_raw: DVector::zeros(n),
             flow: DVector::zeros(n),
             p_ext: DVector::zeros(n),
+            play_ml: DVector::zeros(n),
             force_act: DVector::zeros(n),
             force: DVector::zeros(m),
             target_act: DVector::zeros(n),
@@ -253,6 +256,7 @@ impl ControlStep {
                     &self.pressure,
                     &self.volume,
                     &self.flow,
+                    &self.play_ml,
                     &mut self.p_ext,
                 );
                 if self.cfg.ha_table.nrows() == 0 {
@@ -292,8 +296,16 @@ impl ControlStep {
             // Start the filter at the first reading, not at zero: no start-up transient.
             self.pressure.copy_from(&self.pressure_raw);
             self.prev_volume.copy_from(&self.volume);
+            self.play_ml.copy_from(&self.volume);
             self.last_sample_s = sample.time_s;
             self.primed = true;
+        }
+        for i in 0..self.volume.len() {
+            self.play_ml[i] = play(
+                self.play_ml[i],
+                self.volume[i],
+                self.cfg.hysteresis_width_ml,
+            );
         }
         let dt_s = sample.time_s - self.last_sample_s;
         ema_update(&mut self.pressure, &self.pressure_raw, self.alpha);
