@@ -52,7 +52,10 @@ def demo(args: argparse.Namespace) -> int:
     clock = "realtime" if args.realtime else "virtual"
     seeds = [args.seed + k for k in range(args.repeats)]
     say = None if args.quiet else print
-    print(f"softforce demo: simulated {kind.upper()}, {clock} clock, {_seeds_text(seeds)}")
+    print(
+        f"softforce demo: simulated {kind.upper()}, {clock} clock, {_seeds_text(seeds)}, "
+        f"{args.estimator} estimator"
+    )
     print(f"protocol: {PROTOCOLS['demo-' + kind]}")
     print(
         f"steady-state error = mean |true force - demand| over the last 2 s of each "
@@ -90,7 +93,7 @@ def experiment(args: argparse.Namespace) -> int:
     say = None if args.quiet else print
     print(
         f"softforce experiment {args.name}: simulated {kind.upper()}, seed {args.seed}, "
-        f"variation {args.variation:g}"
+        f"variation {args.variation:g}, {args.estimator} estimator"
     )
     if steps:
         seeds = [args.seed + k for k in range(args.repeats)]

@@ -90,6 +90,7 @@ def _header(args: argparse.Namespace, kind: str, seeds: list[int], engine: str) 
         if args.calibrate
         else "the paper's configuration"
     )
+    config += f", the {args.estimator} estimator"
     knobs = []
     if args.name in STEP_EXPERIMENTS:
         knobs.append(f"steps held {args.hold_s or 6.0:g} s")
