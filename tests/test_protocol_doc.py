@@ -54,6 +54,7 @@ VOLUME_LIMIT, STALL, LIMIT_SWITCH, OVER_PRESSURE, WATCHDOG = 0x01, 0x02, 0x04, 0
 RESERVED_FLAGS = 0xFFE0  # bits 5..15, "sent as 0"
 
 BAD_CRC, UNKNOWN_TYPE, BAD_LENGTH, BAD_VALUE, BAD_FRAMING = 1, 2, 3, 4, 5
+HOST_CLOCKED = 0x0001  # §6 capability bits (revision 1)
 NOT_ARMED, WATCHDOG_TRIPPED = 6, 7  # §9, new in version 2
 
 # ------------------------------------------------------------------ CRC (§2.3)
@@ -167,15 +168,23 @@ class HelloReply:
     volume_min_nl: int
     volume_max_nl: int
     flow_max_ul_s: int
+    # §7 capability block (revision 1): only in the reply to an extended HELLO
+    caps_supported: int | None = None
+    caps_enabled: int | None = None
 
     @classmethod
     def parse(cls, body: bytes) -> HelloReply:
         assert body and body[0] == PROTOCOL_VERSION, f"protocol version {body[:1].hex()}"
-        assert len(body) == 22, f"HELLO_REPLY body of {len(body)} bytes, §5 says 22"
-        return cls(*struct.unpack(HELLO_REPLY_FMT, body))
+        assert len(body) in (22, 26), f"HELLO_REPLY body of {len(body)} bytes, §5 says 22 or 26"
+        fields = struct.unpack_from(HELLO_REPLY_FMT, body)
+        caps = struct.unpack_from("<HH", body, 22) if len(body) == 26 else (None, None)
+        return cls(*fields, *caps)
 
     def body(self) -> bytes:
-        return struct.pack(HELLO_REPLY_FMT, *self.__dict__.values())
+        out = struct.pack(HELLO_REPLY_FMT, *list(self.__dict__.values())[:12])
+        if self.caps_supported is not None:
+            out += struct.pack("<HH", self.caps_supported, self.caps_enabled)
+        return out
 
 
 @dataclass(frozen=True)
@@ -1173,6 +1182,9 @@ SAMPLE_EXAMPLE = Sample(
     (Channel(1321, 3_000_000, 500), Channel(1459, 3_000_000, -250), Channel(1325, 3_000_000, 0)),
 )
 HELLO_REPLY_EXAMPLE = HelloReply(2, 3, 250, 100, -6, -1, -6, -3, 3000, 0, 25_000_000, 5000)
+HELLO_REPLY_EXT_EXAMPLE = HelloReply(
+    2, 3, 250, 100, -6, -1, -6, -3, 3000, 0, 25_000_000, 5000, HOST_CLOCKED, HOST_CLOCKED
+)
 
 # what the prose above each §12 example says the frame holds: (type, seq, body)
 EXPECTED_EXAMPLES = {
@@ -1183,6 +1195,8 @@ EXPECTED_EXAMPLES = {
     "ZERO": (ZERO, 45, b""),
     "SET_WATCHDOG": (SET_WATCHDOG, 1, set_watchdog_body(100)),
     "HELLO_REPLY": (HELLO_REPLY, 0, HELLO_REPLY_EXAMPLE.body()),
+    "HELLO_EXT": (HELLO, 0, struct.pack("<H", HOST_CLOCKED)),
+    "HELLO_REPLY_EXT": (HELLO_REPLY, 0, HELLO_REPLY_EXT_EXAMPLE.body()),
     "SAMPLE": (SAMPLE, 17, SAMPLE_EXAMPLE.body()),
     "ERROR": (ERROR, 18, Error(BAD_CRC, 42, SET_FLOW).body()),
 }
@@ -1214,6 +1228,8 @@ def test_doc_hex_example_decodes_and_reencodes(name):
         "SET_VOLUME": [3_000_000, 2_500_000, 4_000_000],
         "SET_WATCHDOG": 100,
         "HELLO_REPLY": HELLO_REPLY_EXAMPLE,
+        "HELLO_EXT": struct.pack("<H", HOST_CLOCKED),
+        "HELLO_REPLY_EXT": HELLO_REPLY_EXT_EXAMPLE,
         "SAMPLE": SAMPLE_EXAMPLE,
         "ERROR": Error(BAD_CRC, 42, SET_FLOW),
     }.get(name, b"")
@@ -1293,3 +1309,100 @@ def test_doc_cobs_length_claim(length, fill):
     encoded = doc_reference_code()["cobs_encode"](payload)
     expected = length + 2 if (length == 254 and b"\x00" not in payload) else length + 1
     assert len(encoded) == expected, f"§2.4 cobs_encode of {length} x {fill.hex()}: {len(encoded)}"
+
+
+# ------------------------------------------------------------------ revision 1: capabilities and
+# the host-clocked mode (§1, §6 extended HELLO, §7 capability block, §8, §9)
+
+
+def hello_ext(link: Link, caps_request: int) -> Rx:
+    """An extended HELLO (§6); returns the HELLO_REPLY (an ERROR for it fails the test)."""
+    link.port.reset_input_buffer()
+    link.write(b"\x00")
+    seq = link.send(HELLO, struct.pack("<H", caps_request))
+
+    def cond(rx: Rx | None) -> bool:
+        if rx is not None and rx.ftype == ERROR and rx.msg.offending_seq == seq:
+            pytest.fail(f"extended HELLO refused: {rx.msg}")
+        return rx is not None and rx.ftype == HELLO_REPLY
+
+    return link.wait(cond, 0.5, "the HELLO_REPLY to an extended HELLO")
+
+
+def quiet_for(link: Link, seconds: float) -> list[Rx]:
+    """Every frame that arrives within `seconds` (a bounded look)."""
+    deadline, got = time.monotonic() + seconds, []
+    while time.monotonic() < deadline:
+        got += link.poll()
+    return got
+
+
+def test_host_clocked_mode_answers_every_accepted_command_with_one_sample(device):
+    link = device.link
+    plain = link.hello()[0].msg
+    assert plain.caps_supported is None, "§7: no capability block in the reply to a plain HELLO"
+    reply = hello_ext(link, HOST_CLOCKED | 0x8000)  # §6: unknown requested bits are ignored
+    h: HelloReply = reply.msg
+    assert (h.caps_supported, h.caps_enabled) == (HOST_CLOCKED, HOST_CLOCKED), h
+    assert h.body()[:22] == plain.body()[:22], "the capability block only appends (§7)"
+    # §8 host-clocked: no SAMPLE on the device's clock (12 device periods, bounded)
+    late = [r for r in quiet_for(link, 0.05) if r.ftype == SAMPLE]
+    # a SAMPLE of the plain session may have been on the wire before the reply: none after it
+    assert all(r.t <= reply.t for r in late), late
+    # each accepted command: exactly one SAMPLE acknowledging it, measured when it arrived
+    commands = [
+        (SET_WATCHDOG, set_watchdog_body(DEFAULT_WATCHDOG_MS)),
+        (SET_FLOW, set_flow_body([100] * device.channels)),
+        (STOP, b""),
+        (ZERO, b""),
+        (SET_FLOW, set_flow_body([-50] * device.channels)),
+    ]
+    times = []
+    for ftype, body in commands:
+        start = len(link.rx)
+        seq = link.send(ftype, body)
+        got = link.wait_ack(seq, 0.5)
+        times.append(got.msg.device_time_us)
+        extra = [r for r in quiet_for(link, 0.012) if r.ftype == SAMPLE]
+        samples = link.samples_since(start)
+        assert len(samples) == 1 and not extra, (TYPE_NAMES[ftype], samples, extra)
+        assert not samples[0].flags & WATCHDOG
+    assert all(time_delta_us(a, b) > 0 for a, b in zip(times, times[1:], strict=False)), times
+    # a refused command gets its ERROR and no SAMPLE (§8)
+    start = len(link.rx)
+    bad = link.send(SET_FLOW, set_flow_body([0] * (device.channels + 1)))
+    assert link.wait_error(bad).code == BAD_VALUE
+    quiet_for(link, 0.02)
+    assert link.samples_since(start) == []
+    link.send(STOP)  # and the pumps stop before the fixture closes the link
+    # a plain HELLO ends the mode: the stream on the device's clock comes back (§6)
+    link.hello()
+    start = len(link.rx)
+    link.wait(lambda _rx: len(link.samples_since(start)) >= 5, 0.2, "5 streamed SAMPLEs")
+
+
+def test_a_device_without_the_capability_advertises_none_and_keeps_streaming():
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1), host_clocking=False)
+    link = Link(emu.start_pty())
+    try:
+        reply = hello_ext(link, HOST_CLOCKED)
+        assert (reply.msg.caps_supported, reply.msg.caps_enabled) == (0, 0)
+        start = len(link.rx)
+        link.wait(lambda _rx: len(link.samples_since(start)) >= 5, 0.2, "5 streamed SAMPLEs")
+    finally:
+        link.close()
+        emu.stop()
+
+
+def test_a_revision_0_device_refuses_the_extended_hello_with_bad_length():
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1), host_clocking=False, protocol_revision=0)
+    link = Link(emu.start_pty())
+    try:
+        link.write(b"\x00")
+        seq = link.send(HELLO, struct.pack("<H", HOST_CLOCKED))
+        assert link.wait_error(seq) == Error(BAD_LENGTH, seq, HELLO), "§6, §9"
+        reply, _ = link.hello()  # the host's fallback (§10 step 1)
+        assert reply.msg.caps_supported is None
+    finally:
+        link.close()
+        emu.stop()

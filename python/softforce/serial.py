@@ -36,12 +36,21 @@ class SerialPlant:
         watchdog_ms: int | None = None,
         link_timeout_periods: int | None = None,
         lock_memory: bool = True,
+        clocking: str = "auto",
     ) -> None:
         # watchdog_ms, link_timeout_periods: None is the link's default (SerialOptions in
         # sfa_core: 100 ms, 10 periods). lock_memory: mlockall before the device watchdog is
-        # armed: locked later, at the loop's start, it stalls the I/O thread for tens of ms
+        # armed: locked later, at the loop's start, it stalls the I/O thread for tens of ms.
+        # clocking: "auto" (host-clocked when the device advertises it), "host" (required:
+        # ConfigError naming `clocking` if the device cannot), "free" (the device's own clock)
         self._core = _core.SerialPlant(
-            port, baudrate, channels, watchdog_ms, link_timeout_periods, bool(lock_memory)
+            port,
+            baudrate,
+            channels,
+            watchdog_ms,
+            link_timeout_periods,
+            bool(lock_memory),
+            clocking,
         )
 
     @property
@@ -52,12 +61,25 @@ class SerialPlant:
     def channels(self) -> int:
         return self._core.channels
 
+    @property
+    def clocking(self) -> str:
+        """Who clocks the device in this session: ``"host"`` (each command is answered by a
+        SAMPLE, so the loop's tick clocks the device) or ``"free"`` (its own clock)."""
+        return self._core.clocking
+
+    def link_stats(self) -> dict[str, Any]:
+        """The link's counters since open, also while a Controller drives the plant: frames,
+        ``samples``, ``device_errors``, ``reconnects``, the last 256 round trips'
+        ``rtt_median_us`` / ``rtt_p99_us``, and every round trip's ``rtt_all_p50_us``,
+        ``rtt_all_p99_us``, ``rtt_all_p999_us``, ``rtt_all_max_us`` (``rtt_all_count`` of them)."""
+        return dict(self._core.link_stats())
+
     def hello(self) -> dict[str, Any] | None:
         """The device's HELLO reply (None once a Controller has taken the plant)."""
         return self._core.hello()
 
     def __repr__(self) -> str:
-        return f"SerialPlant({self.port!r}, channels={self.channels})"
+        return f"SerialPlant({self.port!r}, channels={self.channels}, clocking={self.clocking!r})"
 
 
 class Emulator:
@@ -78,6 +100,8 @@ class Emulator:
         watchdog_ms: int | None = None,
         pressure_max_kpa: float | None = None,
         corrupt_every_n_frames: int = 0,
+        host_clocking: bool = True,
+        protocol_revision: int = 1,
     ) -> None:
         # None: the default device's (the paper config's 250 Hz and 800 kPa, watchdog 100 ms);
         # the syringe is the robot's own.
@@ -89,6 +113,8 @@ class Emulator:
             volume_max_ml,
             pressure_max_kpa,
             corrupt_every_n_frames,
+            host_clocking,
+            protocol_revision,
         )
 
     def start_pty(self) -> str:

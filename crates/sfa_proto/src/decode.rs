@@ -5,8 +5,9 @@ use core::fmt;
 use crate::cobs::cobs_decode_in_place;
 use crate::crc::crc16;
 use crate::frame::{
-    ErrorCode, ErrorReply, Frame, HelloReply, Message, PerChannel, SampleFrame,
-    HELLO_REPLY_BODY_LEN, SAMPLE_BYTES_PER_CHANNEL, SAMPLE_FIXED_BODY_LEN,
+    Capabilities, ErrorCode, ErrorReply, Frame, HelloReply, Message, PerChannel, SampleFrame,
+    HELLO_EXT_BODY_LEN, HELLO_REPLY_BODY_LEN, HELLO_REPLY_EXT_BODY_LEN, SAMPLE_BYTES_PER_CHANNEL,
+    SAMPLE_FIXED_BODY_LEN,
 };
 use crate::{
     frame_type, CRC_LEN, DELIMITER, HEADER_LEN, MAX_CHANNELS, MAX_ENCODED_LEN, PROTOCOL_VERSION,
@@ -193,7 +194,14 @@ pub fn decode_payload(payload: &[u8]) -> Result<Frame, DecodeError> {
     };
     let mut r = Reader { buf: body, pos: 0 };
     let message = match ty {
-        HELLO => exact(0).map(|_| Message::Hello)?,
+        // Revision 1: a HELLO may carry a capability request (2 bytes); a plain one has none.
+        HELLO => match body.len() {
+            0 => Message::Hello,
+            HELLO_EXT_BODY_LEN => Message::HelloExt {
+                caps_request: r.u16(),
+            },
+            _ => return Err(bad_length),
+        },
         STOP => exact(0).map(|_| Message::Stop)?,
         ZERO => exact(0).map(|_| Message::Zero)?,
         SET_FLOW => {
@@ -274,7 +282,7 @@ fn decode_hello_reply(
     if version != PROTOCOL_VERSION {
         return Err(DecodeError::UnsupportedVersion { seq, version });
     }
-    if body.len() != HELLO_REPLY_BODY_LEN {
+    if body.len() != HELLO_REPLY_BODY_LEN && body.len() != HELLO_REPLY_EXT_BODY_LEN {
         return Err(bad_length);
     }
     let mut r = Reader { buf: body, pos: 0 };
@@ -291,7 +299,14 @@ fn decode_hello_reply(
         volume_min_nl: r.i32(),
         volume_max_nl: r.i32(),
         flow_max_ul_s: r.i16(),
+        caps: (body.len() == HELLO_REPLY_EXT_BODY_LEN).then(|| Capabilities {
+            supported: r.u16(),
+            enabled: r.u16(),
+        }),
     };
+    if h.caps.is_some_and(|c| c.enabled & !c.supported != 0) {
+        return Err(bad_value("caps_enabled"));
+    }
     if !(1..=MAX_CHANNELS).contains(&usize::from(h.channels)) {
         return Err(bad_value("channels"));
     }

@@ -92,6 +92,11 @@ fn validate_for_encode(message: &Message) -> Result<(), EncodeError> {
                 });
             }
             check_channels(h.channels)?;
+            if h.caps.is_some_and(|c| c.enabled & !c.supported != 0) {
+                return Err(EncodeError::BadValue {
+                    field: "caps_enabled",
+                });
+            }
             if h.watchdog_ms < WATCHDOG_MIN_MS {
                 return Err(EncodeError::BadValue {
                     field: "watchdog_ms",
@@ -107,6 +112,7 @@ fn validate_for_encode(message: &Message) -> Result<(), EncodeError> {
 fn write_body(message: &Message, w: &mut Writer<'_>) {
     match message {
         Message::Hello | Message::Stop | Message::Zero => {}
+        Message::HelloExt { caps_request } => w.u16(*caps_request),
         Message::SetFlow { flow_ul_s } => {
             w.u8(flow_ul_s.channels);
             flow_ul_s.as_slice().iter().for_each(|&q| w.i16(q));
@@ -129,6 +135,10 @@ fn write_body(message: &Message, w: &mut Writer<'_>) {
             w.i32(h.volume_min_nl);
             w.i32(h.volume_max_nl);
             w.i16(h.flow_max_ul_s);
+            if let Some(caps) = h.caps {
+                w.u16(caps.supported);
+                w.u16(caps.enabled);
+            }
         }
         Message::Sample(s) => {
             w.u32(s.device_time_us);
@@ -182,6 +192,11 @@ pub fn encode(frame: &Frame, out: &mut [u8]) -> Result<usize, EncodeError> {
 /// Encode HELLO (host asks the device who it is; also starts the SAMPLE stream).
 pub fn encode_hello(seq: u8, out: &mut [u8]) -> Result<usize, EncodeError> {
     encode(&Frame::new(seq, Message::Hello), out)
+}
+
+/// Encode an extended HELLO asking for the capabilities `caps_request` (revision 1).
+pub fn encode_hello_ext(seq: u8, caps_request: u16, out: &mut [u8]) -> Result<usize, EncodeError> {
+    encode(&Frame::new(seq, Message::HelloExt { caps_request }), out)
 }
 
 /// Encode SET_FLOW with one flow per channel (ul/s = 0.001 ml/s).

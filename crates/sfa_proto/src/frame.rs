@@ -51,6 +51,20 @@ pub struct HelloReply {
     pub volume_max_nl: i32,
     /// Largest |flow| the device accepts in SET_FLOW.
     pub flow_max_ul_s: i16,
+    /// The capability block (protocol v2 revision 1, `docs/protocol.md` section 6): present
+    /// only in the reply to an extended HELLO (one that carries a capability request); None in
+    /// the reply to a plain HELLO, so a host of revision 0 sees exactly the reply it knows.
+    pub caps: Option<Capabilities>,
+}
+
+/// What a device can do beyond protocol v2 revision 0, and what it switched on for this session
+/// (bits of [`crate::capability`]). Invariant: `enabled` is a subset of `supported`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Capabilities {
+    /// Every capability the device has (it advertises them whatever the host asked for).
+    pub supported: u16,
+    /// The ones in force from this reply on: the host's request AND `supported`.
+    pub enabled: u16,
 }
 
 impl HelloReply {
@@ -129,12 +143,25 @@ pub struct ErrorReply {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Message {
     // host -> device
+    /// A plain HELLO (revision 0): the reply has no capability block and every capability is
+    /// off for the session.
     Hello,
-    SetFlow { flow_ul_s: PerChannel<i16> },
-    SetVolume { volume_nl: PerChannel<i32> },
+    /// An extended HELLO (revision 1): a HELLO whose body asks for capabilities
+    /// ([`crate::capability`] bits); the reply carries the capability block.
+    HelloExt {
+        caps_request: u16,
+    },
+    SetFlow {
+        flow_ul_s: PerChannel<i16>,
+    },
+    SetVolume {
+        volume_nl: PerChannel<i32>,
+    },
     Stop,
     Zero,
-    SetWatchdog { timeout_ms: u16 },
+    SetWatchdog {
+        timeout_ms: u16,
+    },
     // device -> host
     HelloReply(HelloReply),
     Sample(SampleFrame),
@@ -145,7 +172,7 @@ impl Message {
     pub fn frame_type(&self) -> u8 {
         use crate::frame_type::*;
         match self {
-            Message::Hello => HELLO,
+            Message::Hello | Message::HelloExt { .. } => HELLO,
             Message::SetFlow { .. } => SET_FLOW,
             Message::SetVolume { .. } => SET_VOLUME,
             Message::Stop => STOP,
@@ -180,8 +207,12 @@ impl Frame {
 // Sizes
 // ---------------------------------------------------------------------------------------------
 
-/// Body length of HELLO reply (v1 and v2).
+/// Body length of HELLO reply (v1 and v2), without the capability block.
 pub const HELLO_REPLY_BODY_LEN: usize = 22;
+/// Body length of a HELLO reply with the capability block (v2 revision 1).
+pub const HELLO_REPLY_EXT_BODY_LEN: usize = HELLO_REPLY_BODY_LEN + 4;
+/// Body length of an extended HELLO (its capability request).
+pub const HELLO_EXT_BODY_LEN: usize = 2;
 /// Bytes per channel in a SAMPLE body.
 pub const SAMPLE_BYTES_PER_CHANNEL: usize = 8;
 /// SAMPLE body bytes before the channel records.
@@ -207,9 +238,11 @@ pub const fn sample_wire_len(channels: usize) -> usize {
 pub(crate) fn body_len(message: &Message) -> usize {
     match message {
         Message::Hello | Message::Stop | Message::Zero => 0,
+        Message::HelloExt { .. } => HELLO_EXT_BODY_LEN,
         Message::SetFlow { flow_ul_s } => 1 + 2 * usize::from(flow_ul_s.channels),
         Message::SetVolume { volume_nl } => 1 + 4 * usize::from(volume_nl.channels),
         Message::SetWatchdog { .. } => 2,
+        Message::HelloReply(h) if h.caps.is_some() => HELLO_REPLY_EXT_BODY_LEN,
         Message::HelloReply(_) => HELLO_REPLY_BODY_LEN,
         Message::Sample(s) => {
             SAMPLE_FIXED_BODY_LEN + SAMPLE_BYTES_PER_CHANNEL * usize::from(s.channels)

@@ -1,4 +1,4 @@
-//! sfa_proto: the serial pump wire protocol, version 2: pure data, no I/O, no allocation.
+//! sfa_proto: the serial pump wire protocol, version 2 revision 1: pure data, no I/O, no allocation.
 //!
 //! `#![no_std]` and without `alloc`, so pump firmware can use it as it is; the host
 //! (`sfa_core::plant::serial`) and the device emulator (`sfa_sim::emulator`) both build on it.
@@ -37,13 +37,14 @@ pub use cobs::{cobs_decode_in_place, cobs_encode, cobs_max_len};
 pub use crc::crc16;
 pub use decode::{decode_payload, DecodeError, DecoderStats, FrameDecoder};
 pub use encode::{
-    encode, encode_error, encode_hello, encode_hello_reply, encode_sample, encode_set_flow,
-    encode_set_volume, encode_set_watchdog, encode_stop, encode_zero, EncodeError,
+    encode, encode_error, encode_hello, encode_hello_ext, encode_hello_reply, encode_sample,
+    encode_set_flow, encode_set_volume, encode_set_watchdog, encode_stop, encode_zero, EncodeError,
 };
 pub use frame::{
-    sample_wire_len, set_flow_wire_len, wire_len, wire_len_for_payload, ErrorCode, ErrorReply,
-    Frame, HelloReply, Message, PerChannel, SampleFrame, HELLO_REPLY_BODY_LEN,
-    SAMPLE_BYTES_PER_CHANNEL, SAMPLE_FIXED_BODY_LEN,
+    sample_wire_len, set_flow_wire_len, wire_len, wire_len_for_payload, Capabilities, ErrorCode,
+    ErrorReply, Frame, HelloReply, Message, PerChannel, SampleFrame, HELLO_EXT_BODY_LEN,
+    HELLO_REPLY_BODY_LEN, HELLO_REPLY_EXT_BODY_LEN, SAMPLE_BYTES_PER_CHANNEL,
+    SAMPLE_FIXED_BODY_LEN,
 };
 pub use units::{hpa_to_kpa, kpa_to_hpa, ml_s_to_ul_s, ml_to_nl, nl_to_ml, ul_s_to_ml_s};
 
@@ -53,6 +54,22 @@ pub const MAX_CHANNELS: usize = 12;
 
 /// The protocol version this module speaks (first byte of the HELLO reply).
 pub const PROTOCOL_VERSION: u8 = 2;
+/// The revision of version 2 this module speaks. Revision 1 adds capability negotiation (an
+/// extended HELLO with a request, a HELLO reply with a capability block) and the host-clocked
+/// mode. It is compatible both ways, so it is not a version: a revision-0 host sends a plain
+/// HELLO and gets exactly the revision-0 reply; a revision-0 device answers an extended HELLO
+/// with ERROR BAD_LENGTH, and a revision-1 host then falls back to a plain HELLO.
+pub const PROTOCOL_REVISION: u8 = 1;
+
+/// Capability bits (extended HELLO's request, the HELLO reply's capability block).
+pub mod capability {
+    /// Host-clocked mode: the device sends no SAMPLE on its own clock; it measures and answers
+    /// every accepted host command (anything but HELLO) with one SAMPLE that acknowledges it,
+    /// so the host's control tick clocks the device.
+    pub const HOST_CLOCKED: u16 = 1 << 0;
+    /// Every bit this revision defines; a device ignores requested bits it does not support.
+    pub const KNOWN: u16 = HOST_CLOCKED;
+}
 /// Frame delimiter on the wire.
 pub const DELIMITER: u8 = 0x00;
 /// Bytes of `type | seq`.

@@ -42,6 +42,18 @@ fn example_hello_reply() -> HelloReply {
         volume_min_nl: 0,
         volume_max_nl: 25_000_000,
         flow_max_ul_s: 5000,
+        caps: None,
+    }
+}
+
+/// The reply to an extended HELLO asking for HOST_CLOCKED, from a device that has it.
+fn example_hello_reply_ext() -> HelloReply {
+    HelloReply {
+        caps: Some(Capabilities {
+            supported: capability::HOST_CLOCKED,
+            enabled: capability::HOST_CLOCKED,
+        }),
+        ..example_hello_reply()
     }
 }
 
@@ -86,6 +98,19 @@ fn examples() -> Vec<(&'static str, Frame)> {
         ),
         ("SAMPLE", Frame::new(17, Message::Sample(example_sample()))),
         (
+            "HELLO_EXT",
+            Frame::new(
+                0,
+                Message::HelloExt {
+                    caps_request: capability::HOST_CLOCKED,
+                },
+            ),
+        ),
+        (
+            "HELLO_REPLY_EXT",
+            Frame::new(0, Message::HelloReply(example_hello_reply_ext())),
+        ),
+        (
             "ERROR",
             Frame::new(
                 18,
@@ -119,6 +144,12 @@ const GOLDEN: &[(&str, &str)] = &[
         "SAMPLE",
         "03 82 11 03 09 3D 02 01 08 29 03 29 05 C0 C6 2D 08 F4 01 B3 05 C0 C6 2D 08 06 FF 2D \
          05 C0 C6 2D 01 01 03 FD 09 00",
+    ),
+    ("HELLO_EXT", "02 01 02 01 03 45 C1 00"),
+    (
+        "HELLO_REPLY_EXT",
+        "02 81 04 02 03 FA 02 64 07 FA FF FA FD B8 0B 01 01 01 08 40 78 7D 01 88 13 01 02 01 03 \
+         60 4A 00",
     ),
     ("ERROR", "08 83 12 01 2A 02 9E D5 00"),
 ];
@@ -439,6 +470,8 @@ fn sizes_fit_the_115200_baud_budget() {
             "SET_VOLUME" => 19,
             "SET_WATCHDOG" => 8,
             "HELLO_REPLY" => 28,
+            "HELLO_EXT" => 8,
+            "HELLO_REPLY_EXT" => 32,
             "SAMPLE" => 38,
             "ERROR" => 9,
             _ => unreachable!(),
@@ -504,9 +537,10 @@ fn arb_hello_reply() -> impl Strategy<Value = HelloReply> {
         any::<i16>(),
         any::<(i32, i32)>(),
         any::<i16>(),
+        proptest::option::of((any::<u16>(), any::<u16>())),
     )
         .prop_map(
-            |(channels, rate, wd, exps, pmax, (vmin, vmax), qmax)| HelloReply {
+            |(channels, rate, wd, exps, pmax, (vmin, vmax), qmax, caps)| HelloReply {
                 protocol_version: PROTOCOL_VERSION,
                 channels,
                 sample_rate_hz: rate,
@@ -519,6 +553,10 @@ fn arb_hello_reply() -> impl Strategy<Value = HelloReply> {
                 volume_min_nl: vmin,
                 volume_max_nl: vmax,
                 flow_max_ul_s: qmax,
+                caps: caps.map(|(supported, request)| Capabilities {
+                    supported,
+                    enabled: supported & request,
+                }),
             },
         )
 }
@@ -526,6 +564,7 @@ fn arb_hello_reply() -> impl Strategy<Value = HelloReply> {
 fn arb_message() -> impl Strategy<Value = Message> {
     prop_oneof![
         Just(Message::Hello),
+        any::<u16>().prop_map(|caps_request| Message::HelloExt { caps_request }),
         per_channel(any::<i16>()).prop_map(|flow_ul_s| Message::SetFlow { flow_ul_s }),
         per_channel(any::<i32>()).prop_map(|volume_nl| Message::SetVolume { volume_nl }),
         Just(Message::Stop),
@@ -733,4 +772,71 @@ fn corrupted_frames_rarely_pass_as_valid() {
     let bound = 4.0 * corrupted_chunks as f64 / 65536.0 + 3.0;
     println!("corrupted chunks {corrupted_chunks}, mis-decoded {mis_decoded}, bound {bound:.1}");
     assert!((mis_decoded as f64) <= bound);
+}
+
+#[test]
+fn revision_1_hello_and_capability_block_lengths_and_rules() {
+    // HELLO: a 0-byte body is the plain one, 2 bytes the extended one, anything else is wrong
+    let (out, _) = decode_all(&raw_frame(frame_type::HELLO, 7, &[0x01, 0x00]));
+    assert_eq!(
+        out,
+        vec![Ok(Frame::new(
+            7,
+            Message::HelloExt {
+                caps_request: capability::HOST_CLOCKED
+            }
+        ))]
+    );
+    for body in [&[0u8][..], &[0, 0, 0]] {
+        let (out, _) = decode_all(&raw_frame(frame_type::HELLO, 8, body));
+        assert!(
+            matches!(
+                out[..],
+                [Err(DecodeError::BadLength {
+                    frame_type: frame_type::HELLO,
+                    seq: 8,
+                    ..
+                })]
+            ),
+            "{body:?}: {out:?}"
+        );
+    }
+    // the capability block: enabled must be within supported, on both sides
+    let mut h = example_hello_reply_ext();
+    h.caps = Some(Capabilities {
+        supported: 0,
+        enabled: capability::HOST_CLOCKED,
+    });
+    let mut buf = [0u8; MAX_WIRE_LEN];
+    assert_eq!(
+        encode_hello_reply(0, &h, &mut buf),
+        Err(EncodeError::BadValue {
+            field: "caps_enabled"
+        })
+    );
+    let mut wire = enc(&Frame::new(
+        0,
+        Message::HelloReply(example_hello_reply_ext()),
+    ));
+    let len = wire.len() - 1;
+    let n = cobs_decode_in_place(&mut wire, len).unwrap();
+    let mut payload = wire[..n - 2].to_vec(); // without the CRC
+    payload[24] = 0; // caps_supported (payload offset 24) = 0; caps_enabled stays HOST_CLOCKED
+    let (out, _) = decode_all(&raw_frame(payload[0], payload[1], &payload[2..]));
+    assert!(
+        matches!(
+            out[..],
+            [Err(DecodeError::BadValue {
+                field: "caps_enabled",
+                ..
+            })]
+        ),
+        "{out:?}"
+    );
+    // a reply body of neither 22 nor 26 bytes
+    let (out, _) = decode_all(&raw_frame(payload[0], payload[1], &payload[2..2 + 24]));
+    assert!(
+        matches!(out[..], [Err(DecodeError::BadLength { .. })]),
+        "{out:?}"
+    );
 }

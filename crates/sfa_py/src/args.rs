@@ -27,7 +27,7 @@ macro_rules! int_types {
         }
     )*};
 }
-int_types!(u16, u32, u64, usize, i32, i64);
+int_types!(u8, u16, u32, u64, usize, i32, i64);
 
 /// `obj` as a `T`, anywhere in `T`'s range: "[0, 2^64)" for a u64, "[-2^63, 2^63)" for an i64.
 pub(crate) fn int_arg<T: IntType>(obj: &Bound<'_, PyAny>, field: &str) -> PyResult<T> {

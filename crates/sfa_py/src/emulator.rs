@@ -43,9 +43,12 @@ impl PyEmulator {
     /// `plant`: the SimPlant it serves (consumed). A limit left at None is the default
     /// device's (`EmulatorOptions::default()`: the paper config's 250 Hz, 0..5 ml, 800 kPa,
     /// 5 ml/s; watchdog 100 ms; no corrupted frames).
+    // One argument per keyword of the Python constructor it mirrors.
+    #[allow(clippy::too_many_arguments)]
     #[new]
     #[pyo3(signature = (plant, sample_rate_hz=None, watchdog_ms=None, volume_max_ml=None,
-                        pressure_max_kpa=None, corrupt_every_n_frames=None))]
+                        pressure_max_kpa=None, corrupt_every_n_frames=None,
+                        host_clocking=true, protocol_revision=None))]
     fn new(
         py: Python<'_>,
         plant: &Bound<'_, PySimPlant>,
@@ -54,6 +57,8 @@ impl PyEmulator {
         volume_max_ml: Option<f64>,
         pressure_max_kpa: Option<f64>,
         corrupt_every_n_frames: Option<&Bound<'_, PyAny>>,
+        host_clocking: bool,
+        protocol_revision: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
         let device = EmulatorOptions::default();
         let options = EmulatorOptions {
@@ -65,6 +70,12 @@ impl PyEmulator {
                 corrupt_every_n_frames,
                 "corrupt_every_n_frames",
                 device.corrupt_every_n_frames,
+            )?,
+            host_clocking,
+            protocol_revision: int_arg_or(
+                protocol_revision,
+                "protocol_revision",
+                device.protocol_revision,
             )?,
             ..device
         };

@@ -6,7 +6,9 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use sfa_core::control::ControllerConfig;
-use sfa_core::plant::serial::{DeviceLimits, SerialOptions, SerialPlant as CoreSerialPlant};
+use sfa_core::plant::serial::{
+    Clocking, DeviceLimits, SerialOptions, SerialPlant as CoreSerialPlant, SerialStatsHandle,
+};
 use sfa_core::plant::Plant;
 use sfa_sim::robot::{SimParams, SimPlant as CoreSimPlant};
 
@@ -170,12 +172,18 @@ pub(crate) fn take_plant<P: Plant + 'static>(
 pub(crate) struct PySerialPlant {
     port: String,
     pub(crate) channels: usize,
+    /// "host" or "free": what `open` negotiated (kept after a Controller takes the plant).
+    clocking: &'static str,
+    /// The link's counters, also once a Controller has taken the plant.
+    stats: SerialStatsHandle,
     plant: Mutex<Option<CoreSerialPlant>>,
 }
 
 #[pymethods]
 impl PySerialPlant {
     /// The defaults are the Python wrapper's (`softforce.SerialPlant`).
+    // One argument per keyword of the Python constructor it mirrors.
+    #[allow(clippy::too_many_arguments)]
     #[new]
     fn new(
         py: Python<'_>,
@@ -185,7 +193,17 @@ impl PySerialPlant {
         watchdog_ms: Option<&Bound<'_, PyAny>>,
         link_timeout_periods: Option<&Bound<'_, PyAny>>,
         lock_memory: bool,
+        clocking: &Bound<'_, PyAny>,
     ) -> PyResult<Self> {
+        let clocking = match clocking.extract::<String>() {
+            Ok(name) => Clocking::parse(&name),
+            Err(_) => Clocking::parse(
+                &clocking
+                    .repr()
+                    .map_or_else(|_| "?".into(), |r| r.to_string()),
+            ),
+        }
+        .map_err(|e| to_py(py, e.into()))?;
         let baudrate: u32 = int_arg(baudrate, "baudrate")?;
         let channels: usize = int_arg(channels, "channels")?;
         // None: the link's own default (SerialOptions::default(), the one place it is written)
@@ -200,6 +218,7 @@ impl PySerialPlant {
                 None => defaults.link_timeout_periods,
             },
             lock_memory,
+            clocking,
             ..defaults
         };
         let port_name = port.to_string();
@@ -209,6 +228,8 @@ impl PySerialPlant {
         Ok(Self {
             port: port.to_string(),
             channels,
+            clocking: if plant.host_clocked() { "host" } else { "free" },
+            stats: plant.stats_handle(),
             plant: Mutex::new(Some(plant)),
         })
     }
@@ -221,6 +242,40 @@ impl PySerialPlant {
     #[getter]
     fn channels(&self) -> usize {
         self.channels
+    }
+
+    /// The link's counters since open (also while a Controller drives the plant): frames,
+    /// samples, device errors, reconnects, and every round trip's distribution (`rtt_all_*`,
+    /// us; bucket upper edges: 0.1 us wide to 100 us, 10 us wide to 10 ms).
+    fn link_stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let s = self.stats.snapshot();
+        let d = PyDict::new(py);
+        d.set_item("frames_ok", s.frames_ok)?;
+        d.set_item("frames_bad", s.frames_bad)?;
+        d.set_item("samples", s.samples)?;
+        d.set_item("device_seq_gaps", s.device_seq_gaps)?;
+        d.set_item("device_errors", s.device_errors)?;
+        d.set_item("frames_sent", s.frames_sent)?;
+        d.set_item("write_errors", s.write_errors)?;
+        d.set_item("rtt_count", s.rtt_count)?;
+        d.set_item("rtt_median_us", s.rtt_median_us)?;
+        d.set_item("rtt_p99_us", s.rtt_p99_us)?;
+        d.set_item("reconnects", s.reconnects)?;
+        d.set_item("link_fault", s.link_fault.map(|f| f.name()))?;
+        let a = s.rtt_all;
+        d.set_item("rtt_all_count", a.count)?;
+        d.set_item("rtt_all_mean_us", a.mean_ns / 1e3)?;
+        d.set_item("rtt_all_p50_us", a.p50_ns as f64 / 1e3)?;
+        d.set_item("rtt_all_p99_us", a.p99_ns as f64 / 1e3)?;
+        d.set_item("rtt_all_p999_us", a.p999_ns as f64 / 1e3)?;
+        d.set_item("rtt_all_max_us", a.max_ns as f64 / 1e3)?;
+        Ok(d)
+    }
+
+    /// Who clocks the device in this session: "host" or "free".
+    #[getter]
+    fn clocking(&self) -> &str {
+        self.clocking
     }
 
     #[getter]
@@ -245,6 +300,9 @@ impl PySerialPlant {
         d.set_item("volume_min_ml", limits.volume_min_ml)?;
         d.set_item("volume_max_ml", limits.volume_max_ml)?;
         d.set_item("flow_max_ml_s", limits.flow_max_ml_s)?;
+        // None: the device answered a plain HELLO or speaks revision 0 (no capability block)
+        d.set_item("capabilities", h.caps.map(|c| c.supported))?;
+        d.set_item("capabilities_enabled", h.caps.map(|c| c.enabled))?;
         Ok(Some(d))
     }
 }

@@ -16,8 +16,8 @@ use sfa_core::plant::{device_flags, Plant, Sample, MAX_CHANNELS};
 use sfa_core::runtime::sched;
 use sfa_core::{ControllerConfig, CoreError, Fault};
 use sfa_proto::{
-    frame_type, ErrorCode, ErrorReply, Frame, FrameDecoder, HelloReply, Message, SampleFrame,
-    MAX_WIRE_LEN, PROTOCOL_VERSION,
+    capability, frame_type, Capabilities, ErrorCode, ErrorReply, Frame, FrameDecoder, HelloReply,
+    Message, SampleFrame, MAX_WIRE_LEN, PROTOCOL_VERSION,
 };
 use sfa_sim::emulator::testing::*;
 use sfa_sim::emulator::{Device, EmulatorOptions, Pty};
@@ -274,6 +274,9 @@ impl FakeWire {
                 s.streaming.store(true, Ordering::Release);
                 Some(Message::HelloReply(self.hello()))
             }
+            // A protocol v2 revision-0 device: its decoder knows only the empty HELLO, so a
+            // host of revision 1 falls back to the plain HELLO (docs/protocol.md section 10).
+            Message::HelloExt { .. } => return refuse(ErrorCode::BadLength),
             Message::SetWatchdog { .. } => {
                 s.armed.store(true, Ordering::Release);
                 s.tripped.store(false, Ordering::Release);
@@ -367,7 +370,12 @@ fn handshake_flow_rate_and_rtt_over_pty() {
     let link = pty();
     let (plant, probe) = test_plant(3);
     let emu = start_emulator(plant, EmulatorOptions::default(), link.master);
-    let mut sp = open(&link.path, 3, tolerant());
+    // free-running: what this test checks is the device's own 250 Hz grid
+    let options = SerialOptions {
+        clocking: Clocking::Free,
+        ..tolerant()
+    };
+    let mut sp = open(&link.path, 3, options);
     assert_eq!((sp.channels(), sp.axes()), (3, 0));
     assert_eq!(sp.link_timeout_periods(), Some(250));
     let h = *sp.hello();
@@ -1176,5 +1184,222 @@ fn check_config_uses_the_devices_hello_reply() {
             "6 ml is beyond the device's volume_max 5 ml (HELLO_REPLY on {})",
             pty.path
         )
+    );
+}
+
+// -----------------------------------------------------------------------------------------
+// Over a pty: the host-clocked mode (protocol v2 revision 1) and its negotiation
+// -----------------------------------------------------------------------------------------
+
+fn clocked(clocking: Clocking) -> SerialOptions {
+    SerialOptions {
+        clocking,
+        ..tolerant()
+    }
+}
+
+fn caps(supported: u16, enabled: u16) -> Option<Capabilities> {
+    Some(Capabilities { supported, enabled })
+}
+
+#[test]
+fn host_clocked_mode_is_negotiated_and_every_accepted_command_gets_exactly_one_sample() {
+    let _lock = pty_lock();
+    let link = pty();
+    let (plant, probe) = test_plant(3);
+    let emu = start_emulator(plant, EmulatorOptions::default(), link.master);
+    let mut sp = open(&link.path, 3, clocked(Clocking::Auto));
+    assert!(sp.host_clocked());
+    let hc = capability::HOST_CLOCKED;
+    assert_eq!(sp.hello().caps, caps(hc, hc));
+
+    // Host-clocked, samples come only as answers: the accounting identity over a 2 s loop
+    // (after waiting for the answers in flight) is one SAMPLE per accepted command, one round
+    // trip per sample, and no command refused.
+    let (host0, dev0) = (sp.serial_stats(), emu.stats.snapshot());
+    let run = run_loop(&mut sp, Duration::from_secs(2), &[0.5, 0.0, -0.25], |_| {});
+    let settled = wait_until(Duration::from_secs(1), || {
+        let (h, d) = (sp.serial_stats(), emu.stats.snapshot());
+        h.samples - host0.samples == d.samples_sent - dev0.samples_sent
+            && d.samples_sent - dev0.samples_sent == d.commands_applied - dev0.commands_applied
+    });
+    let (h, d) = (sp.serial_stats(), emu.stats.snapshot());
+    let answered = d.samples_sent - dev0.samples_sent;
+    println!(
+        "host-clocked: {} ticks, {} fresh; {answered} samples for {} commands; RTT median \
+         {:.0} us, p99 {:.0} us; all {:?}",
+        run.ticks,
+        run.fresh,
+        d.commands_applied - dev0.commands_applied,
+        h.rtt_median_us,
+        h.rtt_p99_us,
+        h.rtt_all
+    );
+    assert!(settled.is_some(), "{h:?} {d:?}");
+    assert_eq!(d.commands_refused - dev0.commands_refused, 0);
+    assert_eq!(h.device_errors, 0);
+    // (not every tick: a tick's command that the I/O thread had not sent yet when the next
+    // one came is replaced by it in the slot, by design; this test loop is not real-time)
+    assert!(
+        answered * 2 > run.ticks,
+        "{answered} samples, {} ticks",
+        run.ticks
+    );
+    assert_eq!(
+        h.rtt_count - host0.rtt_count,
+        h.samples - host0.samples,
+        "every sample acknowledges the command it answers"
+    );
+    // the commanded flow moves the pumps and is measured as in the free-running mode
+    assert!(
+        (run.last.flow_ml_s[0] - 0.5).abs() < 0.01,
+        "{:?}",
+        run.last.flow_ml_s
+    );
+    assert!(probe.volume_ml(0) > 0.5);
+
+    // Silence: the device sends nothing on its own once the host stops commanding (the
+    // plant dropped: its final STOP is answered, then nothing for 10 periods and more).
+    drop(sp);
+    let quiet_from = emu.stats.snapshot().samples_sent;
+    let stayed_quiet = wait_until(Duration::from_millis(60), || {
+        emu.stats.snapshot().samples_sent > quiet_from + 1
+    });
+    assert!(
+        stayed_quiet.is_none(),
+        "a host-clocked device streamed without commands"
+    );
+}
+
+#[test]
+fn a_device_without_the_capability_free_runs_and_demanding_host_clocking_is_a_config_error() {
+    let _lock = pty_lock();
+    let link = pty();
+    let (plant, _) = test_plant(1);
+    let options = EmulatorOptions {
+        host_clocking: false,
+        ..EmulatorOptions::default()
+    };
+    let emu = start_emulator(plant, options, link.master);
+    let err = SerialPlant::open(&link.path, BAUD, 1, clocked(Clocking::Host))
+        .err()
+        .expect("host clocking demanded of a device without it");
+    match &err {
+        CoreError::Config(e) => {
+            assert_eq!(e.field, "clocking", "{e}");
+            let msg = e.to_string();
+            assert!(
+                msg.contains("HOST_CLOCKED") && msg.contains(&link.path),
+                "{msg}"
+            );
+        }
+        other => panic!("want a ConfigError naming clocking, got {other}"),
+    }
+    // "auto" takes the free-running mode: the device advertises nothing, and streams on its
+    // own clock without any command
+    let mut sp = open(&link.path, 1, clocked(Clocking::Auto));
+    assert!(!sp.host_clocked());
+    assert_eq!(sp.hello().caps, caps(0, 0));
+    let before = emu.stats.snapshot();
+    let mut s = Sample::default();
+    let streamed = wait_until(Duration::from_secs(1), || {
+        sp.read(&mut s); // no write: no command but the I/O thread's keepalives
+        emu.stats.snapshot().samples_sent >= before.samples_sent + 50
+    });
+    let after = emu.stats.snapshot();
+    assert!(streamed.is_some(), "{after:?}");
+    assert!(
+        after.samples_sent - before.samples_sent
+            > 2 * (after.commands_applied - before.commands_applied),
+        "free-running: samples on the device's clock, not per command: {after:?}"
+    );
+}
+
+#[test]
+fn free_clocking_sends_the_plain_hello_to_a_capable_device() {
+    let _lock = pty_lock();
+    let link = pty();
+    let (plant, _) = test_plant(1);
+    let _emu = start_emulator(plant, EmulatorOptions::default(), link.master);
+    let sp = open(&link.path, 1, clocked(Clocking::Free));
+    assert!(!sp.host_clocked());
+    assert_eq!(
+        sp.hello().caps,
+        None,
+        "a plain HELLO gets the revision-0 reply"
+    );
+}
+
+#[test]
+fn a_revision_0_device_gets_the_plain_hello_after_refusing_the_extended_one() {
+    let _lock = pty_lock();
+    // the scripted device is revision 0: an extended HELLO is BAD_LENGTH to it
+    let (fake, sp, _link) = fake_link(1, clocked(Clocking::Auto));
+    assert!(!sp.host_clocked());
+    assert_eq!(sp.hello().caps, None);
+    assert!(
+        fake.count(frame_type::HELLO) >= 2,
+        "extended, refused, then plain"
+    );
+    drop(sp);
+    // the emulator as a revision-0 device: the same fallback, and "host" is refused naming
+    // the revision
+    let link = pty();
+    let (plant, _) = test_plant(1);
+    let options = EmulatorOptions {
+        host_clocking: false,
+        protocol_revision: 0,
+        ..EmulatorOptions::default()
+    };
+    let _emu = start_emulator(plant, options, link.master);
+    let sp = open(&link.path, 1, clocked(Clocking::Auto));
+    assert_eq!((sp.host_clocked(), sp.hello().caps), (false, None));
+    drop(sp);
+    let err = SerialPlant::open(&link.path, BAUD, 1, clocked(Clocking::Host))
+        .err()
+        .unwrap();
+    assert!(
+        matches!(&err, CoreError::Config(e) if e.field == "clocking"
+            && e.to_string().contains("revision 0")),
+        "{err}"
+    );
+}
+
+#[test]
+fn host_clocked_reboot_is_a_device_reset_and_reconnect_negotiates_host_clocking_again() {
+    let _lock = pty_lock();
+    let link = pty();
+    let (plant, _) = test_plant(1);
+    let emu = start_emulator(plant, EmulatorOptions::default(), link.master);
+    let mut sp = open(&link.path, 1, clocked(Clocking::Host));
+    assert!(sp.host_clocked());
+    emu.control.reset();
+    let reset = tick_until(&mut sp, 0.1, Duration::from_secs(1), |sp, _| {
+        sp.link_fault().is_some()
+    });
+    assert!(reset.is_some());
+    assert_eq!(sp.link_fault(), Some(Fault::DeviceReset));
+    sp.link().unwrap().reconnect().expect("reconnect");
+    assert_eq!(sp.link_fault(), None);
+    assert!(sp.host_clocked());
+    // the rebooted device answers commands again (it was switched back to host-clocked)
+    let before = emu.stats.snapshot().samples_sent;
+    let answered = tick_until(&mut sp, 0.1, Duration::from_secs(1), |_, _| {
+        emu.stats.snapshot().samples_sent > before + 20
+    });
+    assert!(answered.is_some());
+    assert_eq!(sp.link_fault(), None);
+}
+
+#[test]
+fn clocking_names_parse_and_a_bad_one_names_the_field_and_the_rule() {
+    for name in Clocking::NAMES {
+        assert_eq!(Clocking::parse(name).unwrap().name(), name);
+    }
+    let e = Clocking::parse("fast").unwrap_err();
+    assert_eq!(e.field, "clocking");
+    assert!(
+        e.to_string().contains("\"auto\", \"host\", \"free\""),
+        "{e}"
     );
 }

@@ -30,6 +30,21 @@ pub struct Summary {
     pub max_ns: u64,
 }
 
+impl std::fmt::Debug for Histogram {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Histogram")
+            .field(
+                "count",
+                &self
+                    .counts
+                    .iter()
+                    .map(|c| c.load(Ordering::Relaxed))
+                    .sum::<u64>(),
+            )
+            .finish_non_exhaustive()
+    }
+}
+
 impl Default for Histogram {
     fn default() -> Self {
         Self::new()
@@ -61,7 +76,8 @@ impl Histogram {
         }
     }
 
-    /// Record one duration. Only one thread may record (the loop thread); any may read.
+    /// Record one duration. Only one thread may record (the loop thread, or a serial link's I/O
+    /// thread for its round trips); any may read.
     pub fn record(&self, ns: u64) {
         self.counts[Self::bucket(ns)].fetch_add(1, Ordering::Relaxed);
         self.sum_ns.fetch_add(ns, Ordering::Relaxed);

@@ -6,12 +6,16 @@ use std::time::{Duration, Instant};
 use sfa_core::error::{ConfigError, CoreError};
 use sfa_core::plant::{device_flags, Plant, Sample, MAX_CHANNELS};
 use sfa_proto::{
-    DecodeError, ErrorCode, ErrorReply, Frame, HelloReply, Message, SampleFrame, PROTOCOL_VERSION,
+    capability, Capabilities, DecodeError, ErrorCode, ErrorReply, Frame, HelloReply, Message,
+    SampleFrame, PROTOCOL_VERSION,
 };
 
 use super::bench::{lock, Bench, BenchReadings};
 use super::control::{bump, EmulatorStats};
 use super::options::EmulatorOptions;
+
+/// Shortest span over which a measurement differences the volume into a flow (s).
+pub(super) const MIN_FLOW_SPAN_S: f64 = 100e-6;
 
 /// What a channel's pump is doing.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -54,6 +58,13 @@ pub struct Device {
     pub(super) watchdog: WatchdogState,
     /// SAMPLE streaming starts with the first HELLO.
     pub(super) streaming: bool,
+    /// Host-clocked session (an extended HELLO asked for it and the device has it): no SAMPLE
+    /// on the device's clock, one SAMPLE answering every accepted command instead. Off at
+    /// power-up, after a reset and after a plain HELLO.
+    pub(super) host_clocked: bool,
+    /// Measured flow of the last measurement (ml/s): repeated when a measurement comes too
+    /// soon after the previous one to difference the volume.
+    pub(super) measured_flow_ml_s: [f64; MAX_CHANNELS],
     /// Sequence number of the last host frame accepted.
     pub(super) ack_seq: u8,
 }
@@ -80,6 +91,8 @@ impl Device {
             sample,
             watchdog: WatchdogState::Unarmed,
             streaming: false,
+            host_clocked: false,
+            measured_flow_ml_s: [0.0; MAX_CHANNELS],
             ack_seq: 0,
         })
     }
@@ -92,7 +105,21 @@ impl Device {
         Arc::clone(&self.bench)
     }
 
-    /// The HELLO reply this device gives.
+    /// Capability bits this device has (`sfa_proto::capability`).
+    pub fn capabilities(&self) -> u16 {
+        if self.options.host_clocking {
+            capability::HOST_CLOCKED
+        } else {
+            0
+        }
+    }
+
+    /// True in a host-clocked session.
+    pub fn host_clocked(&self) -> bool {
+        self.host_clocked
+    }
+
+    /// The HELLO reply this device gives to a plain HELLO (no capability block).
     pub fn hello_reply(&self) -> HelloReply {
         let o = &self.options;
         HelloReply {
@@ -108,6 +135,7 @@ impl Device {
             volume_min_nl: sfa_proto::ml_to_nl(o.volume_min_ml),
             volume_max_nl: sfa_proto::ml_to_nl(o.volume_max_ml),
             flow_max_ul_s: sfa_proto::ml_s_to_ul_s(o.flow_max_ml_s),
+            caps: None,
         }
     }
 
@@ -149,6 +177,7 @@ impl Device {
         self.watchdog = WatchdogState::Unarmed;
         self.watchdog_ms = self.options.watchdog_ms;
         self.streaming = false;
+        self.host_clocked = false;
         self.ack_seq = 0;
         bump(&self.stats.resets);
     }
@@ -218,8 +247,24 @@ impl Device {
         let n = self.channels;
         match frame.message {
             Message::Hello => {
+                // A plain HELLO is a revision-0 host: every capability off for the session.
                 self.streaming = true;
+                self.host_clocked = false;
                 return Ok(Some(Message::HelloReply(self.hello_reply())));
+            }
+            Message::HelloExt { .. } if self.options.protocol_revision == 0 => {
+                // what a revision-0 decoder says of a HELLO with a body
+                return Err(ErrorCode::BadLength);
+            }
+            Message::HelloExt { caps_request } => {
+                let supported = self.capabilities();
+                let enabled = caps_request & supported;
+                self.streaming = true;
+                self.host_clocked = enabled & capability::HOST_CLOCKED != 0;
+                return Ok(Some(Message::HelloReply(HelloReply {
+                    caps: Some(Capabilities { supported, enabled }),
+                    ..self.hello_reply()
+                })));
             }
             Message::SetFlow { flow_ul_s } => {
                 let limit = sfa_proto::ml_s_to_ul_s(self.options.flow_max_ml_s);
@@ -332,15 +377,24 @@ impl Device {
 
     /// One device tick: run the pumps for `steps` periods of `period_s` (more than one when
     /// the emulator fell behind its clock: the physics keeps wall time, only SAMPLEs are
-    /// skipped), measure, and return the SAMPLE to stream (None before the first HELLO).
+    /// skipped), measure, and return the SAMPLE to stream (None before the first HELLO, and in
+    /// a host-clocked session, where only commands are answered).
     pub fn tick(&mut self, period_s: f64, steps: u32, device_time_us: u32) -> Option<SampleFrame> {
+        let flags = self.advance(period_s, steps.max(1));
+        let s = self.measurement(period_s * f64::from(steps.max(1)), flags, device_time_us);
+        (self.streaming && !self.host_clocked).then_some(s)
+    }
+
+    /// Run the pumps for `steps` periods of `period_s` under the modes in force; returns the
+    /// status flags those periods produced.
+    pub(super) fn advance(&mut self, period_s: f64, steps: u32) -> u16 {
         for command in lock(&self.bench.pending).drain(..) {
             self.plant.sim_command(&command);
         }
         let stalled = self.bench.stalled();
         let mut flags = 0u16;
         let mut flows = [0.0; MAX_CHANNELS];
-        for _ in 0..steps.max(1) {
+        for _ in 0..steps {
             let step_flags;
             (flows, step_flags) = self.flows_this_period(&stalled);
             self.plant.write(&flows[..self.channels], period_s);
@@ -352,25 +406,48 @@ impl Device {
             force_true_n: self.sample.force_true_n,
             pump_flow_ml_s: flows,
         };
-        let elapsed_s = period_s * f64::from(steps.max(1));
+        flags
+    }
+
+    /// The SAMPLE of the state now: `elapsed_s` since the previous measurement (for the
+    /// measured flow; under 100 us the previous flow is repeated), the status `flags` of the
+    /// physics since then, the watchdog as it is now, and `ack_seq` as it is now.
+    pub(super) fn measurement(
+        &mut self,
+        elapsed_s: f64,
+        flags: u16,
+        device_time_us: u32,
+    ) -> SampleFrame {
+        let mut flags = flags | (self.sample.device_flags & 0xFFFF) as u16;
+        // The watchdog bit says what the watchdog is at the measurement, not what it was during
+        // the physics: a SAMPLE answering the SET_WATCHDOG that re-armed it has it clear.
+        flags &= !(device_flags::WATCHDOG as u16);
+        if self.watchdog_tripped() {
+            flags |= device_flags::WATCHDOG as u16;
+        }
         let mut s = SampleFrame {
             device_time_us,
-            flags: flags | (self.sample.device_flags & 0xFFFF) as u16,
+            flags,
             ack_seq: self.ack_seq,
             channels: self.channels as u8,
             pressure_hpa: [0; MAX_CHANNELS],
             volume_nl: [0; MAX_CHANNELS],
             flow_ul_s: [0; MAX_CHANNELS],
         };
+        let differentiate = elapsed_s >= MIN_FLOW_SPAN_S;
         for i in 0..self.channels {
-            let measured_flow_ml_s =
-                (self.sample.volume_ml[i] - self.last_volume_ml[i]) / elapsed_s;
+            if differentiate {
+                self.measured_flow_ml_s[i] =
+                    (self.sample.volume_ml[i] - self.last_volume_ml[i]) / elapsed_s;
+            }
             s.pressure_hpa[i] = sfa_proto::kpa_to_hpa(self.sample.pressure_kpa[i]);
             s.volume_nl[i] = sfa_proto::ml_to_nl(self.counter_ml(i));
-            s.flow_ul_s[i] = sfa_proto::ml_s_to_ul_s(measured_flow_ml_s);
+            s.flow_ul_s[i] = sfa_proto::ml_s_to_ul_s(self.measured_flow_ml_s[i]);
         }
-        self.last_volume_ml = self.sample.volume_ml;
-        self.streaming.then_some(s)
+        if differentiate {
+            self.last_volume_ml = self.sample.volume_ml;
+        }
+        s
     }
 
     pub fn into_plant(self) -> Box<dyn Plant> {

@@ -28,6 +28,15 @@ pub struct EmulatorOptions {
     /// is hard real-time; an emulator sharing a machine with its host must not be the one that
     /// stalls. Default 70: below the host's loop (80) and its I/O thread (79).
     pub fifo_priority: i32,
+    /// Whether the device has the HOST_CLOCKED capability (protocol v2 revision 1): it
+    /// advertises it in the reply to an extended HELLO and, when the host asks for it, answers
+    /// every accepted command with a SAMPLE instead of streaming on its own clock. False: a
+    /// device that can only free-run (it still speaks revision 1 and advertises nothing).
+    pub host_clocking: bool,
+    /// Revision of protocol v2 the device speaks: 1 (capability negotiation, the default) or
+    /// 0 (an older firmware: an extended HELLO is refused with BAD_LENGTH, as its decoder
+    /// knows only the empty HELLO). A test aid for a host's fallback.
+    pub protocol_revision: u8,
 }
 
 /// A device that fits the paper's configurations: its limits are the paper config's own
@@ -46,6 +55,8 @@ impl Default for EmulatorOptions {
             volume_target_tau_s: 0.1,
             corrupt_every_n_frames: 0,
             fifo_priority: 70,
+            host_clocking: true,
+            protocol_revision: sfa_proto::PROTOCOL_REVISION,
         }
     }
 }
@@ -57,6 +68,18 @@ impl EmulatorOptions {
             return Err(ConfigError::new(
                 "fifo_priority",
                 "must be in 0..=99 (0: no real-time priority)",
+            ));
+        }
+        if self.protocol_revision > sfa_proto::PROTOCOL_REVISION {
+            return Err(ConfigError::new(
+                "protocol_revision",
+                "must be 0 or 1 (the revisions of protocol v2)",
+            ));
+        }
+        if self.host_clocking && self.protocol_revision == 0 {
+            return Err(ConfigError::new(
+                "host_clocking",
+                "needs protocol_revision 1 (revision 0 cannot negotiate it)",
             ));
         }
         let fits_i16 = |x: f64, scale: f64| (x * scale).abs() <= i16::MAX as f64;

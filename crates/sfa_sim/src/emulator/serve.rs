@@ -24,12 +24,14 @@ pub struct Emulator {
     pub(super) frames_sent: u64,
 }
 
-/// The device's clock: when it started serving or last rebooted (device time 0) and the
-/// next period on its grid.
+/// The device's clock: when it started serving or last rebooted (device time 0), when it
+/// next wakes on its own (free-running: the next period on its grid; host-clocked: when the
+/// physics must run although no command came), and up to when the physics has run.
 pub(super) struct DeviceClock {
     pub(super) start: Instant,
     pub(super) next_tick: Instant,
     pub(super) period: Duration,
+    pub(super) last_physics: Instant,
 }
 
 impl DeviceClock {
@@ -38,7 +40,15 @@ impl DeviceClock {
             start: now,
             next_tick: now + period,
             period,
+            last_physics: now,
         }
+    }
+
+    /// Host-clocked: the physics runs at each command; without commands, at the latest this
+    /// long after it last ran (two periods, so that commands arriving every period with jitter
+    /// are what drives it, and a silent host does not freeze the robot).
+    pub(super) fn idle_physics_span(&self) -> Duration {
+        2 * self.period
     }
 
     /// Device time at `now`, microseconds, wrapping at 2^32 as on the wire.
@@ -110,11 +120,15 @@ impl Emulator {
                 // A device's UART takes bytes as they arrive; this emulator is an ordinary
                 // process that may have been descheduled past the deadline with the host's
                 // frames waiting in the port. Read them before judging the host silent.
-                self.receive_waiting(port.as_mut(), &mut decoder, &mut rx);
+                self.receive_waiting(port.as_mut(), &mut clock, &mut decoder, &mut rx);
             }
             self.device.check_watchdog(Instant::now());
             if now >= clock.next_tick {
-                self.tick_due(port.as_mut(), &mut clock, now);
+                if self.device.host_clocked() {
+                    self.idle_physics(&mut clock, now);
+                } else {
+                    self.tick_due(port.as_mut(), &mut clock, now);
+                }
                 continue;
             }
             let wake = self
@@ -123,7 +137,7 @@ impl Emulator {
                 .map_or(clock.next_tick, |w| w.min(clock.next_tick));
             let wait = wake.saturating_duration_since(now);
             match read_some(port.as_mut(), &mut rx, wait) {
-                Ok(n) => self.receive(port.as_mut(), &mut decoder, &rx[..n]),
+                Ok(n) => self.receive(port.as_mut(), &mut clock, &mut decoder, &rx[..n]),
                 Err(_) => {
                     // No peer (pty slave closed) or a vanished port: do not spin.
                     bump(&self.device.stats.read_errors);
@@ -169,12 +183,13 @@ impl Emulator {
     pub(super) fn receive_waiting(
         &mut self,
         port: &mut dyn SerialPort,
+        clock: &mut DeviceClock,
         decoder: &mut FrameDecoder,
         rx: &mut [u8],
     ) {
         for _ in 0..MAX_WAITING_READS {
             match read_some(port, rx, Duration::ZERO) {
-                Ok(n) if n > 0 => self.receive(port, decoder, &rx[..n]),
+                Ok(n) if n > 0 => self.receive(port, clock, decoder, &rx[..n]),
                 _ => return,
             }
         }
@@ -184,6 +199,7 @@ impl Emulator {
     pub(super) fn receive(
         &mut self,
         port: &mut dyn SerialPort,
+        clock: &mut DeviceClock,
         decoder: &mut FrameDecoder,
         bytes: &[u8],
     ) {
@@ -198,11 +214,62 @@ impl Emulator {
         }
         for &b in bytes {
             if let Some(result) = decoder.push(b) {
-                if let Some(reply) = self.device.on_frame(result, Instant::now()) {
+                let now = Instant::now();
+                if self.device.host_clocked() && is_command(&result) {
+                    self.answer_command(port, clock, result, now);
+                } else if let Some(reply) = self.device.on_frame(result, now) {
                     self.send(port, reply);
                 }
             }
         }
+    }
+
+    /// Host-clocked: a command arrived at `now`. The device runs the physics up to now under
+    /// the modes in force before it, applies it, and answers it: a SAMPLE measured now that
+    /// acknowledges it (`ack_seq` = its seq) when it was accepted, the ERROR otherwise. So the
+    /// SAMPLE's values are what the pumps did until the command arrived, and the command acts
+    /// from there on.
+    pub(super) fn answer_command(
+        &mut self,
+        port: &mut dyn SerialPort,
+        clock: &mut DeviceClock,
+        result: Result<Frame, sfa_proto::DecodeError>,
+        now: Instant,
+    ) {
+        let elapsed = now.saturating_duration_since(clock.last_physics);
+        let flags = if elapsed.as_secs_f64() >= super::device::MIN_FLOW_SPAN_S {
+            clock.last_physics = now;
+            clock.next_tick = now + clock.idle_physics_span();
+            self.device.advance(elapsed.as_secs_f64(), 1)
+        } else {
+            0 // too soon after the last measurement to run the physics: the same state
+        };
+        match self.device.on_frame(result, now) {
+            None => {
+                let sample = self.device.measurement(
+                    elapsed.as_secs_f64(),
+                    flags,
+                    clock.device_time_us(now),
+                );
+                if self.send(port, Message::Sample(sample)) {
+                    bump(&self.device.stats.samples_sent);
+                }
+            }
+            Some(reply) => {
+                self.send(port, reply);
+            }
+        }
+    }
+
+    /// Host-clocked and no command for `idle_physics_span`: the robot does not wait for the
+    /// host. Run the physics up to `now` (at most `MAX_CATCH_UP_STEPS` periods of it), send
+    /// nothing.
+    pub(super) fn idle_physics(&mut self, clock: &mut DeviceClock, now: Instant) {
+        let elapsed = now.saturating_duration_since(clock.last_physics);
+        let span = elapsed.min(clock.period * MAX_CATCH_UP_STEPS);
+        self.device.advance(span.as_secs_f64(), 1);
+        clock.last_physics = now;
+        clock.next_tick = now + clock.idle_physics_span();
     }
 
     /// Run the tick that is due at `now` (with the physics of any periods missed since
@@ -236,6 +303,7 @@ impl Emulator {
             }
         }
         clock.next_tick = next_tick + period * due;
+        clock.last_physics = now;
     }
 
     /// Encode and write one frame (corrupting it if the option says so). Errors are counted.
@@ -265,6 +333,13 @@ impl Emulator {
         }
         true
     }
+}
+
+/// A decoded host command other than HELLO: what a host-clocked device answers with a SAMPLE.
+/// (HELLO gets its reply; bad chunks and device-type frames get an ERROR, as in every mode.)
+pub(super) fn is_command(result: &Result<Frame, sfa_proto::DecodeError>) -> bool {
+    matches!(result, Ok(f) if f.message.is_host_to_device()
+        && !matches!(f.message, Message::Hello | Message::HelloExt { .. }))
 }
 
 /// Most reads of already-waiting bytes before the watchdog is judged (512 bytes each: far

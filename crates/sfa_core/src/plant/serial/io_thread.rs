@@ -31,6 +31,9 @@ pub(super) struct IoThread {
     pub(super) next_request: Option<ReconnectRequest>,
     /// The device as `open` found it; a reconnect must find the same.
     pub(super) hello: HelloReply,
+    /// The session is host-clocked (from `hello`, so a reconnect keeps it): every accepted
+    /// command is answered by one SAMPLE and nothing else brings one.
+    pub(super) host_clocked: bool,
     /// Where `reconnect` reopens a failed port, and at what rate.
     pub(super) port_name: String,
     pub(super) baudrate: u32,
@@ -126,7 +129,10 @@ impl IoThread {
             .commands
             .update()
             .then(|| *self.commands.output_buffer());
-        let keepalive_due = now_ns.saturating_sub(self.last_send_ns) >= self.options.keepalive_ns();
+        let keepalive_ns = self
+            .options
+            .keepalive_ns(self.host_clocked, self.hold_span_ns());
+        let keepalive_due = now_ns.saturating_sub(self.last_send_ns) >= keepalive_ns;
 
         if new_estop || self.shared().flow_blocked() {
             // e-stop or link fault: the loop's commands are dropped, only STOP goes out
@@ -333,7 +339,9 @@ impl RxState {
         self.samples
             .write(plant_sample(s, device_us as f64 * 1e-6, host_time_ns));
         if let Some(sent_ns) = self.sent_at_ns[usize::from(s.ack_seq)].take() {
-            let rtt_us = (rx_ns.saturating_sub(sent_ns) / 1000).min(u64::from(u32::MAX)) as u32;
+            let rtt_ns = rx_ns.saturating_sub(sent_ns);
+            self.shared.rtt_hist.record(rtt_ns);
+            let rtt_us = (rtt_ns / 1000).min(u64::from(u32::MAX)) as u32;
             self.rtt.push(rtt_us);
             let (median_us, p99_us) = self.rtt.median_p99_us();
             self.shared

@@ -5,13 +5,13 @@ use std::time::{Duration, Instant};
 
 use serialport::{ClearBuffer, SerialPort};
 use sfa_proto::{
-    unit_exp, DecodeError, Frame, FrameDecoder, HelloReply, Message, SampleFrame, MAX_WIRE_LEN,
-    PROTOCOL_VERSION,
+    capability, frame_type, unit_exp, DecodeError, ErrorCode, Frame, FrameDecoder, HelloReply,
+    Message, SampleFrame, MAX_WIRE_LEN, PROTOCOL_VERSION,
 };
 
 use super::plant::serial_error;
-use super::{SerialOptions, HELLO_RETRY};
-use crate::error::CoreError;
+use super::{Clocking, SerialOptions, HELLO_RETRY};
+use crate::error::{ConfigError, CoreError};
 use crate::plant::device_flags;
 use crate::runtime::sched;
 
@@ -44,6 +44,13 @@ pub(super) fn is_transient(e: &io::Error) -> bool {
         e.kind(),
         io::ErrorKind::TimedOut | io::ErrorKind::Interrupted | io::ErrorKind::WouldBlock
     )
+}
+
+/// True when the session `hello` answered is host-clocked (the device switched HOST_CLOCKED on).
+pub fn is_host_clocked(hello: &HelloReply) -> bool {
+    hello
+        .caps
+        .is_some_and(|c| c.enabled & capability::HOST_CLOCKED != 0)
 }
 
 /// The port with its decoder and sequence counter: used by the handshake, then by the thread.
@@ -127,8 +134,12 @@ impl Link {
         serial_error(&self.port_name, format!("{what}: {e}"))
     }
 
-    /// Send HELLO (retrying) until the reply comes; check version, channels and units. The
-    /// caller clears the port first.
+    /// Send HELLO (retrying) until the reply comes; check version, channels and units, and
+    /// the clocking `options` ask for. The caller clears the port first.
+    ///
+    /// Unless `options.clocking` is `Free`, the HELLO is extended: it asks for HOST_CLOCKED.
+    /// A device of revision 0 refuses that with ERROR BAD_LENGTH for a HELLO; the host then
+    /// falls back to plain HELLOs (revision 0, free-running) for the rest of this handshake.
     pub(super) fn handshake(
         &mut self,
         channels: usize,
@@ -138,6 +149,8 @@ impl Link {
         let t0 = Instant::now();
         let mut last_hello: Option<Instant> = None;
         let mut reply: Option<Result<HelloReply, CoreError>> = None;
+        let mut extended = options.clocking != Clocking::Free;
+        let mut refused_extended = false;
         while reply.is_none() {
             if t0.elapsed() > limit {
                 return Err(CoreError::Timeout {
@@ -146,19 +159,36 @@ impl Link {
                 });
             }
             if last_hello.is_none_or(|t| t.elapsed() >= HELLO_RETRY) {
+                let hello = if extended {
+                    Message::HelloExt {
+                        caps_request: capability::HOST_CLOCKED,
+                    }
+                } else {
+                    Message::Hello
+                };
                 // a leading delimiter ends whatever partial frame the device was holding
                 write_all_within(self.port.as_mut(), &[sfa_proto::DELIMITER], limit)
                     .map_err(|e| self.io_error("writing HELLO", e))?;
-                self.send(Message::Hello, limit)
+                self.send(hello, limit)
                     .map_err(|e| self.io_error("writing HELLO", e))?;
                 last_hello = Some(Instant::now());
             }
             let name = self.port_name.clone();
+            let mut fall_back = false;
             self.receive(|r, _| match r {
                 Ok(Frame {
                     message: Message::HelloReply(h),
                     ..
                 }) => reply = Some(Ok(h)),
+                Ok(Frame {
+                    message: Message::Error(e),
+                    ..
+                }) if extended
+                    && e.code == ErrorCode::BadLength
+                    && e.offending_type == frame_type::HELLO =>
+                {
+                    fall_back = true // a revision-0 device: it knows only the plain HELLO
+                }
                 Err(DecodeError::UnsupportedVersion { version, .. }) => {
                     reply = Some(Err(serial_error(
                         &name,
@@ -170,9 +200,35 @@ impl Link {
                 _ => {} // samples of an earlier session, noise
             })
             .map_err(|e| self.io_error("waiting for the HELLO reply", e))?;
+            if fall_back && reply.is_none() {
+                extended = false;
+                refused_extended = true;
+                last_hello = None; // the plain HELLO at once
+            }
         }
         let hello = reply.expect("loop exits with a reply")?;
         self.check_hello(&hello, channels)?;
+        if options.clocking == Clocking::Host && !is_host_clocked(&hello) {
+            let why = match hello.caps {
+                _ if refused_extended => "it speaks protocol v2 revision 0 (it refused the \
+                     extended HELLO) and can only free-run"
+                    .to_string(),
+                None => "it answered without a capability block".to_string(),
+                Some(c) => format!(
+                    "it does not advertise HOST_CLOCKED (capabilities {:#06x})",
+                    c.supported
+                ),
+            };
+            return Err(ConfigError::new(
+                "clocking",
+                format!(
+                    "is \"host\" but the device on {} cannot be host-clocked: {why}; use \
+                     \"auto\" or \"free\"",
+                    self.port_name
+                ),
+            )
+            .into());
+        }
         Ok(hello)
     }
 

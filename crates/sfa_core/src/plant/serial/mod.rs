@@ -12,6 +12,7 @@
 //!                                device reset: ERROR 6, clock back, HELLO_REPLY  HELLO_REPLY
 //!  write() ──► commands slot ──► SET_FLOW on every new command; keepalive   ──► SET_FLOW / STOP
 //!  safe_stop() ─► (Stop)         re-sends the last one (STOP once it is old)
+//!                                host-clocked: each accepted one is answered ◄── SAMPLE (ack)
 //!
 //!  any thread, through LinkControl (`Plant::link`):
 //!  estop() / release_estop() ──► atomics + unpark: STOP at once, then only STOP
@@ -90,6 +91,46 @@ pub struct SerialOptions {
     /// the tens of milliseconds mlockall holds the memory map stall this plant's I/O thread, and
     /// a device watchdog shorter than that trips (`device_watchdog` at the loop's first tick).
     pub lock_memory: bool,
+    /// Who clocks the device (`docs/protocol.md` section 8, host-clocked mode): `Auto` asks for
+    /// host clocking and takes free-running when the device cannot; `Host` requires it; `Free`
+    /// never asks (a plain HELLO, exactly protocol v2 revision 0).
+    pub clocking: Clocking,
+}
+
+/// Who clocks the device's samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Clocking {
+    /// Host-clocked when the device advertises HOST_CLOCKED, free-running otherwise.
+    #[default]
+    Auto,
+    /// Host-clocked, or `open` fails with a `ConfigError` naming `clocking`.
+    Host,
+    /// Free-running: the device streams a SAMPLE per period of its own clock.
+    Free,
+}
+
+impl Clocking {
+    pub const NAMES: [&'static str; 3] = ["auto", "host", "free"];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Auto => "auto",
+            Self::Host => "host",
+            Self::Free => "free",
+        }
+    }
+
+    pub fn parse(name: &str) -> Result<Self, ConfigError> {
+        match name {
+            "auto" => Ok(Self::Auto),
+            "host" => Ok(Self::Host),
+            "free" => Ok(Self::Free),
+            other => Err(ConfigError::new(
+                "clocking",
+                format!("must be one of \"auto\", \"host\", \"free\" (got {other:?})"),
+            )),
+        }
+    }
 }
 
 impl Default for SerialOptions {
@@ -100,6 +141,7 @@ impl Default for SerialOptions {
             read_timeout_ms: 1,
             hello_timeout_ms: 1000,
             lock_memory: true,
+            clocking: Clocking::Auto,
         }
     }
 }
@@ -136,8 +178,17 @@ impl SerialOptions {
     }
 
     /// Keepalive interval: a quarter of the watchdog, so three lost frames in a row are fine.
-    fn keepalive_ns(&self) -> u64 {
-        u64::from(self.watchdog_ms) * 250_000
+    /// Host-clocked, the keepalive is also what keeps samples coming while the loop sends no
+    /// new command (before its first, during an e-stop or a fault), so it is at most a quarter
+    /// of the link timeout too (`hold_span_ns`): the loop never judges a link lost that is only
+    /// idle.
+    fn keepalive_ns(&self, host_clocked: bool, hold_span_ns: u64) -> u64 {
+        let watchdog_ns = u64::from(self.watchdog_ms) * 250_000;
+        if host_clocked {
+            watchdog_ns.min(hold_span_ns / 4).max(1_000_000)
+        } else {
+            watchdog_ns
+        }
     }
 
     /// The longest a `reconnect` call waits: both handshake steps plus slack.
@@ -157,6 +208,7 @@ mod shared;
 mod tests;
 
 pub use limits::{check_config_against_device, DeviceLimits};
+pub use link::is_host_clocked;
 pub use link::write_all_within;
-pub use plant::{LinkHandle, SerialPlant};
+pub use plant::{LinkHandle, SerialPlant, SerialStatsHandle};
 pub use shared::SerialStats;

@@ -15,7 +15,7 @@ use triple_buffer::{triple_buffer, Input, Output};
 
 use super::io_thread::{IoThread, RxState};
 use super::limits::check_config_against_device;
-use super::link::Link;
+use super::link::{is_host_clocked, Link};
 use super::shared::{lock, HostCommand, ReconnectRequest, SerialStats, Shared};
 use super::{SerialOptions, IO_THREAD_NAME, SHUTDOWN_JOIN_LIMIT};
 use crate::control::{ControllerConfig, Fault};
@@ -125,6 +125,7 @@ impl SerialPlant {
             reconnect_requests: request_rx,
             next_request: None,
             hello,
+            host_clocked: is_host_clocked(&hello),
             baudrate,
             channels,
             options: options.clone(),
@@ -164,12 +165,24 @@ impl SerialPlant {
         &self.hello
     }
 
+    /// True when the device is host-clocked: it answers each command with a SAMPLE (the
+    /// session `open` negotiated; a reconnect negotiates the same or fails).
+    pub fn host_clocked(&self) -> bool {
+        is_host_clocked(&self.hello)
+    }
+
     pub fn port_name(&self) -> &str {
         &self.handle.port_name
     }
 
     pub fn serial_stats(&self) -> SerialStats {
         self.shared.snapshot()
+    }
+
+    /// A handle on this link's counters that outlives the plant's move into a loop (for a
+    /// binding or a benchmark that reads them while the loop runs). Reading takes no lock.
+    pub fn stats_handle(&self) -> SerialStatsHandle {
+        SerialStatsHandle(Arc::clone(&self.shared))
     }
 
     /// Why the port failed, if it did since `open` or the last successful reconnect.
@@ -264,6 +277,16 @@ impl Drop for SerialPlant {
                 Err(RecvTimeoutError::Timeout) => {}
             }
         }
+    }
+}
+
+/// The counters of one serial link, readable from any thread (`SerialPlant::stats_handle`).
+#[derive(Clone)]
+pub struct SerialStatsHandle(Arc<Shared>);
+
+impl SerialStatsHandle {
+    pub fn snapshot(&self) -> SerialStats {
+        self.0.snapshot()
     }
 }
 

@@ -8,6 +8,7 @@ use sfa_proto::SampleFrame;
 
 use crate::control::Fault;
 use crate::plant::{Sample, MAX_CHANNELS};
+use crate::runtime::histogram::{Histogram, Summary};
 
 /// Detailed counters of a serial link (a superset of `plant::LinkStats`).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -36,6 +37,10 @@ pub struct SerialStats {
     pub reconnects: u64,
     /// The latched link fault (see `Plant::link_fault`).
     pub link_fault: Option<Fault>,
+    /// Every round trip since `open` (ns; 100 ns buckets to 100 us, 10 us to 10 ms), where
+    /// `rtt_median_us` / `rtt_p99_us` are the last `RTT_RING_LEN` only: the figure for a
+    /// benchmark over minutes.
+    pub rtt_all: Summary,
 }
 
 /// What the plant, its `LinkControl` handle and the I/O thread share. The loop thread only
@@ -63,6 +68,8 @@ pub(super) struct Shared {
     pub(super) rtt_median_us: AtomicU64, // f64 bits
     pub(super) rtt_p99_us: AtomicU64,    // f64 bits
     pub(super) reconnects: AtomicU64,
+    /// Every round trip since `open` (recorded by the I/O thread only).
+    pub(super) rtt_hist: Histogram,
     /// Why the port failed, since the last successful reconnect.
     pub(super) port_error: Mutex<Option<String>>,
 }
@@ -87,6 +94,7 @@ impl Shared {
             rtt_median_us: AtomicU64::new(nan),
             rtt_p99_us: AtomicU64::new(nan),
             reconnects: AtomicU64::new(0),
+            rtt_hist: Histogram::new(),
             port_error: Mutex::new(None),
         }
     }
@@ -106,6 +114,7 @@ impl Shared {
             rtt_p99_us: f64::from_bits(get(&self.rtt_p99_us)),
             reconnects: get(&self.reconnects),
             link_fault: self.link_fault(),
+            rtt_all: self.rtt_hist.summary(),
         }
     }
 

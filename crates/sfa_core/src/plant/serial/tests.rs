@@ -233,6 +233,7 @@ fn python_emulator_hello(channels: usize) -> HelloReply {
         volume_min_nl: 0,
         volume_max_nl: sfa_proto::ml_to_nl(5.0),
         flow_max_ul_s: sfa_proto::ml_s_to_ul_s(5.0),
+        caps: None,
     }
 }
 
@@ -366,6 +367,7 @@ fn device_limits_are_the_nearest_doubles_to_the_wire_values() {
         volume_min_nl: 5,
         volume_max_nl: 4_999_996,
         flow_max_ul_s: 4991,
+        caps: None,
     };
     let limits = DeviceLimits::from_hello(&hello);
     assert_eq!(limits.pressure_max_kpa, 800.3); // 8003.0 * 0.1 is not
