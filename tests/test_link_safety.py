@@ -64,11 +64,22 @@ class Cable:
 
 
 class EmulatorProcess:
-    """`softforce emulate --port DEVICE --plant sim-sfa` in its own process: a pump controller."""
+    """`softforce emulate --port DEVICE --plant sim-sfa` in its own process: a pump controller
+    (with `extra` arguments, e.g. `--free-running-only`)."""
 
-    def __init__(self, port: str) -> None:
+    def __init__(self, port: str, *extra: str) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "softforce", "emulate", "--port", port, "--plant", "sim-sfa"],
+            [
+                sys.executable,
+                "-m",
+                "softforce",
+                "emulate",
+                "--port",
+                port,
+                "--plant",
+                "sim-sfa",
+                *extra,
+            ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -93,11 +104,15 @@ def cable(tmp_path):
     c.close()
 
 
-def sfa_realtime(port: str) -> sf.Controller:
+def sfa_realtime(port: str, clocking: str = "auto") -> sf.Controller:
     """The paper's SFA config over the serial plant at `port`, with the default link settings
     and real-time options (SCHED_FIFO and mlockall where granted, as a user gets them)."""
-    plant = sf.SerialPlant(port, channels=1)
+    plant = sf.SerialPlant(port, channels=1, clocking=clocking)
+    assert clocking == "auto" or plant.clocking == clocking
     return sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime")
+
+
+CLOCKINGS = pytest.mark.parametrize("clocking", ["host", "free"])
 
 
 # ------------------------------------------------------------------ a device in another process
@@ -216,14 +231,15 @@ def test_a_killed_host_has_its_pumps_stopped_within_the_watchdog(host_and_device
 # ------------------------------------------------------------------ cut, re-plug, reboot
 
 
-def test_reconnect_after_a_cable_cut_without_a_new_controller(cable):
+@CLOCKINGS
+def test_reconnect_after_a_cable_cut_without_a_new_controller(cable, clocking):
     """Cut the cable while the pump moves: link_lost within 100 ms and zero flow. clear_fault()
     with the cable still cut raises SerialError naming the port and keeps the fault; after the
     re-plug (the device restarted too) clear_fault() reconnects and the same Controller moves the
     pump again."""
     emulator = EmulatorProcess(cable.device)
     try:
-        with sfa_realtime(cable.host) as ctl:
+        with sfa_realtime(cable.host, clocking) as ctl:
             ctl.set_volume([3.0])
             assert wait_for(lambda: ctl.stats()["ticks"] > 100, 3.0) is not None
             cable.cut()
@@ -248,14 +264,15 @@ def test_reconnect_after_a_cable_cut_without_a_new_controller(cable):
         emulator.close()
 
 
-def test_a_device_that_reboots_latches_device_reset():
+@CLOCKINGS
+def test_a_device_that_reboots_latches_device_reset(clocking):
     """Emulator.reset() mid-run (state lost, volumes zero, watchdog unarmed): the host latches
     device_reset within 100 ms and commands zero flow; clear_fault() re-handshakes and the
     controller reads the re-zeroed volume."""
     emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
     path = emu.start_pty()
     try:
-        with sfa_realtime(path) as ctl:
+        with sfa_realtime(path, clocking) as ctl:
             ctl.set_volume([3.0])
             ctl.run_for(1.0)
             emu.reset()
@@ -301,3 +318,29 @@ def test_device_limits_that_do_not_fit_the_config_are_refused(emulator_kw, field
         assert plant.hello() is not None, "the plant was not consumed"
     finally:
         emu.stop()
+
+
+# ------------------------------------------------------------------ clocking, negotiated
+
+
+def test_clocking_is_negotiated_with_a_device_in_another_process(cable):
+    """`softforce emulate` offers the host-clocked mode, `--free-running-only` does not: "auto"
+    takes what the device offers, "host" against the second is a ConfigError naming
+    `clocking`, and a host-clocked link moves the pump."""
+    emulator = EmulatorProcess(cable.device)
+    try:
+        with sfa_realtime(cable.host) as ctl:
+            ctl.set_volume([2.5])
+            took = wait_for(lambda: ctl.telemetry()["volume_ml"][-1:, 0].sum() > 1.0, 3.0)
+            fault = ctl.fault
+        assert fault is None and took is not None
+        assert sf.SerialPlant(cable.host, channels=1).clocking == "host"
+    finally:
+        emulator.close()
+    emulator = EmulatorProcess(cable.device, "--free-running-only")
+    try:
+        with pytest.raises(sf.ConfigError, match="clocking.*HOST_CLOCKED"):
+            sf.SerialPlant(cable.host, channels=1, clocking="host")
+        assert sf.SerialPlant(cable.host, channels=1).clocking == "free"
+    finally:
+        emulator.close()

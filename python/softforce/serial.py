@@ -7,6 +7,7 @@ on the port.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -14,6 +15,7 @@ import numpy as np
 from . import _core
 from .environment import SimEnvironment
 from .plant import SimPlant
+from .serial_latency import PortLatency, port_latency
 
 
 class SerialPlant:
@@ -52,6 +54,17 @@ class SerialPlant:
             bool(lock_memory),
             clocking,
         )
+        hello = self._core.hello()
+        self._latency = port_latency(port, float(hello["sample_rate_hz"]) if hello else 250.0)
+        for warning in self._latency.warnings:
+            warnings.warn(warning, RuntimeWarning, stacklevel=2)
+
+    @property
+    def latency(self) -> PortLatency:
+        """The port's USB-serial latency settings at open (`softforce.serial_latency`): the
+        FTDI latency_timer and ASYNC_LOW_LATENCY, with a warning (also issued at open as a
+        RuntimeWarning) when the timer is a loop period or more; a pty has neither."""
+        return self._latency
 
     @property
     def port(self) -> str:
@@ -189,3 +202,8 @@ def list_ports() -> list[tuple[str, str, str]]:
     from serial.tools import list_ports as lp
 
     return [(p.device, p.description, p.hwid) for p in lp.comports()]
+
+
+def list_ports_latency(rate_hz: float = 250.0) -> list[tuple[str, str, str, PortLatency]]:
+    """`list_ports()` with each port's latency settings at a loop of `rate_hz`."""
+    return [(*p, port_latency(p[0], rate_hz)) for p in list_ports()]

@@ -246,7 +246,8 @@ impl PySerialPlant {
 
     /// The link's counters since open (also while a Controller drives the plant): frames,
     /// samples, device errors, reconnects, and every round trip's distribution (`rtt_all_*`,
-    /// us; bucket upper edges: 0.1 us wide to 100 us, 10 us wide to 10 ms).
+    /// us; bucket upper edges: 0.1 us wide to 100 us, 10 us wide to 10 ms), and its non-empty
+    /// buckets as (upper edge us, count) in `rtt_all_buckets_us`, to merge several links'.
     fn link_stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let s = self.stats.snapshot();
         let d = PyDict::new(py);
@@ -269,6 +270,13 @@ impl PySerialPlant {
         d.set_item("rtt_all_p99_us", a.p99_ns as f64 / 1e3)?;
         d.set_item("rtt_all_p999_us", a.p999_ns as f64 / 1e3)?;
         d.set_item("rtt_all_max_us", a.max_ns as f64 / 1e3)?;
+        let buckets: Vec<(f64, u64)> = self
+            .stats
+            .rtt_buckets()
+            .into_iter()
+            .map(|(edge_ns, n)| (edge_ns as f64 / 1e3, n))
+            .collect();
+        d.set_item("rtt_all_buckets_us", buckets)?;
         Ok(d)
     }
 

@@ -342,6 +342,12 @@ def _emulate(sub: argparse._SubParsersAction) -> None:
         metavar="BAUD",
         help="baud rate (default 115200; a pty ignores it)",
     )
+    emulate.add_argument(
+        "--free-running-only",
+        action="store_true",
+        help="a device without the HOST_CLOCKED capability: it always streams on its own "
+        "clock (docs/protocol.md section 8); by default it offers the host-clocked mode",
+    )
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ def emulate(args: argparse.Namespace) -> int:
     kind, _ = checks.plant(args.plant, ports=False)
     if not Path(args.port).exists():
         raise UsageError("--port", f"{args.port} does not exist (make a pty pair with socat)")
-    emulator = Emulator(SimPlant(kind, seed=args.seed))
+    emulator = Emulator(SimPlant(kind, seed=args.seed), host_clocking=not args.free_running_only)
     try:
         emulator.start(args.port, args.baudrate)
     except SerialError as e:
@@ -28,7 +28,8 @@ def emulate(args: argparse.Namespace) -> int:
         return EXIT_FAULTS
     print(
         f"softforce emulate: simulated {kind.upper()} (seed {args.seed}) on {args.port} "
-        f"at {args.baudrate} baud; Ctrl-C stops"
+        f"at {args.baudrate} baud"
+        f"{' (free-running only)' if args.free_running_only else ''}; Ctrl-C stops"
     )
     try:
         while emulator.running:  # until Ctrl-C, or the port goes away
@@ -42,14 +43,17 @@ def emulate(args: argparse.Namespace) -> int:
 
 
 def ports(_args: argparse.Namespace) -> int:
-    from ..serial import list_ports
+    from ..serial import list_ports_latency
 
-    found = list_ports()
+    found = list_ports_latency()
     if not found:
         print("no serial ports found")
         return EXIT_OK
-    rows = [("PORT", "DESCRIPTION", "HARDWARE ID"), *found]
-    widths = [max(len(str(r[i])) for r in rows) for i in range(3)]
+    rows = [
+        ("PORT", "DESCRIPTION", "HARDWARE ID", "LATENCY (at 250 Hz)"),
+        *((dev, desc, hwid, lat.line()) for dev, desc, hwid, lat in found),
+    ]
+    widths = [max(len(str(r[i])) for r in rows) for i in range(4)]
     for row in rows:
         print("  ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
     return EXIT_OK

@@ -86,6 +86,19 @@ impl Histogram {
         }
     }
 
+    /// The non-empty buckets as (upper edge ns, count), in order: for merging histograms of
+    /// several runs exactly (a benchmark's turns). Allocates: not for the loop thread.
+    pub fn buckets(&self) -> Vec<(u64, u64)> {
+        self.counts
+            .iter()
+            .enumerate()
+            .filter_map(|(b, c)| {
+                let n = c.load(Ordering::Relaxed);
+                (n > 0).then(|| (Self::upper_edge_ns(b), n))
+            })
+            .collect()
+    }
+
     pub fn summary(&self) -> Summary {
         let counts: Vec<u64> = self
             .counts

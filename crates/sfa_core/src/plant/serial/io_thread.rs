@@ -21,6 +21,13 @@ use crate::error::CoreError;
 use crate::plant::{device_flags, Sample};
 use crate::runtime::sched;
 
+/// Host-clocked: how long before the loop's next command is due the I/O thread wakes for it.
+/// Above a loop tick's usual wake lateness and compute (tens of us here), so the command is
+/// usually there at the first look.
+pub(super) const COMMAND_LEAD_NS: u64 = 150_000;
+/// Host-clocked: the read timeout while the thread waits for a due command.
+pub(super) const COMMAND_POLL_NS: u64 = 50_000;
+
 /// The I/O thread: owns the port (None while it is closed after a failure).
 pub(super) struct IoThread {
     pub(super) link: Option<Link>,
@@ -46,6 +53,9 @@ pub(super) struct IoThread {
     pub(super) last_send_ns: u64,
     /// `Shared::estop_calls` already answered with a STOP.
     pub(super) estop_calls_seen: u64,
+    /// Host-clocked: when the loop's last new command was taken (host ns), to wake for the
+    /// next one just before it is due instead of up to a whole read timeout after it.
+    pub(super) last_command_ns: Option<u64>,
 }
 
 /// The receiving half of the I/O thread's state (separate so the decoder callback can borrow
@@ -84,9 +94,12 @@ impl IoThread {
 
     /// One read (at most `read_timeout_ms`), then whatever is due on the wire.
     pub(super) fn exchange(&mut self) {
+        let wait = self.read_wait(sched::now_ns());
         let Some(link) = self.link.as_mut() else {
             return;
         };
+        // TTYPort keeps the timeout for its next poll(2): no syscall here
+        let _ = link.port.set_timeout(wait);
         let rx = &mut self.rx;
         if let Err(e) = link.receive(|r, rx_ns| rx.on_result(r, rx_ns)) {
             return self.port_failed("read", e);
@@ -95,6 +108,29 @@ impl IoThread {
             if let Err(e) = self.send(command, sched::now_ns()) {
                 self.port_failed("write", e);
             }
+        }
+    }
+
+    /// How long the next read may wait. Free-running: `read_timeout_ms` (a new command waits at
+    /// most that long in the slot). Host-clocked, the device answers only what it is sent, so
+    /// that wait is in every tick's sample: when the loop is ticking, the thread wakes
+    /// `COMMAND_LEAD_NS` before the next command is due (one loop period after the last one
+    /// was taken) and then polls every `COMMAND_POLL_NS` until it comes. Anchored on the take
+    /// time minus the lead, the wake never creeps later than the loop's own grid. After two
+    /// periods without a command (the loop stopped) it falls back to `read_timeout_ms`.
+    pub(super) fn read_wait(&self, now_ns: u64) -> Duration {
+        let normal = self.options.read_timeout();
+        let Some(last_ns) = self.last_command_ns.filter(|_| self.host_clocked) else {
+            return normal;
+        };
+        let period_ns = self.shared().period_ns.load(Ordering::Relaxed);
+        let poll_from_ns = (last_ns + period_ns).saturating_sub(COMMAND_LEAD_NS);
+        if now_ns < poll_from_ns {
+            Duration::from_nanos(poll_from_ns - now_ns).min(normal)
+        } else if now_ns < last_ns + 2 * period_ns {
+            Duration::from_nanos(COMMAND_POLL_NS).min(normal)
+        } else {
+            normal
         }
     }
 
@@ -144,6 +180,7 @@ impl IoThread {
         if let Some(command) = new_command {
             self.held = command;
             self.held_since_ns = now_ns;
+            self.last_command_ns = Some(now_ns);
             return Some(command);
         }
         if !keepalive_due {

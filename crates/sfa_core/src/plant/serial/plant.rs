@@ -134,6 +134,7 @@ impl SerialPlant {
             held_since_ns: first_rx_ns,
             last_send_ns: first_rx_ns,
             estop_calls_seen: 0,
+            last_command_ns: None,
         };
         let (exited_tx, io_exited) = mpsc::sync_channel(1);
         let io_thread = std::thread::Builder::new()
@@ -287,6 +288,11 @@ pub struct SerialStatsHandle(Arc<Shared>);
 impl SerialStatsHandle {
     pub fn snapshot(&self) -> SerialStats {
         self.0.snapshot()
+    }
+
+    /// Every round trip since open as (bucket upper edge ns, count), non-empty buckets only.
+    pub fn rtt_buckets(&self) -> Vec<(u64, u64)> {
+        self.0.rtt_hist.buckets()
     }
 }
 

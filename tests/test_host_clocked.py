@@ -1,0 +1,199 @@
+"""The host-clocked link (protocol v2 revision 1, docs/protocol.md sections 6 to 8 and 10) over
+real pty pairs against the emulator, and the USB-serial latency report.
+
+What is asserted are accounting identities and negotiated states, never timings: the round
+trip's figures belong in benches/link_clocking.py.
+"""
+
+from __future__ import annotations
+
+import os
+import pty as pty_module
+
+import numpy as np
+import pytest
+
+import softforce as sf
+from softforce.serial_latency import (
+    ASYNC_LOW_LATENCY,
+    decide,
+    is_pty,
+    port_latency,
+    read_latency_timer_ms,
+    read_low_latency,
+)
+from softforce.telemetry import STALE
+
+# ------------------------------------------------------------------ negotiation
+
+
+@pytest.mark.parametrize("bad", ["fast", "HOST", "", 1, None, True])
+def test_a_bad_clocking_is_a_config_error_naming_the_field_and_the_rule(bad):
+    # checked before any port is opened: the path does not exist
+    with pytest.raises(sf.ConfigError, match=r'clocking.*"auto", "host", "free"'):
+        sf.SerialPlant("/nonexistent/port", channels=1, clocking=bad)
+
+
+def emulator(**kw) -> tuple[sf.Emulator, str]:
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1), **kw)
+    return emu, emu.start_pty()
+
+
+def test_auto_takes_host_clocking_from_a_device_that_advertises_it():
+    emu, path = emulator()
+    try:
+        plant = sf.SerialPlant(path, channels=1)  # clocking="auto"
+        assert plant.clocking == "host"
+        hello = plant.hello()
+        assert (hello["capabilities"], hello["capabilities_enabled"]) == (1, 1)
+        del plant  # closes the link (the device is free for the next host)
+        free = sf.SerialPlant(path, channels=1, clocking="free")
+        assert free.clocking == "free"
+        assert free.hello()["capabilities"] is None, "a plain HELLO: the revision-0 reply"
+    finally:
+        emu.stop()
+
+
+def test_a_device_without_the_capability_free_runs_and_host_is_refused_clearly():
+    emu, path = emulator(host_clocking=False)
+    try:
+        with pytest.raises(sf.ConfigError, match=rf"clocking.*{path}.*HOST_CLOCKED"):
+            sf.SerialPlant(path, channels=1, clocking="host")
+        plant = sf.SerialPlant(path, channels=1, clocking="auto")
+        assert plant.clocking == "free"
+        assert (plant.hello()["capabilities"], plant.hello()["capabilities_enabled"]) == (0, 0)
+    finally:
+        emu.stop()
+
+
+def test_a_revision_0_device_gets_the_fallback_and_host_is_refused_naming_the_revision():
+    emu, path = emulator(host_clocking=False, protocol_revision=0)
+    try:
+        with pytest.raises(sf.ConfigError, match=r"clocking.*revision 0"):
+            sf.SerialPlant(path, channels=1, clocking="host")
+        plant = sf.SerialPlant(path, channels=1)
+        assert plant.clocking == "free" and plant.hello()["capabilities"] is None
+    finally:
+        emu.stop()
+
+
+@pytest.mark.parametrize(
+    ("kw", "field"),
+    [
+        ({"protocol_revision": 2}, "protocol_revision"),
+        ({"protocol_revision": 0}, "host_clocking"),  # host_clocking=True needs revision 1
+    ],
+)
+def test_emulator_options_for_the_revision_are_checked(kw, field):
+    with pytest.raises(sf.ConfigError, match=field):
+        sf.Emulator(sf.SimPlant.sfa(seed=1), **kw)
+
+
+# ------------------------------------------------------------------ no stale tick, as accounting
+
+
+def test_host_clocked_10_s_run_has_no_stale_tick_and_one_sample_per_command():
+    """10 s of the real-time loop host-clocked, the pump following a volume square wave. The
+    identities: every tick is in the telemetry (none dropped); no record is STALE and the
+    loop's stale counter is 0; the device sent exactly one SAMPLE per command it accepted and
+    refused none; the host received every one of them, each acknowledging a command of ours."""
+    emu, path = emulator()
+    try:
+        plant = sf.SerialPlant(path, channels=1, clocking="host")
+        parts = []
+        with sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime") as ctl:
+            for k in range(5):
+                ctl.set_volume([4.0 if k % 2 == 0 else 1.0])
+                ctl.run_for(2.0)
+                parts.append(ctl.telemetry())
+            stats = ctl.stats()
+            parts.append(ctl.telemetry())
+            fault = ctl.fault
+        tel = np.concatenate(parts)
+        device = emu.stats()
+        # the plant is closed (its final STOP answered or not): the counts have settled
+        link = plant.link_stats()
+    finally:
+        emu.stop()
+    assert fault is None, stats
+    assert stats["ticks"] >= 2400, "a 10 s run at 250 Hz (slots may be skipped, not ticks)"
+    assert stats["telemetry_dropped"] == 0 and len(tel) == stats["ticks"]
+    assert np.array_equal(tel["tick"], np.arange(stats["ticks"])), "every record, in order"
+    assert np.count_nonzero(tel["flags"] & STALE) == 0, "a tick without a new sample"
+    assert stats["stale"] == 0, stats
+    assert device["commands_refused"] == 0 and link["device_errors"] == 0
+    assert device["samples_sent"] == device["commands_applied"], device
+    assert link["samples"] == device["samples_sent"], (link, device)
+    assert link["rtt_count"] == link["samples"], "each sample acknowledges one command sent"
+    assert link["samples"] >= stats["ticks"], "each tick's command was answered"
+    assert np.ptp(tel["volume_ml"][:, 0]) > 2.0, "the pump moved"
+
+
+# ------------------------------------------------------------------ USB-serial latency settings
+
+
+def fake_sysfs(root, tty: str, text: str) -> str:
+    d = root / "bus" / "usb-serial" / "devices" / tty
+    d.mkdir(parents=True)
+    (d / "latency_timer").write_text(text)
+    return str(root)
+
+
+def test_a_latency_timer_of_a_period_or_more_is_warned_about(tmp_path):
+    sysfs = fake_sysfs(tmp_path / "sys", "ttyUSB0", "16\n")
+    port = tmp_path / "ttyUSB0"  # a file: TIOCGSERIAL does not apply to it
+    port.write_text("")
+    report = port_latency(str(port), 250.0, sysfs=sysfs)
+    assert (report.kind, report.latency_timer_ms, report.low_latency) == ("usb-serial", 16, None)
+    assert len(report.warnings) == 1
+    warning = report.warnings[0]
+    assert "latency_timer 16 ms >= the loop period 4 ms" in warning
+    assert "echo 1 > /sys/bus/usb-serial/devices/ttyUSB0/latency_timer" in warning
+    assert "WARNING" in report.line()
+
+
+@pytest.mark.parametrize(
+    ("timer_ms", "rate_hz", "warned"),
+    [(1, 250.0, False), (3, 250.0, False), (4, 250.0, True), (2, 500.0, True), (1, 1000.0, True)],
+)
+def test_the_warning_is_exactly_timer_at_least_the_period(tmp_path, timer_ms, rate_hz, warned):
+    sysfs = fake_sysfs(tmp_path / "sys", "ttyUSB3", f"{timer_ms}\n")
+    port = tmp_path / "ttyUSB3"
+    port.write_text("")
+    assert bool(port_latency(str(port), rate_hz, sysfs=sysfs).warnings) is warned
+    assert bool(decide(str(port), timer_ms, True, 1000.0 / rate_hz)) is warned
+
+
+def test_sysfs_parsing_of_absent_and_malformed_files(tmp_path):
+    assert read_latency_timer_ms("ttyUSB9", str(tmp_path)) is None
+    sysfs = fake_sysfs(tmp_path / "sys", "ttyUSB1", "sixteen\n")
+    with pytest.raises(ValueError, match="latency_timer must be a whole number of ms"):
+        read_latency_timer_ms("ttyUSB1", sysfs)
+
+
+def test_on_a_pty_the_settings_do_not_apply():
+    master, slave = pty_module.openpty()
+    try:
+        path = os.ttyname(slave)
+        assert is_pty(path)
+        assert read_low_latency(path) is None, "TIOCGSERIAL is not a pty's"
+        report = port_latency(path)
+        assert (report.kind, report.warnings) == ("pty", ())
+        assert "do not apply" in report.line()
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_a_serial_plant_on_the_emulators_pty_reports_it_and_does_not_warn(recwarn):
+    emu, path = emulator()
+    try:
+        plant = sf.SerialPlant(path, channels=1)
+        assert plant.latency.kind == "pty"
+        assert not [w for w in recwarn if "latency_timer" in str(w.message)]
+    finally:
+        emu.stop()
+
+
+def test_the_low_latency_flag_is_bit_13():
+    assert ASYNC_LOW_LATENCY == 0x2000  # <linux/tty_flags.h>: ASYNCB_LOW_LATENCY = 13
