@@ -52,6 +52,9 @@ class ModeTotals:
     ticks: int = 0
     stale_counter: int = 0
     stale_flagged: int = 0
+    # stale ticks right after a tick that woke half a period late or more: the loop's own
+    # stall left the device no time to answer (not the link's delay)
+    stale_after_late_wake: int = 0
     records: int = 0
     skipped: int = 0
     faults: list[str] = field(default_factory=list)
@@ -81,6 +84,15 @@ class ModeTotals:
         return sum(self.rtt_buckets.values())
 
 
+def count_stale(tel: np.ndarray, totals: ModeTotals) -> None:
+    totals.records += len(tel)
+    stale = (tel["flags"] & STALE) != 0
+    totals.stale_flagged += int(np.count_nonzero(stale))
+    late_before = np.zeros(len(tel), dtype=bool)
+    late_before[1:] = tel["lateness_ns"][:-1] >= 2_000_000  # half of the 4 ms period
+    totals.stale_after_late_wake += int(np.count_nonzero(stale & late_before))
+
+
 def one_turn(mode: str, seconds: float, totals: ModeTotals) -> None:
     emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
     path = emu.start_pty()
@@ -97,16 +109,12 @@ def one_turn(mode: str, seconds: float, totals: ModeTotals) -> None:
                     ctl.set_volume([target])
                     next_switch += 2.0
                 ctl.run_for(min(2.0, t0 + seconds - now))
-                tel = ctl.telemetry()
-                totals.records += len(tel)
-                totals.stale_flagged += int(np.count_nonzero(tel["flags"] & STALE))
+                count_stale(ctl.telemetry(), totals)
                 if ctl.fault is not None:
                     totals.faults.append(ctl.fault)
                     ctl.clear_fault()
             stats = ctl.stats()
-            tel = ctl.telemetry()
-            totals.records += len(tel)
-            totals.stale_flagged += int(np.count_nonzero(tel["flags"] & STALE))
+            count_stale(ctl.telemetry(), totals)
             totals.ticks += stats["ticks"]
             totals.stale_counter += stats["stale"]
             totals.skipped += stats["skipped"]
@@ -160,16 +168,18 @@ def main() -> int:
         f"250 Hz; RTT = command sent -> the SAMPLE acknowledging it (bucket upper edges)\n"
     )
     print(
-        "| mode | turns | s | ticks | stale (counter) | stale (STALE flag) | skipped slots | "
-        "round trips | RTT p50 us | p99 us | p99.9 us | max bucket us | link faults |"
+        "| mode | turns | s | ticks | stale (counter) | stale (STALE flag) | of them after a "
+        "late wake | skipped slots | round trips | RTT p50 us | p99 us | p99.9 us | "
+        "max bucket us | link faults |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     label = {"free": "free-running", "host": "host-clocked"}
     for t in (free, host):
         assert t.clocking_seen == {t.mode}, (t.mode, t.clocking_seen)
         print(
             f"| {label[t.mode]} | {t.turns} | {t.seconds:.0f} | {t.ticks} | {t.stale_counter} | "
-            f"{t.stale_flagged} | {t.skipped} | {t.rtt_count} | {t.rtt_quantile_us(0.5):.0f} | "
+            f"{t.stale_flagged} | {t.stale_after_late_wake} | {t.skipped} | {t.rtt_count} | "
+            f"{t.rtt_quantile_us(0.5):.0f} | "
             f"{t.rtt_quantile_us(0.99):.0f} | {t.rtt_quantile_us(0.999):.0f} | "
             f"{t.rtt_quantile_us(1.0):.0f} | {', '.join(t.faults) or 'none'} |"
         )

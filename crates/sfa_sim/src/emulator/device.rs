@@ -65,6 +65,9 @@ pub struct Device {
     /// Measured flow of the last measurement (ml/s): repeated when a measurement comes too
     /// soon after the previous one to difference the volume.
     pub(super) measured_flow_ml_s: [f64; MAX_CHANNELS],
+    /// Status flags of the last physics run: repeated by a measurement that comes too soon to
+    /// run the physics again.
+    pub(super) last_flags: u16,
     /// Sequence number of the last host frame accepted.
     pub(super) ack_seq: u8,
 }
@@ -93,6 +96,7 @@ impl Device {
             streaming: false,
             host_clocked: false,
             measured_flow_ml_s: [0.0; MAX_CHANNELS],
+            last_flags: 0,
             ack_seq: 0,
         })
     }
@@ -406,6 +410,7 @@ impl Device {
             force_true_n: self.sample.force_true_n,
             pump_flow_ml_s: flows,
         };
+        self.last_flags = flags;
         flags
     }
 

@@ -242,7 +242,8 @@ impl Emulator {
             clock.next_tick = now + clock.idle_physics_span();
             self.device.advance(elapsed.as_secs_f64(), 1)
         } else {
-            0 // too soon after the last measurement to run the physics: the same state
+            // too soon after the last measurement to run the physics: the same state
+            self.device.last_flags
         };
         match self.device.on_frame(result, now) {
             None => {
