@@ -69,6 +69,18 @@ class SerialPlant:
         lock_memory: bool,
         clocking: str,
     ) -> None: ...
+    @staticmethod
+    def boards(
+        ports: list[str],
+        baudrate: int,
+        channels: list[int],
+        watchdog_ms: int | None,
+        link_timeout_periods: int | None,
+        lock_memory: bool,
+        clocking: str,
+    ) -> SerialPlant: ...
+    @property
+    def board_ports(self) -> list[tuple[str, int]]: ...
     @property
     def port(self) -> str: ...
     @property

@@ -8,6 +8,7 @@ on the port.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -31,9 +32,9 @@ class SerialPlant:
 
     def __init__(
         self,
-        port: str,
+        port: str | Sequence[str],
         baudrate: int = 115200,
-        channels: int = 3,
+        channels: int | Sequence[int] = 3,
         *,
         watchdog_ms: int | None = None,
         link_timeout_periods: int | None = None,
@@ -45,26 +46,38 @@ class SerialPlant:
         # armed: locked later, at the loop's start, it stalls the I/O thread for tens of ms.
         # clocking: "auto" (host-clocked when the device advertises it), "host" (required:
         # ConfigError naming `clocking` if the device cannot), "free" (the device's own clock)
-        self._core = _core.SerialPlant(
-            port,
-            baudrate,
-            channels,
-            watchdog_ms,
-            link_timeout_periods,
-            bool(lock_memory),
-            clocking,
-        )
+        # Several boards: `port` a list of ports, `channels` one count per port; the plant's
+        # channels are board 0's first, then board 1's, ... Each board has its own link
+        # supervision, and any board's fault stops every pump.
+        several = not isinstance(port, str)
+        open_ = _core.SerialPlant.boards if several else _core.SerialPlant
+        args = (list(port), baudrate, list(channels)) if several else (port, baudrate, channels)
+        self._core = open_(*args, watchdog_ms, link_timeout_periods, bool(lock_memory), clocking)
         hello = self._core.hello()
-        self._latency = port_latency(port, float(hello["sample_rate_hz"]) if hello else 250.0)
-        for warning in self._latency.warnings:
-            warnings.warn(warning, RuntimeWarning, stacklevel=2)
+        rate_hz = (hello["boards"][0] if several else hello)["sample_rate_hz"]
+        ports = [port] if not several else list(port)
+        self._latency = [port_latency(p, float(rate_hz)) for p in ports]
+        for report in self._latency:
+            for warning in report.warnings:
+                warnings.warn(warning, RuntimeWarning, stacklevel=2)
 
     @property
     def latency(self) -> PortLatency:
         """The port's USB-serial latency settings at open (`softforce.serial_latency`): the
         FTDI latency_timer and ASYNC_LOW_LATENCY, with a warning (also issued at open as a
-        RuntimeWarning) when the timer is a loop period or more; a pty has neither."""
-        return self._latency
+        RuntimeWarning) when the timer is a loop period or more; a pty has neither. With
+        several boards, the first board's (`latencies` has them all)."""
+        return self._latency[0]
+
+    @property
+    def latencies(self) -> list[PortLatency]:
+        """Every board's latency settings, in board order."""
+        return list(self._latency)
+
+    @property
+    def boards(self) -> list[tuple[str, int]]:
+        """Each board's (port, channels), in channel order (one entry for one port)."""
+        return [tuple(b) for b in self._core.board_ports]
 
     @property
     def port(self) -> str:
@@ -77,7 +90,8 @@ class SerialPlant:
     @property
     def clocking(self) -> str:
         """Who clocks the device in this session: ``"host"`` (each command is answered by a
-        SAMPLE, so the loop's tick clocks the device) or ``"free"`` (its own clock)."""
+        SAMPLE, so the loop's tick clocks the device) or ``"free"`` (its own clock); with
+        several boards, ``"mixed"`` when they negotiated differently."""
         return self._core.clocking
 
     def link_stats(self) -> dict[str, Any]:
@@ -103,6 +117,10 @@ class Emulator:
 
     Faults to test a host against, while it serves: ``reset()`` reboots the device, ``cut()``
     cuts the cable for a while, ``stall()`` stalls a pump motor.
+
+    ``host_clocking=False`` is a device without the HOST_CLOCKED capability (it always streams
+    on its own clock); ``protocol_revision=0`` an older firmware that refuses the extended
+    HELLO (docs/protocol.md sections 6 and 8; revision 0 needs ``host_clocking=False``).
     """
 
     def __init__(

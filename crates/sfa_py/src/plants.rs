@@ -7,7 +7,8 @@ use pyo3::types::PyDict;
 
 use sfa_core::control::ControllerConfig;
 use sfa_core::plant::serial::{
-    Clocking, DeviceLimits, SerialOptions, SerialPlant as CoreSerialPlant, SerialStatsHandle,
+    Clocking, DeviceLimits, HelloReply, MultiSerialPlant, SerialOptions,
+    SerialPlant as CoreSerialPlant, SerialStatsHandle,
 };
 use sfa_core::plant::Plant;
 use sfa_sim::robot::{SimParams, SimPlant as CoreSimPlant};
@@ -174,9 +175,109 @@ pub(crate) struct PySerialPlant {
     pub(crate) channels: usize,
     /// "host" or "free": what `open` negotiated (kept after a Controller takes the plant).
     clocking: &'static str,
-    /// The link's counters, also once a Controller has taken the plant.
-    stats: SerialStatsHandle,
+    /// Each board's link counters, also once a Controller has taken the plant.
+    stats: Vec<SerialStatsHandle>,
+    /// One board (`SerialPlant(port, ...)`)...
     plant: Mutex<Option<CoreSerialPlant>>,
+    /// ...or several (`SerialPlant.boards(ports, ...)`): exactly one of the two was set.
+    boards: Mutex<Option<MultiSerialPlant>>,
+    /// Each board's port and channel count, in channel order.
+    board_list: Vec<(String, usize)>,
+}
+
+/// The link options from the Python keywords (None: the link's own default,
+/// `SerialOptions::default()`, the one place it is written).
+fn serial_options(
+    py: Python<'_>,
+    watchdog_ms: Option<&Bound<'_, PyAny>>,
+    link_timeout_periods: Option<&Bound<'_, PyAny>>,
+    lock_memory: bool,
+    clocking: &Bound<'_, PyAny>,
+) -> PyResult<SerialOptions> {
+    let clocking = match clocking.extract::<String>() {
+        Ok(name) => Clocking::parse(&name),
+        Err(_) => Clocking::parse(
+            &clocking
+                .repr()
+                .map_or_else(|_| "?".into(), |r| r.to_string()),
+        ),
+    }
+    .map_err(|e| to_py(py, e.into()))?;
+    let defaults = SerialOptions::default();
+    Ok(SerialOptions {
+        watchdog_ms: match watchdog_ms {
+            Some(v) => int_arg(v, "watchdog_ms")?,
+            None => defaults.watchdog_ms,
+        },
+        link_timeout_periods: match link_timeout_periods {
+            Some(v) => int_arg(v, "link_timeout_periods")?,
+            None => defaults.link_timeout_periods,
+        },
+        lock_memory,
+        clocking,
+        ..defaults
+    })
+}
+
+fn clocking_name(host_clocked: &[bool]) -> &'static str {
+    if host_clocked.iter().all(|&h| h) {
+        "host"
+    } else if host_clocked.iter().all(|&h| !h) {
+        "free"
+    } else {
+        "mixed"
+    }
+}
+
+fn hello_dict<'py>(py: Python<'py>, h: &HelloReply) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("protocol_version", h.protocol_version)?;
+    d.set_item("channels", h.channels)?;
+    d.set_item("sample_rate_hz", h.sample_rate_hz)?;
+    d.set_item("watchdog_ms", h.watchdog_ms)?;
+    let limits = DeviceLimits::from_hello(h);
+    d.set_item("pressure_max_kpa", limits.pressure_max_kpa)?;
+    d.set_item("volume_min_ml", limits.volume_min_ml)?;
+    d.set_item("volume_max_ml", limits.volume_max_ml)?;
+    d.set_item("flow_max_ml_s", limits.flow_max_ml_s)?;
+    // None: the device answered a plain HELLO or speaks revision 0 (no capability block)
+    d.set_item("capabilities", h.caps.map(|c| c.supported))?;
+    d.set_item("capabilities_enabled", h.caps.map(|c| c.enabled))?;
+    Ok(d)
+}
+
+fn link_stats_dict<'py>(
+    py: Python<'py>,
+    handle: &SerialStatsHandle,
+) -> PyResult<Bound<'py, PyDict>> {
+    let s = handle.snapshot();
+    let d = PyDict::new(py);
+    d.set_item("frames_ok", s.frames_ok)?;
+    d.set_item("frames_bad", s.frames_bad)?;
+    d.set_item("samples", s.samples)?;
+    d.set_item("device_seq_gaps", s.device_seq_gaps)?;
+    d.set_item("device_errors", s.device_errors)?;
+    d.set_item("frames_sent", s.frames_sent)?;
+    d.set_item("write_errors", s.write_errors)?;
+    d.set_item("rtt_count", s.rtt_count)?;
+    d.set_item("rtt_median_us", s.rtt_median_us)?;
+    d.set_item("rtt_p99_us", s.rtt_p99_us)?;
+    d.set_item("reconnects", s.reconnects)?;
+    d.set_item("link_fault", s.link_fault.map(|f| f.name()))?;
+    let a = s.rtt_all;
+    d.set_item("rtt_all_count", a.count)?;
+    d.set_item("rtt_all_mean_us", a.mean_ns / 1e3)?;
+    d.set_item("rtt_all_p50_us", a.p50_ns as f64 / 1e3)?;
+    d.set_item("rtt_all_p99_us", a.p99_ns as f64 / 1e3)?;
+    d.set_item("rtt_all_p999_us", a.p999_ns as f64 / 1e3)?;
+    d.set_item("rtt_all_max_us", a.max_ns as f64 / 1e3)?;
+    let buckets: Vec<(f64, u64)> = handle
+        .rtt_buckets()
+        .into_iter()
+        .map(|(edge_ns, n)| (edge_ns as f64 / 1e3, n))
+        .collect();
+    d.set_item("rtt_all_buckets_us", buckets)?;
+    Ok(d)
 }
 
 #[pymethods]
@@ -195,32 +296,9 @@ impl PySerialPlant {
         lock_memory: bool,
         clocking: &Bound<'_, PyAny>,
     ) -> PyResult<Self> {
-        let clocking = match clocking.extract::<String>() {
-            Ok(name) => Clocking::parse(&name),
-            Err(_) => Clocking::parse(
-                &clocking
-                    .repr()
-                    .map_or_else(|_| "?".into(), |r| r.to_string()),
-            ),
-        }
-        .map_err(|e| to_py(py, e.into()))?;
+        let options = serial_options(py, watchdog_ms, link_timeout_periods, lock_memory, clocking)?;
         let baudrate: u32 = int_arg(baudrate, "baudrate")?;
         let channels: usize = int_arg(channels, "channels")?;
-        // None: the link's own default (SerialOptions::default(), the one place it is written)
-        let defaults = SerialOptions::default();
-        let options = SerialOptions {
-            watchdog_ms: match watchdog_ms {
-                Some(v) => int_arg(v, "watchdog_ms")?,
-                None => defaults.watchdog_ms,
-            },
-            link_timeout_periods: match link_timeout_periods {
-                Some(v) => int_arg(v, "link_timeout_periods")?,
-                None => defaults.link_timeout_periods,
-            },
-            lock_memory,
-            clocking,
-            ..defaults
-        };
         let port_name = port.to_string();
         let plant = py
             .detach(|| CoreSerialPlant::open(&port_name, baudrate, channels, options))
@@ -228,10 +306,78 @@ impl PySerialPlant {
         Ok(Self {
             port: port.to_string(),
             channels,
-            clocking: if plant.host_clocked() { "host" } else { "free" },
-            stats: plant.stats_handle(),
+            clocking: clocking_name(&[plant.host_clocked()]),
+            stats: vec![plant.stats_handle()],
             plant: Mutex::new(Some(plant)),
+            boards: Mutex::new(None),
+            board_list: vec![(port.to_string(), channels)],
         })
+    }
+
+    /// Several pump boards as one plant: `ports[i]` has `channels[i]` channels, mapped in
+    /// order (board 0's channels first). Every board is opened with the same options; a board
+    /// that fails to open closes the ones opened before it.
+    #[staticmethod]
+    #[allow(clippy::too_many_arguments)]
+    fn boards(
+        py: Python<'_>,
+        ports: Vec<String>,
+        baudrate: &Bound<'_, PyAny>,
+        channels: Vec<Bound<'_, PyAny>>,
+        watchdog_ms: Option<&Bound<'_, PyAny>>,
+        link_timeout_periods: Option<&Bound<'_, PyAny>>,
+        lock_memory: bool,
+        clocking: &Bound<'_, PyAny>,
+    ) -> PyResult<Self> {
+        let options = serial_options(py, watchdog_ms, link_timeout_periods, lock_memory, clocking)?;
+        let baudrate: u32 = int_arg(baudrate, "baudrate")?;
+        if ports.is_empty() || ports.len() != channels.len() {
+            return Err(to_py(
+                py,
+                sfa_core::ConfigError::new(
+                    "channels",
+                    format!(
+                        "needs one channel count per port: {} counts for {} ports",
+                        channels.len(),
+                        ports.len()
+                    ),
+                )
+                .into(),
+            ));
+        }
+        let counts = channels
+            .iter()
+            .map(|c| int_arg::<usize>(c, "channels"))
+            .collect::<PyResult<Vec<_>>>()?;
+        let list: Vec<(String, usize)> = ports.into_iter().zip(counts).collect();
+        let opened = py.detach(|| {
+            let boards = list
+                .iter()
+                .map(|(port, n)| CoreSerialPlant::open(port, baudrate, *n, options.clone()))
+                .collect::<Result<Vec<_>, _>>()?;
+            MultiSerialPlant::new(boards)
+        });
+        let plant = opened.map_err(|e| to_py(py, e))?;
+        let host: Vec<bool> = plant.boards().iter().map(|b| b.host_clocked()).collect();
+        Ok(Self {
+            port: list
+                .iter()
+                .map(|(p, _)| p.as_str())
+                .collect::<Vec<_>>()
+                .join(" + "),
+            channels: plant.channels(),
+            clocking: clocking_name(&host),
+            stats: plant.boards().iter().map(|b| b.stats_handle()).collect(),
+            plant: Mutex::new(None),
+            boards: Mutex::new(Some(plant)),
+            board_list: list,
+        })
+    }
+
+    /// Each board's port and channel count, in channel order.
+    #[getter]
+    fn board_ports(&self) -> Vec<(String, usize)> {
+        self.board_list.clone()
     }
 
     #[getter]
@@ -249,34 +395,16 @@ impl PySerialPlant {
     /// us; bucket upper edges: 0.1 us wide to 100 us, 10 us wide to 10 ms), and its non-empty
     /// buckets as (upper edge us, count) in `rtt_all_buckets_us`, to merge several links'.
     fn link_stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let s = self.stats.snapshot();
+        if let [one] = &self.stats[..] {
+            return link_stats_dict(py, one);
+        }
         let d = PyDict::new(py);
-        d.set_item("frames_ok", s.frames_ok)?;
-        d.set_item("frames_bad", s.frames_bad)?;
-        d.set_item("samples", s.samples)?;
-        d.set_item("device_seq_gaps", s.device_seq_gaps)?;
-        d.set_item("device_errors", s.device_errors)?;
-        d.set_item("frames_sent", s.frames_sent)?;
-        d.set_item("write_errors", s.write_errors)?;
-        d.set_item("rtt_count", s.rtt_count)?;
-        d.set_item("rtt_median_us", s.rtt_median_us)?;
-        d.set_item("rtt_p99_us", s.rtt_p99_us)?;
-        d.set_item("reconnects", s.reconnects)?;
-        d.set_item("link_fault", s.link_fault.map(|f| f.name()))?;
-        let a = s.rtt_all;
-        d.set_item("rtt_all_count", a.count)?;
-        d.set_item("rtt_all_mean_us", a.mean_ns / 1e3)?;
-        d.set_item("rtt_all_p50_us", a.p50_ns as f64 / 1e3)?;
-        d.set_item("rtt_all_p99_us", a.p99_ns as f64 / 1e3)?;
-        d.set_item("rtt_all_p999_us", a.p999_ns as f64 / 1e3)?;
-        d.set_item("rtt_all_max_us", a.max_ns as f64 / 1e3)?;
-        let buckets: Vec<(f64, u64)> = self
+        let boards = self
             .stats
-            .rtt_buckets()
-            .into_iter()
-            .map(|(edge_ns, n)| (edge_ns as f64 / 1e3, n))
-            .collect();
-        d.set_item("rtt_all_buckets_us", buckets)?;
+            .iter()
+            .map(|h| link_stats_dict(py, h))
+            .collect::<PyResult<Vec<_>>>()?;
+        d.set_item("boards", boards)?;
         Ok(d)
     }
 
@@ -288,40 +416,39 @@ impl PySerialPlant {
 
     #[getter]
     fn available(&self, py: Python<'_>) -> bool {
-        guard(py, &self.plant).is_some()
+        guard(py, &self.plant).is_some() || guard(py, &self.boards).is_some()
     }
 
-    /// What the device said in its HELLO reply (None once a Controller has taken the plant).
+    /// What the device said in its HELLO reply (None once a Controller has taken the plant);
+    /// for several boards, {"boards": [one dict per board], "channels": all of them}.
     fn hello<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyDict>>> {
-        let slot = guard(py, &self.plant);
-        let Some(plant) = slot.as_ref() else {
+        if let Some(plant) = guard(py, &self.plant).as_ref() {
+            return Ok(Some(hello_dict(py, plant.hello())?));
+        }
+        let slot = guard(py, &self.boards);
+        let Some(multi) = slot.as_ref() else {
             return Ok(None);
         };
-        let h = plant.hello();
         let d = PyDict::new(py);
-        d.set_item("protocol_version", h.protocol_version)?;
-        d.set_item("channels", h.channels)?;
-        d.set_item("sample_rate_hz", h.sample_rate_hz)?;
-        d.set_item("watchdog_ms", h.watchdog_ms)?;
-        let limits = DeviceLimits::from_hello(h);
-        d.set_item("pressure_max_kpa", limits.pressure_max_kpa)?;
-        d.set_item("volume_min_ml", limits.volume_min_ml)?;
-        d.set_item("volume_max_ml", limits.volume_max_ml)?;
-        d.set_item("flow_max_ml_s", limits.flow_max_ml_s)?;
-        // None: the device answered a plain HELLO or speaks revision 0 (no capability block)
-        d.set_item("capabilities", h.caps.map(|c| c.supported))?;
-        d.set_item("capabilities_enabled", h.caps.map(|c| c.enabled))?;
+        let boards = multi
+            .boards()
+            .iter()
+            .map(|b| hello_dict(py, b.hello()))
+            .collect::<PyResult<Vec<_>>>()?;
+        d.set_item("boards", boards)?;
+        d.set_item("channels", multi.channels())?;
         Ok(Some(d))
     }
 }
 
 impl PySerialPlant {
     pub(crate) fn take(&self, py: Python<'_>) -> PyResult<Box<dyn Plant>> {
-        take_plant(
-            py,
-            &self.plant,
-            "this SerialPlant already drives a Controller; open the port again",
-        )
+        const TAKEN: &str = "this SerialPlant already drives a Controller; open the port again";
+        if self.board_list.len() > 1 {
+            take_plant(py, &self.boards, TAKEN)
+        } else {
+            take_plant(py, &self.plant, TAKEN)
+        }
     }
 }
 
@@ -333,8 +460,11 @@ impl PySerialPlant {
         py: Python<'_>,
         cfg: &ControllerConfig,
     ) -> PyResult<()> {
-        match guard(py, &self.plant).as_ref() {
-            Some(plant) => plant.check_config(cfg).map_err(|e| config_error(py, &e)),
+        if let Some(plant) = guard(py, &self.plant).as_ref() {
+            return plant.check_config(cfg).map_err(|e| config_error(py, &e));
+        }
+        match guard(py, &self.boards).as_ref() {
+            Some(multi) => multi.check_config(cfg).map_err(|e| config_error(py, &e)),
             None => Ok(()), // already taken: take() says so
         }
     }

@@ -20,7 +20,7 @@ use sfa_proto::{
     Message, SampleFrame, MAX_WIRE_LEN, PROTOCOL_VERSION,
 };
 use sfa_sim::emulator::testing::*;
-use sfa_sim::emulator::{Device, EmulatorOptions, Pty};
+use sfa_sim::emulator::{Device, EmulatorOptions, Pty, RunningEmulator};
 
 const BAUD: u32 = 115_200;
 const PERIOD: Duration = Duration::from_millis(4);
@@ -1402,4 +1402,169 @@ fn clocking_names_parse_and_a_bad_one_names_the_field_and_the_rule() {
         e.to_string().contains("\"auto\", \"host\", \"free\""),
         "{e}"
     );
+}
+
+// -----------------------------------------------------------------------------------------
+// Over two ptys: two pump boards as one plant
+// -----------------------------------------------------------------------------------------
+
+/// Two emulated boards (1 and 2 channels) on two pty pairs, and a plant over both.
+struct TwoBoards {
+    emus: [RunningEmulator; 2],
+    probes: [Arc<Probe>; 2],
+    plant: Option<MultiSerialPlant>,
+    _links: [Pty; 2],
+}
+
+fn two_boards(clocking: Clocking) -> TwoBoards {
+    let (la, lb) = (pty(), pty());
+    let ((pa, qa), (pb, qb)) = (test_plant(1), test_plant(2));
+    let (ma, mb) = (
+        la.master.try_clone_native().unwrap(),
+        lb.master.try_clone_native().unwrap(),
+    );
+    let emus = [
+        start_emulator(pa, EmulatorOptions::default(), ma),
+        start_emulator(pb, EmulatorOptions::default(), mb),
+    ];
+    let options = SerialOptions {
+        clocking,
+        ..SerialOptions::default()
+    };
+    let boards = vec![
+        open(&la.path, 1, options.clone()),
+        open(&lb.path, 2, options),
+    ];
+    TwoBoards {
+        emus,
+        probes: [qa, qb],
+        plant: Some(MultiSerialPlant::new(boards).expect("two boards")),
+        _links: [la, lb],
+    }
+}
+
+#[test]
+fn two_boards_map_channels_in_order_and_supervise_each_board() {
+    let _lock = pty_lock();
+    let mut rig = two_boards(Clocking::Auto);
+    let plant = rig.plant.as_mut().unwrap();
+    assert_eq!(plant.channels(), 3);
+    assert_eq!(
+        (plant.board_channels(0), plant.board_channels(1)),
+        (0..1, 1..3)
+    );
+    assert!(plant.boards().iter().all(|b| b.host_clocked()));
+    // channel i of the plant is channel i - offset of its board
+    let mut s = Sample::default();
+    let moved = wait_until(Duration::from_secs(1), || {
+        plant.read(&mut s);
+        plant.write(&[0.1, 0.2, -0.3], 0.004);
+        rig.probes[0].flow_ml_s(0) == 0.1
+            && rig.probes[1].flow_ml_s(0) == 0.2
+            && rig.probes[1].flow_ml_s(1) == -0.3
+    });
+    assert!(moved.is_some());
+    let measured = wait_until(Duration::from_secs(1), || {
+        plant.read(&mut s);
+        plant.write(&[0.1, 0.2, -0.3], 0.004);
+        (s.flow_ml_s[0] - 0.1).abs() < 0.01
+            && (s.flow_ml_s[1] - 0.2).abs() < 0.01
+            && (s.flow_ml_s[2] + 0.3).abs() < 0.01
+    });
+    assert!(measured.is_some(), "{:?}", s.flow_ml_s);
+    assert!(s.flow_ml_s[3].is_nan(), "past the plant's 3 channels");
+    // per-board supervision: board 1 falls silent (its cable cut); the merged sample's host
+    // time is the silent board's, so it ages although board 0 keeps answering
+    rig.emus[1].control.cut(Duration::from_secs(2));
+    std::thread::sleep(Duration::from_millis(20)); // what was on the wire arrives
+    plant.read(&mut s);
+    let frozen = s.host_time_ns;
+    std::thread::sleep(Duration::from_millis(100)); // let it age: the state being checked
+    plant.read(&mut s);
+    plant.write(&[0.0; 3], 0.004);
+    plant.read(&mut s);
+    assert_eq!(
+        s.host_time_ns, frozen,
+        "the oldest board's time: board 1's, frozen"
+    );
+    assert!(!s.fresh, "not every board delivered");
+    let age_ns = sched::now_ns() - s.host_time_ns.unwrap();
+    assert!(
+        age_ns > 100_000_000,
+        "the loop would judge it lost: {age_ns} ns"
+    );
+    // a board's fault is the plant's: board 0 reboots -> device_reset
+    rig.emus[0].control.reset();
+    let reset = wait_until(Duration::from_secs(1), || {
+        plant.read(&mut s);
+        plant.write(&[0.0; 3], 0.004);
+        plant.link_fault().is_some()
+    });
+    assert!(reset.is_some());
+    assert_eq!(plant.link_fault(), Some(Fault::DeviceReset));
+}
+
+#[test]
+fn a_loop_over_two_boards_stops_both_when_one_fails_and_reconnects_both() {
+    let _lock = pty_lock();
+    for clocking in [Clocking::Host, Clocking::Free] {
+        let mut rig = two_boards(clocking);
+        let plant = rig.plant.take().unwrap();
+        let cfg = ControllerConfig::see_paper(); // n = 3 = 1 + 2 channels
+        let h = sfa_core::runtime::LoopHandle::start(
+            cfg,
+            Box::new(plant),
+            sfa_core::runtime::ClockKind::Realtime,
+            sfa_core::runtime::sched::RealtimeOptions::none(),
+        )
+        .expect("loop over two boards");
+        h.set_flow(&[0.2, 0.2, 0.2]).unwrap();
+        let all_move = wait_until(Duration::from_secs(2), || {
+            rig.probes[0].flow_ml_s(0) > 0.0 && rig.probes[1].flow_ml_s(1) > 0.0
+        });
+        assert!(all_move.is_some(), "{clocking:?}: {:?}", h.fault());
+        // board 1 reboots: the loop latches device_reset and both boards' pumps stop
+        rig.emus[1].control.reset();
+        let faulted = wait_until(Duration::from_secs(1), || h.fault().is_some());
+        assert!(faulted.is_some(), "{clocking:?}");
+        assert_eq!(h.fault(), Some(Fault::DeviceReset), "{clocking:?}");
+        let stopped = wait_until(Duration::from_secs(1), || {
+            rig.probes[0].flow_ml_s(0) == 0.0 && rig.probes[1].flow_ml_s(0) == 0.0
+        });
+        assert!(
+            stopped.is_some(),
+            "{clocking:?}: the healthy board stops too"
+        );
+        // clear_fault reconnects every board; the loop resumes in idle
+        h.clear_fault().expect("reconnect both boards");
+        assert_eq!(h.fault(), None);
+        h.set_flow(&[0.1, 0.1, 0.1]).unwrap();
+        let again = wait_until(Duration::from_secs(2), || {
+            rig.probes[0].flow_ml_s(0) > 0.0 && rig.probes[1].flow_ml_s(0) > 0.0
+        });
+        assert!(again.is_some(), "{clocking:?}: {:?}", h.fault());
+        h.stop();
+        // cut board 0's cable: link_lost from the loop's own age check
+        drop(h);
+        let mut rig = two_boards(clocking);
+        let h = sfa_core::runtime::LoopHandle::start(
+            ControllerConfig::see_paper(),
+            Box::new(rig.plant.take().unwrap()),
+            sfa_core::runtime::ClockKind::Realtime,
+            sfa_core::runtime::sched::RealtimeOptions::none(),
+        )
+        .unwrap();
+        h.set_flow(&[0.2, 0.2, 0.2]).unwrap();
+        assert!(wait_until(Duration::from_secs(2), || rig.probes[1].flow_ml_s(1) > 0.0).is_some());
+        rig.emus[0].control.cut(Duration::from_secs(5));
+        let lost = wait_until(Duration::from_secs(1), || h.fault().is_some());
+        assert!(lost.is_some(), "{clocking:?}");
+        assert_eq!(h.fault(), Some(Fault::LinkLost), "{clocking:?}");
+        let stopped = wait_until(Duration::from_secs(1), || rig.probes[1].flow_ml_s(1) == 0.0);
+        assert!(
+            stopped.is_some(),
+            "{clocking:?}: the other board's pumps stop"
+        );
+        h.stop();
+    }
 }
