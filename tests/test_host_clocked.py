@@ -12,6 +12,7 @@ import pty as pty_module
 
 import numpy as np
 import pytest
+from waiting import wait_for
 
 import softforce as sf
 from softforce.serial_latency import (
@@ -110,8 +111,15 @@ def test_host_clocked_10_s_run_has_no_stale_tick_and_one_sample_per_command():
             parts.append(ctl.telemetry())
             fault = ctl.fault
         tel = np.concatenate(parts)
+
+        # The plant is closed; its final STOP may still be in the emulator's hands. Every
+        # command but the handshake's one HELLO (answered by its HELLO_REPLY) gets one SAMPLE.
+        def answered_all() -> bool:
+            d = emu.stats()
+            return d["samples_sent"] == d["commands_applied"] - 1
+
+        settled = wait_for(answered_all, 1.0)
         device = emu.stats()
-        # the plant is closed (its final STOP answered or not): the counts have settled
         link = plant.link_stats()
     finally:
         emu.stop()
@@ -119,11 +127,24 @@ def test_host_clocked_10_s_run_has_no_stale_tick_and_one_sample_per_command():
     assert stats["ticks"] >= 2400, "a 10 s run at 250 Hz (slots may be skipped, not ticks)"
     assert stats["telemetry_dropped"] == 0 and len(tel) == stats["ticks"]
     assert np.array_equal(tel["tick"], np.arange(stats["ticks"])), "every record, in order"
-    assert np.count_nonzero(tel["flags"] & STALE) == 0, "a tick without a new sample"
-    assert stats["stale"] == 0, stats
+    stale = np.flatnonzero(tel["flags"] & STALE)
+    # a failure says whether the loop woke late before the stale tick (its own stall) or the
+    # answer was late (the round trip's tail: benches/link_clocking.py, docs/performance.md)
+    late_wake = [int(tel["lateness_ns"][i - 1]) for i in stale if i > 0]
+    why = (
+        f"{len(stale)} stale ticks at {stale[:10].tolist()}; lateness of the tick before "
+        f"(ns): {late_wake[:10]}; RTT p99.9 {link['rtt_all_p999_us']} us, max "
+        f"{link['rtt_all_max_us']:.0f} us; samples {link['samples']} for "
+        f"{device['commands_applied']} commands"
+    )
+    assert len(stale) == 0, why
+    assert stats["stale"] == 0, (stats, why)
     assert device["commands_refused"] == 0 and link["device_errors"] == 0
-    assert device["samples_sent"] == device["commands_applied"], device
-    assert link["samples"] == device["samples_sent"], (link, device)
+    assert settled is not None, device
+    # The host counted every SAMPLE the device sent but: the answer to SET_WATCHDOG (taken by
+    # the handshake, always), and those to the STOP of the loop's safe stop and the final STOP
+    # of the plant's close when they came after its I/O thread ended (0 to 2).
+    assert device["samples_sent"] - link["samples"] in (1, 2, 3), (link, device)
     assert link["rtt_count"] == link["samples"], "each sample acknowledges one command sent"
     assert link["samples"] >= stats["ticks"], "each tick's command was answered"
     assert np.ptp(tel["volume_ml"][:, 0]) > 2.0, "the pump moved"
