@@ -7,6 +7,8 @@ on the port.
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -14,6 +16,7 @@ import numpy as np
 from . import _core
 from .environment import SimEnvironment
 from .plant import SimPlant
+from .serial_latency import PortLatency, port_latency
 
 
 class SerialPlant:
@@ -29,20 +32,52 @@ class SerialPlant:
 
     def __init__(
         self,
-        port: str,
+        port: str | Sequence[str],
         baudrate: int = 115200,
-        channels: int = 3,
+        channels: int | Sequence[int] = 3,
         *,
         watchdog_ms: int | None = None,
         link_timeout_periods: int | None = None,
         lock_memory: bool = True,
+        clocking: str = "auto",
     ) -> None:
         # watchdog_ms, link_timeout_periods: None is the link's default (SerialOptions in
         # sfa_core: 100 ms, 10 periods). lock_memory: mlockall before the device watchdog is
-        # armed: locked later, at the loop's start, it stalls the I/O thread for tens of ms
-        self._core = _core.SerialPlant(
-            port, baudrate, channels, watchdog_ms, link_timeout_periods, bool(lock_memory)
-        )
+        # armed: locked later, at the loop's start, it stalls the I/O thread for tens of ms.
+        # clocking: "auto" (host-clocked when the device advertises it), "host" (required:
+        # ConfigError naming `clocking` if the device cannot), "free" (the device's own clock)
+        # Several boards: `port` a list of ports, `channels` one count per port; the plant's
+        # channels are board 0's first, then board 1's, ... Each board has its own link
+        # supervision, and any board's fault stops every pump.
+        several = not isinstance(port, str)
+        open_ = _core.SerialPlant.boards if several else _core.SerialPlant
+        args = (list(port), baudrate, list(channels)) if several else (port, baudrate, channels)
+        self._core = open_(*args, watchdog_ms, link_timeout_periods, bool(lock_memory), clocking)
+        hello = self._core.hello()
+        rate_hz = (hello["boards"][0] if several else hello)["sample_rate_hz"]
+        ports = [port] if not several else list(port)
+        self._latency = [port_latency(p, float(rate_hz)) for p in ports]
+        for report in self._latency:
+            for warning in report.warnings:
+                warnings.warn(warning, RuntimeWarning, stacklevel=2)
+
+    @property
+    def latency(self) -> PortLatency:
+        """The port's USB-serial latency settings at open (`softforce.serial_latency`): the
+        FTDI latency_timer and ASYNC_LOW_LATENCY, with a warning (also issued at open as a
+        RuntimeWarning) when the timer is a loop period or more; a pty has neither. With
+        several boards, the first board's (`latencies` has them all)."""
+        return self._latency[0]
+
+    @property
+    def latencies(self) -> list[PortLatency]:
+        """Every board's latency settings, in board order."""
+        return list(self._latency)
+
+    @property
+    def boards(self) -> list[tuple[str, int]]:
+        """Each board's (port, channels), in channel order (one entry for one port)."""
+        return [tuple(b) for b in self._core.board_ports]
 
     @property
     def port(self) -> str:
@@ -52,12 +87,26 @@ class SerialPlant:
     def channels(self) -> int:
         return self._core.channels
 
+    @property
+    def clocking(self) -> str:
+        """Who clocks the device in this session: ``"host"`` (each command is answered by a
+        SAMPLE, so the loop's tick clocks the device) or ``"free"`` (its own clock); with
+        several boards, ``"mixed"`` when they negotiated differently."""
+        return self._core.clocking
+
+    def link_stats(self) -> dict[str, Any]:
+        """The link's counters since open, also while a Controller drives the plant: frames,
+        ``samples``, ``device_errors``, ``reconnects``, the last 256 round trips'
+        ``rtt_median_us`` / ``rtt_p99_us``, and every round trip's ``rtt_all_p50_us``,
+        ``rtt_all_p99_us``, ``rtt_all_p999_us``, ``rtt_all_max_us`` (``rtt_all_count`` of them)."""
+        return dict(self._core.link_stats())
+
     def hello(self) -> dict[str, Any] | None:
         """The device's HELLO reply (None once a Controller has taken the plant)."""
         return self._core.hello()
 
     def __repr__(self) -> str:
-        return f"SerialPlant({self.port!r}, channels={self.channels})"
+        return f"SerialPlant({self.port!r}, channels={self.channels}, clocking={self.clocking!r})"
 
 
 class Emulator:
@@ -68,6 +117,10 @@ class Emulator:
 
     Faults to test a host against, while it serves: ``reset()`` reboots the device, ``cut()``
     cuts the cable for a while, ``stall()`` stalls a pump motor.
+
+    ``host_clocking=False`` is a device without the HOST_CLOCKED capability (it always streams
+    on its own clock); ``protocol_revision=0`` an older firmware that refuses the extended
+    HELLO (docs/protocol.md sections 6 and 8; revision 0 needs ``host_clocking=False``).
     """
 
     def __init__(
@@ -78,6 +131,8 @@ class Emulator:
         watchdog_ms: int | None = None,
         pressure_max_kpa: float | None = None,
         corrupt_every_n_frames: int = 0,
+        host_clocking: bool = True,
+        protocol_revision: int = 1,
     ) -> None:
         # None: the default device's (the paper config's 250 Hz and 800 kPa, watchdog 100 ms);
         # the syringe is the robot's own.
@@ -89,6 +144,8 @@ class Emulator:
             volume_max_ml,
             pressure_max_kpa,
             corrupt_every_n_frames,
+            host_clocking,
+            protocol_revision,
         )
 
     def start_pty(self) -> str:
@@ -163,3 +220,8 @@ def list_ports() -> list[tuple[str, str, str]]:
     from serial.tools import list_ports as lp
 
     return [(p.device, p.description, p.hwid) for p in lp.comports()]
+
+
+def list_ports_latency(rate_hz: float = 250.0) -> list[tuple[str, str, str, PortLatency]]:
+    """`list_ports()` with each port's latency settings at a loop of `rate_hz`."""
+    return [(*p, port_latency(p[0], rate_hz)) for p in list_ports()]

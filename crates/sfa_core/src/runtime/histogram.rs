@@ -30,6 +30,21 @@ pub struct Summary {
     pub max_ns: u64,
 }
 
+impl std::fmt::Debug for Histogram {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Histogram")
+            .field(
+                "count",
+                &self
+                    .counts
+                    .iter()
+                    .map(|c| c.load(Ordering::Relaxed))
+                    .sum::<u64>(),
+            )
+            .finish_non_exhaustive()
+    }
+}
+
 impl Default for Histogram {
     fn default() -> Self {
         Self::new()
@@ -61,13 +76,27 @@ impl Histogram {
         }
     }
 
-    /// Record one duration. Only one thread may record (the loop thread); any may read.
+    /// Record one duration. Only one thread may record (the loop thread, or a serial link's I/O
+    /// thread for its round trips); any may read.
     pub fn record(&self, ns: u64) {
         self.counts[Self::bucket(ns)].fetch_add(1, Ordering::Relaxed);
         self.sum_ns.fetch_add(ns, Ordering::Relaxed);
         if ns > self.max_ns.load(Ordering::Relaxed) {
             self.max_ns.store(ns, Ordering::Relaxed);
         }
+    }
+
+    /// The non-empty buckets as (upper edge ns, count), in order: for merging histograms of
+    /// several runs exactly (a benchmark's turns). Allocates: not for the loop thread.
+    pub fn buckets(&self) -> Vec<(u64, u64)> {
+        self.counts
+            .iter()
+            .enumerate()
+            .filter_map(|(b, c)| {
+                let n = c.load(Ordering::Relaxed);
+                (n > 0).then(|| (Self::upper_edge_ns(b), n))
+            })
+            .collect()
     }
 
     pub fn summary(&self) -> Summary {
