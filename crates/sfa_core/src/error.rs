@@ -44,6 +44,10 @@ pub enum CoreError {
     RealtimeDenied(String),
     #[error("serial port {port}: {reason}")]
     Serial { port: String, reason: String },
+    #[error("a recording is already running on this controller; stop it first")]
+    RecordingBusy,
+    #[error("recording {path}: {reason}")]
+    Record { path: String, reason: String },
     #[error("timed out after {timeout_ms} ms waiting for {what}")]
     Timeout { what: String, timeout_ms: u64 },
 }

@@ -6,13 +6,15 @@
 //!   configuration, and one control step with its modes and faults;
 //! - [`runtime`]: the loop's handle and worker thread, stats and histograms, the telemetry
 //!   layout, and OS real-time scheduling (`sched`);
-//! - [`plant`]: the robot behind one trait, and the serial pump host built on `sfa_proto`.
+//! - [`plant`]: the robot behind one trait, and the serial pump host built on `sfa_proto`;
+//! - [`record`]: lossless recording of the loop to MCAP, on its own thread.
 //!
 //! The simulated robot and the device emulator are in `sfa_sim`; see `ARCHITECTURE.md`.
 
 pub mod control;
 pub mod error;
 pub mod plant;
+pub mod record;
 pub mod runtime;
 
 pub use control::{ControllerConfig, Fault, Mode};

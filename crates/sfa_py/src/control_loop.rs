@@ -15,7 +15,10 @@ use crate::args::{int_arg, int_arg_in};
 use crate::config::{config_from_dict, config_to_dict};
 use crate::errors::{config_error, field_error, to_py};
 use crate::plants::{PySerialPlant, PySimPlant};
+use crate::recorder::PyRecorder;
 use crate::signal_checker;
+use sfa_core::record::Recorder;
+use std::collections::BTreeMap;
 
 /// The running loop. Python's `softforce.Controller` wraps this.
 ///
@@ -278,6 +281,23 @@ impl PyLoop {
     /// stays readable.
     fn stop(&self, py: Python<'_>) {
         py.detach(|| self.handle.stop());
+    }
+
+    /// Start recording every record, mode and fault change and command to a new MCAP file at
+    /// `path`, with `metadata` (name -> {key: value}) as MCAP metadata. The file is created
+    /// before this returns (RecordingError if it cannot be).
+    #[pyo3(signature = (path, metadata=BTreeMap::new()))]
+    fn record(
+        &self,
+        py: Python<'_>,
+        path: std::path::PathBuf,
+        metadata: BTreeMap<String, BTreeMap<String, String>>,
+    ) -> PyResult<PyRecorder> {
+        let metadata: Vec<_> = metadata.into_iter().collect();
+        let inner = py
+            .detach(|| Recorder::start(&self.handle, &path, &metadata))
+            .map_err(|e| to_py(py, e))?;
+        Ok(PyRecorder { inner })
     }
 
     /// Test hook: the loop thread panics at its next tick boundary.

@@ -43,6 +43,13 @@ create_exception!(
     "The serial link to the pump controller failed to open or handshake."
 );
 
+create_exception!(
+    _core,
+    RecordingError,
+    SoftforceError,
+    "A recording could not be started or written (the path and the OS's reason in the message)."
+);
+
 pub(crate) fn config_error(py: Python<'_>, e: &CoreConfigError) -> PyErr {
     let err = ConfigError::new_err(e.to_string());
     let value = err.value(py);
@@ -57,6 +64,7 @@ pub(crate) fn to_py(py: Python<'_>, e: CoreError) -> PyErr {
         CoreError::RealtimeDenied(_) => RealtimeError::new_err(e.to_string()),
         CoreError::Serial { .. } => SerialError::new_err(e.to_string()),
         CoreError::Stopped => StoppedError::new_err(e.to_string()),
+        CoreError::Record { .. } => RecordingError::new_err(e.to_string()),
         other => ControllerError::new_err(other.to_string()),
     }
 }

@@ -6,7 +6,7 @@
 //!
 //! One module per thing it exposes: `errors` (the exception hierarchy), `args` (integer
 //! arguments, checked in one place), `config` (config dicts), `plants` (SimPlant, SerialPlant),
-//! `emulator` (Emulator), `control_loop` (Loop).
+//! `emulator` (Emulator), `control_loop` (Loop), `recorder` (Recorder).
 
 use std::sync::{Mutex, MutexGuard};
 
@@ -19,12 +19,14 @@ mod control_loop;
 mod emulator;
 mod errors;
 mod plants;
+mod recorder;
 
 use config::{config_fields, h_from_geometry, paper_config, validate_config};
 use control_loop::{fault_names, flag_names, mode_names, telemetry_fields, PyLoop};
 use emulator::PyEmulator;
 use errors::{
-    ConfigError, ControllerError, RealtimeError, SerialError, SoftforceError, StoppedError,
+    ConfigError, ControllerError, RealtimeError, RecordingError, SerialError, SoftforceError,
+    StoppedError,
 };
 use plants::{PySerialPlant, PySimPlant};
 
@@ -60,6 +62,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("TELEMETRY_FIELDS", telemetry_fields())?;
     m.add("CONFIG_FIELDS", config_fields())?;
     m.add("SerialError", py.get_type::<SerialError>())?;
+    m.add("RecordingError", py.get_type::<RecordingError>())?;
+    m.add_class::<recorder::PyRecorder>()?;
     m.add_class::<PySimPlant>()?;
     m.add_class::<PyLoop>()?;
     m.add_class::<PySerialPlant>()?;

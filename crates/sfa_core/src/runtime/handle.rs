@@ -50,6 +50,9 @@ pub struct LoopHandle {
     pub(super) simulated: bool,
     pub(super) link: Option<Arc<dyn LinkControl>>,
     pub(super) has_link_stats: bool,
+    /// The tap ring's consumer while no recording holds it, and the command copy while one
+    /// does (`tap`).
+    pub(super) tap: Arc<super::tap::TapHome>,
 }
 
 /// Lock a mutex of the handle. No code path panics while holding one, but a poisoned lock
@@ -86,6 +89,7 @@ impl LoopHandle {
         };
         let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(COMMAND_QUEUE_CAPACITY);
         let (tel_tx, tel_rx) = rtrb::RingBuffer::new(ring_records * width);
+        let (tap_tx, tap_rx) = rtrb::RingBuffer::new(super::tap::tap_records(cfg.rate_hz) * width);
         let shared = Arc::new(Shared::default());
         let worker = Worker {
             shared: shared.clone(),
@@ -93,6 +97,7 @@ impl LoopHandle {
             step: ControlStep::new(cfg.clone()),
             commands: cmd_rx,
             ring: tel_tx,
+            tap: tap_tx,
             clock,
             realtime: realtime.clone(),
         };
@@ -122,6 +127,10 @@ impl LoopHandle {
             simulated,
             link,
             has_link_stats,
+            tap: Arc::new(super::tap::TapHome {
+                ring: Mutex::new(Some(tap_rx)),
+                commands: Mutex::new(None),
+            }),
         };
         if clock == ClockKind::Realtime {
             let report = handle.wait_for_realtime_report()?;
@@ -193,6 +202,7 @@ impl LoopHandle {
                 capacity: COMMAND_QUEUE_CAPACITY,
             })?;
         self.loop_thread.unpark();
+        self.tap_command(command);
         Ok(())
     }
 

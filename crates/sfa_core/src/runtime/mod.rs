@@ -7,6 +7,7 @@
 //!                                          plant.read → supervise → ControlStep::step → plant.write
 //!   take_telemetry() ◄── pending ◄─ drain ◄── SPSC telemetry ring (full: drop and count)
 //!                    (real-time: thread "sfa-telemetry" drains; virtual: the waiting caller)
+//!   take_tap() ──► recorder thread ◄───────── SPSC tap ring, while a recording is attached
 //!   stats(), fault() ◄── atomics ─────── counters, histograms, the fault
 //! ```
 //!
@@ -105,7 +106,9 @@ const KEEP_GOING_INTERVAL: Duration = Duration::from_millis(20);
 mod drain;
 mod handle;
 mod stats;
+mod tap;
 mod worker;
 
 pub use handle::{check_config, LoopHandle};
 pub use stats::Stats;
+pub use tap::{QueuedCommand, TapConsumer};

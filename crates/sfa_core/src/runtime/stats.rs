@@ -19,6 +19,10 @@ pub(super) struct Shared {
     pub(super) skipped: AtomicU64,
     pub(super) stale: AtomicU64,
     pub(super) telemetry_dropped: AtomicU64,
+    /// Set while a recording tap consumer is attached (`tap`): the loop pushes to its ring.
+    pub(super) tap_active: AtomicBool,
+    /// Records the tap ring had no room for (real-time clock; the virtual clock waits).
+    pub(super) tap_dropped: AtomicU64,
     pub(super) commands: AtomicU64,
     pub(super) link_timeouts: AtomicU64,
     /// Virtual clock: the loop may run while `ticks < ticks_granted`.

@@ -20,6 +20,8 @@ pub(super) struct Worker {
     pub(super) step: ControlStep,
     pub(super) commands: rtrb::Consumer<Command>,
     pub(super) ring: rtrb::Producer<f64>,
+    /// The recording tap (`tap`): pushed to only while `Shared::tap_active`.
+    pub(super) tap: rtrb::Producer<f64>,
     pub(super) clock: ClockKind,
     pub(super) realtime: RealtimeOptions,
 }
@@ -160,7 +162,7 @@ impl Worker {
             let flags = telemetry::slot_int(record[telemetry::FLAGS]) | i64::from(overrun_flag);
             record[telemetry::FLAGS] = telemetry::int_slot(flags);
             overrun_flag = 0;
-            if !self.push(&record) {
+            if !self.push(&record) || !self.push_tap(&record) {
                 break 'ticks;
             }
             self.publish(&sample, lateness_ns, compute_ns);
@@ -261,6 +263,36 @@ impl Worker {
                     self.shared
                         .telemetry_dropped
                         .fetch_add(1, Ordering::Relaxed);
+                    return true;
+                }
+                ClockKind::Virtual => {
+                    if self.shared.shutdown.load(Ordering::Acquire) {
+                        return false;
+                    }
+                    thread::park_timeout(Duration::from_micros(200));
+                }
+            }
+        }
+    }
+
+    /// Push one record to the recording tap while a consumer is attached. Real-time: drop and
+    /// count when full. Virtual: wait for room while the consumer stays attached. False only
+    /// on shutdown while waiting.
+    pub(super) fn push_tap(&mut self, record: &[f64]) -> bool {
+        loop {
+            if !self.shared.tap_active.load(Ordering::Acquire) {
+                return true;
+            }
+            if let Ok(mut chunk) = self.tap.write_chunk(record.len()) {
+                let (a, b) = chunk.as_mut_slices();
+                a.copy_from_slice(&record[..a.len()]);
+                b.copy_from_slice(&record[a.len()..]);
+                chunk.commit_all();
+                return true;
+            }
+            match self.clock {
+                ClockKind::Realtime => {
+                    self.shared.tap_dropped.fetch_add(1, Ordering::Relaxed);
                     return true;
                 }
                 ClockKind::Virtual => {

@@ -1,0 +1,248 @@
+//! The recording's messages as JSON, and a JSON Schema per channel. The telemetry schema is
+//! built from `telemetry::FIELDS` (names, kinds, units): no field list is written here.
+//!
+//! Numbers are written with Rust's shortest round-trip form (`{:?}`), so a reader gets every
+//! f64 back bit for bit. JSON has no NaN or infinity: a non-finite value is written as `null`
+//! (a reader turns it into NaN; the telemetry's non-finite values are the NaN of a missing
+//! reference sensor).
+
+use std::fmt::Write;
+
+use crate::plant::SimCommand;
+use crate::runtime::telemetry::{self, Field, FieldKind, FieldSize, Layout, FIELDS};
+use crate::runtime::{Command, QueuedCommand};
+use crate::{Fault, Mode};
+
+fn size_text(size: FieldSize) -> &'static str {
+    match size {
+        FieldSize::Scalar => "one value",
+        FieldSize::PerActuator => "one value per actuator",
+        FieldSize::PerAxis => "one value per Cartesian axis",
+    }
+}
+
+/// The JSON Schema of a telemetry record for `layout`: one property per field of `FIELDS`,
+/// each with its unit (`unit`, and in the description).
+pub fn telemetry_schema(layout: &Layout) -> String {
+    let mut properties = String::new();
+    for (spec, field) in FIELDS.iter().zip(layout.fields()) {
+        let scalar_type = match spec.kind {
+            FieldKind::Int => r#""integer""#,
+            FieldKind::Float => r#"["number", "null"]"#,
+        };
+        let unit_text = if spec.unit.is_empty() {
+            "no unit".to_string()
+        } else {
+            format!("unit {}", spec.unit)
+        };
+        let description = format!("{}, {}", size_text(spec.size), unit_text);
+        if !properties.is_empty() {
+            properties.push(',');
+        }
+        if field.scalar {
+            let _ = write!(
+                properties,
+                r#""{}":{{"type":{},"unit":"{}","description":"{}"}}"#,
+                spec.name, scalar_type, spec.unit, description
+            );
+        } else {
+            let _ = write!(
+                properties,
+                r#""{}":{{"type":"array","items":{{"type":{}}},"minItems":{},"maxItems":{},"unit":"{}","description":"{}"}}"#,
+                spec.name, scalar_type, field.len, field.len, spec.unit, description
+            );
+        }
+    }
+    let required: Vec<String> = FIELDS.iter().map(|f| format!("\"{}\"", f.name)).collect();
+    format!(
+        r#"{{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"softforce.Telemetry","description":"One tick of the softforce loop (n = {}, m = {})","type":"object","properties":{{{}}},"required":[{}]}}"#,
+        layout.n,
+        layout.m,
+        properties,
+        required.join(",")
+    )
+}
+
+/// The schema of a mode or fault change: the tick and time it was first seen, its code and name.
+pub fn change_schema(title: &str) -> String {
+    format!(
+        r#"{{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"{title}","type":"object","properties":{{"tick":{{"type":"integer"}},"t_s":{{"type":"number","unit":"s","description":"unit s"}},"code":{{"type":"integer"}},"name":{{"type":["string","null"]}}}},"required":["tick","t_s","code","name"]}}"#
+    )
+}
+
+/// The schema of a queued command.
+pub fn command_schema() -> String {
+    let numbers = r#"{"type":"array","items":{"type":"number"}}"#;
+    format!(
+        r#"{{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"softforce.Command","description":"A command as queued: tick = ticks done then (it applies at that tick or soon after)","type":"object","properties":{{"tick":{{"type":"integer"}},"t_s":{{"type":"number","unit":"s","description":"unit s"}},"command":{{"type":"string"}},"kind":{{"type":"string"}},"values":{numbers},"unit":{{"type":"string"}},"g_p":{numbers},"g_i":{numbers},"g_d":{numbers}}},"required":["tick","t_s","command"]}}"#
+    )
+}
+
+fn number(out: &mut String, x: f64) {
+    if x.is_finite() {
+        let _ = write!(out, "{x:?}");
+    } else {
+        out.push_str("null");
+    }
+}
+
+fn numbers(out: &mut String, xs: &[f64]) {
+    out.push('[');
+    for (i, &x) in xs.iter().enumerate() {
+        if i > 0 {
+            out.push(',');
+        }
+        number(out, x);
+    }
+    out.push(']');
+}
+
+/// One record (`layout.width()` slots) as a JSON object, appended to `out`; `fields` is
+/// `layout.fields()`, made once by the caller.
+pub fn encode_record(fields: &[Field], record: &[f64], out: &mut String) {
+    out.push('{');
+    for (i, field) in fields.iter().enumerate() {
+        if i > 0 {
+            out.push(',');
+        }
+        let _ = write!(out, "\"{}\":", field.name);
+        let slots = &record[field.offset..field.offset + field.len];
+        match (field.kind, field.scalar) {
+            (FieldKind::Int, true) => {
+                let _ = write!(out, "{}", telemetry::slot_int(slots[0]));
+            }
+            (FieldKind::Int, false) => {
+                out.push('[');
+                for (j, &s) in slots.iter().enumerate() {
+                    if j > 0 {
+                        out.push(',');
+                    }
+                    let _ = write!(out, "{}", telemetry::slot_int(s));
+                }
+                out.push(']');
+            }
+            (FieldKind::Float, true) => number(out, slots[0]),
+            (FieldKind::Float, false) => numbers(out, slots),
+        }
+    }
+    out.push('}');
+}
+
+/// A mode change (`code` of `Mode::NAMES`) as JSON.
+pub fn encode_mode(tick: u64, t_s: f64, code: i64, out: &mut String) {
+    let name = u8::try_from(code).ok().and_then(Mode::name_of);
+    encode_change(tick, t_s, code, name, out);
+}
+
+/// A fault change (0: cleared) as JSON.
+pub fn encode_fault(tick: u64, t_s: f64, code: i64, out: &mut String) {
+    let name = u8::try_from(code)
+        .ok()
+        .and_then(Fault::from_code)
+        .map(|f| f.name());
+    encode_change(tick, t_s, code, name, out);
+}
+
+fn encode_change(tick: u64, t_s: f64, code: i64, name: Option<&str>, out: &mut String) {
+    let _ = write!(out, r#"{{"tick":{tick},"t_s":"#);
+    number(out, t_s);
+    let _ = write!(out, r#","code":{code},"name":"#);
+    match name {
+        Some(name) => {
+            let _ = write!(out, "\"{name}\"");
+        }
+        None => out.push_str("null"),
+    }
+    out.push('}');
+}
+
+/// A queued command as JSON: its name as the Python API spells it, and its values (n per
+/// actuator or m per axis, the fixed arrays cut to size).
+pub fn encode_command(queued: &QueuedCommand, n: usize, m: usize, out: &mut String) {
+    let _ = write!(out, r#"{{"tick":{},"t_s":"#, queued.tick);
+    number(out, queued.t_s);
+    let values = |name: &str, unit: &str, xs: &[f64], out: &mut String| {
+        let _ = write!(out, r#","command":"{name}","unit":"{unit}","values":"#);
+        numbers(out, xs);
+    };
+    match queued.command {
+        Command::SetMode(Mode::Idle) => out.push_str(r#","command":"idle""#),
+        Command::SetMode(Mode::VolumeHold { volume_ml }) => {
+            values("set_volume", "ml", &volume_ml[..n], out)
+        }
+        Command::SetMode(Mode::Force { force_n }) => values("set_force", "N", &force_n[..m], out),
+        Command::SetMode(Mode::Flow { flow_ml_s }) => {
+            values("set_flow", "ml/s", &flow_ml_s[..n], out)
+        }
+        Command::HoldCurrent => out.push_str(r#","command":"hold""#),
+        Command::SetGains { g_p, g_i, g_d } => {
+            out.push_str(r#","command":"set_gains","g_p":"#);
+            numbers(out, &g_p[..n]);
+            out.push_str(r#","g_i":"#);
+            numbers(out, &g_i[..n]);
+            out.push_str(r#","g_d":"#);
+            numbers(out, &g_d[..n]);
+        }
+        Command::Sim(sim) => {
+            let (kind, unit, xs): (&str, &str, &[f64]) = match &sim {
+                SimCommand::Free => ("free", "", &[]),
+                SimCommand::Clamp => ("clamp", "", &[]),
+                SimCommand::Load { force_n } => ("load", "N", force_n),
+                SimCommand::Displace { offset_mm } => ("displace", "mm", offset_mm),
+                SimCommand::AirVolume { ml } => ("air", "ml", std::slice::from_ref(ml)),
+            };
+            let _ = write!(
+                out,
+                r#","command":"sim","kind":"{kind}","unit":"{unit}","values":"#
+            );
+            numbers(out, xs);
+        }
+        Command::ClearFault => out.push_str(r#","command":"clear_fault""#),
+        Command::Shutdown => out.push_str(r#","command":"stop""#),
+        Command::InjectPanic => out.push_str(r#","command":"_inject_panic""#),
+        Command::InjectStall { periods } => {
+            let _ = write!(out, r#","command":"_inject_stall","values":[{periods}]"#);
+        }
+    }
+    out.push('}');
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn numbers_round_trip_and_non_finite_is_null() {
+        let mut out = String::new();
+        numbers(
+            &mut out,
+            &[0.1 + 0.2, 1e-300, -3.0, f64::NAN, f64::INFINITY, 1e21],
+        );
+        assert_eq!(out, "[0.30000000000000004,1e-300,-3.0,null,null,1e21]");
+        for text in out.trim_matches(['[', ']']).split(',').take(3) {
+            let x: f64 = text.parse().unwrap();
+            assert_eq!(format!("{x:?}"), text);
+        }
+    }
+
+    #[test]
+    fn a_record_names_every_field_once() {
+        let layout = Layout::new(3, 3);
+        let record = vec![0.5; layout.width()];
+        let mut out = String::new();
+        encode_record(&layout.fields(), &record, &mut out);
+        for spec in FIELDS {
+            assert_eq!(
+                out.matches(&format!("\"{}\":", spec.name)).count(),
+                1,
+                "{out}"
+            );
+        }
+        let schema = telemetry_schema(&layout);
+        assert!(
+            schema.contains(r#""pressure_kpa":{"type":"array""#),
+            "{schema}"
+        );
+        assert!(schema.contains(r#""unit":"kPa""#), "{schema}");
+    }
+}

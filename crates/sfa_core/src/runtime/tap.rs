@@ -1,0 +1,180 @@
+//! The recording tap: a second SPSC ring from the loop thread to one outside consumer (the
+//! MCAP recorder), beside the telemetry ring. The recorder is a second reader of every record,
+//! not a thief: `take_telemetry` still returns everything since its last call.
+//!
+//! Invariants:
+//! - the ring is allocated once, at the loop's start; a tick pushes into it only while a
+//!   consumer is attached (`Shared::tap_active`), and never allocates or blocks on it on the
+//!   real-time clock: a full ring drops the record and counts it (`tap_dropped`);
+//! - on the virtual clock a full ring makes the loop wait for room, as for the telemetry ring
+//!   (virtual time stands still), so a recording of a virtual run is lossless whatever the
+//!   disk's speed; a consumer that gives up clears `tap_active` first, so the loop never waits
+//!   for a reader that is gone;
+//! - at most one consumer at a time: `LoopHandle::take_tap` hands the consumer out and
+//!   dropping it gives it back; commands sent meanwhile are copied to it with the tick at
+//!   which they were queued.
+
+use std::sync::atomic::Ordering;
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+
+use super::handle::{lock, LoopHandle};
+use super::stats::Shared;
+use super::{ClockKind, Command};
+use crate::error::CoreError;
+
+/// How many records the tap ring holds: two seconds at the loop rate, at least 1024, so a
+/// consumer that wakes every few milliseconds never lets it fill.
+pub(super) fn tap_records(rate_hz: f64) -> usize {
+    ((2.0 * rate_hz).ceil() as usize).max(1024)
+}
+
+/// A command as the handle queued it: the number of ticks done then (it applies at that tick
+/// index or, when the queue held others, soon after) and the slot clock's time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QueuedCommand {
+    pub tick: u64,
+    pub t_s: f64,
+    pub command: Command,
+}
+
+/// Where the tap's consumer lives while no recording holds it, and where queued commands are
+/// copied while one does. Shared by the handle and the consumer, so that dropping the consumer
+/// (however its thread ends) gives the ring back.
+#[derive(Default)]
+pub(super) struct TapHome {
+    pub(super) ring: Mutex<Option<rtrb::Consumer<f64>>>,
+    pub(super) commands: Mutex<Option<mpsc::Sender<QueuedCommand>>>,
+}
+
+/// The consumer end of the tap, with the loop's counters it needs. Dropping it deactivates the
+/// tap and gives the ring back to the handle.
+pub struct TapConsumer {
+    pub(super) ring: Option<rtrb::Consumer<f64>>,
+    pub(super) home: Arc<TapHome>,
+    pub(super) shared: Arc<Shared>,
+    pub(super) commands: mpsc::Receiver<QueuedCommand>,
+    pub(super) width: usize,
+    pub(super) rate_hz: f64,
+    pub(super) clock: ClockKind,
+    /// Records of ticks before this one are left over from an earlier consumer: skipped.
+    pub(super) first_tick: u64,
+}
+
+impl TapConsumer {
+    /// Record width in f64 slots.
+    pub fn width(&self) -> usize {
+        self.width
+    }
+    pub fn rate_hz(&self) -> f64 {
+        self.rate_hz
+    }
+    pub fn clock(&self) -> ClockKind {
+        self.clock
+    }
+    /// The first tick this consumer will see.
+    pub fn first_tick(&self) -> u64 {
+        self.first_tick
+    }
+
+    /// Append every complete record in the ring to `out` (flat, `width` f64 each), skipping
+    /// records of ticks before `first_tick`. Returns how many were appended.
+    pub fn read_into(&mut self, out: &mut Vec<f64>) -> usize {
+        let Some(ring) = self.ring.as_mut() else {
+            return 0;
+        };
+        let available = ring.slots() / self.width * self.width;
+        if available == 0 {
+            return 0;
+        }
+        let chunk = ring
+            .read_chunk(available)
+            .expect("slots() said these are readable");
+        let (a, b) = chunk.as_slices();
+        let before = out.len();
+        out.extend_from_slice(a);
+        out.extend_from_slice(b);
+        chunk.commit_all();
+        // Leftovers of an earlier consumer come first, if at all.
+        let tick_slot = super::telemetry::TICK;
+        let first = self.first_tick as i64;
+        let mut start = before;
+        while start < out.len() && super::telemetry::slot_int(out[start + tick_slot]) < first {
+            start += self.width;
+        }
+        out.drain(before..start);
+        (out.len() - before) / self.width
+    }
+
+    /// Every command queued since the last call.
+    pub fn commands(&self) -> impl Iterator<Item = QueuedCommand> + '_ {
+        self.commands.try_iter()
+    }
+
+    /// The loop thread has ended: after this returns true, one more `read_into` gets its last
+    /// record.
+    pub fn loop_finished(&self) -> bool {
+        self.shared.finished.load(Ordering::Acquire)
+    }
+
+    /// Records the loop could not push because the ring was full (real-time clock only).
+    pub fn dropped(&self) -> u64 {
+        self.shared.tap_dropped.load(Ordering::Acquire)
+    }
+
+    /// Stop the loop pushing (before the last read, or when the consumer gives up).
+    pub fn deactivate(&self) {
+        self.shared.tap_active.store(false, Ordering::Release);
+    }
+}
+
+impl Drop for TapConsumer {
+    /// Deactivate the tap and give the ring back, so a later recording can take it.
+    fn drop(&mut self) {
+        self.deactivate();
+        *lock(&self.home.commands) = None;
+        *lock(&self.home.ring) = self.ring.take();
+    }
+}
+
+impl LoopHandle {
+    /// Attach the one tap consumer: from the next tick on, every record is also pushed to it.
+    /// Errors when the loop is not running or a consumer is already attached.
+    pub fn take_tap(&self) -> Result<TapConsumer, CoreError> {
+        if !self.is_running() {
+            return Err(self.not_running());
+        }
+        let mut slot = lock(&self.tap.ring);
+        let Some(ring) = slot.take() else {
+            return Err(CoreError::RecordingBusy);
+        };
+        let (tx, rx) = mpsc::channel();
+        *lock(&self.tap.commands) = Some(tx);
+        let first_tick = self.shared.ticks.load(Ordering::Acquire);
+        self.shared.tap_active.store(true, Ordering::Release);
+        Ok(TapConsumer {
+            ring: Some(ring),
+            home: self.tap.clone(),
+            shared: self.shared.clone(),
+            commands: rx,
+            width: self.layout.width(),
+            rate_hz: self.rate_hz,
+            clock: self.clock,
+            first_tick,
+        })
+    }
+
+    /// Copy a queued command to the tap's consumer, if one is attached.
+    pub(super) fn tap_command(&self, command: Command) {
+        if let Some(tx) = lock(&self.tap.commands).as_ref() {
+            let s = &self.shared;
+            let tick = s.ticks.load(Ordering::Acquire);
+            let slots = tick + s.skipped.load(Ordering::Acquire);
+            let _ = tx.send(QueuedCommand {
+                tick,
+                t_s: slots as f64 / self.rate_hz,
+                command,
+            });
+        }
+    }
+}
