@@ -12,7 +12,7 @@ and control in parallel soft robots".
         tel = ctl.telemetry()
 """
 
-from . import calibration
+from . import calibration, recording
 from ._core import __version__
 from .config import ControllerConfig
 from .controller import Controller, SimEnvironment
@@ -20,6 +20,7 @@ from .errors import (
     ConfigError,
     ControllerError,
     RealtimeError,
+    RecordingError,
     SerialError,
     SoftforceError,
     StoppedError,
@@ -35,6 +36,7 @@ __all__ = [
     "ControllerError",
     "Emulator",
     "RealtimeError",
+    "RecordingError",
     "SerialError",
     "SerialPlant",
     "SimEnvironment",
@@ -45,4 +47,5 @@ __all__ = [
     "calibration",
     "estop_on_signals",
     "list_ports",
+    "recording",
 ]

@@ -103,12 +103,16 @@ class ControllerConfig:
     def to_toml(self, path: str | Path) -> Path:
         """Write every field to a TOML file (floats written exactly: the round trip is exact)."""
         path = Path(path)
+        path.write_text(self.toml_text())
+        return path
+
+    def toml_text(self) -> str:
+        """What ``to_toml`` writes (a recording keeps it in its metadata)."""
         lines = ["# softforce ControllerConfig", ""]
         for name, value in self.to_dict().items():
             lines.append(f"# {FIELDS[name][1]}")
             lines.append(f"{name} = {_toml_value(value)}")
-        path.write_text("\n".join(lines) + "\n")
-        return path
+        return "\n".join(lines) + "\n"
 
     @classmethod
     def from_toml(cls, path: str | Path) -> ControllerConfig:

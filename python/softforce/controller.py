@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from . import _core
+from ._core import __version__
 from .config import ControllerConfig, _config_error
 from .environment import SimEnvironment
 from .errors import ControllerError
 from .plant import SimPlant
+from .recording import Recording, check_writable
 from .serial import SerialPlant
 from .telemetry import to_structured
 
@@ -63,6 +66,7 @@ class Controller:
         }
         self._loop: Any = None
         self._fields: list[tuple[str, int, int, str]] = []
+        self._recordings: list[Recording] = []
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -80,6 +84,10 @@ class Controller:
         """Stop the loop (pumps to zero flow) and join its thread. Telemetry stays readable."""
         if self._loop is not None:
             self._loop.stop()
+            # then the recordings: every tick is done, so each file ends with the last one
+            for rec in self._recordings:
+                rec.stop()
+            self._recordings.clear()
 
     def __enter__(self) -> Controller:
         if self._loop is None:
@@ -145,6 +153,31 @@ class Controller:
         ``stop()`` from another thread ends it within one period with ``StoppedError``; a loop
         thread that died raises ``ControllerError`` (fault ``internal_error``)."""
         self._running().run_for(float(seconds))
+
+    # ------------------------------------------------------------------ recording
+
+    def record(
+        self, path: str | Path, *, metadata: dict[str, dict[str, Any]] | None = None
+    ) -> Recording:
+        """Record every telemetry record, mode and fault change and command from now on to a
+        new MCAP file at ``path`` (replaced if it exists), with the package version, the
+        configuration and ``metadata`` (name -> {key: value}, written as strings) in its
+        metadata. Returns a ``Recording``; use it as a context manager or call ``stop()``.
+        The recorder is a Rust thread fed by the loop: ``telemetry()`` still returns every
+        record, and a busy Python thread loses nothing. One recording at a time.
+        ``read(path)`` in ``softforce.recording`` reads it back. An unwritable ``path`` raises
+        ``ConfigError`` naming ``path`` before anything is recorded."""
+        target = check_writable(path)
+        loop = self._running()
+        meta = {
+            "softforce": {"version": __version__},
+            "config": {"toml": self.config.toml_text()},
+        }
+        for name, entries in (metadata or {}).items():
+            meta[str(name)] = {str(k): str(v) for k, v in entries.items()}
+        rec = Recording(loop.record(str(target), meta), target)
+        self._recordings = [r for r in self._recordings if not r.finished] + [rec]
+        return rec
 
     # ------------------------------------------------------------------ readouts
 

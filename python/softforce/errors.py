@@ -7,13 +7,14 @@ wrong length, a volume outside the limits). It carries ``.field`` (the name as y
 ``require_realtime=True`` and the OS refused real-time scheduling; ``StoppedError`` (a
 ``ControllerError``) when ``run_for`` ended early because ``stop()`` was called from another
 thread; ``SerialError`` when a serial link cannot be opened, does not answer the handshake, or
-does not answer a reconnect.
+does not answer a reconnect; ``RecordingError`` when a recording's file cannot be written.
 """
 
 from ._core import (
     ConfigError,
     ControllerError,
     RealtimeError,
+    RecordingError,
     SerialError,
     SoftforceError,
     StoppedError,
@@ -23,6 +24,7 @@ __all__ = [
     "ConfigError",
     "ControllerError",
     "RealtimeError",
+    "RecordingError",
     "SerialError",
     "SoftforceError",
     "StoppedError",

@@ -88,6 +88,11 @@ class Calibration:
     def to_toml(self, path: str | Path) -> Path:
         """Write the calibration to TOML (floats exactly: ``from_toml`` gives it back equal)."""
         path = Path(path)
+        path.write_text(self.toml_text())
+        return path
+
+    def toml_text(self) -> str:
+        """What ``to_toml`` writes (a recording keeps it in its metadata)."""
         d = self.to_dict()
         lines = [
             "# softforce calibration (kPa, ml, ml/s, N)",
@@ -101,8 +106,7 @@ class Calibration:
         lines += [f"{k} = {_toml_value(v)}" for k, v in d["damping"].items()]
         lines += ["", "[metadata]"]
         lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d["metadata"].items()]
-        path.write_text("\n".join(lines) + "\n")
-        return path
+        return "\n".join(lines) + "\n"
 
     @classmethod
     def from_toml(cls, path: str | Path) -> Calibration:

@@ -48,9 +48,11 @@ def _usage(args: argparse.Namespace, message: str) -> int:
 
 
 def dispatch(args: argparse.Namespace) -> int:
-    from . import calibrate, emulate, run, sweep
+    from . import calibrate, emulate, replay, run, sweep
 
     commands = {
+        "replay": replay.replay,
+        "plot": replay.plot,
         "demo": run.demo,
         "experiment": run.experiment,
         "sweep": sweep.sweep,
@@ -72,6 +74,7 @@ def build_parser() -> Parser:
     _experiment(sub)
     _sweep(sub)
     _emulate(sub)
+    _replay(sub)
     sub.add_parser(
         "ports",
         help="list the serial ports on this machine (pyserial)",
@@ -143,6 +146,12 @@ def _results(p: argparse.ArgumentParser, *, steps: bool, plot: bool = True) -> N
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
+def _record(p: argparse.ArgumentParser) -> None:
+    from .record import HELP
+
+    p.add_argument("--record", metavar="FILE", help=HELP)
+
+
 def _calibration(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--calibration",
@@ -195,6 +204,7 @@ def _demo(sub: argparse._SubParsersAction) -> None:
         help="seconds each force step is held, > the 2 s error window (default 6)",
     )
     _calibration(demo)
+    _record(demo)
     _results(demo, steps=True)
 
 
@@ -237,6 +247,7 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="serial plants only: pump channels, 1..12 (default 3)",
     )
+    _record(cal)
     _results(cal, steps=False, plot=False)
 
 
@@ -260,6 +271,7 @@ def _experiment(sub: argparse._SubParsersAction) -> None:
     _variation(exp)
     _calibration(exp)
     _knobs(exp, hold_s=6.0)
+    _record(exp)
     _results(exp, steps=True)
 
 
@@ -273,6 +285,8 @@ def _sweep(sub: argparse._SubParsersAction) -> None:
         "with its own seed within +/- V of every physical parameter (calibrated first with "
         "--calibrate), on a local process pool or a Dask cluster, and print the distribution "
         "of each headline over them: mean, median, p95 and the worst, with its seed. "
+        "No --record here (it records one robot's run: record one with softforce experiment "
+        "NAME --seed N --variation F --record FILE). "
         "Experiments: " + "; ".join(f"{name}: {text}" for name, (_, text) in EXPERIMENTS.items()),
     )
     sweep.add_argument("name", choices=list(EXPERIMENTS), help="the experiment")
@@ -312,6 +326,30 @@ def _sweep(sub: argparse._SubParsersAction) -> None:
         "instead of the local pool; needs dask.distributed: pip install '.[sweep]'",
     )
     _results(sweep, steps=False)
+
+
+def _replay(sub: argparse._SubParsersAction) -> None:
+    replay = sub.add_parser(
+        "replay",
+        help="summarise a recording made with --record (ticks, faults, force errors)",
+        description="Read an MCAP recording made with --record or Controller.record and print "
+        "its duration, ticks, modes, faults and commands, and, over its ticks in force mode, "
+        "the error of the estimated and the true force against the setpoint.",
+    )
+    replay.add_argument("file", metavar="FILE", help="the .mcap recording")
+    plot = sub.add_parser(
+        "plot",
+        help="plot a recording: force against demand, pressure and volume (matplotlib)",
+        description="Draw a recording's force (estimate, true, demand) per axis, and the "
+        "pressure and volume of every actuator, against time, faults marked.",
+    )
+    plot.add_argument("file", metavar="FILE", help="the .mcap recording")
+    plot.add_argument(
+        "--out",
+        required=True,
+        metavar="PNG",
+        help="the image to write (.png when it has no suffix; needs matplotlib)",
+    )
 
 
 def _emulate(sub: argparse._SubParsersAction) -> None:

@@ -19,6 +19,7 @@ from ..errors import ControllerError, SerialError
 from ..plant import SimPlant
 from ..signals import estop_on_signals
 from . import checks, export
+from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
 
 MAX_CHANNELS = 12
@@ -28,6 +29,7 @@ def calibrate(args: argparse.Namespace) -> int:
     kind, port = checks.plant(args.plant, ports=True)
     out = checks.output_file("--out", args.out)
     json_path = checks.output_file("--json", args.json)
+    rec_path = recording.check(args.record)
     if port is not None:
         if not 1 <= args.channels <= MAX_CHANNELS:
             raise UsageError("--channels", f"must be 1..{MAX_CHANNELS}; got {args.channels}")
@@ -58,6 +60,7 @@ def calibrate(args: argparse.Namespace) -> int:
     print(f"softforce calibrate: {name}")
     wall_start = time.perf_counter()
     with Controller(cfg, plant, clock=clock) as ctl:
+        rec = recording.start(ctl, rec_path, args)
         try:
             with estop_on_signals(ctl, sigterm_as_interrupt=True):
                 result = run_calibration(
@@ -73,11 +76,16 @@ def calibrate(args: argparse.Namespace) -> int:
                 "the fits need all three stages (sweep, flow runs, load steps).",
                 file=sys.stderr,
             )
+            ctl.stop()
+            recording.report(rec)
             return getattr(stop, "exit_status", 130)
         except ControllerError as e:
             print(f"softforce calibrate: {e}", file=sys.stderr)
+            ctl.stop()
+            recording.report(rec)
             return EXIT_FAULTS
         stats = ctl.stats()
+    recording.report(rec)
     print()
     print(result.summary())
     saved = _save(result, out)

@@ -35,6 +35,7 @@ from ..experiments.tables import format_sensing, format_table_i
 from ..plant import SimPlant
 from ..signals import estop_on_signals
 from . import checks, export
+from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
 from .steps import PROTOCOLS, StepRuns, run_steps, step_protocol
 
@@ -50,6 +51,7 @@ def demo(args: argparse.Namespace) -> int:
     check_step_timing(hold_s=args.hold_s)
     cfg = _config(kind, args.calibration)
     clock = "realtime" if args.realtime else "virtual"
+    rec_path = outputs["record"]
     seeds = [args.seed + k for k in range(args.repeats)]
     say = None if args.quiet else print
     print(f"softforce demo: simulated {kind.upper()}, {clock} clock, {_seeds_text(seeds)}")
@@ -59,7 +61,14 @@ def demo(args: argparse.Namespace) -> int:
         f"{args.hold_s:g} s step"
     )
     runs = run_steps(
-        kind, cfg, seeds, step_protocol("demo", kind, args.hold_s), clock=clock, progress=say
+        kind,
+        cfg,
+        seeds,
+        step_protocol("demo", kind, args.hold_s),
+        clock=clock,
+        progress=say,
+        record=rec_path,
+        args=args,
     )
     label = "a calibrated config" if args.calibration else "the paper's config"
     print(f"\nSteps on the simulated {kind.upper()} with {label}:")
@@ -102,6 +111,8 @@ def experiment(args: argparse.Namespace) -> int:
             step_protocol(args.name, kind, args.hold_s),
             variation=args.variation,
             progress=say,
+            record=outputs["record"],
+            args=args,
         )
         print()
         return _finish_steps(args.name, args, runs, cfg, outputs, f"{args.name}: step responses")
@@ -129,12 +140,14 @@ def _other_experiment(
     start = time.perf_counter()
     plant = SimPlant(kind, seed=args.seed, variation=args.variation)
     with Controller(cfg, plant) as ctl:
+        rec = recording.start(ctl, outputs["record"], args)
         with estop_on_signals(ctl, sigterm_as_interrupt=True):
             try:
                 data = fn(ctl, **kw)
             except Interrupted as stop:
                 data, interrupted = stop.partial, stop
         stats, fault = ctl.stats(), ctl.fault
+    recording.report(rec)
     print()
     print(fmt(data))
     print(f"\n{stats['elapsed_s']:.0f} s simulated in {time.perf_counter() - start:.2f} s wall")
@@ -206,6 +219,7 @@ def _outputs(args: argparse.Namespace, *, steps: bool) -> dict[str, Path | None]
         "json": checks.output_file("--json", args.json),
         "plot": checks.plot_file("--plot", args.plot),
         "csv": checks.output_dir("--csv", getattr(args, "csv", None)) if steps else None,
+        "record": recording.check(args.record),
     }
 
 

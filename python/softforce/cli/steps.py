@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from ..config import ControllerConfig
@@ -25,6 +26,7 @@ from ..experiments.protocols import (
 from ..experiments.tables import format_table_ii, format_tables_iii_v
 from ..plant import SimPlant
 from ..signals import estop_on_signals
+from . import record as recording
 
 Steps = list[tuple[str, float, StepResult]]
 
@@ -102,9 +104,12 @@ def run_steps(
     clock: str = "virtual",
     variation: float = 0.0,
     progress: Callable[[str], None] | None = print,
+    record: Path | None = None,
+    args: Any = None,
 ) -> StepRuns:
     """One run of ``protocol`` on a fresh simulated robot per seed; Ctrl-C or SIGTERM e-stops
-    the robot and ends the runs, keeping every step finished before it."""
+    the robot and ends the runs, keeping every step finished before it. ``record``: each
+    run's MCAP recording (``cli.record.path_of_run``), kept up to an interrupt too."""
     out = StepRuns(kind, [], list(seeds))
     runs: list[Steps] = []
     start = time.perf_counter()
@@ -113,6 +118,7 @@ def run_steps(
             progress(f"run {k + 1}/{len(seeds)}: seed {seed}")
         plant = SimPlant(kind, seed=seed, variation=variation)
         with Controller(cfg, plant, clock=clock) as ctl:
+            rec = recording.start(ctl, recording.path_of_run(record, k), args)
             with estop_on_signals(ctl, sigterm_as_interrupt=True):
                 try:
                     steps = flatten_steps(protocol(ctl, progress))
@@ -121,6 +127,7 @@ def run_steps(
                 except KeyboardInterrupt as stop:
                     steps, out.interrupted = [], stop
             out.stats.append(ctl.stats())
+        recording.report(rec)
         for _axis, _demand, r in steps:
             r.seed = seed
         runs.append(steps)

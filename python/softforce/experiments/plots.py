@@ -656,6 +656,59 @@ def plot_sweep(sweep: Sweep, path: str | Path) -> Path:
     return _check_build_save(path, lambda: figure_sweep(sweep))
 
 
+# --- recordings ---------------------------------------------------------------------------
+
+
+def figure_recording(tel: np.ndarray, meta: dict, title: str) -> Figure:
+    """A recording's run against time: per Cartesian axis the estimated force, the true force
+    (where a reference sensor was there) and the demand (dashed, in force mode only); then the
+    filtered pressure and the volume of every actuator. Faults are red vertical lines."""
+    Figure = _figure_class()
+    t = tel["t_s"]
+    m = tel["force_n"].shape[1]
+    n = tel["volume_ml"].shape[1]
+    fig = Figure(figsize=(10, 2.2 * (m + 2)), layout="constrained")
+    axes = fig.subplots(m + 2, 1, sharex=True, squeeze=False)[:, 0]
+    from ..telemetry import MODES
+
+    force_code = next(code for code, name in MODES.items() if name == "force")
+    demand = np.where(tel["mode"][:, None] == force_code, tel["force_setpoint_n"], np.nan)
+    names = "xyz" if m == 3 else [str(i) for i in range(m)] if m > 1 else ["z"]
+    for i, ax in enumerate(axes[:m]):
+        ax.plot(t, tel["force_n"][:, i], lw=0.9, label="estimate")
+        if np.any(np.isfinite(tel["force_true_n"][:, i])):
+            ax.plot(t, tel["force_true_n"][:, i], lw=0.9, label="true (sensor)")
+        ax.plot(t, demand[:, i], "k--", lw=0.9, label="demand")
+        _label(ax, f"force {names[i]}", "", "N")
+        ax.legend(fontsize=7, loc="upper left")
+    colors = _palette("tab10", n)
+    for j in range(n):
+        axes[m].plot(t, tel["pressure_kpa"][:, j], lw=0.9, color=colors[j], label=f"actuator {j}")
+        axes[m + 1].plot(t, tel["volume_ml"][:, j], lw=0.9, color=colors[j], label=f"actuator {j}")
+    _label(axes[m], "pressure (filtered)", "", "kPa")
+    _label(axes[m + 1], "volume", "t (s)", "ml")
+    axes[m].legend(fontsize=7, loc="upper left")
+    for f in meta.get("faults", []):
+        if f.get("name"):
+            for ax in axes:
+                ax.axvline(f["t_s"], color=FAULT_COLOR, lw=1.0)
+            axes[0].annotate(
+                f["name"],
+                (f["t_s"], 1.0),
+                xycoords=("data", "axes fraction"),
+                color=FAULT_COLOR,
+                fontsize=8,
+                va="bottom",
+            )
+    _suptitle(fig, title)
+    return fig
+
+
+def plot_recording(tel: np.ndarray, meta: dict, path: str | Path, title: str) -> Path:
+    """Save ``figure_recording``; returns the file written."""
+    return _check_build_save(path, lambda: figure_recording(tel, meta, title))
+
+
 # --- saving -------------------------------------------------------------------------------
 
 

@@ -1,0 +1,76 @@
+"""``--record FILE`` on the commands that drive a robot (demo, experiment, calibrate): the path
+checked before any work, one MCAP file per robot run, the recording started on each controller
+and reported when it ends."""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from .checks import UsageError
+
+HELP = (
+    "record every tick, mode and fault change, command and the configuration of the run to "
+    "an MCAP file (Foxglove, PlotJuggler; read back with softforce replay FILE or "
+    "softforce.recording.read). With --repeats N, run k > 1 goes to FILE's name + '-k'. "
+    "Kept up to the fault or the interrupt when one ends the run"
+)
+
+
+def check(path: str | None) -> Path | None:
+    """The --record path, or None: its folder exists and a file can really be created in it
+    (tried, not guessed from the mode bits: root passes every access check)."""
+    if path is None:
+        return None
+    p = Path(path)
+    if p.is_dir():
+        raise UsageError("--record", f"{path} is a directory; give a file name")
+    folder = p.parent if str(p.parent) else Path(".")
+    if not folder.is_dir():
+        raise UsageError("--record", f"folder {folder} does not exist")
+    try:
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".softforce-probe-"):
+            pass
+    except OSError as e:
+        raise UsageError("--record", f"folder {folder} is not writable ({e.strerror})") from None
+    if p.exists() and not os.access(p, os.W_OK):
+        raise UsageError("--record", f"{path} exists and is not writable")
+    return p
+
+
+def path_of_run(base: Path | None, k: int) -> Path | None:
+    """Run k's file (0-based): ``base`` for the first, ``name-2.mcap`` ... for the next."""
+    if base is None or k == 0:
+        return base
+    return base.with_name(f"{base.stem}-{k + 1}{base.suffix}")
+
+
+def metadata(args: Any) -> dict[str, dict[str, str]]:
+    """What the CLI adds to a recording's metadata: the command line, and the calibration file
+    applied (its TOML), if any."""
+    meta = {"cli": {"argv": " ".join(sys.argv), "command": str(getattr(args, "command", ""))}}
+    calibration = getattr(args, "calibration", None)
+    if calibration:
+        meta["calibration"] = {"file": str(calibration), "toml": Path(calibration).read_text()}
+    return meta
+
+
+def start(ctl: Any, path: Path | None, args: Any) -> Any:
+    """Start recording ``ctl`` to ``path`` (None: no recording)."""
+    if path is None:
+        return None
+    return ctl.record(path, metadata=metadata(args))
+
+
+def report(rec: Any) -> None:
+    """Finish ``rec`` (if not yet) and say what it holds."""
+    if rec is None:
+        return
+    stats = rec.stop()
+    print(
+        f"recorded {stats['records']} ticks and {stats['events']} events to {rec.path} "
+        f"({stats['dropped']} dropped)"
+    )

@@ -1,0 +1,76 @@
+"""``softforce replay FILE`` (a recording's summary) and ``softforce plot FILE --out PNG``
+(force against demand, pressure and volume)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..recording import RecordingError, read, summary
+from . import checks
+from .checks import EXIT_OK, UsageError
+
+
+def _read(path: str):
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError("FILE", f"{path} is not a file")
+    from mcap.exceptions import McapError
+
+    try:
+        return read(p)
+    except (RecordingError, McapError, ValueError, KeyError, OSError) as e:
+        raise UsageError("FILE", f"{path} is not a readable softforce recording: {e}") from None
+
+
+def replay(args: argparse.Namespace) -> int:
+    tel, meta = _read(args.file)
+    s = summary(tel, meta)
+    print(
+        f"softforce replay {args.file}: softforce {s['version']}, {s['clock']} clock, "
+        f"{s['rate_hz']:g} Hz"
+    )
+    if not s["records"]:
+        print("no ticks recorded")
+        return EXIT_OK
+    state = "finished" if s["finished"] else "not finished (the writer was killed)"
+    print(
+        f"{s['records']} ticks {s['first_tick']}..{s['last_tick']} "
+        f"({s['ticks_missing']} missing), {s['duration_s']:.3f} s; file {state}"
+        + (f", {s['dropped']} dropped" if s["dropped"] is not None else "")
+    )
+    modes = [f"{m['mode']} at {m['t_s']:.3f} s" for m in s["modes"]]
+    if len(modes) > 6:
+        modes = [*modes[:3], f"... {len(modes) - 5} more ...", *modes[-2:]]
+    print(f"modes ({len(s['modes'])} changes): " + ", ".join(modes))
+    faults = [f for f in s["faults"] if f["fault"]]
+    print(
+        "faults: "
+        + (
+            ", ".join(f"{f['fault']} at {f['t_s']:.3f} s (tick {f['tick']})" for f in faults)
+            or "none"
+        )
+    )
+    print(f"commands: {s['commands']}")
+    if "force_error_n" in s:
+        print(f"force control: {s['force_ticks']} ticks; |force - setpoint| per axis (N):")
+        for what, e in s["force_error_n"].items():
+            cells = "  ".join(
+                f"mean {m:.3f} rms {r:.3f} max {x:.3f}"
+                for m, r, x in zip(e["mean"], e["rms"], e["max"], strict=True)
+            )
+            print(f"  {what:8s} {cells}")
+    else:
+        print("force control: no tick in force mode (no setpoint to compare with)")
+    return EXIT_OK
+
+
+def plot(args: argparse.Namespace) -> int:
+    out = checks.plot_file("--out", args.out)
+    tel, meta = _read(args.file)
+    if not len(tel):
+        raise UsageError("FILE", f"{args.file} holds no ticks to plot")
+    from ..experiments.plots import plot_recording
+
+    print(f"plot saved to {plot_recording(tel, meta, out, title=Path(args.file).name)}")
+    return EXIT_OK

@@ -1,0 +1,265 @@
+"""Recording to MCAP: a recorded run read back equals telemetry(), field by field; the recorder is
+a second reader (telemetry() keeps every record); a fault or an e-stop leaves a valid file with
+everything up to it; a busy Python thread on the real-time clock loses no record; bad paths are
+refused naming the field."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import softforce as sf
+from softforce import recording
+from softforce import telemetry as T
+
+
+def assert_same_records(read: np.ndarray, tel: np.ndarray) -> None:
+    assert read.dtype == tel.dtype
+    assert len(read) == len(tel)
+    for name in tel.dtype.names:
+        # bit for bit: NaN where the true force is unknown is NaN in both
+        np.testing.assert_array_equal(read[name], tel[name], err_msg=name, strict=True)
+
+
+def test_a_recorded_run_reads_back_as_its_telemetry(tmp_path, see_cfg):
+    path = tmp_path / "run.mcap"
+    with sf.Controller(see_cfg, sf.SimPlant.see(seed=1)) as ctl:
+        with ctl.record(path, metadata={"lab": {"operator": "test"}}) as rec:
+            ctl.set_volume([3.0, 3.0, 3.0])
+            ctl.run_for(2.0)
+            first = ctl.telemetry()  # a first reader mid-run takes nothing from the recorder
+            ctl.sim.clamp()
+            ctl.set_force([0.0, 0.0, 5.0])
+            ctl.run_for(3.0)
+            tel = T.concat([first, ctl.telemetry()])
+        stats = rec.stats()
+    assert len(tel) == 1250
+    assert stats["records"] == 1250 and stats["dropped"] == 0 and stats["error"] is None
+    read, meta = recording.read(path)
+    assert_same_records(read, tel)
+    # the metadata: layout, version, the configuration's TOML, what the caller added, the end
+    assert meta["softforce"]["version"] == sf.__version__
+    assert meta["config"]["toml"] == see_cfg.toml_text()
+    assert meta["lab"] == {"operator": "test"}
+    assert meta["softforce.recording"]["rate_hz"] == "250.0"
+    assert meta["softforce.recording_end"]["records"] == "1250"
+    # the events: each mode change at the tick the records show it, the commands as queued
+    modes = [(e["tick"], e["name"]) for e in meta["modes"]]
+    assert modes == [(0, "volume"), (500, "force")]
+    assert tel["mode"][499] == 1 and tel["mode"][500] == 2
+    commands = [(c["tick"], c["command"], c.get("values")) for c in meta["commands"]]
+    assert commands == [
+        (0, "set_volume", [3.0, 3.0, 3.0]),
+        (500, "sim", []),
+        (500, "set_force", [0.0, 0.0, 5.0]),
+    ]
+    assert [e["name"] for e in meta["faults"]] == [None]
+
+
+def test_recording_started_mid_run_holds_the_ticks_after_it(tmp_path, sfa_cfg):
+    """A second recording on the same controller: the tap is handed back and taken again."""
+    with sf.Controller(sfa_cfg, sf.SimPlant.sfa(seed=2)) as ctl:
+        ctl.set_volume([2.0])
+        with ctl.record(tmp_path / "a.mcap"):
+            ctl.run_for(1.0)
+        ctl.run_for(0.5)  # not recorded
+        with ctl.record(tmp_path / "b.mcap"):
+            ctl.run_for(1.0)
+        tel = ctl.telemetry()
+    a, _ = recording.read(tmp_path / "a.mcap")
+    b, meta_b = recording.read(tmp_path / "b.mcap")
+    assert_same_records(a, tel[:250])
+    assert_same_records(b, tel[375:])
+    assert meta_b["softforce.recording"]["first_tick"] == "375"
+
+
+def test_a_fault_leaves_a_valid_file_with_everything_up_to_it(tmp_path, sfa_cfg):
+    sfa_cfg.pressure_max_kpa = 100.0  # 3 ml needs ~130 kPa: over_pressure on the way
+    path = tmp_path / "fault.mcap"
+    with sf.Controller(sfa_cfg, sf.SimPlant.sfa(seed=1)) as ctl:
+        rec = ctl.record(path)
+        ctl.set_volume([3.0])
+        ctl.run_for(3.0)
+        assert ctl.fault == "over_pressure"
+        tel = ctl.telemetry()
+    # no stop() on the recording: the controller's end finished the file
+    assert rec.finished
+    read, meta = recording.read(path)
+    assert_same_records(read, tel)
+    first = int(np.flatnonzero(tel["fault"])[0])
+    assert meta["faults"][-1]["name"] == "over_pressure"
+    assert meta["faults"][-1]["tick"] == tel["tick"][first]
+    assert meta["softforce.recording_end"]["ended_by"] == "loop_end"
+
+
+def test_an_estop_is_recorded_and_the_file_stays_valid(tmp_path, see_cfg):
+    path = tmp_path / "estop.mcap"
+    with sf.Controller(see_cfg, sf.SimPlant.see(seed=1)) as ctl:
+        with ctl.record(path):
+            ctl.set_volume([3.0, 3.0, 3.0])
+            ctl.run_for(1.0)
+            ctl.estop()
+            ctl.run_for(0.2)
+        tel = ctl.telemetry()
+    read, meta = recording.read(path)
+    assert_same_records(read, tel)
+    assert [e["name"] for e in meta["faults"]] == [None, "estop"]
+    assert meta["faults"][1]["tick"] == 250  # latched at the first tick after the call
+    assert np.all(read["flow_cmd_ml_s"][250:] == 0.0)
+
+
+def test_a_busy_python_thread_loses_no_record_on_the_realtime_clock(tmp_path, sfa_cfg):
+    """The recorder is a Rust thread fed by the loop: a Python thread that holds the GIL in
+    long stretches and a caller who never drains telemetry() cost it nothing."""
+    sfa_cfg.rate_hz = 1000.0
+    path = tmp_path / "rt.mcap"
+    stop = threading.Event()
+
+    def busy() -> None:
+        while not stop.is_set():
+            sum(i * i for i in range(200_000))  # ~10 ms holding the GIL at a time
+
+    worker = threading.Thread(target=busy)
+    with sf.Controller(sfa_cfg, sf.SimPlant.sfa(seed=1), clock="realtime") as ctl:
+        worker.start()
+        try:
+            with ctl.record(path) as rec:
+                ctl.set_volume([2.0])
+                deadline = time.monotonic() + 10.0  # bound: 2 s of ticks should take 2 s
+                while ctl.stats()["ticks"] < 2000 and time.monotonic() < deadline:
+                    ctl.run_for(0.1)
+            stats = rec.stats()
+        finally:
+            stop.set()
+            worker.join()
+        tel = ctl.telemetry()
+        loop_dropped = ctl.stats()["telemetry_dropped"]
+    read, meta = recording.read(path)
+    assert stats["dropped"] == 0 and stats["records"] == len(read) >= 2000
+    # consecutive ticks, none missing
+    np.testing.assert_array_equal(np.diff(read["tick"]), 1)
+    if loop_dropped == 0:  # telemetry() holds them all too: the same records
+        first = np.searchsorted(tel["tick"], read["tick"][0])
+        assert_same_records(read, tel[first : first + len(read)])
+
+
+def test_an_unwritable_path_is_refused_naming_it(tmp_path, sfa_cfg):
+    with sf.Controller(sfa_cfg, sf.SimPlant.sfa(seed=1)) as ctl:
+        with pytest.raises(sf.ConfigError) as e:
+            ctl.record(tmp_path / "no" / "such" / "folder" / "x.mcap")
+        assert e.value.field == "path" and "existing folder" in e.value.rule
+        with pytest.raises(sf.ConfigError) as e:
+            ctl.record(tmp_path)
+        assert e.value.field == "path"
+        # the refused calls took nothing: a recording still starts
+        with ctl.record(tmp_path / "ok.mcap"):
+            ctl.run_for(0.1)
+    assert len(recording.read(tmp_path / "ok.mcap")[0]) == 25
+
+
+def test_one_recording_at_a_time(tmp_path, sfa_cfg):
+    with sf.Controller(sfa_cfg, sf.SimPlant.sfa(seed=1)) as ctl:
+        with ctl.record(tmp_path / "a.mcap"):
+            with pytest.raises(sf.ControllerError, match="already running"):
+                ctl.record(tmp_path / "b.mcap")
+
+
+# ------------------------------------------------------------------------------- the CLI
+
+SOFTFORCE = shutil.which("softforce") or "softforce"
+
+
+def test_ctrl_c_of_a_recording_cli_run_leaves_a_readable_file(tmp_path):
+    """SIGINT during the second step of a real-time demo with --record: exit 130, and the file
+    is finished and holds every tick the loop ran, up to its end after the e-stop (at least
+    the count the command's --json reports)."""
+    path = tmp_path / "interrupted.mcap"
+    out = tmp_path / "partial.json"
+    argv = [SOFTFORCE, "demo", "--realtime", "--plant", "sim-sfa", "--hold-s", "2.5"]
+    argv += ["--json", str(out)]
+    proc = subprocess.Popen(
+        [*argv, "--record", str(path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    # bound: the first step line comes after 4.5 s of wall time; kill the run after 60 s
+    watchdog = threading.Timer(60.0, proc.kill)
+    watchdog.start()
+    try:
+        for line in proc.stdout:
+            if "SFA 50 %" in line:
+                break
+        proc.send_signal(signal.SIGINT)
+        _rest, err = proc.communicate(timeout=30)
+    finally:
+        watchdog.cancel()
+        proc.kill()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    tel, meta = recording.read(path)
+    assert meta["softforce.recording_end"]["records"] == str(len(tel))
+    assert len(tel) >= int(4.5 * 250)  # at least the settle and the first step
+    np.testing.assert_array_equal(tel["tick"], np.arange(tel["tick"][0], tel["tick"][0] + len(tel)))
+    ticks = json.loads(out.read_text())["stats"][0]["ticks"]
+    # every tick from the first: the command took its stats just before it stopped the loop,
+    # which may tick a few times more meanwhile (bound: 0.1 s of ticks)
+    assert tel["tick"][0] == 0 and ticks <= len(tel) <= ticks + 25
+    assert meta["softforce.recording_end"]["ended_by"] == "loop_end"
+    # the e-stop latches at the next tick, if the loop ran one before it was stopped
+    assert [f["name"] for f in meta["faults"]] in ([None], [None, "estop"])
+    assert "--hold-s 2.5" in meta["cli"]["argv"]
+
+
+@pytest.mark.parametrize(
+    "target", ["/nonexistent/folder/run.mcap", "/proc/softforce-run.mcap", "{tmp}"]
+)
+def test_record_where_it_cannot_be_written_is_refused_in_one_line(tmp_path, target):
+    target = target.format(tmp=tmp_path)
+    for argv in (
+        ["demo", "--plant", "sim-sfa"],
+        ["experiment", "static"],
+        ["calibrate", "--plant", "sim-sfa", "--out", str(tmp_path / "c.toml")],
+    ):
+        proc = subprocess.run(
+            [SOFTFORCE, *argv, "--record", target], capture_output=True, text=True, timeout=60
+        )
+        assert proc.returncode == 2, (argv, proc.stderr)
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and "--record" in lines[0], proc.stderr
+        assert proc.stdout == ""  # before any work
+    assert not (tmp_path / "c.toml").exists()
+
+
+def test_replay_and_plot_a_recording(tmp_path):
+    path = tmp_path / "demo.mcap"
+    proc = subprocess.run(
+        [SOFTFORCE, "demo", "--plant", "sim-sfa", "--quiet", "--record", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    tel, _meta = recording.read(path)
+    assert f"recorded {len(tel)} ticks" in proc.stdout and "(0 dropped)" in proc.stdout
+    assert len(tel) == 32000  # 16 steps of 2 + 6 s at 250 Hz
+    proc = subprocess.run([SOFTFORCE, "replay", str(path)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "32000 ticks 0..31999 (0 missing)" in proc.stdout
+    assert "faults: none" in proc.stdout
+    assert "force control: 24000 ticks" in proc.stdout
+    png = tmp_path / "demo.png"
+    proc = subprocess.run(
+        [SOFTFORCE, "plot", str(path), "--out", str(png)], capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+    bad = subprocess.run([SOFTFORCE, "replay", str(png)], capture_output=True, text=True)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
