@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ..calibration import Calibration
 from ..calibration.procedures import calibrate as run_calibration
-from ..calibration.procedures import check_sweep_points
+from ..calibration.procedures import check_sweep_points, default_load_poses, default_loads
 from ..config import ControllerConfig
 from ..controller import Controller
 from ..errors import ControllerError, SerialError
@@ -21,6 +21,7 @@ from ..signals import estop_on_signals
 from . import checks, export
 from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
+from .progress import Progress
 
 MAX_CHANNELS = 12
 
@@ -59,7 +60,12 @@ def calibrate(args: argparse.Namespace) -> int:
         clock = "realtime"
     print(f"softforce calibrate: {name}")
     wall_start = time.perf_counter()
-    with Controller(cfg, plant, clock=clock) as ctl:
+    # one unit per item line: the sweep's poses, two flow runs per flow, the load steps at
+    # every pose, and the three fit lines
+    poses = len(default_load_poses(n, args.seed)) * len(default_loads(cfg.m))
+    total = args.points + 2 * 10 + poses + 3
+    say = Progress(total, unit="item", desc="calibrate", quiet=args.quiet)
+    with Controller(cfg, plant, clock=clock) as ctl, say:
         rec = recording.start(ctl, rec_path, args)
         try:
             with estop_on_signals(ctl, sigterm_as_interrupt=True):
@@ -68,7 +74,7 @@ def calibrate(args: argparse.Namespace) -> int:
                     plant=name,
                     sweep_points=args.points,
                     seed=args.seed,
-                    progress=None if args.quiet else print,
+                    progress=say,
                 )
         except KeyboardInterrupt as stop:
             print(

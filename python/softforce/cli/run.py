@@ -37,7 +37,8 @@ from ..signals import estop_on_signals
 from . import checks, export
 from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
-from .steps import PROTOCOLS, StepRuns, run_steps, step_protocol
+from .progress import Progress, fraction_lines
+from .steps import PROTOCOLS, StepRuns, run_steps, step_protocol, steps_per_run
 
 STEP_EXPERIMENTS = {"sfa-steps": "sfa", "see-steps": "see"}
 
@@ -53,23 +54,24 @@ def demo(args: argparse.Namespace) -> int:
     clock = "realtime" if args.realtime else "virtual"
     rec_path = outputs["record"]
     seeds = [args.seed + k for k in range(args.repeats)]
-    say = None if args.quiet else print
     print(f"softforce demo: simulated {kind.upper()}, {clock} clock, {_seeds_text(seeds)}")
     print(f"protocol: {PROTOCOLS['demo-' + kind]}")
     print(
         f"steady-state error = mean |true force - demand| over the last 2 s of each "
         f"{args.hold_s:g} s step"
     )
-    runs = run_steps(
-        kind,
-        cfg,
-        seeds,
-        step_protocol("demo", kind, args.hold_s),
-        clock=clock,
-        progress=say,
-        record=rec_path,
-        args=args,
-    )
+    total = steps_per_run("demo", kind) * len(seeds)
+    with Progress(total, unit="step", desc="demo", quiet=args.quiet) as say:
+        runs = run_steps(
+            kind,
+            cfg,
+            seeds,
+            step_protocol("demo", kind, args.hold_s),
+            clock=clock,
+            progress=say,
+            record=rec_path,
+            args=args,
+        )
     label = "a calibrated config" if args.calibration else "the paper's config"
     print(f"\nSteps on the simulated {kind.upper()} with {label}:")
     return _finish_steps("demo", args, runs, cfg, outputs, f"softforce demo: {kind.upper()} steps")
@@ -96,7 +98,6 @@ def experiment(args: argparse.Namespace) -> int:
     elif args.name == "repeatability" and args.points is not None:
         check_count("--points", args.points, 16, "two visits per volume level, 8 levels")
     cfg = _config(kind, args.calibration)
-    say = None if args.quiet else print
     print(
         f"softforce experiment {args.name}: simulated {kind.upper()}, seed {args.seed}, "
         f"variation {args.variation:g}"
@@ -104,25 +105,34 @@ def experiment(args: argparse.Namespace) -> int:
     if steps:
         seeds = [args.seed + k for k in range(args.repeats)]
         print(f"protocol: {PROTOCOLS[args.name]} {_seeds_text(seeds)}.")
-        runs = run_steps(
-            kind,
-            cfg,
-            seeds,
-            step_protocol(args.name, kind, args.hold_s),
-            variation=args.variation,
-            progress=say,
-            record=outputs["record"],
-            args=args,
-        )
+        total = steps_per_run(args.name, kind) * len(seeds)
+        with Progress(total, unit="step", desc=args.name, quiet=args.quiet) as say:
+            runs = run_steps(
+                kind,
+                cfg,
+                seeds,
+                step_protocol(args.name, kind, args.hold_s),
+                variation=args.variation,
+                progress=say,
+                record=outputs["record"],
+                args=args,
+            )
         print()
         return _finish_steps(args.name, args, runs, cfg, outputs, f"{args.name}: step responses")
-    return _other_experiment(args, kind, cfg, outputs, say)
+    return _other_experiment(args, kind, cfg, outputs)
 
 
 def _other_experiment(
-    args: argparse.Namespace, kind: str, cfg: ControllerConfig, outputs: dict, say: Any
+    args: argparse.Namespace, kind: str, cfg: ControllerConfig, outputs: dict
 ) -> int:
     """repeatability, static and quasi-static: one run; Ctrl-C keeps the visits or poses done."""
+    if args.name == "static":
+        say = Progress(18, unit="load", desc="static", quiet=args.quiet)  # 6 inflations x 3
+    else:
+        # "k/N visits" or "k/N poses" lines, about ten; the bar's total is N
+        total = args.points or (500 if args.name == "repeatability" else 100)
+        unit = "visit" if args.name == "repeatability" else "pose"
+        say = Progress(total, unit=unit, desc=args.name, quiet=args.quiet, count=fraction_lines())
     kw: dict[str, Any] = {"progress": say}
     if args.name == "repeatability":
         fn, fmt, plot = repeatability, format_table_i, plots.plot_repeatability
@@ -139,7 +149,7 @@ def _other_experiment(
     interrupted = None
     start = time.perf_counter()
     plant = SimPlant(kind, seed=args.seed, variation=args.variation)
-    with Controller(cfg, plant) as ctl:
+    with Controller(cfg, plant) as ctl, say:
         rec = recording.start(ctl, outputs["record"], args)
         with estop_on_signals(ctl, sigterm_as_interrupt=True):
             try:

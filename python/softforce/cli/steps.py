@@ -18,6 +18,7 @@ from ..experiments.protocols import (
     StepCell,
     StepResult,
     flatten_steps,
+    see_steps,
     see_table,
     see_tables,
     sfa_table,
@@ -84,6 +85,15 @@ class StepRuns:
             for p, row in table.items()
             for d, e in row.items()
         }
+
+
+def steps_per_run(name: str, kind: str) -> int:
+    """How many steps ``step_protocol(name, kind, ...)`` runs on one robot (the bar's total)."""
+    if kind == "sfa":
+        return 16  # sfa_table: 4 inflations x 4 demands
+    if name == "demo":
+        return len(see_steps(60))
+    return sum(len(see_steps(pct)) for pct in (50, 60, 70, 80))
 
 
 def step_protocol(name: str, kind: str, hold_s: float) -> Callable[..., Any]:

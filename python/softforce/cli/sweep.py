@@ -26,6 +26,7 @@ from ..sweep import (
 )
 from . import checks, export
 from .checks import EXIT_FAULTS, UsageError
+from .progress import on_terminal
 from .run import _status, _write_outputs
 
 SHOWN_FAULTS = 10  # faults named on the terminal; --json has them all
@@ -196,35 +197,38 @@ def _report(args: argparse.Namespace, kind: str, result: Sweep, outputs: dict) -
 
 
 class _Progress:
-    """ "12/50 robots" lines, about twenty in all; on a terminal one line redrawn as a bar."""
-
-    WIDTH = 30
+    """ "12/50 robots" lines, about twenty in all; on a terminal (stdout and stderr) a tqdm bar
+    with its ETA instead, and nothing with --quiet."""
 
     def __init__(self, total: int, *, quiet: bool) -> None:
         self.total, self.quiet = total, quiet
-        self.tty = sys.stdout.isatty()
         self.every = max(1, total // 20)
         self.start = time.perf_counter()
+        self.bar = None
+        if not quiet and on_terminal():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit="robot", desc="sweep", file=sys.stderr)
 
     def update(self, records: list[dict]) -> None:
         done = len(records)
-        if self.quiet or not (self.tty or done % self.every == 0 or done == self.total):
-            return
         faulted = sum(1 for r in records if r["faults"] or r["error"])
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"{faulted} with faults", refresh=False)
+            self.bar.update(done - self.bar.n)
+            return
+        if self.quiet or not (done % self.every == 0 or done == self.total):
+            return
         text = (
             f"{done}/{self.total} robots, {faulted} with faults, "
             f"{time.perf_counter() - self.start:.1f} s"
         )
-        if self.tty:
-            filled = round(self.WIDTH * done / self.total)
-            bar = "#" * filled + "." * (self.WIDTH - filled)
-            print(f"\r[{bar}] {text}", end="", flush=True)
-        else:
-            print(text, flush=True)
+        print(text, flush=True)
 
     def end(self) -> None:
-        if self.tty and not self.quiet:
-            print()
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 @contextmanager

@@ -1,0 +1,104 @@
+"""Progress bars: on a terminal every long CLI job shows a tqdm bar that ends at 100 % (its
+total is the work the job does), beside the same progress lines; piped output and --quiet get
+no bar, and piped output keeps its lines exactly."""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import pty
+import re
+import select
+import shutil
+import struct
+import subprocess
+import termios
+import time
+
+import pytest
+
+SOFTFORCE = shutil.which("softforce") or "softforce"
+
+
+def on_a_terminal(*args: str, timeout_s: float = 120.0) -> tuple[int, str]:
+    """Run the command with stdout and stderr on one pseudo-terminal of 120 columns; its
+    whole output (bounded by ``timeout_s``) and exit status."""
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+    proc = subprocess.Popen(
+        [SOFTFORCE, *args], stdin=slave, stdout=slave, stderr=slave, close_fds=True
+    )
+    os.close(slave)
+    out = b""
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select([master], [], [], deadline - time.monotonic())
+            if not ready:
+                break
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:  # EIO: the child closed the terminal
+                break
+            if not chunk:
+                break
+            out += chunk
+        status = proc.wait(timeout=10)
+    finally:
+        proc.kill()
+        os.close(master)
+    return status, out.decode(errors="replace")
+
+
+@pytest.mark.parametrize(
+    ("argv", "done"),
+    [
+        (["demo", "--plant", "sim-sfa"], "16/16"),
+        (["experiment", "repeatability", "--points", "40"], "40/40"),
+        (["experiment", "static"], "18/18"),
+    ],
+)
+def test_a_long_job_on_a_terminal_shows_a_bar_to_the_end(argv, done):
+    status, out = on_a_terminal(*argv)
+    assert status == 0, out
+    assert re.search(rf"100%\|[^|]*\| {done} \[", out), out[-2000:]
+    assert "<" in out  # tqdm's elapsed<remaining: the ETA
+
+
+def test_calibrate_bar_total_is_its_work(tmp_path):
+    status, out = on_a_terminal("calibrate", "--plant", "sim-sfa", "--out", str(tmp_path / "c"))
+    assert status == 0, out
+    bars = re.findall(r"calibrate: +(\d+)%\|[^|]*\| (\d+)/(\d+) \[", out)
+    assert bars, out[-2000:]
+    pct, n, total = bars[-1]
+    assert n == total and pct == "100", bars[-3:]
+    assert "  sweep  30/30" in out  # the lines are still there above the bar
+
+
+def test_quiet_and_pipes_get_no_bar():
+    status, out = on_a_terminal("demo", "--plant", "sim-sfa", "--quiet")
+    assert status == 0
+    assert "step/s" not in out and "SFA 50 %" not in out
+    piped = subprocess.run(
+        [SOFTFORCE, "demo", "--plant", "sim-sfa"], capture_output=True, text=True, timeout=120
+    )
+    assert piped.returncode == 0
+    assert "step/s" not in piped.stderr + piped.stdout and "\r" not in piped.stdout
+    assert len(re.findall(r"^  SFA \d+ %  f_d .*: error", piped.stdout, re.M)) == 16
+
+
+def test_sweep_on_a_terminal_shows_a_bar_of_robots():
+    status, out = on_a_terminal(
+        "sweep",
+        "sfa-steps",
+        "--plants",
+        "2",
+        "--variation",
+        "0.1",
+        "--workers",
+        "1",
+        "--hold-s",
+        "2.5",
+    )
+    assert status == 0, out[-2000:]
+    assert re.search(r"100%\|[^|]*\| 2/2 \[", out), out[-2000:]
