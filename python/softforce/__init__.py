@@ -28,6 +28,7 @@ from .errors import (
 from .plant import SimPlant
 from .serial import Emulator, SerialPlant, list_ports
 from .signals import estop_on_signals
+from .trajectory import Trajectory
 
 __all__ = [
     "ConfigError",
@@ -43,6 +44,7 @@ __all__ = [
     "SimPlant",
     "SoftforceError",
     "StoppedError",
+    "Trajectory",
     "__version__",
     "calibration",
     "estop_on_signals",

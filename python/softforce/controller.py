@@ -16,6 +16,7 @@ from .plant import SimPlant
 from .recording import Recording, check_writable
 from .serial import SerialPlant
 from .telemetry import to_structured
+from .trajectory import Trajectory
 
 
 class Controller:
@@ -153,6 +154,27 @@ class Controller:
         ``stop()`` from another thread ends it within one period with ``StoppedError``; a loop
         thread that died raises ``ControllerError`` (fault ``internal_error``)."""
         self._running().run_for(float(seconds))
+
+    def play(self, trajectory: Trajectory) -> None:
+        """Hand the loop a force trajectory (``softforce.trajectory.Trajectory``): from the next
+        tick boundary it sets the force setpoint every tick, in Rust, at tick resolution (the
+        virtual clock plays knot times exactly to the tick; a busy Python thread cannot delay
+        one), each knot's tick flagged ``KNOT`` in the telemetry; the last knot's value holds
+        after it. Returns at once: ``run_for(trajectory.duration_s)`` plays it through. Any
+        other mode command, a fault or another ``play`` ends it. Checked first against the
+        running config: ``ConfigError`` naming ``trajectory`` and the knot."""
+        if not isinstance(trajectory, Trajectory):
+            raise _config_error("trajectory", "must be a softforce.trajectory.Trajectory")
+        self._running().play(
+            trajectory.times_s.tolist(),
+            trajectory.forces_n.reshape(-1).tolist(),
+            trajectory.hold.tolist(),
+        )
+
+    @property
+    def playing(self) -> bool:
+        """A trajectory is being played (False once its last knot is reached)."""
+        return bool(self._running().playing)
 
     # ------------------------------------------------------------------ recording
 

@@ -17,6 +17,7 @@ VOLUME_GUARD = FLAGS["VOLUME_GUARD"]
 FAULT = FLAGS["FAULT"]
 DEVICE = FLAGS["DEVICE"]
 OVERRUN = FLAGS["OVERRUN"]
+KNOT = FLAGS["KNOT"]
 
 # Codes of the `mode` field.
 MODES: dict[int, str] = dict(_core.MODES)

@@ -17,6 +17,7 @@ use crate::errors::{config_error, field_error, to_py};
 use crate::plants::{PySerialPlant, PySimPlant};
 use crate::recorder::PyRecorder;
 use crate::signal_checker;
+use sfa_core::control::Trajectory;
 use sfa_core::record::Recorder;
 use std::collections::BTreeMap;
 
@@ -281,6 +282,29 @@ impl PyLoop {
     /// stays readable.
     fn stop(&self, py: Python<'_>) {
         py.detach(|| self.handle.stop());
+    }
+
+    /// Play a force trajectory: knots at `times_s` with `forces_n` (knots x m, flat, N) and a
+    /// hold flag per knot (the segment after it holds instead of ramping). Validated against
+    /// the running config first (ConfigError naming `trajectory` and the knot).
+    fn play(
+        &self,
+        py: Python<'_>,
+        times_s: Vec<f64>,
+        forces_n: Vec<f64>,
+        hold: Vec<bool>,
+    ) -> PyResult<()> {
+        let cfg = py.detach(|| self.handle.config());
+        let trajectory =
+            Trajectory::new(&times_s, &forces_n, &hold, &cfg).map_err(|e| config_error(py, &e))?;
+        py.detach(|| self.handle.play(trajectory))
+            .map_err(|e| to_py(py, e))
+    }
+
+    /// A trajectory is being played.
+    #[getter]
+    fn playing(&self) -> bool {
+        self.handle.is_playing()
     }
 
     /// Start recording every record, mode and fault change and command to a new MCAP file at

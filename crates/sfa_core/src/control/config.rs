@@ -45,6 +45,9 @@ pub struct ControllerConfig {
     pub pressure_min_kpa: f64,
     /// Proportional gain of volume hold (1/s): flow = gain * (target - volume).
     pub volume_gain_per_s: f64,
+    /// Largest force demand per Cartesian axis (N): a setpoint or a trajectory knot beyond
+    /// +/- this is refused before it reaches the loop.
+    pub force_max_n: f64,
     /// This many stale samples in a row latch `stale_samples` (simulated and in-process plants;
     /// a separate device is judged by sample age instead: the loop latches `link_lost` when the
     /// newest sample is older than the serial plant's `link_timeout_periods`).
@@ -244,6 +247,13 @@ impl ControllerConfig {
             ),
             field("volume_gain_per_s", Scalar, "1/s", "volume-hold gain", ""),
             field(
+                "force_max_n",
+                Scalar,
+                "N",
+                "largest force demand per Cartesian axis",
+                "setpoints and trajectories",
+            ),
+            field(
                 "stale_limit_ticks",
                 Int,
                 "",
@@ -300,6 +310,7 @@ impl ControllerConfig {
             "pressure_max_kpa" => Scalar(self.pressure_max_kpa),
             "pressure_min_kpa" => Scalar(self.pressure_min_kpa),
             "volume_gain_per_s" => Scalar(self.volume_gain_per_s),
+            "force_max_n" => Scalar(self.force_max_n),
             "stale_limit_ticks" => Int(u64::from(self.stale_limit_ticks)),
             "overrun_fault_streak" => Int(u64::from(self.overrun_fault_streak)),
             "telemetry_capacity" => Int(self.telemetry_capacity as u64),
@@ -331,6 +342,7 @@ impl ControllerConfig {
             ("pressure_max_kpa", Scalar(x)) => self.pressure_max_kpa = x,
             ("pressure_min_kpa", Scalar(x)) => self.pressure_min_kpa = x,
             ("volume_gain_per_s", Scalar(x)) => self.volume_gain_per_s = x,
+            ("force_max_n", Scalar(x)) => self.force_max_n = x,
             ("stale_limit_ticks", Int(x)) => self.stale_limit_ticks = whole(name, x)?,
             ("overrun_fault_streak", Int(x)) => self.overrun_fault_streak = whole(name, x)?,
             ("telemetry_capacity", Int(x)) => self.telemetry_capacity = whole(name, x)?,
@@ -432,6 +444,7 @@ impl ControllerConfig {
             pressure_max_kpa: 800.0,
             pressure_min_kpa: -80.0,
             volume_gain_per_s: 5.0,
+            force_max_n: 50.0,
             stale_limit_ticks: 5,
             overrun_fault_streak: 0,
             telemetry_capacity: 1 << 16,
@@ -502,6 +515,7 @@ impl ControllerConfig {
             ));
         }
         positive("volume_gain_per_s", self.volume_gain_per_s)?;
+        positive("force_max_n", self.force_max_n)?;
         if self.stale_limit_ticks == 0 {
             return Err(ConfigError::new("stale_limit_ticks", "must be >= 1"));
         }
@@ -699,6 +713,7 @@ mod tests {
             pressure_max_kpa: 300.0,
             pressure_min_kpa: -20.0,
             volume_gain_per_s: 2.5,
+            force_max_n: 12.0,
             stale_limit_ticks: 9,
             overrun_fault_streak: 4,
             telemetry_capacity: 77,

@@ -1,6 +1,6 @@
 //! The control law: pure functions (`filter`, `estimator`, `pid`, `geometry`), the
 //! configuration they read (`config`), and one step of the loop (`step`) with its modes
-//! (`mode`) and faults (`fault`). Nothing here knows of clocks, threads or I/O.
+//! (`mode`) and faults (`fault`), and force trajectories (`trajectory`). Nothing here knows of clocks, threads or I/O.
 
 pub mod config;
 pub mod estimator;
@@ -10,8 +10,10 @@ pub mod geometry;
 pub mod mode;
 pub mod pid;
 pub mod step;
+pub mod trajectory;
 
 pub use config::ControllerConfig;
 pub use fault::Fault;
 pub use mode::Mode;
 pub use step::ControlStep;
+pub use trajectory::{Playback, Trajectory};

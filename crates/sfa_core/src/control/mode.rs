@@ -70,14 +70,19 @@ impl Mode {
         Ok(Mode::Flow { flow_ml_s })
     }
 
-    /// A force setpoint, checked for shape and finiteness.
+    /// A force setpoint, checked for shape, finiteness and the force limit.
     pub fn force(force_n: &[f64], cfg: &ControllerConfig) -> Result<Mode, ConfigError> {
+        let limit = cfg.force_max_n;
         let full: [f64; MAX_CHANNELS] = checked(
             "force_n",
             force_n,
             cfg.m(),
             "value per Cartesian axis",
-            |_| Ok(()),
+            |f| {
+                (f.abs() <= limit)
+                    .then_some(())
+                    .ok_or_else(|| format!("must lie within +/- force_max_n = {limit} N"))
+            },
         )?;
         let mut force_n = [0.0; MAX_AXES];
         force_n.copy_from_slice(&full[..MAX_AXES]);

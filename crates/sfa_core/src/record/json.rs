@@ -198,6 +198,9 @@ pub fn encode_command(queued: &QueuedCommand, n: usize, m: usize, out: &mut Stri
             numbers(out, xs);
         }
         Command::ClearFault => out.push_str(r#","command":"clear_fault""#),
+        Command::Play { id } => {
+            let _ = write!(out, r#","command":"play","values":[{id}]"#);
+        }
         Command::Shutdown => out.push_str(r#","command":"stop""#),
         Command::InjectPanic => out.push_str(r#","command":"_inject_panic""#),
         Command::InjectStall { periods } => {

@@ -53,6 +53,8 @@ pub struct LoopHandle {
     /// The tap ring's consumer while no recording holds it, and the command copy while one
     /// does (`tap`).
     pub(super) tap: Arc<super::tap::TapHome>,
+    /// The play ring's producer and the trash ring's consumer (`play`).
+    pub(super) play: Mutex<super::play::PlayPorts>,
 }
 
 /// Lock a mutex of the handle. No code path panics while holding one, but a poisoned lock
@@ -91,6 +93,7 @@ impl LoopHandle {
         let (tel_tx, tel_rx) = rtrb::RingBuffer::new(ring_records * width);
         let (tap_tx, tap_rx) = rtrb::RingBuffer::new(super::tap::tap_records(cfg.rate_hz) * width);
         let shared = Arc::new(Shared::default());
+        let (play_ports, player) = super::play::ports();
         let worker = Worker {
             shared: shared.clone(),
             plant,
@@ -98,6 +101,7 @@ impl LoopHandle {
             commands: cmd_rx,
             ring: tel_tx,
             tap: tap_tx,
+            player,
             clock,
             realtime: realtime.clone(),
         };
@@ -131,6 +135,7 @@ impl LoopHandle {
                 ring: Mutex::new(Some(tap_rx)),
                 commands: Mutex::new(None),
             }),
+            play: Mutex::new(play_ports),
         };
         if clock == ClockKind::Realtime {
             let report = handle.wait_for_realtime_report()?;
@@ -481,6 +486,7 @@ impl LoopHandle {
             }
         }
         self.drain();
+        self.empty_trash();
     }
 }
 

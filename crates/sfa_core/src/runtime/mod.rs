@@ -83,6 +83,10 @@ pub enum Command {
         g_d: [f64; MAX_CHANNELS],
     },
     Sim(SimCommand),
+    /// Start the trajectory queued with this id in the play ring (`play`).
+    Play {
+        id: u64,
+    },
     ClearFault,
     Shutdown,
     /// Test hook: the loop thread panics at this tick boundary.
@@ -105,6 +109,7 @@ const KEEP_GOING_INTERVAL: Duration = Duration::from_millis(20);
 
 mod drain;
 mod handle;
+mod play;
 mod stats;
 mod tap;
 mod worker;

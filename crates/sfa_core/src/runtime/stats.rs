@@ -23,6 +23,10 @@ pub(super) struct Shared {
     pub(super) tap_active: AtomicBool,
     /// Records the tap ring had no room for (real-time clock; the virtual clock waits).
     pub(super) tap_dropped: AtomicU64,
+    /// A trajectory is being played (`play`).
+    pub(super) playing: AtomicBool,
+    /// One past the highest `Command::Play` id the loop has taken (or the handle gave up on).
+    pub(super) play_seen: AtomicU64,
     pub(super) commands: AtomicU64,
     pub(super) link_timeouts: AtomicU64,
     /// Virtual clock: the loop may run while `ticks < ticks_granted`.

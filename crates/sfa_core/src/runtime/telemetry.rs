@@ -9,6 +9,7 @@ pub mod flags {
     pub const FAULT: u32 = 1 << 3;
     pub const DEVICE: u32 = 1 << 4;
     pub const OVERRUN: u32 = 1 << 5;
+    pub const KNOT: u32 = 1 << 6;
 
     /// One bit of the `flags` field: its name (as Python spells the constant), bit and meaning.
     #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -19,7 +20,7 @@ pub mod flags {
     }
 
     /// Every flag in bit order: the one list (Python's `softforce.telemetry` reads it).
-    pub const ALL: [Flag; 6] = [
+    pub const ALL: [Flag; 7] = [
         Flag {
             name: "STALE",
             bit: STALE,
@@ -50,6 +51,11 @@ pub mod flags {
             bit: OVERRUN,
             meaning: "this tick started after its deadline had passed by a whole period \
                       (real-time clock)",
+        },
+        Flag {
+            name: "KNOT",
+            bit: KNOT,
+            meaning: "a knot of the trajectory being played was reached at this tick",
         },
     ];
 }

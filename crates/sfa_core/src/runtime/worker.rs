@@ -22,6 +22,8 @@ pub(super) struct Worker {
     pub(super) ring: rtrb::Producer<f64>,
     /// The recording tap (`tap`): pushed to only while `Shared::tap_active`.
     pub(super) tap: rtrb::Producer<f64>,
+    /// Trajectories: taken at `Command::Play`, played before each step (`play`).
+    pub(super) player: super::play::Player,
     pub(super) clock: ClockKind,
     pub(super) realtime: RealtimeOptions,
 }
@@ -113,9 +115,11 @@ impl Worker {
                     Command::InjectPanic => panic!("injected by a test (Command::InjectPanic)"),
                     Command::InjectStall { periods } => stall_periods = periods,
                     Command::ClearFault => {
+                        self.player.end(&self.shared);
                         self.step.clear_fault();
                         link_clock_from_ns = deadline_ns;
                     }
+                    Command::Play { id } => self.player.start(id, slot, &self.shared),
                     other => self.apply(other),
                 }
                 self.shared.commands.fetch_add(1, Ordering::Relaxed);
@@ -143,6 +147,8 @@ impl Worker {
                     self.step.latch(Fault::LinkLost);
                 }
             }
+            // A trajectory sets this tick's setpoint (or ends, on a fault latched above).
+            let knot_flag = self.player.tick(slot, &mut self.step, &self.shared);
             self.step.step(&sample, &mut record);
             self.plant.write(self.step.flow_cmd(), period_s);
             if stall_periods > 0 && self.clock == ClockKind::Realtime {
@@ -159,7 +165,9 @@ impl Worker {
             record[telemetry::TICK] = telemetry::int_slot(tick as i64);
             record[telemetry::LATENESS_NS] = telemetry::int_slot(lateness_ns as i64);
             record[telemetry::COMPUTE_NS] = telemetry::int_slot(compute_ns as i64);
-            let flags = telemetry::slot_int(record[telemetry::FLAGS]) | i64::from(overrun_flag);
+            let flags = telemetry::slot_int(record[telemetry::FLAGS])
+                | i64::from(overrun_flag)
+                | i64::from(knot_flag);
             record[telemetry::FLAGS] = telemetry::int_slot(flags);
             overrun_flag = 0;
             if !self.push(&record) || !self.push_tap(&record) {
@@ -231,8 +239,15 @@ impl Worker {
     pub(super) fn apply(&mut self, command: Command) {
         let n = self.step.config().n();
         match command {
-            Command::SetMode(mode) => self.step.set_mode(mode),
-            Command::HoldCurrent => self.step.hold_current(),
+            // A mode asked for ends the trajectory being played.
+            Command::SetMode(mode) => {
+                self.player.end(&self.shared);
+                self.step.set_mode(mode);
+            }
+            Command::HoldCurrent => {
+                self.player.end(&self.shared);
+                self.step.hold_current();
+            }
             Command::SetGains { g_p, g_i, g_d } => {
                 self.step.set_gains(&g_p[..n], &g_i[..n], &g_d[..n]);
             }
@@ -241,6 +256,7 @@ impl Worker {
             }
             // Handled in the tick itself.
             Command::ClearFault
+            | Command::Play { .. }
             | Command::Shutdown
             | Command::InjectPanic
             | Command::InjectStall { .. } => {}
