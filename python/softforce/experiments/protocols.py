@@ -11,6 +11,7 @@ import numpy as np
 from ..config import _config_error
 from ..controller import Controller
 from ..telemetry import last_seconds
+from ..trajectory import Trajectory
 from .paper import PAPER_SEE, TABLE_I_LEVELS_PCT, VOLUME_MAX_ML
 
 # z demand held during x and y steps (the paper does not say). At 10 N a -5 N lateral step asks
@@ -157,7 +158,9 @@ def step_response(
     hold_s: float = 6.0,
     window_s: float = 2.0,
 ) -> StepResult:
-    """One step of the paper's protocol on a running simulated controller."""
+    """One step of the paper's protocol on a running simulated controller: inflate and settle
+    with the tip free, clamp, then the force demand as a one-knot trajectory played by the loop
+    (``Controller.play``), held for ``hold_s``."""
     check_step_timing(settle_s=settle_s, hold_s=hold_s, window_s=window_s)
     sim = ctl.sim
     if sim is None:
@@ -169,7 +172,8 @@ def step_response(
     ctl.run_for(settle_s)
     sim.clamp()
     setpoint = np.asarray(list(setpoint_n), dtype=float)
-    ctl.set_force(setpoint)
+    # the demand is played by the loop: it lands on the tick after the clamp, flagged KNOT
+    ctl.play(Trajectory.steps([0.0], [setpoint]))
     ctl.run_for(hold_s)
     tel = ctl.telemetry()
     fault = ctl.fault
