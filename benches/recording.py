@@ -8,9 +8,9 @@ Python thread holding the GIL throughout.
 The simulated SEE on the real-time clock (``rate_hz=1000``) in force control against a clamp,
 recorded with ``Controller.record``. Meanwhile a second Python thread computes in pure Python
 without pause (it holds the GIL except for the interpreter's 5 ms switches), and the main thread
-drains ``telemetry()`` only every ``--drain-s`` seconds (default 30: longer than the
-2000-record ``telemetry_capacity`` lasts at 1 kHz, so ``telemetry()`` drops the oldest while
-the recorder, fed by the loop itself, must not).
+drains ``telemetry()`` only every ``--drain-s`` seconds (default 30 s; the default
+``telemetry_capacity`` of 65536 records lasts 65 s at 1 kHz, so ``--drain-s 120`` makes
+``telemetry()`` drop the oldest records, while the recorder, fed by the loop itself, must not).
 
 It prints: ticks run, skipped slots, records written and dropped by the recorder beside
 ``stats()["telemetry_dropped"]``, the file's size, the throughput (records/s and MB/s of
