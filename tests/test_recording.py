@@ -9,6 +9,7 @@ import json
 import shutil
 import signal
 import subprocess
+import sys
 import threading
 import time
 
@@ -169,6 +170,40 @@ def test_one_recording_at_a_time(tmp_path, sfa_cfg):
         with ctl.record(tmp_path / "a.mcap"):
             with pytest.raises(sf.ControllerError, match="already running"):
                 ctl.record(tmp_path / "b.mcap")
+
+
+KILLED = """
+import sys, softforce as sf
+with sf.Controller(sf.ControllerConfig.sfa_paper(), sf.SimPlant.sfa(seed=1), clock="realtime") as c:
+    c.record(sys.argv[1])
+    c.set_volume([2.0])
+    c.run_for(120)
+"""
+
+
+def test_a_killed_writer_leaves_a_file_readable_up_to_its_last_flush(tmp_path):
+    """SIGKILL: no summary, no footer, an unfinished chunk at the end; read() gives every tick
+    from the first up to the last flush (about every second)."""
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", KILLED, str(path)])
+    try:
+        deadline = time.monotonic() + 60.0  # bound: two flushes come after about 2 s
+        flushed = 0
+        while time.monotonic() < deadline and flushed < 2:
+            size = path.stat().st_size if path.exists() else 0
+            if size > 150_000:  # past the header and two seconds of 250 Hz records
+                flushed = 2
+            time.sleep(0.05)
+        assert flushed, "no data flushed within 60 s"
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+    tel, meta = recording.read(path)
+    assert meta["truncated"] and "softforce.recording_end" not in meta
+    assert len(tel) >= 250
+    np.testing.assert_array_equal(tel["tick"], np.arange(len(tel)))
+    proc = subprocess.run([SOFTFORCE, "replay", str(path)], capture_output=True, text=True)
+    assert proc.returncode == 0 and "not finished" in proc.stdout, proc.stderr
 
 
 # ------------------------------------------------------------------------------- the CLI

@@ -90,24 +90,38 @@ def read(path: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
     ``Controller.telemetry()`` (built from the layout the file records), one row per record in
     tick order; ``metadata`` maps each MCAP metadata record's name to its dict of strings, plus
     ``"modes"``, ``"faults"`` and ``"commands"``: lists of the ``/mode``, ``/fault`` and
-    ``/command`` messages as dicts (each with ``tick`` and ``t_s``). A file whose writer was
-    killed before it finished is read as far as it goes."""
-    from mcap.reader import make_reader
+    ``/command`` messages as dicts (each with ``tick`` and ``t_s``), and ``"truncated"``: True
+    for a file whose writer was killed before it finished, read as far as it goes (the
+    recorder flushes about every second, so that is to within about a second of the kill)."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Metadata
+    from mcap.stream_reader import StreamReader
 
     meta: dict[str, Any] = {}
     events: dict[str, list[dict[str, Any]]] = {"/mode": [], "/fault": [], "/command": []}
     records: list[dict[str, Any]] = []
+    topics: dict[int, str] = {}
+    truncated = False
+    # One linear pass over the records (in the file's order, which is the ticks' order), so a
+    # file whose writer was killed, without its summary and footer, reads up to where it ends.
     with open(path, "rb") as f:
-        reader = make_reader(f)
-        for _schema, channel, message in reader.iter_messages(log_time_order=False):
-            body = json.loads(message.data)
-            if channel.topic == "/telemetry":
-                records.append(body)
-            elif channel.topic in events:
-                events[channel.topic].append(body)
-        f.seek(0)
-        for m in make_reader(f).iter_metadata():
-            meta[m.name] = dict(m.metadata)
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, Message):
+                    topic = topics.get(record.channel_id)
+                    body = json.loads(record.data)
+                    if topic == "/telemetry":
+                        records.append(body)
+                    elif topic in events:
+                        events[topic].append(body)
+                elif isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Metadata):
+                    meta[record.name] = dict(record.metadata)
+        except (McapError, EOFError, ValueError) as e:
+            if not meta:
+                raise RecordingError(f"recording {path}: not an MCAP file ({e})") from None
+            truncated = True  # the unfinished chunk a killed writer left at the end
     layout = meta.get("softforce.recording")
     if layout is None:
         raise RecordingError(f"recording {path}: no softforce.recording metadata (not ours?)")
@@ -121,6 +135,7 @@ def read(path: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
         else:
             # None (JSON's stand-in for NaN) becomes NaN in a float array
             out[name] = np.asarray(column, dtype=np.float64).reshape(out[name].shape)
+    meta["truncated"] = truncated
     meta["modes"] = events["/mode"]
     meta["faults"] = events["/fault"]
     meta["commands"] = events["/command"]
@@ -138,6 +153,7 @@ def summary(tel: np.ndarray, meta: dict[str, Any]) -> dict[str, Any]:
         "rate_hz": float(rec.get("rate_hz", "nan")),
         "clock": rec.get("clock"),
         "finished": end is not None,
+        "truncated": bool(meta.get("truncated")),
         "dropped": int(end["dropped"]) if end else None,
         "version": meta.get("softforce", {}).get("version"),
     }

@@ -33,7 +33,11 @@ def replay(args: argparse.Namespace) -> int:
     if not s["records"]:
         print("no ticks recorded")
         return EXIT_OK
-    state = "finished" if s["finished"] else "not finished (the writer was killed)"
+    state = (
+        "finished"
+        if s["finished"]
+        else "not finished (the writer was killed: read up to its last flushed chunk)"
+    )
     print(
         f"{s['records']} ticks {s['first_tick']}..{s['last_tick']} "
         f"({s['ticks_missing']} missing), {s['duration_s']:.3f} s; file {state}"
