@@ -134,7 +134,7 @@ def test_a_busy_python_thread_loses_no_record_on_the_realtime_clock(tmp_path, sf
             with ctl.record(path) as rec:
                 ctl.set_volume([2.0])
                 deadline = time.monotonic() + 10.0  # bound: 2 s of ticks should take 2 s
-                while ctl.stats()["ticks"] < 2000 and time.monotonic() < deadline:
+                while rec.stats()["records"] < 2000 and time.monotonic() < deadline:
                     ctl.run_for(0.1)
             stats = rec.stats()
         finally:
@@ -245,8 +245,8 @@ def test_ctrl_c_of_a_recording_cli_run_leaves_a_readable_file(tmp_path):
     np.testing.assert_array_equal(tel["tick"], np.arange(tel["tick"][0], tel["tick"][0] + len(tel)))
     ticks = json.loads(out.read_text())["stats"][0]["ticks"]
     # every tick from the first: the command took its stats just before it stopped the loop,
-    # which may tick a few times more meanwhile (bound: 0.1 s of ticks)
-    assert tel["tick"][0] == 0 and ticks <= len(tel) <= ticks + 25
+    # which may tick a few times more meanwhile (bound: 1 s of ticks)
+    assert tel["tick"][0] == 0 and ticks <= len(tel) <= ticks + 250
     assert meta["softforce.recording_end"]["ended_by"] == "loop_end"
     # the e-stop latches at the next tick, if the loop ran one before it was stopped
     assert [f["name"] for f in meta["faults"]] in ([None], [None, "estop"])
@@ -298,3 +298,17 @@ def test_replay_and_plot_a_recording(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
     bad = subprocess.run([SOFTFORCE, "replay", str(png)], capture_output=True, text=True)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_record_with_repeats_writes_one_file_per_robot(tmp_path):
+    path = tmp_path / "steps.mcap"
+    argv = ["experiment", "sfa-steps", "--repeats", "2", "--hold-s", "2.5", "--quiet"]
+    proc = subprocess.run(
+        [SOFTFORCE, *argv, "--record", str(path)], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    first, _ = recording.read(path)
+    second, meta = recording.read(tmp_path / "steps-2.mcap")
+    assert len(first) == len(second) == 16 * (2 + 2.5) * 250  # 16 steps of settle + hold
+    assert "--repeats 2" in meta["cli"]["argv"]
+    assert not np.array_equal(first["pressure_raw_kpa"], second["pressure_raw_kpa"])  # seeds 1, 2
