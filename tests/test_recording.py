@@ -312,3 +312,37 @@ def test_record_with_repeats_writes_one_file_per_robot(tmp_path):
     assert len(first) == len(second) == 16 * (2 + 2.5) * 250  # 16 steps of settle + hold
     assert "--repeats 2" in meta["cli"]["argv"]
     assert not np.array_equal(first["pressure_raw_kpa"], second["pressure_raw_kpa"])  # seeds 1, 2
+
+
+def test_every_message_fits_its_channels_schema_and_fields_keep_their_units(tmp_path, see_cfg):
+    """What Foxglove and PlotJuggler read: JSON Schemas whose telemetry fields carry the units of
+    the core's one field table, and messages that validate against them."""
+    jsonschema = pytest.importorskip("jsonschema")  # in the [test] extra
+    from mcap.reader import make_reader
+
+    path = tmp_path / "schema.mcap"
+    with sf.Controller(see_cfg, sf.SimPlant.see(seed=1)) as ctl:
+        with ctl.record(path):
+            ctl.set_volume([3.0, 3.0, 3.0])
+            ctl.run_for(0.5)
+            ctl.sim.set_load([0.0, 0.0, 1.0])
+            ctl.set_gains(g_p=[1.0, 1.0, 1.0])
+            ctl.set_force([0.0, 0.0, 2.0])
+            ctl.run_for(0.5)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        schemas = {s.name: json.loads(s.data) for s in reader.get_summary().schemas.values()}
+        telemetry = schemas["softforce.Telemetry"]["properties"]
+        assert {name: p["unit"] for name, p in telemetry.items()} == T.UNITS
+        seen = set()
+        for schema, channel, message in reader.iter_messages():
+            jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+            seen.add(channel.topic)
+    assert seen == {"/telemetry", "/mode", "/fault", "/command"}
+    _, meta = recording.read(path)
+    assert [c["command"] for c in meta["commands"]] == [
+        "set_volume",
+        "sim",
+        "set_gains",
+        "set_force",
+    ]
