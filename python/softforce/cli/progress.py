@@ -76,6 +76,13 @@ class Progress:
         if units:
             self.bar.update(units)
 
+    def note(self, line: str) -> None:
+        """A line said even with --quiet (a result, not progress), above the bar if there is one."""
+        if self.bar is None:
+            print(line, flush=True)
+        else:
+            self.bar.write(line, file=sys.stdout)
+
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()

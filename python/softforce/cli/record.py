@@ -65,12 +65,13 @@ def start(ctl: Any, path: Path | None, args: Any) -> Any:
     return ctl.record(path, metadata=metadata(args))
 
 
-def report(rec: Any) -> None:
-    """Finish ``rec`` (if not yet) and say what it holds."""
+def report(rec: Any, say: Any = print) -> None:
+    """Finish ``rec`` (if not yet) and say what it holds (through ``say``: a progress bar's
+    ``note`` keeps the line above the bar)."""
     if rec is None:
         return
     stats = rec.stop()
-    print(
+    say(
         f"recorded {stats['records']} ticks and {stats['events']} events to {rec.path} "
         f"({stats['dropped']} dropped)"
     )

@@ -137,7 +137,7 @@ def run_steps(
                 except KeyboardInterrupt as stop:
                     steps, out.interrupted = [], stop
             out.stats.append(ctl.stats())
-        recording.report(rec)
+        recording.report(rec, getattr(progress, "note", print))
         for _axis, _demand, r in steps:
             r.seed = seed
         runs.append(steps)
