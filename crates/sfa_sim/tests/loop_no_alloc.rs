@@ -1,11 +1,12 @@
 //! The tick allocates nothing: a counting global allocator watches read -> step -> write of the
-//! real ControlStep on the simulated SEE, in every mode, after the buffers were built.
+//! real ControlStep on the simulated SEE, in every mode, after the buffers were built, and a
+//! trajectory's playback setting the setpoint of every tick as the loop does.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use sfa_core::control::{ControlStep, Mode};
+use sfa_core::control::{ControlStep, Mode, Playback, Trajectory};
 use sfa_core::plant::{Plant, Sample, SimCommand};
 use sfa_core::ControllerConfig;
 use sfa_sim::robot::SimPlant;
@@ -73,6 +74,27 @@ fn the_tick_allocates_nothing() {
     });
     step.hold_current();
     tick(&mut step, &mut plant, 250);
+    WATCHING.with(|w| w.set(false));
+
+    // A ramp, then steps, played tick by tick (built outside the watch, as the handle does).
+    let trajectory = Trajectory::new(
+        &[0.0, 1.0, 2.0, 3.0],
+        &[0.0, 0.0, 1.0, 1.0, 0.0, 6.0, 0.0, 0.0, 3.0, 0.0, 0.0, 0.0],
+        &[false, true, true, true],
+        &cfg,
+    )
+    .unwrap();
+    let mut playback = Playback::new(Box::new(trajectory), 2000);
+    WATCHING.with(|w| w.set(true));
+    for slot in 2000..2000 + 1000 {
+        let now = playback.advance(slot);
+        step.set_mode(Mode::Force {
+            force_n: now.force_n,
+        });
+        plant.read(&mut sample);
+        step.step(&sample, &mut record);
+        plant.write(step.flow_cmd(), period_s);
+    }
     WATCHING.with(|w| w.set(false));
 
     assert_eq!(
