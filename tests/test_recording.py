@@ -159,6 +159,9 @@ def test_an_unwritable_path_is_refused_naming_it(tmp_path, sfa_cfg):
         with pytest.raises(sf.ConfigError) as e:
             ctl.record(tmp_path)
         assert e.value.field == "path"
+        with pytest.raises(sf.ConfigError) as e:
+            ctl.record("/proc/softforce-test.mcap")  # no file can be created there, even by root
+        assert e.value.field == "path" and "writable folder" in e.value.rule
         # the refused calls took nothing: a recording still starts
         with ctl.record(tmp_path / "ok.mcap"):
             ctl.run_for(0.1)

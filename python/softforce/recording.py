@@ -18,11 +18,14 @@ NaN is written as null and read back as NaN), and the metadata with the events.
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .config import _config_error
 from .errors import RecordingError
 from .telemetry import FAULTS, MODES, dtype_for
 
@@ -66,20 +69,24 @@ class Recording:
 
 
 def check_writable(path: str | Path) -> Path:
-    """The path a recording can be created at: its folder exists and is writable, and it is
-    not a folder itself. Raises ``ConfigError`` naming ``path``."""
-    from .config import _config_error
-
+    """The path a recording can be created at: not a folder, in an existing folder where a
+    file can really be created (tried, not guessed from mode bits, which root passes), and
+    writable if it exists. Raises ``ConfigError`` naming ``path`` and the rule."""
     p = Path(path)
     folder = p.parent if str(p.parent) else Path(".")
     if p.is_dir():
         raise _config_error("path", f"must be a file, not the folder {str(p)!r}")
     if not folder.is_dir():
         raise _config_error("path", f"must be in an existing folder; {str(folder)!r} is not one")
-    import os
-
-    if not os.access(folder, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
-        raise _config_error("path", f"must be writable; {str(p)!r} is not")
+    try:
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".softforce-probe-"):
+            pass
+    except OSError as e:
+        raise _config_error(
+            "path", f"must be in a writable folder; {str(folder)!r} is not ({e.strerror})"
+        ) from None
+    if p.exists() and not os.access(p, os.W_OK):
+        raise _config_error("path", f"must be writable; {str(p)!r} exists and is not")
     return p
 
 

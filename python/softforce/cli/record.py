@@ -4,12 +4,12 @@ and reported when it ends."""
 
 from __future__ import annotations
 
-import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
+from ..errors import ConfigError
+from ..recording import check_writable
 from .checks import UsageError
 
 HELP = (
@@ -21,24 +21,13 @@ HELP = (
 
 
 def check(path: str | None) -> Path | None:
-    """The --record path, or None: its folder exists and a file can really be created in it
-    (tried, not guessed from the mode bits: root passes every access check)."""
+    """The --record path, or None: ``recording.check_writable``'s rule, said as the option."""
     if path is None:
         return None
-    p = Path(path)
-    if p.is_dir():
-        raise UsageError("--record", f"{path} is a directory; give a file name")
-    folder = p.parent if str(p.parent) else Path(".")
-    if not folder.is_dir():
-        raise UsageError("--record", f"folder {folder} does not exist")
     try:
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=".softforce-probe-"):
-            pass
-    except OSError as e:
-        raise UsageError("--record", f"folder {folder} is not writable ({e.strerror})") from None
-    if p.exists() and not os.access(p, os.W_OK):
-        raise UsageError("--record", f"{path} exists and is not writable")
-    return p
+        return check_writable(path)
+    except ConfigError as e:
+        raise UsageError("--record", e.rule) from None
 
 
 def path_of_run(base: Path | None, k: int) -> Path | None:
