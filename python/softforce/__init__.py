@@ -12,7 +12,7 @@ and control in parallel soft robots".
         tel = ctl.telemetry()
 """
 
-from . import calibration
+from . import calibration, recording
 from ._core import __version__
 from .config import ControllerConfig
 from .controller import Controller, SimEnvironment
@@ -20,6 +20,7 @@ from .errors import (
     ConfigError,
     ControllerError,
     RealtimeError,
+    RecordingError,
     SerialError,
     SoftforceError,
     StoppedError,
@@ -27,6 +28,7 @@ from .errors import (
 from .plant import SimPlant
 from .serial import Emulator, SerialPlant, list_ports
 from .signals import estop_on_signals
+from .trajectory import Trajectory
 
 __all__ = [
     "ConfigError",
@@ -35,14 +37,17 @@ __all__ = [
     "ControllerError",
     "Emulator",
     "RealtimeError",
+    "RecordingError",
     "SerialError",
     "SerialPlant",
     "SimEnvironment",
     "SimPlant",
     "SoftforceError",
     "StoppedError",
+    "Trajectory",
     "__version__",
     "calibration",
     "estop_on_signals",
     "list_ports",
+    "recording",
 ]

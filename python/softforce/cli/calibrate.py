@@ -12,14 +12,16 @@ from pathlib import Path
 
 from ..calibration import Calibration
 from ..calibration.procedures import calibrate as run_calibration
-from ..calibration.procedures import check_sweep_points
+from ..calibration.procedures import check_sweep_points, default_load_poses, default_loads
 from ..config import ControllerConfig
 from ..controller import Controller
 from ..errors import ControllerError, SerialError
 from ..plant import SimPlant
 from ..signals import estop_on_signals
 from . import checks, export
+from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
+from .progress import Progress
 
 MAX_CHANNELS = 12
 
@@ -28,6 +30,7 @@ def calibrate(args: argparse.Namespace) -> int:
     kind, port = checks.plant(args.plant, ports=True)
     out = checks.output_file("--out", args.out)
     json_path = checks.output_file("--json", args.json)
+    rec_path = recording.check(args.record)
     if port is not None:
         if not 1 <= args.channels <= MAX_CHANNELS:
             raise UsageError("--channels", f"must be 1..{MAX_CHANNELS}; got {args.channels}")
@@ -57,7 +60,13 @@ def calibrate(args: argparse.Namespace) -> int:
         clock = "realtime"
     print(f"softforce calibrate: {name}")
     wall_start = time.perf_counter()
-    with Controller(cfg, plant, clock=clock) as ctl:
+    # one unit per item line: the sweep's poses, two flow runs per flow, the load steps at
+    # every pose, and the three fit lines
+    poses = len(default_load_poses(n, args.seed)) * len(default_loads(cfg.m))
+    total = args.points + 2 * 10 + poses + 3
+    say = Progress(total, unit="item", desc="calibrate", quiet=args.quiet)
+    with Controller(cfg, plant, clock=clock) as ctl, say:
+        rec = recording.start(ctl, rec_path, args)
         try:
             with estop_on_signals(ctl, sigterm_as_interrupt=True):
                 result = run_calibration(
@@ -65,7 +74,7 @@ def calibrate(args: argparse.Namespace) -> int:
                     plant=name,
                     sweep_points=args.points,
                     seed=args.seed,
-                    progress=None if args.quiet else print,
+                    progress=say,
                 )
         except KeyboardInterrupt as stop:
             print(
@@ -73,11 +82,16 @@ def calibrate(args: argparse.Namespace) -> int:
                 "the fits need all three stages (sweep, flow runs, load steps).",
                 file=sys.stderr,
             )
+            ctl.stop()
+            recording.report(rec)
             return getattr(stop, "exit_status", 130)
         except ControllerError as e:
             print(f"softforce calibrate: {e}", file=sys.stderr)
+            ctl.stop()
+            recording.report(rec)
             return EXIT_FAULTS
         stats = ctl.stats()
+    recording.report(rec)
     print()
     print(result.summary())
     saved = _save(result, out)

@@ -35,8 +35,10 @@ from ..experiments.tables import format_sensing, format_table_i
 from ..plant import SimPlant
 from ..signals import estop_on_signals
 from . import checks, export
+from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
-from .steps import PROTOCOLS, StepRuns, run_steps, step_protocol
+from .progress import Progress, fraction_lines
+from .steps import PROTOCOLS, StepRuns, run_steps, step_protocol, steps_per_run
 
 STEP_EXPERIMENTS = {"sfa-steps": "sfa", "see-steps": "see"}
 
@@ -50,8 +52,8 @@ def demo(args: argparse.Namespace) -> int:
     check_step_timing(hold_s=args.hold_s)
     cfg = _config(kind, args.calibration, args.estimator)
     clock = "realtime" if args.realtime else "virtual"
+    rec_path = outputs["record"]
     seeds = [args.seed + k for k in range(args.repeats)]
-    say = None if args.quiet else print
     print(
         f"softforce demo: simulated {kind.upper()}, {clock} clock, {_seeds_text(seeds)}, "
         f"{args.estimator} estimator"
@@ -61,9 +63,18 @@ def demo(args: argparse.Namespace) -> int:
         f"steady-state error = mean |true force - demand| over the last 2 s of each "
         f"{args.hold_s:g} s step"
     )
-    runs = run_steps(
-        kind, cfg, seeds, step_protocol("demo", kind, args.hold_s), clock=clock, progress=say
-    )
+    total = steps_per_run("demo", kind) * len(seeds)
+    with Progress(total, unit="step", desc="demo", quiet=args.quiet) as say:
+        runs = run_steps(
+            kind,
+            cfg,
+            seeds,
+            step_protocol("demo", kind, args.hold_s),
+            clock=clock,
+            progress=say,
+            record=rec_path,
+            args=args,
+        )
     label = "a calibrated config" if args.calibration else "the paper's config"
     print(f"\nSteps on the simulated {kind.upper()} with {label}:")
     return _finish_steps("demo", args, runs, cfg, outputs, f"softforce demo: {kind.upper()} steps")
@@ -90,7 +101,6 @@ def experiment(args: argparse.Namespace) -> int:
     elif args.name == "repeatability" and args.points is not None:
         check_count("--points", args.points, 16, "two visits per volume level, 8 levels")
     cfg = _config(kind, args.calibration, args.estimator)
-    say = None if args.quiet else print
     print(
         f"softforce experiment {args.name}: simulated {kind.upper()}, seed {args.seed}, "
         f"variation {args.variation:g}, {args.estimator} estimator"
@@ -98,23 +108,34 @@ def experiment(args: argparse.Namespace) -> int:
     if steps:
         seeds = [args.seed + k for k in range(args.repeats)]
         print(f"protocol: {PROTOCOLS[args.name]} {_seeds_text(seeds)}.")
-        runs = run_steps(
-            kind,
-            cfg,
-            seeds,
-            step_protocol(args.name, kind, args.hold_s),
-            variation=args.variation,
-            progress=say,
-        )
+        total = steps_per_run(args.name, kind) * len(seeds)
+        with Progress(total, unit="step", desc=args.name, quiet=args.quiet) as say:
+            runs = run_steps(
+                kind,
+                cfg,
+                seeds,
+                step_protocol(args.name, kind, args.hold_s),
+                variation=args.variation,
+                progress=say,
+                record=outputs["record"],
+                args=args,
+            )
         print()
         return _finish_steps(args.name, args, runs, cfg, outputs, f"{args.name}: step responses")
-    return _other_experiment(args, kind, cfg, outputs, say)
+    return _other_experiment(args, kind, cfg, outputs)
 
 
 def _other_experiment(
-    args: argparse.Namespace, kind: str, cfg: ControllerConfig, outputs: dict, say: Any
+    args: argparse.Namespace, kind: str, cfg: ControllerConfig, outputs: dict
 ) -> int:
     """repeatability, static and quasi-static: one run; Ctrl-C keeps the visits or poses done."""
+    if args.name == "static":
+        say = Progress(18, unit="load", desc="static", quiet=args.quiet)  # 6 inflations x 3
+    else:
+        # "k/N visits" or "k/N poses" lines, about ten; the bar's total is N
+        total = args.points or (500 if args.name == "repeatability" else 100)
+        unit = "visit" if args.name == "repeatability" else "pose"
+        say = Progress(total, unit=unit, desc=args.name, quiet=args.quiet, count=fraction_lines())
     kw: dict[str, Any] = {"progress": say}
     if args.name == "repeatability":
         fn, fmt, plot = repeatability, format_table_i, plots.plot_repeatability
@@ -131,13 +152,15 @@ def _other_experiment(
     interrupted = None
     start = time.perf_counter()
     plant = SimPlant(kind, seed=args.seed, variation=args.variation)
-    with Controller(cfg, plant) as ctl:
+    with Controller(cfg, plant) as ctl, say:
+        rec = recording.start(ctl, outputs["record"], args)
         with estop_on_signals(ctl, sigterm_as_interrupt=True):
             try:
                 data = fn(ctl, **kw)
             except Interrupted as stop:
                 data, interrupted = stop.partial, stop
         stats, fault = ctl.stats(), ctl.fault
+    recording.report(rec)
     print()
     print(fmt(data))
     print(f"\n{stats['elapsed_s']:.0f} s simulated in {time.perf_counter() - start:.2f} s wall")
@@ -209,6 +232,7 @@ def _outputs(args: argparse.Namespace, *, steps: bool) -> dict[str, Path | None]
         "json": checks.output_file("--json", args.json),
         "plot": checks.plot_file("--plot", args.plot),
         "csv": checks.output_dir("--csv", getattr(args, "csv", None)) if steps else None,
+        "record": recording.check(args.record),
     }
 
 

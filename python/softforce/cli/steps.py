@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from ..config import ControllerConfig
@@ -17,6 +18,7 @@ from ..experiments.protocols import (
     StepCell,
     StepResult,
     flatten_steps,
+    see_steps,
     see_table,
     see_tables,
     sfa_table,
@@ -25,6 +27,7 @@ from ..experiments.protocols import (
 from ..experiments.tables import format_table_ii, format_tables_iii_v
 from ..plant import SimPlant
 from ..signals import estop_on_signals
+from . import record as recording
 
 Steps = list[tuple[str, float, StepResult]]
 
@@ -84,6 +87,15 @@ class StepRuns:
         }
 
 
+def steps_per_run(name: str, kind: str) -> int:
+    """How many steps ``step_protocol(name, kind, ...)`` runs on one robot (the bar's total)."""
+    if kind == "sfa":
+        return 16  # sfa_table: 4 inflations x 4 demands
+    if name == "demo":
+        return len(see_steps(60))
+    return sum(len(see_steps(pct)) for pct in (50, 60, 70, 80))
+
+
 def step_protocol(name: str, kind: str, hold_s: float) -> Callable[..., Any]:
     """The step protocol of a command, as a function of (controller, progress)."""
     if name == "demo" and kind == "see":
@@ -102,9 +114,12 @@ def run_steps(
     clock: str = "virtual",
     variation: float = 0.0,
     progress: Callable[[str], None] | None = print,
+    record: Path | None = None,
+    args: Any = None,
 ) -> StepRuns:
     """One run of ``protocol`` on a fresh simulated robot per seed; Ctrl-C or SIGTERM e-stops
-    the robot and ends the runs, keeping every step finished before it."""
+    the robot and ends the runs, keeping every step finished before it. ``record``: each
+    run's MCAP recording (``cli.record.path_of_run``), kept up to an interrupt too."""
     out = StepRuns(kind, [], list(seeds))
     runs: list[Steps] = []
     start = time.perf_counter()
@@ -113,6 +128,7 @@ def run_steps(
             progress(f"run {k + 1}/{len(seeds)}: seed {seed}")
         plant = SimPlant(kind, seed=seed, variation=variation)
         with Controller(cfg, plant, clock=clock) as ctl:
+            rec = recording.start(ctl, recording.path_of_run(record, k), args)
             with estop_on_signals(ctl, sigterm_as_interrupt=True):
                 try:
                     steps = flatten_steps(protocol(ctl, progress))
@@ -121,6 +137,7 @@ def run_steps(
                 except KeyboardInterrupt as stop:
                     steps, out.interrupted = [], stop
             out.stats.append(ctl.stats())
+        recording.report(rec, getattr(progress, "note", print))
         for _axis, _demand, r in steps:
             r.seed = seed
         runs.append(steps)

@@ -1,7 +1,7 @@
 //! The control law: pure functions (`filter`, `estimator`, `pid`, `geometry`), the
 //! configuration they read (`config`), and one step of the loop (`step`) with its modes
-//! (`mode`) and faults (`fault`), and its online re-calibration (`online`). Nothing here knows
-//! of clocks, threads or I/O.
+//! (`mode`) and faults (`fault`), force trajectories (`trajectory`) and its online
+//! re-calibration (`online`). Nothing here knows of clocks, threads or I/O.
 
 pub mod config;
 pub mod estimator;
@@ -12,8 +12,10 @@ pub mod mode;
 pub mod online;
 pub mod pid;
 pub mod step;
+pub mod trajectory;
 
 pub use config::ControllerConfig;
 pub use fault::Fault;
 pub use mode::Mode;
 pub use step::ControlStep;
+pub use trajectory::{Playback, Trajectory};

@@ -50,6 +50,11 @@ pub struct LoopHandle {
     pub(super) simulated: bool,
     pub(super) link: Option<Arc<dyn LinkControl>>,
     pub(super) has_link_stats: bool,
+    /// The tap ring's consumer while no recording holds it, and the command copy while one
+    /// does (`tap`).
+    pub(super) tap: Arc<super::tap::TapHome>,
+    /// The play ring's producer and the trash ring's consumer (`play`).
+    pub(super) play: Mutex<super::play::PlayPorts>,
 }
 
 /// Lock a mutex of the handle. No code path panics while holding one, but a poisoned lock
@@ -86,13 +91,17 @@ impl LoopHandle {
         };
         let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(COMMAND_QUEUE_CAPACITY);
         let (tel_tx, tel_rx) = rtrb::RingBuffer::new(ring_records * width);
+        let (tap_tx, tap_rx) = rtrb::RingBuffer::new(super::tap::tap_records(cfg.rate_hz) * width);
         let shared = Arc::new(Shared::default());
+        let (play_ports, player) = super::play::ports();
         let worker = Worker {
             shared: shared.clone(),
             plant,
             step: ControlStep::new(cfg.clone()),
             commands: cmd_rx,
             ring: tel_tx,
+            tap: tap_tx,
+            player,
             clock,
             realtime: realtime.clone(),
         };
@@ -122,6 +131,11 @@ impl LoopHandle {
             simulated,
             link,
             has_link_stats,
+            tap: Arc::new(super::tap::TapHome {
+                ring: Mutex::new(Some(tap_rx)),
+                commands: Mutex::new(None),
+            }),
+            play: Mutex::new(play_ports),
         };
         if clock == ClockKind::Realtime {
             let report = handle.wait_for_realtime_report()?;
@@ -193,6 +207,7 @@ impl LoopHandle {
                 capacity: COMMAND_QUEUE_CAPACITY,
             })?;
         self.loop_thread.unpark();
+        self.tap_command(command);
         Ok(())
     }
 
@@ -486,6 +501,7 @@ impl LoopHandle {
             }
         }
         self.drain();
+        self.empty_trash();
     }
 }
 

@@ -7,6 +7,7 @@
 //!                                          plant.read → supervise → ControlStep::step → plant.write
 //!   take_telemetry() ◄── pending ◄─ drain ◄── SPSC telemetry ring (full: drop and count)
 //!                    (real-time: thread "sfa-telemetry" drains; virtual: the waiting caller)
+//!   take_tap() ──► recorder thread ◄───────── SPSC tap ring, while a recording is attached
 //!   stats(), fault() ◄── atomics ─────── counters, histograms, the fault
 //! ```
 //!
@@ -84,6 +85,10 @@ pub enum Command {
     Sim(SimCommand),
     /// Whether the tip may be in contact (out of contact the online update may run).
     SetContact(bool),
+    /// Start the trajectory queued with this id in the play ring (`play`).
+    Play {
+        id: u64,
+    },
     ClearFault,
     Shutdown,
     /// Test hook: the loop thread panics at this tick boundary.
@@ -106,8 +111,11 @@ const KEEP_GOING_INTERVAL: Duration = Duration::from_millis(20);
 
 mod drain;
 mod handle;
+mod play;
 mod stats;
+mod tap;
 mod worker;
 
 pub use handle::{check_config, LoopHandle};
 pub use stats::Stats;
+pub use tap::{QueuedCommand, TapConsumer};
