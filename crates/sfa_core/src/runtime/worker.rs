@@ -268,11 +268,7 @@ impl Worker {
     /// time does not pass meanwhile). False only on shutdown while waiting.
     pub(super) fn push(&mut self, record: &[f64]) -> bool {
         loop {
-            if let Ok(mut chunk) = self.ring.write_chunk(record.len()) {
-                let (a, b) = chunk.as_mut_slices();
-                a.copy_from_slice(&record[..a.len()]);
-                b.copy_from_slice(&record[a.len()..]);
-                chunk.commit_all();
+            if try_write(&mut self.ring, record) {
                 return true;
             }
             match self.clock {
@@ -300,11 +296,7 @@ impl Worker {
             if !self.shared.tap_active.load(Ordering::Acquire) {
                 return true;
             }
-            if let Ok(mut chunk) = self.tap.write_chunk(record.len()) {
-                let (a, b) = chunk.as_mut_slices();
-                a.copy_from_slice(&record[..a.len()]);
-                b.copy_from_slice(&record[a.len()..]);
-                chunk.commit_all();
+            if try_write(&mut self.tap, record) {
                 return true;
             }
             match self.clock {
@@ -350,5 +342,20 @@ impl Worker {
             s.link_rtt_p99_us
                 .store(link.rtt_p99_us.to_bits(), Ordering::Relaxed);
         }
+    }
+}
+
+/// Write one whole record into a ring if it has room for all of it (a record is never split
+/// across a full ring); false when it has not.
+fn try_write(ring: &mut rtrb::Producer<f64>, record: &[f64]) -> bool {
+    match ring.write_chunk(record.len()) {
+        Ok(mut chunk) => {
+            let (a, b) = chunk.as_mut_slices();
+            a.copy_from_slice(&record[..a.len()]);
+            b.copy_from_slice(&record[a.len()..]);
+            chunk.commit_all();
+            true
+        }
+        Err(_) => false,
     }
 }
