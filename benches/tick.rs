@@ -4,8 +4,8 @@
 //!
 //! H is n x n (m = n axes) up to n = MAX_AXES = 6; for n = 12 it is 6 x 12 (six wrench axes,
 //! twelve pumps: redundant actuation). `tick_compute_compensated` is the same step with the
-//! compensated estimator (10-knot P(V) and a(V) tables per actuator, piecewise damping), beside
-//! the paper's in the same run.
+//! compensated estimator as calibrate leaves it (10-knot P(V) table and force-per-kPa table
+//! per actuator, hysteresis), beside the paper's in the same run.
 
 use std::hint::black_box;
 
@@ -37,6 +37,10 @@ fn compensated(n: usize) -> ControllerConfig {
     cfg.estimator = Estimator::Compensated;
     cfg.pv_residual_kpa = DMatrix::from_fn(n, 10, |i, k| (i + k) as f64 * 0.3 - 1.0);
     cfg.a_scale = DMatrix::from_fn(n, 10, |_, k| 0.6 + 0.05 * k as f64);
+    // as calibrate leaves it: each actuator's force per kPa over the knots, and hysteresis
+    let m = cfg.m();
+    cfg.ha_table = DMatrix::from_fn(m * n, 10, |row, k| 0.02 + 0.001 * (row + k) as f64);
+    cfg.hysteresis_kpa = DVector::from_element(1, 3.3);
     cfg.validate().expect("bench config is valid");
     cfg
 }
