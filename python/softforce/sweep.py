@@ -41,9 +41,10 @@ from .experiments.paper import (
     PAPER_TABLE_I_MEAN,
     PAPER_TABLE_II,
     PAPER_TABLE_II_MEAN,
+    paper_mean,
 )
 from .experiments.protocols import (
-    StepCell,
+    cells_mean,
     check_count,
     check_step_timing,
     flatten_steps,
@@ -86,7 +87,7 @@ def headlines(experiment: str) -> list[Headline]:
             overall = PAPER_TABLE_II_MEAN[0]
             groups = [(f"{p}pct", f"at {p} % inflation", PAPER_TABLE_II[p]) for p in INFLATIONS_PCT]
         else:
-            overall = _paper_mean(row for table in PAPER_SEE.values() for row in table.values())
+            overall = paper_mean(row for table in PAPER_SEE.values() for row in table.values())
             groups = [(axis, f"in {axis}", PAPER_SEE[axis]) for axis in "xyz"]
         return [
             Headline("mean_error_n", "step error, unfaulted steps", "N", STEP_ERROR, overall),
@@ -96,7 +97,7 @@ def headlines(experiment: str) -> list[Headline]:
                     f"step error {where}",
                     "N",
                     f"{STEP_ERROR} {where}",
-                    _paper_mean(rows.values() if experiment == "see-steps" else [rows]),
+                    paper_mean(rows.values() if experiment == "see-steps" else [rows]),
                 )
                 for key, where, rows in groups
             ),
@@ -303,13 +304,13 @@ def _measure(
             for c in cells
             for fault in c.faults
         ]
-        out["mean_error_n"] = _cells_mean(cells)
+        out["mean_error_n"] = cells_mean(cells)
         if experiment == "sfa-steps":
             for p in INFLATIONS_PCT:
-                out[f"mean_error_{p}pct_n"] = _cells_mean(c for c in cells if c.inflation_pct == p)
+                out[f"mean_error_{p}pct_n"] = cells_mean(c for c in cells if c.inflation_pct == p)
         else:
             for axis in "xyz":
-                out[f"mean_error_{axis}_n"] = _cells_mean(c for c in cells if c.axis == axis)
+                out[f"mean_error_{axis}_n"] = cells_mean(c for c in cells if c.axis == axis)
         return
     if experiment == "repeatability":
         rep = repeatability(ctl, seed=seed, **_given(visits=points))
@@ -332,12 +333,6 @@ def _measure(
         record["faults"].append(f"{experiment}: {ctl.fault}")
     else:
         out.update(measured)
-
-
-def _cells_mean(cells: Iterable[StepCell]) -> float | None:
-    """The mean error over the unfaulted steps of ``cells`` (one trial each); None if none."""
-    errors = [float(e) for c in cells for e in c.errors_n]
-    return float(np.mean(errors)) if errors else None
 
 
 def _given(**kw: Any) -> dict[str, Any]:
@@ -566,11 +561,6 @@ def format_summary(sweep: Sweep) -> str:
 def with_unit(text: str, unit: str) -> str:
     """``text (unit)``, or ``text`` alone for a count."""
     return f"{text} ({unit})" if unit else text
-
-
-def _paper_mean(rows: Iterable[dict[float, float]]) -> float:
-    """The paper's mean over every cell of the rows (demand -> error) of a step table."""
-    return float(np.mean([e for row in rows for e in row.values()]))
 
 
 def _unknown(experiment: str) -> ConfigError:

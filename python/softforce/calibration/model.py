@@ -35,8 +35,8 @@ class Calibration:
     slope_out: np.ndarray  # n
     deadband_ml_s: float
     # The compensated estimator's tables (``fit_compensation``): identity without them, so a
-    # file without a [compensation] section still applies (and compensated is then the paper's
-    # estimator with the piecewise damping).
+    # file without a [compensation] section still applies (and compensated then differs from
+    # the paper's estimator only where damping_law = "piecewise").
     comp_knot0_ml: float = 0.5
     comp_knot_step_ml: float = 0.5
     pv_residual_kpa: Any = None  # n x knots (kPa)

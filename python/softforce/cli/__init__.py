@@ -13,6 +13,7 @@ import signal
 import sys
 
 from .. import __version__
+from ..config import CHOICES
 from ..errors import ConfigError
 from . import checks
 from .checks import EXIT_USAGE, Parser, UsageError
@@ -161,11 +162,11 @@ def _calibration(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--estimator",
-        choices=("paper", "compensated"),
+        choices=CHOICES["estimator"],
         default="paper",
         help="the force estimator the loop runs: the paper's linear law (default) or the "
-        "compensated one, whose P(V) and a(V) tables come from --calibration (without one "
-        "it is the paper's with the piecewise damping)",
+        "compensated one, whose P(V), force and hysteresis terms come from --calibration "
+        "(without one it is the paper's)",
     )
 
 
@@ -321,7 +322,7 @@ def _sweep(sub: argparse._SubParsersAction) -> None:
     )
     sweep.add_argument(
         "--estimator",
-        choices=("paper", "compensated"),
+        choices=CHOICES["estimator"],
         default="paper",
         help="the force estimator each robot's loop runs (compensated takes its tables from "
         "--calibrate)",

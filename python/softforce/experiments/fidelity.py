@@ -27,9 +27,11 @@ from .paper import (
     PAPER_STATIC_N,
     PAPER_TABLE_I_MEAN,
     PAPER_TABLE_II,
+    paper_mean,
 )
 from .protocols import (
     StepCell,
+    cells_mean,
     flatten_steps,
     quasi_static_sensing,
     repeatability,
@@ -73,15 +75,6 @@ def within_band(name: str, unit: str, ours: float | None, paper: float) -> Targe
     value = math.nan if ours is None else float(ours)
     ok = math.isfinite(value) and lo * paper <= value <= hi * paper
     return Target(name, unit, value, paper, f"within {lo:g}x..{hi:g}x of the paper", ok)
-
-
-def _cells_mean(cells: list[StepCell]) -> float | None:
-    errors = [float(e) for c in cells for e in c.errors_n]
-    return float(np.mean(errors)) if errors else None
-
-
-def _paper_row_mean(rows: dict[float, float]) -> float:
-    return float(np.mean(list(rows.values())))
 
 
 def _controller(kind: str, seed: int, variation: float, overrides: dict[str, Any]) -> Controller:
@@ -141,18 +134,16 @@ def measure(
         see_cells = step_cells([flatten_steps(see_tables(ctl))])
 
     for pct in INFLATIONS_PCT:
-        ours = _cells_mean([c for c in sfa_cells if c.inflation_pct == pct])
+        ours = cells_mean([c for c in sfa_cells if c.inflation_pct == pct])
         out.append(
-            within_band(
-                f"Table II mean at {pct} %", "N", ours, _paper_row_mean(PAPER_TABLE_II[pct])
-            )
+            within_band(f"Table II mean at {pct} %", "N", ours, paper_mean([PAPER_TABLE_II[pct]]))
         )
     for axis, table in (("x", "III"), ("y", "IV"), ("z", "V")):
         for pct in INFLATIONS_PCT:
             cells = [c for c in see_cells if c.axis == axis and c.inflation_pct == pct]
-            paper = _paper_row_mean(PAPER_SEE[axis][pct])
+            paper = paper_mean([PAPER_SEE[axis][pct]])
             out.append(
-                within_band(f"Table {table} {axis} mean at {pct} %", "N", _cells_mean(cells), paper)
+                within_band(f"Table {table} {axis} mean at {pct} %", "N", cells_mean(cells), paper)
             )
         out.append(_growth_target(axis, table, see_cells))
 
@@ -232,7 +223,7 @@ def _growth_target(axis: str, table: str, cells: list[StepCell]) -> Target:
     inflations, as a ratio beside the paper's ratio for the same axis."""
 
     def mean_at(demands: set[float]) -> float | None:
-        return _cells_mean([c for c in cells if c.axis == axis and abs(c.demand_n) in demands])
+        return cells_mean([c for c in cells if c.axis == axis and abs(c.demand_n) in demands])
 
     paper_rows = PAPER_SEE[axis]
     big = max(abs(d) for d in paper_rows[60])

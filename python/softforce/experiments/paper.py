@@ -1,5 +1,7 @@
 """The paper's reference figures (Tables I-V, Sec. III-A/B) and the volume scale of its SFA."""
 
+from collections.abc import Iterable
+
 VOLUME_MAX_ML = 5.0  # 100 % inflation of the paper's SFA (*assumed*: 60 % = 3.0 ml)
 
 # Paper Table II: SFA steady-state error (N) by initial inflation (%) and demand (N).
@@ -48,3 +50,9 @@ PAPER_STATIC_N = {"all": (0.15, 0.18), 2.0: (0.18, 0.11), 6.0: (0.26, 0.36)}
 PAPER_QUASI_STATIC_N = {"all": (0.56, 0.66), 0.0: (0.39, 0.53), 6.0: (0.77, 0.94)}
 PAPER_TABLE_II_MEAN = (0.47, 0.24)
 TABLE_I_LEVELS_PCT = tuple(100.0 * k / 7 for k in range(8))
+
+
+def paper_mean(rows: Iterable[dict[float, float]]) -> float:
+    """The paper's mean over every cell of some rows (demand -> error) of a step table."""
+    cells = [e for row in rows for e in row.values()]
+    return sum(cells) / len(cells)

@@ -112,6 +112,12 @@ def step_cells(runs: list[list[tuple[str, float, StepResult]]]) -> list[StepCell
     return list(cells.values())
 
 
+def cells_mean(cells: Iterable[StepCell]) -> float | None:
+    """The mean error over the unfaulted trials of ``cells``; None if there are none."""
+    errors = [float(e) for c in cells for e in c.errors_n]
+    return float(np.mean(errors)) if errors else None
+
+
 def flatten_steps(result: object) -> list[tuple[str, float, StepResult]]:
     """(axis, demand, result) steps from what a step protocol returns or left behind: the
     list of ``sfa_table`` (every step in z), of ``see_table`` or the dict of ``see_tables``."""

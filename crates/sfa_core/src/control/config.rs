@@ -774,8 +774,8 @@ impl ControllerConfig {
             telemetry_capacity: 1 << 16,
             spin_us: 0,
             estimator: Estimator::Paper,
-            // Identity tables: the compensated estimator without a calibration of its own is the
-            // paper's with the piecewise damping.
+            // Identity tables, no hysteresis, the linear damping: the compensated estimator
+            // without a calibration of its own is the paper's.
             comp_knot0_ml: 0.5,
             comp_knot_step_ml: 0.5,
             pv_residual_kpa: DMatrix::zeros(1, 2),

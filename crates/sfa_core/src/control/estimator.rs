@@ -44,9 +44,21 @@ pub fn external_pressure(
     p0: &DVector<f64>,
     out: &mut DVector<f64>,
 ) {
+    pressure_beyond_linear_law(pressure_kpa, volume_ml, k_v, p0, out);
+    out.gemv(-1.0, d_v, flow_ml_s, 1.0);
+}
+
+/// P - K_V V - P_0 (the pressure the linear P-V law does not explain), written into `out`:
+/// the part both estimators share before they take the damping out.
+fn pressure_beyond_linear_law(
+    pressure_kpa: &DVector<f64>,
+    volume_ml: &DVector<f64>,
+    k_v: &DMatrix<f64>,
+    p0: &DVector<f64>,
+    out: &mut DVector<f64>,
+) {
     out.copy_from(pressure_kpa);
     out.gemv(-1.0, k_v, volume_ml, 1.0);
-    out.gemv(-1.0, d_v, flow_ml_s, 1.0);
     out.axpy(-1.0, p0, 1.0);
 }
 
@@ -100,9 +112,7 @@ pub fn external_pressure_compensated(
     play_ml: &DVector<f64>,
     out: &mut DVector<f64>,
 ) {
-    out.copy_from(pressure_kpa);
-    out.gemv(-1.0, &cfg.k_v, volume_ml, 1.0);
-    out.axpy(-1.0, &cfg.p0, 1.0);
+    pressure_beyond_linear_law(pressure_kpa, volume_ml, &cfg.k_v, &cfg.p0, out);
     if cfg.damping_law == DampingLaw::Linear {
         out.gemv(-1.0, &cfg.d_v, flow_ml_s, 1.0);
     }

@@ -210,18 +210,7 @@ impl ControlStep {
         } else {
             self.stale_streak = 0;
             self.filter_and_differentiate(sample);
-            let settled = self
-                .flow
-                .iter()
-                .all(|q| q.abs() < self.cfg.online_flow_max_ml_s);
-            if self.cfg.online_update == OnlineUpdate::Rls
-                && !self.in_contact
-                && self.fault.is_none()
-                && settled
-            {
-                self.online
-                    .update(&mut self.cfg, &self.pressure, &self.volume, &self.flow);
-            }
+            self.update_online();
         }
         if sample.device_flags != 0 {
             tick_flags |= flags::DEVICE;
@@ -286,6 +275,19 @@ impl ControlStep {
             tick_flags |= flags::FAULT;
         }
         self.write_record(sample, tick_flags, record);
+    }
+
+    /// The online re-calibration's step on a new sample: only when it is on, the tip is
+    /// declared free, no fault is latched and every flow is settled (no damping to explain).
+    fn update_online(&mut self) {
+        if self.cfg.online_update != OnlineUpdate::Rls || self.in_contact || self.fault.is_some() {
+            return;
+        }
+        let limit = self.cfg.online_flow_max_ml_s;
+        if self.flow.iter().all(|q| q.abs() < limit) {
+            self.online
+                .update(&mut self.cfg, &self.pressure, &self.volume, &self.flow);
+        }
     }
 
     /// EMA on pressure; flow through the same EMA, from the pump's measured flow where the
