@@ -18,6 +18,7 @@ FAULT = FLAGS["FAULT"]
 DEVICE = FLAGS["DEVICE"]
 OVERRUN = FLAGS["OVERRUN"]
 KNOT = FLAGS["KNOT"]
+ONLINE = FLAGS["ONLINE"]
 
 # Codes of the `mode` field.
 MODES: dict[int, str] = dict(_core.MODES)

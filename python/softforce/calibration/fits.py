@@ -683,3 +683,210 @@ def _fit_force_table(
     rms = float(np.sqrt(np.mean((f_ref - fitted) ** 2)))
     rms_fixed = float(np.sqrt(np.mean((f_ref - fixed) ** 2)))
     return table, rms, rms_fixed
+
+
+@dataclass
+class ClampedPushes:
+    """Telemetry of free holds and volume pushes against a clamp (``procedures.clamped_pushes``):
+    every tick, from the free approach to each pose on, so a play operator or a relaxation
+    observer replayed over it starts from the state the history left."""
+
+    t_s: np.ndarray  # ticks
+    volume_ml: np.ndarray  # ticks x n
+    pressure_kpa: np.ndarray  # ticks x n, filtered (what the loop's estimator uses)
+    flow_ml_s: np.ndarray  # ticks x n
+    force_ref_n: np.ndarray  # ticks x m: the reference sensor
+    settled: np.ndarray  # ticks: True for the samples each clamped hold averages
+    clamp: np.ndarray  # ticks: which clamping (0, 1, ...) each tick belongs to; -1 free
+
+
+@dataclass
+class PlayComplianceFit:
+    """What the hysteresis's play operator follows, V - c P (``hysteresis_compliance_ml_kpa``):
+    c is the candidate whose replay of the compensated estimator over the clamped pushes is
+    closest to the reference force. ``clamped_ml_kpa`` is the compliance the pushes measure
+    (volume per pressure with the tip held), the scale of the candidates."""
+
+    compliance_ml_kpa: float
+    clamped_ml_kpa: float
+    candidates_ml_kpa: np.ndarray
+    rms_n: np.ndarray  # per candidate, over the settled samples
+
+
+@dataclass
+class RelaxationFit:
+    """The stress-relaxation observer (``relaxation_kpa_per_ml``, ``relaxation_tau_s``): for
+    each candidate time constant, the pressure per ml of unrelaxed extension by least squares
+    of the replayed estimate's error against the reference over the quiet samples (every flow
+    below 0.05 ml/s); the time constant with the smallest residual wins."""
+
+    kpa_per_ml: float
+    tau_s: float
+    se_kpa_per_ml: float
+    candidates_tau_s: np.ndarray
+    rms_n: np.ndarray  # per candidate time constant
+    rms_off_n: float  # the same samples with the observer off
+
+
+def _replay(
+    cfg: Any,
+    t_s: np.ndarray,
+    volume_ml: np.ndarray,
+    pressure_kpa: np.ndarray,
+    flow_ml_s: np.ndarray,
+    compliance_ml_kpa: float,
+    tau_s: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The compensated estimator (``control::estimator``, linear damping) replayed over
+    telemetry with ``cfg``'s tables, in three parts: ticks x n P_ext without the relaxation
+    term, ticks x n the unrelaxed extension (ml; the term is that times
+    ``relaxation_kpa_per_ml``), and ticks x m x n the force per kPa of each actuator's P_ext.
+    The play operator and the relaxation observer follow V - ``compliance_ml_kpa`` P from the
+    first tick's state, as the loop's do from its first sample."""
+    vol = np.asarray(volume_ml, dtype=float)
+    pres = np.asarray(pressure_kpa, dtype=float)
+    n = vol.shape[1]
+    k_v, d_v = np.asarray(cfg.k_v, dtype=float), np.asarray(cfg.d_v, dtype=float)
+    p0 = np.asarray(cfg.p0, dtype=float)
+    pv = np.asarray(cfg.pv_residual_kpa, dtype=float)
+    hyst = np.broadcast_to(np.asarray(cfg.hysteresis_kpa, dtype=float), (n,))
+    knot0, step = float(cfg.comp_knot0_ml), float(cfg.comp_knot_step_ml)
+    p_ext = pres - vol @ k_v.T - np.asarray(flow_ml_s, dtype=float) @ d_v.T - p0
+    for i in range(n):
+        row = pv[i if pv.shape[0] > 1 else 0]
+        p_ext[:, i] -= hat_basis(vol[:, i], knot0, step, row.size) @ row
+    width = float(cfg.hysteresis_width_ml)
+    inputs = vol - compliance_ml_kpa * pres
+    keep = np.exp(-np.diff(np.asarray(t_s, dtype=float), prepend=t_s[0]) / tau_s)
+    memory, relaxed = inputs[0].copy(), inputs[0].copy()
+    turn = np.empty_like(inputs)
+    unrelaxed = np.empty_like(inputs)
+    for t, x in enumerate(inputs):
+        memory = np.clip(memory, x - width, x + width)
+        relaxed = x + (relaxed - x) * keep[t]
+        turn[t] = (x - memory) / width
+        unrelaxed[t] = x - relaxed
+    p_ext -= hyst * turn
+    m = len(cfg.h)
+    gain = np.zeros((len(vol), m, n))  # force per kPa of each actuator's P_ext
+    table = np.asarray(cfg.ha_table, dtype=float)
+    if table.size:
+        for i in range(n):
+            basis = hat_basis(vol[:, i], knot0, step, table.shape[1])
+            for r in range(m):
+                gain[:, r, i] = basis @ table[i * m + r]
+    else:
+        scale = np.asarray(cfg.a_scale, dtype=float)
+        h = np.asarray(cfg.h, dtype=float)
+        for i in range(n):
+            row = scale[min(i, len(scale) - 1)]
+            s_i = float(cfg.a) * (hat_basis(vol[:, i], knot0, step, row.size) @ row)
+            gain[:, :, i] = s_i[:, None] * h[:, i][None, :]
+    return p_ext, unrelaxed, gain
+
+
+def compensated_force(
+    cfg: Any,
+    t_s: np.ndarray,
+    volume_ml: np.ndarray,
+    pressure_kpa: np.ndarray,
+    flow_ml_s: np.ndarray,
+) -> np.ndarray:
+    """ticks x m: the compensated estimator with ``cfg``'s tables, play operator and
+    relaxation observer, replayed over telemetry. A calibration tool: the loop itself runs the
+    Rust one, and a test holds the two equal."""
+    n = np.asarray(volume_ml).shape[1]
+    p_ext, unrelaxed, gain = _replay(
+        cfg,
+        t_s,
+        volume_ml,
+        pressure_kpa,
+        flow_ml_s,
+        float(np.asarray(cfg.hysteresis_compliance_ml_kpa, dtype=float).ravel()[0]),
+        float(cfg.relaxation_tau_s),
+    )
+    rho = np.broadcast_to(np.asarray(cfg.relaxation_kpa_per_ml, dtype=float), (n,))
+    return np.einsum("tri,ti->tr", gain, p_ext - rho * unrelaxed)
+
+
+PLAY_FRACTIONS = tuple(np.linspace(0.0, 1.2, 13))  # candidates, relative to the clamped compliance
+
+
+def fit_play_compliance(
+    pushes: ClampedPushes, cfg: Any, fractions: Any = PLAY_FRACTIONS
+) -> PlayComplianceFit:
+    """c for the play operator: the measured clamped compliance times each of ``fractions``,
+    the one whose replayed estimate (``cfg``'s relaxation observer included) is closest (rms
+    over the settled samples) to the reference. With the tip held, the pumped volume only
+    swells the chamber and the line, so V - c P with c that compliance stays put, as the body's
+    strain (where the hysteresis lives) does; the fit, not that argument, decides, because the
+    fixture and the air give a little."""
+    settled = np.asarray(pushes.settled, dtype=bool)
+    if settled.sum() < 2:
+        raise _config_error("settled", "the clamped pushes have fewer than 2 settled samples")
+    # the compliance within each clamping: its own means taken out, so the poses' different
+    # free pressures do not count as compliance
+    dv, dp = [], []
+    for k in np.unique(pushes.clamp[settled]):
+        rows = settled & (pushes.clamp == k)
+        dv.append(pushes.volume_ml[rows] - pushes.volume_ml[rows].mean(axis=0))
+        dp.append(pushes.pressure_kpa[rows] - pushes.pressure_kpa[rows].mean(axis=0))
+    dv, dp = np.vstack(dv), np.vstack(dp)
+    if not np.any(dp):
+        raise _config_error("pressure_kpa", "the clamped pushes did not change the pressure")
+    clamped = float(np.sum(dv * dp) / np.sum(dp * dp))
+    candidates = np.asarray(fractions, dtype=float) * max(clamped, 0.0)
+    rms = []
+    for c in candidates:
+        trial = cfg.copy()
+        trial.hysteresis_compliance_ml_kpa = [float(c)]
+        estimate = compensated_force(
+            trial, pushes.t_s, pushes.volume_ml, pushes.pressure_kpa, pushes.flow_ml_s
+        )
+        rms.append(_rms(estimate[settled] - pushes.force_ref_n[settled]))
+    rms = np.array(rms)
+    return PlayComplianceFit(
+        compliance_ml_kpa=float(candidates[int(np.argmin(rms))]),
+        clamped_ml_kpa=clamped,
+        candidates_ml_kpa=candidates,
+        rms_n=rms,
+    )
+
+
+def fit_relaxation(
+    pushes: ClampedPushes, cfg: Any, taus_s: Any = (5.0, 10.0, 20.0, 40.0, 80.0)
+) -> RelaxationFit:
+    """The relaxation observer from the free holds after each volume change and the pushes
+    against a clamp (``RelaxationFit``); one pressure per ml for every actuator (the poses
+    move them together, so one each would not be identified), clipped at 0."""
+    quiet = np.all(np.abs(pushes.flow_ml_s) < 0.05, axis=1)
+    if quiet.sum() < 10:
+        raise _config_error("flow_ml_s", "the holds have fewer than 10 quiet samples")
+    c = float(np.asarray(cfg.hysteresis_compliance_ml_kpa, dtype=float).ravel()[0])
+    error_off = None
+    fits = []
+    for tau in taus_s:
+        p_ext, unrelaxed, gain = _replay(
+            cfg, pushes.t_s, pushes.volume_ml, pushes.pressure_kpa, pushes.flow_ml_s, c, tau
+        )
+        force = np.einsum("tri,ti->tr", gain, p_ext)
+        miss = (force - pushes.force_ref_n)[quiet].ravel()  # what the observer must take out
+        x = np.einsum("tri,ti->tr", gain, unrelaxed)[quiet].ravel()
+        if error_off is None:
+            error_off = _rms(miss)
+        if not np.any(x):
+            raise _config_error("volume_ml", "the holds did not change the extension")
+        rho = max(float(np.dot(x, miss) / np.dot(x, x)), 0.0)
+        resid = miss - rho * x
+        se = float(np.sqrt(np.dot(resid, resid) / max(resid.size - 1, 1) / np.dot(x, x)))
+        fits.append((rho, _rms(resid), se))
+    rms = np.array([f[1] for f in fits])
+    best = int(np.argmin(rms))
+    return RelaxationFit(
+        kpa_per_ml=fits[best][0],
+        tau_s=float(taus_s[best]),
+        se_kpa_per_ml=fits[best][2],
+        candidates_tau_s=np.asarray(taus_s, dtype=float),
+        rms_n=rms,
+        rms_off_n=float(error_off),
+    )

@@ -43,6 +43,9 @@ class Calibration:
     a_scale: Any = None  # n x knots
     ha_table: Any = None  # m n x knots (N/kPa), or 0 rows: not used
     hysteresis_kpa: Any = None  # n (kPa): half the gap between inflating and deflating
+    hysteresis_compliance_ml_kpa: float = 0.0  # c: the play operator follows V - c P
+    relaxation_kpa_per_ml: float = 0.0  # the relaxation observer (0: off) ...
+    relaxation_tau_s: float = 20.0  # ... and its time constant
     metadata: dict[str, Any] = field(default_factory=dict)
     fits: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -58,6 +61,9 @@ class Calibration:
         self.deadband_ml_s = float(self.deadband_ml_s)
         self.comp_knot0_ml = float(self.comp_knot0_ml)
         self.comp_knot_step_ml = float(self.comp_knot_step_ml)
+        self.hysteresis_compliance_ml_kpa = float(self.hysteresis_compliance_ml_kpa)
+        self.relaxation_kpa_per_ml = float(self.relaxation_kpa_per_ml)
+        self.relaxation_tau_s = float(self.relaxation_tau_s)
         if self.pv_residual_kpa is None:
             self.pv_residual_kpa = np.zeros((n, 2))
         if self.a_scale is None:
@@ -109,6 +115,9 @@ class Calibration:
         out.pv_residual_kpa, out.a_scale = self.pv_residual_kpa.tolist(), self.a_scale.tolist()
         out.ha_table = self.ha_table.tolist()
         out.hysteresis_kpa = self.hysteresis_kpa.tolist()
+        out.hysteresis_compliance_ml_kpa = [self.hysteresis_compliance_ml_kpa]
+        out.relaxation_kpa_per_ml = [self.relaxation_kpa_per_ml]
+        out.relaxation_tau_s = self.relaxation_tau_s
         return out.validate()
 
     def to_dict(self) -> dict[str, Any]:
@@ -130,6 +139,9 @@ class Calibration:
                 "a_scale": self.a_scale.tolist(),
                 "ha_table": self.ha_table.tolist(),
                 "hysteresis_kpa": self.hysteresis_kpa.tolist(),
+                "hysteresis_compliance_ml_kpa": self.hysteresis_compliance_ml_kpa,
+                "relaxation_kpa_per_ml": self.relaxation_kpa_per_ml,
+                "relaxation_tau_s": self.relaxation_tau_s,
             },
             "metadata": dict(self.metadata),
         }
@@ -221,6 +233,9 @@ def _compensation_from(section: dict[str, Any] | None) -> dict[str, Any]:
         "a_scale": section["a_scale"],
         "ha_table": section.get("ha_table"),
         "hysteresis_kpa": section.get("hysteresis_kpa"),
+        "hysteresis_compliance_ml_kpa": section.get("hysteresis_compliance_ml_kpa", 0.0),
+        "relaxation_kpa_per_ml": section.get("relaxation_kpa_per_ml", 0.0),
+        "relaxation_tau_s": section.get("relaxation_tau_s", 20.0),
     }
 
 

@@ -20,12 +20,15 @@ from .fits import (
     COMP_KNOT_STEP_ML,
     COMP_KNOTS,
     CONDITION_WARN,
+    ClampedPushes,
     CompensationFit,
     FlowRun,
     LoadSteps,
     fit_compensation,
     fit_damping,
     fit_force,
+    fit_play_compliance,
+    fit_relaxation,
     fit_stiffness,
 )
 from .model import Calibration
@@ -171,6 +174,7 @@ def load_steps(
     approach_ml: float = 0.1,
     approach_s: float = 1.0,
     pressure_margin: float = 0.85,
+    both_sides: bool = False,
     prompt: Callable[[str], Any] | None = None,
     progress: Progress = None,
 ) -> LoadSteps:
@@ -187,6 +191,13 @@ def load_steps(
     remove each load, and the reference is the load as given. A load whose predicted pressure
     (unloaded pressure + H^+ f / a) would pass ``pressure_margin`` of ``pressure_max_kpa`` or
     go below zero is skipped and counted.
+
+    With ``both_sides``, each pressure (unloaded, then loaded) is the mean of two holds, one
+    after coming back to the pose from ``approach_ml`` below and one from above: the
+    hysteresis and the friction of the pulley a hung weight's cable runs over (which, the
+    way the tip last moved, lets the actuator feel a little less or a little more than the
+    weight) then cancel to first order instead of biasing every step the same way. Twice the
+    holds, no more prompts.
     """
     cfg = ctl.config
     n, m = cfg.n, cfg.m
@@ -207,11 +218,16 @@ def load_steps(
             beyond = np.clip(
                 pose + np.sign(push_kpa) * approach_ml, cfg.volume_min_ml, cfg.volume_max_ml
             )
-            ctl.set_volume(beyond)
-            _run(ctl, approach_s)
-            ctl.set_volume(pose)
-            _run(ctl, settle_s)
-            p_unloaded = _tail(ctl.telemetry(), average_s)["pressure_kpa"].mean(axis=0)
+            if both_sides:
+                p_unloaded = _both_sides(ctl, pose, approach_ml, approach_s, settle_s, average_s)[
+                    "pressure_kpa"
+                ].mean(axis=0)
+            else:
+                ctl.set_volume(beyond)
+                _run(ctl, approach_s)
+                ctl.set_volume(pose)
+                _run(ctl, settle_s)
+                p_unloaded = _tail(ctl.telemetry(), average_s)["pressure_kpa"].mean(axis=0)
             peak = p_unloaded + push_kpa
             if np.max(peak) > limit or np.min(peak) < 0.0:
                 skipped += 1
@@ -222,7 +238,10 @@ def load_steps(
             else:
                 ask(f"hang {_fmt(load)} N on the tip, then press Enter")
             _run(ctl, settle_s)
-            tail = _tail(ctl.telemetry(), average_s)
+            if both_sides:
+                tail = _both_sides(ctl, pose, approach_ml, approach_s, settle_s, average_s)
+            else:
+                tail = _tail(ctl.telemetry(), average_s)
             ref = tail["force_true_n"].mean(axis=0) if sim is not None else load
             rows["v"].append(tail["volume_ml"].mean(axis=0))
             rows["p0"].append(p_unloaded)
@@ -243,6 +262,102 @@ def load_steps(
         force_ref_n=np.array(rows["f"]),
         skipped=skipped,
     )
+
+
+def clamped_pushes(
+    ctl: Controller,
+    levels_ml: Sequence[float] = (2.0, 3.0, 4.0),
+    pushes_ml: Sequence[float] = (0.04, 0.08, 0.04, 0.0),
+    *,
+    approach_ml: float = 0.1,
+    settle_s: float = 20.0,
+    hold_s: float = 2.0,
+    average_s: float = 1.0,
+    prompt: Callable[[str], Any] | None = None,
+    progress: Progress = None,
+) -> ClampedPushes | None:
+    """Free holds and volume pushes with the tip held against the reference sensor: at each
+    level (every actuator), approach from above, hold free for ``settle_s`` (the relaxation
+    after the volume change shows there), clamp, then every actuator together and (for
+    n > 1) each alone pushed by ``pushes_ml`` in turn, ``hold_s`` each. On the simulator the
+    clamp is ``ctl.sim.clamp()``; on hardware ``prompt`` asks for the tip to be fixed to the
+    force sensor. Every tick is kept (the play operator replayed over it needs the history).
+    None, with a progress line, where the plant has no reference force sensor."""
+    cfg = ctl.config
+    n = cfg.n
+    _positive(hold_s, "hold_s")
+    _positive(average_s, "average_s")
+    sim = ctl.sim
+    ask = prompt or input
+    patterns = [np.ones(n)] + ([np.eye(n)[i] for i in range(n)] if n > 1 else [])
+    chunks: list[np.ndarray] = []
+    settled: list[np.ndarray] = []
+    clamp: list[np.ndarray] = []
+
+    def keep(clamping: int) -> None:
+        tel = ctl.telemetry()
+        chunks.append(tel)
+        mask = np.zeros(len(tel), dtype=bool)
+        if clamping >= 0:
+            mask[tel["t_s"] >= tel["t_s"][-1] - average_s] = True
+        settled.append(mask)
+        clamp.append(np.full(len(tel), clamping))
+
+    _free(ctl)
+    ctl.telemetry()
+    for k, level in enumerate(levels_ml):
+        pose = np.full(n, float(level))
+        ctl.set_volume(np.minimum(pose + approach_ml, cfg.volume_max_ml))
+        _run(ctl, 1.0)
+        ctl.set_volume(pose)
+        _run(ctl, settle_s)
+        keep(-1)
+        if sim is not None:
+            sim.clamp()
+        else:
+            ask("fix the tip to the force sensor where it is, then press Enter")
+        for pattern in patterns:
+            for push in pushes_ml:
+                ctl.set_volume(pose + push * pattern)
+                _run(ctl, hold_s)
+                keep(k)
+        if not np.isfinite(chunks[-1]["force_true_n"]).all():
+            _unload(ctl, sim, ask)
+            _say(progress, "  no reference force sensor: the play operator follows V (c = 0)")
+            return None
+        _say(progress, f"  clamped at {level:g} ml: {len(patterns) * len(pushes_ml)} pushes")
+        _unload(ctl, sim, ask)
+    tel = np.concatenate(chunks)
+    return ClampedPushes(
+        t_s=tel["t_s"],
+        volume_ml=tel["volume_ml"],
+        pressure_kpa=tel["pressure_kpa"],
+        flow_ml_s=tel["flow_ml_s"],
+        force_ref_n=tel["force_true_n"],
+        settled=np.concatenate(settled),
+        clamp=np.concatenate(clamp),
+    )
+
+
+def _both_sides(
+    ctl: Controller,
+    pose: np.ndarray,
+    approach_ml: float,
+    approach_s: float,
+    settle_s: float,
+    average_s: float,
+) -> np.ndarray:
+    """The last ``average_s`` of two holds at ``pose``, back to back: one reached from
+    ``approach_ml`` below, one from above."""
+    cfg = ctl.config
+    tails = []
+    for side in (-1.0, 1.0):
+        ctl.set_volume(np.clip(pose + side * approach_ml, cfg.volume_min_ml, cfg.volume_max_ml))
+        _run(ctl, approach_s)
+        ctl.set_volume(pose)
+        _run(ctl, settle_s)
+        tails.append(_tail(ctl.telemetry(), average_s))
+    return np.concatenate(tails)
 
 
 def default_load_poses(n: int, seed: int = 0) -> np.ndarray:
@@ -301,8 +416,13 @@ def calibrate(
     4. with ``compensation`` (the default), the compensated estimator's tables: a second sweep
        of ``compensation_points`` poses over 0.5..5 ml (``compensation_settle_s`` each) and
        load steps at 0.5, 4.5 and 5 ml
-       beside those of stage 3 -> ``fit_compensation``. Stages 1-3 are what the paper's
-       estimator uses, unchanged by it.
+       beside those of stage 3 -> ``fit_compensation``;
+    5. with ``compensation``, free holds and volume pushes against a clamp at 2, 3 and 4 ml
+       (``clamped_pushes``; on hardware the tip fixed to the force sensor), judged by the
+       reference sensor -> ``fit_play_compliance`` (what the hysteresis's play operator
+       follows) and ``fit_relaxation`` (the stress-relaxation observer); skipped, with c = 0
+       and the observer off, where the plant has no reference force sensor.
+    Stages 1-3 are what the paper's estimator uses, unchanged by 4 and 5.
 
     ``plant`` describes the robot for the metadata (e.g. "SimPlant.see(seed=1)").
     """
@@ -341,7 +461,7 @@ def calibrate(
         comp = _compensation(
             ctl,
             stiffness,
-            steps,
+            poses,
             force,
             loads,
             compensation_points,
@@ -389,7 +509,7 @@ def calibrate(
             compensation_ha_rms_n=comp.ha_rms_n,
             compensation_ha_rms_fixed_n=comp.ha_rms_fixed_n,
         )
-    return Calibration(
+    result = Calibration(
         k_v=stiffness.k_v,
         p0=stiffness.p0,
         d_v=damping.d_v,
@@ -423,6 +543,47 @@ def calibrate(
             "force": force,
         },
     )
+    if comp is not None:
+        _play_compliance(ctl, result, prompt, progress)
+    return result
+
+
+def _play_compliance(
+    ctl: Controller, result: Calibration, prompt: Callable[[str], Any] | None, progress: Progress
+) -> None:
+    """Stage 5 of ``calibrate``: what the hysteresis's play operator follows and the
+    stress-relaxation observer, from free holds and volume pushes against a clamp, judged by
+    the reference sensor: c first (``fit_play_compliance``, observer off), then the observer
+    (``fit_relaxation``), then c again with the observer on."""
+    _say(progress, "calibration: free holds and pushes against a clamp (hysteresis, relaxation)")
+    pushes = clamped_pushes(ctl, prompt=prompt, progress=progress)
+    if pushes is None:
+        return
+    first = fit_play_compliance(pushes, result.apply(ctl.config))
+    result.hysteresis_compliance_ml_kpa = first.compliance_ml_kpa
+    relaxation = fit_relaxation(pushes, result.apply(ctl.config))
+    result.relaxation_kpa_per_ml = relaxation.kpa_per_ml
+    result.relaxation_tau_s = relaxation.tau_s
+    play = fit_play_compliance(pushes, result.apply(ctl.config))
+    result.hysteresis_compliance_ml_kpa = play.compliance_ml_kpa
+    result.metadata["play_clamped_compliance_ml_kpa"] = play.clamped_ml_kpa
+    result.metadata["play_rms_n"] = [float(np.min(play.rms_n)), float(play.rms_n[0])]
+    result.metadata["relaxation_se_kpa_per_ml"] = relaxation.se_kpa_per_ml
+    result.metadata["relaxation_rms_n"] = [float(np.min(relaxation.rms_n)), relaxation.rms_off_n]
+    result.fits["play"] = play
+    result.fits["relaxation"] = relaxation
+    _say(
+        progress,
+        f"  clamped compliance {play.clamped_ml_kpa:.2e} ml/kPa; the play operator follows "
+        f"V - {play.compliance_ml_kpa:.2e} P (force rms {np.min(play.rms_n):.3f} N against "
+        f"{play.rms_n[0]:.3f} following V)",
+    )
+    _say(
+        progress,
+        f"  relaxation {relaxation.kpa_per_ml:.2f} +/- {relaxation.se_kpa_per_ml:.2f} kPa/ml, "
+        f"tau {relaxation.tau_s:g} s (force rms {np.min(relaxation.rms_n):.3f} N against "
+        f"{relaxation.rms_off_n:.3f} without)",
+    )
 
 
 def _warn_if_ill_conditioned(stage: str, what: str, condition: float, progress: Progress) -> None:
@@ -445,7 +606,7 @@ class CalibrationWarning(UserWarning):
 def _compensation(
     ctl: Controller,
     stiffness: Any,
-    steps: LoadSteps,
+    stage3_poses: Any,
     force: Any,
     loads: np.ndarray,
     points: int,
@@ -454,8 +615,10 @@ def _compensation(
     prompt: Callable[[str], Any] | None,
     progress: Progress,
 ) -> CompensationFit:
-    """Stage 4 of ``calibrate``: the sweep and extra load steps over the whole range, and the
-    compensated estimator's tables fitted from them and stage 3's steps."""
+    """Stage 4 of ``calibrate``: the sweep over the whole range, and load steps taken from
+    both sides (``load_steps(both_sides=True)``) at stage 3's poses and at 0.5, 4.5 and 5 ml;
+    the compensated estimator's tables are fitted from them. Stage 3's own steps, taken the
+    paper's way from one side, stay the paper estimator's."""
     n = ctl.config.n
     lo = max(COMP_KNOT0_ML, ctl.config.volume_min_ml)
     hi = min(COMP_KNOT0_ML + COMP_KNOT_STEP_ML * (COMP_KNOTS - 1), ctl.config.volume_max_ml)
@@ -469,16 +632,17 @@ def _compensation(
         progress=progress,
     )
     extra_levels = [v for v in (0.5, 4.5, 5.0) if lo <= v <= hi]
-    poses = np.repeat(np.asarray(extra_levels)[:, None], n, axis=1)
-    _say(progress, f"calibration: load steps at {_fmt(extra_levels)} ml")
-    extra = load_steps(ctl, poses, loads, prompt=prompt, progress=progress)
-    both = LoadSteps(
-        volume_ml=np.vstack([steps.volume_ml, extra.volume_ml]),
-        pressure_unloaded_kpa=np.vstack([steps.pressure_unloaded_kpa, extra.pressure_unloaded_kpa]),
-        pressure_loaded_kpa=np.vstack([steps.pressure_loaded_kpa, extra.pressure_loaded_kpa]),
-        force_ref_n=np.vstack([steps.force_ref_n, extra.force_ref_n]),
-        skipped=steps.skipped + extra.skipped,
+    poses = np.vstack(
+        [
+            _samples(stage3_poses, "load_volumes_ml", n),
+            np.repeat(np.asarray(extra_levels)[:, None], n, axis=1),
+        ]
     )
+    _say(
+        progress,
+        f"calibration: load steps from both sides at stage 3's poses and {_fmt(extra_levels)} ml",
+    )
+    both = load_steps(ctl, poses, loads, both_sides=True, prompt=prompt, progress=progress)
     comp = fit_compensation(
         sweep.volume_ml,
         sweep.pressure_kpa,

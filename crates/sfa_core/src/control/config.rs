@@ -80,6 +80,19 @@ pub struct ControllerConfig {
     /// volume last moved (measured from the sweep's approaches from below and above).
     pub hysteresis_kpa: DVector<f64>,
     pub hysteresis_width_ml: f64,
+    /// What the play operator follows: `V - c P` per actuator, with c this compliance (ml/kPa,
+    /// measured against a clamp: the volume the line and chamber take up without the tip
+    /// moving). It is the actuator's extension in volume units, so the hysteresis, which lives
+    /// in the body's strain, stays put while a clamp holds the tip and only the pressure grows.
+    /// 0 (the default): the volume itself.
+    pub hysteresis_compliance_ml_kpa: DVector<f64>,
+    /// The compensated estimator's stress-relaxation observer: per actuator, the pressure
+    /// (kPa per ml of extension) the body's unrelaxed stress adds, `rho (w - w_r)`, where
+    /// `w = V - c P` is the extension the play operator follows and `w_r` follows `w` with
+    /// time constant `relaxation_tau_s` (a Maxwell element). Identified from free holds
+    /// after volume changes and pushes against a clamp. 0 (the default): off.
+    pub relaxation_kpa_per_ml: DVector<f64>,
+    pub relaxation_tau_s: f64,
     /// The compensated estimator's damping: the piecewise law below, or the linear D_V q.
     pub damping_law: DampingLaw,
     /// The piecewise line damping (paper, eq. for D_V): offset and slope per direction beyond
@@ -467,6 +480,27 @@ impl ControllerConfig {
                 "compensated",
             ),
             field(
+                "hysteresis_compliance_ml_kpa",
+                Vector(NOrOne),
+                "ml/kPa",
+                "clamped compliance c: the play operator follows V - c P",
+                "compensated; 0: V",
+            ),
+            field(
+                "relaxation_kpa_per_ml",
+                Vector(NOrOne),
+                "kPa/ml",
+                "unrelaxed stress per ml of extension not yet relaxed",
+                "compensated; 0: off",
+            ),
+            field(
+                "relaxation_tau_s",
+                Scalar,
+                "s",
+                "time constant of the stress relaxation",
+                "compensated",
+            ),
+            field(
                 "damping_law",
                 ValueKind::Choice(&DampingLaw::NAMES),
                 "",
@@ -585,6 +619,9 @@ impl ControllerConfig {
             "ha_table" => Matrix(self.ha_table.clone()),
             "hysteresis_kpa" => Vector(self.hysteresis_kpa.clone()),
             "hysteresis_width_ml" => Scalar(self.hysteresis_width_ml),
+            "hysteresis_compliance_ml_kpa" => Vector(self.hysteresis_compliance_ml_kpa.clone()),
+            "relaxation_kpa_per_ml" => Vector(self.relaxation_kpa_per_ml.clone()),
+            "relaxation_tau_s" => Scalar(self.relaxation_tau_s),
             "damping_law" => FieldValue::Name(self.damping_law.name().to_string()),
             "damping_offset_in_kpa" => Vector(self.damping_offset_in_kpa.clone()),
             "damping_slope_in" => Vector(self.damping_slope_in.clone()),
@@ -643,6 +680,9 @@ impl ControllerConfig {
             ("ha_table", Matrix(x)) => self.ha_table = x,
             ("hysteresis_kpa", Vector(x)) => self.hysteresis_kpa = x,
             ("hysteresis_width_ml", Scalar(x)) => self.hysteresis_width_ml = x,
+            ("hysteresis_compliance_ml_kpa", Vector(x)) => self.hysteresis_compliance_ml_kpa = x,
+            ("relaxation_kpa_per_ml", Vector(x)) => self.relaxation_kpa_per_ml = x,
+            ("relaxation_tau_s", Scalar(x)) => self.relaxation_tau_s = x,
             ("damping_law", FieldValue::Name(x)) => {
                 self.damping_law = DampingLaw::from_name(&x).ok_or_else(|| {
                     ConfigError::new(
@@ -783,6 +823,9 @@ impl ControllerConfig {
             ha_table: DMatrix::zeros(0, 2),
             hysteresis_kpa: DVector::zeros(1),
             hysteresis_width_ml: 0.02,
+            hysteresis_compliance_ml_kpa: DVector::zeros(1),
+            relaxation_kpa_per_ml: DVector::zeros(1),
+            relaxation_tau_s: 20.0,
             damping_law: DampingLaw::Linear,
             // The paper's own piecewise law (its eq. for D_V), which it then linearised.
             damping_offset_in_kpa: DVector::from_element(1, 13.10),
@@ -944,6 +987,33 @@ impl ControllerConfig {
         }
         finite_all("hysteresis_kpa", self.hysteresis_kpa.iter())?;
         positive("hysteresis_width_ml", self.hysteresis_width_ml)?;
+        let c = &self.hysteresis_compliance_ml_kpa;
+        if c.len() != n && c.len() != 1 {
+            return Err(ConfigError::new(
+                "hysteresis_compliance_ml_kpa",
+                format!("must hold n = {n} values or 1 for all; got {}", c.len()),
+            ));
+        }
+        if c.iter().any(|x| !x.is_finite() || *x < 0.0) {
+            return Err(ConfigError::new(
+                "hysteresis_compliance_ml_kpa",
+                "every entry must be finite and >= 0",
+            ));
+        }
+        let rho = &self.relaxation_kpa_per_ml;
+        if rho.len() != n && rho.len() != 1 {
+            return Err(ConfigError::new(
+                "relaxation_kpa_per_ml",
+                format!("must hold n = {n} values or 1 for all; got {}", rho.len()),
+            ));
+        }
+        if rho.iter().any(|x| !x.is_finite() || *x < 0.0) {
+            return Err(ConfigError::new(
+                "relaxation_kpa_per_ml",
+                "every entry must be finite and >= 0",
+            ));
+        }
+        positive("relaxation_tau_s", self.relaxation_tau_s)?;
         for (name, v) in [
             ("damping_offset_in_kpa", &self.damping_offset_in_kpa),
             ("damping_slope_in", &self.damping_slope_in),
@@ -1179,6 +1249,9 @@ mod tests {
             ha_table: DMatrix::from_element(2, 3, 0.02),
             hysteresis_kpa: DVector::from_element(2, 2.5),
             hysteresis_width_ml: 0.05,
+            hysteresis_compliance_ml_kpa: DVector::from_element(2, 4e-4),
+            relaxation_kpa_per_ml: DVector::from_element(2, 1.5),
+            relaxation_tau_s: 15.0,
             damping_law: DampingLaw::Piecewise,
             damping_offset_in_kpa: DVector::from_element(2, 1.0),
             damping_slope_in: DVector::from_element(2, 2.0),

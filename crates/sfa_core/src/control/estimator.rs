@@ -102,14 +102,31 @@ pub fn play(memory_ml: f64, v_ml: f64, width_ml: f64) -> f64 {
     memory_ml.clamp(v_ml - width_ml, v_ml + width_ml)
 }
 
+/// What the hysteresis's play operator follows for one actuator: `V - c P` (ml), its
+/// extension in volume units (c the clamped compliance, `hysteresis_compliance_ml_kpa`).
+/// Free, it moves with the volume; against a clamp, where the pumped volume only swells the
+/// line and the chamber, it stays put, as the body's strain does.
+pub fn play_input_ml(volume_ml: f64, pressure_kpa: f64, compliance_ml_kpa: f64) -> f64 {
+    volume_ml - compliance_ml_kpa * pressure_kpa
+}
+
+/// The stress-relaxation observer's state after a sample `dt_s` later: `memory` (the extension
+/// the body has relaxed to, ml) follows `input_ml` (`play_input_ml`) with time constant
+/// `tau_s`, exactly for an input held over the step.
+pub fn relax(memory_ml: f64, input_ml: f64, dt_s: f64, tau_s: f64) -> f64 {
+    memory_ml + (input_ml - memory_ml) * (1.0 - (-dt_s / tau_s).exp())
+}
+
 /// The compensated P_ext (see the module doc), written into `out`. `play_ml` is each
-/// actuator's play-operator memory (`play`), for the hysteresis.
+/// actuator's play-operator memory (`play` of `play_input_ml`), for the hysteresis, and
+/// `relaxed_ml` the relaxation observer's (`relax`).
 pub fn external_pressure_compensated(
     cfg: &ControllerConfig,
     pressure_kpa: &DVector<f64>,
     volume_ml: &DVector<f64>,
     flow_ml_s: &DVector<f64>,
     play_ml: &DVector<f64>,
+    relaxed_ml: &DVector<f64>,
     out: &mut DVector<f64>,
 ) {
     pressure_beyond_linear_law(pressure_kpa, volume_ml, &cfg.k_v, &cfg.p0, out);
@@ -135,9 +152,15 @@ pub fn external_pressure_compensated(
                 cfg.damping_deadband_ml_s,
             ),
         };
-        let turn = (volume_ml[i] - play_ml[i]) / cfg.hysteresis_width_ml;
+        let input = play_input_ml(
+            volume_ml[i],
+            pressure_kpa[i],
+            each(&cfg.hysteresis_compliance_ml_kpa, i),
+        );
+        let turn = (input - play_ml[i]) / cfg.hysteresis_width_ml;
         let hysteresis = each(&cfg.hysteresis_kpa, i) * turn;
-        out[i] -= nonlinear + damping + hysteresis;
+        let unrelaxed = each(&cfg.relaxation_kpa_per_ml, i) * (input - relaxed_ml[i]);
+        out[i] -= nonlinear + damping + hysteresis + unrelaxed;
     }
 }
 
@@ -213,7 +236,7 @@ mod tests {
         let q = DVector::from_vec(vec![1.0, -0.5, 0.3]);
         let (mut paper, mut comp) = (DVector::zeros(3), DVector::zeros(3));
         external_pressure(&p, &v, &q, &cfg.k_v, &cfg.d_v, &cfg.p0, &mut paper);
-        external_pressure_compensated(&cfg, &p, &v, &q, &v, &mut comp);
+        external_pressure_compensated(&cfg, &p, &v, &q, &v, &v, &mut comp);
         assert!((paper - &comp).norm() < 1e-12, "{comp}");
         let (mut fa, mut fc) = (DVector::zeros(3), DVector::zeros(3));
         actuator_force(&comp, cfg.a, &mut fa);
@@ -261,7 +284,7 @@ mod tests {
         );
         let (mut paper, mut comp) = (DVector::zeros(1), DVector::zeros(1));
         external_pressure(&p, &v, &q, &cfg.k_v, &cfg.d_v, &cfg.p0, &mut paper);
-        external_pressure_compensated(&cfg, &p, &v, &q, &v, &mut comp);
+        external_pressure_compensated(&cfg, &p, &v, &q, &v, &v, &mut comp);
         assert!((paper - comp).norm() < 1e-12);
     }
 
@@ -279,7 +302,7 @@ mod tests {
                 DVector::from_element(1, v),
                 DVector::from_element(1, *memory),
             );
-            external_pressure_compensated(&cfg, &p, &vv, &q, &mm, &mut out);
+            external_pressure_compensated(&cfg, &p, &vv, &q, &mm, &vv, &mut out);
             out[0] - (130.0 - 44.0 * v)
         };
         // inflating: +3 kPa of the pressure is hysteresis; a small reversal turns it part way
@@ -288,6 +311,29 @@ mod tests {
         assert!(
             (ext(2.9, &mut memory) - 3.0).abs() < 1e-12,
             "deflated: -3 kPa"
+        );
+    }
+
+    #[test]
+    fn the_relaxation_observer_is_a_first_order_lag_and_its_term_the_unrelaxed_part() {
+        // a step of the input held: after one time constant 1 - 1/e of the way
+        let mut memory = 0.0;
+        for _ in 0..100 {
+            memory = relax(memory, 1.0, 0.1, 10.0);
+        }
+        assert!((memory - (1.0 - (-1.0f64).exp())).abs() < 1e-12, "{memory}");
+        let mut cfg = ControllerConfig::sfa_paper();
+        cfg.relaxation_kpa_per_ml = DVector::from_element(1, 2.0);
+        cfg.hysteresis_compliance_ml_kpa = DVector::from_element(1, 1e-3);
+        let (p, q) = (DVector::from_element(1, 100.0), DVector::zeros(1));
+        let v = DVector::from_element(1, 3.0);
+        let (play, relaxed) = (DVector::from_element(1, 2.9), DVector::from_element(1, 2.5));
+        let mut out = DVector::zeros(1);
+        external_pressure_compensated(&cfg, &p, &v, &q, &play, &relaxed, &mut out);
+        // w = 3.0 - 1e-3 * 100 = 2.9: 2 kPa/ml of the 0.4 ml not yet relaxed
+        assert!(
+            (out[0] - (100.0 - 44.0 * 3.0 - 2.0 * 0.4)).abs() < 1e-9,
+            "{out}"
         );
     }
 
@@ -302,7 +348,7 @@ mod tests {
         let v = DVector::from_element(1, 4.0);
         let q = DVector::from_element(1, 0.0);
         let mut out = DVector::zeros(1);
-        external_pressure_compensated(&cfg, &p, &v, &q, &v, &mut out);
+        external_pressure_compensated(&cfg, &p, &v, &q, &v, &v, &mut out);
         // 200 - 44 * 4 - 0 - 0 (halfway between the knots) - 0
         assert!((out[0] - 24.0).abs() < 1e-12, "{out}");
         let mut f = DVector::zeros(1);

@@ -5,11 +5,11 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::control::config::{pseudo_inverse, ControllerConfig};
+use crate::control::config::{each, pseudo_inverse, ControllerConfig};
 use crate::control::config::{Estimator, OnlineUpdate};
 use crate::control::estimator::{
     actuator_force, actuator_force_compensated, cartesian_force, cartesian_force_from_table,
-    external_pressure, external_pressure_compensated, play,
+    external_pressure, external_pressure_compensated, play, play_input_ml, relax,
 };
 use crate::control::filter::{ema_alpha, ema_update};
 use crate::control::online::OnlineCalibration;
@@ -43,6 +43,8 @@ pub struct ControlStep {
     p_ext: DVector<f64>,
     /// Each actuator's play-operator memory (ml), for the compensated hysteresis.
     play_ml: DVector<f64>,
+    /// Each actuator's relaxation-observer memory (ml of extension relaxed to).
+    relaxed_ml: DVector<f64>,
     force_act: DVector<f64>,
     force: DVector<f64>,
     target_act: DVector<f64>,
@@ -78,6 +80,7 @@ impl ControlStep {
             flow: DVector::zeros(n),
             p_ext: DVector::zeros(n),
             play_ml: DVector::zeros(n),
+            relaxed_ml: DVector::zeros(n),
             force_act: DVector::zeros(n),
             force: DVector::zeros(m),
             target_act: DVector::zeros(n),
@@ -210,7 +213,9 @@ impl ControlStep {
         } else {
             self.stale_streak = 0;
             self.filter_and_differentiate(sample);
-            self.update_online();
+            if self.update_online() {
+                tick_flags |= flags::ONLINE;
+            }
         }
         if sample.device_flags != 0 {
             tick_flags |= flags::DEVICE;
@@ -246,6 +251,7 @@ impl ControlStep {
                     &self.volume,
                     &self.flow,
                     &self.play_ml,
+                    &self.relaxed_ml,
                     &mut self.p_ext,
                 );
                 if self.cfg.ha_table.nrows() == 0 {
@@ -279,15 +285,27 @@ impl ControlStep {
 
     /// The online re-calibration's step on a new sample: only when it is on, the tip is
     /// declared free, no fault is latched and every flow is settled (no damping to explain).
-    fn update_online(&mut self) {
+    /// True when it updated.
+    fn update_online(&mut self) -> bool {
         if self.cfg.online_update != OnlineUpdate::Rls || self.in_contact || self.fault.is_some() {
-            return;
+            return false;
         }
         let limit = self.cfg.online_flow_max_ml_s;
-        if self.flow.iter().all(|q| q.abs() < limit) {
+        let settled = self.flow.iter().all(|q| q.abs() < limit);
+        if settled {
             self.online
                 .update(&mut self.cfg, &self.pressure, &self.volume, &self.flow);
         }
+        settled
+    }
+
+    /// What actuator i's play operator follows, from the filtered pressure.
+    fn play_input_ml(&self, i: usize) -> f64 {
+        play_input_ml(
+            self.volume[i],
+            self.pressure[i],
+            each(&self.cfg.hysteresis_compliance_ml_kpa, i),
+        )
     }
 
     /// EMA on pressure; flow through the same EMA, from the pump's measured flow where the
@@ -298,19 +316,21 @@ impl ControlStep {
             // Start the filter at the first reading, not at zero: no start-up transient.
             self.pressure.copy_from(&self.pressure_raw);
             self.prev_volume.copy_from(&self.volume);
-            self.play_ml.copy_from(&self.volume);
+            // The body starts relaxed and its hysteresis centred where the loop finds it.
+            for i in 0..self.volume.len() {
+                self.play_ml[i] = self.play_input_ml(i);
+                self.relaxed_ml[i] = self.play_input_ml(i);
+            }
             self.last_sample_s = sample.time_s;
             self.primed = true;
         }
-        for i in 0..self.volume.len() {
-            self.play_ml[i] = play(
-                self.play_ml[i],
-                self.volume[i],
-                self.cfg.hysteresis_width_ml,
-            );
-        }
         let dt_s = sample.time_s - self.last_sample_s;
         ema_update(&mut self.pressure, &self.pressure_raw, self.alpha);
+        for i in 0..self.volume.len() {
+            let input = self.play_input_ml(i);
+            self.play_ml[i] = play(self.play_ml[i], input, self.cfg.hysteresis_width_ml);
+            self.relaxed_ml[i] = relax(self.relaxed_ml[i], input, dt_s, self.cfg.relaxation_tau_s);
+        }
         for i in 0..self.volume.len() {
             let measured = sample.flow_ml_s[i];
             self.flow_raw[i] = if measured.is_finite() {
@@ -411,6 +431,11 @@ impl ControlStep {
             l.extension_true_mm(),
             &sample.extension_true_mm[..n],
         );
+        let k_v_diag = &mut record[l.k_v_diag_kpa_per_ml()..l.k_v_diag_kpa_per_ml() + n];
+        for (i, slot) in k_v_diag.iter_mut().enumerate() {
+            *slot = self.cfg.k_v[(i, i)];
+        }
+        put(record, l.p0_kpa(), self.cfg.p0.as_slice());
         debug_assert_eq!(record.len(), l.width(), "record width for n={n} m={m}");
     }
 }

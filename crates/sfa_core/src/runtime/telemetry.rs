@@ -10,6 +10,7 @@ pub mod flags {
     pub const DEVICE: u32 = 1 << 4;
     pub const OVERRUN: u32 = 1 << 5;
     pub const KNOT: u32 = 1 << 6;
+    pub const ONLINE: u32 = 1 << 7;
 
     /// One bit of the `flags` field: its name (as Python spells the constant), bit and meaning.
     #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -20,7 +21,7 @@ pub mod flags {
     }
 
     /// Every flag in bit order: the one list (Python's `softforce.telemetry` reads it).
-    pub const ALL: [Flag; 7] = [
+    pub const ALL: [Flag; 8] = [
         Flag {
             name: "STALE",
             bit: STALE,
@@ -56,6 +57,11 @@ pub mod flags {
             name: "KNOT",
             bit: KNOT,
             meaning: "a knot of the trajectory being played was reached at this tick",
+        },
+        Flag {
+            name: "ONLINE",
+            bit: ONLINE,
+            meaning: "the online re-calibration updated K_V's diagonal and P_0 at this tick",
         },
     ];
 }
@@ -110,7 +116,7 @@ pub struct FieldSpec {
 
 /// Every field of the record, in record order: the one list (`Layout::fields` places them;
 /// Python's `softforce.telemetry` reads it for units and for which fields are scalars).
-pub const FIELDS: [FieldSpec; 17] = {
+pub const FIELDS: [FieldSpec; 19] = {
     use FieldKind::{Float, Int};
     use FieldSize::{PerActuator, PerAxis, Scalar};
     const fn spec(
@@ -144,6 +150,10 @@ pub const FIELDS: [FieldSpec; 17] = {
         spec("force_setpoint_n", Float, PerAxis, "N"),
         spec("force_true_n", Float, PerAxis, "N"),
         spec("extension_true_mm", Float, PerActuator, "mm"),
+        // The K_V diagonal and P_0 the estimate used at this tick: the configuration's, as
+        // the online re-calibration has moved them (constant while it is off).
+        spec("k_v_diag_kpa_per_ml", Float, PerActuator, "kPa/ml"),
+        spec("p0_kpa", Float, PerActuator, "kPa"),
     ]
 };
 
@@ -225,6 +235,12 @@ impl Layout {
     pub fn extension_true_mm(&self) -> usize {
         SCALARS + 6 * self.n + 3 * self.m
     }
+    pub fn k_v_diag_kpa_per_ml(&self) -> usize {
+        SCALARS + 7 * self.n + 3 * self.m
+    }
+    pub fn p0_kpa(&self) -> usize {
+        SCALARS + 8 * self.n + 3 * self.m
+    }
 
     /// One float field's slot (e.g. `T_S`) of every record in `flat` (records back to back, as
     /// `LoopHandle::take_telemetry` returns them).
@@ -241,7 +257,7 @@ impl Layout {
 
     /// Record width in f64 slots.
     pub fn width(&self) -> usize {
-        SCALARS + 7 * self.n + 3 * self.m
+        SCALARS + 9 * self.n + 3 * self.m
     }
 
     /// Every field of `FIELDS`, placed back to back in record order.
@@ -313,6 +329,8 @@ mod tests {
             ("force_setpoint_n", layout.force_setpoint_n()),
             ("force_true_n", layout.force_true_n()),
             ("extension_true_mm", layout.extension_true_mm()),
+            ("k_v_diag_kpa_per_ml", layout.k_v_diag_kpa_per_ml()),
+            ("p0_kpa", layout.p0_kpa()),
         ];
         assert_eq!(slots.len(), FIELDS.len());
         for (name, slot) in slots {
