@@ -24,8 +24,25 @@ fn size_text(size: FieldSize) -> &'static str {
 /// The JSON Schema of a telemetry record for `layout`: one property per field of `FIELDS`,
 /// each with its unit (`unit`, and in the description).
 pub fn telemetry_schema(layout: &Layout) -> String {
+    let names: Vec<&str> = FIELDS.iter().map(|f| f.name).collect();
+    fields_schema(
+        layout,
+        "softforce.Telemetry",
+        "One tick of the softforce loop",
+        &names,
+    )
+}
+
+/// The JSON Schema of an object holding the fields `names` of a record (any of `FIELDS`, in
+/// record order), each with its type, length and unit from `FIELDS`: the recording's
+/// `/telemetry` is all of them, a live view's topics are subsets.
+pub fn fields_schema(layout: &Layout, title: &str, description: &str, names: &[&str]) -> String {
     let mut properties = String::new();
-    for (spec, field) in FIELDS.iter().zip(layout.fields()) {
+    let chosen = FIELDS
+        .iter()
+        .zip(layout.fields())
+        .filter(|(spec, _)| names.contains(&spec.name));
+    for (spec, field) in chosen {
         let scalar_type = match spec.kind {
             FieldKind::Int => r#""integer""#,
             FieldKind::Float => r#"["number", "null"]"#,
@@ -53,9 +70,15 @@ pub fn telemetry_schema(layout: &Layout) -> String {
             );
         }
     }
-    let required: Vec<String> = FIELDS.iter().map(|f| format!("\"{}\"", f.name)).collect();
+    let required: Vec<String> = FIELDS
+        .iter()
+        .filter(|f| names.contains(&f.name))
+        .map(|f| format!("\"{}\"", f.name))
+        .collect();
     format!(
-        r#"{{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"softforce.Telemetry","description":"One tick of the softforce loop (n = {}, m = {})","type":"object","properties":{{{}}},"required":[{}]}}"#,
+        r#"{{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"{}","description":"{} (n = {}, m = {})","type":"object","properties":{{{}}},"required":[{}]}}"#,
+        title,
+        description,
         layout.n,
         layout.m,
         properties,

@@ -55,6 +55,8 @@ pub struct LoopHandle {
     pub(super) tap: Arc<super::tap::TapHome>,
     /// The play ring's producer and the trash ring's consumer (`play`).
     pub(super) play: Mutex<super::play::PlayPorts>,
+    /// The newest record, kept current while a live view reads it (`latest`).
+    pub(super) latest: Arc<super::latest::LatestSlot>,
 }
 
 /// Lock a mutex of the handle. No code path panics while holding one, but a poisoned lock
@@ -94,6 +96,7 @@ impl LoopHandle {
         let (tap_tx, tap_rx) = rtrb::RingBuffer::new(super::tap::tap_records(cfg.rate_hz) * width);
         let shared = Arc::new(Shared::default());
         let (play_ports, player) = super::play::ports();
+        let latest = Arc::new(super::latest::LatestSlot::new(width));
         let worker = Worker {
             shared: shared.clone(),
             plant,
@@ -104,6 +107,7 @@ impl LoopHandle {
             player,
             clock,
             realtime: realtime.clone(),
+            latest: latest.clone(),
         };
         let loop_thread = thread::Builder::new()
             .name("sfa-loop".into())
@@ -136,6 +140,7 @@ impl LoopHandle {
                 commands: Mutex::new(None),
             }),
             play: Mutex::new(play_ports),
+            latest,
         };
         if clock == ClockKind::Realtime {
             let report = handle.wait_for_realtime_report()?;

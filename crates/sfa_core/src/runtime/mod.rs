@@ -8,6 +8,7 @@
 //!   take_telemetry() ◄── pending ◄─ drain ◄── SPSC telemetry ring (full: drop and count)
 //!                    (real-time: thread "sfa-telemetry" drains; virtual: the waiting caller)
 //!   take_tap() ──► recorder thread ◄───────── SPSC tap ring, while a recording is attached
+//!   latest_feed() ──► live view ◄─────────── seqlock slot of the newest record, while a feed exists
 //!   stats(), fault() ◄── atomics ─────── counters, histograms, the fault
 //! ```
 //!
@@ -111,6 +112,7 @@ const KEEP_GOING_INTERVAL: Duration = Duration::from_millis(20);
 
 mod drain;
 mod handle;
+mod latest;
 mod play;
 mod stats;
 mod tap;
@@ -119,3 +121,4 @@ mod worker;
 pub use handle::{check_config, LoopHandle};
 pub use stats::Stats;
 pub use tap::{QueuedCommand, TapConsumer};
+pub use latest::LatestFeed;

@@ -26,6 +26,8 @@ pub(super) struct Worker {
     pub(super) player: super::play::Player,
     pub(super) clock: ClockKind,
     pub(super) realtime: RealtimeOptions,
+    /// The newest record for live views (`latest`): overwritten each tick while one reads.
+    pub(super) latest: Arc<super::latest::LatestSlot>,
 }
 
 /// The text of a panic payload.
@@ -173,6 +175,7 @@ impl Worker {
             if !self.push(&record) || !self.push_tap(&record) {
                 break 'ticks;
             }
+            self.latest.write(&record);
             self.publish(&sample, lateness_ns, compute_ns);
             tick += 1;
             self.shared.ticks.store(tick, Ordering::Release);
