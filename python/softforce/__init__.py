@@ -12,7 +12,7 @@ and control in parallel soft robots".
         tel = ctl.telemetry()
 """
 
-from . import calibration, recording
+from . import calibration, live, recording
 from ._core import __version__
 from .config import ControllerConfig
 from .controller import Controller, SimEnvironment
@@ -49,5 +49,6 @@ __all__ = [
     "calibration",
     "estop_on_signals",
     "list_ports",
+    "live",
     "recording",
 ]

@@ -13,6 +13,7 @@ from .config import ControllerConfig, _config_error
 from .environment import SimEnvironment
 from .errors import ControllerError
 from .plant import SimPlant
+from .live import DEFAULT_PORT, DEFAULT_RATE_HZ, LiveView
 from .recording import Recording, check_writable
 from .serial import SerialPlant
 from .telemetry import to_structured
@@ -68,6 +69,7 @@ class Controller:
         self._loop: Any = None
         self._fields: list[tuple[str, int, int, str]] = []
         self._recordings: list[Recording] = []
+        self._live: list[LiveView] = []
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -89,6 +91,9 @@ class Controller:
             for rec in self._recordings:
                 rec.stop()
             self._recordings.clear()
+            for view in self._live:
+                view.stop()
+            self._live.clear()
 
     def __enter__(self) -> Controller:
         if self._loop is None:
@@ -212,6 +217,29 @@ class Controller:
         rec = Recording(loop.record(str(target), meta), target)
         self._recordings = [r for r in self._recordings if not r.finished] + [rec]
         return rec
+
+    def serve_live(
+        self,
+        port: int = DEFAULT_PORT,
+        host: str = "127.0.0.1",
+        rate_hz: float = DEFAULT_RATE_HZ,
+    ) -> LiveView:
+        """Serve the running loop live to Foxglove: a WebSocket server (the Foxglove SDK's) on
+        ``host``:``port`` (0 picks a free one; ``.port`` says which) publishing ``/force``,
+        ``/actuators``, ``/mode`` and ``/fault`` at up to ``rate_hz`` records a second of wall
+        time (see ``softforce.live``). Returns a ``LiveView``; use it as a context manager or
+        call ``stop()``; the controller's ``stop()`` stops it too. The loop only overwrites
+        one slot per tick for it: the view never slows the loop, and a recording and
+        ``telemetry()`` lose nothing to it. A port in use raises ``ConfigError`` naming
+        ``port``; a ``rate_hz`` outside (0, 1000] one naming ``rate_hz``."""
+        loop = self._running()
+        if isinstance(rate_hz, bool) or not isinstance(rate_hz, (int, float)):
+            raise _config_error("rate_hz", f"must be a number in (0, 1000] Hz; got {rate_hz!r}")
+        if not isinstance(host, str):
+            raise _config_error("host", f"must be a host name or address; got {host!r}")
+        view = LiveView(loop.serve_live(host, port, float(rate_hz)))
+        self._live = [v for v in self._live if not v.finished] + [view]
+        return view
 
     # ------------------------------------------------------------------ readouts
 

@@ -15,6 +15,7 @@ use crate::args::{int_arg, int_arg_in};
 use crate::config::{config_from_dict, config_to_dict};
 use crate::errors::{config_error, field_error, to_py};
 use crate::plants::{PySerialPlant, PySimPlant};
+use crate::live::PyLiveServer;
 use crate::recorder::PyRecorder;
 use crate::signal_checker;
 use sfa_core::control::Trajectory;
@@ -331,6 +332,29 @@ impl PyLoop {
             .detach(|| Recorder::start(&self.handle, &path, &metadata))
             .map_err(|e| to_py(py, e))?;
         Ok(PyRecorder { inner })
+    }
+
+    /// Serve the loop live to Foxglove (a WebSocket server on `host`:`port`, 0 = a free
+    /// port) at `rate_hz` records per second of wall time. The server is bound before this
+    /// returns: a port in use is a ConfigError naming `port`.
+    #[pyo3(signature = (host, port, rate_hz))]
+    fn serve_live(
+        &self,
+        py: Python<'_>,
+        host: String,
+        port: &Bound<'_, PyAny>,
+        rate_hz: f64,
+    ) -> PyResult<PyLiveServer> {
+        let port: u16 = int_arg(port, "port")?;
+        let options = sfa_live::LiveOptions {
+            host,
+            port,
+            rate_hz,
+        };
+        let inner = py
+            .detach(|| sfa_live::LiveServer::start(&self.handle, options))
+            .map_err(|e| to_py(py, e))?;
+        Ok(PyLiveServer { inner })
     }
 
     /// Test hook: the loop thread panics at its next tick boundary.

@@ -6,7 +6,7 @@
 //!
 //! One module per thing it exposes: `errors` (the exception hierarchy), `args` (integer
 //! arguments, checked in one place), `config` (config dicts), `plants` (SimPlant, SerialPlant),
-//! `emulator` (Emulator), `control_loop` (Loop), `recorder` (Recorder).
+//! `emulator` (Emulator), `control_loop` (Loop), `recorder` (Recorder), `live` (LiveServer).
 
 use std::sync::{Mutex, MutexGuard};
 
@@ -18,6 +18,7 @@ mod config;
 mod control_loop;
 mod emulator;
 mod errors;
+mod live;
 mod plants;
 mod recorder;
 
@@ -64,6 +65,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("SerialError", py.get_type::<SerialError>())?;
     m.add("RecordingError", py.get_type::<RecordingError>())?;
     m.add_class::<recorder::PyRecorder>()?;
+    m.add_class::<live::PyLiveServer>()?;
     m.add_class::<PySimPlant>()?;
     m.add_class::<PyLoop>()?;
     m.add_class::<PySerialPlant>()?;

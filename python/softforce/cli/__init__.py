@@ -151,6 +151,9 @@ def _record(p: argparse.ArgumentParser) -> None:
     from .record import HELP
 
     p.add_argument("--record", metavar="FILE", help=HELP)
+    from .live import add_option
+
+    add_option(p)
 
 
 def _calibration(p: argparse.ArgumentParser) -> None:

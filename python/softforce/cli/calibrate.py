@@ -19,6 +19,7 @@ from ..errors import ControllerError, SerialError
 from ..plant import SimPlant
 from ..signals import estop_on_signals
 from . import checks, export
+from . import live
 from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
 from .progress import Progress
@@ -31,6 +32,7 @@ def calibrate(args: argparse.Namespace) -> int:
     out = checks.output_file("--out", args.out)
     json_path = checks.output_file("--json", args.json)
     rec_path = recording.check(args.record)
+    live.check(args.live)
     if port is not None:
         if not 1 <= args.channels <= MAX_CHANNELS:
             raise UsageError("--channels", f"must be 1..{MAX_CHANNELS}; got {args.channels}")
@@ -67,6 +69,7 @@ def calibrate(args: argparse.Namespace) -> int:
     say = Progress(total, unit="item", desc="calibrate", quiet=args.quiet)
     with Controller(cfg, plant, clock=clock) as ctl, say:
         rec = recording.start(ctl, rec_path, args)
+        live.start(ctl, args, getattr(say, "note", print))
         try:
             with estop_on_signals(ctl, sigterm_as_interrupt=True):
                 result = run_calibration(

@@ -35,6 +35,7 @@ from ..experiments.tables import format_sensing, format_table_i
 from ..plant import SimPlant
 from ..signals import estop_on_signals
 from . import checks, export
+from . import live
 from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
 from .progress import Progress, fraction_lines
@@ -154,6 +155,7 @@ def _other_experiment(
     plant = SimPlant(kind, seed=args.seed, variation=args.variation)
     with Controller(cfg, plant) as ctl, say:
         rec = recording.start(ctl, outputs["record"], args)
+        live.start(ctl, args, getattr(say, "note", print))
         with estop_on_signals(ctl, sigterm_as_interrupt=True):
             try:
                 data = fn(ctl, **kw)
@@ -233,6 +235,7 @@ def _outputs(args: argparse.Namespace, *, steps: bool) -> dict[str, Path | None]
         "plot": checks.plot_file("--plot", args.plot),
         "csv": checks.output_dir("--csv", getattr(args, "csv", None)) if steps else None,
         "record": recording.check(args.record),
+        "live": live.check(getattr(args, "live", None)),
     }
 
 

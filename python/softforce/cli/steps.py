@@ -27,6 +27,7 @@ from ..experiments.protocols import (
 from ..experiments.tables import format_table_ii, format_tables_iii_v
 from ..plant import SimPlant
 from ..signals import estop_on_signals
+from . import live
 from . import record as recording
 
 Steps = list[tuple[str, float, StepResult]]
@@ -129,6 +130,7 @@ def run_steps(
         plant = SimPlant(kind, seed=seed, variation=variation)
         with Controller(cfg, plant, clock=clock) as ctl:
             rec = recording.start(ctl, recording.path_of_run(record, k), args)
+            live.start(ctl, args, getattr(progress, "note", print))
             with estop_on_signals(ctl, sigterm_as_interrupt=True):
                 try:
                     steps = flatten_steps(protocol(ctl, progress))
