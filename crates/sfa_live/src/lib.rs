@@ -343,7 +343,10 @@ fn serve(
         if ready.send(Ok(server.port())).is_err() {
             return; // `start` gave up waiting
         }
-        publish(&feed, &layout, &channels, &options, &progress, &wake, &server).await;
+        publish(
+            &feed, &layout, &channels, &options, &progress, &wake, &server,
+        )
+        .await;
         server.stop().wait().await;
     });
 }
@@ -434,7 +437,8 @@ async fn publish(
             }
             progress.events.fetch_add(events, Ordering::AcqRel);
             if fresh {
-                for (channel, fields) in &channels.records {
+                // No JSON for a topic nobody subscribed to (the SDK would drop it).
+                for (channel, fields) in channels.records.iter().filter(|(c, _)| c.has_sinks()) {
                     text.clear();
                     topics::encode(fields, &record, &mut text);
                     channel.log_with_meta(text.as_bytes(), log);
@@ -445,5 +449,27 @@ async fn publish(
         if finished {
             return;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn options_name_the_field_they_break() {
+        assert!(LiveOptions::default().validate().is_ok());
+        for rate_hz in [0.0, -1.0, f64::NAN, f64::INFINITY, MAX_RATE_HZ * 2.0] {
+            let bad = LiveOptions {
+                rate_hz,
+                ..LiveOptions::default()
+            };
+            assert_eq!(bad.validate().unwrap_err().field, "rate_hz");
+        }
+        let bad = LiveOptions {
+            host: " ".into(),
+            ..LiveOptions::default()
+        };
+        assert_eq!(bad.validate().unwrap_err().field, "host");
     }
 }

@@ -119,6 +119,6 @@ mod tap;
 mod worker;
 
 pub use handle::{check_config, LoopHandle};
+pub use latest::LatestFeed;
 pub use stats::Stats;
 pub use tap::{QueuedCommand, TapConsumer};
-pub use latest::LatestFeed;
