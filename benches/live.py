@@ -14,17 +14,20 @@ figure is taken (it is the record's own copy), so the bench also times it in the
 rows: the wall time per tick of the loop running flat out (ticks granted back to back, nothing
 else to wait for), off and on, which includes every instruction of the tick, that write too.
 
-The client is a real WebSocket client (``websockets``) in a thread of this process, speaking
-``foxglove.sdk.v1``; it counts the messages it receives.
+The client is a real WebSocket client (``websockets``) in a process of its own, as Foxglove
+is, speaking ``foxglove.sdk.v1``; it counts the messages it receives (the messages/s column:
+the JSON of 50 records a second on /force and /actuators each).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import threading
+import select
+import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -38,42 +41,51 @@ def quantile(values: np.ndarray, q: float) -> float:
     return float(v[rank - 1])
 
 
-class Client(threading.Thread):
-    """Subscribes to every channel the server advertises and counts what arrives."""
+CLIENT = r"""
+import json, signal, sys
+from websockets.sync.client import connect
+stop = []
+signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+ws = connect(sys.argv[1], subprotocols=["foxglove.sdk.v1"], open_timeout=5).__enter__()
+count = 0
+while not stop:
+    try:
+        frame = ws.recv(timeout=0.1)
+    except TimeoutError:
+        continue
+    except Exception:
+        break
+    if isinstance(frame, str):
+        message = json.loads(frame)
+        if message["op"] == "advertise":
+            subs = [{"id": i, "channelId": c["id"]} for i, c in enumerate(message["channels"])]
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+    else:
+        count += 1
+        if count == 1:
+            print("subscribed", flush=True)
+print(count, flush=True)
+"""
+
+
+class Client:
+    """A WebSocket client in its own process, as Foxglove would be: subscribes to every channel
+    the server advertises and counts the messages that arrive."""
 
     def __init__(self, url: str) -> None:
-        super().__init__(name="live-client", daemon=True)
-        from websockets.sync.client import connect
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", CLIENT, url], stdout=subprocess.PIPE, text=True
+        )
 
-        self.ws = connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=5).__enter__()
-        self.messages = 0
-        self.subscribed = threading.Event()
-        self.stop = threading.Event()
-        self.start()
+    def wait_subscribed(self, timeout_s: float) -> bool:
+        ready, _, _ = select.select([self.proc.stdout], [], [], timeout_s)
+        return bool(ready) and self.proc.stdout.readline().strip() == "subscribed"
 
-    def run(self) -> None:
-        while not self.stop.is_set():
-            try:
-                frame = self.ws.recv(timeout=0.1)
-            except TimeoutError:
-                continue
-            except Exception:  # closed by the server
-                return
-            if isinstance(frame, str):
-                message = json.loads(frame)
-                if message["op"] == "advertise":
-                    subs = [
-                        {"id": i, "channelId": c["id"]} for i, c in enumerate(message["channels"])
-                    ]
-                    self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
-            else:
-                self.messages += 1
-                self.subscribed.set()
-
-    def close(self) -> None:
-        self.stop.set()
-        self.join(timeout=5)
-        self.ws.close()
+    def close(self) -> int:
+        """Stop it; the number of messages it received."""
+        self.proc.send_signal(signal.SIGTERM)
+        out, _ = self.proc.communicate(timeout=10)
+        return int(out.split()[-1])
 
 
 def realtime(args: argparse.Namespace) -> dict[str, dict[str, list]]:
@@ -99,16 +111,14 @@ def realtime(args: argparse.Namespace) -> dict[str, dict[str, list]]:
                     view = ctl.serve_live(port=0, rate_hz=args.live_hz)
                 if phase == "on + client":
                     client = Client(view.url)
-                    if not client.subscribed.wait(5.0):
+                    if not client.wait_subscribed(5.0):
                         raise SystemExit("the client got no message within 5 s")
                 ctl.telemetry()
                 skipped0 = ctl.stats()["skipped"]
                 ctl.run_for(args.seconds)
                 tel = ctl.telemetry()
                 skipped = ctl.stats()["skipped"] - skipped0
-                messages = client.messages if client else 0
-                if client:
-                    client.close()
+                messages = client.close() if client else 0
                 if view:
                     view.stop()
                 row = out[phase]
@@ -143,7 +153,7 @@ def virtual(args: argparse.Namespace) -> dict[str, float]:
                 if phase == "on + client":
                     client = Client(view.url)
                     ctl.run_for(0.004)
-                    if not client.subscribed.wait(5.0):
+                    if not client.wait_subscribed(5.0):
                         raise SystemExit("the client got no message within 5 s")
                 t0 = time.perf_counter()
                 ctl.run_for(seconds)

@@ -139,7 +139,9 @@ def drive(ctl: sf.Controller, client: Client, chunks: list[float]) -> None:
         ctl.run_for(seconds)
         last = ctl.stats()["ticks"] - 1
         for topic in ("/force", "/actuators"):
-            assert client.wait_for(lambda t=topic: any(m["tick"] == last for m in client.topic(t)))
+            assert client.wait_for(
+                lambda t=topic, n=last: any(m["tick"] == n for m in client.topic(t))
+            )
 
 
 def test_messages_equal_the_telemetry_of_their_tick_and_an_estop_arrives(see_cfg):
@@ -241,7 +243,8 @@ def test_a_port_in_use_and_a_bad_rate_are_refused_naming_the_field(see_cfg):
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        with pytest.raises(sf.ConfigError, match=rf"^port: {port} on 127.0.0.1 is already in use") as e:
+        in_use = rf"^port: {port} on 127.0.0.1 is already in use"
+        with pytest.raises(sf.ConfigError, match=in_use) as e:
             ctl.serve_live(port=port)
         assert e.value.field == "port"
         for bad in (0.0, -1.0, float("nan"), 1e6, "fast"):

@@ -12,8 +12,8 @@ from ._core import __version__
 from .config import ControllerConfig, _config_error
 from .environment import SimEnvironment
 from .errors import ControllerError
-from .plant import SimPlant
 from .live import DEFAULT_PORT, DEFAULT_RATE_HZ, LiveView
+from .plant import SimPlant
 from .recording import Recording, check_writable
 from .serial import SerialPlant
 from .telemetry import to_structured

@@ -18,8 +18,7 @@ from ..controller import Controller
 from ..errors import ControllerError, SerialError
 from ..plant import SimPlant
 from ..signals import estop_on_signals
-from . import checks, export
-from . import live
+from . import checks, export, live
 from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
 from .progress import Progress

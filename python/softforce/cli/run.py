@@ -34,8 +34,7 @@ from ..experiments.protocols import (
 from ..experiments.tables import format_sensing, format_table_i
 from ..plant import SimPlant
 from ..signals import estop_on_signals
-from . import checks, export
-from . import live
+from . import checks, export, live
 from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
 from .progress import Progress, fraction_lines
