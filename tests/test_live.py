@@ -254,6 +254,9 @@ def test_a_port_in_use_and_a_bad_rate_are_refused_naming_the_field(see_cfg):
         with pytest.raises(sf.ConfigError) as e:
             ctl.serve_live(port=70000)
         assert e.value.field == "port"
+        with pytest.raises(sf.ConfigError, match="cannot listen on 192.0.2.1") as e:
+            ctl.serve_live(port=0, host="192.0.2.1")  # TEST-NET-1: never this machine's
+        assert e.value.field == "host"
         # the refusals left nothing running: the loop is intact and a view still starts
         with ctl.serve_live(port=0) as view:
             assert view.stats()["clients"] == 0

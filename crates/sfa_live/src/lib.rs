@@ -239,18 +239,26 @@ impl std::fmt::Debug for LiveServer {
 
 fn bind_error(options: &LiveOptions, e: FoxgloveError) -> CoreError {
     match e {
-        FoxgloveError::Bind(io) => {
-            let rule = if io.kind() == std::io::ErrorKind::AddrInUse {
+        FoxgloveError::Bind(io) => match io.kind() {
+            std::io::ErrorKind::AddrInUse => ConfigError::new(
+                "port",
                 format!(
                     "{} on {} is already in use (another live view or program); pick another \
                      port, or 0 for a free one",
                     options.port, options.host
-                )
-            } else {
-                format!("cannot listen on {}:{}: {io}", options.host, options.port)
-            };
-            ConfigError::new("port", rule).into()
+                ),
+            ),
+            std::io::ErrorKind::PermissionDenied => ConfigError::new(
+                "port",
+                format!("{} may not be bound by this user: {io}", options.port),
+            ),
+            // an address that does not resolve or is not this machine's
+            _ => ConfigError::new(
+                "host",
+                format!("cannot listen on {}:{}: {io}", options.host, options.port),
+            ),
         }
+        .into(),
         other => CoreError::Thread(format!("sfa-live: the Foxglove server: {other}")),
     }
 }
