@@ -2,7 +2,9 @@
 /actuators equals the telemetry record of its tick; an e-stop arrives on /fault; messages come
 at most at the decimated rate (an accounting bound, not a timing assertion); a recording and a
 live view run at once, each losing nothing to the other; a port in use is refused naming
-``port``; the Foxglove layout names only topics and paths the server publishes.
+``port``; the Foxglove layout names only topics and paths the server publishes; ``--live`` on
+the CLI is refused before any work when its port is taken, and otherwise serves every run and
+says the URL once.
 
 The client speaks the protocol the Foxglove SDK's server negotiates, ``foxglove.sdk.v1`` (the
 ``foxglove.websocket.v1`` spec's messages: serverInfo, advertise, subscribe, binary messageData
@@ -331,3 +333,22 @@ def test_the_cli_refuses_a_port_in_use_before_any_work():
     assert r.stdout == ""  # before any work: not even the demo's first line
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "--live" in lines[0] and f"port {port}" in lines[0], r.stderr
+
+
+def test_the_cli_serves_each_run_and_says_the_url_once():
+    with socket.socket() as probe:  # a port free now (the server binds with address reuse)
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    r = subprocess.run(
+        [SOFTFORCE, "demo", "--live", str(port), "--repeats", "2", "--hold-s", "3", "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    said = [line for line in r.stdout.splitlines() if line.startswith("live view:")]
+    assert said == [
+        f"live view: open ws://127.0.0.1:{port} in Foxglove (layout: docs/foxglove-layout.json)"
+    ]
+    # both runs ran (the second served on the same port after the first's view stopped)
+    assert "run 2/2" in r.stdout or "seeds 1..2" in r.stdout, r.stdout
