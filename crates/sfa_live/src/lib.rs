@@ -52,6 +52,8 @@ pub const MAX_RATE_HZ: f64 = 1000.0;
 pub const DEFAULT_PORT: u16 = 8765;
 /// How long `start` waits for the server to bind before giving up.
 const START_TIMEOUT: Duration = Duration::from_secs(5);
+/// How long `stop` lets the server close its clients' connections gracefully.
+const STOP_TIMEOUT: Duration = Duration::from_secs(1);
 
 /// Where and how fast to serve.
 #[derive(Debug, Clone, PartialEq)]
@@ -355,7 +357,8 @@ fn serve(
             &feed, &layout, &channels, &options, &progress, &wake, &server,
         )
         .await;
-        server.stop().wait().await;
+        // A graceful close, bounded: a client that never answers is cut when the runtime drops.
+        let _ = tokio::time::timeout(STOP_TIMEOUT, server.stop().wait()).await;
     });
 }
 
