@@ -284,6 +284,54 @@ def test_the_fits_report_standard_errors_that_match_the_scatter():
     assert all(f.condition < 30 for f in fits)
 
 
+def test_the_transmission_damping_and_table_fits_report_errors_that_match_the_scatter():
+    """Known laws with noise: what a, D_V (on a linear damping law), the piecewise slope (on
+    the paper's law) and the P(V) table's knots report as standard errors is what repeating
+    each fit on fresh noise scatters them by (within 35 %)."""
+    rng = np.random.default_rng(5)
+    a_fits, d_fits, tables = [], [], []
+    flows = np.array([0.5, 1.0, 1.5, 2.0, 2.5, 3.0, -0.5, -1.0, -1.5, -2.0, -2.5, -3.0])
+    for _ in range(300):
+        v = rng.uniform(2.5, 4.5, size=(40, 1))
+        p_ext = rng.uniform(20.0, 300.0, size=(40, 1))
+        f = p_ext / 48.5 + rng.normal(0.0, 0.05, size=(40, 1))
+        a_fits.append(cal.fit_transmission(p_ext, f, v))
+        for law in (lambda q: 5.0 * q, lambda q: 13.1 + 1.66 * q if q > 0 else -16.8 + 3.0 * q):
+            runs = []
+            for q in flows:
+                vol = 3.0 + q * np.linspace(0.0, 0.5, 20)
+                pressure = 44.0 * vol + law(q) + rng.normal(0.0, 0.5)
+                runs.append(
+                    {"flow_ml_s": np.full(20, q), "volume_ml": vol, "pressure_kpa": pressure}
+                )
+            d_fits.append(cal.fit_damping(runs, [[44.0]], [0.0]))
+        vs = rng.uniform(0.5, 5.0, size=(64, 1))
+        ps = 44.0 * vs + 3.0 * np.sin(vs) + rng.normal(0.0, 0.5, size=(64, 1))
+        tables.append(
+            cal.fits.fit_compensation(vs, ps, [[44.0]], [0.0], _one_step(), [[1.0]], 1 / 48.5)
+        )
+    for fits, value, error in (
+        (a_fits, lambda x: x.a, lambda x: x.a_se),
+        (d_fits[::2], lambda x: x.d_v[0, 0], lambda x: x.d_v_se[0]),  # the linear law
+        (d_fits[1::2], lambda x: x.slope_in[0], lambda x: x.slope_in_se[0]),  # the paper's
+        (tables, lambda x: x.pv_residual_kpa[0, 4], lambda x: x.pv_residual_se_kpa[0, 4]),
+    ):
+        spread = np.std([value(x) for x in fits])
+        reported = np.mean([error(x) for x in fits])
+        assert reported == pytest.approx(spread, rel=0.35), (reported, spread)
+
+
+def _one_step() -> cal.LoadSteps:
+    """Two load steps, enough for fit_compensation's transmission part to run."""
+    return cal.LoadSteps(
+        volume_ml=np.array([[3.0], [4.0]]),
+        pressure_unloaded_kpa=np.array([[130.0], [175.0]]),
+        pressure_loaded_kpa=np.array([[227.0], [272.0]]),
+        force_ref_n=np.array([[2.0], [2.0]]),
+        skipped=0,
+    )
+
+
 def test_a_sweep_that_moves_the_actuators_together_warns_and_says_so():
     """Volumes that barely leave the diagonal: the fit still runs (the design has full rank)
     but its condition number is far above the warning threshold, and calibrate warns."""

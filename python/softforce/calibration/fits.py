@@ -55,6 +55,13 @@ class DampingFit:
     piecewise_rms_kpa: float
     samples: int  # telemetry samples kept (after the discarded start of each run)
     runs: int
+    # Standard errors (ordinary least squares over the runs): D_V's diagonal, and each
+    # direction's slope and offset of the piecewise law.
+    d_v_se: np.ndarray | None = None  # n
+    slope_in_se: np.ndarray | None = None  # n
+    offset_in_se: np.ndarray | None = None  # n
+    slope_out_se: np.ndarray | None = None  # n
+    offset_out_se: np.ndarray | None = None  # n
 
     def piecewise_kpa(self, flow_ml_s: Any) -> np.ndarray:
         """The piecewise model's damping pressure (kPa) at flows (ml/s), samples x n."""
@@ -85,6 +92,10 @@ class TransmissionFit:
     r2: float
     samples: int  # used samples
     tolerance: float
+    # Standard errors (ordinary least squares over the used samples): each actuator's slope,
+    # and a's as their mean.
+    a_se_per_actuator: np.ndarray | None = None  # n (N/kPa)
+    a_se: float = float("nan")
 
     @property
     def kpa_per_n(self) -> float:
@@ -244,6 +255,7 @@ def fit_damping(
     d_v = np.zeros((n, n))
     pieces = {key: np.zeros(n) for key in ("offset_in", "slope_in", "offset_out", "slope_out")}
     piece_resid = np.zeros_like(damp)
+    se = {key: np.zeros(n) for key in ("d_v", "offset_in", "slope_in", "offset_out", "slope_out")}
     for i in range(n):
         qi, di = flow[:, i], damp[:, i]
         for sign, word in ((1, "inflating"), (-1, "deflating")):
@@ -257,6 +269,7 @@ def fit_damping(
                     "in each direction",
                 )
         d_v[i, i] = float(qi @ di / (qi @ qi))
+        se["d_v"][i] = _standard_errors(qi[:, None], (di - d_v[i, i] * qi)[:, None])[0, 0]
         for sign, key in ((1, "in"), (-1, "out")):
             beyond = sign * qi > deadband_ml_s
             x = np.column_stack([qi[beyond], np.ones(beyond.sum())])
@@ -264,6 +277,8 @@ def fit_damping(
             pieces[f"slope_{key}"][i] = slope
             pieces[f"offset_{key}"][i] = sign * intercept
             piece_resid[beyond, i] = di[beyond] - x @ np.array([slope, intercept])
+            errors = _standard_errors(x, piece_resid[beyond, i][:, None])[:, 0]
+            se[f"slope_{key}"][i], se[f"offset_{key}"][i] = errors
     residuals = damp - flow * np.diag(d_v)
     return DampingFit(
         d_v=d_v,
@@ -280,6 +295,11 @@ def fit_damping(
         piecewise_rms_kpa=_rms(piece_resid),
         samples=kept_total,
         runs=len(flow),
+        d_v_se=se["d_v"],
+        slope_in_se=se["slope_in"],
+        offset_in_se=se["offset_in"],
+        slope_out_se=se["slope_out"],
+        offset_out_se=se["offset_out"],
     )
 
 
@@ -364,6 +384,12 @@ def fit_transmission(
         chosen = used_bins
     used = np.isin(index, chosen)
     residuals = f - a_each * p
+    a_se = np.array(
+        [
+            _standard_errors(p[used[:, j], j][:, None], residuals[used[:, j], j][:, None])[0, 0]
+            for j in range(n)
+        ]
+    )
     return TransmissionFit(
         a=float(a_each.mean()),
         a_per_actuator=a_each,
@@ -377,6 +403,8 @@ def fit_transmission(
         r2=_r2(f[used], residuals[used], about_zero=True),
         samples=int(used.sum()),
         tolerance=float(tolerance),
+        a_se_per_actuator=a_se,
+        a_se=float(np.sqrt(np.sum(a_se**2)) / n),
     )
 
 
@@ -554,6 +582,10 @@ class CompensationFit:
     a_rms: float  # relative, of the load steps' transmission after the table
     ha_rms_n: float  # of the load steps' Cartesian force after ha_table
     ha_rms_fixed_n: float  # the same with the fixed H a (what ha_table improves on)
+    # Standard errors of every table entry (``_penalised_se``), shaped like the tables.
+    pv_residual_se_kpa: np.ndarray | None = None
+    a_scale_se: np.ndarray | None = None
+    ha_table_se: np.ndarray | None = None
 
 
 def hat_basis(v_ml: np.ndarray, knot0_ml: float, step_ml: float, knots: int) -> np.ndarray:
@@ -568,14 +600,30 @@ def hat_basis(v_ml: np.ndarray, knot0_ml: float, step_ml: float, knots: int) -> 
     return basis
 
 
-def _smooth_lstsq(basis: np.ndarray, target: np.ndarray, smooth: float, prior: float) -> np.ndarray:
+def _smooth_lstsq(
+    basis: np.ndarray, target: np.ndarray, smooth: float, prior: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Least squares for knot values with a second-difference penalty (knots without data
-    follow their neighbours instead of staying free) pulling towards ``prior``."""
+    follow their neighbours instead of staying free) pulling towards ``prior``; with the knot
+    values' standard errors (``_penalised_se``)."""
     knots = basis.shape[1]
     d2 = np.diff(np.eye(knots), n=2, axis=0)
     a = np.vstack([basis, smooth * d2, 1e-6 * np.eye(knots)])
     b = np.concatenate([target, np.zeros(knots - 2), 1e-6 * np.full(knots, prior)])
-    return np.linalg.lstsq(a, b, rcond=None)[0]
+    values = np.linalg.lstsq(a, b, rcond=None)[0]
+    return values, _penalised_se(basis, a, target - basis @ values)
+
+
+def _penalised_se(data: np.ndarray, system: np.ndarray, residuals: np.ndarray) -> np.ndarray:
+    """Standard errors of a penalised least-squares fit: the sandwich
+    (A^T A)^-1 (X^T X) (A^T A)^-1 s^2, with A the whole system (data rows ``data`` = X, then
+    the penalty rows) and s^2 the data rows' residual variance. A knot the data does not reach
+    gets the (small) error its neighbours lend it, not an infinite one: the penalty decides it."""
+    rows, params = data.shape
+    s2 = float(residuals @ residuals) / max(rows - params, 1)
+    inv = np.linalg.pinv(system.T @ system)
+    cov = inv @ (data.T @ data) @ inv * s2
+    return np.sqrt(np.clip(np.diag(cov), 0.0, None))
 
 
 def fit_compensation(
@@ -610,20 +658,22 @@ def fit_compensation(
     p0 = np.asarray(p0, dtype=float)
     h = np.asarray(h, dtype=float)
     residual = pres - vol @ k_v.T - p0
-    table_p = np.zeros((n, knots))
+    table_p, table_p_se = np.zeros((n, knots)), np.zeros((n, knots))
     after = np.zeros_like(residual)
     for i in range(n):
         basis = hat_basis(vol[:, i], knot0_ml, step_ml, knots)
-        table_p[i] = _smooth_lstsq(basis, residual[:, i], smooth, 0.0)
+        table_p[i], table_p_se[i] = _smooth_lstsq(basis, residual[:, i], smooth, 0.0)
         after[:, i] = residual[:, i] - basis @ table_p[i]
     f_act = steps.force_ref_n @ np.linalg.pinv(h).T  # in units of a: a S_i p_ext_i
     p_ext = steps.p_ext_kpa
-    table_a = np.ones((n, knots))
+    table_a, table_a_se = np.ones((n, knots)), np.zeros((n, knots))
     err = []
     for i in range(n):
         basis = hat_basis(steps.volume_ml[:, i], knot0_ml, step_ml, knots)
         weighted = basis * (a * p_ext[:, i])[:, None]
-        table_a[i] = _smooth_lstsq(weighted, f_act[:, i], smooth * np.abs(f_act[:, i]).max(), 1.0)
+        table_a[i], table_a_se[i] = _smooth_lstsq(
+            weighted, f_act[:, i], smooth * np.abs(f_act[:, i]).max(), 1.0
+        )
         model = weighted @ table_a[i]
         scale = np.abs(f_act[:, i]).max() or 1.0
         err.append((f_act[:, i] - model) / scale)
@@ -631,7 +681,7 @@ def fit_compensation(
         raise _config_error(
             "force_ref_n", "the loads do not excite every actuator: the transmission table fails"
         )
-    ha_table, ha_rms, ha_rms_fixed = _fit_force_table(
+    ha_table, ha_se, ha_rms, ha_rms_fixed = _fit_force_table(
         steps, h * a, knot0_ml, step_ml, knots, smooth
     )
     if hysteresis_kpa is None:
@@ -650,12 +700,15 @@ def fit_compensation(
         a_rms=float(np.sqrt(np.mean(np.square(err)))),
         ha_rms_n=ha_rms,
         ha_rms_fixed_n=ha_rms_fixed,
+        pv_residual_se_kpa=table_p_se,
+        a_scale_se=table_a_se,
+        ha_table_se=ha_se,
     )
 
 
 def _fit_force_table(
     steps: LoadSteps, ha: np.ndarray, knot0_ml: float, step_ml: float, knots: int, smooth: float
-) -> tuple[np.ndarray, float, float]:
+) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Each actuator's Cartesian force per kPa as a function of its own volume: for each axis,
     least squares of the load steps' reference force on sum_i G_i(V_i) P_ext_i over the knot
     values of every G_i, with a second-difference penalty along each actuator's knots and a
@@ -670,19 +723,23 @@ def _fit_force_table(
     penalty = np.kron(np.eye(n), d2) * smooth * scale
     prior = np.eye(n * knots) * 0.01 * scale
     table = np.zeros((m * n, knots))
+    table_se = np.zeros((m * n, knots))
     fitted = np.zeros_like(f_ref)
     for r in range(m):
         target_prior = np.repeat(ha[r], knots) * 0.01 * scale
         a = np.vstack([design, penalty, prior])
         b = np.concatenate([f_ref[:, r], np.zeros(penalty.shape[0]), target_prior])
-        g = np.linalg.lstsq(a, b, rcond=None)[0].reshape(n, knots)
+        g = np.linalg.lstsq(a, b, rcond=None)[0]
+        se = _penalised_se(design, a, f_ref[:, r] - design @ g).reshape(n, knots)
+        g = g.reshape(n, knots)
         for i in range(n):
             table[i * m + r] = g[i]
+            table_se[i * m + r] = se[i]
         fitted[:, r] = design @ g.ravel()
     fixed = p_ext @ ha.T
     rms = float(np.sqrt(np.mean((f_ref - fitted) ** 2)))
     rms_fixed = float(np.sqrt(np.mean((f_ref - fixed) ** 2)))
-    return table, rms, rms_fixed
+    return table, table_se, rms, rms_fixed
 
 
 @dataclass

@@ -447,14 +447,22 @@ def calibrate(
     _say(progress, f"calibration: constant-flow runs at {_fmt(flows_ml_s)} ml/s")
     runs = flow_runs(ctl, flows_ml_s=flows_ml_s, volume_range_ml=flow_volume_ml, progress=progress)
     damping = fit_damping(runs, stiffness.k_v, stiffness.p0)
-    _say(progress, f"  D_V {_fmt(np.diag(damping.d_v))} kPa/(ml/s), rms {damping.rms_kpa:.2f}")
+    _say(
+        progress,
+        f"  D_V {_fmt(np.diag(damping.d_v))} +/- {_fmt(damping.d_v_se)} kPa/(ml/s), "
+        f"rms {damping.rms_kpa:.2f}",
+    )
     poses = default_load_poses(n, seed) if load_volumes_ml is None else load_volumes_ml
     loads = default_loads(m) if loads_n is None else loads_n
     _say(progress, "calibration: load steps")
     steps = load_steps(ctl, poses, loads, prompt=prompt, progress=progress)
     force = fit_force(steps, float(cfg.a))
     tr, mp = force.transmission, force.mapping
-    _say(progress, f"  a {force.a:.5f} N/kPa ({1 / force.a:.2f} kPa/N), H rms {mp.rms_n:.3f} N")
+    _say(
+        progress,
+        f"  a {force.a:.5f} +/- {tr.a_se:.5f} N/kPa ({1 / force.a:.2f} kPa/N), "
+        f"H rms {mp.rms_n:.3f} N",
+    )
     _warn_if_ill_conditioned("the load steps", "H", mp.condition, progress)
     comp = None
     if compensation:
@@ -500,6 +508,11 @@ def calibrate(
         "stiffness_condition": stiffness.condition,
         "h_se": mp.h_se.tolist(),
         "mapping_condition": mp.condition,
+        "a_se": tr.a_se,
+        "a_se_per_actuator": tr.a_se_per_actuator.tolist(),
+        "d_v_se": damping.d_v_se.tolist(),
+        "damping_slope_se": [damping.slope_in_se.tolist(), damping.slope_out_se.tolist()],
+        "damping_offset_se_kpa": [damping.offset_in_se.tolist(), damping.offset_out_se.tolist()],
     }
     if comp is not None:
         metadata.update(
@@ -508,6 +521,9 @@ def calibrate(
             compensation_a_rms=comp.a_rms,
             compensation_ha_rms_n=comp.ha_rms_n,
             compensation_ha_rms_fixed_n=comp.ha_rms_fixed_n,
+            compensation_pv_se_kpa_max=float(np.max(comp.pv_residual_se_kpa)),
+            compensation_a_scale_se_max=float(np.max(comp.a_scale_se)),
+            compensation_ha_se_max=float(np.max(comp.ha_table_se)),
         )
     result = Calibration(
         k_v=stiffness.k_v,
