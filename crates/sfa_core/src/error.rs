@@ -50,4 +50,6 @@ pub enum CoreError {
     Record { path: String, reason: String },
     #[error("timed out after {timeout_ms} ms waiting for {what}")]
     Timeout { what: String, timeout_ms: u64 },
+    #[error("force/torque sensor {address}: {reason}")]
+    Sensor { address: String, reason: String },
 }

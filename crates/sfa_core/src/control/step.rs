@@ -411,6 +411,7 @@ impl ControlStep {
             l.extension_true_mm(),
             &sample.extension_true_mm[..n],
         );
+        put(record, l.torque_true_nm(), &sample.torque_true_nm);
         debug_assert_eq!(record.len(), l.width(), "record width for n={n} m={m}");
     }
 }

@@ -9,6 +9,7 @@ use std::sync::Arc;
 
 use crate::control::{ControllerConfig, Fault};
 
+pub mod netft;
 pub mod serial;
 use crate::error::{ConfigError, CoreError};
 
@@ -26,6 +27,8 @@ pub struct Sample {
     pub volume_ml: [f64; MAX_CHANNELS],
     /// True contact force from a reference force/torque sensor (N); NaN where there is none.
     pub force_true_n: [f64; MAX_AXES],
+    /// True torque from the same sensor (N m, about x, y, z); NaN where there is none.
+    pub torque_true_nm: [f64; 3],
     /// True extension of each actuator from a reference position sensor (mm; the paper's
     /// linear potentiometer on the rail); NaN where there is none.
     pub extension_true_mm: [f64; MAX_CHANNELS],
@@ -53,6 +56,7 @@ impl Default for Sample {
             pressure_kpa: [0.0; MAX_CHANNELS],
             volume_ml: [0.0; MAX_CHANNELS],
             force_true_n: [f64::NAN; MAX_AXES],
+            torque_true_nm: [f64::NAN; 3],
             extension_true_mm: [f64::NAN; MAX_CHANNELS],
             device_flags: 0,
             fresh: false,

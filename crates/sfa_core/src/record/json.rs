@@ -18,6 +18,7 @@ fn size_text(size: FieldSize) -> &'static str {
         FieldSize::Scalar => "one value",
         FieldSize::PerActuator => "one value per actuator",
         FieldSize::PerAxis => "one value per Cartesian axis",
+        FieldSize::Xyz => "three values (about x, y, z)",
     }
 }
 

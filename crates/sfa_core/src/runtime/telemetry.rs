@@ -86,15 +86,18 @@ pub enum FieldSize {
     PerActuator,
     /// One per Cartesian axis (m).
     PerAxis,
+    /// Three (about x, y, z), whatever m: the reference sensor's torque.
+    Xyz,
 }
 
 impl FieldSize {
-    /// As Python names it: "1" | "n" | "m".
+    /// As Python names it: "1" | "n" | "m" | "3".
     pub fn name(&self) -> &'static str {
         match self {
             FieldSize::Scalar => "1",
             FieldSize::PerActuator => "n",
             FieldSize::PerAxis => "m",
+            FieldSize::Xyz => "3",
         }
     }
 }
@@ -110,9 +113,9 @@ pub struct FieldSpec {
 
 /// Every field of the record, in record order: the one list (`Layout::fields` places them;
 /// Python's `softforce.telemetry` reads it for units and for which fields are scalars).
-pub const FIELDS: [FieldSpec; 17] = {
+pub const FIELDS: [FieldSpec; 18] = {
     use FieldKind::{Float, Int};
-    use FieldSize::{PerActuator, PerAxis, Scalar};
+    use FieldSize::{PerActuator, PerAxis, Scalar, Xyz};
     const fn spec(
         name: &'static str,
         kind: FieldKind,
@@ -144,6 +147,7 @@ pub const FIELDS: [FieldSpec; 17] = {
         spec("force_setpoint_n", Float, PerAxis, "N"),
         spec("force_true_n", Float, PerAxis, "N"),
         spec("extension_true_mm", Float, PerActuator, "mm"),
+        spec("torque_true_nm", Float, Xyz, "N m"),
     ]
 };
 
@@ -189,6 +193,8 @@ pub const FAULT: usize = 4;
 pub const LATENESS_NS: usize = 5;
 pub const COMPUTE_NS: usize = 6;
 const SCALARS: usize = 7;
+/// Slots of an `Xyz` field.
+const XYZ: usize = 3;
 
 impl Layout {
     pub fn new(n: usize, m: usize) -> Self {
@@ -225,6 +231,9 @@ impl Layout {
     pub fn extension_true_mm(&self) -> usize {
         SCALARS + 6 * self.n + 3 * self.m
     }
+    pub fn torque_true_nm(&self) -> usize {
+        SCALARS + 7 * self.n + 3 * self.m
+    }
 
     /// One float field's slot (e.g. `T_S`) of every record in `flat` (records back to back, as
     /// `LoopHandle::take_telemetry` returns them).
@@ -241,7 +250,7 @@ impl Layout {
 
     /// Record width in f64 slots.
     pub fn width(&self) -> usize {
-        SCALARS + 7 * self.n + 3 * self.m
+        SCALARS + 7 * self.n + 3 * self.m + XYZ
     }
 
     /// Every field of `FIELDS`, placed back to back in record order.
@@ -254,6 +263,7 @@ impl Layout {
                     FieldSize::Scalar => 1,
                     FieldSize::PerActuator => self.n,
                     FieldSize::PerAxis => self.m,
+                    FieldSize::Xyz => XYZ,
                 };
                 let field = Field {
                     name: spec.name,
@@ -313,6 +323,7 @@ mod tests {
             ("force_setpoint_n", layout.force_setpoint_n()),
             ("force_true_n", layout.force_true_n()),
             ("extension_true_mm", layout.extension_true_mm()),
+            ("torque_true_nm", layout.torque_true_nm()),
         ];
         assert_eq!(slots.len(), FIELDS.len());
         for (name, slot) in slots {
