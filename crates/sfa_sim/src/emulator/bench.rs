@@ -24,6 +24,8 @@ pub struct Bench {
 pub struct BenchReadings {
     /// Pumps of the robot (the meaningful entries of `pump_flow_ml_s`).
     pub channels: usize,
+    /// Axes of the simulated force sensor (the meaningful entries of `force_true_n`; 1: z).
+    pub axes: usize,
     /// The simulated force/torque sensor (N; NaN where the plant has none).
     pub force_true_n: [f64; MAX_AXES],
     /// The flow each pump is actually driven at (ml/s): zero unless the watchdog is armed,

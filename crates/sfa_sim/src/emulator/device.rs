@@ -407,6 +407,7 @@ impl Device {
         }
         *lock(&self.bench.readings) = BenchReadings {
             channels: self.channels,
+            axes: self.plant.axes(),
             force_true_n: self.sample.force_true_n,
             pump_flow_ml_s: flows,
         };
