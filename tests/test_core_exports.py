@@ -50,7 +50,7 @@ def test_telemetry_is_a_view_of_the_cores_rows_with_exact_integers(see_cfg):
         ctl.run_for(2.0)
         tel = ctl.telemetry()
     assert not tel.flags.owndata and tel.base is not None
-    assert tel.dtype.itemsize == 8 * (7 + 7 * 3 + 3 * 3)
+    assert tel.dtype.itemsize == 8 * (7 + 7 * 3 + 3 * 3 + 3)  # + torque_true_nm (x, y, z)
     assert tel["tick"].dtype == np.int64
     np.testing.assert_array_equal(tel["tick"], np.arange(len(tel)))
     np.testing.assert_array_equal(tel["t_s"], tel["tick"] / see_cfg.rate_hz)

@@ -21,10 +21,12 @@ from .errors import (
     ControllerError,
     RealtimeError,
     RecordingError,
+    SensorError,
     SerialError,
     SoftforceError,
     StoppedError,
 )
+from .netft import NetFT
 from .plant import SimPlant
 from .serial import Emulator, SerialPlant, list_ports
 from .signals import estop_on_signals
@@ -36,8 +38,10 @@ __all__ = [
     "ControllerConfig",
     "ControllerError",
     "Emulator",
+    "NetFT",
     "RealtimeError",
     "RecordingError",
+    "SensorError",
     "SerialError",
     "SerialPlant",
     "SimEnvironment",

@@ -253,6 +253,13 @@ class Controller:
         return self._loop is not None and bool(self._loop.running)
 
     @property
+    def has_force_sensor(self) -> bool:
+        """True when the plant has a reference force sensor: the simulator's, or a
+        ``NetFT`` attached to the ``SerialPlant``. ``force_true_n`` is NaN without one."""
+        plant = self._plant
+        return isinstance(plant, SimPlant) or getattr(plant, "force_sensor", None) is not None
+
+    @property
     def sim(self) -> SimEnvironment | None:
         """The simulated environment (clamp, release, loads), or None on real hardware."""
         loop = self._running()

@@ -2,15 +2,21 @@
 
 Used by ``Controller.sim`` (the simulator inside the loop) and ``Emulator.sim`` (the simulator
 behind the serial protocol). Changes take effect at the next tick.
+
+``PromptEnvironment`` has the same methods for real hardware: each asks the user (or a robot
+arm's script, through ``prompt``) to do it. Experiments and calibration's load steps take
+either as ``environment``; ``environment_for`` picks the default.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from .config import _config_error
+from .errors import ControllerError
 
 
 class SimEnvironment:
@@ -40,6 +46,49 @@ class SimEnvironment:
     def set_air_volume(self, ml: float) -> None:
         """Change the air entrapped in every line (ml at atmospheric pressure)."""
         self._target.sim("air", [float(ml)])
+
+
+class PromptEnvironment:
+    """The lab on real hardware: each change is asked of the user through ``prompt`` (default
+    ``input``), who does it and answers (Enter). The same methods as ``SimEnvironment``."""
+
+    def __init__(self, prompt: Callable[[str], Any] | None = None) -> None:
+        self._ask = prompt or input
+
+    def clamp(self) -> None:
+        self._ask("clamp the tip where it is (through the force sensor), then press Enter")
+
+    def release(self) -> None:
+        self._ask("remove every load from the tip, then press Enter")
+
+    free = release
+
+    def set_load(self, force_n: Any) -> None:
+        self._ask(f"hang {_load_text(_xyz(force_n, 'force_n'))} N on the tip, then press Enter")
+
+    def displace(self, offset_mm: Any) -> None:
+        offset = _xyz(offset_mm, "offset_mm")
+        self._ask(f"push the tip by {_load_text(offset)} mm, then press Enter")
+
+    def set_air_volume(self, ml: float) -> None:
+        raise ControllerError("the air in real lines cannot be set from here")
+
+
+def environment_for(ctl: Any, environment: Any = None, prompt: Any = None) -> Any:
+    """What applies loads to ``ctl``'s robot: ``environment`` when given, else the simulator
+    (``ctl.sim``), else a ``PromptEnvironment`` asking through ``prompt``."""
+    if environment is not None:
+        return environment
+    if ctl.sim is not None:
+        return ctl.sim
+    return PromptEnvironment(prompt)
+
+
+def _load_text(xyz: list[float]) -> str:
+    """A z-only value as one number (the SFA's loads), else x y z."""
+    if xyz[0] == 0.0 and xyz[1] == 0.0:
+        return f"{xyz[2]:.2f}"
+    return " ".join(f"{v:.2f}" for v in xyz)
 
 
 def _xyz(values: Any, field: str) -> list[float]:

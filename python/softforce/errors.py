@@ -7,7 +7,8 @@ wrong length, a volume outside the limits). It carries ``.field`` (the name as y
 ``require_realtime=True`` and the OS refused real-time scheduling; ``StoppedError`` (a
 ``ControllerError``) when ``run_for`` ended early because ``stop()`` was called from another
 thread; ``SerialError`` when a serial link cannot be opened, does not answer the handshake, or
-does not answer a reconnect; ``RecordingError`` when a recording's file cannot be written.
+does not answer a reconnect; ``RecordingError`` when a recording's file cannot be written; ``SensorError`` when the
+reference force/torque sensor (``NetFT``) cannot be bound or sends nothing at start.
 """
 
 from ._core import (
@@ -15,6 +16,7 @@ from ._core import (
     ControllerError,
     RealtimeError,
     RecordingError,
+    SensorError,
     SerialError,
     SoftforceError,
     StoppedError,
@@ -25,6 +27,7 @@ __all__ = [
     "ControllerError",
     "RealtimeError",
     "RecordingError",
+    "SensorError",
     "SerialError",
     "SoftforceError",
     "StoppedError",

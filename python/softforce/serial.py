@@ -15,6 +15,7 @@ import numpy as np
 
 from . import _core
 from .environment import SimEnvironment
+from .netft import NetFT
 from .plant import SimPlant
 from .serial_latency import PortLatency, port_latency
 
@@ -40,6 +41,7 @@ class SerialPlant:
         link_timeout_periods: int | None = None,
         lock_memory: bool = True,
         clocking: str = "auto",
+        force_sensor: NetFT | None = None,
     ) -> None:
         # watchdog_ms, link_timeout_periods: None is the link's default (SerialOptions in
         # sfa_core: 100 ms, 10 periods). lock_memory: mlockall before the device watchdog is
@@ -53,6 +55,11 @@ class SerialPlant:
         open_ = _core.SerialPlant.boards if several else _core.SerialPlant
         args = (list(port), baudrate, list(channels)) if several else (port, baudrate, channels)
         self._core = open_(*args, watchdog_ms, link_timeout_periods, bool(lock_memory), clocking)
+        # force_sensor: the lab's reference (softforce.NetFT); the Controller's telemetry then
+        # has its force and torque (force_true_n, torque_true_nm) and experiments accept it
+        self._force_sensor = force_sensor
+        if force_sensor is not None:
+            self._core.attach_force_sensor(force_sensor._core)
         hello = self._core.hello()
         rate_hz = (hello["boards"][0] if several else hello)["sample_rate_hz"]
         ports = [port] if not several else list(port)
@@ -73,6 +80,11 @@ class SerialPlant:
     def latencies(self) -> list[PortLatency]:
         """Every board's latency settings, in board order."""
         return list(self._latency)
+
+    @property
+    def force_sensor(self) -> NetFT | None:
+        """The reference force/torque sensor attached at open, or None."""
+        return self._force_sensor
 
     @property
     def boards(self) -> list[tuple[str, int]]:
@@ -207,6 +219,45 @@ class Emulator:
     def stats(self) -> dict[str, int]:
         """Device-side counters: frames_ok, frames_bad, commands_applied, watchdog_trips, ..."""
         return dict(self._core.stats())
+
+    def serve_netft(
+        self,
+        port: int = 0,
+        *,
+        rate_hz: int = 1000,
+        counts_per_force: float = 1e6,
+        counts_per_torque: float = 1e6,
+        loss: float = 0.0,
+        reorder: float = 0.0,
+        seed: int = 0,
+        lever_m: Any = None,
+    ) -> str:
+        """Serve an emulated ATI Net F/T on 127.0.0.1:``port`` (0: any free port) whose force
+        is this bench's simulated force sensor (``force_true_n()``), streaming RDT records at
+        ``rate_hz``; returns the address a ``NetFT`` opens. The torque is ``lever_m`` x force
+        (where the load acts from the sensor's origin, m; default (0.01, 0, 0.02)). Test aids:
+        ``loss`` drops and ``reorder`` swaps that fraction of records (seeded). Stops with the
+        emulator."""
+        lever = None if lever_m is None else [float(v) for v in lever_m]
+        return self._core.serve_netft(
+            port,
+            rate_hz,
+            float(counts_per_force),
+            float(counts_per_torque),
+            float(loss),
+            float(reorder),
+            seed,
+            lever,
+        )
+
+    def netft_status(self, status: int) -> None:
+        """The status word of every record the emulated Net F/T sends from now on."""
+        self._core.netft_status(status)
+
+    def netft_stats(self) -> dict[str, int]:
+        """The emulated Net F/T's counters: records_sent, dropped, reordered, requests,
+        bad_requests, streams_started, streams_stopped, biases, streaming, status."""
+        return dict(self._core.netft_stats())
 
     def __enter__(self) -> Emulator:
         return self

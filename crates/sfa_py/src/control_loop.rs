@@ -92,7 +92,7 @@ impl PyLoop {
             let serial = serial.borrow();
             check_config(&cfg, serial.channels).map_err(|e| config_error(py, &e))?;
             serial.check_device_limits(py, &cfg)?;
-            serial.take(py)?
+            serial.take(py, cfg.m())?
         } else {
             return Err(field_error(
                 py,

@@ -7,9 +7,10 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use sfa_core::plant::Plant;
+use sfa_sim::emulator::rdt::{self, RdtControl};
 use sfa_sim::emulator::{
     Bench, Emulator as CoreEmulator, EmulatorControl, EmulatorOptions, EmulatorStats, Pty,
-    RunningEmulator,
+    RdtOptions, RunningEmulator, RunningRdt,
 };
 
 use crate::args::{int_arg, int_arg_or};
@@ -32,6 +33,9 @@ pub(crate) struct PyEmulator {
     /// The serving thread's owner; `stop` takes it out and joins it without the GIL.
     serving: Mutex<Option<RunningEmulator>>,
     path: Mutex<Option<String>>,
+    /// The emulated Net F/T on the same bench (`serve_netft`), and its counters after stop.
+    netft: Mutex<Option<RunningRdt>>,
+    netft_control: Mutex<Option<Arc<RdtControl>>>,
 }
 
 pub(crate) fn emulator_error(e: impl std::fmt::Display, port: &str) -> PyErr {
@@ -88,6 +92,8 @@ impl PyEmulator {
             bench: Mutex::new(None),
             serving: Mutex::new(None),
             path: Mutex::new(None),
+            netft: Mutex::new(None),
+            netft_control: Mutex::new(None),
         })
     }
 
@@ -135,6 +141,10 @@ impl PyEmulator {
 
     /// Stop serving and join the thread (the port closes: a host sees the link drop).
     fn stop(&self, py: Python<'_>) {
+        let netft = guard(py, &self.netft).take();
+        if let Some(mut rdt) = netft {
+            py.detach(|| rdt.stop());
+        }
         self.control.stop();
         let serving = guard(py, &self.serving).take();
         if let Some(mut running) = serving {
@@ -215,6 +225,93 @@ impl PyEmulator {
             }
             None => (Vec::new(), Vec::new()),
         }
+    }
+
+    /// Serve an emulated ATI Net F/T (RDT over UDP on 127.0.0.1:`port`, 0 = any free port)
+    /// whose force is this bench's simulated force sensor; returns "127.0.0.1:PORT". Test
+    /// aids: `loss` and `reorder` fractions (seeded), `lever_m` where the load acts from the
+    /// sensor's origin (torque = lever x force).
+    // One argument per keyword of the Python method it mirrors.
+    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (port=None, rate_hz=None, counts_per_force=1e6, counts_per_torque=1e6,
+                        loss=0.0, reorder=0.0, seed=None, lever_m=None))]
+    fn serve_netft(
+        &self,
+        py: Python<'_>,
+        port: Option<&Bound<'_, PyAny>>,
+        rate_hz: Option<&Bound<'_, PyAny>>,
+        counts_per_force: f64,
+        counts_per_torque: f64,
+        loss: f64,
+        reorder: f64,
+        seed: Option<&Bound<'_, PyAny>>,
+        lever_m: Option<Vec<f64>>,
+    ) -> PyResult<String> {
+        let bench = self.serving_bench(py)?;
+        if guard(py, &self.netft).is_some() {
+            return Err(ControllerError::new_err(
+                "this emulator already serves a Net F/T",
+            ));
+        }
+        let d = RdtOptions::default();
+        let lever_m = match lever_m {
+            None => d.lever_m,
+            Some(v) => <[f64; 3]>::try_from(v.as_slice())
+                .map_err(|_| field_error(py, "lever_m", "needs 3 values (x, y, z in m)"))?,
+        };
+        let options = RdtOptions {
+            rate_hz: int_arg_or(rate_hz, "rate_hz", d.rate_hz)?,
+            counts_per_force,
+            counts_per_torque,
+            loss,
+            reorder,
+            seed: int_arg_or(seed, "seed", d.seed)?,
+            lever_m,
+            ..d
+        };
+        let port: u16 = int_arg_or(port, "port", 0)?;
+        let source = rdt::bench_source(bench, options.lever_m);
+        let running = RunningRdt::spawn(port, source, options).map_err(|e| to_py(py, e))?;
+        let address = running.address.to_string();
+        *guard(py, &self.netft_control) = Some(Arc::clone(&running.control));
+        *guard(py, &self.netft) = Some(running);
+        Ok(address)
+    }
+
+    /// The status word of every record the emulated Net F/T sends from now on (0 = healthy).
+    fn netft_status(&self, py: Python<'_>, status: &Bound<'_, PyAny>) -> PyResult<()> {
+        let status: u32 = int_arg(status, "status")?;
+        match guard(py, &self.netft_control).as_ref() {
+            Some(c) => {
+                c.set_status(status);
+                Ok(())
+            }
+            None => Err(ControllerError::new_err(
+                "this emulator serves no Net F/T (serve_netft first)",
+            )),
+        }
+    }
+
+    /// The emulated Net F/T's counters: records_sent, dropped, reordered, requests,
+    /// bad_requests, streams_started, streams_stopped, biases, streaming, status (empty
+    /// before serve_netft).
+    fn netft_stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        if let Some(c) = guard(py, &self.netft_control).as_ref() {
+            let s = c.stats();
+            d.set_item("records_sent", s.records_sent)?;
+            d.set_item("dropped", s.dropped)?;
+            d.set_item("reordered", s.reordered)?;
+            d.set_item("requests", s.requests)?;
+            d.set_item("bad_requests", s.bad_requests)?;
+            d.set_item("streams_started", s.streams_started)?;
+            d.set_item("streams_stopped", s.streams_stopped)?;
+            d.set_item("biases", s.biases)?;
+            d.set_item("send_errors", s.send_errors)?;
+            d.set_item("streaming", s.streaming)?;
+            d.set_item("status", s.status)?;
+        }
+        Ok(d)
     }
 
     /// Device-side counters: frames_ok, frames_bad, commands_applied, watchdog_trips, ...

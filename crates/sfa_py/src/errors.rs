@@ -50,6 +50,13 @@ create_exception!(
     "A recording could not be started or written (the path and the OS's reason in the message)."
 );
 
+create_exception!(
+    _core,
+    SensorError,
+    SoftforceError,
+    "The reference force/torque sensor could not be reached (bind failed, no data at start)."
+);
+
 pub(crate) fn config_error(py: Python<'_>, e: &CoreConfigError) -> PyErr {
     let err = ConfigError::new_err(e.to_string());
     let value = err.value(py);
@@ -65,6 +72,7 @@ pub(crate) fn to_py(py: Python<'_>, e: CoreError) -> PyErr {
         CoreError::Serial { .. } => SerialError::new_err(e.to_string()),
         CoreError::Stopped => StoppedError::new_err(e.to_string()),
         CoreError::Record { .. } => RecordingError::new_err(e.to_string()),
+        CoreError::Sensor { .. } => SensorError::new_err(e.to_string()),
         other => ControllerError::new_err(other.to_string()),
     }
 }

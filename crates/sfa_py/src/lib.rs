@@ -6,7 +6,7 @@
 //!
 //! One module per thing it exposes: `errors` (the exception hierarchy), `args` (integer
 //! arguments, checked in one place), `config` (config dicts), `plants` (SimPlant, SerialPlant),
-//! `emulator` (Emulator), `control_loop` (Loop), `recorder` (Recorder).
+//! `emulator` (Emulator), `control_loop` (Loop), `recorder` (Recorder), `netft` (NetFT).
 
 use std::sync::{Mutex, MutexGuard};
 
@@ -18,6 +18,7 @@ mod config;
 mod control_loop;
 mod emulator;
 mod errors;
+mod netft;
 mod plants;
 mod recorder;
 
@@ -25,8 +26,8 @@ use config::{config_fields, h_from_geometry, paper_config, validate_config};
 use control_loop::{fault_names, flag_names, mode_names, telemetry_fields, PyLoop};
 use emulator::PyEmulator;
 use errors::{
-    ConfigError, ControllerError, RealtimeError, RecordingError, SerialError, SoftforceError,
-    StoppedError,
+    ConfigError, ControllerError, RealtimeError, RecordingError, SensorError, SerialError,
+    SoftforceError, StoppedError,
 };
 use plants::{PySerialPlant, PySimPlant};
 
@@ -68,6 +69,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyLoop>()?;
     m.add_class::<PySerialPlant>()?;
     m.add_class::<PyEmulator>()?;
+    m.add("SensorError", py.get_type::<SensorError>())?;
+    m.add_class::<netft::PyNetFT>()?;
     m.add_function(wrap_pyfunction!(paper_config, m)?)?;
     m.add_function(wrap_pyfunction!(validate_config, m)?)?;
     m.add_function(wrap_pyfunction!(h_from_geometry, m)?)?;

@@ -17,6 +17,7 @@ use crate::args::int_arg;
 use crate::config::matrix_to_list;
 use crate::errors::{config_error, field_error, to_py, ControllerError};
 use crate::guard;
+use crate::netft::PyNetFT;
 
 /// A simulated robot. Consumed by the Controller that drives it.
 #[pyclass(module = "softforce._core", name = "SimPlant")]
@@ -183,6 +184,8 @@ pub(crate) struct PySerialPlant {
     boards: Mutex<Option<MultiSerialPlant>>,
     /// Each board's port and channel count, in channel order.
     board_list: Vec<(String, usize)>,
+    /// The lab's reference force/torque sensor, if one was attached.
+    force_sensor: Mutex<Option<Py<PyNetFT>>>,
 }
 
 /// The link options from the Python keywords (None: the link's own default,
@@ -311,6 +314,7 @@ impl PySerialPlant {
             plant: Mutex::new(Some(plant)),
             boards: Mutex::new(None),
             board_list: vec![(port.to_string(), channels)],
+            force_sensor: Mutex::new(None),
         })
     }
 
@@ -371,7 +375,21 @@ impl PySerialPlant {
             plant: Mutex::new(None),
             boards: Mutex::new(Some(plant)),
             board_list: list,
+            force_sensor: Mutex::new(None),
         })
+    }
+
+    /// Attach the lab's reference force/torque sensor: the plant a Controller takes then
+    /// reports its force (`force_true_n`) and torque (`torque_true_nm`), time-aligned to the
+    /// pump samples. Replaces a sensor attached before.
+    fn attach_force_sensor(&self, py: Python<'_>, sensor: Py<PyNetFT>) {
+        *guard(py, &self.force_sensor) = Some(sensor);
+    }
+
+    /// The attached reference sensor, or None.
+    #[getter]
+    fn force_sensor(&self, py: Python<'_>) -> Option<Py<PyNetFT>> {
+        guard(py, &self.force_sensor).as_ref().map(|s| s.clone_ref(py))
     }
 
     /// Each board's port and channel count, in channel order.
@@ -442,12 +460,24 @@ impl PySerialPlant {
 }
 
 impl PySerialPlant {
-    pub(crate) fn take(&self, py: Python<'_>) -> PyResult<Box<dyn Plant>> {
+    /// The plant for a loop with `axes` Cartesian axes: the pumps, with the reference sensor
+    /// on top when one is attached (checked before anything is taken).
+    pub(crate) fn take(&self, py: Python<'_>, axes: usize) -> PyResult<Box<dyn Plant>> {
         const TAKEN: &str = "this SerialPlant already drives a Controller; open the port again";
-        if self.board_list.len() > 1 {
+        let sensor = guard(py, &self.force_sensor)
+            .as_ref()
+            .map(|s| s.clone_ref(py));
+        if let Some(sensor) = &sensor {
+            sensor.borrow(py).check_wrap(py, axes)?;
+        }
+        let inner = if self.board_list.len() > 1 {
             take_plant(py, &self.boards, TAKEN)
         } else {
             take_plant(py, &self.plant, TAKEN)
+        }?;
+        match sensor {
+            Some(sensor) => sensor.borrow(py).wrap(py, inner, axes),
+            None => Ok(inner),
         }
     }
 }

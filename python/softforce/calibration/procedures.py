@@ -12,6 +12,7 @@ import numpy as np
 
 from ..config import _config_error
 from ..controller import Controller
+from ..environment import environment_for
 from ..errors import ControllerError
 from ..telemetry import last_seconds
 from ._helpers import _fmt, _positive, _samples
@@ -173,6 +174,7 @@ def load_steps(
     pressure_margin: float = 0.85,
     prompt: Callable[[str], Any] | None = None,
     progress: Progress = None,
+    environment: Any = None,
 ) -> LoadSteps:
     """Load steps at held volumes: for each pose (``volumes_ml``, poses x n) and each load
     (``loads_n``, loads x m, Cartesian N; one column for the SFA), record the pressure
@@ -181,10 +183,12 @@ def load_steps(
     Before each step the pose is approached from the side the load will push each actuator
     to (from above where the load compresses it, from below where it extends it, by
     ``approach_ml``), so the hysteresis is in the same state unloaded and loaded and the
-    pressure change is the load's alone. On the simulator the load is applied with
-    ``ctl.sim.set_load`` and the reference force is the simulated force sensor
-    (``force_true_n``). On hardware ``prompt`` (default ``input``) asks the user to hang and
-    remove each load, and the reference is the load as given. A load whose predicted pressure
+    pressure change is the load's alone. The loads are applied through ``environment``
+    (``softforce.environment.environment_for``): by default ``ctl.sim.set_load`` on the
+    simulator, and on hardware ``prompt`` (default ``input``) asks the user to hang and
+    remove each load. The reference force is the plant's force sensor (``force_true_n``, the
+    mean of its valid samples) where it has one (the simulator's, or a ``NetFT`` on a
+    ``SerialPlant``), else the load as given. A load whose predicted pressure
     (unloaded pressure + H^+ f / a) would pass ``pressure_margin`` of ``pressure_max_kpa`` or
     go below zero is skipped and counted.
     """
@@ -194,8 +198,8 @@ def load_steps(
     loads = _samples(loads_n, "loads_n", m)
     _positive(settle_s, "settle_s")
     _positive(average_s, "average_s")
-    sim = ctl.sim
-    ask = prompt or input
+    env = environment_for(ctl, environment, prompt)
+    measured = ctl.has_force_sensor
     to_act = np.linalg.pinv(np.asarray(cfg.h, dtype=float)) / float(cfg.a)  # kPa per N
     limit = pressure_margin * float(cfg.pressure_max_kpa)
     rows: dict[str, list[np.ndarray]] = {"v": [], "p0": [], "p1": [], "f": []}
@@ -217,18 +221,15 @@ def load_steps(
                 skipped += 1
                 _say(progress, f"  pose {k + 1}: load {_fmt(load)} N skipped (pressure limit)")
                 continue
-            if sim is not None:
-                sim.set_load(load if m == 3 else float(load[0]))
-            else:
-                ask(f"hang {_fmt(load)} N on the tip, then press Enter")
+            env.set_load(load if m == 3 else float(load[0]))
             _run(ctl, settle_s)
             tail = _tail(ctl.telemetry(), average_s)
-            ref = tail["force_true_n"].mean(axis=0) if sim is not None else load
+            ref = _reference_force(tail) if measured else load
             rows["v"].append(tail["volume_ml"].mean(axis=0))
             rows["p0"].append(p_unloaded)
             rows["p1"].append(tail["pressure_kpa"].mean(axis=0))
             rows["f"].append(np.asarray(ref, dtype=float))
-            _unload(ctl, sim, ask)
+            env.release()
             _say(
                 progress,
                 f"  pose {k + 1}/{len(poses)} V {_fmt(pose)} ml, load {_fmt(ref)} N: "
@@ -291,6 +292,7 @@ def calibrate(
     compensation_settle_s: float = 15.0,
     prompt: Callable[[str], Any] | None = None,
     progress: Progress = None,
+    environment: Any = None,
 ) -> Calibration:
     """Run the whole calibration on a running controller and return it.
 
@@ -305,6 +307,7 @@ def calibrate(
        estimator uses, unchanged by it.
 
     ``plant`` describes the robot for the metadata (e.g. "SimPlant.see(seed=1)").
+    ``environment`` and ``prompt`` apply the loads of the load steps (``load_steps``).
     """
     cfg = ctl.config
     n, m = cfg.n, cfg.m
@@ -331,7 +334,9 @@ def calibrate(
     poses = default_load_poses(n, seed) if load_volumes_ml is None else load_volumes_ml
     loads = default_loads(m) if loads_n is None else loads_n
     _say(progress, "calibration: load steps")
-    steps = load_steps(ctl, poses, loads, prompt=prompt, progress=progress)
+    steps = load_steps(
+        ctl, poses, loads, prompt=prompt, progress=progress, environment=environment
+    )
     force = fit_force(steps, float(cfg.a))
     tr, mp = force.transmission, force.mapping
     _say(progress, f"  a {force.a:.5f} N/kPa ({1 / force.a:.2f} kPa/N), H rms {mp.rms_n:.3f} N")
@@ -349,6 +354,7 @@ def calibrate(
             seed,
             prompt,
             progress,
+            environment,
         )
     metadata = {
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
@@ -453,6 +459,7 @@ def _compensation(
     seed: int,
     prompt: Callable[[str], Any] | None,
     progress: Progress,
+    environment: Any = None,
 ) -> CompensationFit:
     """Stage 4 of ``calibrate``: the sweep and extra load steps over the whole range, and the
     compensated estimator's tables fitted from them and stage 3's steps."""
@@ -471,7 +478,9 @@ def _compensation(
     extra_levels = [v for v in (0.5, 4.5, 5.0) if lo <= v <= hi]
     poses = np.repeat(np.asarray(extra_levels)[:, None], n, axis=1)
     _say(progress, f"calibration: load steps at {_fmt(extra_levels)} ml")
-    extra = load_steps(ctl, poses, loads, prompt=prompt, progress=progress)
+    extra = load_steps(
+        ctl, poses, loads, prompt=prompt, progress=progress, environment=environment
+    )
     both = LoadSteps(
         volume_ml=np.vstack([steps.volume_ml, extra.volume_ml]),
         pressure_unloaded_kpa=np.vstack([steps.pressure_unloaded_kpa, extra.pressure_unloaded_kpa]),
@@ -535,11 +544,17 @@ def _free(ctl: Controller) -> None:
         sim.release()
 
 
-def _unload(ctl: Controller, sim: Any, ask: Callable[[str], Any]) -> None:
-    if sim is not None:
-        sim.release()
-    else:
-        ask("remove every load from the tip, then press Enter")
+def _reference_force(tail: np.ndarray) -> np.ndarray:
+    """The mean of the force sensor's valid samples over ``tail`` (a tick whose reference
+    sample was stale is NaN, and left out); an error if it gave none."""
+    f = tail["force_true_n"]
+    valid = np.all(np.isfinite(f), axis=1)
+    if not np.any(valid):
+        raise ControllerError(
+            "the reference force sensor gave no valid sample in the averaging window "
+            "(is it streaming? see NetFT.stats())"
+        )
+    return f[valid].mean(axis=0)
 
 
 def _say(progress: Progress, text: str) -> None:

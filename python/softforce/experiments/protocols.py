@@ -9,7 +9,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import _config_error
+from ..errors import ControllerError
 from ..controller import Controller
+from ..environment import environment_for
 from ..telemetry import last_seconds
 from ..trajectory import Trajectory
 from .paper import PAPER_SEE, TABLE_I_LEVELS_PCT, VOLUME_MAX_ML
@@ -163,14 +165,14 @@ def step_response(
     settle_s: float = 2.0,
     hold_s: float = 6.0,
     window_s: float = 2.0,
+    environment: object = None,
 ) -> StepResult:
-    """One step of the paper's protocol on a running simulated controller: inflate and settle
-    with the tip free, clamp, then the force demand as a one-knot trajectory played by the loop
-    (``Controller.play``), held for ``hold_s``."""
+    """One step of the paper's protocol on a running controller: inflate and settle with the
+    tip free, clamp, then the force demand as a one-knot trajectory played by the loop
+    (``Controller.play``), held for ``hold_s``. The error is against the plant's reference
+    force sensor (``_need_sim``: the simulator's, or a ``NetFT``)."""
     check_step_timing(settle_s=settle_s, hold_s=hold_s, window_s=window_s)
-    sim = ctl.sim
-    if sim is None:
-        raise NotImplementedError("step_response drives the simulated clamp; use a SimPlant")
+    sim = _need_sim(ctl, "step_response", environment)
     n = ctl.config.n
     volume = inflation_pct / 100.0 * VOLUME_MAX_ML
     sim.release()
@@ -188,7 +190,7 @@ def step_response(
         # next step starts from idle.
         ctl.clear_fault()
     window = last_seconds(tel, window_s)
-    err = np.abs(window["force_true_n"] - setpoint)
+    err = np.abs(_valid(window)["force_true_n"] - setpoint)
     ctl.idle()
     return StepResult(inflation_pct, setpoint, err.mean(axis=0), err.std(axis=0), tel, fault)
 
@@ -365,12 +367,13 @@ def static_sensing(
     settle_s: float = 3.0,
     average_s: float = 1.0,
     progress: Callable[[str], None] | None = None,
+    environment: object = None,
 ) -> Sensing:
     """Static sensing (paper Sec. III-A): at each inflation, held, weights are added in turn;
     the estimate is the change of the loop's force estimate from the unloaded pose (a times the
     pressure change: the configuration is ignored), against the true load."""
     check_settle(settle_s, average_s)
-    sim = _need_sim(ctl, "static_sensing")
+    sim = _need_sim(ctl, "static_sensing", environment)
     n, axis = ctl.config.n, ctl.config.m - 1
     rows: list[tuple[float, float, float, float]] = []
     try:
@@ -412,13 +415,14 @@ def quasi_static_sensing(
     average_s: float = 1.0,
     seed: int = 0,
     progress: Callable[[str], None] | None = None,
+    environment: object = None,
 ) -> Sensing:
     """Quasi-static sensing (paper Sec. III-B): a random sequence of ``poses`` inflations, a
     random load attached once each pose has settled; the estimate is the loop's own force
     estimate (K_V, P_0 and a of its config), against the true load."""
     check_count("poses", poses, 1, "poses to visit")
     check_settle(settle_s, average_s)
-    sim = _need_sim(ctl, "quasi_static_sensing")
+    sim = _need_sim(ctl, "quasi_static_sensing", environment)
     n, axis = ctl.config.n, ctl.config.m - 1
     rng = np.random.default_rng(seed)
     inflations = rng.choice(np.asarray(list(inflations_pct), dtype=float), size=poses)
@@ -461,12 +465,28 @@ def see_tables(
     return tables
 
 
-def _need_sim(ctl: Controller, what: str):
-    sim = ctl.sim
-    if sim is None:
-        raise NotImplementedError(f"{what} applies its loads through the simulator; use a SimPlant")
-    return sim
+def _need_sim(ctl: Controller, what: str, environment: object = None):
+    """What applies the experiment's loads (``environment_for``: the given environment, the
+    simulator, or prompts on hardware); the experiment needs a reference force sensor."""
+    if not ctl.has_force_sensor:
+        raise NotImplementedError(
+            f"{what} measures against a reference force sensor: use a SimPlant, or attach one "
+            "(SerialPlant(port, ..., force_sensor=NetFT(address)))"
+        )
+    return environment_for(ctl, environment)
+
+
+def _valid(tel: np.ndarray) -> np.ndarray:
+    """The records whose reference force is valid (a stale sensor sample is NaN); all of them
+    on the simulator."""
+    ok = np.all(np.isfinite(tel["force_true_n"]), axis=1)
+    if not np.any(ok):
+        raise ControllerError(
+            "the reference force sensor gave no valid sample in the window (see NetFT.stats())"
+        )
+    return tel[ok]
 
 
 def _tail_mean(tel: np.ndarray, name: str, seconds: float) -> np.ndarray:
-    return last_seconds(tel, seconds)[name].mean(axis=0)
+    tail = last_seconds(tel, seconds)
+    return (_valid(tail) if name == "force_true_n" else tail)[name].mean(axis=0)

@@ -28,6 +28,7 @@ use std::time::{Duration, Instant};
 
 use sfa_core::error::{ConfigError, CoreError};
 use sfa_core::plant::netft::rdt::{self, command, RdtRecord};
+use sfa_core::runtime::sched;
 
 use super::bench::Bench;
 use crate::rng::Rng;
@@ -52,6 +53,10 @@ pub struct RdtOptions {
     pub seed: u64,
     /// Where the load acts, from the sensor's origin (m): torque = lever x force.
     pub lever_m: [f64; 3],
+    /// SCHED_FIFO priority asked for the serving thread (0 = none), best effort: the box is
+    /// hardware and keeps its rate; an emulator sharing a loaded machine must not stall.
+    /// Default 70, as the pump emulator's.
+    pub fifo_priority: i32,
 }
 
 impl Default for RdtOptions {
@@ -64,6 +69,7 @@ impl Default for RdtOptions {
             reorder: 0.0,
             seed: 0,
             lever_m: [0.01, 0.0, 0.02],
+            fifo_priority: 70,
         }
     }
 }
@@ -85,6 +91,9 @@ impl RdtOptions {
             if !(0.0..1.0).contains(&v) {
                 return Err(ConfigError::new(field, "must be a fraction in [0, 1)"));
             }
+        }
+        if !(0..=99).contains(&self.fifo_priority) {
+            return Err(ConfigError::new("fifo_priority", "must be in 0..=99 (0: none)"));
         }
         if !self.lever_m.iter().all(|v| v.is_finite()) {
             return Err(ConfigError::new("lever_m", "needs 3 finite values (m)"));
@@ -266,6 +275,12 @@ const IDLE_WAIT: Duration = Duration::from_millis(20);
 
 impl Server {
     fn run(&mut self) {
+        if self.options.fifo_priority > 0 {
+            let _ = sched::apply(&sched::RealtimeOptions {
+                fifo_priority: self.options.fifo_priority,
+                ..sched::RealtimeOptions::none()
+            });
+        }
         let c = Arc::clone(&self.control);
         while !c.shutdown.load(Ordering::Acquire) {
             let now = Instant::now();

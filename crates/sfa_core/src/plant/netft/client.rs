@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 use super::rdt::{self, command, RdtRequest, RECORD_LEN};
 use super::ring::{SampleRing, SensorSample};
 use crate::error::{ConfigError, CoreError};
-use crate::runtime::sched::now_ns;
+use crate::runtime::sched::{self, now_ns};
 
 /// Name of the sensor thread.
 pub const THREAD_NAME: &str = "sfa-netft";
@@ -43,6 +43,10 @@ pub struct NetFtOptions {
     /// Ask for a software bias (RDT 0x0042) right after the first record: the load on the
     /// sensor at open reads as zero.
     pub bias_at_start: bool,
+    /// SCHED_FIFO priority asked for the sensor thread (0 = none), best effort: its receive
+    /// times are what the alignment uses. Default 60, below the loop (80), the serial I/O
+    /// thread (79) and an emulator (70).
+    pub fifo_priority: i32,
 }
 
 impl Default for NetFtOptions {
@@ -54,6 +58,7 @@ impl Default for NetFtOptions {
             recv_timeout_ms: 20,
             sample_count: 0,
             bias_at_start: false,
+            fifo_priority: 60,
         }
     }
 }
@@ -70,6 +75,9 @@ impl NetFtOptions {
         }
         if !(1..=60_000).contains(&self.start_timeout_ms) {
             return Err(ConfigError::new("start_timeout_ms", "must be in 1..=60000"));
+        }
+        if !(0..=99).contains(&self.fifo_priority) {
+            return Err(ConfigError::new("fifo_priority", "must be in 0..=99 (0: none)"));
         }
         if !(1..=1000).contains(&self.recv_timeout_ms) {
             return Err(ConfigError::new("recv_timeout_ms", "must be in 1..=1000"));
@@ -105,6 +113,8 @@ pub struct NetFtStats {
     pub stale_reads: u64,
     /// Loop reads that found a sample with a nonzero status word (its reference is NaN).
     pub status_reads: u64,
+    /// SCHED_FIFO priority the sensor thread got (0: none asked or granted).
+    pub fifo_priority: u32,
 }
 
 /// What the sensor thread, the plant and the Python handle share.
@@ -127,6 +137,8 @@ pub struct NetFtShared {
     pub(super) status_reads: AtomicU64,
     /// The thread has ended (it was shut down).
     stopped: AtomicBool,
+    /// SCHED_FIFO priority the sensor thread got (0: none).
+    fifo_priority: AtomicU32,
 }
 
 impl NetFtShared {
@@ -145,6 +157,7 @@ impl NetFtShared {
             socket_errors: get(&self.socket_errors),
             stale_reads: get(&self.stale_reads),
             status_reads: get(&self.status_reads),
+            fifo_priority: self.fifo_priority.load(Ordering::Relaxed),
         }
     }
 
@@ -266,9 +279,18 @@ impl NetFt {
                 .map_err(|e| sensor_error(format!("send the bias request: {e}")))?;
         }
         let thread_shared = Arc::clone(&shared);
+        let priority = options.fifo_priority;
         let thread = thread::Builder::new()
             .name(THREAD_NAME.into())
             .spawn(move || {
+                if priority > 0 {
+                    let report = sched::apply(&sched::RealtimeOptions {
+                        fifo_priority: priority,
+                        ..sched::RealtimeOptions::none()
+                    });
+                    let granted = report.fifo_priority.unwrap_or(0);
+                    thread_shared.fifo_priority.store(granted as u32, Ordering::Relaxed);
+                }
                 while !thread_shared.shutdown.load(Ordering::Acquire) {
                     reader.receive_one(&socket);
                 }

@@ -25,8 +25,9 @@ use crate::plant::{LinkControl, LinkStats, Plant, Sample, SimCommand};
 use crate::runtime::sched::now_ns;
 
 /// Default staleness bound (ms): a reference sample farther than this from the pump sample's
-/// time is not used. Five periods of a 1 kHz stream, about one 250 Hz loop tick.
-pub const DEFAULT_STALENESS_MS: f64 = 5.0;
+/// time is not used: ten periods of a 1 kHz stream, two and a half 250 Hz loop ticks, room
+/// for the pump clock mapping's error and a loaded host's scheduling.
+pub const DEFAULT_STALENESS_MS: f64 = 10.0;
 
 /// A plant with a Net F/T as its reference: `read` fills `force_true_n` and
 /// `torque_true_nm` from the sensor; everything else is the inner plant's.

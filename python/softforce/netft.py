@@ -1,0 +1,99 @@
+"""``NetFT``: the lab's reference force/torque sensor, an ATI Net F/T over its RDT protocol.
+
+The sensor streams on its own thread (``sfa-netft``) into a lock-free ring; a ``SerialPlant``
+it is attached to fills the telemetry's ``force_true_n`` and ``torque_true_nm`` from the
+sample nearest each pump sample's time (docs/netft.md). It is a reference instrument, not a
+safety input: a stale sample makes the reference NaN (counted in ``stats()["stale_reads"]``),
+never a fault.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from . import _core
+
+
+class NetFT:
+    """An ATI Net F/T at ``address`` ("host" for RDT's port 49152, or "host:port").
+
+    Opening asks it to stream (RDT command 0x0002) and waits up to ``start_timeout_ms`` for
+    the first record; a sensor that does not answer raises ``SensorError``, an address that
+    does not parse ``ConfigError`` naming ``address``. ``counts_per_force`` and
+    ``counts_per_torque`` are the box's configuration (``cfgcpf`` / ``cfgcpt`` in
+    netftapi2.xml). ``bias=True`` sets the software bias (0x0042) at open, so the load then
+    on the sensor reads as zero. ``staleness_ms``: a sample farther than this from a pump
+    sample's time is not used as its reference. ``sample_count`` > 0 asks for that many
+    records only (a test aid; 0 streams until stopped).
+
+    Attach it with ``SerialPlant(port, ..., force_sensor=NetFT(address))``; the plant's
+    Controller then owns the stream and stops it when it stops. ``stop()`` ends a stream that
+    no plant has taken.
+    """
+
+    def __init__(
+        self,
+        address: str,
+        counts_per_force: float = 1e6,
+        counts_per_torque: float = 1e6,
+        *,
+        start_timeout_ms: int | None = None,
+        sample_count: int = 0,
+        bias: bool = False,
+        staleness_ms: float = 10.0,
+    ) -> None:
+        self._core = _core.NetFT(
+            address,
+            float(counts_per_force),
+            float(counts_per_torque),
+            start_timeout_ms,
+            sample_count,
+            bool(bias),
+            float(staleness_ms),
+        )
+
+    @property
+    def address(self) -> str:
+        return self._core.address
+
+    @property
+    def available(self) -> bool:
+        """True while no plant has taken the sensor."""
+        return self._core.available
+
+    @property
+    def stopped(self) -> bool:
+        """True once the sensor's thread ended (``stop()``, or its plant's Controller stopped)."""
+        return self._core.stopped
+
+    def latest(self) -> dict[str, Any] | None:
+        """The newest record: ``force_n`` (3, N), ``torque_nm`` (3, N m), ``status``,
+        ``rdt_sequence``, ``ft_sequence``, ``host_ns`` (CLOCK_MONOTONIC at receipt); None
+        before any."""
+        s = self._core.latest()
+        if s is None:
+            return None
+        return {**s, "force_n": np.asarray(s["force_n"]), "torque_nm": np.asarray(s["torque_nm"])}
+
+    def stats(self) -> dict[str, int]:
+        """The link's counters: ``packets``, ``accepted``, ``lost`` (sequence numbers never
+        received), ``reordered`` (late or duplicate records, rejected), ``bad_length``,
+        ``status_errors`` (records with a nonzero status word), ``last_status``,
+        ``last_rdt_sequence``, ``timeouts``, ``socket_errors``, and the loop's
+        ``stale_reads`` / ``status_reads`` (ticks whose reference was NaN)."""
+        return dict(self._core.stats())
+
+    def stop(self) -> None:
+        """Stop streaming (RDT 0x0000) and join the thread (a plant's sensor stops with it)."""
+        self._core.stop()
+
+    def __enter__(self) -> NetFT:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def __repr__(self) -> str:
+        return f"NetFT({self.address!r})"

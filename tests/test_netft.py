@@ -1,0 +1,265 @@
+"""The lab's reference force/torque sensor: the Net F/T client (`sf.NetFT`) against the RDT
+device emulator (`Emulator.serve_netft`: the device side of ATI's documented protocol over
+real UDP sockets on 127.0.0.1, its force the emulated robot's simulated force sensor), and the
+serial plant with it as the reference, over a real pty pair with the pump emulator.
+
+Judged against the emulator's bench (`Emulator.force_true_n()`, the simulated true force) and
+its own counts of what it dropped and reordered, never against the client's output. Waits are
+polls with stated bounds (`waiting.wait_for`)."""
+
+import re
+
+import numpy as np
+import pytest
+from waiting import stays, wait_for
+
+import softforce as sf
+from softforce import calibration as cal
+from softforce.experiments import protocols
+
+LINK_PATIENT = 100  # periods before link_lost: these tests are not about the pump link
+LEVER_M = np.array([0.01, 0.0, 0.02])  # the emulator's default load point (torque = r x F)
+
+
+@pytest.fixture
+def sfa_bench():
+    """The emulated SFA on a pty and an emulated Net F/T on its bench: (emu, path, address)."""
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
+    path = emu.start_pty()
+    address = emu.serve_netft()
+    yield emu, path, address
+    emu.stop()
+
+
+def bench_force_is(emu, force):
+    """Poll until the emulator's simulated sensor reads `force` (its axes), 2 s at most."""
+    n = len(force)
+    assert wait_for(lambda: np.array_equal(emu.force_true_n()[:n], force), 2.0) is not None, (
+        f"the bench never read {force}: {emu.force_true_n()}"
+    )
+
+
+def sensor_reads(sensor, force, timeout_s=2.0):
+    """Poll until the sensor's newest record has `force` (N, x y z); its record."""
+    ok = wait_for(
+        lambda: (s := sensor.latest()) is not None and np.array_equal(s["force_n"], force),
+        timeout_s,
+    )
+    assert ok is not None, f"the sensor never read {force}: {sensor.latest()}"
+    return sensor.latest()
+
+
+def sfa_controller(path, sensor=None):
+    plant = sf.SerialPlant(
+        path, channels=1, link_timeout_periods=LINK_PATIENT, force_sensor=sensor
+    )
+    return sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime")
+
+
+# ------------------------------------------------------------------ the client and the emulator
+
+
+def test_values_and_scaling_are_exact_against_the_bench():
+    """A SEE under an oblique load: the sensor reads the bench's force exactly at the
+    configured counts per N, the torque lever x force to a count, and a client told the
+    wrong counts per N reads the counts scaled by it (the scaling is the configuration's)."""
+    emu = sf.Emulator(sf.SimPlant.see(seed=2))
+    emu.start_pty()
+    try:
+        address = emu.serve_netft(counts_per_force=1000, counts_per_torque=100_000)
+        load = np.array([1.0, -0.5, 3.0])
+        emu.sim.set_load(load)
+        bench_force_is(emu, load)
+        with sf.NetFT(address, counts_per_force=1000, counts_per_torque=100_000) as sensor:
+            rec = sensor_reads(sensor, emu.force_true_n()[:3])
+            np.testing.assert_allclose(rec["torque_nm"], np.cross(LEVER_M, load), atol=0.5e-5)
+            assert rec["status"] == 0 and rec["rdt_sequence"] >= 1
+        with sf.NetFT(address, counts_per_force=2000, counts_per_torque=100_000) as wrong:
+            sensor_reads(wrong, load / 2)
+    finally:
+        emu.stop()
+
+
+def test_an_sfa_reading_is_fz(sfa_bench):
+    emu, _, address = sfa_bench
+    emu.sim.set_load(2.5)
+    bench_force_is(emu, [2.5])
+    with sf.NetFT(address) as sensor:
+        rec = sensor_reads(sensor, [0.0, 0.0, 2.5])
+        np.testing.assert_allclose(rec["torque_nm"], [0.0, -0.025, 0.0], atol=1e-6)
+
+
+def test_loss_and_reordering_are_counted_exactly_as_the_emulator_did_them(sfa_bench):
+    """A finite stream (RDT sample_count) at 2 kHz with 5 % dropped and 5 % swapped: the
+    client's lost and reordered equal what the emulator dropped and reordered, and every
+    record is accounted for once."""
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
+    emu.start_pty()
+    try:
+        address = emu.serve_netft(rate_hz=2000, loss=0.05, reorder=0.05, seed=7)
+        count = 2000
+        sensor = sf.NetFT(address, sample_count=count)
+        done = wait_for(lambda: sensor.stats()["last_rdt_sequence"] == count, 10.0)
+        assert done is not None, sensor.stats()
+        s, e = sensor.stats(), emu.netft_stats()
+        assert e["dropped"] > 30 and e["reordered"] > 30, e  # the aids did act
+        assert s["lost"] == e["dropped"], (s, e)
+        assert s["reordered"] == e["reordered"], (s, e)
+        assert s["accepted"] == count - e["dropped"] - e["reordered"]
+        assert s["packets"] == e["records_sent"] and s["bad_length"] == 0
+        assert not e["streaming"]  # the finite stream ended by itself
+        sensor.stop()
+    finally:
+        emu.stop()
+
+
+def test_stop_streaming_stops_it(sfa_bench):
+    emu, _, address = sfa_bench
+    sensor = sf.NetFT(address)
+    assert emu.netft_stats()["streaming"]
+    sensor.stop()
+    assert sensor.stopped
+    assert wait_for(lambda: not emu.netft_stats()["streaming"], 2.0) is not None
+    sent = emu.netft_stats()["records_sent"]
+    assert stays(lambda: emu.netft_stats()["records_sent"] == sent, 0.1)
+
+
+def test_the_status_word_is_surfaced(sfa_bench):
+    emu, _, address = sfa_bench
+    with sf.NetFT(address) as sensor:
+        emu.netft_status(0x8000_0001)
+        ok = wait_for(lambda: sensor.latest()["status"] == 0x8000_0001, 2.0)
+        assert ok is not None, sensor.latest()
+        s = sensor.stats()
+        assert s["last_status"] == 0x8000_0001 and s["status_errors"] > 0
+
+
+def test_bad_addresses_and_a_silent_sensor_are_clear_errors():
+    with pytest.raises(sf.ConfigError) as info:
+        sf.NetFT("")
+    assert info.value.field == "address"
+    with pytest.raises(sf.ConfigError) as info:
+        sf.NetFT("127.0.0.1:notaport")
+    assert info.value.field == "address"
+    with pytest.raises(sf.ConfigError) as info:
+        sf.NetFT("127.0.0.1", counts_per_force=0)
+    assert info.value.field == "counts_per_force"
+    # nothing listens there: no record within the start timeout
+    with pytest.raises(sf.SensorError, match="no RDT record within 200 ms"):
+        sf.NetFT("127.0.0.1:9", start_timeout_ms=200)
+
+
+def test_emulator_options_are_checked(sfa_bench):
+    emu, _, _ = sfa_bench
+    with pytest.raises(sf.ControllerError, match="already serves"):
+        emu.serve_netft()
+    fresh = sf.Emulator(sf.SimPlant.sfa(seed=1))
+    fresh.start_pty()
+    try:
+        with pytest.raises(sf.ConfigError) as info:
+            fresh.serve_netft(loss=1.0)
+        assert info.value.field == "loss"
+    finally:
+        fresh.stop()
+
+
+# ------------------------------------------------------------------ on the serial plant
+
+
+def test_the_serial_plant_carries_the_reference_aligned_to_its_ticks(sfa_bench):
+    """The SerialPlant with the Net F/T: force_true_n and torque_true_nm are the bench's load
+    on (nearly) every tick, the sensor's stream belongs to the Controller (it stops with it),
+    and a status word from the sensor makes the reference NaN, not a fault."""
+    emu, path, address = sfa_bench
+    emu.sim.set_load(2.0)
+    bench_force_is(emu, [2.0])
+    sensor = sf.NetFT(address)
+    with sfa_controller(path, sensor) as ctl:
+        assert ctl.has_force_sensor
+        ctl.set_volume([3.0])
+        ctl.run_for(1.0)
+        tel = ctl.telemetry()
+        valid = np.isfinite(tel["force_true_n"][:, 0])
+        assert valid.mean() > 0.9, f"{valid.mean():.0%} valid; {sensor.stats()}"
+        np.testing.assert_array_equal(tel["force_true_n"][valid, 0], 2.0)
+        torque = tel["torque_true_nm"][valid]
+        np.testing.assert_allclose(torque, np.tile([0.0, -0.02, 0.0], (len(torque), 1)), atol=1e-6)
+        assert sensor.stats()["stale_reads"] == np.count_nonzero(~valid)
+        emu.netft_status(0x4)
+        assert wait_for(lambda: sensor.stats()["status_reads"] > 0, 2.0) is not None
+        ctl.run_for(0.2)
+        assert ctl.fault is None
+        assert np.isnan(ctl.telemetry()["force_true_n"][-1, 0])
+        emu.netft_status(0)
+    assert sensor.stopped and not sensor.available
+    assert wait_for(lambda: not emu.netft_stats()["streaming"], 2.0) is not None
+
+
+def test_calibration_load_steps_on_the_serial_plant_use_the_netft(sfa_bench):
+    """Calibration's load steps and force fit (fit_transmission, fit_mapping) on the serial
+    SFA with the Net F/T as the reference, loads hung through the emulator's bench: the
+    reference of each step is the simulated true load, and a is the plant's own (its
+    linearised model) within 15 %."""
+    emu, path, address = sfa_bench
+    truth = sf.SimPlant.sfa(seed=1).linearised()
+    with sfa_controller(path, sf.NetFT(address)) as ctl:
+        steps = cal.load_steps(
+            ctl,
+            [[3.0], [3.2]],  # one 0.5 ml bin of the transmission fit: four samples in it
+            [[1.0], [2.0]],
+            settle_s=1.0,
+            average_s=0.5,
+            approach_s=0.5,
+            environment=emu.sim,
+        )
+    np.testing.assert_allclose(steps.force_ref_n, [[1.0], [2.0], [1.0], [2.0]], atol=1e-6)
+    force = cal.fit_force(steps, float(sf.ControllerConfig.sfa_paper().a))
+    assert abs(force.a / truth["a"] - 1) < 0.15, f"a {force.a:.5f} vs {truth['a']:.5f} N/kPa"
+
+
+def test_static_sensing_runs_on_the_serial_plant_with_the_netft(sfa_bench):
+    """The static-sensing experiment (paper Sec. III-A), shortened, on hardware's path: true
+    force from the Net F/T equals the emulated load, and the estimate follows it."""
+    emu, path, address = sfa_bench
+    with sfa_controller(path, sf.NetFT(address)) as ctl:
+        sens = protocols.static_sensing(
+            ctl,
+            inflations_pct=(60,),
+            loads_n=(2.0, 4.0),
+            settle_s=1.0,
+            average_s=0.5,
+            environment=emu.sim,
+        )
+    np.testing.assert_allclose(sens.true_n, [2.0, 4.0], atol=1e-6)
+    assert np.all(sens.error_n < 1.5), f"estimates {sens.estimate_n} vs {sens.true_n}"
+
+
+def test_without_a_sensor_calibration_keeps_the_prompt_path(sfa_bench):
+    """No Net F/T: the loads are asked for through `prompt` (answered here by hanging them
+    on the emulator's bench) and the reference is the load as given; experiments refuse."""
+    emu, path, _ = sfa_bench
+    asked = []
+
+    def prompt(text):
+        asked.append(text)
+        if m := re.match(r"hang ([-\d.]+) N", text):
+            emu.sim.set_load(float(m.group(1)))
+        elif text.startswith("remove every load"):
+            emu.sim.release()
+        else:
+            raise AssertionError(f"unexpected prompt {text!r}")
+
+    with sfa_controller(path) as ctl:
+        assert not ctl.has_force_sensor
+        steps = cal.load_steps(
+            ctl, [[3.0]], [[1.0], [2.0]], settle_s=0.8, average_s=0.4, approach_s=0.3,
+            prompt=prompt,
+        )
+        with pytest.raises(NotImplementedError, match="reference force sensor"):
+            protocols.static_sensing(ctl, inflations_pct=(60,), loads_n=(2.0,))
+        assert np.all(np.isnan(ctl.telemetry()["force_true_n"]))
+    np.testing.assert_array_equal(steps.force_ref_n, [[1.0], [2.0]])
+    assert [a.split(" N")[0] for a in asked if a.startswith("hang")] == ["hang 1.00", "hang 2.00"]
+    assert sum(a.startswith("remove") for a in asked) == 2
+    # the loads did act on the robot: the pressure rose under each
+    assert np.all(steps.pressure_loaded_kpa > steps.pressure_unloaded_kpa)
