@@ -263,3 +263,26 @@ def test_without_a_sensor_calibration_keeps_the_prompt_path(sfa_bench):
     assert sum(a.startswith("remove") for a in asked) == 2
     # the loads did act on the robot: the pressure rose under each
     assert np.all(steps.pressure_loaded_kpa > steps.pressure_unloaded_kpa)
+
+
+# ------------------------------------------------------------------ the command line
+
+
+@pytest.mark.parametrize(
+    "argv, option",
+    [
+        (["calibrate", "--plant", "sim-sfa", "--out", "x.toml", "--netft", "127.0.0.1"], "--netft"),
+        (["experiment", "static", "--netft", "127.0.0.1"], "--netft"),
+        (["experiment", "static", "--plant", "{pty}"], "--netft"),
+        (["experiment", "sfa-steps", "--plant", "{pty}", "--netft", "127.0.0.1"], "--plant"),
+    ],
+)
+def test_the_cli_checks_netft_before_any_work(sfa_bench, capsys, tmp_path, argv, option):
+    from softforce.cli import main
+
+    _, path, _ = sfa_bench
+    argv = [a.replace("{pty}", path).replace("x.toml", str(tmp_path / "x.toml")) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert option in err, err
+    assert not (tmp_path / "x.toml").exists()

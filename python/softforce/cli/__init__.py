@@ -256,6 +256,12 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="serial plants only: pump channels, 1..12 (default 3)",
     )
+    cal.add_argument(
+        "--netft",
+        metavar="ADDRESS",
+        help="serial plants only: an ATI Net F/T (host or host:port, RDT over UDP) as the "
+        "reference of the load steps (docs/netft.md); without it the loads as typed are",
+    )
     _record(cal)
     _results(cal, steps=False, plot=False)
 
@@ -273,8 +279,16 @@ def _experiment(sub: argparse._SubParsersAction) -> None:
     exp.add_argument("name", choices=list(EXPERIMENTS), help="the experiment")
     exp.add_argument(
         "--plant",
-        metavar="sim-see|sim-sfa",
-        help="the simulated robot (default: the one the paper used for this experiment)",
+        metavar="sim-see|sim-sfa|PORT",
+        help="the simulated robot (default: the one the paper used for this experiment), or "
+        "a serial port with the pump controller (repeatability, static, quasi-static)",
+    )
+    exp.add_argument(
+        "--netft",
+        metavar="ADDRESS",
+        help="serial plants only: the ATI Net F/T (host or host:port) the sensing "
+        "experiments measure the true force with; the loads are then asked for at the "
+        "terminal (docs/netft.md)",
     )
     _seed(exp, repeats=True)
     _variation(exp)
@@ -401,6 +415,15 @@ def _emulate(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="a device without the HOST_CLOCKED capability: it always streams on its own "
         "clock (docs/protocol.md section 8); by default it offers the host-clocked mode",
+    )
+    emulate.add_argument(
+        "--netft",
+        nargs="?",
+        const=0,
+        type=checks.port_number,
+        metavar="PORT",
+        help="also serve an emulated ATI Net F/T (RDT over UDP on 127.0.0.1:PORT; no PORT: a "
+        "free one, printed) whose force is the simulated robot's (docs/netft.md)",
     )
 
 

@@ -15,7 +15,7 @@ from ..calibration.procedures import calibrate as run_calibration
 from ..calibration.procedures import check_sweep_points, default_load_poses, default_loads
 from ..config import ControllerConfig
 from ..controller import Controller
-from ..errors import ControllerError, SerialError
+from ..errors import ConfigError, ControllerError, SensorError, SerialError
 from ..plant import SimPlant
 from ..signals import estop_on_signals
 from . import checks, export
@@ -36,6 +36,8 @@ def calibrate(args: argparse.Namespace) -> int:
             raise UsageError("--channels", f"must be 1..{MAX_CHANNELS}; got {args.channels}")
         if args.variation:
             raise UsageError("--variation", "applies to the simulated robot, not to a port")
+    elif args.netft is not None:
+        raise UsageError("--netft", "needs a serial --plant (the simulator has its own sensor)")
     n = ControllerConfig.paper(kind).n if kind else args.channels
     try:
         check_sweep_points(args.points, n)
@@ -48,15 +50,27 @@ def calibrate(args: argparse.Namespace) -> int:
         name = f"SimPlant.{kind}(seed={args.seed}, variation={args.variation:g})"
         clock = "virtual"
     else:
+        from ..netft import NetFT
         from ..serial import SerialPlant
 
+        sensor = None
+        if args.netft is not None:
+            try:
+                sensor = NetFT(args.netft)
+            except ConfigError as e:  # the address (or its port) does not parse
+                raise UsageError("--netft", getattr(e, "rule", str(e))) from None
+            except SensorError as e:
+                print(f"softforce calibrate: {e}", file=sys.stderr)
+                return EXIT_FAULTS
         try:
-            plant = SerialPlant(port, args.baudrate, args.channels)
+            plant = SerialPlant(port, args.baudrate, args.channels, force_sensor=sensor)
         except SerialError as e:
+            if sensor is not None:
+                sensor.stop()
             print(f"softforce calibrate: {e}", file=sys.stderr)
             return EXIT_FAULTS
         cfg = ControllerConfig.paper("see" if plant.channels == 3 else "sfa")
-        name = f"SerialPlant({port!r})"
+        name = f"SerialPlant({port!r})" + (f" + NetFT({args.netft!r})" if args.netft else "")
         clock = "realtime"
     print(f"softforce calibrate: {name}")
     wall_start = time.perf_counter()

@@ -96,6 +96,17 @@ def _float(text: str) -> float:
 # ------------------------------------------------------------------------------ plant names
 
 
+def port_number(text: str) -> int:
+    """A UDP port for argparse: 0..65535 (0: any free one)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a port number 0..65535; got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a port number 0..65535; got {value}")
+    return value
+
+
 def plant(name: str, *, ports: bool) -> tuple[str | None, str | None]:
     """``(kind, port)`` for a ``--plant`` value: ("see", None) for sim-see, (None, path) for a
     serial port path that exists (where ``ports`` allows one)."""

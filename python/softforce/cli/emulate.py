@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 
-from ..errors import SerialError
+from ..errors import ConfigError, SensorError, SerialError
 from ..plant import SimPlant
 from . import checks
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
@@ -26,10 +26,20 @@ def emulate(args: argparse.Namespace) -> int:
     except SerialError as e:
         print(f"softforce emulate: {e}", file=sys.stderr)
         return EXIT_FAULTS
+    netft = None
+    if args.netft is not None:
+        try:
+            netft = emulator.serve_netft(args.netft)
+        except (SensorError, ConfigError) as e:
+            emulator.stop()
+            print(f"softforce emulate: --netft: {e}", file=sys.stderr)
+            return EXIT_FAULTS
     print(
         f"softforce emulate: simulated {kind.upper()} (seed {args.seed}) on {args.port} "
         f"at {args.baudrate} baud"
-        f"{' (free-running only)' if args.free_running_only else ''}; Ctrl-C stops"
+        f"{' (free-running only)' if args.free_running_only else ''}"
+        f"{f', Net F/T (RDT) on {netft}' if netft else ''}; Ctrl-C stops",
+        flush=True,
     )
     try:
         while emulator.running:  # until Ctrl-C, or the port goes away
@@ -39,6 +49,8 @@ def emulate(args: argparse.Namespace) -> int:
     finally:
         emulator.stop()
     print(f"stopped: {emulator.stats()}")
+    if netft:
+        print(f"Net F/T: {emulator.netft_stats()}")
     return EXIT_OK
 
 

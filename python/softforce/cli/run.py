@@ -13,7 +13,7 @@ import numpy as np
 
 from ..config import ControllerConfig
 from ..controller import Controller
-from ..errors import ConfigError
+from ..errors import ConfigError, SensorError, SerialError
 from ..experiments import plots
 from ..experiments.paper import (
     PAPER_QUASI_STATIC_N,
@@ -87,8 +87,20 @@ def experiment(args: argparse.Namespace) -> int:
     from ..experiments import EXPERIMENTS
 
     robot = args.plant or f"sim-{EXPERIMENTS[args.name][0]}"
-    kind, _ = checks.plant(robot, ports=False)
+    kind, port = checks.plant(robot, ports=True)
     steps = args.name in STEP_EXPERIMENTS
+    if port is not None:
+        kind = EXPERIMENTS[args.name][0]
+        if steps:
+            raise UsageError("--plant", "the step tables run on the simulated robot only")
+        if args.variation:
+            raise UsageError("--variation", "applies to the simulated robot, not to a port")
+        if args.netft is None and args.name != "repeatability":
+            raise UsageError(
+                "--netft", f"{args.name} on a serial plant needs the reference force sensor"
+            )
+    elif args.netft is not None:
+        raise UsageError("--netft", "needs a serial --plant (the simulator has its own sensor)")
     if not steps:
         for option, value, default in (("--repeats", args.repeats, 1), ("--csv", args.csv, None)):
             if value != default:
@@ -101,10 +113,12 @@ def experiment(args: argparse.Namespace) -> int:
     elif args.name == "repeatability" and args.points is not None:
         check_count("--points", args.points, 16, "two visits per volume level, 8 levels")
     cfg = _config(kind, args.calibration, args.estimator)
-    print(
-        f"softforce experiment {args.name}: simulated {kind.upper()}, seed {args.seed}, "
-        f"variation {args.variation:g}, {args.estimator} estimator"
+    robot_text = (
+        f"simulated {kind.upper()}, seed {args.seed}, variation {args.variation:g}"
+        if port is None
+        else f"{kind.upper()} on {port}" + (f" with the Net F/T at {args.netft}" if args.netft else "")
     )
+    print(f"softforce experiment {args.name}: {robot_text}, {args.estimator} estimator")
     if steps:
         seeds = [args.seed + k for k in range(args.repeats)]
         print(f"protocol: {PROTOCOLS[args.name]} {_seeds_text(seeds)}.")
@@ -122,11 +136,34 @@ def experiment(args: argparse.Namespace) -> int:
             )
         print()
         return _finish_steps(args.name, args, runs, cfg, outputs, f"{args.name}: step responses")
-    return _other_experiment(args, kind, cfg, outputs)
+    return _other_experiment(args, kind, cfg, outputs, port)
+
+
+def _serial_plant(port: str, cfg: ControllerConfig, netft: str | None) -> Any:
+    """The pumps on `port` (cfg.n channels) with the Net F/T at `netft` as the reference."""
+    from ..netft import NetFT
+    from ..serial import SerialPlant
+
+    sensor = None
+    if netft is not None:
+        try:
+            sensor = NetFT(netft)
+        except ConfigError as e:  # the address does not parse
+            raise UsageError("--netft", getattr(e, "rule", str(e))) from None
+    try:
+        return SerialPlant(port, channels=cfg.n, force_sensor=sensor)
+    except BaseException:
+        if sensor is not None:
+            sensor.stop()
+        raise
 
 
 def _other_experiment(
-    args: argparse.Namespace, kind: str, cfg: ControllerConfig, outputs: dict
+    args: argparse.Namespace,
+    kind: str,
+    cfg: ControllerConfig,
+    outputs: dict,
+    port: str | None = None,
 ) -> int:
     """repeatability, static and quasi-static: one run; Ctrl-C keeps the visits or poses done."""
     if args.name == "static":
@@ -151,8 +188,17 @@ def _other_experiment(
                 kw["poses"] = args.points
     interrupted = None
     start = time.perf_counter()
-    plant = SimPlant(kind, seed=args.seed, variation=args.variation)
-    with Controller(cfg, plant) as ctl, say:
+    if port is None:
+        plant: Any = SimPlant(kind, seed=args.seed, variation=args.variation)
+        clock = "virtual"
+    else:
+        try:
+            plant = _serial_plant(port, cfg, args.netft)
+        except (SerialError, SensorError) as e:
+            print(f"softforce experiment: {e}", file=sys.stderr)
+            return EXIT_FAULTS
+        clock = "realtime"
+    with Controller(cfg, plant, clock=clock) as ctl, say:
         rec = recording.start(ctl, outputs["record"], args)
         with estop_on_signals(ctl, sigterm_as_interrupt=True):
             try:
