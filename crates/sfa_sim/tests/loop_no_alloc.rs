@@ -103,3 +103,26 @@ fn the_tick_allocates_nothing() {
         "allocations inside ticks"
     );
 }
+
+#[test]
+fn reading_the_reference_sensor_allocates_nothing() {
+    use sfa_core::plant::netft::{NetFt, NetFtOptions, WithForceSensor};
+    use sfa_sim::emulator::rdt::RunningRdt;
+    use sfa_sim::emulator::RdtOptions;
+
+    let ft = [0.0, 0.0, 2.0, 0.0, -0.02, 0.0];
+    let emu = RunningRdt::spawn(0, Box::new(move || ft), RdtOptions::default()).unwrap();
+    let sensor = NetFt::open(&emu.address.to_string(), NetFtOptions::default()).unwrap();
+    let cfg = ControllerConfig::see_paper();
+    let mut plant = WithForceSensor::new(Box::new(SimPlant::see(1)), sensor, 3, 1000.0).unwrap();
+    let mut sample = Sample::default();
+    let flow = [0.0; 3];
+    WATCHING.with(|w| w.set(true));
+    for _ in 0..500 {
+        plant.read(&mut sample);
+        plant.write(&flow, cfg.period_s());
+    }
+    WATCHING.with(|w| w.set(false));
+    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0);
+    assert_eq!(sample.force_true_n[2], 2.0);
+}
