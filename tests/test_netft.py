@@ -50,9 +50,7 @@ def sensor_reads(sensor, force, timeout_s=2.0):
 
 
 def sfa_controller(path, sensor=None):
-    plant = sf.SerialPlant(
-        path, channels=1, link_timeout_periods=LINK_PATIENT, force_sensor=sensor
-    )
+    plant = sf.SerialPlant(path, channels=1, link_timeout_periods=LINK_PATIENT, force_sensor=sensor)
     return sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime")
 
 
@@ -252,7 +250,12 @@ def test_without_a_sensor_calibration_keeps_the_prompt_path(sfa_bench):
     with sfa_controller(path) as ctl:
         assert not ctl.has_force_sensor
         steps = cal.load_steps(
-            ctl, [[3.0]], [[1.0], [2.0]], settle_s=0.8, average_s=0.4, approach_s=0.3,
+            ctl,
+            [[3.0]],
+            [[1.0], [2.0]],
+            settle_s=0.8,
+            average_s=0.4,
+            approach_s=0.3,
             prompt=prompt,
         )
         with pytest.raises(NotImplementedError, match="reference force sensor"):

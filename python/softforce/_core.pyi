@@ -23,7 +23,8 @@ FAULTS: list[tuple[int, str]]
 MODES: list[tuple[int, str]]
 # (name, bit, meaning) of every bit of the telemetry `flags` field.
 FLAGS: list[tuple[str, int, str]]
-# (name, "float" | "int", size "1" | "n" | "m" | "3", unit) of every telemetry field, in record order.
+# (name, "float" | "int", size "1" | "n" | "m" | "3", unit) of every telemetry field, in
+# record order.
 TELEMETRY_FIELDS: list[tuple[str, str, str, str]]
 # (name, "scalar" | "int" | "vector" | "matrix", shape e.g. "n" or "m x n", unit, description)
 # of every ControllerConfig field, in order.

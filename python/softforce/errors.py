@@ -7,8 +7,9 @@ wrong length, a volume outside the limits). It carries ``.field`` (the name as y
 ``require_realtime=True`` and the OS refused real-time scheduling; ``StoppedError`` (a
 ``ControllerError``) when ``run_for`` ended early because ``stop()`` was called from another
 thread; ``SerialError`` when a serial link cannot be opened, does not answer the handshake, or
-does not answer a reconnect; ``RecordingError`` when a recording's file cannot be written; ``SensorError`` when the
-reference force/torque sensor (``NetFT``) cannot be bound or sends nothing at start.
+does not answer a reconnect; ``RecordingError`` when a recording's file cannot be written;
+``SensorError`` when the reference force/torque sensor (``NetFT``) cannot be bound or sends
+nothing at start.
 """
 
 from ._core import (

@@ -389,7 +389,9 @@ impl PySerialPlant {
     /// The attached reference sensor, or None.
     #[getter]
     fn force_sensor(&self, py: Python<'_>) -> Option<Py<PyNetFT>> {
-        guard(py, &self.force_sensor).as_ref().map(|s| s.clone_ref(py))
+        guard(py, &self.force_sensor)
+            .as_ref()
+            .map(|s| s.clone_ref(py))
     }
 
     /// Each board's port and channel count, in channel order.

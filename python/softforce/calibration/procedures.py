@@ -334,9 +334,7 @@ def calibrate(
     poses = default_load_poses(n, seed) if load_volumes_ml is None else load_volumes_ml
     loads = default_loads(m) if loads_n is None else loads_n
     _say(progress, "calibration: load steps")
-    steps = load_steps(
-        ctl, poses, loads, prompt=prompt, progress=progress, environment=environment
-    )
+    steps = load_steps(ctl, poses, loads, prompt=prompt, progress=progress, environment=environment)
     force = fit_force(steps, float(cfg.a))
     tr, mp = force.transmission, force.mapping
     _say(progress, f"  a {force.a:.5f} N/kPa ({1 / force.a:.2f} kPa/N), H rms {mp.rms_n:.3f} N")
@@ -478,9 +476,7 @@ def _compensation(
     extra_levels = [v for v in (0.5, 4.5, 5.0) if lo <= v <= hi]
     poses = np.repeat(np.asarray(extra_levels)[:, None], n, axis=1)
     _say(progress, f"calibration: load steps at {_fmt(extra_levels)} ml")
-    extra = load_steps(
-        ctl, poses, loads, prompt=prompt, progress=progress, environment=environment
-    )
+    extra = load_steps(ctl, poses, loads, prompt=prompt, progress=progress, environment=environment)
     both = LoadSteps(
         volume_ml=np.vstack([steps.volume_ml, extra.volume_ml]),
         pressure_unloaded_kpa=np.vstack([steps.pressure_unloaded_kpa, extra.pressure_unloaded_kpa]),

@@ -116,7 +116,8 @@ def experiment(args: argparse.Namespace) -> int:
     robot_text = (
         f"simulated {kind.upper()}, seed {args.seed}, variation {args.variation:g}"
         if port is None
-        else f"{kind.upper()} on {port}" + (f" with the Net F/T at {args.netft}" if args.netft else "")
+        else f"{kind.upper()} on {port}"
+        + (f" with the Net F/T at {args.netft}" if args.netft else "")
     )
     print(f"softforce experiment {args.name}: {robot_text}, {args.estimator} estimator")
     if steps:

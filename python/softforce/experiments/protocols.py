@@ -9,9 +9,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import _config_error
-from ..errors import ControllerError
 from ..controller import Controller
 from ..environment import environment_for
+from ..errors import ControllerError
 from ..telemetry import last_seconds
 from ..trajectory import Trajectory
 from .paper import PAPER_SEE, TABLE_I_LEVELS_PCT, VOLUME_MAX_ML

@@ -93,7 +93,10 @@ impl RdtOptions {
             }
         }
         if !(0..=99).contains(&self.fifo_priority) {
-            return Err(ConfigError::new("fifo_priority", "must be in 0..=99 (0: none)"));
+            return Err(ConfigError::new(
+                "fifo_priority",
+                "must be in 0..=99 (0: none)",
+            ));
         }
         if !self.lever_m.iter().all(|v| v.is_finite()) {
             return Err(ConfigError::new("lever_m", "needs 3 finite values (m)"));
@@ -417,7 +420,10 @@ mod tests {
     fn wait_until(what: &str, secs: f64, mut ok: impl FnMut() -> bool) {
         let t0 = Instant::now();
         while !ok() {
-            assert!(t0.elapsed().as_secs_f64() < secs, "not within {secs} s: {what}");
+            assert!(
+                t0.elapsed().as_secs_f64() < secs,
+                "not within {secs} s: {what}"
+            );
             thread::sleep(Duration::from_millis(2));
         }
     }
@@ -456,7 +462,10 @@ mod tests {
         assert_eq!(s.reordered, e.reordered);
         assert_eq!(s.accepted, u64::from(count) - e.dropped - e.reordered);
         assert_eq!(s.packets, e.records_sent);
-        assert_eq!(sensor.latest().unwrap().ft, [0.5, -1.25, 2.0, 0.01, 0.0, -0.02]);
+        assert_eq!(
+            sensor.latest().unwrap().ft,
+            [0.5, -1.25, 2.0, 0.01, 0.0, -0.02]
+        );
         assert!(!e.streaming);
         emu.stop();
     }
@@ -478,8 +487,12 @@ mod tests {
 
     #[test]
     fn bias_zeroes_the_load_and_bad_requests_are_counted() {
-        let emu = RunningRdt::spawn(0, constant([1.0, 2.0, 3.0, 0.1, 0.2, 0.3]), RdtOptions::default())
-            .unwrap();
+        let emu = RunningRdt::spawn(
+            0,
+            constant([1.0, 2.0, 3.0, 0.1, 0.2, 0.3]),
+            RdtOptions::default(),
+        )
+        .unwrap();
         let sensor = NetFt::open(
             &emu.address.to_string(),
             NetFtOptions {
@@ -492,9 +505,15 @@ mod tests {
             sensor.latest().is_some_and(|s| s.ft == [0.0; 6])
         });
         let probe = UdpSocket::bind("127.0.0.1:0").unwrap();
-        probe.send_to(&[0x12, 0x35, 0, 2, 0, 0, 0, 0], emu.address).unwrap();
-        probe.send_to(&[0x12, 0x34, 0, 9, 0, 0, 0, 0], emu.address).unwrap();
-        wait_until("two bad requests", 2.0, || emu.control.stats().bad_requests == 2);
+        probe
+            .send_to(&[0x12, 0x35, 0, 2, 0, 0, 0, 0], emu.address)
+            .unwrap();
+        probe
+            .send_to(&[0x12, 0x34, 0, 9, 0, 0, 0, 0], emu.address)
+            .unwrap();
+        wait_until("two bad requests", 2.0, || {
+            emu.control.stats().bad_requests == 2
+        });
         assert_eq!(emu.control.stats().biases, 1);
     }
 
@@ -542,8 +561,20 @@ mod tests {
         let d = RdtOptions::default;
         assert_eq!(bad(RdtOptions { rate_hz: 0, ..d() }), "rate_hz");
         assert_eq!(bad(RdtOptions { loss: 1.0, ..d() }), "loss");
-        assert_eq!(bad(RdtOptions { reorder: -0.1, ..d() }), "reorder");
-        assert_eq!(bad(RdtOptions { counts_per_torque: 0.0, ..d() }), "counts_per_torque");
+        assert_eq!(
+            bad(RdtOptions {
+                reorder: -0.1,
+                ..d()
+            }),
+            "reorder"
+        );
+        assert_eq!(
+            bad(RdtOptions {
+                counts_per_torque: 0.0,
+                ..d()
+            }),
+            "counts_per_torque"
+        );
     }
 
     #[test]

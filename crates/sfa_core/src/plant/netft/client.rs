@@ -77,7 +77,10 @@ impl NetFtOptions {
             return Err(ConfigError::new("start_timeout_ms", "must be in 1..=60000"));
         }
         if !(0..=99).contains(&self.fifo_priority) {
-            return Err(ConfigError::new("fifo_priority", "must be in 0..=99 (0: none)"));
+            return Err(ConfigError::new(
+                "fifo_priority",
+                "must be in 0..=99 (0: none)",
+            ));
         }
         if !(1..=1000).contains(&self.recv_timeout_ms) {
             return Err(ConfigError::new("recv_timeout_ms", "must be in 1..=1000"));
@@ -202,7 +205,11 @@ impl SeqTracker {
             };
             let mark = skipped.min(64);
             if mark > 0 {
-                self.missing |= if mark == 64 { u64::MAX } else { (1u64 << mark) - 1 };
+                self.missing |= if mark == 64 {
+                    u64::MAX
+                } else {
+                    (1u64 << mark) - 1
+                };
             }
             self.last = Some(seq);
             SeqVerdict::Accept { skipped }
@@ -289,7 +296,9 @@ impl NetFt {
                         ..sched::RealtimeOptions::none()
                     });
                     let granted = report.fifo_priority.unwrap_or(0);
-                    thread_shared.fifo_priority.store(granted as u32, Ordering::Relaxed);
+                    thread_shared
+                        .fifo_priority
+                        .store(granted as u32, Ordering::Relaxed);
                 }
                 while !thread_shared.shutdown.load(Ordering::Acquire) {
                     reader.receive_one(&socket);
@@ -351,7 +360,9 @@ impl Drop for NetFt {
 fn resolve(address: &str) -> Result<SocketAddr, CoreError> {
     let bad = |rule: String| CoreError::from(ConfigError::new("address", rule));
     if address.trim().is_empty() {
-        return Err(bad("must be a host or host:port; got an empty string".into()));
+        return Err(bad(
+            "must be a host or host:port; got an empty string".into()
+        ));
     }
     let with_port = if address.parse::<SocketAddr>().is_ok() || address.contains(':') {
         address.to_string()
@@ -505,7 +516,10 @@ mod tests {
             (s.packets, s.accepted, s.lost, s.reordered, s.bad_length),
             (5, 3, 0, 1, 1)
         );
-        assert_eq!((s.status_errors, s.last_status, s.last_rdt_sequence), (1, 0x8000_0000, 4));
+        assert_eq!(
+            (s.status_errors, s.last_status, s.last_rdt_sequence),
+            (1, 0x8000_0000, 4)
+        );
         let newest = shared.ring.latest().unwrap();
         assert_eq!(newest.ft, [1.0, -2.0, 3.5, 1.0, 0.0, -2.5]);
         assert_eq!((newest.host_ns, newest.ft_sequence), (400, 28));
@@ -540,7 +554,9 @@ mod tests {
         assert!(t0.elapsed() < Duration::from_secs(2));
         // and it asked the sensor to start, then to stop
         let mut buf = [0u8; 16];
-        silent.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
+        silent
+            .set_read_timeout(Some(Duration::from_secs(1)))
+            .unwrap();
         let n = silent.recv(&mut buf).unwrap();
         assert_eq!(&buf[..n], &[0x12, 0x34, 0, 2, 0, 0, 0, 0]);
         let n = silent.recv(&mut buf).unwrap();

@@ -85,7 +85,14 @@ pub fn encode_record(record: &RdtRecord) -> [u8; RECORD_LEN] {
 /// A record from its 36 bytes (every bit pattern is a record: nothing to reject here; the
 /// length is checked by whoever received the datagram).
 pub fn parse_record(bytes: &[u8; RECORD_LEN]) -> RdtRecord {
-    let word = |i: usize| [bytes[4 * i], bytes[4 * i + 1], bytes[4 * i + 2], bytes[4 * i + 3]];
+    let word = |i: usize| {
+        [
+            bytes[4 * i],
+            bytes[4 * i + 1],
+            bytes[4 * i + 2],
+            bytes[4 * i + 3],
+        ]
+    };
     let mut counts = [0i32; 6];
     for (k, c) in counts.iter_mut().enumerate() {
         *c = i32::from_be_bytes(word(3 + k));
@@ -177,12 +184,14 @@ mod tests {
     fn counts_scale_by_force_and_torque_separately() {
         let si = to_si(&[2_000_000, -500_000, 1, 3000, 0, -1], 1e6, 1e3);
         assert_eq!(si, [2.0, -0.5, 1e-6, 3.0, 0.0, -1e-3]);
-        assert_eq!(from_si(&si, 1e6, 1e3), [2_000_000, -500_000, 1, 3000, 0, -1]);
-        assert_eq!(from_si(&[f64::NAN, 1e300, -1e300, 0.0, 0.0, 0.0], 1.0, 1.0)[..3], [
-            0,
-            i32::MAX,
-            i32::MIN
-        ]);
+        assert_eq!(
+            from_si(&si, 1e6, 1e3),
+            [2_000_000, -500_000, 1, 3000, 0, -1]
+        );
+        assert_eq!(
+            from_si(&[f64::NAN, 1e300, -1e300, 0.0, 0.0, 0.0], 1.0, 1.0)[..3],
+            [0, i32::MAX, i32::MIN]
+        );
     }
 
     #[test]

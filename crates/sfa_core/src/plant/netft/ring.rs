@@ -151,7 +151,10 @@ mod tests {
             ring.publish(&sample(k * 1000, k as f64));
         }
         assert_eq!(ring.latest().unwrap().ft[2], 99.0);
-        assert_eq!(ring.get(RING_LEN - 1).unwrap().ft[2], (100 - RING_LEN) as f64);
+        assert_eq!(
+            ring.get(RING_LEN - 1).unwrap().ft[2],
+            (100 - RING_LEN) as f64
+        );
         assert_eq!(ring.get(RING_LEN), None);
     }
 
