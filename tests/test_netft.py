@@ -232,6 +232,23 @@ def test_static_sensing_runs_on_the_serial_plant_with_the_netft(sfa_bench):
     assert np.all(sens.error_n < 1.5), f"estimates {sens.estimate_n} vs {sens.true_n}"
 
 
+def test_an_sfa_force_step_runs_on_the_serial_plant_against_the_netft(sfa_bench):
+    """One step of the paper's protocol (Table II), shortened, over the serial link: the clamp
+    through the emulator's bench, the error against the Net F/T; its true force at the end is
+    the bench's simulated force (time-aligned: the same contact force, settled)."""
+    emu, path, address = sfa_bench
+    with sfa_controller(path, sf.NetFT(address)) as ctl:
+        r = protocols.step_response(
+            ctl, 60, [2.0], settle_s=1.0, hold_s=3.0, window_s=1.0, environment=emu.sim
+        )
+        bench_now = emu.force_true_n()[0]
+    assert r.fault is None
+    tail = r.telemetry["force_true_n"][-25:, 0]
+    tail = tail[np.isfinite(tail)]
+    assert tail.size > 0 and abs(tail[-1] - bench_now) < 0.05, (tail[-5:], bench_now)
+    assert np.isfinite(r.error_mean_n[0]) and r.error_mean_n[0] < 1.0, r.error_mean_n
+
+
 def test_without_a_sensor_calibration_keeps_the_prompt_path(sfa_bench):
     """No Net F/T: the loads are asked for through `prompt` (answered here by hanging them
     on the emulator's bench) and the reference is the load as given; experiments refuse."""

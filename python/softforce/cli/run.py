@@ -210,7 +210,8 @@ def _other_experiment(
     recording.report(rec)
     print()
     print(fmt(data))
-    print(f"\n{stats['elapsed_s']:.0f} s simulated in {time.perf_counter() - start:.2f} s wall")
+    ran = "simulated" if port is None else "on the robot"
+    print(f"\n{stats['elapsed_s']:.0f} s {ran} in {time.perf_counter() - start:.2f} s wall")
     # the e-stop of an interrupt is said as "interrupted", not as a fault of the measurement
     faults = [fault] if fault and not (interrupted and fault == "estop") else []
     _say_faults(faults, interrupted, what="the measurements after it are not valid")
