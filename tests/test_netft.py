@@ -7,7 +7,13 @@ Judged against the emulator's bench (`Emulator.force_true_n()`, the simulated tr
 its own counts of what it dropped and reordered, never against the client's output. Waits are
 polls with stated bounds (`waiting.wait_for`)."""
 
+import json
+import os
 import re
+import select
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -306,3 +312,46 @@ def test_the_cli_checks_netft_before_any_work(sfa_bench, capsys, tmp_path, argv,
     err = capsys.readouterr().err
     assert option in err, err
     assert not (tmp_path / "x.toml").exists()
+
+
+def test_the_quasi_static_experiment_runs_from_the_cli_on_a_serial_plant(sfa_bench, tmp_path):
+    """`softforce experiment quasi-static --plant PTY --netft ADDRESS`: the loads are asked for
+    at the terminal (answered here by hanging them on the emulator's bench), the true force of
+    each pose is the Net F/T's, and it equals the load hung (the simulated true force)."""
+    emu, path, address = sfa_bench
+    out = tmp_path / "qs.json"
+    argv = ["experiment", "quasi-static", "--plant", path, "--netft", address]
+    argv += ["--points", "2", "--json", str(out)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "softforce", *argv],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    seen, answered, hung = b"", 0, []
+    deadline = time.monotonic() + 90  # 2 poses x 2 holds of 3 s, with room for a loaded host
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            if select.select([proc.stdout], [], [], 0.1)[0]:
+                seen += os.read(proc.stdout.fileno(), 4096)
+            prompts = seen.decode(errors="replace").split("press Enter")[:-1]
+            for text in prompts[answered:]:
+                if m := re.search(r"hang ([-\d.]+) N on the tip, then $", text):
+                    hung.append(float(m.group(1)))
+                    emu.sim.set_load(hung[-1])
+                elif re.search(r"remove every load from the tip, then $", text):
+                    emu.sim.release()
+                else:
+                    raise AssertionError(f"unexpected prompt {text!r}")
+                proc.stdin.write(b"\n")
+                proc.stdin.flush()
+                answered += 1
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        err = proc.communicate()[1].decode()
+    assert proc.returncode == 0, (seen.decode()[-2000:], err)
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["load_n"] for r in rows] == hung and len(rows) == 2
+    for r in rows:
+        assert abs(r["true_n"] - r["load_n"]) < 1e-6, r
