@@ -172,8 +172,9 @@ def test_emulator_options_are_checked(sfa_bench):
 
 def test_the_serial_plant_carries_the_reference_aligned_to_its_ticks(sfa_bench):
     """The SerialPlant with the Net F/T: force_true_n and torque_true_nm are the bench's load
-    on (nearly) every tick, the sensor's stream belongs to the Controller (it stops with it),
-    and a status word from the sensor makes the reference NaN, not a fault."""
+    on (nearly) every tick, every tick's reference is accounted for once (used, stale or bad
+    status), the sensor's stream belongs to the Controller (it stops with it), and a status
+    word from the sensor makes the reference NaN, not a fault."""
     emu, path, address = sfa_bench
     emu.sim.set_load(2.0)
     bench_force_is(emu, [2.0])
@@ -188,7 +189,6 @@ def test_the_serial_plant_carries_the_reference_aligned_to_its_ticks(sfa_bench):
         np.testing.assert_array_equal(tel["force_true_n"][valid, 0], 2.0)
         torque = tel["torque_true_nm"][valid]
         np.testing.assert_allclose(torque, np.tile([0.0, -0.02, 0.0], (len(torque), 1)), atol=1e-6)
-        assert sensor.stats()["stale_reads"] == np.count_nonzero(~valid)
         emu.netft_status(0x4)
         assert wait_for(lambda: sensor.stats()["status_reads"] > 0, 2.0) is not None
         ctl.run_for(0.2)
@@ -197,6 +197,10 @@ def test_the_serial_plant_carries_the_reference_aligned_to_its_ticks(sfa_bench):
         emu.netft_status(0)
     assert sensor.stopped and not sensor.available
     assert wait_for(lambda: not emu.netft_stats()["streaming"], 2.0) is not None
+    s = sensor.stats()
+    ticks = ctl.stats()["ticks"]
+    assert s["aligned_reads"] + s["stale_reads"] + s["status_reads"] == ticks, (s, ticks)
+    assert s["align_max_us"] <= 1000 * sensor._core.staleness_ms
 
 
 def test_calibration_load_steps_on_the_serial_plant_use_the_netft(sfa_bench):
@@ -301,6 +305,7 @@ def test_without_a_sensor_calibration_keeps_the_prompt_path(sfa_bench):
         (["experiment", "static", "--netft", "127.0.0.1"], "--netft"),
         (["experiment", "static", "--plant", "{pty}"], "--netft"),
         (["experiment", "sfa-steps", "--plant", "{pty}", "--netft", "127.0.0.1"], "--plant"),
+        (["experiment", "static", "--link-timeout-periods", "50"], "--link-timeout-periods"),
     ],
 )
 def test_the_cli_checks_netft_before_any_work(sfa_bench, capsys, tmp_path, argv, option):
@@ -321,7 +326,8 @@ def test_the_quasi_static_experiment_runs_from_the_cli_on_a_serial_plant(sfa_ben
     emu, path, address = sfa_bench
     out = tmp_path / "qs.json"
     argv = ["experiment", "quasi-static", "--plant", path, "--netft", address]
-    argv += ["--points", "2", "--json", str(out)]
+    # a patient link (as in every serial test not about the link: the emulator is a thread)
+    argv += ["--points", "2", "--json", str(out), "--link-timeout-periods", str(LINK_PATIENT)]
     proc = subprocess.Popen(
         [sys.executable, "-m", "softforce", *argv],
         stdin=subprocess.PIPE,
@@ -350,7 +356,7 @@ def test_the_quasi_static_experiment_runs_from_the_cli_on_a_serial_plant(sfa_ben
         if proc.poll() is None:
             proc.kill()
         err = proc.communicate()[1].decode()
-    assert proc.returncode == 0, (seen.decode()[-2000:], err)
+    assert proc.returncode == 0, (seen.decode()[-3000:], err)
     rows = json.loads(out.read_text())["rows"]
     assert [r["load_n"] for r in rows] == hung and len(rows) == 2
     for r in rows:

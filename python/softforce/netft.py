@@ -77,12 +77,14 @@ class NetFT:
             return None
         return {**s, "force_n": np.asarray(s["force_n"]), "torque_nm": np.asarray(s["torque_nm"])}
 
-    def stats(self) -> dict[str, int]:
+    def stats(self) -> dict[str, Any]:
         """The link's counters: ``packets``, ``accepted``, ``lost`` (sequence numbers never
         received), ``reordered`` (late or duplicate records, rejected), ``bad_length``,
         ``status_errors`` (records with a nonzero status word), ``last_status``,
-        ``last_rdt_sequence``, ``timeouts``, ``socket_errors``, and the loop's
-        ``stale_reads`` / ``status_reads`` (ticks whose reference was NaN)."""
+        ``last_rdt_sequence``, ``timeouts``, ``socket_errors``, the loop's ``stale_reads`` /
+        ``status_reads`` (ticks whose reference was NaN), ``aligned_reads`` (ticks that used
+        a sample) with ``align_mean_us`` / ``align_max_us``, the distance between the pump
+        sample's time and the used sample's receive time, and ``fifo_priority``."""
         return dict(self._core.stats())
 
     def stop(self) -> None:

@@ -189,5 +189,8 @@ fn stats_dict<'py>(py: Python<'py>, s: &NetFtStats) -> PyResult<Bound<'py, PyDic
     d.set_item("stale_reads", s.stale_reads)?;
     d.set_item("status_reads", s.status_reads)?;
     d.set_item("fifo_priority", s.fifo_priority)?;
+    d.set_item("aligned_reads", s.aligned_reads)?;
+    d.set_item("align_mean_us", s.align_mean_us)?;
+    d.set_item("align_max_us", s.align_max_us)?;
     Ok(d)
 }

@@ -290,6 +290,13 @@ def _experiment(sub: argparse._SubParsersAction) -> None:
         "experiments measure the true force with; the loads are then asked for at the "
         "terminal (docs/netft.md)",
     )
+    exp.add_argument(
+        "--link-timeout-periods",
+        type=checks.count(1),
+        metavar="N",
+        help="serial plants only: loop periods the newest pump sample may age before the loop "
+        "latches link_lost (default: the link's, 10)",
+    )
     _seed(exp, repeats=True)
     _variation(exp)
     _calibration(exp)

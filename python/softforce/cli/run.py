@@ -101,6 +101,8 @@ def experiment(args: argparse.Namespace) -> int:
             )
     elif args.netft is not None:
         raise UsageError("--netft", "needs a serial --plant (the simulator has its own sensor)")
+    elif args.link_timeout_periods is not None:
+        raise UsageError("--link-timeout-periods", "applies to a serial --plant")
     if not steps:
         for option, value, default in (("--repeats", args.repeats, 1), ("--csv", args.csv, None)):
             if value != default:
@@ -140,7 +142,9 @@ def experiment(args: argparse.Namespace) -> int:
     return _other_experiment(args, kind, cfg, outputs, port)
 
 
-def _serial_plant(port: str, cfg: ControllerConfig, netft: str | None) -> Any:
+def _serial_plant(
+    port: str, cfg: ControllerConfig, netft: str | None, link_timeout_periods: int | None
+) -> Any:
     """The pumps on `port` (cfg.n channels) with the Net F/T at `netft` as the reference."""
     from ..netft import NetFT
     from ..serial import SerialPlant
@@ -152,7 +156,12 @@ def _serial_plant(port: str, cfg: ControllerConfig, netft: str | None) -> Any:
         except ConfigError as e:  # the address does not parse
             raise UsageError("--netft", getattr(e, "rule", str(e))) from None
     try:
-        return SerialPlant(port, channels=cfg.n, force_sensor=sensor)
+        return SerialPlant(
+            port,
+            channels=cfg.n,
+            link_timeout_periods=link_timeout_periods,
+            force_sensor=sensor,
+        )
     except BaseException:
         if sensor is not None:
             sensor.stop()
@@ -194,7 +203,7 @@ def _other_experiment(
         clock = "virtual"
     else:
         try:
-            plant = _serial_plant(port, cfg, args.netft)
+            plant = _serial_plant(port, cfg, args.netft, args.link_timeout_periods)
         except (SerialError, SensorError) as e:
             print(f"softforce experiment: {e}", file=sys.stderr)
             return EXIT_FAULTS

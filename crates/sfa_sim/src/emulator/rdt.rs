@@ -273,8 +273,9 @@ struct Server {
     ft_sequence: u32,
 }
 
-/// Longest wait in one receive: the bound on how late the thread sees a shutdown.
-const IDLE_WAIT: Duration = Duration::from_millis(20);
+/// Longest sleep between two looks at the socket: the bound on how late a request (and a
+/// shutdown) is seen while no stream is on.
+const IDLE_WAIT: Duration = Duration::from_millis(1);
 
 impl Server {
     fn run(&mut self) {
@@ -284,22 +285,25 @@ impl Server {
                 ..sched::RealtimeOptions::none()
             });
         }
+        // Non-blocking reads and a sleep to the next record's deadline: a socket read timeout
+        // is counted in scheduler ticks (4 ms at HZ=250), which would send the records in
+        // bursts, where the box streams them evenly.
+        if self.socket.set_nonblocking(true).is_err() {
+            return;
+        }
         let c = Arc::clone(&self.control);
         while !c.shutdown.load(Ordering::Acquire) {
-            let now = Instant::now();
-            let wait = match &self.stream {
-                Some(s) => s.next.saturating_duration_since(now).min(IDLE_WAIT),
-                None => IDLE_WAIT,
-            };
-            // a zero timeout is refused by the OS: at least 50 us
-            let _ = self
-                .socket
-                .set_read_timeout(Some(wait.max(Duration::from_micros(50))));
             let mut buf = [0u8; 64];
-            if let Ok((len, from)) = self.socket.recv_from(&mut buf) {
+            while let Ok((len, from)) = self.socket.recv_from(&mut buf) {
                 self.request(&buf[..len], from);
             }
             self.stream_due();
+            let now = Instant::now();
+            let wake = match &self.stream {
+                Some(s) => s.next.min(now + IDLE_WAIT),
+                None => now + IDLE_WAIT,
+            };
+            thread::sleep(wake.saturating_duration_since(now));
         }
     }
 

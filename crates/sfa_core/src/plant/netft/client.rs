@@ -90,7 +90,7 @@ impl NetFtOptions {
 }
 
 /// Counters of the sensor link (see the module invariants).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct NetFtStats {
     /// Datagrams received.
     pub packets: u64,
@@ -118,6 +118,11 @@ pub struct NetFtStats {
     pub status_reads: u64,
     /// SCHED_FIFO priority the sensor thread got (0: none asked or granted).
     pub fifo_priority: u32,
+    /// Loop reads that used a reference sample, and the mean and largest distance (us) between
+    /// its receive time and the pump sample's time (the alignment's error, measured).
+    pub aligned_reads: u64,
+    pub align_mean_us: f64,
+    pub align_max_us: f64,
 }
 
 /// What the sensor thread, the plant and the Python handle share.
@@ -138,6 +143,10 @@ pub struct NetFtShared {
     socket_errors: AtomicU64,
     pub(super) stale_reads: AtomicU64,
     pub(super) status_reads: AtomicU64,
+    /// |pump sample time - reference sample's receive time| of every used reference (ns).
+    pub(super) align_count: AtomicU64,
+    pub(super) align_sum_ns: AtomicU64,
+    pub(super) align_max_ns: AtomicU64,
     /// The thread has ended (it was shut down).
     stopped: AtomicBool,
     /// SCHED_FIFO priority the sensor thread got (0: none).
@@ -145,6 +154,13 @@ pub struct NetFtShared {
 }
 
 impl NetFtShared {
+    /// Count a reference used `distance_ns` from the pump sample's time (loop thread: atomics).
+    pub(super) fn aligned(&self, distance_ns: u64) {
+        self.align_count.fetch_add(1, Ordering::Relaxed);
+        self.align_sum_ns.fetch_add(distance_ns, Ordering::Relaxed);
+        self.align_max_ns.fetch_max(distance_ns, Ordering::Relaxed);
+    }
+
     pub fn stats(&self) -> NetFtStats {
         let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
         NetFtStats {
@@ -161,6 +177,12 @@ impl NetFtShared {
             stale_reads: get(&self.stale_reads),
             status_reads: get(&self.status_reads),
             fifo_priority: self.fifo_priority.load(Ordering::Relaxed),
+            aligned_reads: get(&self.align_count),
+            align_mean_us: match get(&self.align_count) {
+                0 => f64::NAN,
+                n => get(&self.align_sum_ns) as f64 / n as f64 / 1e3,
+            },
+            align_max_us: get(&self.align_max_ns) as f64 / 1e3,
         }
     }
 

@@ -99,6 +99,7 @@ impl WithForceSensor {
             self.shared.status_reads.fetch_add(1, Ordering::Relaxed);
             return None;
         }
+        self.shared.aligned(s.host_ns.abs_diff(target_ns));
         Some(s)
     }
 }

@@ -1,0 +1,70 @@
+"""The reference force/torque sensor's alignment on the serial plant: the SFA on a pty (pump
+emulator) with the emulated Net F/T on its bench, the loop on the real-time clock, for N seconds.
+
+    python benches/netft.py --seconds 60      # the figures quoted in docs/netft.md
+    python benches/netft.py --seconds 5       # a smoke run
+
+It prints, beside the bound the alignment rule states (half a record period at the stream
+rate, before network jitter and the pump clock mapping's error): the ticks run, the fraction
+whose reference was valid, ``stale_reads``, and the mean and largest distance between each
+pump sample's time and the receive time of the sensor sample used; and the link's counters
+(records, lost, reordered). Exit status 1 when a tick's reference was not the bench's load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+import softforce as sf
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--rate-hz", type=int, default=1000, help="the Net F/T's stream rate")
+    args = ap.parse_args()
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
+    path = emu.start_pty()
+    address = emu.serve_netft(rate_hz=args.rate_hz)
+    emu.sim.set_load(2.0)
+    sensor = sf.NetFT(address)
+    plant = sf.SerialPlant(path, channels=1, link_timeout_periods=100, force_sensor=sensor)
+    wrong = 0
+    ticks = valid = 0
+    start = time.perf_counter()
+    with sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime") as ctl:
+        ctl.set_volume([3.0])
+        while time.perf_counter() - start < args.seconds:
+            ctl.run_for(1.0)
+            f = ctl.telemetry()["force_true_n"][:, 0]
+            ok = np.isfinite(f)
+            ticks += len(f)
+            valid += int(ok.sum())
+            wrong += int(np.count_nonzero(f[ok] != 2.0))
+    s, e = sensor.stats(), emu.netft_stats()
+    emu.stop()
+    bound_us = 0.5e6 / args.rate_hz
+    print(f"netft alignment, {args.seconds:g} s at {args.rate_hz} Hz (loop 250 Hz, serial SFA)")
+    print(f"  ticks                     {ticks}")
+    print(
+        f"  reference valid           {valid / max(ticks, 1):.4%}  (stale_reads {s['stale_reads']})"
+    )
+    mean, top = s["align_mean_us"], s["align_max_us"]
+    print(f"  |t_pump - t_sensor| mean  {mean:8.1f} us   bound {bound_us:.0f} us + jitter")
+    print(f"  |t_pump - t_sensor| max   {top:8.1f} us   staleness 10000 us")
+    print(
+        f"  records                   {s['accepted']} accepted, {s['lost']} lost, "
+        f"{s['reordered']} reordered (emulator sent {e['records_sent']})"
+    )
+    print(f"  sensor thread SCHED_FIFO  {s['fifo_priority']}")
+    if wrong:
+        print(f"  {wrong} ticks had a reference other than the 2 N load", file=sys.stderr)
+    return 1 if wrong else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
