@@ -916,7 +916,9 @@ def fit_relaxation(
     """The relaxation observer from the free holds after each volume change and the pushes
     against a clamp (``RelaxationFit``); one pressure per ml for every actuator (the poses
     move them together, so one each would not be identified), clipped at 0."""
-    quiet = np.all(np.abs(pushes.flow_ml_s) < 0.05, axis=1)
+    quiet = np.all(np.abs(pushes.flow_ml_s) < 0.05, axis=1) & np.all(
+        np.isfinite(pushes.force_ref_n), axis=1
+    )
     if quiet.sum() < 10:
         raise _config_error("flow_ml_s", "the holds have fewer than 10 quiet samples")
     c = float(np.asarray(cfg.hysteresis_compliance_ml_kpa, dtype=float).ravel()[0])

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..config import _config_error
 from ..controller import Controller
+from ..environment import environment_for
 from ..errors import ControllerError
 from ..telemetry import last_seconds
 from ._helpers import _fmt, _positive, _samples
@@ -177,6 +178,7 @@ def load_steps(
     both_sides: bool = False,
     prompt: Callable[[str], Any] | None = None,
     progress: Progress = None,
+    environment: Any = None,
 ) -> LoadSteps:
     """Load steps at held volumes: for each pose (``volumes_ml``, poses x n) and each load
     (``loads_n``, loads x m, Cartesian N; one column for the SFA), record the pressure
@@ -185,10 +187,12 @@ def load_steps(
     Before each step the pose is approached from the side the load will push each actuator
     to (from above where the load compresses it, from below where it extends it, by
     ``approach_ml``), so the hysteresis is in the same state unloaded and loaded and the
-    pressure change is the load's alone. On the simulator the load is applied with
-    ``ctl.sim.set_load`` and the reference force is the simulated force sensor
-    (``force_true_n``). On hardware ``prompt`` (default ``input``) asks the user to hang and
-    remove each load, and the reference is the load as given. A load whose predicted pressure
+    pressure change is the load's alone. The loads are applied through ``environment``
+    (``softforce.environment.environment_for``): by default ``ctl.sim.set_load`` on the
+    simulator, and on hardware ``prompt`` (default ``input``) asks the user to hang and
+    remove each load. The reference force is the plant's force sensor (``force_true_n``, the
+    mean of its valid samples) where it has one (the simulator's, or a ``NetFT`` on a
+    ``SerialPlant``), else the load as given. A load whose predicted pressure
     (unloaded pressure + H^+ f / a) would pass ``pressure_margin`` of ``pressure_max_kpa`` or
     go below zero is skipped and counted.
 
@@ -205,8 +209,8 @@ def load_steps(
     loads = _samples(loads_n, "loads_n", m)
     _positive(settle_s, "settle_s")
     _positive(average_s, "average_s")
-    sim = ctl.sim
-    ask = prompt or input
+    env = environment_for(ctl, environment, prompt)
+    measured = ctl.has_force_sensor
     to_act = np.linalg.pinv(np.asarray(cfg.h, dtype=float)) / float(cfg.a)  # kPa per N
     limit = pressure_margin * float(cfg.pressure_max_kpa)
     rows: dict[str, list[np.ndarray]] = {"v": [], "p0": [], "p1": [], "f": []}
@@ -233,21 +237,18 @@ def load_steps(
                 skipped += 1
                 _say(progress, f"  pose {k + 1}: load {_fmt(load)} N skipped (pressure limit)")
                 continue
-            if sim is not None:
-                sim.set_load(load if m == 3 else float(load[0]))
-            else:
-                ask(f"hang {_fmt(load)} N on the tip, then press Enter")
+            env.set_load(load if m == 3 else float(load[0]))
             _run(ctl, settle_s)
             if both_sides:
                 tail = _both_sides(ctl, pose, approach_ml, approach_s, settle_s, average_s)
             else:
                 tail = _tail(ctl.telemetry(), average_s)
-            ref = tail["force_true_n"].mean(axis=0) if sim is not None else load
+            ref = _reference_force(tail) if measured else load
             rows["v"].append(tail["volume_ml"].mean(axis=0))
             rows["p0"].append(p_unloaded)
             rows["p1"].append(tail["pressure_kpa"].mean(axis=0))
             rows["f"].append(np.asarray(ref, dtype=float))
-            _unload(ctl, sim, ask)
+            env.release()
             _say(
                 progress,
                 f"  pose {k + 1}/{len(poses)} V {_fmt(pose)} ml, load {_fmt(ref)} N: "
@@ -275,20 +276,24 @@ def clamped_pushes(
     average_s: float = 1.0,
     prompt: Callable[[str], Any] | None = None,
     progress: Progress = None,
+    environment: Any = None,
 ) -> ClampedPushes | None:
     """Free holds and volume pushes with the tip held against the reference sensor: at each
     level (every actuator), approach from above, hold free for ``settle_s`` (the relaxation
     after the volume change shows there), clamp, then every actuator together and (for
-    n > 1) each alone pushed by ``pushes_ml`` in turn, ``hold_s`` each. On the simulator the
-    clamp is ``ctl.sim.clamp()``; on hardware ``prompt`` asks for the tip to be fixed to the
-    force sensor. Every tick is kept (the play operator replayed over it needs the history).
-    None, with a progress line, where the plant has no reference force sensor."""
+    n > 1) each alone pushed by ``pushes_ml`` in turn, ``hold_s`` each. The clamp goes through
+    ``environment`` (``softforce.environment.environment_for``): ``ctl.sim.clamp()`` on the
+    simulator; on hardware ``prompt`` asks for the tip to be fixed to the force sensor. Every
+    tick is kept (the play operator replayed over it needs the history). None, with a progress
+    line and before any motion, where the plant has no reference force sensor."""
     cfg = ctl.config
     n = cfg.n
     _positive(hold_s, "hold_s")
     _positive(average_s, "average_s")
-    sim = ctl.sim
-    ask = prompt or input
+    if not ctl.has_force_sensor:
+        _say(progress, "  no reference force sensor: the play operator follows V (c = 0)")
+        return None
+    env = environment_for(ctl, environment, prompt)
     patterns = [np.ones(n)] + ([np.eye(n)[i] for i in range(n)] if n > 1 else [])
     chunks: list[np.ndarray] = []
     settled: list[np.ndarray] = []
@@ -312,29 +317,24 @@ def clamped_pushes(
         ctl.set_volume(pose)
         _run(ctl, settle_s)
         keep(-1)
-        if sim is not None:
-            sim.clamp()
-        else:
-            ask("fix the tip to the force sensor where it is, then press Enter")
+        env.clamp()
         for pattern in patterns:
             for push in pushes_ml:
                 ctl.set_volume(pose + push * pattern)
                 _run(ctl, hold_s)
                 keep(k)
-        if not np.isfinite(chunks[-1]["force_true_n"]).all():
-            _unload(ctl, sim, ask)
-            _say(progress, "  no reference force sensor: the play operator follows V (c = 0)")
-            return None
         _say(progress, f"  clamped at {level:g} ml: {len(patterns) * len(pushes_ml)} pushes")
-        _unload(ctl, sim, ask)
+        env.release()
     tel = np.concatenate(chunks)
+    # a stale reference sample (NaN) is left out of the fits, as load_steps leaves it out
+    settled_all = np.concatenate(settled) & np.all(np.isfinite(tel["force_true_n"]), axis=1)
     return ClampedPushes(
         t_s=tel["t_s"],
         volume_ml=tel["volume_ml"],
         pressure_kpa=tel["pressure_kpa"],
         flow_ml_s=tel["flow_ml_s"],
         force_ref_n=tel["force_true_n"],
-        settled=np.concatenate(settled),
+        settled=settled_all,
         clamp=np.concatenate(clamp),
     )
 
@@ -406,6 +406,7 @@ def calibrate(
     compensation_settle_s: float = 15.0,
     prompt: Callable[[str], Any] | None = None,
     progress: Progress = None,
+    environment: Any = None,
 ) -> Calibration:
     """Run the whole calibration on a running controller and return it.
 
@@ -425,6 +426,7 @@ def calibrate(
     Stages 1-3 are what the paper's estimator uses, unchanged by 4 and 5.
 
     ``plant`` describes the robot for the metadata (e.g. "SimPlant.see(seed=1)").
+    ``environment`` and ``prompt`` apply the loads of the load steps (``load_steps``).
     """
     cfg = ctl.config
     n, m = cfg.n, cfg.m
@@ -455,7 +457,7 @@ def calibrate(
     poses = default_load_poses(n, seed) if load_volumes_ml is None else load_volumes_ml
     loads = default_loads(m) if loads_n is None else loads_n
     _say(progress, "calibration: load steps")
-    steps = load_steps(ctl, poses, loads, prompt=prompt, progress=progress)
+    steps = load_steps(ctl, poses, loads, prompt=prompt, progress=progress, environment=environment)
     force = fit_force(steps, float(cfg.a))
     tr, mp = force.transmission, force.mapping
     _say(
@@ -477,6 +479,7 @@ def calibrate(
             seed,
             prompt,
             progress,
+            environment,
         )
     metadata = {
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
@@ -560,19 +563,23 @@ def calibrate(
         },
     )
     if comp is not None:
-        _play_compliance(ctl, result, prompt, progress)
+        _play_compliance(ctl, result, prompt, progress, environment)
     return result
 
 
 def _play_compliance(
-    ctl: Controller, result: Calibration, prompt: Callable[[str], Any] | None, progress: Progress
+    ctl: Controller,
+    result: Calibration,
+    prompt: Callable[[str], Any] | None,
+    progress: Progress,
+    environment: Any = None,
 ) -> None:
     """Stage 5 of ``calibrate``: what the hysteresis's play operator follows and the
     stress-relaxation observer, from free holds and volume pushes against a clamp, judged by
     the reference sensor: c first (``fit_play_compliance``, observer off), then the observer
     (``fit_relaxation``), then c again with the observer on."""
     _say(progress, "calibration: free holds and pushes against a clamp (hysteresis, relaxation)")
-    pushes = clamped_pushes(ctl, prompt=prompt, progress=progress)
+    pushes = clamped_pushes(ctl, prompt=prompt, progress=progress, environment=environment)
     if pushes is None:
         return
     first = fit_play_compliance(pushes, result.apply(ctl.config))
@@ -630,6 +637,7 @@ def _compensation(
     seed: int,
     prompt: Callable[[str], Any] | None,
     progress: Progress,
+    environment: Any = None,
 ) -> CompensationFit:
     """Stage 4 of ``calibrate``: the sweep over the whole range, and load steps taken from
     both sides (``load_steps(both_sides=True)``) at stage 3's poses and at 0.5, 4.5 and 5 ml;
@@ -658,7 +666,15 @@ def _compensation(
         progress,
         f"calibration: load steps from both sides at stage 3's poses and {_fmt(extra_levels)} ml",
     )
-    both = load_steps(ctl, poses, loads, both_sides=True, prompt=prompt, progress=progress)
+    both = load_steps(
+        ctl,
+        poses,
+        loads,
+        both_sides=True,
+        prompt=prompt,
+        progress=progress,
+        environment=environment,
+    )
     comp = fit_compensation(
         sweep.volume_ml,
         sweep.pressure_kpa,
@@ -715,11 +731,17 @@ def _free(ctl: Controller) -> None:
         sim.release()
 
 
-def _unload(ctl: Controller, sim: Any, ask: Callable[[str], Any]) -> None:
-    if sim is not None:
-        sim.release()
-    else:
-        ask("remove every load from the tip, then press Enter")
+def _reference_force(tail: np.ndarray) -> np.ndarray:
+    """The mean of the force sensor's valid samples over ``tail`` (a tick whose reference
+    sample was stale is NaN, and left out); an error if it gave none."""
+    f = tail["force_true_n"]
+    valid = np.all(np.isfinite(f), axis=1)
+    if not np.any(valid):
+        raise ControllerError(
+            "the reference force sensor gave no valid sample in the averaging window "
+            "(is it streaming? see NetFT.stats())"
+        )
+    return f[valid].mean(axis=0)
 
 
 def _say(progress: Progress, text: str) -> None:

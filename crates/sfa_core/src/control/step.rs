@@ -431,6 +431,7 @@ impl ControlStep {
             l.extension_true_mm(),
             &sample.extension_true_mm[..n],
         );
+        put(record, l.torque_true_nm(), &sample.torque_true_nm);
         let k_v_diag = &mut record[l.k_v_diag_kpa_per_ml()..l.k_v_diag_kpa_per_ml() + n];
         for (i, slot) in k_v_diag.iter_mut().enumerate() {
             *slot = self.cfg.k_v[(i, i)];

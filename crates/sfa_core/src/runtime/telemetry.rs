@@ -92,15 +92,18 @@ pub enum FieldSize {
     PerActuator,
     /// One per Cartesian axis (m).
     PerAxis,
+    /// Three (about x, y, z), whatever m: the reference sensor's torque.
+    Xyz,
 }
 
 impl FieldSize {
-    /// As Python names it: "1" | "n" | "m".
+    /// As Python names it: "1" | "n" | "m" | "3".
     pub fn name(&self) -> &'static str {
         match self {
             FieldSize::Scalar => "1",
             FieldSize::PerActuator => "n",
             FieldSize::PerAxis => "m",
+            FieldSize::Xyz => "3",
         }
     }
 }
@@ -116,9 +119,9 @@ pub struct FieldSpec {
 
 /// Every field of the record, in record order: the one list (`Layout::fields` places them;
 /// Python's `softforce.telemetry` reads it for units and for which fields are scalars).
-pub const FIELDS: [FieldSpec; 19] = {
+pub const FIELDS: [FieldSpec; 20] = {
     use FieldKind::{Float, Int};
-    use FieldSize::{PerActuator, PerAxis, Scalar};
+    use FieldSize::{PerActuator, PerAxis, Scalar, Xyz};
     const fn spec(
         name: &'static str,
         kind: FieldKind,
@@ -150,6 +153,7 @@ pub const FIELDS: [FieldSpec; 19] = {
         spec("force_setpoint_n", Float, PerAxis, "N"),
         spec("force_true_n", Float, PerAxis, "N"),
         spec("extension_true_mm", Float, PerActuator, "mm"),
+        spec("torque_true_nm", Float, Xyz, "N m"),
         // The K_V diagonal and P_0 the estimate used at this tick: the configuration's, as
         // the online re-calibration has moved them (constant while it is off).
         spec("k_v_diag_kpa_per_ml", Float, PerActuator, "kPa/ml"),
@@ -199,6 +203,8 @@ pub const FAULT: usize = 4;
 pub const LATENESS_NS: usize = 5;
 pub const COMPUTE_NS: usize = 6;
 const SCALARS: usize = 7;
+/// Slots of an `Xyz` field.
+const XYZ: usize = 3;
 
 impl Layout {
     pub fn new(n: usize, m: usize) -> Self {
@@ -235,11 +241,14 @@ impl Layout {
     pub fn extension_true_mm(&self) -> usize {
         SCALARS + 6 * self.n + 3 * self.m
     }
-    pub fn k_v_diag_kpa_per_ml(&self) -> usize {
+    pub fn torque_true_nm(&self) -> usize {
         SCALARS + 7 * self.n + 3 * self.m
     }
+    pub fn k_v_diag_kpa_per_ml(&self) -> usize {
+        SCALARS + 7 * self.n + 3 * self.m + XYZ
+    }
     pub fn p0_kpa(&self) -> usize {
-        SCALARS + 8 * self.n + 3 * self.m
+        SCALARS + 8 * self.n + 3 * self.m + XYZ
     }
 
     /// One float field's slot (e.g. `T_S`) of every record in `flat` (records back to back, as
@@ -257,7 +266,7 @@ impl Layout {
 
     /// Record width in f64 slots.
     pub fn width(&self) -> usize {
-        SCALARS + 9 * self.n + 3 * self.m
+        SCALARS + 9 * self.n + 3 * self.m + XYZ
     }
 
     /// Every field of `FIELDS`, placed back to back in record order.
@@ -270,6 +279,7 @@ impl Layout {
                     FieldSize::Scalar => 1,
                     FieldSize::PerActuator => self.n,
                     FieldSize::PerAxis => self.m,
+                    FieldSize::Xyz => XYZ,
                 };
                 let field = Field {
                     name: spec.name,
@@ -329,6 +339,7 @@ mod tests {
             ("force_setpoint_n", layout.force_setpoint_n()),
             ("force_true_n", layout.force_true_n()),
             ("extension_true_mm", layout.extension_true_mm()),
+            ("torque_true_nm", layout.torque_true_nm()),
             ("k_v_diag_kpa_per_ml", layout.k_v_diag_kpa_per_ml()),
             ("p0_kpa", layout.p0_kpa()),
         ];
