@@ -113,8 +113,8 @@ def test_the_transmission_table_alone_halves_the_sfa_step_error():
     assert compensated <= 0.55 * paper, (compensated, paper)
 
 
-def test_compensation_halves_quasi_static_sensing_with_load():
-    """Quasi-static sensing on the calibrated default SFA, overall and at 6 N."""
+def test_compensation_halves_quasi_static_sensing_overall_and_at_every_load():
+    """Quasi-static sensing on the calibrated default SFA, overall and at each load."""
     cfg = calibrated("sfa")
     result = {}
     for name, c in (("paper", cfg), ("compensated", with_only(cfg, "tables"))):
@@ -122,7 +122,8 @@ def test_compensation_halves_quasi_static_sensing_with_load():
             result[name] = quasi_static_sensing(ctl, poses=60, seed=1)
     paper, comp = result["paper"], result["compensated"]
     assert comp.error_n.mean() <= 0.5 * paper.error_n.mean()
-    assert comp.by("load_n")[6.0][0] <= 0.5 * paper.by("load_n")[6.0][0]
+    for load in (0.0, 2.0, 4.0, 6.0):
+        assert comp.by("load_n")[load][0] <= 0.5 * paper.by("load_n")[load][0], load
 
 
 def test_the_transmission_table_takes_the_growth_out_of_the_z_error():
@@ -149,6 +150,35 @@ def test_the_volume_dependent_h_a_halves_the_see_z_error_and_its_growth():
     paper = step_error(cfg, "see", "z")
     compensated = step_error(with_only(cfg, "tables"), "see", "z")
     assert compensated <= 0.6 * paper, (compensated, paper)
+
+
+def test_the_compensated_estimator_halves_the_see_x_and_z_means_and_their_growth():
+    """Tables III and V on the calibrated default SEE, the paper's estimator against the
+    compensated one as calibrate leaves it: the mean over 50-80 % and the growth of the error
+    from 0 N to the largest demand, both at most half. (Table IV's y mean is not halved:
+    0.57x; docs/calibration.md.)"""
+    cfg = calibrated("see")
+    runs = {}
+    for name, c in (("paper", cfg), ("compensated", with_only(cfg, "tables"))):
+        with sf.Controller(c, sf.SimPlant("see", 1)) as ctl:
+            runs[name] = step_cells([flatten_steps(see_tables(ctl))])
+
+    def mean(cells, axis, demand=None):
+        return np.mean(
+            [
+                e
+                for c in cells
+                if c.axis == axis and (demand is None or abs(c.demand_n) == demand)
+                for e in c.errors_n
+            ]
+        )
+
+    for axis, largest in (("x", 5.0), ("z", 15.0)):
+        paper, comp = runs["paper"], runs["compensated"]
+        assert mean(comp, axis) <= 0.5 * mean(paper, axis), axis
+        growth_paper = mean(paper, axis, largest) - mean(paper, axis, 0.0)
+        growth_comp = mean(comp, axis, largest) - mean(comp, axis, 0.0)
+        assert growth_paper > 0.05 and growth_comp <= 0.5 * growth_paper, axis
 
 
 def test_the_hysteresis_model_shrinks_the_errors_the_history_leaves():
