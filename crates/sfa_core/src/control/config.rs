@@ -976,61 +976,26 @@ impl ControllerConfig {
                 "every entry must be > 0 (a transmission that vanishes or flips is not a force)",
             ));
         }
-        if self.hysteresis_kpa.len() != n && self.hysteresis_kpa.len() != 1 {
-            return Err(ConfigError::new(
-                "hysteresis_kpa",
-                format!(
-                    "must hold n = {n} values or 1 for all; got {}",
-                    self.hysteresis_kpa.len()
-                ),
-            ));
-        }
+        n_or_one("hysteresis_kpa", &self.hysteresis_kpa, n)?;
         finite_all("hysteresis_kpa", self.hysteresis_kpa.iter())?;
         positive("hysteresis_width_ml", self.hysteresis_width_ml)?;
-        let c = &self.hysteresis_compliance_ml_kpa;
-        if c.len() != n && c.len() != 1 {
-            return Err(ConfigError::new(
-                "hysteresis_compliance_ml_kpa",
-                format!("must hold n = {n} values or 1 for all; got {}", c.len()),
-            ));
-        }
-        if c.iter().any(|x| !x.is_finite() || *x < 0.0) {
-            return Err(ConfigError::new(
-                "hysteresis_compliance_ml_kpa",
-                "every entry must be finite and >= 0",
-            ));
-        }
-        let rho = &self.relaxation_kpa_per_ml;
-        if rho.len() != n && rho.len() != 1 {
-            return Err(ConfigError::new(
-                "relaxation_kpa_per_ml",
-                format!("must hold n = {n} values or 1 for all; got {}", rho.len()),
-            ));
-        }
-        if rho.iter().any(|x| !x.is_finite() || *x < 0.0) {
-            return Err(ConfigError::new(
-                "relaxation_kpa_per_ml",
-                "every entry must be finite and >= 0",
-            ));
-        }
-        positive("relaxation_tau_s", self.relaxation_tau_s)?;
         for (name, v) in [
+            (
+                "hysteresis_compliance_ml_kpa",
+                &self.hysteresis_compliance_ml_kpa,
+            ),
+            ("relaxation_kpa_per_ml", &self.relaxation_kpa_per_ml),
             ("damping_offset_in_kpa", &self.damping_offset_in_kpa),
             ("damping_slope_in", &self.damping_slope_in),
             ("damping_offset_out_kpa", &self.damping_offset_out_kpa),
             ("damping_slope_out", &self.damping_slope_out),
         ] {
-            if v.len() != n && v.len() != 1 {
-                return Err(ConfigError::new(
-                    name,
-                    format!("must hold n = {n} values or 1 for all; got {}", v.len()),
-                ));
-            }
-            finite_all(name, v.iter())?;
-            if v.iter().any(|&x| x < 0.0) {
-                return Err(ConfigError::new(name, "must be >= 0"));
+            n_or_one(name, v, n)?;
+            for &x in v.iter() {
+                non_negative(name, x)?;
             }
         }
+        positive("relaxation_tau_s", self.relaxation_tau_s)?;
         positive("damping_deadband_ml_s", self.damping_deadband_ml_s)?;
         if !(self.online_forgetting > 0.0 && self.online_forgetting <= 1.0) {
             return Err(ConfigError::new(
@@ -1077,6 +1042,18 @@ fn non_negative(field: &str, x: f64) -> Result<(), ConfigError> {
         Err(ConfigError::new(
             field,
             format!("must be finite and >= 0; got {x}"),
+        ))
+    }
+}
+
+/// A per-actuator vector: n values, or 1 for all.
+fn n_or_one(field: &str, v: &DVector<f64>, n: usize) -> Result<(), ConfigError> {
+    if v.len() == n || v.len() == 1 {
+        Ok(())
+    } else {
+        Err(ConfigError::new(
+            field,
+            format!("must hold n = {n} values or 1 for all; got {}", v.len()),
         ))
     }
 }
