@@ -212,7 +212,10 @@ def test_the_real_time_clock_is_decimated_and_each_message_is_its_tick(sfa_cfg):
         tel = ctl.telemetry()
     received = client.topic("/force")
     assert received, "nothing published in 1.5 s"
-    assert assert_matches_telemetry(client, tel) == 2 * len(received)
+    # every message checked; the stop may fall between a period's /force and /actuators
+    actuators = client.topic("/actuators")
+    assert assert_matches_telemetry(client, tel) == len(received) + len(actuators)
+    assert len(received) - 1 <= len(actuators) <= len(received)
     published = [m["tick"] for m in received]
     assert published == sorted(set(published))
     # at most rate_hz records per second of wall time (and the first period at once), while
