@@ -51,7 +51,7 @@ TYPE_NAMES = {
 }
 
 VOLUME_LIMIT, STALL, LIMIT_SWITCH, OVER_PRESSURE, WATCHDOG = 0x01, 0x02, 0x04, 0x08, 0x10
-RESERVED_FLAGS = 0xFFE0  # bits 5..15, "sent as 0"
+RESERVED_FLAGS = 0xFFE0  # bits 5..15: reserved, or revision 2 flags of capabilities not enabled
 
 BAD_CRC, UNKNOWN_TYPE, BAD_LENGTH, BAD_VALUE, BAD_FRAMING = 1, 2, 3, 4, 5
 HOST_CLOCKED = 0x0001  # §6 capability bits (revision 1)
@@ -683,7 +683,7 @@ def test_error_replies_and_the_stream_goes_on(session):
     cases = [
         frame_case("bad CRC", SET_FLOW, ok_flow, BAD_CRC, crc_xor=0xFFFF),
         frame_case("bad CRC beats unknown type (§2.2 order)", 0x7F, b"", BAD_CRC, crc_xor=0x0001),
-        frame_case("unknown type 0x07", 0x07, b"", UNKNOWN_TYPE),
+        frame_case("unknown type 0x08", 0x08, b"", UNKNOWN_TYPE),
         frame_case("unknown type 0x40 with a body", 0x40, b"\x01\x02\x03", UNKNOWN_TYPE),
         # §5: a device refuses device -> host types it receives "with UNKNOWN_TYPE when they are
         # well formed, otherwise with the error their body earns (BAD_LENGTH, BAD_VALUE)"

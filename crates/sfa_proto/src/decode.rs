@@ -232,6 +232,15 @@ pub fn decode_payload(payload: &[u8]) -> Result<Frame, DecodeError> {
             }
             Message::SetWatchdog { timeout_ms }
         }
+        // Revision 2: bits past the 12 channels a frame can carry are BAD_VALUE.
+        SET_VALVE => {
+            exact(2)?;
+            let open_mask = r.u16();
+            if open_mask >> MAX_CHANNELS != 0 {
+                return Err(bad_value("open_mask"));
+            }
+            Message::SetValve { open_mask }
+        }
         HELLO_REPLY => Message::HelloReply(decode_hello_reply(body, seq, bad_length, bad_value)?),
         SAMPLE => Message::Sample(decode_sample(body, bad_length, bad_value)?),
         ERROR => {

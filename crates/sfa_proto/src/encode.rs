@@ -105,6 +105,9 @@ fn validate_for_encode(message: &Message) -> Result<(), EncodeError> {
             Ok(())
         }
         Message::Sample(s) => check_channels(s.channels).map(|_| ()),
+        Message::SetValve { open_mask } if *open_mask >> MAX_CHANNELS != 0 => {
+            Err(EncodeError::BadValue { field: "open_mask" })
+        }
         _ => Ok(()),
     }
 }
@@ -122,6 +125,7 @@ fn write_body(message: &Message, w: &mut Writer<'_>) {
             volume_nl.as_slice().iter().for_each(|&v| w.i32(v));
         }
         Message::SetWatchdog { timeout_ms } => w.u16(*timeout_ms),
+        Message::SetValve { open_mask } => w.u16(*open_mask),
         Message::HelloReply(h) => {
             w.u8(h.protocol_version);
             w.u8(h.channels);
@@ -226,6 +230,11 @@ pub fn encode_zero(seq: u8, out: &mut [u8]) -> Result<usize, EncodeError> {
 /// Encode SET_WATCHDOG (timeout_ms >= WATCHDOG_MIN_MS).
 pub fn encode_set_watchdog(seq: u8, timeout_ms: u16, out: &mut [u8]) -> Result<usize, EncodeError> {
     encode(&Frame::new(seq, Message::SetWatchdog { timeout_ms }), out)
+}
+
+/// Encode SET_VALVE (revision 2): bit i of `open_mask` opens channel i's reservoir valve.
+pub fn encode_set_valve(seq: u8, open_mask: u16, out: &mut [u8]) -> Result<usize, EncodeError> {
+    encode(&Frame::new(seq, Message::SetValve { open_mask }), out)
 }
 
 /// Encode a HELLO reply.

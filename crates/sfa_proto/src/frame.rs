@@ -162,6 +162,10 @@ pub enum Message {
     SetWatchdog {
         timeout_ms: u16,
     },
+    /// Revision 2: which pumps' reservoir valves are open (bit i = channel i; the rest closed).
+    SetValve {
+        open_mask: u16,
+    },
     // device -> host
     HelloReply(HelloReply),
     Sample(SampleFrame),
@@ -178,6 +182,7 @@ impl Message {
             Message::Stop => STOP,
             Message::Zero => ZERO,
             Message::SetWatchdog { .. } => SET_WATCHDOG,
+            Message::SetValve { .. } => SET_VALVE,
             Message::HelloReply(_) => HELLO_REPLY,
             Message::Sample(_) => SAMPLE,
             Message::Error(_) => ERROR,
@@ -241,7 +246,7 @@ pub(crate) fn body_len(message: &Message) -> usize {
         Message::HelloExt { .. } => HELLO_EXT_BODY_LEN,
         Message::SetFlow { flow_ul_s } => 1 + 2 * usize::from(flow_ul_s.channels),
         Message::SetVolume { volume_nl } => 1 + 4 * usize::from(volume_nl.channels),
-        Message::SetWatchdog { .. } => 2,
+        Message::SetWatchdog { .. } | Message::SetValve { .. } => 2,
         Message::HelloReply(h) if h.caps.is_some() => HELLO_REPLY_EXT_BODY_LEN,
         Message::HelloReply(_) => HELLO_REPLY_BODY_LEN,
         Message::Sample(s) => {

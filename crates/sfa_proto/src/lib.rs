@@ -1,4 +1,4 @@
-//! sfa_proto: the serial pump wire protocol, version 2 revision 1: pure data, no I/O, no allocation.
+//! sfa_proto: the serial pump wire protocol, version 2 revision 2: pure data, no I/O, no allocation.
 //!
 //! `#![no_std]` and without `alloc`, so pump firmware can use it as it is; the host
 //! (`sfa_core::plant::serial`) and the device emulator (`sfa_sim::emulator`) both build on it.
@@ -38,7 +38,7 @@ pub use crc::crc16;
 pub use decode::{decode_payload, DecodeError, DecoderStats, FrameDecoder};
 pub use encode::{
     encode, encode_error, encode_hello, encode_hello_ext, encode_hello_reply, encode_sample,
-    encode_set_flow, encode_set_volume, encode_set_watchdog, encode_stop, encode_zero, EncodeError,
+    encode_set_flow, encode_set_valve, encode_set_volume, encode_set_watchdog, encode_stop, encode_zero, EncodeError,
 };
 pub use frame::{
     sample_wire_len, set_flow_wire_len, wire_len, wire_len_for_payload, Capabilities, ErrorCode,
@@ -59,7 +59,15 @@ pub const PROTOCOL_VERSION: u8 = 2;
 /// mode. It is compatible both ways, so it is not a version: a revision-0 host sends a plain
 /// HELLO and gets exactly the revision-0 reply; a revision-0 device answers an extended HELLO
 /// with ERROR BAD_LENGTH, and a revision-1 host then falls back to a plain HELLO.
-pub const PROTOCOL_REVISION: u8 = 1;
+///
+/// Revision 2 adds what bring-up needs (`docs/bringup.md`): the capabilities RESERVOIR_VALVE
+/// and HOME_SWITCH, the SET_VALVE frame and the status flags AT_HOME and VALVE_OPEN. It is
+/// compatible both ways for the same reason: a revision-1 device ignores the two new request
+/// bits (it ignores every bit it does not support), so it never enables them, and a host only
+/// sends SET_VALVE to a device that enabled RESERVOIR_VALVE; a device sets the two new flags
+/// only in a session that enabled their capability, so a revision-1 host (which must treat
+/// reserved flag bits as 0 anyway) sees exactly the SAMPLEs it knows.
+pub const PROTOCOL_REVISION: u8 = 2;
 
 /// Capability bits (extended HELLO's request, the HELLO reply's capability block).
 pub mod capability {
@@ -67,8 +75,15 @@ pub mod capability {
     /// every accepted host command (anything but HELLO) with one SAMPLE that acknowledges it,
     /// so the host's control tick clocks the device.
     pub const HOST_CLOCKED: u16 = 1 << 0;
+    /// Revision 2: each pump has a valve to a reservoir (SET_VALVE opens it): while open the
+    /// pump exchanges liquid with the reservoir instead of the line (refill, bleeding air);
+    /// VALVE_OPEN in the SAMPLE flags says some valve is open.
+    pub const RESERVOIR_VALVE: u16 = 1 << 1;
+    /// Revision 2: each syringe has a home switch at its empty end stop; AT_HOME in the SAMPLE
+    /// flags says every pump is on its switch. The switch, not `volume_min`, stops emptying.
+    pub const HOME_SWITCH: u16 = 1 << 2;
     /// Every bit this revision defines; a device ignores requested bits it does not support.
-    pub const KNOWN: u16 = HOST_CLOCKED;
+    pub const KNOWN: u16 = HOST_CLOCKED | RESERVOIR_VALVE | HOME_SWITCH;
 }
 /// Frame delimiter on the wire.
 pub const DELIMITER: u8 = 0x00;
@@ -93,6 +108,8 @@ pub mod frame_type {
     pub const STOP: u8 = 0x04;
     pub const ZERO: u8 = 0x05;
     pub const SET_WATCHDOG: u8 = 0x06;
+    /// Revision 2, only to a device that enabled RESERVOIR_VALVE.
+    pub const SET_VALVE: u8 = 0x07;
     pub const HELLO_REPLY: u8 = 0x81;
     pub const SAMPLE: u8 = 0x82;
     pub const ERROR: u8 = 0x83;
@@ -124,6 +141,12 @@ pub mod device_flags {
     pub const OVER_PRESSURE: u32 = 1 << 3;
     /// The device watchdog fired (no valid command in time) and stopped the pumps.
     pub const WATCHDOG: u32 = 1 << 4;
+    /// Revision 2, status only, set only when HOME_SWITCH is enabled: every pump is on its
+    /// home switch (at the syringe's empty end stop).
+    pub const AT_HOME: u32 = 1 << 5;
+    /// Revision 2, status only, set only when RESERVOIR_VALVE is enabled: some pump's valve to
+    /// the reservoir is open.
+    pub const VALVE_OPEN: u32 = 1 << 6;
     /// Bits that are faults (latch a fault on the host); VOLUME_LIMIT is only status.
     pub const FAULT_MASK: u32 = STALL | LIMIT_SWITCH | OVER_PRESSURE | WATCHDOG;
 }

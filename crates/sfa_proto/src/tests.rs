@@ -111,6 +111,10 @@ fn examples() -> Vec<(&'static str, Frame)> {
             Frame::new(0, Message::HelloReply(example_hello_reply_ext())),
         ),
         (
+            "SET_VALVE",
+            Frame::new(46, Message::SetValve { open_mask: 0b101 }),
+        ),
+        (
             "ERROR",
             Frame::new(
                 18,
@@ -151,8 +155,44 @@ const GOLDEN: &[(&str, &str)] = &[
         "02 81 04 02 03 FA 02 64 07 FA FF FA FD B8 0B 01 01 01 08 40 78 7D 01 88 13 01 02 01 03 \
          60 4A 00",
     ),
+    ("SET_VALVE", "04 07 2E 05 03 DF B7 00"),
     ("ERROR", "08 83 12 01 2A 02 9E D5 00"),
 ];
+
+/// Revision 2: SET_VALVE round-trips, and a mask with a bit past the 12 channels is refused
+/// by both the encoder and the decoder (BAD_VALUE naming `open_mask`).
+#[test]
+fn set_valve_round_trips_and_refuses_bits_past_the_channels() {
+    for open_mask in [0u16, 1, 0b101, 0x0FFF] {
+        let frame = Frame::new(7, Message::SetValve { open_mask });
+        let (out, _) = decode_all(&enc(&frame));
+        assert_eq!(out, vec![Ok(frame)]);
+    }
+    let mut buf = [0u8; MAX_WIRE_LEN];
+    assert_eq!(
+        encode_set_valve(0, 0x1000, &mut buf),
+        Err(EncodeError::BadValue { field: "open_mask" })
+    );
+    // the same payload built by hand, as a device would receive it from a broken host
+    let mut payload = vec![frame_type::SET_VALVE, 9, 0x00, 0x10];
+    let crc = crc16(&payload);
+    payload.extend_from_slice(&crc.to_le_bytes());
+    assert!(matches!(
+        decode_payload(&payload),
+        Err(DecodeError::BadValue {
+            field: "open_mask",
+            ..
+        })
+    ));
+    // and a body of the wrong length is BAD_LENGTH
+    let mut short = vec![frame_type::SET_VALVE, 9, 0x01];
+    let crc = crc16(&short);
+    short.extend_from_slice(&crc.to_le_bytes());
+    assert!(matches!(
+        decode_payload(&short),
+        Err(DecodeError::BadLength { .. })
+    ));
+}
 
 #[test]
 fn print_hex_examples() {
@@ -468,7 +508,7 @@ fn sizes_fit_the_115200_baud_budget() {
             "HELLO" | "STOP" | "ZERO" => 6,
             "SET_FLOW" => 13,
             "SET_VOLUME" => 19,
-            "SET_WATCHDOG" => 8,
+            "SET_WATCHDOG" | "SET_VALVE" => 8,
             "HELLO_REPLY" => 28,
             "HELLO_EXT" => 8,
             "HELLO_REPLY_EXT" => 32,
@@ -570,6 +610,7 @@ fn arb_message() -> impl Strategy<Value = Message> {
         Just(Message::Stop),
         Just(Message::Zero),
         (WATCHDOG_MIN_MS..).prop_map(|timeout_ms| Message::SetWatchdog { timeout_ms }),
+        (0u16..1 << MAX_CHANNELS).prop_map(|open_mask| Message::SetValve { open_mask }),
         arb_hello_reply().prop_map(Message::HelloReply),
         arb_sample().prop_map(Message::Sample),
         (1u8..=7, any::<u8>(), any::<u8>()).prop_map(|(c, s, t)| Message::Error(ErrorReply {
