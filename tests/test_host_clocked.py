@@ -81,7 +81,7 @@ def test_a_revision_0_device_gets_the_fallback_and_host_is_refused_naming_the_re
 @pytest.mark.parametrize(
     ("kw", "field"),
     [
-        ({"protocol_revision": 2}, "protocol_revision"),
+        ({"protocol_revision": 3}, "protocol_revision"),
         ({"protocol_revision": 0}, "host_clocking"),  # host_clocking=True needs revision 1
     ],
 )

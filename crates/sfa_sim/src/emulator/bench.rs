@@ -17,6 +17,9 @@ pub struct Bench {
     /// Pumps whose motor is stalled (entries past `channels` stay false).
     pub(super) stalled: Mutex<[bool; MAX_CHANNELS]>,
     pub(super) readings: Mutex<BenchReadings>,
+    /// The true air in each line (ml) while the washout model runs (`bringup.rs`); None
+    /// otherwise. The lab's knowledge, never the host's.
+    pub(super) air_ml: Mutex<Option<f64>>,
 }
 
 /// What the bench shows after the latest device tick.
@@ -29,6 +32,11 @@ pub struct BenchReadings {
     /// The flow each pump is actually driven at (ml/s): zero unless the watchdog is armed,
     /// and zero for a stalled pump. Zero past `channels`.
     pub pump_flow_ml_s: [f64; MAX_CHANNELS],
+    /// Each plunger's true distance from its home end stop (ml), whatever the counter says.
+    pub plunger_ml: [f64; MAX_CHANNELS],
+    /// The volume each pump has delivered to its line (ml): the plunger less what went to the
+    /// reservoir. The actuator side's truth, which the valve leaves alone.
+    pub line_volume_ml: [f64; MAX_CHANNELS],
 }
 
 impl BenchReadings {
@@ -49,6 +57,7 @@ impl Bench {
                 channels,
                 ..BenchReadings::default()
             }),
+            air_ml: Mutex::new(None),
         }
     }
 
@@ -74,6 +83,12 @@ impl Bench {
     /// Which pumps are stalled now.
     pub fn stalled(&self) -> [bool; MAX_CHANNELS] {
         *lock(&self.stalled)
+    }
+
+    /// The true air in each line (ml) while the emulator's washout model runs (`air_ml` set
+    /// in its options), None otherwise.
+    pub fn air_ml(&self) -> Option<f64> {
+        *lock(&self.air_ml)
     }
 
     pub fn readings(&self) -> BenchReadings {

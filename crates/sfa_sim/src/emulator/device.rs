@@ -11,6 +11,7 @@ use sfa_proto::{
 };
 
 use super::bench::{lock, Bench, BenchReadings};
+use super::bringup::{BringupState, HOME_SWITCH_TRAVEL_ML};
 use super::control::{bump, EmulatorStats};
 use super::options::EmulatorOptions;
 
@@ -48,9 +49,9 @@ pub struct Device {
     pub(super) bench: Arc<Bench>,
     pub(super) channels: usize,
     pub(super) modes: [PumpMode; MAX_CHANNELS],
-    /// Plant volume at the last ZERO (ml): counter = plant volume - offset.
+    /// Plunger position at the last ZERO (ml): counter = plunger - offset (`bringup.rs`).
     pub(super) volume_offset_ml: [f64; MAX_CHANNELS],
-    /// Plant volume at the previous tick (ml), for the measured flow.
+    /// Plunger positions at the previous measurement (ml), for the measured flow.
     pub(super) last_volume_ml: [f64; MAX_CHANNELS],
     pub(super) sample: Sample,
     /// Watchdog timeout in force: the power-up default until a SET_WATCHDOG.
@@ -70,6 +71,11 @@ pub struct Device {
     pub(super) last_flags: u16,
     /// Sequence number of the last host frame accepted.
     pub(super) ack_seq: u8,
+    /// Capabilities the current session enabled (0 at power-up, after a reset, after a plain
+    /// HELLO).
+    pub(super) caps_enabled: u16,
+    /// Valves, diverted travel, the air (revision 2, `bringup.rs`).
+    pub(super) bringup: BringupState,
 }
 
 impl Device {
@@ -80,16 +86,28 @@ impl Device {
             return Err(ConfigError::new("channels", "the plant must have 1..=12 channels").into());
         }
         let mut sample = Sample::default();
+        if let Some(air) = options.bringup.air_ml {
+            plant.sim_command(&sfa_core::plant::SimCommand::AirVolume { ml: air });
+        }
         plant.read(&mut sample);
+        let mut volume_offset_ml = [0.0; MAX_CHANNELS];
+        if let Some(start) = options.bringup.counter_start_ml {
+            for (offset, v) in volume_offset_ml.iter_mut().zip(&sample.volume_ml) {
+                *offset = v - start;
+            }
+        }
+        let bringup = BringupState::new(&options.bringup);
+        let bench = Arc::new(Bench::new(channels));
+        *lock(&bench.air_ml) = bringup.air_ml;
         Ok(Self {
             plant,
             watchdog_ms: options.watchdog_ms,
             options,
             stats: Arc::new(EmulatorStats::default()),
-            bench: Arc::new(Bench::new(channels)),
+            bench,
             channels,
             modes: [PumpMode::Flow(0.0); MAX_CHANNELS],
-            volume_offset_ml: [0.0; MAX_CHANNELS],
+            volume_offset_ml,
             last_volume_ml: sample.volume_ml,
             sample,
             watchdog: WatchdogState::Unarmed,
@@ -98,6 +116,8 @@ impl Device {
             measured_flow_ml_s: [0.0; MAX_CHANNELS],
             last_flags: 0,
             ack_seq: 0,
+            caps_enabled: 0,
+            bringup,
         })
     }
 
@@ -111,11 +131,11 @@ impl Device {
 
     /// Capability bits this device has (`sfa_proto::capability`).
     pub fn capabilities(&self) -> u16 {
-        if self.options.host_clocking {
-            capability::HOST_CLOCKED
-        } else {
-            0
-        }
+        let o = &self.options;
+        let bit = |on: bool, bit: u16| if on { bit } else { 0 };
+        bit(o.host_clocking, capability::HOST_CLOCKED)
+            | bit(o.bringup.reservoir_valve, capability::RESERVOIR_VALVE)
+            | bit(o.bringup.home_switch, capability::HOME_SWITCH)
     }
 
     /// True in a host-clocked session.
@@ -162,7 +182,22 @@ impl Device {
     }
 
     pub(super) fn counter_ml(&self, i: usize) -> f64 {
-        self.sample.volume_ml[i] - self.volume_offset_ml[i]
+        self.plunger_ml(i) - self.volume_offset_ml[i]
+    }
+
+    /// Channel i's plunger position (ml from its home end stop): what it delivered to the line
+    /// plus what went to the reservoir (`bringup.rs`).
+    pub(super) fn plunger_ml(&self, i: usize) -> f64 {
+        self.sample.volume_ml[i] + self.bringup.diverted_ml[i]
+    }
+
+    fn enabled(&self, cap: u16) -> bool {
+        self.caps_enabled & cap != 0
+    }
+
+    /// Every pump on its home switch.
+    fn all_at_home(&self) -> bool {
+        (0..self.channels).all(|i| self.plunger_ml(i) <= HOME_SWITCH_TRAVEL_ML)
     }
 
     pub(super) fn stop_all(&mut self) {
@@ -177,7 +212,11 @@ impl Device {
     /// counter of what the device sends: [`EmulatorControl::reset`](super::EmulatorControl::reset).)
     pub fn reset(&mut self) {
         self.stop_all();
-        self.volume_offset_ml = self.sample.volume_ml;
+        for i in 0..self.channels {
+            self.volume_offset_ml[i] = self.plunger_ml(i);
+        }
+        self.caps_enabled = 0;
+        self.bringup.valve_mask = 0;
         self.watchdog = WatchdogState::Unarmed;
         self.watchdog_ms = self.options.watchdog_ms;
         self.streaming = false;
@@ -254,6 +293,8 @@ impl Device {
                 // A plain HELLO is a revision-0 host: every capability off for the session.
                 self.streaming = true;
                 self.host_clocked = false;
+                self.caps_enabled = 0;
+                self.bringup.valve_mask = 0; // a session without the valve has it closed
                 return Ok(Some(Message::HelloReply(self.hello_reply())));
             }
             Message::HelloExt { .. } if self.options.protocol_revision == 0 => {
@@ -265,6 +306,10 @@ impl Device {
                 let enabled = caps_request & supported;
                 self.streaming = true;
                 self.host_clocked = enabled & capability::HOST_CLOCKED != 0;
+                self.caps_enabled = enabled;
+                if !self.enabled(capability::RESERVOIR_VALVE) {
+                    self.bringup.valve_mask = 0;
+                }
                 return Ok(Some(Message::HelloReply(HelloReply {
                     caps: Some(Capabilities { supported, enabled }),
                     ..self.hello_reply()
@@ -294,9 +339,19 @@ impl Device {
                 }
             }
             Message::Stop => self.stop_all(),
+            Message::SetValve { open_mask } => {
+                // what a device without the valve (or a revision-1 one) says of type 0x07
+                if !self.enabled(capability::RESERVOIR_VALVE) {
+                    return Err(ErrorCode::UnknownType);
+                }
+                if open_mask >> n != 0 {
+                    return Err(ErrorCode::BadValue);
+                }
+                self.bringup.valve_mask = open_mask;
+            }
             Message::Zero => {
                 for i in 0..n {
-                    self.volume_offset_ml[i] = self.sample.volume_ml[i];
+                    self.volume_offset_ml[i] = self.plunger_ml(i);
                     if let PumpMode::VolumeTarget(_) = self.modes[i] {
                         self.modes[i] = PumpMode::Flow(0.0);
                     }
@@ -361,7 +416,14 @@ impl Device {
                 q = 0.0; // the motor does not turn, whatever it is told
                 flags |= device_flags::STALL;
             }
-            if (q > 0.0 && v >= o.volume_max_ml) || (q < 0.0 && v <= o.volume_min_ml) {
+            // With a home switch the switch ends emptying, not the (untrusted until homed)
+            // counter's volume_min (protocol section 8, home switch).
+            let empty_end = if self.enabled(capability::HOME_SWITCH) {
+                self.plunger_ml(i) <= HOME_SWITCH_TRAVEL_ML
+            } else {
+                v <= o.volume_min_ml
+            };
+            if (q > 0.0 && v >= o.volume_max_ml) || (q < 0.0 && empty_end) {
                 q = 0.0;
                 flags |= device_flags::VOLUME_LIMIT;
             }
@@ -375,6 +437,12 @@ impl Device {
         }
         if self.watchdog_tripped() {
             flags |= device_flags::WATCHDOG;
+        }
+        if self.enabled(capability::HOME_SWITCH) && self.all_at_home() {
+            flags |= device_flags::AT_HOME;
+        }
+        if self.enabled(capability::RESERVOIR_VALVE) && self.bringup.valve_mask != 0 {
+            flags |= device_flags::VALVE_OPEN;
         }
         (flows, flags as u16)
     }
@@ -401,15 +469,28 @@ impl Device {
         for _ in 0..steps {
             let step_flags;
             (flows, step_flags) = self.flows_this_period(&stalled);
-            self.plant.write(&flows[..self.channels], period_s);
+            let mut line_flows = flows;
+            let n = self.channels;
+            let bringup = &self.options.bringup;
+            if let Some(air) = self.bringup.divert(&mut line_flows[..n], period_s, bringup) {
+                self.plant.sim_command(&air);
+            }
+            self.plant.write(&line_flows[..n], period_s);
             self.plant.read(&mut self.sample);
             flags |= step_flags;
+        }
+        let mut plunger_ml = [0.0; MAX_CHANNELS];
+        for (i, p) in plunger_ml.iter_mut().enumerate().take(self.channels) {
+            *p = self.plunger_ml(i);
         }
         *lock(&self.bench.readings) = BenchReadings {
             channels: self.channels,
             force_true_n: self.sample.force_true_n,
             pump_flow_ml_s: flows,
+            plunger_ml,
+            line_volume_ml: self.sample.volume_ml,
         };
+        *lock(&self.bench.air_ml) = self.bringup.air_ml;
         self.last_flags = flags;
         flags
     }
@@ -440,17 +521,26 @@ impl Device {
             flow_ul_s: [0; MAX_CHANNELS],
         };
         let differentiate = elapsed_s >= MIN_FLOW_SPAN_S;
+        let offset_kpa = self.options.bringup.pressure_offset_kpa;
         for i in 0..self.channels {
             if differentiate {
                 self.measured_flow_ml_s[i] =
-                    (self.sample.volume_ml[i] - self.last_volume_ml[i]) / elapsed_s;
+                    (self.plunger_ml(i) - self.last_volume_ml[i]) / elapsed_s;
             }
-            s.pressure_hpa[i] = sfa_proto::kpa_to_hpa(self.sample.pressure_kpa[i]);
+            // the transducer sits at the pump: with the valve open it reads the reservoir
+            let line_kpa = if self.bringup.valve_open(i) {
+                self.bringup.reservoir_reading_kpa()
+            } else {
+                self.sample.pressure_kpa[i]
+            };
+            s.pressure_hpa[i] = sfa_proto::kpa_to_hpa(line_kpa + offset_kpa);
             s.volume_nl[i] = sfa_proto::ml_to_nl(self.counter_ml(i));
             s.flow_ul_s[i] = sfa_proto::ml_s_to_ul_s(self.measured_flow_ml_s[i]);
         }
         if differentiate {
-            self.last_volume_ml = self.sample.volume_ml;
+            for i in 0..self.channels {
+                self.last_volume_ml[i] = self.plunger_ml(i);
+            }
         }
         s
     }

@@ -32,6 +32,7 @@
 //!   once: `commands_applied + commands_refused`.
 
 mod bench;
+mod bringup;
 mod control;
 mod device;
 mod options;
@@ -42,6 +43,7 @@ pub mod testing;
 mod tests;
 
 pub use bench::{Bench, BenchReadings};
+pub use bringup::{washout, BringupOptions};
 pub use control::{EmulatorControl, EmulatorStats, EmulatorStatsSnapshot};
 pub use device::{Device, WatchdogState};
 pub use options::EmulatorOptions;

@@ -6,6 +6,8 @@ use sfa_core::control::ControllerConfig;
 use sfa_core::error::ConfigError;
 use sfa_proto::WATCHDOG_MIN_MS;
 
+use super::bringup::BringupOptions;
+
 /// Parameters of the emulated pump controller.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EmulatorOptions {
@@ -37,6 +39,10 @@ pub struct EmulatorOptions {
     /// 0 (an older firmware: an extended HELLO is refused with BAD_LENGTH, as its decoder
     /// knows only the empty HELLO). A test aid for a host's fallback.
     pub protocol_revision: u8,
+    /// The bring-up hardware (revision 2): reservoir valves, home switches, the entrapped air
+    /// and its washout, a transducer offset (`bringup.rs`). Default: none of it, the device as
+    /// before revision 2.
+    pub bringup: BringupOptions,
 }
 
 /// A device that fits the paper's configurations: its limits are the paper config's own
@@ -57,6 +63,7 @@ impl Default for EmulatorOptions {
             fifo_priority: 70,
             host_clocking: true,
             protocol_revision: sfa_proto::PROTOCOL_REVISION,
+            bringup: BringupOptions::default(),
         }
     }
 }
@@ -73,9 +80,21 @@ impl EmulatorOptions {
         if self.protocol_revision > sfa_proto::PROTOCOL_REVISION {
             return Err(ConfigError::new(
                 "protocol_revision",
-                "must be 0 or 1 (the revisions of protocol v2)",
+                "must be 0, 1 or 2 (the revisions of protocol v2)",
             ));
         }
+        let b = &self.bringup;
+        if (b.reservoir_valve || b.home_switch) && self.protocol_revision < 2 {
+            return Err(ConfigError::new(
+                if b.reservoir_valve {
+                    "reservoir_valve"
+                } else {
+                    "home_switch"
+                },
+                "needs protocol_revision 2 (earlier revisions cannot advertise it)",
+            ));
+        }
+        b.validate()?;
         if self.host_clocking && self.protocol_revision == 0 {
             return Err(ConfigError::new(
                 "host_clocking",
