@@ -38,7 +38,8 @@ pub use crc::crc16;
 pub use decode::{decode_payload, DecodeError, DecoderStats, FrameDecoder};
 pub use encode::{
     encode, encode_error, encode_hello, encode_hello_ext, encode_hello_reply, encode_sample,
-    encode_set_flow, encode_set_valve, encode_set_volume, encode_set_watchdog, encode_stop, encode_zero, EncodeError,
+    encode_set_flow, encode_set_valve, encode_set_volume, encode_set_watchdog, encode_stop,
+    encode_zero, EncodeError,
 };
 pub use frame::{
     sample_wire_len, set_flow_wire_len, wire_len, wire_len_for_payload, Capabilities, ErrorCode,

@@ -98,6 +98,9 @@ pub struct ControllerConfig {
     pub online_trust_k_fraction: f64,
     pub online_trust_p0_kpa: f64,
     pub online_flow_max_ml_s: f64,
+    /// The transducers' zero offsets (kPa; n values or 1 for all), measured by the bring-up
+    /// tare (`docs/bringup.md`) and subtracted from each raw pressure before the EMA.
+    pub pressure_offset_kpa: DVector<f64>,
 }
 
 /// Whether the loop re-calibrates itself while out of contact.
@@ -543,6 +546,13 @@ impl ControllerConfig {
                 "update only while every flow is below this",
                 "",
             ),
+            field(
+                "pressure_offset_kpa",
+                Vector(NOrOne),
+                "kPa",
+                "transducer zero offset (the bring-up tare), subtracted from the raw pressure",
+                "",
+            ),
         ]
     };
 
@@ -596,6 +606,7 @@ impl ControllerConfig {
             "online_trust_k_fraction" => Scalar(self.online_trust_k_fraction),
             "online_trust_p0_kpa" => Scalar(self.online_trust_p0_kpa),
             "online_flow_max_ml_s" => Scalar(self.online_flow_max_ml_s),
+            "pressure_offset_kpa" => Vector(self.pressure_offset_kpa.clone()),
             _ => return None,
         })
     }
@@ -671,6 +682,7 @@ impl ControllerConfig {
             ("online_trust_k_fraction", Scalar(x)) => self.online_trust_k_fraction = x,
             ("online_trust_p0_kpa", Scalar(x)) => self.online_trust_p0_kpa = x,
             ("online_flow_max_ml_s", Scalar(x)) => self.online_flow_max_ml_s = x,
+            ("pressure_offset_kpa", Vector(x)) => self.pressure_offset_kpa = x,
             (name, _) => {
                 return Err(match Self::field(name) {
                     Some(spec) => ConfigError::new(name, format!("must be a {}", spec.kind.name())),
@@ -796,6 +808,8 @@ impl ControllerConfig {
             online_trust_k_fraction: 0.2,
             online_trust_p0_kpa: 30.0,
             online_flow_max_ml_s: 0.05,
+            // no tare: the transducers are taken as reading gauge pressure
+            pressure_offset_kpa: DVector::zeros(1),
         }
     }
 
@@ -976,7 +990,25 @@ impl ControllerConfig {
             ));
         }
         non_negative("online_trust_p0_kpa", self.online_trust_p0_kpa)?;
-        positive("online_flow_max_ml_s", self.online_flow_max_ml_s)
+        positive("online_flow_max_ml_s", self.online_flow_max_ml_s)?;
+        let offsets = &self.pressure_offset_kpa;
+        if offsets.len() != n && offsets.len() != 1 {
+            return Err(ConfigError::new(
+                "pressure_offset_kpa",
+                format!(
+                    "must hold n = {n} values or 1 for all; got {}",
+                    offsets.len()
+                ),
+            ));
+        }
+        finite_all("pressure_offset_kpa", offsets.iter())?;
+        if offsets.iter().any(|x| x.abs() > 100.0) {
+            return Err(ConfigError::new(
+                "pressure_offset_kpa",
+                "must be within +-100 kPa (a larger zero error is a broken transducer)",
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -1190,6 +1222,7 @@ mod tests {
             online_trust_k_fraction: 0.1,
             online_trust_p0_kpa: 5.0,
             online_flow_max_ml_s: 0.2,
+            pressure_offset_kpa: DVector::from_element(1, 0.5),
         }
     }
 

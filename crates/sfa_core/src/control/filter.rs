@@ -8,6 +8,15 @@ pub fn ema_alpha(cutoff_hz: f64, rate_hz: f64) -> f64 {
     1.0 - (-2.0 * std::f64::consts::PI * cutoff_hz / rate_hz).exp()
 }
 
+/// The tare: subtract each transducer's zero offset (one value per channel, or one for all)
+/// from the raw pressures, in place. Allocation-free. Applied before the EMA, so everything
+/// downstream sees gauge pressure.
+pub fn subtract_offset(pressure_kpa: &mut DVector<f64>, offset_kpa: &DVector<f64>) {
+    for (i, p) in pressure_kpa.iter_mut().enumerate() {
+        *p -= crate::control::config::each(offset_kpa, i);
+    }
+}
+
 /// One EMA step in place: y += alpha (x - y). Allocation-free.
 pub fn ema_update(y: &mut DVector<f64>, x: &DVector<f64>, alpha: f64) {
     for (yi, xi) in y.iter_mut().zip(x.iter()) {
@@ -18,6 +27,15 @@ pub fn ema_update(y: &mut DVector<f64>, x: &DVector<f64>, alpha: f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_tare_subtracts_one_offset_per_channel_or_one_for_all() {
+        let mut p = DVector::from_vec(vec![10.0, 20.0]);
+        subtract_offset(&mut p, &DVector::from_vec(vec![1.5, -2.0]));
+        assert_eq!(p.as_slice(), &[8.5, 22.0]);
+        subtract_offset(&mut p, &DVector::from_element(1, 0.5));
+        assert_eq!(p.as_slice(), &[8.0, 21.5]);
+    }
 
     #[test]
     fn alpha_of_the_paper() {

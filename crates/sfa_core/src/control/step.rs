@@ -11,7 +11,7 @@ use crate::control::estimator::{
     actuator_force, actuator_force_compensated, cartesian_force, cartesian_force_from_table,
     external_pressure, external_pressure_compensated, play,
 };
-use crate::control::filter::{ema_alpha, ema_update};
+use crate::control::filter::{ema_alpha, ema_update, subtract_offset};
 use crate::control::online::OnlineCalibration;
 use crate::control::pid::{Gains, Pid};
 use crate::control::{Fault, Mode};
@@ -185,6 +185,7 @@ impl ControlStep {
         let mut tick_flags = 0u32;
 
         self.pressure_raw.copy_from_slice(&sample.pressure_kpa[..n]);
+        subtract_offset(&mut self.pressure_raw, &self.cfg.pressure_offset_kpa); // the tare
         self.volume.copy_from_slice(&sample.volume_ml[..n]);
         let valid = self
             .pressure_raw
@@ -458,6 +459,32 @@ mod tests {
         let record = vec![0.0; step.layout().width()];
         step.set_mode(Mode::volume_hold(&[3.0], &cfg).unwrap());
         (step, record)
+    }
+
+    /// The tare comes off the raw reading before the EMA: a transducer reading 7.5 kPa high
+    /// with that offset configured gives the same filtered pressure and force as a true one.
+    #[test]
+    fn the_pressure_offset_is_subtracted_before_the_filter() {
+        let run = |reading_kpa: f64, offset_kpa: f64| {
+            let mut cfg = ControllerConfig::sfa_paper();
+            cfg.pressure_offset_kpa = nalgebra::DVector::from_element(1, offset_kpa);
+            let mut step = ControlStep::new(cfg);
+            let mut record = vec![0.0; step.layout().width()];
+            for _ in 0..50 {
+                step.step(&sample(reading_kpa, 2.0, true), &mut record);
+            }
+            let l = step.layout();
+            (
+                record[l.pressure_raw_kpa()],
+                record[l.pressure_kpa()],
+                record[l.force_n()],
+            )
+        };
+        let (raw, filtered, force) = run(107.5, 7.5);
+        let (raw0, filtered0, force0) = run(100.0, 0.0);
+        assert_eq!(raw, raw0);
+        assert!((filtered - filtered0).abs() < 1e-9 && (force - force0).abs() < 1e-9);
+        assert!((filtered - 100.0).abs() < 1e-6, "{filtered}");
     }
 
     #[test]

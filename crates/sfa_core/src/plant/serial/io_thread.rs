@@ -9,6 +9,7 @@ use std::time::Duration;
 use sfa_proto::{DecodeError, ErrorCode, Frame, HelloReply, Message, PerChannel, SampleFrame};
 use triple_buffer::{Input, Output};
 
+use super::bringup::{DeviceRequest, PendingRequest};
 use super::clock::{DeviceClock, HostClockMap};
 use super::limits::check_same_device;
 use super::link::{is_transient, write_all_within, Link};
@@ -36,6 +37,8 @@ pub(super) struct IoThread {
     pub(super) reconnect_requests: mpsc::Receiver<ReconnectRequest>,
     /// A request asked after the last reconnect finished: the next one to serve.
     pub(super) next_request: Option<ReconnectRequest>,
+    /// ZERO / SET_VALVE asked by bring-up (`bringup.rs`), one on the wire at a time.
+    pub(super) device_requests: mpsc::Receiver<DeviceRequest>,
     /// The device as `open` found it; a reconnect must find the same.
     pub(super) hello: HelloReply,
     /// The session is host-clocked (from `hello`, so a reconnect keeps it): every accepted
@@ -70,6 +73,8 @@ pub(super) struct RxState {
     pub(super) sent_at_ns: [Option<u64>; 256],
     pub(super) last_rx_seq: Option<u8>,
     pub(super) rtt: RttRing,
+    /// The device request on the wire, until the device answers it.
+    pub(super) pending_request: Option<PendingRequest>,
 }
 
 impl IoThread {
@@ -104,6 +109,9 @@ impl IoThread {
         if let Err(e) = link.receive(|r, rx_ns| rx.on_result(r, rx_ns)) {
             return self.port_failed("read", e);
         }
+        if let Err(e) = self.serve_device_request() {
+            return self.port_failed("write", e);
+        }
         if let Some(command) = self.due_command(sched::now_ns()) {
             if let Err(e) = self.send(command, sched::now_ns()) {
                 self.port_failed("write", e);
@@ -134,8 +142,57 @@ impl IoThread {
         }
     }
 
+    /// Send the next device request (ZERO, SET_VALVE) when none is waiting for its answer.
+    /// Not while flow is blocked (an e-stop, a link fault): the request is refused then.
+    pub(super) fn serve_device_request(&mut self) -> io::Result<()> {
+        if self.rx.pending_request.is_some() {
+            return Ok(());
+        }
+        let Ok(request) = self.device_requests.try_recv() else {
+            return Ok(());
+        };
+        if self.shared().flow_blocked() {
+            let _ = request.reply.try_send(Err(
+                "refused: the link has a fault or an e-stop is on".to_string()
+            ));
+            return Ok(());
+        }
+        let Some(link) = self.link.as_mut() else {
+            let _ = request
+                .reply
+                .try_send(Err("the port is closed".to_string()));
+            return Ok(());
+        };
+        match link.send(request.message, self.write_limit) {
+            Ok(seq) => {
+                self.rx.sent_at_ns[usize::from(seq)] = Some(sched::now_ns());
+                bump(&self.rx.shared.frames_sent);
+                self.rx.pending_request = Some(PendingRequest {
+                    seq,
+                    reply: request.reply,
+                });
+                Ok(())
+            }
+            Err(e) => {
+                let _ = request
+                    .reply
+                    .try_send(Err(format!("writing it failed: {e}")));
+                if is_transient(&e) {
+                    Ok(())
+                } else {
+                    Err(e)
+                }
+            }
+        }
+    }
+
     /// Close the port and latch `LinkLost`; the thread stays, for a reconnect.
     pub(super) fn port_failed(&mut self, what: &str, e: io::Error) {
+        if let Some(pending) = self.rx.pending_request.take() {
+            let _ = pending
+                .reply
+                .try_send(Err(format!("the port failed ({what}: {e})")));
+        }
         self.link = None;
         self.held = HostCommand::Stop;
         let reason = format!("{} {what} failed: {e}", self.port_name);
@@ -309,6 +366,7 @@ impl RxState {
             sent_at_ns: [None; 256],
             last_rx_seq: None,
             rtt: RttRing::new(),
+            pending_request: None,
         }
     }
 
@@ -342,6 +400,11 @@ impl RxState {
             Message::Error(e) => {
                 bump(&self.shared.frames_ok);
                 bump(&self.shared.device_errors);
+                if let Some(pending) = self.pending_request.take_if(|p| p.refused_by(&e)) {
+                    let _ = pending
+                        .reply
+                        .try_send(Err(format!("the device refused it: {:?}", e.code)));
+                }
                 self.on_error(e.code);
             }
             Message::HelloReply(_) => {
@@ -371,6 +434,12 @@ impl RxState {
         };
         if u32::from(s.flags) & device_flags::WATCHDOG != 0 {
             self.shared.latch(Fault::DeviceWatchdog);
+        }
+        if let Some(pending) = self
+            .pending_request
+            .take_if(|p| p.acknowledged_by(s.ack_seq))
+        {
+            let _ = pending.reply.try_send(Ok(()));
         }
         let host_time_ns = self.host_clock.observe(device_us * 1000, rx_ns);
         self.samples

@@ -160,8 +160,12 @@ impl Link {
             }
             if last_hello.is_none_or(|t| t.elapsed() >= HELLO_RETRY) {
                 let hello = if extended {
+                    // Revision 2: bring-up's capabilities are asked for too; they change
+                    // nothing unless the host uses them (SET_VALVE) or reads their flags.
                     Message::HelloExt {
-                        caps_request: capability::HOST_CLOCKED,
+                        caps_request: capability::HOST_CLOCKED
+                            | capability::RESERVOIR_VALVE
+                            | capability::HOME_SWITCH,
                     }
                 } else {
                     Message::Hello

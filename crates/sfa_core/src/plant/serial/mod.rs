@@ -197,6 +197,7 @@ impl SerialOptions {
     }
 }
 
+mod bringup;
 mod clock;
 mod io_thread;
 mod limits;
@@ -208,6 +209,7 @@ mod shared;
 #[cfg(test)]
 mod tests;
 
+pub use bringup::{toward_target, DriveEnd, DriveRecord, Until, TARGET_TOLERANCE_ML};
 pub use limits::{check_config_against_device, DeviceLimits};
 pub use link::is_host_clocked;
 pub use link::write_all_within;

@@ -106,10 +106,12 @@ impl SerialPlant {
         let (sample_in, sample_out) = triple_buffer(&Sample::default());
         let (command_in, command_out) = triple_buffer(&HostCommand::Stop);
         let (request_tx, request_rx) = mpsc::channel();
+        let (device_tx, device_rx) = mpsc::channel();
         let handle = Arc::new(LinkHandle {
             port_name: link.port_name.clone(),
             shared: Arc::clone(&shared),
             reconnect_requests: request_tx,
+            device_requests: device_tx,
             reconnect_limit: options.reconnect_limit(),
             io_thread: OnceLock::new(),
             io_pthread: Mutex::new(None),
@@ -124,6 +126,7 @@ impl SerialPlant {
             commands: command_out,
             reconnect_requests: request_rx,
             next_request: None,
+            device_requests: device_rx,
             hello,
             host_clocked: is_host_clocked(&hello),
             baudrate,
@@ -312,6 +315,8 @@ pub struct LinkHandle {
     pub(super) shared: Arc<Shared>,
     pub(super) reconnect_requests: mpsc::Sender<ReconnectRequest>,
     pub(super) reconnect_limit: Duration,
+    /// ZERO / SET_VALVE for the I/O thread to send (`bringup.rs`).
+    pub(super) device_requests: mpsc::Sender<super::bringup::DeviceRequest>,
     /// The I/O thread, to wake it (set right after it is spawned).
     pub(super) io_thread: OnceLock<Thread>,
     /// Its pthread while it may be addressed: `SerialPlant::drop` takes it before joining.
