@@ -1,0 +1,160 @@
+//! Bring-up over a real pseudo-terminal pair: the host's ZERO, SET_VALVE and `drive`
+//! (`sfa_core::plant::serial`, `bringup.rs`) against the emulator's revision-2 device side
+//! (`sfa_sim::emulator`, `bringup.rs`), with the emulator's bench as the truth.
+
+use std::time::Duration;
+
+use sfa_core::plant::serial::*;
+use sfa_core::plant::MAX_CHANNELS;
+use sfa_core::CoreError;
+use sfa_proto::capability;
+use sfa_sim::emulator::testing::*;
+use sfa_sim::emulator::{BringupOptions, EmulatorOptions, Pty, RunningEmulator};
+
+const BAUD: u32 = 115_200;
+
+/// A link that tolerates a loaded 2-core machine (1 s of silence before it is judged lost).
+fn options() -> SerialOptions {
+    SerialOptions {
+        link_timeout_periods: 250,
+        lock_memory: false,
+        ..SerialOptions::default()
+    }
+}
+
+fn emulator_with(bringup: BringupOptions, channels: usize) -> (RunningEmulator, Pty, SerialPlant) {
+    let link = pty();
+    let (plant, _probe) = test_plant(channels);
+    let master = link.master.try_clone_native().unwrap();
+    let emu = start_emulator(
+        plant,
+        EmulatorOptions {
+            bringup,
+            ..EmulatorOptions::default()
+        },
+        master,
+    );
+    let sp = SerialPlant::open(&link.path, BAUD, channels, options()).expect("open");
+    (emu, link, sp)
+}
+
+fn targets(values: &[f64]) -> Until {
+    let mut t = [0.0; MAX_CHANNELS];
+    t[..values.len()].copy_from_slice(values);
+    Until::Volume(t)
+}
+
+#[test]
+fn homing_on_the_switch_then_zero_puts_the_counter_origin_at_the_end_stop() {
+    let _lock = pty_lock();
+    let (mut emu, _link, mut sp) = emulator_with(
+        BringupOptions {
+            home_switch: true,
+            counter_start_ml: Some(0.0), // the counter reads 0 with each plunger 1 ml from home
+            ..BringupOptions::default()
+        },
+        2,
+    );
+    assert_ne!(sp.capabilities_enabled() & capability::HOME_SWITCH, 0);
+    let record = sp
+        .drive(&[-1.0, -0.5], Until::AtHome, 10.0, &mut || true)
+        .unwrap();
+    assert_eq!(record.end, DriveEnd::Done, "{:?}", record.end);
+    let truth = emu.bench.readings();
+    for i in 0..2 {
+        assert!(
+            truth.plunger_ml[i].abs() < 0.01,
+            "plunger {i} at {}",
+            truth.plunger_ml[i]
+        );
+    }
+    // the counter went below 0 to get there: it said ~-1 ml at home
+    let last = record.volume_ml.len() - 2;
+    assert!(
+        (record.volume_ml[last] + V0_ML).abs() < 0.02,
+        "{}",
+        record.volume_ml[last]
+    );
+    sp.zero().expect("ZERO acknowledged");
+    assert!(wait_until(Duration::from_secs(2), || {
+        let s = sp.latest_sample();
+        s.volume_ml[..2].iter().all(|v| v.abs() < 0.002)
+    })
+    .is_some());
+    drop(sp);
+    stop_emulator(&mut emu);
+}
+
+#[test]
+fn the_valve_diverts_a_refill_to_the_reservoir_and_a_device_without_one_is_refused_by_name() {
+    let _lock = pty_lock();
+    let (mut emu, _link, mut sp) = emulator_with(
+        BringupOptions {
+            reservoir_valve: true,
+            ..BringupOptions::default()
+        },
+        1,
+    );
+    sp.set_valve(0b1).expect("SET_VALVE acknowledged");
+    let record = sp
+        .drive(&[2.0], targets(&[3.0]), 10.0, &mut || true)
+        .unwrap();
+    assert_eq!(record.end, DriveEnd::Done);
+    let flags = *record.device_flags.last().unwrap();
+    assert_ne!(flags & sfa_core::plant::device_flags::VALVE_OPEN, 0);
+    let truth = emu.bench.readings();
+    assert!(
+        (truth.plunger_ml[0] - 3.0).abs() < 0.01,
+        "{}",
+        truth.plunger_ml[0]
+    );
+    assert!(
+        (truth.line_volume_ml[0] - V0_ML).abs() < 1e-6,
+        "the line moved: {}",
+        truth.line_volume_ml[0]
+    );
+    sp.set_valve(0).expect("closed");
+    match sp.set_valve(0b10) {
+        Err(CoreError::Config(e)) => assert_eq!(e.field, "open_mask"),
+        other => panic!("{other:?}"),
+    }
+    drop(sp);
+    stop_emulator(&mut emu);
+
+    let (mut emu, _link, sp) = emulator_with(BringupOptions::default(), 1);
+    match sp.set_valve(1) {
+        Err(CoreError::Config(e)) => assert_eq!(e.field, "valve", "{e}"),
+        other => panic!("{other:?}"),
+    }
+    drop(sp);
+    stop_emulator(&mut emu);
+}
+
+#[test]
+fn a_stalled_pump_ends_a_drive_with_the_fault_and_the_pumps_stopped() {
+    let _lock = pty_lock();
+    let (mut emu, _link, mut sp) = emulator_with(BringupOptions::default(), 2);
+    emu.bench.stall(1, true).unwrap();
+    let record = sp
+        .drive(&[1.0, 1.0], targets(&[4.0, 4.0]), 10.0, &mut || true)
+        .unwrap();
+    match &record.end {
+        DriveEnd::Fault(why) => assert!(why.contains("STALL"), "{why}"),
+        other => panic!("{other:?}"),
+    }
+    assert!(
+        !record.time_s.is_empty(),
+        "the samples up to the fault are kept"
+    );
+    // STOP reached the device: its pumps are driven at zero within a few periods
+    assert!(wait_until(Duration::from_secs(1), || {
+        emu.bench
+            .readings()
+            .pump_flows_ml_s()
+            .iter()
+            .all(|q| *q == 0.0)
+    })
+    .is_some());
+    drop(sp);
+    stop_emulator(&mut emu);
+}
