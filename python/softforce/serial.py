@@ -105,6 +105,35 @@ class SerialPlant:
         """The device's HELLO reply (None once a Controller has taken the plant)."""
         return self._core.hello()
 
+    # ---------------------------------------------------------------- bring-up (revision 2)
+
+    def capabilities(self) -> tuple[int, int]:
+        """(supported, enabled) capability bits of the session (``softforce.bringup`` names
+        them); (0, 0) after a plain HELLO."""
+        return tuple(self._core.capabilities())
+
+    def zero(self) -> None:
+        """ZERO: every volume counter becomes 0 where its pump is; returns once the device
+        acknowledged it (``SerialError`` otherwise). Use ``softforce.bringup.home``."""
+        self._core.zero()
+
+    def set_valve(self, open_mask: int) -> None:
+        """SET_VALVE: bit i opens channel i's reservoir valve, the others close; returns once
+        the device acknowledged it. ``ConfigError`` naming ``valve`` without the capability."""
+        self._core.set_valve(open_mask)
+
+    def _drive(
+        self,
+        flow_ml_s: Sequence[float],
+        until: str,
+        timeout_s: float,
+        volume_ml: Sequence[float] | None = None,
+    ) -> dict[str, Any]:
+        # The bring-up driver (sfa_core serial/bringup.rs): the pumps from this thread until
+        # `until`, a fault, the timeout or Ctrl-C, then zero flow and STOP.
+        vol = None if volume_ml is None else [float(v) for v in volume_ml]
+        return dict(self._core.drive([float(q) for q in flow_ml_s], until, float(timeout_s), vol))
+
     def __repr__(self) -> str:
         return f"SerialPlant({self.port!r}, channels={self.channels}, clocking={self.clocking!r})"
 
@@ -121,6 +150,13 @@ class Emulator:
     ``host_clocking=False`` is a device without the HOST_CLOCKED capability (it always streams
     on its own clock); ``protocol_revision=0`` an older firmware that refuses the extended
     HELLO (docs/protocol.md sections 6 and 8; revision 0 needs ``host_clocking=False``).
+
+    Bring-up hardware (revision 2, docs/bringup.md; keywords of ``bringup``):
+    ``reservoir_valve`` and ``home_switch`` (bools), ``air_ml`` (air in each line at power-up,
+    which liquid moved through the line washes out: ``air_purge_ml`` per 1/e, down to
+    ``air_residual_ml``), ``pressure_offset_kpa`` (the transducers' zero error) and
+    ``counter_start_ml`` (what the counters read at power-up). ``bringup_truth()`` reads the
+    lab's truth (the air, each plunger's distance from home), never the host.
     """
 
     def __init__(
@@ -132,7 +168,8 @@ class Emulator:
         pressure_max_kpa: float | None = None,
         corrupt_every_n_frames: int = 0,
         host_clocking: bool = True,
-        protocol_revision: int = 1,
+        protocol_revision: int = 2,
+        bringup: dict[str, Any] | None = None,
     ) -> None:
         # None: the default device's (the paper config's 250 Hz and 800 kPa, watchdog 100 ms);
         # the syringe is the robot's own.
@@ -146,6 +183,7 @@ class Emulator:
             corrupt_every_n_frames,
             host_clocking,
             protocol_revision,
+            bringup,
         )
 
     def start_pty(self) -> str:
@@ -203,6 +241,12 @@ class Emulator:
         """Stall (or with ``on=False`` free) the motor of pump ``channel`` (0-based): that pump
         stops and the device sets the STALL fault flag in its samples until it is freed."""
         self._core.stall(channel, on)
+
+    def bringup_truth(self) -> dict[str, Any]:
+        """The lab's truth for bring-up tests: ``air_ml`` (the air in each line, None unless
+        ``air_ml`` was given), ``plunger_ml`` (each plunger's distance from its home end stop)
+        and ``line_volume_ml`` (what each pump delivered to its line)."""
+        return dict(self._core.bringup_truth())
 
     def stats(self) -> dict[str, int]:
         """Device-side counters: frames_ok, frames_bad, commands_applied, watchdog_trips, ..."""

@@ -8,8 +8,8 @@ use pyo3::types::PyDict;
 
 use sfa_core::plant::Plant;
 use sfa_sim::emulator::{
-    Bench, Emulator as CoreEmulator, EmulatorControl, EmulatorOptions, EmulatorStats, Pty,
-    RunningEmulator,
+    Bench, BringupOptions, Emulator as CoreEmulator, EmulatorControl, EmulatorOptions,
+    EmulatorStats, Pty, RunningEmulator,
 };
 
 use crate::args::{int_arg, int_arg_or};
@@ -48,7 +48,7 @@ impl PyEmulator {
     #[new]
     #[pyo3(signature = (plant, sample_rate_hz=None, watchdog_ms=None, volume_max_ml=None,
                         pressure_max_kpa=None, corrupt_every_n_frames=None,
-                        host_clocking=true, protocol_revision=None))]
+                        host_clocking=true, protocol_revision=None, bringup=None))]
     fn new(
         py: Python<'_>,
         plant: &Bound<'_, PySimPlant>,
@@ -59,6 +59,7 @@ impl PyEmulator {
         corrupt_every_n_frames: Option<&Bound<'_, PyAny>>,
         host_clocking: bool,
         protocol_revision: Option<&Bound<'_, PyAny>>,
+        bringup: Option<&Bound<'_, PyDict>>,
     ) -> PyResult<Self> {
         let device = EmulatorOptions::default();
         let options = EmulatorOptions {
@@ -77,6 +78,7 @@ impl PyEmulator {
                 "protocol_revision",
                 device.protocol_revision,
             )?,
+            bringup: bringup_options(py, bringup)?,
             ..device
         };
         options.validate().map_err(|e| config_error(py, &e))?;
@@ -217,6 +219,20 @@ impl PyEmulator {
         }
     }
 
+    /// The bring-up truth (the lab's, never the host's): the air in each line (ml, None
+    /// unless the washout model runs), each plunger's distance from home and what each pump
+    /// delivered to its line (ml).
+    fn bringup_truth<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        if let Some(bench) = guard(py, &self.bench).as_ref() {
+            let r = bench.readings();
+            d.set_item("air_ml", bench.air_ml())?;
+            d.set_item("plunger_ml", r.plunger_ml[..r.channels].to_vec())?;
+            d.set_item("line_volume_ml", r.line_volume_ml[..r.channels].to_vec())?;
+        }
+        Ok(d)
+    }
+
     /// Device-side counters: frames_ok, frames_bad, commands_applied, watchdog_trips, ...
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
@@ -239,6 +255,40 @@ impl PyEmulator {
         }
         Ok(d)
     }
+}
+
+/// The bring-up hardware from a dict of `BringupOptions` fields (None: none of it). An unknown
+/// key is an error naming it.
+fn bringup_options(py: Python<'_>, d: Option<&Bound<'_, PyDict>>) -> PyResult<BringupOptions> {
+    let mut o = BringupOptions::default();
+    let Some(d) = d else {
+        return Ok(o);
+    };
+    for (key, value) in d.iter() {
+        let key: String = key.extract()?;
+        let float = |v: &Bound<'_, PyAny>| -> PyResult<f64> {
+            v.extract::<f64>()
+                .map_err(|_| field_error(py, &key, "must be a number"))
+        };
+        let optional = |v: &Bound<'_, PyAny>| -> PyResult<Option<f64>> {
+            if v.is_none() {
+                Ok(None)
+            } else {
+                float(v).map(Some)
+            }
+        };
+        match key.as_str() {
+            "reservoir_valve" => o.reservoir_valve = value.extract()?,
+            "home_switch" => o.home_switch = value.extract()?,
+            "air_ml" => o.air_ml = optional(&value)?,
+            "air_purge_ml" => o.air_purge_ml = float(&value)?,
+            "air_residual_ml" => o.air_residual_ml = float(&value)?,
+            "pressure_offset_kpa" => o.pressure_offset_kpa = float(&value)?,
+            "counter_start_ml" => o.counter_start_ml = optional(&value)?,
+            _ => return Err(field_error(py, &key, "is not a bring-up option of the emulator")),
+        }
+    }
+    Ok(o)
 }
 
 /// Longest wait of `Emulator.reset()` for the serving thread to reboot the device.

@@ -14,6 +14,7 @@ use pyo3::prelude::*;
 use pyo3::sync::MutexExt;
 
 mod args;
+mod bringup;
 mod config;
 mod control_loop;
 mod emulator;

@@ -439,6 +439,67 @@ impl PySerialPlant {
         d.set_item("channels", multi.channels())?;
         Ok(Some(d))
     }
+
+    /// Bring-up (`crate::bringup`): (supported, enabled) capability bits of the session.
+    fn capabilities(&self, py: Python<'_>) -> PyResult<(u16, u16)> {
+        crate::bringup::capabilities(self.single(py)?.as_ref().expect("single"))
+    }
+
+    /// Bring-up: ZERO, confirmed by the device.
+    fn zero(&self, py: Python<'_>) -> PyResult<()> {
+        crate::bringup::zero(py, self)
+    }
+
+    /// Bring-up: SET_VALVE with `open_mask` (bit i opens channel i), confirmed by the device.
+    fn set_valve(&self, py: Python<'_>, open_mask: &Bound<'_, PyAny>) -> PyResult<()> {
+        crate::bringup::set_valve(py, self, open_mask)
+    }
+
+    /// Bring-up: move the pumps until `until` ("home", "volume" to `volume_ml`, "elapsed"),
+    /// a fault, `timeout_s` or Ctrl-C; returns the samples and how it ended (a dict).
+    #[pyo3(signature = (flow_ml_s, until, timeout_s, volume_ml=None))]
+    fn drive<'py>(
+        &self,
+        py: Python<'py>,
+        flow_ml_s: Vec<f64>,
+        until: &str,
+        timeout_s: f64,
+        volume_ml: Option<Vec<f64>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        crate::bringup::drive(py, self, flow_ml_s, until, timeout_s, volume_ml)
+    }
+}
+
+impl PySerialPlant {
+    /// The one-board plant, not yet taken by a Controller (bring-up runs on one board).
+    pub(crate) fn single<'a>(
+        &'a self,
+        py: Python<'_>,
+    ) -> PyResult<std::sync::MutexGuard<'a, Option<CoreSerialPlant>>> {
+        if self.board_list.len() > 1 {
+            return Err(field_error(
+                py,
+                "port",
+                "bring-up runs on one board at a time: open each board's port on its own",
+            ));
+        }
+        let slot = guard(py, &self.plant);
+        if slot.is_none() {
+            return Err(ControllerError::new_err(
+                "this SerialPlant already drives a Controller; open the port again",
+            ));
+        }
+        Ok(slot)
+    }
+
+    /// Take the one-board plant out for a call without the GIL; `restore` puts it back.
+    pub(crate) fn take_single(&self, py: Python<'_>) -> PyResult<CoreSerialPlant> {
+        Ok(self.single(py)?.take().expect("single checked it"))
+    }
+
+    pub(crate) fn restore_single(&self, py: Python<'_>, plant: CoreSerialPlant) {
+        *guard(py, &self.plant) = Some(plant);
+    }
 }
 
 impl PySerialPlant {

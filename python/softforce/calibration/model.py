@@ -43,6 +43,9 @@ class Calibration:
     a_scale: Any = None  # n x knots
     ha_table: Any = None  # m n x knots (N/kPa), or 0 rows: not used
     hysteresis_kpa: Any = None  # n (kPa): half the gap between inflating and deflating
+    # The bring-up tare (softforce.bringup.tare): each transducer's zero offset (kPa), which
+    # the loop subtracts from the raw pressure before its filter. None: no [tare] section.
+    pressure_offset_kpa: Any = None
     metadata: dict[str, Any] = field(default_factory=dict)
     fits: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -77,6 +80,8 @@ class Calibration:
             table = getattr(self, key)
             if table.shape[0] != n or table.shape[1] < 2:
                 raise _config_error(key, f"must be n = {n} rows of 2 or more knots")
+        if self.pressure_offset_kpa is not None:
+            self.pressure_offset_kpa = _vector(self.pressure_offset_kpa, "pressure_offset_kpa", n)
         self.metadata = {str(k): _plain(v) for k, v in self.metadata.items()}
 
     @property
@@ -109,11 +114,19 @@ class Calibration:
         out.pv_residual_kpa, out.a_scale = self.pv_residual_kpa.tolist(), self.a_scale.tolist()
         out.ha_table = self.ha_table.tolist()
         out.hysteresis_kpa = self.hysteresis_kpa.tolist()
+        if self.pressure_offset_kpa is not None:
+            out.pressure_offset_kpa = self.pressure_offset_kpa.tolist()
         return out.validate()
 
     def to_dict(self) -> dict[str, Any]:
         """Plain Python values: the TOML file's content."""
+        tare = (
+            {}
+            if self.pressure_offset_kpa is None
+            else {"tare": {"pressure_offset_kpa": self.pressure_offset_kpa.tolist()}}
+        )
         return {
+            **tare,
             "k_v": self.k_v.tolist(),
             "p0": self.p0.tolist(),
             "d_v": self.d_v.tolist(),
@@ -160,6 +173,9 @@ class Calibration:
             "[compensation]",
         ]
         lines += [f"{k} = {_toml_value(v)}" for k, v in d["compensation"].items()]
+        if "tare" in d:
+            lines += ["", "# the bring-up tare: each transducer's zero offset (kPa)", "[tare]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in d["tare"].items()]
         lines += ["", "[metadata]"]
         lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d["metadata"].items()]
         return "\n".join(lines) + "\n"
@@ -180,6 +196,7 @@ class Calibration:
                 **{key: damping[key] for key in _DAMPING_KEYS},
                 deadband_ml_s=damping["deadband_ml_s"],
                 **_compensation_from(data.get("compensation")),
+                pressure_offset_kpa=data.get("tare", {}).get("pressure_offset_kpa"),
                 metadata=data.get("metadata", {}),
             )
         except KeyError as e:
