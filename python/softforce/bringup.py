@@ -125,6 +125,12 @@ class PrimeReport:
             )
         if self.air_ml is not None:
             out.append(f"  entrapped air left (ml): {_fmt(self.air_ml, 3)}")
+            if np.any(np.isnan(self.air_ml)):
+                out.append(
+                    "  (nan: the line did not get stiffer over the cycles, so no air was "
+                    "resolved: below the estimate's resolution, or hidden by the actuator's "
+                    "own drift)"
+                )
         return out
 
 
@@ -429,10 +435,16 @@ def _estimate(report: PrimeReport) -> None:
     if len(report.cycles) < 3:
         return
     comp = np.array([c.compliance_ml_kpa for c in report.cycles])  # cycles x channels
-    dry = np.array([fit_washout(comp[:, i])[0] for i in range(comp.shape[1])])
+    fits = [fit_washout(comp[:, i]) for i in range(comp.shape[1])]
+    dry = np.array([f[0] for f in fits])
+    # A line that did not get stiffer (b <= 0) shows no air to wash out: either less than the
+    # estimate resolves, or the actuator's own compliance drifting (stress relaxation) hides
+    # it. Either way no number is honest: NaN, reported as not resolved.
+    resolved = np.array([f[1] > 0 for f in fits])
     report.dry_compliance_ml_kpa = dry
     for c in report.cycles:
-        c.air_ml = np.maximum(air_from_compliance(c.compliance_ml_kpa, dry, c.pressure_kpa), 0.0)
+        air = np.maximum(air_from_compliance(c.compliance_ml_kpa, dry, c.pressure_kpa), 0.0)
+        c.air_ml = np.where(resolved, air, np.nan)
     report.air_ml = report.cycles[-1].air_ml
 
 

@@ -37,7 +37,11 @@ pub(crate) fn zero(py: Python<'_>, me: &PySerialPlant) -> PyResult<()> {
     without_gil(py, me, |p| p.zero())?.map_err(|e| to_py(py, e))
 }
 
-pub(crate) fn set_valve(py: Python<'_>, me: &PySerialPlant, mask: &Bound<'_, PyAny>) -> PyResult<()> {
+pub(crate) fn set_valve(
+    py: Python<'_>,
+    me: &PySerialPlant,
+    mask: &Bound<'_, PyAny>,
+) -> PyResult<()> {
     let mask: u16 = int_arg(mask, "open_mask")?;
     without_gil(py, me, move |p| p.set_valve(mask))?.map_err(|e| to_py(py, e))
 }
@@ -61,7 +65,13 @@ pub(crate) fn drive<'py>(
             t[..v.len()].copy_from_slice(&v);
             Until::Volume(t)
         }
-        ("volume", None) => return Err(field_error(py, "volume_ml", "is needed with until='volume'")),
+        ("volume", None) => {
+            return Err(field_error(
+                py,
+                "volume_ml",
+                "is needed with until='volume'",
+            ))
+        }
         ("home" | "elapsed", Some(_)) => {
             return Err(field_error(py, "volume_ml", "is only for until='volume'"))
         }

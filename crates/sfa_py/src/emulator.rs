@@ -285,7 +285,13 @@ fn bringup_options(py: Python<'_>, d: Option<&Bound<'_, PyDict>>) -> PyResult<Br
             "air_residual_ml" => o.air_residual_ml = float(&value)?,
             "pressure_offset_kpa" => o.pressure_offset_kpa = float(&value)?,
             "counter_start_ml" => o.counter_start_ml = optional(&value)?,
-            _ => return Err(field_error(py, &key, "is not a bring-up option of the emulator")),
+            _ => {
+                return Err(field_error(
+                    py,
+                    &key,
+                    "is not a bring-up option of the emulator",
+                ))
+            }
         }
     }
     Ok(o)

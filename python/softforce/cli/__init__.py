@@ -49,7 +49,7 @@ def _usage(args: argparse.Namespace, message: str) -> int:
 
 
 def dispatch(args: argparse.Namespace) -> int:
-    from . import calibrate, emulate, replay, run, sweep
+    from . import bringup, calibrate, emulate, replay, run, sweep
 
     commands = {
         "replay": replay.replay,
@@ -60,6 +60,7 @@ def dispatch(args: argparse.Namespace) -> int:
         "calibrate": calibrate.calibrate,
         "emulate": emulate.emulate,
         "ports": emulate.ports,
+        "bringup": bringup.bringup,
     }
     return commands[args.command](args)
 
@@ -76,6 +77,9 @@ def build_parser() -> Parser:
     _sweep(sub)
     _emulate(sub)
     _replay(sub)
+    from . import bringup
+
+    bringup.add_parser(sub)
     sub.add_parser(
         "ports",
         help="list the serial ports on this machine (pyserial)",
@@ -402,6 +406,9 @@ def _emulate(sub: argparse._SubParsersAction) -> None:
         help="a device without the HOST_CLOCKED capability: it always streams on its own "
         "clock (docs/protocol.md section 8); by default it offers the host-clocked mode",
     )
+    from .emulate import add_bringup_options
+
+    add_bringup_options(emulate)
 
 
 if __name__ == "__main__":

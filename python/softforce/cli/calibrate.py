@@ -9,6 +9,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 from ..calibration import Calibration
 from ..calibration.procedures import calibrate as run_calibration
@@ -58,6 +59,12 @@ def calibrate(args: argparse.Namespace) -> int:
         cfg = ControllerConfig.paper("see" if plant.channels == 3 else "sfa")
         name = f"SerialPlant({port!r})"
         clock = "realtime"
+    # A tare in --out (softforce bringup PORT tare --out FILE) is applied while calibrating, so
+    # the fits see gauge pressure, and kept in the file written.
+    tare = _tare_of(out)
+    if tare is not None:
+        cfg.pressure_offset_kpa = tare.tolist()
+        print(f"softforce calibrate: the tare of {out} applied ({tare.tolist()} kPa)")
     print(f"softforce calibrate: {name}")
     wall_start = time.perf_counter()
     # one unit per item line: the sweep's poses, two flow runs per flow, the load steps at
@@ -92,6 +99,8 @@ def calibrate(args: argparse.Namespace) -> int:
             return EXIT_FAULTS
         stats = ctl.stats()
     recording.report(rec)
+    if tare is not None:
+        result.pressure_offset_kpa = tare
     print()
     print(result.summary())
     saved = _save(result, out)
@@ -104,6 +113,18 @@ def calibrate(args: argparse.Namespace) -> int:
         record.update(calibration=result.to_dict(), file=str(saved), stats=stats)
         print(f"results written to {export.write_json(json_path, record)}")
     return EXIT_OK if saved == out else EXIT_FAULTS
+
+
+def _tare_of(out: Path | None) -> Any:
+    """The [tare] offsets of an existing ``out`` (None: no file, or no tare in it)."""
+    if out is None or not out.exists():
+        return None
+    from ..bringup import read_tare
+
+    try:
+        return read_tare(out)
+    except (OSError, ValueError) as e:  # tomllib.TOMLDecodeError is a ValueError
+        raise UsageError("--out", f"{out} exists but is not a calibration TOML ({e})") from None
 
 
 def _save(result: Calibration, out: Path) -> Path:

@@ -20,7 +20,11 @@ def emulate(args: argparse.Namespace) -> int:
     kind, _ = checks.plant(args.plant, ports=False)
     if not Path(args.port).exists():
         raise UsageError("--port", f"{args.port} does not exist (make a pty pair with socat)")
-    emulator = Emulator(SimPlant(kind, seed=args.seed), host_clocking=not args.free_running_only)
+    emulator = Emulator(
+        SimPlant(kind, seed=args.seed),
+        host_clocking=not args.free_running_only,
+        bringup=bringup_options(args),
+    )
     try:
         emulator.start(args.port, args.baudrate)
     except SerialError as e:
@@ -40,6 +44,42 @@ def emulate(args: argparse.Namespace) -> int:
         emulator.stop()
     print(f"stopped: {emulator.stats()}")
     return EXIT_OK
+
+
+def add_bringup_options(p: argparse.ArgumentParser) -> None:
+    """The emulated device's bring-up hardware (docs/bringup.md, protocol revision 2)."""
+    p.add_argument("--home-switch", action="store_true", help="syringes with home switches")
+    p.add_argument(
+        "--reservoir-valve", action="store_true", help="a valve per pump to a reservoir"
+    )
+    p.add_argument(
+        "--air-ml",
+        type=float,
+        metavar="ML",
+        help="air in each line at power-up, which priming washes out (default: the robot's own)",
+    )
+    p.add_argument(
+        "--pressure-offset-kpa",
+        type=float,
+        default=0.0,
+        metavar="KPA",
+        help="the transducers' zero error, for the tare to find (default 0)",
+    )
+
+
+def bringup_options(args: argparse.Namespace) -> dict[str, object]:
+    if args.air_ml is not None and not 0 <= args.air_ml <= 5:
+        raise UsageError("--air-ml", f"must be in 0..5 ml; got {args.air_ml}")
+    if not abs(args.pressure_offset_kpa) <= 100:
+        raise UsageError(
+            "--pressure-offset-kpa", f"must be within +-100 kPa; got {args.pressure_offset_kpa}"
+        )
+    return {
+        "home_switch": args.home_switch,
+        "reservoir_valve": args.reservoir_valve,
+        "air_ml": args.air_ml,
+        "pressure_offset_kpa": args.pressure_offset_kpa,
+    }
 
 
 def ports(_args: argparse.Namespace) -> int:

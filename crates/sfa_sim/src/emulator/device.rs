@@ -99,6 +99,14 @@ impl Device {
         let bringup = BringupState::new(&options.bringup);
         let bench = Arc::new(Bench::new(channels));
         *lock(&bench.air_ml) = bringup.air_ml;
+        // the truth from power-up on, not only after the first tick
+        *lock(&bench.readings) = BenchReadings {
+            channels,
+            force_true_n: sample.force_true_n,
+            plunger_ml: sample.volume_ml,
+            line_volume_ml: sample.volume_ml,
+            ..BenchReadings::default()
+        };
         Ok(Self {
             plant,
             watchdog_ms: options.watchdog_ms,
@@ -438,12 +446,6 @@ impl Device {
         if self.watchdog_tripped() {
             flags |= device_flags::WATCHDOG;
         }
-        if self.enabled(capability::HOME_SWITCH) && self.all_at_home() {
-            flags |= device_flags::AT_HOME;
-        }
-        if self.enabled(capability::RESERVOIR_VALVE) && self.bringup.valve_mask != 0 {
-            flags |= device_flags::VALVE_OPEN;
-        }
         (flows, flags as u16)
     }
 
@@ -510,6 +512,14 @@ impl Device {
         flags &= !(device_flags::WATCHDOG as u16);
         if self.watchdog_tripped() {
             flags |= device_flags::WATCHDOG as u16;
+        }
+        // AT_HOME and VALVE_OPEN are states, said as they are at the measurement too: the
+        // answer to the SET_VALVE that closed the valves has VALVE_OPEN clear.
+        if self.enabled(capability::HOME_SWITCH) && self.all_at_home() {
+            flags |= device_flags::AT_HOME as u16;
+        }
+        if self.enabled(capability::RESERVOIR_VALVE) && self.bringup.valve_mask != 0 {
+            flags |= device_flags::VALVE_OPEN as u16;
         }
         let mut s = SampleFrame {
             device_time_us,

@@ -1,0 +1,140 @@
+"""`softforce bringup PORT {home,tare,prime,refill,all}`: the bring-up procedures of
+``softforce.bringup`` on a serial pump controller, with their reports; the tare merged into a
+calibration TOML (``--out``). Every option is checked before the port is opened; a fault ends
+the step with the pumps stopped (exit 1); Ctrl-C stops the pumps and keeps the finished steps'
+reports (exit 130)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from .. import bringup as bu
+from ..errors import SerialError
+from . import checks
+from .checks import EXIT_FAULTS, EXIT_OK, UsageError
+from .progress import Progress
+
+MAX_CHANNELS = 12
+STEPS = (*bu.STEPS, "all")
+
+
+def prompt(assume_yes: bool) -> bu.Confirm:
+    """The manual steps' confirmation: the instruction on stdout, Enter on stdin goes on; "n"
+    or the end of stdin aborts the step (nothing moves meanwhile)."""
+
+    def confirm(instruction: str) -> bool:
+        print(f"  manual step: {instruction}", flush=True)
+        if assume_yes:
+            print("  (--yes: taken as done)", flush=True)
+            return True
+        print("  press Enter when done, or n then Enter to abort: ", end="", flush=True)
+        line = sys.stdin.readline()
+        return bool(line) and line.strip().lower() not in ("n", "no")
+
+    return confirm
+
+
+def bringup(args: argparse.Namespace) -> int:
+    if not Path(args.port).exists():
+        raise UsageError("PORT", f"{args.port} does not exist")
+    if not 1 <= args.channels <= MAX_CHANNELS:
+        raise UsageError("--channels", f"must be 1..{MAX_CHANNELS}; got {args.channels}")
+    steps = list(bu.STEPS) if args.step == "all" else [args.step]
+    out = checks.output_file("--out", args.out)
+    if out is not None and "tare" not in steps:
+        raise UsageError("--out", "stores the tare: use it with the tare step (or all)")
+    if out is not None and out.exists():
+        try:
+            tomllib.loads(out.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise UsageError("--out", f"{out} is not a TOML file ({e})") from None
+
+    from ..serial import SerialPlant
+
+    try:
+        plant = SerialPlant(args.port, args.baudrate, args.channels)
+    except SerialError as e:
+        print(f"softforce bringup: {e}", file=sys.stderr)
+        return EXIT_FAULTS
+    caps = plant.capabilities()[1]
+    have = [name for name, bit in (("home switch", bu.HOME_SWITCH), ("reservoir valve", bu.RESERVOIR_VALVE)) if caps & bit]
+    print(
+        f"softforce bringup: {args.port}, {plant.channels} channel(s), "
+        f"{', '.join(have) if have else 'no home switch, no reservoir valve'}; "
+        f"steps: {', '.join(steps)}"
+    )
+    reports: dict[str, Any] = {}
+    say = Progress(0, unit="step", desc="bringup", quiet=args.quiet, bar=False)
+
+    def finished(name: str, report: Any) -> None:
+        reports[name] = report
+        for line in report.lines():
+            say.note(line)
+
+    status = EXIT_OK
+    try:
+        with say:
+            bu.run_steps(
+                plant, steps, confirm=prompt(args.yes), progress=say, on_report=finished
+            )
+    except KeyboardInterrupt as stop:
+        if isinstance(stop, bu.BringupInterrupted) and stop.report not in reports.values():
+            finished("interrupted step", stop.report)
+        print("softforce bringup: interrupted; the pumps were stopped", file=sys.stderr)
+        status = getattr(stop, "exit_status", 130)
+    finally:
+        del plant  # STOP and close the port before anything else is reported
+    if status == EXIT_OK and not all(r.ok for r in reports.values()):
+        status = EXIT_FAULTS
+    if status == EXIT_OK and len(reports) < len(steps):
+        status = EXIT_FAULTS
+    tare = reports.get("tare")
+    if out is not None and tare is not None and tare.ok:
+        print(f"wrote the tare to {bu.save_tare(out, tare.offset_kpa)}")
+    elif out is not None:
+        print(f"softforce bringup: no tare finished; {out} was not changed", file=sys.stderr)
+    return status
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "bringup",
+        help="home, tare, prime and refill serial pumps before calibrating (docs/bringup.md)",
+        description="The bring-up procedures on a serial pump controller: home (zero volume "
+        "at the home switches, or at marks a person confirms), tare (each transducer's zero, "
+        "with --out merged into a calibration TOML), prime (flush the entrapped air; report "
+        "what is left, in ml; the tip must be free), refill (top the syringes up from the "
+        "reservoir). `all` runs them in that order. Each stops at any fault with the pumps "
+        "stopped.",
+    )
+    p.add_argument("port", metavar="PORT", help="the serial port of the pump controller")
+    p.add_argument("step", choices=STEPS, help="which procedure (all: every one, in order)")
+    p.add_argument(
+        "--baudrate",
+        type=checks.count(1),
+        default=115200,
+        metavar="BAUD",
+        help="the port's baud rate (default 115200)",
+    )
+    p.add_argument(
+        "--channels",
+        type=checks.count(1),
+        default=3,
+        metavar="N",
+        help="pump channels, 1..12 (default 3)",
+    )
+    p.add_argument(
+        "--out",
+        metavar="FILE",
+        help="calibration TOML to store the tare in (its [tare] section; the rest is kept)",
+    )
+    p.add_argument(
+        "--yes",
+        action="store_true",
+        help="take the manual steps (homing, venting, refilling by hand) as already done",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress lines, only the reports")
