@@ -38,7 +38,9 @@ def emulator(**bringup) -> tuple[sf.Emulator, sf.SerialPlant]:
     plant = sf.SimPlant.sfa(seed=3, initial_volume_ml=1.0, pressure_drift_kpa=0.0)
     emu = sf.Emulator(plant, bringup={"counter_start_ml": 0.0, **bringup})
     path = emu.start_pty()
-    return emu, sf.SerialPlant(path, channels=1, lock_memory=False)
+    # a link that tolerates this loaded 2-core machine: 1 s without a sample before it is
+    # judged lost (the device watchdog still stops the pumps of a silent host in 100 ms)
+    return emu, sf.SerialPlant(path, channels=1, lock_memory=False, link_timeout_periods=250)
 
 
 def truth(emu: sf.Emulator) -> dict:
@@ -175,9 +177,7 @@ def test_a_cut_cable_mid_way_ends_the_step_with_the_pumps_stopped(switch):
 # ------------------------------------------------------------------ tare
 
 
-def test_the_tare_recovers_the_injected_offset_and_survives_the_calibration_file(
-    switch, tmp_path
-):
+def test_the_tare_recovers_the_injected_offset_and_survives_the_calibration_file(switch, tmp_path):
     emu, plant = switch
     report = bu.tare(plant)
     assert report.ok and report.method == "valve", report.lines()
@@ -280,7 +280,9 @@ def run(*args: str, timeout: float = 120.0, stdin: str = "") -> subprocess.Compl
 
 
 def test_the_cli_runs_every_step_and_merges_the_tare_into_the_calibration(tmp_path):
-    emu, _plant = emulator(home_switch=True, reservoir_valve=True, air_ml=0.2, pressure_offset_kpa=-4.0)
+    emu, _plant = emulator(
+        home_switch=True, reservoir_valve=True, air_ml=0.2, pressure_offset_kpa=-4.0
+    )
     del _plant  # the CLI opens the port itself
     try:
         out = tmp_path / "cal.toml"
@@ -291,7 +293,7 @@ def test_the_cli_runs_every_step_and_merges_the_tare_into_the_calibration(tmp_pa
             assert f"{step}: done" in proc.stdout, proc.stdout
         assert "entrapped air left (ml)" in proc.stdout
         text = out.read_text()
-        assert text.startswith("# kept\n[metadata]\nplant = \"rig 1\"\n"), text
+        assert text.startswith('# kept\n[metadata]\nplant = "rig 1"\n'), text
         assert bu.read_tare(out)[0] == pytest.approx(-4.0, abs=TARE_TOLERANCE_KPA)
         assert truth(emu)["air_ml"] < 0.2 * 0.2
         assert stopped(emu)

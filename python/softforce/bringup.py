@@ -399,7 +399,9 @@ def prime(
                 report.ok, report.stopped = False, "aborted"
                 report.reason = f"channel {i}: too few samples in the fit range ({inside.sum()})"
                 break
-            offset = float(np.broadcast_to(np.asarray(pressure_offset_kpa, float), (plant.channels,))[i])
+            offset = float(
+                np.broadcast_to(np.asarray(pressure_offset_kpa, float), (plant.channels,))[i]
+            )
             c, pm = line_compliance(v[inside], p[inside] - offset)
             comp.append(c)
             pres.append(pm)
@@ -470,7 +472,9 @@ def tare(
     valve = enabled(plant, RESERVOIR_VALVE)
     report = TareReport(ok=True, method="valve" if valve else "manual")
     if valve:
-        if not _device_step(report, "SET_VALVE (open)", lambda: plant.set_valve((1 << plant.channels) - 1)):
+        if not _device_step(
+            report, "SET_VALVE (open)", lambda: plant.set_valve((1 << plant.channels) - 1)
+        ):
             return report
     else:
         if confirm is None:
@@ -577,7 +581,9 @@ def refill(
     vmax = hello.get("volume_max_nl", 5_000_000) * 1e-6
     target = vmax if target_ml is None else float(target_ml)
     report = RefillReport(ok=True, method="valve")
-    if not _device_step(report, "SET_VALVE (open)", lambda: plant.set_valve((1 << plant.channels) - 1)):
+    if not _device_step(
+        report, "SET_VALVE (open)", lambda: plant.set_valve((1 << plant.channels) - 1)
+    ):
         return report
     closed = False
     try:

@@ -79,7 +79,7 @@ pub(crate) fn drive<'py>(
             return Err(field_error(
                 py,
                 "until",
-                &format!("must be 'home', 'volume' or 'elapsed'; got {other:?}"),
+                format!("must be 'home', 'volume' or 'elapsed'; got {other:?}"),
             ))
         }
     };

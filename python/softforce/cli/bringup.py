@@ -61,7 +61,11 @@ def bringup(args: argparse.Namespace) -> int:
         print(f"softforce bringup: {e}", file=sys.stderr)
         return EXIT_FAULTS
     caps = plant.capabilities()[1]
-    have = [name for name, bit in (("home switch", bu.HOME_SWITCH), ("reservoir valve", bu.RESERVOIR_VALVE)) if caps & bit]
+    have = [
+        name
+        for name, bit in (("home switch", bu.HOME_SWITCH), ("reservoir valve", bu.RESERVOIR_VALVE))
+        if caps & bit
+    ]
     print(
         f"softforce bringup: {args.port}, {plant.channels} channel(s), "
         f"{', '.join(have) if have else 'no home switch, no reservoir valve'}; "
@@ -78,9 +82,7 @@ def bringup(args: argparse.Namespace) -> int:
     status = EXIT_OK
     try:
         with say:
-            bu.run_steps(
-                plant, steps, confirm=prompt(args.yes), progress=say, on_report=finished
-            )
+            bu.run_steps(plant, steps, confirm=prompt(args.yes), progress=say, on_report=finished)
     except KeyboardInterrupt as stop:
         if isinstance(stop, bu.BringupInterrupted) and stop.report not in reports.values():
             finished("interrupted step", stop.report)

@@ -49,9 +49,7 @@ def emulate(args: argparse.Namespace) -> int:
 def add_bringup_options(p: argparse.ArgumentParser) -> None:
     """The emulated device's bring-up hardware (docs/bringup.md, protocol revision 2)."""
     p.add_argument("--home-switch", action="store_true", help="syringes with home switches")
-    p.add_argument(
-        "--reservoir-valve", action="store_true", help="a valve per pump to a reservoir"
-    )
+    p.add_argument("--reservoir-valve", action="store_true", help="a valve per pump to a reservoir")
     p.add_argument(
         "--air-ml",
         type=float,

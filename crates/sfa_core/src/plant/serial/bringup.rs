@@ -51,6 +51,8 @@ impl PendingRequest {
     }
 }
 
+/// The shortest silence (no new sample) a `drive` takes for a lost link.
+pub const MIN_LINK_SILENCE: Duration = Duration::from_millis(500);
 /// How long a device request waits for its answer.
 const REQUEST_TIMEOUT: Duration = Duration::from_secs(1);
 /// A `drive` to volume targets: flow = remaining / this, clamped to the asked flow (the
@@ -254,8 +256,11 @@ impl SerialPlant {
         }
         let period_s = 1.0 / f64::from(self.hello.sample_rate_hz.max(1));
         let period = Duration::from_secs_f64(period_s);
-        // the loop's rule for a separate device: the newest sample may age this long
-        let max_age_ns = (f64::from(self.link_timeout_periods) * period_s * 1e9) as u64;
+        // The newest sample may age the loop's link timeout, but at least MIN_LINK_SILENCE:
+        // bring-up moves slowly and the device watchdog stops the pumps of a host that fell
+        // silent, so a short scheduling hiccup of a loaded machine is not worth aborting for.
+        let max_age_ns = ((f64::from(self.link_timeout_periods) * period_s * 1e9) as u64)
+            .max(MIN_LINK_SILENCE.as_nanos() as u64);
         let mut record = DriveRecord {
             channels: n,
             time_s: Vec::new(),
