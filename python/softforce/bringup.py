@@ -21,7 +21,8 @@ from __future__ import annotations
 import datetime
 import math
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -238,6 +239,8 @@ def _drive(
     )
     if run.end == "interrupted" and report is not None:
         report.ok, report.reason = False, run.reason
+        if isinstance(report, PrimeReport):
+            report.stopped = "interrupted"
         raise BringupInterrupted(report)
     return run
 
@@ -246,6 +249,21 @@ def _latest_volume(plant: SerialPlant) -> np.ndarray:
     """The counters now: a 0.1 s rest, its last sample."""
     run = _drive(plant, 0.0, "elapsed", 0.1)
     return run.volume_ml[-1] if len(run.volume_ml) else np.full(plant.channels, np.nan)
+
+
+@contextmanager
+def _interrupts(report: Any) -> Iterator[None]:
+    """Ctrl-C anywhere in a procedure's body becomes ``BringupInterrupted(report)``: inside a
+    drive the pumps were stopped by it; between drives they already were (each ends stopped)."""
+    try:
+        yield
+    except BringupInterrupted:
+        raise
+    except KeyboardInterrupt as stop:
+        report.ok, report.reason = False, "interrupted (Ctrl-C)"
+        if isinstance(report, PrimeReport):
+            report.stopped = "interrupted"
+        raise BringupInterrupted(report) from stop
 
 
 def _device_step(report: Any, what: str, call: Callable[[], None]) -> bool:
@@ -275,8 +293,25 @@ def home(
     """
     flow = _positive(flow_ml_s, "flow_ml_s")
     _positive(timeout_s, "timeout_s")
-    if enabled(plant, HOME_SWITCH):
-        report = HomeReport(ok=True, method="switch")
+    switch = enabled(plant, HOME_SWITCH)
+    if not switch and confirm is None:
+        raise _config_error(
+            "confirm", "is needed: the device has no home switch (a person homes it)"
+        )
+    report = HomeReport(ok=True, method="switch" if switch else "manual")
+    with _interrupts(report):
+        return _home(plant, report, flow, timeout_s, confirm, progress)
+
+
+def _home(
+    plant: SerialPlant,
+    report: HomeReport,
+    flow: float,
+    timeout_s: float,
+    confirm: Confirm,
+    progress: Progress,
+) -> HomeReport:
+    if report.method == "switch":
         _say(progress, f"  home: emptying at {flow:g} ml/s to the home switches")
         run = _drive(plant, -flow, "home", timeout_s, report=report)
         if not run.ok:
@@ -284,11 +319,7 @@ def home(
             return report
         report.travel_ml = run.volume_ml[0] - run.volume_ml[-1]
     else:
-        report = HomeReport(ok=True, method="manual")
-        if confirm is None:
-            raise _config_error(
-                "confirm", "is needed: the device has no home switch (a person homes it)"
-            )
+        assert confirm is not None
         if not confirm(MANUAL_HOME):
             report.ok, report.reason = False, "the manual homing was not confirmed"
             return report
@@ -380,11 +411,45 @@ def prime(
             "min_cycles", f"needs 3 <= min_cycles <= max_cycles; got {min_cycles}, {max_cycles}"
         )
     report = PrimeReport(ok=True)
+    with _interrupts(report):
+        _prime(
+            plant,
+            report,
+            lo,
+            hi,
+            fit_lo,
+            fit_hi,
+            flow,
+            rel_tol,
+            min_cycles,
+            max_cycles,
+            stroke_timeout_s,
+            pressure_offset_kpa,
+            progress,
+        )
+    return report
+
+
+def _prime(
+    plant: SerialPlant,
+    report: PrimeReport,
+    lo: float,
+    hi: float,
+    fit_lo: float,
+    fit_hi: float,
+    flow: float,
+    rel_tol: float,
+    min_cycles: int,
+    max_cycles: int,
+    stroke_timeout_s: float,
+    pressure_offset_kpa: Any,
+    progress: Progress,
+) -> None:
     _say(progress, f"  prime: to {lo:g} ml")
     run = _drive(plant, flow, "volume", stroke_timeout_s, lo, report=report)
     if not run.ok:
         report.ok, report.reason, report.stopped = False, run.reason, "aborted"
-        return report
+        return
     calm = 0
     while len(report.cycles) < max_cycles:
         up = _drive(plant, flow, "volume", stroke_timeout_s, hi, report=report)
@@ -470,17 +535,33 @@ def tare(
     total = _positive(seconds, "seconds") + _positive(settle_s, "settle_s")
     _positive(max_noise_kpa, "max_noise_kpa")
     valve = enabled(plant, RESERVOIR_VALVE)
+    if not valve and confirm is None:
+        raise _config_error(
+            "confirm", "is needed: the device has no reservoir valve to vent the transducers"
+        )
     report = TareReport(ok=True, method="valve" if valve else "manual")
+    with _interrupts(report):
+        return _tare(plant, report, seconds, total, max_noise_kpa, confirm, progress)
+
+
+def _tare(
+    plant: SerialPlant,
+    report: TareReport,
+    seconds: float,
+    total: float,
+    max_noise_kpa: float,
+    confirm: Confirm,
+    progress: Progress,
+) -> TareReport:
+    valve = report.method == "valve"
+    closed = True
     if valve:
         if not _device_step(
             report, "SET_VALVE (open)", lambda: plant.set_valve((1 << plant.channels) - 1)
         ):
             return report
     else:
-        if confirm is None:
-            raise _config_error(
-                "confirm", "is needed: the device has no reservoir valve to vent the transducers"
-            )
+        assert confirm is not None
         if not confirm(MANUAL_TARE):
             report.ok, report.reason = False, "the manual venting was not confirmed"
             return report
@@ -581,16 +662,17 @@ def refill(
     vmax = hello.get("volume_max_nl", 5_000_000) * 1e-6
     target = vmax if target_ml is None else float(target_ml)
     report = RefillReport(ok=True, method="valve")
-    if not _device_step(
-        report, "SET_VALVE (open)", lambda: plant.set_valve((1 << plant.channels) - 1)
-    ):
-        return report
-    closed = False
-    try:
-        _say(progress, f"  refill: drawing to {target:g} ml through the reservoir valves")
-        run = _drive(plant, flow, "volume", timeout_s, target, report=report)
-    finally:
-        closed = _device_step(report, "SET_VALVE (close)", lambda: plant.set_valve(0))
+    with _interrupts(report):
+        if not _device_step(
+            report, "SET_VALVE (open)", lambda: plant.set_valve((1 << plant.channels) - 1)
+        ):
+            return report
+        closed = False
+        try:
+            _say(progress, f"  refill: drawing to {target:g} ml through the reservoir valves")
+            run = _drive(plant, flow, "volume", timeout_s, target, report=report)
+        finally:
+            closed = _device_step(report, "SET_VALVE (close)", lambda: plant.set_valve(0))
     if len(run.volume_ml):
         report.drawn_ml = run.volume_ml[-1] - run.volume_ml[0]
         report.volume_ml = run.volume_ml[-1]
