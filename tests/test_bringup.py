@@ -38,9 +38,12 @@ def emulator(**bringup) -> tuple[sf.Emulator, sf.SerialPlant]:
     plant = sf.SimPlant.sfa(seed=3, initial_volume_ml=1.0, pressure_drift_kpa=0.0)
     emu = sf.Emulator(plant, bringup={"counter_start_ml": 0.0, **bringup})
     path = emu.start_pty()
-    # a link that tolerates this loaded 2-core machine: 1 s without a sample before it is
-    # judged lost (the device watchdog still stops the pumps of a silent host in 100 ms)
-    return emu, sf.SerialPlant(path, channels=1, lock_memory=False, link_timeout_periods=250)
+    # a link that tolerates this loaded 2-core machine (a process was seen descheduled for
+    # over 200 ms): 1 s without a sample before it is judged lost, and a device watchdog of 1 s
+    plant = sf.SerialPlant(
+        path, channels=1, lock_memory=False, link_timeout_periods=250, watchdog_ms=1000
+    )
+    return emu, plant
 
 
 def truth(emu: sf.Emulator) -> dict:
@@ -164,7 +167,7 @@ def test_a_cut_cable_mid_way_ends_the_step_with_the_pumps_stopped(switch):
 
     def progress(line: str) -> None:
         if line.startswith("  prime cycle 1"):
-            emu.cut(0.5)
+            emu.cut(1.5)  # longer than the link timeout and the device watchdog (1 s)
 
     report = bu.prime(plant, progress=progress)
     assert not report.ok, report.lines()
@@ -273,6 +276,10 @@ def test_a_refill_without_a_valve_is_the_documented_manual_step_and_moves_nothin
 # ------------------------------------------------------------------ the CLI
 
 
+#: The CLI's device watchdog in these tests: 1 s, for the loaded machine (as above).
+TOLERANT = ("--watchdog-ms", "1000")
+
+
 def run(*args: str, timeout: float = 120.0, stdin: str = "") -> subprocess.CompletedProcess:
     return subprocess.run(
         [SOFTFORCE, *args], capture_output=True, text=True, timeout=timeout, input=stdin
@@ -287,7 +294,7 @@ def test_the_cli_runs_every_step_and_merges_the_tare_into_the_calibration(tmp_pa
     try:
         out = tmp_path / "cal.toml"
         out.write_text('# kept\n[metadata]\nplant = "rig 1"\n')
-        proc = run("bringup", emu.path, "all", "--channels", "1", "--out", str(out))
+        proc = run("bringup", emu.path, "all", "--channels", "1", "--out", str(out), *TOLERANT)
         assert proc.returncode == 0, proc.stdout + proc.stderr
         for step in bu.STEPS:
             assert f"{step}: done" in proc.stdout, proc.stdout
@@ -305,10 +312,10 @@ def test_the_cli_manual_steps_read_the_confirmation_from_stdin():
     emu, _plant = emulator()
     del _plant
     try:
-        proc = run("bringup", emu.path, "home", "--channels", "1", stdin="n\n")
+        proc = run("bringup", emu.path, "home", "--channels", "1", *TOLERANT, stdin="n\n")
         assert proc.returncode == 1, proc.stdout + proc.stderr
         assert "home: ABORTED: the manual homing was not confirmed" in proc.stdout
-        proc = run("bringup", emu.path, "home", "--channels", "1", stdin="\n")
+        proc = run("bringup", emu.path, "home", "--channels", "1", *TOLERANT, stdin="\n")
         assert proc.returncode == 0 and "home: done" in proc.stdout, proc.stdout
     finally:
         emu.stop()
@@ -318,6 +325,7 @@ WRONG = [
     (["bringup", "/dev/nonexistent-port", "home"], "PORT"),
     (["bringup", "{port}", "fly"], "step"),
     (["bringup", "{port}", "home", "--channels", "13"], "--channels"),
+    (["bringup", "{port}", "home", "--watchdog-ms", "5"], "--watchdog-ms"),
     (["bringup", "{port}", "home", "--out", "c.toml"], "--out"),
     (["bringup", "{port}", "tare", "--out", "/nonexistent/dir/c.toml"], "--out"),
     (["emulate", "--port", "{port}", "--air-ml", "9"], "--air-ml"),
@@ -349,7 +357,7 @@ def test_ctrl_c_stops_the_pumps_and_keeps_the_finished_steps_reports(tmp_path):
     del _plant
     try:
         proc = subprocess.Popen(
-            [SOFTFORCE, "bringup", emu.path, "all", "--channels", "1"],
+            [SOFTFORCE, "bringup", emu.path, "all", "--channels", "1", *TOLERANT],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,

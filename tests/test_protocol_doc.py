@@ -37,6 +37,7 @@ MAX_CHUNK = 256  # §2.2, encoded bytes
 SCHEDULING_SLACK_S = 0.05
 
 HELLO, SET_FLOW, SET_VOLUME, STOP, ZERO, SET_WATCHDOG = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
+SET_VALVE = 0x07  # revision 2
 HELLO_REPLY, SAMPLE, ERROR = 0x81, 0x82, 0x83
 TYPE_NAMES = {
     HELLO: "HELLO",
@@ -45,6 +46,7 @@ TYPE_NAMES = {
     STOP: "STOP",
     ZERO: "ZERO",
     SET_WATCHDOG: "SET_WATCHDOG",
+    SET_VALVE: "SET_VALVE",
     HELLO_REPLY: "HELLO_REPLY",
     SAMPLE: "SAMPLE",
     ERROR: "ERROR",
@@ -684,6 +686,8 @@ def test_error_replies_and_the_stream_goes_on(session):
         frame_case("bad CRC", SET_FLOW, ok_flow, BAD_CRC, crc_xor=0xFFFF),
         frame_case("bad CRC beats unknown type (§2.2 order)", 0x7F, b"", BAD_CRC, crc_xor=0x0001),
         frame_case("unknown type 0x08", 0x08, b"", UNKNOWN_TYPE),
+        # §6 SET_VALVE: refused with UNKNOWN_TYPE by a device without RESERVOIR_VALVE
+        frame_case("SET_VALVE without the valve", SET_VALVE, b"\x01\x00", UNKNOWN_TYPE),
         frame_case("unknown type 0x40 with a body", 0x40, b"\x01\x02\x03", UNKNOWN_TYPE),
         # §5: a device refuses device -> host types it receives "with UNKNOWN_TYPE when they are
         # well formed, otherwise with the error their body earns (BAD_LENGTH, BAD_VALUE)"
@@ -1198,6 +1202,7 @@ EXPECTED_EXAMPLES = {
     "HELLO_EXT": (HELLO, 0, struct.pack("<H", HOST_CLOCKED)),
     "HELLO_REPLY_EXT": (HELLO_REPLY, 0, HELLO_REPLY_EXT_EXAMPLE.body()),
     "SAMPLE": (SAMPLE, 17, SAMPLE_EXAMPLE.body()),
+    "SET_VALVE": (SET_VALVE, 46, struct.pack("<H", 0x0005)),
     "ERROR": (ERROR, 18, Error(BAD_CRC, 42, SET_FLOW).body()),
 }
 
@@ -1221,12 +1226,14 @@ def test_doc_hex_example_decodes_and_reencodes(name):
         SET_FLOW: parse_set_flow,
         SET_VOLUME: parse_set_volume,
         SET_WATCHDOG: lambda b: struct.unpack("<H", b)[0],
+        SET_VALVE: lambda b: struct.unpack("<H", b)[0],  # open_mask
         **PARSERS,
     }.get(ftype, lambda b: b)(body)
     expected = {
         "SET_FLOW": [500, -250, 0],
         "SET_VOLUME": [3_000_000, 2_500_000, 4_000_000],
         "SET_WATCHDOG": 100,
+        "SET_VALVE": 0x0005,
         "HELLO_REPLY": HELLO_REPLY_EXAMPLE,
         "HELLO_EXT": struct.pack("<H", HOST_CLOCKED),
         "HELLO_REPLY_EXT": HELLO_REPLY_EXT_EXAMPLE,

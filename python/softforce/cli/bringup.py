@@ -56,7 +56,7 @@ def bringup(args: argparse.Namespace) -> int:
     from ..serial import SerialPlant
 
     try:
-        plant = SerialPlant(args.port, args.baudrate, args.channels)
+        plant = SerialPlant(args.port, args.baudrate, args.channels, watchdog_ms=args.watchdog_ms)
     except SerialError as e:
         print(f"softforce bringup: {e}", file=sys.stderr)
         return EXIT_FAULTS
@@ -128,6 +128,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=3,
         metavar="N",
         help="pump channels, 1..12 (default 3)",
+    )
+    p.add_argument(
+        "--watchdog-ms",
+        type=checks.count(10),
+        default=None,
+        metavar="MS",
+        help="the device watchdog: it stops the pumps when the host is silent this long "
+        "(default 100)",
     )
     p.add_argument(
         "--out",
