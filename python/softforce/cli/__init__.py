@@ -49,7 +49,7 @@ def _usage(args: argparse.Namespace, message: str) -> int:
 
 
 def dispatch(args: argparse.Namespace) -> int:
-    from . import calibrate, emulate, replay, run, sweep
+    from . import bringup, calibrate, emulate, replay, run, sweep
 
     commands = {
         "replay": replay.replay,
@@ -60,6 +60,7 @@ def dispatch(args: argparse.Namespace) -> int:
         "calibrate": calibrate.calibrate,
         "emulate": emulate.emulate,
         "ports": emulate.ports,
+        "bringup": bringup.bringup,
     }
     return commands[args.command](args)
 
@@ -76,6 +77,9 @@ def build_parser() -> Parser:
     _sweep(sub)
     _emulate(sub)
     _replay(sub)
+    from . import bringup
+
+    bringup.add_parser(sub)
     sub.add_parser(
         "ports",
         help="list the serial ports on this machine (pyserial)",
@@ -435,6 +439,9 @@ def _emulate(sub: argparse._SubParsersAction) -> None:
         help="also serve an emulated ATI Net F/T (RDT over UDP on 127.0.0.1:PORT; no PORT: a "
         "free one, printed) whose force is the simulated robot's (docs/netft.md)",
     )
+    from .emulate import add_bringup_options
+
+    add_bringup_options(emulate)
 
 
 if __name__ == "__main__":
