@@ -225,6 +225,40 @@ def test_calibration_load_steps_on_the_serial_plant_use_the_netft(sfa_bench):
     assert abs(force.a / truth["a"] - 1) < 0.15, f"a {force.a:.5f} vs {truth['a']:.5f} N/kPa"
 
 
+def test_a_whole_calibration_runs_on_the_serial_plant_against_the_netft(sfa_bench):
+    """``calibrate`` end to end (stages 1-3, shortened: 6 sweep poses, two flows, four load
+    steps) on the serial SFA with the Net F/T as the reference and the loads hung through the
+    emulator's bench: K_V and a land within 15 % of the plant's own linearised model, and the
+    load steps' references are the true loads. Then stage 5's clamped pushes on the same
+    link: the clamped compliance it measures is positive and the fitted c within its range."""
+    emu, path, address = sfa_bench
+    truth = sf.SimPlant.sfa(seed=1).linearised()
+    with sfa_controller(path, sf.NetFT(address)) as ctl:
+        c = cal.calibrate(
+            ctl,
+            sweep_points=6,
+            settle_s=2.0,
+            flows_ml_s=(1.0, 2.0),
+            flow_volume_ml=(2.5, 3.5),
+            load_volumes_ml=[[3.0], [3.2]],
+            loads_n=[[1.0], [2.0]],
+            compensation=False,
+            environment=emu.sim,
+        )
+        np.testing.assert_allclose(
+            c.fits["steps"].force_ref_n, [[1.0], [2.0], [1.0], [2.0]], atol=1e-6
+        )
+        pushes = cal.procedures.clamped_pushes(
+            ctl, levels_ml=(3.0,), settle_s=2.0, hold_s=1.0, average_s=0.5, environment=emu.sim
+        )
+        fit = cal.fits.fit_play_compliance(pushes, c.apply(sf.ControllerConfig.sfa_paper()))
+    k_true = np.asarray(truth["k_v"])[0, 0]
+    assert abs(c.k_v[0, 0] / k_true - 1) < 0.15, (c.k_v, k_true)
+    assert abs(c.a / truth["a"] - 1) < 0.15, (c.a, truth["a"])
+    assert c.d_v[0, 0] > 0
+    assert fit.clamped_ml_kpa > 0 and 0 <= fit.compliance_ml_kpa <= 1.2 * fit.clamped_ml_kpa
+
+
 def test_static_sensing_runs_on_the_serial_plant_with_the_netft(sfa_bench):
     """The static-sensing experiment (paper Sec. III-A), shortened, on hardware's path: true
     force from the Net F/T equals the emulated load, and the estimate follows it."""
