@@ -96,7 +96,7 @@ def table(rows: list[dict]) -> str:
         "|---|---|---|---|---|",
     ]
     for key, name in HEADLINES.items():
-        pairs = [r[key] for r in rows if None not in r[key]]
+        pairs = [r[key] for r in rows if None not in r[key] and np.all(np.isfinite(r[key]))]
         p = np.array([a for a, _ in pairs])
         c = np.array([b for _, b in pairs])
         lines.append(
