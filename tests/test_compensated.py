@@ -479,6 +479,29 @@ def test_the_online_state_and_its_updates_are_in_the_telemetry():
     assert k[-1] != k[0]
 
 
+def test_the_online_update_fits_the_compensated_model_and_leaves_its_hysteresis_alone():
+    """With the compensated estimator, the online update regresses on the same free P(V) the
+    estimator subtracts (its table, hysteresis and unrelaxed stress). Free-space moves on the
+    calibrated default SFA: the estimate's error with the update is no worse than without
+    (0.013 against 0.028 N measured; when the update regressed on the table alone, P_0 absorbed
+    the hysteresis, which the estimator then took out again: 0.084 N)."""
+
+    def free_error(update: str) -> float:
+        cfg = with_only(calibrated("sfa"), "tables")
+        cfg.online_update = update
+        errors = []
+        with sf.Controller(cfg.validate(), sf.SimPlant.sfa(seed=1)) as ctl:
+            ctl.free_space()
+            for volume in (2.6, 3.9, 3.1, 4.2, 2.8, 3.5, 2.7, 4.0):
+                ctl.set_volume([volume])
+                ctl.run_for(5.0)
+                tail = ctl.telemetry()[-250:]
+                errors.append(np.abs(tail["force_n"][:, 0] - tail["force_true_n"][:, 0]).mean())
+        return float(np.mean(errors[2:]))
+
+    assert free_error("rls") <= free_error("off")
+
+
 def test_the_compensated_estimator_halves_table_ii():
     """Table II on the calibrated default SFA, the paper's estimator against the compensated
     one as the calibration leaves it."""

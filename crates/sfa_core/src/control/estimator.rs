@@ -134,13 +134,7 @@ pub fn external_pressure_compensated(
         out.gemv(-1.0, &cfg.d_v, flow_ml_s, 1.0);
     }
     for i in 0..out.len() {
-        let nonlinear = table_at(
-            &cfg.pv_residual_kpa,
-            i,
-            cfg.comp_knot0_ml,
-            cfg.comp_knot_step_ml,
-            volume_ml[i],
-        );
+        let free = compensated_free_terms_kpa(cfg, i, pressure_kpa, volume_ml, play_ml, relaxed_ml);
         let damping = match cfg.damping_law {
             DampingLaw::Linear => 0.0, // D_V q, above
             DampingLaw::Piecewise => piecewise_damping(
@@ -152,16 +146,38 @@ pub fn external_pressure_compensated(
                 cfg.damping_deadband_ml_s,
             ),
         };
-        let input = play_input_ml(
-            volume_ml[i],
-            pressure_kpa[i],
-            each(&cfg.hysteresis_compliance_ml_kpa, i),
-        );
-        let turn = (input - play_ml[i]) / cfg.hysteresis_width_ml;
-        let hysteresis = each(&cfg.hysteresis_kpa, i) * turn;
-        let unrelaxed = each(&cfg.relaxation_kpa_per_ml, i) * (input - relaxed_ml[i]);
-        out[i] -= nonlinear + damping + hysteresis + unrelaxed;
+        out[i] -= free + damping;
     }
+}
+
+/// What the compensated model's free P(V) of actuator i has beyond the linear law
+/// K_V V + P_0, damping aside (kPa): the P(V) table, the hysteresis and the unrelaxed stress.
+/// The estimator takes it out of P_ext; the online update takes it out of what it regresses
+/// on, so the two fit one model.
+pub fn compensated_free_terms_kpa(
+    cfg: &ControllerConfig,
+    i: usize,
+    pressure_kpa: &DVector<f64>,
+    volume_ml: &DVector<f64>,
+    play_ml: &DVector<f64>,
+    relaxed_ml: &DVector<f64>,
+) -> f64 {
+    let nonlinear = table_at(
+        &cfg.pv_residual_kpa,
+        i,
+        cfg.comp_knot0_ml,
+        cfg.comp_knot_step_ml,
+        volume_ml[i],
+    );
+    let input = play_input_ml(
+        volume_ml[i],
+        pressure_kpa[i],
+        each(&cfg.hysteresis_compliance_ml_kpa, i),
+    );
+    let turn = (input - play_ml[i]) / cfg.hysteresis_width_ml;
+    let hysteresis = each(&cfg.hysteresis_kpa, i) * turn;
+    let unrelaxed = each(&cfg.relaxation_kpa_per_ml, i) * (input - relaxed_ml[i]);
+    nonlinear + hysteresis + unrelaxed
 }
 
 /// The compensated f_act = a(V) P_ext per actuator, written into `out`.

@@ -4,9 +4,12 @@
 //! the calibration is tracked without a new one. The model per actuator i, with everything
 //! else of the configuration held:
 //!
-//!   y_i = P_i - sum_{j != i} K_ij V_j - R_i(V_i) - (D_V q)_i  =  k_i V_i + p0_i
+//!   y_i = P_i - sum_{j != i} K_ij V_j - R_i - (D_V q)_i  =  k_i V_i + p0_i
 //!
-//! (R the compensated estimator's P(V) table when it runs, else 0). Two safeguards keep it from
+//! (R_i what the compensated estimator's free P(V) has beyond the linear law when it runs,
+//! its table, hysteresis and unrelaxed stress, `compensated_free_terms_kpa`; else 0).
+//! Regressing on the same model the estimator subtracts keeps P_0 from absorbing the
+//! hysteresis, which the estimator would then take out a second time. Two safeguards keep it from
 //! wandering: the covariance is capped at its starting value (a pose held for minutes would
 //! otherwise blow it up in the direction the data do not excite), and the parameters never
 //! leave the trust region around the calibration the loop started with. Allocation-free.
@@ -14,7 +17,7 @@
 use nalgebra::DVector;
 
 use crate::control::config::{ControllerConfig, Estimator};
-use crate::control::estimator::table_at;
+use crate::control::estimator::compensated_free_terms_kpa;
 use crate::plant::MAX_CHANNELS;
 
 /// Starting covariance of (k, p0): (kPa/ml)^2 and kPa^2, a few kPa/ml and ten kPa of doubt.
@@ -47,14 +50,16 @@ impl OnlineCalibration {
         self.updates
     }
 
-    /// One settled sample (filtered pressure, volume, flow): update `cfg.k_v`'s diagonal and
-    /// `cfg.p0` in place.
+    /// One settled sample (filtered pressure, volume, flow, and the compensated estimator's
+    /// play and relaxation memories): update `cfg.k_v`'s diagonal and `cfg.p0` in place.
     pub fn update(
         &mut self,
         cfg: &mut ControllerConfig,
         pressure_kpa: &DVector<f64>,
         volume_ml: &DVector<f64>,
         flow_ml_s: &DVector<f64>,
+        play_ml: &DVector<f64>,
+        relaxed_ml: &DVector<f64>,
     ) {
         let n = cfg.n();
         let lambda = cfg.online_forgetting;
@@ -67,12 +72,13 @@ impl OnlineCalibration {
                 y -= cfg.d_v[(i, j)] * flow_ml_s[j];
             }
             if cfg.estimator == Estimator::Compensated {
-                y -= table_at(
-                    &cfg.pv_residual_kpa,
+                y -= compensated_free_terms_kpa(
+                    cfg,
                     i,
-                    cfg.comp_knot0_ml,
-                    cfg.comp_knot_step_ml,
-                    volume_ml[i],
+                    pressure_kpa,
+                    volume_ml,
+                    play_ml,
+                    relaxed_ml,
                 );
             }
             let phi = [volume_ml[i], 1.0];
@@ -164,7 +170,7 @@ mod tests {
             DVector::zeros(1),
         );
         for _ in 0..10_000 {
-            online.update(&mut cfg, &p, &v, &q);
+            online.update(&mut cfg, &p, &v, &q, &v, &v);
         }
         assert!((cfg.k_v[(0, 0)] - 44.0).abs() <= 4.4 + 1e-9, "{}", cfg.k_v);
         assert!(cfg.p0[0].abs() <= 5.0 + 1e-9, "{}", cfg.p0);

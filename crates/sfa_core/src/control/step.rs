@@ -294,8 +294,14 @@ impl ControlStep {
         let limit = self.cfg.online_flow_max_ml_s;
         let settled = self.flow.iter().all(|q| q.abs() < limit);
         if settled {
-            self.online
-                .update(&mut self.cfg, &self.pressure, &self.volume, &self.flow);
+            self.online.update(
+                &mut self.cfg,
+                &self.pressure,
+                &self.volume,
+                &self.flow,
+                &self.play_ml,
+                &self.relaxed_ml,
+            );
         }
         settled
     }
