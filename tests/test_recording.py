@@ -244,7 +244,9 @@ def test_ctrl_c_of_a_recording_cli_run_leaves_a_readable_file(tmp_path):
     assert "Traceback" not in err
     tel, meta = recording.read(path)
     assert meta["softforce.recording_end"]["records"] == str(len(tel))
-    assert len(tel) >= int(4.5 * 250)  # at least the settle and the first step
+    # at least the settle and the first step, in loop time: a loaded machine skips slots (the
+    # loop's clock counts them; the record count does not), so bound t_s, not the record count
+    assert tel["t_s"][-1] >= 4.5 - 1 / 250
     np.testing.assert_array_equal(tel["tick"], np.arange(tel["tick"][0], tel["tick"][0] + len(tel)))
     ticks = json.loads(out.read_text())["stats"][0]["ticks"]
     # every tick from the first: the command took its stats just before it stopped the loop,
