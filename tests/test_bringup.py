@@ -352,12 +352,19 @@ def test_a_wrong_input_is_one_line_with_status_2_and_moves_nothing(argv, option,
         emu.stop()
 
 
-def test_ctrl_c_stops_the_pumps_and_keeps_the_finished_steps_reports(tmp_path):
+@pytest.mark.parametrize(
+    ("signum", "status", "why"),
+    [(signal.SIGINT, 130, "interrupted (Ctrl-C)"), (signal.SIGTERM, 143, "terminated (SIGTERM)")],
+)
+def test_a_signal_stops_the_pumps_and_keeps_the_finished_steps_reports(signum, status, why):
+    """Ctrl-C or SIGTERM mid-way through priming: the host stops the pumps itself (within 3 s
+    of its exit, where the device watchdog, set to 10 s here, would take 10), says why, and
+    keeps the reports of the steps it finished."""
     emu, _plant = emulator(home_switch=True, reservoir_valve=True, air_ml=0.3)
     del _plant
     try:
         proc = subprocess.Popen(
-            [SOFTFORCE, "bringup", emu.path, "all", "--channels", "1", *TOLERANT],
+            [SOFTFORCE, "bringup", emu.path, "all", "--channels", "1", "--watchdog-ms", "10000"],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -371,14 +378,16 @@ def test_ctrl_c_stops_the_pumps_and_keeps_the_finished_steps_reports(tmp_path):
             if line.startswith("  prime cycle 1") or not line:
                 break
         assert any(line.startswith("  prime cycle 1") for line in lines), lines
-        proc.send_signal(signal.SIGINT)  # in the middle of priming cycle 2
+        proc.send_signal(signum)  # in the middle of priming cycle 2
         out, err = proc.communicate(timeout=30)
+        exited = time.monotonic()
         text = "".join(lines) + out
-        assert proc.returncode == 130, (text, err)
+        assert proc.returncode == status, (text, err)
         assert "home: done" in text and "tare: done" in text, text
-        assert "prime: ABORTED: interrupted (Ctrl-C)" in text, text
-        assert "the pumps were stopped" in err
-        assert stopped(emu)
+        assert f"prime: ABORTED: {why}" in text, text
+        assert f"{why}; the pumps were stopped" in err, err
+        assert wait_for(lambda: not np.any(emu.pump_flow_ml_s()), 3.0) is not None
+        assert time.monotonic() - exited < 10.0 and emu.stats()["watchdog_trips"] == 0
     finally:
         emu.stop()
 

@@ -11,6 +11,7 @@ import json
 import os
 import re
 import select
+import signal
 import subprocess
 import sys
 import time
@@ -338,7 +339,20 @@ def test_without_a_sensor_calibration_keeps_the_prompt_path(sfa_bench):
         (["calibrate", "--plant", "sim-sfa", "--out", "x.toml", "--netft", "127.0.0.1"], "--netft"),
         (["experiment", "static", "--netft", "127.0.0.1"], "--netft"),
         (["experiment", "static", "--plant", "{pty}"], "--netft"),
-        (["experiment", "sfa-steps", "--plant", "{pty}", "--netft", "127.0.0.1"], "--plant"),
+        (["experiment", "sfa-steps", "--plant", "{pty}"], "--netft"),
+        (
+            [
+                "experiment",
+                "sfa-steps",
+                "--plant",
+                "{pty}",
+                "--netft",
+                "127.0.0.1",
+                "--repeats",
+                "2",
+            ],
+            "--repeats",
+        ),
         (["experiment", "static", "--link-timeout-periods", "50"], "--link-timeout-periods"),
     ],
 )
@@ -395,3 +409,63 @@ def test_the_quasi_static_experiment_runs_from_the_cli_on_a_serial_plant(sfa_ben
     assert [r["load_n"] for r in rows] == hung and len(rows) == 2
     for r in rows:
         assert abs(r["true_n"] - r["load_n"]) < 1e-6, r
+
+
+def test_the_step_table_runs_from_the_cli_on_a_serial_plant_and_ctrl_c_keeps_its_steps(
+    sfa_bench, tmp_path
+):
+    """`softforce experiment sfa-steps --plant PTY --netft ADDRESS`: each step asks for the tip
+    to be released, then clamped (done here on the emulator's bench); the loop plays the
+    demand and the error is against the Net F/T, whose force is the emulated robot's true
+    force. Ctrl-C during the third step e-stops the pumps (exit 130) and keeps the two steps
+    finished, each within 0.05 N of the same step on the same simulated robot run in-process
+    (the wire adds its quantisation and a sample's delay; the robot and the law are the same)."""
+    emu, path, address = sfa_bench
+    out = tmp_path / "steps.json"
+    argv = ["experiment", "sfa-steps", "--plant", path, "--netft", address, "--hold-s", "2.5"]
+    argv += ["--json", str(out), "--link-timeout-periods", str(LINK_PATIENT)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "softforce", *argv],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    seen, answered, asked = b"", 0, []
+    deadline = time.monotonic() + 90  # 2 steps of 2 s settle and 2.5 s hold, on a loaded host
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            if select.select([proc.stdout], [], [], 0.1)[0]:
+                seen += os.read(proc.stdout.fileno(), 4096)
+            text = seen.decode(errors="replace")
+            if len(re.findall(r"SFA 50 %  f_d .* N: error", text)) == 2:
+                proc.send_signal(signal.SIGINT)
+                break
+            for prompt in text.split("press Enter")[:-1][answered:]:
+                if prompt.endswith("remove every load from the tip, then "):
+                    asked.append("release")
+                    emu.sim.release()
+                elif prompt.endswith("clamp the tip where it is (through the force sensor), then "):
+                    asked.append("clamp")
+                    emu.sim.clamp()
+                else:
+                    raise AssertionError(f"unexpected prompt {prompt!r}")
+                proc.stdin.write(b"\n")
+                proc.stdin.flush()
+                answered += 1
+        rest, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    text = (seen + rest).decode(errors="replace")
+    assert proc.returncode == 130, (text[-3000:], err.decode())
+    assert asked[:4] == ["release", "clamp", "release", "clamp"], asked
+    assert wait_for(lambda: not np.any(emu.pump_flow_ml_s()), 2.0) is not None
+    result = json.loads(out.read_text())
+    assert result["interrupted"] and result["faults"] == []
+    done = [c for c in result["cells"] if c["trials_ok"]]
+    assert [(c["inflation_pct"], c["demand_n"]) for c in done] == [(50, 0.0), (50, 2.0)], done
+    ctl = sf.Controller(sf.ControllerConfig.sfa_paper(), sf.SimPlant.sfa(seed=1))
+    with ctl:
+        in_process = [protocols.step_response(ctl, 50, [f], hold_s=2.5) for f in (0.0, 2.0)]
+    for c, r in zip(done, in_process, strict=True):
+        assert abs(c["mean_error_n"] - r.error_mean_n[0]) < 0.05, (c, r.error_mean_n)

@@ -31,6 +31,7 @@ import numpy as np
 
 from .config import _config_error
 from .serial import SerialPlant
+from .signals import Terminated
 
 # Capability bits (docs/protocol.md section 6) and status flags (section 7), revision 2.
 HOST_CLOCKED = 0x0001
@@ -60,11 +61,28 @@ MANUAL_REFILL = (
 
 
 class BringupInterrupted(KeyboardInterrupt):
-    """Ctrl-C during a procedure: the pumps were stopped; ``report`` says what was done."""
+    """Ctrl-C (or, in the CLI, SIGTERM) during a procedure: the pumps were stopped; ``report``
+    says what was done; ``exit_status`` is the signal's (130 SIGINT, 143 SIGTERM)."""
 
-    def __init__(self, report: Any) -> None:
-        super().__init__("interrupted (Ctrl-C); the pumps were stopped")
+    def __init__(self, report: Any, cause: BaseException | None = None) -> None:
+        self.why = _why(cause)
+        super().__init__(f"{self.why}; the pumps were stopped")
         self.report = report
+        self.exit_status = getattr(cause, "exit_status", 130)
+
+
+def _why(cause: BaseException | None) -> str:
+    """What interrupted a procedure, as its report says it."""
+    return "terminated (SIGTERM)" if isinstance(cause, Terminated) else "interrupted (Ctrl-C)"
+
+
+def _interrupted(report: Any, cause: BaseException) -> BringupInterrupted:
+    """Mark ``report`` aborted by ``cause`` (a KeyboardInterrupt); the exception to raise."""
+    stop = BringupInterrupted(report, cause)
+    report.ok, report.reason = False, stop.why
+    if isinstance(report, PrimeReport):
+        report.stopped = "interrupted"
+    return stop
 
 
 # ------------------------------------------------------------------ reports
@@ -228,7 +246,12 @@ def _drive(
     n = plant.channels
     flows = np.broadcast_to(np.asarray(flow_ml_s, dtype=float), (n,))
     vol = None if volume_ml is None else np.broadcast_to(np.asarray(volume_ml, float), (n,))
-    r = plant._drive(flows.tolist(), until, timeout_s, None if vol is None else vol.tolist())
+    try:
+        r = plant._drive(flows.tolist(), until, timeout_s, None if vol is None else vol.tolist())
+    except KeyboardInterrupt as stop:  # the drive stopped the pumps before it raised
+        if report is None:
+            raise
+        raise _interrupted(report, stop) from stop
     run = _Run(
         np.asarray(r["time_s"]),
         np.asarray(r["pressure_kpa"]).reshape(-1, n),
@@ -237,11 +260,6 @@ def _drive(
         r["end"],
         r["reason"],
     )
-    if run.end == "interrupted" and report is not None:
-        report.ok, report.reason = False, run.reason
-        if isinstance(report, PrimeReport):
-            report.stopped = "interrupted"
-        raise BringupInterrupted(report)
     return run
 
 
@@ -260,10 +278,7 @@ def _interrupts(report: Any) -> Iterator[None]:
     except BringupInterrupted:
         raise
     except KeyboardInterrupt as stop:
-        report.ok, report.reason = False, "interrupted (Ctrl-C)"
-        if isinstance(report, PrimeReport):
-            report.stopped = "interrupted"
-        raise BringupInterrupted(report) from stop
+        raise _interrupted(report, stop) from stop
 
 
 def _device_step(report: Any, what: str, call: Callable[[], None]) -> bool:

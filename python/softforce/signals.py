@@ -43,3 +43,19 @@ def estop_on_signals(controller: Any, *, sigterm_as_interrupt: bool = False) -> 
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Within the block SIGTERM raises ``Terminated`` (a ``KeyboardInterrupt``), as Ctrl-C
+    raises ``KeyboardInterrupt``: code without a controller (the bring-up drives, which stop
+    their pumps on either) then ends the same way on both, and exits 143. Main thread only."""
+
+    def handler(_signum: int, _frame: Any) -> None:
+        raise Terminated
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

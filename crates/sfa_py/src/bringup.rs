@@ -89,9 +89,12 @@ pub(crate) fn drive<'py>(
         p.drive(&flow_ml_s, until, timeout_s, &mut keep_going)
     })?
     .map_err(|e| to_py(py, e))?;
-    // A Ctrl-C that ended the run was consumed by the check: the caller hears of it as
-    // end == "interrupted" (the pumps are stopped; Python re-raises KeyboardInterrupt).
-    drop(signal);
+    // A signal whose handler raised (Ctrl-C's KeyboardInterrupt, the CLI's SIGTERM) ended the
+    // run with the pumps already stopped: the caller gets that exception itself, so it can tell
+    // SIGINT from SIGTERM. A run that ended otherwise returns its record.
+    if let Some(raised) = signal {
+        return Err(raised);
+    }
     let d = PyDict::new(py);
     d.set_item("channels", record.channels)?;
     d.set_item("time_s", record.time_s)?;

@@ -288,13 +288,14 @@ def _experiment(sub: argparse._SubParsersAction) -> None:
         "--plant",
         metavar="sim-see|sim-sfa|PORT",
         help="the simulated robot (default: the one the paper used for this experiment), or "
-        "a serial port with the pump controller (repeatability, static, quasi-static)",
+        "a serial port with the pump controller (every experiment; all but repeatability "
+        "need --netft)",
     )
     exp.add_argument(
         "--netft",
         metavar="ADDRESS",
-        help="serial plants only: the ATI Net F/T (host or host:port) the sensing "
-        "experiments measure the true force with; the loads are then asked for at the "
+        help="serial plants only: the ATI Net F/T (host or host:port) the experiments "
+        "measure the true force with; the loads and clamps are then asked for at the "
         "terminal (docs/netft.md)",
     )
     exp.add_argument(

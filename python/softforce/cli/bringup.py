@@ -2,7 +2,7 @@
 ``softforce.bringup`` on a serial pump controller, with their reports; the tare merged into a
 calibration TOML (``--out``). Every option is checked before the port is opened; a fault ends
 the step with the pumps stopped (exit 1); Ctrl-C stops the pumps and keeps the finished steps'
-reports (exit 130)."""
+reports (exit 130; SIGTERM the same, exit 143)."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from typing import Any
 
 from .. import bringup as bu
 from ..errors import SerialError
+from ..signals import Terminated, sigterm_as_interrupt
 from . import checks
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
 from .progress import Progress
@@ -81,12 +82,15 @@ def bringup(args: argparse.Namespace) -> int:
 
     status = EXIT_OK
     try:
-        with say:
+        with say, sigterm_as_interrupt():
             bu.run_steps(plant, steps, confirm=prompt(args.yes), progress=say, on_report=finished)
     except KeyboardInterrupt as stop:
         if isinstance(stop, bu.BringupInterrupted) and stop.report not in reports.values():
             finished("interrupted step", stop.report)
-        print("softforce bringup: interrupted; the pumps were stopped", file=sys.stderr)
+        why = "terminated (SIGTERM)" if isinstance(stop, Terminated) else "interrupted"
+        if isinstance(stop, bu.BringupInterrupted):
+            why = stop.why
+        print(f"softforce bringup: {why}; the pumps were stopped", file=sys.stderr)
         status = getattr(stop, "exit_status", 130)
     finally:
         del plant  # STOP and close the port before anything else is reported

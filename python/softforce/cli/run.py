@@ -91,10 +91,10 @@ def experiment(args: argparse.Namespace) -> int:
     steps = args.name in STEP_EXPERIMENTS
     if port is not None:
         kind = EXPERIMENTS[args.name][0]
-        if steps:
-            raise UsageError("--plant", "the step tables run on the simulated robot only")
         if args.variation:
             raise UsageError("--variation", "applies to the simulated robot, not to a port")
+        if steps and args.repeats != 1:
+            raise UsageError("--repeats", "draws simulated robots; a port is one robot")
         if args.netft is None and args.name != "repeatability":
             raise UsageError(
                 "--netft", f"{args.name} on a serial plant needs the reference force sensor"
@@ -124,7 +124,19 @@ def experiment(args: argparse.Namespace) -> int:
     print(f"softforce experiment {args.name}: {robot_text}, {args.estimator} estimator")
     if steps:
         seeds = [args.seed + k for k in range(args.repeats)]
-        print(f"protocol: {PROTOCOLS[args.name]} {_seeds_text(seeds)}.")
+        on = _seeds_text(seeds) if port is None else f"on {port}"
+        print(f"protocol: {PROTOCOLS[args.name]} {on}.")
+        serial = None
+        if port is not None:
+            print(
+                "each step asks at the terminal for the tip to be released, then clamped "
+                "against the force sensor; the loop holds the inflation meanwhile"
+            )
+            try:
+                serial = _serial_plant(port, cfg, args.netft, args.link_timeout_periods)
+            except (SerialError, SensorError) as e:
+                print(f"softforce experiment: {e}", file=sys.stderr)
+                return EXIT_FAULTS
         total = steps_per_run(args.name, kind) * len(seeds)
         with Progress(total, unit="step", desc=args.name, quiet=args.quiet) as say:
             runs = run_steps(
@@ -136,6 +148,7 @@ def experiment(args: argparse.Namespace) -> int:
                 progress=say,
                 record=outputs["record"],
                 args=args,
+                serial=serial,
             )
         print()
         return _finish_steps(args.name, args, runs, cfg, outputs, f"{args.name}: step responses")
@@ -334,8 +347,9 @@ def _finish_steps(
     print(runs.table())
     ticks = sum(s["ticks"] for s in runs.stats)
     elapsed = sum(s["elapsed_s"] for s in runs.stats)
+    ran = "simulated" if runs.port is None else f"on the robot on {runs.port}"
     print(
-        f"\n{ticks} ticks, {elapsed:.1f} s simulated in {runs.wall_s:.2f} s wall "
+        f"\n{ticks} ticks, {elapsed:.1f} s {ran} in {runs.wall_s:.2f} s wall "
         f"({elapsed / max(runs.wall_s, 1e-9):.0f}x real time); skipped "
         f"{sum(s['skipped'] for s in runs.stats)}, telemetry dropped "
         f"{sum(s['telemetry_dropped'] for s in runs.stats)}"

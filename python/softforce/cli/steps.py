@@ -59,11 +59,15 @@ class StepRuns:
     stats: list[dict[str, Any]] = field(default_factory=list)
     interrupted: KeyboardInterrupt | None = None
     wall_s: float = 0.0
+    #: the serial port of the robot the steps ran on; None: simulated robots (``seeds``)
+    port: str | None = None
 
     @property
     def faults(self) -> list[str]:
         return [
-            f"{c.inflation_pct:g} % {c.axis} {c.demand_n:g} N (seed {t.seed}): {t.fault}"
+            f"{c.inflation_pct:g} % {c.axis} {c.demand_n:g} N"
+            + ("" if self.port else f" (seed {t.seed})")
+            + f": {t.fault}"
             for c in self.cells
             for t in c.trials
             if t.fault
@@ -117,17 +121,25 @@ def run_steps(
     progress: Callable[[str], None] | None = print,
     record: Path | None = None,
     args: Any = None,
+    serial: Any = None,
 ) -> StepRuns:
     """One run of ``protocol`` on a fresh simulated robot per seed; Ctrl-C or SIGTERM e-stops
     the robot and ends the runs, keeping every step finished before it. ``record``: each
-    run's MCAP recording (``cli.record.path_of_run``), kept up to an interrupt too."""
-    out = StepRuns(kind, [], list(seeds))
+    run's MCAP recording (``cli.record.path_of_run``), kept up to an interrupt too.
+    ``serial``: instead, the one run on this ``SerialPlant`` (its reference force sensor
+    attached) on the real-time clock; the protocol asks for the clamps at the terminal."""
+    if serial is not None and len(seeds) != 1:
+        raise ValueError("a serial plant is one robot: one run")
+    out = StepRuns(kind, [], list(seeds), port=None if serial is None else serial.port)
     runs: list[Steps] = []
     start = time.perf_counter()
     for k, seed in enumerate(seeds):
         if progress and len(seeds) > 1:
             progress(f"run {k + 1}/{len(seeds)}: seed {seed}")
-        plant = SimPlant(kind, seed=seed, variation=variation)
+        if serial is None:
+            plant = SimPlant(kind, seed=seed, variation=variation)
+        else:
+            plant, clock = serial, "realtime"
         with Controller(cfg, plant, clock=clock) as ctl:
             rec = recording.start(ctl, recording.path_of_run(record, k), args)
             live.start(ctl, args, getattr(progress, "note", print))
