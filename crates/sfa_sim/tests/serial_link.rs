@@ -1271,6 +1271,78 @@ fn host_clocked_mode_is_negotiated_and_every_accepted_command_gets_exactly_one_s
     );
 }
 
+/// Host-clocked, a loop that wakes late sends its command late, and the next tick comes a
+/// round trip too early for the answer. `read` waits for it (`ANSWER_WAIT_NS`), so that tick
+/// is fresh all the same; a read with no answer on its way waits once, not on every tick.
+#[test]
+fn host_clocked_read_waits_for_the_answer_to_a_late_command_and_only_once_for_a_lost_one() {
+    let _lock = pty_lock();
+    let link = pty();
+    let (plant, _probe) = test_plant(1);
+    let _emu = start_emulator(plant, EmulatorOptions::default(), link.master);
+    let mut sp = open(&link.path, 1, clocked(Clocking::Auto));
+    assert!(sp.host_clocked());
+    // A 250 Hz grid for 4 s; every 25th tick the loop wakes 3.8 ms late (0.2 ms before the
+    // next slot: not a missed slot, so the next tick runs on time, right after the command).
+    let (t0, mut slot, mut s) = (Instant::now(), 0u32, Sample::default());
+    let (mut after_late, mut late_wakes, mut ticks) = (Vec::new(), 0, 0u64);
+    let mut woke_late = false;
+    while t0.elapsed() < Duration::from_secs(4) {
+        if ticks > 0 && ticks % 25 == 0 {
+            std::thread::sleep(Duration::from_micros(3_800));
+            late_wakes += 1;
+        }
+        let read_from = Instant::now();
+        sp.read(&mut s);
+        if woke_late {
+            after_late.push((s.fresh, read_from.elapsed()));
+        }
+        woke_late = ticks > 0 && ticks % 25 == 0;
+        sp.write(&[0.2], PERIOD.as_secs_f64());
+        ticks += 1;
+        slot += 1;
+        let now = Instant::now();
+        while t0 + PERIOD * slot <= now {
+            slot += 1;
+        }
+        std::thread::sleep((t0 + PERIOD * slot).saturating_duration_since(now));
+    }
+    let waits: Vec<_> = after_late.iter().map(|(_, d)| d.as_micros()).collect();
+    let waited = waits.iter().filter(|&&us| us > 20).count();
+    println!(
+        "{late_wakes} late wakes; {waited} of the next reads waited for the answer (us): \
+         {waits:?}"
+    );
+    assert!(after_late.len() >= 20, "{after_late:?}");
+    assert!(
+        after_late.iter().all(|(fresh, _)| *fresh),
+        "a tick after a late wake was stale: {after_late:?}"
+    );
+    // The loop stops commanding: the answer to its last command comes, then none is on its
+    // way. The first read after a fresh one waits the whole bound (unless a keepalive's answer
+    // ends it early, fresh); the read after a stale one does not wait.
+    let answered = wait_until(Duration::from_millis(50), || {
+        sp.read(&mut s);
+        s.fresh
+    });
+    assert!(answered.is_some(), "the last command was never answered");
+    let wait = Duration::from_nanos(ANSWER_WAIT_NS);
+    let start = Instant::now();
+    sp.read(&mut s);
+    let (first, first_fresh) = (start.elapsed(), s.fresh);
+    assert!(
+        first_fresh || first >= wait,
+        "a stale read waited only {first:?}"
+    );
+    let start = Instant::now();
+    sp.read(&mut s);
+    let second = start.elapsed();
+    assert!(
+        first_fresh || second < wait / 2,
+        "the read after a stale one waited {second:?}"
+    );
+}
+
 #[test]
 fn a_device_without_the_capability_free_runs_and_demanding_host_clocking_is_a_config_error() {
     let _lock = pty_lock();

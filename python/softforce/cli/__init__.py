@@ -231,7 +231,7 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
         description="Volume sweep, constant-flow runs and load steps on the robot (the "
         "simulated SFA or SEE, or a serial pump controller), then the least-squares fits of "
         "K_V and P_0, D_V (linear and piecewise), a and H. `softforce demo --calibration FILE` "
-        "uses the file. On real pumps it takes about 40 minutes of robot time.",
+        "uses the file. On real pumps it takes about 55 minutes of robot time (SFA; SEE 68).",
     )
     cal.add_argument(
         "--plant",
@@ -268,6 +268,13 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
         metavar="ADDRESS",
         help="serial plants only: an ATI Net F/T (host or host:port, RDT over UDP) as the "
         "reference of the load steps (docs/netft.md); without it the loads as typed are",
+    )
+    cal.add_argument(
+        "--link-timeout-periods",
+        type=checks.count(1),
+        metavar="N",
+        help="serial plants only: loop periods the newest pump sample may age before the loop "
+        "latches link_lost (default: the link's, 10)",
     )
     _record(cal)
     _results(cal, steps=False, plot=False)

@@ -40,6 +40,8 @@ def calibrate(args: argparse.Namespace) -> int:
             raise UsageError("--variation", "applies to the simulated robot, not to a port")
     elif args.netft is not None:
         raise UsageError("--netft", "needs a serial --plant (the simulator has its own sensor)")
+    elif args.link_timeout_periods is not None:
+        raise UsageError("--link-timeout-periods", "applies to a serial --plant")
     n = ControllerConfig.paper(kind).n if kind else args.channels
     try:
         check_sweep_points(args.points, n)
@@ -65,7 +67,13 @@ def calibrate(args: argparse.Namespace) -> int:
                 print(f"softforce calibrate: {e}", file=sys.stderr)
                 return EXIT_FAULTS
         try:
-            plant = SerialPlant(port, args.baudrate, args.channels, force_sensor=sensor)
+            plant = SerialPlant(
+                port,
+                args.baudrate,
+                args.channels,
+                link_timeout_periods=args.link_timeout_periods,
+                force_sensor=sensor,
+            )
         except SerialError as e:
             if sensor is not None:
                 sensor.stop()

@@ -22,7 +22,10 @@
 //! ```
 //!
 //! The slots are wait-free triple buffers and everything else the loop touches is an atomic:
-//! `read`, `write`, `link_fault`, `link_stats` never block, never allocate, make no syscall.
+//! `write`, `link_fault`, `link_stats` never block, never allocate, make no syscall; nor does
+//! `read`, but for one case: host-clocked, when the answer to the previous command is not in
+//! yet and the read before had one, it sleeps (a bounded `clock_nanosleep` poll) up to
+//! `ANSWER_WAIT_NS` for it (`plant.rs`).
 //!
 //! Invariants:
 //! - link loss by silence is judged on the loop thread, from `Sample::host_time_ns` (the
@@ -214,6 +217,6 @@ pub use limits::{check_config_against_device, DeviceLimits};
 pub use link::is_host_clocked;
 pub use link::write_all_within;
 pub use multi::{MultiLink, MultiSerialPlant};
-pub use plant::{LinkHandle, SerialPlant, SerialStatsHandle};
+pub use plant::{LinkHandle, SerialPlant, SerialStatsHandle, ANSWER_WAIT_NS};
 pub use sfa_proto::HelloReply;
 pub use shared::SerialStats;

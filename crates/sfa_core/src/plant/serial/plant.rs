@@ -35,7 +35,22 @@ pub struct SerialPlant {
     pub(super) commands: Input<HostCommand>,
     pub(super) io_thread: Option<JoinHandle<()>>,
     pub(super) io_exited: mpsc::Receiver<()>,
+    /// Host-clocked session (from `hello`): `read` may wait for a late answer.
+    pub(super) host_clocked: bool,
+    /// The last `read` had a new sample: the link was answering (see `ANSWER_WAIT_NS`).
+    pub(super) last_read_fresh: bool,
 }
+
+/// Host-clocked: how long `read` waits for the answer to the loop's previous command when it
+/// is not in yet but the read before had one. The device answers each command at once, so this
+/// is a command sent late (the loop woke late on the tick before, or the I/O thread did) and
+/// its answer is a round trip away (p99 about 0.1 ms on a pty): waiting for it costs this
+/// tick that much compute and gives it the sample of its own clock instead of a stale one. A
+/// lost answer costs one tick the whole wait, once: the next read, after a stale one, does not
+/// wait. Well inside the 4 ms period, so a wait never costs the loop its next slot.
+pub const ANSWER_WAIT_NS: u64 = 1_000_000;
+/// The sleep between looks while `read` waits for an answer.
+const ANSWER_POLL_NS: u64 = 20_000;
 
 pub(super) fn serial_error(port: &str, reason: impl Into<String>) -> CoreError {
     CoreError::Serial {
@@ -161,6 +176,8 @@ impl SerialPlant {
             commands: command_in,
             io_thread: Some(io_thread),
             io_exited,
+            host_clocked: is_host_clocked(&hello),
+            last_read_fresh: false,
         })
     }
 
@@ -214,8 +231,22 @@ impl Plant for SerialPlant {
     }
 
     /// The newest sample; `fresh` says whether a new one arrived since the last `read`.
+    /// Free-running, and whenever the previous read had none, it never blocks; host-clocked,
+    /// it may sleep up to `ANSWER_WAIT_NS` for an answer that is late.
     fn read(&mut self, out: &mut Sample) {
-        let updated = self.samples.update();
+        let mut updated = self.samples.update();
+        if !updated && self.host_clocked && self.last_read_fresh {
+            let deadline_ns = sched::now_ns() + ANSWER_WAIT_NS;
+            while !updated {
+                let now_ns = sched::now_ns();
+                if now_ns >= deadline_ns {
+                    break;
+                }
+                sched::sleep_until((now_ns + ANSWER_POLL_NS).min(deadline_ns), 0);
+                updated = self.samples.update();
+            }
+        }
+        self.last_read_fresh = updated;
         *out = *self.samples.output_buffer();
         out.fresh = updated;
     }
