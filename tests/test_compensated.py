@@ -156,7 +156,7 @@ def test_the_compensated_estimator_halves_the_see_x_and_z_means_and_their_growth
     """Tables III and V on the calibrated default SEE, the paper's estimator against the
     compensated one as calibrate leaves it: the mean over 50-80 % and the growth of the error
     from 0 N to the largest demand, both at most half. (Table IV's y mean is not halved:
-    0.57x; docs/calibration.md.)"""
+    0.504x; docs/calibration.md.)"""
     cfg = calibrated("see")
     runs = {}
     for name, c in (("paper", cfg), ("compensated", with_only(cfg, "tables"))):
@@ -198,17 +198,35 @@ def test_the_hysteresis_model_shrinks_the_errors_the_history_leaves():
 def test_the_play_operator_following_the_extension_shrinks_the_see_errors():
     """Stage 5's c (from pushes against a clamp, judged by the reference sensor): with the play
     operator following V - c P instead of V, the SEE's Tables III-V error summed over the axes
-    shrinks (x 0.82x, z 0.90x measured; y unchanged), because a clamp holds the body's strain
+    shrinks (x 0.70x, y 0.89x, z 0.61x measured), because a clamp holds the body's strain
     (where the hysteresis lives) while the pumped volume grows, and no axis gets worse."""
     cfg = calibrated("see")
     assert cfg.hysteresis_compliance_ml_kpa[0] > 0.0
     following_v = cfg.copy()
     following_v.hysteresis_compliance_ml_kpa = [0.0]
+    following_v.hysteresis_coupling_ml_kpa = 0.0
     comp, comp_v = with_only(cfg, "tables"), with_only(following_v, "tables")
     with_c = np.array([step_error(comp, "see", axis) for axis in "xyz"])
     with_v = np.array([step_error(comp_v, "see", axis) for axis in "xyz"])
     assert with_c.sum() <= 0.92 * with_v.sum(), (with_c, with_v)
     assert np.all(with_c <= 1.05 * with_v), (with_c, with_v)
+
+
+def test_the_play_takes_the_neighbours_pressures_as_the_one_actuator_pushes_measure():
+    """Stage 5's one-actuator pushes measure the clamped compliance between actuators: negative
+    on the SEE (its actuators share silicone: one's pressure squeezes the others), and the play
+    operator following V_i - c P_i - c_o (the others' P) instead of V_i - c P_i shrinks the
+    Tables III-V error summed over the axes below 0.85x (0.72x measured: x 0.75x, y 0.84x,
+    z 0.65x), no axis getting worse."""
+    cfg = calibrated("see")
+    assert cfg.hysteresis_coupling_ml_kpa < 0.0, cfg.hysteresis_coupling_ml_kpa
+    own_only = cfg.copy()
+    own_only.hysteresis_coupling_ml_kpa = 0.0
+    comp, comp_own = with_only(cfg, "tables"), with_only(own_only, "tables")
+    with_c = np.array([step_error(comp, "see", axis) for axis in "xyz"])
+    own = np.array([step_error(comp_own, "see", axis) for axis in "xyz"])
+    assert with_c.sum() <= 0.85 * own.sum(), (with_c, own)
+    assert np.all(with_c <= 1.02 * own), (with_c, own)
 
 
 def z_error_at_low_demand(cfg: sf.ControllerConfig) -> float:
@@ -223,7 +241,7 @@ def z_error_at_low_demand(cfg: sf.ControllerConfig) -> float:
 def test_the_relaxation_observer_shrinks_the_error_the_history_leaves():
     """Stage 5's relaxation observer (fitted from free holds after volume changes and the
     clamped pushes, against the reference): on, the low-demand z error of the SEE's steps falls
-    below 0.8x (0.75x measured) of what it is with the observer off, the rest as calibrated."""
+    below 0.8x (0.68x measured) of what it is with the observer off, the rest as calibrated."""
     cfg = calibrated("see")
     assert cfg.relaxation_kpa_per_ml[0] > 0.5 and cfg.relaxation_tau_s >= 5.0
     off = cfg.copy()
@@ -239,6 +257,7 @@ def test_the_replayed_estimator_is_the_loops_own():
     cfg = calibrated("see").copy()
     cfg.estimator = "compensated"
     cfg.hysteresis_compliance_ml_kpa = [5e-4]
+    cfg.hysteresis_coupling_ml_kpa = -1e-4
     cfg.relaxation_kpa_per_ml, cfg.relaxation_tau_s = [2.0], 10.0
     with sf.Controller(cfg.validate(), sf.SimPlant("see", 1)) as ctl:
         ctl.set_volume([3.0, 2.5, 3.5])

@@ -759,14 +759,18 @@ class ClampedPushes:
 
 @dataclass
 class PlayComplianceFit:
-    """What the hysteresis's play operator follows, V - c P (``hysteresis_compliance_ml_kpa``):
-    c is the candidate whose replay of the compensated estimator over the clamped pushes is
-    closest to the reference force. ``clamped_ml_kpa`` is the compliance the pushes measure
-    (volume per pressure with the tip held), the scale of the candidates."""
+    """What the hysteresis's play operator follows, V_i - c P_i - c_o sum_(j != i) P_j
+    (``hysteresis_compliance_ml_kpa``, ``hysteresis_coupling_ml_kpa``): the compliance the
+    pushes measure with the tip held (``clamped_ml_kpa``: the mean diagonal of the matrix dV /
+    dP, ``clamped_coupling_ml_kpa`` its mean off-diagonal, 0 for one actuator) times the
+    candidate fraction whose replay of the compensated estimator over the clamped pushes is
+    closest to the reference force."""
 
     compliance_ml_kpa: float
+    coupling_ml_kpa: float
     clamped_ml_kpa: float
-    candidates_ml_kpa: np.ndarray
+    clamped_coupling_ml_kpa: float
+    candidates_ml_kpa: np.ndarray  # the diagonal of each candidate
     rms_n: np.ndarray  # per candidate, over the settled samples
 
 
@@ -793,13 +797,15 @@ def _replay(
     flow_ml_s: np.ndarray,
     compliance_ml_kpa: float,
     tau_s: float,
+    coupling_ml_kpa: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The compensated estimator (``control::estimator``, linear damping) replayed over
     telemetry with ``cfg``'s tables, in three parts: ticks x n P_ext without the relaxation
     term, ticks x n the unrelaxed extension (ml; the term is that times
     ``relaxation_kpa_per_ml``), and ticks x m x n the force per kPa of each actuator's P_ext.
-    The play operator and the relaxation observer follow V - ``compliance_ml_kpa`` P from the
-    first tick's state, as the loop's do from its first sample."""
+    The play operator and the relaxation observer follow V_i - ``compliance_ml_kpa`` P_i -
+    ``coupling_ml_kpa`` (the others' P) from the first tick's state, as the loop's do from its
+    first sample."""
     vol = np.asarray(volume_ml, dtype=float)
     pres = np.asarray(pressure_kpa, dtype=float)
     n = vol.shape[1]
@@ -813,7 +819,8 @@ def _replay(
         row = pv[i if pv.shape[0] > 1 else 0]
         p_ext[:, i] -= hat_basis(vol[:, i], knot0, step, row.size) @ row
     width = float(cfg.hysteresis_width_ml)
-    inputs = vol - compliance_ml_kpa * pres
+    others = pres.sum(axis=1, keepdims=True) - pres
+    inputs = vol - compliance_ml_kpa * pres - coupling_ml_kpa * others
     keep = np.exp(-np.diff(np.asarray(t_s, dtype=float), prepend=t_s[0]) / tau_s)
     memory, relaxed = inputs[0].copy(), inputs[0].copy()
     turn = np.empty_like(inputs)
@@ -861,6 +868,7 @@ def compensated_force(
         flow_ml_s,
         float(np.asarray(cfg.hysteresis_compliance_ml_kpa, dtype=float).ravel()[0]),
         float(cfg.relaxation_tau_s),
+        float(cfg.hysteresis_coupling_ml_kpa),
     )
     rho = np.broadcast_to(np.asarray(cfg.relaxation_kpa_per_ml, dtype=float), (n,))
     return np.einsum("tri,ti->tr", gain, p_ext - rho * unrelaxed)
@@ -872,12 +880,15 @@ PLAY_FRACTIONS = tuple(np.linspace(0.0, 1.2, 13))  # candidates, relative to the
 def fit_play_compliance(
     pushes: ClampedPushes, cfg: Any, fractions: Any = PLAY_FRACTIONS
 ) -> PlayComplianceFit:
-    """c for the play operator: the measured clamped compliance times each of ``fractions``,
-    the one whose replayed estimate (``cfg``'s relaxation observer included) is closest (rms
-    over the settled samples) to the reference. With the tip held, the pumped volume only
-    swells the chamber and the line, so V - c P with c that compliance stays put, as the body's
-    strain (where the hysteresis lives) does; the fit, not that argument, decides, because the
-    fixture and the air give a little."""
+    """c and c_o for the play operator: the measured clamped compliance matrix (least squares
+    of dV on dP within each clamping; its mean diagonal and mean off-diagonal) times each of
+    ``fractions``, the one whose replayed estimate (``cfg``'s relaxation observer included) is
+    closest (rms over the settled samples) to the reference. With the tip held, the pumped
+    volume only swells the chamber and the line, and the neighbours' pressures squeeze it
+    through the shared silicone, so V - C P with C that matrix stays put, as the body's strain
+    (where the hysteresis lives) does; the fit, not that argument, decides the scale, because
+    the fixture and the air give a little. The off-diagonal needs pushes of one actuator
+    alone (``clamped_pushes`` makes them on the SEE); with one actuator it is 0."""
     settled = np.asarray(pushes.settled, dtype=bool)
     if settled.sum() < 2:
         raise _config_error("settled", "the clamped pushes have fewer than 2 settled samples")
@@ -891,23 +902,40 @@ def fit_play_compliance(
     dv, dp = np.vstack(dv), np.vstack(dp)
     if not np.any(dp):
         raise _config_error("pressure_kpa", "the clamped pushes did not change the pressure")
-    clamped = float(np.sum(dv * dp) / np.sum(dp * dp))
-    candidates = np.asarray(fractions, dtype=float) * max(clamped, 0.0)
+    clamped, coupling = clamped_compliance(dv, dp)
+    fractions = np.asarray(fractions, dtype=float)
     rms = []
-    for c in candidates:
+    for f in fractions:
         trial = cfg.copy()
-        trial.hysteresis_compliance_ml_kpa = [float(c)]
+        trial.hysteresis_compliance_ml_kpa = [float(f * max(clamped, 0.0))]
+        trial.hysteresis_coupling_ml_kpa = float(f * coupling)
         estimate = compensated_force(
             trial, pushes.t_s, pushes.volume_ml, pushes.pressure_kpa, pushes.flow_ml_s
         )
         rms.append(_rms(estimate[settled] - pushes.force_ref_n[settled]))
     rms = np.array(rms)
+    best = float(fractions[int(np.argmin(rms))])
     return PlayComplianceFit(
-        compliance_ml_kpa=float(candidates[int(np.argmin(rms))]),
+        compliance_ml_kpa=best * max(clamped, 0.0),
+        coupling_ml_kpa=best * coupling,
         clamped_ml_kpa=clamped,
-        candidates_ml_kpa=candidates,
+        clamped_coupling_ml_kpa=coupling,
+        candidates_ml_kpa=fractions * max(clamped, 0.0),
         rms_n=rms,
     )
+
+
+def clamped_compliance(dv: np.ndarray, dp: np.ndarray) -> tuple[float, float]:
+    """(mean diagonal, mean off-diagonal) of the compliance matrix C with dV = C dP (ml/kPa),
+    by least squares over the samples (rows) of volume and pressure changes with the tip held.
+    One actuator, or pushes that never move one actuator without the others (the design is
+    then singular): the pooled scalar dV . dP / dP . dP and no coupling."""
+    n = dv.shape[1]
+    if n > 1 and np.linalg.matrix_rank(dp) == n and np.linalg.cond(dp) < 1e3:
+        c_t = np.linalg.lstsq(dp, dv, rcond=None)[0]  # dv = dp @ C^T
+        off = ~np.eye(n, dtype=bool)
+        return float(np.mean(np.diag(c_t))), float(np.mean(c_t[off]))
+    return float(np.sum(dv * dp) / np.sum(dp * dp)), 0.0
 
 
 def fit_relaxation(
@@ -922,11 +950,12 @@ def fit_relaxation(
     if quiet.sum() < 10:
         raise _config_error("flow_ml_s", "the holds have fewer than 10 quiet samples")
     c = float(np.asarray(cfg.hysteresis_compliance_ml_kpa, dtype=float).ravel()[0])
+    c_o = float(cfg.hysteresis_coupling_ml_kpa)
     error_off = None
     fits = []
     for tau in taus_s:
         p_ext, unrelaxed, gain = _replay(
-            cfg, pushes.t_s, pushes.volume_ml, pushes.pressure_kpa, pushes.flow_ml_s, c, tau
+            cfg, pushes.t_s, pushes.volume_ml, pushes.pressure_kpa, pushes.flow_ml_s, c, tau, c_o
         )
         force = np.einsum("tri,ti->tr", gain, p_ext)
         miss = (force - pushes.force_ref_n)[quiet].ravel()  # what the observer must take out

@@ -43,7 +43,8 @@ class Calibration:
     a_scale: Any = None  # n x knots
     ha_table: Any = None  # m n x knots (N/kPa), or 0 rows: not used
     hysteresis_kpa: Any = None  # n (kPa): half the gap between inflating and deflating
-    hysteresis_compliance_ml_kpa: float = 0.0  # c: the play operator follows V - c P
+    hysteresis_compliance_ml_kpa: float = 0.0  # c: the play operator follows V - c P ...
+    hysteresis_coupling_ml_kpa: float = 0.0  # ... - c_o (the others' P): c's off-diagonal
     relaxation_kpa_per_ml: float = 0.0  # the relaxation observer (0: off) ...
     relaxation_tau_s: float = 20.0  # ... and its time constant
     # The bring-up tare (softforce.bringup.tare): each transducer's zero offset (kPa), which
@@ -65,6 +66,7 @@ class Calibration:
         self.comp_knot0_ml = float(self.comp_knot0_ml)
         self.comp_knot_step_ml = float(self.comp_knot_step_ml)
         self.hysteresis_compliance_ml_kpa = float(self.hysteresis_compliance_ml_kpa)
+        self.hysteresis_coupling_ml_kpa = float(self.hysteresis_coupling_ml_kpa)
         self.relaxation_kpa_per_ml = float(self.relaxation_kpa_per_ml)
         self.relaxation_tau_s = float(self.relaxation_tau_s)
         if self.pv_residual_kpa is None:
@@ -121,6 +123,7 @@ class Calibration:
         out.ha_table = self.ha_table.tolist()
         out.hysteresis_kpa = self.hysteresis_kpa.tolist()
         out.hysteresis_compliance_ml_kpa = [self.hysteresis_compliance_ml_kpa]
+        out.hysteresis_coupling_ml_kpa = self.hysteresis_coupling_ml_kpa
         out.relaxation_kpa_per_ml = [self.relaxation_kpa_per_ml]
         out.relaxation_tau_s = self.relaxation_tau_s
         if self.pressure_offset_kpa is not None:
@@ -153,6 +156,7 @@ class Calibration:
                 "ha_table": self.ha_table.tolist(),
                 "hysteresis_kpa": self.hysteresis_kpa.tolist(),
                 "hysteresis_compliance_ml_kpa": self.hysteresis_compliance_ml_kpa,
+                "hysteresis_coupling_ml_kpa": self.hysteresis_coupling_ml_kpa,
                 "relaxation_kpa_per_ml": self.relaxation_kpa_per_ml,
                 "relaxation_tau_s": self.relaxation_tau_s,
             },
@@ -251,6 +255,7 @@ def _compensation_from(section: dict[str, Any] | None) -> dict[str, Any]:
         "ha_table": section.get("ha_table"),
         "hysteresis_kpa": section.get("hysteresis_kpa"),
         "hysteresis_compliance_ml_kpa": section.get("hysteresis_compliance_ml_kpa", 0.0),
+        "hysteresis_coupling_ml_kpa": section.get("hysteresis_coupling_ml_kpa", 0.0),
         "relaxation_kpa_per_ml": section.get("relaxation_kpa_per_ml", 0.0),
         "relaxation_tau_s": section.get("relaxation_tau_s", 20.0),
     }

@@ -584,12 +584,15 @@ def _play_compliance(
         return
     first = fit_play_compliance(pushes, result.apply(ctl.config))
     result.hysteresis_compliance_ml_kpa = first.compliance_ml_kpa
+    result.hysteresis_coupling_ml_kpa = first.coupling_ml_kpa
     relaxation = fit_relaxation(pushes, result.apply(ctl.config))
     result.relaxation_kpa_per_ml = relaxation.kpa_per_ml
     result.relaxation_tau_s = relaxation.tau_s
     play = fit_play_compliance(pushes, result.apply(ctl.config))
     result.hysteresis_compliance_ml_kpa = play.compliance_ml_kpa
+    result.hysteresis_coupling_ml_kpa = play.coupling_ml_kpa
     result.metadata["play_clamped_compliance_ml_kpa"] = play.clamped_ml_kpa
+    result.metadata["play_clamped_coupling_ml_kpa"] = play.clamped_coupling_ml_kpa
     result.metadata["play_rms_n"] = [float(np.min(play.rms_n)), float(play.rms_n[0])]
     result.metadata["relaxation_se_kpa_per_ml"] = relaxation.se_kpa_per_ml
     result.metadata["relaxation_rms_n"] = [float(np.min(relaxation.rms_n)), relaxation.rms_off_n]
@@ -597,9 +600,10 @@ def _play_compliance(
     result.fits["relaxation"] = relaxation
     _say(
         progress,
-        f"  clamped compliance {play.clamped_ml_kpa:.2e} ml/kPa; the play operator follows "
-        f"V - {play.compliance_ml_kpa:.2e} P (force rms {np.min(play.rms_n):.3f} N against "
-        f"{play.rms_n[0]:.3f} following V)",
+        f"  clamped compliance {play.clamped_ml_kpa:.2e} ml/kPa (between actuators "
+        f"{play.clamped_coupling_ml_kpa:.1e}); the play operator follows "
+        f"V - {play.compliance_ml_kpa:.2e} P - {play.coupling_ml_kpa:.1e} (the others' P) "
+        f"(force rms {np.min(play.rms_n):.3f} N against {play.rms_n[0]:.3f} following V)",
     )
     _say(
         progress,

@@ -86,6 +86,11 @@ pub struct ControllerConfig {
     /// in the body's strain, stays put while a clamp holds the tip and only the pressure grows.
     /// 0 (the default): the volume itself.
     pub hysteresis_compliance_ml_kpa: DVector<f64>,
+    /// The off-diagonal of that compliance (ml/kPa, one for every pair; negative where the
+    /// actuators share silicone and one's pressure squeezes the others): the play follows
+    /// `w_i = V_i - c_i P_i - c_o sum_{j != i} P_j`. Measured from pushes of one actuator alone
+    /// against the clamp. 0 (the default): each actuator's own pressure only.
+    pub hysteresis_coupling_ml_kpa: f64,
     /// The compensated estimator's stress-relaxation observer: per actuator, the pressure
     /// (kPa per ml of extension) the body's unrelaxed stress adds, `rho (w - w_r)`, where
     /// `w = V - c P` is the extension the play operator follows and `w_r` follows `w` with
@@ -490,6 +495,13 @@ impl ControllerConfig {
                 "compensated; 0: V",
             ),
             field(
+                "hysteresis_coupling_ml_kpa",
+                Scalar,
+                "ml/kPa",
+                "off-diagonal of the clamped compliance (every pair): w_i = V_i - c_i P_i - c_o sum_(j != i) P_j",
+                "compensated; 0: none",
+            ),
+            field(
                 "relaxation_kpa_per_ml",
                 Vector(NOrOne),
                 "kPa/ml",
@@ -630,6 +642,7 @@ impl ControllerConfig {
             "hysteresis_kpa" => Vector(self.hysteresis_kpa.clone()),
             "hysteresis_width_ml" => Scalar(self.hysteresis_width_ml),
             "hysteresis_compliance_ml_kpa" => Vector(self.hysteresis_compliance_ml_kpa.clone()),
+            "hysteresis_coupling_ml_kpa" => Scalar(self.hysteresis_coupling_ml_kpa),
             "relaxation_kpa_per_ml" => Vector(self.relaxation_kpa_per_ml.clone()),
             "relaxation_tau_s" => Scalar(self.relaxation_tau_s),
             "damping_law" => FieldValue::Name(self.damping_law.name().to_string()),
@@ -692,6 +705,7 @@ impl ControllerConfig {
             ("hysteresis_kpa", Vector(x)) => self.hysteresis_kpa = x,
             ("hysteresis_width_ml", Scalar(x)) => self.hysteresis_width_ml = x,
             ("hysteresis_compliance_ml_kpa", Vector(x)) => self.hysteresis_compliance_ml_kpa = x,
+            ("hysteresis_coupling_ml_kpa", Scalar(x)) => self.hysteresis_coupling_ml_kpa = x,
             ("relaxation_kpa_per_ml", Vector(x)) => self.relaxation_kpa_per_ml = x,
             ("relaxation_tau_s", Scalar(x)) => self.relaxation_tau_s = x,
             ("damping_law", FieldValue::Name(x)) => {
@@ -836,6 +850,7 @@ impl ControllerConfig {
             hysteresis_kpa: DVector::zeros(1),
             hysteresis_width_ml: 0.02,
             hysteresis_compliance_ml_kpa: DVector::zeros(1),
+            hysteresis_coupling_ml_kpa: 0.0,
             relaxation_kpa_per_ml: DVector::zeros(1),
             relaxation_tau_s: 20.0,
             damping_law: DampingLaw::Linear,
@@ -993,6 +1008,10 @@ impl ControllerConfig {
         n_or_one("hysteresis_kpa", &self.hysteresis_kpa, n)?;
         finite_all("hysteresis_kpa", self.hysteresis_kpa.iter())?;
         positive("hysteresis_width_ml", self.hysteresis_width_ml)?;
+        finite_all(
+            "hysteresis_coupling_ml_kpa",
+            std::iter::once(&self.hysteresis_coupling_ml_kpa),
+        )?;
         for (name, v) in [
             (
                 "hysteresis_compliance_ml_kpa",
@@ -1259,6 +1278,7 @@ mod tests {
             hysteresis_kpa: DVector::from_element(2, 2.5),
             hysteresis_width_ml: 0.05,
             hysteresis_compliance_ml_kpa: DVector::from_element(2, 4e-4),
+            hysteresis_coupling_ml_kpa: -5e-5,
             relaxation_kpa_per_ml: DVector::from_element(2, 1.5),
             relaxation_tau_s: 15.0,
             damping_law: DampingLaw::Piecewise,

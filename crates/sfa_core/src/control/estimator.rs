@@ -102,12 +102,22 @@ pub fn play(memory_ml: f64, v_ml: f64, width_ml: f64) -> f64 {
     memory_ml.clamp(v_ml - width_ml, v_ml + width_ml)
 }
 
-/// What the hysteresis's play operator follows for one actuator: `V - c P` (ml), its
-/// extension in volume units (c the clamped compliance, `hysteresis_compliance_ml_kpa`).
+/// What the hysteresis's play operator follows for actuator i: `V_i - c_i P_i - c_o sum_{j != i}
+/// P_j` (ml), its extension in volume units (c the clamped compliance,
+/// `hysteresis_compliance_ml_kpa`, and c_o its off-diagonal, `hysteresis_coupling_ml_kpa`).
 /// Free, it moves with the volume; against a clamp, where the pumped volume only swells the
-/// line and the chamber, it stays put, as the body's strain does.
-pub fn play_input_ml(volume_ml: f64, pressure_kpa: f64, compliance_ml_kpa: f64) -> f64 {
-    volume_ml - compliance_ml_kpa * pressure_kpa
+/// line and the chamber (and, through the shared silicone, the neighbours' pressures squeeze
+/// it), it stays put, as the body's strain does.
+pub fn play_input_ml(
+    cfg: &ControllerConfig,
+    i: usize,
+    volume_ml: f64,
+    pressure_kpa: &DVector<f64>,
+) -> f64 {
+    let others_kpa = pressure_kpa.sum() - pressure_kpa[i];
+    volume_ml
+        - each(&cfg.hysteresis_compliance_ml_kpa, i) * pressure_kpa[i]
+        - cfg.hysteresis_coupling_ml_kpa * others_kpa
 }
 
 /// The stress-relaxation observer's state after a sample `dt_s` later: `memory` (the extension
@@ -169,11 +179,7 @@ pub fn compensated_free_terms_kpa(
         cfg.comp_knot_step_ml,
         volume_ml[i],
     );
-    let input = play_input_ml(
-        volume_ml[i],
-        pressure_kpa[i],
-        each(&cfg.hysteresis_compliance_ml_kpa, i),
-    );
+    let input = play_input_ml(cfg, i, volume_ml[i], pressure_kpa);
     let turn = (input - play_ml[i]) / cfg.hysteresis_width_ml;
     let hysteresis = each(&cfg.hysteresis_kpa, i) * turn;
     let unrelaxed = each(&cfg.relaxation_kpa_per_ml, i) * (input - relaxed_ml[i]);
@@ -351,6 +357,22 @@ mod tests {
             (out[0] - (100.0 - 44.0 * 3.0 - 2.0 * 0.4)).abs() < 1e-9,
             "{out}"
         );
+    }
+
+    #[test]
+    fn the_play_input_takes_the_neighbours_pressures_through_the_coupling() {
+        let mut cfg = ControllerConfig::see_paper();
+        cfg.hysteresis_compliance_ml_kpa = DVector::from_element(1, 8e-4);
+        cfg.hysteresis_coupling_ml_kpa = -1e-4;
+        let p = DVector::from_vec(vec![100.0, 50.0, 20.0]);
+        // w_0 = 3.0 - 8e-4 * 100 + 1e-4 * (50 + 20) = 2.927
+        let w = play_input_ml(&cfg, 0, 3.0, &p);
+        assert!((w - 2.927).abs() < 1e-12, "{w}");
+        // with the tip held the pumped volume goes into C P, C = [[c, c_o, ..], ..]: w stays
+        let dp = DVector::from_vec(vec![10.0, -5.0, 2.0]);
+        let dv0 = 8e-4 * dp[0] - 1e-4 * (dp[1] + dp[2]);
+        let held = play_input_ml(&cfg, 0, 3.0 + dv0, &(&p + &dp));
+        assert!((held - w).abs() < 1e-12, "{held} {w}");
     }
 
     #[test]

@@ -5,7 +5,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::control::config::{each, pseudo_inverse, ControllerConfig};
+use crate::control::config::{pseudo_inverse, ControllerConfig};
 use crate::control::config::{Estimator, OnlineUpdate};
 use crate::control::estimator::{
     actuator_force, actuator_force_compensated, cartesian_force, cartesian_force_from_table,
@@ -308,11 +308,7 @@ impl ControlStep {
 
     /// What actuator i's play operator follows, from the filtered pressure.
     fn play_input_ml(&self, i: usize) -> f64 {
-        play_input_ml(
-            self.volume[i],
-            self.pressure[i],
-            each(&self.cfg.hysteresis_compliance_ml_kpa, i),
-        )
+        play_input_ml(&self.cfg, i, self.volume[i], &self.pressure)
     }
 
     /// EMA on pressure; flow through the same EMA, from the pump's measured flow where the
