@@ -367,6 +367,39 @@ def test_the_cli_checks_netft_before_any_work(sfa_bench, capsys, tmp_path, argv,
     assert not (tmp_path / "x.toml").exists()
 
 
+def answer_at_the_terminal(argv, answer, *, until=None, timeout_s=90.0):
+    """Run `softforce ARGV` with its stdin and stdout on pipes: each prompt it prints (up to
+    "press Enter") goes to `answer(prompt)`, which does it on the emulator's bench, then Enter
+    is sent. With `until(stdout so far)` true, Ctrl-C is sent once and the run ends. Killed
+    after `timeout_s`. Returns (exit status, stdout, stderr)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "softforce", *argv],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    seen, answered = b"", 0
+    deadline = time.monotonic() + timeout_s
+    try:
+        while proc.poll() is None and time.monotonic() < deadline:
+            if select.select([proc.stdout], [], [], 0.1)[0]:
+                seen += os.read(proc.stdout.fileno(), 4096)
+            text = seen.decode(errors="replace")
+            if until is not None and until(text):
+                proc.send_signal(signal.SIGINT)
+                break
+            for prompt in text.split("press Enter")[:-1][answered:]:
+                answer(prompt)
+                proc.stdin.write(b"\n")
+                proc.stdin.flush()
+                answered += 1
+        rest, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return proc.returncode, (seen + rest).decode(errors="replace"), err.decode()
+
+
 def test_the_quasi_static_experiment_runs_from_the_cli_on_a_serial_plant(sfa_bench, tmp_path):
     """`softforce experiment quasi-static --plant PTY --netft ADDRESS`: the loads are asked for
     at the terminal (answered here by hanging them on the emulator's bench), the true force of
@@ -376,35 +409,20 @@ def test_the_quasi_static_experiment_runs_from_the_cli_on_a_serial_plant(sfa_ben
     argv = ["experiment", "quasi-static", "--plant", path, "--netft", address]
     # a patient link (as in every serial test not about the link: the emulator is a thread)
     argv += ["--points", "2", "--json", str(out), "--link-timeout-periods", str(LINK_PATIENT)]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "softforce", *argv],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
-    seen, answered, hung = b"", 0, []
-    deadline = time.monotonic() + 90  # 2 poses x 2 holds of 3 s, with room for a loaded host
-    try:
-        while proc.poll() is None and time.monotonic() < deadline:
-            if select.select([proc.stdout], [], [], 0.1)[0]:
-                seen += os.read(proc.stdout.fileno(), 4096)
-            prompts = seen.decode(errors="replace").split("press Enter")[:-1]
-            for text in prompts[answered:]:
-                if m := re.search(r"hang ([-\d.]+) N on the tip, then $", text):
-                    hung.append(float(m.group(1)))
-                    emu.sim.set_load(hung[-1])
-                elif re.search(r"remove every load from the tip, then $", text):
-                    emu.sim.release()
-                else:
-                    raise AssertionError(f"unexpected prompt {text!r}")
-                proc.stdin.write(b"\n")
-                proc.stdin.flush()
-                answered += 1
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        err = proc.communicate()[1].decode()
-    assert proc.returncode == 0, (seen.decode()[-3000:], err)
+    hung = []
+
+    def answer(prompt):
+        if m := re.search(r"hang ([-\d.]+) N on the tip, then $", prompt):
+            hung.append(float(m.group(1)))
+            emu.sim.set_load(hung[-1])
+        elif re.search(r"remove every load from the tip, then $", prompt):
+            emu.sim.release()
+        else:
+            raise AssertionError(f"unexpected prompt {prompt!r}")
+
+    # bound: 2 poses x 2 holds of 3 s, with room for a loaded host
+    status, text, err = answer_at_the_terminal(argv, answer)
+    assert status == 0, (text[-3000:], err)
     rows = json.loads(out.read_text())["rows"]
     assert [r["load_n"] for r in rows] == hung and len(rows) == 2
     for r in rows:
@@ -424,40 +442,24 @@ def test_the_step_table_runs_from_the_cli_on_a_serial_plant_and_ctrl_c_keeps_its
     out = tmp_path / "steps.json"
     argv = ["experiment", "sfa-steps", "--plant", path, "--netft", address, "--hold-s", "2.5"]
     argv += ["--json", str(out), "--link-timeout-periods", str(LINK_PATIENT)]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "softforce", *argv],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-    )
-    seen, answered, asked = b"", 0, []
-    deadline = time.monotonic() + 90  # 2 steps of 2 s settle and 2.5 s hold, on a loaded host
-    try:
-        while proc.poll() is None and time.monotonic() < deadline:
-            if select.select([proc.stdout], [], [], 0.1)[0]:
-                seen += os.read(proc.stdout.fileno(), 4096)
-            text = seen.decode(errors="replace")
-            if len(re.findall(r"SFA 50 %  f_d .* N: error", text)) == 2:
-                proc.send_signal(signal.SIGINT)
-                break
-            for prompt in text.split("press Enter")[:-1][answered:]:
-                if prompt.endswith("remove every load from the tip, then "):
-                    asked.append("release")
-                    emu.sim.release()
-                elif prompt.endswith("clamp the tip where it is (through the force sensor), then "):
-                    asked.append("clamp")
-                    emu.sim.clamp()
-                else:
-                    raise AssertionError(f"unexpected prompt {prompt!r}")
-                proc.stdin.write(b"\n")
-                proc.stdin.flush()
-                answered += 1
-        rest, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    text = (seen + rest).decode(errors="replace")
-    assert proc.returncode == 130, (text[-3000:], err.decode())
+    asked = []
+
+    def answer(prompt):
+        if prompt.endswith("remove every load from the tip, then "):
+            asked.append("release")
+            emu.sim.release()
+        elif prompt.endswith("clamp the tip where it is (through the force sensor), then "):
+            asked.append("clamp")
+            emu.sim.clamp()
+        else:
+            raise AssertionError(f"unexpected prompt {prompt!r}")
+
+    def two_steps_done(text):
+        return len(re.findall(r"SFA 50 %  f_d .* N: error", text)) == 2
+
+    # bound: 2 steps of 2 s settle and 2.5 s hold, with room for a loaded host
+    status, text, err = answer_at_the_terminal(argv, answer, until=two_steps_done)
+    assert status == 130, (text[-3000:], err)
     assert asked[:4] == ["release", "clamp", "release", "clamp"], asked
     assert wait_for(lambda: not np.any(emu.pump_flow_ml_s()), 2.0) is not None
     result = json.loads(out.read_text())

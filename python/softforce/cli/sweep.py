@@ -5,17 +5,14 @@ worst seed named; Ctrl-C or SIGTERM cancels what has not finished and keeps what
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import asdict
 from typing import Any
 
 from ..config import ControllerConfig
 from ..experiments import EXPERIMENTS
-from ..signals import Terminated
+from ..signals import sigterm_as_interrupt
 from ..sweep import (
     STEP_EXPERIMENTS,
     Runs,
@@ -112,7 +109,8 @@ def _collect(
     records: list[dict] = []
     progress = _Progress(len(seeds), quiet=args.quiet)
     interrupted = None
-    with _sigterm_as_interrupt(), engine:
+    # the workers' robots e-stop on their own signals (``run_one``)
+    with sigterm_as_interrupt(), engine:
         try:
             for record in engine:
                 records.append(record)
@@ -231,18 +229,3 @@ class _Progress:
         if self.bar is not None:
             self.bar.close()
             self.bar = None
-
-
-@contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    """SIGTERM raises ``Terminated`` (a KeyboardInterrupt, exit status 143) as Ctrl-C raises
-    KeyboardInterrupt; the workers' robots e-stop on their own signals (``run_one``)."""
-
-    def handler(_signum: int, _frame: Any) -> None:
-        raise Terminated
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
