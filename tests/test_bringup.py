@@ -308,6 +308,51 @@ def test_the_cli_runs_every_step_and_merges_the_tare_into_the_calibration(tmp_pa
         emu.stop()
 
 
+def test_two_boards_are_brought_up_in_turn_and_their_tares_merged_in_port_order(tmp_path):
+    """`softforce bringup PORT PORT tare --channels 1 --out FILE`: each board's tare through
+    its valve, one board after the other, and one [tare] of two offsets in port order, each
+    within 0.1 kPa of what its emulator injected."""
+    boards = [
+        emulator(home_switch=True, reservoir_valve=True, pressure_offset_kpa=offset)
+        for offset in (-4.0, 6.0)
+    ]
+    emus = [emu for emu, _ in boards]
+    del boards  # closes the test's plants: the CLI opens the ports itself
+    try:
+        out = tmp_path / "cal.toml"
+        paths = [emu.path for emu in emus]
+        proc = run("bringup", *paths, "tare", "--channels", "1", "--out", str(out), *TOLERANT)
+        assert proc.returncode == 0, proc.stdout + proc.stderr
+        assert "board 1/2" in proc.stdout and "board 2/2" in proc.stdout, proc.stdout
+        assert proc.stdout.index(paths[0]) < proc.stdout.index(paths[1])
+        tare = bu.read_tare(out)
+        assert tare == pytest.approx([-4.0, 6.0], abs=TARE_TOLERANCE_KPA), tare
+    finally:
+        for emu in emus:
+            emu.stop()
+
+
+def test_a_board_that_does_not_finish_leaves_the_next_untouched_and_the_file_unchanged(tmp_path):
+    """The first board's manual homing refused ("n"): exit 1, the second board's port never
+    opened (its emulator received no frame), and --out not written."""
+    first, _p1 = emulator()
+    del _p1
+    # the second board: served, and never opened by this test either
+    second = sf.Emulator(sf.SimPlant.sfa(seed=4), bringup={"home_switch": True})
+    second.start_pty()
+    try:
+        out = tmp_path / "cal.toml"
+        argv = ["bringup", first.path, second.path, "all", "--channels", "1", "--out", str(out)]
+        proc = run(*argv, *TOLERANT, stdin="n\n")
+        assert proc.returncode == 1, proc.stdout + proc.stderr
+        assert "home: ABORTED" in proc.stdout and "board 2/2" not in proc.stdout, proc.stdout
+        assert second.stats()["frames_ok"] == 0
+        assert not out.exists()
+    finally:
+        first.stop()
+        second.stop()
+
+
 def test_the_cli_manual_steps_read_the_confirmation_from_stdin():
     emu, _plant = emulator()
     del _plant
@@ -329,6 +374,9 @@ WRONG = [
     (["bringup", "{port}", "home", "--out", "c.toml"], "--out"),
     (["bringup", "{port}", "tare", "--out", "/nonexistent/dir/c.toml"], "--out"),
     (["emulate", "--port", "{port}", "--air-ml", "9"], "--air-ml"),
+    (["bringup", "{port}", "{port}", "home"], "PORT"),
+    (["bringup", "{port}", "home", "--channels", "1,1"], "--channels"),
+    (["bringup", "{port}", "home", "--channels", "three"], "--channels"),
 ]
 
 

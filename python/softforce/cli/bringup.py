@@ -1,8 +1,9 @@
-"""`softforce bringup PORT {home,tare,prime,refill,all}`: the bring-up procedures of
-``softforce.bringup`` on a serial pump controller, with their reports; the tare merged into a
-calibration TOML (``--out``). Every option is checked before the port is opened; a fault ends
-the step with the pumps stopped (exit 1); Ctrl-C stops the pumps and keeps the finished steps'
-reports (exit 130; SIGTERM the same, exit 143)."""
+"""`softforce bringup PORT [PORT ...] {home,tare,prime,refill,all}`: the bring-up procedures of
+``softforce.bringup`` on a serial pump controller (several boards: one after the other), with
+their reports; the tare merged into a calibration TOML (``--out``; several boards: one list in
+port order, written only when every board's tare finished). Every option is checked before
+the port is opened; a fault ends the step with the pumps stopped (exit 1); Ctrl-C stops the
+pumps and keeps the finished steps' reports (exit 130; SIGTERM the same, exit 143)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ import sys
 import tomllib
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from .. import bringup as bu
 from ..errors import SerialError
@@ -40,10 +43,12 @@ def prompt(assume_yes: bool) -> bu.Confirm:
 
 
 def bringup(args: argparse.Namespace) -> int:
-    if not Path(args.port).exists():
-        raise UsageError("PORT", f"{args.port} does not exist")
-    if not 1 <= args.channels <= MAX_CHANNELS:
-        raise UsageError("--channels", f"must be 1..{MAX_CHANNELS}; got {args.channels}")
+    for port in args.port:
+        if not Path(port).exists():
+            raise UsageError("PORT", f"{port} does not exist")
+    if len(set(args.port)) != len(args.port):
+        raise UsageError("PORT", "a port is named twice")
+    channels = _channels(args.channels, len(args.port))
     steps = list(bu.STEPS) if args.step == "all" else [args.step]
     out = checks.output_file("--out", args.out)
     if out is not None and "tare" not in steps:
@@ -54,13 +59,51 @@ def bringup(args: argparse.Namespace) -> int:
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
             raise UsageError("--out", f"{out} is not a TOML file ({e})") from None
 
+    tares: list[Any] = []
+    status = EXIT_OK
+    for k, (port, n) in enumerate(zip(args.port, channels, strict=True)):
+        if len(args.port) > 1:
+            print(f"softforce bringup: board {k + 1}/{len(args.port)}")
+        status, tare = _board(args, port, n, steps)
+        if status != EXIT_OK:
+            break  # the next boards are not touched: this one's fault is for a person first
+        tares.append(tare)
+    finished = status == EXIT_OK and len(tares) == len(args.port)
+    if out is not None and finished and all(t is not None and t.ok for t in tares):
+        offsets = np.concatenate([np.atleast_1d(t.offset_kpa) for t in tares])
+        print(f"wrote the tare to {bu.save_tare(out, offsets)}")
+    elif out is not None:
+        print(f"softforce bringup: no tare finished; {out} was not changed", file=sys.stderr)
+    return status
+
+
+def _channels(text: str, boards: int) -> list[int]:
+    """--channels: one count for every board, or one per board ("3,3")."""
+    try:
+        counts = [int(v) for v in str(text).split(",")]
+    except ValueError:
+        raise UsageError(
+            "--channels", f"must be N or N,M,... (one per port); got {text!r}"
+        ) from None
+    if len(counts) == 1:
+        counts *= boards
+    if len(counts) != boards:
+        raise UsageError("--channels", f"has {len(counts)} counts for {boards} ports")
+    for count in counts:
+        if not 1 <= count <= MAX_CHANNELS:
+            raise UsageError("--channels", f"must be 1..{MAX_CHANNELS} each; got {count}")
+    return counts
+
+
+def _board(args: argparse.Namespace, port: str, channels: int, steps: list[str]) -> tuple[int, Any]:
+    """The steps on one board: its exit status and its tare report (None if not run)."""
     from ..serial import SerialPlant
 
     try:
-        plant = SerialPlant(args.port, args.baudrate, args.channels, watchdog_ms=args.watchdog_ms)
+        plant = SerialPlant(port, args.baudrate, channels, watchdog_ms=args.watchdog_ms)
     except SerialError as e:
         print(f"softforce bringup: {e}", file=sys.stderr)
-        return EXIT_FAULTS
+        return EXIT_FAULTS, None
     caps = plant.capabilities()[1]
     have = [
         name
@@ -68,7 +111,7 @@ def bringup(args: argparse.Namespace) -> int:
         if caps & bit
     ]
     print(
-        f"softforce bringup: {args.port}, {plant.channels} channel(s), "
+        f"softforce bringup: {port}, {plant.channels} channel(s), "
         f"{', '.join(have) if have else 'no home switch, no reservoir valve'}; "
         f"steps: {', '.join(steps)}"
     )
@@ -98,12 +141,7 @@ def bringup(args: argparse.Namespace) -> int:
         status = EXIT_FAULTS
     if status == EXIT_OK and len(reports) < len(steps):
         status = EXIT_FAULTS
-    tare = reports.get("tare")
-    if out is not None and tare is not None and tare.ok:
-        print(f"wrote the tare to {bu.save_tare(out, tare.offset_kpa)}")
-    elif out is not None:
-        print(f"softforce bringup: no tare finished; {out} was not changed", file=sys.stderr)
-    return status
+    return status, reports.get("tare")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -117,7 +155,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "reservoir). `all` runs them in that order. Each stops at any fault with the pumps "
         "stopped.",
     )
-    p.add_argument("port", metavar="PORT", help="the serial port of the pump controller")
+    p.add_argument(
+        "port",
+        metavar="PORT",
+        nargs="+",
+        help="the serial port of the pump controller; several for a robot on several boards "
+        "(each brought up in turn, the next only once the one before succeeded)",
+    )
     p.add_argument("step", choices=STEPS, help="which procedure (all: every one, in order)")
     p.add_argument(
         "--baudrate",
@@ -128,10 +172,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--channels",
-        type=checks.count(1),
-        default=3,
-        metavar="N",
-        help="pump channels, 1..12 (default 3)",
+        default="3",
+        metavar="N[,M...]",
+        help="pump channels, 1..12 (default 3): one count for every port, or one per port",
     )
     p.add_argument(
         "--watchdog-ms",
