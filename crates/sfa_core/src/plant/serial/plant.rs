@@ -47,7 +47,8 @@ pub struct SerialPlant {
 /// its answer is a round trip away (p99 about 0.1 ms on a pty): waiting for it costs this
 /// tick that much compute and gives it the sample of its own clock instead of a stale one. A
 /// lost answer costs one tick the whole wait, once: the next read, after a stale one, does not
-/// wait. Well inside the 4 ms period, so a wait never costs the loop its next slot.
+/// wait. Never more than a quarter of the loop's period (1 ms at 250 Hz, 250 us at 1 kHz), so
+/// a wait never costs the loop its next slot.
 pub const ANSWER_WAIT_NS: u64 = 1_000_000;
 /// The sleep between looks while `read` waits for an answer.
 const ANSWER_POLL_NS: u64 = 20_000;
@@ -232,11 +233,13 @@ impl Plant for SerialPlant {
 
     /// The newest sample; `fresh` says whether a new one arrived since the last `read`.
     /// Free-running, and whenever the previous read had none, it never blocks; host-clocked,
-    /// it may sleep up to `ANSWER_WAIT_NS` for an answer that is late.
+    /// it may sleep up to `ANSWER_WAIT_NS` (at most a quarter period) for an answer that is
+    /// late.
     fn read(&mut self, out: &mut Sample) {
         let mut updated = self.samples.update();
         if !updated && self.host_clocked && self.last_read_fresh {
-            let deadline_ns = sched::now_ns() + ANSWER_WAIT_NS;
+            let quarter_period_ns = self.shared.period_ns.load(Ordering::Relaxed) / 4;
+            let deadline_ns = sched::now_ns() + ANSWER_WAIT_NS.min(quarter_period_ns);
             while !updated {
                 let now_ns = sched::now_ns();
                 if now_ns >= deadline_ns {
