@@ -151,6 +151,16 @@ def _results(p: argparse.ArgumentParser, *, steps: bool, plot: bool = True) -> N
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
+def _link_timeout(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--link-timeout-periods",
+        type=checks.count(1),
+        metavar="N",
+        help="serial plants only: loop periods the newest pump sample may age before the loop "
+        "latches link_lost (default: the link's, 10)",
+    )
+
+
 def _record(p: argparse.ArgumentParser) -> None:
     from .record import HELP
 
@@ -269,13 +279,7 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
         help="serial plants only: an ATI Net F/T (host or host:port, RDT over UDP) as the "
         "reference of the load steps (docs/netft.md); without it the loads as typed are",
     )
-    cal.add_argument(
-        "--link-timeout-periods",
-        type=checks.count(1),
-        metavar="N",
-        help="serial plants only: loop periods the newest pump sample may age before the loop "
-        "latches link_lost (default: the link's, 10)",
-    )
+    _link_timeout(cal)
     _record(cal)
     _results(cal, steps=False, plot=False)
 
@@ -305,13 +309,7 @@ def _experiment(sub: argparse._SubParsersAction) -> None:
         "measure the true force with; the loads and clamps are then asked for at the "
         "terminal (docs/netft.md)",
     )
-    exp.add_argument(
-        "--link-timeout-periods",
-        type=checks.count(1),
-        metavar="N",
-        help="serial plants only: loop periods the newest pump sample may age before the loop "
-        "latches link_lost (default: the link's, 10)",
-    )
+    _link_timeout(exp)
     _seed(exp, repeats=True)
     _variation(exp)
     _calibration(exp)
