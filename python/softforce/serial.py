@@ -142,7 +142,9 @@ class SerialPlant:
         volume_ml: Sequence[float] | None = None,
     ) -> dict[str, Any]:
         # The bring-up driver (sfa_core serial/bringup.rs): the pumps from this thread until
-        # `until`, a fault, the timeout or Ctrl-C, then zero flow and STOP.
+        # `until`, a fault or the timeout ("end" says which), then zero flow and STOP. A signal
+        # whose handler raised (Ctrl-C, the CLI's SIGTERM) stops the pumps the same way and
+        # raises that exception here instead of returning.
         vol = None if volume_ml is None else [float(v) for v in volume_ml]
         return dict(self._core.drive([float(q) for q in flow_ml_s], until, float(timeout_s), vol))
 

@@ -105,7 +105,9 @@ pub(crate) fn drive<'py>(
         DriveEnd::Done => ("done", String::new()),
         DriveEnd::Timeout => ("timeout", format!("not done within {timeout_s} s")),
         DriveEnd::Fault(why) => ("fault", why),
-        DriveEnd::Interrupted => ("interrupted", "interrupted (Ctrl-C)".to_string()),
+        // Only a signal stops a drive this way, and its exception was raised above: kept for
+        // a keep_going that returns false without one.
+        DriveEnd::Interrupted => ("interrupted", "interrupted".to_string()),
     };
     d.set_item("end", end)?;
     d.set_item("reason", reason)?;
