@@ -130,6 +130,51 @@ fn the_valve_diverts_a_refill_to_the_reservoir_and_a_device_without_one_is_refus
     stop_emulator(&mut emu);
 }
 
+/// When SET_VALVE returns, the newest sample is the acknowledging one (the valve as
+/// commanded), and a drive records only samples taken after it began. On a loaded machine the
+/// reply once overtook the acknowledging sample, and the drive after a closing SET_VALVE
+/// recorded a sample with the valve still open as its first (a CI failure of the tare test).
+#[test]
+fn after_set_valve_every_sample_shows_the_valve_as_commanded() {
+    let _lock = pty_lock();
+    let (mut emu, _link, mut sp) = emulator_with(
+        BringupOptions {
+            reservoir_valve: true,
+            ..BringupOptions::default()
+        },
+        1,
+    );
+    let open = sfa_core::plant::device_flags::VALVE_OPEN;
+    for k in 0..50 {
+        sp.set_valve(0b1).expect("SET_VALVE acknowledged");
+        assert_ne!(sp.latest_sample().device_flags & open, 0, "cycle {k}: open");
+        let record = sp
+            .drive(&[0.0], Until::Elapsed, 0.02, &mut || true)
+            .unwrap();
+        assert!(
+            record.device_flags.iter().all(|f| f & open != 0),
+            "cycle {k}"
+        );
+        sp.set_valve(0).expect("closed");
+        assert_eq!(
+            sp.latest_sample().device_flags & open,
+            0,
+            "cycle {k}: closed"
+        );
+        let record = sp
+            .drive(&[0.0], Until::Elapsed, 0.02, &mut || true)
+            .unwrap();
+        assert!(!record.device_flags.is_empty(), "cycle {k}");
+        assert!(
+            record.device_flags.iter().all(|f| f & open == 0),
+            "cycle {k}: a sample from before the valve closed: {:?}",
+            record.device_flags
+        );
+    }
+    drop(sp);
+    stop_emulator(&mut emu);
+}
+
 #[test]
 fn a_stalled_pump_ends_a_drive_with_the_fault_and_the_pumps_stopped() {
     let _lock = pty_lock();

@@ -272,7 +272,15 @@ impl SerialPlant {
         let start = Instant::now();
         let mut sample = Sample::default();
         let mut newest_ns = sched::now_ns();
-        let mut newest_time_s = f64::NEG_INFINITY;
+        // The sample already in the mailbox was taken before this drive (before the device
+        // request that may have preceded it, e.g. closing the valves): it is the floor, never
+        // a record, so every recorded sample postdates the drive's start.
+        self.read(&mut sample);
+        let mut newest_time_s = if sample.fresh {
+            sample.time_s
+        } else {
+            f64::NEG_INFINITY
+        };
         let mut flows = [0.0; MAX_CHANNELS];
         let mut next = start;
         record.end = loop {

@@ -435,15 +435,17 @@ impl RxState {
         if u32::from(s.flags) & device_flags::WATCHDOG != 0 {
             self.shared.latch(Fault::DeviceWatchdog);
         }
+        let host_time_ns = self.host_clock.observe(device_us * 1000, rx_ns);
+        self.samples
+            .write(plant_sample(s, device_us as f64 * 1e-6, host_time_ns));
+        // Published before the request's reply: when ZERO or SET_VALVE returns, the newest
+        // sample is the acknowledging one, taken after the device acted, never one from before.
         if let Some(pending) = self
             .pending_request
             .take_if(|p| p.acknowledged_by(s.ack_seq))
         {
             let _ = pending.reply.try_send(Ok(()));
         }
-        let host_time_ns = self.host_clock.observe(device_us * 1000, rx_ns);
-        self.samples
-            .write(plant_sample(s, device_us as f64 * 1e-6, host_time_ns));
         if let Some(sent_ns) = self.sent_at_ns[usize::from(s.ack_seq)].take() {
             let rtt_ns = rx_ns.saturating_sub(sent_ns);
             self.shared.rtt_hist.record(rtt_ns);
