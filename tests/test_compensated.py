@@ -198,7 +198,7 @@ def test_the_hysteresis_model_shrinks_the_errors_the_history_leaves():
 def test_the_play_operator_following_the_extension_shrinks_the_see_errors():
     """Stage 5's c (from pushes against a clamp, judged by the reference sensor): with the play
     operator following V - c P instead of V, the SEE's Tables III-V error summed over the axes
-    shrinks (x 0.70x, y 0.89x, z 0.61x measured), because a clamp holds the body's strain
+    shrinks (x 0.65x, y 0.77x, z 0.62x measured), because a clamp holds the body's strain
     (where the hysteresis lives) while the pumped volume grows, and no axis gets worse."""
     cfg = calibrated("see")
     assert cfg.hysteresis_compliance_ml_kpa[0] > 0.0
@@ -216,8 +216,8 @@ def test_the_play_takes_the_neighbours_pressures_as_the_one_actuator_pushes_meas
     """Stage 5's one-actuator pushes measure the clamped compliance between actuators: negative
     on the SEE (its actuators share silicone: one's pressure squeezes the others), and the play
     operator following V_i - c P_i - c_o (the others' P) instead of V_i - c P_i shrinks the
-    Tables III-V error summed over the axes below 0.85x (0.72x measured: x 0.75x, y 0.84x,
-    z 0.65x), no axis getting worse."""
+    Tables III-V error summed over the axes below 0.85x (0.67x measured: x 0.72x, y 0.70x,
+    z 0.64x), no axis getting worse."""
     cfg = calibrated("see")
     assert cfg.hysteresis_coupling_ml_kpa < 0.0, cfg.hysteresis_coupling_ml_kpa
     own_only = cfg.copy()
@@ -227,6 +227,25 @@ def test_the_play_takes_the_neighbours_pressures_as_the_one_actuator_pushes_meas
     own = np.array([step_error(comp_own, "see", axis) for axis in "xyz"])
     assert with_c.sum() <= 0.85 * own.sum(), (with_c, own)
     assert np.all(with_c <= 1.02 * own), (with_c, own)
+
+
+def test_each_actuator_follows_its_own_clamped_compliance():
+    """Stage 5 measures the clamped compliance matrix's diagonal actuator by actuator (on the
+    default SEE one actuator's chamber is stiffer than the others': c 7.6e-4 against 8.5e-4
+    and 8.6e-4 ml/kPa), and the play gives each actuator its own c_i. Against every actuator
+    on their mean, the lateral y error of Tables III-V, which two actuators pushing against
+    each other make, falls below 0.95x (0.84x measured: x 0.89x, z 0.98x), and the error
+    summed over the axes does not grow (0.92x)."""
+    cfg = calibrated("see")
+    c = np.asarray(cfg.hysteresis_compliance_ml_kpa, dtype=float)
+    assert c.shape == (3,) and c.max() - c.min() > 0.05 * c.mean(), c
+    pooled = cfg.copy()
+    pooled.hysteresis_compliance_ml_kpa = [float(c.mean())] * 3
+    own, mean = with_only(cfg, "tables"), with_only(pooled, "tables")
+    with_own = np.array([step_error(own, "see", axis) for axis in "xyz"])
+    with_mean = np.array([step_error(mean, "see", axis) for axis in "xyz"])
+    assert with_own[1] <= 0.95 * with_mean[1], (with_own, with_mean)
+    assert with_own.sum() <= with_mean.sum(), (with_own, with_mean)
 
 
 def z_error_at_low_demand(cfg: sf.ControllerConfig) -> float:
@@ -256,7 +275,7 @@ def test_the_replayed_estimator_is_the_loops_own():
     numpy over telemetry; the replay must be what the Rust loop computed, tick for tick."""
     cfg = calibrated("see").copy()
     cfg.estimator = "compensated"
-    cfg.hysteresis_compliance_ml_kpa = [5e-4]
+    cfg.hysteresis_compliance_ml_kpa = [5e-4, 7e-4, 6e-4]  # each actuator its own
     cfg.hysteresis_coupling_ml_kpa = -1e-4
     cfg.relaxation_kpa_per_ml, cfg.relaxation_tau_s = [2.0], 10.0
     with sf.Controller(cfg.validate(), sf.SimPlant("see", 1)) as ctl:

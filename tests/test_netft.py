@@ -257,7 +257,9 @@ def test_a_whole_calibration_runs_on_the_serial_plant_against_the_netft(sfa_benc
     assert abs(c.k_v[0, 0] / k_true - 1) < 0.15, (c.k_v, k_true)
     assert abs(c.a / truth["a"] - 1) < 0.15, (c.a, truth["a"])
     assert c.d_v[0, 0] > 0
-    assert fit.clamped_ml_kpa > 0 and 0 <= fit.compliance_ml_kpa <= 1.2 * fit.clamped_ml_kpa
+    assert np.all(fit.clamped_ml_kpa > 0)
+    c = fit.compliance_ml_kpa
+    assert np.all((0 <= c) & (c <= 1.2 * fit.clamped_ml_kpa)), (c, fit.clamped_ml_kpa)
 
 
 def test_static_sensing_runs_on_the_serial_plant_with_the_netft(sfa_bench):

@@ -759,18 +759,19 @@ class ClampedPushes:
 
 @dataclass
 class PlayComplianceFit:
-    """What the hysteresis's play operator follows, V_i - c P_i - c_o sum_(j != i) P_j
-    (``hysteresis_compliance_ml_kpa``, ``hysteresis_coupling_ml_kpa``): the compliance the
-    pushes measure with the tip held (``clamped_ml_kpa``: the mean diagonal of the matrix dV /
-    dP, ``clamped_coupling_ml_kpa`` its mean off-diagonal, 0 for one actuator) times the
-    candidate fraction whose replay of the compensated estimator over the clamped pushes is
-    closest to the reference force."""
+    """What the hysteresis's play operator follows, V_i - c_i P_i - c_o sum_(j != i) P_j
+    (``hysteresis_compliance_ml_kpa``, n values, and ``hysteresis_coupling_ml_kpa``): the
+    compliance the pushes measure with the tip held (``clamped_ml_kpa``: the diagonal of the
+    matrix dV / dP, one per actuator; ``clamped_coupling_ml_kpa`` its mean off-diagonal, 0 for
+    one actuator) times the candidate fraction whose replay of the compensated estimator over
+    the clamped pushes is closest to the reference force."""
 
-    compliance_ml_kpa: float
+    compliance_ml_kpa: np.ndarray  # n: c_i
     coupling_ml_kpa: float
-    clamped_ml_kpa: float
+    clamped_ml_kpa: np.ndarray  # n: the measured diagonal
     clamped_coupling_ml_kpa: float
-    candidates_ml_kpa: np.ndarray  # the diagonal of each candidate
+    fraction: float  # the candidate picked
+    candidates: np.ndarray  # the fractions tried
     rms_n: np.ndarray  # per candidate, over the settled samples
 
 
@@ -795,7 +796,7 @@ def _replay(
     volume_ml: np.ndarray,
     pressure_kpa: np.ndarray,
     flow_ml_s: np.ndarray,
-    compliance_ml_kpa: float,
+    compliance_ml_kpa: Any,
     tau_s: float,
     coupling_ml_kpa: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -803,9 +804,9 @@ def _replay(
     telemetry with ``cfg``'s tables, in three parts: ticks x n P_ext without the relaxation
     term, ticks x n the unrelaxed extension (ml; the term is that times
     ``relaxation_kpa_per_ml``), and ticks x m x n the force per kPa of each actuator's P_ext.
-    The play operator and the relaxation observer follow V_i - ``compliance_ml_kpa`` P_i -
+    The play operator and the relaxation observer follow V_i - ``compliance_ml_kpa``_i P_i -
     ``coupling_ml_kpa`` (the others' P) from the first tick's state, as the loop's do from its
-    first sample."""
+    first sample (``compliance_ml_kpa``: one value per actuator, or one for all)."""
     vol = np.asarray(volume_ml, dtype=float)
     pres = np.asarray(pressure_kpa, dtype=float)
     n = vol.shape[1]
@@ -820,7 +821,8 @@ def _replay(
         p_ext[:, i] -= hat_basis(vol[:, i], knot0, step, row.size) @ row
     width = float(cfg.hysteresis_width_ml)
     others = pres.sum(axis=1, keepdims=True) - pres
-    inputs = vol - compliance_ml_kpa * pres - coupling_ml_kpa * others
+    c = np.broadcast_to(np.asarray(compliance_ml_kpa, dtype=float).ravel(), (n,))
+    inputs = vol - c * pres - coupling_ml_kpa * others
     keep = np.exp(-np.diff(np.asarray(t_s, dtype=float), prepend=t_s[0]) / tau_s)
     memory, relaxed = inputs[0].copy(), inputs[0].copy()
     turn = np.empty_like(inputs)
@@ -866,7 +868,7 @@ def compensated_force(
         volume_ml,
         pressure_kpa,
         flow_ml_s,
-        float(np.asarray(cfg.hysteresis_compliance_ml_kpa, dtype=float).ravel()[0]),
+        np.asarray(cfg.hysteresis_compliance_ml_kpa, dtype=float),
         float(cfg.relaxation_tau_s),
         float(cfg.hysteresis_coupling_ml_kpa),
     )
@@ -880,8 +882,8 @@ PLAY_FRACTIONS = tuple(np.linspace(0.0, 1.2, 13))  # candidates, relative to the
 def fit_play_compliance(
     pushes: ClampedPushes, cfg: Any, fractions: Any = PLAY_FRACTIONS
 ) -> PlayComplianceFit:
-    """c and c_o for the play operator: the measured clamped compliance matrix (least squares
-    of dV on dP within each clamping; its mean diagonal and mean off-diagonal) times each of
+    """c_i and c_o for the play operator: the measured clamped compliance matrix (least squares
+    of dV on dP within each clamping; its diagonal and mean off-diagonal) times each of
     ``fractions``, the one whose replayed estimate (``cfg``'s relaxation observer included) is
     closest (rms over the settled samples) to the reference. With the tip held, the pumped
     volume only swells the chamber and the line, and the neighbours' pressures squeeze it
@@ -903,11 +905,12 @@ def fit_play_compliance(
     if not np.any(dp):
         raise _config_error("pressure_kpa", "the clamped pushes did not change the pressure")
     clamped, coupling = clamped_compliance(dv, dp)
+    clamped = np.maximum(clamped, 0.0)  # a negative diagonal is noise: the chamber never shrinks
     fractions = np.asarray(fractions, dtype=float)
     rms = []
     for f in fractions:
         trial = cfg.copy()
-        trial.hysteresis_compliance_ml_kpa = [float(f * max(clamped, 0.0))]
+        trial.hysteresis_compliance_ml_kpa = (f * clamped).tolist()
         trial.hysteresis_coupling_ml_kpa = float(f * coupling)
         estimate = compensated_force(
             trial, pushes.t_s, pushes.volume_ml, pushes.pressure_kpa, pushes.flow_ml_s
@@ -916,26 +919,29 @@ def fit_play_compliance(
     rms = np.array(rms)
     best = float(fractions[int(np.argmin(rms))])
     return PlayComplianceFit(
-        compliance_ml_kpa=best * max(clamped, 0.0),
+        compliance_ml_kpa=best * clamped,
         coupling_ml_kpa=best * coupling,
         clamped_ml_kpa=clamped,
         clamped_coupling_ml_kpa=coupling,
-        candidates_ml_kpa=fractions * max(clamped, 0.0),
+        fraction=best,
+        candidates=fractions,
         rms_n=rms,
     )
 
 
-def clamped_compliance(dv: np.ndarray, dp: np.ndarray) -> tuple[float, float]:
-    """(mean diagonal, mean off-diagonal) of the compliance matrix C with dV = C dP (ml/kPa),
-    by least squares over the samples (rows) of volume and pressure changes with the tip held.
-    One actuator, or pushes that never move one actuator without the others (the design is
-    then singular): the pooled scalar dV . dP / dP . dP and no coupling."""
+def clamped_compliance(dv: np.ndarray, dp: np.ndarray) -> tuple[np.ndarray, float]:
+    """(the diagonal, n values, and the mean off-diagonal) of the compliance matrix C with
+    dV = C dP (ml/kPa), by least squares over the samples (rows) of volume and pressure
+    changes with the tip held. Each actuator keeps its own diagonal: its chamber, its line
+    and its air are its own. One actuator, or pushes that never move one actuator without the
+    others (the design is then singular): the pooled scalar dV . dP / dP . dP for every
+    actuator and no coupling."""
     n = dv.shape[1]
     if n > 1 and np.linalg.matrix_rank(dp) == n and np.linalg.cond(dp) < 1e3:
         c_t = np.linalg.lstsq(dp, dv, rcond=None)[0]  # dv = dp @ C^T
         off = ~np.eye(n, dtype=bool)
-        return float(np.mean(np.diag(c_t))), float(np.mean(c_t[off]))
-    return float(np.sum(dv * dp) / np.sum(dp * dp)), 0.0
+        return np.diag(c_t).copy(), float(np.mean(c_t[off]))
+    return np.full(n, float(np.sum(dv * dp) / np.sum(dp * dp))), 0.0
 
 
 def fit_relaxation(
@@ -949,7 +955,7 @@ def fit_relaxation(
     )
     if quiet.sum() < 10:
         raise _config_error("flow_ml_s", "the holds have fewer than 10 quiet samples")
-    c = float(np.asarray(cfg.hysteresis_compliance_ml_kpa, dtype=float).ravel()[0])
+    c = np.asarray(cfg.hysteresis_compliance_ml_kpa, dtype=float)
     c_o = float(cfg.hysteresis_coupling_ml_kpa)
     error_off = None
     fits = []

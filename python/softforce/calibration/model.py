@@ -43,7 +43,7 @@ class Calibration:
     a_scale: Any = None  # n x knots
     ha_table: Any = None  # m n x knots (N/kPa), or 0 rows: not used
     hysteresis_kpa: Any = None  # n (kPa): half the gap between inflating and deflating
-    hysteresis_compliance_ml_kpa: float = 0.0  # c: the play operator follows V - c P ...
+    hysteresis_compliance_ml_kpa: Any = 0.0  # n (or one) c_i: the play follows V_i - c_i P_i ...
     hysteresis_coupling_ml_kpa: float = 0.0  # ... - c_o (the others' P): c's off-diagonal
     relaxation_kpa_per_ml: float = 0.0  # the relaxation observer (0: off) ...
     relaxation_tau_s: float = 20.0  # ... and its time constant
@@ -65,7 +65,11 @@ class Calibration:
         self.deadband_ml_s = float(self.deadband_ml_s)
         self.comp_knot0_ml = float(self.comp_knot0_ml)
         self.comp_knot_step_ml = float(self.comp_knot_step_ml)
-        self.hysteresis_compliance_ml_kpa = float(self.hysteresis_compliance_ml_kpa)
+        # one value (a file from before per-actuator compliances) holds for every actuator
+        c = np.atleast_1d(np.asarray(self.hysteresis_compliance_ml_kpa, dtype=float))
+        self.hysteresis_compliance_ml_kpa = _vector(
+            np.full(n, c[0]) if c.size == 1 else c, "hysteresis_compliance_ml_kpa", n
+        )
         self.hysteresis_coupling_ml_kpa = float(self.hysteresis_coupling_ml_kpa)
         self.relaxation_kpa_per_ml = float(self.relaxation_kpa_per_ml)
         self.relaxation_tau_s = float(self.relaxation_tau_s)
@@ -122,7 +126,7 @@ class Calibration:
         out.pv_residual_kpa, out.a_scale = self.pv_residual_kpa.tolist(), self.a_scale.tolist()
         out.ha_table = self.ha_table.tolist()
         out.hysteresis_kpa = self.hysteresis_kpa.tolist()
-        out.hysteresis_compliance_ml_kpa = [self.hysteresis_compliance_ml_kpa]
+        out.hysteresis_compliance_ml_kpa = self.hysteresis_compliance_ml_kpa.tolist()
         out.hysteresis_coupling_ml_kpa = self.hysteresis_coupling_ml_kpa
         out.relaxation_kpa_per_ml = [self.relaxation_kpa_per_ml]
         out.relaxation_tau_s = self.relaxation_tau_s
@@ -155,7 +159,7 @@ class Calibration:
                 "a_scale": self.a_scale.tolist(),
                 "ha_table": self.ha_table.tolist(),
                 "hysteresis_kpa": self.hysteresis_kpa.tolist(),
-                "hysteresis_compliance_ml_kpa": self.hysteresis_compliance_ml_kpa,
+                "hysteresis_compliance_ml_kpa": self.hysteresis_compliance_ml_kpa.tolist(),
                 "hysteresis_coupling_ml_kpa": self.hysteresis_coupling_ml_kpa,
                 "relaxation_kpa_per_ml": self.relaxation_kpa_per_ml,
                 "relaxation_tau_s": self.relaxation_tau_s,

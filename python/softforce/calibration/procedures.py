@@ -268,7 +268,7 @@ def load_steps(
 def clamped_pushes(
     ctl: Controller,
     levels_ml: Sequence[float] = (2.0, 3.0, 4.0),
-    pushes_ml: Sequence[float] = (0.04, 0.08, 0.04, 0.0),
+    pushes_ml: Sequence[float] = (0.04, 0.08, 0.16, 0.08, 0.0),
     *,
     approach_ml: float = 0.1,
     settle_s: float = 20.0,
@@ -567,6 +567,11 @@ def calibrate(
     return result
 
 
+def _sci(values: Any) -> str:
+    """Values in ml/kPa for a progress line: [8.3e-04, 7.6e-04, ...]."""
+    return "[" + ", ".join(f"{v:.1e}" for v in np.atleast_1d(values)) + "]"
+
+
 def _play_compliance(
     ctl: Controller,
     result: Calibration,
@@ -591,7 +596,8 @@ def _play_compliance(
     play = fit_play_compliance(pushes, result.apply(ctl.config))
     result.hysteresis_compliance_ml_kpa = play.compliance_ml_kpa
     result.hysteresis_coupling_ml_kpa = play.coupling_ml_kpa
-    result.metadata["play_clamped_compliance_ml_kpa"] = play.clamped_ml_kpa
+    result.metadata["play_clamped_compliance_ml_kpa"] = play.clamped_ml_kpa.tolist()
+    result.metadata["play_fraction"] = play.fraction
     result.metadata["play_clamped_coupling_ml_kpa"] = play.clamped_coupling_ml_kpa
     result.metadata["play_rms_n"] = [float(np.min(play.rms_n)), float(play.rms_n[0])]
     result.metadata["relaxation_se_kpa_per_ml"] = relaxation.se_kpa_per_ml
@@ -600,9 +606,10 @@ def _play_compliance(
     result.fits["relaxation"] = relaxation
     _say(
         progress,
-        f"  clamped compliance {play.clamped_ml_kpa:.2e} ml/kPa (between actuators "
-        f"{play.clamped_coupling_ml_kpa:.1e}); the play operator follows "
-        f"V - {play.compliance_ml_kpa:.2e} P - {play.coupling_ml_kpa:.1e} (the others' P) "
+        f"  clamped compliance {_sci(play.clamped_ml_kpa)} ml/kPa (between actuators "
+        f"{play.clamped_coupling_ml_kpa:.1e}); the play operator follows V_i - c_i P_i - "
+        f"c_o (the others' P) with {play.fraction:.1f} of them, c {_sci(play.compliance_ml_kpa)}, "
+        f"c_o {play.coupling_ml_kpa:.1e} "
         f"(force rms {np.min(play.rms_n):.3f} N against {play.rms_n[0]:.3f} following V)",
     )
     _say(

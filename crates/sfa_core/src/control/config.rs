@@ -491,7 +491,7 @@ impl ControllerConfig {
                 "hysteresis_compliance_ml_kpa",
                 Vector(NOrOne),
                 "ml/kPa",
-                "clamped compliance c: the play operator follows V - c P",
+                "clamped compliance c_i (one per actuator, or one for all): the play operator follows V_i - c_i P_i",
                 "compensated; 0: V",
             ),
             field(
