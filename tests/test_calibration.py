@@ -112,6 +112,24 @@ def test_toml_round_trip_is_exact(drawn, tmp_path):
     assert back.apply(cfg) == c.apply(cfg)
 
 
+def test_a_file_with_one_play_compliance_gives_it_to_every_actuator(drawn, tmp_path):
+    """Files written before each actuator had its own c_i hold one value; it loads for all.
+    A list of the wrong length is refused naming the field."""
+    c = drawn[2]
+    text = c.to_toml(tmp_path / "c.toml").read_text()
+    line = next(x for x in text.splitlines() if x.startswith("hysteresis_compliance_ml_kpa"))
+    old = tmp_path / "old.toml"
+    old.write_text(text.replace(line, "hysteresis_compliance_ml_kpa = 0.0008"))
+    back = cal.Calibration.from_toml(old)
+    assert back.hysteresis_compliance_ml_kpa.tolist() == [0.0008] * 3
+    assert back.apply(sf.ControllerConfig.see_paper()).hysteresis_compliance_ml_kpa == [0.0008] * 3
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace(line, "hysteresis_compliance_ml_kpa = [0.0008, 0.0009]"))
+    with pytest.raises(sf.ConfigError) as e:
+        cal.Calibration.from_toml(bad)
+    assert e.value.field == "hysteresis_compliance_ml_kpa", e.value
+
+
 def test_apply_sets_the_fitted_fields_and_nothing_else(drawn):
     c = drawn[2]
     paper = sf.ControllerConfig.see_paper()
