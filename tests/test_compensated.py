@@ -56,6 +56,14 @@ def step_error(cfg: sf.ControllerConfig, kind: str, axis: str = "z") -> float:
     return float(np.mean([e for c in cells for e in c.errors_n]))
 
 
+def see_axis_errors(cfg: sf.ControllerConfig) -> np.ndarray:
+    """Tables III-V's mean error per axis (x, y, z) on the default SEE with ``cfg``: what
+    ``step_error`` gives for each axis, from one run of the tables."""
+    with sf.Controller(cfg, sf.SimPlant("see", 1)) as ctl:
+        cells = step_cells([flatten_steps(see_tables(ctl))])
+    return np.array([np.mean([e for c in cells if c.axis == a for e in c.errors_n]) for a in "xyz"])
+
+
 def test_the_estimator_is_a_named_choice():
     cfg = sf.ControllerConfig.see_paper()
     assert cfg.estimator == "paper"
@@ -206,8 +214,8 @@ def test_the_play_operator_following_the_extension_shrinks_the_see_errors():
     following_v.hysteresis_compliance_ml_kpa = [0.0]
     following_v.hysteresis_coupling_ml_kpa = 0.0
     comp, comp_v = with_only(cfg, "tables"), with_only(following_v, "tables")
-    with_c = np.array([step_error(comp, "see", axis) for axis in "xyz"])
-    with_v = np.array([step_error(comp_v, "see", axis) for axis in "xyz"])
+    with_c = see_axis_errors(comp)
+    with_v = see_axis_errors(comp_v)
     assert with_c.sum() <= 0.92 * with_v.sum(), (with_c, with_v)
     assert np.all(with_c <= 1.05 * with_v), (with_c, with_v)
 
@@ -223,8 +231,8 @@ def test_the_play_takes_the_neighbours_pressures_as_the_one_actuator_pushes_meas
     own_only = cfg.copy()
     own_only.hysteresis_coupling_ml_kpa = 0.0
     comp, comp_own = with_only(cfg, "tables"), with_only(own_only, "tables")
-    with_c = np.array([step_error(comp, "see", axis) for axis in "xyz"])
-    own = np.array([step_error(comp_own, "see", axis) for axis in "xyz"])
+    with_c = see_axis_errors(comp)
+    own = see_axis_errors(comp_own)
     assert with_c.sum() <= 0.85 * own.sum(), (with_c, own)
     assert np.all(with_c <= 1.02 * own), (with_c, own)
 
@@ -242,8 +250,8 @@ def test_each_actuator_follows_its_own_clamped_compliance():
     pooled = cfg.copy()
     pooled.hysteresis_compliance_ml_kpa = [float(c.mean())] * 3
     own, mean = with_only(cfg, "tables"), with_only(pooled, "tables")
-    with_own = np.array([step_error(own, "see", axis) for axis in "xyz"])
-    with_mean = np.array([step_error(mean, "see", axis) for axis in "xyz"])
+    with_own = see_axis_errors(own)
+    with_mean = see_axis_errors(mean)
     assert with_own[1] <= 0.95 * with_mean[1], (with_own, with_mean)
     assert with_own.sum() <= with_mean.sum(), (with_own, with_mean)
 
