@@ -11,10 +11,13 @@
 //! Invariants:
 //! - a device request waits for the device's answer: a SAMPLE acknowledging its seq or a later
 //!   one (the device answers in order, so an ERROR for it would have come first), or an ERROR
-//!   for its seq; at most one is in flight, and a port failure answers it with an error;
+//!   for its seq; at most one is in flight, and a port failure answers it with an error; the
+//!   acknowledging sample is published before the request returns, so the newest sample then
+//!   shows the device after it acted;
 //! - `drive` ends every run with the pumps commanded to zero flow and a STOP, whatever ended it
 //!   (done, timeout, a device fault flag, a latched link fault, samples too old, the caller's
-//!   `keep_going` saying stop), and keeps every sample it recorded up to then.
+//!   `keep_going` saying stop), and keeps every sample it recorded up to then; it records only
+//!   samples newer than the one waiting when it began.
 
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
