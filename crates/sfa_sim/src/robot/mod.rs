@@ -81,7 +81,13 @@
 //!   solves the n x n SPD system `(C + C_air + A U^T S^-1 U A) P = V_pump - V_air terms - A U^T S^-1 (U b + b_env)`
 //!   by Cholesky. Implicit in every linear term (including the hysteresis element's tangent while
 //!   it is elastic and the linearised air), explicit in the relaxation state, the yield of the
-//!   hysteresis element and `A(V)` (evaluated at the previous substep's chamber volume).
+//!   hysteresis element and `A(V)` (evaluated at the previous substep's chamber volume). The
+//!   pulley's friction is a return mapping within the substep: solved sticking; if that takes
+//!   more than the limit, solved again sliding at the limit. (Deciding stick or slide from the
+//!   previous substep, as the hysteresis element does, let the plate, which only the liquid
+//!   holds along the cable, overshoot the cable's narrow stick range and the friction flip
+//!   sign every substep; on some drawn SEEs the pressures a tick samples then showed up to
+//!   0.45 N the weight never had. The hysteresis element's stick range, ~2 mm, is wide enough.)
 //! * **True contact force** (the F/T sensor, `Sample::force_true_n`): the force the tip exerts
 //!   on the environment, `-f_env(p)`; positive z pushes against a clamp or bears a compressive
 //!   load. SFA reports `[f_z]`, SEE `[f_x, f_y, f_z]`. Exact: it is the reference.

@@ -215,12 +215,14 @@ impl SimPlant {
     /// One physics substep of length h.
     pub(super) fn substep(&mut self, h: f64) -> bool {
         let blocked = self.step_pumps(h);
+        self.cable_sticks();
         let env = self.env_lin();
-        let sol = solve(&self.model, &self.st, false, env, &mut self.scratch, h);
+        let mut sol = solve(&self.model, &self.st, false, env, &mut self.scratch, h);
+        if self.cable_slides(&sol.tip) {
+            sol = solve(&self.model, &self.st, false, env, &mut self.scratch, h);
+        }
         let x_prev = self.st.x;
-        let tip_prev = self.st.tip;
         store(&self.model, &mut self.st, &sol);
-        self.step_cable_friction(&tip_prev);
         for i in 0..self.model.n {
             let a = &self.model.act[i];
             let x = self.st.x[i];
@@ -254,21 +256,40 @@ impl SimPlant {
         }
     }
 
-    /// The pulley friction after a substep: elastic trial (the cable sticks), returned to
-    /// +/- pulley_friction |load| if it exceeds it (the cable slides over the pulley).
-    pub(super) fn step_cable_friction(&mut self, tip_prev: &Vector3<f64>) {
+    /// The pulley friction of a substep, by return mapping: the substep is solved with the
+    /// cable sticking (`cable_friction_tan` = the stick stiffness, anchored at the plate's
+    /// position before it); if the force that takes stays within +/- pulley_friction |load|
+    /// the cable sticks and carries it, else it slides at the limit, pulled the way the trial
+    /// pushed, and the substep must be solved again (true) with that force and no stiffness.
+    /// Each substep starts sticking again. Why not decide from the previous substep: along the
+    /// cable the plate is held only by the liquid (~0.1 N/mm, against the cable's 1 N/mm), so
+    /// released at the limit it overshoots the stick range and the friction flips sign every
+    /// substep, a chatter a real pulley at rest does not have (it biased the pressures a
+    /// 4-substep tick samples by up to 0.5 N's worth).
+    fn cable_slides(&mut self, tip_solved: &Vector3<f64>) -> bool {
         let Env::Load(load) = self.env else {
-            return;
+            return false;
         };
+        if self.st.cable_dir == Vector3::zeros() {
+            return false;
+        }
         let limit = self.model.pulley_friction * load.norm();
         let d = self.st.cable_dir;
-        let trial = self.st.cable_friction_n - CABLE_STICK_N_MM * d.dot(&(self.st.tip - tip_prev));
+        let trial =
+            self.st.cable_friction_n - CABLE_STICK_N_MM * d.dot(&(tip_solved - self.st.tip));
         if trial.abs() < limit {
             self.st.cable_friction_n = trial;
+            return false;
+        }
+        self.st.cable_friction_n = limit.copysign(trial);
+        self.st.cable_friction_tan = 0.0;
+        true
+    }
+
+    /// Before a substep: a load cable starts it sticking (see `cable_slides`).
+    fn cable_sticks(&mut self) {
+        if self.st.cable_dir != Vector3::zeros() {
             self.st.cable_friction_tan = CABLE_STICK_N_MM;
-        } else {
-            self.st.cable_friction_n = limit.copysign(trial);
-            self.st.cable_friction_tan = 0.0;
         }
     }
 

@@ -618,6 +618,42 @@ fn pulley_friction_takes_its_fraction_of_the_load() {
     );
 }
 
+/// A hung weight at rest on a drawn SEE whose plate the liquid holds softly along the cable
+/// (seed 113, variation 0.25): the friction the actuators miss stays within its limit. Before
+/// the friction was solved by return mapping it chattered between +/- the limit every substep,
+/// and the pressures a tick samples showed 0.45 N the weight never had.
+#[test]
+fn a_pulley_at_rest_takes_no_more_than_its_friction() {
+    let load = [0.0, 1.5, 3.0];
+    let pressures = |friction: f64| {
+        let mut params = ideal_body(quiet(SimParams::see().drawn(113, 0.25).unwrap()));
+        params.set("pulley_friction_fraction", &[friction]).unwrap();
+        let mut p = plant(params);
+        hold(&mut p, &[2.0, 1.9, 1.8], 5.0);
+        p.sim_command(&SimCommand::Load { force_n: load });
+        let s = run(&mut p, &[0.0; 3], 2.0);
+        (s.pressure_kpa, p.linearised_at(&[2.0, 1.9, 1.8]).unwrap())
+    };
+    let friction = SimParams::see()
+        .drawn(113, 0.25)
+        .unwrap()
+        .get("pulley_friction_fraction")
+        .unwrap()[0];
+    let ((with, lin), (without, _)) = (pressures(friction), pressures(0.0));
+    let mut missed = [0.0; 3];
+    for i in 0..3 {
+        for (r, m) in missed.iter_mut().enumerate() {
+            *m += lin.h[(r, i)] * lin.a_per_actuator[i] * (without[i] - with[i]);
+        }
+    }
+    let missed_n = missed.iter().map(|m| m * m).sum::<f64>().sqrt();
+    let limit_n = friction * load.iter().map(|f| f * f).sum::<f64>().sqrt();
+    assert!(
+        missed_n <= 1.2 * limit_n,
+        "the actuators miss {missed_n:.3} N of the weight; the pulley holds at most {limit_n:.3} N"
+    );
+}
+
 #[test]
 fn displace_pushes_through_the_fixture() {
     // Without the line's compliance the chamber's liquid cannot change, so neither can its area.
