@@ -36,6 +36,9 @@ from .model import Calibration
 
 Progress = Callable[[str], None] | None
 
+# how far beyond a pose a sweep approaches it from, below and above (ml)
+SWEEP_APPROACH_ML = 0.1
+
 
 @dataclass(frozen=True)
 class VolumeSweep:
@@ -62,7 +65,7 @@ def volume_sweep(
     volume_range_ml: tuple[float, float] = (2.5, 4.0),
     settle_s: float = 30.0,
     average_s: float = 2.0,
-    approach_ml: float = 0.1,
+    approach_ml: float = SWEEP_APPROACH_ML,
     approach_s: float = 1.0,
     seed: int = 0,
     progress: Progress = None,
@@ -76,10 +79,13 @@ def volume_sweep(
     shifts the pressure by the same amount either way, so it cancels instead of leaving a
     +/- 3 kPa scatter, or a bias if the approach direction correlated with the volume. Each
     approach is held ``settle_s`` (stress relaxation takes tens of seconds) and its last
-    ``average_s`` of volume and filtered pressure averaged.
+    ``average_s`` of volume and filtered pressure averaged. The poses keep ``approach_ml``
+    inside the pumps' range (``sweep_range``): a pose at the full syringe could only be
+    approached from below, and its one-sided pressure, hysteresis and all, would read as
+    the free P(V) there.
     """
     n = ctl.config.n
-    lo, hi = _volume_range(ctl, volume_range_ml, "volume_range_ml")
+    lo, hi = sweep_range(ctl, volume_range_ml, approach_ml)
     check_sweep_points(points, n)
     _positive(settle_s, "settle_s")
     _positive(average_s, "average_s")
@@ -108,6 +114,23 @@ def volume_sweep(
         _say(progress, f"  sweep {k + 1:3d}/{points}: V {_fmt(vol[k])} ml  P {_fmt(pres[k])} kPa")
     ctl.hold()
     return VolumeSweep(vol, pres, half_gap)
+
+
+def sweep_range(
+    ctl: Controller, volume_range_ml: tuple[float, float], approach_ml: float = SWEEP_APPROACH_ML
+) -> tuple[float, float]:
+    """The volumes a sweep's poses are drawn from: ``volume_range_ml`` within the pumps' range
+    less ``approach_ml`` at each end, so every pose is approached from both sides."""
+    cfg = ctl.config
+    lo, hi = _volume_range(ctl, volume_range_ml, "volume_range_ml")
+    lo, hi = max(lo, cfg.volume_min_ml + approach_ml), min(hi, cfg.volume_max_ml - approach_ml)
+    if hi <= lo:
+        raise _config_error(
+            "volume_range_ml",
+            f"leaves no pose {approach_ml:g} ml inside the pumps' range "
+            f"[{cfg.volume_min_ml:g}, {cfg.volume_max_ml:g}] ml to approach from both sides",
+        )
+    return lo, hi
 
 
 def flow_runs(
@@ -403,7 +426,7 @@ def calibrate(
     seed: int = 0,
     compensation: bool = True,
     compensation_points: int = 16,
-    compensation_settle_s: float = 15.0,
+    compensation_settle_s: float = 30.0,
     prompt: Callable[[str], Any] | None = None,
     progress: Progress = None,
     environment: Any = None,
@@ -415,9 +438,9 @@ def calibrate(
     3. load steps at ``load_volumes_ml`` with ``loads_n`` -> ``fit_force``: a, H, and the
        volume range where the transmission is linear;
     4. with ``compensation`` (the default), the compensated estimator's tables: a second sweep
-       of ``compensation_points`` poses over 0.5..5 ml (``compensation_settle_s`` each) and
-       load steps at 0.5, 4.5 and 5 ml
-       beside those of stage 3 -> ``fit_compensation``;
+       of ``compensation_points`` poses over 0.5..4.9 ml (``compensation_settle_s`` each; the
+       free P(V) is fitted from it and stage 1's together) and both-sided load steps at
+       stage 3's poses and at 0.5, 4.5 and 5 ml -> ``fit_compensation``;
     5. with ``compensation``, free holds and volume pushes against a clamp at 2, 3 and 4 ml
        (``clamped_pushes``; on hardware the tip fixed to the force sensor), judged by the
        reference sensor -> ``fit_play_compliance`` (what the hysteresis's play operator
@@ -470,6 +493,7 @@ def calibrate(
     if compensation:
         comp = _compensation(
             ctl,
+            sweep,
             stiffness,
             poses,
             force,
@@ -639,6 +663,7 @@ class CalibrationWarning(UserWarning):
 
 def _compensation(
     ctl: Controller,
+    first_sweep: VolumeSweep,
     stiffness: Any,
     stage3_poses: Any,
     force: Any,
@@ -652,12 +677,17 @@ def _compensation(
 ) -> CompensationFit:
     """Stage 4 of ``calibrate``: the sweep over the whole range, and load steps taken from
     both sides (``load_steps(both_sides=True)``) at stage 3's poses and at 0.5, 4.5 and 5 ml;
-    the compensated estimator's tables are fitted from them. Stage 3's own steps, taken the
-    paper's way from one side, stay the paper estimator's."""
+    the compensated estimator's tables are fitted from them, P(V) and the hysteresis from this
+    sweep and stage 1's (``first_sweep``) together. Stage 3's own steps, taken the paper's way
+    from one side, stay the paper estimator's."""
     n = ctl.config.n
     lo = max(COMP_KNOT0_ML, ctl.config.volume_min_ml)
     hi = min(COMP_KNOT0_ML + COMP_KNOT_STEP_ML * (COMP_KNOTS - 1), ctl.config.volume_max_ml)
-    _say(progress, f"calibration: compensation sweep, {points} poses over {lo:g}-{hi:g} ml")
+    shown = sweep_range(ctl, (lo, hi))
+    _say(
+        progress,
+        f"calibration: compensation sweep, {points} poses over {shown[0]:g}-{shown[1]:g} ml",
+    )
     sweep = volume_sweep(
         ctl,
         points=points,
@@ -686,15 +716,19 @@ def _compensation(
         progress=progress,
         environment=environment,
     )
+    # P(V) and the hysteresis from both free sweeps: stage 1's 30 poses, held twice as long,
+    # are where the drawn robots' tables erred most when fitted from this sweep's 16 alone
+    # (a pose 15 s after a move of up to 4.5 ml still carries its relaxation, and the
+    # transducer's zero drifts on a 300 s scale, so ~1.6 poses per knot left a few kPa each)
     comp = fit_compensation(
-        sweep.volume_ml,
-        sweep.pressure_kpa,
+        np.vstack([first_sweep.volume_ml, sweep.volume_ml]),
+        np.vstack([first_sweep.pressure_kpa, sweep.pressure_kpa]),
         stiffness.k_v,
         stiffness.p0,
         both,
         force.h,
         force.a,
-        hysteresis_kpa=sweep.hysteresis_kpa,
+        hysteresis_kpa=np.vstack([first_sweep.hysteresis_kpa, sweep.hysteresis_kpa]),
     )
     _say(
         progress,
