@@ -153,8 +153,8 @@ def test_a_sweep_to_the_full_syringe_still_approaches_every_pose_from_both_sides
     """A pose within 0.1 ml of the pumps' 5 ml could only be approached from below: its
     pressure would carry the hysteresis (and the relaxation of a move up) into the free P(V).
     The sweep keeps its poses inside, so each shows the hysteresis as the gap between its two
-    approaches; the default SFA's is about 3 kPa. (Ten strata over 4-5 ml: the top one was
-    4.9-5 ml, whose gap read 0.)"""
+    approaches; the default SFA's is about 3 kPa. (Ten strata over 4-5 ml: before, the top
+    one was 4.9-5 ml, where the approach from above was clipped to 5 ml.)"""
     with sf.Controller(sf.ControllerConfig.sfa_paper(), sf.SimPlant.sfa(seed=1)) as ctl:
         sweep = cal.volume_sweep(ctl, points=10, volume_range_ml=(4.0, 5.0), settle_s=3.0)
         assert sweep.volume_ml.max() <= 4.9 + 0.01

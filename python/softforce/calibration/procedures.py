@@ -716,10 +716,10 @@ def _compensation(
         progress=progress,
         environment=environment,
     )
-    # P(V) and the hysteresis from both free sweeps: stage 1's 30 poses, held twice as long,
-    # are where the drawn robots' tables erred most when fitted from this sweep's 16 alone
-    # (a pose 15 s after a move of up to 4.5 ml still carries its relaxation, and the
-    # transducer's zero drifts on a 300 s scale, so ~1.6 poses per knot left a few kPa each)
+    # P(V) and the hysteresis from both free sweeps, both held 30 s a pose: this sweep's 16
+    # poses alone are ~1.6 a knot, and each still carries a little relaxation from the move
+    # before it and the transducer's zero of its moment (it drifts on a 300 s scale); stage
+    # 1's 30 poses over 2.5-4 ml average both down where the experiments mostly run
     comp = fit_compensation(
         np.vstack([first_sweep.volume_ml, sweep.volume_ml]),
         np.vstack([first_sweep.pressure_kpa, sweep.pressure_kpa]),
