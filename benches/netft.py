@@ -32,7 +32,7 @@ def main() -> int:
     address = emu.serve_netft(rate_hz=args.rate_hz)
     emu.sim.set_load(2.0)
     sensor = sf.NetFT(address)
-    plant = sf.SerialPlant(path, channels=1, link_timeout_periods=100, force_sensor=sensor)
+    plant = sf.SerialPlant(path, channels=1, link_timeout_periods=62, force_sensor=sensor)
     wrong = 0
     ticks = valid = 0
     start = time.perf_counter()

@@ -39,9 +39,10 @@ def emulator(**bringup) -> tuple[sf.Emulator, sf.SerialPlant]:
     emu = sf.Emulator(plant, bringup={"counter_start_ml": 0.0, **bringup})
     path = emu.start_pty()
     # a link that tolerates this loaded 2-core machine (a process was seen descheduled for
-    # over 200 ms): 1 s without a sample before it is judged lost, and a device watchdog of 1 s
+    # over 200 ms) as far as the bounds allow: 248 ms without a sample before it is judged lost
+    # (the longest link timeout), and the longest device watchdog, 1 s
     plant = sf.SerialPlant(
-        path, channels=1, lock_memory=False, link_timeout_periods=250, watchdog_ms=1000
+        path, channels=1, lock_memory=False, link_timeout_periods=62, watchdog_ms=1000
     )
     return emu, plant
 
@@ -277,7 +278,8 @@ def test_a_refill_without_a_valve_is_the_documented_manual_step_and_moves_nothin
 
 
 #: The CLI's device watchdog in these tests: 1 s, for the loaded machine (as above).
-TOLERANT = ("--watchdog-ms", "1000")
+# the longest watchdog and link timeout the bounds allow: a loaded 2-core machine
+TOLERANT = ("--watchdog-ms", "1000", "--link-timeout-periods", "62")
 
 
 def run(*args: str, timeout: float = 120.0, stdin: str = "") -> subprocess.CompletedProcess:
@@ -405,14 +407,15 @@ def test_a_wrong_input_is_one_line_with_status_2_and_moves_nothing(argv, option,
     [(signal.SIGINT, 130, "interrupted (Ctrl-C)"), (signal.SIGTERM, 143, "terminated (SIGTERM)")],
 )
 def test_a_signal_stops_the_pumps_and_keeps_the_finished_steps_reports(signum, status, why):
-    """Ctrl-C or SIGTERM mid-way through priming: the host stops the pumps itself (within 3 s
-    of its exit, where the device watchdog, set to 10 s here, would take 10), says why, and
-    keeps the reports of the steps it finished."""
+    """Ctrl-C or SIGTERM mid-way through priming: the host stops the pumps itself (they are at
+    zero within 0.5 s of the signal, where the device watchdog, set to its longest, 1 s, would
+    take a second after the host's last frame), says why, and keeps the reports of the steps
+    it finished."""
     emu, _plant = emulator(home_switch=True, reservoir_valve=True, air_ml=0.3)
     del _plant
     try:
         proc = subprocess.Popen(
-            [SOFTFORCE, "bringup", emu.path, "all", "--channels", "1", "--watchdog-ms", "10000"],
+            [SOFTFORCE, "bringup", emu.path, "all", "--channels", "1", *TOLERANT],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -427,15 +430,15 @@ def test_a_signal_stops_the_pumps_and_keeps_the_finished_steps_reports(signum, s
                 break
         assert any(line.startswith("  prime cycle 1") for line in lines), lines
         proc.send_signal(signum)  # in the middle of priming cycle 2
+        stopped_after = wait_for(lambda: not np.any(emu.pump_flow_ml_s()), 3.0)
         out, err = proc.communicate(timeout=30)
-        exited = time.monotonic()
         text = "".join(lines) + out
         assert proc.returncode == status, (text, err)
         assert "home: done" in text and "tare: done" in text, text
         assert f"prime: ABORTED: {why}" in text, text
         assert f"{why}; the pumps were stopped" in err, err
-        assert wait_for(lambda: not np.any(emu.pump_flow_ml_s()), 3.0) is not None
-        assert time.monotonic() - exited < 10.0 and emu.stats()["watchdog_trips"] == 0
+        assert stopped_after is not None and stopped_after < 0.5, stopped_after
+
     finally:
         emu.stop()
 

@@ -73,7 +73,7 @@ def test_a_stalled_pump_is_a_device_fault_for_the_host(sfa_emulator):
     """stall() makes the device report STALL, a fault flag: the host latches device_fault and
     commands zero flow; the stalled pump itself stands still."""
     emu, path = sfa_emulator
-    plant = sf.SerialPlant(path, channels=1, link_timeout_periods=100)
+    plant = sf.SerialPlant(path, channels=1, link_timeout_periods=62)
     with sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime") as ctl:
         ctl.set_volume([3.0])
         # the pump is moving (well within 2 s of the command)

@@ -24,7 +24,7 @@ import softforce as sf
 from softforce import calibration as cal
 from softforce.experiments import protocols
 
-LINK_PATIENT = 100  # periods before link_lost: these tests are not about the pump link
+LINK_PATIENT = 62  # periods (248 ms, the longest link timeout): not about the pump link
 LEVER_M = np.array([0.01, 0.0, 0.02])  # the emulator's default load point (torque = r x F)
 
 

@@ -16,7 +16,8 @@ from waiting import wait_for
 
 import softforce as sf
 
-LINK_PATIENT = 100  # periods (0.4 s at 250 Hz) before link_lost, for tests not about the link
+# periods before link_lost (248 ms at 250 Hz, the longest link timeout), for tests not about it
+LINK_PATIENT = 62
 
 
 def sfa_controller(path, link_timeout_periods=LINK_PATIENT):

@@ -26,7 +26,7 @@ out = []
 for _ in range(starts):
     emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
     plant = sf.SerialPlant(emu.start_pty(), channels=1, watchdog_ms=watchdog_ms,
-                           link_timeout_periods=100, lock_memory=lock_memory)
+                           link_timeout_periods=62, lock_memory=lock_memory)
     with sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime") as ctl:
         ctl.set_volume([3.0])
         ctl.run_for(0.2)

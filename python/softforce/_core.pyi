@@ -26,6 +26,14 @@ FLAGS: list[tuple[str, int, str]]
 # (name, "float" | "int", size "1" | "n" | "m" | "3", unit) of every telemetry field, in
 # record order.
 TELEMETRY_FIELDS: list[tuple[str, str, str, str]]
+# (name, "person" | "procedure", is a limit fault) of every fault: who may clear it.
+FAULT_AUTHORITY: list[tuple[str, str, bool]]
+
+def may_step_past(name: str, *, simulated: bool, allow_faults: bool) -> bool: ...
+
+# The serial link's bounds: the longest device watchdog (ms) and link timeout (ms).
+WATCHDOG_MAX_MS: int
+LINK_TIMEOUT_MAX_MS: float
 # (name, "scalar" | "int" | "vector" | "matrix", shape e.g. "n" or "m x n", unit, description)
 # of every ControllerConfig field, in order.
 CONFIG_FIELDS: list[tuple[str, str, str, str, str]]
@@ -103,7 +111,13 @@ class SerialPlant:
         until: str,
         timeout_s: float,
         volume_ml: list[float] | None = None,
+        pressure_min_kpa: float | None = None,
+        pressure_max_kpa: float | None = None,
     ) -> dict[str, Any]: ...
+    def estop(self) -> None: ...
+    def clear_estop(self) -> None: ...
+    @property
+    def estopped(self) -> bool: ...
     def attach_force_sensor(self, sensor: NetFT) -> None: ...
     @property
     def force_sensor(self) -> NetFT | None: ...

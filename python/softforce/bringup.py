@@ -73,7 +73,9 @@ class BringupInterrupted(KeyboardInterrupt):
 
 def _why(cause: BaseException | None) -> str:
     """What interrupted a procedure, as its report says it."""
-    return "terminated (SIGTERM)" if isinstance(cause, Terminated) else "interrupted (Ctrl-C)"
+    if isinstance(cause, Terminated):
+        return f"terminated ({cause.signame})"
+    return "interrupted (Ctrl-C)"
 
 
 def _interrupted(report: Any, cause: BaseException) -> BringupInterrupted:

@@ -153,7 +153,12 @@ class Controller:
         """Leave a latched fault; the loop resumes in idle. On a serial plant, after
         ``link_lost``, ``device_watchdog`` or ``device_reset`` it first reconnects (HELLO,
         limits, watchdog re-armed; blocks up to about 2 s) and raises ``SerialError`` naming the
-        port if the device does not answer, leaving the fault latched."""
+        port if the device does not answer, leaving the fault latched. An ``estop()`` from any
+        thread while it runs is never erased: the e-stop stays latched and this raises
+        ``ControllerError`` saying so.
+
+        A person's call: no procedure of this library calls it for a fault raised for
+        someone's safety, or for any fault on real pumps (``softforce.faults``)."""
         self._running().clear_fault()
 
     def set_gains(self, g_p: Any = None, g_i: Any = None, g_d: Any = None) -> None:
@@ -187,6 +192,11 @@ class Controller:
             trajectory.forces_n.reshape(-1).tolist(),
             trajectory.hold.tolist(),
         )
+
+    @property
+    def simulated(self) -> bool:
+        """True on a simulated robot (``SimPlant``), False on real pumps (``SerialPlant``)."""
+        return bool(self._running().simulated)
 
     @property
     def playing(self) -> bool:

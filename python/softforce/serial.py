@@ -134,19 +134,50 @@ class SerialPlant:
         the device acknowledged it. ``ConfigError`` naming ``valve`` without the capability."""
         self._core.set_valve(open_mask)
 
+    def estop(self) -> None:
+        """E-stop from any thread or a signal handler; never blocks. STOP goes on the wire at
+        once and no flow is forwarded until ``clear_estop()``: a bring-up drive running in any
+        thread ends within a device period, and no new one starts. Works while a
+        ``Controller`` has the plant too (use ``Controller.estop()`` there, which also latches
+        the loop's fault)."""
+        self._core.estop()
+
+    def clear_estop(self) -> None:
+        """A person's release of ``estop()``: drives may move the pumps again. Raises
+        ``ControllerError`` (the e-stop staying on) if ``estop()`` was called again meanwhile."""
+        self._core.clear_estop()
+
+    @property
+    def estopped(self) -> bool:
+        """True while an ``estop()`` is on."""
+        return bool(self._core.estopped)
+
     def _drive(
         self,
         flow_ml_s: Sequence[float],
         until: str,
         timeout_s: float,
         volume_ml: Sequence[float] | None = None,
+        *,
+        pressure_min_kpa: float | None = None,
+        pressure_max_kpa: float | None = None,
     ) -> dict[str, Any]:
         # The bring-up driver (sfa_core serial/bringup.rs): the pumps from this thread until
-        # `until`, a fault or the timeout ("end" says which), then zero flow and STOP. A signal
-        # whose handler raised (Ctrl-C, the CLI's SIGTERM) stops the pumps the same way and
-        # raises that exception here instead of returning.
+        # `until`, a fault (a device flag, the link, the raw pressure beyond the limits: None
+        # for the loop's defaults), an e-stop or the timeout ("end" says which), then zero flow
+        # and STOP. A signal whose handler raised (Ctrl-C, the CLI's SIGTERM) stops the pumps
+        # the same way and raises that exception here instead of returning.
         vol = None if volume_ml is None else [float(v) for v in volume_ml]
-        return dict(self._core.drive([float(q) for q in flow_ml_s], until, float(timeout_s), vol))
+        return dict(
+            self._core.drive(
+                [float(q) for q in flow_ml_s],
+                until,
+                float(timeout_s),
+                vol,
+                pressure_min_kpa,
+                pressure_max_kpa,
+            )
+        )
 
     def __repr__(self) -> str:
         return f"SerialPlant({self.port!r}, channels={self.channels}, clocking={self.clocking!r})"

@@ -44,6 +44,7 @@ from .experiments.paper import (
     paper_mean,
 )
 from .experiments.protocols import (
+    FaultStop,
     cells_mean,
     check_count,
     check_step_timing,
@@ -164,6 +165,7 @@ def run_one(
     estimator: str = "paper",
     hold_s: float | None = None,
     points: int | None = None,
+    allow_faults: bool = False,
 ) -> dict[str, Any]:
     """Run ``experiment`` (a name of ``EXPERIMENTS``) on the simulated robot
     ``SimPlant(kind, seed=seed, variation=variation)`` of the paper's kind for it, with the
@@ -181,7 +183,10 @@ def run_one(
     or None.
 
     A fault does not raise: it is recorded, its step left out (or, in repeatability, static and
-    quasi-static, whose later measurements it voids, the headlines left None). In the main
+    quasi-static, whose later measurements it voids, the headlines left None). A step table
+    steps past a fault only where ``softforce.faults.may_step_past`` allows (the limit faults
+    only with ``allow_faults``); any other fault ends this robot's table at that step, the
+    headlines then from the steps before it. In the main
     thread (a process-pool worker) SIGINT and SIGTERM e-stop the robot and raise
     ``KeyboardInterrupt``; no record is returned for an interrupted robot.
     """
@@ -211,7 +216,7 @@ def run_one(
     cfg.estimator = estimator  # checked with the rest when the controller starts
     if not record["faults"]:
         with _robot(record, cfg, kind, seed, variation) as ctl:
-            _measure(record, experiment, ctl, seed, hold_s, points)
+            _measure(record, experiment, ctl, seed, hold_s, points, allow_faults)
     record["headlines"][FAULTS.key] = len(record["faults"])
     record["wall_s"] = time.perf_counter() - start
     record["version"] = __version__
@@ -293,12 +298,17 @@ def _measure(
     seed: int,
     hold_s: float | None,
     points: int | None,
+    allow_faults: bool = False,
 ) -> None:
     """Run the experiment and fill in ``record``'s headlines and faults."""
     out = record["headlines"]
     if experiment in STEP_EXPERIMENTS:
         table = sfa_table if experiment == "sfa-steps" else see_tables
-        cells = step_cells([flatten_steps(table(ctl, **_given(hold_s=hold_s)))])
+        try:
+            steps = table(ctl, allow_faults=allow_faults, **_given(hold_s=hold_s))
+        except FaultStop as stop:  # the faulted step is in the partial table, and counted
+            steps = stop.partial
+        cells = step_cells([flatten_steps(steps)])
         record["faults"] += [
             f"{c.inflation_pct:g} % {c.axis} {c.demand_n:g} N: {fault}"
             for c in cells

@@ -50,6 +50,11 @@ pub enum CoreError {
     Record { path: String, reason: String },
     #[error("timed out after {timeout_ms} ms waiting for {what}")]
     Timeout { what: String, timeout_ms: u64 },
+    #[error(
+        "estop() was called while clear_fault() ran: the e-stop stays latched and the pumps \
+         stay stopped; call clear_fault() again once whoever pressed it is done"
+    )]
+    EstopDuringClear,
     #[error("force/torque sensor {address}: {reason}")]
     Sensor { address: String, reason: String },
 }

@@ -5,7 +5,7 @@
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use sfa_core::plant::serial::{DriveEnd, SerialPlant as CoreSerialPlant, Until};
+use sfa_core::plant::serial::{DriveEnd, DriveLimits, SerialPlant as CoreSerialPlant, Until};
 use sfa_core::plant::MAX_CHANNELS;
 
 use crate::args::int_arg;
@@ -53,6 +53,7 @@ pub(crate) fn drive<'py>(
     until: &str,
     timeout_s: f64,
     volume_ml: Option<Vec<f64>>,
+    limits: DriveLimits,
 ) -> PyResult<Bound<'py, PyDict>> {
     let until = match (until, volume_ml) {
         ("home", None) => Until::AtHome,
@@ -86,7 +87,7 @@ pub(crate) fn drive<'py>(
     let mut signal = None;
     let record = without_gil(py, me, |p| {
         let mut keep_going = signal_checker(&mut signal);
-        p.drive(&flow_ml_s, until, timeout_s, &mut keep_going)
+        p.drive(&flow_ml_s, until, timeout_s, limits, &mut keep_going)
     })?
     .map_err(|e| to_py(py, e))?;
     // A signal whose handler raised (Ctrl-C's KeyboardInterrupt, the CLI's SIGTERM) ended the
@@ -105,6 +106,7 @@ pub(crate) fn drive<'py>(
         DriveEnd::Done => ("done", String::new()),
         DriveEnd::Timeout => ("timeout", format!("not done within {timeout_s} s")),
         DriveEnd::Fault(why) => ("fault", why),
+        DriveEnd::Estop => ("estop", "e-stopped (estop() on the plant)".to_string()),
         // Only a signal stops a drive this way, and its exception was raised above: kept for
         // a keep_going that returns false without one.
         DriveEnd::Interrupted => ("interrupted", "interrupted".to_string()),

@@ -378,6 +378,28 @@ pub(crate) fn fault_names() -> Vec<(u8, &'static str)> {
     Fault::ALL.iter().map(|f| (*f as u8, f.name())).collect()
 }
 
+/// Every fault's (name, authority, is a limit fault), from the one list in sfa_core.
+pub(crate) fn fault_authority() -> Vec<(&'static str, &'static str, bool)> {
+    Fault::ALL
+        .iter()
+        .map(|f| (f.name(), f.authority().name(), f.is_limit()))
+        .collect()
+}
+
+/// May a procedure clear the fault `name` and go on (`sfa_core::control::may_step_past`)?
+#[pyfunction]
+#[pyo3(signature = (name, *, simulated, allow_faults))]
+pub(crate) fn may_step_past(name: &str, simulated: bool, allow_faults: bool) -> PyResult<bool> {
+    let fault = Fault::from_name(name).ok_or_else(|| {
+        pyo3::exceptions::PyValueError::new_err(format!("no fault is called {name:?}"))
+    })?;
+    Ok(sfa_core::control::may_step_past(
+        fault,
+        simulated,
+        allow_faults,
+    ))
+}
+
 /// Every telemetry flag's (name, bit, meaning), from the one list in sfa_core.
 pub(crate) fn flag_names() -> Vec<(&'static str, u32, &'static str)> {
     flags::ALL

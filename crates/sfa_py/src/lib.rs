@@ -61,6 +61,13 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("RealtimeError", py.get_type::<RealtimeError>())?;
     m.add("StoppedError", py.get_type::<StoppedError>())?;
     m.add("FAULTS", fault_names())?;
+    m.add("FAULT_AUTHORITY", control_loop::fault_authority())?;
+    m.add_function(wrap_pyfunction!(control_loop::may_step_past, m)?)?;
+    m.add("WATCHDOG_MAX_MS", sfa_core::plant::serial::WATCHDOG_MAX_MS)?;
+    m.add(
+        "LINK_TIMEOUT_MAX_MS",
+        sfa_core::plant::serial::LINK_TIMEOUT_MAX_MS,
+    )?;
     m.add("FLAGS", flag_names())?;
     m.add("MODES", mode_names())?;
     m.add("TELEMETRY_FIELDS", telemetry_fields())?;

@@ -1,16 +1,16 @@
 //! The plants a Loop drives: the simulated robot (`SimPlant`) and serial pumps (`SerialPlant`).
 
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use sfa_core::control::ControllerConfig;
 use sfa_core::plant::serial::{
-    Clocking, DeviceLimits, HelloReply, MultiSerialPlant, SerialOptions,
+    Clocking, DeviceLimits, DriveLimits, HelloReply, MultiSerialPlant, SerialOptions,
     SerialPlant as CoreSerialPlant, SerialStatsHandle,
 };
-use sfa_core::plant::Plant;
+use sfa_core::plant::{LinkControl, Plant};
 use sfa_sim::robot::{SimParams, SimPlant as CoreSimPlant};
 
 use crate::args::int_arg;
@@ -186,6 +186,9 @@ pub(crate) struct PySerialPlant {
     board_list: Vec<(String, usize)>,
     /// The lab's reference force/torque sensor, if one was attached.
     force_sensor: Mutex<Option<Py<PyNetFT>>>,
+    /// Every board's link, for `estop` from any thread, also while a drive or a Controller
+    /// has the plant.
+    link: Arc<dyn LinkControl>,
 }
 
 /// The link options from the Python keywords (None: the link's own default,
@@ -311,6 +314,7 @@ impl PySerialPlant {
             channels,
             clocking: clocking_name(&[plant.host_clocked()]),
             stats: vec![plant.stats_handle()],
+            link: plant.link().expect("a serial plant has a link"),
             plant: Mutex::new(Some(plant)),
             boards: Mutex::new(None),
             board_list: vec![(port.to_string(), channels)],
@@ -372,6 +376,7 @@ impl PySerialPlant {
             channels: plant.channels(),
             clocking: clocking_name(&host),
             stats: plant.boards().iter().map(|b| b.stats_handle()).collect(),
+            link: plant.link().expect("a serial plant has a link"),
             plant: Mutex::new(None),
             boards: Mutex::new(Some(plant)),
             board_list: list,
@@ -476,8 +481,12 @@ impl PySerialPlant {
     }
 
     /// Bring-up: move the pumps until `until` ("home", "volume" to `volume_ml`, "elapsed"),
-    /// a fault, `timeout_s` or Ctrl-C; returns the samples and how it ended (a dict).
-    #[pyo3(signature = (flow_ml_s, until, timeout_s, volume_ml=None))]
+    /// a fault (the raw pressure beyond `pressure_min_kpa` / `pressure_max_kpa` among them;
+    /// None: the loop's defaults), `timeout_s`, an e-stop or Ctrl-C; returns the samples and
+    /// how it ended (a dict).
+    #[pyo3(signature = (flow_ml_s, until, timeout_s, volume_ml=None, pressure_min_kpa=None,
+                        pressure_max_kpa=None))]
+    #[allow(clippy::too_many_arguments)]
     fn drive<'py>(
         &self,
         py: Python<'py>,
@@ -485,8 +494,39 @@ impl PySerialPlant {
         until: &str,
         timeout_s: f64,
         volume_ml: Option<Vec<f64>>,
+        pressure_min_kpa: Option<f64>,
+        pressure_max_kpa: Option<f64>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        crate::bringup::drive(py, self, flow_ml_s, until, timeout_s, volume_ml)
+        let defaults = ControllerConfig::sfa_paper();
+        let limits = DriveLimits {
+            pressure_min_kpa: pressure_min_kpa.unwrap_or(defaults.pressure_min_kpa),
+            pressure_max_kpa: pressure_max_kpa.unwrap_or(defaults.pressure_max_kpa),
+        };
+        crate::bringup::drive(py, self, flow_ml_s, until, timeout_s, volume_ml, limits)
+    }
+
+    /// E-stop from any thread (never blocks, takes no lock of the plant's): STOP on the wire at
+    /// once and no flow forwarded until `clear_estop`. Ends a running drive (a worker thread's
+    /// too); also works while a Controller has the plant (its loop then sees only STOPs).
+    fn estop(&self) {
+        self.link.estop();
+    }
+
+    /// A person's release of `estop`: drives may move the pumps again.
+    fn clear_estop(&self) -> PyResult<()> {
+        if self.link.release_estop(self.link.estop_generation()) {
+            Ok(())
+        } else {
+            Err(ControllerError::new_err(
+                "estop() was called again while the e-stop was being released: it stays on",
+            ))
+        }
+    }
+
+    /// True while an `estop` is on.
+    #[getter]
+    fn estopped(&self) -> bool {
+        self.link.estopped()
     }
 }
 

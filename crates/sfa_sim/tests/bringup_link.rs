@@ -2,10 +2,10 @@
 //! (`sfa_core::plant::serial`, `bringup.rs`) against the emulator's revision-2 device side
 //! (`sfa_sim::emulator`, `bringup.rs`), with the emulator's bench as the truth.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use sfa_core::plant::serial::*;
-use sfa_core::plant::MAX_CHANNELS;
+use sfa_core::plant::{Plant, MAX_CHANNELS};
 use sfa_core::CoreError;
 use sfa_proto::capability;
 use sfa_sim::emulator::testing::*;
@@ -13,10 +13,11 @@ use sfa_sim::emulator::{BringupOptions, EmulatorOptions, Pty, RunningEmulator};
 
 const BAUD: u32 = 115_200;
 
-/// A link that tolerates a loaded 2-core machine (1 s of silence before it is judged lost).
+/// A link that tolerates a loaded 2-core machine as far as the options allow: 248 ms of
+/// silence before it is judged lost (`LINK_TIMEOUT_MAX_MS`).
 fn options() -> SerialOptions {
     SerialOptions {
-        link_timeout_periods: 250,
+        link_timeout_periods: 62,
         lock_memory: false,
         ..SerialOptions::default()
     }
@@ -38,6 +39,12 @@ fn emulator_with(bringup: BringupOptions, channels: usize) -> (RunningEmulator, 
     (emu, link, sp)
 }
 
+/// The loop's default pressure limits (`ControllerConfig`'s): a drive is held to them too.
+const LIMITS: DriveLimits = DriveLimits {
+    pressure_min_kpa: -80.0,
+    pressure_max_kpa: 800.0,
+};
+
 fn targets(values: &[f64]) -> Until {
     let mut t = [0.0; MAX_CHANNELS];
     t[..values.len()].copy_from_slice(values);
@@ -57,7 +64,7 @@ fn homing_on_the_switch_then_zero_puts_the_counter_origin_at_the_end_stop() {
     );
     assert_ne!(sp.capabilities_enabled() & capability::HOME_SWITCH, 0);
     let record = sp
-        .drive(&[-1.0, -0.5], Until::AtHome, 10.0, &mut || true)
+        .drive(&[-1.0, -0.5], Until::AtHome, 10.0, LIMITS, &mut || true)
         .unwrap();
     assert_eq!(record.end, DriveEnd::Done, "{:?}", record.end);
     let truth = emu.bench.readings();
@@ -97,7 +104,7 @@ fn the_valve_diverts_a_refill_to_the_reservoir_and_a_device_without_one_is_refus
     );
     sp.set_valve(0b1).expect("SET_VALVE acknowledged");
     let record = sp
-        .drive(&[2.0], targets(&[3.0]), 10.0, &mut || true)
+        .drive(&[2.0], targets(&[3.0]), 10.0, LIMITS, &mut || true)
         .unwrap();
     assert_eq!(record.end, DriveEnd::Done);
     let flags = *record.device_flags.last().unwrap();
@@ -149,7 +156,7 @@ fn after_set_valve_every_sample_shows_the_valve_as_commanded() {
         sp.set_valve(0b1).expect("SET_VALVE acknowledged");
         assert_ne!(sp.latest_sample().device_flags & open, 0, "cycle {k}: open");
         let record = sp
-            .drive(&[0.0], Until::Elapsed, 0.02, &mut || true)
+            .drive(&[0.0], Until::Elapsed, 0.02, LIMITS, &mut || true)
             .unwrap();
         assert!(
             record.device_flags.iter().all(|f| f & open != 0),
@@ -162,7 +169,7 @@ fn after_set_valve_every_sample_shows_the_valve_as_commanded() {
             "cycle {k}: closed"
         );
         let record = sp
-            .drive(&[0.0], Until::Elapsed, 0.02, &mut || true)
+            .drive(&[0.0], Until::Elapsed, 0.02, LIMITS, &mut || true)
             .unwrap();
         assert!(!record.device_flags.is_empty(), "cycle {k}");
         assert!(
@@ -181,7 +188,9 @@ fn a_stalled_pump_ends_a_drive_with_the_fault_and_the_pumps_stopped() {
     let (mut emu, _link, mut sp) = emulator_with(BringupOptions::default(), 2);
     emu.bench.stall(1, true).unwrap();
     let record = sp
-        .drive(&[1.0, 1.0], targets(&[4.0, 4.0]), 10.0, &mut || true)
+        .drive(&[1.0, 1.0], targets(&[4.0, 4.0]), 10.0, LIMITS, &mut || {
+            true
+        })
         .unwrap();
     match &record.end {
         DriveEnd::Fault(why) => assert!(why.contains("STALL"), "{why}"),
@@ -198,6 +207,94 @@ fn a_stalled_pump_ends_a_drive_with_the_fault_and_the_pumps_stopped() {
             .pump_flows_ml_s()
             .iter()
             .all(|q| *q == 0.0)
+    })
+    .is_some());
+    drop(sp);
+    stop_emulator(&mut emu);
+}
+
+/// An `estop()` from another thread (a GUI worker, a monitor) ends a drive on the caller's
+/// thread, with the emulated pump at zero flow within a few device periods of the call; a new
+/// drive is refused while the e-stop is on, and runs again once a person released it.
+#[test]
+fn an_estop_from_another_thread_ends_a_drive_and_holds_until_released() {
+    let _lock = pty_lock();
+    let (mut emu, _link, mut sp) = emulator_with(BringupOptions::default(), 1);
+    let control = sp.link().unwrap();
+    let bench = std::sync::Arc::clone(&emu.bench);
+    let estop_at = std::thread::scope(|scope| {
+        let stopper = scope.spawn(|| {
+            // once the pump moves, e-stop it from this thread
+            let moving = wait_until(Duration::from_secs(5), || {
+                bench.readings().pump_flows_ml_s()[0] != 0.0
+            });
+            assert!(moving.is_some(), "the drive never moved the pump");
+            control.estop();
+            Instant::now()
+        });
+        let record = sp
+            .drive(&[1.0], targets(&[4.0]), 10.0, LIMITS, &mut || true)
+            .unwrap();
+        assert_eq!(record.end, DriveEnd::Estop, "{:?}", record.end);
+        stopper.join().unwrap()
+    });
+    let stopped = wait_until(Duration::from_secs(1), || {
+        bench.readings().pump_flows_ml_s()[0] == 0.0
+    });
+    let after = estop_at.elapsed();
+    println!("estop -> pump at zero: within {after:?}");
+    // STOP within one I/O iteration (1 ms), applied at the next device tick (4 ms); 200 ms
+    // for a loaded VM
+    assert!(
+        stopped.is_some() && after < Duration::from_millis(200),
+        "{after:?}"
+    );
+    match sp.drive(&[1.0], targets(&[4.0]), 10.0, LIMITS, &mut || true) {
+        Err(CoreError::Serial { reason, .. }) => assert!(reason.contains("e-stopped"), "{reason}"),
+        other => panic!("a drive while e-stopped: {other:?}"),
+    }
+    assert!(control.release_estop(control.estop_generation()));
+    let record = sp
+        .drive(&[1.0], targets(&[1.5]), 10.0, LIMITS, &mut || true)
+        .unwrap();
+    assert_eq!(record.end, DriveEnd::Done, "{:?}", record.end);
+    drop(sp);
+    stop_emulator(&mut emu);
+}
+
+/// A drive ends on the raw pressure beyond its limits (two samples in a row), as the loop does:
+/// inflating against a limit 10 kPa above where the line is ends the drive there with the
+/// emulated pump stopped, long before the volume target.
+#[test]
+fn a_drive_ends_on_its_pressure_limit_with_the_pumps_stopped() {
+    let _lock = pty_lock();
+    let (mut emu, _link, mut sp) = emulator_with(BringupOptions::default(), 1);
+    let p_start_kpa = sp.latest_sample().pressure_kpa[0];
+    let limits = DriveLimits {
+        pressure_max_kpa: p_start_kpa + 10.0,
+        ..LIMITS
+    };
+    let record = sp
+        .drive(&[1.0], targets(&[4.0]), 10.0, limits, &mut || true)
+        .unwrap();
+    match &record.end {
+        DriveEnd::Fault(why) => assert!(why.starts_with("over_pressure"), "{why}"),
+        other => panic!("{other:?}"),
+    }
+    let n = record.pressure_kpa.len();
+    assert!(
+        n >= 2
+            && record.pressure_kpa[n - 2..]
+                .iter()
+                .all(|p| *p > limits.pressure_max_kpa)
+    );
+    let truth = emu.bench.readings();
+    assert!(
+        truth.plunger_ml[0] < V0_ML + 1.0,
+        "stopped near where the limit was reached"
+    );
+    assert!(wait_until(Duration::from_secs(1), || {
+        emu.bench.readings().pump_flows_ml_s()[0] == 0.0
     })
     .is_some());
     drop(sp);

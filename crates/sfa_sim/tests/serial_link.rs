@@ -30,11 +30,12 @@ fn open(path: &str, channels: usize, options: SerialOptions) -> SerialPlant {
     SerialPlant::open(path, BAUD, channels, options).expect("open serial plant")
 }
 
-/// Options for tests that are not about the command hold: 250 periods = 1 s. (On a
-/// loaded 2-core VM, a thread of the test process was seen descheduled for over 200 ms.)
+/// Options for tests that are not about the command hold: the longest link timeout the
+/// options allow, 62 periods = 248 ms (`LINK_TIMEOUT_MAX_MS`). (On a loaded 2-core VM, a
+/// thread of the test process was seen descheduled for over 200 ms.)
 fn tolerant() -> SerialOptions {
     SerialOptions {
-        link_timeout_periods: 250,
+        link_timeout_periods: 62,
         ..SerialOptions::default()
     }
 }
@@ -377,7 +378,7 @@ fn handshake_flow_rate_and_rtt_over_pty() {
     };
     let mut sp = open(&link.path, 3, options);
     assert_eq!((sp.channels(), sp.axes()), (3, 0));
-    assert_eq!(sp.link_timeout_periods(), Some(250));
+    assert_eq!(sp.link_timeout_periods(), Some(62));
     let h = *sp.hello();
     assert_eq!(
         (
@@ -665,10 +666,11 @@ fn safe_stop_and_drop_send_stop() {
     let link = pty();
     let (plant, probe) = test_plant(1);
     let emu = start_emulator(plant, EmulatorOptions::default(), link.master);
-    // a long watchdog and command hold, so that only an explicit STOP zeroes the pump fast
+    // the longest watchdog (keepalive 250 ms) and command hold (62 periods, 248 ms) the
+    // options allow, so that only an explicit STOP zeroes the pump within 150 ms
     let options = SerialOptions {
-        watchdog_ms: 5000,
-        link_timeout_periods: 1000,
+        watchdog_ms: 1000,
+        link_timeout_periods: 62,
         ..SerialOptions::default()
     };
     let mut sp = open(&link.path, 1, options);
@@ -677,7 +679,7 @@ fn safe_stop_and_drop_send_stop() {
     sp.safe_stop();
     let stopped = wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.0);
     println!("safe_stop: pump zero after {stopped:?}");
-    assert!(stopped.expect("pump never stopped") < Duration::from_millis(250));
+    assert!(stopped.expect("pump never stopped") < Duration::from_millis(150));
     // a new command after safe_stop runs the pump again; dropping the plant stops it
     sp.write(&[0.5], 0.004);
     assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.5).is_some());
@@ -690,25 +692,36 @@ fn safe_stop_and_drop_send_stop() {
     assert_eq!(emu.stats.snapshot().watchdog_trips, 0);
 }
 
-#[test]
-fn a_loop_that_stops_writing_gets_its_pumps_stopped() {
+/// A loop that stops writing (stalled, or gone) has its flow replaced by STOP on the I/O
+/// thread's first iteration past the link timeout, whatever the watchdog: with the longest one
+/// (1 s, keepalive every 250 ms) as with the default. The device watchdog never trips, since
+/// the keepalive keeps feeding it: the hold is the only bound.
+fn stale_flow_is_stopped_at_the_link_timeout(watchdog_ms: u16) {
     let _lock = pty_lock();
     let link = pty();
     let (plant, probe) = test_plant(1);
     let emu = start_emulator(plant, EmulatorOptions::default(), link.master);
-    let mut sp = open(&link.path, 1, SerialOptions::default());
+    // free-running: host-clocked, the keepalive is at most a quarter of the link timeout
+    // anyway, so only a free-running link ever waited for the watchdog's quarter
+    let options = SerialOptions {
+        watchdog_ms,
+        clocking: Clocking::Free,
+        ..SerialOptions::default()
+    };
+    let mut sp = open(&link.path, 1, options);
     let written = Instant::now();
     sp.write(&[1.0], 0.004); // then the loop "hangs": no more writes
     assert!(wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 1.0).is_some());
     let stopped = wait_until(Duration::from_secs(1), || probe.flow_ml_s(0) == 0.0);
     assert!(stopped.is_some(), "the stale flow was never stopped");
     let held_for = written.elapsed();
-    println!("stale command held for {held_for:?}");
-    // hold = 10 periods x 4 ms = 40 ms, then STOP at the next keepalive (<= 25 ms later),
-    // applied at the next device tick (<= 4 ms), plus slack
+    println!("watchdog {watchdog_ms} ms: stale command held for {held_for:?}");
+    // hold = 10 periods x 4 ms = 40 ms, then STOP within one I/O iteration (1 ms), applied at
+    // the next device tick (<= 4 ms), plus 50 ms of slack: below the 250 ms keepalive of the
+    // 1 s watchdog, at which the STOP used to wait
     assert!(held_for >= Duration::from_millis(40), "{held_for:?}");
     assert!(
-        held_for <= Duration::from_millis(40 + 25 + 4 + 50),
+        held_for <= Duration::from_millis(40 + 1 + 4 + 50),
         "{held_for:?}"
     );
     assert_eq!(
@@ -719,16 +732,26 @@ fn a_loop_that_stops_writing_gets_its_pumps_stopped() {
 }
 
 #[test]
+fn a_loop_that_stops_writing_gets_its_pumps_stopped() {
+    stale_flow_is_stopped_at_the_link_timeout(100);
+}
+
+#[test]
+fn a_stale_flow_is_stopped_at_the_link_timeout_with_the_longest_watchdog() {
+    stale_flow_is_stopped_at_the_link_timeout(1000);
+}
+
+#[test]
 fn estop_stops_the_pumps_at_once_and_holds_them_until_released() {
     let _lock = pty_lock();
     let link = pty();
     let (plant, probe) = test_plant(1);
     let _emu = start_emulator(plant, EmulatorOptions::default(), link.master);
-    // a long watchdog (keepalive 1.25 s) and command hold (4 s), so that only the
-    // e-stop's STOP zeroes the pump fast
+    // the longest watchdog (keepalive 250 ms) and command hold (248 ms) the options allow,
+    // so that only the e-stop's STOP zeroes the pump within 150 ms
     let options = SerialOptions {
-        watchdog_ms: 5000,
-        link_timeout_periods: 1000,
+        watchdog_ms: 1000,
+        link_timeout_periods: 62,
         ..SerialOptions::default()
     };
     let mut sp = open(&link.path, 1, options);
@@ -741,9 +764,8 @@ fn estop_stops_the_pumps_at_once_and_holds_them_until_released() {
     let stopped = stopped.expect("the e-stop never stopped the pump");
     println!("estop: pump zero after {stopped:?}");
     // STOP within one I/O iteration (1 ms read timeout), applied at the next device tick
-    // (4 ms); 500 ms for a loaded VM, still far below the keepalive (1.25 s, which would
-    // re-send the flow anyway) and the hold (4 s)
-    assert!(stopped < Duration::from_millis(500), "{stopped:?}");
+    // (4 ms); 150 ms for a loaded VM, below the hold (248 ms) that would stop it anyway
+    assert!(stopped < Duration::from_millis(150), "{stopped:?}");
     // while e-stopped, a loop writing 1 ml/s every tick for 200 ms never moves the pump
     let run = run_loop(&mut sp, Duration::from_millis(200), &[1.0], |_| {
         assert_eq!(probe.flow_ml_s(0), 0.0, "a flow got through the e-stop");
@@ -756,7 +778,7 @@ fn estop_stops_the_pumps_at_once_and_holds_them_until_released() {
         "an e-stop is the loop's fault, not the link's"
     );
     // released: the loop's next command is honoured
-    control.release_estop();
+    assert!(control.release_estop(control.estop_generation()));
     let resumed = tick_until(&mut sp, 0.5, Duration::from_secs(1), |_, _| {
         probe.flow_ml_s(0) == 0.5
     });
@@ -1102,23 +1124,28 @@ fn an_unsolicited_hello_reply_is_a_device_reset() {
 #[test]
 fn every_estop_puts_a_stop_on_the_wire_even_if_released_at_once() {
     let _lock = pty_lock();
-    // keepalive 1.25 s: any STOP within the bound below is the e-stop's
+    // keepalive 250 ms (the longest watchdog): a STOP within the bound below is the e-stop's
     let options = SerialOptions {
-        watchdog_ms: 5000,
+        watchdog_ms: 1000,
         ..tolerant()
     };
     let (fake, sp, _pty) = fake_link(1, options);
     let control = sp.link().unwrap();
     for _ in 0..3 {
         let stops0 = fake.count(frame_type::STOP);
+        let generation = control.estop_generation();
         control.estop();
-        control.release_estop();
-        // one I/O iteration (1 ms) plus the pty; 500 ms for a loaded VM, below the
-        // keepalive (1.25 s)
+        assert!(
+            !control.release_estop(generation),
+            "an e-stop since it was noted stays"
+        );
+        assert!(control.release_estop(control.estop_generation()));
+        // one I/O iteration (1 ms) plus the pty; 200 ms for a loaded VM, below the
+        // keepalive (250 ms)
         let sent = wait_until(Duration::from_secs(1), || {
             fake.count(frame_type::STOP) > stops0
         });
-        assert!(sent.expect("no STOP for an e-stop") < Duration::from_millis(500));
+        assert!(sent.expect("no STOP for an e-stop") < Duration::from_millis(200));
     }
 }
 

@@ -146,7 +146,10 @@ def _results(p: argparse.ArgumentParser, *, steps: bool, plot: bool = True) -> N
     p.add_argument(
         "--allow-faults",
         action="store_true",
-        help="exit 0 even when a fault latched (faulted steps are still marked and excluded)",
+        help="simulated robots only: step past the limit faults (over_pressure, "
+        "under_pressure) to the next step and exit 0 (faulted steps are still marked and "
+        "excluded). Never an e-stop, an internal error, a device's reset or watchdog, nor "
+        "any fault on real pumps: those stop the steps for a person to clear",
     )
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
@@ -157,7 +160,7 @@ def _link_timeout(p: argparse.ArgumentParser) -> None:
         type=checks.count(1),
         metavar="N",
         help="serial plants only: loop periods the newest pump sample may age before the loop "
-        "latches link_lost (default: the link's, 10)",
+        "latches link_lost (default: the link's, 10; at most 250 ms of them, 62 at 250 Hz)",
     )
 
 

@@ -15,9 +15,10 @@ from typing import Any
 
 import numpy as np
 
+from .. import _core
 from .. import bringup as bu
 from ..errors import SerialError
-from ..signals import Terminated, sigterm_as_interrupt
+from ..signals import Terminated, estop_on_signals
 from . import checks
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
 from .progress import Progress
@@ -100,7 +101,13 @@ def _board(args: argparse.Namespace, port: str, channels: int, steps: list[str])
     from ..serial import SerialPlant
 
     try:
-        plant = SerialPlant(port, args.baudrate, channels, watchdog_ms=args.watchdog_ms)
+        plant = SerialPlant(
+            port,
+            args.baudrate,
+            channels,
+            watchdog_ms=args.watchdog_ms,
+            link_timeout_periods=args.link_timeout_periods,
+        )
     except SerialError as e:
         print(f"softforce bringup: {e}", file=sys.stderr)
         return EXIT_FAULTS, None
@@ -125,12 +132,14 @@ def _board(args: argparse.Namespace, port: str, channels: int, steps: list[str])
 
     status = EXIT_OK
     try:
-        with say, sigterm_as_interrupt():
+        # Ctrl-C, SIGTERM, SIGHUP, SIGQUIT: e-stop the plant (the drive on it ends at once),
+        # even when started with SIGINT ignored (nohup, a background job)
+        with say, estop_on_signals(plant, sigterm_as_interrupt=True):
             bu.run_steps(plant, steps, confirm=prompt(args.yes), progress=say, on_report=finished)
     except KeyboardInterrupt as stop:
         if isinstance(stop, bu.BringupInterrupted) and stop.report not in reports.values():
             finished("interrupted step", stop.report)
-        why = "terminated (SIGTERM)" if isinstance(stop, Terminated) else "interrupted"
+        why = f"terminated ({stop.signame})" if isinstance(stop, Terminated) else "interrupted"
         if isinstance(stop, bu.BringupInterrupted):
             why = stop.why
         print(f"softforce bringup: {why}; the pumps were stopped", file=sys.stderr)
@@ -178,11 +187,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--watchdog-ms",
-        type=checks.count(10),
+        type=checks.count(10, _core.WATCHDOG_MAX_MS),
         default=None,
         metavar="MS",
         help="the device watchdog: it stops the pumps when the host is silent this long "
-        "(default 100)",
+        f"(10..{_core.WATCHDOG_MAX_MS}, default 100)",
+    )
+    p.add_argument(
+        "--link-timeout-periods",
+        type=checks.count(1),
+        default=None,
+        metavar="N",
+        help="device periods without a new sample before a drive stops as a lost link "
+        "(default 10, 40 ms at 250 Hz; at most 250 ms of them, 62 at 250 Hz)",
     )
     p.add_argument(
         "--out",

@@ -66,18 +66,19 @@ def seconds(text: str) -> float:
     return value
 
 
-def count(at_least: int):
-    """An integer >= ``at_least``."""
+def count(at_least: int, at_most: int | None = None):
+    """An integer >= ``at_least`` (and <= ``at_most`` when given)."""
+    rule = (
+        f"an integer >= {at_least}" if at_most is None else f"an integer in {at_least}..{at_most}"
+    )
 
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"must be an integer >= {at_least}; got {text!r}"
-            ) from None
-        if value < at_least:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {at_least}; got {value}")
+            raise argparse.ArgumentTypeError(f"must be {rule}; got {text!r}") from None
+        if value < at_least or (at_most is not None and value > at_most):
+            raise argparse.ArgumentTypeError(f"must be {rule}; got {value}")
         return value
 
     return parse

@@ -69,7 +69,7 @@ def demo(args: argparse.Namespace) -> int:
             kind,
             cfg,
             seeds,
-            step_protocol("demo", kind, args.hold_s),
+            step_protocol("demo", kind, args.hold_s, args.allow_faults),
             clock=clock,
             progress=say,
             record=rec_path,
@@ -143,7 +143,7 @@ def experiment(args: argparse.Namespace) -> int:
                 kind,
                 cfg,
                 seeds,
-                step_protocol(args.name, kind, args.hold_s),
+                step_protocol(args.name, kind, args.hold_s, args.allow_faults),
                 variation=args.variation,
                 progress=say,
                 record=outputs["record"],
@@ -356,6 +356,13 @@ def _finish_steps(
     )
     faults = runs.faults
     _say_faults(faults, runs.interrupted, what="excluded from the means")
+    if runs.fault_stop is not None:
+        stop = runs.fault_stop
+        print(
+            f"stopped: {stop.fault} latched in the step {stop.step}, and only a person may "
+            "clear it: the steps after it were not run (the finished ones are above)",
+            file=sys.stderr,
+        )
     record = export.record(command, vars(args), cfg)
     record.update(
         robot=runs.kind,
@@ -365,12 +372,15 @@ def _finish_steps(
         stats=runs.stats,
         faults=faults,
         interrupted=runs.interrupted is not None,
+        stopped_by_fault=None
+        if runs.fault_stop is None
+        else {"fault": runs.fault_stop.fault, "step": runs.fault_stop.step},
     )
     _write_outputs(outputs, record, lambda path: plots.plot_steps(runs.cells, path, title))
     if outputs.get("csv") is not None:
         written = export.write_csv(outputs["csv"], runs.cells)
         print(f"telemetry of {len(written)} steps written to {outputs['csv']}/")
-    return _status(args, faults, runs.interrupted)
+    return _status(args, faults, runs.interrupted, fault_stop=runs.fault_stop is not None)
 
 
 def _say_faults(faults: list[str], interrupted: KeyboardInterrupt | None, what: str) -> None:
@@ -393,9 +403,15 @@ def _write_outputs(outputs: dict, record: dict[str, Any], plot: Any) -> None:
         print(f"plot saved to {plot(outputs['plot'])}")
 
 
-def _status(args: argparse.Namespace, faults: list[str], interrupted: Any) -> int:
+def _status(
+    args: argparse.Namespace, faults: list[str], interrupted: Any, fault_stop: bool = False
+) -> int:
+    """The exit status: an interrupt's; 1 for a fault that stopped the work (whatever
+    ``--allow-faults`` says: it was not one to step past) or any fault without it; else 0."""
     if interrupted is not None:
         return getattr(interrupted, "exit_status", 130)
+    if fault_stop:
+        return EXIT_FAULTS
     if faults and not args.allow_faults:
         print(
             f"softforce: {len(faults)} fault(s) latched; exit status 1 (--allow-faults accepts "

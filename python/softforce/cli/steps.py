@@ -14,6 +14,7 @@ from ..controller import Controller
 from ..experiments.paper import PAPER_SEE, PAPER_TABLE_II
 from ..experiments.protocols import (
     SEE_LATERAL_Z_N,
+    FaultStop,
     Interrupted,
     StepCell,
     StepResult,
@@ -58,6 +59,8 @@ class StepRuns:
     seeds: list[int]
     stats: list[dict[str, Any]] = field(default_factory=list)
     interrupted: KeyboardInterrupt | None = None
+    #: the fault no procedure may clear that stopped the runs (None: none did)
+    fault_stop: FaultStop | None = None
     wall_s: float = 0.0
     #: the serial port of the robot the steps ran on; None: simulated robots (``seeds``)
     port: str | None = None
@@ -101,13 +104,18 @@ def steps_per_run(name: str, kind: str) -> int:
     return sum(len(see_steps(pct)) for pct in (50, 60, 70, 80))
 
 
-def step_protocol(name: str, kind: str, hold_s: float) -> Callable[..., Any]:
-    """The step protocol of a command, as a function of (controller, progress)."""
+def step_protocol(
+    name: str, kind: str, hold_s: float, allow_faults: bool = False
+) -> Callable[..., Any]:
+    """The step protocol of a command, as a function of (controller, progress).
+    ``allow_faults``: on a simulated robot, step past the limit faults too
+    (``softforce.faults``)."""
+    kw: dict[str, Any] = {"hold_s": hold_s, "allow_faults": allow_faults}
     if name == "demo" and kind == "see":
-        return lambda ctl, progress: see_table(ctl, 60, progress=progress, hold_s=hold_s)
+        return lambda ctl, progress: see_table(ctl, 60, progress=progress, **kw)
     if kind == "see":
-        return lambda ctl, progress: see_tables(ctl, progress=progress, hold_s=hold_s)
-    return lambda ctl, progress: sfa_table(ctl, progress=progress, hold_s=hold_s)
+        return lambda ctl, progress: see_tables(ctl, progress=progress, **kw)
+    return lambda ctl, progress: sfa_table(ctl, progress=progress, **kw)
 
 
 def run_steps(
@@ -124,7 +132,8 @@ def run_steps(
     serial: Any = None,
 ) -> StepRuns:
     """One run of ``protocol`` on a fresh simulated robot per seed; Ctrl-C or SIGTERM e-stops
-    the robot and ends the runs, keeping every step finished before it. ``record``: each
+    the robot and ends the runs, keeping every step finished before it, and so does a fault no
+    procedure may clear (``FaultStop``: ``fault_stop``, the faulted step kept too). ``record``: each
     run's MCAP recording (``cli.record.path_of_run``), kept up to an interrupt too.
     ``serial``: instead, the one run on this ``SerialPlant`` (its reference force sensor
     attached) on the real-time clock; the protocol asks for the clamps at the terminal."""
@@ -150,12 +159,15 @@ def run_steps(
                     steps, out.interrupted = flatten_steps(stop.partial), stop
                 except KeyboardInterrupt as stop:
                     steps, out.interrupted = [], stop
+                except FaultStop as stop:
+                    # left latched for a person: the next runs would need it cleared
+                    steps, out.fault_stop = flatten_steps(stop.partial), stop
             out.stats.append(ctl.stats())
         recording.report(rec, getattr(progress, "note", print))
         for _axis, _demand, r in steps:
             r.seed = seed
         runs.append(steps)
-        if out.interrupted is not None:
+        if out.interrupted is not None or out.fault_stop is not None:
             out.seeds = out.seeds[: k + 1]
             break
     out.cells = step_cells(runs)

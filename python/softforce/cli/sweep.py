@@ -48,6 +48,7 @@ def sweep(args: argparse.Namespace) -> int:
         "estimator": args.estimator,
         "hold_s": args.hold_s,
         "points": args.points,
+        "allow_faults": args.allow_faults,
     }
     start = time.perf_counter()  # the wall time includes the engine's start-up
     client = _connect(args.scheduler) if args.scheduler is not None else None

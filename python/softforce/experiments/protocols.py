@@ -12,6 +12,7 @@ from ..config import _config_error
 from ..controller import Controller
 from ..environment import environment_for
 from ..errors import ControllerError
+from ..faults import may_step_past
 from ..telemetry import last_seconds
 from ..trajectory import Trajectory
 from .paper import PAPER_SEE, TABLE_I_LEVELS_PCT, VOLUME_MAX_ML
@@ -33,6 +34,23 @@ class Interrupted(KeyboardInterrupt):
         self.partial = partial
         # 130 for Ctrl-C; SIGTERM's Terminated says 143 (softforce.signals)
         self.exit_status = getattr(cause, "exit_status", 130)
+
+
+class FaultStop(ControllerError):
+    """A step ended with a fault that library code may not clear (``softforce.faults``): an
+    e-stop, a limit, a device's reset, anything on real pumps. The table stops there, with the
+    fault still latched and the pumps stopped, for a person to look at and clear. ``partial``
+    holds the steps finished, the faulted one last, in the table's own result type; ``fault``
+    names the fault and ``step`` the step."""
+
+    def __init__(self, partial: object, fault: str, step: str) -> None:
+        super().__init__(
+            f"{fault} latched in the step {step}: only a person may clear it "
+            "(Controller.clear_fault()); the table stopped there and kept the steps finished"
+        )
+        self.partial = partial
+        self.fault = fault
+        self.step = step
 
 
 @dataclass
@@ -166,11 +184,17 @@ def step_response(
     hold_s: float = 6.0,
     window_s: float = 2.0,
     environment: object = None,
+    allow_faults: bool = False,
 ) -> StepResult:
     """One step of the paper's protocol on a running controller: inflate and settle with the
     tip free, clamp, then the force demand as a one-knot trajectory played by the loop
     (``Controller.play``), held for ``hold_s``. The error is against the plant's reference
-    force sensor (``_need_sim``: the simulator's, or a ``NetFT``)."""
+    force sensor (``_need_sim``: the simulator's, or a ``NetFT``).
+
+    A fault during the step is reported in the result. It is cleared, so the next step starts
+    from idle, only where ``softforce.faults.may_step_past`` allows it (a simulated robot; the
+    limit faults only with ``allow_faults``); otherwise it stays latched (``ctl.fault``) and the
+    tables stop (``FaultStop``)."""
     check_step_timing(settle_s=settle_s, hold_s=hold_s, window_s=window_s)
     sim = _need_sim(ctl, "step_response", environment)
     n = ctl.config.n
@@ -185,9 +209,11 @@ def step_response(
     ctl.run_for(hold_s)
     tel = ctl.telemetry()
     fault = ctl.fault
-    if fault is not None:
-        # Report the step as failed and go on: the fault stopped the pumps; clear it so the
-        # next step starts from idle.
+    if fault is not None and may_step_past(
+        fault, simulated=ctl.simulated, allow_faults=allow_faults
+    ):
+        # A fault a procedure may step past: the step is reported as failed, and the next
+        # one starts from idle. Any other fault stays for a person (the tables stop).
         ctl.clear_fault()
     window = last_seconds(tel, window_s)
     err = np.abs(_valid(window)["force_true_n"] - setpoint)
@@ -200,20 +226,35 @@ def sfa_table(
     inflations_pct: Iterable[float] = (50, 60, 70, 80),
     demands_n: Iterable[float] = (0.0, 2.0, 4.0, 6.0),
     progress: Callable[[str], None] | None = None,
+    allow_faults: bool = False,
     **step_kw: float,
 ) -> list[StepResult]:
-    """Table II: SFA step responses over initial inflation and demand."""
+    """Table II: SFA step responses over initial inflation and demand. A fault that
+    ``step_response`` may not clear stops it (``FaultStop``, with the steps done)."""
     results: list[StepResult] = []
     try:
         for pct in inflations_pct:
             for f in demands_n:
-                r = step_response(ctl, pct, [f], **step_kw)
+                r = step_response(ctl, pct, [f], allow_faults=allow_faults, **step_kw)
                 results.append(r)
                 if progress:
                     progress(f"  SFA {pct:.0f} %  f_d {f:4.1f} N: {_step_line(r, 0)}")
+                _stop_on_held_fault(ctl, r, allow_faults, results, f"SFA {pct:g} % f_d {f:g} N")
     except KeyboardInterrupt as stop:
         raise Interrupted(results, stop) from None
     return results
+
+
+def _stop_on_held_fault(
+    ctl: Controller, r: StepResult, allow_faults: bool, partial: object, step: str
+) -> None:
+    """Stop the table at a step whose fault ``step_response`` did not clear (the same rule,
+    ``may_step_past``), and at any fault latched since (an e-stop after the step's end)."""
+    held = r.fault is not None and not may_step_past(
+        r.fault, simulated=ctl.simulated, allow_faults=allow_faults
+    )
+    if held:
+        raise FaultStop(partial, r.fault, step)
 
 
 def see_steps(inflation_pct: float = 60) -> list[tuple[str, float, list[float]]]:
@@ -233,13 +274,15 @@ def see_table(
     ctl: Controller,
     inflation_pct: float = 60,
     progress: Callable[[str], None] | None = None,
+    allow_faults: bool = False,
     **step_kw: float,
 ) -> list[tuple[str, float, StepResult]]:
-    """Tables III-V at one inflation: steps in z, then x and y (with z held)."""
+    """Tables III-V at one inflation: steps in z, then x and y (with z held). A fault that
+    ``step_response`` may not clear stops it (``FaultStop``, with the steps done)."""
     results: list[tuple[str, float, StepResult]] = []
     try:
         for axis, f, setpoint in see_steps(inflation_pct):
-            r = step_response(ctl, inflation_pct, setpoint, **step_kw)
+            r = step_response(ctl, inflation_pct, setpoint, allow_faults=allow_faults, **step_kw)
             results.append((axis, f, r))
             if progress:
                 worst = float(np.max(r.error_mean_n))
@@ -247,6 +290,8 @@ def see_table(
                     f"  SEE {inflation_pct:.0f} %  {axis} {f:6.2f} N: "
                     f"{_step_line(r, AXES[axis])} (worst axis {worst:.2f} N)"
                 )
+            step = f"SEE {inflation_pct:g} % {axis} {f:g} N"
+            _stop_on_held_fault(ctl, r, allow_faults, results, step)
     except KeyboardInterrupt as stop:
         raise Interrupted(results, stop) from None
     return results
@@ -462,6 +507,9 @@ def see_tables(
             if stop.partial:
                 tables[pct] = stop.partial
             raise Interrupted(tables, stop) from None
+        except FaultStop as stop:
+            tables[pct] = stop.partial
+            raise FaultStop(tables, stop.fault, stop.step) from None
     return tables
 
 

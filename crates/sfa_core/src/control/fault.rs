@@ -1,5 +1,5 @@
 //! `Fault`: what latches and stops the pumps until `clear_fault`, with its code and name (the
-//! one list; Python reads it as `_core.FAULTS`).
+//! one list; Python reads it as `_core.FAULTS`), and who may clear it (`Authority`).
 
 /// A latched fault: the loop commands zero flow until `clear_fault`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -72,5 +72,94 @@ impl Fault {
 
     pub fn from_code(code: u8) -> Option<Fault> {
         Fault::ALL.into_iter().find(|f| *f as u8 == code)
+    }
+
+    pub fn from_name(name: &str) -> Option<Fault> {
+        Fault::ALL.into_iter().find(|f| f.name() == name)
+    }
+
+    /// Who may clear this fault on a simulated plant (on a serial plant, every fault is a
+    /// person's: `may_step_past`). Exhaustive on purpose: a new fault does not compile until
+    /// someone has decided who clears it.
+    pub fn authority(&self) -> Authority {
+        match self {
+            // raised for someone's safety, or the software itself failed
+            Fault::Estop
+            | Fault::InternalError
+            | Fault::DeviceReset
+            | Fault::DeviceWatchdog
+            | Fault::OverPressure
+            | Fault::UnderPressure => Authority::Person,
+            // what a simulated run can step past: a bad or missing reading, a late tick
+            Fault::SensorInvalid
+            | Fault::StaleSamples
+            | Fault::Overrun
+            | Fault::LinkLost
+            | Fault::DeviceFault => Authority::Procedure,
+        }
+    }
+
+    /// The limit faults: the robot was driven past a limit it has. The only person's faults
+    /// that `--allow-faults` lets a procedure step past, and only on a simulated plant.
+    pub fn is_limit(&self) -> bool {
+        matches!(self, Fault::OverPressure | Fault::UnderPressure)
+    }
+}
+
+/// Who may clear a fault (`docs/safety.md`, "Authority").
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Authority {
+    /// Only a person's explicit `clear_fault()`: no experiment, calibration, bring-up, sweep
+    /// or CLI command clears it.
+    Person,
+    /// A procedure on a simulated plant may clear it and go on (a step table's next step).
+    Procedure,
+}
+
+impl Authority {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Authority::Person => "person",
+            Authority::Procedure => "procedure",
+        }
+    }
+}
+
+/// May library code (an experiment stepping to its next step) clear `fault` and go on? Never on
+/// real hardware (`simulated` false): there every fault is a person's. On a simulated plant,
+/// the procedure's faults, and with `allow_limit_faults` (the CLI's `--allow-faults`) the limit
+/// faults too; never an e-stop, an internal error or a device's reset or watchdog.
+pub fn may_step_past(fault: Fault, simulated: bool, allow_limit_faults: bool) -> bool {
+    simulated
+        && (fault.authority() == Authority::Procedure || (allow_limit_faults && fault.is_limit()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_a_person_clears_a_safety_fault_or_any_fault_on_real_pumps() {
+        for f in Fault::ALL {
+            assert!(
+                !may_step_past(f, false, true),
+                "{} on a serial plant",
+                f.name()
+            );
+        }
+        for f in [
+            Fault::Estop,
+            Fault::InternalError,
+            Fault::DeviceReset,
+            Fault::DeviceWatchdog,
+        ] {
+            assert!(!may_step_past(f, true, true), "{}", f.name());
+        }
+        assert!(!may_step_past(Fault::OverPressure, true, false));
+        assert!(may_step_past(Fault::OverPressure, true, true));
+        assert!(may_step_past(Fault::StaleSamples, true, false));
+        for f in Fault::ALL {
+            assert_eq!(Fault::from_name(f.name()), Some(f));
+        }
     }
 }

@@ -15,7 +15,7 @@ pub mod step;
 pub mod trajectory;
 
 pub use config::ControllerConfig;
-pub use fault::Fault;
+pub use fault::{may_step_past, Authority, Fault};
 pub use mode::Mode;
 pub use step::ControlStep;
 pub use trajectory::{Playback, Trajectory};

@@ -184,10 +184,17 @@ pub trait LinkControl: Send + Sync {
     /// The port, for messages.
     fn port_name(&self) -> &str;
     /// E-stop: the I/O thread sends STOP at once and then refuses to forward flow commands
-    /// until `release_estop`. Never blocks (an atomic store and an unpark).
+    /// until `release_estop`. Never blocks (atomics and an unpark). Bumps `estop_generation`
+    /// before it sets the e-stop, so a release that checks the generation cannot miss it.
     fn estop(&self);
-    /// Forward flow commands again (after the loop's fault was cleared).
-    fn release_estop(&self);
+    /// `estop()` calls so far (monotonic): what `release_estop` compares against.
+    fn estop_generation(&self) -> u64;
+    /// Forward flow commands again (after the loop's fault was cleared), unless `estop()` was
+    /// called since `estop_generation()` returned `generation`: then the e-stop stays on and
+    /// this returns false. Never loses an e-stop, whatever the interleaving.
+    fn release_estop(&self, generation: u64) -> bool;
+    /// True while the e-stop is on (set by `estop`, cleared only by `release_estop`).
+    fn estopped(&self) -> bool;
     /// Re-establish the link after `link_fault` or `link_lost`: reopen the port if it failed,
     /// HELLO, check the device again, set and arm its watchdog, and reset the link's timing.
     /// Blocks up to the handshake timeout; errors name the port.

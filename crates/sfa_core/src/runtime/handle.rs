@@ -247,9 +247,12 @@ impl LoopHandle {
 
     /// E-stop from any thread or a signal handler: never blocks, never allocates. The loop
     /// latches `estop` at its next tick (zero flow); a serial link sends STOP at once, without
-    /// waiting for that tick. Works whether or not the loop is running.
+    /// waiting for that tick. Works whether or not the loop is running. The generation is
+    /// bumped before the flag is set (SeqCst, as `clear_fault` reads them), so a clear that
+    /// finds the generation unchanged cleared the flag before this call set it.
     pub fn estop(&self) {
-        self.shared.estop.store(true, Ordering::Release);
+        self.shared.estop_generation.fetch_add(1, Ordering::SeqCst);
+        self.shared.estop.store(true, Ordering::SeqCst);
         if let Some(link) = &self.link {
             link.estop();
         }
@@ -262,19 +265,23 @@ impl LoopHandle {
     /// the port, and the fault stays latched. Real-time: returns once a whole tick has run after
     /// the clear (so `fault()` then says what holds now: None, or a fault that latched again);
     /// virtual: the clear takes effect at the next tick `run_ticks` runs.
+    ///
+    /// An `estop()` from any thread while this runs (during the reconnect, or before the loop
+    /// applied the clear) is never erased: the e-stop generations of the loop and of the link
+    /// are noted on entry, and when either moved the e-stop stays latched (the link keeps
+    /// sending only STOP) and this returns `EstopDuringClear`.
     pub fn clear_fault(&self) -> Result<(), CoreError> {
         if !self.is_running() {
             return Err(self.not_running());
         }
+        let estops_at_entry = self.shared.estop_generation.load(Ordering::SeqCst);
+        let link_estops_at_entry = self.link.as_ref().map(|l| l.estop_generation());
         if let (Some(link), Some(fault)) = (&self.link, self.fault()) {
             if fault.needs_reconnect() {
                 link.reconnect()?;
             }
         }
-        self.shared.estop.store(false, Ordering::Release);
-        if let Some(link) = &self.link {
-            link.release_estop();
-        }
+        self.release_estop_unless_newer(estops_at_entry, link_estops_at_entry)?;
         let ticks_before = self.shared.ticks.load(Ordering::Acquire);
         self.send(Command::ClearFault)?;
         if self.clock == ClockKind::Realtime {
@@ -289,6 +296,32 @@ impl LoopHandle {
                     });
                 }
                 thread::sleep(Duration::from_micros(200));
+            }
+        }
+        // An e-stop after the release above set the flag again: the loop latches it at its
+        // next tick (or did already). Say so rather than report a clear that did not hold.
+        if self.shared.estop_generation.load(Ordering::SeqCst) != estops_at_entry {
+            return Err(CoreError::EstopDuringClear);
+        }
+        Ok(())
+    }
+
+    /// Clear the loop's and the link's e-stop flags, unless `estop()` was called since the
+    /// generations given: then both stay (or are set again) and the error says why.
+    fn release_estop_unless_newer(
+        &self,
+        estops_at_entry: u64,
+        link_estops_at_entry: Option<u64>,
+    ) -> Result<(), CoreError> {
+        self.shared.estop.store(false, Ordering::SeqCst);
+        if self.shared.estop_generation.load(Ordering::SeqCst) != estops_at_entry {
+            self.shared.estop.store(true, Ordering::SeqCst);
+            return Err(CoreError::EstopDuringClear);
+        }
+        if let (Some(link), Some(generation)) = (&self.link, link_estops_at_entry) {
+            if !link.release_estop(generation) {
+                self.shared.estop.store(true, Ordering::SeqCst);
+                return Err(CoreError::EstopDuringClear);
             }
         }
         Ok(())

@@ -35,6 +35,10 @@ pub(super) struct Shared {
     pub(super) shutdown: AtomicBool,
     /// Set by the handle (`estop`), cleared by `clear_fault`: the loop latches `estop`.
     pub(super) estop: AtomicBool,
+    /// `estop()` calls so far, bumped before `estop` is set: `clear_fault` notes it on entry and
+    /// keeps the e-stop latched when it moved, so an e-stop that arrives while a clear runs is
+    /// never erased.
+    pub(super) estop_generation: AtomicU64,
     /// Set by the loop thread as its last act (normal end or panic).
     pub(super) finished: AtomicBool,
     pub(super) fault: AtomicU8,

@@ -15,15 +15,20 @@
 //!   acknowledging sample is published before the request returns, so the newest sample then
 //!   shows the device after it acted;
 //! - `drive` ends every run with the pumps commanded to zero flow and a STOP, whatever ended it
-//!   (done, timeout, a device fault flag, a latched link fault, samples too old, the caller's
-//!   `keep_going` saying stop), and keeps every sample it recorded up to then; it records only
-//!   samples newer than the one waiting when it began.
+//!   (done, timeout, a device fault flag, a latched link fault, samples too old, a raw pressure
+//!   beyond the drive's limits, an `estop()` from any thread, the caller's `keep_going` saying
+//!   stop), and keeps every sample it recorded up to then; it records only samples newer than
+//!   the one waiting when it began;
+//! - an e-stop ends a drive within one device period (the I/O thread sends STOP at once, and
+//!   forwards no flow until a person's `release_estop`), and a drive refuses to start while one
+//!   is on.
 
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use sfa_proto::{capability, ErrorReply, Message};
 
+use super::limits::DeviceLimits;
 use super::plant::{serial_error, SerialPlant};
 use crate::error::{ConfigError, CoreError};
 use crate::plant::{device_flags, Plant, Sample, MAX_CHANNELS};
@@ -54,8 +59,9 @@ impl PendingRequest {
     }
 }
 
-/// The shortest silence (no new sample) a `drive` takes for a lost link.
-pub const MIN_LINK_SILENCE: Duration = Duration::from_millis(500);
+/// Two fresh samples in a row beyond a drive's pressure limit end it: one reading is noise,
+/// two are the line (the loop's debounce too).
+const PRESSURE_DEBOUNCE_SAMPLES: u32 = 2;
 /// How long a device request waits for its answer.
 const REQUEST_TIMEOUT: Duration = Duration::from_secs(1);
 /// A `drive` to volume targets: flow = remaining / this, clamped to the asked flow (the
@@ -76,14 +82,25 @@ pub enum Until {
     Elapsed,
 }
 
+/// The raw device pressure a `drive` stays within (kPa): the loop's `pressure_min_kpa` /
+/// `pressure_max_kpa` by default, so bring-up is held to the same lines as the loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveLimits {
+    pub pressure_min_kpa: f64,
+    pub pressure_max_kpa: f64,
+}
+
 /// Why a `drive` ended.
 #[derive(Debug, Clone, PartialEq)]
 pub enum DriveEnd {
     Done,
     /// Not done within its timeout.
     Timeout,
-    /// A fault: a device fault flag, a link fault, samples too old. The text says which.
+    /// A fault: a device fault flag, a link fault, samples too old, a raw pressure beyond the
+    /// drive's limits. The text says which.
     Fault(String),
+    /// `estop()` on the link, from any thread (a GUI, a monitor, the CLI's signal handler).
+    Estop,
     /// The caller's `keep_going` said stop (Ctrl-C).
     Interrupted,
 }
@@ -120,6 +137,26 @@ pub fn toward_target(volume_ml: f64, target_ml: f64, flow_ml_s: f64) -> (f64, bo
     }
     let q = flow_ml_s.abs();
     ((remaining / TARGET_TAU_S).clamp(-q, q), false)
+}
+
+/// Which channel's raw pressure is beyond `limits`, said as the fault it would be in the loop;
+/// None when every channel is within them. A pure function.
+pub fn beyond_pressure_limits(pressure_kpa: &[f64], limits: DriveLimits) -> Option<String> {
+    pressure_kpa.iter().enumerate().find_map(|(i, &p)| {
+        if p > limits.pressure_max_kpa {
+            Some(format!(
+                "over_pressure: channel {i} read {p:.1} kPa, above pressure_max_kpa {}",
+                limits.pressure_max_kpa
+            ))
+        } else if p < limits.pressure_min_kpa {
+            Some(format!(
+                "under_pressure: channel {i} read {p:.1} kPa, below pressure_min_kpa {}",
+                limits.pressure_min_kpa
+            ))
+        } else {
+            None
+        }
+    })
 }
 
 /// What a fault flag set means, for the report.
@@ -208,18 +245,49 @@ impl SerialPlant {
         self.device_request(Message::SetValve { open_mask })
     }
 
+    /// True while an `estop()` on this plant's link is on (until a person's `release_estop`).
+    pub fn estopped(&self) -> bool {
+        self.shared
+            .estopped
+            .load(std::sync::atomic::Ordering::SeqCst)
+    }
+
     /// Move the pumps from the caller's thread at the device's rate until `until`, a fault,
-    /// `timeout_s`, or `keep_going()` false; record every fresh sample. `flow_ml_s`: one flow
-    /// per channel (ml/s; for `Volume` its magnitude). Ends with zero flow and STOP (module
-    /// invariant). Errors only for arguments; how the run ended is in the record.
+    /// `timeout_s`, an e-stop, or `keep_going()` false; record every fresh sample.
+    /// `flow_ml_s`: one flow per channel (ml/s; for `Volume` its magnitude). Ends with zero flow
+    /// and STOP (module invariant). Errors only for arguments and for an e-stop already on;
+    /// how the run ended is in the record.
     pub fn drive(
         &mut self,
         flow_ml_s: &[f64],
         until: Until,
         timeout_s: f64,
+        limits: DriveLimits,
         keep_going: &mut dyn FnMut() -> bool,
     ) -> Result<DriveRecord, CoreError> {
         let n = self.channels;
+        if self.estopped() {
+            return Err(serial_error(
+                self.port_name(),
+                "e-stopped: no drive until a person releases the e-stop (clear_estop())",
+            ));
+        }
+        let device_max_kpa = DeviceLimits::from_hello(&self.hello).pressure_max_kpa;
+        if !(limits.pressure_min_kpa.is_finite()
+            && limits.pressure_max_kpa.is_finite()
+            && limits.pressure_min_kpa < limits.pressure_max_kpa
+            && limits.pressure_max_kpa <= device_max_kpa)
+        {
+            return Err(ConfigError::new(
+                "pressure_max_kpa",
+                format!(
+                    "the drive's limits must be finite with pressure_min_kpa < pressure_max_kpa \
+                     <= the device's {device_max_kpa} kPa; got [{}, {}] kPa",
+                    limits.pressure_min_kpa, limits.pressure_max_kpa
+                ),
+            )
+            .into());
+        }
         if flow_ml_s.len() != n || flow_ml_s.iter().any(|q| !q.is_finite()) {
             return Err(ConfigError::new(
                 "flow_ml_s",
@@ -259,11 +327,10 @@ impl SerialPlant {
         }
         let period_s = 1.0 / f64::from(self.hello.sample_rate_hz.max(1));
         let period = Duration::from_secs_f64(period_s);
-        // The newest sample may age the loop's link timeout, but at least MIN_LINK_SILENCE:
-        // bring-up moves slowly and the device watchdog stops the pumps of a host that fell
-        // silent, so a short scheduling hiccup of a loaded machine is not worth aborting for.
-        let max_age_ns = ((f64::from(self.link_timeout_periods) * period_s * 1e9) as u64)
-            .max(MIN_LINK_SILENCE.as_nanos() as u64);
+        // The newest sample may age the link timeout (in device periods; at most 250 ms, as
+        // `open` checked), the loop's bound: bring-up moves the same pumps.
+        let max_age_ns = (f64::from(self.link_timeout_periods) * period_s * 1e9) as u64;
+        let mut beyond_streak = 0u32;
         let mut record = DriveRecord {
             channels: n,
             time_s: Vec::new(),
@@ -288,10 +355,22 @@ impl SerialPlant {
         let mut next = start;
         record.end = loop {
             self.read(&mut sample);
+            if self.estopped() {
+                break DriveEnd::Estop;
+            }
             if sample.fresh && sample.time_s > newest_time_s {
                 newest_time_s = sample.time_s;
                 newest_ns = sample.host_time_ns.unwrap_or_else(sched::now_ns);
                 record.push(&sample);
+                let beyond = beyond_pressure_limits(&sample.pressure_kpa[..n], limits);
+                beyond_streak = if beyond.is_some() {
+                    beyond_streak + 1
+                } else {
+                    0
+                };
+                if let (Some(why), true) = (beyond, beyond_streak >= PRESSURE_DEBOUNCE_SAMPLES) {
+                    break DriveEnd::Fault(why);
+                }
             }
             if let Some(fault) = self.link_fault() {
                 let why = self.port_error().unwrap_or_default();

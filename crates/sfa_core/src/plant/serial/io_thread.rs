@@ -212,8 +212,9 @@ impl IoThread {
     }
 
     /// What must go on the wire now, if anything: the loop's new command at once; STOP at
-    /// once for a new e-stop or when flow became blocked; otherwise the keepalive, which
-    /// re-sends the held command (STOP once the loop stopped renewing a flow).
+    /// once for a new e-stop or when flow became blocked, and at once when the held flow is
+    /// older than the link timeout (the loop stopped renewing it); otherwise the keepalive,
+    /// which re-sends the held command.
     pub(super) fn due_command(&mut self, now_ns: u64) -> Option<HostCommand> {
         let estop_calls = self.shared().estop_calls.load(Ordering::Acquire);
         let new_estop = estop_calls != self.estop_calls_seen;
@@ -240,15 +241,18 @@ impl IoThread {
             self.last_command_ns = Some(now_ns);
             return Some(command);
         }
-        if !keepalive_due {
-            return None;
-        }
         if matches!(self.held, HostCommand::Flow(_))
             && now_ns.saturating_sub(self.held_since_ns) > self.hold_span_ns()
         {
-            self.held = HostCommand::Stop; // the loop stopped renewing its command
+            // The loop stopped renewing its command (stalled, or gone): STOP now, on the first
+            // iteration past the link timeout, not at the next keepalive (up to a quarter of
+            // the watchdog later). The device's watchdog would not trip meanwhile: frames keep
+            // arriving.
+            self.held = HostCommand::Stop;
+            self.held_since_ns = now_ns;
+            return Some(HostCommand::Stop);
         }
-        Some(self.held)
+        keepalive_due.then_some(self.held)
     }
 
     /// Write one command; a timeout is counted, any other error means the port is gone.

@@ -73,15 +73,49 @@ const RECONNECT_SLACK: Duration = Duration::from_secs(1);
 /// delayed by a stall hardly moves the estimate.
 pub const OFFSET_CREEP_PPM: u64 = 200;
 
+/// Longest device watchdog a host may set (ms). A host that falls silent has its pumps stopped
+/// by the device within this, whatever else fails; and the I/O thread feeds the watchdog at a
+/// quarter of it, so the keepalive is never rarer than every 250 ms.
+pub const WATCHDOG_MAX_MS: u16 = 1000;
+/// Longest link timeout (ms): `link_timeout_periods` loop periods, checked against the loop's
+/// rate before it starts (and the device's rate at `open`, for bring-up's drives). It bounds
+/// how long a silent device goes unnoticed and how long a flow command the loop stopped
+/// renewing keeps running.
+pub const LINK_TIMEOUT_MAX_MS: f64 = 250.0;
+
+/// `link_timeout_periods` periods at `rate_hz` must be at most `LINK_TIMEOUT_MAX_MS`; `whose`
+/// names the rate in the message ("the loop's rate_hz", "the device's sample rate").
+pub fn check_link_timeout(
+    link_timeout_periods: u32,
+    rate_hz: f64,
+    whose: &str,
+) -> Result<(), ConfigError> {
+    let timeout_ms = f64::from(link_timeout_periods) * 1000.0 / rate_hz;
+    if timeout_ms > LINK_TIMEOUT_MAX_MS {
+        return Err(ConfigError::new(
+            "link_timeout_periods",
+            format!(
+                "{link_timeout_periods} periods at {whose} {rate_hz} Hz is {timeout_ms:.0} ms; \
+                 the link timeout must be at most {LINK_TIMEOUT_MAX_MS:.0} ms (here at most {} \
+                 periods)",
+                (LINK_TIMEOUT_MAX_MS * rate_hz / 1000.0).floor()
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Options of a serial link.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SerialOptions {
-    /// Device watchdog timeout set at open (ms, >= 10): the device zeroes its pumps when the
-    /// host is silent this long.
+    /// Device watchdog timeout set at open (ms, 10..=1000): the device zeroes its pumps when
+    /// the host is silent this long.
     pub watchdog_ms: u16,
     /// Loop periods the newest sample may age (by its device timestamp) before the loop
-    /// declares the link lost (>= 1; `Plant::link_timeout_periods`). Also how long the I/O
-    /// thread keeps re-sending a flow command the loop has not renewed.
+    /// declares the link lost (>= 1, and at most `LINK_TIMEOUT_MAX_MS` of the loop's and the
+    /// device's period; `Plant::link_timeout_periods`). Also how long a flow command the loop
+    /// has not renewed may run: the I/O thread replaces it by STOP on its first iteration
+    /// after that.
     pub link_timeout_periods: u32,
     /// How long one read of the I/O thread waits (ms, 1..=50). Bounds the latency from a
     /// `write` or an `estop` to the frame on the wire, and how fast the thread notices shutdown.
@@ -151,10 +185,15 @@ impl Default for SerialOptions {
 
 impl SerialOptions {
     pub fn validate(&self) -> Result<(), ConfigError> {
-        if self.watchdog_ms < WATCHDOG_MIN_MS {
+        if !(WATCHDOG_MIN_MS..=WATCHDOG_MAX_MS).contains(&self.watchdog_ms) {
             return Err(ConfigError::new(
                 "watchdog_ms",
-                "must be >= 10 (the device watchdog cannot be switched off)",
+                format!(
+                    "must be in {WATCHDOG_MIN_MS}..={WATCHDOG_MAX_MS} (the device watchdog \
+                     cannot be switched off, and a silent host must have its pumps stopped \
+                     within a second); got {}",
+                    self.watchdog_ms
+                ),
             ));
         }
         if self.link_timeout_periods == 0 {
@@ -212,7 +251,10 @@ mod shared;
 #[cfg(test)]
 mod tests;
 
-pub use bringup::{toward_target, DriveEnd, DriveRecord, Until, TARGET_TOLERANCE_ML};
+pub use bringup::{
+    beyond_pressure_limits, toward_target, DriveEnd, DriveLimits, DriveRecord, Until,
+    TARGET_TOLERANCE_ML,
+};
 pub use limits::{check_config_against_device, DeviceLimits};
 pub use link::is_host_clocked;
 pub use link::write_all_within;

@@ -92,10 +92,14 @@ impl Plant for MultiSerialPlant {
         0
     }
 
+    /// Host-clocked boards may each wait for a late answer, but against one deadline: the
+    /// waits of all boards together are at most one board's bound (a quarter period).
     fn read(&mut self, out: &mut Sample) {
+        let wait_ns = self.boards.iter().map(|b| b.answer_wait_ns()).min();
+        let deadline_ns = crate::runtime::sched::now_ns() + wait_ns.unwrap_or(0);
         for (i, board) in self.boards.iter_mut().enumerate() {
             let mut s = Sample::default();
-            board.read(&mut s);
+            board.read_until(&mut s, deadline_ns);
             self.pending[i] |= s.fresh;
             self.latest[i] = s;
         }
@@ -189,6 +193,7 @@ impl Plant for MultiSerialPlant {
                 ..*b.hello()
             };
             super::check_config_against_device(cfg, &hello, b.port_name())?;
+            super::check_link_timeout(b.link_timeout_periods, cfg.rate_hz, "the loop's rate_hz")?;
         }
         Ok(())
     }
@@ -210,8 +215,28 @@ impl LinkControl for MultiLink {
         self.links.iter().for_each(|l| l.estop());
     }
 
-    fn release_estop(&self) {
-        self.links.iter().for_each(|l| l.release_estop());
+    fn estopped(&self) -> bool {
+        self.links.iter().any(|l| l.estopped())
+    }
+
+    /// The sum of the boards' counts: each only grows, so the sum moves iff any board's does.
+    fn estop_generation(&self) -> u64 {
+        self.links.iter().map(|l| l.estop_generation()).sum()
+    }
+
+    /// Release every board, then check the sum: an `estop()` on any board since `generation`
+    /// e-stops them all again (each board's own release already kept its own).
+    fn release_estop(&self, generation: u64) -> bool {
+        let generations: Vec<u64> = self.links.iter().map(|l| l.estop_generation()).collect();
+        let mut all = true;
+        for (l, g) in self.links.iter().zip(generations) {
+            all &= l.release_estop(g);
+        }
+        if !all || self.estop_generation() != generation {
+            self.estop();
+            return false;
+        }
+        true
     }
 
     /// Reconnect every board, in order; the first failure is returned (it names its port) and

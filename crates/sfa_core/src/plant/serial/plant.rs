@@ -17,7 +17,7 @@ use super::io_thread::{IoThread, RxState};
 use super::limits::check_config_against_device;
 use super::link::{is_host_clocked, Link};
 use super::shared::{lock, HostCommand, ReconnectRequest, SerialStats, Shared};
-use super::{SerialOptions, IO_THREAD_NAME, SHUTDOWN_JOIN_LIMIT};
+use super::{check_link_timeout, SerialOptions, IO_THREAD_NAME, SHUTDOWN_JOIN_LIMIT};
 use crate::control::{ControllerConfig, Fault};
 use crate::error::{ConfigError, CoreError};
 use crate::plant::{LinkControl, LinkStats, Plant, Sample, MAX_CHANNELS};
@@ -115,6 +115,12 @@ impl SerialPlant {
         }
         link.clear();
         let hello = link.handshake(channels, &options)?;
+        // Bring-up's drives judge the link at the device's rate (before any loop sets its own)
+        check_link_timeout(
+            options.link_timeout_periods,
+            f64::from(hello.sample_rate_hz.max(1)),
+            "the device's sample rate",
+        )?;
         let (first, first_rx_ns) = link.confirm_watchdog(&options)?;
 
         let device_period_ns = 1_000_000_000 / u64::from(hello.sample_rate_hz.max(1));
@@ -211,6 +217,31 @@ impl SerialPlant {
     pub fn port_error(&self) -> Option<String> {
         lock(&self.shared.port_error).clone()
     }
+
+    /// How long one `read` may wait for a late answer: `ANSWER_WAIT_NS`, at most a quarter of
+    /// the loop's period.
+    pub(super) fn answer_wait_ns(&self) -> u64 {
+        ANSWER_WAIT_NS.min(self.shared.period_ns.load(Ordering::Relaxed) / 4)
+    }
+
+    /// `read`, waiting for a late host-clocked answer no later than `deadline_ns` (host ns):
+    /// several boards share one deadline, so their waits add up to one bound per tick.
+    pub(super) fn read_until(&mut self, out: &mut Sample, deadline_ns: u64) {
+        let mut updated = self.samples.update();
+        if !updated && self.host_clocked && self.last_read_fresh {
+            while !updated {
+                let now_ns = sched::now_ns();
+                if now_ns >= deadline_ns {
+                    break;
+                }
+                sched::sleep_until((now_ns + ANSWER_POLL_NS).min(deadline_ns), 0);
+                updated = self.samples.update();
+            }
+        }
+        self.last_read_fresh = updated;
+        *out = *self.samples.output_buffer();
+        out.fresh = updated;
+    }
 }
 
 pub(super) fn check_channels(channels: usize) -> Result<(), CoreError> {
@@ -236,22 +267,8 @@ impl Plant for SerialPlant {
     /// it may sleep up to `ANSWER_WAIT_NS` (at most a quarter period) for an answer that is
     /// late.
     fn read(&mut self, out: &mut Sample) {
-        let mut updated = self.samples.update();
-        if !updated && self.host_clocked && self.last_read_fresh {
-            let quarter_period_ns = self.shared.period_ns.load(Ordering::Relaxed) / 4;
-            let deadline_ns = sched::now_ns() + ANSWER_WAIT_NS.min(quarter_period_ns);
-            while !updated {
-                let now_ns = sched::now_ns();
-                if now_ns >= deadline_ns {
-                    break;
-                }
-                sched::sleep_until((now_ns + ANSWER_POLL_NS).min(deadline_ns), 0);
-                updated = self.samples.update();
-            }
-        }
-        self.last_read_fresh = updated;
-        *out = *self.samples.output_buffer();
-        out.fresh = updated;
+        let deadline_ns = sched::now_ns() + self.answer_wait_ns();
+        self.read_until(out, deadline_ns);
     }
 
     fn write(&mut self, flow_cmd_ml_s: &[f64], period_s: f64) {
@@ -295,7 +312,8 @@ impl Plant for SerialPlant {
     }
 
     fn check_config(&self, cfg: &ControllerConfig) -> Result<(), ConfigError> {
-        check_config_against_device(cfg, &self.hello, self.port_name())
+        check_config_against_device(cfg, &self.hello, self.port_name())?;
+        check_link_timeout(self.link_timeout_periods, cfg.rate_hz, "the loop's rate_hz")
     }
 }
 
@@ -370,20 +388,36 @@ impl LinkControl for LinkHandle {
         &self.port_name
     }
 
-    /// An atomic store, a counter bump and an unpark: never blocks. The I/O thread sends STOP
+    /// A counter bump, an atomic store and an unpark: never blocks. The I/O thread sends STOP
     /// within its next iteration (at most `read_timeout_ms` away while it reads), even if
-    /// `release_estop` comes first, and then only STOP until `release_estop`.
+    /// `release_estop` comes first, and then only STOP until `release_estop`. The count goes
+    /// first (SeqCst, as in `release_estop`): a release that finds the count unchanged ran
+    /// its store before this one's, so this e-stop stays on.
     fn estop(&self) {
-        self.shared.estopped.store(true, Ordering::Release);
-        self.shared.estop_calls.fetch_add(1, Ordering::AcqRel);
+        self.shared.estop_calls.fetch_add(1, Ordering::SeqCst);
+        self.shared.estopped.store(true, Ordering::SeqCst);
         self.unpark_io();
+    }
+
+    fn estop_generation(&self) -> u64 {
+        self.shared.estop_calls.load(Ordering::SeqCst)
+    }
+
+    fn estopped(&self) -> bool {
+        self.shared.estopped.load(Ordering::SeqCst)
     }
 
     /// Flow commands are forwarded again from the I/O thread's next iteration on: the loop's
     /// next `write` (commands it wrote while the e-stop was seen were dropped, not queued).
-    fn release_estop(&self) {
-        self.shared.estopped.store(false, Ordering::Release);
+    /// Clears the flag, then looks at the count: an `estop()` since `generation` puts it back.
+    fn release_estop(&self, generation: u64) -> bool {
+        self.shared.estopped.store(false, Ordering::SeqCst);
+        let unchanged = self.shared.estop_calls.load(Ordering::SeqCst) == generation;
+        if !unchanged {
+            self.shared.estopped.store(true, Ordering::SeqCst);
+        }
         self.unpark_io();
+        unchanged
     }
 
     /// Done by the I/O thread; blocks until it finishes, at most `2 × hello_timeout_ms + 1 s`.
