@@ -126,3 +126,71 @@ fn reading_the_reference_sensor_allocates_nothing() {
     assert_eq!(ALLOCATIONS.load(Ordering::Relaxed), 0);
     assert_eq!(sample.force_true_n[2], 2.0);
 }
+
+/// The same on a serial plant, host-clocked and free-running: what the loop thread calls each
+/// tick (`read`, `link_fault`, `link_stats` for its stats, `step`, `write`) allocates nothing,
+/// against the emulator on a real pty. Only this thread is watched: the I/O thread and the
+/// emulator are others. The ticks run on the wall clock (the sleep between them unwatched).
+#[test]
+fn a_serial_tick_allocates_nothing() {
+    use sfa_core::plant::serial::{Clocking, SerialOptions, SerialPlant};
+    use sfa_sim::emulator::testing::{pty, pty_lock, start_emulator, stop_emulator};
+    use sfa_sim::emulator::EmulatorOptions;
+    use std::time::{Duration, Instant};
+
+    let _lock = pty_lock();
+    for clocking in [Clocking::Host, Clocking::Free] {
+        let link = pty();
+        let robot: Box<dyn Plant> = Box::new(SimPlant::sfa(1));
+        let mut emu = start_emulator(robot, EmulatorOptions::default(), link.master);
+        let options = SerialOptions {
+            clocking,
+            lock_memory: false,
+            link_timeout_periods: 62,
+            ..SerialOptions::default()
+        };
+        let mut plant = SerialPlant::open(&link.path, 115_200, 1, options).expect("open");
+        let cfg = ControllerConfig::sfa_paper();
+        let period_s = cfg.period_s();
+        let mut step = ControlStep::new(cfg.clone());
+        let mut record = vec![0.0; step.layout().width()];
+        let mut sample = Sample::default();
+        let volume = Mode::volume_hold(&[3.0], &cfg).unwrap();
+        let force = Mode::force(&[1.0], &cfg).unwrap();
+        let before = ALLOCATIONS.load(Ordering::Relaxed);
+        let mut fresh = 0;
+        let start = Instant::now();
+        for k in 0..500u32 {
+            match k {
+                100 => step.set_mode(volume),
+                300 => step.set_mode(force),
+                _ => {}
+            }
+            WATCHING.with(|w| w.set(true));
+            plant.read(&mut sample);
+            let fault = plant.link_fault();
+            let stats = plant.link_stats();
+            step.step(&sample, &mut record);
+            plant.write(step.flow_cmd(), period_s);
+            WATCHING.with(|w| w.set(false));
+            assert!(
+                fault.is_none() && stats.is_some(),
+                "{clocking:?}: {fault:?}"
+            );
+            fresh += u32::from(sample.fresh);
+            let next = start + Duration::from_secs_f64(period_s * f64::from(k + 1));
+            std::thread::sleep(next.saturating_duration_since(Instant::now()));
+        }
+        assert_eq!(
+            ALLOCATIONS.load(Ordering::Relaxed) - before,
+            0,
+            "{clocking:?}: allocations inside serial ticks"
+        );
+        assert!(
+            fresh > 250,
+            "{clocking:?}: the link delivered ({fresh} fresh of 500)"
+        );
+        drop(plant);
+        stop_emulator(&mut emu);
+    }
+}

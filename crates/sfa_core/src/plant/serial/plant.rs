@@ -289,14 +289,10 @@ impl Plant for SerialPlant {
         self.commands.write(HostCommand::Stop);
     }
 
+    /// Four atomic loads: the loop calls this every tick (`runtime::worker`'s publish), so it
+    /// must not build `snapshot`'s histogram summary, which allocates.
     fn link_stats(&self) -> Option<LinkStats> {
-        let s = self.shared.snapshot();
-        Some(LinkStats {
-            frames_ok: s.frames_ok,
-            frames_bad: s.frames_bad,
-            rtt_median_us: s.rtt_median_us,
-            rtt_p99_us: s.rtt_p99_us,
-        })
+        Some(self.shared.link_stats())
     }
 
     fn link_fault(&self) -> Option<Fault> {

@@ -7,7 +7,7 @@ use std::sync::{mpsc, Mutex, MutexGuard};
 use sfa_proto::SampleFrame;
 
 use crate::control::Fault;
-use crate::plant::{Sample, MAX_CHANNELS};
+use crate::plant::{LinkStats, Sample, MAX_CHANNELS};
 use crate::runtime::histogram::{Histogram, Summary};
 
 /// Detailed counters of a serial link (a superset of `plant::LinkStats`).
@@ -115,6 +115,17 @@ impl Shared {
             reconnects: get(&self.reconnects),
             link_fault: self.link_fault(),
             rtt_all: self.rtt_hist.summary(),
+        }
+    }
+
+    /// What the loop publishes every tick: atomics only, nothing allocated.
+    pub(super) fn link_stats(&self) -> LinkStats {
+        let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        LinkStats {
+            frames_ok: get(&self.frames_ok),
+            frames_bad: get(&self.frames_bad),
+            rtt_median_us: f64::from_bits(get(&self.rtt_median_us)),
+            rtt_p99_us: f64::from_bits(get(&self.rtt_p99_us)),
         }
     }
 
