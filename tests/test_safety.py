@@ -234,15 +234,33 @@ def test_estop_from_a_signal_handler_during_run_for():
     assert np.all(tel["flow_cmd_ml_s"][first:] == 0.0)
 
 
-@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_the_cli_estops_and_exits_cleanly_on_a_signal(sig, code):
-    """`softforce demo --realtime` interrupted mid-run: it e-stops and exits with 128 + signal,
-    one line on stderr and no traceback."""
+def _ignore_sigint_and_sighup() -> None:
+    """What a child of nohup, or a background job without job control, starts with."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
+
+
+@pytest.mark.parametrize(
+    ("sig", "code", "ignored_at_start"),
+    [
+        (signal.SIGINT, 130, False),
+        (signal.SIGTERM, 143, False),
+        (signal.SIGHUP, 129, False),
+        (signal.SIGQUIT, 131, False),
+        (signal.SIGINT, 130, True),
+        (signal.SIGHUP, 129, True),
+    ],
+)
+def test_the_cli_estops_and_exits_cleanly_on_a_signal(sig, code, ignored_at_start):
+    """`softforce demo --realtime` interrupted mid-run by Ctrl-C, kill, a closed terminal or
+    Ctrl-\, also when started with SIGINT and SIGHUP ignored (nohup, a background job): it
+    e-stops and exits with 128 + signal, no traceback."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "softforce", "demo", "--realtime", "--plant", "sim-sfa"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_ignore_sigint_and_sighup if ignored_at_start else None,
     )
     try:
         # The first progress line means the controller runs inside the signal guard.

@@ -31,7 +31,7 @@ use sfa_proto::{capability, ErrorReply, Message};
 use super::limits::DeviceLimits;
 use super::plant::{serial_error, SerialPlant};
 use crate::error::{ConfigError, CoreError};
-use crate::plant::{device_flags, Plant, Sample, MAX_CHANNELS};
+use crate::plant::{device_flags, LinkControl, Plant, Sample, MAX_CHANNELS};
 use crate::runtime::sched;
 
 /// A device command from another thread, for the I/O thread to send.
@@ -59,6 +59,9 @@ impl PendingRequest {
     }
 }
 
+/// SCHED_FIFO priority of the I/O thread during a drive: the loop's default for it (one
+/// below the loop's 80).
+const DRIVE_IO_FIFO_PRIORITY: i32 = 79;
 /// Two fresh samples in a row beyond a drive's pressure limit end it: one reading is noise,
 /// two are the line (the loop's debounce too).
 const PRESSURE_DEBOUNCE_SAMPLES: u32 = 2;
@@ -353,7 +356,16 @@ impl SerialPlant {
         };
         let mut flows = [0.0; MAX_CHANNELS];
         let mut next = start;
+        // A drive moves the pumps as the loop does: its I/O thread gets the loop's real-time
+        // priority where the OS grants it (best effort, as the loop's own request), so a busy
+        // machine does not starve the samples the link timeout judges.
+        let _ = self.handle.set_io_priority(DRIVE_IO_FIFO_PRIORITY);
+        let mut last_wake_ns = sched::now_ns();
         record.end = loop {
+            // This thread's own wake: late when it was descheduled (not the link's doing)
+            let wake_ns = sched::now_ns();
+            let woke_on_time = wake_ns.saturating_sub(last_wake_ns) <= 2 * period.as_nanos() as u64;
+            last_wake_ns = wake_ns;
             self.read(&mut sample);
             if self.estopped() {
                 break DriveEnd::Estop;
@@ -379,8 +391,12 @@ impl SerialPlant {
             if sample.device_flags & device_flags::FAULT_MASK != 0 {
                 break DriveEnd::Fault(fault_flags_text(sample.device_flags));
             }
+            // Judged on an iteration that woke on time only (as the loop judges at its first
+            // on-time tick): after this thread was descheduled, the I/O thread may not have
+            // published what it read meanwhile yet. A link that is really silent is caught one
+            // period later; a host frozen whole has its pumps stopped by the device watchdog.
             let age_ns = sched::now_ns().saturating_sub(newest_ns);
-            if age_ns > max_age_ns {
+            if woke_on_time && age_ns > max_age_ns {
                 break DriveEnd::Fault(format!(
                     "link lost: no sample for {:.0} ms",
                     age_ns as f64 / 1e6
