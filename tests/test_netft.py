@@ -356,6 +356,11 @@ def test_without_a_sensor_calibration_keeps_the_prompt_path(sfa_bench):
             "--repeats",
         ),
         (["experiment", "static", "--link-timeout-periods", "50"], "--link-timeout-periods"),
+        (
+            ["experiment", "sfa-steps", "--plant", "{pty}", "--netft", "127.0.0.1"]
+            + ["--allow-faults"],
+            "--allow-faults",
+        ),
     ],
 )
 def test_the_cli_checks_netft_before_any_work(sfa_bench, capsys, tmp_path, argv, option):
@@ -473,3 +478,39 @@ def test_the_step_table_runs_from_the_cli_on_a_serial_plant_and_ctrl_c_keeps_its
         in_process = [protocols.step_response(ctl, 50, [f], hold_s=2.5) for f in (0.0, 2.0)]
     for c, r in zip(done, in_process, strict=True):
         assert abs(c["mean_error_n"] - r.error_mean_n[0]) < 0.05, (c, r.error_mean_n)
+
+
+def test_a_fault_on_real_pumps_stops_the_step_table_for_a_person(sfa_bench, tmp_path):
+    """`softforce experiment sfa-steps` on a serial plant, the pump motor stalling when the
+    second step clamps (STALL: device_fault): every fault on real pumps is a person's, so the
+    table stops in that step with the fault latched, the pumps stopped, and exit 1 naming the
+    fault and the step; the JSON keeps the first step and the faulted one. (The table used to
+    clear the fault and ask for the next step's clamp.)"""
+    emu, path, address = sfa_bench
+    out = tmp_path / "steps.json"
+    argv = ["experiment", "sfa-steps", "--plant", path, "--netft", address, "--hold-s", "2.5"]
+    argv += ["--json", str(out), "--link-timeout-periods", str(LINK_PATIENT)]
+    asked = []
+
+    def answer(prompt):
+        if prompt.endswith("remove every load from the tip, then "):
+            asked.append("release")
+            emu.sim.release()
+        elif prompt.endswith("clamp the tip where it is (through the force sensor), then "):
+            asked.append("clamp")
+            emu.sim.clamp()
+            if asked.count("clamp") == 2:
+                emu.stall(0)
+        else:
+            raise AssertionError(f"unexpected prompt {prompt!r}")
+
+    # bound: 2 steps of 2 s settle and 2.5 s hold, with room for a loaded host
+    status, text, err = answer_at_the_terminal(argv, answer, timeout_s=60.0)
+    assert status == 1, (text[-3000:], err)
+    assert asked == ["release", "clamp", "release", "clamp"], asked
+    assert "stopped: device_fault latched in the step SFA 50 % f_d 2 N" in err, err
+    assert not np.any(emu.pump_flow_ml_s())
+    result = json.loads(out.read_text())
+    assert result["stopped_by_fault"] == {"fault": "device_fault", "step": "SFA 50 % f_d 2 N"}
+    run = [(c["demand_n"], c["trials_faulted"]) for c in result["cells"]]
+    assert run == [(0.0, 0), (2.0, 1)], run

@@ -95,6 +95,11 @@ def experiment(args: argparse.Namespace) -> int:
             raise UsageError("--variation", "applies to the simulated robot, not to a port")
         if steps and args.repeats != 1:
             raise UsageError("--repeats", "draws simulated robots; a port is one robot")
+        if args.allow_faults:
+            raise UsageError(
+                "--allow-faults",
+                "applies to simulated robots: on real pumps every fault is a person's to clear",
+            )
         if args.netft is None and args.name != "repeatability":
             raise UsageError(
                 "--netft", f"{args.name} on a serial plant needs the reference force sensor"
