@@ -253,7 +253,7 @@ def _ignore_sigint_and_sighup() -> None:
 )
 def test_the_cli_estops_and_exits_cleanly_on_a_signal(sig, code, ignored_at_start):
     """`softforce demo --realtime` interrupted mid-run by Ctrl-C, kill, a closed terminal or
-    Ctrl-\, also when started with SIGINT and SIGHUP ignored (nohup, a background job): it
+    Ctrl-\\, also when started with SIGINT and SIGHUP ignored (nohup, a background job): it
     e-stops and exits with 128 + signal, no traceback."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "softforce", "demo", "--realtime", "--plant", "sim-sfa"],
