@@ -68,7 +68,7 @@ def test_a_device_without_the_capability_free_runs_and_host_is_refused_clearly()
 
 
 def test_a_revision_0_device_gets_the_fallback_and_host_is_refused_naming_the_revision():
-    emu, path = emulator(host_clocking=False, protocol_revision=0)
+    emu, path = emulator(host_clocking=False, protocol_revision=0, protocol_version=2)
     try:
         with pytest.raises(sf.ConfigError, match=r"clocking.*revision 0"):
             sf.SerialPlant(path, channels=1, clocking="host")
@@ -82,7 +82,11 @@ def test_a_revision_0_device_gets_the_fallback_and_host_is_refused_naming_the_re
     ("kw", "field"),
     [
         ({"protocol_revision": 3}, "protocol_revision"),
-        ({"protocol_revision": 0}, "host_clocking"),  # host_clocking=True needs revision 1
+        # host_clocking=True needs revision 1
+        ({"protocol_revision": 0, "protocol_version": 2}, "host_clocking"),
+        # revisions 0 and 1 are of version 2: a version-3 device has revision 2's features
+        ({"protocol_revision": 0}, "protocol_revision"),
+        ({"protocol_version": 4}, "protocol_version"),
     ],
 )
 def test_emulator_options_for_the_revision_are_checked(kw, field):

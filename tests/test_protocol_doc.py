@@ -26,7 +26,9 @@ DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 
 # ------------------------------------------------------------------ constants (doc §4, §5, §7, §9)
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
+OLDEST_VERSION = 2  # §7: a version-3 host still reads a version-2 reply (no identity)
+SERIAL_LEN = 12  # §7 identity block: 96-bit serial number, then a u32 boot ID
 EXPONENTS = {"time_exp": -6, "pressure_exp": -1, "volume_exp": -6, "flow_exp": -3}  # §4
 DEFAULT_WATCHDOG_MS = 100  # §8, power-up default of the reference device
 WATCHDOG_MIN_MS = 10  # §6 SET_WATCHDOG, §8
@@ -170,20 +172,34 @@ class HelloReply:
     volume_min_nl: int
     volume_max_nl: int
     flow_max_ul_s: int
-    # §7 capability block (revision 1): only in the reply to an extended HELLO
+    # §7 identity block (version 3): right after the 22 base bytes; None in a version-2 reply
+    serial: bytes | None = None
+    boot_id: int | None = None
+    # §7 capability block (revision 1): only in the reply to an extended HELLO, after the
+    # identity block
     caps_supported: int | None = None
     caps_enabled: int | None = None
 
     @classmethod
     def parse(cls, body: bytes) -> HelloReply:
-        assert body and body[0] == PROTOCOL_VERSION, f"protocol version {body[:1].hex()}"
-        assert len(body) in (22, 26), f"HELLO_REPLY body of {len(body)} bytes, §5 says 22 or 26"
+        version = body[0] if body else None
+        assert version in (OLDEST_VERSION, PROTOCOL_VERSION), f"protocol version {version}"
+        base = 22 + (16 if version >= 3 else 0)
+        assert len(body) in (base, base + 4), (
+            f"HELLO_REPLY v{version} body of {len(body)} bytes, §5 says {base} or {base + 4}"
+        )
         fields = struct.unpack_from(HELLO_REPLY_FMT, body)
-        caps = struct.unpack_from("<HH", body, 22) if len(body) == 26 else (None, None)
-        return cls(*fields, *caps)
+        identity = (
+            (body[22:34], struct.unpack_from("<I", body, 34)[0]) if version >= 3 else (None, None)
+        )
+        caps = struct.unpack_from("<HH", body, base) if len(body) == base + 4 else (None, None)
+        return cls(*fields, *identity, *caps)
 
     def body(self) -> bytes:
         out = struct.pack(HELLO_REPLY_FMT, *list(self.__dict__.values())[:12])
+        if self.serial is not None:
+            assert len(self.serial) == SERIAL_LEN
+            out += self.serial + struct.pack("<I", self.boot_id)
         if self.caps_supported is not None:
             out += struct.pack("<HH", self.caps_supported, self.caps_enabled)
         return out
@@ -451,6 +467,9 @@ def test_hello_reply_version_channels_units_limits(device):
     for name, exp in EXPONENTS.items():
         assert getattr(h, name) == exp, f"{name} = {getattr(h, name)}, §4 says {exp}"
     assert h.sample_rate_hz == 250, "the emulator was built with sample_rate_hz=250"
+    # §7 identity block (version 3): the board's serial number and this boot's ID
+    assert h.serial == bytes.fromhex(device.emu.serial_number)
+    assert h.boot_id == device.emu.boot_id
     assert h.watchdog_ms == DEFAULT_WATCHDOG_MS, "§8: power-up default 100 ms"
     assert h.watchdog_ms >= WATCHDOG_MIN_MS
     assert h.flow_max_ul_s > 0, "§7: flow_max_ul_s > 0"
@@ -704,7 +723,14 @@ def test_error_replies_and_the_stream_goes_on(session):
         # §9: codes 1..7 are known, so 7 is well formed (UNKNOWN_TYPE) and 8 is a bad value
         frame_case("ERROR (device type), code 7", ERROR, b"\x07\x00\x02", UNKNOWN_TYPE),
         frame_case("ERROR (device type), unknown code 8", ERROR, b"\x08\x00\x02", BAD_VALUE),
-        # §7: a version other than this one's (an older or a newer device) is a bad value
+        # §7: a version this side does not speak (neither 2 nor 3) is a bad value; a
+        # well-formed version-2 reply is a well-formed device frame
+        frame_case(
+            "HELLO_REPLY (device type), version 2, well formed",
+            HELLO_REPLY,
+            HELLO_REPLY_V2_EXAMPLE.body(),
+            UNKNOWN_TYPE,
+        ),
         frame_case(
             "HELLO_REPLY (device type), version 1",
             HELLO_REPLY,
@@ -712,9 +738,9 @@ def test_error_replies_and_the_stream_goes_on(session):
             BAD_VALUE,
         ),
         frame_case(
-            "HELLO_REPLY (device type), version 3",
+            "HELLO_REPLY (device type), version 4",
             HELLO_REPLY,
-            b"\x03" + h.body()[1:],
+            b"\x04" + h.body()[1:],
             BAD_VALUE,
         ),
         frame_case("HELLO with a body byte", HELLO, b"\x00", BAD_LENGTH),
@@ -1028,7 +1054,8 @@ def test_watchdog_trips_and_stays_tripped_until_set_watchdog(armed):
 
 def test_a_rebooted_device_is_silent_until_hello_and_starts_over(armed):
     """§8 Reboot: silent until HELLO, unarmed (NOT_ARMED), watchdog at its power-up timeout,
-    clock and volume counters from 0, sequence counter restarted (the reference device at 0)."""
+    clock and volume counters from 0, sequence counter restarted (the reference device at 0),
+    the same serial number with a new boot ID (§7)."""
     dev, reply = armed
     link, h = dev.link, reply.msg
     n = h.channels
@@ -1076,6 +1103,9 @@ def test_a_rebooted_device_is_silent_until_hello_and_starts_over(armed):
     # (so it reads at most the time since reset() was called), the counters at 0
     hello_reply, hello_seq = link.hello()
     assert hello_reply.msg.watchdog_ms == DEFAULT_WATCHDOG_MS
+    # §7 identity (version 3): the same board (serial), a new boot (boot ID)
+    assert hello_reply.msg.serial == h.serial == bytes.fromhex(dev.emu.serial_number)
+    assert hello_reply.msg.boot_id == dev.emu.boot_id != h.boot_id
     first = link.wait(lambda rx: rx is not None and rx.ftype == SAMPLE, 0.5, "a SAMPLE")
     since_reset_us = 1e6 * (first.t - t_reset)
     print(f"\nafter the reboot: device time {first.msg.device_time_us} us,", end=" ")
@@ -1167,7 +1197,7 @@ def hexbytes(text: str) -> bytes:
 def doc_examples() -> dict[str, tuple[bytes, bytes]]:
     section = DOC.read_text().split("## 12.", 1)[1].split("\n## ", 1)[0]
     pattern = re.compile(
-        r"\*\*(?P<name>[A-Z_]+)\*\*(?:(?!\*\*[A-Z_]+\*\*).)*?```\s*\n"
+        r"\*\*(?P<name>[A-Z0-9_]+)\*\*(?:(?!\*\*[A-Z0-9_]+\*\*).)*?```\s*\n"
         r"payload:\s*(?P<payload>[0-9A-F ]+)\n"
         r"wire:\s*(?P<wire>[0-9A-F ]+)\n```",
         re.S,
@@ -1185,9 +1215,13 @@ SAMPLE_EXAMPLE = Sample(
     0x29,
     (Channel(1321, 3_000_000, 500), Channel(1459, 3_000_000, -250), Channel(1325, 3_000_000, 0)),
 )
-HELLO_REPLY_EXAMPLE = HelloReply(2, 3, 250, 100, -6, -1, -6, -3, 3000, 0, 25_000_000, 5000)
+HELLO_REPLY_V2_EXAMPLE = HelloReply(2, 3, 250, 100, -6, -1, -6, -3, 3000, 0, 25_000_000, 5000)
+EXAMPLE_SERIAL = bytes.fromhex("2D003A001151333038363437")  # §12: an STM32-like unique ID
+HELLO_REPLY_EXAMPLE = HelloReply(
+    3, 3, 250, 100, -6, -1, -6, -3, 3000, 0, 25_000_000, 5000, EXAMPLE_SERIAL, 0xA1B2C3D4
+)
 HELLO_REPLY_EXT_EXAMPLE = HelloReply(
-    2, 3, 250, 100, -6, -1, -6, -3, 3000, 0, 25_000_000, 5000, HOST_CLOCKED, HOST_CLOCKED
+    *list(HELLO_REPLY_EXAMPLE.__dict__.values())[:14], HOST_CLOCKED, HOST_CLOCKED
 )
 
 # what the prose above each §12 example says the frame holds: (type, seq, body)
@@ -1201,6 +1235,7 @@ EXPECTED_EXAMPLES = {
     "HELLO_REPLY": (HELLO_REPLY, 0, HELLO_REPLY_EXAMPLE.body()),
     "HELLO_EXT": (HELLO, 0, struct.pack("<H", HOST_CLOCKED)),
     "HELLO_REPLY_EXT": (HELLO_REPLY, 0, HELLO_REPLY_EXT_EXAMPLE.body()),
+    "HELLO_REPLY_V2": (HELLO_REPLY, 0, HELLO_REPLY_V2_EXAMPLE.body()),
     "SAMPLE": (SAMPLE, 17, SAMPLE_EXAMPLE.body()),
     "SET_VALVE": (SET_VALVE, 46, struct.pack("<H", 0x0005)),
     "ERROR": (ERROR, 18, Error(BAD_CRC, 42, SET_FLOW).body()),
@@ -1237,6 +1272,7 @@ def test_doc_hex_example_decodes_and_reencodes(name):
         "HELLO_REPLY": HELLO_REPLY_EXAMPLE,
         "HELLO_EXT": struct.pack("<H", HOST_CLOCKED),
         "HELLO_REPLY_EXT": HELLO_REPLY_EXT_EXAMPLE,
+        "HELLO_REPLY_V2": HELLO_REPLY_V2_EXAMPLE,
         "SAMPLE": SAMPLE_EXAMPLE,
         "ERROR": Error(BAD_CRC, 42, SET_FLOW),
     }.get(name, b"")
@@ -1275,7 +1311,7 @@ def test_doc_sizes_sections_5_and_11():
             SET_VOLUME: 5 + 4 * n,
             STOP: 4,
             SET_WATCHDOG: 6,
-            HELLO_REPLY: 26,
+            HELLO_REPLY: 42,
             SAMPLE: 12 + 8 * n,
             ERROR: 7,
         }
@@ -1402,7 +1438,9 @@ def test_a_device_without_the_capability_advertises_none_and_keeps_streaming():
 
 
 def test_a_revision_0_device_refuses_the_extended_hello_with_bad_length():
-    emu = sf.Emulator(sf.SimPlant.sfa(seed=1), host_clocking=False, protocol_revision=0)
+    emu = sf.Emulator(
+        sf.SimPlant.sfa(seed=1), host_clocking=False, protocol_revision=0, protocol_version=2
+    )
     link = Link(emu.start_pty())
     try:
         link.write(b"\x00")

@@ -37,7 +37,8 @@ def test_handshake_reports_the_device(sfa_link):
     emu, path = sfa_link
     plant = sf.SerialPlant(path, channels=1)
     hello = plant.hello()
-    assert hello["protocol_version"] == 2 and hello["channels"] == 1
+    assert hello["protocol_version"] == 3 and hello["channels"] == 1
+    assert (hello["serial_number"], hello["boot_id"]) == (emu.serial_number, emu.boot_id)
     assert hello["volume_max_ml"] == pytest.approx(5.0)
 
 

@@ -163,7 +163,13 @@ class Emulator:
 
     ``host_clocking=False`` is a device without the HOST_CLOCKED capability (it always streams
     on its own clock); ``protocol_revision=0`` an older firmware that refuses the extended
-    HELLO (docs/protocol.md sections 6 and 8; revision 0 needs ``host_clocking=False``).
+    HELLO (docs/protocol.md sections 6 and 8; revision 0 needs ``host_clocking=False`` and
+    ``protocol_version=2``).
+
+    Identity (protocol v3): ``serial`` is the board's 96-bit serial number as 24 hex digits
+    (default ``534F4654464F524345454D55``, ASCII "SOFTFORCEEMU": every emulator left at it is
+    the same board); its boot ID (``boot_id``) is new at each start and each ``reset()``.
+    ``protocol_version=2`` is an older firmware without identity.
 
     Bring-up hardware (revision 2, docs/bringup.md; keywords of ``bringup``):
     ``reservoir_valve`` and ``home_switch`` (bools), ``air_ml`` (air in each line at power-up,
@@ -184,6 +190,8 @@ class Emulator:
         host_clocking: bool = True,
         protocol_revision: int = 2,
         bringup: dict[str, Any] | None = None,
+        serial: str | None = None,
+        protocol_version: int = 3,
     ) -> None:
         # None: the default device's (the paper config's 250 Hz and 800 kPa, watchdog 100 ms);
         # the syringe is the robot's own.
@@ -198,6 +206,8 @@ class Emulator:
             host_clocking,
             protocol_revision,
             bringup,
+            serial,
+            protocol_version,
         )
 
     def start_pty(self) -> str:
@@ -215,6 +225,21 @@ class Emulator:
     @property
     def path(self) -> str | None:
         return self._core.path
+
+    @property
+    def serial_number(self) -> str | None:
+        """The emulated board's serial number (24 hex digits); None at protocol version 2."""
+        return self._core.serial_number
+
+    @property
+    def protocol_version(self) -> int:
+        return self._core.protocol_version
+
+    @property
+    def boot_id(self) -> int | None:
+        """The emulated device's boot ID now (the lab's view, not the host's): new at each
+        start and each ``reset()``; None before the first start and at protocol version 2."""
+        return self._core.boot_id
 
     @property
     def running(self) -> bool:

@@ -5,13 +5,14 @@ use core::fmt;
 use crate::cobs::cobs_decode_in_place;
 use crate::crc::crc16;
 use crate::frame::{
-    Capabilities, ErrorCode, ErrorReply, Frame, HelloReply, Message, PerChannel, SampleFrame,
-    HELLO_EXT_BODY_LEN, HELLO_REPLY_BODY_LEN, HELLO_REPLY_EXT_BODY_LEN, SAMPLE_BYTES_PER_CHANNEL,
-    SAMPLE_FIXED_BODY_LEN,
+    Capabilities, DeviceIdentity, ErrorCode, ErrorReply, Frame, HelloReply, Message, PerChannel,
+    SampleFrame, HELLO_EXT_BODY_LEN, HELLO_REPLY_BODY_LEN, HELLO_REPLY_EXT_BODY_LEN,
+    HELLO_REPLY_V3_BODY_LEN, HELLO_REPLY_V3_EXT_BODY_LEN, SAMPLE_BYTES_PER_CHANNEL,
+    SAMPLE_FIXED_BODY_LEN, SERIAL_NUMBER_LEN,
 };
 use crate::{
-    frame_type, CRC_LEN, DELIMITER, HEADER_LEN, MAX_CHANNELS, MAX_ENCODED_LEN, PROTOCOL_VERSION,
-    WATCHDOG_MIN_MS,
+    frame_type, CRC_LEN, DELIMITER, HEADER_LEN, MAX_CHANNELS, MAX_ENCODED_LEN,
+    MIN_PROTOCOL_VERSION, PROTOCOL_VERSION, WATCHDOG_MIN_MS,
 };
 
 /// Why a delimited chunk is not a valid frame.
@@ -79,7 +80,7 @@ impl fmt::Display for DecodeError {
             } => write!(f, "frame type {frame_type:#04x} (seq {seq}): {field} out of range"),
             Self::UnsupportedVersion { seq, version } => write!(
                 f,
-                "HELLO reply (seq {seq}) speaks protocol version {version}; this side speaks {PROTOCOL_VERSION}"
+                "HELLO reply (seq {seq}) speaks protocol version {version}; this side speaks versions {MIN_PROTOCOL_VERSION} to {PROTOCOL_VERSION}"
             ),
         }
     }
@@ -288,10 +289,17 @@ fn decode_hello_reply(
     // The version byte comes first in every version, so a host can name a device of any other
     // version (older or newer) without reading the rest.
     let version = *body.first().ok_or(bad_length)?;
-    if version != PROTOCOL_VERSION {
+    if !(MIN_PROTOCOL_VERSION..=PROTOCOL_VERSION).contains(&version) {
         return Err(DecodeError::UnsupportedVersion { seq, version });
     }
-    if body.len() != HELLO_REPLY_BODY_LEN && body.len() != HELLO_REPLY_EXT_BODY_LEN {
+    // Version 3 keeps version 2's reply as its prefix and puts the identity block after the
+    // base fields, the capability block (when asked for) after that; version 2 has no identity.
+    let (plain_len, ext_len) = if version >= 3 {
+        (HELLO_REPLY_V3_BODY_LEN, HELLO_REPLY_V3_EXT_BODY_LEN)
+    } else {
+        (HELLO_REPLY_BODY_LEN, HELLO_REPLY_EXT_BODY_LEN)
+    };
+    if body.len() != plain_len && body.len() != ext_len {
         return Err(bad_length);
     }
     let mut r = Reader { buf: body, pos: 0 };
@@ -308,7 +316,11 @@ fn decode_hello_reply(
         volume_min_nl: r.i32(),
         volume_max_nl: r.i32(),
         flow_max_ul_s: r.i16(),
-        caps: (body.len() == HELLO_REPLY_EXT_BODY_LEN).then(|| Capabilities {
+        identity: (version >= 3).then(|| DeviceIdentity {
+            serial: r.take::<SERIAL_NUMBER_LEN>(),
+            boot_id: r.u32(),
+        }),
+        caps: (body.len() == ext_len).then(|| Capabilities {
             supported: r.u16(),
             enabled: r.u16(),
         }),

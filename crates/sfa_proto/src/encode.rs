@@ -5,7 +5,10 @@ use core::fmt;
 use crate::cobs::cobs_encode;
 use crate::crc::crc16;
 use crate::frame::{wire_len, ErrorReply, Frame, HelloReply, Message, PerChannel, SampleFrame};
-use crate::{DELIMITER, MAX_CHANNELS, MAX_PAYLOAD_LEN, PROTOCOL_VERSION, WATCHDOG_MIN_MS};
+use crate::{
+    DELIMITER, MAX_CHANNELS, MAX_PAYLOAD_LEN, MIN_PROTOCOL_VERSION, PROTOCOL_VERSION,
+    WATCHDOG_MIN_MS,
+};
 
 /// Why a frame could not be encoded.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -86,10 +89,14 @@ fn validate_for_encode(message: &Message) -> Result<(), EncodeError> {
             })
         }
         Message::HelloReply(h) => {
-            if h.protocol_version != PROTOCOL_VERSION {
+            if !(MIN_PROTOCOL_VERSION..=PROTOCOL_VERSION).contains(&h.protocol_version) {
                 return Err(EncodeError::BadValue {
                     field: "protocol_version",
                 });
+            }
+            // version 3 always says who it is; version 2 has no field for it
+            if h.identity.is_some() != (h.protocol_version >= 3) {
+                return Err(EncodeError::BadValue { field: "identity" });
             }
             check_channels(h.channels)?;
             if h.caps.is_some_and(|c| c.enabled & !c.supported != 0) {
@@ -139,6 +146,10 @@ fn write_body(message: &Message, w: &mut Writer<'_>) {
             w.i32(h.volume_min_nl);
             w.i32(h.volume_max_nl);
             w.i16(h.flow_max_ul_s);
+            if let Some(id) = h.identity {
+                w.bytes(&id.serial);
+                w.u32(id.boot_id);
+            }
             if let Some(caps) = h.caps {
                 w.u16(caps.supported);
                 w.u16(caps.enabled);

@@ -51,10 +51,29 @@ pub struct HelloReply {
     pub volume_max_nl: i32,
     /// Largest |flow| the device accepts in SET_FLOW.
     pub flow_max_ul_s: i16,
+    /// Who the device is (protocol v3, `docs/protocol.md` section 7): present in every
+    /// version-3 reply, None in a version-2 one. Invariant (checked by encode and decode):
+    /// `identity.is_some() == (protocol_version >= 3)`.
+    pub identity: Option<DeviceIdentity>,
     /// The capability block (protocol v2 revision 1, `docs/protocol.md` section 6): present
     /// only in the reply to an extended HELLO (one that carries a capability request); None in
     /// the reply to a plain HELLO, so a host of revision 0 sees exactly the reply it knows.
     pub caps: Option<Capabilities>,
+}
+
+/// Bytes of a device serial number (96 bits: an MCU's unique ID, e.g. an STM32's UID).
+pub const SERIAL_NUMBER_LEN: usize = 12;
+
+/// Who a device is (protocol v3): which board, and which power-up of it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub struct DeviceIdentity {
+    /// The board's serial number, fixed for its lifetime (on hardware the MCU's unique ID,
+    /// its bytes in address order). Sent and shown as these bytes in order.
+    pub serial: [u8; SERIAL_NUMBER_LEN],
+    /// A nonce the device draws anew at every power-up or reset (a hardware RNG, or a boot
+    /// counter in non-volatile memory) and keeps until the next: the same value means the
+    /// same boot. Compared only for equality.
+    pub boot_id: u32,
 }
 
 /// What a device can do beyond protocol v2 revision 0, and what it switched on for this session
@@ -212,10 +231,20 @@ impl Frame {
 // Sizes
 // ---------------------------------------------------------------------------------------------
 
-/// Body length of HELLO reply (v1 and v2), without the capability block.
+/// Body length of HELLO reply (v1 and v2), without the capability block: the base fields,
+/// which every later version keeps as the prefix of its reply.
 pub const HELLO_REPLY_BODY_LEN: usize = 22;
+/// Bytes of the capability block (v2 revision 1): caps_supported, caps_enabled.
+pub const CAPABILITY_BLOCK_LEN: usize = 4;
 /// Body length of a HELLO reply with the capability block (v2 revision 1).
-pub const HELLO_REPLY_EXT_BODY_LEN: usize = HELLO_REPLY_BODY_LEN + 4;
+pub const HELLO_REPLY_EXT_BODY_LEN: usize = HELLO_REPLY_BODY_LEN + CAPABILITY_BLOCK_LEN;
+/// Bytes of the identity block (v3): serial number, boot ID.
+pub const IDENTITY_BLOCK_LEN: usize = SERIAL_NUMBER_LEN + 4;
+/// Body length of a version-3 HELLO reply: the base fields, then the identity block, then
+/// (to an extended HELLO) the capability block.
+pub const HELLO_REPLY_V3_BODY_LEN: usize = HELLO_REPLY_BODY_LEN + IDENTITY_BLOCK_LEN;
+/// The same with the capability block.
+pub const HELLO_REPLY_V3_EXT_BODY_LEN: usize = HELLO_REPLY_V3_BODY_LEN + CAPABILITY_BLOCK_LEN;
 /// Body length of an extended HELLO (its capability request).
 pub const HELLO_EXT_BODY_LEN: usize = 2;
 /// Bytes per channel in a SAMPLE body.
@@ -247,8 +276,19 @@ pub(crate) fn body_len(message: &Message) -> usize {
         Message::SetFlow { flow_ul_s } => 1 + 2 * usize::from(flow_ul_s.channels),
         Message::SetVolume { volume_nl } => 1 + 4 * usize::from(volume_nl.channels),
         Message::SetWatchdog { .. } | Message::SetValve { .. } => 2,
-        Message::HelloReply(h) if h.caps.is_some() => HELLO_REPLY_EXT_BODY_LEN,
-        Message::HelloReply(_) => HELLO_REPLY_BODY_LEN,
+        Message::HelloReply(h) => {
+            HELLO_REPLY_BODY_LEN
+                + if h.identity.is_some() {
+                    IDENTITY_BLOCK_LEN
+                } else {
+                    0
+                }
+                + if h.caps.is_some() {
+                    CAPABILITY_BLOCK_LEN
+                } else {
+                    0
+                }
+        }
         Message::Sample(s) => {
             SAMPLE_FIXED_BODY_LEN + SAMPLE_BYTES_PER_CHANNEL * usize::from(s.channels)
         }

@@ -1,4 +1,5 @@
-//! sfa_proto: the serial pump wire protocol, version 2 revision 2: pure data, no I/O, no allocation.
+//! sfa_proto: the serial pump wire protocol, version 3 (and version 2 revision 2, which it
+//! still decodes): pure data, no I/O, no allocation.
 //!
 //! `#![no_std]` and without `alloc`, so pump firmware can use it as it is; the host
 //! (`sfa_core::plant::serial`) and the device emulator (`sfa_sim::emulator`) both build on it.
@@ -8,6 +9,13 @@
 //! it, NOT_ARMED and WATCHDOG_TRIPPED. The version byte of the HELLO reply is what tells them
 //! apart.
 //!
+//! Version 3 adds the device's identity to the HELLO reply: a 96-bit serial number and a
+//! 32-bit boot ID new at every power-up, so a host can tell a reconnect to the same boot of
+//! the same board from a board that rebooted (its volume counters restarted) or another board.
+//! The v3 reply is the v2 reply with the identity block inserted after the 22 base bytes (the
+//! capability block, when asked for, follows it). Every other frame is as in version 2
+//! revision 2. A v3 host still accepts a v2 device ([`MIN_PROTOCOL_VERSION`]): its reply has
+//! no identity (`HelloReply::identity` is None).//!
 //! A frame on the wire is `COBS(payload) 0x00`, and a payload is
 //! `type:u8 | seq:u8 | body | crc:u16`, all little-endian. The CRC is CRC-16/CCITT-FALSE over
 //! `type | seq | body`. `docs/protocol.md` is the normative description (field tables, sizes,
@@ -42,10 +50,11 @@ pub use encode::{
     encode_zero, EncodeError,
 };
 pub use frame::{
-    sample_wire_len, set_flow_wire_len, wire_len, wire_len_for_payload, Capabilities, ErrorCode,
-    ErrorReply, Frame, HelloReply, Message, PerChannel, SampleFrame, HELLO_EXT_BODY_LEN,
-    HELLO_REPLY_BODY_LEN, HELLO_REPLY_EXT_BODY_LEN, SAMPLE_BYTES_PER_CHANNEL,
-    SAMPLE_FIXED_BODY_LEN,
+    sample_wire_len, set_flow_wire_len, wire_len, wire_len_for_payload, Capabilities,
+    DeviceIdentity, ErrorCode, ErrorReply, Frame, HelloReply, Message, PerChannel, SampleFrame,
+    CAPABILITY_BLOCK_LEN, HELLO_EXT_BODY_LEN, HELLO_REPLY_BODY_LEN, HELLO_REPLY_EXT_BODY_LEN,
+    HELLO_REPLY_V3_BODY_LEN, HELLO_REPLY_V3_EXT_BODY_LEN, IDENTITY_BLOCK_LEN,
+    SAMPLE_BYTES_PER_CHANNEL, SAMPLE_FIXED_BODY_LEN, SERIAL_NUMBER_LEN,
 };
 pub use units::{hpa_to_kpa, kpa_to_hpa, ml_s_to_ul_s, ml_to_nl, nl_to_ml, ul_s_to_ml_s};
 
@@ -54,8 +63,13 @@ pub use units::{hpa_to_kpa, kpa_to_hpa, ml_s_to_ul_s, ml_to_nl, nl_to_ml, ul_s_t
 pub const MAX_CHANNELS: usize = 12;
 
 /// The protocol version this module speaks (first byte of the HELLO reply).
-pub const PROTOCOL_VERSION: u8 = 2;
-/// The revision of version 2 this module speaks. Revision 1 adds capability negotiation (an
+pub const PROTOCOL_VERSION: u8 = 3;
+/// The oldest version this module still decodes and encodes: a version-2 device's HELLO reply
+/// is version 3's without the identity block (compatibility rule, `docs/protocol.md` section
+/// 1); every other frame is the same in both.
+pub const MIN_PROTOCOL_VERSION: u8 = 2;
+/// The revision of version 2 this module speaks (version 3 has every feature of version 2
+/// revision 2; its own revision is 0). Revision 1 adds capability negotiation (an
 /// extended HELLO with a request, a HELLO reply with a capability block) and the host-clocked
 /// mode. It is compatible both ways, so it is not a version: a revision-0 host sends a plain
 /// HELLO and gets exactly the revision-0 reply; a revision-0 device answers an extended HELLO

@@ -28,9 +28,10 @@ fn hex(bytes: &[u8]) -> String {
 
 // ---- the example frames (also the hex examples of docs/protocol.md) ----
 
-fn example_hello_reply() -> HelloReply {
+/// A version-2 device's reply (no identity): what a v3 host must still accept.
+fn example_hello_reply_v2() -> HelloReply {
     HelloReply {
-        protocol_version: PROTOCOL_VERSION,
+        protocol_version: 2,
         channels: 3,
         sample_rate_hz: 250,
         watchdog_ms: 100,
@@ -42,18 +43,47 @@ fn example_hello_reply() -> HelloReply {
         volume_min_nl: 0,
         volume_max_nl: 25_000_000,
         flow_max_ul_s: 5000,
+        identity: None,
         caps: None,
     }
 }
 
-/// The reply to an extended HELLO asking for HOST_CLOCKED, from a device that has it.
-fn example_hello_reply_ext() -> HelloReply {
+/// The version-2 reply to an extended HELLO asking for HOST_CLOCKED, from a device that has it.
+fn example_hello_reply_v2_ext() -> HelloReply {
     HelloReply {
         caps: Some(Capabilities {
             supported: capability::HOST_CLOCKED,
             enabled: capability::HOST_CLOCKED,
         }),
-        ..example_hello_reply()
+        ..example_hello_reply_v2()
+    }
+}
+
+/// The example identity: an STM32-like 96-bit unique ID and a boot ID.
+fn example_identity() -> DeviceIdentity {
+    DeviceIdentity {
+        serial: [
+            0x2D, 0x00, 0x3A, 0x00, 0x11, 0x51, 0x33, 0x30, 0x38, 0x36, 0x34, 0x37,
+        ],
+        boot_id: 0xA1B2_C3D4,
+    }
+}
+
+/// The version-3 reply to a plain HELLO: the v2 fields, then the identity.
+fn example_hello_reply() -> HelloReply {
+    HelloReply {
+        protocol_version: PROTOCOL_VERSION,
+        identity: Some(example_identity()),
+        ..example_hello_reply_v2()
+    }
+}
+
+/// The version-3 reply to an extended HELLO asking for HOST_CLOCKED, from a device that has it.
+fn example_hello_reply_ext() -> HelloReply {
+    HelloReply {
+        protocol_version: PROTOCOL_VERSION,
+        identity: Some(example_identity()),
+        ..example_hello_reply_v2_ext()
     }
 }
 
@@ -115,6 +145,10 @@ fn examples() -> Vec<(&'static str, Frame)> {
             Frame::new(46, Message::SetValve { open_mask: 0b101 }),
         ),
         (
+            "HELLO_REPLY_V2",
+            Frame::new(0, Message::HelloReply(example_hello_reply_v2())),
+        ),
+        (
             "ERROR",
             Frame::new(
                 18,
@@ -142,7 +176,8 @@ const GOLDEN: &[(&str, &str)] = &[
     ("SET_WATCHDOG", "04 06 01 64 03 87 53 00"),
     (
         "HELLO_REPLY",
-        "02 81 04 02 03 FA 02 64 07 FA FF FA FD B8 0B 01 01 01 09 40 78 7D 01 88 13 81 51 00",
+        "02 81 04 03 03 FA 02 64 07 FA FF FA FD B8 0B 01 01 01 08 40 78 7D 01 88 13 2D 02 3A 0F \
+         11 51 33 30 38 36 34 37 D4 C3 B2 A1 1F 17 00",
     ),
     (
         "SAMPLE",
@@ -152,10 +187,14 @@ const GOLDEN: &[(&str, &str)] = &[
     ("HELLO_EXT", "02 01 02 01 03 45 C1 00"),
     (
         "HELLO_REPLY_EXT",
-        "02 81 04 02 03 FA 02 64 07 FA FF FA FD B8 0B 01 01 01 08 40 78 7D 01 88 13 01 02 01 03 \
-         60 4A 00",
+        "02 81 04 03 03 FA 02 64 07 FA FF FA FD B8 0B 01 01 01 08 40 78 7D 01 88 13 2D 02 3A 0E \
+         11 51 33 30 38 36 34 37 D4 C3 B2 A1 01 02 01 03 5D 60 00",
     ),
     ("SET_VALVE", "04 07 2E 05 03 DF B7 00"),
+    (
+        "HELLO_REPLY_V2",
+        "02 81 04 02 03 FA 02 64 07 FA FF FA FD B8 0B 01 01 01 09 40 78 7D 01 88 13 81 51 00",
+    ),
     ("ERROR", "08 83 12 01 2A 02 9E D5 00"),
 ];
 
@@ -509,9 +548,10 @@ fn sizes_fit_the_115200_baud_budget() {
             "SET_FLOW" => 13,
             "SET_VOLUME" => 19,
             "SET_WATCHDOG" | "SET_VALVE" => 8,
-            "HELLO_REPLY" => 28,
+            "HELLO_REPLY" => 44,
             "HELLO_EXT" => 8,
-            "HELLO_REPLY_EXT" => 32,
+            "HELLO_REPLY_EXT" => 48,
+            "HELLO_REPLY_V2" => 28,
             "SAMPLE" => 38,
             "ERROR" => 9,
             _ => unreachable!(),
@@ -593,6 +633,10 @@ fn arb_hello_reply() -> impl Strategy<Value = HelloReply> {
                 volume_min_nl: vmin,
                 volume_max_nl: vmax,
                 flow_max_ul_s: qmax,
+                identity: Some(DeviceIdentity {
+                    serial: [channels.wrapping_mul(17); SERIAL_NUMBER_LEN],
+                    boot_id: u32::from(rate) << 16 | u32::from(wd),
+                }),
                 caps: caps.map(|(supported, request)| Capabilities {
                     supported,
                     enabled: supported & request,
@@ -843,7 +887,7 @@ fn revision_1_hello_and_capability_block_lengths_and_rules() {
         );
     }
     // the capability block: enabled must be within supported, on both sides
-    let mut h = example_hello_reply_ext();
+    let mut h = example_hello_reply_v2_ext();
     h.caps = Some(Capabilities {
         supported: 0,
         enabled: capability::HOST_CLOCKED,
@@ -857,7 +901,7 @@ fn revision_1_hello_and_capability_block_lengths_and_rules() {
     );
     let mut wire = enc(&Frame::new(
         0,
-        Message::HelloReply(example_hello_reply_ext()),
+        Message::HelloReply(example_hello_reply_v2_ext()),
     ));
     let len = wire.len() - 1;
     let n = cobs_decode_in_place(&mut wire, len).unwrap();
@@ -880,4 +924,78 @@ fn revision_1_hello_and_capability_block_lengths_and_rules() {
         matches!(out[..], [Err(DecodeError::BadLength { .. })]),
         "{out:?}"
     );
+}
+
+/// Version 3: the identity block sits right after the 22 base bytes (payload offsets 24..40),
+/// the capability block after it; both replies round-trip, and the v2 prefix is unchanged.
+#[test]
+fn v3_hello_reply_carries_the_identity_after_the_base_fields() {
+    for h in [example_hello_reply(), example_hello_reply_ext()] {
+        let frame = Frame::new(0, Message::HelloReply(h));
+        let wire = enc(&frame);
+        let (out, _) = decode_all(&wire);
+        assert_eq!(out, vec![Ok(frame)]);
+        let mut payload = wire[..wire.len() - 1].to_vec();
+        let n = cobs_decode_in_place(&mut payload, wire.len() - 1).unwrap();
+        let id = example_identity();
+        assert_eq!(payload[2], 3, "the version byte");
+        assert_eq!(&payload[24..36], &id.serial);
+        assert_eq!(&payload[36..40], &id.boot_id.to_le_bytes());
+        // the base fields are version 2's, byte for byte (only the version differs)
+        let v2 = enc(&Frame::new(
+            0,
+            Message::HelloReply(example_hello_reply_v2()),
+        ));
+        let mut v2_payload = v2[..v2.len() - 1].to_vec();
+        cobs_decode_in_place(&mut v2_payload, v2.len() - 1).unwrap();
+        assert_eq!(&payload[3..24], &v2_payload[3..24]);
+        let caps_at = 40;
+        assert_eq!(n, caps_at + 2 + if h.caps.is_some() { 4 } else { 0 });
+    }
+}
+
+/// A v3 decoder still reads a version-2 reply (22 or 26 bytes, no identity); each version's
+/// reply at the other version's length is BAD_LENGTH, and the encoder refuses a v3 reply
+/// without identity or a v2 reply with one.
+#[test]
+fn v2_replies_decode_without_identity_and_lengths_follow_the_version() {
+    for h in [example_hello_reply_v2(), example_hello_reply_v2_ext()] {
+        let frame = Frame::new(5, Message::HelloReply(h));
+        let (out, _) = decode_all(&enc(&frame));
+        assert_eq!(out, vec![Ok(frame)]);
+        assert_eq!(h.identity, None);
+    }
+    let v3_body = {
+        let wire = enc(&Frame::new(0, Message::HelloReply(example_hello_reply())));
+        let mut p = wire[..wire.len() - 1].to_vec();
+        let n = cobs_decode_in_place(&mut p, wire.len() - 1).unwrap();
+        p[2..n - 2].to_vec()
+    };
+    assert_eq!(v3_body.len(), HELLO_REPLY_V3_BODY_LEN);
+    // a version-2 reply of v3 length, and a version-3 reply of v2 length
+    let mut as_v2 = v3_body.clone();
+    as_v2[0] = 2;
+    let short_v3 = v3_body[..HELLO_REPLY_BODY_LEN].to_vec();
+    for body in [as_v2, short_v3] {
+        let (out, _) = decode_all(&raw_frame(frame_type::HELLO_REPLY, 9, &body));
+        assert!(
+            matches!(out[..], [Err(DecodeError::BadLength { .. })]),
+            "{body:?}: {out:?}"
+        );
+    }
+    let mut buf = [0u8; MAX_WIRE_LEN];
+    let no_identity = HelloReply {
+        identity: None,
+        ..example_hello_reply()
+    };
+    let v2_with_identity = HelloReply {
+        identity: Some(example_identity()),
+        ..example_hello_reply_v2()
+    };
+    for h in [no_identity, v2_with_identity] {
+        assert_eq!(
+            encode_hello_reply(0, &h, &mut buf),
+            Err(EncodeError::BadValue { field: "identity" })
+        );
+    }
 }

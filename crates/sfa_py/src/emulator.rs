@@ -6,6 +6,7 @@ use std::time::Duration;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use sfa_core::plant::serial::{parse_serial_hex, serial_hex};
 use sfa_core::plant::Plant;
 use sfa_sim::emulator::rdt::{self, RdtControl};
 use sfa_sim::emulator::{
@@ -52,7 +53,8 @@ impl PyEmulator {
     #[new]
     #[pyo3(signature = (plant, sample_rate_hz=None, watchdog_ms=None, volume_max_ml=None,
                         pressure_max_kpa=None, corrupt_every_n_frames=None,
-                        host_clocking=true, protocol_revision=None, bringup=None))]
+                        host_clocking=true, protocol_revision=None, bringup=None,
+                        serial=None, protocol_version=None))]
     fn new(
         py: Python<'_>,
         plant: &Bound<'_, PySimPlant>,
@@ -64,8 +66,14 @@ impl PyEmulator {
         host_clocking: bool,
         protocol_revision: Option<&Bound<'_, PyAny>>,
         bringup: Option<&Bound<'_, PyDict>>,
+        serial: Option<&str>,
+        protocol_version: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
         let device = EmulatorOptions::default();
+        let serial = match serial {
+            Some(text) => parse_serial_hex(text, "serial").map_err(|e| config_error(py, &e))?,
+            None => device.serial,
+        };
         let options = EmulatorOptions {
             sample_rate_hz: int_arg_or(sample_rate_hz, "sample_rate_hz", device.sample_rate_hz)?,
             watchdog_ms: int_arg_or(watchdog_ms, "watchdog_ms", device.watchdog_ms)?,
@@ -83,6 +91,12 @@ impl PyEmulator {
                 device.protocol_revision,
             )?,
             bringup: bringup_options(py, bringup)?,
+            serial,
+            protocol_version: int_arg_or(
+                protocol_version,
+                "protocol_version",
+                device.protocol_version,
+            )?,
             ..device
         };
         options.validate().map_err(|e| config_error(py, &e))?;
@@ -154,6 +168,30 @@ impl PyEmulator {
                 running.stop();
             });
         }
+    }
+
+    /// The emulated board's serial number (24 hex digits), None when it speaks protocol
+    /// version 2 (no identity).
+    #[getter]
+    fn serial_number(&self) -> Option<String> {
+        (self.options.protocol_version >= 3).then(|| serial_hex(&self.options.serial))
+    }
+
+    /// The protocol version the emulated device speaks (2 or 3).
+    #[getter]
+    fn protocol_version(&self) -> u8 {
+        self.options.protocol_version
+    }
+
+    /// The device's boot ID now (the lab's view: new at each start and each reset()); None
+    /// before the first start and for a version-2 device.
+    #[getter]
+    fn boot_id(&self, py: Python<'_>) -> Option<u32> {
+        if self.options.protocol_version < 3 {
+            return None;
+        }
+        let stats = guard(py, &self.stats);
+        stats.as_ref().map(|s| s.snapshot().boot_id as u32)
     }
 
     #[getter]

@@ -243,6 +243,13 @@ fn hello_dict<'py>(py: Python<'py>, h: &HelloReply) -> PyResult<Bound<'py, PyDic
     d.set_item("volume_min_ml", limits.volume_min_ml)?;
     d.set_item("volume_max_ml", limits.volume_max_ml)?;
     d.set_item("flow_max_ml_s", limits.flow_max_ml_s)?;
+    // None: a protocol version-2 device (no identity)
+    d.set_item(
+        "serial_number",
+        h.identity
+            .map(|i| sfa_core::plant::serial::serial_hex(&i.serial)),
+    )?;
+    d.set_item("boot_id", h.identity.map(|i| i.boot_id))?;
     // None: the device answered a plain HELLO or speaks revision 0 (no capability block)
     d.set_item("capabilities", h.caps.map(|c| c.supported))?;
     d.set_item("capabilities_enabled", h.caps.map(|c| c.enabled))?;

@@ -1421,6 +1421,7 @@ fn a_revision_0_device_gets_the_plain_hello_after_refusing_the_extended_one() {
     let options = EmulatorOptions {
         host_clocking: false,
         protocol_revision: 0,
+        protocol_version: 2, // revisions 0 and 1 are of version 2
         ..EmulatorOptions::default()
     };
     let _emu = start_emulator(plant, options, link.master);

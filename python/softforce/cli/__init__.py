@@ -437,6 +437,21 @@ def _emulate(sub: argparse._SubParsersAction) -> None:
         "clock (docs/protocol.md section 8); by default it offers the host-clocked mode",
     )
     emulate.add_argument(
+        "--serial",
+        metavar="HEX",
+        help="the emulated board's 96-bit serial number, 24 hex digits (default "
+        "534F4654464F524345454D55, ASCII SOFTFORCEEMU); a new emulator with the same serial "
+        "on the same port is the same board rebooted (a new boot ID)",
+    )
+    emulate.add_argument(
+        "--protocol-version",
+        type=int,
+        choices=(2, 3),
+        default=3,
+        help="protocol version the device speaks (default 3; 2: an older firmware whose "
+        "HELLO reply has no serial number or boot ID)",
+    )
+    emulate.add_argument(
         "--netft",
         nargs="?",
         const=0,

@@ -20,11 +20,17 @@ def emulate(args: argparse.Namespace) -> int:
     kind, _ = checks.plant(args.plant, ports=False)
     if not Path(args.port).exists():
         raise UsageError("--port", f"{args.port} does not exist (make a pty pair with socat)")
-    emulator = Emulator(
-        SimPlant(kind, seed=args.seed),
-        host_clocking=not args.free_running_only,
-        bringup=bringup_options(args),
-    )
+    try:
+        emulator = Emulator(
+            SimPlant(kind, seed=args.seed),
+            host_clocking=not args.free_running_only,
+            bringup=bringup_options(args),
+            serial=args.serial,
+            protocol_version=args.protocol_version,
+        )
+    except ConfigError as e:
+        option = {"serial": "--serial", "protocol_version": "--protocol-version"}
+        raise UsageError(option.get(e.field, e.field), e.rule) from e
     try:
         emulator.start(args.port, args.baudrate)
     except SerialError as e:
@@ -38,9 +44,14 @@ def emulate(args: argparse.Namespace) -> int:
             emulator.stop()
             print(f"softforce emulate: --netft: {e}", file=sys.stderr)
             return EXIT_FAULTS
+    identity = (
+        f"serial {emulator.serial_number}, boot ID {emulator.boot_id:#010x}"
+        if emulator.serial_number
+        else "no identity"
+    )
     print(
         f"softforce emulate: simulated {kind.upper()} (seed {args.seed}) on {args.port} "
-        f"at {args.baudrate} baud"
+        f"at {args.baudrate} baud, protocol v{emulator.protocol_version} ({identity})"
         f"{' (free-running only)' if args.free_running_only else ''}"
         f"{f', Net F/T (RDT) on {netft}' if netft else ''}; Ctrl-C stops",
         flush=True,

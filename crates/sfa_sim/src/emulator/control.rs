@@ -38,6 +38,8 @@ pub struct EmulatorStats {
     pub cut_frames_dropped: AtomicU64,
     /// SCHED_FIFO priority the serving thread got (0: none granted or asked).
     pub fifo_priority: AtomicU64,
+    /// The device's boot ID now (a gauge, not a counter; the lab's view of the device).
+    pub boot_id: AtomicU64,
 }
 
 /// A plain copy of [`EmulatorStats`].
@@ -58,6 +60,7 @@ pub struct EmulatorStatsSnapshot {
     pub cut_bytes_dropped: u64,
     pub cut_frames_dropped: u64,
     pub fifo_priority: u64,
+    pub boot_id: u64,
 }
 
 impl EmulatorStats {
@@ -79,6 +82,7 @@ impl EmulatorStats {
             cut_bytes_dropped: get(&self.cut_bytes_dropped),
             cut_frames_dropped: get(&self.cut_frames_dropped),
             fifo_priority: get(&self.fifo_priority),
+            boot_id: get(&self.boot_id),
         }
     }
 }

@@ -6,8 +6,8 @@ use std::time::{Duration, Instant};
 use sfa_core::error::{ConfigError, CoreError};
 use sfa_core::plant::{device_flags, Plant, Sample, MAX_CHANNELS};
 use sfa_proto::{
-    capability, Capabilities, DecodeError, ErrorCode, ErrorReply, Frame, HelloReply, Message,
-    SampleFrame, PROTOCOL_VERSION,
+    capability, Capabilities, DecodeError, DeviceIdentity, ErrorCode, ErrorReply, Frame,
+    HelloReply, Message, SampleFrame,
 };
 
 use super::bench::{lock, Bench, BenchReadings};
@@ -76,6 +76,31 @@ pub struct Device {
     pub(super) caps_enabled: u16,
     /// Valves, diverted travel, the air (revision 2, `bringup.rs`).
     pub(super) bringup: BringupState,
+    /// This boot's ID (protocol v3): drawn at power-up (`new`) and at every `reset`.
+    pub(super) boot_id: u32,
+}
+
+/// A boot ID for a new boot: a nonce from the standard library's per-process random hash
+/// keys (seeded by the OS) over the time and a counter, never equal to `previous`. Real
+/// firmware would use its hardware RNG, or a boot counter kept in flash.
+pub fn fresh_boot_id(previous: Option<u32>) -> u32 {
+    use std::collections::hash_map::RandomState;
+    use std::hash::{BuildHasher, Hasher};
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static DRAWS: AtomicU64 = AtomicU64::new(0);
+    loop {
+        let mut h = RandomState::new().build_hasher();
+        h.write_u64(DRAWS.fetch_add(1, Ordering::Relaxed));
+        h.write_u128(
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_nanos()),
+        );
+        let id = h.finish() as u32;
+        if Some(id) != previous {
+            return id;
+        }
+    }
 }
 
 impl Device {
@@ -98,6 +123,11 @@ impl Device {
         }
         let bringup = BringupState::new(&options.bringup);
         let bench = Arc::new(Bench::new(channels));
+        let boot_id = fresh_boot_id(None);
+        let stats = Arc::new(EmulatorStats::default());
+        stats
+            .boot_id
+            .store(u64::from(boot_id), std::sync::atomic::Ordering::Relaxed);
         *lock(&bench.air_ml) = bringup.air_ml;
         // the truth from power-up on, not only after the first tick
         *lock(&bench.readings) = BenchReadings {
@@ -111,7 +141,7 @@ impl Device {
             plant,
             watchdog_ms: options.watchdog_ms,
             options,
-            stats: Arc::new(EmulatorStats::default()),
+            stats,
             bench,
             channels,
             modes: [PumpMode::Flow(0.0); MAX_CHANNELS],
@@ -126,6 +156,7 @@ impl Device {
             ack_seq: 0,
             caps_enabled: 0,
             bringup,
+            boot_id,
         })
     }
 
@@ -151,11 +182,25 @@ impl Device {
         self.host_clocked
     }
 
+    /// This boot's ID (protocol v3).
+    pub fn boot_id(&self) -> u32 {
+        self.boot_id
+    }
+
+    /// Who this device is, as its HELLO reply says (None when it speaks protocol version 2).
+    pub fn identity(&self) -> Option<DeviceIdentity> {
+        (self.options.protocol_version >= 3).then_some(DeviceIdentity {
+            serial: self.options.serial,
+            boot_id: self.boot_id,
+        })
+    }
+
     /// The HELLO reply this device gives to a plain HELLO (no capability block).
     pub fn hello_reply(&self) -> HelloReply {
         let o = &self.options;
         HelloReply {
-            protocol_version: PROTOCOL_VERSION,
+            protocol_version: o.protocol_version,
+            identity: self.identity(),
             channels: self.channels as u8,
             sample_rate_hz: o.sample_rate_hz,
             watchdog_ms: self.watchdog_ms,
@@ -230,6 +275,12 @@ impl Device {
         self.streaming = false;
         self.host_clocked = false;
         self.ack_seq = 0;
+        // a new boot: a new boot ID (what lets a host tell this reboot from a resumed link)
+        self.boot_id = fresh_boot_id(Some(self.boot_id));
+        self.stats.boot_id.store(
+            u64::from(self.boot_id),
+            std::sync::atomic::Ordering::Relaxed,
+        );
         bump(&self.stats.resets);
     }
 

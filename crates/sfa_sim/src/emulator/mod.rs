@@ -18,6 +18,11 @@
 //! [`Bench`] (the simulated environment, a stalled pump). This is a simulator, so its timing
 //! is plain `std::thread::sleep` / read timeouts on an absolute-deadline grid, not real-time.
 //!
+//! Identity (protocol v3): the device answers HELLO with its serial number
+//! (`EmulatorOptions::serial`) and a boot ID drawn anew whenever it powers up (a new `Device`,
+//! i.e. each start of an emulator) and at each reset (the emulated reboot), always different
+//! from the one before; `protocol_version` 2 emulates an older firmware without identity.
+//!
 //! Invariants:
 //! - the flow applied to the plant is zero on every channel unless the watchdog is armed: while
 //!   unarmed or tripped SET_FLOW / SET_VOLUME are refused (NOT_ARMED, WATCHDOG_TRIPPED), and a
@@ -47,7 +52,7 @@ pub use bench::{Bench, BenchReadings};
 pub use bringup::{washout, BringupOptions};
 pub use control::{EmulatorControl, EmulatorStats, EmulatorStatsSnapshot};
 pub use device::{Device, WatchdogState};
-pub use options::EmulatorOptions;
+pub use options::{EmulatorOptions, DEFAULT_SERIAL};
 pub use rdt::{RdtOptions, RunningRdt};
 pub use running::{Pty, RunningEmulator, THREAD_NAME};
 pub use serve::{serve_path, Emulator};

@@ -4,7 +4,7 @@ use std::time::Duration;
 
 use sfa_core::control::ControllerConfig;
 use sfa_core::error::ConfigError;
-use sfa_proto::WATCHDOG_MIN_MS;
+use sfa_proto::{SERIAL_NUMBER_LEN, WATCHDOG_MIN_MS};
 
 use super::bringup::BringupOptions;
 
@@ -43,7 +43,19 @@ pub struct EmulatorOptions {
     /// and its washout, a transducer offset (`bringup.rs`). Default: none of it, the device as
     /// before revision 2.
     pub bringup: BringupOptions,
+    /// Protocol version the device speaks: 3 (the default: its HELLO reply carries its serial
+    /// number and boot ID) or 2 (an older firmware without identity, for a host's
+    /// compatibility path; then `protocol_revision` says which revision of version 2).
+    pub protocol_version: u8,
+    /// The board's serial number (protocol v3): on hardware the MCU's 96-bit unique ID.
+    /// Default [`DEFAULT_SERIAL`]; give each emulated board of one robot its own.
+    pub serial: [u8; SERIAL_NUMBER_LEN],
 }
+
+/// The emulator's default serial number: the ASCII bytes of "SOFTFORCEEMU"
+/// (534F4654464F524345454D55), so it is recognisable in a port listing. Every emulator started
+/// with it is the same board: a new one on the same port is that board rebooted.
+pub const DEFAULT_SERIAL: [u8; SERIAL_NUMBER_LEN] = *b"SOFTFORCEEMU";
 
 /// A device that fits the paper's configurations: its limits are the paper config's own
 /// (`ControllerConfig::sfa_paper`: 250 Hz, 5 ml/s, 0..5 ml, 800 kPa), read from there so
@@ -64,6 +76,8 @@ impl Default for EmulatorOptions {
             host_clocking: true,
             protocol_revision: sfa_proto::PROTOCOL_REVISION,
             bringup: BringupOptions::default(),
+            protocol_version: sfa_proto::PROTOCOL_VERSION,
+            serial: DEFAULT_SERIAL,
         }
     }
 }
@@ -75,6 +89,18 @@ impl EmulatorOptions {
             return Err(ConfigError::new(
                 "fifo_priority",
                 "must be in 0..=99 (0: no real-time priority)",
+            ));
+        }
+        if !(sfa_proto::MIN_PROTOCOL_VERSION..=sfa_proto::PROTOCOL_VERSION)
+            .contains(&self.protocol_version)
+        {
+            return Err(ConfigError::new("protocol_version", "must be 2 or 3"));
+        }
+        if self.protocol_version >= 3 && self.protocol_revision != sfa_proto::PROTOCOL_REVISION {
+            return Err(ConfigError::new(
+                "protocol_revision",
+                "revisions 0 and 1 are of protocol version 2 (version 3 has every feature of \
+                 version 2 revision 2): use protocol_version 2 with them",
             ));
         }
         if self.protocol_revision > sfa_proto::PROTOCOL_REVISION {

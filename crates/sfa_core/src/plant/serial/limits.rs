@@ -103,10 +103,12 @@ pub fn check_config_against_device(
     Ok(())
 }
 
-/// True when two HELLO replies describe the same device limits (the watchdog in force aside).
+/// True when two HELLO replies describe the same device limits (the watchdog in force and the
+/// identity aside: `identity::judge_rejoin` judges that first).
 pub(super) fn same_device(a: &HelloReply, b: &HelloReply) -> bool {
     HelloReply {
         watchdog_ms: b.watchdog_ms,
+        identity: b.identity,
         ..*a
     } == *b
 }

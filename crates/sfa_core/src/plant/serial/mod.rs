@@ -202,6 +202,7 @@ impl SerialOptions {
 
 mod bringup;
 mod clock;
+mod identity;
 mod io_thread;
 mod limits;
 mod link;
@@ -213,6 +214,7 @@ mod shared;
 mod tests;
 
 pub use bringup::{toward_target, DriveEnd, DriveRecord, Until, TARGET_TOLERANCE_ML};
+pub use identity::{identity_text, judge_rejoin, parse_serial_hex, serial_hex, Rejoin};
 pub use limits::{check_config_against_device, DeviceLimits};
 pub use link::is_host_clocked;
 pub use link::write_all_within;

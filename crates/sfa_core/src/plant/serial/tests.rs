@@ -233,6 +233,10 @@ fn python_emulator_hello(channels: usize) -> HelloReply {
         volume_min_nl: 0,
         volume_max_nl: sfa_proto::ml_to_nl(5.0),
         flow_max_ul_s: sfa_proto::ml_s_to_ul_s(5.0),
+        identity: Some(sfa_proto::DeviceIdentity {
+            serial: *b"SOFTFORCEEMU",
+            boot_id: 0x1234_5678,
+        }),
         caps: None,
     }
 }
@@ -355,7 +359,7 @@ fn options_and_channels_are_validated() {
 #[test]
 fn device_limits_are_the_nearest_doubles_to_the_wire_values() {
     let hello = sfa_proto::HelloReply {
-        protocol_version: sfa_proto::PROTOCOL_VERSION,
+        protocol_version: 2,
         channels: 3,
         sample_rate_hz: 250,
         watchdog_ms: 100,
@@ -367,6 +371,7 @@ fn device_limits_are_the_nearest_doubles_to_the_wire_values() {
         volume_min_nl: 5,
         volume_max_nl: 4_999_996,
         flow_max_ul_s: 4991,
+        identity: None,
         caps: None,
     };
     let limits = DeviceLimits::from_hello(&hello);
