@@ -85,6 +85,10 @@ def main() -> int:
                     clear_errors.append(str(e))
             if wait_for(lambda: ctl.fault is None, 1.0):
                 cleared[fault] += 1
+            if fault == "device_reset":
+                # the rebooted device's counters restarted at 0: volume hold and force control
+                # are refused until they are zeroed (protocol v3, docs/protocol.md §10 step 8)
+                ctl.zero_volumes()
             ctl.set_volume([3.0])
             ctl.run_for(1.0)
             emu.sim.clamp()

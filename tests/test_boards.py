@@ -32,7 +32,8 @@ def two_sfa_config() -> sf.ControllerConfig:
 
 @pytest.fixture
 def boards():
-    emus = [sf.Emulator(sf.SimPlant.sfa(seed=k)) for k in (1, 2)]
+    # two boards, so two serial numbers (one plant refuses two boards that share one)
+    emus = [sf.Emulator(sf.SimPlant.sfa(seed=k), serial=f"{k:024X}") for k in (1, 2)]
     paths = [e.start_pty() for e in emus]
     try:
         yield emus, paths
@@ -70,11 +71,15 @@ def test_two_boards_one_plant_any_fault_stops_all_and_clear_fault_reconnects_bot
         tel = ctl.telemetry()
         faulted = np.flatnonzero(tel["fault"] != 0)
         assert np.all(tel["flow_cmd_ml_s"][faulted[0] :] == 0.0), "zero flow on both channels"
-        # clear_fault reconnects every board; both move again
+        # clear_fault reconnects every board; board 1's counters restarted, so volume hold
+        # waits for zero_volumes (protocol v3 identity); then both move again
         ctl.clear_fault()
         assert ctl.fault is None
+        with pytest.raises(sf.ControllerError, match="untrusted"):
+            ctl.set_volume([1.0, 1.0])
+        ctl.zero_volumes()  # every board's counters: both fill to 1 ml from their new zero
         ctl.set_volume([1.0, 1.0])
-        assert wait_for(lambda: flows(emus)[0] < 0.0, 2.0) is not None, flows(emus)
+        assert wait_for(lambda: min(flows(emus)) > 0.0, 2.0) is not None, flows(emus)
         # board 0's cable is cut: link_lost from the loop's own age check, both pumps stop
         emus[0].cut(1.0)
         assert wait_for(lambda: ctl.fault is not None, 1.0) is not None

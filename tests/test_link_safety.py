@@ -10,6 +10,7 @@ machine, each stated as the property it checks; waits are on conditions with dea
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -86,6 +87,13 @@ class EmulatorProcess:
         )
         banner = self.proc.stdout.readline()
         assert "softforce emulate" in banner, banner + self.proc.stderr.read()
+        self.banner = banner
+
+    @property
+    def boot_id(self) -> str | None:
+        """The boot ID the banner announces (`0x...`), None for a version-2 device."""
+        found = re.search(r"boot ID (0x[0-9a-f]{8})", self.banner)
+        return found and found[1]
 
     def close(self) -> None:
         if self.proc.poll() is None:
@@ -234,9 +242,12 @@ def test_a_killed_host_has_its_pumps_stopped_within_the_watchdog(host_and_device
 @CLOCKINGS
 def test_reconnect_after_a_cable_cut_without_a_new_controller(cable, clocking):
     """Cut the cable while the pump moves: link_lost within 100 ms and zero flow. clear_fault()
-    with the cable still cut raises SerialError naming the port and keeps the fault; after the
-    re-plug (the device restarted too) clear_fault() reconnects and the same Controller moves the
-    pump again."""
+    with the cable still cut raises SerialError naming the port and keeps the fault. The
+    re-plugged device restarted too (a new `softforce emulate` process: the same default serial
+    number, a new boot ID), which is no longer taken silently (protocol v3, device identity):
+    clear_fault() raises SerialError naming the reboot and both boot IDs and the fault becomes
+    device_reset; clearing that resumes in idle with volume hold refused (the counters
+    restarted at 0); after zero_volumes() the same Controller moves the pump again."""
     emulator = EmulatorProcess(cable.device)
     try:
         with sfa_realtime(cable.host, clocking) as ctl:
@@ -248,11 +259,20 @@ def test_reconnect_after_a_cable_cut_without_a_new_controller(cable, clocking):
             with pytest.raises(sf.SerialError, match=cable.host):
                 ctl.clear_fault()
             assert ctl.fault == "link_lost"
+            old_boot = emulator.boot_id
             emulator.close()
             cable.plug()
             emulator = EmulatorProcess(cable.device)
+            assert old_boot and emulator.boot_id and emulator.boot_id != old_boot
+            with pytest.raises(sf.SerialError, match="rebooted") as info:
+                ctl.clear_fault()
+            assert old_boot in str(info.value) and emulator.boot_id in str(info.value)
+            assert wait_for(lambda: ctl.fault == "device_reset", 1.0) is not None, ctl.fault
             ctl.clear_fault()
             assert ctl.fault is None, "clear_fault returns once the loop applied it"
+            with pytest.raises(sf.ControllerError, match="untrusted"):
+                ctl.set_volume([1.0])
+            ctl.zero_volumes()
             ctl.telemetry()
             ctl.set_volume([1.0])
             ctl.run_for(1.0)

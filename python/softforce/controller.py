@@ -142,6 +142,14 @@ class Controller:
         """Zero flow."""
         self._running().idle()
 
+    def zero_volumes(self) -> None:
+        """ZERO the serial device's volume counters where the pumps are, confirmed by the
+        device (``SerialError`` otherwise); only in idle with no fault (``ControllerError``).
+        After a device that rebooted (``device_reset``), volume hold and force control are
+        refused until this (or homing and a new ``SerialPlant``): its counters restarted at 0
+        wherever the plungers were. Zero where the volumes are known (e.g. empty syringes)."""
+        self._running().zero_volumes()
+
     def estop(self) -> None:
         """Emergency stop, from any thread or a signal handler; never blocks. Latches the fault
         ``estop``: the very next tick commands zero flow, and a serial plant sends STOP at once.
@@ -153,7 +161,11 @@ class Controller:
         """Leave a latched fault; the loop resumes in idle. On a serial plant, after
         ``link_lost``, ``device_watchdog`` or ``device_reset`` it first reconnects (HELLO,
         limits, watchdog re-armed; blocks up to about 2 s) and raises ``SerialError`` naming the
-        port if the device does not answer, leaving the fault latched."""
+        port if the device does not answer, leaving the fault latched. The device's identity
+        decides (protocol v3): another board (another serial number) is refused naming both
+        serials and the fault stays; a board that rebooted (new boot ID; every reconnect to a
+        version-2 device) turns the fault into ``device_reset`` and raises, and clearing that
+        resumes in idle with volume hold and force control refused until ``zero_volumes()``."""
         self._running().clear_fault()
 
     def set_gains(self, g_p: Any = None, g_i: Any = None, g_d: Any = None) -> None:

@@ -100,6 +100,30 @@ class SerialPlant:
         return self._core.channels
 
     @property
+    def serial_number(self) -> str | None:
+        """The board's serial number (protocol v3: 24 hex digits, on hardware the MCU's unique
+        ID); None for a version-2 device. With several boards, the first board's
+        (``serial_numbers`` has them all). A reconnect to another serial is refused."""
+        return self._core.serial_numbers[0]
+
+    @property
+    def serial_numbers(self) -> list[str | None]:
+        """Every board's serial number, in board order."""
+        return list(self._core.serial_numbers)
+
+    @property
+    def boot_id(self) -> int | None:
+        """The device's boot ID in this session (protocol v3; new at each power-up of the
+        board); None for a version-2 device. It changes when a reconnect found the board
+        rebooted (``device_reset``). With several boards, the first board's."""
+        return self._core.boot_ids[0]
+
+    @property
+    def boot_ids(self) -> list[int | None]:
+        """Every board's boot ID in the session now, in board order."""
+        return list(self._core.boot_ids)
+
+    @property
     def clocking(self) -> str:
         """Who clocks the device in this session: ``"host"`` (each command is answered by a
         SAMPLE, so the loop's tick clocks the device) or ``"free"`` (its own clock); with

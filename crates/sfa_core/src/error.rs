@@ -52,4 +52,12 @@ pub enum CoreError {
     Timeout { what: String, timeout_ms: u64 },
     #[error("force/torque sensor {address}: {reason}")]
     Sensor { address: String, reason: String },
+    #[error(
+        "{what} refused: the volume counters are untrusted since {reason}; home the pumps \
+         (softforce bringup home, then open a new SerialPlant) or zero them where they are \
+         (Controller.zero_volumes(), in idle) first; flow mode and idle stay allowed"
+    )]
+    VolumesUntrusted { what: &'static str, reason: String },
+    #[error("zero_volumes refused: {0}")]
+    ZeroRefused(String),
 }

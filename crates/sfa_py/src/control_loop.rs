@@ -176,6 +176,13 @@ impl PyLoop {
         py.detach(|| self.handle.idle()).map_err(|e| to_py(py, e))
     }
 
+    /// ZERO the serial device's volume counters where the pumps are (idle, no fault), confirmed
+    /// by the device; volume hold and force control are allowed again afterwards.
+    fn zero_volumes(&self, py: Python<'_>) -> PyResult<()> {
+        py.detach(|| self.handle.zero_volumes())
+            .map_err(|e| to_py(py, e))
+    }
+
     /// E-stop: never blocks (atomics only), so it is safe from any thread and from a Python
     /// signal handler. The loop latches `estop` at its next tick; a serial link sends STOP now.
     fn estop(&self) {

@@ -186,6 +186,9 @@ pub(crate) struct PySerialPlant {
     board_list: Vec<(String, usize)>,
     /// The lab's reference force/torque sensor, if one was attached.
     force_sensor: Mutex<Option<Py<PyNetFT>>>,
+    /// Each board's serial number (24 hex digits; None for a version-2 device), in board
+    /// order: fixed at open, since a reconnect to another serial is refused.
+    serials: Vec<Option<String>>,
 }
 
 /// The link options from the Python keywords (None: the link's own default,
@@ -220,6 +223,12 @@ fn serial_options(
         clocking,
         ..defaults
     })
+}
+
+fn serial_of(plant: &CoreSerialPlant) -> Option<String> {
+    plant
+        .serial_number()
+        .map(|s| sfa_core::plant::serial::serial_hex(&s))
 }
 
 fn clocking_name(host_clocked: &[bool]) -> &'static str {
@@ -313,6 +322,7 @@ impl PySerialPlant {
         let plant = py
             .detach(|| CoreSerialPlant::open(&port_name, baudrate, channels, options))
             .map_err(|e| to_py(py, e))?;
+        let serials = vec![serial_of(&plant)];
         Ok(Self {
             port: port.to_string(),
             channels,
@@ -322,6 +332,7 @@ impl PySerialPlant {
             boards: Mutex::new(None),
             board_list: vec![(port.to_string(), channels)],
             force_sensor: Mutex::new(None),
+            serials,
         })
     }
 
@@ -370,6 +381,7 @@ impl PySerialPlant {
         });
         let plant = opened.map_err(|e| to_py(py, e))?;
         let host: Vec<bool> = plant.boards().iter().map(|b| b.host_clocked()).collect();
+        let serials = plant.boards().iter().map(serial_of).collect();
         Ok(Self {
             port: list
                 .iter()
@@ -383,6 +395,7 @@ impl PySerialPlant {
             boards: Mutex::new(Some(plant)),
             board_list: list,
             force_sensor: Mutex::new(None),
+            serials,
         })
     }
 
@@ -433,6 +446,19 @@ impl PySerialPlant {
             .collect::<PyResult<Vec<_>>>()?;
         d.set_item("boards", boards)?;
         Ok(d)
+    }
+
+    /// Each board's serial number (24 hex digits, None for a version-2 device), board order.
+    #[getter]
+    fn serial_numbers(&self) -> Vec<Option<String>> {
+        self.serials.clone()
+    }
+
+    /// Each board's boot ID in the session now (None for a version-2 device), board order:
+    /// `open`'s, or the new one after a reconnect accepted a reboot.
+    #[getter]
+    fn boot_ids(&self) -> Vec<Option<u32>> {
+        self.stats.iter().map(SerialStatsHandle::boot_id).collect()
     }
 
     /// Who clocks the device in this session: "host" or "free".

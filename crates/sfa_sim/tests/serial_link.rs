@@ -217,9 +217,13 @@ impl FakeWire {
         }
     }
 
+    /// The same reply at every HELLO: one board that never reboots (one boot ID).
     fn hello(&self) -> HelloReply {
         let mut h = python_emulator_hello(usize::from(self.channels));
         h.watchdog_ms = 100;
+        if let Some(id) = h.identity.as_mut() {
+            id.boot_id = 0x00C0_FFEE;
+        }
         h
     }
 
@@ -821,13 +825,23 @@ fn reconnect_fails_naming_the_port_when_nobody_answers_and_works_when_a_device_d
         t.elapsed()
     );
 
-    // a device on the line again (its clock restarted): the link is back and clean
+    // a device on the line again: a new emulator with the default serial, i.e. the same
+    // board rebooted (its clock restarted, a new boot ID). The first reconnect says so and
+    // turns the fault into device_reset (protocol v3); the one that clears device_reset
+    // resumes, the link back and clean, with the volumes untrusted until a confirmed ZERO
     let (plant, probe) = test_plant(1);
     let _emu = start_emulator(plant, EmulatorOptions::default(), master_clone);
+    let err = control
+        .reconnect()
+        .expect_err("a rebooted board is not resumed silently");
+    assert!(err.to_string().contains("rebooted"), "{err}");
+    assert_eq!(sp.link_fault(), Some(Fault::DeviceReset));
+    assert_eq!(sp.serial_stats().reconnects, 0);
     let t = Instant::now();
     control.reconnect().expect("reconnect");
-    println!("reconnect to a new device took {:?}", t.elapsed());
+    println!("reconnect to a rebooted device took {:?}", t.elapsed());
     assert_eq!(sp.link_fault(), None);
+    assert!(sp.volumes_untrusted().is_some(), "its counters restarted");
     assert_eq!(sp.serial_stats().reconnects, 1);
     let mut s = Sample::default();
     sp.read(&mut s);
@@ -912,7 +926,14 @@ fn reconnect_reopens_a_failed_port_that_comes_back_under_the_same_path() {
     std::os::unix::fs::symlink(&link2.path, &alias).unwrap();
     let (plant, probe) = test_plant(1);
     let _emu2 = start_emulator(plant, EmulatorOptions::default(), link2.master);
-    control.reconnect().expect("reconnect reopens the port");
+    // a new emulator with the default serial is that board rebooted: device_reset first,
+    // then the reconnect that clears it resumes (protocol v3)
+    let err = control
+        .reconnect()
+        .expect_err("reconnect reopens the port, finds a reboot");
+    assert!(err.to_string().contains("rebooted"), "{err}");
+    assert_eq!(sp.link_fault(), Some(Fault::DeviceReset));
+    control.reconnect().expect("reconnect clears device_reset");
     assert_eq!(sp.link_fault(), None);
     assert!(sp.port_error().is_none(), "cleared by the reconnect");
     let flowing = tick_until(&mut sp, 0.25, Duration::from_secs(1), |_, s| {
@@ -1496,9 +1517,14 @@ fn two_boards(clocking: Clocking) -> TwoBoards {
         la.master.try_clone_native().unwrap(),
         lb.master.try_clone_native().unwrap(),
     );
+    // two boards, two serial numbers (one plant refuses two boards that share one)
+    let board = |serial: &[u8; 12]| EmulatorOptions {
+        serial: *serial,
+        ..EmulatorOptions::default()
+    };
     let emus = [
-        start_emulator(pa, EmulatorOptions::default(), ma),
-        start_emulator(pb, EmulatorOptions::default(), mb),
+        start_emulator(pa, board(b"BOARD-A-0001"), ma),
+        start_emulator(pb, board(b"BOARD-B-0002"), mb),
     ];
     let options = SerialOptions {
         clocking,

@@ -194,6 +194,13 @@ pub trait LinkControl: Send + Sync {
     fn reconnect(&self) -> Result<(), CoreError>;
     /// Give the I/O thread SCHED_FIFO `priority`; Err carries the OS's reason.
     fn set_io_priority(&self, priority: i32) -> Result<(), String>;
+    /// Why the device's volume counters are not to be trusted (it rebooted, or a reconnect
+    /// could not rule that out), naming the port; None while they are. Volume hold and force
+    /// control need trusted counters; homing (flow) and idle do not.
+    fn volumes_untrusted(&self) -> Option<String>;
+    /// ZERO the device's volume counters through the link, confirmed by the device; the
+    /// counters are trusted from then on. Blocks up to the request timeout (1 s).
+    fn zero_volumes(&self) -> Result<(), CoreError>;
 }
 
 /// Counters of a serial link, as reported in `stats()`.

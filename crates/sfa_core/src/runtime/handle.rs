@@ -218,12 +218,53 @@ impl LoopHandle {
 
     pub fn set_volume(&self, volume_ml: &[f64]) -> Result<(), CoreError> {
         let mode = Mode::volume_hold(volume_ml, &lock(&self.cfg))?;
+        self.check_volumes_trusted("set_volume")?;
         self.send(Command::SetMode(mode))
     }
 
     pub fn set_force(&self, force_n: &[f64]) -> Result<(), CoreError> {
         let mode = Mode::force(force_n, &lock(&self.cfg))?;
+        self.check_volumes_trusted("set_force")?;
         self.send(Command::SetMode(mode))
+    }
+
+    /// Volume hold and force control aim at absolute volumes (the force estimate is a
+    /// function of them): refused while the link says the device's counters are untrusted
+    /// (it rebooted). Flow, idle and hold-where-it-is do not depend on the counter's zero.
+    pub(super) fn check_volumes_trusted(&self, what: &'static str) -> Result<(), CoreError> {
+        match self.link.as_ref().and_then(|l| l.volumes_untrusted()) {
+            Some(reason) => Err(CoreError::VolumesUntrusted { what, reason }),
+            None => Ok(()),
+        }
+    }
+
+    /// ZERO the serial device's volume counters where the pumps are, confirmed by the device;
+    /// volume hold and force control are allowed again from then on. Only with no fault
+    /// latched and the loop idle (zero flow), so no hold is aimed across the jump of the
+    /// counters. Blocks up to 1 s for the device's answer.
+    pub fn zero_volumes(&self) -> Result<(), CoreError> {
+        if !self.is_running() {
+            return Err(self.not_running());
+        }
+        let Some(link) = &self.link else {
+            return Err(CoreError::ZeroRefused(
+                "the plant has no serial device (its volumes need no zeroing)".into(),
+            ));
+        };
+        if let Some(fault) = self.fault() {
+            return Err(CoreError::ZeroRefused(format!(
+                "fault {} is latched; clear_fault() first",
+                fault.name()
+            )));
+        }
+        let mode = self.shared.mode.load(Ordering::Acquire);
+        if mode != Mode::Idle.code() {
+            return Err(CoreError::ZeroRefused(format!(
+                "the loop is in mode {}; zero only in idle (ctl.idle()), with the pumps at rest",
+                Mode::name_of(mode).unwrap_or("?")
+            )));
+        }
+        link.zero_volumes()
     }
 
     pub fn set_flow(&self, flow_ml_s: &[f64]) -> Result<(), CoreError> {

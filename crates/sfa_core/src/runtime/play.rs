@@ -134,6 +134,7 @@ impl LoopHandle {
         if !self.is_running() {
             return Err(self.not_running());
         }
+        self.check_volumes_trusted("play")?; // a trajectory is force control
         let mut ports = lock(&self.play);
         while let Ok(done) = ports.trash.pop() {
             drop(done); // freed here, outside the loop thread

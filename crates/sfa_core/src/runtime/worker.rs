@@ -133,6 +133,9 @@ impl Worker {
             // zero flow.
             self.plant.read(&mut sample);
             if let Some(fault) = self.plant.link_fault() {
+                if supersedes(fault, self.step.fault()) {
+                    self.step.clear_fault(); // idle and zero flow already; relatched at once
+                }
                 self.step.latch(fault);
             }
             if let (Some(sampled_ns), Some(limit_ns)) = (sample.host_time_ns, link_timeout_ns) {
@@ -360,5 +363,29 @@ fn try_write(ring: &mut rtrb::Producer<f64>, record: &[f64]) -> bool {
             true
         }
         Err(_) => false,
+    }
+}
+
+/// True when the link's fault `link` replaces the loop's latched `latched`: a `device_reset`
+/// found by the reconnect that was clearing a `link_lost` or `device_watchdog` says more (the
+/// device rebooted, its volume counters restarted) and is what the next `clear_fault` must
+/// answer. Any other latched fault (an e-stop, a pressure limit) stays first.
+pub(super) fn supersedes(link: Fault, latched: Option<Fault>) -> bool {
+    link == Fault::DeviceReset
+        && matches!(latched, Some(Fault::LinkLost) | Some(Fault::DeviceWatchdog))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn device_reset_supersedes_only_the_link_faults_it_explains() {
+        assert!(supersedes(Fault::DeviceReset, Some(Fault::LinkLost)));
+        assert!(supersedes(Fault::DeviceReset, Some(Fault::DeviceWatchdog)));
+        assert!(!supersedes(Fault::DeviceReset, Some(Fault::Estop)));
+        assert!(!supersedes(Fault::DeviceReset, Some(Fault::OverPressure)));
+        assert!(!supersedes(Fault::DeviceReset, None));
+        assert!(!supersedes(Fault::LinkLost, Some(Fault::DeviceWatchdog)));
     }
 }

@@ -24,9 +24,9 @@ use std::time::{Duration, Instant};
 
 use sfa_proto::{capability, ErrorReply, Message};
 
-use super::plant::{serial_error, SerialPlant};
+use super::plant::SerialPlant;
 use crate::error::{ConfigError, CoreError};
-use crate::plant::{device_flags, Plant, Sample, MAX_CHANNELS};
+use crate::plant::{device_flags, LinkControl, Plant, Sample, MAX_CHANNELS};
 use crate::runtime::sched;
 
 /// A device command from another thread, for the I/O thread to send.
@@ -56,8 +56,6 @@ impl PendingRequest {
 
 /// The shortest silence (no new sample) a `drive` takes for a lost link.
 pub const MIN_LINK_SILENCE: Duration = Duration::from_millis(500);
-/// How long a device request waits for its answer.
-const REQUEST_TIMEOUT: Duration = Duration::from_secs(1);
 /// A `drive` to volume targets: flow = remaining / this, clamped to the asked flow (the
 /// reference device's SET_VOLUME law), so a stroke is at constant flow until its last
 /// `flow * tau` ml.
@@ -163,35 +161,10 @@ impl SerialPlant {
         .into())
     }
 
-    /// Send `message` through the I/O thread and wait for the device to acknowledge it.
-    fn device_request(&self, message: Message) -> Result<(), CoreError> {
-        let (reply, reply_rx) = mpsc::sync_channel(1);
-        let port = self.port_name();
-        if self
-            .handle
-            .device_requests
-            .send(DeviceRequest { message, reply })
-            .is_err()
-        {
-            return Err(serial_error(port, "the serial plant was closed"));
-        }
-        self.handle.unpark_io();
-        match reply_rx.recv_timeout(REQUEST_TIMEOUT) {
-            Ok(Ok(())) => Ok(()),
-            Ok(Err(reason)) => Err(serial_error(port, reason)),
-            Err(_) => Err(serial_error(
-                port,
-                format!(
-                    "the device did not acknowledge {message:?} within {} ms",
-                    REQUEST_TIMEOUT.as_millis()
-                ),
-            )),
-        }
-    }
-
-    /// ZERO: every volume counter becomes 0 at the current pump position (confirmed).
+    /// ZERO: every volume counter becomes 0 at the current pump position (confirmed); the
+    /// counters are trusted from then on (`LinkControl::zero_volumes`).
     pub fn zero(&self) -> Result<(), CoreError> {
-        self.device_request(Message::Zero)
+        self.handle.zero_volumes()
     }
 
     /// SET_VALVE: bit i of `open_mask` opens channel i's reservoir valve, the rest close
@@ -205,7 +178,7 @@ impl SerialPlant {
             )
             .into());
         }
-        self.device_request(Message::SetValve { open_mask })
+        self.handle.device_request(Message::SetValve { open_mask })
     }
 
     /// Move the pumps from the caller's thread at the device's rate until `until`, a fault,

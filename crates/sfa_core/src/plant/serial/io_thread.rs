@@ -11,7 +11,7 @@ use triple_buffer::{Input, Output};
 
 use super::bringup::{DeviceRequest, PendingRequest};
 use super::clock::{DeviceClock, HostClockMap};
-use super::limits::check_same_device;
+use super::identity::{identity_text, judge_rejoin, Rejoin};
 use super::link::{is_transient, write_all_within, Link};
 use super::plant::reason_of;
 use super::rtt::RttRing;
@@ -39,7 +39,9 @@ pub(super) struct IoThread {
     pub(super) next_request: Option<ReconnectRequest>,
     /// ZERO / SET_VALVE asked by bring-up (`bringup.rs`), one on the wire at a time.
     pub(super) device_requests: mpsc::Receiver<DeviceRequest>,
-    /// The device as `open` found it; a reconnect must find the same.
+    /// The device as `open` found it; a reconnect must find the same board (serial number)
+    /// with the same limits. Its boot ID is the session's: `open`'s, or that of the last
+    /// reboot a reconnect accepted.
     pub(super) hello: HelloReply,
     /// The session is host-clocked (from `hello`, so a reconnect keeps it): every accepted
     /// command is answered by one SAMPLE and nothing else brings one.
@@ -303,14 +305,18 @@ impl IoThread {
         }
     }
 
-    /// Reopen the port if it failed, STOP, HELLO (same checks as `open`, same device),
+    /// Reopen the port if it failed, STOP, HELLO (same checks as `open`, same board),
     /// SET_WATCHDOG confirmed (re-arms a tripped device), then reset the timing and the
     /// latched fault. No flow command is forwarded during it, and one the loop wrote during
     /// it is dropped. On failure a working port stays open and `LinkLost` is latched (unless
-    /// another fault is).
+    /// another fault is). The device's identity decides (`identity::judge_rejoin`): another
+    /// board is refused unarmed; a rebooted one (or any version-2 device) distrusts the
+    /// volumes and, unless the fault being cleared is already `DeviceReset`, turns the fault
+    /// into `DeviceReset` and fails, so a person learns of the reboot before anything moves.
     pub(super) fn reconnect(&mut self) -> Result<(), CoreError> {
         self.held = HostCommand::Stop;
-        let result = self.handshake_again();
+        let clearing = self.shared().link_fault();
+        let result = self.handshake_again(clearing);
         let now_ns = sched::now_ns();
         self.discard_commands();
         self.held = HostCommand::Stop;
@@ -332,7 +338,10 @@ impl IoThread {
         }
     }
 
-    pub(super) fn handshake_again(&mut self) -> Result<(SampleFrame, u64), CoreError> {
+    pub(super) fn handshake_again(
+        &mut self,
+        clearing: Option<Fault>,
+    ) -> Result<(SampleFrame, u64), CoreError> {
         let mut link = match self.link.take() {
             Some(link) => link,
             None => Link::open(&self.port_name, self.baudrate, &self.options)?,
@@ -348,10 +357,45 @@ impl IoThread {
         let _ = link.send(Message::Stop, self.write_limit);
         let outcome = link
             .handshake(self.channels, &self.options)
-            .and_then(|hello| check_same_device(&self.hello, &hello, &self.port_name))
+            .and_then(|hello| {
+                let rejoin = judge_rejoin(&self.hello, &hello, &self.port_name)?;
+                self.accept_rejoin(rejoin, hello, clearing)
+            })
             .and_then(|()| link.confirm_watchdog(&self.options));
         self.link = Some(link); // a port error shows at the next read and closes it then
         outcome
+    }
+
+    /// The session's board answered: the same boot resumes; a rebooted one becomes the
+    /// session's boot (so the reconnect that clears its `device_reset` resumes), distrusts
+    /// the volumes, and fails unless that fault is the one being cleared.
+    pub(super) fn accept_rejoin(
+        &mut self,
+        rejoin: Rejoin,
+        hello: HelloReply,
+        clearing: Option<Fault>,
+    ) -> Result<(), CoreError> {
+        let Some(reason) = rejoin.untrusted_reason() else {
+            return Ok(());
+        };
+        let was = identity_text(&self.hello);
+        self.hello = hello;
+        self.shared().set_boot_id(hello.identity.map(|i| i.boot_id));
+        self.shared().distrust_volumes(reason.clone());
+        if clearing == Some(Fault::DeviceReset) {
+            return Ok(()); // a person cleared device_reset: resume in idle, volumes untrusted
+        }
+        self.shared().set_fault(Fault::DeviceReset);
+        Err(super::plant::serial_error(
+            &self.port_name,
+            format!(
+                "the device rebooted: {reason} (at the last handshake: {was}; now: {}). The \
+                 fault is now device_reset; clearing it again resumes in idle, where volume \
+                 hold and force control stay refused until the pumps are homed or zeroed \
+                 (Controller.zero_volumes())",
+                identity_text(&hello)
+            ),
+        ))
     }
 }
 
@@ -411,7 +455,8 @@ impl RxState {
                 bump(&self.shared.frames_ok);
                 // Every HELLO we sent was answered before the handshake ended (the device
                 // answers in order): a device that announces itself has restarted.
-                self.shared.latch(Fault::DeviceReset);
+                self.shared
+                    .latch_device_reset("it sent a HELLO_REPLY no HELLO asked for");
             }
             _ => bump(&self.shared.frames_bad), // a host frame, or a sample of the wrong size
         }
@@ -421,7 +466,9 @@ impl RxState {
         match code {
             ErrorCode::WatchdogTripped => self.shared.latch(Fault::DeviceWatchdog),
             // The handshake armed it, so a device that says it was never armed restarted.
-            ErrorCode::NotArmed => self.shared.latch(Fault::DeviceReset),
+            ErrorCode::NotArmed => self
+                .shared
+                .latch_device_reset("it refused a pump command with NOT_ARMED"),
             _ => {}
         }
     }
@@ -430,7 +477,7 @@ impl RxState {
         let Some(device_us) = self.clock.unwrap(s.device_time_us) else {
             // The device clock went back: it restarted. Its samples are on a timeline this
             // session does not share (and its volume counters restarted): not published.
-            return self.shared.latch(Fault::DeviceReset);
+            return self.shared.latch_device_reset("its clock went back");
         };
         if u32::from(s.flags) & device_flags::WATCHDOG != 0 {
             self.shared.latch(Fault::DeviceWatchdog);

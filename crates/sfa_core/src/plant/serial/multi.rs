@@ -54,6 +54,7 @@ impl MultiSerialPlant {
             )
             .into());
         }
+        check_distinct_serials(&boards)?;
         let links = boards.iter().filter_map(|b| b.link()).collect::<Vec<_>>();
         let name = boards
             .iter()
@@ -194,6 +195,34 @@ impl Plant for MultiSerialPlant {
     }
 }
 
+/// Each board's channels are bound to its serial number at open (every board's reconnect
+/// requires its own serial), so two boards whose ports swapped on a re-plug are refused, each
+/// naming both serials, rather than remapped: the channel order is the robot's plumbing, and a
+/// silent remap would hide a re-plug nobody checked. That needs the serials to differ: two
+/// boards with the same serial (the same board opened twice, or emulators left at the default)
+/// are refused at open. Version-2 boards have none and cannot be told apart.
+fn check_distinct_serials(boards: &[SerialPlant]) -> Result<(), ConfigError> {
+    for (i, a) in boards.iter().enumerate() {
+        for b in &boards[..i] {
+            if let (Some(sa), Some(sb)) = (a.serial_number(), b.serial_number()) {
+                if sa == sb {
+                    return Err(ConfigError::new(
+                        "ports",
+                        format!(
+                            "{} and {} answered with the same serial number {}: the same \
+                             board twice, or two boards a swap could not be told apart on",
+                            b.port_name(),
+                            a.port_name(),
+                            super::serial_hex(&sa)
+                        ),
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Every board's link at once, for other threads.
 pub struct MultiLink {
     name: String,
@@ -220,6 +249,23 @@ impl LinkControl for MultiLink {
         let mut first_err = None;
         for l in &self.links {
             if let Err(e) = l.reconnect() {
+                first_err.get_or_insert(e);
+            }
+        }
+        first_err.map_or(Ok(()), Err)
+    }
+
+    /// The first untrusted board's reason (each names its port).
+    fn volumes_untrusted(&self) -> Option<String> {
+        self.links.iter().find_map(|l| l.volumes_untrusted())
+    }
+
+    /// ZERO every board in order; the first failure is returned (that board stays untrusted,
+    /// and so does the plant).
+    fn zero_volumes(&self) -> Result<(), CoreError> {
+        let mut first_err = None;
+        for l in &self.links {
+            if let Err(e) = l.zero_volumes() {
                 first_err.get_or_insert(e);
             }
         }

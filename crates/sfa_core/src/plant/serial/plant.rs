@@ -10,7 +10,7 @@ use std::thread::{JoinHandle, Thread};
 use std::time::Duration;
 
 use serialport::SerialPort;
-use sfa_proto::HelloReply;
+use sfa_proto::{HelloReply, Message};
 use triple_buffer::{triple_buffer, Input, Output};
 
 use super::io_thread::{IoThread, RxState};
@@ -119,6 +119,7 @@ impl SerialPlant {
 
         let device_period_ns = 1_000_000_000 / u64::from(hello.sample_rate_hz.max(1));
         let shared = Arc::new(Shared::new(device_period_ns));
+        shared.set_boot_id(hello.identity.map(|i| i.boot_id));
         let (sample_in, sample_out) = triple_buffer(&Sample::default());
         let (command_in, command_out) = triple_buffer(&HostCommand::Stop);
         let (request_tx, request_rx) = mpsc::channel();
@@ -182,9 +183,26 @@ impl SerialPlant {
         })
     }
 
-    /// What the device said in its HELLO reply at `open` (a reconnect requires the same).
+    /// What the device said in its HELLO reply at `open` (a reconnect requires the same
+    /// board with the same limits).
     pub fn hello(&self) -> &HelloReply {
         &self.hello
+    }
+
+    /// The board's serial number (protocol v3; None for a version-2 device).
+    pub fn serial_number(&self) -> Option<[u8; sfa_proto::SERIAL_NUMBER_LEN]> {
+        self.hello.identity.map(|i| i.serial)
+    }
+
+    /// The session's boot ID now: `open`'s, or that of the reboot a reconnect accepted
+    /// (protocol v3; None for a version-2 device).
+    pub fn boot_id(&self) -> Option<u32> {
+        self.shared.boot_id()
+    }
+
+    /// Why the volume counters are untrusted (the device rebooted), or None.
+    pub fn volumes_untrusted(&self) -> Option<String> {
+        self.handle.volumes_untrusted()
     }
 
     /// True when the device is host-clocked: it answers each command with a SAMPLE (the
@@ -331,6 +349,12 @@ impl SerialStatsHandle {
     pub fn rtt_buckets(&self) -> Vec<(u64, u64)> {
         self.0.rtt_hist.buckets()
     }
+
+    /// The session's boot ID now (None for a version-2 device): it changes when a reconnect
+    /// accepted a reboot.
+    pub fn boot_id(&self) -> Option<u32> {
+        self.0.boot_id()
+    }
 }
 
 /// Tells `Drop` that the I/O thread is done, on return and on panic alike.
@@ -363,7 +387,36 @@ impl LinkHandle {
             thread.unpark();
         }
     }
+
+    /// Send `message` (ZERO, SET_VALVE) through the I/O thread and wait for the device to
+    /// acknowledge it (`bringup.rs`, module invariants).
+    pub(super) fn device_request(&self, message: Message) -> Result<(), CoreError> {
+        let (reply, reply_rx) = mpsc::sync_channel(1);
+        let port = &self.port_name;
+        if self
+            .device_requests
+            .send(super::bringup::DeviceRequest { message, reply })
+            .is_err()
+        {
+            return Err(serial_error(port, "the serial plant was closed"));
+        }
+        self.unpark_io();
+        match reply_rx.recv_timeout(DEVICE_REQUEST_TIMEOUT) {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(reason)) => Err(serial_error(port, reason)),
+            Err(_) => Err(serial_error(
+                port,
+                format!(
+                    "the device did not acknowledge {message:?} within {} ms",
+                    DEVICE_REQUEST_TIMEOUT.as_millis()
+                ),
+            )),
+        }
+    }
 }
+
+/// How long a device request (ZERO, SET_VALVE) waits for its answer.
+const DEVICE_REQUEST_TIMEOUT: Duration = Duration::from_secs(1);
 
 impl LinkControl for LinkHandle {
     fn port_name(&self) -> &str {
@@ -416,6 +469,35 @@ impl LinkControl for LinkHandle {
                 &self.port_name,
                 "cannot reconnect: the serial plant was closed",
             )),
+        }
+    }
+
+    fn volumes_untrusted(&self) -> Option<String> {
+        self.shared
+            .untrusted_reason()
+            .map(|r| format!("{}: {r}", self.port_name))
+    }
+
+    /// ZERO, confirmed by the device. The counters are untrusted while it is on its way (a
+    /// volume or force command from another thread meanwhile is refused, not aimed at the old
+    /// zero) and trusted from the confirmation on; a ZERO that was not confirmed leaves them
+    /// untrusted (the device may or may not have done it).
+    fn zero_volumes(&self) -> Result<(), CoreError> {
+        let before = self.shared.untrusted_reason();
+        *lock(&self.shared.volumes_untrusted) = Some("a ZERO is on its way".to_string());
+        match self.device_request(Message::Zero) {
+            Ok(()) => {
+                *lock(&self.shared.volumes_untrusted) = None;
+                Ok(())
+            }
+            Err(e) => {
+                let why = match before {
+                    Some(b) => format!("{b}; a ZERO then failed ({e})"),
+                    None => format!("a ZERO was not confirmed ({e})"),
+                };
+                *lock(&self.shared.volumes_untrusted) = Some(why);
+                Err(e)
+            }
         }
     }
 

@@ -72,7 +72,18 @@ pub(super) struct Shared {
     pub(super) rtt_hist: Histogram,
     /// Why the port failed, since the last successful reconnect.
     pub(super) port_error: Mutex<Option<String>>,
+    /// Why the device's volume counters are not to be trusted (None: trusted). Set when the
+    /// device rebooted (detected live, or by its boot ID at a reconnect), cleared only by a
+    /// ZERO the device confirmed (`LinkHandle::zero_volumes`). Never touched by the loop
+    /// thread: the control handle reads it before a volume or force command.
+    pub(super) volumes_untrusted: Mutex<Option<String>>,
+    /// The session's boot ID (protocol v3), `NO_BOOT_ID` for a version-2 device: the one of
+    /// `open`, or of the last reboot a reconnect accepted.
+    pub(super) boot_id: AtomicU64,
 }
+
+/// `Shared::boot_id` of a device without identity (protocol version 2).
+pub(super) const NO_BOOT_ID: u64 = u64::MAX;
 
 impl Shared {
     pub(super) fn new(period_ns: u64) -> Self {
@@ -96,6 +107,8 @@ impl Shared {
             reconnects: AtomicU64::new(0),
             rtt_hist: Histogram::new(),
             port_error: Mutex::new(None),
+            volumes_untrusted: Mutex::new(None),
+            boot_id: AtomicU64::new(NO_BOOT_ID),
         }
     }
 
@@ -127,6 +140,41 @@ impl Shared {
         let _ =
             self.link_fault
                 .compare_exchange(0, fault as u8, Ordering::AcqRel, Ordering::Acquire);
+    }
+
+    /// The device rebooted, as seen on the wire (`why`): latch `DeviceReset` (unless another
+    /// fault came first) and distrust the volume counters whatever was latched.
+    pub(super) fn latch_device_reset(&self, why: &str) {
+        self.latch(Fault::DeviceReset);
+        self.distrust_volumes(format!(
+            "the device rebooted ({why}): its volume counters restarted at 0"
+        ));
+    }
+
+    /// Replace whatever link fault is latched with `fault` (a reconnect that found the device
+    /// rebooted turns the `link_lost` it was clearing into `device_reset`).
+    pub(super) fn set_fault(&self, fault: Fault) {
+        self.link_fault.store(fault as u8, Ordering::Release);
+    }
+
+    /// Mark the volume counters untrusted; the first reason given is kept until trusted again.
+    pub(super) fn distrust_volumes(&self, reason: String) {
+        lock(&self.volumes_untrusted).get_or_insert(reason);
+    }
+
+    /// Why the volume counters are untrusted, or None.
+    pub(super) fn untrusted_reason(&self) -> Option<String> {
+        lock(&self.volumes_untrusted).clone()
+    }
+
+    pub(super) fn set_boot_id(&self, boot_id: Option<u32>) {
+        let v = boot_id.map_or(NO_BOOT_ID, u64::from);
+        self.boot_id.store(v, Ordering::Release);
+    }
+
+    /// The session's boot ID now (None for a version-2 device).
+    pub(super) fn boot_id(&self) -> Option<u32> {
+        u32::try_from(self.boot_id.load(Ordering::Acquire)).ok()
     }
 
     /// True while only STOP may go out: e-stop on or a link fault latched.

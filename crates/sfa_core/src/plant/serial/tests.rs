@@ -308,6 +308,94 @@ fn config_beyond_the_device_names_the_field_and_both_values() {
     );
 }
 
+/// The reconnect rules of `identity::judge_rejoin`: same serial and boot resumes; same serial
+/// and a new boot is a reboot; another serial is refused naming both; a version-2 device is a
+/// reboot every time; a changed version or changed limits are refused.
+#[test]
+fn a_reconnect_is_judged_by_serial_and_boot_id() {
+    use super::identity::{judge_rejoin, Rejoin};
+    let port = "/dev/ttyACM0";
+    let open = python_emulator_hello(1);
+    let id = open.identity.unwrap();
+    let with = |serial: [u8; 12], boot_id: u32| HelloReply {
+        identity: Some(sfa_proto::DeviceIdentity { serial, boot_id }),
+        watchdog_ms: 40, // the watchdog in force never matters
+        ..open
+    };
+    assert_eq!(
+        judge_rejoin(&open, &with(id.serial, id.boot_id), port).unwrap(),
+        Rejoin::SameBoot
+    );
+    let rebooted = judge_rejoin(&open, &with(id.serial, 7), port).unwrap();
+    assert_eq!(
+        rebooted,
+        Rejoin::Rebooted {
+            was_boot_id: Some(0x1234_5678),
+            now_boot_id: Some(7)
+        }
+    );
+    assert!(rebooted
+        .untrusted_reason()
+        .unwrap()
+        .contains("0x12345678 -> 0x00000007"));
+    let other = *b"ANOTHERBOARD";
+    let e = judge_rejoin(&open, &with(other, id.boot_id), port)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains(port), "{e}");
+    assert!(
+        e.contains("414E4F54484552424F415244"),
+        "names the new serial: {e}"
+    );
+    assert!(
+        e.contains("534F4654464F524345454D55"),
+        "names the session's serial: {e}"
+    );
+    let v2 = HelloReply {
+        protocol_version: 2,
+        identity: None,
+        ..open
+    };
+    assert_eq!(
+        judge_rejoin(&v2, &v2, port).unwrap(),
+        Rejoin::Rebooted {
+            was_boot_id: None,
+            now_boot_id: None
+        }
+    );
+    let e = judge_rejoin(&v2, &open, port).unwrap_err().to_string();
+    assert!(e.contains("version 3 but version 2"), "{e}");
+    let e = judge_rejoin(
+        &open,
+        &HelloReply {
+            volume_max_nl: 1,
+            ..open
+        },
+        port,
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("a different device answered"), "{e}");
+}
+
+#[test]
+fn serial_numbers_read_and_print_as_24_hex_digits() {
+    use super::identity::{parse_serial_hex, serial_hex};
+    let s = parse_serial_hex("2d003a00-11513330-38363437", "serial").unwrap();
+    assert_eq!(serial_hex(&s), "2D003A001151333038363437");
+    for bad in [
+        "",
+        "2D003A0011513330383634",
+        "2D003A001151333038363437FF",
+        "XX003A001151333038363437",
+    ] {
+        assert_eq!(
+            parse_serial_hex(bad, "serial").unwrap_err().field,
+            "serial",
+            "{bad:?}"
+        );
+    }
+}
+
 #[test]
 fn same_device_ignores_only_the_watchdog_in_force() {
     let a = python_emulator_hello(3);
