@@ -15,6 +15,10 @@ host's own view; waits are on conditions with bounded deadlines.
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
+import numpy as np
 import pytest
 from test_link_safety import CLOCKINGS, Cable, sfa_realtime
 from waiting import stays, wait_for
@@ -261,3 +265,32 @@ def test_two_boards_swapped_on_a_replug_are_caught_not_remapped(tmp_path):
             e.stop()
         for c in cables:
             c.close()
+
+
+def test_ports_probe_prints_serial_boot_id_and_protocol_version():
+    """`softforce ports --probe PATH`: a plain HELLO, which arms and moves nothing, shows the
+    board's serial number, boot ID and protocol version; a version-2 board shows none."""
+    v3 = sf.Emulator(sf.SimPlant.sfa(seed=1), serial=SERIAL_B)
+    v2 = sf.Emulator(sf.SimPlant.sfa(seed=1), protocol_version=2)
+    paths = [v3.start_pty(), v2.start_pty()]
+    try:
+        out = subprocess.run(
+            [sys.executable, "-m", "softforce", "ports", "--probe", *paths],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert out.returncode == 0, out.stderr
+        print(f"\n{out.stdout}")
+        lines = {p: next(ln for ln in out.stdout.splitlines() if ln.startswith(p)) for p in paths}
+        assert SERIAL_B in lines[paths[0]] and " v3 " in lines[paths[0]]
+        assert f"{v3.boot_id:#010x}" in lines[paths[0]]
+        assert "v2" in lines[paths[1]] and "none: protocol v2" in lines[paths[1]]
+        assert np.all(v3.pump_flow_ml_s() == 0.0) and v3.stats()["watchdog_trips"] == 0
+        # and from Python
+        hello = sf.serial.probe_port(paths[0])
+        assert (hello["serial_number"], hello["boot_id"]) == (SERIAL_B, v3.boot_id)
+        assert hello["protocol_version"] == 3
+    finally:
+        v3.stop()
+        v2.stop()

@@ -368,6 +368,33 @@ def list_ports() -> list[tuple[str, str, str]]:
     return [(p.device, p.description, p.hwid) for p in lp.comports()]
 
 
+BY_ID = "/dev/serial/by-id"
+
+
+def by_id_paths() -> dict[str, str]:
+    """Each port's stable name under /dev/serial/by-id (udev: vendor, product, the adapter's
+    own serial), keyed by the device it points to (e.g. /dev/ttyACM0). Use these paths in
+    configurations: /dev/ttyACMn numbers follow plug order and swap on a re-plug."""
+    import os
+
+    if not os.path.isdir(BY_ID):
+        return {}
+    links = {}
+    for name in sorted(os.listdir(BY_ID)):
+        link = os.path.join(BY_ID, name)
+        links[os.path.realpath(link)] = link
+    return links
+
+
+def probe_port(port: str, baudrate: int = 115200, timeout_s: float = 0.3) -> dict[str, Any]:
+    """Ask the device on ``port`` who it is: a plain HELLO, nothing armed or moved (the port
+    is opened exclusively and closed again). Returns the HELLO reply as ``SerialPlant.hello()``
+    does, with ``serial_number``, ``boot_id`` (None for a version-2 device) and
+    ``protocol_version``. ``SerialError`` when the port cannot be opened (missing, busy: a
+    program such as a running Controller holds it) or nothing answers in ``timeout_s``."""
+    return dict(_core.probe_port(port, baudrate, round(timeout_s * 1000)))
+
+
 def list_ports_latency(rate_hz: float = 250.0) -> list[tuple[str, str, str, PortLatency]]:
     """`list_ports()` with each port's latency settings at a loop of `rate_hz`."""
     return [(*p, port_latency(p[0], rate_hz)) for p in list_ports()]

@@ -76,6 +76,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("SensorError", py.get_type::<SensorError>())?;
     m.add_class::<netft::PyNetFT>()?;
     m.add_function(wrap_pyfunction!(paper_config, m)?)?;
+    m.add_function(wrap_pyfunction!(plants::probe_port, m)?)?;
     m.add_function(wrap_pyfunction!(validate_config, m)?)?;
     m.add_function(wrap_pyfunction!(h_from_geometry, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

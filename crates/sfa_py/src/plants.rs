@@ -1,6 +1,7 @@
 //! The plants a Loop drives: the simulated robot (`SimPlant`) and serial pumps (`SerialPlant`).
 
 use std::sync::Mutex;
+use std::time::Duration;
 
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -594,4 +595,38 @@ impl PySerialPlant {
             None => Ok(()), // already taken: take() says so
         }
     }
+}
+
+/// Ask the device on `port` who it is (a plain HELLO; nothing is armed or moved) and return
+/// its HELLO reply as a dict, as `SerialPlant.hello()` does. `SerialError` when the port
+/// cannot be opened (missing, busy) or nothing answers within `timeout_ms`.
+#[pyfunction]
+#[pyo3(signature = (port, baudrate, timeout_ms))]
+pub(crate) fn probe_port<'py>(
+    py: Python<'py>,
+    port: &str,
+    baudrate: &Bound<'_, PyAny>,
+    timeout_ms: &Bound<'_, PyAny>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let baudrate: u32 = int_arg(baudrate, "baudrate")?;
+    let timeout_ms: u64 = int_arg(timeout_ms, "timeout_ms")?;
+    if !(10..=10_000).contains(&timeout_ms) {
+        return Err(field_error(py, "timeout_ms", "must be in 10..=10000"));
+    }
+    let name = port.to_string();
+    let hello = py
+        .detach(|| {
+            sfa_core::plant::serial::probe(&name, baudrate, Duration::from_millis(timeout_ms))
+        })
+        .map_err(|e| match e {
+            sfa_core::CoreError::Timeout { .. } => to_py(
+                py,
+                sfa_core::CoreError::Serial {
+                    port: name.clone(),
+                    reason: e.to_string(),
+                },
+            ),
+            other => to_py(py, other),
+        })?;
+    hello_dict(py, &hello)
 }

@@ -80,10 +80,40 @@ def build_parser() -> Parser:
     from . import bringup
 
     bringup.add_parser(sub)
-    sub.add_parser(
+    ports = sub.add_parser(
         "ports",
-        help="list the serial ports on this machine (pyserial)",
-        description="List the serial ports pyserial finds: device path, description, hardware id.",
+        help="list the serial ports on this machine (pyserial); --probe asks each who it is",
+        description="List the serial ports pyserial finds: device path, its stable "
+        "/dev/serial/by-id name, description, hardware id, latency. With --probe, open each "
+        "port (and each PORT given) and send a plain HELLO, which arms and moves nothing: "
+        "print the board's serial number, boot ID and protocol version. Opt-in, because it "
+        "opens every port: a port another program holds is reported busy, not disturbed.",
+    )
+    ports.add_argument(
+        "ports",
+        nargs="*",
+        metavar="PORT",
+        help="also list these paths (e.g. a pty, which pyserial does not list); only these "
+        "when given",
+    )
+    ports.add_argument(
+        "--probe",
+        action="store_true",
+        help="HELLO each port and print its serial number, boot ID and protocol version",
+    )
+    ports.add_argument(
+        "--baudrate",
+        type=checks.count(1),
+        default=115200,
+        metavar="BAUD",
+        help="baud rate for --probe (default 115200)",
+    )
+    ports.add_argument(
+        "--timeout-s",
+        type=float,
+        default=0.3,
+        metavar="S",
+        help="how long --probe waits for each port's HELLO reply (default 0.3 s)",
     )
     return parser
 

@@ -103,18 +103,48 @@ def bringup_options(args: argparse.Namespace) -> dict[str, object]:
     }
 
 
-def ports(_args: argparse.Namespace) -> int:
-    from ..serial import list_ports_latency
+def ports(args: argparse.Namespace) -> int:
+    from ..serial import by_id_paths, list_ports_latency, port_latency
 
-    found = list_ports_latency()
+    if args.probe and not 0.01 <= args.timeout_s <= 10:
+        raise UsageError("--timeout-s", f"must be in 0.01..10 s; got {args.timeout_s}")
+    if args.ports:
+        found = [(p, "", "", port_latency(p, 250.0)) for p in args.ports]
+    else:
+        found = list_ports_latency()
     if not found:
         print("no serial ports found")
         return EXIT_OK
+    by_id = by_id_paths()
+    header = ["PORT", "BY-ID", "DESCRIPTION", "HARDWARE ID", "LATENCY (at 250 Hz)"]
     rows = [
-        ("PORT", "DESCRIPTION", "HARDWARE ID", "LATENCY (at 250 Hz)"),
-        *((dev, desc, hwid, lat.line()) for dev, desc, hwid, lat in found),
+        [dev, by_id.get(dev, "-"), desc or "-", hwid or "-", lat.line()]
+        for dev, desc, hwid, lat in found
     ]
-    widths = [max(len(str(r[i])) for r in rows) for i in range(4)]
-    for row in rows:
+    if args.probe:
+        header += ["PROTOCOL", "SERIAL", "BOOT ID"]
+        for row in rows:
+            row += probe_columns(row[0], args.baudrate, args.timeout_s)
+    table = [header, *rows]
+    widths = [max(len(str(r[i])) for r in table) for i in range(len(header))]
+    for row in table:
         print("  ".join(str(c).ljust(w) for c, w in zip(row, widths, strict=True)).rstrip())
+    if by_id:
+        print("use the /dev/serial/by-id paths in configurations: they survive a re-plug")
     return EXIT_OK
+
+
+def probe_columns(port: str, baudrate: int, timeout_s: float) -> list[str]:
+    """PROTOCOL, SERIAL, BOOT ID of the device on `port`, or why there is none."""
+    from ..serial import probe_port
+
+    try:
+        hello = probe_port(port, baudrate, timeout_s)
+    except SerialError as e:
+        return ["-", f"no answer: {e}", "-"]
+    boot_id = hello["boot_id"]
+    return [
+        f"v{hello['protocol_version']}",
+        hello["serial_number"] or "(none: protocol v2)",
+        "-" if boot_id is None else f"{boot_id:#010x}",
+    ]

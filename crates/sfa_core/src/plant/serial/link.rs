@@ -327,3 +327,49 @@ impl Link {
         outcome.expect("loop exits with an outcome")
     }
 }
+
+/// Ask the device on `port` who it is, and nothing else: open the port (exclusively, so a
+/// port some other program holds is refused as busy), send a plain HELLO (re-sent every
+/// 100 ms) until a HELLO_REPLY comes or `timeout` passes, close the port. A HELLO arms
+/// nothing and moves nothing (`docs/protocol.md` section 6); it does start the device's
+/// SAMPLE stream, which it keeps sending to a closed port until its next HELLO.
+pub fn probe(port: &str, baudrate: u32, timeout: Duration) -> Result<HelloReply, CoreError> {
+    let options = SerialOptions {
+        hello_timeout_ms: u64::try_from(timeout.as_millis()).unwrap_or(u64::MAX),
+        ..SerialOptions::default()
+    };
+    let mut link = Link::open(port, baudrate, &options)?;
+    link.clear();
+    let t0 = Instant::now();
+    let mut last_hello: Option<Instant> = None;
+    let mut reply: Option<Result<HelloReply, CoreError>> = None;
+    while reply.is_none() {
+        if t0.elapsed() > timeout {
+            return Err(CoreError::Timeout {
+                what: format!("a HELLO reply on {port}"),
+                timeout_ms: options.hello_timeout_ms,
+            });
+        }
+        if last_hello.is_none_or(|t| t.elapsed() >= HELLO_RETRY) {
+            write_all_within(link.port.as_mut(), &[sfa_proto::DELIMITER], timeout)
+                .and_then(|()| link.send(Message::Hello, timeout).map(|_| ()))
+                .map_err(|e| link.io_error("writing HELLO", e))?;
+            last_hello = Some(Instant::now());
+        }
+        link.receive(|r, _| match r {
+            Ok(Frame {
+                message: Message::HelloReply(h),
+                ..
+            }) => reply = Some(Ok(h)),
+            Err(DecodeError::UnsupportedVersion { version, .. }) => {
+                reply = Some(Err(serial_error(
+                    port,
+                    format!("device speaks protocol version {version}, unknown to this host"),
+                )))
+            }
+            _ => {}
+        })
+        .map_err(|e| link.io_error("waiting for the HELLO reply", e))?;
+    }
+    reply.expect("loop exits with a reply")
+}
