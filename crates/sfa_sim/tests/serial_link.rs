@@ -1667,3 +1667,45 @@ fn a_loop_over_two_boards_stops_both_when_one_fails_and_reconnects_both() {
         h.stop();
     }
 }
+
+/// Protocol v3 identity: another board on the port (another serial number) at a reconnect is
+/// refused naming both serials, before SET_WATCHDOG, so its pumps are never armed; the fault
+/// stays latched and a retry is refused the same way.
+#[test]
+fn a_reconnect_to_another_board_is_refused_naming_both_serials_and_never_arms_it() {
+    let _lock = pty_lock();
+    let link = pty();
+    let master_clone = link.master.try_clone_native().unwrap();
+    let board = |serial: &[u8; 12]| EmulatorOptions {
+        serial: *serial,
+        ..EmulatorOptions::default()
+    };
+    let (plant, _) = test_plant(1);
+    let mut emu = start_emulator(plant, board(b"BOARD-A-0001"), link.master);
+    let mut sp = open(&link.path, 1, tolerant());
+    assert_eq!(sp.serial_number(), Some(*b"BOARD-A-0001"));
+    let control = sp.link().unwrap();
+    run_loop(&mut sp, Duration::from_millis(50), &[0.0], |_| {});
+    emu.stop(); // board A is unplugged...
+    let (plant, probe) = test_plant(1);
+    let other = start_emulator(plant, board(b"BOARD-B-0002"), master_clone); // ...B plugged in
+    for _ in 0..2 {
+        let err = control.reconnect().expect_err("another board").to_string();
+        assert!(err.contains(&link.path), "{err}");
+        assert!(
+            err.contains("424F4152442D412D30303031"),
+            "names A's serial: {err}"
+        );
+        assert!(
+            err.contains("424F4152442D422D30303032"),
+            "names B's serial: {err}"
+        );
+        assert_eq!(sp.link_fault(), Some(Fault::LinkLost), "the fault stays");
+    }
+    // the loop keeps asking for flow: nothing reaches B's pumps, whose watchdog was never armed
+    run_loop(&mut sp, Duration::from_millis(200), &[0.5], |_| {});
+    assert_eq!(probe.flow_ml_s(0), 0.0);
+    let s = other.stats.snapshot();
+    assert_eq!((s.watchdog_trips, s.commands_refused), (0, 0), "{s:?}");
+    assert_eq!(sp.serial_stats().reconnects, 0);
+}
