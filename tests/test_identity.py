@@ -209,6 +209,10 @@ def test_a_version_2_device_opens_and_every_reconnect_is_a_device_reset():
             with pytest.raises(sf.ControllerError, match="untrusted"):
                 ctl.set_volume([1.0])
             assert stays(lambda: flow(emu) == 0.0, 0.2)
+            ctl.set_flow([0.0])  # flow mode stays allowed (homing needs it)...
+            with pytest.raises(sf.ControllerError, match="zero only in idle"):
+                ctl.zero_volumes()  # ...but a ZERO waits for idle
+            ctl.idle()
             ctl.zero_volumes()
             ctl.set_volume([1.0])
             assert wait_for(lambda: flow(emu) > 0.5, 2.0) is not None, ctl.fault

@@ -257,6 +257,7 @@ impl LoopHandle {
                 fault.name()
             )));
         }
+        self.wait_for_queued_commands()?;
         let mode = self.shared.mode.load(Ordering::Acquire);
         if mode != Mode::Idle.code() {
             return Err(CoreError::ZeroRefused(format!(
@@ -265,6 +266,28 @@ impl LoopHandle {
             )));
         }
         link.zero_volumes()
+    }
+
+    /// Real-time: return once the loop has run a whole tick after this call, so every command
+    /// queued before it is applied and its mode published (a `set_flow` just sent is seen).
+    /// Virtual: the loop ticks only in `run_ticks`, so there is nothing to wait for.
+    fn wait_for_queued_commands(&self) -> Result<(), CoreError> {
+        if self.clock != ClockKind::Realtime {
+            return Ok(());
+        }
+        let ticks_before = self.shared.ticks.load(Ordering::Acquire);
+        let deadline = Instant::now() + CLEAR_FAULT_WAIT;
+        while self.shared.ticks.load(Ordering::Acquire) < ticks_before + 2 {
+            self.check_still_running()?;
+            if Instant::now() > deadline {
+                return Err(CoreError::Timeout {
+                    what: "the loop to apply the commands queued before zero_volumes".into(),
+                    timeout_ms: CLEAR_FAULT_WAIT.as_millis() as u64,
+                });
+            }
+            thread::sleep(Duration::from_micros(200));
+        }
+        Ok(())
     }
 
     pub fn set_flow(&self, flow_ml_s: &[f64]) -> Result<(), CoreError> {

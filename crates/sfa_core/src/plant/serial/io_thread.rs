@@ -389,9 +389,9 @@ impl IoThread {
         Err(super::plant::serial_error(
             &self.port_name,
             format!(
-                "the device rebooted: {reason} (at the last handshake: {was}; now: {}). The \
-                 fault is now device_reset; clearing it again resumes in idle, where volume \
-                 hold and force control stay refused until the pumps are homed or zeroed \
+                "{reason} (at the last handshake: {was}; now: {}). The fault is now \
+                 device_reset; clearing it again resumes in idle, where volume hold and force \
+                 control stay refused until the pumps are homed or zeroed \
                  (Controller.zero_volumes())",
                 identity_text(&hello)
             ),
