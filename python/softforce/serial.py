@@ -100,6 +100,30 @@ class SerialPlant:
         return self._core.channels
 
     @property
+    def serial_number(self) -> str | None:
+        """The board's serial number (protocol v3: 24 hex digits, on hardware the MCU's unique
+        ID); None for a version-2 device. With several boards, the first board's
+        (``serial_numbers`` has them all). A reconnect to another serial is refused."""
+        return self._core.serial_numbers[0]
+
+    @property
+    def serial_numbers(self) -> list[str | None]:
+        """Every board's serial number, in board order."""
+        return list(self._core.serial_numbers)
+
+    @property
+    def boot_id(self) -> int | None:
+        """The device's boot ID in this session (protocol v3; new at each power-up of the
+        board); None for a version-2 device. It changes when a reconnect found the board
+        rebooted (``device_reset``). With several boards, the first board's."""
+        return self._core.boot_ids[0]
+
+    @property
+    def boot_ids(self) -> list[int | None]:
+        """Every board's boot ID in the session now, in board order."""
+        return list(self._core.boot_ids)
+
+    @property
     def clocking(self) -> str:
         """Who clocks the device in this session: ``"host"`` (each command is answered by a
         SAMPLE, so the loop's tick clocks the device) or ``"free"`` (its own clock); with
@@ -194,7 +218,13 @@ class Emulator:
 
     ``host_clocking=False`` is a device without the HOST_CLOCKED capability (it always streams
     on its own clock); ``protocol_revision=0`` an older firmware that refuses the extended
-    HELLO (docs/protocol.md sections 6 and 8; revision 0 needs ``host_clocking=False``).
+    HELLO (docs/protocol.md sections 6 and 8; revision 0 needs ``host_clocking=False`` and
+    ``protocol_version=2``).
+
+    Identity (protocol v3): ``serial`` is the board's 96-bit serial number as 24 hex digits
+    (default ``534F4654464F524345454D55``, ASCII "SOFTFORCEEMU": every emulator left at it is
+    the same board); its boot ID (``boot_id``) is new at each start and each ``reset()``.
+    ``protocol_version=2`` is an older firmware without identity.
 
     Bring-up hardware (revision 2, docs/bringup.md; keywords of ``bringup``):
     ``reservoir_valve`` and ``home_switch`` (bools), ``air_ml`` (air in each line at power-up,
@@ -215,6 +245,8 @@ class Emulator:
         host_clocking: bool = True,
         protocol_revision: int = 2,
         bringup: dict[str, Any] | None = None,
+        serial: str | None = None,
+        protocol_version: int = 3,
     ) -> None:
         # None: the default device's (the paper config's 250 Hz and 800 kPa, watchdog 100 ms);
         # the syringe is the robot's own.
@@ -229,6 +261,8 @@ class Emulator:
             host_clocking,
             protocol_revision,
             bringup,
+            serial,
+            protocol_version,
         )
 
     def start_pty(self) -> str:
@@ -246,6 +280,21 @@ class Emulator:
     @property
     def path(self) -> str | None:
         return self._core.path
+
+    @property
+    def serial_number(self) -> str | None:
+        """The emulated board's serial number (24 hex digits); None at protocol version 2."""
+        return self._core.serial_number
+
+    @property
+    def protocol_version(self) -> int:
+        return self._core.protocol_version
+
+    @property
+    def boot_id(self) -> int | None:
+        """The emulated device's boot ID now (the lab's view, not the host's): new at each
+        start and each ``reset()``; None before the first start and at protocol version 2."""
+        return self._core.boot_id
 
     @property
     def running(self) -> bool:
@@ -348,6 +397,33 @@ def list_ports() -> list[tuple[str, str, str]]:
     from serial.tools import list_ports as lp
 
     return [(p.device, p.description, p.hwid) for p in lp.comports()]
+
+
+BY_ID = "/dev/serial/by-id"
+
+
+def by_id_paths() -> dict[str, str]:
+    """Each port's stable name under /dev/serial/by-id (udev: vendor, product, the adapter's
+    own serial), keyed by the device it points to (e.g. /dev/ttyACM0). Use these paths in
+    configurations: /dev/ttyACMn numbers follow plug order and swap on a re-plug."""
+    import os
+
+    if not os.path.isdir(BY_ID):
+        return {}
+    links = {}
+    for name in sorted(os.listdir(BY_ID)):
+        link = os.path.join(BY_ID, name)
+        links[os.path.realpath(link)] = link
+    return links
+
+
+def probe_port(port: str, baudrate: int = 115200, timeout_s: float = 0.3) -> dict[str, Any]:
+    """Ask the device on ``port`` who it is: a plain HELLO, nothing armed or moved (the port
+    is opened exclusively and closed again). Returns the HELLO reply as ``SerialPlant.hello()``
+    does, with ``serial_number``, ``boot_id`` (None for a version-2 device) and
+    ``protocol_version``. ``SerialError`` when the port cannot be opened (missing, busy: a
+    program such as a running Controller holds it) or nothing answers in ``timeout_s``."""
+    return dict(_core.probe_port(port, baudrate, round(timeout_s * 1000)))
 
 
 def list_ports_latency(rate_hz: float = 250.0) -> list[tuple[str, str, str, PortLatency]]:

@@ -1,6 +1,7 @@
 //! The plants a Loop drives: the simulated robot (`SimPlant`) and serial pumps (`SerialPlant`).
 
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -189,6 +190,9 @@ pub(crate) struct PySerialPlant {
     /// Every board's link, for `estop` from any thread, also while a drive or a Controller
     /// has the plant.
     link: Arc<dyn LinkControl>,
+    /// Each board's serial number (24 hex digits; None for a version-2 device), in board
+    /// order: fixed at open, since a reconnect to another serial is refused.
+    serials: Vec<Option<String>>,
 }
 
 /// The link options from the Python keywords (None: the link's own default,
@@ -225,6 +229,12 @@ fn serial_options(
     })
 }
 
+fn serial_of(plant: &CoreSerialPlant) -> Option<String> {
+    plant
+        .serial_number()
+        .map(|s| sfa_core::plant::serial::serial_hex(&s))
+}
+
 fn clocking_name(host_clocked: &[bool]) -> &'static str {
     if host_clocked.iter().all(|&h| h) {
         "host"
@@ -246,6 +256,13 @@ fn hello_dict<'py>(py: Python<'py>, h: &HelloReply) -> PyResult<Bound<'py, PyDic
     d.set_item("volume_min_ml", limits.volume_min_ml)?;
     d.set_item("volume_max_ml", limits.volume_max_ml)?;
     d.set_item("flow_max_ml_s", limits.flow_max_ml_s)?;
+    // None: a protocol version-2 device (no identity)
+    d.set_item(
+        "serial_number",
+        h.identity
+            .map(|i| sfa_core::plant::serial::serial_hex(&i.serial)),
+    )?;
+    d.set_item("boot_id", h.identity.map(|i| i.boot_id))?;
     // None: the device answered a plain HELLO or speaks revision 0 (no capability block)
     d.set_item("capabilities", h.caps.map(|c| c.supported))?;
     d.set_item("capabilities_enabled", h.caps.map(|c| c.enabled))?;
@@ -309,6 +326,7 @@ impl PySerialPlant {
         let plant = py
             .detach(|| CoreSerialPlant::open(&port_name, baudrate, channels, options))
             .map_err(|e| to_py(py, e))?;
+        let serials = vec![serial_of(&plant)];
         Ok(Self {
             port: port.to_string(),
             channels,
@@ -319,6 +337,7 @@ impl PySerialPlant {
             boards: Mutex::new(None),
             board_list: vec![(port.to_string(), channels)],
             force_sensor: Mutex::new(None),
+            serials,
         })
     }
 
@@ -367,6 +386,7 @@ impl PySerialPlant {
         });
         let plant = opened.map_err(|e| to_py(py, e))?;
         let host: Vec<bool> = plant.boards().iter().map(|b| b.host_clocked()).collect();
+        let serials = plant.boards().iter().map(serial_of).collect();
         Ok(Self {
             port: list
                 .iter()
@@ -381,6 +401,7 @@ impl PySerialPlant {
             boards: Mutex::new(Some(plant)),
             board_list: list,
             force_sensor: Mutex::new(None),
+            serials,
         })
     }
 
@@ -431,6 +452,19 @@ impl PySerialPlant {
             .collect::<PyResult<Vec<_>>>()?;
         d.set_item("boards", boards)?;
         Ok(d)
+    }
+
+    /// Each board's serial number (24 hex digits, None for a version-2 device), board order.
+    #[getter]
+    fn serial_numbers(&self) -> Vec<Option<String>> {
+        self.serials.clone()
+    }
+
+    /// Each board's boot ID in the session now (None for a version-2 device), board order:
+    /// `open`'s, or the new one after a reconnect accepted a reboot.
+    #[getter]
+    fn boot_ids(&self) -> Vec<Option<u32>> {
+        self.stats.iter().map(SerialStatsHandle::boot_id).collect()
     }
 
     /// Who clocks the device in this session: "host" or "free".
@@ -601,4 +635,38 @@ impl PySerialPlant {
             None => Ok(()), // already taken: take() says so
         }
     }
+}
+
+/// Ask the device on `port` who it is (a plain HELLO; nothing is armed or moved) and return
+/// its HELLO reply as a dict, as `SerialPlant.hello()` does. `SerialError` when the port
+/// cannot be opened (missing, busy) or nothing answers within `timeout_ms`.
+#[pyfunction]
+#[pyo3(signature = (port, baudrate, timeout_ms))]
+pub(crate) fn probe_port<'py>(
+    py: Python<'py>,
+    port: &str,
+    baudrate: &Bound<'_, PyAny>,
+    timeout_ms: &Bound<'_, PyAny>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let baudrate: u32 = int_arg(baudrate, "baudrate")?;
+    let timeout_ms: u64 = int_arg(timeout_ms, "timeout_ms")?;
+    if !(10..=10_000).contains(&timeout_ms) {
+        return Err(field_error(py, "timeout_ms", "must be in 10..=10000"));
+    }
+    let name = port.to_string();
+    let hello = py
+        .detach(|| {
+            sfa_core::plant::serial::probe(&name, baudrate, Duration::from_millis(timeout_ms))
+        })
+        .map_err(|e| match e {
+            sfa_core::CoreError::Timeout { .. } => to_py(
+                py,
+                sfa_core::CoreError::Serial {
+                    port: name.clone(),
+                    reason: e.to_string(),
+                },
+            ),
+            other => to_py(py, other),
+        })?;
+    hello_dict(py, &hello)
 }

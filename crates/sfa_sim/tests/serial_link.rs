@@ -218,9 +218,13 @@ impl FakeWire {
         }
     }
 
+    /// The same reply at every HELLO: one board that never reboots (one boot ID).
     fn hello(&self) -> HelloReply {
         let mut h = python_emulator_hello(usize::from(self.channels));
         h.watchdog_ms = 100;
+        if let Some(id) = h.identity.as_mut() {
+            id.boot_id = 0x00C0_FFEE;
+        }
         h
     }
 
@@ -843,13 +847,23 @@ fn reconnect_fails_naming_the_port_when_nobody_answers_and_works_when_a_device_d
         t.elapsed()
     );
 
-    // a device on the line again (its clock restarted): the link is back and clean
+    // a device on the line again: a new emulator with the default serial, i.e. the same
+    // board rebooted (its clock restarted, a new boot ID). The first reconnect says so and
+    // turns the fault into device_reset (protocol v3); the one that clears device_reset
+    // resumes, the link back and clean, with the volumes untrusted until a confirmed ZERO
     let (plant, probe) = test_plant(1);
     let _emu = start_emulator(plant, EmulatorOptions::default(), master_clone);
+    let err = control
+        .reconnect()
+        .expect_err("a rebooted board is not resumed silently");
+    assert!(err.to_string().contains("rebooted"), "{err}");
+    assert_eq!(sp.link_fault(), Some(Fault::DeviceReset));
+    assert_eq!(sp.serial_stats().reconnects, 0);
     let t = Instant::now();
     control.reconnect().expect("reconnect");
-    println!("reconnect to a new device took {:?}", t.elapsed());
+    println!("reconnect to a rebooted device took {:?}", t.elapsed());
     assert_eq!(sp.link_fault(), None);
+    assert!(sp.volumes_untrusted().is_some(), "its counters restarted");
     assert_eq!(sp.serial_stats().reconnects, 1);
     let mut s = Sample::default();
     sp.read(&mut s);
@@ -934,7 +948,14 @@ fn reconnect_reopens_a_failed_port_that_comes_back_under_the_same_path() {
     std::os::unix::fs::symlink(&link2.path, &alias).unwrap();
     let (plant, probe) = test_plant(1);
     let _emu2 = start_emulator(plant, EmulatorOptions::default(), link2.master);
-    control.reconnect().expect("reconnect reopens the port");
+    // a new emulator with the default serial is that board rebooted: device_reset first,
+    // then the reconnect that clears it resumes (protocol v3)
+    let err = control
+        .reconnect()
+        .expect_err("reconnect reopens the port, finds a reboot");
+    assert!(err.to_string().contains("rebooted"), "{err}");
+    assert_eq!(sp.link_fault(), Some(Fault::DeviceReset));
+    control.reconnect().expect("reconnect clears device_reset");
     assert_eq!(sp.link_fault(), None);
     assert!(sp.port_error().is_none(), "cleared by the reconnect");
     let flowing = tick_until(&mut sp, 0.25, Duration::from_secs(1), |_, s| {
@@ -1448,6 +1469,7 @@ fn a_revision_0_device_gets_the_plain_hello_after_refusing_the_extended_one() {
     let options = EmulatorOptions {
         host_clocking: false,
         protocol_revision: 0,
+        protocol_version: 2, // revisions 0 and 1 are of version 2
         ..EmulatorOptions::default()
     };
     let _emu = start_emulator(plant, options, link.master);
@@ -1522,9 +1544,14 @@ fn two_boards(clocking: Clocking) -> TwoBoards {
         la.master.try_clone_native().unwrap(),
         lb.master.try_clone_native().unwrap(),
     );
+    // two boards, two serial numbers (one plant refuses two boards that share one)
+    let board = |serial: &[u8; 12]| EmulatorOptions {
+        serial: *serial,
+        ..EmulatorOptions::default()
+    };
     let emus = [
-        start_emulator(pa, EmulatorOptions::default(), ma),
-        start_emulator(pb, EmulatorOptions::default(), mb),
+        start_emulator(pa, board(b"BOARD-A-0001"), ma),
+        start_emulator(pb, board(b"BOARD-B-0002"), mb),
     ];
     let options = SerialOptions {
         clocking,
@@ -1666,4 +1693,46 @@ fn a_loop_over_two_boards_stops_both_when_one_fails_and_reconnects_both() {
         );
         h.stop();
     }
+}
+
+/// Protocol v3 identity: another board on the port (another serial number) at a reconnect is
+/// refused naming both serials, before SET_WATCHDOG, so its pumps are never armed; the fault
+/// stays latched and a retry is refused the same way.
+#[test]
+fn a_reconnect_to_another_board_is_refused_naming_both_serials_and_never_arms_it() {
+    let _lock = pty_lock();
+    let link = pty();
+    let master_clone = link.master.try_clone_native().unwrap();
+    let board = |serial: &[u8; 12]| EmulatorOptions {
+        serial: *serial,
+        ..EmulatorOptions::default()
+    };
+    let (plant, _) = test_plant(1);
+    let mut emu = start_emulator(plant, board(b"BOARD-A-0001"), link.master);
+    let mut sp = open(&link.path, 1, tolerant());
+    assert_eq!(sp.serial_number(), Some(*b"BOARD-A-0001"));
+    let control = sp.link().unwrap();
+    run_loop(&mut sp, Duration::from_millis(50), &[0.0], |_| {});
+    emu.stop(); // board A is unplugged...
+    let (plant, probe) = test_plant(1);
+    let other = start_emulator(plant, board(b"BOARD-B-0002"), master_clone); // ...B plugged in
+    for _ in 0..2 {
+        let err = control.reconnect().expect_err("another board").to_string();
+        assert!(err.contains(&link.path), "{err}");
+        assert!(
+            err.contains("424F4152442D412D30303031"),
+            "names A's serial: {err}"
+        );
+        assert!(
+            err.contains("424F4152442D422D30303032"),
+            "names B's serial: {err}"
+        );
+        assert_eq!(sp.link_fault(), Some(Fault::LinkLost), "the fault stays");
+    }
+    // the loop keeps asking for flow: nothing reaches B's pumps, whose watchdog was never armed
+    run_loop(&mut sp, Duration::from_millis(200), &[0.5], |_| {});
+    assert_eq!(probe.flow_ml_s(0), 0.0);
+    let s = other.stats.snapshot();
+    assert_eq!((s.watchdog_trips, s.commands_refused), (0, 0), "{s:?}");
+    assert_eq!(sp.serial_stats().reconnects, 0);
 }

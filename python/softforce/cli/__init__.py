@@ -80,10 +80,40 @@ def build_parser() -> Parser:
     from . import bringup
 
     bringup.add_parser(sub)
-    sub.add_parser(
+    ports = sub.add_parser(
         "ports",
-        help="list the serial ports on this machine (pyserial)",
-        description="List the serial ports pyserial finds: device path, description, hardware id.",
+        help="list the serial ports on this machine (pyserial); --probe asks each who it is",
+        description="List the serial ports pyserial finds: device path, its stable "
+        "/dev/serial/by-id name, description, hardware id, latency. With --probe, open each "
+        "port (and each PORT given) and send a plain HELLO, which arms and moves nothing: "
+        "print the board's serial number, boot ID and protocol version. Opt-in, because it "
+        "opens every port: a port another program holds is reported busy, not disturbed.",
+    )
+    ports.add_argument(
+        "ports",
+        nargs="*",
+        metavar="PORT",
+        help="also list these paths (e.g. a pty, which pyserial does not list); only these "
+        "when given",
+    )
+    ports.add_argument(
+        "--probe",
+        action="store_true",
+        help="HELLO each port and print its serial number, boot ID and protocol version",
+    )
+    ports.add_argument(
+        "--baudrate",
+        type=checks.count(1),
+        default=115200,
+        metavar="BAUD",
+        help="baud rate for --probe (default 115200)",
+    )
+    ports.add_argument(
+        "--timeout-s",
+        type=float,
+        default=0.3,
+        metavar="S",
+        help="how long --probe waits for each port's HELLO reply (default 0.3 s)",
     )
     return parser
 
@@ -438,6 +468,21 @@ def _emulate(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="a device without the HOST_CLOCKED capability: it always streams on its own "
         "clock (docs/protocol.md section 8); by default it offers the host-clocked mode",
+    )
+    emulate.add_argument(
+        "--serial",
+        metavar="HEX",
+        help="the emulated board's 96-bit serial number, 24 hex digits (default "
+        "534F4654464F524345454D55, ASCII SOFTFORCEEMU); a new emulator with the same serial "
+        "on the same port is the same board rebooted (a new boot ID)",
+    )
+    emulate.add_argument(
+        "--protocol-version",
+        type=int,
+        choices=(2, 3),
+        default=3,
+        help="protocol version the device speaks (default 3; 2: an older firmware whose "
+        "HELLO reply has no serial number or boot ID)",
     )
     emulate.add_argument(
         "--netft",

@@ -218,12 +218,76 @@ impl LoopHandle {
 
     pub fn set_volume(&self, volume_ml: &[f64]) -> Result<(), CoreError> {
         let mode = Mode::volume_hold(volume_ml, &lock(&self.cfg))?;
+        self.check_volumes_trusted("set_volume")?;
         self.send(Command::SetMode(mode))
     }
 
     pub fn set_force(&self, force_n: &[f64]) -> Result<(), CoreError> {
         let mode = Mode::force(force_n, &lock(&self.cfg))?;
+        self.check_volumes_trusted("set_force")?;
         self.send(Command::SetMode(mode))
+    }
+
+    /// Volume hold and force control aim at absolute volumes (the force estimate is a
+    /// function of them): refused while the link says the device's counters are untrusted
+    /// (it rebooted). Flow, idle and hold-where-it-is do not depend on the counter's zero.
+    pub(super) fn check_volumes_trusted(&self, what: &'static str) -> Result<(), CoreError> {
+        match self.link.as_ref().and_then(|l| l.volumes_untrusted()) {
+            Some(reason) => Err(CoreError::VolumesUntrusted { what, reason }),
+            None => Ok(()),
+        }
+    }
+
+    /// ZERO the serial device's volume counters where the pumps are, confirmed by the device;
+    /// volume hold and force control are allowed again from then on. Only with no fault
+    /// latched and the loop idle (zero flow), so no hold is aimed across the jump of the
+    /// counters. Blocks up to 1 s for the device's answer.
+    pub fn zero_volumes(&self) -> Result<(), CoreError> {
+        if !self.is_running() {
+            return Err(self.not_running());
+        }
+        let Some(link) = &self.link else {
+            return Err(CoreError::ZeroRefused(
+                "the plant has no serial device (its volumes need no zeroing)".into(),
+            ));
+        };
+        if let Some(fault) = self.fault() {
+            return Err(CoreError::ZeroRefused(format!(
+                "fault {} is latched; clear_fault() first",
+                fault.name()
+            )));
+        }
+        self.wait_for_queued_commands()?;
+        let mode = self.shared.mode.load(Ordering::Acquire);
+        if mode != Mode::Idle.code() {
+            return Err(CoreError::ZeroRefused(format!(
+                "the loop is in mode {}; zero only in idle (ctl.idle()), with the pumps at rest",
+                Mode::name_of(mode).unwrap_or("?")
+            )));
+        }
+        link.zero_volumes()
+    }
+
+    /// Real-time: return once the loop has run a whole tick after this call, so every command
+    /// queued before it is applied and its mode published (a `set_flow` just sent is seen).
+    /// Virtual: the loop ticks only in `run_ticks`, so there is nothing to wait for.
+    fn wait_for_queued_commands(&self) -> Result<(), CoreError> {
+        if self.clock != ClockKind::Realtime {
+            return Ok(());
+        }
+        let ticks_before = self.shared.ticks.load(Ordering::Acquire);
+        let deadline = Instant::now() + CLEAR_FAULT_WAIT;
+        while self.shared.ticks.load(Ordering::Acquire) < ticks_before + 2 {
+            self.check_still_running()?;
+            if Instant::now() > deadline {
+                return Err(CoreError::Timeout {
+                    what: "the loop to apply the commands queued before zero_volumes".into(),
+                    timeout_ms: CLEAR_FAULT_WAIT.as_millis() as u64,
+                });
+            }
+            thread::sleep(Duration::from_micros(200));
+        }
+        Ok(())
     }
 
     pub fn set_flow(&self, flow_ml_s: &[f64]) -> Result<(), CoreError> {

@@ -65,8 +65,6 @@ const DRIVE_IO_FIFO_PRIORITY: i32 = 79;
 /// Two fresh samples in a row beyond a drive's pressure limit end it: one reading is noise,
 /// two are the line (the loop's debounce too).
 const PRESSURE_DEBOUNCE_SAMPLES: u32 = 2;
-/// How long a device request waits for its answer.
-const REQUEST_TIMEOUT: Duration = Duration::from_secs(1);
 /// A `drive` to volume targets: flow = remaining / this, clamped to the asked flow (the
 /// reference device's SET_VOLUME law), so a stroke is at constant flow until its last
 /// `flow * tau` ml.
@@ -203,35 +201,10 @@ impl SerialPlant {
         .into())
     }
 
-    /// Send `message` through the I/O thread and wait for the device to acknowledge it.
-    fn device_request(&self, message: Message) -> Result<(), CoreError> {
-        let (reply, reply_rx) = mpsc::sync_channel(1);
-        let port = self.port_name();
-        if self
-            .handle
-            .device_requests
-            .send(DeviceRequest { message, reply })
-            .is_err()
-        {
-            return Err(serial_error(port, "the serial plant was closed"));
-        }
-        self.handle.unpark_io();
-        match reply_rx.recv_timeout(REQUEST_TIMEOUT) {
-            Ok(Ok(())) => Ok(()),
-            Ok(Err(reason)) => Err(serial_error(port, reason)),
-            Err(_) => Err(serial_error(
-                port,
-                format!(
-                    "the device did not acknowledge {message:?} within {} ms",
-                    REQUEST_TIMEOUT.as_millis()
-                ),
-            )),
-        }
-    }
-
-    /// ZERO: every volume counter becomes 0 at the current pump position (confirmed).
+    /// ZERO: every volume counter becomes 0 at the current pump position (confirmed); the
+    /// counters are trusted from then on (`LinkControl::zero_volumes`).
     pub fn zero(&self) -> Result<(), CoreError> {
-        self.device_request(Message::Zero)
+        self.handle.zero_volumes()
     }
 
     /// SET_VALVE: bit i of `open_mask` opens channel i's reservoir valve, the rest close
@@ -245,7 +218,7 @@ impl SerialPlant {
             )
             .into());
         }
-        self.device_request(Message::SetValve { open_mask })
+        self.handle.device_request(Message::SetValve { open_mask })
     }
 
     /// True while an `estop()` on this plant's link is on (until a person's `release_estop`).

@@ -241,6 +241,7 @@ impl SerialOptions {
 
 mod bringup;
 mod clock;
+mod identity;
 mod io_thread;
 mod limits;
 mod link;
@@ -255,9 +256,10 @@ pub use bringup::{
     beyond_pressure_limits, toward_target, DriveEnd, DriveLimits, DriveRecord, Until,
     TARGET_TOLERANCE_ML,
 };
+pub use identity::{identity_text, judge_rejoin, parse_serial_hex, serial_hex, Rejoin};
 pub use limits::{check_config_against_device, DeviceLimits};
-pub use link::is_host_clocked;
 pub use link::write_all_within;
+pub use link::{is_host_clocked, probe};
 pub use multi::{MultiLink, MultiSerialPlant};
 pub use plant::{LinkHandle, SerialPlant, SerialStatsHandle, ANSWER_WAIT_NS};
 pub use sfa_proto::HelloReply;
