@@ -47,6 +47,24 @@ class SimEnvironment:
         """Change the air entrapped in every line (ml at atmospheric pressure)."""
         self._target.sim("air", [float(ml)])
 
+    # Transducer faults (fault injection for tests): each changes only what line
+    # ``channel``'s pressure transducer reports, never the physics, the volumes or the true
+    # force. They take effect from the next sample; a channel the robot does not have is
+    # ignored.
+
+    def stick_transducer(self, channel: int, kpa: float = 0.0) -> None:
+        """Line ``channel``'s transducer reports ``kpa`` from now on (a dead reading)."""
+        self._target.sim("sensor_stuck", [_channel(channel), float(kpa)])
+
+    def offset_transducer(self, channel: int, kpa: float, duration_s: float = float("inf")) -> None:
+        """Line ``channel``'s transducer reads ``kpa`` high for the samples taken within
+        ``duration_s`` after now (a spike when short: k periods spike k samples)."""
+        self._target.sim("sensor_offset", [_channel(channel), float(kpa), float(duration_s)])
+
+    def heal_transducer(self, channel: int) -> None:
+        """Line ``channel``'s transducer reports the line's pressure again."""
+        self._target.sim("sensor_healthy", [_channel(channel)])
+
 
 class PromptEnvironment:
     """The lab on real hardware: each change is asked of the user through ``prompt`` (default
@@ -73,6 +91,18 @@ class PromptEnvironment:
     def set_air_volume(self, ml: float) -> None:
         raise ControllerError("the air in real lines cannot be set from here")
 
+    def stick_transducer(self, channel: int, kpa: float = 0.0) -> None:
+        raise ControllerError(_NO_INJECTION)
+
+    def offset_transducer(self, channel: int, kpa: float, duration_s: float = float("inf")) -> None:
+        raise ControllerError(_NO_INJECTION)
+
+    def heal_transducer(self, channel: int) -> None:
+        raise ControllerError(_NO_INJECTION)
+
+
+_NO_INJECTION = "a real transducer's faults cannot be injected from here"
+
 
 def environment_for(ctl: Any, environment: Any = None, prompt: Any = None) -> Any:
     """What applies loads to ``ctl``'s robot: ``environment`` when given, else the simulator
@@ -89,6 +119,13 @@ def _load_text(xyz: list[float]) -> str:
     if xyz[0] == 0.0 and xyz[1] == 0.0:
         return f"{xyz[2]:.2f}"
     return " ".join(f"{v:.2f}" for v in xyz)
+
+
+def _channel(channel: Any) -> float:
+    """A channel index as the core takes it (a whole number; the core checks the range)."""
+    if isinstance(channel, bool) or not isinstance(channel, (int, np.integer)):
+        raise _config_error("channel", f"must be a whole number; got {channel!r}")
+    return float(channel)
 
 
 def _xyz(values: Any, field: str) -> list[float]:

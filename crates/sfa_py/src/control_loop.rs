@@ -206,8 +206,10 @@ impl PyLoop {
             .map_err(|e| to_py(py, e))
     }
 
-    /// A simulated-environment change: kind "free" | "load" | "clamp" | "displace" | "air",
-    /// with `values` (load: force_n[3]; displace: offset_mm[3]; air: [ml]).
+    /// A simulated-environment change: kind "free" | "load" | "clamp" | "displace" | "air" |
+    /// "sensor_stuck" | "sensor_offset" | "sensor_healthy", with `values` (load: force_n[3];
+    /// displace: offset_mm[3]; air: [ml]; sensor_stuck: [channel, kPa]; sensor_offset:
+    /// [channel, kPa, duration_s]; sensor_healthy: [channel]).
     #[pyo3(signature = (kind, values=Vec::new()))]
     fn sim(&self, py: Python<'_>, kind: &str, values: Vec<f64>) -> PyResult<()> {
         let command = sim_command(py, kind, &values)?;

@@ -169,7 +169,8 @@ impl PyEmulator {
     }
 
     /// Change the simulated environment (the lab, outside the protocol): kind "free" | "load" |
-    /// "clamp" | "displace" | "air", values as for Loop.sim.
+    /// "clamp" | "displace" | "air" | "sensor_stuck" | "sensor_offset" | "sensor_healthy",
+    /// values as for Loop.sim.
     #[pyo3(signature = (kind, values=Vec::new()))]
     fn sim(&self, py: Python<'_>, kind: &str, values: Vec<f64>) -> PyResult<()> {
         let command = sim_command(py, kind, &values)?;

@@ -86,17 +86,47 @@ pub enum SimCommand {
     Displace { offset_mm: [f64; 3] },
     /// Change the volume of air entrapped in every line (ml at atmospheric pressure).
     AirVolume { ml: f64 },
+    /// A fault of channel `channel`'s pressure transducer (fault injection for tests): it
+    /// changes only what the transducer reports, never the physics, the volumes or the true
+    /// force. A channel the plant does not have is ignored.
+    Transducer {
+        channel: usize,
+        fault: TransducerFault,
+    },
+}
+
+/// What a simulated pressure transducer reports instead of the line's pressure.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum TransducerFault {
+    /// The line's pressure, as built (clears the others).
+    Healthy,
+    /// A dead reading stuck at `kpa` (no noise, no drift: a frozen ADC or a broken diaphragm).
+    StuckAt { kpa: f64 },
+    /// The reading plus `kpa` for the samples taken within `duration_s` after the command
+    /// (a spike when short; `f64::INFINITY`: until `Healthy`).
+    Offset { kpa: f64, duration_s: f64 },
 }
 
 impl SimCommand {
     /// A change by name and values, as Python sends it: "free" | "clamp" | "load" (force_n,
-    /// x y z) | "displace" (offset_mm, x y z) | "air" (air_volume_ml, one value >= 0). The
-    /// error names the field whose values are wrong, or `kind`.
+    /// x y z) | "displace" (offset_mm, x y z) | "air" (air_volume_ml, one value >= 0) |
+    /// "sensor_stuck" (channel, kpa) | "sensor_offset" (channel, kpa, duration_s > 0) |
+    /// "sensor_healthy" (channel). The error names the field whose values are wrong, or `kind`.
     pub fn from_name(kind: &str, values: &[f64]) -> Result<Self, ConfigError> {
         let three = |field: &str| -> Result<[f64; 3], ConfigError> {
             match values {
                 [x, y, z] if values.iter().all(|v| v.is_finite()) => Ok([*x, *y, *z]),
                 _ => Err(ConfigError::new(field, "needs 3 finite values (x, y, z)")),
+            }
+        };
+        let channel = |x: f64| -> Result<usize, ConfigError> {
+            if x.fract() == 0.0 && (0.0..MAX_CHANNELS as f64).contains(&x) {
+                Ok(x as usize)
+            } else {
+                Err(ConfigError::new(
+                    "channel",
+                    format!("must be a whole number in [0, {MAX_CHANNELS}); got {x}"),
+                ))
             }
         };
         Ok(match kind {
@@ -116,6 +146,37 @@ impl SimCommand {
                         "needs one finite value >= 0",
                     ))
                 }
+            },
+            "sensor_stuck" => match values {
+                [ch, kpa] if kpa.is_finite() => SimCommand::Transducer {
+                    channel: channel(*ch)?,
+                    fault: TransducerFault::StuckAt { kpa: *kpa },
+                },
+                _ => return Err(ConfigError::new("kpa", "needs channel and one finite kPa")),
+            },
+            "sensor_offset" => match values {
+                [ch, kpa, duration_s] if kpa.is_finite() && *duration_s > 0.0 => {
+                    SimCommand::Transducer {
+                        channel: channel(*ch)?,
+                        fault: TransducerFault::Offset {
+                            kpa: *kpa,
+                            duration_s: *duration_s,
+                        },
+                    }
+                }
+                _ => {
+                    return Err(ConfigError::new(
+                        "duration_s",
+                        "needs channel, a finite kPa and a duration_s > 0 (inf: until healed)",
+                    ))
+                }
+            },
+            "sensor_healthy" => match values {
+                [ch] => SimCommand::Transducer {
+                    channel: channel(*ch)?,
+                    fault: TransducerFault::Healthy,
+                },
+                _ => return Err(ConfigError::new("channel", "needs one channel")),
             },
             other => {
                 return Err(ConfigError::new(
@@ -230,5 +291,26 @@ mod tests {
         assert_eq!(field("load", &[1.0]), "force_n");
         assert_eq!(field("air", &[-0.1]), "air_volume_ml");
         assert_eq!(field("push", &[]), "kind");
+        assert_eq!(
+            SimCommand::from_name("sensor_stuck", &[1.0, 0.0]).unwrap(),
+            SimCommand::Transducer {
+                channel: 1,
+                fault: TransducerFault::StuckAt { kpa: 0.0 }
+            }
+        );
+        assert_eq!(
+            SimCommand::from_name("sensor_offset", &[0.0, 900.0, f64::INFINITY]).unwrap(),
+            SimCommand::Transducer {
+                channel: 0,
+                fault: TransducerFault::Offset {
+                    kpa: 900.0,
+                    duration_s: f64::INFINITY
+                }
+            }
+        );
+        assert_eq!(field("sensor_stuck", &[0.5, 0.0]), "channel");
+        assert_eq!(field("sensor_stuck", &[-1.0, 0.0]), "channel");
+        assert_eq!(field("sensor_offset", &[0.0, 1.0, 0.0]), "duration_s");
+        assert_eq!(field("sensor_healthy", &[]), "channel");
     }
 }

@@ -8,7 +8,7 @@
 
 use std::fmt::Write;
 
-use crate::plant::SimCommand;
+use crate::plant::{SimCommand, TransducerFault};
 use crate::runtime::telemetry::{self, Field, FieldKind, FieldSize, Layout, FIELDS};
 use crate::runtime::{Command, QueuedCommand};
 use crate::{Fault, Mode};
@@ -100,6 +100,16 @@ pub fn command_schema() -> String {
     format!(
         r#"{{"$schema":"https://json-schema.org/draft/2020-12/schema","title":"softforce.Command","description":"A command as queued: tick = ticks done then (it applies at that tick or soon after)","type":"object","properties":{{"tick":{{"type":"integer"}},"t_s":{{"type":"number","unit":"s","description":"unit s"}},"command":{{"type":"string"}},"kind":{{"type":"string"}},"values":{numbers},"unit":{{"type":"string"}},"g_p":{numbers},"g_i":{numbers},"g_d":{numbers}}},"required":["tick","t_s","command"]}}"#
     )
+}
+
+/// A transducer fault's values as recorded: channel, then kPa and duration_s where it has them.
+fn transducer_record(channel: usize, fault: &TransducerFault) -> [f64; 3] {
+    let ch = channel as f64;
+    match *fault {
+        TransducerFault::Healthy => [ch, 0.0, 0.0],
+        TransducerFault::StuckAt { kpa } => [ch, kpa, 0.0],
+        TransducerFault::Offset { kpa, duration_s } => [ch, kpa, duration_s],
+    }
 }
 
 fn number(out: &mut String, x: f64) {
@@ -208,12 +218,22 @@ pub fn encode_command(queued: &QueuedCommand, n: usize, m: usize, out: &mut Stri
             numbers(out, &g_d[..n]);
         }
         Command::Sim(sim) => {
+            let transducer_values: [f64; 3];
             let (kind, unit, xs): (&str, &str, &[f64]) = match &sim {
                 SimCommand::Free => ("free", "", &[]),
                 SimCommand::Clamp => ("clamp", "", &[]),
                 SimCommand::Load { force_n } => ("load", "N", force_n),
                 SimCommand::Displace { offset_mm } => ("displace", "mm", offset_mm),
                 SimCommand::AirVolume { ml } => ("air", "ml", std::slice::from_ref(ml)),
+                SimCommand::Transducer { channel, fault } => {
+                    transducer_values = transducer_record(*channel, fault);
+                    let (kind, len) = match fault {
+                        TransducerFault::Healthy => ("sensor_healthy", 1),
+                        TransducerFault::StuckAt { .. } => ("sensor_stuck", 2),
+                        TransducerFault::Offset { .. } => ("sensor_offset", 3),
+                    };
+                    (kind, "channel, kPa, s", &transducer_values[..len])
+                }
             };
             let _ = write!(
                 out,

@@ -7,7 +7,9 @@ use super::{Arr, Mat, N};
 use crate::rng::Rng;
 use nalgebra::Vector3;
 use sfa_core::error::ConfigError;
-use sfa_core::plant::{device_flags, Plant, Sample, SimCommand, MAX_AXES, MAX_CHANNELS};
+use sfa_core::plant::{
+    device_flags, Plant, Sample, SimCommand, TransducerFault, MAX_AXES, MAX_CHANNELS,
+};
 
 /// Stiffness of the load's cable while it sticks on its pulley (N/mm): the cable's own stretch.
 /// Soft enough that the solver's first-order corrections after a load step (the air law is
@@ -65,6 +67,42 @@ pub struct SimPlant {
     pub(super) relax_decay: Arr,
     pub(super) drift_decay: Arr,
     pub(super) scratch: Mat,
+    /// An injected fault of each line's transducer (`SimCommand::Transducer`): what it
+    /// reports, never what the line's pressure is.
+    pub(super) transducer: [InjectedFault; MAX_CHANNELS],
+}
+
+/// A transducer fault in force, with the plant time it was injected at (s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct InjectedFault {
+    fault: TransducerFault,
+    since_s: f64,
+}
+
+impl InjectedFault {
+    const HEALTHY: Self = Self {
+        fault: TransducerFault::Healthy,
+        since_s: 0.0,
+    };
+
+    /// What the transducer reports at plant time `t_s` for a `healthy` reading (kPa). An
+    /// offset covers the samples taken in (since, since + duration]: the sample already
+    /// taken when the command arrived is not changed, so a duration of k periods spikes k
+    /// samples.
+    fn report(&self, healthy_kpa: f64, t_s: f64) -> f64 {
+        match self.fault {
+            TransducerFault::Healthy => healthy_kpa,
+            TransducerFault::StuckAt { kpa } => kpa,
+            TransducerFault::Offset { kpa, duration_s } => {
+                // 1 ns of slack: plant times are sums of periods.
+                if t_s - self.since_s <= duration_s + 1e-9 {
+                    healthy_kpa + kpa
+                } else {
+                    healthy_kpa
+                }
+            }
+        }
+    }
 }
 
 impl SimPlant {
@@ -114,6 +152,7 @@ impl SimPlant {
             relax_decay: [0.0; N],
             drift_decay: [0.0; N],
             scratch: [[0.0; N]; N],
+            transducer: [InjectedFault::HEALTHY; MAX_CHANNELS],
         };
         plant.measure(0);
         Ok(plant)
@@ -329,7 +368,10 @@ impl SimPlant {
                 + a.damping(self.line_flow(i))
                 + self.st.drift[i]
                 + a.noise * self.rng.normal();
-            s.pressure_kpa[i] = quantise(raw, m.resolution);
+            // The noise is drawn whatever the transducer reports, so an injected fault does
+            // not shift the noise stream of the other lines or of later samples.
+            let reported = self.transducer[i].report(raw, self.t);
+            s.pressure_kpa[i] = quantise(reported, m.resolution);
             s.volume_ml[i] = self.st.v_pump[i];
             s.extension_true_mm[i] = self.st.x[i];
         }
@@ -401,8 +443,8 @@ impl Plant for SimPlant {
         self.write(&cmd[..self.model.n], extra_s);
     }
 
-    /// Returns false, changing nothing, for a command with non-finite values or a negative air
-    /// volume.
+    /// Returns false, changing nothing, for a command with non-finite values, a negative air
+    /// volume or a transducer fault on a channel the robot does not have.
     fn sim_command(&mut self, cmd: &SimCommand) -> bool {
         let finite = |v: &[f64; 3]| v.iter().all(|x| x.is_finite());
         let mask = self.model.mask;
@@ -439,6 +481,15 @@ impl Plant for SimPlant {
                 for i in 0..self.model.n {
                     self.st.air[i] = ml;
                 }
+            }
+            SimCommand::Transducer { channel, fault } => {
+                if channel >= self.model.n {
+                    return false;
+                }
+                self.transducer[channel] = InjectedFault {
+                    fault,
+                    since_s: self.t,
+                };
             }
         }
         true
