@@ -11,7 +11,15 @@
 //! - anti-windup by conditional integration: while the output is saturated and the error pushes
 //!   further into the saturation, the integral holds;
 //! - bumpless entry: `enter` primes the derivative with the current measurement and sets the
-//!   integral so the output continues the flow commanded just before.
+//!   integral so the output continues the flow commanded just before;
+//! - no integration while G_I = 0 (the paper's SFA runs PD): an integral nobody uses would
+//!   grow with every steady-state error and step the flow by G_I I the moment a later
+//!   `set_gains` gives G_I a value;
+//! - bumpless gain changes: `retune` rescales the integral so the integral term G_I I is the
+//!   same just after a change of G_I as just before (the proportional and derivative terms
+//!   change with their gains: that is what a new gain means). Setting G_I to 0 drops the term
+//!   (a PD law has no integral to carry; holding the old term would leave a flow offset no
+//!   gain controls any more).
 
 use nalgebra::DVector;
 
@@ -57,6 +65,14 @@ impl Pid {
         }
     }
 
+    /// New integral gains `g_i_new` replace `g_i_old` (n each): the integral term g_i I is
+    /// continuous across the change (see the module doc; a new gain of 0 drops it).
+    pub fn retune(&mut self, g_i_old: &[f64], g_i_new: &[f64]) {
+        for i in 0..self.integral.len() {
+            self.integral[i] = retuned_integral(self.integral[i], g_i_old[i], g_i_new[i]);
+        }
+    }
+
     /// One step. `dt_s` is the time since the measurement the last step used (0 when no new
     /// measurement arrived: the integral and the derivative then hold, nothing counts twice).
     /// `lower`/`upper` bound the output per channel (ml/s; the flow limit, narrowed by the
@@ -95,6 +111,16 @@ impl Pid {
     }
 }
 
+/// The integral that keeps `g_i_old * integral` as the term under `g_i_new` (0 where the
+/// new gain is 0: there is no term to keep).
+fn retuned_integral(integral: f64, g_i_old: f64, g_i_new: f64) -> f64 {
+    if g_i_new > 0.0 {
+        integral * g_i_old / g_i_new
+    } else {
+        0.0
+    }
+}
+
 /// One channel of the law: returns (clipped output, saturated). `error_rate` is the rate of
 /// change of the measurement; the derivative term is -g_d * error_rate.
 fn pid_channel(
@@ -108,7 +134,8 @@ fn pid_channel(
     let unclipped = g_p * error + g_i * *integral - g_d * measurement_rate;
     let pushing_up = unclipped > upper && error > 0.0;
     let pushing_down = unclipped < lower && error < 0.0;
-    if !(pushing_up || pushing_down) {
+    // No gain, no integral: it would only wind up for a later gain change to release.
+    if g_i > 0.0 && !(pushing_up || pushing_down) {
         *integral += error * dt_s;
     }
     let output = g_p * error + g_i * *integral - g_d * measurement_rate;
@@ -268,6 +295,76 @@ mod tests {
             &mut out,
         );
         assert!(pid.integral()[0] < held);
+    }
+
+    /// The SFA paper's PD (G_I = 0) held at a steady error for 10 s, then given G_I 0.02
+    /// by `retune`: the flow must not step. The old law integrated all along (I = 10 N s), so
+    /// the first tick after the change jumped by 0.02 * 10 = 0.2 ml/s.
+    #[test]
+    fn no_integration_while_g_i_is_zero_so_a_later_g_i_does_not_step_the_flow() {
+        let (g_p, g_i, g_d) = (v(&[1.97]), v(&[0.0]), v(&[0.2]));
+        let pd = Gains {
+            g_p: &g_p,
+            g_i: &g_i,
+            g_d: &g_d,
+        };
+        let mut pid = Pid::new(1, 1.0);
+        pid.enter(&v(&[2.0]), &v(&[0.0]), pd);
+        let mut out = v(&[0.0]);
+        for _ in 0..2500 {
+            pid.update(&v(&[3.0]), &v(&[2.0]), pd, 0.004, &[-5.0], &[5.0], &mut out);
+        }
+        assert_eq!(pid.integral()[0], 0.0, "the integral grew with G_I = 0");
+        let before = out[0];
+        let g_i_new = v(&[0.02]);
+        pid.retune(g_i.as_slice(), g_i_new.as_slice());
+        let pi = Gains {
+            g_i: &g_i_new,
+            ..pd
+        };
+        pid.update(&v(&[3.0]), &v(&[2.0]), pi, 0.004, &[-5.0], &[5.0], &mut out);
+        // One tick of integration of the 1 N error is all that may change: 0.02 * 0.004.
+        assert!(
+            (out[0] - before - 0.02 * 1.0 * 0.004).abs() < 1e-12,
+            "{before} -> {}",
+            out[0]
+        );
+    }
+
+    /// A PI loop with an integral term of 0.4 ml/s, G_I raised tenfold: the integral term, and
+    /// with zero error the flow, continue. The old `set_gains` kept I, so the term jumped to 4.
+    #[test]
+    fn a_gain_change_keeps_the_integral_term_continuous() {
+        let (g_p, g_i, g_d) = (v(&[1.97]), v(&[0.02]), v(&[0.0]));
+        let gains = Gains {
+            g_p: &g_p,
+            g_i: &g_i,
+            g_d: &g_d,
+        };
+        let mut pid = Pid::new(1, 1.0);
+        pid.enter(&v(&[3.0]), &v(&[0.4]), gains);
+        let g_i_new = v(&[0.2]);
+        pid.retune(g_i.as_slice(), g_i_new.as_slice());
+        let tuned = Gains {
+            g_i: &g_i_new,
+            ..gains
+        };
+        let mut out = v(&[0.0]);
+        pid.update(
+            &v(&[3.0]),
+            &v(&[3.0]),
+            tuned,
+            0.004,
+            &[-5.0],
+            &[5.0],
+            &mut out,
+        );
+        assert!((out[0] - 0.4).abs() < 1e-12, "{}", out[0]);
+        assert!((pid.integral()[0] - 2.0).abs() < 1e-12);
+        // To G_I = 0 the term is dropped, and nothing integrates after.
+        let zero = v(&[0.0]);
+        pid.retune(g_i_new.as_slice(), zero.as_slice());
+        assert_eq!(pid.integral()[0], 0.0);
     }
 
     #[test]

@@ -153,8 +153,10 @@ impl ControlStep {
         self.set_mode(Mode::VolumeHold { volume_ml });
     }
 
-    /// Replace the PID gains (n each, validated by the caller).
+    /// Replace the PID gains (n each, validated by the caller), bumplessly: the integral is
+    /// rescaled so the integral term G_I I continues (see `pid`).
     pub fn set_gains(&mut self, g_p: &[f64], g_i: &[f64], g_d: &[f64]) {
+        self.pid.retune(self.cfg.g_i.as_slice(), g_i);
         self.cfg.g_p.copy_from_slice(g_p);
         self.cfg.g_i.copy_from_slice(g_i);
         self.cfg.g_d.copy_from_slice(g_d);
@@ -611,6 +613,73 @@ mod tests {
         assert_eq!(step.fault(), None);
         assert_eq!(step.mode(), Mode::Idle);
         assert_eq!(step.flow_cmd()[0], 0.0);
+    }
+
+    /// A sample of the SFA at `t_s`, pressure and volume as given.
+    fn at(t_s: f64, pressure_kpa: f64, volume_ml: f64) -> Sample {
+        Sample {
+            time_s: t_s,
+            ..sample(pressure_kpa, volume_ml, true)
+        }
+    }
+
+    /// The SFA paper's PD held in force control with a steady error, then given an integral
+    /// gain: the old step had integrated the error all along, so the flow stepped by G_I I.
+    #[test]
+    fn giving_the_pd_law_an_integral_gain_later_does_not_step_the_flow() {
+        let cfg = ControllerConfig::sfa_paper();
+        let mut step = ControlStep::new(cfg.clone());
+        let mut record = vec![0.0; step.layout().width()];
+        // Pressure for 1 N at 3 ml; the setpoint is 3 N: a 2 N error, never closed.
+        let p = cfg.k_v[(0, 0)] * 3.0 + 1.0 / cfg.a;
+        let mut t = 0.0;
+        let mut tick = |step: &mut ControlStep| {
+            t += 0.004;
+            step.step(&at(t, p, 3.0), &mut record);
+            step.flow_cmd()[0]
+        };
+        step.set_mode(Mode::force(&[3.0], &cfg).unwrap());
+        for _ in 0..2500 {
+            tick(&mut step);
+        }
+        let before = tick(&mut step);
+        step.set_gains(&[1.97], &[0.02], &[0.2]);
+        let after = tick(&mut step);
+        // One tick of integration of the 2 N error: 0.02 * 2 * 0.004 ml/s.
+        assert!(
+            (after - before - 0.02 * 2.0 * 0.004).abs() < 1e-9,
+            "{before} -> {after}"
+        );
+    }
+
+    /// The SEE's PI with an integral built up, G_I raised tenfold: the flow continues.
+    #[test]
+    fn raising_the_integral_gain_keeps_the_flow_continuous() {
+        let cfg = ControllerConfig::sfa_paper();
+        let mut step = ControlStep::new(cfg.clone());
+        step.set_gains(&[1.97], &[0.02], &[0.0]);
+        let mut record = vec![0.0; step.layout().width()];
+        let p = cfg.k_v[(0, 0)] * 3.0 + 1.0 / cfg.a;
+        let mut t = 0.0;
+        let mut tick = |step: &mut ControlStep, pressure: f64| {
+            t += 0.004;
+            step.step(&at(t, pressure, 3.0), &mut record);
+            step.flow_cmd()[0]
+        };
+        step.set_mode(Mode::force(&[3.0], &cfg).unwrap());
+        for _ in 0..2500 {
+            tick(&mut step, p);
+        }
+        // Now at the setpoint: the flow is the integral term alone, 0.02 * (2 N x 10 s).
+        let p_at_setpoint = cfg.k_v[(0, 0)] * 3.0 + 3.0 / cfg.a;
+        for _ in 0..10 {
+            tick(&mut step, p_at_setpoint);
+        }
+        let before = tick(&mut step, p_at_setpoint);
+        assert!((before - 0.4).abs() < 0.01, "{before}");
+        step.set_gains(&[1.97], &[0.2], &[0.0]);
+        let after = tick(&mut step, p_at_setpoint);
+        assert!((after - before).abs() < 1e-9, "{before} -> {after}");
     }
 
     #[test]
