@@ -31,7 +31,8 @@ class ControllerConfig:
 
     Build one from the paper (``sfa_paper()``, ``see_paper()``), from a TOML file
     (``from_toml``), or from keywords on top of the SFA paper defaults. Values are checked when a
-    controller starts (or by ``validate()``): a broken rule raises ``ConfigError`` naming the field.
+    file is read, when a controller starts, or by ``validate()``: a broken rule raises
+    ``ConfigError`` naming the field.
     """
 
     __slots__ = tuple(FIELDS)
@@ -131,10 +132,12 @@ class ControllerConfig:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> ControllerConfig:
-        """Read a TOML file written by ``to_toml`` (missing fields take the SFA paper defaults)."""
+        """Read a TOML file written by ``to_toml`` (missing fields take the SFA paper defaults)
+        and check it (``validate``): a calibration that is out of its physical ranges is
+        refused here, naming the field, before any controller is built from it."""
         with open(path, "rb") as f:
             data = tomllib.load(f)
-        return cls(**data)
+        return cls(**data).validate()
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, ControllerConfig) and self.to_dict() == other.to_dict()

@@ -14,17 +14,23 @@ use crate::plant::{MAX_AXES, MAX_CHANNELS};
 pub struct ControllerConfig {
     /// Loop rate (Hz). Paper: 250.
     pub rate_hz: f64,
-    /// EMA pressure filter cutoff (Hz). Paper: 100.
+    /// EMA pressure filter cutoff (Hz). Paper: 100. At least `EMA_CUTOFF_MIN_HZ` (1 Hz): the
+    /// estimate, and with it the force loop and the `over_force` check, follows the filtered
+    /// pressure, and a slower filter delays them by more than its 0.16 s time constant.
     pub ema_cutoff_hz: f64,
-    /// Stiffness K_V (n x n, kPa/ml).
+    /// Stiffness K_V (n x n, kPa/ml): positive definite (its symmetric part's eigenvalues > 0;
+    /// the paper's is not symmetric), every entry within +/- `K_V_MAX_KPA_ML`.
     pub k_v: DMatrix<f64>,
-    /// Sensor/rest pressure offset P_0 (n, kPa).
+    /// Sensor/rest pressure offset P_0 (n, kPa), each within +/- `P0_MAX_KPA`.
     pub p0: DVector<f64>,
-    /// Linearised damping D_V (n x n, kPa/(ml/s)).
+    /// Linearised damping D_V (n x n, kPa/(ml/s)): diagonal >= 0, entries within
+    /// +/- `D_V_MAX_KPA_PER_ML_S`.
     pub d_v: DMatrix<f64>,
-    /// Force transmission a (N/kPa). Paper SFA: 1/48.5.
+    /// Force transmission a (N/kPa), one for every actuator (`a_scale` per actuator). Paper
+    /// SFA: 1/48.5. Within `A_RANGE_N_PER_KPA`.
     pub a: f64,
-    /// Actuator-to-Cartesian force map H (m x n).
+    /// Actuator-to-Cartesian force map H (m x n): full rank, condition number at most
+    /// `H_CONDITION_MAX`, and every actuator pushing the tip up (see `validate_calibration`).
     pub h: DMatrix<f64>,
     /// Diagonal PID gains (n each): G_P ml/(s N), G_I ml/(s^2 N), G_D ml/N.
     pub g_p: DVector<f64>,
@@ -331,7 +337,7 @@ impl ControllerConfig {
                 Scalar,
                 "Hz",
                 "EMA pressure filter cutoff",
-                "",
+                ">= 1",
             ),
             field("k_v", Matrix(N, N), "kPa/ml", "stiffness K_V", ""),
             field("p0", Vector(N), "kPa", "pressure offset P_0", ""),
@@ -880,6 +886,16 @@ impl ControllerConfig {
             return Err(ConfigError::new("rate_hz", "must be <= 20000 Hz"));
         }
         positive("ema_cutoff_hz", self.ema_cutoff_hz)?;
+        if self.ema_cutoff_hz < EMA_CUTOFF_MIN_HZ {
+            return Err(ConfigError::new(
+                "ema_cutoff_hz",
+                format!(
+                    "must be >= {EMA_CUTOFF_MIN_HZ} Hz (a slower filter delays the force estimate \
+                     by more than 0.16 s); got {}",
+                    self.ema_cutoff_hz
+                ),
+            ));
+        }
         if n == 0 || n > MAX_CHANNELS {
             return Err(ConfigError::new(
                 "k_v",
@@ -902,6 +918,7 @@ impl ControllerConfig {
         shape("h", &self.h, m, n)?;
         finite_all("h", self.h.iter())?;
         full_rank("h", &self.h)?;
+        self.validate_calibration()?;
         for (name, g) in [("g_p", &self.g_p), ("g_i", &self.g_i), ("g_d", &self.g_d)] {
             length(name, g, n)?;
             finite_all(name, g.iter())?;
@@ -945,6 +962,7 @@ impl ControllerConfig {
             ));
         }
         self.validate_compensation(n)?;
+        self.validate_tables()?;
         let period_us = 1e6 / self.rate_hz;
         if f64::from(self.spin_us) >= period_us {
             return Err(ConfigError::new(
@@ -957,6 +975,132 @@ impl ControllerConfig {
 }
 
 impl ControllerConfig {
+    /// The calibration's physical ranges (shapes and finiteness are checked before): a
+    /// calibration that passes cannot overflow the estimate or turn the force loop's feedback
+    /// positive through a sign. Each refusal names the field and the rule.
+    /// Every value here is finite (checked before), so `<= 0.0` is the negation of `> 0.0`.
+    fn validate_calibration(&self) -> Result<(), ConfigError> {
+        let bounded = |name: &str, x: &DMatrix<f64>, max: f64, unit: &str| match x
+            .iter()
+            .find(|v| v.abs() > max)
+        {
+            Some(v) => Err(ConfigError::new(
+                name,
+                format!("every entry must lie within +/- {max:e} {unit}; found {v:e}"),
+            )),
+            None => Ok(()),
+        };
+        bounded("k_v", &self.k_v, K_V_MAX_KPA_ML, "kPa/ml")?;
+        // A stiffness that is not positive definite lets some volume change lower the
+        // pressure it explains: the estimate then rises as the pumps withdraw and the force
+        // loop's feedback turns positive along that direction.
+        let eig = symmetric_part_eigenvalues(&self.k_v);
+        if eig.iter().any(|&l| l <= 0.0) {
+            return Err(ConfigError::new(
+                "k_v",
+                format!(
+                    "must be positive definite (its symmetric part's eigenvalues > 0); \
+                     eigenvalues {:?} kPa/ml",
+                    eig.as_slice()
+                ),
+            ));
+        }
+        bounded("d_v", &self.d_v, D_V_MAX_KPA_PER_ML_S, "kPa/(ml/s)")?;
+        if let Some(d) = self.d_v.diagonal().iter().find(|d| **d < 0.0) {
+            return Err(ConfigError::new(
+                "d_v",
+                format!("its diagonal must be >= 0 (a line's damping dissipates); found {d}"),
+            ));
+        }
+        if let Some(p) = self.p0.iter().find(|p| p.abs() > P0_MAX_KPA) {
+            return Err(ConfigError::new(
+                "p0",
+                format!("every entry must lie within +/- {P0_MAX_KPA} kPa; found {p}"),
+            ));
+        }
+        let (a_min, a_max) = A_RANGE_N_PER_KPA;
+        if !(a_min..=a_max).contains(&self.a) {
+            return Err(ConfigError::new(
+                "a",
+                format!(
+                    "must lie in [{a_min:e}, {a_max}] N/kPa (an effective area of 0.1 to \
+                     10^4 mm2); got {:e}",
+                    self.a
+                ),
+            ));
+        }
+        bounded("h", &self.h, H_ENTRY_MAX, "")?;
+        let cond = condition_number(&self.h);
+        if cond > H_CONDITION_MAX {
+            return Err(ConfigError::new(
+                "h",
+                format!("must have a condition number <= {H_CONDITION_MAX:e}; got {cond:.3e}"),
+            ));
+        }
+        // Every actuator this project knows extends along an axis inclined less than 90
+        // degrees from z (`geometry`: the SFA along z, the SEE's three at ~30-45 degrees), so
+        // each pushes the tip up: a column whose z entry is not > 0 is a flipped sign.
+        if let Some(z) = z_row(self.m()) {
+            if let Some(j) = (0..self.n()).find(|&j| self.h[(z, j)] <= 0.0) {
+                return Err(ConfigError::new(
+                    "h",
+                    format!(
+                        "column {j} (actuator {j}) must have a z component > 0 (row {z}): every \
+                         actuator extends along +z; got {} (a flipped sign?)",
+                        self.h[(z, j)]
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The compensated tables' physics, beyond their shapes: each actuator's free P(V),
+    /// K_V,ii V + P_0,i + R_i(V), rises with its volume across every knot interval (a free
+    /// chamber whose pressure fell as it filled would snap through, and the estimate would
+    /// rise as the pumps withdraw); and each actuator's force per kPa in `ha_table` pushes
+    /// the tip up (z > 0) at every knot, as H's columns must.
+    fn validate_tables(&self) -> Result<(), ConfigError> {
+        let n = self.n();
+        let r = &self.pv_residual_kpa;
+        let step = self.comp_knot_step_ml;
+        for i in 0..n {
+            let row = if r.nrows() == 1 { 0 } else { i };
+            for k in 0..r.ncols().saturating_sub(1) {
+                let rise_kpa = self.k_v[(i, i)] * step + r[(row, k + 1)] - r[(row, k)];
+                if rise_kpa <= 0.0 {
+                    return Err(ConfigError::new(
+                        "pv_residual_kpa",
+                        format!(
+                            "actuator {i}'s free P(V) = K_V V + P_0 + residual must rise with \
+                             V; between knots {k} and {} it changes by {rise_kpa:.3} kPa",
+                            k + 1
+                        ),
+                    ));
+                }
+            }
+        }
+        let m = self.m();
+        if let (Some(z), true) = (z_row(m), self.ha_table.nrows() == m * n) {
+            for i in 0..n {
+                let row = i * m + z;
+                if let Some(k) =
+                    (0..self.ha_table.ncols()).find(|&k| self.ha_table[(row, k)] <= 0.0)
+                {
+                    return Err(ConfigError::new(
+                        "ha_table",
+                        format!(
+                            "actuator {i}'s z force per kPa (row {row}) must be > 0 at every \
+                             knot: every actuator extends along +z; knot {k} has {}",
+                            self.ha_table[(row, k)]
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// The compensated estimator's rules (checked whichever estimator runs, so a configuration
     /// can be switched to it later without surprises).
     fn validate_compensation(&self, n: usize) -> Result<(), ConfigError> {
@@ -1063,6 +1207,60 @@ impl ControllerConfig {
             ));
         }
         Ok(())
+    }
+}
+
+/// The slowest pressure filter the loop accepts (Hz): time constant 1 / (2 pi f_c) = 0.16 s.
+pub const EMA_CUTOFF_MIN_HZ: f64 = 1.0;
+/// Bound on every entry of K_V (kPa/ml). The paper's diagonal is 43..49 and its off-diagonal
+/// under 2; 10 MPa per ml is a rigid cylinder, not a soft actuator, and keeps K_V V finite by
+/// a wide margin for any volume a syringe holds.
+pub const K_V_MAX_KPA_ML: f64 = 1e4;
+/// Bound on every entry of D_V (kPa/(ml/s)). The paper's is 4.46, the simulated line's 6.8;
+/// 1000 would make a 1 ml/s flow read as 10 bar.
+pub const D_V_MAX_KPA_PER_ML_S: f64 = 1e3;
+/// Bound on |P_0| (kPa): 10 bar, beyond any transducer range this project meets (the
+/// pressure limit is 800 kPa by default; the simulated SFA's preload gives -24).
+pub const P0_MAX_KPA: f64 = 1e3;
+/// The range of the transmission a (N/kPa). a is the effective area (1 kPa on 1 mm2 is 1e-3
+/// N): 0.1 mm2 .. 10^4 mm2 (a chamber 11 cm across). The paper's SFA: 1/48.5 = 0.0206.
+pub const A_RANGE_N_PER_KPA: (f64, f64) = (1e-4, 10.0);
+/// Largest condition number of H (largest over smallest singular value). The default SEE's
+/// (3 axes at 30 degrees) is 2.45 and the simulated SEE's (~40 degrees) under 2; at 1e3 a
+/// 0.1 % error in one actuator's force is a 100 % error in some Cartesian direction, and
+/// H^+ f_d demands forces no actuator can give.
+pub const H_CONDITION_MAX: f64 = 1e3;
+/// Bound on every entry of H: its columns are the actuators' unit axes (a calibration that
+/// fits them may fold a transmission error in, a few tens of per cent).
+pub const H_ENTRY_MAX: f64 = 10.0;
+
+/// The row of H (and of each actuator's block of `ha_table`) that is the z axis, where the
+/// axes are known: m = 1 is the SFA's z alone, m >= 3 is x, y, z (then torques), the order
+/// `geometry::h_from_geometry` and the force sensor use. None for m = 2 (which two is not
+/// written down anywhere).
+pub fn z_row(m: usize) -> Option<usize> {
+    match m {
+        1 => Some(0),
+        2 => None,
+        _ => Some(2),
+    }
+}
+
+/// The eigenvalues of the symmetric part (K + K^T) / 2 of a square matrix: K is positive
+/// definite (x^T K x > 0 for every x != 0) exactly when they all are > 0.
+pub fn symmetric_part_eigenvalues(k: &DMatrix<f64>) -> DVector<f64> {
+    let sym = (k + k.transpose()) * 0.5;
+    sym.symmetric_eigenvalues()
+}
+
+/// Largest over smallest singular value (infinite for a singular matrix).
+pub fn condition_number(x: &DMatrix<f64>) -> f64 {
+    let sv = x.clone().svd(false, false).singular_values;
+    let min = sv.min();
+    if min > 0.0 {
+        sv.max() / min
+    } else {
+        f64::INFINITY
     }
 }
 
@@ -1214,6 +1412,41 @@ mod tests {
         let mut c = ControllerConfig::sfa_paper();
         c.flow_limit_ml_s = -1.0;
         assert_eq!(c.validate().unwrap_err().field, "flow_limit_ml_s");
+    }
+
+    /// The calibration's physical ranges, each refusal naming its field and rule.
+    #[test]
+    fn calibrations_out_of_their_physical_ranges_are_refused() {
+        let refused = |edit: &dyn Fn(&mut ControllerConfig)| {
+            let mut c = ControllerConfig::see_paper();
+            edit(&mut c);
+            let e = c.validate().unwrap_err();
+            (e.field, e.rule)
+        };
+        let (field, rule) = refused(&|c| c.h.column_mut(1).neg_mut());
+        assert_eq!(field, "h");
+        assert!(
+            rule.contains("column 1") && rule.contains("z component > 0"),
+            "{rule}"
+        );
+        // Off-diagonals the size of the diagonal: the symmetric part has a negative eigenvalue.
+        let (field, rule) = refused(&|c| {
+            c.k_v[(0, 1)] = 100.0;
+            c.k_v[(1, 0)] = 100.0;
+        });
+        assert_eq!(field, "k_v");
+        assert!(rule.contains("positive definite"), "{rule}");
+        assert_eq!(refused(&|c| c.k_v[(2, 2)] = 1e308).0, "k_v");
+        assert_eq!(refused(&|c| c.d_v[(1, 1)] = -1.0).0, "d_v");
+        assert_eq!(refused(&|c| c.p0[0] = 5e3).0, "p0");
+        assert_eq!(refused(&|c| c.a = 48.5).0, "a");
+        let (field, rule) = refused(&|c| c.ema_cutoff_hz = 0.99);
+        assert_eq!(field, "ema_cutoff_hz");
+        assert!(rule.contains(">= 1 Hz"), "{rule}");
+        // The paper's K_V is not symmetric, and positive definite; its H comfortably conditioned.
+        let see = ControllerConfig::see_paper();
+        assert!(symmetric_part_eigenvalues(&see.k_v).min() > 40.0);
+        assert!(condition_number(&see.h) < 3.0);
     }
 
     #[test]
