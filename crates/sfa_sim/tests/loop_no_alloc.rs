@@ -1,13 +1,14 @@
 //! The tick allocates nothing: a counting global allocator watches read -> step -> write of the
-//! real ControlStep on the simulated SEE, in every mode, after the buffers were built, and a
-//! trajectory's playback setting the setpoint of every tick as the loop does.
+//! real ControlStep on the simulated SEE, in every mode, after the buffers were built, through
+//! injected transducer faults and the plausibility faults they latch, and a trajectory's
+//! playback setting the setpoint of every tick as the loop does.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use sfa_core::control::{ControlStep, Mode, Playback, Trajectory};
-use sfa_core::plant::{Plant, Sample, SimCommand};
+use sfa_core::control::{ControlStep, Fault, Mode, Playback, Trajectory};
+use sfa_core::plant::{Plant, Sample, SimCommand, TransducerFault};
 use sfa_core::ControllerConfig;
 use sfa_sim::robot::SimPlant;
 
@@ -74,6 +75,32 @@ fn the_tick_allocates_nothing() {
     });
     step.hold_current();
     tick(&mut step, &mut plant, 250);
+    // The plausibility checks' paths: a stuck transducer in force control latches
+    // sensor_stuck; cleared and healed, a spike latches over_pressure.
+    plant.sim_command(&SimCommand::Transducer {
+        channel: 1,
+        fault: TransducerFault::StuckAt { kpa: 0.0 },
+    });
+    step.set_mode(force);
+    tick(&mut step, &mut plant, 250);
+    assert_eq!(step.fault(), Some(Fault::SensorStuck));
+    step.clear_fault();
+    plant.sim_command(&SimCommand::Transducer {
+        channel: 1,
+        fault: TransducerFault::Healthy,
+    });
+    step.set_mode(volume);
+    tick(&mut step, &mut plant, 250);
+    plant.sim_command(&SimCommand::Transducer {
+        channel: 0,
+        fault: TransducerFault::Offset {
+            kpa: 1000.0,
+            duration_s: 3.0 * period_s,
+        },
+    });
+    tick(&mut step, &mut plant, 10);
+    assert_eq!(step.fault(), Some(Fault::OverPressure));
+    step.clear_fault();
     WATCHING.with(|w| w.set(false));
 
     // A ramp, then steps, played tick by tick (built outside the watch, as the handle does).

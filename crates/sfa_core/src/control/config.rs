@@ -44,16 +44,31 @@ pub struct ControllerConfig {
     /// The controller never drives a pump below / above these volumes (ml).
     pub volume_min_ml: f64,
     pub volume_max_ml: f64,
-    /// A filtered pressure above this latches the fault `over_pressure` (kPa).
+    /// A raw (tared) pressure above this on 2 new samples in a row latches the fault
+    /// `over_pressure` (kPa; see `control::plausibility`). Not the filtered pressure: a slow
+    /// filter would latch it seconds late.
     pub pressure_max_kpa: f64,
-    /// A filtered pressure below this latches the fault `under_pressure` (kPa gauge): a liquid
-    /// line near vacuum cavitates or draws air in, and the estimator no longer holds.
+    /// A raw (tared) pressure below this on 2 new samples in a row latches the fault
+    /// `under_pressure` (kPa gauge): a liquid line near vacuum cavitates or draws air in, and
+    /// the estimator no longer holds.
     pub pressure_min_kpa: f64,
     /// Proportional gain of volume hold (1/s): flow = gain * (target - volume).
     pub volume_gain_per_s: f64,
     /// Largest force demand per Cartesian axis (N): a setpoint or a trajectory knot beyond
-    /// +/- this is refused before it reaches the loop.
+    /// +/- this is refused before it reaches the loop, and an estimated force beyond 1.5 times
+    /// it on any axis, in any mode, latches `over_force`. 20 N by default: the paper's largest
+    /// demands are 15 N (SEE, z) and 6 N (SFA), and 30 N is within what the default SEE can
+    /// press at `pressure_max_kpa` (~49 N along z), so the fault can fire before the pressure
+    /// limit does.
     pub force_max_n: f64,
+    /// The stuck-transducer check (`sensor_stuck`, see `control::plausibility`): a raw
+    /// pressure that stays within `stuck_band_kpa` of where it was while its channel's pumped
+    /// volume moves more than `stuck_volume_ml` is a dead reading. 0.1 kPa is 2 quanta of the
+    /// simulated transducer (set it to ~2 quanta of a real one's ADC: a live reading's noise
+    /// leaves it at once); 0.2 ml moves a healthy line by several kPa (K_V ~ 44 kPa/ml) and
+    /// takes 40 ms at the 5 ml/s flow limit.
+    pub stuck_band_kpa: f64,
+    pub stuck_volume_ml: f64,
     /// This many stale samples in a row latch `stale_samples` (simulated and in-process plants;
     /// a separate device is judged by sample age instead: the loop latches `link_lost` when the
     /// newest sample is older than the serial plant's `link_timeout_periods`).
@@ -391,15 +406,15 @@ impl ControllerConfig {
                 "pressure_max_kpa",
                 Scalar,
                 "kPa",
-                "filtered pressure above this latches over_pressure",
-                "",
+                "raw (tared) pressure above this latches over_pressure",
+                "2 samples in a row",
             ),
             field(
                 "pressure_min_kpa",
                 Scalar,
                 "kPa",
-                "filtered pressure below this latches under_pressure",
-                "",
+                "raw (tared) pressure below this latches under_pressure",
+                "2 samples in a row",
             ),
             field("volume_gain_per_s", Scalar, "1/s", "volume-hold gain", ""),
             field(
@@ -407,7 +422,21 @@ impl ControllerConfig {
                 Scalar,
                 "N",
                 "largest force demand per Cartesian axis",
-                "setpoints and trajectories",
+                "setpoints and trajectories; 1.5 x latches over_force",
+            ),
+            field(
+                "stuck_band_kpa",
+                Scalar,
+                "kPa",
+                "a raw pressure within this of where it was has not moved",
+                "sensor_stuck; ~2 transducer quanta",
+            ),
+            field(
+                "stuck_volume_ml",
+                Scalar,
+                "ml",
+                "pumped volume with the pressure not moved that latches sensor_stuck",
+                "",
             ),
             field(
                 "stale_limit_ticks",
@@ -635,6 +664,8 @@ impl ControllerConfig {
             "pressure_min_kpa" => Scalar(self.pressure_min_kpa),
             "volume_gain_per_s" => Scalar(self.volume_gain_per_s),
             "force_max_n" => Scalar(self.force_max_n),
+            "stuck_band_kpa" => Scalar(self.stuck_band_kpa),
+            "stuck_volume_ml" => Scalar(self.stuck_volume_ml),
             "stale_limit_ticks" => Int(u64::from(self.stale_limit_ticks)),
             "overrun_fault_streak" => Int(u64::from(self.overrun_fault_streak)),
             "telemetry_capacity" => Int(self.telemetry_capacity as u64),
@@ -691,6 +722,8 @@ impl ControllerConfig {
             ("pressure_min_kpa", Scalar(x)) => self.pressure_min_kpa = x,
             ("volume_gain_per_s", Scalar(x)) => self.volume_gain_per_s = x,
             ("force_max_n", Scalar(x)) => self.force_max_n = x,
+            ("stuck_band_kpa", Scalar(x)) => self.stuck_band_kpa = x,
+            ("stuck_volume_ml", Scalar(x)) => self.stuck_volume_ml = x,
             ("stale_limit_ticks", Int(x)) => self.stale_limit_ticks = whole(name, x)?,
             ("overrun_fault_streak", Int(x)) => self.overrun_fault_streak = whole(name, x)?,
             ("telemetry_capacity", Int(x)) => self.telemetry_capacity = whole(name, x)?,
@@ -840,7 +873,9 @@ impl ControllerConfig {
             pressure_max_kpa: 800.0,
             pressure_min_kpa: -80.0,
             volume_gain_per_s: 5.0,
-            force_max_n: 50.0,
+            force_max_n: 20.0,
+            stuck_band_kpa: 0.1,
+            stuck_volume_ml: 0.2,
             stale_limit_ticks: 5,
             overrun_fault_streak: 0,
             telemetry_capacity: 1 << 16,
@@ -952,6 +987,30 @@ impl ControllerConfig {
         }
         positive("volume_gain_per_s", self.volume_gain_per_s)?;
         positive("force_max_n", self.force_max_n)?;
+        positive("stuck_band_kpa", self.stuck_band_kpa)?;
+        if self.stuck_band_kpa > STUCK_BAND_MAX_KPA {
+            return Err(ConfigError::new(
+                "stuck_band_kpa",
+                format!(
+                    "must be <= {STUCK_BAND_MAX_KPA} kPa (a band that wide hides a dead reading \
+                     behind a live one's change); got {}",
+                    self.stuck_band_kpa
+                ),
+            ));
+        }
+        positive("stuck_volume_ml", self.stuck_volume_ml)?;
+        let range_ml = self.volume_max_ml - self.volume_min_ml;
+        if self.stuck_volume_ml > 0.5 * range_ml {
+            return Err(ConfigError::new(
+                "stuck_volume_ml",
+                format!(
+                    "must be <= half the pumps' range (volume_max_ml - volume_min_ml = \
+                     {range_ml} ml): a dead transducer must stop the pumps before the range \
+                     runs out; got {}",
+                    self.stuck_volume_ml
+                ),
+            ));
+        }
         if self.stale_limit_ticks == 0 {
             return Err(ConfigError::new("stale_limit_ticks", "must be >= 1"));
         }
@@ -1210,6 +1269,8 @@ impl ControllerConfig {
     }
 }
 
+/// The widest band of the stuck-transducer check (kPa): 0.2 ml moves a free line by ~9 kPa.
+pub const STUCK_BAND_MAX_KPA: f64 = 5.0;
 /// The slowest pressure filter the loop accepts (Hz): time constant 1 / (2 pi f_c) = 0.16 s.
 pub const EMA_CUTOFF_MIN_HZ: f64 = 1.0;
 /// Bound on every entry of K_V (kPa/ml). The paper's diagonal is 43..49 and its off-diagonal
@@ -1498,6 +1559,8 @@ mod tests {
             pressure_min_kpa: -20.0,
             volume_gain_per_s: 2.5,
             force_max_n: 12.0,
+            stuck_band_kpa: 0.3,
+            stuck_volume_ml: 0.4,
             stale_limit_ticks: 9,
             overrun_fault_streak: 4,
             telemetry_capacity: 77,

@@ -6,7 +6,8 @@
 pub enum Fault {
     /// A pressure or volume reading was NaN or infinite.
     SensorInvalid = 1,
-    /// The filtered pressure exceeded `pressure_max_kpa`.
+    /// The raw, tared pressure (`pressure_raw_kpa`) exceeded `pressure_max_kpa` on two new
+    /// samples in a row (see `control::plausibility`).
     OverPressure = 2,
     /// `stale_limit_ticks` ticks in a row without a new sample (simulated or in-process plant).
     StaleSamples = 3,
@@ -16,7 +17,8 @@ pub enum Fault {
     DeviceFault = 5,
     /// `overrun_fault_streak` overruns in a row (real-time clock).
     Overrun = 6,
-    /// The filtered pressure fell below `pressure_min_kpa` (suction near vacuum).
+    /// The raw, tared pressure fell below `pressure_min_kpa` (suction near vacuum) on two new
+    /// samples in a row.
     UnderPressure = 7,
     /// `estop()` was called (any thread, a signal handler, the CLI on SIGINT/SIGTERM).
     Estop = 8,
@@ -28,6 +30,15 @@ pub enum Fault {
     /// The device rebooted: its clock, sequence or volumes jumped back, or it said it is not
     /// armed. Volume counters restarted at zero.
     DeviceReset = 11,
+    /// The estimated Cartesian force on some axis exceeded 1.5 x `force_max_n` in magnitude
+    /// on two new samples in a row (or was not finite):
+    /// more than any demand may ask for, so either the tip is being pushed by something or the
+    /// estimate is implausible; either way the pumps stop.
+    OverForce = 12,
+    /// A transducer's raw pressure stayed within `stuck_band_kpa` while its channel's pumped
+    /// volume changed by more than `stuck_volume_ml` (see `control::plausibility`): a live
+    /// reading moves with the volume and with its own noise, so this one is dead.
+    SensorStuck = 13,
 }
 
 impl Fault {
@@ -44,11 +55,13 @@ impl Fault {
             Fault::InternalError => "internal_error",
             Fault::DeviceWatchdog => "device_watchdog",
             Fault::DeviceReset => "device_reset",
+            Fault::OverForce => "over_force",
+            Fault::SensorStuck => "sensor_stuck",
         }
     }
 
     /// Every fault, in code order (codes 1..).
-    pub const ALL: [Fault; 11] = [
+    pub const ALL: [Fault; 13] = [
         Fault::SensorInvalid,
         Fault::OverPressure,
         Fault::StaleSamples,
@@ -60,6 +73,8 @@ impl Fault {
         Fault::InternalError,
         Fault::DeviceWatchdog,
         Fault::DeviceReset,
+        Fault::OverForce,
+        Fault::SensorStuck,
     ];
 
     /// Faults of the link that `clear_fault` leaves by reconnecting (re-handshake, re-arm).

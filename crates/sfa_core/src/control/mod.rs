@@ -1,6 +1,6 @@
 //! The control law: pure functions (`filter`, `estimator`, `pid`, `geometry`), the
 //! configuration they read (`config`), and one step of the loop (`step`) with its modes
-//! (`mode`) and faults (`fault`), force trajectories (`trajectory`) and its online
+//! (`mode`) and faults (`fault`), the sensor plausibility checks (`plausibility`), force trajectories (`trajectory`) and its online
 //! re-calibration (`online`). Nothing here knows of clocks, threads or I/O.
 
 pub mod config;
@@ -11,6 +11,7 @@ pub mod geometry;
 pub mod mode;
 pub mod online;
 pub mod pid;
+pub mod plausibility;
 pub mod step;
 pub mod trajectory;
 

@@ -14,6 +14,7 @@ use crate::control::estimator::{
 use crate::control::filter::{ema_alpha, ema_update, subtract_offset};
 use crate::control::online::OnlineCalibration;
 use crate::control::pid::{Gains, Pid};
+use crate::control::plausibility::{self, StuckBounds, StuckDetector, LIMIT_DEBOUNCE_SAMPLES};
 use crate::control::{Fault, Mode};
 use crate::plant::{device_flags, Sample, MAX_CHANNELS};
 use crate::runtime::telemetry::{self, flags, Layout};
@@ -28,6 +29,13 @@ pub struct ControlStep {
     mode: Mode,
     fault: Option<Fault>,
     stale_streak: u32,
+    /// New samples in a row with some raw pressure above `pressure_max_kpa` / below
+    /// `pressure_min_kpa` (see `plausibility`).
+    over_pressure_streak: u32,
+    under_pressure_streak: u32,
+    /// New samples in a row whose force estimate is beyond 1.5 x `force_max_n`.
+    over_force_streak: u32,
+    stuck: StuckDetector,
     primed: bool,
     /// `Sample::time_s` of the last sample differenced, and the time step to it (s; 0 on a
     /// tick without a new sample, so nothing is integrated or differentiated twice).
@@ -69,6 +77,10 @@ impl ControlStep {
             mode: Mode::Idle,
             fault: None,
             stale_streak: 0,
+            over_pressure_streak: 0,
+            under_pressure_streak: 0,
+            over_force_streak: 0,
+            stuck: StuckDetector::default(),
             primed: false,
             last_sample_s: 0.0,
             sample_dt_s: 0.0,
@@ -178,6 +190,10 @@ impl ControlStep {
     pub fn clear_fault(&mut self) {
         self.fault = None;
         self.stale_streak = 0;
+        self.over_pressure_streak = 0;
+        self.under_pressure_streak = 0;
+        self.over_force_streak = 0;
+        self.stuck.reset();
         self.mode = Mode::Idle;
         self.primed = false;
     }
@@ -216,6 +232,7 @@ impl ControlStep {
         } else {
             self.stale_streak = 0;
             self.filter_and_differentiate(sample);
+            self.check_new_sample();
             if self.update_online() {
                 tick_flags |= flags::ONLINE;
             }
@@ -225,12 +242,6 @@ impl ControlStep {
             if sample.device_flags & device_flags::FAULT_MASK != 0 {
                 self.latch(Fault::DeviceFault);
             }
-        }
-        if self.pressure.iter().any(|&p| p > self.cfg.pressure_max_kpa) {
-            self.latch(Fault::OverPressure);
-        }
-        if self.pressure.iter().any(|&p| p < self.cfg.pressure_min_kpa) {
-            self.latch(Fault::UnderPressure);
         }
 
         match self.cfg.estimator {
@@ -279,11 +290,60 @@ impl ControlStep {
             }
         }
 
+        if valid && new_sample {
+            self.check_force();
+        }
+
         tick_flags |= self.command();
         if self.fault.is_some() {
             tick_flags |= flags::FAULT;
         }
         self.write_record(sample, tick_flags, record);
+    }
+
+    /// The checks of a new, finite sample's raw readings (see `plausibility`): the pressure
+    /// limits on the raw, tared pressure (debounced over new samples), and a stuck transducer.
+    fn check_new_sample(&mut self) {
+        let (max_kpa, min_kpa) = (self.cfg.pressure_max_kpa, self.cfg.pressure_min_kpa);
+        let above = self.pressure_raw.iter().any(|&p| p > max_kpa);
+        let below = self.pressure_raw.iter().any(|&p| p < min_kpa);
+        self.over_pressure_streak = plausibility::limit_streak(self.over_pressure_streak, above);
+        self.under_pressure_streak = plausibility::limit_streak(self.under_pressure_streak, below);
+        if self.over_pressure_streak >= LIMIT_DEBOUNCE_SAMPLES {
+            self.latch(Fault::OverPressure);
+        }
+        if self.under_pressure_streak >= LIMIT_DEBOUNCE_SAMPLES {
+            self.latch(Fault::UnderPressure);
+        }
+        let bounds = StuckBounds {
+            band_kpa: self.cfg.stuck_band_kpa,
+            volume_ml: self.cfg.stuck_volume_ml,
+        };
+        if self.fault.is_none()
+            && self
+                .stuck
+                .update(self.pressure_raw.as_slice(), self.volume.as_slice(), bounds)
+                .is_some()
+        {
+            self.latch(Fault::SensorStuck);
+        }
+    }
+
+    /// The estimate's check on a new sample, in every mode (a force estimate means the same
+    /// whatever the pumps are told to do): beyond 1.5 x `force_max_n` on two new samples in a
+    /// row, as the pressure limits (a one-sample glitch through a fast filter is not a force),
+    /// or not finite at once.
+    fn check_force(&mut self) {
+        let force_max_n = self.cfg.force_max_n;
+        let beyond = self
+            .force
+            .iter()
+            .any(|&f| plausibility::over_force(f, force_max_n));
+        self.over_force_streak = plausibility::limit_streak(self.over_force_streak, beyond);
+        let not_finite = self.force.iter().any(|f| !f.is_finite());
+        if not_finite || self.over_force_streak >= LIMIT_DEBOUNCE_SAMPLES {
+            self.latch(Fault::OverForce);
+        }
     }
 
     /// The online re-calibration's step on a new sample: only when it is on, the tip is
@@ -621,6 +681,135 @@ mod tests {
             time_s: t_s,
             ..sample(pressure_kpa, volume_ml, true)
         }
+    }
+
+    /// Under a 1 Hz filter a spike to 900 kPa moves the filtered pressure by ~2.5 % per
+    /// sample: the old check on it never latched during a 3-sample spike. On the raw pressure
+    /// it latches on the spike's second sample; a lone sample beyond is not enough.
+    #[test]
+    fn a_raw_pressure_spike_latches_over_pressure_on_its_second_sample_under_a_slow_filter() {
+        let mut cfg = ControllerConfig::sfa_paper();
+        cfg.ema_cutoff_hz = 1.0;
+        let mut step = ControlStep::new(cfg);
+        let mut record = vec![0.0; step.layout().width()];
+        let mut t = 0.0;
+        let mut tick = |step: &mut ControlStep, p: f64| {
+            t += 0.004;
+            step.step(&at(t, p, 3.0), &mut record);
+            step.fault()
+        };
+        for _ in 0..100 {
+            assert_eq!(tick(&mut step, 110.0), None);
+        }
+        assert_eq!(tick(&mut step, 900.0), None, "one sample beyond: debounced");
+        assert_eq!(tick(&mut step, 110.0), None);
+        assert_eq!(tick(&mut step, 900.0), None);
+        assert_eq!(tick(&mut step, 900.0), Some(Fault::OverPressure));
+        assert_eq!(step.flow_cmd()[0], 0.0);
+        // A stale tick neither counts nor resets: below the limit works the same way.
+        let mut step = ControlStep::new(step.config().clone());
+        let mut t = 0.0;
+        for p in [0.0, -90.0] {
+            t += 0.004;
+            step.step(&at(t, p, 3.0), &mut record);
+        }
+        step.step(
+            &Sample {
+                fresh: false,
+                ..at(t, -90.0, 3.0)
+            },
+            &mut record,
+        );
+        assert_eq!(step.fault(), None);
+        step.step(&at(t + 0.004, -90.0, 3.0), &mut record);
+        assert_eq!(step.fault(), Some(Fault::UnderPressure));
+    }
+
+    /// A transducer stuck at 0 kPa in force control: the estimate reads a pull, the PID
+    /// inflates at the flow limit. The old step let the volume run on; now the pumps stop once
+    /// 0.2 ml has gone in without the pressure moving.
+    #[test]
+    fn a_stuck_transducer_in_force_control_latches_sensor_stuck_within_0_2_ml() {
+        let cfg = ControllerConfig::sfa_paper();
+        let mut step = ControlStep::new(cfg.clone());
+        let mut record = vec![0.0; step.layout().width()];
+        step.set_mode(Mode::force(&[2.0], &cfg).unwrap());
+        let mut volume_ml = 2.0;
+        let mut t = 0.0;
+        for _ in 0..250 {
+            t += 0.004;
+            step.step(&at(t, 0.0, volume_ml), &mut record);
+            if step.fault().is_some() {
+                break;
+            }
+            volume_ml += step.flow_cmd()[0] * 0.004;
+        }
+        assert_eq!(step.fault(), Some(Fault::SensorStuck));
+        assert_eq!(step.flow_cmd()[0], 0.0);
+        assert!(volume_ml < 2.0 + 0.2 + 0.03, "{volume_ml} ml");
+    }
+
+    /// A pressure that follows the volume at the paper's stiffness never looks stuck.
+    #[test]
+    fn a_transducer_that_follows_the_volume_is_not_stuck() {
+        let cfg = ControllerConfig::sfa_paper();
+        let mut step = ControlStep::new(cfg.clone());
+        let mut record = vec![0.0; step.layout().width()];
+        step.set_mode(Mode::flow(&[1.0], &cfg).unwrap());
+        for k in 0..1000 {
+            let v = 0.5 + 0.004 * f64::from(k);
+            step.step(
+                &at(0.004 * f64::from(k + 1), 44.0 * v - 24.0, v),
+                &mut record,
+            );
+        }
+        assert_eq!(step.fault(), None);
+    }
+
+    /// An estimate beyond 1.5 x `force_max_n` latches `over_force` in any mode (here volume
+    /// hold); at 1.4 x it does not.
+    #[test]
+    fn an_estimate_beyond_one_and_a_half_times_the_force_limit_latches_over_force() {
+        let run = |force_n: f64| {
+            // A pressure limit above what these forces need, so that it does not latch first.
+            let mut cfg = ControllerConfig::sfa_paper();
+            cfg.pressure_max_kpa = 3000.0;
+            let mut step = ControlStep::new(cfg.clone());
+            let mut record = vec![0.0; step.layout().width()];
+            step.set_mode(Mode::volume_hold(&[3.0], &cfg).unwrap());
+            // The pressure that explains force_n at 3 ml: P = K_V V + f / a.
+            let p = cfg.k_v[(0, 0)] * 3.0 + force_n / cfg.a;
+            for k in 0..5 {
+                step.step(&at(0.004 * f64::from(k + 1), p, 3.0), &mut record);
+            }
+            (step.fault(), step.flow_cmd()[0])
+        };
+        let limit = ControllerConfig::sfa_paper().force_max_n;
+        assert_eq!(run(1.4 * limit).0, None);
+        assert_eq!(run(1.6 * limit), (Some(Fault::OverForce), 0.0));
+    }
+
+    /// Like the pressure limits, the force bound needs two new samples in a row: a one-sample
+    /// glitch through the paper's 100 Hz filter does not stop the pumps; two do.
+    #[test]
+    fn over_force_is_debounced_over_two_new_samples() {
+        let mut cfg = ControllerConfig::sfa_paper();
+        cfg.pressure_max_kpa = 3000.0;
+        let p_glitch = cfg.k_v[(0, 0)] * 3.0 + 2.0 * cfg.force_max_n / cfg.a;
+        let mut step = ControlStep::new(cfg);
+        let mut record = vec![0.0; step.layout().width()];
+        let mut t = 0.0;
+        let mut tick = |step: &mut ControlStep, p: f64| {
+            t += 0.004;
+            step.step(&at(t, p, 3.0), &mut record);
+            step.fault()
+        };
+        assert_eq!(tick(&mut step, 132.0), None);
+        assert_eq!(tick(&mut step, p_glitch), None);
+        assert_eq!(tick(&mut step, 132.0), None);
+        assert_eq!(tick(&mut step, 132.0), None);
+        assert_eq!(tick(&mut step, p_glitch), None);
+        assert_eq!(tick(&mut step, p_glitch), Some(Fault::OverForce));
     }
 
     /// The SFA paper's PD held in force control with a steady error, then given an integral
