@@ -104,7 +104,9 @@ impl Fault {
             | Fault::DeviceReset
             | Fault::DeviceWatchdog
             | Fault::OverPressure
-            | Fault::UnderPressure => Authority::Person,
+            | Fault::UnderPressure
+            | Fault::OverForce
+            | Fault::SensorStuck => Authority::Person,
             // what a simulated run can step past: a bad or missing reading, a late tick
             Fault::SensorInvalid
             | Fault::StaleSamples
@@ -114,10 +116,14 @@ impl Fault {
         }
     }
 
-    /// The limit faults: the robot was driven past a limit it has. The only person's faults
-    /// that `--allow-faults` lets a procedure step past, and only on a simulated plant.
+    /// The limit faults: the robot was driven past a limit it has (pressure, force). The only
+    /// person's faults that `--allow-faults` lets a procedure step past, and only on a
+    /// simulated plant. A stuck transducer is no limit: nothing the robot did explains it.
     pub fn is_limit(&self) -> bool {
-        matches!(self, Fault::OverPressure | Fault::UnderPressure)
+        matches!(
+            self,
+            Fault::OverPressure | Fault::UnderPressure | Fault::OverForce
+        )
     }
 }
 
