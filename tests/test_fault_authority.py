@@ -275,16 +275,13 @@ BRINGUP = [sys.executable, "-m", "softforce", "bringup"]
 
 @pytest.mark.parametrize(
     ("signum", "status", "why"),
-    [
-        (signal.SIGINT, 130, "interrupted (Ctrl-C)"),
-        (signal.SIGHUP, 129, "terminated (SIGHUP)"),
-        (signal.SIGQUIT, 131, "terminated (SIGQUIT)"),
-    ],
+    [(signal.SIGINT, 130, "interrupted (Ctrl-C)"), (signal.SIGHUP, 129, "terminated (SIGHUP)")],
 )
 def test_bringup_started_with_sigint_ignored_still_stops_on_every_signal(signum, status, why):
     """`softforce bringup` as under nohup or a background job (SIGINT and SIGHUP inherited
-    ignored): Ctrl-C, a closed terminal and Ctrl-\\ each still stop the pumps mid-way through
-    priming, exit with the signal's status and keep the finished steps' reports."""
+    ignored): Ctrl-C and a closed terminal each still stop the pumps mid-way through priming,
+    exit with the signal's status and keep the finished steps' reports. (SIGQUIT and SIGTERM:
+    the same handler, `test_safety.py::test_the_cli_estops_and_exits_cleanly_on_a_signal`.)"""
     emu, plant = _emulated_plant(home_switch=True, reservoir_valve=True, air_ml=0.3)
     del plant
 

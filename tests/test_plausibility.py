@@ -74,7 +74,7 @@ def test_a_stuck_transducer_behind_the_emulator_stops_the_emulated_pumps():
     emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
     path = emu.start_pty()
     try:
-        plant = sf.SerialPlant(path, channels=1, link_timeout_periods=100)
+        plant = sf.SerialPlant(path, channels=1, link_timeout_periods=62)
         cfg = sf.ControllerConfig.sfa_paper()
         with sf.Controller(cfg, plant, clock="realtime") as ctl:
             ctl.set_volume([2.5])

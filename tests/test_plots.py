@@ -47,10 +47,11 @@ def sfa_cells():
 def faulted_cells():
     """6 N at 60 % latches over_pressure at 400 kPa a few tenths of a second into the demand;
     at 100 kPa the settle before the demand already latches it."""
+    # allow_faults: on a simulated robot the table steps past the limit fault to the next step
     with sfa(pressure_max_kpa=400.0) as ctl:
-        run = sfa_run(ctl)
+        run = sfa_run(ctl, allow_faults=True)
     with sfa(pressure_max_kpa=100.0) as ctl:
-        early = ex.step_response(ctl, 60, [2.0], hold_s=2.5)
+        early = ex.step_response(ctl, 60, [2.0], hold_s=2.5, allow_faults=True)
     cells = step_cells([run])
     next(c for c in cells if c.demand_n == 2.0).trials.append(early)
     return cells

@@ -176,7 +176,7 @@ def _results(p: argparse.ArgumentParser, *, steps: bool, plot: bool = True) -> N
     p.add_argument(
         "--allow-faults",
         action="store_true",
-        help="simulated robots only: step past the limit faults (over_pressure, "
+        help="simulated robots only: step past the limit faults (over_pressure, over_force, "
         "under_pressure) to the next step and exit 0 (faulted steps are still marked and "
         "excluded). Never an e-stop, an internal error, a device's reset or watchdog, nor "
         "any fault on real pumps: those stop the steps for a person to clear",

@@ -456,8 +456,12 @@ mod tests {
             },
         )
         .unwrap();
-        wait_until("the last record", 5.0, || {
-            sensor.stats().last_rdt_sequence == count
+        // Every packet sent in, not just the last sequence: a reordered one is held back and
+        // may arrive after the last (a CI failure under load: 1364 packets of 1365).
+        wait_until("every record sent to be read", 5.0, || {
+            let e = emu.control.stats();
+            let s = sensor.stats();
+            !e.streaming && s.last_rdt_sequence == count && s.packets == e.records_sent
         });
         let s = sensor.stats();
         let e = emu.control.stats();
