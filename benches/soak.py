@@ -132,6 +132,9 @@ def main() -> int:
                 f"{kind:6s} ticks {ctl.stats()['ticks']:7d}  rss {rss_mb():6.1f} MB",
                 flush=True,
             )
+        # stopped first: the records and the tick count are then read of the same, last tick
+        # (a running loop can finish a tick between the two reads)
+        ctl.stop()
         records += len(ctl.telemetry())
         rss_end = rss_mb()
         stats = ctl.stats()
