@@ -76,6 +76,16 @@ pub struct StuckBounds {
     pub band_kpa: f64,
     /// Pumped volume that must move a live reading out of the band (ml).
     pub volume_ml: f64,
+    /// The most the pumps can move a counter between this sample and the last (ml): more is a
+    /// jump of the counter itself (a ZERO, a device that restarted at 0), not pumping, and
+    /// re-anchors the channel (`counter_step_max_ml`).
+    pub step_max_ml: f64,
+}
+
+/// How far a volume counter can move in `dt_s` at `flow_limit_ml_s`: twice that, plus 0.01 ml
+/// (a few counter steps and the sample times' jitter). A pure function.
+pub fn counter_step_max_ml(flow_limit_ml_s: f64, dt_s: f64) -> f64 {
+    2.0 * flow_limit_ml_s.abs() * dt_s.max(0.0) + 0.01
 }
 
 /// The verdict on a reading (`pressure_kpa`, `volume_ml`) against the anchor.
@@ -99,6 +109,8 @@ pub fn transducer_verdict(
 pub struct StuckDetector {
     anchor_kpa: [f64; MAX_CHANNELS],
     anchor_ml: [f64; MAX_CHANNELS],
+    /// Each channel's volume at the last sample (to tell a counter jump from pumping).
+    last_ml: [f64; MAX_CHANNELS],
     primed: bool,
 }
 
@@ -107,6 +119,7 @@ impl Default for StuckDetector {
         Self {
             anchor_kpa: [0.0; MAX_CHANNELS],
             anchor_ml: [0.0; MAX_CHANNELS],
+            last_ml: [0.0; MAX_CHANNELS],
             primed: false,
         }
     }
@@ -131,11 +144,21 @@ impl StuckDetector {
         if !self.primed {
             self.anchor_kpa[..n].copy_from_slice(pressure_kpa);
             self.anchor_ml[..n].copy_from_slice(volume_ml);
+            self.last_ml[..n].copy_from_slice(volume_ml);
             self.primed = true;
             return None;
         }
         let mut stuck = None;
         for i in 0..n {
+            let jumped = (volume_ml[i] - self.last_ml[i]).abs() > bounds.step_max_ml;
+            self.last_ml[i] = volume_ml[i];
+            if jumped {
+                // The counter was re-zeroed (or restarted): the volume it reads now is not
+                // liquid pumped since the anchor. Anchor anew here.
+                self.anchor_kpa[i] = pressure_kpa[i];
+                self.anchor_ml[i] = volume_ml[i];
+                continue;
+            }
             let anchor = (self.anchor_kpa[i], self.anchor_ml[i]);
             match transducer_verdict(anchor, pressure_kpa[i], volume_ml[i], bounds) {
                 Transducer::Moved => {
@@ -181,7 +204,28 @@ mod tests {
     const BOUNDS: StuckBounds = StuckBounds {
         band_kpa: 0.1,
         volume_ml: 0.2,
+        // 5 ml/s for 4 ms, twice, plus slack: the tests' 0.02 ml steps are pumping
+        step_max_ml: 0.05,
     };
+
+    /// A ZERO (or a device restarting its counter at 0) moves the counter 3 ml in one sample
+    /// with the pressure where it was: no liquid moved, so the transducer is not stuck; pumped
+    /// volume counts again from there.
+    #[test]
+    fn a_counter_that_jumps_is_re_anchored_not_stuck() {
+        let mut d = StuckDetector::default();
+        assert_eq!(d.update(&[100.0], &[3.0], BOUNDS), None);
+        assert_eq!(d.update(&[100.0], &[0.0], BOUNDS), None, "the ZERO");
+        let mut first = None;
+        for step in 1..=15 {
+            let v = 0.02 * f64::from(step);
+            if d.update(&[100.0], &[v], BOUNDS).is_some() {
+                first = first.or(Some(step));
+            }
+        }
+        assert_eq!(first, Some(11), "stuck once 0.2 ml went in after the jump");
+        assert!((counter_step_max_ml(5.0, 0.004) - 0.05).abs() < 1e-12);
+    }
 
     #[test]
     fn a_pressure_that_follows_the_volume_is_never_stuck() {

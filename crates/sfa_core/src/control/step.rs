@@ -318,6 +318,10 @@ impl ControlStep {
         let bounds = StuckBounds {
             band_kpa: self.cfg.stuck_band_kpa,
             volume_ml: self.cfg.stuck_volume_ml,
+            step_max_ml: plausibility::counter_step_max_ml(
+                self.cfg.flow_limit_ml_s,
+                self.sample_dt_s,
+            ),
         };
         if self.fault.is_none()
             && self
