@@ -278,15 +278,21 @@ impl Link {
     /// Set (and so arm) the device watchdog and wait for a SAMPLE acknowledging it; returns
     /// that sample and when it arrived (host ns). A device that still reports its watchdog
     /// tripped in that sample is refused.
+    ///
+    /// SET_WATCHDOG is re-sent every `HELLO_RETRY` until one is acknowledged: host-clocked, the
+    /// device answers each command with exactly one SAMPLE, and a single corrupted answer (a
+    /// noisy line; the soak corrupts every 10th device frame) must not fail the whole
+    /// reconnect. Setting the same watchdog again changes nothing, and a SAMPLE acknowledging
+    /// any of the sends confirms it (the device answers in order).
     pub(super) fn confirm_watchdog(
         &mut self,
         options: &SerialOptions,
     ) -> Result<(SampleFrame, u64), CoreError> {
         let limit = options.hello_timeout();
         let timeout_ms = options.watchdog_ms;
-        let seq = self
-            .send(Message::SetWatchdog { timeout_ms }, limit)
-            .map_err(|e| self.io_error("writing SET_WATCHDOG", e))?;
+        let first_seq = self.tx_seq;
+        let mut last_seq = first_seq;
+        let mut last_sent: Option<Instant> = None;
         let t0 = Instant::now();
         let mut outcome: Option<Result<(SampleFrame, u64), CoreError>> = None;
         while outcome.is_none() {
@@ -296,12 +302,20 @@ impl Link {
                     timeout_ms: options.hello_timeout_ms,
                 });
             }
+            if last_sent.is_none_or(|t| t.elapsed() >= HELLO_RETRY) {
+                last_seq = self
+                    .send(Message::SetWatchdog { timeout_ms }, limit)
+                    .map_err(|e| self.io_error("writing SET_WATCHDOG", e))?;
+                last_sent = Some(Instant::now());
+            }
+            // one of ours: from the first SET_WATCHDOG of this call to the last one sent
+            let ours = |seq: u8| seq.wrapping_sub(first_seq) <= last_seq.wrapping_sub(first_seq);
             let name = self.port_name.clone();
             self.receive(|r, rx_ns| match r {
                 Ok(Frame {
                     message: Message::Sample(s),
                     ..
-                }) if s.ack_seq == seq && outcome.is_none() => {
+                }) if ours(s.ack_seq) && outcome.is_none() => {
                     outcome = Some(if u32::from(s.flags) & device_flags::WATCHDOG != 0 {
                         Err(serial_error(
                             &name,
@@ -311,10 +325,14 @@ impl Link {
                         Ok((s, rx_ns))
                     })
                 }
+                // a refusal of the value, not a frame of ours the line corrupted (re-sent)
                 Ok(Frame {
                     message: Message::Error(e),
                     ..
-                }) if e.offending_seq == seq && outcome.is_none() => {
+                }) if ours(e.offending_seq)
+                    && !matches!(e.code, ErrorCode::BadCrc | ErrorCode::BadFraming)
+                    && outcome.is_none() =>
+                {
                     outcome = Some(Err(serial_error(
                         &name,
                         format!("device refused SET_WATCHDOG {timeout_ms} ms: {:?}", e.code),
