@@ -196,8 +196,10 @@ def test_a_stalled_loop_has_its_pumps_stopped_at_the_link_timeout_with_the_longe
     """The loop stalls for 0.5 s (`_inject_stall`) while the pump runs at 1 ml/s, with the
     longest device watchdog (1 s; its keepalive every 250 ms keeps it from tripping) on a
     free-running link: the emulated pump is at zero within the link timeout (40 ms) plus an I/O
-    iteration and a device period, with slack for a loaded machine (100 ms in all), where it
-    used to run until the next keepalive (up to 250 ms later)."""
+    iteration and a device period (measured 44 ms median, `docs/safety.md`), where it used to
+    run until the next keepalive, 250 ms after the last command (measured 252-256 ms). The
+    bound, 200 ms, is the property: sooner than any keepalive; under a CPU burner single runs
+    took up to 106 ms."""
     emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
     path = emu.start_pty()
     try:
@@ -213,7 +215,7 @@ def test_a_stalled_loop_has_its_pumps_stopped_at_the_link_timeout_with_the_longe
     finally:
         emu.stop()
     assert stopped is not None, "the pump ran on through the stall"
-    assert stopped < 0.1, f"the pump ran {stopped * 1000:.0f} ms into the stall"
+    assert stopped < 0.2, f"the pump ran {stopped * 1000:.0f} ms into the stall"
     assert trips == 0, "the keepalive fed the watchdog: only the link timeout stopped the pump"
     assert time.monotonic() - stalled_at > 0
 

@@ -721,11 +721,11 @@ fn stale_flow_is_stopped_at_the_link_timeout(watchdog_ms: u16) {
     let held_for = written.elapsed();
     println!("watchdog {watchdog_ms} ms: stale command held for {held_for:?}");
     // hold = 10 periods x 4 ms = 40 ms, then STOP within one I/O iteration (1 ms), applied at
-    // the next device tick (<= 4 ms), plus 50 ms of slack: below the 250 ms keepalive of the
-    // 1 s watchdog, at which the STOP used to wait
+    // the next device tick (<= 4 ms), plus 150 ms of slack for a loaded machine: still below
+    // the 250 ms keepalive of the 1 s watchdog, at which the STOP used to wait (255 ms)
     assert!(held_for >= Duration::from_millis(40), "{held_for:?}");
     assert!(
-        held_for <= Duration::from_millis(40 + 1 + 4 + 50),
+        held_for <= Duration::from_millis(40 + 1 + 4 + 150),
         "{held_for:?}"
     );
     assert_eq!(
