@@ -23,41 +23,16 @@
 //!   forwards no flow until a person's `release_estop`), and a drive refuses to start while one
 //!   is on.
 
-use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use sfa_proto::{capability, ErrorReply, Message};
+use sfa_proto::{capability, Message};
 
+use super::error::serial_error;
 use super::limits::DeviceLimits;
-use super::plant::{serial_error, SerialPlant};
+use super::plant::SerialPlant;
 use crate::error::{ConfigError, CoreError};
 use crate::plant::{device_flags, LinkControl, Plant, Sample, MAX_CHANNELS};
 use crate::runtime::sched;
-
-/// A device command from another thread, for the I/O thread to send.
-pub(super) struct DeviceRequest {
-    pub(super) message: Message,
-    /// Ok once the device acknowledged it, or why not. Capacity 1, used once: never blocks.
-    pub(super) reply: mpsc::SyncSender<Result<(), String>>,
-}
-
-/// A request on the wire, waiting for its answer.
-pub(super) struct PendingRequest {
-    pub(super) seq: u8,
-    pub(super) reply: mpsc::SyncSender<Result<(), String>>,
-}
-
-impl PendingRequest {
-    /// True when a SAMPLE acknowledging `ack_seq` acknowledges this request too: its seq or a
-    /// later one within half the sequence space.
-    pub(super) fn acknowledged_by(&self, ack_seq: u8) -> bool {
-        ack_seq.wrapping_sub(self.seq) < 128
-    }
-
-    pub(super) fn refused_by(&self, e: &ErrorReply) -> bool {
-        e.offending_seq == self.seq
-    }
-}
 
 /// SCHED_FIFO priority of the I/O thread during a drive: the loop's default for it (one
 /// below the loop's 80).

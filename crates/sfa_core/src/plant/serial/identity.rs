@@ -15,7 +15,7 @@ use sfa_proto::{HelloReply, SERIAL_NUMBER_LEN};
 use super::limits::check_same_device;
 use crate::error::{ConfigError, CoreError};
 
-use super::plant::serial_error;
+use super::error::serial_error;
 
 /// A serial number as text: its 12 bytes in wire order, 24 upper-case hex digits.
 pub fn serial_hex(serial: &[u8; SERIAL_NUMBER_LEN]) -> String {

@@ -6,14 +6,15 @@ use std::sync::atomic::Ordering;
 use std::sync::{mpsc, Arc};
 use std::time::Duration;
 
-use sfa_proto::{DecodeError, ErrorCode, Frame, HelloReply, Message, PerChannel, SampleFrame};
+use sfa_proto::{
+    DecodeError, ErrorCode, ErrorReply, Frame, HelloReply, Message, PerChannel, SampleFrame,
+};
 use triple_buffer::{Input, Output};
 
-use super::bringup::{DeviceRequest, PendingRequest};
 use super::clock::{DeviceClock, HostClockMap};
+use super::error::{reason_of, serial_error};
 use super::identity::{identity_text, judge_rejoin, Rejoin};
 use super::link::{is_transient, write_all_within, Link};
-use super::plant::reason_of;
 use super::rtt::RttRing;
 use super::shared::{bump, lock, plant_sample, HostCommand, ReconnectRequest, Shared};
 use super::{SerialOptions, FINAL_STOP_WRITE_LIMIT, PORT_DOWN_POLL};
@@ -28,6 +29,31 @@ use crate::runtime::sched;
 pub(super) const COMMAND_LEAD_NS: u64 = 150_000;
 /// Host-clocked: the read timeout while the thread waits for a due command.
 pub(super) const COMMAND_POLL_NS: u64 = 50_000;
+
+/// A device command from another thread, for the I/O thread to send.
+pub(super) struct DeviceRequest {
+    pub(super) message: Message,
+    /// Ok once the device acknowledged it, or why not. Capacity 1, used once: never blocks.
+    pub(super) reply: mpsc::SyncSender<Result<(), String>>,
+}
+
+/// A request on the wire, waiting for its answer.
+pub(super) struct PendingRequest {
+    pub(super) seq: u8,
+    pub(super) reply: mpsc::SyncSender<Result<(), String>>,
+}
+
+impl PendingRequest {
+    /// True when a SAMPLE acknowledging `ack_seq` acknowledges this request too: its seq or a
+    /// later one within half the sequence space.
+    pub(super) fn acknowledged_by(&self, ack_seq: u8) -> bool {
+        ack_seq.wrapping_sub(self.seq) < 128
+    }
+
+    pub(super) fn refused_by(&self, e: &ErrorReply) -> bool {
+        e.offending_seq == self.seq
+    }
+}
 
 /// The I/O thread: owns the port (None while it is closed after a failure).
 pub(super) struct IoThread {
@@ -390,7 +416,7 @@ impl IoThread {
             return Ok(()); // a person cleared device_reset: resume in idle, volumes untrusted
         }
         self.shared().set_fault(Fault::DeviceReset);
-        Err(super::plant::serial_error(
+        Err(serial_error(
             &self.port_name,
             format!(
                 "{reason} (at the last handshake: {was}; now: {}). The fault is now \

@@ -2,7 +2,7 @@
 
 use sfa_proto::HelloReply;
 
-use super::plant::serial_error;
+use super::error::serial_error;
 use crate::control::ControllerConfig;
 use crate::error::{ConfigError, CoreError};
 

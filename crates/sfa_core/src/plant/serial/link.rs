@@ -9,7 +9,7 @@ use sfa_proto::{
     Message, SampleFrame, MAX_WIRE_LEN, PROTOCOL_VERSION,
 };
 
-use super::plant::serial_error;
+use super::error::serial_error;
 use super::{Clocking, SerialOptions, HELLO_RETRY};
 use crate::error::{ConfigError, CoreError};
 use crate::plant::device_flags;

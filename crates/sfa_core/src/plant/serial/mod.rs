@@ -241,6 +241,7 @@ impl SerialOptions {
 
 mod bringup;
 mod clock;
+mod error;
 mod identity;
 mod io_thread;
 mod limits;

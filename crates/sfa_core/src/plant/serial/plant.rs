@@ -13,7 +13,8 @@ use serialport::SerialPort;
 use sfa_proto::{HelloReply, Message};
 use triple_buffer::{triple_buffer, Input, Output};
 
-use super::io_thread::{IoThread, RxState};
+use super::error::serial_error;
+use super::io_thread::{DeviceRequest, IoThread, RxState};
 use super::limits::check_config_against_device;
 use super::link::{is_host_clocked, Link};
 use super::shared::{lock, HostCommand, ReconnectRequest, SerialStats, Shared};
@@ -52,21 +53,6 @@ pub struct SerialPlant {
 pub const ANSWER_WAIT_NS: u64 = 1_000_000;
 /// The sleep between looks while `read` waits for an answer.
 const ANSWER_POLL_NS: u64 = 20_000;
-
-pub(super) fn serial_error(port: &str, reason: impl Into<String>) -> CoreError {
-    CoreError::Serial {
-        port: port.to_string(),
-        reason: reason.into(),
-    }
-}
-
-/// The reason of a handshake error, without the port (the caller names it once).
-pub(super) fn reason_of(e: CoreError) -> String {
-    match e {
-        CoreError::Serial { reason, .. } => reason,
-        other => other.to_string(),
-    }
-}
 
 impl SerialPlant {
     /// Open `port` at `baudrate`, handshake with a device that must have `channels` channels,
@@ -388,7 +374,7 @@ pub struct LinkHandle {
     pub(super) reconnect_requests: mpsc::Sender<ReconnectRequest>,
     pub(super) reconnect_limit: Duration,
     /// ZERO / SET_VALVE for the I/O thread to send (`bringup.rs`).
-    pub(super) device_requests: mpsc::Sender<super::bringup::DeviceRequest>,
+    pub(super) device_requests: mpsc::Sender<DeviceRequest>,
     /// The I/O thread, to wake it (set right after it is spawned).
     pub(super) io_thread: OnceLock<Thread>,
     /// Its pthread while it may be addressed: `SerialPlant::drop` takes it before joining.
@@ -409,7 +395,7 @@ impl LinkHandle {
         let port = &self.port_name;
         if self
             .device_requests
-            .send(super::bringup::DeviceRequest { message, reply })
+            .send(DeviceRequest { message, reply })
             .is_err()
         {
             return Err(serial_error(port, "the serial plant was closed"));
