@@ -7,7 +7,7 @@ use nalgebra::{DMatrix, DVector};
 
 use crate::control::geometry::see_h;
 use crate::error::ConfigError;
-use crate::plant::{MAX_AXES, MAX_CHANNELS};
+use crate::sample::{MAX_AXES, MAX_CHANNELS};
 
 /// Everything the loop needs. n = actuators (rows of `k_v`), m = Cartesian axes (rows of `h`).
 #[derive(Debug, Clone, PartialEq)]

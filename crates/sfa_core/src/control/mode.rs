@@ -3,7 +3,7 @@
 
 use crate::control::config::ControllerConfig;
 use crate::error::ConfigError;
-use crate::plant::{MAX_AXES, MAX_CHANNELS};
+use crate::sample::{MAX_AXES, MAX_CHANNELS};
 
 /// What the loop is doing.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -18,7 +18,7 @@ use nalgebra::DVector;
 
 use crate::control::config::{ControllerConfig, Estimator};
 use crate::control::estimator::compensated_free_terms_kpa;
-use crate::plant::MAX_CHANNELS;
+use crate::sample::MAX_CHANNELS;
 
 /// Starting covariance of (k, p0): (kPa/ml)^2 and kPa^2, a few kPa/ml and ten kPa of doubt.
 const START_COV: [f64; 2] = [4.0, 100.0];

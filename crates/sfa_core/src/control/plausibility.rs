@@ -36,7 +36,7 @@
 //!   line cannot cavitate without notice either (the pressure holds near vacuum while the
 //!   pumps withdraw): that is `under_pressure` first (-80 kPa).
 
-use crate::plant::MAX_CHANNELS;
+use crate::sample::MAX_CHANNELS;
 
 /// New samples in a row beyond a pressure limit that latch its fault.
 pub const LIMIT_DEBOUNCE_SAMPLES: u32 = 2;

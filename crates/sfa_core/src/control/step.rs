@@ -16,8 +16,8 @@ use crate::control::online::OnlineCalibration;
 use crate::control::pid::{Gains, Pid};
 use crate::control::plausibility::{self, StuckBounds, StuckDetector, LIMIT_DEBOUNCE_SAMPLES};
 use crate::control::{Fault, Mode};
-use crate::plant::{device_flags, Sample, MAX_CHANNELS};
-use crate::runtime::telemetry::{self, flags, Layout};
+use crate::sample::{device_flags, Sample, MAX_CHANNELS};
+use crate::telemetry::{self, flags, Layout};
 
 /// The controller's state between ticks, and the buffers of one tick.
 pub struct ControlStep {

@@ -19,7 +19,7 @@
 
 use crate::control::config::ControllerConfig;
 use crate::error::ConfigError;
-use crate::plant::MAX_AXES;
+use crate::sample::MAX_AXES;
 
 /// A validated force demand profile.
 #[derive(Debug, Clone, PartialEq)]

@@ -38,7 +38,8 @@ use crate::plant::{SimCommand, MAX_CHANNELS};
 
 pub mod histogram;
 pub mod sched;
-pub mod telemetry;
+/// The telemetry record's layout (at the crate root, below `control`, which writes it).
+pub use crate::telemetry;
 
 /// Which clock drives the loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
