@@ -8,7 +8,7 @@ use std::thread;
 use std::thread::JoinHandle;
 
 use super::handle::lock;
-use super::stats::Shared;
+use super::stats::LoopShared;
 use super::DRAIN_INTERVAL;
 use crate::error::CoreError;
 
@@ -48,7 +48,7 @@ impl Pending {
 /// pending buffer, so the newest records are kept however rarely the caller takes them. Ends
 /// when the loop has finished.
 pub(super) fn spawn_drainer(
-    shared: Arc<Shared>,
+    shared: Arc<LoopShared>,
     pending: Arc<Mutex<Pending>>,
     width: usize,
 ) -> Result<JoinHandle<()>, CoreError> {

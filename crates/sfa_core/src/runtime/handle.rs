@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use super::drain::{spawn_drainer, Pending};
 use super::sched::{RealtimeOptions, RealtimeReport};
-use super::stats::{Shared, Stats};
+use super::stats::{LoopShared, Stats};
 use super::telemetry::Layout;
 use super::worker::Worker;
 use super::{ClockKind, Command, CLEAR_FAULT_WAIT, COMMAND_QUEUE_CAPACITY, KEEP_GOING_INTERVAL};
@@ -38,7 +38,7 @@ pub(super) type Threads = (JoinHandle<()>, Option<JoinHandle<()>>);
 
 /// Owns the loop thread. Dropping it sends Shutdown and joins.
 pub struct LoopHandle {
-    pub(super) shared: Arc<Shared>,
+    pub(super) shared: Arc<LoopShared>,
     pub(super) commands: Mutex<rtrb::Producer<Command>>,
     pub(super) pending: Arc<Mutex<Pending>>,
     pub(super) loop_thread: Thread,
@@ -94,7 +94,7 @@ impl LoopHandle {
         let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(COMMAND_QUEUE_CAPACITY);
         let (tel_tx, tel_rx) = rtrb::RingBuffer::new(ring_records * width);
         let (tap_tx, tap_rx) = rtrb::RingBuffer::new(super::tap::tap_records(cfg.rate_hz) * width);
-        let shared = Arc::new(Shared::default());
+        let shared = Arc::new(LoopShared::default());
         let (play_ports, player) = super::play::ports();
         let latest = Arc::new(super::latest::LatestSlot::new(width));
         let worker = Worker {

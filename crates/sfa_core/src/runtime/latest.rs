@@ -20,7 +20,7 @@ use std::sync::atomic::{fence, AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 
 use super::handle::LoopHandle;
-use super::stats::Shared;
+use super::stats::LoopShared;
 use super::ClockKind;
 use crate::error::CoreError;
 
@@ -82,7 +82,7 @@ impl LatestSlot {
 /// dropping the last one stops the writes.
 pub struct LatestFeed {
     slot: Arc<LatestSlot>,
-    shared: Arc<Shared>,
+    shared: Arc<LoopShared>,
     width: usize,
     rate_hz: f64,
     clock: ClockKind,

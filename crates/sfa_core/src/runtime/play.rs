@@ -18,7 +18,7 @@
 use std::sync::atomic::Ordering;
 
 use super::handle::{lock, LoopHandle};
-use super::stats::Shared;
+use super::stats::LoopShared;
 use super::Command;
 use crate::control::trajectory::{Playback, Trajectory};
 use crate::control::{ControlStep, Mode};
@@ -64,13 +64,13 @@ pub(super) fn ports() -> (PlayPorts, Player) {
 impl Player {
     /// `Command::Play { id }` at a tick boundary: take the box queued with it and start it at
     /// `slot`. Boxes of older ids (whose command never made it into the queue) go to the trash.
-    pub(super) fn start(&mut self, id: u64, slot: u64, shared: &Shared) {
+    pub(super) fn start(&mut self, id: u64, slot: u64, shared: &LoopShared) {
         self.take(id, slot, shared);
         // After `playing` is set: a reader that sees the id taken then sees it playing.
         shared.play_seen.fetch_max(id + 1, Ordering::AcqRel);
     }
 
-    fn take(&mut self, id: u64, slot: u64, shared: &Shared) {
+    fn take(&mut self, id: u64, slot: u64, shared: &LoopShared) {
         while let Ok(peek) = self.play.peek() {
             if peek.0 > id {
                 return; // not this command's
@@ -94,7 +94,7 @@ impl Player {
     }
 
     /// End what is playing (another mode was asked for, a fault latched, or it finished).
-    pub(super) fn end(&mut self, shared: &Shared) {
+    pub(super) fn end(&mut self, shared: &LoopShared) {
         if let Some(done) = self.playing.take() {
             self.discard(done.trajectory);
         }
@@ -103,7 +103,7 @@ impl Player {
 
     /// Before the step at grid slot `slot`: the demand of this tick, set as the force
     /// setpoint. Returns the KNOT flag's bits for this tick's record.
-    pub(super) fn tick(&mut self, slot: u64, step: &mut ControlStep, shared: &Shared) -> u32 {
+    pub(super) fn tick(&mut self, slot: u64, step: &mut ControlStep, shared: &LoopShared) -> u32 {
         let Some(playback) = self.playing.as_mut() else {
             return 0;
         };

@@ -1,4 +1,4 @@
-//! The loop's counters: `Shared` (atomics the loop thread writes and the handle reads) and
+//! The loop's counters: `LoopShared` (atomics the loop thread writes and the handle reads) and
 //! `Stats` (a snapshot of them).
 
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8};
@@ -13,7 +13,7 @@ use crate::plant::{LinkStats, MAX_CHANNELS};
 /// Counters shared between the loop thread (sole writer, but for the flags the handle sets) and
 /// the handle (reader).
 #[derive(Default)]
-pub(super) struct Shared {
+pub(super) struct LoopShared {
     pub(super) ticks: AtomicU64,
     pub(super) overruns: AtomicU64,
     pub(super) skipped: AtomicU64,

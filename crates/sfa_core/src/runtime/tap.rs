@@ -4,7 +4,7 @@
 //!
 //! Invariants:
 //! - the ring is allocated once, at the loop's start; a tick pushes into it only while a
-//!   consumer is attached (`Shared::tap_active`), and never allocates or blocks on it on the
+//!   consumer is attached (`LoopShared::tap_active`), and never allocates or blocks on it on the
 //!   real-time clock: a full ring drops the record and counts it (`tap_dropped`);
 //! - on the virtual clock a full ring makes the loop wait for room, as for the telemetry ring
 //!   (virtual time stands still), so a recording of a virtual run is lossless whatever the
@@ -19,7 +19,7 @@ use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 
 use super::handle::{lock, LoopHandle};
-use super::stats::Shared;
+use super::stats::LoopShared;
 use super::{ClockKind, Command};
 use crate::error::CoreError;
 
@@ -52,7 +52,7 @@ pub(super) struct TapHome {
 pub struct TapConsumer {
     pub(super) ring: Option<rtrb::Consumer<f64>>,
     pub(super) home: Arc<TapHome>,
-    pub(super) shared: Arc<Shared>,
+    pub(super) shared: Arc<LoopShared>,
     pub(super) commands: mpsc::Receiver<QueuedCommand>,
     pub(super) width: usize,
     pub(super) rate_hz: f64,

@@ -7,7 +7,7 @@ use std::time::Duration;
 use std::{panic, thread};
 
 use super::sched::{RealtimeOptions, RealtimeReport};
-use super::stats::Shared;
+use super::stats::LoopShared;
 use super::telemetry::flags;
 use super::{sched, telemetry, ClockKind, Command};
 use crate::control::{ControlStep, Fault};
@@ -15,12 +15,12 @@ use crate::plant::{Plant, Sample};
 
 /// Everything the loop thread owns.
 pub(super) struct Worker {
-    pub(super) shared: Arc<Shared>,
+    pub(super) shared: Arc<LoopShared>,
     pub(super) plant: Box<dyn Plant>,
     pub(super) step: ControlStep,
     pub(super) commands: rtrb::Consumer<Command>,
     pub(super) ring: rtrb::Producer<f64>,
-    /// The recording tap (`tap`): pushed to only while `Shared::tap_active`.
+    /// The recording tap (`tap`): pushed to only while `LoopShared::tap_active`.
     pub(super) tap: rtrb::Producer<f64>,
     /// Trajectories: taken at `Command::Play`, played before each step (`play`).
     pub(super) player: super::play::Player,

@@ -16,7 +16,7 @@ use super::error::{reason_of, serial_error};
 use super::identity::{identity_text, judge_rejoin, Rejoin};
 use super::link::{is_transient, write_all_within, Link};
 use super::rtt::RttRing;
-use super::shared::{bump, lock, plant_sample, HostCommand, ReconnectRequest, Shared};
+use super::shared::{bump, lock, plant_sample, HostCommand, LinkShared, ReconnectRequest};
 use super::{SerialOptions, FINAL_STOP_WRITE_LIMIT, PORT_DOWN_POLL};
 use crate::control::Fault;
 use crate::error::CoreError;
@@ -82,7 +82,7 @@ pub(super) struct IoThread {
     pub(super) held: HostCommand,
     pub(super) held_since_ns: u64,
     pub(super) last_send_ns: u64,
-    /// `Shared::estop_calls` already answered with a STOP.
+    /// `LinkShared::estop_calls` already answered with a STOP.
     pub(super) estop_calls_seen: u64,
     /// Host-clocked: when the loop's last new command was taken (host ns), to wake for the
     /// next one just before it is due instead of up to a whole read timeout after it.
@@ -93,7 +93,7 @@ pub(super) struct IoThread {
 /// it while the link is borrowed).
 pub(super) struct RxState {
     pub(super) channels: usize,
-    pub(super) shared: Arc<Shared>,
+    pub(super) shared: Arc<LinkShared>,
     pub(super) samples: Input<Sample>,
     pub(super) clock: DeviceClock,
     pub(super) host_clock: HostClockMap,
@@ -106,7 +106,7 @@ pub(super) struct RxState {
 }
 
 impl IoThread {
-    pub(super) fn shared(&self) -> &Shared {
+    pub(super) fn shared(&self) -> &LinkShared {
         &self.rx.shared
     }
 
@@ -430,7 +430,7 @@ impl IoThread {
 }
 
 impl RxState {
-    pub(super) fn new(channels: usize, shared: Arc<Shared>, samples: Input<Sample>) -> Self {
+    pub(super) fn new(channels: usize, shared: Arc<LinkShared>, samples: Input<Sample>) -> Self {
         Self {
             channels,
             shared,

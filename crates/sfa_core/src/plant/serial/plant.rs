@@ -17,7 +17,7 @@ use super::error::serial_error;
 use super::io_thread::{DeviceRequest, IoThread, RxState};
 use super::limits::check_config_against_device;
 use super::link::{is_host_clocked, Link};
-use super::shared::{lock, HostCommand, ReconnectRequest, SerialStats, Shared};
+use super::shared::{lock, HostCommand, LinkShared, ReconnectRequest, SerialStats};
 use super::{check_link_timeout, SerialOptions, IO_THREAD_NAME, SHUTDOWN_JOIN_LIMIT};
 use crate::control::{ControllerConfig, Fault};
 use crate::error::{ConfigError, CoreError};
@@ -30,7 +30,7 @@ pub struct SerialPlant {
     pub(super) hello: HelloReply,
     pub(super) flow_max_ml_s: f64,
     pub(super) link_timeout_periods: u32,
-    pub(super) shared: Arc<Shared>,
+    pub(super) shared: Arc<LinkShared>,
     pub(super) handle: Arc<LinkHandle>,
     pub(super) samples: Output<Sample>,
     pub(super) commands: Input<HostCommand>,
@@ -110,7 +110,7 @@ impl SerialPlant {
         let (first, first_rx_ns) = link.confirm_watchdog(&options)?;
 
         let device_period_ns = 1_000_000_000 / u64::from(hello.sample_rate_hz.max(1));
-        let shared = Arc::new(Shared::new(device_period_ns));
+        let shared = Arc::new(LinkShared::new(device_period_ns));
         shared.set_boot_id(hello.identity.map(|i| i.boot_id));
         let (sample_in, sample_out) = triple_buffer(&Sample::default());
         let (command_in, command_out) = triple_buffer(&HostCommand::Stop);
@@ -338,7 +338,7 @@ impl Drop for SerialPlant {
 
 /// The counters of one serial link, readable from any thread (`SerialPlant::stats_handle`).
 #[derive(Clone)]
-pub struct SerialStatsHandle(Arc<Shared>);
+pub struct SerialStatsHandle(Arc<LinkShared>);
 
 impl SerialStatsHandle {
     pub fn snapshot(&self) -> SerialStats {
@@ -370,7 +370,7 @@ impl Drop for ExitSignal {
 /// Shares only atomics and a request channel with the I/O thread; takes no lock of the loop's.
 pub struct LinkHandle {
     pub(super) port_name: String,
-    pub(super) shared: Arc<Shared>,
+    pub(super) shared: Arc<LinkShared>,
     pub(super) reconnect_requests: mpsc::Sender<ReconnectRequest>,
     pub(super) reconnect_limit: Duration,
     /// ZERO / SET_VALVE for the I/O thread to send (`bringup.rs`).

@@ -46,7 +46,7 @@ pub struct SerialStats {
 /// What the plant, its `LinkControl` handle and the I/O thread share. The loop thread only
 /// touches atomics; the mutex is taken on a port failure, a reconnect and by `port_error`.
 #[derive(Debug)]
-pub(super) struct Shared {
+pub(super) struct LinkShared {
     pub(super) shutdown: AtomicBool,
     /// Fault code latched by the I/O thread (0 = none); cleared only by a reconnect.
     pub(super) link_fault: AtomicU8,
@@ -82,10 +82,10 @@ pub(super) struct Shared {
     pub(super) boot_id: AtomicU64,
 }
 
-/// `Shared::boot_id` of a device without identity (protocol version 2).
+/// `LinkShared::boot_id` of a device without identity (protocol version 2).
 pub(super) const NO_BOOT_ID: u64 = u64::MAX;
 
-impl Shared {
+impl LinkShared {
     pub(super) fn new(period_ns: u64) -> Self {
         let nan = f64::NAN.to_bits();
         Self {
