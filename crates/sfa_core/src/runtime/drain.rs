@@ -7,9 +7,8 @@ use std::sync::{Arc, Mutex};
 use std::thread;
 use std::thread::JoinHandle;
 
-use super::handle::lock;
 use super::stats::LoopShared;
-use super::DRAIN_INTERVAL;
+use super::{lock, DRAIN_INTERVAL};
 use crate::error::CoreError;
 
 /// Records drained from the ring and not yet taken, flat (`width` f64 per record).

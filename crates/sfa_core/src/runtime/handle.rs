@@ -2,16 +2,21 @@
 
 use std::collections::VecDeque;
 use std::sync::atomic::Ordering;
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex};
 use std::thread::{self, JoinHandle, Thread};
 use std::time::{Duration, Instant};
 
 use super::drain::{spawn_drainer, Pending};
+use super::latest::{Latest, LatestFeed};
+use super::play::PlayQueue;
 use super::sched::{RealtimeOptions, RealtimeReport};
 use super::stats::{LoopShared, Stats};
+use super::tap::{Tap, TapConsumer};
 use super::telemetry::Layout;
 use super::worker::Worker;
-use super::{ClockKind, Command, CLEAR_FAULT_WAIT, COMMAND_QUEUE_CAPACITY, KEEP_GOING_INTERVAL};
+use super::{lock, ClockKind, Command};
+use super::{CLEAR_FAULT_WAIT, COMMAND_QUEUE_CAPACITY, KEEP_GOING_INTERVAL};
+use crate::control::trajectory::Trajectory;
 use crate::control::{ControlStep, ControllerConfig, Fault, Mode};
 use crate::error::CoreError;
 use crate::plant::{LinkControl, LinkStats, Plant, SimCommand, MAX_CHANNELS};
@@ -34,35 +39,29 @@ pub fn check_config(cfg: &ControllerConfig, channels: usize) -> Result<(), crate
 }
 
 /// The loop thread and, on the real-time clock, the drain thread.
-pub(super) type Threads = (JoinHandle<()>, Option<JoinHandle<()>>);
+type Threads = (JoinHandle<()>, Option<JoinHandle<()>>);
 
 /// Owns the loop thread. Dropping it sends Shutdown and joins.
 pub struct LoopHandle {
-    pub(super) shared: Arc<LoopShared>,
-    pub(super) commands: Mutex<rtrb::Producer<Command>>,
-    pub(super) pending: Arc<Mutex<Pending>>,
-    pub(super) loop_thread: Thread,
-    pub(super) threads: Mutex<Option<Threads>>,
-    pub(super) cfg: Mutex<ControllerConfig>,
-    pub(super) rate_hz: f64,
-    pub(super) layout: Layout,
-    pub(super) clock: ClockKind,
-    pub(super) simulated: bool,
-    pub(super) link: Option<Arc<dyn LinkControl>>,
-    pub(super) has_link_stats: bool,
+    shared: Arc<LoopShared>,
+    commands: Mutex<rtrb::Producer<Command>>,
+    pending: Arc<Mutex<Pending>>,
+    loop_thread: Thread,
+    threads: Mutex<Option<Threads>>,
+    cfg: Mutex<ControllerConfig>,
+    rate_hz: f64,
+    layout: Layout,
+    clock: ClockKind,
+    simulated: bool,
+    link: Option<Arc<dyn LinkControl>>,
+    has_link_stats: bool,
     /// The tap ring's consumer while no recording holds it, and the command copy while one
     /// does (`tap`).
-    pub(super) tap: Arc<super::tap::TapHome>,
+    tap: Tap,
     /// The play ring's producer and the trash ring's consumer (`play`).
-    pub(super) play: Mutex<super::play::PlayPorts>,
+    play: PlayQueue,
     /// The newest record, kept current while a live view reads it (`latest`).
-    pub(super) latest: Arc<super::latest::LatestSlot>,
-}
-
-/// Lock a mutex of the handle. No code path panics while holding one, but a poisoned lock
-/// still holds consistent data (each critical section is a copy), so take it.
-pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
+    latest: Latest,
 }
 
 impl LoopHandle {
@@ -93,10 +92,10 @@ impl LoopHandle {
         };
         let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(COMMAND_QUEUE_CAPACITY);
         let (tel_tx, tel_rx) = rtrb::RingBuffer::new(ring_records * width);
-        let (tap_tx, tap_rx) = rtrb::RingBuffer::new(super::tap::tap_records(cfg.rate_hz) * width);
         let shared = Arc::new(LoopShared::default());
-        let (play_ports, player) = super::play::ports();
-        let latest = Arc::new(super::latest::LatestSlot::new(width));
+        let (tap, tap_tx) = Tap::new(shared.clone(), width, cfg.rate_hz, clock);
+        let (play, player) = super::play::ports(shared.clone());
+        let latest = Latest::new(shared.clone(), width, cfg.rate_hz, clock);
         let worker = Worker {
             shared: shared.clone(),
             plant,
@@ -107,7 +106,7 @@ impl LoopHandle {
             player,
             clock,
             realtime: realtime.clone(),
-            latest: latest.clone(),
+            latest: latest.slot(),
         };
         let loop_thread = thread::Builder::new()
             .name("sfa-loop".into())
@@ -135,11 +134,8 @@ impl LoopHandle {
             simulated,
             link,
             has_link_stats,
-            tap: Arc::new(super::tap::TapHome {
-                ring: Mutex::new(Some(tap_rx)),
-                commands: Mutex::new(None),
-            }),
-            play: Mutex::new(play_ports),
+            tap,
+            play,
             latest,
         };
         if clock == ClockKind::Realtime {
@@ -152,7 +148,7 @@ impl LoopHandle {
         Ok(handle)
     }
 
-    pub(super) fn wait_for_realtime_report(&self) -> Result<RealtimeReport, CoreError> {
+    fn wait_for_realtime_report(&self) -> Result<RealtimeReport, CoreError> {
         let deadline = Instant::now() + Duration::from_secs(2);
         loop {
             if let Some(r) = self.shared.realtime.get() {
@@ -192,7 +188,7 @@ impl LoopHandle {
     }
 
     /// Why the loop is not running: stopped, or died.
-    pub(super) fn not_running(&self) -> CoreError {
+    fn not_running(&self) -> CoreError {
         match self.panic_message() {
             Some(message) => CoreError::LoopDied {
                 message: message.to_string(),
@@ -212,7 +208,7 @@ impl LoopHandle {
                 capacity: COMMAND_QUEUE_CAPACITY,
             })?;
         self.loop_thread.unpark();
-        self.tap_command(command);
+        self.tap.copy_command(command);
         Ok(())
     }
 
@@ -231,7 +227,7 @@ impl LoopHandle {
     /// Volume hold and force control aim at absolute volumes (the force estimate is a
     /// function of them): refused while the link says the device's counters are untrusted
     /// (it rebooted). Flow, idle and hold-where-it-is do not depend on the counter's zero.
-    pub(super) fn check_volumes_trusted(&self, what: &'static str) -> Result<(), CoreError> {
+    fn check_volumes_trusted(&self, what: &'static str) -> Result<(), CoreError> {
         match self.link.as_ref().and_then(|l| l.volumes_untrusted()) {
             Some(reason) => Err(CoreError::VolumesUntrusted { what, reason }),
             None => Ok(()),
@@ -398,6 +394,41 @@ impl LoopHandle {
         self.send(Command::Sim(command))
     }
 
+    /// Hand the loop a trajectory (validated by `Trajectory::new` against this loop's config):
+    /// it starts at the tick boundary where this call's command is applied and plays at tick
+    /// resolution, ending whatever was playing. Any later mode command ends it (`play`).
+    pub fn play(&self, trajectory: Trajectory) -> Result<(), CoreError> {
+        if !self.is_running() {
+            return Err(self.not_running());
+        }
+        self.check_volumes_trusted("play")?; // a trajectory is force control
+        self.play.play(trajectory, |command| self.send(command))
+    }
+
+    /// A trajectory is being played, or was handed over and will start at the next tick.
+    pub fn is_playing(&self) -> bool {
+        self.play.is_playing()
+    }
+
+    /// Attach the one tap consumer: from the next tick on, every record is also pushed to it
+    /// (`tap`). Errors when the loop is not running or a consumer is already attached.
+    pub fn take_tap(&self) -> Result<TapConsumer, CoreError> {
+        if !self.is_running() {
+            return Err(self.not_running());
+        }
+        self.tap.take()
+    }
+
+    /// A reader of the latest record: from the next tick on the loop keeps the slot current
+    /// (`latest`). Errors when the loop is not running. Feeds do not exclude each other or a
+    /// recording.
+    pub fn latest_feed(&self) -> Result<LatestFeed, CoreError> {
+        if !self.is_running() {
+            return Err(self.not_running());
+        }
+        Ok(self.latest.feed())
+    }
+
     /// Replace the PID gains (n each; finite, >= 0).
     pub fn set_gains(&self, g_p: &[f64], g_i: &[f64], g_d: &[f64]) -> Result<(), CoreError> {
         let mut cfg = lock(&self.cfg);
@@ -495,7 +526,7 @@ impl LoopHandle {
     }
 
     /// For a caller already waiting: the loop died (`LoopDied`), or was stopped (`Stopped`).
-    pub(super) fn check_still_running(&self) -> Result<(), CoreError> {
+    fn check_still_running(&self) -> Result<(), CoreError> {
         if self.panic_message().is_some() {
             Err(self.not_running())
         } else if !self.is_running() {
@@ -530,7 +561,7 @@ impl LoopHandle {
     }
 
     /// Move every complete record from the ring into the pending buffer (a short lock).
-    pub(super) fn drain(&self) {
+    fn drain(&self) {
         lock(&self.pending).drain(self.layout.width(), &self.shared.telemetry_dropped);
     }
 
@@ -603,7 +634,7 @@ impl LoopHandle {
             }
         }
         self.drain();
-        self.empty_trash();
+        self.play.empty_trash();
     }
 }
 

@@ -19,10 +19,8 @@
 use std::sync::atomic::{fence, AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 
-use super::handle::LoopHandle;
 use super::stats::LoopShared;
 use super::ClockKind;
-use crate::error::CoreError;
 
 /// The slot. `seq` is odd while the loop writes, and counts writes (seq / 2).
 pub(super) struct LatestSlot {
@@ -33,7 +31,7 @@ pub(super) struct LatestSlot {
 }
 
 impl LatestSlot {
-    pub(super) fn new(width: usize) -> Self {
+    fn new(width: usize) -> Self {
         Self {
             seq: AtomicU64::new(0),
             slots: (0..width).map(|_| AtomicU64::new(0)).collect(),
@@ -125,21 +123,47 @@ impl Drop for LatestFeed {
     }
 }
 
-impl LoopHandle {
-    /// A reader of the latest record: from the next tick on the loop keeps the slot current.
-    /// Errors when the loop is not running. Feeds do not exclude each other or a recording.
-    pub fn latest_feed(&self) -> Result<LatestFeed, CoreError> {
-        if !self.is_running() {
-            return Err(self.not_running());
+/// The handle's part: the slot, and what a feed is told.
+pub(super) struct Latest {
+    slot: Arc<LatestSlot>,
+    shared: Arc<LoopShared>,
+    width: usize,
+    rate_hz: f64,
+    clock: ClockKind,
+}
+
+impl Latest {
+    /// The slot of a loop with records `width` long.
+    pub(super) fn new(
+        shared: Arc<LoopShared>,
+        width: usize,
+        rate_hz: f64,
+        clock: ClockKind,
+    ) -> Self {
+        Self {
+            slot: Arc::new(LatestSlot::new(width)),
+            shared,
+            width,
+            rate_hz,
+            clock,
         }
-        self.latest.readers.fetch_add(1, Ordering::AcqRel);
-        Ok(LatestFeed {
-            slot: self.latest.clone(),
+    }
+
+    /// The slot, for the loop thread to write.
+    pub(super) fn slot(&self) -> Arc<LatestSlot> {
+        self.slot.clone()
+    }
+
+    /// A new reader: from the next tick on the loop keeps the slot current.
+    pub(super) fn feed(&self) -> LatestFeed {
+        self.slot.readers.fetch_add(1, Ordering::AcqRel);
+        LatestFeed {
+            slot: self.slot.clone(),
             shared: self.shared.clone(),
-            width: self.layout.width(),
+            width: self.width,
             rate_hz: self.rate_hz,
             clock: self.clock,
-        })
+        }
     }
 }
 

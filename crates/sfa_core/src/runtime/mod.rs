@@ -31,6 +31,7 @@
 //! - a loop thread that panics latches `internal_error`, stops the plant and marks itself
 //!   finished: every waiting call then returns an error instead of spinning.
 
+use std::sync::{Mutex, MutexGuard};
 use std::time::Duration;
 
 use crate::control::Mode;
@@ -110,6 +111,13 @@ const DRAIN_INTERVAL: Duration = Duration::from_millis(10);
 const CLEAR_FAULT_WAIT: Duration = Duration::from_secs(1);
 /// How often a waiting caller runs `keep_going` (e.g. Python's signal check, which takes the GIL).
 const KEEP_GOING_INTERVAL: Duration = Duration::from_millis(20);
+
+/// Lock a mutex of the handle or of one of its parts. No code path panics while holding one,
+/// but a poisoned lock still holds consistent data (each critical section is a copy), so take
+/// it.
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 mod drain;
 mod handle;

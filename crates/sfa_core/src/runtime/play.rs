@@ -16,10 +16,10 @@
 //!   the last demand it played (force mode) when a trajectory ends by itself.
 
 use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
 
-use super::handle::{lock, LoopHandle};
 use super::stats::LoopShared;
-use super::Command;
+use super::{lock, telemetry, Command};
 use crate::control::trajectory::{Playback, Trajectory};
 use crate::control::{ControlStep, Mode};
 use crate::error::CoreError;
@@ -30,10 +30,16 @@ pub(super) const PLAY_QUEUE: usize = 4;
 pub(super) const TRASH_QUEUE: usize = 2 * PLAY_QUEUE + 2;
 
 /// The handle's ends.
-pub(super) struct PlayPorts {
-    pub(super) play: rtrb::Producer<(u64, Box<Trajectory>)>,
-    pub(super) next_id: u64,
-    pub(super) trash: rtrb::Consumer<Box<Trajectory>>,
+struct PlayPorts {
+    play: rtrb::Producer<(u64, Box<Trajectory>)>,
+    next_id: u64,
+    trash: rtrb::Consumer<Box<Trajectory>>,
+}
+
+/// The handle's part: its ends of the rings, and the loop's counters of what it took.
+pub(super) struct PlayQueue {
+    ports: Mutex<PlayPorts>,
+    shared: Arc<LoopShared>,
 }
 
 /// The loop's ends and what it is playing.
@@ -44,14 +50,17 @@ pub(super) struct Player {
 }
 
 /// The two rings, both ends.
-pub(super) fn ports() -> (PlayPorts, Player) {
+pub(super) fn ports(shared: Arc<LoopShared>) -> (PlayQueue, Player) {
     let (play_tx, play_rx) = rtrb::RingBuffer::new(PLAY_QUEUE);
     let (trash_tx, trash_rx) = rtrb::RingBuffer::new(TRASH_QUEUE);
     (
-        PlayPorts {
-            play: play_tx,
-            next_id: 0,
-            trash: trash_rx,
+        PlayQueue {
+            ports: Mutex::new(PlayPorts {
+                play: play_tx,
+                next_id: 0,
+                trash: trash_rx,
+            }),
+            shared,
         },
         Player {
             play: play_rx,
@@ -119,23 +128,23 @@ impl Player {
             self.end(shared); // the last value holds, in force mode
         }
         if now.knot {
-            super::telemetry::flags::KNOT
+            telemetry::flags::KNOT
         } else {
             0
         }
     }
 }
 
-impl LoopHandle {
-    /// Hand the loop a trajectory (validated by `Trajectory::new` against this loop's config):
-    /// it starts at the tick boundary where this call's command is applied and plays at tick
-    /// resolution, ending whatever was playing. Any later mode command ends it.
-    pub fn play(&self, trajectory: Trajectory) -> Result<(), CoreError> {
-        if !self.is_running() {
-            return Err(self.not_running());
-        }
-        self.check_volumes_trusted("play")?; // a trajectory is force control
-        let mut ports = lock(&self.play);
+impl PlayQueue {
+    /// Box `trajectory` into the play ring and queue its `Command::Play` through `send` (the
+    /// handle's command queue), under this part's lock, so plays reach the queue in id order.
+    /// Frees the trajectories the loop gave back first.
+    pub(super) fn play(
+        &self,
+        trajectory: Trajectory,
+        send: impl FnOnce(Command) -> Result<(), CoreError>,
+    ) -> Result<(), CoreError> {
+        let mut ports = lock(&self.ports);
         while let Ok(done) = ports.trash.pop() {
             drop(done); // freed here, outside the loop thread
         }
@@ -149,7 +158,7 @@ impl LoopHandle {
             })?;
         // If the command does not make it into the queue, the loop discards this box when a
         // later Play (a higher id) comes; meanwhile it does not count as playing.
-        let sent = self.send(Command::Play { id });
+        let sent = send(Command::Play { id });
         if sent.is_err() {
             self.shared.play_seen.fetch_max(id + 1, Ordering::AcqRel);
         }
@@ -157,8 +166,8 @@ impl LoopHandle {
     }
 
     /// A trajectory is being played, or was handed over and will start at the next tick.
-    pub fn is_playing(&self) -> bool {
-        let handed = lock(&self.play).next_id;
+    pub(super) fn is_playing(&self) -> bool {
+        let handed = lock(&self.ports).next_id;
         // Read `playing` after `play_seen`: the loop sets it before it publishes the id.
         let seen = self.shared.play_seen.load(Ordering::Acquire);
         handed > seen || self.shared.playing.load(Ordering::Acquire)
@@ -166,7 +175,7 @@ impl LoopHandle {
 
     /// Free the trajectories the loop gave back (after it stopped).
     pub(super) fn empty_trash(&self) {
-        let mut ports = lock(&self.play);
+        let mut ports = lock(&self.ports);
         while ports.trash.pop().is_ok() {}
     }
 }

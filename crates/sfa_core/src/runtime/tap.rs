@@ -18,14 +18,13 @@ use std::sync::atomic::Ordering;
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 
-use super::handle::{lock, LoopHandle};
 use super::stats::LoopShared;
-use super::{ClockKind, Command};
+use super::{lock, telemetry, ClockKind, Command};
 use crate::error::CoreError;
 
 /// How many records the tap ring holds: two seconds at the loop rate, at least 1024, so a
 /// consumer that wakes every few milliseconds never lets it fill.
-pub(super) fn tap_records(rate_hz: f64) -> usize {
+fn tap_records(rate_hz: f64) -> usize {
     ((2.0 * rate_hz).ceil() as usize).max(1024)
 }
 
@@ -42,23 +41,32 @@ pub struct QueuedCommand {
 /// copied while one does. Shared by the handle and the consumer, so that dropping the consumer
 /// (however its thread ends) gives the ring back.
 #[derive(Default)]
-pub(super) struct TapHome {
-    pub(super) ring: Mutex<Option<rtrb::Consumer<f64>>>,
-    pub(super) commands: Mutex<Option<mpsc::Sender<QueuedCommand>>>,
+struct TapHome {
+    ring: Mutex<Option<rtrb::Consumer<f64>>>,
+    commands: Mutex<Option<mpsc::Sender<QueuedCommand>>>,
+}
+
+/// The handle's part of the tap: the consumer's home, and what a consumer is told.
+pub(super) struct Tap {
+    home: Arc<TapHome>,
+    shared: Arc<LoopShared>,
+    width: usize,
+    rate_hz: f64,
+    clock: ClockKind,
 }
 
 /// The consumer end of the tap, with the loop's counters it needs. Dropping it deactivates the
 /// tap and gives the ring back to the handle.
 pub struct TapConsumer {
-    pub(super) ring: Option<rtrb::Consumer<f64>>,
-    pub(super) home: Arc<TapHome>,
-    pub(super) shared: Arc<LoopShared>,
-    pub(super) commands: mpsc::Receiver<QueuedCommand>,
-    pub(super) width: usize,
-    pub(super) rate_hz: f64,
-    pub(super) clock: ClockKind,
+    ring: Option<rtrb::Consumer<f64>>,
+    home: Arc<TapHome>,
+    shared: Arc<LoopShared>,
+    commands: mpsc::Receiver<QueuedCommand>,
+    width: usize,
+    rate_hz: f64,
+    clock: ClockKind,
     /// Records of ticks before this one are left over from an earlier consumer: skipped.
-    pub(super) first_tick: u64,
+    first_tick: u64,
 }
 
 impl TapConsumer {
@@ -96,10 +104,10 @@ impl TapConsumer {
         out.extend_from_slice(b);
         chunk.commit_all();
         // Leftovers of an earlier consumer come first, if at all.
-        let tick_slot = super::telemetry::TICK;
+        let tick_slot = telemetry::TICK;
         let first = self.first_tick as i64;
         let mut start = before;
-        while start < out.len() && super::telemetry::slot_int(out[start + tick_slot]) < first {
+        while start < out.len() && telemetry::slot_int(out[start + tick_slot]) < first {
             start += self.width;
         }
         out.drain(before..start);
@@ -137,36 +145,56 @@ impl Drop for TapConsumer {
     }
 }
 
-impl LoopHandle {
-    /// Attach the one tap consumer: from the next tick on, every record is also pushed to it.
-    /// Errors when the loop is not running or a consumer is already attached.
-    pub fn take_tap(&self) -> Result<TapConsumer, CoreError> {
-        if !self.is_running() {
-            return Err(self.not_running());
-        }
-        let mut slot = lock(&self.tap.ring);
+impl Tap {
+    /// The tap ring of a loop with records `width` long at `rate_hz`: the handle's part, and
+    /// the producer the loop thread pushes to.
+    pub(super) fn new(
+        shared: Arc<LoopShared>,
+        width: usize,
+        rate_hz: f64,
+        clock: ClockKind,
+    ) -> (Self, rtrb::Producer<f64>) {
+        let (tx, rx) = rtrb::RingBuffer::new(tap_records(rate_hz) * width);
+        let home = Arc::new(TapHome {
+            ring: Mutex::new(Some(rx)),
+            commands: Mutex::new(None),
+        });
+        let tap = Self {
+            home,
+            shared,
+            width,
+            rate_hz,
+            clock,
+        };
+        (tap, tx)
+    }
+
+    /// Attach the one consumer: from the next tick on, every record is also pushed to it.
+    /// Errors when a consumer is already attached.
+    pub(super) fn take(&self) -> Result<TapConsumer, CoreError> {
+        let mut slot = lock(&self.home.ring);
         let Some(ring) = slot.take() else {
             return Err(CoreError::RecordingBusy);
         };
         let (tx, rx) = mpsc::channel();
-        *lock(&self.tap.commands) = Some(tx);
+        *lock(&self.home.commands) = Some(tx);
         let first_tick = self.shared.ticks.load(Ordering::Acquire);
         self.shared.tap_active.store(true, Ordering::Release);
         Ok(TapConsumer {
             ring: Some(ring),
-            home: self.tap.clone(),
+            home: self.home.clone(),
             shared: self.shared.clone(),
             commands: rx,
-            width: self.layout.width(),
+            width: self.width,
             rate_hz: self.rate_hz,
             clock: self.clock,
             first_tick,
         })
     }
 
-    /// Copy a queued command to the tap's consumer, if one is attached.
-    pub(super) fn tap_command(&self, command: Command) {
-        if let Some(tx) = lock(&self.tap.commands).as_ref() {
+    /// Copy a queued command to the consumer, if one is attached.
+    pub(super) fn copy_command(&self, command: Command) {
+        if let Some(tx) = lock(&self.home.commands).as_ref() {
             let s = &self.shared;
             let tick = s.ticks.load(Ordering::Acquire);
             let slots = tick + s.skipped.load(Ordering::Acquire);
