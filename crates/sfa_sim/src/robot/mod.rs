@@ -195,6 +195,7 @@
 
 use sfa_core::plant::MAX_CHANNELS;
 
+mod cholesky;
 mod linearise;
 mod model;
 mod params;

@@ -1,7 +1,7 @@
 //! The robot's parameters: one table of named specs (shape, rule, varied or fixed), the
 //! presets for the paper's SFA and SEE, validation and per-robot variation.
 
-use super::model::cholesky_solve;
+use super::cholesky::cholesky_solve;
 use super::{Arr, Mat, N};
 use crate::rng::Rng;
 use nalgebra::{Matrix3, Vector3};

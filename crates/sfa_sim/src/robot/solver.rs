@@ -1,6 +1,7 @@
 //! State, environment and the equilibrium solve of one substep.
 
-use super::model::{cholesky_solve, Model};
+use super::cholesky::cholesky_solve;
+use super::model::Model;
 use super::{Arr, Mat, N};
 use nalgebra::{Matrix3, Vector3};
 
