@@ -1,3 +1,18 @@
+"""Shared fixtures, and the test tiers.
+
+Every test belongs to one tier, declared with a marker (`pytest.ini_options.markers` in
+pyproject.toml):
+
+- fast (no marker): virtual clock, in-process; the bare `pytest -q` runs only these.
+- `slow`: heavy computation on the virtual clock (calibrations, reproductions); parallel-safe.
+- `wallclock`: waits on real time (pseudo-terminals, emulators, subprocesses, sockets) but does
+  not measure it tightly; parallel-safe, so `-n 4` overlaps the waits.
+- `rt`: measures the real-time loop's timing; runs alone, never beside other tests.
+
+`scripts/test_all.sh` runs every tier (the README's test command and CI call it). Choosing
+tests yourself (`-m EXPR`, a node id `file::test`) runs exactly what you chose.
+"""
+
 import signal
 
 import pytest
@@ -19,3 +34,63 @@ def see_cfg():
 @pytest.fixture
 def sfa_cfg():
     return sf.ControllerConfig.sfa_paper()
+
+
+TIERS = ("slow", "wallclock", "rt")
+
+
+def _chose_tests_themselves(config) -> bool:
+    """True when the command line picks tests: a marker expression, a keyword or a node id."""
+    if config.option.markexpr or config.option.keyword:
+        return True
+    return any("::" in arg for arg in config.args)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The bare run keeps the fast tier and deselects the rest (named in the summary)."""
+    if _chose_tests_themselves(config):
+        return
+    keep, later = [], []
+    for item in items:
+        (later if any(item.get_closest_marker(t) for t in TIERS) else keep).append(item)
+    if later:
+        config.hook.pytest_deselected(items=later)
+        items[:] = keep
+        config._softforce_later = len(later)
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    later = getattr(config, "_softforce_later", 0)
+    if later:
+        terminalreporter.write_line(
+            f"fast tier only: {later} slow, wallclock and rt tests not run; "
+            "every tier: scripts/test_all.sh (or pytest -m slow / -m wallclock -n 4 / -m rt)"
+        )
+
+
+class CalibratedRobots:
+    """The default robots' calibrations, each run once per session (per xdist worker): what
+    `softforce calibrate --plant sim-ROBOT` runs, the paper's config on
+    `SimPlant(ROBOT, seed=1)` and `calibrate(seed=1)`. Read-only: `config` hands out copies."""
+
+    def __init__(self):
+        self._runs = {}
+
+    def calibration(self, robot: str):
+        """(the Calibration, the robot seconds it took)."""
+        if robot not in self._runs:
+            from softforce import calibration as cal
+
+            with sf.Controller(sf.ControllerConfig.paper(robot), sf.SimPlant(robot, 1)) as ctl:
+                c = cal.calibrate(ctl, seed=1)
+                self._runs[robot] = (c, ctl.stats()["elapsed_s"])
+        return self._runs[robot]
+
+    def config(self, robot: str) -> sf.ControllerConfig:
+        """The paper's configuration with the robot's own calibration applied (a fresh copy)."""
+        return self.calibration(robot)[0].apply(sf.ControllerConfig.paper(robot))
+
+
+@pytest.fixture(scope="session")
+def calibrated() -> CalibratedRobots:
+    return CalibratedRobots()

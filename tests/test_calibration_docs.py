@@ -1,7 +1,6 @@
 """The figures and files that docs/calibration.md and the README quote are what the code gives:
 the calibration's duration per robot, the two TOML formats, and the README script's numbers."""
 
-import functools
 import re
 from pathlib import Path
 
@@ -20,21 +19,9 @@ def toml_blocks(text):
     return re.findall(r"```toml\n(.*?)```", text, flags=re.S)
 
 
-@functools.cache
-def calibrated(robot):
-    """(calibration, robot seconds) of what `softforce calibrate --plant sim-ROBOT` runs: the
-    paper config on SimPlant.ROBOT(seed=1), calibrate(seed=1)."""
-    cfg = getattr(sf.ControllerConfig, f"{robot}_paper")()
-    plant = getattr(sf.SimPlant, robot)(seed=1, variation=0.0)
-    with sf.Controller(cfg, plant) as ctl:
-        c = cal.calibrate(ctl, seed=1)
-        elapsed = ctl.stats()["elapsed_s"]
-    return c, elapsed
-
-
 @pytest.mark.parametrize("robot", ["sfa", "see"])
-def test_the_quoted_durations_are_the_procedure_s(robot):
-    _, elapsed = calibrated(robot)
+def test_the_quoted_durations_are_the_procedure_s(robot, calibrated):
+    _, elapsed = calibrated.calibration(robot)
     row = re.search(
         rf"`softforce calibrate --plant sim-{robot} [^|]*\| (\d+) s \((\d+) min\)", CALIBRATION_MD
     )
@@ -47,8 +34,8 @@ def test_the_quoted_durations_are_the_procedure_s(robot):
     assert readme and int(readme[1 if robot == "see" else 2]) == round(elapsed)
 
 
-def test_the_calibration_example_is_a_real_sfa_calibration(tmp_path):
-    c, _ = calibrated("sfa")
+def test_the_calibration_example_is_a_real_sfa_calibration(tmp_path, calibrated):
+    c, _ = calibrated.calibration("sfa")
     path = tmp_path / "c.toml"
     path.write_text(toml_blocks(CALIBRATION_MD)[1])
     shown = cal.Calibration.from_toml(path)

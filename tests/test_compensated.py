@@ -22,13 +22,6 @@ from softforce.telemetry import last_seconds
 
 
 @functools.cache
-def calibrated(kind: str) -> sf.ControllerConfig:
-    """The paper's configuration with the default robot's own calibration applied."""
-    with sf.Controller(sf.ControllerConfig.paper(kind), sf.SimPlant(kind, 1)) as ctl:
-        c = cal.calibrate(ctl, seed=1)
-    return c.apply(sf.ControllerConfig.paper(kind))
-
-
 def with_only(cfg: sf.ControllerConfig, part: str) -> sf.ControllerConfig:
     """``cfg`` running the compensated estimator with only ``part`` of it: "a" (the a(V)
     table), "pv" (the P(V) table), "ha" (the volume-dependent H a), "hysteresis", "damping"
@@ -88,9 +81,8 @@ def test_bad_tables_are_refused_naming_the_field():
     assert e.value.field == "a_scale" and "knot" in str(e.value)
 
 
-def test_the_compensation_round_trips_through_toml_and_old_files_still_load(tmp_path):
-    with sf.Controller(sf.ControllerConfig.sfa_paper(), sf.SimPlant.sfa(seed=1)) as ctl:
-        c = cal.calibrate(ctl, seed=1)
+def test_the_compensation_round_trips_through_toml_and_old_files_still_load(tmp_path, calibrated):
+    c, _ = calibrated.calibration("sfa")
     assert c.a_scale.shape == (1, 10) and c.pv_residual_kpa.shape == (1, 10)
     path = c.to_toml(tmp_path / "c.toml")
     assert cal.Calibration.from_toml(path) == c
@@ -104,26 +96,26 @@ def test_the_compensation_round_trips_through_toml_and_old_files_still_load(tmp_
     legacy.apply(sf.ControllerConfig.sfa_paper())
 
 
-def test_the_fitted_transmission_table_follows_the_folds_and_the_swelling():
+def test_the_fitted_transmission_table_follows_the_folds_and_the_swelling(calibrated):
     """Measured from load steps, not read from the simulator: the table rises from the folds'
     region (well under 1 at 0.5 ml) through ~1 in the fitted range to above 1 at 5 ml."""
-    table = np.asarray(calibrated("sfa").a_scale, dtype=float)[0]
+    table = np.asarray(calibrated.config("sfa").a_scale, dtype=float)[0]
     assert table[0] < 0.8 and abs(table[4] - 1.0) < 0.05 and table[-1] > 1.05
     assert np.all(np.diff(table) > 0)
 
 
-def test_the_transmission_table_alone_halves_the_sfa_step_error():
+def test_the_transmission_table_alone_halves_the_sfa_step_error(calibrated):
     """Table II on the calibrated default SFA: the paper's estimator against the compensated
     one with only a(V) on (the error it addresses: the transmission changing with inflation)."""
-    cfg = calibrated("sfa")
+    cfg = calibrated.config("sfa")
     paper = step_error(cfg, "sfa")
     compensated = step_error(with_only(cfg, "a"), "sfa")
     assert compensated <= 0.55 * paper, (compensated, paper)
 
 
-def test_compensation_halves_quasi_static_sensing_overall_and_at_every_load():
+def test_compensation_halves_quasi_static_sensing_overall_and_at_every_load(calibrated):
     """Quasi-static sensing on the calibrated default SFA, overall and at each load."""
-    cfg = calibrated("sfa")
+    cfg = calibrated.config("sfa")
     result = {}
     for name, c in (("paper", cfg), ("compensated", with_only(cfg, "tables"))):
         with sf.Controller(c, sf.SimPlant.sfa(seed=1)) as ctl:
@@ -134,9 +126,9 @@ def test_compensation_halves_quasi_static_sensing_overall_and_at_every_load():
         assert comp.by("load_n")[load][0] <= 0.5 * paper.by("load_n")[load][0], load
 
 
-def test_the_transmission_table_takes_the_growth_out_of_the_z_error():
+def test_the_transmission_table_takes_the_growth_out_of_the_z_error(calibrated):
     """SEE z steps: with a(V) the error no longer grows with the demand (15 N against 0 N)."""
-    cfg = calibrated("see")
+    cfg = calibrated.config("see")
 
     def growth(c: sf.ControllerConfig) -> float:
         with sf.Controller(c, sf.SimPlant.see(seed=1)) as ctl:
@@ -150,22 +142,22 @@ def test_the_transmission_table_takes_the_growth_out_of_the_z_error():
     assert abs(growth(with_only(cfg, "a"))) <= 0.5 * growth(cfg)
 
 
-def test_the_volume_dependent_h_a_halves_the_see_z_error_and_its_growth():
+def test_the_volume_dependent_h_a_halves_the_see_z_error_and_its_growth(calibrated):
     """Tables V on the calibrated default SEE: each actuator's force per kPa as a function of
     its own volume (axes and transmission both) against the fixed H a."""
-    cfg = calibrated("see")
+    cfg = calibrated.config("see")
     assert np.asarray(cfg.ha_table).shape == (9, 10)
     paper = step_error(cfg, "see", "z")
     compensated = step_error(with_only(cfg, "tables"), "see", "z")
     assert compensated <= 0.6 * paper, (compensated, paper)
 
 
-def test_the_compensated_estimator_halves_the_see_x_and_z_means_and_their_growth():
+def test_the_compensated_estimator_halves_the_see_x_and_z_means_and_their_growth(calibrated):
     """Tables III and V on the calibrated default SEE, the paper's estimator against the
     compensated one as calibrate leaves it: the mean over 50-80 % and the growth of the error
     from 0 N to the largest demand, both at most half. (Table IV's y mean is not halved:
     0.504x; docs/calibration.md.)"""
-    cfg = calibrated("see")
+    cfg = calibrated.config("see")
     runs = {}
     for name, c in (("paper", cfg), ("compensated", with_only(cfg, "tables"))):
         with sf.Controller(c, sf.SimPlant("see", 1)) as ctl:
@@ -189,12 +181,12 @@ def test_the_compensated_estimator_halves_the_see_x_and_z_means_and_their_growth
         assert growth_paper > 0.05 and growth_comp <= 0.5 * growth_paper, axis
 
 
-def test_the_hysteresis_model_shrinks_the_errors_the_history_leaves():
+def test_the_hysteresis_model_shrinks_the_errors_the_history_leaves(calibrated):
     """The play operator with the hysteresis the sweep measured (half the gap between its
     approaches from below and above, ~3.3 kPa), on top of the tables: Table II's error falls to
     below 0.8x of the tables' alone (0.71x measured). (On its own, with the fixed
     transmission's error still in the steps, it changes little.)"""
-    cfg = calibrated("sfa")
+    cfg = calibrated.config("sfa")
     assert 2.0 < cfg.hysteresis_kpa[0] < 5.0, cfg.hysteresis_kpa
     tables = with_only(cfg, "tables")
     without = tables.copy()
@@ -203,12 +195,12 @@ def test_the_hysteresis_model_shrinks_the_errors_the_history_leaves():
     assert with_it <= 0.8 * step_error(without, "sfa"), with_it
 
 
-def test_the_play_operator_following_the_extension_shrinks_the_see_errors():
+def test_the_play_operator_following_the_extension_shrinks_the_see_errors(calibrated):
     """Stage 5's c (from pushes against a clamp, judged by the reference sensor): with the play
     operator following V - c P instead of V, the SEE's Tables III-V error summed over the axes
     shrinks (x 0.65x, y 0.77x, z 0.62x measured), because a clamp holds the body's strain
     (where the hysteresis lives) while the pumped volume grows, and no axis gets worse."""
-    cfg = calibrated("see")
+    cfg = calibrated.config("see")
     assert cfg.hysteresis_compliance_ml_kpa[0] > 0.0
     following_v = cfg.copy()
     following_v.hysteresis_compliance_ml_kpa = [0.0]
@@ -220,13 +212,13 @@ def test_the_play_operator_following_the_extension_shrinks_the_see_errors():
     assert np.all(with_c <= 1.05 * with_v), (with_c, with_v)
 
 
-def test_the_play_takes_the_neighbours_pressures_as_the_one_actuator_pushes_measure():
+def test_the_play_takes_the_neighbours_pressures_as_the_one_actuator_pushes_measure(calibrated):
     """Stage 5's one-actuator pushes measure the clamped compliance between actuators: negative
     on the SEE (its actuators share silicone: one's pressure squeezes the others), and the play
     operator following V_i - c P_i - c_o (the others' P) instead of V_i - c P_i shrinks the
     Tables III-V error summed over the axes below 0.85x (0.67x measured: x 0.72x, y 0.70x,
     z 0.64x), no axis getting worse."""
-    cfg = calibrated("see")
+    cfg = calibrated.config("see")
     assert cfg.hysteresis_coupling_ml_kpa < 0.0, cfg.hysteresis_coupling_ml_kpa
     own_only = cfg.copy()
     own_only.hysteresis_coupling_ml_kpa = 0.0
@@ -237,14 +229,14 @@ def test_the_play_takes_the_neighbours_pressures_as_the_one_actuator_pushes_meas
     assert np.all(with_c <= 1.02 * own), (with_c, own)
 
 
-def test_each_actuator_follows_its_own_clamped_compliance():
+def test_each_actuator_follows_its_own_clamped_compliance(calibrated):
     """Stage 5 measures the clamped compliance matrix's diagonal actuator by actuator (on the
     default SEE one actuator's chamber is stiffer than the others': c 7.6e-4 against 8.5e-4
     and 8.6e-4 ml/kPa), and the play gives each actuator its own c_i. Against every actuator
     on their mean, the lateral y error of Tables III-V, which two actuators pushing against
     each other make, falls below 0.95x (0.84x measured: x 0.89x, z 0.98x), and the error
     summed over the axes does not grow (0.92x)."""
-    cfg = calibrated("see")
+    cfg = calibrated.config("see")
     c = np.asarray(cfg.hysteresis_compliance_ml_kpa, dtype=float)
     assert c.shape == (3,) and c.max() - c.min() > 0.05 * c.mean(), c
     pooled = cfg.copy()
@@ -265,11 +257,11 @@ def z_error_at_low_demand(cfg: sf.ControllerConfig) -> float:
     return float(np.mean([e for c in cells for e in c.errors_n]))
 
 
-def test_the_relaxation_observer_shrinks_the_error_the_history_leaves():
+def test_the_relaxation_observer_shrinks_the_error_the_history_leaves(calibrated):
     """Stage 5's relaxation observer (fitted from free holds after volume changes and the
     clamped pushes, against the reference): on, the low-demand z error of the SEE's steps falls
     below 0.8x (0.68x measured) of what it is with the observer off, the rest as calibrated."""
-    cfg = calibrated("see")
+    cfg = calibrated.config("see")
     assert cfg.relaxation_kpa_per_ml[0] > 0.5 and cfg.relaxation_tau_s >= 5.0
     off = cfg.copy()
     off.relaxation_kpa_per_ml = [0.0]
@@ -278,10 +270,10 @@ def test_the_relaxation_observer_shrinks_the_error_the_history_leaves():
     assert on_error <= 0.8 * off_error, (on_error, off_error)
 
 
-def test_the_replayed_estimator_is_the_loops_own():
+def test_the_replayed_estimator_is_the_loops_own(calibrated):
     """``fit_play_compliance`` judges candidates by replaying the compensated estimator in
     numpy over telemetry; the replay must be what the Rust loop computed, tick for tick."""
-    cfg = calibrated("see").copy()
+    cfg = calibrated.config("see").copy()
     cfg.estimator = "compensated"
     cfg.hysteresis_compliance_ml_kpa = [5e-4, 7e-4, 6e-4]  # each actuator its own
     cfg.hysteresis_coupling_ml_kpa = -1e-4
@@ -301,7 +293,7 @@ def test_the_replayed_estimator_is_the_loops_own():
     np.testing.assert_allclose(replay, tel["force_n"], rtol=1e-9, atol=1e-9)
 
 
-def test_the_play_compliance_fit_refuses_pushes_that_do_not_load():
+def test_the_play_compliance_fit_refuses_pushes_that_do_not_load(calibrated):
     pushes = cal.fits.ClampedPushes(
         t_s=np.arange(10) * 0.004,
         volume_ml=np.full((10, 1), 3.0),
@@ -312,7 +304,7 @@ def test_the_play_compliance_fit_refuses_pushes_that_do_not_load():
         clamp=np.zeros(10, dtype=int),
     )
     with pytest.raises(sf.ConfigError) as e:
-        cal.fits.fit_play_compliance(pushes, calibrated("sfa"))
+        cal.fits.fit_play_compliance(pushes, calibrated.config("sfa"))
     assert e.value.field == "pressure_kpa"
 
 
@@ -330,10 +322,10 @@ def free_motion_error(cfg: sf.ControllerConfig, flow_ml_s: float) -> float:
     return float(np.abs(half["force_n"][:, 0] - half["force_true_n"][:, 0]).mean())
 
 
-def test_the_piecewise_damping_shrinks_the_error_while_the_actuator_moves():
+def test_the_piecewise_damping_shrinks_the_error_while_the_actuator_moves(calibrated):
     """At 0.5 ml/s the line's damping (13-14 kPa) is far from the linear D_V q (3 kPa): the
     paper's piecewise law, fitted by the calibration, takes most of that error out."""
-    cfg = calibrated("sfa")
+    cfg = calibrated.config("sfa")
     linear = free_motion_error(with_only(cfg, "a"), 0.5)
     piecewise = free_motion_error(with_only(cfg, "damping"), 0.5)
     assert piecewise <= 0.5 * linear, (piecewise, linear)
@@ -420,9 +412,8 @@ def test_a_sweep_that_moves_the_actuators_together_warns_and_says_so():
     assert np.max(fit.k_v_se) > 10 * np.max(cal.fit_stiffness(v[:, :1], p[:, :1]).k_v_se)
 
 
-def test_calibrate_records_the_standard_errors_and_conditions():
-    with sf.Controller(sf.ControllerConfig.see_paper(), sf.SimPlant.see(seed=1)) as ctl:
-        c = cal.calibrate(ctl, seed=1)
+def test_calibrate_records_the_standard_errors_and_conditions(calibrated):
+    c, _ = calibrated.calibration("see")
     md = c.metadata
     assert np.asarray(md["k_v_se"]).shape == (3, 3) and np.all(np.asarray(md["k_v_se"]) > 0)
     assert np.asarray(md["h_se"]).shape == (3, 3)
@@ -449,11 +440,11 @@ def estimate_error(ctl: sf.Controller, load_n: float) -> float:
     return float(np.mean(errors))
 
 
-def air_injection(update: str) -> dict[str, tuple[float, float]]:
+def air_injection(update: str, calibrated) -> dict[str, tuple[float, float]]:
     """The calibrated default SFA; 0.4 ml of air gets into the line mid-session; then 30 s of
     free-space motion declared with ``free_space()``. Errors (0 N, 4 N) before the air, with
     it, and after the motion."""
-    cfg = with_only(calibrated("sfa"), "tables")
+    cfg = with_only(calibrated.config("sfa"), "tables")
     cfg.estimator, cfg.online_update = "paper", update
     rng = np.random.default_rng(3)
     out = {}
@@ -476,33 +467,33 @@ def air_injection(update: str) -> dict[str, tuple[float, float]]:
     return out
 
 
-def test_online_update_brings_the_error_back_after_air_gets_in():
+def test_online_update_brings_the_error_back_after_air_gets_in(calibrated):
     """Air in the line softens it (the paper: K_V "should be calibrated prior to sensing").
     With the online update, 30 s of free-space motion bring the error back to its value before
     the air, unloaded and under 4 N, without a new calibration, within its trust region."""
-    with_update = air_injection("rls")
+    with_update = air_injection("rls", calibrated)
     before, raised, after = with_update["before"], with_update["with air"], with_update["after"]
     assert raised[0] > 1.4 * before[0] and raised[1] > 1.4 * before[1], with_update
     assert after[0] <= 1.1 * before[0] and after[1] <= 1.25 * before[1], with_update
     assert after[1] < 0.75 * raised[1], with_update
     assert with_update["updates"] > 1000
-    cal_k, cal_p0 = calibrated("sfa").k_v[0][0], calibrated("sfa").p0[0]
+    cal_k, cal_p0 = calibrated.config("sfa").k_v[0][0], calibrated.config("sfa").p0[0]
     assert abs(with_update["k_v"][0] - cal_k) <= 0.2 * cal_k + 1e-9
     assert abs(with_update["p0"][0] - cal_p0) <= 30.0 + 1e-9
 
 
-def test_without_the_online_update_the_error_stays_raised():
-    without = air_injection("off")
+def test_without_the_online_update_the_error_stays_raised(calibrated):
+    without = air_injection("off", calibrated)
     before, after = without["before"], without["after"]
     assert after[1] > 1.4 * before[1], without
     assert without["updates"] == 0
 
 
-def test_the_online_state_and_its_updates_are_in_the_telemetry():
+def test_the_online_state_and_its_updates_are_in_the_telemetry(calibrated):
     """Every tick records the K_V diagonal and P_0 the estimate used, and flags ``ONLINE``
     where the update moved them: they change on flagged ticks only, the flags count the
     updates ``stats()`` counts, and the last record holds what ``stats()`` reports."""
-    cfg = with_only(calibrated("sfa"), "tables")
+    cfg = with_only(calibrated.config("sfa"), "tables")
     cfg.online_update = "rls"
     with sf.Controller(cfg, sf.SimPlant.sfa(seed=1)) as ctl:
         ctl.set_volume([3.0])
@@ -520,12 +511,12 @@ def test_the_online_state_and_its_updates_are_in_the_telemetry():
     k, p0 = tel["k_v_diag_kpa_per_ml"][:, 0], tel["p0_kpa"][:, 0]
     moved = (np.diff(k) != 0) | (np.diff(p0) != 0)
     assert not np.any(moved & ~flagged[1:]), "the state changed on a tick without an update"
-    assert k[0] == calibrated("sfa").k_v[0][0] and p0[0] == calibrated("sfa").p0[0]
+    assert k[0] == calibrated.config("sfa").k_v[0][0] and p0[0] == calibrated.config("sfa").p0[0]
     assert k[-1] == stats["online_k_v_diag"][0] and p0[-1] == stats["online_p0"][0]
     assert k[-1] != k[0]
 
 
-def test_the_online_update_fits_the_compensated_model_and_leaves_its_hysteresis_alone():
+def test_the_online_update_fits_the_compensated_model_and_leaves_its_hysteresis_alone(calibrated):
     """With the compensated estimator, the online update regresses on the same free P(V) the
     estimator subtracts (its table, hysteresis and unrelaxed stress). Free-space moves on the
     calibrated default SFA: the estimate's error with the update is no worse than without
@@ -533,7 +524,7 @@ def test_the_online_update_fits_the_compensated_model_and_leaves_its_hysteresis_
     the hysteresis, which the estimator then took out again: 0.084 N)."""
 
     def free_error(update: str) -> float:
-        cfg = with_only(calibrated("sfa"), "tables")
+        cfg = with_only(calibrated.config("sfa"), "tables")
         cfg.online_update = update
         errors = []
         with sf.Controller(cfg.validate(), sf.SimPlant.sfa(seed=1)) as ctl:
@@ -548,10 +539,10 @@ def test_the_online_update_fits_the_compensated_model_and_leaves_its_hysteresis_
     assert free_error("rls") <= free_error("off")
 
 
-def test_the_compensated_estimator_halves_table_ii():
+def test_the_compensated_estimator_halves_table_ii(calibrated):
     """Table II on the calibrated default SFA, the paper's estimator against the compensated
     one as the calibration leaves it."""
-    cfg = calibrated("sfa")
+    cfg = calibrated.config("sfa")
     paper = step_error(cfg, "sfa")
     compensated = step_error(with_only(cfg, "tables"), "sfa")
     assert compensated <= 0.5 * paper, (compensated, paper)
