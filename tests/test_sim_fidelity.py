@@ -18,12 +18,13 @@ def default_targets() -> dict[str, fidelity.Target]:
     return {t.name: t for t in fidelity.measure(seed=1, variation=0.0)}
 
 
-def target_names() -> list[str]:
-    # the names are fixed by the experiments, not by what they measure: list them cheaply
-    return [t.name for t in fidelity.measure(seed=1, variation=0.0, visits=16, poses=4)]
+def test_the_listed_names_are_the_measured_targets(default_targets):
+    """The parametrisation below lists ``fidelity.target_names()`` at collection, for free:
+    they must be exactly the targets ``measure`` gives."""
+    assert list(default_targets) == fidelity.target_names()
 
 
-@pytest.mark.parametrize("name", target_names())
+@pytest.mark.parametrize("name", fidelity.target_names())
 def test_the_default_robots_meet_the_fidelity_target(name, default_targets):
     target = default_targets[name]
     assert target.ok, (

@@ -165,6 +165,35 @@ def measure(
     return out
 
 
+def target_names() -> list[str]:
+    """The names ``measure`` gives its targets, in its order, without measuring: they follow
+    from the experiments and the paper's tables alone (``tests/test_sim_fidelity.py`` checks
+    they are ``measure``'s), so a test run can list them at no cost."""
+    names = []
+    for robot in ("SFA", "SEE"):
+        names += [
+            f"{robot} transmission mean above 2.5 ml",
+            f"{robot} transmission spread above 2.5 ml",
+            f"{robot} transmission off its plateau at {TRANSMISSION_LOW_VOLUME_ML:g} ml",
+            f"{robot} K_V at 60 % against the paper's",
+        ]
+    names += ["Table I sigma(x) mean", "Table I sigma(P) mean"]
+    for kind_name, paper in (("static", PAPER_STATIC_N), ("quasi-static", PAPER_QUASI_STATIC_N)):
+        names.append(f"{kind_name} sensing overall")
+        names += [f"{kind_name} sensing at {load:g} N" for load in paper if load != "all"]
+    names += [f"Table II mean at {pct} %" for pct in INFLATIONS_PCT]
+    for axis, table in (("x", "III"), ("y", "IV"), ("z", "V")):
+        names += [f"Table {table} {axis} mean at {pct} %" for pct in INFLATIONS_PCT]
+        names.append(_growth_name(axis, table))
+    names.append("Tables II-V steps without a fault")
+    return names
+
+
+def _growth_name(axis: str, table: str) -> str:
+    big = max(abs(d) for d in PAPER_SEE[axis][60])
+    return f"Table {table} {axis} error growth, |f_d| {big:g} N over 0 N"
+
+
 def _linear_targets(plant: SimPlant, robot: str, paper_kv: np.ndarray) -> list[Target]:
     """The transmission over inflation and K_V at 60 % from the plant's own physics."""
     out = []
@@ -234,7 +263,7 @@ def _growth_target(axis: str, table: str, cells: list[StepCell]) -> Target:
     zero, largest = mean_at({0.0}), mean_at({big})
     ours = math.nan if not zero or largest is None else largest / zero
     return Target(
-        f"Table {table} {axis} error growth, |f_d| {big:g} N over 0 N",
+        _growth_name(axis, table),
         "ratio",
         ours,
         paper_ratio,
