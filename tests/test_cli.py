@@ -51,18 +51,46 @@ WRONG = [
 ]
 
 
+def main_in_process(argv: list[str], capsys) -> tuple[int, str, str]:
+    """(exit status, stdout, stderr) of ``softforce.cli.main(argv)`` in this process: what the
+    console script runs, without a process start per case."""
+    from softforce.cli import main
+
+    try:
+        status = main(argv)
+    except SystemExit as e:  # argparse's own refusals
+        status = e.code
+    out = capsys.readouterr()
+    return status, out.out, out.err
+
+
+def assert_refused(status: int, stdout: str, stderr: str, option: str, cwd) -> None:
+    assert status == 2, (status, stdout, stderr)
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    assert option in lines[0] and "Traceback" not in stderr, stderr
+    # refused before any work: nothing ran, nothing was written
+    assert "SEE" not in stdout and "SFA" not in stdout, stdout
+    assert list(cwd.iterdir()) == []
+
+
 @pytest.mark.parametrize(("argv", "option"), WRONG, ids=[" ".join(a) for a, _ in WRONG])
-def test_a_user_error_is_one_line_naming_the_option_with_status_2(argv, option, tmp_path):
+def test_a_user_error_is_one_line_naming_the_option_with_status_2(
+    argv, option, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.chdir(tmp_path)
+    assert_refused(*main_in_process(argv, capsys), option, tmp_path)
+
+
+@pytest.mark.wallclock
+def test_the_console_script_refuses_a_user_error_the_same_way(tmp_path):
+    """One of the cases above through the installed console script in a subprocess: the same
+    one line and status 2 reach a shell."""
+    argv, option = WRONG[4]
     proc = subprocess.run(
         [SOFTFORCE, *argv], capture_output=True, text=True, timeout=60, cwd=tmp_path
     )
-    assert proc.returncode == 2, (proc.returncode, proc.stdout, proc.stderr)
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
-    assert option in lines[0] and "Traceback" not in proc.stderr, proc.stderr
-    # refused before any work: nothing ran, nothing was written
-    assert "SEE" not in proc.stdout and "SFA" not in proc.stdout, proc.stdout
-    assert list(tmp_path.iterdir()) == []
+    assert_refused(proc.returncode, proc.stdout, proc.stderr, option, tmp_path)
 
 
 def test_an_unwritable_out_is_refused_before_the_calibration_starts(tmp_path):
