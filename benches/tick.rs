@@ -1,11 +1,11 @@
 //! Tick compute: one ControlStep::step (EMA, estimator, H, PID, record) for n = 1, 3, 6, 12
 //! actuators, in force control, on a fixed changing sample. The plant is left out so that the
 //! figure is the controller's own cost; `sim_write` times the simulated SEE's physics step.
-//!
-//! H is n x n (m = n axes) up to n = MAX_AXES = 6; for n = 12 it is 6 x 12 (six wrench axes,
-//! twelve pumps: redundant actuation). `tick_compute_compensated` is the same step with the
-//! compensated estimator as calibrate leaves it (10-knot P(V) table and force-per-kPa table
-//! per actuator, hysteresis), beside the paper's in the same run.
+
+// H is n x n (m = n axes) up to n = MAX_AXES = 6; for n = 12 it is 6 x 12 (six wrench axes,
+// twelve pumps: redundant actuation). `tick_compute_compensated` is the same step with the
+// compensated estimator as calibrate leaves it (10-knot P(V) table and force-per-kPa table
+// per actuator, hysteresis), beside the paper's in the same run.
 
 use std::hint::black_box;
 

@@ -1,25 +1,24 @@
 //! sfa_core: intrinsic force sensing and control for hydraulic soft robots
 //! (Lindenroth et al., "Towards intrinsic force sensing and control in parallel soft robots").
 //!
-//! Pure Rust, no pyo3, no simulator. Four folders, one job each:
-//! - [`control`]: the law as small pure functions (`filter`, `estimator`, `pid`), its
-//!   configuration, and one control step with its modes and faults;
-//! - [`runtime`]: the loop's handle and worker thread, stats and histograms, and OS real-time
-//!   scheduling (`sched`);
-//! - [`plant`]: the robot behind one trait, and the serial pump host built on `sfa_proto`;
-//! - [`record`]: lossless recording of the loop to MCAP, on its own thread;
-//!
-//! and below all of them, what they share: [`sample`] (one measurement, the channel and axis
-//! bounds, the device flags) and [`telemetry`] (the record layout the step writes).
-//!
-//! The simulated robot and the device emulator are in `sfa_sim`; see `ARCHITECTURE.md`.
+//! Pure Rust, no pyo3, no simulator (the simulated robot and the device emulator are in
+//! `sfa_sim`); `ARCHITECTURE.md` is the map.
 
+/// The law as small pure functions (`filter`, `estimator`, `pid`), its configuration, and one
+/// control step with its modes and faults.
 pub mod control;
 pub mod error;
+/// The robot behind one trait, and the serial pump host built on `sfa_proto`.
 pub mod plant;
+/// Lossless recording of the loop to MCAP, on its own thread.
 pub mod record;
+/// The loop's handle and worker thread, stats and histograms, and OS real-time scheduling
+/// (`sched`).
 pub mod runtime;
+/// Below `control`, `runtime`, `plant` and `record`, what they share: one measurement, the
+/// channel and axis bounds, the device flags.
 pub mod sample;
+/// Below the folders too: the record layout the step writes.
 pub mod telemetry;
 
 pub use control::{ControllerConfig, Fault, Mode};

@@ -1,35 +1,11 @@
 //! sfa_live: the live view of a softforce loop in Foxglove.
 //!
-//! ```text
-//!  loop thread ── LatestFeed (seqlock slot, one overwrite per tick) ──► sfa-live thread
-//!                                                    every 1/rate_hz of wall time:
-//!                                                    newest record → /force, /actuators (JSON)
-//!                                                    mode / fault changes → /mode, /fault
-//!                                                    foxglove::WebSocketServer (its own
-//!                                                    current-thread tokio runtime, same thread)
-//! ```
-//!
 //! The server is the Foxglove SDK's (`foxglove` crate, `foxglove.websocket.v1`); this crate
 //! only chooses the topics, builds their JSON from the core's field table and feeds them.
-//!
-//! Invariants:
-//! - the loop never waits for the view: it overwrites one slot per tick while a view exists
-//!   and a slow or stalled view only sees fewer ticks (`sfa_core::runtime::LatestFeed`);
-//! - the view publishes at most one record per `1 / rate_hz` of wall time, and only a record
-//!   newer than the last it published: on the real-time clock that is every
-//!   `loop rate / rate_hz`-th tick or so; on the virtual clock, which runs far faster than
-//!   real time, it is the newest record at each wall-clock period (most ticks are never shown;
-//!   the recording is the lossless path);
-//! - `/mode` and `/fault` are derived from the published records: a fault latches, so it is
-//!   always shown; a mode held for less than one publish period may not be;
-//! - a view takes nothing from a recording, from `take_telemetry` or from another view;
-//! - `LiveServer` owns the `sfa-live` thread (and the runtime on it): `stop()` or drop shuts
-//!   the server down and joins it; it also ends by itself once the loop has finished, after
-//!   publishing the loop's last record.
-//!
-//! This is its own crate, not a module of `sfa_core`, so that a rig embedding the loop does
-//! not compile tokio and a WebSocket stack, and so that the SDK's minimum Rust version (1.88)
-//! is not the core's.
+
+// This is its own crate, not a module of `sfa_core`, so that a rig embedding the loop does
+// not compile tokio and a WebSocket stack, and so that the SDK's minimum Rust version (1.88)
+// is not the core's.
 
 pub mod topics;
 
@@ -126,6 +102,30 @@ struct Progress {
 
 /// Owns the `sfa-live` thread: the Foxglove WebSocket server and the publisher. Dropping it
 /// stops the server and joins the thread.
+///
+/// ```text
+///  loop thread ── LatestFeed (seqlock slot, one overwrite per tick) ──► sfa-live thread
+///                                                    every 1/rate_hz of wall time:
+///                                                    newest record → /force, /actuators (JSON)
+///                                                    mode / fault changes → /mode, /fault
+///                                                    foxglove::WebSocketServer (its own
+///                                                    current-thread tokio runtime, same thread)
+/// ```
+///
+/// Invariants:
+/// - the loop never waits for the view: it overwrites one slot per tick while a view exists
+///   and a slow or stalled view only sees fewer ticks (`sfa_core::runtime::LatestFeed`);
+/// - the view publishes at most one record per `1 / rate_hz` of wall time, and only a record
+///   newer than the last it published: on the real-time clock that is every
+///   `loop rate / rate_hz`-th tick or so; on the virtual clock, which runs far faster than
+///   real time, it is the newest record at each wall-clock period (most ticks are never shown;
+///   the recording is the lossless path);
+/// - `/mode` and `/fault` are derived from the published records: a fault latches, so it is
+///   always shown; a mode held for less than one publish period may not be;
+/// - a view takes nothing from a recording, from `take_telemetry` or from another view;
+/// - `LiveServer` owns the `sfa-live` thread (and the runtime on it): `stop()` or drop shuts
+///   the server down and joins it; it also ends by itself once the loop has finished, after
+///   publishing the loop's last record.
 pub struct LiveServer {
     progress: Arc<Progress>,
     wake: Arc<tokio::sync::Notify>,

@@ -388,6 +388,20 @@ pub struct DecoderStats {
 /// longer than [`MAX_ENCODED_LEN`] is dropped (its bytes are discarded as they come) and
 /// reported as [`DecodeError::TooLong`] at its delimiter, so the decoder resyncs on the next
 /// frame.
+///
+/// A frame on the wire is `COBS(payload) 0x00`, and a payload is
+/// `type:u8 | seq:u8 | body | crc:u16`, all little-endian. The CRC is CRC-16/CCITT-FALSE over
+/// `type | seq | body`. `docs/protocol.md` is the normative description (field tables, sizes,
+/// hex examples); this crate is its reference implementation and the tests keep the two equal.
+///
+/// Invariants:
+/// - a payload is at most [`MAX_PAYLOAD_LEN`](crate::MAX_PAYLOAD_LEN) = 254 bytes, so COBS adds at
+///   most two bytes (exactly one for every frame this version defines, all of which are far
+///   shorter);
+/// - [`encode`](crate::encode) only writes frames that [`FrameDecoder`] accepts, and decoding an
+///   encoded frame gives it back exactly (entries past `channels` are always zero);
+/// - [`FrameDecoder`] never allocates and never panics: every 0x00 it sees ends exactly one
+///   chunk, which is counted as a frame, an error, or an empty chunk (ignored).
 #[derive(Debug, Clone)]
 pub struct FrameDecoder {
     buf: [u8; MAX_ENCODED_LEN],

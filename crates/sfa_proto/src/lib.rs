@@ -1,33 +1,8 @@
 //! sfa_proto: the serial pump wire protocol, version 3 (and version 2 revision 2, which it
 //! still decodes): pure data, no I/O, no allocation.
-//!
-//! `#![no_std]` and without `alloc`, so pump firmware can use it as it is; the host
-//! (`sfa_core::plant::serial`) and the device emulator (`sfa_sim::emulator`) both build on it.
-//!
-//! Version 2 keeps every frame layout of version 1; what changed is the device's watchdog
-//! (armed only by SET_WATCHDOG, tripped until re-armed) and the two error codes that come with
-//! it, NOT_ARMED and WATCHDOG_TRIPPED. The version byte of the HELLO reply is what tells them
-//! apart.
-//!
-//! Version 3 adds the device's identity to the HELLO reply: a 96-bit serial number and a
-//! 32-bit boot ID new at every power-up, so a host can tell a reconnect to the same boot of
-//! the same board from a board that rebooted (its volume counters restarted) or another board.
-//! The v3 reply is the v2 reply with the identity block inserted after the 22 base bytes (the
-//! capability block, when asked for, follows it). Every other frame is as in version 2
-//! revision 2. A v3 host still accepts a v2 device ([`MIN_PROTOCOL_VERSION`]): its reply has
-//! no identity (`HelloReply::identity` is None).//!
-//! A frame on the wire is `COBS(payload) 0x00`, and a payload is
-//! `type:u8 | seq:u8 | body | crc:u16`, all little-endian. The CRC is CRC-16/CCITT-FALSE over
-//! `type | seq | body`. `docs/protocol.md` is the normative description (field tables, sizes,
-//! hex examples); this module is its reference implementation and the tests keep the two equal.
-//!
-//! Invariants:
-//! - a payload is at most [`MAX_PAYLOAD_LEN`] = 254 bytes, so COBS adds at most two bytes
-//!   (exactly one for every frame this version defines, all of which are far shorter);
-//! - [`encode`] only writes frames that [`FrameDecoder`] accepts, and decoding an encoded frame
-//!   gives it back exactly (entries past `channels` are always zero);
-//! - [`FrameDecoder`] never allocates and never panics: every 0x00 it sees ends exactly one
-//!   chunk, which is counted as a frame, an error, or an empty chunk (ignored).
+
+// `#![no_std]` and without `alloc`, so pump firmware can use it as it is; the host
+// (`sfa_core::plant::serial`) and the device emulator (`sfa_sim::emulator`) both build on it.
 
 #![cfg_attr(not(test), no_std)]
 
@@ -63,6 +38,19 @@ pub use units::{hpa_to_kpa, kpa_to_hpa, ml_s_to_ul_s, ml_to_nl, nl_to_ml, ul_s_t
 pub const MAX_CHANNELS: usize = 12;
 
 /// The protocol version this module speaks (first byte of the HELLO reply).
+///
+/// Version 2 keeps every frame layout of version 1; what changed is the device's watchdog
+/// (armed only by SET_WATCHDOG, tripped until re-armed) and the two error codes that come with
+/// it, NOT_ARMED and WATCHDOG_TRIPPED. The version byte of the HELLO reply is what tells them
+/// apart.
+///
+/// Version 3 adds the device's identity to the HELLO reply: a 96-bit serial number and a
+/// 32-bit boot ID new at every power-up, so a host can tell a reconnect to the same boot of
+/// the same board from a board that rebooted (its volume counters restarted) or another board.
+/// The v3 reply is the v2 reply with the identity block inserted after the 22 base bytes (the
+/// capability block, when asked for, follows it). Every other frame is as in version 2
+/// revision 2. A v3 host still accepts a v2 device ([`MIN_PROTOCOL_VERSION`]): its reply has
+/// no identity (`HelloReply::identity` is None).
 pub const PROTOCOL_VERSION: u8 = 3;
 /// The oldest version this module still decodes and encodes: a version-2 device's HELLO reply
 /// is version 3's without the identity block (compatibility rule, `docs/protocol.md` section

@@ -1,13 +1,12 @@
-//! softforce._core: the thin pyo3 layer over sfa_core.
+//! softforce._core: the thin pyo3 layer over sfa_core, with no control logic.
 //!
 //! It converts types, maps core errors to Python exceptions and releases the GIL around every
-//! wait (`Python::detach`), checking for signals so Ctrl-C stops a long run. No control logic
-//! lives here.
-//!
-//! One module per thing it exposes: `errors` (the exception hierarchy), `args` (integer
-//! arguments, checked in one place), `config` (config dicts), `plants` (SimPlant, SerialPlant),
-//! `emulator` (Emulator), `control_loop` (Loop), `recorder` (Recorder), `live` (LiveServer),
-//! `netft` (NetFT).
+//! wait (`Python::detach`), checking for signals so Ctrl-C stops a long run.
+
+// One module per thing it exposes: `errors` (the exception hierarchy), `args` (integer
+// arguments, checked in one place), `config` (config dicts), `plants` (SimPlant, SerialPlant),
+// `emulator` (Emulator), `control_loop` (Loop), `recorder` (Recorder), `live` (LiveServer),
+// `netft` (NetFT).
 
 use std::sync::{Mutex, MutexGuard};
 

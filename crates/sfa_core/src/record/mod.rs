@@ -1,22 +1,4 @@
 //! Lossless recording to MCAP: the `sfa-recorder` thread and the `Recorder` handle that owns it.
-//!
-//! ```text
-//!  loop thread ── tap ring (SPSC, preallocated) ──► sfa-recorder ──► MCAP file (JSON + schemas)
-//!  handle.send() ── command copy (mpsc) ─────────────┘   /telemetry every record
-//!                                                        /mode, /fault on every change
-//!                                                        /command every queued command
-//! ```
-//!
-//! Invariants:
-//! - the loop never waits on the disk: it pushes into the tap ring (real-time: drop and count
-//!   when full; virtual: wait, as virtual time stands still), and this thread does the JSON and
-//!   the I/O; nothing here depends on Python draining anything or on the GIL;
-//! - mode and fault changes are derived from the records themselves, so they are as complete
-//!   as the records;
-//! - the file is finished (summary, footer) when the recording is stopped, when its handle is
-//!   dropped, and when the loop ends; a fault or an e-stop does not end the loop, so the file
-//!   goes on to hold what follows the fault too. The data written is flushed to the file about
-//!   every second (`FLUSH_INTERVAL`), so a killed process loses at most that much.
 
 pub mod json;
 
@@ -76,6 +58,24 @@ impl Progress {
 }
 
 /// Owns the `sfa-recorder` thread. Dropping it stops the recording, finishes the file and joins.
+///
+/// ```text
+///  loop thread ── tap ring (SPSC, preallocated) ──► sfa-recorder ──► MCAP file (JSON + schemas)
+///  handle.send() ── command copy (mpsc) ─────────────┘   /telemetry every record
+///                                                        /mode, /fault on every change
+///                                                        /command every queued command
+/// ```
+///
+/// Invariants:
+/// - the loop never waits on the disk: it pushes into the tap ring (real-time: drop and count
+///   when full; virtual: wait, as virtual time stands still), and this thread does the JSON and
+///   the I/O; nothing here depends on Python draining anything or on the GIL;
+/// - mode and fault changes are derived from the records themselves, so they are as complete
+///   as the records;
+/// - the file is finished (summary, footer) when the recording is stopped, when its handle is
+///   dropped, and when the loop ends; a fault or an e-stop does not end the loop, so the file
+///   goes on to hold what follows the fault too. The data written is flushed to the file about
+///   every second (`FLUSH_INTERVAL`), so a killed process loses at most that much.
 pub struct Recorder {
     progress: Arc<Progress>,
     /// Taken out under the lock and joined outside it, so `stop` works from any thread.

@@ -1,20 +1,6 @@
 //! The latest record: a seqlock slot the loop thread overwrites each tick while a live view
 //! reads it (`LoopHandle::latest_feed`), for readers that want the newest state at their own
 //! rate rather than every record (a Foxglove live view at 50 Hz; `sfa_live`).
-//!
-//! ```text
-//!  loop thread ── write (seq odd, width relaxed stores, seq even) ──► slot ◄── read (retry if torn)
-//! ```
-//!
-//! Invariants:
-//! - the slot is allocated once, at the loop's start (`width` atomics);
-//! - the loop writes only while at least one `LatestFeed` exists (`readers > 0`), and then
-//!   does a constant amount of work per tick: two sequence stores and `width` relaxed atomic
-//!   stores. It never waits for, locks against or allocates for a reader: a slow reader only
-//!   sees fewer ticks, and a read torn by a concurrent write is detected and retried by the
-//!   reader;
-//! - any number of feeds may read at once, beside a recording (the tap) and `take_telemetry`:
-//!   none of them takes anything from the others.
 
 use std::sync::atomic::{fence, AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -23,6 +9,20 @@ use super::stats::LoopShared;
 use super::ClockKind;
 
 /// The slot. `seq` is odd while the loop writes, and counts writes (seq / 2).
+///
+/// ```text
+///  loop thread ── write (seq odd, width relaxed stores, seq even) ──► slot ◄── read (retry if torn)
+/// ```
+///
+/// Invariants:
+/// - the slot is allocated once, at the loop's start (`width` atomics);
+/// - the loop writes only while at least one `LatestFeed` exists (`readers > 0`), and then
+///   does a constant amount of work per tick: two sequence stores and `width` relaxed atomic
+///   stores. It never waits for, locks against or allocates for a reader: a slow reader only
+///   sees fewer ticks, and a read torn by a concurrent write is detected and retried by the
+///   reader;
+/// - any number of feeds may read at once, beside a recording (the tap) and `take_telemetry`:
+///   none of them takes anything from the others.
 pub(super) struct LatestSlot {
     seq: AtomicU64,
     slots: Box<[AtomicU64]>,

@@ -1,35 +1,4 @@
 //! The loop thread and the handle that owns it.
-//!
-//! ```text
-//!  handle (any thread)                 loop thread "sfa-loop"
-//!   estop() ── atomic flag ─────────────► latched at the next tick (+ LinkControl::estop: STOP now)
-//!   send(Command) ── SPSC queue ────────► drain commands at the tick boundary
-//!                                          plant.read → supervise → ControlStep::step → plant.write
-//!   take_telemetry() ◄── pending ◄─ drain ◄── SPSC telemetry ring (full: drop and count)
-//!                    (real-time: thread "sfa-telemetry" drains; virtual: the waiting caller)
-//!   take_tap() ──► recorder thread ◄───────── SPSC tap ring, while a recording is attached
-//!   latest_feed() ──► live view ◄─────────── seqlock slot of the newest record, while a feed exists
-//!   stats(), fault() ◄── atomics ─────── counters, histograms, the fault
-//! ```
-//!
-//! One code path for both clocks. Real-time: ticks on an absolute CLOCK_MONOTONIC grid; a tick
-//! that ends past the next deadline is an overrun and the missed slots are skipped and
-//! counted, never replayed, so `slots == ticks + skipped` always (the simulator runs the
-//! physics of the skipped slots, as a real robot keeps moving). Virtual: no sleeping; the loop
-//! runs exactly the ticks the handle grants (`run_ticks`), `t_s = slot / rate_hz`, and waits
-//! for ring space instead of dropping (virtual time stands still while it waits), so a seed
-//! gives the same telemetry bit for bit.
-//!
-//! Invariants:
-//! - inside a tick: no allocation, no lock, no syscall but the clock;
-//! - the handle is `Sync`: every method takes `&self`, and no lock it holds is held across a
-//!   wait, a join or a call back into the caller (`keep_going`), so a caller that holds the GIL
-//!   while another thread waits in `run_for` is never blocked for longer than a record copy;
-//! - real-time: the records held for the caller (ring + drained) never exceed
-//!   `telemetry_capacity`; past that the oldest drained ones are dropped and counted. Virtual:
-//!   nothing is ever dropped;
-//! - a loop thread that panics latches `internal_error`, stops the plant and marks itself
-//!   finished: every waiting call then returns an error instead of spinning.
 
 use std::sync::{Mutex, MutexGuard};
 use std::time::Duration;

@@ -1,19 +1,4 @@
 //! Trajectories handed to the loop: `LoopHandle::play` and the loop's side of it.
-//!
-//! ```text
-//!  play(traj) ── Box<Trajectory> ─► play ring (SPSC) ─┐
-//!             ── Command::Play ───► command queue ─────┴─► at the tick boundary: start playing
-//!  next play() frees ◄── trash ring (SPSC) ◄── a finished or replaced trajectory
-//! ```
-//!
-//! Invariants:
-//! - the loop never allocates or frees a trajectory: the handle boxes it with an id, the loop
-//!   takes the box at the `Command::Play { id }` that follows it in the command queue (so a
-//!   play is ordered with the setpoints around it), and gives it back through the trash ring, which the handle
-//!   empties at every `play` and at `stop`; the trash ring holds more boxes than can be out at
-//!   once, so the loop never has to drop one;
-//! - any other mode command, a fault, or a new play ends the one being played; the loop keeps
-//!   the last demand it played (force mode) when a trajectory ends by itself.
 
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
@@ -50,6 +35,21 @@ pub(super) struct Player {
 }
 
 /// The two rings, both ends.
+///
+/// ```text
+///  play(traj) ── Box<Trajectory> ─► play ring (SPSC) ─┐
+///             ── Command::Play ───► command queue ─────┴─► at the tick boundary: start playing
+///  next play() frees ◄── trash ring (SPSC) ◄── a finished or replaced trajectory
+/// ```
+///
+/// Invariants:
+/// - the loop never allocates or frees a trajectory: the handle boxes it with an id, the loop takes
+///   the box at the `Command::Play { id }` that follows it in the command queue (so a play is
+///   ordered with the setpoints around it), and gives it back through the trash ring, which the
+///   handle empties at every `play` and at `stop`; the trash ring holds more boxes than can be out
+///   at once, so the loop never has to drop one;
+/// - any other mode command, a fault, or a new play ends the one being played; the loop keeps
+///   the last demand it played (force mode) when a trajectory ends by itself.
 pub(super) fn ports(shared: Arc<LoopShared>) -> (PlayQueue, Player) {
     let (play_tx, play_rx) = rtrb::RingBuffer::new(PLAY_QUEUE);
     let (trash_tx, trash_rx) = rtrb::RingBuffer::new(TRASH_QUEUE);

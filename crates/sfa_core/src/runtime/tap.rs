@@ -1,18 +1,6 @@
 //! The recording tap: a second SPSC ring from the loop thread to one outside consumer (the
 //! MCAP recorder), beside the telemetry ring. The recorder is a second reader of every record,
 //! not a thief: `take_telemetry` still returns everything since its last call.
-//!
-//! Invariants:
-//! - the ring is allocated once, at the loop's start; a tick pushes into it only while a
-//!   consumer is attached (`LoopShared::tap_active`), and never allocates or blocks on it on the
-//!   real-time clock: a full ring drops the record and counts it (`tap_dropped`);
-//! - on the virtual clock a full ring makes the loop wait for room, as for the telemetry ring
-//!   (virtual time stands still), so a recording of a virtual run is lossless whatever the
-//!   disk's speed; a consumer that gives up clears `tap_active` first, so the loop never waits
-//!   for a reader that is gone;
-//! - at most one consumer at a time: `LoopHandle::take_tap` hands the consumer out and
-//!   dropping it gives it back; commands sent meanwhile are copied to it with the tick at
-//!   which they were queued.
 
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
@@ -57,6 +45,18 @@ pub(super) struct Tap {
 
 /// The consumer end of the tap, with the loop's counters it needs. Dropping it deactivates the
 /// tap and gives the ring back to the handle.
+///
+/// Invariants:
+/// - the ring is allocated once, at the loop's start; a tick pushes into it only while a
+///   consumer is attached (`LoopShared::tap_active`), and never allocates or blocks on it on the
+///   real-time clock: a full ring drops the record and counts it (`tap_dropped`);
+/// - on the virtual clock a full ring makes the loop wait for room, as for the telemetry ring
+///   (virtual time stands still), so a recording of a virtual run is lossless whatever the
+///   disk's speed; a consumer that gives up clears `tap_active` first, so the loop never waits
+///   for a reader that is gone;
+/// - at most one consumer at a time: `LoopHandle::take_tap` hands the consumer out and
+///   dropping it gives it back; commands sent meanwhile are copied to it with the tick at
+///   which they were queued.
 pub struct TapConsumer {
     ring: Option<rtrb::Consumer<f64>>,
     home: Arc<TapHome>,

@@ -1,27 +1,6 @@
 //! The emulated device's bring-up hardware (protocol v2 revision 2, `docs/bringup.md`): a
 //! reservoir valve per pump, a home switch at each syringe's empty end stop, the entrapped air
 //! that priming removes, and a transducer offset for the tare to find.
-//!
-//! Coordinates. A pump's *plunger* position (ml of travel from its home end stop) is what the
-//! plant delivered to the line plus what went to or came from the reservoir through the open
-//! valve (`diverted_ml`); the volume counter is the plunger position less the offset of the last
-//! ZERO (or of power-up). The plant never sees the diverted part: with the valve open the line
-//! and the actuator keep their volume.
-//!
-//! The air model (a washout): the simulated robot has `air_ml` of air in each line. Bubbles are
-//! carried by the liquid the pumps move through the line and leave it at the bleed (the
-//! syringe's, the reservoir's), so each ml moved removes the same fraction of what is left:
-//! `air = residual + (air - residual) exp(-|dV| / purge_ml)`, |dV| the volume moved through
-//! the line per line (the mean over the channels, since the simulated robot has one air volume
-//! for every line). Nothing else changes it. The host never reads it: only the bench does
-//! ([`Bench::air_ml`](super::Bench::air_ml)), for the tests.
-//!
-//! Invariants:
-//! - the valves are all closed at power-up, after a reboot, and in a session that did not enable
-//!   RESERVOIR_VALVE; a pump with its valve open delivers nothing to the plant;
-//! - AT_HOME and VALVE_OPEN are set only in a session that enabled their capability;
-//! - with HOME_SWITCH enabled, a pump on its switch does not empty further, and `volume_min`
-//!   does not block emptying (the switch is the real end stop); without it, `volume_min` does.
 
 use sfa_core::plant::{SimCommand, MAX_CHANNELS};
 
@@ -113,6 +92,14 @@ impl BringupOptions {
 }
 
 /// One washout step: the air left after `moved_ml` went through a line holding `air_ml`.
+///
+/// The air model (a washout): the simulated robot has `air_ml` of air in each line. Bubbles are
+/// carried by the liquid the pumps move through the line and leave it at the bleed (the
+/// syringe's, the reservoir's), so each ml moved removes the same fraction of what is left:
+/// `air = residual + (air - residual) exp(-|dV| / purge_ml)`, |dV| the volume moved through
+/// the line per line (the mean over the channels, since the simulated robot has one air volume
+/// for every line). Nothing else changes it. The host never reads it: only the bench does
+/// ([`Bench::air_ml`](super::Bench::air_ml)), for the tests.
 pub fn washout(air_ml: f64, moved_ml: f64, purge_ml: f64, residual_ml: f64) -> f64 {
     if air_ml <= residual_ml {
         return air_ml;
@@ -121,6 +108,19 @@ pub fn washout(air_ml: f64, moved_ml: f64, purge_ml: f64, residual_ml: f64) -> f
 }
 
 /// The bring-up hardware's state.
+///
+/// Coordinates. A pump's *plunger* position (ml of travel from its home end stop) is what the
+/// plant delivered to the line plus what went to or came from the reservoir through the open
+/// valve (`diverted_ml`); the volume counter is the plunger position less the offset of the last
+/// ZERO (or of power-up). The plant never sees the diverted part: with the valve open the line
+/// and the actuator keep their volume.
+///
+/// Invariants:
+/// - the valves are all closed at power-up, after a reboot, and in a session that did not enable
+///   RESERVOIR_VALVE; a pump with its valve open delivers nothing to the plant;
+/// - AT_HOME and VALVE_OPEN are set only in a session that enabled their capability;
+/// - with HOME_SWITCH enabled, a pump on its switch does not empty further, and `volume_min`
+///   does not block emptying (the switch is the real end stop); without it, `volume_min` does.
 #[derive(Debug)]
 pub(super) struct BringupState {
     /// Bit i: channel i's valve is open (always 0 unless the session enabled RESERVOIR_VALVE).

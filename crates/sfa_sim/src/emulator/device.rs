@@ -28,6 +28,12 @@ pub(super) enum PumpMode {
 }
 
 /// The device watchdog (`docs/protocol.md` section 8).
+///
+/// Protocol v2. It has three states:
+/// *unarmed* at power-up and after a reset, *armed* by SET_WATCHDOG and fed by every accepted
+/// host frame, *tripped* when an armed watchdog went `watchdog_ms` without one. Only
+/// SET_WATCHDOG leaves the tripped state, so pumps never restart on their own after the host
+/// went silent: whoever commands them again must first re-arm.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum WatchdogState {
     /// Power-up and after a reset: no host armed it. It cannot trip, and SET_FLOW /
@@ -42,6 +48,24 @@ pub enum WatchdogState {
 }
 
 /// The pump controller's protocol state machine and physics step, without I/O.
+///
+/// Identity (protocol v3): the device answers HELLO with its serial number
+/// (`EmulatorOptions::serial`) and a boot ID drawn anew whenever it powers up (a new `Device`,
+/// i.e. each start of an emulator) and at each reset (the emulated reboot), always different
+/// from the one before; `protocol_version` 2 emulates an older firmware without identity.
+///
+/// Invariants:
+/// - the flow applied to the plant is zero on every channel unless the watchdog is armed: while
+///   unarmed or tripped SET_FLOW / SET_VOLUME are refused (NOT_ARMED, WATCHDOG_TRIPPED), and a
+///   trip zeroes every pump mode, so after re-arming the pumps stay at zero until a new
+///   SET_FLOW / SET_VOLUME arrives;
+/// - a tripped watchdog stays tripped (WATCHDOG flag in every SAMPLE) until SET_WATCHDOG;
+/// - a pump stalled on the [`Bench`] gets zero flow, and every SAMPLE carries STALL meanwhile;
+/// - a refused frame changes nothing: it is not acknowledged and does not feed the watchdog;
+/// - a flow never pushes a volume counter past `[volume_min_ml, volume_max_ml]` from inside,
+///   nor inflates while any pressure is above `pressure_max_kpa`;
+/// - every chunk received is counted once: `frames_ok + frames_bad`, and every decoded host frame
+///   once: `commands_applied + commands_refused`.
 pub struct Device {
     pub(super) plant: Box<dyn Plant>,
     pub(super) options: EmulatorOptions,

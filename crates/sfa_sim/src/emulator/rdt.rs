@@ -2,23 +2,6 @@
 //! server on 127.0.0.1 that answers RDT requests and streams records from a force source, in
 //! practice the [`Bench`]'s simulated force sensor on the same simulated robot the pump
 //! emulator serves. The lab's reference instrument, emulated like the pumps are.
-//!
-//! Requests: 0x0002 starts streaming to the sender (`sample_count` records, 0 = until
-//! stopped), 0x0000 stops, 0x0042 sets the software bias (the load now reads as zero). Any
-//! other datagram is counted in `bad_requests` and ignored, as the box does.
-//!
-//! Test aids, all seeded (`crate::rng`): a fraction of records is dropped (`loss`), and a
-//! fraction held back and sent after the next one (`reorder`); a status word can be set at
-//! any time (`RdtControl::set_status`).
-//!
-//! Invariants:
-//! - `rdt_sequence` counts every record made, sent or dropped (it runs on across streams,
-//!   as the box's does since power-up); `ft_sequence` counts the samples (one per record);
-//! - every record made is counted once: `records_sent` or `dropped`, and a held record that a
-//!   STOP discarded is `dropped`; each held record sent late is one `reordered`;
-//! - the last record of a finite stream is never dropped or held, and flushes a held one
-//!   first, so a client that saw it can account for every loss;
-//! - counts are the source's value times the counts per unit, rounded (`rdt::from_si`).
 
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -197,6 +180,23 @@ fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
 }
 
 /// An emulated Net F/T serving on [`RDT_THREAD_NAME`]. Dropping it stops and joins.
+///
+/// Requests: 0x0002 starts streaming to the sender (`sample_count` records, 0 = until
+/// stopped), 0x0000 stops, 0x0042 sets the software bias (the load now reads as zero). Any
+/// other datagram is counted in `bad_requests` and ignored, as the box does.
+///
+/// Test aids, all seeded (`crate::rng`): a fraction of records is dropped (`loss`), and a
+/// fraction held back and sent after the next one (`reorder`); a status word can be set at
+/// any time (`RdtControl::set_status`).
+///
+/// Invariants:
+/// - `rdt_sequence` counts every record made, sent or dropped (it runs on across streams,
+///   as the box's does since power-up); `ft_sequence` counts the samples (one per record);
+/// - every record made is counted once: `records_sent` or `dropped`, and a held record that a
+///   STOP discarded is `dropped`; each held record sent late is one `reordered`;
+/// - the last record of a finite stream is never dropped or held, and flushes a held one
+///   first, so a client that saw it can account for every loss;
+/// - counts are the source's value times the counts per unit, rounded (`rdt::from_si`).
 pub struct RunningRdt {
     pub address: SocketAddr,
     pub control: Arc<RdtControl>,

@@ -17,6 +17,18 @@ use super::device::Device;
 use super::options::EmulatorOptions;
 
 /// The pump controller emulator: a [`Device`] served over a serial port on its own clock.
+///
+/// It runs any [`Plant`] (in production the simulated robot, `SimPlant`) on its own clock at
+/// the device sample rate and serves it over a serial port exactly as pump firmware
+/// would (see `docs/protocol.md`): it answers HELLO, applies SET_FLOW / SET_VOLUME / STOP / ZERO
+/// / SET_WATCHDOG as they arrive, streams one SAMPLE per period once a host said HELLO, replies
+/// ERROR to bad frames, and zeroes its pumps when the host goes quiet (device watchdog).
+///
+/// The protocol logic is in [`Device`] (no I/O, testable without a port); this adds the port
+/// and the clock. Another thread drives a serving emulator through its [`EmulatorControl`]
+/// (stop, reboot the device, cut the cable for a while) and the lab around it through its
+/// [`Bench`] (the simulated environment, a stalled pump). This is a simulator, so its timing
+/// is plain `std::thread::sleep` / read timeouts on an absolute-deadline grid, not real-time.
 pub struct Emulator {
     pub(super) device: Device,
     pub(super) control: Arc<EmulatorControl>,

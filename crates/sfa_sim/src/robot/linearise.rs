@@ -8,7 +8,20 @@ use super::{Arr, DEFAULT_OPERATING_VOLUME_ML, FD_FORCE_N, FD_VOLUME_ML, N};
 use nalgebra::{DMatrix, DVector};
 use sfa_core::error::ConfigError;
 
-/// The linear model the plant implies (see the module doc for how it is measured).
+/// The linear model the plant implies.
+///
+/// Computed numerically from the plant's own equilibrium solver by central differences at an
+/// operating volume (3.0 ml = 60 % by default), in the free environment, hysteresis and noise
+/// off, stress relaxation *fully relaxed* (the Maxwell element carries no force: the long-time
+/// stiffness a patient experimenter measures; a sweep faster than `relaxation_tau_s` sees up to
+/// `relaxation_fraction` more), with the line's current air. `k_v = dP/dV`, `p0 = P - k_v V`,
+/// `a_i = dF/dP_i` under a small load along actuator i's axis, `h` the axes restricted to the
+/// reported ones, `d_v` the least-squares slope through the origin of `P_d(q)` over q uniform on
+/// [-flow_limit, flow_limit]. Defaults give, at 3.0 ml: SFA k_v = 44.00, p0 = -24 kPa (the
+/// preload), 1/a = 50.2 kPa/N (48.5 averaged over 2.5..5 ml); SEE k_v diagonal 43.31, 48.64,
+/// 44.18, 1/a 48.5 averaged over 2.5..5 ml per actuator, h the tilted axes at 3 ml;
+/// d_v = 6.80 kPa/(ml/s) (the paper's 4.46 is its own fit over 0..5 ml/s). The fitted values
+/// come from `scripts/fit_sim_presets.py`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Linearised {
     /// dP_i/dV_j (kPa/ml), n x n.
@@ -26,7 +39,7 @@ pub struct Linearised {
 }
 
 impl SimPlant {
-    /// The linear model at 3.0 ml per actuator (see the module doc).
+    /// The linear model at 3.0 ml per actuator (see `Linearised`).
     pub fn linearised(&self) -> Linearised {
         self.linearised_at(&[DEFAULT_OPERATING_VOLUME_ML])
             .expect("the default operating volume is valid")

@@ -189,7 +189,53 @@ static NAMES: [&str; COUNT + 2] = {
     out
 };
 
-/// Every parameter of the simulated robot, by name (see the module doc for the table).
+/// Every parameter of the simulated robot, by name.
+///
+/// # Parameters (`SimParams`, by name; "per actuator" accepts n values or 1 to broadcast)
+///
+/// | name | default SFA / SEE | stands for |
+/// |---|---|---|
+/// | `n`, `axes` | 1, 1 / 3, 3 | actuators and reported force axes (read-only: pick the preset) |
+/// | `azimuth_deg` | 0 / 4, 122, 235 | direction of each actuator's axis about z (not varied) |
+/// | `inclination_deg` | 0 / 43.5, 47, 44.5 | tilt of each actuator's axis from z, deflated |
+/// | `tilt_deg_per_ml` | 0 / -2 | change of the inclination per ml in the chamber |
+/// | `area_mm2` | 16.8099 / 16.8005, 16.8121, 16.8024 | effective area scale of each chamber (fitted) |
+/// | `area_beta` | 0.6 | fraction of the area missing when deflated (the folds) |
+/// | `area_volume_scale_ml` | 0.75 | volume over which the folds open |
+/// | `area_growth_per_ml` | 0.05 | growth of the area per ml as the walls swell |
+/// | `compliance_ml_kpa` | 5.076e-4 / 5.267e-4, 4.477e-4, 5.125e-4 | radial compliance of each chamber (fitted, less the line's) |
+/// | `compliance_coupling_ml_kpa` | -1.0e-4 | off-diagonal of C (shared silicone; SEE only) |
+/// | `stiffness_n_mm` | 0.00909 / 0.00901, 0.01024, 0.00922 | elastic stiffness of each actuator at rest (fitted) |
+/// | `stiffening_per_mm` | 0.01 | growth of the elastic tangent stiffness per mm of extension |
+/// | `preload_n` | -0.41 / 0 | the mount's axial force at zero extension (negative: pre-stretched) |
+/// | `backbone_stiffness_n_mm` | 1000, 1000, 0 / 0, 0, 0.0035 | plate restraint (x, y, z) |
+/// | `relaxation_fraction` | 0.08 | Maxwell stiffness as a fraction of the elastic one |
+/// | `relaxation_tau_s` | 20 | stress relaxation time constant |
+/// | `hysteresis_force_n` | 0.065 | yield force of the hysteresis element |
+/// | `hysteresis_stiffness_n_mm` | 0.06 | stiffness of the hysteresis element before it yields |
+/// | `air_volume_ml` | 0.02 | air entrapped in each line (at atmospheric pressure) |
+/// | `atmospheric_kpa` | 101.325 | absolute pressure of the atmosphere (not varied) |
+/// | `flow_limit_ml_s` | 5 | pump flow limit (not varied) |
+/// | `pump_lag_s` | 0.015 | pump first-order lag |
+/// | `pump_step_ml` | 1e-4 | syringe step: delivered and reported volume quantum (not varied) |
+/// | `volume_max_ml` | 5 | syringe capacity (not varied) |
+/// | `initial_volume_ml` | 0 | volume at construction, at rest (relaxed, hysteresis virgin) (not varied) |
+/// | `damping_offset_in_kpa`, `damping_slope_in` | 13.10, 1.66 | damping law while inflating |
+/// | `damping_offset_out_kpa`, `damping_slope_out` | 16.82, 3.00 | damping law while deflating |
+/// | `damping_smoothing_ml_s` | 0.3 | flow over which the damping offset builds up |
+/// | `line_compliance_ml_kpa` | 2e-4 | compliance of the line between pump and chamber |
+/// | `pressure_noise_kpa` | 0.3 | transducer noise (standard deviation) |
+/// | `pressure_drift_kpa` | 1.5 | stationary standard deviation of the transducer's zero drift |
+/// | `pressure_drift_tau_s` | 300 | correlation time of the drift |
+/// | `pressure_resolution_kpa` | 0.05 | transducer quantum (not varied) |
+/// | `fixture_stiffness_n_mm` | 20 | stiffness of the clamp / displacement fixture (not varied) |
+/// | `pulley_friction_fraction` | 0.0125 | friction of the pulley the load's cable runs over, as a fraction of the load |
+/// | `max_substep_s` | 0.001 | longest physics substep inside one `write` (not varied) |
+///
+/// `SimParams::vary` multiplies every parameter not marked "not varied" (and not `n`, `axes`,
+/// `azimuth_deg`) by its own uniform factor in [1 - fraction, 1 + fraction]; the inclination is
+/// varied too (30 deg +/- 3 deg at 10 %: a plausible build error), the azimuth is not (a factor on
+/// an angle of 0 or 240 deg makes no sense).
 ///
 /// `set` checks each value's own rule and the slice length; `validate` (run by `SimPlant::new`)
 /// adds the rules that involve several fields, so fields may be set in any order.
@@ -450,8 +496,8 @@ impl SimParams {
         Ok(())
     }
 
-    /// Make this a robot nobody has measured yet: multiply every physical parameter (see the
-    /// module doc for which) by its own factor uniform in [1 - fraction, 1 + fraction].
+    /// Make this a robot nobody has measured yet: multiply every physical parameter (see
+    /// `SimParams` for which) by its own factor uniform in [1 - fraction, 1 + fraction].
     /// `fraction` is clamped to [0, MAX_VARIATION]. Draws that would break a cross-field rule (e.g. a
     /// compliance matrix no longer positive definite) are redrawn, so valid parameters stay
     /// valid for any fraction a real build error could have.

@@ -1,16 +1,5 @@
 //! `NetFt`: the host side of RDT. A named thread owns the UDP socket, asks the sensor to
 //! stream, checks every datagram and publishes the good records to a `SampleRing`.
-//!
-//! Invariants:
-//! - every datagram received is counted once: `bad_length`, or a record that is `accepted`
-//!   or `reordered` (late or a duplicate by `rdt_sequence`, wrapping compare; rejected);
-//! - `lost` is the number of sequence numbers skipped by accepted records that no late
-//!   record filled in afterwards (a window of the last 64 numbers is remembered), so with
-//!   the emulator's drops and swaps it equals exactly what was dropped;
-//! - records are published in `rdt_sequence` order with their host receive time, so receive
-//!   times in the ring increase;
-//! - the loop thread only reads the ring and atomics (`SampleRing`): it never waits on the
-//!   socket.
 
 use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -248,6 +237,17 @@ impl SeqTracker {
 
 /// A Net F/T streaming on the thread [`THREAD_NAME`]. Dropping it asks the sensor to stop
 /// streaming, shuts the thread down and joins it (within `recv_timeout_ms`).
+///
+/// Invariants:
+/// - every datagram received is counted once: `bad_length`, or a record that is `accepted`
+///   or `reordered` (late or a duplicate by `rdt_sequence`, wrapping compare; rejected);
+/// - `lost` is the number of sequence numbers skipped by accepted records that no late
+///   record filled in afterwards (a window of the last 64 numbers is remembered), so with
+///   the emulator's drops and swaps it equals exactly what was dropped;
+/// - records are published in `rdt_sequence` order with their host receive time, so receive
+///   times in the ring increase;
+/// - the loop thread only reads the ring and atomics (`SampleRing`): it never waits on the
+///   socket.
 pub struct NetFt {
     address: String,
     options: NetFtOptions,

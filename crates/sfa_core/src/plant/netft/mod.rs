@@ -1,15 +1,14 @@
 //! The lab's reference force/torque sensor, an ATI Net F/T over RDT (`docs/netft.md`), and
 //! `WithForceSensor`, which puts it on any plant.
-//!
-//! - `rdt`: the wire format (requests, 36-byte records, counts to SI, sequence compare);
-//! - `ring`: `SampleRing`, the lock-free ring of the newest samples with their receive time;
-//! - `client`: `NetFt`, the `sfa-netft` thread that streams, checks and counts records.
-//!
-//! The sensor is a reference instrument, not a safety input: a missing or stale sample makes
-//! the reference NaN (and is counted), it never faults the loop or stops the pumps.
 
+// The sensor is a reference instrument, not a safety input: a missing or stale sample makes
+// the reference NaN (and is counted), it never faults the loop or stops the pumps.
+
+/// `NetFt`, the `sfa-netft` thread that streams, checks and counts records.
 pub mod client;
+/// The wire format (requests, 36-byte records, counts to SI, sequence compare).
 pub mod rdt;
+/// `SampleRing`, the lock-free ring of the newest samples with their receive time.
 pub mod ring;
 
 pub use client::{NetFt, NetFtOptions, NetFtShared, NetFtStats, THREAD_NAME};

@@ -1,17 +1,17 @@
 //! ATI Net F/T "Raw Data Transfer" (RDT): the wire format, as pure functions (no I/O).
-//!
-//! UDP, port 49152 on the sensor, every field big-endian:
-//! - a request is 8 bytes: `u16 command_header` (always 0x1234), `u16 command`, `u32
-//!   sample_count` (0 = until told to stop);
-//! - each answer is one 36-byte record: `u32 rdt_sequence` (one per UDP packet), `u32
-//!   ft_sequence` (the sensor's internal sample counter), `u32 status` (0 = healthy), then
-//!   `i32` Fx, Fy, Fz, Tx, Ty, Tz in counts. Force (N) = counts / counts_per_force, torque
-//!   (N m) = counts / counts_per_torque (on a real box `cfgcpf` / `cfgcpt` of netftapi2.xml).
-//!
-//! The client (`client`) and the device emulator (`sfa_sim::emulator::rdt`) both use these,
-//! so the two sides of the tests share the layout but not the logic around it.
+
+// The client (`client`) and the device emulator (`sfa_sim::emulator::rdt`) both use these,
+// so the two sides of the tests share the layout but not the logic around it.
 
 /// The sensor's RDT port.
+///
+/// The wire format: UDP, port 49152 on the sensor, every field big-endian:
+/// - a request is 8 bytes: `u16 command_header` (always 0x1234), `u16 command`, `u32
+///   sample_count` (0 = until told to stop);
+/// - each answer is one 36-byte record: `u32 rdt_sequence` (one per UDP packet), `u32
+///   ft_sequence` (the sensor's internal sample counter), `u32 status` (0 = healthy), then
+///   `i32` Fx, Fy, Fz, Tx, Ty, Tz in counts. Force (N) = counts / counts_per_force, torque
+///   (N m) = counts / counts_per_torque (on a real box `cfgcpf` / `cfgcpt` of netftapi2.xml).
 pub const RDT_PORT: u16 = 49152;
 /// First field of every request.
 pub const COMMAND_HEADER: u16 = 0x1234;

@@ -1,12 +1,5 @@
 //! `SampleRing`: the newest sensor samples, published by the sensor thread and read by the
 //! loop thread without a lock.
-//!
-//! A ring of `RING_LEN` seqlock slots. Every field is an atomic word, so a torn read is
-//! impossible to act on and no `unsafe` is needed: the writer makes a slot's version odd,
-//! stores the fields, then makes it even (Release); a reader loads the version (Acquire),
-//! the fields, then the version again, and keeps the slot only if both were the same even
-//! number. The one writer never waits; a reader that meets a slot being written skips it
-//! (it is the oldest slot, about to be the newest), so the loop thread never blocks.
 
 use std::sync::atomic::{fence, AtomicU32, AtomicU64, Ordering};
 
@@ -35,7 +28,14 @@ struct Slot {
     ft_sequence: AtomicU32,
 }
 
-/// See the module docs.
+/// The ring of the newest sensor samples, one writer (the sensor thread), lock-free readers.
+///
+/// A ring of `RING_LEN` seqlock slots. Every field is an atomic word, so a torn read is
+/// impossible to act on and no `unsafe` is needed: the writer makes a slot's version odd,
+/// stores the fields, then makes it even (Release); a reader loads the version (Acquire),
+/// the fields, then the version again, and keeps the slot only if both were the same even
+/// number. The one writer never waits; a reader that meets a slot being written skips it
+/// (it is the oldest slot, about to be the newest), so the loop thread never blocks.
 #[derive(Debug)]
 pub struct SampleRing {
     slots: [Slot; RING_LEN],

@@ -1,27 +1,12 @@
 //! Bring-up on a `SerialPlant` before a control loop takes it (`docs/bringup.md`): the device
 //! commands the loop never sends (ZERO, SET_VALVE), confirmed by the device, and `drive`, which
 //! moves the pumps from the caller's thread under the bring-up's own rules.
-//!
-//! Why not through the loop: homing must empty a syringe past the counter's `volume_min` (the
-//! counter is not trusted until it is homed, and the device's home switch is the real end stop),
-//! which the loop's volume guard rightly forbids; and tare must see the transducer's raw reading,
-//! before the loop's `pressure_offset_kpa` corrects it. So bring-up runs on the plant alone, at
-//! the device's rate, and hands the plant to a `Controller` (or closes it) when done.
-//!
-//! Invariants:
-//! - a device request waits for the device's answer: a SAMPLE acknowledging its seq or a later
-//!   one (the device answers in order, so an ERROR for it would have come first), or an ERROR
-//!   for its seq; at most one is in flight, and a port failure answers it with an error; the
-//!   acknowledging sample is published before the request returns, so the newest sample then
-//!   shows the device after it acted;
-//! - `drive` ends every run with the pumps commanded to zero flow and a STOP, whatever ended it
-//!   (done, timeout, a device fault flag, a latched link fault, samples too old, a raw pressure
-//!   beyond the drive's limits, an `estop()` from any thread, the caller's `keep_going` saying
-//!   stop), and keeps every sample it recorded up to then; it records only samples newer than
-//!   the one waiting when it began;
-//! - an e-stop ends a drive within one device period (the I/O thread sends STOP at once, and
-//!   forwards no flow until a person's `release_estop`), and a drive refuses to start while one
-//!   is on.
+
+// Why not through the loop: homing must empty a syringe past the counter's `volume_min` (the
+// counter is not trusted until it is homed, and the device's home switch is the real end stop),
+// which the loop's volume guard rightly forbids; and tare must see the transducer's raw reading,
+// before the loop's `pressure_offset_kpa` corrects it. So bring-up runs on the plant alone, at
+// the device's rate, and hands the plant to a `Controller` (or closes it) when done.
 
 use std::time::{Duration, Instant};
 
@@ -178,6 +163,12 @@ impl SerialPlant {
 
     /// ZERO: every volume counter becomes 0 at the current pump position (confirmed); the
     /// counters are trusted from then on (`LinkControl::zero_volumes`).
+    ///
+    /// Like every device request here (`set_valve` too), it waits for the device's answer: a SAMPLE acknowledging its seq or a later
+    /// one (the device answers in order, so an ERROR for it would have come first), or an ERROR
+    /// for its seq; at most one is in flight, and a port failure answers it with an error; the
+    /// acknowledging sample is published before the request returns, so the newest sample then
+    /// shows the device after it acted.
     pub fn zero(&self) -> Result<(), CoreError> {
         self.handle.zero_volumes()
     }
@@ -206,8 +197,18 @@ impl SerialPlant {
     /// Move the pumps from the caller's thread at the device's rate until `until`, a fault,
     /// `timeout_s`, an e-stop, or `keep_going()` false; record every fresh sample.
     /// `flow_ml_s`: one flow per channel (ml/s; for `Volume` its magnitude). Ends with zero flow
-    /// and STOP (module invariant). Errors only for arguments and for an e-stop already on;
+    /// and STOP. Errors only for arguments and for an e-stop already on;
     /// how the run ended is in the record.
+    ///
+    /// Invariants:
+    /// - `drive` ends every run with the pumps commanded to zero flow and a STOP, whatever ended it
+    ///   (done, timeout, a device fault flag, a latched link fault, samples too old, a raw pressure
+    ///   beyond the drive's limits, an `estop()` from any thread, the caller's `keep_going` saying
+    ///   stop), and keeps every sample it recorded up to then; it records only samples newer than
+    ///   the one waiting when it began;
+    /// - an e-stop ends a drive within one device period (the I/O thread sends STOP at once, and
+    ///   forwards no flow until a person's `release_estop`), and a drive refuses to start while one
+    ///   is on.
     pub fn drive(
         &mut self,
         flow_ml_s: &[f64],

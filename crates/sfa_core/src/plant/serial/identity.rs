@@ -1,14 +1,5 @@
 //! Who answered a reconnect (protocol v3, `docs/protocol.md` section 7 identity block): the
 //! board `open` found, in the same boot or rebooted, or another board. Pure functions.
-//!
-//! Invariants:
-//! - a reconnect resumes the session only when the device proves it is the same boot of the
-//!   same board: same serial number and same boot ID as the session has;
-//! - a different serial number (or a device whose protocol version changed, so that it cannot
-//!   prove it is the same board) is refused before the watchdog is armed, so its pumps stay
-//!   unarmed and never move for this host;
-//! - a version-2 device has no identity: every reconnect to it counts as a reboot, since it
-//!   cannot say whether its volume counters restarted.
 
 use sfa_proto::{HelloReply, SERIAL_NUMBER_LEN};
 
@@ -99,6 +90,15 @@ impl Rejoin {
 /// `open`, with the boot ID of the last reboot the host accepted). Err when it is not provably
 /// the same board: another serial number (naming both), another protocol version, or other
 /// limits; the caller keeps the fault latched and does not arm it.
+///
+/// Invariants:
+/// - a reconnect resumes the session only when the device proves it is the same boot of the
+///   same board: same serial number and same boot ID as the session has;
+/// - a different serial number (or a device whose protocol version changed, so that it cannot
+///   prove it is the same board) is refused before the watchdog is armed, so its pumps stay
+///   unarmed and never move for this host;
+/// - a version-2 device has no identity: every reconnect to it counts as a reboot, since it
+///   cannot say whether its volume counters restarted.
 pub fn judge_rejoin(
     session: &HelloReply,
     now: &HelloReply,

@@ -1,19 +1,5 @@
 //! `MultiSerialPlant`: one plant over several pump boards, each a `SerialPlant` on its own
 //! port with its own I/O thread, watchdog and link supervision.
-//!
-//! Channels map to boards in order: board 0 has the plant's first channels, board 1 the next,
-//! and so on (two 3-channel boards make a 6-actuator robot: channels 0..3 and 3..6).
-//!
-//! Invariants:
-//! - per-board supervision: the merged sample's `host_time_ns` is the **oldest** board's, so
-//!   the loop's link-age check latches `link_lost` when any one board falls silent; its
-//!   `link_fault` is the first board's (in board order) that has one. Either way the loop
-//!   latches a fault and commands zero flow to every channel: any board's fault stops all;
-//! - a merged sample is `fresh` when every board has delivered a new sample since the last
-//!   fresh merged one (tracked per board), and its `time_s` is the oldest board's newest
-//!   sample on the host clock (s): it advances exactly when every board has moved on;
-//! - `read`, `write`, `link_fault` and `safe_stop` allocate nothing and never block: each is
-//!   the board's own, over a fixed array of boards built at `open`.
 
 use std::sync::Arc;
 
@@ -22,7 +8,21 @@ use crate::control::{ControllerConfig, Fault};
 use crate::error::{ConfigError, CoreError};
 use crate::plant::{LinkControl, LinkStats, Plant, Sample, MAX_CHANNELS};
 
-/// Several pump boards as one plant. See the module docs.
+/// Several pump boards as one plant.
+///
+/// Channels map to boards in order: board 0 has the plant's first channels, board 1 the next,
+/// and so on (two 3-channel boards make a 6-actuator robot: channels 0..3 and 3..6).
+///
+/// Invariants:
+/// - per-board supervision: the merged sample's `host_time_ns` is the **oldest** board's, so
+///   the loop's link-age check latches `link_lost` when any one board falls silent; its
+///   `link_fault` is the first board's (in board order) that has one. Either way the loop
+///   latches a fault and commands zero flow to every channel: any board's fault stops all;
+/// - a merged sample is `fresh` when every board has delivered a new sample since the last
+///   fresh merged one (tracked per board), and its `time_s` is the oldest board's newest
+///   sample on the host clock (s): it advances exactly when every board has moved on;
+/// - `read`, `write`, `link_fault` and `safe_stop` allocate nothing and never block: each is
+///   the board's own, over a fixed array of boards built at `open`.
 pub struct MultiSerialPlant {
     boards: Vec<SerialPlant>,
     /// First plant channel of each board.

@@ -24,7 +24,55 @@ use crate::error::{ConfigError, CoreError};
 use crate::plant::{LinkControl, LinkStats, Plant, Sample, MAX_CHANNELS};
 use crate::runtime::sched;
 
-/// Real pumps over a serial port. See the module docs.
+/// Real pumps over a serial port: the host side of the protocol.
+///
+/// `open` does the handshake on the caller's thread (HELLO, version / channel / unit checks,
+/// SET_WATCHDOG confirmed by a SAMPLE that acknowledges it), then hands the port to a named I/O
+/// thread, `sfa-serial-io`, which owns it from then on, through port failures and reconnects:
+///
+/// ```text
+///  loop thread                   sfa-serial-io                                  device
+///  read() ◄── samples slot ◄──── SAMPLE: unwrap the device clock, map it    ◄── SAMPLE (250 Hz)
+///                                to the host clock (host_time_ns)
+///  link_fault() ◄── latch ◄───── port failed; WATCHDOG flag, ERROR 7;       ◄── ERROR,
+///                                device reset: ERROR 6, clock back, HELLO_REPLY  HELLO_REPLY
+///  write() ──► commands slot ──► SET_FLOW on every new command; keepalive   ──► SET_FLOW / STOP
+///  safe_stop() ─► (Stop)         re-sends the last one (STOP once it is old)
+///                                host-clocked: each accepted one is answered ◄── SAMPLE (ack)
+///
+///  any thread, through LinkControl (`Plant::link`):
+///  estop() / release_estop() ──► atomics + unpark: STOP at once, then only STOP
+///  reconnect() ── request ─────► reopen the port if it failed, STOP, HELLO, ──► HELLO,
+///              ◄─ result ──────  SET_WATCHDOG (re-arms), reset timing, fault     SET_WATCHDOG
+///  set_io_priority() ──────────► pthread_setschedparam(SCHED_FIFO) on the I/O thread
+/// ```
+///
+/// The slots are wait-free triple buffers and everything else the loop touches is an atomic:
+/// `write`, `link_fault`, `link_stats` never block, never allocate, make no syscall; nor does
+/// `read`, but for one case: host-clocked, when the answer to the previous command is not in
+/// yet and the read before had one, it sleeps (a bounded `clock_nanosleep` poll) up to
+/// `ANSWER_WAIT_NS` for it (`plant.rs`).
+///
+/// Invariants:
+/// - link loss by silence is judged on the loop thread, from `Sample::host_time_ns` (the
+///   device's own timestamp mapped to CLOCK_MONOTONIC) against `link_timeout_periods()`; the I/O
+///   thread has no timeout of its own, so neither a stall of this thread nor a backlog read late
+///   can fake or hide it. `host_time_ns` is never later than the sample's host receive time;
+/// - the I/O thread latches a link fault only for what it sees on the wire: the port failing
+///   (`LinkLost`, reason in `port_error`), the device watchdog tripped (`DeviceWatchdog`), the
+///   device having restarted (`DeviceReset`). The first one latched stays until a successful
+///   `reconnect`. A fault is latched before the sample that shows it is published (the loop
+///   sees both in the same tick); samples of a device whose clock went back are not published;
+/// - only STOP goes out while an e-stop is on, a link fault is latched, or a reconnect runs
+///   (which starts with one); while the port works, every `estop()` call puts at least one STOP
+///   on the wire within one I/O iteration (`read_timeout_ms`). A flow command the loop stopped
+///   renewing for `link_timeout_periods` periods is replaced by STOP; before the first `write`
+///   the keepalive is STOP;
+/// - the device watchdog is fed while the port works: a frame at least every `watchdog_ms / 4`;
+/// - the I/O thread never exits on a port failure: it closes the port and waits for `reconnect`
+///   (which reopens it by name) or shutdown;
+/// - dropping the plant sends STOP (best effort) and joins the thread within 1 s; the
+///   `LinkControl` handle may outlive it and then reports that the plant is closed.
 pub struct SerialPlant {
     pub(super) channels: usize,
     pub(super) hello: HelloReply,
