@@ -1,14 +1,14 @@
 //! The live view's topics: which fields of the record each carries, and their JSON and JSON
 //! Schemas, built by `sfa_core::record::json` from the one field table (`telemetry::FIELDS`):
 //! no field, type or unit is written here.
-//!
-//! Every message carries the loop's `tick` and `t_s`, so a reader matches it to the
-//! `telemetry()` record of the same tick.
 
 use sfa_core::record::json;
 use sfa_core::runtime::telemetry::{self, Field, Layout};
 
 /// A topic that carries some fields of every record it publishes.
+///
+/// Every message carries the loop's `tick` and `t_s`, so a reader matches it to the
+/// `telemetry()` record of the same tick.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RecordTopic {
     pub topic: &'static str,

@@ -1,10 +1,4 @@
 //! Integer arguments from Python, checked in one place (`int_arg` and its kin).
-//!
-//! pyo3's own extraction into `u64`, `u16`, `usize`... raises `OverflowError` or `TypeError` for
-//! -1, 2**64, 1.5 or "3"; every integer a user passes (SimPlant's seed, the serial and emulator
-//! options, the loop's real-time options) goes through here instead, so each bad value is a
-//! `ConfigError` naming the argument, with one rule: an `int` (or an object with `__index__`,
-//! such as a numpy integer) within the range, and not a `bool` (`seed=True` is a slip, not 1).
 
 use pyo3::prelude::*;
 use pyo3::types::PyBool;
@@ -30,6 +24,12 @@ macro_rules! int_types {
 int_types!(u8, u16, u32, u64, usize, i32, i64);
 
 /// `obj` as a `T`, anywhere in `T`'s range: "[0, 2^64)" for a u64, "[-2^63, 2^63)" for an i64.
+///
+/// pyo3's own extraction into `u64`, `u16`, `usize`... raises `OverflowError` or `TypeError` for
+/// -1, 2**64, 1.5 or "3"; every integer a user passes (SimPlant's seed, the serial and emulator
+/// options, the loop's real-time options) goes through here instead, so each bad value is a
+/// `ConfigError` naming the argument, with one rule: an `int` (or an object with `__index__`,
+/// such as a numpy integer) within the range, and not a `bool` (`seed=True` is a slip, not 1).
 pub(crate) fn int_arg<T: IntType>(obj: &Bound<'_, PyAny>, field: &str) -> PyResult<T> {
     let range = if T::MIN == 0 {
         format!("[0, 2^{})", T::BITS)

@@ -1,9 +1,4 @@
 //! The robot as the loop sees it: one trait for the simulated plant and the serial pumps.
-//!
-//! Invariant: `read`, `write`, `elapse`, `link_fault` and `safe_stop` never block and never
-//! allocate. They are called on the loop thread: `read` before the control step and `write` after
-//! it, once each per tick. Everything that may block (reconnecting a serial link) goes through
-//! `LinkControl`, from a thread other than the loop's.
 
 use std::sync::Arc;
 
@@ -134,6 +129,11 @@ impl SimCommand {
 }
 
 /// A robot: simulated or real pumps behind one interface.
+///
+/// Invariant: `read`, `write`, `elapse`, `link_fault` and `safe_stop` never block and never
+/// allocate. They are called on the loop thread: `read` before the control step and `write` after
+/// it, once each per tick. Everything that may block (reconnecting a serial link) goes through
+/// `LinkControl`, from a thread other than the loop's.
 pub trait Plant: Send {
     /// Number of pump channels (actuators), n.
     fn channels(&self) -> usize;

@@ -1,10 +1,5 @@
 //! The recording's messages as JSON, and a JSON Schema per channel. The telemetry schema is
 //! built from `telemetry::FIELDS` (names, kinds, units): no field list is written here.
-//!
-//! Numbers are written with Rust's shortest round-trip form (`{:?}`), so a reader gets every
-//! f64 back bit for bit. JSON has no NaN or infinity: a non-finite value is written as `null`
-//! (a reader turns it into NaN; the telemetry's non-finite values are the NaN of a missing
-//! reference sensor).
 
 use std::fmt::Write;
 
@@ -112,6 +107,10 @@ fn transducer_record(channel: usize, fault: &TransducerFault) -> [f64; 3] {
     }
 }
 
+/// Write `x` as a JSON number. Numbers are written with Rust's shortest round-trip form (`{:?}`),
+/// so a reader gets every f64 back bit for bit. JSON has no NaN or infinity: a non-finite value is
+/// written as `null` (a reader turns it into NaN; the telemetry's non-finite values are the NaN of
+/// a missing reference sensor).
 fn number(out: &mut String, x: f64) {
     if x.is_finite() {
         let _ = write!(out, "{x:?}");

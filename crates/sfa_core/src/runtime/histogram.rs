@@ -1,8 +1,5 @@
 //! A fixed-bucket histogram of nanosecond durations that the loop thread records into without
 //! allocating or locking (relaxed atomic increments) and any thread reads.
-//!
-//! Buckets: 100 ns wide up to 100 us, then 10 us wide up to 10 ms, then one overflow bucket.
-//! Percentiles are reported as the upper edge of their bucket (a conservative figure).
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -13,6 +10,10 @@ const COARSE_BUCKETS: usize = 990; // 100 us .. 10 ms
 const BUCKETS: usize = FINE_BUCKETS + COARSE_BUCKETS + 1;
 const FINE_END_NS: u64 = FINE_NS * FINE_BUCKETS as u64;
 
+/// Durations in ns, counted per bucket.
+///
+/// Buckets: 100 ns wide up to 100 us, then 10 us wide up to 10 ms, then one overflow bucket.
+/// Percentiles are reported as the upper edge of their bucket (a conservative figure).
 pub struct Histogram {
     counts: Box<[AtomicU64]>,
     max_ns: AtomicU64,

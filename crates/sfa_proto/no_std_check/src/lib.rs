@@ -1,7 +1,9 @@
 //! A pump firmware's use of `sfa_proto`, reduced to what proves it builds there: `#![no_std]`,
-//! no `alloc`, and a panic handler of its own. If `sfa_proto` (or anything it depends on) used
-//! `std`, `cargo check -p sfa_proto_no_std_check` would fail with a duplicate `panic_impl` lang
-//! item; if it used `alloc`, with an unresolved crate. `.ci/run` runs that check.
+//! no `alloc`, and a panic handler of its own.
+
+// If `sfa_proto` (or anything it depends on) used `std`, `cargo check -p sfa_proto_no_std_check`
+// would fail with a duplicate `panic_impl` lang item; if it used `alloc`, with an unresolved crate.
+// `.ci/run` runs that check.
 
 #![no_std]
 
