@@ -59,7 +59,7 @@ def stopped(emu: sf.Emulator) -> bool:
 
 
 def counters(plant: sf.SerialPlant) -> np.ndarray:
-    return np.asarray(plant._drive([0.0] * plant.channels, "elapsed", 0.1)["volume_ml"][-1:])
+    return np.asarray(plant.drive([0.0] * plant.channels, "elapsed", 0.1)["volume_ml"][-1:])
 
 
 @pytest.fixture
@@ -188,7 +188,7 @@ def test_the_tare_recovers_the_injected_offset_and_survives_the_calibration_file
     assert report.offset_kpa[0] == pytest.approx(7.5, abs=TARE_TOLERANCE_KPA)
     assert report.samples >= 400
     # the valves are closed again: no VALVE_OPEN in the samples after it
-    after = plant._drive([0.0], "elapsed", 0.1)
+    after = plant.drive([0.0], "elapsed", 0.1)
     assert after["device_flags"] and not any(f & bu.VALVE_OPEN for f in after["device_flags"])
 
     # merged into an existing calibration: every other section kept, the tare read back
@@ -256,7 +256,7 @@ def test_a_refill_through_the_valve_fills_the_syringe_and_leaves_the_line_alone(
     assert t["plunger_ml"][0] == pytest.approx(4.0, abs=0.01)
     assert t["line_volume_ml"][0] == pytest.approx(line_before, abs=1e-6)
     assert report.drawn_ml[0] == pytest.approx(4.0, abs=0.01)
-    after = plant._drive([0.0], "elapsed", 0.1)
+    after = plant.drive([0.0], "elapsed", 0.1)
     assert not any(f & bu.VALVE_OPEN for f in after["device_flags"])
     assert stopped(emu)
 

@@ -236,7 +236,7 @@ def test_a_drive_started_from_a_worker_thread_stops_on_estop_from_another():
     drive is refused until a person clears the e-stop."""
     emu, plant = _emulated_plant(home_switch=True)
     try:
-        thread, results, errors = in_thread(lambda: plant._drive([-0.2], "home", 30.0))
+        thread, results, errors = in_thread(lambda: plant.drive([-0.2], "home", 30.0))
         assert wait_for(lambda: emu.pump_flow_ml_s()[0] != 0.0, 5.0) is not None
         t0 = time.monotonic()
         plant.estop()
@@ -247,9 +247,9 @@ def test_a_drive_started_from_a_worker_thread_stops_on_estop_from_another():
         assert stopped < 0.05, f"estop to zero flow took {stopped * 1000:.1f} ms"
         assert plant.estopped
         with pytest.raises(sf.SerialError, match="e-stopped"):
-            plant._drive([-0.2], "home", 1.0)
+            plant.drive([-0.2], "home", 1.0)
         plant.clear_estop()
-        run = plant._drive([0.0], "elapsed", 0.1)
+        run = plant.drive([0.0], "elapsed", 0.1)
         assert run["end"] == "done"
     finally:
         plant = None  # closes the port (STOP) before the device goes
@@ -261,9 +261,9 @@ def test_a_drive_ends_on_the_raw_pressure_limit():
     drive ends as over_pressure with the emulated pump stopped, far short of its target."""
     emu, plant = _emulated_plant()
     try:
-        start = plant._drive([0.0], "elapsed", 0.1)
+        start = plant.drive([0.0], "elapsed", 0.1)
         p0 = start["pressure_kpa"][-1]
-        run = plant._drive([1.0], "volume", 10.0, [4.0], pressure_max_kpa=p0 + 15.0)
+        run = plant.drive([1.0], "volume", 10.0, [4.0], pressure_max_kpa=p0 + 15.0)
         assert run["end"] == "fault" and run["reason"].startswith("over_pressure"), run
         assert run["volume_ml"][-1] < 2.0
         assert wait_for(lambda: emu.pump_flow_ml_s()[0] == 0.0, 1.0) is not None

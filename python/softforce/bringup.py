@@ -3,7 +3,7 @@
 Four procedures on an open ``SerialPlant``, before a ``Controller`` takes it: ``home`` (define
 each pump's zero volume), ``prime`` (flush the entrapped air out, and estimate how much is
 left), ``tare`` (each transducer's zero offset, stored in the calibration) and ``refill`` (top
-the syringes up from the reservoir). The pumps move through ``SerialPlant._drive`` (Rust,
+the syringes up from the reservoir). The pumps move through ``SerialPlant.drive`` (Rust,
 ``sfa_core`` ``plant/serial/bringup.rs``): the device's own rate, off the control loop, since
 homing must go below the counter's ``volume_min`` and the tare must see the raw reading.
 
@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import _config_error
+from .errors import config_error
 from .serial import SerialPlant
 from .signals import Terminated
 
@@ -217,7 +217,7 @@ def enabled(plant: SerialPlant, capability: int) -> bool:
 
 def _positive(value: float, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-        raise _config_error(name, f"must be a number > 0; got {value!r}")
+        raise config_error(name, f"must be a number > 0; got {value!r}")
     return float(value)
 
 
@@ -249,7 +249,7 @@ def _drive(
     flows = np.broadcast_to(np.asarray(flow_ml_s, dtype=float), (n,))
     vol = None if volume_ml is None else np.broadcast_to(np.asarray(volume_ml, float), (n,))
     try:
-        r = plant._drive(flows.tolist(), until, timeout_s, None if vol is None else vol.tolist())
+        r = plant.drive(flows.tolist(), until, timeout_s, None if vol is None else vol.tolist())
     except KeyboardInterrupt as stop:  # the drive stopped the pumps before it raised
         if report is None:
             raise
@@ -312,7 +312,7 @@ def home(
     _positive(timeout_s, "timeout_s")
     switch = enabled(plant, HOME_SWITCH)
     if not switch and confirm is None:
-        raise _config_error(
+        raise config_error(
             "confirm", "is needed: the device has no home switch (a person homes it)"
         )
     report = HomeReport(ok=True, method="switch" if switch else "manual")
@@ -416,7 +416,7 @@ def prime(
     lo, hi = (float(v) for v in volume_range_ml)
     fit_lo, fit_hi = (float(v) for v in fit_range_ml)
     if not lo < fit_lo < fit_hi < hi:
-        raise _config_error(
+        raise config_error(
             "fit_range_ml", f"must lie inside volume_range_ml {volume_range_ml}; got {fit_range_ml}"
         )
     flow = _positive(flow_ml_s, "flow_ml_s")
@@ -424,7 +424,7 @@ def prime(
     if not (isinstance(min_cycles, int) and isinstance(max_cycles, int)) or not (
         3 <= min_cycles <= max_cycles
     ):
-        raise _config_error(
+        raise config_error(
             "min_cycles", f"needs 3 <= min_cycles <= max_cycles; got {min_cycles}, {max_cycles}"
         )
     report = PrimeReport(ok=True)
@@ -553,7 +553,7 @@ def tare(
     _positive(max_noise_kpa, "max_noise_kpa")
     valve = enabled(plant, RESERVOIR_VALVE)
     if not valve and confirm is None:
-        raise _config_error(
+        raise config_error(
             "confirm", "is needed: the device has no reservoir valve to vent the transducers"
         )
     report = TareReport(ok=True, method="valve" if valve else "manual")
@@ -616,7 +616,7 @@ def save_tare(path: str | Path, offset_kpa: Any) -> Path:
     path = Path(path)
     values = [float(v) for v in np.atleast_1d(offset_kpa)]
     if not all(math.isfinite(v) for v in values):
-        raise _config_error("pressure_offset_kpa", f"must be finite; got {values}")
+        raise config_error("pressure_offset_kpa", f"must be finite; got {values}")
     stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     section = [
         "[tare]",
@@ -671,7 +671,7 @@ def refill(
     if not enabled(plant, RESERVOIR_VALVE):
         report = RefillReport(ok=True, method="manual")
         if confirm is None:
-            raise _config_error("confirm", "is needed: the device has no reservoir valve")
+            raise config_error("confirm", "is needed: the device has no reservoir valve")
         if not confirm(MANUAL_REFILL):
             report.ok, report.reason = False, "the manual refill was not confirmed"
         return report
@@ -731,7 +731,7 @@ def run_steps(
     }
     for name in steps:
         if name not in procedures:
-            raise _config_error("steps", f"unknown step {name!r}; known: {', '.join(STEPS)}")
+            raise config_error("steps", f"unknown step {name!r}; known: {', '.join(STEPS)}")
         try:
             report = procedures[name]()
         except BringupInterrupted as stop:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import math
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -11,7 +9,8 @@ from typing import Any
 import numpy as np
 
 from . import _core
-from .errors import ConfigError
+from .errors import ConfigError, config_error
+from .tomlwrite import toml_line
 
 # Field name -> (kind, description with shape and unit), from the one table in sfa_core
 # (ControllerConfig::FIELDS). Kinds: "scalar", "int", "vector" (n, or "n or 1"), "matrix",
@@ -42,7 +41,7 @@ class ControllerConfig:
         unknown = set(fields) - set(FIELDS)
         if unknown:
             name = sorted(unknown)[0]
-            raise _config_error(name, f"unknown field; known: {', '.join(FIELDS)}")
+            raise config_error(name, f"unknown field; known: {', '.join(FIELDS)}")
         for name in FIELDS:
             setattr(self, name, fields.get(name, base[name]))
 
@@ -83,29 +82,29 @@ class ControllerConfig:
                         out[name] = []
                         continue
                     if array.ndim != 2:
-                        raise _config_error(name, f"must be a 2-D array; got {array.ndim}-D")
+                        raise config_error(name, f"must be a 2-D array; got {array.ndim}-D")
                     out[name] = array.tolist()
                 elif kind == "vector":
                     array = np.asarray(value, dtype=float)
                     if array.ndim != 1:
-                        raise _config_error(name, f"must be a 1-D array; got {array.ndim}-D")
+                        raise config_error(name, f"must be a 1-D array; got {array.ndim}-D")
                     out[name] = array.tolist()
                 elif kind == "choice":
                     if value not in CHOICES[name]:
-                        raise _config_error(
+                        raise config_error(
                             name, f"must be one of {', '.join(CHOICES[name])}; got {value!r}"
                         )
                     out[name] = value
                 elif kind == "int":
                     if isinstance(value, bool) or int(value) != value or value < 0:
-                        raise _config_error(name, f"must be a whole number >= 0; got {value!r}")
+                        raise config_error(name, f"must be a whole number >= 0; got {value!r}")
                     out[name] = int(value)
                 else:
                     out[name] = float(value)
             except (TypeError, ValueError) as e:
                 if isinstance(e, ConfigError):
                     raise
-                raise _config_error(name, f"must be numeric; got {value!r}") from None
+                raise config_error(name, f"must be numeric; got {value!r}") from None
         return out
 
     def validate(self) -> ControllerConfig:
@@ -127,7 +126,7 @@ class ControllerConfig:
         lines = ["# softforce ControllerConfig", ""]
         for name, value in self.to_dict().items():
             lines.append(f"# {FIELDS[name][1]}")
-            lines.append(f"{name} = {_toml_value(value)}")
+            lines.append(toml_line(name, value))
         return "\n".join(lines) + "\n"
 
     @classmethod
@@ -145,29 +144,3 @@ class ControllerConfig:
     def __repr__(self) -> str:
         d = self.to_dict()
         return f"ControllerConfig(n={self.n}, m={self.m}, rate_hz={d['rate_hz']}, k_v={d['k_v']})"
-
-
-def _config_error(field: str, rule: str) -> ConfigError:
-    err = ConfigError(f"{field}: {rule}")
-    err.field = field
-    err.rule = rule
-    return err
-
-
-def _toml_value(value: Any) -> str:
-    """One TOML value: arrays, booleans, integers, strings, and floats written exactly."""
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, str):
-        return json.dumps(value)  # a JSON string is a valid TOML basic string
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)  # the shortest repr that round-trips exactly
-    raise TypeError(f"cannot write {value!r} to TOML")

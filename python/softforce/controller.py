@@ -9,9 +9,9 @@ import numpy as np
 
 from . import _core
 from ._core import __version__
-from .config import ControllerConfig, _config_error
+from .config import ControllerConfig
 from .environment import SimEnvironment
-from .errors import ControllerError
+from .errors import ControllerError, config_error
 from .live import DEFAULT_PORT, DEFAULT_RATE_HZ, LiveView
 from .plant import SimPlant
 from .recording import Recording, check_writable
@@ -52,11 +52,11 @@ class Controller:
         cpu: int | None = None,
     ) -> None:
         if clock not in ("virtual", "realtime"):
-            raise _config_error("clock", f"must be 'virtual' or 'realtime'; got {clock!r}")
+            raise config_error("clock", f"must be 'virtual' or 'realtime'; got {clock!r}")
         if not isinstance(config, ControllerConfig):
-            raise _config_error("config", "must be a softforce.ControllerConfig")
+            raise config_error("config", "must be a softforce.ControllerConfig")
         if isinstance(plant, SerialPlant) and clock != "realtime":
-            raise _config_error("clock", "a SerialPlant runs in wall time: use clock='realtime'")
+            raise config_error("clock", "a SerialPlant runs in wall time: use clock='realtime'")
         self._config = config.copy()
         self._plant = plant
         self._clock = clock
@@ -198,7 +198,7 @@ class Controller:
         other mode command, a fault or another ``play`` ends it. Checked first against the
         running config: ``ConfigError`` naming ``trajectory`` and the knot."""
         if not isinstance(trajectory, Trajectory):
-            raise _config_error("trajectory", "must be a softforce.trajectory.Trajectory")
+            raise config_error("trajectory", "must be a softforce.trajectory.Trajectory")
         self._running().play(
             trajectory.times_s.tolist(),
             trajectory.forces_n.reshape(-1).tolist(),
@@ -256,9 +256,9 @@ class Controller:
         ``port``; a ``rate_hz`` outside (0, 1000] one naming ``rate_hz``."""
         loop = self._running()
         if isinstance(rate_hz, bool) or not isinstance(rate_hz, (int, float)):
-            raise _config_error("rate_hz", f"must be a number in (0, 1000] Hz; got {rate_hz!r}")
+            raise config_error("rate_hz", f"must be a number in (0, 1000] Hz; got {rate_hz!r}")
         if not isinstance(host, str):
-            raise _config_error("host", f"must be a host name or address; got {host!r}")
+            raise config_error("host", f"must be a host name or address; got {host!r}")
         view = LiveView(loop.serve_live(host, port, float(rate_hz)))
         self._live = [v for v in self._live if not v.finished] + [view]
         return view
@@ -319,7 +319,7 @@ class Controller:
 def _core_plant(plant: Any) -> Any:
     core = getattr(plant, "_core", None)
     if core is None:
-        raise _config_error("plant", "must be a softforce.SimPlant or softforce.SerialPlant")
+        raise config_error("plant", "must be a softforce.SimPlant or softforce.SerialPlant")
     return core
 
 
@@ -327,7 +327,7 @@ def _floats(values: Any, field: str) -> list[float]:
     try:
         array = np.atleast_1d(np.asarray(values, dtype=float))
     except (TypeError, ValueError):
-        raise _config_error(field, f"must be numeric; got {values!r}") from None
+        raise config_error(field, f"must be numeric; got {values!r}") from None
     if array.ndim != 1:
-        raise _config_error(field, f"must be 1-D; got shape {array.shape}")
+        raise config_error(field, f"must be 1-D; got shape {array.shape}")
     return array.tolist()

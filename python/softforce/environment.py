@@ -15,8 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import _config_error
-from .errors import ControllerError
+from .errors import ControllerError, config_error
 
 
 class SimEnvironment:
@@ -124,7 +123,7 @@ def _load_text(xyz: list[float]) -> str:
 def _channel(channel: Any) -> float:
     """A channel index as the core takes it (a whole number; the core checks the range)."""
     if isinstance(channel, bool) or not isinstance(channel, (int, np.integer)):
-        raise _config_error("channel", f"must be a whole number; got {channel!r}")
+        raise config_error("channel", f"must be a whole number; got {channel!r}")
     return float(channel)
 
 
@@ -133,5 +132,5 @@ def _xyz(values: Any, field: str) -> list[float]:
     if len(v) == 1:
         return [0.0, 0.0, v[0]]
     if len(v) != 3:
-        raise _config_error(field, f"needs one value (z) or three (x, y, z); got {len(v)}")
+        raise config_error(field, f"needs one value (z) or three (x, y, z); got {len(v)}")
     return v

@@ -10,6 +10,8 @@ thread; ``SerialError`` when a serial link cannot be opened, does not answer the
 does not answer a reconnect; ``RecordingError`` when a recording's file cannot be written;
 ``SensorError`` when the reference force/torque sensor (``NetFT``) cannot be bound or sends
 nothing at start.
+
+``config_error(field, rule)`` builds the ``ConfigError`` that every check in the package raises.
 """
 
 from ._core import (
@@ -32,4 +34,13 @@ __all__ = [
     "SerialError",
     "SoftforceError",
     "StoppedError",
+    "config_error",
 ]
+
+
+def config_error(field: str, rule: str) -> ConfigError:
+    """The ``ConfigError`` for ``field`` (as the caller spells it) breaking ``rule``."""
+    err = ConfigError(f"{field}: {rule}")
+    err.field = field
+    err.rule = rule
+    return err

@@ -25,8 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import _config_error
-from .errors import RecordingError
+from .errors import RecordingError, config_error
 from .telemetry import FAULTS, MODES, dtype_for
 
 TOPICS = ("/telemetry", "/mode", "/fault", "/command")
@@ -75,18 +74,18 @@ def check_writable(path: str | Path) -> Path:
     p = Path(path)
     folder = p.parent if str(p.parent) else Path(".")
     if p.is_dir():
-        raise _config_error("path", f"must be a file, not the folder {str(p)!r}")
+        raise config_error("path", f"must be a file, not the folder {str(p)!r}")
     if not folder.is_dir():
-        raise _config_error("path", f"must be in an existing folder; {str(folder)!r} is not one")
+        raise config_error("path", f"must be in an existing folder; {str(folder)!r} is not one")
     try:
         with tempfile.NamedTemporaryFile(dir=folder, prefix=".softforce-probe-"):
             pass
     except OSError as e:
-        raise _config_error(
+        raise config_error(
             "path", f"must be in a writable folder; {str(folder)!r} is not ({e.strerror})"
         ) from None
     if p.exists() and not os.access(p, os.W_OK):
-        raise _config_error("path", f"must be writable; {str(p)!r} exists and is not")
+        raise config_error("path", f"must be writable; {str(p)!r} exists and is not")
     return p
 
 

@@ -176,7 +176,7 @@ class SerialPlant:
         """True while an ``estop()`` is on."""
         return bool(self._core.estopped)
 
-    def _drive(
+    def drive(
         self,
         flow_ml_s: Sequence[float],
         until: str,
@@ -186,11 +186,14 @@ class SerialPlant:
         pressure_min_kpa: float | None = None,
         pressure_max_kpa: float | None = None,
     ) -> dict[str, Any]:
-        # The bring-up driver (sfa_core serial/bringup.rs): the pumps from this thread until
-        # `until`, a fault (a device flag, the link, the raw pressure beyond the limits: None
-        # for the loop's defaults), an e-stop or the timeout ("end" says which), then zero flow
-        # and STOP. A signal whose handler raised (Ctrl-C, the CLI's SIGTERM) stops the pumps
-        # the same way and raises that exception here instead of returning.
+        """The bring-up driver (sfa_core ``plant/serial/bringup.rs``; ``softforce.bringup``
+        uses it): the pumps from this thread at ``flow_ml_s`` (one per channel) until ``until``
+        ("elapsed", "volume": every pump at ``volume_ml``, or "home": every pump on its home
+        switch), a fault (a device flag, the link, the raw pressure beyond the limits: None for
+        the loop's defaults), an e-stop or ``timeout_s`` ("end" says which, "reason" why), then
+        zero flow and STOP. Returns the samples ("time_s", "pressure_kpa", "volume_ml" flat,
+        samples x channels; "device_flags"). A signal whose handler raised (Ctrl-C, the CLI's
+        SIGTERM) stops the pumps the same way and raises that exception here instead."""
         vol = None if volume_ml is None else [float(v) for v in volume_ml]
         return dict(
             self._core.drive(

@@ -31,9 +31,9 @@ import numpy as np
 
 from . import __version__
 from .calibration.procedures import calibrate as run_calibration
-from .config import ControllerConfig, _config_error
+from .config import ControllerConfig
 from .controller import Controller
-from .errors import ConfigError, ControllerError
+from .errors import ConfigError, ControllerError, config_error
 from .experiments.paper import (
     PAPER_QUASI_STATIC_N,
     PAPER_SEE,
@@ -140,7 +140,7 @@ def check_options(experiment: str, *, hold_s: float | None, points: int | None) 
         raise _unknown(experiment)
     if hold_s is not None:
         if experiment not in STEP_EXPERIMENTS:
-            raise _config_error("hold_s", "applies to the step experiments (sfa-steps, see-steps)")
+            raise config_error("hold_s", "applies to the step experiments (sfa-steps, see-steps)")
         check_step_timing(hold_s=hold_s)
     if points is not None:
         if experiment == "repeatability":
@@ -148,7 +148,7 @@ def check_options(experiment: str, *, hold_s: float | None, points: int | None) 
         elif experiment == "quasi-static":
             check_count("points", points, 1, "poses to visit")
         else:
-            raise _config_error(
+            raise config_error(
                 "points", "applies to repeatability (visits) and quasi-static (poses)"
             )
 
@@ -574,6 +574,6 @@ def with_unit(text: str, unit: str) -> str:
 
 
 def _unknown(experiment: str) -> ConfigError:
-    return _config_error(
+    return config_error(
         "experiment", f"must be one of {', '.join(EXPERIMENTS)}; got {experiment!r}"
     )

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import _config_error
+from .errors import config_error
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ class Trajectory:
         forces = _array(self.forces_n, "forces_n", ndim=2)
         hold = np.asarray(self.hold, dtype=bool).reshape(-1)
         if len(forces) != len(times) or len(hold) != len(times):
-            raise _config_error(
+            raise config_error(
                 "trajectory",
                 f"needs as many forces and hold flags as times ({len(times)}); got "
                 f"{len(forces)} and {len(hold)}",
@@ -128,9 +128,9 @@ def _array(values: Any, field: str, ndim: int) -> np.ndarray:
     try:
         a = np.asarray(values, dtype=float)
     except (TypeError, ValueError):
-        raise _config_error("trajectory", f"{field} must be numeric; got {values!r}") from None
+        raise config_error("trajectory", f"{field} must be numeric; got {values!r}") from None
     if a.ndim != ndim:
-        raise _config_error("trajectory", f"{field} must be {ndim}-D; got shape {a.shape}")
+        raise config_error("trajectory", f"{field} must be {ndim}-D; got shape {a.shape}")
     return a
 
 
@@ -139,7 +139,7 @@ def _forces(forces_n: Any, knots: int) -> np.ndarray:
     if f.ndim == 1 and knots and len(f) == knots:
         f = f[:, None]  # one axis (the SFA): one value per knot
     if f.ndim != 2:
-        raise _config_error("trajectory", f"forces_n must be knots x m; got shape {f.shape}")
+        raise config_error("trajectory", f"forces_n must be knots x m; got shape {f.shape}")
     return f
 
 

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from .. import _core
-from ..config import _config_error
+from ..errors import config_error
 from ._helpers import _matrix, _positive, _samples, _vector
 
 
@@ -128,19 +128,19 @@ def fit_stiffness(volume_ml: Any, pressure_kpa: Any) -> StiffnessFit:
     p = _samples(pressure_kpa, "pressure_kpa", n)
     _same_rows(v, p, "pressure_kpa", "volume_ml")
     if v.shape[0] < n + 2:
-        raise _config_error(
+        raise config_error(
             "volume_ml", f"too few samples: needs at least n + 2 = {n + 2}; got {v.shape[0]}"
         )
     for j in range(n):
         if np.ptp(v[:, j]) == 0.0:
-            raise _config_error(
+            raise config_error(
                 "volume_ml",
                 f"all volumes of actuator {j} are equal ({v[0, j]} ml): sweep each actuator "
                 "across its range",
             )
     x = np.column_stack([v, np.ones(len(v))])
     if np.linalg.matrix_rank(x) < n + 1:
-        raise _config_error(
+        raise config_error(
             "volume_ml",
             "rank-deficient: the samples do not span the actuator space (e.g. the actuators "
             "always moved together); sample random combinations of volumes",
@@ -208,12 +208,12 @@ def fit_damping(
     n = k.shape[0]
     offset = _vector(p0, "p0", n)
     if not 0.0 <= discard_fraction < 1.0:
-        raise _config_error("discard_fraction", f"must be >= 0 and < 1; got {discard_fraction}")
+        raise config_error("discard_fraction", f"must be >= 0 and < 1; got {discard_fraction}")
     if not (math.isfinite(deadband_ml_s) and deadband_ml_s >= 0.0):
-        raise _config_error("deadband_ml_s", f"must be >= 0 and finite; got {deadband_ml_s}")
+        raise config_error("deadband_ml_s", f"must be >= 0 and finite; got {deadband_ml_s}")
     if isinstance(runs, FlowRun | Mapping) or len(runs) < 4:
         got = 1 if isinstance(runs, FlowRun | Mapping) else len(runs)
-        raise _config_error(
+        raise config_error(
             "runs",
             f"too few runs: needs at least 4 (two flows inflating and two deflating); got {got}",
         )
@@ -224,7 +224,7 @@ def fit_damping(
             try:
                 run = FlowRun(**run)
             except TypeError:
-                raise _config_error(
+                raise config_error(
                     name,
                     "needs flow_ml_s, volume_ml and pressure_kpa (and optionally "
                     f"rest_pressure_kpa, rest_volume_ml); got {sorted(run)}",
@@ -236,14 +236,14 @@ def fit_damping(
         _same_rows(q, p, f"{name}.pressure_kpa", f"{name}.flow_ml_s")
         start = int(math.ceil(discard_fraction * len(q)))
         if len(q) - start < 2:
-            raise _config_error(
+            raise config_error(
                 name, f"too few samples: {len(q)}, {len(q) - start} left after the discard"
             )
         resid = p[start:] - v[start:] @ k.T - offset
         damping_kpa = resid.mean(axis=0)
         if run.rest_pressure_kpa is not None:
             if run.rest_volume_ml is None:
-                raise _config_error(f"{name}.rest_volume_ml", "needed with rest_pressure_kpa")
+                raise config_error(f"{name}.rest_volume_ml", "needed with rest_pressure_kpa")
             p_rest = _vector(run.rest_pressure_kpa, f"{name}.rest_pressure_kpa", n)
             v_rest = _vector(run.rest_volume_ml, f"{name}.rest_volume_ml", n)
             damping_kpa = _at_stop(resid, v[start:], v_rest) - (p_rest - k @ v_rest - offset)
@@ -262,7 +262,7 @@ def fit_damping(
             beyond = sign * qi > deadband_ml_s
             distinct = np.unique(np.round(qi[beyond], 3)).size
             if distinct < 2:
-                raise _config_error(
+                raise config_error(
                     "runs",
                     f"actuator {i} has runs at {distinct} distinct flow(s) {word} beyond the "
                     f"deadband of {deadband_ml_s} ml/s; the piecewise model needs at least 2 "
@@ -343,12 +343,12 @@ def fit_transmission(
     _positive(bin_ml, "bin_ml")
     _positive(tolerance, "tolerance")
     if p.shape[0] < 3:
-        raise _config_error("p_ext_kpa", f"too few samples: needs at least 3; got {p.shape[0]}")
+        raise config_error("p_ext_kpa", f"too few samples: needs at least 3; got {p.shape[0]}")
     for j in range(n):
         if not np.any(p[:, j] != 0):
-            raise _config_error("p_ext_kpa", f"actuator {j}: all zero, no load changed it")
+            raise config_error("p_ext_kpa", f"actuator {j}: all zero, no load changed it")
         if not np.any(f[:, j] != 0):
-            raise _config_error("force_ref_n", f"actuator {j}: all zero, apply known loads")
+            raise config_error("force_ref_n", f"actuator {j}: all zero, apply known loads")
     index = np.floor(v / bin_ml).astype(int)
     bins = np.arange(index.min(), index.max() + 1)
     bin_a = np.full((len(bins), n), np.nan)
@@ -358,7 +358,7 @@ def fit_transmission(
             if sel.sum() >= 2 and p[sel, j] @ p[sel, j] > 0:
                 bin_a[b, j] = (f[sel, j] @ p[sel, j]) / (p[sel, j] @ p[sel, j])
     if np.all(np.isnan(bin_a)):
-        raise _config_error("p_ext_kpa", "no volume bin holds 2 loaded samples of an actuator")
+        raise config_error("p_ext_kpa", "no volume bin holds 2 loaded samples of an actuator")
     a_each = np.nanmedian(bin_a, axis=0)
     chosen: np.ndarray | None = None
     for _ in range(20):
@@ -366,7 +366,7 @@ def fit_transmission(
         ok = np.all(np.isnan(bin_a) | (rel <= tolerance), axis=1) & ~np.all(np.isnan(bin_a), 1)
         run = _longest_run(ok)
         if run is None:
-            raise _config_error(
+            raise config_error(
                 "force_ref_n",
                 f"the transmission is not linear within {tolerance:.0%} in any volume bin",
             )
@@ -375,7 +375,7 @@ def fit_transmission(
         for j in range(n):
             sel = used[:, j]
             if not sel.any() or p[sel, j] @ p[sel, j] == 0:
-                raise _config_error(
+                raise config_error(
                     "volume_ml", f"actuator {j} has no loaded sample in the linear range"
                 )
             a_each[j] = (f[sel, j] @ p[sel, j]) / (p[sel, j] @ p[sel, j])
@@ -417,11 +417,11 @@ def fit_mapping(force_act_n: Any, force_ref_n: Any) -> MappingFit:
     fr = _samples(force_ref_n, "force_ref_n")
     _same_rows(fa, fr, "force_ref_n", "force_act_n")
     if fa.shape[0] < n + 1:
-        raise _config_error(
+        raise config_error(
             "force_act_n", f"too few samples: needs at least n + 1 = {n + 1}; got {fa.shape[0]}"
         )
     if np.linalg.matrix_rank(fa) < n:
-        raise _config_error(
+        raise config_error(
             "force_act_n",
             "rank-deficient: the loads did not push the actuators independently; apply loads "
             f"in at least {n} independent directions",
@@ -469,9 +469,9 @@ def h_from_geometry(azimuth_deg: Any, incline_deg: Any, axes: str = "xyz") -> np
     az = np.atleast_1d(np.asarray(azimuth_deg, dtype=float))
     inc = np.atleast_1d(np.asarray(incline_deg, dtype=float))
     if az.ndim != 1:
-        raise _config_error("azimuth_deg", "must be one finite angle per actuator (degrees)")
+        raise config_error("azimuth_deg", "must be one finite angle per actuator (degrees)")
     if inc.ndim != 1:
-        raise _config_error(
+        raise config_error(
             "incline_deg", f"needs 1 value or one per actuator ({az.size}); got {inc.size}"
         )
     # the geometry and its rules are sfa_core's (control::geometry), shared with the loop's H
@@ -528,7 +528,7 @@ def fit_force(steps: LoadSteps, a_guess: float) -> ForceFit:
 
 def _same_rows(a: np.ndarray, b: np.ndarray, name_b: str, name_a: str) -> None:
     if a.shape[0] != b.shape[0]:
-        raise _config_error(
+        raise config_error(
             name_b, f"needs one row per sample of {name_a} ({a.shape[0]}); got {b.shape[0]}"
         )
 
@@ -678,7 +678,7 @@ def fit_compensation(
         scale = np.abs(f_act[:, i]).max() or 1.0
         err.append((f_act[:, i] - model) / scale)
     if np.any(table_a <= 0):
-        raise _config_error(
+        raise config_error(
             "force_ref_n", "the loads do not excite every actuator: the transmission table fails"
         )
     ha_table, ha_se, ha_rms, ha_rms_fixed = _fit_force_table(
@@ -893,7 +893,7 @@ def fit_play_compliance(
     alone (``clamped_pushes`` makes them on the SEE); with one actuator it is 0."""
     settled = np.asarray(pushes.settled, dtype=bool)
     if settled.sum() < 2:
-        raise _config_error("settled", "the clamped pushes have fewer than 2 settled samples")
+        raise config_error("settled", "the clamped pushes have fewer than 2 settled samples")
     # the compliance within each clamping: its own means taken out, so the poses' different
     # free pressures do not count as compliance
     dv, dp = [], []
@@ -903,7 +903,7 @@ def fit_play_compliance(
         dp.append(pushes.pressure_kpa[rows] - pushes.pressure_kpa[rows].mean(axis=0))
     dv, dp = np.vstack(dv), np.vstack(dp)
     if not np.any(dp):
-        raise _config_error("pressure_kpa", "the clamped pushes did not change the pressure")
+        raise config_error("pressure_kpa", "the clamped pushes did not change the pressure")
     clamped, coupling = clamped_compliance(dv, dp)
     clamped = np.maximum(clamped, 0.0)  # a negative diagonal is noise: the chamber never shrinks
     fractions = np.asarray(fractions, dtype=float)
@@ -954,7 +954,7 @@ def fit_relaxation(
         np.isfinite(pushes.force_ref_n), axis=1
     )
     if quiet.sum() < 10:
-        raise _config_error("flow_ml_s", "the holds have fewer than 10 quiet samples")
+        raise config_error("flow_ml_s", "the holds have fewer than 10 quiet samples")
     c = np.asarray(cfg.hysteresis_compliance_ml_kpa, dtype=float)
     c_o = float(cfg.hysteresis_coupling_ml_kpa)
     error_off = None
@@ -969,7 +969,7 @@ def fit_relaxation(
         if error_off is None:
             error_off = _rms(miss)
         if not np.any(x):
-            raise _config_error("volume_ml", "the holds did not change the extension")
+            raise config_error("volume_ml", "the holds did not change the extension")
         rho = max(float(np.dot(x, miss) / np.dot(x, x)), 0.0)
         resid = miss - rho * x
         se = float(np.sqrt(np.dot(resid, resid) / max(resid.size - 1, 1) / np.dot(x, x)))

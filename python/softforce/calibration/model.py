@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -10,7 +9,9 @@ from typing import Any
 
 import numpy as np
 
-from ..config import ControllerConfig, _config_error, _toml_value
+from ..config import ControllerConfig
+from ..errors import config_error
+from ..tomlwrite import toml_line
 from ._helpers import _fmt, _matrix, _samples, _vector
 
 _DAMPING_KEYS = ("offset_in_kpa", "slope_in", "offset_out_kpa", "slope_out")
@@ -91,7 +92,7 @@ class Calibration:
         for key in ("pv_residual_kpa", "a_scale"):
             table = getattr(self, key)
             if table.shape[0] != n or table.shape[1] < 2:
-                raise _config_error(key, f"must be n = {n} rows of 2 or more knots")
+                raise config_error(key, f"must be n = {n} rows of 2 or more knots")
         if self.pressure_offset_kpa is not None:
             self.pressure_offset_kpa = _vector(self.pressure_offset_kpa, "pressure_offset_kpa", n)
         self.metadata = {str(k): _plain(v) for k, v in self.metadata.items()}
@@ -109,7 +110,7 @@ class Calibration:
         compensated estimator uses (the piecewise damping, the P(V) and a(V) tables); which
         estimator runs stays ``cfg.estimator``'s choice."""
         if cfg.n != self.n or cfg.m != self.m:
-            raise _config_error(
+            raise config_error(
                 "calibration",
                 f"is for n = {self.n} actuators and m = {self.m} axes; the config has "
                 f"n = {cfg.n}, m = {cfg.m}",
@@ -183,21 +184,21 @@ class Calibration:
             "# h: actuator-to-Cartesian force map H",
         ]
         for key in ("k_v", "p0", "d_v", "a", "h"):
-            lines.append(f"{key} = {_toml_value(d[key])}")
+            lines.append(toml_line(key, d[key]))
         lines += ["", "# piecewise line damping per actuator (paper, eq. for D_V)", "[damping]"]
-        lines += [f"{k} = {_toml_value(v)}" for k, v in d["damping"].items()]
+        lines += [toml_line(k, v) for k, v in d["damping"].items()]
         lines += [
             "",
             "# the compensated estimator's tables: per actuator, at volume knots",
             "# knot0_ml + k knot_step_ml, P(V) beyond K_V V + P_0 (kPa) and a(V) relative to a",
             "[compensation]",
         ]
-        lines += [f"{k} = {_toml_value(v)}" for k, v in d["compensation"].items()]
+        lines += [toml_line(k, v) for k, v in d["compensation"].items()]
         if "tare" in d:
             lines += ["", "# the bring-up tare: each transducer's zero offset (kPa)", "[tare]"]
-            lines += [f"{k} = {_toml_value(v)}" for k, v in d["tare"].items()]
+            lines += [toml_line(k, v) for k, v in d["tare"].items()]
         lines += ["", "[metadata]"]
-        lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in d["metadata"].items()]
+        lines += [toml_line(k, v) for k, v in d["metadata"].items()]
         return "\n".join(lines) + "\n"
 
     @classmethod
@@ -220,7 +221,7 @@ class Calibration:
                 metadata=data.get("metadata", {}),
             )
         except KeyError as e:
-            raise _config_error(str(e.args[0]), f"missing from calibration file {path}") from None
+            raise config_error(str(e.args[0]), f"missing from calibration file {path}") from None
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, Calibration) and self.to_dict() == other.to_dict()
@@ -277,8 +278,4 @@ def _plain(value: Any) -> Any:
         return int(value)
     if isinstance(value, float | np.floating):
         return float(value)
-    raise _config_error("metadata", f"values must be numbers, strings or lists; got {value!r}")
-
-
-def _toml_key(key: str) -> str:
-    return key if key.replace("_", "").replace("-", "").isalnum() else json.dumps(key)
+    raise config_error("metadata", f"values must be numbers, strings or lists; got {value!r}")

@@ -10,10 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from ..config import _config_error
 from ..controller import Controller
 from ..environment import environment_for
-from ..errors import ControllerError
+from ..errors import ControllerError, config_error
 from ..telemetry import last_seconds
 from ._helpers import _fmt, _positive, _samples
 from .fits import (
@@ -55,7 +54,7 @@ def check_sweep_points(points: int, n: int) -> None:
     """The volume sweep fits n + 1 values per actuator (a row of K_V and P_0): it needs at least
     n + 2 poses so that a residual is left to judge the fit by."""
     if isinstance(points, bool) or not isinstance(points, int) or points < n + 2:
-        raise _config_error("points", f"must be an integer >= n + 2 = {n + 2}; got {points!r}")
+        raise config_error("points", f"must be an integer >= n + 2 = {n + 2}; got {points!r}")
 
 
 def volume_sweep(
@@ -90,7 +89,7 @@ def volume_sweep(
     _positive(settle_s, "settle_s")
     _positive(average_s, "average_s")
     if average_s > settle_s:
-        raise _config_error("average_s", f"must be <= settle_s = {settle_s}; got {average_s}")
+        raise config_error("average_s", f"must be <= settle_s = {settle_s}; got {average_s}")
     rng = np.random.default_rng(seed)
     strata = np.array([rng.permutation(points) for _ in range(n)]).T + rng.random((points, n))
     targets = lo + (hi - lo) * strata / points
@@ -125,7 +124,7 @@ def sweep_range(
     lo, hi = _volume_range(ctl, volume_range_ml, "volume_range_ml")
     lo, hi = max(lo, cfg.volume_min_ml + approach_ml), min(hi, cfg.volume_max_ml - approach_ml)
     if hi <= lo:
-        raise _config_error(
+        raise config_error(
             "volume_range_ml",
             f"leaves no pose {approach_ml:g} ml inside the pumps' range "
             f"[{cfg.volume_min_ml:g}, {cfg.volume_max_ml:g}] ml to approach from both sides",
@@ -151,9 +150,9 @@ def flow_runs(
     lo, hi = _volume_range(ctl, volume_range_ml, "volume_range_ml")
     flows = np.asarray(flows_ml_s, dtype=float)
     if flows.ndim != 1 or flows.size == 0 or not np.all((flows > 0) & np.isfinite(flows)):
-        raise _config_error("flows_ml_s", "must be positive flows (ml/s)")
+        raise config_error("flows_ml_s", "must be positive flows (ml/s)")
     if np.any(flows > cfg.flow_limit_ml_s):
-        raise _config_error("flows_ml_s", f"must be <= flow_limit_ml_s = {cfg.flow_limit_ml_s}")
+        raise config_error("flows_ml_s", f"must be <= flow_limit_ml_s = {cfg.flow_limit_ml_s}")
     _positive(rest_s, "rest_s")
     _free(ctl)
     runs = []
@@ -278,7 +277,7 @@ def load_steps(
                 f"dP {_fmt(rows['p1'][-1] - p_unloaded)} kPa",
             )
     if not rows["v"]:
-        raise _config_error("loads_n", "every load was skipped: they would pass the pressure limit")
+        raise config_error("loads_n", "every load was skipped: they would pass the pressure limit")
     return LoadSteps(
         volume_ml=np.array(rows["v"]),
         pressure_unloaded_kpa=np.array(rows["p0"]),
@@ -744,7 +743,7 @@ def _volume_range(ctl: Controller, rng: tuple[float, float], name: str) -> tuple
     cfg = ctl.config
     lo, hi = (float(v) for v in rng)
     if not (cfg.volume_min_ml <= lo < hi <= cfg.volume_max_ml):
-        raise _config_error(
+        raise config_error(
             name,
             f"must be (low, high) with {cfg.volume_min_ml} <= low < high <= "
             f"{cfg.volume_max_ml} ml; got {rng}",

@@ -8,10 +8,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import _config_error
 from ..controller import Controller
 from ..environment import environment_for
-from ..errors import ControllerError
+from ..errors import ControllerError, config_error
 from ..faults import may_step_past
 from ..telemetry import last_seconds
 from ..trajectory import Trajectory
@@ -151,9 +150,9 @@ def check_step_timing(*, settle_s: float = 2.0, hold_s: float = 6.0, window_s: f
     inside the hold, or the "steady state" would include the free approach."""
     for name, value in (("settle_s", settle_s), ("window_s", window_s), ("hold_s", hold_s)):
         if not (math.isfinite(value) and value > 0):
-            raise _config_error(name, f"must be a finite number of seconds > 0; got {value}")
+            raise config_error(name, f"must be a finite number of seconds > 0; got {value}")
     if hold_s <= window_s:
-        raise _config_error(
+        raise config_error(
             "hold_s",
             f"must be longer than the {window_s:g} s error window (the last {window_s:g} s of "
             f"each step are its steady state); got {hold_s:g}",
@@ -163,16 +162,16 @@ def check_step_timing(*, settle_s: float = 2.0, hold_s: float = 6.0, window_s: f
 def check_count(name: str, value: int, at_least: int, why: str) -> None:
     """A count argument (visits, poses, repeats): an integer >= ``at_least``."""
     if isinstance(value, bool) or not isinstance(value, int) or value < at_least:
-        raise _config_error(name, f"must be an integer >= {at_least} ({why}); got {value!r}")
+        raise config_error(name, f"must be an integer >= {at_least} ({why}); got {value!r}")
 
 
 def check_settle(settle_s: float, average_s: float) -> None:
     """A hold of ``settle_s`` whose last ``average_s`` are averaged."""
     for name, value in (("settle_s", settle_s), ("average_s", average_s)):
         if not (math.isfinite(value) and value > 0):
-            raise _config_error(name, f"must be a finite number of seconds > 0; got {value}")
+            raise config_error(name, f"must be a finite number of seconds > 0; got {value}")
     if average_s > settle_s:
-        raise _config_error("average_s", f"must be <= settle_s = {settle_s:g}; got {average_s:g}")
+        raise config_error("average_s", f"must be <= settle_s = {settle_s:g}; got {average_s:g}")
 
 
 def step_response(
