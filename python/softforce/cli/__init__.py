@@ -17,6 +17,7 @@ from ..config import CHOICES
 from ..errors import ConfigError
 from . import checks
 from .checks import EXIT_USAGE, Parser, UsageError
+from .common import interrupt_status
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -38,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as e:
         # e-stopped in the signal handler; the commands that keep partial results catch it
         # themselves, so this is an interrupt before any step finished
-        status = getattr(e, "exit_status", 130)
+        status = interrupt_status(e)
         print(f"softforce {args.command}: interrupted; the pumps were stopped", file=sys.stderr)
         return status
 

@@ -21,6 +21,7 @@ from ..errors import SerialError
 from ..signals import Terminated, estop_on_signals
 from . import checks
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
+from .common import interrupt_status
 from .progress import Progress
 
 MAX_CHANNELS = 12
@@ -143,7 +144,7 @@ def _board(args: argparse.Namespace, port: str, channels: int, steps: list[str])
         if isinstance(stop, bu.BringupInterrupted):
             why = stop.why
         print(f"softforce bringup: {why}; the pumps were stopped", file=sys.stderr)
-        status = getattr(stop, "exit_status", 130)
+        status = interrupt_status(stop)
     finally:
         del plant  # STOP and close the port before anything else is reported
     if status == EXIT_OK and not all(r.ok for r in reports.values()):

@@ -22,6 +22,7 @@ from ..signals import estop_on_signals
 from . import checks, export, live
 from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
+from .common import interrupt_status
 from .progress import Progress
 
 MAX_CHANNELS = 12
@@ -115,7 +116,7 @@ def calibrate(args: argparse.Namespace) -> int:
             )
             ctl.stop()
             recording.report(rec)
-            return getattr(stop, "exit_status", 130)
+            return interrupt_status(stop)
         except ControllerError as e:
             print(f"softforce calibrate: {e}", file=sys.stderr)
             ctl.stop()

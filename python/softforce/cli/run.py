@@ -36,9 +36,10 @@ from ..plant import SimPlant
 from ..signals import estop_on_signals
 from . import checks, export, live
 from . import record as recording
-from .checks import EXIT_FAULTS, EXIT_OK, UsageError
+from .checks import EXIT_FAULTS, UsageError
+from .common import exit_status, write_outputs
 from .progress import Progress, fraction_lines
-from .steps import PROTOCOLS, StepRuns, run_steps, step_protocol, steps_per_run
+from .steps import PROTOCOLS, StepRuns, run_step_protocol, step_protocol, steps_per_run
 
 STEP_EXPERIMENTS = {"sfa-steps": "sfa", "see-steps": "see"}
 
@@ -65,7 +66,7 @@ def demo(args: argparse.Namespace) -> int:
     )
     total = steps_per_run("demo", kind) * len(seeds)
     with Progress(total, unit="step", desc="demo", quiet=args.quiet) as say:
-        runs = run_steps(
+        runs = run_step_protocol(
             kind,
             cfg,
             seeds,
@@ -144,7 +145,7 @@ def experiment(args: argparse.Namespace) -> int:
                 return EXIT_FAULTS
         total = steps_per_run(args.name, kind) * len(seeds)
         with Progress(total, unit="step", desc=args.name, quiet=args.quiet) as say:
-            runs = run_steps(
+            runs = run_step_protocol(
                 kind,
                 cfg,
                 seeds,
@@ -245,8 +246,8 @@ def _other_experiment(
     _say_faults(faults, interrupted, what="the measurements after it are not valid")
     record = export.record(f"experiment {args.name}", vars(args), cfg)
     record.update(_other_json(data), stats=stats, faults=faults, interrupted=bool(interrupted))
-    _write_outputs(outputs, record, lambda path: plot(data, path))
-    return _status(args, faults, interrupted)
+    write_outputs(outputs, record, lambda path: plot(data, path))
+    return exit_status(args, faults, interrupted)
 
 
 def _other_json(data: Repeatability | Sensing) -> dict[str, Any]:
@@ -381,11 +382,11 @@ def _finish_steps(
         if runs.fault_stop is None
         else {"fault": runs.fault_stop.fault, "step": runs.fault_stop.step},
     )
-    _write_outputs(outputs, record, lambda path: plots.plot_steps(runs.cells, path, title))
+    write_outputs(outputs, record, lambda path: plots.plot_steps(runs.cells, path, title))
     if outputs.get("csv") is not None:
         written = export.write_csv(outputs["csv"], runs.cells)
         print(f"telemetry of {len(written)} steps written to {outputs['csv']}/")
-    return _status(args, faults, runs.interrupted, fault_stop=runs.fault_stop is not None)
+    return exit_status(args, faults, runs.interrupted, fault_stop=runs.fault_stop is not None)
 
 
 def _say_faults(faults: list[str], interrupted: KeyboardInterrupt | None, what: str) -> None:
@@ -399,29 +400,3 @@ def _say_faults(faults: list[str], interrupted: KeyboardInterrupt | None, what: 
             "before it",
             file=sys.stderr,
         )
-
-
-def _write_outputs(outputs: dict, record: dict[str, Any], plot: Any) -> None:
-    if outputs.get("json") is not None:
-        print(f"results written to {export.write_json(outputs['json'], record)}")
-    if outputs.get("plot") is not None:
-        print(f"plot saved to {plot(outputs['plot'])}")
-
-
-def _status(
-    args: argparse.Namespace, faults: list[str], interrupted: Any, fault_stop: bool = False
-) -> int:
-    """The exit status: an interrupt's; 1 for a fault that stopped the work (whatever
-    ``--allow-faults`` says: it was not one to step past) or any fault without it; else 0."""
-    if interrupted is not None:
-        return getattr(interrupted, "exit_status", 130)
-    if fault_stop:
-        return EXIT_FAULTS
-    if faults and not args.allow_faults:
-        print(
-            f"softforce: {len(faults)} fault(s) latched; exit status 1 (--allow-faults accepts "
-            "them)",
-            file=sys.stderr,
-        )
-        return EXIT_FAULTS
-    return EXIT_OK

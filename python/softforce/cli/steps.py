@@ -118,7 +118,7 @@ def step_protocol(
     return lambda ctl, progress: sfa_table(ctl, progress=progress, **kw)
 
 
-def run_steps(
+def run_step_protocol(
     kind: str,
     cfg: ControllerConfig,
     seeds: list[int],

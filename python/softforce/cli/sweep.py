@@ -23,8 +23,8 @@ from ..sweep import (
 )
 from . import checks, export
 from .checks import EXIT_FAULTS, UsageError
+from .common import exit_status, write_outputs
 from .progress import on_terminal
-from .run import _status, _write_outputs
 
 SHOWN_FAULTS = 10  # faults named on the terminal; --json has them all
 CONNECT_TIMEOUT_S = 10
@@ -190,11 +190,11 @@ def _report(args: argparse.Namespace, kind: str, result: Sweep, outputs: dict) -
     )
     from ..experiments.plots import plot_sweep
 
-    _write_outputs(outputs, record, lambda path: plot_sweep(result, path))
+    write_outputs(outputs, record, lambda path: plot_sweep(result, path))
     if errors and result.interrupted is None:
         print(f"softforce sweep: {len(errors)} robot(s) failed; exit status 1", file=sys.stderr)
         return EXIT_FAULTS
-    return _status(args, faults, result.interrupted)
+    return exit_status(args, faults, result.interrupted)
 
 
 class _Progress:
