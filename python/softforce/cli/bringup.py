@@ -136,7 +136,9 @@ def _board(args: argparse.Namespace, port: str, channels: int, steps: list[str])
         # Ctrl-C, SIGTERM, SIGHUP, SIGQUIT: e-stop the plant (the drive on it ends at once),
         # even when started with SIGINT ignored (nohup, a background job)
         with say, estop_on_signals(plant, sigterm_as_interrupt=True):
-            bu.run_steps(plant, steps, confirm=prompt(args.yes), progress=say, on_report=finished)
+            bu.run_procedures(
+                plant, steps, confirm=prompt(args.yes), progress=say, on_report=finished
+            )
     except KeyboardInterrupt as stop:
         if isinstance(stop, bu.BringupInterrupted) and stop.report not in reports.values():
             finished("interrupted step", stop.report)

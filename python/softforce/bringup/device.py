@@ -1,0 +1,91 @@
+"""The device side of bring-up: the protocol's capability and status bits, and the drive
+(``SerialPlant.drive``) as arrays, ending in ``BringupInterrupted`` on Ctrl-C.
+
+The bits are sfa_proto's (``capability``, ``device_flags``; docs/protocol.md sections 6 and 7,
+revision 2). ``softforce._core`` does not export them, so they are written here once, and
+``tests/test_bringup_flags.py`` holds them to sfa_proto's source."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..serial import SerialPlant
+from .reports import interrupted
+
+# Capability bits (docs/protocol.md section 6: sfa_proto::capability).
+HOST_CLOCKED = 0x0001
+RESERVOIR_VALVE = 0x0002
+HOME_SWITCH = 0x0004
+# Status flags in SAMPLE (section 7: sfa_proto::device_flags), revision 2.
+AT_HOME = 0x0020
+VALVE_OPEN = 0x0040
+
+
+def enabled(plant: SerialPlant, capability: int) -> bool:
+    """True when the device enabled ``capability`` for this session."""
+    return bool(plant.capabilities()[1] & capability)
+
+
+@dataclass
+class DriveRun:
+    """A drive's samples as arrays (k samples x n channels) and how it ended."""
+
+    time_s: np.ndarray
+    pressure_kpa: np.ndarray
+    volume_ml: np.ndarray
+    flags: np.ndarray
+    end: str
+    reason: str
+
+    @property
+    def ok(self) -> bool:
+        return self.end == "done"
+
+
+def drive(
+    plant: SerialPlant,
+    flow_ml_s: Any,
+    until: str,
+    timeout_s: float,
+    volume_ml: Any = None,
+    report: Any = None,
+) -> DriveRun:
+    """``plant.drive`` with one flow (and target volume) for every channel, or one each; Ctrl-C
+    becomes ``BringupInterrupted(report)`` when a ``report`` is given."""
+    n = plant.channels
+    flows = np.broadcast_to(np.asarray(flow_ml_s, dtype=float), (n,))
+    vol = None if volume_ml is None else np.broadcast_to(np.asarray(volume_ml, float), (n,))
+    try:
+        r = plant.drive(flows.tolist(), until, timeout_s, None if vol is None else vol.tolist())
+    except KeyboardInterrupt as stop:  # the drive stopped the pumps before it raised
+        if report is None:
+            raise
+        raise interrupted(report, stop) from stop
+    return DriveRun(
+        np.asarray(r["time_s"]),
+        np.asarray(r["pressure_kpa"]).reshape(-1, n),
+        np.asarray(r["volume_ml"]).reshape(-1, n),
+        np.asarray(r["device_flags"], dtype=np.int64),
+        r["end"],
+        r["reason"],
+    )
+
+
+def latest_volume(plant: SerialPlant) -> np.ndarray:
+    """The counters now: a 0.1 s rest, its last sample."""
+    run = drive(plant, 0.0, "elapsed", 0.1)
+    return run.volume_ml[-1] if len(run.volume_ml) else np.full(plant.channels, np.nan)
+
+
+def device_step(report: Any, what: str, call: Callable[[], None]) -> bool:
+    """A device command (ZERO, SET_VALVE): False with the reason in the report if refused."""
+    try:
+        call()
+    except Exception as e:  # SerialError / ConfigError: the device or the link said no
+        report.ok, report.reason = False, f"{what} failed: {e}"
+        return False
+    return True

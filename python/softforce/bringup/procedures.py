@@ -1,0 +1,415 @@
+"""The four procedures (``home``, ``prime``, ``tare``, ``refill``) and ``run_procedures``,
+which runs them in order; each ends with the pumps stopped and a report, whatever happened."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from ..errors import config_error
+from ..serial import SerialPlant
+from ._helpers import Progress, _fmt, _positive, _say
+from .device import HOME_SWITCH, RESERVOIR_VALVE, device_step, drive, enabled, latest_volume
+from .fits import air_from_compliance, fit_washout, line_compliance
+from .reports import (
+    BringupInterrupted,
+    HomeReport,
+    PrimeCycle,
+    PrimeReport,
+    RefillReport,
+    TareReport,
+    interrupts,
+)
+
+Confirm = Callable[[str], bool] | None
+
+MANUAL_HOME = (
+    "Move every syringe plunger to its home mark (the empty end stop) by hand, with the "
+    "pumps' motors off or in manual mode; the counters will be zeroed there."
+)
+MANUAL_TARE = (
+    "Open each pressure transducer to the atmosphere (its bleed screw, or the line "
+    "disconnected at the transducer) so that it reads zero gauge pressure."
+)
+MANUAL_REFILL = (
+    "The device has no reservoir valve: close each line's stopcock, fill the syringe from the "
+    "reservoir by hand (plunger back to its mark, no air drawn in), reopen the stopcock, and "
+    "home again (softforce bringup PORT home) since the plunger moved."
+)
+
+
+# ------------------------------------------------------------------ home
+
+
+def home(
+    plant: SerialPlant,
+    *,
+    flow_ml_s: float = 0.5,
+    timeout_s: float = 30.0,
+    confirm: Confirm = None,
+    progress: Progress = None,
+) -> HomeReport:
+    """Define each pump's zero volume. With home switches (HOME_SWITCH): drive every pump
+    toward its empty end at ``flow_ml_s`` until all are on their switch (AT_HOME), at most
+    ``timeout_s``, then ZERO. Without: ``confirm`` the manual step (``MANUAL_HOME``), then ZERO.
+    """
+    flow = _positive(flow_ml_s, "flow_ml_s")
+    _positive(timeout_s, "timeout_s")
+    switch = enabled(plant, HOME_SWITCH)
+    if not switch and confirm is None:
+        raise config_error(
+            "confirm", "is needed: the device has no home switch (a person homes it)"
+        )
+    report = HomeReport(ok=True, method="switch" if switch else "manual")
+    with interrupts(report):
+        return _home(plant, report, flow, timeout_s, confirm, progress)
+
+
+def _home(
+    plant: SerialPlant,
+    report: HomeReport,
+    flow: float,
+    timeout_s: float,
+    confirm: Confirm,
+    progress: Progress,
+) -> HomeReport:
+    if report.method == "switch":
+        _say(progress, f"  home: emptying at {flow:g} ml/s to the home switches")
+        run = drive(plant, -flow, "home", timeout_s, report=report)
+        if not run.ok:
+            report.ok, report.reason = False, run.reason
+            return report
+        report.travel_ml = run.volume_ml[0] - run.volume_ml[-1]
+    else:
+        assert confirm is not None
+        if not confirm(MANUAL_HOME):
+            report.ok, report.reason = False, "the manual homing was not confirmed"
+            return report
+    if not device_step(report, "ZERO", plant.zero):
+        return report
+    report.volume_ml = latest_volume(plant)
+    _say(progress, f"  home: counters zeroed ({_fmt(report.volume_ml)} ml)")
+    return report
+
+
+# ------------------------------------------------------------------ prime
+
+
+def prime(
+    plant: SerialPlant,
+    *,
+    volume_range_ml: tuple[float, float] = (0.2, 1.0),
+    fit_range_ml: tuple[float, float] = (0.3, 0.8),
+    flow_ml_s: float = 0.5,
+    rel_tol: float = 0.01,
+    min_cycles: int = 4,
+    max_cycles: int = 10,
+    stroke_timeout_s: float = 30.0,
+    pressure_offset_kpa: Any = 0.0,
+    progress: Progress = None,
+) -> PrimeReport:
+    """Flush the entrapped air and estimate how much is left, with the tip in free space.
+
+    Each cycle fills every pump from ``volume_range_ml[0]`` to ``[1]`` and back at
+    ``flow_ml_s``; the filling stroke's samples within ``fit_range_ml`` give each line's
+    compliance at low pressure (``line_compliance``), where air counts most. Air makes the
+    line softer; flushing it out makes each cycle stiffer than the last. The air estimate
+    (``air_from_compliance``) is the compliance above the dry one, which ``fit_washout`` finds
+    from the cycles so far (three or more). Stops when two cycles in a row lowered every
+    channel's compliance by less than ``rel_tol`` of it (the estimate stopped falling) after at
+    least ``min_cycles``, or after ``max_cycles``. Home first: the volumes are the counter's;
+    tare first too and pass its ``pressure_offset_kpa``: the air law needs gauge pressure."""
+    lo, hi = (float(v) for v in volume_range_ml)
+    fit_lo, fit_hi = (float(v) for v in fit_range_ml)
+    if not lo < fit_lo < fit_hi < hi:
+        raise config_error(
+            "fit_range_ml", f"must lie inside volume_range_ml {volume_range_ml}; got {fit_range_ml}"
+        )
+    flow = _positive(flow_ml_s, "flow_ml_s")
+    _positive(rel_tol, "rel_tol")
+    if not (isinstance(min_cycles, int) and isinstance(max_cycles, int)) or not (
+        3 <= min_cycles <= max_cycles
+    ):
+        raise config_error(
+            "min_cycles", f"needs 3 <= min_cycles <= max_cycles; got {min_cycles}, {max_cycles}"
+        )
+    report = PrimeReport(ok=True)
+    with interrupts(report):
+        _prime(
+            plant,
+            report,
+            lo,
+            hi,
+            fit_lo,
+            fit_hi,
+            flow,
+            rel_tol,
+            min_cycles,
+            max_cycles,
+            stroke_timeout_s,
+            pressure_offset_kpa,
+            progress,
+        )
+    return report
+
+
+def _prime(
+    plant: SerialPlant,
+    report: PrimeReport,
+    lo: float,
+    hi: float,
+    fit_lo: float,
+    fit_hi: float,
+    flow: float,
+    rel_tol: float,
+    min_cycles: int,
+    max_cycles: int,
+    stroke_timeout_s: float,
+    pressure_offset_kpa: Any,
+    progress: Progress,
+) -> None:
+    _say(progress, f"  prime: to {lo:g} ml")
+    run = drive(plant, flow, "volume", stroke_timeout_s, lo, report=report)
+    if not run.ok:
+        report.ok, report.reason, report.stopped = False, run.reason, "aborted"
+        return
+    calm = 0
+    while len(report.cycles) < max_cycles:
+        up = drive(plant, flow, "volume", stroke_timeout_s, hi, report=report)
+        if not up.ok:
+            report.ok, report.reason, report.stopped = False, up.reason, "aborted"
+            break
+        comp, pres = [], []
+        for i in range(plant.channels):
+            v, p = up.volume_ml[:, i], up.pressure_kpa[:, i]
+            inside = (v > fit_lo) & (v < fit_hi)
+            if inside.sum() < 10:
+                report.ok, report.stopped = False, "aborted"
+                report.reason = f"channel {i}: too few samples in the fit range ({inside.sum()})"
+                break
+            offset = float(
+                np.broadcast_to(np.asarray(pressure_offset_kpa, float), (plant.channels,))[i]
+            )
+            c, pm = line_compliance(v[inside], p[inside] - offset)
+            comp.append(c)
+            pres.append(pm)
+        if not report.ok:
+            break
+        cycle = PrimeCycle(np.array(comp), np.array(pres))
+        report.cycles.append(cycle)
+        _estimate(report)
+        down = drive(plant, flow, "volume", stroke_timeout_s, lo, report=report)
+        if not down.ok:
+            report.ok, report.reason, report.stopped = False, down.reason, "aborted"
+            break
+        air = "" if cycle.air_ml is None else f", air {_fmt(cycle.air_ml)} ml"
+        _say(
+            progress,
+            f"  prime cycle {len(report.cycles)}: stiffness {_fmt(1 / cycle.compliance_ml_kpa, 1)} "
+            f"kPa/ml{air}",
+        )
+        if len(report.cycles) >= 2:
+            before = report.cycles[-2].compliance_ml_kpa
+            fall = (before - cycle.compliance_ml_kpa) / cycle.compliance_ml_kpa
+            calm = calm + 1 if np.all(fall < rel_tol) else 0
+        if calm >= 2 and len(report.cycles) >= min_cycles:
+            report.stopped = "converged"
+            break
+    else:
+        report.stopped = "max_cycles"
+    return report
+
+
+def _estimate(report: PrimeReport) -> None:
+    """Refit the washout over every cycle so far and re-estimate each cycle's air."""
+    if len(report.cycles) < 3:
+        return
+    comp = np.array([c.compliance_ml_kpa for c in report.cycles])  # cycles x channels
+    fits = [fit_washout(comp[:, i]) for i in range(comp.shape[1])]
+    dry = np.array([f[0] for f in fits])
+    # A line that did not get stiffer (b <= 0) shows no air to wash out: either less than the
+    # estimate resolves, or the actuator's own compliance drifting (stress relaxation) hides
+    # it. Either way no number is honest: NaN, reported as not resolved.
+    resolved = np.array([f[1] > 0 for f in fits])
+    report.dry_compliance_ml_kpa = dry
+    for c in report.cycles:
+        air = np.maximum(air_from_compliance(c.compliance_ml_kpa, dry, c.pressure_kpa), 0.0)
+        c.air_ml = np.where(resolved, air, np.nan)
+    report.air_ml = report.cycles[-1].air_ml
+
+
+# ------------------------------------------------------------------ tare
+
+
+def tare(
+    plant: SerialPlant,
+    *,
+    seconds: float = 2.0,
+    settle_s: float = 0.5,
+    max_noise_kpa: float = 2.0,
+    confirm: Confirm = None,
+    progress: Progress = None,
+) -> TareReport:
+    """Each transducer's zero offset, at rest (no flow) and at zero gauge pressure: with
+    reservoir valves (RESERVOIR_VALVE) every valve opens so each transducer reads the
+    reservoir, open to the atmosphere, and closes after; without, ``confirm`` the manual step
+    (``MANUAL_TARE``). The readings of ``seconds`` after ``settle_s`` are averaged; a noise
+    above ``max_noise_kpa`` means the line was not at rest, and aborts."""
+    total = _positive(seconds, "seconds") + _positive(settle_s, "settle_s")
+    _positive(max_noise_kpa, "max_noise_kpa")
+    valve = enabled(plant, RESERVOIR_VALVE)
+    if not valve and confirm is None:
+        raise config_error(
+            "confirm", "is needed: the device has no reservoir valve to vent the transducers"
+        )
+    report = TareReport(ok=True, method="valve" if valve else "manual")
+    with interrupts(report):
+        return _tare(plant, report, seconds, total, max_noise_kpa, confirm, progress)
+
+
+def _tare(
+    plant: SerialPlant,
+    report: TareReport,
+    seconds: float,
+    total: float,
+    max_noise_kpa: float,
+    confirm: Confirm,
+    progress: Progress,
+) -> TareReport:
+    valve = report.method == "valve"
+    closed = True
+    if valve:
+        if not device_step(
+            report, "SET_VALVE (open)", lambda: plant.set_valve((1 << plant.channels) - 1)
+        ):
+            return report
+    else:
+        assert confirm is not None
+        if not confirm(MANUAL_TARE):
+            report.ok, report.reason = False, "the manual venting was not confirmed"
+            return report
+    try:
+        _say(progress, f"  tare: averaging {seconds:g} s at rest")
+        run = drive(plant, 0.0, "elapsed", total, report=report)
+    finally:
+        if valve:
+            closed = device_step(report, "SET_VALVE (close)", lambda: plant.set_valve(0))
+    if valve and not closed:
+        return report
+    if not run.ok:
+        report.ok, report.reason = False, run.reason
+        return report
+    readings = run.pressure_kpa[run.time_s >= run.time_s[-1] - seconds] if len(run.time_s) else []
+    if len(readings) < 10:
+        report.ok, report.reason = False, f"only {len(readings)} samples to average"
+        return report
+    report.offset_kpa = readings.mean(axis=0)
+    report.noise_kpa = readings.std(axis=0)
+    report.samples = int(len(readings))
+    if np.any(report.noise_kpa > max_noise_kpa):
+        report.ok = False
+        report.reason = (
+            f"the readings vary by {_fmt(report.noise_kpa, 2)} kPa (more than "
+            f"{max_noise_kpa:g}): the line is not at rest"
+        )
+    return report
+
+
+# ------------------------------------------------------------------ refill
+
+
+def refill(
+    plant: SerialPlant,
+    *,
+    target_ml: float | None = None,
+    flow_ml_s: float = 1.0,
+    timeout_s: float = 60.0,
+    confirm: Confirm = None,
+    progress: Progress = None,
+) -> RefillReport:
+    """Top the syringes up. With reservoir valves (RESERVOIR_VALVE): open every valve, move
+    every pump to ``target_ml`` (the device's volume_max by default) at ``flow_ml_s``, liquid
+    going between syringe and reservoir while the line and the actuator keep theirs, then close
+    the valves (also after a fault). Without: ``confirm`` the manual step (``MANUAL_REFILL``)."""
+    flow = _positive(flow_ml_s, "flow_ml_s")
+    _positive(timeout_s, "timeout_s")
+    if not enabled(plant, RESERVOIR_VALVE):
+        report = RefillReport(ok=True, method="manual")
+        if confirm is None:
+            raise config_error("confirm", "is needed: the device has no reservoir valve")
+        if not confirm(MANUAL_REFILL):
+            report.ok, report.reason = False, "the manual refill was not confirmed"
+        return report
+    hello = plant.hello() or {}
+    vmax = hello.get("volume_max_nl", 5_000_000) * 1e-6
+    target = vmax if target_ml is None else float(target_ml)
+    report = RefillReport(ok=True, method="valve")
+    with interrupts(report):
+        if not device_step(
+            report, "SET_VALVE (open)", lambda: plant.set_valve((1 << plant.channels) - 1)
+        ):
+            return report
+        closed = False
+        try:
+            _say(progress, f"  refill: drawing to {target:g} ml through the reservoir valves")
+            run = drive(plant, flow, "volume", timeout_s, target, report=report)
+        finally:
+            closed = device_step(report, "SET_VALVE (close)", lambda: plant.set_valve(0))
+    if len(run.volume_ml):
+        report.drawn_ml = run.volume_ml[-1] - run.volume_ml[0]
+        report.volume_ml = run.volume_ml[-1]
+    if not run.ok:
+        report.ok, report.reason = False, run.reason
+    elif not closed:
+        report.ok = False
+    return report
+
+
+# ------------------------------------------------------------------ the whole sequence
+
+#: The order of ``softforce bringup PORT all``: the tare before priming, whose air law needs
+#: gauge pressure (the tare's offset is passed on), and the refill last.
+STEPS = ("home", "tare", "prime", "refill")
+
+
+def run_procedures(
+    plant: SerialPlant,
+    steps: list[str],
+    *,
+    confirm: Confirm = None,
+    progress: Progress = None,
+    on_report: Callable[[str, Any], None] | None = None,
+) -> dict[str, Any]:
+    """Run ``steps`` in order; stop at the first that did not succeed. Returns each finished
+    step's report by name (``on_report`` hears of each as it finishes)."""
+    reports: dict[str, Any] = {}
+
+    def tared() -> Any:
+        t = reports.get("tare")
+        return 0.0 if t is None or t.offset_kpa is None else t.offset_kpa
+
+    procedures: dict[str, Callable[..., Any]] = {
+        "home": lambda: home(plant, confirm=confirm, progress=progress),
+        "prime": lambda: prime(plant, pressure_offset_kpa=tared(), progress=progress),
+        "tare": lambda: tare(plant, confirm=confirm, progress=progress),
+        "refill": lambda: refill(plant, confirm=confirm, progress=progress),
+    }
+    for name in steps:
+        if name not in procedures:
+            raise config_error("steps", f"unknown step {name!r}; known: {', '.join(STEPS)}")
+        try:
+            report = procedures[name]()
+        except BringupInterrupted as stop:
+            reports[name] = stop.report
+            if on_report is not None:
+                on_report(name, stop.report)
+            stop.reports = reports  # type: ignore[attr-defined]
+            raise
+        reports[name] = report
+        if on_report is not None:
+            on_report(name, report)
+        if not report.ok:
+            break
+    return reports
