@@ -35,6 +35,7 @@ from .config import ControllerConfig
 from .controller import Controller
 from .errors import ConfigError, ControllerError, config_error
 from .experiments.paper import (
+    EXPERIMENTS,
     PAPER_QUASI_STATIC_N,
     PAPER_SEE,
     PAPER_STATIC_N,
@@ -56,7 +57,7 @@ from .experiments.protocols import (
     static_sensing,
     step_cells,
 )
-from .experiments.registry import EXPERIMENTS
+from .experiments.tables import with_unit
 from .plant import SimPlant
 
 STEP_EXPERIMENTS = ("sfa-steps", "see-steps")
@@ -566,11 +567,6 @@ def format_summary(sweep: Sweep) -> str:
         "worst: the largest; paper: its figure (for a step table, its mean over every cell)"
     )
     return "\n".join(lines)
-
-
-def with_unit(text: str, unit: str) -> str:
-    """``text (unit)``, or ``text`` alone for a count."""
-    return f"{text} ({unit})" if unit else text
 
 
 def _unknown(experiment: str) -> ConfigError:

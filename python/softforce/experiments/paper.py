@@ -1,4 +1,5 @@
-"""The paper's reference figures (Tables I-V, Sec. III-A/B) and the volume scale of its SFA."""
+"""The paper's reference figures (Tables I-V, Sec. III-A/B), the volume scale of its SFA, and its
+experiments by name (``EXPERIMENTS``: robot and description)."""
 
 from collections.abc import Iterable
 
@@ -56,3 +57,13 @@ def paper_mean(rows: Iterable[dict[float, float]]) -> float:
     """The paper's mean over every cell of some rows (demand -> error) of a step table."""
     cells = [e for row in rows for e in row.values()]
     return sum(cells) / len(cells)
+
+
+#: The experiments by name: the robot each runs on ("sfa" or "see") and what it measures.
+EXPERIMENTS: dict[str, tuple[str, str]] = {
+    "repeatability": ("sfa", "Table I: sigma(P) after random volume changes (500 visits)"),
+    "static": ("sfa", "static sensing: loads of 2/4/6 N at 50..100 % inflation"),
+    "quasi-static": ("sfa", "quasi-static sensing: 100 random poses with 0/2/4/6 N"),
+    "sfa-steps": ("sfa", "Table II: SFA force steps at 50..80 % inflation"),
+    "see-steps": ("see", "Tables III-V: SEE force steps in x, y, z at 50..80 % inflation"),
+}

@@ -23,6 +23,7 @@ from .paper import (
     PAPER_TABLE_II,
 )
 from .protocols import SEE_LATERAL_Z_N, Repeatability, Sensing, StepCell, StepResult
+from .tables import with_unit
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -612,8 +613,6 @@ def figure_sweep(sweep: Sweep) -> Figure:
 def _sweep_panel(ax: Axes, head: Headline, values: np.ndarray, stats: dict) -> None:
     """One headline's histogram; the marks stop above the bars, the legend sits over them."""
     from matplotlib.ticker import MaxNLocator
-
-    from ..sweep import with_unit
 
     def value(v: float) -> str:  # three digits and the unit, for the legend
         return f"{v:.3g}".replace("-", MINUS) + (f" {head.unit}" if head.unit else "")

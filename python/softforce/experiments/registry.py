@@ -1,4 +1,5 @@
-"""The experiments by name (``EXPERIMENTS``) and ``run_experiment``: what the CLI runs."""
+"""``run_experiment``: one of the experiments by name (``EXPERIMENTS``, from ``paper``), with
+its table and plot: what the CLI runs."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..controller import Controller
+from .paper import EXPERIMENTS
 from .plots import plot_repeatability, plot_sensing, plot_steps
 from .protocols import (
     flatten_steps,
@@ -32,15 +34,6 @@ class ExperimentResult:
     def save_plot(self, path: str | Path) -> Path:
         """Save the time series / error plot as an image (needs matplotlib)."""
         return self._plot(path)
-
-
-EXPERIMENTS: dict[str, tuple[str, str]] = {
-    "repeatability": ("sfa", "Table I: sigma(P) after random volume changes (500 visits)"),
-    "static": ("sfa", "static sensing: loads of 2/4/6 N at 50..100 % inflation"),
-    "quasi-static": ("sfa", "quasi-static sensing: 100 random poses with 0/2/4/6 N"),
-    "sfa-steps": ("sfa", "Table II: SFA force steps at 50..80 % inflation"),
-    "see-steps": ("see", "Tables III-V: SEE force steps in x, y, z at 50..80 % inflation"),
-}
 
 
 def run_experiment(

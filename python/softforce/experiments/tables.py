@@ -217,3 +217,8 @@ def _columns(rows: list[list[str]]) -> list[str]:
         ).rstrip()
         for row in rows
     ]
+
+
+def with_unit(text: str, unit: str) -> str:
+    """``text (unit)``, or ``text`` alone for a count."""
+    return f"{text} ({unit})" if unit else text
