@@ -20,13 +20,13 @@ use sfa_sim::robot::SimPlant;
 fn config(n: usize) -> ControllerConfig {
     let m = n.min(MAX_AXES);
     let mut cfg = ControllerConfig::see_paper();
-    cfg.k_v = DMatrix::from_fn(n, n, |i, j| if i == j { 44.0 } else { 1.2 });
-    cfg.p0 = DVector::zeros(n);
-    cfg.d_v = DMatrix::from_diagonal_element(n, n, 4.46);
-    cfg.h = DMatrix::from_fn(m, n, |i, j| if i == j % m { 1.0 } else { 0.1 });
-    cfg.g_p = DVector::from_element(n, 1.97);
-    cfg.g_i = DVector::from_element(n, 0.02);
-    cfg.g_d = DVector::from_element(n, 0.2);
+    cfg.law.k_v = DMatrix::from_fn(n, n, |i, j| if i == j { 44.0 } else { 1.2 });
+    cfg.law.p0 = DVector::zeros(n);
+    cfg.law.d_v = DMatrix::from_diagonal_element(n, n, 4.46);
+    cfg.law.h = DMatrix::from_fn(m, n, |i, j| if i == j % m { 1.0 } else { 0.1 });
+    cfg.law.g_p = DVector::from_element(n, 1.97);
+    cfg.law.g_i = DVector::from_element(n, 0.02);
+    cfg.law.g_d = DVector::from_element(n, 0.2);
     cfg.validate().expect("bench config is valid");
     cfg
 }
@@ -34,13 +34,14 @@ fn config(n: usize) -> ControllerConfig {
 /// `config(n)` with the compensated estimator and full-size tables.
 fn compensated(n: usize) -> ControllerConfig {
     let mut cfg = config(n);
-    cfg.estimator = Estimator::Compensated;
-    cfg.pv_residual_kpa = DMatrix::from_fn(n, 10, |i, k| (i + k) as f64 * 0.3 - 1.0);
-    cfg.a_scale = DMatrix::from_fn(n, 10, |_, k| 0.6 + 0.05 * k as f64);
+    cfg.compensated.estimator = Estimator::Compensated;
+    cfg.compensated.pv_residual_kpa = DMatrix::from_fn(n, 10, |i, k| (i + k) as f64 * 0.3 - 1.0);
+    cfg.compensated.a_scale = DMatrix::from_fn(n, 10, |_, k| 0.6 + 0.05 * k as f64);
     // as calibrate leaves it: each actuator's force per kPa over the knots, and hysteresis
     let m = cfg.m();
-    cfg.ha_table = DMatrix::from_fn(m * n, 10, |row, k| 0.02 + 0.001 * (row + k) as f64);
-    cfg.hysteresis_kpa = DVector::from_element(1, 3.3);
+    cfg.compensated.ha_table =
+        DMatrix::from_fn(m * n, 10, |row, k| 0.02 + 0.001 * (row + k) as f64);
+    cfg.compensated.hysteresis_kpa = DVector::from_element(1, 3.3);
     cfg.validate().expect("bench config is valid");
     cfg
 }

@@ -70,9 +70,9 @@ fn slow_plant() -> (Box<dyn Plant>, Arc<Mutex<Vec<f64>>>) {
 /// SCHED_OTHER on purpose: a SCHED_FIFO thread busy 150 % of every period would hog a CPU.
 fn config(streak: u32) -> ControllerConfig {
     let mut cfg = ControllerConfig::sfa_paper();
-    cfg.rate_hz = RATE_HZ;
-    cfg.overrun_fault_streak = streak;
-    cfg.telemetry_capacity = 1 << 14;
+    cfg.law.rate_hz = RATE_HZ;
+    cfg.limits.overrun_fault_streak = streak;
+    cfg.runtime.telemetry_capacity = 1 << 14;
     cfg
 }
 

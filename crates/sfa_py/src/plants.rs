@@ -533,8 +533,8 @@ impl PySerialPlant {
     ) -> PyResult<Bound<'py, PyDict>> {
         let defaults = ControllerConfig::sfa_paper();
         let limits = DriveLimits {
-            pressure_min_kpa: pressure_min_kpa.unwrap_or(defaults.pressure_min_kpa),
-            pressure_max_kpa: pressure_max_kpa.unwrap_or(defaults.pressure_max_kpa),
+            pressure_min_kpa: pressure_min_kpa.unwrap_or(defaults.limits.pressure_min_kpa),
+            pressure_max_kpa: pressure_max_kpa.unwrap_or(defaults.limits.pressure_max_kpa),
         };
         crate::bringup::drive(py, self, flow_ml_s, until, timeout_s, volume_ml, limits)
     }

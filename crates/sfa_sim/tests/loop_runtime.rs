@@ -41,7 +41,7 @@ fn realtime_clock_skips_and_counts_every_missed_slot() {
     // count (less any skip after the last record, which only the last tick's overrun can cause),
     // and flagged records match counted overruns the same way. No slot is ever replayed.
     let mut cfg = ControllerConfig::see_paper();
-    cfg.rate_hz = 1000.0;
+    cfg.law.rate_hz = 1000.0;
     let h = start(cfg, SimPlant::see(1), ClockKind::Realtime);
     h.wait(Duration::from_millis(400), || true).unwrap();
     h.stop();

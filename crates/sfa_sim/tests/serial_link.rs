@@ -1223,7 +1223,7 @@ fn check_config_uses_the_devices_hello_reply() {
     let (_fake, sp, pty) = fake_link(1, tolerant());
     let mut cfg = ControllerConfig::sfa_paper();
     assert_eq!(sp.check_config(&cfg), Ok(()));
-    cfg.volume_max_ml = 6.0;
+    cfg.limits.volume_max_ml = 6.0;
     let err = sp.check_config(&cfg).unwrap_err();
     assert_eq!(err.field, "volume_max_ml");
     assert_eq!(

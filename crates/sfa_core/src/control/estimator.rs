@@ -116,8 +116,8 @@ pub fn play_input_ml(
 ) -> f64 {
     let others_kpa = pressure_kpa.sum() - pressure_kpa[i];
     volume_ml
-        - each(&cfg.hysteresis_compliance_ml_kpa, i) * pressure_kpa[i]
-        - cfg.hysteresis_coupling_ml_kpa * others_kpa
+        - each(&cfg.compensated.hysteresis_compliance_ml_kpa, i) * pressure_kpa[i]
+        - cfg.compensated.hysteresis_coupling_ml_kpa * others_kpa
 }
 
 /// The stress-relaxation observer's state after a sample `dt_s` later: `memory` (the extension
@@ -139,21 +139,21 @@ pub fn external_pressure_compensated(
     relaxed_ml: &DVector<f64>,
     out: &mut DVector<f64>,
 ) {
-    pressure_beyond_linear_law(pressure_kpa, volume_ml, &cfg.k_v, &cfg.p0, out);
-    if cfg.damping_law == DampingLaw::Linear {
-        out.gemv(-1.0, &cfg.d_v, flow_ml_s, 1.0);
+    pressure_beyond_linear_law(pressure_kpa, volume_ml, &cfg.law.k_v, &cfg.law.p0, out);
+    if cfg.compensated.damping_law == DampingLaw::Linear {
+        out.gemv(-1.0, &cfg.law.d_v, flow_ml_s, 1.0);
     }
     for i in 0..out.len() {
         let free = compensated_free_terms_kpa(cfg, i, pressure_kpa, volume_ml, play_ml, relaxed_ml);
-        let damping = match cfg.damping_law {
+        let damping = match cfg.compensated.damping_law {
             DampingLaw::Linear => 0.0, // D_V q, above
             DampingLaw::Piecewise => piecewise_damping(
                 flow_ml_s[i],
-                each(&cfg.damping_offset_in_kpa, i),
-                each(&cfg.damping_slope_in, i),
-                each(&cfg.damping_offset_out_kpa, i),
-                each(&cfg.damping_slope_out, i),
-                cfg.damping_deadband_ml_s,
+                each(&cfg.compensated.damping_offset_in_kpa, i),
+                each(&cfg.compensated.damping_slope_in, i),
+                each(&cfg.compensated.damping_offset_out_kpa, i),
+                each(&cfg.compensated.damping_slope_out, i),
+                cfg.compensated.damping_deadband_ml_s,
             ),
         };
         out[i] -= free + damping;
@@ -173,16 +173,16 @@ pub fn compensated_free_terms_kpa(
     relaxed_ml: &DVector<f64>,
 ) -> f64 {
     let nonlinear = table_at(
-        &cfg.pv_residual_kpa,
+        &cfg.compensated.pv_residual_kpa,
         i,
-        cfg.comp_knot0_ml,
-        cfg.comp_knot_step_ml,
+        cfg.compensated.comp_knot0_ml,
+        cfg.compensated.comp_knot_step_ml,
         volume_ml[i],
     );
     let input = play_input_ml(cfg, i, volume_ml[i], pressure_kpa);
-    let turn = (input - play_ml[i]) / cfg.hysteresis_width_ml;
-    let hysteresis = each(&cfg.hysteresis_kpa, i) * turn;
-    let unrelaxed = each(&cfg.relaxation_kpa_per_ml, i) * (input - relaxed_ml[i]);
+    let turn = (input - play_ml[i]) / cfg.compensated.hysteresis_width_ml;
+    let hysteresis = each(&cfg.compensated.hysteresis_kpa, i) * turn;
+    let unrelaxed = each(&cfg.compensated.relaxation_kpa_per_ml, i) * (input - relaxed_ml[i]);
     nonlinear + hysteresis + unrelaxed
 }
 
@@ -195,13 +195,13 @@ pub fn actuator_force_compensated(
 ) {
     for i in 0..out.len() {
         let scale = table_at(
-            &cfg.a_scale,
+            &cfg.compensated.a_scale,
             i,
-            cfg.comp_knot0_ml,
-            cfg.comp_knot_step_ml,
+            cfg.compensated.comp_knot0_ml,
+            cfg.compensated.comp_knot_step_ml,
             volume_ml[i],
         );
-        out[i] = cfg.a * scale * p_ext_kpa[i];
+        out[i] = cfg.law.a * scale * p_ext_kpa[i];
     }
 }
 
@@ -218,10 +218,10 @@ pub fn cartesian_force_from_table(
     for i in 0..p_ext_kpa.len() {
         for r in 0..m {
             let g = table_at(
-                &cfg.ha_table,
+                &cfg.compensated.ha_table,
                 i * m + r,
-                cfg.comp_knot0_ml,
-                cfg.comp_knot_step_ml,
+                cfg.compensated.comp_knot0_ml,
+                cfg.compensated.comp_knot_step_ml,
                 volume_ml[i],
             );
             out[r] += g * p_ext_kpa[i];
@@ -248,20 +248,28 @@ mod tests {
     #[test]
     fn compensated_with_no_terms_and_linear_damping_zeroed_is_the_paper_law_less_p_d() {
         let mut cfg = ControllerConfig::see_paper();
-        cfg.damping_law = DampingLaw::Piecewise;
-        cfg.damping_offset_in_kpa = DVector::zeros(1);
-        cfg.damping_slope_in = DVector::from_element(1, 4.46);
-        cfg.damping_offset_out_kpa = DVector::zeros(1);
-        cfg.damping_slope_out = DVector::from_element(1, 4.46);
+        cfg.compensated.damping_law = DampingLaw::Piecewise;
+        cfg.compensated.damping_offset_in_kpa = DVector::zeros(1);
+        cfg.compensated.damping_slope_in = DVector::from_element(1, 4.46);
+        cfg.compensated.damping_offset_out_kpa = DVector::zeros(1);
+        cfg.compensated.damping_slope_out = DVector::from_element(1, 4.46);
         let p = DVector::from_vec(vec![200.0, 150.0, 180.0]);
         let v = DVector::from_vec(vec![3.1, 2.9, 3.4]);
         let q = DVector::from_vec(vec![1.0, -0.5, 0.3]);
         let (mut paper, mut comp) = (DVector::zeros(3), DVector::zeros(3));
-        external_pressure(&p, &v, &q, &cfg.k_v, &cfg.d_v, &cfg.p0, &mut paper);
+        external_pressure(
+            &p,
+            &v,
+            &q,
+            &cfg.law.k_v,
+            &cfg.law.d_v,
+            &cfg.law.p0,
+            &mut paper,
+        );
         external_pressure_compensated(&cfg, &p, &v, &q, &v, &v, &mut comp);
         assert!((paper - &comp).norm() < 1e-12, "{comp}");
         let (mut fa, mut fc) = (DVector::zeros(3), DVector::zeros(3));
-        actuator_force(&comp, cfg.a, &mut fa);
+        actuator_force(&comp, cfg.law.a, &mut fa);
         actuator_force_compensated(&cfg, &comp, &v, &mut fc);
         assert!((fa - fc).norm() < 1e-12);
     }
@@ -285,9 +293,9 @@ mod tests {
     #[test]
     fn the_force_table_is_h_a_at_each_actuators_volume() {
         let mut cfg = ControllerConfig::see_paper();
-        let ha = &cfg.h * cfg.a;
+        let ha = &cfg.law.h * cfg.law.a;
         // a table that is H a at every knot gives H a P_ext
-        cfg.ha_table = DMatrix::from_fn(9, 2, |row, _| ha[(row % 3, row / 3)]);
+        cfg.compensated.ha_table = DMatrix::from_fn(9, 2, |row, _| ha[(row % 3, row / 3)]);
         let p = DVector::from_vec(vec![50.0, -20.0, 10.0]);
         let v = DVector::from_vec(vec![2.0, 3.0, 4.0]);
         let mut f = DVector::zeros(3);
@@ -298,14 +306,22 @@ mod tests {
     #[test]
     fn linear_damping_law_is_the_papers_d_v() {
         let cfg = ControllerConfig::sfa_paper();
-        assert_eq!(cfg.damping_law, DampingLaw::Linear);
+        assert_eq!(cfg.compensated.damping_law, DampingLaw::Linear);
         let (p, v, q) = (
             DVector::from_element(1, 150.0),
             DVector::from_element(1, 3.0),
             DVector::from_element(1, 0.7),
         );
         let (mut paper, mut comp) = (DVector::zeros(1), DVector::zeros(1));
-        external_pressure(&p, &v, &q, &cfg.k_v, &cfg.d_v, &cfg.p0, &mut paper);
+        external_pressure(
+            &p,
+            &v,
+            &q,
+            &cfg.law.k_v,
+            &cfg.law.d_v,
+            &cfg.law.p0,
+            &mut paper,
+        );
         external_pressure_compensated(&cfg, &p, &v, &q, &v, &v, &mut comp);
         assert!((paper - comp).norm() < 1e-12);
     }
@@ -313,12 +329,12 @@ mod tests {
     #[test]
     fn hysteresis_follows_the_direction_the_volume_last_moved() {
         let mut cfg = ControllerConfig::sfa_paper();
-        cfg.hysteresis_kpa = DVector::from_element(1, 3.0);
-        cfg.hysteresis_width_ml = 0.02;
+        cfg.compensated.hysteresis_kpa = DVector::from_element(1, 3.0);
+        cfg.compensated.hysteresis_width_ml = 0.02;
         let (p, q) = (DVector::from_element(1, 130.0), DVector::zeros(1));
         let mut memory = 2.0;
         let ext = |v: f64, memory: &mut f64| {
-            *memory = play(*memory, v, cfg.hysteresis_width_ml);
+            *memory = play(*memory, v, cfg.compensated.hysteresis_width_ml);
             let mut out = DVector::zeros(1);
             let (vv, mm) = (
                 DVector::from_element(1, v),
@@ -345,8 +361,8 @@ mod tests {
         }
         assert!((memory - (1.0 - (-1.0f64).exp())).abs() < 1e-12, "{memory}");
         let mut cfg = ControllerConfig::sfa_paper();
-        cfg.relaxation_kpa_per_ml = DVector::from_element(1, 2.0);
-        cfg.hysteresis_compliance_ml_kpa = DVector::from_element(1, 1e-3);
+        cfg.compensated.relaxation_kpa_per_ml = DVector::from_element(1, 2.0);
+        cfg.compensated.hysteresis_compliance_ml_kpa = DVector::from_element(1, 1e-3);
         let (p, q) = (DVector::from_element(1, 100.0), DVector::zeros(1));
         let v = DVector::from_element(1, 3.0);
         let (play, relaxed) = (DVector::from_element(1, 2.9), DVector::from_element(1, 2.5));
@@ -362,8 +378,8 @@ mod tests {
     #[test]
     fn the_play_input_takes_the_neighbours_pressures_through_the_coupling() {
         let mut cfg = ControllerConfig::see_paper();
-        cfg.hysteresis_compliance_ml_kpa = DVector::from_element(1, 8e-4);
-        cfg.hysteresis_coupling_ml_kpa = -1e-4;
+        cfg.compensated.hysteresis_compliance_ml_kpa = DVector::from_element(1, 8e-4);
+        cfg.compensated.hysteresis_coupling_ml_kpa = -1e-4;
         let p = DVector::from_vec(vec![100.0, 50.0, 20.0]);
         // w_0 = 3.0 - 8e-4 * 100 + 1e-4 * (50 + 20) = 2.927
         let w = play_input_ml(&cfg, 0, 3.0, &p);
@@ -378,10 +394,10 @@ mod tests {
     #[test]
     fn compensated_terms_by_hand() {
         let mut cfg = ControllerConfig::sfa_paper();
-        cfg.comp_knot0_ml = 3.0;
-        cfg.comp_knot_step_ml = 2.0;
-        cfg.pv_residual_kpa = DMatrix::from_row_slice(1, 2, &[-2.0, 2.0]);
-        cfg.a_scale = DMatrix::from_row_slice(1, 2, &[1.0, 0.9]);
+        cfg.compensated.comp_knot0_ml = 3.0;
+        cfg.compensated.comp_knot_step_ml = 2.0;
+        cfg.compensated.pv_residual_kpa = DMatrix::from_row_slice(1, 2, &[-2.0, 2.0]);
+        cfg.compensated.a_scale = DMatrix::from_row_slice(1, 2, &[1.0, 0.9]);
         let p = DVector::from_element(1, 200.0);
         let v = DVector::from_element(1, 4.0);
         let q = DVector::from_element(1, 0.0);

@@ -44,7 +44,7 @@ impl Mode {
 
     /// A volume hold, checked against the config's volume limits.
     pub fn volume_hold(volume_ml: &[f64], cfg: &ControllerConfig) -> Result<Mode, ConfigError> {
-        let (lo, hi) = (cfg.volume_min_ml, cfg.volume_max_ml);
+        let (lo, hi) = (cfg.limits.volume_min_ml, cfg.limits.volume_max_ml);
         let volume_ml = checked(
             "volume_ml",
             volume_ml,
@@ -61,7 +61,7 @@ impl Mode {
 
     /// A constant flow, checked against the flow limit.
     pub fn flow(flow_ml_s: &[f64], cfg: &ControllerConfig) -> Result<Mode, ConfigError> {
-        let limit = cfg.flow_limit_ml_s;
+        let limit = cfg.limits.flow_limit_ml_s;
         let flow_ml_s = checked("flow_ml_s", flow_ml_s, cfg.n(), "flow per actuator", |q| {
             (q.abs() <= limit)
                 .then_some(())
@@ -72,7 +72,7 @@ impl Mode {
 
     /// A force setpoint, checked for shape, finiteness and the force limit.
     pub fn force(force_n: &[f64], cfg: &ControllerConfig) -> Result<Mode, ConfigError> {
-        let limit = cfg.force_max_n;
+        let limit = cfg.limits.force_max_n;
         let full: [f64; MAX_CHANNELS] = checked(
             "force_n",
             force_n,

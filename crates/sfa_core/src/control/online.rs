@@ -35,7 +35,7 @@ impl OnlineCalibration {
     pub fn new(cfg: &ControllerConfig) -> Self {
         let mut base = [[0.0; 2]; MAX_CHANNELS];
         for (i, b) in base.iter_mut().enumerate().take(cfg.n()) {
-            *b = [cfg.k_v[(i, i)], cfg.p0[i]];
+            *b = [cfg.law.k_v[(i, i)], cfg.law.p0[i]];
         }
         let start = [[START_COV[0], 0.0], [0.0, START_COV[1]]];
         Self {
@@ -62,16 +62,16 @@ impl OnlineCalibration {
         relaxed_ml: &DVector<f64>,
     ) {
         let n = cfg.n();
-        let lambda = cfg.online_forgetting;
+        let lambda = cfg.online.online_forgetting;
         for i in 0..n {
             let mut y = pressure_kpa[i];
             for j in 0..n {
                 if j != i {
-                    y -= cfg.k_v[(i, j)] * volume_ml[j];
+                    y -= cfg.law.k_v[(i, j)] * volume_ml[j];
                 }
-                y -= cfg.d_v[(i, j)] * flow_ml_s[j];
+                y -= cfg.law.d_v[(i, j)] * flow_ml_s[j];
             }
-            if cfg.estimator == Estimator::Compensated {
+            if cfg.compensated.estimator == Estimator::Compensated {
                 y -= compensated_free_terms_kpa(
                     cfg,
                     i,
@@ -82,14 +82,14 @@ impl OnlineCalibration {
                 );
             }
             let phi = [volume_ml[i], 1.0];
-            let theta = [cfg.k_v[(i, i)], cfg.p0[i]];
+            let theta = [cfg.law.k_v[(i, i)], cfg.law.p0[i]];
             let (theta, cov) = rls_step(theta, self.cov[i], phi, y, lambda);
             self.cov[i] = cap_covariance(cov);
             let [k0, p0] = self.base[i];
-            let dk = cfg.online_trust_k_fraction * k0.abs();
-            let dp = cfg.online_trust_p0_kpa;
-            cfg.k_v[(i, i)] = theta[0].clamp(k0 - dk, k0 + dk);
-            cfg.p0[i] = theta[1].clamp(p0 - dp, p0 + dp);
+            let dk = cfg.online.online_trust_k_fraction * k0.abs();
+            let dp = cfg.online.online_trust_p0_kpa;
+            cfg.law.k_v[(i, i)] = theta[0].clamp(k0 - dk, k0 + dk);
+            cfg.law.p0[i] = theta[1].clamp(p0 - dp, p0 + dp);
         }
         self.updates += 1;
     }
@@ -160,8 +160,8 @@ mod tests {
     #[test]
     fn the_trust_region_holds_against_a_bad_excitation() {
         let mut cfg = ControllerConfig::sfa_paper();
-        cfg.online_trust_k_fraction = 0.1;
-        cfg.online_trust_p0_kpa = 5.0;
+        cfg.online.online_trust_k_fraction = 0.1;
+        cfg.online.online_trust_p0_kpa = 5.0;
         let mut online = OnlineCalibration::new(&cfg);
         // a pressure far from anything the calibration allows, at one volume
         let (p, v, q) = (
@@ -172,8 +172,12 @@ mod tests {
         for _ in 0..10_000 {
             online.update(&mut cfg, &p, &v, &q, &v, &v);
         }
-        assert!((cfg.k_v[(0, 0)] - 44.0).abs() <= 4.4 + 1e-9, "{}", cfg.k_v);
-        assert!(cfg.p0[0].abs() <= 5.0 + 1e-9, "{}", cfg.p0);
+        assert!(
+            (cfg.law.k_v[(0, 0)] - 44.0).abs() <= 4.4 + 1e-9,
+            "{}",
+            cfg.law.k_v
+        );
+        assert!(cfg.law.p0[0].abs() <= 5.0 + 1e-9, "{}", cfg.law.p0);
         assert_eq!(online.updates(), 10_000);
     }
 }

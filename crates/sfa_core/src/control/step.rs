@@ -71,8 +71,8 @@ impl ControlStep {
     pub fn new(cfg: ControllerConfig) -> Self {
         let (n, m) = (cfg.n(), cfg.m());
         Self {
-            h_pinv: pseudo_inverse(&cfg.h),
-            alpha: ema_alpha(cfg.ema_cutoff_hz, cfg.rate_hz),
+            h_pinv: pseudo_inverse(&cfg.law.h),
+            alpha: ema_alpha(cfg.law.ema_cutoff_hz, cfg.law.rate_hz),
             layout: Layout::new(n, m),
             mode: Mode::Idle,
             fault: None,
@@ -100,7 +100,7 @@ impl ControlStep {
             flow_cmd: DVector::zeros(n),
             lower: [0.0; MAX_CHANNELS],
             upper: [0.0; MAX_CHANNELS],
-            pid: Pid::new(n, ema_alpha(cfg.derivative_cutoff_hz, cfg.rate_hz)),
+            pid: Pid::new(n, ema_alpha(cfg.law.derivative_cutoff_hz, cfg.law.rate_hz)),
             in_contact: true,
             online: OnlineCalibration::new(&cfg),
             cfg,
@@ -168,10 +168,10 @@ impl ControlStep {
     /// Replace the PID gains (n each, validated by the caller), bumplessly: the integral is
     /// rescaled so the integral term G_I I continues (see `pid`).
     pub fn set_gains(&mut self, g_p: &[f64], g_i: &[f64], g_d: &[f64]) {
-        self.pid.retune(self.cfg.g_i.as_slice(), g_i);
-        self.cfg.g_p.copy_from_slice(g_p);
-        self.cfg.g_i.copy_from_slice(g_i);
-        self.cfg.g_d.copy_from_slice(g_d);
+        self.pid.retune(self.cfg.law.g_i.as_slice(), g_i);
+        self.cfg.law.g_p.copy_from_slice(g_p);
+        self.cfg.law.g_i.copy_from_slice(g_i);
+        self.cfg.law.g_d.copy_from_slice(g_d);
     }
 
     /// Latch a fault detected outside the step (e.g. an overrun streak): zero flow, idle.
@@ -206,7 +206,7 @@ impl ControlStep {
         let mut tick_flags = 0u32;
 
         self.pressure_raw.copy_from_slice(&sample.pressure_kpa[..n]);
-        subtract_offset(&mut self.pressure_raw, &self.cfg.pressure_offset_kpa); // the tare
+        subtract_offset(&mut self.pressure_raw, &self.cfg.law.pressure_offset_kpa); // the tare
         self.volume.copy_from_slice(&sample.volume_ml[..n]);
         let valid = self
             .pressure_raw
@@ -226,7 +226,7 @@ impl ControlStep {
             // A separate device's link is judged by sample age on the loop thread (see
             // runtime): there, two free-running clocks make single stale ticks normal.
             let in_process = sample.host_time_ns.is_none();
-            if in_process && self.stale_streak >= self.cfg.stale_limit_ticks {
+            if in_process && self.stale_streak >= self.cfg.limits.stale_limit_ticks {
                 self.latch(Fault::StaleSamples);
             }
         } else {
@@ -244,19 +244,19 @@ impl ControlStep {
             }
         }
 
-        match self.cfg.estimator {
+        match self.cfg.compensated.estimator {
             Estimator::Paper => {
                 external_pressure(
                     &self.pressure,
                     &self.volume,
                     &self.flow,
-                    &self.cfg.k_v,
-                    &self.cfg.d_v,
-                    &self.cfg.p0,
+                    &self.cfg.law.k_v,
+                    &self.cfg.law.d_v,
+                    &self.cfg.law.p0,
                     &mut self.p_ext,
                 );
-                actuator_force(&self.p_ext, self.cfg.a, &mut self.force_act);
-                cartesian_force(&self.cfg.h, &self.force_act, &mut self.force);
+                actuator_force(&self.p_ext, self.cfg.law.a, &mut self.force_act);
+                cartesian_force(&self.cfg.law.h, &self.force_act, &mut self.force);
             }
             Estimator::Compensated => {
                 external_pressure_compensated(
@@ -268,14 +268,14 @@ impl ControlStep {
                     &self.relaxed_ml,
                     &mut self.p_ext,
                 );
-                if self.cfg.ha_table.nrows() == 0 {
+                if self.cfg.compensated.ha_table.nrows() == 0 {
                     actuator_force_compensated(
                         &self.cfg,
                         &self.p_ext,
                         &self.volume,
                         &mut self.force_act,
                     );
-                    cartesian_force(&self.cfg.h, &self.force_act, &mut self.force);
+                    cartesian_force(&self.cfg.law.h, &self.force_act, &mut self.force);
                 } else {
                     // The table gives the Cartesian force; the PID works in actuator space,
                     // so the actuator forces are what H+ makes of it (exact for a square H).
@@ -304,7 +304,10 @@ impl ControlStep {
     /// The checks of a new, finite sample's raw readings (see `plausibility`): the pressure
     /// limits on the raw, tared pressure (debounced over new samples), and a stuck transducer.
     fn check_new_sample(&mut self) {
-        let (max_kpa, min_kpa) = (self.cfg.pressure_max_kpa, self.cfg.pressure_min_kpa);
+        let (max_kpa, min_kpa) = (
+            self.cfg.limits.pressure_max_kpa,
+            self.cfg.limits.pressure_min_kpa,
+        );
         let above = self.pressure_raw.iter().any(|&p| p > max_kpa);
         let below = self.pressure_raw.iter().any(|&p| p < min_kpa);
         self.over_pressure_streak = plausibility::limit_streak(self.over_pressure_streak, above);
@@ -316,10 +319,10 @@ impl ControlStep {
             self.latch(Fault::UnderPressure);
         }
         let bounds = StuckBounds {
-            band_kpa: self.cfg.stuck_band_kpa,
-            volume_ml: self.cfg.stuck_volume_ml,
+            band_kpa: self.cfg.limits.stuck_band_kpa,
+            volume_ml: self.cfg.limits.stuck_volume_ml,
             step_max_ml: plausibility::counter_step_max_ml(
-                self.cfg.flow_limit_ml_s,
+                self.cfg.limits.flow_limit_ml_s,
                 self.sample_dt_s,
             ),
         };
@@ -338,7 +341,7 @@ impl ControlStep {
     /// row, as the pressure limits (a one-sample glitch through a fast filter is not a force),
     /// or not finite at once.
     fn check_force(&mut self) {
-        let force_max_n = self.cfg.force_max_n;
+        let force_max_n = self.cfg.limits.force_max_n;
         let beyond = self
             .force
             .iter()
@@ -354,10 +357,13 @@ impl ControlStep {
     /// declared free, no fault is latched and every flow is settled (no damping to explain).
     /// True when it updated.
     fn update_online(&mut self) -> bool {
-        if self.cfg.online_update != OnlineUpdate::Rls || self.in_contact || self.fault.is_some() {
+        if self.cfg.online.online_update != OnlineUpdate::Rls
+            || self.in_contact
+            || self.fault.is_some()
+        {
             return false;
         }
-        let limit = self.cfg.online_flow_max_ml_s;
+        let limit = self.cfg.online.online_flow_max_ml_s;
         let settled = self.flow.iter().all(|q| q.abs() < limit);
         if settled {
             self.online.update(
@@ -397,8 +403,17 @@ impl ControlStep {
         ema_update(&mut self.pressure, &self.pressure_raw, self.alpha);
         for i in 0..self.volume.len() {
             let input = self.play_input_ml(i);
-            self.play_ml[i] = play(self.play_ml[i], input, self.cfg.hysteresis_width_ml);
-            self.relaxed_ml[i] = relax(self.relaxed_ml[i], input, dt_s, self.cfg.relaxation_tau_s);
+            self.play_ml[i] = play(
+                self.play_ml[i],
+                input,
+                self.cfg.compensated.hysteresis_width_ml,
+            );
+            self.relaxed_ml[i] = relax(
+                self.relaxed_ml[i],
+                input,
+                dt_s,
+                self.cfg.compensated.relaxation_tau_s,
+            );
         }
         for i in 0..self.volume.len() {
             let measured = sample.flow_ml_s[i];
@@ -421,7 +436,7 @@ impl ControlStep {
             (Some(_), _) | (None, Mode::Idle) => self.flow_cmd.fill(0.0),
             (None, Mode::VolumeHold { volume_ml }) => {
                 let mut saturated = false;
-                let gain = self.cfg.volume_gain_per_s;
+                let gain = self.cfg.law.volume_gain_per_s;
                 for (i, q) in self.flow_cmd.iter_mut().enumerate() {
                     let want = gain * (volume_ml[i] - self.volume[i]);
                     *q = want.clamp(self.lower[i], self.upper[i]);
@@ -458,16 +473,16 @@ impl ControlStep {
 
     /// Flow bounds per channel: the flow limit, with flow further out refused at a volume limit.
     fn volume_bounds(&mut self) -> u32 {
-        let limit = self.cfg.flow_limit_ml_s;
+        let limit = self.cfg.limits.flow_limit_ml_s;
         let mut raised = 0;
         for i in 0..self.cfg.n() {
             self.lower[i] = -limit;
             self.upper[i] = limit;
-            if self.volume[i] >= self.cfg.volume_max_ml {
+            if self.volume[i] >= self.cfg.limits.volume_max_ml {
                 self.upper[i] = 0.0;
                 raised |= flags::VOLUME_GUARD;
             }
-            if self.volume[i] <= self.cfg.volume_min_ml {
+            if self.volume[i] <= self.cfg.limits.volume_min_ml {
                 self.lower[i] = 0.0;
                 raised |= flags::VOLUME_GUARD;
             }
@@ -503,9 +518,9 @@ impl ControlStep {
         put(record, l.torque_true_nm(), &sample.torque_true_nm);
         let k_v_diag = &mut record[l.k_v_diag_kpa_per_ml()..l.k_v_diag_kpa_per_ml() + n];
         for (i, slot) in k_v_diag.iter_mut().enumerate() {
-            *slot = self.cfg.k_v[(i, i)];
+            *slot = self.cfg.law.k_v[(i, i)];
         }
-        put(record, l.p0_kpa(), self.cfg.p0.as_slice());
+        put(record, l.p0_kpa(), self.cfg.law.p0.as_slice());
         debug_assert_eq!(record.len(), l.width(), "record width for n={n} m={m}");
     }
 }
@@ -521,9 +536,9 @@ fn volume_rate(from_ml: f64, to_ml: f64, dt_s: f64, previous: f64) -> f64 {
 
 fn gains_of(cfg: &ControllerConfig) -> Gains<'_> {
     Gains {
-        g_p: &cfg.g_p,
-        g_i: &cfg.g_i,
-        g_d: &cfg.g_d,
+        g_p: &cfg.law.g_p,
+        g_i: &cfg.law.g_i,
+        g_d: &cfg.law.g_d,
     }
 }
 
@@ -561,7 +576,7 @@ mod tests {
     fn the_pressure_offset_is_subtracted_before_the_filter() {
         let run = |reading_kpa: f64, offset_kpa: f64| {
             let mut cfg = ControllerConfig::sfa_paper();
-            cfg.pressure_offset_kpa = nalgebra::DVector::from_element(1, offset_kpa);
+            cfg.law.pressure_offset_kpa = nalgebra::DVector::from_element(1, offset_kpa);
             let mut step = ControlStep::new(cfg);
             let mut record = vec![0.0; step.layout().width()];
             for _ in 0..50 {
@@ -586,7 +601,7 @@ mod tests {
         let (mut step, mut record) = holding();
         step.step(&sample(100.0, 2.0, true), &mut record);
         assert!(step.flow_cmd()[0] > 0.0);
-        let limit = step.config().stale_limit_ticks;
+        let limit = step.config().limits.stale_limit_ticks;
         for _ in 1..limit {
             step.step(&sample(100.0, 2.0, false), &mut record);
             assert_eq!(step.fault(), None);
@@ -693,7 +708,7 @@ mod tests {
     #[test]
     fn a_raw_pressure_spike_latches_over_pressure_on_its_second_sample_under_a_slow_filter() {
         let mut cfg = ControllerConfig::sfa_paper();
-        cfg.ema_cutoff_hz = 1.0;
+        cfg.law.ema_cutoff_hz = 1.0;
         let mut step = ControlStep::new(cfg);
         let mut record = vec![0.0; step.layout().width()];
         let mut t = 0.0;
@@ -777,18 +792,18 @@ mod tests {
         let run = |force_n: f64| {
             // A pressure limit above what these forces need, so that it does not latch first.
             let mut cfg = ControllerConfig::sfa_paper();
-            cfg.pressure_max_kpa = 3000.0;
+            cfg.limits.pressure_max_kpa = 3000.0;
             let mut step = ControlStep::new(cfg.clone());
             let mut record = vec![0.0; step.layout().width()];
             step.set_mode(Mode::volume_hold(&[3.0], &cfg).unwrap());
             // The pressure that explains force_n at 3 ml: P = K_V V + f / a.
-            let p = cfg.k_v[(0, 0)] * 3.0 + force_n / cfg.a;
+            let p = cfg.law.k_v[(0, 0)] * 3.0 + force_n / cfg.law.a;
             for k in 0..5 {
                 step.step(&at(0.004 * f64::from(k + 1), p, 3.0), &mut record);
             }
             (step.fault(), step.flow_cmd()[0])
         };
-        let limit = ControllerConfig::sfa_paper().force_max_n;
+        let limit = ControllerConfig::sfa_paper().limits.force_max_n;
         assert_eq!(run(1.4 * limit).0, None);
         assert_eq!(run(1.6 * limit), (Some(Fault::OverForce), 0.0));
     }
@@ -798,8 +813,8 @@ mod tests {
     #[test]
     fn over_force_is_debounced_over_two_new_samples() {
         let mut cfg = ControllerConfig::sfa_paper();
-        cfg.pressure_max_kpa = 3000.0;
-        let p_glitch = cfg.k_v[(0, 0)] * 3.0 + 2.0 * cfg.force_max_n / cfg.a;
+        cfg.limits.pressure_max_kpa = 3000.0;
+        let p_glitch = cfg.law.k_v[(0, 0)] * 3.0 + 2.0 * cfg.limits.force_max_n / cfg.law.a;
         let mut step = ControlStep::new(cfg);
         let mut record = vec![0.0; step.layout().width()];
         let mut t = 0.0;
@@ -824,7 +839,7 @@ mod tests {
         let mut step = ControlStep::new(cfg.clone());
         let mut record = vec![0.0; step.layout().width()];
         // Pressure for 1 N at 3 ml; the setpoint is 3 N: a 2 N error, never closed.
-        let p = cfg.k_v[(0, 0)] * 3.0 + 1.0 / cfg.a;
+        let p = cfg.law.k_v[(0, 0)] * 3.0 + 1.0 / cfg.law.a;
         let mut t = 0.0;
         let mut tick = |step: &mut ControlStep| {
             t += 0.004;
@@ -852,7 +867,7 @@ mod tests {
         let mut step = ControlStep::new(cfg.clone());
         step.set_gains(&[1.97], &[0.02], &[0.0]);
         let mut record = vec![0.0; step.layout().width()];
-        let p = cfg.k_v[(0, 0)] * 3.0 + 1.0 / cfg.a;
+        let p = cfg.law.k_v[(0, 0)] * 3.0 + 1.0 / cfg.law.a;
         let mut t = 0.0;
         let mut tick = |step: &mut ControlStep, pressure: f64| {
             t += 0.004;
@@ -864,7 +879,7 @@ mod tests {
             tick(&mut step, p);
         }
         // Now at the setpoint: the flow is the integral term alone, 0.02 * (2 N x 10 s).
-        let p_at_setpoint = cfg.k_v[(0, 0)] * 3.0 + 3.0 / cfg.a;
+        let p_at_setpoint = cfg.law.k_v[(0, 0)] * 3.0 + 3.0 / cfg.law.a;
         for _ in 0..10 {
             tick(&mut step, p_at_setpoint);
         }

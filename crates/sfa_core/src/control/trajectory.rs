@@ -64,9 +64,9 @@ impl Trajectory {
                 hold.len()
             )));
         }
-        let rate_hz = cfg.rate_hz;
+        let rate_hz = cfg.law.rate_hz;
         let period_s = 1.0 / rate_hz;
-        let limit = cfg.force_max_n;
+        let limit = cfg.limits.force_max_n;
         let mut out = Vec::with_capacity(knots);
         let mut knot_slots = Vec::with_capacity(knots);
         for (k, &t) in times_s.iter().enumerate() {

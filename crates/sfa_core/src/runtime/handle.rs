@@ -25,13 +25,13 @@ use crate::plant::{LinkControl, LinkStats, Plant, SimCommand, MAX_CHANNELS};
 /// checked against it first: the error then names the field that disagrees with the robot
 /// rather than the first field that disagrees with K_V.
 pub fn check_config(cfg: &ControllerConfig, channels: usize) -> Result<(), crate::ConfigError> {
-    if cfg.k_v.shape() != (channels, channels) {
+    if cfg.law.k_v.shape() != (channels, channels) {
         return Err(crate::ConfigError::new(
             "k_v",
             format!(
                 "must have shape ({channels}, {channels}) for a plant with {channels} channels; \
                  got {:?}",
-                cfg.k_v.shape()
+                cfg.law.k_v.shape()
             ),
         ));
     }
@@ -115,18 +115,19 @@ impl LoopHandle {
         // Real-time: the ring holds up to a second of records (at most half the capacity), the
         // drained buffer the rest, so both together never exceed `telemetry_capacity`.
         let (ring_records, limit_records) = match clock {
-            ClockKind::Virtual => (cfg.telemetry_capacity, None),
+            ClockKind::Virtual => (cfg.runtime.telemetry_capacity, None),
             ClockKind::Realtime => {
-                let ring = (cfg.rate_hz.ceil() as usize).clamp(1, cfg.telemetry_capacity / 2);
-                (ring, Some(cfg.telemetry_capacity - ring))
+                let ring =
+                    (cfg.law.rate_hz.ceil() as usize).clamp(1, cfg.runtime.telemetry_capacity / 2);
+                (ring, Some(cfg.runtime.telemetry_capacity - ring))
             }
         };
         let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(COMMAND_QUEUE_CAPACITY);
         let (tel_tx, tel_rx) = rtrb::RingBuffer::new(ring_records * width);
         let shared = Arc::new(LoopShared::default());
-        let (tap, tap_tx) = Tap::new(shared.clone(), width, cfg.rate_hz, clock);
+        let (tap, tap_tx) = Tap::new(shared.clone(), width, cfg.law.rate_hz, clock);
         let (play, player) = super::play::ports(shared.clone());
-        let latest = Latest::new(shared.clone(), width, cfg.rate_hz, clock);
+        let latest = Latest::new(shared.clone(), width, cfg.law.rate_hz, clock);
         let worker = Worker {
             shared: shared.clone(),
             plant,
@@ -158,7 +159,7 @@ impl LoopHandle {
             pending,
             loop_thread: loop_thread.thread().clone(),
             threads: Mutex::new(Some((loop_thread, drainer))),
-            rate_hz: cfg.rate_hz,
+            rate_hz: cfg.law.rate_hz,
             cfg: Mutex::new(cfg),
             layout,
             clock,
@@ -484,9 +485,9 @@ impl LoopHandle {
             g_i: a_i,
             g_d: a_d,
         })?;
-        cfg.g_p.copy_from_slice(g_p);
-        cfg.g_i.copy_from_slice(g_i);
-        cfg.g_d.copy_from_slice(g_d);
+        cfg.law.g_p.copy_from_slice(g_p);
+        cfg.law.g_i.copy_from_slice(g_i);
+        cfg.law.g_d.copy_from_slice(g_d);
         Ok(())
     }
 

@@ -68,11 +68,11 @@ impl Worker {
             let _ = self.shared.realtime.set(report);
         }
         let width = self.step.layout().width();
-        let rate_hz = self.step.config().rate_hz;
+        let rate_hz = self.step.config().law.rate_hz;
         let period_s = 1.0 / rate_hz;
         let period_ns = (1e9 / rate_hz).round() as u64;
-        let spin_ns = u64::from(self.step.config().spin_us) * 1000;
-        let overrun_fault_streak = self.step.config().overrun_fault_streak;
+        let spin_ns = u64::from(self.step.config().runtime.spin_us) * 1000;
+        let overrun_fault_streak = self.step.config().limits.overrun_fault_streak;
         let link_timeout_ns = self
             .plant
             .link_timeout_periods()
@@ -337,8 +337,8 @@ impl Worker {
             .store(self.step.online_updates(), Ordering::Relaxed);
         let cfg = self.step.config();
         for i in 0..cfg.n() {
-            s.online_k_v[i].store(cfg.k_v[(i, i)].to_bits(), Ordering::Relaxed);
-            s.online_p0[i].store(cfg.p0[i].to_bits(), Ordering::Relaxed);
+            s.online_k_v[i].store(cfg.law.k_v[(i, i)].to_bits(), Ordering::Relaxed);
+            s.online_p0[i].store(cfg.law.p0[i].to_bits(), Ordering::Relaxed);
         }
         if let Some(link) = self.plant.link_stats() {
             s.link_frames_ok.store(link.frames_ok, Ordering::Relaxed);

@@ -64,12 +64,12 @@ impl Default for EmulatorOptions {
     fn default() -> Self {
         let paper = ControllerConfig::sfa_paper();
         Self {
-            sample_rate_hz: paper.rate_hz as u16,
+            sample_rate_hz: paper.law.rate_hz as u16,
             watchdog_ms: 100,
-            flow_max_ml_s: paper.flow_limit_ml_s,
-            pressure_max_kpa: paper.pressure_max_kpa,
-            volume_min_ml: paper.volume_min_ml,
-            volume_max_ml: paper.volume_max_ml,
+            flow_max_ml_s: paper.limits.flow_limit_ml_s,
+            pressure_max_kpa: paper.limits.pressure_max_kpa,
+            volume_min_ml: paper.limits.volume_min_ml,
+            volume_max_ml: paper.limits.volume_max_ml,
             volume_target_tau_s: 0.1,
             corrupt_every_n_frames: 0,
             fifo_priority: 70,

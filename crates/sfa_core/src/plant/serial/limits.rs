@@ -48,12 +48,12 @@ pub fn check_config_against_device(
         ));
     }
     let rate_hz = f64::from(hello.sample_rate_hz);
-    if cfg.rate_hz > rate_hz {
+    if cfg.law.rate_hz > rate_hz {
         return Err(ConfigError::new(
             "rate_hz",
             format!(
                 "{} Hz is faster than the device's sample_rate {rate_hz} Hz ({source})",
-                cfg.rate_hz
+                cfg.law.rate_hz
             ),
         ));
     }
@@ -64,39 +64,39 @@ pub fn check_config_against_device(
         flow_max_ml_s,
     } = DeviceLimits::from_hello(hello);
     let beyond = |value: f64, limit: f64, lsb: f64| value > limit + lsb / 2.0;
-    if beyond(volume_min_ml, cfg.volume_min_ml, 1e-6) {
+    if beyond(volume_min_ml, cfg.limits.volume_min_ml, 1e-6) {
         return Err(ConfigError::new(
             "volume_min_ml",
             format!(
                 "{} ml is below the device's volume_min {volume_min_ml} ml ({source})",
-                cfg.volume_min_ml
+                cfg.limits.volume_min_ml
             ),
         ));
     }
-    if beyond(cfg.volume_max_ml, volume_max_ml, 1e-6) {
+    if beyond(cfg.limits.volume_max_ml, volume_max_ml, 1e-6) {
         return Err(ConfigError::new(
             "volume_max_ml",
             format!(
                 "{} ml is beyond the device's volume_max {volume_max_ml} ml ({source})",
-                cfg.volume_max_ml
+                cfg.limits.volume_max_ml
             ),
         ));
     }
-    if beyond(cfg.pressure_max_kpa, pressure_max_kpa, 0.1) {
+    if beyond(cfg.limits.pressure_max_kpa, pressure_max_kpa, 0.1) {
         return Err(ConfigError::new(
             "pressure_max_kpa",
             format!(
                 "{} kPa is beyond the device's pressure_max {pressure_max_kpa} kPa ({source})",
-                cfg.pressure_max_kpa
+                cfg.limits.pressure_max_kpa
             ),
         ));
     }
-    if beyond(cfg.flow_limit_ml_s, flow_max_ml_s, 1e-3) {
+    if beyond(cfg.limits.flow_limit_ml_s, flow_max_ml_s, 1e-3) {
         return Err(ConfigError::new(
             "flow_limit_ml_s",
             format!(
                 "{} ml/s is beyond the device's flow_max {flow_max_ml_s} ml/s ({source})",
-                cfg.flow_limit_ml_s
+                cfg.limits.flow_limit_ml_s
             ),
         ));
     }

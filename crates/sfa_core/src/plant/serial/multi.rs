@@ -194,7 +194,11 @@ impl Plant for MultiSerialPlant {
                 ..*b.hello()
             };
             super::check_config_against_device(cfg, &hello, b.port_name())?;
-            super::check_link_timeout(b.link_timeout_periods, cfg.rate_hz, "the loop's rate_hz")?;
+            super::check_link_timeout(
+                b.link_timeout_periods,
+                cfg.law.rate_hz,
+                "the loop's rate_hz",
+            )?;
         }
         Ok(())
     }

@@ -361,7 +361,11 @@ impl Plant for SerialPlant {
 
     fn check_config(&self, cfg: &ControllerConfig) -> Result<(), ConfigError> {
         check_config_against_device(cfg, &self.hello, self.port_name())?;
-        check_link_timeout(self.link_timeout_periods, cfg.rate_hz, "the loop's rate_hz")
+        check_link_timeout(
+            self.link_timeout_periods,
+            cfg.law.rate_hz,
+            "the loop's rate_hz",
+        )
     }
 }
 

@@ -275,7 +275,7 @@ fn config_beyond_the_device_names_the_field_and_both_values() {
             &["5 ml/s", "flow_max 2 ml/s"],
         ),
         (
-            |c, _| c.rate_hz = 500.0,
+            |c, _| c.law.rate_hz = 500.0,
             "rate_hz",
             &["500 Hz", "sample_rate 250 Hz"],
         ),
@@ -301,7 +301,7 @@ fn config_beyond_the_device_names_the_field_and_both_values() {
     );
     // within half a wire unit of a limit is within it (the device rounded it)
     let mut cfg = ControllerConfig::sfa_paper();
-    cfg.volume_max_ml = 5.000_000_4;
+    cfg.limits.volume_max_ml = 5.000_000_4;
     assert_eq!(
         check_config_against_device(&cfg, &python_emulator_hello(1), port),
         Ok(())
