@@ -65,7 +65,7 @@ fn tick_group(c: &mut Criterion, name: &str, make: fn(usize) -> ControllerConfig
     let mut group = c.benchmark_group(name);
     for n in [1usize, 3, 6, 12] {
         let cfg = make(n);
-        let mut step = ControlStep::new(cfg.clone());
+        let mut step = ControlStep::new(cfg.clone().into());
         step.set_mode(Mode::force(&vec![1.0; cfg.m()], &cfg).unwrap());
         let mut record = vec![0.0; step.layout().width()];
         let mut sample = Sample {

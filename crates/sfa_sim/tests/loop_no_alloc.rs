@@ -48,7 +48,7 @@ static GLOBAL: Counting = Counting;
 fn the_tick_allocates_nothing() {
     let cfg = ControllerConfig::see_paper();
     let period_s = cfg.period_s();
-    let mut step = ControlStep::new(cfg.clone());
+    let mut step = ControlStep::new(cfg.clone().into());
     let mut plant = SimPlant::see(1);
     let mut record = vec![0.0; step.layout().width()];
     let mut sample = Sample::default();
@@ -179,7 +179,7 @@ fn a_serial_tick_allocates_nothing() {
         let mut plant = SerialPlant::open(&link.path, 115_200, 1, options).expect("open");
         let cfg = ControllerConfig::sfa_paper();
         let period_s = cfg.period_s();
-        let mut step = ControlStep::new(cfg.clone());
+        let mut step = ControlStep::new(cfg.clone().into());
         let mut record = vec![0.0; step.layout().width()];
         let mut sample = Sample::default();
         let volume = Mode::volume_hold(&[3.0], &cfg).unwrap();

@@ -21,7 +21,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::control::config::{each, ControllerConfig, DampingLaw};
+use crate::control::config::{each, CompensatedConfig, DampingLaw, LawConfig};
 
 /// Row `row` of a knot table (or its only row) at volume `v_ml`: linear between the knots
 /// `knot0_ml + k step_ml`, held at the end values beyond them.
@@ -109,15 +109,15 @@ pub fn play(memory_ml: f64, v_ml: f64, width_ml: f64) -> f64 {
 /// line and the chamber (and, through the shared silicone, the neighbours' pressures squeeze
 /// it), it stays put, as the body's strain does.
 pub fn play_input_ml(
-    cfg: &ControllerConfig,
+    comp: &CompensatedConfig,
     i: usize,
     volume_ml: f64,
     pressure_kpa: &DVector<f64>,
 ) -> f64 {
     let others_kpa = pressure_kpa.sum() - pressure_kpa[i];
     volume_ml
-        - each(&cfg.compensated.hysteresis_compliance_ml_kpa, i) * pressure_kpa[i]
-        - cfg.compensated.hysteresis_coupling_ml_kpa * others_kpa
+        - each(&comp.hysteresis_compliance_ml_kpa, i) * pressure_kpa[i]
+        - comp.hysteresis_coupling_ml_kpa * others_kpa
 }
 
 /// The stress-relaxation observer's state after a sample `dt_s` later: `memory` (the extension
@@ -130,8 +130,10 @@ pub fn relax(memory_ml: f64, input_ml: f64, dt_s: f64, tau_s: f64) -> f64 {
 /// The compensated P_ext (see the module doc), written into `out`. `play_ml` is each
 /// actuator's play-operator memory (`play` of `play_input_ml`), for the hysteresis, and
 /// `relaxed_ml` the relaxation observer's (`relax`).
+#[allow(clippy::too_many_arguments)] // the two sections, the sample, the memories, out
 pub fn external_pressure_compensated(
-    cfg: &ControllerConfig,
+    law: &LawConfig,
+    comp: &CompensatedConfig,
     pressure_kpa: &DVector<f64>,
     volume_ml: &DVector<f64>,
     flow_ml_s: &DVector<f64>,
@@ -139,21 +141,22 @@ pub fn external_pressure_compensated(
     relaxed_ml: &DVector<f64>,
     out: &mut DVector<f64>,
 ) {
-    pressure_beyond_linear_law(pressure_kpa, volume_ml, &cfg.law.k_v, &cfg.law.p0, out);
-    if cfg.compensated.damping_law == DampingLaw::Linear {
-        out.gemv(-1.0, &cfg.law.d_v, flow_ml_s, 1.0);
+    pressure_beyond_linear_law(pressure_kpa, volume_ml, &law.k_v, &law.p0, out);
+    if comp.damping_law == DampingLaw::Linear {
+        out.gemv(-1.0, &law.d_v, flow_ml_s, 1.0);
     }
     for i in 0..out.len() {
-        let free = compensated_free_terms_kpa(cfg, i, pressure_kpa, volume_ml, play_ml, relaxed_ml);
-        let damping = match cfg.compensated.damping_law {
+        let free =
+            compensated_free_terms_kpa(comp, i, pressure_kpa, volume_ml, play_ml, relaxed_ml);
+        let damping = match comp.damping_law {
             DampingLaw::Linear => 0.0, // D_V q, above
             DampingLaw::Piecewise => piecewise_damping(
                 flow_ml_s[i],
-                each(&cfg.compensated.damping_offset_in_kpa, i),
-                each(&cfg.compensated.damping_slope_in, i),
-                each(&cfg.compensated.damping_offset_out_kpa, i),
-                each(&cfg.compensated.damping_slope_out, i),
-                cfg.compensated.damping_deadband_ml_s,
+                each(&comp.damping_offset_in_kpa, i),
+                each(&comp.damping_slope_in, i),
+                each(&comp.damping_offset_out_kpa, i),
+                each(&comp.damping_slope_out, i),
+                comp.damping_deadband_ml_s,
             ),
         };
         out[i] -= free + damping;
@@ -165,7 +168,7 @@ pub fn external_pressure_compensated(
 /// The estimator takes it out of P_ext; the online update takes it out of what it regresses
 /// on, so the two fit one model.
 pub fn compensated_free_terms_kpa(
-    cfg: &ControllerConfig,
+    comp: &CompensatedConfig,
     i: usize,
     pressure_kpa: &DVector<f64>,
     volume_ml: &DVector<f64>,
@@ -173,42 +176,43 @@ pub fn compensated_free_terms_kpa(
     relaxed_ml: &DVector<f64>,
 ) -> f64 {
     let nonlinear = table_at(
-        &cfg.compensated.pv_residual_kpa,
+        &comp.pv_residual_kpa,
         i,
-        cfg.compensated.comp_knot0_ml,
-        cfg.compensated.comp_knot_step_ml,
+        comp.comp_knot0_ml,
+        comp.comp_knot_step_ml,
         volume_ml[i],
     );
-    let input = play_input_ml(cfg, i, volume_ml[i], pressure_kpa);
-    let turn = (input - play_ml[i]) / cfg.compensated.hysteresis_width_ml;
-    let hysteresis = each(&cfg.compensated.hysteresis_kpa, i) * turn;
-    let unrelaxed = each(&cfg.compensated.relaxation_kpa_per_ml, i) * (input - relaxed_ml[i]);
+    let input = play_input_ml(comp, i, volume_ml[i], pressure_kpa);
+    let turn = (input - play_ml[i]) / comp.hysteresis_width_ml;
+    let hysteresis = each(&comp.hysteresis_kpa, i) * turn;
+    let unrelaxed = each(&comp.relaxation_kpa_per_ml, i) * (input - relaxed_ml[i]);
     nonlinear + hysteresis + unrelaxed
 }
 
 /// The compensated f_act = a(V) P_ext per actuator, written into `out`.
 pub fn actuator_force_compensated(
-    cfg: &ControllerConfig,
+    a_n_per_kpa: f64,
+    comp: &CompensatedConfig,
     p_ext_kpa: &DVector<f64>,
     volume_ml: &DVector<f64>,
     out: &mut DVector<f64>,
 ) {
     for i in 0..out.len() {
         let scale = table_at(
-            &cfg.compensated.a_scale,
+            &comp.a_scale,
             i,
-            cfg.compensated.comp_knot0_ml,
-            cfg.compensated.comp_knot_step_ml,
+            comp.comp_knot0_ml,
+            comp.comp_knot_step_ml,
             volume_ml[i],
         );
-        out[i] = cfg.law.a * scale * p_ext_kpa[i];
+        out[i] = a_n_per_kpa * scale * p_ext_kpa[i];
     }
 }
 
 /// The compensated Cartesian force from `ha_table` (which must have rows): actuator i's
 /// force per kPa at its own volume, times its P_ext, summed over the actuators.
 pub fn cartesian_force_from_table(
-    cfg: &ControllerConfig,
+    comp: &CompensatedConfig,
     p_ext_kpa: &DVector<f64>,
     volume_ml: &DVector<f64>,
     out: &mut DVector<f64>,
@@ -218,10 +222,10 @@ pub fn cartesian_force_from_table(
     for i in 0..p_ext_kpa.len() {
         for r in 0..m {
             let g = table_at(
-                &cfg.compensated.ha_table,
+                &comp.ha_table,
                 i * m + r,
-                cfg.compensated.comp_knot0_ml,
-                cfg.compensated.comp_knot_step_ml,
+                comp.comp_knot0_ml,
+                comp.comp_knot_step_ml,
                 volume_ml[i],
             );
             out[r] += g * p_ext_kpa[i];
@@ -232,6 +236,7 @@ pub fn cartesian_force_from_table(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::control::ControllerConfig;
 
     #[test]
     fn piecewise_damping_is_the_paper_law_beyond_the_deadband_and_continuous_inside() {
@@ -266,11 +271,11 @@ mod tests {
             &cfg.law.p0,
             &mut paper,
         );
-        external_pressure_compensated(&cfg, &p, &v, &q, &v, &v, &mut comp);
+        external_pressure_compensated(&cfg.law, &cfg.compensated, &p, &v, &q, &v, &v, &mut comp);
         assert!((paper - &comp).norm() < 1e-12, "{comp}");
         let (mut fa, mut fc) = (DVector::zeros(3), DVector::zeros(3));
         actuator_force(&comp, cfg.law.a, &mut fa);
-        actuator_force_compensated(&cfg, &comp, &v, &mut fc);
+        actuator_force_compensated(cfg.law.a, &cfg.compensated, &comp, &v, &mut fc);
         assert!((fa - fc).norm() < 1e-12);
     }
 
@@ -299,7 +304,7 @@ mod tests {
         let p = DVector::from_vec(vec![50.0, -20.0, 10.0]);
         let v = DVector::from_vec(vec![2.0, 3.0, 4.0]);
         let mut f = DVector::zeros(3);
-        cartesian_force_from_table(&cfg, &p, &v, &mut f);
+        cartesian_force_from_table(&cfg.compensated, &p, &v, &mut f);
         assert!((f - &ha * &p).norm() < 1e-12);
     }
 
@@ -322,7 +327,7 @@ mod tests {
             &cfg.law.p0,
             &mut paper,
         );
-        external_pressure_compensated(&cfg, &p, &v, &q, &v, &v, &mut comp);
+        external_pressure_compensated(&cfg.law, &cfg.compensated, &p, &v, &q, &v, &v, &mut comp);
         assert!((paper - comp).norm() < 1e-12);
     }
 
@@ -340,7 +345,16 @@ mod tests {
                 DVector::from_element(1, v),
                 DVector::from_element(1, *memory),
             );
-            external_pressure_compensated(&cfg, &p, &vv, &q, &mm, &vv, &mut out);
+            external_pressure_compensated(
+                &cfg.law,
+                &cfg.compensated,
+                &p,
+                &vv,
+                &q,
+                &mm,
+                &vv,
+                &mut out,
+            );
             out[0] - (130.0 - 44.0 * v)
         };
         // inflating: +3 kPa of the pressure is hysteresis; a small reversal turns it part way
@@ -367,7 +381,16 @@ mod tests {
         let v = DVector::from_element(1, 3.0);
         let (play, relaxed) = (DVector::from_element(1, 2.9), DVector::from_element(1, 2.5));
         let mut out = DVector::zeros(1);
-        external_pressure_compensated(&cfg, &p, &v, &q, &play, &relaxed, &mut out);
+        external_pressure_compensated(
+            &cfg.law,
+            &cfg.compensated,
+            &p,
+            &v,
+            &q,
+            &play,
+            &relaxed,
+            &mut out,
+        );
         // w = 3.0 - 1e-3 * 100 = 2.9: 2 kPa/ml of the 0.4 ml not yet relaxed
         assert!(
             (out[0] - (100.0 - 44.0 * 3.0 - 2.0 * 0.4)).abs() < 1e-9,
@@ -382,12 +405,12 @@ mod tests {
         cfg.compensated.hysteresis_coupling_ml_kpa = -1e-4;
         let p = DVector::from_vec(vec![100.0, 50.0, 20.0]);
         // w_0 = 3.0 - 8e-4 * 100 + 1e-4 * (50 + 20) = 2.927
-        let w = play_input_ml(&cfg, 0, 3.0, &p);
+        let w = play_input_ml(&cfg.compensated, 0, 3.0, &p);
         assert!((w - 2.927).abs() < 1e-12, "{w}");
         // with the tip held the pumped volume goes into C P, C = [[c, c_o, ..], ..]: w stays
         let dp = DVector::from_vec(vec![10.0, -5.0, 2.0]);
         let dv0 = 8e-4 * dp[0] - 1e-4 * (dp[1] + dp[2]);
-        let held = play_input_ml(&cfg, 0, 3.0 + dv0, &(&p + &dp));
+        let held = play_input_ml(&cfg.compensated, 0, 3.0 + dv0, &(&p + &dp));
         assert!((held - w).abs() < 1e-12, "{held} {w}");
     }
 
@@ -402,11 +425,11 @@ mod tests {
         let v = DVector::from_element(1, 4.0);
         let q = DVector::from_element(1, 0.0);
         let mut out = DVector::zeros(1);
-        external_pressure_compensated(&cfg, &p, &v, &q, &v, &v, &mut out);
+        external_pressure_compensated(&cfg.law, &cfg.compensated, &p, &v, &q, &v, &v, &mut out);
         // 200 - 44 * 4 - 0 - 0 (halfway between the knots) - 0
         assert!((out[0] - 24.0).abs() < 1e-12, "{out}");
         let mut f = DVector::zeros(1);
-        actuator_force_compensated(&cfg, &out, &v, &mut f);
+        actuator_force_compensated(cfg.law.a, &cfg.compensated, &out, &v, &mut f);
         assert!((f[0] - 24.0 / 48.5 * 0.95).abs() < 1e-12);
     }
 

@@ -16,7 +16,7 @@
 
 use nalgebra::DVector;
 
-use crate::control::config::{ControllerConfig, Estimator};
+use crate::control::config::{Estimator, LawConfig, StepConfig};
 use crate::control::estimator::compensated_free_terms_kpa;
 use crate::sample::MAX_CHANNELS;
 
@@ -32,10 +32,10 @@ pub struct OnlineCalibration {
 }
 
 impl OnlineCalibration {
-    pub fn new(cfg: &ControllerConfig) -> Self {
+    pub fn new(law: &LawConfig) -> Self {
         let mut base = [[0.0; 2]; MAX_CHANNELS];
-        for (i, b) in base.iter_mut().enumerate().take(cfg.n()) {
-            *b = [cfg.law.k_v[(i, i)], cfg.law.p0[i]];
+        for (i, b) in base.iter_mut().enumerate().take(law.n()) {
+            *b = [law.k_v[(i, i)], law.p0[i]];
         }
         let start = [[START_COV[0], 0.0], [0.0, START_COV[1]]];
         Self {
@@ -51,10 +51,10 @@ impl OnlineCalibration {
     }
 
     /// One settled sample (filtered pressure, volume, flow, and the compensated estimator's
-    /// play and relaxation memories): update `cfg.k_v`'s diagonal and `cfg.p0` in place.
+    /// play and relaxation memories): update `cfg.law.k_v`'s diagonal and `cfg.law.p0` in place.
     pub fn update(
         &mut self,
-        cfg: &mut ControllerConfig,
+        cfg: &mut StepConfig,
         pressure_kpa: &DVector<f64>,
         volume_ml: &DVector<f64>,
         flow_ml_s: &DVector<f64>,
@@ -73,7 +73,7 @@ impl OnlineCalibration {
             }
             if cfg.compensated.estimator == Estimator::Compensated {
                 y -= compensated_free_terms_kpa(
-                    cfg,
+                    &cfg.compensated,
                     i,
                     pressure_kpa,
                     volume_ml,
@@ -141,6 +141,7 @@ fn cap_covariance(cov: [[f64; 2]; 2]) -> [[f64; 2]; 2] {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::control::ControllerConfig;
 
     #[test]
     fn rls_recovers_a_line_from_varied_samples() {
@@ -159,10 +160,10 @@ mod tests {
 
     #[test]
     fn the_trust_region_holds_against_a_bad_excitation() {
-        let mut cfg = ControllerConfig::sfa_paper();
+        let mut cfg = StepConfig::from(ControllerConfig::sfa_paper());
         cfg.online.online_trust_k_fraction = 0.1;
         cfg.online.online_trust_p0_kpa = 5.0;
-        let mut online = OnlineCalibration::new(&cfg);
+        let mut online = OnlineCalibration::new(&cfg.law);
         // a pressure far from anything the calibration allows, at one volume
         let (p, v, q) = (
             DVector::from_element(1, 500.0),

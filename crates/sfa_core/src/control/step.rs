@@ -5,7 +5,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::control::config::{pseudo_inverse, ControllerConfig};
+use crate::control::config::{pseudo_inverse, LawConfig, StepConfig};
 use crate::control::config::{Estimator, OnlineUpdate};
 use crate::control::estimator::{
     actuator_force, actuator_force_compensated, cartesian_force, cartesian_force_from_table,
@@ -21,7 +21,7 @@ use crate::telemetry::{self, flags, Layout};
 
 /// The controller's state between ticks, and the buffers of one tick.
 pub struct ControlStep {
-    cfg: ControllerConfig,
+    cfg: StepConfig,
     h_pinv: DMatrix<f64>,
     alpha: f64,
     layout: Layout,
@@ -67,8 +67,9 @@ pub struct ControlStep {
 }
 
 impl ControlStep {
-    /// `cfg` must have passed `validate()`.
-    pub fn new(cfg: ControllerConfig) -> Self {
+    /// `cfg` (every section but `runtime`: `ControllerConfig::split`) must have passed
+    /// `validate()`.
+    pub fn new(cfg: StepConfig) -> Self {
         let (n, m) = (cfg.n(), cfg.m());
         Self {
             h_pinv: pseudo_inverse(&cfg.law.h),
@@ -102,12 +103,12 @@ impl ControlStep {
             upper: [0.0; MAX_CHANNELS],
             pid: Pid::new(n, ema_alpha(cfg.law.derivative_cutoff_hz, cfg.law.rate_hz)),
             in_contact: true,
-            online: OnlineCalibration::new(&cfg),
+            online: OnlineCalibration::new(&cfg.law),
             cfg,
         }
     }
 
-    pub fn config(&self) -> &ControllerConfig {
+    pub fn config(&self) -> &StepConfig {
         &self.cfg
     }
     pub fn layout(&self) -> Layout {
@@ -131,7 +132,7 @@ impl ControlStep {
         }
         if let Mode::Force { force_n } = mode {
             if !matches!(self.mode, Mode::Force { .. }) {
-                let gains = gains_of(&self.cfg);
+                let gains = gains_of(&self.cfg.law);
                 self.pid.enter(&self.force_act, &self.flow_cmd, gains);
             }
             let m = self.cfg.m();
@@ -260,7 +261,8 @@ impl ControlStep {
             }
             Estimator::Compensated => {
                 external_pressure_compensated(
-                    &self.cfg,
+                    &self.cfg.law,
+                    &self.cfg.compensated,
                     &self.pressure,
                     &self.volume,
                     &self.flow,
@@ -270,7 +272,8 @@ impl ControlStep {
                 );
                 if self.cfg.compensated.ha_table.nrows() == 0 {
                     actuator_force_compensated(
-                        &self.cfg,
+                        self.cfg.law.a,
+                        &self.cfg.compensated,
                         &self.p_ext,
                         &self.volume,
                         &mut self.force_act,
@@ -280,7 +283,7 @@ impl ControlStep {
                     // The table gives the Cartesian force; the PID works in actuator space,
                     // so the actuator forces are what H+ makes of it (exact for a square H).
                     cartesian_force_from_table(
-                        &self.cfg,
+                        &self.cfg.compensated,
                         &self.p_ext,
                         &self.volume,
                         &mut self.force,
@@ -380,7 +383,7 @@ impl ControlStep {
 
     /// What actuator i's play operator follows, from the filtered pressure.
     fn play_input_ml(&self, i: usize) -> f64 {
-        play_input_ml(&self.cfg, i, self.volume[i], &self.pressure)
+        play_input_ml(&self.cfg.compensated, i, self.volume[i], &self.pressure)
     }
 
     /// EMA on pressure; flow through the same EMA, from the pump's measured flow where the
@@ -453,7 +456,7 @@ impl ControlStep {
             }
             (None, Mode::Force { .. }) => {
                 let n = self.cfg.n();
-                let gains = gains_of(&self.cfg);
+                let gains = gains_of(&self.cfg.law);
                 let saturated = self.pid.update(
                     &self.target_act,
                     &self.force_act,
@@ -534,17 +537,18 @@ fn volume_rate(from_ml: f64, to_ml: f64, dt_s: f64, previous: f64) -> f64 {
     }
 }
 
-fn gains_of(cfg: &ControllerConfig) -> Gains<'_> {
+fn gains_of(law: &LawConfig) -> Gains<'_> {
     Gains {
-        g_p: &cfg.law.g_p,
-        g_i: &cfg.law.g_i,
-        g_d: &cfg.law.g_d,
+        g_p: &law.g_p,
+        g_i: &law.g_i,
+        g_d: &law.g_d,
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::control::ControllerConfig;
 
     fn sample(pressure_kpa: f64, volume_ml: f64, fresh: bool) -> Sample {
         let mut s = Sample::default();
@@ -564,7 +568,7 @@ mod tests {
 
     fn holding() -> (ControlStep, Vec<f64>) {
         let cfg = ControllerConfig::sfa_paper();
-        let mut step = ControlStep::new(cfg.clone());
+        let mut step = ControlStep::new(cfg.clone().into());
         let record = vec![0.0; step.layout().width()];
         step.set_mode(Mode::volume_hold(&[3.0], &cfg).unwrap());
         (step, record)
@@ -577,7 +581,7 @@ mod tests {
         let run = |reading_kpa: f64, offset_kpa: f64| {
             let mut cfg = ControllerConfig::sfa_paper();
             cfg.law.pressure_offset_kpa = nalgebra::DVector::from_element(1, offset_kpa);
-            let mut step = ControlStep::new(cfg);
+            let mut step = ControlStep::new(cfg.into());
             let mut record = vec![0.0; step.layout().width()];
             for _ in 0..50 {
                 step.step(&sample(reading_kpa, 2.0, true), &mut record);
@@ -631,7 +635,7 @@ mod tests {
     /// Samples of a volume ramp at 1 ml/s taken at `times_s`, with pressure following K_V V.
     fn ramp_flows(times_s: &[f64], measured_flow_ml_s: f64) -> Vec<f64> {
         let cfg = ControllerConfig::sfa_paper();
-        let mut step = ControlStep::new(cfg);
+        let mut step = ControlStep::new(cfg.into());
         let mut record = vec![0.0; step.layout().width()];
         let mut flows = Vec::new();
         for &t in times_s {
@@ -663,7 +667,7 @@ mod tests {
     #[test]
     fn a_repeated_sample_is_stale_and_holds_the_pid() {
         let cfg = ControllerConfig::sfa_paper();
-        let mut step = ControlStep::new(cfg.clone());
+        let mut step = ControlStep::new(cfg.clone().into());
         let mut record = vec![0.0; step.layout().width()];
         step.set_mode(Mode::force(&[2.0], &cfg).unwrap());
         let mut s = sample(100.0, 2.0, true);
@@ -709,7 +713,7 @@ mod tests {
     fn a_raw_pressure_spike_latches_over_pressure_on_its_second_sample_under_a_slow_filter() {
         let mut cfg = ControllerConfig::sfa_paper();
         cfg.law.ema_cutoff_hz = 1.0;
-        let mut step = ControlStep::new(cfg);
+        let mut step = ControlStep::new(cfg.into());
         let mut record = vec![0.0; step.layout().width()];
         let mut t = 0.0;
         let mut tick = |step: &mut ControlStep, p: f64| {
@@ -750,7 +754,7 @@ mod tests {
     #[test]
     fn a_stuck_transducer_in_force_control_latches_sensor_stuck_within_0_2_ml() {
         let cfg = ControllerConfig::sfa_paper();
-        let mut step = ControlStep::new(cfg.clone());
+        let mut step = ControlStep::new(cfg.clone().into());
         let mut record = vec![0.0; step.layout().width()];
         step.set_mode(Mode::force(&[2.0], &cfg).unwrap());
         let mut volume_ml = 2.0;
@@ -772,7 +776,7 @@ mod tests {
     #[test]
     fn a_transducer_that_follows_the_volume_is_not_stuck() {
         let cfg = ControllerConfig::sfa_paper();
-        let mut step = ControlStep::new(cfg.clone());
+        let mut step = ControlStep::new(cfg.clone().into());
         let mut record = vec![0.0; step.layout().width()];
         step.set_mode(Mode::flow(&[1.0], &cfg).unwrap());
         for k in 0..1000 {
@@ -793,7 +797,7 @@ mod tests {
             // A pressure limit above what these forces need, so that it does not latch first.
             let mut cfg = ControllerConfig::sfa_paper();
             cfg.limits.pressure_max_kpa = 3000.0;
-            let mut step = ControlStep::new(cfg.clone());
+            let mut step = ControlStep::new(cfg.clone().into());
             let mut record = vec![0.0; step.layout().width()];
             step.set_mode(Mode::volume_hold(&[3.0], &cfg).unwrap());
             // The pressure that explains force_n at 3 ml: P = K_V V + f / a.
@@ -815,7 +819,7 @@ mod tests {
         let mut cfg = ControllerConfig::sfa_paper();
         cfg.limits.pressure_max_kpa = 3000.0;
         let p_glitch = cfg.law.k_v[(0, 0)] * 3.0 + 2.0 * cfg.limits.force_max_n / cfg.law.a;
-        let mut step = ControlStep::new(cfg);
+        let mut step = ControlStep::new(cfg.into());
         let mut record = vec![0.0; step.layout().width()];
         let mut t = 0.0;
         let mut tick = |step: &mut ControlStep, p: f64| {
@@ -836,7 +840,7 @@ mod tests {
     #[test]
     fn giving_the_pd_law_an_integral_gain_later_does_not_step_the_flow() {
         let cfg = ControllerConfig::sfa_paper();
-        let mut step = ControlStep::new(cfg.clone());
+        let mut step = ControlStep::new(cfg.clone().into());
         let mut record = vec![0.0; step.layout().width()];
         // Pressure for 1 N at 3 ml; the setpoint is 3 N: a 2 N error, never closed.
         let p = cfg.law.k_v[(0, 0)] * 3.0 + 1.0 / cfg.law.a;
@@ -864,7 +868,7 @@ mod tests {
     #[test]
     fn raising_the_integral_gain_keeps_the_flow_continuous() {
         let cfg = ControllerConfig::sfa_paper();
-        let mut step = ControlStep::new(cfg.clone());
+        let mut step = ControlStep::new(cfg.clone().into());
         step.set_gains(&[1.97], &[0.02], &[0.0]);
         let mut record = vec![0.0; step.layout().width()];
         let p = cfg.law.k_v[(0, 0)] * 3.0 + 1.0 / cfg.law.a;

@@ -128,10 +128,12 @@ impl LoopHandle {
         let (tap, tap_tx) = Tap::new(shared.clone(), width, cfg.law.rate_hz, clock);
         let (play, player) = super::play::ports(shared.clone());
         let latest = Latest::new(shared.clone(), width, cfg.law.rate_hz, clock);
+        let (step_cfg, runtime) = cfg.clone().split();
         let worker = Worker {
             shared: shared.clone(),
             plant,
-            step: ControlStep::new(cfg.clone()),
+            step: ControlStep::new(step_cfg),
+            runtime,
             commands: cmd_rx,
             ring: tel_tx,
             tap: tap_tx,

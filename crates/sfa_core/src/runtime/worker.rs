@@ -10,6 +10,7 @@ use super::sched::{RealtimeOptions, RealtimeReport};
 use super::stats::LoopShared;
 use super::telemetry::flags;
 use super::{sched, telemetry, ClockKind, Command};
+use crate::control::config::RuntimeConfig;
 use crate::control::{ControlStep, Fault};
 use crate::plant::{Plant, Sample};
 
@@ -18,6 +19,8 @@ pub(super) struct Worker {
     pub(super) shared: Arc<LoopShared>,
     pub(super) plant: Box<dyn Plant>,
     pub(super) step: ControlStep,
+    /// The configuration's runtime section (the step has the rest).
+    pub(super) runtime: RuntimeConfig,
     pub(super) commands: rtrb::Consumer<Command>,
     pub(super) ring: rtrb::Producer<f64>,
     /// The recording tap (`tap`): pushed to only while `LoopShared::tap_active`.
@@ -71,7 +74,7 @@ impl Worker {
         let rate_hz = self.step.config().law.rate_hz;
         let period_s = 1.0 / rate_hz;
         let period_ns = (1e9 / rate_hz).round() as u64;
-        let spin_ns = u64::from(self.step.config().runtime.spin_us) * 1000;
+        let spin_ns = u64::from(self.runtime.spin_us) * 1000;
         let overrun_fault_streak = self.step.config().limits.overrun_fault_streak;
         let link_timeout_ns = self
             .plant

@@ -370,6 +370,56 @@ impl ControllerConfig {
     }
 }
 
+/// The sections the control step uses: all but `runtime`, which stays with the loop thread
+/// (`ControllerConfig::split`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepConfig {
+    pub law: LawConfig,
+    pub limits: LimitsConfig,
+    pub compensated: CompensatedConfig,
+    pub online: OnlineConfig,
+}
+
+impl StepConfig {
+    pub fn n(&self) -> usize {
+        self.law.n()
+    }
+
+    pub fn m(&self) -> usize {
+        self.law.m()
+    }
+
+    pub fn period_s(&self) -> f64 {
+        self.law.period_s()
+    }
+}
+
+impl ControllerConfig {
+    /// The control step's sections and the runtime's.
+    pub fn split(self) -> (StepConfig, RuntimeConfig) {
+        let Self {
+            law,
+            limits,
+            runtime,
+            compensated,
+            online,
+        } = self;
+        let step = StepConfig {
+            law,
+            limits,
+            compensated,
+            online,
+        };
+        (step, runtime)
+    }
+}
+
+impl From<ControllerConfig> for StepConfig {
+    fn from(cfg: ControllerConfig) -> Self {
+        cfg.split().0
+    }
+}
+
 /// Element i of a per-actuator vector that may hold one value for all.
 pub fn each(v: &DVector<f64>, i: usize) -> f64 {
     if v.len() == 1 {
