@@ -38,6 +38,10 @@ def sfa_cfg():
 
 TIERS = ("slow", "wallclock", "rt")
 
+# Fixtures that compute for seconds (a calibration, a fidelity reproduction): a test that uses
+# one is in the slow tier whatever its own cost, since in a bare run it would pay for them.
+HEAVY_FIXTURES = ("calibrated", "drawn", "default_targets")
+
 
 def _chose_tests_themselves(config) -> bool:
     """True when the command line picks tests: a marker expression, a keyword or a node id."""
@@ -48,6 +52,11 @@ def _chose_tests_themselves(config) -> bool:
 
 def pytest_collection_modifyitems(config, items):
     """The bare run keeps the fast tier and deselects the rest (named in the summary)."""
+    for item in items:
+        if not any(item.get_closest_marker(t) for t in TIERS) and any(
+            f in HEAVY_FIXTURES for f in getattr(item, "fixturenames", ())
+        ):
+            item.add_marker(pytest.mark.slow)
     if _chose_tests_themselves(config):
         return
     keep, later = [], []

@@ -13,6 +13,8 @@ from waiting import wait_for
 
 import softforce as sf
 
+pytestmark = pytest.mark.wallclock
+
 
 def two_sfa_config() -> sf.ControllerConfig:
     """The paper's SFA law on two actuators that push one axis together (n = 2, m = 1)."""

@@ -73,6 +73,7 @@ def switch():
 # ------------------------------------------------------------------ home
 
 
+@pytest.mark.wallclock
 def test_homing_on_the_switch_puts_counter_zero_at_the_end_stop(switch):
     emu, plant = switch
     before = truth(emu)["plunger_ml"][0]
@@ -85,6 +86,7 @@ def test_homing_on_the_switch_puts_counter_zero_at_the_end_stop(switch):
     assert stopped(emu)
 
 
+@pytest.mark.wallclock
 def test_homing_without_a_switch_asks_a_person_then_zeroes_where_the_pumps_are():
     emu, plant = emulator(counter_start_ml=0.4)  # the counter wrong by 0.6 ml
     try:
@@ -107,6 +109,7 @@ def test_homing_without_a_switch_asks_a_person_then_zeroes_where_the_pumps_are()
 # ------------------------------------------------------------------ prime
 
 
+@pytest.mark.wallclock
 def test_priming_removes_the_emulators_air_and_the_estimate_tracks_it():
     emu, plant = emulator(home_switch=True, air_ml=0.3, air_residual_ml=0.005)
     try:
@@ -143,6 +146,7 @@ def test_priming_removes_the_emulators_air_and_the_estimate_tracks_it():
         emu.stop()
 
 
+@pytest.mark.wallclock
 def test_a_stall_mid_way_through_priming_stops_the_pumps_and_keeps_what_was_done():
     emu, plant = emulator(home_switch=True, air_ml=0.3)
     try:
@@ -162,6 +166,7 @@ def test_a_stall_mid_way_through_priming_stops_the_pumps_and_keeps_what_was_done
         emu.stop()
 
 
+@pytest.mark.wallclock
 def test_a_cut_cable_mid_way_ends_the_step_with_the_pumps_stopped(switch):
     emu, plant = switch
     assert bu.home(plant).ok
@@ -181,6 +186,7 @@ def test_a_cut_cable_mid_way_ends_the_step_with_the_pumps_stopped(switch):
 # ------------------------------------------------------------------ tare
 
 
+@pytest.mark.wallclock
 def test_the_tare_recovers_the_injected_offset_and_survives_the_calibration_file(switch, tmp_path):
     emu, plant = switch
     report = bu.tare(plant)
@@ -227,6 +233,7 @@ def test_a_tare_offset_must_be_one_per_channel_or_one():
         cfg.validate()
 
 
+@pytest.mark.wallclock
 def test_the_tare_without_a_valve_is_a_confirmed_manual_step():
     emu, plant = emulator()
     try:
@@ -246,6 +253,7 @@ def test_the_tare_without_a_valve_is_a_confirmed_manual_step():
 # ------------------------------------------------------------------ refill
 
 
+@pytest.mark.wallclock
 def test_a_refill_through_the_valve_fills_the_syringe_and_leaves_the_line_alone(switch):
     emu, plant = switch
     assert bu.home(plant).ok
@@ -261,6 +269,7 @@ def test_a_refill_through_the_valve_fills_the_syringe_and_leaves_the_line_alone(
     assert stopped(emu)
 
 
+@pytest.mark.wallclock
 def test_a_refill_without_a_valve_is_the_documented_manual_step_and_moves_nothing():
     emu, plant = emulator()
     try:
@@ -288,6 +297,7 @@ def run(*args: str, timeout: float = 120.0, stdin: str = "") -> subprocess.Compl
     )
 
 
+@pytest.mark.wallclock
 def test_the_cli_runs_every_step_and_merges_the_tare_into_the_calibration(tmp_path):
     emu, _plant = emulator(
         home_switch=True, reservoir_valve=True, air_ml=0.2, pressure_offset_kpa=-4.0
@@ -310,6 +320,7 @@ def test_the_cli_runs_every_step_and_merges_the_tare_into_the_calibration(tmp_pa
         emu.stop()
 
 
+@pytest.mark.wallclock
 def test_two_boards_are_brought_up_in_turn_and_their_tares_merged_in_port_order(tmp_path):
     """`softforce bringup PORT PORT tare --channels 1 --out FILE`: each board's tare through
     its valve, one board after the other, and one [tare] of two offsets in port order, each
@@ -334,6 +345,7 @@ def test_two_boards_are_brought_up_in_turn_and_their_tares_merged_in_port_order(
             emu.stop()
 
 
+@pytest.mark.wallclock
 def test_a_board_that_does_not_finish_leaves_the_next_untouched_and_the_file_unchanged(tmp_path):
     """The first board's manual homing refused ("n"): exit 1, the second board's port never
     opened (its emulator received no frame), and --out not written."""
@@ -355,6 +367,7 @@ def test_a_board_that_does_not_finish_leaves_the_next_untouched_and_the_file_unc
         second.stop()
 
 
+@pytest.mark.wallclock
 def test_the_cli_manual_steps_read_the_confirmation_from_stdin():
     emu, _plant = emulator()
     del _plant
@@ -382,6 +395,7 @@ WRONG = [
 ]
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize(("argv", "option"), WRONG, ids=[" ".join(a) for a, _ in WRONG])
 def test_a_wrong_input_is_one_line_with_status_2_and_moves_nothing(argv, option, tmp_path):
     emu, _plant = emulator(home_switch=True)
@@ -402,6 +416,7 @@ def test_a_wrong_input_is_one_line_with_status_2_and_moves_nothing(argv, option,
         emu.stop()
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize(
     ("signum", "status", "why"),
     [(signal.SIGINT, 130, "interrupted (Ctrl-C)"), (signal.SIGTERM, 143, "terminated (SIGTERM)")],
@@ -443,6 +458,7 @@ def test_a_signal_stops_the_pumps_and_keeps_the_finished_steps_reports(signum, s
         emu.stop()
 
 
+@pytest.mark.wallclock
 def test_calibrate_keeps_a_tare_already_in_its_out_file(tmp_path):
     out = tmp_path / "cal.toml"
     bu.save_tare(out, [0.0])

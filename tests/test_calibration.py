@@ -30,6 +30,7 @@ def drawn():
 # ------------------------------------------------------------------ against the plant's truth
 
 
+@pytest.mark.slow
 def test_k_v_within_5_percent(drawn):
     truth, _, c = drawn
     err = relative(c.k_v, truth["k_v"])
@@ -337,6 +338,7 @@ def test_h_from_geometry_matches_the_paper_config():
 # ------------------------------------------------------------------ the command line
 
 
+@pytest.mark.slow
 def test_cli_calibrate_writes_a_file_demo_uses(tmp_path, capsys):
     out = tmp_path / "sfa.toml"
     assert main(["calibrate", "--plant", "sim-sfa", "--out", str(out), "--quiet"]) == 0

@@ -19,6 +19,7 @@ def toml_blocks(text):
     return re.findall(r"```toml\n(.*?)```", text, flags=re.S)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("robot", ["sfa", "see"])
 def test_the_quoted_durations_are_the_procedure_s(robot, calibrated):
     _, elapsed = calibrated.calibration(robot)

@@ -83,6 +83,7 @@ def test_a_user_error_is_one_line_naming_the_option_with_status_2(
 
 
 @pytest.mark.wallclock
+@pytest.mark.wallclock
 def test_the_console_script_refuses_a_user_error_the_same_way(tmp_path):
     """One of the cases above through the installed console script in a subprocess: the same
     one line and status 2 reach a shell."""
@@ -93,6 +94,7 @@ def test_the_console_script_refuses_a_user_error_the_same_way(tmp_path):
     assert_refused(proc.returncode, proc.stdout, proc.stderr, option, tmp_path)
 
 
+@pytest.mark.wallclock
 def test_an_unwritable_out_is_refused_before_the_calibration_starts(tmp_path):
     """--out inside a folder that cannot be written (here a plain file, which stops root too,
     whom permissions do not): refused before the robot moves."""
@@ -103,6 +105,7 @@ def test_an_unwritable_out_is_refused_before_the_calibration_starts(tmp_path):
     assert "--out" in proc.stderr and "volume sweep" not in proc.stdout
 
 
+@pytest.mark.wallclock
 def test_a_faulted_step_is_marked_excluded_and_fails_the_command(tmp_path):
     """A SEE drawn far from the paper's (variation 0.5, seed 4) is stiffer than the paper's K_V
     says: at 80 % its steps drive a line over the pressure limit and the loop latches
@@ -130,6 +133,7 @@ def test_a_faulted_step_is_marked_excluded_and_fails_the_command(tmp_path):
     assert allowed.returncode == 0, allowed.stderr
 
 
+@pytest.mark.wallclock
 def test_the_default_demo_runs_every_step_without_a_fault():
     """As the paper's robot did: the first thing a new user sees is not a fault."""
     proc = run("demo", "--hold-s", "2.5")
@@ -137,6 +141,7 @@ def test_the_default_demo_runs_every_step_without_a_fault():
     assert "faults latched: none" in proc.stdout
 
 
+@pytest.mark.wallclock
 def test_repeats_run_different_seeds_and_give_a_std(tmp_path):
     out = tmp_path / "r.json"
     proc = run(
@@ -153,6 +158,7 @@ def test_repeats_run_different_seeds_and_give_a_std(tmp_path):
     assert "+/-" not in single.stdout.split("Table II")[1]
 
 
+@pytest.mark.wallclock
 def test_json_holds_every_printed_number_the_paper_and_the_setup(tmp_path):
     out = tmp_path / "demo.json"
     proc = run("demo", "--plant", "sim-sfa", "--hold-s", "2.5", "--json", str(out))
@@ -170,6 +176,7 @@ def test_json_holds_every_printed_number_the_paper_and_the_setup(tmp_path):
     assert data["table"] in proc.stdout
 
 
+@pytest.mark.wallclock
 def test_ctrl_c_mid_run_keeps_the_finished_steps(tmp_path):
     """Ctrl-C during the third step of a real-time demo: the robot is e-stopped, the two
     finished steps are printed and written to --json, 'interrupted' is said, status 130."""
@@ -209,6 +216,7 @@ def test_ctrl_c_mid_run_keeps_the_finished_steps(tmp_path):
     assert all(c["trials"][0]["fault"] in (None, "estop") for c in data["cells"])
 
 
+@pytest.mark.wallclock
 def test_version_and_help_name_units_and_defaults():
     proc = run("--version")
     assert proc.returncode == 0 and proc.stdout.startswith("softforce ")
@@ -217,6 +225,7 @@ def test_version_and_help_name_units_and_defaults():
         assert words in help_text, words
 
 
+@pytest.mark.wallclock
 def test_python_runs_the_same_cli():
     proc = subprocess.run(
         [sys.executable, "-m", "softforce", "demo", "--plant", "sim-x"],
@@ -227,6 +236,7 @@ def test_python_runs_the_same_cli():
     assert proc.returncode == 2 and "--plant" in proc.stderr
 
 
+@pytest.mark.wallclock
 def test_sigterm_mid_experiment_keeps_the_visits_done(tmp_path):
     """SIGTERM during repeatability: e-stopped, Table I of the visits so far printed and
     written to --json, status 143."""
@@ -254,6 +264,7 @@ def test_sigterm_mid_experiment_keeps_the_visits_done(tmp_path):
     assert data["faults"] == []  # the interrupt's e-stop is said as "interrupted", not a fault
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize("name", ["static", "quasi-static"])
 def test_every_experiment_writes_its_numbers_and_the_papers(name, tmp_path):
     out = tmp_path / "e.json"
@@ -269,6 +280,7 @@ def test_every_experiment_writes_its_numbers_and_the_papers(name, tmp_path):
     assert f"overall   {overall:5.2f}" in proc.stdout
 
 
+@pytest.mark.wallclock
 def test_csv_holds_the_raw_telemetry_of_every_step(tmp_path):
     folder = tmp_path / "csv"
     proc = run("demo", "--plant", "sim-sfa", "--hold-s", "2.5", "--csv", str(folder))
@@ -281,6 +293,7 @@ def test_csv_holds_the_raw_telemetry_of_every_step(tmp_path):
     assert np.all(np.diff(ticks) == 1), "every tick of the step, in order"
 
 
+@pytest.mark.wallclock
 def test_a_plot_without_suffix_is_written_and_named_as_png(tmp_path):
     pytest.importorskip("matplotlib")
     proc = run("demo", "--plant", "sim-sfa", "--hold-s", "2.5", "--plot", str(tmp_path / "steps"))
@@ -289,6 +302,7 @@ def test_a_plot_without_suffix_is_written_and_named_as_png(tmp_path):
     assert (tmp_path / "steps.png").read_bytes()[:4] == b"\x89PNG"
 
 
+@pytest.mark.wallclock
 def test_a_calibration_that_cannot_be_saved_is_printed_and_kept_in_a_fallback(
     tmp_path, monkeypatch
 ):
@@ -316,6 +330,7 @@ def _calibration_file(tmp_path):
     return path
 
 
+@pytest.mark.wallclock
 def test_a_reader_that_goes_away_gets_no_traceback():
     """`softforce demo | head -1`: the pipe closes under the command; it stops the robot and
     exits 141 (SIGPIPE's status) without a traceback."""

@@ -4,8 +4,6 @@ the simulated robot, judged by its true force."""
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import pytest
 
@@ -21,7 +19,6 @@ from softforce.experiments.protocols import (
 from softforce.telemetry import last_seconds
 
 
-@functools.cache
 def with_only(cfg: sf.ControllerConfig, part: str) -> sf.ControllerConfig:
     """``cfg`` running the compensated estimator with only ``part`` of it: "a" (the a(V)
     table), "pv" (the P(V) table), "ha" (the volume-dependent H a), "hysteresis", "damping"
@@ -81,6 +78,7 @@ def test_bad_tables_are_refused_naming_the_field():
     assert e.value.field == "a_scale" and "knot" in str(e.value)
 
 
+@pytest.mark.slow
 def test_the_compensation_round_trips_through_toml_and_old_files_still_load(tmp_path, calibrated):
     c, _ = calibrated.calibration("sfa")
     assert c.a_scale.shape == (1, 10) and c.pv_residual_kpa.shape == (1, 10)
@@ -96,6 +94,7 @@ def test_the_compensation_round_trips_through_toml_and_old_files_still_load(tmp_
     legacy.apply(sf.ControllerConfig.sfa_paper())
 
 
+@pytest.mark.slow
 def test_the_fitted_transmission_table_follows_the_folds_and_the_swelling(calibrated):
     """Measured from load steps, not read from the simulator: the table rises from the folds'
     region (well under 1 at 0.5 ml) through ~1 in the fitted range to above 1 at 5 ml."""
@@ -126,6 +125,7 @@ def test_compensation_halves_quasi_static_sensing_overall_and_at_every_load(cali
         assert comp.by("load_n")[load][0] <= 0.5 * paper.by("load_n")[load][0], load
 
 
+@pytest.mark.slow
 def test_the_transmission_table_takes_the_growth_out_of_the_z_error(calibrated):
     """SEE z steps: with a(V) the error no longer grows with the demand (15 N against 0 N)."""
     cfg = calibrated.config("see")
@@ -142,6 +142,7 @@ def test_the_transmission_table_takes_the_growth_out_of_the_z_error(calibrated):
     assert abs(growth(with_only(cfg, "a"))) <= 0.5 * growth(cfg)
 
 
+@pytest.mark.slow
 def test_the_volume_dependent_h_a_halves_the_see_z_error_and_its_growth(calibrated):
     """Tables V on the calibrated default SEE: each actuator's force per kPa as a function of
     its own volume (axes and transmission both) against the fixed H a."""
@@ -152,6 +153,7 @@ def test_the_volume_dependent_h_a_halves_the_see_z_error_and_its_growth(calibrat
     assert compensated <= 0.6 * paper, (compensated, paper)
 
 
+@pytest.mark.slow
 def test_the_compensated_estimator_halves_the_see_x_and_z_means_and_their_growth(calibrated):
     """Tables III and V on the calibrated default SEE, the paper's estimator against the
     compensated one as calibrate leaves it: the mean over 50-80 % and the growth of the error
@@ -195,6 +197,7 @@ def test_the_hysteresis_model_shrinks_the_errors_the_history_leaves(calibrated):
     assert with_it <= 0.8 * step_error(without, "sfa"), with_it
 
 
+@pytest.mark.slow
 def test_the_play_operator_following_the_extension_shrinks_the_see_errors(calibrated):
     """Stage 5's c (from pushes against a clamp, judged by the reference sensor): with the play
     operator following V - c P instead of V, the SEE's Tables III-V error summed over the axes
@@ -212,6 +215,7 @@ def test_the_play_operator_following_the_extension_shrinks_the_see_errors(calibr
     assert np.all(with_c <= 1.05 * with_v), (with_c, with_v)
 
 
+@pytest.mark.slow
 def test_the_play_takes_the_neighbours_pressures_as_the_one_actuator_pushes_measure(calibrated):
     """Stage 5's one-actuator pushes measure the clamped compliance between actuators: negative
     on the SEE (its actuators share silicone: one's pressure squeezes the others), and the play
@@ -229,6 +233,7 @@ def test_the_play_takes_the_neighbours_pressures_as_the_one_actuator_pushes_meas
     assert np.all(with_c <= 1.02 * own), (with_c, own)
 
 
+@pytest.mark.slow
 def test_each_actuator_follows_its_own_clamped_compliance(calibrated):
     """Stage 5 measures the clamped compliance matrix's diagonal actuator by actuator (on the
     default SEE one actuator's chamber is stiffer than the others': c 7.6e-4 against 8.5e-4
@@ -257,6 +262,7 @@ def z_error_at_low_demand(cfg: sf.ControllerConfig) -> float:
     return float(np.mean([e for c in cells for e in c.errors_n]))
 
 
+@pytest.mark.slow
 def test_the_relaxation_observer_shrinks_the_error_the_history_leaves(calibrated):
     """Stage 5's relaxation observer (fitted from free holds after volume changes and the
     clamped pushes, against the reference): on, the low-demand z error of the SEE's steps falls
@@ -352,6 +358,7 @@ def test_the_fits_report_standard_errors_that_match_the_scatter():
     assert all(f.condition < 30 for f in fits)
 
 
+@pytest.mark.slow
 def test_the_transmission_damping_and_table_fits_report_errors_that_match_the_scatter():
     """Known laws with noise: what a, D_V (on a linear damping law), the piecewise slope (on
     the paper's law) and the P(V) table's knots report as standard errors is what repeating
@@ -412,6 +419,7 @@ def test_a_sweep_that_moves_the_actuators_together_warns_and_says_so():
     assert np.max(fit.k_v_se) > 10 * np.max(cal.fit_stiffness(v[:, :1], p[:, :1]).k_v_se)
 
 
+@pytest.mark.slow
 def test_calibrate_records_the_standard_errors_and_conditions(calibrated):
     c, _ = calibrated.calibration("see")
     md = c.metadata

@@ -13,6 +13,8 @@ from waiting import wait_for
 
 import softforce as sf
 
+pytestmark = pytest.mark.wallclock
+
 
 @pytest.fixture
 def sfa_emulator():

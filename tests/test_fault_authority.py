@@ -62,6 +62,7 @@ def test_the_authority_table_leaves_every_safety_fault_and_every_real_pump_fault
 # ------------------------------------------------------------------ step tables
 
 
+@pytest.mark.wallclock
 def test_an_estop_from_another_thread_stops_a_step_table_for_good():
     """A GUI thread e-stops the SFA in the third step of Table II: the table stops there with
     FaultStop naming estop, keeps the two finished steps and the faulted one, and leaves the
@@ -114,6 +115,7 @@ def test_a_limit_fault_stops_the_table_unless_allowed_and_then_only_on_a_simulat
 # ------------------------------------------------------------------ e-stop during clear_fault
 
 
+@pytest.mark.wallclock
 def test_an_estop_during_clear_faults_reconnect_stays_latched():
     """link_lost (the emulated cable cut for 0.8 s), then clear_fault() in a thread: it cannot
     return before the cut ends (its HELLOs are dropped), and while it reconnects another thread
@@ -161,6 +163,7 @@ def test_an_estop_during_clear_faults_reconnect_stays_latched():
 # ------------------------------------------------------------------ bounds
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize("watchdog_ms", [1001, 10_000])
 def test_a_watchdog_beyond_a_second_is_refused_by_name(watchdog_ms):
     emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
@@ -173,6 +176,7 @@ def test_a_watchdog_beyond_a_second_is_refused_by_name(watchdog_ms):
         emu.stop()
 
 
+@pytest.mark.wallclock
 def test_a_link_timeout_beyond_250_ms_is_refused_by_name():
     """63 periods are 252 ms at the device's and the loop's 250 Hz: refused at open; 62 at
     250 Hz open, and a loop at 200 Hz (310 ms) is refused before it starts."""
@@ -192,6 +196,7 @@ def test_a_link_timeout_beyond_250_ms_is_refused_by_name():
         emu.stop()
 
 
+@pytest.mark.rt
 def test_a_stalled_loop_has_its_pumps_stopped_at_the_link_timeout_with_the_longest_watchdog():
     """The loop stalls for 0.5 s (`_inject_stall`) while the pump runs at 1 ml/s, with the
     longest device watchdog (1 s; its keepalive every 250 ms keeps it from tripping) on a
@@ -229,6 +234,7 @@ def _emulated_plant(**bringup):
     return emu, sf.SerialPlant(emu.start_pty(), channels=1, lock_memory=False)
 
 
+@pytest.mark.wallclock
 def test_a_drive_started_from_a_worker_thread_stops_on_estop_from_another():
     """A GUI worker thread homes the pumps; the main thread e-stops the plant once the pump
     moves: the emulated pump is at zero within 50 ms of estop() (measured: the STOP goes out at
@@ -256,6 +262,7 @@ def test_a_drive_started_from_a_worker_thread_stops_on_estop_from_another():
         emu.stop()
 
 
+@pytest.mark.wallclock
 def test_a_drive_ends_on_the_raw_pressure_limit():
     """Inflating the free SFA against a pressure_max_kpa 15 kPa above its line pressure: the
     drive ends as over_pressure with the emulated pump stopped, far short of its target."""
@@ -275,6 +282,7 @@ def test_a_drive_ends_on_the_raw_pressure_limit():
 BRINGUP = [sys.executable, "-m", "softforce", "bringup"]
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize(
     ("signum", "status", "why"),
     [(signal.SIGINT, 130, "interrupted (Ctrl-C)"), (signal.SIGHUP, 129, "terminated (SIGHUP)")],

@@ -28,6 +28,7 @@ from softforce.telemetry import STALE
 # ------------------------------------------------------------------ negotiation
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize("bad", ["fast", "HOST", "", 1, None, True])
 def test_a_bad_clocking_is_a_config_error_naming_the_field_and_the_rule(bad):
     # checked before any port is opened: the path does not exist
@@ -40,6 +41,7 @@ def emulator(**kw) -> tuple[sf.Emulator, str]:
     return emu, emu.start_pty()
 
 
+@pytest.mark.wallclock
 def test_auto_takes_host_clocking_from_a_device_that_advertises_it():
     emu, path = emulator()
     try:
@@ -55,6 +57,7 @@ def test_auto_takes_host_clocking_from_a_device_that_advertises_it():
         emu.stop()
 
 
+@pytest.mark.wallclock
 def test_a_device_without_the_capability_free_runs_and_host_is_refused_clearly():
     emu, path = emulator(host_clocking=False)
     try:
@@ -67,6 +70,7 @@ def test_a_device_without_the_capability_free_runs_and_host_is_refused_clearly()
         emu.stop()
 
 
+@pytest.mark.wallclock
 def test_a_revision_0_device_gets_the_fallback_and_host_is_refused_naming_the_revision():
     emu, path = emulator(host_clocking=False, protocol_revision=0, protocol_version=2)
     try:
@@ -78,6 +82,7 @@ def test_a_revision_0_device_gets_the_fallback_and_host_is_refused_naming_the_re
         emu.stop()
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize(
     ("kw", "field"),
     [
@@ -97,6 +102,7 @@ def test_emulator_options_for_the_revision_are_checked(kw, field):
 # ------------------------------------------------------------------ no stale tick, as accounting
 
 
+@pytest.mark.wallclock
 def test_host_clocked_10_s_run_answers_every_command_with_one_sample():
     """10 s of the real-time loop host-clocked, the pump following a volume square wave. The
     identities: every tick is in the telemetry (none dropped); the loop's stale counter is the
@@ -200,6 +206,7 @@ def test_sysfs_parsing_of_absent_and_malformed_files(tmp_path):
         read_latency_timer_ms("ttyUSB1", sysfs)
 
 
+@pytest.mark.wallclock
 def test_on_a_pty_the_settings_do_not_apply():
     master, slave = pty_module.openpty()
     try:
@@ -214,6 +221,7 @@ def test_on_a_pty_the_settings_do_not_apply():
         os.close(slave)
 
 
+@pytest.mark.wallclock
 def test_a_serial_plant_on_the_emulators_pty_reports_it_and_does_not_warn(recwarn):
     emu, path = emulator()
     try:

@@ -26,6 +26,8 @@ from waiting import stays, wait_for
 import softforce as sf
 from softforce.trajectory import Trajectory
 
+pytestmark = pytest.mark.wallclock
+
 SERIAL_A = "0A0B0C0D0E0F101112131415"
 SERIAL_B = "B0B1B2B3B4B5B6B7B8B9BABB"
 

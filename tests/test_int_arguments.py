@@ -80,6 +80,7 @@ BAD_SERIAL = [
 ]
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize(("field", "value", "rule"), BAD_SERIAL, ids=lambda x: repr(x)[:12])
 def test_a_bad_serial_option_is_a_config_error(field, value, rule):
     with pytest.raises(sf.ConfigError) as e:
@@ -99,6 +100,7 @@ BAD_EMULATOR = [
 ]
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize(("field", "value", "rule"), BAD_EMULATOR, ids=lambda x: repr(x)[:12])
 def test_a_bad_emulator_option_is_a_config_error_and_keeps_the_plant(field, value, rule):
     plant = sf.SimPlant.see(seed=1)
@@ -108,6 +110,7 @@ def test_a_bad_emulator_option_is_a_config_error_and_keeps_the_plant(field, valu
     assert plant._core.available, "a refused option consumed the plant"
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize("baudrate", [-1, 2**32, 9600.5])
 def test_a_bad_emulator_baudrate_is_a_config_error(baudrate):
     emulator = sf.Emulator(sf.SimPlant.see(seed=1))
@@ -117,6 +120,7 @@ def test_a_bad_emulator_baudrate_is_a_config_error(baudrate):
     assert not emulator.running
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize(
     ("channel", "rule"),
     [
@@ -144,6 +148,7 @@ BAD_REALTIME = [
 ]
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize(("field", "value", "rule"), BAD_REALTIME, ids=lambda x: repr(x)[:12])
 def test_a_bad_realtime_option_is_a_config_error_and_keeps_the_plant(field, value, rule):
     plant = sf.SimPlant.see(seed=1)

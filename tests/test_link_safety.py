@@ -24,6 +24,8 @@ from waiting import stays, wait_for
 
 import softforce as sf
 
+pytestmark = pytest.mark.wallclock
+
 WATCHDOG_S = 0.1  # the host's default SET_WATCHDOG
 PERIOD_S = 1 / 250
 

@@ -146,6 +146,7 @@ def drive(ctl: sf.Controller, client: Client, chunks: list[float]) -> None:
             )
 
 
+@pytest.mark.wallclock
 def test_messages_equal_the_telemetry_of_their_tick_and_an_estop_arrives(see_cfg):
     wall_start_ns = time.time_ns()
     start = time.monotonic()
@@ -198,6 +199,7 @@ def test_messages_equal_the_telemetry_of_their_tick_and_an_estop_arrives(see_cfg
     assert stats["records"] < len(tel)  # the virtual clock outruns the view: most ticks unseen
 
 
+@pytest.mark.wallclock
 def test_the_real_time_clock_is_decimated_and_each_message_is_its_tick(sfa_cfg):
     with sf.Controller(sfa_cfg, sf.SimPlant.sfa(seed=3), clock="realtime") as ctl:
         view = ctl.serve_live(port=0, rate_hz=25.0)
@@ -225,6 +227,7 @@ def test_the_real_time_clock_is_decimated_and_each_message_is_its_tick(sfa_cfg):
     assert view.finished  # the controller's stop stopped the view
 
 
+@pytest.mark.wallclock
 def test_a_recording_and_a_live_view_at_once_lose_nothing(tmp_path, see_cfg):
     path = tmp_path / "both.mcap"
     with sf.Controller(see_cfg, sf.SimPlant.see(seed=2)) as ctl:
@@ -269,6 +272,7 @@ def test_a_port_in_use_and_a_bad_rate_are_refused_naming_the_field(see_cfg):
         ctl.serve_live(port=0)  # stopped
 
 
+@pytest.mark.wallclock
 def test_stopping_the_view_closes_its_clients(see_cfg):
     with sf.Controller(see_cfg, sf.SimPlant.see(seed=1)) as ctl:
         view = ctl.serve_live(port=0)
@@ -280,6 +284,7 @@ def test_stopping_the_view_closes_its_clients(see_cfg):
         view.stop()  # idempotent
 
 
+@pytest.mark.wallclock
 def test_the_layout_names_only_published_topics_and_paths(see_cfg):
     layout = json.loads(LAYOUT.read_text())
     with sf.Controller(see_cfg, sf.SimPlant.see(seed=1)) as ctl, ctl.serve_live(port=0) as view:
@@ -324,6 +329,7 @@ def test_the_layout_names_only_published_topics_and_paths(see_cfg):
     assert set(placed) == set(layout["configById"])
 
 
+@pytest.mark.wallclock
 def test_the_cli_refuses_a_port_in_use_before_any_work():
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
@@ -338,6 +344,7 @@ def test_the_cli_refuses_a_port_in_use_before_any_work():
     assert len(lines) == 1 and "--live" in lines[0] and f"port {port}" in lines[0], r.stderr
 
 
+@pytest.mark.wallclock
 def test_the_cli_serves_each_run_and_says_the_url_once():
     with socket.socket() as probe:  # a port free now (the server binds with address reuse)
         probe.bind(("127.0.0.1", 0))

@@ -64,6 +64,7 @@ def sfa_controller(path, sensor=None):
 # ------------------------------------------------------------------ the client and the emulator
 
 
+@pytest.mark.wallclock
 def test_values_and_scaling_are_exact_against_the_bench():
     """A SEE under an oblique load: the sensor reads the bench's force exactly at the
     configured counts per N, the torque lever x force to a count, and a client told the
@@ -85,6 +86,7 @@ def test_values_and_scaling_are_exact_against_the_bench():
         emu.stop()
 
 
+@pytest.mark.wallclock
 def test_an_sfa_reading_is_fz(sfa_bench):
     emu, _, address = sfa_bench
     emu.sim.set_load(2.5)
@@ -94,6 +96,7 @@ def test_an_sfa_reading_is_fz(sfa_bench):
         np.testing.assert_allclose(rec["torque_nm"], [0.0, -0.025, 0.0], atol=1e-6)
 
 
+@pytest.mark.wallclock
 def test_loss_and_reordering_are_counted_exactly_as_the_emulator_did_them(sfa_bench):
     """A finite stream (RDT sample_count) at 2 kHz with 5 % dropped and 5 % swapped: the
     client's lost and reordered equal what the emulator dropped and reordered, and every
@@ -118,6 +121,7 @@ def test_loss_and_reordering_are_counted_exactly_as_the_emulator_did_them(sfa_be
         emu.stop()
 
 
+@pytest.mark.wallclock
 def test_stop_streaming_stops_it(sfa_bench):
     emu, _, address = sfa_bench
     sensor = sf.NetFT(address)
@@ -129,6 +133,7 @@ def test_stop_streaming_stops_it(sfa_bench):
     assert stays(lambda: emu.netft_stats()["records_sent"] == sent, 0.1)
 
 
+@pytest.mark.wallclock
 def test_the_status_word_is_surfaced(sfa_bench):
     emu, _, address = sfa_bench
     with sf.NetFT(address) as sensor:
@@ -154,6 +159,7 @@ def test_bad_addresses_and_a_silent_sensor_are_clear_errors():
         sf.NetFT("127.0.0.1:9", start_timeout_ms=200)
 
 
+@pytest.mark.wallclock
 def test_emulator_options_are_checked(sfa_bench):
     emu, _, _ = sfa_bench
     with pytest.raises(sf.ControllerError, match="already serves"):
@@ -171,6 +177,7 @@ def test_emulator_options_are_checked(sfa_bench):
 # ------------------------------------------------------------------ on the serial plant
 
 
+@pytest.mark.wallclock
 def test_the_serial_plant_carries_the_reference_aligned_to_its_ticks(sfa_bench):
     """The SerialPlant with the Net F/T: force_true_n and torque_true_nm are the bench's load
     on (nearly) every tick, every tick's reference is accounted for once (used, stale or bad
@@ -204,6 +211,7 @@ def test_the_serial_plant_carries_the_reference_aligned_to_its_ticks(sfa_bench):
     assert s["align_max_us"] <= 1000 * sensor._core.staleness_ms
 
 
+@pytest.mark.wallclock
 def test_calibration_load_steps_on_the_serial_plant_use_the_netft(sfa_bench):
     """Calibration's load steps and force fit (fit_transmission, fit_mapping) on the serial
     SFA with the Net F/T as the reference, loads hung through the emulator's bench: the
@@ -226,6 +234,7 @@ def test_calibration_load_steps_on_the_serial_plant_use_the_netft(sfa_bench):
     assert abs(force.a / truth["a"] - 1) < 0.15, f"a {force.a:.5f} vs {truth['a']:.5f} N/kPa"
 
 
+@pytest.mark.wallclock
 def test_a_whole_calibration_runs_on_the_serial_plant_against_the_netft(sfa_bench):
     """``calibrate`` end to end (stages 1-3, shortened: 6 sweep poses, two flows, four load
     steps) on the serial SFA with the Net F/T as the reference and the loads hung through the
@@ -262,6 +271,7 @@ def test_a_whole_calibration_runs_on_the_serial_plant_against_the_netft(sfa_benc
     assert np.all((0 <= c) & (c <= 1.2 * fit.clamped_ml_kpa)), (c, fit.clamped_ml_kpa)
 
 
+@pytest.mark.wallclock
 def test_static_sensing_runs_on_the_serial_plant_with_the_netft(sfa_bench):
     """The static-sensing experiment (paper Sec. III-A), shortened, on hardware's path: true
     force from the Net F/T equals the emulated load, and the estimate follows it."""
@@ -279,6 +289,7 @@ def test_static_sensing_runs_on_the_serial_plant_with_the_netft(sfa_bench):
     assert np.all(sens.error_n < 1.5), f"estimates {sens.estimate_n} vs {sens.true_n}"
 
 
+@pytest.mark.wallclock
 def test_an_sfa_force_step_runs_on_the_serial_plant_against_the_netft(sfa_bench):
     """One step of the paper's protocol (Table II), shortened, over the serial link: the clamp
     through the emulator's bench, the error against the Net F/T; its true force at the end is
@@ -296,6 +307,7 @@ def test_an_sfa_force_step_runs_on_the_serial_plant_against_the_netft(sfa_bench)
     assert np.isfinite(r.error_mean_n[0]) and r.error_mean_n[0] < 1.0, r.error_mean_n
 
 
+@pytest.mark.wallclock
 def test_without_a_sensor_calibration_keeps_the_prompt_path(sfa_bench):
     """No Net F/T: the loads are asked for through `prompt` (answered here by hanging them
     on the emulator's bench) and the reference is the load as given; experiments refuse."""
@@ -335,6 +347,7 @@ def test_without_a_sensor_calibration_keeps_the_prompt_path(sfa_bench):
 # ------------------------------------------------------------------ the command line
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize(
     "argv, option",
     [
@@ -407,6 +420,7 @@ def answer_at_the_terminal(argv, answer, *, until=None, timeout_s=90.0):
     return proc.returncode, (seen + rest).decode(errors="replace"), err.decode()
 
 
+@pytest.mark.wallclock
 def test_the_quasi_static_experiment_runs_from_the_cli_on_a_serial_plant(sfa_bench, tmp_path):
     """`softforce experiment quasi-static --plant PTY --netft ADDRESS`: the loads are asked for
     at the terminal (answered here by hanging them on the emulator's bench), the true force of
@@ -436,6 +450,7 @@ def test_the_quasi_static_experiment_runs_from_the_cli_on_a_serial_plant(sfa_ben
         assert abs(r["true_n"] - r["load_n"]) < 1e-6, r
 
 
+@pytest.mark.wallclock
 def test_the_step_table_runs_from_the_cli_on_a_serial_plant_and_ctrl_c_keeps_its_steps(
     sfa_bench, tmp_path
 ):
@@ -480,6 +495,7 @@ def test_the_step_table_runs_from_the_cli_on_a_serial_plant_and_ctrl_c_keeps_its
         assert abs(c["mean_error_n"] - r.error_mean_n[0]) < 0.05, (c, r.error_mean_n)
 
 
+@pytest.mark.wallclock
 def test_a_fault_on_real_pumps_stops_the_step_table_for_a_person(sfa_bench, tmp_path):
     """`softforce experiment sfa-steps` on a serial plant, the pump motor stalling when the
     second step clamps (STALL: device_fault): every fault on real pumps is a person's, so the

@@ -68,6 +68,7 @@ def test_a_stuck_transducer_in_force_control_latches_sensor_stuck_and_stops_the_
     assert tel["force_true_n"][:, 0].max() < 3.0 + 0.3 * 28.0
 
 
+@pytest.mark.wallclock
 def test_a_stuck_transducer_behind_the_emulator_stops_the_emulated_pumps():
     """The same fault injected on the robot behind the serial protocol: the host sees only
     the frames, and the emulated pumps are the judge."""

@@ -225,6 +225,7 @@ def test_an_unsupported_suffix_is_refused_naming_the_supported(tmp_path, sfa_cel
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_registry_plots_the_see_steps_as_cells(tmp_path):
     with sf.Controller(sf.ControllerConfig.see_paper(), sf.SimPlant.see(seed=1)) as ctl:
         result = ex.run_experiment("see-steps", ctl, inflations_pct=(60,), hold_s=2.5)

@@ -17,6 +17,8 @@ import time
 
 import pytest
 
+pytestmark = pytest.mark.wallclock
+
 SOFTFORCE = shutil.which("softforce") or "softforce"
 
 

@@ -450,6 +450,7 @@ def pump_flow(dev: Device) -> float:
 # ------------------------------------------------------------------ 1. HELLO (§6, §7, §4, §8)
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize("device", ["sfa", "see"], indirect=True)
 def test_hello_reply_version_channels_units_limits(device):
     link = device.link
@@ -490,6 +491,7 @@ def test_hello_reply_version_channels_units_limits(device):
 # ------------------------------------------------------------------ 2. streaming (§8, §3, §4)
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize("device", ["sfa", "see"], indirect=True)
 def test_samples_stream_at_the_device_rate(session):
     dev, reply, hello_seq = session
@@ -535,6 +537,7 @@ def test_samples_stream_at_the_device_rate(session):
 # ------------------------------------------------------------------ 3. commands (§6, §3, §8)
 
 
+@pytest.mark.wallclock
 def test_commands_flow_stop_zero_volume(session, record_property):
     dev, reply, _ = session
     link, h = dev.link, reply.msg
@@ -690,6 +693,7 @@ def test_commands_flow_stop_zero_volume(session, record_property):
 # ------------------------------------------------------------------ 4. errors (§2.2, §8, §9)
 
 
+@pytest.mark.wallclock
 def test_error_replies_and_the_stream_goes_on(session):
     dev, reply, _ = session
     link, h = dev.link, reply.msg
@@ -886,6 +890,7 @@ def test_error_replies_and_the_stream_goes_on(session):
 # ------------------------------------------------------------------ 5. watchdog (§8, §6, §9)
 
 
+@pytest.mark.wallclock
 def test_pump_commands_before_set_watchdog_are_refused_with_not_armed(session):
     """§8: at power-up the watchdog is unarmed; SET_FLOW and SET_VOLUME get NOT_ARMED (§9), are
     not acknowledged, and the device never trips; HELLO, STOP, ZERO are accepted."""
@@ -931,6 +936,7 @@ def flow_feeder(link: Link, flows_ul_s: list[int]) -> Callable[[], int]:
     return lambda: link.send(SET_FLOW, body)
 
 
+@pytest.mark.wallclock
 def test_watchdog_trips_and_stays_tripped_until_set_watchdog(armed):
     dev, reply = armed
     link, h = dev.link, reply.msg
@@ -1052,6 +1058,7 @@ def test_watchdog_trips_and_stays_tripped_until_set_watchdog(armed):
 # ------------------------------------------------------------------ 5b. reboot and a cut cable (§8)
 
 
+@pytest.mark.wallclock
 def test_a_rebooted_device_is_silent_until_hello_and_starts_over(armed):
     """§8 Reboot: silent until HELLO, unarmed (NOT_ARMED), watchdog at its power-up timeout,
     clock and volume counters from 0, sequence counter restarted (the reference device at 0),
@@ -1131,6 +1138,7 @@ def test_a_rebooted_device_is_silent_until_hello_and_starts_over(armed):
     assert dev.emu.stats()["watchdog_trips"] == 0
 
 
+@pytest.mark.wallclock
 def test_a_cut_cable_trips_the_armed_watchdog_and_it_stays_tripped(armed):
     """A cable cut (emu.cut) as §8 sees it: no frame arrives from the host, so the armed
     watchdog trips; after the cut the device serves again, still tripped until SET_WATCHDOG."""
@@ -1380,6 +1388,7 @@ def quiet_for(link: Link, seconds: float) -> list[Rx]:
     return got
 
 
+@pytest.mark.wallclock
 def test_host_clocked_mode_answers_every_accepted_command_with_one_sample(device):
     link = device.link
     plain = link.hello()[0].msg
@@ -1424,6 +1433,7 @@ def test_host_clocked_mode_answers_every_accepted_command_with_one_sample(device
     link.wait(lambda _rx: len(link.samples_since(start)) >= 5, 0.2, "5 streamed SAMPLEs")
 
 
+@pytest.mark.wallclock
 def test_a_device_without_the_capability_advertises_none_and_keeps_streaming():
     emu = sf.Emulator(sf.SimPlant.sfa(seed=1), host_clocking=False)
     link = Link(emu.start_pty())
@@ -1437,6 +1447,7 @@ def test_a_device_without_the_capability_advertises_none_and_keeps_streaming():
         emu.stop()
 
 
+@pytest.mark.wallclock
 def test_a_revision_0_device_refuses_the_extended_hello_with_bad_length():
     emu = sf.Emulator(
         sf.SimPlant.sfa(seed=1), host_clocking=False, protocol_revision=0, protocol_version=2

@@ -116,6 +116,7 @@ def test_an_estop_is_recorded_and_the_file_stays_valid(tmp_path, see_cfg):
     assert np.all(read["flow_cmd_ml_s"][250:] == 0.0)
 
 
+@pytest.mark.wallclock
 def test_a_busy_python_thread_loses_no_record_on_the_realtime_clock(tmp_path, sfa_cfg):
     """The recorder is a Rust thread fed by the loop: a Python thread that holds the GIL in
     long stretches and a caller who never drains telemetry() cost it nothing."""
@@ -184,6 +185,7 @@ with sf.Controller(sf.ControllerConfig.sfa_paper(), sf.SimPlant.sfa(seed=1), clo
 """
 
 
+@pytest.mark.wallclock
 def test_a_killed_writer_leaves_a_file_readable_up_to_its_last_flush(tmp_path):
     """SIGKILL: no summary, no footer, an unfinished chunk at the end; read() gives every tick
     from the first up to the last flush (about every second)."""
@@ -214,6 +216,7 @@ def test_a_killed_writer_leaves_a_file_readable_up_to_its_last_flush(tmp_path):
 SOFTFORCE = shutil.which("softforce") or "softforce"
 
 
+@pytest.mark.wallclock
 def test_ctrl_c_of_a_recording_cli_run_leaves_a_readable_file(tmp_path):
     """SIGINT during the second step of a real-time demo with --record: exit 130, and the file
     is finished and holds every tick the loop ran, up to its end after the e-stop (at least
@@ -258,6 +261,7 @@ def test_ctrl_c_of_a_recording_cli_run_leaves_a_readable_file(tmp_path):
     assert "--hold-s 2.5" in meta["cli"]["argv"]
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize(
     "target", ["/nonexistent/folder/run.mcap", "/proc/softforce-run.mcap", "{tmp}"]
 )
@@ -278,6 +282,7 @@ def test_record_where_it_cannot_be_written_is_refused_in_one_line(tmp_path, targ
     assert not (tmp_path / "c.toml").exists()
 
 
+@pytest.mark.wallclock
 def test_replay_and_plot_a_recording(tmp_path):
     path = tmp_path / "demo.mcap"
     proc = subprocess.run(
@@ -305,6 +310,7 @@ def test_replay_and_plot_a_recording(tmp_path):
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.wallclock
 def test_record_with_repeats_writes_one_file_per_robot(tmp_path):
     path = tmp_path / "steps.mcap"
     argv = ["experiment", "sfa-steps", "--repeats", "2", "--hold-s", "2.5", "--quiet"]
@@ -319,6 +325,7 @@ def test_record_with_repeats_writes_one_file_per_robot(tmp_path):
     assert not np.array_equal(first["pressure_raw_kpa"], second["pressure_raw_kpa"])  # seeds 1, 2
 
 
+@pytest.mark.slow
 def test_every_message_fits_its_channels_schema_and_fields_keep_their_units(tmp_path, see_cfg):
     """What Foxglove and PlotJuggler read: JSON Schemas whose telemetry fields carry the units of
     the core's one field table, and messages that validate against them."""

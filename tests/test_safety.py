@@ -51,6 +51,7 @@ def in_thread(target):
 # ------------------------------------------------------------------ threads
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize("clock", ["realtime", "virtual"])
 def test_other_threads_read_state_while_run_for_waits(clock):
     """A monitoring thread reads fault, stats(), telemetry(), running and config while the main
@@ -96,6 +97,7 @@ def test_other_threads_read_state_while_run_for_waits(clock):
     assert sum(records) > 0 and sum(records) <= total
 
 
+@pytest.mark.rt
 @pytest.mark.parametrize("clock", ["realtime", "virtual"])
 def test_stop_from_another_thread_ends_run_for_within_a_period(clock):
     """stop() from another thread: the run_for in the main thread raises StoppedError within
@@ -123,6 +125,7 @@ def test_stop_from_another_thread_ends_run_for_within_a_period(clock):
     assert took_s < 0.1, f"run_for returned {took_s * 1e3:.0f} ms after stop()"
 
 
+@pytest.mark.wallclock
 def test_ctrl_c_reaches_run_for_while_another_thread_polls():
     """SIGINT during a real-time run_for, with a thread calling stats() in a tight loop (the
     old deadlock): KeyboardInterrupt within 0.5 s of the signal (the signal check runs every
@@ -171,6 +174,7 @@ def _first_faulted(tel, fault):
     return rows[0]
 
 
+@pytest.mark.wallclock
 def test_estop_from_a_thread_stops_the_pumps_at_the_next_tick():
     """estop() from another thread while the SFA inflates at full flow: `fault` says estop at
     once, the next tick commands zero flow, the pump volume stops moving (after the pump's
@@ -208,6 +212,7 @@ def test_estop_from_a_thread_stops_the_pumps_at_the_next_tick():
     assert after["volume_ml"][-1, 0] == pytest.approx(target_ml, abs=0.05), "pumps work again"
 
 
+@pytest.mark.wallclock
 def test_estop_from_a_signal_handler_during_run_for():
     """A Python signal handler calls estop() (it runs in the main thread while run_for waits):
     the loop latches estop within 20 ms of signal-check delay plus a tick (here bounded at
@@ -240,6 +245,7 @@ def _ignore_sigint_and_sighup() -> None:
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize(
     ("sig", "code", "ignored_at_start"),
     [
@@ -279,6 +285,7 @@ def test_the_cli_estops_and_exits_cleanly_on_a_signal(sig, code, ignored_at_star
 # ------------------------------------------------------------------ bounded memory
 
 
+@pytest.mark.wallclock
 def test_undrained_realtime_telemetry_stays_within_capacity():
     """Nobody calls telemetry() for 1200 ticks with capacity 300: at most 300 records are held,
     they are the newest (consecutive ticks up to the last), and records held + dropped = ticks."""
@@ -293,6 +300,7 @@ def test_undrained_realtime_telemetry_stays_within_capacity():
     np.testing.assert_array_equal(np.diff(tel["tick"]), 1)
 
 
+@pytest.mark.wallclock
 def test_run_for_drains_within_capacity_and_the_virtual_clock_drops_nothing():
     with realtime(telemetry_capacity=200) as ctl:
         ctl.run_for(2.0)
@@ -310,6 +318,7 @@ def test_run_for_drains_within_capacity_and_the_virtual_clock_drops_nothing():
 # ------------------------------------------------------------------ panic guard
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize("clock", ["virtual", "realtime"])
 def test_a_panic_in_the_loop_latches_internal_error_and_nothing_hangs(clock):
     """An injected panic in the loop thread: the fault is internal_error with the panic's

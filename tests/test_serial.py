@@ -16,6 +16,8 @@ from waiting import wait_for
 
 import softforce as sf
 
+pytestmark = pytest.mark.wallclock
+
 # periods before link_lost (248 ms at 250 Hz, the longest link timeout), for tests not about it
 LINK_PATIENT = 62
 

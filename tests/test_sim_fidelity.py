@@ -32,6 +32,7 @@ def test_the_default_robots_meet_the_fidelity_target(name, default_targets):
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [21, 22, 23])
 def test_drawn_robots_are_not_kinder_than_the_papers(seed):
     """Robots drawn within +/- 25 % of every physical parameter, run with the paper's

@@ -17,6 +17,10 @@ import json
 import subprocess
 import sys
 
+import pytest
+
+pytestmark = pytest.mark.rt
+
 SCRIPT = """
 import json, sys, softforce as sf
 watchdog_ms, lock_memory, starts = int(sys.argv[1]), sys.argv[2] == "1", int(sys.argv[3])

@@ -48,6 +48,7 @@ def loop(seeds, experiment="sfa-steps", **options):
 # ------------------------------------------------------------------------------ records
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("experiment", list(FAST))
 def test_a_record_is_a_function_of_its_seed_and_differs_across_seeds(experiment):
     first = run_one(experiment, 5, variation=0.25, **FAST[experiment])
@@ -63,6 +64,7 @@ def test_a_record_is_a_function_of_its_seed_and_differs_across_seeds(experiment)
     assert first["ticks"] > 0 and first["simulated_s"] == pytest.approx(first["ticks"] / 250)
 
 
+@pytest.mark.slow
 def test_a_calibrated_record_carries_its_fit_and_is_as_deterministic():
     cal = run_one("sfa-steps", 2, variation=0.25, calibrate=True, hold_s=2.5)
     assert comparable(cal) == comparable(
@@ -97,6 +99,7 @@ def test_summary_statistics_name_the_worst_seed():
 # ------------------------------------------------------------------------------ engines
 
 
+@pytest.mark.wallclock
 def test_the_local_pool_gives_the_records_of_a_loop():
     seeds = [1, 2, 3, 4]
     with run_local("sfa-steps", seeds, workers=2, variation=0.25, hold_s=2.5) as runs:
@@ -115,6 +118,7 @@ def cluster():
         yield c
 
 
+@pytest.mark.wallclock
 def test_a_dask_cluster_gives_the_records_of_the_local_pool(cluster, tmp_path):
     """The console script, in a subprocess, on the cluster's scheduler address and on the
     local pool: the same records; and the Python entry (a Client) the same again."""
@@ -140,6 +144,7 @@ def test_a_dask_cluster_gives_the_records_of_the_local_pool(cluster, tmp_path):
 # ---------------------------------------------------------------------------------- CLI
 
 
+@pytest.mark.wallclock
 def test_the_summary_names_the_worst_seed_and_the_json_holds_every_record(tmp_path):
     out, plot = tmp_path / "sweep.json", tmp_path / "sweep.png"
     proc = sweep_cli(*SWEEP, "--seed", "7", "--json", str(out), "--plot", str(plot))
@@ -165,6 +170,7 @@ def test_the_summary_names_the_worst_seed_and_the_json_holds_every_record(tmp_pa
     assert plot.stat().st_size > 10_000 and f"plot saved to {plot}" in proc.stdout
 
 
+@pytest.mark.wallclock
 def test_faults_set_the_exit_status_unless_allowed(tmp_path):
     """Whatever faults these robots latch (the SEE's default robots latch some at x -5 N
     today), the status says so: 1 with any, 0 with none or with --allow-faults."""
@@ -200,6 +206,7 @@ WRONG = [
 ]
 
 
+@pytest.mark.wallclock
 @pytest.mark.parametrize(("argv", "option"), WRONG, ids=[" ".join(a) for a, _ in WRONG])
 def test_a_user_error_is_one_line_naming_the_option_with_status_2(argv, option, tmp_path):
     proc = sweep_cli("sweep", *argv, cwd=tmp_path)
@@ -209,6 +216,7 @@ def test_a_user_error_is_one_line_naming_the_option_with_status_2(argv, option, 
     assert proc.stdout == "" and list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.wallclock
 def test_scheduler_without_dask_names_the_extra(tmp_path):
     """With dask.distributed not importable (hidden here by a sitecustomize), --scheduler is a
     user error that says how to install it, before any robot runs."""
@@ -226,6 +234,7 @@ def test_scheduler_without_dask_names_the_extra(tmp_path):
     assert proc.stdout == ""
 
 
+@pytest.mark.wallclock
 def test_ctrl_c_cancels_the_rest_and_keeps_what_finished(tmp_path):
     """Ctrl-C as a terminal sends it, to the whole process group (the pool's workers too): the
     sweep stops within seconds, prints and writes what finished, exits 130, and no worker

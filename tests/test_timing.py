@@ -27,6 +27,8 @@ import pytest
 import softforce as sf
 from softforce import telemetry as T
 
+pytestmark = pytest.mark.rt
+
 # ---------------------------------------------------------------- helpers
 
 

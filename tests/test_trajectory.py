@@ -97,6 +97,7 @@ def test_a_setpoint_or_a_fault_ends_the_play(sfa_cfg):
     assert tel["mode"][-1] == 0 and np.isnan(tel["force_setpoint_n"][-1, 0])
 
 
+@pytest.mark.wallclock
 def test_a_busy_python_thread_does_not_move_a_knot(see_cfg):
     """Real-time: the knots are on the loop's slot grid, not on Python's time; a thread holding
     the GIL throughout leaves every setpoint where the profile puts it."""
