@@ -1,13 +1,13 @@
-"""The bring-up's capability and status bits are sfa_proto's: ``softforce._core`` does not
-export them, so ``softforce.bringup.device`` writes them once and this holds them to
-``crates/sfa_proto/src/lib.rs`` (``capability``, ``device_flags``)."""
+"""The bring-up's capability and status bits are sfa_proto's: ``softforce.bringup`` takes them
+from ``softforce._core``, whose tables match ``crates/sfa_proto/src/lib.rs`` (``capability``,
+``device_flags``) bit for bit."""
 
 import re
 from pathlib import Path
 
 import pytest
 
-from softforce import bringup
+from softforce import _core, bringup
 
 PROTO = Path(__file__).resolve().parent.parent / "crates" / "sfa_proto" / "src" / "lib.rs"
 
@@ -22,12 +22,16 @@ def _constants(module: str) -> dict[str, int]:
 
 
 @pytest.mark.parametrize(
-    ("module", "names"),
-    [
-        ("capability", ["HOST_CLOCKED", "RESERVOIR_VALVE", "HOME_SWITCH"]),
-        ("device_flags", ["AT_HOME", "VALVE_OPEN"]),
-    ],
+    ("module", "table"),
+    [("capability", _core.CAPABILITY_BITS), ("device_flags", _core.DEVICE_FLAG_BITS)],
 )
-def test_the_bits_are_sfa_protos(module, names):
-    proto = _constants(module)
-    assert {n: getattr(bringup, n) for n in names} == {n: proto[n] for n in names}
+def test_the_cores_tables_are_sfa_protos(module, table):
+    assert dict(table) == _constants(module)
+
+
+@pytest.mark.parametrize(
+    "name", ["HOST_CLOCKED", "RESERVOIR_VALVE", "HOME_SWITCH", "AT_HOME", "VALVE_OPEN"]
+)
+def test_the_bringup_bits_are_the_cores(name):
+    cores = dict(_core.CAPABILITY_BITS) | dict(_core.DEVICE_FLAG_BITS)
+    assert getattr(bringup, name) == cores[name]

@@ -23,6 +23,9 @@ FAULTS: list[tuple[int, str]]
 MODES: list[tuple[int, str]]
 # (name, bit, meaning) of every bit of the telemetry `flags` field.
 FLAGS: list[tuple[str, int, str]]
+# sfa_proto::capability and device_flags: (name, bit)
+CAPABILITY_BITS: list[tuple[str, int]]
+DEVICE_FLAG_BITS: list[tuple[str, int]]
 # (name, "float" | "int", size "1" | "n" | "m" | "3", unit) of every telemetry field, in
 # record order.
 TELEMETRY_FIELDS: list[tuple[str, str, str, str]]

@@ -68,6 +68,8 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
         sfa_core::plant::serial::LINK_TIMEOUT_MAX_MS,
     )?;
     m.add("FLAGS", flag_names())?;
+    m.add("CAPABILITY_BITS", capability_bits())?;
+    m.add("DEVICE_FLAG_BITS", device_flag_bits())?;
     m.add("MODES", mode_names())?;
     m.add("TELEMETRY_FIELDS", telemetry_fields())?;
     m.add("CONFIG_FIELDS", config_fields())?;
@@ -87,4 +89,30 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(h_from_geometry, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
+}
+
+/// The protocol's capability bits by name (sfa_proto::capability): the bring-up reads them.
+fn capability_bits() -> Vec<(&'static str, u32)> {
+    use sfa_proto::capability as c;
+    [
+        ("HOST_CLOCKED", c::HOST_CLOCKED),
+        ("RESERVOIR_VALVE", c::RESERVOIR_VALVE),
+        ("HOME_SWITCH", c::HOME_SWITCH),
+    ]
+    .map(|(name, bit)| (name, u32::from(bit)))
+    .to_vec()
+}
+
+/// The SAMPLE status and fault bits by name (sfa_proto::device_flags).
+fn device_flag_bits() -> Vec<(&'static str, u32)> {
+    use sfa_proto::device_flags as d;
+    vec![
+        ("VOLUME_LIMIT", d::VOLUME_LIMIT),
+        ("STALL", d::STALL),
+        ("LIMIT_SWITCH", d::LIMIT_SWITCH),
+        ("OVER_PRESSURE", d::OVER_PRESSURE),
+        ("WATCHDOG", d::WATCHDOG),
+        ("AT_HOME", d::AT_HOME),
+        ("VALVE_OPEN", d::VALVE_OPEN),
+    ]
 }

@@ -2,8 +2,7 @@
 (``SerialPlant.drive``) as arrays, ending in ``BringupInterrupted`` on Ctrl-C.
 
 The bits are sfa_proto's (``capability``, ``device_flags``; docs/protocol.md sections 6 and 7,
-revision 2). ``softforce._core`` does not export them, so they are written here once, and
-``tests/test_bringup_flags.py`` holds them to sfa_proto's source."""
+revision 2), read from ``softforce._core`` (``CAPABILITY_BITS``, ``DEVICE_FLAG_BITS``)."""
 
 from __future__ import annotations
 
@@ -13,16 +12,19 @@ from typing import Any
 
 import numpy as np
 
+from .. import _core
 from ..serial import SerialPlant
 from .reports import interrupted
 
-# Capability bits (docs/protocol.md section 6: sfa_proto::capability).
-HOST_CLOCKED = 0x0001
-RESERVOIR_VALVE = 0x0002
-HOME_SWITCH = 0x0004
-# Status flags in SAMPLE (section 7: sfa_proto::device_flags), revision 2.
-AT_HOME = 0x0020
-VALVE_OPEN = 0x0040
+_CAPABILITY = dict(_core.CAPABILITY_BITS)
+_DEVICE_FLAGS = dict(_core.DEVICE_FLAG_BITS)
+# Capability bits (docs/protocol.md section 6).
+HOST_CLOCKED = _CAPABILITY["HOST_CLOCKED"]
+RESERVOIR_VALVE = _CAPABILITY["RESERVOIR_VALVE"]
+HOME_SWITCH = _CAPABILITY["HOME_SWITCH"]
+# Status flags in SAMPLE (section 7), revision 2.
+AT_HOME = _DEVICE_FLAGS["AT_HOME"]
+VALVE_OPEN = _DEVICE_FLAGS["VALVE_OPEN"]
 
 
 def enabled(plant: SerialPlant, capability: int) -> bool:
