@@ -1,65 +1,44 @@
-//! Bring-up on a `SerialPlant` (`sfa_core::plant::serial`, its `bringup.rs`): ZERO, SET_VALVE
-//! and `drive`, each without the GIL. The plant is taken out of its slot for the call and put
-//! back after it, whatever happened.
+//! Bring-up on a `SerialPlant` (`sfa_core::plant::serial`, its `bringup.rs`): the arguments
+//! of ZERO, SET_VALVE and `drive` checked, and a drive's record as a dict. `PySerialPlant` runs
+//! each call without the GIL (`plants.rs`); this file does not know it.
 
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use sfa_core::plant::serial::{DriveEnd, DriveLimits, SerialPlant as CoreSerialPlant, Until};
+use sfa_core::plant::serial::{
+    DriveEnd, DriveLimits, DriveRecord, SerialPlant as CoreSerialPlant, Until,
+};
 use sfa_core::plant::MAX_CHANNELS;
+use sfa_core::CoreError;
 
 use crate::args::int_arg;
-use crate::errors::{field_error, to_py};
-use crate::plants::PySerialPlant;
-use crate::signal_checker;
+use crate::errors::field_error;
+use crate::gil::signal_checker;
 
-pub(crate) fn capabilities(plant: &CoreSerialPlant) -> PyResult<(u16, u16)> {
+/// (supported, enabled) capability bits of the session.
+pub(crate) fn capabilities(plant: &CoreSerialPlant) -> (u16, u16) {
     let caps = plant.hello().caps.unwrap_or_default();
-    Ok((caps.supported, caps.enabled))
+    (caps.supported, caps.enabled)
 }
 
-/// Run `f` on the plant without the GIL, then put the plant back.
-fn without_gil<R: Send>(
+/// SET_VALVE's `open_mask`, checked (bit i opens channel i).
+pub(crate) fn valve_mask(mask: &Bound<'_, PyAny>) -> PyResult<u16> {
+    int_arg(mask, "open_mask")
+}
+
+/// `until` ("home", "volume" to `volume_ml`, "elapsed") as the core's stop condition for a
+/// drive of `channels` channels; the error names the argument.
+pub(crate) fn until(
     py: Python<'_>,
-    me: &PySerialPlant,
-    f: impl FnOnce(&mut CoreSerialPlant) -> R + Send,
-) -> PyResult<R> {
-    let mut plant = me.take_single(py)?;
-    let (plant, out) = py.detach(move || {
-        let out = f(&mut plant);
-        (plant, out)
-    });
-    me.restore_single(py, plant);
-    Ok(out)
-}
-
-pub(crate) fn zero(py: Python<'_>, me: &PySerialPlant) -> PyResult<()> {
-    without_gil(py, me, |p| p.zero())?.map_err(|e| to_py(py, e))
-}
-
-pub(crate) fn set_valve(
-    py: Python<'_>,
-    me: &PySerialPlant,
-    mask: &Bound<'_, PyAny>,
-) -> PyResult<()> {
-    let mask: u16 = int_arg(mask, "open_mask")?;
-    without_gil(py, me, move |p| p.set_valve(mask))?.map_err(|e| to_py(py, e))
-}
-
-pub(crate) fn drive<'py>(
-    py: Python<'py>,
-    me: &PySerialPlant,
-    flow_ml_s: Vec<f64>,
     until: &str,
-    timeout_s: f64,
     volume_ml: Option<Vec<f64>>,
-    limits: DriveLimits,
-) -> PyResult<Bound<'py, PyDict>> {
-    let until = match (until, volume_ml) {
+    channels: usize,
+) -> PyResult<Until> {
+    Ok(match (until, volume_ml) {
         ("home", None) => Until::AtHome,
         ("elapsed", None) => Until::Elapsed,
         ("volume", Some(v)) => {
-            if v.len() != flow_ml_s.len() || v.len() > MAX_CHANNELS {
+            if v.len() != channels || v.len() > MAX_CHANNELS {
                 return Err(field_error(py, "volume_ml", "needs one value per channel"));
             }
             let mut t = [0.0; MAX_CHANNELS];
@@ -83,19 +62,32 @@ pub(crate) fn drive<'py>(
                 format!("must be 'home', 'volume' or 'elapsed'; got {other:?}"),
             ))
         }
-    };
+    })
+}
+
+/// The drive, on a thread without the GIL, polling for Python signals: its result, and the
+/// exception a signal's handler raised (Ctrl-C's KeyboardInterrupt, the CLI's SIGTERM), which
+/// ended the drive with the pumps already stopped.
+pub(crate) fn drive_checking_signals(
+    plant: &mut CoreSerialPlant,
+    flow_ml_s: &[f64],
+    until: Until,
+    timeout_s: f64,
+    limits: DriveLimits,
+) -> (Result<DriveRecord, CoreError>, Option<PyErr>) {
     let mut signal = None;
-    let record = without_gil(py, me, |p| {
-        let mut keep_going = signal_checker(&mut signal);
-        p.drive(&flow_ml_s, until, timeout_s, limits, &mut keep_going)
-    })?
-    .map_err(|e| to_py(py, e))?;
-    // A signal whose handler raised (Ctrl-C's KeyboardInterrupt, the CLI's SIGTERM) ended the
-    // run with the pumps already stopped: the caller gets that exception itself, so it can tell
-    // SIGINT from SIGTERM. A run that ended otherwise returns its record.
-    if let Some(raised) = signal {
-        return Err(raised);
-    }
+    let mut keep_going = signal_checker(&mut signal);
+    let result = plant.drive(flow_ml_s, until, timeout_s, limits, &mut keep_going);
+    drop(keep_going);
+    (result, signal)
+}
+
+/// A drive's samples and how it ended, as the dict Python's bring-up reads.
+pub(crate) fn record_dict(
+    py: Python<'_>,
+    record: DriveRecord,
+    timeout_s: f64,
+) -> PyResult<Bound<'_, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("channels", record.channels)?;
     d.set_item("time_s", record.time_s)?;

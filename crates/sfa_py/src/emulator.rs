@@ -17,8 +17,8 @@ use sfa_sim::emulator::{
 use crate::args::{int_arg, int_arg_or};
 use crate::control_loop::sim_command;
 use crate::errors::{config_error, field_error, to_py, ControllerError, SerialError};
+use crate::gil::{guard, signal_checker};
 use crate::plants::PySimPlant;
-use crate::{guard, signal_checker};
 
 /// The simulated robot behind the serial protocol: a pump controller without pumps.
 /// Serves on a port path, or on a fresh pseudo-terminal pair (`start_pty`).

@@ -3,15 +3,13 @@
 //! It converts types, maps core errors to Python exceptions and releases the GIL around every
 //! wait (`Python::detach`), checking for signals so Ctrl-C stops a long run.
 
-// One module per thing it exposes: `errors` (the exception hierarchy), `args` (integer
-// arguments, checked in one place), `config` (config dicts), `plants` (SimPlant, SerialPlant),
-// `emulator` (Emulator), `control_loop` (Loop), `recorder` (Recorder), `live` (LiveServer),
-// `netft` (NetFT).
-
-use std::sync::{Mutex, MutexGuard};
+// One module per thing it exposes: `errors` (the exception hierarchy), `gil` (locks and
+// signal checks around the GIL), `args` (integer arguments, checked in one place), `config`
+// (config dicts), `plants` (SimPlant, SerialPlant), `bringup` (its procedures' arguments and
+// records), `emulator` (Emulator), `control_loop` (Loop), `recorder` (Recorder), `live`
+// (LiveServer), `netft` (NetFT).
 
 use pyo3::prelude::*;
-use pyo3::sync::MutexExt;
 
 mod args;
 mod bringup;
@@ -19,6 +17,7 @@ mod config;
 mod control_loop;
 mod emulator;
 mod errors;
+mod gil;
 mod live;
 mod netft;
 mod plants;
@@ -32,24 +31,6 @@ use errors::{
     SoftforceError, StoppedError,
 };
 use plants::{PySerialPlant, PySimPlant};
-
-/// Lock a mutex of the binding without holding the GIL while waiting for it (pyo3's
-/// `lock_py_attached`), so no lock can deadlock against the interpreter. A poisoned lock still
-/// holds consistent data here (each critical section is a plain move or copy).
-pub(crate) fn guard<'a, T>(py: Python<'_>, m: &'a Mutex<T>) -> MutexGuard<'a, T> {
-    m.lock_py_attached(py).unwrap_or_else(|e| e.into_inner())
-}
-
-/// Poll for Python signals from a thread that released the GIL; remember the first error.
-pub(crate) fn signal_checker(slot: &mut Option<PyErr>) -> impl FnMut() -> bool + '_ {
-    move || match Python::attach(|py| py.check_signals()) {
-        Ok(()) => true,
-        Err(e) => {
-            *slot = Some(e);
-            false
-        }
-    }
-}
 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {

@@ -12,7 +12,7 @@ use sfa_core::plant::Plant;
 
 use crate::args::int_arg;
 use crate::errors::{config_error, field_error, to_py, ControllerError};
-use crate::guard;
+use crate::gil::guard;
 
 /// A Net F/T streaming on its own thread. Attach it to a SerialPlant: the plant it makes for
 /// a Controller then carries its force and torque as the reference.

@@ -17,7 +17,7 @@ use sfa_sim::robot::{SimParams, SimPlant as CoreSimPlant};
 use crate::args::int_arg;
 use crate::config::matrix_to_list;
 use crate::errors::{config_error, field_error, to_py, ControllerError};
-use crate::guard;
+use crate::gil::guard;
 use crate::netft::PyNetFT;
 
 /// A simulated robot. Consumed by the Controller that drives it.
@@ -501,17 +501,22 @@ impl PySerialPlant {
 
     /// Bring-up (`crate::bringup`): (supported, enabled) capability bits of the session.
     fn capabilities(&self, py: Python<'_>) -> PyResult<(u16, u16)> {
-        crate::bringup::capabilities(self.single(py)?.as_ref().expect("single"))
+        Ok(crate::bringup::capabilities(
+            self.single(py)?.as_ref().expect("single"),
+        ))
     }
 
     /// Bring-up: ZERO, confirmed by the device.
     fn zero(&self, py: Python<'_>) -> PyResult<()> {
-        crate::bringup::zero(py, self)
+        self.without_gil(py, |p| p.zero())?
+            .map_err(|e| to_py(py, e))
     }
 
     /// Bring-up: SET_VALVE with `open_mask` (bit i opens channel i), confirmed by the device.
     fn set_valve(&self, py: Python<'_>, open_mask: &Bound<'_, PyAny>) -> PyResult<()> {
-        crate::bringup::set_valve(py, self, open_mask)
+        let mask = crate::bringup::valve_mask(open_mask)?;
+        self.without_gil(py, move |p| p.set_valve(mask))?
+            .map_err(|e| to_py(py, e))
     }
 
     /// Bring-up: move the pumps until `until` ("home", "volume" to `volume_ml`, "elapsed"),
@@ -536,7 +541,16 @@ impl PySerialPlant {
             pressure_min_kpa: pressure_min_kpa.unwrap_or(defaults.limits.pressure_min_kpa),
             pressure_max_kpa: pressure_max_kpa.unwrap_or(defaults.limits.pressure_max_kpa),
         };
-        crate::bringup::drive(py, self, flow_ml_s, until, timeout_s, volume_ml, limits)
+        let until = crate::bringup::until(py, until, volume_ml, flow_ml_s.len())?;
+        let (record, raised) = self.without_gil(py, |p| {
+            crate::bringup::drive_checking_signals(p, &flow_ml_s, until, timeout_s, limits)
+        })?;
+        let record = record.map_err(|e| to_py(py, e))?;
+        // A signal's exception reaches the caller itself, so it can tell SIGINT from SIGTERM.
+        if let Some(raised) = raised {
+            return Err(raised);
+        }
+        crate::bringup::record_dict(py, record, timeout_s)
     }
 
     /// E-stop from any thread (never blocks, takes no lock of the plant's): STOP on the wire at
@@ -587,11 +601,27 @@ impl PySerialPlant {
     }
 
     /// Take the one-board plant out for a call without the GIL; `restore` puts it back.
-    pub(crate) fn take_single(&self, py: Python<'_>) -> PyResult<CoreSerialPlant> {
+    /// Run `f` on the single-board plant without the GIL, then put the plant back, whatever
+    /// `f` returned.
+    fn without_gil<R: Send>(
+        &self,
+        py: Python<'_>,
+        f: impl FnOnce(&mut CoreSerialPlant) -> R + Send,
+    ) -> PyResult<R> {
+        let mut plant = self.take_single(py)?;
+        let (plant, out) = py.detach(move || {
+            let out = f(&mut plant);
+            (plant, out)
+        });
+        self.restore_single(py, plant);
+        Ok(out)
+    }
+
+    fn take_single(&self, py: Python<'_>) -> PyResult<CoreSerialPlant> {
         Ok(self.single(py)?.take().expect("single checked it"))
     }
 
-    pub(crate) fn restore_single(&self, py: Python<'_>, plant: CoreSerialPlant) {
+    fn restore_single(&self, py: Python<'_>, plant: CoreSerialPlant) {
         *guard(py, &self.plant) = Some(plant);
     }
 }
