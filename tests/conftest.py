@@ -10,7 +10,8 @@ pyproject.toml):
 - `rt`: measures the real-time loop's timing; runs alone, never beside other tests.
 
 `scripts/test_all.sh` runs every tier (the README's test command and CI call it). Choosing
-tests yourself (`-m EXPR`, a node id `file::test`) runs exactly what you chose.
+tests yourself (`-m EXPR`, `-k WORDS`, a file or a node id `file::test`) runs exactly what you
+chose, whatever its tier.
 """
 
 import signal
@@ -44,10 +45,12 @@ HEAVY_FIXTURES = ("calibrated", "drawn", "default_targets")
 
 
 def _chose_tests_themselves(config) -> bool:
-    """True when the command line picks tests: a marker expression, a keyword or a node id."""
+    """True when the command line picks tests: a marker expression, a keyword, or any path or
+    node id (`pytest tests/test_serial.py` runs all of that file). Only a bare run, which
+    collects `testpaths`, is the fast tier."""
     if config.option.markexpr or config.option.keyword:
         return True
-    return any("::" in arg for arg in config.args)
+    return config.args_source == pytest.Config.ArgsSource.ARGS
 
 
 def pytest_collection_modifyitems(config, items):
