@@ -1,8 +1,10 @@
-"""sfa_core's file-level import graph has no circle (`scripts/rust_module_graph.py`)."""
+"""No crate's file-level import graph has a circle (`scripts/rust_module_graph.py`)."""
 
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "scripts" / "rust_module_graph.py"
@@ -17,8 +19,9 @@ def run(*args):
     )
 
 
-def test_sfa_core_has_no_import_circle():
-    result = run(ROOT / "crates" / "sfa_core" / "src")
+@pytest.mark.parametrize("crate", ["sfa_core", "sfa_sim", "sfa_proto", "sfa_py", "sfa_live"])
+def test_no_crate_has_an_import_circle(crate):
+    result = run(ROOT / "crates" / crate / "src")
     assert result.returncode == 0, result.stdout + result.stderr
     assert "no circles" in result.stdout
 
