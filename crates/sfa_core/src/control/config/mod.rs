@@ -221,41 +221,23 @@ fn wrong_kind(name: &str) -> ConfigError {
     }
 }
 
-impl FieldType for f64 {
-    fn to_value(&self) -> FieldValue {
-        FieldValue::Scalar(*self)
-    }
-    fn from_value(name: &str, value: FieldValue) -> Result<Self, ConfigError> {
-        match value {
-            FieldValue::Scalar(x) => Ok(x),
-            _ => Err(wrong_kind(name)),
+/// The fields held as they are: a number, a vector, a matrix, each one `FieldValue` variant.
+macro_rules! plain_field {
+    ($($ty:ty => $variant:ident),*) => {$(
+        impl FieldType for $ty {
+            fn to_value(&self) -> FieldValue {
+                FieldValue::$variant(self.clone())
+            }
+            fn from_value(name: &str, value: FieldValue) -> Result<Self, ConfigError> {
+                match value {
+                    FieldValue::$variant(x) => Ok(x),
+                    _ => Err(wrong_kind(name)),
+                }
+            }
         }
-    }
+    )*};
 }
-
-impl FieldType for DVector<f64> {
-    fn to_value(&self) -> FieldValue {
-        FieldValue::Vector(self.clone())
-    }
-    fn from_value(name: &str, value: FieldValue) -> Result<Self, ConfigError> {
-        match value {
-            FieldValue::Vector(x) => Ok(x),
-            _ => Err(wrong_kind(name)),
-        }
-    }
-}
-
-impl FieldType for DMatrix<f64> {
-    fn to_value(&self) -> FieldValue {
-        FieldValue::Matrix(self.clone())
-    }
-    fn from_value(name: &str, value: FieldValue) -> Result<Self, ConfigError> {
-        match value {
-            FieldValue::Matrix(x) => Ok(x),
-            _ => Err(wrong_kind(name)),
-        }
-    }
-}
+plain_field!(f64 => Scalar, DVector<f64> => Vector, DMatrix<f64> => Matrix);
 
 /// The whole-number fields: u32 and usize, refusing a value too large for the field.
 macro_rules! whole_number_field {
