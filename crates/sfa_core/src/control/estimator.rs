@@ -1,22 +1,4 @@
 //! Intrinsic force estimation (paper, Section II): from line pressure and pump volume to force.
-//!
-//!   P_ext  = P - K_V V - D_V dV/dt - P_0      (external pressure, kPa, actuator space)
-//!   f_act  = a P_ext                           (actuator-space force, N)
-//!   f_cart = H f_act                           (Cartesian force, N)
-//!
-//! The compensated estimator (`Estimator::Compensated`) keeps that structure and adds what the
-//! paper's linear model leaves out, each as a term calibration fits from what a lab measures:
-//!
-//!   P_ext_i = P_i - (K_V V)_i - P_0,i - R_i(V_i) - P_d,i(q_i)
-//!   f_act_i = a S_i(V_i) P_ext_i
-//!
-//! with R (`pv_residual_kpa`) what the free P(V) has beyond the linear law and S (`a_scale`)
-//! the transmission relative to `a`, both tables over volume knots (linear between them, held
-//! beyond the ends), and P_d either D_V q (`damping_law = linear`) or the paper's piecewise
-//! law (offset + slope per direction, ramping through zero inside a deadband). Where
-//! `ha_table` has rows, `H a S_i(V_i)` is replaced by each actuator's force per kPa as a
-//! function of its own volume: `f = sum_i G_i(V_i) P_ext_i` (the axes follow the volume too).
-//!
 //! Each step is a pure, allocation-free function writing into a caller's buffer.
 
 use nalgebra::{DMatrix, DVector};
@@ -35,6 +17,8 @@ pub fn table_at(table: &DMatrix<f64>, row: usize, knot0_ml: f64, step_ml: f64, v
 }
 
 /// P_ext = P - K_V V - D_V q - P_0, written into `out`.
+///
+///   P_ext  = P - K_V V - D_V dV/dt - P_0      (external pressure, kPa, actuator space)
 pub fn external_pressure(
     pressure_kpa: &DVector<f64>,
     volume_ml: &DVector<f64>,
@@ -63,12 +47,16 @@ fn pressure_beyond_linear_law(
 }
 
 /// f_act = a P_ext, written into `out`.
+///
+///   f_act  = a P_ext                           (actuator-space force, N)
 pub fn actuator_force(p_ext_kpa: &DVector<f64>, a_n_per_kpa: f64, out: &mut DVector<f64>) {
     out.copy_from(p_ext_kpa);
     *out *= a_n_per_kpa;
 }
 
 /// f_cart = H f_act, written into `out`.
+///
+///   f_cart = H f_act                           (Cartesian force, N)
 pub fn cartesian_force(h: &DMatrix<f64>, force_act_n: &DVector<f64>, out: &mut DVector<f64>) {
     out.gemv(1.0, h, force_act_n, 0.0);
 }
@@ -127,9 +115,23 @@ pub fn relax(memory_ml: f64, input_ml: f64, dt_s: f64, tau_s: f64) -> f64 {
     memory_ml + (input_ml - memory_ml) * (1.0 - (-dt_s / tau_s).exp())
 }
 
-/// The compensated P_ext (see the module doc), written into `out`. `play_ml` is each
+/// The compensated P_ext (see below), written into `out`. `play_ml` is each
 /// actuator's play-operator memory (`play` of `play_input_ml`), for the hysteresis, and
 /// `relaxed_ml` the relaxation observer's (`relax`).
+///
+/// The compensated estimator (`Estimator::Compensated`) keeps that structure (`external_pressure`,
+/// `actuator_force`, `cartesian_force`) and adds what the paper's linear model leaves out, each
+/// as a term calibration fits from what a lab measures:
+///
+///   P_ext_i = P_i - (K_V V)_i - P_0,i - R_i(V_i) - P_d,i(q_i)
+///   f_act_i = a S_i(V_i) P_ext_i
+///
+/// with R (`pv_residual_kpa`) what the free P(V) has beyond the linear law and S (`a_scale`)
+/// the transmission relative to `a`, both tables over volume knots (linear between them, held
+/// beyond the ends), and P_d either D_V q (`damping_law = linear`) or the paper's piecewise
+/// law (offset + slope per direction, ramping through zero inside a deadband). Where
+/// `ha_table` has rows, `H a S_i(V_i)` is replaced by each actuator's force per kPa as a
+/// function of its own volume: `f = sum_i G_i(V_i) P_ext_i` (the axes follow the volume too).
 #[allow(clippy::too_many_arguments)] // the two sections, the sample, the memories, out
 pub fn external_pressure_compensated(
     law: &LawConfig,
@@ -189,7 +191,8 @@ pub fn compensated_free_terms_kpa(
     nonlinear + hysteresis + unrelaxed
 }
 
-/// The compensated f_act = a(V) P_ext per actuator, written into `out`.
+/// The compensated f_act = a(V) P_ext per actuator (see `external_pressure_compensated`),
+/// written into `out`.
 pub fn actuator_force_compensated(
     a_n_per_kpa: f64,
     comp: &CompensatedConfig,

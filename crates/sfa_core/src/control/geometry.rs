@@ -1,9 +1,9 @@
 //! Actuator geometry, the one place it is written: the unit axis of an actuator from its
 //! azimuth and inclination, and the map H whose columns are those axes.
-//!
-//! The estimator's assumed H (`ControllerConfig::see_paper`), the simulated robot's real axes
-//! (`sfa_sim`, which varies the inclination per robot) and Python's
-//! `softforce.calibration.h_from_geometry` all call these.
+
+// The estimator's assumed H (`ControllerConfig::see_paper`), the simulated robot's real axes
+// (`sfa_sim`, which varies the inclination per robot) and Python's
+// `softforce.calibration.h_from_geometry` all call these.
 
 use nalgebra::DMatrix;
 

@@ -1,18 +1,6 @@
 //! Online re-calibration (`OnlineUpdate::Rls`): while the robot is declared out of contact,
 //! each settled sample updates each actuator's K_V diagonal entry and P_0 by recursive least
-//! squares with forgetting, so that what the tubing and entrapped air do to the P-V law after
-//! the calibration is tracked without a new one. The model per actuator i, with everything
-//! else of the configuration held:
-//!
-//!   y_i = P_i - sum_{j != i} K_ij V_j - R_i - (D_V q)_i  =  k_i V_i + p0_i
-//!
-//! (R_i what the compensated estimator's free P(V) has beyond the linear law when it runs,
-//! its table, hysteresis and unrelaxed stress, `compensated_free_terms_kpa`; else 0).
-//! Regressing on the same model the estimator subtracts keeps P_0 from absorbing the
-//! hysteresis, which the estimator would then take out a second time. Two safeguards keep it from
-//! wandering: the covariance is capped at its starting value (a pose held for minutes would
-//! otherwise blow it up in the direction the data do not excite), and the parameters never
-//! leave the trust region around the calibration the loop started with. Allocation-free.
+//! squares with forgetting. Allocation-free.
 
 use nalgebra::DVector;
 
@@ -23,6 +11,19 @@ use crate::sample::MAX_CHANNELS;
 /// Starting covariance of (k, p0): (kPa/ml)^2 and kPa^2, a few kPa/ml and ten kPa of doubt.
 const START_COV: [f64; 2] = [4.0, 100.0];
 
+/// The recursive least squares per actuator, so that what the tubing and entrapped air do to
+/// the P-V law after the calibration is tracked without a new one. The model per actuator i,
+/// with everything else of the configuration held:
+///
+///   y_i = P_i - sum_{j != i} K_ij V_j - R_i - (D_V q)_i  =  k_i V_i + p0_i
+///
+/// (R_i what the compensated estimator's free P(V) has beyond the linear law when it runs,
+/// its table, hysteresis and unrelaxed stress, `compensated_free_terms_kpa`; else 0).
+/// Regressing on the same model the estimator subtracts keeps P_0 from absorbing the
+/// hysteresis, which the estimator would then take out a second time. Two safeguards keep it from
+/// wandering: the covariance is capped at its starting value (a pose held for minutes would
+/// otherwise blow it up in the direction the data do not excite), and the parameters never
+/// leave the trust region around the calibration the loop started with.
 #[derive(Debug, Clone)]
 pub struct OnlineCalibration {
     /// (k_ii, p0_i) the loop started with: the centre of the trust region.

@@ -1,25 +1,4 @@
-//! The force law (paper, Section II-C), per actuator with diagonal gains:
-//!
-//!   q_d = G_P f_e + G_I integral(f_e) + G_D d/dt f_e,   f_e = f_target - f_act
-//!
-//! Three choices the paper leaves open, made here:
-//! - the derivative acts on the measurement (d/dt f_e = -d/dt f_act), so a setpoint step gives
-//!   no derivative kick, and its rate passes a first-order low-pass (`derivative_alpha`, from
-//!   `derivative_cutoff_hz`): the measured pressure includes the line's damping pressure, which
-//!   follows the pump flow within a tick, so an unfiltered derivative at 250 Hz turns it into a
-//!   +/- flow-limit oscillation (seen on the simulated SFA with the paper's G_D = 0.2);
-//! - anti-windup by conditional integration: while the output is saturated and the error pushes
-//!   further into the saturation, the integral holds;
-//! - bumpless entry: `enter` primes the derivative with the current measurement and sets the
-//!   integral so the output continues the flow commanded just before;
-//! - no integration while G_I = 0 (the paper's SFA runs PD): an integral nobody uses would
-//!   grow with every steady-state error and step the flow by G_I I the moment a later
-//!   `set_gains` gives G_I a value;
-//! - bumpless gain changes: `retune` rescales the integral so the integral term G_I I is the
-//!   same just after a change of G_I as just before (the proportional and derivative terms
-//!   change with their gains: that is what a new gain means). Setting G_I to 0 drops the term
-//!   (a PD law has no integral to carry; holding the old term would leave a flow offset no
-//!   gain controls any more).
+//! The force law (paper, Section II-C), per actuator with diagonal gains (`Pid`).
 
 use nalgebra::DVector;
 
@@ -32,6 +11,29 @@ pub struct Gains<'a> {
 }
 
 /// PID state for n actuators. Allocates only in `new`.
+///
+/// The law, per actuator with diagonal gains:
+///
+///   q_d = G_P f_e + G_I integral(f_e) + G_D d/dt f_e,   f_e = f_target - f_act
+///
+/// Three choices the paper leaves open, made here:
+/// - the derivative acts on the measurement (d/dt f_e = -d/dt f_act), so a setpoint step gives
+///   no derivative kick, and its rate passes a first-order low-pass (`derivative_alpha`, from
+///   `derivative_cutoff_hz`): the measured pressure includes the line's damping pressure, which
+///   follows the pump flow within a tick, so an unfiltered derivative at 250 Hz turns it into a
+///   +/- flow-limit oscillation (seen on the simulated SFA with the paper's G_D = 0.2);
+/// - anti-windup by conditional integration: while the output is saturated and the error pushes
+///   further into the saturation, the integral holds;
+/// - bumpless entry: `enter` primes the derivative with the current measurement and sets the
+///   integral so the output continues the flow commanded just before;
+/// - no integration while G_I = 0 (the paper's SFA runs PD): an integral nobody uses would
+///   grow with every steady-state error and step the flow by G_I I the moment a later
+///   `set_gains` gives G_I a value;
+/// - bumpless gain changes: `retune` rescales the integral so the integral term G_I I is the
+///   same just after a change of G_I as just before (the proportional and derivative terms
+///   change with their gains: that is what a new gain means). Setting G_I to 0 drops the term
+///   (a PD law has no integral to carry; holding the old term would leave a flow offset no
+///   gain controls any more).
 #[derive(Debug, Clone)]
 pub struct Pid {
     integral: DVector<f64>,
@@ -66,7 +68,7 @@ impl Pid {
     }
 
     /// New integral gains `g_i_new` replace `g_i_old` (n each): the integral term g_i I is
-    /// continuous across the change (see the module doc; a new gain of 0 drops it).
+    /// continuous across the change (see `Pid`; a new gain of 0 drops it).
     pub fn retune(&mut self, g_i_old: &[f64], g_i_new: &[f64]) {
         for i in 0..self.integral.len() {
             self.integral[i] = retuned_integral(self.integral[i], g_i_old[i], g_i_new[i]);

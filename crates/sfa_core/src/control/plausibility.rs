@@ -1,40 +1,9 @@
 //! Checks that what the sensors say makes sense, before the flow command goes out (DESIGN
 //! section 8: raw pressure limits, a stuck transducer, an implausible estimate). Small pure
 //! functions and one fixed-size, allocation-free detector; `ControlStep` latches the faults.
-//!
-//! The rules and why they are sized as they are:
-//!
-//! - **Raw pressure limits** (`over_pressure`, `under_pressure`) act on the raw, tared pressure,
-//!   not the EMA's output: with a slow filter (`ema_cutoff_hz` = 1 Hz gives a time constant of
-//!   0.16 s) the filtered pressure lags a real excursion by seconds. A limit latches on
-//!   `LIMIT_DEBOUNCE_SAMPLES` = 2 consecutive *new* samples beyond it (any channel): one sample
-//!   beyond is an electrical glitch as often as a pressure, while a real excursion of a liquid
-//!   line lasts many periods (the pump lag alone is 15 ms), so it latches 4 ms later than an
-//!   undebounced check would, at 250 Hz. A stale tick (no new sample) neither counts nor resets.
-//! - **`over_force`**: the estimated Cartesian force on any axis beyond
-//!   `OVER_FORCE_FACTOR` = 1.5 x `force_max_n` in magnitude on 2 new samples in a row (the
-//!   same debounce: through the paper's 100 Hz filter a one-sample glitch of the pressure
-//!   reaches the estimate almost whole), or not finite at once, in every mode. No demand may
-//!   exceed `force_max_n`, so a force 50 % beyond it is either something pushing the tip (a
-//!   person moving into the probe) or an estimate gone wrong; both stop the pumps.
-//! - **`sensor_stuck`**: per channel, the raw pressure is anchored with the volume at that
-//!   moment; whenever the pressure leaves the band `stuck_band_kpa` (0.1 kPa by default)
-//!   around the anchor, the anchor moves to the new sample. If instead the pumped volume moves
-//!   more than `stuck_volume_ml` (0.2 ml) from the anchor's while the pressure stays inside the
-//!   band, the transducer is dead (frozen, or at a rail). Two things move a live reading.
-//!   Physics: a line is least stiff with the tip free, K_V ~ 44 kPa/ml; air in the line is in
-//!   series (0.2 ml of air at atmospheric pressure adds 0.2/101 ml per kPa: ~40 kPa/ml; even 2
-//!   ml leaves ~23 kPa/ml), and a clamp only stiffens it, so 0.2 ml alone would move it by
-//!   several kPa. But not always alone: on the SEE drawn with 20 % variation, one actuator
-//!   deflating at ~1 ml while another inflates held its pressure within +/-0.8 kPa over 0.24
-//!   ml (the line damping rising as the flow slowed, the stress relaxation and the plate's
-//!   coupling cancelling the elastic fall), so no band of several kPa is safe. The noise is
-//!   what never cancels: the simulated transducer's 0.3 kPa (the paper's sigma(P) is 0.9..4
-//!   kPa) leaves a band of 2 quanta (2 x 0.05 kPa) within a sample or two, while a frozen
-//!   reading never does. On hardware, set the band to about 2 quanta of the transducer's ADC.
-//!   What this does not catch: a dead sensor whose electronics still add noise. A healthy
-//!   line cannot cavitate without notice either (the pressure holds near vacuum while the
-//!   pumps withdraw): that is `under_pressure` first (-80 kPa).
+
+// The rules and why they are sized as they are: on `limit_streak` (raw pressure limits),
+// `over_force` and `StuckDetector` (`sensor_stuck`).
 
 use crate::sample::MAX_CHANNELS;
 
@@ -44,6 +13,14 @@ pub const LIMIT_DEBOUNCE_SAMPLES: u32 = 2;
 pub const OVER_FORCE_FACTOR: f64 = 1.5;
 
 /// The streak of new samples beyond a limit after one more new sample.
+///
+/// **Raw pressure limits** (`over_pressure`, `under_pressure`) act on the raw, tared pressure,
+/// not the EMA's output: with a slow filter (`ema_cutoff_hz` = 1 Hz gives a time constant of
+/// 0.16 s) the filtered pressure lags a real excursion by seconds. A limit latches on
+/// `LIMIT_DEBOUNCE_SAMPLES` = 2 consecutive *new* samples beyond it (any channel): one sample
+/// beyond is an electrical glitch as often as a pressure, while a real excursion of a liquid
+/// line lasts many periods (the pump lag alone is 15 ms), so it latches 4 ms later than an
+/// undebounced check would, at 250 Hz. A stale tick (no new sample) neither counts nor resets.
 pub fn limit_streak(streak: u32, beyond: bool) -> u32 {
     if beyond {
         streak.saturating_add(1)
@@ -53,6 +30,13 @@ pub fn limit_streak(streak: u32, beyond: bool) -> u32 {
 }
 
 /// Whether an estimated force is implausible: not finite, or beyond the over-force bound.
+///
+/// **`over_force`**: the estimated Cartesian force on any axis beyond
+/// `OVER_FORCE_FACTOR` = 1.5 x `force_max_n` in magnitude on 2 new samples in a row (the
+/// same debounce: through the paper's 100 Hz filter a one-sample glitch of the pressure
+/// reaches the estimate almost whole), or not finite at once, in every mode. No demand may
+/// exceed `force_max_n`, so a force 50 % beyond it is either something pushing the tip (a
+/// person moving into the probe) or an estimate gone wrong; both stop the pumps.
 pub fn over_force(force_n: f64, force_max_n: f64) -> bool {
     !force_n.is_finite() || force_n.abs() > OVER_FORCE_FACTOR * force_max_n
 }
@@ -105,6 +89,25 @@ pub fn transducer_verdict(
 }
 
 /// Per-channel anchors of the stuck-transducer check (fixed arrays: no allocation).
+///
+/// **`sensor_stuck`**: per channel, the raw pressure is anchored with the volume at that
+/// moment; whenever the pressure leaves the band `stuck_band_kpa` (0.1 kPa by default)
+/// around the anchor, the anchor moves to the new sample. If instead the pumped volume moves
+/// more than `stuck_volume_ml` (0.2 ml) from the anchor's while the pressure stays inside the
+/// band, the transducer is dead (frozen, or at a rail). Two things move a live reading.
+/// Physics: a line is least stiff with the tip free, K_V ~ 44 kPa/ml; air in the line is in
+/// series (0.2 ml of air at atmospheric pressure adds 0.2/101 ml per kPa: ~40 kPa/ml; even 2
+/// ml leaves ~23 kPa/ml), and a clamp only stiffens it, so 0.2 ml alone would move it by
+/// several kPa. But not always alone: on the SEE drawn with 20 % variation, one actuator
+/// deflating at ~1 ml while another inflates held its pressure within +/-0.8 kPa over 0.24
+/// ml (the line damping rising as the flow slowed, the stress relaxation and the plate's
+/// coupling cancelling the elastic fall), so no band of several kPa is safe. The noise is
+/// what never cancels: the simulated transducer's 0.3 kPa (the paper's sigma(P) is 0.9..4
+/// kPa) leaves a band of 2 quanta (2 x 0.05 kPa) within a sample or two, while a frozen
+/// reading never does. On hardware, set the band to about 2 quanta of the transducer's ADC.
+/// What this does not catch: a dead sensor whose electronics still add noise. A healthy
+/// line cannot cavitate without notice either (the pressure holds near vacuum while the
+/// pumps withdraw): that is `under_pressure` first (-80 kPa).
 #[derive(Debug, Clone)]
 pub struct StuckDetector {
     anchor_kpa: [f64; MAX_CHANNELS],

@@ -1,7 +1,4 @@
 //! One control step: sample in, flow command and telemetry record out.
-//!
-//! `ControlStep` owns every buffer it needs, allocated in `new`; `step` allocates nothing,
-//! takes no lock and makes no syscall. It knows nothing of clocks or threads (see `runtime`).
 
 use nalgebra::{DMatrix, DVector};
 
@@ -20,6 +17,9 @@ use crate::sample::{device_flags, Sample, MAX_CHANNELS};
 use crate::telemetry::{self, flags, Layout};
 
 /// The controller's state between ticks, and the buffers of one tick.
+///
+/// `ControlStep` owns every buffer it needs, allocated in `new`; `step` allocates nothing,
+/// takes no lock and makes no syscall. It knows nothing of clocks or threads (see `runtime`).
 pub struct ControlStep {
     cfg: StepConfig,
     h_pinv: DMatrix<f64>,

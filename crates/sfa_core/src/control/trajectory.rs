@@ -1,27 +1,27 @@
 //! `Trajectory`: a force demand profile the loop plays at tick resolution, and `Playback`, the
 //! loop's cursor on it.
-//!
-//! A trajectory is a list of knots (time since the start of play, a Cartesian force), each
-//! followed by a segment that either ramps linearly to the next knot or holds the knot's value
-//! until it (a step). After the last knot its value is held. Steps, ramps, sines (sampled at the
-//! loop rate) and arrays sampled at the loop rate are all such lists.
-//!
-//! Invariants:
-//! - validated whole before it reaches the loop (`Trajectory::new`): finite values, times
-//!   at or after 0 and increasing by at least one period, every force within +/-
-//!   `force_max_n`; the error names the knot;
-//! - knots are placed on the loop's slot grid when built: knot k is reached at the first slot
-//!   whose time since the start is >= its time (`knot_slots`), so on the virtual clock a knot
-//!   lands exactly on its tick, and on the real-time clock on the slot of its wall time (a
-//!   skipped slot delays the knot's flag to the next tick, never the profile);
-//! - the loop thread only reads a trajectory; it never allocates or frees one (a finished one
-//!   goes back to the handle to be freed, `runtime::play`).
 
 use crate::control::config::ControllerConfig;
 use crate::error::ConfigError;
 use crate::sample::MAX_AXES;
 
 /// A validated force demand profile.
+///
+/// A trajectory is a list of knots (time since the start of play, a Cartesian force), each
+/// followed by a segment that either ramps linearly to the next knot or holds the knot's value
+/// until it (a step). After the last knot its value is held. Steps, ramps, sines (sampled at the
+/// loop rate) and arrays sampled at the loop rate are all such lists.
+///
+/// Invariants:
+/// - validated whole before it reaches the loop (`Trajectory::new`): finite values, times
+///   at or after 0 and increasing by at least one period, every force within +/-
+///   `force_max_n`; the error names the knot;
+/// - knots are placed on the loop's slot grid when built: knot k is reached at the first slot
+///   whose time since the start is >= its time (`knot_slots`), so on the virtual clock a knot
+///   lands exactly on its tick, and on the real-time clock on the slot of its wall time (a
+///   skipped slot delays the knot's flag to the next tick, never the profile);
+/// - the loop thread only reads a trajectory; it never allocates or frees one (a finished one
+///   goes back to the handle to be freed, `runtime::play`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Trajectory {
     times_s: Vec<f64>,

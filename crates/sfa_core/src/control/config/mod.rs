@@ -1,9 +1,9 @@
 //! The controller configuration, in sections (`law`, `limits`, `runtime`, `compensated`,
 //! `online`) declared by one table (`table`), with the paper's symbols as field names, and its
 //! validation (`validate`).
-//!
-//! Validation happens once, before the loop starts; a config that passes gives a loop that cannot
-//! divide by zero, index out of range or multiply mismatched shapes.
+
+// Validation happens once, before the loop starts; a config that passes gives a loop that cannot
+// divide by zero, index out of range or multiply mismatched shapes.
 
 use nalgebra::{DMatrix, DVector};
 

@@ -1,11 +1,6 @@
 //! The one table of configuration fields: each line declares a field's section, name, Rust
 //! type, default, kind, unit and summary; the sections' structs, `ControllerConfig`,
 //! `FIELDS`, `get`, `set` and the defaults are all generated from it.
-//!
-//! To add a parameter: add its line to its section below (with its `///` doc). If it has a
-//! rule, check it in its section's function in `config/validate.rs` and test the refusal in
-//! `config/tests.rs`. Nothing else names every field: the round-trip test, the Python
-//! binding, `softforce`'s `ControllerConfig` and the TOML files all follow `FIELDS`.
 
 use nalgebra::{DMatrix, DVector};
 
@@ -37,6 +32,11 @@ use crate::error::ConfigError;
 /// - `ControllerConfig::get` / `set`, matching each name to `self.section.name` and converting
 ///   through `FieldType` (`config/mod.rs`);
 /// - `ControllerConfig::sfa_paper`, every default.
+///
+/// To add a parameter: add its line to its section below (with its `///` doc). If it has a
+/// rule, check it in its section's function in `config/validate.rs` and test the refusal in
+/// `config/tests.rs`. Nothing else names every field: the round-trip test, the Python
+/// binding, `softforce`'s `ControllerConfig` and the TOML files all follow `FIELDS`.
 macro_rules! config_table {
     ($(
         $(#[$section_doc:meta])*
