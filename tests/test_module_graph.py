@@ -26,6 +26,17 @@ def test_no_crate_has_an_import_circle(crate):
     assert "no circles" in result.stdout
 
 
+def test_control_imports_nothing_of_runtime_or_plant():
+    """The law sits below the machinery around it: sfa_core's control/ files import only each
+    other and the crate root's sample.rs, telemetry.rs and error.rs."""
+    result = run(ROOT / "crates" / "sfa_core" / "src", "--edges")
+    edges = [line.split("(")[0] for line in result.stdout.splitlines() if " -> " in line]
+    from_control = [e for e in edges if e.strip().startswith("control/")]
+    assert from_control, result.stdout
+    upward = [e for e in from_control if "-> runtime/" in e or "-> plant/" in e]
+    assert not upward, upward
+
+
 def write_crate(src, files):
     for name, text in files.items():
         path = src / name
