@@ -374,7 +374,8 @@ impl PyLoop {
     }
 
     /// Test hook: the next tick overruns by `periods` periods (virtual clock: that many slots
-    /// are skipped, deterministically; real-time: the tick busy-waits that long).
+    /// are skipped, deterministically; real-time: the tick sleeps that long, as a descheduled
+    /// thread would).
     fn _inject_stall(&self, py: Python<'_>, periods: u32) -> PyResult<()> {
         self.handle
             .send(Command::InjectStall { periods })

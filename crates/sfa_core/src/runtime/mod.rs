@@ -66,7 +66,7 @@ pub enum Command {
     /// Test hook: the loop thread panics at this tick boundary.
     InjectPanic,
     /// Test hook: this tick overruns by `periods` whole periods, as if the thread had been
-    /// descheduled. Real-time: the tick busy-waits that long. Virtual: that many slots are
+    /// descheduled. Real-time: the tick sleeps that long. Virtual: that many slots are
     /// skipped (counted, and their physics run), deterministically.
     InjectStall {
         periods: u32,

@@ -160,10 +160,11 @@ impl Worker {
             self.step.step(&sample, &mut record);
             self.plant.write(self.step.flow_cmd(), period_s);
             if stall_periods > 0 && self.clock == ClockKind::Realtime {
-                let until = sched::now_ns() + u64::from(stall_periods) * period_ns;
-                while sched::now_ns() < until {
-                    std::hint::spin_loop();
-                }
+                // Sleep, not spin: a descheduled thread holds no CPU, so the stall leaves the
+                // I/O thread the core it would have (a spin took it from the I/O thread on a
+                // loaded 2-core machine, which no real stall does).
+                let stall_ns = u64::from(stall_periods) * period_ns;
+                std::thread::sleep(std::time::Duration::from_nanos(stall_ns));
             }
             let compute_ns = match self.clock {
                 ClockKind::Virtual => 0,
