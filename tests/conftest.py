@@ -106,3 +106,38 @@ class CalibratedRobots:
 @pytest.fixture(scope="session")
 def calibrated() -> CalibratedRobots:
     return CalibratedRobots()
+
+
+def _refuse(what: str):
+    def refused(*_args, **_kwargs):
+        pytest.fail(
+            f"{what} in a test without a tier marker: it waits on real time, so the test belongs "
+            "in @pytest.mark.wallclock (or rt; CONTRIBUTING.md, tests in tiers)",
+            pytrace=False,
+        )
+
+    return refused
+
+
+@pytest.fixture(autouse=True)
+def _the_fast_tier_stays_off_the_wall_clock(request, monkeypatch):
+    """A test with no tier marker runs in the bare `pytest -q`, on the virtual clock in this
+    process: starting an emulator, a serial or Net F/T link or a real-time loop fails it, naming
+    the marker it needs, so the tiers cannot drift as tests are added. (Not a sleep or a
+    subprocess: the standard library sleeps inside subprocess, and the graph tests run scripts
+    that wait on nothing.)"""
+    if any(request.node.get_closest_marker(t) for t in TIERS):
+        return
+    from softforce import netft, serial
+
+    monkeypatch.setattr(serial.Emulator, "__init__", _refuse("an Emulator"))
+    monkeypatch.setattr(serial.SerialPlant, "__init__", _refuse("a SerialPlant"))
+    monkeypatch.setattr(netft.NetFT, "__init__", _refuse("a NetFT"))
+    init = sf.Controller.__init__
+
+    def controller(self, config, plant, clock="virtual", **kwargs):
+        if clock == "realtime":
+            _refuse("a real-time Controller")()
+        init(self, config, plant, clock, **kwargs)
+
+    monkeypatch.setattr(sf.Controller, "__init__", controller)

@@ -144,6 +144,7 @@ def test_the_status_word_is_surfaced(sfa_bench):
         assert s["last_status"] == 0x8000_0001 and s["status_errors"] > 0
 
 
+@pytest.mark.wallclock
 def test_bad_addresses_and_a_silent_sensor_are_clear_errors():
     with pytest.raises(sf.ConfigError) as info:
         sf.NetFT("")
