@@ -64,10 +64,13 @@ def test_the_authority_table_leaves_every_safety_fault_and_every_real_pump_fault
 
 @pytest.mark.wallclock
 def test_an_estop_from_another_thread_stops_a_step_table_for_good():
-    """A GUI thread e-stops the SFA in the third step of Table II: the table stops there with
-    FaultStop naming estop, keeps the two finished steps and the faulted one, and leaves the
-    e-stop latched: the pumps do not move again (the robot's volume stays put for 2 s), where
-    the table used to clear it and inflate the next step."""
+    """A GUI thread e-stops the SFA once Table II is into its third step: the table stops in
+    the step the e-stop arrives in with FaultStop naming estop and that step, keeps the steps
+    finished before it and the faulted one, and leaves the e-stop latched: the pumps do not
+    move again (the robot's volume stays put for 2 s), where the table used to clear it and
+    inflate the next step. The virtual clock runs as fast as it can while the thread waits to
+    be scheduled, so on a loaded machine the e-stop may land a step or more later: which step
+    is the machine's, that the table stops in it is the code's."""
     cfg = sf.ControllerConfig.sfa_paper()
     with sf.Controller(cfg, sf.SimPlant.sfa(seed=1)) as ctl:
         step_ticks = int(round((2.0 + 6.0) / PERIOD_S))  # settle + hold of one step
@@ -82,8 +85,11 @@ def test_an_estop_from_another_thread_stops_a_step_table_for_good():
             sfa_table(ctl)
         thread.join(5.0)
         assert not errors and results[0] is not None, (errors, results)
-        assert stop.value.fault == "estop" and "SFA 50 % f_d 4 N" == stop.value.step
-        assert [r.fault for r in stop.value.partial] == [None, None, "estop"]
+        faulted = stop.value.partial[-1]
+        assert stop.value.fault == "estop"
+        assert stop.value.step == f"SFA {faulted.inflation_pct:g} % f_d {faulted.setpoint_n[0]:g} N"
+        faults = [r.fault for r in stop.value.partial]
+        assert len(faults) >= 3 and faults == [None] * (len(faults) - 1) + ["estop"], faults
         assert ctl.fault == "estop", "nothing cleared the e-stop"
         ctl.telemetry()
         ctl.set_volume([4.0])  # ignored while the fault is latched
