@@ -206,7 +206,11 @@ def test_a_killed_writer_leaves_a_file_readable_up_to_its_last_flush(tmp_path):
     tel, meta = recording.read(path)
     assert meta["truncated"] and "softforce.recording_end" not in meta
     assert len(tel) >= 250
-    np.testing.assert_array_equal(tel["tick"], np.arange(len(tel)))
+    # every tick from the first recorded one: the real-time loop starts ticking before
+    # record() attaches, so on a loaded machine the first may be tick 1 or later
+    first = tel["tick"][0]
+    assert first < 250, f"the recording starts {first} ticks (over a second) into the run"
+    np.testing.assert_array_equal(tel["tick"], first + np.arange(len(tel)))
     proc = subprocess.run([SOFTFORCE, "replay", str(path)], capture_output=True, text=True)
     assert proc.returncode == 0 and "not finished" in proc.stdout, proc.stderr
 
