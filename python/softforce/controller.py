@@ -23,6 +23,16 @@ from .trajectory import Trajectory
 class Controller:
     """The force loop on a plant.
 
+    Senses the contact force from pump volume and line pressure alone (no force sensor at the
+    tip) and closes a 250 Hz force loop in Rust::
+
+        import softforce as sf
+        cfg = sf.ControllerConfig.see_paper()
+        with sf.Controller(cfg, sf.SimPlant.see(seed=1)) as ctl:
+            ctl.set_volume([3.0, 3.0, 3.0]); ctl.run_for(2.0)
+            ctl.sim.clamp(); ctl.set_force([0.0, 0.0, 5.0]); ctl.run_for(5.0)
+            tel = ctl.telemetry()
+
     ``clock="virtual"`` runs ticks as fast as the machine allows, exactly one period each, only
     while ``run_for`` asks (deterministic for a seed); ``clock="realtime"`` ticks on the wall
     clock from ``start()`` on, and ``run_for`` waits. Use it as a context manager, or call

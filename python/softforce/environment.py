@@ -1,12 +1,4 @@
-"""SimEnvironment: what touches the simulated robot's tip (the lab around it).
-
-Used by ``Controller.sim`` (the simulator inside the loop) and ``Emulator.sim`` (the simulator
-behind the serial protocol). Changes take effect at the next tick.
-
-``PromptEnvironment`` has the same methods for real hardware: each asks the user (or a robot
-arm's script, through ``prompt``) to do it. Experiments and calibration's load steps take
-either as ``environment``; ``environment_for`` picks the default.
-"""
+"""SimEnvironment: what touches the simulated robot's tip (the lab around it)."""
 
 from __future__ import annotations
 
@@ -19,7 +11,10 @@ from .errors import ControllerError, config_error
 
 
 class SimEnvironment:
-    """Changes to a simulated environment (shared by Controller.sim and Emulator.sim)."""
+    """Changes to a simulated environment (shared by Controller.sim and Emulator.sim).
+
+    Used by ``Controller.sim`` (the simulator inside the loop) and ``Emulator.sim`` (the
+    simulator behind the serial protocol). Changes take effect at the next tick."""
 
     def __init__(self, target: Any) -> None:
         self._target = target
@@ -67,7 +62,10 @@ class SimEnvironment:
 
 class PromptEnvironment:
     """The lab on real hardware: each change is asked of the user through ``prompt`` (default
-    ``input``), who does it and answers (Enter). The same methods as ``SimEnvironment``."""
+    ``input``), who does it and answers (Enter). The same methods as ``SimEnvironment``.
+
+    ``PromptEnvironment`` has the same methods for real hardware: each asks the user (or a robot
+    arm's script, through ``prompt``) to do it."""
 
     def __init__(self, prompt: Callable[[str], Any] | None = None) -> None:
         self._ask = prompt or input
@@ -105,7 +103,9 @@ _NO_INJECTION = "a real transducer's faults cannot be injected from here"
 
 def environment_for(ctl: Any, environment: Any = None, prompt: Any = None) -> Any:
     """What applies loads to ``ctl``'s robot: ``environment`` when given, else the simulator
-    (``ctl.sim``), else a ``PromptEnvironment`` asking through ``prompt``."""
+    (``ctl.sim``), else a ``PromptEnvironment`` asking through ``prompt``. Experiments and
+    calibration's load steps take either as ``environment``; ``environment_for`` picks the
+    default."""
     if environment is not None:
         return environment
     if ctl.sim is not None:

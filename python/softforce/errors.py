@@ -1,19 +1,15 @@
-"""The exceptions softforce raises.
+"""The exceptions softforce raises."""
 
-``ConfigError`` is a ``ValueError``: bad configuration values and bad arguments (a setpoint of the
-wrong length, a volume outside the limits). It carries ``.field`` (the name as you spell it) and
-``.rule`` (what it must satisfy). ``ControllerError`` covers what the controller cannot do now
-(not started, already stopped, no simulator on real hardware); ``RealtimeError`` is raised when
-``require_realtime=True`` and the OS refused real-time scheduling; ``StoppedError`` (a
-``ControllerError``) when ``run_for`` ended early because ``stop()`` was called from another
-thread; ``SerialError`` when a serial link cannot be opened, does not answer the handshake, or
-does not answer a reconnect; ``RecordingError`` when a recording's file cannot be written;
-``SensorError`` when the reference force/torque sensor (``NetFT``) cannot be bound or sends
-nothing at start.
-
-``config_error(field, rule)`` builds the ``ConfigError`` that every check in the package raises.
-"""
-
+# ``ConfigError`` is a ``ValueError``: bad configuration values and bad arguments (a setpoint of
+# the wrong length, a volume outside the limits). It carries ``.field`` (the name as you spell
+# it) and ``.rule`` (what it must satisfy). ``ControllerError`` covers what the controller cannot
+# do now (not started, already stopped, no simulator on real hardware); ``RealtimeError`` is
+# raised when ``require_realtime=True`` and the OS refused real-time scheduling; ``StoppedError``
+# (a ``ControllerError``) when ``run_for`` ended early because ``stop()`` was called from another
+# thread; ``SerialError`` when a serial link cannot be opened, does not answer the handshake, or
+# does not answer a reconnect; ``RecordingError`` when a recording's file cannot be written;
+# ``SensorError`` when the reference force/torque sensor (``NetFT``) cannot be bound or sends
+# nothing at start.
 from ._core import (
     ConfigError,
     ControllerError,
@@ -39,7 +35,10 @@ __all__ = [
 
 
 def config_error(field: str, rule: str) -> ConfigError:
-    """The ``ConfigError`` for ``field`` (as the caller spells it) breaking ``rule``."""
+    """The ``ConfigError`` for ``field`` (as the caller spells it) breaking ``rule``.
+
+    ``config_error(field, rule)`` builds the ``ConfigError`` that every check in the package
+    raises."""
     err = ConfigError(f"{field}: {rule}")
     err.field = field
     err.rule = rule

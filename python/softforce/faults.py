@@ -1,11 +1,4 @@
-"""Who may clear a fault (``docs/safety.md``, "Authority"), from the one table in sfa_core.
-
-A person must clear every fault raised for someone's safety (an e-stop, a pressure or force
-limit, a device that rebooted or whose watchdog tripped, the software's own failure) and every
-fault on real pumps: no experiment, calibration, bring-up, sweep or CLI command clears one.
-On a simulated robot a procedure may step past the rest (a bad or late reading), and with
-``--allow-faults`` (``allow_faults=True``) past the limit faults too.
-"""
+"""Who may clear a fault (``docs/safety.md``, "Authority"), from the one table in sfa_core."""
 
 from __future__ import annotations
 
@@ -19,5 +12,11 @@ LIMIT_FAULTS: frozenset[str] = frozenset(name for name, _, limit in _core.FAULT_
 
 
 def may_step_past(fault: str, *, simulated: bool, allow_faults: bool) -> bool:
-    """True when library code may clear ``fault`` and go on (a step table's next step)."""
+    """True when library code may clear ``fault`` and go on (a step table's next step).
+
+    A person must clear every fault raised for someone's safety (an e-stop, a pressure or force
+    limit, a device that rebooted or whose watchdog tripped, the software's own failure) and
+    every fault on real pumps: no experiment, calibration, bring-up, sweep or CLI command clears
+    one. On a simulated robot a procedure may step past the rest (a bad or late reading), and
+    with ``--allow-faults`` (``allow_faults=True``) past the limit faults too."""
     return bool(_core.may_step_past(fault, simulated=simulated, allow_faults=allow_faults))

@@ -1,11 +1,4 @@
-"""``NetFT``: the lab's reference force/torque sensor, an ATI Net F/T over its RDT protocol.
-
-The sensor streams on its own thread (``sfa-netft``) into a lock-free ring; a ``SerialPlant``
-it is attached to fills the telemetry's ``force_true_n`` and ``torque_true_nm`` from the
-sample nearest each pump sample's time (docs/netft.md). It is a reference instrument, not a
-safety input: a stale sample makes the reference NaN (counted in ``stats()["stale_reads"]``),
-never a fault.
-"""
+"""``NetFT``: the lab's reference force/torque sensor, an ATI Net F/T over its RDT protocol."""
 
 from __future__ import annotations
 
@@ -31,6 +24,12 @@ class NetFT:
     Attach it with ``SerialPlant(port, ..., force_sensor=NetFT(address))``; the plant's
     Controller then owns the stream and stops it when it stops. ``stop()`` ends a stream that
     no plant has taken.
+
+    The sensor streams on its own thread (``sfa-netft``) into a lock-free ring; a
+    ``SerialPlant`` it is attached to fills the telemetry's ``force_true_n`` and
+    ``torque_true_nm`` from the sample nearest each pump sample's time (docs/netft.md). It is a
+    reference instrument, not a safety input: a stale sample makes the reference NaN (counted
+    in ``stats()["stale_reads"]``), never a fault.
     """
 
     def __init__(

@@ -1,19 +1,4 @@
-"""Recordings: every tick of a run in an MCAP file, and reading one back.
-
-``Controller.record(path)`` starts a recording (see ``Recording``); the writer is the Rust
-thread ``sfa-recorder``, fed by the loop itself, so a busy Python thread or a GIL stall loses
-nothing. The file holds four JSON channels, each with a JSON Schema (fields in their units,
-from the core's one field table): ``/telemetry`` (every record), ``/mode`` and ``/fault`` (each
-change, with its tick), ``/command`` (every command queued, with the tick it was queued at);
-and MCAP metadata: ``softforce.recording`` (the record layout, rate, clock), ``softforce``
-(the package version), ``config`` (the configuration's TOML), whatever the caller adds (the
-CLI adds ``calibration`` and the command line), and, once finished, ``softforce.recording_end``
-(records written, dropped). Foxglove, PlotJuggler and the ``mcap`` tools read it.
-
-``read(path)`` gives back ``(telemetry, metadata)``: the same numpy structured array
-``Controller.telemetry()`` gives (same dtype, same values bit for bit; JSON has no NaN, so a
-NaN is written as null and read back as NaN), and the metadata with the events.
-"""
+"""Recordings: every tick of a run in an MCAP file, and reading one back."""
 
 from __future__ import annotations
 
@@ -36,7 +21,18 @@ class Recording:
     the block stops it. ``stop()`` writes every record made before the call, finishes the file
     (its summary and footer) and returns the counters; it is idempotent. The recording also
     ends, with a valid file, when the controller stops. A fault or an e-stop does not end it:
-    the loop goes on ticking and the file goes on to hold what follows."""
+    the loop goes on ticking and the file goes on to hold what follows.
+
+    ``Controller.record(path)`` starts a recording; the writer is the Rust thread
+    ``sfa-recorder``, fed by the loop itself, so a busy Python thread or a GIL stall loses
+    nothing. The file holds four JSON channels, each with a JSON Schema (fields in their units,
+    from the core's one field table): ``/telemetry`` (every record), ``/mode`` and ``/fault``
+    (each change, with its tick), ``/command`` (every command queued, with the tick it was
+    queued at); and MCAP metadata: ``softforce.recording`` (the record layout, rate, clock),
+    ``softforce`` (the package version), ``config`` (the configuration's TOML), whatever the
+    caller adds (the CLI adds ``calibration`` and the command line), and, once finished,
+    ``softforce.recording_end`` (records written, dropped). Foxglove, PlotJuggler and the
+    ``mcap`` tools read it."""
 
     def __init__(self, core: Any, path: Path) -> None:
         self._core = core
@@ -98,7 +94,11 @@ def read(path: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
     ``"modes"``, ``"faults"`` and ``"commands"``: lists of the ``/mode``, ``/fault`` and
     ``/command`` messages as dicts (each with ``tick`` and ``t_s``), and ``"truncated"``: True
     for a file whose writer was killed before it finished, read as far as it goes (the
-    recorder flushes about every second, so that is to within about a second of the kill)."""
+    recorder flushes about every second, so that is to within about a second of the kill).
+
+    ``read(path)`` gives back ``(telemetry, metadata)``: the same numpy structured array
+    ``Controller.telemetry()`` gives (same dtype, same values bit for bit; JSON has no NaN, so a
+    NaN is written as null and read back as NaN), and the metadata with the events."""
     from mcap.exceptions import McapError
     from mcap.records import Channel, Message, Metadata
     from mcap.stream_reader import StreamReader

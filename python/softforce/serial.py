@@ -1,9 +1,4 @@
-"""Serial pumps: ``SerialPlant`` (the host side), the device ``Emulator`` and port listing.
-
-The wire protocol is docs/protocol.md. The Rust side runs the link on its own I/O thread; the
-250 Hz loop only ever reads the newest sample and writes the newest command, so it never waits
-on the port.
-"""
+"""Serial pumps: ``SerialPlant`` (the host side), the device ``Emulator`` and port listing."""
 
 from __future__ import annotations
 
@@ -29,6 +24,10 @@ class SerialPlant:
     rebooted device ``device_reset``. After any of them ``Controller.clear_fault()`` reconnects
     (reopening the port if it vanished). At start the device's limits are checked against the
     configuration. Consumed by the one Controller that drives it.
+
+    The wire protocol is docs/protocol.md. The Rust side runs the link on its own I/O thread;
+    the 250 Hz loop only ever reads the newest sample and writes the newest command, so it
+    never waits on the port.
     """
 
     def __init__(

@@ -1,15 +1,6 @@
-"""USB-serial latency settings of a port, and whether they cost the control loop a period.
+"""USB-serial latency settings of a port, and whether they cost the control loop a period."""
 
-A USB-serial adapter does not hand received bytes to the host as they come. An FTDI chip holds
-them until its buffer fills or its *latency timer* expires (16 ms by default, sysfs
-``/sys/bus/usb-serial/devices/<tty>/latency_timer``); the kernel's ``ASYNC_LOW_LATENCY`` flag
-(``TIOCGSERIAL`` / ``TIOCSSERIAL``, ``setserial <port> low_latency``) asks the driver for the
-lowest it has (the ftdi_sio driver then sets the timer to 1 ms). A latency timer of a whole loop
-period or more means a SAMPLE can sit in the adapter for a period: every such tick is stale.
-
-On a pseudo-terminal (the emulator's ports) neither applies: there is no adapter, and the
-report says so. This module only reads; it never changes a setting.
-"""
+# This module only reads; it never changes a setting.
 
 from __future__ import annotations
 
@@ -112,7 +103,18 @@ def decide(
 
 
 def port_latency(port: str, rate_hz: float = 250.0, *, sysfs: str = "/sys") -> PortLatency:
-    """The latency settings of `port` and the warnings they earn at `rate_hz`."""
+    """The latency settings of `port` and the warnings they earn at `rate_hz`.
+
+    A USB-serial adapter does not hand received bytes to the host as they come. An FTDI chip
+    holds them until its buffer fills or its *latency timer* expires (16 ms by default, sysfs
+    ``/sys/bus/usb-serial/devices/<tty>/latency_timer``); the kernel's ``ASYNC_LOW_LATENCY``
+    flag (``TIOCGSERIAL`` / ``TIOCSSERIAL``, ``setserial <port> low_latency``) asks the driver
+    for the lowest it has (the ftdi_sio driver then sets the timer to 1 ms). A latency timer of
+    a whole loop period or more means a SAMPLE can sit in the adapter for a period: every such
+    tick is stale.
+
+    On a pseudo-terminal (the emulator's ports) neither applies: there is no adapter, and the
+    report says so."""
     if not rate_hz > 0:
         raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
     period_ms = 1000.0 / rate_hz

@@ -1,15 +1,4 @@
-"""E-stop on the signals that end a program: what a lab script or the CLI wants before it exits.
-
-``Controller.estop()`` and ``SerialPlant.estop()`` never block and take no lock, so they are safe
-inside a Python signal handler. Python runs handlers in the main thread between bytecodes; while
-the main thread waits in ``run_for`` or a bring-up drive the Rust side checks for signals every
-20 ms with the GIL released, so the handler runs within that time. A drive or a loop running in
-another thread needs no handler at all to stop: the e-stop is an atomic flag they read.
-
-The handlers are installed whatever the signal's disposition was: a program started under
-``nohup`` or as a background job without job control inherits SIGINT (and SIGHUP) ignored, and
-Ctrl-C or a closed terminal must still e-stop the pumps.
-"""
+"""E-stop on the signals that end a program: what a lab script or the CLI wants before it exits."""
 
 from __future__ import annotations
 
@@ -43,7 +32,18 @@ def estop_on_signals(target: Any, *, sigterm_as_interrupt: bool = False) -> Iter
     as they normally would: SIGINT raises ``KeyboardInterrupt``, the others ``SystemExit(128 +
     signal)`` (or, with ``sigterm_as_interrupt``, ``Terminated``, a ``KeyboardInterrupt``: the
     CLI uses it to keep what was measured). The previous handlers come back afterwards. Main
-    thread only (a Python rule)."""
+    thread only (a Python rule).
+
+    ``Controller.estop()`` and ``SerialPlant.estop()`` never block and take no lock, so they are
+    safe inside a Python signal handler. Python runs handlers in the main thread between
+    bytecodes; while the main thread waits in ``run_for`` or a bring-up drive the Rust side
+    checks for signals every 20 ms with the GIL released, so the handler runs within that time.
+    A drive or a loop running in another thread needs no handler at all to stop: the e-stop is
+    an atomic flag they read.
+
+    The handlers are installed whatever the signal's disposition was: a program started under
+    ``nohup`` or as a background job without job control inherits SIGINT (and SIGHUP) ignored,
+    and Ctrl-C or a closed terminal must still e-stop the pumps."""
 
     def handler(signum: int, _frame: Any) -> None:
         target.estop()

@@ -1,17 +1,5 @@
 """Robustness sweeps: one of the paper's experiments on many simulated robots, each drawn with
 its own seed (``SimPlant(kind, seed=s, variation=V)``), optionally calibrated first.
-
-``run_one(experiment, seed, ...)`` is the unit of work: plain Python, top-level and picklable,
-it builds the robot, calibrates it when asked, runs the experiment and returns a plain record
-(a dict of numbers and strings: the headlines, the seed, the faults). Any engine can map it over
-seeds; two are here, both existing engines: ``run_local`` (a ``ProcessPoolExecutor``) and
-``run_dask`` (a ``dask.distributed.Client``, an optional extra: ``pip install ".[sweep]"``).
-Both return ``Runs``, which gives each record as its robot finishes; ``Sweep`` gathers them
-and ``summarise`` gives the distribution of each headline (mean, median, p95, worst and its seed).
-
-Every field of a record except ``wall_s`` is a function of ``run_one``'s arguments (the virtual
-clock is deterministic for a seed), so records from different engines compare equal once
-``comparable`` has dropped it.
 """
 
 from __future__ import annotations
@@ -190,6 +178,15 @@ def run_one(
     headlines then from the steps before it. In the main
     thread (a process-pool worker) SIGINT and SIGTERM e-stop the robot and raise
     ``KeyboardInterrupt``; no record is returned for an interrupted robot.
+
+    ``run_one(experiment, seed, ...)`` is the unit of work: plain Python, top-level and
+    picklable, it builds the robot, calibrates it when asked, runs the experiment and returns a
+    plain record (a dict of numbers and strings: the headlines, the seed, the faults). Any
+    engine can map it over seeds; two are here, both existing engines: ``run_local`` (a
+    ``ProcessPoolExecutor``) and ``run_dask`` (a ``dask.distributed.Client``, an optional extra:
+    ``pip install ".[sweep]"``). Both return ``Runs``, which gives each record as its robot
+    finishes; ``Sweep`` gathers them and ``summarise`` gives the distribution of each headline
+    (mean, median, p95, worst and its seed).
     """
     check_options(experiment, hold_s=hold_s, points=points)
     seed = int(seed)
@@ -247,7 +244,11 @@ def failed(experiment: str, seed: int, error: BaseException, **options: Any) -> 
 
 
 def comparable(record: dict[str, Any]) -> dict[str, Any]:
-    """``record`` without its timing (``TIMING_KEYS``): what two engines must agree on."""
+    """``record`` without its timing (``TIMING_KEYS``): what two engines must agree on.
+
+    Every field of a record except ``wall_s`` is a function of ``run_one``'s arguments (the
+    virtual clock is deterministic for a seed), so records from different engines compare equal
+    once ``comparable`` has dropped it."""
     return {k: v for k, v in record.items() if k not in TIMING_KEYS}
 
 

@@ -1,22 +1,4 @@
-"""Force trajectories the loop plays at tick resolution: ``Controller.play(trajectory)``.
-
-A ``Trajectory`` is a list of knots: a time (s since the start of play) and a Cartesian force
-(N, one value per axis of H), each followed by a segment that ramps linearly to the next knot
-or holds the knot's value until it (a step); the last knot's value holds after it. The
-constructors build the usual ones::
-
-    Trajectory.steps([0, 2, 4], [[0, 0, 2], [0, 0, 5], [0, 0, 1]])   # held values
-    Trajectory.ramp([0, 0, 0], [0, 0, 6], duration_s=3)               # linear
-    Trajectory.knots([0, 1, 3], [[0], [4], [4]])                      # piecewise linear
-    Trajectory.sine(mean_n=[0, 0, 4], amplitude_n=[0, 0, 1], frequency_hz=0.5,
-                    duration_s=4, rate_hz=cfg.rate_hz)                # sampled at the rate
-    Trajectory.sampled(forces, rate_hz=cfg.rate_hz)                   # an array, one per tick
-
-The loop thread plays it in Rust: a busy Python thread cannot delay a knot, and each knot's
-tick carries the telemetry flag ``KNOT``. The loop checks it against its configuration before
-it starts (finite values, times increasing by at least one period, every force within
-``force_max_n``) and raises ``ConfigError`` naming ``trajectory`` and the knot.
-"""
+"""Force trajectories the loop plays at tick resolution: ``Controller.play(trajectory)``."""
 
 from __future__ import annotations
 
@@ -30,7 +12,25 @@ from .errors import config_error
 
 @dataclass(frozen=True)
 class Trajectory:
-    """Knots: ``times_s`` (k,), ``forces_n`` (k, m), ``hold`` (k,) (segment after knot i holds)."""
+    """Knots: ``times_s`` (k,), ``forces_n`` (k, m), ``hold`` (k,) (segment after knot i holds).
+
+    A ``Trajectory`` is a list of knots: a time (s since the start of play) and a Cartesian
+    force (N, one value per axis of H), each followed by a segment that ramps linearly to the
+    next knot or holds the knot's value until it (a step); the last knot's value holds after it.
+    The constructors build the usual ones::
+
+        Trajectory.steps([0, 2, 4], [[0, 0, 2], [0, 0, 5], [0, 0, 1]])   # held values
+        Trajectory.ramp([0, 0, 0], [0, 0, 6], duration_s=3)               # linear
+        Trajectory.knots([0, 1, 3], [[0], [4], [4]])                      # piecewise linear
+        Trajectory.sine(mean_n=[0, 0, 4], amplitude_n=[0, 0, 1], frequency_hz=0.5,
+                        duration_s=4, rate_hz=cfg.rate_hz)                # sampled at the rate
+        Trajectory.sampled(forces, rate_hz=cfg.rate_hz)                   # an array, one per tick
+
+    The loop thread plays it in Rust: a busy Python thread cannot delay a knot, and each knot's
+    tick carries the telemetry flag ``KNOT``. The loop checks it against its configuration
+    before it starts (finite values, times increasing by at least one period, every force within
+    ``force_max_n``) and raises ``ConfigError`` naming ``trajectory`` and the knot.
+    """
 
     times_s: np.ndarray
     forces_n: np.ndarray

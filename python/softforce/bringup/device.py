@@ -1,8 +1,5 @@
 """The device side of bring-up: the protocol's capability and status bits, and the drive
-(``SerialPlant.drive``) as arrays, ending in ``BringupInterrupted`` on Ctrl-C.
-
-The bits are sfa_proto's (``capability``, ``device_flags``; docs/protocol.md sections 6 and 7,
-revision 2), read from ``softforce._core`` (``CAPABILITY_BITS``, ``DEVICE_FLAG_BITS``)."""
+(``SerialPlant.drive``) as arrays, ending in ``BringupInterrupted`` on Ctrl-C."""
 
 from __future__ import annotations
 
@@ -16,6 +13,8 @@ from .. import _core
 from ..serial import SerialPlant
 from .reports import interrupted
 
+# The bits are sfa_proto's (``capability``, ``device_flags``; docs/protocol.md sections 6 and 7,
+# revision 2), read from ``softforce._core`` (``CAPABILITY_BITS``, ``DEVICE_FLAG_BITS``).
 _CAPABILITY = dict(_core.CAPABILITY_BITS)
 _DEVICE_FLAGS = dict(_core.DEVICE_FLAG_BITS)
 # Capability bits (docs/protocol.md section 6).
@@ -57,7 +56,11 @@ def drive(
     report: Any = None,
 ) -> DriveRun:
     """``plant.drive`` with one flow (and target volume) for every channel, or one each; Ctrl-C
-    becomes ``BringupInterrupted(report)`` when a ``report`` is given."""
+    becomes ``BringupInterrupted(report)`` when a ``report`` is given.
+
+    The pumps move through ``SerialPlant.drive`` (Rust, ``sfa_core``
+    ``plant/serial/bringup.rs``): the device's own rate, off the control loop, since homing must
+    go below the counter's ``volume_min`` and the tare must see the raw reading."""
     n = plant.channels
     flows = np.broadcast_to(np.asarray(flow_ml_s, dtype=float), (n,))
     vol = None if volume_ml is None else np.broadcast_to(np.asarray(volume_ml, float), (n,))

@@ -383,7 +383,20 @@ def run_procedures(
     on_report: Callable[[str, Any], None] | None = None,
 ) -> dict[str, Any]:
     """Run ``steps`` in order; stop at the first that did not succeed. Returns each finished
-    step's report by name (``on_report`` hears of each as it finishes)."""
+    step's report by name (``on_report`` hears of each as it finishes).
+
+    Four procedures on an open ``SerialPlant``, before a ``Controller`` takes it: ``home``
+    (define each pump's zero volume), ``prime`` (flush the entrapped air out, and estimate how
+    much is left), ``tare`` (each transducer's zero offset, stored in the calibration) and
+    ``refill`` (top the syringes up from the reservoir); ``run_procedures`` runs them in order.
+
+    Every procedure is safe in the same way: any fault (a device fault flag, the link lost, a
+    device that refuses a command, a timeout) ends it with the pumps stopped (zero flow, then
+    STOP) and a report saying what was done and why it stopped; none raises for a fault. Ctrl-C
+    inside a procedure stops the pumps the same way and raises ``BringupInterrupted`` (a
+    ``KeyboardInterrupt``) carrying the partial report. Each takes ``progress`` (a callback
+    given one line per step, as calibration's) and, where a person must act, ``confirm`` (a
+    callback given the instruction, returning True to go on)."""
     reports: dict[str, Any] = {}
 
     def tared() -> Any:

@@ -1,19 +1,13 @@
-"""Calibration: fit K_V, P_0, D_V, a and H from what the robot itself measures (paper, Sec. II-III).
+"""Calibration: fit K_V, P_0, D_V, a and H from what the robot itself measures
+(paper, Sec. II-III)."""
 
-Two layers:
+# Units: pressure kPa, volume ml, flow ml/s, force N, time s. n actuators, m Cartesian force axes.
 
-* **Fits**, pure functions of numpy arrays: ``fit_stiffness``, ``fit_damping``,
-  ``fit_transmission``, ``fit_mapping`` and ``h_from_geometry``. Each returns a small dataclass
-  with the estimate, its residuals and the fit quality (``rms_*``, ``r2``, ``samples``). Degenerate
-  data (too few samples, all volumes equal, rank-deficient) raises ``ConfigError`` naming the
-  argument and the rule it broke.
-* **Procedures** that drive a running ``Controller`` to collect that data: ``volume_sweep``,
-  ``flow_runs``, ``load_steps``, and ``calibrate``, which runs them all and returns a
-  ``Calibration`` (TOML round trip, ``apply(cfg)`` -> ``ControllerConfig``).
-
-Units: pressure kPa, volume ml, flow ml/s, force N, time s. n actuators, m Cartesian force axes.
-"""
-
+# Two layers. **Fits**, pure functions of numpy arrays: ``fit_stiffness``, ``fit_damping``,
+# ``fit_transmission``, ``fit_mapping`` and ``h_from_geometry``. Each returns a small dataclass
+# with the estimate, its residuals and the fit quality (``rms_*``, ``r2``, ``samples``).
+# Degenerate data (too few samples, all volumes equal, rank-deficient) raises ``ConfigError``
+# naming the argument and the rule it broke. The procedures: see ``calibrate``.
 from .fits import (
     CompensationFit,
     DampingFit,

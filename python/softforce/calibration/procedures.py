@@ -432,6 +432,10 @@ def calibrate(
 ) -> Calibration:
     """Run the whole calibration on a running controller and return it.
 
+    **Procedures** that drive a running ``Controller`` to collect the fits' data:
+    ``volume_sweep``, ``flow_runs``, ``load_steps``, and ``calibrate``, which runs them all and
+    returns a ``Calibration`` (TOML round trip, ``apply(cfg)`` -> ``ControllerConfig``).
+
     1. volume sweep (tip free) -> ``fit_stiffness``: K_V, P_0;
     2. constant-flow runs at ``flows_ml_s``, inflating then deflating -> ``fit_damping``;
     3. load steps at ``load_volumes_ml`` with ``loads_n`` -> ``fit_force``: a, H, and the

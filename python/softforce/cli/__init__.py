@@ -1,9 +1,4 @@
-"""The softforce command line: `softforce demo` (and `python -m softforce demo`).
-
-Exit status: 0 done; 1 a fault latched (unless ``--allow-faults``) or the work could not be
-finished; 2 a user error, reported as one line naming the option and the rule, before any work;
-130 / 143 interrupted by SIGINT / SIGTERM, after e-stopping the robot and keeping what was done.
-"""
+"""The softforce command line: `softforce demo` (and `python -m softforce demo`)."""
 
 from __future__ import annotations
 
@@ -21,6 +16,10 @@ from .common import interrupt_status
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Exit status: 0 done; 1 a fault latched (unless ``--allow-faults``) or the work could not
+    be finished; 2 a user error, reported as one line naming the option and the rule, before any
+    work; 130 / 143 interrupted by SIGINT / SIGTERM, after e-stopping the robot and keeping what
+    was done."""
     args = build_parser().parse_args(argv)
     try:
         return dispatch(args)

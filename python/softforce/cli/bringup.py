@@ -1,9 +1,6 @@
 """`softforce bringup PORT [PORT ...] {home,tare,prime,refill,all}`: the bring-up procedures of
 ``softforce.bringup`` on a serial pump controller (several boards: one after the other), with
-their reports; the tare merged into a calibration TOML (``--out``; several boards: one list in
-port order, written only when every board's tare finished). Every option is checked before
-the port is opened; a fault ends the step with the pumps stopped (exit 1); Ctrl-C stops the
-pumps and keeps the finished steps' reports (exit 130; SIGTERM the same, exit 143)."""
+their reports."""
 
 from __future__ import annotations
 
@@ -45,6 +42,11 @@ def prompt(assume_yes: bool) -> bu.Confirm:
 
 
 def bringup(args: argparse.Namespace) -> int:
+    """The steps with their reports; the tare merged into a calibration TOML (``--out``; several
+    boards: one list in port order, written only when every board's tare finished). Every option
+    is checked before the port is opened; a fault ends the step with the pumps stopped (exit 1);
+    Ctrl-C stops the pumps and keeps the finished steps' reports (exit 130; SIGTERM the same,
+    exit 143)."""
     for port in args.port:
         if not Path(port).exists():
             raise UsageError("PORT", f"{port} does not exist")

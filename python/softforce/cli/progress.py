@@ -1,12 +1,5 @@
 """Progress of the long CLI jobs (demo, experiment, calibrate, sweep): a tqdm bar with its ETA
-on a terminal, and nothing else changed.
-
-The jobs report through ``progress=`` callbacks that print one line per item (a step, a pose,
-a tenth of the visits). ``Progress`` is such a callback: it prints every line as before and, only
-when both stdout and stderr are terminals and ``--quiet`` was not given, also moves a bar on
-stderr (``tqdm.write`` keeps the lines above it). Piped or redirected output, which tests and
-scripts parse, gets exactly the lines it got before, and no bar.
-"""
+on a terminal, and nothing else changed."""
 
 from __future__ import annotations
 
@@ -45,7 +38,13 @@ def fraction_lines() -> Callable[[str], int]:
 
 class Progress:
     """A ``progress=`` callback: prints each line; on a terminal also a bar of ``total`` units
-    (``unit``) with its rate and ETA, advanced by ``count(line)`` units per line."""
+    (``unit``) with its rate and ETA, advanced by ``count(line)`` units per line.
+
+    The jobs report through ``progress=`` callbacks that print one line per item (a step, a
+    pose, a tenth of the visits). ``Progress`` is such a callback: it prints every line as before
+    and, only when both stdout and stderr are terminals and ``--quiet`` was not given, also moves
+    a bar on stderr (``tqdm.write`` keeps the lines above it). Piped or redirected output, which
+    tests and scripts parse, gets exactly the lines it got before, and no bar."""
 
     def __init__(
         self,

@@ -1,13 +1,6 @@
 """The paper's experiments (Section III) on any plant: sensing (repeatability, static and
 quasi-static) and force control (Tables II-V), each with a table in the paper's layout and the
-paper's figures beside ours, and an optional plot (matplotlib). ``run_experiment(name, ctl)``
-runs one of ``EXPERIMENTS`` (the CLI's `softforce experiment NAME`).
-
-A step: with the tip free, inflate to the initial volume and settle; clamp the tip (on the
-simulator; on hardware the fixture is the user's); demand the force and hold; the steady-state
-error is the mean absolute difference between the TRUE contact force (the force/torque sensor)
-and the demand over the last ``window_s`` of the hold, with its standard deviation.
-"""
+paper's figures beside ours, and an optional plot (matplotlib)."""
 
 from .paper import (
     PAPER_QUASI_STATIC_N,

@@ -1,12 +1,5 @@
 """How close the simulated robot comes to the paper's: every headline of the paper's
 experiments, run with the paper's configuration and procedures, beside the paper's figure.
-
-``measure(seed, variation)`` runs them all on one pair of robots (an SFA and an SEE drawn with
-``seed`` and ``variation``) and returns one ``Target`` per headline: ours, the paper's, and the
-property it is held to (within ``BAND`` of the paper's figure, or a stated rule). It is the
-fidelity check of the simulated robot: a sim much kinder than the paper's robot would make every
-accuracy figure measured on it unfalsifiable. ``python -m softforce.experiments.fidelity`` prints
-the table.
 """
 
 from __future__ import annotations
@@ -92,7 +85,13 @@ def measure(
     poses: int = 100,
     progress: Callable[[str], None] | None = None,
 ) -> list[Target]:
-    """Every fidelity target on the SFA and SEE drawn with ``seed`` and ``variation``."""
+    """Every fidelity target on the SFA and SEE drawn with ``seed`` and ``variation``.
+
+    ``measure(seed, variation)`` runs them all on one pair of robots (an SFA and an SEE drawn
+    with ``seed`` and ``variation``) and returns one ``Target`` per headline: ours, the paper's,
+    and the property it is held to (within ``BAND`` of the paper's figure, or a stated rule). It
+    is the fidelity check of the simulated robot: a sim much kinder than the paper's robot would
+    make every accuracy figure measured on it unfalsifiable."""
     sfa_o, see_o = dict(sfa_overrides or {}), dict(see_overrides or {})
     say = progress or (lambda _line: None)
     out: list[Target] = []
@@ -286,6 +285,7 @@ def format_targets(targets: list[Target]) -> str:
     return "\n".join(lines)
 
 
+# ``python -m softforce.experiments.fidelity`` prints the table.
 if __name__ == "__main__":
     import argparse
 

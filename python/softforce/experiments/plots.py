@@ -1,10 +1,9 @@
-"""The results as figures like the paper's (matplotlib, an optional extra).
+"""The results as figures like the paper's (matplotlib, an optional extra)."""
 
-``figure_*`` build a :class:`matplotlib.figure.Figure` (no pyplot, no backend switch, so
-they are safe inside a notebook or a GUI); ``plot_*`` build and save it and return the path
-really written. Every error axis starts at 0, every error bar is a mean ± std (said in its
-label), and the paper's figures are drawn as reference marks where its tables have them.
-"""
+# ``figure_*`` build a :class:`matplotlib.figure.Figure` (no pyplot, no backend switch, so
+# they are safe inside a notebook or a GUI); ``plot_*`` build and save it and return the path
+# really written. Every error axis starts at 0, every error bar is a mean ± std (said in its
+# label), and the paper's figures are drawn as reference marks where its tables have them.
 
 from __future__ import annotations
 

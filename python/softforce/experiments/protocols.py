@@ -193,7 +193,13 @@ def step_response(
     A fault during the step is reported in the result. It is cleared, so the next step starts
     from idle, only where ``softforce.faults.may_step_past`` allows it (a simulated robot; the
     limit faults only with ``allow_faults``); otherwise it stays latched (``ctl.fault``) and the
-    tables stop (``FaultStop``)."""
+    tables stop (``FaultStop``).
+
+    A step: with the tip free, inflate to the initial volume and settle; clamp the tip (on the
+    simulator; on hardware the fixture is the user's); demand the force and hold; the
+    steady-state error is the mean absolute difference between the TRUE contact force (the
+    force/torque sensor) and the demand over the last ``window_s`` of the hold, with its
+    standard deviation."""
     check_step_timing(settle_s=settle_s, hold_s=hold_s, window_s=window_s)
     sim = _need_sim(ctl, "step_response", environment)
     n = ctl.config.n

@@ -45,7 +45,10 @@ def run_experiment(
 ) -> ExperimentResult:
     """Run one of ``EXPERIMENTS`` on a running controller; ``kw`` goes to the experiment's
     function (e.g. ``visits=50`` for repeatability, ``poses=20`` for quasi-static,
-    ``inflations_pct=(60,)`` or ``hold_s=4.0`` for the step tables)."""
+    ``inflations_pct=(60,)`` or ``hold_s=4.0`` for the step tables).
+
+    ``run_experiment(name, ctl)`` runs one of ``EXPERIMENTS`` (the CLI's `softforce experiment
+    NAME`)."""
     if name == "repeatability":
         rep = repeatability(ctl, progress=progress, **kw)
         return ExperimentResult(
