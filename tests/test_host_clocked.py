@@ -118,6 +118,8 @@ def test_host_clocked_10_s_run_answers_every_command_with_one_sample():
                 ctl.set_volume([4.0 if k % 2 == 0 else 1.0])
                 ctl.run_for(2.0)
                 parts.append(ctl.telemetry())
+            # stop first: a running loop ticks between reading its counters and its telemetry
+            ctl.stop()
             stats = ctl.stats()
             parts.append(ctl.telemetry())
             fault = ctl.fault
