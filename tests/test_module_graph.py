@@ -55,7 +55,7 @@ def test_a_circle_is_found_and_a_facade_is_not_one(tmp_path):
             "b.rs": "// use crate::a::A; in a comment is not an edge\n"
             'const S: &str = "crate::a::A";\n'
             "pub struct B;\n"
-            "pub fn f() -> crate::A { todo!() }\n"
+            "pub fn f(_a: crate::A) {}\n"
             "#[cfg(test)]\nmod tests {\n    use crate::a::Top;\n}\n",
         },
     )
