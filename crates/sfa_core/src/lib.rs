@@ -7,6 +7,9 @@
 /// The law as small pure functions (`filter`, `estimator`, `pid`), its configuration, and one
 /// control step with its modes and faults.
 pub mod control;
+/// What changes around a simulated robot (`SimCommand`), and the queue that applies it at a
+/// tick boundary: kept out of the `Plant` trait and the loop's commands.
+pub mod environment;
 pub mod error;
 /// The robot behind one trait, and the serial pump host built on `sfa_proto`.
 pub mod plant;
@@ -22,6 +25,7 @@ pub mod sample;
 pub mod telemetry;
 
 pub use control::{ControllerConfig, Fault, Mode};
+pub use environment::{SimCommand, SimRobot};
 pub use error::{ConfigError, CoreError};
-pub use plant::{Plant, Sample, SimCommand, MAX_AXES, MAX_CHANNELS};
+pub use plant::{Plant, Sample, MAX_AXES, MAX_CHANNELS};
 pub use runtime::{ClockKind, Command, LoopHandle, Stats};

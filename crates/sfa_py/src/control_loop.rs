@@ -4,7 +4,8 @@ use numpy::{PyArray1, PyArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use sfa_core::plant::{Plant, SimCommand};
+use sfa_core::environment::SimCommand;
+use sfa_core::plant::Plant;
 use sfa_core::runtime::histogram::Summary;
 use sfa_core::runtime::sched::RealtimeOptions;
 use sfa_core::runtime::telemetry::{self, flags};
@@ -85,25 +86,25 @@ impl PyLoop {
             }
         }
         // Check the config before taking the plant: a refused config consumes nothing.
-        let plant: Box<dyn Plant> = if let Ok(sim) = plant.cast::<PySimPlant>() {
+        let handle = if let Ok(sim) = plant.cast::<PySimPlant>() {
             let sim = sim.borrow();
             check_config(&cfg, sim.channels()).map_err(|e| config_error(py, &e))?;
-            sim.take(py)?
+            let robot = sim.take(py)?;
+            py.detach(|| LoopHandle::start_simulated(cfg, robot, clock, options))
         } else if let Ok(serial) = plant.cast::<PySerialPlant>() {
             let serial = serial.borrow();
             check_config(&cfg, serial.channels).map_err(|e| config_error(py, &e))?;
             serial.check_device_limits(py, &cfg)?;
-            serial.take(py, cfg.m())?
+            let plant: Box<dyn Plant> = serial.take(py, cfg.m())?;
+            py.detach(|| LoopHandle::start(cfg, plant, clock, options))
         } else {
             return Err(field_error(
                 py,
                 "plant",
                 "must be a softforce SimPlant or SerialPlant",
             ));
-        };
-        let handle = py
-            .detach(|| LoopHandle::start(cfg, plant, clock, options))
-            .map_err(|e| to_py(py, e))?;
+        }
+        .map_err(|e| to_py(py, e))?;
         Ok(Self { handle })
     }
 

@@ -6,8 +6,8 @@ use std::time::Duration;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use sfa_core::environment::SimRobot;
 use sfa_core::plant::serial::{parse_serial_hex, serial_hex};
-use sfa_core::plant::Plant;
 use sfa_sim::emulator::rdt::{self, RdtControl};
 use sfa_sim::emulator::{
     Bench, BringupOptions, Emulator as CoreEmulator, EmulatorControl, EmulatorOptions,
@@ -24,7 +24,7 @@ use crate::plants::PySimPlant;
 /// Serves on a port path, or on a fresh pseudo-terminal pair (`start_pty`).
 #[pyclass(module = "softforce._core", name = "Emulator")]
 pub(crate) struct PyEmulator {
-    plant: Mutex<Option<Box<dyn Plant>>>,
+    plant: Mutex<Option<Box<dyn SimRobot>>>,
     options: EmulatorOptions,
     /// Stop, reset and cut requests to the serving thread.
     control: Arc<EmulatorControl>,

@@ -7,6 +7,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use sfa_core::control::ControllerConfig;
+use sfa_core::environment::SimRobot;
 use sfa_core::plant::serial::{
     Clocking, DeviceLimits, DriveLimits, HelloReply, MultiSerialPlant, SerialOptions,
     SerialPlant as CoreSerialPlant, SerialStatsHandle,
@@ -148,12 +149,15 @@ impl PySimPlant {
 }
 
 impl PySimPlant {
-    pub(crate) fn take(&self, py: Python<'_>) -> PyResult<Box<dyn Plant>> {
-        take_plant(
-            py,
-            &self.plant,
-            "this SimPlant already drives a Controller; make a new SimPlant",
-        )
+    pub(crate) fn take(&self, py: Python<'_>) -> PyResult<Box<dyn SimRobot>> {
+        guard(py, &self.plant)
+            .take()
+            .map(|p| Box::new(p) as Box<dyn SimRobot>)
+            .ok_or_else(|| {
+                ControllerError::new_err(
+                    "this SimPlant already drives a Controller; make a new SimPlant",
+                )
+            })
     }
 }
 

@@ -8,7 +8,8 @@ use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use sfa_core::control::{ControlStep, Fault, Mode, Playback, Trajectory};
-use sfa_core::plant::{Plant, Sample, SimCommand, TransducerFault};
+use sfa_core::environment::{SimCommand, SimRobot, TransducerFault};
+use sfa_core::plant::{Plant, Sample};
 use sfa_core::ControllerConfig;
 use sfa_sim::robot::SimPlant;
 
@@ -168,7 +169,7 @@ fn a_serial_tick_allocates_nothing() {
     let _lock = pty_lock();
     for clocking in [Clocking::Host, Clocking::Free] {
         let link = pty();
-        let robot: Box<dyn Plant> = Box::new(SimPlant::sfa(1));
+        let robot: Box<dyn SimRobot> = Box::new(SimPlant::sfa(1));
         let mut emu = start_emulator(robot, EmulatorOptions::default(), link.master);
         let options = SerialOptions {
             clocking,

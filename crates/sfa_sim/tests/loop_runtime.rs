@@ -3,6 +3,7 @@
 use std::time::{Duration, Instant};
 
 use sfa_core::control::Fault;
+use sfa_core::environment::SimCommand;
 use sfa_core::runtime::sched::RealtimeOptions;
 use sfa_core::runtime::telemetry;
 use sfa_core::runtime::{ClockKind, Command, LoopHandle};
@@ -12,7 +13,7 @@ use sfa_sim::robot::SimPlant;
 
 /// The loop on a simulated plant, asking for no real-time privileges.
 fn start(cfg: ControllerConfig, plant: SimPlant, clock: ClockKind) -> LoopHandle {
-    LoopHandle::start(cfg, Box::new(plant), clock, RealtimeOptions::none()).unwrap()
+    LoopHandle::start_simulated(cfg, Box::new(plant), clock, RealtimeOptions::none()).unwrap()
 }
 
 #[test]
@@ -203,4 +204,41 @@ fn an_injected_stall_skips_slots_on_the_virtual_clock_and_the_books_balance() {
 /// An integer telemetry column as numbers (the slots hold the integers' bits).
 fn as_f64(column: Vec<i64>) -> Vec<f64> {
     column.into_iter().map(|v| v as f64).collect()
+}
+
+#[test]
+fn an_environment_change_applies_at_the_next_tick_boundary_and_only_to_a_simulated_robot() {
+    let h = start(
+        ControllerConfig::sfa_paper(),
+        SimPlant::sfa(1),
+        ClockKind::Virtual,
+    );
+    assert!(h.is_simulated());
+    h.run_ticks(10, || true).unwrap();
+    h.sim(SimCommand::Load {
+        force_n: [0.0, 0.0, 2.0],
+    })
+    .unwrap();
+    h.run_ticks(5, || true).unwrap();
+    let layout = h.layout();
+    let force_true_n = layout.column(&h.take_telemetry(), layout.force_true_n());
+    // Applied before tick 10 reads its sample, which was measured at the end of tick 9: the
+    // load is in the physics from tick 10 on and in the measured true force from tick 11.
+    assert_eq!(force_true_n[..11], [0.0; 11]);
+    assert_eq!(force_true_n[11..], [2.0; 4]);
+    assert_eq!(h.stats().commands, 0, "not a loop command");
+
+    // The same robot started as a plain plant has no environment queue.
+    let plain = LoopHandle::start(
+        ControllerConfig::sfa_paper(),
+        Box::new(SimPlant::sfa(1)),
+        ClockKind::Virtual,
+        RealtimeOptions::none(),
+    )
+    .unwrap();
+    assert!(!plain.is_simulated());
+    assert!(matches!(
+        plain.sim(SimCommand::Clamp),
+        Err(CoreError::NotSimulated)
+    ));
 }

@@ -3,9 +3,9 @@
 
 use std::fmt::Write;
 
-use crate::plant::{SimCommand, TransducerFault};
+use crate::environment::{SimCommand, TransducerFault};
 use crate::runtime::telemetry::{self, Field, FieldKind, FieldSize, Layout, FIELDS};
-use crate::runtime::{Command, QueuedCommand};
+use crate::runtime::{Command, Queued, QueuedCommand};
 use crate::{Fault, Mode};
 
 fn size_text(size: FieldSize) -> &'static str {
@@ -194,11 +194,20 @@ fn encode_change(tick: u64, t_s: f64, code: i64, name: Option<&str>, out: &mut S
 pub fn encode_command(queued: &QueuedCommand, n: usize, m: usize, out: &mut String) {
     let _ = write!(out, r#"{{"tick":{},"t_s":"#, queued.tick);
     number(out, queued.t_s);
+    match &queued.command {
+        Queued::Command(command) => loop_command(command, n, m, out),
+        Queued::Sim(sim) => sim_command(sim, out),
+    }
+    out.push('}');
+}
+
+/// The fields of a loop command after its tick and time.
+fn loop_command(command: &Command, n: usize, m: usize, out: &mut String) {
     let values = |name: &str, unit: &str, xs: &[f64], out: &mut String| {
         let _ = write!(out, r#","command":"{name}","unit":"{unit}","values":"#);
         numbers(out, xs);
     };
-    match queued.command {
+    match *command {
         Command::SetMode(Mode::Idle) => out.push_str(r#","command":"idle""#),
         Command::SetMode(Mode::VolumeHold { volume_ml }) => {
             values("set_volume", "ml", &volume_ml[..n], out)
@@ -216,30 +225,6 @@ pub fn encode_command(queued: &QueuedCommand, n: usize, m: usize, out: &mut Stri
             out.push_str(r#","g_d":"#);
             numbers(out, &g_d[..n]);
         }
-        Command::Sim(sim) => {
-            let transducer_values: [f64; 3];
-            let (kind, unit, xs): (&str, &str, &[f64]) = match &sim {
-                SimCommand::Free => ("free", "", &[]),
-                SimCommand::Clamp => ("clamp", "", &[]),
-                SimCommand::Load { force_n } => ("load", "N", force_n),
-                SimCommand::Displace { offset_mm } => ("displace", "mm", offset_mm),
-                SimCommand::AirVolume { ml } => ("air", "ml", std::slice::from_ref(ml)),
-                SimCommand::Transducer { channel, fault } => {
-                    transducer_values = transducer_record(*channel, fault);
-                    let (kind, len) = match fault {
-                        TransducerFault::Healthy => ("sensor_healthy", 1),
-                        TransducerFault::StuckAt { .. } => ("sensor_stuck", 2),
-                        TransducerFault::Offset { .. } => ("sensor_offset", 3),
-                    };
-                    (kind, "channel, kPa, s", &transducer_values[..len])
-                }
-            };
-            let _ = write!(
-                out,
-                r#","command":"sim","kind":"{kind}","unit":"{unit}","values":"#
-            );
-            numbers(out, xs);
-        }
         Command::SetContact(true) => out.push_str(r#","command":"in_contact""#),
         Command::SetContact(false) => out.push_str(r#","command":"free_space""#),
         Command::ClearFault => out.push_str(r#","command":"clear_fault""#),
@@ -247,12 +232,40 @@ pub fn encode_command(queued: &QueuedCommand, n: usize, m: usize, out: &mut Stri
             let _ = write!(out, r#","command":"play","values":[{id}]"#);
         }
         Command::Shutdown => out.push_str(r#","command":"stop""#),
+        #[cfg(feature = "test-hooks")]
         Command::InjectPanic => out.push_str(r#","command":"_inject_panic""#),
+        #[cfg(feature = "test-hooks")]
         Command::InjectStall { periods } => {
             let _ = write!(out, r#","command":"_inject_stall","values":[{periods}]"#);
         }
     }
-    out.push('}');
+}
+
+/// The fields of a change to a simulated robot's environment: "command":"sim", its kind as
+/// Python names it, the unit and the values.
+fn sim_command(sim: &SimCommand, out: &mut String) {
+    let transducer_values: [f64; 3];
+    let (kind, unit, xs): (&str, &str, &[f64]) = match sim {
+        SimCommand::Free => ("free", "", &[]),
+        SimCommand::Clamp => ("clamp", "", &[]),
+        SimCommand::Load { force_n } => ("load", "N", force_n),
+        SimCommand::Displace { offset_mm } => ("displace", "mm", offset_mm),
+        SimCommand::AirVolume { ml } => ("air", "ml", std::slice::from_ref(ml)),
+        SimCommand::Transducer { channel, fault } => {
+            transducer_values = transducer_record(*channel, fault);
+            let (kind, len) = match fault {
+                TransducerFault::Healthy => ("sensor_healthy", 1),
+                TransducerFault::StuckAt { .. } => ("sensor_stuck", 2),
+                TransducerFault::Offset { .. } => ("sensor_offset", 3),
+            };
+            (kind, "channel, kPa, s", &transducer_values[..len])
+        }
+    };
+    let _ = write!(
+        out,
+        r#","command":"sim","kind":"{kind}","unit":"{unit}","values":"#
+    );
+    numbers(out, xs);
 }
 
 #[cfg(test)]

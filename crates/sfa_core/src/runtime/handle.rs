@@ -11,15 +11,16 @@ use super::latest::{Latest, LatestFeed};
 use super::play::PlayQueue;
 use super::sched::{RealtimeOptions, RealtimeReport};
 use super::stats::{LoopShared, Stats};
-use super::tap::{Tap, TapConsumer};
+use super::tap::{Queued, Tap, TapConsumer};
 use super::telemetry::Layout;
 use super::worker::Worker;
 use super::{lock, ClockKind, Command};
 use super::{CLEAR_FAULT_WAIT, COMMAND_QUEUE_CAPACITY, KEEP_GOING_INTERVAL};
 use crate::control::trajectory::Trajectory;
 use crate::control::{ControlStep, ControllerConfig, Fault, Mode};
+use crate::environment::{SimChannel, SimCommand, SimRobot, SimSender, SIM_QUEUE_CAPACITY};
 use crate::error::CoreError;
-use crate::plant::{LinkControl, LinkStats, Plant, SimCommand, MAX_CHANNELS};
+use crate::plant::{LinkControl, LinkStats, Plant, MAX_CHANNELS};
 
 /// Validate `cfg` for a plant with `channels` pump channels. The plant fixes n, so K_V is
 /// checked against it first: the error then names the field that disagrees with the robot
@@ -83,7 +84,8 @@ pub struct LoopHandle {
     rate_hz: f64,
     layout: Layout,
     clock: ClockKind,
-    simulated: bool,
+    /// The environment queue of a simulated robot (`start_simulated`); None for real pumps.
+    sim: Option<Mutex<SimSender>>,
     link: Option<Arc<dyn LinkControl>>,
     has_link_stats: bool,
     /// The tap ring's consumer while no recording holds it, and the command copy while one
@@ -105,11 +107,32 @@ impl LoopHandle {
         clock: ClockKind,
         realtime: RealtimeOptions,
     ) -> Result<Self, CoreError> {
+        Self::start_with(cfg, plant, None, clock, realtime)
+    }
+
+    /// As `start`, for a simulated robot: `sim` then changes its environment at a tick
+    /// boundary.
+    pub fn start_simulated(
+        cfg: ControllerConfig,
+        robot: Box<dyn SimRobot>,
+        clock: ClockKind,
+        realtime: RealtimeOptions,
+    ) -> Result<Self, CoreError> {
+        let (plant, sender) = SimChannel::new(robot);
+        Self::start_with(cfg, Box::new(plant), Some(sender), clock, realtime)
+    }
+
+    fn start_with(
+        cfg: ControllerConfig,
+        plant: Box<dyn Plant>,
+        sim: Option<SimSender>,
+        clock: ClockKind,
+        realtime: RealtimeOptions,
+    ) -> Result<Self, CoreError> {
         check_config(&cfg, plant.channels())?;
         plant.check_config(&cfg)?;
         let layout = Layout::new(cfg.n(), cfg.m());
         let width = layout.width();
-        let simulated = plant.is_simulated();
         let link = plant.link();
         let has_link_stats = plant.link_stats().is_some();
         // Real-time: the ring holds up to a second of records (at most half the capacity), the
@@ -165,7 +188,7 @@ impl LoopHandle {
             cfg: Mutex::new(cfg),
             layout,
             clock,
-            simulated,
+            sim: sim.map(Mutex::new),
             link,
             has_link_stats,
             tap,
@@ -209,7 +232,7 @@ impl LoopHandle {
         self.clock
     }
     pub fn is_simulated(&self) -> bool {
-        self.simulated
+        self.sim.is_some()
     }
     pub fn is_running(&self) -> bool {
         !self.shared.shutdown.load(Ordering::Acquire)
@@ -242,7 +265,7 @@ impl LoopHandle {
                 capacity: COMMAND_QUEUE_CAPACITY,
             })?;
         self.loop_thread.unpark();
-        self.tap.copy_command(command);
+        self.tap.copy_command(Queued::Command(command));
         Ok(())
     }
 
@@ -421,11 +444,23 @@ impl LoopHandle {
         Ok(())
     }
 
+    /// Change a simulated robot's environment at the next tick boundary (before that tick's
+    /// sample). `NotSimulated` for real pumps.
     pub fn sim(&self, command: SimCommand) -> Result<(), CoreError> {
-        if !self.simulated {
+        let Some(sim) = &self.sim else {
             return Err(CoreError::NotSimulated);
+        };
+        if !self.is_running() {
+            return Err(self.not_running());
         }
-        self.send(Command::Sim(command))
+        if !lock(sim).push(command) {
+            return Err(CoreError::CommandQueueFull {
+                capacity: SIM_QUEUE_CAPACITY,
+            });
+        }
+        self.loop_thread.unpark();
+        self.tap.copy_command(Queued::Sim(command));
+        Ok(())
     }
 
     /// Hand the loop a trajectory (validated by `Trajectory::new` against this loop's config):

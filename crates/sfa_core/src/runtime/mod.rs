@@ -4,7 +4,7 @@ use std::sync::{Mutex, MutexGuard};
 use std::time::Duration;
 
 use crate::control::Mode;
-use crate::plant::{SimCommand, MAX_CHANNELS};
+use crate::plant::MAX_CHANNELS;
 
 pub mod histogram;
 pub mod sched;
@@ -44,6 +44,8 @@ impl ClockKind {
 }
 
 /// What the handle can ask of the loop. `Copy` with fixed arrays: nothing to free in a tick.
+/// Changes to a simulated robot's environment go beside it, through `environment::SimChannel`;
+/// the two test hooks exist only with the `test-hooks` feature (sfa_py turns it on).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Command {
     SetMode(Mode),
@@ -54,7 +56,6 @@ pub enum Command {
         g_i: [f64; MAX_CHANNELS],
         g_d: [f64; MAX_CHANNELS],
     },
-    Sim(SimCommand),
     /// Whether the tip may be in contact (out of contact the online update may run).
     SetContact(bool),
     /// Start the trajectory queued with this id in the play ring (`play`).
@@ -63,11 +64,13 @@ pub enum Command {
     },
     ClearFault,
     Shutdown,
-    /// Test hook: the loop thread panics at this tick boundary.
+    /// Test hook (feature `test-hooks`): the loop thread panics at this tick boundary.
+    #[cfg(feature = "test-hooks")]
     InjectPanic,
-    /// Test hook: this tick overruns by `periods` whole periods, as if the thread had been
-    /// descheduled. Real-time: the tick sleeps that long. Virtual: that many slots are
-    /// skipped (counted, and their physics run), deterministically.
+    /// Test hook (feature `test-hooks`): this tick overruns by `periods` whole periods, as if
+    /// the thread had been descheduled. Real-time: the tick sleeps that long. Virtual: that
+    /// many slots are skipped (counted, and their physics run), deterministically.
+    #[cfg(feature = "test-hooks")]
     InjectStall {
         periods: u32,
     },
@@ -99,4 +102,4 @@ mod worker;
 pub use handle::{check_config, LoopHandle};
 pub use latest::LatestFeed;
 pub use stats::Stats;
-pub use tap::{QueuedCommand, TapConsumer};
+pub use tap::{Queued, QueuedCommand, TapConsumer};

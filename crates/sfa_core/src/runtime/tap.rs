@@ -8,6 +8,7 @@ use std::sync::{Arc, Mutex};
 
 use super::stats::LoopShared;
 use super::{lock, telemetry, ClockKind, Command};
+use crate::environment::SimCommand;
 use crate::error::CoreError;
 
 /// How many records the tap ring holds: two seconds at the loop rate, at least 1024, so a
@@ -16,13 +17,24 @@ fn tap_records(rate_hz: f64) -> usize {
     ((2.0 * rate_hz).ceil() as usize).max(1024)
 }
 
+/// What the handle queued: a command for the loop, or a change to a simulated robot's
+/// environment (which goes through the robot's `SimChannel`, not the command queue).
+/// `Command` is the large variant (fixed gain arrays); one is copied per command sent, never
+/// stored in bulk, so it stays unboxed like `Command` itself.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Queued {
+    Command(Command),
+    Sim(SimCommand),
+}
+
 /// A command as the handle queued it: the number of ticks done then (it applies at that tick
 /// index or, when the queue held others, soon after) and the slot clock's time.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct QueuedCommand {
     pub tick: u64,
     pub t_s: f64,
-    pub command: Command,
+    pub command: Queued,
 }
 
 /// Where the tap's consumer lives while no recording holds it, and where queued commands are
@@ -193,7 +205,7 @@ impl Tap {
     }
 
     /// Copy a queued command to the consumer, if one is attached.
-    pub(super) fn copy_command(&self, command: Command) {
+    pub(super) fn copy_command(&self, command: Queued) {
         if let Some(tx) = lock(&self.home.commands).as_ref() {
             let s = &self.shared;
             let tick = s.ticks.load(Ordering::Acquire);

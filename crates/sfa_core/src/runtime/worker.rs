@@ -117,7 +117,9 @@ impl Worker {
             while let Ok(command) = self.commands.pop() {
                 match command {
                     Command::Shutdown => break 'ticks,
+                    #[cfg(feature = "test-hooks")]
                     Command::InjectPanic => panic!("injected by a test (Command::InjectPanic)"),
+                    #[cfg(feature = "test-hooks")]
                     Command::InjectStall { periods } => stall_periods = periods,
                     Command::ClearFault => {
                         self.player.end(&self.shared);
@@ -261,16 +263,11 @@ impl Worker {
             Command::SetGains { g_p, g_i, g_d } => {
                 self.step.set_gains(&g_p[..n], &g_i[..n], &g_d[..n]);
             }
-            Command::Sim(sim) => {
-                self.plant.sim_command(&sim);
-            }
             Command::SetContact(in_contact) => self.step.set_in_contact(in_contact),
             // Handled in the tick itself.
-            Command::ClearFault
-            | Command::Play { .. }
-            | Command::Shutdown
-            | Command::InjectPanic
-            | Command::InjectStall { .. } => {}
+            Command::ClearFault | Command::Play { .. } | Command::Shutdown => {}
+            #[cfg(feature = "test-hooks")]
+            Command::InjectPanic | Command::InjectStall { .. } => {}
         }
     }
 

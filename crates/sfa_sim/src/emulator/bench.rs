@@ -3,8 +3,9 @@
 
 use std::sync::Mutex;
 
+use sfa_core::environment::SimCommand;
 use sfa_core::error::ConfigError;
-use sfa_core::plant::{SimCommand, MAX_AXES, MAX_CHANNELS};
+use sfa_core::plant::{MAX_AXES, MAX_CHANNELS};
 
 /// The lab around the emulated device, outside the protocol as a real bench is: what a test or
 /// a user does to the simulated robot (clamp it, hang a load), faults injected into the pumps

@@ -2,7 +2,8 @@
 //! reservoir valve per pump, a home switch at each syringe's empty end stop, the entrapped air
 //! that priming removes, and a transducer offset for the tare to find.
 
-use sfa_core::plant::{SimCommand, MAX_CHANNELS};
+use sfa_core::environment::SimCommand;
+use sfa_core::plant::MAX_CHANNELS;
 
 use crate::rng::Rng;
 

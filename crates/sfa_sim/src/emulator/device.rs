@@ -3,8 +3,9 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use sfa_core::environment::{SimCommand, SimRobot};
 use sfa_core::error::{ConfigError, CoreError};
-use sfa_core::plant::{device_flags, Plant, Sample, MAX_CHANNELS};
+use sfa_core::plant::{device_flags, Sample, MAX_CHANNELS};
 use sfa_proto::{
     capability, Capabilities, DecodeError, DeviceIdentity, ErrorCode, ErrorReply, Frame,
     HelloReply, Message, SampleFrame,
@@ -67,7 +68,7 @@ pub enum WatchdogState {
 /// - every chunk received is counted once: `frames_ok + frames_bad`, and every decoded host frame
 ///   once: `commands_applied + commands_refused`.
 pub struct Device {
-    pub(super) plant: Box<dyn Plant>,
+    pub(super) plant: Box<dyn SimRobot>,
     pub(super) options: EmulatorOptions,
     pub(super) stats: Arc<EmulatorStats>,
     pub(super) bench: Arc<Bench>,
@@ -128,7 +129,7 @@ pub fn fresh_boot_id(previous: Option<u32>) -> u32 {
 }
 
 impl Device {
-    pub fn new(mut plant: Box<dyn Plant>, options: EmulatorOptions) -> Result<Self, CoreError> {
+    pub fn new(mut plant: Box<dyn SimRobot>, options: EmulatorOptions) -> Result<Self, CoreError> {
         options.validate()?;
         let channels = plant.channels();
         if !(1..=MAX_CHANNELS).contains(&channels) {
@@ -136,7 +137,7 @@ impl Device {
         }
         let mut sample = Sample::default();
         if let Some(air) = options.bringup.air_ml {
-            plant.sim_command(&sfa_core::plant::SimCommand::AirVolume { ml: air });
+            plant.sim_command(&SimCommand::AirVolume { ml: air });
         }
         plant.read(&mut sample);
         let mut volume_offset_ml = [0.0; MAX_CHANNELS];
@@ -631,7 +632,7 @@ impl Device {
         s
     }
 
-    pub fn into_plant(self) -> Box<dyn Plant> {
+    pub fn into_plant(self) -> Box<dyn SimRobot> {
         self.plant
     }
 }

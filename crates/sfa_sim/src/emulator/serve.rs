@@ -6,9 +6,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use serialport::SerialPort;
+use sfa_core::environment::SimRobot;
 use sfa_core::error::CoreError;
 use sfa_core::plant::serial::write_all_within;
-use sfa_core::plant::Plant;
 use sfa_proto::{Frame, FrameDecoder, Message, MAX_WIRE_LEN};
 
 use super::bench::Bench;
@@ -71,14 +71,14 @@ impl DeviceClock {
 
 impl Emulator {
     /// Check the options and the plant's channel count (1..=12).
-    pub fn new(plant: Box<dyn Plant>, options: EmulatorOptions) -> Result<Self, CoreError> {
+    pub fn new(plant: Box<dyn SimRobot>, options: EmulatorOptions) -> Result<Self, CoreError> {
         Self::with_control(plant, options, Arc::new(EmulatorControl::new()))
     }
 
     /// As [`Emulator::new`], driven by an existing `control` (e.g. one made before the
     /// emulator, to stop it from another thread).
     pub fn with_control(
-        plant: Box<dyn Plant>,
+        plant: Box<dyn SimRobot>,
         options: EmulatorOptions,
         control: Arc<EmulatorControl>,
     ) -> Result<Self, CoreError> {
@@ -109,7 +109,7 @@ impl Emulator {
         &self.device
     }
 
-    pub fn into_plant(self) -> Box<dyn Plant> {
+    pub fn into_plant(self) -> Box<dyn SimRobot> {
         self.device.into_plant()
     }
 
@@ -404,7 +404,7 @@ pub(super) fn read_some(
 pub fn serve_path(
     path: &str,
     baudrate: u32,
-    plant: Box<dyn Plant>,
+    plant: Box<dyn SimRobot>,
     options: EmulatorOptions,
     control: Arc<EmulatorControl>,
 ) -> Result<EmulatorStatsSnapshot, CoreError> {

@@ -7,6 +7,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use serialport::SerialPort;
+use sfa_core::environment::{SimCommand, SimRobot};
 use sfa_core::plant::{Plant, Sample, MAX_CHANNELS};
 use sfa_proto::{Frame, FrameDecoder, Message, SampleFrame, MAX_WIRE_LEN};
 
@@ -49,7 +50,7 @@ pub struct TestPlant {
     probe: Arc<Probe>,
 }
 
-pub fn test_plant(channels: usize) -> (Box<dyn Plant>, Arc<Probe>) {
+pub fn test_plant(channels: usize) -> (Box<dyn SimRobot>, Arc<Probe>) {
     let probe = Arc::new(Probe::default());
     for i in 0..MAX_CHANNELS {
         probe.volume_bits[i].store(V0_ML.to_bits(), Ordering::Release);
@@ -60,6 +61,13 @@ pub fn test_plant(channels: usize) -> (Box<dyn Plant>, Arc<Probe>) {
         probe: Arc::clone(&probe),
     };
     (Box::new(plant), probe)
+}
+
+/// The test plant has no environment: it takes no change.
+impl SimRobot for TestPlant {
+    fn sim_command(&mut self, _command: &SimCommand) -> bool {
+        false
+    }
 }
 
 impl Plant for TestPlant {
@@ -108,7 +116,7 @@ pub fn pty() -> Pty {
 
 /// Serve `plant` on `port` on its own thread (panics on an invalid configuration).
 pub fn start_emulator(
-    plant: Box<dyn Plant>,
+    plant: Box<dyn SimRobot>,
     options: EmulatorOptions,
     port: TTYPort,
 ) -> RunningEmulator {

@@ -6,10 +6,9 @@ use super::solver::{equilibrium, solve, store, update_axes, Env, EnvLin, State};
 use super::{Arr, Mat, N};
 use crate::rng::Rng;
 use nalgebra::Vector3;
+use sfa_core::environment::{SimCommand, SimRobot, TransducerFault};
 use sfa_core::error::ConfigError;
-use sfa_core::plant::{
-    device_flags, Plant, Sample, SimCommand, TransducerFault, MAX_AXES, MAX_CHANNELS,
-};
+use sfa_core::plant::{device_flags, Plant, Sample, MAX_AXES, MAX_CHANNELS};
 
 /// Stiffness of the load's cable while it sticks on its pulley (N/mm): the cable's own stretch.
 /// Soft enough that the solver's first-order corrections after a load step (the air law is
@@ -508,10 +507,6 @@ impl SimPlant {
 }
 
 impl Plant for SimPlant {
-    fn is_simulated(&self) -> bool {
-        true
-    }
-
     fn channels(&self) -> usize {
         self.model.n
     }
@@ -560,6 +555,15 @@ impl Plant for SimPlant {
         self.write(&cmd[..self.model.n], extra_s);
     }
 
+    /// Zeroes the flow commands and halts the pumps (the actual flow too: a stop is not a
+    /// ramp). The next sample shows the result; volumes stay where they are.
+    fn safe_stop(&mut self) {
+        self.cmd = [0.0; N];
+        self.st.flow = [0.0; N];
+    }
+}
+
+impl SimRobot for SimPlant {
     /// Returns false, changing nothing, for a command with non-finite values, a negative air
     /// volume or a transducer fault on a channel the robot does not have.
     fn sim_command(&mut self, cmd: &SimCommand) -> bool {
@@ -610,12 +614,5 @@ impl Plant for SimPlant {
             }
         }
         true
-    }
-
-    /// Zeroes the flow commands and halts the pumps (the actual flow too: a stop is not a
-    /// ramp). The next sample shows the result; volumes stay where they are.
-    fn safe_stop(&mut self) {
-        self.cmd = [0.0; N];
-        self.st.flow = [0.0; N];
     }
 }

@@ -1,7 +1,8 @@
 //! Unit tests of the simulated robot: parameters, linearisation, physics, determinism.
 
 use nalgebra::{DMatrix, DVector};
-use sfa_core::plant::{device_flags, Plant, Sample, SimCommand};
+use sfa_core::environment::{SimCommand, SimRobot};
+use sfa_core::plant::{device_flags, Plant, Sample};
 
 use super::model::Model;
 use super::params::{COUNT, SPECS};
@@ -448,7 +449,6 @@ fn read_marks_stale_samples() {
     assert!(s.fresh);
     assert!(s.force_true_n[0] == 0.0 && s.force_true_n[1].is_nan());
     assert!((p.time_s() - TICK).abs() < 1e-15);
-    assert!(p.is_simulated());
 }
 
 // ---------------------------------------------------------------- pumps

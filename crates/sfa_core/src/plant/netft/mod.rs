@@ -20,7 +20,7 @@ use std::sync::Arc;
 
 use crate::control::{ControllerConfig, Fault};
 use crate::error::ConfigError;
-use crate::plant::{LinkControl, LinkStats, Plant, Sample, SimCommand};
+use crate::plant::{LinkControl, LinkStats, Plant, Sample};
 use crate::runtime::sched::now_ns;
 
 /// Default staleness bound (ms): a reference sample farther than this from the pump sample's
@@ -129,14 +129,6 @@ impl Plant for WithForceSensor {
 
     fn write(&mut self, flow_cmd_ml_s: &[f64], period_s: f64) {
         self.inner.write(flow_cmd_ml_s, period_s);
-    }
-
-    fn sim_command(&mut self, cmd: &SimCommand) -> bool {
-        self.inner.sim_command(cmd)
-    }
-
-    fn is_simulated(&self) -> bool {
-        self.inner.is_simulated()
     }
 
     fn safe_stop(&mut self) {
