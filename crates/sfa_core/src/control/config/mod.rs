@@ -24,79 +24,62 @@ pub use validate::{
     P0_MAX_KPA, STUCK_BAND_MAX_KPA,
 };
 
-/// Whether the loop re-calibrates itself while out of contact.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum OnlineUpdate {
-    Off,
-    Rls,
-}
-
-impl OnlineUpdate {
-    pub const NAMES: [&'static str; 2] = ["off", "rls"];
-
-    pub fn name(self) -> &'static str {
-        Self::NAMES[self as usize]
-    }
-
-    pub fn from_name(name: &str) -> Option<Self> {
-        match name {
-            "off" => Some(Self::Off),
-            "rls" => Some(Self::Rls),
-            _ => None,
+/// A choice field's enum: each variant with the name Python and TOML spell it, and `NAMES`
+/// (in the order of the variants), `name` and `from_name`.
+macro_rules! choice_enum {
+    (
+        $(#[$meta:meta])*
+        pub enum $ty:ident { $($(#[$variant_meta:meta])* $variant:ident = $text:literal,)* }
+    ) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+        pub enum $ty {
+            $($(#[$variant_meta])* $variant,)*
         }
-    }
-}
 
-/// The force estimator the loop runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Estimator {
-    /// The paper's: P_ext = P - K_V V - D_V q - P_0, f_act = a P_ext.
-    Paper,
-    /// The paper's plus what its linear model leaves out: a nonlinear P(V), a transmission
-    /// a(V) that changes with inflation, and the piecewise line damping.
-    Compensated,
-}
+        impl $ty {
+            /// The names, in the order of the variants.
+            pub const NAMES: [&'static str; [$($text),*].len()] = [$($text),*];
 
-/// The damping the compensated estimator subtracts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum DampingLaw {
-    /// D_V q, as the paper's estimator: at the small flows a PI loop holds at steady state it
-    /// subtracts less than the piecewise law, which steps to its offset within the deadband.
-    Linear,
-    /// The paper's piecewise law with the fitted offsets and slopes.
-    Piecewise,
-}
+            pub fn name(self) -> &'static str {
+                Self::NAMES[self as usize]
+            }
 
-impl DampingLaw {
-    pub const NAMES: [&'static str; 2] = ["linear", "piecewise"];
-
-    pub fn name(self) -> &'static str {
-        Self::NAMES[self as usize]
-    }
-
-    pub fn from_name(name: &str) -> Option<Self> {
-        match name {
-            "linear" => Some(Self::Linear),
-            "piecewise" => Some(Self::Piecewise),
-            _ => None,
+            pub fn from_name(name: &str) -> Option<Self> {
+                [$(Self::$variant),*].into_iter().find(|v| v.name() == name)
+            }
         }
+    };
+}
+
+choice_enum! {
+    /// Whether the loop re-calibrates itself while out of contact.
+    pub enum OnlineUpdate {
+        Off = "off",
+        Rls = "rls",
     }
 }
 
-impl Estimator {
-    /// The names, in the order of the variants.
-    pub const NAMES: [&'static str; 2] = ["paper", "compensated"];
-
-    pub fn name(self) -> &'static str {
-        Self::NAMES[self as usize]
+choice_enum! {
+    /// The force estimator the loop runs.
+    pub enum Estimator {
+        /// The paper's: P_ext = P - K_V V - D_V q - P_0, f_act = a P_ext.
+        Paper = "paper",
+        /// The paper's plus what its linear model leaves out: a nonlinear P(V), a transmission
+        /// a(V) that changes with inflation, and the piecewise line damping.
+        Compensated = "compensated",
     }
+}
 
-    pub fn from_name(name: &str) -> Option<Self> {
-        match name {
-            "paper" => Some(Self::Paper),
-            "compensated" => Some(Self::Compensated),
-            _ => None,
-        }
+choice_enum! {
+    /// The damping the compensated estimator subtracts.
+    pub enum DampingLaw {
+        /// D_V q, as the paper's estimator: at the small flows a PI loop holds at steady state
+        /// it subtracts less than the piecewise law, which steps to its offset within the
+        /// deadband.
+        Linear = "linear",
+        /// The paper's piecewise law with the fitted offsets and slopes.
+        Piecewise = "piecewise",
     }
 }
 

@@ -220,3 +220,19 @@ fn paper_configs_by_name() {
     assert_eq!(e.field, "robot");
     assert_eq!(e.rule, "must be 'sfa' or 'see'; got \"sea\"");
 }
+
+#[test]
+fn every_choice_name_round_trips_and_an_unknown_one_is_none() {
+    for name in Estimator::NAMES {
+        assert_eq!(Estimator::from_name(name).unwrap().name(), name);
+    }
+    for name in DampingLaw::NAMES {
+        assert_eq!(DampingLaw::from_name(name).unwrap().name(), name);
+    }
+    for name in OnlineUpdate::NAMES {
+        assert_eq!(OnlineUpdate::from_name(name).unwrap().name(), name);
+    }
+    assert_eq!(Estimator::NAMES, ["paper", "compensated"]);
+    assert_eq!(Estimator::from_name("Paper"), None);
+    assert_eq!(OnlineUpdate::from_name(""), None);
+}
