@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from . import _core
-from .errors import ConfigError, config_error
+from .errors import ConfigError, config_error, unknown_key
 from .tomlwrite import toml_line
 
 # Field name -> (kind, description with shape and unit), from the one table in sfa_core
@@ -40,8 +40,7 @@ class ControllerConfig:
         base = _core.paper_config("sfa")
         unknown = set(fields) - set(FIELDS)
         if unknown:
-            name = sorted(unknown)[0]
-            raise config_error(name, f"unknown field; known: {', '.join(FIELDS)}")
+            raise unknown_key(sorted(unknown)[0], tuple(FIELDS), "a ControllerConfig")
         for name in FIELDS:
             setattr(self, name, fields.get(name, base[name]))
 

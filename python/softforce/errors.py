@@ -10,6 +10,8 @@
 # does not answer a reconnect; ``RecordingError`` when a recording's file cannot be written;
 # ``SensorError`` when the reference force/torque sensor (``NetFT``) cannot be bound or sends
 # nothing at start.
+import difflib
+
 from ._core import (
     ConfigError,
     ControllerError,
@@ -31,6 +33,7 @@ __all__ = [
     "SoftforceError",
     "StoppedError",
     "config_error",
+    "unknown_key",
 ]
 
 
@@ -43,3 +46,11 @@ def config_error(field: str, rule: str) -> ConfigError:
     err.field = field
     err.rule = rule
     return err
+
+
+def unknown_key(key: str, known: list[str] | tuple[str, ...], where: str) -> ConfigError:
+    """The ``ConfigError`` for a ``key`` that ``where`` (a file or a section of one) does not
+    read, naming the closest known key: a typo is refused, not silently dropped."""
+    close = difflib.get_close_matches(key, list(known), n=1)
+    hint = f"did you mean {close[0]}?" if close else "known: " + ", ".join(known)
+    return config_error(key, f"unknown key in {where}; {hint}")

@@ -10,11 +10,31 @@ from typing import Any
 import numpy as np
 
 from ..config import ControllerConfig
-from ..errors import config_error
+from ..errors import config_error, unknown_key
 from ..tomlwrite import toml_line
 from ._helpers import _fmt, _matrix, _samples, _vector
 
 _DAMPING_KEYS = ("offset_in_kpa", "slope_in", "offset_out_kpa", "slope_out")
+
+# Every key a calibration file may hold, by section ("": the top level); [metadata] is free.
+# ``from_toml`` refuses any other, so a typo (``k_V``, ``[dampng]``) is not silently dropped.
+FILE_KEYS: dict[str, tuple[str, ...]] = {
+    "": ("k_v", "p0", "d_v", "a", "h", "damping", "compensation", "tare", "metadata"),
+    "damping": (*_DAMPING_KEYS, "deadband_ml_s"),
+    "compensation": (
+        "knot0_ml",
+        "knot_step_ml",
+        "pv_residual_kpa",
+        "a_scale",
+        "ha_table",
+        "hysteresis_kpa",
+        "hysteresis_compliance_ml_kpa",
+        "hysteresis_coupling_ml_kpa",
+        "relaxation_kpa_per_ml",
+        "relaxation_tau_s",
+    ),
+    "tare": ("pressure_offset_kpa",),
+}
 
 
 @dataclass
@@ -104,6 +124,20 @@ class Calibration:
     @property
     def m(self) -> int:
         return int(self.h.shape[0])
+
+    @property
+    def has_compensation(self) -> bool:
+        """Whether this holds the compensated estimator's tables: without them (a file with no
+        [compensation] section, or identity tables) ``estimator = "compensated"`` would run
+        the paper's estimator under another name."""
+        return bool(
+            np.any(self.pv_residual_kpa != 0.0)
+            or np.any(self.a_scale != 1.0)
+            or self.ha_table.size
+            or np.any(self.hysteresis_kpa != 0.0)
+            or np.any(self.hysteresis_compliance_ml_kpa != 0.0)
+            or self.relaxation_kpa_per_ml != 0.0
+        )
 
     def apply(self, cfg: ControllerConfig) -> ControllerConfig:
         """A copy of ``cfg`` with this calibration's k_v, p0, d_v, a and h, and what the
@@ -207,7 +241,8 @@ class Calibration:
         with open(path, "rb") as f:
             data = tomllib.load(f)
         try:
-            damping = data["damping"]
+            damping = data["damping"]  # first: a configuration's file lacks it
+            check_keys(data, path)
             return cls(
                 k_v=data["k_v"],
                 p0=data["p0"],
@@ -246,6 +281,28 @@ class Calibration:
             lo, hi = md["transmission_volume_ml"]
             rows.append(f"  transmission linear within 10 % from {lo:.2f} to {hi:.2f} ml")
         return "\n".join(rows)
+
+
+def check_keys(data: dict[str, Any], path: str | Path) -> None:
+    """Refuse a key ``FILE_KEYS`` does not list, naming it and the closest known one; a
+    configuration's field (``g_p``) is said to be one, since it belongs in the other file."""
+    from ..config import FIELDS
+
+    for section, known in FILE_KEYS.items():
+        table = data if not section else data.get(section, {})
+        where = f"calibration file {path}" + (f", section [{section}]" if section else "")
+        if not isinstance(table, dict):
+            raise config_error(section, f"must be a [{section}] section in {path}")
+        for key in table:
+            if key in known:
+                continue
+            if not section and key in FIELDS:
+                raise config_error(
+                    key,
+                    f"is a ControllerConfig field, not a key of calibration file {path} (a "
+                    "calibration holds what was measured: see docs/calibration.md)",
+                )
+            raise unknown_key(key, known, where)
 
 
 def _compensation_from(section: dict[str, Any] | None) -> dict[str, Any]:
