@@ -10,7 +10,7 @@ import sys
 from .. import __version__
 from ..config import CHOICES
 from ..errors import ConfigError
-from . import checks
+from . import applies, checks
 from .checks import EXIT_USAGE, Parser, UsageError
 from .common import interrupt_status
 
@@ -22,6 +22,7 @@ def main(argv: list[str] | None = None) -> int:
     was done."""
     args = build_parser().parse_args(argv)
     try:
+        applies.check(args, applies.typed(build_parser(), argv))
         return dispatch(args)
     except BrokenPipeError:
         # the reader went away (`softforce demo | head`): the robot was stopped on the way out;
@@ -145,7 +146,9 @@ def _variation(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _results(p: argparse.ArgumentParser, *, steps: bool, plot: bool = True) -> None:
+def _results(
+    p: argparse.ArgumentParser, *, steps: bool, plot: bool = True, faults: bool = True
+) -> None:
     p.add_argument(
         "--json",
         metavar="FILE",
@@ -173,6 +176,12 @@ def _results(p: argparse.ArgumentParser, *, steps: bool, plot: bool = True) -> N
             help="run every step N times, on robots seeded --seed, --seed+1, ..., and print "
             "mean +/- std over them (default 1)",
         )
+    if faults:
+        _allow_faults(p)
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _allow_faults(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--allow-faults",
         action="store_true",
@@ -181,7 +190,24 @@ def _results(p: argparse.ArgumentParser, *, steps: bool, plot: bool = True) -> N
         "excluded). Never an e-stop, an internal error, a device's reset or watchdog, nor "
         "any fault on real pumps: those stop the steps for a person to clear",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _port(p: argparse.ArgumentParser, *, channels: int | None, channels_help: str) -> None:
+    """--baudrate and --channels of a serial --plant (refused on a simulated one: applies)."""
+    p.add_argument(
+        "--baudrate",
+        type=checks.count(1),
+        default=115200,
+        metavar="BAUD",
+        help="serial plants only: the port's baud rate (default 115200)",
+    )
+    p.add_argument(
+        "--channels",
+        type=checks.count(1),
+        default=channels,
+        metavar="N",
+        help=f"serial plants only: {channels_help}",
+    )
 
 
 def _link_timeout(p: argparse.ArgumentParser) -> None:
@@ -292,20 +318,7 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="poses of the volume sweep, >= actuators + 2 (default 30)",
     )
-    cal.add_argument(
-        "--baudrate",
-        type=checks.count(1),
-        default=115200,
-        metavar="BAUD",
-        help="serial plants only: the port's baud rate (default 115200)",
-    )
-    cal.add_argument(
-        "--channels",
-        type=checks.count(1),
-        default=3,
-        metavar="N",
-        help="serial plants only: pump channels, 1..12 (default 3)",
-    )
+    _port(cal, channels=3, channels_help="pump channels, 1..12 (default 3)")
     cal.add_argument(
         "--netft",
         metavar="ADDRESS",
@@ -314,7 +327,7 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
     )
     _link_timeout(cal)
     _record(cal)
-    _results(cal, steps=False, plot=False)
+    _results(cal, steps=False, plot=False, faults=False)  # a calibration stops at any fault
 
 
 def _experiment(sub: argparse._SubParsersAction) -> None:
@@ -341,6 +354,12 @@ def _experiment(sub: argparse._SubParsersAction) -> None:
         help="serial plants only: the ATI Net F/T (host or host:port) the experiments "
         "measure the true force with; the loads and clamps are then asked for at the "
         "terminal (docs/netft.md)",
+    )
+    _port(
+        exp,
+        channels=None,
+        channels_help="pump channels: 1 (the SFA) or 3 (the SEE); default the experiment's "
+        "robot (see-steps 3, the others 1)",
     )
     _link_timeout(exp)
     _seed(exp, repeats=True)

@@ -34,15 +34,9 @@ def calibrate(args: argparse.Namespace) -> int:
     json_path = checks.output_file("--json", args.json)
     rec_path = recording.check(args.record)
     live.check(args.live)
-    if port is not None:
-        if not 1 <= args.channels <= MAX_CHANNELS:
-            raise UsageError("--channels", f"must be 1..{MAX_CHANNELS}; got {args.channels}")
-        if args.variation:
-            raise UsageError("--variation", "applies to the simulated robot, not to a port")
-    elif args.netft is not None:
-        raise UsageError("--netft", "needs a serial --plant (the simulator has its own sensor)")
-    elif args.link_timeout_periods is not None:
-        raise UsageError("--link-timeout-periods", "applies to a serial --plant")
+    # which options apply to a simulated or a serial plant: cli.applies, before dispatch
+    if port is not None and not 1 <= args.channels <= MAX_CHANNELS:
+        raise UsageError("--channels", f"must be 1..{MAX_CHANNELS}; got {args.channels}")
     n = ControllerConfig.paper(kind).n if kind else args.channels
     try:
         check_sweep_points(args.points, n)

@@ -90,31 +90,12 @@ def experiment(args: argparse.Namespace) -> int:
     robot = args.plant or f"sim-{EXPERIMENTS[args.name][0]}"
     kind, port = checks.plant(robot, ports=True)
     steps = args.name in STEP_EXPERIMENTS
-    if port is not None:
-        kind = EXPERIMENTS[args.name][0]
-        if args.variation:
-            raise UsageError("--variation", "applies to the simulated robot, not to a port")
-        if steps and args.repeats != 1:
-            raise UsageError("--repeats", "draws simulated robots; a port is one robot")
-        if args.allow_faults:
-            raise UsageError(
-                "--allow-faults",
-                "applies to simulated robots: on real pumps every fault is a person's to clear",
-            )
-        if args.netft is None and args.name != "repeatability":
-            raise UsageError(
-                "--netft", f"{args.name} on a serial plant needs the reference force sensor"
-            )
-    elif args.netft is not None:
-        raise UsageError("--netft", "needs a serial --plant (the simulator has its own sensor)")
-    elif args.link_timeout_periods is not None:
-        raise UsageError("--link-timeout-periods", "applies to a serial --plant")
-    if not steps:
-        for option, value, default in (("--repeats", args.repeats, 1), ("--csv", args.csv, None)):
-            if value != default:
-                raise UsageError(option, "applies to the step experiments (sfa-steps, see-steps)")
-    elif args.points is not None:
-        raise UsageError("--points", "applies to repeatability (visits) and quasi-static (poses)")
+    # which options apply to this experiment and plant: cli.applies, before dispatch
+    kind = _robot(args.name, kind, port, args.channels)
+    if port is not None and args.netft is None and args.name != "repeatability":
+        raise UsageError(
+            "--netft", f"{args.name} on a serial plant needs the reference force sensor"
+        )
     outputs = _outputs(args, steps=steps)
     if steps:
         check_step_timing(hold_s=args.hold_s)
@@ -139,7 +120,7 @@ def experiment(args: argparse.Namespace) -> int:
                 "against the force sensor; the loop holds the inflation meanwhile"
             )
             try:
-                serial = _serial_plant(port, cfg, args.netft, args.link_timeout_periods)
+                serial = _serial_plant(port, cfg, args)
             except (SerialError, SensorError) as e:
                 print(f"softforce experiment: {e}", file=sys.stderr)
                 return EXIT_FAULTS
@@ -161,10 +142,44 @@ def experiment(args: argparse.Namespace) -> int:
     return _other_experiment(args, kind, cfg, outputs, port)
 
 
-def _serial_plant(
-    port: str, cfg: ControllerConfig, netft: str | None, link_timeout_periods: int | None
-) -> Any:
-    """The pumps on `port` (cfg.n channels) with the Net F/T at `netft` as the reference."""
+ROBOT_CHANNELS = {"sfa": 1, "see": 3}  # the paper's robots, by their pumps
+
+
+def _robot(name: str, kind: str | None, port: str | None, channels: int | None) -> str:
+    """The robot experiment ``name`` runs on: the simulated ``kind``, or on a port the robot
+    with ``channels`` pumps (default: the paper's for ``name``). The step experiments are one
+    robot's tables (sfa-steps Table II, see-steps Tables III-V), so the robot must be that one;
+    the sensing experiments run on either."""
+    from ..experiments import EXPERIMENTS
+
+    paper = EXPERIMENTS[name][0]
+    if port is None:
+        option, got = "--plant", f"sim-{kind}"
+    elif channels is None:
+        return paper
+    else:
+        by_channels = {n: robot for robot, n in ROBOT_CHANNELS.items()}
+        if channels not in by_channels:
+            raise UsageError(
+                "--channels",
+                f"the experiments run the paper's robots: 1 (the SFA) or 3 (the SEE); got "
+                f"{channels}",
+            )
+        kind, option, got = by_channels[channels], "--channels", str(channels)
+    if name in STEP_EXPERIMENTS and kind != paper:
+        raise UsageError(
+            option,
+            f"{name} runs on the {paper.upper()} (--plant sim-{paper}, or a port with "
+            f"--channels {ROBOT_CHANNELS[paper]}); got {got}",
+        )
+    assert kind is not None
+    return kind
+
+
+def _serial_plant(port: str, cfg: ControllerConfig, args: argparse.Namespace) -> Any:
+    """The pumps on `port` (cfg.n channels, at --baudrate) with the Net F/T at --netft as the
+    reference, as `softforce calibrate` opens them."""
+    netft = args.netft
     from ..netft import NetFT
     from ..serial import SerialPlant
 
@@ -177,8 +192,9 @@ def _serial_plant(
     try:
         return SerialPlant(
             port,
+            args.baudrate,
             channels=cfg.n,
-            link_timeout_periods=link_timeout_periods,
+            link_timeout_periods=args.link_timeout_periods,
             force_sensor=sensor,
         )
     except BaseException:
@@ -222,7 +238,7 @@ def _other_experiment(
         clock = "virtual"
     else:
         try:
-            plant = _serial_plant(port, cfg, args.netft, args.link_timeout_periods)
+            plant = _serial_plant(port, cfg, args)
         except (SerialError, SensorError) as e:
             print(f"softforce experiment: {e}", file=sys.stderr)
             return EXIT_FAULTS
@@ -317,7 +333,7 @@ def _outputs(args: argparse.Namespace, *, steps: bool) -> dict[str, Path | None]
 def _config(kind: str, calibration: str | None, estimator: str = "paper") -> ControllerConfig:
     cfg = ControllerConfig.paper(kind)
     cfg.estimator = estimator
-    if not calibration:
+    if not calibration:  # --estimator compensated needs one: cli.applies
         return cfg
     from ..calibration import Calibration
 
@@ -328,6 +344,13 @@ def _config(kind: str, calibration: str | None, estimator: str = "paper") -> Con
         raise UsageError("--calibration", f"{calibration} is invalid: {e}") from None
     except (OSError, ValueError) as e:
         raise UsageError("--calibration", f"{calibration} is unreadable: {e}") from None
+    if estimator == "compensated" and not cal.has_compensation:
+        raise UsageError(
+            "--estimator",
+            f"compensated needs the [compensation] tables, and {calibration} has none "
+            "(calibrate again with softforce calibrate --out FILE); without, it would be the "
+            "paper's",
+        )
     meta = cal.metadata
     print(
         f"calibration {calibration} applied (from {meta.get('plant', '?')}, "

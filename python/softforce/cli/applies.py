@@ -1,0 +1,121 @@
+"""Which options apply where, in one table: an option typed where it does nothing (``--channels``
+on a simulated robot, ``--hold-s`` on an experiment without steps) is a user error naming it,
+not silently ignored. Only what was typed is checked, so a default never trips a rule."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from pathlib import Path
+
+from .checks import SIM_PLANTS, UsageError
+
+STEP_EXPERIMENTS = ("sfa-steps", "see-steps")
+ORDERED = ("repeatability", "quasi-static")  # their --seed also orders the visits or poses
+
+Rule = tuple[Callable[[argparse.Namespace], bool], str]
+
+
+def _serial(args: argparse.Namespace) -> bool:
+    return getattr(args, "plant", None) not in (None, *SIM_PLANTS)
+
+
+def _sim(args: argparse.Namespace) -> bool:
+    return not _serial(args)
+
+
+def _steps(args: argparse.Namespace) -> bool:
+    return args.name in STEP_EXPERIMENTS
+
+
+SERIAL: Rule = (_serial, "applies to a serial --plant (a port path), not to the simulated robot")
+SIM: Rule = (_sim, "applies to the simulated robot, not to a port")
+NETFT: Rule = (_serial, "needs a serial --plant (the simulator has its own sensor)")
+STEPS: Rule = (_steps, "applies to the step experiments (sfa-steps, see-steps)")
+POINTS: Rule = (
+    lambda a: a.name in ORDERED,
+    "applies to repeatability (visits) and quasi-static (poses)",
+)
+
+
+def _compensated(source: str) -> Rule:
+    """--estimator compensated needs the tables of ``source`` (the --calibration file, or the
+    sweep's --calibrate): with none, it would run the paper's estimator under another name."""
+    dest = source.removeprefix("--").replace("-", "_")
+    return (
+        lambda a: a.estimator != "compensated" or bool(getattr(a, dest)),
+        f"compensated takes its P(V), force and hysteresis tables from {source}: give it "
+        "(without, it would run the paper's estimator)",
+    )
+
+
+_PORT = {
+    "baudrate": [SERIAL],
+    "channels": [SERIAL],
+    "netft": [NETFT],
+    "link_timeout_periods": [SERIAL],
+    "variation": [SIM],
+}
+
+# command -> option (its dest) -> the rules it must meet, each (where it applies, what to say)
+RULES: dict[str, dict[str, list[Rule]]] = {
+    "calibrate": _PORT,
+    "demo": {"estimator": [_compensated("--calibration")]},
+    "sweep": {"estimator": [_compensated("--calibrate")]},
+    "experiment": {
+        **_PORT,
+        "estimator": [_compensated("--calibration")],
+        "seed": [
+            (
+                lambda a: _sim(a) or a.name in ORDERED,
+                "applies to the simulated robot (and to the order of repeatability's visits "
+                "and quasi-static's poses); a port is the robot itself",
+            )
+        ],
+        "repeats": [STEPS, (_sim, "draws simulated robots; a port is one robot")],
+        "allow_faults": [
+            (_sim, "applies to simulated robots: on real pumps every fault is a person's to clear")
+        ],
+        "csv": [STEPS],
+        "hold_s": [STEPS],
+        "points": [POINTS],
+    },
+    "ports": {
+        "baudrate": [(lambda a: a.probe, "applies with --probe (listing opens no port)")],
+        "timeout_s": [(lambda a: a.probe, "applies with --probe (listing opens no port)")],
+    },
+}
+
+_UNSET = object()
+
+
+def typed(parser: argparse.ArgumentParser, argv: list[str] | None) -> set[str]:
+    """The dests of the options typed in ``argv``: ``argv`` parsed again by ``parser`` (a fresh
+    one, modified here) with every option's default replaced by a marker. ``argv`` has parsed
+    once already, so this cannot fail."""
+    _mark_defaults(parser)
+    return {k for k, v in vars(parser.parse_args(argv)).items() if v is not _UNSET}
+
+
+def _mark_defaults(parser: argparse.ArgumentParser) -> None:
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                _mark_defaults(sub)
+        elif action.option_strings and action.default is not argparse.SUPPRESS:
+            action.default = _UNSET
+
+
+def check(args: argparse.Namespace, given: set[str]) -> None:
+    """Refuse the first typed option that does not apply (UsageError naming it). A --plant that
+    is neither a simulated robot nor a path is left to the command to refuse, so that it is
+    not taken for a port here."""
+    name = getattr(args, "plant", None)
+    if name is not None and name not in SIM_PLANTS and not Path(name).exists():
+        return
+    for dest, options in RULES.get(args.command, {}).items():
+        if dest not in given:
+            continue
+        for applies, rule in options:
+            if not applies(args):
+                raise UsageError("--" + dest.replace("_", "-"), rule)
