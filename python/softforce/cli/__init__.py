@@ -220,10 +220,10 @@ def _link_timeout(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _record(p: argparse.ArgumentParser) -> None:
-    from .record import HELP
+def _record(p: argparse.ArgumentParser, *, repeats: bool = True) -> None:
+    from .record import HELP, HELP_REPEATS
 
-    p.add_argument("--record", metavar="FILE", help=HELP)
+    p.add_argument("--record", metavar="FILE", help=HELP + (HELP_REPEATS if repeats else ""))
     from .live import add_option
 
     add_option(p)
@@ -323,10 +323,11 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
         "--netft",
         metavar="ADDRESS",
         help="serial plants only: an ATI Net F/T (host or host:port, RDT over UDP) as the "
-        "reference of the load steps (docs/netft.md); without it the loads as typed are",
+        "reference of the load steps (docs/netft.md); without it, each load step's reference is "
+        "the load a person is asked to hang",
     )
     _link_timeout(cal)
-    _record(cal)
+    _record(cal, repeats=False)
     _results(cal, steps=False, plot=False, faults=False)  # a calibration stops at any fault
 
 

@@ -15,9 +15,9 @@ from .checks import UsageError
 HELP = (
     "record every tick, mode and fault change, command and the configuration of the run to "
     "an MCAP file (Foxglove, PlotJuggler; read back with softforce replay FILE or "
-    "softforce.recording.read). With --repeats N, run k > 1 goes to FILE's name + '-k'. "
-    "Kept up to the fault or the interrupt when one ends the run"
+    "softforce.recording.read). Kept up to the fault or the interrupt when one ends the run"
 )
+HELP_REPEATS = ". With --repeats N, run k > 1 goes to FILE's name + '-k'"
 
 
 def check(path: str | None) -> Path | None:
