@@ -93,17 +93,30 @@ def typed(parser: argparse.ArgumentParser, argv: list[str] | None) -> set[str]:
     """The dests of the options typed in ``argv``: ``argv`` parsed again by ``parser`` (a fresh
     one, modified here) with every option's default replaced by a marker. ``argv`` has parsed
     once already, so this cannot fail."""
-    _mark_defaults(parser)
-    return {k for k, v in vars(parser.parse_args(argv)).items() if v is not _UNSET}
+    accumulating: set[str] = set()
+    _mark_defaults(parser, accumulating)
+    return {
+        k
+        for k, v in vars(parser.parse_args(argv)).items()
+        if v is not _UNSET and not (v is None and k in accumulating)
+    }
 
 
-def _mark_defaults(parser: argparse.ArgumentParser) -> None:
+# actions that add to their default (append, count): marked None, which they start from
+_ACCUMULATING = (argparse._AppendAction, argparse._CountAction, argparse._ExtendAction)
+
+
+def _mark_defaults(parser: argparse.ArgumentParser, accumulating: set[str]) -> None:
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
             for sub in action.choices.values():
-                _mark_defaults(sub)
+                _mark_defaults(sub, accumulating)
         elif action.option_strings and action.default is not argparse.SUPPRESS:
-            action.default = _UNSET
+            if isinstance(action, _ACCUMULATING):
+                action.default = None
+                accumulating.add(action.dest)
+            else:
+                action.default = _UNSET
 
 
 def check(args: argparse.Namespace, given: set[str]) -> None:
