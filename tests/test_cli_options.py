@@ -80,6 +80,12 @@ NOT_APPLYING = [
         "from --calibrate",
     ),
     (["ports", "--baudrate", "9600"], "--baudrate", "--probe"),
+    (
+        ["emulate", "--port", "/dev/null", "--protocol-version", "2"]
+        + ["--serial", "0123456789ABCDEF01234567"],
+        "--serial",
+        "protocol v3",
+    ),
 ]
 
 
@@ -90,7 +96,7 @@ def test_an_option_that_does_not_apply_is_refused_before_any_work(
     argv, option, rule, tmp_path, monkeypatch, capsys
 ):
     monkeypatch.chdir(tmp_path)
-    if argv[0] != "ports":
+    if argv[0] not in ("ports", "emulate"):
         argv = [*argv, "--json", "out.json"]
     if argv[0] == "calibrate":
         argv = [*argv, "--out", "c.toml"]

@@ -80,6 +80,14 @@ RULES: dict[str, dict[str, list[Rule]]] = {
         "hold_s": [STEPS],
         "points": [POINTS],
     },
+    "emulate": {
+        "serial": [
+            (
+                lambda a: a.protocol_version >= 3,
+                "a board's serial number is in protocol v3's HELLO; v2 has none",
+            )
+        ],
+    },
     "ports": {
         "baudrate": [(lambda a: a.probe, "applies with --probe (listing opens no port)")],
         "timeout_s": [(lambda a: a.probe, "applies with --probe (listing opens no port)")],
