@@ -179,14 +179,13 @@ def _robot(name: str, kind: str | None, port: str | None, channels: int | None) 
 def _serial_plant(port: str, cfg: ControllerConfig, args: argparse.Namespace) -> Any:
     """The pumps on `port` (cfg.n channels, at --baudrate) with the Net F/T at --netft as the
     reference, as `softforce calibrate` opens them."""
-    netft = args.netft
     from ..netft import NetFT
     from ..serial import SerialPlant
 
     sensor = None
-    if netft is not None:
+    if args.netft is not None:
         try:
-            sensor = NetFT(netft)
+            sensor = NetFT(args.netft)
         except ConfigError as e:  # the address does not parse
             raise UsageError("--netft", getattr(e, "rule", str(e))) from None
     try:
