@@ -300,3 +300,44 @@ fn a_drive_ends_on_its_pressure_limit_with_the_pumps_stopped() {
     drop(sp);
     stop_emulator(&mut emu);
 }
+
+/// A pump already on its switch homes with zero travel, and the done record holds the sample it was judged on. The drive used to
+/// judge AT_HOME on the sample already waiting when it began and end Done with no sample at
+/// all, which `softforce bringup all` on `softforce emulate` then failed on (issue 23).
+#[test]
+fn a_drive_that_starts_where_it_is_going_ends_done_on_a_sample_of_its_own() {
+    let _lock = pty_lock();
+    let (mut emu, _link, mut sp) = emulator_with(
+        BringupOptions {
+            home_switch: true,
+            ..BringupOptions::default()
+        },
+        1,
+    );
+    // home first, so every later drive starts on the switch (and the counter at 0)
+    let first = sp
+        .drive(&[-1.0], Until::AtHome, 10.0, LIMITS, &mut || true)
+        .unwrap();
+    assert_eq!(first.end, DriveEnd::Done, "{:?}", first.end);
+    sp.zero().expect("ZERO acknowledged");
+    for k in 0..20 {
+        let record = sp
+            .drive(&[-0.5], Until::AtHome, 10.0, LIMITS, &mut || true)
+            .unwrap();
+        assert_eq!(record.end, DriveEnd::Done, "{k}: {:?}", record.end);
+        assert!(!record.time_s.is_empty(), "{k}: done on no sample");
+        let flags = *record.device_flags.last().unwrap();
+        assert_ne!(flags & sfa_core::plant::device_flags::AT_HOME, 0, "{k}");
+        let at = sp.latest_sample().volume_ml[0].max(0.0);
+        let record = sp
+            .drive(&[1.0], targets(&[at]), 10.0, LIMITS, &mut || true)
+            .unwrap();
+        assert_eq!(record.end, DriveEnd::Done, "{k}: {:?}", record.end);
+        assert!(
+            !record.time_s.is_empty(),
+            "{k}: a volume drive done on no sample"
+        );
+    }
+    drop(sp);
+    stop_emulator(&mut emu);
+}

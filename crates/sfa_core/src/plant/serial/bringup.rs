@@ -206,6 +206,8 @@ impl SerialPlant {
     ///   beyond the drive's limits, an `estop()` from any thread, the caller's `keep_going` saying
     ///   stop), and keeps every sample it recorded up to then; it records only samples newer than
     ///   the one waiting when it began;
+    /// - a drive that ends `Done` on `AtHome` or `Volume` recorded at least one sample: it is
+    ///   judged on samples it recorded, not on the one waiting when it began;
     /// - an e-stop ends a drive within one device period (the I/O thread sends STOP at once, and
     ///   forwards no flow until a person's `release_estop`), and a drive refuses to start while one
     ///   is on.
@@ -354,10 +356,15 @@ impl SerialPlant {
             if !keep_going() {
                 break DriveEnd::Interrupted;
             }
+            // AT_HOME and the volume targets are judged on a sample this drive recorded,
+            // never on the floor: a drive that starts already there ends on its first fresh
+            // sample, so a done record always holds where it ended (a pump powered up on its
+            // switch homes with zero travel instead of an empty record).
+            let recorded = !record.time_s.is_empty();
             let done = match until {
                 Until::AtHome => {
                     flows[..n].copy_from_slice(flow_ml_s);
-                    sample.device_flags & device_flags::AT_HOME != 0
+                    recorded && sample.device_flags & device_flags::AT_HOME != 0
                 }
                 Until::Volume(targets) => {
                     let mut all = true;
@@ -367,7 +374,7 @@ impl SerialPlant {
                         flows[i] = q;
                         all &= there;
                     }
-                    all
+                    recorded && all
                 }
                 Until::Elapsed => {
                     flows[..n].copy_from_slice(flow_ml_s);
