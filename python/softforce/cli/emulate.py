@@ -22,14 +22,19 @@ def emulate(args: argparse.Namespace) -> int:
         raise UsageError("--port", f"{args.port} does not exist (make a pty pair with socat)")
     try:
         emulator = Emulator(
-            SimPlant(kind, seed=args.seed),
+            SimPlant(kind, seed=args.seed, **plunger_start(args)),
             host_clocking=not args.free_running_only,
             bringup=bringup_options(args),
             serial=args.serial,
             protocol_version=args.protocol_version,
         )
     except ConfigError as e:
-        option = {"serial": "--serial", "protocol_version": "--protocol-version"}
+        option = {
+            "serial": "--serial",
+            "protocol_version": "--protocol-version",
+            "initial_volume_ml": "--plunger-start-ml",
+            "counter_start_ml": "--counter-start-ml",
+        }
         raise UsageError(option.get(e.field, e.field), e.rule) from e
     try:
         emulator.start(args.port, args.baudrate)
@@ -86,6 +91,20 @@ def add_bringup_options(p: argparse.ArgumentParser) -> None:
         metavar="KPA",
         help="the transducers' zero error, for the tare to find (default 0)",
     )
+    p.add_argument(
+        "--plunger-start-ml",
+        type=float,
+        metavar="ML",
+        help="each plunger's distance from its home switch at power-up, which its line holds "
+        "(default 0: on the switch)",
+    )
+    p.add_argument(
+        "--counter-start-ml",
+        type=float,
+        metavar="ML",
+        help="what the volume counters read at power-up, wherever the plungers are, as a "
+        "device powered up anywhere (default: the plungers' distance from home)",
+    )
 
 
 def bringup_options(args: argparse.Namespace) -> dict[str, object]:
@@ -95,12 +114,28 @@ def bringup_options(args: argparse.Namespace) -> dict[str, object]:
         raise UsageError(
             "--pressure-offset-kpa", f"must be within +-100 kPa; got {args.pressure_offset_kpa}"
         )
+    if args.counter_start_ml is not None and not abs(args.counter_start_ml) <= 1000:
+        raise UsageError(
+            "--counter-start-ml", f"must be within +-1000 ml; got {args.counter_start_ml}"
+        )
     return {
         "home_switch": args.home_switch,
         "reservoir_valve": args.reservoir_valve,
         "air_ml": args.air_ml,
         "pressure_offset_kpa": args.pressure_offset_kpa,
+        "counter_start_ml": args.counter_start_ml,
     }
+
+
+def plunger_start(args: argparse.Namespace) -> dict[str, float]:
+    """The simulated plant's overrides for ``--plunger-start-ml``: its pumps start that far
+    from home (the plant's ``initial_volume_ml``; the emulator's plunger is the plant's volume
+    until a valve diverts some of it). The plant's own rules judge the value."""
+    if args.plunger_start_ml is None:
+        return {}
+    if not args.plunger_start_ml >= 0:  # also NaN
+        raise UsageError("--plunger-start-ml", f"must be >= 0 ml; got {args.plunger_start_ml}")
+    return {"initial_volume_ml": args.plunger_start_ml}
 
 
 def ports(args: argparse.Namespace) -> int:
