@@ -46,6 +46,12 @@ class DriveRun:
     def ok(self) -> bool:
         return self.end == "done"
 
+    @classmethod
+    def failed(cls, end: str, reason: str) -> DriveRun:
+        """A run that ended before it moved (a refused device step, the time already up)."""
+        empty = np.zeros((0, 0))
+        return cls(np.zeros(0), empty, empty, np.zeros(0, dtype=np.int64), end, reason)
+
 
 def drive(
     plant: SerialPlant,

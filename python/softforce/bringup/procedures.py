@@ -3,6 +3,7 @@ which runs them in order; each ends with the pumps stopped and a report, whateve
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -11,7 +12,15 @@ import numpy as np
 from ..errors import config_error
 from ..serial import SerialPlant
 from ._helpers import Progress, _fmt, _positive, _say
-from .device import HOME_SWITCH, RESERVOIR_VALVE, device_step, drive, enabled, latest_volume
+from .device import (
+    HOME_SWITCH,
+    RESERVOIR_VALVE,
+    DriveRun,
+    device_step,
+    drive,
+    enabled,
+    latest_volume,
+)
 from .fits import air_from_compliance, fit_washout, line_compliance
 from .reports import (
     BringupInterrupted,
@@ -77,11 +86,15 @@ def _home(
 ) -> HomeReport:
     if report.method == "switch":
         _say(progress, f"  home: emptying at {flow:g} ml/s to the home switches")
-        run = drive(plant, -flow, "home", timeout_s, report=report)
-        if not run.ok:
-            report.ok, report.reason = False, run.reason
+        if enabled(plant, RESERVOIR_VALVE):
+            runs = _to_switches_line_then_reservoir(plant, flow, timeout_s, report, progress)
+        else:
+            runs = [drive(plant, -flow, "home", timeout_s, report=report)]
+        if not runs[-1].ok:
+            report.ok, report.reason = False, runs[-1].reason
             return report
-        report.travel_ml = run.volume_ml[0] - run.volume_ml[-1]
+        volumes = np.concatenate([r.volume_ml for r in runs])
+        report.travel_ml = volumes[0] - volumes[-1]
     else:
         assert confirm is not None
         if not confirm(MANUAL_HOME):
@@ -92,6 +105,54 @@ def _home(
     report.volume_ml = latest_volume(plant)
     _say(progress, f"  home: counters zeroed ({_fmt(report.volume_ml)} ml)")
     return report
+
+
+#: Homing through the line goes in slices this long (s), each judged on how far it moved.
+HOME_SLICE_S = 0.25
+#: A slice in which no counter moved more than this (ml) was blocked: the line gave no more.
+HOME_BLOCKED_ML = 2e-3
+
+
+def _to_switches_line_then_reservoir(
+    plant: SerialPlant, flow: float, timeout_s: float, report: HomeReport, progress: Progress
+) -> list[Any]:
+    """The pumps to their switches on a device with reservoir valves: the drives, in order.
+
+    First through the line, valves closed, as without valves: that keeps the line's liquid
+    where the counters say it is (a plunger moved by a reboot or by hand went through the line).
+    But a refill moved the plungers through the reservoir, with the line at rest: the way back
+    through the line would suck the line empty and then pull on it (docs/protocol.md section 6,
+    SET_VALVE). So once the line gives no more (a slice of ``HOME_SLICE_S`` in which no counter
+    moved, not on its switch), the rest of the way goes through the open valves to the
+    reservoir, and the valves close again (also after a fault). A line that is sucked on
+    instead of blocking ends the step at the drive's under_pressure limit, as any fault does."""
+    deadline = time.monotonic() + timeout_s
+    runs: list[Any] = []
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return [*runs, DriveRun.failed("timeout", f"not done within {timeout_s:g} s")]
+        run = drive(plant, -flow, "home", min(HOME_SLICE_S, left), report=report)
+        runs.append(run)
+        if run.end != "timeout":  # done, or a fault, an e-stop, Ctrl-C: it ends here
+            return runs
+        moved = len(run.volume_ml) > 1 and np.ptp(run.volume_ml, axis=0).max() > HOME_BLOCKED_ML
+        if not moved:
+            break
+    _say(progress, "  home: the line gave all it held; the rest through the reservoir valves")
+    all_valves = lambda: plant.set_valve((1 << plant.channels) - 1)  # noqa: E731
+    if not device_step(report, "SET_VALVE (open)", all_valves):
+        return [*runs, DriveRun.failed("fault", report.reason)]
+    try:
+        left = deadline - time.monotonic()
+        run = drive(plant, -flow, "home", left, report=report) if left > 0 else None
+    finally:
+        closed = device_step(report, "SET_VALVE (close)", lambda: plant.set_valve(0))
+    if run is None or run.end == "timeout":
+        return [*runs, DriveRun.failed("timeout", f"not done within {timeout_s:g} s")]
+    if run.ok and not closed:
+        return [*runs, run, DriveRun.failed("fault", report.reason)]
+    return [*runs, run]
 
 
 # ------------------------------------------------------------------ prime
