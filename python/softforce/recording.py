@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -99,35 +101,15 @@ def read(path: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
     ``read(path)`` gives back ``(telemetry, metadata)``: the same numpy structured array
     ``Controller.telemetry()`` gives (same dtype, same values bit for bit; JSON has no NaN, so a
     NaN is written as null and read back as NaN), and the metadata with the events."""
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Message, Metadata
-    from mcap.stream_reader import StreamReader
-
     meta: dict[str, Any] = {}
     events: dict[str, list[dict[str, Any]]] = {"/mode": [], "/fault": [], "/command": []}
     records: list[dict[str, Any]] = []
-    topics: dict[int, str] = {}
-    truncated = False
-    # One linear pass over the records (in the file's order, which is the ticks' order), so a
-    # file whose writer was killed, without its summary and footer, reads up to where it ends.
-    with open(path, "rb") as f:
-        try:
-            for record in StreamReader(f).records:
-                if isinstance(record, Message):
-                    topic = topics.get(record.channel_id)
-                    body = json.loads(record.data)
-                    if topic == "/telemetry":
-                        records.append(body)
-                    elif topic in events:
-                        events[topic].append(body)
-                elif isinstance(record, Channel):
-                    topics[record.id] = record.topic
-                elif isinstance(record, Metadata):
-                    meta[record.name] = dict(record.metadata)
-        except (McapError, EOFError, ValueError) as e:
-            if not meta:
-                raise RecordingError(f"recording {path}: not an MCAP file ({e})") from None
-            truncated = True  # the unfinished chunk a killed writer left at the end
+    for topic, body in _messages(path, meta):
+        if topic == "/telemetry":
+            records.append(body)
+        elif topic in events:
+            events[topic].append(body)
+    truncated = meta.pop("truncated")
     layout = meta.get("softforce.recording")
     if layout is None:
         raise RecordingError(f"recording {path}: no softforce.recording metadata (not ours?)")
@@ -148,33 +130,141 @@ def read(path: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
     return out, meta
 
 
+def _messages(path: str | Path, meta: dict[str, Any]) -> Iterator[tuple[str | None, Any]]:
+    """Every message of the recording at ``path`` as ``(topic, decoded JSON body)``, one at a
+    time in one linear pass over the records (the file's order, the ticks' order), so that a
+    file whose writer was killed, without its summary and footer, reads up to where it ends.
+    The metadata records go into ``meta`` as they come; at the end ``meta["truncated"]`` says
+    whether the file ended in an unfinished chunk. A file that is not MCAP at all (too short
+    for the magic, another format) raises ``RecordingError``."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Metadata
+    from mcap.stream_reader import StreamReader
+
+    topics: dict[int, str] = {}
+    truncated = False
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, Message):
+                    yield topics.get(record.channel_id), json.loads(record.data)
+                elif isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Metadata):
+                    meta[record.name] = dict(record.metadata)
+        except (McapError, EOFError, ValueError, struct.error) as e:
+            if not meta:
+                raise RecordingError(
+                    f"recording {path}: not an MCAP file ({e or type(e).__name__})"
+                ) from None
+            truncated = True  # the unfinished chunk a killed writer left at the end
+    meta["truncated"] = truncated
+
+
+class _ForceErrors:
+    """|force - setpoint| per axis over the ticks in force mode without a fault, for
+    ``summarise``: ``summary``'s mean, rms and max without keeping the ticks. Ticks are added
+    one by one and summed a batch at a time (count, sum, sum of squares, max), so the memory
+    is one batch's whatever the recording's length."""
+
+    BATCH = 4096
+
+    def __init__(self) -> None:
+        self.ticks = 0
+        self.batch: list[tuple[Any, Any, Any]] = []
+        self.sums: dict[str, np.ndarray] = {}
+        self.squares: dict[str, np.ndarray] = {}
+        self.maxima: dict[str, np.ndarray] = {}
+        self.true_finite = True
+
+    def add(self, setpoint: Any, estimate: Any, true: Any) -> None:
+        self.batch.append((setpoint, estimate, true))
+        if len(self.batch) >= self.BATCH:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self.batch:
+            return
+        # None (JSON's stand-in for NaN) becomes NaN in a float array
+        setpoint, estimate, true = (
+            np.asarray(c, dtype=float) for c in zip(*self.batch, strict=True)
+        )
+        self.ticks += len(self.batch)
+        self.batch = []
+        self.true_finite &= bool(np.all(np.isfinite(true)))
+        for k, e in (("estimate", np.abs(estimate - setpoint)), ("true", np.abs(true - setpoint))):
+            sums, squares, maxima = e.sum(axis=0), (e**2).sum(axis=0), e.max(axis=0)
+            if k in self.sums:
+                sums, squares = sums + self.sums[k], squares + self.squares[k]
+                maxima = np.maximum(maxima, self.maxima[k])
+            self.sums[k], self.squares[k], self.maxima[k] = sums, squares, maxima
+
+    def result(self) -> dict[str, dict[str, list[float]]] | None:
+        """The errors' mean, rms and max per kind and axis; None without a tick in force."""
+        self._flush()
+        if not self.ticks:
+            return None
+        kinds = ["estimate", "true"] if self.true_finite else ["estimate"]
+        return {
+            k: {
+                "mean": (self.sums[k] / self.ticks).tolist(),
+                "rms": np.sqrt(self.squares[k] / self.ticks).tolist(),
+                "max": self.maxima[k].tolist(),
+            }
+            for k in kinds
+        }
+
+
+def summarise(path: str | Path) -> dict[str, Any]:
+    """``summary(*read(path))``, read in one pass in bounded memory: each tick is added to
+    running sums as it is read and then dropped, so a recording of any length takes the memory
+    of its events (modes, faults, commands) and one tick. What ``softforce replay`` prints.
+    The means and rms may differ from ``summary``'s in the last bits (summed in another
+    order)."""
+    meta: dict[str, Any] = {}
+    events: dict[str, list[dict[str, Any]]] = {"/mode": [], "/fault": [], "/command": []}
+    force_code = next(code for code, name in MODES.items() if name == "force")
+    errors = _ForceErrors()
+    records, first, last = 0, None, None
+    for topic, body in _messages(path, meta):
+        if topic == "/telemetry":
+            records += 1
+            first = first or (body["tick"], body["t_s"])
+            last = (body["tick"], body["t_s"])
+            if body["mode"] == force_code and body["fault"] == 0:
+                errors.add(body["force_setpoint_n"], body["force_n"], body["force_true_n"])
+        elif topic in events:
+            events[topic].append(body)
+    if "softforce.recording" not in meta:
+        raise RecordingError(f"recording {path}: no softforce.recording metadata (not ours?)")
+    meta["modes"], meta["faults"], meta["commands"] = (
+        events["/mode"],
+        events["/fault"],
+        events["/command"],
+    )
+    out: dict[str, Any] = {"records": records, **_events_summary(meta)}
+    if records:
+        assert first is not None and last is not None
+        out["first_tick"], out["last_tick"] = int(first[0]), int(last[0])
+        out["duration_s"] = float(last[1] - first[1])
+        out["ticks_missing"] = int(last[0] - first[0] + 1 - records)
+    force_error_n = errors.result()
+    if force_error_n is not None:
+        out["force_ticks"] = errors.ticks
+        out["force_error_n"] = force_error_n
+    return out
+
+
 def summary(tel: np.ndarray, meta: dict[str, Any]) -> dict[str, Any]:
     """What ``softforce replay`` prints: duration, ticks, the faults and modes with their
     ticks, and, over the ticks in force mode, the error of the estimate and (where the file has
     a reference sensor) of the true force against the setpoint, per axis (N)."""
-    rec = meta.get("softforce.recording", {})
-    end = meta.get("softforce.recording_end")
-    out: dict[str, Any] = {
-        "records": int(len(tel)),
-        "rate_hz": float(rec.get("rate_hz", "nan")),
-        "clock": rec.get("clock"),
-        "finished": end is not None,
-        "truncated": bool(meta.get("truncated")),
-        "dropped": int(end["dropped"]) if end else None,
-        "version": meta.get("softforce", {}).get("version"),
-    }
+    out: dict[str, Any] = {"records": int(len(tel)), **_events_summary(meta)}
     if len(tel):
         out["first_tick"] = int(tel["tick"][0])
         out["last_tick"] = int(tel["tick"][-1])
         out["duration_s"] = float(tel["t_s"][-1] - tel["t_s"][0])
         out["ticks_missing"] = int(tel["tick"][-1] - tel["tick"][0] + 1 - len(tel))
-    out["faults"] = [
-        {"tick": e["tick"], "t_s": e["t_s"], "fault": e["name"]} for e in meta.get("faults", [])
-    ]
-    out["modes"] = [
-        {"tick": e["tick"], "t_s": e["t_s"], "mode": e["name"]} for e in meta.get("modes", [])
-    ]
-    out["commands"] = len(meta.get("commands", []))
     force_code = next(code for code, name in MODES.items() if name == "force")
     in_force = tel[(tel["mode"] == force_code) & (tel["fault"] == 0)] if len(tel) else tel
     if len(in_force):
@@ -194,4 +284,34 @@ def summary(tel: np.ndarray, meta: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-__all__ = ["FAULTS", "Recording", "RecordingError", "check_writable", "read", "summary"]
+def _events_summary(meta: dict[str, Any]) -> dict[str, Any]:
+    """The part of ``summary`` that comes from the metadata and the events, not the ticks."""
+    rec = meta.get("softforce.recording", {})
+    end = meta.get("softforce.recording_end")
+    out: dict[str, Any] = {
+        "rate_hz": float(rec.get("rate_hz", "nan")),
+        "clock": rec.get("clock"),
+        "finished": end is not None,
+        "truncated": bool(meta.get("truncated")),
+        "dropped": int(end["dropped"]) if end else None,
+        "version": meta.get("softforce", {}).get("version"),
+    }
+    out["faults"] = [
+        {"tick": e["tick"], "t_s": e["t_s"], "fault": e["name"]} for e in meta.get("faults", [])
+    ]
+    out["modes"] = [
+        {"tick": e["tick"], "t_s": e["t_s"], "mode": e["name"]} for e in meta.get("modes", [])
+    ]
+    out["commands"] = len(meta.get("commands", []))
+    return out
+
+
+__all__ = [
+    "FAULTS",
+    "Recording",
+    "RecordingError",
+    "check_writable",
+    "read",
+    "summarise",
+    "summary",
+]

@@ -6,26 +6,30 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..recording import RecordingError, read, summary
+from ..recording import RecordingError, read, summarise
 from . import checks
 from .checks import EXIT_OK, UsageError
 
+#: The force axes, in the order of every force column (``force_n``, ``force_setpoint_n``, ...).
+AXES = ("x", "y", "z")
 
-def _read(path: str):
+
+def _read(path: str, reader=read):
+    """``reader(path)``, a file that is not a readable recording refused as a usage error."""
     p = Path(path)
     if not p.is_file():
         raise UsageError("FILE", f"{path} is not a file")
     from mcap.exceptions import McapError
 
     try:
-        return read(p)
+        return reader(p)
     except (RecordingError, McapError, ValueError, KeyError, OSError) as e:
         raise UsageError("FILE", f"{path} is not a readable softforce recording: {e}") from None
 
 
 def replay(args: argparse.Namespace) -> int:
-    tel, meta = _read(args.file)
-    s = summary(tel, meta)
+    # streamed: a long recording is summed tick by tick, never loaded whole
+    s = _read(args.file, summarise)
     print(
         f"softforce replay {args.file}: softforce {s['version']}, {s['clock']} clock, "
         f"{s['rate_hz']:g} Hz"
@@ -60,8 +64,8 @@ def replay(args: argparse.Namespace) -> int:
         print(f"force control: {s['force_ticks']} ticks; |force - setpoint| per axis (N):")
         for what, e in s["force_error_n"].items():
             cells = "  ".join(
-                f"mean {m:.3f} rms {r:.3f} max {x:.3f}"
-                for m, r, x in zip(e["mean"], e["rms"], e["max"], strict=True)
+                f"{axis}: mean {m:.3f} rms {r:.3f} max {x:.3f}"
+                for axis, m, r, x in zip(AXES, e["mean"], e["rms"], e["max"], strict=False)
             )
             print(f"  {what:8s} {cells}")
     else:
