@@ -72,7 +72,11 @@ def test_a_board_rebooted_during_a_cable_cut_is_a_device_reset_and_its_volumes_u
     first = board(cable.device, SERIAL_A)
     second = None
     try:
-        plant = sf.SerialPlant(cable.host, channels=1, clocking=clocking)
+        # tolerant link timing: the test is about identity, and a loaded machine must not add
+        # a link_lost of its own between the clear and zero_volumes
+        plant = sf.SerialPlant(
+            cable.host, channels=1, clocking=clocking, link_timeout_periods=62, watchdog_ms=1000
+        )
         assert plant.serial_number == SERIAL_A == first.serial_number
         assert plant.boot_id == first.boot_id is not None
         old_boot = first.boot_id

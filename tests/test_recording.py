@@ -254,11 +254,15 @@ def test_ctrl_c_of_a_recording_cli_run_leaves_a_readable_file(tmp_path):
     # at least the settle and the first step, in loop time: a loaded machine skips slots (the
     # loop's clock counts them; the record count does not), so bound t_s, not the record count
     assert tel["t_s"][-1] >= 4.5 - 1 / 250
-    np.testing.assert_array_equal(tel["tick"], np.arange(tel["tick"][0], tel["tick"][0] + len(tel)))
+    first = tel["tick"][0]
+    np.testing.assert_array_equal(tel["tick"], first + np.arange(len(tel)))
     ticks = json.loads(out.read_text())["stats"][0]["ticks"]
-    # every tick from the first: the command took its stats just before it stopped the loop,
-    # which may tick a few times more meanwhile (bound: 1 s of ticks)
-    assert tel["tick"][0] == 0 and ticks <= len(tel) <= ticks + 250
+    # every tick from the first recorded one: the real-time loop ticks from the Controller's
+    # start and record() attaches after it, so on a loaded machine the first may be tick 1 or
+    # later (within the run's first second). The command took its stats just before it
+    # stopped the loop, which may tick a few times more meanwhile (bound: 1 s of ticks).
+    assert first < 250, f"the recording starts {first} ticks (over a second) into the run"
+    assert ticks - first <= len(tel) <= ticks - first + 250
     assert meta["softforce.recording_end"]["ended_by"] == "loop_end"
     # the e-stop latches at the next tick, if the loop ran one before it was stopped
     assert [f["name"] for f in meta["faults"]] in ([None], [None, "estop"])

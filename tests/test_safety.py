@@ -208,7 +208,12 @@ def test_estop_from_a_thread_stops_the_pumps_at_the_next_tick():
     assert np.all(tel["flow_cmd_ml_s"][first:] == 0.0)
     settled = tel["volume_ml"][first + 25 :, 0]  # 100 ms later: the pump lag is 15 ms
     assert np.ptp(settled) < 1e-3, f"volume still moving by {np.ptp(settled)} ml"
-    assert np.all(after["fault"] == 0)
+    # `after` starts where `tel` was taken: the e-stop's last records (the drain thread may
+    # hold a few more on a loaded machine), then none faulted once the clear applied
+    cleared = np.flatnonzero(after["fault"] == 0)
+    assert len(cleared) > 0, "the clear applied"
+    assert np.all(after["fault"][: cleared[0]] == CODE["estop"]), "only the e-stop before it"
+    assert np.all(after["fault"][cleared[0] :] == 0), "and no fault after it"
     assert after["volume_ml"][-1, 0] == pytest.approx(target_ml, abs=0.05), "pumps work again"
 
 
