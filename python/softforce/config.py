@@ -10,6 +10,7 @@ import numpy as np
 
 from . import _core
 from .errors import ConfigError, config_error, unknown_key
+from .files import write_text
 from .tomlwrite import toml_line
 
 # Field name -> (kind, description with shape and unit), from the one table in sfa_core
@@ -117,8 +118,7 @@ class ControllerConfig:
     def to_toml(self, path: str | Path) -> Path:
         """Write every field to a TOML file (floats written exactly: the round trip is exact)."""
         path = Path(path)
-        path.write_text(self.toml_text())
-        return path
+        return write_text(path, self.toml_text())
 
     def toml_text(self) -> str:
         """What ``to_toml`` writes (a recording keeps it in its metadata)."""

@@ -12,6 +12,7 @@ from ._core import __version__
 from .config import ControllerConfig
 from .environment import SimEnvironment
 from .errors import ControllerError, config_error
+from .files import in_place, temporary_beside
 from .live import DEFAULT_PORT, DEFAULT_RATE_HZ, LiveView
 from .plant import SimPlant
 from .recording import Recording, check_writable
@@ -228,7 +229,11 @@ class Controller:
     # ------------------------------------------------------------------ recording
 
     def record(
-        self, path: str | Path, *, metadata: dict[str, dict[str, Any]] | None = None
+        self,
+        path: str | Path,
+        *,
+        metadata: dict[str, dict[str, Any]] | None = None,
+        atomic: bool = False,
     ) -> Recording:
         """Record every telemetry record, mode and fault change and command from now on to a
         new MCAP file at ``path`` (replaced if it exists), with the package version, the
@@ -237,7 +242,11 @@ class Controller:
         The recorder is a Rust thread fed by the loop: ``telemetry()`` still returns every
         record, and a busy Python thread loses nothing. One recording at a time.
         ``read(path)`` in ``softforce.recording`` reads it back. An unwritable ``path`` raises
-        ``ConfigError`` naming ``path`` before anything is recorded."""
+        ``ConfigError`` naming ``path`` before anything is recorded. ``atomic``: record to a
+        temporary file beside ``path`` (``.NAME.XXXXXXXX.tmp.mcap``), renamed to ``path`` when
+        the recording stops (``stop()``, or the controller's), so an existing ``path`` is only
+        ever replaced by a finished file; a process killed meanwhile leaves the temporary
+        file, readable as far as it was flushed (the default records at ``path`` itself)."""
         target = check_writable(path)
         loop = self._running()
         meta = {
@@ -246,7 +255,14 @@ class Controller:
         }
         for name, entries in (metadata or {}).items():
             meta[str(name)] = {str(k): str(v) for k, v in entries.items()}
-        rec = Recording(loop.record(str(target), meta), target)
+        temp = temporary_beside(target) if atomic and not in_place(target) else None
+        try:
+            core = loop.record(str(temp or target), meta)
+        except BaseException:
+            if temp is not None:
+                temp.unlink(missing_ok=True)
+            raise
+        rec = Recording(core, target, temp=temp)
         self._recordings = [r for r in self._recordings if not r.finished] + [rec]
         return rec
 

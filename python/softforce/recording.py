@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from .errors import RecordingError, config_error
+from .files import finish
 from .telemetry import FAULTS, MODES, dtype_for
 
 TOPICS = ("/telemetry", "/mode", "/fault", "/command")
@@ -36,14 +37,21 @@ class Recording:
     ``softforce.recording_end`` (records written, dropped). Foxglove, PlotJuggler and the
     ``mcap`` tools read it."""
 
-    def __init__(self, core: Any, path: Path) -> None:
+    def __init__(self, core: Any, path: Path, temp: Path | None = None) -> None:
         self._core = core
         self.path = path
+        self._temp = temp  # the file written until stop() renames it to path (atomic=True)
 
     def stop(self) -> dict[str, Any]:
         """Finish the file; returns records, dropped, events, payload_bytes, error. Raises
-        ``RecordingError`` if an I/O error ended the recording early."""
-        return dict(self._core.stop())
+        ``RecordingError`` if an I/O error ended the recording early (a recording made with
+        ``atomic=True`` is then left at its temporary name, which the error names, and
+        ``path`` is untouched)."""
+        stats = dict(self._core.stop())
+        if self._temp is not None:
+            temp, self._temp = self._temp, None
+            finish(temp, self.path)
+        return stats
 
     def stats(self) -> dict[str, Any]:
         """The counters so far: records written, dropped (the loop had no room to hand a
@@ -53,7 +61,9 @@ class Recording:
 
     @property
     def finished(self) -> bool:
-        return bool(self._core.finished)
+        """The recording has ended and its file is at ``path`` (an ``atomic`` one once
+        ``stop()`` renamed it)."""
+        return bool(self._core.finished) and self._temp is None
 
     def __enter__(self) -> Recording:
         return self

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import config_error
+from ..files import write_text
 from ..tomlwrite import toml_line
 
 
@@ -42,8 +43,7 @@ def save_tare(path: str | Path, offset_kpa: Any) -> Path:
         kept.pop()
     text = "\n".join(([*kept, ""] if kept else []) + section) + "\n"
     tomllib.loads(text)  # never write a file that does not read back
-    path.write_text(text)
-    return path
+    return write_text(path, text)
 
 
 def read_tare(path: str | Path) -> np.ndarray | None:

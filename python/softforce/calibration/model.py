@@ -11,6 +11,7 @@ import numpy as np
 
 from ..config import ControllerConfig
 from ..errors import config_error, unknown_key
+from ..files import write_text
 from ..tomlwrite import toml_line
 from ._helpers import _fmt, _matrix, _samples, _vector
 
@@ -205,8 +206,7 @@ class Calibration:
     def to_toml(self, path: str | Path) -> Path:
         """Write the calibration to TOML (floats exactly: ``from_toml`` gives it back equal)."""
         path = Path(path)
-        path.write_text(self.toml_text())
-        return path
+        return write_text(path, self.toml_text())
 
     def toml_text(self) -> str:
         """What ``to_toml`` writes (a recording keeps it in its metadata)."""

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..files import write_with
 from .paper import (
     PAPER_QUASI_STATIC_N,
     PAPER_SEE,
@@ -730,8 +731,8 @@ def output_path(path: str | Path) -> Path:
 def save_figure(fig: Figure, path: str | Path) -> Path:
     """Write ``fig`` to ``output_path(path)`` and return that path."""
     path = output_path(path)
-    fig.savefig(path, dpi=120)
-    return path
+    # the format named, since the temporary file's suffix is not the only one it has
+    return write_with(path, lambda temp: fig.savefig(temp, dpi=120, format=path.suffix[1:].lower()))
 
 
 def _check_build_save(path: str | Path, build: Callable[[], Figure]) -> Path:
