@@ -9,9 +9,9 @@ import sys
 
 from .. import __version__
 from ..config import CHOICES
-from ..errors import ConfigError
+from ..errors import ConfigError, RecordingError
 from . import applies, checks
-from .checks import EXIT_USAGE, Parser, UsageError
+from .checks import EXIT_FAULTS, EXIT_USAGE, Parser, UsageError
 from .common import interrupt_status
 
 
@@ -36,6 +36,11 @@ def main(argv: list[str] | None = None) -> int:
         # named as the option where the field is one
         option = "--" + e.field.replace("_", "-") if hasattr(args, e.field) else e.field
         return _usage(args, f"{option}: {e.rule}")
+    except RecordingError as e:
+        # --record was tried before the work: the disk filled (or the folder went) during the
+        # run; the file so far is at the temporary name the error gives, the old one kept
+        print(f"softforce {args.command}: --record: {e}", file=sys.stderr)
+        return EXIT_FAULTS
     except KeyboardInterrupt as e:
         # e-stopped in the signal handler; the commands that keep partial results catch it
         # themselves, so this is an interrupt before any step finished
@@ -153,20 +158,22 @@ def _results(
         "--json",
         metavar="FILE",
         help="write every number printed, the paper's figures, units, seeds, configuration "
-        "and version to FILE (also on Ctrl-C: what was measured so far)",
+        "and version to FILE (also on Ctrl-C: what was measured so far); an existing FILE is "
+        "replaced",
     )
     if plot:
         p.add_argument(
             "--plot",
             metavar="FILE",
             help="save a plot (.png when FILE has no suffix; needs matplotlib: pip install "
-            "'.[plot]')",
+            "'.[plot]'); an existing FILE is replaced",
         )
     if steps:
         p.add_argument(
             "--csv",
             metavar="DIR",
-            help="write the raw telemetry of every step to DIR, one CSV per step and trial",
+            help="write the raw telemetry of every step to DIR, one CSV per step and trial "
+            "(DIR is created if need be; a CSV of the same name in it is replaced)",
         )
         p.add_argument(
             "--repeats",
@@ -308,7 +315,13 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
         metavar="sim-see|sim-sfa|PORT",
         help="the simulated SEE or SFA, or the path of a serial port with a pump controller",
     )
-    cal.add_argument("--out", required=True, metavar="FILE", help="the calibration TOML to write")
+    cal.add_argument(
+        "--out",
+        required=True,
+        metavar="FILE",
+        help="the calibration TOML to write; an existing FILE is replaced, keeping its [tare] "
+        "(softforce bringup PORT tare --out FILE)",
+    )
     _seed(cal)
     _variation(cal)
     cal.add_argument(
@@ -451,7 +464,8 @@ def _replay(sub: argparse._SubParsersAction) -> None:
         "--out",
         required=True,
         metavar="PNG",
-        help="the image to write (.png when it has no suffix; needs matplotlib)",
+        help="the image to write (.png when it has no suffix; needs matplotlib); an existing "
+        "one is replaced",
     )
 
 

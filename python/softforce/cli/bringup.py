@@ -18,7 +18,8 @@ from ..errors import SerialError
 from ..signals import Terminated, estop_on_signals
 from . import checks
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
-from .common import interrupt_status
+from .common import interrupt_status, save
+from .outputs import distinct
 from .progress import Progress
 
 MAX_CHANNELS = 12
@@ -55,6 +56,7 @@ def bringup(args: argparse.Namespace) -> int:
     channels = _channels(args.channels, len(args.port))
     steps = list(bu.STEPS) if args.step == "all" else [args.step]
     out = checks.output_file("--out", args.out)
+    distinct({"--out": out}, {"PORT": args.port})  # --out is read and merged: its own input
     if out is not None and "tare" not in steps:
         raise UsageError("--out", "stores the tare: use it with the tare step (or all)")
     if out is not None and out.exists():
@@ -75,7 +77,8 @@ def bringup(args: argparse.Namespace) -> int:
     finished = status == EXIT_OK and len(tares) == len(args.port)
     if out is not None and finished and all(t is not None and t.ok for t in tares):
         offsets = np.concatenate([np.atleast_1d(t.offset_kpa) for t in tares])
-        print(f"wrote the tare to {bu.save_tare(out, offsets)}")
+        if not save("--out", out, "wrote the tare to", lambda: bu.save_tare(out, offsets)):
+            status = EXIT_FAULTS
     elif out is not None:
         print(f"softforce bringup: no tare finished; {out} was not changed", file=sys.stderr)
     return status

@@ -22,7 +22,8 @@ from ..signals import estop_on_signals
 from . import checks, export, live
 from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
-from .common import interrupt_status
+from .common import interrupt_status, save
+from .outputs import distinct
 from .progress import Progress
 
 MAX_CHANNELS = 12
@@ -34,6 +35,8 @@ def calibrate(args: argparse.Namespace) -> int:
     json_path = checks.output_file("--json", args.json)
     rec_path = recording.check(args.record)
     live.check(args.live)
+    # --out is read too (its tare), and rewritten: its own input, nobody else's
+    distinct({"--out": out, "--json": json_path, "--record": rec_path}, {"--plant": port})
     # which options apply to a simulated or a serial plant: cli.applies, before dispatch
     if port is not None and not 1 <= args.channels <= MAX_CHANNELS:
         raise UsageError("--channels", f"must be 1..{MAX_CHANNELS}; got {args.channels}")
@@ -130,7 +133,10 @@ def calibrate(args: argparse.Namespace) -> int:
     if json_path is not None:
         record = export.record("calibrate", vars(args), cfg)
         record.update(calibration=result.to_dict(), file=str(saved), stats=stats)
-        print(f"results written to {export.write_json(json_path, record)}")
+        if not save(
+            "--json", json_path, "results written to", lambda: export.write_json(json_path, record)
+        ):
+            return EXIT_FAULTS
     return EXIT_OK if saved == out else EXIT_FAULTS
 
 

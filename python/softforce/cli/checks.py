@@ -128,8 +128,10 @@ def plant(name: str, *, ports: bool) -> tuple[str | None, str | None]:
 
 
 def output_file(option: str, path: str | None) -> Path | None:
-    """A file the command will write at the end: its folder must exist and be writable now,
-    so that no work is done for a result that cannot be saved."""
+    """A file the command will write at the end: its folder must exist and be writable now
+    (tried: ``outputs.writable``), so that no work is done for a result that cannot be saved."""
+    from .outputs import writable
+
     if path is None:
         return None
     p = Path(path)
@@ -142,11 +144,15 @@ def output_file(option: str, path: str | None) -> Path | None:
         raise UsageError(option, f"folder {folder} is not writable")
     if p.exists() and not os.access(p, os.W_OK):
         raise UsageError(option, f"{path} exists and is not writable")
+    writable(option, p)
     return p
 
 
 def output_dir(option: str, path: str | None) -> Path | None:
-    """A folder the command will fill: it exists and is writable, or its parent is."""
+    """A folder the command will fill: it exists and is writable, or its parent is (tried:
+    ``outputs.writable_dir``)."""
+    from .outputs import writable_dir
+
     if path is None:
         return None
     p = Path(path)
@@ -155,10 +161,12 @@ def output_dir(option: str, path: str | None) -> Path | None:
             raise UsageError(option, f"{path} exists and is not a folder")
         if not os.access(p, os.W_OK):
             raise UsageError(option, f"folder {path} is not writable")
+        writable_dir(option, p)
         return p
     parent = p.parent if str(p.parent) else Path(".")
     if not (parent.is_dir() and os.access(parent, os.W_OK)):
         raise UsageError(option, f"cannot create {path}: {parent} is not a writable folder")
+    writable_dir(option, p)
     return p
 
 

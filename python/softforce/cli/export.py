@@ -13,6 +13,7 @@ import numpy as np
 
 from .. import __version__
 from ..experiments.protocols import StepCell, StepResult
+from ..files import write_text, write_with
 from ..telemetry import UNITS
 
 
@@ -69,8 +70,7 @@ def _trial(t: StepResult, axis: int) -> dict[str, Any]:
 
 def write_json(path: Path, data: dict[str, Any]) -> Path:
     """Write ``data`` as JSON; NaN and infinities become null (JSON has neither)."""
-    path.write_text(json.dumps(_plain(data), indent=2, allow_nan=False) + "\n")
-    return path
+    return write_text(path, json.dumps(_plain(data), indent=2, allow_nan=False) + "\n")
 
 
 def _plain(value: Any) -> Any:
@@ -114,5 +114,9 @@ def _telemetry_csv(path: Path, tel: np.ndarray) -> Path:
                 columns.append(values[:, i].astype(float))
                 names.append(f"{name}[{i}]")
     table = np.column_stack(columns)
-    np.savetxt(path, table, delimiter=",", header=",".join(names), comments="", fmt="%.10g")
-    return path
+    return write_with(
+        path,
+        lambda temp: np.savetxt(
+            temp, table, delimiter=",", header=",".join(names), comments="", fmt="%.10g"
+        ),
+    )

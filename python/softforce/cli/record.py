@@ -11,23 +11,29 @@ from typing import Any
 from ..errors import ConfigError
 from ..recording import check_writable
 from .checks import UsageError
+from .outputs import writable
 
 HELP = (
     "record every tick, mode and fault change, command and the configuration of the run to "
     "an MCAP file (Foxglove, PlotJuggler; read back with softforce replay FILE or "
-    "softforce.recording.read). Kept up to the fault or the interrupt when one ends the run"
+    "softforce.recording.read). Kept up to the fault or the interrupt when one ends the run. "
+    "An existing FILE is replaced when the recording ends: until then it goes to a hidden "
+    "temporary file beside it (.run.XXXXXXXX.tmp.mcap for run.mcap)"
 )
 HELP_REPEATS = ". With --repeats N, run k > 1 goes to FILE's name + '-k'"
 
 
 def check(path: str | None) -> Path | None:
-    """The --record path, or None: ``recording.check_writable``'s rule, said as the option."""
+    """The --record path, or None: ``recording.check_writable``'s rule, said as the option,
+    and the file itself tried (``outputs.writable``: ``/dev/full`` is refused here)."""
     if path is None:
         return None
     try:
-        return check_writable(path)
+        p = check_writable(path)
     except ConfigError as e:
         raise UsageError("--record", e.rule) from None
+    writable("--record", p)
+    return p
 
 
 def path_of_run(base: Path | None, k: int) -> Path | None:
@@ -48,10 +54,11 @@ def metadata(args: Any) -> dict[str, dict[str, str]]:
 
 
 def start(ctl: Any, path: Path | None, args: Any) -> Any:
-    """Start recording ``ctl`` to ``path`` (None: no recording)."""
+    """Start recording ``ctl`` to ``path`` (None: no recording), to a temporary file beside
+    it that becomes ``path`` when the recording stops (with the controller at the latest)."""
     if path is None:
         return None
-    return ctl.record(path, metadata=metadata(args))
+    return ctl.record(path, metadata=metadata(args), atomic=True)
 
 
 def report(rec: Any, say: Any = print) -> None:

@@ -9,6 +9,8 @@ from pathlib import Path
 from ..recording import RecordingError, read, summarise
 from . import checks
 from .checks import EXIT_OK, UsageError
+from .common import save, unless_unsaved
+from .outputs import distinct
 
 #: The force axes, in the order of every force column (``force_n``, ``force_setpoint_n``, ...).
 AXES = ("x", "y", "z")
@@ -75,10 +77,12 @@ def replay(args: argparse.Namespace) -> int:
 
 def plot(args: argparse.Namespace) -> int:
     out = checks.plot_file("--out", args.out)
+    distinct({"--out": out}, {"FILE": args.file})
     tel, meta = _read(args.file)
     if not len(tel):
         raise UsageError("FILE", f"{args.file} holds no ticks to plot")
     from ..experiments.plots import plot_recording
 
-    print(f"plot saved to {plot_recording(tel, meta, out, title=Path(args.file).name)}")
-    return EXIT_OK
+    title = Path(args.file).name
+    saved = save("--out", out, "plot saved to", lambda: plot_recording(tel, meta, out, title=title))
+    return unless_unsaved(EXIT_OK, saved)

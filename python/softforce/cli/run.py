@@ -37,7 +37,8 @@ from ..signals import estop_on_signals
 from . import checks, export, live
 from . import record as recording
 from .checks import EXIT_FAULTS, UsageError
-from .common import exit_status, write_outputs
+from .common import exit_status, save, unless_unsaved, write_outputs
+from .outputs import distinct
 from .progress import Progress, fraction_lines
 from .steps import PROTOCOLS, StepRuns, run_step_protocol, step_protocol, steps_per_run
 
@@ -261,8 +262,8 @@ def _other_experiment(
     _say_faults(faults, interrupted, what="the measurements after it are not valid")
     record = export.record(f"experiment {args.name}", vars(args), cfg)
     record.update(_other_json(data), stats=stats, faults=faults, interrupted=bool(interrupted))
-    write_outputs(outputs, record, lambda path: plot(data, path))
-    return exit_status(args, faults, interrupted)
+    saved = write_outputs(outputs, record, lambda path: plot(data, path))
+    return unless_unsaved(exit_status(args, faults, interrupted), saved)
 
 
 def _other_json(data: Repeatability | Sensing) -> dict[str, Any]:
@@ -319,14 +320,31 @@ def _by(data: Sensing, key: str) -> dict[str, dict[str, float]]:
 
 
 def _outputs(args: argparse.Namespace, *, steps: bool) -> dict[str, Path | None]:
-    """Every output path, checked before any work."""
-    return {
+    """Every output path, checked before any work: writable, and none of them an input
+    (--calibration, a serial --plant) or another output (each --repeats run's recording)."""
+    out = {
         "json": checks.output_file("--json", args.json),
         "plot": checks.plot_file("--plot", args.plot),
         "csv": checks.output_dir("--csv", getattr(args, "csv", None)) if steps else None,
         "record": recording.check(args.record),
         "live": live.check(getattr(args, "live", None)),
     }
+    runs = getattr(args, "repeats", 1) if steps else 1
+    distinct(
+        {
+            "--json": out["json"],
+            "--plot": out["plot"],
+            "--csv": out["csv"],
+            "--record": [recording.path_of_run(out["record"], k) for k in range(runs)],
+        },
+        {"--calibration": args.calibration, "--plant": _port_of(args.plant)},
+    )
+    return out
+
+
+def _port_of(plant: str | None) -> str | None:
+    """A --plant that names a file (a serial port), not sim-see or sim-sfa."""
+    return plant if plant is not None and plant not in checks.SIM_PLANTS else None
 
 
 def _config(kind: str, calibration: str | None, estimator: str = "paper") -> ControllerConfig:
@@ -404,11 +422,17 @@ def _finish_steps(
         if runs.fault_stop is None
         else {"fault": runs.fault_stop.fault, "step": runs.fault_stop.step},
     )
-    write_outputs(outputs, record, lambda path: plots.plot_steps(runs.cells, path, title))
+    saved = write_outputs(outputs, record, lambda path: plots.plot_steps(runs.cells, path, title))
     if outputs.get("csv") is not None:
-        written = export.write_csv(outputs["csv"], runs.cells)
-        print(f"telemetry of {len(written)} steps written to {outputs['csv']}/")
-    return exit_status(args, faults, runs.interrupted, fault_stop=runs.fault_stop is not None)
+        folder = outputs["csv"]
+        saved &= save(
+            "--csv",
+            folder,
+            "telemetry of the steps written to",
+            lambda: f"{folder}/ ({len(export.write_csv(folder, runs.cells))} files)",
+        )
+    status = exit_status(args, faults, runs.interrupted, fault_stop=runs.fault_stop is not None)
+    return unless_unsaved(status, saved)
 
 
 def _say_faults(faults: list[str], interrupted: KeyboardInterrupt | None, what: str) -> None:

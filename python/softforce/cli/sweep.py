@@ -23,7 +23,8 @@ from ..sweep import (
 )
 from . import checks, export
 from .checks import EXIT_FAULTS, UsageError
-from .common import exit_status, write_outputs
+from .common import exit_status, unless_unsaved, write_outputs
+from .outputs import distinct
 from .progress import on_terminal
 
 SHOWN_FAULTS = 10  # faults named on the terminal; --json has them all
@@ -36,6 +37,7 @@ def sweep(args: argparse.Namespace) -> int:
         "json": checks.output_file("--json", args.json),
         "plot": checks.plot_file("--plot", args.plot),
     }
+    distinct({"--json": outputs["json"], "--plot": outputs["plot"]}, {})
     if args.scheduler is not None:
         if args.workers is not None:
             raise UsageError("--workers", "applies to the local pool; a cluster has its own")
@@ -190,11 +192,11 @@ def _report(args: argparse.Namespace, kind: str, result: Sweep, outputs: dict) -
     )
     from ..experiments.plots import plot_sweep
 
-    write_outputs(outputs, record, lambda path: plot_sweep(result, path))
+    saved = write_outputs(outputs, record, lambda path: plot_sweep(result, path))
     if errors and result.interrupted is None:
         print(f"softforce sweep: {len(errors)} robot(s) failed; exit status 1", file=sys.stderr)
         return EXIT_FAULTS
-    return exit_status(args, faults, result.interrupted)
+    return unless_unsaved(exit_status(args, faults, result.interrupted), saved)
 
 
 class _Progress:
