@@ -19,7 +19,7 @@ from ..signals import Terminated, estop_on_signals
 from . import checks
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
 from .common import interrupt_status, save
-from .outputs import distinct
+from .outputs import distinct, output_file
 from .progress import Progress
 
 MAX_CHANNELS = 12
@@ -55,7 +55,7 @@ def bringup(args: argparse.Namespace) -> int:
         raise UsageError("PORT", "a port is named twice")
     channels = _channels(args.channels, len(args.port))
     steps = list(bu.STEPS) if args.step == "all" else [args.step]
-    out = checks.output_file("--out", args.out)
+    out = output_file("--out", args.out)
     distinct({"--out": out}, {"PORT": args.port})  # --out is read and merged: its own input
     if out is not None and "tare" not in steps:
         raise UsageError("--out", "stores the tare: use it with the tare step (or all)")

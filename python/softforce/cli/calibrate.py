@@ -23,7 +23,7 @@ from . import checks, export, live
 from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
 from .common import interrupt_status, save
-from .outputs import distinct
+from .outputs import distinct, output_file
 from .progress import Progress
 
 MAX_CHANNELS = 12
@@ -31,8 +31,8 @@ MAX_CHANNELS = 12
 
 def calibrate(args: argparse.Namespace) -> int:
     kind, port = checks.plant(args.plant, ports=True)
-    out = checks.output_file("--out", args.out)
-    json_path = checks.output_file("--json", args.json)
+    out = output_file("--out", args.out)
+    json_path = output_file("--json", args.json)
     rec_path = recording.check(args.record)
     live.check(args.live)
     # --out is read too (its tare), and rewritten: its own input, nobody else's

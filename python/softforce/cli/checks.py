@@ -1,11 +1,11 @@
 """User errors: the one rule (one line on stderr naming the option and the rule, exit status 2)
-and the checks that run before any work starts: numbers, plant names, paths, extras."""
+and the checks that run before any work starts: numbers, plant names, extras (the paths:
+``outputs``)."""
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
-import os
 from pathlib import Path
 
 EXIT_OK = 0
@@ -122,66 +122,6 @@ def plant(name: str, *, ports: bool) -> tuple[str | None, str | None]:
             f"{name!r} is not sim-see, sim-sfa or an existing serial port path{hint}",
         )
     return None, name
-
-
-# ----------------------------------------------------------------------------------- paths
-
-
-def output_file(option: str, path: str | None) -> Path | None:
-    """A file the command will write at the end: its folder must exist and be writable now
-    (tried: ``outputs.writable``), so that no work is done for a result that cannot be saved."""
-    from .outputs import writable
-
-    if path is None:
-        return None
-    p = Path(path)
-    if p.is_dir():
-        raise UsageError(option, f"{path} is a directory; give a file name")
-    folder = p.parent if str(p.parent) else Path(".")
-    if not folder.is_dir():
-        raise UsageError(option, f"folder {folder} does not exist")
-    if not os.access(folder, os.W_OK):
-        raise UsageError(option, f"folder {folder} is not writable")
-    if p.exists() and not os.access(p, os.W_OK):
-        raise UsageError(option, f"{path} exists and is not writable")
-    writable(option, p)
-    return p
-
-
-def output_dir(option: str, path: str | None) -> Path | None:
-    """A folder the command will fill: it exists and is writable, or its parent is (tried:
-    ``outputs.writable_dir``)."""
-    from .outputs import writable_dir
-
-    if path is None:
-        return None
-    p = Path(path)
-    if p.exists():
-        if not p.is_dir():
-            raise UsageError(option, f"{path} exists and is not a folder")
-        if not os.access(p, os.W_OK):
-            raise UsageError(option, f"folder {path} is not writable")
-        writable_dir(option, p)
-        return p
-    parent = p.parent if str(p.parent) else Path(".")
-    if not (parent.is_dir() and os.access(parent, os.W_OK)):
-        raise UsageError(option, f"cannot create {path}: {parent} is not a writable folder")
-    writable_dir(option, p)
-    return p
-
-
-def plot_file(option: str, path: str | None) -> Path | None:
-    """A plot to save: matplotlib importable, a format it writes, a writable folder."""
-    if path is None:
-        return None
-    extra(option, "matplotlib", "saving a plot", "plot")
-    from ..experiments.plots import output_path
-
-    try:
-        final = output_path(path)
-    except RuntimeError as e:
-        raise UsageError(option, str(e)) from None
-    return output_file(option, str(final))
 
 
 # ---------------------------------------------------------------------------------- extras

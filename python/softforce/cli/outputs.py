@@ -2,9 +2,9 @@
 against every path it reads and every other path it writes (symlinks followed, hard links
 caught), and tried for writing, so that a result is never lost after the work is done.
 
-The commands call ``distinct`` once their options are parsed; ``checks.output_file``,
-``checks.output_dir`` and ``record.check`` call ``writable`` / ``writable_dir``. The writing
-itself is ``softforce.files`` (a temporary file beside the output, then a rename)."""
+The commands check each path (``output_file``, ``output_dir``, ``plot_file``; ``record.check``
+for --record), then call ``distinct`` with all of them. The writing itself is
+``softforce.files`` (a temporary file beside the output, then a rename)."""
 
 from __future__ import annotations
 
@@ -15,9 +15,63 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from ..files import in_place, temporary_beside
+from . import checks
 from .checks import UsageError
 
 Paths = str | Path | Iterable[str | Path] | None
+
+
+def output_file(option: str, path: str | None) -> Path | None:
+    """A file the command will write at the end: its folder must exist and be writable now
+    (tried: ``writable``), so that no work is done for a result that cannot be saved."""
+    if path is None:
+        return None
+    p = Path(path)
+    if p.is_dir():
+        raise UsageError(option, f"{path} is a directory; give a file name")
+    folder = p.parent if str(p.parent) else Path(".")
+    if not folder.is_dir():
+        raise UsageError(option, f"folder {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise UsageError(option, f"folder {folder} is not writable")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise UsageError(option, f"{path} exists and is not writable")
+    writable(option, p)
+    return p
+
+
+def output_dir(option: str, path: str | None) -> Path | None:
+    """A folder the command will fill: it exists and is writable, or its parent is (tried:
+    ``writable_dir``)."""
+    if path is None:
+        return None
+    p = Path(path)
+    if p.exists():
+        if not p.is_dir():
+            raise UsageError(option, f"{path} exists and is not a folder")
+        if not os.access(p, os.W_OK):
+            raise UsageError(option, f"folder {path} is not writable")
+        writable_dir(option, p)
+        return p
+    parent = p.parent if str(p.parent) else Path(".")
+    if not (parent.is_dir() and os.access(parent, os.W_OK)):
+        raise UsageError(option, f"cannot create {path}: {parent} is not a writable folder")
+    writable_dir(option, p)
+    return p
+
+
+def plot_file(option: str, path: str | None) -> Path | None:
+    """A plot to save: matplotlib importable, a format it writes, a writable folder."""
+    if path is None:
+        return None
+    checks.extra(option, "matplotlib", "saving a plot", "plot")
+    from ..experiments.plots import output_path
+
+    try:
+        final = output_path(path)
+    except RuntimeError as e:
+        raise UsageError(option, str(e)) from None
+    return output_file(option, str(final))
 
 
 def writable(option: str, path: Path) -> None:

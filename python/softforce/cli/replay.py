@@ -7,10 +7,9 @@ import argparse
 from pathlib import Path
 
 from ..recording import RecordingError, read, summarise
-from . import checks
 from .checks import EXIT_OK, UsageError
 from .common import save, unless_unsaved
-from .outputs import distinct
+from .outputs import distinct, plot_file
 
 #: The force axes, in the order of every force column (``force_n``, ``force_setpoint_n``, ...).
 AXES = ("x", "y", "z")
@@ -76,7 +75,7 @@ def replay(args: argparse.Namespace) -> int:
 
 
 def plot(args: argparse.Namespace) -> int:
-    out = checks.plot_file("--out", args.out)
+    out = plot_file("--out", args.out)
     distinct({"--out": out}, {"FILE": args.file})
     tel, meta = _read(args.file)
     if not len(tel):

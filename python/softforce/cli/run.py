@@ -38,7 +38,7 @@ from . import checks, export, live
 from . import record as recording
 from .checks import EXIT_FAULTS, UsageError
 from .common import exit_status, save, unless_unsaved, write_outputs
-from .outputs import distinct
+from .outputs import distinct, output_dir, output_file, plot_file
 from .progress import Progress, fraction_lines
 from .steps import PROTOCOLS, StepRuns, run_step_protocol, step_protocol, steps_per_run
 
@@ -323,9 +323,9 @@ def _outputs(args: argparse.Namespace, *, steps: bool) -> dict[str, Path | None]
     """Every output path, checked before any work: writable, and none of them an input
     (--calibration, a serial --plant) or another output (each --repeats run's recording)."""
     out = {
-        "json": checks.output_file("--json", args.json),
-        "plot": checks.plot_file("--plot", args.plot),
-        "csv": checks.output_dir("--csv", getattr(args, "csv", None)) if steps else None,
+        "json": output_file("--json", args.json),
+        "plot": plot_file("--plot", args.plot),
+        "csv": output_dir("--csv", getattr(args, "csv", None)) if steps else None,
         "record": recording.check(args.record),
         "live": live.check(getattr(args, "live", None)),
     }

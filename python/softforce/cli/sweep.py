@@ -24,7 +24,7 @@ from ..sweep import (
 from . import checks, export
 from .checks import EXIT_FAULTS, UsageError
 from .common import exit_status, unless_unsaved, write_outputs
-from .outputs import distinct
+from .outputs import distinct, output_file, plot_file
 from .progress import on_terminal
 
 SHOWN_FAULTS = 10  # faults named on the terminal; --json has them all
@@ -34,8 +34,8 @@ CONNECT_TIMEOUT_S = 10
 def sweep(args: argparse.Namespace) -> int:
     check_options(args.name, hold_s=args.hold_s, points=args.points)
     outputs = {
-        "json": checks.output_file("--json", args.json),
-        "plot": checks.plot_file("--plot", args.plot),
+        "json": output_file("--json", args.json),
+        "plot": plot_file("--plot", args.plot),
     }
     distinct({"--json": outputs["json"], "--plot": outputs["plot"]}, {})
     if args.scheduler is not None:
