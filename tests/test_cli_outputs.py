@@ -99,6 +99,22 @@ def test_plot_onto_its_recording_and_bringup_onto_its_port_are_refused(capsys, t
     assert rec.read_text() == OLD and port.read_text() == OLD
 
 
+@pytest.mark.parametrize(
+    ("argv", "option"),
+    [
+        (["demo", "--calibration", "/dev/zero"], "--calibration"),
+        (["experiment", "static", "--calibration", "/dev/zero"], "--calibration"),
+        (["calibrate", "--plant", "sim-sfa", "--out", "/dev/zero"], "--out"),
+        (["bringup", "{tmp}/port", "tare", "--out", "/dev/zero"], "--out"),
+    ],
+)
+def test_a_file_that_is_read_must_be_a_regular_file(capsys, tmp_path, argv, option):
+    """--calibration, and an --out whose tare is read and kept: /dev/zero would be read for
+    ever (a calibrate --out /dev/zero filled the memory until the kernel killed it)."""
+    (tmp_path / "port").write_text("")
+    refused(capsys, [a.format(tmp=tmp_path) for a in argv], option, "not a regular file")
+
+
 # --------------------------------------------------------------- two outputs are one file
 
 

@@ -19,7 +19,7 @@ from ..signals import Terminated, estop_on_signals
 from . import checks
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
 from .common import interrupt_status, save
-from .outputs import distinct, output_file
+from .outputs import distinct, output_file, read_file
 from .progress import Progress
 
 MAX_CHANNELS = 12
@@ -56,6 +56,7 @@ def bringup(args: argparse.Namespace) -> int:
     channels = _channels(args.channels, len(args.port))
     steps = list(bu.STEPS) if args.step == "all" else [args.step]
     out = output_file("--out", args.out)
+    read_file("--out", out)
     distinct({"--out": out}, {"PORT": args.port})  # --out is read and merged: its own input
     if out is not None and "tare" not in steps:
         raise UsageError("--out", "stores the tare: use it with the tare step (or all)")

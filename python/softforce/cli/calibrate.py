@@ -23,7 +23,7 @@ from . import checks, export, live
 from . import record as recording
 from .checks import EXIT_FAULTS, EXIT_OK, UsageError
 from .common import interrupt_status, save
-from .outputs import distinct, output_file
+from .outputs import distinct, output_file, read_file
 from .progress import Progress
 
 MAX_CHANNELS = 12
@@ -36,6 +36,7 @@ def calibrate(args: argparse.Namespace) -> int:
     rec_path = recording.check(args.record)
     live.check(args.live)
     # --out is read too (its tare), and rewritten: its own input, nobody else's
+    read_file("--out", out)  # its tare is read
     distinct({"--out": out, "--json": json_path, "--record": rec_path}, {"--plant": port})
     # which options apply to a simulated or a serial plant: cli.applies, before dispatch
     if port is not None and not 1 <= args.channels <= MAX_CHANNELS:

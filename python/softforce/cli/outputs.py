@@ -74,6 +74,13 @@ def plot_file(option: str, path: str | None) -> Path | None:
     return output_file(option, str(final))
 
 
+def read_file(option: str, path: str | Path | None) -> None:
+    """A file the command reads (``--calibration``, or an ``--out`` it merges into) must be a
+    regular file where it exists: ``/dev/zero`` would be read for ever."""
+    if path is not None and in_place(Path(path)):
+        raise UsageError(option, f"{path} is not a regular file")
+
+
 def writable(option: str, path: Path) -> None:
     """``path`` can really be written (tried, not guessed from mode bits, which root passes):
     a device or a pipe is opened for appending and written zero bytes (``/dev/full`` says

@@ -38,7 +38,7 @@ from . import checks, export, live
 from . import record as recording
 from .checks import EXIT_FAULTS, UsageError
 from .common import exit_status, save, unless_unsaved, write_outputs
-from .outputs import distinct, output_dir, output_file, plot_file
+from .outputs import distinct, output_dir, output_file, plot_file, read_file
 from .progress import Progress, fraction_lines
 from .steps import PROTOCOLS, StepRuns, run_step_protocol, step_protocol, steps_per_run
 
@@ -329,6 +329,7 @@ def _outputs(args: argparse.Namespace, *, steps: bool) -> dict[str, Path | None]
         "record": recording.check(args.record),
         "live": live.check(getattr(args, "live", None)),
     }
+    read_file("--calibration", args.calibration)
     runs = getattr(args, "repeats", 1) if steps else 1
     distinct(
         {
