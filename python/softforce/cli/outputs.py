@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -83,9 +84,9 @@ def read_file(option: str, path: str | Path | None) -> None:
 
 def writable(option: str, path: Path) -> None:
     """``path`` can really be written (tried, not guessed from mode bits, which root passes):
-    a device or a pipe is opened for appending and written zero bytes (``/dev/full`` says
-    ENOSPC); anywhere else a probe file is created beside it, written, flushed to the disk
-    and removed (a read-only or full file system, or ``/proc``, says so)."""
+    a device is opened for appending and written zero bytes (``/dev/full`` says ENOSPC; a
+    pipe is left untried); anywhere else a probe file is created beside it, written, flushed
+    to the disk and removed (a read-only or full file system, or ``/proc``, says so)."""
     if in_place(path):
         _probe_in_place(option, path)
         return
@@ -163,6 +164,9 @@ def _same(a: Path, b: Path) -> bool:
 
 
 def _probe_in_place(option: str, path: Path) -> None:
+    if stat.S_ISFIFO(os.stat(path).st_mode):
+        # a pipe is not tried: closing the probe would end its reader's input (EOF)
+        return
     try:
         fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_NONBLOCK)
     except OSError as e:
