@@ -5,6 +5,7 @@ disk or an interrupt never leaves half a file where the old one was."""
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import secrets
 import stat
@@ -51,10 +52,19 @@ def finish(temp: Path, path: Path) -> None:
     where ``path`` changes, and it changes whole."""
     fd = os.open(temp, os.O_RDONLY)
     try:
-        os.fsync(fd)  # a full disk is told here, before the old file is replaced
+        sync(fd)  # a full disk is told here, before the old file is replaced
     finally:
         os.close(fd)
     os.replace(temp, path)
+
+
+def sync(fd: int) -> None:
+    """``os.fsync``, where the file system has it (EINVAL: it has not, nothing to wait for)."""
+    try:
+        os.fsync(fd)
+    except OSError as e:
+        if e.errno != errno.EINVAL:
+            raise
 
 
 @contextlib.contextmanager

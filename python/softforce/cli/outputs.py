@@ -15,7 +15,7 @@ import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
-from ..files import in_place, temporary_beside
+from ..files import in_place, sync, temporary_beside
 from . import checks
 from .checks import UsageError
 
@@ -101,7 +101,7 @@ def writable(option: str, path: Path) -> None:
         fd = os.open(probe, os.O_WRONLY)
         try:
             os.write(fd, b"\0")
-            os.fsync(fd)
+            sync(fd)
         finally:
             os.close(fd)
     except OSError as e:
