@@ -68,13 +68,20 @@ def test_a_long_job_on_a_terminal_shows_a_bar_to_the_end(argv, done):
 
 
 def test_calibrate_bar_total_is_its_work(tmp_path):
+    """The calibration's bar counts the robot seconds of every stage (its ETA on pumps is then
+    the protocol's time left), ends at its total, and the fits after it print their lines."""
+    from softforce.calibration.durations import robot_seconds
+
     status, out = on_a_terminal("calibrate", "--plant", "sim-sfa", "--out", str(tmp_path / "c"))
     assert status == 0, out
-    bars = re.findall(r"calibrate: +(\d+)%\|[^|]*\| (\d+)/(\d+) \[", out)
+    bars = re.findall(r"calibrate \(robot s\): +(\d+)%\|[^|]*\| (\d+)/(\d+) \[", out)
     assert bars, out[-2000:]
     pct, n, total = bars[-1]
     assert n == total and pct == "100", bars[-3:]
+    assert int(total) == round(robot_seconds("sfa"))  # stages 1-5, 3750 s
+    assert {int(b[2]) for b in bars} == {int(total)}  # one total from start to end
     assert "  sweep  30/30" in out  # the lines are still there above the bar
+    assert "  play operator fit 13/13" in out and "  relaxation fit 5/5" in out
 
 
 def test_quiet_and_pipes_get_no_bar():

@@ -35,8 +35,10 @@ from .procedures import (
     default_loads,
     flow_runs,
     load_steps,
+    partial_calibration,
     volume_sweep,
 )
+from .stages import STAGES, StageFolder, Stages
 
 __all__ = [
     "Calibration",
@@ -47,6 +49,9 @@ __all__ = [
     "ForceFit",
     "LoadSteps",
     "MappingFit",
+    "STAGES",
+    "StageFolder",
+    "Stages",
     "Progress",
     "StiffnessFit",
     "TransmissionFit",
@@ -63,5 +68,6 @@ __all__ = [
     "flow_runs",
     "h_from_geometry",
     "load_steps",
+    "partial_calibration",
     "volume_sweep",
 ]

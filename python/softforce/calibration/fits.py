@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -880,7 +880,10 @@ PLAY_FRACTIONS = tuple(np.linspace(0.0, 1.2, 13))  # candidates, relative to the
 
 
 def fit_play_compliance(
-    pushes: ClampedPushes, cfg: Any, fractions: Any = PLAY_FRACTIONS
+    pushes: ClampedPushes,
+    cfg: Any,
+    fractions: Any = PLAY_FRACTIONS,
+    progress: Callable[[str], None] | None = None,
 ) -> PlayComplianceFit:
     """c_i and c_o for the play operator: the measured clamped compliance matrix (least squares
     of dV on dP within each clamping; its diagonal and mean off-diagonal) times each of
@@ -890,7 +893,8 @@ def fit_play_compliance(
     through the shared silicone, so V - C P with C that matrix stays put, as the body's strain
     (where the hysteresis lives) does; the fit, not that argument, decides the scale, because
     the fixture and the air give a little. The off-diagonal needs pushes of one actuator
-    alone (``clamped_pushes`` makes them on the SEE); with one actuator it is 0."""
+    alone (``clamped_pushes`` makes them on the SEE); with one actuator it is 0. Each candidate
+    replays every tick (seconds on the SEE): ``progress`` gets a line as each is done."""
     settled = np.asarray(pushes.settled, dtype=bool)
     if settled.sum() < 2:
         raise config_error("settled", "the clamped pushes have fewer than 2 settled samples")
@@ -916,6 +920,11 @@ def fit_play_compliance(
             trial, pushes.t_s, pushes.volume_ml, pushes.pressure_kpa, pushes.flow_ml_s
         )
         rms.append(_rms(estimate[settled] - pushes.force_ref_n[settled]))
+        if progress is not None:
+            progress(
+                f"  play operator fit {len(rms):2d}/{len(fractions)}: {f:.1f} of the clamped "
+                f"compliance, force rms {rms[-1]:.3f} N"
+            )
     rms = np.array(rms)
     best = float(fractions[int(np.argmin(rms))])
     return PlayComplianceFit(
@@ -945,11 +954,15 @@ def clamped_compliance(dv: np.ndarray, dp: np.ndarray) -> tuple[np.ndarray, floa
 
 
 def fit_relaxation(
-    pushes: ClampedPushes, cfg: Any, taus_s: Any = (5.0, 10.0, 20.0, 40.0, 80.0)
+    pushes: ClampedPushes,
+    cfg: Any,
+    taus_s: Any = (5.0, 10.0, 20.0, 40.0, 80.0),
+    progress: Callable[[str], None] | None = None,
 ) -> RelaxationFit:
     """The relaxation observer from the free holds after each volume change and the pushes
     against a clamp (``RelaxationFit``); one pressure per ml for every actuator (the poses
-    move them together, so one each would not be identified), clipped at 0."""
+    move them together, so one each would not be identified), clipped at 0. ``progress`` gets
+    a line as each time constant is tried."""
     quiet = np.all(np.abs(pushes.flow_ml_s) < 0.05, axis=1) & np.all(
         np.isfinite(pushes.force_ref_n), axis=1
     )
@@ -974,6 +987,11 @@ def fit_relaxation(
         resid = miss - rho * x
         se = float(np.sqrt(np.dot(resid, resid) / max(resid.size - 1, 1) / np.dot(x, x)))
         fits.append((rho, _rms(resid), se))
+        if progress is not None:
+            progress(
+                f"  relaxation fit {len(fits)}/{len(taus_s)}: tau {tau:g} s, force rms "
+                f"{fits[-1][1]:.3f} N"
+            )
     rms = np.array([f[1] for f in fits])
     best = int(np.argmin(rms))
     return RelaxationFit(

@@ -32,6 +32,7 @@ from .fits import (
     fit_stiffness,
 )
 from .model import Calibration
+from .stages import Stages
 
 Progress = Callable[[str], None] | None
 
@@ -429,6 +430,7 @@ def calibrate(
     prompt: Callable[[str], Any] | None = None,
     progress: Progress = None,
     environment: Any = None,
+    stages: Stages | None = None,
 ) -> Calibration:
     """Run the whole calibration on a running controller and return it.
 
@@ -453,72 +455,203 @@ def calibrate(
 
     ``plant`` describes the robot for the metadata (e.g. "SimPlant.see(seed=1)").
     ``environment`` and ``prompt`` apply the loads of the load steps (``load_steps``).
+
+    ``stages`` (``softforce.calibration.Stages``) is the run's record: a stage it already
+    holds is not measured again (a resumed calibration: the fits use the saved data), and it
+    is filled as each stage completes (``Stages.on_stage`` is called then) and each fit is
+    made, so a caller interrupted mid-way (``KeyboardInterrupt``) still has what was done and
+    ``partial_calibration(stages)`` gives the calibration of the stages that were complete.
     """
     cfg = ctl.config
     n, m = cfg.n, cfg.m
-    _say(progress, f"calibration: volume sweep, {sweep_points} poses, {settle_s:g} s each")
-    sweep = volume_sweep(
-        ctl,
-        points=sweep_points,
-        volume_range_ml=sweep_volume_ml,
-        settle_s=settle_s,
+    record = Stages() if stages is None else stages
+    record.context.update(
+        plant=plant or ("simulated" if ctl.sim is not None else "hardware"),
+        n=n,
+        m=m,
         seed=seed,
-        progress=progress,
+        sweep_volume_ml=list(sweep_volume_ml),
+        sweep_points=sweep_points,
+        settle_s=settle_s,
+        flow_ml_s=[float(min(flows_ml_s)), float(max(flows_ml_s))],
+        flow_volume_ml=list(flow_volume_ml),
     )
-    stiffness = fit_stiffness(sweep.volume_ml, sweep.pressure_kpa)
-    _say(
-        progress,
-        f"  K_V rms {stiffness.rms_kpa:.2f} kPa, r2 {stiffness.r2:.5f}, standard error "
-        f"{np.max(stiffness.k_v_se):.2f} kPa/ml at most, condition {stiffness.condition:.1f}",
+
+    def stage(name: str, header: str, measure: Callable[[], Any]) -> Any:
+        if name in record.data:
+            _say(progress, f"{header}: saved, not measured again")
+            return record.data[name]
+        _say(progress, header)
+        start = float(ctl.stats()["elapsed_s"])
+        value = measure()
+        record.add(name, value, float(ctl.stats()["elapsed_s"]) - start)
+        return value
+
+    stage(
+        "sweep",
+        f"calibration: volume sweep, {sweep_points} poses, {settle_s:g} s each",
+        lambda: volume_sweep(
+            ctl,
+            points=sweep_points,
+            volume_range_ml=sweep_volume_ml,
+            settle_s=settle_s,
+            seed=seed,
+            progress=progress,
+        ),
     )
-    _warn_if_ill_conditioned("the volume sweep", "K_V", stiffness.condition, progress)
-    _say(progress, f"calibration: constant-flow runs at {_fmt(flows_ml_s)} ml/s")
-    runs = flow_runs(ctl, flows_ml_s=flows_ml_s, volume_range_ml=flow_volume_ml, progress=progress)
-    damping = fit_damping(runs, stiffness.k_v, stiffness.p0)
-    _say(
-        progress,
-        f"  D_V {_fmt(np.diag(damping.d_v))} +/- {_fmt(damping.d_v_se)} kPa/(ml/s), "
-        f"rms {damping.rms_kpa:.2f}",
+    make_fits(record, cfg, progress)
+    stage(
+        "flow_runs",
+        f"calibration: constant-flow runs at {_fmt(flows_ml_s)} ml/s",
+        lambda: flow_runs(
+            ctl, flows_ml_s=flows_ml_s, volume_range_ml=flow_volume_ml, progress=progress
+        ),
     )
+    make_fits(record, cfg, progress)
     poses = default_load_poses(n, seed) if load_volumes_ml is None else load_volumes_ml
     loads = default_loads(m) if loads_n is None else loads_n
-    _say(progress, "calibration: load steps")
-    steps = load_steps(ctl, poses, loads, prompt=prompt, progress=progress, environment=environment)
-    force = fit_force(steps, float(cfg.a))
-    tr, mp = force.transmission, force.mapping
-    _say(
-        progress,
-        f"  a {force.a:.5f} +/- {tr.a_se:.5f} N/kPa ({1 / force.a:.2f} kPa/N), "
-        f"H rms {mp.rms_n:.3f} N",
+    stage(
+        "load_steps",
+        "calibration: load steps",
+        lambda: load_steps(
+            ctl, poses, loads, prompt=prompt, progress=progress, environment=environment
+        ),
     )
-    _warn_if_ill_conditioned("the load steps", "H", mp.condition, progress)
-    comp = None
-    if compensation:
-        comp = _compensation(
+    make_fits(record, cfg, progress)
+    if not compensation:
+        return partial_calibration(record)
+    lo, hi = compensation_range(cfg)
+    shown = sweep_range(ctl, (lo, hi))
+    stage(
+        "compensation_sweep",
+        f"calibration: compensation sweep, {compensation_points} poses over "
+        f"{shown[0]:g}-{shown[1]:g} ml",
+        lambda: volume_sweep(
             ctl,
-            sweep,
-            stiffness,
-            poses,
-            force,
+            points=compensation_points,
+            volume_range_ml=(lo, hi),
+            settle_s=compensation_settle_s,
+            seed=seed + 1,
+            progress=progress,
+        ),
+    )
+    extra_levels = [v for v in (0.5, 4.5, 5.0) if lo <= v <= hi]
+    both_poses = np.vstack(
+        [
+            _samples(poses, "load_volumes_ml", n),
+            np.repeat(np.asarray(extra_levels)[:, None], n, axis=1),
+        ]
+    )
+    stage(
+        "compensation_steps",
+        f"calibration: load steps from both sides at stage 3's poses and {_fmt(extra_levels)} ml",
+        lambda: load_steps(
+            ctl,
+            both_poses,
             loads,
-            compensation_points,
-            compensation_settle_s,
-            seed,
-            prompt,
+            both_sides=True,
+            prompt=prompt,
+            progress=progress,
+            environment=environment,
+        ),
+    )
+    make_fits(record, cfg, progress)
+    pushes = stage(
+        "clamped_pushes",
+        "calibration: free holds and pushes against a clamp (hysteresis, relaxation)",
+        lambda: clamped_pushes(ctl, prompt=prompt, progress=progress, environment=environment),
+    )
+    if pushes is not None:
+        _play_compliance(cfg, pushes, partial_calibration(record), record, progress)
+    return partial_calibration(record)
+
+
+def make_fits(record: Stages, cfg: Any, progress: Progress = None) -> None:
+    """Make each fit of stages 1-4 whose inputs ``record`` holds and that it has not made yet
+    (``stages.FIT_INPUTS``), saying each on ``progress``; each takes well under a second.
+    ``calibrate`` calls it after every stage; after an interrupt it makes the fits the
+    interrupted run had the data for but had not reached."""
+    data, fits = record.data, record.fits
+    if "stiffness" not in fits and "sweep" in data:
+        sweep = data["sweep"]
+        stiffness = fits["stiffness"] = fit_stiffness(sweep.volume_ml, sweep.pressure_kpa)
+        _say(
             progress,
-            environment,
+            f"  K_V rms {stiffness.rms_kpa:.2f} kPa, r2 {stiffness.r2:.5f}, standard error "
+            f"{np.max(stiffness.k_v_se):.2f} kPa/ml at most, condition {stiffness.condition:.1f}",
         )
+        _warn_if_ill_conditioned("the volume sweep", "K_V", stiffness.condition, progress)
+    if "damping" not in fits and "stiffness" in fits and "flow_runs" in data:
+        stiffness = fits["stiffness"]
+        damping = fits["damping"] = fit_damping(data["flow_runs"], stiffness.k_v, stiffness.p0)
+        _say(
+            progress,
+            f"  D_V {_fmt(np.diag(damping.d_v))} +/- {_fmt(damping.d_v_se)} kPa/(ml/s), "
+            f"rms {damping.rms_kpa:.2f}",
+        )
+    if "force" not in fits and "load_steps" in data:
+        force = fits["force"] = fit_force(data["load_steps"], float(cfg.a))
+        tr, mp = force.transmission, force.mapping
+        _say(
+            progress,
+            f"  a {force.a:.5f} +/- {tr.a_se:.5f} N/kPa ({1 / force.a:.2f} kPa/N), "
+            f"H rms {mp.rms_n:.3f} N",
+        )
+        _warn_if_ill_conditioned("the load steps", "H", mp.condition, progress)
+    needed = ("sweep", "compensation_sweep", "compensation_steps")
+    if (
+        "compensation" not in fits
+        and all(k in data for k in needed)
+        and all(k in fits for k in ("stiffness", "force"))
+    ):
+        fits["compensation"] = _fit_compensation(
+            data["sweep"],
+            data["compensation_sweep"],
+            fits["stiffness"],
+            data["compensation_steps"],
+            fits["force"],
+            compensation_range(cfg),
+            progress,
+        )
+
+
+def compensation_range(cfg: Any) -> tuple[float, float]:
+    """The volumes of the compensated estimator's knots within the pumps' range (ml)."""
+    lo = max(COMP_KNOT0_ML, cfg.volume_min_ml)
+    hi = min(COMP_KNOT0_ML + COMP_KNOT_STEP_ML * (COMP_KNOTS - 1), cfg.volume_max_ml)
+    return lo, hi
+
+
+def partial_calibration(stages: Stages) -> Calibration | None:
+    """The calibration of what ``stages`` has fitted (``calibrate`` fills it): None before the
+    paper estimator's three fits (stiffness, damping, force: stages 1-3) are all made; with
+    them, a calibration that ``apply``s, with the compensated estimator's tables where stage 4
+    was fitted and the play and relaxation where stage 5 was."""
+    fits = stages.fits
+    if not all(k in fits for k in ("stiffness", "damping", "force")):
+        return None
+    stiffness, damping, force = fits["stiffness"], fits["damping"], fits["force"]
+    comp = fits.get("compensation")
+    steps = stages.data["load_steps"]
+    tr, mp = force.transmission, force.mapping
+    ctx = stages.context
     metadata = {
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "plant": plant or ("simulated" if ctl.sim is not None else "hardware"),
-        "n": n,
-        "m": m,
-        "seed": seed,
-        "sweep_volume_ml": list(sweep_volume_ml),
-        "sweep_points": sweep_points,
-        "settle_s": settle_s,
-        "flow_ml_s": [float(min(flows_ml_s)), float(max(flows_ml_s))],
-        "flow_volume_ml": list(flow_volume_ml),
+        "plant": ctx.get("plant", "?"),
+        "n": ctx.get("n", stiffness.k_v.shape[0]),
+        "m": ctx.get("m", mp.h.shape[0]),
+        **{
+            k: ctx[k]
+            for k in (
+                "seed",
+                "sweep_volume_ml",
+                "sweep_points",
+                "settle_s",
+                "flow_ml_s",
+                "flow_volume_ml",
+            )
+            if k in ctx
+        },
         "transmission_volume_ml": list(tr.volume_range_ml),
         "kpa_per_n": tr.kpa_per_n,
         "a_per_actuator": tr.a_per_actuator.tolist(),
@@ -581,16 +714,17 @@ def calibrate(
         metadata=metadata,
         fits={
             "compensation": comp,
-            "sweep": sweep,
+            "sweep": stages.data["sweep"],
             "stiffness": stiffness,
-            "runs": runs,
+            "runs": stages.data["flow_runs"],
             "damping": damping,
             "steps": steps,
             "force": force,
         },
     )
-    if comp is not None:
-        _play_compliance(ctl, result, prompt, progress, environment)
+    play, relaxation = fits.get("play"), fits.get("relaxation")
+    if play is not None and relaxation is not None:
+        _apply_play(result, play, relaxation)
     return result
 
 
@@ -600,37 +734,27 @@ def _sci(values: Any) -> str:
 
 
 def _play_compliance(
-    ctl: Controller,
+    cfg: Any,
+    pushes: ClampedPushes,
     result: Calibration,
-    prompt: Callable[[str], Any] | None,
+    record: Stages,
     progress: Progress,
-    environment: Any = None,
 ) -> None:
-    """Stage 5 of ``calibrate``: what the hysteresis's play operator follows and the
+    """The fits of stage 5: what the hysteresis's play operator follows and the
     stress-relaxation observer, from free holds and volume pushes against a clamp, judged by
     the reference sensor: c first (``fit_play_compliance``, observer off), then the observer
-    (``fit_relaxation``), then c again with the observer on."""
-    _say(progress, "calibration: free holds and pushes against a clamp (hysteresis, relaxation)")
-    pushes = clamped_pushes(ctl, prompt=prompt, progress=progress, environment=environment)
-    if pushes is None:
-        return
-    first = fit_play_compliance(pushes, result.apply(ctl.config))
+    (``fit_relaxation``), then c again with the observer on. Kept in ``record.fits`` ("play",
+    "relaxation") once all three are made. Each replays every tick of the pushes several times
+    (seconds), so each candidate says so on ``progress``."""
+    _say(progress, "calibration: fitting the play operator and the relaxation observer")
+    first = fit_play_compliance(pushes, result.apply(cfg), progress=progress)
     result.hysteresis_compliance_ml_kpa = first.compliance_ml_kpa
     result.hysteresis_coupling_ml_kpa = first.coupling_ml_kpa
-    relaxation = fit_relaxation(pushes, result.apply(ctl.config))
+    relaxation = fit_relaxation(pushes, result.apply(cfg), progress=progress)
     result.relaxation_kpa_per_ml = relaxation.kpa_per_ml
     result.relaxation_tau_s = relaxation.tau_s
-    play = fit_play_compliance(pushes, result.apply(ctl.config))
-    result.hysteresis_compliance_ml_kpa = play.compliance_ml_kpa
-    result.hysteresis_coupling_ml_kpa = play.coupling_ml_kpa
-    result.metadata["play_clamped_compliance_ml_kpa"] = play.clamped_ml_kpa.tolist()
-    result.metadata["play_fraction"] = play.fraction
-    result.metadata["play_clamped_coupling_ml_kpa"] = play.clamped_coupling_ml_kpa
-    result.metadata["play_rms_n"] = [float(np.min(play.rms_n)), float(play.rms_n[0])]
-    result.metadata["relaxation_se_kpa_per_ml"] = relaxation.se_kpa_per_ml
-    result.metadata["relaxation_rms_n"] = [float(np.min(relaxation.rms_n)), relaxation.rms_off_n]
-    result.fits["play"] = play
-    result.fits["relaxation"] = relaxation
+    play = fit_play_compliance(pushes, result.apply(cfg), progress=progress)
+    record.fits["play"], record.fits["relaxation"] = play, relaxation
     _say(
         progress,
         f"  clamped compliance {_sci(play.clamped_ml_kpa)} ml/kPa (between actuators "
@@ -645,6 +769,22 @@ def _play_compliance(
         f"tau {relaxation.tau_s:g} s (force rms {np.min(relaxation.rms_n):.3f} N against "
         f"{relaxation.rms_off_n:.3f} without)",
     )
+
+
+def _apply_play(result: Calibration, play: Any, relaxation: Any) -> None:
+    """Stage 5's fits into ``result``: c, the relaxation observer and their metadata."""
+    result.hysteresis_compliance_ml_kpa = play.compliance_ml_kpa
+    result.hysteresis_coupling_ml_kpa = play.coupling_ml_kpa
+    result.relaxation_kpa_per_ml = relaxation.kpa_per_ml
+    result.relaxation_tau_s = relaxation.tau_s
+    result.metadata["play_clamped_compliance_ml_kpa"] = play.clamped_ml_kpa.tolist()
+    result.metadata["play_fraction"] = play.fraction
+    result.metadata["play_clamped_coupling_ml_kpa"] = play.clamped_coupling_ml_kpa
+    result.metadata["play_rms_n"] = [float(np.min(play.rms_n)), float(play.rms_n[0])]
+    result.metadata["relaxation_se_kpa_per_ml"] = relaxation.se_kpa_per_ml
+    result.metadata["relaxation_rms_n"] = [float(np.min(relaxation.rms_n)), relaxation.rms_off_n]
+    result.fits["play"] = play
+    result.fits["relaxation"] = relaxation
 
 
 def _warn_if_ill_conditioned(stage: str, what: str, condition: float, progress: Progress) -> None:
@@ -664,61 +804,21 @@ class CalibrationWarning(UserWarning):
     """A calibration stage that ran but could not determine what it fits well."""
 
 
-def _compensation(
-    ctl: Controller,
+def _fit_compensation(
     first_sweep: VolumeSweep,
+    sweep: VolumeSweep,
     stiffness: Any,
-    stage3_poses: Any,
+    both: LoadSteps,
     force: Any,
-    loads: np.ndarray,
-    points: int,
-    settle_s: float,
-    seed: int,
-    prompt: Callable[[str], Any] | None,
+    volume_range_ml: tuple[float, float],
     progress: Progress,
-    environment: Any = None,
 ) -> CompensationFit:
-    """Stage 4 of ``calibrate``: the sweep over the whole range, and load steps taken from
-    both sides (``load_steps(both_sides=True)``) at stage 3's poses and at 0.5, 4.5 and 5 ml;
-    the compensated estimator's tables are fitted from them, P(V) and the hysteresis from this
+    """The fit of stage 4 of ``calibrate``: the compensated estimator's tables from the sweep
+    over the whole range and the load steps taken from both sides (``load_steps(both_sides=
+    True)``) at stage 3's poses and at 0.5, 4.5 and 5 ml; P(V) and the hysteresis from this
     sweep and stage 1's (``first_sweep``) together. Stage 3's own steps, taken the paper's way
     from one side, stay the paper estimator's."""
-    n = ctl.config.n
-    lo = max(COMP_KNOT0_ML, ctl.config.volume_min_ml)
-    hi = min(COMP_KNOT0_ML + COMP_KNOT_STEP_ML * (COMP_KNOTS - 1), ctl.config.volume_max_ml)
-    shown = sweep_range(ctl, (lo, hi))
-    _say(
-        progress,
-        f"calibration: compensation sweep, {points} poses over {shown[0]:g}-{shown[1]:g} ml",
-    )
-    sweep = volume_sweep(
-        ctl,
-        points=points,
-        volume_range_ml=(lo, hi),
-        settle_s=settle_s,
-        seed=seed + 1,
-        progress=progress,
-    )
-    extra_levels = [v for v in (0.5, 4.5, 5.0) if lo <= v <= hi]
-    poses = np.vstack(
-        [
-            _samples(stage3_poses, "load_volumes_ml", n),
-            np.repeat(np.asarray(extra_levels)[:, None], n, axis=1),
-        ]
-    )
-    _say(
-        progress,
-        f"calibration: load steps from both sides at stage 3's poses and {_fmt(extra_levels)} ml",
-    )
-    both = load_steps(
-        ctl,
-        poses,
-        loads,
-        both_sides=True,
-        prompt=prompt,
-        progress=progress,
-        environment=environment,
-    )
+    lo, hi = volume_range_ml
     # P(V) and the hysteresis from both free sweeps, both held 30 s a pose: this sweep's 16
     # poses alone are ~1.6 a knot, and each still carries a little relaxation from the move
     # before it and the transducer's zero of its moment (it drifts on a 300 s scale); stage

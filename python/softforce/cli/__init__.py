@@ -307,7 +307,10 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
         description="Volume sweep, constant-flow runs and load steps on the robot (the "
         "simulated SFA or SEE, or a serial pump controller), then the least-squares fits of "
         "K_V and P_0, D_V (linear and piecewise), a and H. `softforce demo --calibration FILE` "
-        "uses the file. On real pumps it takes about 55 minutes of robot time (SFA; SEE 68).",
+        "uses the file. " + _calibration_durations() + " Each finished stage's data is kept "
+        "in FILE.partial/ (the --out FILE's name + .partial) as it completes; Ctrl-C or SIGTERM "
+        "then writes the calibration of the stages done (FILE, once stages 1-3 are) and "
+        "--resume continues without repeating them.",
     )
     cal.add_argument(
         "--plant",
@@ -320,7 +323,15 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
         required=True,
         metavar="FILE",
         help="the calibration TOML to write; an existing FILE is replaced, keeping its [tare] "
-        "(softforce bringup PORT tare --out FILE)",
+        "(softforce bringup PORT tare --out FILE); each stage's data is kept in FILE.partial/ "
+        "until the calibration is whole",
+    )
+    cal.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the interrupted calibration whose stages are in FILE.partial/, without "
+        "measuring them again (refused if the robot, --seed, --variation, --points or the "
+        "configuration differ)",
     )
     _seed(cal)
     _variation(cal)
@@ -342,6 +353,12 @@ def _calibrate(sub: argparse._SubParsersAction) -> None:
     _link_timeout(cal)
     _record(cal, repeats=False)
     _results(cal, steps=False, plot=False, faults=False)  # a calibration stops at any fault
+
+
+def _calibration_durations() -> str:
+    from ..calibration.durations import help_text
+
+    return help_text()
 
 
 def _experiment(sub: argparse._SubParsersAction) -> None:

@@ -38,7 +38,8 @@ def fraction_lines() -> Callable[[str], int]:
 
 class Progress:
     """A ``progress=`` callback: prints each line; on a terminal also a bar of ``total`` units
-    (``unit``) with its rate and ETA, advanced by ``count(line)`` units per line.
+    (``unit``) with its rate and ETA, advanced by ``count(line)`` units per line (from
+    ``initial``: a resumed job's work already done).
 
     The jobs report through ``progress=`` callbacks that print one line per item (a step, a
     pose, a tenth of the visits). ``Progress`` is such a callback: it prints every line as before
@@ -55,6 +56,7 @@ class Progress:
         quiet: bool = False,
         count: Callable[[str], int] = item_lines,
         bar: bool | None = None,
+        initial: int = 0,
     ) -> None:
         self.quiet = quiet
         self.count = count
@@ -62,7 +64,14 @@ class Progress:
         if not quiet and (on_terminal() if bar is None else bar):
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, unit=unit, desc=desc, file=sys.stderr, dynamic_ncols=True)
+            self.bar = tqdm(
+                total=total,
+                initial=initial,
+                unit=unit,
+                desc=desc,
+                file=sys.stderr,
+                dynamic_ncols=True,
+            )
 
     def __call__(self, line: str) -> None:
         if self.quiet:
