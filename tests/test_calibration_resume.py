@@ -21,7 +21,7 @@ from waiting import wait_for
 import softforce as sf
 from softforce import calibration as cal
 from softforce.calibration import durations
-from softforce.calibration.stages import STAGES, StageFolder, partial_folder
+from softforce.calibration.stages import STAGES, StageFolder, partial_folder, stage_identity
 from softforce.cli import build_parser, main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -153,12 +153,8 @@ def saved_folder(out: Path, identity: dict) -> StageFolder:
 
 def sim_identity(**change) -> dict:
     """The identity `softforce calibrate --plant sim-sfa` (defaults) stores."""
-    import hashlib
-
     cfg = sf.ControllerConfig.paper("sfa")
-    config = hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()
-    identity = {"plant": "sim-sfa", "seed": 1, "variation": 0.0, "points": 30}
-    return {**identity, "config_sha256": config, **change}
+    return {**stage_identity(cfg, points=30, sim=("sfa", 1, 0.0)), **change}
 
 
 @pytest.mark.parametrize(
@@ -308,3 +304,90 @@ def test_the_bar_counts_protocol_seconds_and_stops_at_a_stage_s_end():
         assert clock.position() == pytest.approx(
             protocol["sweep"] + protocol["flow_runs"] + 7.0, abs=0.01
         )
+
+
+# ------------------------------------------------------------------ on a serial plant
+
+
+def serial_stages(path: str, out: Path, points: int) -> tuple[StageFolder, dict]:
+    """A stage folder beside ``out`` for the SFA behind ``path``, with the identity
+    `softforce calibrate --plant PATH --channels 1 --points POINTS` checks (a SerialPlant
+    opened for it, and dropped)."""
+    plant = sf.SerialPlant(path, channels=1)
+    identity = stage_identity(sf.ControllerConfig.paper("sfa"), points=points, plant=plant)
+    del plant
+    folder = StageFolder(partial_folder(out))
+    folder.start(identity)
+    return folder, identity
+
+
+@pytest.mark.wallclock
+def test_a_serial_calibration_resumes_from_its_saved_sweep_and_refuses_another_device(
+    tmp_path, capsys
+):
+    """Over the emulator's pty: a sweep (shortened: 3 poses, 2 s holds) saved as
+    `softforce calibrate` saves it, Ctrl-C as it completes; then `softforce calibrate --plant
+    PTY --resume` matches the device, does not sweep again, goes on to the flow runs, and on
+    Ctrl-C there keeps the saved sweep and its K_V (the fit of the saved data, to the last
+    bit). Another board (another serial number) behind the same options is refused, naming
+    it, before anything moves."""
+    emu = sf.Emulator(sf.SimPlant.sfa(seed=1))
+    path = emu.start_pty()
+    out = tmp_path / "c.toml"
+    try:
+        folder, identity = serial_stages(path, out, points=3)
+
+        def save_then_stop(name, value):
+            folder.save(name, value)
+            raise KeyboardInterrupt  # Ctrl-C just after the sweep was saved
+
+        record = cal.Stages(on_stage=save_then_stop)
+        plant = sf.SerialPlant(path, channels=1, link_timeout_periods=50)
+        with sf.Controller(sf.ControllerConfig.sfa_paper(), plant, clock="realtime") as ctl:
+            with pytest.raises(KeyboardInterrupt):
+                cal.calibrate(ctl, sweep_points=3, settle_s=2.0, seed=1, stages=record)
+        assert record.measured == ["sweep"] and list(folder.load()) == ["sweep"]
+        sweep = folder.load()["sweep"]
+        k_v = cal.fit_stiffness(sweep.volume_ml, sweep.pressure_kpa).k_v
+
+        env = {**os.environ, "PYTHONPATH": str(Path(sf.__file__).resolve().parents[1])}
+        argv = [sys.executable, "-m", "softforce", "calibrate", "--plant", path, "--channels"]
+        argv += ["1", "--points", "3", "--out", str(out), "--json", str(tmp_path / "c.json")]
+        proc = subprocess.Popen(
+            [*argv, "--resume"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+        try:
+            seen = []
+            for line in proc.stdout:
+                seen.append(line)
+                if line.startswith("calibration: constant-flow runs"):
+                    break
+            proc.send_signal(signal.SIGINT)
+            rest, err = proc.communicate(timeout=30)
+        finally:
+            proc.kill()
+        said = "".join(seen)
+        assert "calibration: volume sweep, 3 poses, 30 s each: saved, not measured again" in said
+        assert "  sweep " not in said + rest, "the sweep was measured again"
+        assert proc.returncode == 130, err
+        assert len(err.strip().splitlines()) == 1 and "Kept the data of sweep" in err, err
+        status = json.loads((tmp_path / "c.json").read_text())
+        assert status["stages_done"] == ["sweep"] and status["stages_measured_now"] == []
+        np.testing.assert_array_equal(status["fitted"]["stiffness"]["k_v"], k_v)
+        assert not out.exists(), "no calibration before stage 3: its fits are in the JSON"
+        assert folder.identity() == identity
+    finally:
+        emu.stop()
+
+    other = sf.Emulator(sf.SimPlant.sfa(seed=1), serial="00000000000000000000000B")
+    other_path = other.start_pty()
+    try:
+        argv = ["calibrate", "--plant", other_path, "--channels", "1", "--points", "3"]
+        capsys.readouterr()
+        assert main([*argv, "--out", str(out), "--resume"]) == 2
+    finally:
+        other.stop()
+    err = capsys.readouterr().err
+    assert "the device on --plant (its serial numbers) differs" in err, err
+    assert "00000000000000000000000B" in err and len(err.strip().splitlines()) == 1, err
+    assert list(folder.load()) == ["sweep"], "the refused resume touched the saved stages"

@@ -35,10 +35,11 @@ from .procedures import (
     default_loads,
     flow_runs,
     load_steps,
+    make_fits,
     partial_calibration,
     volume_sweep,
 )
-from .stages import STAGES, StageFolder, Stages
+from .stages import STAGES, StageFolder, Stages, stage_identity
 
 __all__ = [
     "Calibration",
@@ -68,6 +69,8 @@ __all__ = [
     "flow_runs",
     "h_from_geometry",
     "load_steps",
+    "make_fits",
     "partial_calibration",
+    "stage_identity",
     "volume_sweep",
 ]

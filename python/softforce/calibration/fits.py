@@ -164,6 +164,17 @@ def fit_stiffness(volume_ml: Any, pressure_kpa: Any) -> StiffnessFit:
 
 
 @dataclass(frozen=True)
+class VolumeSweep:
+    """Settled poses of a volume sweep: mean volume and filtered pressure of each (k x n), and
+    half the difference between the pressure approached from below and from above (k x n):
+    the hysteresis, which the mean leaves out."""
+
+    volume_ml: np.ndarray
+    pressure_kpa: np.ndarray
+    hysteresis_kpa: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
 class FlowRun:
     """One constant-flow run (telemetry arrays, samples x n) and, optionally, the pressure and
     volume at rest right after it (n each): what is left once the flow stops (hysteresis,

@@ -5,7 +5,6 @@ from __future__ import annotations
 import datetime
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -24,6 +23,7 @@ from .fits import (
     CompensationFit,
     FlowRun,
     LoadSteps,
+    VolumeSweep,
     fit_compensation,
     fit_damping,
     fit_force,
@@ -38,17 +38,6 @@ Progress = Callable[[str], None] | None
 
 # how far beyond a pose a sweep approaches it from, below and above (ml)
 SWEEP_APPROACH_ML = 0.1
-
-
-@dataclass(frozen=True)
-class VolumeSweep:
-    """Settled poses of a volume sweep: mean volume and filtered pressure of each (k x n), and
-    half the difference between the pressure approached from below and from above (k x n):
-    the hysteresis, which the mean leaves out."""
-
-    volume_ml: np.ndarray
-    pressure_kpa: np.ndarray
-    hysteresis_kpa: np.ndarray | None = None
 
 
 def check_sweep_points(points: int, n: int) -> None:

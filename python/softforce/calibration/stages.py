@@ -9,6 +9,7 @@ robot or with another configuration is refused instead of mixing two robots' dat
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -19,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .fits import ClampedPushes, FlowRun, LoadSteps
+from .fits import ClampedPushes, FlowRun, LoadSteps, VolumeSweep
 
 #: The stages in the order ``calibrate`` runs them, each with what it measures. Stage 4 of
 #: docs/calibration.md is two of them (its sweep, then its both-sided load steps).
@@ -129,6 +130,32 @@ def partial_folder(out: Path) -> Path:
     return out.with_name(out.name + ".partial")
 
 
+def stage_identity(
+    cfg: Any,
+    *,
+    points: int,
+    sim: tuple[str, int, float] | None = None,
+    plant: Any = None,
+    reference_sensor: bool = False,
+) -> dict[str, Any]:
+    """What stages are measured on, for a resume to match: the robot (``sim``, the simulated
+    kind, seed and variation; or the serial ``plant``'s channel count and device serial
+    numbers, and whether a reference sensor is used), the sweep's ``points`` and a SHA-256 of
+    the configuration ``cfg`` (the paper's with any tare applied)."""
+    config = hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()
+    if sim is not None:
+        kind, seed, variation = sim
+        robot: dict[str, Any] = {"plant": f"sim-{kind}", "seed": seed, "variation": variation}
+    else:
+        robot = {
+            "plant": "serial",
+            "channels": int(plant.channels),
+            "serial_numbers": list(plant.serial_numbers),
+            "reference_sensor": bool(reference_sensor),
+        }
+    return {**robot, "points": int(points), "config_sha256": config}
+
+
 def differences(saved: dict[str, Any], now: dict[str, Any]) -> list[tuple[str, str]]:
     """The identity keys whose values differ: (key, "SAVED saved, NOW now")."""
     keys = list(dict.fromkeys([*saved, *now]))
@@ -178,10 +205,10 @@ def _plain(value: Any) -> Any:
 # ------------------------------------------------------------------ raw data <-> arrays
 
 _TYPES: dict[str, Any] = {
-    "sweep": "VolumeSweep",
+    "sweep": VolumeSweep,
     "flow_runs": FlowRun,
     "load_steps": LoadSteps,
-    "compensation_sweep": "VolumeSweep",
+    "compensation_sweep": VolumeSweep,
     "compensation_steps": LoadSteps,
     "clamped_pushes": ClampedPushes,
 }
@@ -204,10 +231,6 @@ def decode(name: str, arrays: dict[str, np.ndarray]) -> Any:
     if "_none" in arrays:
         return None
     kind = _TYPES[name]
-    if kind == "VolumeSweep":
-        from .procedures import VolumeSweep
-
-        kind = VolumeSweep
     if "_runs" in arrays:
         count = int(arrays["_runs"])
         return [

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import hashlib
-import json
 import sys
 import tempfile
 import time
@@ -17,7 +15,13 @@ from ..calibration import Calibration
 from ..calibration.durations import protocol_seconds
 from ..calibration.procedures import calibrate as run_calibration
 from ..calibration.procedures import check_sweep_points, make_fits, partial_calibration
-from ..calibration.stages import StageFolder, Stages, differences, partial_folder
+from ..calibration.stages import (
+    StageFolder,
+    Stages,
+    differences,
+    partial_folder,
+    stage_identity,
+)
 from ..config import ControllerConfig
 from ..controller import Controller
 from ..errors import ConfigError, ControllerError, SensorError, SerialError
@@ -90,7 +94,13 @@ def calibrate(args: argparse.Namespace) -> int:
     tare = _tare_of(out)
     if tare is not None:
         cfg.pressure_offset_kpa = tare.tolist()
-    identity = _identity(kind, args, plant, cfg)
+    identity = stage_identity(
+        cfg,
+        points=args.points,
+        sim=(kind, args.seed, args.variation) if kind is not None else None,
+        plant=plant if kind is None else None,
+        reference_sensor=args.netft is not None,
+    )
     folder, saved = _saved_stages(args, out, identity)
     if tare is not None:
         print(f"softforce calibrate: the tare of {out} applied ({tare.tolist()} kPa)")
@@ -230,24 +240,6 @@ _IDENTITY_OPTIONS = {
     "reference_sensor": "--netft",
     "config_sha256": "the configuration (the paper's, with the tare in --out)",
 }
-
-
-def _identity(kind: str | None, args: argparse.Namespace, plant: Any, cfg: Any) -> dict:
-    """What the saved stages were measured on: the robot (the simulated kind and its seed and
-    variation, or the device's serial numbers and channels), the sweep's poses and a hash of
-    the configuration. A resume must match it."""
-    config = hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()
-    robot: dict[str, Any]
-    if kind is not None:
-        robot = {"plant": f"sim-{kind}", "seed": args.seed, "variation": args.variation}
-    else:
-        robot = {
-            "plant": "serial",
-            "channels": int(plant.channels),
-            "serial_numbers": list(plant.serial_numbers()),
-            "reference_sensor": args.netft is not None,
-        }
-    return {**robot, "points": args.points, "config_sha256": config}
 
 
 def _saved_stages(
