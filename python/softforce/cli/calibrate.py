@@ -5,11 +5,16 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import signal
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ..calibration import Calibration
 from ..calibration.durations import protocol_seconds
@@ -142,7 +147,8 @@ def calibrate(args: argparse.Namespace) -> int:
                 say.close()
                 recording.report(rec)
                 why = f"interrupted ({getattr(stop, 'signame', 'SIGINT')})"
-                _keep(args, cfg, record, folder, out, json_path, tare, why, identity)
+                with _shielded():
+                    _keep(args, cfg, record, folder, out, json_path, tare, why, identity)
                 return interrupt_status(stop)
             except ControllerError as e:
                 print(f"softforce calibrate: {e}", file=sys.stderr)
@@ -189,6 +195,19 @@ def calibrate(args: argparse.Namespace) -> int:
     if saved_to == out:
         folder.remove()  # the calibration is whole: its stages are in it
     return EXIT_OK if saved_to == out else EXIT_FAULTS
+
+
+@contextmanager
+def _shielded() -> Iterator[None]:
+    """SIGINT and SIGTERM ignored while what was measured is written (well under a second):
+    a second Ctrl-C then cannot leave the calibration half kept. The pumps are already
+    stopped."""
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 class RobotClock:
@@ -340,7 +359,10 @@ def _keep(
     for name in record.done():  # one the interrupt caught between measuring and saving it
         if name in record.measured and not (folder.folder / f"{name}.npz").exists():
             _keeper(folder, identity, None)(name, record.data[name])
-    make_fits(record, cfg)  # those the interrupt came before (each well under a second)
+    try:
+        make_fits(record, cfg)  # those the interrupt came before (each well under a second)
+    except (ConfigError, ValueError, np.linalg.LinAlgError) as e:  # keep the rest regardless
+        print(f"softforce calibrate: a fit of the saved data failed: {e}", file=sys.stderr)
     result = partial_calibration(record)
     kept = []
     if record.done():
