@@ -22,7 +22,7 @@ import softforce as sf
 from softforce import calibration as cal
 from softforce.calibration import durations
 from softforce.calibration.stages import STAGES, StageFolder, partial_folder, stage_identity
-from softforce.cli import build_parser, main
+from softforce.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 # the fits of stages 1-3: what a resume computes from the saved data alone
@@ -231,7 +231,7 @@ def quoted(pattern: str, text: str, where: str) -> re.Match:
     return match
 
 
-def test_the_docs_and_the_help_quote_the_one_source_of_durations():
+def test_the_docs_and_the_help_quote_the_one_source_of_durations(capsys):
     """README.md, docs/calibration.md and `calibrate --help` say the robot time and the
     simulated wall time that softforce.calibration.durations holds."""
     sfa, see = durations.SIM_WALL_S["sfa"], durations.SIM_WALL_S["see"]
@@ -262,11 +262,9 @@ def test_the_docs_and_the_help_quote_the_one_source_of_durations():
         )
         assert [int(g) for g in row.groups()] == [robot[r], minutes[r], *wall]
     assert f"{robot['sfa']} or {robot['see']} in all" in docs
-    parser = build_parser()
-    sub = next(
-        a for a in parser._actions if getattr(a, "choices", None) and "calibrate" in a.choices
-    )
-    help_text = " ".join(sub.choices["calibrate"].format_help().split())
+    with pytest.raises(SystemExit):
+        main(["calibrate", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
     assert durations.help_text() in help_text
     assert (
         f"{minutes['sfa']} minutes of robot time (SEE {minutes['see']})" in help_text

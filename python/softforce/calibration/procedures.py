@@ -786,7 +786,7 @@ def _warn_if_ill_conditioned(stage: str, what: str, condition: float, progress: 
         f"{CONDITION_WARN:g}): {what} is poorly determined; sweep random combinations of volumes"
     )
     _say(progress, f"  WARNING: {text}")
-    warnings.warn(text, CalibrationWarning, stacklevel=3)
+    warnings.warn(text, CalibrationWarning, stacklevel=4)  # the caller of calibrate()
 
 
 class CalibrationWarning(UserWarning):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import signal
 import sys
 import tempfile
@@ -60,6 +61,7 @@ def calibrate(args: argparse.Namespace) -> int:
     except Exception as e:  # ConfigError naming "points": say it as the option
         raise UsageError("--points", getattr(e, "rule", str(e))) from None
 
+    sensor = None
     if port is None:
         plant = SimPlant(kind, seed=args.seed, variation=args.variation)
         cfg = ControllerConfig.paper(kind)
@@ -69,7 +71,6 @@ def calibrate(args: argparse.Namespace) -> int:
         from ..netft import NetFT
         from ..serial import SerialPlant
 
-        sensor = None
         if args.netft is not None:
             try:
                 sensor = NetFT(args.netft)
@@ -106,7 +107,12 @@ def calibrate(args: argparse.Namespace) -> int:
         plant=plant if kind is None else None,
         reference_sensor=args.netft is not None,
     )
-    folder, saved = _saved_stages(args, out, identity)
+    try:
+        folder, saved = _saved_stages(args, out, identity)
+    except UsageError:
+        if sensor is not None:
+            sensor.stop()
+        raise
     if tare is not None:
         print(f"softforce calibrate: the tare of {out} applied ({tare.tolist()} kPa)")
     print(f"softforce calibrate: {name}")
@@ -119,6 +125,9 @@ def calibrate(args: argparse.Namespace) -> int:
     protocol = protocol_seconds(cfg.n, cfg.m, args.points)
     robot_clock = RobotClock(protocol, saved)
     record = Stages(data=dict(saved), on_stage=_keeper(folder, identity, robot_clock))
+    keep = functools.partial(
+        _keep, args, cfg, record, folder, out, json_path, tare, identity=identity
+    )
     with Controller(cfg, plant, clock=clock) as ctl:
         robot_clock.attach(ctl)
         say = Progress(
@@ -146,26 +155,15 @@ def calibrate(args: argparse.Namespace) -> int:
                 ctl.stop()
                 say.close()
                 recording.report(rec)
-                why = f"interrupted ({getattr(stop, 'signame', 'SIGINT')})"
                 with _shielded():
-                    _keep(args, cfg, record, folder, out, json_path, tare, why, identity)
+                    keep(f"interrupted ({getattr(stop, 'signame', 'SIGINT')})")
                 return interrupt_status(stop)
             except ControllerError as e:
                 print(f"softforce calibrate: {e}", file=sys.stderr)
                 ctl.stop()
                 say.close()
                 recording.report(rec)
-                _keep(
-                    args,
-                    cfg,
-                    record,
-                    folder,
-                    out,
-                    json_path,
-                    tare,
-                    "stopped by the fault",
-                    identity,
-                )
+                keep("stopped by the fault")
                 return EXIT_FAULTS
             stats = ctl.stats()
     recording.report(rec)
@@ -351,6 +349,7 @@ def _keep(
     json_path: Path | None,
     tare: Any,
     why: str,
+    *,
     identity: dict[str, Any],
 ) -> None:
     """After an interrupt or a fault: the calibration of the stages that were complete (in
