@@ -95,7 +95,7 @@ def test_sigterm_after_stage_3_keeps_it_and_resume_measures_only_the_rest(tmp_pa
     whole, elapsed = calibrated.calibration("see")
     kept = cal.Calibration.from_toml(tmp_path / "c.toml")
     assert_same(kept, whole, PAPER_FIELDS)
-    assert kept.metadata["stages_not_done"] == not_done
+    assert kept.metadata.get("stages_not_done", []) == not_done
     protocol = durations.protocol_seconds(3, 3)
     for stage, seconds in status["stages_robot_s"].items():
         assert seconds == pytest.approx(protocol[stage], abs=0.01), stage
