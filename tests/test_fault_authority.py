@@ -47,12 +47,19 @@ def in_thread(fn):
 
 
 def test_the_authority_table_leaves_every_safety_fault_and_every_real_pump_fault_to_a_person():
-    person = {"estop", "internal_error", "device_reset", "device_watchdog", "over_pressure"}
+    person = {
+        "estop",
+        "internal_error",
+        "device_reset",
+        "device_watchdog",
+        "over_pressure",
+        "estimate_invalid",
+    }
     assert person <= {name for name, who in AUTHORITY.items() if who == "person"}
     assert set(AUTHORITY) == {name for _, name in sf._core.FAULTS}
     for fault in AUTHORITY:
         assert not may_step_past(fault, simulated=False, allow_faults=True), fault
-    for fault in ("estop", "internal_error", "device_reset", "device_watchdog"):
+    for fault in ("estop", "internal_error", "device_reset", "device_watchdog", "estimate_invalid"):
         assert not may_step_past(fault, simulated=True, allow_faults=True), fault
     for fault in LIMIT_FAULTS:
         assert not may_step_past(fault, simulated=True, allow_faults=False), fault

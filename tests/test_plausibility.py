@@ -31,7 +31,44 @@ def first_tick_of(tel, fault):
 
 def test_the_new_faults_follow_the_existing_eleven():
     assert CODE["over_force"] == 12 and CODE["sensor_stuck"] == 13
-    assert T.FAULTS[11] == "device_reset" and max(CODE.values()) == 13
+    assert CODE["estimate_invalid"] == 14
+    assert T.FAULTS[11] == "device_reset" and max(CODE.values()) == 14
+
+
+# --- the loop's own output -------------------------------------------------------------------
+
+
+def test_an_estimate_that_is_no_force_latches_estimate_invalid_at_once_and_the_pump_stops(
+    sfa_cfg,
+):
+    """A transducer word of 1e306 kPa (finite: a corrupt ADC reading) makes the estimate some
+    1e304 N, beyond any force (1e5 N). The old loop let over_force's and over_pressure's
+    two-sample debounce pass it once; now the loop refuses its own output as estimate_invalid
+    on that very sample and commands zero flow from that tick. (The simulated transducer
+    cannot report more than ~1e307 kPa, where its quantisation overflows to a reading that is
+    sensor_invalid; with the validated a and H such a word cannot overflow the estimate
+    either. The estimate that is NaN or infinite is the Rust unit test's, in control/step.rs.)
+    Judge: the pump's own volume stops."""
+    with sf.Controller(sfa_cfg, sf.SimPlant.sfa(seed=1)) as ctl:
+        ctl.set_volume([2.0])
+        ctl.run_for(1.5)
+        ctl.set_flow([0.5])
+        ctl.run_for(0.5)
+        assert ctl.fault is None
+        ctl.sim.offset_transducer(0, 1e306)
+        ctl.run_for(1.0)
+        tel = ctl.telemetry()
+        assert ctl.fault == "estimate_invalid"
+    first = first_tick_of(tel, "estimate_invalid")
+    assert abs(tel["force_n"][first, 0]) > 1e300, tel["force_n"][first, 0]
+    # the first sample carrying the word: the tick before had a healthy reading
+    assert tel["pressure_raw_kpa"][first, 0] > 1e305 > tel["pressure_raw_kpa"][first - 1, 0]
+    assert np.all(tel["flow_cmd_ml_s"][first:, 0] == 0.0)
+    assert tel["flow_cmd_ml_s"][first - 1, 0] == 0.5
+    # The pump: moving at 0.5 ml/s before, still (its step count) once its 15 ms lag is over.
+    before = np.diff(tel["volume_ml"][first - 50 : first, 0]) / PERIOD_S
+    assert abs(before.mean() - 0.5) < 0.05, before.mean()
+    assert np.ptp(tel["volume_ml"][first + 25 :, 0]) < 1e-3, "the pump kept moving"
 
 
 # --- a stuck transducer ---------------------------------------------------------------------
@@ -335,3 +372,64 @@ def test_giving_the_sfa_pd_an_integral_gain_mid_run_does_not_step_the_flow(sfa_c
     # from tick to tick on its own.
     assert abs(after[0] - before[-1]) < 0.3, (before[-1], after[0])
     assert abs(after[:25].mean() - before[-25:].mean()) < 0.2
+
+
+# --- a calibration file the estimate cannot hold, refused at load ------------------------------
+
+
+def paper_calibration_toml(path, **edits):
+    """The SEE paper's values as a calibration file (what `softforce calibrate` writes), with
+    `edits` to its fields; `compensation` edits go to the [compensation] tables."""
+    cfg = sf.ControllerConfig.see_paper()
+    n = cfg.n
+    fields = {
+        "k_v": cfg.k_v,
+        "p0": cfg.p0,
+        "d_v": cfg.d_v,
+        "a": cfg.a,
+        "h": cfg.h,
+        "offset_in_kpa": np.zeros(n),
+        "slope_in": np.diag(cfg.d_v),
+        "offset_out_kpa": np.zeros(n),
+        "slope_out": np.diag(cfg.d_v),
+        "deadband_ml_s": 0.1,
+        "metadata": {"plant": "written by a test"},
+    }
+    fields.update(edits)
+    return sf.calibration.Calibration(**fields).to_toml(path)
+
+
+def demo_in_process(argv, capsys):
+    from softforce.cli import main
+
+    try:
+        status = main(argv)
+    except SystemExit as e:
+        status = e.code
+    out = capsys.readouterr()
+    return status, out.out, out.err
+
+
+@pytest.mark.parametrize(
+    "edits, field",
+    [
+        ({"k_v": [[1e308, 0, 0], [0, 44.0, 0], [0, 0, 44.0]]}, "k_v"),
+        ({"a_scale": np.full((3, 2), 1e308)}, "a_scale"),
+        ({"hysteresis_kpa": np.full(3, 1e300)}, "hysteresis_kpa"),
+    ],
+)
+def test_a_calibration_file_that_would_overflow_the_estimate_is_refused_by_demo(
+    tmp_path, capsys, edits, field
+):
+    """`softforce demo --calibration FILE` with K_V's first entry 1e308 (the issue's case), or
+    compensated tables whose product with any pressure overflows: one line naming the field
+    and its rule, exit 2, before the robot runs. The old loop took the tables and ran."""
+    cal = paper_calibration_toml(tmp_path / "cal.toml", **edits)
+    status, out, err = demo_in_process(
+        ["demo", "--calibration", str(cal), "--estimator", "compensated", "--quiet"], capsys
+    )
+    assert status == 2, (status, out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert "--calibration" in lines[0] and f"{field}: every entry must lie within" in lines[0]
+    assert "Steps on the simulated" not in out, out

@@ -31,14 +31,20 @@ pub enum Fault {
     /// armed. Volume counters restarted at zero.
     DeviceReset = 11,
     /// The estimated Cartesian force on some axis exceeded 1.5 x `force_max_n` in magnitude
-    /// on two new samples in a row (or was not finite):
-    /// more than any demand may ask for, so either the tip is being pushed by something or the
+    /// on two new samples in a row: more than any demand may ask for, so either the tip is being pushed by something or the
     /// estimate is implausible; either way the pumps stop.
     OverForce = 12,
     /// A transducer's raw pressure stayed within `stuck_band_kpa` while its channel's pumped
     /// volume changed by more than `stuck_volume_ml` (see `control::plausibility`): a live
     /// reading moves with the volume and with its own noise, so this one is dead.
     SensorStuck = 13,
+    /// The loop's own output was unusable: a force estimate not finite or beyond any physical
+    /// force (`plausibility::ESTIMATE_FORCE_MAX_N`), or a flow command not finite, on some
+    /// axis or pump (see `control::plausibility`). Latched the tick it happens, before (or
+    /// instead of) the command going out. A validated configuration cannot produce it within
+    /// its limits, so either a reading far outside them reached the estimator or the
+    /// arithmetic broke.
+    EstimateInvalid = 14,
 }
 
 impl Fault {
@@ -57,11 +63,12 @@ impl Fault {
             Fault::DeviceReset => "device_reset",
             Fault::OverForce => "over_force",
             Fault::SensorStuck => "sensor_stuck",
+            Fault::EstimateInvalid => "estimate_invalid",
         }
     }
 
     /// Every fault, in code order (codes 1..).
-    pub const ALL: [Fault; 13] = [
+    pub const ALL: [Fault; 14] = [
         Fault::SensorInvalid,
         Fault::OverPressure,
         Fault::StaleSamples,
@@ -75,6 +82,7 @@ impl Fault {
         Fault::DeviceReset,
         Fault::OverForce,
         Fault::SensorStuck,
+        Fault::EstimateInvalid,
     ];
 
     /// Faults of the link that `clear_fault` leaves by reconnecting (re-handshake, re-arm).
@@ -106,7 +114,13 @@ impl Fault {
             | Fault::OverPressure
             | Fault::UnderPressure
             | Fault::OverForce
-            | Fault::SensorStuck => Authority::Person,
+            | Fault::SensorStuck
+            // The library refusing its own output: whatever made the estimate or the command
+            // unusable (a configuration no validation foresaw, a reading far beyond the limits,
+            // a broken computation) is still there after a clear, and a procedure that stepped
+            // past it would drive the pumps on the same arithmetic. Nothing the robot did
+            // explains it, so it is no limit either: `--allow-faults` does not step past it.
+            | Fault::EstimateInvalid => Authority::Person,
             // what a simulated run can step past: a bad or missing reading, a late tick
             Fault::SensorInvalid
             | Fault::StaleSamples

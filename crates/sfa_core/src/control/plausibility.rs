@@ -3,8 +3,12 @@
 //! functions and one fixed-size, allocation-free detector; `ControlStep` latches the faults.
 
 // The rules and why they are sized as they are: on `limit_streak` (raw pressure limits),
-// `over_force` and `StuckDetector` (`sensor_stuck`).
+// `over_force`, `StuckDetector` (`sensor_stuck`) and `ESTIMATE_FORCE_MAX_N`
+// (`estimate_invalid`, and the configuration's bound at load, `estimate_bound`).
 
+use crate::control::config::{
+    each, CompensatedConfig, DampingLaw, LawConfig, LimitsConfig, OnlineConfig, OnlineUpdate,
+};
 use crate::sample::MAX_CHANNELS;
 
 /// New samples in a row beyond a pressure limit that latch its fault.
@@ -29,16 +33,263 @@ pub fn limit_streak(streak: u32, beyond: bool) -> u32 {
     }
 }
 
-/// Whether an estimated force is implausible: not finite, or beyond the over-force bound.
+/// Whether an estimated force is beyond the over-force bound.
 ///
 /// **`over_force`**: the estimated Cartesian force on any axis beyond
 /// `OVER_FORCE_FACTOR` = 1.5 x `force_max_n` in magnitude on 2 new samples in a row (the
 /// same debounce: through the paper's 100 Hz filter a one-sample glitch of the pressure
-/// reaches the estimate almost whole), or not finite at once, in every mode. No demand may
-/// exceed `force_max_n`, so a force 50 % beyond it is either something pushing the tip (a
-/// person moving into the probe) or an estimate gone wrong; both stop the pumps.
+/// reaches the estimate almost whole), in every mode. No demand may exceed `force_max_n`, so
+/// a force 50 % beyond it is either something pushing the tip (a person moving into the
+/// probe) or an estimate gone wrong; both stop the pumps. An estimate that is not finite is
+/// `estimate_invalid` instead (checked first, at once).
 pub fn over_force(force_n: f64, force_max_n: f64) -> bool {
-    !force_n.is_finite() || force_n.abs() > OVER_FORCE_FACTOR * force_max_n
+    force_n.abs() > OVER_FORCE_FACTOR * force_max_n
+}
+
+/// The largest force (N, per Cartesian axis) an estimate may have and still be a force: 10^5
+/// N, ten tonnes. The largest chamber `A_RANGE_N_PER_KPA` admits (11 cm across, a = 10
+/// N/kPa) at 10 bar presses 10^4 N; the paper's robots press tens of N. The one rule for the
+/// estimate, applied twice: every tick to the estimate itself (`estimate_invalid`), and at load
+/// to the most the configuration can estimate within its limits (`estimate_bound`), so that
+/// a configuration that passes validation never latches it on readings within its limits.
+pub const ESTIMATE_FORCE_MAX_N: f64 = 1e5;
+
+/// Whether one force estimate (N) is a force: finite and within `ESTIMATE_FORCE_MAX_N`.
+pub fn force_is_physical(force_n: f64) -> bool {
+    force_n.is_finite() && force_n.abs() <= ESTIMATE_FORCE_MAX_N
+}
+
+/// **`estimate_invalid`**, of the estimate: some axis's force is not a force
+/// (`force_is_physical`). Not debounced: a NaN or an overflow is not noise, and the PID must
+/// never integrate it. Checked every tick, before the command.
+pub fn estimate_invalid(force_n: &[f64]) -> bool {
+    !force_n.iter().all(|&f| force_is_physical(f))
+}
+
+/// **`estimate_invalid`**, of the command: some pump's flow command is not finite (NaN passes
+/// the flow limit's clamp unchanged). Checked every tick, after the command is computed and
+/// before it goes out.
+pub fn command_invalid(flow_cmd_ml_s: &[f64]) -> bool {
+    !flow_cmd_ml_s.iter().all(|q| q.is_finite())
+}
+
+/// The most a configuration's force estimate can be within its limits (`estimate_bound`):
+/// the force (N, NaN or infinite when the arithmetic overflows), the axis, and the field whose
+/// part of it is the largest, with that part (N).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EstimateBound {
+    pub force_n: f64,
+    pub axis: usize,
+    pub field: &'static str,
+    pub part_n: f64,
+}
+
+/// The most the force estimate can be on any axis, for either estimator, for readings within
+/// the limits: |P| up to the larger of `pressure_max_kpa` and `pressure_min_kpa` (a raw reading
+/// beyond them latches its fault), V within `volume_min_ml`..`volume_max_ml`, |q| up to
+/// `flow_limit_ml_s`, and K_V's diagonal and P_0 as far as the online update's trust region
+/// lets them move. Interval arithmetic on the estimator's own terms (`control::estimator`):
+/// |P_ext,i| <= |P| + sum_j |K_ij| |V| + |P_0,i| + damping + the compensated terms, and
+/// |f_r| <= sum_i |G_ri| |P_ext,i| with G = a H (or a S_i H, or the `ha_table`). Each term is
+/// finite when this is, so a configuration it bounds cannot overflow the estimate.
+pub fn estimate_bound(
+    law: &LawConfig,
+    limits: &LimitsConfig,
+    comp: &CompensatedConfig,
+    online: &OnlineConfig,
+) -> EstimateBound {
+    let paper = bound_over_axes(
+        law,
+        |i| paper_terms(law, limits, online, i),
+        |r, i| law.a * law.h[(r, i)].abs(),
+    );
+    let compensated = bound_over_axes(
+        law,
+        |i| compensated_terms(law, limits, comp, online, i),
+        |r, i| compensated_gain(law, comp, r, i),
+    );
+    if ordered(compensated.force_n) > ordered(paper.force_n) {
+        compensated
+    } else {
+        paper
+    }
+}
+
+/// At most this many terms of |P_ext,i| (kPa), each with the field it comes from.
+const TERMS: usize = 8;
+type Terms = [(&'static str, f64); TERMS];
+
+/// The reading's range (kPa, ml, ml/s) and the online update's growth of K_V,ii and P_0.
+fn reading_range(limits: &LimitsConfig, online: &OnlineConfig) -> (f64, f64, f64, f64, f64) {
+    let p = limits
+        .pressure_max_kpa
+        .abs()
+        .max(limits.pressure_min_kpa.abs());
+    let v = limits.volume_max_ml.abs().max(limits.volume_min_ml.abs());
+    let q = limits.flow_limit_ml_s.abs();
+    let (k_grow, p0_grow) = match online.online_update {
+        OnlineUpdate::Rls => (
+            1.0 + online.online_trust_k_fraction,
+            online.online_trust_p0_kpa,
+        ),
+        OnlineUpdate::Off => (1.0, 0.0),
+    };
+    (p, v, q, k_grow, p0_grow)
+}
+
+/// The terms both estimators share: the pressure, K_V V and P_0 (kPa, actuator i).
+fn linear_terms(law: &LawConfig, limits: &LimitsConfig, online: &OnlineConfig, i: usize) -> Terms {
+    let (p, v, _, k_grow, p0_grow) = reading_range(limits, online);
+    let k_row: f64 = (0..law.n())
+        .map(|j| law.k_v[(i, j)].abs() * if i == j { k_grow } else { 1.0 })
+        .sum();
+    let mut t = [("", 0.0); TERMS];
+    t[0] = ("pressure_max_kpa", p);
+    t[1] = ("k_v", k_row * v);
+    t[2] = ("p0", law.p0[i].abs() + p0_grow);
+    t
+}
+
+fn linear_damping_kpa(law: &LawConfig, q: f64, i: usize) -> f64 {
+    (0..law.n()).map(|j| law.d_v[(i, j)].abs()).sum::<f64>() * q
+}
+
+fn paper_terms(law: &LawConfig, limits: &LimitsConfig, online: &OnlineConfig, i: usize) -> Terms {
+    let (_, _, q, _, _) = reading_range(limits, online);
+    let mut t = linear_terms(law, limits, online, i);
+    t[3] = ("d_v", linear_damping_kpa(law, q, i));
+    t
+}
+
+/// The larger of two named values (by magnitude), with its name.
+fn larger(a: (&'static str, f64), b: (&'static str, f64)) -> (&'static str, f64) {
+    if ordered(b.1.abs()) > ordered(a.1.abs()) {
+        (b.0, b.1.abs())
+    } else {
+        (a.0, a.1.abs())
+    }
+}
+
+fn compensated_terms(
+    law: &LawConfig,
+    limits: &LimitsConfig,
+    comp: &CompensatedConfig,
+    online: &OnlineConfig,
+    i: usize,
+) -> Terms {
+    let (p, v, q, _, _) = reading_range(limits, online);
+    let mut t = linear_terms(law, limits, online, i);
+    match comp.damping_law {
+        DampingLaw::Linear => t[3] = ("d_v", linear_damping_kpa(law, q, i)),
+        DampingLaw::Piecewise => {
+            // max(|off_in| + |s_in| q, |off_out| + |s_out| q) <= the larger offset + the
+            // larger slope times q.
+            t[3] = larger(
+                (
+                    "damping_offset_in_kpa",
+                    each(&comp.damping_offset_in_kpa, i),
+                ),
+                (
+                    "damping_offset_out_kpa",
+                    each(&comp.damping_offset_out_kpa, i),
+                ),
+            );
+            let slope = larger(
+                ("damping_slope_in", each(&comp.damping_slope_in, i)),
+                ("damping_slope_out", each(&comp.damping_slope_out, i)),
+            );
+            t[4] = (slope.0, slope.1 * q);
+        }
+    }
+    let row = if comp.pv_residual_kpa.nrows() == 1 {
+        0
+    } else {
+        i
+    };
+    let residual = comp
+        .pv_residual_kpa
+        .row(row)
+        .iter()
+        .fold(0.0, |a: f64, x| a.max(x.abs()));
+    t[5] = ("pv_residual_kpa", residual);
+    // The play's turn, (w - memory) / width, is within [-1, 1].
+    t[6] = ("hysteresis_kpa", each(&comp.hysteresis_kpa, i).abs());
+    // rho (w - w_r), w = V - c_i P_i - c_o sum_j!=i P_j, and w_r follows w: |w - w_r| <= 2 |w|.
+    let rho = each(&comp.relaxation_kpa_per_ml, i).abs();
+    let others = law.n().saturating_sub(1) as f64;
+    let w = v
+        + each(&comp.hysteresis_compliance_ml_kpa, i).abs() * p
+        + comp.hysteresis_coupling_ml_kpa.abs() * others * p;
+    t[7] = (
+        "relaxation_kpa_per_ml",
+        if rho == 0.0 { 0.0 } else { rho * 2.0 * w },
+    );
+    t
+}
+
+/// |G_ri| of the compensated estimate: actuator i's force per kPa on axis r (N/kPa).
+fn compensated_gain(law: &LawConfig, comp: &CompensatedConfig, r: usize, i: usize) -> f64 {
+    let peak = |table: &nalgebra::DMatrix<f64>, row: usize| {
+        table.row(row).iter().fold(0.0, |a: f64, x| a.max(x.abs()))
+    };
+    if comp.ha_table.nrows() == law.n() * law.m() {
+        peak(&comp.ha_table, i * law.m() + r)
+    } else {
+        let row = if comp.a_scale.nrows() == 1 { 0 } else { i };
+        law.a * peak(&comp.a_scale, row) * law.h[(r, i)].abs()
+    }
+}
+
+/// The bound over every axis from per-actuator terms and gains, with its largest part.
+fn bound_over_axes(
+    law: &LawConfig,
+    terms: impl Fn(usize) -> Terms,
+    gain: impl Fn(usize, usize) -> f64,
+) -> EstimateBound {
+    let all: Vec<Terms> = (0..law.n()).map(&terms).collect();
+    let mut worst = EstimateBound {
+        force_n: 0.0,
+        axis: 0,
+        field: "k_v",
+        part_n: 0.0,
+    };
+    for r in 0..law.m() {
+        let mut parts = [0.0; TERMS];
+        // Each part's field: the piecewise damping's name the larger side, per actuator.
+        let mut names = all[0].map(|(name, _)| (name, 0.0));
+        for (i, t) in all.iter().enumerate() {
+            let g = gain(r, i);
+            for (k, &(name, kpa)) in t.iter().enumerate() {
+                // A term that is 0 adds nothing, whatever the gain (0 x inf is no force).
+                if kpa != 0.0 {
+                    parts[k] += g * kpa;
+                    names[k] = larger(names[k], (name, g * kpa));
+                }
+            }
+        }
+        let force_n: f64 = parts.iter().sum();
+        if ordered(force_n) > ordered(worst.force_n) || r == 0 {
+            let k = (0..TERMS)
+                .max_by(|&a, &b| ordered(parts[a]).total_cmp(&ordered(parts[b])))
+                .unwrap_or(0);
+            worst = EstimateBound {
+                force_n,
+                axis: r,
+                field: names[k].0,
+                part_n: parts[k],
+            };
+        }
+    }
+    worst
+}
+
+/// NaN (an overflow's inf - inf, 0 x inf) counts as the largest value.
+fn ordered(x: f64) -> f64 {
+    if x.is_nan() {
+        f64::INFINITY
+    } else {
+        x
+    }
 }
 
 /// What one transducer's new reading says against its anchor.
@@ -197,11 +448,34 @@ mod tests {
     }
 
     #[test]
-    fn over_force_is_beyond_one_and_a_half_times_the_limit_or_not_finite() {
+    fn over_force_is_beyond_one_and_a_half_times_the_limit() {
         assert!(!over_force(29.9, 20.0));
         assert!(!over_force(-30.0, 20.0));
         assert!(over_force(-30.1, 20.0));
-        assert!(over_force(f64::NAN, 20.0));
+    }
+
+    #[test]
+    fn an_estimate_not_finite_or_beyond_any_force_and_a_command_not_finite_are_invalid() {
+        assert!(!estimate_invalid(&[0.0, -30.0, ESTIMATE_FORCE_MAX_N]));
+        for bad in [
+            f64::NAN,
+            f64::INFINITY,
+            -f64::INFINITY,
+            -1.01 * ESTIMATE_FORCE_MAX_N,
+        ] {
+            assert!(estimate_invalid(&[1.0, bad, 2.0]), "{bad}");
+            assert_eq!(command_invalid(&[0.5, bad]), !bad.is_finite(), "{bad}");
+        }
+        assert!(!command_invalid(&[5.0, -5.0]));
+    }
+
+    #[test]
+    fn the_presets_estimate_at_most_tens_of_newtons_within_their_limits() {
+        use crate::control::ControllerConfig;
+        for cfg in [ControllerConfig::sfa_paper(), ControllerConfig::see_paper()] {
+            let b = estimate_bound(&cfg.law, &cfg.limits, &cfg.compensated, &cfg.online);
+            assert!(b.force_n > 10.0 && b.force_n < 200.0, "{b:?}");
+        }
     }
 
     const BOUNDS: StuckBounds = StuckBounds {

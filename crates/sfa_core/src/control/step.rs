@@ -293,11 +293,18 @@ impl ControlStep {
             }
         }
 
-        if valid && new_sample {
+        // The loop's own output (`plausibility`): an estimate that is no force latches at
+        // once, before the PID could integrate it; the command is checked before it goes out.
+        if plausibility::estimate_invalid(self.force.as_slice()) {
+            self.latch(Fault::EstimateInvalid);
+        } else if valid && new_sample {
             self.check_force();
         }
 
         tick_flags |= self.command();
+        if plausibility::command_invalid(self.flow_cmd.as_slice()) {
+            self.latch(Fault::EstimateInvalid); // zeroes the command this tick
+        }
         if self.fault.is_some() {
             tick_flags |= flags::FAULT;
         }
@@ -341,8 +348,8 @@ impl ControlStep {
 
     /// The estimate's check on a new sample, in every mode (a force estimate means the same
     /// whatever the pumps are told to do): beyond 1.5 x `force_max_n` on two new samples in a
-    /// row, as the pressure limits (a one-sample glitch through a fast filter is not a force),
-    /// or not finite at once.
+    /// row, as the pressure limits (a one-sample glitch through a fast filter is not a force).
+    /// An estimate that is no force at all is `estimate_invalid`, checked before this.
     fn check_force(&mut self) {
         let force_max_n = self.cfg.limits.force_max_n;
         let beyond = self
@@ -350,8 +357,7 @@ impl ControlStep {
             .iter()
             .any(|&f| plausibility::over_force(f, force_max_n));
         self.over_force_streak = plausibility::limit_streak(self.over_force_streak, beyond);
-        let not_finite = self.force.iter().any(|f| !f.is_finite());
-        if not_finite || self.over_force_streak >= LIMIT_DEBOUNCE_SAMPLES {
+        if self.over_force_streak >= LIMIT_DEBOUNCE_SAMPLES {
             self.latch(Fault::OverForce);
         }
     }
@@ -810,6 +816,46 @@ mod tests {
         let limit = ControllerConfig::sfa_paper().limits.force_max_n;
         assert_eq!(run(1.4 * limit).0, None);
         assert_eq!(run(1.6 * limit), (Some(Fault::OverForce), 0.0));
+    }
+
+    /// A finite reading that the estimate cannot hold (a volume of 1e307 ml: K_V V overflows)
+    /// latches `estimate_invalid` on that very tick, with zero flow in its record, and no
+    /// other fault first: the raw readings are finite and a lone sample is debounced.
+    #[test]
+    fn a_sample_that_makes_the_estimate_non_finite_latches_estimate_invalid_with_zero_flow() {
+        let cfg = ControllerConfig::sfa_paper();
+        let mut step = ControlStep::new(cfg.clone().into());
+        let mut record = vec![0.0; step.layout().width()];
+        step.set_mode(Mode::force(&[3.0], &cfg).unwrap());
+        step.step(&at(0.004, 120.0, 3.0), &mut record);
+        assert_eq!(step.fault(), None);
+        assert!(step.flow_cmd()[0] != 0.0);
+        step.step(&at(0.008, 120.0, 1e307), &mut record);
+        let l = step.layout();
+        assert!(!record[l.force_n()].is_finite(), "{}", record[l.force_n()]);
+        assert_eq!(step.fault(), Some(Fault::EstimateInvalid));
+        assert_eq!(step.flow_cmd()[0], 0.0);
+        assert_eq!(record[l.flow_cmd_ml_s()], 0.0);
+        assert_eq!(
+            telemetry::slot_int(record[telemetry::FAULT]),
+            i64::from(Fault::EstimateInvalid as u8)
+        );
+    }
+
+    /// An estimate beyond any physical force (10^5 N) latches at once too, not two samples
+    /// later as `over_force` would.
+    #[test]
+    fn an_estimate_beyond_any_physical_force_latches_estimate_invalid_at_once() {
+        let mut cfg = ControllerConfig::sfa_paper();
+        cfg.limits.pressure_max_kpa = 3000.0;
+        let p = cfg.law.k_v[(0, 0)] * 3.0 + 2.0 * plausibility::ESTIMATE_FORCE_MAX_N / cfg.law.a;
+        let mut step = ControlStep::new(cfg.clone().into());
+        let mut record = vec![0.0; step.layout().width()];
+        step.set_mode(Mode::volume_hold(&[3.0], &cfg).unwrap());
+        step.step(&at(0.004, 132.0, 3.0), &mut record);
+        step.step(&at(0.008, p, 3.0), &mut record);
+        assert_eq!(step.fault(), Some(Fault::EstimateInvalid));
+        assert_eq!(step.flow_cmd()[0], 0.0);
     }
 
     /// Like the pressure limits, the force bound needs two new samples in a row: a one-sample

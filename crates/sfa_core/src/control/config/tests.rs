@@ -71,6 +71,30 @@ fn calibrations_out_of_their_physical_ranges_are_refused() {
     let (field, rule) = refused(&|c| c.law.ema_cutoff_hz = 0.99);
     assert_eq!(field, "ema_cutoff_hz");
     assert!(rule.contains(">= 1 Hz"), "{rule}");
+    // The estimate's terms beyond the law: each bounded, so none can overflow the estimate.
+    assert_eq!(
+        refused(&|c| c.limits.volume_max_ml = 1e300).0,
+        "volume_max_ml"
+    );
+    assert_eq!(
+        refused(&|c| c.limits.pressure_max_kpa = 1e308).0,
+        "pressure_max_kpa"
+    );
+    assert_eq!(
+        refused(&|c| c.limits.flow_limit_ml_s = 1e6).0,
+        "flow_limit_ml_s"
+    );
+    let (field, rule) = refused(&|c| c.compensated.a_scale = DMatrix::from_element(1, 2, 1e308));
+    assert_eq!(field, "a_scale");
+    assert!(rule.contains("within +/- 1e2"), "{rule}");
+    assert_eq!(
+        refused(&|c| c.compensated.hysteresis_kpa = DVector::from_element(1, 1e300)).0,
+        "hysteresis_kpa"
+    );
+    assert_eq!(
+        refused(&|c| c.compensated.damping_slope_out = DVector::from_element(1, 1e9)).0,
+        "damping_slope_out"
+    );
     // The paper's K_V is not symmetric, and positive definite; its H comfortably conditioned.
     let see = ControllerConfig::see_paper();
     assert!(symmetric_part_eigenvalues(&see.law.k_v).min() > 40.0);
@@ -235,4 +259,34 @@ fn every_choice_name_round_trips_and_an_unknown_one_is_none() {
     assert_eq!(Estimator::NAMES, ["paper", "compensated"]);
     assert_eq!(Estimator::from_name("Paper"), None);
     assert_eq!(OnlineUpdate::from_name(""), None);
+}
+
+/// Values each within its own bound whose estimate at the limits is no force: a stiff line
+/// (9000 kPa/ml) over a 500 ml stroke through a 1 N/kPa chamber can read 10^7 N. Refused,
+/// naming the field with the largest part and the rule; the presets pass with room.
+#[test]
+fn a_config_whose_estimate_within_its_limits_is_no_force_is_refused() {
+    let mut c = ControllerConfig::see_paper();
+    c.law.k_v = DMatrix::from_diagonal_element(3, 3, 9e3);
+    c.limits.volume_max_ml = 500.0;
+    c.law.a = 1.0;
+    let e = c.validate().unwrap_err();
+    assert_eq!(e.field, "k_v");
+    assert!(
+        e.rule.contains("must stay finite and within +/- 1e5 N") && e.rule.contains("V <= 500 ml"),
+        "{}",
+        e.rule
+    );
+    c.limits.volume_max_ml = 5.0;
+    c.law.a = 1.0 / 48.5;
+    c.validate().unwrap();
+    // The compensated estimator's terms count whichever estimator runs: a piecewise damping
+    // offset within its own bound, through an a_scale within its own, is beyond any force.
+    let mut c = ControllerConfig::sfa_paper();
+    c.compensated.damping_law = DampingLaw::Piecewise;
+    c.compensated.damping_offset_in_kpa = DVector::from_element(1, 999.0);
+    c.compensated.a_scale = DMatrix::from_element(1, 2, 99.0);
+    c.law.a = 5.0;
+    let e = c.validate().unwrap_err();
+    assert_eq!(e.field, "damping_offset_in_kpa", "{}", e.rule);
 }

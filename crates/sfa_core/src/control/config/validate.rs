@@ -6,6 +6,7 @@ use nalgebra::{DMatrix, DVector};
 use super::{
     CompensatedConfig, ControllerConfig, LawConfig, LimitsConfig, OnlineConfig, RuntimeConfig,
 };
+use crate::control::plausibility;
 use crate::error::ConfigError;
 use crate::sample::{MAX_AXES, MAX_CHANNELS};
 
@@ -16,7 +17,39 @@ impl ControllerConfig {
         self.limits.validate()?;
         self.compensated.validate(&self.law)?;
         self.online.validate()?;
-        self.runtime.validate(&self.law)
+        self.runtime.validate(&self.law)?;
+        self.validate_estimate_range()
+    }
+
+    /// The rule across the sections: the most the force estimate can be within the limits
+    /// (`plausibility::estimate_bound`, for either estimator) is finite and a force
+    /// (`plausibility::ESTIMATE_FORCE_MAX_N`), the same rule the loop applies to each tick's
+    /// estimate (`estimate_invalid`). Each section's own bounds come first, so this refuses
+    /// only a combination of in-range values; it names the field with the largest part.
+    fn validate_estimate_range(&self) -> Result<(), ConfigError> {
+        let b =
+            plausibility::estimate_bound(&self.law, &self.limits, &self.compensated, &self.online);
+        if plausibility::force_is_physical(b.force_n) {
+            return Ok(());
+        }
+        Err(ConfigError::new(
+            b.field,
+            format!(
+                "the force estimate within the limits (|P| <= {} kPa, V <= {} ml, |q| <= {} \
+                 ml/s) must stay finite and within +/- {:e} N; it can reach {:.3e} N on axis \
+                 {}, {:.3e} N of it through {}",
+                self.limits
+                    .pressure_max_kpa
+                    .max(self.limits.pressure_min_kpa.abs()),
+                self.limits.volume_max_ml,
+                self.limits.flow_limit_ml_s,
+                plausibility::ESTIMATE_FORCE_MAX_N,
+                b.force_n,
+                b.axis,
+                b.part_n,
+                b.field
+            ),
+        ))
     }
 }
 
@@ -169,8 +202,15 @@ impl LawConfig {
 impl LimitsConfig {
     fn validate(&self) -> Result<(), ConfigError> {
         positive("flow_limit_ml_s", self.flow_limit_ml_s)?;
+        at_most(
+            "flow_limit_ml_s",
+            self.flow_limit_ml_s,
+            FLOW_LIMIT_MAX_ML_S,
+            "ml/s",
+        )?;
         non_negative("volume_min_ml", self.volume_min_ml)?;
         positive("volume_max_ml", self.volume_max_ml)?;
+        at_most("volume_max_ml", self.volume_max_ml, VOLUME_MAX_ML, "ml")?;
         if self.volume_max_ml <= self.volume_min_ml {
             return Err(ConfigError::new(
                 "volume_max_ml",
@@ -178,6 +218,12 @@ impl LimitsConfig {
             ));
         }
         positive("pressure_max_kpa", self.pressure_max_kpa)?;
+        at_most(
+            "pressure_max_kpa",
+            self.pressure_max_kpa,
+            PRESSURE_MAX_KPA,
+            "kPa",
+        )?;
         if !(self.pressure_min_kpa.is_finite()
             && self.pressure_min_kpa < self.pressure_max_kpa
             && self.pressure_min_kpa > -101.325)
@@ -322,6 +368,70 @@ impl CompensatedConfig {
         }
         positive("relaxation_tau_s", self.relaxation_tau_s)?;
         positive("damping_deadband_ml_s", self.damping_deadband_ml_s)?;
+        self.validate_magnitudes()
+    }
+
+    /// Every table and term within the bound of the law's field it refines, so none can
+    /// overflow the estimate (finiteness is checked before): kPa as P_0, kPa/ml as K_V,
+    /// kPa/(ml/s) as D_V, force per kPa as a H.
+    fn validate_magnitudes(&self) -> Result<(), ConfigError> {
+        let kpa = (P0_MAX_KPA, "kPa");
+        let per_ml = (K_V_MAX_KPA_ML, "kPa/ml");
+        let per_flow = (D_V_MAX_KPA_PER_ML_S, "kPa/(ml/s)");
+        let coupling = [self.hysteresis_coupling_ml_kpa];
+        let checks: [(&str, &[f64], (f64, &str)); 11] = [
+            ("pv_residual_kpa", self.pv_residual_kpa.as_slice(), kpa),
+            ("hysteresis_kpa", self.hysteresis_kpa.as_slice(), kpa),
+            (
+                "damping_offset_in_kpa",
+                self.damping_offset_in_kpa.as_slice(),
+                kpa,
+            ),
+            (
+                "damping_offset_out_kpa",
+                self.damping_offset_out_kpa.as_slice(),
+                kpa,
+            ),
+            (
+                "damping_slope_in",
+                self.damping_slope_in.as_slice(),
+                per_flow,
+            ),
+            (
+                "damping_slope_out",
+                self.damping_slope_out.as_slice(),
+                per_flow,
+            ),
+            (
+                "relaxation_kpa_per_ml",
+                self.relaxation_kpa_per_ml.as_slice(),
+                per_ml,
+            ),
+            ("a_scale", self.a_scale.as_slice(), (A_SCALE_MAX, "")),
+            (
+                "ha_table",
+                self.ha_table.as_slice(),
+                (HA_ENTRY_MAX_N_PER_KPA, "N/kPa"),
+            ),
+            (
+                "hysteresis_compliance_ml_kpa",
+                self.hysteresis_compliance_ml_kpa.as_slice(),
+                (COMPLIANCE_MAX_ML_KPA, "ml/kPa"),
+            ),
+            (
+                "hysteresis_coupling_ml_kpa",
+                &coupling,
+                (COMPLIANCE_MAX_ML_KPA, "ml/kPa"),
+            ),
+        ];
+        for (name, values, (max, unit)) in checks {
+            if let Some(v) = values.iter().find(|v| v.abs() > max) {
+                return Err(ConfigError::new(
+                    name,
+                    format!("every entry must lie within +/- {max:e} {unit}; found {v:e}"),
+                ));
+            }
+        }
         Ok(())
     }
 
@@ -418,6 +528,21 @@ pub const H_CONDITION_MAX: f64 = 1e3;
 /// fits them may fold a transmission error in, a few tens of per cent).
 pub const H_ENTRY_MAX: f64 = 10.0;
 
+/// Bound on `pressure_max_kpa` (kPa): 100 bar, beyond any soft actuator's line (the default
+/// is 800 kPa); the estimate's bound at load takes the reading up to it.
+pub const PRESSURE_MAX_KPA: f64 = 1e4;
+/// Bound on `volume_max_ml` (ml): a litre, beyond any syringe pump's stroke (the default 5).
+pub const VOLUME_MAX_ML: f64 = 1e3;
+/// Bound on `flow_limit_ml_s` (ml/s): a litre a second (the default 5).
+pub const FLOW_LIMIT_MAX_ML_S: f64 = 1e3;
+/// Bound on `a_scale`, the transmission relative to a (calibrated ones are near 1).
+pub const A_SCALE_MAX: f64 = 100.0;
+/// Bound on every entry of `ha_table` (N/kPa): the largest a times the largest H entry.
+pub const HA_ENTRY_MAX_N_PER_KPA: f64 = A_RANGE_N_PER_KPA.1 * H_ENTRY_MAX;
+/// Bound on the hysteresis's compliances (ml/kPa): 1 ml per kPa would swell a line by a
+/// litre at 10 bar (calibrated ones are ~0.01).
+pub const COMPLIANCE_MAX_ML_KPA: f64 = 1.0;
+
 /// The row of H (and of each actuator's block of `ha_table`) that is the z axis, where the
 /// axes are known: m = 1 is the SFA's z alone, m >= 3 is x, y, z (then torques), the order
 /// `geometry::h_from_geometry` and the force sensor use. None for m = 2 (which two is not
@@ -455,6 +580,18 @@ fn positive(field: &str, x: f64) -> Result<(), ConfigError> {
         Err(ConfigError::new(
             field,
             format!("must be finite and > 0; got {x}"),
+        ))
+    }
+}
+
+/// A finite value at most `max` (its lower bound is checked apart).
+fn at_most(field: &str, x: f64, max: f64, unit: &str) -> Result<(), ConfigError> {
+    if x <= max {
+        Ok(())
+    } else {
+        Err(ConfigError::new(
+            field,
+            format!("must be <= {max:e} {unit}; got {x:e}"),
         ))
     }
 }
