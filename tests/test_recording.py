@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+from waiting import wait_for
 
 import softforce as sf
 from softforce import recording
@@ -97,7 +98,7 @@ def test_a_fault_leaves_a_valid_file_with_everything_up_to_it(tmp_path, sfa_cfg)
     first = int(np.flatnonzero(tel["fault"])[0])
     assert meta["faults"][-1]["name"] == "over_pressure"
     assert meta["faults"][-1]["tick"] == tel["tick"][first]
-    assert meta["softforce.recording_end"]["ended_by"] == "loop_end"
+    assert meta["softforce.recording_end"]["ended_by"] == "fault:over_pressure"
 
 
 def test_an_estop_is_recorded_and_the_file_stays_valid(tmp_path, see_cfg):
@@ -114,6 +115,61 @@ def test_an_estop_is_recorded_and_the_file_stays_valid(tmp_path, see_cfg):
     assert [e["name"] for e in meta["faults"]] == [None, "estop"]
     assert meta["faults"][1]["tick"] == 250  # latched at the first tick after the call
     assert np.all(read["flow_cmd_ml_s"][250:] == 0.0)
+
+
+ESTOP_CODE = next(code for code, name in T.FAULTS.items() if name == "estop")
+
+
+def replay_in_process(path, capsys) -> tuple[int, str, str]:
+    """``softforce replay PATH`` through ``softforce.cli.main``, in this process."""
+    from softforce.cli import main
+
+    status = main(["replay", str(path)])
+    out = capsys.readouterr()
+    return status, out.out, out.err
+
+
+def test_a_recording_ended_by_an_estop_says_so_and_replay_prints_it(tmp_path, sfa_cfg, capsys):
+    """estop() and then the controller's end at once, as a program stopping on a button would:
+    the e-stop latches at the loop's next tick, which the old stop never took, so the file said
+    no fault and ``ended_by: loop_end``. Now the controller takes that tick before it stops."""
+    path = tmp_path / "estop.mcap"
+    with sf.Controller(sfa_cfg, sf.SimPlant.sfa(seed=1)) as ctl:
+        ctl.record(path)
+        ctl.set_volume([2.0])
+        ctl.run_for(1.0)
+        ctl.estop()
+    tel, meta = recording.read(path)
+    assert meta["softforce.recording_end"]["ended_by"] == "estop"
+    assert [f["name"] for f in meta["faults"]] == [None, "estop"]
+    assert tel["fault"][-1] == ESTOP_CODE
+    assert np.all(tel["flow_cmd_ml_s"][tel["fault"] != 0] == 0.0)
+    status, out, err = replay_in_process(path, capsys)
+    assert status == 0, err
+    assert "ended by: estop" in out.splitlines()
+    assert "faults: estop at 1.000 s (tick 250)" in out
+
+
+def test_a_recording_ended_by_a_fault_names_it_and_replay_prints_it(tmp_path, sfa_cfg, capsys):
+    """The run ends with over_pressure latched: ``ended_by`` is ``fault:over_pressure``. A
+    fault that was cleared before the end is not what ended it: that file says loop_end."""
+    sfa_cfg.pressure_max_kpa = 100.0  # 3 ml needs ~130 kPa
+    ended = {}
+    for clear in (False, True):
+        path = tmp_path / f"fault-{clear}.mcap"
+        with sf.Controller(sfa_cfg, sf.SimPlant.sfa(seed=1)) as ctl:
+            ctl.record(path)
+            ctl.set_volume([3.0])
+            ctl.run_for(2.0)
+            assert ctl.fault == "over_pressure"
+            if clear:
+                ctl.clear_fault()
+                ctl.run_for(0.5)
+        ended[clear] = recording.read(path)[1]["softforce.recording_end"]["ended_by"]
+        status, out, err = replay_in_process(path, capsys)
+        assert status == 0, err
+        assert f"ended by: {ended[clear]}" in out.splitlines()
+    assert ended == {False: "fault:over_pressure", True: "loop_end"}
 
 
 @pytest.mark.wallclock
@@ -263,10 +319,53 @@ def test_ctrl_c_of_a_recording_cli_run_leaves_a_readable_file(tmp_path):
     # stopped the loop, which may tick a few times more meanwhile (bound: 1 s of ticks).
     assert first < 250, f"the recording starts {first} ticks (over a second) into the run"
     assert ticks - first <= len(tel) <= ticks - first + 250
-    assert meta["softforce.recording_end"]["ended_by"] == "loop_end"
-    # the e-stop latches at the next tick, if the loop ran one before it was stopped
-    assert [f["name"] for f in meta["faults"]] in ([None], [None, "estop"])
+    assert meta["softforce.recording_end"]["ended_by"] == "SIGINT"
+    # the e-stop latches at the next tick: the controller takes it before it stops the loop
+    assert [f["name"] for f in meta["faults"]] == [None, "estop"]
     assert "--hold-s 2.5" in meta["cli"]["argv"]
+
+
+@pytest.mark.wallclock
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_that_ends_a_recorded_cli_run_is_named_in_the_file(tmp_path, sig, status):
+    """Ctrl-C (or SIGTERM) in ``softforce demo --realtime --record``, once the file shows
+    records: the old file said ``ended_by: loop_end`` and, as the e-stop never reached a tick,
+    "faults: none". Now it names the signal, holds the e-stop it caused, and replay prints
+    both."""
+    path = tmp_path / "interrupted.mcap"
+    argv = [SOFTFORCE, "demo", "--realtime", "--plant", "sim-sfa", "--quiet"]
+    proc = subprocess.Popen(
+        [*argv, "--record", str(path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+    def shows_records() -> bool:
+        try:
+            return path.exists() and len(recording.read(path)[0]) > 0
+        except Exception:  # the header still being written
+            return False
+
+    try:
+        # bound: the recorder flushes about every second of a run that starts at once
+        assert wait_for(shows_records, timeout_s=60.0) is not None, "no records within 60 s"
+        proc.send_signal(sig)
+        _out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+    assert proc.returncode == status, err
+    assert "Traceback" not in err, err
+    tel, meta = recording.read(path)
+    name = signal.Signals(sig).name
+    assert meta["softforce.recording_end"]["ended_by"] == name
+    assert [f["name"] for f in meta["faults"]] == [None, "estop"]
+    assert tel["fault"][-1] == ESTOP_CODE
+    replay = subprocess.run([SOFTFORCE, "replay", str(path)], capture_output=True, text=True)
+    assert replay.returncode == 0, replay.stderr
+    assert f"ended by: {name}" in replay.stdout.splitlines()
+    assert "faults: estop at" in replay.stdout
 
 
 @pytest.mark.wallclock

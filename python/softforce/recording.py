@@ -34,8 +34,9 @@ class Recording:
     queued at); and MCAP metadata: ``softforce.recording`` (the record layout, rate, clock),
     ``softforce`` (the package version), ``config`` (the configuration's TOML), whatever the
     caller adds (the CLI adds ``calibration`` and the command line), and, once finished,
-    ``softforce.recording_end`` (records written, dropped). Foxglove, PlotJuggler and the
-    ``mcap`` tools read it."""
+    ``softforce.recording_end`` (records written, dropped, and ``ended_by``: ``SIGINT``,
+    ``SIGTERM``, ``estop``, ``fault:<name>`` or ``loop_end``, see ``set_ended_by``).
+    Foxglove, PlotJuggler and the ``mcap`` tools read it."""
 
     def __init__(self, core: Any, path: Path, temp: Path | None = None) -> None:
         self._core = core
@@ -52,6 +53,14 @@ class Recording:
             temp, self._temp = self._temp, None
             finish(temp, self.path)
         return stats
+
+    def set_ended_by(self, cause: str) -> None:
+        """Say what ended the run when the records cannot (a signal's name: ``"SIGINT"``,
+        ``"SIGTERM"``); the finished file's ``ended_by`` is then ``cause``. Without it,
+        ``ended_by`` is ``estop`` or ``fault:<name>`` for the fault latched at the last
+        record, else ``loop_end`` (or ``stop``: stopped while the loop ran on; ``error``: an
+        I/O error ended it)."""
+        self._core.set_ended_by(str(cause))
 
     def stats(self) -> dict[str, Any]:
         """The counters so far: records written, dropped (the loop had no room to hand a
@@ -304,6 +313,7 @@ def _events_summary(meta: dict[str, Any]) -> dict[str, Any]:
         "finished": end is not None,
         "truncated": bool(meta.get("truncated")),
         "dropped": int(end["dropped"]) if end else None,
+        "ended_by": end.get("ended_by") if end else None,
         "version": meta.get("softforce", {}).get("version"),
     }
     out["faults"] = [

@@ -31,8 +31,9 @@ def estop_on_signals(target: Any, *, sigterm_as_interrupt: bool = False) -> Iter
     ``Controller`` or a ``SerialPlant``: anything with ``estop()``) first, then end the program
     as they normally would: SIGINT raises ``KeyboardInterrupt``, the others ``SystemExit(128 +
     signal)`` (or, with ``sigterm_as_interrupt``, ``Terminated``, a ``KeyboardInterrupt``: the
-    CLI uses it to keep what was measured). The previous handlers come back afterwards. Main
-    thread only (a Python rule).
+    CLI uses it to keep what was measured). A ``Controller``'s recordings then end with
+    ``ended_by`` naming the signal (``Controller.note_signal``). The previous handlers come
+    back afterwards. Main thread only (a Python rule).
 
     ``Controller.estop()`` and ``SerialPlant.estop()`` never block and take no lock, so they are
     safe inside a Python signal handler. Python runs handlers in the main thread between
@@ -47,6 +48,9 @@ def estop_on_signals(target: Any, *, sigterm_as_interrupt: bool = False) -> Iter
 
     def handler(signum: int, _frame: Any) -> None:
         target.estop()
+        note = getattr(target, "note_signal", None)  # a Controller's recordings say why
+        if note is not None:
+            note(signal.Signals(signum).name)
         if signum == signal.SIGINT:
             raise KeyboardInterrupt
         if sigterm_as_interrupt:

@@ -37,6 +37,12 @@ impl PyRecorder {
         stats_dict(py, &stats)
     }
 
+    /// Say what ended the run (a signal's name: "SIGINT", "SIGTERM"), written as `ended_by`
+    /// when the file is finished. Never blocks for long: safe in a Python signal handler.
+    fn set_ended_by(&self, cause: &str) {
+        self.inner.set_ended_by(cause);
+    }
+
     #[getter]
     fn path(&self) -> String {
         self.inner.path().display().to_string()

@@ -60,6 +60,7 @@ def replay(args: argparse.Namespace) -> int:
             or "none"
         )
     )
+    print(f"ended by: {s['ended_by'] or 'not recorded (the file was not finished)'}")
     print(f"commands: {s['commands']}")
     if "force_error_n" in s:
         print(f"force control: {s['force_ticks']} ticks; |force - setpoint| per axis (N):")

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use crate::error::CoreError;
 use crate::runtime::telemetry::{self, Layout};
 use crate::runtime::{LoopHandle, TapConsumer};
+use crate::Fault;
 
 /// How often the recorder thread wakes to empty the tap ring.
 const WAKE_INTERVAL: Duration = Duration::from_millis(5);
@@ -43,6 +44,8 @@ struct Progress {
     events: AtomicU64,
     payload_bytes: AtomicU64,
     error: Mutex<Option<String>>,
+    /// What the owner says ended the run (a signal's name), if it knows (`set_ended_by`).
+    cause: Mutex<Option<String>>,
 }
 
 impl Progress {
@@ -91,6 +94,27 @@ fn io_error(path: &Path, e: impl std::fmt::Display) -> CoreError {
 }
 
 type McapWriter = mcap::Writer<BufWriter<File>>;
+
+/// What ended a recording, as `ended_by` in its `softforce.recording_end` metadata says: an
+/// I/O error (`error`) over the cause its owner gave (`SIGINT`, `SIGTERM`: `set_ended_by`),
+/// over the fault latched at the last record (`estop`, or `fault:<name>`), over how the
+/// recorder stopped (`loop_end`: the loop ended; `stop`: its owner stopped it while the loop
+/// ran on). A pure function of what the recorder saw.
+pub fn ended_by(base: &str, cause: Option<&str>, last_fault: i64) -> String {
+    if base == "error" {
+        return base.to_string();
+    }
+    if let Some(cause) = cause {
+        return cause.to_string();
+    }
+    let fault = u8::try_from(last_fault).ok().filter(|&c| c != 0);
+    match fault.map(|c| (c, Fault::from_code(c))) {
+        None => base.to_string(),
+        Some((_, Some(Fault::Estop))) => "estop".to_string(),
+        Some((_, Some(f))) => format!("fault:{}", f.name()),
+        Some((code, None)) => format!("fault:{code}"),
+    }
+}
 
 /// The channel ids of a recording.
 struct Channels {
@@ -230,6 +254,7 @@ impl Recorder {
                         tap,
                         dropped_before,
                         progress,
+                        last_fault: 0,
                     };
                     body.run();
                 })
@@ -244,6 +269,17 @@ impl Recorder {
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Say what ended the run, when the owner knows better than the records (a signal: the
+    /// records then show only the e-stop it caused). Written as `ended_by` when the file is
+    /// finished (see `ended_by`); the last call before that wins.
+    pub fn set_ended_by(&self, cause: &str) {
+        *self
+            .progress
+            .cause
+            .lock()
+            .unwrap_or_else(|e| e.into_inner()) = Some(cause.to_string());
     }
 
     /// The counters so far.
@@ -296,6 +332,8 @@ struct Body {
     progress: Arc<Progress>,
     /// The tap's drop count when this recording started (it counts over the loop's life).
     dropped_before: u64,
+    /// The fault code of the last record written (0: none latched).
+    last_fault: i64,
 }
 
 impl Body {
@@ -330,11 +368,20 @@ impl Body {
             return Ok(());
         };
         let stats = self.progress.snapshot();
+        let cause = self
+            .progress
+            .cause
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone();
         let end = BTreeMap::from([
             ("records".to_string(), stats.records.to_string()),
             ("dropped".to_string(), stats.dropped.to_string()),
             ("events".to_string(), stats.events.to_string()),
-            ("ended_by".to_string(), reason.to_string()),
+            (
+                "ended_by".to_string(),
+                ended_by(reason, cause.as_deref(), self.last_fault),
+            ),
         ]);
         writer
             .write_metadata(&mcap::records::Metadata {
@@ -406,6 +453,7 @@ impl Body {
                     events += 1;
                     last_fault = Some(fault);
                 }
+                self.last_fault = fault;
                 text.clear();
                 json::encode_record(&fields, record, &mut text);
                 write(0, telemetry_id, t_s, &text)?;
@@ -448,5 +496,25 @@ impl std::fmt::Debug for Recorder {
         f.debug_struct("Recorder")
             .field("path", &self.path)
             .finish()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ended_by_names_the_signal_then_the_fault_at_the_end_then_the_stop() {
+        assert_eq!(ended_by("loop_end", None, 0), "loop_end");
+        assert_eq!(ended_by("stop", None, 0), "stop");
+        assert_eq!(ended_by("loop_end", None, Fault::Estop as i64), "estop");
+        let over = Fault::OverPressure as i64;
+        assert_eq!(ended_by("loop_end", None, over), "fault:over_pressure");
+        // a signal e-stops: the signal is the cause, the e-stop in the records its effect
+        let estop = Fault::Estop as i64;
+        assert_eq!(ended_by("loop_end", Some("SIGINT"), estop), "SIGINT");
+        assert_eq!(ended_by("stop", Some("SIGTERM"), 0), "SIGTERM");
+        assert_eq!(ended_by("error", Some("SIGINT"), over), "error");
+        assert_eq!(ended_by("loop_end", None, 200), "fault:200");
     }
 }
