@@ -231,3 +231,81 @@ def test_registry_plots_the_see_steps_as_cells(tmp_path):
         result = ex.run_experiment("see-steps", ctl, inflations_pct=(60,), hold_s=2.5)
     assert result.save_plot(tmp_path / "see") == tmp_path / "see.png"
     assert (tmp_path / "see.png").stat().st_size > 10_000
+
+
+# --- a recording's plot ---------------------------------------------------------------------
+
+
+def marked_recording(path):
+    """A recorded SFA run with every kind of mark: idle, volume, flow; over_pressure (3 ml
+    against a 100 kPa limit), cleared; then an e-stop held to the end."""
+    cfg = sf.ControllerConfig.sfa_paper()
+    cfg.pressure_max_kpa = 100.0
+    with sf.Controller(cfg, sf.SimPlant.sfa(seed=1)) as ctl:
+        ctl.record(path)
+        ctl.run_for(0.3)
+        ctl.set_volume([3.0])
+        ctl.run_for(1.5)
+        assert ctl.fault == "over_pressure"
+        ctl.clear_fault()
+        ctl.run_for(0.3)
+        ctl.set_volume([1.5])
+        ctl.run_for(1.0)
+        ctl.set_flow([0.2])
+        ctl.run_for(0.5)
+        ctl.hold()
+        ctl.run_for(1.0)
+        ctl.estop()
+        ctl.run_for(0.5)
+    return sf.recording.read(path)
+
+
+@pytest.mark.slow  # about 1 s: the run and the figure
+def test_a_recordings_plot_marks_the_modes_every_fault_its_clearing_and_the_estop(tmp_path):
+    """The old plot drew a red line at each fault's latch and nothing else: no clearing, no
+    mode, and its legend sat on the first half-second of data. Now each mark is on every
+    panel with a legend entry, and every legend is outside the panels."""
+    tel, meta = marked_recording(tmp_path / "run.mcap")
+    fig = plots.figure_recording(tel, meta, "run.mcap")
+    axes = fig.axes
+    latch = next(f["t_s"] for f in meta["faults"] if f["name"] == "over_pressure")
+    cleared = next(f["t_s"] for f in meta["faults"] if f["t_s"] > latch)
+    estop = next(f["t_s"] for f in meta["faults"] if f["name"] == "estop")
+    for ax in axes:
+        gids = {}
+        for artist in [*ax.lines, *ax.patches]:
+            gids.setdefault(artist.get_gid(), []).append(artist)
+        lines = {g: [a for a in arts if hasattr(a, "get_xdata")] for g, arts in gids.items()}
+        assert lines["fault:over_pressure"][0].get_xdata()[0] == latch
+        assert lines["cleared:over_pressure"][0].get_xdata()[0] == cleared
+        assert lines["estop:estop"][0].get_xdata()[0] == estop
+        for mode in ("idle", "volume", "flow"):
+            assert f"mode:{mode}" in gids, (mode, sorted(gids, key=str))
+    legend = axes[-1].get_legend()
+    assert [t.get_text() for t in legend.get_texts()] == [
+        "mode: idle",
+        "mode: volume",
+        "mode: flow",
+        "fault: over_pressure",
+        "over_pressure cleared",
+        "e-stop",
+    ]
+    fig.canvas.draw()
+    for ax in axes:
+        if ax.get_legend() is not None:
+            box, panel = ax.get_legend().get_window_extent(), ax.get_window_extent()
+            assert box.x0 >= panel.x1, "a legend over the data"
+    png = plots.save_figure(fig, tmp_path / "run.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_marks_of_a_fault_held_to_the_end_have_no_clearing():
+    meta = {
+        "modes": [{"t_s": 0.0, "name": "idle"}, {"t_s": 1.0, "name": "force"}],
+        "faults": [{"t_s": 0.0, "name": None}, {"t_s": 2.0, "name": "over_force"}],
+    }
+    assert plots.recording_marks(meta, 3.0) == [
+        {"kind": "mode", "name": "idle", "t0": 0.0, "t1": 1.0},
+        {"kind": "mode", "name": "force", "t0": 1.0, "t1": 3.0},
+        {"kind": "fault", "name": "over_force", "t0": 2.0, "t1": 3.0},
+    ]

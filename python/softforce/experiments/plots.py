@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -661,46 +661,131 @@ def plot_sweep(sweep: Sweep, path: str | Path) -> Path:
 def figure_recording(tel: np.ndarray, meta: dict, title: str) -> Figure:
     """A recording's run against time: per Cartesian axis the estimated force, the true force
     (where a reference sensor was there) and the demand (dashed, in force mode only); then the
-    filtered pressure and the volume of every actuator. Faults are red vertical lines."""
+    filtered pressure and the volume of every actuator. On every panel, the marks of what
+    happened (``recording_marks``): each mode a light background span, each fault a red line
+    where it latched and a hatched span while it held, its clearing a green dashed line, the
+    e-stop a thick black line. Every legend is outside the panels, at the right, so none
+    covers the data (the first half-second included); the marks' legend has an entry each."""
     Figure = _figure_class()
     t = tel["t_s"]
     m = tel["force_n"].shape[1]
     n = tel["volume_ml"].shape[1]
-    fig = Figure(figsize=(10, 2.2 * (m + 2)), layout="constrained")
+    fig = Figure(figsize=(11, 2.2 * (m + 2)), layout="constrained")
     axes = fig.subplots(m + 2, 1, sharex=True, squeeze=False)[:, 0]
     from ..telemetry import MODES
 
     force_code = next(code for code, name in MODES.items() if name == "force")
     demand = np.where(tel["mode"][:, None] == force_code, tel["force_setpoint_n"], np.nan)
     names = "xyz" if m == 3 else [str(i) for i in range(m)] if m > 1 else ["z"]
+    outside = {"fontsize": 7, "loc": "upper left", "bbox_to_anchor": (1.01, 1.0)}
     for i, ax in enumerate(axes[:m]):
         ax.plot(t, tel["force_n"][:, i], lw=0.9, label="estimate")
         if np.any(np.isfinite(tel["force_true_n"][:, i])):
             ax.plot(t, tel["force_true_n"][:, i], lw=0.9, label="true (sensor)")
         ax.plot(t, demand[:, i], "k--", lw=0.9, label="demand")
         _label(ax, f"force {names[i]}", "", "N")
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(**outside)
     colors = _palette("tab10", n)
     for j in range(n):
         axes[m].plot(t, tel["pressure_kpa"][:, j], lw=0.9, color=colors[j], label=f"actuator {j}")
         axes[m + 1].plot(t, tel["volume_ml"][:, j], lw=0.9, color=colors[j], label=f"actuator {j}")
     _label(axes[m], "pressure (filtered)", "", "kPa")
     _label(axes[m + 1], "volume", "t (s)", "ml")
-    axes[m].legend(fontsize=7, loc="upper left")
-    for f in meta.get("faults", []):
-        if f.get("name"):
-            for ax in axes:
-                ax.axvline(f["t_s"], color=FAULT_COLOR, lw=1.0)
+    axes[m].legend(**outside)
+    t_end = float(t[-1]) if len(t) else 0.0
+    handles = _draw_marks(axes, recording_marks(meta, t_end))
+    if handles:
+        axes[m + 1].legend(handles=handles, title="marks", title_fontsize=7, **outside)
+    _suptitle(fig, title)
+    return fig
+
+
+#: Each mode's background on a recording's plot (light: the data stays readable over it).
+MODE_SPAN_COLORS = {
+    "idle": "0.85",
+    "volume": "tab:blue",
+    "force": "tab:green",
+    "flow": "tab:orange",
+}
+CLEARED_COLOR = "tab:green"
+ESTOP_COLOR = "black"
+
+
+def recording_marks(meta: dict, t_end: float) -> list[dict]:
+    """What a recording's plot marks, from its ``/mode`` and ``/fault`` changes: a ``mode``
+    span per mode held (``name``, ``t0``, ``t1``), a ``fault`` (or ``estop``) per latch with
+    the span it held for, and a ``cleared`` at each clearing (``name``: the fault cleared). A
+    fault that holds to the end has no ``cleared``. Pure: the plot and its tests share it."""
+    marks: list[dict] = []
+    modes = meta.get("modes", [])
+    for k, e in enumerate(modes):
+        t1 = modes[k + 1]["t_s"] if k + 1 < len(modes) else t_end
+        marks.append({"kind": "mode", "name": e.get("name") or "?", "t0": e["t_s"], "t1": t1})
+    faults = meta.get("faults", [])
+    for k, e in enumerate(faults):
+        name = e.get("name")
+        if not name:
+            continue
+        after = faults[k + 1] if k + 1 < len(faults) else None
+        t1 = after["t_s"] if after else t_end
+        kind = "estop" if name == "estop" else "fault"
+        marks.append({"kind": kind, "name": name, "t0": e["t_s"], "t1": t1})
+        if after is not None:
+            marks.append({"kind": "cleared", "name": name, "t0": t1, "t1": t1})
+    return marks
+
+
+def _draw_marks(axes, marks: list[dict]) -> list:
+    """Draw ``recording_marks`` on every panel; the legend handles, one per kind of mark (a
+    mode, a fault by name, a clearing, the e-stop). Each artist's gid is ``kind:name``."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles: dict[str, Any] = {}
+    for mark in marks:
+        kind, name, t0, t1 = mark["kind"], mark["name"], mark["t0"], mark["t1"]
+        gid = f"{kind}:{name}"
+        for ax in axes:
+            if kind == "mode":
+                color = MODE_SPAN_COLORS.get(name, "0.7")
+                ax.axvspan(t0, t1, color=color, alpha=0.08, lw=0, zorder=0, gid=gid)
+            elif kind in ("fault", "estop"):
+                color = ESTOP_COLOR if kind == "estop" else FAULT_COLOR
+                ax.axvline(t0, color=color, lw=2.0 if kind == "estop" else 1.2, gid=gid)
+                ax.axvspan(
+                    t0,
+                    t1,
+                    facecolor="none",
+                    edgecolor=color,
+                    hatch="//",
+                    alpha=0.25,
+                    lw=0,
+                    gid=gid,
+                )
+            else:
+                ax.axvline(t0, color=CLEARED_COLOR, ls="--", lw=1.2, gid=gid)
+        if kind in ("fault", "estop"):
             axes[0].annotate(
-                f["name"],
-                (f["t_s"], 1.0),
+                "e-stop" if kind == "estop" else name,
+                (t0, 1.0),
                 xycoords=("data", "axes fraction"),
-                color=FAULT_COLOR,
+                color=ESTOP_COLOR if kind == "estop" else FAULT_COLOR,
                 fontsize=8,
                 va="bottom",
             )
-    _suptitle(fig, title)
-    return fig
+        if gid in handles:
+            continue
+        if kind == "mode":
+            color = MODE_SPAN_COLORS.get(name, "0.7")
+            handles[gid] = Patch(color=color, alpha=0.25, label=f"mode: {name}")
+        elif kind == "estop":
+            handles[gid] = Line2D([], [], color=ESTOP_COLOR, lw=2.0, label="e-stop")
+        elif kind == "fault":
+            handles[gid] = Line2D([], [], color=FAULT_COLOR, lw=1.2, label=f"fault: {name}")
+        else:
+            label = f"{'e-stop' if name == 'estop' else name} cleared"
+            handles[gid] = Line2D([], [], color=CLEARED_COLOR, ls="--", lw=1.2, label=label)
+    return list(handles.values())
 
 
 def plot_recording(tel: np.ndarray, meta: dict, path: str | Path, title: str) -> Path:
