@@ -466,15 +466,17 @@ def _replay(sub: argparse._SubParsersAction) -> None:
         "replay",
         help="summarise a recording made with --record (ticks, faults, force errors)",
         description="Read an MCAP recording made with --record or Controller.record and print "
-        "its duration, ticks, modes, faults and commands, and, over its ticks in force mode, "
-        "the error of the estimated and the true force against the setpoint.",
+        "its duration, ticks, modes, faults, what ended it (SIGINT, SIGTERM, estop, "
+        "fault:NAME or loop_end) and commands, and, over its ticks in force mode, the error "
+        "of the estimated and the true force against the setpoint.",
     )
     replay.add_argument("file", metavar="FILE", help="the .mcap recording")
     plot = sub.add_parser(
         "plot",
         help="plot a recording: force against demand, pressure and volume (matplotlib)",
         description="Draw a recording's force (estimate, true, demand) per axis, and the "
-        "pressure and volume of every actuator, against time, faults marked.",
+        "pressure and volume of every actuator, against time: the modes, each fault and "
+        "its clearing, and the e-stop marked.",
     )
     plot.add_argument("file", metavar="FILE", help="the .mcap recording")
     plot.add_argument(
