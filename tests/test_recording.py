@@ -342,10 +342,14 @@ def test_a_signal_that_ends_a_recorded_cli_run_is_named_in_the_file(tmp_path, si
     )
 
     def shows_records() -> bool:
-        try:
-            return path.exists() and len(recording.read(path)[0]) > 0
-        except Exception:  # the header still being written
-            return False
+        # the CLI records to a hidden temporary file beside FILE until the run ends
+        for part in tmp_path.glob(".interrupted.*.tmp.mcap"):
+            try:
+                if len(recording.read(part)[0]) > 0:
+                    return True
+            except Exception:  # the header still being written
+                pass
+        return False
 
     try:
         # bound: the recorder flushes about every second of a run that starts at once
@@ -357,6 +361,7 @@ def test_a_signal_that_ends_a_recorded_cli_run_is_named_in_the_file(tmp_path, si
         proc.wait(timeout=30)
     assert proc.returncode == status, err
     assert "Traceback" not in err, err
+    assert not list(tmp_path.glob(".interrupted.*")), "renamed to FILE when it ended"
     tel, meta = recording.read(path)
     name = signal.Signals(sig).name
     assert meta["softforce.recording_end"]["ended_by"] == name
