@@ -107,13 +107,7 @@ def build_parser() -> Parser:
         action="store_true",
         help="HELLO each port and print its serial number, boot ID and protocol version",
     )
-    ports.add_argument(
-        "--baudrate",
-        type=checks.count(1),
-        default=115200,
-        metavar="BAUD",
-        help="baud rate for --probe (default 115200)",
-    )
+    checks.add_baudrate(ports, "baud rate for --probe (default 115200)")
     ports.add_argument(
         "--timeout-s",
         type=float,
@@ -201,13 +195,7 @@ def _allow_faults(p: argparse.ArgumentParser) -> None:
 
 def _port(p: argparse.ArgumentParser, *, channels: int | None, channels_help: str) -> None:
     """--baudrate and --channels of a serial --plant (refused on a simulated one: applies)."""
-    p.add_argument(
-        "--baudrate",
-        type=checks.count(1),
-        default=115200,
-        metavar="BAUD",
-        help="serial plants only: the port's baud rate (default 115200)",
-    )
+    checks.add_baudrate(p, "serial plants only: the port's baud rate (default 115200)")
     p.add_argument(
         "--channels",
         type=checks.count(1),
@@ -509,13 +497,7 @@ def _emulate(sub: argparse._SubParsersAction) -> None:
         help="the simulated robot behind the device (default sim-see)",
     )
     _seed(emulate)
-    emulate.add_argument(
-        "--baudrate",
-        type=checks.count(1),
-        default=115200,
-        metavar="BAUD",
-        help="baud rate (default 115200; a pty ignores it)",
-    )
+    checks.add_baudrate(emulate, "baud rate (default 115200; a pty ignores it)")
     emulate.add_argument(
         "--free-running-only",
         action="store_true",

@@ -181,13 +181,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "(each brought up in turn, the next only once the one before succeeded)",
     )
     p.add_argument("step", choices=STEPS, help="which procedure (all: every one, in order)")
-    p.add_argument(
-        "--baudrate",
-        type=checks.count(1),
-        default=115200,
-        metavar="BAUD",
-        help="the port's baud rate (default 115200)",
-    )
+    checks.add_baudrate(p, "the port's baud rate (default 115200)")
     p.add_argument(
         "--channels",
         default="3",

@@ -84,6 +84,11 @@ def count(at_least: int, at_most: int | None = None):
     return parse
 
 
+def add_baudrate(p: argparse.ArgumentParser, help: str) -> None:
+    """``--baudrate BAUD``: an integer >= 1, 115200 unless given; ``help`` says for what."""
+    p.add_argument("--baudrate", type=count(1), default=115200, metavar="BAUD", help=help)
+
+
 def _float(text: str) -> float:
     try:
         value = float(text)
