@@ -12,6 +12,7 @@ import select
 import shutil
 import struct
 import subprocess
+import sys
 import termios
 import time
 
@@ -111,3 +112,50 @@ def test_sweep_on_a_terminal_shows_a_bar_of_robots():
     )
     assert status == 0, out[-2000:]
     assert re.search(r"100%\|[^|]*\| 2/2 \[", out), out[-2000:]
+
+
+def test_a_prompt_for_the_person_is_on_its_own_line_not_the_bars():
+    """A load step's prompt on pumps (``Progress.ask``) clears the bar first, so the question
+    and the answer are on a line of their own, and the bar comes back below. Before, ``input``
+    wrote the question onto the bar's line."""
+    script = (
+        "from softforce.cli.progress import Progress\n"
+        "p = Progress(10, unit='load', desc='calibrate', bar=True)\n"
+        "p('  first item')\n"
+        "answer = p.ask('hang 1 N on the tip, then press Enter')\n"
+        "p('  answered ' + repr(answer))\n"
+        "p.close()\n"
+    )
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script], stdin=slave, stdout=slave, stderr=slave, close_fds=True
+    )
+    os.close(slave)
+    out = b""
+    deadline = time.monotonic() + 60.0  # bound: the import and one prompt
+    try:
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select([master], [], [], deadline - time.monotonic())
+            if not ready:
+                break
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:  # EIO: the child closed the terminal
+                break
+            if not chunk:
+                break
+            out += chunk
+            if b"press Enter" in out and b"answered" not in out:
+                os.write(master, b"done\n")
+        status = proc.wait(timeout=10)
+    finally:
+        proc.kill()
+        os.close(master)
+    text = out.decode(errors="replace")
+    assert status == 0, text
+    assert "answered 'done'" in text, text
+    before, _, _ = text.partition("hang 1 N on the tip")
+    on_its_line = before.split("\n")[-1].split("\r")[-1]
+    assert "%|" not in on_its_line and on_its_line.strip() == "", repr(before[-300:])
+    assert "%|" in text.partition("answered 'done'")[2], "the bar is drawn again below"

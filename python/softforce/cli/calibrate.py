@@ -149,6 +149,7 @@ def calibrate(args: argparse.Namespace) -> int:
                         sweep_points=args.points,
                         seed=args.seed,
                         progress=say,
+                        prompt=say.ask,  # the load steps on pumps: off the bar's line
                         stages=record,
                     )
             except KeyboardInterrupt as stop:

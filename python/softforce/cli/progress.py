@@ -91,6 +91,16 @@ class Progress:
         else:
             self.bar.write(line, file=sys.stdout)
 
+    def ask(self, text: str) -> str:
+        """A prompt for the person at the robot (``input``): on a line of its own, with the bar
+        cleared while they answer and drawn again below, not typed onto the bar's line."""
+        if self.bar is None:
+            return input(text)
+        from tqdm import tqdm
+
+        with tqdm.external_write_mode(file=sys.stderr):
+            return input(text)
+
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..config import ControllerConfig
 from ..controller import Controller
+from ..environment import PromptEnvironment
 from ..errors import ConfigError, SensorError, SerialError
 from ..experiments import plots
 from ..experiments.paper import (
@@ -243,6 +244,8 @@ def _other_experiment(
             print(f"softforce experiment: {e}", file=sys.stderr)
             return EXIT_FAULTS
         clock = "realtime"
+        if args.name != "repeatability":  # a person applies the loads: asked off the bar's line
+            kw["environment"] = PromptEnvironment(prompt=say.ask)
     with Controller(cfg, plant, clock=clock) as ctl, say:
         rec = recording.start(ctl, outputs["record"], args)
         live.start(ctl, args, getattr(say, "note", print))
