@@ -281,3 +281,8 @@ def test_the_figure_has_a_histogram_per_headline_with_its_marks():
     assert any(t.startswith("mean ") for t in labels) and any("p95" in t for t in labels)
     assert f"seed {worst['worst_seed']}" in labels[-1] and any("paper" in t for t in labels)
     assert panels[0].get_xlabel().endswith("(N)") and panels[0].get_ylabel() == "robots"
+    # no robot faulted: the fault panel names no seed as the worst
+    faults = panels[[h.key for h in sweep.headlines].index("fault_count")]
+    assert [r["headlines"]["fault_count"] for r in records] == [0, 0, 0]
+    fault_labels = [t.get_text() for t in faults.get_legend().get_texts()]
+    assert fault_labels[-1] == "worst 0: no robot faulted", fault_labels

@@ -644,10 +644,21 @@ def _sweep_panel(ax: Axes, head: Headline, values: np.ndarray, stats: dict) -> N
     for x, style, name in marks:
         ax.vlines(x, 0, top, label=f"{name} {value(x)}", **style)
     ax.plot([stats["worst"]], [0.0], marker="^", ms=10, color="tab:red", ls="none",
-            clip_on=False, zorder=5,
-            label=f"worst {value(stats['worst'])}: seed {stats['worst_seed']}")  # fmt: skip
+            clip_on=False, zorder=5, label=_worst_label(values, stats, whole, value))  # fmt: skip
     ax.set_ylim(0.0, top / 0.55)  # the top 45 % for the legend
     ax.legend(fontsize=7, loc="upper right")
+
+
+def _worst_label(values: np.ndarray, stats: dict, whole: bool, value: Callable) -> str:
+    """The worst robot's legend entry. A seed is named only when one robot alone is worst: a
+    fault count of 0 everywhere is "no robot faulted", and a tie names how many share it."""
+    worst = stats["worst"]
+    ties = int(np.sum(values == worst))
+    if whole and worst == 0:
+        return "worst 0: no robot faulted"
+    if ties > 1:
+        return f"worst {value(worst)}: {ties} robots (seed {stats['worst_seed']} first)"
+    return f"worst {value(worst)}: seed {stats['worst_seed']}"
 
 
 def plot_sweep(sweep: Sweep, path: str | Path) -> Path:
