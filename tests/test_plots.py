@@ -309,3 +309,22 @@ def test_the_marks_of_a_fault_held_to_the_end_have_no_clearing():
         {"kind": "mode", "name": "force", "t0": 1.0, "t1": 3.0},
         {"kind": "fault", "name": "over_force", "t0": 2.0, "t1": 3.0},
     ]
+
+
+def test_a_plots_title_names_the_estimator_and_the_calibration(tmp_path):
+    """The CLI's plots say what the estimate came from on a second title line: the estimator
+    and the calibration file (or the paper's), as `--estimator` and `--calibration` set them."""
+    from softforce.cli import build_parser
+    from softforce.cli.run import _method
+
+    parser = build_parser()
+    paper = parser.parse_args(["experiment", "static"])
+    calibrated = parser.parse_args(
+        ["demo", "--estimator", "compensated", "--calibration", str(tmp_path / "c.toml")]
+    )
+    assert _method(paper) == "paper estimator, the paper's calibration"
+    assert _method(calibrated) == f"compensated estimator, calibration {tmp_path / 'c.toml'}"
+    with sfa() as ctl:
+        sens = ex.static_sensing(ctl, inflations_pct=(50,), loads_n=(2.0,), settle_s=1.5)
+    title = plots.figure_sensing(sens, _method(paper))._suptitle.get_text()
+    assert title.splitlines()[-1] == "paper estimator, the paper's calibration", title

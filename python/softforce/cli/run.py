@@ -265,7 +265,7 @@ def _other_experiment(
     _say_faults(faults, interrupted, what="the measurements after it are not valid")
     record = export.record(f"experiment {args.name}", vars(args), cfg)
     record.update(_other_json(data), stats=stats, faults=faults, interrupted=bool(interrupted))
-    saved = write_outputs(outputs, record, lambda path: plot(data, path))
+    saved = write_outputs(outputs, record, lambda path: plot(data, path, _method(args)))
     return unless_unsaved(exit_status(args, faults, interrupted), saved)
 
 
@@ -351,6 +351,12 @@ def _port_of(plant: str | None) -> str | None:
     return plant if plant is not None and plant not in checks.SIM_PLANTS else None
 
 
+def _method(args: argparse.Namespace) -> str:
+    """What the estimate came from, for a plot's title: the estimator and the calibration."""
+    source = f"calibration {args.calibration}" if args.calibration else "the paper's calibration"
+    return f"{args.estimator} estimator, {source}"
+
+
 def _config(kind: str, calibration: str | None, estimator: str = "paper") -> ControllerConfig:
     cfg = ControllerConfig.paper(kind)
     cfg.estimator = estimator
@@ -426,6 +432,7 @@ def _finish_steps(
         if runs.fault_stop is None
         else {"fault": runs.fault_stop.fault, "step": runs.fault_stop.step},
     )
+    title = f"{title}\n{_method(args)}"
     saved = write_outputs(outputs, record, lambda path: plots.plot_steps(runs.cells, path, title))
     if outputs.get("csv") is not None:
         folder = outputs["csv"]

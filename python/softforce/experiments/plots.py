@@ -380,7 +380,7 @@ def _count_text(counts: list[int], what: str) -> str:
 # --- repeatability ------------------------------------------------------------------------
 
 
-def figure_repeatability(result: Repeatability) -> Figure:
+def figure_repeatability(result: Repeatability, note: str | None = None) -> Figure:
     """The paper's repeatability figure and Table I.
 
     Top, (a) extension and (b) pressure: every visit's settled value minus the mean of its
@@ -481,20 +481,20 @@ def figure_repeatability(result: Repeatability) -> Figure:
     _suptitle(
         fig,
         f"Repeatability after random volume changes: {len(result.order)} visits, "
-        f"{len(levels)} levels" + (f", {n} actuators" if n > 1 else ""),
+        f"{len(levels)} levels" + (f", {n} actuators" if n > 1 else "") + _note(note),
     )
     return fig
 
 
-def plot_repeatability(result: Repeatability, path: str | Path) -> Path:
-    """Save ``figure_repeatability(result)``; returns the file written."""
-    return _check_build_save(path, lambda: figure_repeatability(result))
+def plot_repeatability(result: Repeatability, path: str | Path, note: str | None = None) -> Path:
+    """Save ``figure_repeatability(result, note)``; returns the file written."""
+    return _check_build_save(path, lambda: figure_repeatability(result, note))
 
 
 # --- sensing ------------------------------------------------------------------------------
 
 
-def figure_sensing(result: Sensing) -> Figure:
+def figure_sensing(result: Sensing, note: str | None = None) -> Figure:
     """The paper's sensing figures: |f_est - f_true| by inflation (a) and by load (b), mean ±
     std over the loads or poses of each value; the paper's figures where its text gives them
     (per load at some loads, open diamonds with their std; overall, dashed)."""
@@ -567,14 +567,14 @@ def figure_sensing(result: Sensing) -> Figure:
     _suptitle(
         fig,
         f"{'Static' if static else 'Quasi-static'} force sensing: error of the estimate "
-        f"against the true load ({len(err)} {'loads' if static else 'poses'})",
+        f"against the true load ({len(err)} {'loads' if static else 'poses'})" + _note(note),
     )
     return fig
 
 
-def plot_sensing(result: Sensing, path: str | Path) -> Path:
-    """Save ``figure_sensing(result)``; returns the file written."""
-    return _check_build_save(path, lambda: figure_sensing(result))
+def plot_sensing(result: Sensing, path: str | Path, note: str | None = None) -> Path:
+    """Save ``figure_sensing(result, note)``; returns the file written."""
+    return _check_build_save(path, lambda: figure_sensing(result, note))
 
 
 # --- sweeps ------------------------------------------------------------------------------
@@ -847,6 +847,12 @@ def _label(ax: Axes, title: str, xlabel: str, ylabel: str, grid: str = "both") -
     ax.set_ylabel(ylabel, fontsize=9)
     ax.tick_params(labelsize=8)
     ax.grid(axis=grid, alpha=0.25, lw=0.5)
+
+
+def _note(note: str | None) -> str:
+    """A title's second line: what the estimate came from (the CLI's estimator and
+    calibration), when the caller says."""
+    return f"\n{note}" if note else ""
 
 
 def _suptitle(fig: Figure, text: str) -> None:
