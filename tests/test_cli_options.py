@@ -67,7 +67,7 @@ NOT_APPLYING = [
     (["calibrate", "--plant", "sim-see", "--baudrate", "9600"], "--baudrate", "serial --plant"),
     # the default's value, typed, is still refused: it does nothing on a simulated robot
     (["calibrate", "--plant", "sim-sfa", "--channels", "3"], "--channels", "serial --plant"),
-    (["calibrate", "--plant", "sim-sfa", "--allow-faults"], "--allow-faults", "unrecognized"),
+    (["calibrate", "--plant", "sim-sfa", "--allow-faults"], "--allow-faults", "not an option of softforce calibrate"),
     (["experiment", "static", "--hold-s", "3"], "--hold-s", "step experiments"),
     (["experiment", "static", "--points", "20"], "--points", "repeatability"),
     (["experiment", "static", "--channels", "1"], "--channels", "serial --plant"),
@@ -279,3 +279,20 @@ def test_an_experiment_runs_on_a_three_channel_port_with_channels(tmp_path):
     record = json.loads(out.read_text())
     assert record["interrupted"] and record["visits_done"] >= 1, record
     assert len(record["levels"][0]["sigma_p_kpa_per_actuator"]) == 3
+
+
+@pytest.mark.parametrize(
+    ("argv", "said"),
+    [
+        (["demo", "--variation", "0.2"], "--variation: not an option of softforce demo (see"),
+        (["demo", "--estmator", "paper"], "did you mean --estimator? (see softforce demo --help)"),
+        (["replay", "a.mcap", "b.mcap"], "'b.mcap': softforce replay takes no such argument"),
+    ],
+)
+def test_an_argument_a_command_does_not_take_is_named_with_that_commands_help(argv, said, capsys):
+    """argparse's own words were `softforce: error: unrecognized arguments: --variation 0.2
+    (see softforce --help)`: the top level, not the command the user typed."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"softforce {argv[0]}: error: ") and said in err, err
+    assert err.count("\n") == 1

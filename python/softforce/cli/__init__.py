@@ -20,7 +20,10 @@ def main(argv: list[str] | None = None) -> int:
     be finished; 2 a user error, reported as one line naming the option and the rule, before any
     work; 130 / 143 interrupted by SIGINT / SIGTERM, after e-stopping the robot and keeping what
     was done."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        return _usage(args, checks.unknown_argument(parser, args.command, unknown[0]))
     try:
         applies.check(args, applies.typed(build_parser(), argv))
         return dispatch(args)

@@ -31,6 +31,22 @@ class Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def unknown_argument(parser: argparse.ArgumentParser, command: str, arg: str) -> str:
+    """What to say of ``arg``, which ``command`` does not take: the command's own name and help
+    (argparse's top level would say ``softforce --help``), and its closest option, if any."""
+    import difflib
+
+    (commands,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    options = list(commands.choices[command]._option_string_actions)
+    if not arg.startswith("-"):
+        return (
+            f"{arg!r}: softforce {command} takes no such argument (see softforce {command} --help)"
+        )
+    close = difflib.get_close_matches(arg.split("=")[0], options, n=1, cutoff=0.8)
+    hint = f"; did you mean {close[0]}?" if close else ""
+    return f"{arg}: not an option of softforce {command}{hint} (see softforce {command} --help)"
+
+
 # ----------------------------------------------------------------- argparse types (numbers)
 
 
