@@ -67,7 +67,11 @@ NOT_APPLYING = [
     (["calibrate", "--plant", "sim-see", "--baudrate", "9600"], "--baudrate", "serial --plant"),
     # the default's value, typed, is still refused: it does nothing on a simulated robot
     (["calibrate", "--plant", "sim-sfa", "--channels", "3"], "--channels", "serial --plant"),
-    (["calibrate", "--plant", "sim-sfa", "--allow-faults"], "--allow-faults", "not an option of softforce calibrate"),
+    (
+        ["calibrate", "--plant", "sim-sfa", "--allow-faults"],
+        "--allow-faults",
+        "not an option of softforce calibrate",
+    ),
     (["experiment", "static", "--hold-s", "3"], "--hold-s", "step experiments"),
     (["experiment", "static", "--points", "20"], "--points", "repeatability"),
     (["experiment", "static", "--channels", "1"], "--channels", "serial --plant"),
@@ -296,3 +300,13 @@ def test_an_argument_a_command_does_not_take_is_named_with_that_commands_help(ar
     err = capsys.readouterr().err
     assert err.startswith(f"softforce {argv[0]}: error: ") and said in err, err
     assert err.count("\n") == 1
+
+
+@pytest.mark.parametrize("command", [["demo"], ["experiment", "sfa-steps"]])
+def test_a_step_held_longer_than_memory_allows_is_refused(command, capsys):
+    """`demo --hold-s 1e9` ran until the machine ran out of memory (every record is kept)."""
+    with pytest.raises(SystemExit) as refused:  # argparse's type check, before any work
+        main([*command, "--hold-s", "1e9"])
+    assert refused.value.code == 2
+    err = capsys.readouterr().err
+    assert "--hold-s: must be at most 300 s" in err and err.count("\n") == 1, err

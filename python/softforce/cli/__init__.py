@@ -254,7 +254,7 @@ def _knobs(p: argparse.ArgumentParser, *, hold_s: float | None) -> None:
     )
     p.add_argument(
         "--hold-s",
-        type=checks.seconds,
+        type=checks.hold_seconds,
         default=hold_s,
         metavar="S",
         help="step experiments: seconds each force step is held, > 2 (default 6)",
@@ -281,7 +281,7 @@ def _demo(sub: argparse._SubParsersAction) -> None:
     _seed(demo, repeats=True)
     demo.add_argument(
         "--hold-s",
-        type=checks.seconds,
+        type=checks.hold_seconds,
         default=6.0,
         metavar="S",
         help="seconds each force step is held, > the 2 s error window (default 6)",

@@ -82,6 +82,24 @@ def seconds(text: str) -> float:
     return value
 
 
+#: The longest force step the CLI holds (s): a step table keeps every record of its run in
+#: memory, about 0.1 MB per simulated second of the SEE (`demo --hold-s 60`: 148 MB peak, 54
+#: MB of it the process), so 300 s per step is about 0.5 GB for the demo's 16 steps.
+#: `softforce demo --hold-s 1e9` used to run until the machine ran out of memory.
+HOLD_MAX_S = 300.0
+
+
+def hold_seconds(text: str) -> float:
+    """How long a force step is held: a duration > 0 and at most ``HOLD_MAX_S`` (s)."""
+    value = seconds(text)
+    if value > HOLD_MAX_S:
+        raise argparse.ArgumentTypeError(
+            f"must be at most {HOLD_MAX_S:g} s (every record of the run is kept in memory); "
+            f"got {value:g}"
+        )
+    return value
+
+
 def count(at_least: int, at_most: int | None = None):
     """An integer >= ``at_least`` (and <= ``at_most`` when given)."""
     rule = (
