@@ -112,6 +112,7 @@ def test_a_limit_fault_stops_the_table_unless_allowed_and_then_only_on_a_simulat
     over_pressure (each step marked) to the end."""
     cfg = sf.ControllerConfig.sfa_paper()
     cfg.pressure_max_kpa = 190.0  # the 70 % and 80 % rows go past it
+    cfg.pressure_guard_kpa = 0.0  # ... with no pressure guard holding them below it
     with sf.Controller(cfg, sf.SimPlant.sfa(seed=1)) as ctl:
         with pytest.raises(FaultStop) as stop:
             sfa_table(ctl, hold_s=3.0)

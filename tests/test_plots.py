@@ -26,6 +26,7 @@ def sfa(seed=1, pressure_max_kpa=None):
     cfg = sf.ControllerConfig.sfa_paper()
     if pressure_max_kpa is not None:
         cfg.pressure_max_kpa = pressure_max_kpa
+        cfg.pressure_guard_kpa = 0.0  # the fault is the point: no guard holding below it
     return sf.Controller(cfg, sf.SimPlant.sfa(seed=seed))
 
 

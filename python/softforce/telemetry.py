@@ -19,6 +19,7 @@ DEVICE = FLAGS["DEVICE"]
 OVERRUN = FLAGS["OVERRUN"]
 KNOT = FLAGS["KNOT"]
 ONLINE = FLAGS["ONLINE"]
+PRESSURE_GUARD = FLAGS["PRESSURE_GUARD"]
 
 # Codes of the `mode` field.
 MODES: dict[int, str] = dict(_core.MODES)

@@ -11,6 +11,7 @@ pub mod flags {
     pub const OVERRUN: u32 = 1 << 5;
     pub const KNOT: u32 = 1 << 6;
     pub const ONLINE: u32 = 1 << 7;
+    pub const PRESSURE_GUARD: u32 = 1 << 8;
 
     /// One bit of the `flags` field: its name (as Python spells the constant), bit and meaning.
     #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -21,7 +22,7 @@ pub mod flags {
     }
 
     /// Every flag in bit order: the one list (Python's `softforce.telemetry` reads it).
-    pub const ALL: [Flag; 8] = [
+    pub const ALL: [Flag; 9] = [
         Flag {
             name: "STALE",
             bit: STALE,
@@ -30,7 +31,8 @@ pub mod flags {
         Flag {
             name: "SATURATED",
             bit: SATURATED,
-            meaning: "the flow command hit the flow limit (or a volume guard) on some channel",
+            meaning: "the flow command hit the flow limit (or a volume or pressure guard) on \
+                      some channel",
         },
         Flag {
             name: "VOLUME_GUARD",
@@ -62,6 +64,12 @@ pub mod flags {
             name: "ONLINE",
             bit: ONLINE,
             meaning: "the online re-calibration updated K_V's diagonal and P_0 at this tick",
+        },
+        Flag {
+            name: "PRESSURE_GUARD",
+            bit: PRESSURE_GUARD,
+            meaning: "the pressure guard held a pump's inflow below what the mode asked: its \
+                      pressure (predicted) is near pressure_max_kpa (limits.pressure_guard_kpa)",
         },
     ];
 }

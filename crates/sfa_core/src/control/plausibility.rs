@@ -292,6 +292,34 @@ fn ordered(x: f64) -> f64 {
     }
 }
 
+/// The largest inflow (ml/s) the pressure guard allows a pump: `flow_limit_ml_s` while its
+/// pressure, predicted `horizon_s` ahead from its rate (a falling pressure is not counted on),
+/// is at least `2 guard_kpa` below `pressure_max_kpa`, tapering linearly to 0 at `guard_kpa`
+/// below it. A pure function; `guard_kpa` = 0 returns the flow limit (no guard).
+///
+/// **Why a guard, and why it looks ahead.** The over-pressure fault is the last line: it stops
+/// a step the robot can only meet above `pressure_max_kpa`, or one whose transient overshoots
+/// it. With the tip clamped the line is stiff (~1500 kPa/ml on the simulated SEE), so the
+/// 5 ml/s flow limit raises the pressure ~30 kPa a tick, and a pump still delivers ~ q tau
+/// after its flow is zeroed (tau = 15 ms for the simulated pumps: ~100 kPa at the flow
+/// limit). A guard on the pressure alone would stop the command too late by that much; on the
+/// pressure predicted one response time ahead it stops it in time, whatever the stiffness.
+pub fn pressure_guard_upper(
+    pressure_kpa: f64,
+    rate_kpa_s: f64,
+    flow_limit_ml_s: f64,
+    pressure_max_kpa: f64,
+    guard_kpa: f64,
+    horizon_s: f64,
+) -> f64 {
+    if guard_kpa <= 0.0 {
+        return flow_limit_ml_s;
+    }
+    let predicted = pressure_kpa + rate_kpa_s.max(0.0) * horizon_s;
+    let room = (pressure_max_kpa - guard_kpa - predicted) / guard_kpa;
+    flow_limit_ml_s * room.clamp(0.0, 1.0)
+}
+
 /// What one transducer's new reading says against its anchor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Transducer {
@@ -432,6 +460,22 @@ impl StuckDetector {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Full flow below the band, a linear taper over it, none at the guard; the rate counts
+    /// ahead only when the pressure rises; a guard of 0 is no guard.
+    #[test]
+    fn the_pressure_guard_tapers_inflow_to_zero_at_its_margin_looking_ahead() {
+        let upper = |p: f64, rate: f64| pressure_guard_upper(p, rate, 5.0, 800.0, 50.0, 0.02);
+        assert_eq!(upper(600.0, 0.0), 5.0);
+        assert_eq!(upper(700.0, 0.0), 5.0);
+        assert!((upper(725.0, 0.0) - 2.5).abs() < 1e-12);
+        assert_eq!(upper(750.0, 0.0), 0.0);
+        assert_eq!(upper(790.0, 0.0), 0.0);
+        // 1250 kPa/s (a clamped line filling at ~1 ml/s) is 25 kPa in the 20 ms ahead
+        assert!((upper(700.0, 1250.0) - 2.5).abs() < 1e-12);
+        assert_eq!(upper(725.0, -5000.0), upper(725.0, 0.0));
+        assert_eq!(pressure_guard_upper(790.0, 1e4, 5.0, 800.0, 0.0, 0.02), 5.0);
+    }
 
     #[test]
     fn a_limit_latches_on_the_second_new_sample_beyond_it() {

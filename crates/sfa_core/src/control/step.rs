@@ -44,6 +44,8 @@ pub struct ControlStep {
 
     pressure_raw: DVector<f64>,
     pressure: DVector<f64>,
+    /// The filtered pressure's rate over the last new sample (kPa/s), for the pressure guard.
+    pressure_rate: DVector<f64>,
     volume: DVector<f64>,
     prev_volume: DVector<f64>,
     flow_raw: DVector<f64>,
@@ -87,6 +89,7 @@ impl ControlStep {
             sample_dt_s: 0.0,
             pressure_raw: DVector::zeros(n),
             pressure: DVector::zeros(n),
+            pressure_rate: DVector::zeros(n),
             volume: DVector::zeros(n),
             prev_volume: DVector::zeros(n),
             flow_raw: DVector::zeros(n),
@@ -409,7 +412,11 @@ impl ControlStep {
             self.primed = true;
         }
         let dt_s = sample.time_s - self.last_sample_s;
+        self.pressure_rate.copy_from(&self.pressure);
         ema_update(&mut self.pressure, &self.pressure_raw, self.alpha);
+        for (rate, &now) in self.pressure_rate.iter_mut().zip(self.pressure.iter()) {
+            *rate = volume_rate(*rate, now, dt_s, 0.0); // the same difference quotient
+        }
         for i in 0..self.volume.len() {
             let input = self.play_input_ml(i);
             self.play_ml[i] = play(
@@ -477,21 +484,56 @@ impl ControlStep {
                 }
             }
         }
+        if self.pressure_guard_held() {
+            raised |= flags::PRESSURE_GUARD;
+        }
         raised
     }
 
-    /// Flow bounds per channel: the flow limit, with flow further out refused at a volume limit.
+    /// Whether the pressure guard held some pump's inflow this tick: in force control, its
+    /// bound narrowed below the flow limit by the guard (not by the volume limit), and the
+    /// command clipped to it.
+    fn pressure_guard_held(&self) -> bool {
+        if self.fault.is_some() || !matches!(self.mode, Mode::Force { .. }) {
+            return false;
+        }
+        let lim = &self.cfg.limits;
+        (0..self.cfg.n()).any(|i| {
+            self.upper[i] < lim.flow_limit_ml_s
+                && self.volume[i] < lim.volume_max_ml
+                && self.flow_cmd[i] >= self.upper[i]
+        })
+    }
+
+    /// Flow bounds per channel: the flow limit, with flow further out refused at a volume limit
+    /// and, in force control, inflow narrowed near the pressure limit
+    /// (`plausibility::pressure_guard_upper`). Only there: in force control the pressure is the
+    /// controller's choice, and it must not choose one that faults; a volume or a flow is the
+    /// caller's command, and one the line cannot take latches `over_pressure`, as it says.
     fn volume_bounds(&mut self) -> u32 {
-        let limit = self.cfg.limits.flow_limit_ml_s;
+        let force_control = matches!(self.mode, Mode::Force { .. });
+        let lim = &self.cfg.limits;
+        let limit = lim.flow_limit_ml_s;
         let mut raised = 0;
         for i in 0..self.cfg.n() {
             self.lower[i] = -limit;
-            self.upper[i] = limit;
-            if self.volume[i] >= self.cfg.limits.volume_max_ml {
+            self.upper[i] = if force_control {
+                plausibility::pressure_guard_upper(
+                    self.pressure[i],
+                    self.pressure_rate[i],
+                    limit,
+                    lim.pressure_max_kpa,
+                    lim.pressure_guard_kpa,
+                    lim.pressure_guard_horizon_s,
+                )
+            } else {
+                limit
+            };
+            if self.volume[i] >= lim.volume_max_ml {
                 self.upper[i] = 0.0;
                 raised |= flags::VOLUME_GUARD;
             }
-            if self.volume[i] <= self.cfg.limits.volume_min_ml {
+            if self.volume[i] <= lim.volume_min_ml {
                 self.lower[i] = 0.0;
                 raised |= flags::VOLUME_GUARD;
             }
@@ -938,6 +980,51 @@ mod tests {
         step.set_gains(&[1.97], &[0.2], &[0.0]);
         let after = tick(&mut step, p_at_setpoint);
         assert!((after - before).abs() < 1e-9, "{before} -> {after}");
+    }
+
+    /// A clamped line (1500 kPa/ml) under a force demand it can only meet at ~880 kPa: the
+    /// flow command alone, applied through a 15 ms pump lag as the simulator's, carried the
+    /// pressure past 800 kPa (`over_pressure`); the guard stops the inflow in time, the
+    /// pressure settles inside the guard and no fault latches.
+    #[test]
+    fn the_pressure_guard_keeps_a_stiff_line_below_the_limit_through_a_pump_lag() {
+        let run = |guard_kpa: f64| {
+            let mut cfg = ControllerConfig::sfa_paper();
+            cfg.limits.pressure_guard_kpa = guard_kpa;
+            let mut step = ControlStep::new(cfg.clone().into());
+            let mut record = vec![0.0; step.layout().width()];
+            let (mut volume_ml, mut flow_ml_s, mut t) = (3.0, 0.0, 0.0);
+            let pressure = |v: f64| 130.0 + 1500.0 * (v - 3.0);
+            step.step(&at(t, pressure(volume_ml), volume_ml), &mut record);
+            // P_ext = P - 44 V: 15 N (x 48.5 kPa/N = 728 kPa) needs 0.5 ml in, ~880 kPa
+            step.set_mode(Mode::force(&[15.0], &cfg).unwrap());
+            let (mut peak, mut guarded) = (0.0_f64, false);
+            for _ in 0..500 {
+                let dt = 0.004;
+                for _ in 0..40 {
+                    flow_ml_s += (step.flow_cmd()[0] - flow_ml_s) * (dt / 40.0) / 0.015;
+                    volume_ml += flow_ml_s * dt / 40.0;
+                    peak = peak.max(pressure(volume_ml));
+                }
+                t += dt;
+                step.step(&at(t, pressure(volume_ml), volume_ml), &mut record);
+                let tick = telemetry::slot_int(record[telemetry::FLAGS]) as u32;
+                guarded |= tick & flags::PRESSURE_GUARD != 0;
+                if step.fault().is_some() {
+                    break;
+                }
+            }
+            (step.fault(), peak, guarded)
+        };
+        let (fault, peak, _) = run(0.0);
+        assert_eq!(
+            fault,
+            Some(Fault::OverPressure),
+            "without the guard: peak {peak}"
+        );
+        let (fault, peak, guarded) = run(50.0);
+        assert_eq!(fault, None, "peak {peak} kPa");
+        assert!(guarded && peak < 760.0, "peak {peak} kPa");
     }
 
     #[test]

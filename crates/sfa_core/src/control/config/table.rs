@@ -194,6 +194,22 @@ config_table! {
         /// the estimator no longer holds.
         pressure_min_kpa: f64 = -80.0,
             Scalar, "kPa", "raw (tared) pressure below this latches under_pressure", "2 samples in a row";
+        /// The pressure guard (not a fault), in force control only: a pump's inflow is refused
+        /// once its pressure, predicted `pressure_guard_horizon_s` ahead from its rate, is within
+        /// this of `pressure_max_kpa`, and tapered linearly from the flow limit over the band of
+        /// the same width below that (kPa; 0: no guard). A force demand the robot can only meet
+        /// above it is met as far as the guard allows (flag PRESSURE_GUARD) instead of faulting:
+        /// with the tip clamped one tick at the 5 ml/s flow limit adds ~30 kPa, and a pump still
+        /// moving after its flow is zeroed carried force steps 50-100 kPa past their settled
+        /// pressure (see `control::plausibility::pressure_guard_upper`). A volume or flow
+        /// command is the caller's, and one the line cannot take still latches `over_pressure`.
+        pressure_guard_kpa: f64 = 50.0,
+            Scalar, "kPa", "force control: inflow refused this far below pressure_max_kpa (predicted), tapered over as much below", "0: off";
+        /// How far ahead the pressure guard predicts the pressure from its rate (s): about the
+        /// pumps' response time, the volume a pump still delivers after its flow is zeroed
+        /// (the simulated pumps lag 15 ms).
+        pressure_guard_horizon_s: f64 = 0.02,
+            Scalar, "s", "look-ahead of the pressure guard", "about the pumps' response time";
         /// Largest force demand per Cartesian axis (N): a setpoint or a trajectory knot beyond
         /// +/- this is refused before it reaches the loop, and an estimated force beyond 1.5 times
         /// it on any axis, in any mode, latches `over_force`. 20 N by default: the paper's largest

@@ -40,6 +40,18 @@ fn bad_values_name_their_field() {
     let mut c = ControllerConfig::sfa_paper();
     c.limits.flow_limit_ml_s = -1.0;
     assert_eq!(c.validate().unwrap_err().field, "flow_limit_ml_s");
+
+    // The pressure guard's band and taper must fit between the pressure limits; 0 is off.
+    let mut c = ControllerConfig::sfa_paper();
+    c.limits.pressure_guard_kpa = 0.0;
+    c.validate().unwrap();
+    for guard_kpa in [-1.0, 440.0, f64::NAN] {
+        c.limits.pressure_guard_kpa = guard_kpa;
+        assert_eq!(c.validate().unwrap_err().field, "pressure_guard_kpa");
+    }
+    let mut c = ControllerConfig::sfa_paper();
+    c.limits.pressure_guard_horizon_s = 2.0;
+    assert_eq!(c.validate().unwrap_err().field, "pressure_guard_horizon_s");
 }
 
 /// The calibration's physical ranges, each refusal naming its field and rule.

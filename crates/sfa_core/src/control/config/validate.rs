@@ -237,6 +237,23 @@ impl LimitsConfig {
                 ),
             ));
         }
+        let guard = self.pressure_guard_kpa;
+        let span = self.pressure_max_kpa - self.pressure_min_kpa;
+        if !(guard.is_finite() && guard >= 0.0 && 2.0 * guard < span) {
+            return Err(ConfigError::new(
+                "pressure_guard_kpa",
+                format!(
+                    "must be >= 0 and leave its band and taper (2 x {guard} kPa) inside                      pressure_min_kpa..pressure_max_kpa ({span} kPa); got {guard}"
+                ),
+            ));
+        }
+        let horizon = self.pressure_guard_horizon_s;
+        if !(horizon.is_finite() && (0.0..=1.0).contains(&horizon)) {
+            return Err(ConfigError::new(
+                "pressure_guard_horizon_s",
+                format!("must be in [0, 1] s (about the pumps' response time); got {horizon}"),
+            ));
+        }
         positive("force_max_n", self.force_max_n)?;
         positive("stuck_band_kpa", self.stuck_band_kpa)?;
         if self.stuck_band_kpa > STUCK_BAND_MAX_KPA {
