@@ -34,6 +34,7 @@ from .experiments.paper import (
 )
 from .experiments.protocols import (
     FaultStop,
+    StepResult,
     cells_mean,
     check_count,
     check_step_timing,
@@ -47,6 +48,7 @@ from .experiments.protocols import (
 )
 from .experiments.tables import with_unit
 from .plant import SimPlant
+from .telemetry import PRESSURE_GUARD, last_seconds
 
 STEP_EXPERIMENTS = ("sfa-steps", "see-steps")
 INFLATIONS_PCT = (50, 60, 70, 80)  # the step tables' rows (the protocols' defaults)
@@ -165,7 +167,10 @@ def run_one(
     Returns the record: ``experiment``, ``robot`` ("sfa" / "see"), ``seed``, ``variation``,
     ``calibrated``, ``options`` (the knobs given), ``headlines`` (``{key: value}`` for each of
     ``headlines(experiment)``; None where nothing unfaulted was measured), ``faults`` (each
-    latched fault named: step and fault, or the stage), ``error`` (None: kept for the records of
+    latched fault named: step and fault, or the stage), ``pressure_limited`` (the steps, named
+    the same way, whose steady state the controller's pressure guard held: the demand needs
+    more pressure than this robot is allowed, so the step's error is a limit of the robot, not
+    of the estimate; empty outside the step experiments), ``error`` (None: kept for the records of
     robots whose run raised, see ``failed``), ``calibration`` (K_V, P_0, D_V, a, H fitted; None
     without ``calibrate``), ``ticks`` and ``simulated_s`` (the virtual time of calibration and
     experiment), ``wall_s`` and ``version``. Every value is a plain int, float, str, list, dict
@@ -204,6 +209,7 @@ def run_one(
         "options": options,
         "headlines": {h.key: None for h in headlines(experiment)},
         "faults": [],
+        "pressure_limited": [],
         "error": None,
         "calibration": None,
         "ticks": 0,
@@ -234,6 +240,7 @@ def failed(experiment: str, seed: int, error: BaseException, **options: Any) -> 
         "options": {k: options[k] for k in ("hold_s", "points") if options.get(k) is not None},
         "headlines": {h.key: None for h in headlines(experiment)},
         "faults": [],
+        "pressure_limited": [],
         "error": f"{type(error).__name__}: {error}",
         "calibration": None,
         "ticks": 0,
@@ -316,6 +323,11 @@ def _measure(
             for c in cells
             for fault in c.faults
         ]
+        record["pressure_limited"] = [
+            f"{c.inflation_pct:g} % {c.axis} {c.demand_n:g} N"
+            for c in cells
+            if any(_held_by_pressure_guard(t) for t in c.ok)
+        ]
         out["mean_error_n"] = cells_mean(cells)
         if experiment == "sfa-steps":
             for p in INFLATIONS_PCT:
@@ -345,6 +357,15 @@ def _measure(
         record["faults"].append(f"{experiment}: {ctl.fault}")
     else:
         out.update(measured)
+
+
+def _held_by_pressure_guard(step: StepResult, window_s: float = 2.0) -> bool:
+    """Whether the pressure guard narrowed a pump's inflow in the step's error window (its
+    last ``window_s``, step_response's default): the demand needs more pressure than the guard
+    leaves below ``pressure_max_kpa`` on this robot, so its error is what the robot can reach,
+    not the estimator's. (Before the guard such a step latched ``over_pressure``.)"""
+    window = last_seconds(step.telemetry, window_s)
+    return bool(np.any(window["flags"] & PRESSURE_GUARD))
 
 
 def _given(**kw: Any) -> dict[str, Any]:
@@ -510,6 +531,14 @@ class Sweep:
     def faults(self) -> list[str]:
         """Every latched fault, named with its robot's seed."""
         return [f"seed {r['seed']}: {f}" for r in self.records for f in r["faults"]]
+
+    @property
+    def pressure_limited(self) -> list[str]:
+        """Every step the pressure guard held (``run_one``'s ``pressure_limited``), named with
+        its robot's seed."""
+        return [
+            f"seed {r['seed']}: {s}" for r in self.records for s in r.get("pressure_limited", [])
+        ]
 
     @property
     def errors(self) -> list[str]:

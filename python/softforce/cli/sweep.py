@@ -154,6 +154,17 @@ def _report(args: argparse.Namespace, kind: str, result: Sweep, outputs: dict) -
         )
     else:
         print("\nfaults latched: none")
+    limited = result.pressure_limited
+    if limited:
+        robots = sum(1 for r in result.records if r.get("pressure_limited"))
+        more = len(limited) - SHOWN_FAULTS
+        print(
+            f"held at the pressure guard: {len(limited)} steps in {robots} of "
+            f"{len(result.records)} robots (the demand needs more pressure than "
+            "pressure_max_kpa - pressure_guard_kpa; the force they reached is in the means): "
+            + "; ".join(limited[:SHOWN_FAULTS])
+            + (f"; and {more} more (all in --json)" if more > 0 else "")
+        )
     for error in errors:
         print(f"failed: {error}", file=sys.stderr)
     simulated = sum(r["simulated_s"] for r in result.records)
@@ -186,6 +197,7 @@ def _report(args: argparse.Namespace, kind: str, result: Sweep, outputs: dict) -
         summary=result.summary(),
         records=result.records,
         faults=faults,
+        pressure_limited=limited,
         errors=errors,
         missing_seeds=result.missing,
         interrupted=result.interrupted is not None,
