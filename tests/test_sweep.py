@@ -286,3 +286,38 @@ def test_the_figure_has_a_histogram_per_headline_with_its_marks():
     assert [r["headlines"]["fault_count"] for r in records] == [0, 0, 0]
     fault_labels = [t.get_text() for t in faults.get_legend().get_texts()]
     assert fault_labels[-1] == "worst 0: no robot faulted", fault_labels
+
+
+@pytest.mark.slow
+def test_a_calibrated_see_that_faulted_over_pressure_meets_its_steps_within_the_guard():
+    """Issue 23: `sweep see-steps --variation 0.25 --calibrate` latched over_pressure on 6 of
+    8 robots. Seed 2 is the first: its calibration is right (it predicts the 761 kPa that
+    80 % y -5 N needs on actuator 3 within 8 %), but the force step's transient (the PI law,
+    the pumps' 15 ms lag, ~1500 kPa/ml against the clamp) carried the pressure to 803 kPa and
+    the table stopped there. The pressure guard stops the inflow in time: no fault, every
+    pressure below the limit, and the error against the plant's true force is the
+    calibration's (the paper's config on this robot: 1.07 N)."""
+    from softforce.calibration.procedures import calibrate
+    from softforce.config import ControllerConfig
+    from softforce.controller import Controller
+    from softforce.experiments.protocols import FaultStop, see_tables
+    from softforce.plant import SimPlant
+
+    cfg = ControllerConfig.paper("see")
+    with Controller(cfg, SimPlant("see", seed=2, variation=0.25)) as ctl:
+        calibrated = calibrate(ctl, seed=2).apply(cfg)
+    with Controller(calibrated, SimPlant("see", seed=2, variation=0.25)) as ctl:
+        try:
+            tables = see_tables(ctl)
+        except FaultStop as stop:  # before the guard: at 80 % y -5 N, the table's 56th step
+            tables = stop.partial
+    steps = [step for table in tables.values() for step in table]
+    assert [(r.inflation_pct, a, f, r.fault) for a, f, r in steps if r.fault] == []
+    assert len(steps) == 60
+    peak = max(float(r.telemetry["pressure_raw_kpa"].max()) for _, _, r in steps)
+    assert peak < calibrated.pressure_max_kpa - calibrated.pressure_guard_kpa / 2, peak
+    errors = {
+        (r.inflation_pct, axis, f): float(r.error_mean_n["xyz".index(axis)]) for axis, f, r in steps
+    }
+    assert np.mean(list(errors.values())) <= 0.5, errors
+    assert errors[(80, "y", -5.0)] <= 0.5, errors[(80, "y", -5.0)]
