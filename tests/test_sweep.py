@@ -321,3 +321,36 @@ def test_a_calibrated_see_that_faulted_over_pressure_meets_its_steps_within_the_
     }
     assert np.mean(list(errors.values())) <= 0.5, errors
     assert errors[(80, "y", -5.0)] <= 0.5, errors[(80, "y", -5.0)]
+
+
+@pytest.mark.wallclock
+def test_a_calibrated_sweep_names_the_steps_the_pressure_guard_held(tmp_path):
+    """Seed 3 at variation 0.25 has an actuator at 87-92 kPa/ml and 64 kPa/N: calibrated, 50 %
+    y 5 N needs ~860 kPa of it, beyond the 800 kPa limit (it latched over_pressure there).
+    Now no fault latches, the sweep exits 0, and the record and the output name every step
+    the guard held, that one first."""
+    out = tmp_path / "see.json"
+    args = ["sweep", "see-steps", "--plants", "1", "--seed", "3", "--variation", "0.25"]
+    proc = sweep_cli(*args, "--calibrate", "--workers", "1", "--json", str(out), timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "faults latched: none" in proc.stdout
+    (record,) = json.loads(out.read_text())["records"]
+    held = record["pressure_limited"]
+    assert record["faults"] == [] and held[0] == "50 % y 5 N", held
+    assert json.loads(out.read_text())["pressure_limited"] == [f"seed 3: {s}" for s in held]
+    assert f"held at the pressure guard: {len(held)} steps in 1 of 1 robots" in proc.stdout
+    assert "seed 3: 50 % y 5 N" in proc.stdout
+
+
+@pytest.mark.slow
+def test_a_calibration_whose_tables_are_refused_is_a_recorded_calibration_fault():
+    """Seed 37 at variation 0.25 has a soft third actuator (K_V ~12 kPa/ml below 1 ml); the
+    compensation stage's free P(V) table dips 1.19 kPa between its first two knots, and stage
+    5, applying it, is refused by the configuration's check. That was a ConfigError out of
+    run_one, and through the process pool a PicklingError naming nothing; now it is this
+    robot's calibration fault, with the rule, and the experiment is not run."""
+    record = run_one("see-steps", 37, variation=0.25, calibrate=True, hold_s=2.5)
+    assert record["error"] is None
+    (fault,) = record["faults"]
+    assert fault.startswith("calibration: the fit is not a valid configuration: pv_residual_kpa")
+    assert record["headlines"]["fault_count"] == 1 and record["headlines"]["mean_error_n"] is None

@@ -290,6 +290,9 @@ def _calibrate(
         except ControllerError as e:
             record["faults"].append(f"calibration: {ctl.fault or e}")
             return cfg
+        except ConfigError as e:  # stage 5 applies the tables fitted so far, and checks them
+            record["faults"].append(f"calibration: the fit is not a valid configuration: {e}")
+            return cfg
     try:
         calibrated = cal.apply(cfg)
     except ConfigError as e:
