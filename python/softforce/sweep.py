@@ -168,9 +168,10 @@ def run_one(
     ``calibrated``, ``options`` (the knobs given), ``headlines`` (``{key: value}`` for each of
     ``headlines(experiment)``; None where nothing unfaulted was measured), ``faults`` (each
     latched fault named: step and fault, or the stage), ``pressure_limited`` (the steps, named
-    the same way, whose steady state the controller's pressure guard held: the demand needs
-    more pressure than this robot is allowed, so the step's error is a limit of the robot, not
-    of the estimate; empty outside the step experiments), ``error`` (None: kept for the records of
+    the same way, whose steady state the controller's pressure guard held: the demand needs a
+    pressure in the guard's band below ``pressure_max_kpa`` or beyond it, reached slowly or
+    not at all, so the step's error is partly a limit of the robot, not of the estimate; empty
+    outside the step experiments), ``error`` (None: kept for the records of
     robots whose run raised, see ``failed``), ``calibration`` (K_V, P_0, D_V, a, H fitted; None
     without ``calibrate``), ``ticks`` and ``simulated_s`` (the virtual time of calibration and
     experiment), ``wall_s`` and ``version``. Every value is a plain int, float, str, list, dict
@@ -363,10 +364,11 @@ def _measure(
 
 
 def _held_by_pressure_guard(step: StepResult, window_s: float = 2.0) -> bool:
-    """Whether the pressure guard narrowed a pump's inflow in the step's error window (its
-    last ``window_s``, step_response's default): the demand needs more pressure than the guard
-    leaves below ``pressure_max_kpa`` on this robot, so its error is what the robot can reach,
-    not the estimator's. (Before the guard such a step latched ``over_pressure``.)"""
+    """Whether the pressure guard held a pump's inflow in the step's error window (its last
+    ``window_s``, step_response's default): the demand needs a pressure within twice
+    ``pressure_guard_kpa`` of ``pressure_max_kpa`` on this robot (the guard's taper: reached,
+    more slowly) or beyond it (not reached: the error is what the robot can do under the
+    limit, not the estimator's). Before the guard most such steps latched ``over_pressure``."""
     window = last_seconds(step.telemetry, window_s)
     return bool(np.any(window["flags"] & PRESSURE_GUARD))
 

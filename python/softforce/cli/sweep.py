@@ -160,8 +160,9 @@ def _report(args: argparse.Namespace, kind: str, result: Sweep, outputs: dict) -
         more = len(limited) - SHOWN_FAULTS
         print(
             f"held at the pressure guard: {len(limited)} steps in {robots} of "
-            f"{len(result.records)} robots (the demand needs more pressure than "
-            "pressure_max_kpa - pressure_guard_kpa; the force they reached is in the means): "
+            f"{len(result.records)} robots (each needs a pressure within 2 x "
+            "pressure_guard_kpa of pressure_max_kpa or beyond; the force it reached is in the "
+            "means): "
             + "; ".join(limited[:SHOWN_FAULTS])
             + (f"; and {more} more (all in --json)" if more > 0 else "")
         )
