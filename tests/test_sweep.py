@@ -344,7 +344,7 @@ def test_a_calibrated_sweep_names_the_steps_the_pressure_guard_held(tmp_path):
 
 @pytest.mark.slow
 def test_a_calibration_whose_tables_are_refused_is_a_recorded_calibration_fault():
-    """Seed 37 at variation 0.25 has a soft third actuator (K_V ~12 kPa/ml below 1 ml); the
+    """Seed 37 at variation 0.25 has a soft third actuator (K_V 11.5-13 kPa/ml below 1 ml); the
     compensation stage's free P(V) table dips 1.19 kPa between its first two knots, and stage
     5, applying it, is refused by the configuration's check. That was a ConfigError out of
     run_one, and through the process pool a PicklingError naming nothing; now it is this
