@@ -63,3 +63,23 @@ def test_rows_of_another_width_are_refused():
     fields = [("t_s", 0, 1, "float"), ("tick", 1, 1, "int")]
     with pytest.raises(ValueError, match="do not fit"):
         to_structured(np.zeros((4, 3)), fields)
+
+
+def test_every_core_error_survives_pickle_as_a_worker_process_sends_it():
+    """A sweep's worker sends its errors back through a pipe: a `_core` exception named as
+    module `_core` could not be pickled (`PicklingError`, the error itself lost). Each class
+    is now `softforce._core.X`, and a ConfigError keeps its field and rule."""
+    import pickle
+
+    names = ["SoftforceError", "ConfigError", "ControllerError", "StoppedError"]
+    names += ["RealtimeError", "SerialError", "RecordingError", "SensorError"]
+    for name in names:
+        cls = getattr(_core, name)
+        assert cls.__module__ == "softforce._core", cls
+        again = pickle.loads(pickle.dumps(cls("why")))
+        assert type(again) is cls and again.args == ("why",)
+    with pytest.raises(sf.ConfigError) as refused:
+        sf.SimPlant("sfa", seed=0, variation=5.0)
+    again = pickle.loads(pickle.dumps(refused.value))
+    assert (again.field, again.rule) == (refused.value.field, refused.value.rule)
+    assert again.field == "variation" and "0.5" in again.rule

@@ -6,52 +6,56 @@ use pyo3::prelude::*;
 
 use sfa_core::{ConfigError as CoreConfigError, CoreError};
 
+// Each class is named in the module Python imports it from (`softforce._core.ConfigError`, not
+// `_core.ConfigError`), so pickle finds it again: a sweep's worker process sends its errors
+// back through a pipe.
+
 create_exception!(
-    _core,
+    softforce._core,
     SoftforceError,
     PyException,
     "Base of every softforce error."
 );
 create_exception!(
-    _core,
+    softforce._core,
     ConfigError,
     PyValueError,
     "A configuration value or argument broke a rule. `.field` names it, `.rule` says the rule."
 );
 create_exception!(
-    _core,
+    softforce._core,
     ControllerError,
     SoftforceError,
     "The controller cannot do what was asked (not running, queue full, no simulator...)."
 );
 create_exception!(
-    _core,
+    softforce._core,
     StoppedError,
     ControllerError,
     "run_for ended early because stop() was called (from another thread or a signal handler)."
 );
 create_exception!(
-    _core,
+    softforce._core,
     RealtimeError,
     ControllerError,
     "Real-time scheduling was required (require_realtime=True) but not granted."
 );
 create_exception!(
-    _core,
+    softforce._core,
     SerialError,
     SoftforceError,
     "The serial link to the pump controller failed to open or handshake."
 );
 
 create_exception!(
-    _core,
+    softforce._core,
     RecordingError,
     SoftforceError,
     "A recording could not be started or written (the path and the OS's reason in the message)."
 );
 
 create_exception!(
-    _core,
+    softforce._core,
     SensorError,
     SoftforceError,
     "The reference force/torque sensor could not be reached (bind failed, no data at start)."
