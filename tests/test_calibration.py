@@ -365,3 +365,19 @@ def test_calibration_is_reachable_as_the_readme_says():
 
     assert callable(softforce.calibration.calibrate)
     assert softforce.calibration.Calibration is not None
+
+
+def test_a_free_pv_table_that_dips_becomes_the_nearest_that_rises():
+    """``fits.rising_residual``: a table whose free P(V) = K_V V + residual falls between two
+    knots is moved least (pool adjacent violators) to one that rises by at least the minimum
+    rise per knot; a rising table is unchanged."""
+    from softforce.calibration.fits import MIN_KNOT_RISE_KPA, rising_residual
+
+    k_v, step = 12.0, 0.5  # a soft actuator: 6 kPa per knot interval from K_V
+    dipping = np.array([0.0, -7.19, -8.0, -6.0, -1.0])  # total: 0, -1.19, 4, 12, 23
+    fixed = rising_residual(dipping, k_v, step)
+    total = k_v * step * np.arange(5) + fixed
+    assert np.all(np.diff(total) >= MIN_KNOT_RISE_KPA - 1e-12)
+    assert np.array_equal(fixed[2:], dipping[2:]), "only the knots that broke the rule move"
+    rising = np.array([0.0, -5.0, -9.0, -12.0, -14.0])  # total 0, 1, 3, 6, 10
+    assert np.array_equal(rising_residual(rising, k_v, step), rising)

@@ -343,14 +343,15 @@ def test_a_calibrated_sweep_names_the_steps_the_pressure_guard_held(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_calibration_whose_tables_are_refused_is_a_recorded_calibration_fault():
-    """Seed 37 at variation 0.25 has a soft third actuator (K_V 11.5-13 kPa/ml below 1 ml); the
-    compensation stage's free P(V) table dips 1.19 kPa between its first two knots, and stage
-    5, applying it, is refused by the configuration's check. That was a ConfigError out of
-    run_one, and through the process pool a PicklingError naming nothing; now it is this
-    robot's calibration fault, with the rule, and the experiment is not run."""
+def test_a_soft_actuator_whose_table_dipped_calibrates_and_meets_its_steps():
+    """Seed 37 at variation 0.25 has a soft third actuator (K_V 11.5-13 kPa/ml below 1 ml). The
+    compensation stage's free P(V) table dipped 1.19 kPa between its first two knots, where
+    the sweep lends the smoothing's curvature and the robot itself rises about 10 kPa, and the
+    configuration refused it: the robot's calibration failed (through the process pool a
+    PicklingError naming nothing). The table is now the nearest one that rises
+    (``fits.rising_residual``): the robot calibrates, and its steps meet the demand against
+    the plant's true force as the other calibrated robots do (0.16-0.44 N)."""
     record = run_one("see-steps", 37, variation=0.25, calibrate=True, hold_s=2.5)
-    assert record["error"] is None
-    (fault,) = record["faults"]
-    assert fault.startswith("calibration: the fit is not a valid configuration: pv_residual_kpa")
-    assert record["headlines"]["fault_count"] == 1 and record["headlines"]["mean_error_n"] is None
+    assert record["error"] is None and record["faults"] == [], record["faults"]
+    assert record["headlines"]["fault_count"] == 0
+    assert record["headlines"]["mean_error_n"] <= 0.5, record["headlines"]

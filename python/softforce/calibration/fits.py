@@ -625,6 +625,39 @@ def _smooth_lstsq(
     return values, _penalised_se(basis, a, target - basis @ values)
 
 
+#: The least rise of a free P(V) table per knot interval (kPa): what `rising_residual` keeps.
+MIN_KNOT_RISE_KPA = 1e-3
+
+
+def rising_residual(
+    residual_kpa: np.ndarray, k_v_ii: float, step_ml: float, min_rise_kpa: float = MIN_KNOT_RISE_KPA
+) -> np.ndarray:
+    """The knot table nearest to ``residual_kpa`` (least squares over the knots) under which the
+    free P(V) = K_V,ii V + P_0 + residual rises by at least ``min_rise_kpa`` per knot interval.
+
+    A free actuator's pressure rises with its volume, and the configuration refuses a table that
+    says otherwise. The smoothing lends a value to knots the sweep did not reach, and on a soft
+    actuator that borrowed curvature can dip (seed 37 of a 0.25 sweep: 1.19 kPa between its
+    first two knots, where the robot rises about 10). Pool-adjacent-violators on the total less
+    the minimum rise: a table that already rises comes back unchanged."""
+    k = np.arange(residual_kpa.size, dtype=float)
+    slack = k_v_ii * step_ml * k - min_rise_kpa * k
+    return _non_decreasing(residual_kpa + slack) - slack
+
+
+def _non_decreasing(y: np.ndarray) -> np.ndarray:
+    """The non-decreasing sequence nearest to ``y`` in least squares (pool adjacent violators:
+    a block that is above the next one is merged with it into their mean)."""
+    blocks: list[list[float]] = []  # [sum, count]
+    for v in y:
+        blocks.append([float(v), 1.0])
+        while len(blocks) > 1 and blocks[-2][0] * blocks[-1][1] > blocks[-1][0] * blocks[-2][1]:
+            total, count = blocks.pop()
+            blocks[-1][0] += total
+            blocks[-1][1] += count
+    return np.concatenate([np.full(int(c), s / c) for s, c in blocks])
+
+
 def _penalised_se(data: np.ndarray, system: np.ndarray, residuals: np.ndarray) -> np.ndarray:
     """Standard errors of a penalised least-squares fit: the sandwich
     (A^T A)^-1 (X^T X) (A^T A)^-1 s^2, with A the whole system (data rows ``data`` = X, then
@@ -673,7 +706,8 @@ def fit_compensation(
     after = np.zeros_like(residual)
     for i in range(n):
         basis = hat_basis(vol[:, i], knot0_ml, step_ml, knots)
-        table_p[i], table_p_se[i] = _smooth_lstsq(basis, residual[:, i], smooth, 0.0)
+        fitted, table_p_se[i] = _smooth_lstsq(basis, residual[:, i], smooth, 0.0)
+        table_p[i] = rising_residual(fitted, k_v[i, i], step_ml)
         after[:, i] = residual[:, i] - basis @ table_p[i]
     f_act = steps.force_ref_n @ np.linalg.pinv(h).T  # in units of a: a S_i p_ext_i
     p_ext = steps.p_ext_kpa
