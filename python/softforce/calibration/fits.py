@@ -636,10 +636,10 @@ def rising_residual(
     free P(V) = K_V,ii V + P_0 + residual rises by at least ``min_rise_kpa`` per knot interval.
 
     A free actuator's pressure rises with its volume, and the configuration refuses a table that
-    says otherwise. The smoothing lends a value to knots the sweep did not reach, and on a soft
-    actuator that borrowed curvature can dip (seed 37 of a 0.25 sweep: 1.19 kPa between its
-    first two knots, where the robot rises about 10). Pool-adjacent-violators on the total less
-    the minimum rise: a table that already rises comes back unchanged."""
+    says otherwise. The smoothed fit of a few samples can miss that on a soft actuator (seed 37
+    of a 0.25 sweep: a dip of 1.19 kPa between its first two knots, 0.5 and 1.0 ml, where the
+    robot rises about 10). Pool-adjacent-violators on the total less the minimum rise: a table
+    that already rises comes back unchanged."""
     k = np.arange(residual_kpa.size, dtype=float)
     slack = k_v_ii * step_ml * k - min_rise_kpa * k
     return _non_decreasing(residual_kpa + slack) - slack
