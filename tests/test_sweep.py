@@ -346,8 +346,9 @@ def test_a_calibrated_sweep_names_the_steps_the_pressure_guard_held(tmp_path):
 def test_a_soft_actuator_whose_table_dipped_calibrates_and_meets_its_steps():
     """Seed 37 at variation 0.25 has a soft third actuator (K_V 11.5-13 kPa/ml below 1 ml). The
     compensation stage's free P(V) table dipped 1.19 kPa between its first two knots (0.5 and
-    1.0 ml), where the robot itself rises about 10 kPa, and the configuration refused it: the robot's calibration failed (through the process pool a
-    PicklingError naming nothing). The table is now the nearest one that rises
+    1.0 ml), where the robot itself rises about 10 kPa, and the configuration refused it: the
+    robot's calibration failed (through the process pool a PicklingError naming nothing). The
+    table is now the nearest one that rises
     (``fits.rising_residual``): the robot calibrates, and its steps meet the demand against
     the plant's true force as the other calibrated robots do (0.16-0.44 N)."""
     record = run_one("see-steps", 37, variation=0.25, calibrate=True, hold_s=2.5)
