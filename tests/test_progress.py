@@ -26,11 +26,18 @@ SOFTFORCE = shutil.which("softforce") or "softforce"
 def on_a_terminal(*args: str, timeout_s: float = 120.0) -> tuple[int, str]:
     """Run the command with stdout and stderr on one pseudo-terminal of 120 columns; its
     whole output (bounded by ``timeout_s``) and exit status."""
+    return on_a_pty([SOFTFORCE, *args], timeout_s)
+
+
+def on_a_pty(
+    argv: list[str], timeout_s: float, answer: tuple[bytes, bytes] | None = None
+) -> tuple[int, str]:
+    """Run ``argv`` with stdin, stdout and stderr on one pseudo-terminal of 120 columns; its
+    whole output (bounded by ``timeout_s``) and exit status. ``answer`` = (when, what): type
+    ``what`` once the output shows ``when``, as a person at a prompt would."""
     master, slave = pty.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
-    proc = subprocess.Popen(
-        [SOFTFORCE, *args], stdin=slave, stdout=slave, stderr=slave, close_fds=True
-    )
+    proc = subprocess.Popen(argv, stdin=slave, stdout=slave, stderr=slave, close_fds=True)
     os.close(slave)
     out = b""
     deadline = time.monotonic() + timeout_s
@@ -46,6 +53,9 @@ def on_a_terminal(*args: str, timeout_s: float = 120.0) -> tuple[int, str]:
             if not chunk:
                 break
             out += chunk
+            if answer is not None and answer[0] in out:
+                os.write(master, answer[1])
+                answer = None
         status = proc.wait(timeout=10)
     finally:
         proc.kill()
@@ -126,33 +136,8 @@ def test_a_prompt_for_the_person_is_on_its_own_line_not_the_bars():
         "p('  answered ' + repr(answer))\n"
         "p.close()\n"
     )
-    master, slave = pty.openpty()
-    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
-    proc = subprocess.Popen(
-        [sys.executable, "-c", script], stdin=slave, stdout=slave, stderr=slave, close_fds=True
-    )
-    os.close(slave)
-    out = b""
-    deadline = time.monotonic() + 60.0  # bound: the import and one prompt
-    try:
-        while time.monotonic() < deadline:
-            ready, _, _ = select.select([master], [], [], deadline - time.monotonic())
-            if not ready:
-                break
-            try:
-                chunk = os.read(master, 65536)
-            except OSError:  # EIO: the child closed the terminal
-                break
-            if not chunk:
-                break
-            out += chunk
-            if b"press Enter" in out and b"answered" not in out:
-                os.write(master, b"done\n")
-        status = proc.wait(timeout=10)
-    finally:
-        proc.kill()
-        os.close(master)
-    text = out.decode(errors="replace")
+    # bound: the import and one prompt
+    status, text = on_a_pty([sys.executable, "-c", script], 60.0, (b"press Enter", b"done\n"))
     assert status == 0, text
     assert "answered 'done'" in text, text
     before, _, _ = text.partition("hang 1 N on the tip")
