@@ -144,11 +144,16 @@ def test_the_documented_emulator_bringup_runs_to_the_end_and_homes_after_the_ref
         emulated = stop(emulate) if emulate is not None else ""
         socat.terminate()
         socat.wait(timeout=5)
-    # the emulator ran to the end: applied the commands, no watchdog trip, no bad frame
+    # the emulator ran to the end: applied the commands, no bad frame, and a watchdog trip only
+    # where a host left: a closed SerialPlant leaves the device's watchdog armed (the protocol
+    # has no disarm), so it trips if the next `softforce bringup` takes longer than its
+    # watchdog_ms to connect (Python's start-up on a loaded machine). A trip inside a session
+    # would have ended that run's drive, which the checks above refuse.
     stats = re.search(r"stopped: (\{.*\})", emulated)
     assert stats, emulated
     counters = ast.literal_eval(stats.group(1))  # the dict the emulator printed
-    assert counters["watchdog_trips"] == 0 and counters["frames_bad"] == 0, counters
+    assert counters["watchdog_trips"] <= len(bringup_cmds), counters
+    assert counters["frames_bad"] == 0, counters
     assert counters["commands_applied"] > 0, counters
 
 
