@@ -29,14 +29,19 @@ FIXED_POINT = {field: per_unit for field, _name, _unit, per_unit in _core.PROTOB
 def as_recorded(tel: np.ndarray, encoding: str) -> np.ndarray:
     """``tel`` as a file of ``encoding`` holds it: protobuf carries the vector floats as
     fixed-point counts (the value times ``per_unit``, rounded halves away from zero, as Rust's
-    ``f64::round``) and reads back ``count / per_unit``; ``t_s`` and the integers exactly.
+    ``f64::round``) and reads back ``count / per_unit``, and the timing integers in whole us
+    (``lateness_ns``, ``compute_ns``); ``t_s`` and the other integers exactly.
     JSON keeps every bit."""
     if encoding == "json":
         return tel
     out = tel.copy()
     for name, per_unit in FIXED_POINT.items():
         scaled = tel[name] * per_unit
-        out[name] = np.sign(scaled) * np.floor(np.abs(scaled) + 0.5) / per_unit
+        rounded = np.sign(scaled) * np.floor(np.abs(scaled) + 0.5)
+        if tel.dtype[name].kind == "i":  # a scaled integer (ns carried in us): back in ns
+            out[name] = np.round(rounded / per_unit).astype(tel.dtype[name])
+        else:
+            out[name] = rounded / per_unit
     return out
 
 

@@ -27,6 +27,7 @@ FORMATS = [(e, c) for e in recording.ENCODINGS for c in recording.COMPRESSIONS]
 OLD = Path(__file__).parent / "data" / "recording-json-v0.mcap"
 # made by main's code of 2026-12-24 (protobuf with float32 vectors, zstd; before fixed point)
 OLD_F32 = Path(__file__).parent / "data" / "recording-protobuf-f32.mcap"
+OLD_NS = Path(__file__).parent / "data" / "recording-protobuf-ns.mcap"
 BENCH = Path(__file__).parent.parent / "benches" / "recording.py"
 PERIOD_NS = 4_000_000  # 250 Hz
 
@@ -89,9 +90,11 @@ def independent_read(path: Path) -> tuple[set[str], list[tuple[int, int, dict]]]
                 decoded = cls.FromString(message.data)
                 body = {}
                 for field in decoded.DESCRIPTOR.fields:
-                    name, _offset, length, _kind = layout[field.number - 1]
+                    name, _offset, length, kind = layout[field.number - 1]
                     value = getattr(decoded, field.name)
-                    if name in fixed:
+                    if name in fixed and kind == "int":  # a scaled integer: ns carried in us
+                        value = round(value / fixed[name])
+                    elif name in fixed:
                         value = fixed_point_values(list(value), fixed[name], length)
                     body[name] = value
             else:
@@ -204,7 +207,8 @@ def test_protobuf_is_within_each_fields_resolution_of_the_json_recording_of_the_
     fixed, meta = run("protobuf")
     stated = json.loads(meta["softforce.recording"]["protobuf_fixed_point"])
     assert stated == FIXED_POINT  # the file says what this build's table says
-    assert set(stated) == {n for n in exact.dtype.names if exact.dtype[n].shape}
+    vectors = {n for n in exact.dtype.names if exact.dtype[n].shape}
+    assert set(stated) == vectors | {"lateness_ns", "compute_ns"}
     assert len(exact) == len(fixed) == 1250
     for name in exact.dtype.names:
         if name not in stated:
@@ -257,6 +261,20 @@ def test_a_float32_protobuf_file_from_before_fixed_point_still_loads():
     np.testing.assert_array_equal(read["pressure_kpa"], read["pressure_kpa"].astype(np.float32))
     assert np.isnan(read["torque_true_nm"]).all()
     assert recording.summarise(OLD_F32)["records"] == 8
+
+
+def test_a_protobuf_file_with_the_timing_in_ns_still_loads_to_the_ns():
+    """tests/data/recording-protobuf-ns.mcap: main at 278d0a3 (stop 29) carried lateness_ns and
+    compute_ns as int64 ns, with no integer field in protobuf_fixed_point; this build carries
+    them in whole us and must read that file's values as ns, exactly as its telemetry() had them
+    (the lists below, printed by the script that recorded it on the real-time clock)."""
+    read, meta = recording.read(OLD_NS)
+    assert "lateness_ns" not in json.loads(meta["softforce.recording"]["protobuf_fixed_point"])
+    assert read["tick"].tolist() == list(range(5, 14))
+    lateness = [88768, 17828, 28721, 21486, 178696, 28358, 27072, 22962, 20764]
+    compute = [2895, 2274, 4476, 4416, 3656, 3585, 4186, 4176, 3385]
+    assert read["lateness_ns"].tolist() == lateness
+    assert read["compute_ns"].tolist() == compute
 
 
 def test_a_recording_from_before_these_formats_still_loads_replays_and_plots(tmp_path, capsys):

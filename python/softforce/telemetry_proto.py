@@ -8,8 +8,13 @@ are ``int64`` varints, the scalar float (``t_s``) a ``double``, the vector float
 per field from the same metadata (``protobuf_fixed_point``, written from sfa_core's table
 ``record::proto::PROTO_FIELDS``: no resolution is copied here). A vector float left out is NaN
 (not measured); the counts ``-2**31``, ``2**31 - 1`` and ``-(2**31 - 1)`` are NaN, +inf and
--inf. A scalar left out is 0 (proto3's default); a field number the layout does not know is
-skipped (a newer writer's field).
+-inf. The integer fields that the same metadata names (``lateness_ns`` and ``compute_ns``,
+carried in whole microseconds: ``0.001`` counts per ns) read as ``round(count / per_unit)``, an
+integer in the record's unit again. A scalar left out is 0 (proto3's default); a field number
+the layout does not know is skipped (a newer writer's field).
+
+Files whose ``protobuf_fixed_point`` has no integer field (written before the timing fields
+were carried in us) carry them in ns, and read as such.
 
 Files whose metadata has no ``protobuf_fixed_point`` (written by the development builds of
 one day, before fixed point) carry the vector floats as packed ``repeated float`` (float32),
@@ -115,6 +120,8 @@ class Decoder:
             if wire == 0:
                 raw, i = _varint(data, i)
                 value: Any = _int64(raw)
+                if field is not None and self.fixed_point and field[0] in self.fixed_point:
+                    value = round(value / self.fixed_point[field[0]])
             elif wire == 1:
                 value = _DOUBLE.unpack_from(data, i)[0]
                 i += 8

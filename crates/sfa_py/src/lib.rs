@@ -80,12 +80,12 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
 /// (record field, message field, integer unit, counts per record unit). What this build
 /// writes; a file's own `protobuf_fixed_point` metadata is what reading it uses.
 fn protobuf_fixed_point() -> Vec<(&'static str, &'static str, &'static str, f64)> {
-    use sfa_core::record::proto::{ProtoType, PROTO_FIELDS};
+    use sfa_core::record::proto::PROTO_FIELDS;
     PROTO_FIELDS
         .iter()
-        .filter_map(|p| match p.ty {
-            ProtoType::Fixed { unit, per_unit, .. } => Some((p.field, p.name, unit, per_unit)),
-            _ => None,
+        .filter_map(|p| {
+            p.scale()
+                .map(|(unit, per_unit, _)| (p.field, p.name, unit, per_unit))
         })
         .collect()
 }

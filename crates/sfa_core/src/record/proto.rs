@@ -8,7 +8,11 @@
 //! The message: field number = the field's place in `FIELDS` + 1 (never renumber: append new
 //! fields at the end). How each field is carried is `PROTO_FIELDS`, one line per field of
 //! `FIELDS` in the same order (a test holds them in step):
-//! - integer fields (tick, codes, flags, ns): `int64`;
+//! - integer fields (tick, codes, flags): `int64`;
+//! - the two timing fields (`lateness_ns`, `compute_ns`): `int64` in whole microseconds
+//!   (`lateness_us`), a scaled integer: the record's ns vary in their low digits every tick on
+//!   the real-time clock, digits no compressor removes, and the loop's timing is judged in us
+//!   (its histograms, cyclictest);
 //! - scalar float fields (`t_s`): `double`, so the time is exact;
 //! - per-actuator / per-axis float fields (the measurements and estimates): packed
 //!   `repeated sint32` (zigzag varints) of fixed-point integers, named with their integer unit
@@ -51,6 +55,15 @@ pub const FIXED_MAX: i32 = i32::MAX - 1;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum ProtoType {
     Int64,
+    /// `int64`: an integer field times `per_unit`, rounded (ns carried as us: 1e-3).
+    ScaledInt64 {
+        /// The integer's unit (1 count = 1 `unit`).
+        unit: &'static str,
+        /// Counts per unit of the record field (1e-3 for ns carried in us).
+        per_unit: f64,
+        /// Why this resolution (the .proto comment).
+        why: &'static str,
+    },
     Double,
     RepeatedInt64,
     /// Packed `repeated sint32`: the value times `per_unit`, rounded (see the module doc).
@@ -79,6 +92,18 @@ const fn plain(field: &'static str, ty: ProtoType) -> ProtoField {
         field,
         name: field,
         ty,
+    }
+}
+
+const fn micros(field: &'static str, name: &'static str, why: &'static str) -> ProtoField {
+    ProtoField {
+        field,
+        name,
+        ty: ProtoType::ScaledInt64 {
+            unit: "us",
+            per_unit: 1e-3,
+            why,
+        },
     }
 }
 
@@ -111,8 +136,16 @@ pub const PROTO_FIELDS: [ProtoField; 20] = {
         plain("mode", Int64),
         plain("flags", Int64),
         plain("fault", Int64),
-        plain("lateness_ns", Int64),
-        plain("compute_ns", Int64),
+        micros(
+            "lateness_ns",
+            "lateness_us",
+            "the loop's timing is judged in us (its histograms, cyclictest)",
+        ),
+        micros(
+            "compute_ns",
+            "compute_us",
+            "the loop's timing is judged in us (its histograms, cyclictest)",
+        ),
         fixed(
             "pressure_raw_kpa",
             "pressure_raw_pa",
@@ -215,7 +248,7 @@ impl ProtoType {
 
     fn proto_text(self) -> &'static str {
         match self {
-            ProtoType::Int64 => "int64",
+            ProtoType::Int64 | ProtoType::ScaledInt64 { .. } => "int64",
             ProtoType::Double => "double",
             ProtoType::RepeatedInt64 => "repeated int64",
             ProtoType::Fixed { .. } => "repeated sint32",
@@ -227,7 +260,9 @@ impl ProtoType {
     fn fits(self, spec: &FieldSpec) -> bool {
         let scalar = spec.size == FieldSize::Scalar;
         match self {
-            ProtoType::Int64 => spec.kind == FieldKind::Int && scalar,
+            ProtoType::Int64 | ProtoType::ScaledInt64 { .. } => {
+                spec.kind == FieldKind::Int && scalar
+            }
             ProtoType::Double => spec.kind == FieldKind::Float && scalar,
             ProtoType::RepeatedInt64 => spec.kind == FieldKind::Int && !scalar,
             ProtoType::Fixed { .. } => spec.kind == FieldKind::Float && !scalar,
@@ -249,14 +284,39 @@ pub fn fixed_count(x: f64, per_unit: f64) -> i32 {
     }
 }
 
+/// A scaled integer field's value as its count: `v * per_unit`, rounded half away from zero.
+pub fn scaled_count(v: i64, per_unit: f64) -> i64 {
+    (v as f64 * per_unit).round() as i64
+}
+
+impl ProtoField {
+    /// (integer unit, counts per record unit, why) of a fixed-point or scaled integer field.
+    pub fn scale(&self) -> Option<(&'static str, f64, &'static str)> {
+        match self.ty {
+            ProtoType::Fixed {
+                unit,
+                per_unit,
+                why,
+            }
+            | ProtoType::ScaledInt64 {
+                unit,
+                per_unit,
+                why,
+            } => Some((unit, per_unit, why)),
+            _ => None,
+        }
+    }
+}
+
 /// `softforce.recording`'s `protobuf_fixed_point`: a JSON object, record field -> counts per
-/// unit, for every fixed-point field (a reader divides a count by it).
+/// unit, for every fixed-point and scaled integer field (a reader divides a count by it, and
+/// rounds an integer field's quotient).
 pub fn fixed_point_metadata() -> String {
     let entries: Vec<String> = PROTO_FIELDS
         .iter()
-        .filter_map(|p| match p.ty {
-            ProtoType::Fixed { per_unit, .. } => Some(format!(r#""{}":{:?}"#, p.field, per_unit)),
-            _ => None,
+        .filter_map(|p| {
+            p.scale()
+                .map(|(_, per_unit, _)| format!(r#""{}":{:?}"#, p.field, per_unit))
         })
         .collect();
     format!("{{{}}}", entries.join(","))
@@ -313,6 +373,12 @@ pub fn encode_record(fields: &[Field], record: &[f64], out: &mut Vec<u8>) {
                     int(out, number, v as u64);
                 }
             }
+            ProtoType::ScaledInt64 { per_unit, .. } => {
+                let v = scaled_count(telemetry::slot_int(slots[0]), per_unit);
+                if v != 0 {
+                    int(out, number, v as u64);
+                }
+            }
             ProtoType::Double => {
                 // -0.0 and NaN are not the default: only the bits of +0.0 are left out
                 if slots[0].to_bits() != 0 {
@@ -352,7 +418,7 @@ pub fn descriptor_set() -> Vec<u8> {
     string(&mut message, 1, MESSAGE);
     for (i, proto) in PROTO_FIELDS.iter().enumerate() {
         let (label, kind) = match proto.ty {
-            ProtoType::Int64 => (1, 3),
+            ProtoType::Int64 | ProtoType::ScaledInt64 { .. } => (1, 3),
             ProtoType::Double => (1, 1),
             ProtoType::Fixed { .. } => (3, 17),
             ProtoType::RepeatedInt64 => (3, 3),
@@ -418,18 +484,19 @@ pub fn telemetry_proto() -> String {
          // protobuf_fixed_point) holds the counts per record unit. Not measured (NaN, e.g. no\n\
          // reference sensor): the field is left out (empty). A NaN beside finite values is\n\
          // -2147483648 (i32::MIN), +inf 2147483647, -inf -2147483647; finite values saturate\n\
-         // at +-2147483646.\n\n",
+         // at +-2147483646. The int64 fields named in us (lateness_us, compute_us) carry the\n\
+         // record's ns fields in whole microseconds, rounded (protobuf_fixed_point: 0.001).\n\n",
     );
     out.push_str("syntax = \"proto3\";\n\n");
     out.push_str(&format!("package {PACKAGE};\n\nmessage {MESSAGE} {{\n"));
     for (i, (spec, proto)) in FIELDS.iter().zip(PROTO_FIELDS.iter()).enumerate() {
-        let unit = match proto.ty {
-            ProtoType::Fixed { unit, why, .. } => format!(
+        let unit = match proto.scale() {
+            Some((unit, _, why)) => format!(
                 "integer {unit} (record field {}, unit {}): {why}",
                 spec.name, spec.unit
             ),
-            _ if spec.unit.is_empty() => "no unit".to_string(),
-            _ => format!("unit {}", spec.unit),
+            None if spec.unit.is_empty() => "no unit".to_string(),
+            None => format!("unit {}", spec.unit),
         };
         out.push_str(&format!(
             "  // {}, {}\n  {} {} = {};\n",
@@ -473,6 +540,9 @@ mod tests {
             if let ProtoType::Fixed { per_unit, .. } = proto.ty {
                 // named with its integer unit, not the record's
                 assert!(per_unit >= 1.0 && proto.name != spec.name, "{}", spec.name);
+            }
+            if proto.scale().is_some() {
+                assert_ne!(proto.name, spec.name, "named with its integer unit");
             }
         }
     }
@@ -524,6 +594,23 @@ mod tests {
         assert_eq!(zigzag(-1), 1);
         assert_eq!(zigzag(1), 2);
         assert_eq!(zigzag(i32::MIN), u32::MAX);
+    }
+
+    #[test]
+    fn the_timing_fields_travel_in_whole_microseconds() {
+        let layout = Layout::new(1, 1);
+        let mut record = vec![0.0; layout.width()];
+        record[telemetry::LATENESS_NS] = telemetry::int_slot(37_846);
+        record[telemetry::COMPUTE_NS] = telemetry::int_slot(499);
+        let mut out = Vec::new();
+        encode_record(&layout.fields(), &record, &mut out);
+        // lateness_us: field 6, varint 38 (37.846 us rounded); compute_us (field 7): 0.499 us
+        // rounds to 0, left out, so pressure_raw_pa (field 8) follows
+        assert_eq!(&out[..3], &[0x30, 38, 0x42]);
+        assert_eq!(scaled_count(1_500, 1e-3), 2); // halves away from zero
+        assert_eq!(scaled_count(-1_500, 1e-3), -2);
+        let meta = fixed_point_metadata();
+        assert!(meta.contains(r#""lateness_ns":0.001"#), "{meta}");
     }
 
     #[test]
