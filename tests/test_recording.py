@@ -271,18 +271,18 @@ with sf.Controller(sf.ControllerConfig.sfa_paper(), sf.SimPlant.sfa(seed=1), clo
 @pytest.mark.wallclock
 def test_a_killed_writer_leaves_a_file_readable_up_to_its_last_flush(tmp_path):
     """SIGKILL: no summary, no footer, an unfinished chunk at the end; read() gives every tick
-    from the first up to the last flush (about every second)."""
+    from the first up to the last flush (every 4 s: the recorder's FLUSH_INTERVAL)."""
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen([sys.executable, "-c", KILLED, str(path)])
     try:
-        deadline = time.monotonic() + 60.0  # bound: two flushes come after about 2 s
-        flushed = 0
-        while time.monotonic() < deadline and flushed < 2:
-            size = path.stat().st_size if path.exists() else 0
-            if size > 150_000:  # past the header and two seconds of 250 Hz records
-                flushed = 2
+        # The file grows only when the recorder flushes: the header and metadata at the
+        # start, then a chunk every 4 s. Kill it once a chunk has landed (the second growth).
+        deadline = time.monotonic() + 60.0  # bound: the first chunk lands after about 4 s
+        sizes = {0}
+        while time.monotonic() < deadline and len(sizes) < 3:
+            sizes.add(path.stat().st_size if path.exists() else 0)
             time.sleep(0.05)
-        assert flushed, "no data flushed within 60 s"
+        assert len(sizes) >= 3, f"no chunk flushed within 60 s (sizes seen: {sorted(sizes)})"
     finally:
         proc.kill()
         proc.wait(timeout=30)

@@ -100,6 +100,8 @@ def independent_read(path: Path) -> tuple[set[str], list[tuple[int, int, dict]]]
             else:
                 assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
                 body = json.loads(message.data)
+            # MCAP's "not assigned": the tick in every message is the counter
+            assert message.sequence == 0, message.sequence
             rows.append((message.log_time, message.publish_time, body))
     return compressions, rows
 

@@ -135,7 +135,7 @@ def read(path: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
     ``"modes"``, ``"faults"`` and ``"commands"``: lists of the ``/mode``, ``/fault`` and
     ``/command`` messages as dicts (each with ``tick`` and ``t_s``), and ``"truncated"``: True
     for a file whose writer was killed before it finished, read as far as it goes (the
-    recorder flushes about every second, so that is to within about a second of the kill).
+    recorder finishes a chunk every 4 s, so that is to within 4 s of the kill).
 
     ``read(path)`` gives back ``(telemetry, metadata)``: the same numpy structured array
     ``Controller.telemetry()`` gives (same dtype; from a JSON file the same values bit for bit,

@@ -19,8 +19,16 @@ use crate::Fault;
 
 /// How often the recorder thread wakes to empty the tap ring.
 const WAKE_INTERVAL: Duration = Duration::from_millis(5);
-/// How often the written chunks are flushed to the file.
-const FLUSH_INTERVAL: Duration = Duration::from_secs(1);
+/// How often the chunk being written is finished and flushed to the file: what a killed
+/// process (SIGKILL, a power cut) loses at most; a fault, an e-stop, Ctrl-C and SIGTERM finish
+/// the file. 4 s, not 1: zstd finds more of each record's repeats in a longer chunk (1000
+/// records at 250 Hz), about 3 B of ~60 per record on the real-time clock.
+const FLUSH_INTERVAL: Duration = Duration::from_secs(4);
+/// zstd's level for the chunks (its default is 3). Level 14 is zstd's first with a binary-tree
+/// match finder: about 8 B per record less than level 3 at 250 Hz, for about 10 us of the
+/// recorder thread's time per record (a fifth of a core at 20 kHz, 0.25 % at 250 Hz); the
+/// loop thread never compresses. lz4 keeps its fast default: it is chosen for speed.
+const ZSTD_LEVEL: u32 = 14;
 
 /// How long `Recorder::start` waits for a just-started loop thread to read its wall-clock
 /// origin (it does so before its first tick).
@@ -163,8 +171,8 @@ impl Progress {
 ///   as the records;
 /// - the file is finished (summary, footer) when the recording is stopped, when its handle is
 ///   dropped, and when the loop ends; a fault or an e-stop does not end the loop, so the file
-///   goes on to hold what follows the fault too. The data written is flushed to the file about
-///   every second (`FLUSH_INTERVAL`), so a killed process loses at most that much.
+///   goes on to hold what follows the fault too. Each chunk is finished and flushed to the file
+///   every 4 s (`FLUSH_INTERVAL`), so a killed process loses at most that much.
 pub struct Recorder {
     progress: Arc<Progress>,
     /// Taken out under the lock and joined outside it, so `stop` works from any thread.
@@ -219,8 +227,13 @@ fn open(
     origin_unix_ns: u64,
 ) -> Result<(McapWriter, Channels), CoreError> {
     let file = File::create(path).map_err(|e| io_error(path, e))?;
+    let level = match options.compression {
+        Compression::Zstd => ZSTD_LEVEL,
+        Compression::None | Compression::Lz4 => 0, // the library's default
+    };
     let mut writer = mcap::WriteOptions::new()
         .compression(options.compression.mcap())
+        .compression_level(level)
         // zstd on this thread: the crate's default is a worker per physical CPU, threads that
         // would compete with the loop, unnamed, on a 2-core box
         .compression_threads(0)
@@ -527,6 +540,10 @@ impl Body {
         let mut flat: Vec<f64> = Vec::with_capacity(width * 4096);
         let mut text = String::with_capacity(4096);
         let mut binary: Vec<u8> = Vec::with_capacity(1024);
+        // /telemetry's sequence stays 0, "not assigned" in the MCAP spec: every message holds
+        // its tick, and a counter that changes every record costs ~2 B of each, compressed.
+        // The other channels (a few messages a run) count theirs.
+        const TELEMETRY: usize = 0; // the `channel` of `write` for /telemetry
         let mut sequence = [0u32; 4];
         let mut last_mode: Option<i64> = None;
         let mut last_fault: Option<i64> = None;
@@ -553,7 +570,9 @@ impl Body {
                     log_time,
                     publish_time: log_time,
                 };
-                sequence[channel] = sequence[channel].wrapping_add(1);
+                if channel != TELEMETRY {
+                    sequence[channel] = sequence[channel].wrapping_add(1);
+                }
                 writer
                     .write_to_known_channel(&header, data)
                     .map_err(|e| e.to_string())
@@ -594,7 +613,7 @@ impl Body {
                         &binary[..]
                     }
                 };
-                write(0, telemetry_id, t_s, data)?;
+                write(TELEMETRY, telemetry_id, t_s, data)?;
                 payload += data.len() as u64;
             }
             for queued in self.tap.commands() {
