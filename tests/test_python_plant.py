@@ -4,7 +4,11 @@ true force (docs/models.md)."""
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -419,3 +423,56 @@ def test_a_dask_cluster_sweeps_robots_built_from_a_python_model():
             (record,) = list(runs)
     assert record["model"] == EXAMPLE.text and record["faults"] == []
     assert comparable(record) == comparable(run_one("static", 3, model=EXAMPLE.text))
+
+
+def softforce_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    """`softforce ARGS` (the softforce under test) in a subprocess in ``cwd``."""
+    env = {**os.environ, "PYTHONPATH": str(Path(sf.__file__).resolve().parents[1])}
+    return subprocess.run(
+        [sys.executable, "-m", "softforce", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+
+
+@pytest.mark.wallclock  # a Dask cluster's processes, the console script in two subprocesses
+def test_softforce_sweep_on_a_dask_cluster_runs_the_model_the_local_pool_does(
+    tmp_path, monkeypatch
+):
+    """`softforce sweep static --model ... --scheduler ADDR` through the console script: the
+    records name the model, hold no fault, and are the records of the same sweep on the
+    local pool. The model is named as docs/models.md spells it, relative to the command's
+    directory, and the cluster's workers run in another directory (as a lab's do): they
+    failed to find the file before the engines resolved its path."""
+    distributed = pytest.importorskip("distributed")
+    from softforce.sweep import comparable
+
+    argv = ["sweep", "static", "--plants", "2", "--seed", "3", "--variation", "0", "--quiet"]
+    relative = f"python:{Path(EXAMPLE.path).relative_to(ROOT)}:{EXAMPLE.class_name}"
+    on_dask, on_pool = tmp_path / "dask.json", tmp_path / "pool.json"
+    monkeypatch.chdir(tmp_path)  # the workers' directory: not the one the command runs in
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, dashboard_address=":0"
+    ) as cluster:
+        address = cluster.scheduler_address
+        dask = [*argv, "--model", relative, "--scheduler", address, "--json", str(on_dask)]
+        proc = softforce_cli(*dask, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    assert f"engine: Dask cluster at {address}, 1 worker threads" in proc.stdout
+    proc = softforce_cli(
+        *argv, "--model", EXAMPLE.text, "--workers", "1", "--json", str(on_pool), cwd=ROOT
+    )
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(on_dask.read_text())
+    assert data["faults"] == [] and data["errors"] == [] and data["missing_seeds"] == []
+    records = data["records"]
+    assert [r["seed"] for r in records] == [3, 4]
+    # each record names the model's file as the workers loaded it: the absolute path
+    assert all(r["model"] == EXAMPLE.text and r["faults"] == [] for r in records)
+    assert all(r["ticks"] > 0 and r["headlines"]["mean_error_n"] is not None for r in records)
+    pool = json.loads(on_pool.read_text())["records"]
+    assert [comparable(r) for r in records] == [comparable(r) for r in pool]

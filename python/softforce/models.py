@@ -31,6 +31,12 @@ class ModelSpec:
     def text(self) -> str:
         return f"{PREFIX}{self.path}:{self.class_name}"
 
+    def resolved(self) -> ModelSpec:
+        """The same model with its path made absolute against this process's working
+        directory: the spec to hand to another process, which may run elsewhere (a Dask
+        worker's directory is its own, where a relative path names no file)."""
+        return ModelSpec(str(Path(self.path).resolve()), self.class_name)
+
     def model_class(self) -> type:
         """The class, the file imported once per process (as a module of its own name)."""
         key = (str(Path(self.path).resolve()), self.class_name)
@@ -55,13 +61,23 @@ def parse(text: str) -> ModelSpec:
     """The spec ``python:PATH.py:ClassName``; a ``ConfigError`` naming ``plant`` when it is
     not of that shape, the file is missing or has no such class (found without building
     one)."""
+    spec = _split(text)
+    spec.model_class()
+    return spec
+
+
+def absolute(text: str) -> str:
+    """``python:PATH.py:ClassName`` with PATH made absolute here (``ModelSpec.resolved``),
+    the file not read: what a sweep's engine gives its workers."""
+    return _split(text).resolved().text
+
+
+def _split(text: str) -> ModelSpec:
     rest = text.removeprefix(PREFIX)
     path, sep, name = rest.rpartition(":")
     if not (text.startswith(PREFIX) and sep and path and name.isidentifier()):
         raise config_error("plant", f"a Python model is python:PATH.py:ClassName; got {text!r}")
-    spec = ModelSpec(path, name)
-    spec.model_class()
-    return spec
+    return ModelSpec(path, name)
 
 
 def _load(path: Path, class_name: str) -> type:

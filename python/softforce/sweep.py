@@ -478,6 +478,7 @@ def run_local(
     Idle workers ignore SIGINT, so Ctrl-C in a terminal (sent to every process of the group)
     reaches only the robots that are running, which e-stop; ``stop()`` cancels the robots not
     started and waits for the running ones (at most one robot's run each)."""
+    options = _for_workers(options)
     pool = ProcessPoolExecutor(
         max_workers=workers or default_workers(),
         mp_context=_start_method(),
@@ -495,12 +496,14 @@ def run_local(
 
 def run_dask(client: Any, experiment: str, seeds: Iterable[int], **options: Any) -> Runs:
     """``run_one(experiment, seed, **options)`` for every seed as tasks on the Dask cluster
-    of ``client`` (a ``dask.distributed.Client``; its workers need softforce installed).
+    of ``client`` (a ``dask.distributed.Client``; its workers need softforce installed, and
+    a ``model``'s file at the absolute path it has here: a relative one is resolved here).
     ``stop()`` cancels the tasks not finished (a robot already running finishes on its worker,
     and its result is dropped: a worker thread takes no signal)."""
     from distributed import as_completed as dask_completed
 
     seeds = [int(s) for s in seeds]
+    options = _for_workers(options)
     futures = client.map(run_one, [experiment] * len(seeds), seeds, pure=False, **options)
     return Runs(
         experiment,
@@ -509,6 +512,17 @@ def run_dask(client: Any, experiment: str, seeds: Iterable[int], **options: Any)
         dask_completed,
         lambda: client.cancel([f for f in futures if not f.done()]),
     )
+
+
+def _for_workers(options: dict[str, Any]) -> dict[str, Any]:
+    """``options`` with the ``model``'s path made absolute in this process: a worker may run
+    in another directory (a Dask cluster's always may), where a relative path names no file
+    or another one. The records then name the file by its absolute path."""
+    if options.get("model") is None:
+        return options
+    from .models import absolute
+
+    return {**options, "model": absolute(options["model"])}
 
 
 def _start_method() -> multiprocessing.context.BaseContext:
