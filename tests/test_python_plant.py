@@ -7,16 +7,20 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from waiting import wait_for
 
 import softforce as sf
 from softforce import _core
+from softforce.calibration import Calibration
 from softforce.calibration.procedures import calibrate
+from softforce.calibration.stages import STAGES
 from softforce.cli import main
 from softforce.experiments.protocols import sfa_table, static_sensing
 from softforce.models import ModelSpec
@@ -476,3 +480,100 @@ def test_softforce_sweep_on_a_dask_cluster_runs_the_model_the_local_pool_does(
     assert all(r["ticks"] > 0 and r["headlines"]["mean_error_n"] is not None for r in records)
     pool = json.loads(on_pool.read_text())["records"]
     assert [comparable(r) for r in records] == [comparable(r) for r in pool]
+
+
+def test_a_model_file_edited_in_the_same_process_is_loaded_again(tmp_path):
+    """A process that outlives an edit (a notebook, the resume above run in-process) builds
+    the robot the file now describes, not the class it loaded first."""
+    from softforce.models import parse
+
+    path = tmp_path / "edited.py"
+    source = (
+        "class Edited:\n"
+        "    gain_kpa_ml = 44.0\n"
+        "    def read(self):\n"
+        "        return {'pressure_kpa': [self.gain_kpa_ml], 'volume_ml': [1.0]}\n"
+        "    def write(self, flow_ml_s, dt_s):\n"
+        "        pass\n"
+    )
+    path.write_text(source)
+    spec = parse(f"python:{path}:Edited")
+    assert spec.build().model.gain_kpa_ml == 44.0
+    path.write_text(source.replace("44.0", "55.0"))
+    assert spec.build().model.gain_kpa_ml == 55.0
+    assert parse(spec.text).build().model.gain_kpa_ml == 55.0
+
+
+# ------------------------------------------------------- an interrupted calibration, resumed
+
+
+@pytest.mark.slow
+@pytest.mark.wallclock  # the calibration in a subprocess, SIGTERM once a stage is saved
+def test_an_interrupted_model_calibration_resumes_only_on_the_same_model(tmp_path, capsys):
+    """`softforce calibrate --plant python:PATH:CLASS --points 3` (the shortest protocol the
+    CLI allows, 2076 s of robot time) on a copy of the example model, SIGTERM once stage 3 is
+    saved; then `--resume` on another class of that file, on the example itself (another
+    path), and on the copy with one parameter changed in place is refused, one line naming
+    what differs, the saved stages untouched; on the copy as it was, it measures exactly the
+    stages not done and finishes. The edited file was resumed on before the stage identity
+    held the file's SHA-256: the saved stages of one robot became another's calibration."""
+    model = tmp_path / "model.py"
+    model.write_text(
+        Path(EXAMPLE.path).read_text() + "\n\nclass Stiffer(SfaModel):\n    k1_n_mm = 0.2\n"
+    )
+    spec = f"python:{model}:SfaModel"
+    out, partial = tmp_path / "c.toml", tmp_path / "c.toml.partial"
+    env = {**os.environ, "PYTHONPATH": str(Path(sf.__file__).resolve().parents[1])}
+    argv = ["calibrate", "--points", "3", "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "softforce", *argv, "--plant", spec, "--json", "c.json"],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        stage_3 = partial / "load_steps.npz"
+        saved = wait_for(lambda: stage_3.exists() or proc.poll() is not None, 60.0)
+        assert saved is not None and proc.poll() is None, "stage 3 was never saved"
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, err
+    assert len(err.strip().splitlines()) == 1 and "Kept" in err, err
+    status = json.loads((tmp_path / "c.json").read_text())
+    done, not_done = status["stages_done"], status["stages_not_done"]
+    assert done[:3] == ["sweep", "flow_runs", "load_steps"] and not_done, done
+    assert done + not_done == list(STAGES)
+    kept = Calibration.from_toml(out)  # the calibration of the stages done
+    before = sorted((p.name, p.read_bytes()) for p in partial.iterdir())
+
+    def refused(plant: str) -> str:
+        assert main([*argv, "--plant", plant, "--resume"]) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and "--resume: " in err, err
+        assert sorted((p.name, p.read_bytes()) for p in partial.iterdir()) == before
+        return err
+
+    other_class = f"python:{model}:Stiffer"
+    assert f"--plant differs ({spec!r} saved, {other_class!r} now)" in refused(other_class)
+    assert f"--plant differs ({spec!r} saved, {EXAMPLE.text!r} now)" in refused(EXAMPLE.text)
+    text = model.read_text()
+    model.write_text(text.replace("rail_friction_n = 0.3", "rail_friction_n = 0.5", 1))
+    assert "the model's file (its SHA-256) differs" in refused(spec)
+    model.write_text(text)
+
+    resumed_json = tmp_path / "resumed.json"
+    assert main([*argv, "--plant", spec, "--resume", "--json", str(resumed_json)]) == 0
+    resumed = json.loads(resumed_json.read_text())
+    assert resumed["stages_measured_now"] == not_done, "a stage was measured again, or skipped"
+    assert resumed["stages_done"] == list(STAGES) and resumed["calibration_complete"]
+    final = Calibration.from_toml(out)
+    # stages 1-3 were not measured again: their fits are the kept calibration's, to the bit
+    for key in ("k_v", "p0", "d_v", "h", "offset_in_kpa", "slope_in", "offset_out_kpa"):
+        np.testing.assert_array_equal(getattr(final, key), getattr(kept, key), err_msg=key)
+    assert final.a == kept.a and "stages_not_done" not in final.metadata
+    assert final.relaxation_tau_s > 0 and np.all(final.hysteresis_compliance_ml_kpa > 0)
+    assert not partial.exists()

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import inspect
 import sys
@@ -15,8 +16,10 @@ from .plant import PythonPlant
 
 PREFIX = "python:"
 
-#: The models loaded so far, by file: a sweep's worker builds many robots from one file.
-_CLASSES: dict[tuple[str, str], type] = {}
+#: The models loaded so far, by file and its content: a sweep's worker builds many robots
+#: from one file, and a file edited since it was loaded is loaded again (a notebook's
+#: process outlives many edits).
+_CLASSES: dict[tuple[str, str, str], type] = {}
 
 
 @dataclass(frozen=True)
@@ -37,9 +40,20 @@ class ModelSpec:
         worker's directory is its own, where a relative path names no file)."""
         return ModelSpec(str(Path(self.path).resolve()), self.class_name)
 
+    def file_sha256(self) -> str:
+        """The SHA-256 of the model's file as it is now (hex): which robot it describes. Not
+        of the modules it imports."""
+        try:
+            return hashlib.sha256(Path(self.path).read_bytes()).hexdigest()
+        except OSError as e:
+            raise config_error("plant", f"{self.path} cannot be read ({e.strerror})") from None
+
     def model_class(self) -> type:
-        """The class, the file imported once per process (as a module of its own name)."""
-        key = (str(Path(self.path).resolve()), self.class_name)
+        """The class, the file imported once per process and content (as a module of its own
+        name)."""
+        if not Path(self.path).is_file():
+            raise config_error("plant", f"{self.path} is not a file (python:PATH.py:ClassName)")
+        key = (str(Path(self.path).resolve()), self.file_sha256(), self.class_name)
         if key not in _CLASSES:
             _CLASSES[key] = _load(Path(self.path), self.class_name)
         return _CLASSES[key]
@@ -81,8 +95,6 @@ def _split(text: str) -> ModelSpec:
 
 
 def _load(path: Path, class_name: str) -> type:
-    if not path.is_file():
-        raise config_error("plant", f"{path} is not a file (python:PATH.py:ClassName)")
     module_name = f"softforce_model_{path.stem}"
     found = importlib.util.spec_from_file_location(module_name, path)
     if found is None or found.loader is None:

@@ -137,16 +137,18 @@ def stage_identity(
     sim: tuple[str, int, float] | None = None,
     plant: Any = None,
     reference_sensor: bool = False,
-    model: tuple[str, int] | None = None,
+    model: tuple[str, int, str] | None = None,
 ) -> dict[str, Any]:
     """What stages are measured on, for a resume to match: the robot (``sim``, the simulated
     kind, seed and variation; or the serial ``plant``'s channel count and device serial
     numbers, and whether a reference sensor is used), the sweep's ``points`` and a SHA-256 of
     the configuration ``cfg`` (the paper's with any tare applied). ``model``: a Python
-    model's ``python:PATH.py:ClassName`` and seed instead."""
+    model's ``python:PATH.py:ClassName``, seed and its file's SHA-256 instead (the same
+    spec with the file edited, a parameter changed, is another robot)."""
     config = hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()
     if model is not None:
-        robot: dict[str, Any] = {"plant": model[0], "seed": model[1]}
+        text, seed, file_sha256 = model
+        robot: dict[str, Any] = {"plant": text, "seed": seed, "model_sha256": file_sha256}
     elif sim is not None:
         kind, seed, variation = sim
         robot = {"plant": f"sim-{kind}", "seed": seed, "variation": variation}

@@ -119,7 +119,7 @@ def calibrate(args: argparse.Namespace) -> int:
         points=args.points,
         sim=(kind, args.seed, args.variation) if kind is not None and model is None else None,
         plant=plant if kind is None else None,
-        model=(model.text, args.seed) if model is not None else None,
+        model=(model.text, args.seed, model.file_sha256()) if model is not None else None,
         reference_sensor=args.netft is not None,
     )
     try:
@@ -273,6 +273,7 @@ _IDENTITY_OPTIONS = {
     "serial_numbers": "the device on --plant (its serial numbers)",
     "reference_sensor": "--netft",
     "config_sha256": "the configuration (the paper's, with the tare in --out)",
+    "model_sha256": "the model's file (its SHA-256)",
 }
 
 
