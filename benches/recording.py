@@ -4,6 +4,8 @@ real-time loop at 1 kHz recorded to MCAP for N minutes, with a busy Python threa
 GIL throughout.
 
     python benches/recording.py --sizes-only      # the size table in docs/recording.md
+    python benches/recording.py --sizes-only --sizes-clock realtime --sizes-s 60
+                                                  # the same on the real-time clock (~7 min)
     python benches/recording.py --minutes 10      # the figures in docs/performance.md
     python benches/recording.py --minutes 60      # the 1-hour run
     python benches/recording.py --minutes 1       # a smoke run

@@ -175,7 +175,9 @@ def test_protobuf_with_zstd_meets_60_mb_an_hour_on_the_benchs_see_run(tmp_path):
     """Issue 25's target: at most 60 MB an hour at 250 Hz on the SEE. The bench's size run
     (`benches/recording.py --sizes-only`: 10 s settling, then force control at 5 N against a
     clamp, 120 s recorded in each format, the whole file over the records). With float32
-    vectors protobuf in zstd took 116 B a record, 105 MB an hour; fixed point: 65 B, 58.6."""
+    vectors protobuf in zstd took 116 B a record, 105 MB an hour; fixed point: 65 B, 58.6;
+    with zstd level 14 and 4 s chunks 58 B, 52.2 (the real-time clock's figure, 56.9 MB an
+    hour, is the bench's: docs/recording.md)."""
     bench = bench_module()
     rows = bench.record_sizes(tmp_path, 120.0, "virtual")
     per_hour = {(e, c): size / n * 250 * 3600 / 1e6 for e, c, n, size in rows}
