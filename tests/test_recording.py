@@ -274,15 +274,19 @@ def test_a_killed_writer_leaves_a_file_readable_up_to_its_last_flush(tmp_path):
     from the first up to the last flush (every 4 s: the recorder's FLUSH_INTERVAL)."""
     path = tmp_path / "killed.mcap"
     proc = subprocess.Popen([sys.executable, "-c", KILLED, str(path)])
+
+    def flushed_records() -> int:
+        """The records a reader finds in the file so far (it is being written)."""
+        try:
+            return len(recording.read(path)[0])
+        except (OSError, sf.RecordingError):
+            return 0
+
     try:
-        # The file grows only when the recorder flushes: the header and metadata at the
-        # start, then a chunk every 4 s. Kill it once a chunk has landed (the second growth).
-        deadline = time.monotonic() + 60.0  # bound: the first chunk lands after about 4 s
-        sizes = {0}
-        while time.monotonic() < deadline and len(sizes) < 3:
-            sizes.add(path.stat().st_size if path.exists() else 0)
-            time.sleep(0.05)
-        assert len(sizes) >= 3, f"no chunk flushed within 60 s (sizes seen: {sorted(sizes)})"
+        # The header and metadata land at once, then a chunk every 4 s: kill the writer once
+        # a reader finds a second of records in it.
+        landed = wait_for(lambda: flushed_records() >= 250, 60.0)  # bound: one chunk, ~4 s
+        assert landed is not None, "no chunk flushed within 60 s"
     finally:
         proc.kill()
         proc.wait(timeout=30)
