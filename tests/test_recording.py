@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -266,6 +267,46 @@ with sf.Controller(sf.ControllerConfig.sfa_paper(), sf.SimPlant.sfa(seed=1), clo
     c.set_volume([2.0])
     c.run_for(120)
 """
+
+
+def placeholder_chunk(record_length: int) -> bytes:
+    """The chunk header the mcap writer puts down when a chunk starts, before it seeks back to
+    fill in the lengths (mcap's write_placeholder_header): opcode 0x06, a record length
+    (all ones until patched), start and end time 0, uncompressed size and CRC all ones, the
+    compression's name, and the data length, all ones; then some of the chunk's data."""
+    header = struct.pack("<QQQI", 0, 0, 2**64 - 1, 2**32 - 1)
+    header += struct.pack("<I", 4) + b"zstd" + struct.pack("<Q", 2**64 - 1)
+    return b"\x06" + struct.pack("<Q", record_length) + header + bytes(300)
+
+
+@pytest.mark.parametrize("patched", [False, True], ids=["unpatched", "length_patched"])
+def test_a_writer_killed_while_it_finishes_a_chunk_leaves_a_readable_file(
+    tmp_path, see_cfg, patched
+):
+    """SIGKILL in the instant a chunk is written but its header not yet filled in: the file
+    ends in a chunk header whose data length is all ones, and whose record length is too or
+    was just patched. read() gives the chunks before it and says truncated (the patched case
+    raised OverflowError from inside the mcap reader)."""
+    from mcap.reader import make_reader
+
+    path = tmp_path / "whole.mcap"
+    with sf.Controller(see_cfg, sf.SimPlant.see(seed=1)) as ctl:
+        # JSON, uncompressed: ~900 B a record, so 10 s fill three of the writer's 768 KiB chunks
+        with ctl.record(path, encoding="json", compression="none"):
+            ctl.run_for(10.0)
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert len(chunks) >= 3  # the first holds the schemas and channels only
+    data = path.read_bytes()
+    cut = data[: chunks[-1].chunk_start_offset]  # every chunk but the last, and their indexes
+    killed = tmp_path / "killed.mcap"
+    killed.write_bytes(cut + placeholder_chunk(333 if patched else 2**64 - 1))
+    tel, meta = recording.read(killed)
+    assert meta["truncated"] and "softforce.recording_end" not in meta
+    whole, _ = recording.read(path)
+    assert 0 < len(tel) < len(whole)
+    np.testing.assert_array_equal(tel["tick"], whole["tick"][: len(tel)])
+    assert recording.summarise(killed)["records"] == len(tel)
 
 
 @pytest.mark.wallclock

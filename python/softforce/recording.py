@@ -197,8 +197,11 @@ def _messages(path: str | Path, meta: dict[str, Any]) -> Iterator[tuple[str | No
     decoder: Decoder | None = None
     truncated = False
     with open(path, "rb") as f:
+        # No record is longer than the file: a length beyond it (the placeholder a writer
+        # killed mid-chunk leaves, all ones) ends the read as truncated, with nothing allocated.
+        limit = os.fstat(f.fileno()).st_size
         try:
-            for outer in StreamReader(f, emit_chunks=True).records:
+            for outer in StreamReader(f, emit_chunks=True, record_size_limit=limit).records:
                 if isinstance(outer, Chunk):
                     name = outer.compression or "none"
                     if name not in compressions:
@@ -219,7 +222,9 @@ def _messages(path: str | Path, meta: dict[str, Any]) -> Iterator[tuple[str | No
                         channels[record.id] = record
                     elif isinstance(record, Metadata):
                         meta[record.name] = dict(record.metadata)
-        except (McapError, EOFError, ValueError, struct.error) as e:
+        except (McapError, EOFError, ValueError, OverflowError, struct.error) as e:
+            # OverflowError: a chunk whose record length was patched but whose data length is
+            # still the placeholder (the writer seeks back to fill them in, one at a time)
             if not meta:
                 raise RecordingError(
                     f"recording {path}: not an MCAP file ({e or type(e).__name__})"
