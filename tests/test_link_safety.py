@@ -285,6 +285,28 @@ def test_a_killed_host_has_its_pumps_stopped_within_the_watchdog(host_and_device
 # ------------------------------------------------------------------ cut, re-plug, reboot
 
 
+def assert_the_reboot_is_named_and_a_person_resumes(ctl, old_boot: str, new_boot: str) -> None:
+    """A device that rebooted behind a link_lost: clear_fault() raises SerialError naming the
+    reboot and both boot IDs, and the fault becomes device_reset; once a person clears that,
+    volume hold is refused (the counters restarted at 0) until zero_volumes(), after which
+    the same Controller moves the pump again."""
+    with pytest.raises(sf.SerialError, match="rebooted") as info:
+        ctl.clear_fault()
+    assert old_boot in str(info.value) and new_boot in str(info.value), str(info.value)
+    assert wait_for(lambda: ctl.fault == "device_reset", 1.0) is not None, ctl.fault
+    ctl.clear_fault()
+    assert ctl.fault is None, "clear_fault returns once the loop applied it"
+    with pytest.raises(sf.ControllerError, match="untrusted"):
+        ctl.set_volume([1.0])
+    ctl.zero_volumes()
+    ctl.telemetry()
+    ctl.set_volume([1.0])
+    ctl.run_for(1.0)
+    tel = ctl.telemetry()
+    assert ctl.fault is None
+    assert np.ptp(tel["volume_ml"][:, 0]) > 0.3, "the pump moved after the reconnect"
+
+
 @CLOCKINGS
 def test_reconnect_after_a_cable_cut_without_a_new_controller(cable, clocking):
     """Cut the cable while the pump moves: link_lost within 100 ms and zero flow. clear_fault()
@@ -310,22 +332,7 @@ def test_reconnect_after_a_cable_cut_without_a_new_controller(cable, clocking):
             cable.plug()
             emulator = EmulatorProcess(cable.device)
             assert old_boot and emulator.boot_id and emulator.boot_id != old_boot
-            with pytest.raises(sf.SerialError, match="rebooted") as info:
-                ctl.clear_fault()
-            assert old_boot in str(info.value) and emulator.boot_id in str(info.value)
-            assert wait_for(lambda: ctl.fault == "device_reset", 1.0) is not None, ctl.fault
-            ctl.clear_fault()
-            assert ctl.fault is None, "clear_fault returns once the loop applied it"
-            with pytest.raises(sf.ControllerError, match="untrusted"):
-                ctl.set_volume([1.0])
-            ctl.zero_volumes()
-            ctl.telemetry()
-            ctl.set_volume([1.0])
-            ctl.run_for(1.0)
-            tel = ctl.telemetry()
-            fault = ctl.fault
-        assert fault is None
-        assert np.ptp(tel["volume_ml"][:, 0]) > 0.3, "the pump moved after the reconnect"
+            assert_the_reboot_is_named_and_a_person_resumes(ctl, old_boot, emulator.boot_id)
     finally:
         emulator.close()
 
@@ -355,22 +362,7 @@ def test_reconnect_after_a_cable_cut_of_the_firmware_that_rebooted_meanwhile(req
         fw.system_reset()
         new_boot = f"{fw.boot_id:#010x}"
         assert new_boot != old_boot
-        with pytest.raises(sf.SerialError, match="rebooted") as info:
-            ctl.clear_fault()
-        assert old_boot in str(info.value) and new_boot in str(info.value), str(info.value)
-        assert wait_for(lambda: ctl.fault == "device_reset", 1.0) is not None, ctl.fault
-        ctl.clear_fault()
-        assert ctl.fault is None
-        with pytest.raises(sf.ControllerError, match="untrusted"):
-            ctl.set_volume([1.0])
-        ctl.zero_volumes()
-        ctl.telemetry()
-        ctl.set_volume([1.0])
-        ctl.run_for(1.0)
-        tel = ctl.telemetry()
-        fault = ctl.fault
-    assert fault is None
-    assert np.ptp(tel["volume_ml"][:, 0]) > 0.3, "the pump moved after the reconnect"
+        assert_the_reboot_is_named_and_a_person_resumes(ctl, old_boot, new_boot)
 
 
 @CLOCKINGS

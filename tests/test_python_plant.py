@@ -189,6 +189,15 @@ def test_the_real_time_clock_refuses_a_python_plant(sfa_cfg):
     assert plant.available  # refused before it was taken
 
 
+@pytest.mark.parametrize("kind", ["PythonPlant", "SimPlant"])
+def test_a_plant_drives_one_controller_and_a_second_is_refused_naming_it(sfa_cfg, kind):
+    plant = sf.PythonPlant(Spring()) if kind == "PythonPlant" else sf.SimPlant.sfa(seed=1)
+    with sf.Controller(sfa_cfg, plant) as ctl:
+        ctl.run_for(0.1)
+    with pytest.raises(sf.ControllerError, match=f"this {kind} already drives a Controller"):
+        sf.Controller(sfa_cfg, plant).start()
+
+
 GOOD = {"pressure_kpa": [1.0], "volume_ml": [0.0], "force_true_n": [0.0]}
 
 

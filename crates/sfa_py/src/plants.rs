@@ -150,15 +150,24 @@ impl PySimPlant {
 
 impl PySimPlant {
     pub(crate) fn take(&self, py: Python<'_>) -> PyResult<Box<dyn SimRobot>> {
-        guard(py, &self.plant)
-            .take()
-            .map(|p| Box::new(p) as Box<dyn SimRobot>)
-            .ok_or_else(|| {
-                ControllerError::new_err(
-                    "this SimPlant already drives a Controller; make a new SimPlant",
-                )
-            })
+        take_robot(
+            py,
+            &self.plant,
+            "this SimPlant already drives a Controller; make a new SimPlant",
+        )
     }
+}
+
+/// Move a simulated robot out of its Python wrapper (a robot drives one Controller).
+pub(crate) fn take_robot<R: SimRobot + 'static>(
+    py: Python<'_>,
+    slot: &Mutex<Option<R>>,
+    already_taken: &str,
+) -> PyResult<Box<dyn SimRobot>> {
+    guard(py, slot)
+        .take()
+        .map(|r| Box::new(r) as Box<dyn SimRobot>)
+        .ok_or_else(|| ControllerError::new_err(already_taken.to_string()))
 }
 
 /// Move the plant out of its Python wrapper (a plant drives one Controller or Emulator).

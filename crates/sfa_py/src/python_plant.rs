@@ -31,7 +31,7 @@ use sfa_core::plant::{Plant, Sample, MAX_AXES, MAX_CHANNELS};
 use sfa_core::runtime::ClockKind;
 use sfa_core::ConfigError as CoreConfigError;
 
-use crate::errors::{config_error, ControllerError};
+use crate::errors::config_error;
 use crate::gil::guard;
 
 /// The keys a model's `read()` may return; the first two are required.
@@ -546,13 +546,10 @@ impl PyPythonPlant {
     }
 
     pub(crate) fn take(&self, py: Python<'_>) -> PyResult<Box<dyn SimRobot>> {
-        guard(py, &self.plant)
-            .take()
-            .map(|p| Box::new(p) as Box<dyn SimRobot>)
-            .ok_or_else(|| {
-                ControllerError::new_err(
-                    "this PythonPlant already drives a Controller; make a new PythonPlant",
-                )
-            })
+        crate::plants::take_robot(
+            py,
+            &self.plant,
+            "this PythonPlant already drives a Controller; make a new PythonPlant",
+        )
     }
 }
