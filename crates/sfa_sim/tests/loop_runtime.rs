@@ -254,6 +254,62 @@ fn an_injected_stall_skips_slots_on_the_virtual_clock_and_the_books_balance() {
 }
 
 /// An integer telemetry column as numbers (the slots hold the integers' bits).
+#[test]
+fn an_estop_reaches_a_recording_tap_the_loop_was_waiting_on() {
+    // Virtual clock, the recorder slower than the loop (zstd at level 14 is): the loop waits
+    // in push_tap for room when Ctrl-C e-stops and stops. That wait used to give up on the
+    // shutdown, so the tick that latches the e-stop never ran and the file ended without it.
+    let h = start(
+        ControllerConfig::sfa_paper(),
+        SimPlant::sfa(1),
+        ClockKind::Virtual,
+    );
+    let mut tap = h.take_tap().unwrap();
+    let width = h.layout().width();
+    h.set_volume(&[2.0]).unwrap();
+    // Nobody reads the tap yet: the loop fills it and waits in the tick it is on; run_ticks
+    // gives up at the first keep_going poll (every 20 ms) that finds no tick run since the
+    // last.
+    let mut ticks_seen = u64::MAX;
+    h.run_ticks(1_000_000, || {
+        let ticks = h.stats().ticks;
+        std::mem::replace(&mut ticks_seen, ticks) != ticks
+    })
+    .unwrap();
+    assert!(h.stats().ticks < 1_000_000, "the tap never filled");
+    h.estop();
+    let mut records = Vec::new();
+    std::thread::scope(|s| {
+        let stopping = s.spawn(|| h.stop());
+        // The tap still full, let the loop see the shutdown: the old loop gave up on it
+        // within one park of its wait (200 us) and finished here; the mended one waits for
+        // room, the e-stop still to be recorded.
+        let full_until = Instant::now() + Duration::from_millis(100);
+        while !tap.loop_finished() && Instant::now() < full_until {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while !tap.loop_finished() {
+            tap.read_into(&mut records);
+            assert!(Instant::now() < deadline, "the loop never finished");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        tap.read_into(&mut records); // the last record, pushed before `finished`
+        stopping.join().unwrap();
+    });
+    let last = &records[records.len() - width..];
+    assert_eq!(
+        telemetry::slot_int(last[telemetry::FAULT]),
+        i64::from(Fault::Estop as u8),
+        "the recording ends with the e-stop"
+    );
+    assert_eq!(
+        records.len() / width,
+        h.stats().ticks as usize,
+        "every tick"
+    );
+}
+
 fn as_f64(column: Vec<i64>) -> Vec<f64> {
     column.into_iter().map(|v| v as f64).collect()
 }

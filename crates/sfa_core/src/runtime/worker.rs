@@ -199,7 +199,7 @@ impl Worker {
                 | i64::from(knot_flag);
             record[telemetry::FLAGS] = telemetry::int_slot(flags);
             overrun_flag = 0;
-            if !self.push(&record) || !self.push_tap(&record) {
+            if !self.push(&record) || !self.push_tap(&record, last_tick) {
                 break 'ticks;
             }
             self.latest.write(&record);
@@ -256,7 +256,6 @@ impl Worker {
         }
     }
 
-    /// Virtual clock: block (outside any tick) until tick `tick` is granted. False on shutdown.
     /// An `estop()` arrived that no tick has latched yet. A shutdown then runs one more tick,
     /// which latches it, commands zero flow and records it, so the telemetry and every
     /// recording end with the e-stop that ended the run (Ctrl-C e-stops and stops at once,
@@ -266,6 +265,7 @@ impl Worker {
         self.shared.estop.load(Ordering::Acquire) && self.step.fault().is_none()
     }
 
+    /// Virtual clock: block (outside any tick) until tick `tick` is granted. False on shutdown.
     pub(super) fn wait_for_grant(&self, tick: u64) -> bool {
         loop {
             if self.shared.shutdown.load(Ordering::Acquire) {
@@ -327,8 +327,11 @@ impl Worker {
 
     /// Push one record to the recording tap while a consumer is attached. Real-time: drop and
     /// count when full. Virtual: wait for room while the consumer stays attached. False only
-    /// on shutdown while waiting.
-    pub(super) fn push_tap(&mut self, record: &[f64]) -> bool {
+    /// on shutdown while waiting, and not while an e-stop is still to be recorded
+    /// (`estop_unlatched`, or `last_tick`, the tick that latched it): the recorder drains the
+    /// tap until the loop has finished (and a consumer that goes deactivates it), so waiting
+    /// ends, and the recording ends with the e-stop even when the recorder is the slower.
+    pub(super) fn push_tap(&mut self, record: &[f64], last_tick: bool) -> bool {
         loop {
             if !self.shared.tap_active.load(Ordering::Acquire) {
                 return true;
@@ -342,7 +345,8 @@ impl Worker {
                     return true;
                 }
                 ClockKind::Virtual => {
-                    if self.shared.shutdown.load(Ordering::Acquire) {
+                    let estop_to_record = last_tick || self.estop_unlatched();
+                    if self.shared.shutdown.load(Ordering::Acquire) && !estop_to_record {
                         return false;
                     }
                     thread::park_timeout(Duration::from_micros(200));
