@@ -34,6 +34,8 @@ FAULT_AUTHORITY: list[tuple[str, str, bool]]
 # (telemetry field, protobuf field, unit, counts per telemetry unit) of every fixed-point field
 # of a protobuf recording's /telemetry (sfa_core record::proto::PROTO_FIELDS).
 PROTOBUF_FIXED_POINT: list[tuple[str, str, str, float]]
+RECORD_ENCODINGS: list[str]
+RECORD_COMPRESSIONS: list[str]
 
 def may_step_past(name: str, *, simulated: bool, allow_faults: bool) -> bool: ...
 

@@ -12,15 +12,17 @@ from typing import Any
 
 import numpy as np
 
+from . import _core
 from .errors import RecordingError, config_error
 from .files import finish
 from .telemetry import FAULTS, MODES, dtype_for
 from .telemetry_proto import Decoder
 
 TOPICS = ("/telemetry", "/mode", "/fault", "/command")
-# How /telemetry is encoded and how the chunks are compressed (the first of each: the default).
-ENCODINGS = ("protobuf", "json")
-COMPRESSIONS = ("zstd", "lz4", "none")
+# How /telemetry is encoded and how the chunks are compressed (the first of each: the default),
+# as sfa_core's recorder names them.
+ENCODINGS = tuple(_core.RECORD_ENCODINGS)
+COMPRESSIONS = tuple(_core.RECORD_COMPRESSIONS)
 
 
 def check_format(encoding: Any, compression: Any) -> tuple[str, str]:

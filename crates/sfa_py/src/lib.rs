@@ -56,6 +56,14 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("MODES", mode_names())?;
     m.add("TELEMETRY_FIELDS", telemetry_fields())?;
     m.add("PROTOBUF_FIXED_POINT", protobuf_fixed_point())?;
+    m.add(
+        "RECORD_ENCODINGS",
+        sfa_core::record::Encoding::NAMES.to_vec(),
+    )?;
+    m.add(
+        "RECORD_COMPRESSIONS",
+        sfa_core::record::Compression::NAMES.to_vec(),
+    )?;
     m.add("CONFIG_FIELDS", config_fields())?;
     m.add("SerialError", py.get_type::<SerialError>())?;
     m.add("RecordingError", py.get_type::<RecordingError>())?;

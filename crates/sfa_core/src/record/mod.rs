@@ -12,6 +12,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use crate::control::config::choice_enum;
 use crate::error::CoreError;
 use crate::runtime::telemetry::{self, Layout};
 use crate::runtime::{LoopHandle, TapConsumer};
@@ -35,61 +36,33 @@ const ZSTD_LEVEL: u32 = 14;
 /// origin (it does so before its first tick).
 const ORIGIN_TIMEOUT: Duration = Duration::from_secs(2);
 
-/// How `/telemetry` is encoded. The other channels (mode, fault, command: a few messages a
-/// run) are JSON either way.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Encoding {
-    /// `softforce.Telemetry` (`proto`): typed; the measurements and estimates as fixed-point
-    /// integers at the resolutions of `proto::PROTO_FIELDS`.
-    #[default]
-    Protobuf,
-    /// One JSON object per record, with a JSON Schema: every f64 bit for bit.
-    Json,
-}
-
-/// How the MCAP chunks are compressed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Compression {
-    None,
-    Lz4,
-    #[default]
-    Zstd,
-}
-
-impl Encoding {
-    pub const NAMES: [&'static str; 2] = ["json", "protobuf"];
-    pub fn name(self) -> &'static str {
-        match self {
-            Encoding::Json => "json",
-            Encoding::Protobuf => "protobuf",
-        }
+choice_enum! {
+    /// How `/telemetry` is encoded (the default first). The other channels (mode, fault,
+    /// command: a few messages a run) are JSON either way.
+    #[derive(Default)]
+    pub enum Encoding {
+        /// `softforce.Telemetry` (`proto`): typed; the measurements and estimates as
+        /// fixed-point integers at the resolutions of `proto::PROTO_FIELDS`.
+        #[default]
+        Protobuf = "protobuf",
+        /// One JSON object per record, with a JSON Schema: every f64 bit for bit.
+        Json = "json",
     }
-    pub fn from_name(name: &str) -> Option<Self> {
-        match name {
-            "json" => Some(Encoding::Json),
-            "protobuf" => Some(Encoding::Protobuf),
-            _ => None,
-        }
+}
+
+choice_enum! {
+    /// How the MCAP chunks are compressed (the default first, as in `Encoding`: `NAMES` is
+    /// what Python offers, in this order).
+    #[derive(Default)]
+    pub enum Compression {
+        #[default]
+        Zstd = "zstd",
+        Lz4 = "lz4",
+        None = "none",
     }
 }
 
 impl Compression {
-    pub const NAMES: [&'static str; 3] = ["none", "lz4", "zstd"];
-    pub fn name(self) -> &'static str {
-        match self {
-            Compression::None => "none",
-            Compression::Lz4 => "lz4",
-            Compression::Zstd => "zstd",
-        }
-    }
-    pub fn from_name(name: &str) -> Option<Self> {
-        match name {
-            "none" => Some(Compression::None),
-            "lz4" => Some(Compression::Lz4),
-            "zstd" => Some(Compression::Zstd),
-            _ => None,
-        }
-    }
     fn mcap(self) -> Option<mcap::Compression> {
         match self {
             Compression::None => None,
@@ -660,6 +633,15 @@ impl std::fmt::Debug for Recorder {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_first_name_of_each_format_is_its_default() {
+        // Python offers NAMES in this order, the default first (softforce.recording).
+        assert_eq!(Encoding::NAMES[0], Encoding::default().name());
+        assert_eq!(Compression::NAMES[0], Compression::default().name());
+        assert_eq!(Compression::from_name("lz4"), Some(Compression::Lz4));
+        assert_eq!(Encoding::from_name("yaml"), None);
+    }
 
     #[test]
     fn ended_by_names_the_signal_then_the_fault_at_the_end_then_the_stop() {

@@ -51,6 +51,7 @@ macro_rules! choice_enum {
         }
     };
 }
+pub(crate) use choice_enum;
 
 choice_enum! {
     /// Whether the loop re-calibrates itself while out of contact.
