@@ -586,3 +586,46 @@ def test_an_interrupted_model_calibration_resumes_only_on_the_same_model(tmp_pat
     assert final.a == kept.a and "stages_not_done" not in final.metadata
     assert final.relaxation_tau_s > 0 and np.all(final.hysteresis_compliance_ml_kpa > 0)
     assert not partial.exists()
+
+
+DROPPED_UNSTOPPED = """
+import os, signal, sys, threading
+import softforce as sf
+sys.path.insert(0, sys.argv[1])
+from sfa_model import SfaModel
+
+cfg = sf.ControllerConfig.sfa_paper()
+ctl = sf.Controller(cfg, sf.PythonPlant(SfaModel())).start()
+ctl.run_for(0.5)
+ctl.estop()
+del ctl  # an e-stop pending: the loop's last tick calls the model
+print("dropped after an e-stop", flush=True)
+
+ctl = sf.Controller(cfg, sf.PythonPlant(SfaModel())).start()
+threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start()
+try:
+    ctl.run_for(3600.0)
+except KeyboardInterrupt:
+    pass
+del ctl  # a tick may still be in flight after the cancelled run_for
+print("dropped after Ctrl-C", flush=True)
+"""
+
+
+@pytest.mark.wallclock  # a subprocess, and a signal
+def test_a_controller_dropped_unstopped_does_not_deadlock_on_its_python_model():
+    """A Controller never stopped and then collected (`del ctl`, a notebook cell run again):
+    its loop is stopped in the interpreter's dealloc, with the GIL held, while the model's
+    loop thread needs the GIL for a last tick. That deadlocked, after an e-stop and after a
+    Ctrl-C that cancelled run_for."""
+    env = {**os.environ, "PYTHONPATH": str(Path(sf.__file__).resolve().parents[1])}
+    proc = subprocess.run(
+        [sys.executable, "-c", DROPPED_UNSTOPPED, str(ROOT / "examples")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,  # bound: each part takes well under a second; a deadlock never ends
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines() == ["dropped after an e-stop", "dropped after Ctrl-C"]

@@ -35,6 +35,17 @@ pub(crate) struct PyLoop {
     handle: LoopHandle,
 }
 
+impl Drop for PyLoop {
+    /// A Loop dropped unstopped (a Controller never stopped, then collected: `del ctl`, a
+    /// notebook cell run again) stops here, in the interpreter's dealloc, with the GIL held.
+    /// Detach for the join, as `stop` does: a PythonPlant's loop thread needs the GIL for the
+    /// tick it may still run (the one latching a pending e-stop, or one in flight after a
+    /// cancelled `run_for`), and joining it while holding the GIL deadlocked.
+    fn drop(&mut self) {
+        Python::attach(|py| py.detach(|| self.handle.stop()));
+    }
+}
+
 /// A simulated-environment change from its name and values (N or mm, xyz; ml for "air").
 pub(crate) fn sim_command(py: Python<'_>, kind: &str, values: &[f64]) -> PyResult<SimCommand> {
     SimCommand::from_name(kind, values).map_err(|e| config_error(py, &e))

@@ -10,15 +10,18 @@
 // Invariant: once the model raised (or returned a malformed reading) it is never called again,
 // since its state is unknown; `link_fault()` then reports `plant_error` every tick, the reads
 // repeat the last good sample, and the message stays readable in `PythonPlant.error`.
-// `safe_stop` never calls Python: it runs when the loop thread ends, possibly while the thread
-// that dropped the loop holds the GIL.
+// `safe_stop` never calls Python: it runs as the loop thread ends, where a Python call could
+// only add an unbounded wait to the stop. Every join of the loop thread detaches from the
+// interpreter first (`PyLoop::stop`, and `PyLoop`'s drop for a Loop collected unstopped): the
+// tick a shutdown may still run (a pending e-stop's, or one in flight after a cancelled
+// `run_for`) calls the model, and needs the GIL.
 //
 // Cost: a thread the interpreter does not know gets a new thread state at every attach and
 // loses it at the detach (in CPython 3.11 with a fresh frame stack chunk, an mmap and a
 // munmap): about 25 us per call, two calls a tick. The loop thread therefore keeps one thread
-// state for its whole life (`keep_thread_state`), made at its first call and never freed:
-// freeing it needs the GIL, and the thread ends while the thread that joins it may hold the
-// GIL. That leaks one thread state per PythonPlant, a few kB.
+// state for its whole life (`keep_thread_state`), made at its first call and never freed
+// (freeing it would take the GIL once more as the thread ends, in `safe_stop`'s place): one
+// thread state per PythonPlant, a few kB.
 
 use std::sync::{Arc, Mutex};
 
