@@ -811,3 +811,25 @@ def test_a_fault_on_real_pumps_stops_the_step_table_for_a_person(sfa_bench, tmp_
     assert result["stopped_by_fault"] == {"fault": "device_fault", "step": "SFA 50 % f_d 2 N"}
     run = [(c["demand_n"], c["trials_faulted"]) for c in result["cells"]]
     assert run == [(0.0, 0), (2.0, 1)], run
+
+
+@pytest.mark.parametrize(
+    ("command", "said"),
+    [
+        ("experiment static --plant sim-sfa --netft-http-port 81", "needs a serial --plant"),
+        ("calibrate --plant /dev/ttyS0 --out PORT --netft-http-port 81", "applies with --netft"),
+        ("emulate --port PORT --netft-force-unit lbf", "applies with --netft"),
+        ("emulate --port PORT --netft-http-port 8080", "applies with --netft"),
+    ],
+)
+def test_a_netft_option_without_its_box_is_refused_naming_it(tmp_path, capsys, command, said):
+    """--netft-http-port and the emulated box's --netft-* options do nothing without --netft:
+    refused in one line naming the option (they were silently ignored)."""
+    argv = [str(tmp_path / "link") if a == "PORT" else a for a in command.split()]
+    from softforce.cli import main
+
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    option = next(a for a in argv if a.startswith("--netft-"))
+    assert f"error: {option}: " in err and said in err and err.count("\n") == 1, err
+    assert not (tmp_path / "link").exists()

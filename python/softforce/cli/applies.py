@@ -45,6 +45,22 @@ POINTS: Rule = (
 )
 
 RECORD: Rule = (lambda a: bool(a.record), "applies with --record (how its file is written)")
+WITH_NETFT: Rule = (lambda a: a.netft is not None, "applies with --netft (the box it reads)")
+EMULATED_NETFT: Rule = (
+    lambda a: a.netft is not None,
+    "applies with --netft (the emulated box it configures)",
+)
+_NETFT_BOX = {
+    f"netft_{name}": [EMULATED_NETFT]
+    for name in (
+        "http_port",
+        "host",
+        "counts_per_force",
+        "counts_per_torque",
+        "force_unit",
+        "torque_unit",
+    )
+}
 _RECORDED = {"record_encoding": [RECORD], "record_compression": [RECORD]}
 
 
@@ -63,6 +79,7 @@ _PORT = {
     "baudrate": [SERIAL],
     "channels": [SERIAL],
     "netft": [NETFT],
+    "netft_http_port": [NETFT, WITH_NETFT],
     "link_timeout_periods": [SERIAL],
     "variation": [SIM, BUILTIN],
 }
@@ -92,6 +109,7 @@ RULES: dict[str, dict[str, list[Rule]]] = {
         "points": [POINTS],
     },
     "emulate": {
+        **_NETFT_BOX,
         "serial": [
             (
                 lambda a: a.protocol_version >= 3,
