@@ -19,7 +19,9 @@ import time
 
 import pytest
 from firmware_fixtures import fresh_firmware, qemu_firmware  # noqa: F401 (a fixture)
+from test_bringup_doc import read_until
 from test_protocol_doc import (
+    SCHEDULING_SLACK_S,
     SET_FLOW,
     SET_VOLUME,
     SET_WATCHDOG,
@@ -134,7 +136,7 @@ def test_an_estop_stops_the_firmwares_pump_within_two_periods(request):
         took = wait_for(lambda: fw.bench.read(0)["flow_ml_s"] == 0.0, 1.0)
         assert took is not None, fw.bench.read(0)
         print(f"\ne-stop to zero flow on the bench: {1000 * (time.monotonic() - t0):.1f} ms")
-        assert took < 2 * PERIOD_US / 1e6 + 0.05, took
+        assert took < 2 * PERIOD_US / 1e6 + SCHEDULING_SLACK_S, took
         assert stays(lambda: fw.bench.read(0)["flow_ml_s"] == 0.0, 0.3)
         assert ctl.fault == "estop"
 
@@ -166,13 +168,13 @@ def test_firmware_run_prints_both_ptys_and_a_sigint_ends_qemu():
         [sys.executable, "-m", "softforce", "firmware", "run"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
-        text=True,
+        bufsize=0,
     )
     try:
-        host = proc.stdout.readline()
-        bench = proc.stdout.readline()
-        banner = proc.stdout.readline()
-        assert host.startswith("host link: /dev/pts/"), host + proc.stderr.read()
+        # bound: the images are built and QEMU booted well within 60 s, even loaded
+        said = read_until(proc, proc.stdout, r"\n", 60.0, count=3)
+        host, bench, banner = (said.splitlines() + ["", "", ""])[:3]
+        assert host.startswith("host link: /dev/pts/"), said + proc.stderr.read().decode()
         assert bench.startswith("bench port: /dev/pts/"), bench
         qemu_pid = int(banner.split("pid ")[1].split(")")[0])
         plant = sf.SerialPlant(host.split(": ")[1].strip(), channels=1)

@@ -321,6 +321,7 @@ def test_reconnect_after_a_cable_cut_without_a_new_controller(cable, clocking):
         with sfa_realtime(cable.host, clocking) as ctl:
             ctl.set_volume([3.0])
             assert wait_for(lambda: ctl.stats()["ticks"] > 100, 3.0) is not None
+            assert ctl.fault is None, "a fault before the cut: lost_after would not time it"
             cable.cut()
             lost_after = wait_for(lambda: ctl.fault is not None, 1.0)
             assert ctl.fault == "link_lost" and lost_after < 0.1, (ctl.fault, lost_after)
@@ -351,6 +352,7 @@ def test_reconnect_after_a_cable_cut_of_the_firmware_that_rebooted_meanwhile(req
     with sfa_realtime(fw.port, clocking) as ctl:
         ctl.set_volume([3.0])
         assert wait_for(lambda: ctl.stats()["ticks"] > 100, 3.0) is not None
+        assert ctl.fault is None, "a fault before the cut: lost_after would not time it"
         fw.cut(60.0)
         lost_after = wait_for(lambda: ctl.fault is not None, 1.0)
         assert ctl.fault == "link_lost" and lost_after < 0.1, (ctl.fault, lost_after)
