@@ -110,18 +110,43 @@ def print_sizes(rows: list[tuple[str, str, int, int]]) -> None:
     print(f"target: at most {TARGET_MB_PER_HOUR:g} MB/hour at {SIZE_RATE_HZ:g} Hz")
 
 
-def capacity(path: Path, seconds: float) -> tuple[int, float]:
-    """The virtual clock recorded: the loop waits for the recorder, so this is its rate."""
+def rss_mb() -> float:
+    """This process's resident memory (VmRSS), MB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def added_rss_mb(path: Path | None, seconds: float) -> tuple[int, float, float]:
+    """The SEE at 1 kHz on the virtual clock for ``seconds``, recorded to ``path`` (or not):
+    (records written, wall s of the run, RSS at its end over RSS before it, MB)."""
     cfg = sf.ControllerConfig.see_paper()
     cfg.rate_hz = 1000.0
     with sf.Controller(cfg, sf.SimPlant.see(seed=2)) as ctl:
         ctl.set_volume([3.0, 3.0, 3.0])
+        ctl.run_for(1.0)
+        ctl.telemetry()
+        before_mb = rss_mb()
         start = time.perf_counter()
+        if path is None:
+            ctl.run_for(seconds)
+            return 0, time.perf_counter() - start, rss_mb() - before_mb
         with ctl.record(path) as rec:
             ctl.run_for(seconds)
+            added_mb = rss_mb() - before_mb
         wall = time.perf_counter() - start
         ctl.telemetry()
-    return rec.stats()["records"], wall
+    return rec.stats()["records"], wall, added_mb
+
+
+def capacity(path: Path, seconds: float) -> tuple[int, float, float]:
+    """The virtual clock recorded: the loop waits for the recorder, so this is its rate. And
+    the resident memory the recorder costs: the recorded run's added RSS less the same run's
+    unrecorded (which holds the same telemetry() buffer)."""
+    _, _, unrecorded_mb = added_rss_mb(None, seconds)
+    records, wall, recorded_mb = added_rss_mb(path, seconds)
+    return records, wall, recorded_mb - unrecorded_mb
 
 
 def main() -> int:
@@ -231,8 +256,9 @@ def main() -> int:
     expected = ticks_before_stop - first_tick
     print(f"ticks while recording         >= {expected} (from tick {first_tick})")
     ok = ok and records >= expected
-    n, wall = capacity(path.with_name("capacity.mcap"), 60.0)
+    n, wall, added_mb = capacity(path.with_name("capacity.mcap"), 60.0)
     print(f"recorder capacity (virtual)   {n / wall:.0f} records/s ({n} records in {wall:.2f} s)")
+    print(f"recorder resident memory      +{added_mb:.0f} MB (RSS, recorded run over unrecorded)")
     path.with_name("capacity.mcap").unlink()
     if not args.no_verify:
         count, first, missing = verify(path)

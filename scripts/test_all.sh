@@ -18,8 +18,10 @@ tier() {
 
 tier firmware make -C firmware host-test
 tier rust cargo test --workspace --exclude sfa_py
-# both STM32F405 images (docs/firmware.md); the wall-clock tier's firmware tests boot the sim one
-tier firmware-arm make -s -C firmware sim hw
+# both STM32F405 images (docs/firmware.md), and their worst stack depth, which fails on
+# recursion or a call through a pointer (tools/stack_depth.py); the wall-clock tier's firmware
+# tests boot the sim image
+tier firmware-arm make -s -C firmware sim hw stack
 tier fast python3 -m pytest -q
 tier slow python3 -m pytest -q -m "slow and not wallclock and not rt" -n 2
 tier wallclock python3 -m pytest -q -m "wallclock and not rt" -n 4

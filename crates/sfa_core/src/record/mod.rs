@@ -26,8 +26,9 @@ const WAKE_INTERVAL: Duration = Duration::from_millis(5);
 /// records at 250 Hz), about 3 B of ~60 per record on the real-time clock.
 const FLUSH_INTERVAL: Duration = Duration::from_secs(4);
 /// zstd's level for the chunks (its default is 3). Level 14 is zstd's first with a binary-tree
-/// match finder: about 8 B per record less than level 3 at 250 Hz, for about 10 us of the
-/// recorder thread's time per record (a fifth of a core at 20 kHz, 0.25 % at 250 Hz), and
+/// match finder: about 8 B per record less than level 3 at 250 Hz, for about 7 us of the
+/// recorder thread's time per record (150 000 records/s: 13 % of a core at 20 kHz, 0.2 % at
+/// 250 Hz), and
 /// about 50 MB of match tables and window while a recording runs; the loop thread never
 /// compresses. lz4 keeps its fast default: it is chosen for speed.
 const ZSTD_LEVEL: u32 = 14;
