@@ -286,6 +286,34 @@ def test_the_example_model_calibrated_controls_force_against_its_own_true_force(
 
 
 @pytest.mark.slow
+def test_both_estimators_run_on_the_example_model_and_compensated_is_closer_to_its_force():
+    """Issue 25: both estimators run on a Python model unchanged. One whole calibration
+    (the compensation's tables too, shortened) of the example model, then the same sfa-steps
+    cells with the paper's estimator and the compensated one: each judged against the model's
+    own true force, the compensated below the paper's (docs/models.md: 0.66 N and 0.14 N)."""
+    base = sf.ControllerConfig.paper("sfa")
+    with sf.Controller(base, EXAMPLE.build(seed=1)) as ctl:
+        cal = calibrate(
+            ctl,
+            sweep_points=10,
+            settle_s=10.0,
+            seed=1,
+            compensation_points=8,
+            compensation_settle_s=10.0,
+        )
+    means = {}
+    for estimator in ("paper", "compensated"):
+        cfg = cal.apply(base)
+        cfg.estimator = estimator
+        with sf.Controller(cfg, EXAMPLE.build(seed=2)) as ctl:
+            steps = sfa_table(ctl, inflations_pct=(60, 80), demands_n=(2.0, 6.0))
+        assert len(steps) == 4 and not any(r.fault for r in steps), estimator
+        means[estimator] = float(np.mean([r.error_mean_n[0] for r in steps]))
+    assert means["paper"] < 0.9, means
+    assert means["compensated"] < 0.5 and means["compensated"] < 0.6 * means["paper"], means
+
+
+@pytest.mark.slow
 def test_the_example_model_runs_through_softforce_experiment(example_calibration, tmp_path):
     import json
 
