@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::{self, JoinHandle};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use crate::control::config::choice_enum;
 use crate::error::CoreError;
@@ -275,9 +275,7 @@ fn open(
             )
         })
         .collect();
-    let started_unix_ns = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64);
+    let started_unix_ns = crate::runtime::sched::unix_now_ns();
     let mut recording = BTreeMap::from([
         ("n".to_string(), layout.n.to_string()),
         ("m".to_string(), layout.m.to_string()),

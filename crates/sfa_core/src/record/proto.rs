@@ -65,7 +65,6 @@ pub enum ProtoType {
         why: &'static str,
     },
     Double,
-    RepeatedInt64,
     /// Packed `repeated sint32`: the value times `per_unit`, rounded (see the module doc).
     Fixed {
         /// The integer's unit (1 count = 1 `unit`).
@@ -250,7 +249,6 @@ impl ProtoType {
         match self {
             ProtoType::Int64 | ProtoType::ScaledInt64 { .. } => "int64",
             ProtoType::Double => "double",
-            ProtoType::RepeatedInt64 => "repeated int64",
             ProtoType::Fixed { .. } => "repeated sint32",
         }
     }
@@ -264,7 +262,6 @@ impl ProtoType {
                 spec.kind == FieldKind::Int && scalar
             }
             ProtoType::Double => spec.kind == FieldKind::Float && scalar,
-            ProtoType::RepeatedInt64 => spec.kind == FieldKind::Int && !scalar,
             ProtoType::Fixed { .. } => spec.kind == FieldKind::Float && !scalar,
         }
     }
@@ -397,13 +394,6 @@ pub fn encode_record(fields: &[Field], record: &[f64], out: &mut Vec<u8>) {
                 }
                 len_prefixed(out, number, &packed);
             }
-            ProtoType::RepeatedInt64 => {
-                packed.clear();
-                for &s in slots {
-                    varint(&mut packed, telemetry::slot_int(s) as u64);
-                }
-                len_prefixed(out, number, &packed);
-            }
         }
     }
 }
@@ -421,7 +411,6 @@ pub fn descriptor_set() -> Vec<u8> {
             ProtoType::Int64 | ProtoType::ScaledInt64 { .. } => (1, 3),
             ProtoType::Double => (1, 1),
             ProtoType::Fixed { .. } => (3, 17),
-            ProtoType::RepeatedInt64 => (3, 3),
         };
         let mut field = Vec::new();
         string(&mut field, 1, proto.name);

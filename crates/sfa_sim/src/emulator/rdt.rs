@@ -20,6 +20,8 @@ use crate::rng::Rng;
 
 /// Name of the serving thread.
 pub const RDT_THREAD_NAME: &str = "sfa-netft-emu";
+/// The emulated box's web server (netftapi2.xml): at most 15 bytes, what Linux keeps of a name.
+pub const HTTP_THREAD_NAME: &str = "sfa-netft-web";
 
 /// Force (N) and torque (N m) now: Fx, Fy, Fz, Tx, Ty, Tz.
 pub type ForceSource = Box<dyn Fn() -> [f64; 6] + Send>;
@@ -526,7 +528,7 @@ fn spawn_http(
         .and_then(|a| listener.set_nonblocking(true).map(|_| a))
         .map_err(|e| CoreError::Thread(e.to_string()))?;
     let thread = thread::Builder::new()
-        .name(format!("{RDT_THREAD_NAME}-http"))
+        .name(HTTP_THREAD_NAME.into())
         .spawn(move || {
             while !control.shutdown.load(Ordering::Acquire) {
                 match listener.accept() {
