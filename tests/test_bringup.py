@@ -362,6 +362,11 @@ def test_a_refill_of_a_set_volume_draws_that_much_and_without_switches_needs_one
     try:
         with pytest.raises(sf.ConfigError, match="target_ml"):
             bu.refill(plant)
+        # a target the timeout cannot reach is refused before anything moves (it drew less
+        # and said it was done)
+        with pytest.raises(sf.ConfigError, match="target_ml.*timeout_s"):
+            bu.refill(plant, target_ml=0.5, flow_ml_s=0.1, timeout_s=1.0)
+        assert truth(emu)["plunger_ml"][0] == pytest.approx(1.0, abs=1e-6)
         report = bu.refill(plant, target_ml=0.5, flow_ml_s=1.0)
         assert report.ok, report.lines()
         t = truth(emu)

@@ -331,3 +331,24 @@ def test_a_pty_left_full_by_a_departed_host_does_not_freeze_the_next_reset(reque
         assert plant.hello()["channels"] == 1
     finally:
         del plant
+
+
+@pytest.mark.wallclock  # a process, and a wait for its output
+@pytest.mark.parametrize(("script", "said"), [("sleep 30", "said nothing"), ("true", "exited")])
+def test_a_qemu_that_announces_no_ptys_is_an_error_within_the_boot_timeout(
+    tmp_path, monkeypatch, script, said
+):
+    """A QEMU that prints nothing and does not exit (or exits at once) is a SerialError
+    within boot_timeout_s, not a wait for ever on its output."""
+    import softforce.firmware as fw_module
+
+    qemu = tmp_path / "qemu-system-arm"
+    qemu.write_text(f"#!/bin/sh\n{script}\n")
+    qemu.chmod(0o755)
+    elf = tmp_path / "fw.elf"
+    elf.write_bytes(b"")
+    monkeypatch.setattr(fw_module, "QEMU", str(qemu))
+    start = time.monotonic()
+    with pytest.raises(sf.SerialError, match=f"QEMU {said}.*before it announced two ptys"):
+        Firmware(elf, boot_timeout_s=1.0)
+    assert time.monotonic() - start < 10.0  # bound: the 1 s timeout, and a loaded machine

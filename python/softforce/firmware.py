@@ -18,6 +18,7 @@ import json
 import os
 import re
 import secrets
+import select
 import shutil
 import socket
 import subprocess
@@ -294,16 +295,21 @@ class Firmware:
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
-            text=True,
+            bufsize=0,  # read with os.read under select: nothing may wait in a buffer
         )
-        lines: list[str] = []
+        # QEMU prints the ptys before it runs the guest; a QEMU that prints nothing and does
+        # not exit must not hold this here past the boot timeout
+        said = ""
         deadline = time.monotonic() + self.boot_timeout_s
-        while len(parse_ptys(lines)) < 2:
-            line = self.proc.stdout.readline()  # QEMU prints them before it runs the guest
-            if not line or time.monotonic() > deadline:
-                raise SerialError(f"QEMU did not announce two ptys: {''.join(lines)[-500:]}")
-            lines.append(line)
-        self.port, bench_path = parse_ptys(lines)[:2]
+        while len(parse_ptys(said.splitlines())) < 2:
+            left_s = deadline - time.monotonic()
+            ready = left_s > 0 and select.select([self.proc.stdout], [], [], left_s)[0]
+            chunk = os.read(self.proc.stdout.fileno(), 4096) if ready else b""
+            if not chunk:
+                why = "exited" if ready else f"said nothing more for {self.boot_timeout_s:g} s"
+                raise SerialError(f"QEMU {why} before it announced two ptys: {said[-500:]}")
+            said += chunk.decode(errors="replace")
+        self.port, bench_path = parse_ptys(said.splitlines())[:2]
         # Drain QEMU's output so it never blocks on a full pipe.
         threading.Thread(target=self._drain, daemon=True).start()
         # QEMU's pty backend drops what the guest sends while no process holds the pty's

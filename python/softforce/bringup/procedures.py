@@ -406,6 +406,14 @@ def refill(
     _positive(timeout_s, "timeout_s")
     if target_ml is not None:
         _positive(target_ml, "target_ml")
+        if target_ml / flow > timeout_s:
+            # refused before anything moves: cut short by the timeout, the refill would draw
+            # less than asked and still say it was done
+            raise config_error(
+                "target_ml",
+                f"{target_ml:g} ml at {flow:g} ml/s takes {target_ml / flow:g} s, more than "
+                f"timeout_s ({timeout_s:g} s): raise timeout_s or lower target_ml",
+            )
     if not enabled(plant, RESERVOIR_VALVE):
         report = RefillReport(ok=True, method="manual")
         if confirm is None:
@@ -434,8 +442,7 @@ def refill(
                 run = drive(plant, -flow, "home", timeout_s, report=report)
             else:
                 _say(progress, f"  refill: drawing {target_ml:g} ml through the reservoir valves")
-                drawing_s = min(target_ml / flow, timeout_s)
-                run = drive(plant, -flow, "elapsed", drawing_s, report=report)
+                run = drive(plant, -flow, "elapsed", target_ml / flow, report=report)
         finally:
             closed = device_step(report, "SET_VALVE (close)", lambda: plant.set_valve(0))
     report.drawn_ml = np.full(plant.channels, flow * _drawing_time_s(run))
