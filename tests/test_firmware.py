@@ -334,7 +334,7 @@ def test_a_pty_left_full_by_a_departed_host_does_not_freeze_the_next_reset(reque
 
 
 @pytest.mark.wallclock  # a process, and a wait for its output
-@pytest.mark.parametrize(("script", "said"), [("exec sleep 30", "said nothing"), ("true", "exited")])
+@pytest.mark.parametrize(("script", "said"), [("exec sleep 30", "said no"), ("true", "exited")])
 def test_a_qemu_that_announces_no_ptys_is_an_error_within_the_boot_timeout(
     tmp_path, monkeypatch, script, said
 ):
