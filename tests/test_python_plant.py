@@ -370,6 +370,30 @@ def test_no_sweep_output_may_replace_the_model_file(tmp_path, capsys):
         assert model.read_bytes() == before
 
 
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["calibrate", "--out", "MODEL"],
+        ["calibrate", "--out", "c.toml", "--json", "MODEL"],
+        ["calibrate", "--out", "c.toml", "--record", "MODEL"],
+        ["experiment", "static", "--json", "MODEL"],
+        ["experiment", "static", "--record", "MODEL"],
+    ],
+    ids=["calibrate-out", "calibrate-json", "calibrate-record", "experiment-json", "record"],
+)
+def test_no_output_of_calibrate_or_experiment_may_replace_the_model_file(tmp_path, capsys, argv):
+    """The model's file is an input of --plant python:...: an output naming it is refused in
+    one line before anything runs, and the file is left as it was."""
+    model = tmp_path / "model.py"
+    model.write_text((ROOT / "examples" / "sfa_model.py").read_text())
+    before = model.read_bytes()
+    argv = [str(model) if a == "MODEL" else str(tmp_path / a) if a == "c.toml" else a for a in argv]
+    code = main([*argv, "--plant", f"python:{model}:SfaModel", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "is also --plant's input" in err, err
+    assert model.read_bytes() == before
+
+
 def test_the_local_pool_sweeps_robots_built_from_a_python_model():
     from softforce.sweep import comparable, run_local, run_one
 
