@@ -171,6 +171,7 @@ def bench_module():
     return module
 
 
+@pytest.mark.slow  # 6 x 130 s of the SEE recorded: about 2.5 s of CPU
 def test_protobuf_with_zstd_meets_60_mb_an_hour_on_the_benchs_see_run(tmp_path):
     """Issue 25's target: at most 60 MB an hour at 250 Hz on the SEE. The bench's size run
     (`benches/recording.py --sizes-only`: 10 s settling, then force control at 5 N against a
