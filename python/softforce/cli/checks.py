@@ -9,6 +9,8 @@ import importlib.util
 from pathlib import Path
 from typing import Any
 
+ROBOT_CHANNELS = {"sfa": 1, "see": 3}  # the paper's robots, by their pumps
+
 EXIT_OK = 0
 EXIT_FAULTS = 1  # a fault latched (without --allow-faults), or the work could not be finished
 EXIT_USAGE = 2  # a user error, before any work (argparse's convention)
@@ -202,7 +204,7 @@ def python_model(name: str, seed: int, what: str, *, reference: bool = False) ->
             f"{what} measures against the reference force sensor: {name}'s read() gives no "
             "force_true_n",
         )
-    kinds = {1: "sfa", 3: "see"}
+    kinds = {n: robot for robot, n in ROBOT_CHANNELS.items()}
     if plant.channels not in kinds:
         raise UsageError(
             "--plant",

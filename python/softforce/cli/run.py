@@ -38,7 +38,7 @@ from ..plant import SimPlant
 from ..signals import estop_on_signals
 from . import checks, export, live
 from . import record as recording
-from .checks import EXIT_FAULTS, UsageError
+from .checks import EXIT_FAULTS, ROBOT_CHANNELS, UsageError
 from .common import exit_status, save, unless_unsaved, write_outputs
 from .outputs import distinct, output_dir, output_file, plot_file, read_file
 from .progress import Progress, fraction_lines
@@ -153,9 +153,6 @@ def experiment(args: argparse.Namespace) -> int:
         print()
         return _finish_steps(args.name, args, runs, cfg, outputs, f"{args.name}: step responses")
     return _other_experiment(args, kind, cfg, outputs, port, model)
-
-
-ROBOT_CHANNELS = {"sfa": 1, "see": 3}  # the paper's robots, by their pumps
 
 
 def _robot(name: str, kind: str | None, port: str | None, channels: int | None) -> str:
